@@ -1,0 +1,121 @@
+"""A session's configuration: one pydantic model validates both the CLI options and the stored file."""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .errors import InvalidConfig
+from .grid import Cell, Grid, format_cell
+
+SCHEMA_VERSION = 1
+
+# The paper gives no epsilon. 0.5 is the value whose median convergence episode over many seeds matches
+# the paper's 39 simulated episodes; docs/epsilon.md has the sweep that chose it.
+DEFAULT_EPSILON = 0.5
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class GridConfig(_Model):
+    width: int = Field(5, ge=1, le=10_000, description="cells along x (East)")
+    height: int = Field(5, ge=1, le=10_000, description="cells along y (North)")
+    start: tuple[int, int] = Field((1, 1), description="start cell (x, y), 1-based")
+    goal: tuple[int, int] = Field((5, 5), description="goal cell (x, y), 1-based")
+    obstacles: tuple[tuple[int, int], ...] = Field((), description="cells the UAV cannot enter")
+    cell_size_m: float = Field(1.0, gt=0, le=100, description="distance between neighbouring cell centres, m")
+    altitude_m: float = Field(1.0, gt=0, le=100, description="flight altitude above the floor, m")
+
+    @model_validator(mode="after")
+    def _cells_make_sense(self) -> "GridConfig":
+        g = self.to_grid()
+        for name, cell in (("start", self.start), ("goal", self.goal)):
+            if not g.contains(cell):
+                raise ValueError(f"{name} {format_cell(cell)} is outside the {self.width}x{self.height} grid")
+            if cell in g.obstacles:
+                raise ValueError(f"{name} {format_cell(cell)} is on an obstacle")
+        for ob in self.obstacles:
+            if not g.contains(ob):
+                raise ValueError(f"obstacle {format_cell(ob)} is outside the {self.width}x{self.height} grid")
+        if self.start == self.goal:
+            raise ValueError(f"start and goal are the same cell {format_cell(self.start)}")
+        if self.width * self.height <= 10_000 and g.shortest_path_steps() is None:
+            raise ValueError(f"the goal {format_cell(self.goal)} cannot be reached from the start "
+                             f"{format_cell(self.start)}: obstacles wall it off")
+        return self
+
+    def to_grid(self) -> Grid:
+        return Grid(self.width, self.height, tuple(self.start), tuple(self.goal),
+                    frozenset(tuple(o) for o in self.obstacles))
+
+
+class RewardConfig(_Model):
+    goal: float = Field(100.0, description="reward for the step that reaches the goal")
+    step: float = Field(-1.0, description="reward for every other step")
+
+
+class LearningConfig(_Model):
+    alpha: float = Field(0.1, gt=0, le=1, description="learning rate α in (0, 1]")
+    gamma: float = Field(0.9, ge=0, le=1, description="discount factor γ in [0, 1]")
+    epsilon: float = Field(DEFAULT_EPSILON, ge=0, le=1, description="exploration probability ε in [0, 1]")
+    seed: int = Field(0, ge=0, description="seed of the session's random generator")
+
+
+class ControllerConfig(_Model):
+    kp: float = Field(0.8, ge=0, description="proportional gain, (m/s)/m")
+    ki: float = Field(0.0, ge=0, description="integral gain, (m/s)/(m·s)")
+    kd: float = Field(0.9, ge=0, description="derivative gain, (m/s)/(m/s)")
+    radius_m: float = Field(0.3, gt=0, description="arrival radius d around the cell centre, m")
+    dwell_s: float = Field(0.2, ge=0, le=60, description="time to stay inside the radius before arriving, s")
+    max_speed_mps: float = Field(1.0, gt=0, le=20, description="horizontal speed command clamp, m/s")
+    integral_limit_ms: float = Field(1.0, gt=0, description="anti-wind-up bound on |∫e dt|, m·s")
+    rate_hz: float = Field(20.0, ge=1, le=200, description="control loop rate, Hz")
+    move_timeout_s: float = Field(30.0, gt=0, le=3600, description="a move not arrived by then fails, s")
+
+
+class SimConfig(_Model):
+    tau_s: float = Field(1.5, gt=0, le=60,
+                         description="first-order lag of velocity behind the command, s")
+    wind_x_mps: float = Field(0.0, description="steady wind along x, m/s")
+    wind_y_mps: float = Field(0.0, description="steady wind along y, m/s")
+    gust_std_mps: float = Field(0.0, ge=0, description="std of random gusts added to the velocity, m/s")
+    noise_std_m: float = Field(0.0, ge=0, description="std of position measurement noise, m")
+    yaw_deg: float = Field(0.0, description="heading of the simulated body's forward axis from grid x, deg")
+
+
+class MavlinkConfig(_Model):
+    connect: Optional[str] = Field(None, description="MAVLink URL, e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760")
+    origin_n_m: float = Field(0.0, description="local NED north of cell (1,1)'s centre, m")
+    origin_e_m: float = Field(0.0, description="local NED east of cell (1,1)'s centre, m")
+    heading_deg: float = Field(0.0, description="heading of the grid's x axis, degrees clockwise from north")
+
+
+class SessionConfig(_Model):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    grid: GridConfig = GridConfig()
+    rewards: RewardConfig = RewardConfig()
+    learning: LearningConfig = LearningConfig()
+    controller: ControllerConfig = ControllerConfig()
+    sim: SimConfig = SimConfig()
+    backend: Literal["sim", "mavlink"] = "sim"
+    mavlink: MavlinkConfig = MavlinkConfig()
+
+
+def first_error(exc: ValidationError) -> str:
+    """One readable line from a pydantic ValidationError."""
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err.get("loc", ()) if p not in ("__root__",))
+    msg = err.get("msg", "invalid value")
+    msg = msg.removeprefix("Value error, ")
+    return f"{loc}: {msg}" if loc else msg
+
+
+def build_config(data: dict) -> SessionConfig:
+    """Validate a nested dict into a SessionConfig, raising InvalidConfig with one line on failure."""
+    try:
+        return SessionConfig.model_validate(data)
+    except ValidationError as exc:
+        raise InvalidConfig(first_error(exc)) from None

@@ -1,0 +1,72 @@
+"""One flown move: PID control to a target until inside the arrival radius for the dwell time.
+
+Both backends drive the same :class:`MoveController`: the simulator from its own clock, the MAVLink
+backend from each LOCAL_POSITION_NED message and the vehicle's ``time_boot_ms``. The controller never
+sleeps or reads a clock; time is whatever the caller says it is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .pid import PID
+
+
+@dataclass
+class Move:
+    """The record of a completed move. Trajectory samples are ``(t_ms, x_mm, y_mm)`` in the grid frame,
+    t from the start of the move."""
+
+    target_m: tuple[float, float]
+    flight_time_s: float
+    trajectory: list[tuple[int, int, int]] = field(default_factory=list)
+    end_pos_m: tuple[float, float] = (0.0, 0.0)
+    end_vel_mps: tuple[float, float] = (0.0, 0.0)
+
+
+class MoveController:
+    """Feeds position samples to a PID; says when the vehicle has arrived or the move has timed out.
+
+    ``tick(t_s, x_m, y_m)`` returns the inertial velocity command (m/s) to send, or None once the vehicle
+    has stayed within ``radius_m`` of the target for ``dwell_s``. It raises TimeoutError after
+    ``timeout_s`` of move time without arriving.
+    """
+
+    __slots__ = ("pid", "tx", "ty", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory", "last_t")
+
+    def __init__(self, pid: PID, target_m: tuple[float, float], radius_m: float, dwell_s: float,
+                 timeout_s: float):
+        self.pid = pid
+        pid.reset()
+        self.tx, self.ty = target_m
+        self.r2 = radius_m * radius_m
+        self.dwell_s = dwell_s
+        self.timeout_s = timeout_s
+        self.t0: float | None = None
+        self.inside_since: float | None = None
+        self.last_t: float | None = None
+        self.trajectory: list[tuple[int, int, int]] = []
+
+    def tick(self, t_s: float, x_m: float, y_m: float) -> tuple[float, float] | None:
+        if self.t0 is None:
+            self.t0 = t_s
+        rel = t_s - self.t0
+        dt = 0.0 if self.last_t is None else t_s - self.last_t
+        self.last_t = t_s
+        self.trajectory.append((int(rel * 1000.0), int(round(x_m * 1000.0)), int(round(y_m * 1000.0))))
+        ex, ey = self.tx - x_m, self.ty - y_m
+        if ex * ex + ey * ey <= self.r2:
+            if self.inside_since is None:
+                self.inside_since = rel
+            if rel - self.inside_since >= self.dwell_s:
+                return None
+        else:
+            self.inside_since = None
+        if rel > self.timeout_s:
+            raise TimeoutError(
+                f"did not arrive within {self.timeout_s:g} s (still {((ex * ex + ey * ey) ** 0.5):.2f} m from the target)")
+        return self.pid.update(ex, ey, dt)
+
+    @property
+    def elapsed_s(self) -> float:
+        return 0.0 if self.t0 is None or self.last_t is None else self.last_t - self.t0

@@ -1,0 +1,97 @@
+"""The grid room: cells, actions, moves, shortest paths.
+
+Cells are 1-based ``(x, y)`` tuples like the paper's ``(1, 1)`` .. ``(5, 5)``. North is +y, East is +x.
+Positions in the room's grid frame are metres: cell ``(1, 1)``'s centre is ``(0, 0)``, cell ``(x, y)``'s
+centre is ``((x - 1) * cell_size_m, (y - 1) * cell_size_m)``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+Cell = tuple[int, int]
+
+NORTH, WEST, SOUTH, EAST = 0, 1, 2, 3
+ACTIONS = (NORTH, WEST, SOUTH, EAST)
+ACTION_NAMES = ("North", "West", "South", "East")
+ACTION_ARROWS = ("↑", "←", "↓", "→")
+MOVES: dict[int, tuple[int, int]] = {NORTH: (0, 1), WEST: (-1, 0), SOUTH: (0, -1), EAST: (1, 0)}
+N_ACTIONS = len(ACTIONS)
+
+
+def parse_cell(text: str) -> Cell:
+    """Parse ``"X,Y"`` into a cell; raises ValueError with a readable message."""
+    parts = text.replace(" ", "").split(",")
+    if len(parts) != 2:
+        raise ValueError(f"{text!r} is not a cell: expected X,Y such as 1,1")
+    try:
+        return int(parts[0]), int(parts[1])
+    except ValueError:
+        raise ValueError(f"{text!r} is not a cell: X and Y must be whole numbers") from None
+
+
+def format_cell(cell: Cell) -> str:
+    return f"{cell[0]},{cell[1]}"
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A W×H room of cells with optional obstacle cells, a start and a goal."""
+
+    width: int
+    height: int
+    start: Cell
+    goal: Cell
+    obstacles: frozenset[Cell] = field(default_factory=frozenset)
+
+    def contains(self, cell: Cell) -> bool:
+        return 1 <= cell[0] <= self.width and 1 <= cell[1] <= self.height
+
+    def is_free(self, cell: Cell) -> bool:
+        return self.contains(cell) and cell not in self.obstacles
+
+    def step(self, cell: Cell, action: int) -> Cell:
+        """The cell that ``action`` leads to; a move off the grid or into an obstacle stays put."""
+        dx, dy = MOVES[action]
+        nxt = (cell[0] + dx, cell[1] + dy)
+        return nxt if self.is_free(nxt) else cell
+
+    def distances_to_goal(self) -> np.ndarray:
+        """BFS step distance from every cell to the goal, shape (width, height), -1 where unreachable."""
+        dist = np.full((self.width, self.height), -1, dtype=np.int64)
+        gx, gy = self.goal
+        dist[gx - 1, gy - 1] = 0
+        queue = deque([self.goal])
+        while queue:
+            cx, cy = queue.popleft()
+            d = dist[cx - 1, cy - 1] + 1
+            for dx, dy in MOVES.values():
+                nx, ny = cx + dx, cy + dy
+                if 1 <= nx <= self.width and 1 <= ny <= self.height and dist[nx - 1, ny - 1] < 0:
+                    if (nx, ny) not in self.obstacles:
+                        dist[nx - 1, ny - 1] = d
+                        queue.append((nx, ny))
+        return dist
+
+    def shortest_path_steps(self, frm: Cell | None = None) -> int | None:
+        """Fewest steps from ``frm`` (default: start) to the goal, None if the goal is unreachable."""
+        frm = frm or self.start
+        d = int(self.distances_to_goal()[frm[0] - 1, frm[1] - 1])
+        return None if d < 0 else d
+
+    def free_cells(self) -> list[Cell]:
+        return [(x, y) for y in range(1, self.height + 1) for x in range(1, self.width + 1)
+                if (x, y) not in self.obstacles]
+
+
+def cell_center_m(cell: Cell, cell_size_m: float) -> tuple[float, float]:
+    """Centre of ``cell`` in the grid frame, metres."""
+    return (cell[0] - 1) * cell_size_m, (cell[1] - 1) * cell_size_m
+
+
+def nearest_cell(x_m: float, y_m: float, cell_size_m: float) -> Cell:
+    """The cell whose centre is nearest to a grid-frame position (not clipped to any grid)."""
+    return int(round(x_m / cell_size_m)) + 1, int(round(y_m / cell_size_m)) + 1

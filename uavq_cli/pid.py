@@ -1,0 +1,74 @@
+"""The PID position controller the paper flies every action with (Kp 0.8, Ki 0, Kd 0.9 by default).
+
+It turns the horizontal position error to a target (metres, inertial/grid frame) into a velocity
+command (m/s, same frame): ``u = Kp·e + Ki·∫e dt + Kd·de/dt``, clamped to ``max_speed_mps``.
+Plain floats, no numpy: it runs once per control tick and must cost a microsecond, not ten.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+class PID:
+    """A 2-D PID on position error with an output speed clamp and integral anti-wind-up.
+
+    Anti-wind-up is two guards: the integral's magnitude never exceeds ``integral_limit_ms`` (m·s), and
+    it does not grow while the output is saturated. The derivative starts at zero on the first tick after
+    ``reset`` (no derivative kick when the target jumps to the next cell).
+    """
+
+    __slots__ = ("kp", "ki", "kd", "max_speed_mps", "integral_limit_ms", "_ix", "_iy", "_px", "_py", "_primed")
+
+    def __init__(self, kp: float, ki: float, kd: float, max_speed_mps: float = 1.0,
+                 integral_limit_ms: float = 1.0):
+        self.kp, self.ki, self.kd = float(kp), float(ki), float(kd)
+        self.max_speed_mps = float(max_speed_mps)
+        self.integral_limit_ms = float(integral_limit_ms)
+        self.reset()
+
+    def reset(self) -> None:
+        self._ix = self._iy = 0.0
+        self._px = self._py = 0.0
+        self._primed = False
+
+    def update(self, ex_m: float, ey_m: float, dt_s: float) -> tuple[float, float]:
+        """One control tick: position error (target − position, m) → velocity command (m/s)."""
+        if self._primed and dt_s > 0.0:
+            dx = (ex_m - self._px) / dt_s
+            dy = (ey_m - self._py) / dt_s
+        else:
+            dx = dy = 0.0
+        self._px, self._py, self._primed = ex_m, ey_m, True
+        ix, iy = self._ix, self._iy
+        if self.ki != 0.0 and dt_s > 0.0:
+            ix += ex_m * dt_s
+            iy += ey_m * dt_s
+            mag = math.hypot(ix, iy)
+            if mag > self.integral_limit_ms:
+                ix, iy = ix * self.integral_limit_ms / mag, iy * self.integral_limit_ms / mag
+        ux = self.kp * ex_m + self.ki * ix + self.kd * dx
+        uy = self.kp * ey_m + self.ki * iy + self.kd * dy
+        speed = math.hypot(ux, uy)
+        if speed > self.max_speed_mps:
+            scale = self.max_speed_mps / speed
+            ux, uy = ux * scale, uy * scale
+        else:
+            # only integrate while unsaturated: a saturated output must not wind the integral up
+            self._ix, self._iy = ix, iy
+        return ux, uy
+
+
+def inertial_to_body(ux: float, uy: float, yaw_rad: float) -> tuple[float, float]:
+    """Rotate an inertial-frame velocity into the body frame of a vehicle with heading ``yaw_rad``.
+
+    ``yaw_rad`` is the angle from the grid's x axis to the body's forward axis, counter-clockwise.
+    """
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return c * ux + s * uy, -s * ux + c * uy
+
+
+def body_to_inertial(bx: float, by: float, yaw_rad: float) -> tuple[float, float]:
+    """Inverse of :func:`inertial_to_body`."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return c * bx - s * by, s * bx + c * by

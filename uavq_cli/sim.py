@@ -1,0 +1,122 @@
+"""The built-in kinematic simulator: a quadrotor-like response to velocity commands.
+
+The body's velocity follows the commanded velocity with a first-order lag of time constant ``tau_s``
+(the attitude loop of a real quadrotor makes its speed lag the command), plus steady wind and seeded
+gusts; the position the controller sees carries seeded noise. The PID's command is computed in the
+grid (inertial) frame and rotated into the body frame by the yaw, as the paper does for the AR.Drone;
+the simulator rotates it back. With the default lag, P-only control overshoots the cell and the
+paper's PD gains settle inside the arrival radius.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import ControllerConfig, SimConfig
+from .errors import MoveFailed
+from .flight import Move, MoveController
+from .grid import Cell, cell_center_m
+from .pid import PID, body_to_inertial, inertial_to_body
+
+
+class KinematicSim:
+    """Horizontal point-mass state in the grid frame: position (m) and velocity (m/s)."""
+
+    __slots__ = ("x", "y", "vx", "vy", "tau_s", "wind_x", "wind_y")
+
+    def __init__(self, tau_s: float, x_m: float = 0.0, y_m: float = 0.0, vx_mps: float = 0.0,
+                 vy_mps: float = 0.0, wind_mps: tuple[float, float] = (0.0, 0.0)):
+        self.tau_s = tau_s
+        self.x, self.y, self.vx, self.vy = x_m, y_m, vx_mps, vy_mps
+        self.wind_x, self.wind_y = wind_mps
+
+    def step(self, cmd_vx_mps: float, cmd_vy_mps: float, dt_s: float, gust=(0.0, 0.0)) -> None:
+        """Advance ``dt_s`` under a constant inertial velocity command (exact for the lag)."""
+        k = 1.0 - math.exp(-dt_s / self.tau_s)
+        vx0, vy0 = self.vx, self.vy
+        self.vx = vx0 + (cmd_vx_mps - vx0) * k
+        self.vy = vy0 + (cmd_vy_mps - vy0) * k
+        # exact position integral of the exponential approach over the tick
+        frac = 1.0 - self.tau_s * k / dt_s
+        self.x += (vx0 + (cmd_vx_mps - vx0) * frac + self.wind_x + gust[0]) * dt_s
+        self.y += (vy0 + (cmd_vy_mps - vy0) * frac + self.wind_y + gust[1]) * dt_s
+
+
+def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl: ControllerConfig,
+                 yaw_rad: float = 0.0, rng: np.random.Generator | None = None,
+                 gust_std_mps: float = 0.0, noise_std_m: float = 0.0,
+                 max_time_s: float | None = None) -> Move:
+    """Fly ``sim`` to ``target_m`` under ``pid`` at the controller's rate; raise MoveFailed on timeout.
+
+    With ``max_time_s`` the move is flown for that long whether or not it arrives (step responses)."""
+    dt = 1.0 / ctl.rate_hz
+    mc = MoveController(pid, target_m, ctl.radius_m, ctl.dwell_s,
+                        ctl.move_timeout_s if max_time_s is None else math.inf)
+    noisy = rng is not None and (gust_std_mps > 0 or noise_std_m > 0)
+    t = 0.0
+    zero = (0.0, 0.0)
+    rotate = yaw_rad != 0.0
+    while True:
+        if noisy:
+            mx = sim.x + rng.normal(0.0, noise_std_m) if noise_std_m else sim.x
+            my = sim.y + rng.normal(0.0, noise_std_m) if noise_std_m else sim.y
+        else:
+            mx, my = sim.x, sim.y
+        try:
+            cmd = mc.tick(t, mx, my)
+        except TimeoutError as exc:
+            raise MoveFailed(f"simulated move timed out: {exc}", reason="timeout",
+                             trajectory=mc.trajectory) from None
+        if cmd is None and max_time_s is None:
+            break
+        if max_time_s is not None:
+            if t >= max_time_s:
+                break
+            if cmd is None:  # keep flying the step response after arrival
+                cmd = pid.update(target_m[0] - mx, target_m[1] - my, dt)
+        if rotate:  # the paper's frame change: inertial command → body command → what the body does
+            bx, by = inertial_to_body(cmd[0], cmd[1], yaw_rad)
+            cx, cy = body_to_inertial(bx, by, yaw_rad)
+        else:
+            cx, cy = cmd
+        gust = (rng.normal(0.0, gust_std_mps), rng.normal(0.0, gust_std_mps)) if noisy and gust_std_mps else zero
+        sim.step(cx, cy, dt, gust)
+        t += dt
+    return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
+                end_pos_m=(sim.x, sim.y), end_vel_mps=(sim.vx, sim.vy))
+
+
+class SimBackend:
+    """The kinematic simulator behind the Backend protocol."""
+
+    name = "sim"
+
+    def __init__(self, sim_cfg: SimConfig, ctl_cfg: ControllerConfig, cell_size_m: float, seed: int):
+        self.sim_cfg, self.ctl_cfg, self.cell_size_m, self.seed = sim_cfg, ctl_cfg, cell_size_m, seed
+        self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_ms)
+        self.vehicle: KinematicSim | None = None
+        self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0
+
+    def begin(self, cell: Cell, resume_state: dict | None, on_info=None) -> None:
+        x, y = cell_center_m(cell, self.cell_size_m)
+        vx = vy = 0.0
+        if resume_state:  # continue exactly where the last committed move left the vehicle
+            x, y = resume_state["pos_m"]
+            vx, vy = resume_state["vel_mps"]
+        self.vehicle = KinematicSim(self.sim_cfg.tau_s, x, y, vx, vy,
+                                    (self.sim_cfg.wind_x_mps, self.sim_cfg.wind_y_mps))
+
+    def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
+        assert self.vehicle is not None, "begin() first"
+        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]]) if self._noisy else None
+        return fly_sim_move(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m), self.ctl_cfg,
+                            math.radians(self.sim_cfg.yaw_deg), rng, self.sim_cfg.gust_std_mps,
+                            self.sim_cfg.noise_std_m)
+
+    def end(self, land: bool = True) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
