@@ -1,0 +1,67 @@
+"""What every CLI module shares: consoles, the one-line error edge, JSON output, the sessions root.
+
+Only CLI modules (``cli*.py``, ``render.py``) import typer and rich; the core library never prints.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import typer
+from rich.console import Console
+
+from .errors import UavqError
+
+console = Console(highlight=False)
+err_console = Console(stderr=True, highlight=False)
+
+DEBUG = {"on": False}
+
+SessionsDirOption = typer.Option(
+    None, "--sessions-dir", envvar="UAVQ_SESSIONS_DIR",
+    help="Folder holding the sessions [default: ./sessions].", show_default=False)
+JsonOption = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables.")
+
+
+def sessions_root(sessions_dir: Optional[Path]) -> Path:
+    return Path(sessions_dir) if sessions_dir else Path(os.getcwd()) / "sessions"
+
+
+def fail(message: str, code: int = 1) -> "typer.Exit":
+    """Print one error line to stderr and return the Exit to raise."""
+    err_console.print(f"[bold red]error:[/] {message}", markup=True, highlight=False, soft_wrap=True)
+    return typer.Exit(code)
+
+
+def handle_errors(fn: Callable) -> Callable:
+    """Translate domain errors (and bad input) into one line and a non-zero exit, once, at the edge."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except UavqError as exc:
+            if DEBUG["on"]:
+                traceback.print_exc()
+            raise fail(str(exc), exc.exit_code) from None
+        except KeyboardInterrupt:
+            raise fail("interrupted", 130) from None
+        except (OSError, ValueError) as exc:
+            if DEBUG["on"]:
+                traceback.print_exc()
+            raise fail(str(exc), 1) from None
+
+    return wrapper
+
+
+def print_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    sys.stdout.flush()
