@@ -1,0 +1,243 @@
+"""The paper's simulation experiment replayed across many seeds at once, vectorised with numpy.
+
+A session trained on the simulator and :func:`run_seeds` make the same decisions from the same seed: the
+random stream contract in :mod:`uavq_cli.qlearning` says every learning step draws exactly two doubles
+from ``np.random.default_rng(seed)``, and nothing else in learning is random. So the flight itself can be
+skipped: each seed's stream is pre-drawn in blocks (``rng.random(2 * K)`` is the same sequence as ``K``
+calls of ``rng.random(2)``), all seeds step in lockstep with per-seed state, and the greedy-optimality
+check after each finished episode runs for all seeds that just finished, as array operations.
+
+Cells are flattened to ``c = (x - 1) * height + (y - 1)``, so a per-seed Q-table of shape ``(W*H, 4)``
+reshapes to the session's ``(W, H, 4)`` layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import UavqError
+from .grid import MOVES, N_ACTIONS, Grid
+from .qlearning import convergence
+
+# The paper's reported numbers, for the side-by-side table.
+PAPER = {
+    "episodes_to_converge_sim": 39,
+    "episodes_to_converge_real": 38,
+    "optimal_steps": 8,
+    "first_episode_steps_real": 100,
+}
+
+DEFAULT_EPISODES = 100
+DEFAULT_MAX_EPISODE_STEPS = 100_000
+_BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
+_CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
+
+
+class EpisodeTooLong(UavqError):
+    """An episode did not reach the goal within the step limit (rewards or ε keep the UAV from it)."""
+
+
+@dataclass(frozen=True)
+class SeedRuns:
+    """Per-seed results of :func:`run_seeds`; ``S`` seeds, ``E`` episodes.
+
+    ``steps`` (S, E) int: steps of each episode. ``optimal`` (S, E) bool: greedy policy optimal after that
+    episode. ``first_optimal`` / ``converged_at`` (S,) int: 1-based episode, 0 where there is none
+    (see :func:`uavq_cli.qlearning.convergence`). ``real_steps_to_converge`` (S,) int: steps flown in
+    episodes 1..converged_at, 0 where not converged. ``q`` (S, W, H, 4) float64: the final Q-tables.
+    """
+
+    seeds: np.ndarray
+    steps: np.ndarray
+    optimal: np.ndarray
+    first_optimal: np.ndarray
+    converged_at: np.ndarray
+    real_steps_to_converge: np.ndarray
+    q: np.ndarray
+    optimal_steps: int
+
+    @property
+    def total_learning_steps(self) -> int:
+        """All Q-updates of all seeds together."""
+        return int(self.steps.sum())
+
+
+def _tables(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Flattened transition table ``nxt`` (C, 4), BFS distance ``dist`` (C,), per-action predecessor
+    ``src`` (4, C) (the cell that moves *into* c by action a, or C where none does), and ``free`` (C,)."""
+    w, h = grid.width, grid.height
+    c_count = w * h
+    nxt = np.empty((c_count, N_ACTIONS), dtype=np.int64)
+    src = np.full((N_ACTIONS, c_count), c_count, dtype=np.int64)
+    free = np.zeros(c_count, dtype=bool)
+    for x in range(1, w + 1):
+        for y in range(1, h + 1):
+            c = (x - 1) * h + (y - 1)
+            free[c] = grid.is_free((x, y))
+            for a in range(N_ACTIONS):
+                nx, ny = grid.step((x, y), a)
+                n = (nx - 1) * h + (ny - 1)
+                nxt[c, a] = n
+                if n != c and free[c]:
+                    src[a, n] = c
+    dist = grid.distances_to_goal().reshape(-1)
+    return nxt, dist, src, free, np.arange(c_count)
+
+
+def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: np.ndarray,
+                    src: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`uavq_cli.qlearning.greedy_is_optimal` for Q-tables ``q`` (n, C, 4) → (n,) bool.
+
+    From the start, follow every tied best action level by level. In an optimal policy each level is one
+    step nearer the goal, so after ``d0`` levels only the goal remains; any reached cell with a tied best
+    action that does not decrease the BFS distance fails the check."""
+    n, c_count, _ = q.shape
+    best = q == q.max(axis=2, keepdims=True)                      # (n, C, 4)
+    decreases = dist[nxt] == (dist[:, None] - 1)                  # (C, 4)
+    good = ~(best & ~decreases[None]).any(axis=2)                 # (n, C)
+    frontier = np.zeros((n, c_count + 1), dtype=bool)             # column C: "no predecessor" sentinel
+    frontier[:, start] = True
+    ok = np.ones(n, dtype=bool)
+    best_pad = np.concatenate([best, np.zeros((n, 1, N_ACTIONS), dtype=bool)], axis=1)
+    for _ in range(d0):
+        ok &= ~(frontier[:, :c_count] & ~good).any(axis=1)
+        nxt_frontier = np.zeros_like(frontier)
+        for a in range(N_ACTIONS):
+            s = src[a]
+            nxt_frontier[:, :c_count] |= frontier[:, s] & best_pad[:, s, a]
+        frontier = nxt_frontier
+    return ok
+
+
+def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float = 0.1, gamma: float = 0.9,
+              epsilon: float = 0.5, goal_reward: float = 100.0, step_reward: float = -1.0,
+              max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS) -> SeedRuns:
+    """Train one Q-table per seed for ``episodes`` episodes from ``grid.start``, all seeds in lockstep.
+
+    Exactly what :func:`uavq_cli.training.train` decides for a session with ``learning.seed = seed``:
+    same actions, same Q-values bit for bit, same per-episode greedy-optimality flags.
+    Raises EpisodeTooLong if an episode takes more than ``max_episode_steps`` steps.
+    """
+    seeds = np.asarray(list(seeds), dtype=np.int64)
+    if seeds.ndim != 1 or len(seeds) == 0:
+        raise ValueError("run_seeds needs at least one seed")
+    if episodes < 1:
+        raise ValueError("run_seeds needs at least one episode")
+    n_seeds = len(seeds)
+    w, h = grid.width, grid.height
+    c_count = w * h
+    nxt, dist, src, _free, _ = _tables(grid)
+    start = (grid.start[0] - 1) * h + (grid.start[1] - 1)
+    goal = (grid.goal[0] - 1) * h + (grid.goal[1] - 1)
+    d0 = int(dist[start])
+    if d0 < 0:
+        raise ValueError("the goal cannot be reached from the start")
+
+    rngs = [np.random.default_rng(int(s)) for s in seeds]
+    q = np.zeros((n_seeds, c_count, N_ACTIONS), dtype=np.float64)
+    steps = np.zeros((n_seeds, episodes), dtype=np.int64)
+    optimal = np.zeros((n_seeds, episodes), dtype=bool)
+    cell = np.full(n_seeds, start, dtype=np.int64)
+    ep = np.zeros(n_seeds, dtype=np.int64)
+    k = np.zeros(n_seeds, dtype=np.int64)                      # steps so far in the current episode
+    active = np.arange(n_seeds)
+    # Every active seed consumes one pair per lockstep iteration, so one block pointer serves them all.
+    u = np.empty((n_seeds, _BLOCK_PAIRS, 2))
+    ptr = _BLOCK_PAIRS
+    one_minus_alpha = 1.0 - alpha
+    check_batch = max(1, _CHECK_BATCH_CELLS // (c_count * N_ACTIONS))
+    pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    n_pending = 0
+
+    def flush() -> None:
+        nonlocal n_pending
+        if pending:
+            idx = np.concatenate([p[0] for p in pending])
+            eps = np.concatenate([p[1] for p in pending])
+            optimal[idx, eps] = _greedy_optimal(np.concatenate([p[2] for p in pending]), start, d0, nxt,
+                                                dist, src)
+            pending.clear()
+            n_pending = 0
+
+    while len(active):
+        if ptr == _BLOCK_PAIRS:
+            for i in active:
+                u[i] = rngs[i].random(2 * _BLOCK_PAIRS).reshape(_BLOCK_PAIRS, 2)
+            ptr = 0
+        ua = u[active, ptr]
+        ptr += 1
+        s = cell[active]
+        row = q[active, s]                                          # (m, 4)
+        # ε-greedy exactly as qlearning.choose_action: the int(u1*n)-th of the n tied best actions
+        best = row == row.max(axis=1, keepdims=True)
+        n_best = best.sum(axis=1)
+        pick = np.minimum((ua[:, 1] * n_best).astype(np.int64), n_best - 1)
+        greedy_a = np.argmax(best.cumsum(axis=1) > pick[:, None], axis=1)
+        explore_a = np.minimum((ua[:, 1] * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
+        a = np.where(ua[:, 0] < epsilon, explore_a, greedy_a)
+        s2 = nxt[s, a]
+        done = s2 == goal
+        r = np.where(done, goal_reward, step_reward)
+        # exactly qlearning.q_update: a terminal s' contributes no future value
+        future = np.where(done, 0.0, gamma * q[active, s2].max(axis=1))
+        q[active, s, a] = one_minus_alpha * row[np.arange(len(active)), a] + alpha * (r + future)
+        cell[active] = s2
+        k[active] += 1
+
+        if done.any():
+            fin = active[done]
+            steps[fin, ep[fin]] = k[fin]
+            # the check is batched: its per-call overhead dominates when only a few seeds finish at once
+            pending.append((fin, ep[fin], q[fin]))
+            n_pending += len(fin)
+            if n_pending >= check_batch:
+                flush()
+            ep[fin] += 1
+            k[fin] = 0
+            cell[fin] = start
+            active = active[ep[active] < episodes]
+        if len(active) and k[active].max() > max_episode_steps:
+            i = active[np.argmax(k[active])]
+            raise EpisodeTooLong(f"seed {int(seeds[i])}: episode {int(ep[i]) + 1} did not reach the goal within "
+                                 f"{max_episode_steps} steps")
+
+    flush()
+    first = np.zeros(n_seeds, dtype=np.int64)
+    conv = np.zeros(n_seeds, dtype=np.int64)
+    real = np.zeros(n_seeds, dtype=np.int64)
+    for i in range(n_seeds):
+        f, c = convergence(optimal[i].tolist())
+        first[i] = f or 0
+        conv[i] = c or 0
+        real[i] = steps[i, :c].sum() if c else 0
+    return SeedRuns(seeds=seeds, steps=steps, optimal=optimal, first_optimal=first, converged_at=conv,
+                    real_steps_to_converge=real, q=q.reshape(n_seeds, w, h, N_ACTIONS), optimal_steps=d0)
+
+
+def percentiles(values: np.ndarray) -> dict:
+    """``{median, p10, p90}`` of ``values`` (numpy's default linear interpolation); None for no values."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return {"median": None, "p10": None, "p90": None}
+    p10, med, p90 = np.percentile(v, [10, 50, 90])
+    return {"median": float(med), "p10": float(p10), "p90": float(p90)}
+
+
+def summarize(runs: SeedRuns) -> dict:
+    """The numbers ``uavq reproduce --json`` prints. Convergence statistics are over the seeds whose
+    greedy policy is optimal at the end (``seeds_converged`` of ``seeds``)."""
+    conv = runs.converged_at > 0
+    return {
+        "seeds": int(len(runs.seeds)),
+        "episodes": int(runs.steps.shape[1]),
+        "seeds_converged": int(conv.sum()),
+        "episodes_to_converge": percentiles(runs.converged_at[conv]),
+        "first_optimal_episode": percentiles(runs.first_optimal[runs.first_optimal > 0]),
+        "first_episode_steps": percentiles(runs.steps[:, 0]),
+        "real_steps_to_converge": percentiles(runs.real_steps_to_converge[conv]),
+        "optimal_steps": int(runs.optimal_steps),
+        "total_learning_steps": runs.total_learning_steps,
+        "paper": dict(PAPER),
+    }
