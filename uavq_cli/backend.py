@@ -18,7 +18,9 @@ class Backend(Protocol):
 
     def begin(self, cell: Cell, resume_state: dict | None, on_info: InfoCallback | None = None) -> None:
         """Get the vehicle hovering over ``cell``'s centre at flight altitude: connect, preflight, take
-        off and reposition as needed. Repositioning is not a learning step. ``resume_state`` is the
+        off and reposition as needed. Repositioning is not a learning step. The training loop calls
+        ``begin`` again between episodes (to get back to the start cell) while the vehicle is already
+        flying: then it only repositions. ``resume_state`` is the
         vehicle state recorded by the last committed step (``Move.end_pos_m`` / ``end_vel_mps``), which
         the simulator resumes from exactly; a real vehicle ignores it."""
 

@@ -53,7 +53,7 @@ class MoveController:
         rel = t_s - self.t0
         dt = 0.0 if self.last_t is None else t_s - self.last_t
         self.last_t = t_s
-        self.trajectory.append((int(rel * 1000.0), int(round(x_m * 1000.0)), int(round(y_m * 1000.0))))
+        self.trajectory.append((int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)))
         ex, ey = self.tx - x_m, self.ty - y_m
         if ex * ex + ey * ey <= self.r2:
             if self.inside_since is None:

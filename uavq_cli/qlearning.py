@@ -33,12 +33,16 @@ def draw_uniforms(rng: np.random.Generator) -> tuple[float, float]:
     return float(u[0]), float(u[1])
 
 
-def choose_action(q_row: np.ndarray, epsilon: float, u_explore: float, u_pick: float) -> int:
-    """ε-greedy with uniform random tie-breaking, driven by two given uniforms in [0, 1)."""
+def choose_action(q_row, epsilon: float, u_explore: float, u_pick: float) -> int:
+    """ε-greedy with uniform random tie-breaking, driven by two given uniforms in [0, 1).
+
+    ``q_row`` is the state's four action values (a list or a 1-D array)."""
     if u_explore < epsilon:
         return min(int(u_pick * N_ACTIONS), N_ACTIONS - 1)
-    best = np.flatnonzero(q_row == q_row.max())
-    return int(best[min(int(u_pick * len(best)), len(best) - 1)])
+    row = q_row.tolist() if isinstance(q_row, np.ndarray) else q_row
+    m = max(row)
+    best = [a for a, v in enumerate(row) if v == m]
+    return best[min(int(u_pick * len(best)), len(best) - 1)]
 
 
 def greedy_actions(q_row: np.ndarray) -> list[int]:

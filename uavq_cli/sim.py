@@ -88,6 +88,85 @@ def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl
                 end_pos_m=(sim.x, sim.y), end_vel_mps=(sim.vx, sim.vy))
 
 
+def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl: ControllerConfig,
+                      yaw_rad: float = 0.0) -> Move:
+    """:func:`fly_sim_move` without noise or gusts, with the PID, the move controller and the lag fused
+    into one loop of local variables. It computes the same floats in the same order as the general
+    path (tests/test_sim.py checks they agree exactly); it exists because a simulated move must cost
+    far less than the fsync that commits it. Leaves ``pid`` in the state the general path would."""
+    dt = 1.0 / ctl.rate_hz
+    kp, ki, kd, vmax, ilim = pid.kp, pid.ki, pid.kd, pid.max_speed_mps, pid.integral_limit_ms
+    tx, ty = target_m
+    r2, dwell, timeout = ctl.radius_m * ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s
+    tau = sim.tau_s
+    k = 1.0 - math.exp(-dt / tau)
+    frac = 1.0 - tau * k / dt
+    wx, wy = sim.wind_x, sim.wind_y
+    x, y, vx, vy = sim.x, sim.y, sim.vx, sim.vy
+    rotate = yaw_rad != 0.0
+    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
+    hypot = math.hypot
+    traj: list[tuple[int, int, int]] = []
+    append = traj.append
+    ix = iy = px = py = 0.0
+    primed = False
+    inside_since = None
+    last_t = None
+    t = 0.0
+    while True:
+        step_dt = 0.0 if last_t is None else t - last_t
+        last_t = t
+        append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
+        ex, ey = tx - x, ty - y
+        if ex * ex + ey * ey <= r2:
+            if inside_since is None:
+                inside_since = t
+            if t - inside_since >= dwell:
+                break
+        else:
+            inside_since = None
+        if t > timeout:
+            raise MoveFailed(f"simulated move timed out: did not arrive within {timeout:g} s (still "
+                             f"{((ex * ex + ey * ey) ** 0.5):.2f} m from the target)", reason="timeout",
+                             trajectory=traj)
+        # --- PID.update, inlined
+        if primed and step_dt > 0.0:
+            ddx = (ex - px) / step_dt
+            ddy = (ey - py) / step_dt
+        else:
+            ddx = ddy = 0.0
+        px, py, primed = ex, ey, True
+        nix, niy = ix, iy
+        if ki != 0.0 and step_dt > 0.0:
+            nix += ex * step_dt
+            niy += ey * step_dt
+            mag = hypot(nix, niy)
+            if mag > ilim:
+                nix, niy = nix * ilim / mag, niy * ilim / mag
+        ux = kp * ex + ki * nix + kd * ddx
+        uy = kp * ey + ki * niy + kd * ddy
+        speed = hypot(ux, uy)
+        if speed > vmax:
+            scale = vmax / speed
+            ux, uy = ux * scale, uy * scale
+        else:
+            ix, iy = nix, niy
+        if rotate:  # inertial → body → inertial, as fly_sim_move does
+            bx, by = c * ux + sn * uy, -sn * ux + c * uy
+            ux, uy = c * bx - sn * by, sn * bx + c * by
+        # --- KinematicSim.step, inlined
+        vx0, vy0 = vx, vy
+        vx = vx0 + (ux - vx0) * k
+        vy = vy0 + (uy - vy0) * k
+        x += (vx0 + (ux - vx0) * frac + wx + 0.0) * dt
+        y += (vy0 + (uy - vy0) * frac + wy + 0.0) * dt
+        t += dt
+    sim.x, sim.y, sim.vx, sim.vy = x, y, vx, vy
+    pid._ix, pid._iy, pid._px, pid._py, pid._primed = ix, iy, px, py, primed
+    return Move(target_m=target_m, flight_time_s=(last_t or 0.0), trajectory=traj,
+                end_pos_m=(x, y), end_vel_mps=(vx, vy))
+
+
 class SimBackend:
     """The kinematic simulator behind the Backend protocol."""
 
@@ -100,17 +179,26 @@ class SimBackend:
         self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0
 
     def begin(self, cell: Cell, resume_state: dict | None, on_info=None) -> None:
-        x, y = cell_center_m(cell, self.cell_size_m)
-        vx = vy = 0.0
+        cx, cy = cell_center_m(cell, self.cell_size_m)
+        x, y, vx, vy = cx, cy, 0.0, 0.0
         if resume_state:  # continue exactly where the last committed move left the vehicle
             x, y = resume_state["pos_m"]
             vx, vy = resume_state["vel_mps"]
         self.vehicle = KinematicSim(self.sim_cfg.tau_s, x, y, vx, vy,
                                     (self.sim_cfg.wind_x_mps, self.sim_cfg.wind_y_mps))
+        far_m = math.hypot(x - cx, y - cy)
+        if far_m > self.ctl_cfg.radius_m:  # reposition (e.g. back to the start): flown, not learned
+            ctl = self.ctl_cfg.model_copy(update={
+                "move_timeout_s": self.ctl_cfg.move_timeout_s + 3.0 * far_m / self.ctl_cfg.max_speed_mps})
+            fly_sim_move_fast(self.vehicle, self.pid, (cx, cy), ctl, math.radians(self.sim_cfg.yaw_deg))
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
         assert self.vehicle is not None, "begin() first"
-        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]]) if self._noisy else None
+        yaw = math.radians(self.sim_cfg.yaw_deg)
+        if not self._noisy:
+            return fly_sim_move_fast(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m),
+                                     self.ctl_cfg, yaw)
+        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]])
         return fly_sim_move(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m), self.ctl_cfg,
                             math.radians(self.sim_cfg.yaw_deg), rng, self.sim_cfg.gust_std_mps,
                             self.sim_cfg.noise_std_m)

@@ -1,0 +1,30 @@
+"""Choosing a backend. The MAVLink backend (and pymavlink) is imported only when it is asked for."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from .backend import Backend
+from .config import SessionConfig
+from .errors import InvalidConfig
+
+BACKENDS = ("sim", "mavlink")
+
+
+def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Optional[str] = None) -> Backend:
+    """The session's backend, or ``backend``/``connect`` given on the command line instead."""
+    kind = backend or cfg.backend
+    if kind not in BACKENDS:
+        raise InvalidConfig(f"--backend {kind!r}: choose one of {', '.join(BACKENDS)}")
+    if kind == "sim":
+        from .sim import SimBackend
+
+        return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed)
+    url = connect or cfg.mavlink.connect
+    if not url:
+        raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")
+    try:
+        from .mavlink import MavlinkBackend
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise InvalidConfig(f"the mavlink backend is unavailable: {exc}") from None
+    return MavlinkBackend(cfg, url)

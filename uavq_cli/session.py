@@ -1,0 +1,425 @@
+"""A training session on disk: everything needed to continue learning after any interruption.
+
+``sessions/NAME/`` holds
+
+- ``config.json``: the SessionConfig (schema-versioned), written once at init;
+- ``state.json`` + ``q-<generation>.npy``: the latest snapshot (atomic), naming the journal byte offset
+  and record count it covers;
+- ``journal.jsonl``: one self-checking line per committed step, appended and fsynced before the step
+  counts (the write-ahead log, and the full history);
+- ``lock``: flock'd by the one process allowed to train the session.
+
+Loading reads the snapshot and replays the journal past it, so a step's cost never depends on the size
+of the Q-table and an interruption loses at most the step in flight. docs/session-format.md documents it.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import os
+import shutil
+from pathlib import Path
+from typing import Iterator, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from .config import SCHEMA_VERSION, SessionConfig, first_error
+from .errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
+from .grid import Cell, format_cell
+from .qlearning import convergence, greedy_is_optimal, new_q_table
+from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, read_journal,
+                      read_json, truncate_torn_tail)
+
+CONFIG_FILE = "config.json"
+STATE_FILE = "state.json"
+JOURNAL_FILE = "journal.jsonl"
+LOCK_FILE = "lock"
+SNAPSHOT_EVERY = 1000  # steps; larger tables snapshot less often (see _snapshot_due)
+
+
+class EpisodeSummary(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    episode: int
+    steps: int
+    ret: float
+    flight_time_s: float
+    greedy_optimal: bool
+
+
+class VehicleState(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    pos_m: tuple[float, float]
+    vel_mps: tuple[float, float]
+
+
+class Snapshot(BaseModel):
+    """The contents of state.json."""
+
+    model_config = ConfigDict(extra="forbid")
+    format: str = "uavq-state"
+    schema_version: int = SCHEMA_VERSION
+    generation: int
+    q_file: str
+    journal_offset: int
+    journal_records: int
+    rng: tuple[int, int]
+    episode: int
+    k: int
+    cell: tuple[int, int]
+    ep_return: float
+    ep_flight_s: float
+    vehicle: Optional[VehicleState]
+    episodes: list[EpisodeSummary]
+    total_steps: int
+    total_flight_s: float
+
+
+def traj_columns(trajectory: list[tuple[int, int, int]]) -> dict:
+    """A move's ``(t_ms, x_mm, y_mm)`` samples as the journal stores them: three flat columns
+    (compact, and several times cheaper to encode than a list of triples)."""
+    if not trajectory:
+        return {"t_ms": [], "x_mm": [], "y_mm": []}
+    t, x, y = zip(*trajectory)
+    return {"t_ms": t, "x_mm": x, "y_mm": y}
+
+
+def traj_rows(columns) -> list[list[int]]:
+    """Inverse of :func:`traj_columns`: ``[[t_ms, x_mm, y_mm], ...]``."""
+    if isinstance(columns, list):  # already rows
+        return columns
+    return [list(r) for r in zip(columns["t_ms"], columns["x_mm"], columns["y_mm"])]
+
+
+def validate_name(name: str) -> str:
+    if not name or name in (".", "..") or "/" in name or "\\" in name or name.startswith("."):
+        raise SessionNotFound(f"{name!r} is not a session name: use letters, digits, '-' or '_'")
+    return name
+
+
+def session_dir(root: Path, name: str) -> Path:
+    return Path(root) / validate_name(name)
+
+
+def _rng_from(state: tuple[int, int]) -> np.random.Generator:
+    rng = np.random.default_rng(0)
+    rng.bit_generator.state = {"bit_generator": "PCG64", "state": {"state": int(state[0]), "inc": int(state[1])},
+                               "has_uint32": 0, "uinteger": 0}
+    return rng
+
+
+def rng_state(rng: np.random.Generator) -> tuple[int, int]:
+    st = rng.bit_generator.state
+    if st.get("has_uint32"):  # uavq only draws doubles, which never leave a cached half
+        raise RuntimeError("generator holds a cached 32-bit half; uavq never draws those")
+    return int(st["state"]["state"]), int(st["state"]["inc"])
+
+
+class SessionLock:
+    """An exclusive flock on ``lock``: released by the kernel when its holder dies, however it dies."""
+
+    def __init__(self, directory: Path, name: str):
+        self.path = directory / LOCK_FILE
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = ""
+            try:
+                holder = os.pread(self.fd, 64, 0).decode().strip()
+            except OSError:
+                pass
+            os.close(self.fd)
+            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                who = f"process {holder}" if holder else "another process"
+                raise SessionLocked(f"session '{name}' is in use by {who}: one trainer at a time") from None
+            raise
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self.fd >= 0:
+            try:
+                os.ftruncate(self.fd, 0)
+            except OSError:
+                pass
+            os.close(self.fd)  # closing drops the flock
+            self.fd = -1
+
+
+def load_config(directory: Path) -> SessionConfig:
+    path = directory / CONFIG_FILE
+    data = read_json(path)
+    version = data.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise SessionCorrupt(f"{path}: schema_version {version!r} is not one this uavq reads ({SCHEMA_VERSION})")
+    try:
+        return SessionConfig.model_validate(data)
+    except ValidationError as exc:
+        raise SessionCorrupt(f"{path}: {first_error(exc)}") from None
+
+
+class Session:
+    """A session's state in memory. Open with :func:`open_session` (read-only) or :func:`open_for_training`."""
+
+    def __init__(self, directory: Path, name: str, writable: bool):
+        self.path = directory
+        self.name = name
+        self.writable = writable
+        self.warnings: list[str] = []
+        self.lock: SessionLock | None = None
+        self.journal: Journal | None = None
+        self._dist = None
+        if not directory.is_dir():
+            raise SessionNotFound(f"no session '{name}' in {directory.parent} (create it with: uavq init {name})")
+        if writable:
+            self.lock = SessionLock(directory, name)
+        try:
+            self.config = load_config(directory)
+            self.grid = self.config.grid.to_grid()
+            self._load()
+            if writable:
+                self.journal = Journal(directory / JOURNAL_FILE)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- loading ----------------------------------------------------------------------------------
+    def _load(self) -> None:
+        for attempt in range(3):
+            snap = self._read_snapshot()
+            q_path = self.path / snap.q_file
+            try:
+                q = np.load(q_path, allow_pickle=False)
+            except FileNotFoundError:
+                if not self.writable and attempt < 2:
+                    continue  # a trainer replaced the snapshot between our two reads: read again
+                raise SessionCorrupt(f"{q_path}: missing (state.json names it as the Q-table)") from None
+            except (ValueError, OSError, EOFError) as exc:
+                raise SessionCorrupt(f"{q_path}: not a readable .npy Q-table ({exc})") from None
+            break
+        g = self.config.grid
+        if q.shape != (g.width, g.height, 4) or q.dtype != np.float64:
+            raise SessionCorrupt(f"{q_path}: Q-table has shape {q.shape} {q.dtype}, expected "
+                                 f"({g.width}, {g.height}, 4) float64")
+        if not np.all(np.isfinite(q)):
+            raise SessionCorrupt(f"{q_path}: Q-table holds NaN or infinite values")
+        self.q = np.array(q)  # writable copy
+        self.generation = snap.generation
+        self.rng = _rng_from(snap.rng)
+        self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
+        self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
+        self.vehicle = snap.vehicle.model_dump() if snap.vehicle else None
+        self.episodes = [e.model_dump() for e in snap.episodes]
+        self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
+        self.snapshot_records = snap.journal_records
+        self.journal_records = snap.journal_records
+        jpath = self.path / JOURNAL_FILE
+        tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1)
+        for i, rec in enumerate(tail.records):
+            self._apply(rec, tail.first_line_no + i)
+        self.journal_offset = tail.end_offset
+        if tail.torn is not None:
+            if self.writable:
+                truncate_torn_tail(jpath, tail.end_offset)
+                self.warnings.append(f"{jpath}: recovered from a torn last line ({len(tail.torn)} bytes, a crash "
+                                     f"mid-write); the step it held was not committed and will be flown again")
+            else:
+                self.warnings.append(f"{jpath}: ends in an incomplete line (a trainer is writing, or crashed); "
+                                     f"ignored")
+
+    def _read_snapshot(self) -> Snapshot:
+        path = self.path / STATE_FILE
+        data = read_json(path)
+        try:
+            snap = Snapshot.model_validate(data)
+        except ValidationError as exc:
+            raise SessionCorrupt(f"{path}: {first_error(exc)}") from None
+        if not self.grid.is_free(snap.cell):
+            raise SessionCorrupt(f"{path}: current cell {format_cell(snap.cell)} is not a free cell of the grid")
+        if "/" in snap.q_file or snap.q_file.startswith("."):
+            raise SessionCorrupt(f"{path}: q_file {snap.q_file!r} is not a file in the session")
+        return snap
+
+    def _apply(self, rec: dict, line_no: int) -> None:
+        """Replay one journal record onto the in-memory state, checking it follows on."""
+        where = f"{self.path / JOURNAL_FILE} line {line_no}"
+        try:
+            if rec["t"] != "step":
+                return
+            ep, k, s, a, s2 = rec["episode"], rec["k"], tuple(rec["s"]), int(rec["a"]), tuple(rec["s2"])
+            q_new, r, done = float(rec["q"]), float(rec["r"]), bool(rec["done"])
+            flight = float(rec["flight_s"])
+            rng = (int(rec["rng"][0]), int(rec["rng"][1]))
+            vehicle = {"pos_m": tuple(rec["pos_m"]), "vel_mps": tuple(rec["vel_mps"])}
+            opt = bool(rec.get("opt", False))
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise SessionCorrupt(f"{where}: malformed step record ({exc!s})") from None
+        if (ep, k, s) != (self.episode, self.k, self.cell):
+            raise SessionCorrupt(f"{where}: records episode {ep} step {k} at {s}, but the session is at episode "
+                                 f"{self.episode} step {self.k} at {self.cell}: the journal does not follow on")
+        if not (0 <= a < 4) or not self.grid.is_free(s2) or self.grid.step(s, a) != s2:
+            raise SessionCorrupt(f"{where}: action {a} from {s} cannot lead to {s2}")
+        self._advance(s, a, s2, q_new, r, done, flight, rng, vehicle, opt)
+        self.journal_records += 1
+
+    def _advance(self, s, a, s2, q_new, r, done, flight, rng, vehicle, opt) -> None:
+        self.q[s[0] - 1, s[1] - 1, a] = q_new
+        self.rng = self.rng if rng is None else _rng_from(rng)
+        self.k += 1
+        self.ep_return += r
+        self.ep_flight_s += flight
+        self.total_steps += 1
+        self.total_flight_s += flight
+        self.vehicle = vehicle
+        self.cell = s2
+        if done:
+            self.episodes.append({"episode": self.episode, "steps": self.k, "ret": self.ep_return,
+                                  "flight_time_s": self.ep_flight_s, "greedy_optimal": opt})
+            self.episode += 1
+            self.k = 0
+            self.cell = self.grid.start
+            self.ep_return = 0.0
+            self.ep_flight_s = 0.0
+
+    # -- writing ----------------------------------------------------------------------------------
+    def commit_step(self, record: dict) -> None:
+        """Make one step durable (journal append + fsync), then apply it in memory."""
+        assert self.journal is not None, "session opened read-only"
+        self.journal.append(record)
+        self.journal_offset = os.lseek(self.journal.fd, 0, os.SEEK_END)
+        vehicle = {"pos_m": tuple(record["pos_m"]), "vel_mps": tuple(record["vel_mps"])}
+        self._advance(tuple(record["s"]), record["a"], tuple(record["s2"]), record["q"], record["r"],
+                      record["done"], record["flight_s"], None, vehicle, record.get("opt", False))
+        self.journal_records += 1
+        if self._snapshot_due():
+            self.checkpoint()
+
+    def _snapshot_due(self) -> bool:
+        # a snapshot costs O(table); replaying the journal costs O(records since). Snapshot once the
+        # replay would cost more than the write, so a step's amortised cost is independent of table size.
+        return self.journal_records - self.snapshot_records >= max(SNAPSHOT_EVERY, self.q.size // 64)
+
+    def checkpoint(self) -> None:
+        """Write a snapshot of the committed state (atomic) and drop the previous Q-table file."""
+        assert self.writable
+        if self.journal_records == self.snapshot_records:
+            return
+        gen = self.generation + 1
+        q_file = f"q-{gen:06d}.npy"
+        atomic_write_npy(self.path / q_file, self.q)
+        atomic_write_json(self.path / STATE_FILE, self._snapshot(gen, q_file).model_dump(mode="json"))
+        old = self.path / f"q-{self.generation:06d}.npy"
+        self.generation = gen
+        self.snapshot_records = self.journal_records
+        if old.name != q_file:
+            try:
+                old.unlink()
+            except FileNotFoundError:
+                pass
+
+    def _snapshot(self, gen: int, q_file: str) -> Snapshot:
+        return Snapshot(generation=gen, q_file=q_file, journal_offset=self.journal_offset,
+                        journal_records=self.journal_records, rng=rng_state(self.rng), episode=self.episode,
+                        k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
+                        vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
+                        total_flight_s=self.total_flight_s)
+
+    def close(self) -> None:
+        if self.journal is not None:
+            self.journal.close()
+            self.journal = None
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- reading ----------------------------------------------------------------------------------
+    def read_steps(self) -> Iterator[dict]:
+        """Every committed step record, from the first (the session's full history)."""
+        for rec in iter_journal(self.path / JOURNAL_FILE):
+            if rec.get("t") == "step":
+                rec["traj"] = traj_rows(rec.get("traj", []))
+                yield rec
+
+    @property
+    def distances(self) -> np.ndarray:
+        if self._dist is None:
+            self._dist = self.grid.distances_to_goal()
+        return self._dist
+
+    def greedy_optimal_now(self) -> bool:
+        return greedy_is_optimal(self.q, self.grid, self.distances)
+
+    def convergence(self) -> tuple[int | None, int | None]:
+        return convergence([e["greedy_optimal"] for e in self.episodes])
+
+
+def open_session(root: Path, name: str) -> Session:
+    """Load a session read-only (no lock): for status, show-q, plot."""
+    return Session(session_dir(root, name), name, writable=False)
+
+
+def open_for_training(root: Path, name: str) -> Session:
+    """Load a session and take its lock (SessionLocked if another live process has it)."""
+    return Session(session_dir(root, name), name, writable=True)
+
+
+def create_session(root: Path, name: str, config: SessionConfig, force: bool = False) -> Path:
+    """Create ``root/name`` with Q₀ = 0 and a fresh generator seeded from the config; atomic as a whole."""
+    root = Path(root)
+    final = session_dir(root, name)
+    root.mkdir(parents=True, exist_ok=True)
+    old_lock = None
+    if final.exists():
+        if not force:
+            raise SessionExists(f"session '{name}' already exists in {root} (use --force to replace it)")
+        if not final.is_dir():
+            raise SessionExists(f"{final} exists and is not a session folder")
+        old_lock = SessionLock(final, name)  # never replace a session someone is training
+    tmp = root / f".{name}.new-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        atomic_write_json(tmp / CONFIG_FILE, config.model_dump(mode="json"))
+        g = config.grid
+        q_file = "q-000000.npy"
+        atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
+        (tmp / JOURNAL_FILE).touch()
+        rng = np.random.default_rng(config.learning.seed)
+        snap = Snapshot(generation=0, q_file=q_file, journal_offset=0, journal_records=0, rng=rng_state(rng),
+                        episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
+                        episodes=[], total_steps=0, total_flight_s=0.0)
+        atomic_write_json(tmp / STATE_FILE, snap.model_dump(mode="json"))
+        fsync_dir(tmp)
+        if final.exists():
+            trash = root / f".{name}.old-{os.getpid()}"
+            os.replace(final, trash)
+            os.replace(tmp, final)
+            if old_lock:
+                old_lock.release()
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+        fsync_dir(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if old_lock:
+            old_lock.release()
+    return final
+
+
+def list_sessions(root: Path) -> list[str]:
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and (p / CONFIG_FILE).exists())

@@ -1,0 +1,149 @@
+"""The paper's Algorithm 1 (PID + Q-learning) over a durable session and any backend.
+
+``train`` never prints: progress reaches the caller through ``on_event(kind, data)`` with kinds
+``"begin"``, ``"step"``, ``"episode"`` and ``"info"``. A step is committed (journalled and fsynced)
+only after its move has been flown to arrival; a move that fails leaves the session exactly as it
+was before the move, random generator included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+from .backend import Backend
+from .errors import MoveFailed, PolicyError, UavqError
+from .grid import Cell, format_cell
+from .qlearning import choose_action, draw_uniforms, greedy_is_optimal, greedy_path, q_update
+from .session import Session, rng_state, traj_columns
+
+EventCallback = Callable[[str, dict], None]
+
+
+@dataclass
+class TrainResult:
+    steps: int = 0
+    episodes_finished: list[int] = field(default_factory=list)
+    stopped: str = "episodes"   # "episodes" (asked-for episodes done) or "max_steps" (battery budget)
+
+
+class TrainingInterrupted(UavqError):
+    """Training stopped by a failed move or Ctrl-C; the session holds every committed step."""
+
+    def __init__(self, message: str, reason: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def _emit(on_event: Optional[EventCallback], kind: str, **data) -> None:
+    if on_event is not None:
+        on_event(kind, data)
+
+
+def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
+          on_event: Optional[EventCallback] = None, land: bool = True) -> TrainResult:
+    """Fly ``episodes`` episodes to the goal (the one in progress counts as the first), stopping early
+    after ``max_steps`` steps (the battery budget; the next call continues the same episode)."""
+    cfg = session.config
+    grid, learn, rew = session.grid, cfg.learning, cfg.rewards
+    result = TrainResult()
+    info = (lambda text: _emit(on_event, "info", text=text))
+    for w in session.warnings:
+        info(w)
+    _emit(on_event, "begin", session=session)
+    backend.begin(session.cell, session.vehicle, info)
+    try:
+        while len(result.episodes_finished) < episodes:
+            if max_steps is not None and result.steps >= max_steps:
+                result.stopped = "max_steps"
+                break
+            s = session.cell
+            committed_rng = session.rng.bit_generator.state
+            u_explore, u_pick = draw_uniforms(session.rng)
+            qs = session.q
+            a = choose_action(qs[s[0] - 1, s[1] - 1].tolist(), learn.epsilon, u_explore, u_pick)
+            s2 = grid.step(s, a)
+            try:
+                move = backend.fly_move(s2, (session.episode, session.k))
+            except BaseException as exc:
+                session.rng.bit_generator.state = committed_rng  # the move never happened
+                if isinstance(exc, KeyboardInterrupt):
+                    raise TrainingInterrupted(
+                        f"interrupted during the move {format_cell(s)} → {format_cell(s2)}; it was not "
+                        f"committed", "interrupted") from None
+                if isinstance(exc, MoveFailed):
+                    raise TrainingInterrupted(
+                        f"move {format_cell(s)} → {format_cell(s2)} failed and was not committed: {exc}",
+                        exc.reason) from None
+                raise
+            done = s2 == grid.goal
+            r = rew.goal if done else rew.step
+            q_new = q_update(float(qs[s[0] - 1, s[1] - 1, a]), r, max(qs[s2[0] - 1, s2[1] - 1].tolist()),
+                             learn.alpha, learn.gamma, terminal=done)
+            record = {"t": "step", "episode": session.episode, "k": session.k, "s": list(s), "a": a, "r": r,
+                      "s2": list(s2), "q": q_new, "done": done, "flight_s": round(move.flight_time_s, 6),
+                      "traj": traj_columns(move.trajectory), "pos_m": list(move.end_pos_m), "vel_mps": list(move.end_vel_mps),
+                      "rng": list(rng_state(session.rng))}
+            if done:
+                old = qs[s[0] - 1, s[1] - 1, a]
+                qs[s[0] - 1, s[1] - 1, a] = q_new
+                record["opt"] = greedy_is_optimal(qs, grid, session.distances)
+                qs[s[0] - 1, s[1] - 1, a] = old
+            episode = session.episode
+            session.commit_step(record)
+            result.steps += 1
+            _emit(on_event, "step", session=session, record=record)
+            if done:
+                result.episodes_finished.append(episode)
+                _emit(on_event, "episode", session=session, summary=session.episodes[-1])
+                if len(result.episodes_finished) < episodes and not (
+                        max_steps is not None and result.steps >= max_steps):
+                    backend.begin(session.cell, session.vehicle, info)  # back to the start: not a learning step
+        backend.end(land=land)
+    except BaseException:
+        session.checkpoint()
+        backend.close()
+        raise
+    session.checkpoint()
+    backend.close()
+    return result
+
+
+@dataclass
+class PolicyFlight:
+    cells: list[Cell]
+    actions: list[int]
+    flight_times_s: list[float]
+    trajectories: list
+
+
+def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional[EventCallback] = None,
+               land: bool = True) -> PolicyFlight:
+    """Fly the greedy policy from ``frm`` to the goal: no learning, no exploration, nothing written."""
+    grid = session.grid
+    if not grid.is_free(frm):
+        raise PolicyError(f"--from {format_cell(frm)} is not a free cell of the {grid.width}x{grid.height} grid")
+    cells, actions, outcome = greedy_path(session.q, grid, frm)
+    if outcome != "goal":
+        shown = " → ".join(format_cell(c) for c in cells[-6:])
+        why = "loops" if outcome == "loop" else "does not reach the goal"
+        raise PolicyError(f"the greedy policy from {format_cell(frm)} {why} (… {shown}); train more episodes first")
+    info = (lambda text: _emit(on_event, "info", text=text))
+    flight = PolicyFlight([frm], [], [], [])
+    backend.begin(frm, None, info)
+    try:
+        for a, nxt in zip(actions, cells[1:]):
+            move = backend.fly_move(nxt, (0, len(flight.actions)))
+            flight.cells.append(nxt)
+            flight.actions.append(a)
+            flight.flight_times_s.append(move.flight_time_s)
+            flight.trajectories.append(move.trajectory)
+            _emit(on_event, "policy_step", cell=nxt, action=a, flight_s=move.flight_time_s)
+        backend.end(land=land)
+    except KeyboardInterrupt:
+        raise TrainingInterrupted("interrupted while flying the policy", "interrupted") from None
+    except MoveFailed as exc:
+        raise TrainingInterrupted(f"policy flight failed: {exc}", exc.reason) from None
+    finally:
+        backend.close()
+    return flight
