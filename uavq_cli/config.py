@@ -90,7 +90,40 @@ class MavlinkConfig(_Model):
     connect: Optional[str] = Field(None, description="MAVLink URL, e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760")
     origin_n_m: float = Field(0.0, description="local NED north of cell (1,1)'s centre, m")
     origin_e_m: float = Field(0.0, description="local NED east of cell (1,1)'s centre, m")
-    heading_deg: float = Field(0.0, description="heading of the grid's x axis, degrees clockwise from north")
+    heading_deg: float = Field(90.0, ge=-360, le=360,
+                               description="heading of the grid's x axis, degrees clockwise from north "
+                                           "(90: grid x is east and the grid's North action flies north)")
+    fence_margin_m: float = Field(0.5, ge=0, le=100,
+                                  description="geofence: how far outside the grid's box (and above the flight "
+                                              "altitude) the vehicle may go before it is landed, m")
+    fence_lookahead_s: float = Field(1.0, gt=0, le=10,
+                                     description="velocity setpoints are clipped so this much of them stays "
+                                                 "inside the fence, s")
+    battery_min_pct: float = Field(25.0, ge=0, le=100,
+                                   description="land and pause the episode below this battery charge, %")
+    battery_min_v: Optional[float] = Field(None, ge=0, le=100,
+                                           description="land and pause below this battery voltage, V (off if unset)")
+    heartbeat_timeout_s: float = Field(10.0, gt=0, le=600,
+                                       description="wall time to wait for the autopilot's first HEARTBEAT, s")
+    link_timeout_s: float = Field(3.0, gt=0, le=60,
+                                  description="no telemetry for this long (wall time) is a lost link, s")
+    command_timeout_s: float = Field(5.0, gt=0, le=60,
+                                     description="wall time to wait for a COMMAND_ACK or a confirmed mode change, s")
+    position_timeout_s: float = Field(120.0, gt=0, le=3600,
+                                      description="wall time to wait for a local position estimate "
+                                                  "(the EKF origin can take ~40 s), s")
+    prearm_timeout_s: float = Field(60.0, gt=0, le=3600,
+                                    description="wall time to wait for the pre-arm checks to pass, s")
+    takeoff_timeout_s: float = Field(30.0, gt=0, le=600,
+                                     description="vehicle time allowed to reach the flight altitude, s")
+    land_timeout_s: float = Field(60.0, gt=0, le=600,
+                                  description="vehicle time allowed to land and disarm, s")
+    altitude_tolerance_m: float = Field(0.2, gt=0, le=10,
+                                        description="the vehicle is at the flight altitude within this, m")
+    altitude_kp: float = Field(1.0, gt=0, le=10,
+                               description="vertical P gain holding the flight altitude, (m/s)/m")
+    max_vertical_speed_mps: float = Field(0.5, gt=0, le=5, description="vertical speed command clamp, m/s")
+    gcs_system_id: int = Field(255, ge=1, le=255, description="MAVLink system id uavq sends as")
 
 
 class SessionConfig(_Model):

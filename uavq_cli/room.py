@@ -1,0 +1,135 @@
+"""The grid room in the vehicle's local NED frame: cells and grid-frame metres ↔ north/east/down.
+
+The grid frame is the one ``grid.py`` uses: cell (1, 1)'s centre at (0, 0), +x along the grid's x axis
+("East" in the paper), +y along its y axis ("North"), metres. The room places that frame in the
+autopilot's local NED frame with four numbers from :class:`~uavq_cli.config.MavlinkConfig` and the
+grid's altitude:
+
+- ``origin_n_m``, ``origin_e_m``: local NED north/east of cell (1, 1)'s centre, m;
+- ``heading_deg``: heading of the grid's x axis, degrees clockwise from north (90 = grid x is east,
+  so the grid's "North" action flies north);
+- ``altitude_m``: flight height above the NED origin's level; the flight ``down`` is ``-altitude_m``.
+
+The grid's y axis points 90° counter-clockwise (seen from above) from its x axis, so with heading h
+a grid-frame vector (x, y) is ``north = x·cos h + y·sin h``, ``east = x·sin h − y·cos h``. That matrix
+is its own inverse. Pure functions, no I/O; the MAVLink backend, ``status`` and ``preflight`` share it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .grid import Cell, cell_center_m, nearest_cell
+
+
+@dataclass(frozen=True)
+class Room:
+    """Where the grid sits in local NED. Build it with :func:`room_from_config`."""
+
+    origin_n_m: float
+    origin_e_m: float
+    heading_deg: float
+    altitude_m: float
+    cell_size_m: float
+    width: int
+    height: int
+
+    @property
+    def _cs(self) -> tuple[float, float]:
+        h = math.radians(self.heading_deg)
+        return math.cos(h), math.sin(h)
+
+    @property
+    def down_m(self) -> float:
+        """Local NED down of the flight altitude, m (negative: above the origin)."""
+        return -self.altitude_m
+
+    def grid_to_ned(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """Grid-frame position (m) → local NED (north_m, east_m)."""
+        c, s = self._cs
+        return self.origin_n_m + x_m * c + y_m * s, self.origin_e_m + x_m * s - y_m * c
+
+    def ned_to_grid(self, north_m: float, east_m: float) -> tuple[float, float]:
+        """Local NED (north_m, east_m) → grid-frame position (x_m, y_m)."""
+        c, s = self._cs
+        dn, de = north_m - self.origin_n_m, east_m - self.origin_e_m
+        return dn * c + de * s, dn * s - de * c
+
+    def grid_vel_to_ned(self, vx_mps: float, vy_mps: float) -> tuple[float, float]:
+        """Grid-frame velocity (m/s) → (v_north_mps, v_east_mps)."""
+        c, s = self._cs
+        return vx_mps * c + vy_mps * s, vx_mps * s - vy_mps * c
+
+    def ned_vel_to_grid(self, vn_mps: float, ve_mps: float) -> tuple[float, float]:
+        """(v_north_mps, v_east_mps) → grid-frame velocity (m/s)."""
+        c, s = self._cs
+        return vn_mps * c + ve_mps * s, vn_mps * s - ve_mps * c
+
+    def cell_to_ned(self, cell: Cell) -> tuple[float, float, float]:
+        """Centre of ``cell`` at flight altitude in local NED: (north_m, east_m, down_m)."""
+        n, e = self.grid_to_ned(*cell_center_m(cell, self.cell_size_m))
+        return n, e, self.down_m
+
+    def ned_to_cell(self, north_m: float, east_m: float) -> Cell:
+        """The cell whose centre is nearest (not clipped to the grid)."""
+        return nearest_cell(*self.ned_to_grid(north_m, east_m), self.cell_size_m)
+
+    def box_m(self, margin_m: float = 0.0) -> tuple[float, float, float, float]:
+        """The grid's floor area in the grid frame, grown by ``margin_m``: (x_min, x_max, y_min, y_max).
+
+        The cells' edges are half a cell outside the outer cell centres."""
+        half = self.cell_size_m / 2.0 + margin_m
+        return (-half, (self.width - 1) * self.cell_size_m + half,
+                -half, (self.height - 1) * self.cell_size_m + half)
+
+    def inside(self, x_m: float, y_m: float, margin_m: float = 0.0) -> bool:
+        x0, x1, y0, y1 = self.box_m(margin_m)
+        return x0 <= x_m <= x1 and y0 <= y_m <= y1
+
+    def corners_ned(self, margin_m: float = 0.0) -> list[tuple[float, float]]:
+        """The box's four corners in local NED (north_m, east_m), for display."""
+        x0, x1, y0, y1 = self.box_m(margin_m)
+        return [self.grid_to_ned(x, y) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
+
+    def describe(self) -> dict:
+        """The mapping as plain numbers (for ``status`` and ``preflight``)."""
+        n1, e1, d1 = self.cell_to_ned((1, 1))
+        nw, ew, _ = self.cell_to_ned((self.width, self.height))
+        return {
+            "origin_ned_m": [round(self.origin_n_m, 3), round(self.origin_e_m, 3)],
+            "heading_deg": self.heading_deg,
+            "altitude_m": self.altitude_m,
+            "down_m": d1,
+            "cell_size_m": self.cell_size_m,
+            "cell_1_1_ned_m": [round(n1, 3), round(e1, 3), round(d1, 3)],
+            "cell_far_ned_m": [round(nw, 3), round(ew, 3), round(d1, 3)],
+        }
+
+
+def room_from_config(cfg) -> Room:
+    """The Room of a :class:`~uavq_cli.config.SessionConfig`."""
+    g, m = cfg.grid, cfg.mavlink
+    return Room(m.origin_n_m, m.origin_e_m, m.heading_deg, g.altitude_m, g.cell_size_m, g.width, g.height)
+
+
+def clamp_velocity_to_box(room: Room, x_m: float, y_m: float, vx_mps: float, vy_mps: float,
+                          margin_m: float, lookahead_s: float) -> tuple[float, float]:
+    """Limit a grid-frame velocity command so that ``lookahead_s`` of it never aims outside the grid box
+    plus ``margin_m``: the point ``p + v·lookahead`` is clipped to the box and the velocity recomputed.
+
+    A vehicle already outside the box is only allowed to move back towards it."""
+    x0, x1, y0, y1 = room.box_m(margin_m)
+    px, py = x_m + vx_mps * lookahead_s, y_m + vy_mps * lookahead_s
+    cx, cy = min(max(px, x0), x1), min(max(py, y0), y1)
+    if cx == px and cy == py:
+        return vx_mps, vy_mps
+    nvx, nvy = (cx - x_m) / lookahead_s, (cy - y_m) / lookahead_s
+    # clipping only removes the outward part of the command: it never adds speed or reverses an axis
+    return _shrink(vx_mps, nvx), _shrink(vy_mps, nvy)
+
+
+def _shrink(v: float, clipped: float) -> float:
+    if v == 0.0 or (clipped > 0.0) != (v > 0.0):
+        return 0.0
+    return math.copysign(min(abs(v), abs(clipped)), v)
