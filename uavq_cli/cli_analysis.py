@@ -1,0 +1,203 @@
+"""The analysis commands: ``uavq plot``, ``uavq reproduce``, ``uavq tune``.
+
+``cli.py`` calls :func:`register` to add them to the app. Each command validates its options through the
+same pydantic config models as ``uavq init``, calls one core function and renders the result; matplotlib
+is imported only inside the commands that draw.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.table import Table
+
+from .cli_common import JsonOption, SessionsDirOption, console, handle_errors, print_json, sessions_root
+from .config import DEFAULT_EPSILON, ControllerConfig, SimConfig, build_config
+from .errors import InvalidConfig
+from .grid import format_cell, parse_cell
+
+_CTL = ControllerConfig()
+_SIM = SimConfig()
+
+
+def _cell(option: str, text: str) -> tuple[int, int]:
+    try:
+        return parse_cell(text)
+    except ValueError as exc:
+        raise InvalidConfig(f"{option}: {exc}") from None
+
+
+def _grid_size(text: str) -> tuple[int, int]:
+    parts = text.lower().replace(" ", "").split("x")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return int(parts[0]), int(parts[1])
+    except ValueError:
+        raise InvalidConfig(f"--grid: {text!r} is not a grid size: expected WxH such as 5x5") from None
+
+
+def _fmt(v: Optional[float]) -> str:
+    if v is None:
+        return "—"
+    return f"{v:.0f}" if float(v).is_integer() else f"{v:.1f}"
+
+
+def _stat(p: dict) -> tuple[str, str]:
+    return _fmt(p["median"]), f"{_fmt(p['p10'])}–{_fmt(p['p90'])}"
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``plot``, ``reproduce`` and ``tune`` to ``app``."""
+
+    @app.command("plot")
+    @handle_errors
+    def plot_cmd(
+        name: str = typer.Argument(..., help="Session name."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the PNGs [default: the session's figures/]."),
+        sessions_dir: Optional[Path] = SessionsDirOption,
+        json_out: bool = JsonOption,
+    ) -> None:
+        """Draw a session's figures as PNGs: steps per episode, distance error of the flown moves, the last
+        episode's trajectory, and the state values with the greedy policy."""
+        from .plots import NothingToPlot, plot_session
+        from .session import open_session
+
+        session = open_session(sessions_root(sessions_dir), name)
+        if not session.episodes and session.total_steps == 0:
+            raise NothingToPlot(f"session '{name}' has no steps yet: train it first (uavq train-episode {name})")
+        out_dir = Path(out) if out is not None else session.path / "figures"
+        if out_dir.exists() and not out_dir.is_dir():
+            raise InvalidConfig(f"--out: {out_dir} exists and is not a folder")
+        paths = plot_session(session, out_dir)
+        if json_out:
+            print_json({"session": name, "files": [str(p) for p in paths]})
+            return
+        for p in paths:
+            console.print(f"wrote {p}")
+
+    @app.command("reproduce")
+    @handle_errors
+    def reproduce_cmd(
+        seeds: int = typer.Option(1000, "--seeds", help="Number of seeds (runs) to train."),
+        first_seed: int = typer.Option(0, "--first-seed", help="Seeds are first-seed, first-seed+1, ..."),
+        episodes: int = typer.Option(100, "--episodes", help="Episodes per seed."),
+        grid: str = typer.Option("5x5", "--grid", help="Grid size WxH."),
+        start: str = typer.Option("1,1", "--start", help="Start cell X,Y."),
+        goal: str = typer.Option("5,5", "--goal", help="Goal cell X,Y."),
+        obstacle: Optional[List[str]] = typer.Option(None, "--obstacle", help="Obstacle cell X,Y (repeatable)."),
+        alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
+        gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
+        epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
+        goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
+        step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
+        json_out: bool = JsonOption,
+    ) -> None:
+        """Run the paper's simulation experiment over many seeds (vectorised, no flight) and compare it with
+        the paper's numbers."""
+        from .reproduce import run_seeds, summarize
+
+        if seeds < 1 or seeds > 1_000_000:
+            raise InvalidConfig(f"--seeds: {seeds} is not between 1 and 1000000")
+        if episodes < 1 or episodes > 100_000:
+            raise InvalidConfig(f"--episodes: {episodes} is not between 1 and 100000")
+        if first_seed < 0:
+            raise InvalidConfig(f"--first-seed: {first_seed} is negative")
+        w, h = _grid_size(grid)
+        cfg = build_config({
+            "grid": {"width": w, "height": h, "start": _cell("--start", start), "goal": _cell("--goal", goal),
+                     "obstacles": [_cell("--obstacle", o) for o in (obstacle or [])]},
+            "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon},
+            "rewards": {"goal": goal_reward, "step": step_reward},
+        })
+        if w * h > 10_000:
+            raise InvalidConfig(f"--grid: {grid} has more than 10000 cells; reproduce keeps one table per seed")
+        t0 = time.perf_counter()
+        runs = run_seeds(cfg.grid.to_grid(), range(first_seed, first_seed + seeds), episodes=episodes,
+                         alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
+                         step_reward=step_reward)
+        elapsed = time.perf_counter() - t0
+        summary = summarize(runs)
+        if json_out:
+            print_json(summary)
+            return
+        paper = summary["paper"]
+        is_paper_setup = (w, h, cfg.grid.start, cfg.grid.goal, cfg.grid.obstacles) == (5, 5, (1, 1), (5, 5), ())
+        pp = (lambda text: text) if is_paper_setup else (lambda text: f"{text} (5x5)")
+        table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {w}x{h} grid "
+                            f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
+                            f"α={alpha:g} γ={gamma:g} ε={epsilon:g}")
+        table.add_column("quantity")
+        table.add_column("paper", justify="right")
+        table.add_column("uavq median", justify="right")
+        table.add_column("uavq p10–p90", justify="right")
+        table.add_row("episodes to converge",
+                      pp(f"{paper['episodes_to_converge_sim']} sim / {paper['episodes_to_converge_real']} real"),
+                      *_stat(summary["episodes_to_converge"]))
+        table.add_row("first optimal episode", "—", *_stat(summary["first_optimal_episode"]))
+        table.add_row("optimal steps", pp(str(paper["optimal_steps"])),
+                      str(summary["optimal_steps"]), "")
+        table.add_row("first-episode steps", pp(f"{paper['first_episode_steps_real']} real"),
+                      *_stat(summary["first_episode_steps"]))
+        table.add_row("steps flown to converge", "not reported", *_stat(summary["real_steps_to_converge"]))
+        console.print(table)
+        console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
+                      f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
+
+    @app.command("tune")
+    @handle_errors
+    def tune_cmd(
+        kp: float = typer.Option(_CTL.kp, "--kp", help="Proportional gain, (m/s)/m."),
+        ki: float = typer.Option(_CTL.ki, "--ki", help="Integral gain, (m/s)/(m·s)."),
+        kd: float = typer.Option(_CTL.kd, "--kd", help="Derivative gain, (m/s)/(m/s)."),
+        radius: float = typer.Option(_CTL.radius_m, "--radius", help="Arrival radius d, m."),
+        tau: float = typer.Option(_SIM.tau_s, "--tau", help="Simulator velocity lag time constant, s."),
+        cell_size: float = typer.Option(1.0, "--cell-size", help="Distance of the move (one cell), m."),
+        duration: float = typer.Option(10.0, "--duration", help="How long to fly the step response, s."),
+        out: Path = typer.Option(Path("tune.png"), "--out", help="PNG of both distance-error curves."),
+        no_png: bool = typer.Option(False, "--no-png", help="Do not write the PNG."),
+        json_out: bool = JsonOption,
+    ) -> None:
+        """Fly one cell-to-cell move on the simulator under P-only control and under the given gains, and
+        compare the step responses: overshoot, time to enter and stay inside the radius d, steady-state
+        error."""
+        from .tune import compare
+
+        if not (0 < duration <= 600):
+            raise InvalidConfig(f"--duration: {duration:g} s is not in (0, 600]")
+        cfg = build_config({"controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius},
+                            "sim": {"tau_s": tau}, "grid": {"cell_size_m": cell_size}})
+        if out.exists() and out.is_dir():
+            raise InvalidConfig(f"--out: {out} is a folder; give a .png file name")
+        before, after = compare(cfg.controller, cfg.sim, cfg.grid.cell_size_m, duration)
+        png = None
+        if not no_png:
+            from .plots import plot_tune
+
+            png = plot_tune([before, after], cfg.controller.radius_m, out)
+        if json_out:
+            print_json({"radius_m": radius, "step_m": cell_size, "duration_s": duration, "tau_s": tau,
+                        "p_only": before.to_dict(), "given": after.to_dict(),
+                        "png": None if png is None else str(png)})
+            return
+        table = Table(title=f"One {cell_size:g} m move flown {duration:g} s: d = {radius:g} m, lag τ = {tau:g} s")
+        table.add_column("")
+        table.add_column(before.label, justify="right")
+        table.add_column(after.label, justify="right")
+
+        def s(v):
+            return "never" if v is None else f"{v:.2f} s"
+
+        rows = (("overshoot", lambda r: f"{r.overshoot_m:.3f} m ({r.overshoot_pct:.1f} %)"),
+                ("first inside d", lambda r: s(r.enter_s)),
+                ("stays inside d from", lambda r: s(r.settle_s)),
+                ("arrived (inside for dwell)", lambda r: s(r.arrive_s)),
+                ("steady-state error, last 1 s", lambda r: f"{r.steady_state_error_m:.3f} m"))
+        for label, f in rows:
+            table.add_row(label, f(before), f(after))
+        console.print(table)
+        if png is not None:
+            console.print(f"wrote {png}")

@@ -1,0 +1,272 @@
+"""PNG figures the way the paper shows them: steps per episode, distance error of flown moves, the last
+episode's trajectory, state values with the greedy policy, and the PID tuning step responses.
+
+matplotlib is imported lazily with the headless Agg backend, so importing this module (or the CLI) costs
+nothing until a figure is drawn. Each ``plot_*`` function takes plain data, writes one PNG and returns its
+path; :func:`plot_session` draws all four session figures from a session read with
+``uavq_cli.session.open_session``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .errors import UavqError
+from .grid import MOVES, Grid, cell_center_m
+
+DPI = 120
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_steps_per_episode(steps: Sequence[int], path: Path, optimal_steps: int | None = None,
+                           converged_at: int | None = None, title: str = "Steps taken in each episode") -> Path:
+    """Bar chart of steps per episode (episode 1 first), the shortest path as a line, convergence marked."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ep = np.arange(1, len(steps) + 1)
+    ax.bar(ep, steps, width=0.8, color="#4c78a8", label="steps in episode")
+    if optimal_steps is not None:
+        ax.axhline(optimal_steps, color="#e45756", lw=1.5, ls="--", label=f"shortest path ({optimal_steps} steps)")
+    if converged_at:
+        ax.axvline(converged_at, color="#54a24b", lw=1.5, ls=":",
+                   label=f"greedy policy optimal from episode {converged_at} on")
+    ax.set_title(title)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("steps (moves flown)")
+    ax.set_xlim(0.3, max(len(steps), 1) + 0.7)
+    if len(steps) and max(steps) > 20 * max(1, min(steps)):
+        ax.set_yscale("log")
+        ax.set_ylabel("steps (moves flown, log scale)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="upper right")
+    return _save(fig, path)
+
+
+def _move_error(traj: np.ndarray, target_m: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, distance to target in m) from trajectory samples ``[[t_ms, x_mm, y_mm], ...]``."""
+    t = traj[:, 0] / 1000.0
+    err = np.hypot(traj[:, 1] / 1000.0 - target_m[0], traj[:, 2] / 1000.0 - target_m[1])
+    return t, err
+
+
+def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
+                        last_episode: Sequence[tuple[np.ndarray, tuple[float, float]]], radius_m: float,
+                        path: Path, last_episode_number: int | None = None) -> Path:
+    """Two panels: the last episode's moves end to end (the paper's "distance error between the UAV and the
+    target"), and every flown move overlaid from its start. Each move is ``(traj, target_m)`` with
+    ``traj`` (N, 3) ``[t_ms, x_mm, y_mm]`` in the grid frame and ``target_m`` the target cell centre."""
+    plt = _pyplot()
+    from matplotlib.collections import LineCollection
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7))
+    t0 = 0.0
+    for i, (traj, target) in enumerate(last_episode):
+        t, err = _move_error(np.asarray(traj, dtype=np.float64), target)
+        ax1.plot(t0 + t, err, color="#4c78a8", lw=1.5)
+        if i:
+            ax1.axvline(t0, color="0.8", lw=0.8, zorder=0)
+        t0 += float(t[-1]) if len(t) else 0.0
+    ax1.axhline(radius_m, color="#e45756", ls="--", lw=1.2, label=f"arrival radius d = {radius_m:g} m")
+    which = f"episode {last_episode_number}" if last_episode_number else "last episode"
+    ax1.set_title(f"Distance error to the target cell, {which} ({len(last_episode)} moves end to end)")
+    ax1.set_xlabel("time since the episode's first move (s)")
+    ax1.set_ylabel("distance error (m)")
+    ax1.set_ylim(bottom=0)
+    ax1.grid(alpha=0.3)
+    ax1.legend(loc="upper right")
+
+    segs, t_max, e_max = [], 0.0, 0.0
+    for traj, target in moves:
+        t, err = _move_error(np.asarray(traj, dtype=np.float64), target)
+        if len(t):
+            segs.append(np.column_stack([t, err]))
+            t_max, e_max = max(t_max, float(t[-1])), max(e_max, float(err.max()))
+    if segs:
+        ax2.add_collection(LineCollection(segs, colors="#4c78a8", linewidths=0.8, alpha=min(1.0, 8.0 / len(segs) + 0.05)))
+    ax2.axhline(radius_m, color="#e45756", ls="--", lw=1.2, label=f"arrival radius d = {radius_m:g} m")
+    ax2.set_xlim(0, max(t_max, 1e-3) * 1.02)
+    ax2.set_ylim(0, max(e_max, radius_m) * 1.08)
+    ax2.set_title(f"Distance error of every flown move ({len(segs)} moves), from each move's start")
+    ax2.set_xlabel("time since the move started (s)")
+    ax2.set_ylabel("distance error (m)")
+    ax2.grid(alpha=0.3)
+    ax2.legend(loc="upper right")
+    return _save(fig, path)
+
+
+def _draw_grid(ax, grid: Grid, cell_size_m: float, radius_m: float | None) -> None:
+    """Cell circles of radius d (the paper's discrete states), obstacles, start S and goal G."""
+    from matplotlib.patches import Circle, Rectangle
+
+    for x in range(1, grid.width + 1):
+        for y in range(1, grid.height + 1):
+            cx, cy = cell_center_m((x, y), cell_size_m)
+            if (x, y) in grid.obstacles:
+                ax.add_patch(Rectangle((cx - cell_size_m / 2, cy - cell_size_m / 2), cell_size_m, cell_size_m,
+                                       facecolor="0.25", edgecolor="0.1", hatch="//", zorder=1))
+                continue
+            if radius_m:
+                ax.add_patch(Circle((cx, cy), radius_m, facecolor="none", edgecolor="0.7", lw=0.8, zorder=1))
+            ax.plot(cx, cy, marker=".", color="0.6", ms=3, zorder=1)
+    for cell, label, color in ((grid.start, "S", "#4c78a8"), (grid.goal, "G", "#e45756")):
+        cx, cy = cell_center_m(cell, cell_size_m)
+        ax.text(cx - 0.32 * cell_size_m, cy + 0.3 * cell_size_m, label, color=color, fontsize=14,
+                fontweight="bold", ha="center", va="center", zorder=4)
+
+
+def plot_trajectory(grid: Grid, cell_size_m: float, radius_m: float, xy_m: np.ndarray, cells: Sequence,
+                    path: Path, episode: int | None = None) -> Path:
+    """The flown path ``xy_m`` (N, 2) in the grid frame over the grid, with the visited cell sequence."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    _draw_grid(ax, grid, cell_size_m, radius_m)
+    xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+    if len(xy):
+        ax.plot(xy[:, 0], xy[:, 1], color="#4c78a8", lw=1.6, label="flown trajectory", zorder=3)
+        ax.plot(xy[0, 0], xy[0, 1], "o", color="#4c78a8", ms=7, zorder=3)
+        ax.plot(xy[-1, 0], xy[-1, 1], "*", color="#e45756", ms=13, zorder=3, label="end")
+    centres = np.array([cell_center_m(tuple(c), cell_size_m) for c in cells]) if len(cells) else np.zeros((0, 2))
+    if len(centres):
+        ax.plot(centres[:, 0], centres[:, 1], "o", mfc="none", mec="#f58518", ms=9, mew=1.5,
+                label="cells visited", zorder=2)
+    steps = max(0, len(cells) - 1)
+    ax.set_title(f"Trajectory of the UAV, {'episode ' + str(episode) if episode else 'last episode'} "
+                 f"({steps} steps)")
+    ax.set_xlabel("x, East (m)")
+    ax.set_ylabel("y, North (m)")
+    ax.set_aspect("equal")
+    pad = cell_size_m * 0.6
+    ax.set_xlim(-pad, (grid.width - 1) * cell_size_m + pad)
+    ax.set_ylim(-pad, (grid.height - 1) * cell_size_m + pad)
+    ax.grid(alpha=0.2)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
+    return _save(fig, path)
+
+
+def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State values $V(s) = \max_a Q(s, a)$ and the greedy policy") -> Path:
+    """Heat map of V(s) = maxₐ Q(s, a) over cells with an arrow for every tied best action; obstacles
+    hatched, never-updated cells (all four Q-values 0) left without arrows."""
+    plt = _pyplot()
+    from matplotlib.patches import Rectangle
+
+    q = np.asarray(q, dtype=np.float64)
+    v = q.max(axis=2)                                     # (W, H)
+    masked = np.ma.array(v.T, mask=np.zeros_like(v.T, dtype=bool))
+    for ox, oy in grid.obstacles:
+        masked.mask[oy - 1, ox - 1] = True
+    fig, ax = plt.subplots(figsize=(7, 6))
+    im = ax.imshow(masked, origin="lower", cmap="viridis", extent=(0.5, grid.width + 0.5, 0.5, grid.height + 0.5))
+    fig.colorbar(im, ax=ax, label=r"$V(s) = \max_a Q(s, a)$  (reward units)")
+    for ox, oy in grid.obstacles:
+        ax.add_patch(Rectangle((ox - 0.5, oy - 0.5), 1, 1, facecolor="0.25", edgecolor="0.1", hatch="//"))
+    big = grid.width * grid.height > 400
+    if not big:
+        for x in range(1, grid.width + 1):
+            for y in range(1, grid.height + 1):
+                if (x, y) in grid.obstacles or (x, y) == grid.goal:
+                    continue
+                row = q[x - 1, y - 1]
+                if not row.any():
+                    continue
+                for a in np.flatnonzero(row == row.max()):
+                    dx, dy = MOVES[int(a)]
+                    ax.arrow(x - 0.2 * dx, y - 0.2 * dy, 0.3 * dx, 0.3 * dy, head_width=0.15, head_length=0.12,
+                             length_includes_head=True, color="white", ec="black", lw=0.5)
+                if grid.width * grid.height <= 100:
+                    ax.text(x, y - 0.36, f"{row.max():.1f}", ha="center", va="center", fontsize=7, color="white")
+    for cell, label in ((grid.start, "S"), (grid.goal, "G")):
+        ax.text(cell[0] - 0.3, cell[1] + 0.3, label, ha="center", va="center", fontsize=13, fontweight="bold",
+                color="#f58518")
+    ax.set_xticks(range(1, grid.width + 1) if grid.width <= 20 else ax.get_xticks())
+    ax.set_yticks(range(1, grid.height + 1) if grid.height <= 20 else ax.get_yticks())
+    ax.set_xlim(0.5, grid.width + 0.5)
+    ax.set_ylim(0.5, grid.height + 0.5)
+    ax.set_xlabel("cell x (East)")
+    ax.set_ylabel("cell y (North)")
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
+    """Distance error over time of each ``uavq_cli.tune.StepResponse`` in one picture."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colors = ("#e45756", "#4c78a8", "#54a24b", "#f58518")
+    for i, r in enumerate(responses):
+        ax.plot(r.t_s, r.error_m, color=colors[i % len(colors)], lw=1.8,
+                label=f"{r.label}: overshoot {r.overshoot_m:.2f} m")
+    ax.axhline(radius_m, color="0.3", ls="--", lw=1.2, label=f"arrival radius d = {radius_m:g} m")
+    ax.set_title("Distance error between the UAV and the target cell: one move, before / after tuning")
+    ax.set_xlabel("time since the move started (s)")
+    ax.set_ylabel("distance error (m)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right")
+    return _save(fig, path)
+
+
+def plot_session(session, out_dir: Path) -> list[Path]:
+    """All four figures of a session (``open_session`` result) into ``out_dir``; returns the paths written.
+
+    Reads ``session.config``, ``session.q``, ``session.episodes`` and every step of ``session.read_steps()``.
+    """
+    from .qlearning import convergence
+
+    out_dir = Path(out_dir)
+    cfg = session.config
+    grid = cfg.grid.to_grid()
+    cs, radius = cfg.grid.cell_size_m, cfg.controller.radius_m
+    episodes = list(session.episodes)
+    steps = [int(e["steps"]) for e in episodes]
+    _first, conv = convergence([bool(e.get("greedy_optimal")) for e in episodes])
+
+    moves, by_episode = [], {}
+    for rec in session.read_steps():
+        traj = rec.get("traj") or []
+        if not traj:
+            continue
+        target = cell_center_m(tuple(rec["s2"]), cs)
+        move = (np.asarray(traj, dtype=np.float64), target)
+        moves.append(move)
+        by_episode.setdefault(int(rec["episode"]), []).append((rec, move))
+    last_ep = max(by_episode) if by_episode else None
+    last = by_episode.get(last_ep, []) if last_ep is not None else []
+
+    paths = [plot_steps_per_episode(steps, out_dir / "steps_per_episode.png", grid.shortest_path_steps(), conv)]
+    paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / "distance_error.png",
+                                     last_ep))
+    xy = np.concatenate([m[0][:, 1:3] / 1000.0 for _r, m in last]) if last else np.zeros((0, 2))
+    cells = ([tuple(last[0][0]["s"])] + [tuple(r["s2"]) for r, _m in last]) if last else []
+    paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / "trajectory_last_episode.png", last_ep))
+    paths.append(plot_values(np.asarray(session.q), grid, out_dir / "state_values.png"))
+    return paths
+
+
+__all__ = ["plot_steps_per_episode", "plot_distance_error", "plot_trajectory", "plot_values", "plot_tune",
+           "plot_session", "NothingToPlot"]
+
+
+class NothingToPlot(UavqError):
+    """The session has no committed steps to draw."""
+
+    exit_code = 2
