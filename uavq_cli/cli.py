@@ -1,0 +1,512 @@
+"""The uavq command line: a thin layer that parses options, calls one core function, renders the result."""
+
+from __future__ import annotations
+
+import csv
+import io
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from . import __version__
+from .cli_common import (DEBUG, JsonOption, SessionsDirOption, console, err_console, fail, handle_errors,
+                         print_json, sessions_root)
+from .errors import InvalidConfig
+from .grid import ACTION_NAMES, format_cell, parse_cell
+
+app = typer.Typer(
+    name="uavq",
+    help="Teach a UAV to navigate a grid room by Q-learning, every move flown under PID control "
+         "(Pham, La, Feil-Seifer, Nguyen). Sessions are saved after every step: train between battery swaps.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# CLI option → config field, so a validation error names the option the user typed
+OPTION_OF_FIELD = {
+    "grid.width": "--grid", "grid.height": "--grid", "grid.start": "--start", "grid.goal": "--goal",
+    "grid.obstacles": "--obstacle", "grid.cell_size_m": "--cell-size", "grid.altitude_m": "--altitude",
+    "learning.alpha": "--alpha", "learning.gamma": "--gamma", "learning.epsilon": "--epsilon",
+    "learning.seed": "--seed", "controller.kp": "--kp", "controller.ki": "--ki", "controller.kd": "--kd",
+    "controller.radius_m": "--radius", "controller.dwell_s": "--dwell", "controller.max_speed_mps": "--max-speed",
+    "controller.rate_hz": "--rate", "controller.move_timeout_s": "--move-timeout", "sim.tau_s": "--tau",
+    "sim.gust_std_mps": "--gust", "sim.noise_std_m": "--noise", "mavlink.heading_deg": "--heading",
+}
+
+
+def _version(value: bool) -> None:
+    if value:
+        console.print(f"uavq {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
+          version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Show the version and exit.")) -> None:
+    DEBUG["on"] = debug
+
+
+def _cell_opt(text: Optional[str], option: str):
+    if text is None:
+        return None
+    try:
+        return parse_cell(text)
+    except ValueError as exc:
+        raise InvalidConfig(f"{option} {exc}") from None
+
+
+def _pair_opt(text: Optional[str], option: str) -> Optional[tuple[float, float]]:
+    if text is None:
+        return None
+    parts = text.replace(" ", "").split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return float(parts[0]), float(parts[1])
+    except ValueError:
+        raise InvalidConfig(f"{option} {text!r}: expected two numbers A,B such as 0.2,0") from None
+
+
+def _parse_grid(text: str) -> tuple[int, int]:
+    parts = text.lower().replace(" ", "").split("x")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        w, h = int(parts[0]), int(parts[1])
+    except ValueError:
+        raise InvalidConfig(f"--grid {text!r}: expected WIDTHxHEIGHT such as 5x5") from None
+    if w < 1 or h < 1:
+        raise InvalidConfig(f"--grid {text}: width and height must each be at least 1 cell")
+    if w * h < 2:
+        raise InvalidConfig(f"--grid {text}: a grid needs at least two cells (a start and a goal)")
+    return w, h
+
+
+def _build_config(data: dict):
+    from pydantic import ValidationError
+
+    from .config import SessionConfig
+
+    try:
+        return SessionConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(p) for p in err.get("loc", ()))
+        msg = err.get("msg", "invalid value").removeprefix("Value error, ")
+        opt = OPTION_OF_FIELD.get(loc)
+        if opt:
+            raise InvalidConfig(f"{opt}: {msg}") from None
+        raise InvalidConfig(f"{loc}: {msg}" if loc and not loc.startswith("grid") else msg) from None
+
+
+@app.command()
+@handle_errors
+def init(
+    name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
+    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells."),
+    start: str = typer.Option("1,1", "--start", help="Start cell X,Y (1-based)."),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y [default: the far corner]."),
+    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y; repeat for more."),
+    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m."),
+    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude, m."),
+    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
+    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
+    epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] [default: 0.5, see docs/epsilon.md]."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator."),
+    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
+    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
+    kp: float = typer.Option(0.8, "--kp", help="PID proportional gain."),
+    ki: float = typer.Option(0.0, "--ki", help="PID integral gain."),
+    kd: float = typer.Option(0.9, "--kd", help="PID derivative gain."),
+    radius: float = typer.Option(0.3, "--radius", help="Arrival radius d, m."),
+    dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s."),
+    max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s."),
+    rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz."),
+    move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s."),
+    tau: float = typer.Option(1.5, "--tau", help="Simulator: velocity lag time constant, s."),
+    wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s."),
+    gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded)."),
+    noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded)."),
+    yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg."),
+    backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink."),
+    origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m."),
+    heading: float = typer.Option(0.0, "--heading", help="MAVLink: heading of the grid's x axis, deg from north."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
+    json_out: bool = JsonOption,
+    sessions_dir: Optional[Path] = SessionsDirOption,
+) -> None:
+    """Create a training session (Q₀ = 0) with the paper's defaults unless told otherwise."""
+    from .config import DEFAULT_EPSILON
+    from .session import create_session
+
+    w, h = _parse_grid(grid)
+    wind_xy = _pair_opt(wind, "--wind") or (0.0, 0.0)
+    origin_ne = _pair_opt(origin, "--origin") or (0.0, 0.0)
+    if backend not in ("sim", "mavlink"):
+        raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
+    if backend == "mavlink" and not connect:
+        raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
+    data = {
+        "grid": {"width": w, "height": h, "start": _cell_opt(start, "--start"),
+                 "goal": _cell_opt(goal, "--goal") or (w, h),
+                 "obstacles": [_cell_opt(o, "--obstacle") for o in obstacle],
+                 "cell_size_m": cell_size, "altitude_m": altitude},
+        "rewards": {"goal": goal_reward, "step": step_reward},
+        "learning": {"alpha": alpha, "gamma": gamma, "epsilon": DEFAULT_EPSILON if epsilon is None else epsilon,
+                     "seed": seed},
+        "controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius, "dwell_s": dwell,
+                       "max_speed_mps": max_speed, "rate_hz": rate, "move_timeout_s": move_timeout},
+        "sim": {"tau_s": tau, "wind_x_mps": wind_xy[0], "wind_y_mps": wind_xy[1], "gust_std_mps": gust,
+                "noise_std_m": noise, "yaw_deg": yaw},
+        "backend": backend,
+        "mavlink": {"connect": connect, "origin_n_m": origin_ne[0], "origin_e_m": origin_ne[1],
+                    "heading_deg": heading},
+    }
+    cfg = _build_config(data)
+    root = sessions_root(sessions_dir)
+    path = create_session(root, name, cfg, force=force)
+    if json_out:
+        print_json({"session": name, "path": str(path), "config": cfg.model_dump(mode="json")})
+        return
+    g, l, c = cfg.grid, cfg.learning, cfg.controller
+    console.print(f"created session [bold]{name}[/] in {path}")
+    console.print(f"  grid {g.width}x{g.height}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
+                  + (f", obstacles {' '.join(format_cell(o) for o in g.obstacles)}" if g.obstacles else ""))
+    console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={l.epsilon:g} seed={l.seed}   "
+                  f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
+    console.print(f"next: uavq train-episode {name}")
+
+
+def _open_read(name: str, sessions_dir: Optional[Path]):
+    from .session import open_session
+
+    return open_session(sessions_root(sessions_dir), name)
+
+
+def status_data(s) -> dict:
+    """The status of a loaded session as plain data (also the --json output)."""
+    first, conv_at = s.convergence()
+    big = s.grid.width * s.grid.height > 250_000
+    shortest = None if big else s.grid.shortest_path_steps()
+    data = {
+        "session": s.name,
+        "path": str(s.path),
+        "grid": {"width": s.grid.width, "height": s.grid.height, "start": list(s.grid.start),
+                 "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
+        "backend": s.config.backend,
+        "epsilon": s.config.learning.epsilon,
+        "alpha": s.config.learning.alpha,
+        "gamma": s.config.learning.gamma,
+        "seed": s.config.learning.seed,
+        "episodes_completed": len(s.episodes),
+        "episode_steps": [e["steps"] for e in s.episodes],
+        "episode_returns": [e["ret"] for e in s.episodes],
+        "episode_flight_time_s": [round(e["flight_time_s"], 3) for e in s.episodes],
+        "total_steps": s.total_steps,
+        "total_flight_time_s": round(s.total_flight_s, 3),
+        "in_progress": None if s.k == 0 else {"episode": s.episode, "steps": s.k, "cell": list(s.cell)},
+        "current_cell": list(s.cell),
+        "converged": None if big else bool(s.greedy_optimal_now()),
+        "converged_at_episode": conv_at,
+        "first_optimal_episode": first,
+        "shortest_path_steps": shortest,
+        "warnings": list(s.warnings),
+    }
+    if s.config.backend == "mavlink" or s.config.mavlink.connect:
+        data["mavlink"] = {"connect": s.config.mavlink.connect}
+        try:
+            from .room import mapping_summary  # grid ↔ local NED, from the MAVLink issue
+
+            data["mapping"] = mapping_summary(s.config)
+        except (ImportError, AttributeError):
+            pass
+    return data
+
+
+@app.command()
+@handle_errors
+def status(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
+           sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Episodes done and their steps, the episode in progress, whether the greedy policy is optimal yet."""
+    s = _open_read(name, sessions_dir)
+    d = status_data(s)
+    if json_out:
+        print_json(d)
+        return
+    from rich.table import Table
+
+    from .render import sparkline
+
+    for w in d["warnings"]:
+        err_console.print(f"[yellow]warning:[/] {w}")
+    t = Table.grid(padding=(0, 2))
+    t.add_column(style="bold")
+    t.add_column()
+    g = d["grid"]
+    t.add_row("session", f"{name}  ({d['path']})")
+    t.add_row("grid", f"{g['width']}x{g['height']}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
+              + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else ""))
+    t.add_row("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={d['epsilon']:g} seed={d['seed']}, backend {d['backend']}")
+    steps = d["episode_steps"]
+    t.add_row("episodes done", str(d["episodes_completed"]))
+    if steps:
+        t.add_row("steps/episode", f"{sparkline(steps, 60)}  first {steps[0]}, last {steps[-1]}, min {min(steps)}")
+    ip = d["in_progress"]
+    t.add_row("in progress", "none (next episode starts at the start cell)" if ip is None else
+              f"episode {ip['episode']}: {ip['steps']} steps so far, UAV at {format_cell(ip['cell'])}")
+    t.add_row("total", f"{d['total_steps']} steps, {d['total_flight_time_s']:.1f} s of flight")
+    if d["converged"] is None:
+        t.add_row("greedy policy", "grid too large to check here")
+    else:
+        sp = d["shortest_path_steps"]
+        if d["converged"]:
+            since = f" since episode {d['converged_at_episode']}" if d["converged_at_episode"] else ""
+            verdict = f"[green]optimal[/] ({sp} steps){since}"
+        else:
+            verdict = f"[yellow]not optimal yet[/] (shortest path {sp} steps)"
+        if d["first_optimal_episode"]:
+            verdict += f"; first optimal after episode {d['first_optimal_episode']}"
+        t.add_row("greedy policy", verdict)
+    if "mapping" in d:
+        t.add_row("grid → room", str(d["mapping"]))
+    console.print(t)
+
+
+class QFormat(str, Enum):
+    table = "table"
+    policy = "policy"
+    json = "json"
+    csv = "csv"
+
+
+@app.command("show-q")
+@handle_errors
+def show_q(name: str = typer.Argument(..., help="Session name."),
+           fmt: QFormat = typer.Option(QFormat.table, "--format", "-f", help="table, policy, json or csv."),
+           json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """The Q-table by cell and action, and the greedy policy as arrows over a heat map of state values."""
+    s = _open_read(name, sessions_dir)
+    if json_out:
+        fmt = QFormat.json
+    q, grid = s.q, s.grid
+    if fmt == QFormat.json:
+        print_json({"actions": list(ACTION_NAMES),
+                    "q": {format_cell((x, y)): [float(v) for v in q[x - 1, y - 1]]
+                          for y in range(1, grid.height + 1) for x in range(1, grid.width + 1)}})
+        return
+    if fmt == QFormat.csv:
+        buf = io.StringIO()
+        wr = csv.writer(buf, lineterminator="\n")
+        wr.writerow(["x", "y", *ACTION_NAMES])
+        for y in range(1, grid.height + 1):
+            for x in range(1, grid.width + 1):
+                wr.writerow([x, y, *[repr(float(v)) for v in q[x - 1, y - 1]]])
+        sys.stdout.write(buf.getvalue())
+        return
+    from .render import grid_view, q_table
+
+    if fmt == QFormat.table:
+        console.print(q_table(grid, q))
+    console.print("[bold]greedy policy[/] over state values V(s) = maxₐ Q(s, a) (blue low → red high)")
+    console.print(grid_view(grid, q=q, arrows=True))
+
+
+def _backend_for(s, backend: Optional[str], connect: Optional[str]):
+    from .backends import make_backend
+
+    return make_backend(s.config, backend, connect)
+
+
+BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
+ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
+NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
+
+
+@app.command("train-episode")
+@handle_errors
+def train_episode(
+    name: str = typer.Argument(..., help="Session name."),
+    episodes: int = typer.Option(1, "--episodes", "-n", min=1, help="Episodes to finish (the one in progress counts)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+                                            help="Battery budget: stop after this many steps, even mid-episode."),
+    backend: Optional[str] = BackendOption,
+    connect: Optional[str] = ConnectOption,
+    no_land: bool = NoLandOption,
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
+    json_out: bool = JsonOption,
+    sessions_dir: Optional[Path] = SessionsDirOption,
+) -> None:
+    """Fly and learn: one episode to the goal (or N), saved after every step; resumes mid-episode."""
+    from .session import open_for_training
+    from .training import TrainingInterrupted, train
+
+    s = open_for_training(sessions_root(sessions_dir), name)
+    try:
+        be = _backend_for(s, backend, connect)
+        live_ok = console.is_terminal and not quiet and not json_out
+        start_ep, start_k = s.episode, s.k
+        lines = [] if json_out else None
+
+        def say(text: str) -> None:
+            if json_out:
+                lines.append(text)
+            else:
+                err_console.print(text, highlight=False, markup=False)
+
+        view = None
+        if live_ok:
+            from rich.live import Live
+
+            from .render import TrainingView
+
+            view = TrainingView(s, be.name)
+
+            def on_event(kind, data):
+                if kind == "step":
+                    view.on_step(data["record"])
+                elif kind == "info":
+                    view.last_info = data["text"]
+                    live.console.print(f"[dim]{data['text']}[/]")
+                elif kind == "episode":
+                    e = data["summary"]
+                    live.console.print(f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, "
+                                       f"flight {e['flight_time_s']:.1f} s"
+                                       + ("  [green]greedy policy optimal[/]" if e["greedy_optimal"] else ""))
+
+            live = Live(view, console=console, refresh_per_second=8, transient=False)
+        else:
+            def on_event(kind, data):
+                if kind == "info":
+                    say(data["text"])
+                elif kind == "episode" and not json_out:
+                    e = data["summary"]
+                    console.print(f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, flight "
+                                  f"{e['flight_time_s']:.1f} s, greedy policy "
+                                  f"{'optimal' if e['greedy_optimal'] else 'not optimal yet'}", highlight=False)
+
+        if start_k and not json_out:
+            say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
+        try:
+            if live_ok:
+                with live:
+                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land)
+            else:
+                result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land)
+        except TrainingInterrupted as exc:
+            where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
+            hint = ""
+            if exc.reason in ("low_battery", "interrupted", "fence"):
+                hint = f"; swap the battery / check the vehicle, then run: uavq train-episode {name}"
+            code = 130 if exc.reason == "interrupted" else 1
+            raise fail(f"{exc} — session saved at {where}{hint}", code) from None
+        if json_out:
+            d = status_data(s)
+            d.update({"steps_this_run": result.steps, "episodes_finished_this_run": result.episodes_finished,
+                      "stopped": result.stopped, "messages": lines})
+            print_json(d)
+            return
+        if result.stopped == "max_steps":
+            console.print(f"stopped after {result.steps} steps (--max-steps); episode {s.episode} is at step {s.k}, "
+                          f"cell {format_cell(s.cell)}: the next train-episode continues it")
+        else:
+            conv = s.greedy_optimal_now()
+            console.print(f"{result.steps} steps flown; {len(s.episodes)} episodes done; greedy policy "
+                          f"{'optimal' if conv else 'not optimal yet'}")
+    finally:
+        s.close()
+
+
+@app.command("fly-policy")
+@handle_errors
+def fly_policy_cmd(
+    name: str = typer.Argument(..., help="Session name."),
+    frm: Optional[str] = typer.Option(None, "--from", help="Start cell X,Y [default: the session's start]."),
+    backend: Optional[str] = BackendOption,
+    connect: Optional[str] = ConnectOption,
+    no_land: bool = NoLandOption,
+    json_out: bool = JsonOption,
+    sessions_dir: Optional[Path] = SessionsDirOption,
+) -> None:
+    """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
+    from .session import open_for_training
+    from .training import TrainingInterrupted, fly_policy
+
+    s = open_for_training(sessions_root(sessions_dir), name)  # the lock: never fly while another trains
+    try:
+        start = _cell_opt(frm, "--from") or s.grid.start
+        be = _backend_for(s, backend, connect)
+        info = [] if json_out else None
+
+        def on_event(kind, data):
+            if kind == "info":
+                if json_out:
+                    info.append(data["text"])
+                else:
+                    err_console.print(data["text"], markup=False, highlight=False)
+
+        try:
+            flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+        except TrainingInterrupted as exc:
+            raise fail(str(exc), 130 if exc.reason == "interrupted" else 1) from None
+        steps = len(flight.actions)
+        shortest = s.grid.shortest_path_steps(start)
+        if json_out:
+            print_json({"from": list(start), "path": [list(c) for c in flight.cells],
+                        "actions": [ACTION_NAMES[a] for a in flight.actions], "steps": steps,
+                        "shortest_path_steps": shortest, "optimal": steps == shortest,
+                        "flight_times_s": [round(t, 3) for t in flight.flight_times_s],
+                        "total_flight_time_s": round(sum(flight.flight_times_s), 3), "messages": info})
+            return
+        from .render import grid_view
+
+        console.print(grid_view(s.grid, uav=flight.cells[-1], path=flight.cells))
+        console.print(" → ".join(format_cell(c) for c in flight.cells))
+        console.print(f"{steps} steps (shortest {shortest}){' — optimal' if steps == shortest else ''}, "
+                      f"{sum(flight.flight_times_s):.1f} s of flight")
+    finally:
+        s.close()
+
+
+@app.command("list")
+@handle_errors
+def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """The sessions under the sessions root."""
+    from .session import list_sessions
+
+    names = list_sessions(sessions_root(sessions_dir))
+    if json_out:
+        print_json({"sessions": names})
+    else:
+        for n in names:
+            console.print(n)
+        if not names:
+            err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)")
+
+
+def _register_optional() -> None:
+    """Commands from other modules (plots and analysis; the drone's preflight) register themselves."""
+    for mod in ("cli_analysis", "cli_drone"):
+        try:
+            module = __import__(f"{__package__}.{mod}", fromlist=["register"])
+        except ModuleNotFoundError as exc:
+            if exc.name == f"{__package__}.{mod}":
+                continue
+            raise
+        module.register(app)
+
+
+_register_optional()
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
