@@ -136,7 +136,7 @@ def init(
     backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink."),
     connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink."),
     origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m."),
-    heading: float = typer.Option(0.0, "--heading", help="MAVLink: heading of the grid's x axis, deg from north."),
+    heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north [default: 90, x points east]."),
     force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -147,7 +147,7 @@ def init(
 
     w, h = _parse_grid(grid)
     wind_xy = _pair_opt(wind, "--wind") or (0.0, 0.0)
-    origin_ne = _pair_opt(origin, "--origin") or (0.0, 0.0)
+    origin_ne = _pair_opt(origin, "--origin")
     if backend not in ("sim", "mavlink"):
         raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
     if backend == "mavlink" and not connect:
@@ -165,9 +165,12 @@ def init(
         "sim": {"tau_s": tau, "wind_x_mps": wind_xy[0], "wind_y_mps": wind_xy[1], "gust_std_mps": gust,
                 "noise_std_m": noise, "yaw_deg": yaw},
         "backend": backend,
-        "mavlink": {"connect": connect, "origin_n_m": origin_ne[0], "origin_e_m": origin_ne[1],
-                    "heading_deg": heading},
+        "mavlink": {"connect": connect},
     }
+    if origin_ne is not None:
+        data["mavlink"].update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
+    if heading is not None:
+        data["mavlink"]["heading_deg"] = heading
     cfg = _build_config(data)
     root = sessions_root(sessions_dir)
     path = create_session(root, name, cfg, force=force)
