@@ -1,0 +1,554 @@
+"""A MAVLink 2 vehicle simulator for testing the MAVLink backend without hardware.
+
+``python -m uavq_cli.mavsim --listen tcp:127.0.0.1:0 --firmware ardupilot --speedup 20`` starts a
+simulated multicopter that speaks real MAVLink 2 bytes over TCP or UDP on 127.0.0.1 only. It prints
+one line, ``mavsim listening on tcp:127.0.0.1:PORT``, then runs until SIGTERM/SIGINT. Connect with
+``tcp:127.0.0.1:PORT`` or, for ``udp:``, ``udpout:127.0.0.1:PORT`` (the simulator answers whoever
+wrote to it last, like an autopilot's UDP port).
+
+What it implements, as ArduCopter or PX4 would (``--firmware``):
+
+- HEARTBEAT (1 Hz vehicle time) with the firmware's ``autopilot`` id and its custom-mode encoding
+  (ArduCopter: GUIDED 4 / LOITER 5 / LAND 9 / BRAKE 17; PX4: ``main << 16 | sub << 24``, OFFBOARD 6,
+  AUTO.TAKEOFF/LOITER/LAND 4.2/4.3/4.6); MAV_CMD_DO_SET_MODE, arm/disarm, NAV_TAKEOFF, NAV_LAND, each
+  answered with COMMAND_ACK; refusals explain themselves in STATUSTEXT.
+- Only HEARTBEAT, STATUSTEXT and COMMAND_ACK until asked: LOCAL_POSITION_NED, SYS_STATUS,
+  BATTERY_STATUS and EXTENDED_SYS_STATE follow MAV_CMD_SET_MESSAGE_INTERVAL (vehicle time);
+  AUTOPILOT_VERSION answers MAV_CMD_REQUEST_MESSAGE.
+- Velocity setpoints (SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, velocity-only mask) move the vehicle:
+  horizontally with :class:`uavq_cli.sim.KinematicSim` (north as its x, east as its y), vertically with
+  a first-order lag. ArduCopter ignores them outside GUIDED, aborts a takeoff on one, and stops after
+  3 s (vehicle time) without one; PX4 enters OFFBOARD only while they stream and falls back to
+  AUTO.LOITER after 1 s without one.
+- LAND descends and disarms 2 s after touchdown. Without a GCS heartbeat for ``--gcs-timeout-s`` while
+  armed, the GCS failsafe lands (the indoor setting docs/drone.md recommends).
+- ``--speedup``: the vehicle clock (``time_boot_ms`` and every vehicle timeout) runs that many times
+  faster than the wall clock.
+- Faults, timed in vehicle seconds since arming: ``--drop-link-after-s`` (radio goes silent),
+  ``--battery-low-after-s`` (charge falls to ``--battery-low-pct``), ``--drift-after-s`` with
+  ``--drift-mps`` (a wind pushing the vehicle east, out of the fence), ``--refuse-arm TEXT``,
+  ``--refuse-mode``, ``--refuse-takeoff``; ``--position-delay-s`` withholds the position estimate
+  (the EKF origin) for a while after boot.
+- ``--events FILE``: one JSON line per event (mode change, arm, takeoff, setpoint timeout, land,
+  disarm, faults, and an ``exit`` line with the final state) for tests to check what was commanded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect: speak MAVLink 2
+
+from pymavlink import mavutil  # noqa: E402
+
+from .sim import KinematicSim  # noqa: E402
+
+mav = mavutil.mavlink
+
+ARDUPILOT, PX4 = "ardupilot", "px4"
+AC_STABILIZE, AC_GUIDED, AC_LOITER, AC_LAND, AC_BRAKE = 0, 4, 5, 9, 17
+AC_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 4: "GUIDED", 5: "LOITER", 9: "LAND", 17: "BRAKE"}
+PX4_MAIN_POSCTL, PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 3, 4, 6
+PX4_SUB_TAKEOFF, PX4_SUB_LOITER, PX4_SUB_LAND = 2, 3, 6
+VELOCITY_ONLY_MASK = 0x0DC7
+SETPOINT_TIMEOUT_AC_S = 3.0     # ArduCopter GUID_TIMEOUT
+OFFBOARD_LOSS_PX4_S = 1.0       # PX4 COM_OF_LOSS_T
+DISARM_AFTER_TOUCHDOWN_S = 2.0
+AC_DISARM_DELAY_S = 10.0        # ArduCopter disarms an armed vehicle left on the ground
+CLIMB_MPS, LAND_MPS = 1.0, 0.5
+TAU_Z_S = 0.3
+PHYSICS_DT_S = 0.01
+CELLS = 4                       # a 4S pack: 14.0 V empty .. 16.8 V full
+
+
+def px4_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+PX4_MODES = {px4_mode(PX4_MAIN_POSCTL): "POSCTL", px4_mode(PX4_MAIN_OFFBOARD): "OFFBOARD",
+             px4_mode(PX4_MAIN_AUTO, PX4_SUB_TAKEOFF): "AUTO.TAKEOFF",
+             px4_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER): "AUTO.LOITER",
+             px4_mode(PX4_MAIN_AUTO, PX4_SUB_LAND): "AUTO.LAND"}
+
+
+class Vehicle:
+    """The simulated multicopter's state and rules, advanced in vehicle time. No I/O."""
+
+    def __init__(self, args):
+        self.a = args
+        self.px4 = args.firmware == PX4
+        self.t_s = 0.0
+        self.sim = KinematicSim(args.tau_s, args.start_n, args.start_e)
+        self.d_m, self.vd_mps = 0.0, 0.0
+        self.armed = False
+        self.armed_at_s: float | None = None
+        self.ever_airborne = False
+        self.mode = px4_mode(PX4_MAIN_POSCTL) if self.px4 else AC_STABILIZE
+        self.sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.sp_at_s = -math.inf
+        self.sp_timed_out = True
+        self.takeoff_d_m: float | None = None
+        self.touchdown_at_s: float | None = None
+        self.link_up = True
+        self.gcs_hb_at_s: float | None = None
+        self.battery_pct = float(args.battery_pct)
+        self.events: list[dict] = []
+        self.texts: list[tuple[int, str]] = []
+        self.drifting = False
+        self.battery_low_fired = False
+        self.setpoints = 0
+        self.bad_setpoints = 0
+
+    # ---- helpers
+    def event(self, name: str, **data) -> None:
+        self.events.append({"t_s": round(self.t_s, 3), "event": name, **data})
+
+    def text(self, severity: int, text: str) -> None:
+        self.texts.append((severity, text))
+
+    def mode_name(self, mode: int | None = None) -> str:
+        mode = self.mode if mode is None else mode
+        return (PX4_MODES if self.px4 else AC_MODES).get(mode, str(mode))
+
+    def set_mode(self, mode: int) -> None:
+        if mode != self.mode:
+            self.mode = mode
+            self.event("mode", mode=self.mode_name())
+
+    @property
+    def position_valid(self) -> bool:
+        return self.t_s >= self.a.position_delay_s
+
+    @property
+    def landed(self) -> bool:
+        return self.d_m >= -0.05
+
+    @property
+    def armed_s(self) -> float:
+        return 0.0 if self.armed_at_s is None else self.t_s - self.armed_at_s
+
+    def in_guided(self) -> bool:
+        return self.mode == (px4_mode(PX4_MAIN_OFFBOARD) if self.px4 else AC_GUIDED)
+
+    def landing(self) -> bool:
+        return self.mode == (px4_mode(PX4_MAIN_AUTO, PX4_SUB_LAND) if self.px4 else AC_LAND)
+
+    def start_land(self, why: str) -> None:
+        self.takeoff_d_m = None
+        self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_LAND) if self.px4 else AC_LAND)
+        self.event("land", why=why)
+
+    def battery_v(self) -> float:
+        return CELLS * (3.5 + 0.7 * max(0.0, min(100.0, self.battery_pct)) / 100.0)
+
+    def disarm(self, why: str) -> None:
+        if self.armed:
+            self.armed, self.armed_at_s = False, None
+            self.takeoff_d_m = None
+            self.event("disarm", why=why)
+
+    # ---- commands: return a MAV_RESULT
+    def do_set_mode(self, p1: float, p2: float, p3: float) -> int:
+        if self.a.refuse_mode:
+            self.text(mav.MAV_SEVERITY_WARNING, "Flight mode change failed")
+            return mav.MAV_RESULT_DENIED
+        if self.px4:
+            mode = px4_mode(int(p2), int(p3))
+            if mode not in PX4_MODES:
+                return mav.MAV_RESULT_UNSUPPORTED
+            if mode == px4_mode(PX4_MAIN_OFFBOARD) and self.t_s - self.sp_at_s > 0.5:
+                self.text(mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
+                return mav.MAV_RESULT_TEMPORARILY_REJECTED
+        else:
+            mode = int(p2)
+            if mode not in AC_MODES:
+                return mav.MAV_RESULT_UNSUPPORTED
+            if mode in (AC_GUIDED, AC_LOITER) and not self.position_valid:
+                self.text(mav.MAV_SEVERITY_WARNING, "Mode change failed: requires position")
+                return mav.MAV_RESULT_FAILED
+        if mode != self.mode and mode == (AC_GUIDED if not self.px4 else -1):
+            self.sp_timed_out = True  # a fresh GUIDED holds until the first setpoint
+        self.set_mode(mode)
+        if self.landing():
+            self.takeoff_d_m = None
+            self.event("land", why="mode")
+        return mav.MAV_RESULT_ACCEPTED
+
+    def arm(self, p1: float, p2: float) -> int:
+        if p1 >= 0.5:
+            if self.armed:
+                return mav.MAV_RESULT_ACCEPTED
+            if self.a.refuse_arm:
+                self.text(mav.MAV_SEVERITY_CRITICAL, f"PreArm: {self.a.refuse_arm}"[:50])
+                return mav.MAV_RESULT_DENIED
+            if not self.position_valid:
+                self.text(mav.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate")
+                return mav.MAV_RESULT_DENIED
+            if self.battery_pct < 10:
+                self.text(mav.MAV_SEVERITY_CRITICAL, "PreArm: Battery below minimum arming capacity")
+                return mav.MAV_RESULT_DENIED
+            self.armed, self.armed_at_s = True, self.t_s
+            self.touchdown_at_s = None
+            self.event("arm", mode=self.mode_name())
+            return mav.MAV_RESULT_ACCEPTED
+        if self.armed and not self.landed and int(p2) != 21196:
+            self.text(mav.MAV_SEVERITY_CRITICAL, "Disarm: vehicle is flying")
+            return mav.MAV_RESULT_DENIED
+        self.disarm("command")
+        return mav.MAV_RESULT_ACCEPTED
+
+    def takeoff(self, alt_m: float) -> int:
+        if self.a.refuse_takeoff:
+            self.text(mav.MAV_SEVERITY_CRITICAL, "Takeoff refused")
+            return mav.MAV_RESULT_DENIED
+        if not self.armed or not self.landed:
+            return mav.MAV_RESULT_FAILED
+        if self.px4:
+            alt_m = 2.5 if not math.isfinite(alt_m) else alt_m
+            self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_TAKEOFF))
+        elif self.mode != AC_GUIDED:
+            self.text(mav.MAV_SEVERITY_WARNING, "Takeoff requires GUIDED")
+            return mav.MAV_RESULT_FAILED
+        self.takeoff_d_m = -abs(alt_m)
+        self.event("takeoff", alt_m=abs(alt_m))
+        return mav.MAV_RESULT_ACCEPTED
+
+    def setpoint(self, frame: int, mask: int, vn: float, ve: float, vd: float) -> None:
+        if frame != mav.MAV_FRAME_LOCAL_NED or mask != VELOCITY_ONLY_MASK:
+            self.bad_setpoints += 1
+            self.event("bad_setpoint", frame=frame, mask=mask)
+            return
+        if not self.px4 and self.mode != AC_GUIDED:
+            return  # ArduCopter silently ignores setpoints outside GUIDED
+        self.setpoints += 1
+        if not self.px4 and self.takeoff_d_m is not None:
+            self.takeoff_d_m = None
+            self.event("takeoff_aborted", by="setpoint")
+        self.sp, self.sp_at_s = (vn, ve, vd), self.t_s
+        if self.sp_timed_out:
+            self.sp_timed_out = False
+
+    # ---- physics and vehicle rules
+    def step(self, dt_s: float) -> None:
+        self.t_s += dt_s
+        self._faults()
+        self._rules()
+        cmd = self._command()
+        if self.armed and not (self.landed and cmd[2] >= 0.0):
+            self.ever_airborne = self.ever_airborne or not self.landed
+            self.sim.step(cmd[0], cmd[1], dt_s)
+        else:  # on the ground: no horizontal motion
+            self.sim.vx = self.sim.vy = 0.0
+        k = 1.0 - math.exp(-dt_s / TAU_Z_S)
+        self.vd_mps += ((cmd[2] if self.armed else 0.0) - self.vd_mps) * k
+        self.d_m += self.vd_mps * dt_s
+        if self.d_m >= 0.0:
+            self.d_m = 0.0
+            self.vd_mps = min(self.vd_mps, 0.0)
+
+    def _faults(self) -> None:
+        a = self.a
+        if self.armed_at_s is None:
+            return
+        if a.drop_link_after_s is not None and self.link_up and self.armed_s >= a.drop_link_after_s:
+            self.link_up = False
+            self.event("link_dropped")
+        if a.battery_low_after_s is not None and not self.battery_low_fired and self.armed_s >= a.battery_low_after_s:
+            self.battery_low_fired = True
+            self.battery_pct = min(self.battery_pct, a.battery_low_pct)
+            self.event("battery_low", pct=self.battery_pct)
+        if a.drift_after_s is not None and not self.drifting and self.armed_s >= a.drift_after_s:
+            self.drifting = True
+            self.sim.wind_y = a.drift_mps  # east
+            self.event("drift", east_mps=a.drift_mps)
+
+    def _rules(self) -> None:
+        if not self.armed:
+            return
+        sp_age = self.t_s - self.sp_at_s
+        if self.px4:
+            if self.in_guided() and sp_age > OFFBOARD_LOSS_PX4_S:
+                self.event("offboard_lost")
+                self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER))
+        elif self.in_guided() and not self.sp_timed_out and sp_age > SETPOINT_TIMEOUT_AC_S:
+            self.sp_timed_out = True
+            self.event("setpoint_timeout")
+        gcs_age = math.inf if self.gcs_hb_at_s is None else self.t_s - self.gcs_hb_at_s
+        if not self.landed and not self.landing() and gcs_age > self.a.gcs_timeout_s:
+            self.text(mav.MAV_SEVERITY_CRITICAL, "GCS Failsafe")
+            self.start_land("gcs_failsafe")
+        if self.takeoff_d_m is not None and self.d_m <= self.takeoff_d_m + 0.02:
+            self.event("takeoff_done", alt_m=round(-self.d_m, 3))
+            self.takeoff_d_m = None
+            if self.px4:
+                self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER))
+        if self.landed and self.ever_airborne or self.landed and self.landing():
+            if self.touchdown_at_s is None:
+                self.touchdown_at_s = self.t_s
+                self.event("touchdown", n_m=round(self.sim.x, 3), e_m=round(self.sim.y, 3))
+            elif self.t_s - self.touchdown_at_s >= DISARM_AFTER_TOUCHDOWN_S:
+                self.disarm("landed")
+                self.ever_airborne = False
+        else:
+            self.touchdown_at_s = None
+        if (not self.px4 and self.armed and self.landed and not self.ever_airborne and self.takeoff_d_m is None
+                and self.armed_s > AC_DISARM_DELAY_S):
+            self.disarm("not taken off")
+
+    def _command(self) -> tuple[float, float, float]:
+        """The velocity (north, east, down) m/s the vehicle's own controller is flying."""
+        if self.landing():
+            return 0.0, 0.0, LAND_MPS
+        if self.takeoff_d_m is not None:
+            return 0.0, 0.0, -CLIMB_MPS
+        if self.in_guided() and not self.sp_timed_out:
+            return self.sp
+        # holding position: brake the horizontal velocity, hold altitude
+        return 0.0, 0.0, 0.0
+
+    def state(self) -> dict:
+        return {"t_s": round(self.t_s, 3), "armed": self.armed, "mode": self.mode_name(),
+                "n_m": round(self.sim.x, 3), "e_m": round(self.sim.y, 3), "d_m": round(self.d_m, 3),
+                "battery_pct": round(self.battery_pct, 1), "link_up": self.link_up,
+                "setpoints": self.setpoints, "bad_setpoints": self.bad_setpoints,
+                "last_setpoint_ned_mps": [round(v, 3) for v in self.sp]}
+
+
+def parse_listen(text: str) -> tuple[str, str, int]:
+    """``udp:HOST:PORT`` or ``tcp:HOST:PORT`` on loopback → (kind, host, port)."""
+    try:
+        kind, host, port = text.split(":")
+        port_n = int(port)
+    except ValueError:
+        raise SystemExit(f"mavsim: --listen {text!r}: expected udp:127.0.0.1:PORT or tcp:127.0.0.1:PORT") from None
+    if kind not in ("udp", "tcp"):
+        raise SystemExit(f"mavsim: --listen {text!r}: the transport must be udp or tcp")
+    if host not in ("127.0.0.1", "localhost"):
+        raise SystemExit("mavsim: listens on 127.0.0.1 only")
+    return kind, "127.0.0.1", port_n
+
+
+class Server:
+    """The vehicle's MAVLink side: one connection, streams, command handling."""
+
+    STREAMABLE = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_SYS_STATUS,
+                  mav.MAVLINK_MSG_ID_BATTERY_STATUS, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                  mav.MAVLINK_MSG_ID_HEARTBEAT}
+
+    def __init__(self, args):
+        self.args = args
+        kind, host, port = parse_listen(args.listen)
+        url = f"{'udpin' if kind == 'udp' else 'tcpin'}:{host}:{port}"
+        self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1)
+        sock = self.conn.port if kind == "udp" else self.conn.listen
+        self.address = f"{kind}:{host}:{sock.getsockname()[1]}"
+        self.v = Vehicle(args)
+        self.intervals_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
+        self.next_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
+        self.events_file = open(args.events, "a", encoding="utf-8") if args.events else None
+        self.stop = False
+
+    # ---- output
+    def _send(self, fn, *a, **kw) -> None:
+        if self.v.link_up:
+            try:
+                fn(*a, **kw)
+            except OSError:
+                pass
+
+    def flush_events(self) -> None:
+        if self.events_file:
+            for e in self.v.events:
+                self.events_file.write(json.dumps(e, sort_keys=True) + "\n")
+            self.events_file.flush()
+        self.v.events.clear()
+
+    def send_texts(self) -> None:
+        for sev, text in self.v.texts:
+            self._send(self.conn.mav.statustext_send, sev, text.encode()[:50])
+        self.v.texts.clear()
+
+    def send_stream(self, msg_id: int) -> None:
+        v, m = self.v, self.conn.mav
+        t_ms = int(v.t_s * 1000) & 0xFFFFFFFF
+        if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
+            status = mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY
+            ap = mav.MAV_AUTOPILOT_PX4 if v.px4 else mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+            self._send(m.heartbeat_send, mav.MAV_TYPE_QUADROTOR, ap, base, v.mode, status)
+        elif msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if v.position_valid:
+                self._send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m, v.sim.vx, v.sim.vy, v.vd_mps)
+        elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
+            prearm = mav.MAV_SYS_STATUS_PREARM_CHECK
+            present = prearm if not v.px4 else 0
+            health = prearm if (not v.px4 and v.position_valid and not self.args.refuse_arm) else 0
+            self._send(m.sys_status_send, present, present, health, 200, int(v.battery_v() * 1000), 1000,
+                       int(round(v.battery_pct)), 0, 0, 0, 0, 0, 0)
+        elif msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
+            cell_mv = int(v.battery_v() / CELLS * 1000)
+            self._send(m.battery_status_send, 0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500,
+                       [cell_mv] * CELLS + [65535] * 6, 100, -1, -1, int(round(v.battery_pct)))
+        elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            landed = mav.MAV_LANDED_STATE_ON_GROUND if v.landed else mav.MAV_LANDED_STATE_IN_AIR
+            self._send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
+
+    def send_version(self) -> None:
+        major, minor, patch = (1, 15, 2) if self.v.px4 else (4, 5, 7)
+        sw = (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL
+        caps = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+        self._send(self.conn.mav.autopilot_version_send, caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+
+    # ---- input
+    def handle(self, msg) -> None:
+        v = self.v
+        if not v.link_up:
+            return  # the radio is gone: nothing arrives either
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if msg.type == mav.MAV_TYPE_GCS:
+                v.gcs_hb_at_s = v.t_s
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            v.setpoint(msg.coordinate_frame, msg.type_mask, msg.vx, msg.vy, msg.vz)
+        elif kind == "COMMAND_LONG":
+            self.command(msg)
+
+    def command(self, msg) -> None:
+        v, c = self.v, msg.command
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        if c == mav.MAV_CMD_DO_SET_MODE:
+            result = v.do_set_mode(p[0], p[1], p[2])
+        elif c == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = v.arm(p[0], p[1])
+        elif c == mav.MAV_CMD_NAV_TAKEOFF:
+            result = v.takeoff(p[6])
+        elif c == mav.MAV_CMD_NAV_LAND:
+            if v.armed:
+                v.start_land("command")
+            result = mav.MAV_RESULT_ACCEPTED
+        elif c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval_us = int(p[0]), p[1]
+            if msg_id not in self.STREAMABLE:
+                result = mav.MAV_RESULT_UNSUPPORTED
+            else:
+                if interval_us < 0:
+                    self.intervals_s.pop(msg_id, None)
+                elif interval_us == 0:
+                    if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                        self.intervals_s[msg_id] = 1.0
+                    else:
+                        self.intervals_s.pop(msg_id, None)
+                else:
+                    self.intervals_s[msg_id] = max(interval_us / 1e6, 0.002)
+                    self.next_s[msg_id] = v.t_s
+                result = mav.MAV_RESULT_ACCEPTED
+        elif c in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            if c == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or int(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                result = mav.MAV_RESULT_ACCEPTED
+                self._send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(),
+                           msg.get_srcComponent())
+                self.send_version()
+                return
+            result = mav.MAV_RESULT_UNSUPPORTED
+        else:
+            result = mav.MAV_RESULT_UNSUPPORTED
+        self._send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self.send_texts()
+
+    # ---- the loop
+    def run(self) -> None:
+        speedup = self.args.speedup
+        wall0 = time.monotonic()
+        v = self.v
+        while not self.stop:
+            now_v = (time.monotonic() - wall0) * speedup
+            while v.t_s + PHYSICS_DT_S <= now_v:
+                v.step(PHYSICS_DT_S)
+                for msg_id, interval in self.intervals_s.items():
+                    if v.t_s >= self.next_s.get(msg_id, 0.0):
+                        self.send_stream(msg_id)
+                        nxt = self.next_s.get(msg_id, 0.0) + interval
+                        self.next_s[msg_id] = nxt if nxt > v.t_s else v.t_s + interval
+            self.send_texts()
+            if v.events:
+                self.flush_events()
+            while True:
+                try:
+                    msg = self.conn.recv_msg()
+                except OSError:
+                    msg = None
+                if msg is None:
+                    break
+                if msg.get_type() != "BAD_DATA":
+                    self.handle(msg)
+            wait_v = v.t_s + PHYSICS_DT_S - (time.monotonic() - wall0) * speedup
+            try:
+                self.conn.select(min(max(wait_v / speedup, 0.0), 0.01))
+            except (OSError, ValueError):
+                time.sleep(0.001)
+        v.event("exit", state=v.state())
+        self.flush_events()
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m uavq_cli.mavsim",
+                                description="A MAVLink 2 multicopter simulator on 127.0.0.1 for testing uavq's "
+                                            "MAVLink backend (ArduCopter- or PX4-style). Times are vehicle "
+                                            "seconds; fault times count from arming.")
+    p.add_argument("--listen", default="tcp:127.0.0.1:5760",
+                   help="udp:127.0.0.1:PORT or tcp:127.0.0.1:PORT (PORT 0 picks a free one) [tcp:127.0.0.1:5760]")
+    p.add_argument("--firmware", choices=(ARDUPILOT, PX4), default=ARDUPILOT, help="mode encoding and rules")
+    p.add_argument("--speedup", type=float, default=1.0, help="vehicle clock / wall clock [1]")
+    p.add_argument("--tau-s", type=float, default=1.5, help="horizontal velocity lag, s (KinematicSim) [1.5]")
+    p.add_argument("--start-n", type=float, default=0.0, help="start position north, m [0]")
+    p.add_argument("--start-e", type=float, default=0.0, help="start position east, m [0]")
+    p.add_argument("--battery-pct", type=float, default=95.0, help="battery charge at boot, %% [95]")
+    p.add_argument("--battery-low-after-s", type=float, default=None,
+                   help="the charge falls to --battery-low-pct this long after arming, s")
+    p.add_argument("--battery-low-pct", type=float, default=15.0, help="charge after the fall, %% [15]")
+    p.add_argument("--drop-link-after-s", type=float, default=None,
+                   help="the link goes silent (both ways) this long after arming, s")
+    p.add_argument("--drift-after-s", type=float, default=None,
+                   help="a wind starts pushing the vehicle east this long after arming, s")
+    p.add_argument("--drift-mps", type=float, default=3.0, help="the drift wind, m/s [3]")
+    p.add_argument("--refuse-arm", default=None, metavar="TEXT", help='refuse arming with STATUSTEXT "PreArm: TEXT"')
+    p.add_argument("--refuse-mode", action="store_true", help="refuse every mode change")
+    p.add_argument("--refuse-takeoff", action="store_true", help="refuse NAV_TAKEOFF")
+    p.add_argument("--position-delay-s", type=float, default=0.0,
+                   help="no position estimate (EKF origin) until this vehicle time after boot, s [0]")
+    p.add_argument("--gcs-timeout-s", type=float, default=5.0,
+                   help="GCS failsafe: land when armed and no GCS heartbeat for this long, s [5]")
+    p.add_argument("--events", default=None, metavar="FILE", help="append one JSON line per event to FILE")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.speedup <= 0:
+        raise SystemExit("mavsim: --speedup must be positive")
+    server = Server(args)
+
+    def _stop(signum, frame):
+        server.stop = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    sys.stdout.write(f"mavsim listening on {server.address}\n")
+    sys.stdout.flush()
+    server.run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
