@@ -335,7 +335,13 @@ NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at 
 @handle_errors
 def train_episode(
     name: str = typer.Argument(..., help="Session name."),
-    episodes: int = typer.Option(1, "--episodes", "-n", min=1, help="Episodes to finish (the one in progress counts)."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1,
+                                           help="Episodes to finish (the one in progress counts) [default: 1; "
+                                                "with --until-converged: at most 1000]."),
+    until_converged: bool = typer.Option(False, "--until-converged",
+                                         help="Keep training until the greedy policy has been optimal after "
+                                              "each of the last --patience episodes."),
+    patience: int = typer.Option(10, "--patience", min=1, help="Episodes in a row for --until-converged."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
                                             help="Battery budget: stop after this many steps, even mid-episode."),
     backend: Optional[str] = BackendOption,
@@ -347,8 +353,11 @@ def train_episode(
 ) -> None:
     """Fly and learn: one episode to the goal (or N), saved after every step; resumes mid-episode."""
     from .session import open_for_training
-    from .training import TrainingInterrupted, train
+    from .training import TrainingInterrupted, converged_for, train
 
+    if episodes is None:
+        episodes = 1000 if until_converged else 1
+    stop_when = converged_for(patience) if until_converged else None
     s = open_for_training(sessions_root(sessions_dir), name)
     try:
         be = _backend_for(s, backend, connect)
@@ -398,9 +407,11 @@ def train_episode(
         try:
             if live_ok:
                 with live:
-                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land)
+                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
+                                   stop_when=stop_when)
             else:
-                result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land)
+                result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
+                               stop_when=stop_when)
         except TrainingInterrupted as exc:
             where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
             hint = ""
@@ -417,6 +428,11 @@ def train_episode(
         if result.stopped == "max_steps":
             console.print(f"stopped after {result.steps} steps (--max-steps); episode {s.episode} is at step {s.k}, "
                           f"cell {format_cell(s.cell)}: the next train-episode continues it")
+        elif result.stopped == "converged":
+            first, conv_at = s.convergence()
+            console.print(f"converged: the greedy policy has been optimal since episode {conv_at} "
+                          f"({patience} episodes in a row); {result.steps} steps flown in this run, "
+                          f"{len(s.episodes)} episodes done")
         else:
             conv = s.greedy_optimal_now()
             console.print(f"{result.steps} steps flown; {len(s.episodes)} episodes done; greedy policy "

@@ -24,7 +24,15 @@ EventCallback = Callable[[str, dict], None]
 class TrainResult:
     steps: int = 0
     episodes_finished: list[int] = field(default_factory=list)
-    stopped: str = "episodes"   # "episodes" (asked-for episodes done) or "max_steps" (battery budget)
+    stopped: str = "episodes"   # "episodes" (asked-for episodes done), "max_steps" (battery budget), "converged"
+
+
+def converged_for(patience: int) -> Callable[[Session], bool]:
+    """A stop condition: the greedy policy was optimal after each of the last ``patience`` episodes."""
+    def done(session: Session) -> bool:
+        flags = [e["greedy_optimal"] for e in session.episodes[-patience:]]
+        return len(flags) == patience and all(flags)
+    return done
 
 
 class TrainingInterrupted(UavqError):
@@ -41,12 +49,17 @@ def _emit(on_event: Optional[EventCallback], kind: str, **data) -> None:
 
 
 def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
-          on_event: Optional[EventCallback] = None, land: bool = True) -> TrainResult:
+          on_event: Optional[EventCallback] = None, land: bool = True,
+          stop_when: Optional[Callable[[Session], bool]] = None) -> TrainResult:
     """Fly ``episodes`` episodes to the goal (the one in progress counts as the first), stopping early
-    after ``max_steps`` steps (the battery budget; the next call continues the same episode)."""
+    after ``max_steps`` steps (the battery budget; the next call continues the same episode), or after
+    the first finished episode for which ``stop_when(session)`` is true."""
     cfg = session.config
     grid, learn, rew = session.grid, cfg.learning, cfg.rewards
     result = TrainResult()
+    if stop_when is not None and session.k == 0 and stop_when(session):
+        result.stopped = "converged"
+        return result
     info = (lambda text: _emit(on_event, "info", text=text))
     for w in session.warnings:
         info(w)
@@ -96,6 +109,9 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             if done:
                 result.episodes_finished.append(episode)
                 _emit(on_event, "episode", session=session, summary=session.episodes[-1])
+                if stop_when is not None and stop_when(session):
+                    result.stopped = "converged"
+                    break
                 if len(result.episodes_finished) < episodes and not (
                         max_steps is not None and result.steps >= max_steps):
                     backend.begin(session.cell, session.vehicle, info)  # back to the start: not a learning step

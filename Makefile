@@ -1,0 +1,34 @@
+# Two commands do all the set-up on a machine with only python3:
+#   make demo   create .venv, install uavq, train sessions/demo on the simulator, show what it learned
+#   make test   create .venv, install uavq with its test tools, run the whole test suite
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.uavq-installed
+
+.PHONY: install demo test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --upgrade pip
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/uavq init demo --force
+	$(BIN)/uavq train-episode demo --until-converged --quiet
+	$(BIN)/uavq status demo
+	$(BIN)/uavq show-q demo --format policy
+	$(BIN)/uavq fly-policy demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[bench]'
+	$(BIN)/python bench/run.py docs/benchmarks.md
+
+clean:
+	rm -rf $(VENV) build *.egg-info
