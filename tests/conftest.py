@@ -1,0 +1,84 @@
+"""Shared fixtures for the core tests: a sessions root in tmp_path, the CLI runner, real subprocesses.
+
+Nothing here is autouse: every test that touches sessions asks for ``root`` (which also points
+UAVQ_SESSIONS_DIR at it), so no test can write to the repository's sessions/ folder.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from uavq_cli.config import build_config
+from uavq_cli.session import create_session, open_session
+
+
+@pytest.fixture
+def root(tmp_path, monkeypatch) -> Path:
+    """A fresh sessions root; UAVQ_SESSIONS_DIR points at it for CliRunner and subprocesses alike."""
+    r = tmp_path / "sessions"
+    r.mkdir()
+    monkeypatch.setenv("UAVQ_SESSIONS_DIR", str(r))
+    monkeypatch.chdir(tmp_path)
+    return r
+
+
+@pytest.fixture
+def runner() -> CliRunner:
+    return CliRunner()
+
+
+@pytest.fixture
+def cli(runner, root):
+    """``cli("status", "s", "--json")`` runs the real app in-process against ``root``."""
+    from uavq_cli.cli import app
+
+    def invoke(*args: str):
+        return runner.invoke(app, [str(a) for a in args])
+
+    return invoke
+
+
+def make_session(root: Path, name: str = "s", **sections) -> Path:
+    """Create a session from nested config overrides, e.g. ``learning={"seed": 3}``."""
+    return create_session(root, name, build_config(sections))
+
+
+def assert_one_line_error(result, code: int | None = 2, contains: str | None = None) -> str:
+    """The CLI refused: the exit code, exactly one non-empty stderr line, no traceback anywhere."""
+    if code is None:
+        assert result.exit_code != 0, result.output
+    else:
+        assert result.exit_code == code, (result.exit_code, result.output)
+    assert isinstance(result.exception, SystemExit), repr(result.exception)
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.output
+    assert lines[0].startswith("error: "), lines[0]
+    if contains is not None:
+        assert contains in lines[0], lines[0]
+    return lines[0]
+
+
+def uavq_argv(*args: str) -> list[str]:
+    """The real console script if installed beside this interpreter, else ``python -m uavq_cli.cli``."""
+    script = Path(sys.executable).parent / "uavq"
+    head = [str(script)] if script.exists() else [sys.executable, "-m", "uavq_cli.cli"]
+    return head + [str(a) for a in args]
+
+
+def subprocess_env(root: Path) -> dict:
+    env = dict(os.environ)
+    env["UAVQ_SESSIONS_DIR"] = str(root)
+    env.pop("COLUMNS", None)
+    return env
+
+
+def load(root: Path, name: str = "s"):
+    s = open_session(root, name)
+    s.close()
+    return s

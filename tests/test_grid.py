@@ -1,0 +1,96 @@
+"""grid: moves that stay put, BFS distances around obstacles, cell parsing and the cell ↔ metres map."""
+
+import numpy as np
+import pytest
+
+from uavq_cli.grid import (ACTION_NAMES, EAST, MOVES, NORTH, SOUTH, WEST, Grid, cell_center_m, format_cell,
+                           nearest_cell, parse_cell)
+
+
+def g5(obstacles=()):
+    return Grid(5, 5, (1, 1), (5, 5), frozenset(obstacles))
+
+
+def test_action_table_matches_the_paper_order():
+    assert (NORTH, WEST, SOUTH, EAST) == (0, 1, 2, 3)
+    assert ACTION_NAMES == ("North", "West", "South", "East")
+    assert MOVES == {NORTH: (0, 1), WEST: (-1, 0), SOUTH: (0, -1), EAST: (1, 0)}
+
+
+def test_moves_inside_the_grid():
+    g = g5()
+    assert g.step((2, 2), NORTH) == (2, 3)
+    assert g.step((2, 2), WEST) == (1, 2)
+    assert g.step((2, 2), SOUTH) == (2, 1)
+    assert g.step((2, 2), EAST) == (3, 2)
+
+
+@pytest.mark.parametrize("cell,action", [((1, 1), WEST), ((1, 1), SOUTH), ((5, 5), NORTH), ((5, 5), EAST),
+                                         ((1, 5), NORTH), ((5, 1), EAST), ((3, 1), SOUTH), ((1, 3), WEST)])
+def test_off_grid_move_stays_put(cell, action):
+    assert g5().step(cell, action) == cell
+
+
+def test_obstacle_move_stays_put_and_other_moves_still_work():
+    g = g5({(3, 3)})
+    assert g.step((3, 2), NORTH) == (3, 2)
+    assert g.step((2, 3), EAST) == (2, 3)
+    assert g.step((4, 3), WEST) == (4, 3)
+    assert g.step((3, 4), SOUTH) == (3, 4)
+    assert g.step((3, 2), EAST) == (4, 2)
+    assert not g.is_free((3, 3)) and g.is_free((3, 2)) and not g.is_free((0, 1)) and not g.is_free((6, 1))
+
+
+def test_bfs_distances_open_grid_are_manhattan():
+    d = g5().distances_to_goal()
+    assert d.shape == (5, 5)
+    for x in range(1, 6):
+        for y in range(1, 6):
+            assert d[x - 1, y - 1] == (5 - x) + (5 - y)
+    assert g5().shortest_path_steps() == 8
+    assert g5().shortest_path_steps((4, 5)) == 1
+
+
+def test_bfs_distances_detour_around_a_wall():
+    # a wall along x = 3 from y = 1..4 leaves only (3, 5) open: from (1, 1) the path goes up and over
+    wall = {(3, y) for y in range(1, 5)}
+    g = Grid(5, 5, (1, 1), (5, 1), frozenset(wall))
+    d = g.distances_to_goal()
+    assert d[2, 4] == 6          # (3,5)→(4,5)→(5,5)→(5,4)→(5,3)→(5,2)→(5,1)
+    assert d[0, 0] == 12         # (1,1) up 4 to (1,5), east 2 to (3,5), then the 6 above
+    assert all(d[2, y - 1] == -1 for y in range(1, 5))  # obstacles are unreachable by definition
+    assert g.shortest_path_steps() == 12
+
+
+def test_unreachable_goal_and_cells():
+    g = Grid(5, 5, (1, 1), (5, 5), frozenset({(4, 5), (5, 4)}))
+    d = g.distances_to_goal()
+    assert d[0, 0] == -1 and d[4, 4] == 0
+    assert g.shortest_path_steps() is None
+
+
+def test_free_cells_excludes_obstacles():
+    g = Grid(3, 2, (1, 1), (3, 2), frozenset({(2, 1)}))
+    assert g.free_cells() == [(1, 1), (3, 1), (1, 2), (2, 2), (3, 2)]
+
+
+@pytest.mark.parametrize("text,cell", [("1,1", (1, 1)), (" 3 , 4 ", (3, 4)), ("10,2", (10, 2)), ("-1,0", (-1, 0))])
+def test_parse_cell(text, cell):
+    assert parse_cell(text) == cell
+    assert parse_cell(format_cell(cell)) == cell
+
+
+@pytest.mark.parametrize("text,why", [("abc", "expected X,Y"), ("1", "expected X,Y"), ("1,2,3", "expected X,Y"),
+                                      ("a,b", "whole numbers"), ("1.5,2", "whole numbers"), ("", "expected X,Y")])
+def test_parse_cell_errors(text, why):
+    with pytest.raises(ValueError, match=why):
+        parse_cell(text)
+
+
+def test_cell_centres_and_nearest_cell():
+    assert cell_center_m((1, 1), 1.0) == (0.0, 0.0)
+    assert cell_center_m((5, 3), 0.5) == (2.0, 1.0)
+    assert nearest_cell(2.0, 1.0, 0.5) == (5, 3)
+    assert nearest_cell(0.24, -0.2, 1.0) == (1, 1)
+    assert nearest_cell(0.6, 1.4, 1.0) == (2, 2)
+    assert np.all(g5().distances_to_goal() >= 0)
