@@ -38,7 +38,11 @@ def trained(tmp_path_factory):
     cfg = SessionConfig.model_validate({"grid": {"obstacles": [(3, 3)]}, "learning": {"seed": 4}})
     create_session(root, "demo", cfg)
     with open_for_training(root, "demo") as s:
-        train(s, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, 4), episodes=6)
+        train(s, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, 4), episodes=40)
+    young = cfg.model_copy(update={"learning": cfg.learning.model_copy(update={"seed": 0})})
+    create_session(root, "young", young)
+    with open_for_training(root, "young") as s:
+        train(s, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, 0), episodes=1)
     create_session(root, "empty", cfg)
     return root
 
@@ -46,10 +50,18 @@ def trained(tmp_path_factory):
 def test_plot_writes_every_figure_into_the_session(trained):
     r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained)])
     assert r.exit_code == 0, r.output
-    for name in FIGURES:
+    for name in FIGURES + ("trajectory_greedy_policy.png",):
         path = trained / "demo" / "figures" / name
         assert is_png(path), name
         assert str(path) in r.output.replace("\n", "")
+
+
+def test_a_policy_that_does_not_reach_the_goal_is_said_and_skipped(trained):
+    r = runner.invoke(app(), ["plot", "young", "--sessions-dir", str(trained), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert len(d["files"]) == 4 and "no greedy-policy figure" in d["notes"][0]
+    assert not (trained / "young" / "figures" / "trajectory_greedy_policy.png").exists()
 
 
 def test_plot_out_and_json(trained, tmp_path):
@@ -57,7 +69,7 @@ def test_plot_out_and_json(trained, tmp_path):
     r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--out", str(out), "--json"])
     assert r.exit_code == 0, r.output
     files = json.loads(r.output)["files"]
-    assert sorted(p.split("/")[-1] for p in files) == sorted(FIGURES)
+    assert sorted(p.split("/")[-1] for p in files) == sorted(FIGURES + ("trajectory_greedy_policy.png",))
     assert all(is_png(out / n) for n in FIGURES)
 
 

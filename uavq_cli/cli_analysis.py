@@ -61,8 +61,9 @@ def register(app: typer.Typer) -> None:
         sessions_dir: Optional[Path] = SessionsDirOption,
         json_out: bool = JsonOption,
     ) -> None:
-        """Draw a session's figures as PNGs: steps per episode, distance error of the flown moves, the last
-        episode's trajectory, and the state values with the greedy policy."""
+        """Draw a session's figures as PNGs: steps per episode, distance error, trajectory, state values.
+
+        Writes steps_per_episode.png, distance_error.png (the flown moves' distance to their target cell), trajectory_last_episode.png, state_values.png (heat map with the greedy arrows and obstacles) and, once the greedy policy reaches the goal, trajectory_greedy_policy.png (that policy flown on the simulator; nothing is saved)."""
         from .plots import NothingToPlot, plot_session
         from .session import open_session
 
@@ -72,10 +73,13 @@ def register(app: typer.Typer) -> None:
         out_dir = Path(out) if out is not None else session.path / "figures"
         if out_dir.exists() and not out_dir.is_dir():
             raise InvalidConfig(f"--out: {out_dir} exists and is not a folder")
-        paths = plot_session(session, out_dir)
+        notes: list[str] = []
+        paths = plot_session(session, out_dir, on_info=notes.append)
         if json_out:
-            print_json({"session": name, "files": [str(p) for p in paths]})
+            print_json({"session": name, "files": [str(p) for p in paths], "notes": notes})
             return
+        for note in notes:
+            console.print(note)
         for p in paths:
             console.print(f"wrote {p}")
 
@@ -96,8 +100,9 @@ def register(app: typer.Typer) -> None:
         step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
         json_out: bool = JsonOption,
     ) -> None:
-        """Run the paper's simulation experiment over many seeds (vectorised, no flight) and compare it with
-        the paper's numbers."""
+        """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
+
+        Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes."""
         from .reproduce import run_seeds, summarize
 
         if seeds < 1 or seeds > 1_000_000:
@@ -161,9 +166,9 @@ def register(app: typer.Typer) -> None:
         no_png: bool = typer.Option(False, "--no-png", help="Do not write the PNG."),
         json_out: bool = JsonOption,
     ) -> None:
-        """Fly one cell-to-cell move on the simulator under P-only control and under the given gains, and
-        compare the step responses: overshoot, time to enter and stay inside the radius d, steady-state
-        error."""
+        """Fly one cell-to-cell move on the simulator, P-only beside the given gains: the step responses.
+
+        Reports overshoot, the time to enter and to stay inside the radius d, and the steady-state error, and draws both distance-error curves in one PNG."""
         from .tune import compare
 
         if not (0 < duration <= 600):

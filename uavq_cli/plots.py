@@ -10,7 +10,7 @@ path; :func:`plot_session` draws all four session figures from a session read wi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -87,11 +87,13 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
             ax1.axvline(t0, color="0.8", lw=0.8, zorder=0)
         t0 += float(t[-1]) if len(t) else 0.0
     ax1.axhline(radius_m, color="#e45756", ls="--", lw=1.2, label=f"arrival radius d = {radius_m:g} m")
+    top = max([radius_m] + [float(np.max(_move_error(np.asarray(tr, dtype=np.float64), tg)[1]))
+                            for tr, tg in last_episode if len(tr)])
+    ax1.set_ylim(0, top * 1.3)  # headroom for the legend
     which = f"episode {last_episode_number}" if last_episode_number else "last episode"
     ax1.set_title(f"Distance error to the target cell, {which} ({len(last_episode)} moves end to end)")
     ax1.set_xlabel("time since the episode's first move (s)")
     ax1.set_ylabel("distance error (m)")
-    ax1.set_ylim(bottom=0)
     ax1.grid(alpha=0.3)
     ax1.legend(loc="upper right")
 
@@ -105,7 +107,7 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
         ax2.add_collection(LineCollection(segs, colors="#4c78a8", linewidths=0.8, alpha=min(1.0, 8.0 / len(segs) + 0.05)))
     ax2.axhline(radius_m, color="#e45756", ls="--", lw=1.2, label=f"arrival radius d = {radius_m:g} m")
     ax2.set_xlim(0, max(t_max, 1e-3) * 1.02)
-    ax2.set_ylim(0, max(e_max, radius_m) * 1.08)
+    ax2.set_ylim(0, max(e_max, radius_m) * 1.3)
     ax2.set_title(f"Distance error of every flown move ({len(segs)} moves), from each move's start")
     ax2.set_xlabel("time since the move started (s)")
     ax2.set_ylabel("distance error (m)")
@@ -135,7 +137,7 @@ def _draw_grid(ax, grid: Grid, cell_size_m: float, radius_m: float | None) -> No
 
 
 def plot_trajectory(grid: Grid, cell_size_m: float, radius_m: float, xy_m: np.ndarray, cells: Sequence,
-                    path: Path, episode: int | None = None) -> Path:
+                    path: Path, episode: int | None = None, title: str | None = None) -> Path:
     """The flown path ``xy_m`` (N, 2) in the grid frame over the grid, with the visited cell sequence."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
@@ -150,8 +152,8 @@ def plot_trajectory(grid: Grid, cell_size_m: float, radius_m: float, xy_m: np.nd
         ax.plot(centres[:, 0], centres[:, 1], "o", mfc="none", mec="#f58518", ms=9, mew=1.5,
                 label="cells visited", zorder=2)
     steps = max(0, len(cells) - 1)
-    ax.set_title(f"Trajectory of the UAV, {'episode ' + str(episode) if episode else 'last episode'} "
-                 f"({steps} steps)")
+    ax.set_title(title or f"Trajectory of the UAV, {'episode ' + str(episode) if episode else 'last episode'} "
+                          f"({steps} steps)")
     ax.set_xlabel("x, East (m)")
     ax.set_ylabel("y, North (m)")
     ax.set_aspect("equal")
@@ -225,10 +227,13 @@ def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_session(session, out_dir: Path) -> list[Path]:
-    """All four figures of a session (``open_session`` result) into ``out_dir``; returns the paths written.
+def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None = None) -> list[Path]:
+    """The session figures (``open_session`` result) into ``out_dir``; returns the paths written.
 
     Reads ``session.config``, ``session.q``, ``session.episodes`` and every step of ``session.read_steps()``.
+    A fifth figure flies the greedy policy from the start on the simulator (never on the session's
+    vehicle; nothing is written to the session); if the policy does not reach the goal yet, ``on_info``
+    hears why and the figure is skipped.
     """
     from .qlearning import convergence
 
@@ -259,7 +264,31 @@ def plot_session(session, out_dir: Path) -> list[Path]:
     cells = ([tuple(last[0][0]["s"])] + [tuple(r["s2"]) for r, _m in last]) if last else []
     paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / "trajectory_last_episode.png", last_ep))
     paths.append(plot_values(np.asarray(session.q), grid, out_dir / "state_values.png"))
+    policy = _policy_flight(session)
+    if isinstance(policy, str):
+        if on_info is not None:
+            on_info(f"no greedy-policy figure: {policy}")
+    else:
+        xy = np.concatenate([np.asarray(t, dtype=np.float64)[:, 1:3] / 1000.0 for t in policy.trajectories])
+        paths.append(plot_trajectory(grid, cs, radius, xy, policy.cells, out_dir / "trajectory_greedy_policy.png",
+                                     title=f"Greedy policy flown on the simulator ({len(policy.actions)} steps, "
+                                           f"shortest {grid.shortest_path_steps()})"))
     return paths
+
+
+def _policy_flight(session):
+    """The greedy policy flown from the start on a simulator built from the session's config, or the
+    reason it cannot be (a string)."""
+    from .errors import UavqError
+    from .sim import SimBackend
+    from .training import fly_policy
+
+    cfg = session.config
+    try:
+        return fly_policy(session, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed),
+                          tuple(cfg.grid.start))
+    except UavqError as exc:
+        return str(exc)
 
 
 __all__ = ["plot_steps_per_episode", "plot_distance_error", "plot_trajectory", "plot_values", "plot_tune",

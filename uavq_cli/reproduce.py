@@ -35,6 +35,19 @@ _BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
 _CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
 
 
+# Tie-breaking by table: the set of tied best actions as a 4-bit mask → how many, and the k-th in order.
+_BITS = np.array([1, 2, 4, 8], dtype=np.int64)
+_POPCOUNT = np.array([bin(m).count("1") for m in range(16)], dtype=np.int64)
+_KTH_ACTION = np.array([[([a for a in range(4) if m >> a & 1] + [0] * 4)[k] for k in range(4)] for m in range(16)],
+                       dtype=np.int64)
+
+
+def _max4(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=-1)`` for a last axis of 4 actions, as three elementwise maxima (numpy's reduction over
+    a short axis is several times slower)."""
+    return np.maximum(np.maximum(a[..., 0], a[..., 1]), np.maximum(a[..., 2], a[..., 3]))
+
+
 class EpisodeTooLong(UavqError):
     """An episode did not reach the goal within the step limit (rewards or ε keep the UAV from it)."""
 
@@ -64,9 +77,9 @@ class SeedRuns:
         return int(self.steps.sum())
 
 
-def _tables(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Flattened transition table ``nxt`` (C, 4), BFS distance ``dist`` (C,), per-action predecessor
-    ``src`` (4, C) (the cell that moves *into* c by action a, or C where none does), and ``free`` (C,)."""
+def _tables(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flattened transition table ``nxt`` (C, 4), BFS distance ``dist`` (C,) and per-action predecessor
+    ``src`` (4, C): the free cell that moves *into* c by action a, or C where none does."""
     w, h = grid.width, grid.height
     c_count = w * h
     nxt = np.empty((c_count, N_ACTIONS), dtype=np.int64)
@@ -83,7 +96,7 @@ def _tables(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                 if n != c and free[c]:
                     src[a, n] = c
     dist = grid.distances_to_goal().reshape(-1)
-    return nxt, dist, src, free, np.arange(c_count)
+    return nxt, dist, src
 
 
 def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: np.ndarray,
@@ -94,19 +107,23 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
     step nearer the goal, so after ``d0`` levels only the goal remains; any reached cell with a tied best
     action that does not decrease the BFS distance fails the check."""
     n, c_count, _ = q.shape
-    best = q == q.max(axis=2, keepdims=True)                      # (n, C, 4)
+    m = _max4(q)                                                  # (n, C)
+    best = [q[..., a] == m for a in range(N_ACTIONS)]             # per action (n, C): a is a tied best
     decreases = dist[nxt] == (dist[:, None] - 1)                  # (C, 4)
-    good = ~(best & ~decreases[None]).any(axis=2)                 # (n, C)
-    frontier = np.zeros((n, c_count + 1), dtype=bool)             # column C: "no predecessor" sentinel
+    bad = np.zeros((n, c_count), dtype=bool)                      # some tied best action fails to decrease
+    for a in range(N_ACTIONS):
+        bad |= best[a] & ~decreases[:, a]
+    has_src = src < c_count                                       # (4, C)
+    src_idx = np.where(has_src, src, 0)
+    frontier = np.zeros((n, c_count), dtype=bool)
     frontier[:, start] = True
     ok = np.ones(n, dtype=bool)
-    best_pad = np.concatenate([best, np.zeros((n, 1, N_ACTIONS), dtype=bool)], axis=1)
     for _ in range(d0):
-        ok &= ~(frontier[:, :c_count] & ~good).any(axis=1)
+        ok &= ~(frontier & bad).any(axis=1)
         nxt_frontier = np.zeros_like(frontier)
         for a in range(N_ACTIONS):
-            s = src[a]
-            nxt_frontier[:, :c_count] |= frontier[:, s] & best_pad[:, s, a]
+            # the cells entered by action a: its predecessor was on the frontier with a among its best
+            nxt_frontier |= (frontier & best[a])[:, src_idx[a]] & has_src[a]
         frontier = nxt_frontier
     return ok
 
@@ -128,7 +145,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     n_seeds = len(seeds)
     w, h = grid.width, grid.height
     c_count = w * h
-    nxt, dist, src, _free, _ = _tables(grid)
+    nxt, dist, src = _tables(grid)
     start = (grid.start[0] - 1) * h + (grid.start[1] - 1)
     goal = (grid.goal[0] - 1) * h + (grid.goal[1] - 1)
     d0 = int(dist[start])
@@ -144,7 +161,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     k = np.zeros(n_seeds, dtype=np.int64)                      # steps so far in the current episode
     active = np.arange(n_seeds)
     # Every active seed consumes one pair per lockstep iteration, so one block pointer serves them all.
-    u = np.empty((n_seeds, _BLOCK_PAIRS, 2))
+    u = np.empty((_BLOCK_PAIRS, n_seeds, 2))
     ptr = _BLOCK_PAIRS
     one_minus_alpha = 1.0 - alpha
     check_batch = max(1, _CHECK_BATCH_CELLS // (c_count * N_ACTIONS))
@@ -164,24 +181,24 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     while len(active):
         if ptr == _BLOCK_PAIRS:
             for i in active:
-                u[i] = rngs[i].random(2 * _BLOCK_PAIRS).reshape(_BLOCK_PAIRS, 2)
+                u[:, i] = rngs[i].random(2 * _BLOCK_PAIRS).reshape(_BLOCK_PAIRS, 2)
             ptr = 0
-        ua = u[active, ptr]
+        ua = u[ptr][active]
         ptr += 1
         s = cell[active]
         row = q[active, s]                                          # (m, 4)
         # ε-greedy exactly as qlearning.choose_action: the int(u1*n)-th of the n tied best actions
-        best = row == row.max(axis=1, keepdims=True)
-        n_best = best.sum(axis=1)
+        best = (row == _max4(row)[:, None]) @ _BITS                     # tied best actions as a 4-bit mask
+        n_best = _POPCOUNT[best]
         pick = np.minimum((ua[:, 1] * n_best).astype(np.int64), n_best - 1)
-        greedy_a = np.argmax(best.cumsum(axis=1) > pick[:, None], axis=1)
+        greedy_a = _KTH_ACTION[best, pick]
         explore_a = np.minimum((ua[:, 1] * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
         a = np.where(ua[:, 0] < epsilon, explore_a, greedy_a)
         s2 = nxt[s, a]
         done = s2 == goal
         r = np.where(done, goal_reward, step_reward)
         # exactly qlearning.q_update: a terminal s' contributes no future value
-        future = np.where(done, 0.0, gamma * q[active, s2].max(axis=1))
+        future = np.where(done, 0.0, gamma * _max4(q[active, s2]))
         q[active, s, a] = one_minus_alpha * row[np.arange(len(active)), a] + alpha * (r + future)
         cell[active] = s2
         k[active] += 1
