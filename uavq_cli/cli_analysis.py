@@ -98,6 +98,7 @@ def register(app: typer.Typer) -> None:
         epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
         goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
         step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
+        png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
         json_out: bool = JsonOption,
     ) -> None:
         """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
@@ -126,6 +127,13 @@ def register(app: typer.Typer) -> None:
                          step_reward=step_reward)
         elapsed = time.perf_counter() - t0
         summary = summarize(runs)
+        if png is not None:
+            if png.exists() and png.is_dir():
+                raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
+            from .plots import plot_convergence
+
+            plot_convergence(runs.converged_at, runs.first_optimal, png)
+            summary["png"] = str(png)
         if json_out:
             print_json(summary)
             return
@@ -151,6 +159,8 @@ def register(app: typer.Typer) -> None:
         console.print(table)
         console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
                       f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
+        if png is not None:
+            console.print(f"wrote {png}")
 
     @app.command("tune")
     @handle_errors

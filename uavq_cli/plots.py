@@ -227,6 +227,34 @@ def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_convergence(converged_at: np.ndarray, first_optimal: np.ndarray, path: Path,
+                     paper_sim: int = 39, paper_real: int = 38, title: str | None = None) -> Path:
+    """Histogram over seeds of the episode from which the greedy policy stays optimal (and of the first
+    episode it is optimal at all), with the paper's 39 (simulation) and 38 (drone) marked. Zeros (never)
+    are left out."""
+    plt = _pyplot()
+    conv = np.asarray(converged_at)
+    first = np.asarray(first_optimal)
+    conv, first = conv[conv > 0], first[first > 0]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    hi = int(max(conv.max() if conv.size else 1, first.max() if first.size else 1))
+    bins = np.arange(0.5, hi + 1.5, 1)
+    n1, _b, _p = ax.hist(first, bins=bins, color="#bab0ac", alpha=0.8, label="first optimal episode")
+    n2, _b, _p = ax.hist(conv, bins=bins, color="#4c78a8", alpha=0.85,
+                         label="episode it stays optimal from (converged)")
+    if conv.size:
+        ax.axvline(np.median(conv), color="#1f3b5c", lw=3, alpha=0.6, label=f"uavq median: {np.median(conv):g}")
+    ax.axvline(paper_sim, color="#e45756", ls="--", lw=1.5, label=f"paper, simulation: {paper_sim}")
+    ax.axvline(paper_real, color="#f58518", ls=":", lw=1.8, label=f"paper, drone: {paper_real}")
+    ax.set_title(title or f"Episodes until the greedy policy is optimal, {len(np.asarray(converged_at))} seeds")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("seeds")
+    ax.set_ylim(0, max(1.0, float(max(n1.max(initial=0), n2.max(initial=0)))) * 1.45)  # legend headroom
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="upper left", ncol=2, fontsize=9)
+    return _save(fig, path)
+
+
 def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None = None) -> list[Path]:
     """The session figures (``open_session`` result) into ``out_dir``; returns the paths written.
 
@@ -292,7 +320,7 @@ def _policy_flight(session):
 
 
 __all__ = ["plot_steps_per_episode", "plot_distance_error", "plot_trajectory", "plot_values", "plot_tune",
-           "plot_session", "NothingToPlot"]
+           "plot_convergence", "plot_session", "NothingToPlot"]
 
 
 class NothingToPlot(UavqError):
