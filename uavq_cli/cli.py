@@ -9,7 +9,12 @@ from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
-import typer
+import os
+
+# uavq uses no pydantic plugins; not scanning for them saves a tenth of `uavq status`'s start-up
+os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
+
+import typer  # noqa: E402
 
 from . import __version__
 from .cli_common import (DEBUG, JsonOption, SessionsDirOption, console, err_console, fail, handle_errors,
@@ -242,43 +247,43 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     if json_out:
         print_json(d)
         return
-    from rich.table import Table
-
-    from .render import sparkline
+    from .cli_common import sparkline
 
     for w in d["warnings"]:
-        err_console.print(f"[yellow]warning:[/] {w}")
-    t = Table.grid(padding=(0, 2))
-    t.add_column(style="bold")
-    t.add_column()
+        sys.stderr.write(f"warning: {w}\n")
+    rows = []  # plain aligned text: status must start fast, and it reads fine without a table widget
     g = d["grid"]
-    t.add_row("session", f"{name}  ({d['path']})")
-    t.add_row("grid", f"{g['width']}x{g['height']}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
-              + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else ""))
-    t.add_row("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={d['epsilon']:g} seed={d['seed']}, backend {d['backend']}")
+    rows.append(("session", f"{name}  ({d['path']})"))
+    rows.append(("grid", f"{g['width']}x{g['height']}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
+                 + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else "")))
+    rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={d['epsilon']:g} seed={d['seed']}, "
+                             f"backend {d['backend']}"))
     steps = d["episode_steps"]
-    t.add_row("episodes done", str(d["episodes_completed"]))
+    rows.append(("episodes done", str(d["episodes_completed"])))
     if steps:
-        t.add_row("steps/episode", f"{sparkline(steps, 60)}  first {steps[0]}, last {steps[-1]}, min {min(steps)}")
+        rows.append(("steps/episode", sparkline(steps, 60)))
+        rows.append(("", f"first {steps[0]}, last {steps[-1]}, fewest {min(steps)}, most {max(steps)}"
+                         + (f" (last {min(60, len(steps))} episodes drawn)" if len(steps) > 60 else "")))
     ip = d["in_progress"]
-    t.add_row("in progress", "none (next episode starts at the start cell)" if ip is None else
-              f"episode {ip['episode']}: {ip['steps']} steps so far, UAV at {format_cell(ip['cell'])}")
-    t.add_row("total", f"{d['total_steps']} steps, {d['total_flight_time_s']:.1f} s of flight")
+    rows.append(("in progress", "none (the next episode starts at the start cell)" if ip is None else
+                 f"episode {ip['episode']}: {ip['steps']} steps so far, UAV at {format_cell(ip['cell'])}"))
+    rows.append(("total", f"{d['total_steps']} steps, {d['total_flight_time_s']:.1f} s of flight"))
     if d["converged"] is None:
-        t.add_row("greedy policy", "grid too large to check here")
+        rows.append(("greedy policy", "grid too large to check here"))
     else:
         sp = d["shortest_path_steps"]
         if d["converged"]:
-            since = f" since episode {d['converged_at_episode']}" if d["converged_at_episode"] else ""
-            verdict = f"[green]optimal[/] ({sp} steps){since}"
+            since = f", since episode {d['converged_at_episode']}" if d["converged_at_episode"] else ""
+            verdict = f"OPTIMAL ({sp} steps{since})"
         else:
-            verdict = f"[yellow]not optimal yet[/] (shortest path {sp} steps)"
+            verdict = f"not optimal yet (the shortest path is {sp} steps)"
         if d["first_optimal_episode"]:
             verdict += f"; first optimal after episode {d['first_optimal_episode']}"
-        t.add_row("greedy policy", verdict)
+        rows.append(("greedy policy", verdict))
     if "mapping" in d:
-        t.add_row("grid → room", str(d["mapping"]))
-    console.print(t)
+        rows.append(("grid → room", str(d["mapping"])))
+    width = max(len(k) for k, _ in rows)
+    sys.stdout.write("".join(f"{k:<{width}}  {v}\n" for k, v in rows))
 
 
 class QFormat(str, Enum):
@@ -391,7 +396,7 @@ def train_episode(
                                        f"flight {e['flight_time_s']:.1f} s"
                                        + ("  [green]greedy policy optimal[/]" if e["greedy_optimal"] else ""))
 
-            live = Live(view, console=console, refresh_per_second=8, transient=False)
+            live = Live(view, console=console.real(), refresh_per_second=8, transient=False)
         else:
             def on_event(kind, data):
                 if kind == "info":

@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.table import Table
 
 from .cli_common import JsonOption, SessionsDirOption, console, handle_errors, print_json, sessions_root
 from .config import DEFAULT_EPSILON, ControllerConfig, SimConfig, build_config
@@ -140,6 +139,8 @@ def register(app: typer.Typer) -> None:
         paper = summary["paper"]
         is_paper_setup = (w, h, cfg.grid.start, cfg.grid.goal, cfg.grid.obstacles) == (5, 5, (1, 1), (5, 5), ())
         pp = (lambda text: text) if is_paper_setup else (lambda text: f"{text} (5x5)")
+        from rich.table import Table
+
         table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {w}x{h} grid "
                             f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
                             f"α={alpha:g} γ={gamma:g} ε={epsilon:g}")
@@ -198,6 +199,8 @@ def register(app: typer.Typer) -> None:
                         "p_only": before.to_dict(), "given": after.to_dict(),
                         "png": None if png is None else str(png)})
             return
+        from rich.table import Table
+
         table = Table(title=f"One {cell_size:g} m move flown {duration:g} s: d = {radius:g} m, lag τ = {tau:g} s")
         table.add_column("")
         table.add_column(before.label, justify="right")

@@ -11,15 +11,34 @@ import os
 import sys
 import traceback
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import typer
-from rich.console import Console
 
 from .errors import UavqError
 
-console = Console(highlight=False)
-err_console = Console(stderr=True, highlight=False)
+
+class _LazyConsole:
+    """A rich Console made on first use: importing rich.console costs more than ``uavq status --json``
+    should pay, and plain-text commands never need it."""
+
+    def __init__(self, **kwargs):
+        self._kwargs = kwargs
+        self._console = None
+
+    def real(self):
+        if self._console is None:
+            from rich.console import Console
+
+            self._console = Console(**self._kwargs)
+        return self._console
+
+    def __getattr__(self, name):
+        return getattr(self.real(), name)
+
+
+console = _LazyConsole(highlight=False)
+err_console = _LazyConsole(stderr=True, highlight=False)
 
 DEBUG = {"on": False}
 
@@ -27,6 +46,19 @@ SessionsDirOption = typer.Option(
     None, "--sessions-dir", envvar="UAVQ_SESSIONS_DIR",
     help="Folder holding the sessions [default: ./sessions].", show_default=False)
 JsonOption = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables.")
+
+
+SPARK = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(values: Sequence[float], width: int = 60) -> str:
+    """Values as a one-line bar chart, the most recent ``width`` of them."""
+    vals = list(values)[-width:]
+    if not vals:
+        return ""
+    lo, hi = min(vals), max(vals)
+    span = (hi - lo) or 1.0
+    return "".join(SPARK[min(len(SPARK) - 1, int((v - lo) / span * (len(SPARK) - 1) + 0.5))] for v in vals)
 
 
 def sessions_root(sessions_dir: Optional[Path]) -> Path:

@@ -14,20 +14,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
+from .cli_common import sparkline
 from .grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell
-
-SPARK = "▁▂▃▄▅▆▇█"
-
-
-def sparkline(values: Sequence[float], width: int = 60) -> str:
-    """Values as a one-line bar chart, the most recent ``width`` of them."""
-    vals = list(values)[-width:]
-    if not vals:
-        return ""
-    lo, hi = min(vals), max(vals)
-    span = (hi - lo) or 1.0
-    return "".join(SPARK[min(len(SPARK) - 1, int((v - lo) / span * (len(SPARK) - 1) + 0.5))] for v in vals)
-
 
 def _heat(value: float, lo: float, hi: float) -> str:
     """A background colour from blue (low) to red (high)."""

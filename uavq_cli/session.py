@@ -19,11 +19,12 @@ import errno
 import fcntl
 import os
 import shutil
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterator, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import ValidationError
 
 from .config import SCHEMA_VERSION, SessionConfig, first_error
 from .errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
@@ -39,27 +40,11 @@ LOCK_FILE = "lock"
 SNAPSHOT_EVERY = 1000  # steps; larger tables snapshot less often (see _snapshot_due)
 
 
-class EpisodeSummary(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    episode: int
-    steps: int
-    ret: float
-    flight_time_s: float
-    greedy_optimal: bool
+@dataclass
+class Snapshot:
+    """The contents of state.json. Checked by hand rather than by a pydantic model: it is read by every
+    command, and building models costs more start-up than ``uavq status`` may spend."""
 
-
-class VehicleState(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    pos_m: tuple[float, float]
-    vel_mps: tuple[float, float]
-
-
-class Snapshot(BaseModel):
-    """The contents of state.json."""
-
-    model_config = ConfigDict(extra="forbid")
-    format: str = "uavq-state"
-    schema_version: int = SCHEMA_VERSION
     generation: int
     q_file: str
     journal_offset: int
@@ -70,10 +55,74 @@ class Snapshot(BaseModel):
     cell: tuple[int, int]
     ep_return: float
     ep_flight_s: float
-    vehicle: Optional[VehicleState]
-    episodes: list[EpisodeSummary]
+    vehicle: Optional[dict]
+    episodes: list[dict]
     total_steps: int
     total_flight_s: float
+    format: str = "uavq-state"
+    schema_version: int = SCHEMA_VERSION
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["rng"], d["cell"] = list(self.rng), list(self.cell)
+        return d
+
+    @classmethod
+    def from_json(cls, data: dict, path: Path) -> "Snapshot":
+        def bad(what: str) -> SessionCorrupt:
+            return SessionCorrupt(f"{path}: {what}")
+
+        def get(key: str, types, nonneg: bool = False):
+            if key not in data:
+                raise bad(f"missing field '{key}'")
+            v = data[key]
+            if isinstance(v, bool) or not isinstance(v, types):
+                raise bad(f"field '{key}' should be {_TYPE_NAMES.get(types, 'a value')}, found {v!r:.40}")
+            if nonneg and v < 0:
+                raise bad(f"field '{key}' is negative ({v})")
+            return v
+
+        def pair(key: str, types) -> tuple:
+            v = get(key, list)
+            if len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, types) for x in v):
+                raise bad(f"field '{key}' should be a pair of numbers, found {v!r:.40}")
+            return tuple(v)
+
+        if data.get("format") != "uavq-state":
+            raise bad("not a uavq state file (format is not 'uavq-state')")
+        if data.get("schema_version") != SCHEMA_VERSION:
+            raise bad(f"schema_version {data.get('schema_version')!r} is not one this uavq reads ({SCHEMA_VERSION})")
+        num = (int, float)
+        vehicle = data.get("vehicle")
+        if vehicle is not None:
+            if not isinstance(vehicle, dict):
+                raise bad("field 'vehicle' should be an object or null")
+            vehicle = {"pos_m": _pair_of(vehicle, "pos_m", bad), "vel_mps": _pair_of(vehicle, "vel_mps", bad)}
+        episodes = get("episodes", list)
+        for i, e in enumerate(episodes):
+            if not isinstance(e, dict) or set(e) != _EPISODE_KEYS:
+                raise bad(f"episodes[{i}] should have exactly the fields {sorted(_EPISODE_KEYS)}")
+            if not (isinstance(e["episode"], int) and isinstance(e["steps"], int)
+                    and isinstance(e["ret"], num) and isinstance(e["flight_time_s"], num)
+                    and isinstance(e["greedy_optimal"], bool)):
+                raise bad(f"episodes[{i}] has a value of the wrong type")
+        return cls(generation=get("generation", int, True), q_file=get("q_file", str),
+                   journal_offset=get("journal_offset", int, True), journal_records=get("journal_records", int, True),
+                   rng=pair("rng", int), episode=get("episode", int, True), k=get("k", int, True),
+                   cell=pair("cell", int), ep_return=float(get("ep_return", num)),
+                   ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle, episodes=episodes,
+                   total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)))
+
+
+_EPISODE_KEYS = {"episode", "steps", "ret", "flight_time_s", "greedy_optimal"}
+_TYPE_NAMES = {int: "a whole number", str: "a string", list: "a list", (int, float): "a number"}
+
+
+def _pair_of(obj: dict, key: str, bad) -> tuple[float, float]:
+    v = obj.get(key)
+    if not isinstance(v, list) or len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+        raise bad(f"field 'vehicle.{key}' should be a pair of numbers")
+    return float(v[0]), float(v[1])
 
 
 def traj_columns(trajectory: list[tuple[int, int, int]]) -> dict:
@@ -210,8 +259,8 @@ class Session:
         self.rng = _rng_from(snap.rng)
         self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
         self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
-        self.vehicle = snap.vehicle.model_dump() if snap.vehicle else None
-        self.episodes = [e.model_dump() for e in snap.episodes]
+        self.vehicle = snap.vehicle
+        self.episodes = snap.episodes
         self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
         self.snapshot_records = snap.journal_records
         self.journal_records = snap.journal_records
@@ -231,11 +280,7 @@ class Session:
 
     def _read_snapshot(self) -> Snapshot:
         path = self.path / STATE_FILE
-        data = read_json(path)
-        try:
-            snap = Snapshot.model_validate(data)
-        except ValidationError as exc:
-            raise SessionCorrupt(f"{path}: {first_error(exc)}") from None
+        snap = Snapshot.from_json(read_json(path), path)
         if not self.grid.is_free(snap.cell):
             raise SessionCorrupt(f"{path}: current cell {format_cell(snap.cell)} is not a free cell of the grid")
         if "/" in snap.q_file or snap.q_file.startswith("."):
@@ -309,7 +354,7 @@ class Session:
         gen = self.generation + 1
         q_file = f"q-{gen:06d}.npy"
         atomic_write_npy(self.path / q_file, self.q)
-        atomic_write_json(self.path / STATE_FILE, self._snapshot(gen, q_file).model_dump(mode="json"))
+        atomic_write_json(self.path / STATE_FILE, self._snapshot(gen, q_file).to_json())
         old = self.path / f"q-{self.generation:06d}.npy"
         self.generation = gen
         self.snapshot_records = self.journal_records
@@ -396,7 +441,7 @@ def create_session(root: Path, name: str, config: SessionConfig, force: bool = F
         snap = Snapshot(generation=0, q_file=q_file, journal_offset=0, journal_records=0, rng=rng_state(rng),
                         episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
                         episodes=[], total_steps=0, total_flight_s=0.0)
-        atomic_write_json(tmp / STATE_FILE, snap.model_dump(mode="json"))
+        atomic_write_json(tmp / STATE_FILE, snap.to_json())
         fsync_dir(tmp)
         if final.exists():
             trash = root / f".{name}.old-{os.getpid()}"

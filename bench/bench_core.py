@@ -1,0 +1,137 @@
+"""Core benchmarks for issue 2: durable training vs the machine's own append+fsync limit, a simulated
+move's CPU cost, step cost on a 1000x1000 grid vs 5x5, and `uavq status` start-up vs importing its
+dependencies. Prints a markdown section."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from uavq_cli.config import SessionConfig  # noqa: E402
+from uavq_cli.pid import PID  # noqa: E402
+from uavq_cli.session import create_session, open_for_training  # noqa: E402
+from uavq_cli.sim import KinematicSim, SimBackend, fly_sim_move, fly_sim_move_fast  # noqa: E402
+from uavq_cli.training import train  # noqa: E402
+
+REPEATS = 5
+
+
+def med(xs):
+    return statistics.median(xs)
+
+
+def fsync_append_rate(directory: Path, n: int = 400) -> float:
+    """The machine's limit: appends of one ~100-byte line + fsync per second."""
+    path = directory / "fsync-probe"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    line = b"x" * 99 + b"\n"
+    t = time.perf_counter()
+    for _ in range(n):
+        os.write(fd, line)
+        os.fsync(fd)
+    dt = time.perf_counter() - t
+    os.close(fd)
+    path.unlink()
+    return n / dt
+
+
+def step_timer():
+    """An on_event callback that records when each step was committed."""
+    times = []
+
+    def on_event(kind, data):
+        if kind == "step":
+            times.append(time.perf_counter())
+    return times, on_event
+
+
+def durable_training_rate(root: Path, steps: int = 600, grid=(5, 5)) -> float:
+    """Committed (fsynced) training steps per second on the simulator, timed between step commits."""
+    name = f"bench-{grid[0]}x{grid[1]}"
+    cfg = SessionConfig.model_validate({"grid": {"width": grid[0], "height": grid[1], "goal": grid}})
+    create_session(root, name, cfg, force=True)
+    s = open_for_training(root, name)
+    try:
+        be = SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed)
+        times, on_event = step_timer()
+        train(s, be, episodes=10**9, max_steps=steps, on_event=on_event)
+    finally:
+        s.close()
+    shutil.rmtree(root / name)
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    return 1.0 / med(gaps)
+
+
+def move_cpu_us(fast: bool, n: int = 2000) -> float:
+    cfg = SessionConfig()
+    sim = KinematicSim(cfg.sim.tau_s)
+    pid = PID(cfg.controller.kp, cfg.controller.ki, cfg.controller.kd, cfg.controller.max_speed_mps)
+    fly = fly_sim_move_fast if fast else fly_sim_move
+    t = time.process_time()
+    for i in range(n):
+        sim.x = sim.y = sim.vx = sim.vy = 0.0
+        fly(sim, pid, (1.0, 0.0), cfg.controller)
+    return (time.process_time() - t) / n * 1e6
+
+
+def wall(cmd, env=None) -> float:
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    return time.perf_counter() - t
+
+
+def main() -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="uavq-bench-", dir=ROOT / "sessions"))
+    try:
+        rows = []
+        fs, tr5, tr1000 = [], [], []
+        for _ in range(REPEATS):  # interleaved, so drift on a shared machine hits all three alike
+            fs.append(fsync_append_rate(tmp))
+            tr5.append(durable_training_rate(tmp, grid=(5, 5)))
+            tr1000.append(durable_training_rate(tmp, grid=(1000, 1000)))
+        fsync_rate, rate5, rate1000 = med(fs), med(tr5), med(tr1000)
+        fast_us = med([move_cpu_us(True) for _ in range(REPEATS)])
+        gen_us = med([move_cpu_us(False) for _ in range(REPEATS)])
+
+        env = dict(os.environ, UAVQ_SESSIONS_DIR=str(tmp))
+        uavq = [sys.executable, "-m", "uavq_cli.cli"]
+        subprocess.run(uavq + ["init", "st"], check=True, env=env, stdout=subprocess.DEVNULL)
+        subprocess.run(uavq + ["train-episode", "st", "-n", "40", "--quiet"], check=True, env=env,
+                       stdout=subprocess.DEVNULL)
+        imp, st = [], []
+        for _ in range(11):
+            imp.append(wall([sys.executable, "-c", "import typer, rich, pydantic, numpy"]))
+            st.append(wall(uavq + ["status", "st"], env=env))
+        imp_s, st_s = med(imp), med(st)
+
+        print("## Core: durable training, move cost, grid size, start-up (issue 2)\n")
+        print("Command: `python bench/bench_core.py` (run by `make bench`). Sessions live on the same file "
+              "system as `sessions/`.\n")
+        print("| measure | value | baseline (same run) | ratio | target |")
+        print("|---|---|---|---|---|")
+        print(f"| durable training on the simulator, 5x5, steps/s (every step fsynced) | {rate5:,.0f} | "
+              f"append+fsync of one line: {fsync_rate:,.0f}/s | {rate5 / fsync_rate:.2f} | ≥ 0.5 |")
+        print(f"| durable training, 1000x1000 grid, steps/s | {rate1000:,.0f} | 5x5: {rate5:,.0f}/s | "
+              f"step cost ×{rate5 / rate1000:.2f} | ≤ 2 |")
+        print(f"| CPU per simulated 1-cell move (fused loop), µs | {fast_us:.0f} | general PID+MoveController "
+              f"loop: {gen_us:.0f} µs | {fast_us / gen_us:.2f} | well under 1000 µs |")
+        print(f"| `uavq status` wall time, ms | {st_s * 1000:.0f} | `python -c \"import typer, rich, pydantic, "
+              f"numpy\"`: {imp_s * 1000:.0f} ms | {st_s / imp_s:.2f} | ≤ 1.5 |")
+        print(f"\nMedians of {REPEATS} runs (status: 11); training rates are medians of the gaps between "
+              "consecutive step commits over 600 steps, so they include flying, learning, the journal append "
+              "and its fsync, and exclude start-up and the final snapshot.\n")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
