@@ -82,3 +82,37 @@ def load(root: Path, name: str = "s"):
     s = open_session(root, name)
     s.close()
     return s
+
+
+def state_of(s) -> dict:
+    """Everything a session holds in memory, for exact comparisons."""
+    return {"q": s.q.copy(), "rng": s.rng.bit_generator.state, "episode": s.episode, "k": s.k, "cell": tuple(s.cell),
+            "ep_return": s.ep_return, "ep_flight_s": s.ep_flight_s, "vehicle": s.vehicle,
+            "episodes": [dict(e) for e in s.episodes], "total_steps": s.total_steps,
+            "total_flight_s": s.total_flight_s, "journal_records": s.journal_records}
+
+
+def assert_same_state(a: dict, b: dict) -> None:
+    import numpy as np
+
+    assert np.array_equal(a["q"], b["q"])
+    assert {k: v for k, v in a.items() if k != "q"} == {k: v for k, v in b.items() if k != "q"}
+
+
+def train_here(root: Path, name: str = "s", episodes: int = 1, max_steps: int | None = None,
+               checkpoint: str = "normal", on_event=None):
+    """Train in-process on the simulator. ``checkpoint``: "normal"; "due" (only the periodic snapshots,
+    none at the end, as if the process died right after its last step); "never" (journal only)."""
+    from uavq_cli.backends import make_backend
+    from uavq_cli.session import open_for_training
+    from uavq_cli.training import train
+
+    s = open_for_training(root, name)
+    try:
+        if checkpoint != "normal":
+            real = s.checkpoint
+            s.checkpoint = (lambda: real() if s._snapshot_due() else None) if checkpoint == "due" else (lambda: None)
+        result = train(s, make_backend(s.config), episodes=episodes, max_steps=max_steps, on_event=on_event)
+        return state_of(s), result
+    finally:
+        s.close()

@@ -1,0 +1,364 @@
+"""session: create/load, every step journalled, snapshot + replay, torn tails, one-line corruption errors,
+the lock (in-process and against a real trainer subprocess killed with SIGKILL), table-size independence."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from conftest import (assert_one_line_error, assert_same_state, load, make_session, state_of, subprocess_env,
+                      train_here, uavq_argv)
+
+from uavq_cli.config import SessionConfig
+from uavq_cli.errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
+from uavq_cli.session import (SNAPSHOT_EVERY, SessionLock, create_session, list_sessions, open_for_training,
+                              open_session)
+
+
+def _lines(path):
+    return path.read_bytes().splitlines(keepends=True)
+
+
+def test_create_then_load_round_trip(root):
+    cfg = SessionConfig.model_validate({"grid": {"width": 4, "height": 3, "goal": [4, 3], "obstacles": [[2, 2]]},
+                                        "learning": {"seed": 7, "epsilon": 0.3}})
+    path = create_session(root, "s", cfg)
+    assert sorted(os.listdir(path)) == ["config.json", "journal.jsonl", "q-000000.npy", "state.json"]
+    assert sorted(os.listdir(root)) == ["s"]  # no temp folder left behind
+    s = load(root)
+    assert s.config == cfg
+    assert s.q.shape == (4, 3, 4) and not s.q.any()
+    assert (s.episode, s.k, s.cell, s.total_steps, s.episodes, s.vehicle) == (1, 0, (1, 1), 0, [], None)
+    assert s.rng.bit_generator.state == np.random.default_rng(7).bit_generator.state
+    assert s.warnings == [] and list_sessions(root) == ["s"]
+
+
+def test_existing_session_needs_force(root):
+    make_session(root)
+    train_here(root, episodes=1)
+    with pytest.raises(SessionExists, match="--force"):
+        make_session(root)
+    create_session(root, "s", SessionConfig(), force=True)
+    s = load(root)
+    assert s.total_steps == 0 and (root / "s" / "journal.jsonl").stat().st_size == 0
+    assert sorted(os.listdir(root)) == ["s"]
+
+
+def test_force_never_replaces_a_session_in_training(root):
+    make_session(root)
+    with open_for_training(root, "s"):
+        with pytest.raises(SessionLocked):
+            create_session(root, "s", SessionConfig(), force=True)
+    assert load(root).config == SessionConfig()
+
+
+@pytest.mark.parametrize("name", ["nope", "../x", ".hidden", "a/b", ""])
+def test_unknown_or_bad_names(root, name):
+    with pytest.raises(SessionNotFound):
+        open_session(root, name)
+    with pytest.raises(SessionNotFound):
+        open_for_training(root, name)
+
+
+def test_every_step_is_journalled_and_reload_is_exact(root):
+    make_session(root, learning={"seed": 3})
+    mem, result = train_here(root, episodes=3)
+    j = root / "s" / "journal.jsonl"
+    recs = [json.loads(line[9:]) for line in _lines(j)]
+    assert len(recs) == mem["total_steps"] == result.steps == sum(e["steps"] for e in mem["episodes"])
+    assert [(r["episode"], r["k"]) for r in recs][:3] == [(1, 0), (1, 1), (1, 2)]
+    assert sum(r["done"] for r in recs) == 3 and result.episodes_finished == [1, 2, 3]
+    s = load(root)
+    assert_same_state(state_of(s), mem)
+    g = np.random.default_rng()
+    g.bit_generator.state = mem["rng"]
+    assert s.rng.random(3).tolist() == g.random(3).tolist()  # the reloaded generator continues exactly
+
+
+def test_snapshot_plus_replay_equals_memory(root):
+    make_session(root, learning={"seed": 1})
+    # past the 1000-step snapshot, then "die" before the final checkpoint: replay covers the rest
+    mem, result = train_here(root, episodes=10_000, max_steps=SNAPSHOT_EVERY + 137, checkpoint="due")
+    st = json.loads((root / "s" / "state.json").read_text())
+    assert st["generation"] == 1 and st["journal_records"] == SNAPSHOT_EVERY
+    assert len(_lines(root / "s" / "journal.jsonl")) == SNAPSHOT_EVERY + 137
+    assert_same_state(state_of(load(root)), mem)
+    assert sorted(p.name for p in (root / "s").glob("q-*.npy")) == ["q-000001.npy"]  # the old table is gone
+
+
+def test_journal_only_replay_equals_memory(root):
+    make_session(root, learning={"seed": 2})
+    mem, _ = train_here(root, episodes=2, max_steps=40, checkpoint="never")
+    assert json.loads((root / "s" / "state.json").read_text())["journal_records"] == 0
+    assert_same_state(state_of(load(root)), mem)
+    again, _ = train_here(root, episodes=1, max_steps=5)  # and training continues from the replayed state
+    assert again["total_steps"] == mem["total_steps"] + 5
+
+
+def test_torn_half_line_is_the_step_in_flight(root):
+    """Chop the last journal line in half (a crash mid-append): that step is lost, then flown again the same."""
+    make_session(root, learning={"seed": 4})
+    full, _ = train_here(root, episodes=1, max_steps=30, checkpoint="never")
+    j = root / "s" / "journal.jsonl"
+    original = j.read_bytes()
+    last = _lines(j)[-1]
+    j.write_bytes(original[:-len(last) // 2])
+    ro = load(root)
+    assert ro.total_steps == 29 and len(ro.warnings) == 1 and "incomplete line" in ro.warnings[0]
+    assert "journal.jsonl" in ro.warnings[0]
+    assert j.read_bytes() == original[:-len(last) // 2]      # a reader never writes
+    with open_for_training(root, "s") as s:
+        assert len(s.warnings) == 1 and "recovered from a torn last line" in s.warnings[0]
+        assert s.total_steps == 29
+    assert j.read_bytes() == original[:-len(last)]            # the writer truncated the torn tail
+    after, _ = train_here(root, episodes=1, max_steps=1)
+    assert j.read_bytes() == original                          # the lost step, flown again, is the same step
+    assert_same_state(after, full)
+
+
+@pytest.mark.parametrize("garbage", [b"garbage without newline", b"0badc0de {\"t\":\"step\"}\n", b"{\"t\""])
+def test_torn_garbage_tail(root, garbage):
+    make_session(root)
+    mem, _ = train_here(root, episodes=1)
+    j = root / "s" / "journal.jsonl"
+    good = j.read_bytes()
+    with open(j, "ab") as fh:
+        fh.write(garbage)
+    ro = load(root)
+    assert_same_state(state_of(ro), mem)
+    assert ro.warnings and "ignored" in ro.warnings[0]
+    with open_for_training(root, "s") as s:
+        assert s.warnings and "recovered" in s.warnings[0] and f"{len(garbage)} bytes" in s.warnings[0]
+    assert j.read_bytes() == good
+    assert load(root).warnings == []
+
+
+def test_status_reports_a_torn_tail(root, cli):
+    make_session(root)
+    train_here(root, episodes=1)
+    with open(root / "s" / "journal.jsonl", "ab") as fh:
+        fh.write(b"12345678 {\"half")
+    r = cli("status", "s", "--json")
+    assert r.exit_code == 0
+    assert "incomplete line" in json.loads(r.stdout)["warnings"][0]
+
+
+def _journal_past_snapshot(root, steps=12):
+    make_session(root)
+    train_here(root, episodes=5, max_steps=steps, checkpoint="never")
+    return root / "s" / "journal.jsonl"
+
+
+def test_corrupted_middle_line_names_journal_and_line(root, cli):
+    j = _journal_past_snapshot(root)
+    lines = _lines(j)
+    lines[4] = lines[4].replace(b'"r":-1.0', b'"r":-2.0')
+    assert lines[4] != _lines(j)[4]
+    j.write_bytes(b"".join(lines))
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt) as info:
+            opener(root, "s")
+        msg = str(info.value)
+        assert "journal.jsonl: line 5 " in msg and "\n" not in msg
+    assert j.read_bytes() == b"".join(lines)   # nothing "repaired" it away
+    assert_one_line_error(cli("status", "s"), code=1, contains="journal.jsonl: line 5")
+    assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1, contains="line 5")
+
+
+def test_corrupt_line_inside_the_snapshot_shows_in_the_history(root):
+    make_session(root)
+    train_here(root, episodes=1)                      # the final checkpoint covers the whole journal
+    j = root / "s" / "journal.jsonl"
+    lines = _lines(j)
+    lines[1] = lines[1][:20] + b"X" + lines[1][21:]
+    j.write_bytes(b"".join(lines))
+    s = load(root)                                    # the state comes from the snapshot
+    with pytest.raises(SessionCorrupt, match="line 2 "):
+        list(s.read_steps())                          # but the history is never served damaged
+
+
+def test_valid_line_that_does_not_follow_on(root):
+    j = _journal_past_snapshot(root)
+    lines = _lines(j)
+    j.write_bytes(b"".join(lines + [lines[-1]]))      # a duplicated (checksum-valid) step
+    with pytest.raises(SessionCorrupt, match=rf"line {len(lines) + 1}: .*does not follow on"):
+        open_session(root, "s")
+    bad = json.loads(lines[-1][9:])
+    bad.update({"episode": bad["episode"], "k": bad["k"] + 1, "s": bad["s2"], "a": 0, "s2": [9, 9]})
+    from uavq_cli.storage import encode_record
+
+    j.write_bytes(b"".join(lines) + encode_record(bad) + lines[0])
+    with pytest.raises(SessionCorrupt, match="cannot lead to|does not follow on"):
+        open_session(root, "s")
+
+
+def _mangle_state(root, fn):
+    p = root / "s" / "state.json"
+    data = json.loads(p.read_text())
+    out = fn(data)
+    p.write_text(out if isinstance(out, str) else json.dumps(data))
+
+
+MANGLERS = {
+    "bad json": (lambda d: '{"generation": 1,', "not valid JSON"),
+    "empty": (lambda d: "", "empty"),
+    "a list": (lambda d: "[1, 2, 3]", "expected a JSON object"),
+    "wrong type": (lambda d: d.update(episode="three"), "episode"),
+    "missing key": (lambda d: d.pop("rng"), "rng"),
+    "cell off grid": (lambda d: d.update(cell=[9, 9]), "9,9"),
+    "q_file escapes": (lambda d: d.update(q_file="../config.json"), "q_file"),
+    "offset past the journal": (lambda d: d.update(journal_offset=10**9), "journal.jsonl"),
+    "negative count": (lambda d: d.update(total_steps=-1), "total_steps"),
+    "not a state file": (lambda d: d.update(format="other"), "state.json"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MANGLERS))
+def test_mangled_state_json_is_one_line(root, cli, case):
+    make_session(root)
+    train_here(root, episodes=1)
+    fn, why = MANGLERS[case]
+    _mangle_state(root, fn)
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt) as info:
+            opener(root, "s")
+        msg = str(info.value)
+        assert why in msg and "\n" not in msg
+        assert "state.json" in msg or "journal.jsonl" in msg
+    line = assert_one_line_error(cli("status", "s"), code=1, contains=why)
+    assert "state.json" in line or "journal.jsonl" in line
+    SessionLock(root / "s", "s").release()  # a failed open never keeps the lock
+
+
+@pytest.mark.parametrize("case", ["missing", "bad json", "schema", "bad value"])
+def test_bad_config_json(root, cli, case):
+    make_session(root)
+    p = root / "s" / "config.json"
+    if case == "missing":
+        p.unlink()
+    elif case == "bad json":
+        p.write_text("{nope")
+    elif case == "schema":
+        p.write_text(json.dumps({**json.loads(p.read_text()), "schema_version": 99}))
+    else:
+        d = json.loads(p.read_text())
+        d["learning"]["alpha"] = 5
+        p.write_text(json.dumps(d))
+    with pytest.raises(SessionCorrupt, match="config.json"):
+        open_session(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="config.json")
+    assert_one_line_error(cli("train-episode", "s"), code=1, contains="config.json")
+
+
+@pytest.mark.parametrize("case", ["missing", "garbled", "truncated", "wrong shape", "nan", "pickled"])
+def test_bad_q_table(root, cli, case):
+    make_session(root)
+    train_here(root, episodes=1)
+    q_file = json.loads((root / "s" / "state.json").read_text())["q_file"]
+    p = root / "s" / q_file
+    if case == "missing":
+        p.unlink()
+    elif case == "garbled":
+        p.write_bytes(os.urandom(300))
+    elif case == "truncated":
+        p.write_bytes(p.read_bytes()[:200])
+    elif case == "wrong shape":
+        np.save(p, np.zeros((3, 3, 4)))
+    elif case == "nan":
+        q = np.load(p)
+        q[1, 1, 1] = np.nan
+        np.save(p, q)
+    else:
+        np.save(p, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt) as info:
+            opener(root, "s")
+        assert q_file in str(info.value) and "\n" not in str(info.value)
+    assert_one_line_error(cli("show-q", "s"), code=1, contains=q_file)
+
+
+def test_journal_truncated_before_the_snapshot(root, cli):
+    make_session(root)
+    train_here(root, episodes=1)
+    j = root / "s" / "journal.jsonl"
+    j.write_bytes(b"".join(_lines(j)[:3]))
+    with pytest.raises(SessionCorrupt, match=r"journal\.jsonl: shorter .* truncated"):
+        open_for_training(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="journal.jsonl")
+    j.unlink()
+    assert_one_line_error(cli("status", "s"), code=1, contains="journal.jsonl: missing")
+
+
+def test_second_trainer_in_the_same_process_is_refused(root):
+    make_session(root)
+    first = open_for_training(root, "s")
+    try:
+        with pytest.raises(SessionLocked, match=rf"in use by process {os.getpid()}"):
+            open_for_training(root, "s")
+        assert load(root).total_steps == 0   # readers are not locked out
+    finally:
+        first.close()
+    with open_for_training(root, "s"):        # released on close
+        pass
+
+
+def _wait_for(pred, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_lock_against_a_live_trainer_dies_with_it(root, cli):
+    make_session(root)
+    j = root / "s" / "journal.jsonl"
+    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert _wait_for(lambda: j.stat().st_size > 0), "trainer never started"
+        line = assert_one_line_error(cli("train-episode", "s", "--quiet"), code=None, contains="in use")
+        assert f"process {proc.pid}" in line
+        assert_one_line_error(cli("fly-policy", "s"), code=None, contains="in use")
+        assert_one_line_error(cli("init", "s", "--force"), code=None, contains="in use")
+        assert cli("status", "s", "--json").exit_code == 0   # reading while it trains is fine
+        with pytest.raises(SessionLocked):
+            open_for_training(root, "s")
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    with open_for_training(root, "s") as s:   # the kernel dropped the flock with its holder
+        assert s.total_steps == len(_lines(j)) > 0
+        assert s.warnings == []
+    r = cli("train-episode", "s", "--quiet", "--max-steps", "3")
+    assert r.exit_code == 0, r.output
+
+
+def test_step_record_and_snapshot_cadence_do_not_grow_with_the_table(root):
+    make_session(root, name="small")
+    make_session(root, name="big", grid={"width": 200, "height": 200, "goal": [200, 200]})
+    seen = {}
+    for name in ("small", "big"):
+        gens, stamps = [], []
+
+        def on_event(kind, data, gens=gens, stamps=stamps):
+            if kind == "step":
+                gens.append(data["session"].generation)
+                stamps.append(time.perf_counter())
+
+        train_here(root, name, episodes=10_000, max_steps=SNAPSHOT_EVERY + 1, checkpoint="due", on_event=on_event)
+        lines = _lines(root / name / "journal.jsonl")
+        assert len(lines) == SNAPSHOT_EVERY + 1
+        seen[name] = (np.mean([len(x) for x in lines]), gens, np.median(np.diff(stamps)))
+    small_len, small_gens, small_dt = seen["small"]
+    big_len, big_gens, big_dt = seen["big"]
+    assert 0.7 < big_len / small_len < 1.4, (big_len, small_len)
+    # 5x5: snapshot at step 1000; 200x200 (160 000 values): not before 160000 // 64 = 2500 steps
+    assert small_gens[SNAPSHOT_EVERY - 2] == 0 and small_gens[SNAPSHOT_EVERY - 1] == 1
+    assert set(big_gens) == {0}
+    assert big_dt < 3 * small_dt, (big_dt, small_dt)

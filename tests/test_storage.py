@@ -1,0 +1,149 @@
+"""storage: atomic replace (even under SIGKILL), the CRC journal line format, torn tails and corruption."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zlib
+
+import pytest
+
+from uavq_cli.errors import SessionCorrupt
+from uavq_cli.storage import (Journal, atomic_write_bytes, atomic_write_json, encode_record, iter_journal,
+                              read_journal, read_json, truncate_torn_tail)
+
+
+def test_atomic_write_replaces_and_leaves_no_temp_file(tmp_path):
+    p = tmp_path / "f.bin"
+    atomic_write_bytes(p, b"one")
+    atomic_write_bytes(p, b"two")
+    assert p.read_bytes() == b"two"
+    assert os.listdir(tmp_path) == ["f.bin"]
+
+
+def test_atomic_write_failure_keeps_old_file_and_removes_temp(tmp_path):
+    p = tmp_path / "state.json"
+    atomic_write_json(p, {"a": 1})
+    with pytest.raises(ValueError):
+        atomic_write_json(p, {"a": float("nan")})   # allow_nan=False: refused before anything replaces
+    with pytest.raises(TypeError):
+        atomic_write_bytes(p, "not bytes")           # fails inside the write
+    assert json.loads(p.read_text()) == {"a": 1}
+    assert os.listdir(tmp_path) == ["state.json"]
+
+
+def test_json_is_stable_and_diffable(tmp_path):
+    p = tmp_path / "x.json"
+    atomic_write_json(p, {"b": 1, "a": [1, 2]})
+    assert p.read_text() == '{\n  "a": [\n    1,\n    2\n  ],\n  "b": 1\n}\n'
+
+
+def test_atomic_write_survives_sigkill(tmp_path):
+    """A writer SIGKILLed at random moments never leaves a half-written file behind the name."""
+    target = tmp_path / "big.bin"
+    code = ("import sys; from pathlib import Path; from uavq_cli.storage import atomic_write_bytes\n"
+            "p = Path(sys.argv[1]); i = 0\n"
+            "atomic_write_bytes(p, b'a' * 2_000_000); print('ready', flush=True)\n"
+            "while True:\n"
+            "    i += 1; atomic_write_bytes(p, (b'ab'[i % 2:i % 2 + 1]) * 2_000_000)\n")
+    for delay in (0.01, 0.037, 0.08, 0.15):
+        proc = subprocess.Popen([sys.executable, "-c", code, str(target)], stdout=subprocess.PIPE)
+        assert proc.stdout.readline() == b"ready\n"
+        time.sleep(delay)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        data = target.read_bytes()
+        assert len(data) == 2_000_000 and data.count(data[:1]) == len(data), "half-written file"
+        for leftover in tmp_path.glob(".big.bin.tmp-*"):  # a temp file may be left: never under the name
+            leftover.unlink()
+
+
+def test_journal_line_format(tmp_path):
+    rec = {"t": "step", "q": -0.1, "s": [1, 2]}
+    line = encode_record(rec)
+    text = json.dumps(rec, separators=(",", ":"))
+    assert line == b"%08x %s\n" % (zlib.crc32(text.encode()), text.encode())
+    assert line[8:9] == b" " and line.endswith(b"\n") and b"\n" not in line[:-1]
+    with pytest.raises(ValueError):
+        encode_record({"q": float("inf")})
+
+
+def _journal(tmp_path, n=5):
+    p = tmp_path / "journal.jsonl"
+    j = Journal(p)
+    for i in range(n):
+        j.append({"t": "step", "i": i, "q": i / 3})
+    j.close()
+    return p
+
+
+def test_journal_round_trip_and_offsets(tmp_path):
+    p = _journal(tmp_path)
+    tail = read_journal(p)
+    assert [r["i"] for r in tail.records] == [0, 1, 2, 3, 4]
+    assert tail.records[1]["q"] == 1 / 3          # exact floats
+    assert tail.end_offset == p.stat().st_size and tail.torn is None
+    lines = p.read_bytes().splitlines(keepends=True)
+    off = len(lines[0]) + len(lines[1])
+    part = read_journal(p, off, 3)
+    assert [r["i"] for r in part.records] == [2, 3, 4] and part.first_line_no == 3
+    assert list(iter_journal(p)) == tail.records
+
+
+def test_journal_append_reopens_at_the_end(tmp_path):
+    p = _journal(tmp_path, 2)
+    j = Journal(p)
+    j.append({"i": 9})
+    j.close()
+    j.close()  # safe twice
+    assert [r["i"] for r in read_journal(p).records] == [0, 1, 9]
+
+
+@pytest.mark.parametrize("tail", [b"0123abcd {\"t\":\"st", b"garbage", b"7", b"deadbeef {\"i\":1}\n",
+                                  b"\x00\x00\x00\x00"])
+def test_torn_last_line_is_reported_not_fatal(tmp_path, tail):
+    p = _journal(tmp_path, 3)
+    good = p.stat().st_size
+    with open(p, "ab") as fh:
+        fh.write(tail)
+    t = read_journal(p)
+    assert len(t.records) == 3 and t.torn == tail and t.end_offset == good
+    truncate_torn_tail(p, t.end_offset)
+    assert p.stat().st_size == good and read_journal(p).torn is None
+
+
+def test_corrupt_middle_line_names_file_and_line(tmp_path):
+    p = _journal(tmp_path, 5)
+    lines = p.read_bytes().splitlines(keepends=True)
+    lines[2] = lines[2].replace(b'"i":2', b'"i":7')   # same length, wrong checksum
+    p.write_bytes(b"".join(lines))
+    with pytest.raises(SessionCorrupt, match=r"journal\.jsonl: line 3 fails its checksum"):
+        read_journal(p)
+    off = len(lines[0]) + len(lines[1])
+    with pytest.raises(SessionCorrupt, match="line 3 "):
+        read_journal(p, off, 3)    # numbering continues from the snapshot's record count
+    # past the snapshot's offset, lines before it are not re-read
+    assert [r["i"] for r in read_journal(p, off + len(lines[2]), 4).records] == [3, 4]
+
+
+def test_journal_missing_or_shorter_than_the_snapshot(tmp_path):
+    with pytest.raises(SessionCorrupt, match="missing"):
+        read_journal(tmp_path / "journal.jsonl")
+    p = _journal(tmp_path, 2)
+    with pytest.raises(SessionCorrupt, match="was truncated"):
+        read_journal(p, p.stat().st_size + 1)
+
+
+@pytest.mark.parametrize("content,why", [(None, "missing"), ("", "empty"), ("  \n", "empty"),
+                                         ("{\"a\": ", "not valid JSON"), ("[1, 2]", "expected a JSON object, found list"),
+                                         ("3", "found int")])
+def test_read_json_errors_are_one_line(tmp_path, content, why):
+    p = tmp_path / "state.json"
+    if content is not None:
+        p.write_text(content)
+    with pytest.raises(SessionCorrupt) as info:
+        read_json(p)
+    msg = str(info.value)
+    assert why in msg and str(p) in msg and "\n" not in msg
