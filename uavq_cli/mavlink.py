@@ -469,6 +469,23 @@ class MavlinkBackend:
             self._lost(exc)
         except _Fault as exc:
             self._abort(exc.reason, str(exc))
+        except BackendError:
+            self._make_safe()
+            raise
+
+    def _make_safe(self) -> None:
+        """After a refusal during begin: disarm a vehicle left armed on the ground, land a flying one."""
+        if self.conn is None or not self.tel.armed or self.tel.ned_m is None:
+            return
+        try:
+            if self._altitude_m() <= ON_GROUND_M:
+                self._streaming = False
+                self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "disarming", 0.0)
+                self._wait(lambda: not self.tel.armed, "the disarm", wall_s=self.m.command_timeout_s, fail=False)
+            else:
+                self._land_and_wait()
+        except (_LinkLost, BackendError, KeyboardInterrupt):
+            pass
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
         if self.conn is None or not self._airborne:

@@ -133,3 +133,12 @@ def _shrink(v: float, clipped: float) -> float:
     if v == 0.0 or (clipped > 0.0) != (v > 0.0):
         return 0.0
     return math.copysign(min(abs(v), abs(clipped)), v)
+
+
+def mapping_summary(cfg) -> str:
+    """One line describing where the grid sits in local NED (for ``status``)."""
+    r = room_from_config(cfg)
+    n1, e1, d = r.cell_to_ned((1, 1))
+    nw, ew, _ = r.cell_to_ned((r.width, r.height))
+    return (f"cell 1,1 at N {n1:.2f} E {e1:.2f} m, cell {r.width},{r.height} at N {nw:.2f} E {ew:.2f} m, "
+            f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, flown at down {d:g} m")

@@ -1,0 +1,110 @@
+"""Run ``uavq_cli.mavsim`` as a real subprocess on 127.0.0.1 for the MAVLink tests.
+
+The simulator binds port 0 itself and prints the port it got, so no port is guessed or raced for.
+Every vehicle started through :class:`Fleet` is terminated (then killed) in teardown.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+SPEEDUP = 20.0
+
+
+class SimVehicle:
+    """One mavsim process. ``url`` is what the backend connects to."""
+
+    def __init__(self, workdir: Path, index: int, *flags: str, firmware: str = "ardupilot",
+                 transport: str = "tcp", speedup: float = SPEEDUP):
+        self.events_path = workdir / f"vehicle{index}-events.jsonl"
+        self.stderr_path = workdir / f"vehicle{index}-stderr.txt"
+        argv = [sys.executable, "-m", "uavq_cli.mavsim", "--listen", f"{transport}:127.0.0.1:0",
+                "--firmware", firmware, "--speedup", str(speedup), "--events", str(self.events_path),
+                *[str(f) for f in flags]]
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+        with open(self.stderr_path, "w") as err:
+            self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, cwd=REPO, env=env)
+        ready, _, _ = select.select([self.proc.stdout], [], [], 10.0)
+        line = self.proc.stdout.readline() if ready else ""
+        if "listening on" not in line:
+            self.stop()
+            raise RuntimeError(f"mavsim did not start: {line!r} {self.stderr_path.read_text()}")
+        kind, host, port = line.split()[-1].split(":")
+        self.port = int(port)
+        self.url = f"tcp:{host}:{port}" if kind == "tcp" else f"udpout:{host}:{port}"
+
+    def events(self) -> list[dict]:
+        if not self.events_path.exists():
+            return []
+        return [json.loads(ln) for ln in self.events_path.read_text().splitlines() if ln.strip()]
+
+    def names(self) -> list[str]:
+        return [e["event"] for e in self.events()]
+
+    def final_state(self) -> dict:
+        """Stop the vehicle (SIGTERM) and return the state its ``exit`` event recorded."""
+        self.stop()
+        exits = [e for e in self.events() if e["event"] == "exit"]
+        assert exits, f"mavsim wrote no exit event: {self.stderr_path.read_text()}"
+        return exits[-1]["state"]
+
+    def wait_for_event(self, name: str, timeout_s: float = 5.0) -> dict | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for e in self.events():
+                if e["event"] == name:
+                    return e
+            time.sleep(0.02)
+        return None
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(5)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.proc.stdout:
+            self.proc.stdout.close()
+
+
+class Fleet:
+    """Starts vehicles for one test and stops every one of them afterwards."""
+
+    def __init__(self, workdir: Path):
+        self.workdir = workdir
+        self.vehicles: list[SimVehicle] = []
+
+    def start(self, *flags: str, **kw) -> SimVehicle:
+        v = SimVehicle(self.workdir, len(self.vehicles), *flags, **kw)
+        self.vehicles.append(v)
+        return v
+
+    def stop_all(self) -> None:
+        for v in self.vehicles:
+            v.stop()
+
+
+# A small room keeps episodes short; timeouts are tight so fault tests end quickly.
+TEST_MAVLINK = {"link_timeout_s": 1.0, "heartbeat_timeout_s": 5.0, "command_timeout_s": 3.0,
+                "position_timeout_s": 5.0, "prearm_timeout_s": 3.0}
+
+
+def room_config(**mavlink) -> dict:
+    return {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]},
+            "backend": "mavlink", "mavlink": {**TEST_MAVLINK, **mavlink}}

@@ -1,0 +1,319 @@
+"""The MAVLink backend against real mavsim processes on 127.0.0.1 (real MAVLink 2 bytes, TCP and UDP).
+
+Each test is bounded: the vehicle runs --speedup times faster than the wall clock, the backend's
+timeouts are short (mavlink_helpers.TEST_MAVLINK) and every vehicle is stopped in teardown.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from mavlink_helpers import REPO, Fleet, room_config
+from uavq_cli.config import build_config
+from uavq_cli.errors import BackendError, MoveFailed
+from uavq_cli.mavlink import MavlinkBackend, mode_name, parse_connect, px4_custom_mode
+from uavq_cli.session import create_session, open_for_training, open_session
+from uavq_cli.training import TrainingInterrupted, train
+
+FIRMWARES = ("ardupilot", "px4")
+TEST_BOUND_S = 45  # every test here is cut off (SIGALRM) after this much wall time
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    def _too_long(signum, frame):
+        raise TimeoutError(f"test exceeded {TEST_BOUND_S} s")
+
+    old = signal.signal(signal.SIGALRM, _too_long)
+    signal.alarm(TEST_BOUND_S)
+    f = Fleet(tmp_path)
+    try:
+        yield f
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+        f.stop_all()
+
+
+def backend(cfg_dict: dict, url: str) -> MavlinkBackend:
+    return MavlinkBackend(build_config(cfg_dict), url)
+
+
+def session(tmp_path, **mavlink):
+    root = tmp_path / "sessions"
+    create_session(root, "s", build_config(room_config(**mavlink)))
+    return root
+
+
+def landed_and_disarmed(vehicle) -> dict:
+    state = vehicle.final_state()
+    assert not state["armed"], state
+    assert state["d_m"] == 0.0, state
+    assert state["bad_setpoints"] == 0, state
+    return state
+
+
+# ---------------------------------------------------------------- pure pieces
+def test_mode_names_and_urls():
+    assert mode_name("ArduPilot", 4) == "GUIDED" and mode_name("ArduPilot", 9) == "LAND"
+    assert mode_name("PX4", px4_custom_mode(6)) == "OFFBOARD"
+    assert mode_name("PX4", px4_custom_mode(4, 6)) == "AUTO.LAND"
+    assert parse_connect("tcp:127.0.0.1:5760") == ("tcp:127.0.0.1:5760", 115200)
+    assert parse_connect("/dev/ttyACM0:921600") == ("/dev/ttyACM0", 921600)
+    assert parse_connect("/dev/ttyUSB0,57600") == ("/dev/ttyUSB0", 57600)
+
+
+def test_sim_path_does_not_import_pymavlink():
+    code = ("import sys, uavq_cli.backends, uavq_cli.training, uavq_cli.room, uavq_cli.cli_drone;"
+            "assert 'pymavlink' not in sys.modules, 'pymavlink imported'")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=30)
+
+
+def test_mavsim_help_and_sigterm(fleet):
+    out = subprocess.run([sys.executable, "-m", "uavq_cli.mavsim", "--help"], cwd=REPO, capture_output=True,
+                         text=True, timeout=30)
+    assert out.returncode == 0 and "--drop-link-after-s" in out.stdout
+    v = fleet.start()
+    v.proc.send_signal(signal.SIGTERM)
+    assert v.proc.wait(5) == 0
+    assert v.names()[-1] == "exit"
+
+
+# ---------------------------------------------------------------- whole flights
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
+    v = fleet.start(firmware=firmware)
+    root = session(tmp_path)
+    infos = []
+    with open_for_training(root, "s") as s:
+        b = MavlinkBackend(s.config, v.url)
+        result = train(s, b, episodes=1, on_event=lambda kind, data: infos.append(data.get("text")))
+    assert result.episodes_finished == [1]
+    s = open_session(root, "s")
+    assert s.episode == 2 and s.total_steps == result.steps >= 3
+    s.close()
+    state = landed_and_disarmed(v)
+    # landed on the goal cell (3, 2): grid x = east 2 m, grid y = north 1 m with heading 90
+    assert abs(state["e_m"] - 2.0) < 0.4 and abs(state["n_m"] - 1.0) < 0.4, state
+    names = v.names()
+    assert "arm" in names and "disarm" in names and "takeoff_aborted" not in names
+    if firmware == "ardupilot":
+        assert "takeoff" in names  # NAV_TAKEOFF, then GUIDED velocity control
+    else:
+        assert "takeoff" not in names  # PX4: an OFFBOARD climb
+        modes = [e["mode"] for e in v.events() if e["event"] == "mode"]
+        assert modes[:1] == ["OFFBOARD"] and "AUTO.LAND" in modes
+    assert "setpoint_timeout" not in names and "offboard_lost" not in names
+    assert any(t and "armed" in t for t in infos)
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, firmware):
+    root = session(tmp_path)
+    v1 = fleet.start("--battery-low-after-s", "12", firmware=firmware)
+    with open_for_training(root, "s") as s:
+        with pytest.raises(TrainingInterrupted) as ei:
+            train(s, MavlinkBackend(s.config, v1.url), episodes=1)
+    assert ei.value.reason == "low_battery"
+    assert "swap the battery" in str(ei.value).lower() and "train-episode" in str(ei.value)
+    landed_and_disarmed(v1)
+    assert "land" in v1.names()
+    s = open_session(root, "s")
+    paused_cell, paused_k, episode = s.cell, s.k, s.episode
+    s.close()
+    assert episode == 1 and paused_k >= 1
+    # a fresh vehicle (new battery, new process) standing on the take-off pad
+    v2 = fleet.start("--start-n", "-0.3", "--start-e", "-0.2", firmware=firmware)
+    with open_for_training(root, "s") as s:
+        first = {}
+
+        def on_event(kind, data):
+            if kind == "step" and not first:
+                first.update(data["record"])
+
+        result = train(s, MavlinkBackend(s.config, v2.url), episodes=1, on_event=on_event)
+    assert result.episodes_finished == [1]
+    assert first["episode"] == 1 and first["k"] == paused_k and tuple(first["s"]) == paused_cell
+    landed_and_disarmed(v2)
+
+
+def test_no_land_leaves_it_hovering_and_the_next_command_takes_over(tmp_path, fleet):
+    v = fleet.start(firmware="px4")
+    cfg = room_config()
+    b = backend(cfg, v.url)
+    b.begin((1, 1), None)
+    b.fly_move((2, 1), (1, 0))
+    b.end(land=False)
+    b.close()
+    b2 = backend(cfg, v.url)
+    infos = []
+    b2.begin((2, 1), None, infos.append)
+    assert any("taking over" in i for i in infos), infos
+    b2.fly_move((3, 1), (1, 1))
+    b2.end(land=True)
+    b2.close()
+    names = v.names()
+    assert names.count("arm") == 1 and "AUTO.LOITER" in [e.get("mode") for e in v.events()]
+    landed_and_disarmed(v)
+
+
+def test_udp_link_and_preflight_report(fleet):
+    v = fleet.start("--battery-pct", "80", transport="udp")
+    b = backend(room_config(), v.url)
+    try:
+        rep = b.preflight()
+    finally:
+        b.close()
+    assert rep["firmware"] == "ArduPilot" and rep["version"] == "4.5.7" and rep["mode"] == "STABILIZE"
+    assert rep["armed"] is False and rep["battery_pct"] == 80 and rep["nearest_cell"] == [1, 1]
+    assert rep["ready"] is True, rep["problems"]
+    assert "armed" not in v.names()
+
+
+def test_vehicle_clock_drives_the_pid(fleet):
+    """The same move takes the same vehicle time whatever the speed-up."""
+    times = []
+    for speedup in (5.0, 25.0):
+        v = fleet.start(speedup=speedup)
+        b = backend(room_config(), v.url)
+        b.begin((1, 1), None)
+        times.append(b.fly_move((2, 1), (1, 0)).flight_time_s)
+        b.end()
+        b.close()
+    assert abs(times[0] - times[1]) < 0.25 * times[0], times
+
+
+# ---------------------------------------------------------------- faults
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_fence_breach_lands_and_commits_nothing(tmp_path, fleet, firmware):
+    root = session(tmp_path)
+    v = fleet.start("--drift-after-s", "8", "--drift-mps", "3", firmware=firmware)
+    with open_for_training(root, "s") as s:
+        with pytest.raises(TrainingInterrupted) as ei:
+            train(s, MavlinkBackend(s.config, v.url), episodes=1)
+        k_committed = s.k
+    assert ei.value.reason == "fence" and "geofence" in str(ei.value)
+    s = open_session(root, "s")
+    assert s.k == k_committed and s.total_steps == k_committed
+    s.close()
+    assert "land" in v.names()
+    state = v.final_state()
+    assert not state["armed"] and state["d_m"] == 0.0
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_link_drop_mid_move_abandons_it_within_seconds(tmp_path, fleet, firmware):
+    root = session(tmp_path)
+    v = fleet.start("--drop-link-after-s", "10", firmware=firmware, transport="udp")
+    with open_for_training(root, "s") as s:
+        t0 = time.monotonic()
+        with pytest.raises(TrainingInterrupted) as ei:
+            train(s, MavlinkBackend(s.config, v.url), episodes=1)
+        k_before = s.k
+    elapsed_s = time.monotonic() - t0
+    assert ei.value.reason == "link_lost" and "not committed" in str(ei.value)
+    s = open_session(root, "s")
+    assert s.k == k_before
+    s.close()
+    assert elapsed_s < 15
+    # the autopilot's own GCS failsafe lands it
+    assert v.wait_for_event("disarm", 5.0) is not None
+    assert [e["why"] for e in v.events() if e["event"] == "land"] == ["gcs_failsafe"]
+
+
+def test_vehicle_process_killed_mid_move_is_a_lost_link(fleet):
+    v = fleet.start()
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None)
+    threading.Timer(0.15, v.kill).start()
+    t0 = time.monotonic()
+    with pytest.raises(MoveFailed) as ei:
+        b.fly_move((2, 1), (1, 0))
+        b.fly_move((3, 1), (1, 1))
+    b.close()
+    assert ei.value.reason == "link_lost" and not ei.value.safe
+    assert time.monotonic() - t0 < 5
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_ctrl_c_mid_move_lands_and_commits_nothing(tmp_path, fleet, firmware):
+    root = session(tmp_path)
+    v = fleet.start(firmware=firmware)
+    with open_for_training(root, "s") as s:
+        b = MavlinkBackend(s.config, v.url)
+        b.begin(s.cell, None)
+        timer = threading.Timer(0.15, lambda: os.kill(os.getpid(), signal.SIGINT))
+        timer.start()
+        with pytest.raises(TrainingInterrupted) as ei:
+            train(s, b, episodes=1)
+        timer.join()
+        k_before = s.k
+    assert ei.value.reason == "interrupted"
+    assert "landed" in str(ei.value)
+    s = open_session(root, "s")
+    assert s.k == k_before
+    s.close()
+    landed_and_disarmed(v)
+
+
+def test_refused_arm_is_a_clear_error_with_the_prearm_text(fleet):
+    v = fleet.start("--refuse-arm", "Throttle too high")
+    b = backend(room_config(prearm_timeout_s=0.5), v.url)
+    infos = []
+    with pytest.raises(BackendError) as ei:
+        b.begin((1, 1), None, infos.append)
+    b.close()
+    assert "arming refused" in str(ei.value) and "PreArm: Throttle too high" in str(ei.value)
+    assert any("PreArm" in i for i in infos)
+    assert "arm" not in v.names()
+
+
+@pytest.mark.parametrize("flag,what", [("--refuse-mode", "mode change to GUIDED"),
+                                       ("--refuse-takeoff", "takeoff refused")])
+def test_refused_mode_or_takeoff_is_a_clear_error(fleet, flag, what):
+    v = fleet.start(flag)
+    b = backend(room_config(), v.url)
+    t0 = time.monotonic()
+    with pytest.raises(BackendError) as ei:
+        b.begin((1, 1), None)
+    b.close()
+    assert what in str(ei.value) and time.monotonic() - t0 < 5
+    assert not v.final_state()["armed"]
+
+
+def test_low_battery_at_preflight_refuses_to_fly(fleet):
+    v = fleet.start("--battery-pct", "20")
+    b = backend(room_config(), v.url)
+    with pytest.raises(BackendError) as ei:
+        b.begin((1, 1), None)
+    b.close()
+    assert "20% is below the 25% minimum" in str(ei.value)
+    assert "arm" not in v.names()
+
+
+def test_no_heartbeat_names_the_address():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))  # a port nobody answers on
+        url = f"udpout:127.0.0.1:{sock.getsockname()[1]}"
+        b = backend(room_config(heartbeat_timeout_s=0.5), url)
+        with pytest.raises(BackendError) as ei:
+            b.begin((1, 1), None)
+        b.close()
+    assert f"no autopilot HEARTBEAT from {url} within 0.5 s" in str(ei.value)
+
+
+def test_position_estimate_wait_reports_and_times_out(fleet):
+    v = fleet.start("--position-delay-s", "1000", speedup=1.0)
+    b = backend(room_config(position_timeout_s=1.0), v.url)
+    with pytest.raises(BackendError) as ei:
+        b.begin((1, 1), None)
+    b.close()
+    assert "local position estimate" in str(ei.value)

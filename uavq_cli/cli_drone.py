@@ -1,0 +1,81 @@
+"""``uavq preflight NAME``: connect to the session's drone and report, without flying.
+
+pymavlink is imported inside the command only, so registering this command costs the sim path nothing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .cli_common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
+from .errors import InvalidConfig
+
+
+def _fmt(v, unit: str = "", digits: int = 2) -> str:
+    if v is None:
+        return "unknown"
+    return f"{v:.{digits}f}{unit}" if isinstance(v, float) else f"{v}{unit}"
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    @handle_errors
+    def preflight(name: str = typer.Argument(..., help="Session name."),
+                  connect: Optional[str] = typer.Option(
+                      None, "--connect", help="MAVLink URL (tcp:HOST:PORT, udpin:0.0.0.0:14550, udpout:HOST:PORT, "
+                                              "/dev/ttyACM0:57600) [default: the session's]"),
+                  wait_s: float = typer.Option(3.0, "--wait", min=0.1, max=600,
+                                               help="Seconds to wait for position and battery telemetry."),
+                  json_out: bool = JsonOption,
+                  sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+        """Connect to the drone and report link, firmware, mode, armed state, position estimate and battery,
+        without flying. Exits 1 when something would stop a flight."""
+        from .session import open_session
+
+        s = open_session(sessions_root(sessions_dir), name)
+        try:
+            cfg = s.config
+        finally:
+            close = getattr(s, "close", None)
+            if close:
+                close()
+        url = connect or cfg.mavlink.connect
+        if not url:
+            raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
+        from .mavlink import MavlinkBackend  # pymavlink only now
+
+        backend = MavlinkBackend(cfg, url)
+        try:
+            report = backend.preflight(on_info=None if json_out else
+                                       (lambda text: err_console.print(f"[dim]{text}[/]", markup=True)),
+                                       wait_s=wait_s)
+        finally:
+            backend.close()
+        if json_out:
+            print_json(report)
+        else:
+            from rich.table import Table
+
+            t = Table.grid(padding=(0, 2))
+            t.add_column(style="bold")
+            t.add_column()
+            t.add_row("link", f"{report['link']} (system {report['system_id']})")
+            t.add_row("firmware", f"{report['firmware']} {report['version'] or '(version unknown)'}")
+            t.add_row("mode", f"{report['mode']}, {'ARMED' if report['armed'] else 'disarmed'}")
+            pos = report["position_ned_m"]
+            t.add_row("position", "no estimate" if pos is None else
+                      f"NED {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f} m, grid {report['position_grid_m'][0]:.2f} "
+                      f"{report['position_grid_m'][1]:.2f} m, nearest cell {report['nearest_cell'][0]},"
+                      f"{report['nearest_cell'][1]}")
+            t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
+            room = report["room"]
+            t.add_row("grid → room", f"cell 1,1 at NED {room['cell_1_1_ned_m']}, heading {room['heading_deg']:g}°, "
+                                     f"altitude {room['altitude_m']:g} m")
+            t.add_row("verdict", "[green]ready to fly[/]" if report["ready"] else
+                      "[red]not ready:[/] " + "; ".join(report["problems"]))
+            console.print(t)
+        if not report["ready"]:
+            raise typer.Exit(1)
