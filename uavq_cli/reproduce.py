@@ -234,12 +234,13 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
 
 
 def percentiles(values: np.ndarray) -> dict:
-    """``{median, p10, p90}`` of ``values`` (numpy's default linear interpolation); None for no values."""
+    """``{median, p10, p90}`` of ``values`` (numpy's default linear interpolation, rounded to 3 decimals);
+    None for no values."""
     v = np.asarray(values, dtype=np.float64)
     if v.size == 0:
         return {"median": None, "p10": None, "p90": None}
     p10, med, p90 = np.percentile(v, [10, 50, 90])
-    return {"median": float(med), "p10": float(p10), "p90": float(p90)}
+    return {"median": round(float(med), 3), "p10": round(float(p10), 3), "p90": round(float(p90), 3)}
 
 
 def summarize(runs: SeedRuns) -> dict:

@@ -77,7 +77,7 @@ def step_response(ctl: ControllerConfig, sim: SimConfig = SimConfig(), cell_size
     move = fly_sim_move(body, pid, target, ctl, math.radians(sim.yaw_deg), rng, sim.gust_std_mps,
                         sim.noise_std_m, max_time_s=duration_s)
     traj = np.asarray(move.trajectory, dtype=np.float64)
-    t = traj[:, 0] / 1000.0
+    t = np.round(traj[:, 0] / 1000.0 * ctl.rate_hz) / ctl.rate_hz  # undo the trajectory's whole-ms truncation
     x, y = traj[:, 1] / 1000.0, traj[:, 2] / 1000.0
     error = np.hypot(target[0] - x, target[1] - y)
     ux, uy = (target[0] - start[0]) / cell_size_m, (target[1] - start[1]) / cell_size_m
