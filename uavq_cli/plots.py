@@ -290,7 +290,11 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
                                      last_ep))
     xy = np.concatenate([m[0][:, 1:3] / 1000.0 for _r, m in last]) if last else np.zeros((0, 2))
     cells = ([tuple(last[0][0]["s"])] + [tuple(r["s2"]) for r, _m in last]) if last else []
-    paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / "trajectory_last_episode.png", last_ep))
+    in_progress = last_ep is not None and last_ep not in {int(e["episode"]) for e in episodes}
+    title = (f"Trajectory of the UAV, episode {last_ep} ({len(last)} steps"
+             f"{', in progress' if in_progress else ''})") if last_ep is not None else None
+    paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / "trajectory_last_episode.png", last_ep,
+                                 title=title))
     paths.append(plot_values(np.asarray(session.q), grid, out_dir / "state_values.png"))
     policy = _policy_flight(session)
     if isinstance(policy, str):
