@@ -1,0 +1,104 @@
+"""`uavq` itself over MAVLink, as a user runs it: real CLI subprocesses against real mavsim processes."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+
+from conftest import subprocess_env, uavq_argv
+from mavlink_helpers import Fleet
+from uavq_cli.session import open_session
+
+TEST_BOUND_S = 60
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    def _too_long(signum, frame):
+        raise TimeoutError(f"test exceeded {TEST_BOUND_S} s")
+
+    old = signal.signal(signal.SIGALRM, _too_long)
+    signal.alarm(TEST_BOUND_S)
+    f = Fleet(tmp_path)
+    try:
+        yield f
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+        f.stop_all()
+
+
+def uavq(root, *args, timeout=40):
+    return subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def init(root, url, firmware_extra=()):
+    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", url,
+             *firmware_extra)
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+def test_train_episode_battery_swap_and_preflight_through_the_cli(root, fleet, firmware):
+    v1 = fleet.start("--battery-low-after-s", "12", firmware=firmware)
+    init(root, v1.url)
+
+    r = uavq(root, "preflight", "s", "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["ready"] and rep["firmware"] == ("PX4" if firmware == "px4" else "ArduPilot")
+
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in r.stderr
+    assert "swap the battery" in errors[0].lower() and "uavq train-episode s" in errors[0]
+    assert not v1.final_state()["armed"]
+    s = open_session(root, "s")
+    k, cell = s.k, s.cell
+    s.close()
+    assert k >= 1
+
+    # new battery = a new vehicle process somewhere else on the floor; --connect overrides the session's URL
+    v2 = fleet.start("--start-n", "0.4", "--start-e", "-0.3", firmware=firmware)
+    r = uavq(root, "train-episode", "s", "--quiet", "--connect", v2.url)
+    assert r.returncode == 0, r.stderr
+    assert f"resuming episode 1 at step {k} from cell {cell[0]},{cell[1]}" in r.stderr
+    assert "repositioning" in r.stderr
+    s = open_session(root, "s")
+    assert len(s.episodes) == 1 and s.episode == 2
+    s.close()
+    state = v2.final_state()
+    assert not state["armed"] and state["d_m"] == 0.0
+
+    r = uavq(root, "status", "s")
+    assert r.returncode == 0 and "cell 1,1 at N 0.00 E 0.00" in r.stdout
+
+
+def test_ctrl_c_lands_and_exits_130(root, fleet):
+    v = fleet.start(speedup=5.0)
+    init(root, v.url)
+    p = subprocess.Popen(uavq_argv("train-episode", "s", "--quiet"), env=subprocess_env(root),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert v.wait_for_event("takeoff_done", 20) is not None
+    time.sleep(0.5)  # into the first moves
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    assert "interrupted" in err
+    state = v.final_state()
+    assert not state["armed"] and state["d_m"] == 0.0
+
+
+def test_preflight_without_a_vehicle_is_one_line(root):
+    r = uavq(root, "init", "s", "--backend", "mavlink", "--connect", "tcp:127.0.0.1:9")
+    assert r.returncode == 0
+    r = uavq(root, "preflight", "s")
+    assert r.returncode == 1
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: cannot open MAVLink link tcp:127.0.0.1:9")
