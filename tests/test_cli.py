@@ -1,0 +1,231 @@
+"""The CLI through typer.testing.CliRunner: every command's happy path, --json contracts, exact floats in
+show-q, the battery budget, and every bad input refused with exit code 2 and one line."""
+
+import csv
+import io
+import json
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, load
+
+from uavq_cli.grid import ACTION_NAMES
+
+STATUS_KEYS = {"episodes_completed", "episode_steps", "total_steps", "in_progress", "converged",
+               "converged_at_episode", "shortest_path_steps"}
+
+
+def _json(result):
+    assert result.exit_code == 0, (result.exit_code, result.output)
+    return json.loads(result.stdout)
+
+
+def _q_file(root, name="s"):
+    st = json.loads((root / name / "state.json").read_text())
+    return np.load(root / name / st["q_file"], allow_pickle=False)
+
+
+def test_init_and_status_of_a_new_session(cli, root):
+    r = cli("init", "s")
+    assert r.exit_code == 0, r.output
+    assert "created session s" in r.stdout and (root / "s" / "config.json").exists()
+    d = _json(cli("status", "s", "--json"))
+    assert STATUS_KEYS <= set(d)
+    assert (d["episodes_completed"], d["episode_steps"], d["total_steps"], d["in_progress"]) == (0, [], 0, None)
+    assert (d["converged"], d["converged_at_episode"], d["shortest_path_steps"]) == (False, None, 8)
+    assert d["grid"] == {"width": 5, "height": 5, "start": [1, 1], "goal": [5, 5], "obstacles": []}
+    assert (d["alpha"], d["gamma"], d["epsilon"], d["seed"]) == (0.1, 0.9, 0.5, 0)
+    human = cli("status", "s")
+    assert human.exit_code == 0 and "episodes done" in human.stdout and "not optimal yet" in human.stdout
+
+
+def test_init_options_reach_the_config(cli, root):
+    r = cli("init", "o", "--grid", "6x4", "--start", "2,1", "--goal", "6,4", "--obstacle", "3,3", "--obstacle",
+            "4,2", "--alpha", "0.2", "--gamma", "0.8", "--epsilon", "0.3", "--seed", "9", "--kp", "1.1",
+            "--ki", "0.1", "--kd", "0.5", "--radius", "0.25", "--dwell", "0.1", "--tau", "0.8", "--json")
+    d = _json(r)["config"]
+    assert d["grid"]["width"] == 6 and d["grid"]["height"] == 4 and d["grid"]["start"] == [2, 1]
+    assert d["grid"]["obstacles"] == [[3, 3], [4, 2]]
+    assert (d["learning"]["alpha"], d["learning"]["gamma"], d["learning"]["epsilon"], d["learning"]["seed"]) == \
+        (0.2, 0.8, 0.3, 9)
+    c = d["controller"]
+    assert (c["kp"], c["ki"], c["kd"], c["radius_m"], c["dwell_s"]) == (1.1, 0.1, 0.5, 0.25, 0.1)
+    assert d["sim"]["tau_s"] == 0.8
+    cfg = load(root, "o").config
+    assert cfg.grid.obstacles == ((3, 3), (4, 2)) and cfg.learning.seed == 9
+    assert _json(cli("status", "o", "--json"))["shortest_path_steps"] == load(root, "o").grid.shortest_path_steps()
+
+
+def test_train_episode_then_status(cli, root):
+    cli("init", "s", "--seed", "2")
+    r = cli("train-episode", "s", "--quiet")
+    assert r.exit_code == 0, r.output
+    assert "episode 1:" in r.stdout and "1 episodes done" in r.stdout
+    d = _json(cli("status", "s", "--json"))
+    assert d["episodes_completed"] == 1 and d["in_progress"] is None
+    assert d["total_steps"] == sum(d["episode_steps"]) == len((root / "s" / "journal.jsonl").read_bytes().splitlines())
+    r = cli("train-episode", "s", "--episodes", "3", "--json")
+    j = _json(r)
+    assert j["episodes_finished_this_run"] == [2, 3, 4] and j["stopped"] == "episodes"
+    assert j["episodes_completed"] == 4 and j["steps_this_run"] == sum(j["episode_steps"][1:])
+
+
+def test_max_steps_stops_mid_episode_and_continues(cli, root):
+    cli("init", "s", "--seed", "3")
+    r = cli("train-episode", "s", "--max-steps", "4", "--quiet")
+    assert r.exit_code == 0 and "stopped after 4 steps (--max-steps)" in r.stdout
+    d1 = _json(cli("status", "s", "--json"))
+    assert d1["in_progress"]["episode"] == 1 and d1["in_progress"]["steps"] == 4 and d1["total_steps"] == 4
+    r = cli("train-episode", "s", "--max-steps", "5", "--quiet")
+    assert r.exit_code == 0
+    assert "resuming episode 1 at step 4" in r.stderr
+    d2 = _json(cli("status", "s", "--json"))
+    assert d2["in_progress"]["episode"] == 1 and d2["in_progress"]["steps"] == 9 and d2["total_steps"] == 9
+    assert d2["episodes_completed"] == 0
+    j = _json(cli("train-episode", "s", "--json"))       # finish it: one episode, counted once
+    assert j["episodes_finished_this_run"] == [1] and j["episodes_completed"] == 1
+    assert j["episode_steps"] == [9 + j["steps_this_run"]]
+
+
+def test_show_q_formats_and_exact_floats(cli, root):
+    cli("init", "s", "--grid", "4x3", "--obstacle", "2,2")
+    cli("train-episode", "s", "-n", "3", "--quiet")
+    q = _q_file(root)
+    assert q.any()
+    d = _json(cli("show-q", "s", "--format", "json"))
+    assert d["actions"] == list(ACTION_NAMES) == ["North", "West", "South", "East"]
+    assert set(d["q"]) == {f"{x},{y}" for x in range(1, 5) for y in range(1, 4)}
+    for key, values in d["q"].items():
+        x, y = map(int, key.split(","))
+        assert values == q[x - 1, y - 1].tolist()       # exact, not approx
+    assert _json(cli("show-q", "s", "--json")) == d
+    r = cli("show-q", "s", "--format", "csv")
+    assert r.exit_code == 0
+    rows = list(csv.reader(io.StringIO(r.stdout)))
+    assert rows[0] == ["x", "y", *ACTION_NAMES] and len(rows) == 1 + 12
+    for row in rows[1:]:
+        x, y = int(row[0]), int(row[1])
+        assert [float(v) for v in row[2:]] == q[x - 1, y - 1].tolist()
+    for fmt in ("table", "policy"):
+        r = cli("show-q", "s", "--format", fmt)
+        assert r.exit_code == 0 and "greedy policy" in r.stdout
+    assert "North" in cli("show-q", "s").stdout           # the default table names the actions
+
+
+def test_list_and_version(cli, root):
+    assert _json(cli("list", "--json")) == {"sessions": []}
+    cli("init", "b")
+    cli("init", "a")
+    assert _json(cli("list", "--json")) == {"sessions": ["a", "b"]}
+    r = cli("--version")
+    assert r.exit_code == 0 and r.stdout.startswith("uavq ")
+
+
+def test_sessions_dir_option_beats_the_environment(cli, root, tmp_path):
+    other = tmp_path / "elsewhere"
+    assert cli("init", "x", "--sessions-dir", other).exit_code == 0
+    assert (other / "x" / "state.json").exists() and not (root / "x").exists()
+    assert _json(cli("status", "x", "--json", "--sessions-dir", other))["total_steps"] == 0
+    assert_one_line_error(cli("status", "x"), contains="no session 'x'")
+
+
+BAD_INIT = [
+    (["--grid", "0x5"], "--grid"),
+    (["--grid", "1x1"], "--grid"),
+    (["--grid", "abc"], "--grid"),
+    (["--grid", "5x"], "--grid"),
+    (["--goal", "6,5"], "outside"),
+    (["--goal", "0,1"], "outside"),
+    (["--start", "9,9"], "outside"),
+    (["--obstacle", "5,5"], "obstacle"),
+    (["--obstacle", "1,1"], "obstacle"),
+    (["--obstacle", "7,7"], "outside"),
+    (["--start", "5,5"], "same cell"),
+    (["--start", "2,2", "--goal", "2,2"], "same cell"),
+    (["--obstacle", "4,5", "--obstacle", "5,4"], "wall"),
+    (["--goal", "x,y"], "--goal"),
+    (["--alpha", "0"], "--alpha"),
+    (["--alpha", "1.5"], "--alpha"),
+    (["--alpha", "-0.1"], "--alpha"),
+    (["--gamma", "-0.1"], "--gamma"),
+    (["--gamma", "1.1"], "--gamma"),
+    (["--epsilon", "2"], "--epsilon"),
+    (["--epsilon", "-0.5"], "--epsilon"),
+    (["--kp", "-1"], "--kp"),
+    (["--ki", "-0.1"], "--ki"),
+    (["--kd", "-0.9"], "--kd"),
+    (["--radius", "-0.3"], "--radius"),
+    (["--radius", "0"], "--radius"),
+    (["--seed", "-1"], "--seed"),
+]
+
+
+@pytest.mark.parametrize("args,mention", BAD_INIT, ids=[" ".join(a) for a, _ in BAD_INIT])
+def test_bad_init_options_are_refused(cli, root, args, mention):
+    r = cli("init", "bad", *args)
+    assert_one_line_error(r, code=2, contains=mention)
+    assert not (root / "bad").exists()
+    assert [p.name for p in root.iterdir()] == []         # no half-made session or temp folder
+
+
+def test_existing_session_needs_force(cli, root):
+    cli("init", "s", "--seed", "1")
+    cli("train-episode", "s", "--quiet")
+    assert_one_line_error(cli("init", "s"), code=2, contains="--force")
+    assert load(root).total_steps > 0                     # untouched
+    r = cli("init", "s", "--force", "--seed", "4")
+    assert r.exit_code == 0
+    s = load(root)
+    assert s.total_steps == 0 and s.config.learning.seed == 4
+    assert sorted(p.name for p in root.iterdir()) == ["s"]
+
+
+@pytest.mark.parametrize("cmd", [["status", "ghost"], ["status", "ghost", "--json"], ["show-q", "ghost"],
+                                 ["train-episode", "ghost"], ["fly-policy", "ghost"], ["status", "../etc"]])
+def test_unknown_session_is_exit_2(cli, root, cmd):
+    assert_one_line_error(cli(*cmd), code=2)
+    assert not (root / "ghost").exists()
+
+
+def test_fly_policy_refuses_a_looping_policy(cli, root):
+    cli("init", "s")
+    line = assert_one_line_error(cli("fly-policy", "s"), code=None, contains="loops")
+    assert "train more episodes" in line
+    assert (root / "s" / "journal.jsonl").read_bytes() == b""
+
+
+def test_fly_policy_bad_from_text(cli, root):
+    cli("init", "s")
+    assert_one_line_error(cli("fly-policy", "s", "--from", "abc"), code=2, contains="--from")
+
+
+@pytest.mark.xfail(reason="BUG: fly-policy --from outside the grid / on an obstacle exits 1 (PolicyError), "
+                          "not 2 like every other bad option value", strict=True)
+@pytest.mark.parametrize("cell", ["9,9", "3,3"])
+def test_fly_policy_from_a_cell_not_in_the_grid_is_exit_2(cli, root, cell):
+    cli("init", "s", "--obstacle", "3,3")
+    assert_one_line_error(cli("fly-policy", "s", "--from", cell), code=2, contains="--from")
+
+
+def test_fly_policy_from_a_cell_not_in_the_grid_is_refused(cli, root):
+    cli("init", "s", "--obstacle", "3,3")
+    for cell in ("9,9", "3,3", "0,1"):
+        assert_one_line_error(cli("fly-policy", "s", "--from", cell), code=None, contains=f"--from {cell}")
+
+
+def test_smoke_default_session_converges_and_flies_8_steps(cli, root):
+    """The README's demo in small: a default 5x5 session, seed 0, 80 episodes on the simulator."""
+    assert cli("init", "demo", "--seed", "0").exit_code == 0
+    r = cli("train-episode", "demo", "--episodes", "80", "--quiet")
+    assert r.exit_code == 0, r.output
+    d = _json(cli("status", "demo", "--json"))
+    assert d["episodes_completed"] == 80 and d["converged"] is True
+    assert d["converged_at_episode"] is not None and 1 <= d["converged_at_episode"] <= 80
+    assert d["shortest_path_steps"] == 8
+    assert 10 <= d["episode_steps"][0] <= 300                  # first episodes take tens of steps or more
+    f = _json(cli("fly-policy", "demo", "--json"))
+    assert f["steps"] == 8 and f["optimal"] is True and f["path"][0] == [1, 1] and f["path"][-1] == [5, 5]
+    assert set(f["actions"]) <= {"North", "East"} and len(f["flight_times_s"]) == 8
+    human = cli("fly-policy", "demo", "--from", "3,3")
+    assert human.exit_code == 0 and "4 steps (shortest 4)" in human.stdout
+    assert _json(cli("status", "demo", "--json"))["total_steps"] == d["total_steps"]  # flying learns nothing
