@@ -18,6 +18,8 @@ from .errors import UavqError
 from .grid import MOVES, Grid, cell_center_m
 
 DPI = 120
+MAX_OVERLAY_MOVES = 5000  # the all-moves panel draws at most the latest this many
+MAX_DRAWN_CELLS = 400     # beyond this many cells, no per-cell circles, arrows or labels
 
 
 def _pyplot():
@@ -98,7 +100,8 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
     ax1.legend(loc="upper right")
 
     segs, t_max, e_max = [], 0.0, 0.0
-    for traj, target in moves:
+    shown = moves[-MAX_OVERLAY_MOVES:]
+    for traj, target in shown:
         t, err = _move_error(np.asarray(traj, dtype=np.float64), target)
         if len(t):
             segs.append(np.column_stack([t, err]))
@@ -108,7 +111,9 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
     ax2.axhline(radius_m, color="#e45756", ls="--", lw=1.2, label=f"arrival radius d = {radius_m:g} m")
     ax2.set_xlim(0, max(t_max, 1e-3) * 1.02)
     ax2.set_ylim(0, max(e_max, radius_m) * 1.3)
-    ax2.set_title(f"Distance error of every flown move ({len(segs)} moves), from each move's start")
+    which = (f"every flown move ({len(segs)} moves)" if len(shown) == len(moves)
+             else f"the last {len(segs)} of {len(moves)} flown moves")
+    ax2.set_title(f"Distance error of {which}, from each move's start")
     ax2.set_xlabel("time since the move started (s)")
     ax2.set_ylabel("distance error (m)")
     ax2.grid(alpha=0.3)
@@ -120,7 +125,11 @@ def _draw_grid(ax, grid: Grid, cell_size_m: float, radius_m: float | None) -> No
     """Cell circles of radius d (the paper's discrete states), obstacles, start S and goal G."""
     from matplotlib.patches import Circle, Rectangle
 
-    for x in range(1, grid.width + 1):
+    if grid.width * grid.height > MAX_DRAWN_CELLS:  # a big room: obstacles as squares, no per-cell circles
+        if grid.obstacles:
+            o = np.array([cell_center_m(c, cell_size_m) for c in grid.obstacles])
+            ax.scatter(o[:, 0], o[:, 1], marker="s", s=4, color="0.25", zorder=1)
+    for x in (range(1, grid.width + 1) if grid.width * grid.height <= MAX_DRAWN_CELLS else ()):
         for y in range(1, grid.height + 1):
             cx, cy = cell_center_m((x, y), cell_size_m)
             if (x, y) in grid.obstacles:
@@ -181,7 +190,7 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
     fig.colorbar(im, ax=ax, label=r"$V(s) = \max_a Q(s, a)$  (reward units)")
     for ox, oy in grid.obstacles:
         ax.add_patch(Rectangle((ox - 0.5, oy - 0.5), 1, 1, facecolor="0.25", edgecolor="0.1", hatch="//"))
-    big = grid.width * grid.height > 400
+    big = grid.width * grid.height > MAX_DRAWN_CELLS
     if not big:
         for x in range(1, grid.width + 1):
             for y in range(1, grid.height + 1):

@@ -51,6 +51,8 @@ def _max4(a: np.ndarray) -> np.ndarray:
 class EpisodeTooLong(UavqError):
     """An episode did not reach the goal within the step limit (rewards or ε keep the UAV from it)."""
 
+    exit_code = 2
+
 
 @dataclass(frozen=True)
 class SeedRuns:
