@@ -1,0 +1,217 @@
+"""The kill-and-resume property, with real processes and real signals.
+
+A session trained with seed S by one uninterrupted ``uavq train-episode -n E`` ends exactly like one whose
+trainer is SIGKILLed again and again (during start-up, mid-training, at the very end) and resumed each time
+with ``train-episode -n <remaining>``: same Q-table bit for bit, byte-identical journal, same status.
+"""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from conftest import assert_same_state, load, make_session, state_of, subprocess_env, train_here, uavq_argv
+
+from uavq_cli.cli import status_data
+from uavq_cli.session import Session, open_for_training, open_session
+
+
+
+def _run(root, *args, check=True):
+    p = subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True, timeout=120)
+    if check:
+        assert p.returncode == 0, (args, p.returncode, p.stderr)
+    return p
+
+
+def _status(root, name):
+    s = open_session(root, name)
+    s.close()
+    d = status_data(s)
+    for k in ("session", "path", "warnings"):
+        d.pop(k)
+    return d
+
+
+def _line_ends(journal: bytes) -> list[int]:
+    ends, pos = [], 0
+    for line in journal.splitlines(keepends=True):
+        pos += len(line)
+        ends.append(pos)
+    return ends
+
+
+def _kill_when(proc, journal, size, extra_s, timeout=60.0):
+    """SIGKILL ``proc`` once ``journal`` has reached ``size`` bytes (then ``extra_s`` later); False if it
+    exited first."""
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            if journal.stat().st_size >= size:
+                break
+        except FileNotFoundError:
+            pass
+        time.sleep(0.0005)
+    if extra_s:
+        time.sleep(extra_s)
+    if proc.poll() is not None:
+        return False
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return True
+
+
+# seed 0 over 45 episodes is 1148 steps: the kills straddle the periodic snapshot at step 1000
+@pytest.mark.parametrize("seed,episodes", [(0, 45), (7, 20)])
+def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episodes):
+    make_session(root, name="ref", learning={"seed": seed})
+    make_session(root, name="crash", learning={"seed": seed})
+    _run(root, "train-episode", "ref", "-n", episodes, "--quiet")
+    ref_journal = (root / "ref" / "journal.jsonl").read_bytes()
+    ends = _line_ends(ref_journal)
+    total = len(ends)
+    assert total > 300
+
+    rnd = random.Random(1000 + seed)
+    # the kill plan: one during start-up (a pure delay), several at random steps mid-training, one as the
+    # last step lands (the final checkpoint and exit), each with a small random extra delay
+    plan = [("delay", rnd.uniform(0.0, 0.1))]
+    seg = total // 5
+    plan += [("step", rnd.randint(i * seg + 1, (i + 1) * seg - 20)) for i in range(5)]
+    plan.append(("step", total))
+    journal = root / "crash" / "journal.jsonl"
+    outcomes = []
+    for kind, value in plan:
+        before = _status(root, "crash")
+        remaining = episodes - before["episodes_completed"]
+        if remaining == 0:
+            break
+        proc = subprocess.Popen(uavq_argv("train-episode", "crash", "-n", remaining, "--quiet"),
+                                env=subprocess_env(root), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        if kind == "delay":
+            time.sleep(value)
+            killed = proc.poll() is None
+            if killed:
+                os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+        else:
+            killed = _kill_when(proc, journal, ends[value - 1], rnd.uniform(0.0, 0.004))
+        err = proc.stderr.read().decode()
+        proc.stderr.close()
+        if not killed:
+            assert proc.returncode == 0, err
+        after = _status(root, "crash")
+        # after every kill: the session loads, is a prefix of the reference, and its lock is free
+        assert after["total_steps"] == len(journal.read_bytes().splitlines())
+        assert ref_journal.startswith(journal.read_bytes())
+        with open_for_training(root, "crash"):
+            pass
+        outcomes.append((kind, killed, before, after))
+
+    while True:  # resume until all E episodes are done
+        d = _status(root, "crash")
+        remaining = episodes - d["episodes_completed"]
+        if remaining == 0:
+            break
+        _run(root, "train-episode", "crash", "-n", remaining, "--quiet")
+
+    # the property: bit-identical Q-table, byte-identical history, same status
+    assert journal.read_bytes() == ref_journal
+    ref, crash = load(root, "ref"), load(root, "crash")
+    assert_same_state(state_of(crash), state_of(ref))
+    assert _status(root, "crash") == _status(root, "ref")
+    q_ref = json.loads(cli("show-q", "ref", "--format", "json").stdout)
+    q_crash = json.loads(cli("show-q", "crash", "--format", "json").stdout)
+    assert q_crash == q_ref and q_ref["q"]["4,5"] == ref.q[3, 4].tolist()
+    st = json.loads((root / "ref" / "state.json").read_text())
+    assert np.array_equal(np.load(root / "ref" / st["q_file"]), ref.q)
+    st = json.loads((root / "crash" / "state.json").read_text())
+    if st["journal_records"] == total:  # the last run checkpointed: its table file is the whole truth
+        assert np.array_equal(np.load(root / "crash" / st["q_file"]), ref.q)
+
+    # the kills really landed where they were meant to
+    startup = [o for o in outcomes if o[0] == "delay" and o[1] and o[3]["total_steps"] == o[2]["total_steps"]]
+    mid = [o for o in outcomes if o[1] and 0 < o[3]["total_steps"] - o[2]["total_steps"]
+           and (o[3]["in_progress"] is not None or 0 < o[3]["episodes_completed"] < episodes)]
+    assert startup, outcomes
+    assert len(mid) >= 3, [(o[0], o[1], o[3]["total_steps"]) for o in outcomes]
+    assert any(o[3]["in_progress"] is not None for o in mid)   # some kills stopped an episode half-way
+
+
+def test_ctrl_c_exits_130_with_one_line_and_the_session_loads(root):
+    make_session(root, learning={"seed": 3})
+    journal = root / "s" / "journal.jsonl"
+    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while journal.stat().st_size < 50_000 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "interrupt" in lines[0], err
+    assert "Traceback" not in err
+    s = load(root)
+    assert s.warnings == [] and s.total_steps == len(journal.read_bytes().splitlines()) > 0
+    st = json.loads((root / "s" / "state.json").read_text())
+    # Ctrl-C checkpoints on the way out (a step whose fsync had just returned is replayed from the journal)
+    assert s.total_steps - 1 <= st["journal_records"] <= s.total_steps
+    r = _run(root, "train-episode", "s", "--max-steps", "2", "--quiet")
+    assert r.returncode == 0
+
+
+def _interrupt_commit(monkeypatch, where: str, at_k: int = 5):
+    """Deliver a KeyboardInterrupt (what SIGINT raises) at one point inside Session.commit_step."""
+    real_append, real_advance = Session.__dict__["commit_step"].__globals__["Journal"].append, Session._advance
+    from uavq_cli import storage
+
+    def append(self, record):
+        real_append(self, record)
+        if where == "after_fsync" and record["k"] == at_k:
+            raise KeyboardInterrupt
+
+    def advance(self, s, a, s2, q_new, *rest):
+        if where == "before_apply" and self.k == at_k:
+            raise KeyboardInterrupt
+        return real_advance(self, s, a, s2, q_new, *rest)
+
+    monkeypatch.setattr(storage.Journal, "append", append)
+    monkeypatch.setattr(Session, "_advance", advance)
+
+
+def _ctrl_c_inside_commit(root, monkeypatch, where):
+    make_session(root, name="ref", learning={"seed": 6})
+    ref, _ = train_here(root, "ref", episodes=2)
+    make_session(root, learning={"seed": 6})
+    train_here(root, episodes=1, max_steps=3)  # a snapshot exists before the interrupted run
+    with monkeypatch.context() as m:
+        _interrupt_commit(m, where)
+        with pytest.raises(KeyboardInterrupt):
+            train_here(root, episodes=2)
+    s = load(root)
+    assert s.total_steps == len((root / "s" / "journal.jsonl").read_bytes().splitlines())
+    after, _ = train_here(root, episodes=2 - len(s.episodes))
+    assert_same_state(after, ref)
+    assert (root / "s" / "journal.jsonl").read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
+
+
+def test_ctrl_c_right_after_the_journal_fsync_loses_nothing(root, monkeypatch):
+    _ctrl_c_inside_commit(root, monkeypatch, "after_fsync")
+
+
+@pytest.mark.xfail(reason="BUG: a KeyboardInterrupt between the journal append and the in-memory apply in "
+                          "Session.commit_step lets train()'s exception-path checkpoint snapshot a journal "
+                          "offset that covers the step while the state does not: the committed step is "
+                          "skipped on load and flown again, duplicating it in the journal", strict=True)
+def test_ctrl_c_between_journal_and_memory_loses_nothing(root, monkeypatch):
+    _ctrl_c_inside_commit(root, monkeypatch, "before_apply")
