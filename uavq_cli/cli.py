@@ -147,7 +147,7 @@ def init(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Create a training session (Q₀ = 0) with the paper's defaults unless told otherwise."""
-    from .config import DEFAULT_EPSILON
+    from .configview import DEFAULT_EPSILON
     from .session import create_session
 
     w, h = _parse_grid(grid)
@@ -207,11 +207,11 @@ def status_data(s) -> dict:
         "path": str(s.path),
         "grid": {"width": s.grid.width, "height": s.grid.height, "start": list(s.grid.start),
                  "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
-        "backend": s.config.backend,
-        "epsilon": s.config.learning.epsilon,
-        "alpha": s.config.learning.alpha,
-        "gamma": s.config.learning.gamma,
-        "seed": s.config.learning.seed,
+        "backend": s.view.backend,
+        "epsilon": s.view.learning.epsilon,
+        "alpha": s.view.learning.alpha,
+        "gamma": s.view.learning.gamma,
+        "seed": s.view.learning.seed,
         "episodes_completed": len(s.episodes),
         "episode_steps": [e["steps"] for e in s.episodes],
         "episode_returns": [e["ret"] for e in s.episodes],
@@ -226,8 +226,8 @@ def status_data(s) -> dict:
         "shortest_path_steps": shortest,
         "warnings": list(s.warnings),
     }
-    if s.config.backend == "mavlink" or s.config.mavlink.connect:
-        data["mavlink"] = {"connect": s.config.mavlink.connect}
+    if s.view.backend == "mavlink" or s.view.mavlink.connect:
+        data["mavlink"] = {"connect": s.view.mavlink.connect}
         try:
             from .room import mapping_summary  # grid ↔ local NED, from the MAVLink issue
 

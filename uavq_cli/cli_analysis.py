@@ -14,12 +14,11 @@ from typing import List, Optional
 import typer
 
 from .cli_common import JsonOption, SessionsDirOption, console, handle_errors, print_json, sessions_root
-from .config import DEFAULT_EPSILON, ControllerConfig, SimConfig, build_config
+from .configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
 from .grid import format_cell, parse_cell
 
-_CTL = ControllerConfig()
-_SIM = SimConfig()
+MAX_SEED_CELLS = 4_000_000  # seeds × cells reproduce holds at once (×4 actions × 8 bytes = 128 MB)
 
 
 def _cell(option: str, text: str) -> tuple[int, int]:
@@ -103,6 +102,7 @@ def register(app: typer.Typer) -> None:
         """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
 
         Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes."""
+        from .config import build_config
         from .reproduce import run_seeds, summarize
 
         if seeds < 1 or seeds > 1_000_000:
@@ -120,6 +120,9 @@ def register(app: typer.Typer) -> None:
         })
         if w * h > 10_000:
             raise InvalidConfig(f"--grid: {grid} has more than 10000 cells; reproduce keeps one table per seed")
+        if seeds * w * h > MAX_SEED_CELLS:
+            raise InvalidConfig(f"--seeds {seeds} × {w * h} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
+                                f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // (w * h)})")
         t0 = time.perf_counter()
         runs = run_seeds(cfg.grid.to_grid(), range(first_seed, first_seed + seeds), episodes=episodes,
                          alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
@@ -166,11 +169,11 @@ def register(app: typer.Typer) -> None:
     @app.command("tune")
     @handle_errors
     def tune_cmd(
-        kp: float = typer.Option(_CTL.kp, "--kp", help="Proportional gain, (m/s)/m."),
-        ki: float = typer.Option(_CTL.ki, "--ki", help="Integral gain, (m/s)/(m·s)."),
-        kd: float = typer.Option(_CTL.kd, "--kd", help="Derivative gain, (m/s)/(m/s)."),
-        radius: float = typer.Option(_CTL.radius_m, "--radius", help="Arrival radius d, m."),
-        tau: float = typer.Option(_SIM.tau_s, "--tau", help="Simulator velocity lag time constant, s."),
+        kp: float = typer.Option(PAPER_KP, "--kp", help="Proportional gain, (m/s)/m."),
+        ki: float = typer.Option(PAPER_KI, "--ki", help="Integral gain, (m/s)/(m·s)."),
+        kd: float = typer.Option(PAPER_KD, "--kd", help="Derivative gain, (m/s)/(m/s)."),
+        radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m."),
+        tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator velocity lag time constant, s."),
         cell_size: float = typer.Option(1.0, "--cell-size", help="Distance of the move (one cell), m."),
         duration: float = typer.Option(10.0, "--duration", help="How long to fly the step response, s."),
         out: Path = typer.Option(Path("tune.png"), "--out", help="PNG of both distance-error curves."),
@@ -180,6 +183,7 @@ def register(app: typer.Typer) -> None:
         """Fly one cell-to-cell move on the simulator, P-only beside the given gains: the step responses.
 
         Reports overshoot, the time to enter and to stay inside the radius d, and the steady-state error, and draws both distance-error curves in one PNG."""
+        from .config import build_config
         from .tune import compare
 
         if not (0 < duration <= 600):

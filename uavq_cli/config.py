@@ -9,11 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from .errors import InvalidConfig
 from .grid import Cell, Grid, format_cell
 
-SCHEMA_VERSION = 1
+from .configview import (DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M,  # noqa: F401
+                         SCHEMA_VERSION)
 
-# The paper gives no epsilon. 0.5 is the value whose median convergence episode over many seeds matches
-# the paper's 39 simulated episodes; docs/epsilon.md has the sweep that chose it.
-DEFAULT_EPSILON = 0.5
 
 
 class _Model(BaseModel):
@@ -65,10 +63,10 @@ class LearningConfig(_Model):
 
 
 class ControllerConfig(_Model):
-    kp: float = Field(0.8, ge=0, description="proportional gain, (m/s)/m")
-    ki: float = Field(0.0, ge=0, description="integral gain, (m/s)/(m·s)")
-    kd: float = Field(0.9, ge=0, description="derivative gain, (m/s)/(m/s)")
-    radius_m: float = Field(0.3, gt=0, description="arrival radius d around the cell centre, m")
+    kp: float = Field(PAPER_KP, ge=0, description="proportional gain, (m/s)/m")
+    ki: float = Field(PAPER_KI, ge=0, description="integral gain, (m/s)/(m·s)")
+    kd: float = Field(PAPER_KD, ge=0, description="derivative gain, (m/s)/(m/s)")
+    radius_m: float = Field(PAPER_RADIUS_M, gt=0, description="arrival radius d around the cell centre, m")
     dwell_s: float = Field(0.2, ge=0, le=60, description="time to stay inside the radius before arriving, s")
     max_speed_mps: float = Field(1.0, gt=0, le=20, description="horizontal speed command clamp, m/s")
     integral_limit_ms: float = Field(1.0, gt=0, description="anti-wind-up bound on |∫e dt|, m·s")
@@ -77,7 +75,7 @@ class ControllerConfig(_Model):
 
 
 class SimConfig(_Model):
-    tau_s: float = Field(1.5, gt=0, le=60,
+    tau_s: float = Field(DEFAULT_TAU_S, gt=0, le=60,
                          description="first-order lag of velocity behind the command, s")
     wind_x_mps: float = Field(0.0, description="steady wind along x, m/s")
     wind_y_mps: float = Field(0.0, description="steady wind along y, m/s")

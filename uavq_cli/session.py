@@ -24,11 +24,10 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 import numpy as np
-from pydantic import ValidationError
 
-from .config import SCHEMA_VERSION, SessionConfig, first_error
+from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
 from .errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
-from .grid import Cell, format_cell
+from .grid import Cell, Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, read_journal,
                       read_json, truncate_torn_tail)
@@ -59,6 +58,7 @@ class Snapshot:
     episodes: list[dict]
     total_steps: int
     total_flight_s: float
+    config_sha256: Optional[str] = None
     format: str = "uavq-state"
     schema_version: int = SCHEMA_VERSION
 
@@ -111,7 +111,8 @@ class Snapshot:
                    rng=pair("rng", int), episode=get("episode", int, True), k=get("k", int, True),
                    cell=pair("cell", int), ep_return=float(get("ep_return", num)),
                    ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle, episodes=episodes,
-                   total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)))
+                   total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)),
+                   config_sha256=data.get("config_sha256") if isinstance(data.get("config_sha256"), str) else None)
 
 
 _EPISODE_KEYS = {"episode", "steps", "ret", "flight_time_s", "greedy_optimal"}
@@ -197,16 +198,31 @@ class SessionLock:
             self.fd = -1
 
 
-def load_config(directory: Path) -> SessionConfig:
+def read_config_file(directory: Path) -> tuple[bytes, dict]:
+    """config.json's bytes and its JSON object, checked for the schema version only."""
     path = directory / CONFIG_FILE
     data = read_json(path)
     version = data.get("schema_version")
     if version != SCHEMA_VERSION:
         raise SessionCorrupt(f"{path}: schema_version {version!r} is not one this uavq reads ({SCHEMA_VERSION})")
+    return path.read_bytes(), data
+
+
+def validate_config(directory: Path, data: dict):
+    """The stored config through the SessionConfig model: one SessionCorrupt line if it is wrong."""
+    from pydantic import ValidationError
+
+    from .config import SessionConfig, first_error
+
     try:
         return SessionConfig.model_validate(data)
     except ValidationError as exc:
-        raise SessionCorrupt(f"{path}: {first_error(exc)}") from None
+        raise SessionCorrupt(f"{directory / CONFIG_FILE}: {first_error(exc)}") from None
+
+
+def _grid_of(view: ConfigView) -> Grid:
+    g = view.grid
+    return Grid(g.width, g.height, tuple(g.start), tuple(g.goal), frozenset(tuple(o) for o in g.obstacles))
 
 
 class Session:
@@ -225,19 +241,34 @@ class Session:
         if writable:
             self.lock = SessionLock(directory, name)
         try:
-            self.config = load_config(directory)
-            self.grid = self.config.grid.to_grid()
-            self._load()
+            raw, data = read_config_file(directory)
+            self.view = ConfigView(data)
+            self._config = None
+            snap = self._read_snapshot_file()
+            if writable or snap.get("config_sha256") != sha256_hex(raw):
+                self._config = validate_config(directory, data)  # edited since init, or about to train
+            self.grid = _grid_of(self.view)
+            self._load(snap)
             if writable:
                 self.journal = Journal(directory / JOURNAL_FILE)
         except BaseException:
             self.close()
             raise
 
+    @property
+    def config(self):
+        """The validated SessionConfig (built on first use by read-only opens)."""
+        if self._config is None:
+            self._config = validate_config(self.path, self.view.model_dump())
+        return self._config
+
     # -- loading ----------------------------------------------------------------------------------
-    def _load(self) -> None:
+    def _read_snapshot_file(self) -> dict:
+        return read_json(self.path / STATE_FILE)
+
+    def _load(self, first: dict) -> None:
         for attempt in range(3):
-            snap = self._read_snapshot()
+            snap = self._read_snapshot(first if attempt == 0 else self._read_snapshot_file())
             q_path = self.path / snap.q_file
             try:
                 q = np.load(q_path, allow_pickle=False)
@@ -248,7 +279,7 @@ class Session:
             except (ValueError, OSError, EOFError) as exc:
                 raise SessionCorrupt(f"{q_path}: not a readable .npy Q-table ({exc})") from None
             break
-        g = self.config.grid
+        g = self.grid
         if q.shape != (g.width, g.height, 4) or q.dtype != np.float64:
             raise SessionCorrupt(f"{q_path}: Q-table has shape {q.shape} {q.dtype}, expected "
                                  f"({g.width}, {g.height}, 4) float64")
@@ -256,6 +287,7 @@ class Session:
             raise SessionCorrupt(f"{q_path}: Q-table holds NaN or infinite values")
         self.q = np.array(q)  # writable copy
         self.generation = snap.generation
+        self.config_sha256 = snap.config_sha256
         self.rng = _rng_from(snap.rng)
         self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
         self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
@@ -278,9 +310,9 @@ class Session:
                 self.warnings.append(f"{jpath}: ends in an incomplete line (a trainer is writing, or crashed); "
                                      f"ignored")
 
-    def _read_snapshot(self) -> Snapshot:
+    def _read_snapshot(self, data: dict) -> Snapshot:
         path = self.path / STATE_FILE
-        snap = Snapshot.from_json(read_json(path), path)
+        snap = Snapshot.from_json(data, path)
         if not self.grid.is_free(snap.cell):
             raise SessionCorrupt(f"{path}: current cell {format_cell(snap.cell)} is not a free cell of the grid")
         if "/" in snap.q_file or snap.q_file.startswith("."):
@@ -369,7 +401,7 @@ class Session:
                         journal_records=self.journal_records, rng=rng_state(self.rng), episode=self.episode,
                         k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
                         vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
-                        total_flight_s=self.total_flight_s)
+                        total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)
 
     def close(self) -> None:
         if self.journal is not None:
@@ -416,7 +448,7 @@ def open_for_training(root: Path, name: str) -> Session:
     return Session(session_dir(root, name), name, writable=True)
 
 
-def create_session(root: Path, name: str, config: SessionConfig, force: bool = False) -> Path:
+def create_session(root: Path, name: str, config, force: bool = False) -> Path:
     """Create ``root/name`` with Q₀ = 0 and a fresh generator seeded from the config; atomic as a whole."""
     root = Path(root)
     final = session_dir(root, name)
@@ -433,6 +465,7 @@ def create_session(root: Path, name: str, config: SessionConfig, force: bool = F
     tmp.mkdir()
     try:
         atomic_write_json(tmp / CONFIG_FILE, config.model_dump(mode="json"))
+        config_sha = sha256_hex((tmp / CONFIG_FILE).read_bytes())
         g = config.grid
         q_file = "q-000000.npy"
         atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
@@ -440,7 +473,7 @@ def create_session(root: Path, name: str, config: SessionConfig, force: bool = F
         rng = np.random.default_rng(config.learning.seed)
         snap = Snapshot(generation=0, q_file=q_file, journal_offset=0, journal_records=0, rng=rng_state(rng),
                         episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
-                        episodes=[], total_steps=0, total_flight_s=0.0)
+                        episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha)
         atomic_write_json(tmp / STATE_FILE, snap.to_json())
         fsync_dir(tmp)
         if final.exists():
