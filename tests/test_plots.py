@@ -103,3 +103,12 @@ def test_cli_import_does_not_load_matplotlib():
 
     code = "import sys, uavq_cli.cli_analysis; print('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("command", ["plot", "reproduce", "tune"])
+def test_registered_on_the_uavq_app_with_help(command):
+    from uavq_cli.cli import app as uavq_app
+
+    r = runner.invoke(uavq_app, [command, "--help"])
+    assert r.exit_code == 0, r.output
+    assert "Usage" in r.output and len(r.output) > 300
