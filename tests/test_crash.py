@@ -142,15 +142,18 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episode
     assert any(o[3]["in_progress"] is not None for o in mid)   # some kills stopped an episode half-way
 
 
-def test_ctrl_c_exits_130_with_one_line_and_the_session_loads(root):
+def test_ctrl_c_exits_130_with_one_line_and_resumes_exactly(root):
+    make_session(root, name="ref", learning={"seed": 3})
+    ref, _ = train_here(root, "ref", episodes=10)
     make_session(root, learning={"seed": 3})
     journal = root / "s" / "journal.jsonl"
-    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
+    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "10", "--quiet"), env=subprocess_env(root),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
-        while journal.stat().st_size < 50_000 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.005)
+        while journal.stat().st_size < 30_000 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.002)
+        assert proc.poll() is None, "finished before the Ctrl-C"
         os.kill(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=20)
     finally:
@@ -162,12 +165,13 @@ def test_ctrl_c_exits_130_with_one_line_and_the_session_loads(root):
     assert len(lines) == 1 and lines[0].startswith("error: ") and "interrupt" in lines[0], err
     assert "Traceback" not in err
     s = load(root)
-    assert s.warnings == [] and s.total_steps == len(journal.read_bytes().splitlines()) > 0
+    assert s.warnings == [] and 0 < s.total_steps == len(journal.read_bytes().splitlines()) < ref["total_steps"]
     st = json.loads((root / "s" / "state.json").read_text())
     # Ctrl-C checkpoints on the way out (a step whose fsync had just returned is replayed from the journal)
     assert s.total_steps - 1 <= st["journal_records"] <= s.total_steps
-    r = _run(root, "train-episode", "s", "--max-steps", "2", "--quiet")
-    assert r.returncode == 0
+    _run(root, "train-episode", "s", "-n", 10 - len(s.episodes), "--quiet")
+    assert journal.read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
+    assert_same_state(state_of(load(root)), ref)
 
 
 def _interrupt_commit(monkeypatch, where: str, at_k: int = 5):
