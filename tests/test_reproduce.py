@@ -109,6 +109,7 @@ def test_runaway_episode_is_an_error():
     # a positive step reward with no exploration never needs to reach the goal
     with pytest.raises(EpisodeTooLong, match="did not reach the goal within 500 steps"):
         run_seeds(Grid(3, 3, (1, 1), (3, 3)), [0], episodes=3, epsilon=0.0, step_reward=5.0, max_episode_steps=500)
+    assert EpisodeTooLong.exit_code == 2  # a bad choice of rewards/ε: the CLI reports it like bad input
 
 
 def test_percentiles():
@@ -138,7 +139,7 @@ def test_cli_table_shows_the_paper_side_by_side():
     ["--seeds", "0"], ["--episodes", "0"], ["--first-seed", "-1"], ["--grid", "0x5"], ["--grid", "5by5"],
     ["--goal", "6,5"], ["--start", "1"], ["--start", "a,b"], ["--goal", "1,1"], ["--obstacle", "5,5"],
     ["--obstacle", "1,2", "--obstacle", "2,1"], ["--alpha", "0"], ["--alpha", "1.5"], ["--gamma", "-0.1"],
-    ["--epsilon", "2"],
+    ["--epsilon", "2"], ["--grid", "101x100"], ["--grid", "100x100", "--seeds", "1000"],
 ])
 def test_bad_input_is_one_line_exit_2(args):
     r = runner.invoke(app(), ["reproduce", *args])
