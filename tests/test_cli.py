@@ -199,8 +199,6 @@ def test_fly_policy_bad_from_text(cli, root):
     assert_one_line_error(cli("fly-policy", "s", "--from", "abc"), code=2, contains="--from")
 
 
-@pytest.mark.xfail(reason="BUG: fly-policy --from outside the grid / on an obstacle exits 1 (PolicyError), "
-                          "not 2 like every other bad option value", strict=True)
 @pytest.mark.parametrize("cell", ["9,9", "3,3"])
 def test_fly_policy_from_a_cell_not_in_the_grid_is_exit_2(cli, root, cell):
     cli("init", "s", "--obstacle", "3,3")
@@ -229,3 +227,28 @@ def test_smoke_default_session_converges_and_flies_8_steps(cli, root):
     human = cli("fly-policy", "demo", "--from", "3,3")
     assert human.exit_code == 0 and "4 steps (shortest 4)" in human.stdout
     assert _json(cli("status", "demo", "--json"))["total_steps"] == d["total_steps"]  # flying learns nothing
+
+
+@pytest.mark.parametrize("args", [["train-episode", "s", "-n", "0"], ["train-episode", "s", "--max-steps", "0"],
+                                  ["show-q", "s", "--format", "xml"], ["init"], ["status", "s", "--bogus"]])
+def test_usage_errors_exit_2_without_traceback(cli, root, args):
+    cli("init", "s")
+    r = cli(*args)
+    assert r.exit_code == 2 and isinstance(r.exception, SystemExit)
+    assert "Traceback" not in r.output and r.stdout == ""
+    assert load(root).total_steps == 0
+
+
+@pytest.mark.xfail(reason="BUG: non-finite option values pass the config model and fail later in json.dumps: "
+                          "exit 1 with 'Out of range float values are not JSON compliant', not exit 2 naming "
+                          "the option", strict=True)
+@pytest.mark.parametrize("args,option", [(["--kp", "inf"], "--kp"), (["--radius", "inf"], "--radius"),
+                                         (["--wind", "nan,0"], "--wind"), (["--goal-reward", "inf"], "--goal-reward")])
+def test_non_finite_values_are_refused_naming_the_option(cli, root, args, option):
+    assert_one_line_error(cli("init", "bad", *args), code=2, contains=option)
+
+
+def test_non_finite_values_are_refused_in_one_line(cli, root):
+    for args in (["--kp", "inf"], ["--radius", "inf"], ["--wind", "nan,0"], ["--kd", "nan"]):
+        assert_one_line_error(cli("init", "bad", *args), code=None)
+        assert [p.name for p in root.iterdir()] == []

@@ -105,11 +105,14 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episode
         if not killed:
             assert proc.returncode == 0, err
         after = _status(root, "crash")
-        # after every kill: the session loads, is a prefix of the reference, and its lock is free
-        assert after["total_steps"] == len(journal.read_bytes().splitlines())
-        assert ref_journal.startswith(journal.read_bytes())
-        with open_for_training(root, "crash"):
-            pass
+        # after every kill: the session loads, its journal is a prefix of the reference (a SIGKILL can cut
+        # a write short: then the torn tail is ignored by readers and recovered by the next trainer)
+        data = journal.read_bytes()
+        assert ref_journal.startswith(data)
+        assert after["total_steps"] == data.count(b"\n"), (after["total_steps"], len(data), data[-80:])
+        with open_for_training(root, "crash") as s:
+            now = journal.read_bytes()
+            assert s.total_steps == after["total_steps"] and (now == b"" or now.endswith(b"\n"))
         outcomes.append((kind, killed, before, after))
 
     while True:  # resume until all E episodes are done
@@ -213,9 +216,5 @@ def test_ctrl_c_right_after_the_journal_fsync_loses_nothing(root, monkeypatch):
     _ctrl_c_inside_commit(root, monkeypatch, "after_fsync")
 
 
-@pytest.mark.xfail(reason="BUG: a KeyboardInterrupt between the journal append and the in-memory apply in "
-                          "Session.commit_step lets train()'s exception-path checkpoint snapshot a journal "
-                          "offset that covers the step while the state does not: the committed step is "
-                          "skipped on load and flown again, duplicating it in the journal", strict=True)
 def test_ctrl_c_between_journal_and_memory_loses_nothing(root, monkeypatch):
     _ctrl_c_inside_commit(root, monkeypatch, "before_apply")
