@@ -9,7 +9,7 @@ from conftest import assert_same_state, load, make_session, state_of, train_here
 
 from uavq_cli.backends import make_backend
 from uavq_cli.config import SessionConfig
-from uavq_cli.errors import InvalidConfig, MoveFailed, PolicyError
+from uavq_cli.errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from uavq_cli.flight import Move
 from uavq_cli.grid import EAST, NORTH
 from uavq_cli.qlearning import q_update
@@ -205,9 +205,8 @@ def test_fly_policy_refuses_loops_and_bad_cells(root):
     try:
         with pytest.raises(PolicyError, match="loops"):
             fly_policy(s, make_backend(s.config), (1, 1))   # Q0 = 0: always North, stuck at the wall
-        with pytest.raises(PolicyError, match="not a free cell"):
-            fly_policy(s, make_backend(s.config), (3, 3))
-        with pytest.raises(PolicyError, match="not a free cell"):
-            fly_policy(s, make_backend(s.config), (0, 1))
+        for bad in ((3, 3), (0, 1), (6, 5)):   # a bad --from is bad input (the CLI test pins exit code 2)
+            with pytest.raises(UavqError, match=r"--from .* is not a free cell"):
+                fly_policy(s, make_backend(s.config), bad)
     finally:
         s.close()
