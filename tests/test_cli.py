@@ -239,9 +239,6 @@ def test_usage_errors_exit_2_without_traceback(cli, root, args):
     assert load(root).total_steps == 0
 
 
-@pytest.mark.xfail(reason="BUG: non-finite option values pass the config model and fail later in json.dumps: "
-                          "exit 1 with 'Out of range float values are not JSON compliant', not exit 2 naming "
-                          "the option", strict=True)
 @pytest.mark.parametrize("args,option", [(["--kp", "inf"], "--kp"), (["--radius", "inf"], "--radius"),
                                          (["--wind", "nan,0"], "--wind"), (["--goal-reward", "inf"], "--goal-reward")])
 def test_non_finite_values_are_refused_naming_the_option(cli, root, args, option):

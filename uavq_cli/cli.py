@@ -40,6 +40,9 @@ OPTION_OF_FIELD = {
     "controller.radius_m": "--radius", "controller.dwell_s": "--dwell", "controller.max_speed_mps": "--max-speed",
     "controller.rate_hz": "--rate", "controller.move_timeout_s": "--move-timeout", "sim.tau_s": "--tau",
     "sim.gust_std_mps": "--gust", "sim.noise_std_m": "--noise", "mavlink.heading_deg": "--heading",
+    "sim.wind_x_mps": "--wind", "sim.wind_y_mps": "--wind", "sim.yaw_deg": "--yaw",
+    "rewards.goal": "--goal-reward", "rewards.step": "--step-reward",
+    "mavlink.origin_n_m": "--origin", "mavlink.origin_e_m": "--origin",
 }
 
 

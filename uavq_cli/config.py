@@ -15,7 +15,7 @@ from .configview import (DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAP
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class GridConfig(_Model):

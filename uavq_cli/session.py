@@ -19,6 +19,8 @@ import errno
 import fcntl
 import os
 import shutil
+import signal
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterator, Optional
@@ -124,6 +126,30 @@ def _pair_of(obj: dict, key: str, bad) -> tuple[float, float]:
     if not isinstance(v, list) or len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
         raise bad(f"field 'vehicle.{key}' should be a pair of numbers")
     return float(v[0]), float(v[1])
+
+
+class _HeldInterrupt:
+    """Hold Ctrl-C (SIGINT) off for a few microseconds: a SIGINT that arrives inside is recorded and
+    delivered as KeyboardInterrupt on the way out. (Masking the signal would not do: numpy's worker
+    threads would take it, and Python would still raise in the main thread.)"""
+
+    __slots__ = ("old", "hit")
+
+    def __enter__(self):
+        self.hit = False
+        self.old = None
+        if threading.current_thread() is threading.main_thread():
+            self.old = signal.signal(signal.SIGINT, self._record)
+        return self
+
+    def _record(self, signum, frame) -> None:
+        self.hit = True
+
+    def __exit__(self, *exc) -> None:
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+            if self.hit and callable(self.old):
+                self.old(signal.SIGINT, None)
 
 
 def traj_columns(trajectory: list[tuple[int, int, int]]) -> dict:
@@ -234,6 +260,7 @@ class Session:
         self.writable = writable
         self.warnings: list[str] = []
         self.lock: SessionLock | None = None
+        self._dirty = False
         self.journal: Journal | None = None
         self._dist = None
         if not directory.is_dir():
@@ -362,14 +389,23 @@ class Session:
 
     # -- writing ----------------------------------------------------------------------------------
     def commit_step(self, record: dict) -> None:
-        """Make one step durable (journal append + fsync), then apply it in memory."""
+        """Make one step durable (journal append + fsync), then apply it in memory.
+
+        SIGINT is held off (:class:`_HeldInterrupt`) for the few microseconds between the two, so Ctrl-C lands before the append
+        (the step is not committed) or after the apply (it is), never between. Should anything else fail
+        in between, the session is marked dirty and refuses to snapshot: the journal, which already holds
+        the step, is the truth, and the next load replays it."""
         assert self.journal is not None, "session opened read-only"
-        self.journal.append(record)
-        self.journal_offset = os.lseek(self.journal.fd, 0, os.SEEK_END)
-        vehicle = {"pos_m": tuple(record["pos_m"]), "vel_mps": tuple(record["vel_mps"])}
-        self._advance(tuple(record["s"]), record["a"], tuple(record["s2"]), record["q"], record["r"],
-                      record["done"], record["flight_s"], None, vehicle, record.get("opt", False))
-        self.journal_records += 1
+        with _HeldInterrupt():
+            self._dirty = True
+            self.journal.append(record)
+            offset = os.lseek(self.journal.fd, 0, os.SEEK_END)
+            vehicle = {"pos_m": tuple(record["pos_m"]), "vel_mps": tuple(record["vel_mps"])}
+            self._advance(tuple(record["s"]), record["a"], tuple(record["s2"]), record["q"], record["r"],
+                          record["done"], record["flight_s"], None, vehicle, record.get("opt", False))
+            self.journal_offset = offset
+            self.journal_records += 1
+            self._dirty = False
         if self._snapshot_due():
             self.checkpoint()
 
@@ -381,7 +417,7 @@ class Session:
     def checkpoint(self) -> None:
         """Write a snapshot of the committed state (atomic) and drop the previous Q-table file."""
         assert self.writable
-        if self.journal_records == self.snapshot_records:
+        if self._dirty or self.journal_records == self.snapshot_records:
             return
         gen = self.generation + 1
         q_file = f"q-{gen:06d}.npy"

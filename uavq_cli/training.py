@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 from .backend import Backend
-from .errors import MoveFailed, PolicyError, UavqError
+from .errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from .grid import Cell, format_cell
 from .qlearning import choose_action, draw_uniforms, greedy_is_optimal, greedy_path, q_update
 from .session import Session, rng_state, traj_columns
@@ -138,7 +138,7 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
     """Fly the greedy policy from ``frm`` to the goal: no learning, no exploration, nothing written."""
     grid = session.grid
     if not grid.is_free(frm):
-        raise PolicyError(f"--from {format_cell(frm)} is not a free cell of the {grid.width}x{grid.height} grid")
+        raise InvalidConfig(f"--from {format_cell(frm)} is not a free cell of the {grid.width}x{grid.height} grid")
     cells, actions, outcome = greedy_path(session.q, grid, frm)
     if outcome != "goal":
         shown = " → ".join(format_cell(c) for c in cells[-6:])
