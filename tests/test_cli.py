@@ -249,3 +249,17 @@ def test_non_finite_values_are_refused_in_one_line(cli, root):
     for args in (["--kp", "inf"], ["--radius", "inf"], ["--wind", "nan,0"], ["--kd", "nan"]):
         assert_one_line_error(cli("init", "bad", *args), code=None)
         assert [p.name for p in root.iterdir()] == []
+
+
+def test_until_converged_stops_after_patience_optimal_episodes(cli, root):
+    """`make demo`'s training command: stops once the greedy policy was optimal after --patience episodes."""
+    cli("init", "demo", "--seed", "0")
+    j = _json(cli("train-episode", "demo", "--until-converged", "--patience", "5", "--json"))
+    assert j["stopped"] == "converged" and j["converged"] is True
+    flags = [e["greedy_optimal"] for e in load(root, "demo").episodes]
+    assert all(flags[-5:]) and not all(flags[-6:])     # stopped at the first run of 5, not later
+    assert j["converged_at_episode"] == len(flags) - 4
+    again = _json(cli("train-episode", "demo", "--until-converged", "--patience", "5", "--json"))
+    assert again["steps_this_run"] == 0 and again["stopped"] == "converged"   # already there: flies nothing
+    r = cli("train-episode", "demo", "--until-converged", "-n", "2", "--patience", "50", "--json")
+    assert _json(r)["episodes_finished_this_run"] == [len(flags) + 1, len(flags) + 2]  # -n still caps it

@@ -43,3 +43,23 @@ def test_top_level_help_lists_the_core_commands(runner):
 def test_no_arguments_shows_help(runner):
     r = runner.invoke(app, [])
     assert "Usage" in r.output and "train-episode" in r.output
+
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
+
+
+def test_makefile_has_the_two_readme_commands_and_ci_calls_make_test():
+    make = (ROOT / "Makefile").read_text()
+    assert "\ndemo:" in make and "\ntest:" in make
+    assert "make test" in (ROOT / ".ci" / "run").read_text()
+
+
+@pytest.mark.xfail(reason="MISSING: README.md with `make demo` / `make test` and a docs/ page documenting the "
+                          "session format (journal line = crc32 + JSON) are not written yet", strict=True)
+def test_readme_and_session_format_docs():
+    readme = (ROOT / "README.md").read_text()
+    assert "make demo" in readme and "make test" in readme
+    for cmd in CORE:
+        assert f"uavq {cmd}" in readme, cmd
+    docs = " ".join(p.read_text() for p in (ROOT / "docs").glob("*.md"))
+    assert "journal.jsonl" in docs and "crc32" in docs.lower() and "state.json" in docs

@@ -362,3 +362,27 @@ def test_step_record_and_snapshot_cadence_do_not_grow_with_the_table(root):
     assert small_gens[SNAPSHOT_EVERY - 2] == 0 and small_gens[SNAPSHOT_EVERY - 1] == 1
     assert set(big_gens) == {0}
     assert big_dt < 3 * small_dt, (big_dt, small_dt)
+
+
+def test_readers_never_see_a_broken_session_while_a_trainer_runs(root):
+    """status/show-q open read-only with no lock while snapshots are replaced and lines appended under them."""
+    make_session(root)
+    j = root / "s" / "journal.jsonl"
+    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen, gens = [], set()
+    try:
+        assert _wait_for(lambda: j.stat().st_size > 0), "trainer never started"
+        deadline = time.monotonic() + 20
+        # run past at least one periodic snapshot (a new q file replaces the old one under the reader)
+        while time.monotonic() < deadline and (len(gens) < 2 or len(seen) < 20):
+            s = open_session(root, "s")
+            s.close()
+            assert s.total_steps >= (seen[-1] if seen else 0)
+            assert all("incomplete line" in w for w in s.warnings), s.warnings
+            seen.append(s.total_steps)
+            gens.add(s.generation)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert len(gens) >= 2 and seen[-1] > seen[0]
