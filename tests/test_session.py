@@ -386,3 +386,22 @@ def test_readers_never_see_a_broken_session_while_a_trainer_runs(root):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     assert len(gens) >= 2 and seen[-1] > seen[0]
+
+
+def test_sigkilled_init_never_leaves_a_half_session(root):
+    """create_session builds the folder beside the root and renames it in: a kill leaves all or nothing."""
+    rnd = __import__("random").Random(5)
+    for _ in range(4):
+        proc = subprocess.Popen(uavq_argv("init", "big", "--grid", "1000x1000", "--force"), env=subprocess_env(root),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(rnd.uniform(0.25, 0.6))
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        if (root / "big").exists():
+            s = load(root, "big")      # complete, never half
+            assert s.q.shape == (1000, 1000, 4) and s.total_steps == 0
+            assert list_sessions(root) == ["big"]
+        else:
+            assert list_sessions(root) == []
+    create_session(root, "big", SessionConfig(), force=True)
+    assert load(root, "big").q.shape == (5, 5, 4)
