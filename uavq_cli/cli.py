@@ -194,6 +194,10 @@ def init(
     console.print(f"next: uavq train-episode {name}")
 
 
+def _n(count: int, noun: str) -> str:
+    return f"{count} {noun}{'' if count == 1 else 's'}"
+
+
 def _open_read(name: str, sessions_dir: Optional[Path]):
     from .session import open_session
 
@@ -440,10 +444,10 @@ def train_episode(
             first, conv_at = s.convergence()
             console.print(f"converged: the greedy policy has been optimal since episode {conv_at} "
                           f"({patience} episodes in a row); {result.steps} steps flown in this run, "
-                          f"{len(s.episodes)} episodes done")
+                          f"{_n(len(s.episodes), 'episode')} done")
         else:
             conv = s.greedy_optimal_now()
-            console.print(f"{result.steps} steps flown; {len(s.episodes)} episodes done; greedy policy "
+            console.print(f"{_n(result.steps, 'step')} flown; {_n(len(s.episodes), 'episode')} done; greedy policy "
                           f"{'optimal' if conv else 'not optimal yet'}")
     finally:
         s.close()
