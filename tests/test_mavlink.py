@@ -317,3 +317,73 @@ def test_position_estimate_wait_reports_and_times_out(fleet):
         b.begin((1, 1), None)
     b.close()
     assert "local position estimate" in str(ei.value)
+
+
+# ---------------------------------------------------------------- more faults and paths
+def test_pilot_takeover_stops_uavq_without_commanding_anything(fleet):
+    v = fleet.start("--pilot-takeover-after-s", "6")
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None)
+    with pytest.raises(MoveFailed) as ei:
+        for k, cell in enumerate([(2, 1), (3, 1), (2, 1), (1, 1)] * 3):
+            b.fly_move(cell, (1, k))
+    b.close()
+    assert ei.value.reason == "interrupted" and "LOITER" in str(ei.value) and not ei.value.safe
+    names = v.names()
+    assert "pilot_takeover" in names and "land" not in names  # uavq respected the pilot
+    state = v.final_state()
+    assert state["mode"] == "LOITER" and state["armed"]
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_lost_position_estimate_lands(fleet, firmware):
+    v = fleet.start("--position-lost-after-s", "6", firmware=firmware)
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None)
+    with pytest.raises(MoveFailed) as ei:
+        for k, cell in enumerate([(2, 1), (3, 1), (2, 1), (1, 1)] * 3):
+            b.fly_move(cell, (1, k))
+    b.close()
+    assert ei.value.reason == "link_lost" and "position estimate lost" in str(ei.value)
+    assert "land" in v.names()
+    assert not v.final_state()["armed"]
+
+
+def test_ctrl_c_during_takeoff_lands(fleet):
+    v = fleet.start(speedup=2.0)
+    b = backend(room_config(), v.url)
+
+    def interrupt_when_climbing():
+        if v.wait_for_event("takeoff", 10.0):
+            time.sleep(0.2)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    t = threading.Thread(target=interrupt_when_climbing)
+    t.start()
+    with pytest.raises(MoveFailed) as ei:
+        b.begin((1, 1), None)
+    t.join()
+    b.close()
+    assert ei.value.reason == "interrupted" and "landed" in str(ei.value)
+    assert not v.final_state()["armed"]
+
+
+def test_reposition_goes_around_obstacles(fleet):
+    from uavq_cli.mavlink import free_path
+
+    cfg = room_config()
+    cfg["grid"].update(obstacles=[[2, 1]])
+    grid = build_config(cfg).grid.to_grid()
+    assert free_path(grid, (1, 1), (3, 1)) == [(1, 1), (1, 2), (2, 2), (3, 2), (3, 1)]
+    assert free_path(grid, (0, 5), (3, 1)) == [(0, 5), (3, 1)]  # outside the grid: straight
+    v = fleet.start()
+    b = backend(cfg, v.url)
+    flown = []
+    fly_to = b._fly_to
+    b._fly_to = lambda cell: (flown.append(cell), fly_to(cell))[1]
+    b.begin((1, 1), None)
+    b.begin((3, 1), None)  # what the training loop does between episodes
+    b.end()
+    b.close()
+    assert flown == [(1, 1), (1, 2), (2, 2), (3, 2), (3, 1)]
+    landed_and_disarmed(v)

@@ -26,6 +26,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -36,7 +37,7 @@ from pymavlink import mavutil  # noqa: E402
 from .config import SessionConfig  # noqa: E402
 from .errors import BackendError, MoveFailed  # noqa: E402
 from .flight import Move, MoveController  # noqa: E402
-from .grid import Cell, cell_center_m, format_cell  # noqa: E402
+from .grid import MOVES, Cell, cell_center_m, format_cell  # noqa: E402
 from .pid import PID  # noqa: E402
 from .room import Room, clamp_velocity_to_box, room_from_config  # noqa: E402
 
@@ -82,6 +83,28 @@ def parse_connect(url: str) -> tuple[str, int]:
         if head and tail.isdigit():
             return head, int(tail)
     return url, 115200
+
+
+def free_path(grid, frm: Cell, to: Cell) -> list[Cell]:
+    """The shortest 4-connected path of free cells from ``frm`` to ``to`` (both included); ``[frm, to]``
+    (a straight flight) when ``frm`` is not a free cell or no path exists."""
+    if not grid.is_free(frm) or frm == to:
+        return [frm, to]
+    prev: dict[Cell, Cell | None] = {frm: None}
+    queue = deque([frm])
+    while queue:
+        c = queue.popleft()
+        if c == to:
+            path = [c]
+            while prev[path[-1]] is not None:
+                path.append(prev[path[-1]])
+            return path[::-1]
+        for dx, dy in MOVES.values():
+            n = (c[0] + dx, c[1] + dy)
+            if n not in prev and grid.is_free(n):
+                prev[n] = c
+                queue.append(n)
+    return [frm, to]
 
 
 class _LinkLost(Exception):
@@ -149,6 +172,7 @@ class MavlinkBackend:
         self._eof = False
         self._airborne = False
         self._link_lost = False
+        self._released = False
         self._ended = False
         self.last_cell: Optional[Cell] = None
 
@@ -295,18 +319,23 @@ class MavlinkBackend:
             except OSError:
                 self._eof = True
 
-    def _command_nowait(self, command: int, *params: float) -> None:
+    def _command_nowait(self, command: int, *params: float, confirmation: int = 0) -> None:
         p = (list(params) + [0.0] * 7)[:7]
         self.tel.acks.pop(command, None)
         self._send(self.conn.mav.command_long_send, self.conn.target_system, self.conn.target_component,
-                   command, 0, *p)
+                   command, confirmation, *p)
 
     def _command(self, command: int, what: str, *params: float) -> None:
         """COMMAND_LONG and its COMMAND_ACK; a refusal is a BackendError that quotes the autopilot."""
         texts_before = len(self.tel.texts)
+        answered = lambda: self.tel.acks.get(command, mav.MAV_RESULT_IN_PROGRESS) != mav.MAV_RESULT_IN_PROGRESS  # noqa: E731
         self._command_nowait(command, *params)
-        self._wait(lambda: self.tel.acks.get(command, mav.MAV_RESULT_IN_PROGRESS) != mav.MAV_RESULT_IN_PROGRESS,
-                   f"the autopilot's answer to {what}", wall_s=self.m.command_timeout_s)
+        # a takeoff is not repeated: a vehicle already climbing would refuse the second one
+        retry = command != mav.MAV_CMD_NAV_TAKEOFF
+        if retry and not self._wait(answered, what, wall_s=self.m.command_timeout_s / 2.0, fail=False):
+            self._command_nowait(command, *params, confirmation=1)  # once more: a UDP packet may be lost
+        self._wait(answered, f"the autopilot's answer to {what}",
+                   wall_s=self.m.command_timeout_s / 2.0 if retry else self.m.command_timeout_s)
         result = self.tel.acks[command]
         if result != mav.MAV_RESULT_ACCEPTED:
             self._pump(0.1)  # the STATUSTEXT explaining a refusal usually follows the ACK
@@ -444,7 +473,7 @@ class MavlinkBackend:
             now = mode_name(self.firmware, self.tel.custom_mode)
             state = "armed" if self.tel.armed else "disarmed"
             self._streaming = False
-            self._airborne = self.tel.armed
+            self._released = True  # someone else flies it now: uavq sends no more commands
             raise MoveFailed(f"the vehicle left {mode_name(self.firmware, self._control_mode)} (now {now}, {state}): "
                              f"a pilot or a failsafe took over; nothing was committed", reason="interrupted",
                              safe=False)
@@ -457,12 +486,19 @@ class MavlinkBackend:
             self.on_info = on_info
         if self._link_lost:
             raise BackendError(f"the MAVLink link {self.url} was lost; reconnect with a new command")
+        if self._released:
+            raise BackendError("the vehicle was taken over by a pilot or a failsafe; start a new command")
         self._ended = False
         try:
             self._connect()
             if not self._airborne:
                 self._preflight_and_takeoff()
-            self._reposition(cell)
+            try:
+                self._reposition(cell)
+            except MoveFailed as exc:
+                if exc.reason != "timeout":
+                    raise
+                self._abort("timeout", f"repositioning to cell {format_cell(cell)} failed: {exc}")
         except KeyboardInterrupt:
             self._abort("interrupted", "interrupted (Ctrl-C) before the first move")
         except _LinkLost as exc:
@@ -505,7 +541,7 @@ class MavlinkBackend:
         """Hover; land and wait for the disarm unless ``land`` is False (then PX4 is switched to
         AUTO.LOITER, which holds without a setpoint stream; ArduPilot holds in GUIDED)."""
         self._ended = True
-        if self.conn is None or self._link_lost or not self._airborne:
+        if self.conn is None or self._link_lost or self._released or not self._airborne:
             return
         try:
             self._send_hold()
@@ -529,7 +565,7 @@ class MavlinkBackend:
         without :meth:`end` (an exception elsewhere) is told to land first."""
         if self.conn is None:
             return
-        if self._airborne and not self._ended and not self._link_lost:
+        if self._airborne and not self._ended and not self._link_lost and not self._released:
             try:
                 self._send_hold()
                 self._land_and_wait()
@@ -633,13 +669,17 @@ class MavlinkBackend:
             raise _Fault("low_battery", problem)
 
     def _reposition(self, cell: Cell) -> None:
-        """Fly to ``cell``'s centre before the first learning step (not a learning step)."""
+        """Fly to ``cell``'s centre before the first learning step (not a learning step). From inside the
+        grid the flight goes cell by cell around obstacle cells, never across them."""
         if not self.grid.is_free(cell):
             raise BackendError(f"cell {format_cell(cell)} is not a free cell of the grid")
         x, y = self._grid_pos()
         tx, ty = cell_center_m(cell, self.room.cell_size_m)
         if math.hypot(tx - x, ty - y) > self.ctl.radius_m:
             self.on_info(f"repositioning to cell {format_cell(cell)} (not a learning step)")
+        here = self.room.ned_to_cell(*self.tel.ned_m[:2])
+        for waypoint in free_path(self.grid, here, cell)[1:-1]:
+            self._fly_to(waypoint)
         self._fly_to(cell)
 
     def _fly_to(self, cell: Cell) -> Move:
@@ -652,7 +692,9 @@ class MavlinkBackend:
             while self.tel.position_seq == seq:
                 self._pump(0.05)
                 if time.monotonic() - self.tel.position_wall > self.m.link_timeout_s:
-                    raise _LinkLost(f"no LOCAL_POSITION_NED from {self.url} for {self.m.link_timeout_s:g} s")
+                    # the link is up (the pump would have said otherwise) but the estimate is gone: land
+                    raise _Fault("link_lost", f"no LOCAL_POSITION_NED from {self.url} for "
+                                              f"{self.m.link_timeout_s:g} s (position estimate lost)")
             seq = self.tel.position_seq
             self._check_flight()
             x, y = self._grid_pos()
@@ -709,6 +751,8 @@ class MavlinkBackend:
     def _lost(self, exc: Exception) -> None:
         self._link_lost = True
         self._streaming = False
+        # no more GCS heartbeats: should the link come back, the autopilot's failsafe must stay in charge
+        self._stop.set()
         raise MoveFailed(f"link lost: {exc}; the move was abandoned and not committed, the autopilot's GCS "
                          f"failsafe has the vehicle", reason="link_lost", safe=False) from None
 

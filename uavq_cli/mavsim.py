@@ -25,7 +25,9 @@ What it implements, as ArduCopter or PX4 would (``--firmware``):
 - ``--speedup``: the vehicle clock (``time_boot_ms`` and every vehicle timeout) runs that many times
   faster than the wall clock.
 - Faults, timed in vehicle seconds since arming: ``--drop-link-after-s`` (radio goes silent),
-  ``--battery-low-after-s`` (charge falls to ``--battery-low-pct``), ``--drift-after-s`` with
+  ``--battery-low-after-s`` (charge falls to ``--battery-low-pct``), ``--pilot-takeover-after-s`` (the
+  mode switch goes to LOITER/POSCTL), ``--position-lost-after-s`` (LOCAL_POSITION_NED stops while the
+  heartbeat goes on), ``--drift-after-s`` with
   ``--drift-mps`` (a wind pushing the vehicle east, out of the fence), ``--refuse-arm TEXT``,
   ``--refuse-mode``, ``--refuse-takeoff``; ``--position-delay-s`` withholds the position estimate
   (the EKF origin) for a while after boot.
@@ -64,6 +66,7 @@ AC_DISARM_DELAY_S = 10.0        # ArduCopter disarms an armed vehicle left on th
 CLIMB_MPS, LAND_MPS = 1.0, 0.5
 TAU_Z_S = 0.3
 PHYSICS_DT_S = 0.01
+MAX_LAG_S = 0.1                 # vehicle time the simulation may fall behind its speed-up before slipping
 CELLS = 4                       # a 4S pack: 14.0 V empty .. 16.8 V full
 
 
@@ -101,6 +104,8 @@ class Vehicle:
         self.events: list[dict] = []
         self.texts: list[tuple[int, str]] = []
         self.drifting = False
+        self.took_over = False
+        self.position_lost = False
         self.battery_low_fired = False
         self.setpoints = 0
         self.bad_setpoints = 0
@@ -123,7 +128,7 @@ class Vehicle:
 
     @property
     def position_valid(self) -> bool:
-        return self.t_s >= self.a.position_delay_s
+        return self.t_s >= self.a.position_delay_s and not self.position_lost
 
     @property
     def landed(self) -> bool:
@@ -263,6 +268,14 @@ class Vehicle:
             self.battery_low_fired = True
             self.battery_pct = min(self.battery_pct, a.battery_low_pct)
             self.event("battery_low", pct=self.battery_pct)
+        if a.pilot_takeover_after_s is not None and not self.took_over and self.armed_s >= a.pilot_takeover_after_s:
+            self.took_over = True
+            self.set_mode(px4_mode(PX4_MAIN_POSCTL) if self.px4 else AC_LOITER)
+            self.event("pilot_takeover")
+        if a.position_lost_after_s is not None and not self.position_lost and self.armed_s >= a.position_lost_after_s:
+            self.position_lost = True
+            self.text(mav.MAV_SEVERITY_CRITICAL, "EKF variance")
+            self.event("position_lost")
         if a.drift_after_s is not None and not self.drifting and self.armed_s >= a.drift_after_s:
             self.drifting = True
             self.sim.wind_y = a.drift_mps  # east
@@ -463,12 +476,28 @@ class Server:
         self.send_texts()
 
     # ---- the loop
+    def read_inputs(self) -> None:
+        while True:
+            try:
+                msg = self.conn.recv_msg()
+            except OSError:
+                return
+            if msg is None:
+                return
+            if msg.get_type() != "BAD_DATA":
+                self.handle(msg)
+
     def run(self) -> None:
         speedup = self.args.speedup
         wall0 = time.monotonic()
         v = self.v
         while not self.stop:
+            self.read_inputs()  # first: what arrived while we were busy happened before the physics below
             now_v = (time.monotonic() - wall0) * speedup
+            if now_v - v.t_s > MAX_LAG_S:
+                # starved of CPU: let the vehicle clock slip (as SITL does) rather than jump ahead
+                wall0 += (now_v - v.t_s - PHYSICS_DT_S) / speedup
+                now_v = v.t_s + PHYSICS_DT_S
             while v.t_s + PHYSICS_DT_S <= now_v:
                 v.step(PHYSICS_DT_S)
                 for msg_id, interval in self.intervals_s.items():
@@ -479,15 +508,7 @@ class Server:
             self.send_texts()
             if v.events:
                 self.flush_events()
-            while True:
-                try:
-                    msg = self.conn.recv_msg()
-                except OSError:
-                    msg = None
-                if msg is None:
-                    break
-                if msg.get_type() != "BAD_DATA":
-                    self.handle(msg)
+            self.read_inputs()
             wait_v = v.t_s + PHYSICS_DT_S - (time.monotonic() - wall0) * speedup
             try:
                 self.conn.select(min(max(wait_v / speedup, 0.0), 0.01))
@@ -522,6 +543,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drift-after-s", type=float, default=None,
                    help="a wind starts pushing the vehicle east this long after arming, s")
     p.add_argument("--drift-mps", type=float, default=3.0, help="the drift wind, m/s [3]")
+    p.add_argument("--pilot-takeover-after-s", type=float, default=None,
+                   help="a pilot flips the mode switch (ArduPilot LOITER, PX4 POSCTL) this long after arming, s")
+    p.add_argument("--position-lost-after-s", type=float, default=None,
+                   help="the position estimate is lost (LOCAL_POSITION_NED stops) this long after arming, s")
     p.add_argument("--refuse-arm", default=None, metavar="TEXT", help='refuse arming with STATUSTEXT "PreArm: TEXT"')
     p.add_argument("--refuse-mode", action="store_true", help="refuse every mode change")
     p.add_argument("--refuse-takeoff", action="store_true", help="refuse NAV_TAKEOFF")
