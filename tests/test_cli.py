@@ -4,6 +4,7 @@ show-q, the battery budget, and every bad input refused with exit code 2 and one
 import csv
 import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -60,7 +61,7 @@ def test_train_episode_then_status(cli, root):
     cli("init", "s", "--seed", "2")
     r = cli("train-episode", "s", "--quiet")
     assert r.exit_code == 0, r.output
-    assert "episode 1:" in r.stdout and "1 episodes done" in r.stdout
+    assert "episode 1:" in r.stdout and re.search(r"\b1 episodes? done", r.stdout)
     d = _json(cli("status", "s", "--json"))
     assert d["episodes_completed"] == 1 and d["in_progress"] is None
     assert d["total_steps"] == sum(d["episode_steps"]) == len((root / "s" / "journal.jsonl").read_bytes().splitlines())

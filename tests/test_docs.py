@@ -54,8 +54,6 @@ def test_makefile_has_the_two_readme_commands_and_ci_calls_make_test():
     assert "make test" in (ROOT / ".ci" / "run").read_text()
 
 
-@pytest.mark.xfail(reason="MISSING: README.md with `make demo` / `make test` and a docs/ page documenting the "
-                          "session format (journal line = crc32 + JSON) are not written yet", strict=True)
 def test_readme_and_session_format_docs():
     readme = (ROOT / "README.md").read_text()
     assert "make demo" in readme and "make test" in readme
