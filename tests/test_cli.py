@@ -272,3 +272,25 @@ def test_until_converged_stops_after_patience_optimal_episodes(cli, root):
 def test_walled_off_goal_is_refused_on_a_larger_grid(cli, root):
     r = cli("init", "wall", "--grid", "101x100", "--goal", "101,100", "--obstacle", "100,100", "--obstacle", "101,99")
     assert_one_line_error(r, code=2, contains="wall")
+
+
+def test_live_view_on_a_terminal_trains_the_same(root):
+    """With a terminal (forced through rich's TTY_COMPATIBLE) train-episode draws the paper's GUI panel."""
+    import subprocess
+
+    from conftest import subprocess_env, uavq_argv
+
+    from uavq_cli.config import SessionConfig
+    from uavq_cli.session import create_session
+
+    for name in ("live", "plain"):
+        create_session(root, name, SessionConfig())
+    env = dict(subprocess_env(root), TTY_COMPATIBLE="1", TTY_INTERACTIVE="1", COLUMNS="100")
+    live = subprocess.run(uavq_argv("train-episode", "live", "-n", "2", "--max-steps", "60"), env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert live.returncode == 0, live.stderr
+    assert "Q-values here" in live.stdout and "\x1b[" in live.stdout
+    plain = subprocess.run(uavq_argv("train-episode", "plain", "-n", "2", "--max-steps", "60", "--quiet"),
+                           env=subprocess_env(root), capture_output=True, text=True, timeout=60)
+    assert plain.returncode == 0 and "\x1b[" not in plain.stdout and "Q-values here" not in plain.stdout
+    assert (root / "live" / "journal.jsonl").read_bytes() == (root / "plain" / "journal.jsonl").read_bytes()
