@@ -294,3 +294,16 @@ def test_live_view_on_a_terminal_trains_the_same(root):
                            env=subprocess_env(root), capture_output=True, text=True, timeout=60)
     assert plain.returncode == 0 and "\x1b[" not in plain.stdout and "Q-values here" not in plain.stdout
     assert (root / "live" / "journal.jsonl").read_bytes() == (root / "plain" / "journal.jsonl").read_bytes()
+
+
+def test_debug_shows_the_traceback_and_plain_runs_do_not(cli, root):
+    r = cli("--debug", "status", "ghost")
+    assert r.exit_code == 2 and "Traceback" in r.stderr and "SessionNotFound" in r.stderr
+    assert_one_line_error(cli("status", "ghost"), code=2)
+
+
+def test_os_errors_are_one_line(cli, root, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    assert_one_line_error(cli("init", "x", "--sessions-dir", blocker), code=None)
+    assert_one_line_error(cli("status", "x", "--sessions-dir", blocker), code=2)
