@@ -181,7 +181,7 @@ def test_udp_link_and_preflight_report(fleet):
 def test_vehicle_clock_drives_the_pid(fleet):
     """The same move takes the same vehicle time whatever the speed-up."""
     times = []
-    for speedup in (5.0, 25.0):
+    for speedup in (8.0, 30.0):
         v = fleet.start(speedup=speedup)
         b = backend(room_config(), v.url)
         b.begin((1, 1), None)
@@ -350,7 +350,7 @@ def test_lost_position_estimate_lands(fleet, firmware):
 
 
 def test_ctrl_c_during_takeoff_lands(fleet):
-    v = fleet.start(speedup=2.0)
+    v = fleet.start(speedup=4.0)
     b = backend(room_config(), v.url)
 
     def interrupt_when_climbing():

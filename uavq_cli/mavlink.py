@@ -196,6 +196,9 @@ class MavlinkBackend:
         self._wait_heartbeat()
         self._request_streams()
         self._request_version()
+        self.on_info(f"connected to {self.firmware} {self.tel.version or '(version unknown)'} at {self.url} "
+                     f"(system {self.conn.target_system}), {mode_name(self.firmware, self.tel.custom_mode)}, "
+                     f"{'armed' if self.tel.armed else 'disarmed'}")
 
     def _on_eof(self) -> None:
         self._eof = True
@@ -459,6 +462,17 @@ class MavlinkBackend:
 
     def _check_flight(self) -> None:
         """Raise _Fault on a fence breach or low battery; MoveFailed if the vehicle left our control."""
+        self._check_fence_and_battery()
+        if self._streaming and self.tel.heartbeat_wall and not (self.tel.armed and self._mode_is(self._control_mode)):
+            now = mode_name(self.firmware, self.tel.custom_mode)
+            state = "armed" if self.tel.armed else "disarmed"
+            self._streaming = False
+            self._released = True  # someone else flies it now: uavq sends no more commands
+            raise MoveFailed(f"the vehicle left {mode_name(self.firmware, self._control_mode)} (now {now}, {state}): "
+                             f"a pilot or a failsafe took over; nothing was committed", reason="interrupted",
+                             safe=False)
+
+    def _check_fence_and_battery(self) -> None:
         if self.tel.ned_m is not None:
             x, y = self._grid_pos()
             alt = self._altitude_m()
@@ -469,14 +483,6 @@ class MavlinkBackend:
         problem = self._battery_problem()
         if problem:
             raise _Fault("low_battery", problem)
-        if self._streaming and self.tel.heartbeat_wall and not (self.tel.armed and self._mode_is(self._control_mode)):
-            now = mode_name(self.firmware, self.tel.custom_mode)
-            state = "armed" if self.tel.armed else "disarmed"
-            self._streaming = False
-            self._released = True  # someone else flies it now: uavq sends no more commands
-            raise MoveFailed(f"the vehicle left {mode_name(self.firmware, self._control_mode)} (now {now}, {state}): "
-                             f"a pilot or a failsafe took over; nothing was committed", reason="interrupted",
-                             safe=False)
 
     # ------------------------------------------------------------------ the protocol
     def begin(self, cell: Cell, resume_state: dict | None, on_info=None) -> None:
@@ -511,6 +517,7 @@ class MavlinkBackend:
 
     def _make_safe(self) -> None:
         """After a refusal during begin: disarm a vehicle left armed on the ground, land a flying one."""
+        self._streaming = False
         if self.conn is None or not self.tel.armed or self.tel.ned_m is None:
             return
         try:
@@ -664,9 +671,7 @@ class MavlinkBackend:
         if not self.tel.armed:
             raise BackendError("the vehicle disarmed during the takeoff"
                                + (f" (autopilot: {self.tel.texts[-1]})" if self.tel.texts else ""))
-        problem = self._battery_problem()
-        if problem:
-            raise _Fault("low_battery", problem)
+        self._check_fence_and_battery()
 
     def _reposition(self, cell: Cell) -> None:
         """Fly to ``cell``'s centre before the first learning step (not a learning step). From inside the
