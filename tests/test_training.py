@@ -210,3 +210,17 @@ def test_fly_policy_refuses_loops_and_bad_cells(root):
                 fly_policy(s, make_backend(s.config), bad)
     finally:
         s.close()
+
+
+@pytest.mark.parametrize("sim", [{"gust_std_mps": 0.05, "noise_std_m": 0.02}, {"wind_x_mps": 0.1, "yaw_deg": 30.0},
+                                 {"tau_s": 0.4}])
+def test_resuming_in_pieces_is_exact_for_every_sim_setting(root, sim):
+    make_session(root, name="whole", learning={"seed": 9}, sim=sim)
+    make_session(root, name="pieces", learning={"seed": 9}, sim=sim)
+    ref, _ = train_here(root, "whole", episodes=2)
+    done = 0
+    while done < 2:
+        mem, result = train_here(root, "pieces", episodes=2 - done, max_steps=7)
+        done = len(mem["episodes"])
+    assert_same_state(mem, ref)
+    assert _journal(root, "pieces") == _journal(root, "whole")
