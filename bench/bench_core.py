@@ -112,6 +112,11 @@ def main() -> None:
             imp.append(wall([sys.executable, "-c", "import typer, rich, pydantic, numpy"]))
             st.append(wall(uavq + ["status", "st"], env=env))
         imp_s, st_s = med(imp), med(st)
+        probe = ("import sys; sys.argv = ['uavq', 'status', 'st']\nfrom uavq_cli.cli import app\ntry:\n    app()\n"
+                 "except SystemExit:\n    pass\nprint(' '.join(m for m in ('pymavlink', 'matplotlib', 'pydantic.main', "
+                 "'rich.table') if m in sys.modules) or 'none', file=sys.stderr)")
+        loaded = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
+                                check=True).stderr.strip().splitlines()[-1]
 
         print("## Core: durable training, move cost, grid size, start-up (issue 2)\n")
         print("Command: `python bench/bench_core.py` (run by `make bench`). Sessions live on the same file "
@@ -126,6 +131,8 @@ def main() -> None:
               f"loop: {gen_us:.0f} µs | {fast_us / gen_us:.2f} | well under 1000 µs |")
         print(f"| `uavq status` wall time, ms | {st_s * 1000:.0f} | `python -c \"import typer, rich, pydantic, "
               f"numpy\"`: {imp_s * 1000:.0f} ms | {st_s / imp_s:.2f} | ≤ 1.5 |")
+        print(f"\nHeavy modules loaded by `uavq status`: **{loaded}** (pymavlink comes with the MAVLink backend, "
+              "matplotlib with `plot`/`tune`; pydantic's model machinery only when a config must be validated).")
         print(f"\nMedians of {REPEATS} runs (status: 11); training rates are medians of the gaps between "
               "consecutive step commits over 600 steps, so they include flying, learning, the journal append "
               "and its fsync, and exclude start-up and the final snapshot.\n")

@@ -129,27 +129,41 @@ def _pair_of(obj: dict, key: str, bad) -> tuple[float, float]:
 
 
 class _HeldInterrupt:
-    """Hold Ctrl-C (SIGINT) off for a few microseconds: a SIGINT that arrives inside is recorded and
-    delivered as KeyboardInterrupt on the way out. (Masking the signal would not do: numpy's worker
-    threads would take it, and Python would still raise in the main thread.)"""
+    """Hold Ctrl-C (SIGINT) off for the few microseconds of a commit: a SIGINT that arrives inside is
+    recorded and raised as KeyboardInterrupt on the way out. Masking the signal would not do (numpy's
+    worker threads would take it, and Python would still raise in the main thread), and swapping the
+    handler per step costs more than the rest of the commit; so one handler, installed on first use in
+    place of Python's default, checks a flag."""
 
-    __slots__ = ("old", "hit")
+    critical = False
+    pending = False
+    installed = False
+
+    @classmethod
+    def _handler(cls, signum, frame):
+        if cls.critical:
+            cls.pending = True
+        else:
+            raise KeyboardInterrupt
 
     def __enter__(self):
-        self.hit = False
-        self.old = None
-        if threading.current_thread() is threading.main_thread():
-            self.old = signal.signal(signal.SIGINT, self._record)
+        cls = _HeldInterrupt
+        if not cls.installed and threading.current_thread() is threading.main_thread():
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                signal.signal(signal.SIGINT, cls._handler)
+            cls.installed = True
+        cls.critical = True
         return self
 
-    def _record(self, signum, frame) -> None:
-        self.hit = True
-
     def __exit__(self, *exc) -> None:
-        if self.old is not None:
-            signal.signal(signal.SIGINT, self.old)
-            if self.hit and callable(self.old):
-                self.old(signal.SIGINT, None)
+        cls = _HeldInterrupt
+        cls.critical = False
+        if cls.pending:
+            cls.pending = False
+            raise KeyboardInterrupt
+
+
+_HELD = _HeldInterrupt()
 
 
 def traj_columns(trajectory: list[tuple[int, int, int]]) -> dict:
@@ -396,7 +410,7 @@ class Session:
         in between, the session is marked dirty and refuses to snapshot: the journal, which already holds
         the step, is the truth, and the next load replays it."""
         assert self.journal is not None, "session opened read-only"
-        with _HeldInterrupt():
+        with _HELD:
             self._dirty = True
             self.journal.append(record)
             offset = os.lseek(self.journal.fd, 0, os.SEEK_END)
