@@ -224,3 +224,16 @@ def test_resuming_in_pieces_is_exact_for_every_sim_setting(root, sim):
         done = len(mem["episodes"])
     assert_same_state(mem, ref)
     assert _journal(root, "pieces") == _journal(root, "whole")
+
+
+def test_training_never_touches_global_random_state(root):
+    import random
+
+    make_session(root, sim={"gust_std_mps": 0.05, "noise_std_m": 0.01})
+    np.random.seed(123)
+    random.seed(123)
+    before_np, before_py = np.random.get_state(), random.getstate()
+    train_here(root, episodes=2)
+    after_np = np.random.get_state()
+    assert all(np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b for a, b in zip(before_np, after_np))
+    assert random.getstate() == before_py
