@@ -77,6 +77,8 @@ def test_max_steps_stops_mid_episode_and_continues(cli, root):
     assert r.exit_code == 0 and "stopped after 4 steps (--max-steps)" in r.stdout
     d1 = _json(cli("status", "s", "--json"))
     assert d1["in_progress"]["episode"] == 1 and d1["in_progress"]["steps"] == 4 and d1["total_steps"] == 4
+    cell = ",".join(map(str, d1["in_progress"]["cell"]))
+    assert f"episode 1: 4 steps so far, UAV at {cell}" in cli("status", "s").stdout
     r = cli("train-episode", "s", "--max-steps", "5", "--quiet")
     assert r.exit_code == 0
     assert "resuming episode 1 at step 4" in r.stderr
