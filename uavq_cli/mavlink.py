@@ -7,10 +7,11 @@ SET_POSITION_TARGET_LOCAL_NED (type mask 0x0DC7, MAV_FRAME_LOCAL_NED, all three 
 axis is a P term holding the flight altitude). The grid is placed in the room by
 :mod:`uavq_cli.room`.
 
-Threads: the caller's thread does all receiving and all control. One small daemon thread (the
-*keeper*) sends the GCS heartbeat at 1 Hz of vehicle time and, whenever the control loop has not
-sent a setpoint for two control periods (for example while the training loop commits a step), a
-hold setpoint (zero horizontal velocity, altitude P) — PX4 leaves OFFBOARD without a steady stream.
+Threads: the caller's thread does all receiving and all control; while it waits (mode change, arm,
+climb) it answers each position sample with a hold setpoint (zero horizontal velocity, altitude P).
+One small daemon thread (the *keeper*) sends the GCS heartbeat at 1 Hz of vehicle time and, whenever
+no setpoint has gone out for 1.5 control periods (for example while the training loop commits a
+step), the same hold — PX4 leaves OFFBOARD without a steady stream.
 Both go through :meth:`MavlinkBackend._send_setpoint_ned`, the one place setpoints are sent.
 
 Safety (docs/drone.md): a geofence clips every setpoint and lands the vehicle if the measured position
@@ -55,6 +56,7 @@ VELOCITY_ONLY_MASK = 0x0DC7  # ignore position (1|2|4), acceleration (64|128|256
 STREAM_RATES_HZ = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
                    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0}
 MIN_SETPOINT_RATE_HZ = 10.0
+PX4_OFFBOARD_WARMUP_S = 1.2  # vehicle seconds of setpoints before asking PX4 for OFFBOARD
 ON_GROUND_M = 0.3           # a disarmed vehicle further than this from the origin's level is misplaced
 PROGRESS_EVERY_S = 5.0
 RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
@@ -401,8 +403,12 @@ class MavlinkBackend:
         start_vehicle = self.tel.t_boot_s
         limit_wall = wall_s if wall_s is not None else vehicle_s + self.m.link_timeout_s + 2.0
         next_progress = start_wall + PROGRESS_EVERY_S
+        seq = self.tel.position_seq
         while not done():
             self._pump(0.05)
+            if self._streaming and self.tel.position_seq != seq:
+                seq = self.tel.position_seq
+                self._send_hold()  # while we wait, the stream rides on the position stream: hold
             if check is not None:
                 check()
             now = time.monotonic()
@@ -641,7 +647,8 @@ class MavlinkBackend:
         if self.firmware == PX4:
             self._streaming = True
             self._send_hold()
-            self._wait(lambda: False, "setpoint stream warm-up", wall_s=0.3, fail=False)
+            # PX4 accepts OFFBOARD (and arming in it) only after about a second of steady setpoints
+            self._wait(lambda: False, "the setpoint stream warm-up", vehicle_s=PX4_OFFBOARD_WARMUP_S, fail=False)
         self._set_mode(self._control_mode)
         if self.firmware != PX4 and self.tel.armed:
             self._streaming = True

@@ -10,7 +10,7 @@ What it implements, as ArduCopter or PX4 would (``--firmware``):
 
 - HEARTBEAT (1 Hz vehicle time) with the firmware's ``autopilot`` id and its custom-mode encoding
   (ArduCopter: GUIDED 4 / LOITER 5 / LAND 9 / BRAKE 17; PX4: ``main << 16 | sub << 24``, OFFBOARD 6,
-  AUTO.TAKEOFF/LOITER/LAND 4.2/4.3/4.6); MAV_CMD_DO_SET_MODE, arm/disarm, NAV_TAKEOFF, NAV_LAND, each
+  AUTO.TAKEOFF/LOITER/LAND 4.2/4.3/4.6; OFFBOARD only after 1 s of setpoints); MAV_CMD_DO_SET_MODE, arm/disarm, NAV_TAKEOFF, NAV_LAND, each
   answered with COMMAND_ACK; refusals explain themselves in STATUSTEXT.
 - Only HEARTBEAT, STATUSTEXT and COMMAND_ACK until asked: LOCAL_POSITION_NED, SYS_STATUS,
   BATTERY_STATUS and EXTENDED_SYS_STATE follow MAV_CMD_SET_MESSAGE_INTERVAL (vehicle time);
@@ -95,6 +95,7 @@ class Vehicle:
         self.mode = px4_mode(PX4_MAIN_POSCTL) if self.px4 else AC_STABILIZE
         self.sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.sp_at_s = -math.inf
+        self.sp_stream_since_s = math.inf
         self.sp_timed_out = True
         self.takeoff_d_m: float | None = None
         self.touchdown_at_s: float | None = None
@@ -167,7 +168,8 @@ class Vehicle:
             mode = px4_mode(int(p2), int(p3))
             if mode not in PX4_MODES:
                 return mav.MAV_RESULT_UNSUPPORTED
-            if mode == px4_mode(PX4_MAIN_OFFBOARD) and self.t_s - self.sp_at_s > 0.5:
+            if mode == px4_mode(PX4_MAIN_OFFBOARD) and (self.t_s - self.sp_at_s > 0.5
+                                                        or self.t_s - self.sp_stream_since_s < 1.0):
                 self.text(mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
                 return mav.MAV_RESULT_TEMPORARILY_REJECTED
         else:
@@ -232,6 +234,8 @@ class Vehicle:
         if not self.px4 and self.mode != AC_GUIDED:
             return  # ArduCopter silently ignores setpoints outside GUIDED
         self.setpoints += 1
+        if self.t_s - self.sp_at_s > 0.5:  # a new stream: PX4 wants a second of it before OFFBOARD
+            self.sp_stream_since_s = self.t_s
         if not self.px4 and self.takeoff_d_m is not None:
             self.takeoff_d_m = None
             self.event("takeoff_aborted", by="setpoint")
