@@ -379,7 +379,7 @@ class MavlinkBackend:
         last_hb = 0.0
         while not self._stop.is_set():
             ratio = self._clock_ratio
-            gap_s = min(0.2, max(0.005, 1.5 / (self.position_rate_hz * ratio)))
+            gap_s = min(0.2, max(0.002, 1.5 / (self.position_rate_hz * ratio)))
             self._stop.wait(gap_s / 2.0)
             now = time.monotonic()
             try:

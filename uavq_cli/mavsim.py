@@ -106,6 +106,9 @@ class Vehicle:
         self.texts: list[tuple[int, str]] = []
         self.drifting = False
         self.took_over = False
+        self.max_sp_gap_s = 0.0      # longest wait between setpoints while flying on them, s
+        self.max_alt_m = 0.0
+        self.guided_s = 0.0          # time flown on velocity setpoints, s
         self.position_lost = False
         self.battery_low_fired = False
         self.setpoints = 0
@@ -234,6 +237,8 @@ class Vehicle:
         if not self.px4 and self.mode != AC_GUIDED:
             return  # ArduCopter silently ignores setpoints outside GUIDED
         self.setpoints += 1
+        if self.armed and not self.landed and self.t_s - self.sp_at_s < 1.0:
+            self.max_sp_gap_s = max(self.max_sp_gap_s, self.t_s - self.sp_at_s)
         if self.t_s - self.sp_at_s > 0.5:  # a new stream: PX4 wants a second of it before OFFBOARD
             self.sp_stream_since_s = self.t_s
         if not self.px4 and self.takeoff_d_m is not None:
@@ -260,6 +265,9 @@ class Vehicle:
         if self.d_m >= 0.0:
             self.d_m = 0.0
             self.vd_mps = min(self.vd_mps, 0.0)
+        self.max_alt_m = max(self.max_alt_m, -self.d_m)
+        if self.armed and not self.landed and self.in_guided() and not self.sp_timed_out:
+            self.guided_s += dt_s
 
     def _faults(self) -> None:
         a = self.a
@@ -322,8 +330,8 @@ class Vehicle:
         """The velocity (north, east, down) m/s the vehicle's own controller is flying."""
         if self.landing():
             return 0.0, 0.0, LAND_MPS
-        if self.takeoff_d_m is not None:
-            return 0.0, 0.0, -CLIMB_MPS
+        if self.takeoff_d_m is not None:  # climb, slowing down over the last metre like a real autopilot
+            return 0.0, 0.0, -min(CLIMB_MPS, 1.5 * (self.d_m - self.takeoff_d_m) + 0.05)
         if self.in_guided() and not self.sp_timed_out:
             return self.sp
         # holding position: brake the horizontal velocity, hold altitude
@@ -334,6 +342,8 @@ class Vehicle:
                 "n_m": round(self.sim.x, 3), "e_m": round(self.sim.y, 3), "d_m": round(self.d_m, 3),
                 "battery_pct": round(self.battery_pct, 1), "link_up": self.link_up,
                 "setpoints": self.setpoints, "bad_setpoints": self.bad_setpoints,
+                "max_setpoint_gap_s": round(self.max_sp_gap_s, 3), "max_alt_m": round(self.max_alt_m, 3),
+                "guided_s": round(self.guided_s, 3),
                 "last_setpoint_ned_mps": [round(v, 3) for v in self.sp]}
 
 
