@@ -162,7 +162,6 @@ class MavlinkBackend:
         self.conn = None
         self.tel = Telemetry()
         self.firmware: Optional[str] = None
-        self.target = (1, 1)
         self.on_info: Callable[[str], None] = lambda text: None
         self._send_lock = threading.Lock()
         self._keeper: Optional[threading.Thread] = None
@@ -306,7 +305,8 @@ class MavlinkBackend:
         elif kind == "EXTENDED_SYS_STATE":
             t.landed_state = msg.landed_state
         elif kind == "COMMAND_ACK":
-            t.acks[msg.command] = msg.result
+            if msg.target_system in (0, self.m.gcs_system_id):  # not an answer to another GCS
+                t.acks[msg.command] = msg.result
         elif kind == "STATUSTEXT":
             text = msg.text.rstrip("\x00").strip()
             if text:
@@ -528,7 +528,6 @@ class MavlinkBackend:
             return
         try:
             if self._altitude_m() <= ON_GROUND_M:
-                self._streaming = False
                 self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "disarming", 0.0)
                 self._wait(lambda: not self.tel.armed, "the disarm", wall_s=self.m.command_timeout_s, fail=False)
             else:
@@ -596,8 +595,19 @@ class MavlinkBackend:
 
     # ------------------------------------------------------------------ flight phases
     def _wait_position(self) -> None:
+        asked_at = time.monotonic()
+        legacy = {"sent": False}
+
+        def legacy_streams() -> None:
+            # older ArduPilot ignores SET_MESSAGE_INTERVAL: ask the classic way once, after a while
+            if self.firmware == ARDUPILOT and not legacy["sent"] and time.monotonic() - asked_at > 2.0:
+                legacy["sent"] = True
+                for stream in (mav.MAV_DATA_STREAM_POSITION, mav.MAV_DATA_STREAM_EXTENDED_STATUS):
+                    self._send(self.conn.mav.request_data_stream_send, self.conn.target_system,
+                               self.conn.target_component, stream, int(self.position_rate_hz), 1)
+
         self._wait(lambda: self.tel.ned_m is not None, "a local position estimate (LOCAL_POSITION_NED)",
-                   wall_s=self.m.position_timeout_s,
+                   wall_s=self.m.position_timeout_s, check=legacy_streams,
                    progress=lambda: "the EKF needs its origin / external navigation")
 
     def _preflight_and_takeoff(self) -> None:
@@ -787,6 +797,8 @@ class MavlinkBackend:
                   "version": t.version, "mode": mode_name(self.firmware, t.custom_mode), "armed": t.armed,
                   "battery_pct": t.battery_pct, "battery_v": t.battery_v, "position_ned_m": None,
                   "position_grid_m": None, "nearest_cell": None, "room": self.room.describe(),
+                  "landed_state": {None: None, 0: "undefined", 1: "on ground", 2: "in air", 3: "taking off",
+                                   4: "landing"}.get(t.landed_state, str(t.landed_state)),
                   "statustext": list(t.texts)}
         if t.ned_m is None:
             problems.append("no local position estimate (LOCAL_POSITION_NED)")
