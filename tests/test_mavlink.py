@@ -101,8 +101,10 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
     assert s.episode == 2 and s.total_steps == result.steps >= 3
     s.close()
     state = landed_and_disarmed(v)
-    # velocity setpoints at >= 10 Hz of vehicle time while flying on them, altitude held near 1 m
-    assert state["setpoints"] >= 10 * state["guided_s"] > 0 and state["max_setpoint_gap_s"] <= 0.15, state
+    # velocity setpoints at >= 10 Hz of vehicle time while flying on them, never a gap near PX4's 0.5 s
+    # limit (a few ms of wall-clock scheduling jitter are a tenth of a second at --speedup 20)
+    assert state["setpoints"] >= 10 * state["guided_s"] > 0 and state["max_setpoint_gap_s"] <= 0.3, state
+    # altitude held near 1 m
     assert state["max_alt_m"] < 1.0 + 0.15, state
     # landed on the goal cell (3, 2): grid x = east 2 m, grid y = north 1 m with heading 90
     assert abs(state["e_m"] - 2.0) < 0.4 and abs(state["n_m"] - 1.0) < 0.4, state
