@@ -268,9 +268,6 @@ def test_until_converged_stops_after_patience_optimal_episodes(cli, root):
     assert _json(r)["episodes_finished_this_run"] == [len(flags) + 1, len(flags) + 2]  # -n still caps it
 
 
-@pytest.mark.xfail(reason="BUG: config.py GridConfig skips the reachability BFS above 10 000 cells, so a goal "
-                          "walled off on a 101x100 grid is accepted and train-episode would never finish",
-                   strict=True)
 def test_walled_off_goal_is_refused_on_a_larger_grid(cli, root):
     r = cli("init", "wall", "--grid", "101x100", "--goal", "101,100", "--obstacle", "100,100", "--obstacle", "101,99")
     assert_one_line_error(r, code=2, contains="wall")

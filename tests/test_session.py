@@ -407,9 +407,6 @@ def test_sigkilled_init_never_leaves_a_half_session(root):
     assert load(root, "big").q.shape == (5, 5, 4)
 
 
-@pytest.mark.xfail(reason="BUG (minor leak): a trainer SIGKILLed inside atomic_write_bytes leaves "
-                          "'.q-NNNNNN.npy.tmp-PID' / '.state.json.tmp-PID' files that no later open removes; "
-                          "each is a whole Q-table (32 MB at 1000x1000)", strict=True)
 def test_temp_files_left_by_a_killed_writer_are_cleaned_by_the_next_trainer(root):
     make_session(root)
     d = root / "s"

@@ -180,6 +180,11 @@ def init(
     if heading is not None:
         data["mavlink"]["heading_deg"] = heading
     cfg = _build_config(data)
+    if cfg.grid.obstacles and w * h > 10_000:  # the model checks small grids itself
+        try:
+            cfg.grid.to_grid().check_reachable()
+        except ValueError as exc:
+            raise InvalidConfig(str(exc)) from None
     root = sessions_root(sessions_dir)
     path = create_session(root, name, cfg, force=force)
     if json_out:
@@ -536,7 +541,19 @@ _register_optional()
 
 
 def main() -> None:
-    app()
+    """The console script: like ``app()``, but a usage error (a missing argument, a value out of range,
+    an unknown option) is one line too, like every other error."""
+    try:
+        code = app(standalone_mode=False)
+    except Exception as exc:  # click's UsageError/ClickException, duck-typed: typer vendors click
+        if not (hasattr(exc, "format_message") and hasattr(exc, "exit_code")):
+            raise
+        ctx = getattr(exc, "ctx", None)
+        where = f" (see: {ctx.command_path} --help)" if ctx is not None else ""
+        err_console.print(f"[bold red]error:[/] {exc.format_message()}{where}", markup=True, highlight=False,
+                          soft_wrap=True)
+        sys.exit(exc.exit_code)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

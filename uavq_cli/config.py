@@ -14,6 +14,9 @@ from .configview import (DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAP
 
 
 
+MAX_CELLS = 4_000_000  # a 2000x2000 grid: a 128 MB Q-table
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
@@ -29,6 +32,9 @@ class GridConfig(_Model):
 
     @model_validator(mode="after")
     def _cells_make_sense(self) -> "GridConfig":
+        if self.width * self.height > MAX_CELLS:
+            raise ValueError(f"a {self.width}x{self.height} grid has {self.width * self.height:,} cells; uavq keeps "
+                             f"its Q-table in memory and allows at most {MAX_CELLS:,}")
         g = self.to_grid()
         for name, cell in (("start", self.start), ("goal", self.goal)):
             if not g.contains(cell):
@@ -40,9 +46,9 @@ class GridConfig(_Model):
                 raise ValueError(f"obstacle {format_cell(ob)} is outside the {self.width}x{self.height} grid")
         if self.start == self.goal:
             raise ValueError(f"start and goal are the same cell {format_cell(self.start)}")
-        if self.width * self.height <= 10_000 and g.shortest_path_steps() is None:
-            raise ValueError(f"the goal {format_cell(self.goal)} cannot be reached from the start "
-                             f"{format_cell(self.start)}: obstacles wall it off")
+        # a BFS over a big grid costs seconds, too much for every load: init and train check those
+        if self.width * self.height <= 10_000:
+            g.check_reachable()
         return self
 
     def to_grid(self) -> Grid:

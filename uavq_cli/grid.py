@@ -82,6 +82,12 @@ class Grid:
         d = int(self.distances_to_goal()[frm[0] - 1, frm[1] - 1])
         return None if d < 0 else d
 
+    def check_reachable(self) -> None:
+        """Raise ValueError if obstacles wall the goal off from the start."""
+        if self.shortest_path_steps() is None:
+            raise ValueError(f"the goal {format_cell(self.goal)} cannot be reached from the start "
+                             f"{format_cell(self.start)}: obstacles wall it off")
+
     def free_cells(self) -> list[Cell]:
         return [(x, y) for y in range(1, self.height + 1) for x in range(1, self.width + 1)
                 if (x, y) not in self.obstacles]

@@ -291,6 +291,8 @@ class Session:
             self.grid = _grid_of(self.view)
             self._load(snap)
             if writable:
+                self._remove_leftovers()
+            if writable:
                 self.journal = Journal(directory / JOURNAL_FILE)
         except BaseException:
             self.close()
@@ -350,6 +352,17 @@ class Session:
             else:
                 self.warnings.append(f"{jpath}: ends in an incomplete line (a trainer is writing, or crashed); "
                                      f"ignored")
+
+    def _remove_leftovers(self) -> None:
+        """Under the lock: temp files of a writer killed mid-snapshot, and Q-tables no snapshot names."""
+        current = f"q-{self.generation:06d}.npy"
+        for p in self.path.iterdir():
+            n = p.name
+            if (n.startswith(".") and ".tmp-" in n) or (n.startswith("q-") and n.endswith(".npy") and n != current):
+                try:
+                    p.unlink()
+                except OSError:
+                    pass
 
     def _read_snapshot(self, data: dict) -> Snapshot:
         path = self.path / STATE_FILE
@@ -510,6 +523,7 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
         if not final.is_dir():
             raise SessionExists(f"{final} exists and is not a session folder")
         old_lock = SessionLock(final, name)  # never replace a session someone is training
+    _remove_dead_inits(root, name)
     tmp = root / f".{name}.new-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
@@ -543,6 +557,24 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
         if old_lock:
             old_lock.release()
     return final
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_dead_inits(root: Path, name: str) -> None:
+    """Folders ``.NAME.new-PID`` / ``.NAME.old-PID`` left by an init killed part-way, whose PID is gone."""
+    for p in root.glob(f".{name}.*-*"):
+        kind, _, pid = p.name[len(name) + 2:].partition("-")
+        if kind in ("new", "old") and pid.isdigit() and not _pid_alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def list_sessions(root: Path) -> list[str]:
