@@ -23,10 +23,12 @@ class SimVehicle:
     """One mavsim process. ``url`` is what the backend connects to."""
 
     def __init__(self, workdir: Path, index: int, *flags: str, firmware: str = "ardupilot",
-                 transport: str = "tcp", speedup: float = SPEEDUP):
+                 transport: str = "tcp", speedup: float = SPEEDUP, send_to_port: int | None = None):
         self.events_path = workdir / f"vehicle{index}-events.jsonl"
         self.stderr_path = workdir / f"vehicle{index}-stderr.txt"
-        argv = [sys.executable, "-m", "uavq_cli.mavsim", "--listen", f"{transport}:127.0.0.1:0",
+        where = (["--send-to", f"udp:127.0.0.1:{send_to_port}"] if send_to_port
+                 else ["--listen", f"{transport}:127.0.0.1:0"])
+        argv = [sys.executable, "-m", "uavq_cli.mavsim", *where,
                 "--firmware", firmware, "--speedup", str(speedup), "--events", str(self.events_path),
                 *[str(f) for f in flags]]
         env = dict(os.environ)
@@ -35,12 +37,15 @@ class SimVehicle:
             self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, cwd=REPO, env=env)
         ready, _, _ = select.select([self.proc.stdout], [], [], 10.0)
         line = self.proc.stdout.readline() if ready else ""
-        if "listening on" not in line:
+        if "listening on" not in line and "sending to" not in line:
             self.stop()
             raise RuntimeError(f"mavsim did not start: {line!r} {self.stderr_path.read_text()}")
         kind, host, port = line.split()[-1].split(":")
         self.port = int(port)
-        self.url = f"tcp:{host}:{port}" if kind == "tcp" else f"udpout:{host}:{port}"
+        if send_to_port:
+            self.url = f"udpin:{host}:{port}"
+        else:
+            self.url = f"tcp:{host}:{port}" if kind == "tcp" else f"udpout:{host}:{port}"
 
     def events(self) -> list[dict]:
         if not self.events_path.exists():

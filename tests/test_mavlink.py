@@ -117,6 +117,8 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
         modes = [e["mode"] for e in v.events() if e["event"] == "mode"]
         assert modes[:1] == ["OFFBOARD"] and "AUTO.LAND" in modes
     assert "setpoint_timeout" not in names and "offboard_lost" not in names
+    # uavq's GCS heartbeat kept the autopilot's GCS failsafe quiet; the landing was uavq's
+    assert [e["why"] for e in v.events() if e["event"] == "land"] in (["mode"], ["command"])
     assert any(t and "armed" in t for t in infos)
 
 
@@ -181,6 +183,21 @@ def test_udp_link_and_preflight_report(fleet):
     assert rep["armed"] is False and rep["battery_pct"] == 80 and rep["nearest_cell"] == [1, 1]
     assert rep["ready"] is True, rep["problems"]
     assert "armed" not in v.names()
+
+
+def test_udpin_with_the_vehicle_sending_to_us(fleet):
+    """The usual field set-up: a radio or router pushes MAVLink to the GCS's udpin port."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    b = backend(room_config(), f"udpin:127.0.0.1:{port}")
+    v = fleet.start(send_to_port=port, firmware="px4")
+    assert v.url == f"udpin:127.0.0.1:{port}"
+    b.begin((1, 1), None)
+    b.fly_move((1, 2), (1, 0))
+    b.end()
+    b.close()
+    landed_and_disarmed(v)
 
 
 def test_vehicle_clock_drives_the_pid(fleet):

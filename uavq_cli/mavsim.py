@@ -4,7 +4,8 @@
 simulated multicopter that speaks real MAVLink 2 bytes over TCP or UDP on 127.0.0.1 only. It prints
 one line, ``mavsim listening on tcp:127.0.0.1:PORT``, then runs until SIGTERM/SIGINT. Connect with
 ``tcp:127.0.0.1:PORT`` or, for ``udp:``, ``udpout:127.0.0.1:PORT`` (the simulator answers whoever
-wrote to it last, like an autopilot's UDP port).
+wrote to it last, like an autopilot's UDP port). ``--send-to udp:127.0.0.1:PORT`` instead pushes to a
+GCS listening with ``udpin:127.0.0.1:PORT``, as a telemetry radio or MAVLink router does.
 
 What it implements, as ArduCopter or PX4 would (``--firmware``):
 
@@ -347,17 +348,17 @@ class Vehicle:
                 "last_setpoint_ned_mps": [round(v, 3) for v in self.sp]}
 
 
-def parse_listen(text: str) -> tuple[str, str, int]:
+def parse_address(text: str, option: str = "--listen") -> tuple[str, str, int]:
     """``udp:HOST:PORT`` or ``tcp:HOST:PORT`` on loopback → (kind, host, port)."""
     try:
         kind, host, port = text.split(":")
         port_n = int(port)
     except ValueError:
-        raise SystemExit(f"mavsim: --listen {text!r}: expected udp:127.0.0.1:PORT or tcp:127.0.0.1:PORT") from None
+        raise SystemExit(f"mavsim: {option} {text!r}: expected udp:127.0.0.1:PORT or tcp:127.0.0.1:PORT") from None
     if kind not in ("udp", "tcp"):
-        raise SystemExit(f"mavsim: --listen {text!r}: the transport must be udp or tcp")
+        raise SystemExit(f"mavsim: {option} {text!r}: the transport must be udp or tcp")
     if host not in ("127.0.0.1", "localhost"):
-        raise SystemExit("mavsim: listens on 127.0.0.1 only")
+        raise SystemExit("mavsim: talks on 127.0.0.1 only")
     return kind, "127.0.0.1", port_n
 
 
@@ -370,11 +371,18 @@ class Server:
 
     def __init__(self, args):
         self.args = args
-        kind, host, port = parse_listen(args.listen)
-        url = f"{'udpin' if kind == 'udp' else 'tcpin'}:{host}:{port}"
-        self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1)
-        sock = self.conn.port if kind == "udp" else self.conn.listen
-        self.address = f"{kind}:{host}:{sock.getsockname()[1]}"
+        if args.send_to:  # like a telemetry radio or router pushing to a GCS's udpin port
+            kind, host, port = parse_address(args.send_to, "--send-to")
+            if kind != "udp":
+                raise SystemExit("mavsim: --send-to takes udp:127.0.0.1:PORT")
+            self.conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1)
+            self.address = f"udp:{host}:{port}"
+        else:
+            kind, host, port = parse_address(args.listen)
+            url = f"{'udpin' if kind == 'udp' else 'tcpin'}:{host}:{port}"
+            self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1)
+            sock = self.conn.port if kind == "udp" else self.conn.listen
+            self.address = f"{kind}:{host}:{sock.getsockname()[1]}"
         self.v = Vehicle(args)
         self.intervals_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self.next_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
@@ -543,6 +551,8 @@ def build_parser() -> argparse.ArgumentParser:
                                             "seconds; fault times count from arming.")
     p.add_argument("--listen", default="tcp:127.0.0.1:5760",
                    help="udp:127.0.0.1:PORT or tcp:127.0.0.1:PORT (PORT 0 picks a free one) [tcp:127.0.0.1:5760]")
+    p.add_argument("--send-to", default=None, metavar="udp:127.0.0.1:PORT",
+                   help="instead of listening, send to a GCS listening there (connect it with udpin:127.0.0.1:PORT)")
     p.add_argument("--firmware", choices=(ARDUPILOT, PX4), default=ARDUPILOT, help="mode encoding and rules")
     p.add_argument("--speedup", type=float, default=1.0, help="vehicle clock / wall clock [1]")
     p.add_argument("--tau-s", type=float, default=1.5, help="horizontal velocity lag, s (KinematicSim) [1.5]")
@@ -583,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    sys.stdout.write(f"mavsim listening on {server.address}\n")
+    sys.stdout.write(f"mavsim {'sending to' if args.send_to else 'listening on'} {server.address}\n")
     sys.stdout.flush()
     server.run()
     return 0
