@@ -92,7 +92,6 @@ def wall(cmd, env=None) -> float:
 def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="uavq-bench-", dir=ROOT / "sessions"))
     try:
-        rows = []
         fs, tr5, tr1000 = [], [], []
         for _ in range(REPEATS):  # interleaved, so drift on a shared machine hits all three alike
             fs.append(fsync_append_rate(tmp))

@@ -17,10 +17,11 @@ os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
 import typer  # noqa: E402
 
 from . import __version__
-from .cli_common import (DEBUG, JsonOption, SessionsDirOption, console, err_console, fail, handle_errors,
-                         print_json, sessions_root)
+from .cli_common import (DEBUG, JsonOption, SessionsDirOption, cell_option, console, err_console, fail,
+                         grid_option, handle_errors, print_json, sessions_root)
+from .configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
-from .grid import ACTION_NAMES, format_cell, parse_cell
+from .grid import ACTION_NAMES, format_cell
 
 app = typer.Typer(
     name="uavq",
@@ -59,15 +60,6 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for
     DEBUG["on"] = debug
 
 
-def _cell_opt(text: Optional[str], option: str):
-    if text is None:
-        return None
-    try:
-        return parse_cell(text)
-    except ValueError as exc:
-        raise InvalidConfig(f"{option} {exc}") from None
-
-
 def _pair_opt(text: Optional[str], option: str) -> Optional[tuple[float, float]]:
     if text is None:
         return None
@@ -78,21 +70,6 @@ def _pair_opt(text: Optional[str], option: str) -> Optional[tuple[float, float]]
         return float(parts[0]), float(parts[1])
     except ValueError:
         raise InvalidConfig(f"{option} {text!r}: expected two numbers A,B such as 0.2,0") from None
-
-
-def _parse_grid(text: str) -> tuple[int, int]:
-    parts = text.lower().replace(" ", "").split("x")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        w, h = int(parts[0]), int(parts[1])
-    except ValueError:
-        raise InvalidConfig(f"--grid {text!r}: expected WIDTHxHEIGHT such as 5x5") from None
-    if w < 1 or h < 1:
-        raise InvalidConfig(f"--grid {text}: width and height must each be at least 1 cell")
-    if w * h < 2:
-        raise InvalidConfig(f"--grid {text}: a grid needs at least two cells (a start and a goal)")
-    return w, h
 
 
 def _build_config(data: dict):
@@ -128,15 +105,15 @@ def init(
     seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator."),
     goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
     step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
-    kp: float = typer.Option(0.8, "--kp", help="PID proportional gain."),
-    ki: float = typer.Option(0.0, "--ki", help="PID integral gain."),
-    kd: float = typer.Option(0.9, "--kd", help="PID derivative gain."),
-    radius: float = typer.Option(0.3, "--radius", help="Arrival radius d, m."),
+    kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain."),
+    ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain."),
+    kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain."),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m."),
     dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s."),
     max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s."),
     rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz."),
     move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s."),
-    tau: float = typer.Option(1.5, "--tau", help="Simulator: velocity lag time constant, s."),
+    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s."),
     wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s."),
     gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded)."),
     noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded)."),
@@ -153,7 +130,7 @@ def init(
     from .configview import DEFAULT_EPSILON
     from .session import create_session
 
-    w, h = _parse_grid(grid)
+    w, h = grid_option(grid)
     wind_xy = _pair_opt(wind, "--wind") or (0.0, 0.0)
     origin_ne = _pair_opt(origin, "--origin")
     if backend not in ("sim", "mavlink"):
@@ -161,9 +138,9 @@ def init(
     if backend == "mavlink" and not connect:
         raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
     data = {
-        "grid": {"width": w, "height": h, "start": _cell_opt(start, "--start"),
-                 "goal": _cell_opt(goal, "--goal") or (w, h),
-                 "obstacles": [_cell_opt(o, "--obstacle") for o in obstacle],
+        "grid": {"width": w, "height": h, "start": cell_option(start, "--start"),
+                 "goal": cell_option(goal, "--goal") or (w, h),
+                 "obstacles": [cell_option(o, "--obstacle") for o in obstacle],
                  "cell_size_m": cell_size, "altitude_m": altitude},
         "rewards": {"goal": goal_reward, "step": step_reward},
         "learning": {"alpha": alpha, "gamma": gamma, "epsilon": DEFAULT_EPSILON if epsilon is None else epsilon,
@@ -475,7 +452,7 @@ def fly_policy_cmd(
 
     s = open_for_training(sessions_root(sessions_dir), name)  # the lock: never fly while another trains
     try:
-        start = _cell_opt(frm, "--from") or s.grid.start
+        start = cell_option(frm, "--from") or s.grid.start
         be = _backend_for(s, backend, connect)
         info = [] if json_out else None
 

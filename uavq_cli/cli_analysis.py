@@ -13,29 +13,13 @@ from typing import List, Optional
 
 import typer
 
-from .cli_common import JsonOption, SessionsDirOption, console, handle_errors, print_json, sessions_root
+from .cli_common import (JsonOption, SessionsDirOption, cell_option, console, grid_option, handle_errors, print_json,
+                         sessions_root)
 from .configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
-from .grid import format_cell, parse_cell
+from .grid import format_cell
 
 MAX_SEED_CELLS = 4_000_000  # seeds × cells reproduce holds at once (×4 actions × 8 bytes = 128 MB)
-
-
-def _cell(option: str, text: str) -> tuple[int, int]:
-    try:
-        return parse_cell(text)
-    except ValueError as exc:
-        raise InvalidConfig(f"{option}: {exc}") from None
-
-
-def _grid_size(text: str) -> tuple[int, int]:
-    parts = text.lower().replace(" ", "").split("x")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        return int(parts[0]), int(parts[1])
-    except ValueError:
-        raise InvalidConfig(f"--grid: {text!r} is not a grid size: expected WxH such as 5x5") from None
 
 
 def _fmt(v: Optional[float]) -> str:
@@ -111,10 +95,10 @@ def register(app: typer.Typer) -> None:
             raise InvalidConfig(f"--episodes: {episodes} is not between 1 and 100000")
         if first_seed < 0:
             raise InvalidConfig(f"--first-seed: {first_seed} is negative")
-        w, h = _grid_size(grid)
+        w, h = grid_option(grid)
         cfg = build_config({
-            "grid": {"width": w, "height": h, "start": _cell("--start", start), "goal": _cell("--goal", goal),
-                     "obstacles": [_cell("--obstacle", o) for o in (obstacle or [])]},
+            "grid": {"width": w, "height": h, "start": cell_option(start, "--start"), "goal": cell_option(goal, "--goal"),
+                     "obstacles": [cell_option(o, "--obstacle") for o in (obstacle or [])]},
             "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon},
             "rewards": {"goal": goal_reward, "step": step_reward},
         })

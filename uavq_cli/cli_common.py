@@ -15,7 +15,7 @@ from typing import Any, Callable, Optional, Sequence
 
 import typer
 
-from .errors import UavqError
+from .errors import InvalidConfig, UavqError
 
 
 class _LazyConsole:
@@ -59,6 +59,34 @@ def sparkline(values: Sequence[float], width: int = 60) -> str:
     lo, hi = min(vals), max(vals)
     span = (hi - lo) or 1.0
     return "".join(SPARK[min(len(SPARK) - 1, int((v - lo) / span * (len(SPARK) - 1) + 0.5))] for v in vals)
+
+
+def cell_option(text: Optional[str], option: str):
+    """Parse an ``X,Y`` option value (None stays None); a bad one is InvalidConfig naming the option."""
+    if text is None:
+        return None
+    from .grid import parse_cell
+
+    try:
+        return parse_cell(text)
+    except ValueError as exc:
+        raise InvalidConfig(f"{option} {exc}") from None
+
+
+def grid_option(text: str) -> tuple[int, int]:
+    """Parse ``--grid WIDTHxHEIGHT``."""
+    parts = text.lower().replace(" ", "").split("x")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        w, h = int(parts[0]), int(parts[1])
+    except ValueError:
+        raise InvalidConfig(f"--grid {text!r}: expected WIDTHxHEIGHT such as 5x5") from None
+    if w < 1 or h < 1:
+        raise InvalidConfig(f"--grid {text}: width and height must each be at least 1 cell")
+    if w * h < 2:
+        raise InvalidConfig(f"--grid {text}: a grid needs at least two cells (a start and a goal)")
+    return w, h
 
 
 def sessions_root(sessions_dir: Optional[Path]) -> Path:

@@ -7,7 +7,7 @@ from typing import Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import InvalidConfig
-from .grid import Cell, Grid, format_cell
+from .grid import Grid, format_cell
 
 from .configview import (DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M,  # noqa: F401
                          SCHEMA_VERSION)

@@ -29,7 +29,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Callable, NoReturn, Optional
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect: speak MAVLink 2
 
@@ -748,7 +748,7 @@ class MavlinkBackend:
         self._airborne = False
         self.on_info("landed and disarmed")
 
-    def _abort(self, reason: str, message: str) -> None:
+    def _abort(self, reason: str, message: str) -> NoReturn:
         """Make the vehicle safe (stop, land, disarm), then raise MoveFailed."""
         safe = True
         if self._airborne or self.tel.armed:
@@ -770,7 +770,7 @@ class MavlinkBackend:
             message += ". Nothing was committed; run train-episode again to continue"
         raise MoveFailed(message, reason=reason, safe=safe) from None
 
-    def _lost(self, exc: Exception) -> None:
+    def _lost(self, exc: Exception) -> NoReturn:
         self._link_lost = True
         self._streaming = False
         # no more GCS heartbeats: should the link come back, the autopilot's failsafe must stay in charge

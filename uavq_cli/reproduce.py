@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import UavqError
-from .grid import MOVES, N_ACTIONS, Grid
+from .grid import N_ACTIONS, Grid
 from .qlearning import convergence
 
 # The paper's reported numbers, for the side-by-side table.

@@ -29,7 +29,7 @@ import numpy as np
 
 from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
 from .errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
-from .grid import Cell, Grid, format_cell
+from .grid import Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, read_journal,
                       read_json, truncate_torn_tail)
