@@ -306,3 +306,31 @@ def test_os_errors_are_one_line(cli, root, tmp_path):
     blocker.write_text("not a folder")
     assert_one_line_error(cli("init", "x", "--sessions-dir", blocker), code=None)
     assert_one_line_error(cli("status", "x", "--sessions-dir", blocker), code=2)
+
+
+def test_sim_speed_paces_the_flight_and_changes_nothing_learned(cli, root):
+    import time
+
+    cli("init", "fast", "--seed", "5")
+    cli("init", "paced", "--seed", "5")
+    cli("train-episode", "fast", "--max-steps", "6", "--quiet")
+    t = time.monotonic()
+    r = cli("train-episode", "paced", "--max-steps", "6", "--quiet", "--sim-speed", "50")
+    elapsed = time.monotonic() - t
+    assert r.exit_code == 0, r.output
+    flown = load(root, "paced").total_flight_s
+    assert elapsed >= flown / 50 * 0.9  # it slept out the simulated flight time at 50x
+    assert (root / "paced" / "journal.jsonl").read_bytes() == (root / "fast" / "journal.jsonl").read_bytes()
+
+
+@pytest.mark.parametrize("value", ["0", "-2"])
+def test_sim_speed_must_be_positive(cli, root, value):
+    cli("init", "s")
+    assert_one_line_error(cli("train-episode", "s", "--sim-speed", value), code=2, contains="--sim-speed")
+
+
+def test_fly_policy_that_runs_into_a_wall_says_so(cli, root):
+    cli("init", "s")
+    r = cli("fly-policy", "s")
+    line = assert_one_line_error(r, code=None, contains="stays put at 1,5")  # all-zero Q: North, North, ... into the wall
+    assert r.exit_code != 0 and "train more episodes" in line

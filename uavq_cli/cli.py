@@ -314,15 +314,20 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
     console.print(grid_view(grid, q=q, arrows=True))
 
 
-def _backend_for(s, backend: Optional[str], connect: Optional[str]):
+def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None):
     from .backends import make_backend
 
-    return make_backend(s.config, backend, connect)
+    if sim_speed is not None and not sim_speed > 0:
+        raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
+    return make_backend(s.config, backend, connect, sim_speed)
 
 
 BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
+SimSpeedOption = typer.Option(None, "--sim-speed",
+                              help="Simulator: fly at this many times real time, to watch it (1 = real time) "
+                                   "[default: as fast as possible].")
 
 
 @app.command("train-episode")
@@ -341,6 +346,7 @@ def train_episode(
     backend: Optional[str] = BackendOption,
     connect: Optional[str] = ConnectOption,
     no_land: bool = NoLandOption,
+    sim_speed: Optional[float] = SimSpeedOption,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -354,7 +360,7 @@ def train_episode(
     stop_when = converged_for(patience) if until_converged else None
     s = open_for_training(sessions_root(sessions_dir), name)
     try:
-        be = _backend_for(s, backend, connect)
+        be = _backend_for(s, backend, connect, sim_speed)
         live_ok = console.is_terminal and not quiet and not json_out
         start_ep, start_k = s.episode, s.k
         lines = [] if json_out else None
@@ -443,6 +449,7 @@ def fly_policy_cmd(
     backend: Optional[str] = BackendOption,
     connect: Optional[str] = ConnectOption,
     no_land: bool = NoLandOption,
+    sim_speed: Optional[float] = SimSpeedOption,
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -453,7 +460,7 @@ def fly_policy_cmd(
     s = open_for_training(sessions_root(sessions_dir), name)  # the lock: never fly while another trains
     try:
         start = cell_option(frm, "--from") or s.grid.start
-        be = _backend_for(s, backend, connect)
+        be = _backend_for(s, backend, connect, sim_speed)
         info = [] if json_out else None
 
         def on_event(kind, data):

@@ -11,6 +11,7 @@ paper's PD gains settle inside the arrival radius.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -172,8 +173,12 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, sim_cfg: SimConfig, ctl_cfg: ControllerConfig, cell_size_m: float, seed: int):
+    def __init__(self, sim_cfg: SimConfig, ctl_cfg: ControllerConfig, cell_size_m: float, seed: int,
+                 speed: float | None = None):
+        """``speed``: fly at that many times real time (sleeping out each move's flight time), so a person
+        can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned."""
         self.sim_cfg, self.ctl_cfg, self.cell_size_m, self.seed = sim_cfg, ctl_cfg, cell_size_m, seed
+        self.speed = speed
         self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_ms)
         self.vehicle: KinematicSim | None = None
         self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0
@@ -193,6 +198,12 @@ class SimBackend:
             fly_sim_move_fast(self.vehicle, self.pid, (cx, cy), ctl, math.radians(self.sim_cfg.yaw_deg))
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
+        move = self._fly(target, tag)
+        if self.speed:
+            time.sleep(move.flight_time_s / self.speed)  # Ctrl-C here interrupts the move: not committed
+        return move
+
+    def _fly(self, target: Cell, tag: tuple[int, int]) -> Move:
         assert self.vehicle is not None, "begin() first"
         yaw = math.radians(self.sim_cfg.yaw_deg)
         if not self._noisy:

@@ -145,9 +145,13 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
         raise InvalidConfig(f"--from {format_cell(frm)} is not a free cell of the {grid.width}x{grid.height} grid")
     cells, actions, outcome = greedy_path(session.q, grid, frm)
     if outcome != "goal":
-        shown = " → ".join(format_cell(c) for c in cells[-6:])
-        why = "loops" if outcome == "loop" else "does not reach the goal"
-        raise PolicyError(f"the greedy policy from {format_cell(frm)} {why} (… {shown}); train more episodes first")
+        if outcome == "loop" and len(cells) >= 2 and cells[-1] == cells[-2]:
+            why = (f"stays put at {format_cell(cells[-1])} (its best action there runs into a wall or an "
+                   f"obstacle)")
+        else:
+            shown = " → ".join(format_cell(c) for c in cells[-6:])
+            why = f"loops (… {shown})" if outcome == "loop" else f"does not reach the goal (… {shown})"
+        raise PolicyError(f"the greedy policy from {format_cell(frm)} {why}; train more episodes first")
     info = (lambda text: _emit(on_event, "info", text=text))
     flight = PolicyFlight([frm], [], [], [])
     backend.begin(frm, None, info)
