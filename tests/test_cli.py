@@ -192,7 +192,11 @@ def test_unknown_session_is_exit_2(cli, root, cmd):
 
 def test_fly_policy_refuses_a_looping_policy(cli, root):
     cli("init", "s")
-    line = assert_one_line_error(cli("fly-policy", "s"), code=None, contains="loops")
+    q = np.zeros((5, 5, 4))
+    q[0, 0, 3] = 1.0  # (1,1): East
+    q[1, 0, 1] = 1.0  # (2,1): West, back again
+    np.save(root / "s" / "q-000000.npy", q)
+    line = assert_one_line_error(cli("fly-policy", "s"), code=None, contains="loops (… 1,1 → 2,1 → 1,1)")
     assert "train more episodes" in line
     assert (root / "s" / "journal.jsonl").read_bytes() == b""
 
