@@ -409,3 +409,17 @@ def test_reposition_goes_around_obstacles(fleet):
     b.close()
     assert flown == [(1, 1), (1, 2), (2, 2), (3, 2), (3, 1)]
     landed_and_disarmed(v)
+
+
+def test_long_waits_show_progress(fleet, monkeypatch):
+    import uavq_cli.mavlink as mavlink_module
+
+    monkeypatch.setattr(mavlink_module, "PROGRESS_EVERY_S", 0.2)
+    v = fleet.start("--position-delay-s", "1.0", speedup=1.0)
+    b = backend(room_config(), v.url)
+    infos = []
+    b.begin((1, 1), None, infos.append)
+    b.end()
+    b.close()
+    assert any(i.startswith("still waiting for a local position estimate") for i in infos), infos
+    landed_and_disarmed(v)
