@@ -415,11 +415,24 @@ def test_long_waits_show_progress(fleet, monkeypatch):
     import uavq_cli.mavlink as mavlink_module
 
     monkeypatch.setattr(mavlink_module, "PROGRESS_EVERY_S", 0.2)
-    v = fleet.start("--position-delay-s", "1.0", speedup=1.0)
+    v = fleet.start("--position-delay-s", "10", speedup=10.0)
     b = backend(room_config(), v.url)
     infos = []
     b.begin((1, 1), None, infos.append)
     b.end()
     b.close()
     assert any(i.startswith("still waiting for a local position estimate") for i in infos), infos
+    landed_and_disarmed(v)
+
+
+def test_low_battery_voltage_threshold_lands(fleet):
+    v = fleet.start("--battery-low-after-s", "6", firmware="px4")
+    b = backend(room_config(battery_min_pct=0, battery_min_v=15.0), v.url)
+    b.begin((1, 1), None)
+    with pytest.raises(MoveFailed) as ei:
+        for k, cell in enumerate([(2, 1), (3, 1), (2, 1), (1, 1)] * 3):
+            b.fly_move(cell, (1, k))
+    b.close()
+    assert ei.value.reason == "low_battery" and "V is below the 15 V minimum" in str(ei.value)
+    assert ei.value.safe
     landed_and_disarmed(v)
