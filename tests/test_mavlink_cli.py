@@ -102,3 +102,13 @@ def test_preflight_without_a_vehicle_is_one_line(root):
     assert r.returncode == 1
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: cannot open MAVLink link tcp:127.0.0.1:9")
+
+
+def test_preflight_table_and_not_ready_exit(root, fleet):
+    v = fleet.start("--battery-pct", "20", firmware="px4")
+    init(root, v.url)
+    r = uavq(root, "preflight", "s")
+    assert r.returncode == 1, r.stderr
+    for word in ("PX4 1.15.2", "POSCTL, disarmed", "nearest cell 1,1", "20%", "not ready", "below the 25% minimum"):
+        assert word in r.stdout, r.stdout
+    assert "armed" not in v.names()
