@@ -112,3 +112,17 @@ def test_preflight_table_and_not_ready_exit(root, fleet):
     for word in ("PX4 1.15.2", "POSCTL, disarmed", "nearest cell 1,1", "20%", "not ready", "below the 25% minimum"):
         assert word in r.stdout, r.stdout
     assert "armed" not in v.names()
+
+
+@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+def test_learned_on_the_simulator_flown_on_the_drone(root, fleet, firmware):
+    """Train a session on the built-in simulator, then fly its greedy policy over MAVLink."""
+    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2")
+    assert r.returncode == 0, r.stderr
+    r = uavq(root, "train-episode", "s", "--until-converged", "--quiet")
+    assert r.returncode == 0, r.stderr
+    v = fleet.start(firmware=firmware)
+    r = uavq(root, "fly-policy", "s", "--backend", "mavlink", "--connect", v.url)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    state = v.final_state()
+    assert not state["armed"] and abs(state["e_m"] - 2.0) < 0.4 and abs(state["n_m"] - 1.0) < 0.4, state
