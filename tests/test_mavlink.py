@@ -122,7 +122,7 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
     assert any(t and "armed" in t for t in infos)
 
 
-@pytest.mark.parametrize("firmware", FIRMWARES)
+@pytest.mark.parametrize("firmware", ["ardupilot"])  # PX4's cycle: test_mavlink_cli.py
 def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, firmware):
     root = session(tmp_path)
     v1 = fleet.start("--battery-low-after-s", "12", firmware=firmware)

@@ -81,12 +81,12 @@ def test_train_episode_battery_swap_and_preflight_through_the_cli(root, fleet, f
 
 
 def test_ctrl_c_lands_and_exits_130(root, fleet):
-    v = fleet.start(speedup=5.0)
+    v = fleet.start(speedup=10.0)
     init(root, v.url)
     p = subprocess.Popen(uavq_argv("train-episode", "s", "--quiet"), env=subprocess_env(root),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert v.wait_for_event("takeoff_done", 20) is not None
-    time.sleep(0.5)  # into the first moves
+    time.sleep(0.3)  # into the first moves
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 130, err

@@ -109,6 +109,14 @@ def free_path(grid, frm: Cell, to: Cell) -> list[Cell]:
     return [frm, to]
 
 
+class CommandRefused(BackendError):
+    """The autopilot answered a command with a refusal (``result`` is the MAV_RESULT)."""
+
+    def __init__(self, message: str, result: int):
+        super().__init__(message)
+        self.result = result
+
+
 class _LinkLost(Exception):
     pass
 
@@ -345,8 +353,8 @@ class MavlinkBackend:
         if result != mav.MAV_RESULT_ACCEPTED:
             self._pump(0.1)  # the STATUSTEXT explaining a refusal usually follows the ACK
             said = "; ".join(self.tel.texts[texts_before:])
-            raise BackendError(f"{what} refused by the autopilot ({RESULT_NAMES.get(result, result)})"
-                               + (f": {said}" if said else ""))
+            raise CommandRefused(f"{what} refused by the autopilot ({RESULT_NAMES.get(result, result)})"
+                                 + (f": {said}" if said else ""), result)
 
     def _send_setpoint_ned(self, vn_mps: float, ve_mps: float, vd_mps: float) -> None:
         """The one place velocity setpoints leave uavq: LOCAL_NED, velocity only, all three axes."""
@@ -657,8 +665,17 @@ class MavlinkBackend:
         if self.firmware == PX4:
             self._streaming = True
             self._send_hold()
-            # PX4 accepts OFFBOARD (and arming in it) only after about a second of steady setpoints
-            self._wait(lambda: False, "the setpoint stream warm-up", vehicle_s=PX4_OFFBOARD_WARMUP_S, fail=False)
+            for attempt in range(3):
+                # PX4 accepts OFFBOARD (and arming in it) only after about a second of steady setpoints
+                self._wait(lambda: False, "the setpoint stream warm-up", vehicle_s=PX4_OFFBOARD_WARMUP_S,
+                           fail=False)
+                try:
+                    self._set_mode(self._control_mode)
+                    break
+                except CommandRefused as exc:
+                    if exc.result != mav.MAV_RESULT_TEMPORARILY_REJECTED or attempt == 2:
+                        raise
+                    self.on_info("PX4 is not ready for OFFBOARD yet; streaming a little longer")
         self._set_mode(self._control_mode)
         if self.firmware != PX4 and self.tel.armed:
             self._streaming = True

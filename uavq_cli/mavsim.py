@@ -172,7 +172,7 @@ class Vehicle:
             mode = px4_mode(int(p2), int(p3))
             if mode not in PX4_MODES:
                 return mav.MAV_RESULT_UNSUPPORTED
-            if mode == px4_mode(PX4_MAIN_OFFBOARD) and (self.t_s - self.sp_at_s > 0.5
+            if mode == px4_mode(PX4_MAIN_OFFBOARD) and (self.t_s - self.sp_at_s > OFFBOARD_LOSS_PX4_S
                                                         or self.t_s - self.sp_stream_since_s < 1.0):
                 self.text(mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
                 return mav.MAV_RESULT_TEMPORARILY_REJECTED
@@ -240,7 +240,7 @@ class Vehicle:
         self.setpoints += 1
         if self.armed and not self.landed and self.t_s - self.sp_at_s < 1.0:
             self.max_sp_gap_s = max(self.max_sp_gap_s, self.t_s - self.sp_at_s)
-        if self.t_s - self.sp_at_s > 0.5:  # a new stream: PX4 wants a second of it before OFFBOARD
+        if self.t_s - self.sp_at_s > OFFBOARD_LOSS_PX4_S:  # a new stream: PX4 wants a second of it before OFFBOARD
             self.sp_stream_since_s = self.t_s
         if not self.px4 and self.takeoff_d_m is not None:
             self.takeoff_d_m = None
