@@ -10,7 +10,7 @@ import pytest
 from uavq_cli.config import ControllerConfig, SimConfig
 from uavq_cli.errors import MoveFailed
 from uavq_cli.pid import PID
-from uavq_cli.sim import KinematicSim, SimBackend, fly_sim_move, fly_sim_move_fast
+from uavq_cli.sim import record_every, KinematicSim, SimBackend, fly_sim_move, fly_sim_move_fast
 
 
 def _pid(ctl: ControllerConfig) -> PID:
@@ -88,7 +88,11 @@ def test_default_move_arrives_within_radius_and_dwell():
     assert math.hypot(sim.x - 1.0, sim.y) <= ctl.radius_m
     assert 1.0 < move.flight_time_s < 10.0
     t = [s[0] for s in move.trajectory]
-    assert t[0] == 0 and t == sorted(t) and len(t) == round(move.flight_time_s * ctl.rate_hz) + 1
+    ticks = round(move.flight_time_s * ctl.rate_hz) + 1
+    every = record_every(ctl.rate_hz)  # stored at ~10 Hz, and the arrival sample always
+    assert every == 2 and t[0] == 0 and t == sorted(t)
+    assert len(t) == len(range(0, ticks, every)) + (0 if (ticks - 1) % every == 0 else 1)
+    assert t[-1] == int(move.flight_time_s * 1000.0)
     # the last dwell_s of the trajectory is inside the radius
     inside = [math.hypot(x / 1000 - 1.0, y / 1000) <= ctl.radius_m + 1e-3 for tm, x, y in move.trajectory
               if tm >= (move.flight_time_s - ctl.dwell_s) * 1000 - 1]

@@ -32,10 +32,12 @@ class MoveController:
     ``timeout_s`` of move time without arriving.
     """
 
-    __slots__ = ("pid", "tx", "ty", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory", "last_t")
+    __slots__ = ("pid", "tx", "ty", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory", "last_t",
+                 "record_every", "n")
 
     def __init__(self, pid: PID, target_m: tuple[float, float], radius_m: float, dwell_s: float,
-                 timeout_s: float):
+                 timeout_s: float, record_every: int = 1):
+        """``record_every``: keep every n-th position sample in the trajectory (and always the last)."""
         self.pid = pid
         pid.reset()
         self.tx, self.ty = target_m
@@ -46,6 +48,8 @@ class MoveController:
         self.inside_since: float | None = None
         self.last_t: float | None = None
         self.trajectory: list[tuple[int, int, int]] = []
+        self.record_every = max(1, int(record_every))
+        self.n = 0
 
     def tick(self, t_s: float, x_m: float, y_m: float) -> tuple[float, float] | None:
         if self.t0 is None:
@@ -53,12 +57,17 @@ class MoveController:
         rel = t_s - self.t0
         dt = 0.0 if self.last_t is None else t_s - self.last_t
         self.last_t = t_s
-        self.trajectory.append((int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)))
+        recorded = self.n % self.record_every == 0
+        self.n += 1
+        if recorded:
+            self.trajectory.append((int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)))
         ex, ey = self.tx - x_m, self.ty - y_m
         if ex * ex + ey * ey <= self.r2:
             if self.inside_since is None:
                 self.inside_since = rel
             if rel - self.inside_since >= self.dwell_s:
+                if not recorded:  # the arrival sample is always kept
+                    self.trajectory.append((int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)))
                 return None
         else:
             self.inside_since = None

@@ -22,6 +22,15 @@ from .grid import Cell, cell_center_m
 from .pid import PID, body_to_inertial, inertial_to_body
 
 
+TRAJECTORY_RATE_HZ = 10.0
+
+
+def record_every(rate_hz: float) -> int:
+    """Control ticks per kept trajectory sample: moves are stored at about 10 Hz (plus their arrival
+    sample), enough to draw a 3 s move and half the cost of encoding every 20 Hz tick."""
+    return max(1, int(round(rate_hz / TRAJECTORY_RATE_HZ)))
+
+
 class KinematicSim:
     """Horizontal point-mass state in the grid frame: position (m) and velocity (m/s)."""
 
@@ -54,7 +63,8 @@ def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl
     With ``max_time_s`` the move is flown for that long whether or not it arrives (step responses)."""
     dt = 1.0 / ctl.rate_hz
     mc = MoveController(pid, target_m, ctl.radius_m, ctl.dwell_s,
-                        ctl.move_timeout_s if max_time_s is None else math.inf)
+                        ctl.move_timeout_s if max_time_s is None else math.inf,
+                        record_every=1 if max_time_s is not None else record_every(ctl.rate_hz))
     noisy = rng is not None and (gust_std_mps > 0 or noise_std_m > 0)
     t = 0.0
     zero = (0.0, 0.0)
@@ -109,6 +119,8 @@ def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float]
     hypot = math.hypot
     traj: list[tuple[int, int, int]] = []
     append = traj.append
+    every = record_every(ctl.rate_hz)
+    n = 0
     ix = iy = px = py = 0.0
     primed = False
     inside_since = None
@@ -117,12 +129,17 @@ def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float]
     while True:
         step_dt = 0.0 if last_t is None else t - last_t
         last_t = t
-        append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
+        recorded = n % every == 0
+        n += 1
+        if recorded:
+            append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
         ex, ey = tx - x, ty - y
         if ex * ex + ey * ey <= r2:
             if inside_since is None:
                 inside_since = t
             if t - inside_since >= dwell:
+                if not recorded:
+                    append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
                 break
         else:
             inside_since = None
