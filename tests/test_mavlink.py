@@ -153,7 +153,7 @@ def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, f
 
 
 def test_no_land_leaves_it_hovering_and_the_next_command_takes_over(tmp_path, fleet):
-    v = fleet.start(firmware="px4")
+    v = fleet.start("--gcs-timeout-s", "1000", firmware="px4")  # as if a second GCS kept its heartbeat up
     cfg = room_config()
     b = backend(cfg, v.url)
     b.begin((1, 1), None)
@@ -436,3 +436,30 @@ def test_low_battery_voltage_threshold_lands(fleet):
     assert ei.value.reason == "low_battery" and "V is below the 15 V minimum" in str(ei.value)
     assert ei.value.safe
     landed_and_disarmed(v)
+
+
+def test_taking_over_a_hovering_vehicle_with_a_low_battery_lands_it(fleet):
+    # a second GCS (QGroundControl, Mission Planner) keeps the autopilot's GCS failsafe quiet meanwhile
+    v = fleet.start("--battery-low-after-s", "15", "--gcs-timeout-s", "1000")
+    cfg = room_config()
+    b = backend(cfg, v.url)
+    b.begin((1, 1), None)
+    b.end(land=False)
+    b.close()
+    assert v.wait_for_event("battery_low", 10.0) is not None
+    b2 = backend(cfg, v.url)
+    with pytest.raises(MoveFailed) as ei:
+        b2.begin((1, 1), None)
+    b2.close()
+    assert ei.value.reason == "low_battery" and "landed" in str(ei.value)
+    landed_and_disarmed(v)
+
+
+def test_no_land_then_no_gcs_the_autopilot_failsafe_lands(fleet):
+    v = fleet.start()
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None)
+    b.end(land=False)
+    b.close()
+    assert v.wait_for_event("disarm", 10.0) is not None
+    assert [e["why"] for e in v.events() if e["event"] == "land"] == ["gcs_failsafe"]

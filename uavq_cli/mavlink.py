@@ -623,9 +623,11 @@ class MavlinkBackend:
         self._wait(lambda: self.tel.battery_pct is not None or self.tel.battery_v is not None,
                    "a battery report (SYS_STATUS)", wall_s=self.m.command_timeout_s, fail=False)
         problem = self._battery_problem()
+        alt = self._altitude_m()
+        if problem and self.tel.armed and alt > ON_GROUND_M:
+            raise _Fault("low_battery", f"preflight: {problem}")  # already flying: land it
         if problem:
             raise BackendError(f"preflight: {problem}; swap the battery and try again")
-        alt = self._altitude_m()
         at_altitude = abs(alt - self.room.altitude_m) <= self.m.altitude_tolerance_m
         if self.tel.armed and at_altitude:
             self.on_info(f"taking over a vehicle hovering at {alt:.2f} m")
