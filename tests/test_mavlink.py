@@ -226,7 +226,8 @@ def test_fence_breach_lands_and_commits_nothing(tmp_path, fleet, firmware):
     s = open_session(root, "s")
     assert s.k == k_committed and s.total_steps == k_committed
     s.close()
-    assert "land" in v.names()
+    # uavq itself commanded the landing (LAND mode / NAV_LAND), not a failsafe
+    assert [e["why"] for e in v.events() if e["event"] == "land"] in (["mode"], ["command"])
     state = v.final_state()
     assert not state["armed"] and state["d_m"] == 0.0
 
