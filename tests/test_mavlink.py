@@ -130,7 +130,7 @@ def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, f
         with pytest.raises(TrainingInterrupted) as ei:
             train(s, MavlinkBackend(s.config, v1.url), episodes=1)
     assert ei.value.reason == "low_battery"
-    assert "swap the battery" in str(ei.value).lower() and "train-episode" in str(ei.value)
+    assert "battery at" in str(ei.value)  # what to do next is the CLI's line (test_mavlink_cli.py)
     landed_and_disarmed(v1)
     assert "land" in v1.names()
     s = open_session(root, "s")

@@ -217,12 +217,10 @@ def status_data(s) -> dict:
     }
     if s.view.backend == "mavlink" or s.view.mavlink.connect:
         data["mavlink"] = {"connect": s.view.mavlink.connect}
-        try:
-            from .room import mapping_summary  # grid ↔ local NED, from the MAVLink issue
+        from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
-            data["mapping"] = mapping_summary(s.config)
-        except (ImportError, AttributeError):
-            pass
+        data["mapping"] = room_from_config(s.config).describe()
+        data["mapping_text"] = mapping_summary(s.config)
     return data
 
 
@@ -269,8 +267,8 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
         if d["first_optimal_episode"]:
             verdict += f"; first optimal after episode {d['first_optimal_episode']}"
         rows.append(("greedy policy", verdict))
-    if "mapping" in d:
-        rows.append(("grid → room", str(d["mapping"])))
+    if "mapping_text" in d:
+        rows.append(("grid → room", d["mapping_text"]))
     width = max(len(k) for k, _ in rows)
     sys.stdout.write("".join(f"{k:<{width}}  {v}\n" for k, v in rows))
 
@@ -416,7 +414,11 @@ def train_episode(
             where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
             hint = ""
             if exc.reason in ("low_battery", "interrupted", "fence"):
-                hint = f"; swap the battery / check the vehicle, then run: uavq train-episode {name}"
+                what = {"low_battery": "swap the battery", "fence": "check the vehicle and the fence",
+                        "interrupted": "when ready"}[exc.reason]
+                hint = (f"; {what}, then run: uavq train-episode {name} (it takes off, flies back to the cell "
+                        f"and continues the episode)" if s.config.backend == "mavlink" or backend == "mavlink"
+                        else f"; {what}, then run: uavq train-episode {name} to continue the episode")
             code = 130 if exc.reason == "interrupted" else 1
             raise fail(f"{exc} — session saved at {where}{hint}", code) from None
         if json_out:

@@ -782,11 +782,7 @@ class MavlinkBackend:
             except (_LinkLost, BackendError) as exc:
                 message += f"; landing could not be confirmed: {exc}"
                 safe = False
-        if reason == "low_battery":
-            message += ". Swap the battery and run train-episode again: it takes off, flies back to the cell " \
-                       "and continues the episode"
-        elif reason in ("interrupted", "fence"):
-            message += ". Nothing was committed; run train-episode again to continue"
+        # what to do next (swap the battery, run train-episode NAME) is the CLI's to say: it knows the session
         raise MoveFailed(message, reason=reason, safe=safe) from None
 
     def _lost(self, exc: Exception) -> NoReturn:

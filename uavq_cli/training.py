@@ -68,8 +68,8 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
     for w in session.warnings:
         info(w)
     _emit(on_event, "begin", session=session)
-    backend.begin(session.cell, session.vehicle, info)
     try:
+        backend.begin(session.cell, session.vehicle, info)
         while len(result.episodes_finished) < episodes:
             if max_steps is not None and result.steps >= max_steps:
                 result.stopped = "max_steps"
@@ -154,8 +154,8 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
         raise PolicyError(f"the greedy policy from {format_cell(frm)} {why}; train more episodes first")
     info = (lambda text: _emit(on_event, "info", text=text))
     flight = PolicyFlight([frm], [], [], [])
-    backend.begin(frm, None, info)
     try:
+        backend.begin(frm, None, info)
         for a, nxt in zip(actions, cells[1:]):
             move = backend.fly_move(nxt, (0, len(flight.actions)))
             flight.cells.append(nxt)
