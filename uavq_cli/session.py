@@ -332,6 +332,7 @@ class Session:
         self.generation = snap.generation
         self.config_sha256 = snap.config_sha256
         self.rng = _rng_from(snap.rng)
+        self.rng_committed = tuple(snap.rng)
         self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
         self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
         self.vehicle = snap.vehicle
@@ -397,7 +398,9 @@ class Session:
 
     def _advance(self, s, a, s2, q_new, r, done, flight, rng, vehicle, opt) -> None:
         self.q[s[0] - 1, s[1] - 1, a] = q_new
-        self.rng = self.rng if rng is None else _rng_from(rng)
+        if rng is not None:  # replay: the generator as the step left it
+            self.rng = _rng_from(rng)
+            self.rng_committed = rng
         self.k += 1
         self.ep_return += r
         self.ep_flight_s += flight
@@ -430,11 +433,16 @@ class Session:
             vehicle = {"pos_m": tuple(record["pos_m"]), "vel_mps": tuple(record["vel_mps"])}
             self._advance(tuple(record["s"]), record["a"], tuple(record["s2"]), record["q"], record["r"],
                           record["done"], record["flight_s"], None, vehicle, record.get("opt", False))
+            self.rng_committed = tuple(record["rng"])
             self.journal_offset = offset
             self.journal_records += 1
             self._dirty = False
         if self._snapshot_due():
             self.checkpoint()
+
+    def rewind_rng(self) -> None:
+        """Put the generator back to the state of the last committed step (undo a failed move's draws)."""
+        self.rng = _rng_from(self.rng_committed)
 
     def _snapshot_due(self) -> bool:
         # a snapshot costs O(table); replaying the journal costs O(records since). Snapshot once the
@@ -461,7 +469,7 @@ class Session:
 
     def _snapshot(self, gen: int, q_file: str) -> Snapshot:
         return Snapshot(generation=gen, q_file=q_file, journal_offset=self.journal_offset,
-                        journal_records=self.journal_records, rng=rng_state(self.rng), episode=self.episode,
+                        journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
                         k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
                         vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
                         total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)

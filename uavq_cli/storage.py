@@ -81,9 +81,12 @@ def read_json(path: Path, what: str | None = None) -> dict:
     return obj
 
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)  # built once: json.dumps rebuilds it
+
+
 def encode_record(record: dict) -> bytes:
-    text = json.dumps(record, separators=(",", ":"), allow_nan=False)
-    return b"%08x %s\n" % (zlib.crc32(text.encode()), text.encode())
+    body = _ENCODER.encode(record).encode()
+    return b"%08x %s\n" % (zlib.crc32(body), body)
 
 
 @dataclass

@@ -75,7 +75,6 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                 result.stopped = "max_steps"
                 break
             s = session.cell
-            committed_rng = session.rng.bit_generator.state
             u_explore, u_pick = draw_uniforms(session.rng)
             qs = session.q
             a = choose_action(qs[s[0] - 1, s[1] - 1].tolist(), learn.epsilon, u_explore, u_pick)
@@ -83,7 +82,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             try:
                 move = backend.fly_move(s2, (session.episode, session.k))
             except BaseException as exc:
-                session.rng.bit_generator.state = committed_rng  # the move never happened
+                session.rewind_rng()  # the move never happened: its draws are undone too
                 if isinstance(exc, KeyboardInterrupt):
                     raise TrainingInterrupted(
                         f"interrupted during the move {format_cell(s)} → {format_cell(s2)}; it was not "
