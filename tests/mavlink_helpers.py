@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -103,6 +104,39 @@ class Fleet:
     def stop_all(self) -> None:
         for v in self.vehicles:
             v.stop()
+
+
+@contextmanager
+def bounded_fleet(workdir: Path, bound_s: float):
+    """A Fleet whose test is cut off (SIGALRM, TimeoutError) after ``bound_s`` of wall time, and whose
+    vehicles are all stopped afterwards, however the test ends."""
+    def _too_long(signum, frame):
+        raise TimeoutError(f"test exceeded {bound_s} s")
+
+    old = signal.signal(signal.SIGALRM, _too_long)
+    signal.alarm(int(bound_s))
+    fleet = Fleet(workdir)
+    try:
+        yield fleet
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+        fleet.stop_all()
+
+
+LAPS = [(2, 1), (3, 1), (2, 1), (1, 1)] * 3  # back and forth along the bottom row of room_config()
+
+
+def fly_laps_until_it_fails(b):
+    """Fly LAPS with backend ``b`` (already begun) until a move fails; return pytest's ExceptionInfo."""
+    import pytest
+
+    from uavq_cli.errors import MoveFailed
+
+    with pytest.raises(MoveFailed) as ei:
+        for k, cell in enumerate(LAPS):
+            b.fly_move(cell, (1, k))
+    return ei
 
 
 # A small room keeps episodes short; timeouts are tight so fault tests end quickly.

@@ -16,7 +16,7 @@ import time
 
 import pytest
 
-from mavlink_helpers import REPO, Fleet, room_config
+from mavlink_helpers import REPO, bounded_fleet, fly_laps_until_it_fails, room_config
 from uavq_cli.config import build_config
 from uavq_cli.errors import BackendError, MoveFailed
 from uavq_cli.mavlink import MavlinkBackend, mode_name, parse_connect, px4_custom_mode
@@ -29,18 +29,8 @@ TEST_BOUND_S = 45  # every test here is cut off (SIGALRM) after this much wall t
 
 @pytest.fixture
 def fleet(tmp_path):
-    def _too_long(signum, frame):
-        raise TimeoutError(f"test exceeded {TEST_BOUND_S} s")
-
-    old = signal.signal(signal.SIGALRM, _too_long)
-    signal.alarm(TEST_BOUND_S)
-    f = Fleet(tmp_path)
-    try:
+    with bounded_fleet(tmp_path, TEST_BOUND_S) as f:
         yield f
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-        f.stop_all()
 
 
 def backend(cfg_dict: dict, url: str) -> MavlinkBackend:
@@ -347,9 +337,7 @@ def test_pilot_takeover_stops_uavq_without_commanding_anything(fleet):
     v = fleet.start("--pilot-takeover-after-s", "6")
     b = backend(room_config(), v.url)
     b.begin((1, 1), None)
-    with pytest.raises(MoveFailed) as ei:
-        for k, cell in enumerate([(2, 1), (3, 1), (2, 1), (1, 1)] * 3):
-            b.fly_move(cell, (1, k))
+    ei = fly_laps_until_it_fails(b)
     b.close()
     assert ei.value.reason == "interrupted" and "LOITER" in str(ei.value) and not ei.value.safe
     names = v.names()
@@ -363,9 +351,7 @@ def test_lost_position_estimate_lands(fleet, firmware):
     v = fleet.start("--position-lost-after-s", "6", firmware=firmware)
     b = backend(room_config(), v.url)
     b.begin((1, 1), None)
-    with pytest.raises(MoveFailed) as ei:
-        for k, cell in enumerate([(2, 1), (3, 1), (2, 1), (1, 1)] * 3):
-            b.fly_move(cell, (1, k))
+    ei = fly_laps_until_it_fails(b)
     b.close()
     assert ei.value.reason == "link_lost" and "position estimate lost" in str(ei.value)
     assert "land" in v.names()
@@ -430,9 +416,7 @@ def test_low_battery_voltage_threshold_lands(fleet):
     v = fleet.start("--battery-low-after-s", "6", firmware="px4")
     b = backend(room_config(battery_min_pct=0, battery_min_v=15.0), v.url)
     b.begin((1, 1), None)
-    with pytest.raises(MoveFailed) as ei:
-        for k, cell in enumerate([(2, 1), (3, 1), (2, 1), (1, 1)] * 3):
-            b.fly_move(cell, (1, k))
+    ei = fly_laps_until_it_fails(b)
     b.close()
     assert ei.value.reason == "low_battery" and "V is below the 15 V minimum" in str(ei.value)
     assert ei.value.safe

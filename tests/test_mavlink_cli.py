@@ -10,7 +10,7 @@ import time
 import pytest
 
 from conftest import subprocess_env, uavq_argv
-from mavlink_helpers import Fleet
+from mavlink_helpers import bounded_fleet
 from uavq_cli.session import open_session
 
 TEST_BOUND_S = 60
@@ -18,18 +18,8 @@ TEST_BOUND_S = 60
 
 @pytest.fixture
 def fleet(tmp_path):
-    def _too_long(signum, frame):
-        raise TimeoutError(f"test exceeded {TEST_BOUND_S} s")
-
-    old = signal.signal(signal.SIGALRM, _too_long)
-    signal.alarm(TEST_BOUND_S)
-    f = Fleet(tmp_path)
-    try:
+    with bounded_fleet(tmp_path, TEST_BOUND_S) as f:
         yield f
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-        f.stop_all()
 
 
 def uavq(root, *args, timeout=40):
