@@ -183,9 +183,10 @@ def _interrupt_commit(monkeypatch, where: str, at_k: int = 5):
     from uavq_cli import storage
 
     def append(self, record):
-        real_append(self, record)
+        n = real_append(self, record)
         if where == "after_fsync" and record["k"] == at_k:
             raise KeyboardInterrupt
+        return n
 
     def advance(self, s, a, s2, q_new, *rest):
         if where == "before_apply" and self.k == at_k:

@@ -49,9 +49,9 @@ class PID:
                 ix, iy = ix * self.integral_limit_ms / mag, iy * self.integral_limit_ms / mag
         ux = self.kp * ex_m + self.ki * ix + self.kd * dx
         uy = self.kp * ey_m + self.ki * iy + self.kd * dy
-        speed = math.hypot(ux, uy)
-        if speed > self.max_speed_mps:
-            scale = self.max_speed_mps / speed
+        sq = ux * ux + uy * uy
+        if sq > self.max_speed_mps * self.max_speed_mps:
+            scale = self.max_speed_mps / math.sqrt(sq)
             ux, uy = ux * scale, uy * scale
         else:
             # only integrate while unsaturated: a saturated output must not wind the integral up

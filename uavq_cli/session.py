@@ -428,8 +428,7 @@ class Session:
         assert self.journal is not None, "session opened read-only"
         with _HELD:
             self._dirty = True
-            self.journal.append(record)
-            offset = os.lseek(self.journal.fd, 0, os.SEEK_END)
+            offset = self.journal_offset + self.journal.append(record)  # the journal only grows by appends
             vehicle = {"pos_m": tuple(record["pos_m"]), "vel_mps": tuple(record["vel_mps"])}
             self._advance(tuple(record["s"]), record["a"], tuple(record["s2"]), record["q"], record["r"],
                           record["done"], record["flight_s"], None, vehicle, record.get("opt", False))

@@ -116,7 +116,9 @@ def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float]
     x, y, vx, vy = sim.x, sim.y, sim.vx, sim.vy
     rotate = yaw_rad != 0.0
     c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
-    hypot = math.hypot
+    hypot, sqrt = math.hypot, math.sqrt
+    vmax2 = vmax * vmax
+    no_i = ki == 0.0
     traj: list[tuple[int, int, int]] = []
     append = traj.append
     every = record_every(ctl.rate_hz)
@@ -154,20 +156,24 @@ def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float]
         else:
             ddx = ddy = 0.0
         px, py, primed = ex, ey, True
-        nix, niy = ix, iy
-        if ki != 0.0 and step_dt > 0.0:
-            nix += ex * step_dt
-            niy += ey * step_dt
-            mag = hypot(nix, niy)
-            if mag > ilim:
-                nix, niy = nix * ilim / mag, niy * ilim / mag
-        ux = kp * ex + ki * nix + kd * ddx
-        uy = kp * ey + ki * niy + kd * ddy
-        speed = hypot(ux, uy)
-        if speed > vmax:
-            scale = vmax / speed
-            ux, uy = ux * scale, uy * scale
+        if no_i:  # Ki = 0 (the paper's gains): the integral term is exactly zero
+            ux = kp * ex + kd * ddx
+            uy = kp * ey + kd * ddy
         else:
+            nix, niy = ix, iy
+            if step_dt > 0.0:
+                nix += ex * step_dt
+                niy += ey * step_dt
+                mag = hypot(nix, niy)
+                if mag > ilim:
+                    nix, niy = nix * ilim / mag, niy * ilim / mag
+            ux = kp * ex + ki * nix + kd * ddx
+            uy = kp * ey + ki * niy + kd * ddy
+        sq = ux * ux + uy * uy
+        if sq > vmax2:
+            scale = vmax / sqrt(sq)
+            ux, uy = ux * scale, uy * scale
+        elif not no_i:
             ix, iy = nix, niy
         if rotate:  # inertial → body → inertial, as fly_sim_move does
             bx, by = c * ux + sn * uy, -sn * ux + c * uy
@@ -176,8 +182,8 @@ def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float]
         vx0, vy0 = vx, vy
         vx = vx0 + (ux - vx0) * k
         vy = vy0 + (uy - vy0) * k
-        x += (vx0 + (ux - vx0) * frac + wx + 0.0) * dt
-        y += (vy0 + (uy - vy0) * frac + wy + 0.0) * dt
+        x += (vx0 + (ux - vx0) * frac + wx) * dt
+        y += (vy0 + (uy - vy0) * frac + wy) * dt
         t += dt
     sim.x, sim.y, sim.vx, sim.vy = x, y, vx, vy
     pid._ix, pid._iy, pid._px, pid._py, pid._primed = ix, iy, px, py, primed

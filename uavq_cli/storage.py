@@ -106,13 +106,15 @@ class Journal:
         self.path = path
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
 
-    def append(self, record: dict) -> None:
+    def append(self, record: dict) -> int:
+        """Append one record durably; returns the bytes written."""
         data = encode_record(record)
         n = os.write(self.fd, data)
         if n != len(data):  # a short write on a full disk: undo it, never leave half a line
             os.ftruncate(self.fd, os.lseek(self.fd, 0, os.SEEK_END) - n)
             raise OSError(f"{self.path}: short write ({n} of {len(data)} bytes): disk full?")
         os.fsync(self.fd)
+        return n
 
     def close(self) -> None:
         if self.fd >= 0:
