@@ -23,6 +23,7 @@ from uavq_cli.sim import KinematicSim, SimBackend, fly_sim_move, fly_sim_move_fa
 from uavq_cli.training import train  # noqa: E402
 
 REPEATS = 5
+ROUNDS = 9  # fsync latency on a shared VM disk swings by 2x between runs: ratios are taken per round
 
 
 def med(xs):
@@ -93,11 +94,14 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="uavq-bench-", dir=ROOT / "sessions"))
     try:
         fs, tr5, tr1000 = [], [], []
-        for _ in range(REPEATS):  # interleaved, so drift on a shared machine hits all three alike
+        for _ in range(ROUNDS):  # interleaved rounds, so drift on a shared machine hits all three alike
             fs.append(fsync_append_rate(tmp))
             tr5.append(durable_training_rate(tmp, grid=(5, 5)))
             tr1000.append(durable_training_rate(tmp, grid=(1000, 1000)))
+            fs[-1] = med([fs[-1], fsync_append_rate(tmp)])  # the probe brackets the two trainings
         fsync_rate, rate5, rate1000 = med(fs), med(tr5), med(tr1000)
+        durable_ratio = med([t / f for t, f in zip(tr5, fs)])   # per-round ratios, then their median
+        size_ratio = med([a / b for a, b in zip(tr5, tr1000)])
         fast_us = med([move_cpu_us(True) for _ in range(REPEATS)])
         gen_us = med([move_cpu_us(False) for _ in range(REPEATS)])
 
@@ -123,18 +127,20 @@ def main() -> None:
         print("| measure | value | baseline (same run) | ratio | target |")
         print("|---|---|---|---|---|")
         print(f"| durable training on the simulator, 5x5, steps/s (every step fsynced) | {rate5:,.0f} | "
-              f"append+fsync of one line: {fsync_rate:,.0f}/s | {rate5 / fsync_rate:.2f} | ≥ 0.5 |")
+              f"append+fsync of one line: {fsync_rate:,.0f}/s | {durable_ratio:.2f} | ≥ 0.5 |")
         print(f"| durable training, 1000x1000 grid, steps/s | {rate1000:,.0f} | 5x5: {rate5:,.0f}/s | "
-              f"step cost ×{rate5 / rate1000:.2f} | ≤ 2 |")
+              f"step cost ×{size_ratio:.2f} | ≤ 2 |")
         print(f"| CPU per simulated 1-cell move (fused loop), µs | {fast_us:.0f} | general PID+MoveController "
               f"loop: {gen_us:.0f} µs | {fast_us / gen_us:.2f} | well under 1000 µs |")
         print(f"| `uavq status` wall time, ms | {st_s * 1000:.0f} | `python -c \"import typer, rich, pydantic, "
               f"numpy\"`: {imp_s * 1000:.0f} ms | {st_s / imp_s:.2f} | ≤ 1.5 |")
         print(f"\nHeavy modules loaded by `uavq status`: **{loaded}** (pymavlink comes with the MAVLink backend, "
               "matplotlib with `plot`/`tune`; pydantic's model machinery only when a config must be validated).")
-        print(f"\nMedians of {REPEATS} runs (status: 11); training rates are medians of the gaps between "
-              "consecutive step commits over 600 steps, so they include flying, learning, the journal append "
-              "and its fsync, and exclude start-up and the final snapshot.\n")
+        print(f"\nTraining and fsync: {ROUNDS} interleaved rounds; each ratio is the median of the rounds' own "
+              f"ratios (per round: {', '.join(f'{t / f:.2f}' for t, f in zip(tr5, fs))}), the rates are medians. "
+              "A training rate is the median gap between consecutive step commits over 600 steps: flying, "
+              "learning, the journal append and its fsync, without start-up or the final snapshot. Move CPU: "
+              f"medians of {REPEATS} runs of 2000 moves; status: 11 runs.\n")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
