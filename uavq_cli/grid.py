@@ -82,9 +82,11 @@ class Grid:
         d = int(self.distances_to_goal()[frm[0] - 1, frm[1] - 1])
         return None if d < 0 else d
 
-    def check_reachable(self) -> None:
-        """Raise ValueError if obstacles wall the goal off from the start."""
-        if self.shortest_path_steps() is None:
+    def check_reachable(self, dist: np.ndarray | None = None) -> None:
+        """Raise ValueError if obstacles wall the goal off from the start (``dist``: the grid's
+        :meth:`distances_to_goal`, if the caller already has them)."""
+        d = self.distances_to_goal() if dist is None else dist
+        if d[self.start[0] - 1, self.start[1] - 1] < 0:
             raise ValueError(f"the goal {format_cell(self.goal)} cannot be reached from the start "
                              f"{format_cell(self.start)}: obstacles wall it off")
 

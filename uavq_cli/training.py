@@ -57,10 +57,10 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
     cfg = session.config
     grid, learn, rew = session.grid, cfg.learning, cfg.rewards
     result = TrainResult()
-    start_cell = session.grid.start
-    if session.distances[start_cell[0] - 1, start_cell[1] - 1] < 0:
-        raise InvalidConfig(f"the goal {format_cell(grid.goal)} cannot be reached from the start "
-                            f"{format_cell(start_cell)}: obstacles wall it off, so no episode could end")
+    try:
+        grid.check_reachable(session.distances)  # no episode could end (init checks this too)
+    except ValueError as exc:
+        raise InvalidConfig(str(exc)) from None
     if stop_when is not None and session.k == 0 and stop_when(session):
         result.stopped = "converged"
         return result
