@@ -85,10 +85,8 @@ class Snapshot:
             return v
 
         def pair(key: str, types) -> tuple:
-            v = get(key, list)
-            if len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, types) for x in v):
-                raise bad(f"field '{key}' should be a pair of numbers, found {v!r:.40}")
-            return tuple(v)
+            get(key, list)  # present, and a list
+            return _pair_of(data, key, types, bad)
 
         if data.get("format") != "uavq-state":
             raise bad("not a uavq state file (format is not 'uavq-state')")
@@ -99,7 +97,8 @@ class Snapshot:
         if vehicle is not None:
             if not isinstance(vehicle, dict):
                 raise bad("field 'vehicle' should be an object or null")
-            vehicle = {"pos_m": _pair_of(vehicle, "pos_m", bad), "vel_mps": _pair_of(vehicle, "vel_mps", bad)}
+            vehicle = {key: tuple(float(x) for x in _pair_of(vehicle, key, num, bad, "vehicle."))
+                       for key in ("pos_m", "vel_mps")}
         episodes = get("episodes", list)
         for i, e in enumerate(episodes):
             if not isinstance(e, dict) or set(e) != _EPISODE_KEYS:
@@ -121,11 +120,12 @@ _EPISODE_KEYS = {"episode", "steps", "ret", "flight_time_s", "greedy_optimal"}
 _TYPE_NAMES = {int: "a whole number", str: "a string", list: "a list", (int, float): "a number"}
 
 
-def _pair_of(obj: dict, key: str, bad) -> tuple[float, float]:
+def _pair_of(obj: dict, key: str, types, bad, prefix: str = "") -> tuple:
+    """``obj[key]`` as a 2-tuple of ``types`` (bools refused), or ``bad(...)`` naming the field."""
     v = obj.get(key)
-    if not isinstance(v, list) or len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
-        raise bad(f"field 'vehicle.{key}' should be a pair of numbers")
-    return float(v[0]), float(v[1])
+    if not isinstance(v, list) or len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, types) for x in v):
+        raise bad(f"field '{prefix}{key}' should be a pair of numbers, found {v!r:.40}")
+    return tuple(v)
 
 
 class _HeldInterrupt:
