@@ -50,12 +50,16 @@ def greedy_actions(q_row: np.ndarray) -> list[int]:
     return [int(a) for a in np.flatnonzero(q_row == q_row.max())]
 
 
-def greedy_is_optimal(q: np.ndarray, grid: Grid, dist: np.ndarray, frm: Cell | None = None) -> bool:
+def greedy_is_optimal(q: np.ndarray, grid: Grid, dist: np.ndarray, frm: Cell | None = None,
+                      override: tuple[Cell, int, float] | None = None) -> bool:
     """True when the greedy policy reaches the goal from ``frm`` in the fewest steps, however ties break.
 
     Every action of maximal value in every state the greedy policy can reach from ``frm`` must move one
     step closer to the goal (``dist`` from ``Grid.distances_to_goal``). Ties are not given the benefit
     of a lucky tie-break: a tie that includes a wrong action makes the policy not yet optimal.
+
+    ``override = (cell, action, value)`` judges the table as if ``q[cell][action]`` were ``value``
+    without writing it (a step about to be committed must not touch the live table before its commit).
     """
     frm = frm or grid.start
     if dist[frm[0] - 1, frm[1] - 1] < 0:
@@ -67,7 +71,11 @@ def greedy_is_optimal(q: np.ndarray, grid: Grid, dist: np.ndarray, frm: Cell | N
             continue
         seen.add(cell)
         d = dist[cell[0] - 1, cell[1] - 1]
-        for a in greedy_actions(q[cell[0] - 1, cell[1] - 1]):
+        row = q[cell[0] - 1, cell[1] - 1]
+        if override is not None and cell == override[0]:
+            row = row.copy()
+            row[override[1]] = override[2]
+        for a in greedy_actions(row):
             nxt = grid.step(cell, a)
             if dist[nxt[0] - 1, nxt[1] - 1] != d - 1:
                 return False

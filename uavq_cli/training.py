@@ -100,11 +100,8 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                       "s2": list(s2), "q": q_new, "done": done, "flight_s": round(move.flight_time_s, 6),
                       "traj": traj_columns(move.trajectory), "pos_m": list(move.end_pos_m), "vel_mps": list(move.end_vel_mps),
                       "rng": list(rng_state(session.rng))}
-            if done:
-                old = qs[s[0] - 1, s[1] - 1, a]
-                qs[s[0] - 1, s[1] - 1, a] = q_new
-                record["opt"] = greedy_is_optimal(qs, grid, session.distances)
-                qs[s[0] - 1, s[1] - 1, a] = old
+            if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
+                record["opt"] = greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new))
             episode = session.episode
             session.commit_step(record)
             result.steps += 1
