@@ -214,19 +214,22 @@ class SessionLock:
         self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
+            os.ftruncate(self.fd, 0)
+            os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
+        except BaseException as exc:  # a refusal, or a Ctrl-C landing here: never leave the fd (and lock) open
+            fd, self.fd = self.fd, -1
+            busy = isinstance(exc, OSError) and exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK)
             holder = ""
-            try:
-                holder = os.pread(self.fd, 64, 0).decode().strip()
-            except OSError:
-                pass
-            os.close(self.fd)
-            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            if busy:
+                try:
+                    holder = os.pread(fd, 64, 0).decode().strip()
+                except OSError:
+                    pass
+            os.close(fd)
+            if busy:
                 who = f"process {holder}" if holder else "another process"
                 raise SessionLocked(f"session '{name}' is in use by {who}: one trainer at a time") from None
             raise
-        os.ftruncate(self.fd, 0)
-        os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
 
     def release(self) -> None:
         if self.fd >= 0:
@@ -279,9 +282,9 @@ class Session:
         self._dist = None
         if not directory.is_dir():
             raise SessionNotFound(f"no session '{name}' in {directory.parent} (create it with: uavq init {name})")
-        if writable:
-            self.lock = SessionLock(directory, name)
         try:
+            if writable:
+                self.lock = SessionLock(directory, name)
             raw, data = read_config_file(directory)
             self.view = ConfigView(data)
             self._config = None
