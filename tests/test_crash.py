@@ -8,6 +8,7 @@ with ``train-episode -n <remaining>``: same Q-table bit for bit, byte-identical 
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import time
@@ -17,6 +18,7 @@ import pytest
 from conftest import assert_same_state, load, make_session, state_of, subprocess_env, train_here, uavq_argv
 
 from uavq_cli.cli import status_data
+from uavq_cli.training import TrainingInterrupted
 from uavq_cli.session import Session, open_for_training, open_session
 
 
@@ -219,3 +221,99 @@ def test_ctrl_c_right_after_the_journal_fsync_loses_nothing(root, monkeypatch):
 
 def test_ctrl_c_between_journal_and_memory_loses_nothing(root, monkeypatch):
     _ctrl_c_inside_commit(root, monkeypatch, "before_apply")
+
+
+# -- a Ctrl-C at every line ----------------------------------------------------------------------------
+# A real SIGINT lands between two bytecodes of whatever runs. These tests deliver one, through the very
+# handler the session installs, at each distinct line executed by the learning loop and the session code
+# (its first and its last execution in the run), and check that the session on disk is then exactly a
+# prefix of the uninterrupted run: resuming it ends byte-identical. (The simulator's inner loop is one
+# "during the move" case, covered by the real-signal test above.)
+_TRACED = ("training.py", "session.py", "storage.py", "qlearning.py")
+
+
+def _tracer(on_line):
+    def local(frame, event, arg):
+        if event == "line":
+            on_line(frame)
+        return local
+
+    def global_(frame, event, arg):
+        return local if frame.f_code.co_filename.endswith(_TRACED) else None
+
+    return global_
+
+
+def _traced(fn, on_line):
+    import sys
+
+    sys.settrace(_tracer(on_line))
+    try:
+        return fn()
+    finally:
+        sys.settrace(None)
+
+
+def _sigint_at(n: int):
+    """An ``on_line`` that delivers SIGINT, through the installed handler, at the n-th traced line."""
+    import sys
+
+    from uavq_cli.session import _HeldInterrupt
+
+    count = [0]
+
+    def on_line(frame):
+        count[0] += 1
+        if count[0] == n:
+            sys.settrace(None)
+            frame.f_trace = None
+            _HeldInterrupt._handler(signal.SIGINT, frame)  # raises, or holds it off inside a commit
+
+    return on_line
+
+
+def _prepared(root, name, seed):
+    make_session(root, name=name, learning={"seed": seed})
+    train_here(root, name, episodes=1, max_steps=3)  # a snapshot and a journal tail exist
+
+
+def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root):
+    seed, episodes = 6, 2  # the interrupted run holds mid-episode steps, an episode end and a reposition
+    _prepared(root, "ref", seed)
+    train_here(root, "ref", episodes=episodes)
+    ref_journal = (root / "ref" / "journal.jsonl").read_bytes()
+    ref = state_of(load(root, "ref"))
+
+    first, last, seen = {}, {}, [0]
+
+    def record(frame):
+        seen[0] += 1
+        where = (frame.f_code.co_filename, frame.f_lineno)
+        first.setdefault(where, seen[0])
+        last[where] = seen[0]
+
+    _prepared(root, "count", seed)
+    _traced(lambda: train_here(root, "count", episodes=episodes), record)
+    points = sorted(set(first.values()) | set(last.values()))
+    assert len(first) > 200 and any(f.endswith("qlearning.py") for f, _ in first)
+
+    interrupted = 0
+    for n in points:
+        name = f"i{n}"
+        _prepared(root, name, seed)
+        try:
+            _traced(lambda: train_here(root, name, episodes=episodes), _sigint_at(n))
+        except KeyboardInterrupt:
+            interrupted += 1
+        except TrainingInterrupted as exc:  # it landed during a move
+            assert exc.reason == "interrupted", exc
+            interrupted += 1
+        s = load(root, name)
+        journal = (root / name / "journal.jsonl").read_bytes()
+        assert ref_journal.startswith(journal) and s.warnings == [] and s.total_steps == journal.count(b"\n"), n
+        if len(s.episodes) < episodes:
+            train_here(root, name, episodes=episodes - len(s.episodes))
+        assert (root / name / "journal.jsonl").read_bytes() == ref_journal, n
+        assert_same_state(state_of(load(root, name)), ref)
+        shutil.rmtree(root / name)
+    assert interrupted == len(points)  # every injection really interrupted the run
