@@ -28,6 +28,7 @@ class SimVehicle:
         self.events_path = workdir / f"vehicle{index}-events.jsonl"
         self.stderr_path = workdir / f"vehicle{index}-stderr.txt"
         where = (["--send-to", f"udp:127.0.0.1:{send_to_port}"] if send_to_port
+                 else ["--listen", "serial"] if transport == "serial"
                  else ["--listen", f"{transport}:127.0.0.1:0"])
         argv = [sys.executable, "-m", "uavq_cli.mavsim", *where,
                 "--firmware", firmware, "--speedup", str(speedup), "--events", str(self.events_path),
@@ -41,6 +42,10 @@ class SimVehicle:
         if "listening on" not in line and "sending to" not in line:
             self.stop()
             raise RuntimeError(f"mavsim did not start: {line!r} {self.stderr_path.read_text()}")
+        if transport == "serial":
+            self.device = line.split()[-1].split(":", 1)[1]
+            self.url, self.port = f"{self.device}:57600", None
+            return
         kind, host, port = line.split()[-1].split(":")
         self.port = int(port)
         if send_to_port:

@@ -116,3 +116,28 @@ def test_learned_on_the_simulator_flown_on_the_drone(root, fleet, firmware):
     assert r.returncode == 0, (r.stdout, r.stderr)
     state = v.final_state()
     assert not state["armed"] and abs(state["e_m"] - 2.0) < 0.4 and abs(state["n_m"] - 1.0) < 0.4, state
+
+
+def test_a_serial_link_trains_an_episode(root, fleet):
+    """A serial device (here a pseudo-terminal, opened through pyserial like a telemetry radio on
+    /dev/ttyUSB0) carries the same training as UDP and TCP."""
+    v = fleet.start(transport="serial")
+    assert v.url.startswith("/dev/") and v.url.endswith(":57600")
+    init(root, v.url)
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert f"at {v.url}" in r.stderr  # "connected to ArduPilot 4.5.7 at /dev/pts/N:57600 ..."
+    s = open_session(root, "s")
+    assert len(s.episodes) == 1 and s.total_steps >= 3
+    s.close()
+    state = v.final_state()
+    assert not state["armed"] and state["setpoints"] > 0 and state["bad_setpoints"] == 0
+
+
+def test_a_missing_serial_device_is_one_line(root):
+    r = uavq(root, "init", "s", "--backend", "mavlink", "--connect", "/dev/ttyUSB-uavq-none:57600")
+    assert r.returncode == 0
+    r = uavq(root, "preflight", "s")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith("error: cannot open MAVLink link /dev/ttyUSB-uavq-none:57600"), lines[0]

@@ -194,8 +194,11 @@ class MavlinkBackend:
             conn = mavutil.mavlink_connection(device, baud=baud, source_system=self.m.gcs_system_id,
                                               source_component=mav.MAV_COMP_ID_MISSIONPLANNER,
                                               autoreconnect=False, retries=1)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError) as exc:  # pyserial's SerialException is an OSError
             raise BackendError(f"cannot open MAVLink link {self.url}: {exc}") from None
+        except ImportError as exc:
+            raise BackendError(f"cannot open MAVLink link {self.url}: {exc} (serial links need pyserial: "
+                               f"pip install pyserial)") from None
         # pymavlink's TCP client prints and spins on EOF without autoreconnect: note it and stop instead
         conn.handle_eof = conn.handle_disconnect = self._on_eof
         self.conn = conn

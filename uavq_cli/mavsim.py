@@ -6,6 +6,8 @@ one line, ``mavsim listening on tcp:127.0.0.1:PORT``, then runs until SIGTERM/SI
 ``tcp:127.0.0.1:PORT`` or, for ``udp:``, ``udpout:127.0.0.1:PORT`` (the simulator answers whoever
 wrote to it last, like an autopilot's UDP port). ``--send-to udp:127.0.0.1:PORT`` instead pushes to a
 GCS listening with ``udpin:127.0.0.1:PORT``, as a telemetry radio or MAVLink router does.
+``--listen serial`` opens a pseudo-terminal and prints ``mavsim listening on serial:/dev/pts/N``: connect
+with ``/dev/pts/N:57600`` (a serial device through pyserial; the baud is accepted and has no effect).
 
 What it implements, as ArduCopter or PX4 would (``--firmware``):
 
@@ -348,6 +350,42 @@ class Vehicle:
                 "last_setpoint_ned_mps": [round(v, 3) for v in self.sp]}
 
 
+class PtyLink(mavutil.mavfile):
+    """The vehicle's end of a pseudo-terminal: the GCS opens the other end as a serial device
+    (``/dev/pts/N:57600``) through pyserial, exactly as it would a telemetry radio on ``/dev/ttyUSB0``.
+    Like a radio, bytes written while nobody listens (or faster than the line drains) are dropped."""
+
+    def __init__(self, source_system: int = 1, source_component: int = 1):
+        import termios
+        import tty
+
+        master, self.slave_fd = os.openpty()
+        tty.setraw(self.slave_fd, termios.TCSANOW)  # no echo, no line editing, no CR/NL translation
+        os.set_blocking(master, False)
+        self.device = os.ttyname(self.slave_fd)  # held open too, so the master never reads EIO
+        mavutil.mavfile.__init__(self, master, self.device, source_system=source_system,
+                                 source_component=source_component)
+
+    def recv(self, n=None):
+        try:
+            return os.read(self.fd, n or 4096)
+        except (BlockingIOError, OSError):
+            return b""
+
+    def write(self, buf):
+        try:
+            os.write(self.fd, buf)
+        except (BlockingIOError, OSError):
+            pass  # the line is full: a radio drops it too
+
+    def close(self):
+        for fd in (self.fd, self.slave_fd):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
 def parse_address(text: str, option: str = "--listen") -> tuple[str, str, int]:
     """``udp:HOST:PORT`` or ``tcp:HOST:PORT`` on loopback → (kind, host, port)."""
     try:
@@ -377,6 +415,9 @@ class Server:
                 raise SystemExit("mavsim: --send-to takes udp:127.0.0.1:PORT")
             self.conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1)
             self.address = f"udp:{host}:{port}"
+        elif args.listen == "serial":  # a pseudo-terminal, opened by the GCS as a serial device
+            self.conn = PtyLink()
+            self.address = f"serial:{self.conn.device}"
         else:
             kind, host, port = parse_address(args.listen)
             url = f"{'udpin' if kind == 'udp' else 'tcpin'}:{host}:{port}"
@@ -550,7 +591,8 @@ def build_parser() -> argparse.ArgumentParser:
                                             "MAVLink backend (ArduCopter- or PX4-style). Times are vehicle "
                                             "seconds; fault times count from arming.")
     p.add_argument("--listen", default="tcp:127.0.0.1:5760",
-                   help="udp:127.0.0.1:PORT or tcp:127.0.0.1:PORT (PORT 0 picks a free one) [tcp:127.0.0.1:5760]")
+                   help="udp:127.0.0.1:PORT or tcp:127.0.0.1:PORT (PORT 0 picks a free one), or serial "
+                        "(a pseudo-terminal; connect to the /dev/pts/N it prints, with any baud) [tcp:127.0.0.1:5760]")
     p.add_argument("--send-to", default=None, metavar="udp:127.0.0.1:PORT",
                    help="instead of listening, send to a GCS listening there (connect it with udpin:127.0.0.1:PORT)")
     p.add_argument("--firmware", choices=(ARDUPILOT, PX4), default=ARDUPILOT, help="mode encoding and rules")
