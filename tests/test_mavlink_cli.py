@@ -10,7 +10,7 @@ import time
 import pytest
 
 from conftest import subprocess_env, uavq_argv
-from mavlink_helpers import bounded_fleet
+from mavlink_helpers import SPEEDUP, bounded_fleet
 from uavq_cli.session import open_session
 
 TEST_BOUND_S = 60
@@ -141,3 +141,24 @@ def test_a_missing_serial_device_is_one_line(root):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 1 and len(lines) == 1, r.stderr
     assert lines[0].startswith("error: cannot open MAVLink link /dev/ttyUSB-uavq-none:57600"), lines[0]
+
+
+def test_an_autopilot_without_set_message_interval_streams_on_request_data_stream(root, fleet):
+    """Older ArduPilot answers SET_MESSAGE_INTERVAL with UNSUPPORTED: uavq asks with REQUEST_DATA_STREAM
+    at once (no 2 s wait) and trains as usual."""
+    v = fleet.start("--legacy-streams")
+    init(root, v.url)
+    r = uavq(root, "preflight", "s", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["ready"]
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "still waiting" not in r.stderr
+    events = v.events()
+    asked = [e for e in events if e["event"] == "data_stream"]
+    assert {e["stream"] for e in asked} == {6, 2} and all(e["start"] and e["rate_hz"] >= 10 for e in asked)
+    # asked on the refusal, not after the 2 s fallback (40 s of vehicle time at this speed-up)
+    refused = [e for e in events if e["event"] == "message_interval_refused"]
+    assert refused and asked[0]["t_s"] - refused[0]["t_s"] < 1.0 * SPEEDUP, (refused[0], asked[0])
+    state = v.final_state()
+    assert not state["armed"] and state["setpoints"] > 0

@@ -184,6 +184,7 @@ class MavlinkBackend:
         self._released = False
         self._ended = False
         self.last_cell: Optional[Cell] = None
+        self._streams_asked_at, self._legacy_sent = 0.0, False
 
     # ------------------------------------------------------------------ link
     def _connect(self) -> None:
@@ -238,6 +239,7 @@ class MavlinkBackend:
         raise BackendError(f"no autopilot HEARTBEAT from {self.url} within {self.m.heartbeat_timeout_s:g} s")
 
     def _request_streams(self) -> None:
+        self._streams_asked_at, self._legacy_sent = time.monotonic(), False
         rates = dict(STREAM_RATES_HZ)
         rates[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = self.position_rate_hz
         for msg_id, hz in rates.items():
@@ -605,20 +607,22 @@ class MavlinkBackend:
         self.conn = None
 
     # ------------------------------------------------------------------ flight phases
+    def _legacy_streams(self) -> None:
+        """Older ArduPilot refuses or ignores SET_MESSAGE_INTERVAL: ask the classic way
+        (REQUEST_DATA_STREAM) once, as soon as it says so, or after 2 s without a position."""
+        if self.firmware != ARDUPILOT or self._legacy_sent or self.tel.ned_m is not None:
+            return
+        refused = self.tel.acks.get(mav.MAV_CMD_SET_MESSAGE_INTERVAL) in (
+            mav.MAV_RESULT_UNSUPPORTED, mav.MAV_RESULT_DENIED, mav.MAV_RESULT_FAILED)
+        if refused or time.monotonic() - self._streams_asked_at > 2.0:
+            self._legacy_sent = True
+            for stream in (mav.MAV_DATA_STREAM_POSITION, mav.MAV_DATA_STREAM_EXTENDED_STATUS):
+                self._send(self.conn.mav.request_data_stream_send, self.conn.target_system,
+                           self.conn.target_component, stream, int(self.position_rate_hz), 1)
+
     def _wait_position(self) -> None:
-        asked_at = time.monotonic()
-        legacy = {"sent": False}
-
-        def legacy_streams() -> None:
-            # older ArduPilot ignores SET_MESSAGE_INTERVAL: ask the classic way once, after a while
-            if self.firmware == ARDUPILOT and not legacy["sent"] and time.monotonic() - asked_at > 2.0:
-                legacy["sent"] = True
-                for stream in (mav.MAV_DATA_STREAM_POSITION, mav.MAV_DATA_STREAM_EXTENDED_STATUS):
-                    self._send(self.conn.mav.request_data_stream_send, self.conn.target_system,
-                               self.conn.target_component, stream, int(self.position_rate_hz), 1)
-
         self._wait(lambda: self.tel.ned_m is not None, "a local position estimate (LOCAL_POSITION_NED)",
-                   wall_s=self.m.position_timeout_s, check=legacy_streams,
+                   wall_s=self.m.position_timeout_s, check=self._legacy_streams,
                    progress=lambda: "the EKF needs its origin / external navigation")
 
     def _preflight_and_takeoff(self) -> None:
@@ -806,7 +810,7 @@ class MavlinkBackend:
             self._connect()
             self._wait(lambda: self.tel.ned_m is not None and (self.tel.battery_pct is not None
                                                              or self.tel.battery_v is not None),
-                       "telemetry", wall_s=wait_s, fail=False)
+                       "telemetry", wall_s=wait_s, fail=False, check=self._legacy_streams)
         except _LinkLost as exc:
             raise BackendError(f"link lost during preflight: {exc}") from None
         t = self.tel

@@ -495,6 +495,25 @@ class Server:
             v.setpoint(msg.coordinate_frame, msg.type_mask, msg.vx, msg.vy, msg.vz)
         elif kind == "COMMAND_LONG":
             self.command(msg)
+        elif kind == "REQUEST_DATA_STREAM":
+            self.data_stream(msg.req_stream_id, msg.req_message_rate, msg.start_stop)
+
+    # the classic stream groups (ArduPilot's STREAM_POSITION and STREAM_EXTENDED_STATUS), for GCSs that
+    # ask with REQUEST_DATA_STREAM instead of SET_MESSAGE_INTERVAL
+    DATA_STREAMS = {mav.MAV_DATA_STREAM_POSITION: (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,),
+                    mav.MAV_DATA_STREAM_EXTENDED_STATUS: (mav.MAVLINK_MSG_ID_SYS_STATUS,)}
+
+    def data_stream(self, stream_id: int, rate_hz: int, start: int) -> None:
+        groups = self.DATA_STREAMS.values() if stream_id == mav.MAV_DATA_STREAM_ALL else (
+            [self.DATA_STREAMS[stream_id]] if stream_id in self.DATA_STREAMS else [])
+        self.v.event("data_stream", stream=stream_id, rate_hz=rate_hz, start=bool(start))
+        for ids in groups:
+            for msg_id in ids:
+                if start and rate_hz > 0:
+                    self.intervals_s[msg_id] = 1.0 / rate_hz
+                    self.next_s[msg_id] = self.v.t_s
+                else:
+                    self.intervals_s.pop(msg_id, None)
 
     def command(self, msg) -> None:
         v, c = self.v, msg.command
@@ -511,7 +530,9 @@ class Server:
             result = mav.MAV_RESULT_ACCEPTED
         elif c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval_us = int(p[0]), p[1]
-            if msg_id not in self.STREAMABLE:
+            if self.args.legacy_streams:
+                v.event("message_interval_refused", msg_id=msg_id)
+            if msg_id not in self.STREAMABLE or self.args.legacy_streams:
                 result = mav.MAV_RESULT_UNSUPPORTED
             else:
                 if interval_us < 0:
@@ -618,6 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refuse-takeoff", action="store_true", help="refuse NAV_TAKEOFF")
     p.add_argument("--position-delay-s", type=float, default=0.0,
                    help="no position estimate (EKF origin) until this vehicle time after boot, s [0]")
+    p.add_argument("--legacy-streams", action="store_true",
+                   help="refuse SET_MESSAGE_INTERVAL (UNSUPPORTED); stream only on REQUEST_DATA_STREAM, as older "
+                        "ArduPilot does")
     p.add_argument("--gcs-timeout-s", type=float, default=5.0,
                    help="GCS failsafe: land when armed and no GCS heartbeat for this long, s [5]")
     p.add_argument("--events", default=None, metavar="FILE", help="append one JSON line per event to FILE")
