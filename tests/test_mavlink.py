@@ -358,6 +358,45 @@ def test_lost_position_estimate_lands(fleet, firmware):
     assert not v.final_state()["armed"]
 
 
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_an_ekf_without_position_aiding_mid_flight_lands(fleet, firmware):
+    """LOCAL_POSITION_NED keeps coming, but the estimator says it is no longer aided (constant-position
+    mode): the position is meaningless, so the move is abandoned and the vehicle landed."""
+    v = fleet.start("--ekf-bad-after-s", "6", firmware=firmware)
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None)
+    ei = fly_laps_until_it_fails(b)
+    b.close()
+    assert ei.value.reason == "position_lost" and "constant-position mode" in str(ei.value), ei.value
+    assert ei.value.safe and "landed" in str(ei.value)
+    names = v.names()
+    assert "ekf_bad" in names and "land" in names[names.index("ekf_bad"):]
+    assert not v.final_state()["armed"]
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_an_unhealthy_ekf_is_refused_before_arming(fleet, firmware):
+    v = fleet.start("--ekf-bad", firmware=firmware)
+    b = backend(room_config(position_timeout_s=1.0), v.url)  # it is not going to recover: do not wait long
+    with pytest.raises(BackendError) as ei:
+        b.begin((1, 1), None)
+    b.close()
+    assert str(ei.value).startswith("preflight: the EKF is in constant-position mode"), ei.value
+    assert "arm" not in v.names()
+
+
+def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):
+    v = fleet.start("--no-ekf-report")
+    said = []
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None, said.append)
+    b.fly_move((2, 1), (1, 0))
+    b.end()
+    b.close()
+    assert any("no EKF status report" in s for s in said), said
+    assert not v.final_state()["armed"]
+
+
 def test_ctrl_c_during_takeoff_lands(fleet):
     v = fleet.start(speedup=4.0)
     b = backend(room_config(), v.url)

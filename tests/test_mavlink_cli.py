@@ -42,6 +42,7 @@ def test_train_episode_battery_swap_and_preflight_through_the_cli(root, fleet, f
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     assert rep["ready"] and rep["firmware"] == ("PX4" if firmware == "px4" else "ArduPilot")
+    assert rep["ekf"] == "healthy" and rep["ekf_flags"] & 8  # EKF_POS_HORIZ_REL
 
     r = uavq(root, "train-episode", "s", "--quiet")
     assert r.returncode == 1, (r.stdout, r.stderr)
@@ -92,6 +93,23 @@ def test_preflight_without_a_vehicle_is_one_line(root):
     assert r.returncode == 1
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: cannot open MAVLink link tcp:127.0.0.1:9")
+
+
+def test_preflight_and_training_refuse_an_unaided_ekf(root, fleet):
+    v = fleet.start("--ekf-bad", firmware="px4")
+    init(root, v.url)
+    cfg_path = root / "s" / "config.json"  # mavlink.* settings are edited in the session's config
+    cfg = json.loads(cfg_path.read_text())
+    cfg["mavlink"]["position_timeout_s"] = 1.0  # the EKF is not going to recover: do not wait 120 s
+    cfg_path.write_text(json.dumps(cfg))
+    r = uavq(root, "preflight", "s")
+    assert r.returncode == 1, r.stderr
+    assert "EKF" in r.stdout and "constant-position mode" in r.stdout and "not ready" in r.stdout, r.stdout
+    r = uavq(root, "train-episode", "s", "--quiet")
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert r.returncode != 0 and len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "constant-position mode" in errors[0] and "mocap" in errors[0], errors[0]
+    assert "arm" not in v.names()
 
 
 def test_preflight_table_and_not_ready_exit(root, fleet):

@@ -71,6 +71,8 @@ def register(app: typer.Typer) -> None:
                       f"{report['position_grid_m'][1]:.2f} m, nearest cell {report['nearest_cell'][0]},"
                       f"{report['nearest_cell'][1]}")
             t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
+            ekf = report["ekf"] if report["ekf_flags"] is None else f"{report['ekf']} (flags 0x{report['ekf_flags']:04x})"
+            t.add_row("EKF", ekf)
             room = report["room"]
             t.add_row("grid → room", f"cell 1,1 at NED {room['cell_1_1_ned_m']}, heading {room['heading_deg']:g}°, "
                                      f"altitude {room['altitude_m']:g} m")

@@ -57,6 +57,10 @@ STREAM_RATES_HZ = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_BATTER
                    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0}
 MIN_SETPOINT_RATE_HZ = 10.0
 PX4_OFFBOARD_WARMUP_S = 1.2  # vehicle seconds of setpoints before asking PX4 for OFFBOARD
+# the estimator's health: ArduPilot's EKF_STATUS_REPORT and PX4's ESTIMATOR_STATUS share these bits
+EKF_STREAM = {ARDUPILOT: mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, PX4: mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS}
+EKF_NEEDED = {mav.EKF_ATTITUDE: "attitude", mav.EKF_POS_HORIZ_REL: "horizontal position"}
+EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
 ON_GROUND_M = 0.3           # a disarmed vehicle further than this from the origin's level is misplaced
 PROGRESS_EVERY_S = 5.0
 RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
@@ -147,6 +151,7 @@ class Telemetry:
     sensors_present: int = 0
     sensors_health: int = 0
     landed_state: Optional[int] = None
+    ekf_flags: Optional[int] = None  # EKF_STATUS_REPORT / ESTIMATOR_STATUS flags; None: never reported
     version: Optional[str] = None
     texts: list[str] = field(default_factory=list)
     acks: dict[int, int] = field(default_factory=dict)
@@ -242,6 +247,8 @@ class MavlinkBackend:
         self._streams_asked_at, self._legacy_sent = time.monotonic(), False
         rates = dict(STREAM_RATES_HZ)
         rates[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = self.position_rate_hz
+        if self.firmware in EKF_STREAM:
+            rates[EKF_STREAM[self.firmware]] = 2.0
         for msg_id, hz in rates.items():
             self._command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
@@ -317,6 +324,8 @@ class MavlinkBackend:
                     t.battery_v = sum(cells) / 1000.0
         elif kind == "EXTENDED_SYS_STATE":
             t.landed_state = msg.landed_state
+        elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            t.ekf_flags = msg.flags
         elif kind == "COMMAND_ACK":
             if msg.target_system in (0, self.m.gcs_system_id):  # not an answer to another GCS
                 t.acks[msg.command] = msg.result
@@ -479,9 +488,25 @@ class MavlinkBackend:
             return f"battery at {t.battery_v:.2f} V is below the {m.battery_min_v:g} V minimum"
         return None
 
+    def _ekf_problem(self) -> Optional[str]:
+        """What the estimator says is wrong with the position it gives (None: fine, or never reported)."""
+        flags = self.tel.ekf_flags
+        if flags is None:
+            return None
+        if flags & mav.EKF_CONST_POS_MODE:
+            return f"the EKF is in constant-position mode: no position aiding (flags 0x{flags:04x})"
+        missing = [what for bit, what in EKF_NEEDED.items() if not flags & bit]
+        if missing:
+            return f"the EKF has no {' and no '.join(missing)} estimate (flags 0x{flags:04x})"
+        return None
+
     def _check_flight(self) -> None:
-        """Raise _Fault on a fence breach or low battery; MoveFailed if the vehicle left our control."""
+        """Raise _Fault on a fence breach, low battery or a failed estimator; MoveFailed if the vehicle
+        left our control."""
         self._check_fence_and_battery()
+        ekf = self._ekf_problem()
+        if ekf:
+            raise _Fault("position_lost", f"position estimate lost: {ekf}")
         if self._streaming and self.tel.heartbeat_wall and not (self.tel.armed and self._mode_is(self._control_mode)):
             now = mode_name(self.firmware, self.tel.custom_mode)
             state = "armed" if self.tel.armed else "disarmed"
@@ -625,8 +650,20 @@ class MavlinkBackend:
                    wall_s=self.m.position_timeout_s, check=self._legacy_streams,
                    progress=lambda: "the EKF needs its origin / external navigation")
 
+    def _wait_ekf(self) -> None:
+        """A healthy estimator before flying: wait for its first report (an autopilot that sends none is
+        flown on LOCAL_POSITION_NED alone, and said so), then for its position flags."""
+        if not self._wait(lambda: self.tel.ekf_flags is not None, "an estimator status report",
+                          wall_s=EKF_REPORT_WAIT_S, fail=False):
+            self.on_info("no EKF status report from the autopilot: relying on LOCAL_POSITION_NED alone")
+            return
+        if not self._wait(lambda: self._ekf_problem() is None, "a healthy EKF", wall_s=self.m.position_timeout_s,
+                          fail=False, progress=lambda: self._ekf_problem() or ""):
+            raise BackendError(f"preflight: {self._ekf_problem()}; check the mocap feed / external navigation")
+
     def _preflight_and_takeoff(self) -> None:
         self._wait_position()
+        self._wait_ekf()
         self._wait(lambda: self.tel.battery_pct is not None or self.tel.battery_v is not None,
                    "a battery report (SYS_STATUS)", wall_s=self.m.command_timeout_s, fail=False)
         problem = self._battery_problem()
@@ -808,8 +845,8 @@ class MavlinkBackend:
             self.on_info = on_info
         try:
             self._connect()
-            self._wait(lambda: self.tel.ned_m is not None and (self.tel.battery_pct is not None
-                                                             or self.tel.battery_v is not None),
+            self._wait(lambda: self.tel.ned_m is not None and self.tel.ekf_flags is not None
+                       and (self.tel.battery_pct is not None or self.tel.battery_v is not None),
                        "telemetry", wall_s=wait_s, fail=False, check=self._legacy_streams)
         except _LinkLost as exc:
             raise BackendError(f"link lost during preflight: {exc}") from None
@@ -843,6 +880,11 @@ class MavlinkBackend:
             problems.append("no battery report (SYS_STATUS)")
         if t.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK and not t.sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK:
             problems.append("pre-arm checks failing" + (f" ({t.texts[-1]})" if t.texts else ""))
+        ekf = self._ekf_problem()
+        report["ekf_flags"] = t.ekf_flags
+        report["ekf"] = "not reported" if t.ekf_flags is None else (ekf or "healthy")
+        if ekf:
+            problems.append(ekf)
         report["problems"] = problems
         report["ready"] = not problems
         return report

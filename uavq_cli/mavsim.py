@@ -16,8 +16,9 @@ What it implements, as ArduCopter or PX4 would (``--firmware``):
   AUTO.TAKEOFF/LOITER/LAND 4.2/4.3/4.6; OFFBOARD only after 1 s of setpoints); MAV_CMD_DO_SET_MODE, arm/disarm, NAV_TAKEOFF, NAV_LAND, each
   answered with COMMAND_ACK; refusals explain themselves in STATUSTEXT.
 - Only HEARTBEAT, STATUSTEXT and COMMAND_ACK until asked: LOCAL_POSITION_NED, SYS_STATUS,
-  BATTERY_STATUS and EXTENDED_SYS_STATE follow MAV_CMD_SET_MESSAGE_INTERVAL (vehicle time);
-  AUTOPILOT_VERSION answers MAV_CMD_REQUEST_MESSAGE.
+  BATTERY_STATUS, EXTENDED_SYS_STATE and the estimator's health (EKF_STATUS_REPORT on ArduPilot,
+  ESTIMATOR_STATUS on PX4) follow MAV_CMD_SET_MESSAGE_INTERVAL (vehicle time), or, with
+  ``--legacy-streams``, only REQUEST_DATA_STREAM; AUTOPILOT_VERSION answers MAV_CMD_REQUEST_MESSAGE.
 - Velocity setpoints (SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, velocity-only mask) move the vehicle:
   horizontally with :class:`uavq_cli.sim.KinematicSim` (north as its x, east as its y), vertically with
   a first-order lag. ArduCopter ignores them outside GUIDED, aborts a takeoff on one, and stops after
@@ -33,7 +34,8 @@ What it implements, as ArduCopter or PX4 would (``--firmware``):
   heartbeat goes on), ``--drift-after-s`` with
   ``--drift-mps`` (a wind pushing the vehicle east, out of the fence), ``--refuse-arm TEXT``,
   ``--refuse-mode``, ``--refuse-takeoff``; ``--position-delay-s`` withholds the position estimate
-  (the EKF origin) for a while after boot.
+  (the EKF origin) for a while after boot; ``--ekf-bad-after-s`` (the EKF drops to constant-position
+  mode while LOCAL_POSITION_NED goes on), ``--ekf-bad`` (so from boot), ``--no-ekf-report``.
 - ``--events FILE``: one JSON line per event (mode change, arm, takeoff, setpoint timeout, land,
   disarm, faults, and an ``exit`` line with the final state) for tests to check what was commanded.
 """
@@ -113,6 +115,7 @@ class Vehicle:
         self.max_alt_m = 0.0
         self.guided_s = 0.0          # time flown on velocity setpoints, s
         self.position_lost = False
+        self.ekf_const_pos = bool(args.ekf_bad)  # the estimator lost its aiding; LOCAL_POSITION_NED goes on
         self.battery_low_fired = False
         self.setpoints = 0
         self.bad_setpoints = 0
@@ -291,6 +294,10 @@ class Vehicle:
             self.position_lost = True
             self.text(mav.MAV_SEVERITY_CRITICAL, "EKF variance")
             self.event("position_lost")
+        if a.ekf_bad_after_s is not None and not self.ekf_const_pos and self.armed_s >= a.ekf_bad_after_s:
+            self.ekf_const_pos = True
+            self.text(mav.MAV_SEVERITY_CRITICAL, "EKF3 IMU0 lane switch: no position aiding")
+            self.event("ekf_bad")
         if a.drift_after_s is not None and not self.drifting and self.armed_s >= a.drift_after_s:
             self.drifting = True
             self.sim.wind_y = a.drift_mps  # east
@@ -405,7 +412,8 @@ class Server:
 
     STREAMABLE = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_SYS_STATUS,
                   mav.MAVLINK_MSG_ID_BATTERY_STATUS, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-                  mav.MAVLINK_MSG_ID_HEARTBEAT}
+                  mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+                  mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS}
 
     def __init__(self, args):
         self.args = args
@@ -471,6 +479,18 @@ class Server:
             cell_mv = int(v.battery_v() / CELLS * 1000)
             self._send(m.battery_status_send, 0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500,
                        [cell_mv] * CELLS + [65535] * 6, 100, -1, -1, int(round(v.battery_pct)))
+        elif msg_id in (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS):
+            if v.ekf_const_pos:
+                flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS | mav.EKF_CONST_POS_MODE
+            elif v.position_valid:
+                flags = (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT | mav.EKF_POS_HORIZ_REL
+                         | mav.EKF_POS_VERT_ABS | mav.EKF_PRED_POS_HORIZ_REL)
+            else:  # no origin / external navigation yet
+                flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
+            if v.px4:
+                self._send(m.estimator_status_send, int(v.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.05, 0.05)
+            else:
+                self._send(m.ekf_status_report_send, flags, 0.1, 0.1, 0.1, 0.1, 0.0)
         elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             landed = mav.MAV_LANDED_STATE_ON_GROUND if v.landed else mav.MAV_LANDED_STATE_IN_AIR
             self._send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
@@ -532,7 +552,9 @@ class Server:
             msg_id, interval_us = int(p[0]), p[1]
             if self.args.legacy_streams:
                 v.event("message_interval_refused", msg_id=msg_id)
-            if msg_id not in self.STREAMABLE or self.args.legacy_streams:
+            ekf_ids = (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS)
+            if (msg_id not in self.STREAMABLE or self.args.legacy_streams
+                    or (msg_id in ekf_ids and self.args.no_ekf_report)):
                 result = mav.MAV_RESULT_UNSUPPORTED
             else:
                 if interval_us < 0:
@@ -634,6 +656,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a pilot flips the mode switch (ArduPilot LOITER, PX4 POSCTL) this long after arming, s")
     p.add_argument("--position-lost-after-s", type=float, default=None,
                    help="the position estimate is lost (LOCAL_POSITION_NED stops) this long after arming, s")
+    p.add_argument("--ekf-bad-after-s", type=float, default=None,
+                   help="the EKF falls back to constant-position mode this long after arming, s (LOCAL_POSITION_NED "
+                        "keeps streaming, no longer meaningful)")
+    p.add_argument("--ekf-bad", action="store_true", help="the EKF is in constant-position mode from boot")
+    p.add_argument("--no-ekf-report", action="store_true",
+                   help="send no EKF_STATUS_REPORT / ESTIMATOR_STATUS (refuse their SET_MESSAGE_INTERVAL)")
     p.add_argument("--refuse-arm", default=None, metavar="TEXT", help='refuse arming with STATUSTEXT "PreArm: TEXT"')
     p.add_argument("--refuse-mode", action="store_true", help="refuse every mode change")
     p.add_argument("--refuse-takeoff", action="store_true", help="refuse NAV_TAKEOFF")
