@@ -206,8 +206,9 @@ def _ctrl_c_inside_commit(root, monkeypatch, where):
     train_here(root, episodes=1, max_steps=3)  # a snapshot exists before the interrupted run
     with monkeypatch.context() as m:
         _interrupt_commit(m, where)
-        with pytest.raises(KeyboardInterrupt):
+        with pytest.raises(TrainingInterrupted) as ei:
             train_here(root, episodes=2)
+    assert ei.value.reason == "interrupted" and "between moves" in str(ei.value)
     s = load(root)
     assert s.total_steps == len((root / "s" / "journal.jsonl").read_bytes().splitlines())
     after, _ = train_here(root, episodes=2 - len(s.episodes))

@@ -116,9 +116,12 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                         max_steps is not None and result.steps >= max_steps):
                     backend.begin(session.cell, session.vehicle, info)  # back to the start: not a learning step
         backend.end(land=land)
-    except BaseException:
+    except BaseException as exc:
         session.checkpoint()
-        backend.close()
+        backend.close()  # a vehicle still flying is landed
+        if isinstance(exc, KeyboardInterrupt):  # Ctrl-C outside a move (its own case is above)
+            raise TrainingInterrupted("interrupted between moves; no move was in flight and every completed "
+                                      "step is saved", "interrupted") from None
         raise
     session.checkpoint()
     backend.close()
