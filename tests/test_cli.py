@@ -160,6 +160,10 @@ BAD_INIT = [
     (["--radius", "-0.3"], "--radius"),
     (["--radius", "0"], "--radius"),
     (["--seed", "-1"], "--seed"),
+    (["--epsilon-decay", "0"], "--epsilon-decay"),
+    (["--epsilon-decay", "1.01"], "--epsilon-decay"),
+    (["--epsilon-min", "-0.1"], "--epsilon-min"),
+    (["--epsilon", "0.1", "--epsilon-min", "0.2"], "--epsilon-min"),
 ]
 
 
@@ -338,3 +342,36 @@ def test_fly_policy_that_runs_into_a_wall_says_so(cli, root):
     r = cli("fly-policy", "s")
     line = assert_one_line_error(r, code=None, contains="stays put at 1,5")  # all-zero Q: North, North, ... into the wall
     assert r.exit_code != 0 and "train more episodes" in line
+
+
+def test_a_decaying_epsilon_is_stored_shown_and_used(cli, root):
+    r = cli("init", "d", "--epsilon", "0.6", "--epsilon-decay", "0.9", "--epsilon-min", "0.05", "--seed", "2")
+    assert r.exit_code == 0 and "ε=0.6×0.9^(e−1) ≥ 0.05" in r.stdout, r.stdout
+    assert cli("train-episode", "d", "-n", "3", "--quiet").exit_code == 0
+    d = json.loads(cli("status", "d", "--json").stdout)
+    assert (d["epsilon"], d["epsilon_decay"], d["epsilon_min"]) == (0.6, 0.9, 0.05)
+    assert d["epsilon_now"] == pytest.approx(0.6 * 0.9 ** 3)  # episode 4 is next
+    assert "(now 0.437)" in cli("status", "d").stdout
+    cli("init", "c", "--epsilon", "0.6", "--seed", "2")  # the same seed with a constant ε learns otherwise
+    cli("train-episode", "c", "-n", "3", "--quiet")
+    assert (root / "c" / "journal.jsonl").read_bytes() != (root / "d" / "journal.jsonl").read_bytes()
+
+
+def test_a_session_from_before_the_epsilon_schedule_still_reads_and_trains(cli, root):
+    """config.json written before epsilon_decay/epsilon_min existed: constant ε, on both read paths."""
+    import hashlib
+
+    cli("init", "old", "--seed", "4")
+    cfg_path, state_path = root / "old" / "config.json", root / "old" / "state.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["learning"]["epsilon_decay"], cfg["learning"]["epsilon_min"]
+    cfg_path.write_text(json.dumps(cfg))
+    state = json.loads(state_path.read_text())
+    state["config_sha256"] = hashlib.sha256(cfg_path.read_bytes()).hexdigest()  # as init would have written it
+    state_path.write_text(json.dumps(state))
+    d = json.loads(cli("status", "old", "--json").stdout)  # the fast read path (matching SHA-256)
+    assert (d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"]) == (1.0, 0.0, 0.5)
+    assert cli("train-episode", "old", "-n", "2", "--quiet").exit_code == 0
+    cli("init", "new", "--seed", "4")
+    cli("train-episode", "new", "-n", "2", "--quiet")
+    assert (root / "old" / "journal.jsonl").read_bytes() == (root / "new" / "journal.jsonl").read_bytes()

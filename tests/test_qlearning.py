@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from uavq_cli.grid import EAST, NORTH, SOUTH, WEST, Grid
-from uavq_cli.qlearning import (choose_action, convergence, draw_uniforms, greedy_actions, greedy_is_optimal,
-                                greedy_path, new_q_table, q_update)
+from uavq_cli.qlearning import (choose_action, convergence, draw_uniforms, epsilon_at, greedy_actions,
+                                greedy_is_optimal, greedy_path, new_q_table, q_update)
 
 
 def test_q0_is_zero():
@@ -133,3 +133,11 @@ def test_greedy_actions_and_path():
 ])
 def test_convergence(flags, expected):
     assert convergence(flags) == expected
+
+
+def test_epsilon_schedule_by_hand():
+    assert [epsilon_at(0.5, 1.0, 0.0, e) for e in (1, 2, 50)] == [0.5, 0.5, 0.5]  # the paper: constant
+    assert epsilon_at(0.5, 0.9, 0.1, 1) == 0.5
+    assert epsilon_at(0.5, 0.9, 0.1, 3) == pytest.approx(0.405)  # 0.5 · 0.9²
+    assert epsilon_at(0.5, 0.9, 0.1, 17) == 0.1  # 0.5 · 0.9¹⁶ = 0.0927 is below the floor
+    assert epsilon_at(0.5, 0.5, 0.0, 4) == 0.0625

@@ -23,17 +23,19 @@ def app() -> typer.Typer:
     return a
 
 
-def scalar_run(grid, seed, episodes, alpha=0.1, gamma=0.9, epsilon=0.5, goal_r=100.0, step_r=-1.0):
+def scalar_run(grid, seed, episodes, alpha=0.1, gamma=0.9, epsilon=0.5, goal_r=100.0, step_r=-1.0,
+               decay=1.0, floor=0.0):
     """The straightforward one-seed loop the contract describes."""
     rng = np.random.default_rng(seed)
     q = np.zeros((grid.width, grid.height, 4))
     dist = grid.distances_to_goal()
     steps, flags = [], []
-    for _ in range(episodes):
+    for e in range(episodes):
         c, k = grid.start, 0
+        eps = max(floor, epsilon * decay ** e)  # the schedule written out, not epsilon_at
         while True:
             u0, u1 = draw_uniforms(rng)
-            a = choose_action(q[c[0] - 1, c[1] - 1], epsilon, u0, u1)
+            a = choose_action(q[c[0] - 1, c[1] - 1], eps, u0, u1)
             c2 = grid.step(c, a)
             done = c2 == grid.goal
             q[c[0] - 1, c[1] - 1, a] = q_update(q[c[0] - 1, c[1] - 1, a], goal_r if done else step_r,
@@ -51,6 +53,7 @@ CASES = [
     (Grid(4, 3, (1, 2), (4, 1), frozenset({(2, 2), (3, 1)})), {"epsilon": 0.3, "alpha": 0.5}),
     (Grid(3, 6, (3, 6), (1, 1), frozenset({(2, 3)})), {"gamma": 0.5, "goal_r": 10.0, "step_r": -0.5}),
     (Grid(2, 1, (1, 1), (2, 1)), {"epsilon": 0.0}),
+    (Grid(5, 5, (1, 1), (5, 5)), {"epsilon": 0.7, "decay": 0.9, "floor": 0.05}),
 ]
 
 
@@ -58,7 +61,8 @@ CASES = [
 def test_matches_scalar_loop_exactly(grid, kw):
     runs = run_seeds(grid, range(6), episodes=30, alpha=kw.get("alpha", 0.1), gamma=kw.get("gamma", 0.9),
                      epsilon=kw.get("epsilon", 0.5), goal_reward=kw.get("goal_r", 100.0),
-                     step_reward=kw.get("step_r", -1.0))
+                     step_reward=kw.get("step_r", -1.0), epsilon_decay=kw.get("decay", 1.0),
+                     epsilon_min=kw.get("floor", 0.0))
     for i in range(6):
         steps, flags, q = scalar_run(grid, i, 30, **kw)
         assert runs.steps[i].tolist() == steps
@@ -81,10 +85,14 @@ def test_matches_real_sessions_trained_on_the_simulator(tmp_path):
     from uavq_cli.training import train
 
     episodes = 45
-    for grid_cfg, seeds in (({}, (0, 1, 2)), ({"width": 4, "height": 4, "goal": (4, 3), "obstacles": [(2, 2)]}, (5,))):
-        runs = run_seeds(SessionConfig.model_validate({"grid": grid_cfg}).grid.to_grid(), seeds, episodes=episodes)
+    decaying = {"epsilon": 0.6, "epsilon_decay": 0.93, "epsilon_min": 0.03}
+    for grid_cfg, learning, seeds in (({}, {}, (0, 1, 2)), ({}, decaying, (3, 4)),
+                                      ({"width": 4, "height": 4, "goal": (4, 3), "obstacles": [(2, 2)]}, {}, (5,))):
+        runs = run_seeds(SessionConfig.model_validate({"grid": grid_cfg}).grid.to_grid(), seeds, episodes=episodes,
+                         epsilon=learning.get("epsilon", 0.5), epsilon_decay=learning.get("epsilon_decay", 1.0),
+                         epsilon_min=learning.get("epsilon_min", 0.0))
         for i, seed in enumerate(seeds):
-            cfg = SessionConfig.model_validate({"grid": grid_cfg, "learning": {"seed": seed}})
+            cfg = SessionConfig.model_validate({"grid": grid_cfg, "learning": {**learning, "seed": seed}})
             name = f"s{seed}"
             create_session(tmp_path, name, cfg)
             with open_for_training(tmp_path, name) as s:
@@ -140,6 +148,7 @@ def test_cli_table_shows_the_paper_side_by_side():
     ["--goal", "6,5"], ["--start", "1"], ["--start", "a,b"], ["--goal", "1,1"], ["--obstacle", "5,5"],
     ["--obstacle", "1,2", "--obstacle", "2,1"], ["--alpha", "0"], ["--alpha", "1.5"], ["--gamma", "-0.1"],
     ["--epsilon", "2"], ["--grid", "101x100"], ["--grid", "100x100", "--seeds", "1000"],
+    ["--epsilon-decay", "0"], ["--epsilon-decay", "2"], ["--epsilon", "0.1", "--epsilon-min", "0.3"],
 ])
 def test_bad_input_is_one_line_exit_2(args):
     r = runner.invoke(app(), ["reproduce", *args])

@@ -17,8 +17,8 @@ os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
 import typer  # noqa: E402
 
 from . import __version__
-from .cli_common import (DEBUG, JsonOption, SessionsDirOption, cell_option, console, err_console, fail,
-                         grid_option, handle_errors, print_json, sessions_root)
+from .cli_common import (DEBUG, JsonOption, SessionsDirOption, cell_option, console, epsilon_text, err_console,
+                         fail, grid_option, handle_errors, print_json, sessions_root)
 from .configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
 from .grid import ACTION_NAMES, format_cell
@@ -37,6 +37,7 @@ OPTION_OF_FIELD = {
     "grid.width": "--grid", "grid.height": "--grid", "grid.start": "--start", "grid.goal": "--goal",
     "grid.obstacles": "--obstacle", "grid.cell_size_m": "--cell-size", "grid.altitude_m": "--altitude",
     "learning.alpha": "--alpha", "learning.gamma": "--gamma", "learning.epsilon": "--epsilon",
+    "learning.epsilon_decay": "--epsilon-decay", "learning.epsilon_min": "--epsilon-min", "learning": "--epsilon-min",
     "learning.seed": "--seed", "controller.kp": "--kp", "controller.ki": "--ki", "controller.kd": "--kd",
     "controller.radius_m": "--radius", "controller.dwell_s": "--dwell", "controller.max_speed_mps": "--max-speed",
     "controller.rate_hz": "--rate", "controller.move_timeout_s": "--move-timeout", "sim.tau_s": "--tau",
@@ -102,6 +103,8 @@ def init(
     alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
     gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
     epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] [default: 0.5, see docs/epsilon.md]."),
+    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] [default: 1, constant as in the paper]."),
+    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
     seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator."),
     goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
     step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
@@ -144,7 +147,7 @@ def init(
                  "cell_size_m": cell_size, "altitude_m": altitude},
         "rewards": {"goal": goal_reward, "step": step_reward},
         "learning": {"alpha": alpha, "gamma": gamma, "epsilon": DEFAULT_EPSILON if epsilon is None else epsilon,
-                     "seed": seed},
+                     "epsilon_decay": epsilon_decay, "epsilon_min": epsilon_min, "seed": seed},
         "controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius, "dwell_s": dwell,
                        "max_speed_mps": max_speed, "rate_hz": rate, "move_timeout_s": move_timeout},
         "sim": {"tau_s": tau, "wind_x_mps": wind_xy[0], "wind_y_mps": wind_xy[1], "gust_std_mps": gust,
@@ -171,7 +174,7 @@ def init(
     console.print(f"created session [bold]{name}[/] in {path}")
     console.print(f"  grid {g.width}x{g.height}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
                   + (f", obstacles {' '.join(format_cell(o) for o in g.obstacles)}" if g.obstacles else ""))
-    console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={l.epsilon:g} seed={l.seed}   "
+    console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={epsilon_text(l.epsilon, l.epsilon_decay, l.epsilon_min)} seed={l.seed}   "
                   f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
     console.print(f"next: uavq train-episode {name}")
 
@@ -191,6 +194,10 @@ def status_data(s) -> dict:
     first, conv_at = s.convergence()
     big = s.grid.width * s.grid.height > 250_000
     shortest = None if big else s.grid.shortest_path_steps()
+    from .qlearning import epsilon_at
+
+    lv = s.view.learning
+    decay, floor = getattr(lv, "epsilon_decay", 1.0), getattr(lv, "epsilon_min", 0.0)  # absent from older sessions
     data = {
         "session": s.name,
         "path": str(s.path),
@@ -198,6 +205,9 @@ def status_data(s) -> dict:
                  "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
         "backend": s.view.backend,
         "epsilon": s.view.learning.epsilon,
+        "epsilon_decay": decay,
+        "epsilon_min": floor,
+        "epsilon_now": epsilon_at(lv.epsilon, decay, floor, s.episode),  # what the next step explores with
         "alpha": s.view.learning.alpha,
         "gamma": s.view.learning.gamma,
         "seed": s.view.learning.seed,
@@ -243,7 +253,8 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     rows.append(("session", f"{name}  ({d['path']})"))
     rows.append(("grid", f"{g['width']}x{g['height']}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
                  + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else "")))
-    rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={d['epsilon']:g} seed={d['seed']}, "
+    eps = epsilon_text(d["epsilon"], d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"])
+    rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={eps} seed={d['seed']}, "
                              f"backend {d['backend']}"))
     steps = d["episode_steps"]
     rows.append(("episodes done", str(d["episodes_completed"])))

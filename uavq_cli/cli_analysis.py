@@ -13,8 +13,8 @@ from typing import List, Optional
 
 import typer
 
-from .cli_common import (JsonOption, SessionsDirOption, cell_option, console, grid_option, handle_errors, print_json,
-                         sessions_root)
+from .cli_common import (JsonOption, SessionsDirOption, cell_option, console, epsilon_text, grid_option, handle_errors,
+                         print_json, sessions_root)
 from .configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
 from .grid import format_cell
@@ -78,6 +78,8 @@ def register(app: typer.Typer) -> None:
         alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
         gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
         epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
+        epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] [default: 1, constant]."),
+        epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
         goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
         step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
         png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
@@ -99,7 +101,8 @@ def register(app: typer.Typer) -> None:
         cfg = build_config({
             "grid": {"width": w, "height": h, "start": cell_option(start, "--start"), "goal": cell_option(goal, "--goal"),
                      "obstacles": [cell_option(o, "--obstacle") for o in (obstacle or [])]},
-            "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon},
+            "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon, "epsilon_decay": epsilon_decay,
+                         "epsilon_min": epsilon_min},
             "rewards": {"goal": goal_reward, "step": step_reward},
         })
         if w * h > 10_000:
@@ -110,7 +113,7 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         runs = run_seeds(cfg.grid.to_grid(), range(first_seed, first_seed + seeds), episodes=episodes,
                          alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
-                         step_reward=step_reward)
+                         step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min)
         elapsed = time.perf_counter() - t0
         summary = summarize(runs)
         if png is not None:
@@ -130,7 +133,7 @@ def register(app: typer.Typer) -> None:
 
         table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {w}x{h} grid "
                             f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
-                            f"α={alpha:g} γ={gamma:g} ε={epsilon:g}")
+                            f"α={alpha:g} γ={gamma:g} ε={epsilon_text(epsilon, epsilon_decay, epsilon_min)}")
         table.add_column("quantity")
         table.add_column("paper", justify="right")
         table.add_column("uavq median", justify="right")
@@ -144,6 +147,8 @@ def register(app: typer.Typer) -> None:
         table.add_row("first-episode steps", pp(f"{paper['first_episode_steps_real']} real"),
                       *_stat(summary["first_episode_steps"]))
         table.add_row("steps flown to converge", "not reported", *_stat(summary["real_steps_to_converge"]))
+        table.add_row("steps/episode after convergence", pp(f"{paper['optimal_steps']} real (last episodes)"),
+                      *_stat(summary["steps_per_episode_after_convergence"]))
         console.print(table)
         console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
                       f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")

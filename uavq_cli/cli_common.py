@@ -122,6 +122,14 @@ def handle_errors(fn: Callable) -> Callable:
     return wrapper
 
 
+def epsilon_text(epsilon: float, decay: float, floor: float, now: float | None = None) -> str:
+    """``0.5``, or for a decaying ε ``0.5×0.93^(e−1) ≥ 0.05 (now 0.12)``."""
+    if decay == 1.0:
+        return f"{epsilon:g}"
+    text = f"{epsilon:g}×{decay:g}^(e−1)" + (f" ≥ {floor:g}" if floor > 0 else "")
+    return text + (f" (now {now:.3g})" if now is not None else "")
+
+
 def print_json(obj: Any) -> None:
     sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
     sys.stdout.flush()

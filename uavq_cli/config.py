@@ -65,7 +65,16 @@ class LearningConfig(_Model):
     alpha: float = Field(0.1, gt=0, le=1, description="learning rate α in (0, 1]")
     gamma: float = Field(0.9, ge=0, le=1, description="discount factor γ in [0, 1]")
     epsilon: float = Field(DEFAULT_EPSILON, ge=0, le=1, description="exploration probability ε in [0, 1]")
+    epsilon_decay: float = Field(1.0, gt=0, le=1, description="ε of episode e is ε·decay^(e−1), in (0, 1]; 1 keeps "
+                                                             "it constant, as the paper does")
+    epsilon_min: float = Field(0.0, ge=0, le=1, description="a decaying ε never falls below this, in [0, ε]")
     seed: int = Field(0, ge=0, description="seed of the session's random generator")
+
+    @model_validator(mode="after")
+    def _epsilon_floor(self) -> "LearningConfig":
+        if self.epsilon_min > self.epsilon:
+            raise ValueError(f"the ε floor {self.epsilon_min:g} is above ε {self.epsilon:g}")
+        return self
 
 
 class ControllerConfig(_Model):

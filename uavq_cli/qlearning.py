@@ -33,6 +33,16 @@ def draw_uniforms(rng: np.random.Generator) -> tuple[float, float]:
     return float(u[0]), float(u[1])
 
 
+def epsilon_at(epsilon: float, decay: float, minimum: float, episode: int) -> float:
+    """ε for a (1-based) episode: ``epsilon · decay^(episode−1)``, never below ``minimum``.
+
+    ``decay = 1`` (the default, and the paper's setting) is a constant ε. The decay is an option beyond
+    the paper: fewer exploratory steps once learning is done (docs/epsilon.md has the numbers)."""
+    if decay == 1.0:
+        return epsilon
+    return max(minimum, epsilon * decay ** (episode - 1))
+
+
 def choose_action(q_row, epsilon: float, u_explore: float, u_pick: float) -> int:
     """ε-greedy with uniform random tie-breaking, driven by two given uniforms in [0, 1).
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import UavqError
 from .grid import N_ACTIONS, Grid
-from .qlearning import convergence
+from .qlearning import convergence, epsilon_at
 
 # The paper's reported numbers, for the side-by-side table.
 PAPER = {
@@ -132,7 +132,8 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
 
 def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float = 0.1, gamma: float = 0.9,
               epsilon: float = 0.5, goal_reward: float = 100.0, step_reward: float = -1.0,
-              max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS) -> SeedRuns:
+              max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS, epsilon_decay: float = 1.0,
+              epsilon_min: float = 0.0) -> SeedRuns:
     """Train one Q-table per seed for ``episodes`` episodes from ``grid.start``, all seeds in lockstep.
 
     Exactly what :func:`uavq_cli.training.train` decides for a session with ``learning.seed = seed``:
@@ -154,6 +155,8 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     if d0 < 0:
         raise ValueError("the goal cannot be reached from the start")
 
+    # ε per episode, computed by the very function training uses (bit-identical thresholds)
+    eps_of_episode = np.array([epsilon_at(epsilon, epsilon_decay, epsilon_min, e + 1) for e in range(episodes)])
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     q = np.zeros((n_seeds, c_count, N_ACTIONS), dtype=np.float64)
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
@@ -195,7 +198,8 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         pick = np.minimum((ua[:, 1] * n_best).astype(np.int64), n_best - 1)
         greedy_a = _KTH_ACTION[best, pick]
         explore_a = np.minimum((ua[:, 1] * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
-        a = np.where(ua[:, 0] < epsilon, explore_a, greedy_a)
+        eps = epsilon if epsilon_decay == 1.0 else eps_of_episode[ep[active]]
+        a = np.where(ua[:, 0] < eps, explore_a, greedy_a)
         s2 = nxt[s, a]
         done = s2 == goal
         r = np.where(done, goal_reward, step_reward)
@@ -245,6 +249,13 @@ def percentiles(values: np.ndarray) -> dict:
     return {"median": round(float(med), 3), "p10": round(float(p10), 3), "p90": round(float(p90), 3)}
 
 
+def steps_after_convergence(runs: SeedRuns) -> np.ndarray:
+    """Per converged seed with episodes left after it, the mean flown steps of the episodes after the
+    one from which the greedy policy stays optimal: what exploration still costs once learning is done."""
+    out = [runs.steps[i, c:].mean() for i, c in enumerate(runs.converged_at) if 0 < c < runs.steps.shape[1]]
+    return np.asarray(out, dtype=np.float64)
+
+
 def summarize(runs: SeedRuns) -> dict:
     """The numbers ``uavq reproduce --json`` prints. Convergence statistics are over the seeds whose
     greedy policy is optimal at the end (``seeds_converged`` of ``seeds``)."""
@@ -257,6 +268,7 @@ def summarize(runs: SeedRuns) -> dict:
         "first_optimal_episode": percentiles(runs.first_optimal[runs.first_optimal > 0]),
         "first_episode_steps": percentiles(runs.steps[:, 0]),
         "real_steps_to_converge": percentiles(runs.real_steps_to_converge[conv]),
+        "steps_per_episode_after_convergence": percentiles(steps_after_convergence(runs)),
         "optimal_steps": int(runs.optimal_steps),
         "total_learning_steps": runs.total_learning_steps,
         "paper": dict(PAPER),

@@ -14,7 +14,7 @@ from typing import Callable, Optional
 from .backend import Backend
 from .errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from .grid import Cell, format_cell
-from .qlearning import choose_action, draw_uniforms, greedy_is_optimal, greedy_path, q_update
+from .qlearning import choose_action, draw_uniforms, epsilon_at, greedy_is_optimal, greedy_path, q_update
 from .session import Session, rng_state, traj_columns
 
 EventCallback = Callable[[str, dict], None]
@@ -77,7 +77,8 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             s = session.cell
             u_explore, u_pick = draw_uniforms(session.rng)
             qs = session.q
-            a = choose_action(qs[s[0] - 1, s[1] - 1].tolist(), learn.epsilon, u_explore, u_pick)
+            eps = epsilon_at(learn.epsilon, learn.epsilon_decay, learn.epsilon_min, session.episode)
+            a = choose_action(qs[s[0] - 1, s[1] - 1].tolist(), eps, u_explore, u_pick)
             s2 = grid.step(s, a)
             try:
                 move = backend.fly_move(s2, (session.episode, session.k))
