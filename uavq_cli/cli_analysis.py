@@ -147,7 +147,7 @@ def register(app: typer.Typer) -> None:
         table.add_row("first-episode steps", pp(f"{paper['first_episode_steps_real']} real"),
                       *_stat(summary["first_episode_steps"]))
         table.add_row("steps flown to converge", "not reported", *_stat(summary["real_steps_to_converge"]))
-        table.add_row("steps/episode after convergence", pp(f"{paper['optimal_steps']} real (last episodes)"),
+        table.add_row("steps/episode afterwards", pp(f"{paper['optimal_steps']} real"),
                       *_stat(summary["steps_per_episode_after_convergence"]))
         console.print(table)
         console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
