@@ -279,7 +279,7 @@ def _prepared(root, name, seed):
 
 
 def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root):
-    seed, episodes = 6, 2  # the interrupted run holds mid-episode steps, an episode end and a reposition
+    seed, episodes = 151, 2  # short episodes (16 and 9 steps): mid-episode steps, an episode end, a reposition
     _prepared(root, "ref", seed)
     train_here(root, "ref", episodes=episodes)
     ref_journal = (root / "ref" / "journal.jsonl").read_bytes()
