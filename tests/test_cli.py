@@ -297,6 +297,7 @@ def test_live_view_on_a_terminal_trains_the_same(root):
                           capture_output=True, text=True, timeout=60)
     assert live.returncode == 0, live.stderr
     assert "Q-values here" in live.stdout and "\x1b[" in live.stdout
+    assert "position" in live.stdout and " m (over cell " in live.stdout  # the paper GUI's UAV position
     plain = subprocess.run(uavq_argv("train-episode", "plain", "-n", "2", "--max-steps", "60", "--quiet"),
                            env=subprocess_env(root), capture_output=True, text=True, timeout=60)
     assert plain.returncode == 0 and "\x1b[" not in plain.stdout and "Q-values here" not in plain.stdout

@@ -390,7 +390,9 @@ def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):
     said = []
     b = backend(room_config(), v.url)
     b.begin((1, 1), None, said.append)
-    b.fly_move((2, 1), (1, 0))
+    move = b.fly_move((2, 1), (1, 0))
+    x, y = b.live_position_m  # the live view's position: the latest LOCAL_POSITION_NED in grid metres
+    assert abs(x - 1.0) < 0.35 and abs(y) < 0.35 and abs(x - move.end_pos_m[0]) < 0.2, (x, y, move.end_pos_m)
     b.end()
     b.close()
     assert any("no EKF status report" in s for s in said), said

@@ -183,3 +183,39 @@ def test_rng_none_with_noise_settings_is_quiet():
     rng = np.random.default_rng(0)
     c = fly_sim_move(KinematicSim(1.5), _pid(ctl), (1.0, 0.0), ctl, rng=rng, gust_std_mps=0.1)
     assert c.trajectory != a.trajectory
+
+
+def test_a_paced_simulator_moves_its_live_position_through_the_flight():
+    """With --sim-speed the live view watches the UAV cross the room, not jump from cell to cell."""
+    import threading
+    import time
+
+    be = SimBackend(SimConfig(), ControllerConfig(), 1.0, seed=0, speed=20.0)
+    be.begin((1, 1), None)
+    assert be.live_position_m == (0.0, 0.0)
+    seen, done = [], threading.Event()
+
+    def watch():
+        while not done.is_set():
+            seen.append(be.live_position_m)
+            time.sleep(0.005)
+
+    w = threading.Thread(target=watch)
+    w.start()
+    t0 = time.monotonic()
+    move = be.fly_move((2, 1), (1, 0))
+    elapsed = time.monotonic() - t0
+    done.set()
+    w.join()
+    assert elapsed >= move.flight_time_s / 20.0 * 0.9  # still paced as before
+    between = {p for p in seen if 0.05 < p[0] < 0.7}  # strictly on the way from x = 0 to the 0.3 m radius
+    assert len(between) >= 5, sorted(between)
+    assert [p[0] for p in seen] == sorted(p[0] for p in seen)  # it only moves forward along x
+    assert be.live_position_m == move.end_pos_m
+
+
+def test_an_unpaced_simulator_reports_where_each_move_ended():
+    be = SimBackend(SimConfig(), ControllerConfig(), 1.0, seed=0)
+    be.begin((1, 1), None)
+    move = be.fly_move((1, 2), (1, 0))
+    assert be.live_position_m == move.end_pos_m and math.dist(move.end_pos_m, (0.0, 1.0)) < 0.3

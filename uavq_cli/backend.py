@@ -15,6 +15,10 @@ InfoCallback = Callable[[str], None]
 
 class Backend(Protocol):
     name: str
+    #: where the vehicle is now, grid-frame metres (x along the grid's x axis), kept current while a move
+    #: flies (at the control rate on a drone, through the trajectory when the simulator is paced); None
+    #: before ``begin``. The live view reads it; training never does.
+    live_position_m: tuple[float, float] | None
 
     def begin(self, cell: Cell, resume_state: dict | None, on_info: InfoCallback | None = None) -> None:
         """Get the vehicle hovering over ``cell``'s centre at flight altitude: connect, preflight, take

@@ -386,7 +386,7 @@ def train_episode(
 
             from .render import TrainingView
 
-            view = TrainingView(s, be.name)
+            view = TrainingView(s, be.name, be)
 
             def on_event(kind, data):
                 if kind == "step":

@@ -476,6 +476,11 @@ class MavlinkBackend:
     def _altitude_m(self) -> float:
         return -self.tel.ned_m[2]
 
+    @property
+    def live_position_m(self) -> Optional[tuple[float, float]]:
+        """The latest LOCAL_POSITION_NED in grid metres (takeoff, moves, landing alike)."""
+        return None if self.tel.ned_m is None else self._grid_pos()
+
     def _grid_pos(self) -> tuple[float, float]:
         n, e, _ = self.tel.ned_m
         return self.room.ned_to_grid(n, e)

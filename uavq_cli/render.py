@@ -15,7 +15,8 @@ from rich.table import Table
 from rich.text import Text
 
 from .cli_common import sparkline
-from .grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell
+from .grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell, nearest_cell
+
 
 def _heat(value: float, lo: float, hi: float) -> str:
     """A background colour from blue (low) to red (high)."""
@@ -104,9 +105,10 @@ def q_row_table(q_row: np.ndarray) -> Table:
 class TrainingView:
     """What the paper's MATLAB GUI showed, redrawn by rich.live at its own rate (not per step)."""
 
-    def __init__(self, session, backend_name: str):
+    def __init__(self, session, backend_name: str, backend=None):
         self.session = session
         self.backend_name = backend_name
+        self.backend = backend  # read for its live_position_m at every redraw
         self.path: list[Cell] = [session.cell]
         self.last_info = ""
         self.shortest = session.grid.shortest_path_steps() if session.grid.width * session.grid.height <= 10_000 else None
@@ -126,6 +128,10 @@ class TrainingView:
         info.add_column()
         info.add_row("episode", f"{s.episode}  (step {s.k} of this episode)")
         info.add_row("UAV cell", format_cell(s.cell))
+        pos = getattr(self.backend, "live_position_m", None)
+        if pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
+            over = nearest_cell(pos[0], pos[1], s.view.grid.cell_size_m)
+            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m (over cell {format_cell(over)})")
         info.add_row("steps, total", f"{s.total_steps}   flight {s.total_flight_s:.1f} s")
         if hist:
             last = s.episodes[-1]

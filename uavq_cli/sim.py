@@ -204,6 +204,7 @@ class SimBackend:
         self.speed = speed
         self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_ms)
         self.vehicle: KinematicSim | None = None
+        self.live_position_m: tuple[float, float] | None = None
         self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0
 
     def begin(self, cell: Cell, resume_state: dict | None, on_info=None) -> None:
@@ -219,11 +220,21 @@ class SimBackend:
             ctl = self.ctl_cfg.model_copy(update={
                 "move_timeout_s": self.ctl_cfg.move_timeout_s + 3.0 * far_m / self.ctl_cfg.max_speed_mps})
             fly_sim_move_fast(self.vehicle, self.pid, (cx, cy), ctl, math.radians(self.sim_cfg.yaw_deg))
+        self.live_position_m = (self.vehicle.x, self.vehicle.y)
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
         move = self._fly(target, tag)
-        if self.speed:
-            time.sleep(move.flight_time_s / self.speed)  # Ctrl-C here interrupts the move: not committed
+        if self.speed:  # play the flight back in (scaled) real time; Ctrl-C here interrupts the move: not committed
+            t0 = time.monotonic()
+            for t_ms, x_mm, y_mm in move.trajectory:
+                wait_s = t0 + t_ms / 1000.0 / self.speed - time.monotonic()
+                if wait_s > 0:
+                    time.sleep(wait_s)
+                self.live_position_m = (x_mm / 1000.0, y_mm / 1000.0)
+            rest_s = t0 + move.flight_time_s / self.speed - time.monotonic()
+            if rest_s > 0:
+                time.sleep(rest_s)
+        self.live_position_m = move.end_pos_m
         return move
 
     def _fly(self, target: Cell, tag: tuple[int, int]) -> Move:
