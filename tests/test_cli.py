@@ -376,3 +376,32 @@ def test_a_session_from_before_the_epsilon_schedule_still_reads_and_trains(cli, 
     cli("init", "new", "--seed", "4")
     cli("train-episode", "new", "-n", "2", "--quiet")
     assert (root / "old" / "journal.jsonl").read_bytes() == (root / "new" / "journal.jsonl").read_bytes()
+
+
+def test_history_exports_every_committed_step_and_episode(cli, root, tmp_path):
+    import csv as csv_mod
+    import io as io_mod
+
+    cli("init", "h", "--seed", "3")
+    cli("train-episode", "h", "-n", "2", "--quiet")
+    cli("train-episode", "h", "--max-steps", "5", "--quiet")  # an episode in progress: its steps count too
+    d = json.loads(cli("status", "h", "--json").stdout)
+    r = cli("history", "h")
+    assert r.exit_code == 0, r.output
+    rows = list(csv_mod.DictReader(io_mod.StringIO(r.stdout)))
+    assert len(rows) == d["total_steps"] == sum(d["episode_steps"]) + 5
+    journal = [json.loads(ln.split(b" ", 1)[1]) for ln in (root / "h" / "journal.jsonl").read_bytes().splitlines()]
+    for row, rec in zip(rows, journal):
+        assert (int(row["episode"]), int(row["k"]), int(row["x"]), int(row["y"])) == (rec["episode"], rec["k"], *rec["s"])
+        assert row["action"] == ["North", "West", "South", "East"][rec["a"]]
+        assert float(row["q"]) == rec["q"] and (int(row["x2"]), int(row["y2"])) == tuple(rec["s2"])  # exact floats
+        assert float(row["end_x_m"]) == rec["pos_m"][0] and row["done"] == str(rec["done"])
+    eps = [json.loads(ln) for ln in cli("history", "h", "--episodes", "-f", "jsonl").stdout.splitlines()]
+    assert [e["steps"] for e in eps] == d["episode_steps"] and [e["episode"] for e in eps] == [1, 2]
+    assert [e["return"] for e in eps] == d["episode_returns"]
+    out = tmp_path / "h.csv"
+    r = cli("history", "h", "--out", out)
+    assert r.exit_code == 0 and f"wrote {d['total_steps']} steps to {out}" in r.stderr
+    assert out.read_text() == cli("history", "h").stdout
+    assert_one_line_error(cli("history", "h", "--out", tmp_path), code=2, contains="folder")
+    assert_one_line_error(cli("history", "ghost"), code=2)

@@ -323,6 +323,56 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
     console.print(grid_view(grid, q=q, arrows=True))
 
 
+class HistoryFormat(str, Enum):
+    csv = "csv"
+    jsonl = "jsonl"
+
+
+STEP_COLUMNS = ["episode", "k", "x", "y", "action", "reward", "x2", "y2", "q", "done", "flight_s",
+                "end_x_m", "end_y_m"]
+EPISODE_COLUMNS = ["episode", "steps", "return", "flight_time_s", "greedy_optimal"]
+
+
+@app.command("history")
+@handle_errors
+def history(name: str = typer.Argument(..., help="Session name."),
+            episodes: bool = typer.Option(False, "--episodes", help="One row per finished episode instead of per step."),
+            fmt: HistoryFormat = typer.Option(HistoryFormat.csv, "--format", "-f", help="csv or jsonl."),
+            out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write to this file (atomically) instead of stdout."),
+            sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
+    next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
+    s = _open_read(name, sessions_dir)
+    if episodes:
+        rows = [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6), e["greedy_optimal"]]
+                for e in s.episodes]
+        columns = EPISODE_COLUMNS
+    else:
+        rows = [[r["episode"], r["k"], r["s"][0], r["s"][1], ACTION_NAMES[r["a"]], r["r"], r["s2"][0], r["s2"][1],
+                 r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]] for r in s.read_steps()]
+        columns = STEP_COLUMNS
+    buf = io.StringIO()
+    if fmt == HistoryFormat.csv:
+        wr = csv.writer(buf, lineterminator="\n")
+        wr.writerow(columns)
+        wr.writerows([repr(v) if isinstance(v, float) else v for v in row] for row in rows)
+    else:
+        import json
+
+        for row in rows:
+            buf.write(json.dumps(dict(zip(columns, row))) + "\n")
+    if out is None:
+        sys.stdout.write(buf.getvalue())
+        return
+    if out.exists() and out.is_dir():
+        raise InvalidConfig(f"--out: {out} is a folder; give a file name")
+    from .storage import atomic_write_bytes
+
+    atomic_write_bytes(out, buf.getvalue().encode())
+    err_console.print(f"wrote {len(rows)} {'episodes' if episodes else 'steps'} to {out}", soft_wrap=True,
+                      highlight=False)
+
+
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None):
     from .backends import make_backend
 
