@@ -399,6 +399,59 @@ def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):
     assert not v.final_state()["armed"]
 
 
+def test_an_autopilot_rebooted_while_uavq_waits_for_its_position_is_waited_for_again(fleet, monkeypatch):
+    """A reboot on the ground (a parameter change, a USB replug) makes the autopilot forget every stream
+    interval: uavq notices the streams stop, asks again, sees the clock start over, and carries on."""
+    import uavq_cli.mavlink as mavlink_mod
+
+    v = fleet.start("--position-delay-s", "16", "--reboot-at-s", "15", speedup=5.0)
+    # at 5x a stream gone for the default 2 s of wall time is 10 s of vehicle time: as long as the uptime
+    # before the reboot, which would hide the clock going back. Watch 5x as fast, as at real time.
+    monkeypatch.setattr(mavlink_mod, "STREAM_REASK_S", 0.4)
+    monkeypatch.setattr(mavlink_mod, "STREAM_WATCH_EVERY_S", 0.2)
+    said = []
+    b = backend(room_config(position_timeout_s=30.0), v.url)
+    b.begin((1, 1), None, said.append)
+    b.fly_move((2, 1), (1, 0))
+    b.end()
+    b.close()
+    assert any("stopped arriving: asked for every stream again" in s for s in said), said
+    assert any(s.startswith("the autopilot rebooted (its clock went back from") for s in said), said
+    names = v.names()
+    assert "reboot" in names and "arm" in names[names.index("reboot"):]
+    after = names[names.index("reboot"):]
+    assert "message_interval" in after  # the streams were asked for again after the reboot
+    assert not v.final_state()["armed"]
+
+
+def test_a_reboot_in_flight_abandons_the_move_and_commits_nothing(tmp_path, fleet):
+    root = session(tmp_path)
+    v = fleet.start("--reboot-at-s", "12")  # after the takeoff, during the first moves
+    with open_for_training(root, "s") as s:
+        with pytest.raises(TrainingInterrupted) as ei:
+            train(s, MavlinkBackend(s.config, v.url), episodes=1)
+        k_before = s.k
+    assert "reboot" in v.names() and "not committed" in str(ei.value)
+    assert "disarmed" in str(ei.value) and "autopilot reboot" in str(ei.value), ei.value
+    s = open_session(root, "s")
+    assert s.k == k_before
+    s.close()
+
+
+def test_a_lost_stream_request_is_sent_again(fleet):
+    """The autopilot answered SET_MESSAGE_INTERVAL but the streams never came (a request lost on a lossy
+    radio looks the same): uavq asks again instead of waiting out the position timeout."""
+    v = fleet.start("--ignore-first-intervals", firmware="px4")  # PX4: no REQUEST_DATA_STREAM fallback either
+    b = backend(room_config(position_timeout_s=20.0), v.url)
+    said = []
+    t0 = time.monotonic()
+    b.begin((1, 1), None, said.append)
+    b.close()
+    assert time.monotonic() - t0 < 15
+    asked = [e for e in v.events() if e["event"] == "message_interval" and e["msg_id"] == 32]
+    assert len(asked) >= 2, asked  # LOCAL_POSITION_NED asked for twice or more
+
+
 def test_ctrl_c_during_takeoff_lands(fleet):
     v = fleet.start(speedup=4.0)
     b = backend(room_config(), v.url)

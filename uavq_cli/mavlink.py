@@ -54,7 +54,10 @@ PX4_AUTO_NAMES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL",
                   9: "PRECLAND"}
 VELOCITY_ONLY_MASK = 0x0DC7  # ignore position (1|2|4), acceleration (64|128|256), yaw (1024), yaw rate (2048)
 STREAM_RATES_HZ = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
-                   mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0}
+                   mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+                   mav.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}  # its time_boot_ms going back = a reboot
+STREAM_WATCH_EVERY_S = 1.0  # how often the streams are checked for ones that stopped (wall)
+STREAM_REASK_S = 2.0        # a stream missing this long (and at least 3 of its periods) is asked for again
 MIN_SETPOINT_RATE_HZ = 10.0
 PX4_OFFBOARD_WARMUP_S = 1.2  # vehicle seconds of setpoints before asking PX4 for OFFBOARD
 # the estimator's health: ArduPilot's EKF_STATUS_REPORT and PX4's ESTIMATOR_STATUS share these bits
@@ -151,6 +154,8 @@ class Telemetry:
     sensors_present: int = 0
     sensors_health: int = 0
     landed_state: Optional[int] = None
+    boot_s: Optional[float] = None  # the latest time_boot_ms seen (SYSTEM_TIME, LOCAL_POSITION_NED), s
+    rx_by_id: dict[int, float] = field(default_factory=dict)  # message id → wall time last received
     ekf_flags: Optional[int] = None  # EKF_STATUS_REPORT / ESTIMATOR_STATUS flags; None: never reported
     version: Optional[str] = None
     texts: list[str] = field(default_factory=list)
@@ -190,6 +195,11 @@ class MavlinkBackend:
         self._ended = False
         self.last_cell: Optional[Cell] = None
         self._streams_asked_at, self._legacy_sent = 0.0, False
+        self._rates: dict[int, float] = {}        # the streams asked for, Hz
+        self._reasked: dict[int, float] = {}      # message id → wall time last asked for
+        self._watched_at = 0.0
+        self._reboot: Optional[tuple[float, float]] = None  # (clock before, clock after) of a reboot seen
+        self._waiting_position = False
 
     # ------------------------------------------------------------------ link
     def _connect(self) -> None:
@@ -249,8 +259,28 @@ class MavlinkBackend:
         rates[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = self.position_rate_hz
         if self.firmware in EKF_STREAM:
             rates[EKF_STREAM[self.firmware]] = 2.0
+        self._rates = rates
+        now = time.monotonic()
         for msg_id, hz in rates.items():
             self._command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            self._reasked[msg_id] = now
+
+    def _watch_streams(self, now: float) -> None:
+        """Ask again for any stream that stopped or never came: a SET_MESSAGE_INTERVAL lost on a lossy
+        radio, or an autopilot that rebooted and forgot them. A stream that had been arriving and stopped
+        gets all of them asked for again, and is said; one that never came (LOCAL_POSITION_NED before
+        the EKF has an origin) is asked for again quietly."""
+        self._watched_at = now
+        stale = [msg_id for msg_id, hz in self._rates.items()
+                 if now - max(self.tel.rx_by_id.get(msg_id, 0.0), self._reasked.get(msg_id, 0.0))
+                 > max(STREAM_REASK_S, 3.0 / hz)]
+        stopped = [msg_id for msg_id in stale if msg_id in self.tel.rx_by_id]
+        for msg_id in (self._rates if stopped else stale):
+            self._command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / self._rates[msg_id])
+            self._reasked[msg_id] = now
+        if stopped:
+            names = [mav.mavlink_map[i].msgname if i in mav.mavlink_map else str(i) for i in stopped]
+            self.on_info(f"{', '.join(names)} stopped arriving: asked for every stream again")
 
     def _request_version(self) -> None:
         self._command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
@@ -285,12 +315,36 @@ class MavlinkBackend:
             raise _LinkLost(f"the MAVLink link {self.url} was closed by the vehicle")
         if now - self.tel.rx_wall > self.m.link_timeout_s:
             raise _LinkLost(f"no telemetry from {self.url} for {self.m.link_timeout_s:g} s")
+        if self._reboot is not None:
+            self._on_reboot()
+        if self._rates and now - self._watched_at >= STREAM_WATCH_EVERY_S:
+            self._watch_streams(now)
         return kind
+
+    def _on_reboot(self) -> None:
+        before, after = self._reboot
+        self._reboot = None
+        what = f"the autopilot rebooted (its clock went back from {before:.1f} s to {after:.1f} s)"
+        if self._airborne or self.tel.armed:
+            raise _LinkLost(f"{what} with the vehicle under uavq")
+        self._request_streams()  # a rebooted autopilot has forgotten every stream interval
+        if not self._waiting_position:
+            raise BackendError(f"{what} during the preflight; check it, then run the command again")
+        self.on_info(f"{what}: asked for its streams again; waiting for its position estimate")
 
     def _dispatch(self, msg) -> None:
         t, now = self.tel, time.monotonic()
         t.rx_wall = now
+        t.rx_by_id[msg.get_msgId()] = now
         kind = msg.get_type()
+        if kind in ("SYSTEM_TIME", "LOCAL_POSITION_NED"):
+            boot_s = msg.time_boot_ms / 1000.0
+            if t.boot_s is not None and boot_s < t.boot_s - 1.0:  # the clock went back: a reboot
+                self._reboot = (t.boot_s, boot_s)
+                t.ned_m, t.ekf_flags, t.sensors_health = None, None, 0
+                t.rx_by_id = {msg.get_msgId(): now}
+                self._clock_anchor = None
+            t.boot_s = boot_s
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() == self.conn.target_component:
                 t.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -517,9 +571,10 @@ class MavlinkBackend:
             state = "armed" if self.tel.armed else "disarmed"
             self._streaming = False
             self._released = True  # someone else flies it now: uavq sends no more commands
+            who = "a pilot or a failsafe took over" if self.tel.armed else \
+                "a failsafe, a crash or an autopilot reboot"
             raise MoveFailed(f"the vehicle left {mode_name(self.firmware, self._control_mode)} (now {now}, {state}): "
-                             f"a pilot or a failsafe took over; nothing was committed", reason="interrupted",
-                             safe=False)
+                             f"{who}; nothing was committed", reason="interrupted", safe=False)
 
     def _check_fence_and_battery(self) -> None:
         if self.tel.ned_m is not None:
@@ -651,9 +706,13 @@ class MavlinkBackend:
                            self.conn.target_component, stream, int(self.position_rate_hz), 1)
 
     def _wait_position(self) -> None:
-        self._wait(lambda: self.tel.ned_m is not None, "a local position estimate (LOCAL_POSITION_NED)",
-                   wall_s=self.m.position_timeout_s, check=self._legacy_streams,
-                   progress=lambda: "the EKF needs its origin / external navigation")
+        self._waiting_position = True
+        try:
+            self._wait(lambda: self.tel.ned_m is not None, "a local position estimate (LOCAL_POSITION_NED)",
+                       wall_s=self.m.position_timeout_s, check=self._legacy_streams,
+                       progress=lambda: "the EKF needs its origin / external navigation")
+        finally:
+            self._waiting_position = False
 
     def _wait_ekf(self) -> None:
         """A healthy estimator before flying: wait for its first report (an autopilot that sends none is
@@ -781,6 +840,8 @@ class MavlinkBackend:
         while True:
             while self.tel.position_seq == seq:
                 self._pump(0.05)
+                if not self.tel.armed:  # disarmed under us (the heartbeat says so before any position does)
+                    self._check_flight()
                 if time.monotonic() - self.tel.position_wall > self.m.link_timeout_s:
                     # the link is up (the pump would have said otherwise) but the estimate is gone: land
                     raise _Fault("link_lost", f"no LOCAL_POSITION_NED from {self.url} for "

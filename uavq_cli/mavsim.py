@@ -72,6 +72,7 @@ CLIMB_MPS, LAND_MPS = 1.0, 0.5
 TAU_Z_S = 0.3
 PHYSICS_DT_S = 0.01
 MAX_LAG_S = 0.1                 # vehicle time the simulation may fall behind its speed-up before slipping
+BOOT_S = 1.5                    # vehicle seconds a reboot stays silent
 CELLS = 4                       # a 4S pack: 14.0 V empty .. 16.8 V full
 
 
@@ -413,7 +414,7 @@ class Server:
     STREAMABLE = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_SYS_STATUS,
                   mav.MAVLINK_MSG_ID_BATTERY_STATUS, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                   mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
-                  mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS}
+                  mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS, mav.MAVLINK_MSG_ID_SYSTEM_TIME}
 
     def __init__(self, args):
         self.args = args
@@ -437,6 +438,8 @@ class Server:
         self.next_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
         self.events_file = open(args.events, "a", encoding="utf-8") if args.events else None
         self.stop = False
+        self.rebooted = False
+        self.ignored_once: set[int] = set()
 
     # ---- output
     def _send(self, fn, *a, **kw) -> None:
@@ -491,6 +494,8 @@ class Server:
                 self._send(m.estimator_status_send, int(v.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.05, 0.05)
             else:
                 self._send(m.ekf_status_report_send, flags, 0.1, 0.1, 0.1, 0.1, 0.0)
+        elif msg_id == mav.MAVLINK_MSG_ID_SYSTEM_TIME:
+            self._send(m.system_time_send, 0, t_ms)
         elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             landed = mav.MAV_LANDED_STATE_ON_GROUND if v.landed else mav.MAV_LANDED_STATE_IN_AIR
             self._send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
@@ -550,6 +555,12 @@ class Server:
             result = mav.MAV_RESULT_ACCEPTED
         elif c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval_us = int(p[0]), p[1]
+            v.event("message_interval", msg_id=msg_id)
+            if self.args.ignore_first_intervals and msg_id not in self.ignored_once:
+                self.ignored_once.add(msg_id)  # acknowledged, then forgotten: as if the request was lost
+                self._send(self.conn.mav.command_ack_send, c, mav.MAV_RESULT_ACCEPTED, 0, 0, msg.get_srcSystem(),
+                           msg.get_srcComponent())
+                return
             if self.args.legacy_streams:
                 v.event("message_interval_refused", msg_id=msg_id)
             ekf_ids = (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS)
@@ -581,6 +592,19 @@ class Server:
         self._send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self.send_texts()
 
+    def reboot(self) -> None:
+        """Power-cycle the autopilot where it stands: disarmed, default mode, a clock from 0, and every
+        stream interval forgotten (HEARTBEAT only), as after a real reboot."""
+        old = self.v
+        old.event("reboot", state=old.state())
+        self.flush_events()
+        self.v = Vehicle(self.args)
+        self.v.sim.x, self.v.sim.y = old.sim.x, old.sim.y
+        self.v.battery_pct = old.battery_pct
+        self.rebooted = True
+        self.intervals_s = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
+        self.next_s = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
+
     # ---- the loop
     def read_inputs(self) -> None:
         while True:
@@ -604,6 +628,11 @@ class Server:
                 # starved of CPU: let the vehicle clock slip (as SITL does) rather than jump ahead
                 wall0 += (now_v - v.t_s - PHYSICS_DT_S) / speedup
                 now_v = v.t_s + PHYSICS_DT_S
+            if self.args.reboot_at_s is not None and not self.rebooted and v.t_s >= self.args.reboot_at_s:
+                self.reboot()
+                v = self.v
+                wall0 = time.monotonic() + BOOT_S / speedup  # silent while it boots, then a clock from 0
+                continue
             while v.t_s + PHYSICS_DT_S <= now_v:
                 v.step(PHYSICS_DT_S)
                 for msg_id, interval in self.intervals_s.items():
@@ -656,6 +685,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a pilot flips the mode switch (ArduPilot LOITER, PX4 POSCTL) this long after arming, s")
     p.add_argument("--position-lost-after-s", type=float, default=None,
                    help="the position estimate is lost (LOCAL_POSITION_NED stops) this long after arming, s")
+    p.add_argument("--ignore-first-intervals", action="store_true",
+                   help="acknowledge the first SET_MESSAGE_INTERVAL for each message but stream nothing (a lost "
+                        "request)")
+    p.add_argument("--reboot-at-s", type=float, default=None,
+                   help="the autopilot reboots once at this vehicle time after boot, s: silent for a moment, then "
+                        "disarmed, in its default mode, with a clock from 0 and no streams but HEARTBEAT")
     p.add_argument("--ekf-bad-after-s", type=float, default=None,
                    help="the EKF falls back to constant-position mode this long after arming, s (LOCAL_POSITION_NED "
                         "keeps streaming, no longer meaningful)")
