@@ -35,7 +35,10 @@ What it implements, as ArduCopter or PX4 would (``--firmware``):
   ``--drift-mps`` (a wind pushing the vehicle east, out of the fence), ``--refuse-arm TEXT``,
   ``--refuse-mode``, ``--refuse-takeoff``; ``--position-delay-s`` withholds the position estimate
   (the EKF origin) for a while after boot; ``--ekf-bad-after-s`` (the EKF drops to constant-position
-  mode while LOCAL_POSITION_NED goes on), ``--ekf-bad`` (so from boot), ``--no-ekf-report``.
+  mode while LOCAL_POSITION_NED goes on), ``--ekf-bad`` (so from boot), ``--no-ekf-report``;
+  ``--reboot-at-s`` (a reboot at that vehicle time since boot: silent for a moment, then disarmed, a clock
+  from 0, every stream interval forgotten), ``--ignore-first-intervals`` (each first stream request is
+  acknowledged and lost).
 - ``--events FILE``: one JSON line per event (mode change, arm, takeoff, setpoint timeout, land,
   disarm, faults, and an ``exit`` line with the final state) for tests to check what was commanded.
 """
