@@ -254,13 +254,13 @@ class MavlinkBackend:
         raise BackendError(f"no autopilot HEARTBEAT from {self.url} within {self.m.heartbeat_timeout_s:g} s")
 
     def _request_streams(self) -> None:
-        self._streams_asked_at, self._legacy_sent = time.monotonic(), False
+        now = time.monotonic()
+        self._streams_asked_at, self._legacy_sent = now, False
         rates = dict(STREAM_RATES_HZ)
         rates[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = self.position_rate_hz
         if self.firmware in EKF_STREAM:
             rates[EKF_STREAM[self.firmware]] = 2.0
         self._rates = rates
-        now = time.monotonic()
         for msg_id, hz in rates.items():
             self._command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
             self._reasked[msg_id] = now
