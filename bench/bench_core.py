@@ -102,8 +102,11 @@ def main() -> None:
         fsync_rate, rate5, rate1000 = med(fs), med(tr5), med(tr1000)
         durable_ratio = med([t / f for t, f in zip(tr5, fs)])   # per-round ratios, then their median
         size_ratio = med([a / b for a, b in zip(tr5, tr1000)])
-        fast_us = med([move_cpu_us(True) for _ in range(REPEATS)])
-        gen_us = med([move_cpu_us(False) for _ in range(REPEATS)])
+        fast, gen = [], []
+        for _ in range(REPEATS):  # interleaved too: a burst of load on the machine hits both loops alike
+            fast.append(move_cpu_us(True))
+            gen.append(move_cpu_us(False))
+        fast_us, gen_us = med(fast), med(gen)
 
         env = dict(os.environ, UAVQ_SESSIONS_DIR=str(tmp))
         uavq = [sys.executable, "-m", "uavq_cli.cli"]
@@ -140,7 +143,7 @@ def main() -> None:
               f"ratios (per round: {', '.join(f'{t / f:.2f}' for t, f in zip(tr5, fs))}), the rates are medians. "
               "A training rate is the median gap between consecutive step commits over 600 steps: flying, "
               "learning, the journal append and its fsync, without start-up or the final snapshot. Move CPU: "
-              f"medians of {REPEATS} runs of 2000 moves; status: 11 runs.\n")
+              f"medians of {REPEATS} interleaved runs of 2000 moves each; status: 11 interleaved runs.\n")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
