@@ -405,3 +405,18 @@ def test_history_exports_every_committed_step_and_episode(cli, root, tmp_path):
     assert out.read_text() == cli("history", "h").stdout
     assert_one_line_error(cli("history", "h", "--out", tmp_path), code=2, contains="folder")
     assert_one_line_error(cli("history", "ghost"), code=2)
+
+
+def test_history_of_a_journal_with_a_torn_tail_warns_and_leaves_the_torn_record_out(cli, root):
+    import csv as csv_mod
+    import io as io_mod
+
+    cli("init", "t", "--seed", "4")
+    cli("train-episode", "t", "--max-steps", "12", "--quiet")
+    j = root / "t" / "journal.jsonl"
+    data = j.read_bytes() + b'0123abcd {"t":"step","episode":1,"k":1'  # a crash in the middle of the next append
+    j.write_bytes(data)
+    r = cli("history", "t")
+    assert r.exit_code == 0 and "warning: " in r.stderr and "journal.jsonl" in r.stderr, r.stderr
+    assert len(list(csv_mod.DictReader(io_mod.StringIO(r.stdout)))) == 12
+    assert j.read_bytes() == data  # a reader never writes

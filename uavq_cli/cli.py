@@ -343,6 +343,8 @@ def history(name: str = typer.Argument(..., help="Session name."),
     """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
     next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
     s = _open_read(name, sessions_dir)
+    for w in s.warnings:  # e.g. a torn last journal line: it is not part of the history
+        sys.stderr.write(f"warning: {w}\n")
     if episodes:
         rows = [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6), e["greedy_optimal"]]
                 for e in s.episodes]
