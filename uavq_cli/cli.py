@@ -438,7 +438,7 @@ def train_episode(
 
             from .render import TrainingView
 
-            view = TrainingView(s, be.name, be)
+            view = TrainingView(s, be)
 
             def on_event(kind, data):
                 if kind == "step":

@@ -105,10 +105,9 @@ def q_row_table(q_row: np.ndarray) -> Table:
 class TrainingView:
     """What the paper's MATLAB GUI showed, redrawn by rich.live at its own rate (not per step)."""
 
-    def __init__(self, session, backend_name: str, backend=None):
+    def __init__(self, session, backend):
         self.session = session
-        self.backend_name = backend_name
-        self.backend = backend  # read for its live_position_m at every redraw
+        self.backend = backend  # its name titles the panel; its live_position_m is read at every redraw
         self.path: list[Cell] = [session.cell]
         self.last_info = ""
         self.shortest = session.grid.shortest_path_steps() if session.grid.width * session.grid.height <= 10_000 else None
@@ -128,7 +127,7 @@ class TrainingView:
         info.add_column()
         info.add_row("episode", f"{s.episode}  (step {s.k} of this episode)")
         info.add_row("UAV cell", format_cell(s.cell))
-        pos = getattr(self.backend, "live_position_m", None)
+        pos = self.backend.live_position_m
         if pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
             over = nearest_cell(pos[0], pos[1], s.view.grid.cell_size_m)
             info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m (over cell {format_cell(over)})")
@@ -141,4 +140,4 @@ class TrainingView:
         if self.last_info:
             info.add_row("vehicle", self.last_info)
         body = Group(left, Text("Q-values here", style="bold"), q_row_table(s.q[s.cell[0] - 1, s.cell[1] - 1]), info)
-        return Panel(body, title=f"uavq · {s.name} · {self.backend_name}", border_style="cyan")
+        return Panel(body, title=f"uavq · {s.name} · {self.backend.name}", border_style="cyan")
