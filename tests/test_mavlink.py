@@ -19,7 +19,7 @@ import pytest
 from mavlink_helpers import REPO, bounded_fleet, fly_laps_until_it_fails, room_config
 from uavq_cli.config import build_config
 from uavq_cli.errors import BackendError, MoveFailed
-from uavq_cli.mavlink import MavlinkBackend, mode_name, parse_connect, px4_custom_mode
+from uavq_cli.mavlink import MavlinkBackend, ekf_problem, mode_name, parse_connect, px4_custom_mode
 from uavq_cli.session import create_session, open_for_training, open_session
 from uavq_cli.training import TrainingInterrupted, train
 
@@ -367,7 +367,7 @@ def test_an_ekf_without_position_aiding_mid_flight_lands(fleet, firmware):
     b.begin((1, 1), None)
     ei = fly_laps_until_it_fails(b)
     b.close()
-    assert ei.value.reason == "position_lost" and "constant-position mode" in str(ei.value), ei.value
+    assert ei.value.reason == "position_lost" and EKF_LOST_WORDS[firmware] in str(ei.value), ei.value
     assert ei.value.safe and "landed" in str(ei.value)
     names = v.names()
     assert "ekf_bad" in names and "land" in names[names.index("ekf_bad"):]
@@ -381,8 +381,48 @@ def test_an_unhealthy_ekf_is_refused_before_arming(fleet, firmware):
     with pytest.raises(BackendError) as ei:
         b.begin((1, 1), None)
     b.close()
-    assert str(ei.value).startswith("preflight: the EKF is in constant-position mode"), ei.value
+    assert str(ei.value).startswith("preflight: the EKF"), ei.value
+    assert EKF_LOST_WORDS[firmware] in str(ei.value), ei.value
     assert "arm" not in v.names()
+
+
+# how each firmware's estimator says it has no position: ArduPilot with CONST_POS_MODE, PX4 (which sets
+# that bit whenever the vehicle is at rest) by the missing horizontal-position bits
+EKF_LOST_WORDS = {"ardupilot": "constant-position mode", "px4": "no horizontal position"}
+
+
+@pytest.mark.parametrize("flags, firmware, problem", [
+    (0x033F, "ArduPilot", None),                       # ArduCopter SITL, ready
+    (0x00A7, "ArduPilot", "constant-position mode"),   # ArduCopter SITL before the GPS / EKF origin
+    (0x03FF, "ArduPilot", "constant-position mode"),   # on ArduPilot the bit always means no aiding
+    (0x03FF, "PX4", None),                             # PX4 SITL at rest on the ground: a good position
+    (0x037F, "PX4", None),                             # PX4 in flight
+    (0x00A7, "PX4", "no horizontal position"),         # PX4 without position aiding
+    (0x0BFF, "PX4", "accelerometer error"),
+    (None, "PX4", None),                               # never reported
+])
+def test_each_firmware_s_ekf_flags_read_as_that_firmware_means_them(flags, firmware, problem):
+    said = ekf_problem(firmware, flags)
+    assert (said is None) if problem is None else (problem in said), said
+
+
+def test_a_px4_vehicle_at_rest_with_a_drifted_barometer_flies_from_where_it_stands(fleet):
+    """PX4 SITL on the ground: ESTIMATOR_STATUS 0x03ff (CONST_POS_MODE while at rest) and local z 0.5 m
+    below the origin's level. uavq takes the floor as where the vehicle stands and flies 1 m above it."""
+    v = fleet.start("--ground-down-m", "0.5", firmware="px4")
+    said = []
+    b = backend(room_config(), v.url)
+    rep = b.preflight()
+    assert rep["ready"], rep["problems"]
+    assert rep["ekf"] == "healthy" and rep["ekf_flags"] & 0x80, rep  # CONST_POS_MODE set, and healthy
+    assert rep["room"]["floor_down_m"] == pytest.approx(0.5, abs=0.05), rep["room"]
+    b.begin((1, 1), None, said.append)
+    b.fly_move((2, 1), (1, 0))
+    assert b.tel.ned_m[2] == pytest.approx(0.5 - 1.0, abs=0.25), b.tel.ned_m  # 1 m above the floor
+    b.end()
+    b.close()
+    assert any("the floor is where the vehicle stands" in s for s in said), said
+    assert v.final_state()["max_alt_m"] == pytest.approx(1.0, abs=0.3)  # in truth, 1 m above the floor
 
 
 def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):

@@ -104,11 +104,11 @@ def test_preflight_and_training_refuse_an_unaided_ekf(root, fleet):
     cfg_path.write_text(json.dumps(cfg))
     r = uavq(root, "preflight", "s")
     assert r.returncode == 1, r.stderr
-    assert "EKF" in r.stdout and "constant-position mode" in r.stdout and "not ready" in r.stdout, r.stdout
+    assert "EKF" in r.stdout and "no horizontal position" in r.stdout and "not ready" in r.stdout, r.stdout
     r = uavq(root, "train-episode", "s", "--quiet")
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
     assert r.returncode != 0 and len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert "constant-position mode" in errors[0] and "mocap" in errors[0], errors[0]
+    assert "no horizontal position" in errors[0] and "mocap" in errors[0], errors[0]
     assert "arm" not in v.names()
 
 

@@ -592,8 +592,10 @@ _register_optional()
 def main() -> None:
     """The console script: like ``app()``, but a usage error (a missing argument, a value out of range,
     an unknown option) is one line too, like every other error."""
+    from .cli_drone import bare_wait_default
+
     try:
-        code = app(standalone_mode=False)
+        code = app(args=bare_wait_default(sys.argv[1:]), standalone_mode=False)
     except Exception as exc:  # click's UsageError/ClickException, duck-typed: typer vendors click
         if not (hasattr(exc, "format_message") and hasattr(exc, "exit_code")):
             raise

@@ -14,6 +14,27 @@ from .cli_common import JsonOption, SessionsDirOption, console, err_console, han
 from .errors import InvalidConfig
 
 
+QUICK_WAIT_S = 3.0            # without --wait: how long to gather telemetry before reporting, s
+WAIT_READY_DEFAULT_S = 120.0  # a bare --wait: ArduCopter's EKF needs ~40 s of vehicle time after boot
+
+
+def bare_wait_default(argv: list[str]) -> list[str]:
+    """``preflight --wait`` with no number waits the default time: click options cannot take an
+    optional value through typer, so a bare ``--wait`` gets the default spelled out."""
+    if "preflight" not in argv:
+        return argv
+    out = list(argv)
+    for i, arg in enumerate(out):
+        if arg == "--wait":
+            nxt = out[i + 1] if i + 1 < len(out) else None
+            try:
+                float(nxt)
+            except (TypeError, ValueError):
+                out.insert(i + 1, f"{WAIT_READY_DEFAULT_S:g}")
+            break
+    return out
+
+
 def _fmt(v, unit: str = "", digits: int = 2) -> str:
     if v is None:
         return "unknown"
@@ -27,8 +48,12 @@ def register(app: typer.Typer) -> None:
                   connect: Optional[str] = typer.Option(
                       None, "--connect", help="MAVLink URL (tcp:HOST:PORT, udpin:0.0.0.0:14550, udpout:HOST:PORT, "
                                               "/dev/ttyACM0:57600) [default: the session's]"),
-                  wait_s: float = typer.Option(3.0, "--wait", min=0.1, max=600,
-                                               help="Seconds to wait for position and battery telemetry."),
+                  wait_s: Optional[float] = typer.Option(
+                      None, "--wait", min=0.1, max=3600, metavar="[SECONDS]",
+                      help=f"Wait until the vehicle is ready to fly (EKF, GPS, pre-arm checks), saying what is "
+                           f"pending; exit 0 when ready, 1 at the deadline. SECONDS defaults to "
+                           f"{WAIT_READY_DEFAULT_S:g}. Without --wait: report after at most "
+                           f"{QUICK_WAIT_S:g} s of telemetry."),
                   json_out: bool = JsonOption,
                   sessions_dir: Optional[Path] = SessionsDirOption) -> None:
         """Connect to the drone and report link, firmware, mode, armed state, position estimate and battery,
@@ -51,7 +76,8 @@ def register(app: typer.Typer) -> None:
         try:
             report = backend.preflight(on_info=None if json_out else
                                        (lambda text: err_console.print(f"[dim]{text}[/]", markup=True)),
-                                       wait_s=wait_s)
+                                       wait_s=QUICK_WAIT_S if wait_s is None else wait_s,
+                                       until_ready=wait_s is not None)
         finally:
             backend.close()
         if json_out:
@@ -71,11 +97,14 @@ def register(app: typer.Typer) -> None:
                       f"{report['position_grid_m'][1]:.2f} m, nearest cell {report['nearest_cell'][0]},"
                       f"{report['nearest_cell'][1]}")
             t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
-            ekf = report["ekf"] if report["ekf_flags"] is None else f"{report['ekf']} (flags 0x{report['ekf_flags']:04x})"
+            ekf = report["ekf"] if report["ekf"] != "healthy" else f"healthy (flags 0x{report['ekf_flags']:04x})"
             t.add_row("EKF", ekf)
             room = report["room"]
             t.add_row("grid → room", f"cell 1,1 at NED {room['cell_1_1_ned_m']}, heading {room['heading_deg']:g}°, "
-                                     f"altitude {room['altitude_m']:g} m")
+                                     f"altitude {room['altitude_m']:g} m above the floor (down "
+                                     f"{room['floor_down_m']:g} m)")
+            if report["gps"]:
+                t.add_row("GPS", report["gps"])
             t.add_row("verdict", "[green]ready to fly[/]" if report["ready"] else
                       "[red]not ready:[/] " + "; ".join(report["problems"]))
             console.print(t)

@@ -23,6 +23,7 @@ no-traffic watchdog.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import threading
@@ -64,10 +65,32 @@ PX4_OFFBOARD_WARMUP_S = 1.2  # vehicle seconds of setpoints before asking PX4 fo
 EKF_STREAM = {ARDUPILOT: mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, PX4: mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS}
 EKF_NEEDED = {mav.EKF_ATTITUDE: "attitude", mav.EKF_POS_HORIZ_REL: "horizontal position"}
 EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
-ON_GROUND_M = 0.3           # a disarmed vehicle further than this from the origin's level is misplaced
+ON_GROUND_M = 0.3           # an armed vehicle this close to the floor is on the ground, m
 PROGRESS_EVERY_S = 5.0
+GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS fix", 5: "RTK float", 6: "RTK fixed",
+                 7: "static", 8: "PPP"}
 RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
                 5: "in progress", 6: "cancelled"}
+
+
+def ekf_problem(firmware: Optional[str], flags: Optional[int]) -> Optional[str]:
+    """What an estimator report says is wrong with the position it gives, read the way its firmware means
+    it (None: fine, or never reported).
+
+    Both firmwares need attitude and a relative horizontal position. ArduPilot's EKF3 sets
+    CONST_POS_MODE only when it has no position aiding (flags 0x00a7 before the GPS/EKF origin). PX4's
+    EKF2 sets the same bit whenever the vehicle is at rest, with a perfectly good position (flags 0x03ff
+    on the ground), so on PX4 the bit says nothing: its accelerometer-error bit does."""
+    if flags is None:
+        return None
+    if firmware != PX4 and flags & mav.EKF_CONST_POS_MODE:
+        return f"the EKF is in constant-position mode: no position aiding (flags 0x{flags:04x})"
+    if firmware == PX4 and flags & mav.ESTIMATOR_ACCEL_ERROR:
+        return f"the EKF reports an accelerometer error (flags 0x{flags:04x})"
+    missing = [what for bit, what in EKF_NEEDED.items() if not flags & bit]
+    if missing:
+        return f"the EKF has no {' and no '.join(missing)} estimate (flags 0x{flags:04x})"
+    return None
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -158,6 +181,7 @@ class Telemetry:
     rx_by_id: dict[int, float] = field(default_factory=dict)  # message id → wall time last received
     ekf_flags: Optional[int] = None  # EKF_STATUS_REPORT / ESTIMATOR_STATUS flags; None: never reported
     version: Optional[str] = None
+    gps: Optional[str] = None  # GPS_RAW_INT in words, when the autopilot sends it
     texts: list[str] = field(default_factory=list)
     acks: dict[int, int] = field(default_factory=dict)
 
@@ -232,6 +256,7 @@ class MavlinkBackend:
         self._eof = True
 
     def _wait_heartbeat(self) -> None:
+        self.on_info(f"waiting for a heartbeat on {self.url}, {self.m.heartbeat_timeout_s:g} s")
         deadline = time.monotonic() + self.m.heartbeat_timeout_s
         while time.monotonic() < deadline:
             msg = self._recv(0.1)
@@ -388,6 +413,9 @@ class MavlinkBackend:
             if text:
                 t.texts = (t.texts + [text])[-10:]
                 self.on_info(f"autopilot: {text}")
+        elif kind == "GPS_RAW_INT":
+            fix = GPS_FIX_NAMES.get(msg.fix_type, f"fix type {msg.fix_type}")
+            t.gps = fix if msg.fix_type <= 1 else f"{fix}, {msg.satellites_visible} satellites"
         elif kind == "AUTOPILOT_VERSION":
             v = msg.flight_sw_version
             t.version = f"{(v >> 24) & 0xFF}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}"
@@ -528,7 +556,17 @@ class MavlinkBackend:
 
     # ------------------------------------------------------------------ state
     def _altitude_m(self) -> float:
-        return -self.tel.ned_m[2]
+        """Height above the floor (where the vehicle stood before takeoff; the origin's level until then)."""
+        return self.room.height_m(self.tel.ned_m[2])
+
+    def _set_floor(self) -> None:
+        """Take the floor as where the vehicle stands now (disarmed, on the ground): a barometric altitude
+        drifts, so the local origin's level is not the floor (PX4 SITL sits 0.5 m off it)."""
+        down = self.tel.ned_m[2]
+        self.room = dataclasses.replace(self.room, floor_down_m=down)
+        if abs(down) > ON_GROUND_M:
+            self.on_info(f"the floor is where the vehicle stands: {-down:.2f} m above the local origin's level; "
+                         f"flying at {self.room.altitude_m:g} m above it (down {self.room.down_m:.2f} m)")
 
     @property
     def live_position_m(self) -> Optional[tuple[float, float]]:
@@ -549,15 +587,7 @@ class MavlinkBackend:
 
     def _ekf_problem(self) -> Optional[str]:
         """What the estimator says is wrong with the position it gives (None: fine, or never reported)."""
-        flags = self.tel.ekf_flags
-        if flags is None:
-            return None
-        if flags & mav.EKF_CONST_POS_MODE:
-            return f"the EKF is in constant-position mode: no position aiding (flags 0x{flags:04x})"
-        missing = [what for bit, what in EKF_NEEDED.items() if not flags & bit]
-        if missing:
-            return f"the EKF has no {' and no '.join(missing)} estimate (flags 0x{flags:04x})"
-        return None
+        return ekf_problem(self.firmware, self.tel.ekf_flags)
 
     def _check_flight(self) -> None:
         """Raise _Fault on a fence breach, low battery or a failed estimator; MoveFailed if the vehicle
@@ -744,9 +774,7 @@ class MavlinkBackend:
             raise BackendError(f"preflight: the vehicle is armed {alt:.2f} m up, neither on the ground nor "
                                f"hovering at the flight altitude {self.room.altitude_m:g} m; land it first")
         else:
-            if abs(alt) > ON_GROUND_M:
-                raise BackendError(f"preflight: the disarmed vehicle is {alt:.2f} m above the local origin's "
-                                   f"level; the origin must be at floor level (down = -altitude)")
+            self._set_floor()
             self._check_outside_fence_on_ground()
             self._wait_prearm()
             self._take_control()
@@ -904,18 +932,41 @@ class MavlinkBackend:
                          f"failsafe has the vehicle", reason="link_lost", safe=False) from None
 
     # ------------------------------------------------------------------ preflight report
-    def preflight(self, on_info=None, wait_s: float = 3.0) -> dict:
-        """Connect and report link, firmware, mode, armed state, position estimate and battery, without
-        flying. Waits up to ``wait_s`` (wall) for the position and battery streams."""
+    def preflight(self, on_info=None, wait_s: float = 3.0, until_ready: bool = False) -> dict:
+        """Connect and report link, firmware, mode, armed state, position estimate, EKF and battery,
+        without flying. Waits up to ``wait_s`` (wall) for the telemetry; with ``until_ready``, until
+        nothing stands in the way of a flight (then ``wait_s`` is the deadline), saying what is pending
+        whenever that changes and every few seconds."""
         if on_info is not None:
             self.on_info = on_info
         try:
             self._connect()
-            self._wait(lambda: self.tel.ned_m is not None and self.tel.ekf_flags is not None
-                       and (self.tel.battery_pct is not None or self.tel.battery_v is not None),
-                       "telemetry", wall_s=wait_s, fail=False, check=self._legacy_streams)
+            # GPS_RAW_INT only to say what the GPS is doing while waiting (a mocap lab has none: not asked for again)
+            self._command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GPS_RAW_INT, 1e6)
+            have_all = lambda: (self.tel.ned_m is not None and self.tel.ekf_flags is not None  # noqa: E731
+                                and (self.tel.battery_pct is not None or self.tel.battery_v is not None))
+            if until_ready:
+                said = {"text": None, "at": 0.0}
+
+                def pending() -> bool:
+                    problems = self._readiness()["problems"]
+                    text = "; ".join(problems)
+                    now = time.monotonic()
+                    if problems and (text != said["text"] or now - said["at"] >= PROGRESS_EVERY_S):
+                        said.update(text=text, at=now)
+                        extra = f" (GPS: {self.tel.gps})" if self.tel.gps else ""
+                        self.on_info(f"waiting: {text}{extra}")
+                    return not problems
+
+                self._wait(pending, "the vehicle to be ready", wall_s=wait_s, fail=False, check=self._legacy_streams)
+            else:
+                self._wait(have_all, "telemetry", wall_s=wait_s, fail=False, check=self._legacy_streams)
         except _LinkLost as exc:
             raise BackendError(f"link lost during preflight: {exc}") from None
+        return self._readiness()
+
+    def _readiness(self) -> dict:
+        """The preflight report of what the vehicle says now; ``problems`` lists what would stop a flight."""
         t = self.tel
         problems = []
         report = {"link": self.url, "system_id": self.conn.target_system, "firmware": self.firmware,
@@ -924,7 +975,7 @@ class MavlinkBackend:
                   "position_grid_m": None, "nearest_cell": None, "room": self.room.describe(),
                   "landed_state": {None: None, 0: "undefined", 1: "on ground", 2: "in air", 3: "taking off",
                                    4: "landing"}.get(t.landed_state, str(t.landed_state)),
-                  "statustext": list(t.texts)}
+                  "gps": t.gps, "statustext": list(t.texts)}
         if t.ned_m is None:
             problems.append("no local position estimate (LOCAL_POSITION_NED)")
         else:
@@ -932,11 +983,12 @@ class MavlinkBackend:
             report["position_ned_m"] = [round(v, 3) for v in t.ned_m]
             report["position_grid_m"] = [round(x, 3), round(y, 3)]
             report["nearest_cell"] = list(self.room.ned_to_cell(t.ned_m[0], t.ned_m[1]))
-            alt = -t.ned_m[2]
-            if t.armed and abs(alt - self.room.altitude_m) > self.m.altitude_tolerance_m and alt > ON_GROUND_M:
-                problems.append(f"armed {alt:.2f} m up: neither on the ground nor at the flight altitude")
-            if not t.armed and abs(alt) > ON_GROUND_M:
-                problems.append(f"disarmed {alt:.2f} m above the origin's level: the origin must be at the floor")
+            if not t.armed:  # the floor is where it stands (a barometer's estimate is not 0 on the ground)
+                report["room"] = dataclasses.replace(self.room, floor_down_m=t.ned_m[2]).describe()
+            else:
+                alt = self._altitude_m()
+                if abs(alt - self.room.altitude_m) > self.m.altitude_tolerance_m and alt > ON_GROUND_M:
+                    problems.append(f"armed {alt:.2f} m up: neither on the ground nor at the flight altitude")
             if not self.room.inside(x, y, self.m.fence_margin_m):
                 problems.append("the vehicle is outside the grid's box + fence margin")
         battery = self._battery_problem()
@@ -944,13 +996,15 @@ class MavlinkBackend:
             problems.append(battery)
         if t.battery_pct is None and t.battery_v is None:
             problems.append("no battery report (SYS_STATUS)")
-        if t.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK and not t.sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK:
-            problems.append("pre-arm checks failing" + (f" ({t.texts[-1]})" if t.texts else ""))
         ekf = self._ekf_problem()
         report["ekf_flags"] = t.ekf_flags
         report["ekf"] = "not reported" if t.ekf_flags is None else (ekf or "healthy")
         if ekf:
             problems.append(ekf)
+        if t.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK and not t.sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK:
+            prearm = [text for text in t.texts if text.lower().startswith("prearm")]
+            last = prearm[-1] if prearm else (t.texts[-1] if t.texts else "")
+            problems.append("pre-arm checks failing" + (f" ({last})" if last else ""))
         report["problems"] = problems
         report["ready"] = not problems
         return report

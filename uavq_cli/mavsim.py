@@ -474,7 +474,8 @@ class Server:
             self._send(m.heartbeat_send, mav.MAV_TYPE_QUADROTOR, ap, base, v.mode, status)
         elif msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if v.position_valid:
-                self._send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m, v.sim.vx, v.sim.vy, v.vd_mps)
+                self._send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m + self.args.ground_down_m,
+                           v.sim.vx, v.sim.vy, v.vd_mps)
         elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
             prearm = mav.MAV_SYS_STATUS_PREARM_CHECK
             present = prearm if not v.px4 else 0
@@ -486,11 +487,16 @@ class Server:
             self._send(m.battery_status_send, 0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500,
                        [cell_mv] * CELLS + [65535] * 6, 100, -1, -1, int(round(v.battery_pct)))
         elif msg_id in (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS):
-            if v.ekf_const_pos:
+            if v.ekf_const_pos:  # no position aiding: ArduPilot's EKF3 says so with CONST_POS_MODE (0x00a7)
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS | mav.EKF_CONST_POS_MODE
             elif v.position_valid:
                 flags = (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT | mav.EKF_POS_HORIZ_REL
                          | mav.EKF_POS_VERT_ABS | mav.EKF_PRED_POS_HORIZ_REL)
+                if v.px4 and v.landed and not v.armed:
+                    # PX4's EKF2 sets CONST_POS_MODE whenever the vehicle is at rest, with a good position
+                    # (0x03ff on the ground, seen on PX4 SITL)
+                    flags |= (mav.EKF_CONST_POS_MODE | mav.EKF_POS_HORIZ_ABS | mav.EKF_POS_VERT_AGL
+                              | mav.EKF_PRED_POS_HORIZ_ABS)
             else:  # no origin / external navigation yet
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
             if v.px4:
@@ -697,6 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ekf-bad-after-s", type=float, default=None,
                    help="the EKF falls back to constant-position mode this long after arming, s (LOCAL_POSITION_NED "
                         "keeps streaming, no longer meaningful)")
+    p.add_argument("--ground-down-m", type=float, default=0.0,
+                   help="the estimated down of the vehicle standing on the floor, m: a barometer's drift (PX4 SITL "
+                        "sits 0.3-0.6 m off the origin's level) [0]")
     p.add_argument("--ekf-bad", action="store_true", help="the EKF is in constant-position mode from boot")
     p.add_argument("--no-ekf-report", action="store_true",
                    help="send no EKF_STATUS_REPORT / ESTIMATOR_STATUS (refuse their SET_MESSAGE_INTERVAL)")

@@ -8,7 +8,12 @@ grid's altitude:
 - ``origin_n_m``, ``origin_e_m``: local NED north/east of cell (1, 1)'s centre, m;
 - ``heading_deg``: heading of the grid's x axis, degrees clockwise from north (90 = grid x is east,
   so the grid's "North" action flies north);
-- ``altitude_m``: flight height above the NED origin's level; the flight ``down`` is ``-altitude_m``.
+- ``altitude_m``: flight height above the floor; the flight ``down`` is ``floor_down_m - altitude_m``.
+
+The floor is where the vehicle stands before takeoff (``floor_down_m``, local NED down of the vehicle at
+rest), measured by the MAVLink backend on the ground: a barometer's estimate drifts (PX4's sits 0.5 m
+off the origin's level on the ground), so the origin's level is only the floor until a measurement says
+otherwise.
 
 The grid's y axis points 90° counter-clockwise (seen from above) from its x axis, so with heading h
 a grid-frame vector (x, y) is ``north = x·cos h + y·sin h``, ``east = x·sin h − y·cos h``. That matrix
@@ -34,6 +39,7 @@ class Room:
     cell_size_m: float
     width: int
     height: int
+    floor_down_m: float = 0.0
 
     @property
     def _cs(self) -> tuple[float, float]:
@@ -43,7 +49,11 @@ class Room:
     @property
     def down_m(self) -> float:
         """Local NED down of the flight altitude, m (negative: above the origin)."""
-        return -self.altitude_m
+        return self.floor_down_m - self.altitude_m
+
+    def height_m(self, down_m: float) -> float:
+        """Height above the floor of a local NED ``down``, m."""
+        return self.floor_down_m - down_m
 
     def grid_to_ned(self, x_m: float, y_m: float) -> tuple[float, float]:
         """Grid-frame position (m) → local NED (north_m, east_m)."""
@@ -100,7 +110,8 @@ class Room:
             "origin_ned_m": [round(self.origin_n_m, 3), round(self.origin_e_m, 3)],
             "heading_deg": self.heading_deg,
             "altitude_m": self.altitude_m,
-            "down_m": d1,
+            "floor_down_m": round(self.floor_down_m, 3),
+            "down_m": round(d1, 3),
             "cell_size_m": self.cell_size_m,
             "cell_1_1_ned_m": [round(n1, 3), round(e1, 3), round(d1, 3)],
             "cell_far_ned_m": [round(nw, 3), round(ew, 3), round(d1, 3)],
