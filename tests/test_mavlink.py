@@ -6,6 +6,7 @@ timeouts are short (mavlink_helpers.TEST_MAVLINK) and every vehicle is stopped i
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -582,3 +583,28 @@ def test_no_land_then_no_gcs_the_autopilot_failsafe_lands(fleet):
     b.close()
     assert v.wait_for_event("disarm", 10.0) is not None
     assert [e["why"] for e in v.events() if e["event"] == "land"] == ["gcs_failsafe"]
+
+
+def test_moves_stay_on_their_track_when_the_velocity_estimate_is_off(fleet):
+    """PX4 SITL's velocity estimate differs from its position's motion by 0.2-0.5 m/s for seconds at a
+    time, and PX4 flies the estimate at the setpoint: zero velocity drifted a metre during a takeoff and
+    a PD move settled bias/Kp = 0.375 m off its target (outside d). With that error (0.3 m/s sideways
+    to the first leg), the takeoff holds its spot and every move arrives inside d, close to its track."""
+    v = fleet.start("--velocity-bias", "0.0,0.3", firmware="px4")
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None)
+    x0, y0 = b.live_position_m
+    assert math.hypot(x0, y0) <= 0.3, (x0, y0)
+    for target in [(1, 2), (2, 2), (3, 2), (3, 1), (2, 1), (1, 1)]:
+        move = b.fly_move(target, (0, 0))
+        tx, ty = move.target_m
+        assert math.hypot(move.end_pos_m[0] - tx, move.end_pos_m[1] - ty) <= 0.3
+        assert move.flight_time_s < 8.0, move.flight_time_s  # a 1 m move: ~3 s; without the fix it times out
+        sx, sy = move.trajectory[0][1] / 1000, move.trajectory[0][2] / 1000
+        dx, dy = tx - sx, ty - sy
+        length = math.hypot(dx, dy)
+        cross = max(abs((x / 1000 - sx) * dy - (y / 1000 - sy) * dx) / length for _, x, y in move.trajectory)
+        assert cross < 0.25, (target, cross)
+    b.end()
+    b.close()
+    assert not v.final_state()["armed"]

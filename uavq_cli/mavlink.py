@@ -42,6 +42,7 @@ from .flight import Move, MoveController  # noqa: E402
 from .grid import MOVES, Cell, cell_center_m, format_cell  # noqa: E402
 from .pid import PID  # noqa: E402
 from .room import Room, clamp_velocity_to_box, room_from_config  # noqa: E402
+from .velocity_bias import VelocityBias  # noqa: E402
 
 mav = mavutil.mavlink
 
@@ -67,6 +68,8 @@ EKF_NEEDED = {mav.EKF_ATTITUDE: "attitude", mav.EKF_POS_HORIZ_REL: "horizontal p
 EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
 ON_GROUND_M = 0.3           # an armed vehicle this close to the floor is on the ground, m
 PROGRESS_EVERY_S = 5.0
+HOLD_KP = 0.5                # (m/s)/m: a hover pulls back to its hold point (the cell flown to, or the takeoff spot)
+HOLD_MAX_SPEED_MPS = 0.3
 GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS fix", 5: "RTK float", 6: "RTK fixed",
                  7: "static", 8: "PPP"}
 RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
@@ -170,6 +173,7 @@ class Telemetry:
     t_boot_s: Optional[float] = None
     ned_m: Optional[tuple[float, float, float]] = None
     vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel_bias_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # see uavq_cli.velocity_bias
     position_wall: float = 0.0
     position_seq: int = 0
     battery_pct: Optional[float] = None
@@ -224,6 +228,8 @@ class MavlinkBackend:
         self._watched_at = 0.0
         self._reboot: Optional[tuple[float, float]] = None  # (clock before, clock after) of a reboot seen
         self._waiting_position = False
+        self._vel_bias = VelocityBias()
+        self._hold_grid_m: Optional[tuple[float, float]] = None  # where a hover holds, grid m
 
     # ------------------------------------------------------------------ link
     def _connect(self) -> None:
@@ -369,6 +375,7 @@ class MavlinkBackend:
                 t.ned_m, t.ekf_flags, t.sensors_health = None, None, 0
                 t.rx_by_id = {msg.get_msgId(): now}
                 self._clock_anchor = None
+                self._vel_bias.reset()
             t.boot_s = boot_s
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() == self.conn.target_component:
@@ -386,6 +393,7 @@ class MavlinkBackend:
             t.t_boot_s = t_s
             t.ned_m = (msg.x, msg.y, msg.z)
             t.vel_ned_mps = (msg.vx, msg.vy, msg.vz)
+            t.vel_bias_ned_mps = self._vel_bias.update(t_s, t.ned_m, t.vel_ned_mps)
             t.position_wall = now
             t.position_seq += 1
         elif kind == "SYS_STATUS":
@@ -453,12 +461,15 @@ class MavlinkBackend:
                                  + (f": {said}" if said else ""), result)
 
     def _send_setpoint_ned(self, vn_mps: float, ve_mps: float, vd_mps: float) -> None:
-        """The one place velocity setpoints leave uavq: LOCAL_NED, velocity only, all three axes."""
+        """The one place velocity setpoints leave uavq: LOCAL_NED, velocity only, all three axes. The
+        autopilot flies its velocity *estimate* at the setpoint, so the estimate's measured offset from
+        the position's motion is added: the vehicle then moves at the commanded rate over the ground."""
         t_ms = int((self.tel.t_boot_s or 0.0) * 1000) & 0xFFFFFFFF
+        bn, be, bd = self.tel.vel_bias_ned_mps
         self._last_setpoint_wall = time.monotonic()
         self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
                    self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK,
-                   0.0, 0.0, 0.0, vn_mps, ve_mps, vd_mps, 0.0, 0.0, 0.0, 0.0, 0.0)
+                   0.0, 0.0, 0.0, vn_mps + bn, ve_mps + be, vd_mps + bd, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def _vertical_mps(self, down_m: float) -> float:
         vd = self.m.altitude_kp * (self.room.down_m - down_m)
@@ -475,8 +486,21 @@ class MavlinkBackend:
         self._send_setpoint_ned(vn, ve, self._vertical_mps(d))
 
     def _send_hold(self) -> None:
-        d = self.tel.ned_m[2] if self.tel.ned_m else self.room.down_m
-        self._send_setpoint_ned(0.0, 0.0, self._vertical_mps(d))
+        """Hover: hold the altitude and, once a hold point is set, the horizontal position on a gentle P
+        term (zero velocity alone drifts wherever the autopilot's velocity estimate is off)."""
+        hold = self._hold_grid_m
+        if self.tel.ned_m is None:
+            self._send_setpoint_ned(0.0, 0.0, self._vertical_mps(self.room.down_m))
+            return
+        if hold is None:
+            self._send_setpoint_ned(0.0, 0.0, self._vertical_mps(self.tel.ned_m[2]))
+            return
+        x, y = self._grid_pos()
+        ux, uy = HOLD_KP * (hold[0] - x), HOLD_KP * (hold[1] - y)
+        speed = math.hypot(ux, uy)
+        if speed > HOLD_MAX_SPEED_MPS:
+            ux, uy = ux * HOLD_MAX_SPEED_MPS / speed, uy * HOLD_MAX_SPEED_MPS / speed
+        self._send_grid_velocity(ux, uy)
 
     def _keep(self) -> None:
         """The keeper thread: GCS heartbeat at 1 Hz of vehicle time; hold setpoints to fill gaps."""
@@ -799,7 +823,9 @@ class MavlinkBackend:
             self.on_info("pre-arm checks still failing; trying to arm anyway")
 
     def _take_control(self) -> None:
-        """GUIDED, or OFFBOARD with the hold setpoint stream already running (PX4 demands it)."""
+        """GUIDED, or OFFBOARD with the hold setpoint stream already running (PX4 demands it). Hovers
+        hold the spot where control was taken until the first move."""
+        self._hold_grid_m = self._grid_pos()
         if self.firmware == PX4:
             self._streaming = True
             self._send_hold()
@@ -862,6 +888,7 @@ class MavlinkBackend:
     def _fly_to(self, cell: Cell) -> Move:
         """One PID move to ``cell``'s centre, a control tick per LOCAL_POSITION_NED."""
         target_m = cell_center_m(cell, self.room.cell_size_m)
+        self._hold_grid_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
         mc = MoveController(self.pid, target_m, self.ctl.radius_m, self.ctl.dwell_s, self.ctl.move_timeout_s)
         self._pump(0.0)  # drain: control only on fresh samples
         seq = self.tel.position_seq

@@ -347,7 +347,10 @@ class Vehicle:
         if self.takeoff_d_m is not None:  # climb, slowing down over the last metre like a real autopilot
             return 0.0, 0.0, -min(CLIMB_MPS, 1.5 * (self.d_m - self.takeoff_d_m) + 0.05)
         if self.in_guided() and not self.sp_timed_out:
-            return self.sp
+            # the autopilot holds its velocity *estimate* at the setpoint: an estimate that reads
+            # true + bias flies setpoint − bias over the ground (PX4 SITL: 0.2-0.5 m/s for seconds)
+            bn, be = self.a.velocity_bias
+            return self.sp[0] - bn, self.sp[1] - be, self.sp[2]
         # holding position: brake the horizontal velocity, hold altitude
         return 0.0, 0.0, 0.0
 
@@ -474,8 +477,9 @@ class Server:
             self._send(m.heartbeat_send, mav.MAV_TYPE_QUADROTOR, ap, base, v.mode, status)
         elif msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if v.position_valid:
+                bn, be = self.args.velocity_bias
                 self._send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m + self.args.ground_down_m,
-                           v.sim.vx, v.sim.vy, v.vd_mps)
+                           v.sim.vx + bn, v.sim.vy + be, v.vd_mps)
         elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
             prearm = mav.MAV_SYS_STATUS_PREARM_CHECK
             present = prearm if not v.px4 else 0
@@ -666,6 +670,14 @@ class Server:
             pass
 
 
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two numbers N,E, got {text!r}") from None
+    return a, b
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m uavq_cli.mavsim",
                                 description="A MAVLink 2 multicopter simulator on 127.0.0.1 for testing uavq's "
@@ -706,6 +718,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ground-down-m", type=float, default=0.0,
                    help="the estimated down of the vehicle standing on the floor, m: a barometer's drift (PX4 SITL "
                         "sits 0.3-0.6 m off the origin's level) [0]")
+    p.add_argument("--velocity-bias", type=_pair, default=(0.0, 0.0), metavar="N,E",
+                   help="the velocity estimate reads the true velocity plus this (north, east), m/s, and the "
+                        "vehicle flies its estimate at the setpoint (PX4 SITL: 0.2-0.5 m/s) [0,0]")
     p.add_argument("--ekf-bad", action="store_true", help="the EKF is in constant-position mode from boot")
     p.add_argument("--no-ekf-report", action="store_true",
                    help="send no EKF_STATUS_REPORT / ESTIMATOR_STATUS (refuse their SET_MESSAGE_INTERVAL)")
