@@ -180,3 +180,22 @@ def test_an_autopilot_without_set_message_interval_streams_on_request_data_strea
     assert refused and asked[0]["t_s"] - refused[0]["t_s"] < 1.0 * SPEEDUP, (refused[0], asked[0])
     state = v.final_state()
     assert not state["armed"] and state["setpoints"] > 0
+
+
+def test_ctrl_c_during_the_takeoff_exits_130_with_the_next_step_said(root, fleet):
+    """A Ctrl-C before the first learning move (the takeoff) is an interruption like one during a move:
+    exit 130, one line that says nothing was in flight and how to continue (it used to exit 1 with the
+    backend's bare message)."""
+    v = fleet.start(speedup=2.0)
+    init(root, v.url)
+    p = subprocess.Popen(uavq_argv("train-episode", "s", "--quiet"), env=subprocess_env(root),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert v.wait_for_event("takeoff", 20) is not None
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "no learning move was in flight" in errors[0], err
+    assert "uavq train-episode s" in errors[0], errors[0]
+    state = v.final_state()
+    assert not state["armed"]

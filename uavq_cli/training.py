@@ -48,6 +48,15 @@ def _emit(on_event: Optional[EventCallback], kind: str, **data) -> None:
         on_event(kind, data)
 
 
+def _begin(backend: Backend, session: Session, info) -> None:
+    """Take off (or take over) and fly to the session's cell: no learning step is in flight, so a
+    failure here (low battery, fence, Ctrl-C) interrupts training like a failed move does."""
+    try:
+        backend.begin(session.cell, session.vehicle, info)
+    except MoveFailed as exc:
+        raise TrainingInterrupted(f"{exc}; no learning move was in flight", exc.reason) from None
+
+
 def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
           on_event: Optional[EventCallback] = None, land: bool = True,
           stop_when: Optional[Callable[[Session], bool]] = None) -> TrainResult:
@@ -69,7 +78,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         info(w)
     _emit(on_event, "begin", session=session)
     try:
-        backend.begin(session.cell, session.vehicle, info)
+        _begin(backend, session, info)
         while len(result.episodes_finished) < episodes:
             if max_steps is not None and result.steps >= max_steps:
                 result.stopped = "max_steps"
@@ -115,7 +124,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                     break
                 if len(result.episodes_finished) < episodes and not (
                         max_steps is not None and result.steps >= max_steps):
-                    backend.begin(session.cell, session.vehicle, info)  # back to the start: not a learning step
+                    _begin(backend, session, info)  # back to the start: not a learning step
         backend.end(land=land)
     except BaseException as exc:
         session.checkpoint()
