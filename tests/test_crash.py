@@ -21,6 +21,8 @@ from uavq_cli.cli import status_data
 from uavq_cli.training import TrainingInterrupted
 from uavq_cli.session import Session, open_for_training, open_session
 
+pytestmark = pytest.mark.crash
+
 
 
 def _run(root, *args, check=True):

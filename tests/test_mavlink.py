@@ -24,6 +24,8 @@ from uavq_cli.mavlink import MavlinkBackend, ekf_problem, mode_name, parse_conne
 from uavq_cli.session import create_session, open_for_training, open_session
 from uavq_cli.training import TrainingInterrupted, train
 
+pytestmark = pytest.mark.mavlink
+
 FIRMWARES = ("ardupilot", "px4")
 TEST_BOUND_S = 45  # every test here is cut off (SIGALRM) after this much wall time
 
@@ -349,12 +351,15 @@ def test_pilot_takeover_stops_uavq_without_commanding_anything(fleet):
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_lost_position_estimate_lands(fleet, firmware):
+    """LOCAL_POSITION_NED stops while the link is up, and the estimator's next report says it has no
+    position: whichever uavq notices first, the reason is the same (the test used to race the two)."""
     v = fleet.start("--position-lost-after-s", "6", firmware=firmware)
     b = backend(room_config(), v.url)
     b.begin((1, 1), None)
     ei = fly_laps_until_it_fails(b)
     b.close()
-    assert ei.value.reason == "link_lost" and "position estimate lost" in str(ei.value)
+    assert ei.value.reason == "position_lost", ei.value
+    assert "position estimate lost" in str(ei.value) or "no horizontal position" in str(ei.value), ei.value
     assert "land" in v.names()
     assert not v.final_state()["armed"]
 

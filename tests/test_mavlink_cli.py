@@ -13,6 +13,8 @@ from conftest import subprocess_env, uavq_argv
 from mavlink_helpers import SPEEDUP, bounded_fleet
 from uavq_cli.session import open_session
 
+pytestmark = pytest.mark.mavlink
+
 TEST_BOUND_S = 60
 
 

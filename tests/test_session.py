@@ -340,28 +340,29 @@ def test_lock_against_a_live_trainer_dies_with_it(root, cli):
 
 
 def test_step_record_and_snapshot_cadence_do_not_grow_with_the_table(root):
+    """What a step writes does not grow with the table: the same journal line, and no snapshot of a big
+    table before its replay would cost more than writing it. (The step's *time* against the table size
+    is a benchmark, bench/bench_core.py, not a timed test.)"""
     make_session(root, name="small")
     make_session(root, name="big", grid={"width": 200, "height": 200, "goal": [200, 200]})
     seen = {}
     for name in ("small", "big"):
-        gens, stamps = [], []
+        gens = []
 
-        def on_event(kind, data, gens=gens, stamps=stamps):
+        def on_event(kind, data, gens=gens):
             if kind == "step":
                 gens.append(data["session"].generation)
-                stamps.append(time.perf_counter())
 
         train_here(root, name, episodes=10_000, max_steps=SNAPSHOT_EVERY + 1, checkpoint="due", on_event=on_event)
         lines = _lines(root / name / "journal.jsonl")
         assert len(lines) == SNAPSHOT_EVERY + 1
-        seen[name] = (np.mean([len(x) for x in lines]), gens, np.median(np.diff(stamps)))
-    small_len, small_gens, small_dt = seen["small"]
-    big_len, big_gens, big_dt = seen["big"]
+        seen[name] = (np.mean([len(x) for x in lines]), gens)
+    small_len, small_gens = seen["small"]
+    big_len, big_gens = seen["big"]
     assert 0.7 < big_len / small_len < 1.4, (big_len, small_len)
     # 5x5: snapshot at step 1000; 200x200 (160 000 values): not before 160000 // 64 = 2500 steps
     assert small_gens[SNAPSHOT_EVERY - 2] == 0 and small_gens[SNAPSHOT_EVERY - 1] == 1
     assert set(big_gens) == {0}
-    assert big_dt < 3 * small_dt, (big_dt, small_dt)
 
 
 def test_readers_never_see_a_broken_session_while_a_trainer_runs(root):

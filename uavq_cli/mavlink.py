@@ -899,8 +899,8 @@ class MavlinkBackend:
                     self._check_flight()
                 if time.monotonic() - self.tel.position_wall > self.m.link_timeout_s:
                     # the link is up (the pump would have said otherwise) but the estimate is gone: land
-                    raise _Fault("link_lost", f"no LOCAL_POSITION_NED from {self.url} for "
-                                              f"{self.m.link_timeout_s:g} s (position estimate lost)")
+                    raise _Fault("position_lost", f"no LOCAL_POSITION_NED from {self.url} for "
+                                                  f"{self.m.link_timeout_s:g} s (position estimate lost)")
             seq = self.tel.position_seq
             self._check_flight()
             x, y = self._grid_pos()

@@ -1,0 +1,281 @@
+"""uavq against the autopilots' own firmware: ArduPilot Copter SITL and PX4 SITL (SIH), through the CLI.
+
+Every test starts its own autopilot process(es) (tests/sitl.py: own temporary directory, instance number
+and ports; always stopped), runs the real ``uavq`` command as a user does, and checks the outcome against
+what the autopilot itself says on a second MAVLink link: armed or not, and which parameters it runs.
+These decide whether a MAVLink behaviour works; mavsim (test_mavlink*.py) injects the faults SITL cannot.
+
+Skipped, with a reason saying how to point uavq at a build, unless ``UAVQ_ARDUCOPTER_SITL`` /
+``UAVQ_PX4_SITL`` are set (``.ci/run`` sets them from ../shared/sitl).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import signal
+import subprocess
+import time
+from contextlib import contextmanager
+
+import pytest
+
+from conftest import subprocess_env, uavq_argv
+from sitl import Autopilot
+from uavq_cli.session import open_session
+
+pytestmark = pytest.mark.sitl
+FIRMWARES = ["ardupilot", "px4"]
+TEST_BOUND_S = 240  # every test here is cut off (SIGALRM) after this much wall time
+RADIUS_M = 0.3
+
+
+@contextmanager
+def bounded(seconds: int):
+    def _too_long(signum, frame):
+        raise TimeoutError(f"test exceeded {seconds} s")
+
+    old = signal.signal(signal.SIGALRM, _too_long)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+@pytest.fixture
+def autopilots(tmp_path):
+    """``autopilots(firmware, **ardupilot_params)`` → a started Autopilot; all are stopped afterwards."""
+    made: list[Autopilot] = []
+
+    def start(firmware: str, **ardu_params) -> Autopilot:
+        ap = Autopilot(firmware, tmp_path, ardu_params)
+        made.append(ap)
+        return ap.start()
+
+    with bounded(TEST_BOUND_S):
+        try:
+            yield start
+        finally:
+            for ap in made:
+                ap.release()
+
+
+def uavq(root, *args, timeout=180):
+    return subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def errors_of(r) -> list[str]:
+    return [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+
+
+def init(root, ap: Autopilot, *extra: str) -> None:
+    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url, *extra)
+    assert r.returncode == 0, r.stderr
+
+
+def flown_steps(root) -> list[dict]:
+    r = uavq(root, "history", "s")
+    assert r.returncode == 0, r.stderr
+    return list(csv.DictReader(io.StringIO(r.stdout)))
+
+
+def assert_every_committed_move_arrived(root) -> int:
+    """Every step in the journal is a move that arrived: it ends inside d of its cell's centre (a move
+    cut short by a fault, a Ctrl-C or a dead link must not be there). Returns the number of steps."""
+    steps = flown_steps(root)
+    for st in steps:
+        tx, ty = int(st["x2"]) - 1.0, int(st["y2"]) - 1.0  # 1 m cells, cell 1,1 at the origin
+        d = math.hypot(float(st["end_x_m"]) - tx, float(st["end_y_m"]) - ty)
+        assert d <= RADIUS_M + 1e-9, (st, d)
+    return len(steps)
+
+
+def assert_landed_and_disarmed(ap: Autopilot) -> None:
+    link = ap.aux()
+    try:
+        assert link.wait_disarmed(30.0), "the autopilot still reports ARMED"
+    finally:
+        link.close()
+
+
+def wait_for_steps(root, n: int, proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    """Until the session's journal holds ``n`` committed steps (the training process keeps running)."""
+    journal = root / "s" / "journal.jsonl"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if journal.exists() and journal.read_bytes().count(b'"t":"step"') >= n:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"training ended early ({proc.returncode}): {proc.stderr.read()}")
+        time.sleep(0.05)
+    raise AssertionError(f"no {n} committed steps within {timeout_s:g} s")
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_preflight_waits_then_trains_survives_a_battery_swap_and_flies_the_policy(root, autopilots, firmware):
+    """The whole user journey on a real autopilot: ``preflight --wait`` until the EKF and pre-arm checks
+    are ready, a battery's worth of steps, a fresh vehicle (new process: new battery, same field) resuming
+    the same episode at the same cell, training on to a converged policy, then that policy flown."""
+    ap = autopilots(firmware)
+    init(root, ap)
+    r = uavq(root, "preflight", "s", "--wait", "150")
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "ready to fly" in r.stdout and f"waiting for a heartbeat on {ap.url}" in r.stderr, r.stderr
+    assert ("ArduPilot 4.7" if firmware == "ardupilot" else "PX4 1.16") in r.stdout, r.stdout
+
+    r = uavq(root, "train-episode", "s", "--max-steps", "2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "stopped after 2 steps (--max-steps)" in r.stderr + r.stdout, (r.stdout, r.stderr)
+    assert_landed_and_disarmed(ap)
+    s = open_session(root, "s")
+    k, cell = s.k, s.cell
+    s.close()
+    assert k == 2  # the shortest path of this room is 3 moves: the episode is still open
+
+    ap.stop()  # the battery swap: this vehicle is gone, a fresh one boots on the same field
+    ap.start()
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert f"resuming episode 1 at step {k} from cell {cell[0]},{cell[1]}" in r.stderr, r.stderr
+    s = open_session(root, "s")
+    assert len(s.episodes) == 1 and s.episodes[0]["steps"] >= 3 and s.episode == 2
+    s.close()
+    assert_landed_and_disarmed(ap)
+
+    r = uavq(root, "train-episode", "s", "--until-converged", "--patience", "3", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "converged: the greedy policy has been optimal since episode" in r.stderr + r.stdout, (r.stdout, r.stderr)
+    assert_every_committed_move_arrived(root)
+    r = uavq(root, "fly-policy", "s")
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "3 steps (shortest 3) — optimal" in r.stdout, r.stdout
+    assert_landed_and_disarmed(ap)
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(root, autopilots, firmware):
+    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2")
+    assert r.returncode == 0, r.stderr
+    r = uavq(root, "train-episode", "s", "--until-converged", "--quiet")
+    assert r.returncode == 0, r.stderr
+    ap = autopilots(firmware)
+    r = uavq(root, "preflight", "s", "--connect", ap.url, "--wait")  # a bare --wait: the default deadline
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    r = uavq(root, "fly-policy", "s", "--backend", "mavlink", "--connect", ap.url)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "3 steps (shortest 3) — optimal" in r.stdout, r.stdout
+    assert_landed_and_disarmed(ap)
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_the_autopilot_s_own_battery_monitor_lands_the_vehicle_with_nothing_uncommitted(root, autopilots, firmware):
+    """The autopilot's battery drains with flight (ArduCopter's monitor on a small simulated pack; PX4's
+    battery simulator draining fast): uavq lands at the session's minimum and pauses the episode."""
+    if firmware == "ardupilot":
+        ap = autopilots(firmware, BATT_CAPACITY=600)  # the monitor counts 600 mAh: 1/5.5 of its 3300 mAh pack
+    else:
+        ap = autopilots(firmware)
+        link = ap.aux()
+        link.set_param("SIM_BAT_MIN_PCT", 5)
+        link.set_param("SIM_BAT_DRAIN", 40)  # full to empty in 40 s of vehicle time
+        link.close()
+    init(root, ap)
+    r = uavq(root, "train-episode", "s", "--episodes", "50", "--quiet")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    errors = errors_of(r)
+    assert len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "battery" in errors[0] and "swap the battery" in errors[0].lower(), errors[0]
+    assert_landed_and_disarmed(ap)
+    steps = assert_every_committed_move_arrived(root)
+    assert steps >= 1
+    r = uavq(root, "status", "s")
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, autopilots, firmware):
+    ap = autopilots(firmware)
+    init(root, ap)
+    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_steps(root, 2, p)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, (out, err)
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "interrupted" in errors[0], err
+    assert_landed_and_disarmed(ap)
+    assert assert_every_committed_move_arrived(root) >= 2
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, autopilots, firmware):
+    """The autopilot process is killed while uavq flies (a dead battery or a lost link, as the ground
+    sees it): uavq ends non-zero with one line, commits nothing of the move in flight, and the next
+    train-episode on a fresh vehicle resumes from the last committed cell."""
+    ap = autopilots(firmware)
+    init(root, ap)
+    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_steps(root, 2, p)
+        ap.kill()
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode not in (0, None), (out, err)
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in err, err
+    assert "link" in errors[0] and "not committed" in errors[0], errors[0]
+    steps = assert_every_committed_move_arrived(root)
+    s = open_session(root, "s")
+    episode, k, cell = s.episode, s.k, s.cell
+    s.close()
+
+    ap.start()
+    r = uavq(root, "train-episode", "s", "--max-steps", "1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    if k:
+        assert f"resuming episode {episode} at step {k} from cell {cell[0]},{cell[1]}" in r.stderr, r.stderr
+    assert assert_every_committed_move_arrived(root) == steps + 1
+    assert_landed_and_disarmed(ap)
+
+
+# a position estimate that jumps 10 m mid-flight: ArduPilot's simulated GPS glitch (degrees of latitude),
+# PX4's GPS antenna offset (body x, m), both set over MAVLink while uavq flies
+POSITION_JUMP = {"ardupilot": ("SIM_GPS1_GLTCH_X", 0.0001), "px4": ("EKF2_GPS_POS_X", 10.0)}
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autopilots, firmware):
+    ap = autopilots(firmware)
+    init(root, ap)
+    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    link = None
+    try:
+        wait_for_steps(root, 2, p)
+        link = ap.aux()
+        link.set_param(*POSITION_JUMP[firmware])
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        if link is not None:
+            link.close()
+    assert p.returncode == 1, (out, err)
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in err, err
+    assert "geofence: the vehicle is at grid" in errors[0] and "the vehicle landed" in errors[0], errors[0]
+    assert "check the vehicle and the fence, then run: uavq train-episode s" in errors[0], errors[0]
+    assert_landed_and_disarmed(ap)
+    assert assert_every_committed_move_arrived(root) >= 2
