@@ -68,8 +68,8 @@ EKF_NEEDED = {mav.EKF_ATTITUDE: "attitude", mav.EKF_POS_HORIZ_REL: "horizontal p
 EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
 ON_GROUND_M = 0.3           # an armed vehicle this close to the floor is on the ground, m
 PROGRESS_EVERY_S = 5.0
-HOLD_KP = 0.5                # (m/s)/m: a hover pulls back to its hold point (the cell flown to, or the takeoff spot)
-HOLD_MAX_SPEED_MPS = 0.3
+HOLD_KP = 0.8                # (m/s)/m: a hover pulls back to its hold point (the cell flown to, or the takeoff spot)
+HOLD_MAX_SPEED_MPS = 0.5
 GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS fix", 5: "RTK float", 6: "RTK fixed",
                  7: "static", 8: "PPP"}
 RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed",
@@ -379,7 +379,12 @@ class MavlinkBackend:
             t.boot_s = boot_s
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() == self.conn.target_component:
-                t.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                if armed and not t.armed:
+                    # on the ground the estimate's offset is another one (PX4 reads 0.2 m/s at rest):
+                    # learn the airborne one afresh rather than push the liftoff sideways with it
+                    self._vel_bias.reset()
+                t.armed = armed
                 t.custom_mode = msg.custom_mode
                 t.heartbeat_wall = now
         elif kind == "LOCAL_POSITION_NED":

@@ -1,0 +1,179 @@
+"""Measure uavq's flight on the real autopilots (ArduCopter and PX4 SITL) beside mavsim and the built-in
+simulator, and fit the simulators' velocity lag to the real thing.
+
+For each vehicle it flies the same one-cell moves (1 m, the paper's PD gains, d = 0.3 m) back and forth
+along both grid axes and reports, in vehicle time: the time to first come inside d, the move's flight
+time (inside d for the dwell), the overshoot along the track and the largest distance from it; the
+LOCAL_POSITION_NED rate the control loop ran at; and the latency of the commands a flight needs (mode
+change, arm, takeoff). Then it fits the kinematic simulator's lag τ to ArduCopter's moves (the least
+squares of time-to-d and flight time over a grid of τ).
+
+Needs UAVQ_ARDUCOPTER_SITL and UAVQ_PX4_SITL (as the tests do). Usage:
+    python bench/sitl_fit.py docs/sitl-fit.md       (run by ``make sitl-fit``)
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from mavlink_helpers import SimVehicle  # noqa: E402
+from sitl import Autopilot  # noqa: E402
+from uavq_cli.config import build_config  # noqa: E402
+from uavq_cli.flight import Move  # noqa: E402
+from uavq_cli.mavlink import MavlinkBackend  # noqa: E402
+from uavq_cli.sim import KinematicSim, fly_sim_move  # noqa: E402
+from uavq_cli.pid import PID  # noqa: E402
+
+MOVES = [(2, 1), (3, 1), (2, 1), (1, 1), (1, 2), (1, 1)] * 3  # 18 one-cell moves along x and y
+CFG = {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}, "backend": "mavlink",
+       "mavlink": {"heartbeat_timeout_s": 30.0}}
+
+
+def move_stats(move: Move, start_m: tuple[float, float], radius_m: float) -> dict:
+    tx, ty = move.target_m
+    pts = [(t / 1000.0, x / 1000.0, y / 1000.0) for t, x, y in move.trajectory]
+    sx, sy = start_m
+    dx, dy = tx - sx, ty - sy
+    length = math.hypot(dx, dy) or 1.0
+    along = [((x - sx) * dx + (y - sy) * dy) / length for _, x, y in pts]
+    cross = [abs((x - sx) * dy - (y - sy) * dx) / length for _, x, y in pts]
+    t_in = next((t for t, x, y in pts if math.hypot(x - tx, y - ty) <= radius_m), math.nan)
+    rate = (len(pts) - 1) / pts[-1][0] if len(pts) > 1 and pts[-1][0] > 0 else math.nan
+    return {"t_in_s": t_in, "flight_s": move.flight_time_s, "overshoot_m": max(0.0, max(along) - length),
+            "cross_m": max(cross), "rate_hz": rate}
+
+
+def fly_mavlink(url: str) -> tuple[list[dict], dict]:
+    cfg = build_config(CFG)
+    b = MavlinkBackend(cfg, url)
+    latency: dict[str, list[float]] = {}
+    real_command = b._command
+
+    def timed(command, what, *params):
+        t0 = b.tel.boot_s
+        real_command(command, what, *params)
+        if t0 is not None and b.tel.boot_s is not None:
+            latency.setdefault(what.split(" to ")[0].replace("the ", ""), []).append(b.tel.boot_s - t0)
+
+    b._command = timed
+    armed_at = []
+    real_arm = b._arm
+
+    def arm():
+        armed_at.append(b.tel.boot_s)
+        real_arm()
+
+    b._arm = arm
+    try:
+        b.begin((1, 1), None)
+        takeoff_s = b.tel.boot_s - armed_at[0]
+        stats = []
+        for k, cell in enumerate(MOVES):
+            start = b.live_position_m
+            move = b.fly_move(cell, (1, k))
+            stats.append(move_stats(move, start, cfg.controller.radius_m))
+        b.end()
+    finally:
+        b.close()
+    lat = {k: statistics.median(v) for k, v in latency.items()}
+    lat["arm to hover at 1 m (s)"] = takeoff_s
+    return stats, lat
+
+
+def fly_kinematic(tau_s: float) -> list[dict]:
+    cfg = build_config({"grid": CFG["grid"], "sim": {"tau_s": tau_s}})
+    ctl = cfg.controller
+    pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_ms)
+    sim = KinematicSim(tau_s)
+    stats = []
+    for cell in MOVES:
+        start = (sim.x, sim.y)
+        move = fly_sim_move(sim, pid, (cell[0] - 1.0, cell[1] - 1.0), ctl)
+        stats.append(move_stats(move, start, ctl.radius_m))
+    return stats
+
+
+def med(stats: list[dict], key: str) -> float:
+    return statistics.median(s[key] for s in stats)
+
+
+def p90(stats: list[dict], key: str) -> float:
+    v = sorted(s[key] for s in stats)
+    return v[min(len(v) - 1, int(0.9 * len(v)))]
+
+
+def main() -> int:
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else None
+    rows, lat_rows = {}, {}
+    with tempfile.TemporaryDirectory(prefix="uavq-fit-") as tmp:
+        tmp = Path(tmp)
+        for firmware, label in (("ardupilot", "ArduCopter 4.7 SITL"), ("px4", "PX4 1.16 SITL (SIH)")):
+            ap = Autopilot(firmware, tmp)
+            try:
+                ap.start()
+                print(f"flying {label} ...", file=sys.stderr, flush=True)
+                rows[label], lat_rows[label] = fly_mavlink(ap.url)
+            finally:
+                ap.release()
+            v = SimVehicle(tmp, len(rows), firmware=firmware, speedup=10.0)
+            try:
+                print(f"flying mavsim ({firmware}) ...", file=sys.stderr, flush=True)
+                rows[f"mavsim --firmware {firmware}"], lat_rows[f"mavsim --firmware {firmware}"] = fly_mavlink(v.url)
+            finally:
+                v.stop()
+    from uavq_cli.configview import DEFAULT_TAU_S
+
+    rows[f"kinematic sim, τ = {DEFAULT_TAU_S:g} s (default)"] = fly_kinematic(DEFAULT_TAU_S)
+    ref = rows["ArduCopter 4.7 SITL"]
+    target = (med(ref, "t_in_s"), med(ref, "flight_s"))
+    taus = [round(0.2 + 0.05 * i, 2) for i in range(57)]  # 0.2 .. 3.0 s
+
+    def cost(tau: float) -> float:
+        st = fly_kinematic(tau)
+        return (med(st, "t_in_s") - target[0]) ** 2 + (med(st, "flight_s") - target[1]) ** 2
+
+    best = min(taus, key=cost)
+    rows[f"kinematic sim, τ = {best:g} s (fitted to ArduCopter)"] = fly_kinematic(best)
+
+    lines = [
+        "# uavq's flight on the real autopilots, beside its simulators\n",
+        f"Measured by `make sitl-fit` (bench/sitl_fit.py) on {time.strftime('%Y-%m-%d', time.gmtime())}: the same "
+        f"{len(MOVES)} one-cell moves (1 m, Kp 0.8, Kd 0.9, d = 0.3 m, dwell 0.2 s) back and forth along both "
+        "grid axes on each vehicle, after the takeoff. Times are vehicle time; medians, with p90 where the spread "
+        "matters. ArduCopter SITL ran at 10×, PX4 SITL at 4×, mavsim at 10× real time.\n",
+        "| vehicle | time to inside d (s) | move flight time, median / p90 (s) | overshoot, median / max (m) "
+        "| off the track, median / max (m) | LOCAL_POSITION_NED (Hz) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, st in rows.items():
+        lines.append(f"| {label} | {med(st, 't_in_s'):.2f} | {med(st, 'flight_s'):.2f} / {p90(st, 'flight_s'):.2f} "
+                     f"| {med(st, 'overshoot_m'):.3f} / {max(s['overshoot_m'] for s in st):.3f} "
+                     f"| {med(st, 'cross_m'):.3f} / {max(s['cross_m'] for s in st):.3f} "
+                     f"| {med(st, 'rate_hz'):.1f} |")
+    lines += ["", "Command latencies, vehicle seconds from sending the command to its confirmation (COMMAND_ACK, "
+              "then the HEARTBEAT for a mode change); the last row is from the arm command to hovering at 1 m:\n",
+              "| vehicle | " + " | ".join(sorted({k for v in lat_rows.values() for k in v})) + " |",
+              "|---|" + "---|" * len({k for v in lat_rows.values() for k in v})]
+    keys = sorted({k for v in lat_rows.values() for k in v})
+    for label, lat in lat_rows.items():
+        lines.append(f"| {label} | " + " | ".join(f"{lat[k]:.2f}" if k in lat else "—" for k in keys) + " |")
+    lines += ["", f"Fitted: the kinematic simulator's lag that best matches ArduCopter's time to d and flight time "
+              f"is τ = {best:g} s (least squares over τ = 0.2 … 3.0 s in 0.05 s steps).\n"]
+    text = "\n".join(lines)
+    print(text)
+    if out:
+        out.write_text(text)
+        print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
