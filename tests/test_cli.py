@@ -164,6 +164,10 @@ BAD_INIT = [
     (["--epsilon-decay", "1.01"], "--epsilon-decay"),
     (["--epsilon-min", "-0.1"], "--epsilon-min"),
     (["--epsilon", "0.1", "--epsilon-min", "0.2"], "--epsilon-min"),
+    # finite, but the first Q update (or an episode's return) would overflow to inf
+    (["--step-reward", "1e308", "--goal-reward", "1e308"], "reward"),
+    (["--goal-reward", "1e10"], "--goal-reward"),
+    (["--step-reward", "-1e10"], "--step-reward"),
 ]
 
 
@@ -420,3 +424,28 @@ def test_history_of_a_journal_with_a_torn_tail_warns_and_leaves_the_torn_record_
     assert r.exit_code == 0 and "warning: " in r.stderr and "journal.jsonl" in r.stderr, r.stderr
     assert len(list(csv_mod.DictReader(io_mod.StringIO(r.stdout)))) == 12
     assert j.read_bytes() == data  # a reader never writes
+
+
+BAD_NAMES = ["a b", "tab\there", "new\nline", "caf\u00e9", "a\x1b[31mred", "   ", "x" * 65, "c" * 300,
+             "a.b", ".hidden", "../x", "a/b", ""]
+
+
+@pytest.mark.parametrize("name", BAD_NAMES, ids=range(len(BAD_NAMES)))
+def test_names_outside_the_documented_alphabet_are_exit_2(cli, root, name):
+    line = assert_one_line_error(cli("init", name), code=2, contains="is not a session name")
+    assert "\x1b" not in line and ".new-" not in line and len(line) < 200
+    assert [p.name for p in root.iterdir()] == []         # nothing created, not even a temp folder
+    assert_one_line_error(cli("status", name), code=2, contains="is not a session name")
+
+
+def test_the_longest_allowed_name_works(cli, root):
+    name = "a-Z_9" + "x" * 59
+    assert len(name) == 64
+    assert cli("init", name).exit_code == 0
+    assert _json(cli("status", name, "--json"))["session"] == name
+
+
+def test_markup_in_a_message_is_printed_as_typed(cli, root, tmp_path):
+    odd = tmp_path / "[bold]x"
+    r = cli("status", "ghost", "--sessions-dir", odd)
+    assert "[bold]x" in assert_one_line_error(r, code=2)

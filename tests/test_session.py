@@ -415,3 +415,14 @@ def test_temp_files_left_by_a_killed_writer_are_cleaned_by_the_next_trainer(root
     (d / f".state.json.tmp-{2**22 + 1}").write_text('{"half": ')
     train_here(root, episodes=1)
     assert sorted(p.name for p in d.iterdir() if p.name.startswith(".")) == []
+
+
+@pytest.mark.parametrize("file", ["config.json", "state.json"])
+def test_non_utf8_bytes_in_a_session_file_name_the_file(root, cli, file):
+    make_session(root)
+    p = root / "s" / file
+    p.write_bytes(p.read_bytes().replace(b'"', b'\xff"', 1))
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=rf"{file}: not UTF-8"):
+            opener(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains=f"{file}: not UTF-8")

@@ -147,3 +147,10 @@ def test_read_json_errors_are_one_line(tmp_path, content, why):
         read_json(p)
     msg = str(info.value)
     assert why in msg and str(p) in msg and "\n" not in msg
+
+
+def test_read_json_names_the_file_for_bytes_that_are_not_utf8(tmp_path):
+    p = tmp_path / "config.json"
+    p.write_bytes(b'{"a": "\xff"}')
+    with pytest.raises(SessionCorrupt, match=r"config\.json: not UTF-8 text \(byte 0xff at offset 7\)"):
+        read_json(p)

@@ -95,7 +95,10 @@ def sessions_root(sessions_dir: Optional[Path]) -> Path:
 
 def fail(message: str, code: int = 1) -> "typer.Exit":
     """Print one error line to stderr and return the Exit to raise."""
-    err_console.print(f"[bold red]error:[/] {message}", markup=True, highlight=False, soft_wrap=True)
+    from rich.markup import escape
+
+    # escaped: a path or value in the message that looks like markup ("[bold]") is printed as typed
+    err_console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 

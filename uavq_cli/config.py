@@ -56,9 +56,16 @@ class GridConfig(_Model):
                     frozenset(tuple(o) for o in self.obstacles))
 
 
+# |reward| ≤ 1e9: a return sums one reward per step and Q-values are bounded by such sums, so even a
+# trillion-step history stays far inside float range (1e308 would overflow on the first update)
+MAX_ABS_REWARD = 1e9
+
+
 class RewardConfig(_Model):
-    goal: float = Field(100.0, description="reward for the step that reaches the goal")
-    step: float = Field(-1.0, description="reward for every other step")
+    goal: float = Field(100.0, ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD,
+                        description="reward for the step that reaches the goal, within ±1e9")
+    step: float = Field(-1.0, ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD,
+                        description="reward for every other step, within ±1e9")
 
 
 class LearningConfig(_Model):

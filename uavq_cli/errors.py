@@ -25,6 +25,10 @@ class SessionNotFound(UavqError):
     exit_code = 2
 
 
+class InvalidName(SessionNotFound):
+    """Not a session name: 1 to 64 ASCII letters, digits, '-' or '_' (no such session can exist)."""
+
+
 class SessionCorrupt(UavqError):
     """A session file is missing, truncated or malformed."""
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import re
 import shutil
 import signal
 import threading
@@ -28,7 +29,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
-from .errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
+from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
 from .grid import Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, read_journal,
@@ -182,9 +183,19 @@ def traj_rows(columns) -> list[list[int]]:
     return [list(r) for r in zip(columns["t_ms"], columns["x_mm"], columns["y_mm"])]
 
 
+NAME_MAX_CHARS = 64  # leaves room under the file system's 255 for init's ``.NAME.new-PID`` folder
+_NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
+
+
 def validate_name(name: str) -> str:
-    if not name or name in (".", "..") or "/" in name or "\\" in name or name.startswith("."):
-        raise SessionNotFound(f"{name!r} is not a session name: use letters, digits, '-' or '_'")
+    """``name`` if it is a session name: 1 to 64 ASCII letters, digits, '-' or '_' (InvalidName otherwise).
+    The message shows the name escaped and shortened, so a name holding a terminal escape never reaches
+    the terminal as one."""
+    if not _NAME_RE.fullmatch(name) or len(name) > NAME_MAX_CHARS:
+        shown = repr(name[:40]) + ("…" if len(name) > 40 else "")
+        why = (f"longer than {NAME_MAX_CHARS} characters ({len(name)})" if _NAME_RE.fullmatch(name)
+               else "use only ASCII letters, digits, '-' or '_'")
+        raise InvalidName(f"{shown} is not a session name: {why}")
     return name
 
 

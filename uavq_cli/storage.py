@@ -65,11 +65,16 @@ def read_json(path: Path, what: str | None = None) -> dict:
     """Read a JSON object, turning every way it can be wrong into one SessionCorrupt line."""
     name = what or path.name
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise SessionCorrupt(f"{path}: missing ({name} is part of every session)") from None
     except OSError as exc:
         raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SessionCorrupt(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}): "
+                             f"the file was altered or damaged") from None
     if not text.strip():
         raise SessionCorrupt(f"{path}: empty (truncated?)")
     try:
