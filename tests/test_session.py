@@ -426,3 +426,36 @@ def test_non_utf8_bytes_in_a_session_file_name_the_file(root, cli, file):
         with pytest.raises(SessionCorrupt, match=rf"{file}: not UTF-8"):
             opener(root, "s")
     assert_one_line_error(cli("status", "s"), code=1, contains=f"{file}: not UTF-8")
+
+
+def test_deleting_or_replacing_the_lock_file_does_not_let_a_second_trainer_in(root, cli):
+    """The folder's flock decides, so ``rm sessions/s/lock`` under a live trainer changes nothing."""
+    make_session(root)
+    d, j = root / "s", root / "s" / "journal.jsonl"
+    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert _wait_for(lambda: j.stat().st_size > 0), "trainer never started"
+        (d / "lock").unlink()
+        assert_one_line_error(cli("train-episode", "s", "--quiet", "--max-steps", "5"), code=None,
+                              contains="in use by another process")
+        second = subprocess.run(uavq_argv("train-episode", "s", "--quiet", "--max-steps", "5"),
+                                env=subprocess_env(root), capture_output=True, text=True, timeout=60)
+        assert second.returncode == 1 and "in use" in second.stderr, second.stderr
+        (d / "lock").write_text("")               # a fresh file at the path: still refused
+        with pytest.raises(SessionLocked):
+            open_for_training(root, "s")
+        assert_one_line_error(cli("init", "s", "--force"), code=None, contains="in use")
+        size = j.stat().st_size
+        assert _wait_for(lambda: j.stat().st_size > size), "the first trainer stopped"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    # one writer all along: every line checks and follows on (at most a torn tail from the SIGKILL)
+    s = load(root)
+    assert all("incomplete line" in w for w in s.warnings), s.warnings
+    from uavq_cli.storage import read_journal
+
+    assert s.total_steps == len(read_journal(j).records) > 0
+    with open_for_training(root, "s") as again:   # and the folder lock died with its holder
+        assert again.total_steps == s.total_steps

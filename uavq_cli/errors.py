@@ -56,3 +56,28 @@ class PolicyError(UavqError):
 
 class BackendError(UavqError):
     """A backend (simulator or vehicle) could not be set up or refused a command."""
+
+
+class StorageError(UavqError):
+    """A file could not be written or synced (disk full, I/O error, quota, read-only file system).
+
+    The message names the file and the operation (never a temporary file) and, where a session was being
+    written, what is committed: ``…/journal.jsonl: appending step 7 of episode 3 failed (No space left on
+    device); 43 steps committed, the session is consistent; free space and run train-episode again``.
+    """
+
+    REMEDY = {28: "free space", 122: "free space or raise the quota", 30: "make the file system writable",
+              5: "check the disk (it reported an I/O error)"}  # ENOSPC, EDQUOT, EROFS, EIO
+
+    def __init__(self, path, operation: str, cause: OSError, committed: str = ""):
+        self.path, self.operation, self.cause, self.committed = path, operation, cause, committed
+        why = cause.strerror or str(cause)
+        super().__init__(f"{path}: {operation} failed ({why})" + (f"; {committed}" if committed else ""))
+
+    @property
+    def remedy(self) -> str:
+        """What to do about the cause, e.g. ``free space``."""
+        return self.REMEDY.get(getattr(self.cause, "errno", None), "fix the cause")
+
+    def with_committed(self, committed: str) -> "StorageError":
+        return StorageError(self.path, self.operation, self.cause, committed)

@@ -218,29 +218,53 @@ def rng_state(rng: np.random.Generator) -> tuple[int, int]:
 
 
 class SessionLock:
-    """An exclusive flock on ``lock``: released by the kernel when its holder dies, however it dies."""
+    """Exclusive flocks on the session folder itself and on ``lock``: released by the kernel when their
+    holder dies, however it dies.
+
+    The folder's lock is the one that decides: a path can be deleted or replaced under a running trainer
+    (``rm sessions/s/lock``), letting a second one lock a fresh file, but the folder cannot be swapped
+    while it holds the session's files, and a second trainer locks the same folder inode. ``lock`` is
+    flock'd too (older uavq versions lock only that) and holds the holder's pid for the refusal message.
+    """
 
     def __init__(self, directory: Path, name: str):
         self.path = directory / LOCK_FILE
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        self.fd = self.dir_fd = -1
+        self.pid_error: OSError | None = None
         try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            os.ftruncate(self.fd, 0)
-            os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
-        except BaseException as exc:  # a refusal, or a Ctrl-C landing here: never leave the fd (and lock) open
-            fd, self.fd = self.fd, -1
-            busy = isinstance(exc, OSError) and exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK)
-            holder = ""
-            if busy:
-                try:
-                    holder = os.pread(fd, 64, 0).decode().strip()
-                except OSError:
-                    pass
-            os.close(fd)
-            if busy:
-                who = f"process {holder}" if holder else "another process"
-                raise SessionLocked(f"session '{name}' is in use by {who}: one trainer at a time") from None
+            self.dir_fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+            self._flock(self.dir_fd, name)
+            try:
+                self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                from .errors import StorageError
+
+                raise StorageError(self.path, "opening the lock file", exc,
+                                   "nothing was written; the session is as the last run left it") from None
+            self._flock(self.fd, name)
+            try:
+                os.ftruncate(self.fd, 0)
+                os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
+            except OSError as exc:  # disk full, say: the caller reports it once it knows what is committed
+                self.pid_error = exc
+        except BaseException:  # a refusal, or a Ctrl-C landing here: never leave an fd (and lock) open
+            self.release()
             raise
+
+    def _flock(self, fd: int, name: str) -> None:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise
+            holder = ""
+            try:
+                with open(self.path, "rb") as fh:
+                    holder = fh.read(64).decode("ascii", "replace").strip()
+            except OSError:
+                pass
+            who = f"process {holder}" if holder.isdigit() else "another process"
+            raise SessionLocked(f"session '{name}' is in use by {who}: one trainer at a time") from None
 
     def release(self) -> None:
         if self.fd >= 0:
@@ -250,6 +274,9 @@ class SessionLock:
                 pass
             os.close(self.fd)  # closing drops the flock
             self.fd = -1
+        if self.dir_fd >= 0:
+            os.close(self.dir_fd)
+            self.dir_fd = -1
 
 
 def read_config_file(directory: Path) -> tuple[bytes, dict]:
