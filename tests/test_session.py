@@ -119,7 +119,7 @@ def test_torn_half_line_is_the_step_in_flight(root):
     assert_same_state(after, full)
 
 
-@pytest.mark.parametrize("garbage", [b"garbage without newline", b"0badc0de {\"t\":\"step\"}\n", b"{\"t\""])
+@pytest.mark.parametrize("garbage", [b"garbage without newline", b"0badc0de {\"t\":\"step\"", b"{\"t\""])
 def test_torn_garbage_tail(root, garbage):
     make_session(root)
     mem, _ = train_here(root, episodes=1)
@@ -196,8 +196,10 @@ def test_valid_line_that_does_not_follow_on(root):
 
 
 def _mangle_state(root, fn):
+    """Hand-edit state.json as a session from before checksums (no state_sha256) would allow."""
     p = root / "s" / "state.json"
     data = json.loads(p.read_text())
+    data.pop("state_sha256")
     out = fn(data)
     p.write_text(out if isinstance(out, str) else json.dumps(data))
 
@@ -459,3 +461,111 @@ def test_deleting_or_replacing_the_lock_file_does_not_let_a_second_trainer_in(ro
     assert s.total_steps == len(read_journal(j).records) > 0
     with open_for_training(root, "s") as again:   # and the folder lock died with its holder
         assert again.total_steps == s.total_steps
+
+
+def test_a_complete_last_line_that_fails_its_crc_is_damage_not_a_torn_write(root, cli):
+    """A newline is the last byte a write puts down: a whole line that fails its CRC was committed and
+    then damaged (on a drone, that move was flown), so it is never dropped as 'not committed'."""
+    j = _journal_past_snapshot(root)
+    lines = _lines(j)
+    lines[-1] = lines[-1].replace(b'"r":-1.0', b'"r":-7.0')
+    j.write_bytes(b"".join(lines))
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=rf"line {len(lines)} fails its checksum"):
+            opener(root, "s")
+    assert j.read_bytes() == b"".join(lines)          # the trainer did not truncate it away
+    assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1, contains=f"line {len(lines)}")
+
+
+def _trained_with_snapshot(root, episodes=2):
+    make_session(root)
+    train_here(root, episodes=episodes)           # the final checkpoint covers the whole journal
+    st = json.loads((root / "s" / "state.json").read_text())
+    return root / "s" / "journal.jsonl", st
+
+
+def test_journal_cut_at_a_line_end_before_the_snapshot_offset_is_damage(root, cli):
+    j, st = _trained_with_snapshot(root)
+    lines = _lines(j)
+    j.write_bytes(b"".join(lines[:-1]))            # one committed line gone, cleanly at a line boundary
+    with pytest.raises(SessionCorrupt, match="shorter .* truncated"):
+        open_session(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="journal.jsonl")
+
+
+def test_journal_whose_line_at_the_snapshot_offset_is_another_is_damage(root, cli):
+    j, st = _trained_with_snapshot(root)
+    lines = _lines(j)
+    # drop the last committed line and put a valid line of the same length in its place: the journal has
+    # the size the snapshot covers and every line checks, so only the line at the snapshot's offset can tell
+    from uavq_cli.storage import encode_record
+
+    gone = lines.pop()
+    pad = encode_record({"t": "x", "p": ""})
+    pad = encode_record({"t": "x", "p": "a" * (len(gone) - len(pad))})
+    assert len(pad) == len(gone)
+    j.write_bytes(b"".join(lines) + pad)
+    assert j.stat().st_size == st["journal_offset"]
+    with pytest.raises(SessionCorrupt, match="is not the one state.json covers"):
+        open_session(root, "s")
+    j.write_bytes(b"".join(lines) + b"x" * len(pad))               # the offset falls mid-line
+    with pytest.raises(SessionCorrupt, match="do not end in a complete journal line"):
+        open_session(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="journal.jsonl")
+
+
+@pytest.mark.parametrize("edit", ["total_steps", "episode steps", "ep_return", "rng"])
+def test_plausible_edits_to_state_json_are_refused(root, cli, edit):
+    make_session(root)
+    train_here(root, episodes=2, max_steps=40)
+    p = root / "s" / "state.json"
+    d = json.loads(p.read_text())
+    if edit == "total_steps":
+        d["total_steps"] += 1
+    elif edit == "episode steps":
+        d["episodes"][0]["steps"] -= 1
+    elif edit == "ep_return":
+        d["ep_return"] = -1.0
+    else:
+        d["rng"][0] += 1
+    p.write_text(json.dumps(d, indent=2, sort_keys=True))
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=r"state\.json: fails its checksum"):
+            opener(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="state.json: fails its checksum")
+
+
+def test_a_flipped_byte_in_the_q_table_is_refused(root, cli):
+    make_session(root)
+    train_here(root, episodes=1)
+    st = json.loads((root / "s" / "state.json").read_text())
+    p = root / "s" / st["q_file"]
+    q = np.load(p)
+    assert q[0, 0, 0] != 0
+    raw = bytearray(p.read_bytes())
+    raw[-5 * 5 * 4 * 8 + 7] ^= 0x80                      # the sign bit of Q((1,1), North): still a valid .npy
+    p.write_bytes(bytes(raw))
+    assert np.load(p)[0, 0, 0] == -q[0, 0, 0]
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=rf"{st['q_file']}: fails its checksum"):
+            opener(root, "s")
+    for cmd in (["status", "s"], ["show-q", "s"], ["train-episode", "s", "--quiet"]):
+        assert_one_line_error(cli(*cmd), code=1, contains=f"{st['q_file']}: fails its checksum")
+
+
+def test_a_session_from_before_checksums_loads_trains_and_then_records_them(root):
+    make_session(root, name="ref", learning={"seed": 5})
+    ref, _ = train_here(root, "ref", episodes=3)
+    make_session(root, learning={"seed": 5})
+    train_here(root, episodes=1)
+    p = root / "s" / "state.json"
+    d = json.loads(p.read_text())
+    for key in ("state_sha256", "q_sha256", "journal_last_crc32"):   # what an older uavq wrote
+        d.pop(key)
+    p.write_text(json.dumps(d, indent=2, sort_keys=True))
+    assert load(root).total_steps == d["total_steps"]
+    after, _ = train_here(root, episodes=2)
+    assert_same_state(after, ref)
+    assert (root / "s" / "journal.jsonl").read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
+    d = json.loads(p.read_text())
+    assert {"state_sha256", "q_sha256", "journal_last_crc32"} <= set(d)

@@ -101,7 +101,7 @@ def test_journal_append_reopens_at_the_end(tmp_path):
     assert [r["i"] for r in read_journal(p).records] == [0, 1, 9]
 
 
-@pytest.mark.parametrize("tail", [b"0123abcd {\"t\":\"st", b"garbage", b"7", b"deadbeef {\"i\":1}\n",
+@pytest.mark.parametrize("tail", [b"0123abcd {\"t\":\"st", b"garbage", b"7", b"deadbeef {\"i\":1}",
                                   b"\x00\x00\x00\x00"])
 def test_torn_last_line_is_reported_not_fatal(tmp_path, tail):
     p = _journal(tmp_path, 3)
@@ -154,3 +154,25 @@ def test_read_json_names_the_file_for_bytes_that_are_not_utf8(tmp_path):
     p.write_bytes(b'{"a": "\xff"}')
     with pytest.raises(SessionCorrupt, match=r"config\.json: not UTF-8 text \(byte 0xff at offset 7\)"):
         read_json(p)
+
+
+@pytest.mark.parametrize("tail", [b"deadbeef {\"i\":1}\n", b"garbage\n", b"\n"])
+def test_a_complete_last_line_that_fails_is_damage_not_torn(tmp_path, tail):
+    p = _journal(tmp_path, 3)
+    with open(p, "ab") as fh:
+        fh.write(tail)
+    with pytest.raises(SessionCorrupt, match="line 4 fails its checksum"):
+        read_journal(p)
+
+
+def test_line_before_an_offset(tmp_path):
+    from uavq_cli.storage import line_before, line_crc
+
+    p = _journal(tmp_path, 3)
+    lines = p.read_bytes().splitlines(keepends=True)
+    assert line_before(p, 0) == b""
+    assert line_before(p, len(lines[0])) == lines[0]
+    assert line_before(p, p.stat().st_size) == lines[2]
+    assert line_before(p, p.stat().st_size, chunk=7) == lines[2]          # a line longer than a chunk
+    assert line_crc(lines[2]) == lines[2][:8].decode()
+    assert line_crc(line_before(p, p.stat().st_size - 3)) is None         # not a line end

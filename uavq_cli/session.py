@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import io
+import json
 import os
 import re
 import shutil
@@ -32,8 +34,8 @@ from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
 from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
 from .grid import Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
-from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, read_journal,
-                      read_json, truncate_torn_tail)
+from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, line_before,
+                      line_crc, read_journal, read_json, truncate_torn_tail)
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.json"
@@ -62,12 +64,16 @@ class Snapshot:
     total_steps: int
     total_flight_s: float
     config_sha256: Optional[str] = None
+    q_sha256: Optional[str] = None            # of the q_file's bytes; None in sessions from before uavq 0.x
+    journal_last_crc32: Optional[str] = None  # CRC field of the journal line ending at journal_offset
     format: str = "uavq-state"
     schema_version: int = SCHEMA_VERSION
 
     def to_json(self) -> dict:
+        """The state.json object, sealed with ``state_sha256`` over all its other fields."""
         d = asdict(self)
         d["rng"], d["cell"] = list(self.rng), list(self.cell)
+        d["state_sha256"] = state_digest(d)
         return d
 
     @classmethod
@@ -91,6 +97,7 @@ class Snapshot:
 
         if data.get("format") != "uavq-state":
             raise bad("not a uavq state file (format is not 'uavq-state')")
+
         if data.get("schema_version") != SCHEMA_VERSION:
             raise bad(f"schema_version {data.get('schema_version')!r} is not one this uavq reads ({SCHEMA_VERSION})")
         num = (int, float)
@@ -108,13 +115,28 @@ class Snapshot:
                     and isinstance(e["ret"], num) and isinstance(e["flight_time_s"], num)
                     and isinstance(e["greedy_optimal"], bool)):
                 raise bad(f"episodes[{i}] has a value of the wrong type")
+        sealed = data.get("state_sha256")  # after the field checks: a wrong type is the more useful message
+        if sealed is not None and sealed != state_digest(data):
+            raise bad("fails its checksum (state_sha256): the file was altered or damaged")
         return cls(generation=get("generation", int, True), q_file=get("q_file", str),
                    journal_offset=get("journal_offset", int, True), journal_records=get("journal_records", int, True),
                    rng=pair("rng", int), episode=get("episode", int, True), k=get("k", int, True),
                    cell=pair("cell", int), ep_return=float(get("ep_return", num)),
                    ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle, episodes=episodes,
                    total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)),
-                   config_sha256=data.get("config_sha256") if isinstance(data.get("config_sha256"), str) else None)
+                   config_sha256=_str_or_none(data, "config_sha256"), q_sha256=_str_or_none(data, "q_sha256"),
+                   journal_last_crc32=_str_or_none(data, "journal_last_crc32"))
+
+
+def state_digest(data: dict) -> str:
+    """SHA-256 of a state.json object's canonical JSON, every field but ``state_sha256`` itself."""
+    body = {k: v for k, v in data.items() if k != "state_sha256"}
+    return sha256_hex(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode())
+
+
+def _str_or_none(data: dict, key: str) -> Optional[str]:
+    v = data.get(key)
+    return v if isinstance(v, str) else None
 
 
 _EPISODE_KEYS = {"episode", "steps", "ret", "flight_time_s", "greedy_optimal"}
@@ -127,6 +149,28 @@ def _pair_of(obj: dict, key: str, types, bad, prefix: str = "") -> tuple:
     if not isinstance(v, list) or len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, types) for x in v):
         raise bad(f"field '{prefix}{key}' should be a pair of numbers, found {v!r:.40}")
     return tuple(v)
+
+
+def check_journal_covers(jpath: Path, snap: Snapshot) -> None:
+    """The journal holds the lines ``snap`` covers: at least ``journal_offset`` bytes, ending there in a
+    complete line, the one whose CRC the snapshot recorded (when it did). Reads one line, not the file."""
+    try:
+        size = jpath.stat().st_size
+    except FileNotFoundError:
+        raise SessionCorrupt(f"{jpath}: missing (the journal is part of every session)") from None
+    off = snap.journal_offset
+    if off > size:
+        raise SessionCorrupt(f"{jpath}: shorter ({size} bytes) than the snapshot says it was ({off} bytes): "
+                             f"the journal was truncated")
+    if off == 0:
+        return
+    crc = line_crc(line_before(jpath, off))
+    if crc is None:
+        raise SessionCorrupt(f"{jpath}: the {off} bytes state.json covers do not end in a complete journal line: "
+                             f"the journal was altered or replaced")
+    if snap.journal_last_crc32 is not None and crc != snap.journal_last_crc32:
+        raise SessionCorrupt(f"{jpath}: the line ending at byte {off} is not the one state.json covers "
+                             f"(CRC {crc}, recorded {snap.journal_last_crc32}): the journal was altered or replaced")
 
 
 class _HeldInterrupt:
@@ -355,11 +399,19 @@ class Session:
             snap = self._read_snapshot(first if attempt == 0 else self._read_snapshot_file())
             q_path = self.path / snap.q_file
             try:
-                q = np.load(q_path, allow_pickle=False)
+                raw = q_path.read_bytes()
             except FileNotFoundError:
                 if not self.writable and attempt < 2:
                     continue  # a trainer replaced the snapshot between our two reads: read again
                 raise SessionCorrupt(f"{q_path}: missing (state.json names it as the Q-table)") from None
+            except OSError as exc:
+                raise SessionCorrupt(f"{q_path}: cannot be read ({exc.strerror})") from None
+            # a Q-table file is written once under a new name and never changed: a mismatch is damage
+            if snap.q_sha256 is not None and sha256_hex(raw) != snap.q_sha256:
+                raise SessionCorrupt(f"{q_path}: fails its checksum (state.json's q_sha256): the Q-table was "
+                                     f"altered or damaged")
+            try:
+                q = np.load(io.BytesIO(raw), allow_pickle=False)
             except (ValueError, OSError, EOFError) as exc:
                 raise SessionCorrupt(f"{q_path}: not a readable .npy Q-table ({exc})") from None
             break
@@ -382,6 +434,7 @@ class Session:
         self.snapshot_records = snap.journal_records
         self.journal_records = snap.journal_records
         jpath = self.path / JOURNAL_FILE
+        check_journal_covers(jpath, snap)
         tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1)
         for i, rec in enumerate(tail.records):
             self._apply(rec, tail.first_line_no + i)
@@ -496,8 +549,8 @@ class Session:
             return
         gen = self.generation + 1
         q_file = f"q-{gen:06d}.npy"
-        atomic_write_npy(self.path / q_file, self.q)
-        atomic_write_json(self.path / STATE_FILE, self._snapshot(gen, q_file).to_json())
+        q_sha = atomic_write_npy(self.path / q_file, self.q)
+        atomic_write_json(self.path / STATE_FILE, self._snapshot(gen, q_file, q_sha).to_json())
         old = self.path / f"q-{self.generation:06d}.npy"
         self.generation = gen
         self.snapshot_records = self.journal_records
@@ -507,9 +560,11 @@ class Session:
             except FileNotFoundError:
                 pass
 
-    def _snapshot(self, gen: int, q_file: str) -> Snapshot:
-        return Snapshot(generation=gen, q_file=q_file, journal_offset=self.journal_offset,
-                        journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
+    def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
+        # one line read back from the journal (not the file): the next load checks it is still there
+        last = line_crc(line_before(self.path / JOURNAL_FILE, self.journal_offset)) if self.journal_offset else None
+        return Snapshot(q_sha256=q_sha256, journal_last_crc32=last, generation=gen, q_file=q_file,
+                        journal_offset=self.journal_offset, journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
                         k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
                         vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
                         total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)
@@ -580,12 +635,12 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
         config_sha = sha256_hex((tmp / CONFIG_FILE).read_bytes())
         g = config.grid
         q_file = "q-000000.npy"
-        atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
+        q_sha = atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
         (tmp / JOURNAL_FILE).touch()
         rng = np.random.default_rng(config.learning.seed)
         snap = Snapshot(generation=0, q_file=q_file, journal_offset=0, journal_records=0, rng=rng_state(rng),
                         episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
-                        episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha)
+                        episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha, q_sha256=q_sha)
         atomic_write_json(tmp / STATE_FILE, snap.to_json())
         fsync_dir(tmp)
         if final.exists():

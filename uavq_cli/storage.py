@@ -51,14 +51,18 @@ def atomic_write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
 
 
-def atomic_write_npy(path: Path, array) -> None:
+def atomic_write_npy(path: Path, array) -> str:
+    """Write ``array`` as .npy atomically; returns the SHA-256 (hex) of the bytes written."""
+    import hashlib
     import io
 
     import numpy as np
 
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
-    atomic_write_bytes(path, buf.getvalue())
+    data = buf.getbuffer()
+    atomic_write_bytes(path, data)
+    return hashlib.sha256(data).hexdigest()
 
 
 def read_json(path: Path, what: str | None = None) -> dict:
@@ -146,8 +150,9 @@ def _parse_line(line: bytes) -> dict | None:
 
 
 def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> JournalTail:
-    """Read records from byte ``offset`` on. A bad line that is the last one is a torn tail (a crash
-    mid-append): returned in ``torn``. A bad line with good lines after it is corruption: SessionCorrupt."""
+    """Read records from byte ``offset`` on. A last line without its newline is a torn tail (a crash
+    mid-append: the newline is the last byte a write puts down, so a cut write never ends in one):
+    returned in ``torn``. Any complete line that fails its check is damage: SessionCorrupt."""
     try:
         size = path.stat().st_size
     except FileNotFoundError:
@@ -169,16 +174,40 @@ def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> Journal
             torn = data[pos:]
             break
         rec = _parse_line(data[pos:nl])
-        if rec is None:
-            if nl + 1 >= end:
-                torn = data[pos:nl + 1]
-                break
+        if rec is None:  # complete (newline-terminated), so it was written whole: damage, never a torn write
             raise SessionCorrupt(f"{path}: line {line_no} fails its checksum or is not a record "
                                  f"(the file was altered or damaged)")
         records.append(rec)
         pos = nl + 1
         line_no += 1
     return JournalTail(records, offset + pos, first_line_no, torn)
+
+
+def line_before(path: Path, offset: int, chunk: int = 8192) -> bytes:
+    """The journal line that ends at byte ``offset`` (with its newline), or b"" at offset 0. Reads
+    backwards from ``offset``, so it costs one line, not the file. A byte before ``offset`` that is not a
+    newline (``offset`` is not a line end) gives the partial bytes, which then fail any check."""
+    if offset <= 0:
+        return b""
+    with open(path, "rb") as fh:
+        tail = b""
+        pos = offset
+        while pos > 0:
+            start = max(0, pos - chunk)
+            fh.seek(start)
+            tail = fh.read(pos - start) + tail
+            pos = start
+            nl = tail.rfind(b"\n", 0, len(tail) - 1)
+            if nl >= 0:
+                return tail[nl + 1:]
+        return tail
+
+
+def line_crc(line: bytes) -> str | None:
+    """The CRC field (8 hex digits) of a complete, self-checking journal line, or None."""
+    if not line.endswith(b"\n") or _parse_line(line[:-1]) is None:
+        return None
+    return line[:8].decode("ascii")
 
 
 def iter_journal(path: Path) -> Iterator[dict]:
