@@ -275,25 +275,36 @@ class SessionLock:
         self.path = directory / LOCK_FILE
         self.fd = self.dir_fd = -1
         self.pid_error: OSError | None = None
+        # no try statement nested in this one: CPython 3.11 leaves an inner ``try:`` line outside the outer
+        # handler, and tests/test_crash.py delivers a Ctrl-C at every line
         try:
             self.dir_fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
             self._flock(self.dir_fd, name)
-            try:
-                self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            except OSError as exc:
-                from .errors import StorageError
-
-                raise StorageError(self.path, "opening the lock file", exc,
-                                   "nothing was written; the session is as the last run left it") from None
+            self.fd = self._open_file()
             self._flock(self.fd, name)
-            try:
-                os.ftruncate(self.fd, 0)
-                os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
-            except OSError as exc:  # disk full, say: the caller reports it once it knows what is committed
-                self.pid_error = exc
+            self.pid_error = self._write_pid()
         except BaseException:  # a refusal, or a Ctrl-C landing here: never leave an fd (and lock) open
             self.release()
             raise
+
+    def _open_file(self) -> int:
+        try:
+            return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            from .errors import StorageError
+
+            raise StorageError(self.path, "opening the lock file", exc,
+                               "nothing was written; the session is as the last run left it") from None
+
+    def _write_pid(self) -> OSError | None:
+        """Put the holder's pid in ``lock`` for the refusal message; a disk error is returned, for the
+        caller to report once it knows what is committed."""
+        try:
+            os.ftruncate(self.fd, 0)
+            os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError as exc:
+            return exc
+        return None
 
     def _flock(self, fd: int, name: str) -> None:
         try:
@@ -421,18 +432,7 @@ class Session:
                                  f"({g.width}, {g.height}, 4) float64")
         if not np.all(np.isfinite(q)):
             raise SessionCorrupt(f"{q_path}: Q-table holds NaN or infinite values")
-        self.q = np.array(q)  # writable copy
-        self.generation = snap.generation
-        self.config_sha256 = snap.config_sha256
-        self.rng = _rng_from(snap.rng)
-        self.rng_committed = tuple(snap.rng)
-        self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
-        self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
-        self.vehicle = snap.vehicle
-        self.episodes = snap.episodes
-        self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
-        self.snapshot_records = snap.journal_records
-        self.journal_records = snap.journal_records
+        self._restore(snap, q)
         jpath = self.path / JOURNAL_FILE
         check_journal_covers(jpath, snap)
         tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1)
@@ -447,6 +447,35 @@ class Session:
             else:
                 self.warnings.append(f"{jpath}: ends in an incomplete line (a trainer is writing, or crashed); "
                                      f"ignored")
+
+    def _restore(self, snap: Snapshot, q: np.ndarray) -> None:
+        """Set the in-memory state to what ``snap`` and its Q-table hold (the journal not yet replayed)."""
+        self.q = np.array(q)  # writable copy
+        self.generation = snap.generation
+        self.config_sha256 = snap.config_sha256
+        self.rng = _rng_from(snap.rng)
+        self.rng_committed = tuple(snap.rng)
+        self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
+        self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
+        self.vehicle = snap.vehicle
+        self.episodes = snap.episodes
+        self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
+        self.snapshot_records = snap.journal_records
+        self.journal_records = snap.journal_records
+        self.journal_offset = snap.journal_offset
+
+    @classmethod
+    def fresh(cls, directory: Path, name: str, config, config_sha256: Optional[str]) -> "Session":
+        """The session as ``init`` created it (Q₀ = 0, the seeded generator), built from ``config`` alone,
+        no file read and no lock taken: the start from which uavq_cli.integrity replays the whole journal
+        (check compares the snapshot against it; rebuild writes it, under the lock, as the new snapshot)."""
+        self = cls.__new__(cls)
+        self.path, self.name, self.writable = directory, name, False
+        self.warnings, self.lock, self._dirty, self.journal, self._dist = [], None, False, None, None
+        self.view, self._config = ConfigView(config.model_dump(mode="json")), config
+        self.grid = _grid_of(self.view)
+        self._restore(*initial_snapshot(config, config_sha256))
+        return self
 
     def _remove_leftovers(self) -> None:
         """Under the lock: temp files of a writer killed mid-snapshot, and Q-tables no snapshot names."""
@@ -614,6 +643,16 @@ def open_for_training(root: Path, name: str) -> Session:
     return Session(session_dir(root, name), name, writable=True)
 
 
+def initial_snapshot(config, config_sha256: Optional[str]) -> tuple[Snapshot, np.ndarray]:
+    """Generation 0 of a session and its Q-table Q₀ = 0: what ``init`` writes (q_sha256 not yet known)."""
+    g = config.grid
+    rng = np.random.default_rng(config.learning.seed)
+    snap = Snapshot(generation=0, q_file="q-000000.npy", journal_offset=0, journal_records=0, rng=rng_state(rng),
+                    episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
+                    episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha256)
+    return snap, new_q_table(g.width, g.height)
+
+
 def create_session(root: Path, name: str, config, force: bool = False) -> Path:
     """Create ``root/name`` with Q₀ = 0 and a fresh generator seeded from the config; atomic as a whole."""
     root = Path(root)
@@ -637,10 +676,8 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
         q_file = "q-000000.npy"
         q_sha = atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
         (tmp / JOURNAL_FILE).touch()
-        rng = np.random.default_rng(config.learning.seed)
-        snap = Snapshot(generation=0, q_file=q_file, journal_offset=0, journal_records=0, rng=rng_state(rng),
-                        episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
-                        episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha, q_sha256=q_sha)
+        snap, _ = initial_snapshot(config, config_sha)
+        snap.q_sha256 = q_sha
         atomic_write_json(tmp / STATE_FILE, snap.to_json())
         fsync_dir(tmp)
         if final.exists():
