@@ -116,3 +116,24 @@ def train_here(root: Path, name: str = "s", episodes: int = 1, max_steps: int | 
         return state_of(s), result
     finally:
         s.close()
+
+
+def write_q_table(root: Path, name: str, q) -> None:
+    """Replace a session's Q-table by hand, recording its checksum as a snapshot would (a test's shortcut
+    to a given policy; a table changed any other way is refused as damaged)."""
+    import hashlib
+    import io
+    import json
+
+    import numpy as np
+
+    from uavq_cli.session import state_digest
+
+    state = root / name / "state.json"
+    st = json.loads(state.read_text())
+    buf = io.BytesIO()
+    np.save(buf, q, allow_pickle=False)
+    (root / name / st["q_file"]).write_bytes(buf.getvalue())
+    st["q_sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
+    st["state_sha256"] = state_digest(st)
+    state.write_text(json.dumps(st, indent=2, sort_keys=True))

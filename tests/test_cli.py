@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, load
+from conftest import assert_one_line_error, load, write_q_table
 
 from uavq_cli.grid import ACTION_NAMES
 
@@ -203,7 +203,7 @@ def test_fly_policy_refuses_a_looping_policy(cli, root):
     q = np.zeros((5, 5, 4))
     q[0, 0, 3] = 1.0  # (1,1): East
     q[1, 0, 1] = 1.0  # (2,1): West, back again
-    np.save(root / "s" / "q-000000.npy", q)
+    write_q_table(root, "s", q)
     line = assert_one_line_error(cli("fly-policy", "s"), code=None, contains="loops (… 1,1 → 2,1 → 1,1)")
     assert "train more episodes" in line
     assert (root / "s" / "journal.jsonl").read_bytes() == b""
@@ -373,6 +373,7 @@ def test_a_session_from_before_the_epsilon_schedule_still_reads_and_trains(cli, 
     cfg_path.write_text(json.dumps(cfg))
     state = json.loads(state_path.read_text())
     state["config_sha256"] = hashlib.sha256(cfg_path.read_bytes()).hexdigest()  # as init would have written it
+    state.pop("state_sha256")  # nor did that uavq seal state.json
     state_path.write_text(json.dumps(state))
     d = json.loads(cli("status", "old", "--json").stdout)  # the fast read path (matching SHA-256)
     assert (d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"]) == (1.0, 0.0, 0.5)

@@ -261,6 +261,8 @@ def test_bad_q_table(root, cli, case):
     train_here(root, episodes=1)
     q_file = json.loads((root / "s" / "state.json").read_text())["q_file"]
     p = root / "s" / q_file
+    if case in ("wrong shape", "nan", "pickled"):  # the checks behind the checksum, as for an older session
+        _mangle_state(root, lambda d: d.pop("q_sha256") and None)
     if case == "missing":
         p.unlink()
     elif case == "garbled":
@@ -279,6 +281,9 @@ def test_bad_q_table(root, cli, case):
         with pytest.raises(SessionCorrupt) as info:
             opener(root, "s")
         assert q_file in str(info.value) and "\n" not in str(info.value)
+        why = {"wrong shape": "shape", "nan": "NaN", "pickled": "not a readable", "garbled": "checksum",
+               "truncated": "checksum"}.get(case, case)
+        assert why in str(info.value)
     assert_one_line_error(cli("show-q", "s"), code=1, contains=q_file)
 
 

@@ -186,7 +186,24 @@ def _n(count: int, noun: str) -> str:
 def _open_read(name: str, sessions_dir: Optional[Path]):
     from .session import open_session
 
-    return open_session(sessions_root(sessions_dir), name)
+    return _pointing_at_recovery(name, lambda: open_session(sessions_root(sessions_dir), name))
+
+
+def _open_train(name: str, sessions_dir: Optional[Path]):
+    from .session import open_for_training
+
+    return _pointing_at_recovery(name, lambda: open_for_training(sessions_root(sessions_dir), name))
+
+
+def _pointing_at_recovery(name: str, opener):
+    """``opener()``; a damaged session's one line also says how to see all of the damage and recover."""
+    from .cli_integrity import recovery_hint
+    from .errors import SessionCorrupt
+
+    try:
+        return opener()
+    except SessionCorrupt as exc:
+        raise SessionCorrupt(f"{exc} — {recovery_hint(name)}") from None
 
 
 def status_data(s) -> dict:
@@ -413,13 +430,12 @@ def train_episode(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Fly and learn: one episode to the goal (or N), saved after every step; resumes mid-episode."""
-    from .session import open_for_training
     from .training import TrainingInterrupted, converged_for, train
 
     if episodes is None:
         episodes = 1000 if until_converged else 1
     stop_when = converged_for(patience) if until_converged else None
-    s = open_for_training(sessions_root(sessions_dir), name)
+    s = _open_train(name, sessions_dir)
     try:
         be = _backend_for(s, backend, connect, sim_speed)
         live_ok = console.is_terminal and not quiet and not json_out
@@ -519,10 +535,9 @@ def fly_policy_cmd(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
-    from .session import open_for_training
     from .training import TrainingInterrupted, fly_policy
 
-    s = open_for_training(sessions_root(sessions_dir), name)  # the lock: never fly while another trains
+    s = _open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
         start = cell_option(frm, "--from") or s.grid.start
         be = _backend_for(s, backend, connect, sim_speed)
@@ -576,7 +591,7 @@ def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = Session
 
 def _register_optional() -> None:
     """Commands from other modules (plots and analysis; the drone's preflight) register themselves."""
-    for mod in ("cli_analysis", "cli_drone"):
+    for mod in ("cli_analysis", "cli_drone", "cli_integrity"):
         try:
             module = __import__(f"{__package__}.{mod}", fromlist=["register"])
         except ModuleNotFoundError as exc:
