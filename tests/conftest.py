@@ -137,3 +137,74 @@ def write_q_table(root: Path, name: str, q) -> None:
     st["q_sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
     st["state_sha256"] = state_digest(st)
     state.write_text(json.dumps(st, indent=2, sort_keys=True))
+
+
+def _mount(*args: str) -> bool:
+    import subprocess
+
+    try:
+        return subprocess.run(["mount", *args], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def _umount(path: Path) -> None:
+    import subprocess
+
+    subprocess.run(["umount", "-l", str(path)], capture_output=True, timeout=10)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 512 KiB file system (tmpfs) to fill up: ENOSPC as a full disk gives it. Needs root (CI runs
+    as root); skipped where mounting is not allowed."""
+    mnt = tmp_path / "small-disk"
+    mnt.mkdir()
+    if not _mount("-t", "tmpfs", "-o", "size=512k,mode=0755", "tmpfs", str(mnt)):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        yield mnt
+    finally:
+        _umount(mnt)
+
+
+@pytest.fixture
+def read_only_view(tmp_path):
+    """``view(src)``: ``src`` bind-mounted read-only (EROFS even for root). Skipped where mounting is not
+    allowed."""
+    mounted = []
+
+    def view(src: Path) -> Path:
+        dst = tmp_path / f"ro-{len(mounted)}"
+        dst.mkdir()
+        if not _mount("--bind", str(src), str(dst)):
+            pytest.skip("cannot bind-mount here (needs root)")
+        mounted.append(dst)
+        if not _mount("-o", "remount,bind,ro", str(dst)):
+            pytest.skip("cannot remount read-only here")
+        return dst
+
+    try:
+        yield view
+    finally:
+        for dst in reversed(mounted):
+            _umount(dst)
+
+
+def fill_disk(path: Path) -> Path:
+    """Write a file in ``path`` until its file system is full; returns it (delete it to free the space)."""
+    filler = path / "filler"
+    with open(filler, "wb", buffering=0) as fh:
+        chunk = b"\0" * 4096
+        while True:
+            try:
+                fh.write(chunk)
+            except OSError:
+                break
+        while True:  # and the last few bytes a page-sized write could not take
+            try:
+                if not fh.write(b"\0"):
+                    break
+            except OSError:
+                break
+    return filler

@@ -450,3 +450,9 @@ def test_markup_in_a_message_is_printed_as_typed(cli, root, tmp_path):
     odd = tmp_path / "[bold]x"
     r = cli("status", "ghost", "--sessions-dir", odd)
     assert "[bold]x" in assert_one_line_error(r, code=2)
+
+
+def test_history_out_into_a_missing_folder_names_that_file(cli, root):
+    cli("init", "h")
+    line = assert_one_line_error(cli("history", "h", "--out", "nope/h.csv"), code=1, contains="nope/h.csv")
+    assert "No such file or directory" in line and ".tmp-" not in line

@@ -1,6 +1,7 @@
 """session: create/load, every step journalled, snapshot + replay, torn tails, one-line corruption errors,
 the lock (in-process and against a real trainer subprocess killed with SIGKILL), table-size independence."""
 
+import errno
 import json
 import os
 import signal
@@ -574,3 +575,113 @@ def test_a_session_from_before_checksums_loads_trains_and_then_records_them(root
     assert (root / "s" / "journal.jsonl").read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
     d = json.loads(p.read_text())
     assert {"state_sha256", "q_sha256", "journal_last_crc32"} <= set(d)
+
+
+# -- disk errors: one line naming the file, the operation and what is committed ---------------------------
+def test_a_full_disk_mid_training_says_what_is_committed_and_resumes_exactly(small_disk, tmp_path, monkeypatch,
+                                                                            runner):
+    """A real full file system (a tiny tmpfs): the run stops with one line; freeing space and training
+    again ends byte-identical to a run that never hit the full disk."""
+    from conftest import fill_disk
+
+    from uavq_cli.cli import app
+    from uavq_cli.integrity import check_session
+
+    ref_root, root = tmp_path / "ref", small_disk / "sessions"
+    ref_root.mkdir(), root.mkdir()
+    monkeypatch.setenv("UAVQ_SESSIONS_DIR", str(root))
+    make_session(ref_root, learning={"seed": 3})
+    ref, _ = train_here(ref_root, episodes=6)
+    make_session(root, learning={"seed": 3})
+    train_here(root, episodes=1)
+    filler = fill_disk(small_disk)
+    r = runner.invoke(app, ["train-episode", "s", "-n", "5", "--quiet"])
+    line = assert_one_line_error(r, code=1, contains="No space left on device")
+    committed = load(root).total_steps
+    assert f"{committed} steps committed, the session is consistent" in line, line
+    assert "free space and run train-episode again" in line and ".tmp-" not in line
+    assert any(f"{root / 's' / f}:" in line for f in ("journal.jsonl", "state.json", "lock")) or \
+        "/q-0" in line, line
+    assert check_session(root, "s").sound                     # nothing half-written anywhere
+    filler.unlink()
+    s = load(root)
+    train_here(root, episodes=6 - len(s.episodes))
+    assert (root / "s" / "journal.jsonl").read_bytes() == (ref_root / "s" / "journal.jsonl").read_bytes()
+    assert_same_state(state_of(load(root)), ref)
+
+
+def test_init_on_a_full_disk_names_the_session_not_its_temp_folder(small_disk, cli):
+    from conftest import fill_disk
+
+    fill_disk(small_disk)
+    r = cli("init", "big", "--grid", "40x40", "--sessions-dir", small_disk)
+    line = assert_one_line_error(r, code=1, contains=f"{small_disk / 'big'}: creating the session failed")
+    assert "No space left on device" in line and "nothing was created" in line and ".new-" not in line
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]
+
+
+def test_a_read_only_file_system_refuses_training_in_one_line_and_still_reads(root, cli, read_only_view):
+    make_session(root)
+    train_here(root, episodes=1, max_steps=9)
+    ro = read_only_view(root)
+    line = assert_one_line_error(cli("train-episode", "s", "--quiet", "--sessions-dir", ro), code=1,
+                                 contains=f"{ro / 's' / 'lock'}: opening the lock file failed (Read-only file system)")
+    assert "the session is as the last run left it" in line and "make the file system writable" in line
+    assert cli("status", "s", "--sessions-dir", ro).exit_code == 0         # reading needs no writes
+    assert cli("check", "s", "--sessions-dir", ro).exit_code == 0
+    assert_one_line_error(cli("init", "t", "--sessions-dir", ro), code=1, contains="Read-only file system")
+    assert load(root).total_steps == 9
+
+
+@pytest.mark.parametrize("call,err,words", [("fsync", errno.EIO, "syncing step 4 of episode 1 failed (Input/output error)"),
+                                            ("write", errno.EDQUOT, "appending step 4 of episode 1 failed (Disk quota exceeded)")])
+def test_a_journal_error_says_the_step_in_flight_was_not_committed(root, monkeypatch, call, err, words):
+    make_session(root, learning={"seed": 2})
+    ref, _ = train_here(root, "s", episodes=1, max_steps=4)
+    from uavq_cli import storage
+
+    real = getattr(os, call)
+
+    def failing(fd, *args):
+        if fd == journal_fd[0]:
+            raise OSError(err, os.strerror(err))
+        return real(fd, *args)
+
+    journal_fd = [-1]
+    real_init = storage.Journal.__init__
+
+    def init(self, path):
+        real_init(self, path)
+        journal_fd[0] = self.fd
+
+    monkeypatch.setattr(storage.Journal, "__init__", init)
+    monkeypatch.setattr(storage.os, call, failing)
+    from uavq_cli.errors import StorageError
+
+    with pytest.raises(StorageError) as info:
+        train_here(root, episodes=1)
+    msg = str(info.value)
+    assert msg.startswith(f"{root / 's' / 'journal.jsonl'}: {words}"), msg
+    assert "4 steps committed, the session is consistent" in msg and "flown but not committed" in msg
+    remedy = {errno.EIO: "check the disk", errno.EDQUOT: "free space or raise the quota"}[err]
+    assert f"{remedy} and run train-episode again" in msg
+    monkeypatch.undo()
+    s = load(root)
+    assert s.total_steps == 4 and s.warnings == []             # the refused line was taken back out
+
+
+def test_writing_the_pid_into_the_lock_on_a_full_disk_says_what_is_committed(root, monkeypatch, cli):
+    make_session(root)
+    train_here(root, episodes=1, max_steps=6)
+    from uavq_cli import session as session_mod
+
+    def pwrite(fd, data, offset):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(session_mod.os, "pwrite", pwrite)
+    line = assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1,
+                                 contains=f"{root / 's' / 'lock'}: writing the trainer's pid failed (No space left")
+    assert "6 steps committed, the session is consistent; free space and run train-episode again" in line
+    monkeypatch.undo()
+    with open_for_training(root, "s"):        # and the failed open kept no lock
+        pass

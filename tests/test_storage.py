@@ -176,3 +176,50 @@ def test_line_before_an_offset(tmp_path):
     assert line_before(p, p.stat().st_size, chunk=7) == lines[2]          # a line longer than a chunk
     assert line_crc(lines[2]) == lines[2][:8].decode()
     assert line_crc(line_before(p, p.stat().st_size - 3)) is None         # not a line end
+
+
+def test_a_failed_atomic_write_names_the_target_never_the_temp_file(tmp_path):
+    from uavq_cli.errors import StorageError
+
+    with pytest.raises(StorageError) as info:
+        atomic_write_bytes(tmp_path / "nope" / "h.csv", b"x")
+    msg = str(info.value)
+    assert msg.startswith(f"{tmp_path / 'nope' / 'h.csv'}: writing failed (No such file or directory)"), msg
+    assert ".tmp-" not in msg
+
+
+def test_a_failed_fsync_takes_the_line_back_out(tmp_path, monkeypatch):
+    import errno
+
+    from uavq_cli import storage
+    from uavq_cli.errors import StorageError
+
+    p = _journal(tmp_path, 3)
+    good = p.read_bytes()
+    j = Journal(p)
+
+    def fsync(fd):
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(storage.os, "fsync", fsync)
+    with pytest.raises(StorageError, match=r"journal\.jsonl: syncing a line failed \(Input/output error\)"):
+        j.append({"t": "step", "i": 3})
+    monkeypatch.undo()
+    j.close()
+    assert p.read_bytes() == good          # not known to be on disk, so not left in the journal
+
+
+def test_a_short_write_is_taken_back_and_reported_as_a_full_disk(tmp_path, monkeypatch):
+    from uavq_cli import storage
+    from uavq_cli.errors import StorageError
+
+    p = _journal(tmp_path, 2)
+    good = p.read_bytes()
+    j = Journal(p)
+    real = os.write
+    monkeypatch.setattr(storage.os, "write", lambda fd, data: real(fd, data[:10]))
+    with pytest.raises(StorageError, match="No space left on device: only 10 of"):
+        j.append({"t": "step", "i": 2})
+    monkeypatch.undo()
+    j.close()
+    assert p.read_bytes() == good

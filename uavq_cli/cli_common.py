@@ -120,6 +120,8 @@ def handle_errors(fn: Callable) -> Callable:
         except (OSError, ValueError) as exc:
             if DEBUG["on"]:
                 traceback.print_exc()
+            if isinstance(exc, OSError) and exc.filename and exc.strerror:  # "path: reason", not "[Errno 28] …"
+                raise fail(f"{exc.filename}: {exc.strerror}", 1) from None
             raise fail(str(exc), 1) from None
 
     return wrapper

@@ -67,7 +67,7 @@ class StorageError(UavqError):
     """
 
     REMEDY = {28: "free space", 122: "free space or raise the quota", 30: "make the file system writable",
-              5: "check the disk (it reported an I/O error)"}  # ENOSPC, EDQUOT, EROFS, EIO
+              5: "check the disk"}  # ENOSPC, EDQUOT, EROFS, EIO
 
     def __init__(self, path, operation: str, cause: OSError, committed: str = ""):
         self.path, self.operation, self.cause, self.committed = path, operation, cause, committed
@@ -77,7 +77,11 @@ class StorageError(UavqError):
     @property
     def remedy(self) -> str:
         """What to do about the cause, e.g. ``free space``."""
-        return self.REMEDY.get(getattr(self.cause, "errno", None), "fix the cause")
+        return self.remedy_for(self.cause)
+
+    @classmethod
+    def remedy_for(cls, cause: OSError) -> str:
+        return cls.REMEDY.get(getattr(cause, "errno", None), "fix the cause")
 
     def with_committed(self, committed: str) -> "StorageError":
         return StorageError(self.path, self.operation, self.cause, committed)

@@ -31,7 +31,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
-from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
+from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound, StorageError
 from .grid import Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, line_before,
@@ -291,10 +291,9 @@ class SessionLock:
         try:
             return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
-            from .errors import StorageError
-
             raise StorageError(self.path, "opening the lock file", exc,
-                               "nothing was written; the session is as the last run left it") from None
+                               f"nothing was written, the session is as the last run left it; "
+                               f"{StorageError.remedy_for(exc)} and try again") from None
 
     def _write_pid(self) -> OSError | None:
         """Put the holder's pid in ``lock`` for the refusal message; a disk error is returned, for the
@@ -389,10 +388,34 @@ class Session:
             if writable:
                 self._remove_leftovers()
             if writable:
-                self.journal = Journal(directory / JOURNAL_FILE)
+                if self.lock.pid_error is not None:  # before any move is flown: nothing could be journalled
+                    raise StorageError(self.lock.path, "writing the trainer's pid", self.lock.pid_error)
+                self.journal = self._open_journal()
+        except StorageError as exc:
+            self.close()
+            raise self._storage_failure(exc) if not exc.committed else exc from None
         except BaseException:
             self.close()
             raise
+
+    def _open_journal(self) -> Journal:
+        try:
+            return Journal(self.path / JOURNAL_FILE)
+        except OSError as exc:
+            raise StorageError(self.path / JOURNAL_FILE, "opening for appending", exc) from None
+
+    def _storage_failure(self, exc: StorageError, in_flight: Optional[dict] = None) -> StorageError:
+        """``exc`` completed with what is committed and what to do: the one line a disk error gives."""
+        if not hasattr(self, "total_steps"):  # failed before the session was loaded
+            return exc.with_committed(f"nothing was written, the session is as the last run left it; {exc.remedy} "
+                                      f"and run train-episode again")
+        lost = ""
+        if in_flight is not None:  # the journal refused the step: it was flown, but it is not committed
+            step = f"step {in_flight['k']} of episode {in_flight['episode']}"
+            exc = StorageError(exc.path, exc.operation.replace("a line", step), exc.cause)
+            lost = f" (the move of {step} was flown but not committed: it will be flown again)"
+        return exc.with_committed(f"{_plural(self.total_steps, 'step')} committed, the session is consistent{lost}; "
+                                  f"{exc.remedy} and run train-episode again")
 
     @property
     def config(self):
@@ -542,6 +565,15 @@ class Session:
 
     # -- writing ----------------------------------------------------------------------------------
     def commit_step(self, record: dict) -> None:
+        """Make one step durable (journal append + fsync), then apply it in memory (:meth:`_commit_step`).
+        A disk error is a StorageError saying what is committed: the journal takes a refused line back
+        out, and the session, marked dirty, writes no snapshot, so it stays exactly as it was."""
+        try:
+            self._commit_step(record)
+        except StorageError as exc:
+            raise self._storage_failure(exc, record if exc.path == self.path / JOURNAL_FILE else None) from None
+
+    def _commit_step(self, record: dict) -> None:
         """Make one step durable (journal append + fsync), then apply it in memory.
 
         SIGINT is held off (:class:`_HeldInterrupt`) for the few microseconds between the two, so Ctrl-C lands before the append
@@ -572,7 +604,14 @@ class Session:
         return self.journal_records - self.snapshot_records >= max(SNAPSHOT_EVERY, self.q.size // 64)
 
     def checkpoint(self) -> None:
-        """Write a snapshot of the committed state (atomic) and drop the previous Q-table file."""
+        """Write a snapshot of the committed state (atomic) and drop the previous Q-table file. A disk
+        error is a StorageError saying what is committed: the previous snapshot and the journal still are."""
+        try:
+            self._checkpoint()
+        except StorageError as exc:
+            raise self._storage_failure(exc) from None
+
+    def _checkpoint(self) -> None:
         assert self.writable
         if self._dirty or self.journal_records == self.snapshot_records:
             return
@@ -668,8 +707,8 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
     _remove_dead_inits(root, name)
     tmp = root / f".{name}.new-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
     try:
+        tmp.mkdir()
         atomic_write_json(tmp / CONFIG_FILE, config.model_dump(mode="json"))
         config_sha = sha256_hex((tmp / CONFIG_FILE).read_bytes())
         g = config.grid
@@ -689,14 +728,28 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
             shutil.rmtree(trash, ignore_errors=True)
         else:
             os.replace(tmp, final)
-        fsync_dir(root)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, (OSError, StorageError)):  # named as the session, never as init's temp folder
+            cause = exc.cause if isinstance(exc, StorageError) else exc
+            kept = "the existing session is unchanged" if old_lock else "nothing was created"
+            raise StorageError(final, "creating the session", cause,
+                               f"{kept}; {StorageError.remedy_for(cause)} and run init again") from None
         raise
     finally:
         if old_lock:
             old_lock.release()
+    try:
+        fsync_dir(root)
+    except OSError as exc:
+        raise StorageError(root, f"syncing the folder after creating {name}", exc,
+                           f"the session was created but may not survive a power cut; "
+                           f"{StorageError.remedy_for(exc)}") from None
     return final
+
+
+def _plural(count: int, noun: str) -> str:
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def _pid_alive(pid: int) -> bool:

@@ -11,6 +11,7 @@ mid-append leaves at most one torn last line, which :func:`read_journal` reports
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import zlib
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from .errors import SessionCorrupt
+from .errors import SessionCorrupt, StorageError
 
 
 def fsync_dir(path: Path) -> None:
@@ -30,21 +31,30 @@ def fsync_dir(path: Path) -> None:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Replace ``path`` with ``data`` atomically and durably."""
+    """Replace ``path`` with ``data`` atomically and durably. A disk error is a StorageError naming
+    ``path`` (never the temp file beside it, which is removed)."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    step = "writing"
     try:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
+            step = "syncing"
             os.fsync(fh.fileno())
+        step = "replacing"
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             tmp.unlink()
-        except FileNotFoundError:
+        except OSError:
             pass
+        if isinstance(exc, OSError):
+            raise StorageError(path, step, exc) from None
         raise
-    fsync_dir(path.parent)
+    try:
+        fsync_dir(path.parent)
+    except OSError as exc:
+        raise StorageError(path.parent, f"syncing the folder after replacing {path.name}", exc) from None
 
 
 def atomic_write_json(path: Path, obj) -> None:
@@ -115,15 +125,32 @@ class Journal:
         self.path = path
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
 
-    def append(self, record: dict) -> int:
-        """Append one record durably; returns the bytes written."""
+    def append(self, record: dict, what: str = "a line") -> int:
+        """Append one record durably; returns the bytes written. On a disk error (StorageError) the line
+        is taken back out, so the journal ends as it did before: never half a line, and never a line
+        whose fsync failed (it is not known to be on disk, so it is not committed)."""
         data = encode_record(record)
-        n = os.write(self.fd, data)
-        if n != len(data):  # a short write on a full disk: undo it, never leave half a line
-            os.ftruncate(self.fd, os.lseek(self.fd, 0, os.SEEK_END) - n)
-            raise OSError(f"{self.path}: short write ({n} of {len(data)} bytes): disk full?")
-        os.fsync(self.fd)
+        try:
+            n = os.write(self.fd, data)
+        except OSError as exc:  # nothing was written
+            raise StorageError(self.path, f"appending {what}", exc) from None
+        if n != len(data):  # a short write on a full disk
+            self._take_back(n)
+            raise StorageError(self.path, f"appending {what}",
+                               OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: only {n} of {len(data)} bytes "
+                                                             f"were written"))
+        try:
+            os.fsync(self.fd)
+        except OSError as exc:
+            self._take_back(n)
+            raise StorageError(self.path, f"syncing {what}", exc) from None
         return n
+
+    def _take_back(self, n: int) -> None:
+        try:
+            os.ftruncate(self.fd, os.lseek(self.fd, 0, os.SEEK_END) - n)
+        except OSError:
+            pass  # the reader's checks still refuse a damaged line; nothing better can be done here
 
     def close(self) -> None:
         if self.fd >= 0:
@@ -216,7 +243,10 @@ def iter_journal(path: Path) -> Iterator[dict]:
 
 
 def truncate_torn_tail(path: Path, good_end: int) -> None:
-    with open(path, "r+b") as fh:
-        fh.truncate(good_end)
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        with open(path, "r+b") as fh:
+            fh.truncate(good_end)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        raise StorageError(path, "removing a torn last line", exc) from None
