@@ -3,10 +3,14 @@ rebuild`` rewrites the snapshot from the journal so that show-q and status equal
 damage, and refuses when it would lose committed steps."""
 
 import json
+import os
+import signal
+import subprocess
+import time
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, load, make_session, train_here
+from conftest import assert_one_line_error, load, make_session, subprocess_env, train_here, uavq_argv
 
 from uavq_cli.errors import SessionLocked
 from uavq_cli.integrity import RebuildRefused, check_session, rebuild_session
@@ -200,3 +204,24 @@ def test_rebuild_of_a_sound_session_changes_nothing_but_the_generation(root, cli
 def test_check_and_rebuild_of_unknown_or_bad_names(root, cli):
     assert_one_line_error(cli("check", "ghost"), code=2, contains="no session 'ghost'")
     assert_one_line_error(cli("rebuild", "a b"), code=2, contains="not a session name")
+
+
+def test_check_beside_a_live_trainer_finds_nothing_wrong(root):
+    """check takes no lock: while a trainer appends and replaces snapshots under it, it sees a sound
+    session every time (at most a line being written, as a note)."""
+    make_session(root)
+    j = root / "s" / "journal.jsonl"
+    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (len(seen) < 5 or max(seen) < SNAPSHOT_EVERY):
+            report = check_session(root, "s")
+            assert report.sound, [f for f in report.findings if f.status == "damaged"]
+            seen.append(report.snapshot_records)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert len(set(seen)) >= 2 or max(seen) >= SNAPSHOT_EVERY, seen   # it did run past a snapshot
+    assert j.stat().st_size > 0

@@ -156,7 +156,15 @@ def check_session(root: Path, name: str) -> CheckReport:
         report.snapshot_records = snap.journal_records
     except SessionCorrupt as exc:
         report.add(STATE_FILE, DAMAGED, f"{exc} (uavq rebuild {name} rewrites it from the journal)")
+    for _ in range(2):  # a trainer replaced the snapshot between the two reads: read both again
+        if snap is None or (directory / snap.q_file).exists():
+            break
+        try:
+            snap = _read_snapshot(directory, grid)
+        except SessionCorrupt:
+            break
     if snap is not None:
+        report.snapshot_records = snap.journal_records
         try:
             q, recorded = _read_q(directory, snap, grid)
             report.add(snap.q_file, OK if recorded else NOTE,
