@@ -64,7 +64,7 @@ class Snapshot:
     total_steps: int
     total_flight_s: float
     config_sha256: Optional[str] = None
-    q_sha256: Optional[str] = None            # of the q_file's bytes; None in sessions from before uavq 0.x
+    q_sha256: Optional[str] = None            # of the q_file's bytes; None in sessions written before checksums
     journal_last_crc32: Optional[str] = None  # CRC field of the journal line ending at journal_offset
     format: str = "uavq-state"
     schema_version: int = SCHEMA_VERSION
