@@ -168,6 +168,10 @@ BAD_INIT = [
     (["--step-reward", "1e308", "--goal-reward", "1e308"], "reward"),
     (["--goal-reward", "1e10"], "--goal-reward"),
     (["--step-reward", "-1e10"], "--step-reward"),
+    (["--wind", "1e308,0"], "--wind"),           # a simulated position would overflow on the first tick
+    (["--gust", "1e308"], "--gust"),
+    (["--noise", "1e308"], "--noise"),
+    (["--backend", "mavlink", "--connect", "udpin:0.0.0.0:14550", "--origin", "1e308,0"], "--origin"),
 ]
 
 

@@ -99,17 +99,18 @@ class ControllerConfig(_Model):
 class SimConfig(_Model):
     tau_s: float = Field(DEFAULT_TAU_S, gt=0, le=60,
                          description="first-order lag of velocity behind the command, s")
-    wind_x_mps: float = Field(0.0, description="steady wind along x, m/s")
-    wind_y_mps: float = Field(0.0, description="steady wind along y, m/s")
-    gust_std_mps: float = Field(0.0, ge=0, description="std of random gusts added to the velocity, m/s")
-    noise_std_m: float = Field(0.0, ge=0, description="std of position measurement noise, m")
+    # bounded: 1e308 is finite, but the simulated position overflows to inf on the first tick
+    wind_x_mps: float = Field(0.0, ge=-100, le=100, description="steady wind along x, m/s, within ±100")
+    wind_y_mps: float = Field(0.0, ge=-100, le=100, description="steady wind along y, m/s, within ±100")
+    gust_std_mps: float = Field(0.0, ge=0, le=100, description="std of random gusts added to the velocity, m/s")
+    noise_std_m: float = Field(0.0, ge=0, le=100, description="std of position measurement noise, m")
     yaw_deg: float = Field(0.0, description="heading of the simulated body's forward axis from grid x, deg")
 
 
 class MavlinkConfig(_Model):
     connect: Optional[str] = Field(None, description="MAVLink URL, e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760")
-    origin_n_m: float = Field(0.0, description="local NED north of cell (1,1)'s centre, m")
-    origin_e_m: float = Field(0.0, description="local NED east of cell (1,1)'s centre, m")
+    origin_n_m: float = Field(0.0, ge=-1e6, le=1e6, description="local NED north of cell (1,1)'s centre, m")
+    origin_e_m: float = Field(0.0, ge=-1e6, le=1e6, description="local NED east of cell (1,1)'s centre, m")
     heading_deg: float = Field(90.0, ge=-360, le=360,
                                description="heading of the grid's x axis, degrees clockwise from north "
                                            "(90: grid x is east and the grid's North action flies north)")
