@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, load
+from conftest import assert_one_line_error, load, write_q_table
 
 from uavq_cli.grid import ACTION_NAMES
 
@@ -164,6 +164,14 @@ BAD_INIT = [
     (["--epsilon-decay", "1.01"], "--epsilon-decay"),
     (["--epsilon-min", "-0.1"], "--epsilon-min"),
     (["--epsilon", "0.1", "--epsilon-min", "0.2"], "--epsilon-min"),
+    # finite, but the first Q update (or an episode's return) would overflow to inf
+    (["--step-reward", "1e308", "--goal-reward", "1e308"], "reward"),
+    (["--goal-reward", "1e10"], "--goal-reward"),
+    (["--step-reward", "-1e10"], "--step-reward"),
+    (["--wind", "1e308,0"], "--wind"),           # a simulated position would overflow on the first tick
+    (["--gust", "1e308"], "--gust"),
+    (["--noise", "1e308"], "--noise"),
+    (["--backend", "mavlink", "--connect", "udpin:0.0.0.0:14550", "--origin", "1e308,0"], "--origin"),
 ]
 
 
@@ -199,7 +207,7 @@ def test_fly_policy_refuses_a_looping_policy(cli, root):
     q = np.zeros((5, 5, 4))
     q[0, 0, 3] = 1.0  # (1,1): East
     q[1, 0, 1] = 1.0  # (2,1): West, back again
-    np.save(root / "s" / "q-000000.npy", q)
+    write_q_table(root, "s", q)
     line = assert_one_line_error(cli("fly-policy", "s"), code=None, contains="loops (… 1,1 → 2,1 → 1,1)")
     assert "train more episodes" in line
     assert (root / "s" / "journal.jsonl").read_bytes() == b""
@@ -369,6 +377,7 @@ def test_a_session_from_before_the_epsilon_schedule_still_reads_and_trains(cli, 
     cfg_path.write_text(json.dumps(cfg))
     state = json.loads(state_path.read_text())
     state["config_sha256"] = hashlib.sha256(cfg_path.read_bytes()).hexdigest()  # as init would have written it
+    state.pop("state_sha256")  # nor did that uavq seal state.json
     state_path.write_text(json.dumps(state))
     d = json.loads(cli("status", "old", "--json").stdout)  # the fast read path (matching SHA-256)
     assert (d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"]) == (1.0, 0.0, 0.5)
@@ -420,3 +429,34 @@ def test_history_of_a_journal_with_a_torn_tail_warns_and_leaves_the_torn_record_
     assert r.exit_code == 0 and "warning: " in r.stderr and "journal.jsonl" in r.stderr, r.stderr
     assert len(list(csv_mod.DictReader(io_mod.StringIO(r.stdout)))) == 12
     assert j.read_bytes() == data  # a reader never writes
+
+
+BAD_NAMES = ["a b", "tab\there", "new\nline", "caf\u00e9", "a\x1b[31mred", "   ", "x" * 65, "c" * 300,
+             "a.b", ".hidden", "../x", "a/b", ""]
+
+
+@pytest.mark.parametrize("name", BAD_NAMES, ids=range(len(BAD_NAMES)))
+def test_names_outside_the_documented_alphabet_are_exit_2(cli, root, name):
+    line = assert_one_line_error(cli("init", name), code=2, contains="is not a session name")
+    assert "\x1b" not in line and ".new-" not in line and len(line) < 200
+    assert [p.name for p in root.iterdir()] == []         # nothing created, not even a temp folder
+    assert_one_line_error(cli("status", name), code=2, contains="is not a session name")
+
+
+def test_the_longest_allowed_name_works(cli, root):
+    name = "a-Z_9" + "x" * 59
+    assert len(name) == 64
+    assert cli("init", name).exit_code == 0
+    assert _json(cli("status", name, "--json"))["session"] == name
+
+
+def test_markup_in_a_message_is_printed_as_typed(cli, root, tmp_path):
+    odd = tmp_path / "[bold]x"
+    r = cli("status", "ghost", "--sessions-dir", odd)
+    assert "[bold]x" in assert_one_line_error(r, code=2)
+
+
+def test_history_out_into_a_missing_folder_names_that_file(cli, root):
+    cli("init", "h")
+    line = assert_one_line_error(cli("history", "h", "--out", "nope/h.csv"), code=1, contains="nope/h.csv")
+    assert "No such file or directory" in line and ".tmp-" not in line

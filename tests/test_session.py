@@ -1,6 +1,7 @@
 """session: create/load, every step journalled, snapshot + replay, torn tails, one-line corruption errors,
 the lock (in-process and against a real trainer subprocess killed with SIGKILL), table-size independence."""
 
+import errno
 import json
 import os
 import signal
@@ -119,7 +120,7 @@ def test_torn_half_line_is_the_step_in_flight(root):
     assert_same_state(after, full)
 
 
-@pytest.mark.parametrize("garbage", [b"garbage without newline", b"0badc0de {\"t\":\"step\"}\n", b"{\"t\""])
+@pytest.mark.parametrize("garbage", [b"garbage without newline", b"0badc0de {\"t\":\"step\"", b"{\"t\""])
 def test_torn_garbage_tail(root, garbage):
     make_session(root)
     mem, _ = train_here(root, episodes=1)
@@ -196,8 +197,10 @@ def test_valid_line_that_does_not_follow_on(root):
 
 
 def _mangle_state(root, fn):
+    """Hand-edit state.json as a session from before checksums (no state_sha256) would allow."""
     p = root / "s" / "state.json"
     data = json.loads(p.read_text())
+    data.pop("state_sha256")
     out = fn(data)
     p.write_text(out if isinstance(out, str) else json.dumps(data))
 
@@ -259,6 +262,8 @@ def test_bad_q_table(root, cli, case):
     train_here(root, episodes=1)
     q_file = json.loads((root / "s" / "state.json").read_text())["q_file"]
     p = root / "s" / q_file
+    if case in ("wrong shape", "nan", "pickled"):  # the checks behind the checksum, as for an older session
+        _mangle_state(root, lambda d: d.pop("q_sha256") and None)
     if case == "missing":
         p.unlink()
     elif case == "garbled":
@@ -277,6 +282,9 @@ def test_bad_q_table(root, cli, case):
         with pytest.raises(SessionCorrupt) as info:
             opener(root, "s")
         assert q_file in str(info.value) and "\n" not in str(info.value)
+        why = {"wrong shape": "shape", "nan": "NaN", "pickled": "not a readable", "garbled": "checksum",
+               "truncated": "checksum"}.get(case, case)
+        assert why in str(info.value)
     assert_one_line_error(cli("show-q", "s"), code=1, contains=q_file)
 
 
@@ -416,3 +424,265 @@ def test_temp_files_left_by_a_killed_writer_are_cleaned_by_the_next_trainer(root
     (d / f".state.json.tmp-{2**22 + 1}").write_text('{"half": ')
     train_here(root, episodes=1)
     assert sorted(p.name for p in d.iterdir() if p.name.startswith(".")) == []
+
+
+@pytest.mark.parametrize("file", ["config.json", "state.json"])
+def test_non_utf8_bytes_in_a_session_file_name_the_file(root, cli, file):
+    make_session(root)
+    p = root / "s" / file
+    p.write_bytes(p.read_bytes().replace(b'"', b'\xff"', 1))
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=rf"{file}: not UTF-8"):
+            opener(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains=f"{file}: not UTF-8")
+
+
+def test_deleting_or_replacing_the_lock_file_does_not_let_a_second_trainer_in(root, cli):
+    """The folder's flock decides, so ``rm sessions/s/lock`` under a live trainer changes nothing."""
+    make_session(root)
+    d, j = root / "s", root / "s" / "journal.jsonl"
+    proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert _wait_for(lambda: j.stat().st_size > 0), "trainer never started"
+        (d / "lock").unlink()
+        assert_one_line_error(cli("train-episode", "s", "--quiet", "--max-steps", "5"), code=None,
+                              contains="in use by another process")
+        second = subprocess.run(uavq_argv("train-episode", "s", "--quiet", "--max-steps", "5"),
+                                env=subprocess_env(root), capture_output=True, text=True, timeout=60)
+        assert second.returncode == 1 and "in use" in second.stderr, second.stderr
+        (d / "lock").write_text("")               # a fresh file at the path: still refused
+        with pytest.raises(SessionLocked):
+            open_for_training(root, "s")
+        assert_one_line_error(cli("init", "s", "--force"), code=None, contains="in use")
+        size = j.stat().st_size
+        assert _wait_for(lambda: j.stat().st_size > size), "the first trainer stopped"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    # one writer all along: every line checks and follows on (at most a torn tail from the SIGKILL)
+    s = load(root)
+    assert all("incomplete line" in w for w in s.warnings), s.warnings
+    from uavq_cli.storage import read_journal
+
+    assert s.total_steps == len(read_journal(j).records) > 0
+    with open_for_training(root, "s") as again:   # and the folder lock died with its holder
+        assert again.total_steps == s.total_steps
+
+
+def test_a_complete_last_line_that_fails_its_crc_is_damage_not_a_torn_write(root, cli):
+    """A newline is the last byte a write puts down: a whole line that fails its CRC was committed and
+    then damaged (on a drone, that move was flown), so it is never dropped as 'not committed'."""
+    j = _journal_past_snapshot(root)
+    lines = _lines(j)
+    lines[-1] = lines[-1].replace(b'"r":-1.0', b'"r":-7.0')
+    j.write_bytes(b"".join(lines))
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=rf"line {len(lines)} fails its checksum"):
+            opener(root, "s")
+    assert j.read_bytes() == b"".join(lines)          # the trainer did not truncate it away
+    assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1, contains=f"line {len(lines)}")
+
+
+def _trained_with_snapshot(root, episodes=2):
+    make_session(root)
+    train_here(root, episodes=episodes)           # the final checkpoint covers the whole journal
+    st = json.loads((root / "s" / "state.json").read_text())
+    return root / "s" / "journal.jsonl", st
+
+
+def test_journal_cut_at_a_line_end_before_the_snapshot_offset_is_damage(root, cli):
+    j, st = _trained_with_snapshot(root)
+    lines = _lines(j)
+    j.write_bytes(b"".join(lines[:-1]))            # one committed line gone, cleanly at a line boundary
+    with pytest.raises(SessionCorrupt, match="shorter .* truncated"):
+        open_session(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="journal.jsonl")
+
+
+def test_journal_whose_line_at_the_snapshot_offset_is_another_is_damage(root, cli):
+    j, st = _trained_with_snapshot(root)
+    lines = _lines(j)
+    # drop the last committed line and put a valid line of the same length in its place: the journal has
+    # the size the snapshot covers and every line checks, so only the line at the snapshot's offset can tell
+    from uavq_cli.storage import encode_record
+
+    gone = lines.pop()
+    pad = encode_record({"t": "x", "p": ""})
+    pad = encode_record({"t": "x", "p": "a" * (len(gone) - len(pad))})
+    assert len(pad) == len(gone)
+    j.write_bytes(b"".join(lines) + pad)
+    assert j.stat().st_size == st["journal_offset"]
+    with pytest.raises(SessionCorrupt, match="is not the one state.json covers"):
+        open_session(root, "s")
+    j.write_bytes(b"".join(lines) + b"x" * len(pad))               # the offset falls mid-line
+    with pytest.raises(SessionCorrupt, match="do not end in a complete journal line"):
+        open_session(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="journal.jsonl")
+
+
+@pytest.mark.parametrize("edit", ["total_steps", "episode steps", "ep_return", "rng"])
+def test_plausible_edits_to_state_json_are_refused(root, cli, edit):
+    make_session(root)
+    train_here(root, episodes=2, max_steps=40)
+    p = root / "s" / "state.json"
+    d = json.loads(p.read_text())
+    if edit == "total_steps":
+        d["total_steps"] += 1
+    elif edit == "episode steps":
+        d["episodes"][0]["steps"] -= 1
+    elif edit == "ep_return":
+        d["ep_return"] = -1.0
+    else:
+        d["rng"][0] += 1
+    p.write_text(json.dumps(d, indent=2, sort_keys=True))
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=r"state\.json: fails its checksum"):
+            opener(root, "s")
+    assert_one_line_error(cli("status", "s"), code=1, contains="state.json: fails its checksum")
+
+
+def test_a_flipped_byte_in_the_q_table_is_refused(root, cli):
+    make_session(root)
+    train_here(root, episodes=1)
+    st = json.loads((root / "s" / "state.json").read_text())
+    p = root / "s" / st["q_file"]
+    q = np.load(p)
+    assert q[0, 0, 0] != 0
+    raw = bytearray(p.read_bytes())
+    raw[-5 * 5 * 4 * 8 + 7] ^= 0x80                      # the sign bit of Q((1,1), North): still a valid .npy
+    p.write_bytes(bytes(raw))
+    assert np.load(p)[0, 0, 0] == -q[0, 0, 0]
+    for opener in (open_session, open_for_training):
+        with pytest.raises(SessionCorrupt, match=rf"{st['q_file']}: fails its checksum"):
+            opener(root, "s")
+    for cmd in (["status", "s"], ["show-q", "s"], ["train-episode", "s", "--quiet"]):
+        assert_one_line_error(cli(*cmd), code=1, contains=f"{st['q_file']}: fails its checksum")
+
+
+def test_a_session_from_before_checksums_loads_trains_and_then_records_them(root):
+    make_session(root, name="ref", learning={"seed": 5})
+    ref, _ = train_here(root, "ref", episodes=3)
+    make_session(root, learning={"seed": 5})
+    train_here(root, episodes=1)
+    p = root / "s" / "state.json"
+    d = json.loads(p.read_text())
+    for key in ("state_sha256", "q_sha256", "journal_last_crc32"):   # what an older uavq wrote
+        d.pop(key)
+    p.write_text(json.dumps(d, indent=2, sort_keys=True))
+    assert load(root).total_steps == d["total_steps"]
+    after, _ = train_here(root, episodes=2)
+    assert_same_state(after, ref)
+    assert (root / "s" / "journal.jsonl").read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
+    d = json.loads(p.read_text())
+    assert {"state_sha256", "q_sha256", "journal_last_crc32"} <= set(d)
+
+
+# -- disk errors: one line naming the file, the operation and what is committed ---------------------------
+def test_a_full_disk_mid_training_says_what_is_committed_and_resumes_exactly(small_disk, tmp_path, monkeypatch,
+                                                                            runner):
+    """A real full file system (a tiny tmpfs): the run stops with one line; freeing space and training
+    again ends byte-identical to a run that never hit the full disk."""
+    from conftest import fill_disk
+
+    from uavq_cli.cli import app
+    from uavq_cli.integrity import check_session
+
+    ref_root, root = tmp_path / "ref", small_disk / "sessions"
+    ref_root.mkdir(), root.mkdir()
+    monkeypatch.setenv("UAVQ_SESSIONS_DIR", str(root))
+    make_session(ref_root, learning={"seed": 3})
+    ref, _ = train_here(ref_root, episodes=6)
+    make_session(root, learning={"seed": 3})
+    train_here(root, episodes=1)
+    filler = fill_disk(small_disk)
+    r = runner.invoke(app, ["train-episode", "s", "-n", "5", "--quiet"])
+    line = assert_one_line_error(r, code=1, contains="No space left on device")
+    committed = load(root).total_steps
+    assert f"{committed} steps committed, the session is consistent" in line, line
+    assert "free space and run train-episode again" in line and ".tmp-" not in line
+    assert any(f"{root / 's' / f}:" in line for f in ("journal.jsonl", "state.json", "lock")) or \
+        "/q-0" in line, line
+    assert check_session(root, "s").sound                     # nothing half-written anywhere
+    filler.unlink()
+    s = load(root)
+    train_here(root, episodes=6 - len(s.episodes))
+    assert (root / "s" / "journal.jsonl").read_bytes() == (ref_root / "s" / "journal.jsonl").read_bytes()
+    assert_same_state(state_of(load(root)), ref)
+
+
+def test_init_on_a_full_disk_names_the_session_not_its_temp_folder(small_disk, cli):
+    from conftest import fill_disk
+
+    fill_disk(small_disk)
+    r = cli("init", "big", "--grid", "40x40", "--sessions-dir", small_disk)
+    line = assert_one_line_error(r, code=1, contains=f"{small_disk / 'big'}: creating the session failed")
+    assert "No space left on device" in line and "nothing was created" in line and ".new-" not in line
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]
+
+
+def test_a_read_only_file_system_refuses_training_in_one_line_and_still_reads(root, cli, read_only_view):
+    make_session(root)
+    train_here(root, episodes=1, max_steps=9)
+    ro = read_only_view(root)
+    line = assert_one_line_error(cli("train-episode", "s", "--quiet", "--sessions-dir", ro), code=1,
+                                 contains=f"{ro / 's' / 'lock'}: opening the lock file failed (Read-only file system)")
+    assert "the session is as the last run left it" in line and "make the file system writable" in line
+    assert cli("status", "s", "--sessions-dir", ro).exit_code == 0         # reading needs no writes
+    assert cli("check", "s", "--sessions-dir", ro).exit_code == 0
+    assert_one_line_error(cli("init", "t", "--sessions-dir", ro), code=1, contains="Read-only file system")
+    assert load(root).total_steps == 9
+
+
+@pytest.mark.parametrize("call,err,words", [("fsync", errno.EIO, "syncing step 4 of episode 1 failed (Input/output error)"),
+                                            ("write", errno.EDQUOT, "appending step 4 of episode 1 failed (Disk quota exceeded)")])
+def test_a_journal_error_says_the_step_in_flight_was_not_committed(root, monkeypatch, call, err, words):
+    make_session(root, learning={"seed": 2})
+    ref, _ = train_here(root, "s", episodes=1, max_steps=4)
+    from uavq_cli import storage
+
+    real = getattr(os, call)
+
+    def failing(fd, *args):
+        if fd == journal_fd[0]:
+            raise OSError(err, os.strerror(err))
+        return real(fd, *args)
+
+    journal_fd = [-1]
+    real_init = storage.Journal.__init__
+
+    def init(self, path):
+        real_init(self, path)
+        journal_fd[0] = self.fd
+
+    monkeypatch.setattr(storage.Journal, "__init__", init)
+    monkeypatch.setattr(storage.os, call, failing)
+    from uavq_cli.errors import StorageError
+
+    with pytest.raises(StorageError) as info:
+        train_here(root, episodes=1)
+    msg = str(info.value)
+    assert msg.startswith(f"{root / 's' / 'journal.jsonl'}: {words}"), msg
+    assert "4 steps committed, the session is consistent" in msg and "flown but not committed" in msg
+    remedy = {errno.EIO: "check the disk", errno.EDQUOT: "free space or raise the quota"}[err]
+    assert f"{remedy} and run train-episode again" in msg
+    monkeypatch.undo()
+    s = load(root)
+    assert s.total_steps == 4 and s.warnings == []             # the refused line was taken back out
+
+
+def test_writing_the_pid_into_the_lock_on_a_full_disk_says_what_is_committed(root, monkeypatch, cli):
+    make_session(root)
+    train_here(root, episodes=1, max_steps=6)
+    from uavq_cli import session as session_mod
+
+    def pwrite(fd, data, offset):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(session_mod.os, "pwrite", pwrite)
+    line = assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1,
+                                 contains=f"{root / 's' / 'lock'}: writing the trainer's pid failed (No space left")
+    assert "6 steps committed, the session is consistent; free space and run train-episode again" in line
+    monkeypatch.undo()
+    with open_for_training(root, "s"):        # and the failed open kept no lock
+        pass

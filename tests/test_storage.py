@@ -101,7 +101,7 @@ def test_journal_append_reopens_at_the_end(tmp_path):
     assert [r["i"] for r in read_journal(p).records] == [0, 1, 9]
 
 
-@pytest.mark.parametrize("tail", [b"0123abcd {\"t\":\"st", b"garbage", b"7", b"deadbeef {\"i\":1}\n",
+@pytest.mark.parametrize("tail", [b"0123abcd {\"t\":\"st", b"garbage", b"7", b"deadbeef {\"i\":1}",
                                   b"\x00\x00\x00\x00"])
 def test_torn_last_line_is_reported_not_fatal(tmp_path, tail):
     p = _journal(tmp_path, 3)
@@ -147,3 +147,79 @@ def test_read_json_errors_are_one_line(tmp_path, content, why):
         read_json(p)
     msg = str(info.value)
     assert why in msg and str(p) in msg and "\n" not in msg
+
+
+def test_read_json_names_the_file_for_bytes_that_are_not_utf8(tmp_path):
+    p = tmp_path / "config.json"
+    p.write_bytes(b'{"a": "\xff"}')
+    with pytest.raises(SessionCorrupt, match=r"config\.json: not UTF-8 text \(byte 0xff at offset 7\)"):
+        read_json(p)
+
+
+@pytest.mark.parametrize("tail", [b"deadbeef {\"i\":1}\n", b"garbage\n", b"\n"])
+def test_a_complete_last_line_that_fails_is_damage_not_torn(tmp_path, tail):
+    p = _journal(tmp_path, 3)
+    with open(p, "ab") as fh:
+        fh.write(tail)
+    with pytest.raises(SessionCorrupt, match="line 4 fails its checksum"):
+        read_journal(p)
+
+
+def test_line_before_an_offset(tmp_path):
+    from uavq_cli.storage import line_before, line_crc
+
+    p = _journal(tmp_path, 3)
+    lines = p.read_bytes().splitlines(keepends=True)
+    assert line_before(p, 0) == b""
+    assert line_before(p, len(lines[0])) == lines[0]
+    assert line_before(p, p.stat().st_size) == lines[2]
+    assert line_before(p, p.stat().st_size, chunk=7) == lines[2]          # a line longer than a chunk
+    assert line_crc(lines[2]) == lines[2][:8].decode()
+    assert line_crc(line_before(p, p.stat().st_size - 3)) is None         # not a line end
+
+
+def test_a_failed_atomic_write_names_the_target_never_the_temp_file(tmp_path):
+    from uavq_cli.errors import StorageError
+
+    with pytest.raises(StorageError) as info:
+        atomic_write_bytes(tmp_path / "nope" / "h.csv", b"x")
+    msg = str(info.value)
+    assert msg.startswith(f"{tmp_path / 'nope' / 'h.csv'}: writing failed (No such file or directory)"), msg
+    assert ".tmp-" not in msg
+
+
+def test_a_failed_fsync_takes_the_line_back_out(tmp_path, monkeypatch):
+    import errno
+
+    from uavq_cli import storage
+    from uavq_cli.errors import StorageError
+
+    p = _journal(tmp_path, 3)
+    good = p.read_bytes()
+    j = Journal(p)
+
+    def fsync(fd):
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(storage.os, "fsync", fsync)
+    with pytest.raises(StorageError, match=r"journal\.jsonl: syncing a line failed \(Input/output error\)"):
+        j.append({"t": "step", "i": 3})
+    monkeypatch.undo()
+    j.close()
+    assert p.read_bytes() == good          # not known to be on disk, so not left in the journal
+
+
+def test_a_short_write_is_taken_back_and_reported_as_a_full_disk(tmp_path, monkeypatch):
+    from uavq_cli import storage
+    from uavq_cli.errors import StorageError
+
+    p = _journal(tmp_path, 2)
+    good = p.read_bytes()
+    j = Journal(p)
+    real = os.write
+    monkeypatch.setattr(storage.os, "write", lambda fd, data: real(fd, data[:10]))
+    with pytest.raises(StorageError, match="No space left on device: only 10 of"):
+        j.append({"t": "step", "i": 2})
+    monkeypatch.undo()
+    j.close()
+    assert p.read_bytes() == good

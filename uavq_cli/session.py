@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import io
+import json
 import os
+import re
 import shutil
 import signal
 import threading
@@ -28,11 +31,11 @@ from typing import Iterator, Optional
 import numpy as np
 
 from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
-from .errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
+from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound, StorageError
 from .grid import Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
-from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, read_journal,
-                      read_json, truncate_torn_tail)
+from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, line_before,
+                      line_crc, read_journal, read_json, truncate_torn_tail)
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.json"
@@ -61,12 +64,16 @@ class Snapshot:
     total_steps: int
     total_flight_s: float
     config_sha256: Optional[str] = None
+    q_sha256: Optional[str] = None            # of the q_file's bytes; None in sessions written before checksums
+    journal_last_crc32: Optional[str] = None  # CRC field of the journal line ending at journal_offset
     format: str = "uavq-state"
     schema_version: int = SCHEMA_VERSION
 
     def to_json(self) -> dict:
+        """The state.json object, sealed with ``state_sha256`` over all its other fields."""
         d = asdict(self)
         d["rng"], d["cell"] = list(self.rng), list(self.cell)
+        d["state_sha256"] = state_digest(d)
         return d
 
     @classmethod
@@ -90,6 +97,7 @@ class Snapshot:
 
         if data.get("format") != "uavq-state":
             raise bad("not a uavq state file (format is not 'uavq-state')")
+
         if data.get("schema_version") != SCHEMA_VERSION:
             raise bad(f"schema_version {data.get('schema_version')!r} is not one this uavq reads ({SCHEMA_VERSION})")
         num = (int, float)
@@ -107,13 +115,28 @@ class Snapshot:
                     and isinstance(e["ret"], num) and isinstance(e["flight_time_s"], num)
                     and isinstance(e["greedy_optimal"], bool)):
                 raise bad(f"episodes[{i}] has a value of the wrong type")
+        sealed = data.get("state_sha256")  # after the field checks: a wrong type is the more useful message
+        if sealed is not None and sealed != state_digest(data):
+            raise bad("fails its checksum (state_sha256): the file was altered or damaged")
         return cls(generation=get("generation", int, True), q_file=get("q_file", str),
                    journal_offset=get("journal_offset", int, True), journal_records=get("journal_records", int, True),
                    rng=pair("rng", int), episode=get("episode", int, True), k=get("k", int, True),
                    cell=pair("cell", int), ep_return=float(get("ep_return", num)),
                    ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle, episodes=episodes,
                    total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)),
-                   config_sha256=data.get("config_sha256") if isinstance(data.get("config_sha256"), str) else None)
+                   config_sha256=_str_or_none(data, "config_sha256"), q_sha256=_str_or_none(data, "q_sha256"),
+                   journal_last_crc32=_str_or_none(data, "journal_last_crc32"))
+
+
+def state_digest(data: dict) -> str:
+    """SHA-256 of a state.json object's canonical JSON, every field but ``state_sha256`` itself."""
+    body = {k: v for k, v in data.items() if k != "state_sha256"}
+    return sha256_hex(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode())
+
+
+def _str_or_none(data: dict, key: str) -> Optional[str]:
+    v = data.get(key)
+    return v if isinstance(v, str) else None
 
 
 _EPISODE_KEYS = {"episode", "steps", "ret", "flight_time_s", "greedy_optimal"}
@@ -126,6 +149,28 @@ def _pair_of(obj: dict, key: str, types, bad, prefix: str = "") -> tuple:
     if not isinstance(v, list) or len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, types) for x in v):
         raise bad(f"field '{prefix}{key}' should be a pair of numbers, found {v!r:.40}")
     return tuple(v)
+
+
+def check_journal_covers(jpath: Path, snap: Snapshot) -> None:
+    """The journal holds the lines ``snap`` covers: at least ``journal_offset`` bytes, ending there in a
+    complete line, the one whose CRC the snapshot recorded (when it did). Reads one line, not the file."""
+    try:
+        size = jpath.stat().st_size
+    except FileNotFoundError:
+        raise SessionCorrupt(f"{jpath}: missing (the journal is part of every session)") from None
+    off = snap.journal_offset
+    if off > size:
+        raise SessionCorrupt(f"{jpath}: shorter ({size} bytes) than the snapshot says it was ({off} bytes): "
+                             f"the journal was truncated")
+    if off == 0:
+        return
+    crc = line_crc(line_before(jpath, off))
+    if crc is None:
+        raise SessionCorrupt(f"{jpath}: the {off} bytes state.json covers do not end in a complete journal line: "
+                             f"the journal was altered or replaced")
+    if snap.journal_last_crc32 is not None and crc != snap.journal_last_crc32:
+        raise SessionCorrupt(f"{jpath}: the line ending at byte {off} is not the one state.json covers "
+                             f"(CRC {crc}, recorded {snap.journal_last_crc32}): the journal was altered or replaced")
 
 
 class _HeldInterrupt:
@@ -182,9 +227,19 @@ def traj_rows(columns) -> list[list[int]]:
     return [list(r) for r in zip(columns["t_ms"], columns["x_mm"], columns["y_mm"])]
 
 
+NAME_MAX_CHARS = 64  # leaves room under the file system's 255 for init's ``.NAME.new-PID`` folder
+_NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
+
+
 def validate_name(name: str) -> str:
-    if not name or name in (".", "..") or "/" in name or "\\" in name or name.startswith("."):
-        raise SessionNotFound(f"{name!r} is not a session name: use letters, digits, '-' or '_'")
+    """``name`` if it is a session name: 1 to 64 ASCII letters, digits, '-' or '_' (InvalidName otherwise).
+    The message shows the name escaped and shortened, so a name holding a terminal escape never reaches
+    the terminal as one."""
+    if not _NAME_RE.fullmatch(name) or len(name) > NAME_MAX_CHARS:
+        shown = repr(name[:40]) + ("…" if len(name) > 40 else "")
+        why = (f"longer than {NAME_MAX_CHARS} characters ({len(name)})" if _NAME_RE.fullmatch(name)
+               else "use only ASCII letters, digits, '-' or '_'")
+        raise InvalidName(f"{shown} is not a session name: {why}")
     return name
 
 
@@ -207,29 +262,63 @@ def rng_state(rng: np.random.Generator) -> tuple[int, int]:
 
 
 class SessionLock:
-    """An exclusive flock on ``lock``: released by the kernel when its holder dies, however it dies."""
+    """Exclusive flocks on the session folder itself and on ``lock``: released by the kernel when their
+    holder dies, however it dies.
+
+    The folder's lock is the one that decides: a path can be deleted or replaced under a running trainer
+    (``rm sessions/s/lock``), letting a second one lock a fresh file, but the folder cannot be swapped
+    while it holds the session's files, and a second trainer locks the same folder inode. ``lock`` is
+    flock'd too (older uavq versions lock only that) and holds the holder's pid for the refusal message.
+    """
 
     def __init__(self, directory: Path, name: str):
         self.path = directory / LOCK_FILE
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        self.fd = self.dir_fd = -1
+        self.pid_error: OSError | None = None
+        # no try statement nested in this one: CPython 3.11 leaves an inner ``try:`` line outside the outer
+        # handler, and tests/test_crash.py delivers a Ctrl-C at every line
         try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self.dir_fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+            self._flock(self.dir_fd, name)
+            self.fd = self._open_file()
+            self._flock(self.fd, name)
+            self.pid_error = self._write_pid()
+        except BaseException:  # a refusal, or a Ctrl-C landing here: never leave an fd (and lock) open
+            self.release()
+            raise
+
+    def _open_file(self) -> int:
+        try:
+            return os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise StorageError(self.path, "opening the lock file", exc,
+                               f"nothing was written, the session is as the last run left it; "
+                               f"{StorageError.remedy_for(exc)} and try again") from None
+
+    def _write_pid(self) -> OSError | None:
+        """Put the holder's pid in ``lock`` for the refusal message; a disk error is returned, for the
+        caller to report once it knows what is committed."""
+        try:
             os.ftruncate(self.fd, 0)
             os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
-        except BaseException as exc:  # a refusal, or a Ctrl-C landing here: never leave the fd (and lock) open
-            fd, self.fd = self.fd, -1
-            busy = isinstance(exc, OSError) and exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK)
+        except OSError as exc:
+            return exc
+        return None
+
+    def _flock(self, fd: int, name: str) -> None:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise
             holder = ""
-            if busy:
-                try:
-                    holder = os.pread(fd, 64, 0).decode().strip()
-                except OSError:
-                    pass
-            os.close(fd)
-            if busy:
-                who = f"process {holder}" if holder else "another process"
-                raise SessionLocked(f"session '{name}' is in use by {who}: one trainer at a time") from None
-            raise
+            try:
+                with open(self.path, "rb") as fh:
+                    holder = fh.read(64).decode("ascii", "replace").strip()
+            except OSError:
+                pass
+            who = f"process {holder}" if holder.isdigit() else "another process"
+            raise SessionLocked(f"session '{name}' is in use by {who}: one trainer at a time") from None
 
     def release(self) -> None:
         if self.fd >= 0:
@@ -239,6 +328,9 @@ class SessionLock:
                 pass
             os.close(self.fd)  # closing drops the flock
             self.fd = -1
+        if self.dir_fd >= 0:
+            os.close(self.dir_fd)
+            self.dir_fd = -1
 
 
 def read_config_file(directory: Path) -> tuple[bytes, dict]:
@@ -296,10 +388,34 @@ class Session:
             if writable:
                 self._remove_leftovers()
             if writable:
-                self.journal = Journal(directory / JOURNAL_FILE)
+                if self.lock.pid_error is not None:  # before any move is flown: nothing could be journalled
+                    raise StorageError(self.lock.path, "writing the trainer's pid", self.lock.pid_error)
+                self.journal = self._open_journal()
+        except StorageError as exc:
+            self.close()
+            raise self._storage_failure(exc) if not exc.committed else exc from None
         except BaseException:
             self.close()
             raise
+
+    def _open_journal(self) -> Journal:
+        try:
+            return Journal(self.path / JOURNAL_FILE)
+        except OSError as exc:
+            raise StorageError(self.path / JOURNAL_FILE, "opening for appending", exc) from None
+
+    def _storage_failure(self, exc: StorageError, in_flight: Optional[dict] = None) -> StorageError:
+        """``exc`` completed with what is committed and what to do: the one line a disk error gives."""
+        if not hasattr(self, "total_steps"):  # failed before the session was loaded
+            return exc.with_committed(f"nothing was written, the session is as the last run left it; {exc.remedy} "
+                                      f"and run train-episode again")
+        lost = ""
+        if in_flight is not None:  # the journal refused the step: it was flown, but it is not committed
+            step = f"step {in_flight['k']} of episode {in_flight['episode']}"
+            exc = StorageError(exc.path, exc.operation.replace("a line", step), exc.cause)
+            lost = f" (the move of {step} was flown but not committed: it will be flown again)"
+        return exc.with_committed(f"{_plural(self.total_steps, 'step')} committed, the session is consistent{lost}; "
+                                  f"{exc.remedy} and run train-episode again")
 
     @property
     def config(self):
@@ -317,11 +433,19 @@ class Session:
             snap = self._read_snapshot(first if attempt == 0 else self._read_snapshot_file())
             q_path = self.path / snap.q_file
             try:
-                q = np.load(q_path, allow_pickle=False)
+                raw = q_path.read_bytes()
             except FileNotFoundError:
                 if not self.writable and attempt < 2:
                     continue  # a trainer replaced the snapshot between our two reads: read again
                 raise SessionCorrupt(f"{q_path}: missing (state.json names it as the Q-table)") from None
+            except OSError as exc:
+                raise SessionCorrupt(f"{q_path}: cannot be read ({exc.strerror})") from None
+            # a Q-table file is written once under a new name and never changed: a mismatch is damage
+            if snap.q_sha256 is not None and sha256_hex(raw) != snap.q_sha256:
+                raise SessionCorrupt(f"{q_path}: fails its checksum (state.json's q_sha256): the Q-table was "
+                                     f"altered or damaged")
+            try:
+                q = np.load(io.BytesIO(raw), allow_pickle=False)
             except (ValueError, OSError, EOFError) as exc:
                 raise SessionCorrupt(f"{q_path}: not a readable .npy Q-table ({exc})") from None
             break
@@ -331,19 +455,9 @@ class Session:
                                  f"({g.width}, {g.height}, 4) float64")
         if not np.all(np.isfinite(q)):
             raise SessionCorrupt(f"{q_path}: Q-table holds NaN or infinite values")
-        self.q = np.array(q)  # writable copy
-        self.generation = snap.generation
-        self.config_sha256 = snap.config_sha256
-        self.rng = _rng_from(snap.rng)
-        self.rng_committed = tuple(snap.rng)
-        self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
-        self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
-        self.vehicle = snap.vehicle
-        self.episodes = snap.episodes
-        self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
-        self.snapshot_records = snap.journal_records
-        self.journal_records = snap.journal_records
+        self._restore(snap, q)
         jpath = self.path / JOURNAL_FILE
+        check_journal_covers(jpath, snap)
         tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1)
         for i, rec in enumerate(tail.records):
             self._apply(rec, tail.first_line_no + i)
@@ -356,6 +470,35 @@ class Session:
             else:
                 self.warnings.append(f"{jpath}: ends in an incomplete line (a trainer is writing, or crashed); "
                                      f"ignored")
+
+    def _restore(self, snap: Snapshot, q: np.ndarray) -> None:
+        """Set the in-memory state to what ``snap`` and its Q-table hold (the journal not yet replayed)."""
+        self.q = np.array(q)  # writable copy
+        self.generation = snap.generation
+        self.config_sha256 = snap.config_sha256
+        self.rng = _rng_from(snap.rng)
+        self.rng_committed = tuple(snap.rng)
+        self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
+        self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
+        self.vehicle = snap.vehicle
+        self.episodes = snap.episodes
+        self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
+        self.snapshot_records = snap.journal_records
+        self.journal_records = snap.journal_records
+        self.journal_offset = snap.journal_offset
+
+    @classmethod
+    def fresh(cls, directory: Path, name: str, config, config_sha256: Optional[str]) -> "Session":
+        """The session as ``init`` created it (Q₀ = 0, the seeded generator), built from ``config`` alone,
+        no file read and no lock taken: the start from which uavq_cli.integrity replays the whole journal
+        (check compares the snapshot against it; rebuild writes it, under the lock, as the new snapshot)."""
+        self = cls.__new__(cls)
+        self.path, self.name, self.writable = directory, name, False
+        self.warnings, self.lock, self._dirty, self.journal, self._dist = [], None, False, None, None
+        self.view, self._config = ConfigView(config.model_dump(mode="json")), config
+        self.grid = _grid_of(self.view)
+        self._restore(*initial_snapshot(config, config_sha256))
+        return self
 
     def _remove_leftovers(self) -> None:
         """Under the lock: temp files of a writer killed mid-snapshot, and Q-tables no snapshot names."""
@@ -422,6 +565,15 @@ class Session:
 
     # -- writing ----------------------------------------------------------------------------------
     def commit_step(self, record: dict) -> None:
+        """Make one step durable (journal append + fsync), then apply it in memory (:meth:`_commit_step`).
+        A disk error is a StorageError saying what is committed: the journal takes a refused line back
+        out, and the session, marked dirty, writes no snapshot, so it stays exactly as it was."""
+        try:
+            self._commit_step(record)
+        except StorageError as exc:
+            raise self._storage_failure(exc, record if exc.path == self.path / JOURNAL_FILE else None) from None
+
+    def _commit_step(self, record: dict) -> None:
         """Make one step durable (journal append + fsync), then apply it in memory.
 
         SIGINT is held off (:class:`_HeldInterrupt`) for the few microseconds between the two, so Ctrl-C lands before the append
@@ -452,14 +604,21 @@ class Session:
         return self.journal_records - self.snapshot_records >= max(SNAPSHOT_EVERY, self.q.size // 64)
 
     def checkpoint(self) -> None:
-        """Write a snapshot of the committed state (atomic) and drop the previous Q-table file."""
+        """Write a snapshot of the committed state (atomic) and drop the previous Q-table file. A disk
+        error is a StorageError saying what is committed: the previous snapshot and the journal still are."""
+        try:
+            self._checkpoint()
+        except StorageError as exc:
+            raise self._storage_failure(exc) from None
+
+    def _checkpoint(self) -> None:
         assert self.writable
         if self._dirty or self.journal_records == self.snapshot_records:
             return
         gen = self.generation + 1
         q_file = f"q-{gen:06d}.npy"
-        atomic_write_npy(self.path / q_file, self.q)
-        atomic_write_json(self.path / STATE_FILE, self._snapshot(gen, q_file).to_json())
+        q_sha = atomic_write_npy(self.path / q_file, self.q)
+        atomic_write_json(self.path / STATE_FILE, self._snapshot(gen, q_file, q_sha).to_json())
         old = self.path / f"q-{self.generation:06d}.npy"
         self.generation = gen
         self.snapshot_records = self.journal_records
@@ -469,9 +628,11 @@ class Session:
             except FileNotFoundError:
                 pass
 
-    def _snapshot(self, gen: int, q_file: str) -> Snapshot:
-        return Snapshot(generation=gen, q_file=q_file, journal_offset=self.journal_offset,
-                        journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
+    def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
+        # one line read back from the journal (not the file): the next load checks it is still there
+        last = line_crc(line_before(self.path / JOURNAL_FILE, self.journal_offset)) if self.journal_offset else None
+        return Snapshot(q_sha256=q_sha256, journal_last_crc32=last, generation=gen, q_file=q_file,
+                        journal_offset=self.journal_offset, journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
                         k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
                         vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
                         total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)
@@ -521,6 +682,16 @@ def open_for_training(root: Path, name: str) -> Session:
     return Session(session_dir(root, name), name, writable=True)
 
 
+def initial_snapshot(config, config_sha256: Optional[str]) -> tuple[Snapshot, np.ndarray]:
+    """Generation 0 of a session and its Q-table Q₀ = 0: what ``init`` writes (q_sha256 not yet known)."""
+    g = config.grid
+    rng = np.random.default_rng(config.learning.seed)
+    snap = Snapshot(generation=0, q_file="q-000000.npy", journal_offset=0, journal_records=0, rng=rng_state(rng),
+                    episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
+                    episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha256)
+    return snap, new_q_table(g.width, g.height)
+
+
 def create_session(root: Path, name: str, config, force: bool = False) -> Path:
     """Create ``root/name`` with Q₀ = 0 and a fresh generator seeded from the config; atomic as a whole."""
     root = Path(root)
@@ -536,18 +707,16 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
     _remove_dead_inits(root, name)
     tmp = root / f".{name}.new-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
     try:
+        tmp.mkdir()
         atomic_write_json(tmp / CONFIG_FILE, config.model_dump(mode="json"))
         config_sha = sha256_hex((tmp / CONFIG_FILE).read_bytes())
         g = config.grid
         q_file = "q-000000.npy"
-        atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
+        q_sha = atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
         (tmp / JOURNAL_FILE).touch()
-        rng = np.random.default_rng(config.learning.seed)
-        snap = Snapshot(generation=0, q_file=q_file, journal_offset=0, journal_records=0, rng=rng_state(rng),
-                        episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
-                        episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha)
+        snap, _ = initial_snapshot(config, config_sha)
+        snap.q_sha256 = q_sha
         atomic_write_json(tmp / STATE_FILE, snap.to_json())
         fsync_dir(tmp)
         if final.exists():
@@ -559,14 +728,28 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
             shutil.rmtree(trash, ignore_errors=True)
         else:
             os.replace(tmp, final)
-        fsync_dir(root)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, (OSError, StorageError)):  # named as the session, never as init's temp folder
+            cause = exc.cause if isinstance(exc, StorageError) else exc
+            kept = "the existing session is unchanged" if old_lock else "nothing was created"
+            raise StorageError(final, "creating the session", cause,
+                               f"{kept}; {StorageError.remedy_for(cause)} and run init again") from None
         raise
     finally:
         if old_lock:
             old_lock.release()
+    try:
+        fsync_dir(root)
+    except OSError as exc:
+        raise StorageError(root, f"syncing the folder after creating {name}", exc,
+                           f"the session was created but may not survive a power cut; "
+                           f"{StorageError.remedy_for(exc)}") from None
     return final
+
+
+def _plural(count: int, noun: str) -> str:
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def _pid_alive(pid: int) -> bool:

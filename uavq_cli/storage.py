@@ -11,6 +11,7 @@ mid-append leaves at most one torn last line, which :func:`read_journal` reports
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import zlib
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from .errors import SessionCorrupt
+from .errors import SessionCorrupt, StorageError
 
 
 def fsync_dir(path: Path) -> None:
@@ -30,46 +31,64 @@ def fsync_dir(path: Path) -> None:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Replace ``path`` with ``data`` atomically and durably."""
+    """Replace ``path`` with ``data`` atomically and durably. A disk error is a StorageError naming
+    ``path`` (never the temp file beside it, which is removed)."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    step = "writing"
     try:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
+            step = "syncing"
             os.fsync(fh.fileno())
+        step = "replacing"
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             tmp.unlink()
-        except FileNotFoundError:
+        except OSError:
             pass
+        if isinstance(exc, OSError):
+            raise StorageError(path, step, exc) from None
         raise
-    fsync_dir(path.parent)
+    try:
+        fsync_dir(path.parent)
+    except OSError as exc:
+        raise StorageError(path.parent, f"syncing the folder after replacing {path.name}", exc) from None
 
 
 def atomic_write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
 
 
-def atomic_write_npy(path: Path, array) -> None:
+def atomic_write_npy(path: Path, array) -> str:
+    """Write ``array`` as .npy atomically; returns the SHA-256 (hex) of the bytes written."""
+    import hashlib
     import io
 
     import numpy as np
 
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
-    atomic_write_bytes(path, buf.getvalue())
+    data = buf.getbuffer()
+    atomic_write_bytes(path, data)
+    return hashlib.sha256(data).hexdigest()
 
 
 def read_json(path: Path, what: str | None = None) -> dict:
     """Read a JSON object, turning every way it can be wrong into one SessionCorrupt line."""
     name = what or path.name
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise SessionCorrupt(f"{path}: missing ({name} is part of every session)") from None
     except OSError as exc:
         raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SessionCorrupt(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}): "
+                             f"the file was altered or damaged") from None
     if not text.strip():
         raise SessionCorrupt(f"{path}: empty (truncated?)")
     try:
@@ -106,15 +125,32 @@ class Journal:
         self.path = path
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
 
-    def append(self, record: dict) -> int:
-        """Append one record durably; returns the bytes written."""
+    def append(self, record: dict, what: str = "a line") -> int:
+        """Append one record durably; returns the bytes written. On a disk error (StorageError) the line
+        is taken back out, so the journal ends as it did before: never half a line, and never a line
+        whose fsync failed (it is not known to be on disk, so it is not committed)."""
         data = encode_record(record)
-        n = os.write(self.fd, data)
-        if n != len(data):  # a short write on a full disk: undo it, never leave half a line
-            os.ftruncate(self.fd, os.lseek(self.fd, 0, os.SEEK_END) - n)
-            raise OSError(f"{self.path}: short write ({n} of {len(data)} bytes): disk full?")
-        os.fsync(self.fd)
+        try:
+            n = os.write(self.fd, data)
+        except OSError as exc:  # nothing was written
+            raise StorageError(self.path, f"appending {what}", exc) from None
+        if n != len(data):  # a short write on a full disk
+            self._take_back(n)
+            raise StorageError(self.path, f"appending {what}",
+                               OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: only {n} of {len(data)} bytes "
+                                                             f"were written"))
+        try:
+            os.fsync(self.fd)
+        except OSError as exc:
+            self._take_back(n)
+            raise StorageError(self.path, f"syncing {what}", exc) from None
         return n
+
+    def _take_back(self, n: int) -> None:
+        try:
+            os.ftruncate(self.fd, os.lseek(self.fd, 0, os.SEEK_END) - n)
+        except OSError:
+            pass  # the reader's checks still refuse a damaged line; nothing better can be done here
 
     def close(self) -> None:
         if self.fd >= 0:
@@ -141,8 +177,9 @@ def _parse_line(line: bytes) -> dict | None:
 
 
 def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> JournalTail:
-    """Read records from byte ``offset`` on. A bad line that is the last one is a torn tail (a crash
-    mid-append): returned in ``torn``. A bad line with good lines after it is corruption: SessionCorrupt."""
+    """Read records from byte ``offset`` on. A last line without its newline is a torn tail (a crash
+    mid-append: the newline is the last byte a write puts down, so a cut write never ends in one):
+    returned in ``torn``. Any complete line that fails its check is damage: SessionCorrupt."""
     try:
         size = path.stat().st_size
     except FileNotFoundError:
@@ -164,10 +201,7 @@ def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> Journal
             torn = data[pos:]
             break
         rec = _parse_line(data[pos:nl])
-        if rec is None:
-            if nl + 1 >= end:
-                torn = data[pos:nl + 1]
-                break
+        if rec is None:  # complete (newline-terminated), so it was written whole: damage, never a torn write
             raise SessionCorrupt(f"{path}: line {line_no} fails its checksum or is not a record "
                                  f"(the file was altered or damaged)")
         records.append(rec)
@@ -176,13 +210,43 @@ def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> Journal
     return JournalTail(records, offset + pos, first_line_no, torn)
 
 
+def line_before(path: Path, offset: int, chunk: int = 8192) -> bytes:
+    """The journal line that ends at byte ``offset`` (with its newline), or b"" at offset 0. Reads
+    backwards from ``offset``, so it costs one line, not the file. A byte before ``offset`` that is not a
+    newline (``offset`` is not a line end) gives the partial bytes, which then fail any check."""
+    if offset <= 0:
+        return b""
+    with open(path, "rb") as fh:
+        tail = b""
+        pos = offset
+        while pos > 0:
+            start = max(0, pos - chunk)
+            fh.seek(start)
+            tail = fh.read(pos - start) + tail
+            pos = start
+            nl = tail.rfind(b"\n", 0, len(tail) - 1)
+            if nl >= 0:
+                return tail[nl + 1:]
+        return tail
+
+
+def line_crc(line: bytes) -> str | None:
+    """The CRC field (8 hex digits) of a complete, self-checking journal line, or None."""
+    if not line.endswith(b"\n") or _parse_line(line[:-1]) is None:
+        return None
+    return line[:8].decode("ascii")
+
+
 def iter_journal(path: Path) -> Iterator[dict]:
     """Every good record of the journal from the start (the whole history); ignores a torn tail."""
     yield from read_journal(path).records
 
 
 def truncate_torn_tail(path: Path, good_end: int) -> None:
-    with open(path, "r+b") as fh:
-        fh.truncate(good_end)
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        with open(path, "r+b") as fh:
+            fh.truncate(good_end)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        raise StorageError(path, "removing a torn last line", exc) from None
