@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.uavq-installed
 
-.PHONY: install demo test test-fast bench clean
+.PHONY: install demo test test-fast bench sitl-fit clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,11 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[bench]'
 	$(BIN)/python bench/run.py docs/benchmarks.md
+
+# flights on ArduCopter and PX4 SITL beside mavsim and the kinematic simulator (needs UAVQ_ARDUCOPTER_SITL
+# and UAVQ_PX4_SITL, as the tests do)
+sitl-fit: $(STAMP)
+	$(BIN)/python bench/sitl_fit.py docs/sitl-fit.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info
