@@ -139,6 +139,38 @@ class MavlinkConfig(_Model):
     gcs_system_id: int = Field(255, ge=1, le=255, description="MAVLink system id uavq sends as")
 
 
+class PlanningConfig(_Model):
+    """Beyond the paper: planning on the model of the room learned from the flown moves (uavq_cli.planning)."""
+
+    mode: Literal["none", "dyna", "sweep"] = Field(
+        "none", description="none: the paper's Q-learning alone; dyna: Dyna-Q, N replayed Q-learning updates per "
+                            "flown step; sweep: prioritized sweeping with N full backups per flown step, or value "
+                            "iteration on the learned model when N is 0")
+    steps: int = Field(0, ge=0, le=1_000_000, description="N, planned updates per flown step (sweep: 0 = value "
+                                                          "iteration to convergence)")
+
+    @model_validator(mode="after")
+    def _steps_fit_the_mode(self) -> "PlanningConfig":
+        if self.mode == "dyna" and self.steps < 1:
+            raise ValueError("dyna needs at least one planned update per flown step (--planning-steps N ≥ 1)")
+        if self.mode == "none" and self.steps:
+            raise ValueError(f"--planning-steps {self.steps} needs a planning mode (--planning dyna or sweep)")
+        return self
+
+
+class WarmStart(_Model):
+    """Where a warm-started session's initial values and model came from (``uavq init --from-session``)."""
+
+    session: str = Field(description="name of the session the values were copied from")
+    path: str = Field(description="its folder at the time of the copy")
+    total_steps: int = Field(ge=0, description="steps it had flown")
+    episodes: int = Field(ge=0, description="episodes it had finished")
+    transitions: int = Field(ge=0, description="tried (cell, action) pairs copied as the model")
+    backend: str = Field(description="the backend it was trained on")
+    planning: str = Field(description="its planning mode")
+    q_sha256: str = Field(description="SHA-256 of the copied Q-table's .npy bytes")
+
+
 class SessionConfig(_Model):
     schema_version: Literal[1] = SCHEMA_VERSION
     grid: GridConfig = GridConfig()
@@ -148,6 +180,8 @@ class SessionConfig(_Model):
     sim: SimConfig = SimConfig()
     backend: Literal["sim", "mavlink"] = "sim"
     mavlink: MavlinkConfig = MavlinkConfig()
+    planning: PlanningConfig = PlanningConfig()
+    warm_start: Optional[WarmStart] = None
 
 
 def first_error(exc: ValidationError) -> str:

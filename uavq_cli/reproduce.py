@@ -9,6 +9,10 @@ check after each finished episode runs for all seeds that just finished, as arra
 
 Cells are flattened to ``c = (x - 1) * height + (y - 1)``, so a per-seed Q-table of shape ``(W*H, 4)``
 reshapes to the session's ``(W, H, 4)`` layout.
+
+With planning (``planning="dyna"`` or ``"sweep"``, :mod:`uavq_cli.planning`) every step's planning depends on
+the whole table, so the seeds run one after the other, step by step, through the very functions training
+uses (:func:`_run_seed_planned`); the decisions are again exactly a session's.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ PAPER = {
 }
 
 DEFAULT_EPISODES = 100
+MOVES_PER_BATTERY = 110  # one battery of ArduCopter SITL flying the 5x5 room (issue 8), for the estimate
 DEFAULT_MAX_EPISODE_STEPS = 100_000
 _BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
 _CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
@@ -72,6 +77,9 @@ class SeedRuns:
     real_steps_to_converge: np.ndarray
     q: np.ndarray
     optimal_steps: int
+    planning: str = "none"
+    planning_steps: int = 0
+    planning_s: float = 0.0   # compute spent planning, all seeds together, s
 
     @property
     def total_learning_steps(self) -> int:
@@ -133,12 +141,14 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
 def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float = 0.1, gamma: float = 0.9,
               epsilon: float = 0.5, goal_reward: float = 100.0, step_reward: float = -1.0,
               max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS, epsilon_decay: float = 1.0,
-              epsilon_min: float = 0.0) -> SeedRuns:
+              epsilon_min: float = 0.0, planning: str = "none", planning_steps: int = 0,
+              on_seed=None) -> SeedRuns:
     """Train one Q-table per seed for ``episodes`` episodes from ``grid.start``, all seeds in lockstep.
 
     Exactly what :func:`uavq_cli.training.train` decides for a session with ``learning.seed = seed``:
     same actions, same Q-values bit for bit, same per-episode greedy-optimality flags.
-    Raises EpisodeTooLong if an episode takes more than ``max_episode_steps`` steps.
+    Raises EpisodeTooLong if an episode takes more than ``max_episode_steps`` steps. With planning,
+    ``on_seed(done, total)`` is called after each seed (the seeds run one at a time).
     """
     seeds = np.asarray(list(seeds), dtype=np.int64)
     if seeds.ndim != 1 or len(seeds) == 0:
@@ -157,6 +167,9 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
 
     # ε per episode, computed by the very function training uses (bit-identical thresholds)
     eps_of_episode = np.array([epsilon_at(epsilon, epsilon_decay, epsilon_min, e + 1) for e in range(episodes)])
+    if planning != "none":
+        return _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
+                            max_episode_steps, planning, planning_steps, on_seed, (nxt, dist, src), d0)
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     q = np.zeros((n_seeds, c_count, N_ACTIONS), dtype=np.float64)
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
@@ -227,6 +240,11 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
                                  f"{max_episode_steps} steps")
 
     flush()
+    return _seed_runs(seeds, steps, optimal, q.reshape(n_seeds, w, h, N_ACTIONS), d0)
+
+
+def _seed_runs(seeds, steps, optimal, q, d0, **planning) -> SeedRuns:
+    n_seeds = len(seeds)
     first = np.zeros(n_seeds, dtype=np.int64)
     conv = np.zeros(n_seeds, dtype=np.int64)
     real = np.zeros(n_seeds, dtype=np.int64)
@@ -236,7 +254,27 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         conv[i] = c or 0
         real[i] = steps[i, :c].sum() if c else 0
     return SeedRuns(seeds=seeds, steps=steps, optimal=optimal, first_optimal=first, converged_at=conv,
-                    real_steps_to_converge=real, q=q.reshape(n_seeds, w, h, N_ACTIONS), optimal_steps=d0)
+                    real_steps_to_converge=real, q=q, optimal_steps=d0, **planning)
+
+
+def _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
+                 max_episode_steps, mode, n, on_seed, tables, d0) -> SeedRuns:
+    from .planning import Planner
+
+    n_seeds = len(seeds)
+    steps = np.zeros((n_seeds, episodes), dtype=np.int64)
+    optimal = np.zeros((n_seeds, episodes), dtype=bool)
+    q = np.zeros((n_seeds, grid.width, grid.height, N_ACTIONS))
+    total_s = 0.0
+    for i, seed in enumerate(seeds.tolist()):
+        planner = Planner(mode, n, alpha, gamma, seed)
+        steps[i], optimal[i], q[i], spent = _run_seed_planned(grid, seed, episodes, alpha, gamma, eps_of_episode,
+                                                              goal_reward, step_reward, max_episode_steps,
+                                                              planner, tables)
+        total_s += spent
+        if on_seed is not None:
+            on_seed(i + 1, n_seeds)
+    return _seed_runs(seeds, steps, optimal, q, d0, planning=mode, planning_steps=n, planning_s=total_s)
 
 
 def percentiles(values: np.ndarray) -> dict:
@@ -271,5 +309,65 @@ def summarize(runs: SeedRuns) -> dict:
         "steps_per_episode_after_convergence": percentiles(steps_after_convergence(runs)),
         "optimal_steps": int(runs.optimal_steps),
         "total_learning_steps": runs.total_learning_steps,
+        "planning": {"mode": runs.planning, "steps": runs.planning_steps,
+                     "compute_ms_per_flown_step": round(runs.planning_s / max(1, runs.total_learning_steps) * 1000, 4)},
+        "batteries_to_converge": percentiles(np.ceil(runs.real_steps_to_converge[conv] / MOVES_PER_BATTERY)),
         "paper": dict(PAPER),
     }
+
+
+def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma: float, eps_of_episode: np.ndarray,
+                      goal_reward: float, step_reward: float, max_episode_steps: int, planner,
+                      tables) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One seed with planning, step by step: exactly :func:`uavq_cli.training.train`'s decisions and
+    updates (the same functions in the same order). Returns ``(steps, optimal, q, planning_s)``."""
+    import time
+
+    from .planning import Model
+    from .qlearning import choose_action, greedy_is_optimal, q_update
+
+    nxt, dist_flat, _ = tables
+    w, h = grid.width, grid.height
+    c_count = w * h
+    start = (grid.start[0] - 1) * h + (grid.start[1] - 1)
+    goal = (grid.goal[0] - 1) * h + (grid.goal[1] - 1)
+    nxt_l = nxt.tolist()
+    dist = dist_flat.reshape(w, h)
+    rng = np.random.default_rng(int(seed))
+    q3 = np.zeros((w, h, N_ACTIONS), dtype=np.float64)
+    q = q3.reshape(c_count, N_ACTIONS)
+    model = Model(c_count)
+    steps = np.zeros(episodes, dtype=np.int64)
+    optimal = np.zeros(episodes, dtype=bool)
+    u = rng.random(2 * _BLOCK_PAIRS).tolist()
+    ptr = 0
+    step_index = 0
+    planning_s = 0.0
+    clock = time.perf_counter
+    for e in range(episodes):
+        eps = float(eps_of_episode[e])
+        c, k = start, 0
+        while True:
+            if ptr == 2 * _BLOCK_PAIRS:
+                u = rng.random(2 * _BLOCK_PAIRS).tolist()
+                ptr = 0
+            a = choose_action(q[c].tolist(), eps, u[ptr], u[ptr + 1])
+            ptr += 2
+            c2 = nxt_l[c][a]
+            done = c2 == goal
+            r = goal_reward if done else step_reward
+            q[c, a] = q_update(float(q[c, a]), r, max(q[c2].tolist()), alpha, gamma, terminal=done)
+            model.add(c, a, c2, r, done)
+            t0 = clock()
+            planner.plan(q, model, c, a, step_index)
+            planning_s += clock() - t0
+            step_index += 1
+            c, k = c2, k + 1
+            if done:
+                break
+            if k > max_episode_steps:
+                raise EpisodeTooLong(f"seed {int(seed)}: episode {e + 1} did not reach the goal within "
+                                     f"{max_episode_steps} steps")
+        steps[e] = k
+        optimal[e] = greedy_is_optimal(q3, grid, dist)
+    return steps, optimal, q3, planning_s

@@ -7,7 +7,13 @@
   and record count it covers;
 - ``journal.jsonl``: one self-checking line per committed step, appended and fsynced before the step
   counts (the write-ahead log, and the full history);
-- ``lock``: flock'd by the one process allowed to train the session.
+- ``lock``: flock'd by the one process allowed to train the session;
+- ``warm-model.json``: only in a session started with ``uavq init --from-session``: the model copied from
+  the other session (its tried transitions), written once at init.
+
+A session with planning (``config.planning.mode`` other than ``none``) derives its model of the room from
+``warm-model.json`` and the journal on every load, and re-runs each replayed step's planning: planning is
+deterministic (:mod:`uavq_cli.planning`), so the replay rebuilds the Q-table bit for bit.
 
 Loading reads the snapshot and replays the journal past it, so a step's cost never depends on the size
 of the Q-table and an interruption loses at most the step in flight. docs/session-format.md documents it.
@@ -32,13 +38,15 @@ from .errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFoun
 from .grid import Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, read_journal,
-                      read_json, truncate_torn_tail)
+                      read_journal_head, read_json, truncate_torn_tail)
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.json"
 JOURNAL_FILE = "journal.jsonl"
 LOCK_FILE = "lock"
+WARM_MODEL_FILE = "warm-model.json"
 SNAPSHOT_EVERY = 1000  # steps; larger tables snapshot less often (see _snapshot_due)
+SNAPSHOT_EVERY_PLANNING = 100  # a replayed step re-runs its planning: keep the replay short
 
 
 @dataclass
@@ -263,6 +271,29 @@ def validate_config(directory: Path, data: dict):
         raise SessionCorrupt(f"{directory / CONFIG_FILE}: {first_error(exc)}") from None
 
 
+def planner_of(view) -> "Planner | None":
+    """The session's planner, or None for the paper's algorithm (also for configs from before planning)."""
+    pv = getattr(view, "planning", None)
+    mode = getattr(pv, "mode", "none") if pv is not None else "none"
+    if mode == "none":
+        return None
+    from .planning import Planner
+
+    lv = view.learning
+    return Planner(mode, int(pv.steps), float(lv.alpha), float(lv.gamma), int(lv.seed))
+
+
+@dataclass
+class PlannedStep:
+    """A step's Q-table after its own update and its planning, computed before the step is committed
+    (the live table is untouched until then). ``added``: the step's pair was new to the model."""
+
+    q: np.ndarray
+    added: bool
+    backups: int
+    committed: bool = False
+
+
 def _grid_of(view: ConfigView) -> Grid:
     g = view.grid
     return Grid(g.width, g.height, tuple(g.start), tuple(g.goal), frozenset(tuple(o) for o in g.obstacles))
@@ -280,6 +311,8 @@ class Session:
         self._dirty = False
         self.journal: Journal | None = None
         self._dist = None
+        self.planner = None
+        self.model = None
         if not directory.is_dir():
             raise SessionNotFound(f"no session '{name}' in {directory.parent} (create it with: uavq init {name})")
         try:
@@ -292,6 +325,7 @@ class Session:
             if writable or snap.get("config_sha256") != sha256_hex(raw):
                 self._config = validate_config(directory, data)  # edited since init, or about to train
             self.grid = _grid_of(self.view)
+            self.planner = planner_of(self.view)
             self._load(snap)
             if writable:
                 self._remove_leftovers()
@@ -344,6 +378,8 @@ class Session:
         self.snapshot_records = snap.journal_records
         self.journal_records = snap.journal_records
         jpath = self.path / JOURNAL_FILE
+        if self.planner is not None:
+            self.model = self._model_until(snap.journal_offset)
         tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1)
         for i, rec in enumerate(tail.records):
             self._apply(rec, tail.first_line_no + i)
@@ -356,6 +392,55 @@ class Session:
             else:
                 self.warnings.append(f"{jpath}: ends in an incomplete line (a trainer is writing, or crashed); "
                                      f"ignored")
+
+    def cell_index(self, cell) -> int:
+        """The flattened cell index of :mod:`uavq_cli.planning`."""
+        return (cell[0] - 1) * self.grid.height + (cell[1] - 1)
+
+    def _model_until(self, offset: int):
+        """The model from ``warm-model.json`` and the journal's first ``offset`` bytes (the steps the
+        snapshot covers; their planning is already in its Q-table)."""
+        from .planning import Model
+
+        model = Model(self.grid.width * self.grid.height)
+        for (x, y, a, r, x2, y2, done) in read_warm_model(self.path):
+            model.add(self.cell_index((x, y)), a, self.cell_index((x2, y2)), r, done)
+        jpath = self.path / JOURNAL_FILE
+        for i, rec in enumerate(read_journal_head(jpath, offset) if offset else [], 1):
+            if rec.get("t") != "step":
+                continue
+            try:
+                s, a, s2, r, done = rec["s"], int(rec["a"]), rec["s2"], float(rec["r"]), bool(rec["done"])
+                model.add(self.cell_index(s), a, self.cell_index(s2), r, done)
+            except (KeyError, TypeError, ValueError, IndexError) as exc:
+                raise SessionCorrupt(f"{jpath} line {i}: malformed step record ({exc!s})") from None
+        return model
+
+    def _plan(self, q: np.ndarray, s, a: int, s2, r: float, done: bool) -> tuple[bool, int]:
+        """Add the step to the model and plan on ``q`` in place; ``(pair was new, backups)``."""
+        c = self.cell_index(s)
+        added = self.model.add(c, a, self.cell_index(s2), r, done)
+        try:
+            backups = self.planner.plan(q.reshape(-1, 4), self.model, c, a, self.total_steps)
+        except BaseException:
+            if added:
+                self.model.forget_last()
+            raise
+        return added, backups
+
+    def plan_step(self, s, a: int, s2, r: float, done: bool, q_new: float) -> PlannedStep:
+        """The Q-table this step will leave once committed: ``q[s, a] = q_new``, then the planning.
+        Pass it to :meth:`commit_step`, or to :meth:`discard_plan` if the step is not committed."""
+        q = self.q.copy()
+        q[s[0] - 1, s[1] - 1, a] = q_new
+        added, backups = self._plan(q, s, a, s2, r, done)
+        return PlannedStep(q, added, backups)
+
+    def discard_plan(self, planned: PlannedStep) -> None:
+        """Forget a planned step that was not committed (its pair leaves the model again)."""
+        if not planned.committed and planned.added:
+            self.model.forget_last()
+            planned.added = False
 
     def _remove_leftovers(self) -> None:
         """Under the lock: temp files of a writer killed mid-snapshot, and Q-tables no snapshot names."""
@@ -399,8 +484,13 @@ class Session:
         self._advance(s, a, s2, q_new, r, done, flight, rng, vehicle, opt)
         self.journal_records += 1
 
-    def _advance(self, s, a, s2, q_new, r, done, flight, rng, vehicle, opt) -> None:
-        self.q[s[0] - 1, s[1] - 1, a] = q_new
+    def _advance(self, s, a, s2, q_new, r, done, flight, rng, vehicle, opt, planned=None) -> None:
+        if planned is not None:  # committing a step planned before its commit
+            self.q = planned.q
+        else:
+            self.q[s[0] - 1, s[1] - 1, a] = q_new
+            if self.planner is not None:  # replaying: the step's planning again, exactly as it ran
+                self._plan(self.q, s, a, s2, r, done)
         if rng is not None:  # replay: the generator as the step left it
             self.rng = _rng_from(rng)
             self.rng_committed = rng
@@ -421,8 +511,9 @@ class Session:
             self.ep_flight_s = 0.0
 
     # -- writing ----------------------------------------------------------------------------------
-    def commit_step(self, record: dict) -> None:
-        """Make one step durable (journal append + fsync), then apply it in memory.
+    def commit_step(self, record: dict, planned: PlannedStep | None = None) -> None:
+        """Make one step durable (journal append + fsync), then apply it in memory (with planning:
+        ``planned`` from :meth:`plan_step` becomes the live Q-table).
 
         SIGINT is held off (:class:`_HeldInterrupt`) for the few microseconds between the two, so Ctrl-C lands before the append
         (the step is not committed) or after the apply (it is), never between. Should anything else fail
@@ -432,9 +523,11 @@ class Session:
         with _HELD:
             self._dirty = True
             offset = self.journal_offset + self.journal.append(record)  # the journal only grows by appends
+            if planned is not None:
+                planned.committed = True
             vehicle = {"pos_m": tuple(record["pos_m"]), "vel_mps": tuple(record["vel_mps"])}
             self._advance(tuple(record["s"]), record["a"], tuple(record["s2"]), record["q"], record["r"],
-                          record["done"], record["flight_s"], None, vehicle, record.get("opt", False))
+                          record["done"], record["flight_s"], None, vehicle, record.get("opt", False), planned)
             self.rng_committed = tuple(record["rng"])
             self.journal_offset = offset
             self.journal_records += 1
@@ -449,6 +542,8 @@ class Session:
     def _snapshot_due(self) -> bool:
         # a snapshot costs O(table); replaying the journal costs O(records since). Snapshot once the
         # replay would cost more than the write, so a step's amortised cost is independent of table size.
+        if self.planner is not None:
+            return self.journal_records - self.snapshot_records >= SNAPSHOT_EVERY_PLANNING
         return self.journal_records - self.snapshot_records >= max(SNAPSHOT_EVERY, self.q.size // 64)
 
     def checkpoint(self) -> None:
@@ -521,8 +616,26 @@ def open_for_training(root: Path, name: str) -> Session:
     return Session(session_dir(root, name), name, writable=True)
 
 
-def create_session(root: Path, name: str, config, force: bool = False) -> Path:
-    """Create ``root/name`` with Q₀ = 0 and a fresh generator seeded from the config; atomic as a whole."""
+def read_warm_model(directory: Path) -> list[tuple]:
+    """``warm-model.json``'s transitions ``(x, y, a, r, x2, y2, done)``; none if the file is absent."""
+    path = directory / WARM_MODEL_FILE
+    if not path.exists():
+        return []
+    data = read_json(path)
+    try:
+        if data.get("format") != "uavq-warm-model":
+            raise ValueError("not a uavq warm-model file")
+        return [(int(x), int(y), int(a), float(r), int(x2), int(y2), bool(d))
+                for x, y, a, r, x2, y2, d in data["transitions"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SessionCorrupt(f"{path}: {exc}") from None
+
+
+def create_session(root: Path, name: str, config, force: bool = False, initial_q: np.ndarray | None = None,
+                   warm_transitions: list[tuple] | None = None) -> Path:
+    """Create ``root/name`` with Q₀ = 0 (or ``initial_q``, a warm start, with its model
+    ``warm_transitions`` of ``(x, y, a, r, x2, y2, done)``) and a fresh generator seeded from the config;
+    atomic as a whole."""
     root = Path(root)
     final = session_dir(root, name)
     root.mkdir(parents=True, exist_ok=True)
@@ -542,7 +655,10 @@ def create_session(root: Path, name: str, config, force: bool = False) -> Path:
         config_sha = sha256_hex((tmp / CONFIG_FILE).read_bytes())
         g = config.grid
         q_file = "q-000000.npy"
-        atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height))
+        atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height) if initial_q is None else initial_q)
+        if warm_transitions is not None:
+            atomic_write_json(tmp / WARM_MODEL_FILE, {"format": "uavq-warm-model",
+                                                      "transitions": [list(t) for t in warm_transitions]})
         (tmp / JOURNAL_FILE).touch()
         rng = np.random.default_rng(config.learning.seed)
         snap = Snapshot(generation=0, q_file=q_file, journal_offset=0, journal_records=0, rng=rng_state(rng),

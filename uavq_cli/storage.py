@@ -176,6 +176,25 @@ def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> Journal
     return JournalTail(records, offset + pos, first_line_no, torn)
 
 
+def read_journal_head(path: Path, end_offset: int) -> list[dict]:
+    """The records of the first ``end_offset`` bytes (a part a snapshot covers, so every line must be good)."""
+    with open(path, "rb") as fh:
+        data = fh.read(end_offset)
+    if len(data) < end_offset:
+        raise SessionCorrupt(f"{path}: shorter ({len(data)} bytes) than the snapshot says it was ({end_offset} "
+                             f"bytes): the journal was truncated")
+    if data and not data.endswith(b"\n"):
+        raise SessionCorrupt(f"{path}: the snapshot's offset {end_offset} is not at the end of a line")
+    records = []
+    for line_no, line in enumerate(data.split(b"\n")[:-1], 1):
+        rec = _parse_line(line)
+        if rec is None:
+            raise SessionCorrupt(f"{path}: line {line_no} fails its checksum or is not a record "
+                                 f"(the file was altered or damaged)")
+        records.append(rec)
+    return records
+
+
 def iter_journal(path: Path) -> Iterator[dict]:
     """Every good record of the journal from the start (the whole history); ignores a torn tail."""
     yield from read_journal(path).records

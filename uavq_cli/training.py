@@ -97,14 +97,22 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             r = rew.goal if done else rew.step
             q_new = q_update(float(qs[s[0] - 1, s[1] - 1, a]), r, max(qs[s2[0] - 1, s2[1] - 1].tolist()),
                              learn.alpha, learn.gamma, terminal=done)
-            record = {"t": "step", "episode": session.episode, "k": session.k, "s": list(s), "a": a, "r": r,
-                      "s2": list(s2), "q": q_new, "done": done, "flight_s": round(move.flight_time_s, 6),
-                      "traj": traj_columns(move.trajectory), "pos_m": list(move.end_pos_m), "vel_mps": list(move.end_vel_mps),
-                      "rng": list(rng_state(session.rng))}
-            if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
-                record["opt"] = greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new))
-            episode = session.episode
-            session.commit_step(record)
+            # with planning, the table the step leaves is computed now, on a copy; it goes live at the commit
+            planned = session.plan_step(s, a, s2, r, done, q_new) if session.planner is not None else None
+            try:
+                record = {"t": "step", "episode": session.episode, "k": session.k, "s": list(s), "a": a, "r": r,
+                          "s2": list(s2), "q": q_new, "done": done, "flight_s": round(move.flight_time_s, 6),
+                          "traj": traj_columns(move.trajectory), "pos_m": list(move.end_pos_m),
+                          "vel_mps": list(move.end_vel_mps), "rng": list(rng_state(session.rng))}
+                if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
+                    record["opt"] = (greedy_is_optimal(planned.q, grid, session.distances) if planned is not None
+                                     else greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new)))
+                episode = session.episode
+                session.commit_step(record, planned)
+            except BaseException:
+                if planned is not None:
+                    session.discard_plan(planned)  # no-op once committed
+                raise
             result.steps += 1
             _emit(on_event, "step", session=session, record=record)
             if done:
