@@ -17,8 +17,9 @@ os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
 import typer  # noqa: E402
 
 from . import __version__
-from .cli_common import (DEBUG, JsonOption, SessionsDirOption, cell_option, console, epsilon_text, err_console,
-                         fail, grid_option, handle_errors, print_json, sessions_root)
+from .cli_common import (DEBUG, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
+                         console, epsilon_text, err_console, fail, grid_option, handle_errors, planning_section,
+                         planning_text, print_json, sessions_root, warm_start_text)
 from .configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
 from .grid import ACTION_NAMES, format_cell
@@ -45,8 +46,8 @@ OPTION_OF_FIELD = {
     "sim.wind_x_mps": "--wind", "sim.wind_y_mps": "--wind", "sim.yaw_deg": "--yaw",
     "rewards.goal": "--goal-reward", "rewards.step": "--step-reward",
     "mavlink.origin_n_m": "--origin", "mavlink.origin_e_m": "--origin",
+    "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
 }
-
 
 def _version(value: bool) -> None:
     if value:
@@ -125,6 +126,9 @@ def init(
     connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink."),
     origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m."),
     heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north [default: 90, x points east]."),
+    planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
+    planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
+    from_session: Optional[str] = typer.Option(None, "--from-session", help="Warm start: begin from this session's learned Q-values and model of the room (typically one trained on the simulator); grid, start, goal, obstacles and rewards must match. Recorded and shown by status."),
     force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -154,6 +158,7 @@ def init(
                 "noise_std_m": noise, "yaw_deg": yaw},
         "backend": backend,
         "mavlink": {"connect": connect},
+        "planning": planning_section(planning, planning_steps),
     }
     if origin_ne is not None:
         data["mavlink"].update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
@@ -166,7 +171,15 @@ def init(
         except ValueError as exc:
             raise InvalidConfig(str(exc)) from None
     root = sessions_root(sessions_dir)
-    path = create_session(root, name, cfg, force=force)
+    warm = None
+    if from_session is not None:
+        from .config import WarmStart
+        from .warmstart import prepare
+
+        warm = prepare(root, from_session, cfg, name)
+        cfg = cfg.model_copy(update={"warm_start": WarmStart.model_validate(warm.provenance)})
+    path = create_session(root, name, cfg, force=force, initial_q=None if warm is None else warm.q,
+                          warm_transitions=None if warm is None else warm.transitions)
     if json_out:
         print_json({"session": name, "path": str(path), "config": cfg.model_dump(mode="json")})
         return
@@ -176,6 +189,10 @@ def init(
                   + (f", obstacles {' '.join(format_cell(o) for o in g.obstacles)}" if g.obstacles else ""))
     console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={epsilon_text(l.epsilon, l.epsilon_decay, l.epsilon_min)} seed={l.seed}   "
                   f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
+    if cfg.planning.mode != "none":
+        console.print(f"  planning {planning_text(cfg.planning.mode, cfg.planning.steps)}")
+    if cfg.warm_start is not None:
+        console.print(f"  warm start {warm_start_text(cfg.warm_start.model_dump())}")
     console.print(f"next: uavq train-episode {name}")
 
 
@@ -225,6 +242,10 @@ def status_data(s) -> dict:
         "shortest_path_steps": shortest,
         "warnings": list(s.warnings),
     }
+    pv = getattr(s.view, "planning", None)  # absent from sessions made before planning
+    data["planning"] = {"mode": getattr(pv, "mode", "none"), "steps": getattr(pv, "steps", 0)}
+    ws = getattr(s.view, "warm_start", None)
+    data["warm_start"] = None if ws is None else dict(ws.model_dump())
     if s.view.backend == "mavlink" or s.view.mavlink.connect:
         data["mavlink"] = {"connect": s.view.mavlink.connect}
         from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
@@ -257,6 +278,9 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={eps} seed={d['seed']}, "
                              f"backend {d['backend']}"))
     steps = d["episode_steps"]
+    rows.append(("planning", planning_text(d["planning"]["mode"], d["planning"]["steps"])))
+    if d["warm_start"] is not None:
+        rows.append(("warm start", warm_start_text(d["warm_start"])))
     rows.append(("episodes done", str(d["episodes_completed"])))
     if steps:
         rows.append(("steps/episode", sparkline(steps, 60)))

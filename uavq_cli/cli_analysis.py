@@ -13,11 +13,38 @@ from typing import List, Optional
 
 import typer
 
-from .cli_common import (JsonOption, SessionsDirOption, cell_option, console, epsilon_text, grid_option, handle_errors,
+from .cli_common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
+                         epsilon_text, err_console, grid_option, handle_errors, planning_section, planning_text,
                          print_json, sessions_root)
 from .configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
 from .grid import format_cell
+
+PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps"}
+
+
+def _reproduce_config(data: dict):
+    """build_config, with a planning error naming the option (as init's errors do)."""
+    from .config import build_config
+
+    try:
+        return build_config(data)
+    except InvalidConfig as exc:
+        loc, sep, msg = str(exc).partition(": ")
+        if sep and loc in PLANNING_OPTIONS:
+            raise InvalidConfig(f"{PLANNING_OPTIONS[loc]}: {msg}") from None
+        raise
+
+
+def _progress(show: bool):
+    """An ``on_seed`` callback writing ``seed i/N`` over itself on a terminal's stderr (None: no progress)."""
+    if not show or not err_console.is_terminal:
+        return None
+
+    def on_seed(done: int, total: int) -> None:
+        err_console.file.write(f"\rseed {done}/{total}" + ("\r\033[K" if done == total else ""))
+        err_console.file.flush()
+    return on_seed
 
 MAX_SEED_CELLS = 4_000_000  # seeds × cells reproduce holds at once (×4 actions × 8 bytes = 128 MB)
 
@@ -82,13 +109,14 @@ def register(app: typer.Typer) -> None:
         epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
         goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
         step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
+        planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
+        planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
         png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
         json_out: bool = JsonOption,
     ) -> None:
         """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
 
-        Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes."""
-        from .config import build_config
+        Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes. With --planning the seeds run one after another (planning needs each seed's whole table), with a progress line on a terminal."""
         from .reproduce import run_seeds, summarize
 
         if seeds < 1 or seeds > 1_000_000:
@@ -98,12 +126,13 @@ def register(app: typer.Typer) -> None:
         if first_seed < 0:
             raise InvalidConfig(f"--first-seed: {first_seed} is negative")
         w, h = grid_option(grid)
-        cfg = build_config({
+        cfg = _reproduce_config({
             "grid": {"width": w, "height": h, "start": cell_option(start, "--start"), "goal": cell_option(goal, "--goal"),
                      "obstacles": [cell_option(o, "--obstacle") for o in (obstacle or [])]},
             "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon, "epsilon_decay": epsilon_decay,
                          "epsilon_min": epsilon_min},
             "rewards": {"goal": goal_reward, "step": step_reward},
+            "planning": planning_section(planning, planning_steps),
         })
         if w * h > 10_000:
             raise InvalidConfig(f"--grid: {grid} has more than 10000 cells; reproduce keeps one table per seed")
@@ -113,7 +142,9 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         runs = run_seeds(cfg.grid.to_grid(), range(first_seed, first_seed + seeds), episodes=episodes,
                          alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
-                         step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min)
+                         step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min,
+                         planning=cfg.planning.mode, planning_steps=cfg.planning.steps,
+                         on_seed=_progress(cfg.planning.mode != "none" and not json_out))
         elapsed = time.perf_counter() - t0
         summary = summarize(runs)
         if png is not None:
@@ -133,7 +164,9 @@ def register(app: typer.Typer) -> None:
 
         table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {w}x{h} grid "
                             f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
-                            f"α={alpha:g} γ={gamma:g} ε={epsilon_text(epsilon, epsilon_decay, epsilon_min)}")
+                            f"α={alpha:g} γ={gamma:g} ε={epsilon_text(epsilon, epsilon_decay, epsilon_min)}"
+                            + ("" if cfg.planning.mode == "none" else
+                               f", planning {cfg.planning.mode} N={cfg.planning.steps}"))
         table.add_column("quantity")
         table.add_column("paper", justify="right")
         table.add_column("uavq median", justify="right")
@@ -149,7 +182,11 @@ def register(app: typer.Typer) -> None:
         table.add_row("steps flown to converge", "not reported", *_stat(summary["real_steps_to_converge"]))
         table.add_row("steps/episode afterwards", pp(f"{paper['optimal_steps']} real"),
                       *_stat(summary["steps_per_episode_after_convergence"]))
+        table.add_row("batteries to converge (110 moves each)", "—", *_stat(summary["batteries_to_converge"]))
         console.print(table)
+        if cfg.planning.mode != "none":
+            console.print(f"planning: {planning_text(cfg.planning.mode, cfg.planning.steps)}; "
+                          f"{summary['planning']['compute_ms_per_flown_step']:.3f} ms of compute per flown step")
         console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
                       f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
         if png is not None:

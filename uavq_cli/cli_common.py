@@ -130,6 +130,38 @@ def epsilon_text(epsilon: float, decay: float, floor: float, now: float | None =
     return text + (f" (now {now:.3g})" if now is not None else "")
 
 
+PLANNING_HELP = ("Beyond the paper: plan on the model of the room learned from the flown moves. none (the paper's "
+                 "Q-learning alone), dyna (Dyna-Q: --planning-steps N replayed Q-learning updates per flown step) or "
+                 "sweep (prioritized sweeping: up to N full backups per flown step; N = 0 runs value iteration on "
+                 "the learned model to convergence). Planning flies nothing: it costs compute only.")
+PLANNING_STEPS_HELP = ("N for --planning: dyna's replayed updates per flown step (at least 1) [default: 50]; "
+                       "sweep's budget of backups per flown step, 0 meaning full value iteration [default: 0].")
+DEFAULT_DYNA_STEPS = 50
+
+
+def planning_section(planning: str, planning_steps: Optional[int]) -> dict:
+    """The config's planning section from the two options (N defaults by mode)."""
+    if planning_steps is None:
+        planning_steps = DEFAULT_DYNA_STEPS if planning == "dyna" else 0
+    return {"mode": planning, "steps": planning_steps}
+
+
+def planning_text(mode: str, steps: int) -> str:
+    """``sweep, value iteration on the learned model`` etc. (status and init)."""
+    if mode == "none":
+        return "none (the paper's Q-learning)"
+    if mode == "dyna":
+        return f"dyna, {steps} replayed updates per flown step"
+    if steps == 0:
+        return "sweep, value iteration on the learned model after every flown step"
+    return f"sweep, up to {steps} prioritized backups per flown step"
+
+
+def warm_start_text(ws) -> str:
+    return (f"from session {ws['session']} ({ws['total_steps']} steps, {ws['episodes']} episodes, "
+            f"{ws['transitions']} transitions, backend {ws['backend']}, planning {ws['planning']})")
+
+
 def print_json(obj: Any) -> None:
     sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
     sys.stdout.flush()

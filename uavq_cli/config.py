@@ -152,9 +152,9 @@ class PlanningConfig(_Model):
     @model_validator(mode="after")
     def _steps_fit_the_mode(self) -> "PlanningConfig":
         if self.mode == "dyna" and self.steps < 1:
-            raise ValueError("dyna needs at least one planned update per flown step (--planning-steps N ≥ 1)")
+            raise ValueError("dyna needs at least one planned update per flown step (N ≥ 1)")
         if self.mode == "none" and self.steps:
-            raise ValueError(f"--planning-steps {self.steps} needs a planning mode (--planning dyna or sweep)")
+            raise ValueError(f"{self.steps} planned updates need a planning mode (--planning dyna or sweep)")
         return self
 
 

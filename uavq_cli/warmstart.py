@@ -1,0 +1,88 @@
+"""Warm starts: a new session begins from another session's learned values and model of the room.
+
+Typically the other session was trained on the simulator and the new one flies a drone: the values and
+the tried transitions carry over only if the room is the same room, so grid, start, goal, obstacles and
+rewards must match (:func:`differences`). The copy is recorded in the new session's config as a
+:class:`uavq_cli.config.WarmStart`, and the model is written once to its ``warm-model.json``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .configview import sha256_hex
+from .errors import InvalidConfig
+from .grid import format_cell
+from .session import open_session, read_warm_model
+
+
+@dataclass(frozen=True)
+class WarmStartData:
+    """What :func:`prepare` read from the other session: its Q-table (W, H, 4), its tried transitions
+    ``(x, y, a, r, x2, y2, done)`` in the order first flown, and the provenance record."""
+
+    q: np.ndarray
+    transitions: list[tuple]
+    provenance: dict
+
+
+def _cells(cells) -> str:
+    return " ".join(format_cell(c) for c in sorted(cells)) or "none"
+
+
+def differences(src_view, cfg) -> list[str]:
+    """What differs between the other session's room (a config view) and the new config's, as phrases."""
+    g, sg = cfg.grid, src_view.grid
+    out = []
+    if (g.width, g.height) != (sg.width, sg.height):
+        out.append(f"grid {sg.width}x{sg.height} there, {g.width}x{g.height} here")
+    if tuple(g.start) != tuple(sg.start):
+        out.append(f"start {format_cell(sg.start)} there, {format_cell(g.start)} here")
+    if tuple(g.goal) != tuple(sg.goal):
+        out.append(f"goal {format_cell(sg.goal)} there, {format_cell(g.goal)} here")
+    so, o = {tuple(c) for c in sg.obstacles}, {tuple(c) for c in g.obstacles}
+    if so != o:
+        out.append(f"obstacles {_cells(so)} there, {_cells(o)} here")
+    sr, r = src_view.rewards, cfg.rewards
+    if (float(sr.goal), float(sr.step)) != (r.goal, r.step):
+        out.append(f"rewards goal {float(sr.goal):g}/step {float(sr.step):g} there, goal {r.goal:g}/step {r.step:g} here")
+    return out
+
+
+def _transitions(session) -> list[tuple]:
+    """Every tried (cell, action) of the session, once, in the order first flown: its own warm model
+    first, then its journal."""
+    seen: dict[tuple[int, int, int], tuple] = {}
+    for t in read_warm_model(session.path):
+        seen.setdefault((t[0], t[1], t[2]), t)
+    for rec in session.read_steps():
+        s, a, s2 = rec["s"], int(rec["a"]), rec["s2"]
+        seen.setdefault((s[0], s[1], a), (s[0], s[1], a, float(rec["r"]), s2[0], s2[1], bool(rec["done"])))
+    return list(seen.values())
+
+
+def prepare(root: Path, other: str, cfg, new_name: str) -> WarmStartData:
+    """Read session ``other`` for a warm start of a session with config ``cfg``; InvalidConfig (one line,
+    naming every difference) if its room is not this one."""
+    if other == new_name:
+        raise InvalidConfig(f"--from-session {other}: that is the session being created; name another one")
+    src = open_session(root, other)
+    src.close()
+    diff = differences(src.view, cfg)
+    if diff:
+        raise InvalidConfig(f"--from-session {other}: not the same room ({'; '.join(diff)})")
+    q = np.array(src.q)
+    transitions = _transitions(src)
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, q, allow_pickle=False)
+    pv = getattr(src.view, "planning", None)
+    provenance = {"session": other, "path": str(src.path), "total_steps": int(src.total_steps),
+                  "episodes": len(src.episodes), "transitions": len(transitions), "backend": str(src.view.backend),
+                  "planning": getattr(pv, "mode", "none") if pv is not None else "none",
+                  "q_sha256": sha256_hex(buf.getvalue())}
+    return WarmStartData(q, transitions, provenance)
