@@ -12,7 +12,8 @@ After each flown step's own Q-learning update (the paper's, journalled as ``q``)
   session's own generator keeps its two-doubles-per-step contract and a replay redraws the same pairs;
 - ``sweep`` with ``N > 0`` (Moore and Atkeson's prioritized sweeping): up to ``N`` full backups
   ``Q(s, a) ← r + γ·maxₐ′ Q(s′, a′)`` taken from a queue ordered by the size of the change, starting from
-  the flown pair and spreading to its predecessors; the queue starts afresh at every flown step;
+  the flown pair and the pairs leading into its cell and spreading to the predecessors of every changed
+  cell; the queue starts afresh at every flown step (so it needs no state of its own on disk);
 - ``sweep`` with ``N = 0``: value iteration on the whole model, full backups of every tried pair until no
   value changes by more than :data:`THETA` (at most :data:`MAX_SWEEPS` sweeps).
 
@@ -144,8 +145,9 @@ def _target(q: np.ndarray, model: Model, c: int, a: int, gamma: float) -> float:
 
 def prioritized_sweep(q: np.ndarray, model: Model, c: int, a: int, n: int, gamma: float,
                       theta: float = THETA) -> int:
-    """Up to ``n`` full backups in order of priority |target − Q|, from the pair ``(c, a)`` through the
-    predecessors of every cell whose value changed. Ties pop in the order they were queued."""
+    """Up to ``n`` full backups in order of priority |target − Q|, from the pair ``(c, a)`` and the pairs
+    leading into ``c``, through the predecessors of every cell whose value changed. Ties pop in the order
+    they were queued."""
     heap: list[tuple[float, int, int, int]] = []
     queued: dict[tuple[int, int], float] = {}
     order = 0
@@ -158,9 +160,11 @@ def prioritized_sweep(q: np.ndarray, model: Model, c: int, a: int, n: int, gamma
             heapq.heappush(heap, (-p, order, pc, pa))
             order += 1
 
-    push(c, a)
-    done = 0
     preds = model.preds
+    push(c, a)
+    for qc, qa in preds.get(c, ()):  # the flown update itself may have changed the value of c
+        push(qc, qa)
+    done = 0
     while heap and done < n:
         negp, _, pc, pa = heapq.heappop(heap)
         if queued.get((pc, pa)) != -negp:
