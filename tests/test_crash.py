@@ -68,10 +68,13 @@ def _kill_when(proc, journal, size, extra_s, timeout=60.0):
 
 
 # seed 0 over 45 episodes is 1148 steps: the kills straddle the periodic snapshot at step 1000
-@pytest.mark.parametrize("seed,episodes", [(0, 45), (7, 20)])
-def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episodes):
-    make_session(root, name="ref", learning={"seed": seed})
-    make_session(root, name="crash", learning={"seed": seed})
+# with planning, the model is rebuilt from the journal and every replayed step re-plans (snapshots every 100)
+@pytest.mark.parametrize("seed,episodes,planning", [(0, 45, None), (7, 20, None), (3, 40, {"mode": "sweep", "steps": 0}),
+                                                    (4, 40, {"mode": "dyna", "steps": 20})])
+def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episodes, planning):
+    extra = {} if planning is None else {"planning": planning}
+    make_session(root, name="ref", learning={"seed": seed}, **extra)
+    make_session(root, name="crash", learning={"seed": seed}, **extra)
     _run(root, "train-episode", "ref", "-n", episodes, "--quiet")
     ref_journal = (root / "ref" / "journal.jsonl").read_bytes()
     ends = _line_ends(ref_journal)
@@ -273,14 +276,15 @@ def _sigint_at(n: int):
     return on_line
 
 
-def _prepared(root, name, seed):
-    make_session(root, name=name, learning={"seed": seed})
+def _prepared(root, name, seed, planning=None):
+    make_session(root, name=name, learning={"seed": seed}, **({} if planning is None else {"planning": planning}))
     train_here(root, name, episodes=1, max_steps=3)  # a snapshot and a journal tail exist
 
 
-def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root):
+@pytest.mark.parametrize("planning", [None, {"mode": "sweep", "steps": 3}], ids=["paper", "sweep3"])
+def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root, planning):
     seed, episodes = 151, 2  # short episodes (16 and 9 steps): mid-episode steps, an episode end, a reposition
-    _prepared(root, "ref", seed)
+    _prepared(root, "ref", seed, planning)
     train_here(root, "ref", episodes=episodes)
     ref_journal = (root / "ref" / "journal.jsonl").read_bytes()
     ref = state_of(load(root, "ref"))
@@ -293,7 +297,7 @@ def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root):
         first.setdefault(where, seen[0])
         last[where] = seen[0]
 
-    _prepared(root, "count", seed)
+    _prepared(root, "count", seed, planning)
     _traced(lambda: train_here(root, "count", episodes=episodes), record)
     points = sorted(set(first.values()) | set(last.values()))
     assert len(first) > 200 and any(f.endswith("qlearning.py") for f, _ in first)
@@ -301,7 +305,7 @@ def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root):
     interrupted = 0
     for n in points:
         name = f"i{n}"
-        _prepared(root, name, seed)
+        _prepared(root, name, seed, planning)
         try:
             _traced(lambda: train_here(root, name, episodes=episodes), _sigint_at(n))
         except KeyboardInterrupt:
