@@ -67,6 +67,8 @@ class SeedRuns:
     episode. ``first_optimal`` / ``converged_at`` (S,) int: 1-based episode, 0 where there is none
     (see :func:`uavq_cli.qlearning.convergence`). ``real_steps_to_converge`` (S,) int: steps flown in
     episodes 1..converged_at, 0 where not converged. ``q`` (S, W, H, 4) float64: the final Q-tables.
+    ``planning``/``planning_steps``: the mode and N (:mod:`uavq_cli.planning`); ``planning_s``: seconds of
+    compute spent in planning, all seeds together (0 without planning).
     """
 
     seeds: np.ndarray
