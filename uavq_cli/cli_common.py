@@ -134,8 +134,9 @@ PLANNING_HELP = ("Beyond the paper: plan on the model of the room learned from t
                  "Q-learning alone), dyna (Dyna-Q: --planning-steps N replayed Q-learning updates per flown step) or "
                  "sweep (prioritized sweeping: up to N full backups per flown step; N = 0 runs value iteration on "
                  "the learned model to convergence). Planning flies nothing: it costs compute only.")
-PLANNING_STEPS_HELP = ("N for --planning: dyna's replayed updates per flown step (at least 1) [default: 50]; "
-                       "sweep's budget of backups per flown step, 0 meaning full value iteration [default: 0].")
+# no "[default: ...]" here: rich reads square brackets in help text as markup and drops them
+PLANNING_STEPS_HELP = ("N for --planning: dyna's replayed updates per flown step, at least 1 (default 50); "
+                       "sweep's budget of backups per flown step, 0 meaning full value iteration (default 0).")
 DEFAULT_DYNA_STEPS = 50
 
 
