@@ -225,3 +225,24 @@ def test_check_beside_a_live_trainer_finds_nothing_wrong(root):
         proc.wait()
     assert len(set(seen)) >= 2 or max(seen) >= SNAPSHOT_EVERY, seen   # it did run past a snapshot
     assert j.stat().st_size > 0
+
+
+@pytest.mark.parametrize("planning", [("none", "0"), ("sweep", "0"), ("dyna", "5")])
+def test_a_warm_started_planning_session_checks_clean_and_rebuilds_to_what_it_was(root, cli, planning):
+    """A session started with ``init --from-session`` does not start from Q₀ = 0: check and rebuild
+    replay its journal from the table and model it was started from (warm-q.npy, warm-model.json),
+    re-running each step's planning, so a sound one checks clean and a rebuilt one equals the original."""
+    mode, steps = planning
+    assert cli("init", "src", "--seed", "2").exit_code == 0
+    assert cli("train-episode", "src", "-n", "3", "--quiet").exit_code == 0
+    r = cli("init", "s", "--seed", "5", "--from-session", "src", "--planning", mode, "--planning-steps", steps)
+    assert r.exit_code == 0, r.output
+    assert cli("train-episode", "s", "-n", "2", "--quiet").exit_code == 0
+    before = _views(cli)
+    d = _check(cli)
+    assert d["sound"], d["findings"]
+    for p in [root / "s" / "state.json", *(root / "s").glob("q-*.npy")]:
+        p.unlink()
+    assert cli("rebuild", "s").exit_code == 0
+    assert _views(cli) == before
+    assert _check(cli)["sound"]
