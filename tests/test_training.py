@@ -237,3 +237,28 @@ def test_training_never_touches_global_random_state(root):
     after_np = np.random.get_state()
     assert all(np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b for a, b in zip(before_np, after_np))
     assert random.getstate() == before_py
+
+
+@pytest.mark.parametrize("fail_at", [None, 2])
+def test_a_snapshot_that_cannot_be_written_still_lands_the_vehicle(root, fail_at):
+    """The final (or the after-a-failure) snapshot hits a full disk: the backend is still closed, which
+    lands a vehicle still flying, before the disk error reaches the user."""
+    import errno
+
+    from uavq_cli.errors import StorageError
+
+    make_session(root)
+    s = open_for_training(root, "s")
+    be = FailingBackend(make_backend(s.config), fail_at if fail_at is not None else -1,
+                        MoveFailed("battery low", reason="low_battery"))
+
+    def full_disk():
+        raise StorageError(root / "s" / "state.json", "writing the snapshot", OSError(errno.ENOSPC, "No space left"))
+
+    s.checkpoint = full_disk
+    try:
+        with pytest.raises(StorageError):
+            train(s, be, episodes=1)
+    finally:
+        s.close()
+    assert be.closed == 1

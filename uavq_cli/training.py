@@ -135,14 +135,18 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                     _begin(backend, session, info)  # back to the start: not a learning step
         backend.end(land=land)
     except BaseException as exc:
-        session.checkpoint()
-        backend.close()  # a vehicle still flying is landed
+        try:
+            session.checkpoint()
+        finally:
+            backend.close()  # a vehicle still flying is landed, even if the snapshot cannot be written
         if isinstance(exc, KeyboardInterrupt):  # Ctrl-C outside a move (its own case is above)
             raise TrainingInterrupted("interrupted between moves; no move was in flight and every completed "
                                       "step is saved", "interrupted") from None
         raise
-    session.checkpoint()
-    backend.close()
+    try:
+        session.checkpoint()
+    finally:
+        backend.close()
     return result
 
 
