@@ -149,7 +149,8 @@ def _shrink(v: float, clipped: float) -> float:
 def mapping_summary(cfg) -> str:
     """One line describing where the grid sits in local NED (for ``status``)."""
     r = room_from_config(cfg)
-    n1, e1, d = r.cell_to_ned((1, 1))
+    n1, e1, _ = r.cell_to_ned((1, 1))
     nw, ew, _ = r.cell_to_ned((r.width, r.height))
     return (f"cell 1,1 at N {n1:.2f} E {e1:.2f} m, cell {r.width},{r.height} at N {nw:.2f} E {ew:.2f} m, "
-            f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, flown at down {d:g} m")
+            f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, flown {r.altitude_m:g} m above the "
+            f"floor (where the vehicle stands before takeoff)")
