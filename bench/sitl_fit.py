@@ -150,7 +150,7 @@ def main() -> int:
         "grid axes on each vehicle, after the takeoff. Times are vehicle time; medians, with p90 where the spread "
         "matters. ArduCopter SITL ran at 10×, PX4 SITL at 4×, mavsim at 10× real time.\n",
         "| vehicle | time to inside d (s) | move flight time, median / p90 (s) | overshoot, median / max (m) "
-        "| off the track, median / max (m) | LOCAL_POSITION_NED (Hz) |",
+        "| off the track, median / max (m) | control ticks (Hz, vehicle time) |",
         "|---|---|---|---|---|---|",
     ]
     for label, st in rows.items():
@@ -166,7 +166,10 @@ def main() -> int:
     for label, lat in lat_rows.items():
         lines.append(f"| {label} | " + " | ".join(f"{lat[k]:.2f}" if k in lat else "—" for k in keys) + " |")
     lines += ["", f"Fitted: the kinematic simulator's lag that best matches ArduCopter's time to d and flight time "
-              f"is τ = {best:g} s (least squares over τ = 0.2 … 3.0 s in 0.05 s steps).\n"]
+              f"is τ = {best:g} s (least squares over τ = 0.2 … 3.0 s in 0.05 s steps).\n",
+              "Control ticks are the LOCAL_POSITION_NED samples the PID ran on (uavq asks for 20 Hz). On a machine "
+              "too loaded to keep up with a sped-up SITL the loop falls to about 9 Hz of vehicle time; the moves "
+              "then get faster and overshoot (one such run fitted τ = 0.45 s), so fit on a quiet machine.\n"]
     text = "\n".join(lines)
     print(text)
     if out:

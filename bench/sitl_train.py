@@ -41,10 +41,13 @@ def main() -> int:
         ap = Autopilot(firmware, tmp)
 
         def run(*args: str, show: bool = True) -> subprocess.CompletedProcess:
-            r = subprocess.run([UAVQ, *args], env=env, capture_output=True, text=True)
+            # one stream, as a terminal shows it: progress (stderr) and verdicts (stdout) in the order they came
+            r = subprocess.run([UAVQ, *args], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT if show else subprocess.PIPE, text=True)
             if show:
+                r.stderr = r.stdout
                 log.append(f"$ uavq {' '.join(args)}")
-                text = "\n".join(ln for ln in (r.stderr + r.stdout).splitlines() if not ln.startswith("autopilot:"))
+                text = "\n".join(ln for ln in r.stdout.splitlines() if not ln.startswith("autopilot:"))
                 log.append(text.rstrip())
             print(f"uavq {' '.join(args)} -> {r.returncode}", file=sys.stderr, flush=True)
             return r

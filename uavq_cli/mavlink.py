@@ -1034,9 +1034,9 @@ class MavlinkBackend:
         if ekf:
             problems.append(ekf)
         if t.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK and not t.sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK:
+            # only a "PreArm: ..." line says why; the latest other STATUSTEXT would be a non sequitur
             prearm = [text for text in t.texts if text.lower().startswith("prearm")]
-            last = prearm[-1] if prearm else (t.texts[-1] if t.texts else "")
-            problems.append("pre-arm checks failing" + (f" ({last})" if last else ""))
+            problems.append("pre-arm checks failing" + (f" ({prearm[-1]})" if prearm else ""))
         report["problems"] = problems
         report["ready"] = not problems
         return report

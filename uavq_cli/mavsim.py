@@ -690,9 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead of listening, send to a GCS listening there (connect it with udpin:127.0.0.1:PORT)")
     p.add_argument("--firmware", choices=(ARDUPILOT, PX4), default=ARDUPILOT, help="mode encoding and rules")
     p.add_argument("--speedup", type=float, default=1.0, help="vehicle clock / wall clock [1]")
-    p.add_argument("--tau-s", type=float, default=0.45,
-                   help="horizontal velocity lag, s (KinematicSim); 0.45 is fitted to ArduCopter 4.7 SITL's one-cell "
-                        "moves (docs/sitl-fit.md) [0.45]")
+    p.add_argument("--tau-s", type=float, default=1.5,
+                   help="horizontal velocity lag, s (KinematicSim); ArduCopter 4.7 SITL's one-cell moves fit 1.45 "
+                        "(docs/sitl-fit.md) [1.5]")
     p.add_argument("--start-n", type=float, default=0.0, help="start position north, m [0]")
     p.add_argument("--start-e", type=float, default=0.0, help="start position east, m [0]")
     p.add_argument("--battery-pct", type=float, default=95.0, help="battery charge at boot, %% [95]")
