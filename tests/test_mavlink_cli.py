@@ -201,3 +201,32 @@ def test_ctrl_c_during_the_takeoff_exits_130_with_the_next_step_said(root, fleet
     assert "uavq train-episode s" in errors[0], errors[0]
     state = v.final_state()
     assert not state["armed"]
+
+
+def test_preflight_wait_says_what_is_pending_and_exits_by_readiness(root, fleet):
+    """`preflight --wait` on a vehicle that never gets a position estimate says what it waits for and
+    exits 1 at its deadline with the reasons; on a ready vehicle it exits 0. (The wait through a vehicle
+    that becomes ready is flown on ArduCopter SITL, which always boots without one: test_sitl.py.)"""
+    v = fleet.start("--position-delay-s", "100000")
+    init(root, v.url)
+    r = uavq(root, "preflight", "s", "--wait", "2")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    assert "not ready" in r.stdout and "no local position estimate" in r.stdout, r.stdout
+    assert f"waiting for a heartbeat on {v.url}" in r.stderr and "waiting: no local position estimate" in r.stderr
+    v2 = fleet.start()
+    r = uavq(root, "preflight", "s", "--wait", "30", "--connect", v2.url)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "ready to fly" in r.stdout
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["preflight", "s", "--wait"], ["preflight", "s", "--wait", "120"]),
+    (["preflight", "--wait", "s"], ["preflight", "--wait", "120", "s"]),
+    (["preflight", "s", "--wait", "--json"], ["preflight", "s", "--wait", "120", "--json"]),
+    (["preflight", "s", "--wait", "30"], ["preflight", "s", "--wait", "30"]),
+    (["train-episode", "s", "--wait"], ["train-episode", "s", "--wait"]),  # only preflight has it
+])
+def test_a_bare_wait_gets_the_default_deadline(argv, expected):
+    from uavq_cli.cli_drone import bare_wait_default
+
+    assert bare_wait_default(argv) == expected
