@@ -115,6 +115,21 @@ def wait_for_steps(root, n: int, proc: subprocess.Popen, timeout_s: float = 120.
     raise AssertionError(f"no {n} committed steps within {timeout_s:g} s")
 
 
+def train_then(root, act) -> tuple[int, str, str, list[str]]:
+    """Start ``uavq train-episode s --episodes 20``, call ``act()`` once two steps are committed (the
+    vehicle is flying its moves then), and return its exit code, stdout, stderr and ``error:`` lines."""
+    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_steps(root, 2, p)
+        act(p)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return p.returncode, out, err, [ln for ln in err.splitlines() if ln.startswith("error:")]
+
+
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_preflight_waits_then_trains_survives_a_battery_swap_and_flies_the_policy(root, autopilots, firmware):
     """The whole user journey on a real autopilot: ``preflight --wait`` until the EKF and pre-arm checks
@@ -200,17 +215,8 @@ def test_the_autopilot_s_own_battery_monitor_lands_the_vehicle_with_nothing_unco
 def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, autopilots, firmware):
     ap = autopilots(firmware)
     init(root, ap)
-    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        wait_for_steps(root, 2, p)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, (out, err)
-    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    code, out, err, errors = train_then(root, lambda p: p.send_signal(signal.SIGINT))
+    assert code == 130, (out, err)
     assert len(errors) == 1 and "interrupted" in errors[0], err
     assert_landed_and_disarmed(ap)
     assert assert_every_committed_move_arrived(root) >= 2
@@ -223,17 +229,8 @@ def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, 
     train-episode on a fresh vehicle resumes from the last committed cell."""
     ap = autopilots(firmware)
     init(root, ap)
-    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        wait_for_steps(root, 2, p)
-        ap.kill()
-        out, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode not in (0, None), (out, err)
-    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    code, out, err, errors = train_then(root, lambda p: ap.kill())
+    assert code not in (0, None), (out, err)
     assert len(errors) == 1 and "Traceback" not in err, err
     assert "link" in errors[0] and "not committed" in errors[0], errors[0]
     steps = assert_every_committed_move_arrived(root)
@@ -259,21 +256,16 @@ POSITION_JUMP = {"ardupilot": ("SIM_GPS1_GLTCH_X", 0.0001), "px4": ("EKF2_GPS_PO
 def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autopilots, firmware):
     ap = autopilots(firmware)
     init(root, ap)
-    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    link = None
-    try:
-        wait_for_steps(root, 2, p)
+
+    def jump(p):
         link = ap.aux()
-        link.set_param(*POSITION_JUMP[firmware])
-        out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-        if link is not None:
+        try:
+            link.set_param(*POSITION_JUMP[firmware])
+        finally:
             link.close()
-    assert p.returncode == 1, (out, err)
-    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+
+    code, out, err, errors = train_then(root, jump)
+    assert code == 1, (out, err)
     assert len(errors) == 1 and "Traceback" not in err, err
     assert "geofence: the vehicle is at grid" in errors[0] and "the vehicle landed" in errors[0], errors[0]
     assert "check the vehicle and the fence, then run: uavq train-episode s" in errors[0], errors[0]
