@@ -7,6 +7,7 @@ UAVQ_SESSIONS_DIR at it), so no test can write to the repository's sessions/ fol
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -15,6 +16,12 @@ from typer.testing import CliRunner
 
 from uavq_cli.config import build_config
 from uavq_cli.session import create_session, open_session
+
+# A shell without job control starts background commands with SIGINT ignored, and children inherit an
+# ignored signal: the uavq processes the Ctrl-C tests interrupt would then never see it. Take it back, so
+# that the suite behaves the same from a terminal, a script's background job or CI.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
