@@ -460,3 +460,11 @@ def test_history_out_into_a_missing_folder_names_that_file(cli, root):
     cli("init", "h")
     line = assert_one_line_error(cli("history", "h", "--out", "nope/h.csv"), code=1, contains="nope/h.csv")
     assert "No such file or directory" in line and ".tmp-" not in line
+
+
+def test_output_that_is_not_a_terminal_is_not_wrapped(cli, root):
+    """Piped to a log or grep, a long line stays one line (it used to be hard-wrapped at 80 columns)."""
+    r = cli("init", "wrapped", "--epsilon", "0.123456789", "--seed", "123456789012")
+    assert r.exit_code == 0, r.output
+    line = next(ln for ln in r.stdout.splitlines() if "α=" in ln)
+    assert len(line) > 80 and "backend sim" in line and "seed=123456789012" in line

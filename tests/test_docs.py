@@ -1,5 +1,7 @@
 """Every command has help text (sqlite-utils test_docs style), and the top-level help lists the core."""
 
+import re
+
 import pytest
 from typer.main import get_command
 
@@ -61,3 +63,41 @@ def test_readme_and_session_format_docs():
         assert f"uavq {cmd}" in readme, cmd
     docs = " ".join(p.read_text() for p in (ROOT / "docs").glob("*.md"))
     assert "journal.jsonl" in docs and "crc32" in docs.lower() and "state.json" in docs
+
+
+def _help(runner, *args):
+    r = runner.invoke(app, [*args, "--help"], env={"COLUMNS": "100"})
+    assert r.exit_code == 0, r.output
+    return " ".join(re.sub("[│╭╮╰╯─]", " ", r.stdout).split())  # rich's boxes and wrapping undone
+
+
+@pytest.mark.parametrize("args, shown", [
+    (("init",), "Goal cell X,Y [default: the far corner]"),
+    (("init",), "[default: 0.5, see docs/epsilon.md]"),
+    (("init",), "[default: 90, x points east]"),
+    (("init",), "[default: 1, constant as in the paper]"),
+    (("init",), "[default: ./sessions]"),
+    (("fly-policy",), "[default: the session's start]"),
+    (("fly-policy",), "[default: as fast as possible]"),
+    (("train-episode",), "[default: 1; with --until-converged: at most 1000]"),
+    (("plot",), "[default: the session's figures/]"),
+    (("preflight",), "[default: the session's]"),
+    (("reproduce",), "[default: 1, constant]"),
+])
+def test_help_shows_defaults_written_in_the_help_text(runner, args, shown):
+    """Rich markup used to eat "[default: …]" and leave "Goal cell X,Y ."."""
+    assert shown in _help(runner, *args)
+
+
+def test_init_help_groups_its_options_into_panels(runner):
+    r = runner.invoke(app, ["init", "--help"], env={"COLUMNS": "100"})
+    panels = [line.strip("╭─╮ ").rstrip("─") .strip() for line in r.stdout.splitlines() if line.startswith("╭─")]
+    assert {"Grid", "Learning", "Controller (PID)", "Simulator", "Drone (MAVLink)"} <= set(panels), panels
+
+
+def test_top_level_help_lists_commands_in_workflow_order(runner):
+    r = runner.invoke(app, ["--help"], env={"COLUMNS": "100"})
+    listed = [line.split()[1] for line in r.stdout.splitlines() if line.startswith("│ ") and len(line.split()) > 1
+              and line.split()[1] in _commands()]
+    assert listed[:3] == ["init", "set", "preflight"] or listed[:2] == ["init", "preflight"], listed
+    assert listed.index("train-episode") < listed.index("status") < listed.index("plot") < listed.index("reproduce")

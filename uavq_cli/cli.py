@@ -15,6 +15,7 @@ import os
 os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
 
 import typer  # noqa: E402
+import typer.core  # noqa: E402
 
 from . import __version__
 from .cli_common import (DEBUG, JsonOption, SessionsDirOption, cell_option, console, epsilon_text, err_console,
@@ -23,7 +24,20 @@ from .configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIU
 from .errors import InvalidConfig
 from .grid import ACTION_NAMES, format_cell
 
+# `uavq --help` lists commands in the order a user meets them, not in the order modules register them
+COMMAND_ORDER = ("init", "set", "preflight", "train-episode", "status", "fly-policy", "show-q", "plot", "history",
+                 "list", "cp", "rm", "check", "rebuild", "reproduce", "tune")
+
+
+class _WorkflowGroup(typer.core.TyperGroup):
+    def list_commands(self, ctx):
+        names = super().list_commands(ctx)
+        rank = {n: i for i, n in enumerate(COMMAND_ORDER)}
+        return sorted(names, key=lambda n: rank.get(n, len(rank)))
+
+
 app = typer.Typer(
+    cls=_WorkflowGroup,
     name="uavq",
     help="Teach a UAV to navigate a grid room by Q-learning, every move flown under PID control "
          "(Pham, La, Feil-Seifer, Nguyen). Sessions are saved after every step: train between battery swaps.",
@@ -90,41 +104,49 @@ def _build_config(data: dict):
         raise InvalidConfig(f"{loc}: {msg}" if loc and not loc.startswith("grid") else msg) from None
 
 
+# init's option groups in its --help (also used by `uavq set` for the drone settings)
+PANEL_GRID = "Grid"
+PANEL_LEARNING = "Learning"
+PANEL_CONTROLLER = "Controller (PID)"
+PANEL_SIM = "Simulator"
+PANEL_DRONE = "Drone (MAVLink)"
+
+
 @app.command()
 @handle_errors
 def init(
     name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
-    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells."),
-    start: str = typer.Option("1,1", "--start", help="Start cell X,Y (1-based)."),
-    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y [default: the far corner]."),
-    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y; repeat for more."),
-    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m."),
-    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude, m."),
-    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
-    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
-    epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] [default: 0.5, see docs/epsilon.md]."),
-    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] [default: 1, constant as in the paper]."),
-    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator."),
-    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9."),
-    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9."),
-    kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain."),
-    ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain."),
-    kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain."),
-    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m."),
-    dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s."),
-    max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s."),
-    rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz."),
-    move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s."),
-    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s."),
-    wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s."),
-    gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded)."),
-    noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded)."),
-    yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg."),
-    backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink."),
-    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink."),
-    origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m."),
-    heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north [default: 90, x points east]."),
+    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells.", rich_help_panel=PANEL_GRID),
+    start: str = typer.Option("1,1", "--start", help="Start cell X,Y (1-based).", rich_help_panel=PANEL_GRID),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner].", rich_help_panel=PANEL_GRID),
+    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y; repeat for more.", rich_help_panel=PANEL_GRID),
+    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
+    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude, m.", rich_help_panel=PANEL_GRID),
+    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1].", rich_help_panel=PANEL_LEARNING),
+    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1].", rich_help_panel=PANEL_LEARNING),
+    epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
+    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant as in the paper].", show_default=False, rich_help_panel=PANEL_LEARNING),
+    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε].", rich_help_panel=PANEL_LEARNING),
+    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator.", rich_help_panel=PANEL_LEARNING),
+    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9.", rich_help_panel=PANEL_LEARNING),
+    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9.", rich_help_panel=PANEL_LEARNING),
+    kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
+    ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain.", rich_help_panel=PANEL_CONTROLLER),
+    kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain.", rich_help_panel=PANEL_CONTROLLER),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m.", rich_help_panel=PANEL_CONTROLLER),
+    dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s.", rich_help_panel=PANEL_CONTROLLER),
+    max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
+    rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
+    move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s.", rich_help_panel=PANEL_CONTROLLER),
+    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s.", rich_help_panel=PANEL_SIM),
+    wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s.", rich_help_panel=PANEL_SIM),
+    gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded).", rich_help_panel=PANEL_SIM),
+    noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded).", rich_help_panel=PANEL_SIM),
+    yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg.", rich_help_panel=PANEL_SIM),
+    backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink.", rich_help_panel=PANEL_DRONE),
+    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink.", rich_help_panel=PANEL_DRONE),
+    origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m.", rich_help_panel=PANEL_DRONE),
+    heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north \\[default: 90, x points east].", rich_help_panel=PANEL_DRONE),
     force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -405,7 +427,7 @@ ConnectOption = typer.Option(None, "--connect", help="Override the session's MAV
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
 SimSpeedOption = typer.Option(None, "--sim-speed",
                               help="Simulator: fly at this many times real time, to watch it (1 = real time) "
-                                   "[default: as fast as possible].")
+                                   "\\[default: as fast as possible].")
 
 
 @app.command("train-episode")
@@ -413,7 +435,7 @@ SimSpeedOption = typer.Option(None, "--sim-speed",
 def train_episode(
     name: str = typer.Argument(..., help="Session name."),
     episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1,
-                                           help="Episodes to finish (the one in progress counts) [default: 1; "
+                                           help="Episodes to finish (the one in progress counts) \\[default: 1; "
                                                 "with --until-converged: at most 1000]."),
     until_converged: bool = typer.Option(False, "--until-converged",
                                          help="Keep training until the greedy policy has been optimal after "
@@ -526,7 +548,7 @@ def train_episode(
 @handle_errors
 def fly_policy_cmd(
     name: str = typer.Argument(..., help="Session name."),
-    frm: Optional[str] = typer.Option(None, "--from", help="Start cell X,Y [default: the session's start]."),
+    frm: Optional[str] = typer.Option(None, "--from", help="Start cell X,Y \\[default: the session's start]."),
     backend: Optional[str] = BackendOption,
     connect: Optional[str] = ConnectOption,
     no_land: bool = NoLandOption,

@@ -39,7 +39,7 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def plot_cmd(
         name: str = typer.Argument(..., help="Session name."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the PNGs [default: the session's figures/]."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the PNGs \\[default: the session's figures/]."),
         sessions_dir: Optional[Path] = SessionsDirOption,
         json_out: bool = JsonOption,
     ) -> None:
@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
         alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
         gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
         epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
-        epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] [default: 1, constant]."),
+        epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant].", show_default=False),
         epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
         goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
         step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),

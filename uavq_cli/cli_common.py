@@ -31,6 +31,8 @@ class _LazyConsole:
             from rich.console import Console
 
             self._console = Console(**self._kwargs)
+        # a pipe or a log: one line stays one line, whatever its length (asked each time: tests swap stdout)
+        self._console.soft_wrap = not self._console.is_terminal
         return self._console
 
     def __getattr__(self, name):
@@ -44,7 +46,7 @@ DEBUG = {"on": False}
 
 SessionsDirOption = typer.Option(
     None, "--sessions-dir", envvar="UAVQ_SESSIONS_DIR",
-    help="Folder holding the sessions [default: ./sessions].", show_default=False)
+    help="Folder holding the sessions \\[default: ./sessions].", show_default=False)
 JsonOption = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables.")
 
 

@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
     def preflight(name: str = typer.Argument(..., help="Session name."),
                   connect: Optional[str] = typer.Option(
                       None, "--connect", help="MAVLink URL (tcp:HOST:PORT, udpin:0.0.0.0:14550, udpout:HOST:PORT, "
-                                              "/dev/ttyACM0:57600) [default: the session's]"),
+                                              "/dev/ttyACM0:57600) \\[default: the session's]"),
                   wait_s: Optional[float] = typer.Option(
                       None, "--wait", min=0.1, max=3600, metavar="[SECONDS]",
                       help=f"Wait until the vehicle is ready to fly (EKF, GPS, pre-arm checks), saying what is "
