@@ -201,6 +201,12 @@ def init(
     console.print(f"next: uavq train-episode {name}")
 
 
+def _episode_line(e: dict) -> str:
+    """One finished episode's verdict, the same with and without the live view."""
+    return (f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, flight {e['flight_time_s']:.1f} s, "
+            f"greedy policy {'optimal' if e['greedy_optimal'] else 'not optimal yet'}")
+
+
 def _n(count: int, noun: str) -> str:
     return f"{count} {noun}{'' if count == 1 else 's'}"
 
@@ -476,19 +482,18 @@ def train_episode(
 
             from .render import TrainingView
 
-            view = TrainingView(s, be)
+            view = TrainingView(s, be, patience if until_converged else None)
 
             def on_event(kind, data):
-                if kind == "step":
+                if kind == "move":
+                    view.on_move(data)
+                elif kind == "step":
                     view.on_step(data["record"])
                 elif kind == "info":
                     view.last_info = data["text"]
-                    live.console.print(f"[dim]{data['text']}[/]")
-                elif kind == "episode":
-                    e = data["summary"]
-                    live.console.print(f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, "
-                                       f"flight {e['flight_time_s']:.1f} s"
-                                       + ("  [green]greedy policy optimal[/]" if e["greedy_optimal"] else ""))
+                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
+                elif kind == "episode":  # the same verdict line as --quiet, kept above the live panel
+                    live.console.print(_episode_line(data["summary"]), markup=False, highlight=False)
 
             live = Live(view, console=console.real(), refresh_per_second=8, transient=False)
         else:
@@ -496,18 +501,21 @@ def train_episode(
                 if kind == "info":
                     say(data["text"])
                 elif kind == "episode" and not json_out:
-                    e = data["summary"]
-                    console.print(f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, flight "
-                                  f"{e['flight_time_s']:.1f} s, greedy policy "
-                                  f"{'optimal' if e['greedy_optimal'] else 'not optimal yet'}", highlight=False)
+                    console.print(_episode_line(data["summary"]), highlight=False, markup=False)
 
         if start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
         try:
             if live_ok:
-                with live:
-                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
-                                   stop_when=stop_when)
+                try:
+                    live.start()
+                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event,
+                                   land=not no_land, stop_when=stop_when)
+                except BaseException:
+                    live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
+                    raise
+                finally:
+                    live.stop()
             else:
                 result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
                                stop_when=stop_when)
@@ -564,16 +572,36 @@ def fly_policy_cmd(
         start = cell_option(frm, "--from") or s.grid.start
         be = _backend_for(s, backend, connect, sim_speed)
         info = [] if json_out else None
+        live = view = None
+        if console.is_terminal and not json_out:
+            from rich.live import Live
+
+            from .render import FlightView
+
+            view = FlightView(s, be, [start], [])
+            live = Live(view, console=console.real(), refresh_per_second=8, transient=True)
 
         def on_event(kind, data):
             if kind == "info":
                 if json_out:
                     info.append(data["text"])
+                elif live is not None:
+                    view.last_info = data["text"]
+                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
                 else:
                     err_console.print(data["text"], markup=False, highlight=False)
+            elif kind == "plan" and view is not None:
+                view.cells, view.actions = list(data["cells"]), list(data["actions"])
+                live.start()  # drawn from here to landing; the final grid below replaces it
+            elif kind == "policy_step" and view is not None:
+                view.on_policy_step(data)
 
         try:
-            flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+            try:
+                flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+            finally:
+                if live is not None:
+                    live.stop()
         except TrainingInterrupted as exc:
             raise fail(str(exc), 130 if exc.reason == "interrupted" else 1) from None
         steps = len(flight.actions)

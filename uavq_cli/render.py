@@ -102,42 +102,139 @@ def q_row_table(q_row: np.ndarray) -> Table:
     return t
 
 
-class TrainingView:
-    """What the paper's MATLAB GUI showed, redrawn by rich.live at its own rate (not per step)."""
+def flown_cell(backend, grid: Grid, cell_size_m: float, fallback: Cell) -> Cell:
+    """The cell the vehicle is over now (its reported position, clipped to the grid), else ``fallback``.
 
-    def __init__(self, session, backend):
+    The session's cell is where the last committed move ended; during a move, and after an episode while
+    the vehicle is still at the goal, the vehicle is somewhere else, and the view shows where it is."""
+    pos = getattr(backend, "live_position_m", None)
+    if pos is None:
+        return fallback
+    x, y = nearest_cell(pos[0], pos[1], cell_size_m)
+    return min(max(x, 1), grid.width), min(max(y, 1), grid.height)
+
+
+def _side_by_side(left, right, width: int):
+    """Two renderables next to each other when the terminal is wide enough, else one above the other."""
+    if width < 100:
+        return Group(left, right)
+    t = Table.grid(padding=(0, 3))
+    t.add_column(no_wrap=True)
+    t.add_column(ratio=1)
+    t.add_row(left, right)
+    return t
+
+
+def _flying_text(move: Optional[tuple], epsilon: Optional[float] = None) -> str:
+    if move is None:
+        return "between moves"
+    frm, a, to = move
+    eps = f"  (ε={epsilon:.3g})" if epsilon is not None else ""
+    return f"{ACTION_ARROWS[a]} {ACTION_NAMES[a]}: {format_cell(frm)} → {format_cell(to)}{eps}"
+
+
+class TrainingView:
+    """What the paper's MATLAB GUI showed, redrawn by rich.live at its own rate (not per step): the grid
+    with the vehicle where it is flying, the move in flight (action, target cell, ε), the last reward and
+    the progress towards convergence."""
+
+    def __init__(self, session, backend, patience: Optional[int] = None):
         self.session = session
         self.backend = backend  # its name titles the panel; its live_position_m is read at every redraw
         self.path: list[Cell] = [session.cell]
         self.last_info = ""
+        self.patience = patience  # --until-converged's patience, else None
+        self.move: Optional[tuple] = None      # (from, action, to) of the move being flown
+        self.epsilon: Optional[float] = None
+        self.last_reward: Optional[float] = None
         self.shortest = session.grid.shortest_path_steps() if session.grid.width * session.grid.height <= 10_000 else None
 
+    def on_move(self, data: dict) -> None:
+        self.move = (tuple(data["cell"]), data["action"], tuple(data["target"]))
+        self.epsilon = data.get("epsilon")
+
     def on_step(self, record: dict) -> None:
+        self.move = None
+        self.last_reward = record["r"]
         if record["done"]:
             self.path = [self.session.cell]
         else:
             self.path.append(tuple(record["s2"]))
 
-    def __rich__(self):
+    def _convergence(self) -> str:
         s = self.session
-        left = grid_view(s.grid, s.cell, self.path)
+        flags = [e["greedy_optimal"] for e in s.episodes]
+        run = 0
+        for f in reversed(flags):
+            if not f:
+                break
+            run += 1
+        now = "optimal" if flags and flags[-1] else "not optimal yet"
+        need = f" of the {self.patience} --until-converged needs" if self.patience else ""
+        return f"greedy policy {now}; {run} optimal episode{'' if run == 1 else 's'} in a row{need}"
+
+    def __rich_console__(self, console, options):
+        s = self.session
+        here = flown_cell(self.backend, s.grid, s.view.grid.cell_size_m, s.cell)
+        left = Group(grid_view(s.grid, here, self.path), Text(f"Q-values here (cell {format_cell(s.cell)})", style="bold"),
+                     q_row_table(s.q[s.cell[0] - 1, s.cell[1] - 1]))
         hist = [e["steps"] for e in s.episodes]
         info = Table.grid(padding=(0, 1))
-        info.add_column(style="bold")
+        info.add_column(style="bold", no_wrap=True)
         info.add_column()
-        info.add_row("episode", f"{s.episode}  (step {s.k} of this episode)")
-        info.add_row("UAV cell", format_cell(s.cell))
-        pos = self.backend.live_position_m
+        info.add_row("episode", f"{s.episode}  (step {s.k} of this episode, return {s.ep_return:.0f} so far)")
+        info.add_row("flying", _flying_text(self.move, self.epsilon))
+        pos = getattr(self.backend, "live_position_m", None)
         if pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
             over = nearest_cell(pos[0], pos[1], s.view.grid.cell_size_m)
             info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m (over cell {format_cell(over)})")
+        info.add_row("UAV cell", format_cell(here) + ("" if here == s.cell else
+                                                      f"  (last committed move ended at {format_cell(s.cell)})"))
+        if self.epsilon is not None:
+            info.add_row("ε", f"{self.epsilon:.3g}")
+        if self.last_reward is not None:
+            info.add_row("last reward", f"{self.last_reward:g}")
         info.add_row("steps, total", f"{s.total_steps}   flight {s.total_flight_s:.1f} s")
         if hist:
             last = s.episodes[-1]
             info.add_row("last episode", f"{last['steps']} steps, return {last['ret']:.0f}"
                          + (f" (shortest {self.shortest})" if self.shortest else ""))
-            info.add_row("episodes", sparkline(hist, 50))
+            info.add_row("episodes", sparkline(hist, max(10, min(60, options.max_width - 40))))
+        info.add_row("convergence", self._convergence())
         if self.last_info:
             info.add_row("vehicle", self.last_info)
-        body = Group(left, Text("Q-values here", style="bold"), q_row_table(s.q[s.cell[0] - 1, s.cell[1] - 1]), info)
-        return Panel(body, title=f"uavq · {s.name} · {self.backend.name}", border_style="cyan")
+        yield Panel(_side_by_side(left, info, options.max_width), title=f"uavq · {s.name} · {self.backend.name}",
+                    border_style="cyan")
+
+
+class FlightView:
+    """``fly-policy``'s live view: the greedy path, the vehicle where it is flying, the move in flight."""
+
+    def __init__(self, session, backend, cells: Sequence[Cell], actions: Sequence[int]):
+        self.session, self.backend = session, backend
+        self.cells, self.actions = list(cells), list(actions)
+        self.done = 0  # moves flown
+        self.last_info = ""
+
+    def on_policy_step(self, data: dict) -> None:
+        self.done += 1
+
+    def __rich_console__(self, console, options):
+        s = self.session
+        here = flown_cell(self.backend, s.grid, s.view.grid.cell_size_m, self.cells[min(self.done, len(self.cells) - 1)])
+        info = Table.grid(padding=(0, 1))
+        info.add_column(style="bold", no_wrap=True)
+        info.add_column()
+        n = len(self.actions)
+        info.add_row("greedy policy", f"move {min(self.done + 1, n)} of {n}" if self.done < n else f"{n} moves flown")
+        if self.done < n:
+            info.add_row("flying", _flying_text((self.cells[self.done], self.actions[self.done],
+                                                 self.cells[self.done + 1])))
+        pos = getattr(self.backend, "live_position_m", None)
+        if pos is not None:
+            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m")
+        info.add_row("UAV cell", format_cell(here))
+        if self.last_info:
+            info.add_row("vehicle", self.last_info)
+        yield Panel(_side_by_side(grid_view(s.grid, here, self.cells), info, options.max_width),
+                    title=f"uavq · {s.name} · fly-policy · {self.backend.name}", border_style="cyan")

@@ -1,7 +1,9 @@
 """The paper's Algorithm 1 (PID + Q-learning) over a durable session and any backend.
 
 ``train`` never prints: progress reaches the caller through ``on_event(kind, data)`` with kinds
-``"begin"``, ``"step"``, ``"episode"`` and ``"info"``. A step is committed (journalled and fsynced)
+``"begin"``, ``"move"`` (a move about to be flown: cell, action, target, epsilon), ``"step"`` (it was
+committed), ``"episode"`` and ``"info"``; ``fly_policy`` sends ``"plan"`` (the greedy path it will fly),
+``"policy_step"`` and ``"info"``. A step is committed (journalled and fsynced)
 only after its move has been flown to arrival; a move that fails leaves the session exactly as it
 was before the move, random generator included.
 """
@@ -89,6 +91,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             eps = epsilon_at(learn.epsilon, learn.epsilon_decay, learn.epsilon_min, session.episode)
             a = choose_action(qs[s[0] - 1, s[1] - 1].tolist(), eps, u_explore, u_pick)
             s2 = grid.step(s, a)
+            _emit(on_event, "move", session=session, cell=s, action=a, target=s2, epsilon=eps)
             try:
                 move = backend.fly_move(s2, (session.episode, session.k))
             except BaseException as exc:
@@ -163,6 +166,7 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
         raise PolicyError(f"the greedy policy from {format_cell(frm)} {why}; train more episodes first")
     info = (lambda text: _emit(on_event, "info", text=text))
     flight = PolicyFlight([frm], [], [], [])
+    _emit(on_event, "plan", cells=cells, actions=actions)
     try:
         backend.begin(frm, None, info)
         for a, nxt in zip(actions, cells[1:]):
