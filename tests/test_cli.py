@@ -468,3 +468,20 @@ def test_output_that_is_not_a_terminal_is_not_wrapped(cli, root):
     assert r.exit_code == 0, r.output
     line = next(ln for ln in r.stdout.splitlines() if "α=" in ln)
     assert len(line) > 80 and "backend sim" in line and "seed=123456789012" in line
+
+
+@pytest.mark.parametrize("args", [("init", "d", "--backend", "mavlink", "--connect", "bogus"),
+                                  ("train-episode", "s", "--backend", "mavlink", "--connect", "bogus"),
+                                  ("fly-policy", "s", "--backend", "mavlink", "--connect", "bogus"),
+                                  ("preflight", "s", "--connect", "bogus")])
+def test_a_connect_value_that_is_not_a_mavlink_url_says_so(cli, root, args):
+    """It used to reach pyserial and come back as a serial port error."""
+    assert cli("init", "s").exit_code == 0
+    assert_one_line_error(cli(*args), 2, "--connect 'bogus': not a MAVLink URL")
+
+
+def test_init_stores_the_heartbeat_timeout(cli, root):
+    d = _json(cli("init", "hb", "--backend", "mavlink", "--connect", "udpin:0.0.0.0:14550",
+                  "--heartbeat-timeout", "3", "--json"))
+    assert d["config"]["mavlink"]["heartbeat_timeout_s"] == 3.0
+    assert_one_line_error(cli("init", "hb2", "--heartbeat-timeout", "0"), 2, "--heartbeat-timeout")

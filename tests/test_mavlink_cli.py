@@ -201,3 +201,20 @@ def test_ctrl_c_during_the_takeoff_exits_130_with_the_next_step_said(root, fleet
     assert "uavq train-episode s" in errors[0], errors[0]
     state = v.final_state()
     assert not state["armed"]
+
+
+def test_heartbeat_timeout_is_an_option_and_the_wait_is_said(root):
+    """No autopilot on the port: the wait is named with its deadline, and --heartbeat-timeout sets it."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    r = uavq(root, "init", "s", "--backend", "mavlink", "--connect", f"udpin:127.0.0.1:{port}")
+    assert r.returncode == 0, r.stderr
+    r = uavq(root, "preflight", "s", "--heartbeat-timeout", "0.5")
+    assert r.returncode == 1, r.stderr
+    assert "waiting for a heartbeat" in r.stderr and "0.5 s" in r.stderr
+    assert f"no autopilot HEARTBEAT from udpin:127.0.0.1:{port} within 0.5 s" in r.stderr
+    r = uavq(root, "train-episode", "s", "--quiet", "--heartbeat-timeout", "0.5")
+    assert r.returncode != 0 and "within 0.5 s" in r.stderr

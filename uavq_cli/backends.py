@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Optional
 
 from .backend import Backend
-from .config import SessionConfig
+from .config import SessionConfig, check_mavlink_url
 from .errors import InvalidConfig
 
 BACKENDS = ("sim", "mavlink")
@@ -27,6 +27,7 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
     url = connect or cfg.mavlink.connect
     if not url:
         raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")
+    check_mavlink_url(url)
     try:
         from .mavlink import MavlinkBackend
     except ImportError as exc:  # pragma: no cover - depends on the install

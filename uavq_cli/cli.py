@@ -59,6 +59,7 @@ OPTION_OF_FIELD = {
     "sim.wind_x_mps": "--wind", "sim.wind_y_mps": "--wind", "sim.yaw_deg": "--yaw",
     "rewards.goal": "--goal-reward", "rewards.step": "--step-reward",
     "mavlink.origin_n_m": "--origin", "mavlink.origin_e_m": "--origin",
+    "mavlink.heartbeat_timeout_s": "--heartbeat-timeout",
 }
 
 
@@ -147,6 +148,9 @@ def init(
     connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink.", rich_help_panel=PANEL_DRONE),
     origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m.", rich_help_panel=PANEL_DRONE),
     heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north \\[default: 90, x points east].", rich_help_panel=PANEL_DRONE),
+    heartbeat_timeout: Optional[float] = typer.Option(
+        None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
+                                          "\\[default: 10].", rich_help_panel=PANEL_DRONE),
     force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -181,6 +185,12 @@ def init(
         data["mavlink"].update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
     if heading is not None:
         data["mavlink"]["heading_deg"] = heading
+    if heartbeat_timeout is not None:
+        data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
+    if connect:
+        from .config import check_mavlink_url
+
+        check_mavlink_url(connect)
     cfg = _build_config(data)
     if cfg.grid.obstacles and w * h > 10_000:  # the model checks small grids itself
         try:
@@ -420,17 +430,22 @@ def history(name: str = typer.Argument(..., help="Session name."),
                       highlight=False)
 
 
-def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None):
+def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
+                 heartbeat_timeout: Optional[float] = None):
     from .backends import make_backend
+    from .config import with_heartbeat_timeout
 
     if sim_speed is not None and not sim_speed > 0:
         raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
-    return make_backend(s.config, backend, connect, sim_speed)
+    return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
 
 
 BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
+HeartbeatTimeoutOption = typer.Option(
+    None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
+                                      "\\[default: the session's, 10 unless set].")
 SimSpeedOption = typer.Option(None, "--sim-speed",
                               help="Simulator: fly at this many times real time, to watch it (1 = real time) "
                                    "\\[default: as fast as possible].")
@@ -453,6 +468,7 @@ def train_episode(
     connect: Optional[str] = ConnectOption,
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
+    heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -465,7 +481,7 @@ def train_episode(
     stop_when = converged_for(patience) if until_converged else None
     s = _open_train(name, sessions_dir)
     try:
-        be = _backend_for(s, backend, connect, sim_speed)
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         live_ok = console.is_terminal and not quiet and not json_out
         start_ep, start_k = s.episode, s.k
         lines = [] if json_out else None
@@ -561,6 +577,7 @@ def fly_policy_cmd(
     connect: Optional[str] = ConnectOption,
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
+    heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -570,7 +587,7 @@ def fly_policy_cmd(
     s = _open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
         start = cell_option(frm, "--from") or s.grid.start
-        be = _backend_for(s, backend, connect, sim_speed)
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         info = [] if json_out else None
         live = view = None
         if console.is_terminal and not json_out:

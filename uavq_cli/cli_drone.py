@@ -54,6 +54,9 @@ def register(app: typer.Typer) -> None:
                            f"pending; exit 0 when ready, 1 at the deadline. SECONDS defaults to "
                            f"{WAIT_READY_DEFAULT_S:g}. Without --wait: report after at most "
                            f"{QUICK_WAIT_S:g} s of telemetry."),
+                  heartbeat_timeout: Optional[float] = typer.Option(
+                      None, "--heartbeat-timeout", help="How long to wait for the autopilot's first HEARTBEAT, s "
+                                                        "\\[default: the session's, 10 unless set]."),
                   json_out: bool = JsonOption,
                   sessions_dir: Optional[Path] = SessionsDirOption) -> None:
         """Connect to the drone and report link, firmware, mode, armed state, position estimate and battery,
@@ -70,6 +73,10 @@ def register(app: typer.Typer) -> None:
         url = connect or cfg.mavlink.connect
         if not url:
             raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
+        from .config import check_mavlink_url, with_heartbeat_timeout
+
+        check_mavlink_url(url)
+        cfg = with_heartbeat_timeout(cfg, heartbeat_timeout)
         from .mavlink import MavlinkBackend  # pymavlink only now
 
         backend = MavlinkBackend(cfg, url)
