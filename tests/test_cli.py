@@ -119,7 +119,7 @@ def test_list_and_version(cli, root):
     assert _json(cli("list", "--json")) == {"sessions": []}
     cli("init", "b")
     cli("init", "a")
-    assert _json(cli("list", "--json")) == {"sessions": ["a", "b"]}
+    assert [r["name"] for r in _json(cli("list", "--json"))["sessions"]] == ["a", "b"]  # rows, no longer bare names
     r = cli("--version")
     assert r.exit_code == 0 and r.stdout.startswith("uavq ")
 

@@ -97,7 +97,7 @@ def test_init_help_groups_its_options_into_panels(runner):
 
 def test_top_level_help_lists_commands_in_workflow_order(runner):
     r = runner.invoke(app, ["--help"], env={"COLUMNS": "100"})
-    listed = [line.split()[1] for line in r.stdout.splitlines() if line.startswith("│ ") and len(line.split()) > 1
+    listed = [line.split()[1] for line in r.stdout.splitlines() if line.startswith("│ ") and line[2:3] != " "
               and line.split()[1] in _commands()]
-    assert listed[:3] == ["init", "set", "preflight"] or listed[:2] == ["init", "preflight"], listed
+    assert listed[:3] == ["init", "set", "preflight"], listed
     assert listed.index("train-episode") < listed.index("status") < listed.index("plot") < listed.index("reproduce")

@@ -440,6 +440,20 @@ def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: O
     return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
 
 
+def _unconfirmed_mapping(s, backend: Optional[str]) -> Optional[str]:
+    """A warning when a session made for the simulator is flown on a drone with the grid → room mapping
+    nobody gave (cell 1,1 at local NED 0,0, x pointing east): it is taken silently otherwise."""
+    cfg = s.config
+    if (backend or cfg.backend) != "mavlink" or cfg.backend == "mavlink":
+        return None
+    m = cfg.mavlink
+    if (m.origin_n_m, m.origin_e_m, m.heading_deg) != (0.0, 0.0, 90.0):
+        return None
+    return (f"warning: session {s.name} was made for the simulator and its grid → room mapping was never given: "
+            f"flying with cell 1,1 at local NED 0,0 and the grid's x axis heading 90° (east); set the real one "
+            f"with: uavq set {s.name} --origin N,E --heading DEG --backend mavlink")
+
+
 BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
@@ -490,7 +504,11 @@ def train_episode(
             if json_out:
                 lines.append(text)
             else:
-                err_console.print(text, highlight=False, markup=False)
+                err_console.print(text, highlight=False, markup=False, soft_wrap=True)
+
+        mapping = _unconfirmed_mapping(s, backend)
+        if mapping:
+            say(mapping)
 
         view = None
         if live_ok:
@@ -589,6 +607,12 @@ def fly_policy_cmd(
         start = cell_option(frm, "--from") or s.grid.start
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         info = [] if json_out else None
+        mapping = _unconfirmed_mapping(s, backend)
+        if mapping:
+            if json_out:
+                info.append(mapping)
+            else:
+                err_console.print(mapping, markup=False, highlight=False, soft_wrap=True)
         live = view = None
         if console.is_terminal and not json_out:
             from rich.live import Live
@@ -643,22 +667,36 @@ def fly_policy_cmd(
 @app.command("list")
 @handle_errors
 def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-    """The sessions under the sessions root."""
-    from .session import list_sessions
+    """The sessions under the sessions root: episodes, steps, converged, backend, last trained."""
+    from dataclasses import asdict
 
-    names = list_sessions(sessions_root(sessions_dir))
+    from .manage import summarize_sessions
+
+    rows = summarize_sessions(sessions_root(sessions_dir))
     if json_out:
-        print_json({"sessions": names})
-    else:
-        for n in names:
-            console.print(n)
-        if not names:
-            err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)")
+        print_json({"sessions": [asdict(r) for r in rows]})
+        return
+    if not rows:
+        err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)",
+                          markup=False, soft_wrap=True)
+        return
+    table = [("name", "episodes", "steps", "converged", "backend", "last trained")]
+    for r in rows:
+        if r.problem:
+            table.append((r.name, "-", "-", "-", "-", f"DAMAGED: {r.problem}"))
+            continue
+        conv = "?" if r.converged is None else ("yes" if r.converged else "no")
+        last = r.last_trained.replace("T", " ").replace("+00:00", " UTC") if r.last_trained else "never"
+        table.append((r.name, str(r.episodes), str(r.steps), conv, r.backend, last))
+    widths = [max(len(row[i]) for row in table) for i in range(5)]
+    sys.stdout.write("".join("  ".join(f"{c:<{w}}" if i == 0 or i > 2 else f"{c:>{w}}"
+                                       for i, (c, w) in enumerate(zip(row[:5], widths))) + f"  {row[5]}\n"
+                             for row in table))
 
 
 def _register_optional() -> None:
     """Commands from other modules (plots and analysis; the drone's preflight) register themselves."""
-    for mod in ("cli_analysis", "cli_drone", "cli_integrity"):
+    for mod in ("cli_analysis", "cli_drone", "cli_integrity", "cli_manage"):
         try:
             module = __import__(f"{__package__}.{mod}", fromlist=["register"])
         except ModuleNotFoundError as exc:

@@ -1,0 +1,73 @@
+"""`uavq list`, `cp`, `rm` and `set` through CliRunner, and the warning for an unconfirmed room mapping."""
+
+import json
+
+from conftest import assert_one_line_error, load
+
+from uavq_cli.cli import app
+
+
+def _ok(r):
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def test_list_shows_a_table_and_json(cli, root):
+    _ok(cli("init", "a"))
+    _ok(cli("train-episode", "a", "-n", "2", "--quiet"))
+    _ok(cli("init", "b"))
+    out = _ok(cli("list")).stdout.splitlines()
+    assert out[0].split() == ["name", "episodes", "steps", "converged", "backend", "last", "trained"]
+    a = out[1].split()
+    assert a[:5] == ["a", "2", str(load(root, "a").total_steps), "no", "sim"] and a[-1] == "UTC"
+    assert out[2].split() == ["b", "0", "0", "no", "sim", "never"]
+    d = json.loads(_ok(cli("list", "--json")).stdout)
+    assert [r["name"] for r in d["sessions"]] == ["a", "b"]
+    assert d["sessions"][0]["episodes"] == 2 and d["sessions"][1]["last_trained"] is None
+
+
+def test_cp_then_rm_asks_or_takes_yes(cli, runner, root):
+    _ok(cli("init", "a"))
+    _ok(cli("cp", "a", "b"))
+    assert (root / "b" / "journal.jsonl").exists()
+    r = runner.invoke(app, ["rm", "b"], input="n\n")
+    assert r.exit_code == 1 and (root / "b").exists()
+    _ok(runner.invoke(app, ["rm", "b"], input="y\n"))
+    assert not (root / "b").exists()
+    _ok(cli("cp", "a", "c"))
+    _ok(cli("rm", "c", "--yes"))
+    assert not (root / "c").exists()
+    assert_one_line_error(cli("rm", "nope", "--yes"), 2, "no session 'nope'")
+
+
+def test_set_changes_flight_settings_and_check_stays_sound(cli, root):
+    _ok(cli("init", "s"))
+    _ok(cli("train-episode", "s", "--quiet"))
+    r = _ok(cli("set", "s", "--origin", "0.5,-1", "--heading", "0", "--battery-min", "30", "--fence-margin", "1",
+                "--heartbeat-timeout", "5"))
+    assert "5 flight settings changed" not in r.stdout and "mavlink.heading_deg: 90.0 → 0.0" in r.stdout
+    m = load(root).config.mavlink
+    assert (m.origin_n_m, m.origin_e_m, m.heading_deg, m.battery_min_pct, m.fence_margin_m, m.heartbeat_timeout_s) \
+        == (0.5, -1.0, 0.0, 30.0, 1.0, 5.0)
+    chk = _ok(cli("check", "s"))
+    assert "is sound" in chk.stdout and "note" not in chk.stdout
+    _ok(cli("train-episode", "s", "--quiet"))  # and it still trains
+
+
+def test_set_refuses_what_was_learned_and_bad_values_in_one_line(cli, root):
+    _ok(cli("init", "s"))
+    assert_one_line_error(cli("set", "s", "--alpha", "0.2"), 2, "--alpha is not a flight setting")
+    assert_one_line_error(cli("set", "s", "--grid", "6x6"), 2, "--grid is not a flight setting")
+    assert_one_line_error(cli("set", "s", "--heading", "999"), 2, "--heading")
+    assert_one_line_error(cli("set", "s", "--connect", "bogus"), 2, "not a MAVLink URL")
+
+
+def test_a_simulator_session_on_a_drone_with_the_default_mapping_says_so(cli, root):
+    _ok(cli("init", "s"))
+    r = cli("train-episode", "s", "--backend", "mavlink", "--connect", "tcp:127.0.0.1:9", "--quiet",
+            "--heartbeat-timeout", "0.5")
+    assert r.exit_code != 0
+    assert "grid → room mapping was never given" in r.stderr and "uavq set s --origin" in r.stderr
+    _ok(cli("set", "s", "--origin", "1,1", "--heading", "0"))
+    r = cli("fly-policy", "s", "--backend", "mavlink", "--connect", "tcp:127.0.0.1:9")
+    assert "never given" not in r.stderr

@@ -1,0 +1,169 @@
+"""Sessions as things a user manages: a summary of each, a copy to try something on, removal, and a change
+of a session's flight settings after ``init`` that leaves what was learned untouched.
+
+Never prints. Every change takes the session's lock first (never while someone trains it) and writes
+through the same atomic replace as the rest of the session files.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Optional
+
+from .configview import sha256_hex
+from .errors import InvalidConfig, SessionExists, SessionNotFound, UavqError
+from .session import (CONFIG_FILE, JOURNAL_FILE, LOCK_FILE, STATE_FILE, SessionLock, list_sessions, open_session,
+                      read_config_file, session_dir, state_digest, validate_config)
+from .storage import atomic_write_json, fsync_dir, read_json
+
+# mavlink.* fields `uavq set` may change: how the grid sits in the room and how the vehicle is flown. The
+# grid, rewards, learning, controller and simulator settings shaped the Q-table, so they stay as init made them.
+FLIGHT_SETTINGS = ("connect", "origin_n_m", "origin_e_m", "heading_deg", "fence_margin_m", "fence_lookahead_s",
+                   "battery_min_pct", "battery_min_v", "heartbeat_timeout_s", "link_timeout_s", "command_timeout_s",
+                   "position_timeout_s", "prearm_timeout_s", "takeoff_timeout_s", "land_timeout_s")
+
+
+@dataclass
+class SessionSummary:
+    """One row of ``uavq list``."""
+    name: str
+    episodes: Optional[int] = None
+    steps: Optional[int] = None
+    converged: Optional[bool] = None      # the greedy policy optimal now; None: too large to check, or damaged
+    backend: Optional[str] = None
+    last_trained: Optional[str] = None    # ISO 8601 UTC of the last committed step; None: never trained
+    problem: Optional[str] = None         # why the session could not be read
+
+
+def summarize_sessions(root: Path) -> list[SessionSummary]:
+    """Every session under ``root``, sorted by name; a damaged one is listed with its problem."""
+    out = []
+    for name in list_sessions(root):
+        row = SessionSummary(name)
+        try:
+            s = open_session(root, name)
+        except UavqError as exc:
+            row.problem = str(exc)
+            out.append(row)
+            continue
+        try:
+            row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.view.backend
+            if s.grid.width * s.grid.height <= 250_000:
+                row.converged = bool(s.greedy_optimal_now())
+            journal = s.path / JOURNAL_FILE
+            if s.total_steps and journal.exists():
+                row.last_trained = datetime.fromtimestamp(journal.stat().st_mtime, timezone.utc) \
+                    .isoformat(timespec="seconds")
+        finally:
+            s.close()
+        out.append(row)
+    return out
+
+
+def _existing(root: Path, name: str) -> Path:
+    d = session_dir(root, name)
+    if not (d / CONFIG_FILE).exists():
+        raise SessionNotFound(f"no session '{name}' in {root}")
+    return d
+
+
+def copy_session(root: Path, name: str, new: str) -> Path:
+    """``root/new``, a copy of session ``name`` with every committed step (taken under ``name``'s lock, so
+    no trainer writes while it is copied); the whole copy appears at once or not at all."""
+    root = Path(root)
+    src = _existing(root, name)
+    dst = session_dir(root, new)
+    if dst.exists():
+        raise SessionExists(f"session '{new}' already exists in {root}; choose another name or uavq rm {new}")
+    lock = SessionLock(src, name)
+    tmp = root / f".{new}.new-{os.getpid()}"
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        for f in sorted(src.iterdir()):
+            if f.is_file() and f.name != LOCK_FILE:
+                shutil.copy2(f, tmp / f.name)
+                with open(tmp / f.name, "rb+") as fh:
+                    os.fsync(fh.fileno())
+        fsync_dir(tmp)
+        if dst.exists():
+            raise SessionExists(f"session '{new}' already exists in {root}")
+        os.replace(tmp, dst)
+        fsync_dir(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        lock.release()
+    return dst
+
+
+def remove_session(root: Path, name: str) -> Path:
+    """Delete session ``name`` (refused while someone trains it): moved aside in one rename, then removed,
+    so a crash part-way never leaves a half session under its name."""
+    root = Path(root)
+    d = _existing(root, name)
+    lock = SessionLock(d, name)
+    trash = root / f".{name}.old-{os.getpid()}"
+    try:
+        os.replace(d, trash)
+        fsync_dir(root)
+    finally:
+        lock.release()
+    shutil.rmtree(trash, ignore_errors=True)
+    return d
+
+
+@dataclass
+class SettingsChange:
+    changed: dict          # field → (old, new), only the fields whose value changed
+    config: object         # the new SessionConfig
+
+
+def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Optional[str] = None) -> SettingsChange:
+    """Change session ``name``'s ``mavlink.*`` flight settings (and, if given, its backend), validated by the
+    same model as init. config.json is replaced atomically and state.json's ``config_sha256`` (and its
+    seal) follow it, so ``uavq check`` still finds the session sound; the Q-table, journal and generator
+    are not touched."""
+    unknown = set(mavlink) - set(FLIGHT_SETTINGS)
+    if unknown:
+        raise InvalidConfig(f"not a flight setting: {', '.join(sorted(unknown))}")
+    from pydantic import ValidationError
+
+    from .config import SessionConfig, first_error
+
+    root = Path(root)
+    d = _existing(root, name)
+    lock = SessionLock(d, name)
+    try:
+        _, data = read_config_file(d)
+        old = validate_config(d, data)
+        new_data = old.model_dump(mode="json")
+        new_data["mavlink"].update(mavlink)
+        if backend is not None:
+            new_data["backend"] = backend
+        try:
+            new = SessionConfig.model_validate(new_data)
+        except ValidationError as exc:
+            raise InvalidConfig(first_error(exc)) from None
+        changed = {}
+        before, after = old.mavlink.model_dump(), new.mavlink.model_dump()
+        for k in FLIGHT_SETTINGS:
+            if before[k] != after[k]:
+                changed[f"mavlink.{k}"] = (before[k], after[k])
+        if old.backend != new.backend:
+            changed["backend"] = (old.backend, new.backend)
+        if changed:
+            state = read_json(d / STATE_FILE)
+            atomic_write_json(d / CONFIG_FILE, new.model_dump(mode="json"))
+            state["config_sha256"] = sha256_hex((d / CONFIG_FILE).read_bytes())
+            if "state_sha256" in state:  # sessions from before the checksums have no seal to renew
+                state["state_sha256"] = state_digest(state)
+            atomic_write_json(d / STATE_FILE, state)
+        return SettingsChange(changed, new)
+    finally:
+        lock.release()
