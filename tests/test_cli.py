@@ -485,3 +485,38 @@ def test_init_stores_the_heartbeat_timeout(cli, root):
                   "--heartbeat-timeout", "3", "--json"))
     assert d["config"]["mavlink"]["heartbeat_timeout_s"] == 3.0
     assert_one_line_error(cli("init", "hb2", "--heartbeat-timeout", "0"), 2, "--heartbeat-timeout")
+
+
+def test_history_json_is_one_document_of_rows(cli, root):
+    cli("init", "s")
+    cli("train-episode", "s", "-n", "2", "--quiet")
+    d = _json(cli("history", "s", "--json"))
+    assert d["session"] == "s" and d["kind"] == "steps" and d["columns"] == STEP_COLUMNS_DOC
+    assert len(d["rows"]) == load(root, "s").total_steps and d["rows"][0]["k"] == 0
+    e = _json(cli("history", "s", "--episodes", "--json"))
+    assert [r["episode"] for r in e["rows"]] == [1, 2]
+
+
+STEP_COLUMNS_DOC = ["episode", "k", "x", "y", "action", "reward", "x2", "y2", "q", "done", "flight_s", "end_x_m",
+                    "end_y_m"]
+
+
+def test_training_a_converged_session_says_it_still_explores(cli, root):
+    cli("init", "s")
+    _json(cli("train-episode", "s", "--until-converged", "--json"))
+    r = cli("train-episode", "s", "--quiet")
+    assert r.exit_code == 0
+    assert "note: the greedy policy is already optimal; this episode still explores (ε=0.5)" in r.stderr
+
+
+def test_until_converged_that_runs_out_of_episodes_says_so(cli, root):
+    cli("init", "s")
+    r = cli("train-episode", "s", "--until-converged", "-n", "3", "--quiet")
+    assert r.exit_code == 0
+    assert "note: not converged within 3 episodes" in r.stderr and "--until-converged needs 10" in r.stderr
+
+
+def test_tune_writes_its_png_beside_the_sessions_not_in_the_working_folder(cli, root, tmp_path):
+    r = cli("tune")
+    assert r.exit_code == 0, r.output
+    assert (root / "tune.png").exists() and not (tmp_path / "tune.png").exists()

@@ -101,3 +101,14 @@ def test_top_level_help_lists_commands_in_workflow_order(runner):
               and line.split()[1] in _commands()]
     assert listed[:3] == ["init", "set", "preflight"], listed
     assert listed.index("train-episode") < listed.index("status") < listed.index("plot") < listed.index("reproduce")
+
+
+def test_the_readme_tour_does_not_collide_with_make_demo():
+    """Right after `make demo` (which makes sessions/demo) the tour's first command used to fail."""
+    readme = (ROOT / "README.md").read_text()
+    tour = readme[readme.index("## A tour"):]
+    first_init = re.search(r"\$ uavq init (\S+)", tour).group(1)
+    demo = re.search(r"uavq init (\S+) --force", (ROOT / "Makefile").read_text()).group(1)
+    assert first_init != demo
+    for line in tour[:tour.index("```\n\n")].splitlines():  # nothing the tour runs writes into the working copy
+        assert not re.search(r">\s*\S+\.csv", line), line

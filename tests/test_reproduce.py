@@ -1,7 +1,9 @@
 """reproduce: the vectorised replay agrees with a scalar loop over qlearning's functions and with real
 sessions trained on the simulator, step for step."""
 
+import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -154,3 +156,31 @@ def test_bad_input_is_one_line_exit_2(args):
     r = runner.invoke(app(), ["reproduce", *args])
     assert r.exit_code == 2, r.output
     assert len(r.output.strip().splitlines()) == 1 and "error" in r.output
+
+
+def test_cli_csv_has_one_row_per_seed_matching_the_summary(tmp_path):
+    out = tmp_path / "seeds.csv"
+    r = runner.invoke(app(), ["reproduce", "--seeds", "12", "--episodes", "60", "--csv", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    rows = list(csv.DictReader(out.open()))
+    assert d["csv"] == str(out) and [int(x["seed"]) for x in rows] == list(range(12))
+    conv = sorted(int(x["converged_at_episode"]) for x in rows if int(x["converged_at_episode"]))
+    assert len(conv) == d["seeds_converged"]
+    runs = run_seeds(Grid(5, 5, (1, 1), (5, 5), frozenset()), range(12), episodes=60)
+    assert [int(x["first_episode_steps"]) for x in rows] == runs.steps[:, 0].tolist()
+
+
+def test_progress_is_reported_while_seeds_train():
+    seen = []
+    run_seeds(Grid(5, 5, (1, 1), (5, 5), frozenset()), range(5), episodes=20,
+              on_progress=lambda done, total: seen.append((done, total)))
+    assert seen[-1] == (100, 100) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+
+
+def test_a_long_run_shows_a_progress_bar_on_a_terminal(root):
+    from test_render import ANSI, run_on_pty
+
+    code, raw = run_on_pty(root, "reproduce", "--seeds", "300", "--episodes", "100")
+    assert code == 0, raw[-2000:]
+    assert re.search(r"training 300 seeds .* \d+/30000 episodes", ANSI.sub("", raw))

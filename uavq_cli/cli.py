@@ -394,6 +394,8 @@ def history(name: str = typer.Argument(..., help="Session name."),
             episodes: bool = typer.Option(False, "--episodes", help="One row per finished episode instead of per step."),
             fmt: HistoryFormat = typer.Option(HistoryFormat.csv, "--format", "-f", help="csv or jsonl."),
             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write to this file (atomically) instead of stdout."),
+            json_out: bool = typer.Option(False, "--json", help="One JSON document: {session, columns, rows} with "
+                                                                "a row object per step (or episode)."),
             sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
     next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
@@ -409,7 +411,12 @@ def history(name: str = typer.Argument(..., help="Session name."),
                  r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]] for r in s.read_steps()]
         columns = STEP_COLUMNS
     buf = io.StringIO()
-    if fmt == HistoryFormat.csv:
+    if json_out:
+        import json
+
+        buf.write(json.dumps({"session": name, "kind": "episodes" if episodes else "steps", "columns": columns,
+                              "rows": [dict(zip(columns, row)) for row in rows]}, indent=2, allow_nan=False) + "\n")
+    elif fmt == HistoryFormat.csv:
         wr = csv.writer(buf, lineterminator="\n")
         wr.writerow(columns)
         wr.writerows([repr(v) if isinstance(v, float) else v for v in row] for row in rows)
@@ -539,6 +546,14 @@ def train_episode(
 
         if start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
+        elif (not until_converged and s.episodes and s.grid.width * s.grid.height <= 250_000
+              and s.greedy_optimal_now()):
+            from .qlearning import epsilon_at
+
+            lv = s.config.learning
+            eps = epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode)
+            say(f"note: the greedy policy is already optimal; this episode still explores (ε={eps:.3g}) and keeps "
+                f"learning — uavq fly-policy {name} flies the greedy policy without exploring")
         try:
             if live_ok:
                 try:
@@ -582,6 +597,14 @@ def train_episode(
             conv = s.greedy_optimal_now()
             console.print(f"{_n(result.steps, 'step')} flown; {_n(len(s.episodes), 'episode')} done; greedy policy "
                           f"{'optimal' if conv else 'not optimal yet'}")
+            if until_converged:
+                run = 0
+                for e in reversed(s.episodes):
+                    if not e["greedy_optimal"]:
+                        break
+                    run += 1
+                say(f"note: not converged within {_n(episodes, 'episode')}: the greedy policy was optimal after the "
+                    f"last {run} in a row, --until-converged needs {patience}; run it again to continue")
     finally:
         s.close()
 

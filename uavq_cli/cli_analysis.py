@@ -7,13 +7,15 @@ is imported only inside the commands that draw.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from .cli_common import (JsonOption, SessionsDirOption, cell_option, console, epsilon_text, grid_option, handle_errors,
+from .cli_common import (JsonOption, SessionsDirOption, cell_option, console, epsilon_text, err_console, grid_option,
+                         handle_errors,
                          print_json, sessions_root)
 from .configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from .errors import InvalidConfig
@@ -83,6 +85,8 @@ def register(app: typer.Typer) -> None:
         goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
         step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
         png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
+        csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
+                                               "optimal and converged episode, steps; 0 = none)."),
         json_out: bool = JsonOption,
     ) -> None:
         """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
@@ -110,12 +114,39 @@ def register(app: typer.Typer) -> None:
         if seeds * w * h > MAX_SEED_CELLS:
             raise InvalidConfig(f"--seeds {seeds} × {w * h} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
                                 f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // (w * h)})")
+        for opt, path in (("--png", png), ("--csv", csv_out)):
+            if path is not None and path.exists() and path.is_dir():
+                raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
         t0 = time.perf_counter()
-        runs = run_seeds(cfg.grid.to_grid(), range(first_seed, first_seed + seeds), episodes=episodes,
-                         alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
-                         step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min)
+        kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
+                  step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min)
+        seed_range = range(first_seed, first_seed + seeds)
+        if err_console.is_terminal and not json_out:  # a long run is never a blank screen
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            with Progress(TextColumn("training {task.fields[seeds]} seeds"), BarColumn(), MofNCompleteColumn(),
+                          TextColumn("episodes"), TimeRemainingColumn(), console=err_console.real(),
+                          transient=True) as bar:
+                task = bar.add_task("reproduce", total=seeds * episodes, seeds=seeds)
+                runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
+                                 on_progress=lambda done, total: bar.update(task, completed=done))
+        else:
+            runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw)
         elapsed = time.perf_counter() - t0
         summary = summarize(runs)
+        if csv_out is not None:
+            import csv
+            import io
+
+            from .reproduce import PER_SEED_COLUMNS, per_seed_rows
+            from .storage import atomic_write_bytes
+
+            buf = io.StringIO()
+            wr = csv.writer(buf, lineterminator="\n")
+            wr.writerow(PER_SEED_COLUMNS)
+            wr.writerows(per_seed_rows(runs))
+            atomic_write_bytes(csv_out, buf.getvalue().encode())
+            summary["csv"] = str(csv_out)
         if png is not None:
             if png.exists() and png.is_dir():
                 raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
@@ -154,6 +185,8 @@ def register(app: typer.Typer) -> None:
                       f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
         if png is not None:
             console.print(f"wrote {png}")
+        if csv_out is not None:
+            console.print(f"wrote {csv_out} ({seeds} seeds)")
 
     @app.command("tune")
     @handle_errors
@@ -165,7 +198,8 @@ def register(app: typer.Typer) -> None:
         tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator velocity lag time constant, s."),
         cell_size: float = typer.Option(1.0, "--cell-size", help="Distance of the move (one cell), m."),
         duration: float = typer.Option(10.0, "--duration", help="How long to fly the step response, s."),
-        out: Path = typer.Option(Path("tune.png"), "--out", help="PNG of both distance-error curves."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG of both distance-error curves "
+                                           "\\[default: tune.png in the sessions folder, not the working copy]."),
         no_png: bool = typer.Option(False, "--no-png", help="Do not write the PNG."),
         json_out: bool = JsonOption,
     ) -> None:
@@ -179,6 +213,10 @@ def register(app: typer.Typer) -> None:
             raise InvalidConfig(f"--duration: {duration:g} s is not in (0, 600]")
         cfg = build_config({"controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius},
                             "sim": {"tau_s": tau}, "grid": {"cell_size_m": cell_size}})
+        if out is None:  # beside the sessions (ignored by git), not wherever the command was run
+            out = sessions_root(os.environ.get("UAVQ_SESSIONS_DIR") or None) / "tune.png"
+            if not no_png:
+                out.parent.mkdir(parents=True, exist_ok=True)
         if out.exists() and out.is_dir():
             raise InvalidConfig(f"--out: {out} is a folder; give a .png file name")
         before, after = compare(cfg.controller, cfg.sim, cfg.grid.cell_size_m, duration)

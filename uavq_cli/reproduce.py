@@ -133,8 +133,9 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
 def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float = 0.1, gamma: float = 0.9,
               epsilon: float = 0.5, goal_reward: float = 100.0, step_reward: float = -1.0,
               max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS, epsilon_decay: float = 1.0,
-              epsilon_min: float = 0.0) -> SeedRuns:
+              epsilon_min: float = 0.0, on_progress=None) -> SeedRuns:
     """Train one Q-table per seed for ``episodes`` episodes from ``grid.start``, all seeds in lockstep.
+    ``on_progress(done, total)``, if given, hears the episodes finished over all seeds as they finish.
 
     Exactly what :func:`uavq_cli.training.train` decides for a session with ``learning.seed = seed``:
     same actions, same Q-values bit for bit, same per-episode greedy-optimality flags.
@@ -172,6 +173,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     check_batch = max(1, _CHECK_BATCH_CELLS // (c_count * N_ACTIONS))
     pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     n_pending = 0
+    finished = 0
 
     def flush() -> None:
         nonlocal n_pending
@@ -211,6 +213,9 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
 
         if done.any():
             fin = active[done]
+            finished += len(fin)
+            if on_progress is not None:
+                on_progress(finished, n_seeds * episodes)
             steps[fin, ep[fin]] = k[fin]
             # the check is batched: its per-call overhead dominates when only a few seeds finish at once
             pending.append((fin, ep[fin], q[fin]))
@@ -273,3 +278,13 @@ def summarize(runs: SeedRuns) -> dict:
         "total_learning_steps": runs.total_learning_steps,
         "paper": dict(PAPER),
     }
+
+
+PER_SEED_COLUMNS = ("seed", "first_optimal_episode", "converged_at_episode", "first_episode_steps",
+                    "steps_to_converge", "steps_last_episode")
+
+
+def per_seed_rows(runs: SeedRuns) -> list[tuple[int, ...]]:
+    """One row per seed (PER_SEED_COLUMNS); 0 where a seed has no first-optimal or converged episode."""
+    return [(int(runs.seeds[i]), int(runs.first_optimal[i]), int(runs.converged_at[i]), int(runs.steps[i, 0]),
+             int(runs.real_steps_to_converge[i]), int(runs.steps[i, -1])) for i in range(len(runs.seeds))]
