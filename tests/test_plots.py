@@ -112,3 +112,98 @@ def test_registered_on_the_uavq_app_with_help(command):
     r = runner.invoke(uavq_app, [command, "--help"])
     assert r.exit_code == 0, r.output
     assert "Usage" in r.output and len(r.output) > 300
+
+
+def test_tied_best_actions_fork_outwards_instead_of_crossing():
+    from uavq_cli.grid import MOVES
+    from uavq_cli.plots import policy_arrows
+
+    (one,) = policy_arrows(np.array([0.0, 2.0, 1.0, -1.0]))  # a single best action: one arrow through the centre
+    assert one[0] * one[2] < 0 and abs(one[2]) + abs(one[3]) > 0.3
+    tied = policy_arrows(np.array([1.0, 1.0, 1.0, 1.0]))
+    assert len(tied) == 4
+    for (x0, y0, dx, dy), a in zip(tied, range(4)):
+        mx, my = MOVES[a]
+        assert x0 * mx + y0 * my > 0 and dx * mx + dy * my > 0  # starts off-centre, points away from it
+        assert (x0 + dx) * mx + (y0 + dy) * my > 0              # so no two arrows share a point
+
+
+def test_the_goal_is_not_coloured_as_the_worst_state():
+    from uavq_cli.plots import value_image
+
+    g = Grid(3, 3, (1, 1), (3, 3), frozenset({(2, 2)}))
+    q = np.full((3, 3, 4), 5.0)
+    img = value_image(q, g)
+    assert img.mask[2, 2] and img.mask[1, 1] and not img.mask[0, 0]
+    assert img.min() == 5.0  # the goal's untouched 0 is out of the colour scale
+
+
+def _svg_text(path):
+    return path.read_text()
+
+
+def test_trajectory_and_value_figures_show_metres_and_cells(trained, tmp_path):
+    out = tmp_path / "svg"
+    r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--out", str(out), "--format", "svg"])
+    assert r.exit_code == 0, r.output
+    for name in ("trajectory_last_episode.svg", "state_values.svg", "trajectory_greedy_policy.svg"):
+        text = _svg_text(out / name)
+        assert "x, East (m)" in text and "cell x (East)" in text, name
+        assert text.lstrip().startswith("<?xml")
+
+
+def test_legends_sit_outside_the_axes(monkeypatch, tmp_path):
+    import uavq_cli.plots as plots
+
+    figs = []
+    real = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path, dpi=None: (figs.append(fig), fig.canvas.draw(),
+                                                                     _check(fig), real(fig, path, dpi))[-1])
+    plots.plot_steps_per_episode([30, 12, 8, 8, 8], tmp_path / "s.png", optimal_steps=8, converged_at=3)
+    plots.plot_convergence(np.array([39, 40, 38]), np.array([28, 30, 20]), tmp_path / "c.png")
+    assert len(figs) == 2
+
+
+def _check(fig):
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        if leg is None:
+            continue
+        a, b = ax.get_window_extent(renderer), leg.get_window_extent(renderer)
+        assert b.y1 <= a.y0 + 1 or b.y0 >= a.y1 - 1, (a, b)  # wholly below (or above) the plotting area
+
+
+def test_a_session_with_only_an_episode_in_progress_gets_a_readable_chart(tmp_path):
+    from uavq_cli.session import create_session, open_for_training, open_session
+    from uavq_cli.sim import SimBackend
+    from uavq_cli.training import train
+
+    cfg = SessionConfig()
+    create_session(tmp_path, "ip", cfg)
+    with open_for_training(tmp_path, "ip") as s:
+        train(s, SimBackend(cfg.sim, cfg.controller, 1.0, 0), episodes=1, max_steps=12)
+    r = runner.invoke(app(), ["plot", "ip", "--sessions-dir", str(tmp_path), "--out", str(tmp_path / "f"),
+                              "--format", "svg"])
+    assert r.exit_code == 0, r.output
+    text = _svg_text(tmp_path / "f" / "steps_per_episode.svg")
+    assert "no finished episode yet: episode 1 is in progress (12 steps so far)" in text
+    assert open_session(tmp_path, "ip").k == 12
+
+
+def test_format_pdf_and_dpi(trained, tmp_path):
+    import struct
+
+    r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--out", str(tmp_path / "p"),
+                              "--format", "pdf"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "p" / "state_values.pdf").read_bytes()[:5] == b"%PDF-"
+    sizes = {}
+    for dpi in ("60", "240"):
+        r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--out", str(tmp_path / dpi),
+                                  "--dpi", dpi])
+        assert r.exit_code == 0, r.output
+        sizes[dpi] = struct.unpack(">II", (tmp_path / dpi / "state_values.png").read_bytes()[16:24])
+    assert sizes["240"][0] > 3 * sizes["60"][0]
+    r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--format", "gif"])
+    assert r.exit_code == 2 and "--format 'gif'" in r.output

@@ -41,15 +41,20 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def plot_cmd(
         name: str = typer.Argument(..., help="Session name."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the PNGs \\[default: the session's figures/]."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the figures \\[default: the session's figures/]."),
+        fmt: str = typer.Option("png", "--format", help="png, svg or pdf."),
+        dpi: int = typer.Option(120, "--dpi", min=30, max=1200, help="Resolution of png figures, dots per inch."),
         sessions_dir: Optional[Path] = SessionsDirOption,
         json_out: bool = JsonOption,
     ) -> None:
-        """Draw a session's figures as PNGs: steps per episode, distance error, trajectory, state values.
+        """Draw a session's figures (PNG, SVG or PDF): steps per episode, distance error, trajectory, state values.
 
         Writes steps_per_episode.png, distance_error.png (the flown moves' distance to their target cell), trajectory_last_episode.png, state_values.png (heat map with the greedy arrows and obstacles) and, once the greedy policy reaches the goal, trajectory_greedy_policy.png (that policy flown on the simulator; nothing is saved)."""
-        from .plots import NothingToPlot, plot_session
+        from .plots import FORMATS, NothingToPlot, plot_session
         from .session import open_session
+
+        if fmt not in FORMATS:
+            raise InvalidConfig(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
 
         session = open_session(sessions_root(sessions_dir), name)
         if not session.episodes and session.total_steps == 0:
@@ -58,7 +63,7 @@ def register(app: typer.Typer) -> None:
         if out_dir.exists() and not out_dir.is_dir():
             raise InvalidConfig(f"--out: {out_dir} exists and is not a folder")
         notes: list[str] = []
-        paths = plot_session(session, out_dir, on_info=notes.append)
+        paths = plot_session(session, out_dir, on_info=notes.append, fmt=fmt, dpi=dpi)
         if json_out:
             print_json({"session": name, "files": [str(p) for p in paths], "notes": notes})
             return

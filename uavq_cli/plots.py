@@ -31,20 +31,55 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: Path) -> Path:
+FORMATS = ("png", "svg", "pdf")
+
+
+def _save(fig, path: Path, dpi: int | None = None) -> Path:
+    """Write ``fig`` in the format its suffix names (png, svg or pdf); svg keeps its text as text."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
+    import matplotlib
+
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        fig.savefig(path, dpi=dpi or DPI)
     _pyplot().close(fig)
     return path
 
 
+def _legend_below(ax, ncol: int = 2, **kw):
+    """The legend under the axes, where it cannot cover a reference line or a bar."""
+    return ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=ncol, frameon=False, **kw)
+
+
+def _cell_axes(ax, cell_size_m: float) -> None:
+    """Top and right axes in cells (1-based) beside the metre axes, so the trajectory figures and the
+    state-value figure share a frame: cell c's centre is at (c − 1)·cell size metres."""
+    to_cell = (lambda m: m / cell_size_m + 1, lambda c: (c - 1) * cell_size_m)
+    top = ax.secondary_xaxis("top", functions=to_cell)
+    top.set_xlabel("cell x (East)")
+    right = ax.secondary_yaxis("right", functions=to_cell)
+    right.set_ylabel("cell y (North)")
+    from matplotlib.ticker import MaxNLocator
+
+    for a in (top.xaxis, right.yaxis):
+        a.set_major_locator(MaxNLocator(integer=True))
+
+
+def _metre_axes(ax, cell_size_m: float) -> None:
+    """Top and right axes in metres beside the cell axes (the inverse of :func:`_cell_axes`)."""
+    to_m = (lambda c: (c - 1) * cell_size_m, lambda m: m / cell_size_m + 1)
+    ax.secondary_xaxis("top", functions=to_m).set_xlabel("x, East (m)")
+    ax.secondary_yaxis("right", functions=to_m).set_ylabel("y, North (m)")
+
+
 def plot_steps_per_episode(steps: Sequence[int], path: Path, optimal_steps: int | None = None,
-                           converged_at: int | None = None, title: str = "Steps taken in each episode") -> Path:
-    """Bar chart of steps per episode (episode 1 first), the shortest path as a line, convergence marked."""
+                           converged_at: int | None = None, title: str = "Steps taken in each episode",
+                           in_progress: tuple[int, int] | None = None, dpi: int | None = None) -> Path:
+    """Bar chart of steps per episode (episode 1 first), the shortest path as a line, convergence marked.
+    ``in_progress`` (episode, steps so far) is said on a chart that has no finished episode yet."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 4.8))
     ep = np.arange(1, len(steps) + 1)
     ax.bar(ep, steps, width=0.8, color="#4c78a8", label="steps in episode")
     if optimal_steps is not None:
@@ -59,9 +94,17 @@ def plot_steps_per_episode(steps: Sequence[int], path: Path, optimal_steps: int 
     if len(steps) and max(steps) > 20 * max(1, min(steps)):
         ax.set_yscale("log")
         ax.set_ylabel("steps (moves flown, log scale)")
+    if not len(steps):  # nothing finished: a readable empty chart, not a y axis of 7.6–8.4 around one line
+        ax.set_ylim(0, max(optimal_steps or 0, in_progress[1] if in_progress else 0, 1) * 1.5)
+        ax.set_xlim(0.3, 1.7)
+        ax.set_xticks([1])
+        what = (f"no finished episode yet: episode {in_progress[0]} is in progress ({in_progress[1]} steps so far)"
+                if in_progress else "no finished episode yet")
+        ax.text(0.5, 0.5, what, transform=ax.transAxes, ha="center", va="center", fontsize=11, color="0.3")
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(loc="upper right")
-    return _save(fig, path)
+    if ax.get_legend_handles_labels()[0]:
+        _legend_below(ax, ncol=3)
+    return _save(fig, path, dpi)
 
 
 def _move_error(traj: np.ndarray, target_m: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
@@ -73,14 +116,14 @@ def _move_error(traj: np.ndarray, target_m: tuple[float, float]) -> tuple[np.nda
 
 def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
                         last_episode: Sequence[tuple[np.ndarray, tuple[float, float]]], radius_m: float,
-                        path: Path, last_episode_number: int | None = None) -> Path:
+                        path: Path, last_episode_number: int | None = None, dpi: int | None = None) -> Path:
     """Two panels: the last episode's moves end to end (the paper's "distance error between the UAV and the
     target"), and every flown move overlaid from its start. Each move is ``(traj, target_m)`` with
     ``traj`` (N, 3) ``[t_ms, x_mm, y_mm]`` in the grid frame and ``target_m`` the target cell centre."""
     plt = _pyplot()
     from matplotlib.collections import LineCollection
 
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7.6))
     t0 = 0.0
     for i, (traj, target) in enumerate(last_episode):
         t, err = _move_error(np.asarray(traj, dtype=np.float64), target)
@@ -97,7 +140,7 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
     ax1.set_xlabel("time since the episode's first move (s)")
     ax1.set_ylabel("distance error (m)")
     ax1.grid(alpha=0.3)
-    ax1.legend(loc="upper right")
+    ax1.legend(loc="lower center", bbox_to_anchor=(0.5, 1.1), frameon=False)
 
     segs, t_max, e_max = [], 0.0, 0.0
     shown = moves[-MAX_OVERLAY_MOVES:]
@@ -117,8 +160,8 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
     ax2.set_xlabel("time since the move started (s)")
     ax2.set_ylabel("distance error (m)")
     ax2.grid(alpha=0.3)
-    ax2.legend(loc="upper right")
-    return _save(fig, path)
+    _legend_below(ax2, ncol=1)
+    return _save(fig, path, dpi)
 
 
 def _draw_grid(ax, grid: Grid, cell_size_m: float, radius_m: float | None) -> None:
@@ -146,7 +189,7 @@ def _draw_grid(ax, grid: Grid, cell_size_m: float, radius_m: float | None) -> No
 
 
 def plot_trajectory(grid: Grid, cell_size_m: float, radius_m: float, xy_m: np.ndarray, cells: Sequence,
-                    path: Path, episode: int | None = None, title: str | None = None) -> Path:
+                    path: Path, episode: int | None = None, title: str | None = None, dpi: int | None = None) -> Path:
     """The flown path ``xy_m`` (N, 2) in the grid frame over the grid, with the visited cell sequence."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
@@ -170,26 +213,53 @@ def plot_trajectory(grid: Grid, cell_size_m: float, radius_m: float, xy_m: np.nd
     ax.set_xlim(-pad, (grid.width - 1) * cell_size_m + pad)
     ax.set_ylim(-pad, (grid.height - 1) * cell_size_m + pad)
     ax.grid(alpha=0.2)
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
-    return _save(fig, path)
+    _cell_axes(ax, cell_size_m)
+    if ax.get_legend_handles_labels()[0]:
+        _legend_below(ax, ncol=3)
+    return _save(fig, path, dpi)
 
 
-def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State values $V(s) = \max_a Q(s, a)$ and the greedy policy") -> Path:
-    """Heat map of V(s) = maxₐ Q(s, a) over cells with an arrow for every tied best action; obstacles
-    hatched, never-updated cells (all four Q-values 0) left without arrows."""
+def value_image(q: np.ndarray, grid: Grid) -> np.ma.MaskedArray:
+    """V(s) = maxₐ Q(s, a) as an (H, W) image, obstacles and the goal masked: the goal is terminal, its Q
+    never updated, and its 0 would colour it as if it were the worst state."""
+    v = np.asarray(q, dtype=np.float64).max(axis=2)
+    masked = np.ma.array(v.T, mask=np.zeros_like(v.T, dtype=bool))
+    for ox, oy in grid.obstacles:
+        masked.mask[oy - 1, ox - 1] = True
+    masked.mask[grid.goal[1] - 1, grid.goal[0] - 1] = True
+    return masked
+
+
+def policy_arrows(row: np.ndarray) -> list[tuple[float, float, float, float]]:
+    """(x0, y0, dx, dy) offsets from a cell's centre, one arrow per best action of Q-row ``row``. A single
+    best action gets a long arrow through the centre; tied ones start just off the centre and point
+    outwards, so two, three or four ties read as a fork, never as an overlapping cross."""
+    best = np.flatnonzero(row == row.max())
+    if len(best) == 1:
+        dx, dy = MOVES[int(best[0])]
+        return [(-0.2 * dx, -0.2 * dy, 0.4 * dx, 0.4 * dy)]
+    return [(0.08 * MOVES[int(a)][0], 0.08 * MOVES[int(a)][1], 0.22 * MOVES[int(a)][0], 0.22 * MOVES[int(a)][1])
+            for a in best]
+
+
+def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State values $V(s) = \max_a Q(s, a)$ and the greedy policy",
+                cell_size_m: float = 1.0, dpi: int | None = None) -> Path:
+    """Heat map of V(s) = maxₐ Q(s, a) over cells with an arrow for every tied best action (see
+    :func:`policy_arrows`); obstacles hatched, the goal its own colour, never-updated cells (all four
+    Q-values 0) left without arrows."""
     plt = _pyplot()
     from matplotlib.patches import Rectangle
 
     q = np.asarray(q, dtype=np.float64)
-    v = q.max(axis=2)                                     # (W, H)
-    masked = np.ma.array(v.T, mask=np.zeros_like(v.T, dtype=bool))
-    for ox, oy in grid.obstacles:
-        masked.mask[oy - 1, ox - 1] = True
-    fig, ax = plt.subplots(figsize=(7, 6))
+    masked = value_image(q, grid)
+    fig, ax = plt.subplots(figsize=(7.4, 6.4))
     im = ax.imshow(masked, origin="lower", cmap="viridis", extent=(0.5, grid.width + 0.5, 0.5, grid.height + 0.5))
     fig.colorbar(im, ax=ax, label=r"$V(s) = \max_a Q(s, a)$  (reward units)")
     for ox, oy in grid.obstacles:
         ax.add_patch(Rectangle((ox - 0.5, oy - 0.5), 1, 1, facecolor="0.25", edgecolor="0.1", hatch="//"))
+    gx, gy = grid.goal
+    ax.add_patch(Rectangle((gx - 0.5, gy - 0.5), 1, 1, facecolor="#54a24b", edgecolor="0.1"))
+    ax.text(gx, gy - 0.3, "goal", ha="center", va="center", fontsize=8, color="white")
     big = grid.width * grid.height > MAX_DRAWN_CELLS
     if not big:
         for x in range(1, grid.width + 1):
@@ -199,10 +269,11 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
                 row = q[x - 1, y - 1]
                 if not row.any():
                     continue
-                for a in np.flatnonzero(row == row.max()):
-                    dx, dy = MOVES[int(a)]
-                    ax.arrow(x - 0.2 * dx, y - 0.2 * dy, 0.3 * dx, 0.3 * dy, head_width=0.15, head_length=0.12,
-                             length_includes_head=True, color="white", ec="black", lw=0.5)
+                arrows = policy_arrows(row)
+                for x0, y0, dx, dy in arrows:
+                    ax.arrow(x + x0, y + y0, dx, dy, head_width=0.15 if len(arrows) == 1 else 0.11,
+                             head_length=0.12 if len(arrows) == 1 else 0.09, length_includes_head=True,
+                             color="white", ec="black", lw=0.5)
                 if grid.width * grid.height <= 100:
                     ax.text(x, y - 0.36, f"{row.max():.1f}", ha="center", va="center", fontsize=7, color="white")
     for cell, label in ((grid.start, "S"), (grid.goal, "G")):
@@ -214,8 +285,9 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
     ax.set_ylim(0.5, grid.height + 0.5)
     ax.set_xlabel("cell x (East)")
     ax.set_ylabel("cell y (North)")
-    ax.set_title(title)
-    return _save(fig, path)
+    _metre_axes(ax, cell_size_m)
+    ax.set_title(title, pad=28)
+    return _save(fig, path, dpi)
 
 
 def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
@@ -232,7 +304,7 @@ def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
     ax.set_ylabel("distance error (m)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right")
+    _legend_below(ax, ncol=2)
     return _save(fig, path)
 
 
@@ -260,18 +332,21 @@ def plot_convergence(converged_at: np.ndarray, first_optimal: np.ndarray, path: 
     ax.set_ylabel("seeds")
     ax.set_ylim(0, max(1.0, float(max(n1.max(initial=0), n2.max(initial=0)))) * 1.45)  # legend headroom
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(loc="upper left", ncol=2, fontsize=9)
+    _legend_below(ax, ncol=3, fontsize=9)
     return _save(fig, path)
 
 
-def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None = None) -> list[Path]:
+def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None = None, fmt: str = "png",
+                 dpi: int | None = None) -> list[Path]:
     """The session figures (``open_session`` result) into ``out_dir``; returns the paths written.
 
     Reads ``session.config``, ``session.q``, ``session.episodes`` and every step of ``session.read_steps()``.
     A fifth figure flies the greedy policy from the start on the simulator (never on the session's
     vehicle; nothing is written to the session); if the policy does not reach the goal yet, ``on_info``
-    hears why and the figure is skipped.
+    hears why and the figure is skipped. ``fmt``: png, svg or pdf; ``dpi`` for png (and pdf's images).
     """
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r}: choose one of {', '.join(FORMATS)}")
     from .qlearning import convergence
 
     out_dir = Path(out_dir)
@@ -294,26 +369,29 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     last_ep = max(by_episode) if by_episode else None
     last = by_episode.get(last_ep, []) if last_ep is not None else []
 
-    paths = [plot_steps_per_episode(steps, out_dir / "steps_per_episode.png", grid.shortest_path_steps(), conv)]
-    paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / "distance_error.png",
-                                     last_ep))
+    ext = f".{fmt}"
+    ip = (session.episode, session.k) if session.k else None
+    paths = [plot_steps_per_episode(steps, out_dir / f"steps_per_episode{ext}", grid.shortest_path_steps(), conv,
+                                    in_progress=ip, dpi=dpi)]
+    paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / f"distance_error{ext}",
+                                     last_ep, dpi=dpi))
     xy = np.concatenate([m[0][:, 1:3] / 1000.0 for _r, m in last]) if last else np.zeros((0, 2))
     cells = ([tuple(last[0][0]["s"])] + [tuple(r["s2"]) for r, _m in last]) if last else []
     in_progress = last_ep is not None and last_ep not in {int(e["episode"]) for e in episodes}
     title = (f"Trajectory of the UAV, episode {last_ep} ({len(last)} steps"
              f"{', in progress' if in_progress else ''})") if last_ep is not None else None
-    paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / "trajectory_last_episode.png", last_ep,
-                                 title=title))
-    paths.append(plot_values(np.asarray(session.q), grid, out_dir / "state_values.png"))
+    paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / f"trajectory_last_episode{ext}", last_ep,
+                                 title=title, dpi=dpi))
+    paths.append(plot_values(np.asarray(session.q), grid, out_dir / f"state_values{ext}", cell_size_m=cs, dpi=dpi))
     policy = _policy_flight(session)
     if isinstance(policy, str):
         if on_info is not None:
             on_info(f"no greedy-policy figure: {policy}")
     else:
         xy = np.concatenate([np.asarray(t, dtype=np.float64)[:, 1:3] / 1000.0 for t in policy.trajectories])
-        paths.append(plot_trajectory(grid, cs, radius, xy, policy.cells, out_dir / "trajectory_greedy_policy.png",
+        paths.append(plot_trajectory(grid, cs, radius, xy, policy.cells, out_dir / f"trajectory_greedy_policy{ext}",
                                      title=f"Greedy policy flown on the simulator ({len(policy.actions)} steps, "
-                                           f"shortest {grid.shortest_path_steps()})"))
+                                           f"shortest {grid.shortest_path_steps()})", dpi=dpi))
     return paths
 
 
