@@ -170,8 +170,9 @@ class TrainingView:
                 break
             run += 1
         now = "optimal" if flags and flags[-1] else "not optimal yet"
-        need = f" of the {self.patience} --until-converged needs" if self.patience else ""
-        return f"greedy policy {now}; {run} optimal episode{'' if run == 1 else 's'} in a row{need}"
+        if self.patience:
+            return f"greedy policy {now}; optimal {run} of {self.patience} episodes in a row"
+        return f"greedy policy {now}; optimal {run} episode{'' if run == 1 else 's'} in a row"
 
     def __rich_console__(self, console, options):
         s = self.session
