@@ -119,7 +119,7 @@ def test_list_and_version(cli, root):
     assert _json(cli("list", "--json")) == {"sessions": []}
     cli("init", "b")
     cli("init", "a")
-    assert _json(cli("list", "--json")) == {"sessions": ["a", "b"]}
+    assert [r["name"] for r in _json(cli("list", "--json"))["sessions"]] == ["a", "b"]  # rows, no longer bare names
     r = cli("--version")
     assert r.exit_code == 0 and r.stdout.startswith("uavq ")
 
@@ -460,3 +460,63 @@ def test_history_out_into_a_missing_folder_names_that_file(cli, root):
     cli("init", "h")
     line = assert_one_line_error(cli("history", "h", "--out", "nope/h.csv"), code=1, contains="nope/h.csv")
     assert "No such file or directory" in line and ".tmp-" not in line
+
+
+def test_output_that_is_not_a_terminal_is_not_wrapped(cli, root):
+    """Piped to a log or grep, a long line stays one line (it used to be hard-wrapped at 80 columns)."""
+    r = cli("init", "wrapped", "--epsilon", "0.123456789", "--seed", "123456789012")
+    assert r.exit_code == 0, r.output
+    line = next(ln for ln in r.stdout.splitlines() if "α=" in ln)
+    assert len(line) > 80 and "backend sim" in line and "seed=123456789012" in line
+
+
+@pytest.mark.parametrize("args", [("init", "d", "--backend", "mavlink", "--connect", "bogus"),
+                                  ("train-episode", "s", "--backend", "mavlink", "--connect", "bogus"),
+                                  ("fly-policy", "s", "--backend", "mavlink", "--connect", "bogus"),
+                                  ("preflight", "s", "--connect", "bogus")])
+def test_a_connect_value_that_is_not_a_mavlink_url_says_so(cli, root, args):
+    """It used to reach pyserial and come back as a serial port error."""
+    assert cli("init", "s").exit_code == 0
+    assert_one_line_error(cli(*args), 2, "--connect 'bogus': not a MAVLink URL")
+
+
+def test_init_stores_the_heartbeat_timeout(cli, root):
+    d = _json(cli("init", "hb", "--backend", "mavlink", "--connect", "udpin:0.0.0.0:14550",
+                  "--heartbeat-timeout", "3", "--json"))
+    assert d["config"]["mavlink"]["heartbeat_timeout_s"] == 3.0
+    assert_one_line_error(cli("init", "hb2", "--heartbeat-timeout", "0"), 2, "--heartbeat-timeout")
+
+
+def test_history_json_is_one_document_of_rows(cli, root):
+    cli("init", "s")
+    cli("train-episode", "s", "-n", "2", "--quiet")
+    d = _json(cli("history", "s", "--json"))
+    assert d["session"] == "s" and d["kind"] == "steps" and d["columns"] == STEP_COLUMNS_DOC
+    assert len(d["rows"]) == load(root, "s").total_steps and d["rows"][0]["k"] == 0
+    e = _json(cli("history", "s", "--episodes", "--json"))
+    assert [r["episode"] for r in e["rows"]] == [1, 2]
+
+
+STEP_COLUMNS_DOC = ["episode", "k", "x", "y", "action", "reward", "x2", "y2", "q", "done", "flight_s", "end_x_m",
+                    "end_y_m"]
+
+
+def test_training_a_converged_session_says_it_still_explores(cli, root):
+    cli("init", "s")
+    _json(cli("train-episode", "s", "--until-converged", "--json"))
+    r = cli("train-episode", "s", "--quiet")
+    assert r.exit_code == 0
+    assert "note: the greedy policy is already optimal; this episode still explores (ε=0.5)" in r.stderr
+
+
+def test_until_converged_that_runs_out_of_episodes_says_so(cli, root):
+    cli("init", "s")
+    r = cli("train-episode", "s", "--until-converged", "-n", "3", "--quiet")
+    assert r.exit_code == 0
+    assert "note: not converged within 3 episodes" in r.stderr and "--until-converged needs 10" in r.stderr
+
+
+def test_tune_writes_its_png_beside_the_sessions_not_in_the_working_folder(cli, root, tmp_path):
+    r = cli("tune")
+    assert r.exit_code == 0, r.output
+    assert (root / "tune.png").exists() and not (tmp_path / "tune.png").exists()

@@ -15,6 +15,7 @@ import os
 os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
 
 import typer  # noqa: E402
+import typer.core  # noqa: E402
 
 from . import __version__
 from .cli_common import (DEBUG, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
@@ -24,7 +25,20 @@ from .configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIU
 from .errors import InvalidConfig
 from .grid import ACTION_NAMES, format_cell
 
+# `uavq --help` lists commands in the order a user meets them, not in the order modules register them
+COMMAND_ORDER = ("init", "set", "preflight", "train-episode", "status", "fly-policy", "show-q", "plot", "history",
+                 "list", "cp", "rm", "check", "rebuild", "reproduce", "tune")
+
+
+class _WorkflowGroup(typer.core.TyperGroup):
+    def list_commands(self, ctx):
+        names = super().list_commands(ctx)
+        rank = {n: i for i, n in enumerate(COMMAND_ORDER)}
+        return sorted(names, key=lambda n: rank.get(n, len(rank)))
+
+
 app = typer.Typer(
+    cls=_WorkflowGroup,
     name="uavq",
     help="Teach a UAV to navigate a grid room by Q-learning, every move flown under PID control "
          "(Pham, La, Feil-Seifer, Nguyen). Sessions are saved after every step: train between battery swaps.",
@@ -46,8 +60,10 @@ OPTION_OF_FIELD = {
     "sim.wind_x_mps": "--wind", "sim.wind_y_mps": "--wind", "sim.yaw_deg": "--yaw",
     "rewards.goal": "--goal-reward", "rewards.step": "--step-reward",
     "mavlink.origin_n_m": "--origin", "mavlink.origin_e_m": "--origin",
+    "mavlink.heartbeat_timeout_s": "--heartbeat-timeout",
     "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
 }
+
 
 def _version(value: bool) -> None:
     if value:
@@ -91,44 +107,56 @@ def _build_config(data: dict):
         raise InvalidConfig(f"{loc}: {msg}" if loc and not loc.startswith("grid") else msg) from None
 
 
+# init's option groups in its --help (also used by `uavq set` for the drone settings)
+PANEL_GRID = "Grid"
+PANEL_LEARNING = "Learning"
+PANEL_CONTROLLER = "Controller (PID)"
+PANEL_SIM = "Simulator"
+PANEL_DRONE = "Drone (MAVLink)"
+PANEL_PLANNING = "Planning (beyond the paper)"
+
+
 @app.command()
 @handle_errors
 def init(
     name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
-    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells."),
-    start: str = typer.Option("1,1", "--start", help="Start cell X,Y (1-based)."),
-    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y [default: the far corner]."),
-    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y; repeat for more."),
-    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m."),
-    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude, m."),
-    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
-    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
-    epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] [default: 0.5, see docs/epsilon.md]."),
-    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] [default: 1, constant as in the paper]."),
-    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator."),
-    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9."),
-    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9."),
-    kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain."),
-    ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain."),
-    kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain."),
-    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m."),
-    dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s."),
-    max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s."),
-    rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz."),
-    move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s."),
-    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s."),
-    wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s."),
-    gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded)."),
-    noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded)."),
-    yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg."),
-    backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink."),
-    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink."),
-    origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m."),
-    heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north [default: 90, x points east]."),
-    planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
-    planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
-    from_session: Optional[str] = typer.Option(None, "--from-session", help="Warm start: begin from this session's learned Q-values and model of the room (typically one trained on the simulator); grid, start, goal, obstacles and rewards must match. Recorded and shown by status."),
+    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells.", rich_help_panel=PANEL_GRID),
+    start: str = typer.Option("1,1", "--start", help="Start cell X,Y (1-based).", rich_help_panel=PANEL_GRID),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner].", rich_help_panel=PANEL_GRID),
+    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y; repeat for more.", rich_help_panel=PANEL_GRID),
+    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
+    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude, m.", rich_help_panel=PANEL_GRID),
+    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1].", rich_help_panel=PANEL_LEARNING),
+    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1].", rich_help_panel=PANEL_LEARNING),
+    epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
+    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant as in the paper].", show_default=False, rich_help_panel=PANEL_LEARNING),
+    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε].", rich_help_panel=PANEL_LEARNING),
+    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator.", rich_help_panel=PANEL_LEARNING),
+    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9.", rich_help_panel=PANEL_LEARNING),
+    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9.", rich_help_panel=PANEL_LEARNING),
+    kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
+    ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain.", rich_help_panel=PANEL_CONTROLLER),
+    kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain.", rich_help_panel=PANEL_CONTROLLER),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m.", rich_help_panel=PANEL_CONTROLLER),
+    dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s.", rich_help_panel=PANEL_CONTROLLER),
+    max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
+    rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
+    move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s.", rich_help_panel=PANEL_CONTROLLER),
+    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s.", rich_help_panel=PANEL_SIM),
+    wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s.", rich_help_panel=PANEL_SIM),
+    gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded).", rich_help_panel=PANEL_SIM),
+    noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded).", rich_help_panel=PANEL_SIM),
+    yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg.", rich_help_panel=PANEL_SIM),
+    backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink.", rich_help_panel=PANEL_DRONE),
+    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink.", rich_help_panel=PANEL_DRONE),
+    origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m.", rich_help_panel=PANEL_DRONE),
+    heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north \\[default: 90, x points east].", rich_help_panel=PANEL_DRONE),
+    heartbeat_timeout: Optional[float] = typer.Option(
+        None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
+                                          "\\[default: 10].", rich_help_panel=PANEL_DRONE),
+    planning: str = typer.Option("none", "--planning", help=PLANNING_HELP, rich_help_panel=PANEL_PLANNING),
+    planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP, rich_help_panel=PANEL_PLANNING),
+    from_session: Optional[str] = typer.Option(None, "--from-session", help="Warm start: begin from this session's learned Q-values and model of the room (typically one trained on the simulator); grid, start, goal, obstacles and rewards must match. Recorded and shown by status.", rich_help_panel=PANEL_PLANNING),
     force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -164,6 +192,12 @@ def init(
         data["mavlink"].update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
     if heading is not None:
         data["mavlink"]["heading_deg"] = heading
+    if heartbeat_timeout is not None:
+        data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
+    if connect:
+        from .config import check_mavlink_url
+
+        check_mavlink_url(connect)
     cfg = _build_config(data)
     if cfg.grid.obstacles and w * h > 10_000:  # the model checks small grids itself
         try:
@@ -194,6 +228,12 @@ def init(
     if cfg.warm_start is not None:
         console.print(f"  warm start {warm_start_text(cfg.warm_start.model_dump())}")
     console.print(f"next: uavq train-episode {name}")
+
+
+def _episode_line(e: dict) -> str:
+    """One finished episode's verdict, the same with and without the live view."""
+    return (f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, flight {e['flight_time_s']:.1f} s, "
+            f"greedy policy {'optimal' if e['greedy_optimal'] else 'not optimal yet'}")
 
 
 def _n(count: int, noun: str) -> str:
@@ -380,6 +420,8 @@ def history(name: str = typer.Argument(..., help="Session name."),
             episodes: bool = typer.Option(False, "--episodes", help="One row per finished episode instead of per step."),
             fmt: HistoryFormat = typer.Option(HistoryFormat.csv, "--format", "-f", help="csv or jsonl."),
             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write to this file (atomically) instead of stdout."),
+            json_out: bool = typer.Option(False, "--json", help="One JSON document: {session, columns, rows} with "
+                                                                "a row object per step (or episode)."),
             sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
     next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
@@ -395,7 +437,12 @@ def history(name: str = typer.Argument(..., help="Session name."),
                  r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]] for r in s.read_steps()]
         columns = STEP_COLUMNS
     buf = io.StringIO()
-    if fmt == HistoryFormat.csv:
+    if json_out:
+        import json
+
+        buf.write(json.dumps({"session": name, "kind": "episodes" if episodes else "steps", "columns": columns,
+                              "rows": [dict(zip(columns, row)) for row in rows]}, indent=2, allow_nan=False) + "\n")
+    elif fmt == HistoryFormat.csv:
         wr = csv.writer(buf, lineterminator="\n")
         wr.writerow(columns)
         wr.writerows([repr(v) if isinstance(v, float) else v for v in row] for row in rows)
@@ -416,20 +463,39 @@ def history(name: str = typer.Argument(..., help="Session name."),
                       highlight=False)
 
 
-def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None):
+def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
+                 heartbeat_timeout: Optional[float] = None):
     from .backends import make_backend
+    from .config import with_heartbeat_timeout
 
     if sim_speed is not None and not sim_speed > 0:
         raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
-    return make_backend(s.config, backend, connect, sim_speed)
+    return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
+
+
+def _unconfirmed_mapping(s, backend: Optional[str]) -> Optional[str]:
+    """A warning when a session made for the simulator is flown on a drone with the grid → room mapping
+    nobody gave (cell 1,1 at local NED 0,0, x pointing east): it is taken silently otherwise."""
+    cfg = s.config
+    if (backend or cfg.backend) != "mavlink" or cfg.backend == "mavlink":
+        return None
+    m = cfg.mavlink
+    if (m.origin_n_m, m.origin_e_m, m.heading_deg) != (0.0, 0.0, 90.0):
+        return None
+    return (f"warning: session {s.name} was made for the simulator and its grid → room mapping was never given: "
+            f"flying with cell 1,1 at local NED 0,0 and the grid's x axis heading 90° (east); set the real one "
+            f"with: uavq set {s.name} --origin N,E --heading DEG --backend mavlink")
 
 
 BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
+HeartbeatTimeoutOption = typer.Option(
+    None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
+                                      "\\[default: the session's, 10 unless set].")
 SimSpeedOption = typer.Option(None, "--sim-speed",
                               help="Simulator: fly at this many times real time, to watch it (1 = real time) "
-                                   "[default: as fast as possible].")
+                                   "\\[default: as fast as possible].")
 
 
 @app.command("train-episode")
@@ -437,7 +503,7 @@ SimSpeedOption = typer.Option(None, "--sim-speed",
 def train_episode(
     name: str = typer.Argument(..., help="Session name."),
     episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1,
-                                           help="Episodes to finish (the one in progress counts) [default: 1; "
+                                           help="Episodes to finish (the one in progress counts) \\[default: 1; "
                                                 "with --until-converged: at most 1000]."),
     until_converged: bool = typer.Option(False, "--until-converged",
                                          help="Keep training until the greedy policy has been optimal after "
@@ -449,6 +515,7 @@ def train_episode(
     connect: Optional[str] = ConnectOption,
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
+    heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
@@ -461,7 +528,7 @@ def train_episode(
     stop_when = converged_for(patience) if until_converged else None
     s = _open_train(name, sessions_dir)
     try:
-        be = _backend_for(s, backend, connect, sim_speed)
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         live_ok = console.is_terminal and not quiet and not json_out
         start_ep, start_k = s.episode, s.k
         lines = [] if json_out else None
@@ -470,7 +537,11 @@ def train_episode(
             if json_out:
                 lines.append(text)
             else:
-                err_console.print(text, highlight=False, markup=False)
+                err_console.print(text, highlight=False, markup=False, soft_wrap=True)
+
+        mapping = _unconfirmed_mapping(s, backend)
+        if mapping:
+            say(mapping)
 
         view = None
         if live_ok:
@@ -478,19 +549,18 @@ def train_episode(
 
             from .render import TrainingView
 
-            view = TrainingView(s, be)
+            view = TrainingView(s, be, patience if until_converged else None)
 
             def on_event(kind, data):
-                if kind == "step":
+                if kind == "move":
+                    view.on_move(data)
+                elif kind == "step":
                     view.on_step(data["record"])
                 elif kind == "info":
                     view.last_info = data["text"]
-                    live.console.print(f"[dim]{data['text']}[/]")
-                elif kind == "episode":
-                    e = data["summary"]
-                    live.console.print(f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, "
-                                       f"flight {e['flight_time_s']:.1f} s"
-                                       + ("  [green]greedy policy optimal[/]" if e["greedy_optimal"] else ""))
+                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
+                elif kind == "episode":  # the same verdict line as --quiet, kept above the live panel
+                    live.console.print(_episode_line(data["summary"]), markup=False, highlight=False)
 
             live = Live(view, console=console.real(), refresh_per_second=8, transient=False)
         else:
@@ -498,18 +568,29 @@ def train_episode(
                 if kind == "info":
                     say(data["text"])
                 elif kind == "episode" and not json_out:
-                    e = data["summary"]
-                    console.print(f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, flight "
-                                  f"{e['flight_time_s']:.1f} s, greedy policy "
-                                  f"{'optimal' if e['greedy_optimal'] else 'not optimal yet'}", highlight=False)
+                    console.print(_episode_line(data["summary"]), highlight=False, markup=False)
 
         if start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
+        elif (not until_converged and s.episodes and s.grid.width * s.grid.height <= 250_000
+              and s.greedy_optimal_now()):
+            from .qlearning import epsilon_at
+
+            lv = s.config.learning
+            eps = epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode)
+            say(f"note: the greedy policy is already optimal; this episode still explores (ε={eps:.3g}) and keeps "
+                f"learning — uavq fly-policy {name} flies the greedy policy without exploring")
         try:
             if live_ok:
-                with live:
-                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
-                                   stop_when=stop_when)
+                try:
+                    live.start()
+                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event,
+                                   land=not no_land, stop_when=stop_when)
+                except BaseException:
+                    live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
+                    raise
+                finally:
+                    live.stop()
             else:
                 result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
                                stop_when=stop_when)
@@ -542,6 +623,14 @@ def train_episode(
             conv = s.greedy_optimal_now()
             console.print(f"{_n(result.steps, 'step')} flown; {_n(len(s.episodes), 'episode')} done; greedy policy "
                           f"{'optimal' if conv else 'not optimal yet'}")
+            if until_converged:
+                run = 0
+                for e in reversed(s.episodes):
+                    if not e["greedy_optimal"]:
+                        break
+                    run += 1
+                say(f"note: not converged within {_n(episodes, 'episode')}: the greedy policy was optimal after the "
+                    f"last {run} in a row, --until-converged needs {patience}; run it again to continue")
     finally:
         s.close()
 
@@ -550,11 +639,12 @@ def train_episode(
 @handle_errors
 def fly_policy_cmd(
     name: str = typer.Argument(..., help="Session name."),
-    frm: Optional[str] = typer.Option(None, "--from", help="Start cell X,Y [default: the session's start]."),
+    frm: Optional[str] = typer.Option(None, "--from", help="Start cell X,Y \\[default: the session's start]."),
     backend: Optional[str] = BackendOption,
     connect: Optional[str] = ConnectOption,
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
+    heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -564,18 +654,44 @@ def fly_policy_cmd(
     s = _open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
         start = cell_option(frm, "--from") or s.grid.start
-        be = _backend_for(s, backend, connect, sim_speed)
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         info = [] if json_out else None
+        mapping = _unconfirmed_mapping(s, backend)
+        if mapping:
+            if json_out:
+                info.append(mapping)
+            else:
+                err_console.print(mapping, markup=False, highlight=False, soft_wrap=True)
+        live = view = None
+        if console.is_terminal and not json_out:
+            from rich.live import Live
+
+            from .render import FlightView
+
+            view = FlightView(s, be, [start], [])
+            live = Live(view, console=console.real(), refresh_per_second=8, transient=True)
 
         def on_event(kind, data):
             if kind == "info":
                 if json_out:
                     info.append(data["text"])
+                elif live is not None:
+                    view.last_info = data["text"]
+                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
                 else:
                     err_console.print(data["text"], markup=False, highlight=False)
+            elif kind == "plan" and view is not None:
+                view.cells, view.actions = list(data["cells"]), list(data["actions"])
+                live.start()  # drawn from here to landing; the final grid below replaces it
+            elif kind == "policy_step" and view is not None:
+                view.on_policy_step(data)
 
         try:
-            flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+            try:
+                flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+            finally:
+                if live is not None:
+                    live.stop()
         except TrainingInterrupted as exc:
             raise fail(str(exc), 130 if exc.reason == "interrupted" else 1) from None
         steps = len(flight.actions)
@@ -600,22 +716,36 @@ def fly_policy_cmd(
 @app.command("list")
 @handle_errors
 def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-    """The sessions under the sessions root."""
-    from .session import list_sessions
+    """The sessions under the sessions root: episodes, steps, converged, backend, last trained."""
+    from dataclasses import asdict
 
-    names = list_sessions(sessions_root(sessions_dir))
+    from .manage import summarize_sessions
+
+    rows = summarize_sessions(sessions_root(sessions_dir))
     if json_out:
-        print_json({"sessions": names})
-    else:
-        for n in names:
-            console.print(n)
-        if not names:
-            err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)")
+        print_json({"sessions": [asdict(r) for r in rows]})
+        return
+    if not rows:
+        err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)",
+                          markup=False, soft_wrap=True)
+        return
+    table = [("name", "episodes", "steps", "converged", "backend", "last trained")]
+    for r in rows:
+        if r.problem:
+            table.append((r.name, "-", "-", "-", "-", f"DAMAGED: {r.problem}"))
+            continue
+        conv = "?" if r.converged is None else ("yes" if r.converged else "no")
+        last = r.last_trained.replace("T", " ").replace("+00:00", " UTC") if r.last_trained else "never"
+        table.append((r.name, str(r.episodes), str(r.steps), conv, r.backend, last))
+    widths = [max(len(row[i]) for row in table) for i in range(5)]
+    sys.stdout.write("".join("  ".join(f"{c:<{w}}" if i == 0 or i > 2 else f"{c:>{w}}"
+                                       for i, (c, w) in enumerate(zip(row[:5], widths))) + f"  {row[5]}\n"
+                             for row in table))
 
 
 def _register_optional() -> None:
     """Commands from other modules (plots and analysis; the drone's preflight) register themselves."""
-    for mod in ("cli_analysis", "cli_drone", "cli_integrity"):
+    for mod in ("cli_analysis", "cli_drone", "cli_integrity", "cli_manage"):
         try:
             module = __import__(f"{__package__}.{mod}", fromlist=["register"])
         except ModuleNotFoundError as exc:

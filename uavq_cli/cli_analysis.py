@@ -7,6 +7,7 @@ is imported only inside the commands that draw.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import List, Optional
@@ -66,15 +67,20 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def plot_cmd(
         name: str = typer.Argument(..., help="Session name."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the PNGs [default: the session's figures/]."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the figures \\[default: the session's figures/]."),
+        fmt: str = typer.Option("png", "--format", help="png, svg or pdf."),
+        dpi: int = typer.Option(120, "--dpi", min=30, max=1200, help="Resolution of png figures, dots per inch."),
         sessions_dir: Optional[Path] = SessionsDirOption,
         json_out: bool = JsonOption,
     ) -> None:
-        """Draw a session's figures as PNGs: steps per episode, distance error, trajectory, state values.
+        """Draw a session's figures (PNG, SVG or PDF): steps per episode, distance error, trajectory, state values.
 
         Writes steps_per_episode.png, distance_error.png (the flown moves' distance to their target cell), trajectory_last_episode.png, state_values.png (heat map with the greedy arrows and obstacles) and, once the greedy policy reaches the goal, trajectory_greedy_policy.png (that policy flown on the simulator; nothing is saved)."""
-        from .plots import NothingToPlot, plot_session
+        from .plots import FORMATS, NothingToPlot, plot_session
         from .session import open_session
+
+        if fmt not in FORMATS:
+            raise InvalidConfig(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
 
         session = open_session(sessions_root(sessions_dir), name)
         if not session.episodes and session.total_steps == 0:
@@ -83,7 +89,7 @@ def register(app: typer.Typer) -> None:
         if out_dir.exists() and not out_dir.is_dir():
             raise InvalidConfig(f"--out: {out_dir} exists and is not a folder")
         notes: list[str] = []
-        paths = plot_session(session, out_dir, on_info=notes.append)
+        paths = plot_session(session, out_dir, on_info=notes.append, fmt=fmt, dpi=dpi)
         if json_out:
             print_json({"session": name, "files": [str(p) for p in paths], "notes": notes})
             return
@@ -105,13 +111,15 @@ def register(app: typer.Typer) -> None:
         alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
         gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
         epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
-        epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] [default: 1, constant]."),
+        epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant].", show_default=False),
         epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
         goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
         step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
         planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
         planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
         png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
+        csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
+                                               "optimal and converged episode, steps; 0 = none)."),
         json_out: bool = JsonOption,
     ) -> None:
         """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
@@ -139,14 +147,41 @@ def register(app: typer.Typer) -> None:
         if seeds * w * h > MAX_SEED_CELLS:
             raise InvalidConfig(f"--seeds {seeds} × {w * h} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
                                 f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // (w * h)})")
+        for opt, path in (("--png", png), ("--csv", csv_out)):
+            if path is not None and path.exists() and path.is_dir():
+                raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
         t0 = time.perf_counter()
-        runs = run_seeds(cfg.grid.to_grid(), range(first_seed, first_seed + seeds), episodes=episodes,
-                         alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
-                         step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min,
-                         planning=cfg.planning.mode, planning_steps=cfg.planning.steps,
-                         on_seed=_progress(cfg.planning.mode != "none" and not json_out))
+        kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
+                  step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min,
+                  planning=cfg.planning.mode, planning_steps=cfg.planning.steps)
+        seed_range = range(first_seed, first_seed + seeds)
+        if cfg.planning.mode == "none" and err_console.is_terminal and not json_out:  # never a blank screen
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            with Progress(TextColumn("training {task.fields[seeds]} seeds"), BarColumn(), MofNCompleteColumn(),
+                          TextColumn("episodes"), TimeRemainingColumn(), console=err_console.real(),
+                          transient=True) as bar:
+                task = bar.add_task("reproduce", total=seeds * episodes, seeds=seeds)
+                runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
+                                 on_progress=lambda done, total: bar.update(task, completed=done))
+        else:  # with planning the seeds run one at a time: "seed i/N"
+            runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
+                             on_seed=_progress(cfg.planning.mode != "none" and not json_out))
         elapsed = time.perf_counter() - t0
         summary = summarize(runs)
+        if csv_out is not None:
+            import csv
+            import io
+
+            from .reproduce import PER_SEED_COLUMNS, per_seed_rows
+            from .storage import atomic_write_bytes
+
+            buf = io.StringIO()
+            wr = csv.writer(buf, lineterminator="\n")
+            wr.writerow(PER_SEED_COLUMNS)
+            wr.writerows(per_seed_rows(runs))
+            atomic_write_bytes(csv_out, buf.getvalue().encode())
+            summary["csv"] = str(csv_out)
         if png is not None:
             if png.exists() and png.is_dir():
                 raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
@@ -191,6 +226,8 @@ def register(app: typer.Typer) -> None:
                       f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
         if png is not None:
             console.print(f"wrote {png}")
+        if csv_out is not None:
+            console.print(f"wrote {csv_out} ({seeds} seeds)")
 
     @app.command("tune")
     @handle_errors
@@ -202,7 +239,8 @@ def register(app: typer.Typer) -> None:
         tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator velocity lag time constant, s."),
         cell_size: float = typer.Option(1.0, "--cell-size", help="Distance of the move (one cell), m."),
         duration: float = typer.Option(10.0, "--duration", help="How long to fly the step response, s."),
-        out: Path = typer.Option(Path("tune.png"), "--out", help="PNG of both distance-error curves."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG of both distance-error curves "
+                                           "\\[default: tune.png in the sessions folder, not the working copy]."),
         no_png: bool = typer.Option(False, "--no-png", help="Do not write the PNG."),
         json_out: bool = JsonOption,
     ) -> None:
@@ -216,6 +254,10 @@ def register(app: typer.Typer) -> None:
             raise InvalidConfig(f"--duration: {duration:g} s is not in (0, 600]")
         cfg = build_config({"controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius},
                             "sim": {"tau_s": tau}, "grid": {"cell_size_m": cell_size}})
+        if out is None:  # beside the sessions (ignored by git), not wherever the command was run
+            out = sessions_root(os.environ.get("UAVQ_SESSIONS_DIR") or None) / "tune.png"
+            if not no_png:
+                out.parent.mkdir(parents=True, exist_ok=True)
         if out.exists() and out.is_dir():
             raise InvalidConfig(f"--out: {out} is a folder; give a .png file name")
         before, after = compare(cfg.controller, cfg.sim, cfg.grid.cell_size_m, duration)

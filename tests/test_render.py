@@ -1,0 +1,163 @@
+"""The live views under a real pseudo-terminal: what train-episode and fly-policy draw while they fly.
+
+Each test runs the real console script on a pty of a set size and reads every frame rich drew; the
+assertions are on what the frames show, never on how fast they came."""
+
+import fcntl
+import os
+import pty
+import re
+import signal
+import struct
+import subprocess
+import termios
+
+from conftest import subprocess_env, train_here, uavq_argv
+
+from uavq_cli.config import SessionConfig
+from uavq_cli.session import create_session
+
+ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
+
+
+def run_on_pty(root, *args, columns=120, rows=50, interrupt_after=None):
+    """Run ``uavq ARGS`` on a pty of ``columns``×``rows``; return (exit code, raw output). With
+    ``interrupt_after`` (a text), send SIGINT once that text has been drawn."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, columns, 0, 0))
+    env = subprocess_env(root)
+    env.pop("LINES", None)
+    env["TERM"] = "xterm-256color"
+    proc = subprocess.Popen(uavq_argv(*args), stdin=slave, stdout=slave, stderr=slave, env=env, close_fds=True)
+    os.close(slave)
+    chunks, sent = [], False
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # EIO: the child closed the pty
+            break
+        if not data:
+            break
+        chunks.append(data)
+        if interrupt_after and not sent and interrupt_after in ANSI.sub("", b"".join(chunks).decode(errors="replace")):
+            proc.send_signal(signal.SIGINT)
+            sent = True
+    os.close(master)
+    return proc.wait(timeout=120), b"".join(chunks).decode(errors="replace")
+
+
+def frames(raw: str) -> list[list[str]]:
+    """Every complete panel drawn, as lines of plain text."""
+    text = ANSI.sub("", raw)
+    out = []
+    for part in text.split("╭─")[1:]:
+        if "╰" not in part:
+            continue
+        body = part[:part.index("╰")]
+        out.append(body.replace("\r", "").split("\n"))
+    return out
+
+
+def marker_cell(frame: list[str]) -> tuple[int, int]:
+    header = next(ln for ln in frame if re.match(r"^│\s+1\s+2\s", ln))
+    for ln in frame:
+        m = re.match(r"^│\s+(\d+) ", ln)
+        if m and "◉" in ln:
+            return int(header[ln.index("◉")]), int(m.group(1))
+    raise AssertionError("no ◉ in the frame:\n" + "\n".join(frame))
+
+
+def row(frame: list[str], label: str) -> str:
+    """The value of the info row ``label`` in a frame ("" if the frame has none)."""
+    for ln in frame:
+        if f" {label} " in ln:
+            return ln.split(f" {label} ", 1)[1].strip(" │")
+    return ""
+
+
+def test_train_episode_live_view_shows_the_flown_cell_the_move_epsilon_and_convergence(root):
+    create_session(root, "s", SessionConfig())
+    code, raw = run_on_pty(root, "train-episode", "s", "-n", "2", "--sim-speed", "50")
+    assert code == 0, raw[-2000:]
+    fs = frames(raw)
+    assert fs
+    flying = [row(f, "flying") for f in fs]
+    moves = [t for t in flying if re.match(r"^. (North|South|East|West): \d+,\d+ → \d+,\d+\s+\(ε=0\.5\)", t)]
+    assert moves, flying[:5]  # the action and the target cell being flown
+    checked = 0
+    for f in fs:
+        over = re.search(r"over cell (\d+),(\d+)", row(f, "position"))
+        if over:
+            x, y = int(over.group(1)), int(over.group(2))
+            if 1 <= x <= 5 and 1 <= y <= 5:
+                assert marker_cell(f) == (x, y), "\n".join(f)  # ◉ where the vehicle is, not where the move began
+                assert row(f, "UAV cell").startswith(f"{x},{y}")
+                checked += 1
+    assert checked
+    assert any(row(f, "ε").startswith("0.5") for f in fs)
+    assert any(re.match(r"greedy policy (not optimal yet|optimal); optimal \d+ episodes? in a row", row(f, "convergence"))
+               for f in fs)
+    plain = ANSI.sub("", raw)
+    # the per-episode verdict --quiet prints stays above the panel, and the panel uses the terminal's width
+    assert re.search(r"episode 1: \d+ steps, return -?\d+, flight [\d.]+ s, greedy policy not optimal yet", plain)
+    assert max(len(ln) for f in fs for ln in f) > 100
+
+
+class _Backend:
+    name = "sim"
+
+    def __init__(self):
+        self.live_position_m = None
+
+
+def _draw(view, width=120) -> list[str]:
+    from rich.console import Console
+
+    con = Console(width=width, record=True, color_system=None, file=open(os.devnull, "w"))
+    con.print(view)
+    return con.export_text().splitlines()
+
+
+def test_the_marker_follows_the_vehicle_during_a_move_not_the_cell_it_started_from(root):
+    """Drawn directly from a view whose backend reports a position: no timing involved."""
+    from uavq_cli.render import TrainingView
+    from uavq_cli.session import open_session
+
+    create_session(root, "s", SessionConfig())
+    s = open_session(root, "s")
+    be = _Backend()
+    view = TrainingView(s, be, patience=10)
+    view.on_move({"cell": (1, 1), "action": 3, "target": (2, 1), "epsilon": 0.5})
+    be.live_position_m = (0.3, 0.0)  # just left 1,1
+    f = _draw(view)
+    assert marker_cell(f) == (1, 1) and row(f, "flying").startswith("→ East: 1,1 → 2,1")
+    be.live_position_m = (0.8, 0.02)  # past half-way: over 2,1 though the committed cell is still 1,1
+    f = _draw(view)
+    assert marker_cell(f) == (2, 1) and row(f, "UAV cell").startswith("2,1  (last committed move ended at 1,1)")
+    assert row(f, "convergence") == "greedy policy not optimal yet; optimal 0 of 10 episodes in a row"
+    be.live_position_m = (4.0, 4.0)  # an episode just ended: the session is back at the start, the UAV is not
+    assert marker_cell(_draw(view)) == (5, 5)
+    narrow = _draw(view, width=80)  # a narrow terminal: one above the other, within its width
+    assert max(len(ln) for ln in narrow) <= 80 and marker_cell(narrow) == (5, 5)
+
+
+def test_ctrl_c_leaves_a_clean_screen_and_one_line(root):
+    create_session(root, "s", SessionConfig())
+    code, raw = run_on_pty(root, "train-episode", "s", "--sim-speed", "2", interrupt_after="(ε=0.5)")
+    assert code == 130
+    tail = raw[raw.rindex("╯"):]  # after the last panel drawn: erased, then the cursor back and one error line
+    assert "\x1b[2K" in tail and "\x1b[?25h" in tail
+    after = ANSI.sub("", tail[tail.rindex("\x1b[2K"):]).strip().splitlines()
+    assert after and after[-1].startswith("error: interrupted"), after
+    assert "Traceback" not in raw
+
+
+def test_fly_policy_with_sim_speed_shows_the_live_view(root):
+    create_session(root, "s", SessionConfig())
+    train_here(root, "s", episodes=60)
+    code, raw = run_on_pty(root, "fly-policy", "s", "--sim-speed", "20")
+    assert code == 0, raw[-2000:]
+    fs = frames(raw)
+    assert any(re.match(r"move 1 of 8", row(f, "greedy policy")) for f in fs)
+    assert any(re.match(r"^. (North|East): \d+,\d+ → \d+,\d+", row(f, "flying")) for f in fs)
+    assert "8 steps (shortest 8) — optimal" in ANSI.sub("", raw)
