@@ -8,7 +8,8 @@ axis is a P term holding the flight altitude). The grid is placed in the room by
 :mod:`uavq_cli.room`.
 
 Threads: the caller's thread does all receiving and all control; while it waits (mode change, arm,
-climb) it answers each position sample with a hold setpoint (zero horizontal velocity, altitude P).
+climb) it answers each position sample with a hold setpoint (a gentle P term back to the hold point, the
+takeoff spot or the cell flown to, and the altitude P).
 One small daemon thread (the *keeper*) sends the GCS heartbeat at 1 Hz of vehicle time and, whenever
 no setpoint has gone out for 1.5 control periods (for example while the training loop commits a
 step), the same hold — PX4 leaves OFFBOARD without a steady stream.
