@@ -30,9 +30,13 @@ class SimVehicle:
         where = (["--send-to", f"udp:127.0.0.1:{send_to_port}"] if send_to_port
                  else ["--listen", "serial"] if transport == "serial"
                  else ["--listen", f"{transport}:127.0.0.1:0"])
+        flags = [str(f) for f in flags]
+        if "--gcs-timeout-s" not in flags:
+            # the GCS failsafe counts vehicle time: 5 s of it at 20x is 0.25 s of wall time, less than a busy
+            # 2-core machine may keep uavq's heartbeat thread waiting; keep it at 2 s of wall time or more
+            flags += ["--gcs-timeout-s", f"{max(5.0, 2.0 * speedup):g}"]
         argv = [sys.executable, "-m", "uavq_cli.mavsim", *where,
-                "--firmware", firmware, "--speedup", str(speedup), "--events", str(self.events_path),
-                *[str(f) for f in flags]]
+                "--firmware", firmware, "--speedup", str(speedup), "--events", str(self.events_path), *flags]
         env = dict(os.environ)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         with open(self.stderr_path, "w") as err:

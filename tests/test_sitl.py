@@ -72,9 +72,22 @@ def errors_of(r) -> list[str]:
     return [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
 
 
-def init(root, ap: Autopilot, *extra: str) -> None:
-    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url, *extra)
+# PX4 SITL's takeoff wanders up to ~0.5 m, and once, on a machine running three test suites at a time, a
+# metre (its velocity estimate is off by 0.2-0.5 m/s there: docs/drone.md); these rooms are 2 cells deep,
+# so its sessions get a 1 m fence margin, set with `uavq set` as a lab would for its own vehicle
+FENCE_MARGIN_M = {"ardupilot": None, "px4": "1.0"}
+
+
+def init(root, ap: Autopilot, *extra: str, name: str = "s") -> None:
+    r = uavq(root, "init", name, "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url, *extra)
     assert r.returncode == 0, r.stderr
+    set_fence(root, ap.firmware, name)
+
+
+def set_fence(root, firmware: str, name: str = "s") -> None:
+    if FENCE_MARGIN_M[firmware]:
+        r = uavq(root, "set", name, "--fence-margin", FENCE_MARGIN_M[firmware])
+        assert r.returncode == 0, r.stderr
 
 
 def flown_steps(root) -> list[dict]:
@@ -177,6 +190,7 @@ def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(ro
     assert r.returncode == 0, r.stderr
     r = uavq(root, "train-episode", "s", "--until-converged", "--quiet")
     assert r.returncode == 0, r.stderr
+    set_fence(root, firmware)
     ap = autopilots(firmware)
     r = uavq(root, "preflight", "s", "--connect", ap.url, "--wait")  # a bare --wait: the default deadline
     assert r.returncode == 0, (r.stdout, r.stderr)
