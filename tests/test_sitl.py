@@ -268,6 +268,11 @@ POSITION_JUMP = {"ardupilot": ("SIM_GPS1_GLTCH_X", 0.0001), "px4": ("EKF2_GPS_PO
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autopilots, firmware):
+    """The position estimate jumps 10 m mid-flight. PX4's EKF2 follows the shifted antenna at once: the
+    geofence lands the vehicle. ArduCopter's EKF3 either fuses the glitched GPS (the estimate leaves the
+    room: the geofence) or first reports the glitch and drops its horizontal position (flags 0x8027:
+    uavq lands for the lost estimate) — which of the two comes first is the EKF's, so either is right,
+    as long as the vehicle lands and nothing half-flown is committed."""
     ap = autopilots(firmware)
     init(root, ap)
 
@@ -281,7 +286,11 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
     code, out, err, errors = train_then(root, jump)
     assert code == 1, (out, err)
     assert len(errors) == 1 and "Traceback" not in err, err
-    assert "geofence: the vehicle is at grid" in errors[0] and "the vehicle landed" in errors[0], errors[0]
-    assert "check the vehicle and the fence, then run: uavq train-episode s" in errors[0], errors[0]
+    assert "the vehicle landed" in errors[0], errors[0]
+    if firmware == "px4" or "geofence" in errors[0]:
+        assert "geofence: the vehicle is at grid" in errors[0], errors[0]
+        assert "check the vehicle and the fence, then run: uavq train-episode s" in errors[0], errors[0]
+    else:
+        assert "position estimate lost: the EKF has no horizontal position estimate" in errors[0], errors[0]
     assert_landed_and_disarmed(ap)
     assert assert_every_committed_move_arrived(root) >= 2
