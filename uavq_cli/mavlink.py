@@ -903,8 +903,12 @@ class MavlinkBackend:
                 self._pump(0.05)
                 if not self.tel.armed:  # disarmed under us (the heartbeat says so before any position does)
                     self._check_flight()
-                if time.monotonic() - self.tel.position_wall > self.m.link_timeout_s:
-                    # the link is up (the pump would have said otherwise) but the estimate is gone: land
+                now = time.monotonic()
+                if (now - self.tel.position_wall > self.m.link_timeout_s
+                        and now - self.tel.rx_wall < self.m.link_timeout_s / 2.0):
+                    # the estimate is gone while the rest of the telemetry still arrives: land. A link that
+                    # went silent as a whole is the pump's to call (link_lost): its last position came within
+                    # a sample of its last message, so this never fires first
                     raise _Fault("position_lost", f"no LOCAL_POSITION_NED from {self.url} for "
                                                   f"{self.m.link_timeout_s:g} s (position estimate lost)")
             seq = self.tel.position_seq
