@@ -11,7 +11,6 @@ session's lock, as a new snapshot. Neither prints.
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -21,7 +20,7 @@ import numpy as np
 from .configview import sha256_hex
 from .errors import SessionCorrupt, SessionNotFound, UavqError
 from .session import (CONFIG_FILE, JOURNAL_FILE, STATE_FILE, Session, SessionLock, Snapshot, check_journal_covers,
-                      read_config_file, session_dir, validate_config)
+                      decode_q_table, read_config_file, session_dir, validate_config)
 from .storage import read_journal, read_json, truncate_torn_tail
 
 OK, NOTE, DAMAGED = "ok", "note", "damaged"
@@ -96,19 +95,7 @@ def _read_q(directory: Path, snap: Snapshot, grid) -> tuple[np.ndarray, bool]:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise SessionCorrupt(f"{path}: missing (state.json names it as the Q-table)") from None
-    if snap.q_sha256 is not None and sha256_hex(raw) != snap.q_sha256:
-        raise SessionCorrupt(f"{path}: fails its checksum (state.json's q_sha256): the Q-table was altered or "
-                             f"damaged")
-    try:
-        q = np.load(io.BytesIO(raw), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise SessionCorrupt(f"{path}: not a readable .npy Q-table ({exc})") from None
-    if q.shape != (grid.width, grid.height, 4) or q.dtype != np.float64:
-        raise SessionCorrupt(f"{path}: Q-table has shape {q.shape} {q.dtype}, expected "
-                             f"({grid.width}, {grid.height}, 4) float64")
-    if not np.all(np.isfinite(q)):
-        raise SessionCorrupt(f"{path}: Q-table holds NaN or infinite values")
-    return q, snap.q_sha256 is not None
+    return decode_q_table(path, raw, snap.q_sha256, grid.width, grid.height), snap.q_sha256 is not None
 
 
 def _disagreement(replayed: Session, snap: Snapshot, q: np.ndarray) -> Optional[str]:

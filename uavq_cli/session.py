@@ -475,21 +475,8 @@ class Session:
                 raise SessionCorrupt(f"{q_path}: missing (state.json names it as the Q-table)") from None
             except OSError as exc:
                 raise SessionCorrupt(f"{q_path}: cannot be read ({exc.strerror})") from None
-            # a Q-table file is written once under a new name and never changed: a mismatch is damage
-            if snap.q_sha256 is not None and sha256_hex(raw) != snap.q_sha256:
-                raise SessionCorrupt(f"{q_path}: fails its checksum (state.json's q_sha256): the Q-table was "
-                                     f"altered or damaged")
-            try:
-                q = np.load(io.BytesIO(raw), allow_pickle=False)
-            except (ValueError, OSError, EOFError) as exc:
-                raise SessionCorrupt(f"{q_path}: not a readable .npy Q-table ({exc})") from None
             break
-        g = self.grid
-        if q.shape != (g.width, g.height, 4) or q.dtype != np.float64:
-            raise SessionCorrupt(f"{q_path}: Q-table has shape {q.shape} {q.dtype}, expected "
-                                 f"({g.width}, {g.height}, 4) float64")
-        if not np.all(np.isfinite(q)):
-            raise SessionCorrupt(f"{q_path}: Q-table holds NaN or infinite values")
+        q = decode_q_table(q_path, raw, snap.q_sha256, self.grid.width, self.grid.height)
         self._restore(snap, q)
         jpath = self.path / JOURNAL_FILE
         check_journal_covers(jpath, snap)
@@ -797,11 +784,28 @@ def initial_snapshot(config, config_sha256: Optional[str],
 
 def _read_warm_q(path: Path, width: int, height: int) -> np.ndarray:
     try:
-        q = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise SessionCorrupt(f"{path}: unreadable warm-start Q-table ({exc})") from None
-    if q.shape != (width, height, 4) or q.dtype != np.float64 or not np.all(np.isfinite(q)):
-        raise SessionCorrupt(f"{path}: the warm-start Q-table has shape {q.shape} {q.dtype} or non-finite values")
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+    return decode_q_table(path, raw, None, width, height)
+
+
+def decode_q_table(path: Path, raw: bytes, q_sha256: Optional[str], width: int, height: int) -> np.ndarray:
+    """A Q-table file's bytes → the (width, height, 4) float64 table, or SessionCorrupt naming ``path``:
+    its checksum when one was recorded (a Q-table file is written once under a new name and never
+    changed, so a mismatch is damage), then a readable .npy, the shape and finite values."""
+    if q_sha256 is not None and sha256_hex(raw) != q_sha256:
+        raise SessionCorrupt(f"{path}: fails its checksum (state.json's q_sha256): the Q-table was altered or "
+                             f"damaged")
+    try:
+        q = np.load(io.BytesIO(raw), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise SessionCorrupt(f"{path}: not a readable .npy Q-table ({exc})") from None
+    if q.shape != (width, height, 4) or q.dtype != np.float64:
+        raise SessionCorrupt(f"{path}: Q-table has shape {q.shape} {q.dtype}, expected "
+                             f"({width}, {height}, 4) float64")
+    if not np.all(np.isfinite(q)):
+        raise SessionCorrupt(f"{path}: Q-table holds NaN or infinite values")
     return q
 
 
