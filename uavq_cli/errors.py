@@ -1,5 +1,9 @@
 """Domain exceptions. Library code raises these; the CLI turns each into one line and an exit code."""
 
+from __future__ import annotations
+
+from .records import StopReason
+
 
 class UavqError(Exception):
     """Base class of every error uavq reports to the user as one line."""
@@ -40,12 +44,14 @@ class SessionLocked(UavqError):
 class MoveFailed(UavqError):
     """A flown move did not arrive (timeout, link loss, low battery, fence breach, interrupt).
 
-    The move is never committed: the session stays as it was before it.
+    The move is never committed: the session stays as it was before it. ``safe``: the vehicle was left
+    landed and disarmed, or hovering under uavq (False: landing could not be confirmed, or someone or
+    something else has it).
     """
 
-    def __init__(self, message: str, *, reason: str = "failed", trajectory=None, safe: bool = True):
+    def __init__(self, message: str, *, reason: StopReason = StopReason.FAILED, trajectory=None, safe: bool = True):
         super().__init__(message)
-        self.reason = reason
+        self.reason = StopReason(reason)
         self.trajectory = trajectory or []
         self.safe = safe
 
