@@ -227,7 +227,7 @@ def test_preflight_wait_says_what_is_pending_and_exits_by_readiness(root, fleet)
     (["train-episode", "s", "--wait"], ["train-episode", "s", "--wait"]),  # only preflight has it
 ])
 def test_a_bare_wait_gets_the_default_deadline(argv, expected):
-    from uavq_cli.cli_drone import bare_wait_default
+    from uavq_cli.cli.drone import bare_wait_default
 
     assert bare_wait_default(argv) == expected
 

@@ -7,7 +7,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from uavq_cli.cli_analysis import register
+from uavq_cli.cli.analysis import register
 from uavq_cli.config import SessionConfig
 from uavq_cli.grid import Grid
 from uavq_cli.plots import plot_steps_per_episode, plot_values
@@ -101,7 +101,7 @@ def test_cli_import_does_not_load_matplotlib():
     import subprocess
     import sys
 
-    code = "import sys, uavq_cli.cli_analysis; print('matplotlib' in sys.modules)"
+    code = "import sys, uavq_cli.cli.analysis; print('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
 
 

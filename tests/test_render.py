@@ -120,7 +120,7 @@ def _draw(view, width=120) -> list[str]:
 
 def test_the_marker_follows_the_vehicle_during_a_move_not_the_cell_it_started_from(root):
     """Drawn directly from a view whose backend reports a position: no timing involved."""
-    from uavq_cli.render import TrainingView
+    from uavq_cli.cli.render import TrainingView
     from uavq_cli.session import open_session
 
     create_session(root, "s", SessionConfig())

@@ -10,7 +10,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from uavq_cli.cli_analysis import register
+from uavq_cli.cli.analysis import register
 from uavq_cli.config import SessionConfig
 from uavq_cli.grid import Grid
 from uavq_cli.qlearning import choose_action, convergence, draw_uniforms, greedy_is_optimal, q_update

@@ -6,7 +6,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from uavq_cli.cli_analysis import register
+from uavq_cli.cli.analysis import register
 from uavq_cli.config import ControllerConfig, SimConfig
 from uavq_cli.tune import compare, step_response
 

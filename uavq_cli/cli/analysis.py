@@ -14,19 +14,19 @@ from typing import List, Optional
 
 import typer
 
-from .cli_common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
+from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
                          epsilon_text, err_console, grid_option, handle_errors, planning_section, planning_text,
                          print_json, sessions_root)
-from .configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
-from .errors import InvalidConfig
-from .grid import format_cell
+from ..configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..errors import InvalidConfig
+from ..grid import format_cell
 
 PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps"}
 
 
 def _reproduce_config(data: dict):
     """build_config, with a planning error naming the option (as init's errors do)."""
-    from .config import build_config
+    from ..config import build_config
 
     try:
         return build_config(data)
@@ -76,8 +76,8 @@ def register(app: typer.Typer) -> None:
         """Draw a session's figures (PNG, SVG or PDF): steps per episode, distance error, trajectory, state values.
 
         Writes steps_per_episode.png, distance_error.png (the flown moves' distance to their target cell), trajectory_last_episode.png, state_values.png (heat map with the greedy arrows and obstacles) and, once the greedy policy reaches the goal, trajectory_greedy_policy.png (that policy flown on the simulator; nothing is saved)."""
-        from .plots import FORMATS, NothingToPlot, plot_session
-        from .session import open_session
+        from ..plots import FORMATS, NothingToPlot, plot_session
+        from ..session import open_session
 
         if fmt not in FORMATS:
             raise InvalidConfig(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
@@ -125,7 +125,7 @@ def register(app: typer.Typer) -> None:
         """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
 
         Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes. With --planning the seeds run one after another (planning needs each seed's whole table), with a progress line on a terminal."""
-        from .reproduce import run_seeds, summarize
+        from ..reproduce import run_seeds, summarize
 
         if seeds < 1 or seeds > 1_000_000:
             raise InvalidConfig(f"--seeds: {seeds} is not between 1 and 1000000")
@@ -173,8 +173,8 @@ def register(app: typer.Typer) -> None:
             import csv
             import io
 
-            from .reproduce import PER_SEED_COLUMNS, per_seed_rows
-            from .storage import atomic_write_bytes
+            from ..reproduce import PER_SEED_COLUMNS, per_seed_rows
+            from ..storage import atomic_write_bytes
 
             buf = io.StringIO()
             wr = csv.writer(buf, lineterminator="\n")
@@ -185,7 +185,7 @@ def register(app: typer.Typer) -> None:
         if png is not None:
             if png.exists() and png.is_dir():
                 raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
-            from .plots import plot_convergence
+            from ..plots import plot_convergence
 
             plot_convergence(runs.converged_at, runs.first_optimal, png)
             summary["png"] = str(png)
@@ -247,8 +247,8 @@ def register(app: typer.Typer) -> None:
         """Fly one cell-to-cell move on the simulator, P-only beside the given gains: the step responses.
 
         Reports overshoot, the time to enter and to stay inside the radius d, and the steady-state error, and draws both distance-error curves in one PNG."""
-        from .config import build_config
-        from .tune import compare
+        from ..config import build_config
+        from ..tune import compare
 
         if not (0 < duration <= 600):
             raise InvalidConfig(f"--duration: {duration:g} s is not in (0, 600]")
@@ -263,7 +263,7 @@ def register(app: typer.Typer) -> None:
         before, after = compare(cfg.controller, cfg.sim, cfg.grid.cell_size_m, duration)
         png = None
         if not no_png:
-            from .plots import plot_tune
+            from ..plots import plot_tune
 
             png = plot_tune([before, after], cfg.controller.radius_m, out)
         if json_out:

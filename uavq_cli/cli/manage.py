@@ -9,8 +9,8 @@ from typing import Optional
 
 import typer
 
-from .cli_common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
-from .errors import InvalidConfig
+from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
+from ..errors import InvalidConfig
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -37,7 +37,7 @@ def register(app: typer.Typer) -> None:
                new: str = typer.Argument(..., help="Name of the copy."),
                json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
         """Copy a session with everything it learned, to try something on the copy (set, train, fly)."""
-        from .manage import copy_session
+        from ..manage import copy_session
 
         path = copy_session(sessions_root(sessions_dir), name, new)
         if json_out:
@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
                yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask first."),
                json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
         """Delete a session and everything it learned (asks first unless --yes). Refused while it trains."""
-        from .manage import remove_session, summarize_sessions
+        from ..manage import remove_session, summarize_sessions
 
         root = sessions_root(sessions_dir)
         if not yes:
@@ -101,8 +101,8 @@ def register(app: typer.Typer) -> None:
         """Change a session's flight settings after init (the room mapping, battery minimum, fence, timeouts,
         backend and URL) without touching what it learned. Grid, rewards, learning, PID and simulator
         settings shaped the Q-table and are refused: copy the session's config into a new init instead."""
-        from .cli import _pair_opt
-        from .manage import update_flight_settings
+        from .app import _pair_opt
+        from ..manage import update_flight_settings
 
         extra = [a for a in ctx.args if a.startswith("-")]
         if extra:
@@ -114,7 +114,7 @@ def register(app: typer.Typer) -> None:
         if backend is not None and backend not in ("sim", "mavlink"):
             raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
         if connect is not None:
-            from .config import check_mavlink_url
+            from ..config import check_mavlink_url
 
             check_mavlink_url(connect)
         given = {"connect": connect, "heading_deg": heading, "fence_margin_m": fence_margin,
@@ -140,7 +140,7 @@ def register(app: typer.Typer) -> None:
                         "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend})
             return
         if not change.changed:
-            from .room import mapping_summary
+            from ..room import mapping_summary
 
             sys.stdout.write(f"session {name}: nothing changed (give an option to change it; see uavq set --help)\n"
                              f"  backend {change.config.backend}, connect {change.config.mavlink.connect or '-'}\n"

@@ -10,8 +10,8 @@ from typing import Optional
 
 import typer
 
-from .cli_common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
-from .errors import InvalidConfig
+from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
+from ..errors import InvalidConfig
 
 
 QUICK_WAIT_S = 3.0            # without --wait: how long to gather telemetry before reporting, s
@@ -61,7 +61,7 @@ def register(app: typer.Typer) -> None:
                   sessions_dir: Optional[Path] = SessionsDirOption) -> None:
         """Connect to the drone and report link, firmware, mode, armed state, position estimate and battery,
         without flying. Exits 1 when something would stop a flight."""
-        from .session import open_session
+        from ..session import open_session
 
         s = open_session(sessions_root(sessions_dir), name)
         try:
@@ -73,11 +73,11 @@ def register(app: typer.Typer) -> None:
         url = connect or cfg.mavlink.connect
         if not url:
             raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
-        from .config import check_mavlink_url, with_heartbeat_timeout
+        from ..config import check_mavlink_url, with_heartbeat_timeout
 
         check_mavlink_url(url)
         cfg = with_heartbeat_timeout(cfg, heartbeat_timeout)
-        from .mavlink import MavlinkBackend  # pymavlink only now
+        from ..mavlink import MavlinkBackend  # pymavlink only now
 
         backend = MavlinkBackend(cfg, url)
         try:

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from .cli_common import JsonOption, SessionsDirOption, err_console, handle_errors, print_json, sessions_root
+from .common import JsonOption, SessionsDirOption, err_console, handle_errors, print_json, sessions_root
 
 RECOVERY_HINT = "uavq check {name} reports every damaged file; uavq rebuild {name} rewrites a damaged snapshot " \
                 "from the journal"
@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
         at init, state.json's checksum, the Q-table's checksum, every journal line's CRC, every record
         following on, and the snapshot agreeing with the journal replayed to its offset. Changes nothing;
         exit 0 when sound, 1 when damaged."""
-        from .integrity import check_session
+        from ..integrity import check_session
 
         report = check_session(sessions_root(sessions_dir), name)
         if json_out:
@@ -61,7 +61,7 @@ def register(app: typer.Typer) -> None:
                     json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
         """Rewrite the snapshot (state.json and its Q-table) from the journal alone, the session's whole
         history: recovers a damaged or deleted snapshot. Takes the session's lock; refuses a damaged journal."""
-        from .integrity import rebuild_session
+        from ..integrity import rebuild_session
 
         r = rebuild_session(sessions_root(sessions_dir), name, force=force)
         if json_out:

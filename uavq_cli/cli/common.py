@@ -15,7 +15,7 @@ from typing import Any, Callable, Optional, Sequence
 
 import typer
 
-from .errors import InvalidConfig, UavqError
+from ..errors import InvalidConfig, UavqError
 
 
 class _LazyConsole:
@@ -67,7 +67,7 @@ def cell_option(text: Optional[str], option: str):
     """Parse an ``X,Y`` option value (None stays None); a bad one is InvalidConfig naming the option."""
     if text is None:
         return None
-    from .grid import parse_cell
+    from ..grid import parse_cell
 
     try:
         return parse_cell(text)

@@ -17,13 +17,13 @@ os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
 import typer  # noqa: E402
 import typer.core  # noqa: E402
 
-from . import __version__
-from .cli_common import (DEBUG, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
+from .. import __version__
+from .common import (DEBUG, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
                          console, epsilon_text, err_console, fail, grid_option, handle_errors, planning_section,
                          planning_text, print_json, sessions_root, warm_start_text)
-from .configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
-from .errors import InvalidConfig
-from .grid import ACTION_NAMES, format_cell
+from ..configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..errors import InvalidConfig
+from ..grid import ACTION_NAMES, format_cell
 
 # `uavq --help` lists commands in the order a user meets them, not in the order modules register them
 COMMAND_ORDER = ("init", "set", "preflight", "train-episode", "status", "fly-policy", "show-q", "plot", "history",
@@ -93,7 +93,7 @@ def _pair_opt(text: Optional[str], option: str) -> Optional[tuple[float, float]]
 def _build_config(data: dict):
     from pydantic import ValidationError
 
-    from .config import SessionConfig
+    from ..config import SessionConfig
 
     try:
         return SessionConfig.model_validate(data)
@@ -162,8 +162,8 @@ def init(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Create a training session (Q₀ = 0) with the paper's defaults unless told otherwise."""
-    from .configview import DEFAULT_EPSILON
-    from .session import create_session
+    from ..configview import DEFAULT_EPSILON
+    from ..session import create_session
 
     w, h = grid_option(grid)
     wind_xy = _pair_opt(wind, "--wind") or (0.0, 0.0)
@@ -195,7 +195,7 @@ def init(
     if heartbeat_timeout is not None:
         data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
     if connect:
-        from .config import check_mavlink_url
+        from ..config import check_mavlink_url
 
         check_mavlink_url(connect)
     cfg = _build_config(data)
@@ -207,8 +207,8 @@ def init(
     root = sessions_root(sessions_dir)
     warm = None
     if from_session is not None:
-        from .config import WarmStart
-        from .warmstart import prepare
+        from ..config import WarmStart
+        from ..warmstart import prepare
 
         warm = prepare(root, from_session, cfg, name)
         cfg = cfg.model_copy(update={"warm_start": WarmStart.model_validate(warm.provenance)})
@@ -241,21 +241,21 @@ def _n(count: int, noun: str) -> str:
 
 
 def _open_read(name: str, sessions_dir: Optional[Path]):
-    from .session import open_session
+    from ..session import open_session
 
     return _pointing_at_recovery(name, lambda: open_session(sessions_root(sessions_dir), name))
 
 
 def _open_train(name: str, sessions_dir: Optional[Path]):
-    from .session import open_for_training
+    from ..session import open_for_training
 
     return _pointing_at_recovery(name, lambda: open_for_training(sessions_root(sessions_dir), name))
 
 
 def _pointing_at_recovery(name: str, opener):
     """``opener()``; a damaged session's one line also says how to see all of the damage and recover."""
-    from .cli_integrity import recovery_hint
-    from .errors import SessionCorrupt
+    from .integrity import recovery_hint
+    from ..errors import SessionCorrupt
 
     try:
         return opener()
@@ -268,7 +268,7 @@ def status_data(s) -> dict:
     first, conv_at = s.convergence()
     big = s.grid.width * s.grid.height > 250_000
     shortest = None if big else s.grid.shortest_path_steps()
-    from .qlearning import epsilon_at
+    from ..qlearning import epsilon_at
 
     lv = s.view.learning
     decay, floor = getattr(lv, "epsilon_decay", 1.0), getattr(lv, "epsilon_min", 0.0)  # absent from older sessions
@@ -305,7 +305,7 @@ def status_data(s) -> dict:
     data["warm_start"] = None if ws is None else dict(ws.model_dump())
     if s.view.backend == "mavlink" or s.view.mavlink.connect:
         data["mavlink"] = {"connect": s.view.mavlink.connect}
-        from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
+        from ..room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
         data["mapping"] = room_from_config(s.config).describe()
         data["mapping_text"] = mapping_summary(s.config)
@@ -322,7 +322,7 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     if json_out:
         print_json(d)
         return
-    from .cli_common import sparkline
+    from .common import sparkline
 
     for w in d["warnings"]:
         sys.stderr.write(f"warning: {w}\n")
@@ -456,7 +456,7 @@ def history(name: str = typer.Argument(..., help="Session name."),
         return
     if out.exists() and out.is_dir():
         raise InvalidConfig(f"--out: {out} is a folder; give a file name")
-    from .storage import atomic_write_bytes
+    from ..storage import atomic_write_bytes
 
     atomic_write_bytes(out, buf.getvalue().encode())
     err_console.print(f"wrote {len(rows)} {'episodes' if episodes else 'steps'} to {out}", soft_wrap=True,
@@ -465,8 +465,8 @@ def history(name: str = typer.Argument(..., help="Session name."),
 
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
-    from .backends import make_backend
-    from .config import with_heartbeat_timeout
+    from ..backends import make_backend
+    from ..config import with_heartbeat_timeout
 
     if sim_speed is not None and not sim_speed > 0:
         raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
@@ -521,7 +521,7 @@ def train_episode(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Fly and learn: one episode to the goal (or N), saved after every step; resumes mid-episode."""
-    from .training import TrainingInterrupted, converged_for, train
+    from ..training import TrainingInterrupted, converged_for, train
 
     if episodes is None:
         episodes = 1000 if until_converged else 1
@@ -574,7 +574,7 @@ def train_episode(
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
         elif (not until_converged and s.episodes and s.grid.width * s.grid.height <= 250_000
               and s.greedy_optimal_now()):
-            from .qlearning import epsilon_at
+            from ..qlearning import epsilon_at
 
             lv = s.config.learning
             eps = epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode)
@@ -649,7 +649,7 @@ def fly_policy_cmd(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
-    from .training import TrainingInterrupted, fly_policy
+    from ..training import TrainingInterrupted, fly_policy
 
     s = _open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
@@ -719,7 +719,7 @@ def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = Session
     """The sessions under the sessions root: episodes, steps, converged, backend, last trained."""
     from dataclasses import asdict
 
-    from .manage import summarize_sessions
+    from ..manage import summarize_sessions
 
     rows = summarize_sessions(sessions_root(sessions_dir))
     if json_out:
@@ -745,7 +745,7 @@ def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = Session
 
 def _register_optional() -> None:
     """Commands from other modules (plots and analysis; the drone's preflight) register themselves."""
-    for mod in ("cli_analysis", "cli_drone", "cli_integrity", "cli_manage"):
+    for mod in ("analysis", "drone", "integrity", "manage"):
         try:
             module = __import__(f"{__package__}.{mod}", fromlist=["register"])
         except ModuleNotFoundError as exc:
@@ -761,7 +761,7 @@ _register_optional()
 def main() -> None:
     """The console script: like ``app()``, but a usage error (a missing argument, a value out of range,
     an unknown option) is one line too, like every other error."""
-    from .cli_drone import bare_wait_default
+    from .drone import bare_wait_default
 
     try:
         code = app(args=bare_wait_default(sys.argv[1:]), standalone_mode=False)
@@ -775,6 +775,3 @@ def main() -> None:
         sys.exit(exc.exit_code)
     sys.exit(code if isinstance(code, int) else 0)
 
-
-if __name__ == "__main__":
-    main()
