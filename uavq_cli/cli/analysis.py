@@ -1,6 +1,6 @@
 """The analysis commands: ``uavq plot``, ``uavq reproduce``, ``uavq tune``.
 
-``cli.py`` calls :func:`register` to add them to the app. Each command validates its options through the
+``app.py`` calls :func:`register` to add them to the app. Each command validates its options through the
 same pydantic config models as ``uavq init``, calls one core function and renders the result; matplotlib
 is imported only inside the commands that draw.
 """
@@ -14,12 +14,12 @@ from typing import List, Optional
 
 import typer
 
-from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
-                         epsilon_text, err_console, grid_option, handle_errors, planning_section, planning_text,
-                         print_json, sessions_root)
 from ..configview import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from ..errors import InvalidConfig
 from ..grid import format_cell
+from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
+                     err_console, grid_option, handle_errors, planning_section, print_json, sessions_root)
+from .text import epsilon_text, planning_text
 
 PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps"}
 
@@ -60,234 +60,237 @@ def _stat(p: dict) -> tuple[str, str]:
     return _fmt(p["median"]), f"{_fmt(p['p10'])}–{_fmt(p['p90'])}"
 
 
+@handle_errors
+def plot_cmd(
+    name: str = typer.Argument(..., help="Session name."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for the figures \\[default: the session's figures/]."),
+    fmt: str = typer.Option("png", "--format", help="png, svg or pdf."),
+    dpi: int = typer.Option(120, "--dpi", min=30, max=1200, help="Resolution of png figures, dots per inch."),
+    sessions_dir: Optional[Path] = SessionsDirOption,
+    json_out: bool = JsonOption,
+) -> None:
+    """Draw a session's figures (PNG, SVG or PDF): steps per episode, distance error, trajectory, state values.
+
+    Writes steps_per_episode.png, distance_error.png (the flown moves' distance to their target cell), trajectory_last_episode.png, state_values.png (heat map with the greedy arrows and obstacles) and, once the greedy policy reaches the goal, trajectory_greedy_policy.png (that policy flown on the simulator; nothing is saved)."""
+    from ..plots import FORMATS, NothingToPlot, plot_session
+    from ..session import open_session
+
+    if fmt not in FORMATS:
+        raise InvalidConfig(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
+
+    session = open_session(sessions_root(sessions_dir), name)
+    if not session.episodes and session.total_steps == 0:
+        raise NothingToPlot(f"session '{name}' has no steps yet: train it first (uavq train-episode {name})")
+    out_dir = Path(out) if out is not None else session.path / "figures"
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InvalidConfig(f"--out: {out_dir} exists and is not a folder")
+    notes: list[str] = []
+    paths = plot_session(session, out_dir, on_info=notes.append, fmt=fmt, dpi=dpi)
+    if json_out:
+        print_json({"session": name, "files": [str(p) for p in paths], "notes": notes})
+        return
+    for note in notes:
+        console.print(note)
+    for p in paths:
+        console.print(f"wrote {p}")
+
+
+@handle_errors
+def reproduce_cmd(
+    seeds: int = typer.Option(1000, "--seeds", help="Number of seeds (runs) to train."),
+    first_seed: int = typer.Option(0, "--first-seed", help="Seeds are first-seed, first-seed+1, ..."),
+    episodes: int = typer.Option(100, "--episodes", help="Episodes per seed."),
+    grid: str = typer.Option("5x5", "--grid", help="Grid size WxH."),
+    start: str = typer.Option("1,1", "--start", help="Start cell X,Y."),
+    goal: str = typer.Option("5,5", "--goal", help="Goal cell X,Y."),
+    obstacle: Optional[List[str]] = typer.Option(None, "--obstacle", help="Obstacle cell X,Y (repeatable)."),
+    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
+    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
+    epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
+    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant].", show_default=False),
+    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
+    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
+    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
+    planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
+    planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
+    png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
+    csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
+                                           "optimal and converged episode, steps; 0 = none)."),
+    json_out: bool = JsonOption,
+) -> None:
+    """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
+
+    Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes. With --planning the seeds run one after another (planning needs each seed's whole table), with a progress line on a terminal."""
+    from ..reproduce import run_seeds, summarize
+
+    if seeds < 1 or seeds > 1_000_000:
+        raise InvalidConfig(f"--seeds: {seeds} is not between 1 and 1000000")
+    if episodes < 1 or episodes > 100_000:
+        raise InvalidConfig(f"--episodes: {episodes} is not between 1 and 100000")
+    if first_seed < 0:
+        raise InvalidConfig(f"--first-seed: {first_seed} is negative")
+    w, h = grid_option(grid)
+    cfg = _reproduce_config({
+        "grid": {"width": w, "height": h, "start": cell_option(start, "--start"), "goal": cell_option(goal, "--goal"),
+                 "obstacles": [cell_option(o, "--obstacle") for o in (obstacle or [])]},
+        "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon, "epsilon_decay": epsilon_decay,
+                     "epsilon_min": epsilon_min},
+        "rewards": {"goal": goal_reward, "step": step_reward},
+        "planning": planning_section(planning, planning_steps),
+    })
+    if w * h > 10_000:
+        raise InvalidConfig(f"--grid: {grid} has more than 10000 cells; reproduce keeps one table per seed")
+    if seeds * w * h > MAX_SEED_CELLS:
+        raise InvalidConfig(f"--seeds {seeds} × {w * h} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
+                            f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // (w * h)})")
+    for opt, path in (("--png", png), ("--csv", csv_out)):
+        if path is not None and path.exists() and path.is_dir():
+            raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
+    t0 = time.perf_counter()
+    kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
+              step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min,
+              planning=cfg.planning.mode, planning_steps=cfg.planning.steps)
+    seed_range = range(first_seed, first_seed + seeds)
+    if cfg.planning.mode == "none" and err_console.is_terminal and not json_out:  # never a blank screen
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        with Progress(TextColumn("training {task.fields[seeds]} seeds"), BarColumn(), MofNCompleteColumn(),
+                      TextColumn("episodes"), TimeRemainingColumn(), console=err_console.real(),
+                      transient=True) as bar:
+            task = bar.add_task("reproduce", total=seeds * episodes, seeds=seeds)
+            runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
+                             on_progress=lambda done, total: bar.update(task, completed=done))
+    else:  # with planning the seeds run one at a time: "seed i/N"
+        runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
+                         on_seed=_progress(cfg.planning.mode != "none" and not json_out))
+    elapsed = time.perf_counter() - t0
+    summary = summarize(runs)
+    if csv_out is not None:
+        import csv
+        import io
+
+        from ..reproduce import PER_SEED_COLUMNS, per_seed_rows
+        from ..storage import atomic_write_bytes
+
+        buf = io.StringIO()
+        wr = csv.writer(buf, lineterminator="\n")
+        wr.writerow(PER_SEED_COLUMNS)
+        wr.writerows(per_seed_rows(runs))
+        atomic_write_bytes(csv_out, buf.getvalue().encode())
+        summary["csv"] = str(csv_out)
+    if png is not None:
+        if png.exists() and png.is_dir():
+            raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
+        from ..plots import plot_convergence
+
+        plot_convergence(runs.converged_at, runs.first_optimal, png)
+        summary["png"] = str(png)
+    if json_out:
+        print_json(summary)
+        return
+    paper = summary["paper"]
+    is_paper_setup = (w, h, cfg.grid.start, cfg.grid.goal, cfg.grid.obstacles) == (5, 5, (1, 1), (5, 5), ())
+    pp = (lambda text: text) if is_paper_setup else (lambda text: f"{text} (5x5)")
+    from rich.table import Table
+
+    table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {w}x{h} grid "
+                        f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
+                        f"α={alpha:g} γ={gamma:g} ε={epsilon_text(epsilon, epsilon_decay, epsilon_min)}"
+                        + ("" if cfg.planning.mode == "none" else
+                           f", planning {cfg.planning.mode} N={cfg.planning.steps}"))
+    table.add_column("quantity")
+    table.add_column("paper", justify="right")
+    table.add_column("uavq median", justify="right")
+    table.add_column("uavq p10–p90", justify="right")
+    table.add_row("episodes to converge",
+                  pp(f"{paper['episodes_to_converge_sim']} sim / {paper['episodes_to_converge_real']} real"),
+                  *_stat(summary["episodes_to_converge"]))
+    table.add_row("first optimal episode", "—", *_stat(summary["first_optimal_episode"]))
+    table.add_row("optimal steps", pp(str(paper["optimal_steps"])),
+                  str(summary["optimal_steps"]), "")
+    table.add_row("first-episode steps", pp(f"{paper['first_episode_steps_real']} real"),
+                  *_stat(summary["first_episode_steps"]))
+    table.add_row("steps flown to converge", "not reported", *_stat(summary["real_steps_to_converge"]))
+    table.add_row("steps/episode afterwards", pp(f"{paper['optimal_steps']} real"),
+                  *_stat(summary["steps_per_episode_after_convergence"]))
+    table.add_row("batteries to converge (110 moves each)", "—", *_stat(summary["batteries_to_converge"]))
+    console.print(table)
+    if cfg.planning.mode != "none":
+        console.print(f"planning: {planning_text(cfg.planning.mode, cfg.planning.steps)}; "
+                      f"{summary['planning']['compute_ms_per_flown_step']:.3f} ms of compute per flown step")
+    console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
+                  f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
+    if png is not None:
+        console.print(f"wrote {png}")
+    if csv_out is not None:
+        console.print(f"wrote {csv_out} ({seeds} seeds)")
+
+
+@handle_errors
+def tune_cmd(
+    kp: float = typer.Option(PAPER_KP, "--kp", help="Proportional gain, (m/s)/m."),
+    ki: float = typer.Option(PAPER_KI, "--ki", help="Integral gain, (m/s)/(m·s)."),
+    kd: float = typer.Option(PAPER_KD, "--kd", help="Derivative gain, (m/s)/(m/s)."),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m."),
+    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator velocity lag time constant, s."),
+    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance of the move (one cell), m."),
+    duration: float = typer.Option(10.0, "--duration", help="How long to fly the step response, s."),
+    out: Optional[Path] = typer.Option(None, "--out", help="PNG of both distance-error curves "
+                                       "\\[default: tune.png in the sessions folder, not the working copy]."),
+    no_png: bool = typer.Option(False, "--no-png", help="Do not write the PNG."),
+    json_out: bool = JsonOption,
+) -> None:
+    """Fly one cell-to-cell move on the simulator, P-only beside the given gains: the step responses.
+
+    Reports overshoot, the time to enter and to stay inside the radius d, and the steady-state error, and draws both distance-error curves in one PNG."""
+    from ..config import build_config
+    from ..tune import compare
+
+    if not (0 < duration <= 600):
+        raise InvalidConfig(f"--duration: {duration:g} s is not in (0, 600]")
+    cfg = build_config({"controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius},
+                        "sim": {"tau_s": tau}, "grid": {"cell_size_m": cell_size}})
+    if out is None:  # beside the sessions (ignored by git), not wherever the command was run
+        out = sessions_root(os.environ.get("UAVQ_SESSIONS_DIR") or None) / "tune.png"
+        if not no_png:
+            out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and out.is_dir():
+        raise InvalidConfig(f"--out: {out} is a folder; give a .png file name")
+    before, after = compare(cfg.controller, cfg.sim, cfg.grid.cell_size_m, duration)
+    png = None
+    if not no_png:
+        from ..plots import plot_tune
+
+        png = plot_tune([before, after], cfg.controller.radius_m, out)
+    if json_out:
+        print_json({"radius_m": radius, "step_m": cell_size, "duration_s": duration, "tau_s": tau,
+                    "p_only": before.to_dict(), "given": after.to_dict(),
+                    "png": None if png is None else str(png)})
+        return
+    from rich.table import Table
+
+    table = Table(title=f"One {cell_size:g} m move flown {duration:g} s: d = {radius:g} m, lag τ = {tau:g} s")
+    table.add_column("")
+    table.add_column(before.label, justify="right")
+    table.add_column(after.label, justify="right")
+
+    def s(v):
+        return "never" if v is None else f"{v:.2f} s"
+
+    rows = (("overshoot", lambda r: f"{r.overshoot_m:.3f} m ({r.overshoot_pct:.1f} %)"),
+            ("first inside d", lambda r: s(r.enter_s)),
+            ("stays inside d from", lambda r: s(r.settle_s)),
+            ("arrived (inside for dwell)", lambda r: s(r.arrive_s)),
+            ("steady-state error, last 1 s", lambda r: f"{r.steady_state_error_m:.3f} m"))
+    for label, f in rows:
+        table.add_row(label, f(before), f(after))
+    console.print(table)
+    if png is not None:
+        console.print(f"wrote {png}")
+
+
 def register(app: typer.Typer) -> None:
     """Add ``plot``, ``reproduce`` and ``tune`` to ``app``."""
-
-    @app.command("plot")
-    @handle_errors
-    def plot_cmd(
-        name: str = typer.Argument(..., help="Session name."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Folder for the figures \\[default: the session's figures/]."),
-        fmt: str = typer.Option("png", "--format", help="png, svg or pdf."),
-        dpi: int = typer.Option(120, "--dpi", min=30, max=1200, help="Resolution of png figures, dots per inch."),
-        sessions_dir: Optional[Path] = SessionsDirOption,
-        json_out: bool = JsonOption,
-    ) -> None:
-        """Draw a session's figures (PNG, SVG or PDF): steps per episode, distance error, trajectory, state values.
-
-        Writes steps_per_episode.png, distance_error.png (the flown moves' distance to their target cell), trajectory_last_episode.png, state_values.png (heat map with the greedy arrows and obstacles) and, once the greedy policy reaches the goal, trajectory_greedy_policy.png (that policy flown on the simulator; nothing is saved)."""
-        from ..plots import FORMATS, NothingToPlot, plot_session
-        from ..session import open_session
-
-        if fmt not in FORMATS:
-            raise InvalidConfig(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
-
-        session = open_session(sessions_root(sessions_dir), name)
-        if not session.episodes and session.total_steps == 0:
-            raise NothingToPlot(f"session '{name}' has no steps yet: train it first (uavq train-episode {name})")
-        out_dir = Path(out) if out is not None else session.path / "figures"
-        if out_dir.exists() and not out_dir.is_dir():
-            raise InvalidConfig(f"--out: {out_dir} exists and is not a folder")
-        notes: list[str] = []
-        paths = plot_session(session, out_dir, on_info=notes.append, fmt=fmt, dpi=dpi)
-        if json_out:
-            print_json({"session": name, "files": [str(p) for p in paths], "notes": notes})
-            return
-        for note in notes:
-            console.print(note)
-        for p in paths:
-            console.print(f"wrote {p}")
-
-    @app.command("reproduce")
-    @handle_errors
-    def reproduce_cmd(
-        seeds: int = typer.Option(1000, "--seeds", help="Number of seeds (runs) to train."),
-        first_seed: int = typer.Option(0, "--first-seed", help="Seeds are first-seed, first-seed+1, ..."),
-        episodes: int = typer.Option(100, "--episodes", help="Episodes per seed."),
-        grid: str = typer.Option("5x5", "--grid", help="Grid size WxH."),
-        start: str = typer.Option("1,1", "--start", help="Start cell X,Y."),
-        goal: str = typer.Option("5,5", "--goal", help="Goal cell X,Y."),
-        obstacle: Optional[List[str]] = typer.Option(None, "--obstacle", help="Obstacle cell X,Y (repeatable)."),
-        alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
-        gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
-        epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
-        epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant].", show_default=False),
-        epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε]."),
-        goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal."),
-        step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
-        planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
-        planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
-        png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
-        csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
-                                               "optimal and converged episode, steps; 0 = none)."),
-        json_out: bool = JsonOption,
-    ) -> None:
-        """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
-
-        Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes. With --planning the seeds run one after another (planning needs each seed's whole table), with a progress line on a terminal."""
-        from ..reproduce import run_seeds, summarize
-
-        if seeds < 1 or seeds > 1_000_000:
-            raise InvalidConfig(f"--seeds: {seeds} is not between 1 and 1000000")
-        if episodes < 1 or episodes > 100_000:
-            raise InvalidConfig(f"--episodes: {episodes} is not between 1 and 100000")
-        if first_seed < 0:
-            raise InvalidConfig(f"--first-seed: {first_seed} is negative")
-        w, h = grid_option(grid)
-        cfg = _reproduce_config({
-            "grid": {"width": w, "height": h, "start": cell_option(start, "--start"), "goal": cell_option(goal, "--goal"),
-                     "obstacles": [cell_option(o, "--obstacle") for o in (obstacle or [])]},
-            "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon, "epsilon_decay": epsilon_decay,
-                         "epsilon_min": epsilon_min},
-            "rewards": {"goal": goal_reward, "step": step_reward},
-            "planning": planning_section(planning, planning_steps),
-        })
-        if w * h > 10_000:
-            raise InvalidConfig(f"--grid: {grid} has more than 10000 cells; reproduce keeps one table per seed")
-        if seeds * w * h > MAX_SEED_CELLS:
-            raise InvalidConfig(f"--seeds {seeds} × {w * h} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
-                                f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // (w * h)})")
-        for opt, path in (("--png", png), ("--csv", csv_out)):
-            if path is not None and path.exists() and path.is_dir():
-                raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
-        t0 = time.perf_counter()
-        kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
-                  step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min,
-                  planning=cfg.planning.mode, planning_steps=cfg.planning.steps)
-        seed_range = range(first_seed, first_seed + seeds)
-        if cfg.planning.mode == "none" and err_console.is_terminal and not json_out:  # never a blank screen
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            with Progress(TextColumn("training {task.fields[seeds]} seeds"), BarColumn(), MofNCompleteColumn(),
-                          TextColumn("episodes"), TimeRemainingColumn(), console=err_console.real(),
-                          transient=True) as bar:
-                task = bar.add_task("reproduce", total=seeds * episodes, seeds=seeds)
-                runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
-                                 on_progress=lambda done, total: bar.update(task, completed=done))
-        else:  # with planning the seeds run one at a time: "seed i/N"
-            runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
-                             on_seed=_progress(cfg.planning.mode != "none" and not json_out))
-        elapsed = time.perf_counter() - t0
-        summary = summarize(runs)
-        if csv_out is not None:
-            import csv
-            import io
-
-            from ..reproduce import PER_SEED_COLUMNS, per_seed_rows
-            from ..storage import atomic_write_bytes
-
-            buf = io.StringIO()
-            wr = csv.writer(buf, lineterminator="\n")
-            wr.writerow(PER_SEED_COLUMNS)
-            wr.writerows(per_seed_rows(runs))
-            atomic_write_bytes(csv_out, buf.getvalue().encode())
-            summary["csv"] = str(csv_out)
-        if png is not None:
-            if png.exists() and png.is_dir():
-                raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
-            from ..plots import plot_convergence
-
-            plot_convergence(runs.converged_at, runs.first_optimal, png)
-            summary["png"] = str(png)
-        if json_out:
-            print_json(summary)
-            return
-        paper = summary["paper"]
-        is_paper_setup = (w, h, cfg.grid.start, cfg.grid.goal, cfg.grid.obstacles) == (5, 5, (1, 1), (5, 5), ())
-        pp = (lambda text: text) if is_paper_setup else (lambda text: f"{text} (5x5)")
-        from rich.table import Table
-
-        table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {w}x{h} grid "
-                            f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
-                            f"α={alpha:g} γ={gamma:g} ε={epsilon_text(epsilon, epsilon_decay, epsilon_min)}"
-                            + ("" if cfg.planning.mode == "none" else
-                               f", planning {cfg.planning.mode} N={cfg.planning.steps}"))
-        table.add_column("quantity")
-        table.add_column("paper", justify="right")
-        table.add_column("uavq median", justify="right")
-        table.add_column("uavq p10–p90", justify="right")
-        table.add_row("episodes to converge",
-                      pp(f"{paper['episodes_to_converge_sim']} sim / {paper['episodes_to_converge_real']} real"),
-                      *_stat(summary["episodes_to_converge"]))
-        table.add_row("first optimal episode", "—", *_stat(summary["first_optimal_episode"]))
-        table.add_row("optimal steps", pp(str(paper["optimal_steps"])),
-                      str(summary["optimal_steps"]), "")
-        table.add_row("first-episode steps", pp(f"{paper['first_episode_steps_real']} real"),
-                      *_stat(summary["first_episode_steps"]))
-        table.add_row("steps flown to converge", "not reported", *_stat(summary["real_steps_to_converge"]))
-        table.add_row("steps/episode afterwards", pp(f"{paper['optimal_steps']} real"),
-                      *_stat(summary["steps_per_episode_after_convergence"]))
-        table.add_row("batteries to converge (110 moves each)", "—", *_stat(summary["batteries_to_converge"]))
-        console.print(table)
-        if cfg.planning.mode != "none":
-            console.print(f"planning: {planning_text(cfg.planning.mode, cfg.planning.steps)}; "
-                          f"{summary['planning']['compute_ms_per_flown_step']:.3f} ms of compute per flown step")
-        console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
-                      f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
-        if png is not None:
-            console.print(f"wrote {png}")
-        if csv_out is not None:
-            console.print(f"wrote {csv_out} ({seeds} seeds)")
-
-    @app.command("tune")
-    @handle_errors
-    def tune_cmd(
-        kp: float = typer.Option(PAPER_KP, "--kp", help="Proportional gain, (m/s)/m."),
-        ki: float = typer.Option(PAPER_KI, "--ki", help="Integral gain, (m/s)/(m·s)."),
-        kd: float = typer.Option(PAPER_KD, "--kd", help="Derivative gain, (m/s)/(m/s)."),
-        radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m."),
-        tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator velocity lag time constant, s."),
-        cell_size: float = typer.Option(1.0, "--cell-size", help="Distance of the move (one cell), m."),
-        duration: float = typer.Option(10.0, "--duration", help="How long to fly the step response, s."),
-        out: Optional[Path] = typer.Option(None, "--out", help="PNG of both distance-error curves "
-                                           "\\[default: tune.png in the sessions folder, not the working copy]."),
-        no_png: bool = typer.Option(False, "--no-png", help="Do not write the PNG."),
-        json_out: bool = JsonOption,
-    ) -> None:
-        """Fly one cell-to-cell move on the simulator, P-only beside the given gains: the step responses.
-
-        Reports overshoot, the time to enter and to stay inside the radius d, and the steady-state error, and draws both distance-error curves in one PNG."""
-        from ..config import build_config
-        from ..tune import compare
-
-        if not (0 < duration <= 600):
-            raise InvalidConfig(f"--duration: {duration:g} s is not in (0, 600]")
-        cfg = build_config({"controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius},
-                            "sim": {"tau_s": tau}, "grid": {"cell_size_m": cell_size}})
-        if out is None:  # beside the sessions (ignored by git), not wherever the command was run
-            out = sessions_root(os.environ.get("UAVQ_SESSIONS_DIR") or None) / "tune.png"
-            if not no_png:
-                out.parent.mkdir(parents=True, exist_ok=True)
-        if out.exists() and out.is_dir():
-            raise InvalidConfig(f"--out: {out} is a folder; give a .png file name")
-        before, after = compare(cfg.controller, cfg.sim, cfg.grid.cell_size_m, duration)
-        png = None
-        if not no_png:
-            from ..plots import plot_tune
-
-            png = plot_tune([before, after], cfg.controller.radius_m, out)
-        if json_out:
-            print_json({"radius_m": radius, "step_m": cell_size, "duration_s": duration, "tau_s": tau,
-                        "p_only": before.to_dict(), "given": after.to_dict(),
-                        "png": None if png is None else str(png)})
-            return
-        from rich.table import Table
-
-        table = Table(title=f"One {cell_size:g} m move flown {duration:g} s: d = {radius:g} m, lag τ = {tau:g} s")
-        table.add_column("")
-        table.add_column(before.label, justify="right")
-        table.add_column(after.label, justify="right")
-
-        def s(v):
-            return "never" if v is None else f"{v:.2f} s"
-
-        rows = (("overshoot", lambda r: f"{r.overshoot_m:.3f} m ({r.overshoot_pct:.1f} %)"),
-                ("first inside d", lambda r: s(r.enter_s)),
-                ("stays inside d from", lambda r: s(r.settle_s)),
-                ("arrived (inside for dwell)", lambda r: s(r.arrive_s)),
-                ("steady-state error, last 1 s", lambda r: f"{r.steady_state_error_m:.3f} m"))
-        for label, f in rows:
-            table.add_row(label, f(before), f(after))
-        console.print(table)
-        if png is not None:
-            console.print(f"wrote {png}")
+    app.command("plot")(plot_cmd)
+    app.command("reproduce")(reproduce_cmd)
+    app.command("tune")(tune_cmd)

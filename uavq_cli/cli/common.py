@@ -1,6 +1,7 @@
-"""What every CLI module shares: consoles, the one-line error edge, JSON output, the sessions root.
+"""What every command module shares: the consoles, the one-line error edge, JSON output, the options
+several commands declare and their parsers, and opening a session by name.
 
-Only CLI modules (``cli*.py``, ``render.py``) import typer and rich; the core library never prints.
+Only this package (``uavq_cli.cli``) imports typer and rich; the core library never prints.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import os
 import sys
 import traceback
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional
 
 import typer
 
@@ -50,19 +51,6 @@ SessionsDirOption = typer.Option(
 JsonOption = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables.")
 
 
-SPARK = "▁▂▃▄▅▆▇█"
-
-
-def sparkline(values: Sequence[float], width: int = 60) -> str:
-    """Values as a one-line bar chart, the most recent ``width`` of them."""
-    vals = list(values)[-width:]
-    if not vals:
-        return ""
-    lo, hi = min(vals), max(vals)
-    span = (hi - lo) or 1.0
-    return "".join(SPARK[min(len(SPARK) - 1, int((v - lo) / span * (len(SPARK) - 1) + 0.5))] for v in vals)
-
-
 def cell_option(text: Optional[str], option: str):
     """Parse an ``X,Y`` option value (None stays None); a bad one is InvalidConfig naming the option."""
     if text is None:
@@ -91,8 +79,46 @@ def grid_option(text: str) -> tuple[int, int]:
     return w, h
 
 
+def pair_option(text: Optional[str], option: str) -> Optional[tuple[float, float]]:
+    """Parse an ``A,B`` option value of two numbers (``--wind``, ``--origin``); None stays None."""
+    if text is None:
+        return None
+    parts = text.replace(" ", "").split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return float(parts[0]), float(parts[1])
+    except ValueError:
+        raise InvalidConfig(f"{option} {text!r}: expected two numbers A,B such as 0.2,0") from None
+
+
 def sessions_root(sessions_dir: Optional[Path]) -> Path:
     return Path(sessions_dir) if sessions_dir else Path(os.getcwd()) / "sessions"
+
+
+def open_read(name: str, sessions_dir: Optional[Path]):
+    """The session opened read-only; a damaged one's error also says how to see the damage and recover."""
+    from ..session import open_session
+
+    return _pointing_at_recovery(name, lambda: open_session(sessions_root(sessions_dir), name))
+
+
+def open_train(name: str, sessions_dir: Optional[Path]):
+    """The session opened for training (its lock taken), with the same recovery hint as :func:`open_read`."""
+    from ..session import open_for_training
+
+    return _pointing_at_recovery(name, lambda: open_for_training(sessions_root(sessions_dir), name))
+
+
+def _pointing_at_recovery(name: str, opener):
+    """``opener()``; a damaged session's one line also says how to see all of the damage and recover."""
+    from ..errors import SessionCorrupt
+    from .integrity import recovery_hint
+
+    try:
+        return opener()
+    except SessionCorrupt as exc:
+        raise SessionCorrupt(f"{exc} — {recovery_hint(name)}") from None
 
 
 def fail(message: str, code: int = 1) -> "typer.Exit":
@@ -129,14 +155,6 @@ def handle_errors(fn: Callable) -> Callable:
     return wrapper
 
 
-def epsilon_text(epsilon: float, decay: float, floor: float, now: float | None = None) -> str:
-    """``0.5``, or for a decaying ε ``0.5×0.93^(e−1) ≥ 0.05 (now 0.12)``."""
-    if decay == 1.0:
-        return f"{epsilon:g}"
-    text = f"{epsilon:g}×{decay:g}^(e−1)" + (f" ≥ {floor:g}" if floor > 0 else "")
-    return text + (f" (now {now:.3g})" if now is not None else "")
-
-
 PLANNING_HELP = ("Beyond the paper: plan on the model of the room learned from the flown moves. none (the paper's "
                  "Q-learning alone), dyna (Dyna-Q: --planning-steps N replayed Q-learning updates per flown step) or "
                  "sweep (prioritized sweeping: up to N full backups per flown step; N = 0 runs value iteration on "
@@ -152,22 +170,6 @@ def planning_section(planning: str, planning_steps: Optional[int]) -> dict:
     if planning_steps is None:
         planning_steps = DEFAULT_DYNA_STEPS if planning == "dyna" else 0
     return {"mode": planning, "steps": planning_steps}
-
-
-def planning_text(mode: str, steps: int) -> str:
-    """``sweep, value iteration on the learned model`` etc. (status and init)."""
-    if mode == "none":
-        return "none (the paper's Q-learning)"
-    if mode == "dyna":
-        return f"dyna, {steps} replayed updates per flown step"
-    if steps == 0:
-        return "sweep, value iteration on the learned model after every flown step"
-    return f"sweep, up to {steps} prioritized backups per flown step"
-
-
-def warm_start_text(ws) -> str:
-    return (f"from session {ws['session']} ({ws['total_steps']} steps, {ws['episodes']} episodes, "
-            f"{ws['transitions']} transitions, backend {ws['backend']}, planning {ws['planning']})")
 
 
 def print_json(obj: Any) -> None:

@@ -10,8 +10,8 @@ from typing import Optional
 
 import typer
 
-from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
 from ..errors import InvalidConfig
+from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
 
 
 QUICK_WAIT_S = 3.0            # without --wait: how long to gather telemetry before reporting, s
@@ -41,79 +41,82 @@ def _fmt(v, unit: str = "", digits: int = 2) -> str:
     return f"{v:.{digits}f}{unit}" if isinstance(v, float) else f"{v}{unit}"
 
 
+@handle_errors
+def preflight(name: str = typer.Argument(..., help="Session name."),
+              connect: Optional[str] = typer.Option(
+                  None, "--connect", help="MAVLink URL (tcp:HOST:PORT, udpin:0.0.0.0:14550, udpout:HOST:PORT, "
+                                          "/dev/ttyACM0:57600) \\[default: the session's]"),
+              wait_s: Optional[float] = typer.Option(
+                  None, "--wait", min=0.1, max=3600, metavar="[SECONDS]",
+                  help=f"Wait until the vehicle is ready to fly (EKF, GPS, pre-arm checks), saying what is "
+                       f"pending; exit 0 when ready, 1 at the deadline. SECONDS defaults to "
+                       f"{WAIT_READY_DEFAULT_S:g}. Without --wait: report after at most "
+                       f"{QUICK_WAIT_S:g} s of telemetry."),
+              heartbeat_timeout: Optional[float] = typer.Option(
+                  None, "--heartbeat-timeout", help="How long to wait for the autopilot's first HEARTBEAT, s "
+                                                    "\\[default: the session's, 10 unless set]."),
+              json_out: bool = JsonOption,
+              sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Connect to the drone and report link, firmware, mode, armed state, position estimate and battery,
+    without flying. Exits 1 when something would stop a flight."""
+    from ..session import open_session
+
+    s = open_session(sessions_root(sessions_dir), name)
+    try:
+        cfg = s.config
+    finally:
+        close = getattr(s, "close", None)
+        if close:
+            close()
+    url = connect or cfg.mavlink.connect
+    if not url:
+        raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
+    from ..config import check_mavlink_url, with_heartbeat_timeout
+
+    check_mavlink_url(url)
+    cfg = with_heartbeat_timeout(cfg, heartbeat_timeout)
+    from ..mavlink import MavlinkBackend  # pymavlink only now
+
+    backend = MavlinkBackend(cfg, url)
+    try:
+        report = backend.preflight(on_info=None if json_out else
+                                   (lambda text: err_console.print(f"[dim]{text}[/]", markup=True)),
+                                   wait_s=QUICK_WAIT_S if wait_s is None else wait_s,
+                                   until_ready=wait_s is not None)
+    finally:
+        backend.close()
+    if json_out:
+        print_json(report)
+    else:
+        from rich.table import Table
+
+        t = Table.grid(padding=(0, 2))
+        t.add_column(style="bold")
+        t.add_column()
+        t.add_row("link", f"{report['link']} (system {report['system_id']})")
+        t.add_row("firmware", f"{report['firmware']} {report['version'] or '(version unknown)'}")
+        t.add_row("mode", f"{report['mode']}, {'ARMED' if report['armed'] else 'disarmed'}")
+        pos = report["position_ned_m"]
+        t.add_row("position", "no estimate" if pos is None else
+                  f"NED {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f} m, grid {report['position_grid_m'][0]:.2f} "
+                  f"{report['position_grid_m'][1]:.2f} m, nearest cell {report['nearest_cell'][0]},"
+                  f"{report['nearest_cell'][1]}")
+        t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
+        ekf = report["ekf"] if report["ekf"] != "healthy" else f"healthy (flags 0x{report['ekf_flags']:04x})"
+        t.add_row("EKF", ekf)
+        room = report["room"]
+        t.add_row("grid → room", f"cell 1,1 at NED {room['cell_1_1_ned_m']}, heading {room['heading_deg']:g}°, "
+                                 f"altitude {room['altitude_m']:g} m above the floor (down "
+                                 f"{room['floor_down_m']:g} m)")
+        if report["gps"]:
+            t.add_row("GPS", report["gps"])
+        t.add_row("verdict", "[green]ready to fly[/]" if report["ready"] else
+                  "[red]not ready:[/] " + "; ".join(report["problems"]))
+        console.print(t)
+    if not report["ready"]:
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
-    @app.command()
-    @handle_errors
-    def preflight(name: str = typer.Argument(..., help="Session name."),
-                  connect: Optional[str] = typer.Option(
-                      None, "--connect", help="MAVLink URL (tcp:HOST:PORT, udpin:0.0.0.0:14550, udpout:HOST:PORT, "
-                                              "/dev/ttyACM0:57600) \\[default: the session's]"),
-                  wait_s: Optional[float] = typer.Option(
-                      None, "--wait", min=0.1, max=3600, metavar="[SECONDS]",
-                      help=f"Wait until the vehicle is ready to fly (EKF, GPS, pre-arm checks), saying what is "
-                           f"pending; exit 0 when ready, 1 at the deadline. SECONDS defaults to "
-                           f"{WAIT_READY_DEFAULT_S:g}. Without --wait: report after at most "
-                           f"{QUICK_WAIT_S:g} s of telemetry."),
-                  heartbeat_timeout: Optional[float] = typer.Option(
-                      None, "--heartbeat-timeout", help="How long to wait for the autopilot's first HEARTBEAT, s "
-                                                        "\\[default: the session's, 10 unless set]."),
-                  json_out: bool = JsonOption,
-                  sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-        """Connect to the drone and report link, firmware, mode, armed state, position estimate and battery,
-        without flying. Exits 1 when something would stop a flight."""
-        from ..session import open_session
-
-        s = open_session(sessions_root(sessions_dir), name)
-        try:
-            cfg = s.config
-        finally:
-            close = getattr(s, "close", None)
-            if close:
-                close()
-        url = connect or cfg.mavlink.connect
-        if not url:
-            raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
-        from ..config import check_mavlink_url, with_heartbeat_timeout
-
-        check_mavlink_url(url)
-        cfg = with_heartbeat_timeout(cfg, heartbeat_timeout)
-        from ..mavlink import MavlinkBackend  # pymavlink only now
-
-        backend = MavlinkBackend(cfg, url)
-        try:
-            report = backend.preflight(on_info=None if json_out else
-                                       (lambda text: err_console.print(f"[dim]{text}[/]", markup=True)),
-                                       wait_s=QUICK_WAIT_S if wait_s is None else wait_s,
-                                       until_ready=wait_s is not None)
-        finally:
-            backend.close()
-        if json_out:
-            print_json(report)
-        else:
-            from rich.table import Table
-
-            t = Table.grid(padding=(0, 2))
-            t.add_column(style="bold")
-            t.add_column()
-            t.add_row("link", f"{report['link']} (system {report['system_id']})")
-            t.add_row("firmware", f"{report['firmware']} {report['version'] or '(version unknown)'}")
-            t.add_row("mode", f"{report['mode']}, {'ARMED' if report['armed'] else 'disarmed'}")
-            pos = report["position_ned_m"]
-            t.add_row("position", "no estimate" if pos is None else
-                      f"NED {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f} m, grid {report['position_grid_m'][0]:.2f} "
-                      f"{report['position_grid_m'][1]:.2f} m, nearest cell {report['nearest_cell'][0]},"
-                      f"{report['nearest_cell'][1]}")
-            t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
-            ekf = report["ekf"] if report["ekf"] != "healthy" else f"healthy (flags 0x{report['ekf_flags']:04x})"
-            t.add_row("EKF", ekf)
-            room = report["room"]
-            t.add_row("grid → room", f"cell 1,1 at NED {room['cell_1_1_ned_m']}, heading {room['heading_deg']:g}°, "
-                                     f"altitude {room['altitude_m']:g} m above the floor (down "
-                                     f"{room['floor_down_m']:g} m)")
-            if report["gps"]:
-                t.add_row("GPS", report["gps"])
-            t.add_row("verdict", "[green]ready to fly[/]" if report["ready"] else
-                      "[red]not ready:[/] " + "; ".join(report["problems"]))
-            console.print(t)
-        if not report["ready"]:
-            raise typer.Exit(1)
+    """Add ``preflight`` to ``app``."""
+    app.command()(preflight)

@@ -1,5 +1,5 @@
-"""``uavq cp``, ``uavq rm`` and ``uavq set``: sessions as things a user manages. The work is in
-uavq_cli.manage; this module parses and renders."""
+"""``uavq list``, ``uavq cp``, ``uavq rm`` and ``uavq set``: sessions as things a user manages. The work
+is in uavq_cli.manage; this module parses and renders."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ from typing import Optional
 
 import typer
 
-from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
 from ..errors import InvalidConfig
+from .common import (JsonOption, SessionsDirOption, console, err_console, handle_errors, pair_option, print_json,
+                     sessions_root)
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -28,125 +29,157 @@ def _option_of(field: str) -> str:
     return "--origin" if "origin" in field else field
 
 
+@handle_errors
+def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """The sessions under the sessions root: episodes, steps, converged, backend, last trained."""
+    from dataclasses import asdict
+
+    from ..manage import summarize_sessions
+
+    rows = summarize_sessions(sessions_root(sessions_dir))
+    if json_out:
+        print_json({"sessions": [asdict(r) for r in rows]})
+        return
+    if not rows:
+        err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)",
+                          markup=False, soft_wrap=True)
+        return
+    table = [("name", "episodes", "steps", "converged", "backend", "last trained")]
+    for r in rows:
+        if r.problem:
+            table.append((r.name, "-", "-", "-", "-", f"DAMAGED: {r.problem}"))
+            continue
+        conv = "?" if r.converged is None else ("yes" if r.converged else "no")
+        last = r.last_trained.replace("T", " ").replace("+00:00", " UTC") if r.last_trained else "never"
+        table.append((r.name, str(r.episodes), str(r.steps), conv, r.backend, last))
+    widths = [max(len(row[i]) for row in table) for i in range(5)]
+    sys.stdout.write("".join("  ".join(f"{c:<{w}}" if i == 0 or i > 2 else f"{c:>{w}}"
+                                       for i, (c, w) in enumerate(zip(row[:5], widths))) + f"  {row[5]}\n"
+                             for row in table))
+
+
+@handle_errors
+def cp_cmd(name: str = typer.Argument(..., help="Session to copy."),
+           new: str = typer.Argument(..., help="Name of the copy."),
+           json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Copy a session with everything it learned, to try something on the copy (set, train, fly)."""
+    from ..manage import copy_session
+
+    path = copy_session(sessions_root(sessions_dir), name, new)
+    if json_out:
+        print_json({"session": new, "copied_from": name, "path": str(path)})
+        return
+    console.print(f"copied session {name} to {new} ({path})", markup=False, highlight=False)
+
+
+@handle_errors
+def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
+           yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask first."),
+           json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Delete a session and everything it learned (asks first unless --yes). Refused while it trains."""
+    from ..manage import remove_session, summarize_sessions
+
+    root = sessions_root(sessions_dir)
+    if not yes:
+        if json_out:
+            raise InvalidConfig("rm --json needs --yes (there is no one to ask)")
+        row = next((r for r in summarize_sessions(root) if r.name == name), None)
+        what = f" ({row.episodes} episodes, {row.steps} steps)" if row and row.problem is None else ""
+        if not typer.confirm(f"delete session {name}{what}?", default=False, err=True):
+            err_console.print("nothing deleted", markup=False)
+            raise typer.Exit(1)
+    path = remove_session(root, name)
+    if json_out:
+        print_json({"session": name, "removed": str(path)})
+        return
+    console.print(f"deleted session {name} ({path})", markup=False, highlight=False)
+
+
+@handle_errors
+def set_cmd(
+    ctx: typer.Context,
+    name: str = typer.Argument(..., help="Session name."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="Where moves are flown: sim or mavlink."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL."),
+    origin: Optional[str] = typer.Option(None, "--origin", help="Local NED north,east of cell (1,1), m."),
+    heading: Optional[float] = typer.Option(None, "--heading",
+                                            help="Heading of the grid's x axis, deg clockwise from north."),
+    fence_margin: Optional[float] = typer.Option(None, "--fence-margin",
+                                                 help="Geofence margin outside the grid's box, m."),
+    fence_lookahead: Optional[float] = typer.Option(None, "--fence-lookahead",
+                                                    help="Geofence look-ahead of the velocity, s."),
+    battery_min: Optional[float] = typer.Option(None, "--battery-min",
+                                                help="Land and pause the episode below this charge, %."),
+    battery_min_v: Optional[float] = typer.Option(None, "--battery-min-v",
+                                                  help="Land and pause below this voltage, V."),
+    heartbeat_timeout: Optional[float] = typer.Option(None, "--heartbeat-timeout",
+                                                      help="Wait for the first HEARTBEAT, s."),
+    link_timeout: Optional[float] = typer.Option(None, "--link-timeout", help="Link silence that fails, s."),
+    command_timeout: Optional[float] = typer.Option(None, "--command-timeout", help="Command ACK wait, s."),
+    position_timeout: Optional[float] = typer.Option(None, "--position-timeout",
+                                                     help="Wait for a position estimate, s."),
+    prearm_timeout: Optional[float] = typer.Option(None, "--prearm-timeout", help="Wait for pre-arm checks, s."),
+    takeoff_timeout: Optional[float] = typer.Option(None, "--takeoff-timeout", help="Takeoff deadline, s."),
+    land_timeout: Optional[float] = typer.Option(None, "--land-timeout", help="Landing deadline, s."),
+    json_out: bool = JsonOption,
+    sessions_dir: Optional[Path] = SessionsDirOption,
+) -> None:
+    """Change a session's flight settings after init (the room mapping, battery minimum, fence, timeouts,
+    backend and URL) without touching what it learned. Grid, rewards, learning, PID and simulator
+    settings shaped the Q-table and are refused: copy the session's config into a new init instead."""
+    from ..manage import update_flight_settings
+
+    extra = [a for a in ctx.args if a.startswith("-")]
+    if extra:
+        opt = extra[0].split("=")[0]
+        raise InvalidConfig(f"{opt} is not a flight setting: it shaped what session {name} learned, so uavq set "
+                            f"does not change it (start a new session with uavq init)")
+    if ctx.args:
+        raise InvalidConfig(f"unexpected argument {ctx.args[0]!r}")
+    if backend is not None and backend not in ("sim", "mavlink"):
+        raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
+    if connect is not None:
+        from ..config import check_mavlink_url
+
+        check_mavlink_url(connect)
+    given = {"connect": connect, "heading_deg": heading, "fence_margin_m": fence_margin,
+             "fence_lookahead_s": fence_lookahead, "battery_min_pct": battery_min, "battery_min_v": battery_min_v,
+             "heartbeat_timeout_s": heartbeat_timeout, "link_timeout_s": link_timeout,
+             "command_timeout_s": command_timeout, "position_timeout_s": position_timeout,
+             "prearm_timeout_s": prearm_timeout, "takeoff_timeout_s": takeoff_timeout,
+             "land_timeout_s": land_timeout}
+    updates = {k: v for k, v in given.items() if v is not None}
+    origin_ne = pair_option(origin, "--origin")
+    if origin_ne is not None:
+        updates.update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
+    try:
+        change = update_flight_settings(sessions_root(sessions_dir), name, updates, backend)
+    except InvalidConfig as exc:
+        text = str(exc)
+        field = text.split(":", 1)[0]
+        if field.startswith("mavlink."):
+            raise InvalidConfig(f"{_option_of(field)}: {text.split(': ', 1)[-1]}") from None
+        raise
+    if json_out:
+        print_json({"session": name, "changed": {k: {"old": o, "new": n} for k, (o, n) in change.changed.items()},
+                    "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend})
+        return
+    if not change.changed:
+        from ..room import mapping_summary
+
+        sys.stdout.write(f"session {name}: nothing changed (give an option to change it; see uavq set --help)\n"
+                         f"  backend {change.config.backend}, connect {change.config.mavlink.connect or '-'}\n"
+                         f"  grid → room: {mapping_summary(change.config)}\n")
+        return
+    out = [f"session {name}: {len(change.changed)} flight setting{'s' if len(change.changed) > 1 else ''} "
+           f"changed, nothing learned was touched\n"]
+    out += [f"  {k}: {o} → {n}\n" for k, (o, n) in change.changed.items()]
+    sys.stdout.write("".join(out))
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``cp``, ``rm`` and ``set`` to ``app``."""
-
-    @app.command("cp")
-    @handle_errors
-    def cp_cmd(name: str = typer.Argument(..., help="Session to copy."),
-               new: str = typer.Argument(..., help="Name of the copy."),
-               json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-        """Copy a session with everything it learned, to try something on the copy (set, train, fly)."""
-        from ..manage import copy_session
-
-        path = copy_session(sessions_root(sessions_dir), name, new)
-        if json_out:
-            print_json({"session": new, "copied_from": name, "path": str(path)})
-            return
-        console.print(f"copied session {name} to {new} ({path})", markup=False, highlight=False)
-
-    @app.command("rm")
-    @handle_errors
-    def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
-               yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask first."),
-               json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-        """Delete a session and everything it learned (asks first unless --yes). Refused while it trains."""
-        from ..manage import remove_session, summarize_sessions
-
-        root = sessions_root(sessions_dir)
-        if not yes:
-            if json_out:
-                raise InvalidConfig("rm --json needs --yes (there is no one to ask)")
-            row = next((r for r in summarize_sessions(root) if r.name == name), None)
-            what = f" ({row.episodes} episodes, {row.steps} steps)" if row and row.problem is None else ""
-            if not typer.confirm(f"delete session {name}{what}?", default=False, err=True):
-                err_console.print("nothing deleted", markup=False)
-                raise typer.Exit(1)
-        path = remove_session(root, name)
-        if json_out:
-            print_json({"session": name, "removed": str(path)})
-            return
-        console.print(f"deleted session {name} ({path})", markup=False, highlight=False)
-
-    @app.command("set", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-    @handle_errors
-    def set_cmd(
-        ctx: typer.Context,
-        name: str = typer.Argument(..., help="Session name."),
-        backend: Optional[str] = typer.Option(None, "--backend", help="Where moves are flown: sim or mavlink."),
-        connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL."),
-        origin: Optional[str] = typer.Option(None, "--origin", help="Local NED north,east of cell (1,1), m."),
-        heading: Optional[float] = typer.Option(None, "--heading",
-                                                help="Heading of the grid's x axis, deg clockwise from north."),
-        fence_margin: Optional[float] = typer.Option(None, "--fence-margin",
-                                                     help="Geofence margin outside the grid's box, m."),
-        fence_lookahead: Optional[float] = typer.Option(None, "--fence-lookahead",
-                                                        help="Geofence look-ahead of the velocity, s."),
-        battery_min: Optional[float] = typer.Option(None, "--battery-min",
-                                                    help="Land and pause the episode below this charge, %."),
-        battery_min_v: Optional[float] = typer.Option(None, "--battery-min-v",
-                                                      help="Land and pause below this voltage, V."),
-        heartbeat_timeout: Optional[float] = typer.Option(None, "--heartbeat-timeout",
-                                                          help="Wait for the first HEARTBEAT, s."),
-        link_timeout: Optional[float] = typer.Option(None, "--link-timeout", help="Link silence that fails, s."),
-        command_timeout: Optional[float] = typer.Option(None, "--command-timeout", help="Command ACK wait, s."),
-        position_timeout: Optional[float] = typer.Option(None, "--position-timeout",
-                                                         help="Wait for a position estimate, s."),
-        prearm_timeout: Optional[float] = typer.Option(None, "--prearm-timeout", help="Wait for pre-arm checks, s."),
-        takeoff_timeout: Optional[float] = typer.Option(None, "--takeoff-timeout", help="Takeoff deadline, s."),
-        land_timeout: Optional[float] = typer.Option(None, "--land-timeout", help="Landing deadline, s."),
-        json_out: bool = JsonOption,
-        sessions_dir: Optional[Path] = SessionsDirOption,
-    ) -> None:
-        """Change a session's flight settings after init (the room mapping, battery minimum, fence, timeouts,
-        backend and URL) without touching what it learned. Grid, rewards, learning, PID and simulator
-        settings shaped the Q-table and are refused: copy the session's config into a new init instead."""
-        from .app import _pair_opt
-        from ..manage import update_flight_settings
-
-        extra = [a for a in ctx.args if a.startswith("-")]
-        if extra:
-            opt = extra[0].split("=")[0]
-            raise InvalidConfig(f"{opt} is not a flight setting: it shaped what session {name} learned, so uavq set "
-                                f"does not change it (start a new session with uavq init)")
-        if ctx.args:
-            raise InvalidConfig(f"unexpected argument {ctx.args[0]!r}")
-        if backend is not None and backend not in ("sim", "mavlink"):
-            raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
-        if connect is not None:
-            from ..config import check_mavlink_url
-
-            check_mavlink_url(connect)
-        given = {"connect": connect, "heading_deg": heading, "fence_margin_m": fence_margin,
-                 "fence_lookahead_s": fence_lookahead, "battery_min_pct": battery_min, "battery_min_v": battery_min_v,
-                 "heartbeat_timeout_s": heartbeat_timeout, "link_timeout_s": link_timeout,
-                 "command_timeout_s": command_timeout, "position_timeout_s": position_timeout,
-                 "prearm_timeout_s": prearm_timeout, "takeoff_timeout_s": takeoff_timeout,
-                 "land_timeout_s": land_timeout}
-        updates = {k: v for k, v in given.items() if v is not None}
-        origin_ne = _pair_opt(origin, "--origin")
-        if origin_ne is not None:
-            updates.update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
-        try:
-            change = update_flight_settings(sessions_root(sessions_dir), name, updates, backend)
-        except InvalidConfig as exc:
-            text = str(exc)
-            field = text.split(":", 1)[0]
-            if field.startswith("mavlink."):
-                raise InvalidConfig(f"{_option_of(field)}: {text.split(': ', 1)[-1]}") from None
-            raise
-        if json_out:
-            print_json({"session": name, "changed": {k: {"old": o, "new": n} for k, (o, n) in change.changed.items()},
-                        "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend})
-            return
-        if not change.changed:
-            from ..room import mapping_summary
-
-            sys.stdout.write(f"session {name}: nothing changed (give an option to change it; see uavq set --help)\n"
-                             f"  backend {change.config.backend}, connect {change.config.mavlink.connect or '-'}\n"
-                             f"  grid → room: {mapping_summary(change.config)}\n")
-            return
-        out = [f"session {name}: {len(change.changed)} flight setting{'s' if len(change.changed) > 1 else ''} "
-               f"changed, nothing learned was touched\n"]
-        out += [f"  {k}: {o} → {n}\n" for k, (o, n) in change.changed.items()]
-        sys.stdout.write("".join(out))
+    """Add ``list``, ``cp``, ``rm`` and ``set`` to ``app``."""
+    app.command("list")(list_cmd)
+    app.command("cp")(cp_cmd)
+    app.command("rm")(rm_cmd)
+    app.command("set", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})(set_cmd)

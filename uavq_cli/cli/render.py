@@ -14,8 +14,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from .common import sparkline
 from ..grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell, nearest_cell
+from .text import sparkline
 
 
 def _heat(value: float, lo: float, hi: float) -> str:

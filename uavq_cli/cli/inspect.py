@@ -1,0 +1,222 @@
+"""Reading a session without changing it: ``uavq status``, ``uavq show-q``, ``uavq history``.
+
+The numbers come from the core (:mod:`uavq_cli.summary`, the session itself); this module lays them out.
+``status`` starts fast: plain aligned text, no rich import.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..errors import InvalidConfig
+from ..grid import ACTION_NAMES, format_cell
+from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
+from .text import epsilon_text, planning_text, sparkline, warm_start_text
+
+def status_data(s) -> dict:
+    """The status of a loaded session as plain data (also the --json output)."""
+    first, conv_at = s.convergence()
+    big = s.grid.width * s.grid.height > 250_000
+    shortest = None if big else s.grid.shortest_path_steps()
+    from ..qlearning import epsilon_at
+
+    lv = s.view.learning
+    decay, floor = getattr(lv, "epsilon_decay", 1.0), getattr(lv, "epsilon_min", 0.0)  # absent from older sessions
+    data = {
+        "session": s.name,
+        "path": str(s.path),
+        "grid": {"width": s.grid.width, "height": s.grid.height, "start": list(s.grid.start),
+                 "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
+        "backend": s.view.backend,
+        "epsilon": s.view.learning.epsilon,
+        "epsilon_decay": decay,
+        "epsilon_min": floor,
+        "epsilon_now": epsilon_at(lv.epsilon, decay, floor, s.episode),  # what the next step explores with
+        "alpha": s.view.learning.alpha,
+        "gamma": s.view.learning.gamma,
+        "seed": s.view.learning.seed,
+        "episodes_completed": len(s.episodes),
+        "episode_steps": [e["steps"] for e in s.episodes],
+        "episode_returns": [e["ret"] for e in s.episodes],
+        "episode_flight_time_s": [round(e["flight_time_s"], 3) for e in s.episodes],
+        "total_steps": s.total_steps,
+        "total_flight_time_s": round(s.total_flight_s, 3),
+        "in_progress": None if s.k == 0 else {"episode": s.episode, "steps": s.k, "cell": list(s.cell)},
+        "current_cell": list(s.cell),
+        "converged": None if big else bool(s.greedy_optimal_now()),
+        "converged_at_episode": conv_at,
+        "first_optimal_episode": first,
+        "shortest_path_steps": shortest,
+        "warnings": list(s.warnings),
+    }
+    pv = getattr(s.view, "planning", None)  # absent from sessions made before planning
+    data["planning"] = {"mode": getattr(pv, "mode", "none"), "steps": getattr(pv, "steps", 0)}
+    ws = getattr(s.view, "warm_start", None)
+    data["warm_start"] = None if ws is None else dict(ws.model_dump())
+    if s.view.backend == "mavlink" or s.view.mavlink.connect:
+        data["mavlink"] = {"connect": s.view.mavlink.connect}
+        from ..room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
+
+        data["mapping"] = room_from_config(s.config).describe()
+        data["mapping_text"] = mapping_summary(s.config)
+    return data
+
+
+@handle_errors
+def status(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
+           sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Episodes done and their steps, the episode in progress, whether the greedy policy is optimal yet."""
+    s = open_read(name, sessions_dir)
+    d = status_data(s)
+    if json_out:
+        print_json(d)
+        return
+    for w in d["warnings"]:
+        sys.stderr.write(f"warning: {w}\n")
+    rows = []  # plain aligned text: status must start fast, and it reads fine without a table widget
+    g = d["grid"]
+    rows.append(("session", f"{name}  ({d['path']})"))
+    rows.append(("grid", f"{g['width']}x{g['height']}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
+                 + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else "")))
+    eps = epsilon_text(d["epsilon"], d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"])
+    rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={eps} seed={d['seed']}, "
+                             f"backend {d['backend']}"))
+    steps = d["episode_steps"]
+    rows.append(("planning", planning_text(d["planning"]["mode"], d["planning"]["steps"])))
+    if d["warm_start"] is not None:
+        rows.append(("warm start", warm_start_text(d["warm_start"])))
+    rows.append(("episodes done", str(d["episodes_completed"])))
+    if steps:
+        rows.append(("steps/episode", sparkline(steps, 60)))
+        rows.append(("", f"first {steps[0]}, last {steps[-1]}, fewest {min(steps)}, most {max(steps)}"
+                         + (f" (last {min(60, len(steps))} episodes drawn)" if len(steps) > 60 else "")))
+    ip = d["in_progress"]
+    rows.append(("in progress", "none (the next episode starts at the start cell)" if ip is None else
+                 f"episode {ip['episode']}: {ip['steps']} steps so far, UAV at {format_cell(ip['cell'])}"))
+    rows.append(("total", f"{d['total_steps']} steps, {d['total_flight_time_s']:.1f} s of flight"))
+    if d["converged"] is None:
+        rows.append(("greedy policy", "grid too large to check here"))
+    else:
+        sp = d["shortest_path_steps"]
+        if d["converged"]:
+            since = f", since episode {d['converged_at_episode']}" if d["converged_at_episode"] else ""
+            verdict = f"OPTIMAL ({sp} steps{since})"
+        else:
+            verdict = f"not optimal yet (the shortest path is {sp} steps)"
+        if d["first_optimal_episode"]:
+            verdict += f"; first optimal after episode {d['first_optimal_episode']}"
+        rows.append(("greedy policy", verdict))
+    if "mapping_text" in d:
+        rows.append(("grid → room", d["mapping_text"]))
+    width = max(len(k) for k, _ in rows)
+    sys.stdout.write("".join(f"{k:<{width}}  {v}\n" for k, v in rows))
+
+
+class QFormat(str, Enum):
+    table = "table"
+    policy = "policy"
+    json = "json"
+    csv = "csv"
+
+
+@handle_errors
+def show_q(name: str = typer.Argument(..., help="Session name."),
+           fmt: QFormat = typer.Option(QFormat.table, "--format", "-f", help="table, policy, json or csv."),
+           json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """The Q-table by cell and action, and the greedy policy as arrows over a heat map of state values."""
+    s = open_read(name, sessions_dir)
+    if json_out:
+        fmt = QFormat.json
+    q, grid = s.q, s.grid
+    if fmt == QFormat.json:
+        print_json({"actions": list(ACTION_NAMES),
+                    "q": {format_cell((x, y)): [float(v) for v in q[x - 1, y - 1]]
+                          for y in range(1, grid.height + 1) for x in range(1, grid.width + 1)}})
+        return
+    if fmt == QFormat.csv:
+        buf = io.StringIO()
+        wr = csv.writer(buf, lineterminator="\n")
+        wr.writerow(["x", "y", *ACTION_NAMES])
+        for y in range(1, grid.height + 1):
+            for x in range(1, grid.width + 1):
+                wr.writerow([x, y, *[repr(float(v)) for v in q[x - 1, y - 1]]])
+        sys.stdout.write(buf.getvalue())
+        return
+    from .render import grid_view, q_table
+
+    if fmt == QFormat.table:
+        console.print(q_table(grid, q))
+    console.print("[bold]greedy policy[/] over state values V(s) = maxₐ Q(s, a) (blue low → red high)")
+    console.print(grid_view(grid, q=q, arrows=True))
+
+
+class HistoryFormat(str, Enum):
+    csv = "csv"
+    jsonl = "jsonl"
+
+
+STEP_COLUMNS = ["episode", "k", "x", "y", "action", "reward", "x2", "y2", "q", "done", "flight_s",
+                "end_x_m", "end_y_m"]
+EPISODE_COLUMNS = ["episode", "steps", "return", "flight_time_s", "greedy_optimal"]
+
+
+@handle_errors
+def history(name: str = typer.Argument(..., help="Session name."),
+            episodes: bool = typer.Option(False, "--episodes", help="One row per finished episode instead of per step."),
+            fmt: HistoryFormat = typer.Option(HistoryFormat.csv, "--format", "-f", help="csv or jsonl."),
+            out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write to this file (atomically) instead of stdout."),
+            json_out: bool = typer.Option(False, "--json", help="One JSON document: {session, columns, rows} with "
+                                                                "a row object per step (or episode)."),
+            sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
+    next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
+    s = open_read(name, sessions_dir)
+    for w in s.warnings:  # e.g. a torn last journal line: it is not part of the history
+        sys.stderr.write(f"warning: {w}\n")
+    if episodes:
+        rows = [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6), e["greedy_optimal"]]
+                for e in s.episodes]
+        columns = EPISODE_COLUMNS
+    else:
+        rows = [[r["episode"], r["k"], r["s"][0], r["s"][1], ACTION_NAMES[r["a"]], r["r"], r["s2"][0], r["s2"][1],
+                 r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]] for r in s.read_steps()]
+        columns = STEP_COLUMNS
+    buf = io.StringIO()
+    if json_out:
+        import json
+
+        buf.write(json.dumps({"session": name, "kind": "episodes" if episodes else "steps", "columns": columns,
+                              "rows": [dict(zip(columns, row)) for row in rows]}, indent=2, allow_nan=False) + "\n")
+    elif fmt == HistoryFormat.csv:
+        wr = csv.writer(buf, lineterminator="\n")
+        wr.writerow(columns)
+        wr.writerows([repr(v) if isinstance(v, float) else v for v in row] for row in rows)
+    else:
+        import json
+
+        for row in rows:
+            buf.write(json.dumps(dict(zip(columns, row))) + "\n")
+    if out is None:
+        sys.stdout.write(buf.getvalue())
+        return
+    if out.exists() and out.is_dir():
+        raise InvalidConfig(f"--out: {out} is a folder; give a file name")
+    from ..storage import atomic_write_bytes
+
+    atomic_write_bytes(out, buf.getvalue().encode())
+    err_console.print(f"wrote {len(rows)} {'episodes' if episodes else 'steps'} to {out}", soft_wrap=True,
+                      highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``status``, ``show-q`` and ``history`` to ``app``."""
+    app.command()(status)
+    app.command("show-q")(show_q)
+    app.command("history")(history)

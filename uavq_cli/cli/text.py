@@ -1,0 +1,56 @@
+"""Plain-text phrases the commands share: a sparkline, ε and planning in words, an episode's verdict.
+
+No rich here: ``uavq status`` prints with these and must start fast.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+
+SPARK = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(values: Sequence[float], width: int = 60) -> str:
+    """Values as a one-line bar chart, the most recent ``width`` of them."""
+    vals = list(values)[-width:]
+    if not vals:
+        return ""
+    lo, hi = min(vals), max(vals)
+    span = (hi - lo) or 1.0
+    return "".join(SPARK[min(len(SPARK) - 1, int((v - lo) / span * (len(SPARK) - 1) + 0.5))] for v in vals)
+
+
+def epsilon_text(epsilon: float, decay: float, floor: float, now: float | None = None) -> str:
+    """``0.5``, or for a decaying ε ``0.5×0.93^(e−1) ≥ 0.05 (now 0.12)``."""
+    if decay == 1.0:
+        return f"{epsilon:g}"
+    text = f"{epsilon:g}×{decay:g}^(e−1)" + (f" ≥ {floor:g}" if floor > 0 else "")
+    return text + (f" (now {now:.3g})" if now is not None else "")
+
+
+def planning_text(mode: str, steps: int) -> str:
+    """``sweep, value iteration on the learned model`` etc. (status and init)."""
+    if mode == "none":
+        return "none (the paper's Q-learning)"
+    if mode == "dyna":
+        return f"dyna, {steps} replayed updates per flown step"
+    if steps == 0:
+        return "sweep, value iteration on the learned model after every flown step"
+    return f"sweep, up to {steps} prioritized backups per flown step"
+
+
+def warm_start_text(ws) -> str:
+    return (f"from session {ws['session']} ({ws['total_steps']} steps, {ws['episodes']} episodes, "
+            f"{ws['transitions']} transitions, backend {ws['backend']}, planning {ws['planning']})")
+
+
+def episode_line(e: dict) -> str:
+    """One finished episode's verdict, the same with and without the live view."""
+    return (f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, flight {e['flight_time_s']:.1f} s, "
+            f"greedy policy {'optimal' if e['greedy_optimal'] else 'not optimal yet'}")
+
+
+def plural(count: int, noun: str) -> str:
+    """``1 step``, ``2 steps``."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"

@@ -1,0 +1,433 @@
+"""Making a session and flying it: ``uavq init``, ``uavq train-episode``, ``uavq fly-policy``.
+
+Each command parses its options, builds or opens the session, calls one core function (create_session,
+train, fly_policy) and renders what it returns; progress reaches the live views through ``on_event``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from ..configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..errors import InvalidConfig
+from ..grid import ACTION_NAMES, format_cell
+from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
+                     err_console, fail, grid_option, handle_errors, open_train, pair_option, planning_section,
+                     print_json, sessions_root)
+from .text import episode_line, epsilon_text, plural, planning_text, warm_start_text
+
+# CLI option → config field, so a validation error names the option the user typed
+OPTION_OF_FIELD = {
+    "grid.width": "--grid", "grid.height": "--grid", "grid.start": "--start", "grid.goal": "--goal",
+    "grid.obstacles": "--obstacle", "grid.cell_size_m": "--cell-size", "grid.altitude_m": "--altitude",
+    "learning.alpha": "--alpha", "learning.gamma": "--gamma", "learning.epsilon": "--epsilon",
+    "learning.epsilon_decay": "--epsilon-decay", "learning.epsilon_min": "--epsilon-min", "learning": "--epsilon-min",
+    "learning.seed": "--seed", "controller.kp": "--kp", "controller.ki": "--ki", "controller.kd": "--kd",
+    "controller.radius_m": "--radius", "controller.dwell_s": "--dwell", "controller.max_speed_mps": "--max-speed",
+    "controller.rate_hz": "--rate", "controller.move_timeout_s": "--move-timeout", "sim.tau_s": "--tau",
+    "sim.gust_std_mps": "--gust", "sim.noise_std_m": "--noise", "mavlink.heading_deg": "--heading",
+    "sim.wind_x_mps": "--wind", "sim.wind_y_mps": "--wind", "sim.yaw_deg": "--yaw",
+    "rewards.goal": "--goal-reward", "rewards.step": "--step-reward",
+    "mavlink.origin_n_m": "--origin", "mavlink.origin_e_m": "--origin",
+    "mavlink.heartbeat_timeout_s": "--heartbeat-timeout",
+    "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
+}
+
+
+def _build_config(data: dict):
+    from pydantic import ValidationError
+
+    from ..config import SessionConfig
+
+    try:
+        return SessionConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(p) for p in err.get("loc", ()))
+        msg = err.get("msg", "invalid value").removeprefix("Value error, ")
+        opt = OPTION_OF_FIELD.get(loc)
+        if opt:
+            raise InvalidConfig(f"{opt}: {msg}") from None
+        raise InvalidConfig(f"{loc}: {msg}" if loc and not loc.startswith("grid") else msg) from None
+
+
+# init's option groups in its --help (also used by `uavq set` for the drone settings)
+PANEL_GRID = "Grid"
+PANEL_LEARNING = "Learning"
+PANEL_CONTROLLER = "Controller (PID)"
+PANEL_SIM = "Simulator"
+PANEL_DRONE = "Drone (MAVLink)"
+PANEL_PLANNING = "Planning (beyond the paper)"
+
+
+@handle_errors
+def init(
+    name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
+    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells.", rich_help_panel=PANEL_GRID),
+    start: str = typer.Option("1,1", "--start", help="Start cell X,Y (1-based).", rich_help_panel=PANEL_GRID),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner].", rich_help_panel=PANEL_GRID),
+    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y; repeat for more.", rich_help_panel=PANEL_GRID),
+    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
+    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude, m.", rich_help_panel=PANEL_GRID),
+    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1].", rich_help_panel=PANEL_LEARNING),
+    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1].", rich_help_panel=PANEL_LEARNING),
+    epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
+    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant as in the paper].", show_default=False, rich_help_panel=PANEL_LEARNING),
+    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε].", rich_help_panel=PANEL_LEARNING),
+    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator.", rich_help_panel=PANEL_LEARNING),
+    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9.", rich_help_panel=PANEL_LEARNING),
+    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9.", rich_help_panel=PANEL_LEARNING),
+    kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
+    ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain.", rich_help_panel=PANEL_CONTROLLER),
+    kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain.", rich_help_panel=PANEL_CONTROLLER),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m.", rich_help_panel=PANEL_CONTROLLER),
+    dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s.", rich_help_panel=PANEL_CONTROLLER),
+    max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
+    rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
+    move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s.", rich_help_panel=PANEL_CONTROLLER),
+    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s.", rich_help_panel=PANEL_SIM),
+    wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s.", rich_help_panel=PANEL_SIM),
+    gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded).", rich_help_panel=PANEL_SIM),
+    noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded).", rich_help_panel=PANEL_SIM),
+    yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg.", rich_help_panel=PANEL_SIM),
+    backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink.", rich_help_panel=PANEL_DRONE),
+    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink.", rich_help_panel=PANEL_DRONE),
+    origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m.", rich_help_panel=PANEL_DRONE),
+    heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north \\[default: 90, x points east].", rich_help_panel=PANEL_DRONE),
+    heartbeat_timeout: Optional[float] = typer.Option(
+        None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
+                                          "\\[default: 10].", rich_help_panel=PANEL_DRONE),
+    planning: str = typer.Option("none", "--planning", help=PLANNING_HELP, rich_help_panel=PANEL_PLANNING),
+    planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP, rich_help_panel=PANEL_PLANNING),
+    from_session: Optional[str] = typer.Option(None, "--from-session", help="Warm start: begin from this session's learned Q-values and model of the room (typically one trained on the simulator); grid, start, goal, obstacles and rewards must match. Recorded and shown by status.", rich_help_panel=PANEL_PLANNING),
+    force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
+    json_out: bool = JsonOption,
+    sessions_dir: Optional[Path] = SessionsDirOption,
+) -> None:
+    """Create a training session (Q₀ = 0) with the paper's defaults unless told otherwise."""
+    from ..configview import DEFAULT_EPSILON
+    from ..session import create_session
+
+    w, h = grid_option(grid)
+    wind_xy = pair_option(wind, "--wind") or (0.0, 0.0)
+    origin_ne = pair_option(origin, "--origin")
+    if backend not in ("sim", "mavlink"):
+        raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
+    if backend == "mavlink" and not connect:
+        raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
+    data = {
+        "grid": {"width": w, "height": h, "start": cell_option(start, "--start"),
+                 "goal": cell_option(goal, "--goal") or (w, h),
+                 "obstacles": [cell_option(o, "--obstacle") for o in obstacle],
+                 "cell_size_m": cell_size, "altitude_m": altitude},
+        "rewards": {"goal": goal_reward, "step": step_reward},
+        "learning": {"alpha": alpha, "gamma": gamma, "epsilon": DEFAULT_EPSILON if epsilon is None else epsilon,
+                     "epsilon_decay": epsilon_decay, "epsilon_min": epsilon_min, "seed": seed},
+        "controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius, "dwell_s": dwell,
+                       "max_speed_mps": max_speed, "rate_hz": rate, "move_timeout_s": move_timeout},
+        "sim": {"tau_s": tau, "wind_x_mps": wind_xy[0], "wind_y_mps": wind_xy[1], "gust_std_mps": gust,
+                "noise_std_m": noise, "yaw_deg": yaw},
+        "backend": backend,
+        "mavlink": {"connect": connect},
+        "planning": planning_section(planning, planning_steps),
+    }
+    if origin_ne is not None:
+        data["mavlink"].update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
+    if heading is not None:
+        data["mavlink"]["heading_deg"] = heading
+    if heartbeat_timeout is not None:
+        data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
+    if connect:
+        from ..config import check_mavlink_url
+
+        check_mavlink_url(connect)
+    cfg = _build_config(data)
+    if cfg.grid.obstacles and w * h > 10_000:  # the model checks small grids itself
+        try:
+            cfg.grid.to_grid().check_reachable()
+        except ValueError as exc:
+            raise InvalidConfig(str(exc)) from None
+    root = sessions_root(sessions_dir)
+    warm = None
+    if from_session is not None:
+        from ..config import WarmStart
+        from ..warmstart import prepare
+
+        warm = prepare(root, from_session, cfg, name)
+        cfg = cfg.model_copy(update={"warm_start": WarmStart.model_validate(warm.provenance)})
+    path = create_session(root, name, cfg, force=force, initial_q=None if warm is None else warm.q,
+                          warm_transitions=None if warm is None else warm.transitions)
+    if json_out:
+        print_json({"session": name, "path": str(path), "config": cfg.model_dump(mode="json")})
+        return
+    g, l, c = cfg.grid, cfg.learning, cfg.controller
+    console.print(f"created session [bold]{name}[/] in {path}")
+    console.print(f"  grid {g.width}x{g.height}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
+                  + (f", obstacles {' '.join(format_cell(o) for o in g.obstacles)}" if g.obstacles else ""))
+    console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={epsilon_text(l.epsilon, l.epsilon_decay, l.epsilon_min)} seed={l.seed}   "
+                  f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
+    if cfg.planning.mode != "none":
+        console.print(f"  planning {planning_text(cfg.planning.mode, cfg.planning.steps)}")
+    if cfg.warm_start is not None:
+        console.print(f"  warm start {warm_start_text(cfg.warm_start.model_dump())}")
+    console.print(f"next: uavq train-episode {name}")
+
+
+def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
+                 heartbeat_timeout: Optional[float] = None):
+    from ..backends import make_backend
+    from ..config import with_heartbeat_timeout
+
+    if sim_speed is not None and not sim_speed > 0:
+        raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
+    return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
+
+
+def _unconfirmed_mapping(s, backend: Optional[str]) -> Optional[str]:
+    """A warning when a session made for the simulator is flown on a drone with the grid → room mapping
+    nobody gave (cell 1,1 at local NED 0,0, x pointing east): it is taken silently otherwise."""
+    cfg = s.config
+    if (backend or cfg.backend) != "mavlink" or cfg.backend == "mavlink":
+        return None
+    m = cfg.mavlink
+    if (m.origin_n_m, m.origin_e_m, m.heading_deg) != (0.0, 0.0, 90.0):
+        return None
+    return (f"warning: session {s.name} was made for the simulator and its grid → room mapping was never given: "
+            f"flying with cell 1,1 at local NED 0,0 and the grid's x axis heading 90° (east); set the real one "
+            f"with: uavq set {s.name} --origin N,E --heading DEG --backend mavlink")
+
+
+BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
+ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
+NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
+HeartbeatTimeoutOption = typer.Option(
+    None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
+                                      "\\[default: the session's, 10 unless set].")
+SimSpeedOption = typer.Option(None, "--sim-speed",
+                              help="Simulator: fly at this many times real time, to watch it (1 = real time) "
+                                   "\\[default: as fast as possible].")
+
+
+@handle_errors
+def train_episode(
+    name: str = typer.Argument(..., help="Session name."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1,
+                                           help="Episodes to finish (the one in progress counts) \\[default: 1; "
+                                                "with --until-converged: at most 1000]."),
+    until_converged: bool = typer.Option(False, "--until-converged",
+                                         help="Keep training until the greedy policy has been optimal after "
+                                              "each of the last --patience episodes."),
+    patience: int = typer.Option(10, "--patience", min=1, help="Episodes in a row for --until-converged."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+                                            help="Battery budget: stop after this many steps, even mid-episode."),
+    backend: Optional[str] = BackendOption,
+    connect: Optional[str] = ConnectOption,
+    no_land: bool = NoLandOption,
+    sim_speed: Optional[float] = SimSpeedOption,
+    heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
+    json_out: bool = JsonOption,
+    sessions_dir: Optional[Path] = SessionsDirOption,
+) -> None:
+    """Fly and learn: one episode to the goal (or N), saved after every step; resumes mid-episode."""
+    from ..training import TrainingInterrupted, converged_for, train
+
+    if episodes is None:
+        episodes = 1000 if until_converged else 1
+    stop_when = converged_for(patience) if until_converged else None
+    s = open_train(name, sessions_dir)
+    try:
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
+        live_ok = console.is_terminal and not quiet and not json_out
+        start_ep, start_k = s.episode, s.k
+        lines = [] if json_out else None
+
+        def say(text: str) -> None:
+            if json_out:
+                lines.append(text)
+            else:
+                err_console.print(text, highlight=False, markup=False, soft_wrap=True)
+
+        mapping = _unconfirmed_mapping(s, backend)
+        if mapping:
+            say(mapping)
+
+        view = None
+        if live_ok:
+            from rich.live import Live
+
+            from .render import TrainingView
+
+            view = TrainingView(s, be, patience if until_converged else None)
+
+            def on_event(kind, data):
+                if kind == "move":
+                    view.on_move(data)
+                elif kind == "step":
+                    view.on_step(data["record"])
+                elif kind == "info":
+                    view.last_info = data["text"]
+                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
+                elif kind == "episode":  # the same verdict line as --quiet, kept above the live panel
+                    live.console.print(episode_line(data["summary"]), markup=False, highlight=False)
+
+            live = Live(view, console=console.real(), refresh_per_second=8, transient=False)
+        else:
+            def on_event(kind, data):
+                if kind == "info":
+                    say(data["text"])
+                elif kind == "episode" and not json_out:
+                    console.print(episode_line(data["summary"]), highlight=False, markup=False)
+
+        if start_k and not json_out:
+            say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
+        elif (not until_converged and s.episodes and s.grid.width * s.grid.height <= 250_000
+              and s.greedy_optimal_now()):
+            from ..qlearning import epsilon_at
+
+            lv = s.config.learning
+            eps = epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode)
+            say(f"note: the greedy policy is already optimal; this episode still explores (ε={eps:.3g}) and keeps "
+                f"learning — uavq fly-policy {name} flies the greedy policy without exploring")
+        try:
+            if live_ok:
+                try:
+                    live.start()
+                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event,
+                                   land=not no_land, stop_when=stop_when)
+                except BaseException:
+                    live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
+                    raise
+                finally:
+                    live.stop()
+            else:
+                result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
+                               stop_when=stop_when)
+        except TrainingInterrupted as exc:
+            where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
+            hint = ""
+            if exc.reason in ("low_battery", "interrupted", "fence"):
+                what = {"low_battery": "swap the battery", "fence": "check the vehicle and the fence",
+                        "interrupted": "when ready"}[exc.reason]
+                hint = (f"; {what}, then run: uavq train-episode {name} (it takes off, flies back to the cell "
+                        f"and continues the episode)" if s.config.backend == "mavlink" or backend == "mavlink"
+                        else f"; {what}, then run: uavq train-episode {name} to continue the episode")
+            code = 130 if exc.reason == "interrupted" else 1
+            raise fail(f"{exc} — session saved at {where}{hint}", code) from None
+        if json_out:
+            from .inspect import status_data
+
+            d = status_data(s)
+            d.update({"steps_this_run": result.steps, "episodes_finished_this_run": result.episodes_finished,
+                      "stopped": result.stopped, "messages": lines})
+            print_json(d)
+            return
+        if result.stopped == "max_steps":
+            console.print(f"stopped after {result.steps} steps (--max-steps); episode {s.episode} is at step {s.k}, "
+                          f"cell {format_cell(s.cell)}: the next train-episode continues it")
+        elif result.stopped == "converged":
+            first, conv_at = s.convergence()
+            console.print(f"converged: the greedy policy has been optimal since episode {conv_at} "
+                          f"({patience} episodes in a row); {result.steps} steps flown in this run, "
+                          f"{plural(len(s.episodes), 'episode')} done")
+        else:
+            conv = s.greedy_optimal_now()
+            console.print(f"{plural(result.steps, 'step')} flown; {plural(len(s.episodes), 'episode')} done; greedy policy "
+                          f"{'optimal' if conv else 'not optimal yet'}")
+            if until_converged:
+                run = 0
+                for e in reversed(s.episodes):
+                    if not e["greedy_optimal"]:
+                        break
+                    run += 1
+                say(f"note: not converged within {plural(episodes, 'episode')}: the greedy policy was optimal after the "
+                    f"last {run} in a row, --until-converged needs {patience}; run it again to continue")
+    finally:
+        s.close()
+
+
+@handle_errors
+def fly_policy_cmd(
+    name: str = typer.Argument(..., help="Session name."),
+    frm: Optional[str] = typer.Option(None, "--from", help="Start cell X,Y \\[default: the session's start]."),
+    backend: Optional[str] = BackendOption,
+    connect: Optional[str] = ConnectOption,
+    no_land: bool = NoLandOption,
+    sim_speed: Optional[float] = SimSpeedOption,
+    heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
+    json_out: bool = JsonOption,
+    sessions_dir: Optional[Path] = SessionsDirOption,
+) -> None:
+    """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
+    from ..training import TrainingInterrupted, fly_policy
+
+    s = open_train(name, sessions_dir)  # the lock: never fly while another trains
+    try:
+        start = cell_option(frm, "--from") or s.grid.start
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
+        info = [] if json_out else None
+        mapping = _unconfirmed_mapping(s, backend)
+        if mapping:
+            if json_out:
+                info.append(mapping)
+            else:
+                err_console.print(mapping, markup=False, highlight=False, soft_wrap=True)
+        live = view = None
+        if console.is_terminal and not json_out:
+            from rich.live import Live
+
+            from .render import FlightView
+
+            view = FlightView(s, be, [start], [])
+            live = Live(view, console=console.real(), refresh_per_second=8, transient=True)
+
+        def on_event(kind, data):
+            if kind == "info":
+                if json_out:
+                    info.append(data["text"])
+                elif live is not None:
+                    view.last_info = data["text"]
+                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
+                else:
+                    err_console.print(data["text"], markup=False, highlight=False)
+            elif kind == "plan" and view is not None:
+                view.cells, view.actions = list(data["cells"]), list(data["actions"])
+                live.start()  # drawn from here to landing; the final grid below replaces it
+            elif kind == "policy_step" and view is not None:
+                view.on_policy_step(data)
+
+        try:
+            try:
+                flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+            finally:
+                if live is not None:
+                    live.stop()
+        except TrainingInterrupted as exc:
+            raise fail(str(exc), 130 if exc.reason == "interrupted" else 1) from None
+        steps = len(flight.actions)
+        shortest = s.grid.shortest_path_steps(start)
+        if json_out:
+            print_json({"from": list(start), "path": [list(c) for c in flight.cells],
+                        "actions": [ACTION_NAMES[a] for a in flight.actions], "steps": steps,
+                        "shortest_path_steps": shortest, "optimal": steps == shortest,
+                        "flight_times_s": [round(t, 3) for t in flight.flight_times_s],
+                        "total_flight_time_s": round(sum(flight.flight_times_s), 3), "messages": info})
+            return
+        from .render import grid_view
+
+        console.print(grid_view(s.grid, uav=flight.cells[-1], path=flight.cells))
+        console.print(" → ".join(format_cell(c) for c in flight.cells))
+        console.print(f"{steps} steps (shortest {shortest}){' — optimal' if steps == shortest else ''}, "
+                      f"{sum(flight.flight_times_s):.1f} s of flight")
+    finally:
+        s.close()
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``init``, ``train-episode`` and ``fly-policy`` to ``app``."""
+    app.command()(init)
+    app.command("train-episode")(train_episode)
+    app.command("fly-policy")(fly_policy_cmd)
