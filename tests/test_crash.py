@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import assert_same_state, load, make_session, state_of, subprocess_env, train_here, uavq_argv
 
-from uavq_cli.cli.inspect import status_data
+from uavq_cli.summary import status_data
 from uavq_cli.training import TrainingInterrupted
 from uavq_cli.session import Session, open_for_training, open_session
 

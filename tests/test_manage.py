@@ -8,7 +8,8 @@ from conftest import assert_same_state, load, state_of, train_here
 from uavq_cli.config import SessionConfig
 from uavq_cli.errors import InvalidConfig, SessionExists, SessionLocked, SessionNotFound
 from uavq_cli.integrity import check_session
-from uavq_cli.manage import copy_session, remove_session, summarize_sessions, update_flight_settings
+from uavq_cli.manage import copy_session, remove_session, update_flight_settings
+from uavq_cli.summary import summarize_sessions
 from uavq_cli.session import create_session, open_for_training
 
 

@@ -1,5 +1,6 @@
-"""Sessions as things a user manages: a summary of each, a copy to try something on, removal, and a change
-of a session's flight settings after ``init`` that leaves what was learned untouched.
+"""Sessions as things a user manages: a copy to try something on, removal, and a change of a session's
+flight settings after ``init`` that leaves what was learned untouched (their listing is
+:func:`uavq_cli.summary.summarize_sessions`).
 
 Never prints. Every change takes the session's lock first (never while someone trains it) and writes
 through the same atomic replace as the rest of the session files.
@@ -10,14 +11,13 @@ from __future__ import annotations
 import os
 import shutil
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Optional
 
 from .configview import sha256_hex
-from .errors import InvalidConfig, SessionExists, SessionNotFound, UavqError
-from .session import (CONFIG_FILE, JOURNAL_FILE, LOCK_FILE, STATE_FILE, SessionLock, list_sessions, open_session,
-                      read_config_file, session_dir, state_digest, validate_config)
+from .errors import InvalidConfig, SessionExists, SessionNotFound
+from .session import (CONFIG_FILE, LOCK_FILE, STATE_FILE, SessionLock, read_config_file, session_dir, state_digest,
+                      validate_config)
 from .storage import atomic_write_json, fsync_dir, read_json
 
 # mavlink.* fields `uavq set` may change: how the grid sits in the room and how the vehicle is flown. The
@@ -25,43 +25,6 @@ from .storage import atomic_write_json, fsync_dir, read_json
 FLIGHT_SETTINGS = ("connect", "origin_n_m", "origin_e_m", "heading_deg", "fence_margin_m", "fence_lookahead_s",
                    "battery_min_pct", "battery_min_v", "heartbeat_timeout_s", "link_timeout_s", "command_timeout_s",
                    "position_timeout_s", "prearm_timeout_s", "takeoff_timeout_s", "land_timeout_s")
-
-
-@dataclass
-class SessionSummary:
-    """One row of ``uavq list``."""
-    name: str
-    episodes: Optional[int] = None
-    steps: Optional[int] = None
-    converged: Optional[bool] = None      # the greedy policy optimal now; None: too large to check, or damaged
-    backend: Optional[str] = None
-    last_trained: Optional[str] = None    # ISO 8601 UTC of the last committed step; None: never trained
-    problem: Optional[str] = None         # why the session could not be read
-
-
-def summarize_sessions(root: Path) -> list[SessionSummary]:
-    """Every session under ``root``, sorted by name; a damaged one is listed with its problem."""
-    out = []
-    for name in list_sessions(root):
-        row = SessionSummary(name)
-        try:
-            s = open_session(root, name)
-        except UavqError as exc:
-            row.problem = str(exc)
-            out.append(row)
-            continue
-        try:
-            row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.view.backend
-            if s.grid.width * s.grid.height <= 250_000:
-                row.converged = bool(s.greedy_optimal_now())
-            journal = s.path / JOURNAL_FILE
-            if s.total_steps and journal.exists():
-                row.last_trained = datetime.fromtimestamp(journal.stat().st_mtime, timezone.utc) \
-                    .isoformat(timespec="seconds")
-        finally:
-            s.close()
-        out.append(row)
-    return out
 
 
 def _existing(root: Path, name: str) -> Path:

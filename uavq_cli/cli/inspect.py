@@ -17,57 +17,9 @@ import typer
 
 from ..errors import InvalidConfig
 from ..grid import ACTION_NAMES, format_cell
+from ..summary import history_table, q_table_data, status_data
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
 from .text import epsilon_text, planning_text, sparkline, warm_start_text
-
-def status_data(s) -> dict:
-    """The status of a loaded session as plain data (also the --json output)."""
-    first, conv_at = s.convergence()
-    big = s.grid.width * s.grid.height > 250_000
-    shortest = None if big else s.grid.shortest_path_steps()
-    from ..qlearning import epsilon_at
-
-    lv = s.view.learning
-    decay, floor = getattr(lv, "epsilon_decay", 1.0), getattr(lv, "epsilon_min", 0.0)  # absent from older sessions
-    data = {
-        "session": s.name,
-        "path": str(s.path),
-        "grid": {"width": s.grid.width, "height": s.grid.height, "start": list(s.grid.start),
-                 "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
-        "backend": s.view.backend,
-        "epsilon": s.view.learning.epsilon,
-        "epsilon_decay": decay,
-        "epsilon_min": floor,
-        "epsilon_now": epsilon_at(lv.epsilon, decay, floor, s.episode),  # what the next step explores with
-        "alpha": s.view.learning.alpha,
-        "gamma": s.view.learning.gamma,
-        "seed": s.view.learning.seed,
-        "episodes_completed": len(s.episodes),
-        "episode_steps": [e["steps"] for e in s.episodes],
-        "episode_returns": [e["ret"] for e in s.episodes],
-        "episode_flight_time_s": [round(e["flight_time_s"], 3) for e in s.episodes],
-        "total_steps": s.total_steps,
-        "total_flight_time_s": round(s.total_flight_s, 3),
-        "in_progress": None if s.k == 0 else {"episode": s.episode, "steps": s.k, "cell": list(s.cell)},
-        "current_cell": list(s.cell),
-        "converged": None if big else bool(s.greedy_optimal_now()),
-        "converged_at_episode": conv_at,
-        "first_optimal_episode": first,
-        "shortest_path_steps": shortest,
-        "warnings": list(s.warnings),
-    }
-    pv = getattr(s.view, "planning", None)  # absent from sessions made before planning
-    data["planning"] = {"mode": getattr(pv, "mode", "none"), "steps": getattr(pv, "steps", 0)}
-    ws = getattr(s.view, "warm_start", None)
-    data["warm_start"] = None if ws is None else dict(ws.model_dump())
-    if s.view.backend == "mavlink" or s.view.mavlink.connect:
-        data["mavlink"] = {"connect": s.view.mavlink.connect}
-        from ..room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
-
-        data["mapping"] = room_from_config(s.config).describe()
-        data["mapping_text"] = mapping_summary(s.config)
-    return data
-
 
 @handle_errors
 def status(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
@@ -136,9 +88,7 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
         fmt = QFormat.json
     q, grid = s.q, s.grid
     if fmt == QFormat.json:
-        print_json({"actions": list(ACTION_NAMES),
-                    "q": {format_cell((x, y)): [float(v) for v in q[x - 1, y - 1]]
-                          for y in range(1, grid.height + 1) for x in range(1, grid.width + 1)}})
+        print_json(q_table_data(grid, q))
         return
     if fmt == QFormat.csv:
         buf = io.StringIO()
@@ -162,11 +112,6 @@ class HistoryFormat(str, Enum):
     jsonl = "jsonl"
 
 
-STEP_COLUMNS = ["episode", "k", "x", "y", "action", "reward", "x2", "y2", "q", "done", "flight_s",
-                "end_x_m", "end_y_m"]
-EPISODE_COLUMNS = ["episode", "steps", "return", "flight_time_s", "greedy_optimal"]
-
-
 @handle_errors
 def history(name: str = typer.Argument(..., help="Session name."),
             episodes: bool = typer.Option(False, "--episodes", help="One row per finished episode instead of per step."),
@@ -180,14 +125,7 @@ def history(name: str = typer.Argument(..., help="Session name."),
     s = open_read(name, sessions_dir)
     for w in s.warnings:  # e.g. a torn last journal line: it is not part of the history
         sys.stderr.write(f"warning: {w}\n")
-    if episodes:
-        rows = [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6), e["greedy_optimal"]]
-                for e in s.episodes]
-        columns = EPISODE_COLUMNS
-    else:
-        rows = [[r["episode"], r["k"], r["s"][0], r["s"][1], ACTION_NAMES[r["a"]], r["r"], r["s2"][0], r["s2"][1],
-                 r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]] for r in s.read_steps()]
-        columns = STEP_COLUMNS
+    columns, rows = history_table(s, episodes)
     buf = io.StringIO()
     if json_out:
         import json

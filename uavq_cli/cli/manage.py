@@ -34,7 +34,7 @@ def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = Session
     """The sessions under the sessions root: episodes, steps, converged, backend, last trained."""
     from dataclasses import asdict
 
-    from ..manage import summarize_sessions
+    from ..summary import summarize_sessions
 
     rows = summarize_sessions(sessions_root(sessions_dir))
     if json_out:
@@ -77,7 +77,8 @@ def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
            yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask first."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Delete a session and everything it learned (asks first unless --yes). Refused while it trains."""
-    from ..manage import remove_session, summarize_sessions
+    from ..manage import remove_session
+    from ..summary import summarize_sessions
 
     root = sessions_root(sessions_dir)
     if not yes:

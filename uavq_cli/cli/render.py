@@ -15,6 +15,7 @@ from rich.table import Table
 from rich.text import Text
 
 from ..grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell, nearest_cell
+from ..summary import optimal_streak
 from .text import sparkline
 
 
@@ -163,13 +164,8 @@ class TrainingView:
 
     def _convergence(self) -> str:
         s = self.session
-        flags = [e["greedy_optimal"] for e in s.episodes]
-        run = 0
-        for f in reversed(flags):
-            if not f:
-                break
-            run += 1
-        now = "optimal" if flags and flags[-1] else "not optimal yet"
+        run = optimal_streak(s.episodes)
+        now = "optimal" if s.episodes and s.episodes[-1]["greedy_optimal"] else "not optimal yet"
         if self.patience:
             return f"greedy policy {now}; optimal {run} of {self.patience} episodes in a row"
         return f"greedy policy {now}; optimal {run} episode{'' if run == 1 else 's'} in a row"

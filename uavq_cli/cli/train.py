@@ -13,7 +13,7 @@ import typer
 
 from ..configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from ..errors import InvalidConfig
-from ..grid import ACTION_NAMES, format_cell
+from ..grid import format_cell
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
                      err_console, fail, grid_option, handle_errors, open_train, pair_option, planning_section,
                      print_json, sessions_root)
@@ -318,7 +318,7 @@ def train_episode(
             code = 130 if exc.reason == "interrupted" else 1
             raise fail(f"{exc} — session saved at {where}{hint}", code) from None
         if json_out:
-            from .inspect import status_data
+            from ..summary import status_data
 
             d = status_data(s)
             d.update({"steps_this_run": result.steps, "episodes_finished_this_run": result.episodes_finished,
@@ -338,11 +338,9 @@ def train_episode(
             console.print(f"{plural(result.steps, 'step')} flown; {plural(len(s.episodes), 'episode')} done; greedy policy "
                           f"{'optimal' if conv else 'not optimal yet'}")
             if until_converged:
-                run = 0
-                for e in reversed(s.episodes):
-                    if not e["greedy_optimal"]:
-                        break
-                    run += 1
+                from ..summary import optimal_streak
+
+                run = optimal_streak(s.episodes)
                 say(f"note: not converged within {plural(episodes, 'episode')}: the greedy policy was optimal after the "
                     f"last {run} in a row, --until-converged needs {patience}; run it again to continue")
     finally:
@@ -407,21 +405,18 @@ def fly_policy_cmd(
                     live.stop()
         except TrainingInterrupted as exc:
             raise fail(str(exc), 130 if exc.reason == "interrupted" else 1) from None
-        steps = len(flight.actions)
-        shortest = s.grid.shortest_path_steps(start)
+        from ..summary import policy_flight_data
+
+        d = policy_flight_data(s.grid, start, flight)
         if json_out:
-            print_json({"from": list(start), "path": [list(c) for c in flight.cells],
-                        "actions": [ACTION_NAMES[a] for a in flight.actions], "steps": steps,
-                        "shortest_path_steps": shortest, "optimal": steps == shortest,
-                        "flight_times_s": [round(t, 3) for t in flight.flight_times_s],
-                        "total_flight_time_s": round(sum(flight.flight_times_s), 3), "messages": info})
+            print_json({**d, "messages": info})
             return
         from .render import grid_view
 
         console.print(grid_view(s.grid, uav=flight.cells[-1], path=flight.cells))
         console.print(" → ".join(format_cell(c) for c in flight.cells))
-        console.print(f"{steps} steps (shortest {shortest}){' — optimal' if steps == shortest else ''}, "
-                      f"{sum(flight.flight_times_s):.1f} s of flight")
+        console.print(f"{d['steps']} steps (shortest {d['shortest_path_steps']})"
+                      f"{' — optimal' if d['optimal'] else ''}, {sum(flight.flight_times_s):.1f} s of flight")
     finally:
         s.close()
 

@@ -1,0 +1,153 @@
+"""What a session amounts to, as plain data: its status, the sessions under a root, its history as a
+table, its Q-table by cell, a flown policy. The CLI renders these; tests and other tools call them
+without the CLI.
+
+Never prints. Every function takes a loaded :class:`uavq_cli.session.Session` (or a root) and returns
+lists, dicts or dataclasses of plain values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Optional, Sequence
+
+from .errors import UavqError
+from .grid import ACTION_NAMES, Grid, format_cell
+from .session import JOURNAL_FILE, list_sessions, open_session
+
+# grids above this many cells are too large to check the greedy policy against the shortest path on every
+# read (a BFS over them costs seconds)
+MAX_CHECKED_CELLS = 250_000
+
+
+def status_data(s) -> dict:
+    """The status of a loaded session as plain data (also the --json output)."""
+    first, conv_at = s.convergence()
+    big = s.grid.width * s.grid.height > MAX_CHECKED_CELLS
+    shortest = None if big else s.grid.shortest_path_steps()
+    from .qlearning import epsilon_at
+
+    lv = s.view.learning
+    decay, floor = getattr(lv, "epsilon_decay", 1.0), getattr(lv, "epsilon_min", 0.0)  # absent from older sessions
+    data = {
+        "session": s.name,
+        "path": str(s.path),
+        "grid": {"width": s.grid.width, "height": s.grid.height, "start": list(s.grid.start),
+                 "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
+        "backend": s.view.backend,
+        "epsilon": s.view.learning.epsilon,
+        "epsilon_decay": decay,
+        "epsilon_min": floor,
+        "epsilon_now": epsilon_at(lv.epsilon, decay, floor, s.episode),  # what the next step explores with
+        "alpha": s.view.learning.alpha,
+        "gamma": s.view.learning.gamma,
+        "seed": s.view.learning.seed,
+        "episodes_completed": len(s.episodes),
+        "episode_steps": [e["steps"] for e in s.episodes],
+        "episode_returns": [e["ret"] for e in s.episodes],
+        "episode_flight_time_s": [round(e["flight_time_s"], 3) for e in s.episodes],
+        "total_steps": s.total_steps,
+        "total_flight_time_s": round(s.total_flight_s, 3),
+        "in_progress": None if s.k == 0 else {"episode": s.episode, "steps": s.k, "cell": list(s.cell)},
+        "current_cell": list(s.cell),
+        "converged": None if big else bool(s.greedy_optimal_now()),
+        "converged_at_episode": conv_at,
+        "first_optimal_episode": first,
+        "shortest_path_steps": shortest,
+        "warnings": list(s.warnings),
+    }
+    pv = getattr(s.view, "planning", None)  # absent from sessions made before planning
+    data["planning"] = {"mode": getattr(pv, "mode", "none"), "steps": getattr(pv, "steps", 0)}
+    ws = getattr(s.view, "warm_start", None)
+    data["warm_start"] = None if ws is None else dict(ws.model_dump())
+    if s.view.backend == "mavlink" or s.view.mavlink.connect:
+        data["mavlink"] = {"connect": s.view.mavlink.connect}
+        from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
+
+        data["mapping"] = room_from_config(s.config).describe()
+        data["mapping_text"] = mapping_summary(s.config)
+    return data
+
+
+def optimal_streak(episodes: Sequence[dict]) -> int:
+    """How many episodes in a row, counting back from the last, the greedy policy was optimal after."""
+    run = 0
+    for e in reversed(episodes):
+        if not e["greedy_optimal"]:
+            break
+        run += 1
+    return run
+
+
+@dataclass
+class SessionSummary:
+    """One row of ``uavq list``."""
+    name: str
+    episodes: Optional[int] = None
+    steps: Optional[int] = None
+    converged: Optional[bool] = None      # the greedy policy optimal now; None: too large to check, or damaged
+    backend: Optional[str] = None
+    last_trained: Optional[str] = None    # ISO 8601 UTC of the last committed step; None: never trained
+    problem: Optional[str] = None         # why the session could not be read
+
+
+def summarize_sessions(root: Path) -> list[SessionSummary]:
+    """Every session under ``root``, sorted by name; a damaged one is listed with its problem."""
+    out = []
+    for name in list_sessions(root):
+        row = SessionSummary(name)
+        try:
+            s = open_session(root, name)
+        except UavqError as exc:
+            row.problem = str(exc)
+            out.append(row)
+            continue
+        try:
+            row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.view.backend
+            if s.grid.width * s.grid.height <= MAX_CHECKED_CELLS:
+                row.converged = bool(s.greedy_optimal_now())
+            journal = s.path / JOURNAL_FILE
+            if s.total_steps and journal.exists():
+                row.last_trained = datetime.fromtimestamp(journal.stat().st_mtime, timezone.utc) \
+                    .isoformat(timespec="seconds")
+        finally:
+            s.close()
+        out.append(row)
+    return out
+
+
+STEP_COLUMNS = ["episode", "k", "x", "y", "action", "reward", "x2", "y2", "q", "done", "flight_s",
+                "end_x_m", "end_y_m"]
+EPISODE_COLUMNS = ["episode", "steps", "return", "flight_time_s", "greedy_optimal"]
+
+
+def history_table(s, episodes: bool = False) -> tuple[list[str], list[list]]:
+    """``(columns, rows)``: one row per committed step (:data:`STEP_COLUMNS`), or with ``episodes`` one per
+    finished episode (:data:`EPISODE_COLUMNS`)."""
+    if episodes:
+        return EPISODE_COLUMNS, [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6),
+                                  e["greedy_optimal"]] for e in s.episodes]
+    return STEP_COLUMNS, [[r["episode"], r["k"], r["s"][0], r["s"][1], ACTION_NAMES[r["a"]], r["r"], r["s2"][0],
+                           r["s2"][1], r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]]
+                          for r in s.read_steps()]
+
+
+def q_table_data(grid: Grid, q) -> dict:
+    """The Q-table as ``{"actions": [...], "q": {"x,y": [Q per action]}}``, row by row from y = 1."""
+    return {"actions": list(ACTION_NAMES),
+            "q": {format_cell((x, y)): [float(v) for v in q[x - 1, y - 1]]
+                  for y in range(1, grid.height + 1) for x in range(1, grid.width + 1)}}
+
+
+def policy_flight_data(grid: Grid, start, flight) -> dict:
+    """A greedy-policy flight (``uavq_cli.training.fly_policy``'s result) from ``start`` as plain data:
+    the path, actions, steps against the shortest path, flight times."""
+    steps = len(flight.actions)
+    shortest = grid.shortest_path_steps(start)
+    return {"from": list(start), "path": [list(c) for c in flight.cells],
+            "actions": [ACTION_NAMES[a] for a in flight.actions], "steps": steps,
+            "shortest_path_steps": shortest, "optimal": steps == shortest,
+            "flight_times_s": [round(t, 3) for t in flight.flight_times_s],
+            "total_flight_time_s": round(sum(flight.flight_times_s), 3)}
