@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from uavq_cli.config import DEFAULT_EPSILON, ControllerConfig  # noqa: E402
 from uavq_cli.grid import Grid  # noqa: E402
-from uavq_cli.reproduce import run_seeds, summarize  # noqa: E402
-from uavq_cli.tune import compare  # noqa: E402
+from uavq_cli.analysis.reproduce import run_seeds, summarize  # noqa: E402
+from uavq_cli.analysis.tune import compare  # noqa: E402
 
 ALPHA, GAMMA = 0.1, 0.9
 DESC = ["SFFFF", "FFFFF", "FFFFF", "FFFFF", "FFFFG"]

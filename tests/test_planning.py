@@ -9,7 +9,7 @@ from conftest import assert_one_line_error, assert_same_state, load, make_sessio
 
 from uavq_cli.config import SessionConfig
 from uavq_cli.planning import (Model, Planner, dyna, planning_rng, prioritized_sweep, value_iteration)
-from uavq_cli.reproduce import run_seeds, summarize
+from uavq_cli.analysis.reproduce import run_seeds, summarize
 
 N, W, S, E = 0, 1, 2, 3
 

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from uavq_cli.cli.analysis import register
 from uavq_cli.config import SessionConfig
 from uavq_cli.grid import Grid
-from uavq_cli.plots import plot_steps_per_episode, plot_values
+from uavq_cli.analysis.plots import plot_steps_per_episode, plot_values
 
 runner = CliRunner()
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -116,7 +116,7 @@ def test_registered_on_the_uavq_app_with_help(command):
 
 def test_tied_best_actions_fork_outwards_instead_of_crossing():
     from uavq_cli.grid import MOVES
-    from uavq_cli.plots import policy_arrows
+    from uavq_cli.analysis.plots import policy_arrows
 
     (one,) = policy_arrows(np.array([0.0, 2.0, 1.0, -1.0]))  # a single best action: one arrow through the centre
     assert one[0] * one[2] < 0 and abs(one[2]) + abs(one[3]) > 0.3
@@ -129,7 +129,7 @@ def test_tied_best_actions_fork_outwards_instead_of_crossing():
 
 
 def test_the_goal_is_not_coloured_as_the_worst_state():
-    from uavq_cli.plots import value_image
+    from uavq_cli.analysis.plots import value_image
 
     g = Grid(3, 3, (1, 1), (3, 3), frozenset({(2, 2)}))
     q = np.full((3, 3, 4), 5.0)
@@ -153,7 +153,7 @@ def test_trajectory_and_value_figures_show_metres_and_cells(trained, tmp_path):
 
 
 def test_legends_sit_outside_the_axes(monkeypatch, tmp_path):
-    import uavq_cli.plots as plots
+    import uavq_cli.analysis.plots as plots
 
     figs = []
     real = plots._save

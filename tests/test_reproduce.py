@@ -14,7 +14,7 @@ from uavq_cli.cli.analysis import register
 from uavq_cli.config import SessionConfig
 from uavq_cli.grid import Grid
 from uavq_cli.qlearning import choose_action, convergence, draw_uniforms, greedy_is_optimal, q_update
-from uavq_cli.reproduce import EpisodeTooLong, percentiles, run_seeds, summarize
+from uavq_cli.analysis.reproduce import EpisodeTooLong, percentiles, run_seeds, summarize
 
 runner = CliRunner()
 

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from uavq_cli.cli.analysis import register
 from uavq_cli.config import ControllerConfig, SimConfig
-from uavq_cli.tune import compare, step_response
+from uavq_cli.analysis.tune import compare, step_response
 
 runner = CliRunner()
 

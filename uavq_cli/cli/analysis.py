@@ -72,7 +72,7 @@ def plot_cmd(
     """Draw a session's figures (PNG, SVG or PDF): steps per episode, distance error, trajectory, state values.
 
     Writes steps_per_episode.png, distance_error.png (the flown moves' distance to their target cell), trajectory_last_episode.png, state_values.png (heat map with the greedy arrows and obstacles) and, once the greedy policy reaches the goal, trajectory_greedy_policy.png (that policy flown on the simulator; nothing is saved)."""
-    from ..plots import FORMATS, NothingToPlot, plot_session
+    from ..analysis.plots import FORMATS, NothingToPlot, plot_session
     from ..session import open_session
 
     if fmt not in FORMATS:
@@ -121,7 +121,7 @@ def reproduce_cmd(
     """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
 
     Vectorised across seeds, no flight: it makes exactly the decisions a simulator session with the same seed makes. With --planning the seeds run one after another (planning needs each seed's whole table), with a progress line on a terminal."""
-    from ..reproduce import run_seeds, summarize
+    from ..analysis.reproduce import run_seeds, summarize
 
     if seeds < 1 or seeds > 1_000_000:
         raise InvalidConfig(f"--seeds: {seeds} is not between 1 and 1000000")
@@ -169,7 +169,7 @@ def reproduce_cmd(
         import csv
         import io
 
-        from ..reproduce import PER_SEED_COLUMNS, per_seed_rows
+        from ..analysis.reproduce import PER_SEED_COLUMNS, per_seed_rows
         from ..storage import atomic_write_bytes
 
         buf = io.StringIO()
@@ -181,7 +181,7 @@ def reproduce_cmd(
     if png is not None:
         if png.exists() and png.is_dir():
             raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
-        from ..plots import plot_convergence
+        from ..analysis.plots import plot_convergence
 
         plot_convergence(runs.converged_at, runs.first_optimal, png)
         summary["png"] = str(png)
@@ -244,7 +244,7 @@ def tune_cmd(
 
     Reports overshoot, the time to enter and to stay inside the radius d, and the steady-state error, and draws both distance-error curves in one PNG."""
     from ..config import build_config
-    from ..tune import compare
+    from ..analysis.tune import compare
 
     if not (0 < duration <= 600):
         raise InvalidConfig(f"--duration: {duration:g} s is not in (0, 600]")
@@ -259,7 +259,7 @@ def tune_cmd(
     before, after = compare(cfg.controller, cfg.sim, cfg.grid.cell_size_m, duration)
     png = None
     if not no_png:
-        from ..plots import plot_tune
+        from ..analysis.plots import plot_tune
 
         png = plot_tune([before, after], cfg.controller.radius_m, out)
     if json_out:

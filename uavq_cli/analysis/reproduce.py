@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import UavqError
-from .grid import N_ACTIONS, Grid
-from .qlearning import convergence, epsilon_at
+from ..errors import UavqError
+from ..grid import N_ACTIONS, Grid
+from ..qlearning import convergence, epsilon_at
 
 # The paper's reported numbers, for the side-by-side table.
 PAPER = {
@@ -267,7 +267,7 @@ def _seed_runs(seeds, steps, optimal, q, d0, **planning) -> SeedRuns:
 
 def _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
                  max_episode_steps, mode, n, on_seed, tables, d0) -> SeedRuns:
-    from .planning import Planner
+    from ..planning import Planner
 
     n_seeds = len(seeds)
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
@@ -331,8 +331,8 @@ def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma:
     updates (the same functions in the same order). Returns ``(steps, optimal, q, planning_s)``."""
     import time
 
-    from .planning import Model
-    from .qlearning import choose_action, greedy_is_optimal, q_update
+    from ..planning import Model
+    from ..qlearning import choose_action, greedy_is_optimal, q_update
 
     nxt, dist_flat, _ = tables
     w, h = grid.width, grid.height

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ControllerConfig, SimConfig
-from .grid import cell_center_m
-from .pid import PID
-from .sim import KinematicSim, fly_sim_move
+from ..config import ControllerConfig, SimConfig
+from ..grid import cell_center_m
+from ..pid import PID
+from ..sim import KinematicSim, fly_sim_move
 
 DEFAULT_DURATION_S = 10.0
 STEADY_WINDOW_S = 1.0

@@ -14,8 +14,8 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from .errors import UavqError
-from .grid import MOVES, Grid, cell_center_m
+from ..errors import UavqError
+from ..grid import MOVES, Grid, cell_center_m
 
 DPI = 120
 MAX_OVERLAY_MOVES = 5000  # the all-moves panel draws at most the latest this many
@@ -291,7 +291,7 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
 
 
 def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
-    """Distance error over time of each ``uavq_cli.tune.StepResponse`` in one picture."""
+    """Distance error over time of each ``uavq_cli.analysis.tune.StepResponse`` in one picture."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     colors = ("#e45756", "#4c78a8", "#54a24b", "#f58518")
@@ -347,7 +347,7 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     """
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: choose one of {', '.join(FORMATS)}")
-    from .qlearning import convergence
+    from ..qlearning import convergence
 
     out_dir = Path(out_dir)
     cfg = session.config
@@ -398,9 +398,9 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
 def _policy_flight(session):
     """The greedy policy flown from the start on a simulator built from the session's config, or the
     reason it cannot be (a string)."""
-    from .errors import UavqError
-    from .sim import SimBackend
-    from .training import fly_policy
+    from ..errors import UavqError
+    from ..sim import SimBackend
+    from ..training import fly_policy
 
     cfg = session.config
     try:

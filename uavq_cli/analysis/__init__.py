@@ -1,0 +1,5 @@
+"""Beyond a single session: the paper's experiment over many seeds (:mod:`.reproduce`), the PID's step
+response before and after tuning (:mod:`.tune`), and the figures (:mod:`.plots`).
+
+Each module is core library (it never prints); matplotlib is imported only by the functions that draw.
+"""
