@@ -105,6 +105,29 @@ def test_cli_import_does_not_load_matplotlib():
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
 
 
+def test_drawing_leaves_the_hosts_matplotlib_backend_alone(tmp_path):
+    """A notebook or GUI user's backend stays theirs: figures draw on their own Agg canvas, never through
+    pyplot, and no figure is left open in pyplot's registry."""
+    import subprocess
+    import sys
+
+    code = ("import sys, matplotlib\n"
+            "matplotlib.use('svg')\n"
+            "import matplotlib.pyplot as plt\n"
+            "from uavq_cli.analysis.plots import plot_steps_per_episode\n"
+            f"plot_steps_per_episode([9, 8], {str(tmp_path / 's.png')!r}, optimal_steps=8)\n"
+            "print(matplotlib.get_backend(), plt.get_fignums())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["svg", "[]"]
+    assert is_png(tmp_path / "s.png")
+    code = ("import sys\nfrom uavq_cli.analysis.plots import plot_values\nfrom uavq_cli.grid import Grid\n"
+            "import numpy as np\n"
+            f"plot_values(np.ones((3, 3, 4)), Grid(3, 3, (1, 1), (3, 3)), {str(tmp_path / 'v.png')!r})\n"
+            "print('matplotlib.pyplot' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "False"
+
+
 @pytest.mark.parametrize("command", ["plot", "reproduce", "tune"])
 def test_registered_on_the_uavq_app_with_help(command):
     from uavq_cli.cli import app as uavq_app

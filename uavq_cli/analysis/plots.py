@@ -1,10 +1,11 @@
 """PNG figures the way the paper shows them: steps per episode, distance error of flown moves, the last
 episode's trajectory, state values with the greedy policy, and the PID tuning step responses.
 
-matplotlib is imported lazily with the headless Agg backend, so importing this module (or the CLI) costs
-nothing until a figure is drawn. Each ``plot_*`` function takes plain data, writes one PNG and returns its
-path; :func:`plot_session` draws all four session figures from a session read with
-``uavq_cli.session.open_session``.
+matplotlib is imported lazily, so importing this module (or the CLI) costs nothing until a figure is
+drawn; each figure is a ``matplotlib.figure.Figure`` on its own Agg canvas, never pyplot, so drawing
+leaves the host's matplotlib backend (a notebook's, a GUI's) as it was. Each ``plot_*`` function takes
+plain data, writes one PNG and returns its path; :func:`plot_session` draws all four session figures from
+a session read with ``uavq_cli.session.open_session``.
 """
 
 from __future__ import annotations
@@ -22,13 +23,15 @@ MAX_OVERLAY_MOVES = 5000  # the all-moves panel draws at most the latest this ma
 MAX_DRAWN_CELLS = 400     # beyond this many cells, no per-cell circles, arrows or labels
 
 
-def _pyplot():
-    import matplotlib
+def _figure(figsize: tuple[float, float]):
+    """A figure drawn by the Agg canvas it owns: no pyplot, no ``matplotlib.use``, so the backend a host
+    chose (a notebook's inline one, a GUI) is never switched and no figure is kept open behind it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 FORMATS = ("png", "svg", "pdf")
@@ -43,7 +46,6 @@ def _save(fig, path: Path, dpi: int | None = None) -> Path:
 
     with matplotlib.rc_context({"svg.fonttype": "none"}):
         fig.savefig(path, dpi=dpi or DPI)
-    _pyplot().close(fig)
     return path
 
 
@@ -78,8 +80,8 @@ def plot_steps_per_episode(steps: Sequence[int], path: Path, optimal_steps: int 
                            in_progress: tuple[int, int] | None = None, dpi: int | None = None) -> Path:
     """Bar chart of steps per episode (episode 1 first), the shortest path as a line, convergence marked.
     ``in_progress`` (episode, steps so far) is said on a chart that has no finished episode yet."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.8))
+    fig = _figure((8, 4.8))
+    ax = fig.subplots()
     ep = np.arange(1, len(steps) + 1)
     ax.bar(ep, steps, width=0.8, color="#4c78a8", label="steps in episode")
     if optimal_steps is not None:
@@ -120,10 +122,10 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
     """Two panels: the last episode's moves end to end (the paper's "distance error between the UAV and the
     target"), and every flown move overlaid from its start. Each move is ``(traj, target_m)`` with
     ``traj`` (N, 3) ``[t_ms, x_mm, y_mm]`` in the grid frame and ``target_m`` the target cell centre."""
-    plt = _pyplot()
     from matplotlib.collections import LineCollection
 
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7.6))
+    fig = _figure((8, 7.6))
+    ax1, ax2 = fig.subplots(2, 1)
     t0 = 0.0
     for i, (traj, target) in enumerate(last_episode):
         t, err = _move_error(np.asarray(traj, dtype=np.float64), target)
@@ -191,8 +193,8 @@ def _draw_grid(ax, grid: Grid, cell_size_m: float, radius_m: float | None) -> No
 def plot_trajectory(grid: Grid, cell_size_m: float, radius_m: float, xy_m: np.ndarray, cells: Sequence,
                     path: Path, episode: int | None = None, title: str | None = None, dpi: int | None = None) -> Path:
     """The flown path ``xy_m`` (N, 2) in the grid frame over the grid, with the visited cell sequence."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    fig = _figure((6.5, 6.5))
+    ax = fig.subplots()
     _draw_grid(ax, grid, cell_size_m, radius_m)
     xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
     if len(xy):
@@ -247,12 +249,12 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
     """Heat map of V(s) = maxₐ Q(s, a) over cells with an arrow for every tied best action (see
     :func:`policy_arrows`); obstacles hatched, the goal its own colour, never-updated cells (all four
     Q-values 0) left without arrows."""
-    plt = _pyplot()
     from matplotlib.patches import Rectangle
 
     q = np.asarray(q, dtype=np.float64)
     masked = value_image(q, grid)
-    fig, ax = plt.subplots(figsize=(7.4, 6.4))
+    fig = _figure((7.4, 6.4))
+    ax = fig.subplots()
     im = ax.imshow(masked, origin="lower", cmap="viridis", extent=(0.5, grid.width + 0.5, 0.5, grid.height + 0.5))
     fig.colorbar(im, ax=ax, label=r"$V(s) = \max_a Q(s, a)$  (reward units)")
     for ox, oy in grid.obstacles:
@@ -292,8 +294,8 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
 
 def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
     """Distance error over time of each ``uavq_cli.analysis.tune.StepResponse`` in one picture."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig = _figure((8, 4.5))
+    ax = fig.subplots()
     colors = ("#e45756", "#4c78a8", "#54a24b", "#f58518")
     for i, r in enumerate(responses):
         ax.plot(r.t_s, r.error_m, color=colors[i % len(colors)], lw=1.8,
@@ -313,11 +315,11 @@ def plot_convergence(converged_at: np.ndarray, first_optimal: np.ndarray, path: 
     """Histogram over seeds of the episode from which the greedy policy stays optimal (and of the first
     episode it is optimal at all), with the paper's 39 (simulation) and 38 (drone) marked. Zeros (never)
     are left out."""
-    plt = _pyplot()
     conv = np.asarray(converged_at)
     first = np.asarray(first_optimal)
     conv, first = conv[conv > 0], first[first > 0]
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig = _figure((8, 4.5))
+    ax = fig.subplots()
     hi = int(max(conv.max() if conv.size else 1, first.max() if first.size else 1))
     bins = np.arange(0.5, hi + 1.5, 1)
     n1, _b, _p = ax.hist(first, bins=bins, color="#bab0ac", alpha=0.8, label="first optimal episode")
