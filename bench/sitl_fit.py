@@ -129,7 +129,7 @@ def main() -> int:
                 rows[f"mavsim --firmware {firmware}"], lat_rows[f"mavsim --firmware {firmware}"] = fly_mavlink(v.url)
             finally:
                 v.stop()
-    from uavq_cli.configview import DEFAULT_TAU_S
+    from uavq_cli.config import DEFAULT_TAU_S
 
     rows[f"kinematic sim, τ = {DEFAULT_TAU_S:g} s (default)"] = fly_kinematic(DEFAULT_TAU_S)
     ref = rows["ArduCopter 4.7 SITL"]

@@ -1,7 +1,16 @@
-"""A session's configuration: one pydantic model validates both the CLI options and the stored file."""
+"""A session's configuration: one pydantic model, :class:`SessionConfig`, validates the CLI options and the
+stored file alike, and is the only form in which the rest of uavq reads a configuration.
+
+Validating costs start-up (pydantic builds a model's validator on its first use), more than ``uavq status``
+may spend. So the models are built lazily (``defer_build``), and a config.json whose SHA-256 matches the
+one recorded when it was written, that is one this model validated, is read with :func:`trusted_config`:
+the same models, constructed without validation, with the defaults filled in for fields that sessions
+written before them lack. Everything else (a writable open, a hand-edited file, options) validates.
+"""
 
 from __future__ import annotations
 
+import typing
 from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -9,16 +18,23 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from .errors import InvalidConfig
 from .grid import Grid, format_cell
 
-from .configview import (DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M,  # noqa: F401
-                         SCHEMA_VERSION)
+SCHEMA_VERSION = 1  # of config.json and state.json (docs/session-format.md)
 
-
+# Defaults that CLI option declarations show, named once here and used by the Field defaults below.
+# The paper gives no epsilon. 0.5 is the value whose median convergence episode over many seeds matches
+# the paper's 39 simulated episodes; docs/epsilon.md has the sweep that chose it.
+DEFAULT_EPSILON = 0.5
+PAPER_KP, PAPER_KI, PAPER_KD = 0.8, 0.0, 0.9  # the paper's tuned PID gains
+PAPER_RADIUS_M = 0.3                           # the paper's arrival radius d
+DEFAULT_TAU_S = 1.5
 
 MAX_CELLS = 4_000_000  # a 2000x2000 grid: a 128 MB Q-table
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    # defer_build: a model's validator is built on its first validation, not when this module is imported,
+    # so a read that trusts its file (trusted_config) never pays for it
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, defer_build=True)
 
 
 class GridConfig(_Model):
@@ -180,16 +196,56 @@ class WarmStart(_Model):
 
 
 class SessionConfig(_Model):
+    # sections default through factories: a default instance made here, at class creation, would build
+    # every section's validator on import
     schema_version: Literal[1] = SCHEMA_VERSION
-    grid: GridConfig = GridConfig()
-    rewards: RewardConfig = RewardConfig()
-    learning: LearningConfig = LearningConfig()
-    controller: ControllerConfig = ControllerConfig()
-    sim: SimConfig = SimConfig()
+    grid: GridConfig = Field(default_factory=GridConfig)
+    rewards: RewardConfig = Field(default_factory=RewardConfig)
+    learning: LearningConfig = Field(default_factory=LearningConfig)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    sim: SimConfig = Field(default_factory=SimConfig)
     backend: Literal["sim", "mavlink"] = "sim"
-    mavlink: MavlinkConfig = MavlinkConfig()
-    planning: PlanningConfig = PlanningConfig()
+    mavlink: MavlinkConfig = Field(default_factory=MavlinkConfig)
+    planning: PlanningConfig = Field(default_factory=PlanningConfig)
     warm_start: Optional[WarmStart] = None
+
+
+def trusted_config(data: dict) -> SessionConfig:
+    """``data`` (a config.json object this model validated when it was written, as its recorded SHA-256
+    shows) as a SessionConfig without validating it again: each section constructed as the validator would
+    have left it (lists as tuples, whole numbers in float fields as floats), and the defaults filled in for
+    fields and sections it lacks (sessions written before they existed)."""
+    return _construct(SessionConfig, data)
+
+
+def _construct(cls: type[_Model], data: dict) -> _Model:
+    values = {}
+    for name, field in cls.model_fields.items():
+        key = field.alias if field.alias is not None and field.alias in data else name
+        model = _model_in(field.annotation)
+        if model is not None and (data.get(key) is not None or field.default is not None):
+            values[name] = _construct(model, data.get(key) or {})  # never the default factory: it validates
+        elif key in data:
+            values[name] = _as_validated(field.annotation, data[key])
+    return cls.model_construct(**values)
+
+
+def _model_in(annotation) -> Optional[type[_Model]]:
+    """The model class of a ``Model`` or ``Optional[Model]`` field, else None."""
+    for t in (annotation, *typing.get_args(annotation)):
+        if isinstance(t, type) and issubclass(t, _Model):
+            return t
+    return None
+
+
+def _as_validated(annotation, value):
+    """A JSON value as validation gives it for ``annotation``: tuples for lists, floats for float fields."""
+    if isinstance(value, list):
+        return tuple(_as_validated(None, v) for v in value)
+    if (isinstance(value, int) and not isinstance(value, bool)
+            and (annotation is float or float in typing.get_args(annotation))):
+        return float(value)
+    return value
 
 
 def first_error(exc: ValidationError) -> str:

@@ -17,11 +17,10 @@ from typing import Optional
 
 import numpy as np
 
-from .configview import sha256_hex
 from .errors import SessionCorrupt, SessionNotFound, UavqError
 from .session import (CONFIG_FILE, JOURNAL_FILE, STATE_FILE, Session, SessionLock, Snapshot, check_journal_covers,
                       decode_q_table, read_config_file, session_dir, validate_config)
-from .storage import read_journal, read_json, truncate_torn_tail
+from .storage import read_journal, read_json, sha256_hex, truncate_torn_tail
 
 OK, NOTE, DAMAGED = "ok", "note", "damaged"
 

@@ -14,11 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from .configview import sha256_hex
 from .errors import InvalidConfig, SessionExists, SessionNotFound
 from .session import (CONFIG_FILE, LOCK_FILE, STATE_FILE, SessionLock, read_config_file, session_dir, state_digest,
                       validate_config)
-from .storage import atomic_write_json, fsync_dir, read_json
+from .storage import atomic_write_json, fsync_dir, read_json, sha256_hex
 
 # mavlink.* fields `uavq set` may change: how the grid sits in the room and how the vehicle is flown. The
 # grid, rewards, learning, controller and simulator settings shaped the Q-table, so they stay as init made them.

@@ -36,12 +36,12 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
+from .config import SCHEMA_VERSION, SessionConfig, first_error, trusted_config
 from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound, StorageError
-from .grid import Grid, format_cell
+from .grid import format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, line_before,
-                      line_crc, read_journal, read_journal_head, read_json, truncate_torn_tail)
+                      line_crc, read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.json"
@@ -352,11 +352,9 @@ def read_config_file(directory: Path) -> tuple[bytes, dict]:
     return path.read_bytes(), data
 
 
-def validate_config(directory: Path, data: dict):
+def validate_config(directory: Path, data: dict) -> SessionConfig:
     """The stored config through the SessionConfig model: one SessionCorrupt line if it is wrong."""
     from pydantic import ValidationError
-
-    from .config import SessionConfig, first_error
 
     try:
         return SessionConfig.model_validate(data)
@@ -364,16 +362,15 @@ def validate_config(directory: Path, data: dict):
         raise SessionCorrupt(f"{directory / CONFIG_FILE}: {first_error(exc)}") from None
 
 
-def planner_of(view) -> "Planner | None":
-    """The session's planner, or None for the paper's algorithm (also for configs from before planning)."""
-    pv = getattr(view, "planning", None)
-    mode = getattr(pv, "mode", "none") if pv is not None else "none"
-    if mode == "none":
+def planner_of(config: SessionConfig) -> "Planner | None":
+    """The session's planner, or None for the paper's algorithm (also for configs from before planning,
+    whose missing section reads as its default, ``none``)."""
+    if config.planning.mode == "none":
         return None
     from .planning import Planner
 
-    lv = view.learning
-    return Planner(mode, int(pv.steps), float(lv.alpha), float(lv.gamma), int(lv.seed))
+    lv = config.learning
+    return Planner(config.planning.mode, config.planning.steps, lv.alpha, lv.gamma, lv.seed)
 
 
 @dataclass
@@ -385,11 +382,6 @@ class PlannedStep:
     added: bool
     backups: int
     committed: bool = False
-
-
-def _grid_of(view: ConfigView) -> Grid:
-    g = view.grid
-    return Grid(g.width, g.height, tuple(g.start), tuple(g.goal), frozenset(tuple(o) for o in g.obstacles))
 
 
 class Session:
@@ -412,13 +404,13 @@ class Session:
             if writable:
                 self.lock = SessionLock(directory, name)
             raw, data = read_config_file(directory)
-            self.view = ConfigView(data)
-            self._config = None
             snap = self._read_snapshot_file()
-            if writable or snap.get("config_sha256") != sha256_hex(raw):
-                self._config = validate_config(directory, data)  # edited since init, or about to train
-            self.grid = _grid_of(self.view)
-            self.planner = planner_of(self.view)
+            if not writable and snap.get("config_sha256") == sha256_hex(raw):
+                self.config = trusted_config(data)  # the file validated when written, unchanged since
+            else:
+                self.config = validate_config(directory, data)  # edited since, or about to train
+            self.grid = self.config.grid.to_grid()
+            self.planner = planner_of(self.config)
             self._load(snap)
             if writable:
                 self._remove_leftovers()
@@ -451,13 +443,6 @@ class Session:
             lost = f" (the move of {step} was flown but not committed: it will be flown again)"
         return exc.with_committed(f"{_plural(self.total_steps, 'step')} committed, the session is consistent{lost}; "
                                   f"{exc.remedy} and run train-episode again")
-
-    @property
-    def config(self):
-        """The validated SessionConfig (built on first use by read-only opens)."""
-        if self._config is None:
-            self._config = validate_config(self.path, self.view.model_dump())
-        return self._config
 
     # -- loading ----------------------------------------------------------------------------------
     def _read_snapshot_file(self) -> dict:
@@ -520,10 +505,10 @@ class Session:
         self = cls.__new__(cls)
         self.path, self.name, self.writable = directory, name, False
         self.warnings, self.lock, self._dirty, self.journal, self._dist = [], None, False, None, None
-        self.view, self._config = ConfigView(config.model_dump(mode="json")), config
-        self.grid = _grid_of(self.view)
+        self.config = config
+        self.grid = config.grid.to_grid()
         self._restore(*initial_snapshot(config, config_sha256, directory))
-        self.planner = planner_of(self.view)
+        self.planner = planner_of(config)
         self.model = self._model_until(0) if self.planner is not None else None  # the warm start's model, if any
         return self
 

@@ -12,6 +12,7 @@ mid-append leaves at most one torn last line, which :func:`read_journal` reports
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import zlib
@@ -61,9 +62,13 @@ def atomic_write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
 
 
+def sha256_hex(data: bytes) -> str:
+    """The SHA-256 of ``data`` as 64 hex digits: how session files record each other's contents."""
+    return hashlib.sha256(data).hexdigest()
+
+
 def atomic_write_npy(path: Path, array) -> str:
     """Write ``array`` as .npy atomically; returns the SHA-256 (hex) of the bytes written."""
-    import hashlib
     import io
 
     import numpy as np
@@ -72,7 +77,7 @@ def atomic_write_npy(path: Path, array) -> str:
     np.save(buf, array, allow_pickle=False)
     data = buf.getbuffer()
     atomic_write_bytes(path, data)
-    return hashlib.sha256(data).hexdigest()
+    return sha256_hex(data)
 
 
 def read_json(path: Path, what: str | None = None) -> dict:

@@ -23,27 +23,26 @@ MAX_CHECKED_CELLS = 250_000
 
 
 def status_data(s) -> dict:
-    """The status of a loaded session as plain data (also the --json output)."""
-    first, conv_at = s.convergence()
-    big = s.grid.width * s.grid.height > MAX_CHECKED_CELLS
-    shortest = None if big else s.grid.shortest_path_steps()
+    """The status of a loaded session as plain data (also ``uavq status --json``)."""
     from .qlearning import epsilon_at
 
-    lv = s.view.learning
-    decay, floor = getattr(lv, "epsilon_decay", 1.0), getattr(lv, "epsilon_min", 0.0)  # absent from older sessions
+    first, conv_at = s.convergence()
+    big = s.grid.width * s.grid.height > MAX_CHECKED_CELLS
+    cfg = s.config
+    lv = cfg.learning
     data = {
         "session": s.name,
         "path": str(s.path),
         "grid": {"width": s.grid.width, "height": s.grid.height, "start": list(s.grid.start),
                  "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
-        "backend": s.view.backend,
-        "epsilon": s.view.learning.epsilon,
-        "epsilon_decay": decay,
-        "epsilon_min": floor,
-        "epsilon_now": epsilon_at(lv.epsilon, decay, floor, s.episode),  # what the next step explores with
-        "alpha": s.view.learning.alpha,
-        "gamma": s.view.learning.gamma,
-        "seed": s.view.learning.seed,
+        "backend": cfg.backend,
+        "epsilon": lv.epsilon,
+        "epsilon_decay": lv.epsilon_decay,
+        "epsilon_min": lv.epsilon_min,
+        "epsilon_now": epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode),  # the next step's
+        "alpha": lv.alpha,
+        "gamma": lv.gamma,
+        "seed": lv.seed,
         "episodes_completed": len(s.episodes),
         "episode_steps": [e["steps"] for e in s.episodes],
         "episode_returns": [e["ret"] for e in s.episodes],
@@ -55,19 +54,18 @@ def status_data(s) -> dict:
         "converged": None if big else bool(s.greedy_optimal_now()),
         "converged_at_episode": conv_at,
         "first_optimal_episode": first,
-        "shortest_path_steps": shortest,
+        "shortest_path_steps": None if big else s.grid.shortest_path_steps(),
         "warnings": list(s.warnings),
+        "planning": {"mode": cfg.planning.mode, "steps": cfg.planning.steps},
+        # the record's fields by name (dict() of a model): model_dump would build its serializer on this read
+        "warm_start": None if cfg.warm_start is None else dict(cfg.warm_start),
     }
-    pv = getattr(s.view, "planning", None)  # absent from sessions made before planning
-    data["planning"] = {"mode": getattr(pv, "mode", "none"), "steps": getattr(pv, "steps", 0)}
-    ws = getattr(s.view, "warm_start", None)
-    data["warm_start"] = None if ws is None else dict(ws.model_dump())
-    if s.view.backend == "mavlink" or s.view.mavlink.connect:
-        data["mavlink"] = {"connect": s.view.mavlink.connect}
+    if cfg.backend == "mavlink" or cfg.mavlink.connect:
         from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
-        data["mapping"] = room_from_config(s.config).describe()
-        data["mapping_text"] = mapping_summary(s.config)
+        data["mavlink"] = {"connect": cfg.mavlink.connect}
+        data["mapping"] = room_from_config(cfg).describe()
+        data["mapping_text"] = mapping_summary(cfg)
     return data
 
 
@@ -105,7 +103,7 @@ def summarize_sessions(root: Path) -> list[SessionSummary]:
             out.append(row)
             continue
         try:
-            row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.view.backend
+            row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.config.backend
             if s.grid.width * s.grid.height <= MAX_CHECKED_CELLS:
                 row.converged = bool(s.greedy_optimal_now())
             journal = s.path / JOURNAL_FILE

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .configview import sha256_hex
 from .errors import InvalidConfig
 from .grid import format_cell
 from .session import open_session, read_warm_model
+from .storage import sha256_hex
 
 
 @dataclass(frozen=True)
@@ -33,22 +33,22 @@ def _cells(cells) -> str:
     return " ".join(format_cell(c) for c in sorted(cells)) or "none"
 
 
-def differences(src_view, cfg) -> list[str]:
-    """What differs between the other session's room (a config view) and the new config's, as phrases."""
-    g, sg = cfg.grid, src_view.grid
+def differences(src_cfg, cfg) -> list[str]:
+    """What differs between the other session's room (its config) and the new config's, as phrases."""
+    g, sg = cfg.grid, src_cfg.grid
     out = []
     if (g.width, g.height) != (sg.width, sg.height):
         out.append(f"grid {sg.width}x{sg.height} there, {g.width}x{g.height} here")
-    if tuple(g.start) != tuple(sg.start):
+    if g.start != sg.start:
         out.append(f"start {format_cell(sg.start)} there, {format_cell(g.start)} here")
-    if tuple(g.goal) != tuple(sg.goal):
+    if g.goal != sg.goal:
         out.append(f"goal {format_cell(sg.goal)} there, {format_cell(g.goal)} here")
-    so, o = {tuple(c) for c in sg.obstacles}, {tuple(c) for c in g.obstacles}
+    so, o = set(sg.obstacles), set(g.obstacles)
     if so != o:
         out.append(f"obstacles {_cells(so)} there, {_cells(o)} here")
-    sr, r = src_view.rewards, cfg.rewards
-    if (float(sr.goal), float(sr.step)) != (r.goal, r.step):
-        out.append(f"rewards goal {float(sr.goal):g}/step {float(sr.step):g} there, goal {r.goal:g}/step {r.step:g} here")
+    sr, r = src_cfg.rewards, cfg.rewards
+    if (sr.goal, sr.step) != (r.goal, r.step):
+        out.append(f"rewards goal {sr.goal:g}/step {sr.step:g} there, goal {r.goal:g}/step {r.step:g} here")
     return out
 
 
@@ -71,7 +71,7 @@ def prepare(root: Path, other: str, cfg, new_name: str) -> WarmStartData:
         raise InvalidConfig(f"--from-session {other}: that is the session being created; name another one")
     src = open_session(root, other)
     src.close()
-    diff = differences(src.view, cfg)
+    diff = differences(src.config, cfg)
     if diff:
         raise InvalidConfig(f"--from-session {other}: not the same room ({'; '.join(diff)})")
     q = np.array(src.q)
@@ -80,9 +80,8 @@ def prepare(root: Path, other: str, cfg, new_name: str) -> WarmStartData:
 
     buf = io.BytesIO()
     np.save(buf, q, allow_pickle=False)
-    pv = getattr(src.view, "planning", None)
     provenance = {"session": other, "path": str(src.path), "total_steps": int(src.total_steps),
-                  "episodes": len(src.episodes), "transitions": len(transitions), "backend": str(src.view.backend),
-                  "planning": getattr(pv, "mode", "none") if pv is not None else "none",
+                  "episodes": len(src.episodes), "transitions": len(transitions), "backend": src.config.backend,
+                  "planning": src.config.planning.mode,
                   "q_sha256": sha256_hex(buf.getvalue())}
     return WarmStartData(q, transitions, provenance)

@@ -172,7 +172,7 @@ class TrainingView:
 
     def __rich_console__(self, console, options):
         s = self.session
-        here = flown_cell(self.backend, s.grid, s.view.grid.cell_size_m, s.cell)
+        here = flown_cell(self.backend, s.grid, s.config.grid.cell_size_m, s.cell)
         left = Group(grid_view(s.grid, here, self.path), Text(f"Q-values here (cell {format_cell(s.cell)})", style="bold"),
                      q_row_table(s.q[s.cell[0] - 1, s.cell[1] - 1]))
         hist = [e["steps"] for e in s.episodes]
@@ -183,7 +183,7 @@ class TrainingView:
         info.add_row("flying", _flying_text(self.move, self.epsilon))
         pos = getattr(self.backend, "live_position_m", None)
         if pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
-            over = nearest_cell(pos[0], pos[1], s.view.grid.cell_size_m)
+            over = nearest_cell(pos[0], pos[1], s.config.grid.cell_size_m)
             info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m (over cell {format_cell(over)})")
         info.add_row("UAV cell", format_cell(here) + ("" if here == s.cell else
                                                       f"  (last committed move ended at {format_cell(s.cell)})"))
@@ -218,7 +218,7 @@ class FlightView:
 
     def __rich_console__(self, console, options):
         s = self.session
-        here = flown_cell(self.backend, s.grid, s.view.grid.cell_size_m, self.cells[min(self.done, len(self.cells) - 1)])
+        here = flown_cell(self.backend, s.grid, s.config.grid.cell_size_m, self.cells[min(self.done, len(self.cells) - 1)])
         info = Table.grid(padding=(0, 1))
         info.add_column(style="bold", no_wrap=True)
         info.add_column()

@@ -11,7 +11,7 @@ from typing import List, Optional
 
 import typer
 
-from ..configview import DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from ..errors import InvalidConfig
 from ..grid import format_cell
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
@@ -108,7 +108,6 @@ def init(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Create a training session (Q₀ = 0) with the paper's defaults unless told otherwise."""
-    from ..configview import DEFAULT_EPSILON
     from ..session import create_session
 
     w, h = grid_option(grid)
