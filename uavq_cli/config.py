@@ -1,26 +1,32 @@
-"""A session's configuration: one pydantic model, :class:`SessionConfig`, validates the CLI options and the
-stored file alike, and is the only form in which the rest of uavq reads a configuration.
+"""A session's configuration: one set of frozen records, :class:`SessionConfig` and its sections, that the
+CLI options and the stored file are both validated into, and the only form in which the rest of uavq reads
+a configuration.
 
-Validating costs start-up (pydantic builds a model's validator on its first use), more than ``uavq status``
-may spend. So the models are built lazily (``defer_build``), and a config.json whose SHA-256 matches the
-one recorded when it was written, that is one this model validated, is read with :func:`trusted_config`:
-the same models, constructed without validation, with the defaults filled in for fields that sessions
-written before them lack. Everything else (a writable open, a hand-edited file, options) validates.
+The records are stdlib dataclasses, and pydantic validates them (each field's ``Field`` bounds and
+description, each section's ``__post_init__`` checks): importing pydantic's validation machinery costs
+about as much as the rest of ``uavq status`` together, so it is imported only when something is
+validated (:meth:`_Section.model_validate`). A config.json whose SHA-256 matches the one recorded when it
+was written (so one these records validated) is read with :func:`trusted_config`, which builds the same
+records without validating them again and fills in the defaults for fields older sessions lack.
+Everything else (a writable open, a hand-edited file, options) validates.
 """
 
 from __future__ import annotations
 
-import typing
-from typing import Literal, Optional
-
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+import dataclasses
+import re
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Annotated, Literal, Optional
 
 from .errors import InvalidConfig
 from .grid import Grid, format_cell
 
+if TYPE_CHECKING:  # the field annotations name Field; _validator imports it when it first builds a validator
+    from pydantic import Field, ValidationError
+
 SCHEMA_VERSION = 1  # of config.json and state.json (docs/session-format.md)
 
-# Defaults that CLI option declarations show, named once here and used by the Field defaults below.
+# Defaults that CLI option declarations show, named once here and used by the field defaults below.
 # The paper gives no epsilon. 0.5 is the value whose median convergence episode over many seeds matches
 # the paper's 39 simulated episodes; docs/epsilon.md has the sweep that chose it.
 DEFAULT_EPSILON = 0.5
@@ -31,23 +37,81 @@ DEFAULT_TAU_S = 1.5
 MAX_CELLS = 4_000_000  # a 2000x2000 grid: a 128 MB Q-table
 
 
-class _Model(BaseModel):
-    # defer_build: a model's validator is built on its first validation, not when this module is imported,
-    # so a read that trusts its file (trusted_config) never pays for it
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, defer_build=True)
+class _Section:
+    """What every configuration record offers: validation into it, a dump and a copy (the calls of the
+    pydantic model API uavq uses). Plain construction, ``GridConfig(width=3)``, runs the record's own
+    checks (``__post_init__``) but not the fields' bounds: input from outside goes through
+    :meth:`model_validate`."""
+
+    __slots__ = ()
+    # how pydantic validates every record: unknown keys and NaN/±inf refused; an aliased field (its name in
+    # config.json differs from its Python name) accepted under either
+    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False, "validate_by_name": True,
+                           "validate_by_alias": True}
+
+    @classmethod
+    def model_validate(cls, data):
+        """``data`` (a dict, or a record) validated into this record; pydantic.ValidationError if it is not one."""
+        from pydantic import ValidationError
+
+        try:
+            return _validator(cls).validate_python(data)
+        except ValidationError as exc:
+            raise _as_model_errors(exc, cls.__name__) from None
+
+    def model_dump(self, mode: str = "python") -> dict:
+        """The record as a dict keyed as in config.json; ``mode="json"``: JSON types (lists for tuples)."""
+        return _validator(type(self)).dump_python(self, mode=mode, by_alias=True)
+
+    def model_copy(self, update: Optional[dict] = None):
+        """A copy with the fields in ``update`` (by Python name) replaced; the record's checks run again."""
+        return dataclasses.replace(self, **(update or {}))
 
 
-class GridConfig(_Model):
-    width: int = Field(5, ge=1, le=10_000, description="cells along x (East)")
-    height: int = Field(5, ge=1, le=10_000, description="cells along y (North)")
-    start: tuple[int, int] = Field((1, 1), description="start cell (x, y), 1-based")
-    goal: tuple[int, int] = Field((5, 5), description="goal cell (x, y), 1-based")
-    obstacles: tuple[tuple[int, int], ...] = Field((), description="cells the UAV cannot enter")
-    cell_size_m: float = Field(1.0, gt=0, le=100, description="distance between neighbouring cell centres, m")
-    altitude_m: float = Field(1.0, gt=0, le=100, description="flight altitude above the floor, m")
+_VALIDATORS: dict = {}
 
-    @model_validator(mode="after")
-    def _cells_make_sense(self) -> "GridConfig":
+
+def _validator(cls):
+    """pydantic's TypeAdapter for ``cls``, built on first use."""
+    adapter = _VALIDATORS.get(cls)
+    if adapter is None:
+        from pydantic import Field, TypeAdapter
+
+        globals()["Field"] = Field  # the field annotations are strings naming it, resolved now
+        adapter = _VALIDATORS[cls] = TypeAdapter(cls)
+    return adapter
+
+
+# pydantic words a dataclass's errors as for a call; say them as for a model, as config errors always read
+_MODEL_ERROR = {"unexpected_keyword_argument": "extra_forbidden", "missing_argument": "missing",
+                "dataclass_type": "model_type"}
+
+
+def _as_model_errors(exc: "ValidationError", title: str) -> "ValidationError":
+    from pydantic import ValidationError
+
+    errors = []
+    for e in exc.errors():
+        kind = _MODEL_ERROR.get(e["type"], e["type"])
+        ctx = e.get("ctx")
+        if kind == "model_type":
+            ctx = {"class_name": (ctx or {}).get("class_name", title)}
+        errors.append({"type": kind, "loc": e["loc"], "input": e.get("input"), **({"ctx": ctx} if ctx else {})})
+    return ValidationError.from_exception_data(title, errors)
+
+
+@dataclass(frozen=True)
+class GridConfig(_Section):
+    width: Annotated[int, Field(ge=1, le=10_000, description="cells along x (East)")] = 5
+    height: Annotated[int, Field(ge=1, le=10_000, description="cells along y (North)")] = 5
+    start: Annotated[tuple[int, int], Field(description="start cell (x, y), 1-based")] = (1, 1)
+    goal: Annotated[tuple[int, int], Field(description="goal cell (x, y), 1-based")] = (5, 5)
+    obstacles: Annotated[tuple[tuple[int, int], ...], Field(description="cells the UAV cannot enter")] = ()
+    cell_size_m: Annotated[float, Field(gt=0, le=100, description=(
+        "distance between neighbouring cell centres, m"))] = 1.0
+    altitude_m: Annotated[float, Field(gt=0, le=100, description="flight altitude above the floor, m")] = 1.0
+
+    def __post_init__(self) -> None:
         if self.width * self.height > MAX_CELLS:
             raise ValueError(f"a {self.width}x{self.height} grid has {self.width * self.height:,} cells; uavq keeps "
                              f"its Q-table in memory and allows at most {MAX_CELLS:,}")
@@ -65,7 +129,6 @@ class GridConfig(_Model):
         # a BFS over a big grid costs seconds, too much for every load: init and train check those
         if self.width * self.height <= 10_000:
             g.check_reachable()
-        return self
 
     def to_grid(self) -> Grid:
         return Grid(self.width, self.height, tuple(self.start), tuple(self.goal),
@@ -77,178 +140,191 @@ class GridConfig(_Model):
 MAX_ABS_REWARD = 1e9
 
 
-class RewardConfig(_Model):
-    goal: float = Field(100.0, ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD,
-                        description="reward for the step that reaches the goal, within ±1e9")
-    step: float = Field(-1.0, ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD,
-                        description="reward for every other step, within ±1e9")
+@dataclass(frozen=True)
+class RewardConfig(_Section):
+    goal: Annotated[float, Field(ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD, description=(
+        "reward for the step that reaches the goal, within ±1e9"))] = 100.0
+    step: Annotated[float, Field(ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD, description=(
+        "reward for every other step, within ±1e9"))] = -1.0
 
 
-class LearningConfig(_Model):
-    alpha: float = Field(0.1, gt=0, le=1, description="learning rate α in (0, 1]")
-    gamma: float = Field(0.9, ge=0, le=1, description="discount factor γ in [0, 1]")
-    epsilon: float = Field(DEFAULT_EPSILON, ge=0, le=1, description="exploration probability ε in [0, 1]")
-    epsilon_decay: float = Field(1.0, gt=0, le=1, description="ε of episode e is ε·decay^(e−1), in (0, 1]; 1 keeps "
-                                                             "it constant, as the paper does")
-    epsilon_min: float = Field(0.0, ge=0, le=1, description="a decaying ε never falls below this, in [0, ε]")
-    seed: int = Field(0, ge=0, description="seed of the session's random generator")
+@dataclass(frozen=True)
+class LearningConfig(_Section):
+    alpha: Annotated[float, Field(gt=0, le=1, description="learning rate α in (0, 1]")] = 0.1
+    gamma: Annotated[float, Field(ge=0, le=1, description="discount factor γ in [0, 1]")] = 0.9
+    epsilon: Annotated[float, Field(ge=0, le=1, description="exploration probability ε in [0, 1]")] = DEFAULT_EPSILON
+    epsilon_decay: Annotated[float, Field(gt=0, le=1, description=(
+        "ε of episode e is ε·decay^(e−1), in (0, 1]; 1 keeps it constant, as the paper does"))] = 1.0
+    epsilon_min: Annotated[float, Field(ge=0, le=1, description=(
+        "a decaying ε never falls below this, in [0, ε]"))] = 0.0
+    seed: Annotated[int, Field(ge=0, description="seed of the session's random generator")] = 0
 
-    @model_validator(mode="after")
-    def _epsilon_floor(self) -> "LearningConfig":
+    def __post_init__(self) -> None:
         if self.epsilon_min > self.epsilon:
             raise ValueError(f"the ε floor {self.epsilon_min:g} is above ε {self.epsilon:g}")
-        return self
 
 
-class ControllerConfig(_Model):
-    kp: float = Field(PAPER_KP, ge=0, description="proportional gain, (m/s)/m")
-    ki: float = Field(PAPER_KI, ge=0, description="integral gain, (m/s)/(m·s)")
-    kd: float = Field(PAPER_KD, ge=0, description="derivative gain, (m/s)/(m/s)")
-    radius_m: float = Field(PAPER_RADIUS_M, gt=0, description="arrival radius d around the cell centre, m")
-    dwell_s: float = Field(0.2, ge=0, le=60, description="time to stay inside the radius before arriving, s")
-    max_speed_mps: float = Field(1.0, gt=0, le=20, description="horizontal speed command clamp, m/s")
-    integral_limit_ms: float = Field(1.0, gt=0, description="anti-wind-up bound on |∫e dt|, m·s")
-    rate_hz: float = Field(20.0, ge=1, le=200, description="control loop rate, Hz")
-    move_timeout_s: float = Field(30.0, gt=0, le=3600, description="a move not arrived by then fails, s")
+@dataclass(frozen=True)
+class ControllerConfig(_Section):
+    kp: Annotated[float, Field(ge=0, description="proportional gain, (m/s)/m")] = PAPER_KP
+    ki: Annotated[float, Field(ge=0, description="integral gain, (m/s)/(m·s)")] = PAPER_KI
+    kd: Annotated[float, Field(ge=0, description="derivative gain, (m/s)/(m/s)")] = PAPER_KD
+    radius_m: Annotated[float, Field(gt=0, description="arrival radius d around the cell centre, m")] = PAPER_RADIUS_M
+    dwell_s: Annotated[float, Field(ge=0, le=60, description=(
+        "time to stay inside the radius before arriving, s"))] = 0.2
+    max_speed_mps: Annotated[float, Field(gt=0, le=20, description="horizontal speed command clamp, m/s")] = 1.0
+    integral_limit_ms: Annotated[float, Field(gt=0, description="anti-wind-up bound on |∫e dt|, m·s")] = 1.0
+    rate_hz: Annotated[float, Field(ge=1, le=200, description="control loop rate, Hz")] = 20.0
+    move_timeout_s: Annotated[float, Field(gt=0, le=3600, description="a move not arrived by then fails, s")] = 30.0
 
 
-class SimConfig(_Model):
-    tau_s: float = Field(DEFAULT_TAU_S, gt=0, le=60,
-                         description="first-order lag of velocity behind the command, s")
+@dataclass(frozen=True)
+class SimConfig(_Section):
+    tau_s: Annotated[float, Field(gt=0, le=60, description=(
+        "first-order lag of velocity behind the command, s"))] = DEFAULT_TAU_S
     # bounded: 1e308 is finite, but the simulated position overflows to inf on the first tick
-    wind_x_mps: float = Field(0.0, ge=-100, le=100, description="steady wind along x, m/s, within ±100")
-    wind_y_mps: float = Field(0.0, ge=-100, le=100, description="steady wind along y, m/s, within ±100")
-    gust_std_mps: float = Field(0.0, ge=0, le=100, description="std of random gusts added to the velocity, m/s")
-    noise_std_m: float = Field(0.0, ge=0, le=100, description="std of position measurement noise, m")
-    yaw_deg: float = Field(0.0, description="heading of the simulated body's forward axis from grid x, deg")
+    wind_x_mps: Annotated[float, Field(ge=-100, le=100, description="steady wind along x, m/s, within ±100")] = 0.0
+    wind_y_mps: Annotated[float, Field(ge=-100, le=100, description="steady wind along y, m/s, within ±100")] = 0.0
+    gust_std_mps: Annotated[float, Field(ge=0, le=100, description=(
+        "std of random gusts added to the velocity, m/s"))] = 0.0
+    noise_std_m: Annotated[float, Field(ge=0, le=100, description="std of position measurement noise, m")] = 0.0
+    yaw_deg: Annotated[float, Field(description=(
+        "heading of the simulated body's forward axis from grid x, deg"))] = 0.0
 
 
-class MavlinkConfig(_Model):
-    connect: Optional[str] = Field(None, description="MAVLink URL, e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760")
-    origin_n_m: float = Field(0.0, ge=-1e6, le=1e6, description="local NED north of cell (1,1)'s centre, m")
-    origin_e_m: float = Field(0.0, ge=-1e6, le=1e6, description="local NED east of cell (1,1)'s centre, m")
-    heading_deg: float = Field(90.0, ge=-360, le=360,
-                               description="heading of the grid's x axis, degrees clockwise from north "
-                                           "(90: grid x is east and the grid's North action flies north)")
-    fence_margin_m: float = Field(0.5, ge=0, le=100,
-                                  description="geofence: how far outside the grid's box (and above the flight "
-                                              "altitude) the vehicle may go before it is landed, m")
-    fence_lookahead_s: float = Field(1.0, gt=0, le=10,
-                                     description="velocity setpoints are clipped so this much of them stays "
-                                                 "inside the fence, s")
-    battery_min_pct: float = Field(25.0, ge=0, le=100,
-                                   description="land and pause the episode below this battery charge, %")
-    battery_min_v: Optional[float] = Field(None, ge=0, le=100,
-                                           description="land and pause below this battery voltage, V (off if unset)")
-    heartbeat_timeout_s: float = Field(10.0, gt=0, le=600,
-                                       description="wall time to wait for the autopilot's first HEARTBEAT, s")
-    link_timeout_s: float = Field(3.0, gt=0, le=60,
-                                  description="no telemetry for this long (wall time) is a lost link, s")
-    command_timeout_s: float = Field(5.0, gt=0, le=60,
-                                     description="wall time to wait for a COMMAND_ACK or a confirmed mode change, s")
-    position_timeout_s: float = Field(120.0, gt=0, le=3600,
-                                      description="wall time to wait for a local position estimate "
-                                                  "(the EKF origin can take ~40 s), s")
-    prearm_timeout_s: float = Field(60.0, gt=0, le=3600,
-                                    description="wall time to wait for the pre-arm checks to pass, s")
-    takeoff_timeout_s: float = Field(30.0, gt=0, le=600,
-                                     description="vehicle time allowed to reach the flight altitude, s")
-    land_timeout_s: float = Field(60.0, gt=0, le=600,
-                                  description="vehicle time allowed to land and disarm, s")
-    altitude_tolerance_m: float = Field(0.2, gt=0, le=10,
-                                        description="the vehicle is at the flight altitude within this, m")
-    altitude_kp: float = Field(1.0, gt=0, le=10,
-                               description="vertical P gain holding the flight altitude, (m/s)/m")
-    max_vertical_speed_mps: float = Field(0.5, gt=0, le=5, description="vertical speed command clamp, m/s")
-    gcs_system_id: int = Field(255, ge=1, le=255, description="MAVLink system id uavq sends as")
+@dataclass(frozen=True)
+class MavlinkConfig(_Section):
+    connect: Annotated[Optional[str], Field(description=(
+        "MAVLink URL, e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760"))] = None
+    origin_n_m: Annotated[float, Field(ge=-1e6, le=1e6, description=(
+        "local NED north of cell (1,1)'s centre, m"))] = 0.0
+    origin_e_m: Annotated[float, Field(ge=-1e6, le=1e6, description="local NED east of cell (1,1)'s centre, m")] = 0.0
+    heading_deg: Annotated[float, Field(ge=-360, le=360, description=(
+        "heading of the grid's x axis, degrees clockwise from north (90: grid x is east and the grid's North "
+        "action flies north)"))] = 90.0
+    fence_margin_m: Annotated[float, Field(ge=0, le=100, description=(
+        "geofence: how far outside the grid's box (and above the flight altitude) the vehicle may go before it is"
+        " landed, m"))] = 0.5
+    fence_lookahead_s: Annotated[float, Field(gt=0, le=10, description=(
+        "velocity setpoints are clipped so this much of them stays inside the fence, s"))] = 1.0
+    battery_min_pct: Annotated[float, Field(ge=0, le=100, description=(
+        "land and pause the episode below this battery charge, %"))] = 25.0
+    battery_min_v: Annotated[Optional[float], Field(ge=0, le=100, description=(
+        "land and pause below this battery voltage, V (off if unset)"))] = None
+    heartbeat_timeout_s: Annotated[float, Field(gt=0, le=600, description=(
+        "wall time to wait for the autopilot's first HEARTBEAT, s"))] = 10.0
+    link_timeout_s: Annotated[float, Field(gt=0, le=60, description=(
+        "no telemetry for this long (wall time) is a lost link, s"))] = 3.0
+    command_timeout_s: Annotated[float, Field(gt=0, le=60, description=(
+        "wall time to wait for a COMMAND_ACK or a confirmed mode change, s"))] = 5.0
+    position_timeout_s: Annotated[float, Field(gt=0, le=3600, description=(
+        "wall time to wait for a local position estimate (the EKF origin can take ~40 s), s"))] = 120.0
+    prearm_timeout_s: Annotated[float, Field(gt=0, le=3600, description=(
+        "wall time to wait for the pre-arm checks to pass, s"))] = 60.0
+    takeoff_timeout_s: Annotated[float, Field(gt=0, le=600, description=(
+        "vehicle time allowed to reach the flight altitude, s"))] = 30.0
+    land_timeout_s: Annotated[float, Field(gt=0, le=600, description=(
+        "vehicle time allowed to land and disarm, s"))] = 60.0
+    altitude_tolerance_m: Annotated[float, Field(gt=0, le=10, description=(
+        "the vehicle is at the flight altitude within this, m"))] = 0.2
+    altitude_kp: Annotated[float, Field(gt=0, le=10, description=(
+        "vertical P gain holding the flight altitude, (m/s)/m"))] = 1.0
+    max_vertical_speed_mps: Annotated[float, Field(gt=0, le=5, description="vertical speed command clamp, m/s")] = 0.5
+    gcs_system_id: Annotated[int, Field(ge=1, le=255, description="MAVLink system id uavq sends as")] = 255
 
 
-class PlanningConfig(_Model):
+@dataclass(frozen=True)
+class PlanningConfig(_Section):
     """Beyond the paper: planning on the model of the room learned from the flown moves (uavq_cli.planning)."""
 
-    mode: Literal["none", "dyna", "sweep"] = Field(
-        "none", description="none: the paper's Q-learning alone; dyna: Dyna-Q, N replayed Q-learning updates per "
-                            "flown step; sweep: prioritized sweeping with N full backups per flown step, or value "
-                            "iteration on the learned model when N is 0")
-    steps: int = Field(0, ge=0, le=1_000_000, description="N, planned updates per flown step (sweep: 0 = value "
-                                                          "iteration to convergence)")
+    mode: Annotated[Literal["none", "dyna", "sweep"], Field(description=(
+        "none: the paper's Q-learning alone; dyna: Dyna-Q, N replayed Q-learning updates per flown step; sweep: "
+        "prioritized sweeping with N full backups per flown step, or value iteration on the learned model when N "
+        "is 0"))] = "none"
+    steps: Annotated[int, Field(ge=0, le=1_000_000, description=(
+        "N, planned updates per flown step (sweep: 0 = value iteration to convergence)"))] = 0
 
-    @model_validator(mode="after")
-    def _steps_fit_the_mode(self) -> "PlanningConfig":
+    def __post_init__(self) -> None:
         if self.mode == "dyna" and self.steps < 1:
             raise ValueError("dyna needs at least one planned update per flown step (N ≥ 1)")
         if self.mode == "none" and self.steps:
             raise ValueError(f"{self.steps} planned updates need a planning mode (--planning dyna or sweep)")
-        return self
 
 
-class WarmStart(_Model):
+@dataclass(frozen=True)
+class WarmStart(_Section):
     """Where a warm-started session's initial values and model came from (``uavq init --from-session``)."""
 
-    session: str = Field(description="name of the session the values were copied from")
-    path: str = Field(description="its folder at the time of the copy")
-    total_steps: int = Field(ge=0, description="steps it had flown")
-    episodes: int = Field(ge=0, description="episodes it had finished")
-    transitions: int = Field(ge=0, description="tried (cell, action) pairs copied as the model")
-    backend: str = Field(description="the backend it was trained on")
-    planning: str = Field(description="its planning mode")
-    q_sha256: str = Field(description="SHA-256 of the copied Q-table's .npy bytes")
+    session: Annotated[str, Field(description="name of the session the values were copied from")]
+    path: Annotated[str, Field(description="its folder at the time of the copy")]
+    total_steps: Annotated[int, Field(ge=0, description="steps it had flown")]
+    episodes: Annotated[int, Field(ge=0, description="episodes it had finished")]
+    transitions: Annotated[int, Field(ge=0, description="tried (cell, action) pairs copied as the model")]
+    backend: Annotated[str, Field(description="the backend it was trained on")]
+    planning: Annotated[str, Field(description="its planning mode")]
+    q_sha256: Annotated[str, Field(description="SHA-256 of the copied Q-table's .npy bytes")]
 
 
-class SessionConfig(_Model):
-    # sections default through factories: a default instance made here, at class creation, would build
-    # every section's validator on import
+@dataclass(frozen=True)
+class SessionConfig(_Section):
     schema_version: Literal[1] = SCHEMA_VERSION
-    grid: GridConfig = Field(default_factory=GridConfig)
-    rewards: RewardConfig = Field(default_factory=RewardConfig)
-    learning: LearningConfig = Field(default_factory=LearningConfig)
-    controller: ControllerConfig = Field(default_factory=ControllerConfig)
-    sim: SimConfig = Field(default_factory=SimConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
     backend: Literal["sim", "mavlink"] = "sim"
-    mavlink: MavlinkConfig = Field(default_factory=MavlinkConfig)
-    planning: PlanningConfig = Field(default_factory=PlanningConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
     warm_start: Optional[WarmStart] = None
 
 
-def trusted_config(data: dict) -> SessionConfig:
-    """``data`` (a config.json object this model validated when it was written, as its recorded SHA-256
-    shows) as a SessionConfig without validating it again: each section constructed as the validator would
-    have left it (lists as tuples, whole numbers in float fields as floats), and the defaults filled in for
-    fields and sections it lacks (sessions written before they existed)."""
-    return _construct(SessionConfig, data)
+_SECTIONS = {"grid": GridConfig, "rewards": RewardConfig, "learning": LearningConfig,
+             "controller": ControllerConfig, "sim": SimConfig, "mavlink": MavlinkConfig, "planning": PlanningConfig}
 
 
-def _construct(cls: type[_Model], data: dict) -> _Model:
-    values = {}
-    for name, field in cls.model_fields.items():
-        key = field.alias if field.alias is not None and field.alias in data else name
-        model = _model_in(field.annotation)
-        if model is not None and (data.get(key) is not None or field.default is not None):
-            values[name] = _construct(model, data.get(key) or {})  # never the default factory: it validates
-        elif key in data:
-            values[name] = _as_validated(field.annotation, data[key])
-    return cls.model_construct(**values)
+def trusted_config(data: dict) -> Optional[SessionConfig]:
+    """``data``, a config.json object these records validated when it was written (its recorded SHA-256
+    says so), as a SessionConfig without validating it again: lists become tuples as validation makes them,
+    and fields or sections the file lacks (it predates them) take their defaults. None if ``data`` is not
+    shaped like one (a key this uavq does not know, a required field missing): validate it instead."""
+    try:
+        values = {k: v for k, v in data.items() if k not in _SECTIONS and k != "warm_start"}
+        values.update({name: _construct(cls, data.get(name) or {}) for name, cls in _SECTIONS.items()})
+        ws = data.get("warm_start")
+        values["warm_start"] = None if ws is None else _construct(WarmStart, ws)
+        return _construct(SessionConfig, values)
+    except (KeyError, TypeError, AttributeError):
+        return None
 
 
-def _model_in(annotation) -> Optional[type[_Model]]:
-    """The model class of a ``Model`` or ``Optional[Model]`` field, else None."""
-    for t in (annotation, *typing.get_args(annotation)):
-        if isinstance(t, type) and issubclass(t, _Model):
-            return t
-    return None
+def _construct(cls, data: dict):
+    """A ``cls`` record from ``data`` (keyed as in config.json) with no validation and no ``__post_init__``."""
+    record = object.__new__(cls)
+    known = set()
+    for f in dataclasses.fields(cls):
+        alias = re.search(r'alias="(\w+)"', f.type)  # the Field in the field's annotation names it
+        key = alias.group(1) if alias and alias.group(1) in data else f.name
+        known.add(key)
+        if key in data:
+            value = data[key]
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            raise KeyError(f.name)
+        object.__setattr__(record, f.name, _tuples(value))
+    if set(data) - known:
+        raise KeyError(sorted(set(data) - known)[0])
+    return record
 
 
-def _as_validated(annotation, value):
-    """A JSON value as validation gives it for ``annotation``: tuples for lists, floats for float fields."""
-    if isinstance(value, list):
-        return tuple(_as_validated(None, v) for v in value)
-    if (isinstance(value, int) and not isinstance(value, bool)
-            and (annotation is float or float in typing.get_args(annotation))):
-        return float(value)
-    return value
+def _tuples(value):
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
-def first_error(exc: ValidationError) -> str:
+def first_error(exc: "ValidationError") -> str:
     """One readable line from a pydantic ValidationError."""
     err = exc.errors()[0]
     loc = ".".join(str(p) for p in err.get("loc", ()) if p not in ("__root__",))
@@ -259,6 +335,8 @@ def first_error(exc: ValidationError) -> str:
 
 def build_config(data: dict) -> SessionConfig:
     """Validate a nested dict into a SessionConfig, raising InvalidConfig with one line on failure."""
+    from pydantic import ValidationError
+
     try:
         return SessionConfig.model_validate(data)
     except ValidationError as exc:
@@ -295,6 +373,8 @@ def with_heartbeat_timeout(cfg: "SessionConfig", timeout_s: Optional[float]) -> 
     """``cfg`` with ``mavlink.heartbeat_timeout_s`` replaced for one run (None: unchanged); bounds as the model's."""
     if timeout_s is None:
         return cfg
+    from pydantic import ValidationError
+
     try:
         m = MavlinkConfig.model_validate({**cfg.mavlink.model_dump(), "heartbeat_timeout_s": timeout_s})
     except ValidationError as exc:

@@ -8,7 +8,7 @@ lists, dicts or dataclasses of plain values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Optional, Sequence
@@ -57,8 +57,8 @@ def status_data(s) -> dict:
         "shortest_path_steps": None if big else s.grid.shortest_path_steps(),
         "warnings": list(s.warnings),
         "planning": {"mode": cfg.planning.mode, "steps": cfg.planning.steps},
-        # the record's fields by name (dict() of a model): model_dump would build its serializer on this read
-        "warm_start": None if cfg.warm_start is None else dict(cfg.warm_start),
+        # asdict, not model_dump: a read that trusts its config imports no validation machinery
+        "warm_start": None if cfg.warm_start is None else asdict(cfg.warm_start),
     }
     if cfg.backend == "mavlink" or cfg.mavlink.connect:
         from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
