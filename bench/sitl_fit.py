@@ -91,7 +91,7 @@ def fly_mavlink(url: str) -> tuple[list[dict], dict]:
 def fly_kinematic(tau_s: float) -> list[dict]:
     cfg = build_config({"grid": CFG["grid"], "sim": {"tau_s": tau_s}})
     ctl = cfg.controller
-    pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_ms)
+    pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
     sim = KinematicSim(tau_s)
     stats = []
     for cell in MOVES:

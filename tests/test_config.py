@@ -28,3 +28,50 @@ def test_heartbeat_timeout_override_is_bounded_like_the_model():
     assert cfg.mavlink.heartbeat_timeout_s == 10.0
     with pytest.raises(InvalidConfig, match="--heartbeat-timeout"):
         with_heartbeat_timeout(cfg, 0)
+
+
+def test_the_integral_limit_is_named_in_m_s_but_config_json_keeps_its_key():
+    """integral_limit_m_s (m·s; "_ms" means milliseconds elsewhere) is stored as integral_limit_ms, so
+    existing sessions' config.json, and the SHA-256 recorded for it, are unchanged."""
+    from uavq_cli.config import trusted_config
+
+    cfg = SessionConfig()
+    stored = cfg.model_dump(mode="json")["controller"]
+    assert stored["integral_limit_ms"] == 1.0 and "integral_limit_m_s" not in stored
+    for key in ("integral_limit_ms", "integral_limit_m_s"):
+        assert SessionConfig.model_validate({"controller": {key: 2.5}}).controller.integral_limit_m_s == 2.5
+    assert trusted_config({"controller": {"integral_limit_ms": 2.5}}).controller.integral_limit_m_s == 2.5
+
+
+def test_a_trusted_config_is_the_validated_one_with_older_files_defaults():
+    """What a read-only open builds without validating equals what validation builds, sections and fields
+    a file from before them lacks included."""
+    from uavq_cli.config import trusted_config
+
+    data = SessionConfig.model_validate({"grid": {"obstacles": [[2, 2]]}, "learning": {"seed": 3}})\
+        .model_dump(mode="json")
+    assert trusted_config(data) == SessionConfig.model_validate(data)
+    del data["planning"], data["learning"]["epsilon_decay"]
+    assert trusted_config(data) == SessionConfig.model_validate(data)
+    assert trusted_config(data).planning.mode == "none" and trusted_config(data).grid.obstacles == ((2, 2),)
+    assert trusted_config({**data, "unknown": 1}) is None  # not a file this uavq wrote: validate it instead
+
+
+def test_a_read_only_open_of_an_unchanged_session_imports_no_validation_machinery(tmp_path):
+    """The start-up design of uavq status: pydantic's models cost more than the rest of the command, so a
+    config.json that matches its recorded SHA-256 is read without them; an edited one is validated."""
+    import json
+    import subprocess
+    import sys
+
+    from uavq_cli.session import create_session
+
+    create_session(tmp_path, "s", SessionConfig.model_validate({"planning": {"mode": "dyna", "steps": 3}}))
+    code = ("import sys\nfrom uavq_cli.session import open_session\n"
+            f"s = open_session({str(tmp_path)!r}, 's')\n"
+            "print(s.config.planning.mode, 'pydantic.main' in sys.modules)")
+    run = lambda: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert run().split() == ["dyna", "False"]
+    path = tmp_path / "s" / "config.json"
+    path.write_text(json.dumps(json.loads(path.read_text()), indent=1))  # the same config, other bytes
+    assert run().split() == ["dyna", "True"]

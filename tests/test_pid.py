@@ -41,14 +41,14 @@ def test_speed_clamp_keeps_direction():
 
 
 def test_integral_by_hand():
-    pid = PID(0.0, 2.0, 0.0, max_speed_mps=100.0, integral_limit_ms=10.0)
+    pid = PID(0.0, 2.0, 0.0, max_speed_mps=100.0, integral_limit_m_s=10.0)
     assert pid.update(1.0, 0.0, 0.5) == pytest.approx((2.0 * 0.5, 0.0))
     assert pid.update(1.0, -2.0, 0.5) == pytest.approx((2.0 * 1.0, 2.0 * -1.0))
     assert (pid._ix, pid._iy) == pytest.approx((1.0, -1.0))
 
 
 def test_integral_clamped_at_limit():
-    pid = PID(0.0, 1.0, 0.0, max_speed_mps=100.0, integral_limit_ms=0.5)
+    pid = PID(0.0, 1.0, 0.0, max_speed_mps=100.0, integral_limit_m_s=0.5)
     for _ in range(100):
         ux, uy = pid.update(3.0, 4.0, 0.1)
     assert math.hypot(pid._ix, pid._iy) == pytest.approx(0.5, abs=1e-12)
@@ -57,7 +57,7 @@ def test_integral_clamped_at_limit():
 
 
 def test_integral_does_not_grow_while_saturated():
-    pid = PID(1.0, 1.0, 0.0, max_speed_mps=1.0, integral_limit_ms=100.0)
+    pid = PID(1.0, 1.0, 0.0, max_speed_mps=1.0, integral_limit_m_s=100.0)
     for _ in range(200):
         ux, uy = pid.update(5.0, 0.0, 0.05)                   # kp*e alone is 5 m/s: saturated
         assert math.hypot(ux, uy) == pytest.approx(1.0)

@@ -14,7 +14,7 @@ from uavq_cli.sim import record_every, KinematicSim, SimBackend, fly_sim_move, f
 
 
 def _pid(ctl: ControllerConfig) -> PID:
-    return PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_ms)
+    return PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
 
 
 def _fly_both(ctl, tau, start, vel, target, wind, yaw):
@@ -37,7 +37,7 @@ def test_fast_path_is_bit_identical_to_general_path():
         ctl = ControllerConfig(kp=r.uniform(0.2, 3.0), ki=r.choice([0.0, r.uniform(0.0, 1.5)]),
                                kd=r.uniform(0.0, 2.0), radius_m=r.uniform(0.05, 0.5),
                                dwell_s=r.choice([0.0, r.uniform(0.0, 1.0)]), max_speed_mps=r.uniform(0.3, 3.0),
-                               integral_limit_ms=r.uniform(0.1, 2.0), rate_hz=r.choice([10.0, 20.0, 50.0, 33.3]),
+                               integral_limit_m_s=r.uniform(0.1, 2.0), rate_hz=r.choice([10.0, 20.0, 50.0, 33.3]),
                                move_timeout_s=r.uniform(2.0, 20.0))
         tau = r.uniform(0.05, 3.0)
         start = (r.uniform(-1, 3), r.uniform(-1, 3))

@@ -173,7 +173,9 @@ class ControllerConfig(_Section):
     dwell_s: Annotated[float, Field(ge=0, le=60, description=(
         "time to stay inside the radius before arriving, s"))] = 0.2
     max_speed_mps: Annotated[float, Field(gt=0, le=20, description="horizontal speed command clamp, m/s")] = 1.0
-    integral_limit_ms: Annotated[float, Field(gt=0, description="anti-wind-up bound on |∫e dt|, m·s")] = 1.0
+    # m·s (the integral of a metre error over seconds), not milliseconds; config.json keeps its first name
+    integral_limit_m_s: Annotated[float, Field(gt=0, alias="integral_limit_ms",
+                                               description="anti-wind-up bound on |∫e dt|, m·s")] = 1.0
     rate_hz: Annotated[float, Field(ge=1, le=200, description="control loop rate, Hz")] = 20.0
     move_timeout_s: Annotated[float, Field(gt=0, le=3600, description="a move not arrived by then fails, s")] = 30.0
 
@@ -303,7 +305,7 @@ def _construct(cls, data: dict):
     record = object.__new__(cls)
     known = set()
     for f in dataclasses.fields(cls):
-        alias = re.search(r'alias="(\w+)"', f.type)  # the Field in the field's annotation names it
+        alias = re.search(r"alias=['\"](\w+)", f.type)  # the Field in the field's annotation names it
         key = alias.group(1) if alias and alias.group(1) in data else f.name
         known.add(key)
         if key in data:

@@ -204,7 +204,7 @@ class MavlinkBackend:
         self.ctl = cfg.controller
         self.room: Room = room_from_config(cfg)
         self.grid = cfg.grid.to_grid()
-        self.pid = PID(self.ctl.kp, self.ctl.ki, self.ctl.kd, self.ctl.max_speed_mps, self.ctl.integral_limit_ms)
+        self.pid = PID(self.ctl.kp, self.ctl.ki, self.ctl.kd, self.ctl.max_speed_mps, self.ctl.integral_limit_m_s)
         self.position_rate_hz = max(self.ctl.rate_hz, MIN_SETPOINT_RATE_HZ)
         self.conn = None
         self.tel = Telemetry()

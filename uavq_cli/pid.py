@@ -13,18 +13,18 @@ import math
 class PID:
     """A 2-D PID on position error with an output speed clamp and integral anti-wind-up.
 
-    Anti-wind-up is two guards: the integral's magnitude never exceeds ``integral_limit_ms`` (m·s), and
+    Anti-wind-up is two guards: the integral's magnitude never exceeds ``integral_limit_m_s`` (m·s), and
     it does not grow while the output is saturated. The derivative starts at zero on the first tick after
     ``reset`` (no derivative kick when the target jumps to the next cell).
     """
 
-    __slots__ = ("kp", "ki", "kd", "max_speed_mps", "integral_limit_ms", "_ix", "_iy", "_px", "_py", "_primed")
+    __slots__ = ("kp", "ki", "kd", "max_speed_mps", "integral_limit_m_s", "_ix", "_iy", "_px", "_py", "_primed")
 
     def __init__(self, kp: float, ki: float, kd: float, max_speed_mps: float = 1.0,
-                 integral_limit_ms: float = 1.0):
+                 integral_limit_m_s: float = 1.0):
         self.kp, self.ki, self.kd = float(kp), float(ki), float(kd)
         self.max_speed_mps = float(max_speed_mps)
-        self.integral_limit_ms = float(integral_limit_ms)
+        self.integral_limit_m_s = float(integral_limit_m_s)
         self.reset()
 
     def reset(self) -> None:
@@ -45,8 +45,8 @@ class PID:
             ix += ex_m * dt_s
             iy += ey_m * dt_s
             mag = math.hypot(ix, iy)
-            if mag > self.integral_limit_ms:
-                ix, iy = ix * self.integral_limit_ms / mag, iy * self.integral_limit_ms / mag
+            if mag > self.integral_limit_m_s:
+                ix, iy = ix * self.integral_limit_m_s / mag, iy * self.integral_limit_m_s / mag
         ux = self.kp * ex_m + self.ki * ix + self.kd * dx
         uy = self.kp * ey_m + self.ki * iy + self.kd * dy
         sq = ux * ux + uy * uy

@@ -106,7 +106,7 @@ def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float]
     path (tests/test_sim.py checks they agree exactly); it exists because a simulated move must cost
     far less than the fsync that commits it. Leaves ``pid`` in the state the general path would."""
     dt = 1.0 / ctl.rate_hz
-    kp, ki, kd, vmax, ilim = pid.kp, pid.ki, pid.kd, pid.max_speed_mps, pid.integral_limit_ms
+    kp, ki, kd, vmax, ilim = pid.kp, pid.ki, pid.kd, pid.max_speed_mps, pid.integral_limit_m_s
     tx, ty = target_m
     r2, dwell, timeout = ctl.radius_m * ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s
     tau = sim.tau_s
@@ -202,7 +202,7 @@ class SimBackend:
         can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned."""
         self.sim_cfg, self.ctl_cfg, self.cell_size_m, self.seed = sim_cfg, ctl_cfg, cell_size_m, seed
         self.speed = speed
-        self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_ms)
+        self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_m_s)
         self.vehicle: KinematicSim | None = None
         self.live_position_m: tuple[float, float] | None = None
         self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0

@@ -71,7 +71,7 @@ def step_response(ctl: ControllerConfig, sim: SimConfig = SimConfig(), cell_size
     start = cell_center_m((1, 1), cell_size_m)
     target = cell_center_m((2, 1), cell_size_m)
     body = KinematicSim(sim.tau_s, start[0], start[1], wind_mps=(sim.wind_x_mps, sim.wind_y_mps))
-    pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_ms)
+    pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
     noisy = sim.gust_std_mps > 0 or sim.noise_std_m > 0
     rng = np.random.default_rng(seed) if noisy else None
     move = fly_sim_move(body, pid, target, ctl, math.radians(sim.yaw_deg), rng, sim.gust_std_mps,
