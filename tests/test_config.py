@@ -75,3 +75,24 @@ def test_a_read_only_open_of_an_unchanged_session_imports_no_validation_machiner
     path = tmp_path / "s" / "config.json"
     path.write_text(json.dumps(json.loads(path.read_text()), indent=1))  # the same config, other bytes
     assert run().split() == ["dyna", "True"]
+
+
+def test_a_file_shaped_unlike_any_uavq_writes_is_validated_even_when_its_hash_matches(tmp_path):
+    """trusted_config declines a key it does not know; the open then validates and says what is wrong."""
+    import json
+
+    import pytest
+
+    from uavq_cli.errors import SessionCorrupt
+    from uavq_cli.session import create_session, open_session, state_digest
+    from uavq_cli.storage import sha256_hex
+
+    create_session(tmp_path, "s", SessionConfig())
+    path, state_path = tmp_path / "s" / "config.json", tmp_path / "s" / "state.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "colour": "red"}))
+    state = json.loads(state_path.read_text())
+    state["config_sha256"] = sha256_hex(path.read_bytes())
+    state["state_sha256"] = state_digest(state)
+    state_path.write_text(json.dumps(state))
+    with pytest.raises(SessionCorrupt, match="colour: Extra inputs are not permitted"):
+        open_session(tmp_path, "s")

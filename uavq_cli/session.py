@@ -405,10 +405,9 @@ class Session:
                 self.lock = SessionLock(directory, name)
             raw, data = read_config_file(directory)
             snap = self._read_snapshot_file()
-            if not writable and snap.get("config_sha256") == sha256_hex(raw):
-                self.config = trusted_config(data)  # the file validated when written, unchanged since
-            else:
-                self.config = validate_config(directory, data)  # edited since, or about to train
+            trusted = not writable and snap.get("config_sha256") == sha256_hex(raw)  # validated when written
+            # (trusted_config is None for a file shaped unlike any this uavq writes: validation says why)
+            self.config = (trusted and trusted_config(data)) or validate_config(directory, data)
             self.grid = self.config.grid.to_grid()
             self.planner = planner_of(self.config)
             self._load(snap)

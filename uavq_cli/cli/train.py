@@ -334,14 +334,14 @@ def train_episode(
                           f"{plural(len(s.episodes), 'episode')} done")
         else:
             conv = s.greedy_optimal_now()
-            console.print(f"{plural(result.steps, 'step')} flown; {plural(len(s.episodes), 'episode')} done; greedy policy "
-                          f"{'optimal' if conv else 'not optimal yet'}")
+            console.print(f"{plural(result.steps, 'step')} flown; {plural(len(s.episodes), 'episode')} done; "
+                          f"greedy policy {'optimal' if conv else 'not optimal yet'}")
             if until_converged:
                 from ..summary import optimal_streak
 
                 run = optimal_streak(s.episodes)
-                say(f"note: not converged within {plural(episodes, 'episode')}: the greedy policy was optimal after the "
-                    f"last {run} in a row, --until-converged needs {patience}; run it again to continue")
+                say(f"note: not converged within {plural(episodes, 'episode')}: the greedy policy was optimal after "
+                    f"the last {run} in a row, --until-converged needs {patience}; run it again to continue")
     finally:
         s.close()
 
