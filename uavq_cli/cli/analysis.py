@@ -47,6 +47,7 @@ def _progress(show: bool):
         err_console.file.flush()
     return on_seed
 
+
 MAX_SEED_CELLS = 4_000_000  # seeds × cells reproduce holds at once (×4 actions × 8 bytes = 128 MB)
 
 

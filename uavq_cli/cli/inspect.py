@@ -21,6 +21,7 @@ from ..summary import history_table, q_table_data, status_data
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
 from .text import epsilon_text, planning_text, sparkline, warm_start_text
 
+
 @handle_errors
 def status(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
            sessions_dir: Optional[Path] = SessionsDirOption) -> None:
