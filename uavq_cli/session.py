@@ -385,7 +385,10 @@ class PlannedStep:
 
 
 class Session:
-    """A session's state in memory. Open with :func:`open_session` (read-only) or :func:`open_for_training`."""
+    """A session's state in memory. Open with :func:`open_session` (read-only) or :func:`open_for_training`.
+
+    ``config`` is its SessionConfig: validated, or, for a read-only open of a config.json unchanged since
+    it was validated (its SHA-256 is state.json's ``config_sha256``), built without validating again."""
 
     def __init__(self, directory: Path, name: str, writable: bool):
         self.path = directory

@@ -3,8 +3,8 @@
 Each group lives in its own module and adds its commands with ``register(app)``: making and flying a
 session (:mod:`.train`), reading one (:mod:`.inspect`), managing sessions (:mod:`.manage`), checking and
 rebuilding them (:mod:`.integrity`), the drone's preflight (:mod:`.drone`) and the analysis commands
-(:mod:`.analysis`). Commands import the core lazily, inside their bodies, so that registering all of them
-costs ``uavq status`` nothing.
+(:mod:`.analysis`). Commands import the heavy parts of the core (sessions, training, plotting, pymavlink)
+inside their bodies, so that registering all of them costs ``uavq status`` nothing.
 """
 
 from __future__ import annotations
