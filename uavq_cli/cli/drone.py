@@ -61,13 +61,8 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
     without flying. Exits 1 when something would stop a flight."""
     from ..session import open_session
 
-    s = open_session(sessions_root(sessions_dir), name)
-    try:
+    with open_session(sessions_root(sessions_dir), name) as s:
         cfg = s.config
-    finally:
-        close = getattr(s, "close", None)
-        if close:
-            close()
     url = connect or cfg.mavlink.connect
     if not url:
         raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
