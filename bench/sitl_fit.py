@@ -28,7 +28,7 @@ from mavlink_helpers import SimVehicle  # noqa: E402
 from sitl import Autopilot  # noqa: E402
 from uavq_cli.config import build_config  # noqa: E402
 from uavq_cli.flight import Move  # noqa: E402
-from uavq_cli.mavlink import MavlinkBackend  # noqa: E402
+from uavq_cli.drone.backend import MavlinkBackend  # noqa: E402
 from uavq_cli.sim import KinematicSim, fly_sim_move  # noqa: E402
 from uavq_cli.pid import PID  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Run ``uavq_cli.mavsim`` as a real subprocess on 127.0.0.1 for the MAVLink tests.
+"""Run ``uavq_cli.drone.mavsim`` as a real subprocess on 127.0.0.1 for the MAVLink tests.
 
 The simulator binds port 0 itself and prints the port it got, so no port is guessed or raced for.
 Every vehicle started through :class:`Fleet` is terminated (then killed) in teardown.
@@ -35,7 +35,7 @@ class SimVehicle:
             # the GCS failsafe counts vehicle time: 5 s of it at 20x is 0.25 s of wall time, less than a busy
             # 2-core machine may keep uavq's heartbeat thread waiting; keep it at 2 s of wall time or more
             flags += ["--gcs-timeout-s", f"{max(5.0, 2.0 * speedup):g}"]
-        argv = [sys.executable, "-m", "uavq_cli.mavsim", *where,
+        argv = [sys.executable, "-m", "uavq_cli.drone.mavsim", *where,
                 "--firmware", firmware, "--speedup", str(speedup), "--events", str(self.events_path), *flags]
         env = dict(os.environ)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")

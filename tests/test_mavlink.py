@@ -20,7 +20,7 @@ import pytest
 from mavlink_helpers import REPO, bounded_fleet, fly_laps_until_it_fails, room_config
 from uavq_cli.config import build_config
 from uavq_cli.errors import BackendError, MoveFailed
-from uavq_cli.mavlink import MavlinkBackend, ekf_problem, mode_name, parse_connect, px4_custom_mode
+from uavq_cli.drone.backend import MavlinkBackend, ekf_problem, mode_name, parse_connect, px4_custom_mode
 from uavq_cli.session import create_session, open_for_training, open_session
 from uavq_cli.training import TrainingInterrupted, train
 
@@ -65,13 +65,13 @@ def test_mode_names_and_urls():
 
 
 def test_sim_path_does_not_import_pymavlink():
-    code = ("import sys, uavq_cli.cli, uavq_cli.backends, uavq_cli.training, uavq_cli.room, uavq_cli.cli_drone;"
+    code = ("import sys, uavq_cli.cli, uavq_cli.backends, uavq_cli.training, uavq_cli.drone.room, uavq_cli.cli_drone;"
             "assert 'pymavlink' not in sys.modules, 'pymavlink imported'")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=30)
 
 
 def test_mavsim_help_and_sigterm(fleet):
-    out = subprocess.run([sys.executable, "-m", "uavq_cli.mavsim", "--help"], cwd=REPO, capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "uavq_cli.drone.mavsim", "--help"], cwd=REPO, capture_output=True,
                          text=True, timeout=30)
     assert out.returncode == 0 and "--drop-link-after-s" in out.stdout
     v = fleet.start()
@@ -448,7 +448,7 @@ def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):
 def test_an_autopilot_rebooted_while_uavq_waits_for_its_position_is_waited_for_again(fleet, monkeypatch):
     """A reboot on the ground (a parameter change, a USB replug) makes the autopilot forget every stream
     interval: uavq notices the streams stop, asks again, sees the clock start over, and carries on."""
-    import uavq_cli.mavlink as mavlink_mod
+    import uavq_cli.drone.backend as mavlink_mod
 
     v = fleet.start("--position-delay-s", "16", "--reboot-at-s", "15", speedup=5.0)
     # at 5x a stream gone for the default 2 s of wall time is 10 s of vehicle time: as long as the uptime
@@ -518,7 +518,7 @@ def test_ctrl_c_during_takeoff_lands(fleet):
 
 
 def test_reposition_goes_around_obstacles(fleet):
-    from uavq_cli.mavlink import free_path
+    from uavq_cli.drone.backend import free_path
 
     cfg = room_config()
     cfg["grid"].update(obstacles=[[2, 1]])
@@ -539,7 +539,7 @@ def test_reposition_goes_around_obstacles(fleet):
 
 
 def test_long_waits_show_progress(fleet, monkeypatch):
-    import uavq_cli.mavlink as mavlink_module
+    import uavq_cli.drone.backend as mavlink_module
 
     monkeypatch.setattr(mavlink_module, "PROGRESS_EVERY_S", 0.2)
     v = fleet.start("--position-delay-s", "10", speedup=10.0)

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from uavq_cli.config import SessionConfig
-from uavq_cli.room import Room, clamp_velocity_to_box, room_from_config
+from uavq_cli.drone.room import Room, clamp_velocity_to_box, room_from_config
 
 
 def room(heading_deg=90.0, on=0.0, oe=0.0, cs=1.0, w=5, h=5, alt=1.5):

@@ -1,8 +1,8 @@
-"""The velocity estimate's offset from the position's motion (uavq_cli.velocity_bias), by hand."""
+"""The velocity estimate's offset from the position's motion (uavq_cli.drone.velocity_bias), by hand."""
 
 import pytest
 
-from uavq_cli.velocity_bias import VelocityBias
+from uavq_cli.drone.velocity_bias import VelocityBias
 
 
 def test_the_first_sample_only_primes_it():

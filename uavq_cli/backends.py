@@ -29,7 +29,7 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
         raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")
     check_mavlink_url(url)
     try:
-        from .mavlink import MavlinkBackend
+        from .drone.backend import MavlinkBackend
     except ImportError as exc:  # pragma: no cover - depends on the install
         raise InvalidConfig(f"the mavlink backend is unavailable: {exc}") from None
     return MavlinkBackend(cfg, url)

@@ -305,7 +305,7 @@ def status_data(s) -> dict:
     data["warm_start"] = None if ws is None else dict(ws.model_dump())
     if s.view.backend == "mavlink" or s.view.mavlink.connect:
         data["mavlink"] = {"connect": s.view.mavlink.connect}
-        from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
+        from .drone.room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
         data["mapping"] = room_from_config(s.config).describe()
         data["mapping_text"] = mapping_summary(s.config)

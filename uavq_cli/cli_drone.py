@@ -77,7 +77,7 @@ def register(app: typer.Typer) -> None:
 
         check_mavlink_url(url)
         cfg = with_heartbeat_timeout(cfg, heartbeat_timeout)
-        from .mavlink import MavlinkBackend  # pymavlink only now
+        from .drone.backend import MavlinkBackend  # pymavlink only now
 
         backend = MavlinkBackend(cfg, url)
         try:

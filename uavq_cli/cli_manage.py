@@ -140,7 +140,7 @@ def register(app: typer.Typer) -> None:
                         "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend})
             return
         if not change.changed:
-            from .room import mapping_summary
+            from .drone.room import mapping_summary
 
             sys.stdout.write(f"session {name}: nothing changed (give an option to change it; see uavq set --help)\n"
                              f"  backend {change.config.backend}, connect {change.config.mavlink.connect or '-'}\n"

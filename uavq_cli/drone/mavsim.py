@@ -1,6 +1,6 @@
 """A MAVLink 2 vehicle simulator for testing the MAVLink backend without hardware.
 
-``python -m uavq_cli.mavsim --listen tcp:127.0.0.1:0 --firmware ardupilot --speedup 20`` starts a
+``python -m uavq_cli.drone.mavsim --listen tcp:127.0.0.1:0 --firmware ardupilot --speedup 20`` starts a
 simulated multicopter that speaks real MAVLink 2 bytes over TCP or UDP on 127.0.0.1 only. It prints
 one line, ``mavsim listening on tcp:127.0.0.1:PORT``, then runs until SIGTERM/SIGINT. Connect with
 ``tcp:127.0.0.1:PORT`` or, for ``udp:``, ``udpout:127.0.0.1:PORT`` (the simulator answers whoever
@@ -57,7 +57,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect: s
 
 from pymavlink import mavutil  # noqa: E402
 
-from .sim import KinematicSim  # noqa: E402
+from ..sim import KinematicSim  # noqa: E402
 
 mav = mavutil.mavlink
 
@@ -679,7 +679,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m uavq_cli.mavsim",
+    p = argparse.ArgumentParser(prog="python -m uavq_cli.drone.mavsim",
                                 description="A MAVLink 2 multicopter simulator on 127.0.0.1 for testing uavq's "
                                             "MAVLink backend (ArduCopter- or PX4-style). Times are vehicle "
                                             "seconds; fault times count from arming.")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .grid import Cell, cell_center_m, nearest_cell
+from ..grid import Cell, cell_center_m, nearest_cell
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ LOCAL_POSITION_NED message with the vehicle's own ``time_boot_ms`` as the clock 
 running faster than real time flies the same way), and answered with one velocity-only
 SET_POSITION_TARGET_LOCAL_NED (type mask 0x0DC7, MAV_FRAME_LOCAL_NED, all three axes: the vertical
 axis is a P term holding the flight altitude). The grid is placed in the room by
-:mod:`uavq_cli.room`.
+:mod:`uavq_cli.drone.room`.
 
 Threads: the caller's thread does all receiving and all control; while it waits (mode change, arm,
 climb) it answers each position sample with a hold setpoint (a gentle P term back to the hold point, the
@@ -37,11 +37,11 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect: s
 
 from pymavlink import mavutil  # noqa: E402
 
-from .config import SessionConfig  # noqa: E402
-from .errors import BackendError, MoveFailed  # noqa: E402
-from .flight import Move, MoveController  # noqa: E402
-from .grid import MOVES, Cell, cell_center_m, format_cell  # noqa: E402
-from .pid import PID  # noqa: E402
+from ..config import SessionConfig  # noqa: E402
+from ..errors import BackendError, MoveFailed  # noqa: E402
+from ..flight import Move, MoveController  # noqa: E402
+from ..grid import MOVES, Cell, cell_center_m, format_cell  # noqa: E402
+from ..pid import PID  # noqa: E402
 from .room import Room, clamp_velocity_to_box, room_from_config  # noqa: E402
 from .velocity_bias import VelocityBias  # noqa: E402
 
@@ -174,7 +174,7 @@ class Telemetry:
     t_boot_s: Optional[float] = None
     ned_m: Optional[tuple[float, float, float]] = None
     vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    vel_bias_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # see uavq_cli.velocity_bias
+    vel_bias_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # see uavq_cli.drone.velocity_bias
     position_wall: float = 0.0
     position_seq: int = 0
     battery_pct: Optional[float] = None
