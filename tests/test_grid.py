@@ -94,3 +94,30 @@ def test_cell_centres_and_nearest_cell():
     assert nearest_cell(0.24, -0.2, 1.0) == (1, 1)
     assert nearest_cell(0.6, 1.4, 1.0) == (2, 2)
     assert np.all(g5().distances_to_goal() >= 0)
+
+
+def test_distances_to_any_cell_share_the_goal_s_search():
+    g = g5(obstacles=[(2, 1), (2, 2), (2, 3), (2, 4)])
+    assert np.array_equal(g.distances_to(g.goal), g.distances_to_goal())
+    d = g.distances_to((1, 1))
+    assert d[0, 0] == 0 and d[0, 4] == 4 and d[2, 0] == 10  # up column 1, over the wall's top, down column 3
+    assert (g.distances_to((0, 9)) == -1).all()  # off the grid: nothing reaches it
+
+
+def test_path_goes_around_obstacles_and_each_step_is_one_closer():
+    g = Grid(3, 2, (1, 1), (3, 2), frozenset({(2, 1)}))
+    assert g.path((1, 1), (3, 1)) == [(1, 1), (1, 2), (2, 2), (3, 2), (3, 1)]
+    assert g.path((2, 2), (2, 2)) == [(2, 2)]
+    g = g5(obstacles=[(3, 2), (3, 3), (3, 4)])
+    p = g.path((1, 3), (5, 3))
+    assert p[0] == (1, 3) and p[-1] == (5, 3) and len(p) - 1 == g.distances_to((5, 3))[0, 2] == 8
+    assert all(abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1 and g.is_free(b) for a, b in zip(p, p[1:]))
+    # ties: the first of North, West, South, East that gets closer (on an open grid: North first, then East)
+    assert g5().path((1, 1), (2, 2)) == [(1, 1), (1, 2), (2, 2)]
+
+
+def test_no_path_from_or_to_a_cell_that_is_not_free_or_walled_off():
+    walled = g5(obstacles=[(4, 5), (5, 4)])
+    assert walled.path((1, 1), (5, 5)) is None
+    assert g5().path((0, 5), (3, 1)) is None  # off the grid
+    assert g5(obstacles=[(3, 1)]).path((3, 1), (1, 1)) is None and g5(obstacles=[(3, 1)]).path((1, 1), (3, 1)) is None

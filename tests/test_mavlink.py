@@ -518,13 +518,8 @@ def test_ctrl_c_during_takeoff_lands(fleet):
 
 
 def test_reposition_goes_around_obstacles(fleet):
-    from uavq_cli.drone.backend import free_path
-
     cfg = room_config()
-    cfg["grid"].update(obstacles=[[2, 1]])
-    grid = build_config(cfg).grid.to_grid()
-    assert free_path(grid, (1, 1), (3, 1)) == [(1, 1), (1, 2), (2, 2), (3, 2), (3, 1)]
-    assert free_path(grid, (0, 5), (3, 1)) == [(0, 5), (3, 1)]  # outside the grid: straight
+    cfg["grid"].update(obstacles=[[2, 1]])  # the path itself: test_grid.py
     v = fleet.start()
     b = backend(cfg, v.url)
     flown = []

@@ -59,12 +59,14 @@ class Grid:
         nxt = (cell[0] + dx, cell[1] + dy)
         return nxt if self.is_free(nxt) else cell
 
-    def distances_to_goal(self) -> np.ndarray:
-        """BFS step distance from every cell to the goal, shape (width, height), -1 where unreachable."""
+    def distances_to(self, cell: Cell) -> np.ndarray:
+        """BFS step distance from every cell to ``cell`` over free cells, shape (width, height), -1 where
+        unreachable (everywhere, if ``cell`` is not on the grid). The one breadth-first search of uavq."""
         dist = np.full((self.width, self.height), -1, dtype=np.int64)
-        gx, gy = self.goal
-        dist[gx - 1, gy - 1] = 0
-        queue = deque([self.goal])
+        if not self.contains(cell):
+            return dist
+        dist[cell[0] - 1, cell[1] - 1] = 0
+        queue = deque([cell])
         while queue:
             cx, cy = queue.popleft()
             d = dist[cx - 1, cy - 1] + 1
@@ -75,6 +77,32 @@ class Grid:
                         dist[nx - 1, ny - 1] = d
                         queue.append((nx, ny))
         return dist
+
+    def distances_to_goal(self) -> np.ndarray:
+        """BFS step distance from every cell to the goal, shape (width, height), -1 where unreachable."""
+        return self.distances_to(self.goal)
+
+    def path(self, frm: Cell, to: Cell) -> list[Cell] | None:
+        """A shortest 4-connected path of free cells from ``frm`` to ``to``, both included (``[frm]`` when
+        they are the same cell); None when either is not a free cell or obstacles part them. It walks down
+        :meth:`distances_to` ``to``; where several shortest paths exist, each step takes the first of North,
+        West, South, East that gets one step closer."""
+        if not (self.is_free(frm) and self.is_free(to)):
+            return None
+        dist = self.distances_to(to)
+        d = int(dist[frm[0] - 1, frm[1] - 1])
+        if d < 0:
+            return None
+        path = [frm]
+        while d > 0:
+            x, y = path[-1]
+            for dx, dy in MOVES.values():
+                n = (x + dx, y + dy)
+                if self.contains(n) and dist[n[0] - 1, n[1] - 1] == d - 1:
+                    path.append(n)
+                    d -= 1
+                    break
+        return path
 
     def shortest_path_steps(self, frm: Cell | None = None) -> int | None:
         """Fewest steps from ``frm`` (default: start) to the goal, None if the goal is unreachable."""

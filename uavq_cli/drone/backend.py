@@ -29,7 +29,6 @@ import math
 import os
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, NoReturn, Optional
 
@@ -40,7 +39,7 @@ from pymavlink import mavutil  # noqa: E402
 from ..config import SessionConfig  # noqa: E402
 from ..errors import BackendError, MoveFailed  # noqa: E402
 from ..flight import Move, MoveController  # noqa: E402
-from ..grid import MOVES, Cell, cell_center_m, format_cell  # noqa: E402
+from ..grid import Cell, cell_center_m, format_cell  # noqa: E402
 from ..pid import PID  # noqa: E402
 from .room import Room, clamp_velocity_to_box, room_from_config  # noqa: E402
 from .velocity_bias import VelocityBias  # noqa: E402
@@ -119,28 +118,6 @@ def parse_connect(url: str) -> tuple[str, int]:
         if head and tail.isdigit():
             return head, int(tail)
     return url, 115200
-
-
-def free_path(grid, frm: Cell, to: Cell) -> list[Cell]:
-    """The shortest 4-connected path of free cells from ``frm`` to ``to`` (both included); ``[frm, to]``
-    (a straight flight) when ``frm`` is not a free cell or no path exists."""
-    if not grid.is_free(frm) or frm == to:
-        return [frm, to]
-    prev: dict[Cell, Cell | None] = {frm: None}
-    queue = deque([frm])
-    while queue:
-        c = queue.popleft()
-        if c == to:
-            path = [c]
-            while prev[path[-1]] is not None:
-                path.append(prev[path[-1]])
-            return path[::-1]
-        for dx, dy in MOVES.values():
-            n = (c[0] + dx, c[1] + dy)
-            if n not in prev and grid.is_free(n):
-                prev[n] = c
-                queue.append(n)
-    return [frm, to]
 
 
 class CommandRefused(BackendError):
@@ -887,7 +864,8 @@ class MavlinkBackend:
         if math.hypot(tx - x, ty - y) > self.ctl.radius_m:
             self.on_info(f"repositioning to cell {format_cell(cell)} (not a learning step)")
         here = self.room.ned_to_cell(*self.tel.ned_m[:2])
-        for waypoint in free_path(self.grid, here, cell)[1:-1]:
+        # from outside the grid (or an obstacle cell), or with no free path, the flight is straight
+        for waypoint in (self.grid.path(here, cell) or [here, cell])[1:-1]:
             self._fly_to(waypoint)
         self._fly_to(cell)
 
