@@ -20,7 +20,10 @@ import pytest
 from mavlink_helpers import REPO, bounded_fleet, fly_laps_until_it_fails, room_config
 from uavq_cli.config import build_config
 from uavq_cli.errors import BackendError, MoveFailed
-from uavq_cli.drone.backend import MavlinkBackend, ekf_problem, mode_name, parse_connect, px4_custom_mode
+from uavq_cli.records import StopReason
+from uavq_cli.drone.backend import MavlinkBackend
+from uavq_cli.drone.firmware import PX4Offboard, firmware_named
+from uavq_cli.drone.link import parse_connect
 from uavq_cli.session import create_session, open_for_training, open_session
 from uavq_cli.training import TrainingInterrupted, train
 
@@ -56,9 +59,10 @@ def landed_and_disarmed(vehicle) -> dict:
 
 # ---------------------------------------------------------------- pure pieces
 def test_mode_names_and_urls():
-    assert mode_name("ArduPilot", 4) == "GUIDED" and mode_name("ArduPilot", 9) == "LAND"
-    assert mode_name("PX4", px4_custom_mode(6)) == "OFFBOARD"
-    assert mode_name("PX4", px4_custom_mode(4, 6)) == "AUTO.LAND"
+    ardupilot, px4 = firmware_named("ArduPilot"), firmware_named("PX4")
+    assert ardupilot.mode_name(4) == "GUIDED" and ardupilot.mode_name(9) == "LAND"
+    assert px4.mode_name(PX4Offboard.custom_mode(6)) == "OFFBOARD"
+    assert px4.mode_name(PX4Offboard.custom_mode(4, 6)) == "AUTO.LAND"
     assert parse_connect("tcp:127.0.0.1:5760") == ("tcp:127.0.0.1:5760", 115200)
     assert parse_connect("/dev/ttyACM0:921600") == ("/dev/ttyACM0", 921600)
     assert parse_connect("/dev/ttyUSB0,57600") == ("/dev/ttyUSB0", 57600)
@@ -342,7 +346,7 @@ def test_pilot_takeover_stops_uavq_without_commanding_anything(fleet):
     b.begin((1, 1), None)
     ei = fly_laps_until_it_fails(b)
     b.close()
-    assert ei.value.reason == "interrupted" and "LOITER" in str(ei.value) and not ei.value.safe
+    assert ei.value.reason == StopReason.TAKEN_OVER and "LOITER" in str(ei.value) and not ei.value.safe
     names = v.names()
     assert "pilot_takeover" in names and "land" not in names  # uavq respected the pilot
     state = v.final_state()
@@ -408,7 +412,7 @@ EKF_LOST_WORDS = {"ardupilot": "constant-position mode", "px4": "no horizontal p
     (None, "PX4", None),                               # never reported
 ])
 def test_each_firmware_s_ekf_flags_read_as_that_firmware_means_them(flags, firmware, problem):
-    said = ekf_problem(firmware, flags)
+    said = firmware_named(firmware).ekf_problem(flags)
     assert (said is None) if problem is None else (problem in said), said
 
 
@@ -448,13 +452,13 @@ def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):
 def test_an_autopilot_rebooted_while_uavq_waits_for_its_position_is_waited_for_again(fleet, monkeypatch):
     """A reboot on the ground (a parameter change, a USB replug) makes the autopilot forget every stream
     interval: uavq notices the streams stop, asks again, sees the clock start over, and carries on."""
-    import uavq_cli.drone.backend as mavlink_mod
+    import uavq_cli.drone.link as link_module
 
     v = fleet.start("--position-delay-s", "16", "--reboot-at-s", "15", speedup=5.0)
     # at 5x a stream gone for the default 2 s of wall time is 10 s of vehicle time: as long as the uptime
     # before the reboot, which would hide the clock going back. Watch 5x as fast, as at real time.
-    monkeypatch.setattr(mavlink_mod, "STREAM_REASK_S", 0.4)
-    monkeypatch.setattr(mavlink_mod, "STREAM_WATCH_EVERY_S", 0.2)
+    monkeypatch.setattr(link_module, "STREAM_REASK_S", 0.4)
+    monkeypatch.setattr(link_module, "STREAM_WATCH_EVERY_S", 0.2)
     said = []
     b = backend(room_config(position_timeout_s=30.0), v.url)
     b.begin((1, 1), None, said.append)
@@ -534,9 +538,9 @@ def test_reposition_goes_around_obstacles(fleet):
 
 
 def test_long_waits_show_progress(fleet, monkeypatch):
-    import uavq_cli.drone.backend as mavlink_module
+    import uavq_cli.drone.link as link_module
 
-    monkeypatch.setattr(mavlink_module, "PROGRESS_EVERY_S", 0.2)
+    monkeypatch.setattr(link_module, "PROGRESS_EVERY_S", 0.2)
     v = fleet.start("--position-delay-s", "10", speedup=10.0)
     b = backend(room_config(), v.url)
     infos = []

@@ -1,0 +1,233 @@
+"""The two autopilot firmwares uavq flies, one class each behind one small interface.
+
+Where ArduPilot Copter and PX4 differ, they differ here and nowhere else: the HEARTBEAT ``autopilot``
+id; how a flight mode is packed into ``custom_mode``, named and asked for; the mode uavq flies setpoints
+in (GUIDED, OFFBOARD), lands in, and leaves a hover in; how control is taken (PX4's OFFBOARD wants
+setpoints streaming first), how the vehicle takes off and lands; which estimator report it sends and what
+its flags mean. The flight sequence (:mod:`.backend`) calls these methods and never asks which firmware it
+has; mavsim models the same two firmwares from the autopilot's side with the same constants.
+
+The mode numbers and names are pymavlink's (``COPTER_MODE_*``, ``mode_mapping_acm``,
+``PX4_CUSTOM_*_MODE_*``, ``interpret_px4_mode``), read when a firmware object is made (see
+:mod:`.protocol` for why ``mavutil`` is not imported with this module). The firmware objects are made
+once, on first use, by :func:`firmware_for_autopilot` / :func:`firmware_named`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import TYPE_CHECKING, Optional
+
+from .protocol import CommandRefused, mav, mavutil
+
+if TYPE_CHECKING:
+    from .link import Link
+
+FIRMWARE_KEYS = ("ardupilot", "px4")  # mavsim --firmware, test parameters
+# both firmwares' estimators need these for a position uavq can fly on (EKF_STATUS_REPORT and
+# ESTIMATOR_STATUS share the EKF_* bits)
+EKF_NEEDED = {mav.EKF_ATTITUDE: "attitude", mav.EKF_POS_HORIZ_REL: "horizontal position"}
+
+
+class Firmware:
+    """One autopilot firmware as uavq flies it. Mode arguments are HEARTBEAT ``custom_mode`` values."""
+
+    key: str            # "ardupilot" | "px4"
+    name: str           # "ArduPilot" | "PX4", as reports say it
+    autopilot: int      # HEARTBEAT.autopilot (MAV_AUTOPILOT_*)
+    control_mode: int   # the mode uavq flies its velocity setpoints in
+    land_mode: int      # the mode the vehicle lands in
+    estimator_msg_id: int  # the estimator health report it streams
+    legacy_streams: bool = False  # honours REQUEST_DATA_STREAM when SET_MESSAGE_INTERVAL is refused
+
+    def mode_name(self, custom_mode: int) -> str:
+        """A readable flight mode."""
+        raise NotImplementedError
+
+    def mode_is(self, custom_mode: int, wanted: int) -> bool:
+        """Whether the vehicle's ``custom_mode`` is the mode ``wanted``."""
+        return custom_mode == wanted
+
+    def set_mode_params(self, custom_mode: int) -> tuple[float, ...]:
+        """MAV_CMD_DO_SET_MODE's param2.. for ``custom_mode`` (param1 is MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)."""
+        raise NotImplementedError
+
+    def mode_from_set_mode_params(self, param2: float, param3: float) -> int:
+        """The custom mode a MAV_CMD_DO_SET_MODE asks for (the autopilot's side of :meth:`set_mode_params`)."""
+        raise NotImplementedError
+
+    def ekf_problem(self, flags: Optional[int]) -> Optional[str]:
+        """What an estimator report says is wrong with the position it gives, read the way this firmware
+        means it (None: fine, or never reported)."""
+        if flags is None:
+            return None
+        own = self._estimator_says(flags)
+        if own:
+            return own
+        missing = [what for bit, what in EKF_NEEDED.items() if not flags & bit]
+        if missing:
+            return f"the EKF has no {' and no '.join(missing)} estimate (flags 0x{flags:04x})"
+        return None
+
+    def _estimator_says(self, flags: int) -> Optional[str]:
+        return None
+
+    # ---- driving a link: the steps of the flight sequence that differ between firmwares
+    def take_control(self, link: "Link") -> None:
+        """Put the vehicle in :attr:`control_mode` with uavq's setpoints flowing as this firmware needs."""
+        raise NotImplementedError
+
+    def take_off(self, link: "Link", altitude_m: float) -> None:
+        """Start the climb of an armed vehicle to ``altitude_m`` above the floor (the caller waits)."""
+        raise NotImplementedError
+
+    def land(self, link: "Link") -> None:
+        """Command the landing (the caller has stopped the setpoints and waits for the disarm)."""
+        raise NotImplementedError
+
+    def leave_hovering(self, link: "Link") -> None:
+        """Hand a hovering vehicle to a mode that holds without uavq's setpoints."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"<firmware {self.name}>"
+
+
+class ArduPilotGuided(Firmware):
+    """ArduPilot Copter flown in GUIDED: takes off with MAV_CMD_NAV_TAKEOFF, lands in LAND, and holds in
+    GUIDED by itself (GUID_TIMEOUT ends a velocity command, not the mode). Its EKF3 sets CONST_POS_MODE
+    only when it has no position aiding (flags 0x00a7 before the GPS/EKF origin)."""
+
+    key, name = "ardupilot", "ArduPilot"
+    autopilot = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+    control_mode = mav.COPTER_MODE_GUIDED
+    land_mode = mav.COPTER_MODE_LAND
+    estimator_msg_id = mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT
+    legacy_streams = True
+
+    def __init__(self) -> None:
+        self._names = mavutil().mode_mapping_acm
+
+    def mode_name(self, custom_mode: int) -> str:
+        return self._names.get(custom_mode, f"mode{custom_mode}")
+
+    def set_mode_params(self, custom_mode: int) -> tuple[float, ...]:
+        return (custom_mode,)
+
+    def mode_from_set_mode_params(self, param2: float, param3: float) -> int:
+        return int(param2)
+
+    def _estimator_says(self, flags: int) -> Optional[str]:
+        if flags & mav.EKF_CONST_POS_MODE:
+            return f"the EKF is in constant-position mode: no position aiding (flags 0x{flags:04x})"
+        return None
+
+    def take_control(self, link: "Link") -> None:
+        link.set_mode(self.control_mode)
+        if link.tel.armed:  # in the air already: hold it from now on (on the ground the takeoff comes first)
+            link.streaming = True
+
+    def take_off(self, link: "Link", altitude_m: float) -> None:
+        # no setpoint until the altitude is reached: one would abort the takeoff
+        link.command(mav.MAV_CMD_NAV_TAKEOFF, "the takeoff", 0, 0, 0, math.nan, math.nan, math.nan, altitude_m)
+
+    def land(self, link: "Link") -> None:
+        link.set_mode(self.land_mode)
+
+    def leave_hovering(self, link: "Link") -> None:
+        pass  # GUIDED holds the position without setpoints
+
+
+class PX4Offboard(Firmware):
+    """PX4 flown in OFFBOARD. ``custom_mode = main << 16 | sub << 24``. OFFBOARD is accepted only after
+    about a second of steady setpoints, and left when they stop; the takeoff is an OFFBOARD climb on the
+    altitude term (AUTO.TAKEOFF needs a home position mocap-only setups often lack), the landing
+    MAV_CMD_NAV_LAND, a hover without uavq AUTO.LOITER. Its EKF2 sets CONST_POS_MODE whenever the vehicle is
+    at rest, with a perfectly good position (flags 0x03ff on the ground), so that bit says nothing here:
+    its accelerometer-error bit does."""
+
+    key, name = "px4", "PX4"
+    autopilot = mav.MAV_AUTOPILOT_PX4
+    estimator_msg_id = mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+    offboard_warmup_s = 1.2  # vehicle seconds of setpoints before asking for OFFBOARD
+    # AUTO sub modes pymavlink's interpret_px4_mode does not name (it says UNKNOWN)
+    AUTO_NAMES_PYMAVLINK_LACKS = {1: "READY", 9: "PRECLAND"}
+
+    def __init__(self) -> None:
+        mu = self._mavutil = mavutil()
+        self.main_auto = mu.PX4_CUSTOM_MAIN_MODE_AUTO
+        self.control_mode = self.custom_mode(mu.PX4_CUSTOM_MAIN_MODE_OFFBOARD)
+        self.land_mode = self.custom_mode(mu.PX4_CUSTOM_MAIN_MODE_AUTO, mu.PX4_CUSTOM_SUB_MODE_AUTO_LAND)
+        self.hover_mode = self.custom_mode(mu.PX4_CUSTOM_MAIN_MODE_AUTO, mu.PX4_CUSTOM_SUB_MODE_AUTO_LOITER)
+
+    @staticmethod
+    def custom_mode(main: int, sub: int = 0) -> int:
+        """PX4's HEARTBEAT.custom_mode of a main and sub mode."""
+        return (main << 16) | (sub << 24)
+
+    @staticmethod
+    def split(custom_mode: int) -> tuple[int, int]:
+        """(main, sub) of a custom mode."""
+        return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+    def mode_name(self, custom_mode: int) -> str:
+        main, sub = self.split(custom_mode)
+        name = self._mavutil.interpret_px4_mode(0, custom_mode)  # decodes custom_mode alone since 2.4.50
+        if main == self.main_auto:
+            return "AUTO." + (name if name != "UNKNOWN" else self.AUTO_NAMES_PYMAVLINK_LACKS.get(sub, str(sub)))
+        return name if name != "UNKNOWN" else f"main{main}"
+
+    def mode_is(self, custom_mode: int, wanted: int) -> bool:
+        return (custom_mode & 0xFFFF0000) == (wanted & 0xFFFF0000)  # main and sub mode, the top two bytes
+
+    def set_mode_params(self, custom_mode: int) -> tuple[float, ...]:
+        return self.split(custom_mode)
+
+    def mode_from_set_mode_params(self, param2: float, param3: float) -> int:
+        return self.custom_mode(int(param2), int(param3))
+
+    def _estimator_says(self, flags: int) -> Optional[str]:
+        if flags & mav.ESTIMATOR_ACCEL_ERROR:
+            return f"the EKF reports an accelerometer error (flags 0x{flags:04x})"
+        return None
+
+    def take_control(self, link: "Link") -> None:
+        link.streaming = True
+        link.hold()
+        for attempt in range(3):
+            link.wait(lambda: False, "the setpoint stream warm-up", vehicle_s=self.offboard_warmup_s, fail=False)
+            try:
+                link.set_mode(self.control_mode)
+                return
+            except CommandRefused as exc:
+                if exc.result != mav.MAV_RESULT_TEMPORARILY_REJECTED or attempt == 2:
+                    raise
+                link.on_info("PX4 is not ready for OFFBOARD yet; streaming a little longer")
+
+    def take_off(self, link: "Link", altitude_m: float) -> None:
+        pass  # the hold setpoints, streaming since take_control, climb it on the altitude term
+
+    def land(self, link: "Link") -> None:
+        link.command(mav.MAV_CMD_NAV_LAND, "landing", 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+
+    def leave_hovering(self, link: "Link") -> None:
+        link.set_mode(self.hover_mode)
+
+
+@functools.cache
+def _firmwares() -> tuple[Firmware, ...]:
+    return ArduPilotGuided(), PX4Offboard()
+
+
+def firmware_for_autopilot(autopilot: int) -> Optional[Firmware]:
+    """The firmware whose HEARTBEAT says ``autopilot`` (MAV_AUTOPILOT_*); None for any other."""
+    return next((f for f in _firmwares() if f.autopilot == autopilot), None)
+
+
+def firmware_named(name: str) -> Firmware:
+    """The firmware of a key (``ardupilot``, ``px4``) or name (``ArduPilot``, ``PX4``)."""
+    for f in _firmwares():
+        if name in (f.key, f.name):
+            return f
+    raise KeyError(f"no firmware {name!r}: uavq flies {', '.join(FIRMWARE_KEYS)}")

@@ -1,0 +1,363 @@
+"""The link to one autopilot: connection, message pump, GCS heartbeat, commands, streams, waits.
+
+:class:`Link` opens a pymavlink connection speaking MAVLink 2 (:mod:`.protocol`), waits for the
+autopilot's HEARTBEAT (which says the firmware, :mod:`.firmware`), asks for the streams uavq needs with
+SET_MESSAGE_INTERVAL and watches that they keep coming, decodes everything into :attr:`Link.tel`
+(:mod:`.telemetry`), sends COMMAND_LONG and waits for its COMMAND_ACK, and is the one place velocity
+setpoints leave uavq (:meth:`Link.send_setpoint_ned`).
+
+Threads: the caller's thread does all receiving. One small daemon thread (the *keeper*) sends the GCS
+heartbeat at 1 Hz of vehicle time and, while :attr:`Link.streaming`, fills any gap of 1.5 control periods
+in the setpoint stream (for example while the training loop commits a step) with :attr:`Link.hold`, the
+hover the flight sequence wants: PX4 leaves OFFBOARD without a steady stream. While the caller waits
+(:meth:`Link.wait`) the same hold answers each position sample.
+
+Every wait has a deadline; every receive a no-traffic watchdog (:class:`LinkLost` after
+``link_timeout_s`` of silence, or when the other end closes the link).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable, Optional
+
+from ..config import MavlinkConfig
+from ..errors import BackendError
+from .firmware import Firmware, firmware_for_autopilot
+from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, message_name, open_connection, result_name
+from .telemetry import Telemetry, TelemetryDecoder
+
+STREAM_RATES_HZ = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+                   mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+                   mav.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}  # its time_boot_ms going back = a reboot
+ESTIMATOR_RATE_HZ = 2.0
+STREAM_WATCH_EVERY_S = 1.0  # how often the streams are checked for ones that stopped (wall)
+STREAM_REASK_S = 2.0        # a stream missing this long (and at least 3 of its periods) is asked for again
+LEGACY_STREAMS_AFTER_S = 2.0  # no position this long after asking: ask the classic way too (ArduPilot)
+PROGRESS_EVERY_S = 5.0
+
+
+class LinkLost(Exception):
+    """The link went silent, was closed by the vehicle, or the vehicle rebooted under uavq."""
+
+
+def parse_connect(url: str) -> tuple[str, int]:
+    """A connect URL → (pymavlink device, baud). Serial devices take ``/dev/ttyACM0:57600`` or ``,57600``."""
+    if url.startswith(("udp:", "udpin:", "udpout:", "tcp:", "tcpin:")):
+        return url, 115200
+    for sep in (",", ":"):
+        head, _, tail = url.rpartition(sep)
+        if head and tail.isdigit():
+            return head, int(tail)
+    return url, 115200
+
+
+class Link:
+    """One MAVLink connection to one autopilot. ``url`` is a pymavlink URL (``tcp:HOST:PORT``,
+    ``udpin:0.0.0.0:14550``, ``udpout:HOST:PORT``, ``/dev/ttyACM0:57600``); ``position_rate_hz`` the
+    LOCAL_POSITION_NED rate to ask for. Nothing is opened until :meth:`open`.
+
+    The flight sequence sets :attr:`hold` (the hover setpoint to send while waiting or on a gap),
+    :attr:`on_reboot` (what a reboot seen means now: it gets one line saying so, may raise) and
+    :attr:`on_info` (progress lines for the user)."""
+
+    def __init__(self, url: str, cfg: MavlinkConfig, position_rate_hz: float):
+        self.url, self.cfg, self.position_rate_hz = url, cfg, position_rate_hz
+        self.conn = None
+        self.tel = Telemetry()
+        self.decoder = TelemetryDecoder(self.tel, cfg.gcs_system_id)
+        self.firmware: Optional[Firmware] = None
+        self.on_info: Callable[[str], None] = lambda text: None
+        self.hold: Callable[[], None] = lambda: None
+        self.on_reboot: Callable[[str], None] = lambda what: self.request_streams()
+        self.streaming = False  # setpoints are ours to send (the vehicle is in GUIDED/OFFBOARD under uavq)
+        self._send_lock = threading.Lock()
+        self._keeper: Optional[threading.Thread] = None
+        self._stop = threading.Event()
+        self._last_setpoint_wall = 0.0
+        self._eof = False
+        self._streams_asked_at, self._legacy_sent = 0.0, False
+        self._rates: dict[int, float] = {}        # the streams asked for, Hz
+        self._reasked: dict[int, float] = {}      # message id → wall time last asked for
+        self._watched_at = 0.0
+
+    @property
+    def system_id(self) -> Optional[int]:
+        """The autopilot's MAVLink system id (once found)."""
+        return None if self.conn is None else self.conn.target_system
+
+    # ------------------------------------------------------------------ opening and closing
+    def open(self) -> None:
+        """Connect, start the keeper, find the autopilot and ask for its streams (once; then a no-op)."""
+        if self.conn is not None:
+            return
+        device, baud = parse_connect(self.url)
+        try:
+            conn = open_connection(device, baud=baud, source_system=self.cfg.gcs_system_id,
+                                   source_component=mav.MAV_COMP_ID_MISSIONPLANNER, autoreconnect=False, retries=1)
+        except (OSError, ValueError) as exc:  # pyserial's SerialException is an OSError
+            raise BackendError(f"cannot open MAVLink link {self.url}: {exc}") from None
+        except ImportError as exc:
+            raise BackendError(f"cannot open MAVLink link {self.url}: {exc} (serial links need pyserial: "
+                               f"pip install pyserial)") from None
+        # pymavlink's TCP client prints and spins on EOF without autoreconnect: note it and stop instead
+        conn.handle_eof = conn.handle_disconnect = self._on_eof
+        self.conn = conn
+        self._stop.clear()
+        self._keeper = threading.Thread(target=self._keep, name="uavq-mavlink-keeper", daemon=True)
+        self._keeper.start()
+        self._wait_heartbeat()
+        self.request_streams()
+        self._request_version()
+        self.on_info(f"connected to {self.firmware.name} {self.tel.version or '(version unknown)'} at {self.url} "
+                     f"(system {self.conn.target_system}), {self.firmware.mode_name(self.tel.custom_mode)}, "
+                     f"{'armed' if self.tel.armed else 'disarmed'}")
+
+    def go_silent(self) -> None:
+        """Stop every setpoint and the GCS heartbeat: should the link come back, the autopilot's own GCS
+        failsafe stays in charge."""
+        self.streaming = False
+        self._stop.set()
+
+    def close(self) -> None:
+        """Stop the keeper and release the connection. Safe to call more than once."""
+        self.streaming = False
+        self._stop.set()
+        if self._keeper is not None:
+            self._keeper.join(timeout=2.0)
+        if self.conn is None:
+            return
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+        self.conn = None
+
+    def _on_eof(self) -> None:
+        self._eof = True
+
+    def _wait_heartbeat(self) -> None:
+        self.on_info(f"waiting for a heartbeat on {self.url}, {self.cfg.heartbeat_timeout_s:g} s")
+        deadline = time.monotonic() + self.cfg.heartbeat_timeout_s
+        while time.monotonic() < deadline:
+            msg = self._recv(0.1)
+            if msg is None or msg.get_type() != "HEARTBEAT":
+                if self._eof:
+                    raise BackendError(f"the MAVLink link {self.url} was closed by the other end")
+                continue
+            if msg.type == mav.MAV_TYPE_GCS or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
+                continue
+            self.firmware = firmware_for_autopilot(msg.autopilot)
+            if self.firmware is None:
+                raise BackendError(f"the autopilot at {self.url} is neither ArduPilot nor PX4 "
+                                   f"(MAV_AUTOPILOT {msg.autopilot}); uavq flies only those two")
+            self.conn.target_system, self.conn.target_component = msg.get_srcSystem(), msg.get_srcComponent()
+            self.decoder.autopilot_component = msg.get_srcComponent()
+            self.decoder.decode(msg, time.monotonic())
+            return
+        raise BackendError(f"no autopilot HEARTBEAT from {self.url} within {self.cfg.heartbeat_timeout_s:g} s")
+
+    # ------------------------------------------------------------------ streams
+    def request_streams(self) -> None:
+        """Ask for every stream uavq needs (again, after a reboot: an autopilot forgets them)."""
+        now = time.monotonic()
+        self._streams_asked_at, self._legacy_sent = now, False
+        rates = dict(STREAM_RATES_HZ)
+        rates[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = self.position_rate_hz
+        rates[self.firmware.estimator_msg_id] = ESTIMATOR_RATE_HZ
+        self._rates = rates
+        for msg_id, hz in rates.items():
+            self.command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            self._reasked[msg_id] = now
+
+    def request_once_a_second(self, msg_id: int) -> None:
+        """One more stream at 1 Hz, not watched (GPS_RAW_INT: a mocap lab has none)."""
+        self.command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6)
+
+    def _watch_streams(self, now: float) -> None:
+        """Ask again for any stream that stopped or never came: a SET_MESSAGE_INTERVAL lost on a lossy
+        radio, or an autopilot that rebooted and forgot them. A stream that had been arriving and stopped
+        gets all of them asked for again, and is said; one that never came (LOCAL_POSITION_NED before
+        the EKF has an origin) is asked for again quietly."""
+        self._watched_at = now
+        stale = [msg_id for msg_id, hz in self._rates.items()
+                 if now - max(self.tel.rx_by_id.get(msg_id, 0.0), self._reasked.get(msg_id, 0.0))
+                 > max(STREAM_REASK_S, 3.0 / hz)]
+        stopped = [msg_id for msg_id in stale if msg_id in self.tel.rx_by_id]
+        for msg_id in (self._rates if stopped else stale):
+            self.command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / self._rates[msg_id])
+            self._reasked[msg_id] = now
+        if stopped:
+            self.on_info(f"{', '.join(message_name(i) for i in stopped)} stopped arriving: asked for every "
+                         f"stream again")
+
+    def legacy_streams(self) -> None:
+        """Older ArduPilot refuses or ignores SET_MESSAGE_INTERVAL: ask the classic way
+        (REQUEST_DATA_STREAM) once, as soon as it says so, or after 2 s without a position (a ``check``
+        for :meth:`wait`)."""
+        if not self.firmware.legacy_streams or self._legacy_sent or self.tel.ned_m is not None:
+            return
+        refused = self.tel.acks.get(mav.MAV_CMD_SET_MESSAGE_INTERVAL) in (
+            mav.MAV_RESULT_UNSUPPORTED, mav.MAV_RESULT_DENIED, mav.MAV_RESULT_FAILED)
+        if refused or time.monotonic() - self._streams_asked_at > LEGACY_STREAMS_AFTER_S:
+            self._legacy_sent = True
+            for stream in (mav.MAV_DATA_STREAM_POSITION, mav.MAV_DATA_STREAM_EXTENDED_STATUS):
+                self._send(self.conn.mav.request_data_stream_send, self.conn.target_system,
+                           self.conn.target_component, stream, int(self.position_rate_hz), 1)
+
+    def _request_version(self) -> None:
+        self.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        self.wait(lambda: self.tel.version is not None, "AUTOPILOT_VERSION", wall_s=1.5, fail=False)
+
+    # ------------------------------------------------------------------ receiving
+    def _recv(self, timeout_s: float):
+        """The next message from anyone, or None after ``timeout_s``."""
+        try:
+            msg = self.conn.recv_msg()
+            if msg is None:
+                self.conn.select(timeout_s)
+                msg = self.conn.recv_msg()
+        except OSError:
+            self._eof = True
+            return None
+        if msg is None or msg.get_type() == "BAD_DATA":
+            return None
+        return msg
+
+    def pump(self, timeout_s: float = 0.05) -> Optional[str]:
+        """Receive and decode what the autopilot sends within ``timeout_s``; return the last message type.
+        Raises LinkLost when nothing has come from the vehicle for ``link_timeout_s`` (wall time)."""
+        msg = self._recv(timeout_s)
+        kind = None
+        while msg is not None:
+            if msg.get_srcSystem() == self.conn.target_system:
+                kind = msg.get_type()
+                text = self.decoder.decode(msg, time.monotonic())
+                if text is not None:
+                    self.on_info(f"autopilot: {text}")
+            msg = self._recv(0.0)
+        now = time.monotonic()
+        if self._eof:
+            raise LinkLost(f"the MAVLink link {self.url} was closed by the vehicle")
+        if now - self.tel.rx_wall > self.cfg.link_timeout_s:
+            raise LinkLost(f"no telemetry from {self.url} for {self.cfg.link_timeout_s:g} s")
+        if self.decoder.reboot is not None:
+            before, after = self.decoder.reboot
+            self.decoder.reboot = None
+            self.on_reboot(f"the autopilot rebooted (its clock went back from {before:.1f} s to {after:.1f} s)")
+        if self._rates and now - self._watched_at >= STREAM_WATCH_EVERY_S:
+            self._watch_streams(now)
+        return kind
+
+    def wait(self, done: Callable[[], bool], what: str, wall_s: Optional[float] = None,
+             vehicle_s: Optional[float] = None, fail: bool = True, progress: Optional[Callable[[], str]] = None,
+             check: Optional[Callable[[], None]] = None) -> bool:
+        """Pump until ``done()``; give up after ``wall_s`` of wall time or ``vehicle_s`` of vehicle time
+        (a vehicle-time wait also ends after the same wall time plus the link timeout: vehicle clocks
+        never run slower than the wall). ``check()`` may raise to abort. While streaming, each position
+        sample is answered with :attr:`hold`. Returns False at the deadline unless ``fail`` (then
+        BackendError, naming ``what`` and the autopilot's latest STATUSTEXT)."""
+        start_wall = time.monotonic()
+        start_vehicle = self.tel.t_boot_s
+        limit_wall = wall_s if wall_s is not None else vehicle_s + self.cfg.link_timeout_s + 2.0
+        next_progress = start_wall + PROGRESS_EVERY_S
+        seq = self.tel.position_seq
+        while not done():
+            self.pump(0.05)
+            if self.streaming and self.tel.position_seq != seq:
+                seq = self.tel.position_seq
+                self.hold()  # while we wait, the stream rides on the position stream: hold
+            if check is not None:
+                check()
+            now = time.monotonic()
+            over_vehicle = (vehicle_s is not None and start_vehicle is not None and self.tel.t_boot_s is not None
+                            and self.tel.t_boot_s - start_vehicle > vehicle_s)
+            if now - start_wall > limit_wall or over_vehicle:
+                if not fail:
+                    return False
+                limit = f"{vehicle_s:g} s of vehicle time" if vehicle_s is not None else f"{wall_s:g} s"
+                said = f" (autopilot: {self.tel.texts[-1]})" if self.tel.texts else ""
+                raise BackendError(f"timed out after {limit} waiting for {what}{said}")
+            if progress is not None and now >= next_progress:
+                next_progress = now + PROGRESS_EVERY_S
+                self.on_info(f"still waiting for {what} ({now - start_wall:.0f} s): {progress()}")
+        return True
+
+    # ------------------------------------------------------------------ sending
+    def _send(self, fn: Callable, *args) -> None:
+        with self._send_lock:
+            try:
+                fn(*args)
+            except OSError:
+                self._eof = True
+
+    def command_nowait(self, command: int, *params: float, confirmation: int = 0) -> None:
+        """COMMAND_LONG to the autopilot, up to seven params (the rest 0); its last ACK is forgotten."""
+        p = (list(params) + [0.0] * 7)[:7]
+        self.tel.acks.pop(command, None)
+        self._send(self.conn.mav.command_long_send, self.conn.target_system, self.conn.target_component,
+                   command, confirmation, *p)
+
+    def command(self, command: int, what: str, *params: float) -> None:
+        """COMMAND_LONG and its COMMAND_ACK (sent once more if none comes: a UDP packet may be lost); a
+        refusal is a CommandRefused that quotes the autopilot."""
+        texts_before = len(self.tel.texts)
+        answered = lambda: self.tel.acks.get(command, mav.MAV_RESULT_IN_PROGRESS) != mav.MAV_RESULT_IN_PROGRESS  # noqa: E731
+        self.command_nowait(command, *params)
+        # a takeoff is not repeated: a vehicle already climbing would refuse the second one
+        retry = command != mav.MAV_CMD_NAV_TAKEOFF
+        if retry and not self.wait(answered, what, wall_s=self.cfg.command_timeout_s / 2.0, fail=False):
+            self.command_nowait(command, *params, confirmation=1)
+        self.wait(answered, f"the autopilot's answer to {what}",
+                  wall_s=self.cfg.command_timeout_s / 2.0 if retry else self.cfg.command_timeout_s)
+        result = self.tel.acks[command]
+        if result != mav.MAV_RESULT_ACCEPTED:
+            self.pump(0.1)  # the STATUSTEXT explaining a refusal usually follows the ACK
+            said = "; ".join(self.tel.texts[texts_before:])
+            raise CommandRefused(f"{what} refused by the autopilot ({result_name(result)})"
+                                 + (f": {said}" if said else ""), result)
+
+    def set_mode(self, custom_mode: int) -> None:
+        """MAV_CMD_DO_SET_MODE, confirmed by a HEARTBEAT in that mode (not only by the ACK)."""
+        fw = self.firmware
+        if fw.mode_is(self.tel.custom_mode, custom_mode):
+            return
+        name = fw.mode_name(custom_mode)
+        self.command(mav.MAV_CMD_DO_SET_MODE, f"the mode change to {name}", mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                     *fw.set_mode_params(custom_mode))
+        self.tel.heartbeat_wall = 0.0
+        self.wait(lambda: self.tel.heartbeat_wall > 0.0 and fw.mode_is(self.tel.custom_mode, custom_mode),
+                  f"a HEARTBEAT confirming {name}", wall_s=self.cfg.command_timeout_s)
+
+    def in_mode(self, custom_mode: int) -> bool:
+        return self.firmware.mode_is(self.tel.custom_mode, custom_mode)
+
+    def send_setpoint_ned(self, vn_mps: float, ve_mps: float, vd_mps: float) -> None:
+        """The one place velocity setpoints leave uavq: LOCAL_NED, velocity only, all three axes. The
+        autopilot flies its velocity *estimate* at the setpoint, so the estimate's measured offset from
+        the position's motion is added: the vehicle then moves at the commanded rate over the ground."""
+        t_ms = int((self.tel.t_boot_s or 0.0) * 1000) & 0xFFFFFFFF
+        bn, be, bd = self.tel.vel_bias_ned_mps
+        self._last_setpoint_wall = time.monotonic()
+        self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
+                   self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK,
+                   0.0, 0.0, 0.0, vn_mps + bn, ve_mps + be, vd_mps + bd, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def _keep(self) -> None:
+        """The keeper thread: GCS heartbeat at 1 Hz of vehicle time; hold setpoints to fill gaps."""
+        last_hb = 0.0
+        while not self._stop.is_set():
+            ratio = self.tel.clock_ratio
+            gap_s = min(0.2, max(0.002, 1.5 / (self.position_rate_hz * ratio)))
+            self._stop.wait(gap_s / 2.0)
+            now = time.monotonic()
+            try:
+                if now - last_hb >= min(1.0, 1.0 / ratio):
+                    last_hb = now
+                    self._send(self.conn.mav.heartbeat_send, mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                               mav.MAV_STATE_ACTIVE)
+                if self.streaming and now - self._last_setpoint_wall > gap_s:
+                    self.hold()
+            except Exception:  # the keeper must outlive any glitch; the main loop sees a dead link itself
+                pass

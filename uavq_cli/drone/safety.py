@@ -1,0 +1,127 @@
+"""The safety checks: geofence, battery, estimator and readiness, as plain functions of the vehicle's
+telemetry, the room and the session's limits (:class:`~uavq_cli.config.MavlinkConfig`). No I/O.
+
+In flight a failed check is a :class:`Fault` — the flight sequence lands the vehicle, then fails the
+move with the fault's stop reason. Before a flight, :func:`readiness` lists what would stop one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+from ..config import MavlinkConfig
+from ..records import StopReason
+from .firmware import Firmware
+from .protocol import landed_state_name, mav
+from .room import Room
+from .telemetry import Telemetry
+
+ON_GROUND_M = 0.3  # an armed vehicle this close to the floor is on the ground, m
+
+
+class Fault(Exception):
+    """A safety condition seen in flight: the vehicle must be landed before the move fails (``reason``)."""
+
+    def __init__(self, reason: StopReason, message: str):
+        super().__init__(message)
+        self.reason = StopReason(reason)
+
+
+def grid_position_m(tel: Telemetry, room: Room) -> tuple[float, float]:
+    """The latest LOCAL_POSITION_NED in grid metres (there must be one)."""
+    n, e, _ = tel.ned_m
+    return room.ned_to_grid(n, e)
+
+
+def height_m(tel: Telemetry, room: Room) -> float:
+    """Height above the floor of the latest position (there must be one), m."""
+    return room.height_m(tel.ned_m[2])
+
+
+def battery_problem(tel: Telemetry, limits: MavlinkConfig) -> Optional[str]:
+    """The battery below the session's minimum charge or voltage, in words (None: fine or unknown)."""
+    if tel.battery_pct is not None and tel.battery_pct < limits.battery_min_pct:
+        return f"battery at {tel.battery_pct:.0f}% is below the {limits.battery_min_pct:g}% minimum"
+    if limits.battery_min_v is not None and tel.battery_v is not None and tel.battery_v < limits.battery_min_v:
+        return f"battery at {tel.battery_v:.2f} V is below the {limits.battery_min_v:g} V minimum"
+    return None
+
+
+def fence_problem(tel: Telemetry, room: Room, limits: MavlinkConfig) -> Optional[str]:
+    """The measured position outside the grid's box (or above the flight altitude) + the fence margin."""
+    if tel.ned_m is None:
+        return None
+    x, y = grid_position_m(tel, room)
+    alt = height_m(tel, room)
+    margin = limits.fence_margin_m
+    if not room.inside(x, y, margin) or alt > room.altitude_m + margin:
+        return (f"geofence: the vehicle is at grid ({x:.2f}, {y:.2f}) m, {alt:.2f} m up, outside the grid's box "
+                f"+ {margin:g} m")
+    return None
+
+
+def check_fence_and_battery(tel: Telemetry, room: Room, limits: MavlinkConfig) -> None:
+    """Raise a FENCE or LOW_BATTERY Fault."""
+    fence = fence_problem(tel, room, limits)
+    if fence:
+        raise Fault(StopReason.FENCE, fence)
+    battery = battery_problem(tel, limits)
+    if battery:
+        raise Fault(StopReason.LOW_BATTERY, battery)
+
+
+def check_in_flight(tel: Telemetry, room: Room, limits: MavlinkConfig, firmware: Firmware) -> None:
+    """Raise a Fault on a fence breach, a low battery or an estimator without a position."""
+    check_fence_and_battery(tel, room, limits)
+    ekf = firmware.ekf_problem(tel.ekf_flags)
+    if ekf:
+        raise Fault(StopReason.POSITION_LOST, f"position estimate lost: {ekf}")
+
+
+def prearm_failing(tel: Telemetry) -> bool:
+    """The autopilot reports its pre-arm checks and they fail (PX4 does not report them)."""
+    bit = mav.MAV_SYS_STATUS_PREARM_CHECK
+    return bool(tel.sensors_present & bit) and not tel.sensors_health & bit
+
+
+def readiness(tel: Telemetry, firmware: Firmware, room: Room, limits: MavlinkConfig) -> dict:
+    """What the vehicle says now, as the preflight report shows it; ``problems`` lists what would stop a
+    flight and ``ready`` is True when there is none. Plain numbers and strings (JSON as it is)."""
+    problems = []
+    report = {"firmware": firmware.name, "version": tel.version, "mode": firmware.mode_name(tel.custom_mode),
+              "armed": tel.armed, "battery_pct": tel.battery_pct, "battery_v": tel.battery_v,
+              "position_ned_m": None, "position_grid_m": None, "nearest_cell": None, "room": room.describe(),
+              "landed_state": landed_state_name(tel.landed_state), "gps": tel.gps, "statustext": list(tel.texts)}
+    if tel.ned_m is None:
+        problems.append("no local position estimate (LOCAL_POSITION_NED)")
+    else:
+        x, y = grid_position_m(tel, room)
+        report["position_ned_m"] = [round(v, 3) for v in tel.ned_m]
+        report["position_grid_m"] = [round(x, 3), round(y, 3)]
+        report["nearest_cell"] = list(room.ned_to_cell(tel.ned_m[0], tel.ned_m[1]))
+        if not tel.armed:  # the floor is where it stands (a barometer's estimate is not 0 on the ground)
+            report["room"] = dataclasses.replace(room, floor_down_m=tel.ned_m[2]).describe()
+        else:
+            alt = height_m(tel, room)
+            if abs(alt - room.altitude_m) > limits.altitude_tolerance_m and alt > ON_GROUND_M:
+                problems.append(f"armed {alt:.2f} m up: neither on the ground nor at the flight altitude")
+        if not room.inside(x, y, limits.fence_margin_m):
+            problems.append("the vehicle is outside the grid's box + fence margin")
+    battery = battery_problem(tel, limits)
+    if battery:
+        problems.append(battery)
+    if not tel.has_battery_report:
+        problems.append("no battery report (SYS_STATUS)")
+    ekf = firmware.ekf_problem(tel.ekf_flags)
+    report["ekf_flags"] = tel.ekf_flags
+    report["ekf"] = "not reported" if tel.ekf_flags is None else (ekf or "healthy")
+    if ekf:
+        problems.append(ekf)
+    if prearm_failing(tel):
+        # only a "PreArm: ..." line says why; the latest other STATUSTEXT would be a non sequitur
+        prearm = [text for text in tel.texts if text.lower().startswith("prearm")]
+        problems.append("pre-arm checks failing" + (f" ({prearm[-1]})" if prearm else ""))
+    report["problems"] = problems
+    report["ready"] = not problems
+    return report

@@ -1,0 +1,150 @@
+"""What the vehicle last said: the :class:`Telemetry` record and the decoding of each message into it.
+
+:class:`TelemetryDecoder` folds every message from the autopilot into one :class:`Telemetry`, measures
+how fast the vehicle's clock runs against the wall clock, learns the velocity estimate's offset
+(:mod:`.velocity_bias`) and notices a reboot (the vehicle's clock going back). It sends nothing and
+shows nothing: a STATUSTEXT comes back from :meth:`~TelemetryDecoder.decode` for the link to show.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+from .protocol import mav
+from .velocity_bias import VelocityBias
+
+GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS fix", 5: "RTK float", 6: "RTK fixed",
+                 7: "static", 8: "PPP"}
+UNKNOWN_U16 = 65535  # SYS_STATUS.voltage_battery, BATTERY_STATUS.voltages: not measured
+
+
+@dataclass
+class Telemetry:
+    """The vehicle's state as it last reported it. Times: ``*_wall`` are time.monotonic(), ``t_boot_s``
+    is vehicle time (its ``time_boot_ms``); positions and velocities local NED, m and m/s."""
+
+    armed: bool = False
+    custom_mode: int = 0
+    heartbeat_wall: float = 0.0
+    rx_wall: float = 0.0
+    t_boot_s: Optional[float] = None
+    ned_m: Optional[tuple[float, float, float]] = None
+    vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel_bias_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # see uavq_cli.drone.velocity_bias
+    position_wall: float = 0.0
+    position_seq: int = 0
+    clock_ratio: float = 1.0  # vehicle seconds per wall second, measured from LOCAL_POSITION_NED (never < 1)
+    battery_pct: Optional[float] = None
+    battery_v: Optional[float] = None
+    sensors_present: int = 0
+    sensors_health: int = 0
+    landed_state: Optional[int] = None
+    boot_s: Optional[float] = None  # the latest time_boot_ms seen (SYSTEM_TIME, LOCAL_POSITION_NED), s
+    rx_by_id: dict[int, float] = field(default_factory=dict)  # message id → wall time last received
+    ekf_flags: Optional[int] = None  # EKF_STATUS_REPORT / ESTIMATOR_STATUS flags; None: never reported
+    version: Optional[str] = None
+    gps: Optional[str] = None  # GPS_RAW_INT in words, when the autopilot sends it
+    texts: list[str] = field(default_factory=list)
+    acks: dict[int, int] = field(default_factory=dict)  # command → MAV_RESULT of its latest COMMAND_ACK
+
+    @property
+    def has_battery_report(self) -> bool:
+        return self.battery_pct is not None or self.battery_v is not None
+
+
+class TelemetryDecoder:
+    """Decodes the messages of one autopilot into ``tel``.
+
+    ``autopilot_component`` is the component whose HEARTBEAT is the vehicle's (set by the link when it
+    finds the autopilot); COMMAND_ACKs addressed to another GCS than ``gcs_system_id`` are not ours.
+    ``reboot`` is set to (clock before, clock after), in vehicle seconds, when the vehicle's clock goes
+    back; the link takes it from there."""
+
+    def __init__(self, tel: Telemetry, gcs_system_id: int):
+        self.tel = tel
+        self.gcs_system_id = gcs_system_id
+        self.autopilot_component: Optional[int] = None
+        self.reboot: Optional[tuple[float, float]] = None
+        self._vel_bias = VelocityBias()
+        self._clock_anchor: Optional[tuple[float, float]] = None  # (wall, vehicle) s of the last ratio sample
+
+    def decode(self, msg, now: float) -> Optional[str]:
+        """Fold one message (received at wall time ``now``) into the telemetry; return the text of a
+        STATUSTEXT, for the user to see."""
+        t = self.tel
+        t.rx_wall = now
+        t.rx_by_id[msg.get_msgId()] = now
+        kind = msg.get_type()
+        if kind in ("SYSTEM_TIME", "LOCAL_POSITION_NED"):
+            self._clock(msg.get_msgId(), msg.time_boot_ms / 1000.0, now)
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() == self.autopilot_component:
+                armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                if armed and not t.armed:
+                    # on the ground the estimate's offset is another one (PX4 reads 0.2 m/s at rest):
+                    # learn the airborne one afresh rather than push the liftoff sideways with it
+                    self._vel_bias.reset()
+                t.armed = armed
+                t.custom_mode = msg.custom_mode
+                t.heartbeat_wall = now
+        elif kind == "LOCAL_POSITION_NED":
+            self._position(msg, now)
+        elif kind == "SYS_STATUS":
+            t.sensors_present, t.sensors_health = msg.onboard_control_sensors_present, msg.onboard_control_sensors_health
+            if msg.battery_remaining >= 0:
+                t.battery_pct = float(msg.battery_remaining)
+            if msg.voltage_battery != UNKNOWN_U16:
+                t.battery_v = msg.voltage_battery / 1000.0
+        elif kind == "BATTERY_STATUS":
+            if msg.battery_remaining >= 0:
+                t.battery_pct = float(msg.battery_remaining)
+            if t.battery_v is None:
+                cells = [v for v in msg.voltages if v not in (UNKNOWN_U16, 0)]
+                if cells:
+                    t.battery_v = sum(cells) / 1000.0
+        elif kind == "EXTENDED_SYS_STATE":
+            t.landed_state = msg.landed_state
+        elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            t.ekf_flags = msg.flags
+        elif kind == "COMMAND_ACK":
+            if msg.target_system in (0, self.gcs_system_id):  # not an answer to another GCS
+                t.acks[msg.command] = msg.result
+        elif kind == "STATUSTEXT":
+            text = msg.text.rstrip("\x00").strip()
+            if text:
+                t.texts = (t.texts + [text])[-10:]
+                return text
+        elif kind == "GPS_RAW_INT":
+            fix = GPS_FIX_NAMES.get(msg.fix_type, f"fix type {msg.fix_type}")
+            t.gps = fix if msg.fix_type <= 1 else f"{fix}, {msg.satellites_visible} satellites"
+        elif kind == "AUTOPILOT_VERSION":
+            v = msg.flight_sw_version
+            t.version = f"{(v >> 24) & 0xFF}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}"
+        return None
+
+    def _clock(self, msg_id: int, boot_s: float, now: float) -> None:
+        t = self.tel
+        if t.boot_s is not None and boot_s < t.boot_s - 1.0:  # the clock went back: a reboot
+            self.reboot = (t.boot_s, boot_s)
+            t.ned_m, t.ekf_flags, t.sensors_health = None, None, 0
+            t.rx_by_id = {msg_id: now}
+            self._clock_anchor = None
+            self._vel_bias.reset()
+        t.boot_s = boot_s
+
+    def _position(self, msg, now: float) -> None:
+        t = self.tel
+        t_s = msg.time_boot_ms / 1000.0
+        if self._clock_anchor is None:
+            self._clock_anchor = (now, t_s)
+        elif now - self._clock_anchor[0] >= 0.1:
+            ratio = (t_s - self._clock_anchor[1]) / (now - self._clock_anchor[0])
+            t.clock_ratio = max(1.0, ratio)
+            self._clock_anchor = (now, t_s)
+        t.t_boot_s = t_s
+        t.ned_m = (msg.x, msg.y, msg.z)
+        t.vel_ned_mps = (msg.vx, msg.vy, msg.vz)
+        t.vel_bias_ned_mps = self._vel_bias.update(t_s, t.ned_m, t.vel_ned_mps)
+        t.position_wall = now
+        t.position_seq += 1
