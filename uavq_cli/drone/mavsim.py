@@ -9,7 +9,8 @@ GCS listening with ``udpin:127.0.0.1:PORT``, as a telemetry radio or MAVLink rou
 ``--listen serial`` opens a pseudo-terminal and prints ``mavsim listening on serial:/dev/pts/N``: connect
 with ``/dev/pts/N:57600`` (a serial device through pyserial; the baud is accepted and has no effect).
 
-What it implements, as ArduCopter or PX4 would (``--firmware``):
+What it implements, as ArduCopter or PX4 would (``--firmware``; one :class:`VehicleRules` class per
+firmware, whose mode numbers, names and packing are the backend's own, from :mod:`uavq_cli.drone.firmware`):
 
 - HEARTBEAT (1 Hz vehicle time) with the firmware's ``autopilot`` id and its custom-mode encoding
   (ArduCopter: GUIDED 4 / LOITER 5 / LAND 9 / BRAKE 17; PX4: ``main << 16 | sub << 24``, OFFBOARD 6,
@@ -52,25 +53,18 @@ import os
 import signal
 import sys
 import time
+from dataclasses import dataclass, fields
+from typing import Optional
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect: speak MAVLink 2
+from ..sim import KinematicSim
+from .firmware import FIRMWARE_KEYS, ArduPilotGuided, Firmware, PX4Offboard, firmware_named
+from .protocol import VELOCITY_ONLY_MASK, mav, mavutil, open_connection, speak_mavlink2
 
-from pymavlink import mavutil  # noqa: E402
-
-from ..sim import KinematicSim  # noqa: E402
-
-mav = mavutil.mavlink
-
-ARDUPILOT, PX4 = "ardupilot", "px4"
-AC_STABILIZE, AC_GUIDED, AC_LOITER, AC_LAND, AC_BRAKE = 0, 4, 5, 9, 17
-AC_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 4: "GUIDED", 5: "LOITER", 9: "LAND", 17: "BRAKE"}
-PX4_MAIN_POSCTL, PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 3, 4, 6
-PX4_SUB_TAKEOFF, PX4_SUB_LOITER, PX4_SUB_LAND = 2, 3, 6
-VELOCITY_ONLY_MASK = 0x0DC7
 SETPOINT_TIMEOUT_AC_S = 3.0     # ArduCopter GUID_TIMEOUT
-OFFBOARD_LOSS_PX4_S = 1.0       # PX4 COM_OF_LOSS_T
+OFFBOARD_LOSS_PX4_S = 1.0       # PX4 COM_OF_LOSS_T; also how long a pause starts a new setpoint stream
 DISARM_AFTER_TOUCHDOWN_S = 2.0
 AC_DISARM_DELAY_S = 10.0        # ArduCopter disarms an armed vehicle left on the ground
+PX4_TAKEOFF_DEFAULT_M = 2.5     # PX4's MIS_TAKEOFF_ALT, for a NAV_TAKEOFF without an altitude
 CLIMB_MPS, LAND_MPS = 1.0, 0.5
 TAU_Z_S = 0.3
 PHYSICS_DT_S = 0.01
@@ -79,29 +73,202 @@ BOOT_S = 1.5                    # vehicle seconds a reboot stays silent
 CELLS = 4                       # a 4S pack: 14.0 V empty .. 16.8 V full
 
 
-def px4_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
+@dataclass(frozen=True)
+class Options:
+    """mavsim's command line, one typed field per option (:func:`build_parser` says what each means)."""
+
+    listen: str
+    send_to: Optional[str]
+    firmware: str
+    speedup: float
+    tau_s: float
+    start_n: float
+    start_e: float
+    battery_pct: float
+    battery_low_after_s: Optional[float]
+    battery_low_pct: float
+    drop_link_after_s: Optional[float]
+    drift_after_s: Optional[float]
+    drift_mps: float
+    pilot_takeover_after_s: Optional[float]
+    position_lost_after_s: Optional[float]
+    ignore_first_intervals: bool
+    reboot_at_s: Optional[float]
+    ekf_bad_after_s: Optional[float]
+    ground_down_m: float
+    velocity_bias: tuple[float, float]
+    ekf_bad: bool
+    no_ekf_report: bool
+    refuse_arm: Optional[str]
+    refuse_mode: bool
+    refuse_takeoff: bool
+    position_delay_s: float
+    legacy_streams: bool
+    gcs_timeout_s: float
+    events: Optional[str]
+
+    @classmethod
+    def parse(cls, argv: list[str] | None = None) -> "Options":
+        ns = build_parser().parse_args(argv)
+        return cls(**{f.name: getattr(ns, f.name) for f in fields(cls)})
 
 
-PX4_MODES = {px4_mode(PX4_MAIN_POSCTL): "POSCTL", px4_mode(PX4_MAIN_OFFBOARD): "OFFBOARD",
-             px4_mode(PX4_MAIN_AUTO, PX4_SUB_TAKEOFF): "AUTO.TAKEOFF",
-             px4_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER): "AUTO.LOITER",
-             px4_mode(PX4_MAIN_AUTO, PX4_SUB_LAND): "AUTO.LAND"}
+# ---------------------------------------------------------------- what each firmware's autopilot does
+class VehicleRules:
+    """How one firmware's autopilot behaves, as mavsim models it. Stateless: each rule reads and changes
+    the :class:`Vehicle` it is given. ``fw`` is the shared :mod:`~uavq_cli.drone.firmware` object (mode
+    numbers, names and packing, the autopilot id)."""
+
+    fw: Firmware
+    boot_mode: int                    # the mode after boot
+    pilot_mode: int                   # where a pilot's mode switch puts it (--pilot-takeover-after-s)
+    modes: frozenset[int]             # the modes MAV_CMD_DO_SET_MODE may ask for
+    version: tuple[int, int, int]     # AUTOPILOT_VERSION's flight software version
+    reports_prearm: bool              # SYS_STATUS carries MAV_SYS_STATUS_PREARM_CHECK
+    setpoint_aborts_takeoff: bool
+    disarm_unflown_after_s: Optional[float]  # an armed vehicle never taken off disarms after this long
+
+    def refuse_mode(self, v: "Vehicle", mode: int) -> Optional[int]:
+        """A MAV_RESULT refusing a change to ``mode`` now (having said why), or None."""
+        return None
+
+    def entering(self, v: "Vehicle", mode: int) -> None:
+        """The vehicle is about to switch to ``mode`` (from another one)."""
+
+    def takeoff_alt_m(self, v: "Vehicle", alt_m: float) -> Optional[float]:
+        """The altitude a NAV_TAKEOFF climbs to, or None to refuse it (having said why)."""
+        raise NotImplementedError
+
+    def accepts_setpoint(self, v: "Vehicle") -> bool:
+        return True
+
+    def setpoint_rules(self, v: "Vehicle", sp_age_s: float) -> None:
+        """What the autopilot does when the setpoints stop, each physics step while armed."""
+
+    def after_takeoff(self, v: "Vehicle") -> None:
+        """The NAV_TAKEOFF climb has reached its altitude."""
+
+    def estimator_flags(self, v: "Vehicle", flags: int) -> int:
+        """The flags of a healthy estimator with a position, as this firmware's reports them."""
+        return flags
+
+    def send_estimator(self, server: "Server", flags: int) -> None:
+        raise NotImplementedError
+
+
+class ArduCopterRules(VehicleRules):
+    """ArduCopter: setpoints only in GUIDED (ignored otherwise, silently); one aborts a takeoff; a velocity
+    command ends GUID_TIMEOUT after the last one; GUIDED and LOITER need a position; a vehicle armed and
+    never taken off disarms by itself; the pre-arm checks are reported; EKF_STATUS_REPORT."""
+
+    fw: ArduPilotGuided
+    version = (4, 5, 7)
+    reports_prearm = True
+    setpoint_aborts_takeoff = True
+    disarm_unflown_after_s = AC_DISARM_DELAY_S
+
+    def __init__(self) -> None:
+        self.fw = firmware_named("ardupilot")
+        self.boot_mode = mav.COPTER_MODE_STABILIZE
+        self.pilot_mode = mav.COPTER_MODE_LOITER
+        self.modes = frozenset({mav.COPTER_MODE_STABILIZE, mav.COPTER_MODE_ALT_HOLD, mav.COPTER_MODE_GUIDED,
+                                mav.COPTER_MODE_LOITER, mav.COPTER_MODE_LAND, mav.COPTER_MODE_BRAKE})
+
+    def refuse_mode(self, v: "Vehicle", mode: int) -> Optional[int]:
+        if mode in (mav.COPTER_MODE_GUIDED, mav.COPTER_MODE_LOITER) and not v.position_valid:
+            v.text(mav.MAV_SEVERITY_WARNING, "Mode change failed: requires position")
+            return mav.MAV_RESULT_FAILED
+        return None
+
+    def entering(self, v: "Vehicle", mode: int) -> None:
+        if mode == self.fw.control_mode:
+            v.sp_timed_out = True  # a fresh GUIDED holds until the first setpoint
+
+    def takeoff_alt_m(self, v: "Vehicle", alt_m: float) -> Optional[float]:
+        if v.mode != self.fw.control_mode:
+            v.text(mav.MAV_SEVERITY_WARNING, "Takeoff requires GUIDED")
+            return None
+        return alt_m
+
+    def accepts_setpoint(self, v: "Vehicle") -> bool:
+        return v.mode == self.fw.control_mode
+
+    def setpoint_rules(self, v: "Vehicle", sp_age_s: float) -> None:
+        if v.in_guided() and not v.sp_timed_out and sp_age_s > SETPOINT_TIMEOUT_AC_S:
+            v.sp_timed_out = True
+            v.event("setpoint_timeout")
+
+    def send_estimator(self, server: "Server", flags: int) -> None:
+        server._send(server.conn.mav.ekf_status_report_send, flags, 0.1, 0.1, 0.1, 0.1, 0.0)
+
+
+class PX4Rules(VehicleRules):
+    """PX4: OFFBOARD only after a second of setpoints, and left for AUTO.LOITER 1 s (COM_OF_LOSS_T) after
+    they stop; NAV_TAKEOFF climbs in AUTO.TAKEOFF, then loiters; no pre-arm report; ESTIMATOR_STATUS, with
+    CONST_POS_MODE whenever the vehicle is at rest (as PX4's EKF2 does)."""
+
+    fw: PX4Offboard
+    version = (1, 15, 2)
+    reports_prearm = False
+    setpoint_aborts_takeoff = False
+    disarm_unflown_after_s = None
+
+    def __init__(self) -> None:
+        fw = self.fw = firmware_named("px4")
+        mu = mavutil()
+        self.boot_mode = self.pilot_mode = fw.custom_mode(mu.PX4_CUSTOM_MAIN_MODE_POSCTL)
+        self.takeoff_mode = fw.custom_mode(mu.PX4_CUSTOM_MAIN_MODE_AUTO, mu.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF)
+        self.modes = frozenset({self.boot_mode, fw.control_mode, self.takeoff_mode, fw.hover_mode, fw.land_mode})
+
+    def refuse_mode(self, v: "Vehicle", mode: int) -> Optional[int]:
+        if mode == self.fw.control_mode and (v.t_s - v.sp_at_s > OFFBOARD_LOSS_PX4_S
+                                             or v.t_s - v.sp_stream_since_s < 1.0):
+            v.text(mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
+            return mav.MAV_RESULT_TEMPORARILY_REJECTED
+        return None
+
+    def takeoff_alt_m(self, v: "Vehicle", alt_m: float) -> Optional[float]:
+        v.set_mode(self.takeoff_mode)
+        return PX4_TAKEOFF_DEFAULT_M if not math.isfinite(alt_m) else alt_m
+
+    def setpoint_rules(self, v: "Vehicle", sp_age_s: float) -> None:
+        if v.in_guided() and sp_age_s > OFFBOARD_LOSS_PX4_S:
+            v.event("offboard_lost")
+            v.set_mode(self.fw.hover_mode)
+
+    def after_takeoff(self, v: "Vehicle") -> None:
+        v.set_mode(self.fw.hover_mode)
+
+    def estimator_flags(self, v: "Vehicle", flags: int) -> int:
+        if v.landed and not v.armed:
+            # PX4's EKF2 sets CONST_POS_MODE whenever the vehicle is at rest, with a good position
+            # (0x03ff on the ground, seen on PX4 SITL)
+            flags |= mav.EKF_CONST_POS_MODE | mav.EKF_POS_HORIZ_ABS | mav.EKF_POS_VERT_AGL | mav.EKF_PRED_POS_HORIZ_ABS
+        return flags
+
+    def send_estimator(self, server: "Server", flags: int) -> None:
+        server._send(server.conn.mav.estimator_status_send, int(server.v.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1,
+                     0.0, 0.0, 0.05, 0.05)
+
+
+RULES = {"ardupilot": ArduCopterRules, "px4": PX4Rules}
+assert tuple(RULES) == FIRMWARE_KEYS
 
 
 class Vehicle:
     """The simulated multicopter's state and rules, advanced in vehicle time. No I/O."""
 
-    def __init__(self, args):
-        self.a = args
-        self.px4 = args.firmware == PX4
+    def __init__(self, options: Options):
+        self.options = options
+        self.rules: VehicleRules = RULES[options.firmware]()
+        self.fw = self.rules.fw
         self.t_s = 0.0
-        self.sim = KinematicSim(args.tau_s, args.start_n, args.start_e)
+        self.sim = KinematicSim(options.tau_s, options.start_n, options.start_e)
         self.d_m, self.vd_mps = 0.0, 0.0
         self.armed = False
         self.armed_at_s: float | None = None
         self.ever_airborne = False
-        self.mode = px4_mode(PX4_MAIN_POSCTL) if self.px4 else AC_STABILIZE
+        self.mode = self.rules.boot_mode
         self.sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.sp_at_s = -math.inf
         self.sp_stream_since_s = math.inf
@@ -110,7 +277,7 @@ class Vehicle:
         self.touchdown_at_s: float | None = None
         self.link_up = True
         self.gcs_hb_at_s: float | None = None
-        self.battery_pct = float(args.battery_pct)
+        self.battery_pct = float(options.battery_pct)
         self.events: list[dict] = []
         self.texts: list[tuple[int, str]] = []
         self.drifting = False
@@ -119,7 +286,7 @@ class Vehicle:
         self.max_alt_m = 0.0
         self.guided_s = 0.0          # time flown on velocity setpoints, s
         self.position_lost = False
-        self.ekf_const_pos = bool(args.ekf_bad)  # the estimator lost its aiding; LOCAL_POSITION_NED goes on
+        self.ekf_const_pos = bool(options.ekf_bad)  # the estimator lost its aiding; LOCAL_POSITION_NED goes on
         self.battery_low_fired = False
         self.setpoints = 0
         self.bad_setpoints = 0
@@ -133,7 +300,7 @@ class Vehicle:
 
     def mode_name(self, mode: int | None = None) -> str:
         mode = self.mode if mode is None else mode
-        return (PX4_MODES if self.px4 else AC_MODES).get(mode, str(mode))
+        return self.fw.mode_name(mode) if mode in self.rules.modes else str(mode)
 
     def set_mode(self, mode: int) -> None:
         if mode != self.mode:
@@ -142,7 +309,7 @@ class Vehicle:
 
     @property
     def position_valid(self) -> bool:
-        return self.t_s >= self.a.position_delay_s and not self.position_lost
+        return self.t_s >= self.options.position_delay_s and not self.position_lost
 
     @property
     def landed(self) -> bool:
@@ -153,14 +320,14 @@ class Vehicle:
         return 0.0 if self.armed_at_s is None else self.t_s - self.armed_at_s
 
     def in_guided(self) -> bool:
-        return self.mode == (px4_mode(PX4_MAIN_OFFBOARD) if self.px4 else AC_GUIDED)
+        return self.mode == self.fw.control_mode
 
     def landing(self) -> bool:
-        return self.mode == (px4_mode(PX4_MAIN_AUTO, PX4_SUB_LAND) if self.px4 else AC_LAND)
+        return self.mode == self.fw.land_mode
 
     def start_land(self, why: str) -> None:
         self.takeoff_d_m = None
-        self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_LAND) if self.px4 else AC_LAND)
+        self.set_mode(self.fw.land_mode)
         self.event("land", why=why)
 
     def battery_v(self) -> float:
@@ -174,26 +341,17 @@ class Vehicle:
 
     # ---- commands: return a MAV_RESULT
     def do_set_mode(self, p1: float, p2: float, p3: float) -> int:
-        if self.a.refuse_mode:
+        if self.options.refuse_mode:
             self.text(mav.MAV_SEVERITY_WARNING, "Flight mode change failed")
             return mav.MAV_RESULT_DENIED
-        if self.px4:
-            mode = px4_mode(int(p2), int(p3))
-            if mode not in PX4_MODES:
-                return mav.MAV_RESULT_UNSUPPORTED
-            if mode == px4_mode(PX4_MAIN_OFFBOARD) and (self.t_s - self.sp_at_s > OFFBOARD_LOSS_PX4_S
-                                                        or self.t_s - self.sp_stream_since_s < 1.0):
-                self.text(mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
-                return mav.MAV_RESULT_TEMPORARILY_REJECTED
-        else:
-            mode = int(p2)
-            if mode not in AC_MODES:
-                return mav.MAV_RESULT_UNSUPPORTED
-            if mode in (AC_GUIDED, AC_LOITER) and not self.position_valid:
-                self.text(mav.MAV_SEVERITY_WARNING, "Mode change failed: requires position")
-                return mav.MAV_RESULT_FAILED
-        if mode != self.mode and mode == (AC_GUIDED if not self.px4 else -1):
-            self.sp_timed_out = True  # a fresh GUIDED holds until the first setpoint
+        mode = self.fw.mode_from_set_mode_params(p2, p3)
+        if mode not in self.rules.modes:
+            return mav.MAV_RESULT_UNSUPPORTED
+        refused = self.rules.refuse_mode(self, mode)
+        if refused is not None:
+            return refused
+        if mode != self.mode:
+            self.rules.entering(self, mode)
         self.set_mode(mode)
         if self.landing():
             self.takeoff_d_m = None
@@ -204,8 +362,8 @@ class Vehicle:
         if p1 >= 0.5:
             if self.armed:
                 return mav.MAV_RESULT_ACCEPTED
-            if self.a.refuse_arm:
-                self.text(mav.MAV_SEVERITY_CRITICAL, f"PreArm: {self.a.refuse_arm}"[:50])
+            if self.options.refuse_arm:
+                self.text(mav.MAV_SEVERITY_CRITICAL, f"PreArm: {self.options.refuse_arm}"[:50])
                 return mav.MAV_RESULT_DENIED
             if not self.position_valid:
                 self.text(mav.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate")
@@ -224,16 +382,13 @@ class Vehicle:
         return mav.MAV_RESULT_ACCEPTED
 
     def takeoff(self, alt_m: float) -> int:
-        if self.a.refuse_takeoff:
+        if self.options.refuse_takeoff:
             self.text(mav.MAV_SEVERITY_CRITICAL, "Takeoff refused")
             return mav.MAV_RESULT_DENIED
         if not self.armed or not self.landed:
             return mav.MAV_RESULT_FAILED
-        if self.px4:
-            alt_m = 2.5 if not math.isfinite(alt_m) else alt_m
-            self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_TAKEOFF))
-        elif self.mode != AC_GUIDED:
-            self.text(mav.MAV_SEVERITY_WARNING, "Takeoff requires GUIDED")
+        alt_m = self.rules.takeoff_alt_m(self, alt_m)
+        if alt_m is None:
             return mav.MAV_RESULT_FAILED
         self.takeoff_d_m = -abs(alt_m)
         self.event("takeoff", alt_m=abs(alt_m))
@@ -244,14 +399,14 @@ class Vehicle:
             self.bad_setpoints += 1
             self.event("bad_setpoint", frame=frame, mask=mask)
             return
-        if not self.px4 and self.mode != AC_GUIDED:
+        if not self.rules.accepts_setpoint(self):
             return  # ArduCopter silently ignores setpoints outside GUIDED
         self.setpoints += 1
         if self.armed and not self.landed and self.t_s - self.sp_at_s < 1.0:
             self.max_sp_gap_s = max(self.max_sp_gap_s, self.t_s - self.sp_at_s)
         if self.t_s - self.sp_at_s > OFFBOARD_LOSS_PX4_S:  # a new stream: PX4 wants a second of it before OFFBOARD
             self.sp_stream_since_s = self.t_s
-        if not self.px4 and self.takeoff_d_m is not None:
+        if self.rules.setpoint_aborts_takeoff and self.takeoff_d_m is not None:
             self.takeoff_d_m = None
             self.event("takeoff_aborted", by="setpoint")
         self.sp, self.sp_at_s = (vn, ve, vd), self.t_s
@@ -280,53 +435,45 @@ class Vehicle:
             self.guided_s += dt_s
 
     def _faults(self) -> None:
-        a = self.a
+        o = self.options
         if self.armed_at_s is None:
             return
-        if a.drop_link_after_s is not None and self.link_up and self.armed_s >= a.drop_link_after_s:
+        if o.drop_link_after_s is not None and self.link_up and self.armed_s >= o.drop_link_after_s:
             self.link_up = False
             self.event("link_dropped")
-        if a.battery_low_after_s is not None and not self.battery_low_fired and self.armed_s >= a.battery_low_after_s:
+        if o.battery_low_after_s is not None and not self.battery_low_fired and self.armed_s >= o.battery_low_after_s:
             self.battery_low_fired = True
-            self.battery_pct = min(self.battery_pct, a.battery_low_pct)
+            self.battery_pct = min(self.battery_pct, o.battery_low_pct)
             self.event("battery_low", pct=self.battery_pct)
-        if a.pilot_takeover_after_s is not None and not self.took_over and self.armed_s >= a.pilot_takeover_after_s:
+        if o.pilot_takeover_after_s is not None and not self.took_over and self.armed_s >= o.pilot_takeover_after_s:
             self.took_over = True
-            self.set_mode(px4_mode(PX4_MAIN_POSCTL) if self.px4 else AC_LOITER)
+            self.set_mode(self.rules.pilot_mode)
             self.event("pilot_takeover")
-        if a.position_lost_after_s is not None and not self.position_lost and self.armed_s >= a.position_lost_after_s:
+        if o.position_lost_after_s is not None and not self.position_lost and self.armed_s >= o.position_lost_after_s:
             self.position_lost = True
             self.text(mav.MAV_SEVERITY_CRITICAL, "EKF variance")
             self.event("position_lost")
-        if a.ekf_bad_after_s is not None and not self.ekf_const_pos and self.armed_s >= a.ekf_bad_after_s:
+        if o.ekf_bad_after_s is not None and not self.ekf_const_pos and self.armed_s >= o.ekf_bad_after_s:
             self.ekf_const_pos = True
             self.text(mav.MAV_SEVERITY_CRITICAL, "EKF3 IMU0 lane switch: no position aiding")
             self.event("ekf_bad")
-        if a.drift_after_s is not None and not self.drifting and self.armed_s >= a.drift_after_s:
+        if o.drift_after_s is not None and not self.drifting and self.armed_s >= o.drift_after_s:
             self.drifting = True
-            self.sim.wind_y = a.drift_mps  # east
-            self.event("drift", east_mps=a.drift_mps)
+            self.sim.wind_y = o.drift_mps  # east
+            self.event("drift", east_mps=o.drift_mps)
 
     def _rules(self) -> None:
         if not self.armed:
             return
-        sp_age = self.t_s - self.sp_at_s
-        if self.px4:
-            if self.in_guided() and sp_age > OFFBOARD_LOSS_PX4_S:
-                self.event("offboard_lost")
-                self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER))
-        elif self.in_guided() and not self.sp_timed_out and sp_age > SETPOINT_TIMEOUT_AC_S:
-            self.sp_timed_out = True
-            self.event("setpoint_timeout")
+        self.rules.setpoint_rules(self, self.t_s - self.sp_at_s)
         gcs_age = math.inf if self.gcs_hb_at_s is None else self.t_s - self.gcs_hb_at_s
-        if not self.landed and not self.landing() and gcs_age > self.a.gcs_timeout_s:
+        if not self.landed and not self.landing() and gcs_age > self.options.gcs_timeout_s:
             self.text(mav.MAV_SEVERITY_CRITICAL, "GCS Failsafe")
             self.start_land("gcs_failsafe")
         if self.takeoff_d_m is not None and self.d_m <= self.takeoff_d_m + 0.02:
             self.event("takeoff_done", alt_m=round(-self.d_m, 3))
             self.takeoff_d_m = None
-            if self.px4:
-                self.set_mode(px4_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER))
+            self.rules.after_takeoff(self)
         if self.landed and self.ever_airborne or self.landed and self.landing():
             if self.touchdown_at_s is None:
                 self.touchdown_at_s = self.t_s
@@ -336,8 +483,9 @@ class Vehicle:
                 self.ever_airborne = False
         else:
             self.touchdown_at_s = None
-        if (not self.px4 and self.armed and self.landed and not self.ever_airborne and self.takeoff_d_m is None
-                and self.armed_s > AC_DISARM_DELAY_S):
+        delay = self.rules.disarm_unflown_after_s
+        if (delay is not None and self.armed and self.landed and not self.ever_airborne and self.takeoff_d_m is None
+                and self.armed_s > delay):
             self.disarm("not taken off")
 
     def _command(self) -> tuple[float, float, float]:
@@ -349,7 +497,7 @@ class Vehicle:
         if self.in_guided() and not self.sp_timed_out:
             # the autopilot holds its velocity *estimate* at the setpoint: an estimate that reads
             # true + bias flies setpoint − bias over the ground (PX4 SITL: 0.2-0.5 m/s for seconds)
-            bn, be = self.a.velocity_bias
+            bn, be = self.options.velocity_bias
             return self.sp[0] - bn, self.sp[1] - be, self.sp[2]
         # holding position: brake the horizontal velocity, hold altitude
         return 0.0, 0.0, 0.0
@@ -364,40 +512,42 @@ class Vehicle:
                 "last_setpoint_ned_mps": [round(v, 3) for v in self.sp]}
 
 
-class PtyLink(mavutil.mavfile):
-    """The vehicle's end of a pseudo-terminal: the GCS opens the other end as a serial device
-    (``/dev/pts/N:57600``) through pyserial, exactly as it would a telemetry radio on ``/dev/ttyUSB0``.
-    Like a radio, bytes written while nobody listens (or faster than the line drains) are dropped."""
+def open_pty_link(source_system: int = 1, source_component: int = 1):
+    """The vehicle's end of a pseudo-terminal, as a pymavlink connection speaking MAVLink 2: the GCS
+    opens the other end as a serial device (``/dev/pts/N:57600``) through pyserial, exactly as it would a
+    telemetry radio on ``/dev/ttyUSB0``. Like a radio, bytes written while nobody listens (or faster than
+    the line drains) are dropped. (The class is made here: ``mavutil`` is not imported with this module.)"""
+    import termios
+    import tty
 
-    def __init__(self, source_system: int = 1, source_component: int = 1):
-        import termios
-        import tty
+    class PtyLink(mavutil().mavfile):
+        def __init__(self):
+            master, self.slave_fd = os.openpty()
+            tty.setraw(self.slave_fd, termios.TCSANOW)  # no echo, no line editing, no CR/NL translation
+            os.set_blocking(master, False)
+            self.device = os.ttyname(self.slave_fd)  # held open too, so the master never reads EIO
+            super().__init__(master, self.device, source_system=source_system, source_component=source_component)
 
-        master, self.slave_fd = os.openpty()
-        tty.setraw(self.slave_fd, termios.TCSANOW)  # no echo, no line editing, no CR/NL translation
-        os.set_blocking(master, False)
-        self.device = os.ttyname(self.slave_fd)  # held open too, so the master never reads EIO
-        mavutil.mavfile.__init__(self, master, self.device, source_system=source_system,
-                                 source_component=source_component)
-
-    def recv(self, n=None):
-        try:
-            return os.read(self.fd, n or 4096)
-        except (BlockingIOError, OSError):
-            return b""
-
-    def write(self, buf):
-        try:
-            os.write(self.fd, buf)
-        except (BlockingIOError, OSError):
-            pass  # the line is full: a radio drops it too
-
-    def close(self):
-        for fd in (self.fd, self.slave_fd):
+        def recv(self, n=None):
             try:
-                os.close(fd)
-            except OSError:
-                pass
+                return os.read(self.fd, n or 4096)
+            except (BlockingIOError, OSError):
+                return b""
+
+        def write(self, buf):
+            try:
+                os.write(self.fd, buf)
+            except (BlockingIOError, OSError):
+                pass  # the line is full: a radio drops it too
+
+        def close(self):
+            for fd in (self.fd, self.slave_fd):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+
+    return speak_mavlink2(PtyLink())
 
 
 def parse_address(text: str, option: str = "--listen") -> tuple[str, str, int]:
@@ -422,27 +572,27 @@ class Server:
                   mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
                   mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS, mav.MAVLINK_MSG_ID_SYSTEM_TIME}
 
-    def __init__(self, args):
-        self.args = args
-        if args.send_to:  # like a telemetry radio or router pushing to a GCS's udpin port
-            kind, host, port = parse_address(args.send_to, "--send-to")
+    def __init__(self, options: Options):
+        self.options = options
+        if options.send_to:  # like a telemetry radio or router pushing to a GCS's udpin port
+            kind, host, port = parse_address(options.send_to, "--send-to")
             if kind != "udp":
                 raise SystemExit("mavsim: --send-to takes udp:127.0.0.1:PORT")
-            self.conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1)
+            self.conn = open_connection(f"udpout:{host}:{port}", source_system=1, source_component=1)
             self.address = f"udp:{host}:{port}"
-        elif args.listen == "serial":  # a pseudo-terminal, opened by the GCS as a serial device
-            self.conn = PtyLink()
+        elif options.listen == "serial":  # a pseudo-terminal, opened by the GCS as a serial device
+            self.conn = open_pty_link()
             self.address = f"serial:{self.conn.device}"
         else:
-            kind, host, port = parse_address(args.listen)
+            kind, host, port = parse_address(options.listen)
             url = f"{'udpin' if kind == 'udp' else 'tcpin'}:{host}:{port}"
-            self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1)
+            self.conn = open_connection(url, source_system=1, source_component=1)
             sock = self.conn.port if kind == "udp" else self.conn.listen
             self.address = f"{kind}:{host}:{sock.getsockname()[1]}"
-        self.v = Vehicle(args)
+        self.v = Vehicle(options)
         self.intervals_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self.next_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
-        self.events_file = open(args.events, "a", encoding="utf-8") if args.events else None
+        self.events_file = open(options.events, "a", encoding="utf-8") if options.events else None
         self.stop = False
         self.rebooted = False
         self.ignored_once: set[int] = set()
@@ -473,17 +623,16 @@ class Server:
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
             status = mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY
-            ap = mav.MAV_AUTOPILOT_PX4 if v.px4 else mav.MAV_AUTOPILOT_ARDUPILOTMEGA
-            self._send(m.heartbeat_send, mav.MAV_TYPE_QUADROTOR, ap, base, v.mode, status)
+            self._send(m.heartbeat_send, mav.MAV_TYPE_QUADROTOR, v.fw.autopilot, base, v.mode, status)
         elif msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if v.position_valid:
-                bn, be = self.args.velocity_bias
-                self._send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m + self.args.ground_down_m,
+                bn, be = self.options.velocity_bias
+                self._send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m + self.options.ground_down_m,
                            v.sim.vx + bn, v.sim.vy + be, v.vd_mps)
         elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
             prearm = mav.MAV_SYS_STATUS_PREARM_CHECK
-            present = prearm if not v.px4 else 0
-            health = prearm if (not v.px4 and v.position_valid and not self.args.refuse_arm) else 0
+            present = prearm if v.rules.reports_prearm else 0
+            health = prearm if (v.rules.reports_prearm and v.position_valid and not self.options.refuse_arm) else 0
             self._send(m.sys_status_send, present, present, health, 200, int(v.battery_v() * 1000), 1000,
                        int(round(v.battery_pct)), 0, 0, 0, 0, 0, 0)
         elif msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
@@ -494,19 +643,11 @@ class Server:
             if v.ekf_const_pos:  # no position aiding: ArduPilot's EKF3 says so with CONST_POS_MODE (0x00a7)
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS | mav.EKF_CONST_POS_MODE
             elif v.position_valid:
-                flags = (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT | mav.EKF_POS_HORIZ_REL
-                         | mav.EKF_POS_VERT_ABS | mav.EKF_PRED_POS_HORIZ_REL)
-                if v.px4 and v.landed and not v.armed:
-                    # PX4's EKF2 sets CONST_POS_MODE whenever the vehicle is at rest, with a good position
-                    # (0x03ff on the ground, seen on PX4 SITL)
-                    flags |= (mav.EKF_CONST_POS_MODE | mav.EKF_POS_HORIZ_ABS | mav.EKF_POS_VERT_AGL
-                              | mav.EKF_PRED_POS_HORIZ_ABS)
+                flags = v.rules.estimator_flags(v, mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT
+                                                | mav.EKF_POS_HORIZ_REL | mav.EKF_POS_VERT_ABS | mav.EKF_PRED_POS_HORIZ_REL)
             else:  # no origin / external navigation yet
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
-            if v.px4:
-                self._send(m.estimator_status_send, int(v.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.05, 0.05)
-            else:
-                self._send(m.ekf_status_report_send, flags, 0.1, 0.1, 0.1, 0.1, 0.0)
+            v.rules.send_estimator(self, flags)
         elif msg_id == mav.MAVLINK_MSG_ID_SYSTEM_TIME:
             self._send(m.system_time_send, 0, t_ms)
         elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
@@ -514,7 +655,7 @@ class Server:
             self._send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def send_version(self) -> None:
-        major, minor, patch = (1, 15, 2) if self.v.px4 else (4, 5, 7)
+        major, minor, patch = self.v.rules.version
         sw = (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL
         caps = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
@@ -569,16 +710,16 @@ class Server:
         elif c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval_us = int(p[0]), p[1]
             v.event("message_interval", msg_id=msg_id)
-            if self.args.ignore_first_intervals and msg_id not in self.ignored_once:
+            if self.options.ignore_first_intervals and msg_id not in self.ignored_once:
                 self.ignored_once.add(msg_id)  # acknowledged, then forgotten: as if the request was lost
                 self._send(self.conn.mav.command_ack_send, c, mav.MAV_RESULT_ACCEPTED, 0, 0, msg.get_srcSystem(),
                            msg.get_srcComponent())
                 return
-            if self.args.legacy_streams:
+            if self.options.legacy_streams:
                 v.event("message_interval_refused", msg_id=msg_id)
             ekf_ids = (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS)
-            if (msg_id not in self.STREAMABLE or self.args.legacy_streams
-                    or (msg_id in ekf_ids and self.args.no_ekf_report)):
+            if (msg_id not in self.STREAMABLE or self.options.legacy_streams
+                    or (msg_id in ekf_ids and self.options.no_ekf_report)):
                 result = mav.MAV_RESULT_UNSUPPORTED
             else:
                 if interval_us < 0:
@@ -611,7 +752,7 @@ class Server:
         old = self.v
         old.event("reboot", state=old.state())
         self.flush_events()
-        self.v = Vehicle(self.args)
+        self.v = Vehicle(self.options)
         self.v.sim.x, self.v.sim.y = old.sim.x, old.sim.y
         self.v.battery_pct = old.battery_pct
         self.rebooted = True
@@ -631,7 +772,7 @@ class Server:
                 self.handle(msg)
 
     def run(self) -> None:
-        speedup = self.args.speedup
+        speedup = self.options.speedup
         wall0 = time.monotonic()
         v = self.v
         while not self.stop:
@@ -641,7 +782,7 @@ class Server:
                 # starved of CPU: let the vehicle clock slip (as SITL does) rather than jump ahead
                 wall0 += (now_v - v.t_s - PHYSICS_DT_S) / speedup
                 now_v = v.t_s + PHYSICS_DT_S
-            if self.args.reboot_at_s is not None and not self.rebooted and v.t_s >= self.args.reboot_at_s:
+            if self.options.reboot_at_s is not None and not self.rebooted and v.t_s >= self.options.reboot_at_s:
                 self.reboot()
                 v = self.v
                 wall0 = time.monotonic() + BOOT_S / speedup  # silent while it boots, then a clock from 0
@@ -688,7 +829,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(a pseudo-terminal; connect to the /dev/pts/N it prints, with any baud) [tcp:127.0.0.1:5760]")
     p.add_argument("--send-to", default=None, metavar="udp:127.0.0.1:PORT",
                    help="instead of listening, send to a GCS listening there (connect it with udpin:127.0.0.1:PORT)")
-    p.add_argument("--firmware", choices=(ARDUPILOT, PX4), default=ARDUPILOT, help="mode encoding and rules")
+    p.add_argument("--firmware", choices=FIRMWARE_KEYS, default="ardupilot", help="mode encoding and rules")
     p.add_argument("--speedup", type=float, default=1.0, help="vehicle clock / wall clock [1]")
     p.add_argument("--tau-s", type=float, default=1.5,
                    help="horizontal velocity lag, s (KinematicSim); ArduCopter 4.7 SITL's one-cell moves fit 1.45 "
@@ -741,17 +882,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.speedup <= 0:
+    options = Options.parse(argv)
+    if options.speedup <= 0:
         raise SystemExit("mavsim: --speedup must be positive")
-    server = Server(args)
+    server = Server(options)
 
     def _stop(signum, frame):
         server.stop = True
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    sys.stdout.write(f"mavsim {'sending to' if args.send_to else 'listening on'} {server.address}\n")
+    sys.stdout.write(f"mavsim {'sending to' if options.send_to else 'listening on'} {server.address}\n")
     sys.stdout.flush()
     server.run()
     return 0
