@@ -24,6 +24,7 @@ from uavq_cli.records import StopReason
 from uavq_cli.drone.backend import MavlinkBackend
 from uavq_cli.drone.firmware import PX4Offboard, firmware_named
 from uavq_cli.drone.link import parse_connect
+from uavq_cli.drone.protocol import VELOCITY_ONLY_MASK, landed_state_name, result_name
 from uavq_cli.session import create_session, open_for_training, open_session
 from uavq_cli.training import TrainingInterrupted, train
 
@@ -63,6 +64,18 @@ def test_mode_names_and_urls():
     assert ardupilot.mode_name(4) == "GUIDED" and ardupilot.mode_name(9) == "LAND"
     assert px4.mode_name(PX4Offboard.custom_mode(6)) == "OFFBOARD"
     assert px4.mode_name(PX4Offboard.custom_mode(4, 6)) == "AUTO.LAND"
+    # pymavlink (>= 2.4.50) decodes PX4's custom_mode by itself; the two AUTO sub modes it does not name
+    # are ours, anything else unknown says its number
+    assert [px4.mode_name(PX4Offboard.custom_mode(main, sub)) for main, sub in
+            [(3, 0), (4, 2), (4, 3), (4, 4), (4, 5), (4, 1), (4, 9), (4, 12), (0, 0), (42, 0)]] == \
+        ["POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "AUTO.READY", "AUTO.PRECLAND",
+         "AUTO.12", "main0", "main42"]
+    assert px4.mode_is(PX4Offboard.custom_mode(6) | 0x1234, px4.control_mode) and not px4.mode_is(0, px4.control_mode)
+    assert ardupilot.mode_name(17) == "BRAKE" and ardupilot.mode_name(99) == "mode99"
+    assert firmware_named("px4") is px4 and firmware_named("ardupilot") is ardupilot
+    assert VELOCITY_ONLY_MASK == 0x0DC7  # built from pymavlink's POSITION_TARGET_TYPEMASK_* flags
+    assert result_name(1) == "temporarily rejected" and result_name(0) == "accepted"
+    assert landed_state_name(1) == "on ground" and landed_state_name(None) is None
     assert parse_connect("tcp:127.0.0.1:5760") == ("tcp:127.0.0.1:5760", 115200)
     assert parse_connect("/dev/ttyACM0:921600") == ("/dev/ttyACM0", 921600)
     assert parse_connect("/dev/ttyUSB0,57600") == ("/dev/ttyUSB0", 57600)
