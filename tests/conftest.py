@@ -110,7 +110,7 @@ def train_here(root: Path, name: str = "s", episodes: int = 1, max_steps: int | 
                checkpoint: str = "normal", on_event=None):
     """Train in-process on the simulator. ``checkpoint``: "normal"; "due" (only the periodic snapshots,
     none at the end, as if the process died right after its last step); "never" (journal only)."""
-    from uavq_cli.backends import make_backend
+    from uavq_cli.backend import make_backend
     from uavq_cli.session import open_for_training
     from uavq_cli.training import train
 

@@ -82,7 +82,7 @@ def test_mode_names_and_urls():
 
 
 def test_sim_path_does_not_import_pymavlink():
-    code = ("import sys, uavq_cli.cli, uavq_cli.backends, uavq_cli.training, uavq_cli.drone.room, uavq_cli.cli_drone;"
+    code = ("import sys, uavq_cli.cli, uavq_cli.backend, uavq_cli.training, uavq_cli.drone.room, uavq_cli.cli_drone;"
             "assert 'pymavlink' not in sys.modules, 'pymavlink imported'")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=30)
 

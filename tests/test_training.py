@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import assert_same_state, load, make_session, state_of, train_here
 
-from uavq_cli.backends import make_backend
+from uavq_cli.backend import make_backend
 from uavq_cli.config import SessionConfig
 from uavq_cli.errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from uavq_cli.flight import Move

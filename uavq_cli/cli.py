@@ -465,7 +465,7 @@ def history(name: str = typer.Argument(..., help="Session name."),
 
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
-    from .backends import make_backend
+    from .backend import make_backend
     from .config import with_heartbeat_timeout
 
     if sim_speed is not None and not sim_speed > 0:
