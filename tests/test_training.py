@@ -110,7 +110,7 @@ def test_same_seed_same_session_other_seed_differs(root):
     assert _journal(root, "a") != _journal(root, "c")
 
 
-@pytest.mark.parametrize("exc,reason", [(MoveFailed("link lost", reason="link"), "link"),
+@pytest.mark.parametrize("exc,reason", [(MoveFailed("link lost", reason="link_lost"), "link_lost"),
                                         (KeyboardInterrupt(), "interrupted")])
 def test_failed_move_leaves_the_session_as_before(root, exc, reason):
     make_session(root, learning={"seed": 8})
