@@ -55,7 +55,7 @@ def fly_mavlink(url: str) -> tuple[list[dict], dict]:
     cfg = build_config(CFG)
     b = MavlinkBackend(cfg, url)
     latency: dict[str, list[float]] = {}
-    real_command = b._command
+    real_command = b.link.command  # every COMMAND_LONG with its ACK (the firmware's takeoff and landing too)
 
     def timed(command, what, *params):
         t0 = b.tel.boot_s
@@ -63,7 +63,7 @@ def fly_mavlink(url: str) -> tuple[list[dict], dict]:
         if t0 is not None and b.tel.boot_s is not None:
             latency.setdefault(what.split(" to ")[0].replace("the ", ""), []).append(b.tel.boot_s - t0)
 
-    b._command = timed
+    b.link.command = timed
     armed_at = []
     real_arm = b._arm
 
