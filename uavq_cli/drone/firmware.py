@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import math
+from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, Optional
 
 from .protocol import CommandRefused, mav, mavutil
@@ -30,7 +31,7 @@ FIRMWARE_KEYS = ("ardupilot", "px4")  # mavsim --firmware, test parameters
 EKF_NEEDED = {mav.EKF_ATTITUDE: "attitude", mav.EKF_POS_HORIZ_REL: "horizontal position"}
 
 
-class Firmware:
+class Firmware(ABC):
     """One autopilot firmware as uavq flies it. Mode arguments are HEARTBEAT ``custom_mode`` values."""
 
     key: str            # "ardupilot" | "px4"
@@ -41,21 +42,21 @@ class Firmware:
     estimator_msg_id: int  # the estimator health report it streams
     legacy_streams: bool = False  # honours REQUEST_DATA_STREAM when SET_MESSAGE_INTERVAL is refused
 
+    @abstractmethod
     def mode_name(self, custom_mode: int) -> str:
         """A readable flight mode."""
-        raise NotImplementedError
 
     def mode_is(self, custom_mode: int, wanted: int) -> bool:
         """Whether the vehicle's ``custom_mode`` is the mode ``wanted``."""
         return custom_mode == wanted
 
+    @abstractmethod
     def set_mode_params(self, custom_mode: int) -> tuple[float, ...]:
         """MAV_CMD_DO_SET_MODE's param2.. for ``custom_mode`` (param1 is MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def mode_from_set_mode_params(self, param2: float, param3: float) -> int:
         """The custom mode a MAV_CMD_DO_SET_MODE asks for (the autopilot's side of :meth:`set_mode_params`)."""
-        raise NotImplementedError
 
     def ekf_problem(self, flags: Optional[int]) -> Optional[str]:
         """What an estimator report says is wrong with the position it gives, read the way this firmware
@@ -71,24 +72,25 @@ class Firmware:
         return None
 
     def _estimator_says(self, flags: int) -> Optional[str]:
+        """This firmware's own reading of the flags, before the bits both need (None: nothing to say)."""
         return None
 
     # ---- driving a link: the steps of the flight sequence that differ between firmwares
+    @abstractmethod
     def take_control(self, link: "Link") -> None:
         """Put the vehicle in :attr:`control_mode` with uavq's setpoints flowing as this firmware needs."""
-        raise NotImplementedError
 
+    @abstractmethod
     def take_off(self, link: "Link", altitude_m: float) -> None:
         """Start the climb of an armed vehicle to ``altitude_m`` above the floor (the caller waits)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def land(self, link: "Link") -> None:
         """Command the landing (the caller has stopped the setpoints and waits for the disarm)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def leave_hovering(self, link: "Link") -> None:
         """Hand a hovering vehicle to a mode that holds without uavq's setpoints."""
-        raise NotImplementedError
 
     def __repr__(self) -> str:
         return f"<firmware {self.name}>"

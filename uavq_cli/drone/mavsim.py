@@ -14,8 +14,9 @@ firmware, whose mode numbers, names and packing are the backend's own, from :mod
 
 - HEARTBEAT (1 Hz vehicle time) with the firmware's ``autopilot`` id and its custom-mode encoding
   (ArduCopter: GUIDED 4 / LOITER 5 / LAND 9 / BRAKE 17; PX4: ``main << 16 | sub << 24``, OFFBOARD 6,
-  AUTO.TAKEOFF/LOITER/LAND 4.2/4.3/4.6; OFFBOARD only after 1 s of setpoints); MAV_CMD_DO_SET_MODE, arm/disarm, NAV_TAKEOFF, NAV_LAND, each
-  answered with COMMAND_ACK; refusals explain themselves in STATUSTEXT.
+  AUTO.TAKEOFF/LOITER/LAND 4.2/4.3/4.6; OFFBOARD only after 1 s of setpoints); MAV_CMD_DO_SET_MODE,
+  arm/disarm, NAV_TAKEOFF, NAV_LAND, each answered with COMMAND_ACK; refusals explain themselves in
+  STATUSTEXT.
 - Only HEARTBEAT, STATUSTEXT and COMMAND_ACK until asked: LOCAL_POSITION_NED, SYS_STATUS,
   BATTERY_STATUS, EXTENDED_SYS_STATE and the estimator's health (EKF_STATUS_REPORT on ArduPilot,
   ESTIMATOR_STATUS on PX4) follow MAV_CMD_SET_MESSAGE_INTERVAL (vehicle time), or, with
@@ -53,6 +54,7 @@ import os
 import signal
 import sys
 import time
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
 from typing import Optional
 
@@ -114,7 +116,7 @@ class Options:
 
 
 # ---------------------------------------------------------------- what each firmware's autopilot does
-class VehicleRules:
+class VehicleRules(ABC):
     """How one firmware's autopilot behaves, as mavsim models it. Stateless: each rule reads and changes
     the :class:`Vehicle` it is given. ``fw`` is the shared :mod:`~uavq_cli.drone.firmware` object (mode
     numbers, names and packing, the autopilot id)."""
@@ -135,9 +137,9 @@ class VehicleRules:
     def entering(self, v: "Vehicle", mode: int) -> None:
         """The vehicle is about to switch to ``mode`` (from another one)."""
 
+    @abstractmethod
     def takeoff_alt_m(self, v: "Vehicle", alt_m: float) -> Optional[float]:
         """The altitude a NAV_TAKEOFF climbs to, or None to refuse it (having said why)."""
-        raise NotImplementedError
 
     def accepts_setpoint(self, v: "Vehicle") -> bool:
         return True
@@ -152,8 +154,9 @@ class VehicleRules:
         """The flags of a healthy estimator with a position, as this firmware's reports them."""
         return flags
 
+    @abstractmethod
     def send_estimator(self, server: "Server", flags: int) -> None:
-        raise NotImplementedError
+        """Send the estimator report this firmware streams, with ``flags``."""
 
 
 class ArduCopterRules(VehicleRules):
@@ -247,7 +250,7 @@ class PX4Rules(VehicleRules):
         return flags
 
     def send_estimator(self, server: "Server", flags: int) -> None:
-        server._send(server.conn.mav.estimator_status_send, int(server.v.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1,
+        server._send(server.conn.mav.estimator_status_send, int(server.vehicle.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1,
                      0.0, 0.0, 0.05, 0.05)
 
 
@@ -589,7 +592,7 @@ class Server:
             self.conn = open_connection(url, source_system=1, source_component=1)
             sock = self.conn.port if kind == "udp" else self.conn.listen
             self.address = f"{kind}:{host}:{sock.getsockname()[1]}"
-        self.v = Vehicle(options)
+        self.vehicle = Vehicle(options)
         self.intervals_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self.next_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
         self.events_file = open(options.events, "a", encoding="utf-8") if options.events else None
@@ -599,7 +602,7 @@ class Server:
 
     # ---- output
     def _send(self, fn, *a, **kw) -> None:
-        if self.v.link_up:
+        if self.vehicle.link_up:
             try:
                 fn(*a, **kw)
             except OSError:
@@ -607,18 +610,18 @@ class Server:
 
     def flush_events(self) -> None:
         if self.events_file:
-            for e in self.v.events:
+            for e in self.vehicle.events:
                 self.events_file.write(json.dumps(e, sort_keys=True) + "\n")
             self.events_file.flush()
-        self.v.events.clear()
+        self.vehicle.events.clear()
 
     def send_texts(self) -> None:
-        for sev, text in self.v.texts:
+        for sev, text in self.vehicle.texts:
             self._send(self.conn.mav.statustext_send, sev, text.encode()[:50])
-        self.v.texts.clear()
+        self.vehicle.texts.clear()
 
     def send_stream(self, msg_id: int) -> None:
-        v, m = self.v, self.conn.mav
+        v, m = self.vehicle, self.conn.mav
         t_ms = int(v.t_s * 1000) & 0xFFFFFFFF
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
@@ -643,8 +646,9 @@ class Server:
             if v.ekf_const_pos:  # no position aiding: ArduPilot's EKF3 says so with CONST_POS_MODE (0x00a7)
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS | mav.EKF_CONST_POS_MODE
             elif v.position_valid:
-                flags = v.rules.estimator_flags(v, mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT
-                                                | mav.EKF_POS_HORIZ_REL | mav.EKF_POS_VERT_ABS | mav.EKF_PRED_POS_HORIZ_REL)
+                healthy = (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT | mav.EKF_POS_HORIZ_REL
+                           | mav.EKF_POS_VERT_ABS | mav.EKF_PRED_POS_HORIZ_REL)
+                flags = v.rules.estimator_flags(v, healthy)
             else:  # no origin / external navigation yet
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
             v.rules.send_estimator(self, flags)
@@ -655,7 +659,7 @@ class Server:
             self._send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def send_version(self) -> None:
-        major, minor, patch = self.v.rules.version
+        major, minor, patch = self.vehicle.rules.version
         sw = (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL
         caps = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
@@ -663,7 +667,7 @@ class Server:
 
     # ---- input
     def handle(self, msg) -> None:
-        v = self.v
+        v = self.vehicle
         if not v.link_up:
             return  # the radio is gone: nothing arrives either
         kind = msg.get_type()
@@ -685,17 +689,17 @@ class Server:
     def data_stream(self, stream_id: int, rate_hz: int, start: int) -> None:
         groups = self.DATA_STREAMS.values() if stream_id == mav.MAV_DATA_STREAM_ALL else (
             [self.DATA_STREAMS[stream_id]] if stream_id in self.DATA_STREAMS else [])
-        self.v.event("data_stream", stream=stream_id, rate_hz=rate_hz, start=bool(start))
+        self.vehicle.event("data_stream", stream=stream_id, rate_hz=rate_hz, start=bool(start))
         for ids in groups:
             for msg_id in ids:
                 if start and rate_hz > 0:
                     self.intervals_s[msg_id] = 1.0 / rate_hz
-                    self.next_s[msg_id] = self.v.t_s
+                    self.next_s[msg_id] = self.vehicle.t_s
                 else:
                     self.intervals_s.pop(msg_id, None)
 
     def command(self, msg) -> None:
-        v, c = self.v, msg.command
+        v, c = self.vehicle, msg.command
         p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         if c == mav.MAV_CMD_DO_SET_MODE:
             result = v.do_set_mode(p[0], p[1], p[2])
@@ -749,12 +753,12 @@ class Server:
     def reboot(self) -> None:
         """Power-cycle the autopilot where it stands: disarmed, default mode, a clock from 0, and every
         stream interval forgotten (HEARTBEAT only), as after a real reboot."""
-        old = self.v
+        old = self.vehicle
         old.event("reboot", state=old.state())
         self.flush_events()
-        self.v = Vehicle(self.options)
-        self.v.sim.x, self.v.sim.y = old.sim.x, old.sim.y
-        self.v.battery_pct = old.battery_pct
+        self.vehicle = Vehicle(self.options)
+        self.vehicle.sim.x, self.vehicle.sim.y = old.sim.x, old.sim.y
+        self.vehicle.battery_pct = old.battery_pct
         self.rebooted = True
         self.intervals_s = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self.next_s = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
@@ -774,7 +778,7 @@ class Server:
     def run(self) -> None:
         speedup = self.options.speedup
         wall0 = time.monotonic()
-        v = self.v
+        v = self.vehicle
         while not self.stop:
             self.read_inputs()  # first: what arrived while we were busy happened before the physics below
             now_v = (time.monotonic() - wall0) * speedup
@@ -784,7 +788,7 @@ class Server:
                 now_v = v.t_s + PHYSICS_DT_S
             if self.options.reboot_at_s is not None and not self.rebooted and v.t_s >= self.options.reboot_at_s:
                 self.reboot()
-                v = self.v
+                v = self.vehicle
                 wall0 = time.monotonic() + BOOT_S / speedup  # silent while it boots, then a clock from 0
                 continue
             while v.t_s + PHYSICS_DT_S <= now_v:
