@@ -231,11 +231,10 @@ class AuxLink:
     """The test's own MAVLink link to an autopilot (not uavq's): parameters and the vehicle's state."""
 
     def __init__(self, url: str):
-        os.environ.setdefault("MAVLINK20", "1")
-        from pymavlink import mavutil
+        from uavq_cli.drone.protocol import mav, open_connection  # MAVLink 2, as uavq speaks it
 
-        self.mav = mavutil.mavlink
-        self.conn = mavutil.mavlink_connection(url, source_system=254, source_component=190, autoreconnect=False)
+        self.mav = mav
+        self.conn = open_connection(url, source_system=254, source_component=190, autoreconnect=False)
         self.heartbeat = None
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline:
