@@ -8,6 +8,7 @@ earlier test hides a change.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -41,8 +42,6 @@ print(json.dumps({"modules": names, "changed": changed}))
 
 def test_importing_every_module_leaves_the_environment_alone():
     env_keep = {"PATH", "HOME", "LANG", "SYSTEMROOT"}
-    import os
-
     env = {k: v for k, v in os.environ.items() if k in env_keep}  # nothing pymavlink or pydantic would set
     out = subprocess.run([sys.executable, "-c", IMPORT_ALL], cwd=REPO, env=env, capture_output=True, text=True,
                          timeout=120, check=True)
@@ -68,8 +67,6 @@ data, _ = sink.recvfrom(300)
 conn.close()
 print(json.dumps({"first_byte": data[0], "new": sorted(set(os.environ) - set(before))}))
 """
-    import os
-
     env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=60,
                          check=True)
