@@ -195,10 +195,10 @@ def _interrupt_commit(monkeypatch, where: str, at_k: int = 5):
             raise KeyboardInterrupt
         return n
 
-    def advance(self, s, a, s2, q_new, *rest):
+    def advance(self, step, *rest, **kw):
         if where == "before_apply" and self.k == at_k:
             raise KeyboardInterrupt
-        return real_advance(self, s, a, s2, q_new, *rest)
+        return real_advance(self, step, *rest, **kw)
 
     monkeypatch.setattr(storage.Journal, "append", append)
     monkeypatch.setattr(Session, "_advance", advance)

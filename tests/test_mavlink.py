@@ -133,15 +133,15 @@ def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, f
     # a fresh vehicle (new battery, new process) standing on the take-off pad
     v2 = fleet.start("--start-n", "-0.3", "--start-e", "-0.2", firmware=firmware)
     with open_for_training(root, "s") as s:
-        first = {}
+        first = []
 
         def on_event(kind, data):
             if kind == "step" and not first:
-                first.update(data["record"])
+                first.append(data["record"])
 
         result = train(s, MavlinkBackend(s.config, v2.url), episodes=1, on_event=on_event)
     assert result.episodes_finished == [1]
-    assert first["episode"] == 1 and first["k"] == paused_k and tuple(first["s"]) == paused_cell
+    assert first[0].episode == 1 and first[0].k == paused_k and first[0].s == paused_cell
     landed_and_disarmed(v2)
 
 

@@ -270,7 +270,7 @@ def test_warm_start_copies_values_and_model_and_records_where_from(cli, root):
     assert r.exit_code == 0 and "warm start from session sim" in r.stdout, r.output
     lab = load(root, "lab")
     assert np.array_equal(lab.q, src.q) and lab.total_steps == 0 and lab.episodes == []
-    distinct = {(tuple(rec["s"]), rec["a"]) for rec in src.read_steps()}
+    distinct = {(rec.s, rec.a) for rec in src.read_steps()}
     assert len(lab.model) == len(distinct) == len(json.loads((root / "lab" / "warm-model.json").read_text())["transitions"])
     d = json.loads(cli("status", "lab", "--json").stdout)
     ws = d["warm_start"]

@@ -10,6 +10,7 @@ import pytest
 from uavq_cli.config import ControllerConfig, SimConfig
 from uavq_cli.errors import MoveFailed
 from uavq_cli.pid import PID
+from uavq_cli.records import VehicleState
 from uavq_cli.sim import record_every, KinematicSim, SimBackend, fly_sim_move, fly_sim_move_fast
 
 
@@ -119,7 +120,7 @@ def test_backend_timeout_is_a_move_failure():
 
 def test_begin_resumes_from_the_recorded_vehicle_state():
     be = SimBackend(SimConfig(), ControllerConfig(), 1.0, seed=0)
-    be.begin((2, 1), {"pos_m": (1.1, 0.05), "vel_mps": (0.2, -0.1)})
+    be.begin((2, 1), VehicleState((1.1, 0.05), (0.2, -0.1)))
     v = be.vehicle
     assert (v.x, v.y, v.vx, v.vy) == (1.1, 0.05, 0.2, -0.1)  # inside the radius: no reposition
     # and the next move continues from it exactly, as an uninterrupted vehicle would
@@ -133,7 +134,7 @@ def test_begin_without_state_hovers_at_the_cell_and_far_state_is_flown_back():
     be = SimBackend(SimConfig(), ControllerConfig(), 1.0, seed=0)
     be.begin((3, 2), None)
     assert (be.vehicle.x, be.vehicle.y, be.vehicle.vx, be.vehicle.vy) == (2.0, 1.0, 0.0, 0.0)
-    be.begin((1, 1), {"pos_m": (4.0, 4.0), "vel_mps": (0.0, 0.0)})  # e.g. at the goal, back to the start
+    be.begin((1, 1), VehicleState((4.0, 4.0), (0.0, 0.0)))  # e.g. at the goal, back to the start
     assert math.hypot(be.vehicle.x, be.vehicle.y) <= ControllerConfig().radius_m
 
 

@@ -13,6 +13,7 @@ from uavq_cli.errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from uavq_cli.flight import Move
 from uavq_cli.grid import EAST, NORTH
 from uavq_cli.qlearning import q_update
+from uavq_cli.records import VehicleState
 from uavq_cli.session import open_for_training
 from uavq_cli.sim import SimBackend
 from uavq_cli.training import TrainingInterrupted, fly_policy, train
@@ -110,9 +111,9 @@ def test_same_seed_same_session_other_seed_differs(root):
     assert _journal(root, "a") != _journal(root, "c")
 
 
-@pytest.mark.parametrize("exc,reason", [(MoveFailed("link lost", reason="link"), "link"),
-                                        (KeyboardInterrupt(), "interrupted")])
-def test_failed_move_leaves_the_session_as_before(root, exc, reason):
+@pytest.mark.parametrize("exc,reason,safe", [(MoveFailed("link lost", reason="link_lost", safe=False), "link_lost", False),
+                                             (KeyboardInterrupt(), "interrupted", True)])
+def test_failed_move_leaves_the_session_as_before(root, exc, reason, safe):
     make_session(root, learning={"seed": 8})
     ref, _ = train_here(root, episodes=2)
     make_session(root, name="b", learning={"seed": 8})
@@ -121,7 +122,8 @@ def test_failed_move_leaves_the_session_as_before(root, exc, reason):
         be = FailingBackend(make_backend(s.config), fail_at=7, exc=exc)
         with pytest.raises(TrainingInterrupted) as info:
             train(s, be, episodes=2)
-        assert info.value.reason == reason and be.closed == 1
+        # the move's word on the vehicle reaches the caller: a lost link leaves it to the autopilot's failsafe
+        assert info.value.reason == reason and info.value.safe is safe and be.closed == 1
         at_failure = state_of(s)
     finally:
         s.close()
@@ -172,7 +174,7 @@ def test_sim_backend_contract():
     m = be.fly_move((2, 1), (1, 0))
     assert isinstance(m, Move) and m.target_m == (1.0, 0.0) and m.flight_time_s > 0 and m.trajectory
     assert abs(m.end_pos_m[0] - 1.0) <= cfg.controller.radius_m
-    be.begin((1, 1), {"pos_m": list(m.end_pos_m), "vel_mps": list(m.end_vel_mps)})  # back to the start
+    be.begin((1, 1), VehicleState(m.end_pos_m, m.end_vel_mps))  # back to the start
     be.end(land=True)
     be.close()
     be.close()

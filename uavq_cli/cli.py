@@ -433,8 +433,8 @@ def history(name: str = typer.Argument(..., help="Session name."),
                 for e in s.episodes]
         columns = EPISODE_COLUMNS
     else:
-        rows = [[r["episode"], r["k"], r["s"][0], r["s"][1], ACTION_NAMES[r["a"]], r["r"], r["s2"][0], r["s2"][1],
-                 r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]] for r in s.read_steps()]
+        rows = [[r.episode, r.k, r.s[0], r.s[1], ACTION_NAMES[r.a], r.r, r.s2[0], r.s2[1], r.q, r.done, r.flight_s,
+                 r.vehicle.pos_m[0], r.vehicle.pos_m[1]] for r in s.read_steps()]
         columns = STEP_COLUMNS
     buf = io.StringIO()
     if json_out:

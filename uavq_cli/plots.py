@@ -359,13 +359,12 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
 
     moves, by_episode = [], {}
     for rec in session.read_steps():
-        traj = rec.get("traj") or []
-        if not traj:
+        if not rec.trajectory:
             continue
-        target = cell_center_m(tuple(rec["s2"]), cs)
-        move = (np.asarray(traj, dtype=np.float64), target)
+        target = cell_center_m(rec.s2, cs)
+        move = (np.asarray(rec.trajectory, dtype=np.float64), target)
         moves.append(move)
-        by_episode.setdefault(int(rec["episode"]), []).append((rec, move))
+        by_episode.setdefault(rec.episode, []).append((rec, move))
     last_ep = max(by_episode) if by_episode else None
     last = by_episode.get(last_ep, []) if last_ep is not None else []
 
@@ -376,7 +375,7 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / f"distance_error{ext}",
                                      last_ep, dpi=dpi))
     xy = np.concatenate([m[0][:, 1:3] / 1000.0 for _r, m in last]) if last else np.zeros((0, 2))
-    cells = ([tuple(last[0][0]["s"])] + [tuple(r["s2"]) for r, _m in last]) if last else []
+    cells = ([last[0][0].s] + [r.s2 for r, _m in last]) if last else []
     in_progress = last_ep is not None and last_ep not in {int(e["episode"]) for e in episodes}
     title = (f"Trajectory of the UAV, episode {last_ep} ({len(last)} steps"
              f"{', in progress' if in_progress else ''})") if last_ep is not None else None

@@ -3,7 +3,9 @@ committed step holds. One module owns them; the journal, the CLI and the figures
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import Enum
+from typing import Optional, Sequence
 
 
 class StopReason(str, Enum):
@@ -32,3 +34,94 @@ class TrainEnd(str, Enum):
 
     def __str__(self) -> str:
         return self.value
+
+
+Cell = tuple[int, int]
+Sample = tuple[int, int, int]  # (t_ms, x_mm, y_mm) in the grid frame, t from the start of the move
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Where the vehicle was, and how fast it moved, when a step was committed (grid frame). The simulator
+    resumes from it exactly; a real vehicle is wherever it is."""
+
+    pos_m: tuple[float, float]
+    vel_mps: tuple[float, float]
+
+    def to_json(self) -> dict:
+        return {"pos_m": list(self.pos_m), "vel_mps": list(self.vel_mps)}
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One committed learning step: the journal's ``{"t": "step", ...}`` line (docs/session-format.md).
+
+    ``s --a--> s2`` with reward ``r``; ``q`` is Q(s, a) after this step's own update; ``done``: s2 is the
+    goal; ``flight_s`` the move's flight time; ``trajectory`` its samples; ``vehicle`` where it ended;
+    ``rng`` the generator's state after the step's draws; ``greedy_optimal`` only on an episode's last
+    step (was the greedy policy optimal once it was committed), None on every other."""
+
+    episode: int
+    k: int
+    s: Cell
+    a: int
+    r: float
+    s2: Cell
+    q: float
+    done: bool
+    flight_s: float
+    trajectory: Sequence[Sample]
+    vehicle: VehicleState
+    rng: tuple[int, int]
+    greedy_optimal: Optional[bool] = None
+
+    def to_json(self) -> dict:
+        """The journal line's object (key names and order as every uavq version wrote them). The
+        trajectory is stored as three flat columns: compact, and several times cheaper to encode than a
+        list of triples."""
+        d = {"t": "step", "episode": self.episode, "k": self.k, "s": list(self.s), "a": self.a, "r": self.r,
+             "s2": list(self.s2), "q": self.q, "done": self.done, "flight_s": self.flight_s,
+             "traj": trajectory_columns(self.trajectory), "pos_m": list(self.vehicle.pos_m),
+             "vel_mps": list(self.vehicle.vel_mps), "rng": list(self.rng)}
+        if self.greedy_optimal is not None:
+            d["opt"] = self.greedy_optimal
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "StepRecord":
+        """A journal step object → the record; ValueError (or KeyError/TypeError/IndexError) if malformed.
+        The caller names the file and line."""
+        s, s2, rng = d["s"], d["s2"], d["rng"]
+        opt = d.get("opt")
+        return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1])), a=_int(d["a"]),
+                   r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1])), q=float(d["q"]), done=bool(d["done"]),
+                   flight_s=float(d["flight_s"]), trajectory=trajectory_rows(d.get("traj", [])),
+                   vehicle=VehicleState(_pair(d["pos_m"]), _pair(d["vel_mps"])),
+                   rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
+
+
+def _int(v) -> int:
+    if isinstance(v, bool) or int(v) != v:
+        raise ValueError(f"{v!r} is not a whole number")
+    return int(v)
+
+
+def _pair(v) -> tuple[float, float]:
+    if len(v) != 2:
+        raise ValueError(f"{v!r} is not a pair")
+    return float(v[0]), float(v[1])
+
+
+def trajectory_columns(trajectory: Sequence[Sample]) -> dict:
+    """``(t_ms, x_mm, y_mm)`` samples as the journal stores them: three flat columns."""
+    if not trajectory:
+        return {"t_ms": [], "x_mm": [], "y_mm": []}
+    t, x, y = zip(*trajectory)
+    return {"t_ms": t, "x_mm": x, "y_mm": y}
+
+
+def trajectory_rows(columns) -> list[Sample]:
+    """Inverse of :func:`trajectory_columns` (a list of rows, as the oldest journals stored it, passes)."""
+    if isinstance(columns, list):
+        return [tuple(r) for r in columns]
+    return list(zip(columns["t_ms"], columns["x_mm"], columns["y_mm"]))

@@ -16,6 +16,7 @@ from rich.text import Text
 
 from .cli_common import sparkline
 from .grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell, nearest_cell
+from .records import StepRecord
 
 
 def _heat(value: float, lo: float, hi: float) -> str:
@@ -153,13 +154,13 @@ class TrainingView:
         self.move = (tuple(data["cell"]), data["action"], tuple(data["target"]))
         self.epsilon = data.get("epsilon")
 
-    def on_step(self, record: dict) -> None:
+    def on_step(self, record: StepRecord) -> None:
         self.move = None
-        self.last_reward = record["r"]
-        if record["done"]:
+        self.last_reward = record.r
+        if record.done:
             self.path = [self.session.cell]
         else:
-            self.path.append(tuple(record["s2"]))
+            self.path.append(record.s2)
 
     def _convergence(self) -> str:
         s = self.session

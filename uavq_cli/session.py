@@ -40,6 +40,7 @@ from .configview import SCHEMA_VERSION, ConfigView, sha256_hex
 from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound, StorageError
 from .grid import Grid, format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
+from .records import StepRecord, VehicleState
 from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, line_before,
                       line_crc, read_journal, read_journal_head, read_json, truncate_torn_tail)
 
@@ -68,7 +69,7 @@ class Snapshot:
     cell: tuple[int, int]
     ep_return: float
     ep_flight_s: float
-    vehicle: Optional[dict]
+    vehicle: Optional[VehicleState]
     episodes: list[dict]
     total_steps: int
     total_flight_s: float
@@ -82,6 +83,7 @@ class Snapshot:
         """The state.json object, sealed with ``state_sha256`` over all its other fields."""
         d = asdict(self)
         d["rng"], d["cell"] = list(self.rng), list(self.cell)
+        d["vehicle"] = None if self.vehicle is None else self.vehicle.to_json()
         d["state_sha256"] = state_digest(d)
         return d
 
@@ -114,8 +116,8 @@ class Snapshot:
         if vehicle is not None:
             if not isinstance(vehicle, dict):
                 raise bad("field 'vehicle' should be an object or null")
-            vehicle = {key: tuple(float(x) for x in _pair_of(vehicle, key, num, bad, "vehicle."))
-                       for key in ("pos_m", "vel_mps")}
+            vehicle = VehicleState(*(tuple(float(x) for x in _pair_of(vehicle, key, num, bad, "vehicle."))
+                                     for key in ("pos_m", "vel_mps")))
         episodes = get("episodes", list)
         for i, e in enumerate(episodes):
             if not isinstance(e, dict) or set(e) != _EPISODE_KEYS:
@@ -186,12 +188,13 @@ class _HeldInterrupt:
     """Hold Ctrl-C (SIGINT) off for the few microseconds of a commit: a SIGINT that arrives inside is
     recorded and raised as KeyboardInterrupt on the way out. Masking the signal would not do (numpy's
     worker threads would take it, and Python would still raise in the main thread), and swapping the
-    handler per step costs more than the rest of the commit; so one handler, installed on first use in
-    place of Python's default, checks a flag."""
+    handler per step costs more than the rest of the commit; so one handler checks a flag. It is
+    installed, in place of Python's default, only while a session is open for training in the main
+    thread (:meth:`acquire` / :meth:`release`), and the default is put back when it closes: importing
+    uavq or reading a session changes no signal handler."""
 
     critical = False
     pending = False
-    installed = False
 
     @classmethod
     def _handler(cls, signum, frame):
@@ -200,13 +203,28 @@ class _HeldInterrupt:
         else:
             raise KeyboardInterrupt
 
+    @classmethod
+    def acquire(cls) -> bool:
+        """Install the handler in place of Python's default (or of itself, left by a close that was
+        interrupted); True if it is installed. Someone else's handler, or a thread other than the main
+        one, is left alone. One trainer per process (the CLI runs one): the first close puts the default
+        back."""
+        if threading.current_thread() is not threading.main_thread():
+            return False
+        current = signal.getsignal(signal.SIGINT)
+        if current is not signal.default_int_handler and current != cls._handler:
+            return False
+        signal.signal(signal.SIGINT, cls._handler)
+        return True
+
+    @classmethod
+    def release(cls) -> None:
+        """Put Python's default handler back, unless someone replaced ours since."""
+        if signal.getsignal(signal.SIGINT) == cls._handler:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
     def __enter__(self):
-        cls = _HeldInterrupt
-        if not cls.installed and threading.current_thread() is threading.main_thread():
-            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-                signal.signal(signal.SIGINT, cls._handler)
-            cls.installed = True
-        cls.critical = True
+        _HeldInterrupt.critical = True
         return self
 
     def __exit__(self, *exc) -> None:
@@ -218,22 +236,6 @@ class _HeldInterrupt:
 
 
 _HELD = _HeldInterrupt()
-
-
-def traj_columns(trajectory: list[tuple[int, int, int]]) -> dict:
-    """A move's ``(t_ms, x_mm, y_mm)`` samples as the journal stores them: three flat columns
-    (compact, and several times cheaper to encode than a list of triples)."""
-    if not trajectory:
-        return {"t_ms": [], "x_mm": [], "y_mm": []}
-    t, x, y = zip(*trajectory)
-    return {"t_ms": t, "x_mm": x, "y_mm": y}
-
-
-def traj_rows(columns) -> list[list[int]]:
-    """Inverse of :func:`traj_columns`: ``[[t_ms, x_mm, y_mm], ...]``."""
-    if isinstance(columns, list):  # already rows
-        return columns
-    return [list(r) for r in zip(columns["t_ms"], columns["x_mm"], columns["y_mm"])]
 
 
 NAME_MAX_CHARS = 64  # leaves room under the file system's 255 for init's ``.NAME.new-PID`` folder
@@ -401,6 +403,7 @@ class Session:
         self.writable = writable
         self.warnings: list[str] = []
         self.lock: SessionLock | None = None
+        self._holds_sigint = False
         self._dirty = False
         self.journal: Journal | None = None
         self._dist = None
@@ -411,6 +414,7 @@ class Session:
         try:
             if writable:
                 self.lock = SessionLock(directory, name)
+                self._holds_sigint = _HeldInterrupt.acquire()
             raw, data = read_config_file(directory)
             self.view = ConfigView(data)
             self._config = None
@@ -439,14 +443,14 @@ class Session:
         except OSError as exc:
             raise StorageError(self.path / JOURNAL_FILE, "opening for appending", exc) from None
 
-    def _storage_failure(self, exc: StorageError, in_flight: Optional[dict] = None) -> StorageError:
+    def _storage_failure(self, exc: StorageError, in_flight: Optional[StepRecord] = None) -> StorageError:
         """``exc`` completed with what is committed and what to do: the one line a disk error gives."""
         if not hasattr(self, "total_steps"):  # failed before the session was loaded
             return exc.with_committed(f"nothing was written, the session is as the last run left it; {exc.remedy} "
                                       f"and run train-episode again")
         lost = ""
         if in_flight is not None:  # the journal refused the step: it was flown, but it is not committed
-            step = f"step {in_flight['k']} of episode {in_flight['episode']}"
+            step = f"step {in_flight.k} of episode {in_flight.episode}"
             exc = StorageError(exc.path, exc.operation.replace("a line", step), exc.cause)
             lost = f" (the move of {step} was flown but not committed: it will be flown again)"
         return exc.with_committed(f"{_plural(self.total_steps, 'step')} committed, the session is consistent{lost}; "
@@ -520,6 +524,7 @@ class Session:
         self = cls.__new__(cls)
         self.path, self.name, self.writable = directory, name, False
         self.warnings, self.lock, self._dirty, self.journal, self._dist = [], None, False, None, None
+        self._holds_sigint = False
         self.view, self._config = ConfigView(config.model_dump(mode="json")), config
         self.grid = _grid_of(self.view)
         self._restore(*initial_snapshot(config, config_sha256, directory))
@@ -543,11 +548,8 @@ class Session:
         for i, rec in enumerate(read_journal_head(jpath, offset) if offset else [], 1):
             if rec.get("t") != "step":
                 continue
-            try:
-                s, a, s2, r, done = rec["s"], int(rec["a"]), rec["s2"], float(rec["r"]), bool(rec["done"])
-                model.add(self.cell_index(s), a, self.cell_index(s2), r, done)
-            except (KeyError, TypeError, ValueError, IndexError) as exc:
-                raise SessionCorrupt(f"{jpath} line {i}: malformed step record ({exc!s})") from None
+            step = _step_of(rec, f"{jpath} line {i}")
+            model.add(self.cell_index(step.s), step.a, self.cell_index(step.s2), step.r, step.done)
         return model
 
     def _plan(self, q: np.ndarray, s, a: int, s2, r: float, done: bool) -> tuple[bool, int]:
@@ -598,46 +600,43 @@ class Session:
 
     def _apply(self, rec: dict, line_no: int) -> None:
         """Replay one journal record onto the in-memory state, checking it follows on."""
+        if rec.get("t") != "step":
+            return
         where = f"{self.path / JOURNAL_FILE} line {line_no}"
-        try:
-            if rec["t"] != "step":
-                return
-            ep, k, s, a, s2 = rec["episode"], rec["k"], tuple(rec["s"]), int(rec["a"]), tuple(rec["s2"])
-            q_new, r, done = float(rec["q"]), float(rec["r"]), bool(rec["done"])
-            flight = float(rec["flight_s"])
-            rng = (int(rec["rng"][0]), int(rec["rng"][1]))
-            vehicle = {"pos_m": tuple(rec["pos_m"]), "vel_mps": tuple(rec["vel_mps"])}
-            opt = bool(rec.get("opt", False))
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise SessionCorrupt(f"{where}: malformed step record ({exc!s})") from None
-        if (ep, k, s) != (self.episode, self.k, self.cell):
-            raise SessionCorrupt(f"{where}: records episode {ep} step {k} at {s}, but the session is at episode "
-                                 f"{self.episode} step {self.k} at {self.cell}: the journal does not follow on")
-        if not (0 <= a < 4) or not self.grid.is_free(s2) or self.grid.step(s, a) != s2:
-            raise SessionCorrupt(f"{where}: action {a} from {s} cannot lead to {s2}")
-        self._advance(s, a, s2, q_new, r, done, flight, rng, vehicle, opt)
+        step = _step_of(rec, where)
+        if (step.episode, step.k, step.s) != (self.episode, self.k, self.cell):
+            raise SessionCorrupt(f"{where}: records episode {step.episode} step {step.k} at {step.s}, but the session "
+                                 f"is at episode {self.episode} step {self.k} at {self.cell}: the journal does not "
+                                 f"follow on")
+        if not (0 <= step.a < 4) or not self.grid.is_free(step.s2) or self.grid.step(step.s, step.a) != step.s2:
+            raise SessionCorrupt(f"{where}: action {step.a} from {step.s} cannot lead to {step.s2}")
+        self._advance(step, replaying=True)
         self.journal_records += 1
 
-    def _advance(self, s, a, s2, q_new, r, done, flight, rng, vehicle, opt, planned=None) -> None:
+    def _advance(self, step: StepRecord, planned: PlannedStep | None = None, replaying: bool = False) -> None:
+        """Apply a step to the in-memory state: its Q update (or the table ``planned`` computed before the
+        commit), its planning again when ``replaying``, the generator (replaying: as the step left it),
+        the episode's counters, and the episode's end at the goal."""
+        s, a = step.s, step.a
         if planned is not None:  # committing a step planned before its commit
             self.q = planned.q
         else:
-            self.q[s[0] - 1, s[1] - 1, a] = q_new
+            self.q[s[0] - 1, s[1] - 1, a] = step.q
             if self.planner is not None:  # replaying: the step's planning again, exactly as it ran
-                self._plan(self.q, s, a, s2, r, done)
-        if rng is not None:  # replay: the generator as the step left it
-            self.rng = _rng_from(rng)
-            self.rng_committed = rng
+                self._plan(self.q, s, a, step.s2, step.r, step.done)
+        if replaying:  # the generator as the step left it
+            self.rng = _rng_from(step.rng)
+        self.rng_committed = step.rng
         self.k += 1
-        self.ep_return += r
-        self.ep_flight_s += flight
+        self.ep_return += step.r
+        self.ep_flight_s += step.flight_s
         self.total_steps += 1
-        self.total_flight_s += flight
-        self.vehicle = vehicle
-        self.cell = s2
-        if done:
+        self.total_flight_s += step.flight_s
+        self.vehicle = step.vehicle
+        self.cell = step.s2
+        if step.done:
             self.episodes.append({"episode": self.episode, "steps": self.k, "ret": self.ep_return,
-                                  "flight_time_s": self.ep_flight_s, "greedy_optimal": opt})
+                                  "flight_time_s": self.ep_flight_s, "greedy_optimal": bool(step.greedy_optimal)})
             self.episode += 1
             self.k = 0
             self.cell = self.grid.start
@@ -645,7 +644,7 @@ class Session:
             self.ep_flight_s = 0.0
 
     # -- writing ----------------------------------------------------------------------------------
-    def commit_step(self, record: dict, planned: PlannedStep | None = None) -> None:
+    def commit_step(self, record: StepRecord, planned: PlannedStep | None = None) -> None:
         """Make one step durable (journal append + fsync), then apply it in memory (:meth:`_commit_step`;
         with planning, ``planned`` from :meth:`plan_step` becomes the live Q-table). A disk error is a
         StorageError saying what is committed: the journal takes a refused line back out, and the
@@ -655,7 +654,7 @@ class Session:
         except StorageError as exc:
             raise self._storage_failure(exc, record if exc.path == self.path / JOURNAL_FILE else None) from None
 
-    def _commit_step(self, record: dict, planned: PlannedStep | None = None) -> None:
+    def _commit_step(self, record: StepRecord, planned: PlannedStep | None = None) -> None:
         """Make one step durable (journal append + fsync), then apply it in memory.
 
         SIGINT is held off (:class:`_HeldInterrupt`) for the few microseconds between the two, so Ctrl-C lands before the append
@@ -665,13 +664,10 @@ class Session:
         assert self.journal is not None, "session opened read-only"
         with _HELD:
             self._dirty = True
-            offset = self.journal_offset + self.journal.append(record)  # the journal only grows by appends
+            offset = self.journal_offset + self.journal.append(record.to_json())  # the journal only grows
             if planned is not None:
                 planned.committed = True
-            vehicle = {"pos_m": tuple(record["pos_m"]), "vel_mps": tuple(record["vel_mps"])}
-            self._advance(tuple(record["s"]), record["a"], tuple(record["s2"]), record["q"], record["r"],
-                          record["done"], record["flight_s"], None, vehicle, record.get("opt", False), planned)
-            self.rng_committed = tuple(record["rng"])
+            self._advance(record, planned)
             self.journal_offset = offset
             self.journal_records += 1
             self._dirty = False
@@ -730,6 +726,9 @@ class Session:
         if self.lock is not None:
             self.lock.release()
             self.lock = None
+        if self._holds_sigint:
+            self._holds_sigint = False
+            _HeldInterrupt.release()
 
     def __enter__(self) -> "Session":
         return self
@@ -738,12 +737,12 @@ class Session:
         self.close()
 
     # -- reading ----------------------------------------------------------------------------------
-    def read_steps(self) -> Iterator[dict]:
-        """Every committed step record, from the first (the session's full history)."""
-        for rec in iter_journal(self.path / JOURNAL_FILE):
+    def read_steps(self) -> Iterator[StepRecord]:
+        """Every committed step, from the first (the session's full history)."""
+        jpath = self.path / JOURNAL_FILE
+        for i, rec in enumerate(iter_journal(jpath), 1):
             if rec.get("t") == "step":
-                rec["traj"] = traj_rows(rec.get("traj", []))
-                yield rec
+                yield _step_of(rec, f"{jpath} record {i}")
 
     @property
     def distances(self) -> np.ndarray:
@@ -756,6 +755,14 @@ class Session:
 
     def convergence(self) -> tuple[int | None, int | None]:
         return convergence([e["greedy_optimal"] for e in self.episodes])
+
+
+def _step_of(rec: dict, where: str) -> StepRecord:
+    """A journal object → its StepRecord, or SessionCorrupt naming ``where``."""
+    try:
+        return StepRecord.from_json(rec)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise SessionCorrupt(f"{where}: malformed step record ({exc!s})") from None
 
 
 def open_session(root: Path, name: str) -> Session:

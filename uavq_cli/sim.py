@@ -20,6 +20,7 @@ from .errors import MoveFailed
 from .flight import Move, MoveController
 from .grid import Cell, cell_center_m
 from .pid import PID, body_to_inertial, inertial_to_body
+from .records import StopReason, VehicleState
 
 
 TRAJECTORY_RATE_HZ = 10.0
@@ -78,7 +79,7 @@ def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl
         try:
             cmd = mc.tick(t, mx, my)
         except TimeoutError as exc:
-            raise MoveFailed(f"simulated move timed out: {exc}", reason="timeout",
+            raise MoveFailed(f"simulated move timed out: {exc}", reason=StopReason.TIMEOUT,
                              trajectory=mc.trajectory) from None
         if cmd is None and max_time_s is None:
             break
@@ -147,7 +148,7 @@ def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float]
             inside_since = None
         if t > timeout:
             raise MoveFailed(f"simulated move timed out: did not arrive within {timeout:g} s (still "
-                             f"{((ex * ex + ey * ey) ** 0.5):.2f} m from the target)", reason="timeout",
+                             f"{((ex * ex + ey * ey) ** 0.5):.2f} m from the target)", reason=StopReason.TIMEOUT,
                              trajectory=traj)
         # --- PID.update, inlined
         if primed and step_dt > 0.0:
@@ -207,12 +208,12 @@ class SimBackend:
         self.live_position_m: tuple[float, float] | None = None
         self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0
 
-    def begin(self, cell: Cell, resume_state: dict | None, on_info=None) -> None:
+    def begin(self, cell: Cell, resume_state: VehicleState | None, on_info=None) -> None:
         cx, cy = cell_center_m(cell, self.cell_size_m)
         x, y, vx, vy = cx, cy, 0.0, 0.0
         if resume_state:  # continue exactly where the last committed move left the vehicle
-            x, y = resume_state["pos_m"]
-            vx, vy = resume_state["vel_mps"]
+            x, y = resume_state.pos_m
+            vx, vy = resume_state.vel_mps
         self.vehicle = KinematicSim(self.sim_cfg.tau_s, x, y, vx, vy,
                                     (self.sim_cfg.wind_x_mps, self.sim_cfg.wind_y_mps))
         far_m = math.hypot(x - cx, y - cy)

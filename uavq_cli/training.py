@@ -17,7 +17,8 @@ from .backend import Backend
 from .errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from .grid import Cell, format_cell
 from .qlearning import choose_action, draw_uniforms, epsilon_at, greedy_is_optimal, greedy_path, q_update
-from .session import Session, rng_state, traj_columns
+from .records import StepRecord, StopReason, TrainEnd, VehicleState
+from .session import Session, rng_state
 
 EventCallback = Callable[[str, dict], None]
 
@@ -26,7 +27,7 @@ EventCallback = Callable[[str, dict], None]
 class TrainResult:
     steps: int = 0
     episodes_finished: list[int] = field(default_factory=list)
-    stopped: str = "episodes"   # "episodes" (asked-for episodes done), "max_steps" (battery budget), "converged"
+    stopped: TrainEnd = TrainEnd.EPISODES
 
 
 def converged_for(patience: int) -> Callable[[Session], bool]:
@@ -38,11 +39,14 @@ def converged_for(patience: int) -> Callable[[Session], bool]:
 
 
 class TrainingInterrupted(UavqError):
-    """Training stopped by a failed move or Ctrl-C; the session holds every committed step."""
+    """Training (or a policy flight) stopped by a failed move or Ctrl-C; the session holds every committed
+    step. ``reason`` says why; ``safe`` is the failed move's word on the vehicle (False: its landing
+    could not be confirmed, or a pilot, a failsafe or the autopilot has it), for the user's error line."""
 
-    def __init__(self, message: str, reason: str):
+    def __init__(self, message: str, reason: StopReason, safe: bool = True):
         super().__init__(message)
-        self.reason = reason
+        self.reason = StopReason(reason)
+        self.safe = safe
 
 
 def _emit(on_event: Optional[EventCallback], kind: str, **data) -> None:
@@ -56,7 +60,7 @@ def _begin(backend: Backend, session: Session, info) -> None:
     try:
         backend.begin(session.cell, session.vehicle, info)
     except MoveFailed as exc:
-        raise TrainingInterrupted(f"{exc}; no learning move was in flight", exc.reason) from None
+        raise TrainingInterrupted(f"{exc}; no learning move was in flight", exc.reason, exc.safe) from None
 
 
 def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
@@ -73,7 +77,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
     except ValueError as exc:
         raise InvalidConfig(str(exc)) from None
     if stop_when is not None and session.k == 0 and stop_when(session):
-        result.stopped = "converged"
+        result.stopped = TrainEnd.CONVERGED
         return result
     info = (lambda text: _emit(on_event, "info", text=text))
     for w in session.warnings:
@@ -83,7 +87,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         _begin(backend, session, info)
         while len(result.episodes_finished) < episodes:
             if max_steps is not None and result.steps >= max_steps:
-                result.stopped = "max_steps"
+                result.stopped = TrainEnd.MAX_STEPS
                 break
             s = session.cell
             u_explore, u_pick = draw_uniforms(session.rng)
@@ -99,11 +103,11 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                 if isinstance(exc, KeyboardInterrupt):
                     raise TrainingInterrupted(
                         f"interrupted during the move {format_cell(s)} → {format_cell(s2)}; it was not "
-                        f"committed", "interrupted") from None
+                        f"committed", StopReason.INTERRUPTED) from None
                 if isinstance(exc, MoveFailed):
                     raise TrainingInterrupted(
                         f"move {format_cell(s)} → {format_cell(s2)} failed and was not committed: {exc}",
-                        exc.reason) from None
+                        exc.reason, exc.safe) from None
                 raise
             done = s2 == grid.goal
             r = rew.goal if done else rew.step
@@ -112,13 +116,14 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             # with planning, the table the step leaves is computed now, on a copy; it goes live at the commit
             planned = session.plan_step(s, a, s2, r, done, q_new) if session.planner is not None else None
             try:
-                record = {"t": "step", "episode": session.episode, "k": session.k, "s": list(s), "a": a, "r": r,
-                          "s2": list(s2), "q": q_new, "done": done, "flight_s": round(move.flight_time_s, 6),
-                          "traj": traj_columns(move.trajectory), "pos_m": list(move.end_pos_m),
-                          "vel_mps": list(move.end_vel_mps), "rng": list(rng_state(session.rng))}
+                opt = None
                 if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
-                    record["opt"] = (greedy_is_optimal(planned.q, grid, session.distances) if planned is not None
-                                     else greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new)))
+                    opt = (greedy_is_optimal(planned.q, grid, session.distances) if planned is not None
+                           else greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new)))
+                record = StepRecord(episode=session.episode, k=session.k, s=s, a=a, r=r, s2=s2, q=q_new, done=done,
+                                    flight_s=round(move.flight_time_s, 6), trajectory=move.trajectory,
+                                    vehicle=VehicleState(move.end_pos_m, move.end_vel_mps),
+                                    rng=rng_state(session.rng), greedy_optimal=opt)
                 episode = session.episode
                 session.commit_step(record, planned)
             except BaseException:
@@ -131,7 +136,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                 result.episodes_finished.append(episode)
                 _emit(on_event, "episode", session=session, summary=session.episodes[-1])
                 if stop_when is not None and stop_when(session):
-                    result.stopped = "converged"
+                    result.stopped = TrainEnd.CONVERGED
                     break
                 if len(result.episodes_finished) < episodes and not (
                         max_steps is not None and result.steps >= max_steps):
@@ -144,7 +149,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             backend.close()  # a vehicle still flying is landed, even if the snapshot cannot be written
         if isinstance(exc, KeyboardInterrupt):  # Ctrl-C outside a move (its own case is above)
             raise TrainingInterrupted("interrupted between moves; no move was in flight and every completed "
-                                      "step is saved", "interrupted") from None
+                                      "step is saved", StopReason.INTERRUPTED) from None
         raise
     try:
         session.checkpoint()
@@ -190,9 +195,9 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
             _emit(on_event, "policy_step", cell=nxt, action=a, flight_s=move.flight_time_s)
         backend.end(land=land)
     except KeyboardInterrupt:
-        raise TrainingInterrupted("interrupted while flying the policy", "interrupted") from None
+        raise TrainingInterrupted("interrupted while flying the policy", StopReason.INTERRUPTED) from None
     except MoveFailed as exc:
-        raise TrainingInterrupted(f"policy flight failed: {exc}", exc.reason) from None
+        raise TrainingInterrupted(f"policy flight failed: {exc}", exc.reason, exc.safe) from None
     finally:
         backend.close()
     return flight

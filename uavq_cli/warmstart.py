@@ -59,8 +59,8 @@ def _transitions(session) -> list[tuple]:
     for t in read_warm_model(session.path):
         seen.setdefault((t[0], t[1], t[2]), t)
     for rec in session.read_steps():
-        s, a, s2 = rec["s"], int(rec["a"]), rec["s2"]
-        seen.setdefault((s[0], s[1], a), (s[0], s[1], a, float(rec["r"]), s2[0], s2[1], bool(rec["done"])))
+        s, a, s2 = rec.s, rec.a, rec.s2
+        seen.setdefault((s[0], s[1], a), (s[0], s[1], a, rec.r, s2[0], s2[1], rec.done))
     return list(seen.values())
 
 
