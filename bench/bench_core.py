@@ -19,10 +19,11 @@ sys.path.insert(0, str(ROOT))
 from uavq_cli.config import SessionConfig  # noqa: E402
 from uavq_cli.pid import PID  # noqa: E402
 from uavq_cli.session import create_session, open_for_training  # noqa: E402
-from uavq_cli.sim import KinematicSim, SimBackend, fly_sim_move, fly_sim_move_fast  # noqa: E402
+from uavq_cli.sim import KinematicSim, SimBackend, fly_sim_move  # noqa: E402
 from uavq_cli.training import train  # noqa: E402
 
 REPEATS = 5
+SIZE_ROUNDS, SIZE_STEPS = 3, 20_000  # 1000x1000 vs 5x5: long enough that a step's own cost shows
 ROUNDS = 9  # fsync latency on a shared VM disk swings by 2x between runs: ratios are taken per round
 
 
@@ -45,42 +46,35 @@ def fsync_append_rate(directory: Path, n: int = 400) -> float:
     return n / dt
 
 
-def step_timer():
-    """An on_event callback that records when each step was committed."""
-    times = []
-
-    def on_event(kind, data):
-        if kind == "step":
-            times.append(time.perf_counter())
-    return times, on_event
-
-
-def durable_training_rate(root: Path, steps: int = 600, grid=(5, 5)) -> float:
-    """Committed (fsynced) training steps per second on the simulator, timed between step commits."""
+def durable_training_rate(root: Path, steps: int = 3000, grid=(5, 5)) -> float:
+    """Committed (fsynced) training steps per second on the simulator: ``steps`` over the whole time it
+    took to open the session, train them (take-off, every move, every episode end and flight back to
+    the start, the periodic snapshots, the final one) and close it."""
     name = f"bench-{grid[0]}x{grid[1]}"
     cfg = SessionConfig.model_validate({"grid": {"width": grid[0], "height": grid[1], "goal": grid}})
     create_session(root, name, cfg, force=True)
+    t = time.perf_counter()
     s = open_for_training(root, name)
     try:
         be = SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed)
-        times, on_event = step_timer()
-        train(s, be, episodes=10**9, max_steps=steps, on_event=on_event)
+        result = train(s, be, episodes=10**9, max_steps=steps)
     finally:
         s.close()
+    elapsed = time.perf_counter() - t
     shutil.rmtree(root / name)
-    gaps = [b - a for a, b in zip(times, times[1:])]
-    return 1.0 / med(gaps)
+    assert result.steps == steps
+    return steps / elapsed
 
 
-def move_cpu_us(fast: bool, n: int = 2000) -> float:
+def move_cpu_us(n: int = 2000) -> float:
+    """CPU per simulated one-cell move from rest (the PID, the move controller and the lag), µs."""
     cfg = SessionConfig()
     sim = KinematicSim(cfg.sim.tau_s)
     pid = PID(cfg.controller.kp, cfg.controller.ki, cfg.controller.kd, cfg.controller.max_speed_mps)
-    fly = fly_sim_move_fast if fast else fly_sim_move
     t = time.process_time()
     for i in range(n):
         sim.x = sim.y = sim.vx = sim.vy = 0.0
-        fly(sim, pid, (1.0, 0.0), cfg.controller)
+        fly_sim_move(sim, pid, (1.0, 0.0), cfg.controller)
     return (time.process_time() - t) / n * 1e6
 
 
@@ -97,16 +91,19 @@ def main() -> None:
         for _ in range(ROUNDS):  # interleaved rounds, so drift on a shared machine hits all three alike
             fs.append(fsync_append_rate(tmp))
             tr5.append(durable_training_rate(tmp, grid=(5, 5)))
-            tr1000.append(durable_training_rate(tmp, grid=(1000, 1000)))
-            fs[-1] = med([fs[-1], fsync_append_rate(tmp)])  # the probe brackets the two trainings
+            fs[-1] = med([fs[-1], fsync_append_rate(tmp)])  # the probe brackets the training
+        big5, tr1000 = [], []
+        for _ in range(SIZE_ROUNDS):  # long runs: opening and snapshotting a 32 MB table are part of the cost
+            big5.append(durable_training_rate(tmp, steps=SIZE_STEPS, grid=(5, 5)))
+            tr1000.append(durable_training_rate(tmp, steps=SIZE_STEPS, grid=(1000, 1000)))
         fsync_rate, rate5, rate1000 = med(fs), med(tr5), med(tr1000)
         durable_ratio = med([t / f for t, f in zip(tr5, fs)])   # per-round ratios, then their median
-        size_ratio = med([a / b for a, b in zip(tr5, tr1000)])
-        fast, gen = [], []
-        for _ in range(REPEATS):  # interleaved too: a burst of load on the machine hits both loops alike
-            fast.append(move_cpu_us(True))
-            gen.append(move_cpu_us(False))
-        fast_us, gen_us = med(fast), med(gen)
+        size_ratio = med([a / b for a, b in zip(big5, tr1000)])
+        moves, syncs = [], []
+        for _ in range(REPEATS):  # interleaved too: a burst of load on the machine hits both alike
+            moves.append(move_cpu_us())
+            syncs.append(1e6 / fsync_append_rate(tmp))
+        move_us, sync_us = med(moves), med(syncs)
 
         env = dict(os.environ, UAVQ_SESSIONS_DIR=str(tmp))
         uavq = [sys.executable, "-m", "uavq_cli.cli"]
@@ -131,19 +128,21 @@ def main() -> None:
         print("|---|---|---|---|---|")
         print(f"| durable training on the simulator, 5x5, steps/s (every step fsynced) | {rate5:,.0f} | "
               f"append+fsync of one line: {fsync_rate:,.0f}/s | {durable_ratio:.2f} | ≥ 0.5 |")
-        print(f"| durable training, 1000x1000 grid, steps/s | {rate1000:,.0f} | 5x5: {rate5:,.0f}/s | "
+        print(f"| durable training, 1000x1000 grid, {SIZE_STEPS:,}-step runs, steps/s | {rate1000:,.0f} | 5x5, same runs: "
+              f"{med(big5):,.0f}/s | "
               f"step cost ×{size_ratio:.2f} | ≤ 2 |")
-        print(f"| CPU per simulated 1-cell move (fused loop), µs | {fast_us:.0f} | general PID+MoveController "
-              f"loop: {gen_us:.0f} µs | {fast_us / gen_us:.2f} | well under 1000 µs |")
+        print(f"| CPU per simulated 1-cell move (PID + MoveController + KinematicSim), µs | {move_us:.0f} | one "
+              f"append+fsync: {sync_us:.0f} µs | {move_us / sync_us:.2f} | well under 1000 µs |")
         print(f"| `uavq status` wall time, ms | {st_s * 1000:.0f} | `python -c \"import typer, rich, pydantic, "
               f"numpy\"`: {imp_s * 1000:.0f} ms | {st_s / imp_s:.2f} | ≤ 1.5 |")
         print(f"\nHeavy modules loaded by `uavq status`: **{loaded}** (pymavlink comes with the MAVLink backend, "
               "matplotlib with `plot`/`tune`; pydantic's model machinery only when a config must be validated).")
         print(f"\nTraining and fsync: {ROUNDS} interleaved rounds; each ratio is the median of the rounds' own "
               f"ratios (per round: {', '.join(f'{t / f:.2f}' for t, f in zip(tr5, fs))}), the rates are medians. "
-              "A training rate is the median gap between consecutive step commits over 600 steps: flying, "
-              "learning, the journal append and its fsync, without start-up or the final snapshot. Move CPU: "
-              f"medians of {REPEATS} interleaved runs of 2000 moves each; status: 11 interleaved runs.\n")
+              "A training rate is 3000 steps over the whole time they took: opening the session, every move, "
+              "Q update, journal append and fsync, every episode end and flight back to the start, the periodic "
+              "snapshots and the final one, closing. Move CPU: medians of "
+              f"{REPEATS} interleaved runs of 2000 moves each; status: 11 interleaved runs.\n")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

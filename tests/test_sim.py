@@ -1,4 +1,4 @@
-"""sim: the fused fast path equals the general path bit for bit, the step response shows the paper's
+"""sim: the move loop equals a written-out oracle bit for bit, the step response shows the paper's
 P-only overshoot and PD settling, timeouts are reported failures, resume and seeded noise are exact."""
 
 import math
@@ -9,13 +9,106 @@ import pytest
 
 from uavq_cli.config import ControllerConfig, SimConfig
 from uavq_cli.errors import MoveFailed
+from uavq_cli.flight import Move
 from uavq_cli.pid import PID
-from uavq_cli.records import VehicleState
-from uavq_cli.sim import record_every, KinematicSim, SimBackend, fly_sim_move, fly_sim_move_fast
+from uavq_cli.records import StopReason, VehicleState
+from uavq_cli.sim import KinematicSim, SimBackend, fly_sim_move, record_every
 
 
 def _pid(ctl: ControllerConfig) -> PID:
     return PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_ms)
+
+
+def _reference_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl: ControllerConfig,
+                      yaw_rad: float = 0.0) -> Move:
+    """An oracle for :func:`fly_sim_move` without noise: the PID, the move controller and the lag written out
+    as one loop of local variables (uavq's own fused fast path until the general path was fast enough),
+    computing the same floats in the same order. Leaves ``pid`` in the state the general path would."""
+    dt = 1.0 / ctl.rate_hz
+    kp, ki, kd, vmax, ilim = pid.kp, pid.ki, pid.kd, pid.max_speed_mps, pid.integral_limit_ms
+    tx, ty = target_m
+    r2, dwell, timeout = ctl.radius_m * ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s
+    tau = sim.tau_s
+    k = 1.0 - math.exp(-dt / tau)
+    frac = 1.0 - tau * k / dt
+    wx, wy = sim.wind_x, sim.wind_y
+    x, y, vx, vy = sim.x, sim.y, sim.vx, sim.vy
+    rotate = yaw_rad != 0.0
+    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
+    hypot, sqrt = math.hypot, math.sqrt
+    vmax2 = vmax * vmax
+    no_i = ki == 0.0
+    traj: list[tuple[int, int, int]] = []
+    append = traj.append
+    every = record_every(ctl.rate_hz)
+    n = 0
+    ix = iy = px = py = 0.0
+    primed = False
+    inside_since = None
+    last_t = None
+    t = 0.0
+    while True:
+        step_dt = 0.0 if last_t is None else t - last_t
+        last_t = t
+        recorded = n % every == 0
+        n += 1
+        if recorded:
+            append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
+        ex, ey = tx - x, ty - y
+        if ex * ex + ey * ey <= r2:
+            if inside_since is None:
+                inside_since = t
+            if t - inside_since >= dwell:
+                if not recorded:
+                    append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
+                break
+        else:
+            inside_since = None
+        if t > timeout:
+            raise MoveFailed(f"simulated move timed out: did not arrive within {timeout:g} s (still "
+                             f"{((ex * ex + ey * ey) ** 0.5):.2f} m from the target)", reason=StopReason.TIMEOUT,
+                             trajectory=traj)
+        # --- PID.update, inlined
+        if primed and step_dt > 0.0:
+            ddx = (ex - px) / step_dt
+            ddy = (ey - py) / step_dt
+        else:
+            ddx = ddy = 0.0
+        px, py, primed = ex, ey, True
+        if no_i:  # Ki = 0 (the paper's gains): the integral term is exactly zero
+            ux = kp * ex + kd * ddx
+            uy = kp * ey + kd * ddy
+        else:
+            nix, niy = ix, iy
+            if step_dt > 0.0:
+                nix += ex * step_dt
+                niy += ey * step_dt
+                mag = hypot(nix, niy)
+                if mag > ilim:
+                    nix, niy = nix * ilim / mag, niy * ilim / mag
+            ux = kp * ex + ki * nix + kd * ddx
+            uy = kp * ey + ki * niy + kd * ddy
+        sq = ux * ux + uy * uy
+        if sq > vmax2:
+            scale = vmax / sqrt(sq)
+            ux, uy = ux * scale, uy * scale
+        elif not no_i:
+            ix, iy = nix, niy
+        if rotate:  # inertial → body → inertial, as fly_sim_move does
+            bx, by = c * ux + sn * uy, -sn * ux + c * uy
+            ux, uy = c * bx - sn * by, sn * bx + c * by
+        # --- KinematicSim.step, inlined
+        vx0, vy0 = vx, vy
+        vx = vx0 + (ux - vx0) * k
+        vy = vy0 + (uy - vy0) * k
+        x += (vx0 + (ux - vx0) * frac + wx) * dt
+        y += (vy0 + (uy - vy0) * frac + wy) * dt
+        t += dt
+    sim.x, sim.y, sim.vx, sim.vy = x, y, vx, vy
+    pid._ix, pid._iy, pid._px, pid._py, pid._primed = ix, iy, px, py, primed
+    return Move(target_m=target_m, flight_time_s=(last_t or 0.0), trajectory=traj,
+                end_pos_m=(x, y), end_vel_mps=(vx, vy))
+
 
 
 def _fly_both(ctl, tau, start, vel, target, wind, yaw):
@@ -23,7 +116,7 @@ def _fly_both(ctl, tau, start, vel, target, wind, yaw):
     sb = KinematicSim(tau, *start, *vel, wind_mps=wind)
     pa, pb = _pid(ctl), _pid(ctl)
     out = []
-    for sim, pid, fly in ((sa, pa, fly_sim_move), (sb, pb, fly_sim_move_fast)):
+    for sim, pid, fly in ((sa, pa, fly_sim_move), (sb, pb, _reference_move)):
         try:
             out.append(fly(sim, pid, target, ctl, yaw))
         except MoveFailed as exc:
@@ -31,7 +124,7 @@ def _fly_both(ctl, tau, start, vel, target, wind, yaw):
     return out, (sa, pa), (sb, pb)
 
 
-def test_fast_path_is_bit_identical_to_general_path():
+def test_the_move_loop_is_bit_identical_to_the_written_out_oracle():
     r = random.Random(20240611)
     arrived = failed = 0
     for _ in range(150):
@@ -85,7 +178,7 @@ def test_p_only_overshoots_and_paper_pd_settles():
 def test_default_move_arrives_within_radius_and_dwell():
     ctl = ControllerConfig()
     sim = KinematicSim(SimConfig().tau_s)
-    move = fly_sim_move_fast(sim, _pid(ctl), (1.0, 0.0), ctl)
+    move = fly_sim_move(sim, _pid(ctl), (1.0, 0.0), ctl)
     assert math.hypot(sim.x - 1.0, sim.y) <= ctl.radius_m
     assert 1.0 < move.flight_time_s < 10.0
     t = [s[0] for s in move.trajectory]
@@ -100,7 +193,7 @@ def test_default_move_arrives_within_radius_and_dwell():
     assert inside and all(inside)
 
 
-@pytest.mark.parametrize("fly", [fly_sim_move, fly_sim_move_fast])
+@pytest.mark.parametrize("fly", [fly_sim_move, _reference_move])
 def test_move_that_cannot_arrive_times_out(fly):
     ctl = ControllerConfig(kp=0.01, kd=0.0, move_timeout_s=2.0)
     sim = KinematicSim(1.5)
@@ -179,7 +272,7 @@ def test_lag_step_is_exact_for_a_constant_command():
 def test_rng_none_with_noise_settings_is_quiet():
     ctl = ControllerConfig()
     a = fly_sim_move(KinematicSim(1.5), _pid(ctl), (1.0, 0.0), ctl, rng=None, gust_std_mps=1.0, noise_std_m=1.0)
-    b = fly_sim_move_fast(KinematicSim(1.5), _pid(ctl), (1.0, 0.0), ctl)
+    b = fly_sim_move(KinematicSim(1.5), _pid(ctl), (1.0, 0.0), ctl)
     assert a.trajectory == b.trajectory
     rng = np.random.default_rng(0)
     c = fly_sim_move(KinematicSim(1.5), _pid(ctl), (1.0, 0.0), ctl, rng=rng, gust_std_mps=0.1)

@@ -35,22 +35,26 @@ def record_every(rate_hz: float) -> int:
 class KinematicSim:
     """Horizontal point-mass state in the grid frame: position (m) and velocity (m/s)."""
 
-    __slots__ = ("x", "y", "vx", "vy", "tau_s", "wind_x", "wind_y")
+    __slots__ = ("x", "y", "vx", "vy", "tau_s", "wind_x", "wind_y", "_lag")
 
     def __init__(self, tau_s: float, x_m: float = 0.0, y_m: float = 0.0, vx_mps: float = 0.0,
                  vy_mps: float = 0.0, wind_mps: tuple[float, float] = (0.0, 0.0)):
         self.tau_s = tau_s
         self.x, self.y, self.vx, self.vy = x_m, y_m, vx_mps, vy_mps
         self.wind_x, self.wind_y = wind_mps
+        self._lag = (None, None, 0.0, 0.0)  # (dt_s, tau_s, k, frac) of the last step: the tick is constant
 
     def step(self, cmd_vx_mps: float, cmd_vy_mps: float, dt_s: float, gust=(0.0, 0.0)) -> None:
         """Advance ``dt_s`` under a constant inertial velocity command (exact for the lag)."""
-        k = 1.0 - math.exp(-dt_s / self.tau_s)
+        lag_dt, lag_tau, k, frac = self._lag
+        if dt_s != lag_dt or self.tau_s != lag_tau:
+            k = 1.0 - math.exp(-dt_s / self.tau_s)
+            # the exact position integral of the exponential approach over the tick
+            frac = 1.0 - self.tau_s * k / dt_s
+            self._lag = (dt_s, self.tau_s, k, frac)
         vx0, vy0 = self.vx, self.vy
         self.vx = vx0 + (cmd_vx_mps - vx0) * k
         self.vy = vy0 + (cmd_vy_mps - vy0) * k
-        # exact position integral of the exponential approach over the tick
-        frac = 1.0 - self.tau_s * k / dt_s
         self.x += (vx0 + (cmd_vx_mps - vx0) * frac + self.wind_x + gust[0]) * dt_s
         self.y += (vy0 + (cmd_vy_mps - vy0) * frac + self.wind_y + gust[1]) * dt_s
 
@@ -100,98 +104,6 @@ def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl
                 end_pos_m=(sim.x, sim.y), end_vel_mps=(sim.vx, sim.vy))
 
 
-def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl: ControllerConfig,
-                      yaw_rad: float = 0.0) -> Move:
-    """:func:`fly_sim_move` without noise or gusts, with the PID, the move controller and the lag fused
-    into one loop of local variables. It computes the same floats in the same order as the general
-    path (tests/test_sim.py checks they agree exactly); it exists because a simulated move must cost
-    far less than the fsync that commits it. Leaves ``pid`` in the state the general path would."""
-    dt = 1.0 / ctl.rate_hz
-    kp, ki, kd, vmax, ilim = pid.kp, pid.ki, pid.kd, pid.max_speed_mps, pid.integral_limit_ms
-    tx, ty = target_m
-    r2, dwell, timeout = ctl.radius_m * ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s
-    tau = sim.tau_s
-    k = 1.0 - math.exp(-dt / tau)
-    frac = 1.0 - tau * k / dt
-    wx, wy = sim.wind_x, sim.wind_y
-    x, y, vx, vy = sim.x, sim.y, sim.vx, sim.vy
-    rotate = yaw_rad != 0.0
-    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
-    hypot, sqrt = math.hypot, math.sqrt
-    vmax2 = vmax * vmax
-    no_i = ki == 0.0
-    traj: list[tuple[int, int, int]] = []
-    append = traj.append
-    every = record_every(ctl.rate_hz)
-    n = 0
-    ix = iy = px = py = 0.0
-    primed = False
-    inside_since = None
-    last_t = None
-    t = 0.0
-    while True:
-        step_dt = 0.0 if last_t is None else t - last_t
-        last_t = t
-        recorded = n % every == 0
-        n += 1
-        if recorded:
-            append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
-        ex, ey = tx - x, ty - y
-        if ex * ex + ey * ey <= r2:
-            if inside_since is None:
-                inside_since = t
-            if t - inside_since >= dwell:
-                if not recorded:
-                    append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
-                break
-        else:
-            inside_since = None
-        if t > timeout:
-            raise MoveFailed(f"simulated move timed out: did not arrive within {timeout:g} s (still "
-                             f"{((ex * ex + ey * ey) ** 0.5):.2f} m from the target)", reason=StopReason.TIMEOUT,
-                             trajectory=traj)
-        # --- PID.update, inlined
-        if primed and step_dt > 0.0:
-            ddx = (ex - px) / step_dt
-            ddy = (ey - py) / step_dt
-        else:
-            ddx = ddy = 0.0
-        px, py, primed = ex, ey, True
-        if no_i:  # Ki = 0 (the paper's gains): the integral term is exactly zero
-            ux = kp * ex + kd * ddx
-            uy = kp * ey + kd * ddy
-        else:
-            nix, niy = ix, iy
-            if step_dt > 0.0:
-                nix += ex * step_dt
-                niy += ey * step_dt
-                mag = hypot(nix, niy)
-                if mag > ilim:
-                    nix, niy = nix * ilim / mag, niy * ilim / mag
-            ux = kp * ex + ki * nix + kd * ddx
-            uy = kp * ey + ki * niy + kd * ddy
-        sq = ux * ux + uy * uy
-        if sq > vmax2:
-            scale = vmax / sqrt(sq)
-            ux, uy = ux * scale, uy * scale
-        elif not no_i:
-            ix, iy = nix, niy
-        if rotate:  # inertial → body → inertial, as fly_sim_move does
-            bx, by = c * ux + sn * uy, -sn * ux + c * uy
-            ux, uy = c * bx - sn * by, sn * bx + c * by
-        # --- KinematicSim.step, inlined
-        vx0, vy0 = vx, vy
-        vx = vx0 + (ux - vx0) * k
-        vy = vy0 + (uy - vy0) * k
-        x += (vx0 + (ux - vx0) * frac + wx) * dt
-        y += (vy0 + (uy - vy0) * frac + wy) * dt
-        t += dt
-    sim.x, sim.y, sim.vx, sim.vy = x, y, vx, vy
-    pid._ix, pid._iy, pid._px, pid._py, pid._primed = ix, iy, px, py, primed
-    return Move(target_m=target_m, flight_time_s=(last_t or 0.0), trajectory=traj,
-                end_pos_m=(x, y), end_vel_mps=(vx, vy))
-
-
 class SimBackend:
     """The kinematic simulator behind the Backend protocol."""
 
@@ -220,7 +132,7 @@ class SimBackend:
         if far_m > self.ctl_cfg.radius_m:  # reposition (e.g. back to the start): flown, not learned
             ctl = self.ctl_cfg.model_copy(update={
                 "move_timeout_s": self.ctl_cfg.move_timeout_s + 3.0 * far_m / self.ctl_cfg.max_speed_mps})
-            fly_sim_move_fast(self.vehicle, self.pid, (cx, cy), ctl, math.radians(self.sim_cfg.yaw_deg))
+            fly_sim_move(self.vehicle, self.pid, (cx, cy), ctl, math.radians(self.sim_cfg.yaw_deg))
         self.live_position_m = (self.vehicle.x, self.vehicle.y)
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
@@ -241,13 +153,9 @@ class SimBackend:
     def _fly(self, target: Cell, tag: tuple[int, int]) -> Move:
         assert self.vehicle is not None, "begin() first"
         yaw = math.radians(self.sim_cfg.yaw_deg)
-        if not self._noisy:
-            return fly_sim_move_fast(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m),
-                                     self.ctl_cfg, yaw)
-        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]])
-        return fly_sim_move(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m), self.ctl_cfg,
-                            math.radians(self.sim_cfg.yaw_deg), rng, self.sim_cfg.gust_std_mps,
-                            self.sim_cfg.noise_std_m)
+        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]]) if self._noisy else None
+        return fly_sim_move(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m), self.ctl_cfg, yaw,
+                            rng, self.sim_cfg.gust_std_mps, self.sim_cfg.noise_std_m)
 
     def end(self, land: bool = True) -> None:
         pass
