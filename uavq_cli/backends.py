@@ -21,7 +21,8 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
     if kind == "sim":
         from .sim import SimBackend
 
-        return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed)
+        return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed,
+                          grid=cfg.grid.to_grid())
     if sim_speed is not None:
         raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
     url = connect or cfg.mavlink.connect

@@ -16,9 +16,9 @@ import time
 import numpy as np
 
 from .config import ControllerConfig, SimConfig
-from .errors import MoveFailed
+from .errors import BackendError, MoveFailed
 from .flight import Move, MoveController
-from .grid import Cell, cell_center_m
+from .grid import Cell, Grid, cell_center_m, format_cell
 from .pid import PID, body_to_inertial, inertial_to_body
 from .records import StopReason, VehicleState
 
@@ -110,10 +110,12 @@ class SimBackend:
     name = "sim"
 
     def __init__(self, sim_cfg: SimConfig, ctl_cfg: ControllerConfig, cell_size_m: float, seed: int,
-                 speed: float | None = None):
+                 speed: float | None = None, grid: Grid | None = None):
         """``speed``: fly at that many times real time (sleeping out each move's flight time), so a person
-        can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned."""
+        can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned.
+        ``grid``: moves to cells that are not free in it are refused, as a drone refuses them."""
         self.sim_cfg, self.ctl_cfg, self.cell_size_m, self.seed = sim_cfg, ctl_cfg, cell_size_m, seed
+        self.grid = grid
         self.speed = speed
         self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_ms)
         self.vehicle: KinematicSim | None = None
@@ -151,7 +153,10 @@ class SimBackend:
         return move
 
     def _fly(self, target: Cell, tag: tuple[int, int]) -> Move:
-        assert self.vehicle is not None, "begin() first"
+        if self.vehicle is None:
+            raise BackendError("begin() first: the simulated vehicle is not flying")
+        if self.grid is not None and not self.grid.is_free(target):
+            raise BackendError(f"cell {format_cell(target)} is not a free cell of the grid")
         yaw = math.radians(self.sim_cfg.yaw_deg)
         rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]]) if self._noisy else None
         return fly_sim_move(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m), self.ctl_cfg, yaw,
