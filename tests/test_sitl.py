@@ -147,9 +147,13 @@ def train_then(root, act) -> tuple[int, str, str, list[str]]:
 def test_preflight_waits_then_trains_survives_a_battery_swap_and_flies_the_policy(root, autopilots, firmware):
     """The whole user journey on a real autopilot: ``preflight --wait`` until the EKF and pre-arm checks
     are ready, a battery's worth of steps, a fresh vehicle (new process: new battery, same field) resuming
-    the same episode at the same cell, training on to a converged policy, then that policy flown."""
+    the same episode at the same cell, training on to a converged policy, then that policy flown.
+    The session plans (``--planning dyna``, ε 0.1): every move arrives in its cell, so it learns exactly
+    what the simulator learns from the same seed, converged after 4 episodes and 18 moves instead of the
+    paper's dozens of episodes (whose real-autopilot transcripts are in docs/drone.md): the journey fits
+    the suite's time."""
     ap = autopilots(firmware)
-    init(root, ap)
+    init(root, ap, "--planning", "dyna", "--epsilon", "0.1")
     r = uavq(root, "preflight", "s", "--wait", "150")
     assert r.returncode == 0, (r.stdout, r.stderr)
     assert "ready to fly" in r.stdout and f"waiting for a heartbeat on {ap.url}" in r.stderr, r.stderr
