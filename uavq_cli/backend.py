@@ -13,6 +13,7 @@ from .config import SessionConfig, check_mavlink_url
 from .errors import InvalidConfig
 from .flight import Move
 from .grid import Cell
+from .records import VehicleState
 
 InfoCallback = Callable[[str], None]
 
@@ -24,7 +25,7 @@ class Backend(Protocol):
     #: before ``begin``. The live view reads it; training never does.
     live_position_m: tuple[float, float] | None
 
-    def begin(self, cell: Cell, resume_state: dict | None, on_info: InfoCallback | None = None) -> None:
+    def begin(self, cell: Cell, resume_state: VehicleState | None, on_info: InfoCallback | None = None) -> None:
         """Get the vehicle hovering over ``cell``'s centre at flight altitude: connect, preflight, take
         off and reposition as needed. Repositioning is not a learning step. The training loop calls
         ``begin`` again between episodes (to get back to the start cell) while the vehicle is already
@@ -56,7 +57,8 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
     if kind == "sim":
         from .sim import SimBackend
 
-        return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed)
+        return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed,
+                          grid=cfg.grid.to_grid())
     if sim_speed is not None:
         raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
     url = connect or cfg.mavlink.connect

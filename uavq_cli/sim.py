@@ -16,10 +16,11 @@ import time
 import numpy as np
 
 from .config import ControllerConfig, SimConfig
-from .errors import MoveFailed
+from .errors import BackendError, MoveFailed
 from .flight import Move, MoveController
-from .grid import Cell, cell_center_m
+from .grid import Cell, Grid, cell_center_m, format_cell
 from .pid import PID, body_to_inertial, inertial_to_body
+from .records import StopReason, VehicleState
 
 
 TRAJECTORY_RATE_HZ = 10.0
@@ -34,22 +35,26 @@ def record_every(rate_hz: float) -> int:
 class KinematicSim:
     """Horizontal point-mass state in the grid frame: position (m) and velocity (m/s)."""
 
-    __slots__ = ("x", "y", "vx", "vy", "tau_s", "wind_x", "wind_y")
+    __slots__ = ("x", "y", "vx", "vy", "tau_s", "wind_x", "wind_y", "_lag")
 
     def __init__(self, tau_s: float, x_m: float = 0.0, y_m: float = 0.0, vx_mps: float = 0.0,
                  vy_mps: float = 0.0, wind_mps: tuple[float, float] = (0.0, 0.0)):
         self.tau_s = tau_s
         self.x, self.y, self.vx, self.vy = x_m, y_m, vx_mps, vy_mps
         self.wind_x, self.wind_y = wind_mps
+        self._lag = (None, None, 0.0, 0.0)  # (dt_s, tau_s, k, frac) of the last step: the tick is constant
 
     def step(self, cmd_vx_mps: float, cmd_vy_mps: float, dt_s: float, gust=(0.0, 0.0)) -> None:
         """Advance ``dt_s`` under a constant inertial velocity command (exact for the lag)."""
-        k = 1.0 - math.exp(-dt_s / self.tau_s)
+        lag_dt, lag_tau, k, frac = self._lag
+        if dt_s != lag_dt or self.tau_s != lag_tau:
+            k = 1.0 - math.exp(-dt_s / self.tau_s)
+            # the exact position integral of the exponential approach over the tick
+            frac = 1.0 - self.tau_s * k / dt_s
+            self._lag = (dt_s, self.tau_s, k, frac)
         vx0, vy0 = self.vx, self.vy
         self.vx = vx0 + (cmd_vx_mps - vx0) * k
         self.vy = vy0 + (cmd_vy_mps - vy0) * k
-        # exact position integral of the exponential approach over the tick
-        frac = 1.0 - self.tau_s * k / dt_s
         self.x += (vx0 + (cmd_vx_mps - vx0) * frac + self.wind_x + gust[0]) * dt_s
         self.y += (vy0 + (cmd_vy_mps - vy0) * frac + self.wind_y + gust[1]) * dt_s
 
@@ -78,7 +83,7 @@ def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl
         try:
             cmd = mc.tick(t, mx, my)
         except TimeoutError as exc:
-            raise MoveFailed(f"simulated move timed out: {exc}", reason="timeout",
+            raise MoveFailed(f"simulated move timed out: {exc}", reason=StopReason.TIMEOUT,
                              trajectory=mc.trajectory) from None
         if cmd is None and max_time_s is None:
             break
@@ -99,127 +104,37 @@ def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl
                 end_pos_m=(sim.x, sim.y), end_vel_mps=(sim.vx, sim.vy))
 
 
-def fly_sim_move_fast(sim: KinematicSim, pid: PID, target_m: tuple[float, float], ctl: ControllerConfig,
-                      yaw_rad: float = 0.0) -> Move:
-    """:func:`fly_sim_move` without noise or gusts, with the PID, the move controller and the lag fused
-    into one loop of local variables. It computes the same floats in the same order as the general
-    path (tests/test_sim.py checks they agree exactly); it exists because a simulated move must cost
-    far less than the fsync that commits it. Leaves ``pid`` in the state the general path would."""
-    dt = 1.0 / ctl.rate_hz
-    kp, ki, kd, vmax, ilim = pid.kp, pid.ki, pid.kd, pid.max_speed_mps, pid.integral_limit_ms
-    tx, ty = target_m
-    r2, dwell, timeout = ctl.radius_m * ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s
-    tau = sim.tau_s
-    k = 1.0 - math.exp(-dt / tau)
-    frac = 1.0 - tau * k / dt
-    wx, wy = sim.wind_x, sim.wind_y
-    x, y, vx, vy = sim.x, sim.y, sim.vx, sim.vy
-    rotate = yaw_rad != 0.0
-    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
-    hypot, sqrt = math.hypot, math.sqrt
-    vmax2 = vmax * vmax
-    no_i = ki == 0.0
-    traj: list[tuple[int, int, int]] = []
-    append = traj.append
-    every = record_every(ctl.rate_hz)
-    n = 0
-    ix = iy = px = py = 0.0
-    primed = False
-    inside_since = None
-    last_t = None
-    t = 0.0
-    while True:
-        step_dt = 0.0 if last_t is None else t - last_t
-        last_t = t
-        recorded = n % every == 0
-        n += 1
-        if recorded:
-            append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
-        ex, ey = tx - x, ty - y
-        if ex * ex + ey * ey <= r2:
-            if inside_since is None:
-                inside_since = t
-            if t - inside_since >= dwell:
-                if not recorded:
-                    append((int(t * 1000.0), round(x * 1000.0), round(y * 1000.0)))
-                break
-        else:
-            inside_since = None
-        if t > timeout:
-            raise MoveFailed(f"simulated move timed out: did not arrive within {timeout:g} s (still "
-                             f"{((ex * ex + ey * ey) ** 0.5):.2f} m from the target)", reason="timeout",
-                             trajectory=traj)
-        # --- PID.update, inlined
-        if primed and step_dt > 0.0:
-            ddx = (ex - px) / step_dt
-            ddy = (ey - py) / step_dt
-        else:
-            ddx = ddy = 0.0
-        px, py, primed = ex, ey, True
-        if no_i:  # Ki = 0 (the paper's gains): the integral term is exactly zero
-            ux = kp * ex + kd * ddx
-            uy = kp * ey + kd * ddy
-        else:
-            nix, niy = ix, iy
-            if step_dt > 0.0:
-                nix += ex * step_dt
-                niy += ey * step_dt
-                mag = hypot(nix, niy)
-                if mag > ilim:
-                    nix, niy = nix * ilim / mag, niy * ilim / mag
-            ux = kp * ex + ki * nix + kd * ddx
-            uy = kp * ey + ki * niy + kd * ddy
-        sq = ux * ux + uy * uy
-        if sq > vmax2:
-            scale = vmax / sqrt(sq)
-            ux, uy = ux * scale, uy * scale
-        elif not no_i:
-            ix, iy = nix, niy
-        if rotate:  # inertial → body → inertial, as fly_sim_move does
-            bx, by = c * ux + sn * uy, -sn * ux + c * uy
-            ux, uy = c * bx - sn * by, sn * bx + c * by
-        # --- KinematicSim.step, inlined
-        vx0, vy0 = vx, vy
-        vx = vx0 + (ux - vx0) * k
-        vy = vy0 + (uy - vy0) * k
-        x += (vx0 + (ux - vx0) * frac + wx) * dt
-        y += (vy0 + (uy - vy0) * frac + wy) * dt
-        t += dt
-    sim.x, sim.y, sim.vx, sim.vy = x, y, vx, vy
-    pid._ix, pid._iy, pid._px, pid._py, pid._primed = ix, iy, px, py, primed
-    return Move(target_m=target_m, flight_time_s=(last_t or 0.0), trajectory=traj,
-                end_pos_m=(x, y), end_vel_mps=(vx, vy))
-
-
 class SimBackend:
     """The kinematic simulator behind the Backend protocol."""
 
     name = "sim"
 
     def __init__(self, sim_cfg: SimConfig, ctl_cfg: ControllerConfig, cell_size_m: float, seed: int,
-                 speed: float | None = None):
+                 speed: float | None = None, grid: Grid | None = None):
         """``speed``: fly at that many times real time (sleeping out each move's flight time), so a person
-        can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned."""
+        can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned.
+        ``grid``: moves to cells that are not free in it are refused, as a drone refuses them."""
         self.sim_cfg, self.ctl_cfg, self.cell_size_m, self.seed = sim_cfg, ctl_cfg, cell_size_m, seed
+        self.grid = grid
         self.speed = speed
         self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_ms)
         self.vehicle: KinematicSim | None = None
         self.live_position_m: tuple[float, float] | None = None
         self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0
 
-    def begin(self, cell: Cell, resume_state: dict | None, on_info=None) -> None:
+    def begin(self, cell: Cell, resume_state: VehicleState | None, on_info=None) -> None:
         cx, cy = cell_center_m(cell, self.cell_size_m)
         x, y, vx, vy = cx, cy, 0.0, 0.0
         if resume_state:  # continue exactly where the last committed move left the vehicle
-            x, y = resume_state["pos_m"]
-            vx, vy = resume_state["vel_mps"]
+            x, y = resume_state.pos_m
+            vx, vy = resume_state.vel_mps
         self.vehicle = KinematicSim(self.sim_cfg.tau_s, x, y, vx, vy,
                                     (self.sim_cfg.wind_x_mps, self.sim_cfg.wind_y_mps))
         far_m = math.hypot(x - cx, y - cy)
         if far_m > self.ctl_cfg.radius_m:  # reposition (e.g. back to the start): flown, not learned
             ctl = self.ctl_cfg.model_copy(update={
                 "move_timeout_s": self.ctl_cfg.move_timeout_s + 3.0 * far_m / self.ctl_cfg.max_speed_mps})
-            fly_sim_move_fast(self.vehicle, self.pid, (cx, cy), ctl, math.radians(self.sim_cfg.yaw_deg))
+            fly_sim_move(self.vehicle, self.pid, (cx, cy), ctl, math.radians(self.sim_cfg.yaw_deg))
         self.live_position_m = (self.vehicle.x, self.vehicle.y)
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
@@ -238,15 +153,14 @@ class SimBackend:
         return move
 
     def _fly(self, target: Cell, tag: tuple[int, int]) -> Move:
-        assert self.vehicle is not None, "begin() first"
+        if self.vehicle is None:
+            raise BackendError("begin() first: the simulated vehicle is not flying")
+        if self.grid is not None and not self.grid.is_free(target):
+            raise BackendError(f"cell {format_cell(target)} is not a free cell of the grid")
         yaw = math.radians(self.sim_cfg.yaw_deg)
-        if not self._noisy:
-            return fly_sim_move_fast(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m),
-                                     self.ctl_cfg, yaw)
-        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]])
-        return fly_sim_move(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m), self.ctl_cfg,
-                            math.radians(self.sim_cfg.yaw_deg), rng, self.sim_cfg.gust_std_mps,
-                            self.sim_cfg.noise_std_m)
+        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]]) if self._noisy else None
+        return fly_sim_move(self.vehicle, self.pid, cell_center_m(target, self.cell_size_m), self.ctl_cfg, yaw,
+                            rng, self.sim_cfg.gust_std_mps, self.sim_cfg.noise_std_m)
 
     def end(self, land: bool = True) -> None:
         pass

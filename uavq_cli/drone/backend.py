@@ -30,7 +30,7 @@ from ..errors import BackendError, MoveFailed
 from ..flight import Move, MoveController
 from ..grid import Cell, cell_center_m, format_cell
 from ..pid import PID
-from ..records import StopReason
+from ..records import StopReason, VehicleState
 from . import safety
 from .link import PROGRESS_EVERY_S, Link, LinkLost
 from .protocol import mav
@@ -91,7 +91,7 @@ class MavlinkBackend:
         return None if self.tel.ned_m is None else self._grid_pos()
 
     # ------------------------------------------------------------------ the protocol
-    def begin(self, cell: Cell, resume_state: dict | None, on_info=None) -> None:
+    def begin(self, cell: Cell, resume_state: VehicleState | None, on_info=None) -> None:
         """Connect, preflight, take off (or take over a vehicle hovering at altitude), fly to ``cell``.
         ``resume_state`` is ignored: a real vehicle is wherever it is."""
         if on_info is not None:
