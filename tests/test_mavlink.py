@@ -20,7 +20,11 @@ import pytest
 from mavlink_helpers import REPO, bounded_fleet, fly_laps_until_it_fails, room_config
 from uavq_cli.config import build_config
 from uavq_cli.errors import BackendError, MoveFailed
-from uavq_cli.mavlink import MavlinkBackend, ekf_problem, mode_name, parse_connect, px4_custom_mode
+from uavq_cli.records import StopReason
+from uavq_cli.drone.backend import MavlinkBackend
+from uavq_cli.drone.firmware import PX4Offboard, firmware_named
+from uavq_cli.drone.link import parse_connect
+from uavq_cli.drone.protocol import VELOCITY_ONLY_MASK, landed_state_name, result_name
 from uavq_cli.session import create_session, open_for_training, open_session
 from uavq_cli.training import TrainingInterrupted, train
 
@@ -56,22 +60,35 @@ def landed_and_disarmed(vehicle) -> dict:
 
 # ---------------------------------------------------------------- pure pieces
 def test_mode_names_and_urls():
-    assert mode_name("ArduPilot", 4) == "GUIDED" and mode_name("ArduPilot", 9) == "LAND"
-    assert mode_name("PX4", px4_custom_mode(6)) == "OFFBOARD"
-    assert mode_name("PX4", px4_custom_mode(4, 6)) == "AUTO.LAND"
+    ardupilot, px4 = firmware_named("ArduPilot"), firmware_named("PX4")
+    assert ardupilot.mode_name(4) == "GUIDED" and ardupilot.mode_name(9) == "LAND"
+    assert px4.mode_name(PX4Offboard.custom_mode(6)) == "OFFBOARD"
+    assert px4.mode_name(PX4Offboard.custom_mode(4, 6)) == "AUTO.LAND"
+    # pymavlink (>= 2.4.50) decodes PX4's custom_mode by itself; the two AUTO sub modes it does not name
+    # are ours, anything else unknown says its number
+    assert [px4.mode_name(PX4Offboard.custom_mode(main, sub)) for main, sub in
+            [(3, 0), (4, 2), (4, 3), (4, 4), (4, 5), (4, 1), (4, 9), (4, 12), (0, 0), (42, 0)]] == \
+        ["POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "AUTO.READY", "AUTO.PRECLAND",
+         "AUTO.12", "main0", "main42"]
+    assert px4.mode_is(PX4Offboard.custom_mode(6) | 0x1234, px4.control_mode) and not px4.mode_is(0, px4.control_mode)
+    assert ardupilot.mode_name(17) == "BRAKE" and ardupilot.mode_name(99) == "mode99"
+    assert firmware_named("px4") is px4 and firmware_named("ardupilot") is ardupilot
+    assert VELOCITY_ONLY_MASK == 0x0DC7  # built from pymavlink's POSITION_TARGET_TYPEMASK_* flags
+    assert result_name(1) == "temporarily rejected" and result_name(0) == "accepted"
+    assert landed_state_name(1) == "on ground" and landed_state_name(None) is None
     assert parse_connect("tcp:127.0.0.1:5760") == ("tcp:127.0.0.1:5760", 115200)
     assert parse_connect("/dev/ttyACM0:921600") == ("/dev/ttyACM0", 921600)
     assert parse_connect("/dev/ttyUSB0,57600") == ("/dev/ttyUSB0", 57600)
 
 
 def test_sim_path_does_not_import_pymavlink():
-    code = ("import sys, uavq_cli.cli, uavq_cli.backends, uavq_cli.training, uavq_cli.room, uavq_cli.cli.drone;"
+    code = ("import sys, uavq_cli.cli, uavq_cli.backend, uavq_cli.training, uavq_cli.drone.room, uavq_cli.cli.drone;"
             "assert 'pymavlink' not in sys.modules, 'pymavlink imported'")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=30)
 
 
 def test_mavsim_help_and_sigterm(fleet):
-    out = subprocess.run([sys.executable, "-m", "uavq_cli.mavsim", "--help"], cwd=REPO, capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "uavq_cli.drone.mavsim", "--help"], cwd=REPO, capture_output=True,
                          text=True, timeout=30)
     assert out.returncode == 0 and "--drop-link-after-s" in out.stdout
     v = fleet.start()
@@ -133,15 +150,15 @@ def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, f
     # a fresh vehicle (new battery, new process) standing on the take-off pad
     v2 = fleet.start("--start-n", "-0.3", "--start-e", "-0.2", firmware=firmware)
     with open_for_training(root, "s") as s:
-        first = {}
+        first = []
 
         def on_event(kind, data):
             if kind == "step" and not first:
-                first.update(data["record"])
+                first.append(data["record"])
 
         result = train(s, MavlinkBackend(s.config, v2.url), episodes=1, on_event=on_event)
     assert result.episodes_finished == [1]
-    assert first["episode"] == 1 and first["k"] == paused_k and tuple(first["s"]) == paused_cell
+    assert first[0].episode == 1 and first[0].k == paused_k and first[0].s == paused_cell
     landed_and_disarmed(v2)
 
 
@@ -342,7 +359,7 @@ def test_pilot_takeover_stops_uavq_without_commanding_anything(fleet):
     b.begin((1, 1), None)
     ei = fly_laps_until_it_fails(b)
     b.close()
-    assert ei.value.reason == "interrupted" and "LOITER" in str(ei.value) and not ei.value.safe
+    assert ei.value.reason == StopReason.TAKEN_OVER and "LOITER" in str(ei.value) and not ei.value.safe
     names = v.names()
     assert "pilot_takeover" in names and "land" not in names  # uavq respected the pilot
     state = v.final_state()
@@ -408,7 +425,7 @@ EKF_LOST_WORDS = {"ardupilot": "constant-position mode", "px4": "no horizontal p
     (None, "PX4", None),                               # never reported
 ])
 def test_each_firmware_s_ekf_flags_read_as_that_firmware_means_them(flags, firmware, problem):
-    said = ekf_problem(firmware, flags)
+    said = firmware_named(firmware).ekf_problem(flags)
     assert (said is None) if problem is None else (problem in said), said
 
 
@@ -448,13 +465,13 @@ def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):
 def test_an_autopilot_rebooted_while_uavq_waits_for_its_position_is_waited_for_again(fleet, monkeypatch):
     """A reboot on the ground (a parameter change, a USB replug) makes the autopilot forget every stream
     interval: uavq notices the streams stop, asks again, sees the clock start over, and carries on."""
-    import uavq_cli.mavlink as mavlink_mod
+    import uavq_cli.drone.link as link_module
 
     v = fleet.start("--position-delay-s", "16", "--reboot-at-s", "15", speedup=5.0)
     # at 5x a stream gone for the default 2 s of wall time is 10 s of vehicle time: as long as the uptime
     # before the reboot, which would hide the clock going back. Watch 5x as fast, as at real time.
-    monkeypatch.setattr(mavlink_mod, "STREAM_REASK_S", 0.4)
-    monkeypatch.setattr(mavlink_mod, "STREAM_WATCH_EVERY_S", 0.2)
+    monkeypatch.setattr(link_module, "STREAM_REASK_S", 0.4)
+    monkeypatch.setattr(link_module, "STREAM_WATCH_EVERY_S", 0.2)
     said = []
     b = backend(room_config(position_timeout_s=30.0), v.url)
     b.begin((1, 1), None, said.append)
@@ -518,13 +535,8 @@ def test_ctrl_c_during_takeoff_lands(fleet):
 
 
 def test_reposition_goes_around_obstacles(fleet):
-    from uavq_cli.mavlink import free_path
-
     cfg = room_config()
-    cfg["grid"].update(obstacles=[[2, 1]])
-    grid = build_config(cfg).grid.to_grid()
-    assert free_path(grid, (1, 1), (3, 1)) == [(1, 1), (1, 2), (2, 2), (3, 2), (3, 1)]
-    assert free_path(grid, (0, 5), (3, 1)) == [(0, 5), (3, 1)]  # outside the grid: straight
+    cfg["grid"].update(obstacles=[[2, 1]])  # the path itself: test_grid.py
     v = fleet.start()
     b = backend(cfg, v.url)
     flown = []
@@ -539,9 +551,9 @@ def test_reposition_goes_around_obstacles(fleet):
 
 
 def test_long_waits_show_progress(fleet, monkeypatch):
-    import uavq_cli.mavlink as mavlink_module
+    import uavq_cli.drone.link as link_module
 
-    monkeypatch.setattr(mavlink_module, "PROGRESS_EVERY_S", 0.2)
+    monkeypatch.setattr(link_module, "PROGRESS_EVERY_S", 0.2)
     v = fleet.start("--position-delay-s", "10", speedup=10.0)
     b = backend(room_config(), v.url)
     infos = []

@@ -1,14 +1,19 @@
-"""The small protocol every backend (the kinematic simulator, a MAVLink drone) implements.
+"""The small protocol every backend (the kinematic simulator, a MAVLink drone) implements, and
+:func:`make_backend`, which chooses one.
 
-The training loop only talks to this; it never knows which vehicle it flies.
+The training loop only talks to the protocol; it never knows which vehicle it flies. The MAVLink backend
+(and pymavlink) is imported only when it is asked for.
 """
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from typing import Callable, Optional, Protocol
 
+from .config import SessionConfig, check_mavlink_url
+from .errors import InvalidConfig
 from .flight import Move
 from .grid import Cell
+from .records import VehicleState
 
 InfoCallback = Callable[[str], None]
 
@@ -20,7 +25,7 @@ class Backend(Protocol):
     #: before ``begin``. The live view reads it; training never does.
     live_position_m: tuple[float, float] | None
 
-    def begin(self, cell: Cell, resume_state: dict | None, on_info: InfoCallback | None = None) -> None:
+    def begin(self, cell: Cell, resume_state: VehicleState | None, on_info: InfoCallback | None = None) -> None:
         """Get the vehicle hovering over ``cell``'s centre at flight altitude: connect, preflight, take
         off and reposition as needed. Repositioning is not a learning step. The training loop calls
         ``begin`` again between episodes (to get back to the start cell) while the vehicle is already
@@ -37,3 +42,31 @@ class Backend(Protocol):
 
     def close(self) -> None:
         """Release the link. Safe to call more than once."""
+
+
+BACKENDS = ("sim", "mavlink")
+
+
+def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Optional[str] = None,
+                 sim_speed: Optional[float] = None) -> Backend:
+    """The session's backend, or ``backend``/``connect`` given on the command line instead.
+    ``sim_speed`` paces the simulator at that many times real time (ignored by a real vehicle)."""
+    kind = backend or cfg.backend
+    if kind not in BACKENDS:
+        raise InvalidConfig(f"--backend {kind!r}: choose one of {', '.join(BACKENDS)}")
+    if kind == "sim":
+        from .sim import SimBackend
+
+        return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed,
+                          grid=cfg.grid.to_grid())
+    if sim_speed is not None:
+        raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
+    url = connect or cfg.mavlink.connect
+    if not url:
+        raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")
+    check_mavlink_url(url)
+    try:
+        from .drone.backend import MavlinkBackend
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise InvalidConfig(f"the mavlink backend is unavailable: {exc}") from None
+    return MavlinkBackend(cfg, url)

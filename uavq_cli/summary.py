@@ -61,7 +61,7 @@ def status_data(s) -> dict:
         "warm_start": None if cfg.warm_start is None else asdict(cfg.warm_start),
     }
     if cfg.backend == "mavlink" or cfg.mavlink.connect:
-        from .room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
+        from .drone.room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
         data["mavlink"] = {"connect": cfg.mavlink.connect}
         data["mapping"] = room_from_config(cfg).describe()
@@ -127,9 +127,8 @@ def history_table(s, episodes: bool = False) -> tuple[list[str], list[list]]:
     if episodes:
         return EPISODE_COLUMNS, [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6),
                                   e["greedy_optimal"]] for e in s.episodes]
-    return STEP_COLUMNS, [[r["episode"], r["k"], r["s"][0], r["s"][1], ACTION_NAMES[r["a"]], r["r"], r["s2"][0],
-                           r["s2"][1], r["q"], r["done"], r["flight_s"], r["pos_m"][0], r["pos_m"][1]]
-                          for r in s.read_steps()]
+    return STEP_COLUMNS, [[r.episode, r.k, r.s[0], r.s[1], ACTION_NAMES[r.a], r.r, r.s2[0], r.s2[1], r.q, r.done,
+                           r.flight_s, r.vehicle.pos_m[0], r.vehicle.pos_m[1]] for r in s.read_steps()]
 
 
 def q_table_data(grid: Grid, q) -> dict:

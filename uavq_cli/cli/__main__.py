@@ -2,4 +2,5 @@
 
 from .app import main
 
-main()
+if __name__ == "__main__":  # only when run: importing this module (a package walk does) must do nothing
+    main()

@@ -70,7 +70,7 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
 
     check_mavlink_url(url)
     cfg = with_heartbeat_timeout(cfg, heartbeat_timeout)
-    from ..mavlink import MavlinkBackend  # pymavlink only now
+    from ..drone.backend import MavlinkBackend  # pymavlink only now
 
     backend = MavlinkBackend(cfg, url)
     try:

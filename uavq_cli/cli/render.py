@@ -15,6 +15,7 @@ from rich.table import Table
 from rich.text import Text
 
 from ..grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell, nearest_cell
+from ..records import StepRecord
 from ..summary import optimal_streak
 from .text import sparkline
 
@@ -154,13 +155,13 @@ class TrainingView:
         self.move = (tuple(data["cell"]), data["action"], tuple(data["target"]))
         self.epsilon = data.get("epsilon")
 
-    def on_step(self, record: dict) -> None:
+    def on_step(self, record: StepRecord) -> None:
         self.move = None
-        self.last_reward = record["r"]
-        if record["done"]:
+        self.last_reward = record.r
+        if record.done:
             self.path = [self.session.cell]
         else:
-            self.path.append(tuple(record["s2"]))
+            self.path.append(record.s2)
 
     def _convergence(self) -> str:
         s = self.session
