@@ -247,3 +247,31 @@ def test_heartbeat_timeout_is_an_option_and_the_wait_is_said(root):
     assert f"no autopilot HEARTBEAT from udpin:127.0.0.1:{port} within 0.5 s" in r.stderr
     r = uavq(root, "train-episode", "s", "--quiet", "--heartbeat-timeout", "0.5")
     assert r.returncode != 0 and "within 0.5 s" in r.stderr
+
+
+def test_a_pilot_takeover_says_the_vehicle_is_not_confirmed_safe(root, fleet):
+    """The mode switch flipped mid-flight: uavq lets go (it is the pilot's vehicle now), commits nothing
+    half flown, exits 1 (not 130: nobody pressed Ctrl-C), and its one error line ends by saying the vehicle
+    is not confirmed safe and what to do once it is down."""
+    v = fleet.start("--pilot-takeover-after-s", "8", speedup=10.0)
+    init(root, v.url)
+    r = uavq(root, "train-episode", "s", "--episodes", "5", "--quiet")
+    assert r.returncode == 1, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1, r.stderr
+    line = errors[0]
+    assert "a pilot or a failsafe took over" in line and "once the pilot or the failsafe has landed it" in line
+    assert line.endswith("THE VEHICLE IS NOT CONFIRMED SAFE: watch it, and take over with the RC transmitter or a "
+                         "ground station if it is still flying"), line
+    assert v.final_state()["mode"] == "LOITER"  # uavq sent no more commands: no LAND over the pilot
+
+
+def test_a_landed_low_battery_stop_says_nothing_of_safety(root, fleet):
+    v = fleet.start("--battery-low-after-s", "8", speedup=10.0)
+    init(root, v.url)
+    r = uavq(root, "train-episode", "s", "--episodes", "5", "--quiet")
+    assert r.returncode == 1, r.stderr
+    line = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")][0]
+    assert "the vehicle landed" in line and "swap the battery, then run: uavq train-episode s" in line, line
+    assert "NOT CONFIRMED SAFE" not in line
+    assert not v.final_state()["armed"]

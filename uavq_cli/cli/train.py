@@ -14,6 +14,7 @@ import typer
 from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from ..errors import InvalidConfig
 from ..grid import format_cell
+from ..records import StopReason
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
                      err_console, fail, grid_option, handle_errors, open_train, pair_option, planning_section,
                      print_json, sessions_root)
@@ -175,6 +176,25 @@ def init(
     console.print(f"next: uavq train-episode {name}")
 
 
+# what to do before training on, by why it stopped (the others need no advice: the message says it)
+_NEXT_STEP = {StopReason.LOW_BATTERY: "swap the battery", StopReason.FENCE: "check the vehicle and the fence",
+              StopReason.INTERRUPTED: "when ready",
+              StopReason.TAKEN_OVER: "once the pilot or the failsafe has landed it"}
+
+
+def _exit_code(exc) -> int:
+    return 130 if exc.reason is StopReason.INTERRUPTED else 1
+
+
+def _unsafe(exc) -> str:
+    """The error line's last words when the failed move could not leave the vehicle safe (landed and
+    disarmed, or hovering under uavq): said last, so it is the part read."""
+    if exc.safe:
+        return ""
+    return (" — THE VEHICLE IS NOT CONFIRMED SAFE: watch it, and take over with the RC transmitter or a "
+            "ground station if it is still flying")
+
+
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
     from ..backend import make_backend
@@ -307,15 +327,13 @@ def train_episode(
                                stop_when=stop_when)
         except TrainingInterrupted as exc:
             where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
+            what = _NEXT_STEP.get(exc.reason)
             hint = ""
-            if exc.reason in ("low_battery", "interrupted", "fence"):
-                what = {"low_battery": "swap the battery", "fence": "check the vehicle and the fence",
-                        "interrupted": "when ready"}[exc.reason]
+            if what:
                 hint = (f"; {what}, then run: uavq train-episode {name} (it takes off, flies back to the cell "
                         f"and continues the episode)" if s.config.backend == "mavlink" or backend == "mavlink"
                         else f"; {what}, then run: uavq train-episode {name} to continue the episode")
-            code = 130 if exc.reason == "interrupted" else 1
-            raise fail(f"{exc} — session saved at {where}{hint}", code) from None
+            raise fail(f"{exc} — session saved at {where}{hint}{_unsafe(exc)}", _exit_code(exc)) from None
         if json_out:
             from ..summary import status_data
 
@@ -403,7 +421,7 @@ def fly_policy_cmd(
                 if live is not None:
                     live.stop()
         except TrainingInterrupted as exc:
-            raise fail(str(exc), 130 if exc.reason == "interrupted" else 1) from None
+            raise fail(f"{exc}{_unsafe(exc)}", _exit_code(exc)) from None
         from ..summary import policy_flight_data
 
         d = policy_flight_data(s.grid, start, flight)
