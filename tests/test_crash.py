@@ -75,6 +75,21 @@ def _kill_when(proc, journal, size, extra_s, timeout=60.0):
                                                     (4, 40, {"mode": "dyna", "steps": 20})])
 def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episodes, planning):
     extra = {} if planning is None else {"planning": planning}
+    _sigkill_and_resume(root, cli, seed, episodes, extra, (4, 5))
+
+
+# a room with altitude levels: 3-element cells and positions in the journal, a (4, 4, 3, 6) Q-table
+@pytest.mark.parametrize("seed,episodes,planning", [(5, 30, None), (2, 25, {"mode": "dyna", "steps": 10})])
+def test_sigkill_and_resume_equals_an_uninterrupted_run_in_3d(root, cli, seed, episodes, planning):
+    extra = {"grid": {"width": 4, "height": 4, "levels": 3, "start": [1, 1, 1], "goal": [4, 4, 3]}}
+    if planning is not None:
+        extra["planning"] = planning
+    _sigkill_and_resume(root, cli, seed, episodes, extra, (4, 3, 3))
+    assert b'"s":[1,1,1]' in (root / "ref" / "journal.jsonl").read_bytes()
+    assert load(root, "ref").q.shape == (4, 4, 3, 6)
+
+
+def _sigkill_and_resume(root, cli, seed, episodes, extra, probe_cell):
     make_session(root, name="ref", learning={"seed": seed}, **extra)
     make_session(root, name="crash", learning={"seed": seed}, **extra)
     _run(root, "train-episode", "ref", "-n", episodes, "--quiet")
@@ -136,7 +151,8 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episode
     assert _status(root, "crash") == _status(root, "ref")
     q_ref = json.loads(cli("show-q", "ref", "--format", "json").stdout)
     q_crash = json.loads(cli("show-q", "crash", "--format", "json").stdout)
-    assert q_crash == q_ref and q_ref["q"]["4,5"] == ref.q[3, 4].tolist()
+    key = ",".join(map(str, probe_cell))
+    assert q_crash == q_ref and q_ref["q"][key] == ref.q[tuple(c - 1 for c in probe_cell)].tolist()
     st = json.loads((root / "ref" / "state.json").read_text())
     assert np.array_equal(np.load(root / "ref" / st["q_file"]), ref.q)
     st = json.loads((root / "crash" / "state.json").read_text())

@@ -47,6 +47,13 @@ class Backend(Protocol):
 BACKENDS = ("sim", "mavlink")
 
 
+def sim_levels_m(cfg: SessionConfig) -> Optional[tuple[float, float]]:
+    """The simulator's ``levels_m`` for a session: ``(lowest level's altitude, spacing)`` in a room with
+    levels, None in the 2-D room."""
+    g = cfg.grid
+    return None if g.levels is None else (g.altitude_m, g.level_spacing_m)
+
+
 def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Optional[str] = None,
                  sim_speed: Optional[float] = None) -> Backend:
     """The session's backend, or ``backend``/``connect`` given on the command line instead.
@@ -58,7 +65,7 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
         from .sim import SimBackend
 
         return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed,
-                          grid=cfg.grid.to_grid())
+                          grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg))
     if sim_speed is not None:
         raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
     url = connect or cfg.mavlink.connect

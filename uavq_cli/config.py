@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Annotated, Literal, Optional
 
 from .errors import InvalidConfig
-from .grid import Grid, format_cell
+from .grid import Grid, Grid3, format_cell
 
 if TYPE_CHECKING:  # the field annotations name Field; _validator imports it when it first builds a validator
     from pydantic import Field, ValidationError
@@ -61,7 +61,11 @@ class _Section:
 
     def model_dump(self, mode: str = "python") -> dict:
         """The record as a dict keyed as in config.json; ``mode="json"``: JSON types (lists for tuples)."""
-        return _validator(type(self)).dump_python(self, mode=mode, by_alias=True)
+        return self._trim(_validator(type(self)).dump_python(self, mode=mode, by_alias=True))
+
+    def _trim(self, data: dict) -> dict:
+        """Drop from a dump the keys a record leaves out of config.json when unset (none by default)."""
+        return data
 
     def model_copy(self, update: Optional[dict] = None):
         """A copy with the fields in ``update`` (by Python name) replaced; the record's checks run again."""
@@ -104,35 +108,84 @@ def _as_model_errors(exc: "ValidationError", title: str) -> "ValidationError":
 class GridConfig(_Section):
     width: Annotated[int, Field(ge=1, le=10_000, description="cells along x (East)")] = 5
     height: Annotated[int, Field(ge=1, le=10_000, description="cells along y (North)")] = 5
-    start: Annotated[tuple[int, int], Field(description="start cell (x, y), 1-based")] = (1, 1)
-    goal: Annotated[tuple[int, int], Field(description="goal cell (x, y), 1-based")] = (5, 5)
-    obstacles: Annotated[tuple[tuple[int, int], ...], Field(description="cells the UAV cannot enter")] = ()
+    # (x, y), or (x, y, z) in a room with levels: the length is checked against the room (__post_init__)
+    start: Annotated[tuple[int, ...], Field(description="start cell (x, y), or (x, y, z) with levels, 1-based")] = (1, 1)
+    goal: Annotated[tuple[int, ...], Field(description="goal cell (x, y), or (x, y, z) with levels, 1-based")] = (5, 5)
+    obstacles: Annotated[tuple[tuple[int, ...], ...], Field(description="cells the UAV cannot enter")] = ()
     cell_size_m: Annotated[float, Field(gt=0, le=100, description=(
         "distance between neighbouring cell centres, m"))] = 1.0
-    altitude_m: Annotated[float, Field(gt=0, le=100, description="flight altitude above the floor, m")] = 1.0
+    altitude_m: Annotated[float, Field(gt=0, le=100, description=(
+        "flight altitude above the floor (a room with levels: the lowest level's), m"))] = 1.0
+    # a room with altitude levels (3-D); a 2-D room has none of these keys in config.json (see _trim)
+    levels: Annotated[Optional[int], Field(ge=1, le=1000, description=(
+        "altitude levels (cells along z, up); absent: the 2-D room at one flight altitude"))] = None
+    level_spacing_m: Annotated[float, Field(gt=0, le=100, description=(
+        "height between neighbouring levels, m (a room with levels)"))] = 0.5
+    floor_m: Annotated[float, Field(ge=0, le=100, description=(
+        "safe floor: no level may be lower, and the altitude fence's bottom, m (a room with levels)"))] = 0.5
+    ceiling_m: Annotated[float, Field(gt=0, le=1000, description=(
+        "the room's ceiling: the highest level plus the fence margin must stay below it, m (a room with "
+        "levels)"))] = 3.0
 
     def __post_init__(self) -> None:
-        if self.width * self.height > MAX_CELLS:
-            raise ValueError(f"a {self.width}x{self.height} grid has {self.width * self.height:,} cells; uavq keeps "
+        cells = self.width * self.height * (self.levels or 1)
+        if cells > MAX_CELLS:
+            size = f"{self.width}x{self.height}" + (f"x{self.levels}" if self.levels is not None else "")
+            raise ValueError(f"a {size} grid has {cells:,} cells; uavq keeps "
                              f"its Q-table in memory and allows at most {MAX_CELLS:,}")
+        if self.levels is not None:
+            self._check_levels()
         g = self.to_grid()
+        size = f"{self.width}x{self.height}" + (f"x{self.levels}" if self.levels is not None else "")
         for name, cell in (("start", self.start), ("goal", self.goal)):
+            if len(cell) != g.dims:
+                raise ValueError(f"{name} {','.join(map(str, cell))} is not a cell of the {size} grid: expected "
+                                 + ("X,Y,Z (x, y and the level z)" if g.dims == 3 else "X,Y"))
             if not g.contains(cell):
-                raise ValueError(f"{name} {format_cell(cell)} is outside the {self.width}x{self.height} grid")
+                raise ValueError(f"{name} {format_cell(cell)} is outside the {size} grid")
             if cell in g.obstacles:
                 raise ValueError(f"{name} {format_cell(cell)} is on an obstacle")
         for ob in self.obstacles:
+            if len(ob) != g.dims:
+                raise ValueError(f"obstacle {','.join(map(str, ob))} is not a cell of the {size} grid: expected "
+                                 + ("X,Y,Z" if g.dims == 3 else "X,Y"))
             if not g.contains(ob):
-                raise ValueError(f"obstacle {format_cell(ob)} is outside the {self.width}x{self.height} grid")
+                raise ValueError(f"obstacle {format_cell(ob)} is outside the {size} grid")
         if self.start == self.goal:
             raise ValueError(f"start and goal are the same cell {format_cell(self.start)}")
         # a BFS over a big grid costs seconds, too much for every load: init and train check those
-        if self.width * self.height <= 10_000:
+        if cells <= 10_000:
             g.check_reachable()
 
+    def _check_levels(self) -> None:
+        """Every level above the safe floor and below the ceiling (the fence margin is checked with the
+        drone settings, :meth:`SessionConfig.__post_init__`)."""
+        top = self.level_altitude_m(self.levels)
+        if self.altitude_m < self.floor_m:
+            raise ValueError(f"the lowest level flies at {self.altitude_m:g} m, below the safe floor "
+                             f"{self.floor_m:g} m")
+        if top >= self.ceiling_m:
+            raise ValueError(f"level {self.levels} flies at {top:g} m, not below the ceiling {self.ceiling_m:g} m")
+
+    def level_altitude_m(self, z: int) -> float:
+        """Altitude above the floor of level ``z`` (a room with levels), m."""
+        return self.altitude_m + (z - 1) * self.level_spacing_m
+
+    def _trim(self, data: dict) -> dict:
+        if self.levels is None:  # the 2-D room's config.json stays byte for byte what it always was
+            for key in _LEVEL_KEYS:
+                data.pop(key, None)
+        return data
+
     def to_grid(self) -> Grid:
+        if self.levels is not None:
+            return Grid3(self.width, self.height, tuple(self.start), tuple(self.goal),
+                         frozenset(tuple(o) for o in self.obstacles), self.levels)
         return Grid(self.width, self.height, tuple(self.start), tuple(self.goal),
                     frozenset(tuple(o) for o in self.obstacles))
+
+
+_LEVEL_KEYS = ("levels", "level_spacing_m", "floor_m", "ceiling_m")
 
 
 # |reward| ≤ 1e9: a return sums one reward per step and Q-values are bounded by such sums, so even a
@@ -279,6 +332,19 @@ class SessionConfig(_Section):
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     warm_start: Optional[WarmStart] = None
+
+    def __post_init__(self) -> None:
+        g = self.grid
+        if g.levels is not None:  # the altitude fence (the levels + its margin) must fit under the ceiling
+            top = g.level_altitude_m(g.levels) + self.mavlink.fence_margin_m
+            if top > g.ceiling_m:
+                raise ValueError(f"level {g.levels} at {g.level_altitude_m(g.levels):g} m plus the fence margin "
+                                 f"{self.mavlink.fence_margin_m:g} m reaches {top:g} m, above the ceiling "
+                                 f"{g.ceiling_m:g} m")
+
+    def _trim(self, data: dict) -> dict:
+        data["grid"] = self.grid._trim(data["grid"])
+        return data
 
 
 _SECTIONS = {"grid": GridConfig, "rewards": RewardConfig, "learning": LearningConfig,

@@ -79,3 +79,59 @@ class MoveController:
     @property
     def elapsed_s(self) -> float:
         return 0.0 if self.t0 is None or self.last_t is None else self.last_t - self.t0
+
+
+class MoveController3:
+    """:class:`MoveController` in a room with levels: arrival is inside the sphere of ``radius_m`` around
+    the 3-D target (the paper's sphere of radius d), samples are ``(t_ms, x_mm, y_mm, z_mm)``, and
+    ``tick(t_s, x_m, y_m, z_m)`` returns a 3-D velocity command (pid: a :class:`uavq_cli.pid.PID3`)."""
+
+    __slots__ = ("pid", "tx", "ty", "tz", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory",
+                 "last_t", "record_every", "n")
+
+    def __init__(self, pid, target_m: tuple[float, float, float], radius_m: float, dwell_s: float,
+                 timeout_s: float, record_every: int = 1):
+        self.pid = pid
+        pid.reset()
+        self.tx, self.ty, self.tz = target_m
+        self.r2 = radius_m * radius_m
+        self.dwell_s = dwell_s
+        self.timeout_s = timeout_s
+        self.t0: float | None = None
+        self.inside_since: float | None = None
+        self.last_t: float | None = None
+        self.trajectory: list[tuple[int, int, int, int]] = []
+        self.record_every = max(1, int(record_every))
+        self.n = 0
+
+    def _sample(self, rel: float, x_m: float, y_m: float, z_m: float) -> tuple[int, int, int, int]:
+        return int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0), round(z_m * 1000.0)
+
+    def tick(self, t_s: float, x_m: float, y_m: float, z_m: float) -> tuple[float, float, float] | None:
+        if self.t0 is None:
+            self.t0 = t_s
+        rel = t_s - self.t0
+        dt = 0.0 if self.last_t is None else t_s - self.last_t
+        self.last_t = t_s
+        recorded = self.n % self.record_every == 0
+        self.n += 1
+        if recorded:
+            self.trajectory.append(self._sample(rel, x_m, y_m, z_m))
+        ex, ey, ez = self.tx - x_m, self.ty - y_m, self.tz - z_m
+        d2 = ex * ex + ey * ey + ez * ez
+        if d2 <= self.r2:
+            if self.inside_since is None:
+                self.inside_since = rel
+            if rel - self.inside_since >= self.dwell_s:
+                if not recorded:
+                    self.trajectory.append(self._sample(rel, x_m, y_m, z_m))
+                return None
+        else:
+            self.inside_since = None
+        if rel > self.timeout_s:
+            raise TimeoutError(f"did not arrive within {self.timeout_s:g} s (still {d2 ** 0.5:.2f} m from the target)")
+        return self.pid.update(ex, ey, ez, dt)
+
+    @property
+    def elapsed_s(self) -> float:
+        return 0.0 if self.t0 is None or self.last_t is None else self.last_t - self.t0

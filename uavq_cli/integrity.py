@@ -79,7 +79,7 @@ def _directory(root: Path, name: str) -> Path:
 def _read_snapshot(directory: Path, grid) -> Snapshot:
     """state.json, structure and seal checked (SessionCorrupt otherwise)."""
     path = directory / STATE_FILE
-    snap = Snapshot.from_json(read_json(path), path)
+    snap = Snapshot.from_json(read_json(path), path, grid.dims)
     if not grid.is_free(snap.cell):
         raise SessionCorrupt(f"{path}: current cell {tuple(snap.cell)} is not a free cell of the grid")
     if "/" in snap.q_file or snap.q_file.startswith("."):
@@ -94,7 +94,8 @@ def _read_q(directory: Path, snap: Snapshot, grid) -> tuple[np.ndarray, bool]:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise SessionCorrupt(f"{path}: missing (state.json names it as the Q-table)") from None
-    return decode_q_table(path, raw, snap.q_sha256, grid.width, grid.height), snap.q_sha256 is not None
+    levels = grid.levels if grid.dims == 3 else None
+    return decode_q_table(path, raw, snap.q_sha256, grid.width, grid.height, levels), snap.q_sha256 is not None
 
 
 def _disagreement(replayed: Session, snap: Snapshot, q: np.ndarray) -> Optional[str]:

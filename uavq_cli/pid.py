@@ -72,3 +72,49 @@ def body_to_inertial(bx: float, by: float, yaw_rad: float) -> tuple[float, float
     """Inverse of :func:`inertial_to_body`."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     return c * bx - s * by, s * bx + c * by
+
+
+class PID3:
+    """The same PID on a 3-D position error (a room with levels): ``u = Kp·e + Ki·∫e dt + Kd·de/dt`` per
+    axis, the speed clamp and the integral bound on the 3-D magnitudes. A class of its own so the 2-D
+    :class:`PID` keeps its code and its floats."""
+
+    __slots__ = ("kp", "ki", "kd", "max_speed_mps", "integral_limit_m_s", "_i", "_p", "_primed")
+
+    def __init__(self, kp: float, ki: float, kd: float, max_speed_mps: float = 1.0,
+                 integral_limit_m_s: float = 1.0):
+        self.kp, self.ki, self.kd = float(kp), float(ki), float(kd)
+        self.max_speed_mps = float(max_speed_mps)
+        self.integral_limit_m_s = float(integral_limit_m_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._i = (0.0, 0.0, 0.0)
+        self._p = (0.0, 0.0, 0.0)
+        self._primed = False
+
+    def update(self, ex_m: float, ey_m: float, ez_m: float, dt_s: float) -> tuple[float, float, float]:
+        """One control tick: 3-D position error (m) → 3-D velocity command (m/s)."""
+        px, py, pz = self._p
+        if self._primed and dt_s > 0.0:
+            dx, dy, dz = (ex_m - px) / dt_s, (ey_m - py) / dt_s, (ez_m - pz) / dt_s
+        else:
+            dx = dy = dz = 0.0
+        self._p, self._primed = (ex_m, ey_m, ez_m), True
+        ix, iy, iz = self._i
+        if self.ki != 0.0 and dt_s > 0.0:
+            ix, iy, iz = ix + ex_m * dt_s, iy + ey_m * dt_s, iz + ez_m * dt_s
+            mag = math.sqrt(ix * ix + iy * iy + iz * iz)
+            if mag > self.integral_limit_m_s:
+                f = self.integral_limit_m_s / mag
+                ix, iy, iz = ix * f, iy * f, iz * f
+        ux = self.kp * ex_m + self.ki * ix + self.kd * dx
+        uy = self.kp * ey_m + self.ki * iy + self.kd * dy
+        uz = self.kp * ez_m + self.ki * iz + self.kd * dz
+        sq = ux * ux + uy * uy + uz * uz
+        if sq > self.max_speed_mps * self.max_speed_mps:
+            scale = self.max_speed_mps / math.sqrt(sq)
+            ux, uy, uz = ux * scale, uy * scale, uz * scale
+        else:
+            self._i = (ix, iy, iz)
+        return ux, uy, uz

@@ -43,11 +43,12 @@ class Model:
     ``pairs`` lists the tried pairs in the order they were first flown; ``preds[c]`` the tried pairs that
     lead into ``c`` (blocked moves excluded), in the same order."""
 
-    def __init__(self, n_cells: int):
+    def __init__(self, n_cells: int, n_actions: int = N_ACTIONS):
+        """``n_actions``: 4, or 6 in a room with levels."""
         self.n_cells = n_cells
-        self.nxt = np.full((n_cells, N_ACTIONS), -1, dtype=np.int64)
-        self.rew = np.zeros((n_cells, N_ACTIONS), dtype=np.float64)
-        self.term = np.zeros((n_cells, N_ACTIONS), dtype=bool)
+        self.nxt = np.full((n_cells, n_actions), -1, dtype=np.int64)
+        self.rew = np.zeros((n_cells, n_actions), dtype=np.float64)
+        self.term = np.zeros((n_cells, n_actions), dtype=bool)
         self.pairs: list[tuple[int, int]] = []
         self.preds: dict[int, list[tuple[int, int]]] = {}
         self._arrays = None
@@ -120,6 +121,8 @@ def planning_rng(seed: int, step_index: int) -> np.random.Generator:
 
 
 def _best(row) -> float:
+    if len(row) == 6:  # a room with levels
+        return max(row)
     return max(row[0], row[1], row[2], row[3])
 
 
@@ -178,7 +181,11 @@ def prioritized_sweep(q: np.ndarray, model: Model, c: int, a: int, n: int, gamma
 
 
 def _max4(a: np.ndarray) -> np.ndarray:
-    return np.maximum(np.maximum(a[..., 0], a[..., 1]), np.maximum(a[..., 2], a[..., 3]))
+    """maxₐ over the last axis: four actions as before (bit-identical), six in a room with levels."""
+    m = np.maximum(np.maximum(a[..., 0], a[..., 1]), np.maximum(a[..., 2], a[..., 3]))
+    if a.shape[-1] == 6:
+        m = np.maximum(m, np.maximum(a[..., 4], a[..., 5]))
+    return m
 
 
 def value_iteration(q: np.ndarray, model: Model, gamma: float, theta: float = THETA,

@@ -1,10 +1,11 @@
 """Tabular Q-learning as small pure functions (the paper's eq. 1 and 2).
 
-The Q-table is a float64 array of shape ``(width, height, 4)`` indexed ``[x - 1, y - 1, action]``.
+The Q-table is a float64 array of shape ``(width, height, 4)`` indexed ``[x - 1, y - 1, action]``; in a
+room with levels ``(width, height, levels, 6)`` indexed ``[x - 1, y - 1, z - 1, action]`` (``Grid.index``).
 
 Random stream contract (relied on by ``reproduce``, which replays it vectorised across seeds): every
 learning step draws exactly two doubles ``u = rng.random(2)`` from the session's generator.
-``u[0] < epsilon`` explores, taking action ``int(u[1] * 4)``; otherwise the action is the
+``u[0] < epsilon`` explores, taking action ``int(u[1] * 4)`` (``int(u[1] * 6)`` with levels); otherwise the action is the
 ``int(u[1] * n)``-th of the ``n`` best actions in action order (uniform random tie-breaking).
 """
 
@@ -12,11 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .grid import N_ACTIONS, Cell, Grid
+from .grid import N_ACTIONS, N_ACTIONS_3D, Cell, Grid
 
 
-def new_q_table(width: int, height: int) -> np.ndarray:
-    """Q₀ = 0 for every state and action."""
+def new_q_table(width: int, height: int, levels: int | None = None) -> np.ndarray:
+    """Q₀ = 0 for every state and action: shape (width, height, 4), or (width, height, levels, 6)."""
+    if levels is not None:
+        return np.zeros((width, height, levels, N_ACTIONS_3D), dtype=np.float64)
     return np.zeros((width, height, N_ACTIONS), dtype=np.float64)
 
 
@@ -46,9 +49,10 @@ def epsilon_at(epsilon: float, decay: float, minimum: float, episode: int) -> fl
 def choose_action(q_row, epsilon: float, u_explore: float, u_pick: float) -> int:
     """ε-greedy with uniform random tie-breaking, driven by two given uniforms in [0, 1).
 
-    ``q_row`` is the state's four action values (a list or a 1-D array)."""
+    ``q_row`` is the state's four (with levels six) action values (a list or a 1-D array)."""
     if u_explore < epsilon:
-        return min(int(u_pick * N_ACTIONS), N_ACTIONS - 1)
+        n = len(q_row)
+        return min(int(u_pick * n), n - 1)
     row = q_row.tolist() if isinstance(q_row, np.ndarray) else q_row
     m = max(row)
     best = [a for a, v in enumerate(row) if v == m]
@@ -72,7 +76,8 @@ def greedy_is_optimal(q: np.ndarray, grid: Grid, dist: np.ndarray, frm: Cell | N
     without writing it (a step about to be committed must not touch the live table before its commit).
     """
     frm = frm or grid.start
-    if dist[frm[0] - 1, frm[1] - 1] < 0:
+    ix = grid.index
+    if dist[ix(frm)] < 0:
         return False
     stack, seen = [frm], set()
     while stack:
@@ -80,14 +85,14 @@ def greedy_is_optimal(q: np.ndarray, grid: Grid, dist: np.ndarray, frm: Cell | N
         if cell == grid.goal or cell in seen:
             continue
         seen.add(cell)
-        d = dist[cell[0] - 1, cell[1] - 1]
-        row = q[cell[0] - 1, cell[1] - 1]
+        d = dist[ix(cell)]
+        row = q[ix(cell)]
         if override is not None and cell == override[0]:
             row = row.copy()
             row[override[1]] = override[2]
         for a in greedy_actions(row):
             nxt = grid.step(cell, a)
-            if dist[nxt[0] - 1, nxt[1] - 1] != d - 1:
+            if dist[ix(nxt)] != d - 1:
                 return False
             stack.append(nxt)
     return True
@@ -99,13 +104,13 @@ def greedy_path(q: np.ndarray, grid: Grid, frm: Cell, max_steps: int | None = No
     Returns ``(cells, actions, outcome)`` where outcome is ``"goal"``, ``"loop"`` (a cell repeats: the
     policy would never arrive) or ``"limit"``.
     """
-    limit = max_steps if max_steps is not None else grid.width * grid.height
+    limit = max_steps if max_steps is not None else grid.n_cells
     cells, actions, seen = [frm], [], {frm}
     cell = frm
     while cell != grid.goal:
         if len(actions) >= limit:
             return cells, actions, "limit"
-        a = int(np.argmax(q[cell[0] - 1, cell[1] - 1]))
+        a = int(np.argmax(q[grid.index(cell)]))
         cell = grid.step(cell, a)
         actions.append(a)
         cells.append(cell)

@@ -36,17 +36,20 @@ class TrainEnd(str, Enum):
         return self.value
 
 
-Cell = tuple[int, int]
-Sample = tuple[int, int, int]  # (t_ms, x_mm, y_mm) in the grid frame, t from the start of the move
+Cell = tuple[int, ...]  # (x, y); (x, y, z) in a room with levels
+# (t_ms, x_mm, y_mm) in the grid frame, t from the start of the move; (t_ms, x_mm, y_mm, z_mm) with levels,
+# z the altitude above the floor
+Sample = tuple[int, ...]
 
 
 @dataclass(frozen=True)
 class VehicleState:
-    """Where the vehicle was, and how fast it moved, when a step was committed (grid frame). The simulator
-    resumes from it exactly; a real vehicle is wherever it is."""
+    """Where the vehicle was, and how fast it moved, when a step was committed (grid frame; in a room with
+    levels three components, z the altitude above the floor). The simulator resumes from it exactly; a real
+    vehicle is wherever it is."""
 
-    pos_m: tuple[float, float]
-    vel_mps: tuple[float, float]
+    pos_m: tuple[float, ...]
+    vel_mps: tuple[float, ...]
 
     def to_json(self) -> dict:
         return {"pos_m": list(self.pos_m), "vel_mps": list(self.vel_mps)}
@@ -93,6 +96,13 @@ class StepRecord:
         The caller names the file and line."""
         s, s2, rng = d["s"], d["s2"], d["rng"]
         opt = d.get("opt")
+        if len(s) == 3:  # a room with levels: 3-element cells, positions and velocities
+            return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1]), _int(s[2])),
+                       a=_int(d["a"]), r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1]), _int(s2[2])),
+                       q=float(d["q"]), done=bool(d["done"]), flight_s=float(d["flight_s"]),
+                       trajectory=trajectory_rows(d.get("traj", [])),
+                       vehicle=VehicleState(_triple(d["pos_m"]), _triple(d["vel_mps"])),
+                       rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
         return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1])), a=_int(d["a"]),
                    r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1])), q=float(d["q"]), done=bool(d["done"]),
                    flight_s=float(d["flight_s"]), trajectory=trajectory_rows(d.get("traj", [])),
@@ -112,10 +122,20 @@ def _pair(v) -> tuple[float, float]:
     return float(v[0]), float(v[1])
 
 
+def _triple(v) -> tuple[float, float, float]:
+    if len(v) != 3:
+        raise ValueError(f"{v!r} is not a triple")
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def trajectory_columns(trajectory: Sequence[Sample]) -> dict:
-    """``(t_ms, x_mm, y_mm)`` samples as the journal stores them: three flat columns."""
+    """``(t_ms, x_mm, y_mm)`` samples as the journal stores them: three flat columns (four with levels:
+    ``(t_ms, x_mm, y_mm, z_mm)`` samples add ``z_mm``)."""
     if not trajectory:
         return {"t_ms": [], "x_mm": [], "y_mm": []}
+    if len(trajectory[0]) == 4:
+        t, x, y, z = zip(*trajectory)
+        return {"t_ms": t, "x_mm": x, "y_mm": y, "z_mm": z}
     t, x, y = zip(*trajectory)
     return {"t_ms": t, "x_mm": x, "y_mm": y}
 
@@ -124,4 +144,6 @@ def trajectory_rows(columns) -> list[Sample]:
     """Inverse of :func:`trajectory_columns` (a list of rows, as the oldest journals stored it, passes)."""
     if isinstance(columns, list):
         return [tuple(r) for r in columns]
+    if "z_mm" in columns:
+        return list(zip(columns["t_ms"], columns["x_mm"], columns["y_mm"], columns["z_mm"]))
     return list(zip(columns["t_ms"], columns["x_mm"], columns["y_mm"]))

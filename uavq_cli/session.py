@@ -88,7 +88,8 @@ class Snapshot:
         return d
 
     @classmethod
-    def from_json(cls, data: dict, path: Path) -> "Snapshot":
+    def from_json(cls, data: dict, path: Path, dims: int = 2) -> "Snapshot":
+        """``dims``: the room's cell coordinates (3 with levels: the cell and the vehicle state have three)."""
         def bad(what: str) -> SessionCorrupt:
             return SessionCorrupt(f"{path}: {what}")
 
@@ -106,6 +107,12 @@ class Snapshot:
             get(key, list)  # present, and a list
             return _pair_of(data, key, types, bad)
 
+        def cell_of(key: str) -> tuple:
+            if dims == 3:
+                get(key, list)
+                return _triple_of(data, key, int, bad)
+            return pair(key, int)
+
         if data.get("format") != "uavq-state":
             raise bad("not a uavq state file (format is not 'uavq-state')")
 
@@ -116,7 +123,8 @@ class Snapshot:
         if vehicle is not None:
             if not isinstance(vehicle, dict):
                 raise bad("field 'vehicle' should be an object or null")
-            vehicle = VehicleState(*(tuple(float(x) for x in _pair_of(vehicle, key, num, bad, "vehicle."))
+            vec_of = _triple_of if dims == 3 else _pair_of
+            vehicle = VehicleState(*(tuple(float(x) for x in vec_of(vehicle, key, num, bad, "vehicle."))
                                      for key in ("pos_m", "vel_mps")))
         episodes = get("episodes", list)
         for i, e in enumerate(episodes):
@@ -132,7 +140,7 @@ class Snapshot:
         return cls(generation=get("generation", int, True), q_file=get("q_file", str),
                    journal_offset=get("journal_offset", int, True), journal_records=get("journal_records", int, True),
                    rng=pair("rng", int), episode=get("episode", int, True), k=get("k", int, True),
-                   cell=pair("cell", int), ep_return=float(get("ep_return", num)),
+                   cell=cell_of("cell"), ep_return=float(get("ep_return", num)),
                    ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle, episodes=episodes,
                    total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)),
                    config_sha256=_str_or_none(data, "config_sha256"), q_sha256=_str_or_none(data, "q_sha256"),
@@ -159,6 +167,14 @@ def _pair_of(obj: dict, key: str, types, bad, prefix: str = "") -> tuple:
     v = obj.get(key)
     if not isinstance(v, list) or len(v) != 2 or any(isinstance(x, bool) or not isinstance(x, types) for x in v):
         raise bad(f"field '{prefix}{key}' should be a pair of numbers, found {v!r:.40}")
+    return tuple(v)
+
+
+def _triple_of(obj: dict, key: str, types, bad, prefix: str = "") -> tuple:
+    """``obj[key]`` as a 3-tuple of ``types`` (a room with levels), or ``bad(...)`` naming the field."""
+    v = obj.get(key)
+    if not isinstance(v, list) or len(v) != 3 or any(isinstance(x, bool) or not isinstance(x, types) for x in v):
+        raise bad(f"field '{prefix}{key}' should be three numbers (a room with levels), found {v!r:.40}")
     return tuple(v)
 
 
@@ -467,7 +483,7 @@ class Session:
             except OSError as exc:
                 raise SessionCorrupt(f"{q_path}: cannot be read ({exc.strerror})") from None
             break
-        q = decode_q_table(q_path, raw, snap.q_sha256, self.grid.width, self.grid.height)
+        q = decode_q_table(q_path, raw, snap.q_sha256, self.grid.width, self.grid.height, self.config.grid.levels)
         self._restore(snap, q)
         jpath = self.path / JOURNAL_FILE
         check_journal_covers(jpath, snap)
@@ -520,7 +536,9 @@ class Session:
         return self
 
     def cell_index(self, cell) -> int:
-        """The flattened cell index of :mod:`uavq_cli.planning`."""
+        """The flattened cell index of :mod:`uavq_cli.planning` (the Q-table's cell axes in C order)."""
+        if len(cell) == 3:
+            return ((cell[0] - 1) * self.grid.height + (cell[1] - 1)) * self.grid.levels + (cell[2] - 1)
         return (cell[0] - 1) * self.grid.height + (cell[1] - 1)
 
     def _model_until(self, offset: int):
@@ -528,7 +546,7 @@ class Session:
         snapshot covers; their planning is already in its Q-table)."""
         from .planning import Model
 
-        model = Model(self.grid.width * self.grid.height)
+        model = Model(self.grid.n_cells, self.grid.n_actions)
         for (x, y, a, r, x2, y2, done) in read_warm_model(self.path):
             model.add(self.cell_index((x, y)), a, self.cell_index((x2, y2)), r, done)
         jpath = self.path / JOURNAL_FILE
@@ -544,7 +562,7 @@ class Session:
         c = self.cell_index(s)
         added = self.model.add(c, a, self.cell_index(s2), r, done)
         try:
-            backups = self.planner.plan(q.reshape(-1, 4), self.model, c, a, self.total_steps)
+            backups = self.planner.plan(q.reshape(-1, self.grid.n_actions), self.model, c, a, self.total_steps)
         except BaseException:
             if added:
                 self.model.forget_last()
@@ -555,7 +573,7 @@ class Session:
         """The Q-table this step will leave once committed: ``q[s, a] = q_new``, then the planning.
         Pass it to :meth:`commit_step`, or to :meth:`discard_plan` if the step is not committed."""
         q = self.q.copy()
-        q[s[0] - 1, s[1] - 1, a] = q_new
+        q[self.grid.index(s) + (a,)] = q_new
         added, backups = self._plan(q, s, a, s2, r, done)
         return PlannedStep(q, added, backups)
 
@@ -578,7 +596,7 @@ class Session:
 
     def _read_snapshot(self, data: dict) -> Snapshot:
         path = self.path / STATE_FILE
-        snap = Snapshot.from_json(data, path)
+        snap = Snapshot.from_json(data, path, self.grid.dims)
         if not self.grid.is_free(snap.cell):
             raise SessionCorrupt(f"{path}: current cell {format_cell(snap.cell)} is not a free cell of the grid")
         if "/" in snap.q_file or snap.q_file.startswith("."):
@@ -595,7 +613,7 @@ class Session:
             raise SessionCorrupt(f"{where}: records episode {step.episode} step {step.k} at {step.s}, but the session "
                                  f"is at episode {self.episode} step {self.k} at {self.cell}: the journal does not "
                                  f"follow on")
-        if not (0 <= step.a < 4) or not self.grid.is_free(step.s2) or self.grid.step(step.s, step.a) != step.s2:
+        if not (0 <= step.a < self.grid.n_actions) or not self.grid.is_free(step.s2) or self.grid.step(step.s, step.a) != step.s2:
             raise SessionCorrupt(f"{where}: action {step.a} from {step.s} cannot lead to {step.s2}")
         self._advance(step, replaying=True)
         self.journal_records += 1
@@ -608,7 +626,10 @@ class Session:
         if planned is not None:  # committing a step planned before its commit
             self.q = planned.q
         else:
-            self.q[s[0] - 1, s[1] - 1, a] = step.q
+            if len(s) == 2:
+                self.q[s[0] - 1, s[1] - 1, a] = step.q
+            else:  # a room with levels
+                self.q[s[0] - 1, s[1] - 1, s[2] - 1, a] = step.q
             if self.planner is not None:  # replaying: the step's planning again, exactly as it ran
                 self._plan(self.q, s, a, step.s2, step.r, step.done)
         if replaying:  # the generator as the step left it
@@ -773,7 +794,7 @@ def initial_snapshot(config, config_sha256: Optional[str],
                     episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha256)
     if directory is not None and (directory / WARM_Q_FILE).exists():
         return snap, _read_warm_q(directory / WARM_Q_FILE, g.width, g.height)
-    return snap, new_q_table(g.width, g.height)
+    return snap, new_q_table(g.width, g.height, g.levels)
 
 
 def _read_warm_q(path: Path, width: int, height: int) -> np.ndarray:
@@ -784,8 +805,10 @@ def _read_warm_q(path: Path, width: int, height: int) -> np.ndarray:
     return decode_q_table(path, raw, None, width, height)
 
 
-def decode_q_table(path: Path, raw: bytes, q_sha256: Optional[str], width: int, height: int) -> np.ndarray:
-    """A Q-table file's bytes → the (width, height, 4) float64 table, or SessionCorrupt naming ``path``:
+def decode_q_table(path: Path, raw: bytes, q_sha256: Optional[str], width: int, height: int,
+                   levels: Optional[int] = None) -> np.ndarray:
+    """A Q-table file's bytes → the (width, height, 4) float64 table (with ``levels``: (width, height,
+    levels, 6)), or SessionCorrupt naming ``path``:
     its checksum when one was recorded (a Q-table file is written once under a new name and never
     changed, so a mismatch is damage), then a readable .npy, the shape and finite values."""
     if q_sha256 is not None and sha256_hex(raw) != q_sha256:
@@ -795,7 +818,11 @@ def decode_q_table(path: Path, raw: bytes, q_sha256: Optional[str], width: int, 
         q = np.load(io.BytesIO(raw), allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise SessionCorrupt(f"{path}: not a readable .npy Q-table ({exc})") from None
-    if q.shape != (width, height, 4) or q.dtype != np.float64:
+    if levels is not None:
+        if q.shape != (width, height, levels, 6) or q.dtype != np.float64:
+            raise SessionCorrupt(f"{path}: Q-table has shape {q.shape} {q.dtype}, expected "
+                                 f"({width}, {height}, {levels}, 6) float64")
+    elif q.shape != (width, height, 4) or q.dtype != np.float64:
         raise SessionCorrupt(f"{path}: Q-table has shape {q.shape} {q.dtype}, expected "
                              f"({width}, {height}, 4) float64")
     if not np.all(np.isfinite(q)):
@@ -842,7 +869,7 @@ def create_session(root: Path, name: str, config, force: bool = False, initial_q
         config_sha = sha256_hex((tmp / CONFIG_FILE).read_bytes())
         g = config.grid
         q_file = "q-000000.npy"
-        q_sha = atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height) if initial_q is None else initial_q)
+        q_sha = atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height, g.levels) if initial_q is None else initial_q)
         if initial_q is not None:  # a warm start: the table replay starts from, kept for check and rebuild
             atomic_write_npy(tmp / WARM_Q_FILE, initial_q)
         if warm_transitions is not None:

@@ -27,7 +27,7 @@ def status_data(s) -> dict:
     from .qlearning import epsilon_at
 
     first, conv_at = s.convergence()
-    big = s.grid.width * s.grid.height > MAX_CHECKED_CELLS
+    big = s.grid.n_cells > MAX_CHECKED_CELLS
     cfg = s.config
     lv = cfg.learning
     data = {
@@ -60,6 +60,10 @@ def status_data(s) -> dict:
         # asdict, not model_dump: a read that trusts its config imports no validation machinery
         "warm_start": None if cfg.warm_start is None else asdict(cfg.warm_start),
     }
+    if s.grid.dims == 3:  # a room with levels (the 2-D room's status has no such keys)
+        g = cfg.grid
+        data["grid"].update(levels=g.levels, level_altitudes_m=[g.level_altitude_m(z) for z in range(1, g.levels + 1)],
+                            level_spacing_m=g.level_spacing_m, floor_m=g.floor_m, ceiling_m=g.ceiling_m)
     if cfg.backend == "mavlink" or cfg.mavlink.connect:
         from .drone.room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
@@ -104,7 +108,7 @@ def summarize_sessions(root: Path) -> list[SessionSummary]:
             continue
         try:
             row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.config.backend
-            if s.grid.width * s.grid.height <= MAX_CHECKED_CELLS:
+            if s.grid.n_cells <= MAX_CHECKED_CELLS:
                 row.converged = bool(s.greedy_optimal_now())
             journal = s.path / JOURNAL_FILE
             if s.total_steps and journal.exists():
@@ -118,6 +122,9 @@ def summarize_sessions(root: Path) -> list[SessionSummary]:
 
 STEP_COLUMNS = ["episode", "k", "x", "y", "action", "reward", "x2", "y2", "q", "done", "flight_s",
                 "end_x_m", "end_y_m"]
+# a room with levels: z beside x and y
+STEP_COLUMNS_3D = ["episode", "k", "x", "y", "z", "action", "reward", "x2", "y2", "z2", "q", "done", "flight_s",
+                   "end_x_m", "end_y_m", "end_z_m"]
 EPISODE_COLUMNS = ["episode", "steps", "return", "flight_time_s", "greedy_optimal"]
 
 
@@ -127,15 +134,29 @@ def history_table(s, episodes: bool = False) -> tuple[list[str], list[list]]:
     if episodes:
         return EPISODE_COLUMNS, [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6),
                                   e["greedy_optimal"]] for e in s.episodes]
+    if s.grid.dims == 3:
+        names = s.grid.action_names
+        return STEP_COLUMNS_3D, [[r.episode, r.k, *r.s, names[r.a], r.r, *r.s2, r.q, r.done, r.flight_s,
+                                  *r.vehicle.pos_m] for r in s.read_steps()]
     return STEP_COLUMNS, [[r.episode, r.k, r.s[0], r.s[1], ACTION_NAMES[r.a], r.r, r.s2[0], r.s2[1], r.q, r.done,
                            r.flight_s, r.vehicle.pos_m[0], r.vehicle.pos_m[1]] for r in s.read_steps()]
 
 
 def q_table_data(grid: Grid, q) -> dict:
-    """The Q-table as ``{"actions": [...], "q": {"x,y": [Q per action]}}``, row by row from y = 1."""
+    """The Q-table as ``{"actions": [...], "q": {"x,y": [Q per action]}}``, row by row from y = 1 (a room
+    with levels: ``"x,y,z"`` keys and six actions, level by level from z = 1)."""
+    if grid.dims == 3:
+        return {"actions": list(grid.action_names),
+                "q": {format_cell(c): [float(v) for v in q[grid.index(c)]] for c in _all_cells(grid)}}
     return {"actions": list(ACTION_NAMES),
             "q": {format_cell((x, y)): [float(v) for v in q[x - 1, y - 1]]
                   for y in range(1, grid.height + 1) for x in range(1, grid.width + 1)}}
+
+
+def _all_cells(grid: Grid) -> list:
+    """Every cell of a room with levels, obstacles too: level by level, row by row from y = 1."""
+    return [(x, y, z) for z in range(1, grid.levels + 1) for y in range(1, grid.height + 1)
+            for x in range(1, grid.width + 1)]
 
 
 def policy_flight_data(grid: Grid, start, flight) -> dict:
@@ -144,7 +165,7 @@ def policy_flight_data(grid: Grid, start, flight) -> dict:
     steps = len(flight.actions)
     shortest = grid.shortest_path_steps(start)
     return {"from": list(start), "path": [list(c) for c in flight.cells],
-            "actions": [ACTION_NAMES[a] for a in flight.actions], "steps": steps,
+            "actions": [grid.action_names[a] for a in flight.actions], "steps": steps,
             "shortest_path_steps": shortest, "optimal": steps == shortest,
             "flight_times_s": [round(t, 3) for t in flight.flight_times_s],
             "total_flight_time_s": round(sum(flight.flight_times_s), 3)}

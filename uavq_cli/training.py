@@ -71,6 +71,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
     the first finished episode for which ``stop_when(session)`` is true."""
     cfg = session.config
     grid, learn, rew = session.grid, cfg.learning, cfg.rewards
+    ix = grid.index
     result = TrainResult()
     try:
         grid.check_reachable(session.distances)  # no episode could end (init checks this too)
@@ -93,7 +94,8 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             u_explore, u_pick = draw_uniforms(session.rng)
             qs = session.q
             eps = epsilon_at(learn.epsilon, learn.epsilon_decay, learn.epsilon_min, session.episode)
-            a = choose_action(qs[s[0] - 1, s[1] - 1].tolist(), eps, u_explore, u_pick)
+            si = ix(s)  # (x-1, y-1), or (x-1, y-1, z-1) in a room with levels
+            a = choose_action(qs[si].tolist(), eps, u_explore, u_pick)
             s2 = grid.step(s, a)
             _emit(on_event, "move", session=session, cell=s, action=a, target=s2, epsilon=eps)
             try:
@@ -111,7 +113,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                 raise
             done = s2 == grid.goal
             r = rew.goal if done else rew.step
-            q_new = q_update(float(qs[s[0] - 1, s[1] - 1, a]), r, max(qs[s2[0] - 1, s2[1] - 1].tolist()),
+            q_new = q_update(float(qs[si + (a,)]), r, max(qs[ix(s2)].tolist()),
                              learn.alpha, learn.gamma, terminal=done)
             # with planning, the table the step leaves is computed now, on a copy; it goes live at the commit
             planned = session.plan_step(s, a, s2, r, done, q_new) if session.planner is not None else None
@@ -171,7 +173,8 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
     """Fly the greedy policy from ``frm`` to the goal: no learning, no exploration, nothing written."""
     grid = session.grid
     if not grid.is_free(frm):
-        raise InvalidConfig(f"--from {format_cell(frm)} is not a free cell of the {grid.width}x{grid.height} grid")
+        size = f"{grid.width}x{grid.height}" + (f"x{grid.levels}" if grid.dims == 3 else "")
+        raise InvalidConfig(f"--from {format_cell(frm)} is not a free cell of the {size} grid")
     cells, actions, outcome = greedy_path(session.q, grid, frm)
     if outcome != "goal":
         if outcome == "loop" and len(cells) >= 2 and cells[-1] == cells[-2]:

@@ -51,14 +51,15 @@ SessionsDirOption = typer.Option(
 JsonOption = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables.")
 
 
-def cell_option(text: Optional[str], option: str):
-    """Parse an ``X,Y`` option value (None stays None); a bad one is InvalidConfig naming the option."""
+def cell_option(text: Optional[str], option: str, dims: int = 2):
+    """Parse an ``X,Y`` option value (``dims`` 3, a room with levels: ``X,Y,Z``; None stays None); a bad
+    one is InvalidConfig naming the option."""
     if text is None:
         return None
     from ..grid import parse_cell
 
     try:
-        return parse_cell(text)
+        return parse_cell(text, dims)
     except ValueError as exc:
         raise InvalidConfig(f"{option} {exc}") from None
 
@@ -77,6 +78,24 @@ def grid_option(text: str) -> tuple[int, int]:
     if w * h < 2:
         raise InvalidConfig(f"--grid {text}: a grid needs at least two cells (a start and a goal)")
     return w, h
+
+
+def room_option(text: str) -> tuple[int, int, Optional[int]]:
+    """Parse ``--grid WIDTHxHEIGHT`` or, a room with altitude levels, ``WIDTHxHEIGHTxLEVELS``: ``(w, h,
+    levels)``, levels None for the 2-D room."""
+    parts = text.lower().replace(" ", "").split("x")
+    if len(parts) != 3:
+        return (*grid_option(text), None)
+    try:
+        w, h, levels = int(parts[0]), int(parts[1]), int(parts[2])
+    except ValueError:
+        raise InvalidConfig(f"--grid {text!r}: expected WIDTHxHEIGHT such as 5x5, or WIDTHxHEIGHTxLEVELS such as "
+                            f"5x5x3") from None
+    if w < 1 or h < 1 or levels < 1:
+        raise InvalidConfig(f"--grid {text}: width, height and levels must each be at least 1")
+    if w * h * levels < 2:
+        raise InvalidConfig(f"--grid {text}: a grid needs at least two cells (a start and a goal)")
+    return w, h, levels
 
 
 def pair_option(text: Optional[str], option: str) -> Optional[tuple[float, float]]:

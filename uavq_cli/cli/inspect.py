@@ -19,7 +19,7 @@ from ..errors import InvalidConfig
 from ..grid import ACTION_NAMES, format_cell
 from ..summary import history_table, q_table_data, status_data
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
-from .text import epsilon_text, planning_text, sparkline, warm_start_text
+from .text import epsilon_text, levels_text, planning_text, sparkline, warm_start_text
 
 
 @handle_errors
@@ -36,8 +36,11 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     rows = []  # plain aligned text: status must start fast, and it reads fine without a table widget
     g = d["grid"]
     rows.append(("session", f"{name}  ({d['path']})"))
-    rows.append(("grid", f"{g['width']}x{g['height']}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
+    size = f"{g['width']}x{g['height']}" + (f"x{g['levels']}" if "levels" in g else "")
+    rows.append(("grid", f"{size}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
                  + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else "")))
+    if "levels" in g:
+        rows.append(("levels", levels_text(s.config.grid)))
     eps = epsilon_text(d["epsilon"], d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"])
     rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={eps} seed={d['seed']}, "
                              f"backend {d['backend']}"))
@@ -94,6 +97,14 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
     if fmt == QFormat.csv:
         buf = io.StringIO()
         wr = csv.writer(buf, lineterminator="\n")
+        if grid.dims == 3:  # a room with levels: a z column and six actions, level by level
+            wr.writerow(["x", "y", "z", *grid.action_names])
+            for z in range(1, grid.levels + 1):
+                for y in range(1, grid.height + 1):
+                    for x in range(1, grid.width + 1):
+                        wr.writerow([x, y, z, *[repr(float(v)) for v in q[x - 1, y - 1, z - 1]]])
+            sys.stdout.write(buf.getvalue())
+            return
         wr.writerow(["x", "y", *ACTION_NAMES])
         for y in range(1, grid.height + 1):
             for x in range(1, grid.width + 1):
@@ -104,7 +115,8 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
 
     if fmt == QFormat.table:
         console.print(q_table(grid, q))
-    console.print("[bold]greedy policy[/] over state values V(s) = maxₐ Q(s, a) (blue low → red high)")
+    console.print("[bold]greedy policy[/] over state values V(s) = maxₐ Q(s, a) (blue low → red high)"
+                  + (", level by level (⊙ Up, ⊗ Down)" if grid.dims == 3 else ""))
     console.print(grid_view(grid, q=q, arrows=True))
 
 

@@ -14,7 +14,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from ..grid import ACTION_ARROWS, ACTION_NAMES, Cell, Grid, format_cell, nearest_cell
+from ..grid import (ACTION_ARROWS, ACTION_ARROWS_3D, ACTION_NAMES, ACTION_NAMES_3D, Cell, Grid, format_cell,
+                    nearest_cell, nearest_cell_3d)
 from ..records import StepRecord
 from ..summary import optimal_streak
 from .text import sparkline
@@ -34,6 +35,8 @@ def grid_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
               arrows: bool = False, max_cells: int = 40) -> Text:
     """The grid as text, north up: S start, G goal, █ obstacles, ◉ the UAV, · cells on ``path``; with
     ``q`` each cell's background shows its state value and ``arrows`` adds the greedy action."""
+    if grid.dims == 3:
+        return grid_levels_view(grid, uav, path, q, arrows, max_cells)
     w, h = grid.width, grid.height
     if w > max_cells or h > max_cells:
         return Text(f"({w}x{h} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
@@ -76,19 +79,73 @@ def grid_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
     return out
 
 
+def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
+                     q: Optional[np.ndarray] = None, arrows: bool = False, max_cells: int = 40):
+    """A room with levels: every level drawn as :func:`grid_view` draws the 2-D room, side by side from the
+    lowest (level 1) up; the greedy action's glyph is ⊙ for Up and ⊗ for Down. One heat scale for all."""
+    w, h, n = grid.width, grid.height, grid.levels
+    if w > max_cells or h > max_cells or n * w > 4 * max_cells:
+        return Text(f"({w}x{h}x{n} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
+    values = q.max(axis=-1) if q is not None else None
+    lo = hi = 0.0
+    if values is not None:
+        free = [values[grid.index(c)] for c in grid.free_cells() if c != grid.goal]
+        lo, hi = (min(free), max(free)) if free else (0.0, 0.0)
+    on_path = set(path)
+    t = Table.grid(padding=(0, 2))
+    for _ in range(n):
+        t.add_column(no_wrap=True)
+    levels = []
+    for z in range(1, n + 1):
+        out = Text()
+        out.append(f"level {z}".center(4 + 4 * w) + "\n", style="bold")
+        out.append("    " + "".join(f"{x:^4}" for x in range(1, w + 1)) + "\n", style="dim")
+        for y in range(h, 0, -1):
+            out.append(f"{y:>3} ", style="dim")
+            for x in range(1, w + 1):
+                c = (x, y, z)
+                style = ""
+                if values is not None and c not in grid.obstacles and c != grid.goal:
+                    style = "on " + _heat(float(values[x - 1, y - 1, z - 1]), lo, hi)
+                if c in grid.obstacles:
+                    out.append(" ██ ", style="grey50")
+                    continue
+                if c == uav:
+                    glyph, gstyle = "◉", "bold yellow"
+                elif c == grid.goal:
+                    glyph, gstyle = "G", "bold green"
+                elif arrows and q is not None:
+                    row = q[x - 1, y - 1, z - 1]
+                    glyph = grid.action_arrows[int(np.argmax(row))] if np.any(row != 0) else "·"
+                    gstyle = "bold white"
+                elif c == grid.start:
+                    glyph, gstyle = "S", "bold cyan"
+                elif c in on_path:
+                    glyph, gstyle = "•", "cyan"
+                else:
+                    glyph, gstyle = "·", "dim"
+                out.append(" ", style=style)
+                out.append(f"{glyph:^2}", style=f"{gstyle} {style}".strip())
+                out.append(" ", style=style)
+            out.append("\n")
+        levels.append(out)
+    t.add_row(*levels)
+    return t
+
+
 def q_table(grid: Grid, q: np.ndarray, max_rows: int = 200) -> Table:
     """Q(s, a) for every free cell; the greedy action's value in bold."""
     t = Table(title="Q-table", show_lines=False, header_style="bold")
     t.add_column("cell", justify="right")
-    for name in ACTION_NAMES:
+    for name in grid.action_names:
         t.add_column(name, justify="right")
     t.add_column("greedy")
     cells = [c for c in grid.free_cells() if c != grid.goal]
     for c in cells[:max_rows]:
-        row = q[c[0] - 1, c[1] - 1]
+        row = q[grid.index(c)]
         best = int(np.argmax(row))
         vals = [Text(f"{v:8.3f}", style="bold" if i == best and np.any(row != 0) else "") for i, v in enumerate(row)]
-        t.add_row(format_cell(c), *vals, ACTION_ARROWS[best] if np.any(row != 0) else "·")
+        t.add_row(format_cell(c), *vals, grid.action_arrows[best] if np.any(row != 0) else "·")
     if len(cells) > max_rows:
         t.caption = f"first {max_rows} of {len(cells)} cells; use --format csv or json for all"
     return t
@@ -96,7 +153,8 @@ def q_table(grid: Grid, q: np.ndarray, max_rows: int = 200) -> Table:
 
 def q_row_table(q_row: np.ndarray) -> Table:
     t = Table(show_header=True, header_style="bold", box=None, pad_edge=False)
-    for name, arrow in zip(ACTION_NAMES, ACTION_ARROWS):
+    names, arrows = (ACTION_NAMES, ACTION_ARROWS) if len(q_row) == 4 else (ACTION_NAMES_3D, ACTION_ARROWS_3D)
+    for name, arrow in zip(names, arrows):
         t.add_column(f"{arrow} {name}", justify="right")
     best = int(np.argmax(q_row))
     t.add_row(*[Text(f"{v:.3f}", style="bold green" if i == best and np.any(q_row != 0) else "")
@@ -104,16 +162,32 @@ def q_row_table(q_row: np.ndarray) -> Table:
     return t
 
 
-def flown_cell(backend, grid: Grid, cell_size_m: float, fallback: Cell) -> Cell:
+def flown_cell(backend, grid: Grid, cell_size_m: float, fallback: Cell,
+               levels_m: Optional[tuple[float, float]] = None) -> Cell:
     """The cell the vehicle is over now (its reported position, clipped to the grid), else ``fallback``.
 
     The session's cell is where the last committed move ended; during a move, and after an episode while
     the vehicle is still at the goal, the vehicle is somewhere else, and the view shows where it is."""
-    pos = getattr(backend, "live_position_m", None)
+    return cell_at(getattr(backend, "live_position_m", None), grid, cell_size_m, fallback, levels_m)
+
+
+def cell_at(pos, grid: Grid, cell_size_m: float, fallback: Cell,
+            levels_m: Optional[tuple[float, float]] = None) -> Cell:
+    """The cell over grid-frame position ``pos`` (clipped to the grid), else ``fallback`` (``pos`` None)."""
     if pos is None:
         return fallback
+    if grid.dims == 3:
+        if len(pos) != 3 or levels_m is None:
+            return fallback
+        x, y, z = nearest_cell_3d(pos[0], pos[1], pos[2], cell_size_m, *levels_m)
+        return min(max(x, 1), grid.width), min(max(y, 1), grid.height), min(max(z, 1), grid.levels)
     x, y = nearest_cell(pos[0], pos[1], cell_size_m)
     return min(max(x, 1), grid.width), min(max(y, 1), grid.height)
+
+
+def _levels_m(session) -> Optional[tuple[float, float]]:
+    g = session.config.grid
+    return None if g.levels is None else (g.altitude_m, g.level_spacing_m)
 
 
 def _side_by_side(left, right, width: int):
@@ -132,7 +206,7 @@ def _flying_text(move: Optional[tuple], epsilon: Optional[float] = None) -> str:
         return "between moves"
     frm, a, to = move
     eps = f"  (ε={epsilon:.3g})" if epsilon is not None else ""
-    return f"{ACTION_ARROWS[a]} {ACTION_NAMES[a]}: {format_cell(frm)} → {format_cell(to)}{eps}"
+    return f"{ACTION_ARROWS_3D[a]} {ACTION_NAMES_3D[a]}: {format_cell(frm)} → {format_cell(to)}{eps}"
 
 
 class TrainingView:
@@ -173,17 +247,21 @@ class TrainingView:
 
     def __rich_console__(self, console, options):
         s = self.session
-        here = flown_cell(self.backend, s.grid, s.config.grid.cell_size_m, s.cell)
+        # the position is read once per frame: a move in flight changes it between two reads, and the ◉ and
+        # the position row must show the same instant
+        pos = getattr(self.backend, "live_position_m", None)
+        here = cell_at(pos, s.grid, s.config.grid.cell_size_m, s.cell, _levels_m(s))
         left = Group(grid_view(s.grid, here, self.path), Text(f"Q-values here (cell {format_cell(s.cell)})", style="bold"),
-                     q_row_table(s.q[s.cell[0] - 1, s.cell[1] - 1]))
+                     q_row_table(s.q[s.grid.index(s.cell)]))
         hist = [e["steps"] for e in s.episodes]
         info = Table.grid(padding=(0, 1))
         info.add_column(style="bold", no_wrap=True)
         info.add_column()
         info.add_row("episode", f"{s.episode}  (step {s.k} of this episode, return {s.ep_return:.0f} so far)")
         info.add_row("flying", _flying_text(self.move, self.epsilon))
-        pos = getattr(self.backend, "live_position_m", None)
-        if pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
+        if pos is not None and len(pos) == 3:  # a room with levels: z is the altitude
+            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m, z {pos[2]:.2f} m")
+        elif pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
             over = nearest_cell(pos[0], pos[1], s.config.grid.cell_size_m)
             info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m (over cell {format_cell(over)})")
         info.add_row("UAV cell", format_cell(here) + ("" if here == s.cell else
@@ -219,7 +297,9 @@ class FlightView:
 
     def __rich_console__(self, console, options):
         s = self.session
-        here = flown_cell(self.backend, s.grid, s.config.grid.cell_size_m, self.cells[min(self.done, len(self.cells) - 1)])
+        pos = getattr(self.backend, "live_position_m", None)  # once per frame, as TrainingView
+        here = cell_at(pos, s.grid, s.config.grid.cell_size_m, self.cells[min(self.done, len(self.cells) - 1)],
+                       _levels_m(s))
         info = Table.grid(padding=(0, 1))
         info.add_column(style="bold", no_wrap=True)
         info.add_column()
@@ -228,9 +308,9 @@ class FlightView:
         if self.done < n:
             info.add_row("flying", _flying_text((self.cells[self.done], self.actions[self.done],
                                                  self.cells[self.done + 1])))
-        pos = getattr(self.backend, "live_position_m", None)
         if pos is not None:
-            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m")
+            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m"
+                         + (f", z {pos[2]:.2f} m" if len(pos) == 3 else ""))
         info.add_row("UAV cell", format_cell(here))
         if self.last_info:
             info.add_row("vehicle", self.last_info)

@@ -54,3 +54,17 @@ def episode_line(e: dict) -> str:
 def plural(count: int, noun: str) -> str:
     """``1 step``, ``2 steps``."""
     return f"{count} {noun}{'' if count == 1 else 's'}"
+
+
+def size_text(g) -> str:
+    """``5x5``, or ``5x5x3`` for a room with levels (``g``: a GridConfig or a Grid)."""
+    levels = getattr(g, "levels", None)
+    return f"{g.width}x{g.height}" + ("" if levels is None else f"x{levels}")
+
+
+def levels_text(g) -> str:
+    """Where a room's levels fly (``g``: a GridConfig with levels)."""
+    alts = [g.level_altitude_m(z) for z in range(1, g.levels + 1)]
+    shown = ", ".join(f"{a:g}" for a in alts) if len(alts) <= 6 else f"{alts[0]:g} … {alts[-1]:g}"
+    return (f"levels {g.levels}: {shown} m above the floor ({g.level_spacing_m:g} m apart); safe floor "
+            f"{g.floor_m:g} m, ceiling {g.ceiling_m:g} m")

@@ -16,14 +16,16 @@ from ..errors import InvalidConfig
 from ..grid import format_cell
 from ..records import StopReason
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
-                     err_console, fail, grid_option, handle_errors, open_train, pair_option, planning_section,
+                     err_console, fail, room_option, handle_errors, open_train, pair_option, planning_section,
                      print_json, sessions_root)
-from .text import episode_line, epsilon_text, plural, planning_text, warm_start_text
+from .text import episode_line, epsilon_text, levels_text, planning_text, plural, size_text, warm_start_text
 
 # CLI option → config field, so a validation error names the option the user typed
 OPTION_OF_FIELD = {
     "grid.width": "--grid", "grid.height": "--grid", "grid.start": "--start", "grid.goal": "--goal",
     "grid.obstacles": "--obstacle", "grid.cell_size_m": "--cell-size", "grid.altitude_m": "--altitude",
+    "grid.levels": "--grid", "grid.level_spacing_m": "--level-spacing", "grid.floor_m": "--floor",
+    "grid.ceiling_m": "--ceiling",
     "learning.alpha": "--alpha", "learning.gamma": "--gamma", "learning.epsilon": "--epsilon",
     "learning.epsilon_decay": "--epsilon-decay", "learning.epsilon_min": "--epsilon-min", "learning": "--epsilon-min",
     "learning.seed": "--seed", "controller.kp": "--kp", "controller.ki": "--ki", "controller.kd": "--kd",
@@ -67,12 +69,15 @@ PANEL_PLANNING = "Planning (beyond the paper)"
 @handle_errors
 def init(
     name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
-    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells.", rich_help_panel=PANEL_GRID),
-    start: str = typer.Option("1,1", "--start", help="Start cell X,Y (1-based).", rich_help_panel=PANEL_GRID),
-    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner].", rich_help_panel=PANEL_GRID),
-    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y; repeat for more.", rich_help_panel=PANEL_GRID),
+    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells, or WIDTHxHEIGHTxLEVELS for a room with altitude levels (Up and Down join the actions).", rich_help_panel=PANEL_GRID),
+    start: Optional[str] = typer.Option(None, "--start", help="Start cell X,Y (1-based; X,Y,Z with levels) \\[default: 1,1].", rich_help_panel=PANEL_GRID),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner]; X,Y,Z with levels.", rich_help_panel=PANEL_GRID),
+    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y (X,Y,Z with levels); repeat for more.", rich_help_panel=PANEL_GRID),
     cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
-    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude, m.", rich_help_panel=PANEL_GRID),
+    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude (with levels: the lowest level's), m.", rich_help_panel=PANEL_GRID),
+    level_spacing: Optional[float] = typer.Option(None, "--level-spacing", help="With levels: height between neighbouring levels, m \\[default: 0.5].", rich_help_panel=PANEL_GRID),
+    floor: Optional[float] = typer.Option(None, "--floor", help="With levels: the safe floor height no level may be below (the altitude fence's bottom), m \\[default: 0.5].", rich_help_panel=PANEL_GRID),
+    ceiling: Optional[float] = typer.Option(None, "--ceiling", help="With levels: the room's ceiling; the top level plus the fence margin stays below it, m \\[default: 3].", rich_help_panel=PANEL_GRID),
     alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1].", rich_help_panel=PANEL_LEARNING),
     gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1].", rich_help_panel=PANEL_LEARNING),
     epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
@@ -111,7 +116,13 @@ def init(
     """Create a training session (Q₀ = 0) with the paper's defaults unless told otherwise."""
     from ..session import create_session
 
-    w, h = grid_option(grid)
+    w, h, levels = room_option(grid)
+    dims = 2 if levels is None else 3
+    if levels is None and (level_spacing, floor, ceiling) != (None, None, None):
+        opt = "--level-spacing" if level_spacing is not None else "--floor" if floor is not None else "--ceiling"
+        raise InvalidConfig(f"{opt} is for a room with levels (--grid WIDTHxHEIGHTxLEVELS)")
+    if levels is not None and from_session is not None:
+        raise InvalidConfig("--from-session: a warm start is not available for a room with levels yet")
     wind_xy = pair_option(wind, "--wind") or (0.0, 0.0)
     origin_ne = pair_option(origin, "--origin")
     if backend not in ("sim", "mavlink"):
@@ -119,9 +130,9 @@ def init(
     if backend == "mavlink" and not connect:
         raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
     data = {
-        "grid": {"width": w, "height": h, "start": cell_option(start, "--start"),
-                 "goal": cell_option(goal, "--goal") or (w, h),
-                 "obstacles": [cell_option(o, "--obstacle") for o in obstacle],
+        "grid": {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,
+                 "goal": cell_option(goal, "--goal", dims) or ((w, h) if levels is None else (w, h, levels)),
+                 "obstacles": [cell_option(o, "--obstacle", dims) for o in obstacle],
                  "cell_size_m": cell_size, "altitude_m": altitude},
         "rewards": {"goal": goal_reward, "step": step_reward},
         "learning": {"alpha": alpha, "gamma": gamma, "epsilon": DEFAULT_EPSILON if epsilon is None else epsilon,
@@ -134,6 +145,11 @@ def init(
         "mavlink": {"connect": connect},
         "planning": planning_section(planning, planning_steps),
     }
+    if levels is not None:
+        data["grid"]["levels"] = levels
+        for key, value in (("level_spacing_m", level_spacing), ("floor_m", floor), ("ceiling_m", ceiling)):
+            if value is not None:
+                data["grid"][key] = value
     if origin_ne is not None:
         data["mavlink"].update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
     if heading is not None:
@@ -145,7 +161,7 @@ def init(
 
         check_mavlink_url(connect)
     cfg = _build_config(data)
-    if cfg.grid.obstacles and w * h > 10_000:  # the model checks small grids itself
+    if cfg.grid.obstacles and w * h * (levels or 1) > 10_000:  # the model checks small grids itself
         try:
             cfg.grid.to_grid().check_reachable()
         except ValueError as exc:
@@ -165,8 +181,10 @@ def init(
         return
     g, l, c = cfg.grid, cfg.learning, cfg.controller
     console.print(f"created session [bold]{name}[/] in {path}")
-    console.print(f"  grid {g.width}x{g.height}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
+    console.print(f"  grid {size_text(g)}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
                   + (f", obstacles {' '.join(format_cell(o) for o in g.obstacles)}" if g.obstacles else ""))
+    if g.levels is not None:
+        console.print(f"  {levels_text(g)}", highlight=False)
     console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={epsilon_text(l.epsilon, l.epsilon_decay, l.epsilon_min)} seed={l.seed}   "
                   f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
     if cfg.planning.mode != "none":
@@ -381,7 +399,7 @@ def fly_policy_cmd(
 
     s = open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
-        start = cell_option(frm, "--from") or s.grid.start
+        start = cell_option(frm, "--from", s.grid.dims) or s.grid.start
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         info = [] if json_out else None
         mapping = _unconfirmed_mapping(s, backend)

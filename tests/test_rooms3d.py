@@ -1,0 +1,239 @@
+"""Rooms with altitude levels (``uavq init --grid 4x4x3``): cells (x, y, z), Up and Down beside the four
+horizontal actions, every move flown in 3-D under the PID with the arrival sphere of radius d, the
+session's journal, resume, inspection commands and one-line errors. The 2-D room is the other tests'."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import assert_one_line_error, assert_same_state, load, make_session, state_of, train_here
+
+from uavq_cli.config import ControllerConfig, SessionConfig, SimConfig, build_config
+from uavq_cli.errors import InvalidConfig
+from uavq_cli.grid import DOWN, EAST, NORTH, UP, Grid, Grid3, parse_cell
+from uavq_cli.qlearning import choose_action, greedy_is_optimal, new_q_table
+from uavq_cli.sim import SimBackend
+
+ROOM = {"width": 4, "height": 4, "levels": 3, "start": [1, 1, 1], "goal": [4, 4, 3]}
+
+
+def _room(**grid):
+    return {"grid": {**ROOM, **grid}}
+
+
+# -- the room ------------------------------------------------------------------------------------------
+
+def test_up_and_down_change_the_level_and_the_floor_and_ceiling_hold_the_uav_in_place():
+    g = Grid3(4, 4, (1, 1, 1), (4, 4, 3), frozenset({(2, 1, 2)}), 3)
+    assert g.step((1, 1, 1), UP) == (1, 1, 2)
+    assert g.step((1, 1, 2), DOWN) == (1, 1, 1)
+    assert g.step((1, 1, 1), DOWN) == (1, 1, 1)      # the floor
+    assert g.step((1, 1, 3), UP) == (1, 1, 3)        # the ceiling
+    assert g.step((1, 1, 2), EAST) == (1, 1, 2)      # an obstacle at this level only
+    assert g.step((1, 1, 1), EAST) == (2, 1, 1)
+    assert g.step((4, 4, 3), NORTH) == (4, 4, 3)     # a wall
+    assert g.shortest_path_steps() == 8
+    assert g.distances_to_goal().shape == (4, 4, 3)
+    path = g.path((1, 1, 1), (4, 4, 3))
+    assert len(path) == 9 and path[0] == (1, 1, 1) and path[-1] == (4, 4, 3)
+    assert len(g.free_cells()) == 4 * 4 * 3 - 1
+
+
+def test_a_level_can_be_walled_off_and_the_goal_reached_only_by_climbing():
+    # level 1 is split by a wall of obstacles at x = 2: the way round is over it, on level 2
+    wall = frozenset((2, y, 1) for y in range(1, 5))
+    g = Grid3(3, 4, (1, 1, 1), (3, 1, 1), wall, 2)
+    assert g.shortest_path_steps() == 4  # Up, East, East, Down
+    assert Grid(3, 4, (1, 1), (3, 1), frozenset((2, y) for y in range(1, 5))).shortest_path_steps() is None
+
+
+def test_exploration_draws_over_six_actions_in_3d_and_four_in_2d():
+    assert choose_action([0.0] * 6, 1.0, 0.0, 0.99) == 5
+    assert choose_action([0.0] * 4, 1.0, 0.0, 0.99) == 3
+    assert choose_action(np.zeros(6), 1.0, 0.0, 0.70) == 4  # int(0.7 * 6)
+    assert new_q_table(4, 4, 3).shape == (4, 4, 3, 6) and new_q_table(5, 5).shape == (5, 5, 4)
+
+
+def test_greedy_optimality_in_3d():
+    g = Grid3(2, 1, (1, 1, 1), (2, 1, 2), frozenset(), 2)
+    q = new_q_table(2, 1, 2)
+    dist = g.distances_to_goal()
+    q[0, 0, 0, UP] = 1.0
+    q[0, 0, 1, EAST] = 1.0
+    assert greedy_is_optimal(q, g, dist)
+    q[0, 0, 1, DOWN] = 1.0  # a tie with a wrong action
+    assert not greedy_is_optimal(q, g, dist)
+
+
+def test_parse_cell_in_3d():
+    assert parse_cell("1, 2,3", 3) == (1, 2, 3)
+    with pytest.raises(ValueError, match="X,Y,Z"):
+        parse_cell("1,2", 3)
+    with pytest.raises(ValueError):
+        parse_cell("1,2,3")  # a 2-D room's cell has two coordinates
+
+
+# -- the configuration -------------------------------------------------------------------------------
+
+def test_a_2d_config_json_has_no_level_keys_and_a_3d_one_has_them():
+    two = SessionConfig().model_dump(mode="json")["grid"]
+    assert list(two) == ["width", "height", "start", "goal", "obstacles", "cell_size_m", "altitude_m"]
+    three = build_config(_room()).model_dump(mode="json")["grid"]
+    assert three["levels"] == 3 and three["start"] == [1, 1, 1]
+    assert {"level_spacing_m", "floor_m", "ceiling_m"} <= set(three)
+
+
+@pytest.mark.parametrize("grid,words", [
+    ({"start": [1, 1]}, "not a cell of the 4x4x3 grid"),
+    ({"goal": [4, 4, 4]}, "outside the 4x4x3 grid"),
+    ({"obstacles": [[2, 2]]}, "not a cell"),
+    ({"floor_m": 1.5}, "below the safe floor"),
+    ({"level_spacing_m": 2.0}, "not below the ceiling"),
+    ({"ceiling_m": 2.2}, "above the ceiling"),  # the top level + the 0.5 m fence margin
+])
+def test_bad_3d_rooms_are_refused(grid, words):
+    with pytest.raises(InvalidConfig, match=words):
+        build_config(_room(**grid))
+
+
+def test_the_levels_fly_at_the_lowest_altitude_plus_the_spacing():
+    g = build_config(_room(altitude_m=0.8, level_spacing_m=0.6)).grid
+    assert [g.level_altitude_m(z) for z in (1, 2, 3)] == pytest.approx([0.8, 1.4, 2.0])
+
+
+# -- flying ------------------------------------------------------------------------------------------
+
+def _sim3(**ctl):
+    return SimBackend(SimConfig(), ControllerConfig(**ctl), 1.0, seed=0, grid=Grid3(4, 4, (1, 1, 1), (4, 4, 3),
+                      frozenset(), 3), levels_m=(1.0, 0.5))
+
+
+def test_a_level_change_climbs_and_descends_under_the_pid_and_arrives_inside_the_sphere():
+    be = _sim3()
+    be.begin((1, 1, 1), None)
+    up = be.fly_move((1, 1, 2), (1, 0))
+    z = [s[3] for s in up.trajectory]
+    assert z[0] == 1000 and max(z) >= 1200 and len(up.trajectory[0]) == 4
+    ex, ey, ez = (up.end_pos_m[0] - 0.0, up.end_pos_m[1] - 0.0, up.end_pos_m[2] - 1.5)
+    assert math.sqrt(ex * ex + ey * ey + ez * ez) <= 0.3
+    assert up.flight_time_s > 0.5  # flown under the lagged response, not teleported
+    down = be.fly_move((1, 1, 1), (1, 1))
+    assert min(s[3] for s in down.trajectory) <= 1300 and abs(down.end_pos_m[2] - 1.0) <= 0.3
+
+
+def test_arrival_is_a_sphere_not_a_circle():
+    # a tiny radius and a long dwell: a move that ended inside the horizontal circle but not the sphere would
+    # stop with the vertical error left; it must not
+    be = _sim3(radius_m=0.05)
+    be.begin((1, 1, 1), None)
+    m = be.fly_move((2, 1, 2), (1, 0))
+    assert math.dist(m.end_pos_m, (1.0, 0.0, 1.5)) <= 0.05
+
+
+def test_noise_and_gusts_are_seeded_in_3d():
+    def fly(seed):
+        be = SimBackend(SimConfig(gust_std_mps=0.05, noise_std_m=0.02), ControllerConfig(), 1.0, seed=seed,
+                        levels_m=(1.0, 0.5))
+        be.begin((1, 1, 1), None)
+        return be.fly_move((1, 1, 2), (1, 0)).trajectory
+    assert fly(3) == fly(3) and fly(3) != fly(4)
+
+
+# -- sessions ----------------------------------------------------------------------------------------
+
+def test_training_writes_3_element_cells_and_positions_and_resumes_exactly(root):
+    make_session(root, name="ref", learning={"seed": 2}, **_room())
+    ref, _ = train_here(root, "ref", episodes=3)
+    make_session(root, learning={"seed": 2}, **_room())
+    train_here(root, "s", max_steps=17)           # a battery's worth, mid-episode
+    train_here(root, "s", max_steps=40, checkpoint="never")  # journal only: the next load replays it
+    train_here(root, "s", episodes=3 - len(load(root, "s").episodes))
+    assert (root / "s" / "journal.jsonl").read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
+    assert_same_state(state_of(load(root, "s")), ref)
+    first = json.loads((root / "ref" / "journal.jsonl").read_text().splitlines()[0].split(" ", 1)[1])
+    assert len(first["s"]) == len(first["s2"]) == len(first["pos_m"]) == len(first["vel_mps"]) == 3
+    assert set(first["traj"]) == {"t_ms", "x_mm", "y_mm", "z_mm"}
+    st = json.loads((root / "ref" / "state.json").read_text())
+    assert len(st["cell"]) == 3 and np.load(root / "ref" / st["q_file"]).shape == (4, 4, 3, 6)
+
+
+def test_a_4x4x3_room_converges_to_the_8_move_optimum(root):
+    from uavq_cli.backend import make_backend
+    from uavq_cli.session import open_for_training
+    from uavq_cli.training import converged_for, fly_policy, train
+
+    make_session(root, **_room())
+    with open_for_training(root, "s") as s:
+        r = train(s, make_backend(s.config), episodes=400, stop_when=converged_for(10))
+        assert str(r.stopped) == "converged" and s.greedy_optimal_now()
+    s = load(root, "s")
+    flight = fly_policy(s, make_backend(s.config), (1, 1, 1))
+    assert len(flight.actions) == 8 and flight.cells[-1] == (4, 4, 3)
+    assert {UP} & set(flight.actions)  # it climbs two levels on the way
+
+
+def test_check_and_rebuild_a_3d_session(root, cli):
+    make_session(root, **_room())
+    train_here(root, "s", episodes=2)
+    assert cli("check", "s").exit_code == 0
+    before = state_of(load(root, "s"))
+    (root / "s" / "state.json").unlink()
+    assert cli("rebuild", "s").exit_code == 0
+    assert_same_state(state_of(load(root, "s")), before)
+
+
+def test_a_3d_snapshot_with_a_2_element_cell_is_damage(root, cli):
+    make_session(root, **_room())
+    st = json.loads((root / "s" / "state.json").read_text())
+    st["cell"] = [1, 1]
+    st.pop("state_sha256")
+    (root / "s" / "state.json").write_text(json.dumps(st))
+    assert_one_line_error(cli("status", "s"), code=None, contains="three numbers")
+
+
+# -- the CLI -----------------------------------------------------------------------------------------
+
+def test_init_train_status_show_q_history_and_fly_policy_in_3d(root, cli):
+    r = cli("init", "r", "--grid", "4x4x3", "--start", "1,1,1", "--goal", "4,4,3", "--level-spacing", "0.6")
+    assert r.exit_code == 0, r.output
+    assert "grid 4x4x3, start 1,1,1, goal 4,4,3" in r.output and "1, 1.6, 2.2 m" in r.output
+    assert cli("train-episode", "r", "--until-converged", "--quiet").exit_code == 0
+    st = cli("status", "r")
+    assert "4x4x3, start 1,1,1" in st.output and "OPTIMAL (8 steps" in st.output
+    d = json.loads(cli("status", "r", "--json").stdout)
+    assert d["grid"]["levels"] == 3 and d["current_cell"] == [1, 1, 1]
+    pol = cli("show-q", "r", "--format", "policy")
+    assert "level 1" in pol.output and "level 3" in pol.output and "⊙" in pol.output
+    q = json.loads(cli("show-q", "r", "--format", "json").stdout)
+    assert q["actions"][4:] == ["Up", "Down"] and len(q["q"]["1,1,1"]) == 6 and len(q["q"]) == 48
+    csv_head = cli("show-q", "r", "--format", "csv").stdout.splitlines()[0]
+    assert csv_head == "x,y,z,North,West,South,East,Up,Down"
+    hist = cli("history", "r").stdout.splitlines()
+    assert hist[0].split(",")[:5] == ["episode", "k", "x", "y", "z"] and hist[0].endswith("end_z_m")
+    fly = cli("fly-policy", "r", "--from", "1,1,1")
+    assert fly.exit_code == 0 and "8 steps (shortest 8)" in fly.output
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--grid", "4x4x3", "--start", "1,1"], "--start '1,1' is not a cell of a room with levels"),
+    (["--grid", "4x4x3", "--goal", "4,4,4"], "outside the 4x4x3 grid"),
+    (["--grid", "4x4x3", "--obstacle", "9,9,9"], "outside the 4x4x3 grid"),
+    (["--grid", "4x4x0"], "--grid 4x4x0"),
+    (["--grid", "4x4xa"], "WIDTHxHEIGHTxLEVELS"),
+    (["--grid", "4x4", "--level-spacing", "1"], "--level-spacing is for a room with levels"),
+    (["--grid", "4x4x3", "--floor", "2"], "below the safe floor"),
+    (["--grid", "4x4x3", "--level-spacing", "-1"], "--level-spacing"),
+    (["--grid", "4x4x3", "--ceiling", "2.2"], "above the ceiling"),
+    (["--grid", "4x4", "--start", "1,1,1"], "--start"),
+])
+def test_bad_3d_init_options_are_one_line_errors(cli, args, words):
+    assert_one_line_error(cli("init", "x", *args), code=2, contains=words)
+
+
+def test_fly_policy_from_a_2_element_cell_in_a_3d_room_is_refused(root, cli):
+    make_session(root, **_room())
+    assert_one_line_error(cli("fly-policy", "s", "--from", "2,2"), code=2, contains="X,Y,Z")
+    assert_one_line_error(cli("fly-policy", "s", "--from", "2,2,9"), code=2, contains="not a free cell")
