@@ -237,3 +237,32 @@ def test_fly_policy_from_a_2_element_cell_in_a_3d_room_is_refused(root, cli):
     make_session(root, **_room())
     assert_one_line_error(cli("fly-policy", "s", "--from", "2,2"), code=2, contains="X,Y,Z")
     assert_one_line_error(cli("fly-policy", "s", "--from", "2,2,9"), code=2, contains="not a free cell")
+
+
+# -- reproduce and planning --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("planning", [None, {"mode": "dyna", "steps": 5}, {"mode": "sweep", "steps": 3}])
+def test_reproduce_makes_exactly_a_3d_sessions_decisions(root, planning):
+    from uavq_cli.analysis.reproduce import run_seeds
+
+    extra = {} if planning is None else {"planning": planning}
+    episodes = 4
+    grid = build_config(_room()).grid.to_grid()
+    kw = {} if planning is None else {"planning": planning["mode"], "planning_steps": planning["steps"]}
+    runs = run_seeds(grid, [0, 1, 2], episodes=episodes, **kw)
+    assert runs.q.shape == (3, 4, 4, 3, 6)
+    for i, seed in enumerate((0, 1, 2)):
+        make_session(root, name=f"s{seed}", learning={"seed": seed}, **_room(), **extra)
+        train_here(root, f"s{seed}", episodes=episodes)
+        s = load(root, f"s{seed}")
+        assert np.array_equal(runs.q[i], s.q)  # bit for bit
+        assert runs.steps[i].tolist() == [e["steps"] for e in s.episodes]
+        assert runs.optimal[i].tolist() == [e["greedy_optimal"] for e in s.episodes]
+
+
+def test_reproduce_cli_in_3d(cli):
+    r = cli("reproduce", "--grid", "4x4x3", "--start", "1,1,1", "--goal", "4,4,3", "--seeds", "20", "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["optimal_steps"] == 8 and d["seeds_converged"] > 0
+    assert_one_line_error(cli("reproduce", "--grid", "4x4x3", "--start", "1,1"), code=2, contains="X,Y,Z")

@@ -8,7 +8,9 @@ calls of ``rng.random(2)``), all seeds step in lockstep with per-seed state, and
 check after each finished episode runs for all seeds that just finished, as array operations.
 
 Cells are flattened to ``c = (x - 1) * height + (y - 1)``, so a per-seed Q-table of shape ``(W*H, 4)``
-reshapes to the session's ``(W, H, 4)`` layout.
+reshapes to the session's ``(W, H, 4)`` layout. A room with levels flattens ``(x, y, z)`` the same way (C
+order, ``c = ((x - 1) * height + (y - 1)) * levels + (z - 1)``) into a ``(W*H*L, 6)`` table, the session's
+``(W, H, L, 6)``; the same lockstep code runs it, with six actions instead of four.
 
 With planning (``planning="dyna"`` or ``"sweep"``, :mod:`uavq_cli.planning`) every step's planning depends on
 the whole table, so the seeds run one after the other, step by step, through the very functions training
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UavqError
-from ..grid import N_ACTIONS, Grid
+from ..grid import N_ACTIONS, N_ACTIONS_3D, Grid
 from ..qlearning import convergence, epsilon_at
 
 # The paper's reported numbers, for the side-by-side table.
@@ -47,10 +49,30 @@ _KTH_ACTION = np.array([[([a for a in range(4) if m >> a & 1] + [0] * 4)[k] for 
                        dtype=np.int64)
 
 
+# the same for six actions (a room with levels): 6-bit masks
+_BITS6 = np.array([1, 2, 4, 8, 16, 32], dtype=np.int64)
+_POPCOUNT6 = np.array([bin(m).count("1") for m in range(64)], dtype=np.int64)
+_KTH_ACTION6 = np.array([[([a for a in range(6) if m >> a & 1] + [0] * 6)[k] for k in range(6)] for m in range(64)],
+                        dtype=np.int64)
+
+
 def _max4(a: np.ndarray) -> np.ndarray:
     """``a.max(axis=-1)`` for a last axis of 4 actions, as three elementwise maxima (numpy's reduction over
     a short axis is several times slower)."""
     return np.maximum(np.maximum(a[..., 0], a[..., 1]), np.maximum(a[..., 2], a[..., 3]))
+
+
+def _max6(a: np.ndarray) -> np.ndarray:
+    """:func:`_max4` for six actions (a room with levels)."""
+    return np.maximum(np.maximum(np.maximum(a[..., 0], a[..., 1]), np.maximum(a[..., 2], a[..., 3])),
+                      np.maximum(a[..., 4], a[..., 5]))
+
+
+def _flat(grid: Grid, cell) -> int:
+    """The flattened index of ``cell`` (C order over the Q-table's cell axes)."""
+    if grid.dims == 3:
+        return ((cell[0] - 1) * grid.height + (cell[1] - 1)) * grid.levels + (cell[2] - 1)
+    return (cell[0] - 1) * grid.height + (cell[1] - 1)
 
 
 class EpisodeTooLong(UavqError):
@@ -91,7 +113,10 @@ class SeedRuns:
 
 def _tables(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flattened transition table ``nxt`` (C, 4), BFS distance ``dist`` (C,) and per-action predecessor
-    ``src`` (4, C): the free cell that moves *into* c by action a, or C where none does."""
+    ``src`` (4, C): the free cell that moves *into* c by action a, or C where none does. (A room with
+    levels: six actions.)"""
+    if grid.dims == 3:
+        return _tables3(grid)
     w, h = grid.width, grid.height
     c_count = w * h
     nxt = np.empty((c_count, N_ACTIONS), dtype=np.int64)
@@ -111,6 +136,26 @@ def _tables(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return nxt, dist, src
 
 
+def _tables3(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_tables` for a room with levels."""
+    c_count, n_act = grid.n_cells, grid.n_actions
+    nxt = np.empty((c_count, n_act), dtype=np.int64)
+    src = np.full((n_act, c_count), c_count, dtype=np.int64)
+    for x in range(1, grid.width + 1):
+        for y in range(1, grid.height + 1):
+            for z in range(1, grid.levels + 1):
+                cell = (x, y, z)
+                c = _flat(grid, cell)
+                free = grid.is_free(cell)
+                for a in range(n_act):
+                    n = _flat(grid, grid.step(cell, a))
+                    nxt[c, a] = n
+                    if n != c and free:
+                        src[a, n] = c
+    dist = grid.distances_to_goal().reshape(-1)
+    return nxt, dist, src
+
+
 def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: np.ndarray,
                     src: np.ndarray) -> np.ndarray:
     """Vectorised :func:`uavq_cli.qlearning.greedy_is_optimal` for Q-tables ``q`` (n, C, 4) → (n,) bool.
@@ -118,22 +163,32 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
     From the start, follow every tied best action level by level. In an optimal policy each level is one
     step nearer the goal, so after ``d0`` levels only the goal remains; any reached cell with a tied best
     action that does not decrease the BFS distance fails the check."""
-    n, c_count, _ = q.shape
-    m = _max4(q)                                                  # (n, C)
-    best = [q[..., a] == m for a in range(N_ACTIONS)]             # per action (n, C): a is a tied best
+    n, c_count, n_act = q.shape
+    m = _max4(q) if n_act == N_ACTIONS else _max6(q)              # (n, C)
+    best = [q[..., a] == m for a in range(n_act)]                 # per action (n, C): a is a tied best
     decreases = dist[nxt] == (dist[:, None] - 1)                  # (C, 4)
     bad = np.zeros((n, c_count), dtype=bool)                      # some tied best action fails to decrease
-    for a in range(N_ACTIONS):
+    for a in range(n_act):
         bad |= best[a] & ~decreases[:, a]
     has_src = src < c_count                                       # (4, C)
     src_idx = np.where(has_src, src, 0)
     frontier = np.zeros((n, c_count), dtype=bool)
     frontier[:, start] = True
     ok = np.ones(n, dtype=bool)
-    for _ in range(d0):
-        ok &= ~(frontier & bad).any(axis=1)
+    live = np.arange(n)  # the tables still optimal so far: only they are followed further
+    for level in range(d0):
+        failed = (frontier & bad).any(axis=1)
+        if failed.any():  # a failed table stays failed: drop its rows (most tables fail early in training)
+            ok[live[failed]] = False
+            keep = ~failed
+            live, frontier, bad = live[keep], frontier[keep], bad[keep]
+            best = [b[keep] for b in best]
+            if not len(live):
+                break
+        if level == d0 - 1:
+            break  # the last level's successors are the goal's: nothing left to check
         nxt_frontier = np.zeros_like(frontier)
-        for a in range(N_ACTIONS):
+        for a in range(n_act):
             # the cells entered by action a: its predecessor was on the frontier with a among its best
             nxt_frontier |= (frontier & best[a])[:, src_idx[a]] & has_src[a]
         frontier = nxt_frontier
@@ -160,11 +215,11 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     if episodes < 1:
         raise ValueError("run_seeds needs at least one episode")
     n_seeds = len(seeds)
-    w, h = grid.width, grid.height
-    c_count = w * h
+    c_count = grid.n_cells
+    n_act = grid.n_actions  # 4, or 6 in a room with levels (the same code, wider rows)
     nxt, dist, src = _tables(grid)
-    start = (grid.start[0] - 1) * h + (grid.start[1] - 1)
-    goal = (grid.goal[0] - 1) * h + (grid.goal[1] - 1)
+    start = _flat(grid, grid.start)
+    goal = _flat(grid, grid.goal)
     d0 = int(dist[start])
     if d0 < 0:
         raise ValueError("the goal cannot be reached from the start")
@@ -175,7 +230,9 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         return _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
                             max_episode_steps, planning, planning_steps, on_seed, (nxt, dist, src), d0)
     rngs = [np.random.default_rng(int(s)) for s in seeds]
-    q = np.zeros((n_seeds, c_count, N_ACTIONS), dtype=np.float64)
+    q = np.zeros((n_seeds, c_count, n_act), dtype=np.float64)
+    maxa = _max4 if n_act == N_ACTIONS else _max6
+    bits, popcount, kth = (_BITS, _POPCOUNT, _KTH_ACTION) if n_act == N_ACTIONS else (_BITS6, _POPCOUNT6, _KTH_ACTION6)
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
     optimal = np.zeros((n_seeds, episodes), dtype=bool)
     cell = np.full(n_seeds, start, dtype=np.int64)
@@ -186,7 +243,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     u = np.empty((_BLOCK_PAIRS, n_seeds, 2))
     ptr = _BLOCK_PAIRS
     one_minus_alpha = 1.0 - alpha
-    check_batch = max(1, _CHECK_BATCH_CELLS // (c_count * N_ACTIONS))
+    check_batch = max(1, _CHECK_BATCH_CELLS // (c_count * n_act))
     pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     n_pending = 0
     finished = 0
@@ -211,18 +268,18 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         s = cell[active]
         row = q[active, s]                                          # (m, 4)
         # ε-greedy exactly as qlearning.choose_action: the int(u1*n)-th of the n tied best actions
-        best = (row == _max4(row)[:, None]) @ _BITS                     # tied best actions as a 4-bit mask
-        n_best = _POPCOUNT[best]
+        best = (row == maxa(row)[:, None]) @ bits                       # tied best actions as a 4-bit mask
+        n_best = popcount[best]
         pick = np.minimum((ua[:, 1] * n_best).astype(np.int64), n_best - 1)
-        greedy_a = _KTH_ACTION[best, pick]
-        explore_a = np.minimum((ua[:, 1] * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
+        greedy_a = kth[best, pick]
+        explore_a = np.minimum((ua[:, 1] * n_act).astype(np.int64), n_act - 1)
         eps = epsilon if epsilon_decay == 1.0 else eps_of_episode[ep[active]]
         a = np.where(ua[:, 0] < eps, explore_a, greedy_a)
         s2 = nxt[s, a]
         done = s2 == goal
         r = np.where(done, goal_reward, step_reward)
         # exactly qlearning.q_update: a terminal s' contributes no future value
-        future = np.where(done, 0.0, gamma * _max4(q[active, s2]))
+        future = np.where(done, 0.0, gamma * maxa(q[active, s2]))
         q[active, s, a] = one_minus_alpha * row[np.arange(len(active)), a] + alpha * (r + future)
         cell[active] = s2
         k[active] += 1
@@ -248,7 +305,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
                                  f"{max_episode_steps} steps")
 
     flush()
-    return _seed_runs(seeds, steps, optimal, q.reshape(n_seeds, w, h, N_ACTIONS), d0)
+    return _seed_runs(seeds, steps, optimal, q.reshape(n_seeds, *grid.shape, n_act), d0)
 
 
 def _seed_runs(seeds, steps, optimal, q, d0, **planning) -> SeedRuns:
@@ -272,7 +329,7 @@ def _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_rewar
     n_seeds = len(seeds)
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
     optimal = np.zeros((n_seeds, episodes), dtype=bool)
-    q = np.zeros((n_seeds, grid.width, grid.height, N_ACTIONS))
+    q = np.zeros((n_seeds, *grid.shape, grid.n_actions))
     total_s = 0.0
     for i, seed in enumerate(seeds.tolist()):
         planner = Planner(mode, n, alpha, gamma, seed)
@@ -335,16 +392,15 @@ def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma:
     from ..qlearning import choose_action, greedy_is_optimal, q_update
 
     nxt, dist_flat, _ = tables
-    w, h = grid.width, grid.height
-    c_count = w * h
-    start = (grid.start[0] - 1) * h + (grid.start[1] - 1)
-    goal = (grid.goal[0] - 1) * h + (grid.goal[1] - 1)
+    c_count, n_act = grid.n_cells, grid.n_actions
+    start = _flat(grid, grid.start)
+    goal = _flat(grid, grid.goal)
     nxt_l = nxt.tolist()
-    dist = dist_flat.reshape(w, h)
+    dist = dist_flat.reshape(grid.shape)
     rng = np.random.default_rng(int(seed))
-    q3 = np.zeros((w, h, N_ACTIONS), dtype=np.float64)
-    q = q3.reshape(c_count, N_ACTIONS)
-    model = Model(c_count)
+    q3 = np.zeros((*grid.shape, n_act), dtype=np.float64)  # the session's table layout
+    q = q3.reshape(c_count, n_act)
+    model = Model(c_count, n_act)
     steps = np.zeros(episodes, dtype=np.int64)
     optimal = np.zeros(episodes, dtype=bool)
     u = rng.random(2 * _BLOCK_PAIRS).tolist()

@@ -18,8 +18,8 @@ from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_K
 from ..errors import InvalidConfig
 from ..grid import format_cell
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
-                     err_console, grid_option, handle_errors, planning_section, print_json, sessions_root)
-from .text import epsilon_text, planning_text
+                     err_console, room_option, handle_errors, planning_section, print_json, sessions_root)
+from .text import epsilon_text, planning_text, size_text
 
 PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps"}
 
@@ -101,10 +101,10 @@ def reproduce_cmd(
     seeds: int = typer.Option(1000, "--seeds", help="Number of seeds (runs) to train."),
     first_seed: int = typer.Option(0, "--first-seed", help="Seeds are first-seed, first-seed+1, ..."),
     episodes: int = typer.Option(100, "--episodes", help="Episodes per seed."),
-    grid: str = typer.Option("5x5", "--grid", help="Grid size WxH."),
-    start: str = typer.Option("1,1", "--start", help="Start cell X,Y."),
-    goal: str = typer.Option("5,5", "--goal", help="Goal cell X,Y."),
-    obstacle: Optional[List[str]] = typer.Option(None, "--obstacle", help="Obstacle cell X,Y (repeatable)."),
+    grid: str = typer.Option("5x5", "--grid", help="Grid size WxH, or WxHxL for a room with altitude levels."),
+    start: Optional[str] = typer.Option(None, "--start", help="Start cell X,Y (X,Y,Z with levels) \\[default: 1,1; 1,1,1 with levels]."),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y (X,Y,Z with levels) \\[default: 5,5; the far corner with levels]."),
+    obstacle: Optional[List[str]] = typer.Option(None, "--obstacle", help="Obstacle cell X,Y (X,Y,Z with levels; repeatable)."),
     alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
     gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
     epsilon: float = typer.Option(DEFAULT_EPSILON, "--epsilon", help="Exploration probability ε in [0, 1]."),
@@ -130,20 +130,26 @@ def reproduce_cmd(
         raise InvalidConfig(f"--episodes: {episodes} is not between 1 and 100000")
     if first_seed < 0:
         raise InvalidConfig(f"--first-seed: {first_seed} is negative")
-    w, h = grid_option(grid)
+    w, h, levels = room_option(grid)
+    dims = 2 if levels is None else 3
+    room = {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,
+            "goal": cell_option(goal, "--goal", dims) or ((5, 5) if levels is None else (w, h, levels)),
+            "obstacles": [cell_option(o, "--obstacle", dims) for o in (obstacle or [])]}
+    if levels is not None:  # nothing is flown: the levels' altitudes are not limited by any room's ceiling
+        room.update(levels=levels, ceiling_m=1000.0)
+    cells = w * h * (levels or 1)
     cfg = _reproduce_config({
-        "grid": {"width": w, "height": h, "start": cell_option(start, "--start"), "goal": cell_option(goal, "--goal"),
-                 "obstacles": [cell_option(o, "--obstacle") for o in (obstacle or [])]},
+        "grid": room,
         "learning": {"alpha": alpha, "gamma": gamma, "epsilon": epsilon, "epsilon_decay": epsilon_decay,
                      "epsilon_min": epsilon_min},
         "rewards": {"goal": goal_reward, "step": step_reward},
         "planning": planning_section(planning, planning_steps),
     })
-    if w * h > 10_000:
+    if cells > 10_000:
         raise InvalidConfig(f"--grid: {grid} has more than 10000 cells; reproduce keeps one table per seed")
-    if seeds * w * h > MAX_SEED_CELLS:
-        raise InvalidConfig(f"--seeds {seeds} × {w * h} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
-                            f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // (w * h)})")
+    if seeds * cells > MAX_SEED_CELLS:
+        raise InvalidConfig(f"--seeds {seeds} × {cells} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
+                            f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // cells})")
     for opt, path in (("--png", png), ("--csv", csv_out)):
         if path is not None and path.exists() and path.is_dir():
             raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
@@ -194,7 +200,7 @@ def reproduce_cmd(
     pp = (lambda text: text) if is_paper_setup else (lambda text: f"{text} (5x5)")
     from rich.table import Table
 
-    table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {w}x{h} grid "
+    table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {size_text(cfg.grid)} grid "
                         f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
                         f"α={alpha:g} γ={gamma:g} ε={epsilon_text(epsilon, epsilon_decay, epsilon_min)}"
                         + ("" if cfg.planning.mode == "none" else
