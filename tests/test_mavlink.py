@@ -625,3 +625,89 @@ def test_moves_stay_on_their_track_when_the_velocity_estimate_is_off(fleet):
     b.end()
     b.close()
     assert not v.final_state()["armed"]
+
+
+# ---------------------------------------------------------------- rooms with altitude levels (issue 12)
+ROOM_3D = {"width": 3, "height": 2, "levels": 2, "start": [1, 1, 1], "goal": [3, 2, 2], "level_spacing_m": 1.0}
+
+
+def room_config_3d(**mavlink) -> dict:
+    from mavlink_helpers import TEST_MAVLINK
+
+    return {"grid": dict(ROOM_3D), "backend": "mavlink", "mavlink": {**TEST_MAVLINK, **mavlink}}
+
+
+def test_3d_room_in_local_ned_and_its_altitude_fence():
+    from uavq_cli.drone import safety
+    from uavq_cli.drone.room import room_from_config
+    from uavq_cli.drone.setpoints import grid_velocity_setpoint3, hold_setpoint3
+    from uavq_cli.drone.telemetry import Telemetry
+
+    cfg = build_config(room_config_3d())
+    room = room_from_config(cfg)
+    assert room.cell_to_ned((1, 1, 1)) == (0.0, 0.0, -1.0) and room.cell_to_ned((1, 1, 2)) == (0.0, 0.0, -2.0)
+    assert room.ned_to_cell(1.0, 2.0, -2.1) == (3, 2, 2) and room.ned_to_cell(1.0, 2.0) == (3, 2)
+    m = cfg.mavlink
+    # the vertical velocity is the PID's, clamped to the vertical limit ...
+    assert grid_velocity_setpoint3(room, (0.0, 0.0, -1.0), 0.0, 0.0, 2.0, m)[2] == -m.max_vertical_speed_mps
+    # ... and clipped so that a look-ahead of it stays inside the fence: at the top + margin, no climb
+    assert grid_velocity_setpoint3(room, (0.0, 0.0, -2.5), 0.0, 0.0, 0.4, m)[2] == 0.0
+    # at the safe floor, no descent; but back up towards the band it may go
+    assert grid_velocity_setpoint3(room, (0.0, 0.0, -0.5), 0.0, 0.0, -0.4, m)[2] == 0.0
+    assert grid_velocity_setpoint3(room, (0.0, 0.0, -0.4), 0.0, 0.0, 0.4, m)[2] < 0.0
+    # a hover holds its level's altitude
+    assert hold_setpoint3(room, (0.0, 0.0, -1.8), (0.0, 0.0, 2.0), m)[2] < 0.0
+    assert hold_setpoint3(room, (0.0, 0.0, -2.2), (0.0, 0.0, 2.0), m)[2] > 0.0
+    # in flight: above the top level + margin or below the safe floor is a fence breach
+    tel = Telemetry(armed=True, ned_m=(0.0, 0.0, -2.6))
+    with pytest.raises(safety.Fault, match="geofence"):
+        safety.check_in_flight(tel, room, m, firmware_named("ardupilot"))
+    tel = Telemetry(armed=True, ned_m=(0.0, 0.0, -0.4))
+    with pytest.raises(safety.Fault, match="below the safe floor"):
+        safety.check_in_flight(tel, room, m, firmware_named("ardupilot"))
+    assert safety.level_problems(room, m) == []
+    import dataclasses
+
+    assert "below the safe floor" in safety.level_problems(dataclasses.replace(room, safe_floor_m=1.5), m)[0]
+    assert "above the ceiling" in safety.level_problems(dataclasses.replace(room, ceiling_m=2.2), m)[0]
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_a_level_change_climbs_and_descends_over_mavlink(fleet, firmware):
+    """Up and Down are flown on the vertical velocity setpoint from the PID, arriving inside the sphere of
+    radius d around the next level's centre; the heights are the ones the autopilot reports."""
+    v = fleet.start(firmware=firmware)
+    b = backend(room_config_3d(), v.url)
+    b.begin((1, 1, 1), None)
+    up = b.fly_move((1, 1, 2), (1, 0))
+    heights = [s[3] / 1000.0 for s in up.trajectory]  # LOCAL_POSITION_NED's, as the grid frame's z
+    assert abs(heights[0] - 1.0) < 0.25 and max(heights) > 1.7 and len(up.end_pos_m) == 3
+    assert math.dist(up.end_pos_m, (0.0, 0.0, 2.0)) <= 0.3
+    east = b.fly_move((2, 1, 2), (1, 1))
+    assert math.dist(east.end_pos_m, (1.0, 0.0, 2.0)) <= 0.3 and abs(east.end_pos_m[2] - 2.0) < 0.3
+    down = b.fly_move((2, 1, 1), (1, 2))
+    assert min(s[3] for s in down.trajectory) < 1300 and math.dist(down.end_pos_m, (1.0, 0.0, 1.0)) <= 0.3
+    rep = b.preflight()
+    assert rep["room"]["levels"] == 2 and rep["room"]["level_altitudes_m"] == [1.0, 2.0]
+    assert rep["nearest_cell"] == [2, 1, 1]
+    b.end()
+    b.close()
+    state = landed_and_disarmed(v)
+    assert 1.9 < state["max_alt_m"] < 2.0 + 0.5, state  # it climbed to level 2, never out of the fence
+
+
+def test_whole_3d_training_episode_over_mavlink(tmp_path, fleet):
+    v = fleet.start(firmware="ardupilot")
+    root = tmp_path / "sessions"
+    cfg = room_config_3d()
+    cfg["grid"].update(width=2, height=1, goal=[2, 1, 2])
+    create_session(root, "s", build_config(cfg))
+    with open_for_training(root, "s") as s:
+        result = train(s, MavlinkBackend(s.config, v.url), episodes=1)
+    assert result.episodes_finished == [1]
+    s = open_session(root, "s")
+    steps = list(s.read_steps())
+    s.close()
+    assert steps[-1].s2 == (2, 1, 2) and all(len(r.vehicle.pos_m) == 3 for r in steps)
+    state = landed_and_disarmed(v)
+    assert state["max_alt_m"] > 1.7, state

@@ -275,3 +275,23 @@ def test_a_landed_low_battery_stop_says_nothing_of_safety(root, fleet):
     assert "the vehicle landed" in line and "swap the battery, then run: uavq train-episode s" in line, line
     assert "NOT CONFIRMED SAFE" not in line
     assert not v.final_state()["armed"]
+
+
+def test_a_3d_session_preflights_and_trains_through_the_cli(root, fleet):
+    """A room with altitude levels over MAVLink, as a user runs it: preflight lists the levels and the
+    altitude fence, train-episode flies the levels."""
+    v = fleet.start(firmware="px4")
+    r = uavq(root, "init", "s", "--grid", "2x1x2", "--start", "1,1,1", "--goal", "2,1,2", "--level-spacing", "1",
+             "--backend", "mavlink", "--connect", v.url)
+    assert r.returncode == 0, r.stderr
+    r = uavq(root, "preflight", "s")
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    text = " ".join(r.stdout.split())  # the table wraps long rows
+    assert "2 at 1, 2 m above the floor" in text and "safe floor 0.5 m to 2.5 m" in text, r.stdout
+    assert "nearest cell 1,1,1" in text
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 0, r.stderr
+    s = open_session(root, "s")
+    assert s.episode == 2 and s.cell == (1, 1, 1)
+    s.close()
+    assert v.final_state()["max_alt_m"] > 1.7

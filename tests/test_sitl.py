@@ -298,3 +298,34 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
         assert "position estimate lost: the EKF has no horizontal position estimate" in errors[0], errors[0]
     assert_landed_and_disarmed(ap)
     assert assert_every_committed_move_arrived(root) >= 2
+
+
+def test_a_level_change_really_climbs_and_descends_on_arducopter(root, autopilots):
+    """A room with altitude levels on ArduCopter SITL (issue 12): one column of two levels 1 m apart, the
+    episode starting on the upper level and its goal on the lower. After the takeoff to level 1 the vehicle
+    climbs to level 2 (where the first move begins) and the episode ends with a journalled Down move; both
+    are checked in the positions the autopilot itself reported (LOCAL_POSITION_NED, as the journal holds
+    them), and every committed move ends inside the sphere of radius d around its cell's centre."""
+    ap = autopilots("ardupilot")
+    r = uavq(root, "init", "s", "--grid", "1x1x2", "--start", "1,1,2", "--goal", "1,1,1", "--level-spacing", "1",
+             "--ceiling", "3.5", "--backend", "mavlink", "--connect", ap.url)
+    assert r.returncode == 0, r.stderr
+    r = uavq(root, "preflight", "s", "--wait", "150")
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "2 at 1, 2 m above the floor" in " ".join(r.stdout.split()), r.stdout
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert_landed_and_disarmed(ap)
+    s = open_session(root, "s")
+    steps = list(s.read_steps())
+    s.close()
+    assert steps and all(len(st.s) == 3 for st in steps)
+    for st in steps:  # every committed move arrived, in 3-D
+        target = (0.0, 0.0, 1.0 + (st.s2[2] - 1) * 1.0)
+        assert math.dist(st.vehicle.pos_m, target) <= RADIUS_M + 1e-9, (st, target)
+    first_z_m = steps[0].trajectory[0][3] / 1000.0
+    assert abs(first_z_m - 2.0) <= RADIUS_M + 0.1, first_z_m  # it climbed from the takeoff's 1 m to level 2
+    down = steps[-1]
+    assert down.a == 5 and down.s[2] == 2 and down.s2 == (1, 1, 1) and down.done, down
+    zs = [sample[3] / 1000.0 for sample in down.trajectory]
+    assert zs[0] > 1.7 and min(zs) < 1.3 and abs(down.vehicle.pos_m[2] - 1.0) <= RADIUS_M, zs

@@ -94,8 +94,8 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
         pos = report["position_ned_m"]
         t.add_row("position", "no estimate" if pos is None else
                   f"NED {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f} m, grid {report['position_grid_m'][0]:.2f} "
-                  f"{report['position_grid_m'][1]:.2f} m, nearest cell {report['nearest_cell'][0]},"
-                  f"{report['nearest_cell'][1]}")
+                  f"{report['position_grid_m'][1]:.2f} m, nearest cell "
+                  + ",".join(str(c) for c in report["nearest_cell"]))
         t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
         ekf = report["ekf"] if report["ekf"] != "healthy" else f"healthy (flags 0x{report['ekf_flags']:04x})"
         t.add_row("EKF", ekf)
@@ -103,6 +103,11 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
         t.add_row("grid → room", f"cell 1,1 at NED {room['cell_1_1_ned_m']}, heading {room['heading_deg']:g}°, "
                                  f"altitude {room['altitude_m']:g} m above the floor (down "
                                  f"{room['floor_down_m']:g} m)")
+        if "levels" in room:  # a room with altitude levels: where each flies, inside the altitude fence
+            alts = ", ".join(f"{h:g}" for h in room["level_altitudes_m"])
+            t.add_row("levels", f"{room['levels']} at {alts} m above the floor; altitude fence from the safe floor "
+                                f"{room['safe_floor_m']:g} m to {room['level_altitudes_m'][-1] + cfg.mavlink.fence_margin_m:g} m "
+                                f"(ceiling {room['ceiling_m']:g} m)")
         if report["gps"]:
             t.add_row("GPS", report["gps"])
         t.add_row("verdict", "[green]ready to fly[/]" if report["ready"] else

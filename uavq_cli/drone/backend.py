@@ -27,16 +27,16 @@ from typing import Callable, NoReturn, Optional
 
 from ..config import SessionConfig
 from ..errors import BackendError, MoveFailed
-from ..flight import Move, MoveController
+from ..flight import Move, MoveController, MoveController3
 from ..grid import Cell, cell_center_m, format_cell
-from ..pid import PID
+from ..pid import PID, PID3
 from ..records import StopReason, VehicleState
 from . import safety
 from .link import PROGRESS_EVERY_S, Link, LinkLost
 from .protocol import mav
 from .room import Room, room_from_config
 from .safety import ON_GROUND_M, Fault
-from .setpoints import grid_velocity_setpoint, hold_setpoint
+from .setpoints import grid_velocity_setpoint, grid_velocity_setpoint3, hold_setpoint, hold_setpoint3
 from .telemetry import Telemetry
 
 MIN_SETPOINT_RATE_HZ = 10.0
@@ -56,7 +56,10 @@ class MavlinkBackend:
         self.controller_cfg = ctl = cfg.controller
         self.room: Room = room_from_config(cfg)
         self.grid = cfg.grid.to_grid()
-        self.pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
+        # a room with altitude levels: every move is flown on the 3-D error (the vertical velocity setpoint
+        # from the PID), arriving inside the sphere of radius d; the 2-D room keeps its own path
+        self.three_d = self.grid.dims == 3
+        self.pid = (PID3 if self.three_d else PID)(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
         self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_SETPOINT_RATE_HZ))
         self.link.hold = self._send_hold
         self.link.on_reboot = self._on_reboot
@@ -66,7 +69,8 @@ class MavlinkBackend:
         self._ended = False
         self._waiting_position = False
         self.last_cell: Optional[Cell] = None
-        self._hold_grid_m: Optional[tuple[float, float]] = None  # where a hover holds, grid m
+        # where a hover holds, grid m (with levels: x, y and the height above the floor)
+        self._hold_grid_m: Optional[tuple[float, ...]] = None
 
     @property
     def tel(self) -> Telemetry:
@@ -87,8 +91,11 @@ class MavlinkBackend:
 
     @property
     def live_position_m(self) -> Optional[tuple[float, float]]:
-        """The latest LOCAL_POSITION_NED in grid metres (takeoff, moves, landing alike)."""
-        return None if self.tel.ned_m is None else self._grid_pos()
+        """The latest LOCAL_POSITION_NED in grid metres (takeoff, moves, landing alike); with levels
+        ``(x, y, height above the floor)``."""
+        if self.tel.ned_m is None:
+            return None
+        return self._grid_pos3() if self.three_d else self._grid_pos()
 
     # ------------------------------------------------------------------ the protocol
     def begin(self, cell: Cell, resume_state: VehicleState | None, on_info=None) -> None:
@@ -221,7 +228,8 @@ class MavlinkBackend:
             raise Fault(StopReason.LOW_BATTERY, f"preflight: {problem}")  # already flying: land it
         if problem:
             raise BackendError(f"preflight: {problem}; swap the battery and try again")
-        at_altitude = abs(alt - self.room.altitude_m) <= self.mavlink_cfg.altitude_tolerance_m
+        # hovering at the flight altitude (with levels: at one of the levels', e.g. left there by --no-land)
+        at_altitude = self.room.nearest_level_error_m(alt) <= self.mavlink_cfg.altitude_tolerance_m
         if self.tel.armed and at_altitude:
             self.on_info(f"taking over a vehicle hovering at {alt:.2f} m")
             self._take_control()
@@ -290,6 +298,10 @@ class MavlinkBackend:
         """The firmware's control mode with the hold setpoints flowing as it needs them. Hovers hold the
         spot where control was taken until the first move."""
         self._hold_grid_m = self._grid_pos()
+        if self.three_d:  # hold the level nearest to where it is (the lowest, on the ground)
+            h = self._altitude_m()
+            z = min(range(1, self.room.levels + 1), key=lambda k: abs(self.room.level_altitude_m(k) - h))
+            self._hold_grid_m = (*self._hold_grid_m, self.room.level_altitude_m(z))
         self.firmware.take_control(self.link)
 
     def _arm(self) -> None:
@@ -321,11 +333,16 @@ class MavlinkBackend:
         grid the flight goes cell by cell around obstacle cells, never across them."""
         if not self.grid.is_free(cell):
             raise BackendError(f"cell {format_cell(cell)} is not a free cell of the grid")
-        x, y = self._grid_pos()
-        tx, ty = cell_center_m(cell, self.room.cell_size_m)
-        if math.hypot(tx - x, ty - y) > self.controller_cfg.radius_m:
+        if self.three_d:
+            far_m = math.dist(self._grid_pos3(), self._target3(cell))
+            here = self.room.ned_to_cell(*self.tel.ned_m)
+        else:
+            x, y = self._grid_pos()
+            tx, ty = cell_center_m(cell, self.room.cell_size_m)
+            far_m = math.hypot(tx - x, ty - y)
+            here = self.room.ned_to_cell(*self.tel.ned_m[:2])
+        if far_m > self.controller_cfg.radius_m:
             self.on_info(f"repositioning to cell {format_cell(cell)} (not a learning step)")
-        here = self.room.ned_to_cell(*self.tel.ned_m[:2])
         # from outside the grid (or an obstacle cell), or with no free path, the flight is straight
         for waypoint in (self.grid.path(here, cell) or [here, cell])[1:-1]:
             self._fly_to(waypoint)
@@ -333,6 +350,8 @@ class MavlinkBackend:
 
     def _fly_to(self, cell: Cell) -> Move:
         """One PID move to ``cell``'s centre, a control tick per LOCAL_POSITION_NED."""
+        if self.three_d:
+            return self._fly_to3(cell)
         ctl, link, tel = self.controller_cfg, self.link, self.tel
         link_timeout_s = self.mavlink_cfg.link_timeout_s
         target_m = cell_center_m(cell, self.room.cell_size_m)
@@ -369,6 +388,52 @@ class MavlinkBackend:
         vx, vy = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
         return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
                     end_pos_m=(x, y), end_vel_mps=(vx, vy))
+
+    def _target3(self, cell: Cell) -> tuple[float, float, float]:
+        x, y = cell_center_m(cell, self.room.cell_size_m)
+        return x, y, self.room.level_altitude_m(cell[2])
+
+    def _wait_fresh_position(self, seq: int) -> int:
+        """Pump until a LOCAL_POSITION_NED newer than ``seq`` arrives (a Fault if the estimate is gone while
+        the rest of the telemetry still arrives, as :meth:`_fly_to` says); its sequence number."""
+        tel, link_timeout_s = self.tel, self.mavlink_cfg.link_timeout_s
+        while tel.position_seq == seq:
+            self.link.pump(0.05)
+            if not tel.armed:
+                self._check_flight()
+            now = time.monotonic()
+            if now - tel.position_wall > link_timeout_s and now - tel.rx_wall < link_timeout_s / 2.0:
+                raise Fault(StopReason.POSITION_LOST, f"no LOCAL_POSITION_NED from {self.url} for "
+                                                      f"{link_timeout_s:g} s (position estimate lost)")
+        return tel.position_seq
+
+    def _fly_to3(self, cell: Cell) -> Move:
+        """:meth:`_fly_to` in a room with levels: the PID on the 3-D error to the cell's centre at its level's
+        altitude, the vertical velocity setpoint from it, arrival inside the sphere of radius d."""
+        ctl, link, tel = self.controller_cfg, self.link, self.tel
+        target_m = self._target3(cell)
+        self._hold_grid_m = target_m
+        mc = MoveController3(self.pid, target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
+        link.pump(0.0)
+        seq = tel.position_seq
+        while True:
+            seq = self._wait_fresh_position(seq)
+            self._check_flight()
+            x, y, h = self._grid_pos3()
+            try:
+                cmd = mc.tick(tel.t_boot_s, x, y, h)
+            except TimeoutError as exc:
+                self._send_hold()
+                raise MoveFailed(f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is hovering",
+                                 reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
+            if cmd is None:
+                break
+            link.send_setpoint_ned(*grid_velocity_setpoint3(self.room, tel.ned_m, *cmd, self.mavlink_cfg))
+        self._send_hold()
+        self.last_cell = cell
+        vx, vy = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
+        return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
+                    end_pos_m=(x, y, h), end_vel_mps=(vx, vy, -tel.vel_ned_mps[2]))
 
     def _check_flight(self) -> None:
         """Raise Fault on a fence breach, low battery or a failed estimator; MoveFailed (TAKEN_OVER) if the
@@ -445,6 +510,10 @@ class MavlinkBackend:
 
     # ------------------------------------------------------------------ setpoints and state
     def _send_hold(self) -> None:
+        if self.three_d:
+            self.link.send_setpoint_ned(*hold_setpoint3(self.room, self.tel.ned_m, self._hold_grid_m,
+                                                        self.mavlink_cfg))
+            return
         self.link.send_setpoint_ned(*hold_setpoint(self.room, self.tel.ned_m, self._hold_grid_m, self.mavlink_cfg))
 
     def _send_grid_velocity(self, vx_mps: float, vy_mps: float) -> None:
@@ -453,6 +522,11 @@ class MavlinkBackend:
 
     def _grid_pos(self) -> tuple[float, float]:
         return safety.grid_position_m(self.tel, self.room)
+
+    def _grid_pos3(self) -> tuple[float, float, float]:
+        """Grid x, y and the height above the floor, m (a room with levels)."""
+        x, y = safety.grid_position_m(self.tel, self.room)
+        return x, y, safety.height_m(self.tel, self.room)
 
     def _altitude_m(self) -> float:
         """Height above the floor (where the vehicle stood before takeoff; the origin's level until then)."""

@@ -10,6 +10,10 @@ grid's altitude:
   so the grid's "North" action flies north);
 - ``altitude_m``: flight height above the floor; the flight ``down`` is ``floor_down_m - altitude_m``.
 
+A room with altitude levels (``levels`` set) flies level z of a cell ``(x, y, z)`` at ``altitude_m + (z - 1)
+* level_spacing_m`` above the floor; its altitude fence is the safe floor ``safe_floor_m`` below and the top
+level plus the fence margin above.
+
 The floor is where the vehicle stands before takeoff (``floor_down_m``, local NED down of the vehicle at
 rest), measured by the MAVLink backend on the ground: a barometer's estimate drifts (PX4's sits 0.5 m
 off the origin's level on the ground), so the origin's level is only the floor until a measurement says
@@ -25,7 +29,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..grid import Cell, cell_center_m, nearest_cell
+from typing import Optional
+
+from ..grid import Cell, cell_center_m, level_altitude_m, nearest_cell
 
 
 @dataclass(frozen=True)
@@ -40,6 +46,10 @@ class Room:
     width: int
     height: int
     floor_down_m: float = 0.0
+    levels: Optional[int] = None     # a room with altitude levels; None: the 2-D room at altitude_m
+    level_spacing_m: float = 0.5
+    safe_floor_m: float = 0.0        # a room with levels: the altitude fence's bottom, m above the floor
+    ceiling_m: Optional[float] = None  # a room with levels: the fence's top must stay below it, m
 
     @property
     def _cs(self) -> tuple[float, float]:
@@ -50,6 +60,21 @@ class Room:
     def down_m(self) -> float:
         """Local NED down of the flight altitude, m (negative: above the origin)."""
         return self.floor_down_m - self.altitude_m
+
+    def level_altitude_m(self, z: int) -> float:
+        """Height above the floor of level ``z`` (a room with levels), m."""
+        return level_altitude_m(z, self.altitude_m, self.level_spacing_m)
+
+    @property
+    def top_altitude_m(self) -> float:
+        """The highest flight altitude: the top level's, or the one flight altitude of a 2-D room, m."""
+        return self.altitude_m if self.levels is None else self.level_altitude_m(self.levels)
+
+    def nearest_level_error_m(self, height_m: float) -> float:
+        """How far ``height_m`` is from the nearest flight altitude (any level), m."""
+        if self.levels is None:
+            return abs(height_m - self.altitude_m)
+        return min(abs(height_m - self.level_altitude_m(z)) for z in range(1, self.levels + 1))
 
     def height_m(self, down_m: float) -> float:
         """Height above the floor of a local NED ``down``, m."""
@@ -77,13 +102,20 @@ class Room:
         return vn_mps * c + ve_mps * s, vn_mps * s - ve_mps * c
 
     def cell_to_ned(self, cell: Cell) -> tuple[float, float, float]:
-        """Centre of ``cell`` at flight altitude in local NED: (north_m, east_m, down_m)."""
+        """Centre of ``cell`` at flight altitude (its level's, with levels) in local NED: (north_m, east_m, down_m)."""
         n, e = self.grid_to_ned(*cell_center_m(cell, self.cell_size_m))
+        if len(cell) == 3:
+            return n, e, self.floor_down_m - self.level_altitude_m(cell[2])
         return n, e, self.down_m
 
-    def ned_to_cell(self, north_m: float, east_m: float) -> Cell:
-        """The cell whose centre is nearest (not clipped to the grid)."""
-        return nearest_cell(*self.ned_to_grid(north_m, east_m), self.cell_size_m)
+    def ned_to_cell(self, north_m: float, east_m: float, down_m: Optional[float] = None) -> Cell:
+        """The cell whose centre is nearest (not clipped to the grid); with levels and ``down_m`` given, the
+        nearest level too (1 .. levels: on the ground, the lowest): ``(x, y, z)``."""
+        x, y = nearest_cell(*self.ned_to_grid(north_m, east_m), self.cell_size_m)
+        if self.levels is None or down_m is None:
+            return x, y
+        z = int(round((self.height_m(down_m) - self.altitude_m) / self.level_spacing_m)) + 1
+        return x, y, min(max(z, 1), self.levels)
 
     def box_m(self, margin_m: float = 0.0) -> tuple[float, float, float, float]:
         """The grid's floor area in the grid frame, grown by ``margin_m``: (x_min, x_max, y_min, y_max).
@@ -106,7 +138,11 @@ class Room:
         """The mapping as plain numbers (for ``status`` and ``preflight``)."""
         n1, e1, d1 = self.cell_to_ned((1, 1))
         nw, ew, _ = self.cell_to_ned((self.width, self.height))
-        return {
+        levels = {} if self.levels is None else {
+            "levels": self.levels, "level_altitudes_m": [round(self.level_altitude_m(z), 3)
+                                                         for z in range(1, self.levels + 1)],
+            "safe_floor_m": self.safe_floor_m, "ceiling_m": self.ceiling_m}
+        return {**levels,
             "origin_ned_m": [round(self.origin_n_m, 3), round(self.origin_e_m, 3)],
             "heading_deg": self.heading_deg,
             "altitude_m": self.altitude_m,
@@ -121,6 +157,9 @@ class Room:
 def room_from_config(cfg) -> Room:
     """The Room of a :class:`~uavq_cli.config.SessionConfig`."""
     g, m = cfg.grid, cfg.mavlink
+    if g.levels is not None:
+        return Room(m.origin_n_m, m.origin_e_m, m.heading_deg, g.altitude_m, g.cell_size_m, g.width, g.height,
+                    levels=g.levels, level_spacing_m=g.level_spacing_m, safe_floor_m=g.floor_m, ceiling_m=g.ceiling_m)
     return Room(m.origin_n_m, m.origin_e_m, m.heading_deg, g.altitude_m, g.cell_size_m, g.width, g.height)
 
 
@@ -151,6 +190,8 @@ def mapping_summary(cfg) -> str:
     r = room_from_config(cfg)
     n1, e1, _ = r.cell_to_ned((1, 1))
     nw, ew, _ = r.cell_to_ned((r.width, r.height))
+    flown = (f"flown {r.altitude_m:g} m above the floor" if r.levels is None else
+             f"levels flown {r.altitude_m:g} to {r.top_altitude_m:g} m above the floor (safe floor {r.safe_floor_m:g} m)")
     return (f"cell 1,1 at N {n1:.2f} E {e1:.2f} m, cell {r.width},{r.height} at N {nw:.2f} E {ew:.2f} m, "
-            f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, flown {r.altitude_m:g} m above the "
-            f"floor (where the vehicle stands before takeoff)")
+            f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, {flown} "
+            f"(where the vehicle stands before takeoff)")

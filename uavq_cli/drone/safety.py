@@ -55,7 +55,7 @@ def fence_problem(tel: Telemetry, room: Room, limits: MavlinkConfig) -> Optional
     x, y = grid_position_m(tel, room)
     alt = height_m(tel, room)
     margin = limits.fence_margin_m
-    if not room.inside(x, y, margin) or alt > room.altitude_m + margin:
+    if not room.inside(x, y, margin) or alt > room.top_altitude_m + margin:
         return (f"geofence: the vehicle is at grid ({x:.2f}, {y:.2f}) m, {alt:.2f} m up, outside the grid's box "
                 f"+ {margin:g} m")
     return None
@@ -74,9 +74,30 @@ def check_fence_and_battery(tel: Telemetry, room: Room, limits: MavlinkConfig) -
 def check_in_flight(tel: Telemetry, room: Room, limits: MavlinkConfig, firmware: Firmware) -> None:
     """Raise a Fault on a fence breach, a low battery or an estimator without a position."""
     check_fence_and_battery(tel, room, limits)
+    if room.levels is not None and tel.ned_m is not None:  # in flight (not taking off or landing): the floor
+        alt = height_m(tel, room)
+        if alt < room.safe_floor_m:
+            raise Fault(StopReason.FENCE, f"geofence: the vehicle is {alt:.2f} m up, below the safe floor "
+                                          f"{room.safe_floor_m:g} m")
     ekf = firmware.ekf_problem(tel.ekf_flags)
     if ekf:
         raise Fault(StopReason.POSITION_LOST, f"position estimate lost: {ekf}")
+
+
+def level_problems(room: Room, limits: MavlinkConfig) -> list[str]:
+    """A room with levels: every level must fly above the safe floor and inside the altitude fence (the top
+    level + the margin), with room for the arrival sphere between them. Init validates the same; a config
+    edited since is caught here, before a flight."""
+    problems = []
+    for z in range(1, room.levels + 1):
+        alt = room.level_altitude_m(z)
+        if alt < room.safe_floor_m:
+            problems.append(f"level {z} flies at {alt:g} m, below the safe floor {room.safe_floor_m:g} m")
+    top = room.top_altitude_m + limits.fence_margin_m
+    if room.ceiling_m is not None and top > room.ceiling_m:
+        problems.append(f"the altitude fence (level {room.levels} at {room.top_altitude_m:g} m + the "
+                        f"{limits.fence_margin_m:g} m margin) reaches above the ceiling {room.ceiling_m:g} m")
+    return problems
 
 
 def prearm_failing(tel: Telemetry) -> bool:
@@ -99,15 +120,18 @@ def readiness(tel: Telemetry, firmware: Firmware, room: Room, limits: MavlinkCon
         x, y = grid_position_m(tel, room)
         report["position_ned_m"] = [round(v, 3) for v in tel.ned_m]
         report["position_grid_m"] = [round(x, 3), round(y, 3)]
-        report["nearest_cell"] = list(room.ned_to_cell(tel.ned_m[0], tel.ned_m[1]))
+        report["nearest_cell"] = list(room.ned_to_cell(*tel.ned_m))  # (x, y, z) with levels
         if not tel.armed:  # the floor is where it stands (a barometer's estimate is not 0 on the ground)
             report["room"] = dataclasses.replace(room, floor_down_m=tel.ned_m[2]).describe()
         else:
             alt = height_m(tel, room)
-            if abs(alt - room.altitude_m) > limits.altitude_tolerance_m and alt > ON_GROUND_M:
-                problems.append(f"armed {alt:.2f} m up: neither on the ground nor at the flight altitude")
+            if room.nearest_level_error_m(alt) > limits.altitude_tolerance_m and alt > ON_GROUND_M:
+                problems.append(f"armed {alt:.2f} m up: neither on the ground nor at the flight altitude"
+                                + ("" if room.levels is None else " of a level"))
         if not room.inside(x, y, limits.fence_margin_m):
             problems.append("the vehicle is outside the grid's box + fence margin")
+    if room.levels is not None:
+        problems.extend(level_problems(room, limits))
     battery = battery_problem(tel, limits)
     if battery:
         problems.append(battery)
