@@ -266,3 +266,30 @@ def test_reproduce_cli_in_3d(cli):
     d = json.loads(r.stdout)
     assert d["optimal_steps"] == 8 and d["seeds_converged"] > 0
     assert_one_line_error(cli("reproduce", "--grid", "4x4x3", "--start", "1,1"), code=2, contains="X,Y,Z")
+
+
+# -- figures -----------------------------------------------------------------------------------------
+
+def test_plot_draws_the_levels_and_a_3d_trajectory(root, cli):
+    make_session(root, learning={"seed": 1}, **_room(obstacles=[[2, 2, 2]]))
+    assert cli("train-episode", "s", "--until-converged", "--quiet").exit_code == 0
+    r = cli("plot", "s", "--format", "svg")
+    assert r.exit_code == 0, r.output
+    figs = root / "s" / "figures"
+    names = ("steps_per_episode", "distance_error", "trajectory_last_episode", "state_values",
+             "trajectory_greedy_policy")
+    for name in names:
+        assert (figs / f"{name}.svg").stat().st_size > 1000, name
+    values = (figs / "state_values.svg").read_text()
+    assert all(f"level {z}" in values for z in (1, 2, 3)) and "⊙ Up, ⊗ Down" in values
+    trajectory = (figs / "trajectory_greedy_policy.svg").read_text()
+    assert "height above the floor (m)" in trajectory and "in 3-D (8 steps, shortest 8)" in trajectory
+    r = cli("plot", "s")  # png too
+    assert r.exit_code == 0 and (figs / "state_values.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_distance_error_of_a_3d_move_is_its_distance_in_3d():
+    from uavq_cli.analysis.plots import _move_error
+
+    t, err = _move_error(np.array([[0, 0, 0, 1000], [100, 0, 0, 1500]], dtype=float), (0.0, 0.0, 1.5))
+    assert err.tolist() == [0.5, 0.0] and t.tolist() == [0.0, 0.1]

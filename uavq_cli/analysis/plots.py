@@ -110,8 +110,12 @@ def plot_steps_per_episode(steps: Sequence[int], path: Path, optimal_steps: int 
 
 
 def _move_error(traj: np.ndarray, target_m: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """(t_s, distance to target in m) from trajectory samples ``[[t_ms, x_mm, y_mm], ...]``."""
+    """(t_s, distance to target in m) from trajectory samples ``[[t_ms, x_mm, y_mm], ...]`` (a room with
+    levels: ``[t_ms, x_mm, y_mm, z_mm]`` and a 3-D target, the distance in 3-D: the paper's sphere)."""
     t = traj[:, 0] / 1000.0
+    if len(target_m) == 3 and traj.shape[1] == 4:
+        d = traj[:, 1:4] / 1000.0 - np.asarray(target_m)
+        return t, np.sqrt((d * d).sum(axis=1))
     err = np.hypot(traj[:, 1] / 1000.0 - target_m[0], traj[:, 2] / 1000.0 - target_m[1])
     return t, err
 
@@ -355,6 +359,8 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     cfg = session.config
     grid = cfg.grid.to_grid()
     cs, radius = cfg.grid.cell_size_m, cfg.controller.radius_m
+    if grid.dims == 3:
+        return _plot_session_3d(session, grid, out_dir, on_info, fmt, dpi)
     episodes = list(session.episodes)
     steps = [int(e["steps"]) for e in episodes]
     _first, conv = convergence([bool(e.get("greedy_optimal")) for e in episodes])
@@ -399,20 +405,194 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
 def _policy_flight(session):
     """The greedy policy flown from the start on a simulator built from the session's config, or the
     reason it cannot be (a string)."""
+    from ..backend import sim_levels_m
     from ..errors import UavqError
     from ..sim import SimBackend
     from ..training import fly_policy
 
     cfg = session.config
     try:
-        return fly_policy(session, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed),
+        return fly_policy(session, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed,
+                                              levels_m=sim_levels_m(cfg)),
                           tuple(cfg.grid.start))
     except UavqError as exc:
         return str(exc)
 
 
+# -- rooms with altitude levels ----------------------------------------------------------------------
+
+def plot_values_levels(q: np.ndarray, grid: Grid, path: Path, dpi: int | None = None,
+                       title: str = r"State values $V(s) = \max_a Q(s, a)$ and the greedy policy, level by level") -> Path:
+    """A room with levels: one heat map of V(s) per level, side by side from the lowest, on one colour
+    scale; the greedy action of every updated cell drawn as an arrow (North/West/South/East), ⊙ (Up: a
+    circle with a dot) or ⊗ (Down: a circle with a cross), one mark per tied best action."""
+    from matplotlib.patches import Circle, Rectangle
+
+    q = np.asarray(q, dtype=np.float64)
+    v = q.max(axis=-1)                                     # (W, H, L)
+    mask = np.zeros_like(v, dtype=bool)
+    for o in grid.obstacles:
+        mask[o[0] - 1, o[1] - 1, o[2] - 1] = True
+    mask[grid.index(grid.goal)] = True
+    shown = np.ma.array(v, mask=mask)
+    lo, hi = (float(shown.min()), float(shown.max())) if shown.count() else (0.0, 1.0)
+    n = grid.levels
+    fig = _figure((3.2 * n + 1.2, 3.6))
+    axes = np.atleast_1d(fig.subplots(1, n, squeeze=False)[0])
+    big = grid.width * grid.height * n > MAX_DRAWN_CELLS
+    im = None
+    for z, ax in enumerate(axes, start=1):
+        im = ax.imshow(shown[:, :, z - 1].T, origin="lower", cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1,
+                       extent=(0.5, grid.width + 0.5, 0.5, grid.height + 0.5))
+        for o in grid.obstacles:
+            if o[2] == z:
+                ax.add_patch(Rectangle((o[0] - 0.5, o[1] - 0.5), 1, 1, facecolor="0.25", edgecolor="0.1", hatch="//"))
+        if grid.goal[2] == z:
+            gx, gy = grid.goal[:2]
+            ax.add_patch(Rectangle((gx - 0.5, gy - 0.5), 1, 1, facecolor="#54a24b", edgecolor="0.1"))
+        for cell, label in ((grid.start, "S"), (grid.goal, "G")):
+            if cell[2] == z:
+                ax.text(cell[0] - 0.3, cell[1] + 0.3, label, ha="center", va="center", fontsize=12,
+                        fontweight="bold", color="#f58518")
+        for x in (range(1, grid.width + 1) if not big else ()):
+            for y in range(1, grid.height + 1):
+                c = (x, y, z)
+                if c in grid.obstacles or c == grid.goal:
+                    continue
+                row = q[x - 1, y - 1, z - 1]
+                if not row.any():
+                    continue
+                best = np.flatnonzero(row == row.max())
+                horizontal = [int(a) for a in best if a < 4]
+                if len(best) == 1 and horizontal:  # one best action: a long arrow through the centre
+                    dx, dy = MOVES[horizontal[0]]
+                    arrows = [(-0.2 * dx, -0.2 * dy, 0.4 * dx, 0.4 * dy)]
+                else:  # ties: short arrows off the centre, pointing outwards (as policy_arrows draws them)
+                    arrows = [(0.08 * MOVES[a][0], 0.08 * MOVES[a][1], 0.22 * MOVES[a][0], 0.22 * MOVES[a][1])
+                              for a in horizontal]
+                for x0, y0, dx, dy in arrows:
+                    one = len(best) == 1
+                    ax.arrow(x + x0, y + y0, dx, dy, head_width=0.15 if one else 0.11, head_length=0.12 if one else 0.09,
+                             length_includes_head=True, color="white", ec="black", lw=0.5)
+                for a in best:
+                    if a >= 4:  # Up ⊙ / Down ⊗, beside the centre when tied with a horizontal action
+                        cx, cy = (x, y) if len(best) == 1 else (x + (0.28 if a == 4 else -0.28), y - 0.28)
+                        ax.add_patch(Circle((cx, cy), 0.17, facecolor="none", edgecolor="white", lw=1.4))
+                        ax.plot(cx, cy, marker="." if a == 4 else "x", color="white", ms=7 if a == 4 else 6, mew=1.4)
+        ax.set_xticks(range(1, grid.width + 1) if grid.width <= 20 else ax.get_xticks())
+        ax.set_yticks(range(1, grid.height + 1) if grid.height <= 20 else ax.get_yticks())
+        ax.set_xlim(0.5, grid.width + 0.5)
+        ax.set_ylim(0.5, grid.height + 0.5)
+        ax.set_title(f"level {z}")
+        ax.set_xlabel("cell x (East)")
+        if z == 1:
+            ax.set_ylabel("cell y (North)")
+    fig.colorbar(im, ax=list(axes), label=r"$V(s)$ (reward units)", shrink=0.85)
+    fig.suptitle(title + "   (⊙ Up, ⊗ Down)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    import matplotlib
+
+    with matplotlib.rc_context({"svg.fonttype": "none"}):  # no tight_layout: the shared colour bar
+        fig.savefig(path, dpi=dpi or DPI)
+    return path
+
+
+def plot_trajectory_3d(grid: Grid, cell_size_m: float, levels_m: tuple[float, float], radius_m: float,
+                       xyz_m: np.ndarray, cells: Sequence, path: Path, title: str | None = None,
+                       dpi: int | None = None) -> Path:
+    """A room with levels: the flown path ``xyz_m`` (N, 3; z the height above the floor) in 3-D over the
+    cell centres of every level (obstacles as grey squares), the visited cells ringed, start and goal
+    marked. mplot3d on the module's own Agg figure."""
+    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
+
+    from ..grid import cell_center_3d_m
+
+    fig = _figure((7.5, 6.8))
+    ax = fig.add_subplot(projection="3d")
+    lowest, spacing = levels_m
+    if grid.n_cells <= MAX_DRAWN_CELLS:
+        free = [cell_center_3d_m(c, cell_size_m, lowest, spacing) for c in grid.free_cells()]
+        if free:
+            f = np.array(free)
+            ax.scatter(f[:, 0], f[:, 1], f[:, 2], s=6, color="0.65", depthshade=False, label="cell centres")
+    if grid.obstacles:
+        o = np.array([cell_center_3d_m(c, cell_size_m, lowest, spacing) for c in grid.obstacles])
+        ax.scatter(o[:, 0], o[:, 1], o[:, 2], marker="s", s=70, color="0.25", depthshade=False, label="obstacles")
+    xyz = np.asarray(xyz_m, dtype=np.float64).reshape(-1, 3)
+    if len(xyz):
+        ax.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color="#4c78a8", lw=1.8, label="flown trajectory")
+        ax.scatter(*xyz[-1], marker="*", s=160, color="#e45756", depthshade=False, label="end")
+    if len(cells):
+        c = np.array([cell_center_3d_m(tuple(k), cell_size_m, lowest, spacing) for k in cells])
+        ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=90, facecolors="none", edgecolors="#f58518", linewidths=1.5,
+                   depthshade=False, label=f"cells visited (sphere radius d = {radius_m:g} m)")
+    for cell, label, color in ((grid.start, "S", "#4c78a8"), (grid.goal, "G", "#e45756")):
+        x, y, z = cell_center_3d_m(cell, cell_size_m, lowest, spacing)
+        ax.text(x, y, z + 0.15 * spacing, label, color=color, fontsize=13, fontweight="bold")
+    steps = max(0, len(cells) - 1)
+    ax.set_title(title or f"Trajectory of the UAV in 3-D ({steps} steps)")
+    ax.set_xlabel("x, East (m)")
+    ax.set_ylabel("y, North (m)")
+    ax.set_zlabel("height above the floor (m)")
+    pad = cell_size_m * 0.5
+    ax.set_xlim(-pad, (grid.width - 1) * cell_size_m + pad)
+    ax.set_ylim(-pad, (grid.height - 1) * cell_size_m + pad)
+    ax.set_zlim(max(0.0, lowest - spacing), lowest + (grid.levels - 1) * spacing + spacing)
+    ax.legend(loc="upper left", fontsize=8, frameon=False)
+    return _save(fig, path, dpi)
+
+
+def _plot_session_3d(session, grid: Grid, out_dir: Path, on_info, fmt: str, dpi: int | None) -> list[Path]:
+    """:func:`plot_session` for a room with levels: the same five figure names; the distance error is the
+    3-D one, the state values are drawn level by level and both trajectories in 3-D."""
+    from ..grid import cell_center_3d_m
+    from ..qlearning import convergence
+
+    cfg = session.config
+    cs, radius = cfg.grid.cell_size_m, cfg.controller.radius_m
+    levels_m = (cfg.grid.altitude_m, cfg.grid.level_spacing_m)
+    episodes = list(session.episodes)
+    steps = [int(e["steps"]) for e in episodes]
+    _first, conv = convergence([bool(e.get("greedy_optimal")) for e in episodes])
+    moves, by_episode = [], {}
+    for rec in session.read_steps():
+        if not rec.trajectory:
+            continue
+        move = (np.asarray(rec.trajectory, dtype=np.float64), cell_center_3d_m(rec.s2, cs, *levels_m))
+        moves.append(move)
+        by_episode.setdefault(rec.episode, []).append((rec, move))
+    last_ep = max(by_episode) if by_episode else None
+    last = by_episode.get(last_ep, []) if last_ep is not None else []
+    ext = f".{fmt}"
+    ip = (session.episode, session.k) if session.k else None
+    paths = [plot_steps_per_episode(steps, out_dir / f"steps_per_episode{ext}", grid.shortest_path_steps(), conv,
+                                    in_progress=ip, dpi=dpi)]
+    paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / f"distance_error{ext}",
+                                     last_ep, dpi=dpi))
+    xyz = np.concatenate([m[0][:, 1:4] / 1000.0 for _r, m in last]) if last else np.zeros((0, 3))
+    cells = ([last[0][0].s] + [r.s2 for r, _m in last]) if last else []
+    in_progress = last_ep is not None and last_ep not in {int(e["episode"]) for e in episodes}
+    title = (f"Trajectory of the UAV in 3-D, episode {last_ep} ({len(last)} steps"
+             f"{', in progress' if in_progress else ''})") if last_ep is not None else None
+    paths.append(plot_trajectory_3d(grid, cs, levels_m, radius, xyz, cells,
+                                    out_dir / f"trajectory_last_episode{ext}", title=title, dpi=dpi))
+    paths.append(plot_values_levels(np.asarray(session.q), grid, out_dir / f"state_values{ext}", dpi=dpi))
+    policy = _policy_flight(session)
+    if isinstance(policy, str):
+        if on_info is not None:
+            on_info(f"no greedy-policy figure: {policy}")
+    else:
+        xyz = np.concatenate([np.asarray(t, dtype=np.float64)[:, 1:4] / 1000.0 for t in policy.trajectories])
+        paths.append(plot_trajectory_3d(grid, cs, levels_m, radius, xyz, policy.cells,
+                                        out_dir / f"trajectory_greedy_policy{ext}",
+                                        title=f"Greedy policy flown on the simulator in 3-D ({len(policy.actions)} "
+                                              f"steps, shortest {grid.shortest_path_steps()})", dpi=dpi))
+    return paths
+
+
 __all__ = ["plot_steps_per_episode", "plot_distance_error", "plot_trajectory", "plot_values", "plot_tune",
-           "plot_convergence", "plot_session", "NothingToPlot"]
+           "plot_convergence", "plot_session", "plot_values_levels", "plot_trajectory_3d", "NothingToPlot"]
 
 
 class NothingToPlot(UavqError):
