@@ -293,3 +293,17 @@ def test_the_distance_error_of_a_3d_move_is_its_distance_in_3d():
 
     t, err = _move_error(np.array([[0, 0, 0, 1000], [100, 0, 0, 1500]], dtype=float), (0.0, 0.0, 1.5))
     assert err.tolist() == [0.5, 0.0] and t.tolist() == [0.0, 0.1]
+
+
+def test_show_q_one_level_at_a_time(root, cli):
+    make_session(root, **_room())
+    train_here(root, "s", episodes=3)
+    pol = cli("show-q", "s", "--format", "policy", "--level", "2")
+    assert pol.exit_code == 0 and "level 2" in pol.output and "level 1" not in pol.output
+    rows = cli("show-q", "s", "--format", "csv", "--level", "3").stdout.splitlines()[1:]
+    assert len(rows) == 16 and all(r.split(",")[2] == "3" for r in rows)
+    q = json.loads(cli("show-q", "s", "--json", "--level", "1").stdout)["q"]
+    assert len(q) == 16 and all(k.endswith(",1") for k in q)
+    assert_one_line_error(cli("show-q", "s", "--level", "4"), code=2, contains="levels 1 to 3")
+    make_session(root, name="flat")
+    assert_one_line_error(cli("show-q", "flat", "--level", "1"), code=2, contains="room with levels")

@@ -85,12 +85,24 @@ class QFormat(str, Enum):
 @handle_errors
 def show_q(name: str = typer.Argument(..., help="Session name."),
            fmt: QFormat = typer.Option(QFormat.table, "--format", "-f", help="table, policy, json or csv."),
+           level: Optional[int] = typer.Option(None, "--level", help="A room with levels: only this level "
+                                               "\\[default: every level, side by side]."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The Q-table by cell and action, and the greedy policy as arrows over a heat map of state values."""
     s = open_read(name, sessions_dir)
     if json_out:
         fmt = QFormat.json
     q, grid = s.q, s.grid
+    if level is not None:
+        if grid.dims != 3:
+            raise InvalidConfig("--level is for a room with levels (this session's room is 2-D)")
+        if not 1 <= level <= grid.levels:
+            raise InvalidConfig(f"--level {level}: the room has levels 1 to {grid.levels}")
+    if level is not None and fmt == QFormat.json:
+        data = q_table_data(grid, q)
+        data["q"] = {k: v for k, v in data["q"].items() if k.endswith(f",{level}")}
+        print_json(data)
+        return
     if fmt == QFormat.json:
         print_json(q_table_data(grid, q))
         return
@@ -99,7 +111,7 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
         wr = csv.writer(buf, lineterminator="\n")
         if grid.dims == 3:  # a room with levels: a z column and six actions, level by level
             wr.writerow(["x", "y", "z", *grid.action_names])
-            for z in range(1, grid.levels + 1):
+            for z in (range(1, grid.levels + 1) if level is None else (level,)):
                 for y in range(1, grid.height + 1):
                     for x in range(1, grid.width + 1):
                         wr.writerow([x, y, z, *[repr(float(v)) for v in q[x - 1, y - 1, z - 1]]])
@@ -111,13 +123,14 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
                 wr.writerow([x, y, *[repr(float(v)) for v in q[x - 1, y - 1]]])
         sys.stdout.write(buf.getvalue())
         return
-    from .render import grid_view, q_table
+    from .render import grid_levels_view, grid_view, q_table
 
     if fmt == QFormat.table:
-        console.print(q_table(grid, q))
+        console.print(q_table(grid, q, level=level))
     console.print("[bold]greedy policy[/] over state values V(s) = maxₐ Q(s, a) (blue low → red high)"
                   + (", level by level (⊙ Up, ⊗ Down)" if grid.dims == 3 else ""))
-    console.print(grid_view(grid, q=q, arrows=True))
+    console.print(grid_view(grid, q=q, arrows=True) if level is None else
+                  grid_levels_view(grid, q=q, arrows=True, levels=(level,)))
 
 
 class HistoryFormat(str, Enum):

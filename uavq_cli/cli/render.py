@@ -80,12 +80,16 @@ def grid_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
 
 
 def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
-                     q: Optional[np.ndarray] = None, arrows: bool = False, max_cells: int = 40):
-    """A room with levels: every level drawn as :func:`grid_view` draws the 2-D room, side by side from the
-    lowest (level 1) up; the greedy action's glyph is ⊙ for Up and ⊗ for Down. One heat scale for all."""
-    w, h, n = grid.width, grid.height, grid.levels
+                     q: Optional[np.ndarray] = None, arrows: bool = False, max_cells: int = 40,
+                     levels: Optional[Sequence[int]] = None):
+    """A room with levels: every level (or those in ``levels``) drawn as :func:`grid_view` draws the 2-D
+    room, side by side from the lowest up; the greedy action's glyph is ⊙ for Up and ⊗ for Down. One heat
+    scale for all the room's levels."""
+    w, h = grid.width, grid.height
+    shown_levels = list(range(1, grid.levels + 1)) if levels is None else list(levels)
+    n = len(shown_levels)
     if w > max_cells or h > max_cells or n * w > 4 * max_cells:
-        return Text(f"({w}x{h}x{n} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
+        return Text(f"({w}x{h}x{grid.levels} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
     values = q.max(axis=-1) if q is not None else None
     lo = hi = 0.0
     if values is not None:
@@ -95,8 +99,8 @@ def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell
     t = Table.grid(padding=(0, 2))
     for _ in range(n):
         t.add_column(no_wrap=True)
-    levels = []
-    for z in range(1, n + 1):
+    drawn = []
+    for z in shown_levels:
         out = Text()
         out.append(f"level {z}".center(4 + 4 * w) + "\n", style="bold")
         out.append("    " + "".join(f"{x:^4}" for x in range(1, w + 1)) + "\n", style="dim")
@@ -128,19 +132,20 @@ def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell
                 out.append(f"{glyph:^2}", style=f"{gstyle} {style}".strip())
                 out.append(" ", style=style)
             out.append("\n")
-        levels.append(out)
-    t.add_row(*levels)
+        drawn.append(out)
+    t.add_row(*drawn)
     return t
 
 
-def q_table(grid: Grid, q: np.ndarray, max_rows: int = 200) -> Table:
-    """Q(s, a) for every free cell; the greedy action's value in bold."""
+def q_table(grid: Grid, q: np.ndarray, max_rows: int = 200, level: Optional[int] = None) -> Table:
+    """Q(s, a) for every free cell (a room with levels: of ``level`` only, if given); the greedy action's
+    value in bold."""
     t = Table(title="Q-table", show_lines=False, header_style="bold")
     t.add_column("cell", justify="right")
     for name in grid.action_names:
         t.add_column(name, justify="right")
     t.add_column("greedy")
-    cells = [c for c in grid.free_cells() if c != grid.goal]
+    cells = [c for c in grid.free_cells() if c != grid.goal and (level is None or c[2] == level)]
     for c in cells[:max_rows]:
         row = q[grid.index(c)]
         best = int(np.argmax(row))
