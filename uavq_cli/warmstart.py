@@ -37,8 +37,10 @@ def differences(src_cfg, cfg) -> list[str]:
     """What differs between the other session's room (its config) and the new config's, as phrases."""
     g, sg = cfg.grid, src_cfg.grid
     out = []
-    if (g.width, g.height) != (sg.width, sg.height):
-        out.append(f"grid {sg.width}x{sg.height} there, {g.width}x{g.height} here")
+    if (g.width, g.height, g.levels) != (sg.width, sg.height, sg.levels):
+        def size(c):
+            return f"{c.width}x{c.height}" + ("" if c.levels is None else f"x{c.levels}")
+        out.append(f"grid {size(sg)} there, {size(g)} here")
     if g.start != sg.start:
         out.append(f"start {format_cell(sg.start)} there, {format_cell(g.start)} here")
     if g.goal != sg.goal:
