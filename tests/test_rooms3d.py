@@ -307,3 +307,23 @@ def test_show_q_one_level_at_a_time(root, cli):
     assert_one_line_error(cli("show-q", "s", "--level", "4"), code=2, contains="levels 1 to 3")
     make_session(root, name="flat")
     assert_one_line_error(cli("show-q", "flat", "--level", "1"), code=2, contains="room with levels")
+
+
+@pytest.mark.parametrize("grid", [Grid(5, 5, (1, 1), (5, 5), frozenset({(3, 3), (2, 4)})),
+                                  Grid3(4, 4, (1, 1, 1), (4, 4, 3), frozenset({(2, 2, 1), (3, 3, 2)}), 3)])
+def test_the_bitwise_greedy_check_agrees_with_the_general_one_and_with_qlearning(grid, monkeypatch):
+    from uavq_cli.analysis import reproduce as rp
+
+    nxt, dist, src = rp._tables(grid)
+    start = rp._flat(grid, grid.start)
+    d0 = int(dist[start])
+    rng = np.random.default_rng(7)
+    q = rng.integers(-2, 1, size=(400, grid.n_cells, grid.n_actions)).astype(np.float64)  # many ties
+    for i in range(0, 400, 4):  # and some optimal tables: +1 on every action that gets closer
+        q[i] = np.where(dist[nxt] == dist[:, None] - 1, 1.0, -1.0)
+    fast = rp._greedy_optimal(q, start, d0, nxt, dist, src)
+    monkeypatch.setattr(rp, "_greedy_optimal_bits", lambda *a: None)
+    general = rp._greedy_optimal(q, start, d0, nxt, dist, src)
+    assert fast.tolist() == general.tolist() and fast.any() and not fast.all()
+    d = grid.distances_to_goal()
+    assert fast.tolist() == [greedy_is_optimal(t.reshape(*grid.shape, grid.n_actions), grid, d) for t in q]

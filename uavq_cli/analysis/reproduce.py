@@ -164,6 +164,10 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
     step nearer the goal, so after ``d0`` levels only the goal remains; any reached cell with a tied best
     action that does not decrease the BFS distance fails the check."""
     n, c_count, n_act = q.shape
+    if c_count <= 64:
+        ok = _greedy_optimal_bits(q, start, d0, nxt, dist)
+        if ok is not None:
+            return ok
     m = _max4(q) if n_act == N_ACTIONS else _max6(q)              # (n, C)
     best = [q[..., a] == m for a in range(n_act)]                 # per action (n, C): a is a tied best
     decreases = dist[nxt] == (dist[:, None] - 1)                  # (C, 4)
@@ -192,6 +196,50 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
             # the cells entered by action a: its predecessor was on the frontier with a among its best
             nxt_frontier |= (frontier & best[a])[:, src_idx[a]] & has_src[a]
         frontier = nxt_frontier
+    return ok
+
+
+def _pack64(b: np.ndarray) -> np.ndarray:
+    """Boolean rows (n, C ≤ 64) → one uint64 per row, bit c set where ``b[:, c]``."""
+    n = b.shape[0]
+    p = np.packbits(b, axis=1, bitorder="little")
+    if p.shape[1] < 8:
+        p = np.concatenate([p, np.zeros((n, 8 - p.shape[1]), dtype=np.uint8)], axis=1)
+    return p.view("<u8")[:, 0]
+
+
+def _greedy_optimal_bits(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: np.ndarray):
+    """:func:`_greedy_optimal` for rooms of at most 64 cells, each table's cell sets held as the bits of one
+    uint64 (the paper's 5x5, and 4x4x3 or 8x6 at 48 cells): the same flags, a few times faster. Only moves
+    that decrease the distance carry the frontier on (a tied best action that does not makes the cell bad,
+    and the table fails on reaching it), and such a move is a real move, so for each action it is one
+    shift of the flattened index. None if some action's moves are not (then the general check runs)."""
+    n, c_count, n_act = q.shape
+    m = _max4(q) if n_act == N_ACTIONS else _max6(q)              # (n, C)
+    decreases = dist[nxt] == (dist[:, None] - 1)                  # (C, A)
+    cells = np.arange(c_count)
+    bad = np.zeros((n, c_count), dtype=bool)
+    moves = []
+    for a in range(n_act):
+        tied = q[..., a] == m
+        bad |= tied & ~decreases[:, a]
+        shift = nxt[decreases[:, a], a] - cells[decreases[:, a]]
+        if len(shift):
+            if (shift != shift[0]).any():
+                return None
+            moves.append((_pack64(tied & decreases[:, a]), int(shift[0])))
+    bad_bits = _pack64(bad)
+    frontier = np.full(n, np.uint64(1) << np.uint64(start), dtype=np.uint64)
+    ok = np.ones(n, dtype=bool)
+    for level in range(d0):
+        ok &= (frontier & bad_bits) == 0
+        if level == d0 - 1:
+            break  # the last level's successors are the goal's: nothing left to check
+        reached = np.zeros(n, dtype=np.uint64)
+        for best_bits, shift in moves:
+            f = frontier & best_bits
+            reached |= (f << np.uint64(shift)) if shift > 0 else (f >> np.uint64(-shift))
+        frontier = reached
     return ok
 
 
