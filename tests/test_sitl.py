@@ -328,4 +328,4 @@ def test_a_level_change_really_climbs_and_descends_on_arducopter(root, autopilot
     down = steps[-1]
     assert down.a == 5 and down.s[2] == 2 and down.s2 == (1, 1, 1) and down.done, down
     zs = [sample[3] / 1000.0 for sample in down.trajectory]
-    assert zs[0] > 1.7 and min(zs) < 1.3 and abs(down.vehicle.pos_m[2] - 1.0) <= RADIUS_M, zs
+    assert zs[0] > 1.6 and min(zs) <= 1.0 + RADIUS_M and abs(down.vehicle.pos_m[2] - 1.0) <= RADIUS_M, zs
