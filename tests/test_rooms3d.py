@@ -327,3 +327,19 @@ def test_the_bitwise_greedy_check_agrees_with_the_general_one_and_with_qlearning
     assert fast.tolist() == general.tolist() and fast.any() and not fast.all()
     d = grid.distances_to_goal()
     assert fast.tolist() == [greedy_is_optimal(t.reshape(*grid.shape, grid.n_actions), grid, d) for t in q]
+
+
+def test_a_3d_warm_start_copies_the_values_and_the_model(root, cli):
+    make_session(root, name="simroom", planning={"mode": "sweep", "steps": 0}, **_room())
+    train_here(root, "simroom", episodes=3)
+    r = cli("init", "lab", "--grid", "4x4x3", "--start", "1,1,1", "--goal", "4,4,3", "--planning", "sweep",
+            "--planning-steps", "0", "--from-session", "simroom")
+    assert r.exit_code == 0, r.output
+    model = json.loads((root / "lab" / "warm-model.json").read_text())["transitions"]
+    assert model and all(len(t) == 9 for t in model)
+    src, lab = load(root, "simroom"), load(root, "lab")
+    assert np.array_equal(src.q, lab.q) and lab.q.shape == (4, 4, 3, 6)
+    assert len(lab.model) == len(model)
+    train_here(root, "lab", episodes=1)
+    assert cli("check", "lab").exit_code == 0
+    assert_one_line_error(cli("init", "flat", "--from-session", "simroom"), code=2, contains="grid 4x4x3 there")

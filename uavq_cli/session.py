@@ -547,8 +547,9 @@ class Session:
         from .planning import Model
 
         model = Model(self.grid.n_cells, self.grid.n_actions)
-        for (x, y, a, r, x2, y2, done) in read_warm_model(self.path):
-            model.add(self.cell_index((x, y)), a, self.cell_index((x2, y2)), r, done)
+        for t in read_warm_model(self.path):
+            c, a, r, c2, done = warm_transition(t)
+            model.add(self.cell_index(c), a, self.cell_index(c2), r, done)
         jpath = self.path / JOURNAL_FILE
         for i, rec in enumerate(read_journal_head(jpath, offset) if offset else [], 1):
             if rec.get("t") != "step":
@@ -793,16 +794,16 @@ def initial_snapshot(config, config_sha256: Optional[str],
                     episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
                     episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha256)
     if directory is not None and (directory / WARM_Q_FILE).exists():
-        return snap, _read_warm_q(directory / WARM_Q_FILE, g.width, g.height)
+        return snap, _read_warm_q(directory / WARM_Q_FILE, g.width, g.height, g.levels)
     return snap, new_q_table(g.width, g.height, g.levels)
 
 
-def _read_warm_q(path: Path, width: int, height: int) -> np.ndarray:
+def _read_warm_q(path: Path, width: int, height: int, levels: Optional[int] = None) -> np.ndarray:
     try:
         raw = path.read_bytes()
     except OSError as exc:
         raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
-    return decode_q_table(path, raw, None, width, height)
+    return decode_q_table(path, raw, None, width, height, levels)
 
 
 def decode_q_table(path: Path, raw: bytes, q_sha256: Optional[str], width: int, height: int,
@@ -830,8 +831,17 @@ def decode_q_table(path: Path, raw: bytes, q_sha256: Optional[str], width: int, 
     return q
 
 
+def warm_transition(t: tuple) -> tuple:
+    """A warm-model transition as ``(cell, a, r, cell2, done)``: from ``(x, y, a, r, x2, y2, done)``, or in
+    a room with levels ``(x, y, z, a, r, x2, y2, z2, done)``."""
+    if len(t) == 9:
+        return (t[0], t[1], t[2]), t[3], t[4], (t[5], t[6], t[7]), t[8]
+    return (t[0], t[1]), t[2], t[3], (t[4], t[5]), t[6]
+
+
 def read_warm_model(directory: Path) -> list[tuple]:
-    """``warm-model.json``'s transitions ``(x, y, a, r, x2, y2, done)``; none if the file is absent."""
+    """``warm-model.json``'s transitions ``(x, y, a, r, x2, y2, done)`` (a room with levels: ``(x, y, z,
+    a, r, x2, y2, z2, done)``); none if the file is absent."""
     path = directory / WARM_MODEL_FILE
     if not path.exists():
         return []
@@ -839,8 +849,15 @@ def read_warm_model(directory: Path) -> list[tuple]:
     try:
         if data.get("format") != "uavq-warm-model":
             raise ValueError("not a uavq warm-model file")
-        return [(int(x), int(y), int(a), float(r), int(x2), int(y2), bool(d))
-                for x, y, a, r, x2, y2, d in data["transitions"]]
+        out = []
+        for t in data["transitions"]:
+            if len(t) == 9:
+                x, y, z, a, r, x2, y2, z2, d = t
+                out.append((int(x), int(y), int(z), int(a), float(r), int(x2), int(y2), int(z2), bool(d)))
+            else:
+                x, y, a, r, x2, y2, d = t
+                out.append((int(x), int(y), int(a), float(r), int(x2), int(y2), bool(d)))
+        return out
     except (KeyError, TypeError, ValueError) as exc:
         raise SessionCorrupt(f"{path}: {exc}") from None
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import InvalidConfig
 from .grid import format_cell
-from .session import open_session, read_warm_model
+from .session import open_session, read_warm_model, warm_transition
 from .storage import sha256_hex
 
 
@@ -57,12 +57,13 @@ def differences(src_cfg, cfg) -> list[str]:
 def _transitions(session) -> list[tuple]:
     """Every tried (cell, action) of the session, once, in the order first flown: its own warm model
     first, then its journal."""
-    seen: dict[tuple[int, int, int], tuple] = {}
+    seen: dict[tuple, tuple] = {}
     for t in read_warm_model(session.path):
-        seen.setdefault((t[0], t[1], t[2]), t)
-    for rec in session.read_steps():
+        c, a, _r, _c2, _d = warm_transition(t)
+        seen.setdefault((c, a), t)
+    for rec in session.read_steps():  # (x, y[, z], a, r, x2, y2[, z2], done)
         s, a, s2 = rec.s, rec.a, rec.s2
-        seen.setdefault((s[0], s[1], a), (s[0], s[1], a, rec.r, s2[0], s2[1], rec.done))
+        seen.setdefault((s, a), (*s, a, rec.r, *s2, rec.done))
     return list(seen.values())
 
 

@@ -121,8 +121,6 @@ def init(
     if levels is None and (level_spacing, floor, ceiling) != (None, None, None):
         opt = "--level-spacing" if level_spacing is not None else "--floor" if floor is not None else "--ceiling"
         raise InvalidConfig(f"{opt} is for a room with levels (--grid WIDTHxHEIGHTxLEVELS)")
-    if levels is not None and from_session is not None:
-        raise InvalidConfig("--from-session: a warm start is not available for a room with levels yet")
     wind_xy = pair_option(wind, "--wind") or (0.0, 0.0)
     origin_ne = pair_option(origin, "--origin")
     if backend not in ("sim", "mavlink"):
