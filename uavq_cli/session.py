@@ -614,7 +614,8 @@ class Session:
             raise SessionCorrupt(f"{where}: records episode {step.episode} step {step.k} at {step.s}, but the session "
                                  f"is at episode {self.episode} step {self.k} at {self.cell}: the journal does not "
                                  f"follow on")
-        if not (0 <= step.a < self.grid.n_actions) or not self.grid.is_free(step.s2) or self.grid.step(step.s, step.a) != step.s2:
+        if (not (0 <= step.a < self.grid.n_actions) or not self.grid.is_free(step.s2)
+                or self.grid.step(step.s, step.a) != step.s2):
             raise SessionCorrupt(f"{where}: action {step.a} from {step.s} cannot lead to {step.s2}")
         self._advance(step, replaying=True)
         self.journal_records += 1
