@@ -300,16 +300,18 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
     assert assert_every_committed_move_arrived(root) >= 2
 
 
-def test_a_level_change_really_climbs_and_descends_on_arducopter(root, autopilots):
-    """A room with altitude levels on ArduCopter SITL (issue 12): one column of two levels 1 m apart, the
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopilots, firmware):
+    """A room with altitude levels on ArduCopter and PX4 SITL (issue 12): one column of two levels 1 m apart, the
     episode starting on the upper level and its goal on the lower. After the takeoff to level 1 the vehicle
     climbs to level 2 (where the first move begins) and the episode ends with a journalled Down move; both
     are checked in the positions the autopilot itself reported (LOCAL_POSITION_NED, as the journal holds
     them), and every committed move ends inside the sphere of radius d around its cell's centre."""
-    ap = autopilots("ardupilot")
+    ap = autopilots(firmware)
     r = uavq(root, "init", "s", "--grid", "1x1x2", "--start", "1,1,2", "--goal", "1,1,1", "--level-spacing", "1",
              "--ceiling", "3.5", "--backend", "mavlink", "--connect", ap.url)
     assert r.returncode == 0, r.stderr
+    set_fence(root, firmware)
     r = uavq(root, "preflight", "s", "--wait", "150")
     assert r.returncode == 0, (r.stdout, r.stderr)
     assert "2 at 1, 2 m above the floor" in " ".join(r.stdout.split()), r.stdout
