@@ -40,7 +40,7 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     rows.append(("grid", f"{size}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
                  + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else "")))
     if "levels" in g:
-        rows.append(("levels", levels_text(s.config.grid)))
+        rows.append(("levels", levels_text(s.config.grid, label=False)))
     eps = epsilon_text(d["epsilon"], d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"])
     rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={eps} seed={d['seed']}, "
                              f"backend {d['backend']}"))

@@ -62,9 +62,9 @@ def size_text(g) -> str:
     return f"{g.width}x{g.height}" + ("" if levels is None else f"x{levels}")
 
 
-def levels_text(g) -> str:
-    """Where a room's levels fly (``g``: a GridConfig with levels)."""
+def levels_text(g, label: bool = True) -> str:
+    """Where a room's levels fly (``g``: a GridConfig with levels); ``label``: begin with the word "levels"."""
     alts = [g.level_altitude_m(z) for z in range(1, g.levels + 1)]
     shown = ", ".join(f"{a:g}" for a in alts) if len(alts) <= 6 else f"{alts[0]:g} … {alts[-1]:g}"
-    return (f"levels {g.levels}: {shown} m above the floor ({g.level_spacing_m:g} m apart); safe floor "
-            f"{g.floor_m:g} m, ceiling {g.ceiling_m:g} m")
+    return (f"{'levels ' if label else ''}{g.levels} at {shown} m above the floor ({g.level_spacing_m:g} m apart); "
+            f"safe floor {g.floor_m:g} m, ceiling {g.ceiling_m:g} m")
