@@ -161,3 +161,16 @@ def test_fly_policy_with_sim_speed_shows_the_live_view(root):
     assert any(re.match(r"move 1 of 8", row(f, "greedy policy")) for f in fs)
     assert any(re.match(r"^. (North|East): \d+,\d+ → \d+,\d+", row(f, "flying")) for f in fs)
     assert "8 steps (shortest 8) — optimal" in ANSI.sub("", raw)
+
+
+def test_the_live_view_of_a_room_with_levels_draws_every_level_and_the_vertical_moves(root):
+    grid = {"width": 3, "height": 2, "levels": 2, "start": [1, 1, 1], "goal": [3, 2, 2]}
+    create_session(root, "s", SessionConfig.model_validate({"grid": grid}))
+    code, raw = run_on_pty(root, "train-episode", "s", "-n", "1", "--sim-speed", "50", columns=140)
+    assert code == 0, raw[-2000:]
+    fs = frames(raw)
+    assert fs and all(any("level 1" in ln and "level 2" in ln for ln in f) for f in fs)
+    flying = [row(f, "flying") for f in fs]
+    assert any(re.match(r"^. (North|South|East|West|Up|Down): \d+,\d+,\d+ → \d+,\d+,\d+", t) for t in flying), flying
+    assert any(re.search(r"x -?\d+\.\d\d m, y -?\d+\.\d\d m, z \d+\.\d\d m", row(f, "position")) for f in fs)
+    assert any(re.match(r"\d+,\d+,\d+", row(f, "UAV cell")) for f in fs)
