@@ -130,3 +130,58 @@ def test_every_backend_keeps_the_contract(flown):
     backend.close()                                               # closing twice is harmless
     if disarmed is not None:
         assert disarmed(), "the autopilot still reports the vehicle armed"
+
+
+# ---------------------------------------------------------------- a room with altitude levels (issue 12)
+ROOM_3D = {"grid": {"width": 3, "height": 2, "levels": 2, "start": [1, 1, 1], "goal": [3, 2, 2],
+                    "obstacles": [[2, 2, 2]], "level_spacing_m": 1.0}}
+
+
+@pytest.fixture(params=["sim", "mavsim-ardupilot", "mavsim-px4"])
+def flown3(request, tmp_path):
+    kind, _, firmware = request.param.partition("-")
+    if kind == "sim":
+        cfg = SessionConfig.model_validate(ROOM_3D)
+        yield make_backend(cfg), cfg, None
+        return
+    with bounded_fleet(tmp_path, BOUND_S[kind]) as fleet:
+        vehicle = fleet.start(firmware=firmware)
+        cfg = SessionConfig.model_validate({**ROOM_3D, "backend": "mavlink", "mavlink": dict(
+            TEST_MAVLINK, connect=vehicle.url, fence_margin_m=FENCE_MARGIN_M[firmware])})
+        yield make_backend(cfg, "mavlink", vehicle.url), cfg, lambda: not vehicle.final_state()["armed"]
+
+
+def _centre3(cell, cfg: SessionConfig) -> tuple[float, float, float]:
+    x, y = cell_center_m(cell, cfg.grid.cell_size_m)
+    return x, y, cfg.grid.level_altitude_m(cell[2])
+
+
+def _assert_arrived3(move: Move, cell, cfg: SessionConfig) -> None:
+    target = _centre3(cell, cfg)
+    assert move.target_m == target and len(move.end_pos_m) == len(move.end_vel_mps) == 3
+    assert math.dist(move.end_pos_m, target) <= cfg.controller.radius_m + 1e-9, (move.end_pos_m, cell)
+    times = [s[0] for s in move.trajectory]
+    assert times == sorted(times) and times[0] == 0 and all(len(s) == 4 for s in move.trajectory)
+    assert tuple(move.trajectory[-1][1:]) == tuple(round(v * 1000.0) for v in move.end_pos_m)
+
+
+@pytest.mark.mavlink
+def test_every_backend_keeps_the_contract_in_a_room_with_levels(flown3):
+    backend, cfg, disarmed = flown3
+    try:
+        backend.begin((1, 1, 1), None)
+        assert math.dist(backend.live_position_m, _centre3((1, 1, 1), cfg)) <= cfg.controller.radius_m + 1e-9
+        _assert_arrived3(backend.fly_move((2, 1, 1), (1, 0)), (2, 1, 1), cfg)
+        _assert_arrived3(backend.fly_move((2, 1, 2), (1, 1)), (2, 1, 2), cfg)      # Up
+        with pytest.raises(BackendError):
+            backend.fly_move((2, 2, 2), (1, 2))                                     # an obstacle on level 2
+        last = backend.fly_move((3, 1, 2), (1, 2))
+        _assert_arrived3(last, (3, 1, 2), cfg)
+        # back to the start, a level down, while flying: a reposition
+        backend.begin((1, 1, 1), VehicleState(last.end_pos_m, last.end_vel_mps))
+        assert math.dist(backend.live_position_m, _centre3((1, 1, 1), cfg)) <= cfg.controller.radius_m + 1e-9
+        backend.end(land=True)
+    finally:
+        backend.close()
+    if disarmed is not None:
+        assert disarmed(), "the autopilot still reports the vehicle armed"
