@@ -228,7 +228,7 @@ class TrainingView:
         self.move: Optional[tuple] = None      # (from, action, to) of the move being flown
         self.epsilon: Optional[float] = None
         self.last_reward: Optional[float] = None
-        self.shortest = session.grid.shortest_path_steps() if session.grid.width * session.grid.height <= 10_000 else None
+        self.shortest = session.grid.shortest_path_steps() if session.grid.n_cells <= 10_000 else None
 
     def on_move(self, data: dict) -> None:
         self.move = (tuple(data["cell"]), data["action"], tuple(data["target"]))

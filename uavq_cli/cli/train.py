@@ -319,7 +319,7 @@ def train_episode(
 
         if start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
-        elif (not until_converged and s.episodes and s.grid.width * s.grid.height <= 250_000
+        elif (not until_converged and s.episodes and s.grid.n_cells <= 250_000
               and s.greedy_optimal_now()):
             from ..qlearning import epsilon_at
 
