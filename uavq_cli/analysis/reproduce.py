@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UavqError
-from ..grid import N_ACTIONS, N_ACTIONS_3D, Grid
+from ..grid import N_ACTIONS, Grid
 from ..qlearning import convergence, epsilon_at
 
 # The paper's reported numbers, for the side-by-side table.
