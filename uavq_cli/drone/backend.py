@@ -353,25 +353,13 @@ class MavlinkBackend:
         if self.three_d:
             return self._fly_to3(cell)
         ctl, link, tel = self.controller_cfg, self.link, self.tel
-        link_timeout_s = self.mavlink_cfg.link_timeout_s
         target_m = cell_center_m(cell, self.room.cell_size_m)
         self._hold_grid_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
         mc = MoveController(self.pid, target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
         link.pump(0.0)  # drain: control only on fresh samples
         seq = tel.position_seq
         while True:
-            while tel.position_seq == seq:
-                link.pump(0.05)
-                if not tel.armed:  # disarmed under us (the heartbeat says so before any position does)
-                    self._check_flight()
-                now = time.monotonic()
-                if now - tel.position_wall > link_timeout_s and now - tel.rx_wall < link_timeout_s / 2.0:
-                    # the estimate is gone while the rest of the telemetry still arrives: land. A link that
-                    # went silent as a whole is the pump's to call (link_lost): its last position came within
-                    # a sample of its last message, so this never fires first
-                    raise Fault(StopReason.POSITION_LOST, f"no LOCAL_POSITION_NED from {self.url} for "
-                                                          f"{link_timeout_s:g} s (position estimate lost)")
-            seq = tel.position_seq
+            seq = self._wait_fresh_position(seq)
             self._check_flight()
             x, y = self._grid_pos()
             try:
@@ -394,15 +382,18 @@ class MavlinkBackend:
         return x, y, self.room.level_altitude_m(cell[2])
 
     def _wait_fresh_position(self, seq: int) -> int:
-        """Pump until a LOCAL_POSITION_NED newer than ``seq`` arrives (a Fault if the estimate is gone while
-        the rest of the telemetry still arrives, as :meth:`_fly_to` says); its sequence number."""
+        """Pump until a LOCAL_POSITION_NED newer than ``seq`` arrives; its sequence number. Every move (2-D
+        and with levels) waits here for the sample its next control tick runs on."""
         tel, link_timeout_s = self.tel, self.mavlink_cfg.link_timeout_s
         while tel.position_seq == seq:
             self.link.pump(0.05)
-            if not tel.armed:
+            if not tel.armed:  # disarmed under us (the heartbeat says so before any position does)
                 self._check_flight()
             now = time.monotonic()
             if now - tel.position_wall > link_timeout_s and now - tel.rx_wall < link_timeout_s / 2.0:
+                # the estimate is gone while the rest of the telemetry still arrives: land. A link that went
+                # silent as a whole is the pump's to call (link_lost): its last position came within a
+                # sample of its last message, so this never fires first
                 raise Fault(StopReason.POSITION_LOST, f"no LOCAL_POSITION_NED from {self.url} for "
                                                       f"{link_timeout_s:g} s (position estimate lost)")
         return tel.position_seq
