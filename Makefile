@@ -23,12 +23,18 @@ demo: $(STAMP)
 	$(BIN)/uavq show-q demo --format policy
 	$(BIN)/uavq fly-policy demo
 
-test: $(STAMP)
-	$(BIN)/python -m pytest
+# The suite runs on $(WORKERS) pytest-xdist workers: each firmware's SITL tests are one group (one worker, one
+# shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. The 15 slowest
+# tests are printed at the end, so a slow one shows where it was added.
+WORKERS ?= 3
+PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15
 
-# while working: everything but the tests that fly autopilots, mavsim or kill processes (about a minute)
+test: $(STAMP)
+	$(PYTEST)
+
+# while working: everything but the tests that fly autopilots, mavsim or kill processes
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not sitl and not mavlink and not crash"
+	$(PYTEST) -m "not sitl and not mavlink and not crash"
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[bench]'

@@ -50,6 +50,66 @@ def cli(runner, root):
     return invoke
 
 
+@pytest.fixture(scope="session")
+def sitl_pool(tmp_path_factory, pytestconfig):
+    """One booted autopilot per firmware for this test session (this pytest-xdist worker), each handed to
+    its tests in a checked known state (tests/sitl.py SharedAutopilots); all are stopped at the end, and
+    what was done to them (boots and why, resets, fly-backs) is printed after the run's summary."""
+    from sitl import SharedAutopilots
+
+    pool = SharedAutopilots(tmp_path_factory.mktemp("sitl"))
+    _POOLS.append(pool)
+    try:
+        yield pool
+    finally:
+        _POOLS.remove(pool)
+        pool.release_all()
+        if hasattr(pytestconfig, "workeroutput"):  # an xdist worker: its controller prints it
+            pytestconfig.workeroutput["uavq_sitl_log"] = list(pool.log)
+        else:
+            _SITL_LOG.extend(pool.log)
+
+
+_SITL_LOG: list[str] = []
+_POOLS: list = []            # the live sitl_pool, while there is one
+_LAST_SITL_TEST: dict = {}   # nodeid → firmware: the last test (in run order) of that firmware's group
+
+
+@pytest.hookimpl(trylast=True)  # after -k/-m have deselected what will not run
+def pytest_collection_modifyitems(items):
+    """Note each firmware's last SITL test. A group runs in collection order on one xdist worker (and a
+    run without xdist runs everything in that order), so after that test its vehicle can be stopped."""
+    _LAST_SITL_TEST.clear()
+    last = {}
+    for item in items:
+        group = item.get_closest_marker("xdist_group")
+        if group is not None and group.args and str(group.args[0]).startswith("sitl-"):
+            last[str(group.args[0])[len("sitl-"):]] = item.nodeid
+    _LAST_SITL_TEST.update({nodeid: firmware for firmware, nodeid in last.items()})
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+    yield
+    firmware = _LAST_SITL_TEST.get(item.nodeid)
+    if firmware is not None:
+        for pool in _POOLS:
+            pool.release(firmware)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    """pytest-xdist: a worker is done; keep what its shared autopilots went through."""
+    _SITL_LOG.extend(getattr(node, "workeroutput", {}).get("uavq_sitl_log", []))
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _SITL_LOG:
+        terminalreporter.write_sep("-", "shared SITL vehicles")
+        for line in _SITL_LOG:
+            terminalreporter.write_line(line)
+
+
 def make_session(root: Path, name: str = "s", **sections) -> Path:
     """Create a session from nested config overrides, e.g. ``learning={"seed": 3}``."""
     return create_session(root, name, build_config(sections))

@@ -16,6 +16,16 @@ Vehicle clocks run ``UAVQ_SITL_SPEEDUP`` times the wall clock (ArduCopter 10, PX
 Each instance also has a second MAVLink link for the test itself (ArduCopter SERIAL1 on TCP, PX4's
 onboard-payload UDP link), so a test can set parameters and read the vehicle's own state while uavq
 holds the main link.
+
+Booting is the slow part (PX4's EKF2 and ArduCopter's EKF3 take seconds of wall time to converge), so
+:class:`SharedAutopilots` keeps one booted vehicle per firmware for a whole test session and hands it to
+each test in a known state, checked on the vehicle's own link, not assumed: disarmed and landed, every
+parameter a test changed set back (and read back), the boot's flight mode, a battery above half, and
+standing over the origin (cell 1,1; uavq flies it back there if a test left it elsewhere). Whatever
+cannot be put back — a test that glitched the EKF says so with :meth:`Autopilot.taint`, a check that
+fails, a process that died — costs a fresh boot instead. The suite runs each firmware's tests on one
+pytest-xdist worker (the ``xdist_group`` marks), so each session boots each firmware once plus the
+boots its tests ask for (battery swaps, kills).
 """
 
 from __future__ import annotations
@@ -125,6 +135,10 @@ class Autopilot:
             self.url, self.aux_url = f"udpin:127.0.0.1:{14540 + n}", f"udpin:127.0.0.1:{14030 + n}"
         self.log_path = workdir / f"{firmware}-{n}.log"
         self.starts = 0
+        #: parameters changed through :meth:`aux` since the last boot, with the values they had before
+        self.changed_params: dict[str, float] = {}
+        #: why the vehicle's state can no longer be put back without a fresh boot (None: it can)
+        self.tainted: Optional[str] = None
 
     # ---- instance numbers, ports
     def _ports(self, n: int) -> list[tuple[int, int]]:
@@ -175,8 +189,18 @@ class Autopilot:
         self.proc = subprocess.Popen(argv, cwd=run, stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
                                      start_new_session=True)
         log.close()
+        self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
         self._wait_listening()
         return self
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def taint(self, why: str) -> None:
+        """This vehicle's state cannot be trusted to be put back (e.g. its EKF fused a glitched position):
+        the next test that shares it gets a fresh boot."""
+        self.tainted = why
 
     def _wait_listening(self, timeout_s: float = 30.0) -> None:
         """Until the process has bound its main port (TCP listen / UDP bind)."""
@@ -224,16 +248,18 @@ class Autopilot:
 
     # ---- the test's own link
     def aux(self) -> "AuxLink":
-        return AuxLink(self.aux_url)
+        """The test's own link. Parameters set through it are remembered, so they can be set back."""
+        return AuxLink(self.aux_url, self.changed_params)
 
 
 class AuxLink:
     """The test's own MAVLink link to an autopilot (not uavq's): parameters and the vehicle's state."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, changed: Optional[dict] = None):
         from uavq_cli.drone.protocol import mav, open_connection  # MAVLink 2, as uavq speaks it
 
         self.mav = mav
+        self._changed = changed
         self.conn = open_connection(url, source_system=254, source_component=190, autoreconnect=False)
         self.heartbeat = None
         deadline = time.monotonic() + 30.0
@@ -247,8 +273,34 @@ class AuxLink:
         self.conn.close()
         raise TimeoutError(f"no autopilot HEARTBEAT on the test link {url}")
 
+    def get_param(self, name: str) -> float:
+        """PARAM_REQUEST_READ, answered by the autopilot's PARAM_VALUE."""
+        for _ in range(5):
+            self.conn.mav.param_request_read_send(self.conn.target_system, self.conn.target_component,
+                                                  name.encode(), -1)
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                msg = self.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
+                if msg is not None and msg.param_id.rstrip("\x00") == name:
+                    return float(msg.param_value)
+        raise TimeoutError(f"the autopilot did not report {name}")
+
     def set_param(self, name: str, value: float) -> None:
-        """PARAM_SET, confirmed by the autopilot's PARAM_VALUE echo."""
+        """PARAM_SET, confirmed by the autopilot's PARAM_VALUE echo. The value it had before is remembered
+        (once per boot) so that :meth:`SharedAutopilots.get` can set it back."""
+        if self._changed is not None and name not in self._changed:
+            self._changed[name] = self.get_param(name)
+        self._set_param(name, value)
+
+    def restore_params(self) -> None:
+        """Set back every parameter changed since the boot, each confirmed by its echo."""
+        if self._changed is None:
+            return
+        for name, value in list(self._changed.items()):
+            self._set_param(name, value)
+            del self._changed[name]
+
+    def _set_param(self, name: str, value: float) -> None:
         for _ in range(5):
             self.conn.mav.param_set_send(self.conn.target_system, self.conn.target_component, name.encode(),
                                          float(value), self.mav.MAV_PARAM_TYPE_REAL32)
@@ -280,6 +332,183 @@ class AuxLink:
                 return True
         return False
 
+    def request(self, kind: str, msg_id: int, timeout_s: float = 10.0):
+        """One message of ``kind`` from the autopilot, asked for with MAV_CMD_REQUEST_MESSAGE (the test
+        link has no streams of its own)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
+                                            self.mav.MAV_CMD_REQUEST_MESSAGE, 0, msg_id, 0, 0, 0, 0, 0, 0)
+            until = min(deadline, time.monotonic() + 1.0)
+            while time.monotonic() < until:
+                msg = self.conn.recv_match(type=kind, blocking=True, timeout=0.2)
+                if msg is not None and msg.get_srcSystem() == self.conn.target_system:
+                    return msg
+        raise TimeoutError(f"the autopilot sent no {kind} when asked")
+
+    def set_mode(self, custom_mode: int, timeout_s: float = 10.0) -> bool:
+        """MAV_CMD_DO_SET_MODE to ``custom_mode`` (as HEARTBEAT reports it), confirmed by the heartbeat."""
+        if custom_mode >> 16:  # PX4: main mode in byte 2, sub mode in byte 3
+            main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        else:
+            main, sub = custom_mode, 0
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.state(timeout_s=2.0)["custom_mode"] == custom_mode:
+                return True
+            self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
+                                            self.mav.MAV_CMD_DO_SET_MODE, 0,
+                                            self.mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0)
+        return False
+
     def close(self) -> None:
         self.conn.close()
+
+
+# the flight mode each firmware boots in (HEARTBEAT custom_mode): ArduCopter STABILIZE; PX4 AUTO.LOITER
+BOOT_MODE = {"ardupilot": 0, "px4": (4 << 16) | (3 << 24)}
+# "over the origin", on the ground: ArduCopter lands inside the arrival radius d of cell 1,1's centre;
+# PX4 SIH's landing and its estimate on the ground wander more (0.6-0.7 m seen after a landing at the
+# centre), inside the 1 m fence margin its tests' rooms already allow for that (docs/drone.md)
+ORIGIN_RADIUS_M = {"ardupilot": 0.3, "px4": 1.0}
+MIN_BATTERY_PCT = 50        # below this a shared vehicle gets a fresh battery (a fresh boot)
+# the tests' rooms are 3x2 cells of 1 m; PX4 SITL's takeoff wanders more (docs/drone.md)
+FLY_BACK_FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
+# How a vehicle left away from the origin gets back there: whichever is quicker, measured on this machine
+# (bench: tests/sitl.py's boot and fly-back timings in the issue-16 note). ArduCopter boots to ready in
+# 4.6-5.5 s of wall time (EKF3 at 10x) and flies back (take off, reposition, land) in about 2-3 s; PX4 SIH
+# boots to ready in 1.5-2.5 s but its fly-back at 4x takes about 8 s, so PX4 gets a fresh boot instead.
+FLY_BACK = {"ardupilot": True, "px4": False}
+
+
+class SharedAutopilots:
+    """One booted autopilot per firmware for a whole test session, handed to each test in a known state.
+
+    :meth:`get` checks on the vehicle's own (test) link, in order: the process is alive and nothing
+    tainted it; it is disarmed; ``EXTENDED_SYS_STATE`` says it is on the ground; the parameters tests
+    changed are set back and read back; its mode is the boot mode; its battery is above
+    ``MIN_BATTERY_PCT``; ``LOCAL_POSITION_NED`` puts it within ``ORIGIN_RADIUS_M`` of the origin (if not,
+    uavq's own MAVLink backend flies it there and lands, and that is checked again). Any check that fails
+    is answered by a fresh boot, never by going on. ``log`` says what was done, for the suite's summary."""
+
+    def __init__(self, workdir: Path):
+        self.workdir = workdir
+        self.vehicles: dict[str, Autopilot] = {}
+        self._fresh: dict[str, bool] = {}
+        #: what happened to the vehicles, one line each (the suite prints it after its summary)
+        self.log: list[str] = []
+
+    def get(self, firmware: str) -> Autopilot:
+        ap = self.vehicles.get(firmware)
+        if ap is None:
+            workdir = self.workdir / firmware
+            workdir.mkdir(parents=True, exist_ok=True)
+            ap = self.vehicles[firmware] = Autopilot(firmware, workdir)
+            self._boot(ap, "first use")
+        elif not self._fresh[firmware]:
+            t0 = time.monotonic()
+            why = self._reset(ap)
+            if why is None:
+                self.log.append(f"{firmware}: reset in {time.monotonic() - t0:.1f} s")
+            else:
+                self._boot(ap, why)
+        self._fresh[firmware] = False
+        return ap
+
+    def _boot(self, ap: Autopilot, why: str) -> None:
+        t0 = time.monotonic()
+        ap.stop()
+        ap.start()
+        self.log.append(f"{ap.firmware}: boot ({why}), started in {time.monotonic() - t0:.1f} s")
+        self._fresh[ap.firmware] = True
+
+    def _reset(self, ap: Autopilot) -> Optional[str]:
+        """Put ``ap`` back in the known state; None when done, else why it needs a fresh boot."""
+        if not ap.running:
+            return "the process had exited"
+        if ap.tainted:
+            return ap.tainted
+        try:
+            link = ap.aux()
+        except (TimeoutError, OSError) as exc:
+            return f"no test link: {exc}"
+        try:
+            if not link.wait_disarmed(30.0):
+                return "still armed"
+            landed = link.request("EXTENDED_SYS_STATE", 245).landed_state
+            if landed != self._mav().MAV_LANDED_STATE_ON_GROUND:
+                return f"landed_state {landed}, not on the ground"
+            link.restore_params()
+            if not link.set_mode(BOOT_MODE[ap.firmware]):
+                return "the boot mode could not be set back"
+            battery = link.request("SYS_STATUS", 1).battery_remaining
+            if 0 <= battery < MIN_BATTERY_PCT:
+                return f"battery at {battery} %"
+            off = self._off_origin(link, ap.firmware)
+            if off is not None and not FLY_BACK[ap.firmware]:
+                return f"{off:.2f} m from the origin (a boot is quicker than flying back)"
+            if off is not None:
+                link.close()
+                link = None
+                t0 = time.monotonic()
+                self._fly_back(ap)
+                self.log.append(f"{ap.firmware}: flown back from {off:.2f} m off the origin in "
+                                f"{time.monotonic() - t0:.1f} s")
+                link = ap.aux()
+                if not link.wait_disarmed(30.0):
+                    return "still armed after flying back to the origin"
+                off = self._off_origin(link, ap.firmware)
+                if off is not None:
+                    return f"{off:.2f} m from the origin after flying back"
+                if not link.set_mode(BOOT_MODE[ap.firmware]):
+                    return "the boot mode could not be set back after flying back"
+        except (TimeoutError, OSError) as exc:
+            return f"reset failed: {exc}"
+        finally:
+            if link is not None:
+                link.close()
+        return None
+
+    @staticmethod
+    def _mav():
+        from uavq_cli.drone.protocol import mav
+
+        return mav
+
+    @staticmethod
+    def _off_origin(link: AuxLink, firmware: str) -> Optional[float]:
+        """How far from the origin the vehicle says it stands (m), or None when it is close enough."""
+        pos = link.request("LOCAL_POSITION_NED", 32)
+        off = (pos.x ** 2 + pos.y ** 2) ** 0.5
+        return None if off <= ORIGIN_RADIUS_M[firmware] else off
+
+    @staticmethod
+    def _fly_back(ap: Autopilot) -> None:
+        """uavq's own MAVLink backend takes off, flies to cell 1,1 (the origin) and lands."""
+        from uavq_cli.backend import make_backend
+        from uavq_cli.config import SessionConfig
+
+        cfg = SessionConfig.model_validate({
+            "grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}, "backend": "mavlink",
+            "mavlink": {"connect": ap.url, "fence_margin_m": FLY_BACK_FENCE_MARGIN_M[ap.firmware],
+                        "link_timeout_s": 3.0, "heartbeat_timeout_s": 30.0, "command_timeout_s": 10.0,
+                        "position_timeout_s": 120.0, "prearm_timeout_s": 60.0}})
+        backend = make_backend(cfg, "mavlink", ap.url)
+        try:
+            backend.begin((1, 1), None)
+            backend.end(land=True)
+        finally:
+            backend.close()
+
+    def release(self, firmware: str) -> None:
+        """Stop ``firmware``'s vehicle: no test left in this session needs it (an idle SITL still burns
+        a quarter to half a core). A later :meth:`get` would boot it again."""
+        ap = self.vehicles.pop(firmware, None)
+        if ap is not None:
+            ap.release()
+            self.log.append(f"{firmware}: stopped, no test left needs it")
+
+    def release_all(self) -> None:
+        for firmware in list(self.vehicles):
+            self.release(firmware)
 

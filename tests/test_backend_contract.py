@@ -7,7 +7,8 @@ each: nothing is known before ``begin``; ``begin`` leaves the vehicle hovering o
 trajectory that ends where the move ended; a move to a cell that is not free is refused with a
 BackendError and flies nothing; ``begin`` again while flying only repositions (around obstacles);
 ``end`` lands; ``close`` may be called twice. On the MAVLink backends the autopilot itself (mavsim's
-event log, SITL's own second link) must report the vehicle disarmed at the end.
+event log, SITL's own second link) must report the vehicle disarmed at the end. The SITL backends fly
+the session's shared vehicle of each firmware (tests/sitl.py), handed over in a checked known state.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ from uavq_cli.records import VehicleState
 
 ROOM = {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2], "obstacles": [[2, 2]]}}
 BACKENDS = ["sim", "mavsim-ardupilot", "mavsim-px4",
-            pytest.param("sitl-ardupilot", marks=pytest.mark.sitl),
-            pytest.param("sitl-px4", marks=pytest.mark.sitl)]
+            # the real firmware: each firmware's shared vehicle, on its xdist group's worker (tests/sitl.py)
+            pytest.param("sitl-ardupilot", marks=[pytest.mark.sitl, pytest.mark.xdist_group("sitl-ardupilot")]),
+            pytest.param("sitl-px4", marks=[pytest.mark.sitl, pytest.mark.xdist_group("sitl-px4")])]
 BOUND_S = {"sim": 60, "mavsim": 120, "sitl": 240}
 # PX4 SITL's takeoff can wander more than ArduCopter's (docs/drone.md): its rooms get a 1 m fence margin
 FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
@@ -59,23 +61,17 @@ def flown(request, tmp_path):
             cfg = _config(kind, firmware, vehicle.url)
             yield make_backend(cfg, "mavlink", vehicle.url), cfg, lambda: not vehicle.final_state()["armed"]
             return
-        from sitl import Autopilot
+        ap = request.getfixturevalue("sitl_pool").get(firmware)  # disarmed, landed, over the origin: checked
+        cfg = _config(kind, firmware, ap.url)
 
-        ap = Autopilot(firmware, tmp_path)
-        try:
-            ap.start()
-            cfg = _config(kind, firmware, ap.url)
+        def disarmed() -> bool:
+            link = ap.aux()
+            try:
+                return link.wait_disarmed(30.0)
+            finally:
+                link.close()
 
-            def disarmed() -> bool:
-                link = ap.aux()
-                try:
-                    return link.wait_disarmed(30.0)
-                finally:
-                    link.close()
-
-            yield make_backend(cfg, "mavlink", ap.url), cfg, disarmed
-        finally:
-            ap.release()
+        yield make_backend(cfg, "mavlink", ap.url), cfg, disarmed
 
 
 def _assert_over(position_m, cell, cfg: SessionConfig) -> None:

@@ -316,6 +316,13 @@ def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root, planning)
         last[where] = seen[0]
 
     _prepared(root, "count", seed, planning)
+    # Every injection starts from this prepared session. A session's files do not depend on its name, so
+    # a byte-for-byte copy of it is the very session _prepared would make again (checked here, file by
+    # file), at a tenth of the cost: the 600-odd injections spend their time where the test looks.
+    shutil.copytree(root / "count", root / "prepared")
+    _prepared(root, "again", seed, planning)
+    assert {f.name: f.read_bytes() for f in (root / "again").iterdir()} == \
+        {f.name: f.read_bytes() for f in (root / "prepared").iterdir()}
     _traced(lambda: train_here(root, "count", episodes=episodes), record)
     points = sorted(set(first.values()) | set(last.values()))
     assert len(first) > 200 and any(f.endswith("qlearning.py") for f, _ in first)
@@ -323,7 +330,7 @@ def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root, planning)
     interrupted = 0
     for n in points:
         name = f"i{n}"
-        _prepared(root, name, seed, planning)
+        shutil.copytree(root / "prepared", root / name)
         try:
             _traced(lambda: train_here(root, name, episodes=episodes), _sigint_at(n))
         except KeyboardInterrupt:

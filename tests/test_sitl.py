@@ -1,8 +1,13 @@
 """uavq against the autopilots' own firmware: ArduPilot Copter SITL and PX4 SITL (SIH), through the CLI.
 
-Every test starts its own autopilot process(es) (tests/sitl.py: own temporary directory, instance number
-and ports; always stopped), runs the real ``uavq`` command as a user does, and checks the outcome against
+Every test flies the session's shared autopilot of its firmware (tests/sitl.py SharedAutopilots: one boot
+per firmware, handed to each test disarmed, landed, over the origin, with its parameters and mode as
+booted, all checked on the vehicle's own link), or boots its own where it needs one (a battery swap, a
+kill, boot parameters); every process has its own temporary directory, instance number and ports and is
+always stopped. Each test runs the real ``uavq`` command as a user does, and checks the outcome against
 what the autopilot itself says on a second MAVLink link: armed or not, and which parameters it runs.
+Each firmware's tests are one pytest-xdist group, so they share one worker and its vehicle while the other
+firmware flies beside them on another worker.
 These decide whether a MAVLink behaviour works; mavsim (test_mavlink*.py) injects the faults SITL cannot.
 
 Skipped, with a reason saying how to point uavq at a build, unless ``UAVQ_ARDUCOPTER_SITL`` /
@@ -26,7 +31,8 @@ from sitl import Autopilot
 from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.sitl
-FIRMWARES = ["ardupilot", "px4"]
+# one xdist group per firmware: its tests run in order on one worker, sharing that worker's vehicle
+FIRMWARES = [pytest.param(fw, marks=pytest.mark.xdist_group(f"sitl-{fw}")) for fw in ("ardupilot", "px4")]
 TEST_BOUND_S = 240  # every test here is cut off (SIGALRM) after this much wall time
 RADIUS_M = 0.3
 
@@ -46,11 +52,15 @@ def bounded(seconds: int):
 
 
 @pytest.fixture
-def autopilots(tmp_path):
-    """``autopilots(firmware, **ardupilot_params)`` → a started Autopilot; all are stopped afterwards."""
+def autopilots(tmp_path, sitl_pool):
+    """``autopilots(firmware)`` → the session's shared vehicle of that firmware, in its checked known
+    state; ``autopilots(firmware, **ardupilot_params)`` → a vehicle booted for this test with those boot
+    parameters, stopped afterwards."""
     made: list[Autopilot] = []
 
     def start(firmware: str, **ardu_params) -> Autopilot:
+        if not ardu_params:
+            return sitl_pool.get(firmware)
         ap = Autopilot(firmware, tmp_path, ardu_params)
         made.append(ap)
         return ap.start()
@@ -143,6 +153,68 @@ def train_then(root, act) -> tuple[int, str, str, list[str]]:
     return p.returncode, out, err, [ln for ln in err.splitlines() if ln.startswith("error:")]
 
 
+# In the order they share their firmware's vehicle: the tests that leave it over the origin first, the
+# ones that boot a fresh one (a battery swap, a kill) next, and last the one whose EKF cannot be put back.
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopilots, firmware):
+    """A room with altitude levels on ArduCopter and PX4 SITL (issue 12): one column of two levels 1 m apart, the
+    episode starting on the upper level and its goal on the lower. After the takeoff to level 1 the vehicle
+    climbs to level 2 (where the first move begins) and the episode ends with a journalled Down move; both
+    are checked in the positions the autopilot itself reported (LOCAL_POSITION_NED, as the journal holds
+    them), and every committed move ends inside the sphere of radius d around its cell's centre."""
+    ap = autopilots(firmware)
+    r = uavq(root, "init", "s", "--grid", "1x1x2", "--start", "1,1,2", "--goal", "1,1,1", "--level-spacing", "1",
+             "--ceiling", "3.5", "--backend", "mavlink", "--connect", ap.url)
+    assert r.returncode == 0, r.stderr
+    set_fence(root, firmware)
+    r = uavq(root, "preflight", "s", "--wait", "150")
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "2 at 1, 2 m above the floor" in " ".join(r.stdout.split()), r.stdout
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert_landed_and_disarmed(ap)
+    s = open_session(root, "s")
+    steps = list(s.read_steps())
+    s.close()
+    assert steps and all(len(st.s) == 3 for st in steps)
+    for st in steps:  # every committed move arrived, in 3-D
+        target = (0.0, 0.0, 1.0 + (st.s2[2] - 1) * 1.0)
+        assert math.dist(st.vehicle.pos_m, target) <= RADIUS_M + 1e-9, (st, target)
+    first_z_m = steps[0].trajectory[0][3] / 1000.0
+    assert abs(first_z_m - 2.0) <= RADIUS_M + 0.1, first_z_m  # it climbed from the takeoff's 1 m to level 2
+    down = steps[-1]
+    assert down.a == 5 and down.s[2] == 2 and down.s2 == (1, 1, 1) and down.done, down
+    zs = [sample[3] / 1000.0 for sample in down.trajectory]
+    assert zs[0] > 1.6 and min(zs) <= 1.0 + RADIUS_M and abs(down.vehicle.pos_m[2] - 1.0) <= RADIUS_M, zs
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(root, autopilots, firmware):
+    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2")
+    assert r.returncode == 0, r.stderr
+    r = uavq(root, "train-episode", "s", "--until-converged", "--quiet")
+    assert r.returncode == 0, r.stderr
+    set_fence(root, firmware)
+    ap = autopilots(firmware)
+    r = uavq(root, "preflight", "s", "--connect", ap.url, "--wait")  # a bare --wait: the default deadline
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    r = uavq(root, "fly-policy", "s", "--backend", "mavlink", "--connect", ap.url)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "3 steps (shortest 3) — optimal" in r.stdout, r.stdout
+    assert_landed_and_disarmed(ap)
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, autopilots, firmware):
+    ap = autopilots(firmware)
+    init(root, ap)
+    code, out, err, errors = train_then(root, lambda p: p.send_signal(signal.SIGINT))
+    assert code == 130, (out, err)
+    assert len(errors) == 1 and "interrupted" in errors[0], err
+    assert_landed_and_disarmed(ap)
+    assert assert_every_committed_move_arrived(root) >= 2
+
+
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_preflight_waits_then_trains_survives_a_battery_swap_and_flies_the_policy(root, autopilots, firmware):
     """The whole user journey on a real autopilot: ``preflight --wait`` until the EKF and pre-arm checks
@@ -189,18 +261,27 @@ def test_preflight_waits_then_trains_survives_a_battery_swap_and_flies_the_polic
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
-def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(root, autopilots, firmware):
-    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2")
-    assert r.returncode == 0, r.stderr
-    r = uavq(root, "train-episode", "s", "--until-converged", "--quiet")
-    assert r.returncode == 0, r.stderr
-    set_fence(root, firmware)
+def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, autopilots, firmware):
+    """The autopilot process is killed while uavq flies (a dead battery or a lost link, as the ground
+    sees it): uavq ends non-zero with one line, commits nothing of the move in flight, and the next
+    train-episode on a fresh vehicle resumes from the last committed cell."""
     ap = autopilots(firmware)
-    r = uavq(root, "preflight", "s", "--connect", ap.url, "--wait")  # a bare --wait: the default deadline
-    assert r.returncode == 0, (r.stdout, r.stderr)
-    r = uavq(root, "fly-policy", "s", "--backend", "mavlink", "--connect", ap.url)
-    assert r.returncode == 0, (r.stdout, r.stderr)
-    assert "3 steps (shortest 3) — optimal" in r.stdout, r.stdout
+    init(root, ap)
+    code, out, err, errors = train_then(root, lambda p: ap.kill())
+    assert code not in (0, None), (out, err)
+    assert len(errors) == 1 and "Traceback" not in err, err
+    assert "link" in errors[0] and "not committed" in errors[0], errors[0]
+    steps = assert_every_committed_move_arrived(root)
+    s = open_session(root, "s")
+    episode, k, cell = s.episode, s.k, s.cell
+    s.close()
+
+    ap.start()
+    r = uavq(root, "train-episode", "s", "--max-steps", "1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    if k:
+        assert f"resuming episode {episode} at step {k} from cell {cell[0]},{cell[1]}" in r.stderr, r.stderr
+    assert assert_every_committed_move_arrived(root) == steps + 1
     assert_landed_and_disarmed(ap)
 
 
@@ -229,42 +310,6 @@ def test_the_autopilot_s_own_battery_monitor_lands_the_vehicle_with_nothing_unco
     assert r.returncode == 0, r.stderr
 
 
-@pytest.mark.parametrize("firmware", FIRMWARES)
-def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, autopilots, firmware):
-    ap = autopilots(firmware)
-    init(root, ap)
-    code, out, err, errors = train_then(root, lambda p: p.send_signal(signal.SIGINT))
-    assert code == 130, (out, err)
-    assert len(errors) == 1 and "interrupted" in errors[0], err
-    assert_landed_and_disarmed(ap)
-    assert assert_every_committed_move_arrived(root) >= 2
-
-
-@pytest.mark.parametrize("firmware", FIRMWARES)
-def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, autopilots, firmware):
-    """The autopilot process is killed while uavq flies (a dead battery or a lost link, as the ground
-    sees it): uavq ends non-zero with one line, commits nothing of the move in flight, and the next
-    train-episode on a fresh vehicle resumes from the last committed cell."""
-    ap = autopilots(firmware)
-    init(root, ap)
-    code, out, err, errors = train_then(root, lambda p: ap.kill())
-    assert code not in (0, None), (out, err)
-    assert len(errors) == 1 and "Traceback" not in err, err
-    assert "link" in errors[0] and "not committed" in errors[0], errors[0]
-    steps = assert_every_committed_move_arrived(root)
-    s = open_session(root, "s")
-    episode, k, cell = s.episode, s.k, s.cell
-    s.close()
-
-    ap.start()
-    r = uavq(root, "train-episode", "s", "--max-steps", "1", "--quiet")
-    assert r.returncode == 0, r.stderr
-    if k:
-        assert f"resuming episode {episode} at step {k} from cell {cell[0]},{cell[1]}" in r.stderr, r.stderr
-    assert assert_every_committed_move_arrived(root) == steps + 1
-    assert_landed_and_disarmed(ap)
-
-
 # a position estimate that jumps 10 m mid-flight: ArduPilot's simulated GPS glitch (degrees of latitude),
 # PX4's GPS antenna offset (body x, m), both set over MAVLink while uavq flies
 POSITION_JUMP = {"ardupilot": ("SIM_GPS1_GLTCH_X", 0.0001), "px4": ("EKF2_GPS_POS_X", 10.0)}
@@ -278,6 +323,7 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
     uavq lands for the lost estimate) — which of the two comes first is the EKF's, so either is right,
     as long as the vehicle lands and nothing half-flown is committed."""
     ap = autopilots(firmware)
+    ap.taint("the geofence test jumped its position estimate")  # its EKF cannot be put back: reboot after
     init(root, ap)
 
     def jump(p):
@@ -298,36 +344,3 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
         assert "position estimate lost: the EKF has no horizontal position estimate" in errors[0], errors[0]
     assert_landed_and_disarmed(ap)
     assert assert_every_committed_move_arrived(root) >= 2
-
-
-@pytest.mark.parametrize("firmware", FIRMWARES)
-def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopilots, firmware):
-    """A room with altitude levels on ArduCopter and PX4 SITL (issue 12): one column of two levels 1 m apart, the
-    episode starting on the upper level and its goal on the lower. After the takeoff to level 1 the vehicle
-    climbs to level 2 (where the first move begins) and the episode ends with a journalled Down move; both
-    are checked in the positions the autopilot itself reported (LOCAL_POSITION_NED, as the journal holds
-    them), and every committed move ends inside the sphere of radius d around its cell's centre."""
-    ap = autopilots(firmware)
-    r = uavq(root, "init", "s", "--grid", "1x1x2", "--start", "1,1,2", "--goal", "1,1,1", "--level-spacing", "1",
-             "--ceiling", "3.5", "--backend", "mavlink", "--connect", ap.url)
-    assert r.returncode == 0, r.stderr
-    set_fence(root, firmware)
-    r = uavq(root, "preflight", "s", "--wait", "150")
-    assert r.returncode == 0, (r.stdout, r.stderr)
-    assert "2 at 1, 2 m above the floor" in " ".join(r.stdout.split()), r.stdout
-    r = uavq(root, "train-episode", "s", "--quiet")
-    assert r.returncode == 0, r.stderr
-    assert_landed_and_disarmed(ap)
-    s = open_session(root, "s")
-    steps = list(s.read_steps())
-    s.close()
-    assert steps and all(len(st.s) == 3 for st in steps)
-    for st in steps:  # every committed move arrived, in 3-D
-        target = (0.0, 0.0, 1.0 + (st.s2[2] - 1) * 1.0)
-        assert math.dist(st.vehicle.pos_m, target) <= RADIUS_M + 1e-9, (st, target)
-    first_z_m = steps[0].trajectory[0][3] / 1000.0
-    assert abs(first_z_m - 2.0) <= RADIUS_M + 0.1, first_z_m  # it climbed from the takeoff's 1 m to level 2
-    down = steps[-1]
-    assert down.a == 5 and down.s[2] == 2 and down.s2 == (1, 1, 1) and down.done, down
-    zs = [sample[3] / 1000.0 for sample in down.trajectory]
-    assert zs[0] > 1.6 and min(zs) <= 1.0 + RADIUS_M and abs(down.vehicle.pos_m[2] - 1.0) <= RADIUS_M, zs
