@@ -451,7 +451,10 @@ class SharedAutopilots:
                 link.close()
                 link = None
                 t0 = time.monotonic()
-                self._fly_back(ap)
+                try:
+                    self._fly_back(ap)
+                except Exception as exc:  # whatever uavq said (refused, timed out): a boot puts it back
+                    return f"flying back to the origin failed: {exc}"
                 self.log.append(f"{ap.firmware}: flown back from {off:.2f} m off the origin in "
                                 f"{time.monotonic() - t0:.1f} s")
                 link = ap.aux()

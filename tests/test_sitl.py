@@ -54,12 +54,12 @@ def bounded(seconds: int):
 @pytest.fixture
 def autopilots(tmp_path, sitl_pool):
     """``autopilots(firmware)`` → the session's shared vehicle of that firmware, in its checked known
-    state; ``autopilots(firmware, **ardupilot_params)`` → a vehicle booted for this test with those boot
-    parameters, stopped afterwards."""
+    state; ``autopilots(firmware, fresh=True, **ardupilot_params)`` → a vehicle booted for this test (a
+    full battery; those boot parameters), stopped afterwards."""
     made: list[Autopilot] = []
 
-    def start(firmware: str, **ardu_params) -> Autopilot:
-        if not ardu_params:
+    def start(firmware: str, fresh: bool = False, **ardu_params) -> Autopilot:
+        if not (fresh or ardu_params):
             return sitl_pool.get(firmware)
         ap = Autopilot(firmware, tmp_path, ardu_params)
         made.append(ap)
@@ -292,7 +292,7 @@ def test_the_autopilot_s_own_battery_monitor_lands_the_vehicle_with_nothing_unco
     if firmware == "ardupilot":
         ap = autopilots(firmware, BATT_CAPACITY=600)  # the monitor counts 600 mAh: 1/5.5 of its 3300 mAh pack
     else:
-        ap = autopilots(firmware)
+        ap = autopilots(firmware, fresh=True)  # a full battery, as the drain below assumes
         link = ap.aux()
         link.set_param("SIM_BAT_MIN_PCT", 5)
         link.set_param("SIM_BAT_DRAIN", 40)  # full to empty in 40 s of vehicle time
