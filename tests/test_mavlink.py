@@ -100,7 +100,9 @@ def test_mavsim_help_and_sigterm(fleet):
 # ---------------------------------------------------------------- whole flights
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
-    v = fleet.start(firmware=firmware)
+    # at 4x, not the suite's 20x: the setpoint gaps below are vehicle time, and a busy machine's scheduling
+    # stall (20 ms beside another suite) is 0.4 s of vehicle time at 20x but 0.08 s at 4x
+    v = fleet.start(firmware=firmware, speedup=4.0)
     root = session(tmp_path)
     infos = []
     with open_for_training(root, "s") as s:
@@ -112,7 +114,7 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
     s.close()
     state = landed_and_disarmed(v)
     # velocity setpoints at >= 10 Hz of vehicle time while flying on them, never a gap near PX4's 0.5 s
-    # limit (a few ms of wall-clock scheduling jitter are a tenth of a second at --speedup 20)
+    # limit (a few ms of wall-clock scheduling jitter are a few hundredths of a second at --speedup 4)
     assert state["setpoints"] >= 10 * state["guided_s"] > 0 and state["max_setpoint_gap_s"] <= 0.3, state
     # altitude held near 1 m
     assert state["max_alt_m"] < 1.0 + 0.15, state
