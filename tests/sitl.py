@@ -374,10 +374,10 @@ ORIGIN_RADIUS_M = {"ardupilot": 0.3, "px4": 1.0}
 MIN_BATTERY_PCT = 50        # below this a shared vehicle gets a fresh battery (a fresh boot)
 # the tests' rooms are 3x2 cells of 1 m; PX4 SITL's takeoff wanders more (docs/drone.md)
 FLY_BACK_FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
-# How a vehicle left away from the origin gets back there: whichever is quicker, measured on this machine
-# (bench: tests/sitl.py's boot and fly-back timings in the issue-16 note). ArduCopter boots to ready in
-# 4.6-5.5 s of wall time (EKF3 at 10x) and flies back (take off, reposition, land) in about 2-3 s; PX4 SIH
-# boots to ready in 1.5-2.5 s but its fly-back at 4x takes about 8 s, so PX4 gets a fresh boot instead.
+# How a vehicle left away from the origin gets back there: whichever is quicker, as measured on a 2-core
+# machine (the run's summary prints every boot's and fly-back's time). ArduCopter boots to ready in
+# 4.6-5.5 s of wall time (EKF3 at 10x) and flies back (take off, reposition, land) in 1.4-2.1 s; PX4 SIH
+# boots to ready in 1.5-2.5 s but its fly-back at 4x took 8 s, so PX4 gets a fresh boot instead.
 FLY_BACK = {"ardupilot": True, "px4": False}
 
 
