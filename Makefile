@@ -25,14 +25,14 @@ demo: $(STAMP)
 
 # The suite runs on $(WORKERS) pytest-xdist workers: each firmware's SITL tests are one group (one worker, one
 # shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. The 15 slowest
-# tests are printed at the end, so a slow one shows where it was added.
+# tests are printed at the end, so a slow one shows where it was added. About 4.5 min on 2 cores.
 WORKERS ?= 3
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15
 
 test: $(STAMP)
 	$(PYTEST)
 
-# while working: everything but the tests that fly autopilots, mavsim or kill processes
+# while working: everything but the tests that fly autopilots, mavsim or kill processes (50 s on 2 cores)
 test-fast: $(STAMP)
 	$(PYTEST) -m "not sitl and not mavlink and not crash"
 
