@@ -88,6 +88,22 @@ def pytest_collection_modifyitems(items):
     _LAST_SITL_TEST.update({nodeid: firmware for firmware, nodeid in last.items()})
 
 
+# The tests that do not fly a real autopilot run at a lower CPU priority (nice +5, once per process and
+# inherited by their mavsim and uavq subprocesses), so that on a busy machine the SITL vehicles' uavq
+# clients keep their control loops on time. A firmware group runs first on its xdist worker, so the
+# worker only drops its priority once its group is done. UAVQ_TEST_NICE=0 turns this off.
+_NICED: list[bool] = []
+
+
+def pytest_runtest_setup(item):
+    if not _NICED and item.get_closest_marker("sitl") is None:
+        _NICED.append(True)
+        try:
+            os.nice(int(os.environ.get("UAVQ_TEST_NICE", "5")))
+        except (OSError, ValueError):
+            pass
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_teardown(item, nextitem):
     yield

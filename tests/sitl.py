@@ -50,6 +50,7 @@ SPEEDUP = {"ardupilot": 10.0, "px4": 4.0}
 HOME = "-35.363261,149.165230,584,353"  # ArduPilot's test field (CMAC)
 LOCK_DIR = Path(tempfile.gettempdir()) / "uavq-sitl-instances"
 INSTANCES = {"ardupilot": range(1, 30), "px4": range(1, 10)}  # PX4 shares one port above instance 9
+BIND_ATTEMPTS = 5
 
 
 def speedup(firmware: str) -> float:
@@ -169,7 +170,7 @@ class Autopilot:
         self.starts += 1
         run = self.workdir / f"{self.firmware}-run{self.starts}"
         run.mkdir()
-        log = open(self.log_path, "ab")
+        self.log_path.touch()
         if self.firmware == "ardupilot":
             binary, parm = arducopter_paths()
             defaults = str(parm)
@@ -186,11 +187,22 @@ class Autopilot:
             argv = [str(tree / "bin" / "px4"), "-d", "-i", str(self.instance), "-w", str(run / "root"),
                     str(tree / "etc")]
             env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIM_SPEED_FACTOR=f"{self.speedup:g}")
-        self.proc = subprocess.Popen(argv, cwd=run, stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
-                                     start_new_session=True)
-        log.close()
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
-        self._wait_listening()
+        for attempt in range(1, BIND_ATTEMPTS + 1):
+            offset = self.log_path.stat().st_size
+            with open(self.log_path, "ab") as log:
+                self.proc = subprocess.Popen(argv, cwd=run, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                             env=env, start_new_session=True)
+            try:
+                self._wait_listening()
+                return self
+            except RuntimeError:
+                # on a busy machine a restart right after a stop has once found its port not yet released
+                # ("bind failed on port 5780 - Address already in use", the process exits): wait, try again
+                said = self.log_path.read_bytes()[offset:]
+                if attempt == BIND_ATTEMPTS or b"Address already in use" not in said:
+                    raise
+                time.sleep(1.0)
         return self
 
     @property
@@ -381,6 +393,39 @@ FLY_BACK_FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
 FLY_BACK = {"ardupilot": True, "px4": False}
 
 
+# How many firmware groups may fly at once on this machine, across every test run on it (two suites side
+# by side included): each flying SITL takes a quarter to most of a core with its uavq client, so four at
+# once on 2 cores starve the clients' control loops (moves that never arrive, missed heartbeats: seen).
+SLOTS_ENV = "UAVQ_SITL_SLOTS"
+SLOT_WAIT_S = 1800.0
+
+
+def take_flying_slot(wait: bool) -> Optional[int]:
+    """A machine-wide slot for one flying firmware group (a lock file), or None when ``wait`` is False and
+    none is free. Waiting does not count against the test's SIGALRM bound (it is paused meanwhile)."""
+    LOCK_DIR.mkdir(exist_ok=True)
+    slots = max(1, int(os.environ.get(SLOTS_ENV) or max(2, os.cpu_count() or 2)))
+    remaining_s = signal.alarm(0) if wait else 0
+    deadline = time.monotonic() + SLOT_WAIT_S
+    try:
+        while True:
+            for n in range(slots):
+                fd = os.open(LOCK_DIR / f"flying-{n}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    return fd
+                except BlockingIOError:
+                    os.close(fd)
+            if not wait:
+                return None
+            if time.monotonic() > deadline:
+                pytest.fail(f"no free SITL flying slot in {SLOT_WAIT_S:g} s ({SLOTS_ENV}={slots})")
+            time.sleep(0.5)
+    finally:
+        if remaining_s:
+            signal.alarm(remaining_s)
+
+
 class SharedAutopilots:
     """One booted autopilot per firmware for a whole test session, handed to each test in a known state.
 
@@ -395,12 +440,19 @@ class SharedAutopilots:
         self.workdir = workdir
         self.vehicles: dict[str, Autopilot] = {}
         self._fresh: dict[str, bool] = {}
+        self._slots: dict[str, Optional[int]] = {}
         #: what happened to the vehicles, one line each (the suite prints it after its summary)
         self.log: list[str] = []
 
     def get(self, firmware: str) -> Autopilot:
         ap = self.vehicles.get(firmware)
         if ap is None:
+            # wait for a machine-wide flying slot, unless this process already holds one (then take a second
+            # only if one is free: a process that waits while holding a slot could deadlock another)
+            t0 = time.monotonic()
+            self._slots[firmware] = take_flying_slot(wait=not any(v is not None for v in self._slots.values()))
+            if time.monotonic() - t0 > 1.0:
+                self.log.append(f"{firmware}: waited {time.monotonic() - t0:.0f} s for a flying slot")
             workdir = self.workdir / firmware
             workdir.mkdir(parents=True, exist_ok=True)
             ap = self.vehicles[firmware] = Autopilot(firmware, workdir)
@@ -510,6 +562,9 @@ class SharedAutopilots:
         if ap is not None:
             ap.release()
             self.log.append(f"{firmware}: stopped, no test left needs it")
+        slot = self._slots.pop(firmware, None)
+        if slot is not None:
+            os.close(slot)  # the lock goes with the descriptor
 
     def release_all(self) -> None:
         for firmware in list(self.vehicles):
