@@ -17,7 +17,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-SPEEDUP = 20.0
+# mavsim's vehicle clock against the wall clock. Every stall of uavq's control loop is this many times
+# longer in vehicle time: at 20x a 50 ms stall on a busy machine (two suites side by side) flew a vehicle
+# out of its room on a stale setpoint; at 10x the same stall is half as far
+SPEEDUP = 10.0
 
 
 class SimVehicle:

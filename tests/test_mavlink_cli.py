@@ -263,7 +263,16 @@ def test_a_pilot_takeover_says_the_vehicle_is_not_confirmed_safe(root, fleet):
     assert "a pilot or a failsafe took over" in line and "once the pilot or the failsafe has landed it" in line
     assert line.endswith("THE VEHICLE IS NOT CONFIRMED SAFE: watch it, and take over with the RC transmitter or a "
                          "ground station if it is still flying"), line
-    assert v.final_state()["mode"] == "LOITER"  # uavq sent no more commands: no LAND over the pilot
+    # uavq sent no more commands: no LAND (nor any mode) over the pilot. Once uavq's heartbeat is gone the
+    # autopilot's own GCS failsafe may land it later (2 s of wall time here, which a busy machine can take
+    # before this line runs): that is the autopilot's call, not uavq's, and says why in its own event
+    state = v.final_state()
+    events = v.events()
+    after = events[[e["event"] for e in events].index("pilot_takeover") + 1:]
+    modes = [e["mode"] for e in after if e["event"] == "mode"]
+    lands = [e["why"] for e in after if e["event"] == "land"]
+    assert (modes, lands) in (([], []), (["LAND"], ["gcs_failsafe"])), (modes, lands)
+    assert state["mode"] == ("LAND" if lands else "LOITER"), state["mode"]
 
 
 def test_a_landed_low_battery_stop_says_nothing_of_safety(root, fleet):
