@@ -25,7 +25,7 @@ demo: $(STAMP)
 
 # The suite runs on $(WORKERS) pytest-xdist workers: each firmware's SITL tests are one group (one worker, one
 # shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. The 15 slowest
-# tests are printed at the end, so a slow one shows where it was added. About 4.5 min on 2 cores.
+# tests are printed at the end, so a slow one shows where it was added. About 4 min on 2 cores.
 WORKERS ?= 3
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15
 
