@@ -113,16 +113,22 @@ def pytest_runtest_teardown(item, nextitem):
             pool.release(firmware)
 
 
+_WORKER_SITL_LOGS: dict = {}  # xdist worker id → its lines (a worker reported twice is printed once)
+
+
 @pytest.hookimpl(optionalhook=True)
 def pytest_testnodedown(node, error):
     """pytest-xdist: a worker is done; keep what its shared autopilots went through."""
-    _SITL_LOG.extend(getattr(node, "workeroutput", {}).get("uavq_sitl_log", []))
+    lines = getattr(node, "workeroutput", {}).get("uavq_sitl_log", [])
+    if lines:
+        _WORKER_SITL_LOGS[node.gateway.id] = list(lines)
 
 
 def pytest_terminal_summary(terminalreporter):
-    if _SITL_LOG:
+    lines = _SITL_LOG + [ln for worker in sorted(_WORKER_SITL_LOGS) for ln in _WORKER_SITL_LOGS[worker]]
+    if lines:
         terminalreporter.write_sep("-", "shared SITL vehicles")
-        for line in _SITL_LOG:
+        for line in lines:
             terminalreporter.write_line(line)
 
 
