@@ -17,8 +17,9 @@ Each instance also has a second MAVLink link for the test itself (ArduCopter SER
 onboard-payload UDP link), so a test can set parameters and read the vehicle's own state while uavq
 holds the main link.
 
-Booting is the slow part (PX4's EKF2 and ArduCopter's EKF3 take seconds of wall time to converge), so
-:class:`SharedAutopilots` keeps one booted vehicle per firmware for a whole test session and hands it to
+A running SITL burns CPU whether it flies or not, and an ArduCopter boot takes 4.6-5.5 s of wall time
+before its EKF3 is ready, so :class:`SharedAutopilots` keeps one booted vehicle per firmware for a whole
+test session (stopped after the firmware's last test) and hands it to
 each test in a known state, checked on the vehicle's own link, not assumed: disarmed and landed, every
 parameter a test changed set back (and read back), the boot's flight mode, a battery above half, and
 standing over the origin (cell 1,1; uavq flies it back there if a test left it elsewhere). Whatever
@@ -203,7 +204,6 @@ class Autopilot:
                 if attempt == BIND_ATTEMPTS or b"Address already in use" not in said:
                     raise
                 time.sleep(1.0)
-        return self
 
     @property
     def running(self) -> bool:
@@ -344,9 +344,10 @@ class AuxLink:
                 return True
         return False
 
-    def request(self, kind: str, msg_id: int, timeout_s: float = 10.0):
+    def request(self, kind: str, timeout_s: float = 10.0):
         """One message of ``kind`` from the autopilot, asked for with MAV_CMD_REQUEST_MESSAGE (the test
         link has no streams of its own)."""
+        msg_id = getattr(self.mav, f"MAVLINK_MSG_ID_{kind}")
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
@@ -384,8 +385,12 @@ BOOT_MODE = {"ardupilot": 0, "px4": (4 << 16) | (3 << 24)}
 # centre), inside the 1 m fence margin its tests' rooms already allow for that (docs/drone.md)
 ORIGIN_RADIUS_M = {"ardupilot": 0.3, "px4": 1.0}
 MIN_BATTERY_PCT = 50        # below this a shared vehicle gets a fresh battery (a fresh boot)
-# the tests' rooms are 3x2 cells of 1 m; PX4 SITL's takeoff wanders more (docs/drone.md)
-FLY_BACK_FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
+# the tests' rooms are 3x2 cells of 1 m; PX4 SITL's takeoff wanders more than ArduCopter's (docs/drone.md),
+# so its rooms get a 1 m fence margin
+FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
+# the real firmware needs its real waits (EKF convergence, pre-arm checks): a session's MAVLink settings
+SITL_WAITS = {"link_timeout_s": 3.0, "heartbeat_timeout_s": 30.0, "command_timeout_s": 10.0,
+              "position_timeout_s": 120.0, "prearm_timeout_s": 60.0}
 # How a vehicle left away from the origin gets back there: whichever is quicker, as measured on a 2-core
 # machine (the run's summary prints every boot's and fly-back's time). ArduCopter boots to ready in
 # 4.6-5.5 s of wall time (EKF3 at 10x) and flies back (take off, reposition, land) in 1.4-2.1 s; PX4 SIH
@@ -487,13 +492,13 @@ class SharedAutopilots:
         try:
             if not link.wait_disarmed(30.0):
                 return "still armed"
-            landed = link.request("EXTENDED_SYS_STATE", 245).landed_state
-            if landed != self._mav().MAV_LANDED_STATE_ON_GROUND:
+            landed = link.request("EXTENDED_SYS_STATE").landed_state
+            if landed != link.mav.MAV_LANDED_STATE_ON_GROUND:
                 return f"landed_state {landed}, not on the ground"
             link.restore_params()
             if not link.set_mode(BOOT_MODE[ap.firmware]):
                 return "the boot mode could not be set back"
-            battery = link.request("SYS_STATUS", 1).battery_remaining
+            battery = link.request("SYS_STATUS").battery_remaining
             if 0 <= battery < MIN_BATTERY_PCT:
                 return f"battery at {battery} %"
             off = self._off_origin(link, ap.firmware)
@@ -525,15 +530,9 @@ class SharedAutopilots:
         return None
 
     @staticmethod
-    def _mav():
-        from uavq_cli.drone.protocol import mav
-
-        return mav
-
-    @staticmethod
     def _off_origin(link: AuxLink, firmware: str) -> Optional[float]:
         """How far from the origin the vehicle says it stands (m), or None when it is close enough."""
-        pos = link.request("LOCAL_POSITION_NED", 32)
+        pos = link.request("LOCAL_POSITION_NED")
         off = (pos.x ** 2 + pos.y ** 2) ** 0.5
         return None if off <= ORIGIN_RADIUS_M[firmware] else off
 
@@ -545,9 +544,7 @@ class SharedAutopilots:
 
         cfg = SessionConfig.model_validate({
             "grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}, "backend": "mavlink",
-            "mavlink": {"connect": ap.url, "fence_margin_m": FLY_BACK_FENCE_MARGIN_M[ap.firmware],
-                        "link_timeout_s": 3.0, "heartbeat_timeout_s": 30.0, "command_timeout_s": 10.0,
-                        "position_timeout_s": 120.0, "prearm_timeout_s": 60.0}})
+            "mavlink": {"connect": ap.url, "fence_margin_m": FENCE_MARGIN_M[ap.firmware], **SITL_WAITS}})
         backend = make_backend(cfg, "mavlink", ap.url)
         try:
             backend.begin((1, 1), None)

@@ -18,6 +18,7 @@ import math
 import pytest
 
 from mavlink_helpers import TEST_MAVLINK, bounded_fleet
+from sitl import FENCE_MARGIN_M, SITL_WAITS
 from uavq_cli.backend import make_backend
 from uavq_cli.config import SessionConfig
 from uavq_cli.errors import BackendError
@@ -31,8 +32,6 @@ BACKENDS = ["sim", "mavsim-ardupilot", "mavsim-px4",
             pytest.param("sitl-ardupilot", marks=[pytest.mark.sitl, pytest.mark.xdist_group("sitl-ardupilot")]),
             pytest.param("sitl-px4", marks=[pytest.mark.sitl, pytest.mark.xdist_group("sitl-px4")])]
 BOUND_S = {"sim": 60, "mavsim": 120, "sitl": 240}
-# PX4 SITL's takeoff can wander more than ArduCopter's (docs/drone.md): its rooms get a 1 m fence margin
-FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
 
 
 def _config(kind: str, firmware: str | None, url: str | None) -> SessionConfig:
@@ -40,8 +39,7 @@ def _config(kind: str, firmware: str | None, url: str | None) -> SessionConfig:
     if kind != "sim":
         mavlink = dict(TEST_MAVLINK, connect=url, fence_margin_m=FENCE_MARGIN_M[firmware])
         if kind == "sitl":  # the real firmware needs its real waits: EKF convergence, pre-arm checks
-            mavlink.update(link_timeout_s=3.0, heartbeat_timeout_s=30.0, command_timeout_s=10.0,
-                           position_timeout_s=120.0, prearm_timeout_s=60.0)
+            mavlink.update(SITL_WAITS)
         data.update(backend="mavlink", mavlink=mavlink)
     return SessionConfig.model_validate(data)
 

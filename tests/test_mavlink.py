@@ -100,8 +100,8 @@ def test_mavsim_help_and_sigterm(fleet):
 # ---------------------------------------------------------------- whole flights
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
-    # at 4x, not the suite's 20x: the setpoint gaps below are vehicle time, and a busy machine's scheduling
-    # stall (20 ms beside another suite) is 0.4 s of vehicle time at 20x but 0.08 s at 4x
+    # at 4x, not mavsim's usual speed-up: the setpoint gaps below are vehicle time, and a busy machine's
+    # scheduling stall (20 ms beside another suite) is 0.4 s of vehicle time at 20x but 0.08 s at 4x
     v = fleet.start(firmware=firmware, speedup=4.0)
     root = session(tmp_path)
     infos = []
