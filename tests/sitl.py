@@ -12,6 +12,7 @@ Without them the SITL tests skip and say how to point uavq at a build. Every ins
 temporary working directory and its own instance number, taken with a lock file in the system's
 temporary directory so that test runs side by side never share ports; its ports are checked free too.
 Vehicle clocks run ``UAVQ_SITL_SPEEDUP`` times the wall clock (ArduCopter 10, PX4 4 by default).
+Each runs at a higher CPU priority (nice ``UAVQ_SITL_NICE``, -10) where the OS allows, as physics would.
 
 Each instance also has a second MAVLink link for the test itself (ArduCopter SERIAL1 on TCP, PX4's
 onboard-payload UDP link), so a test can set parameters and read the vehicle's own state while uavq
@@ -49,6 +50,9 @@ import pytest
 ENV_ARDUCOPTER, ENV_ARDUCOPTER_PARM, ENV_PX4 = "UAVQ_ARDUCOPTER_SITL", "UAVQ_ARDUCOPTER_PARM", "UAVQ_PX4_SITL"
 SPEEDUP = {"ardupilot": 10.0, "px4": 4.0}
 HOME = "-35.363261,149.165230,584,353"  # ArduPilot's test field (CMAC)
+# where each simulator's vehicle boots (ArduPilot: HOME; PX4 SIH: its SIH_LOC_LAT0/LON0/H0 defaults, float32),
+# as a session's --gps-origin: the SITL truth mocap source measures its poses from there
+GPS_ORIGIN = {"ardupilot": "-35.363261,149.165230,584", "px4": "47.397743225,8.545594215,489.4"}
 LOCK_DIR = Path(tempfile.gettempdir()) / "uavq-sitl-instances"
 INSTANCES = {"ardupilot": range(1, 30), "px4": range(1, 10)}  # PX4 shares one port above instance 9
 BIND_ATTEMPTS = 5
@@ -108,6 +112,18 @@ def px4_tree() -> Path:
     return path
 
 
+def _physics_priority() -> None:
+    """In the autopilot's child process before it runs: a higher CPU priority (``UAVQ_SITL_NICE``, -10 by
+    default) where the OS allows it. A SITL is the vehicle *and* its physics: starved of CPU on a loaded
+    machine, PX4 SIH's simulated sensors miss their deadlines ("Preflight Fail: No valid data from Baro 0"),
+    its failsafe lands the vehicle mid-flight and a test fails for what no real vehicle would do (seen with
+    two busy loops beside a 2-core run). Its threads inherit the priority; without the privilege it stays."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, int(os.environ.get("UAVQ_SITL_NICE", "-10")))
+    except (OSError, ValueError):
+        pass
+
+
 def _port_free(port: int, kind: int) -> bool:
     s = socket.socket(socket.AF_INET, kind)
     try:
@@ -122,19 +138,22 @@ def _port_free(port: int, kind: int) -> bool:
 class Autopilot:
     """One SITL process of ``firmware`` ("ardupilot" or "px4"). ``url`` is uavq's link to it."""
 
-    def __init__(self, firmware: str, workdir: Path, ardu_params: Optional[dict] = None):
+    def __init__(self, firmware: str, workdir: Path, params: Optional[dict] = None,
+                 speedup_factor: Optional[float] = None):
         self.firmware = firmware
         self.workdir = workdir
         self.proc: Optional[subprocess.Popen] = None
         self._lock_fd: Optional[int] = None
-        self.speedup = speedup(firmware)
-        self._ardu_params = ardu_params or {}
+        self.speedup = speedup_factor or speedup(firmware)
+        self._params = params or {}  # boot parameters (ArduPilot: a defaults file; PX4: px4-rc.params)
         self.instance = self._take_instance()
         n = self.instance
         if firmware == "ardupilot":
             self.url, self.aux_url = f"tcp:127.0.0.1:{5760 + 10 * n}", f"tcp:127.0.0.1:{5762 + 10 * n}"
+            self.truth_url = f"tcp:127.0.0.1:{5763 + 10 * n}"  # SERIAL2: uavq's SITL-truth mocap source asks SIM_STATE
         else:
             self.url, self.aux_url = f"udpin:127.0.0.1:{14540 + n}", f"udpin:127.0.0.1:{14030 + n}"
+            self.truth_url = f"udpin:127.0.0.1:{19410 + n}"  # SIH's ground-truth MAVLink instance sends here
         self.log_path = workdir / f"{firmware}-{n}.log"
         self.starts = 0
         #: parameters changed through :meth:`aux` since the last boot, with the values they had before
@@ -147,7 +166,7 @@ class Autopilot:
         if self.firmware == "ardupilot":
             return [(5760 + 10 * n + i, socket.SOCK_STREAM) for i in (0, 2, 3)]
         return [(p, socket.SOCK_DGRAM) for p in (14540 + n, 14580 + n, 18570 + n, 14030 + n, 14280 + n,
-                                                 13030 + n, 13280 + n, 19450 + n)]
+                                                 13030 + n, 13280 + n, 19450 + n, 19410 + n)]
 
     def _take_instance(self) -> int:
         LOCK_DIR.mkdir(exist_ok=True)
@@ -175,9 +194,9 @@ class Autopilot:
         if self.firmware == "ardupilot":
             binary, parm = arducopter_paths()
             defaults = str(parm)
-            if self._ardu_params:
+            if self._params:
                 extra = run / "uavq-test.parm"
-                extra.write_text("".join(f"{k} {v}\n" for k, v in self._ardu_params.items()))
+                extra.write_text("".join(f"{k} {v}\n" for k, v in self._params.items()))
                 defaults += f",{extra}"
             argv = [str(binary), "--model", "+", "--speedup", f"{self.speedup:g}", "--defaults", defaults,
                     "--home", HOME, "--wipe", "-I", str(self.instance), "--sim-address", "127.0.0.1"]
@@ -188,12 +207,19 @@ class Autopilot:
             argv = [str(tree / "bin" / "px4"), "-d", "-i", str(self.instance), "-w", str(run / "root"),
                     str(tree / "etc")]
             env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIM_SPEED_FACTOR=f"{self.speedup:g}")
+            if self._params:
+                # rcS sources px4-rc.params from the PATH after the airframe, before the estimator starts:
+                # this run's own, first on the PATH, sets the boot parameters (the shared tree stays as it is)
+                (run / "params").mkdir()
+                (run / "params" / "px4-rc.params").write_text(
+                    "".join(f"param set {k} {v}\n" for k, v in self._params.items()))
+                env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
         for attempt in range(1, BIND_ATTEMPTS + 1):
             offset = self.log_path.stat().st_size
             with open(self.log_path, "ab") as log:
                 self.proc = subprocess.Popen(argv, cwd=run, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                             env=env, start_new_session=True)
+                                             env=env, start_new_session=True, preexec_fn=_physics_priority)
             try:
                 self._wait_listening()
                 return self
@@ -373,6 +399,34 @@ class AuxLink:
                                             self.mav.MAV_CMD_DO_SET_MODE, 0,
                                             self.mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0)
         return False
+
+    def try_arm(self, timeout_s: float = 10.0) -> tuple[int, list[str]]:
+        """Ask the autopilot itself to arm (its own verdict: the COMMAND_ACK result and the texts that came
+        with it); a vehicle that does arm is disarmed again at once."""
+        texts: list[str] = []
+        deadline = time.monotonic() + timeout_s
+        self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
+                                        self.mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        result = None
+        while time.monotonic() < deadline and result is None:
+            msg = self.conn.recv_match(type=["COMMAND_ACK", "STATUSTEXT"], blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            if msg.get_type() == "STATUSTEXT":
+                texts.append(msg.text.rstrip("\x00"))
+            elif msg.command == self.mav.MAV_CMD_COMPONENT_ARM_DISARM and msg.result != self.mav.MAV_RESULT_IN_PROGRESS:
+                result = msg.result
+        until = time.monotonic() + 0.5  # the texts that explain a refusal follow its ACK
+        while time.monotonic() < until:
+            msg = self.conn.recv_match(type="STATUSTEXT", blocking=True, timeout=0.1)
+            if msg is not None:
+                texts.append(msg.text.rstrip("\x00"))
+        if result is None:
+            raise TimeoutError("no COMMAND_ACK to the arming command")
+        if result == self.mav.MAV_RESULT_ACCEPTED:
+            self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
+                                            self.mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+        return result, texts
 
     def close(self) -> None:
         self.conn.close()

@@ -23,6 +23,7 @@ import signal
 import subprocess
 import time
 from contextlib import contextmanager
+from typing import Optional
 
 import pytest
 
@@ -54,14 +55,14 @@ def bounded(seconds: int):
 @pytest.fixture
 def autopilots(tmp_path, sitl_pool):
     """``autopilots(firmware)`` → the session's shared vehicle of that firmware, in its checked known
-    state; ``autopilots(firmware, fresh=True, **ardupilot_params)`` → a vehicle booted for this test (a
-    full battery; those boot parameters), stopped afterwards."""
+    state; ``autopilots(firmware, fresh=True, speedup=None, **params)`` → a vehicle booted for this test (a
+    full battery; those boot parameters; its own clock speed-up), stopped afterwards."""
     made: list[Autopilot] = []
 
-    def start(firmware: str, fresh: bool = False, **ardu_params) -> Autopilot:
-        if not (fresh or ardu_params):
+    def start(firmware: str, fresh: bool = False, speedup: Optional[float] = None, **params) -> Autopilot:
+        if not (fresh or params or speedup):
             return sitl_pool.get(firmware)
-        ap = Autopilot(firmware, tmp_path, ardu_params)
+        ap = Autopilot(firmware, tmp_path, params, speedup)
         made.append(ap)
         return ap.start()
 
@@ -74,8 +75,11 @@ def autopilots(tmp_path, sitl_pool):
 
 
 def uavq(root, *args, timeout=180):
-    return subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
-                          timeout=timeout)
+    r = subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
+                       timeout=timeout)
+    # whole, in the failed test's captured output: an assertion message shows only the start of a long stderr
+    print(f"$ uavq {' '.join(args)}  -> exit {r.returncode}\n{r.stdout}{r.stderr}", flush=True)
+    return r
 
 
 def errors_of(r) -> list[str]:
