@@ -33,6 +33,11 @@ DEFAULT_EPSILON = 0.5
 PAPER_KP, PAPER_KI, PAPER_KD = 0.8, 0.0, 0.9  # the paper's tuned PID gains
 PAPER_RADIUS_M = 0.3                           # the paper's arrival radius d
 DEFAULT_TAU_S = 1.5
+# the EKF origin and home uavq gives a vehicle with no global position (indoors, no GPS): ArduPilot's test
+# field (CMAC, the ArduPilot SITL's default home). Set your lab's own: the autopilot takes its magnetic
+# declination from it.
+DEFAULT_GPS_ORIGIN = (-35.363261, 149.16523, 584.0)
+MOCAP_FRAMES = ("yup", "zup", "enu", "ned")
 
 MAX_CELLS = 4_000_000  # a 2000x2000 grid: a 128 MB Q-table
 
@@ -286,6 +291,29 @@ class MavlinkConfig(_Section):
         "vertical P gain holding the flight altitude, (m/s)/m"))] = 1.0
     max_vertical_speed_mps: Annotated[float, Field(gt=0, le=5, description="vertical speed command clamp, m/s")] = 0.5
     gcs_system_id: Annotated[int, Field(ge=1, le=255, description="MAVLink system id uavq sends as")] = 255
+    gps_origin: Annotated[tuple[float, float, float], Field(description=(
+        "the EKF origin and home uavq sets on a vehicle without a global position (indoors, no GPS): "
+        "latitude, longitude (deg) and altitude above sea level (m)"))] = DEFAULT_GPS_ORIGIN
+    mocap: Annotated[Optional[str], Field(description=(
+        "the motion-capture source uavq streams to the autopilot as external navigation while it flies: "
+        "udp:PORT, motioncapture:TYPE[:HOST] or sitl:MAVLINK-URL (none: the autopilot has its own position)"))] = None
+    mocap_body: Annotated[Optional[str], Field(description=(
+        "the rigid body's name in the mocap stream (none: the only or first one)"))] = None
+    mocap_frame: Annotated[Literal[MOCAP_FRAMES], Field(description=(
+        "the mocap's axes: yup (OptiTrack, Motion Analysis), zup (Vicon, Qualisys), enu (ROS) or ned; its +X "
+        "is local north (enu: +Y)"))] = "yup"
+    mocap_timeout_s: Annotated[float, Field(gt=0, le=10, description=(
+        "no mocap pose for this long (vehicle time) in flight lands the vehicle, s"))] = 0.3
+    mocap_min_rate_hz: Annotated[float, Field(gt=0, le=1000, description=(
+        "a mocap stream slower than this (vehicle time) lands the vehicle, Hz"))] = 20.0
+    mocap_jump_m: Annotated[float, Field(gt=0, le=100, description=(
+        "a step between two consecutive mocap poses longer than this (a tracking swap) lands the vehicle, m"))] = 0.3
+
+    def __post_init__(self) -> None:
+        lat, lon, alt = self.gps_origin
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -1000 <= alt <= 10000) or (lat, lon) == (0, 0):
+            raise ValueError(f"gps origin {lat:g},{lon:g},{alt:g}: latitude within ±90°, longitude within ±180°, "
+                             f"altitude -1000 to 10000 m, and not 0,0 (autopilots read that as unset)")
 
 
 @dataclass(frozen=True)

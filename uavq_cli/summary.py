@@ -67,7 +67,12 @@ def status_data(s) -> dict:
     if cfg.backend == "mavlink" or cfg.mavlink.connect:
         from .drone.room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
-        data["mavlink"] = {"connect": cfg.mavlink.connect}
+        m = cfg.mavlink
+        data["mavlink"] = {"connect": m.connect, "gps_origin": list(m.gps_origin), "mocap": m.mocap}
+        if m.mocap:
+            data["mavlink"].update(mocap_body=m.mocap_body, mocap_frame=m.mocap_frame,
+                                   mocap_timeout_s=m.mocap_timeout_s, mocap_min_rate_hz=m.mocap_min_rate_hz,
+                                   mocap_jump_m=m.mocap_jump_m)
         data["mapping"] = room_from_config(cfg).describe()
         data["mapping_text"] = mapping_summary(cfg)
     return data

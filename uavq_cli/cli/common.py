@@ -111,6 +111,70 @@ def pair_option(text: Optional[str], option: str) -> Optional[tuple[float, float
         raise InvalidConfig(f"{option} {text!r}: expected two numbers A,B such as 0.2,0") from None
 
 
+def gps_origin_option(text: Optional[str]) -> Optional[tuple[float, float, float]]:
+    """Parse ``--gps-origin LAT,LON,ALT`` (degrees, degrees, metres above sea level); None stays None."""
+    if text is None:
+        return None
+    parts = text.replace(" ", "").split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        return float(parts[0]), float(parts[1]), float(parts[2])
+    except ValueError:
+        raise InvalidConfig(f"--gps-origin {text!r}: expected LAT,LON,ALT (degrees, degrees, metres above sea "
+                            f"level) such as 47.3977,8.5456,488") from None
+
+
+# the mocap / no-GPS settings init and `uavq set` both take: option → mavlink field
+EXTNAV_OPTIONS = {"--gps-origin": "gps_origin", "--mocap": "mocap", "--mocap-body": "mocap_body",
+                  "--mocap-frame": "mocap_frame", "--mocap-timeout": "mocap_timeout_s",
+                  "--mocap-min-rate": "mocap_min_rate_hz", "--mocap-jump": "mocap_jump_m"}
+EXTNAV_HELP = {
+    "--gps-origin": "No GPS: the EKF origin and home uavq sets, LAT,LON,ALT (deg, deg, m above sea level) "
+                    "\[default: -35.363261,149.16523,584, ArduPilot's test field].",
+    "--mocap": "Motion capture streamed to the autopilot as external navigation: udp:PORT, "
+               "motioncapture:TYPE[:HOST] (optitrack, vicon, qualisys, vrpn, ...), sitl:MAVLINK-URL, or none.",
+    "--mocap-body": "The rigid body's name in the mocap stream \[default: the first one].",
+    "--mocap-frame": "The mocap's axes: yup (OptiTrack, Motion Analysis), zup (Vicon, Qualisys), enu (ROS) or "
+                     "ned \[default: yup].",
+    "--mocap-timeout": "No mocap pose for this long in flight lands the vehicle, s \[default: 0.3].",
+    "--mocap-min-rate": "A mocap stream slower than this lands the vehicle, Hz \[default: 20].",
+    "--mocap-jump": "A step between two mocap poses longer than this (a tracking swap) lands the vehicle, m "
+                    "\[default: 0.3].",
+}
+
+
+def extnav_settings(gps_origin: Optional[str], mocap: Optional[str], mocap_body: Optional[str],
+                    mocap_frame: Optional[str], mocap_timeout: Optional[float], mocap_min_rate: Optional[float],
+                    mocap_jump: Optional[float]) -> dict:
+    """The mavlink fields the no-GPS options give (only those given; ``--mocap none`` clears the source)."""
+    out = {}
+    origin = gps_origin_option(gps_origin)
+    if origin is not None:
+        out["gps_origin"] = origin
+    if mocap is not None:
+        if mocap.strip().lower() in ("none", "off", ""):
+            out["mocap"] = None
+        else:
+            from ..drone.mocap import parse_source
+
+            parse_source(mocap)
+            out["mocap"] = mocap.strip()
+    if mocap_body is not None:
+        out["mocap_body"] = mocap_body or None
+    if mocap_frame is not None:
+        from ..config import MOCAP_FRAMES
+
+        if mocap_frame not in MOCAP_FRAMES:
+            raise InvalidConfig(f"--mocap-frame {mocap_frame!r}: choose {', '.join(MOCAP_FRAMES)}")
+        out["mocap_frame"] = mocap_frame
+    for key, value in (("mocap_timeout_s", mocap_timeout), ("mocap_min_rate_hz", mocap_min_rate),
+                       ("mocap_jump_m", mocap_jump)):
+        if value is not None:
+            out[key] = value
+    return out
+
+
 def sessions_root(sessions_dir: Optional[Path]) -> Path:
     return Path(sessions_dir) if sessions_dir else Path(os.getcwd()) / "sessions"
 

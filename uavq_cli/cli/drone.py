@@ -55,10 +55,15 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
               heartbeat_timeout: Optional[float] = typer.Option(
                   None, "--heartbeat-timeout", help="How long to wait for the autopilot's first HEARTBEAT, s "
                                                     "\\[default: the session's, 10 unless set]."),
+              write_params: bool = typer.Option(
+                  False, "--write-params", help="Set the autopilot's external-navigation parameters for the "
+                                                "session's --mocap (each read back; reboot the autopilot after), "
+                                                "then report. uavq writes parameters only when asked."),
               json_out: bool = JsonOption,
               sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-    """Connect to the drone and report link, firmware, mode, armed state, position estimate and battery,
-    without flying. Exits 1 when something would stop a flight."""
+    """Connect to the drone and report link, firmware, mode, armed state, position estimate, battery, the
+    mocap stream and what the autopilot says of arming, without flying. Exits 1 when something would stop
+    a flight."""
     from ..session import open_session
 
     with open_session(sessions_root(sessions_dir), name) as s:
@@ -73,7 +78,19 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
     from ..drone.backend import MavlinkBackend  # pymavlink only now
 
     backend = MavlinkBackend(cfg, url)
+    if write_params and not cfg.mavlink.mocap:
+        raise InvalidConfig("--write-params sets the parameters a mocap set-up needs: give the session a source "
+                            "first (uavq set NAME --mocap SOURCE)")
     try:
+        if write_params:
+            info = None if json_out else (lambda text: err_console.print(f"[dim]{text}[/]", markup=True))
+            backend.on_info = info or (lambda text: None)
+            changed = backend.write_params()
+            if not json_out:
+                for line in changed or ["the external-navigation parameters were already set: nothing written"]:
+                    err_console.print(line, markup=False, highlight=False)
+                if changed:
+                    err_console.print("reboot the autopilot for them to take effect", markup=False)
         report = backend.preflight(on_info=None if json_out else
                                    (lambda text: err_console.print(f"[dim]{text}[/]", markup=True)),
                                    wait_s=QUICK_WAIT_S if wait_s is None else wait_s,
@@ -110,6 +127,22 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
                                 f"(ceiling {room['ceiling_m']:g} m)")
         if report["gps"]:
             t.add_row("GPS", report["gps"])
+        if report["origin"] is not None or report["mocap"] is not None:
+            o, h = report["origin"], report["home"]
+            t.add_row("EKF origin", "none" if o is None else f"{o[0]:.6f},{o[1]:.6f}, {o[2]:.1f} m"
+                      + ("" if h is None else f"; home {h[0]:.6f},{h[1]:.6f}, {h[2]:.1f} m"))
+        mc = report["mocap"]
+        if mc is not None:
+            if mc["poses"]:
+                p = mc["position_ned_m"]
+                t.add_row("mocap", f"{mc['source']} ({mc['frame']}): {_fmt(mc['rate_hz'], ' Hz', 1)}, latest "
+                                   f"{_fmt(mc['age_s'], ' s', 3)} old, jitter {_fmt(mc['jitter_ms'], ' ms', 1)}, "
+                                   f"NED {p[0]:.2f} {p[1]:.2f} {p[2]:.2f} m, {mc['sent']} sent to the autopilot")
+            else:
+                t.add_row("mocap", f"{mc['source']} ({mc['frame']}): no pose")
+        if report["extnav_params"]:
+            t.add_row("parameters", ", ".join(f"{k} {_fmt(v, digits=0) if v is None else f'{v:g}'}"
+                                              for k, v in report["extnav_params"].items()))
         t.add_row("verdict", "[green]ready to fly[/]" if report["ready"] else
                   "[red]not ready:[/] " + "; ".join(report["problems"]))
         console.print(t)
@@ -117,6 +150,93 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
         raise typer.Exit(1)
 
 
+@handle_errors
+def mocap(name: str = typer.Argument(..., help="Session name."),
+          source: Optional[str] = typer.Option(None, "--source", help="A mocap source to look at instead of the "
+                                                                      "session's (udp:PORT, motioncapture:TYPE[:HOST], "
+                                                                      "sitl:URL)."),
+          seconds: Optional[float] = typer.Option(None, "--seconds", min=0.1, max=86400,
+                                                  help="Watch this long, then report \[default: until Ctrl-C; "
+                                                       "3 with --json]."),
+          json_out: bool = JsonOption,
+          sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Watch the session's motion-capture stream without an autopilot: its rate, the age of the latest pose,
+    the jitter, and the pose in the mocap's frame, in local NED, in grid metres and as a cell. Exits 1 if the
+    stream would land a flight (no poses, too slow, a jump)."""
+    import time
+
+    from ..session import open_session
+
+    with open_session(sessions_root(sessions_dir), name) as s:
+        cfg = s.config
+    m = cfg.mavlink
+    spec = source or m.mocap
+    if not spec:
+        raise InvalidConfig(f"session {name} has no mocap source: uavq set {name} --mocap SOURCE (or --source)")
+    from ..drone.mocap import Bridge, open_source
+    from ..drone.room import room_from_config
+
+    room = room_from_config(cfg)
+    src = open_source(spec, m.mocap_frame, m.mocap_body, m.gps_origin)
+    bridge = Bridge(src, None, m.mocap_timeout_s, m.mocap_min_rate_hz, m.mocap_jump_m)
+    limit = seconds if seconds is not None else (3.0 if json_out else None)
+
+    def snapshot() -> dict:
+        st = bridge.stats()
+        d = {"source": src.describe, "frame": src.frame, "body": m.mocap_body, "poses": st.poses,
+             "rate_hz": None if st.rate_hz is None else round(st.rate_hz, 1),
+             "age_s": None if st.age_s is None else round(st.age_s, 3),
+             "jitter_ms": None if st.jitter_ms is None else round(st.jitter_ms, 2),
+             "bad_lines": getattr(src, "bad", 0), "problem": bridge.problem,
+             "position_mocap_m": None, "position_ned_m": None, "position_grid_m": None, "cell": None}
+        if st.last is not None:
+            n, e, dn = st.last.ned_m
+            x, y = room.ned_to_grid(n, e)
+            d.update(position_mocap_m=[round(v, 3) for v in st.last.raw_m],
+                     position_ned_m=[round(n, 3), round(e, 3), round(dn, 3)],
+                     position_grid_m=[round(x, 3), round(y, 3)], cell=list(room.ned_to_cell(n, e, dn)))
+        return d
+
+    def text(d: dict) -> str:
+        head = (f"{d['source']} ({d['frame']}): {d['poses']} poses, "
+                f"{_fmt(d['rate_hz'], ' Hz', 1)}, latest {_fmt(d['age_s'], ' s', 3)} old, "
+                f"jitter {_fmt(d['jitter_ms'], ' ms', 1)}" + (f", {d['bad_lines']} bad lines" if d["bad_lines"] else ""))
+        if d["position_ned_m"] is not None:
+            pm, pn, pg = d["position_mocap_m"], d["position_ned_m"], d["position_grid_m"]
+            head += (f"\n  mocap {pm[0]:.3f} {pm[1]:.3f} {pm[2]:.3f} m → NED {pn[0]:.3f} {pn[1]:.3f} {pn[2]:.3f} m"
+                     f" → grid {pg[0]:.2f} {pg[1]:.2f} m, cell {','.join(str(c) for c in d['cell'])}")
+        return head + (f"\n  [red]{d['problem']}[/]" if d["problem"] else "\n  [green]flyable[/]")
+
+    start = time.monotonic()
+    last = snapshot()
+    try:
+        if json_out:
+            time.sleep(limit)
+            last = snapshot()
+        elif console.is_terminal:
+            from rich.live import Live
+
+            with Live(text(last), console=console.real(), refresh_per_second=4, transient=False) as live:
+                while limit is None or time.monotonic() - start < limit:
+                    time.sleep(0.25)
+                    last = snapshot()
+                    live.update(text(last))
+        else:
+            while limit is None or time.monotonic() - start < limit:
+                time.sleep(min(1.0, limit or 1.0))
+                last = snapshot()
+                console.print(text(last), highlight=False)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bridge.close()
+    if json_out:
+        print_json(last)
+    if last["problem"]:
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``preflight`` to ``app``."""
+    """Add ``preflight`` and ``mocap`` to ``app``."""
     app.command()(preflight)
+    app.command()(mocap)

@@ -71,6 +71,14 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
         rows.append(("greedy policy", verdict))
     if "mapping_text" in d:
         rows.append(("grid → room", d["mapping_text"]))
+        m = d["mavlink"]
+        lat, lon, alt = m["gps_origin"]
+        rows.append(("gps origin", f"{lat:.6f},{lon:.6f}, {alt:g} m (the EKF origin and home uavq sets "
+                                   f"when the vehicle has no GPS)"))
+        if m["mocap"]:
+            rows.append(("mocap", f"{m['mocap']}" + (f", body {m['mocap_body']}" if m["mocap_body"] else "")
+                         + f", {m['mocap_frame']} frame; lands after {m['mocap_timeout_s']:g} s without a pose, "
+                           f"under {m['mocap_min_rate_hz']:g} Hz or on a {m['mocap_jump_m']:g} m jump"))
     width = max(len(k) for k, _ in rows)
     sys.stdout.write("".join(f"{k:<{width}}  {v}\n" for k, v in rows))
 

@@ -10,8 +10,8 @@ from typing import Optional
 import typer
 
 from ..errors import InvalidConfig
-from .common import (JsonOption, SessionsDirOption, console, err_console, handle_errors, pair_option, print_json,
-                     sessions_root)
+from .common import (EXTNAV_HELP, EXTNAV_OPTIONS, JsonOption, SessionsDirOption, console, err_console,
+                     extnav_settings, handle_errors, pair_option, print_json, sessions_root)
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -19,7 +19,7 @@ SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-marg
                "--battery-min-v": "battery_min_v", "--heartbeat-timeout": "heartbeat_timeout_s",
                "--link-timeout": "link_timeout_s", "--command-timeout": "command_timeout_s",
                "--position-timeout": "position_timeout_s", "--prearm-timeout": "prearm_timeout_s",
-               "--takeoff-timeout": "takeoff_timeout_s", "--land-timeout": "land_timeout_s"}
+               "--takeoff-timeout": "takeoff_timeout_s", "--land-timeout": "land_timeout_s", **EXTNAV_OPTIONS}
 
 
 def _option_of(field: str) -> str:
@@ -122,6 +122,13 @@ def set_cmd(
     prearm_timeout: Optional[float] = typer.Option(None, "--prearm-timeout", help="Wait for pre-arm checks, s."),
     takeoff_timeout: Optional[float] = typer.Option(None, "--takeoff-timeout", help="Takeoff deadline, s."),
     land_timeout: Optional[float] = typer.Option(None, "--land-timeout", help="Landing deadline, s."),
+    gps_origin: Optional[str] = typer.Option(None, "--gps-origin", help=EXTNAV_HELP["--gps-origin"]),
+    mocap: Optional[str] = typer.Option(None, "--mocap", help=EXTNAV_HELP["--mocap"]),
+    mocap_body: Optional[str] = typer.Option(None, "--mocap-body", help=EXTNAV_HELP["--mocap-body"]),
+    mocap_frame: Optional[str] = typer.Option(None, "--mocap-frame", help=EXTNAV_HELP["--mocap-frame"]),
+    mocap_timeout: Optional[float] = typer.Option(None, "--mocap-timeout", help=EXTNAV_HELP["--mocap-timeout"]),
+    mocap_min_rate: Optional[float] = typer.Option(None, "--mocap-min-rate", help=EXTNAV_HELP["--mocap-min-rate"]),
+    mocap_jump: Optional[float] = typer.Option(None, "--mocap-jump", help=EXTNAV_HELP["--mocap-jump"]),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -150,6 +157,8 @@ def set_cmd(
              "prearm_timeout_s": prearm_timeout, "takeoff_timeout_s": takeoff_timeout,
              "land_timeout_s": land_timeout}
     updates = {k: v for k, v in given.items() if v is not None}
+    updates.update(extnav_settings(gps_origin, mocap, mocap_body, mocap_frame, mocap_timeout, mocap_min_rate,
+                                   mocap_jump))
     origin_ne = pair_option(origin, "--origin")
     if origin_ne is not None:
         updates.update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])

@@ -15,9 +15,9 @@ from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_K
 from ..errors import InvalidConfig
 from ..grid import format_cell
 from ..records import StopReason
-from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
-                     err_console, fail, room_option, handle_errors, open_train, pair_option, planning_section,
-                     print_json, sessions_root)
+from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
+                     console, err_console, extnav_settings, fail, room_option, handle_errors, open_train, pair_option,
+                     planning_section, print_json, sessions_root)
 from .text import episode_line, epsilon_text, levels_text, planning_text, plural, size_text, warm_start_text
 
 # CLI option → config field, so a validation error names the option the user typed
@@ -106,6 +106,13 @@ def init(
     heartbeat_timeout: Optional[float] = typer.Option(
         None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
                                           "\\[default: 10].", rich_help_panel=PANEL_DRONE),
+    gps_origin: Optional[str] = typer.Option(None, "--gps-origin", help=EXTNAV_HELP["--gps-origin"], rich_help_panel=PANEL_DRONE),
+    mocap: Optional[str] = typer.Option(None, "--mocap", help=EXTNAV_HELP["--mocap"], rich_help_panel=PANEL_DRONE),
+    mocap_body: Optional[str] = typer.Option(None, "--mocap-body", help=EXTNAV_HELP["--mocap-body"], rich_help_panel=PANEL_DRONE),
+    mocap_frame: Optional[str] = typer.Option(None, "--mocap-frame", help=EXTNAV_HELP["--mocap-frame"], rich_help_panel=PANEL_DRONE),
+    mocap_timeout: Optional[float] = typer.Option(None, "--mocap-timeout", help=EXTNAV_HELP["--mocap-timeout"], rich_help_panel=PANEL_DRONE),
+    mocap_min_rate: Optional[float] = typer.Option(None, "--mocap-min-rate", help=EXTNAV_HELP["--mocap-min-rate"], rich_help_panel=PANEL_DRONE),
+    mocap_jump: Optional[float] = typer.Option(None, "--mocap-jump", help=EXTNAV_HELP["--mocap-jump"], rich_help_panel=PANEL_DRONE),
     planning: str = typer.Option("none", "--planning", help=PLANNING_HELP, rich_help_panel=PANEL_PLANNING),
     planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP, rich_help_panel=PANEL_PLANNING),
     from_session: Optional[str] = typer.Option(None, "--from-session", help="Warm start: begin from this session's learned Q-values and model of the room (typically one trained on the simulator); grid, start, goal, obstacles and rewards must match. Recorded and shown by status.", rich_help_panel=PANEL_PLANNING),
@@ -154,6 +161,8 @@ def init(
         data["mavlink"]["heading_deg"] = heading
     if heartbeat_timeout is not None:
         data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
+    data["mavlink"].update(extnav_settings(gps_origin, mocap, mocap_body, mocap_frame, mocap_timeout,
+                                           mocap_min_rate, mocap_jump))
     if connect:
         from ..config import check_mavlink_url
 

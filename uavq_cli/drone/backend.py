@@ -32,6 +32,7 @@ from ..grid import Cell, cell_center_m, format_cell
 from ..pid import PID, PID3
 from ..records import StopReason, VehicleState
 from . import safety
+from .extnav import ExternalNav
 from .link import PROGRESS_EVERY_S, Link, LinkLost
 from .protocol import mav
 from .room import Room, room_from_config
@@ -40,6 +41,7 @@ from .setpoints import grid_velocity_setpoint, grid_velocity_setpoint3, hold_set
 from .telemetry import Telemetry
 
 MIN_SETPOINT_RATE_HZ = 10.0
+PREARM_POKE_EVERY_S = 5.0   # preflight asks ArduPilot to run its pre-arm checks (and say why) this often
 EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
 
 
@@ -63,6 +65,9 @@ class MavlinkBackend:
         self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_SETPOINT_RATE_HZ))
         self.link.hold = self._send_hold
         self.link.on_reboot = self._on_reboot
+        # no GPS: the EKF origin, home and the mocap bridge (nothing happens without mocap or a "no GPS")
+        self.extnav = ExternalNav(self.link, cfg.mavlink, on_info=lambda text: self.on_info(text))
+        self._prearm_poked = 0.0
         self._airborne = False
         self._link_lost = False
         self._released = False
@@ -110,6 +115,7 @@ class MavlinkBackend:
         self._ended = False
         try:
             self.link.open()
+            self.extnav.start()
             if not self._airborne:
                 self._preflight_and_takeoff()
             try:
@@ -175,6 +181,7 @@ class MavlinkBackend:
                 self._land_and_wait()
             except (Exception, KeyboardInterrupt):
                 pass
+        self.extnav.close()
         self.link.close()
 
     # ------------------------------------------------------------------ preflight report
@@ -188,8 +195,10 @@ class MavlinkBackend:
         link = self.link
         try:
             link.open()
-            # GPS_RAW_INT only to say what the GPS is doing while waiting (a mocap lab has none: not asked for again)
-            link.request_once_a_second(mav.MAVLINK_MSG_ID_GPS_RAW_INT)
+            self.extnav.start()  # GPS_RAW_INT too: what the GPS is doing, and whether there is one
+            self.extnav.wait_first_poses()
+            if self.mavlink_cfg.mocap:
+                self.extnav.read_params()
             have_all = lambda: (self.tel.ned_m is not None and self.tel.ekf_flags is not None  # noqa: E731
                                 and self.tel.has_battery_report)
             if until_ready:
@@ -205,19 +214,46 @@ class MavlinkBackend:
                         self.on_info(f"waiting: {text}{extra}")
                     return not problems
 
-                link.wait(pending, "the vehicle to be ready", wall_s=wait_s, fail=False, check=link.legacy_streams)
+                link.wait(pending, "the vehicle to be ready", wall_s=wait_s, fail=False, check=self._tend_preflight)
             else:
-                link.wait(have_all, "telemetry", wall_s=wait_s, fail=False, check=link.legacy_streams)
+                link.wait(have_all, "telemetry", wall_s=wait_s, fail=False, check=self._tend_preflight)
+                # a last word from the autopilot on arming (ArduPilot says its PreArm reasons when asked)
+                link.wait(lambda: False, "the pre-arm checks", wall_s=0.5, fail=False, check=self._tend_preflight)
         except LinkLost as exc:
             raise BackendError(f"link lost during preflight: {exc}") from None
         return self._readiness()
 
+    def write_params(self) -> list[str]:
+        """Connect and set the autopilot's external-navigation parameters (each read back); what changed."""
+        try:
+            self.link.open()
+            return self.extnav.write_params()
+        except LinkLost as exc:
+            raise BackendError(f"link lost while writing parameters: {exc}") from None
+
+    def _tend_preflight(self) -> None:
+        """Every wait before a flight: the classic streams if needed, the origin and home, and (ArduPilot,
+        disarmed) its pre-arm checks run now and then so their reasons come as STATUSTEXT."""
+        self.link.legacy_streams()
+        self.extnav.tend()
+        now = time.monotonic()
+        if self.firmware.runs_prearm_checks and not self.tel.armed and now - self._prearm_poked >= PREARM_POKE_EVERY_S:
+            self._prearm_poked = now
+            self.link.command_nowait(mav.MAV_CMD_RUN_PREARM_CHECKS)
+
     def _readiness(self) -> dict:
-        return {"link": self.url, "system_id": self.link.system_id,
-                **safety.readiness(self.tel, self.firmware, self.room, self.mavlink_cfg)}
+        report = {"link": self.url, "system_id": self.link.system_id,
+                  **safety.readiness(self.tel, self.firmware, self.room, self.mavlink_cfg)}
+        report.update(self.extnav.report())
+        mocap = self.extnav.flight_problem()
+        extra = self.extnav.origin_problems() + ([mocap] if mocap else []) + self.extnav.param_problems()
+        report["problems"] = report["problems"] + extra
+        report["ready"] = not report["problems"]
+        return report
 
     # ------------------------------------------------------------------ flight phases
     def _preflight_and_takeoff(self) -> None:
+        self.extnav.wait_settled(self.mavlink_cfg.position_timeout_s)
         self._wait_position()
         self._wait_ekf()
         self.link.wait(lambda: self.tel.has_battery_report, "a battery report (SYS_STATUS)",
@@ -239,6 +275,7 @@ class MavlinkBackend:
         else:
             self._set_floor()
             self._check_outside_fence_on_ground()
+            self._wait_extnav()
             self._wait_prearm()
             self._take_control()
             self._arm()
@@ -249,10 +286,14 @@ class MavlinkBackend:
         self._waiting_position = True
         try:
             self.link.wait(lambda: self.tel.ned_m is not None, "a local position estimate (LOCAL_POSITION_NED)",
-                           wall_s=self.mavlink_cfg.position_timeout_s, check=self.link.legacy_streams,
-                           progress=lambda: "the EKF needs its origin / external navigation")
+                           wall_s=self.mavlink_cfg.position_timeout_s, check=self._tend_preflight,
+                           progress=self._position_progress)
         finally:
             self._waiting_position = False
+
+    def _position_progress(self) -> str:
+        said = self.extnav.origin_problems() + [p for p in [self.extnav.flight_problem()] if p]
+        return "; ".join(said) or "the EKF needs its origin / external navigation"
 
     def _ekf_problem(self) -> Optional[str]:
         return self.firmware.ekf_problem(self.tel.ekf_flags)
@@ -265,7 +306,7 @@ class MavlinkBackend:
             self.on_info("no EKF status report from the autopilot: relying on LOCAL_POSITION_NED alone")
             return
         if not self.link.wait(lambda: self._ekf_problem() is None, "a healthy EKF",
-                              wall_s=self.mavlink_cfg.position_timeout_s, fail=False,
+                              wall_s=self.mavlink_cfg.position_timeout_s, fail=False, check=self._tend_preflight,
                               progress=lambda: self._ekf_problem() or ""):
             raise BackendError(f"preflight: {self._ekf_problem()}; check the mocap feed / external navigation")
 
@@ -285,11 +326,24 @@ class MavlinkBackend:
             raise BackendError(f"preflight: the vehicle stands at grid ({x:.2f}, {y:.2f}) m, outside the grid's box "
                                f"+ {margin:g} m: check origin_n_m/origin_e_m/heading_deg")
 
+    def _wait_extnav(self) -> None:
+        """No GPS: the origin and home confirmed, and the mocap stream healthy, before arming."""
+        ext = self.extnav
+        if not ext.responsible and ext.bridge is None:
+            return
+        ok = self.link.wait(lambda: not ext.origin_problems() and ext.flight_problem() is None,
+                            "the EKF origin, home and mocap stream", wall_s=self.mavlink_cfg.prearm_timeout_s,
+                            fail=False, check=self._tend_preflight,
+                            progress=lambda: "; ".join(ext.origin_problems() + [ext.flight_problem() or ""]).strip("; "))
+        if not ok:
+            problems = ext.origin_problems() + [p for p in [ext.flight_problem()] if p]
+            raise BackendError(f"preflight: {'; '.join(problems)}")
+
     def _wait_prearm(self) -> None:
         if not self.tel.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK:
             return  # PX4 does not report it: its arming answer will explain a failure
         ok = self.link.wait(lambda: not safety.prearm_failing(self.tel), "the pre-arm checks",
-                            wall_s=self.mavlink_cfg.prearm_timeout_s, fail=False,
+                            wall_s=self.mavlink_cfg.prearm_timeout_s, fail=False, check=self._tend_preflight,
                             progress=lambda: self.tel.texts[-1] if self.tel.texts else "no STATUSTEXT yet")
         if not ok:
             self.on_info("pre-arm checks still failing; trying to arm anyway")
@@ -327,6 +381,12 @@ class MavlinkBackend:
             raise BackendError("the vehicle disarmed during the takeoff"
                                + (f" (autopilot: {self.tel.texts[-1]})" if self.tel.texts else ""))
         safety.check_fence_and_battery(self.tel, self.room, self.mavlink_cfg)
+        self._check_mocap()
+
+    def _check_mocap(self) -> None:
+        problem = self.extnav.flight_problem()
+        if problem:
+            raise Fault(StopReason.POSITION_LOST, f"position lost: {problem}")
 
     def _reposition(self, cell: Cell) -> None:
         """Fly to ``cell``'s centre before the first learning step (not a learning step). From inside the
@@ -430,6 +490,7 @@ class MavlinkBackend:
         """Raise Fault on a fence breach, low battery or a failed estimator; MoveFailed (TAKEN_OVER) if the
         vehicle left uavq's control mode."""
         safety.check_in_flight(self.tel, self.room, self.mavlink_cfg, self.firmware)
+        self._check_mocap()
         fw, tel = self.firmware, self.tel
         if self.link.streaming and tel.heartbeat_wall and not (tel.armed and self.link.in_mode(fw.control_mode)):
             state = "armed" if tel.armed else "disarmed"

@@ -41,6 +41,10 @@ class Firmware(ABC):
     land_mode: int      # the mode the vehicle lands in
     estimator_msg_id: int  # the estimator health report it streams
     legacy_streams: bool = False  # honours REQUEST_DATA_STREAM when SET_MESSAGE_INTERVAL is refused
+    params_bytewise: bool = False  # integer parameters travel as their bytes in PARAM_VALUE's float (PX4)
+    needs_home: bool = False       # refuses to arm without a home position (ArduPilot: "AHRS: waiting for home")
+    runs_prearm_checks: bool = False  # MAV_CMD_RUN_PREARM_CHECKS makes it say its PreArm reasons now (ArduPilot)
+    takes_origin: bool = True      # without GPS, uavq gives it an EKF origin and home (see PX4Offboard)
 
     @abstractmethod
     def mode_name(self, custom_mode: int) -> str:
@@ -92,6 +96,15 @@ class Firmware(ABC):
     def leave_hovering(self, link: "Link") -> None:
         """Hand a hovering vehicle to a mode that holds without uavq's setpoints."""
 
+    # ---- external navigation (a mocap lab, no GPS)
+    #: the parameters an external-navigation set-up needs: name → (the values that do, what to set, why)
+    extnav_params: dict[str, tuple[tuple[float, ...], float, str]] = {}
+
+    @abstractmethod
+    def send_pose(self, link: "Link", usec: int, ned_m, q_ned, reset_counter: int) -> None:
+        """Send one mocap pose (local NED, m; the body's FRD quaternion in NED, or None) as this firmware's
+        external-navigation message, timestamped ``usec`` on the vehicle's clock."""
+
     def __repr__(self) -> str:
         return f"<firmware {self.name}>"
 
@@ -107,6 +120,8 @@ class ArduPilotGuided(Firmware):
     land_mode = mav.COPTER_MODE_LAND
     estimator_msg_id = mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT
     legacy_streams = True
+    needs_home = True
+    runs_prearm_checks = True
 
     def __init__(self) -> None:
         self._names = mavutil().mode_mapping_acm
@@ -140,6 +155,23 @@ class ArduPilotGuided(Firmware):
     def leave_hovering(self, link: "Link") -> None:
         pass  # GUIDED holds the position without setpoints
 
+    # GPS off, EKF3 on ExternalNav (ArduPilot's "Non-GPS navigation": VisionPosition): each needs a reboot
+    extnav_params = {
+        "GPS1_TYPE": ((0.0,), 0.0, "no GPS (a GPS indoors fixes nothing and fails the pre-arm checks)"),
+        "VISO_TYPE": ((1.0,), 1.0, "visual odometry from MAVLink (VISION_POSITION_ESTIMATE)"),
+        "EK3_SRC1_POSXY": ((6.0,), 6.0, "EKF3 horizontal position from ExternalNav"),
+        "EK3_SRC1_VELXY": ((0.0, 6.0), 0.0, "horizontal velocity: none or ExternalNav"),
+        "EK3_SRC1_POSZ": ((1.0, 6.0), 6.0, "height from the barometer or ExternalNav"),
+        "EK3_SRC1_VELZ": ((0.0, 6.0), 0.0, "vertical velocity: none or ExternalNav"),
+    }
+
+    def send_pose(self, link: "Link", usec: int, ned_m, q_ned, reset_counter: int) -> None:
+        from .mocap import euler_from_quat
+
+        roll, pitch, yaw = euler_from_quat(q_ned) if q_ned is not None else (0.0, 0.0, 0.0)
+        link.send_raw(link.conn.mav.vision_position_estimate_send, usec, *ned_m, roll, pitch, yaw,
+                      [math.nan] + [0.0] * 20, reset_counter)
+
 
 class PX4Offboard(Firmware):
     """PX4 flown in OFFBOARD. ``custom_mode = main << 16 | sub << 24``. OFFBOARD is accepted only after
@@ -152,6 +184,7 @@ class PX4Offboard(Firmware):
     key, name = "px4", "PX4"
     autopilot = mav.MAV_AUTOPILOT_PX4
     estimator_msg_id = mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+    params_bytewise = True
     offboard_warmup_s = 1.2  # vehicle seconds of setpoints before asking for OFFBOARD
     # AUTO sub modes pymavlink's interpret_px4_mode does not name (it says UNKNOWN)
     AUTO_NAMES_PYMAVLINK_LACKS = {1: "READY", 9: "PRECLAND"}
@@ -215,6 +248,28 @@ class PX4Offboard(Firmware):
 
     def leave_hovering(self, link: "Link") -> None:
         link.set_mode(self.hover_mode)
+
+    # No EKF origin from uavq: PX4 flies OFFBOARD, arms and lands on external vision without one, and with
+    # one, EKF2 (1.16) shifts its local frame's z by the origin's altitude whenever the vision stream starts
+    # again after a gap (every new uavq command): seen on SITL as LOCAL_POSITION_NED z = 489.4 m on the ground
+    takes_origin = False
+
+    # EKF2 on external vision, GPS not fused (EKF2_EV_CTRL bits: 1 horizontal position, 2 vertical position,
+    # 4 velocity, 8 yaw; any with the horizontal position does)
+    extnav_params = {
+        "EKF2_EV_CTRL": (tuple(float(v) for v in range(1, 16, 2)), 3.0,
+                         "fuse external vision: horizontal and vertical position"),
+        "EKF2_HGT_REF": ((3.0, 0.0), 3.0, "height from vision (3) or the barometer (0)"),
+        "EKF2_GPS_CTRL": ((0.0,), 0.0, "do not fuse GPS"),
+    }
+
+    def send_pose(self, link: "Link", usec: int, ned_m, q_ned, reset_counter: int) -> None:
+        nan = math.nan
+        q = list(q_ned) if q_ned is not None else [nan, 0.0, 0.0, 0.0]
+        m = link.conn.mav
+        link.send_raw(m.odometry_send, usec, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, *ned_m, q,
+                      nan, nan, nan, nan, nan, nan, [nan] + [0.0] * 20, [nan] + [0.0] * 20, reset_counter,
+                      mav.MAV_ESTIMATOR_TYPE_VISION, 100)  # EKF2 ignores MAV_ESTIMATOR_TYPE_MOCAP (its own topic)
 
 
 @functools.cache

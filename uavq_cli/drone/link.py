@@ -18,6 +18,7 @@ Every wait has a deadline; every receive a no-traffic watchdog (:class:`LinkLost
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from typing import Callable, Optional
@@ -36,6 +37,8 @@ STREAM_WATCH_EVERY_S = 1.0  # how often the streams are checked for ones that st
 STREAM_REASK_S = 2.0        # a stream missing this long (and at least 3 of its periods) is asked for again
 LEGACY_STREAMS_AFTER_S = 2.0  # no position this long after asking: ask the classic way too (ArduPilot)
 PROGRESS_EVERY_S = 5.0
+_INT_PARAM_TYPES = (mav.MAV_PARAM_TYPE_UINT8, mav.MAV_PARAM_TYPE_INT8, mav.MAV_PARAM_TYPE_UINT16,
+                    mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_UINT32, mav.MAV_PARAM_TYPE_INT32)
 
 
 class LinkLost(Exception):
@@ -284,7 +287,49 @@ class Link:
                 self.on_info(f"still waiting for {what} ({now - start_wall:.0f} s): {progress()}")
         return True
 
+    # ------------------------------------------------------------------ parameters
+    def _param_value(self, name: str) -> Optional[float]:
+        """A PARAM_VALUE heard, as a number: PX4 sends integer parameters bytewise in the float field."""
+        if name not in self.tel.params:
+            return None
+        raw, kind = self.tel.params[name]
+        if self.firmware.params_bytewise and kind in _INT_PARAM_TYPES:
+            return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+        return float(raw)
+
+    def get_param(self, name: str, wall_s: float = 2.0) -> Optional[float]:
+        """The autopilot's value of ``name`` (PARAM_REQUEST_READ, asked twice), None if it never says."""
+        self.tel.params.pop(name, None)
+        for _ in range(2):
+            self._send(self.conn.mav.param_request_read_send, self.conn.target_system, self.conn.target_component,
+                       name.encode(), -1)
+            if self.wait(lambda: name in self.tel.params, f"parameter {name}", wall_s=wall_s / 2.0, fail=False):
+                return self._param_value(name)
+        return None
+
+    def set_param(self, name: str, value: float, wall_s: float = 3.0) -> float:
+        """PARAM_SET of ``name`` in the type the autopilot reports for it, confirmed by reading it back;
+        the value read back. BackendError if the autopilot does not know it or does not take it."""
+        if self.get_param(name) is None:
+            raise BackendError(f"the autopilot has no parameter {name}")
+        kind = self.tel.params[name][1]
+        raw = float(value)
+        if self.firmware.params_bytewise and kind in _INT_PARAM_TYPES:
+            raw = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        self._send(self.conn.mav.param_set_send, self.conn.target_system, self.conn.target_component,
+                   name.encode(), raw, kind)
+        self.wait(lambda: False, "the parameter's echo", wall_s=0.3, fail=False)
+        back = self.get_param(name, wall_s)
+        if back is None or abs(back - float(value)) > 1e-6 * max(1.0, abs(float(value))):
+            raise BackendError(f"the autopilot did not take {name} = {value:g} (it reads back {back})")
+        return back
+
     # ------------------------------------------------------------------ sending
+    def send_raw(self, fn: Callable, *args) -> None:
+        """Send one message (a pymavlink ``*_send`` and its arguments) under the link's send lock: for the
+        threads that send besides the flight sequence (the mocap bridge)."""
+        self._send(fn, *args)
+
     def _send(self, fn: Callable, *args) -> None:
         with self._send_lock:
             try:

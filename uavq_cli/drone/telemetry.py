@@ -19,6 +19,48 @@ GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS fi
 UNKNOWN_U16 = 65535  # SYS_STATUS.voltage_battery, BATTERY_STATUS.voltages: not measured
 
 
+class VehicleClock:
+    """The vehicle's clock (``time_boot_ms``) read at any wall time, from the messages that carry it:
+    the rate it runs at against the wall (a SITL runs faster) from the samples of the last seconds, its
+    offset from the least-delayed of them (a message arrives late, never early). What a mocap pose's
+    timestamp is put on, so the autopilot matches it with its own state of that moment."""
+
+    WINDOW_S = 5.0
+
+    def __init__(self) -> None:
+        self._samples: list[tuple[float, float]] = []  # (wall, vehicle) s
+
+    def reset(self) -> None:
+        self._samples = []
+
+    def add(self, wall: float, vehicle_s: float) -> None:
+        self._samples.append((wall, vehicle_s))
+        while self._samples and wall - self._samples[0][0] > self.WINDOW_S:
+            self._samples.pop(0)
+
+    @property
+    def known(self) -> bool:
+        """Whether the samples span enough wall time for a rate."""
+        s = self._samples
+        return len(s) >= 2 and s[-1][0] - s[0][0] >= 0.3
+
+    @property
+    def rate(self) -> float:
+        """Vehicle seconds per wall second (1 until :attr:`known`)."""
+        s = self._samples
+        if not self.known:
+            return 1.0
+        return max(1.0, (s[-1][1] - s[0][1]) / (s[-1][0] - s[0][0]))
+
+    def at(self, wall: float) -> Optional[float]:
+        """The vehicle's time at wall time ``wall``, s (None before it has said any)."""
+        if not self._samples:
+            return None
+        rate = self.rate
+        offset = max(v - rate * w for w, v in self._samples)
+        return offset + rate * wall
+
+
 @dataclass
 class Telemetry:
     """The vehicle's state as it last reported it. Times: ``*_wall`` are time.monotonic(), ``t_boot_s``
@@ -47,6 +89,11 @@ class Telemetry:
     gps: Optional[str] = None  # GPS_RAW_INT in words, when the autopilot sends it
     texts: list[str] = field(default_factory=list)
     acks: dict[int, int] = field(default_factory=dict)  # command → MAV_RESULT of its latest COMMAND_ACK
+    clock: VehicleClock = field(default_factory=VehicleClock)
+    gps_fix: Optional[int] = None        # GPS_RAW_INT.fix_type (0: no GPS at all)
+    origin: Optional[tuple[float, float, float]] = None  # GPS_GLOBAL_ORIGIN: lat, lon (deg), alt (m)
+    home: Optional[tuple[float, float, float]] = None    # HOME_POSITION: lat, lon (deg), alt (m)
+    params: dict[str, tuple[float, int]] = field(default_factory=dict)  # PARAM_VALUE: name → (raw value, type)
 
     @property
     def has_battery_report(self) -> bool:
@@ -78,6 +125,7 @@ class TelemetryDecoder:
         kind = msg.get_type()
         if kind in ("SYSTEM_TIME", "LOCAL_POSITION_NED"):
             self._clock(msg.get_msgId(), msg.time_boot_ms / 1000.0, now)
+            t.clock.add(now, msg.time_boot_ms / 1000.0)
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() == self.autopilot_component:
                 armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -115,7 +163,14 @@ class TelemetryDecoder:
             if text:
                 t.texts = (t.texts + [text])[-10:]
                 return text
+        elif kind == "PARAM_VALUE":
+            t.params[msg.param_id.rstrip("\x00")] = (msg.param_value, msg.param_type)
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            t.origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+        elif kind == "HOME_POSITION":
+            t.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
         elif kind == "GPS_RAW_INT":
+            t.gps_fix = msg.fix_type
             fix = GPS_FIX_NAMES.get(msg.fix_type, f"fix type {msg.fix_type}")
             t.gps = fix if msg.fix_type <= 1 else f"{fix}, {msg.satellites_visible} satellites"
         elif kind == "AUTOPILOT_VERSION":
@@ -128,6 +183,8 @@ class TelemetryDecoder:
         if t.boot_s is not None and boot_s < t.boot_s - 1.0:  # the clock went back: a reboot
             self.reboot = (t.boot_s, boot_s)
             t.ned_m, t.ekf_flags, t.sensors_health = None, None, 0
+            t.origin = t.home = None
+            t.clock.reset()
             t.rx_by_id = {msg_id: now}
             self._clock_anchor = None
             self._vel_bias.reset()

@@ -1,0 +1,212 @@
+"""Flying without GPS: what uavq does for a vehicle whose position comes from motion capture.
+
+:class:`ExternalNav` is the flight sequence's one helper for it, on one :class:`~.link.Link`:
+
+- **EKF origin and home.** A vehicle with no global position (its GPS reports "no GPS", or the session
+  streams mocap) has no EKF origin until it is given one, and ArduPilot refuses to arm without a home
+  ("AHRS: waiting for home"). Once the mocap poses have settled in the EKF, uavq sends the session's
+  ``gps_origin`` as SET_GPS_GLOBAL_ORIGIN, then MAV_CMD_DO_SET_HOME (COMMAND_INT) at the same point, each
+  again every couple of seconds until the vehicle reports it back (GPS_GLOBAL_ORIGIN, HOME_POSITION). A
+  vehicle that has its own origin (GPS) is left alone, and so is PX4, which needs none
+  (:attr:`~.firmware.Firmware.takes_origin`).
+- **The mocap bridge** (:mod:`.mocap`), started when the link opens and stopped when it closes: every
+  pose goes to the autopilot as the firmware's external-navigation message, timestamped on the vehicle's
+  clock; :meth:`flight_problem` is what the flight sequence lands the vehicle on.
+- **The autopilot's parameters** for external navigation (:attr:`~.firmware.Firmware.extnav_params`):
+  read and named by preflight, written only by :meth:`write_params`, which the user asks for.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Optional
+
+from ..config import MavlinkConfig
+from ..errors import BackendError
+from .link import Link
+from .mocap import Bridge, Pose, open_source
+from .protocol import mav
+
+ORIGIN_RESEND_S = 2.0   # wall seconds between attempts at the origin and home until the vehicle confirms
+MOCAP_FIRST_POSE_S = 3.0  # wall seconds preflight waits for the first mocap poses before reporting
+# vehicle seconds of poses before the estimator's word counts: an EKF that lost the stream (the last
+# command's) keeps its old flags for seconds, then starts again from the first new pose ("Arm: Need
+# Position Estimate" if armed right then)
+MOCAP_SETTLE_S = 3.0
+
+
+class ExternalNav:
+    """Origin, home, mocap bridge and parameters for one link (see the module docstring)."""
+
+    def __init__(self, link: Link, cfg: MavlinkConfig, on_info: Callable[[str], None], keep_latencies: int = 0):
+        self.link, self.cfg = link, cfg
+        self.on_info = on_info
+        self.bridge: Optional[Bridge] = None
+        self.keep_latencies = keep_latencies
+        self._origin_sent_at = self._home_sent_at = 0.0
+        self._origin_said = False
+        self.params: dict[str, Optional[float]] = {}  # read by read_params: name → value (None: unknown)
+
+    @property
+    def tel(self):
+        return self.link.tel
+
+    # ------------------------------------------------------------------ starting and stopping
+    def start(self) -> None:
+        """After the link opened: ask what it knows of its origin, home and GPS; start the bridge."""
+        link = self.link
+        link.request_once_a_second(mav.MAVLINK_MSG_ID_GPS_RAW_INT)
+        for msg_id in (mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mav.MAVLINK_MSG_ID_HOME_POSITION):
+            link.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
+        if self.cfg.mocap and self.bridge is None:
+            source = open_source(self.cfg.mocap, self.cfg.mocap_frame, self.cfg.mocap_body, self.cfg.gps_origin)
+            self.bridge = Bridge(source, self._send_pose, self.cfg.mocap_timeout_s, self.cfg.mocap_min_rate_hz,
+                                 self.cfg.mocap_jump_m, clock_ratio=lambda: self.tel.clock.rate,
+                                 keep_latencies=self.keep_latencies)
+            self.on_info(f"streaming mocap {source.describe} to the autopilot as external navigation "
+                         f"({source.frame} frame)")
+
+    def close(self) -> None:
+        if self.bridge is not None:
+            self.bridge.close()
+            self.bridge = None
+
+    def _send_pose(self, pose: Pose) -> None:
+        t = self.tel.clock.at(pose.t_wall)
+        if t is None or self.link.conn is None or self.link.firmware is None:
+            return  # the vehicle's clock is not known yet: a pose without a time would be fused wrongly
+        self.link.firmware.send_pose(self.link, int(t * 1e6), pose.ned_m, pose.q_ned, 0)
+
+    # ------------------------------------------------------------------ origin and home
+    @property
+    def responsible(self) -> bool:
+        """Whether the origin and home are uavq's to give: the session streams mocap, or the vehicle says
+        it has no GPS at all, and it has no origin of its own."""
+        if self.link.firmware is None or not self.link.firmware.takes_origin:
+            return False
+        return bool(self.cfg.mocap) or self.tel.gps_fix == 0
+
+    def tend(self) -> None:
+        """Called from every wait before a flight: send the origin, then the home, until confirmed."""
+        if not self.responsible or not self.settled():
+            return  # an origin given before the EKF fuses the poses puts PX4's local frame kilometres off
+        now = time.monotonic()
+        lat, lon, alt = self.cfg.gps_origin
+        tel, link = self.tel, self.link
+        if tel.origin is None:
+            if now - self._origin_sent_at >= ORIGIN_RESEND_S:
+                self._origin_sent_at = now
+                if not self._origin_said:
+                    self._origin_said = True
+                    self.on_info(f"no global position: setting the EKF origin and home to {lat:.6f},{lon:.6f}, "
+                                 f"{alt:g} m (gps_origin)")
+                link.send_raw(link.conn.mav.set_gps_global_origin_send, link.conn.target_system, int(lat * 1e7),
+                              int(lon * 1e7), int(alt * 1000), int(time.time() * 1e6))
+                link.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+            return
+        if tel.home is None and now - self._home_sent_at >= ORIGIN_RESEND_S:
+            self._home_sent_at = now
+            # COMMAND_INT: COMMAND_LONG's float32 would put the home ~0.5 m off (a longitude of 149° has 7 digits)
+            link.send_raw(link.conn.mav.command_int_send, link.conn.target_system, link.conn.target_component,
+                          mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 0, 0, int(lat * 1e7),
+                          int(lon * 1e7), float(alt))
+            link.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION)
+
+    def origin_problems(self) -> list[str]:
+        if not self.responsible:
+            return []
+        problems = []
+        if self.tel.origin is None:
+            problems.append("no EKF origin yet (SET_GPS_GLOBAL_ORIGIN sent, not confirmed)")
+        elif self.link.firmware.needs_home and self.tel.home is None:
+            problems.append("no home position yet (MAV_CMD_DO_SET_HOME sent, not confirmed): the autopilot "
+                            "refuses to arm without one")
+        return problems
+
+    # ------------------------------------------------------------------ the mocap stream
+    def flight_problem(self) -> Optional[str]:
+        """What is wrong with the mocap stream now, worded for the stop line (None: fine, or no mocap)."""
+        if self.bridge is None:
+            return None
+        return self.bridge.problem
+
+    def settled(self) -> bool:
+        """Whether the autopilot has had poses for MOCAP_SETTLE_S of vehicle time (True without mocap)."""
+        b = self.bridge
+        if b is None:
+            return True
+        if b.first_sent_wall is None:
+            return False
+        return (time.monotonic() - b.first_sent_wall) * self.tel.clock.rate >= MOCAP_SETTLE_S
+
+    def wait_settled(self, wall_s: float) -> None:
+        """Before a flight: until the autopilot has had MOCAP_SETTLE_S of poses (BackendError when the stream
+        has a problem at the deadline)."""
+        if self.bridge is None:
+            return
+        if not self.link.wait(self.settled, "the mocap stream to settle in the EKF", wall_s=wall_s, fail=False,
+                              check=self.tend, progress=lambda: self.flight_problem() or ""):
+            raise BackendError(f"preflight: {self.flight_problem() or 'no pose reached the autopilot'}")
+
+    def wait_first_poses(self) -> None:
+        """Before a report: a rate window of poses, and the vehicle's clock rate known (a SITL's runs faster),
+        pumping the link meanwhile; at most MOCAP_FIRST_POSE_S."""
+        if self.bridge is None:
+            return
+        self.link.wait(lambda: self.bridge.wait_first(0.0, ready=lambda: self.tel.clock.known),
+                       "the first mocap poses", wall_s=MOCAP_FIRST_POSE_S, fail=False, check=self.tend)
+
+    # ------------------------------------------------------------------ parameters
+    def read_params(self) -> None:
+        for name in self.link.firmware.extnav_params:
+            self.params[name] = self.link.get_param(name)
+
+    def param_problems(self) -> list[str]:
+        """The external-navigation parameters that are not set for it, each with what to set (only when
+        the session streams mocap: a GPS vehicle needs none of them)."""
+        if not self.cfg.mocap or not self.params:
+            return []
+        wrong = []
+        for name, (ok, want, why) in self.link.firmware.extnav_params.items():
+            value = self.params.get(name)
+            if value is None:
+                wrong.append(f"{name} unknown (not reported)")
+            elif value not in ok:
+                wrong.append(f"{name} is {value:g}, set {want:g} ({why})")
+        if not wrong:
+            return []
+        return [f"the autopilot is not set up for external navigation: {'; '.join(wrong)} "
+                f"(uavq preflight NAME --write-params sets them; then reboot the autopilot)"]
+
+    def write_params(self) -> list[str]:
+        """Set every external-navigation parameter that is not one of its working values to the
+        recommended one, each read back; one line per parameter written."""
+        said = []
+        for name, (ok, want, why) in self.link.firmware.extnav_params.items():
+            value = self.link.get_param(name)
+            if value is None:
+                raise BackendError(f"the autopilot does not report {name}: is this {self.link.firmware.name} "
+                                   f"set up for external navigation at all?")
+            if value in ok:
+                continue
+            self.link.set_param(name, want)
+            self.params[name] = want
+            said.append(f"{name}: {value:g} → {want:g} ({why})")
+        return said
+
+    def report(self) -> dict:
+        """For the preflight report: the origin, home and mocap stream as the vehicle and the bridge see them."""
+        lat, lon, alt = self.cfg.gps_origin
+        out = {"gps_origin": [lat, lon, alt], "origin": None if self.tel.origin is None else list(self.tel.origin),
+               "home": None if self.tel.home is None else list(self.tel.home), "mocap": None,
+               "extnav_params": dict(self.params)}
+        if self.bridge is not None:
+            st = self.bridge.stats()
+            out["mocap"] = {"source": self.bridge.source.describe, "frame": self.bridge.source.frame,
+                            "poses": st.poses, "sent": st.sent,
+                            "rate_hz": None if st.rate_hz is None else round(st.rate_hz, 1),
+                            "age_s": None if st.age_s is None else round(st.age_s, 3),
+                            "jitter_ms": None if st.jitter_ms is None else round(st.jitter_ms, 2),
+                            "position_ned_m": None if st.last is None else [round(v, 3) for v in st.last.ned_m],
+                            "problem": self.bridge.problem}
+        return out

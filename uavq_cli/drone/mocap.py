@@ -1,0 +1,518 @@
+"""Motion capture: the position a lab without GPS flies on, and the bridge that carries it to the EKF.
+
+A :class:`PoseSource` gives one rigid body's poses; :func:`open_source` makes one from a session's
+``mavlink.mocap`` setting:
+
+- ``udp:PORT`` or ``udp:HOST:PORT`` — any system or a ROS node: one datagram a pose, one ASCII line
+  ``BODY T X Y Z [QW QX QY QZ]`` (the rigid body's name, the capture time in seconds on the sender's
+  clock, the position in metres and the orientation quaternion, all in the mocap frame); see
+  :func:`parse_line`. Bound on 127.0.0.1 unless a host is given.
+- ``motioncapture:TYPE[:HOST]`` — libmotioncapture (``pip install 'uavq[mocap]'``), the library
+  Crazyswarm2 uses: ``optitrack``, ``vicon``, ``qualisys``, ``vrpn``, ``motionanalysis``, ``nokov``,
+  ``fzmotion`` and its own ``mock``.
+- ``sitl:URL`` — the simulator's true position of a SITL, to rehearse an indoor set-up on it: ArduPilot's
+  SIM_STATE (ask for it on one of its spare serial ports, e.g. ``sitl:tcp:127.0.0.1:5763``) or PX4 SIH's
+  HIL_STATE_QUATERNION on its ground-truth MAVLink instance (``sitl:udpin:127.0.0.1:19410``). Both are
+  NED already, from the session's ``gps_origin`` (start the simulator there).
+
+Every pose is turned into the autopilot's local NED frame with the session's ``mocap_frame``
+(:data:`FRAMES`: OptiTrack and Motion Analysis stream Y-up, Vicon and Qualisys Z-up) and handed, as it
+arrives, to the :class:`Bridge`, which sends it to the autopilot (the firmware's external-navigation
+message, :mod:`.firmware`) from its own thread and watches the stream: a pose too old, a rate too low or
+a jump (a tracking swap) is a :attr:`Bridge.problem`, which the flight sequence turns into a landing.
+Nothing here prints.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import statistics
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+
+from ..errors import BackendError, InvalidConfig
+
+# mocap axes → NED (rows: north, east, down, as dot products with the mocap vector). The mocap's +X is the
+# local north in every frame but ENU (ROS), whose +Y is; the room mapping (origin, heading) does the rest.
+FRAMES: dict[str, tuple[tuple[int, int, int], ...]] = {
+    "yup": ((1, 0, 0), (0, 0, 1), (0, -1, 0)),   # OptiTrack, Motion Analysis: X, Y up, Z → N = X, E = Z, D = -Y
+    "zup": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),  # Vicon, Qualisys: X, Y left, Z up → N = X, E = -Y, D = -Z
+    "enu": ((0, 1, 0), (1, 0, 0), (0, 0, -1)),   # ROS ENU: X east, Y north, Z up
+    "ned": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),    # already NED (the SITL truth)
+}
+# the rigid body's own axes → FRD: the body's axes follow its world's convention (a body defined while it
+# faces the mocap's +X), except ROS, whose bodies are FLU
+BODY_FRAMES = {**FRAMES, "enu": FRAMES["zup"]}
+FRAME_HELP = "yup (OptiTrack, Motion Analysis), zup (Vicon, Qualisys), enu (ROS) or ned"
+
+RATE_WINDOW = 30          # poses the rate and jitter are measured over
+EARTH_RADIUS_M = 6378137.0
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One pose of the rigid body, local NED. ``t_wall`` is when uavq received it (time.monotonic()),
+    ``t_source_s`` the capture time on the source's own clock (None: not given), ``q_ned`` the attitude
+    quaternion (w, x, y, z) of the body's FRD axes in NED (None: the source gives none)."""
+
+    t_wall: float
+    ned_m: tuple[float, float, float]
+    q_ned: Optional[tuple[float, float, float, float]] = None
+    t_source_s: Optional[float] = None
+    raw_m: Optional[tuple[float, float, float]] = None  # as the mocap gave it, its own frame
+
+
+# ---------------------------------------------------------------------------------------------- frames
+def _quat_to_matrix(q) -> np.ndarray:
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if n == 0.0:
+        raise ValueError("a zero quaternion")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _matrix_to_quat(r: np.ndarray) -> tuple[float, float, float, float]:
+    """A rotation matrix → the unit quaternion (w, x, y, z) with w ≥ 0 (Shepperd's method)."""
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = (0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s)
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
+        q = ((r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s)
+    elif r[1, 1] > r[2, 2]:
+        s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
+        q = ((r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s)
+    else:
+        s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
+        q = ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
+    return tuple(float(v) for v in (q if q[0] >= 0 else [-v for v in q]))
+
+
+def to_ned(frame: str, xyz, q_wxyz=None) -> tuple[tuple[float, float, float], Optional[tuple]]:
+    """A mocap position (m) and orientation (w, x, y, z; None: none) in ``frame`` → local NED position
+    and the quaternion of the body's FRD axes in NED."""
+    c = np.array(FRAMES[frame], dtype=float)
+    ned = tuple(float(v) for v in c @ np.asarray(xyz, dtype=float))
+    if q_wxyz is None:
+        return ned, None
+    b = np.array(BODY_FRAMES[frame], dtype=float)
+    return ned, _matrix_to_quat(c @ _quat_to_matrix(q_wxyz) @ b.T)
+
+
+def euler_from_quat(q) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad, ZYX) of a quaternion (w, x, y, z) of FRD in NED."""
+    w, x, y, z = q
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    cr, sr, cp, sp, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2),
+                              math.cos(yaw / 2), math.sin(yaw / 2))
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, ref: tuple[float, float, float]):
+    """A latitude, longitude, altitude → NED metres from ``ref`` (lat, lon, alt): the flat-earth
+    approximation the autopilots use over a room's few metres."""
+    lat0, lon0, alt0 = ref
+    n = math.radians(lat_deg - lat0) * EARTH_RADIUS_M
+    e = math.radians(lon_deg - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    return n, e, alt0 - alt_m
+
+
+# ---------------------------------------------------------------------------------------------- sources
+class PoseSource:
+    """One rigid body's poses. :meth:`read` blocks up to ``timeout_s`` for the next one (None: none came)."""
+
+    describe: str = "mocap"
+    frame: str = "ned"  # the axes its poses came in (turned into NED before they leave the source)
+
+    def read(self, timeout_s: float) -> Optional[Pose]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+def parse_line(line: str, frame: str, body: Optional[str], t_wall: float) -> Optional[Pose]:
+    """One line of the UDP format, ``BODY T X Y Z [QW QX QY QZ]``, whitespace between the fields: the pose
+    in NED, None if it is another body's. A malformed line is a ValueError saying why."""
+    fields = line.split()
+    if len(fields) not in (5, 9):
+        raise ValueError(f"{len(fields)} fields, not 5 (BODY T X Y Z) or 9 (BODY T X Y Z QW QX QY QZ)")
+    if body is not None and fields[0] != body:
+        return None
+    try:
+        values = [float(v) for v in fields[1:]]
+    except ValueError:
+        raise ValueError(f"not a number among {' '.join(fields[1:])!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError("a field is not finite")
+    xyz = tuple(values[1:4])
+    ned, q = to_ned(frame, xyz, values[4:8] if len(values) == 8 else None)
+    return Pose(t_wall=t_wall, ned_m=ned, q_ned=q, t_source_s=values[0], raw_m=xyz)
+
+
+class UdpLineSource(PoseSource):
+    """Poses as one-line datagrams (:func:`parse_line`) on a UDP port. Malformed lines are counted in
+    :attr:`bad` (the latest reason in :attr:`bad_reason`), never fatal: one bad sender cannot stop a flight."""
+
+    def __init__(self, host: str, port: int, frame: str, body: Optional[str]):
+        self.describe = f"udp:{host}:{port}"
+        self.frame, self.body = frame, body
+        self.bad, self.bad_reason = 0, None
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, port))
+        except OSError as exc:
+            self.sock.close()
+            raise BackendError(f"mocap {self.describe}: cannot listen there: {exc.strerror or exc}") from None
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def read(self, timeout_s: float) -> Optional[Pose]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self.sock.settimeout(left)
+            try:
+                data = self.sock.recv(4096)
+            except (socket.timeout, BlockingIOError):
+                return None
+            except OSError:
+                return None
+            now = time.monotonic()
+            try:
+                pose = parse_line(data.decode("ascii", "replace"), self.frame, self.body, now)
+            except ValueError as exc:
+                self.bad, self.bad_reason = self.bad + 1, str(exc)
+                continue
+            if pose is not None:
+                return pose
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class MotionCaptureSource(PoseSource):
+    """libmotioncapture's rigid body ``body`` (the first one it tracks if None). The library's
+    ``waitForNextFrame`` blocks, so a reader thread hands its frames over."""
+
+    def __init__(self, kind: str, host: Optional[str], frame: str, body: Optional[str]):
+        try:
+            import motioncapture
+        except ImportError:
+            raise BackendError("mocap motioncapture: the motioncapture library is not installed "
+                               "(pip install 'uavq[mocap]', or pip install motioncapture)") from None
+        self.describe = f"motioncapture:{kind}" + (f":{host}" if host else "")
+        self.frame, self.body = frame, body
+        cfg = {} if host is None else {"hostname": host}
+        if kind == "mock":  # the library's own mock: a body standing still at the origin, 100 Hz
+            cfg = {"rigid_bodies": f"{body or 'uav'}(0,0,0,1,0,0,0)", "frequency": "100"}
+        try:
+            self.mc = motioncapture.connect(kind, cfg)
+        except RuntimeError as exc:
+            raise BackendError(f"mocap {self.describe}: {exc}") from None
+        self._poses: deque[Pose] = deque(maxlen=1)
+        self._ready = threading.Condition()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="uavq-motioncapture", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.mc.waitForNextFrame()
+                bodies = self.mc.rigidBodies
+            except RuntimeError:
+                continue
+            now = time.monotonic()
+            rb = bodies.get(self.body) if self.body is not None else next(iter(bodies.values()), None)
+            if rb is None:
+                continue
+            xyz = tuple(float(v) for v in rb.position)
+            r = rb.rotation
+            ned, q = to_ned(self.frame, xyz, (r.w, r.x, r.y, r.z))
+            with self._ready:
+                self._poses.append(Pose(t_wall=now, ned_m=ned, q_ned=q, raw_m=xyz))
+                self._ready.notify()
+
+    def read(self, timeout_s: float) -> Optional[Pose]:
+        with self._ready:
+            if not self._poses:
+                self._ready.wait(timeout_s)
+            return self._poses.popleft() if self._poses else None
+
+    def close(self) -> None:
+        self._stop.set()
+
+
+class SitlTruthSource(PoseSource):
+    """A SITL's own true position over MAVLink (ArduPilot SIM_STATE, PX4 SIH HIL_STATE_QUATERNION), in NED
+    from ``ref`` (lat, lon, alt): the session's gps_origin, the EKF origin uavq gives the vehicle, so the
+    poses are where the EKF's local frame puts them. Start the simulator there (ArduPilot ``--home``, PX4
+    SIH_LOC_LAT0/LON0/H0). ``rate_hz`` is asked of ArduPilot in vehicle time; PX4 sends its own rate."""
+
+    def __init__(self, url: str, ref: tuple[float, float, float], rate_hz: float = 50.0, wait_s: float = 10.0):
+        from .protocol import mav, open_connection
+
+        self.describe = f"sitl:{url}"
+        self.ref = ref
+        self._mav = mav
+        try:
+            self.conn = open_connection(url, source_system=254,
+                                        source_component=mav.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY,
+                                        autoreconnect=False, retries=1)
+        except (OSError, ValueError) as exc:
+            raise BackendError(f"mocap {self.describe}: cannot open it: {exc}") from None
+        self.firmware = None
+        deadline = time.monotonic() + wait_s
+        while self.firmware is None and time.monotonic() < deadline:
+            self._heartbeat()
+            msg = self.conn.recv_match(type=["HEARTBEAT", "HIL_STATE_QUATERNION"], blocking=True, timeout=0.2)
+            if msg is None or (msg.get_type() == "HEARTBEAT" and msg.type == mav.MAV_TYPE_GCS):
+                continue
+            px4 = msg.get_type() == "HIL_STATE_QUATERNION" or msg.autopilot == mav.MAV_AUTOPILOT_PX4
+            self.firmware = "px4" if px4 else "ardupilot"
+            self.conn.target_system, self.conn.target_component = msg.get_srcSystem(), msg.get_srcComponent()
+        if self.firmware is None:
+            self.conn.close()
+            raise BackendError(f"mocap {self.describe}: no SITL heard there within {wait_s:g} s")
+        # ArduPilot sends SIM_STATE only when asked; PX4 SIH sends its truth at 25 Hz unless asked for more
+        msg_id = mav.MAVLINK_MSG_ID_SIM_STATE if self.firmware == "ardupilot" else mav.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+        self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
+                                        mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / rate_hz, 0, 0, 0, 0, 0)
+        self._hb_at = 0.0
+
+    def _heartbeat(self) -> None:
+        try:
+            self.conn.mav.heartbeat_send(self._mav.MAV_TYPE_GCS, self._mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        except OSError:
+            pass
+
+    def read(self, timeout_s: float) -> Optional[Pose]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            now = time.monotonic()
+            if now - self._hb_at >= 1.0:
+                self._hb_at = now
+                self._heartbeat()
+            left = deadline - now
+            if left <= 0:
+                return None
+            try:
+                msg = self.conn.recv_match(type=["SIM_STATE", "HIL_STATE_QUATERNION"], blocking=True,
+                                           timeout=min(left, 0.5))
+            except OSError:
+                return None
+            if msg is None:
+                continue
+            now = time.monotonic()
+            if msg.get_type() == "SIM_STATE":
+                # lat_int/lon_int: the float lat/lon are degE7 in a float32 (~1.4 m steps)
+                lat, lon, alt = msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt
+                q, t_s = (msg.q1, msg.q2, msg.q3, msg.q4), None
+            else:
+                lat, lon, alt = msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0
+                q, t_s = tuple(msg.attitude_quaternion), None  # SIH leaves time_usec 0
+            ned = geodetic_to_ned(lat, lon, alt, self.ref)
+            return Pose(t_wall=now, ned_m=ned, q_ned=tuple(float(v) for v in q), t_source_s=t_s, raw_m=ned)
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+def parse_source(spec: str) -> tuple[str, tuple]:
+    """A ``mocap`` setting → (kind, arguments); InvalidConfig with one line when it is not one."""
+    text = spec.strip()
+    kind, _, rest = text.partition(":")
+    if kind == "udp":
+        host, _, port = rest.rpartition(":")
+        if port.isdigit() and 0 < int(port) < 65536:
+            return "udp", (host or "127.0.0.1", int(port))
+    elif kind == "motioncapture" and rest:
+        mtype, _, host = rest.partition(":")
+        return "motioncapture", (mtype, host or None)
+    elif kind == "sitl" and rest:
+        from ..config import check_mavlink_url
+
+        try:
+            check_mavlink_url(rest)
+        except InvalidConfig:
+            pass
+        else:
+            return "sitl", (rest,)
+    raise InvalidConfig(f"--mocap {spec!r}: not a mocap source: udp:PORT (or udp:HOST:PORT), "
+                        f"motioncapture:TYPE[:HOST] (optitrack, vicon, qualisys, vrpn, ...) or sitl:MAVLINK-URL")
+
+
+def open_source(spec: str, frame: str, body: Optional[str], ref: tuple[float, float, float]) -> PoseSource:
+    """The source a ``mocap`` setting names; ``ref`` (the session's gps_origin) places a SITL's truth."""
+    kind, args = parse_source(spec)
+    if kind == "udp":
+        return UdpLineSource(*args, frame=frame, body=body)
+    if kind == "motioncapture":
+        return MotionCaptureSource(*args, frame=frame, body=body)
+    return SitlTruthSource(*args, ref=ref)
+
+
+# ---------------------------------------------------------------------------------------------- the bridge
+@dataclass
+class StreamStats:
+    """The stream as the bridge saw it. Rates and ages are in vehicle time (a SITL may run faster than the
+    wall clock); ``latency_ms`` are wall milliseconds from a pose's arrival to its message sent."""
+
+    poses: int = 0
+    sent: int = 0
+    rate_hz: Optional[float] = None
+    age_s: Optional[float] = None
+    jitter_ms: Optional[float] = None
+    last: Optional[Pose] = None
+    latency_ms: Optional[list] = None
+
+
+class Bridge:
+    """Reads ``source`` on its own thread and hands every pose to ``send(pose)`` (the autopilot's
+    external-navigation message), unless the stream has failed. ``clock_ratio()`` is vehicle seconds per
+    wall second (1 on a real vehicle), so the limits read in vehicle time, as the EKF sees them:
+    ``timeout_s`` without a pose, a rate under ``min_rate_hz``, a step over ``jump_m`` between two poses.
+
+    A jump latches (:attr:`fault`) and stops the stream to the autopilot: a swapped track must never be fused.
+    Staleness and rate are judged when asked (:attr:`problem`), against the latest arrivals."""
+
+    def __init__(self, source: PoseSource, send: Optional[Callable[[Pose], None]], timeout_s: float,
+                 min_rate_hz: float, jump_m: float, clock_ratio: Callable[[], float] = lambda: 1.0,
+                 keep_latencies: int = 0):
+        self.source, self.send = source, send
+        self.timeout_s, self.min_rate_hz, self.jump_m = timeout_s, min_rate_hz, jump_m
+        self.clock_ratio = clock_ratio
+        self.fault: Optional[str] = None
+        self.started_wall = time.monotonic()
+        self._arrivals: deque[float] = deque(maxlen=RATE_WINDOW)
+        self._latencies: deque[float] = deque(maxlen=keep_latencies or 1)
+        self._keep_latencies = keep_latencies
+        self._last: Optional[Pose] = None
+        self._poses = self._sent = 0
+        self.first_sent_wall: Optional[float] = None  # when the autopilot got the first pose (time.monotonic())
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.error: Optional[str] = None
+        # when the source was last asked and answered (a pose or nothing): staleness is what the bridge saw,
+        # never a guess made while its own thread had no CPU
+        self._polled = self.started_wall
+        self._thread = threading.Thread(target=self._run, name="uavq-mocap-bridge", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                pose = self.source.read(0.1)
+            except Exception as exc:  # a source that breaks is a stream that stopped: said, never a crash
+                self.error = f"{type(exc).__name__}: {exc}"
+                time.sleep(0.05)
+                continue
+            finally:
+                self._polled = time.monotonic()
+            if pose is None:
+                continue
+            with self._lock:
+                prev = self._last
+                if prev is not None and self.fault is None:
+                    step = math.dist(prev.ned_m, pose.ned_m)
+                    if step > self.jump_m:
+                        self.fault = (f"the mocap position jumped {step:.2f} m between two poses (over the "
+                                      f"{self.jump_m:g} m limit: a tracking swap?); poses are no longer sent")
+                self._last = pose
+                self._poses += 1
+                self._arrivals.append(pose.t_wall)
+                faulted = self.fault is not None
+            if faulted or self.send is None or self._stop.is_set():
+                continue
+            try:
+                self.send(pose)
+            except Exception as exc:
+                self.error = f"sending: {type(exc).__name__}: {exc}"
+                continue
+            done = time.monotonic()
+            with self._lock:
+                self._sent += 1
+                if self.first_sent_wall is None:
+                    self.first_sent_wall = done
+                if self._keep_latencies:
+                    self._latencies.append((done - pose.t_wall) * 1000.0)
+
+    def stats(self, now: Optional[float] = None) -> StreamStats:
+        now = time.monotonic() if now is None else now
+        ratio = max(1.0, self.clock_ratio())
+        with self._lock:
+            arrivals = list(self._arrivals)
+            last = self._last
+            st = StreamStats(poses=self._poses, sent=self._sent, last=last,
+                             latency_ms=list(self._latencies) if self._keep_latencies else None)
+        if last is not None:
+            st.age_s = (now - last.t_wall) * ratio
+        if len(arrivals) >= 3:
+            gaps = [b - a for a, b in zip(arrivals, arrivals[1:])]
+            span = arrivals[-1] - arrivals[0]
+            if span > 0:
+                st.rate_hz = (len(arrivals) - 1) / span / ratio
+            st.jitter_ms = statistics.pstdev(gaps) * 1000.0 * ratio
+        return st
+
+    @property
+    def problem(self) -> Optional[str]:
+        """What is wrong with the stream now (None: a flight can rely on it). A stream is stale only once the
+        bridge has looked for a pose after the timeout and found none."""
+        if self.fault:
+            return self.fault
+        st = self.stats()
+        src = self.source.describe
+        ratio = max(1.0, self.clock_ratio())
+        error = f" ({self.error})" if self.error else ""
+        if st.last is None:
+            waited = (self._polled - self.started_wall) * ratio
+            return (f"no pose from mocap {src} yet{error}" if waited <= self.timeout_s else
+                    f"no pose from mocap {src} in {waited:.1f} s{error}")
+        silent = (self._polled - st.last.t_wall) * ratio
+        if silent > self.timeout_s:
+            return (f"the mocap poses stopped: none from {src} for {silent:.2f} s (limit {self.timeout_s:g} s)"
+                    + error)
+        if st.rate_hz is not None and st.rate_hz < self.min_rate_hz:
+            return f"the mocap stream from {src} is too slow: {st.rate_hz:.1f} Hz, under the {self.min_rate_hz:g} Hz minimum"
+        return None
+
+    def wait_first(self, timeout_s: float, ready: Callable[[], bool] = lambda: True) -> bool:
+        """Wait (wall) for a rate window's worth of poses (and ``ready()``), enough to judge the stream."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if len(self._arrivals) >= RATE_WINDOW and ready():
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.source.close()
