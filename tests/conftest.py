@@ -82,6 +82,8 @@ def pytest_collection_modifyitems(items):
     _LAST_SITL_TEST.clear()
     last = {}
     for item in items:
+        if item.get_closest_marker("own_vehicle") is not None:  # boots its own: the shared one can go before it
+            continue
         group = item.get_closest_marker("xdist_group")
         if group is not None and group.args and str(group.args[0]).startswith("sitl-"):
             last[str(group.args[0])[len("sitl-"):]] = item.nodeid

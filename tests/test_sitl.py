@@ -20,6 +20,7 @@ import csv
 import io
 import math
 import signal
+import struct
 import subprocess
 import time
 from contextlib import contextmanager
@@ -348,3 +349,50 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
         assert "position estimate lost: the EKF has no horizontal position estimate" in errors[0], errors[0]
     assert_landed_and_disarmed(ap)
     assert assert_every_committed_move_arrived(root) >= 2
+
+
+# what a GPS vehicle's external-navigation parameters read, and what `preflight --write-params` makes them
+EXTNAV_WRITES = {"ardupilot": {"GPS1_TYPE": (1, 0), "VISO_TYPE": (0, 1), "EK3_SRC1_POSXY": (3, 6),
+                               "EK3_SRC1_VELXY": (3, 0), "EK3_SRC1_POSZ": (1, 1), "EK3_SRC1_VELZ": (3, 0)},
+                 "px4": {"EKF2_EV_CTRL": (0, 3), "EKF2_HGT_REF": (1, 3), "EKF2_GPS_CTRL": (7, 0)}}
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_preflight_names_the_external_navigation_parameters_and_writes_them_only_when_asked(root, autopilots, firmware):
+    """A session with a mocap source on a vehicle set up for GPS: preflight is not ready and names every
+    external-navigation parameter that is off, with what to set; it writes nothing. ``--write-params``
+    writes those (PX4's integer parameters in their bytewise encoding), reads each back and says to
+    reboot; the autopilot's own link then reads the new values. (The vehicle keeps them: it is rebooted
+    for the next test.)"""
+    ap = autopilots(firmware)
+    ap.taint("uavq wrote its external-navigation parameters")
+    init(root, ap, "--mocap", "udp:127.0.0.1:9")
+    r = uavq(root, "preflight", "s")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    verdict = " ".join(r.stdout.split())
+    assert "the autopilot is not set up for external navigation" in verdict, verdict
+    for name, (now, want) in EXTNAV_WRITES[firmware].items():
+        if now != want:
+            assert f"{name} is {now}, set {want}" in verdict, (name, verdict)
+
+    def read(link, name):
+        raw = link.get_param(name)  # the raw float: PX4 sends its integer parameters bytewise
+        return struct.unpack("<i", struct.pack("<f", raw))[0] if firmware == "px4" else raw
+
+    link = ap.aux()
+    try:
+        assert {name: read(link, name) for name in EXTNAV_WRITES[firmware]} == \
+            {name: now for name, (now, _) in EXTNAV_WRITES[firmware].items()}  # preflight wrote nothing
+    finally:
+        link.close()
+    r = uavq(root, "preflight", "s", "--write-params")
+    said = " ".join(r.stderr.split())
+    assert "reboot the autopilot for them to take effect" in said, said
+    link = ap.aux()
+    try:
+        for name, (now, want) in EXTNAV_WRITES[firmware].items():
+            if now != want:
+                assert f"{name}: {now} → {want}" in said, (name, said)
+            assert read(link, name) == want, name
+    finally:
+        link.close()

@@ -23,13 +23,14 @@ import time
 import pytest
 
 from sitl import GPS_ORIGIN
-from test_sitl import (FIRMWARES, assert_every_committed_move_arrived, assert_landed_and_disarmed, autopilots,  # noqa: F401
-                       set_fence, train_then, uavq, wait_for_steps)
+from test_sitl import (assert_every_committed_move_arrived, assert_landed_and_disarmed, autopilots,  # noqa: F401
+                       set_fence, uavq, wait_for_steps)
+from uavq_cli.drone.firmware import firmware_named
 from uavq_cli.drone.mocap import SitlTruthSource
 from uavq_cli.drone.protocol import mav
 from uavq_cli.session import open_session
 
-pytestmark = pytest.mark.sitl
+pytestmark = [pytest.mark.sitl, pytest.mark.own_vehicle]
 
 # GPS off, the estimator on external navigation, as docs/indoors.md sets them (read back by preflight)
 EXTNAV_PARAMS = {
@@ -104,18 +105,31 @@ class TruthRelay:
         self._sock.close()
 
 
-@pytest.mark.parametrize("firmware", FIRMWARES)
-def test_without_gps_uavq_s_own_bridge_trains_a_room_to_its_policy_and_flies_it(root, autopilots, firmware):
-    """Preflight on the no-GPS vehicle while no pose reaches it: not ready, saying why, and the autopilot
-    itself refuses to arm. With uavq streaming the simulator's truth: ready (ArduCopter's EKF origin and
-    home set by uavq), then trained from init to a converged policy (--planning dyna, as the GPS journey in
-    test_sitl.py) and that policy flown, every committed move arrived."""
+# Each firmware's test runs in the other firmware's lane (its xdist group; it boots its own vehicle, and its
+# lane's shared vehicle is stopped before it): the two lanes then take about as long, PX4's being the longer.
+LANES = [pytest.param("ardupilot", marks=pytest.mark.xdist_group("sitl-px4")),
+         pytest.param("px4", marks=pytest.mark.xdist_group("sitl-ardupilot"))]
+
+
+@pytest.mark.parametrize("firmware", LANES)
+def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap_fault(root, autopilots, firmware):
+    """One no-GPS vehicle, from init to a flown policy and through the faults:
+
+    1. no pose reaches it: preflight is not ready and says why, and the autopilot itself refuses to arm;
+    2. uavq streams the simulator's truth: preflight ready (ArduCopter's EKF origin and home set by uavq,
+       the external-navigation parameters read back), the room trained to a converged policy (--planning
+       dyna, as the GPS journey in test_sitl.py) and that policy flown, every committed move arrived;
+    3. the poses come from the test's relay (UDP, Z-up) and are cut mid-move: uavq lands the vehicle,
+       ends non-zero with one line naming the stopped stream and commits nothing of the move in flight;
+       the next run resumes at the last committed cell, and there a 0.5 m jump of every pose (a tracking
+       swap) lands it too."""
     ap = extnav_vehicle(autopilots, firmware)
-    init_indoors(root, ap, f"udp:127.0.0.1:{free_udp_port()}", "--planning", "dyna", "--epsilon", "0.1")
-    r = uavq(root, "preflight", "s", "--wait", "6")  # nothing sends to that port: no pose, ever
+    port = free_udp_port()
+    init_indoors(root, ap, f"udp:127.0.0.1:{port}", "--mocap-frame", "zup", "--planning", "dyna", "--epsilon", "0.1")
+    r = uavq(root, "preflight", "s")  # nothing sends to that port yet: no pose
     assert r.returncode == 1, (r.stdout, r.stderr)
     verdict = " ".join(r.stdout.split())
-    assert "not ready" in verdict and "no pose from mocap udp:127.0.0.1" in verdict, verdict
+    assert "not ready" in verdict and f"no pose from mocap udp:127.0.0.1:{port}" in verdict, verdict
     # and the estimator has no position: ArduCopter sends no LOCAL_POSITION_NED, PX4 one without its xy flags
     assert ("no local position estimate" if firmware == "ardupilot" else "no horizontal position estimate") in verdict
     link = ap.aux()
@@ -131,13 +145,14 @@ def test_without_gps_uavq_s_own_bridge_trains_a_room_to_its_policy_and_flies_it(
     assert r.returncode == 0, (r.stdout, r.stderr)
     out = " ".join(r.stdout.split())
     assert "ready to fly" in out and f"sitl:{ap.truth_url} (ned)" in out, out
+    for name in firmware_named(firmware).extnav_params:  # as the autopilot reports them (PX4's integers bytewise)
+        assert f"{name} {EXTNAV_PARAMS[firmware][name]}" in out, (name, out)
     if firmware == "ardupilot":  # uavq gave it the origin and home it cannot arm without
         assert "no global position: setting the EKF origin and home" in r.stderr, r.stderr
         assert "EKF origin -35.363261,149.165230" in out, out
-
-    r = uavq(root, "train-episode", "s", "--until-converged", "--patience", "3", "--quiet")
+    r = uavq(root, "train-episode", "s", "--until-converged", "--patience", "2", "--quiet")
     assert r.returncode == 0, r.stderr
-    assert "streaming mocap sitl:" in r.stderr, r.stderr
+    assert f"streaming mocap sitl:{ap.truth_url}" in r.stderr, r.stderr
     assert "converged: the greedy policy has been optimal since episode" in r.stderr + r.stdout, (r.stdout, r.stderr)
     assert_every_committed_move_arrived(root)
     assert_landed_and_disarmed(ap)
@@ -146,52 +161,37 @@ def test_without_gps_uavq_s_own_bridge_trains_a_room_to_its_policy_and_flies_it(
     assert "3 steps (shortest 3) — optimal" in r.stdout, r.stdout
     assert_landed_and_disarmed(ap)
 
-
-@pytest.mark.parametrize("firmware", FIRMWARES)
-def test_a_mocap_stream_cut_or_jumping_mid_move_lands_and_the_next_run_resumes(root, autopilots, firmware):
-    """The poses come from the test's relay (UDP, Z-up). Cut mid-move: uavq lands the vehicle, ends
-    non-zero with one line naming the stopped stream, commits nothing of the move in flight; the next run
-    resumes at the last committed cell. There, a 0.5 m jump of every pose (a tracking swap) lands it too."""
-    ap = extnav_vehicle(autopilots, firmware)
-    port = free_udp_port()
-    init_indoors(root, ap, f"udp:127.0.0.1:{port}", "--mocap-frame", "zup")
-    r = uavq(root, "preflight", "s")  # ArduCopter SITL runs (and opens its SERIAL2) once its SERIAL0 is connected
-    assert r.returncode == 1 and "no pose from mocap" in " ".join(r.stdout.split()), r.stdout
+    r = uavq(root, "set", "s", "--mocap", f"udp:127.0.0.1:{port}")
+    assert r.returncode == 0, r.stderr
     relay = TruthRelay(ap, port)
     try:
-        code, out, err, errors = train_then(root, lambda p: relay.cut())
-        print(f"$ uavq train-episode s (stream cut after 2 steps) -> exit {code}\n{out}{err}")
+        k = assert_every_committed_move_arrived(root)
+        code, out, err, errors = train_then_steps(root, k + 1, relay.cut, "the stream cut")
         assert code not in (0, None), (out, err)
         assert len(errors) == 1 and "Traceback" not in err, err
-        assert "the mocap poses stopped" in errors[0] and "the vehicle landed" in errors[0], errors[0]
+        assert "position lost: the mocap poses stopped" in errors[0] and "the vehicle landed" in errors[0], errors[0]
+        assert "not committed" in errors[0], errors[0]
         assert_landed_and_disarmed(ap)
         k = assert_every_committed_move_arrived(root)
         s = open_session(root, "s")
-        cell, kk, episode = s.cell, s.k, s.episode
+        cell, step, episode = s.cell, s.k, s.episode
         s.close()
-        assert k >= 2
 
         relay.resume()
-        p_before = relay.sent
-
-        def swap(p) -> None:
-            relay.jump(0.5)
-
-        r_code, r_out, r_err, r_errors = _resume_then(root, swap, k + 1)
-        print(f"$ uavq train-episode s (poses jump 0.5 m after a step) -> exit {r_code}\n{r_out}{r_err}")
-        assert relay.sent > p_before
-        assert f"resuming episode {episode} at step {kk} from cell {cell[0]},{cell[1]}" in r_err, r_err
-        assert r_code not in (0, None), (r_out, r_err)
-        assert len(r_errors) == 1, r_err
-        assert "jumped 0.50 m" in r_errors[0] and "the vehicle landed" in r_errors[0], r_errors[0]
+        code, out, err, errors = train_then_steps(root, k + 1, lambda: relay.jump(0.5), "every pose 0.5 m north")
+        assert f"resuming episode {episode} at step {step} from cell {cell[0]},{cell[1]}" in err, err
+        assert code not in (0, None), (out, err)
+        assert len(errors) == 1, err
+        assert "jumped 0.50 m" in errors[0] and "the vehicle landed" in errors[0], errors[0]
         assert_landed_and_disarmed(ap)
         assert_every_committed_move_arrived(root)
     finally:
         relay.close()
 
 
-def _resume_then(root, act, steps: int):
-    """train_then, waiting for ``steps`` committed steps in all (the run resumes a session with some)."""
+def train_then_steps(root, steps: int, act, what: str):
+    """``uavq train-episode s --episodes 20``; ``act()`` once the journal holds ``steps`` committed steps (the
+    vehicle is flying then); its exit code, stdout, stderr and ``error:`` lines, all shown in the captured output."""
     import subprocess
 
     from conftest import subprocess_env, uavq_argv
@@ -200,9 +200,10 @@ def _resume_then(root, act, steps: int):
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_steps(root, steps, p)
-        act(p)
+        act()
         out, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()
+    print(f"$ uavq train-episode s --episodes 20 --quiet (then {what}) -> exit {p.returncode}\n{out}{err}")
     return p.returncode, out, err, [ln for ln in err.splitlines() if ln.startswith("error:")]

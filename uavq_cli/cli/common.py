@@ -98,31 +98,29 @@ def room_option(text: str) -> tuple[int, int, Optional[int]]:
     return w, h, levels
 
 
-def pair_option(text: Optional[str], option: str) -> Optional[tuple[float, float]]:
-    """Parse an ``A,B`` option value of two numbers (``--wind``, ``--origin``); None stays None."""
+def numbers_option(text: Optional[str], option: str, n: int, expected: str) -> Optional[tuple[float, ...]]:
+    """Parse an option value of ``n`` comma-separated numbers; None stays None; ``expected`` says what
+    a right one looks like in the one-line error."""
     if text is None:
         return None
     parts = text.replace(" ", "").split(",")
     try:
-        if len(parts) != 2:
+        if len(parts) != n:
             raise ValueError
-        return float(parts[0]), float(parts[1])
+        return tuple(float(p) for p in parts)
     except ValueError:
-        raise InvalidConfig(f"{option} {text!r}: expected two numbers A,B such as 0.2,0") from None
+        raise InvalidConfig(f"{option} {text!r}: expected {expected}") from None
+
+
+def pair_option(text: Optional[str], option: str) -> Optional[tuple[float, float]]:
+    """Parse an ``A,B`` option value of two numbers (``--wind``, ``--origin``); None stays None."""
+    return numbers_option(text, option, 2, "two numbers A,B such as 0.2,0")
 
 
 def gps_origin_option(text: Optional[str]) -> Optional[tuple[float, float, float]]:
     """Parse ``--gps-origin LAT,LON,ALT`` (degrees, degrees, metres above sea level); None stays None."""
-    if text is None:
-        return None
-    parts = text.replace(" ", "").split(",")
-    try:
-        if len(parts) != 3:
-            raise ValueError
-        return float(parts[0]), float(parts[1]), float(parts[2])
-    except ValueError:
-        raise InvalidConfig(f"--gps-origin {text!r}: expected LAT,LON,ALT (degrees, degrees, metres above sea "
-                            f"level) such as 47.3977,8.5456,488") from None
+    return numbers_option(text, "--gps-origin", 3, "LAT,LON,ALT (degrees, degrees, metres above sea level) "
+                                                   "such as 47.3977,8.5456,488")
 
 
 # the mocap / no-GPS settings init and `uavq set` both take: option → mavlink field

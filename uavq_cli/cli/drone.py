@@ -176,7 +176,7 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
     from ..drone.mocap import Bridge, open_source
     from ..drone.room import room_from_config
 
-    room = room_from_config(cfg)
+    room, grid = room_from_config(cfg), cfg.grid.to_grid()
     src = open_source(spec, m.mocap_frame, m.mocap_body, m.gps_origin)
     bridge = Bridge(src, None, m.mocap_timeout_s, m.mocap_min_rate_hz, m.mocap_jump_m)
     limit = seconds if seconds is not None else (3.0 if json_out else None)
@@ -188,13 +188,15 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
              "age_s": None if st.age_s is None else round(st.age_s, 3),
              "jitter_ms": None if st.jitter_ms is None else round(st.jitter_ms, 2),
              "bad_lines": getattr(src, "bad", 0), "problem": bridge.problem,
-             "position_mocap_m": None, "position_ned_m": None, "position_grid_m": None, "cell": None}
+             "position_mocap_m": None, "position_ned_m": None, "position_grid_m": None, "cell": None,
+             "in_grid": None}
         if st.last is not None:
             n, e, dn = st.last.ned_m
             x, y = room.ned_to_grid(n, e)
+            cell = room.ned_to_cell(n, e, dn)
             d.update(position_mocap_m=[round(v, 3) for v in st.last.raw_m],
                      position_ned_m=[round(n, 3), round(e, 3), round(dn, 3)],
-                     position_grid_m=[round(x, 3), round(y, 3)], cell=list(room.ned_to_cell(n, e, dn)))
+                     position_grid_m=[round(x, 3), round(y, 3)], cell=list(cell), in_grid=grid.contains(cell))
         return d
 
     def text(d: dict) -> str:
@@ -204,7 +206,8 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
         if d["position_ned_m"] is not None:
             pm, pn, pg = d["position_mocap_m"], d["position_ned_m"], d["position_grid_m"]
             head += (f"\n  mocap {pm[0]:.3f} {pm[1]:.3f} {pm[2]:.3f} m → NED {pn[0]:.3f} {pn[1]:.3f} {pn[2]:.3f} m"
-                     f" → grid {pg[0]:.2f} {pg[1]:.2f} m, cell {','.join(str(c) for c in d['cell'])}")
+                     f" → grid {pg[0]:.2f} {pg[1]:.2f} m, cell {','.join(str(c) for c in d['cell'])}"
+                     + ("" if d["in_grid"] else " (outside the grid)"))
         return head + (f"\n  [red]{d['problem']}[/]" if d["problem"] else "\n  [green]flyable[/]")
 
     start = time.monotonic()

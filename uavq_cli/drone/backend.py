@@ -245,7 +245,7 @@ class MavlinkBackend:
         report = {"link": self.url, "system_id": self.link.system_id,
                   **safety.readiness(self.tel, self.firmware, self.room, self.mavlink_cfg)}
         report.update(self.extnav.report())
-        mocap = self.extnav.flight_problem()
+        mocap = self.extnav.flight_problem() or self.extnav.agreement_problem()
         extra = self.extnav.origin_problems() + ([mocap] if mocap else []) + self.extnav.param_problems()
         report["problems"] = report["problems"] + extra
         report["ready"] = not report["problems"]

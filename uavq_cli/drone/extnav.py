@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable, Optional
 
@@ -33,6 +34,9 @@ MOCAP_FIRST_POSE_S = 3.0  # wall seconds preflight waits for the first mocap pos
 # command's) keeps its old flags for seconds, then starts again from the first new pose ("Arm: Need
 # Position Estimate" if armed right then)
 MOCAP_SETTLE_S = 3.0
+# the EKF has taken the mocap's position when its own horizontal position is this close to the latest pose
+# (PX4, after landing without poses, dead-reckons metres away and needs a while to reset to them again)
+MOCAP_AGREE_M = 0.3
 
 
 class ExternalNav:
@@ -130,14 +134,30 @@ class ExternalNav:
             return None
         return self.bridge.problem
 
+    def disagreement_m(self) -> Optional[float]:
+        """How far the EKF's horizontal position is from the latest mocap pose, m (None: either is missing)."""
+        last = None if self.bridge is None else self.bridge.stats().last
+        if last is None or self.tel.ned_m is None:
+            return None
+        return math.hypot(self.tel.ned_m[0] - last.ned_m[0], self.tel.ned_m[1] - last.ned_m[1])
+
     def settled(self) -> bool:
-        """Whether the autopilot has had poses for MOCAP_SETTLE_S of vehicle time (True without mocap)."""
+        """Whether the autopilot has had poses for MOCAP_SETTLE_S of vehicle time and its EKF agrees with
+        them (True without mocap)."""
         b = self.bridge
         if b is None:
             return True
-        if b.first_sent_wall is None:
+        if b.first_sent_wall is None or (time.monotonic() - b.first_sent_wall) * self.tel.clock.rate < MOCAP_SETTLE_S:
             return False
-        return (time.monotonic() - b.first_sent_wall) * self.tel.clock.rate >= MOCAP_SETTLE_S
+        d = self.disagreement_m()
+        return d is not None and d <= MOCAP_AGREE_M
+
+    def agreement_problem(self) -> Optional[str]:
+        d = self.disagreement_m()
+        if d is None or d <= MOCAP_AGREE_M:
+            return None
+        return (f"the EKF's position is {d:.2f} m from the mocap's (not fused yet, or the axes disagree: check "
+                f"--mocap-frame, --origin and --heading)")
 
     def wait_settled(self, wall_s: float) -> None:
         """Before a flight: until the autopilot has had MOCAP_SETTLE_S of poses (BackendError when the stream
@@ -145,8 +165,10 @@ class ExternalNav:
         if self.bridge is None:
             return
         if not self.link.wait(self.settled, "the mocap stream to settle in the EKF", wall_s=wall_s, fail=False,
-                              check=self.tend, progress=lambda: self.flight_problem() or ""):
-            raise BackendError(f"preflight: {self.flight_problem() or 'no pose reached the autopilot'}")
+                              check=self.tend,
+                              progress=lambda: self.flight_problem() or self.agreement_problem() or ""):
+            why = self.flight_problem() or self.agreement_problem() or "no pose reached the autopilot"
+            raise BackendError(f"preflight: {why}")
 
     def wait_first_poses(self) -> None:
         """Before a report: a rate window of poses, and the vehicle's clock rate known (a SITL's runs faster),

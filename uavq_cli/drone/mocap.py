@@ -172,7 +172,6 @@ class UdpLineSource(PoseSource):
     :attr:`bad` (the latest reason in :attr:`bad_reason`), never fatal: one bad sender cannot stop a flight."""
 
     def __init__(self, host: str, port: int, frame: str, body: Optional[str]):
-        self.describe = f"udp:{host}:{port}"
         self.frame, self.body = frame, body
         self.bad, self.bad_reason = 0, None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -180,7 +179,8 @@ class UdpLineSource(PoseSource):
             self.sock.bind((host, port))
         except OSError as exc:
             self.sock.close()
-            raise BackendError(f"mocap {self.describe}: cannot listen there: {exc.strerror or exc}") from None
+            raise BackendError(f"mocap udp:{host}:{port}: cannot listen there: {exc.strerror or exc}") from None
+        self.describe = f"udp:{host}:{self.port}"
 
     @property
     def port(self) -> int:
