@@ -53,6 +53,7 @@ HOME = "-35.363261,149.165230,584,353"  # ArduPilot's test field (CMAC)
 # where each simulator's vehicle boots (ArduPilot: HOME; PX4 SIH: its SIH_LOC_LAT0/LON0/H0 defaults, float32),
 # as a session's --gps-origin: the SITL truth mocap source measures its poses from there
 GPS_ORIGIN = {"ardupilot": "-35.363261,149.165230,584", "px4": "47.397743225,8.545594215,489.4"}
+PX4_BOOT_PARAMS = {"SDLOG_MODE": -1}  # every PX4 vehicle's (measured: 56 % of a core idle at 4x, 45 % without the log)
 LOCK_DIR = Path(tempfile.gettempdir()) / "uavq-sitl-instances"
 INSTANCES = {"ardupilot": range(1, 30), "px4": range(1, 10)}  # PX4 shares one port above instance 9
 BIND_ATTEMPTS = 5
@@ -207,13 +208,13 @@ class Autopilot:
             argv = [str(tree / "bin" / "px4"), "-d", "-i", str(self.instance), "-w", str(run / "root"),
                     str(tree / "etc")]
             env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIM_SPEED_FACTOR=f"{self.speedup:g}")
-            if self._params:
-                # rcS sources px4-rc.params from the PATH after the airframe, before the estimator starts:
-                # this run's own, first on the PATH, sets the boot parameters (the shared tree stays as it is)
-                (run / "params").mkdir()
-                (run / "params" / "px4-rc.params").write_text(
-                    "".join(f"param set {k} {v}\n" for k, v in self._params.items()))
-                env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
+            # rcS sources px4-rc.params from the PATH after the airframe, before the estimator starts: this
+            # run's own, first on the PATH, sets the boot parameters (the shared tree stays as it is). No flight
+            # log (SDLOG_MODE -1): the tests read the vehicle over MAVLink, and the logger costs a tenth of a core
+            (run / "params").mkdir()
+            (run / "params" / "px4-rc.params").write_text(
+                "".join(f"param set {k} {v}\n" for k, v in {**PX4_BOOT_PARAMS, **self._params}.items()))
+            env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
         for attempt in range(1, BIND_ATTEMPTS + 1):
             offset = self.log_path.stat().st_size

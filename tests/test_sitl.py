@@ -76,10 +76,12 @@ def autopilots(tmp_path, sitl_pool):
 
 
 def uavq(root, *args, timeout=180):
+    t0 = time.monotonic()
     r = subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
                        timeout=timeout)
     # whole, in the failed test's captured output: an assertion message shows only the start of a long stderr
-    print(f"$ uavq {' '.join(args)}  -> exit {r.returncode}\n{r.stdout}{r.stderr}", flush=True)
+    print(f"$ uavq {' '.join(args)}  -> exit {r.returncode} after {time.monotonic() - t0:.1f} s\n{r.stdout}{r.stderr}",
+          flush=True)
     return r
 
 

@@ -16,6 +16,7 @@ preflight verdict is checked against the firmware's own decision, not against wh
 
 from __future__ import annotations
 
+import re
 import socket
 import threading
 import time
@@ -177,12 +178,20 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
         cell, step, episode = s.cell, s.k, s.episode
         s.close()
 
+        if firmware == "px4":
+            # PX4 came down on its inertial estimate alone, which drifts: 1.9-4.8 m from the cell on this SITL,
+            # outside the room (ArduCopter, whose EKF holds its last position longer, lands within half a metre).
+            # As a lab would, the pilot carries it back to the start and switches it on again.
+            ap.stop()
+            ap.start()
         relay.resume()
         code, out, err, errors = train_then_steps(root, k + 1, lambda: relay.jump(0.5), "every pose 0.5 m north")
         assert f"resuming episode {episode} at step {step} from cell {cell[0]},{cell[1]}" in err, err
         assert code not in (0, None), (out, err)
         assert len(errors) == 1, err
-        assert "jumped 0.50 m" in errors[0] and "the vehicle landed" in errors[0], errors[0]
+        # the 0.5 m, give or take what the vehicle moved between the two poses
+        jumped = float(re.search(r"jumped (\d+\.\d+) m", errors[0]).group(1))
+        assert 0.45 <= jumped <= 0.55 and "the vehicle landed" in errors[0], errors[0]
         assert_landed_and_disarmed(ap)
         assert_every_committed_move_arrived(root)
     finally:
@@ -196,6 +205,7 @@ def train_then_steps(root, steps: int, act, what: str):
 
     from conftest import subprocess_env, uavq_argv
 
+    t0 = time.monotonic()
     p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -205,5 +215,6 @@ def train_then_steps(root, steps: int, act, what: str):
     finally:
         if p.poll() is None:
             p.kill()
-    print(f"$ uavq train-episode s --episodes 20 --quiet (then {what}) -> exit {p.returncode}\n{out}{err}")
+    print(f"$ uavq train-episode s --episodes 20 --quiet (then {what}) -> exit {p.returncode} after "
+          f"{time.monotonic() - t0:.1f} s\n{out}{err}")
     return p.returncode, out, err, [ln for ln in err.splitlines() if ln.startswith("error:")]

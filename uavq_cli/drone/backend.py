@@ -196,11 +196,11 @@ class MavlinkBackend:
         try:
             link.open()
             self.extnav.start()  # GPS_RAW_INT too: what the GPS is doing, and whether there is one
-            self.extnav.wait_first_poses()
             if self.mavlink_cfg.mocap:
                 self.extnav.read_params()
+            # the telemetry, and with mocap the first poses and the vehicle's clock rate: one deadline for all
             have_all = lambda: (self.tel.ned_m is not None and self.tel.ekf_flags is not None  # noqa: E731
-                                and self.tel.has_battery_report)
+                                and self.tel.has_battery_report and self.extnav.have_first_poses())
             if until_ready:
                 said = {"text": None, "at": 0.0}
 

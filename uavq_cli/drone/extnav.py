@@ -29,7 +29,6 @@ from .mocap import Bridge, Pose, open_source
 from .protocol import mav
 
 ORIGIN_RESEND_S = 2.0   # wall seconds between attempts at the origin and home until the vehicle confirms
-MOCAP_FIRST_POSE_S = 3.0  # wall seconds preflight waits for the first mocap poses before reporting
 # vehicle seconds of poses before the estimator's word counts: an EKF that lost the stream (the last
 # command's) keeps its old flags for seconds, then starts again from the first new pose ("Arm: Need
 # Position Estimate" if armed right then)
@@ -170,13 +169,10 @@ class ExternalNav:
             why = self.flight_problem() or self.agreement_problem() or "no pose reached the autopilot"
             raise BackendError(f"preflight: {why}")
 
-    def wait_first_poses(self) -> None:
-        """Before a report: a rate window of poses, and the vehicle's clock rate known (a SITL's runs faster),
-        pumping the link meanwhile; at most MOCAP_FIRST_POSE_S."""
-        if self.bridge is None:
-            return
-        self.link.wait(lambda: self.bridge.wait_first(0.0, ready=lambda: self.tel.clock.known),
-                       "the first mocap poses", wall_s=MOCAP_FIRST_POSE_S, fail=False, check=self.tend)
+    def have_first_poses(self) -> bool:
+        """Enough to report on the stream: a rate window of poses and the vehicle's clock rate known (a
+        SITL's runs faster) — True without mocap."""
+        return self.bridge is None or self.bridge.wait_first(0.0, ready=lambda: self.tel.clock.known)
 
     # ------------------------------------------------------------------ parameters
     def read_params(self) -> None:

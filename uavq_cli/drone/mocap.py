@@ -505,12 +505,13 @@ class Bridge:
     def wait_first(self, timeout_s: float, ready: Callable[[], bool] = lambda: True) -> bool:
         """Wait (wall) for a rate window's worth of poses (and ``ready()``), enough to judge the stream."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while True:
             with self._lock:
                 if len(self._arrivals) >= RATE_WINDOW and ready():
                     return True
+            if time.monotonic() >= deadline:
+                return False
             time.sleep(0.02)
-        return False
 
     def close(self) -> None:
         self._stop.set()
