@@ -24,9 +24,11 @@ demo: $(STAMP)
 	$(BIN)/uavq fly-policy demo
 
 # The suite runs on $(WORKERS) pytest-xdist workers: each firmware's SITL tests are one group (one worker, one
-# shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. The 15 slowest
-# tests are printed at the end, so a slow one shows where it was added. About 4 min on 2 cores.
-WORKERS ?= 3
+# shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. Four workers on 2
+# cores: the mavsim tests mostly wait on their simulators' clocks, so a fourth worker overlaps them (265 s
+# against 295 s with three, measured). The 15 slowest tests are printed at the end, so a slow one shows where
+# it was added. About 4 min on 2 cores.
+WORKERS ?= 4
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15
 
 test: $(STAMP)

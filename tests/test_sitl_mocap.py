@@ -106,10 +106,10 @@ class TruthRelay:
         self._sock.close()
 
 
-# Each firmware's test runs in the other firmware's lane (its xdist group; it boots its own vehicle, and its
-# lane's shared vehicle is stopped before it): the two lanes then take about as long, PX4's being the longer.
-LANES = [pytest.param("ardupilot", marks=pytest.mark.xdist_group("sitl-px4")),
-         pytest.param("px4", marks=pytest.mark.xdist_group("sitl-ardupilot"))]
+# Both run in ArduCopter's lane (its xdist group; each boots its own vehicle, and the lane's shared vehicle
+# is stopped before them): PX4's own tests take ~200 s on a 2-core machine, ArduCopter's ~100 s, these two
+# ~120 s, so the two lanes then take about as long.
+LANES = [pytest.param(fw, marks=pytest.mark.xdist_group("sitl-ardupilot")) for fw in ("ardupilot", "px4")]
 
 
 @pytest.mark.parametrize("firmware", LANES)
