@@ -54,6 +54,11 @@ HOME = "-35.363261,149.165230,584,353"  # ArduPilot's test field (CMAC)
 # as a session's --gps-origin: the SITL truth mocap source measures its poses from there
 GPS_ORIGIN = {"ardupilot": "-35.363261,149.165230,584", "px4": "47.397743225,8.545594215,489.4"}
 PX4_BOOT_PARAMS = {"SDLOG_MODE": -1}  # every PX4 vehicle's (measured: 56 % of a core idle at 4x, 45 % without the log)
+# PX4's onboard-mode streams on its offboard link that uavq does not read: 1,200 of its 1,500 messages a second
+# at 4x (measured), each a datagram PX4 sends and uavq receives and parses; a real vehicle at 1x sends a quarter
+PX4_UNREAD_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ODOMETRY",
+                      "ALTITUDE", "DISTANCE_SENSOR", "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED",
+                      "SERVO_OUTPUT_RAW_0", "VFR_HUD")
 LOCK_DIR = Path(tempfile.gettempdir()) / "uavq-sitl-instances"
 INSTANCES = {"ardupilot": range(1, 30), "px4": range(1, 10)}  # PX4 shares one port above instance 9
 BIND_ATTEMPTS = 5
@@ -214,6 +219,11 @@ class Autopilot:
             (run / "params").mkdir()
             (run / "params" / "px4-rc.params").write_text(
                 "".join(f"param set {k} {v}\n" for k, v in {**PX4_BOOT_PARAMS, **self._params}.items()))
+            # px4-rc.mavlink the same way: PX4's own links, then its offboard link (uavq's) without the streams
+            # uavq never reads, as a lab sets up a companion computer's link
+            (run / "params" / "px4-rc.mavlink").write_text(
+                f". {tree / 'etc' / 'init.d-posix' / 'px4-rc.mavlink'}\n"
+                + "".join(f"mavlink stream -u $udp_offboard_port_local -s {name} -r 0\n" for name in PX4_UNREAD_STREAMS))
             env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
         for attempt in range(1, BIND_ATTEMPTS + 1):
