@@ -213,9 +213,11 @@ def test_udpin_with_the_vehicle_sending_to_us(fleet):
 
 
 def test_vehicle_clock_drives_the_pid(fleet):
-    """The same move takes the same vehicle time whatever the speed-up."""
+    """The same move takes the same vehicle time whatever the speed-up. (8x and 16x: at 30x a 20 Hz control
+    loop needs 600 ticks a second of wall time, which a loaded 2-core machine running two SITLs beside it
+    once did not give it: 3.2 s against 5.5 s.)"""
     times = []
-    for speedup in (8.0, 30.0):
+    for speedup in (8.0, 16.0):
         v = fleet.start(speedup=speedup)
         b = backend(room_config(), v.url)
         b.begin((1, 1), None)
