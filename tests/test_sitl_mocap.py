@@ -42,8 +42,10 @@ EXTNAV_PARAMS = {
 # ArduCopter at 5x, not the suite's 10x: 50 poses a second of vehicle time are 250 a second of wall time here
 SPEEDUP = {"ardupilot": 5.0, "px4": 4.0}
 # the limits in vehicle seconds: 2 s are 0.4-0.5 s of wall time at these speed-ups, well before either EKF
-# gives up on its own (ArduCopter ~7 s, PX4's EKF2_NOAID_TOUT 5 s, whose failsafe would take the vehicle)
-MOCAP_LIMITS = ("--mocap-timeout", "2", "--mocap-min-rate", "20", "--mocap-jump", "0.3")
+# gives up on its own (ArduCopter ~7 s, PX4's EKF2_NOAID_TOUT 5 s, whose failsafe would take the vehicle);
+# 10 Hz, a fifth of the truth's 50 Hz: a rate is measured over 30 poses, a fraction of a second of wall time
+# here, which a loaded machine's scheduling must not turn into a landing (tests/test_mocap.py tests the verdict)
+MOCAP_LIMITS = ("--mocap-timeout", "2", "--mocap-min-rate", "10", "--mocap-jump", "0.3")
 
 
 def extnav_vehicle(autopilots, firmware: str):

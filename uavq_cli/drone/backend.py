@@ -206,6 +206,8 @@ class MavlinkBackend:
 
                 def pending() -> bool:
                     problems = self._readiness()["problems"]
+                    if not problems and not self.extnav.have_first_poses():
+                        problems = ["measuring the mocap stream"]  # a report on a rate window, not on 3 poses
                     text = "; ".join(problems)
                     now = time.monotonic()
                     if problems and (text != said["text"] or now - said["at"] >= PROGRESS_EVERY_S):

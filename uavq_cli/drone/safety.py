@@ -144,8 +144,8 @@ def readiness(tel: Telemetry, firmware: Firmware, room: Room, limits: MavlinkCon
         problems.append(ekf)
     if prearm_failing(tel):
         # only a "PreArm: ..." line says why; the latest other STATUSTEXT would be a non sequitur
-        prearm = [text for text in tel.texts if text.lower().startswith("prearm")]
-        problems.append("pre-arm checks failing" + (f" ({prearm[-1]})" if prearm else ""))
+        # (ArduPilot says "PreArm: ..." by itself, "Arm: ..." when asked with MAV_CMD_RUN_PREARM_CHECKS)
+        problems.append("pre-arm checks failing" + (f" ({tel.prearm_text})" if tel.prearm_text else ""))
     report["problems"] = problems
     report["ready"] = not problems
     return report

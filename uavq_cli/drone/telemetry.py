@@ -88,6 +88,7 @@ class Telemetry:
     version: Optional[str] = None
     gps: Optional[str] = None  # GPS_RAW_INT in words, when the autopilot sends it
     texts: list[str] = field(default_factory=list)
+    prearm_text: Optional[str] = None  # the latest "PreArm: ..." / "Arm: ..." STATUSTEXT (ArduPilot's reasons)
     acks: dict[int, int] = field(default_factory=dict)  # command → MAV_RESULT of its latest COMMAND_ACK
     clock: VehicleClock = field(default_factory=VehicleClock)
     gps_fix: Optional[int] = None        # GPS_RAW_INT.fix_type (0: no GPS at all)
@@ -162,6 +163,8 @@ class TelemetryDecoder:
             text = msg.text.rstrip("\x00").strip()
             if text:
                 t.texts = (t.texts + [text])[-10:]
+                if text.lower().startswith(("prearm", "arm:")):
+                    t.prearm_text = text
                 return text
         elif kind == "PARAM_VALUE":
             t.params[msg.param_id.rstrip("\x00")] = (msg.param_value, msg.param_type)
