@@ -193,7 +193,8 @@ def main() -> None:
     print(f"uavq's bridge from a UDP mocap stream to the autopilot's MAVLink port on 127.0.0.1: the sender's line "
           f"→ the decoded external-navigation message. Medians of {REPEATS} runs of {RUN_S:g} s each; the "
           f"baseline is a bare UDP relay in the same run. Throughput is messages decoded over each run's whole "
-          f"time, including its start and end.\n")
+          f"time, including its start and end; it is what the sender managed (its sleeps are coarse), and "
+          f"\"not delivered\" is what was sent but never decoded.\n")
     print("| mocap rate | message | throughput | not delivered | latency median | latency p99 | "
           "bare relay median / p99 | median vs relay |")
     print("|---|---|---|---|---|---|---|---|")
