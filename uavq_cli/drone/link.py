@@ -395,7 +395,9 @@ class Link:
         while not self._stop.is_set():
             ratio = self.tel.clock_ratio
             gap_s = min(0.2, max(0.002, 1.5 / (self.position_rate_hz * ratio)))
-            self._stop.wait(gap_s / 2.0)
+            # streaming: look twice a gap; otherwise only the heartbeat is due (checked every 50 ms, so a
+            # stream that starts is watched at once): an idle link must not wake its process 250 times a second
+            self._stop.wait(gap_s / 2.0 if self.streaming else 0.05)
             now = time.monotonic()
             try:
                 if now - last_hb >= min(1.0, 1.0 / ratio):
