@@ -108,10 +108,12 @@ class TruthRelay:
         self._sock.close()
 
 
-# Both run in ArduCopter's lane (its xdist group; each boots its own vehicle, and the lane's shared vehicle
-# is stopped before them): PX4's own tests take ~200 s on a 2-core machine, ArduCopter's ~100 s, these two
-# ~120 s, so the two lanes then take about as long.
-LANES = [pytest.param(fw, marks=pytest.mark.xdist_group("sitl-ardupilot")) for fw in ("ardupilot", "px4")]
+# Each in its own firmware's lane (xdist group), after the lane's shared vehicle is stopped: never two PX4
+# SIH at once. Beside another PX4 on a loaded 2-core machine, PX4 SIH's own simulated sensors missed their
+# deadlines ("Preflight Fail: No valid data from Baro 0") and its failsafe landed the vehicle mid-flight (its
+# estimator and simulator threads are SCHED_FIFO already, so no priority helps): balancing the lanes by running
+# this PX4 beside the other lane's cost a failure; the PX4 lane is the longer for it.
+LANES = [pytest.param(fw, marks=pytest.mark.xdist_group(f"sitl-{fw}")) for fw in ("ardupilot", "px4")]
 
 
 @pytest.mark.parametrize("firmware", LANES)
@@ -173,7 +175,7 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
         assert code not in (0, None), (out, err)
         assert len(errors) == 1 and "Traceback" not in err, err
         assert "position lost: the mocap poses stopped" in errors[0] and "the vehicle landed" in errors[0], errors[0]
-        assert "not committed" in errors[0], errors[0]
+        assert "not committed" in errors[0] and "uavq mocap s), then run: uavq train-episode s" in errors[0], errors[0]
         assert_landed_and_disarmed(ap)
         k = assert_every_committed_move_arrived(root)
         s = open_session(root, "s")

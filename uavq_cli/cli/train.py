@@ -204,7 +204,8 @@ def init(
 # what to do before training on, by why it stopped (the others need no advice: the message says it)
 _NEXT_STEP = {StopReason.LOW_BATTERY: "swap the battery", StopReason.FENCE: "check the vehicle and the fence",
               StopReason.INTERRUPTED: "when ready",
-              StopReason.TAKEN_OVER: "once the pilot or the failsafe has landed it"}
+              StopReason.TAKEN_OVER: "once the pilot or the failsafe has landed it",
+              StopReason.POSITION_LOST: "check the position source (with mocap: uavq mocap NAME)"}
 
 
 def _exit_code(exc) -> int:
@@ -352,7 +353,7 @@ def train_episode(
                                stop_when=stop_when)
         except TrainingInterrupted as exc:
             where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
-            what = _NEXT_STEP.get(exc.reason)
+            what = _NEXT_STEP.get(exc.reason, "").replace("NAME", name) or None
             hint = ""
             if what:
                 hint = (f"; {what}, then run: uavq train-episode {name} (it takes off, flies back to the cell "
