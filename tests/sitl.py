@@ -123,7 +123,10 @@ def _physics_priority() -> None:
     default) where the OS allows it. A SITL is the vehicle *and* its physics: starved of CPU on a loaded
     machine, PX4 SIH's simulated sensors miss their deadlines ("Preflight Fail: No valid data from Baro 0"),
     its failsafe lands the vehicle mid-flight and a test fails for what no real vehicle would do (seen with
-    two busy loops beside a 2-core run). Its threads inherit the priority; without the privilege it stays."""
+    two busy loops beside a 2-core run). Its threads inherit the priority; without the privilege it stays.
+    (Run as root, PX4 gives its own tasks SCHED_FIFO — sih, the estimator and controller work queues — so
+    this raises its main thread, a third of a core, and ArduCopter as a whole; two PX4 SIH beside each other
+    and a busy loop still starved once: the suite never runs two at once, tests/test_sitl_mocap.py.)"""
     try:
         os.setpriority(os.PRIO_PROCESS, 0, int(os.environ.get("UAVQ_SITL_NICE", "-10")))
     except (OSError, ValueError):
