@@ -113,7 +113,7 @@ def run_uavq(firmware: str, hz: float) -> dict:
         # stamp the message with the pose's own send time (its T), so the receiver can measure end to end
         fw.send_pose(link, int(pose.t_source_s * 1e6), pose.ned_m, pose.q_ned, 0)
 
-    bridge = Bridge(src, send, timeout_s=1.0, min_rate_hz=10.0, jump_m=10.0, keep_latencies=100_000)
+    bridge = Bridge(src, send, timeout_s=1.0, min_rate_hz=10.0, jump_m=10.0)
     sender = Sender(src.port, hz)
     t0 = time.monotonic()
     sender.run(RUN_S)
@@ -123,7 +123,7 @@ def run_uavq(firmware: str, hz: float) -> dict:
     rx.close()
     lat = [(t - _send_times(m)) * 1000.0 for t, m in rx.arrivals if m.get_type() in ("VISION_POSITION_ESTIMATE", "ODOMETRY")]
     return {"sent": sender.sent, "delivered": len(lat), "throughput_hz": len(lat) / elapsed,
-            "latency_ms": lat, "inside_ms": bridge.stats().latency_ms or []}
+            "latency_ms": lat}
 
 
 def run_baseline(hz: float) -> dict:

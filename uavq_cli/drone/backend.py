@@ -294,8 +294,7 @@ class MavlinkBackend:
             self._waiting_position = False
 
     def _position_progress(self) -> str:
-        said = self.extnav.origin_problems() + [p for p in [self.extnav.flight_problem()] if p]
-        return "; ".join(said) or "the EKF needs its origin / external navigation"
+        return "; ".join(self.extnav.arming_problems()) or "the EKF needs its origin / external navigation"
 
     def _ekf_problem(self) -> Optional[str]:
         return self.firmware.ekf_problem(self.tel.ekf_flags)
@@ -333,13 +332,11 @@ class MavlinkBackend:
         ext = self.extnav
         if not ext.responsible and ext.bridge is None:
             return
-        ok = self.link.wait(lambda: not ext.origin_problems() and ext.flight_problem() is None,
-                            "the EKF origin, home and mocap stream", wall_s=self.mavlink_cfg.prearm_timeout_s,
-                            fail=False, check=self._tend_preflight,
-                            progress=lambda: "; ".join(ext.origin_problems() + [ext.flight_problem() or ""]).strip("; "))
+        ok = self.link.wait(lambda: not ext.arming_problems(), "the EKF origin, home and mocap stream",
+                            wall_s=self.mavlink_cfg.prearm_timeout_s, fail=False, check=self._tend_preflight,
+                            progress=lambda: "; ".join(ext.arming_problems()))
         if not ok:
-            problems = ext.origin_problems() + [p for p in [ext.flight_problem()] if p]
-            raise BackendError(f"preflight: {'; '.join(problems)}")
+            raise BackendError(f"preflight: {'; '.join(ext.arming_problems())}")
 
     def _wait_prearm(self) -> None:
         if not self.tel.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK:

@@ -41,11 +41,10 @@ MOCAP_AGREE_M = 0.3
 class ExternalNav:
     """Origin, home, mocap bridge and parameters for one link (see the module docstring)."""
 
-    def __init__(self, link: Link, cfg: MavlinkConfig, on_info: Callable[[str], None], keep_latencies: int = 0):
+    def __init__(self, link: Link, cfg: MavlinkConfig, on_info: Callable[[str], None]):
         self.link, self.cfg = link, cfg
         self.on_info = on_info
         self.bridge: Optional[Bridge] = None
-        self.keep_latencies = keep_latencies
         self._origin_sent_at = self._home_sent_at = 0.0
         self._origin_said = False
         self.params: dict[str, Optional[float]] = {}  # read by read_params: name → value (None: unknown)
@@ -64,8 +63,7 @@ class ExternalNav:
         if self.cfg.mocap and self.bridge is None:
             source = open_source(self.cfg.mocap, self.cfg.mocap_frame, self.cfg.mocap_body, self.cfg.gps_origin)
             self.bridge = Bridge(source, self._send_pose, self.cfg.mocap_timeout_s, self.cfg.mocap_min_rate_hz,
-                                 self.cfg.mocap_jump_m, clock_ratio=lambda: self.tel.clock.rate,
-                                 keep_latencies=self.keep_latencies)
+                                 self.cfg.mocap_jump_m, clock_ratio=lambda: self.tel.clock.rate)
             self.on_info(f"streaming mocap {source.describe} to the autopilot as external navigation "
                          f"({source.frame} frame)")
 
@@ -169,10 +167,15 @@ class ExternalNav:
             why = self.flight_problem() or self.agreement_problem() or "no pose reached the autopilot"
             raise BackendError(f"preflight: {why}")
 
+    def arming_problems(self) -> list[str]:
+        """What stands between this vehicle and arming, of uavq's part: the origin and home, the stream."""
+        stream = self.flight_problem()
+        return self.origin_problems() + ([stream] if stream else [])
+
     def have_first_poses(self) -> bool:
         """Enough to report on the stream: a rate window of poses and the vehicle's clock rate known (a
         SITL's runs faster) — True without mocap."""
-        return self.bridge is None or self.bridge.wait_first(0.0, ready=lambda: self.tel.clock.known)
+        return self.bridge is None or (self.bridge.has_rate_window and self.tel.clock.known)
 
     # ------------------------------------------------------------------ parameters
     def read_params(self) -> None:

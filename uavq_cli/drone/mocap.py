@@ -381,7 +381,7 @@ def open_source(spec: str, frame: str, body: Optional[str], ref: tuple[float, fl
 @dataclass
 class StreamStats:
     """The stream as the bridge saw it. Rates and ages are in vehicle time (a SITL may run faster than the
-    wall clock); ``latency_ms`` are wall milliseconds from a pose's arrival to its message sent."""
+    wall clock)."""
 
     poses: int = 0
     sent: int = 0
@@ -389,7 +389,6 @@ class StreamStats:
     age_s: Optional[float] = None
     jitter_ms: Optional[float] = None
     last: Optional[Pose] = None
-    latency_ms: Optional[list] = None
 
 
 class Bridge:
@@ -402,16 +401,13 @@ class Bridge:
     Staleness and rate are judged when asked (:attr:`problem`), against the latest arrivals."""
 
     def __init__(self, source: PoseSource, send: Optional[Callable[[Pose], None]], timeout_s: float,
-                 min_rate_hz: float, jump_m: float, clock_ratio: Callable[[], float] = lambda: 1.0,
-                 keep_latencies: int = 0):
+                 min_rate_hz: float, jump_m: float, clock_ratio: Callable[[], float] = lambda: 1.0):
         self.source, self.send = source, send
         self.timeout_s, self.min_rate_hz, self.jump_m = timeout_s, min_rate_hz, jump_m
         self.clock_ratio = clock_ratio
         self.fault: Optional[str] = None
         self.started_wall = time.monotonic()
         self._arrivals: deque[float] = deque(maxlen=RATE_WINDOW)
-        self._latencies: deque[float] = deque(maxlen=keep_latencies or 1)
-        self._keep_latencies = keep_latencies
         self._last: Optional[Pose] = None
         self._poses = self._sent = 0
         self.first_sent_wall: Optional[float] = None  # when the autopilot got the first pose (time.monotonic())
@@ -454,13 +450,17 @@ class Bridge:
             except Exception as exc:
                 self.error = f"sending: {type(exc).__name__}: {exc}"
                 continue
-            done = time.monotonic()
             with self._lock:
                 self._sent += 1
                 if self.first_sent_wall is None:
-                    self.first_sent_wall = done
-                if self._keep_latencies:
-                    self._latencies.append((done - pose.t_wall) * 1000.0)
+                    self.first_sent_wall = time.monotonic()
+
+    @staticmethod
+    def _rate_hz(arrivals: list[float], ratio: float) -> Optional[float]:
+        """Poses a second of vehicle time over the arrival window (None: too few to say)."""
+        if len(arrivals) < 3 or arrivals[-1] <= arrivals[0]:
+            return None
+        return (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) / ratio
 
     def stats(self, now: Optional[float] = None) -> StreamStats:
         now = time.monotonic() if now is None else now
@@ -468,16 +468,12 @@ class Bridge:
         with self._lock:
             arrivals = list(self._arrivals)
             last = self._last
-            st = StreamStats(poses=self._poses, sent=self._sent, last=last,
-                             latency_ms=list(self._latencies) if self._keep_latencies else None)
+            st = StreamStats(poses=self._poses, sent=self._sent, last=last)
         if last is not None:
             st.age_s = (now - last.t_wall) * ratio
+        st.rate_hz = self._rate_hz(arrivals, ratio)
         if len(arrivals) >= 3:
-            gaps = [b - a for a, b in zip(arrivals, arrivals[1:])]
-            span = arrivals[-1] - arrivals[0]
-            if span > 0:
-                st.rate_hz = (len(arrivals) - 1) / span / ratio
-            st.jitter_ms = statistics.pstdev(gaps) * 1000.0 * ratio
+            st.jitter_ms = statistics.pstdev([b - a for a, b in zip(arrivals, arrivals[1:])]) * 1000.0 * ratio
         return st
 
     @property
@@ -486,32 +482,32 @@ class Bridge:
         bridge has looked for a pose after the timeout and found none."""
         if self.fault:
             return self.fault
-        st = self.stats()
+        # checked on every position sample in flight: the rate and the last pose only (no jitter, no copy of
+        # the counts), the same verdict stats() would give
+        with self._lock:
+            arrivals = list(self._arrivals)
+            last = self._last
         src = self.source.describe
         ratio = max(1.0, self.clock_ratio())
         error = f" ({self.error})" if self.error else ""
-        if st.last is None:
+        if last is None:
             waited = (self._polled - self.started_wall) * ratio
             return (f"no pose from mocap {src} yet{error}" if waited <= self.timeout_s else
                     f"no pose from mocap {src} in {waited:.1f} s{error}")
-        silent = (self._polled - st.last.t_wall) * ratio
+        silent = (self._polled - last.t_wall) * ratio
         if silent > self.timeout_s:
             return (f"the mocap poses stopped: none from {src} for {silent:.2f} s (limit {self.timeout_s:g} s)"
                     + error)
-        if st.rate_hz is not None and st.rate_hz < self.min_rate_hz:
-            return f"the mocap stream from {src} is too slow: {st.rate_hz:.1f} Hz, under the {self.min_rate_hz:g} Hz minimum"
+        rate_hz = self._rate_hz(arrivals, ratio)
+        if rate_hz is not None and rate_hz < self.min_rate_hz:
+            return f"the mocap stream from {src} is too slow: {rate_hz:.1f} Hz, under the {self.min_rate_hz:g} Hz minimum"
         return None
 
-    def wait_first(self, timeout_s: float, ready: Callable[[], bool] = lambda: True) -> bool:
-        """Wait (wall) for a rate window's worth of poses (and ``ready()``), enough to judge the stream."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            with self._lock:
-                if len(self._arrivals) >= RATE_WINDOW and ready():
-                    return True
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.02)
+    @property
+    def has_rate_window(self) -> bool:
+        """Whether a rate window's worth of poses has arrived, enough to judge the stream."""
+        with self._lock:
+            return len(self._arrivals) >= RATE_WINDOW
 
     def close(self) -> None:
         self._stop.set()
