@@ -145,18 +145,22 @@ def wait_for_steps(root, n: int, proc: subprocess.Popen, timeout_s: float = 120.
     raise AssertionError(f"no {n} committed steps within {timeout_s:g} s")
 
 
-def train_then(root, act) -> tuple[int, str, str, list[str]]:
-    """Start ``uavq train-episode s --episodes 20``, call ``act()`` once two steps are committed (the
-    vehicle is flying its moves then), and return its exit code, stdout, stderr and ``error:`` lines."""
+def train_then(root, act, steps: int = 2) -> tuple[int, str, str, list[str]]:
+    """Start ``uavq train-episode s --episodes 20``, call ``act(p)`` once the journal holds ``steps`` committed
+    steps (the vehicle is flying its moves then), and return its exit code, stdout, stderr and ``error:``
+    lines (all of it also in the test's captured output, as :func:`uavq` does)."""
+    t0 = time.monotonic()
     p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for_steps(root, 2, p)
+        wait_for_steps(root, steps, p)
         act(p)
         out, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()
+    print(f"$ uavq train-episode s --episodes 20 --quiet (acted on after {steps} steps) -> exit {p.returncode} "
+          f"after {time.monotonic() - t0:.1f} s\n{out}{err}", flush=True)
     return p.returncode, out, err, [ln for ln in err.splitlines() if ln.startswith("error:")]
 
 

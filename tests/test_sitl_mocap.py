@@ -25,7 +25,7 @@ import pytest
 
 from sitl import GPS_ORIGIN
 from test_sitl import (assert_every_committed_move_arrived, assert_landed_and_disarmed, autopilots,  # noqa: F401
-                       set_fence, uavq, wait_for_steps)
+                       set_fence, train_then, uavq)
 from uavq_cli.drone.firmware import firmware_named
 from uavq_cli.drone.mocap import SitlTruthSource
 from uavq_cli.drone.protocol import mav
@@ -171,7 +171,7 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
     relay = TruthRelay(ap, port)
     try:
         k = assert_every_committed_move_arrived(root)
-        code, out, err, errors = train_then_steps(root, k + 1, relay.cut, "the stream cut")
+        code, out, err, errors = train_then(root, lambda p: relay.cut(), steps=k + 1)
         assert code not in (0, None), (out, err)
         assert len(errors) == 1 and "Traceback" not in err, err
         assert "position lost: the mocap poses stopped" in errors[0] and "the vehicle landed" in errors[0], errors[0]
@@ -189,7 +189,7 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
             ap.stop()
             ap.start()
         relay.resume()
-        code, out, err, errors = train_then_steps(root, k + 1, lambda: relay.jump(0.5), "every pose 0.5 m north")
+        code, out, err, errors = train_then(root, lambda p: relay.jump(0.5), steps=k + 1)
         assert f"resuming episode {episode} at step {step} from cell {cell[0]},{cell[1]}" in err, err
         assert code not in (0, None), (out, err)
         assert len(errors) == 1, err
@@ -201,24 +201,3 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
     finally:
         relay.close()
 
-
-def train_then_steps(root, steps: int, act, what: str):
-    """``uavq train-episode s --episodes 20``; ``act()`` once the journal holds ``steps`` committed steps (the
-    vehicle is flying then); its exit code, stdout, stderr and ``error:`` lines, all shown in the captured output."""
-    import subprocess
-
-    from conftest import subprocess_env, uavq_argv
-
-    t0 = time.monotonic()
-    p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        wait_for_steps(root, steps, p)
-        act()
-        out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    print(f"$ uavq train-episode s --episodes 20 --quiet (then {what}) -> exit {p.returncode} after "
-          f"{time.monotonic() - t0:.1f} s\n{out}{err}")
-    return p.returncode, out, err, [ln for ln in err.splitlines() if ln.startswith("error:")]
