@@ -169,6 +169,19 @@ def subprocess_env(root: Path) -> dict:
     return env
 
 
+def step_lines(journal: Path) -> list[bytes]:
+    """A journal's step lines, with their newlines: every line after the header (docs/session-format.md)."""
+    return journal.read_bytes().splitlines(keepends=True)[1:]
+
+
+def chained_line(record: dict, before: bytes) -> bytes:
+    """``record`` as the journal line that follows line ``before`` (its CRC continues the chain), as a
+    trainer would have written it: for tests that forge a line every check but one passes."""
+    from uavq_cli.storage import encode_record
+
+    return encode_record(record, int(before[:8], 16))
+
+
 def load(root: Path, name: str = "s"):
     s = open_session(root, name)
     s.close()

@@ -64,7 +64,7 @@ def test_train_episode_then_status(cli, root):
     assert "episode 1:" in r.stdout and re.search(r"\b1 episodes? done", r.stdout)
     d = _json(cli("status", "s", "--json"))
     assert d["episodes_completed"] == 1 and d["in_progress"] is None
-    assert d["total_steps"] == sum(d["episode_steps"]) == len((root / "s" / "journal.jsonl").read_bytes().splitlines())
+    assert d["total_steps"] == sum(d["episode_steps"]) == len((root / "s" / "journal.jsonl").read_bytes().splitlines()[1:])
     r = cli("train-episode", "s", "--episodes", "3", "--json")
     j = _json(r)
     assert j["episodes_finished_this_run"] == [2, 3, 4] and j["stopped"] == "episodes"
@@ -210,7 +210,7 @@ def test_fly_policy_refuses_a_looping_policy(cli, root):
     write_q_table(root, "s", q)
     line = assert_one_line_error(cli("fly-policy", "s"), code=None, contains="loops (… 1,1 → 2,1 → 1,1)")
     assert "train more episodes" in line
-    assert (root / "s" / "journal.jsonl").read_bytes() == b""
+    assert len((root / "s" / "journal.jsonl").read_bytes().splitlines()) == 1  # its header: no step flown
 
 
 def test_fly_policy_bad_from_text(cli, root):
@@ -399,7 +399,7 @@ def test_history_exports_every_committed_step_and_episode(cli, root, tmp_path):
     assert r.exit_code == 0, r.output
     rows = list(csv_mod.DictReader(io_mod.StringIO(r.stdout)))
     assert len(rows) == d["total_steps"] == sum(d["episode_steps"]) + 5
-    journal = [json.loads(ln.split(b" ", 1)[1]) for ln in (root / "h" / "journal.jsonl").read_bytes().splitlines()]
+    journal = [json.loads(ln.split(b" ", 1)[1]) for ln in (root / "h" / "journal.jsonl").read_bytes().splitlines()[1:]]
     for row, rec in zip(rows, journal):
         assert (int(row["episode"]), int(row["k"]), int(row["x"]), int(row["y"])) == (rec["episode"], rec["k"], *rec["s"])
         assert row["action"] == ["North", "West", "South", "East"][rec["a"]]

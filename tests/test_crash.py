@@ -131,10 +131,10 @@ def _sigkill_and_resume(root, cli, seed, episodes, extra, probe_cell):
         # a write short: then the torn tail is ignored by readers and recovered by the next trainer)
         data = journal.read_bytes()
         assert ref_journal.startswith(data)
-        assert after["total_steps"] == data.count(b"\n"), (after["total_steps"], len(data), data[-80:])
+        assert after["total_steps"] == data.count(b"\n") - 1, (after["total_steps"], len(data), data[-80:])  # (header)
         with open_for_training(root, "crash") as s:
             now = journal.read_bytes()
-            assert s.total_steps == after["total_steps"] and (now == b"" or now.endswith(b"\n"))
+            assert s.total_steps == after["total_steps"] and now.endswith(b"\n")
         outcomes.append((kind, killed, before, after))
 
     while True:  # resume until all E episodes are done
@@ -191,10 +191,10 @@ def test_ctrl_c_exits_130_with_one_line_and_resumes_exactly(root):
     assert len(lines) == 1 and lines[0].startswith("error: ") and "interrupt" in lines[0], err
     assert "Traceback" not in err
     s = load(root)
-    assert s.warnings == [] and 0 < s.total_steps == len(journal.read_bytes().splitlines()) < ref["total_steps"]
+    assert s.warnings == [] and 0 < s.total_steps == len(journal.read_bytes().splitlines()) - 1 < ref["total_steps"]
     st = json.loads((root / "s" / "state.json").read_text())
     # Ctrl-C checkpoints on the way out (a step whose fsync had just returned is replayed from the journal)
-    assert s.total_steps - 1 <= st["journal_records"] <= s.total_steps
+    assert s.total_steps <= st["journal_records"] <= s.total_steps + 1   # (records: the header and the steps)
     _run(root, "train-episode", "s", "-n", 10 - len(s.episodes), "--quiet")
     assert journal.read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
     assert_same_state(state_of(load(root)), ref)
@@ -231,7 +231,7 @@ def _ctrl_c_inside_commit(root, monkeypatch, where):
             train_here(root, episodes=2)
     assert ei.value.reason == "interrupted" and "between moves" in str(ei.value)
     s = load(root)
-    assert s.total_steps == len((root / "s" / "journal.jsonl").read_bytes().splitlines())
+    assert s.total_steps == len((root / "s" / "journal.jsonl").read_bytes().splitlines()) - 1   # (the header)
     after, _ = train_here(root, episodes=2 - len(s.episodes))
     assert_same_state(after, ref)
     assert (root / "s" / "journal.jsonl").read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
@@ -340,7 +340,7 @@ def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root, planning)
             interrupted += 1
         s = load(root, name)
         journal = (root / name / "journal.jsonl").read_bytes()
-        assert ref_journal.startswith(journal) and s.warnings == [] and s.total_steps == journal.count(b"\n"), n
+        assert ref_journal.startswith(journal) and s.warnings == [] and s.total_steps == journal.count(b"\n") - 1, n
         if len(s.episodes) < episodes:
             train_here(root, name, episodes=episodes - len(s.episodes))
         assert (root / name / "journal.jsonl").read_bytes() == ref_journal, n

@@ -60,7 +60,9 @@ def test_check_of_a_snapshot_behind_the_journal_after_a_kill(root, cli):
     make_session(root, learning={"seed": 1})
     train_here(root, episodes=10_000, max_steps=SNAPSHOT_EVERY + 37, checkpoint="due")
     j = _check(cli)
-    assert j["sound"] and j["snapshot_records"] == SNAPSHOT_EVERY and j["journal_records"] == SNAPSHOT_EVERY + 37
+    # (records are lines: the header, then the steps)
+    assert j["sound"] and j["snapshot_records"] == 1 + SNAPSHOT_EVERY and j["journal_records"] == 1 + SNAPSHOT_EVERY + 37
+    assert j["steps"] == SNAPSHOT_EVERY + 37
 
 
 def test_a_new_session_checks_clean(root, cli):
@@ -154,7 +156,7 @@ def test_lost_journal_lines_are_found_and_rebuild_will_not_lose_them_unless_forc
         rebuild_session(root, "s")
     assert_one_line_error(cli("rebuild", "s"), code=1, contains="--force")
     assert cli("rebuild", "s", "--force").exit_code == 0
-    assert load(root).total_steps == len(lines) - 5 and _check(cli)["sound"]
+    assert load(root).total_steps == len(lines) - 1 - 5 and _check(cli)["sound"]   # (line 1: the header)
 
 
 def test_a_torn_tail_is_a_note_not_damage(root, cli):
@@ -167,18 +169,53 @@ def test_a_torn_tail_is_a_note_not_damage(root, cli):
     assert not (d / "journal.jsonl").read_bytes().endswith(b"st")
 
 
-def test_config_edited_since_init_is_noted(root, cli):
+def test_a_hand_edited_flight_setting_is_a_note_and_trains(root, cli):
+    """backend and mavlink.* are what uavq set changes: edited by hand, the file is validated and trained
+    with, check notes it, and the next snapshot seals it."""
     d = _trained(root)
     p = d / "config.json"
     cfg = json.loads(p.read_text())
     cfg["mavlink"]["connect"] = "udpin:0.0.0.0:14551"
     p.write_text(json.dumps(cfg, indent=2))
     j = _check(cli)
-    assert j["sound"] and any("edited since" in f["detail"] for f in j["findings"])
-    cfg["learning"]["alpha"] = 7
-    p.write_text(json.dumps(cfg))
+    assert j["sound"] and _statuses(j, "config.json") == ["note"]
+    assert any("flight settings differ" in f["detail"] for f in j["findings"])
+    assert cli("train-episode", "s", "--quiet", "--max-steps", "2").exit_code == 0
+    j = _check(cli)
+    assert j["sound"] and _statuses(j, "config.json") == ["ok"]        # sealed by the trainer's snapshot
+
+
+@pytest.mark.parametrize("edit", [("learning", "alpha", 0.2), ("rewards", "goal", 50.0), ("grid", "cell_size_m", 2.0),
+                                  ("controller", "kp", 0.5)])
+def test_an_edited_learning_setting_is_damage_that_nothing_trains_or_rebuilds_on(root, cli, edit):
+    """α 0.1 → 0.2 in config.json (valid, so the model accepts it): the journal was recorded under 0.1,
+    and its header seals the settings that shape learning. check says config.json is damaged and does not
+    blame state.json; status, train-episode and rebuild refuse in one line; nothing on disk changes."""
+    d = _trained(root)
+    p = d / "config.json"
+    cfg = json.loads(p.read_text())
+    section, key, value = edit
+    cfg[section][key] = value
+    p.write_text(json.dumps(cfg, indent=2))
+    files = {f.name: f.read_bytes() for f in d.iterdir()}
     j = _check(cli)
     assert not j["sound"] and _statuses(j, "config.json") == ["damaged"]
+    assert "damaged" not in _statuses(j, "state.json")
+    assert any("learning settings differ" in f["detail"] for f in j["findings"])
+    for argv in (("status", "s"), ("train-episode", "s", "--quiet"), ("show-q", "s")):
+        assert_one_line_error(cli(*argv), code=1, contains="config.json: its learning settings differ")
+    line = assert_one_line_error(cli("rebuild", "s"), code=1, contains="config.json")
+    assert "only from sound files" in line
+    assert {f.name: f.read_bytes() for f in d.iterdir()} == files
+    cfg[section][key] = json.loads(json.dumps(_default(section, key)))   # put back as it was: sound again
+    p.write_text(json.dumps(cfg, indent=2))
+    assert _check(cli)["sound"]
+
+
+def _default(section, key):
+    from uavq_cli.config import SessionConfig
+
+    return SessionConfig.model_validate({"learning": {"seed": 4}}).model_dump(mode="json")[section][key]
 
 
 def test_rebuild_takes_the_lock(root):
@@ -246,3 +283,148 @@ def test_a_warm_started_planning_session_checks_clean_and_rebuilds_to_what_it_wa
     assert cli("rebuild", "s").exit_code == 0
     assert _views(cli) == before
     assert _check(cli)["sound"]
+
+
+def _warm(root, cli, planning=("none", "0")):
+    """src trained 3 episodes; s warm-started from it and trained 2."""
+    assert cli("init", "src", "--seed", "2").exit_code == 0
+    assert cli("train-episode", "src", "-n", "3", "--quiet").exit_code == 0
+    r = cli("init", "s", "--seed", "5", "--from-session", "src", "--planning", planning[0],
+            "--planning-steps", planning[1])
+    assert r.exit_code == 0, r.output
+    assert cli("train-episode", "s", "-n", "2", "--quiet").exit_code == 0
+    return root / "s"
+
+
+def _flip_a_warm_value(path):
+    q = np.load(path)
+    i = tuple(np.argwhere(q != 0)[0])
+    q[i] = -q[i]
+    np.save(path, q)
+    return i
+
+
+@pytest.mark.parametrize("damage", ["delete", "flip"])
+def test_damaged_warm_start_q_is_named_and_never_rebuilt_from(root, cli, damage):
+    """warm-q.npy is where the replay starts: deleted, or one value's sign flipped, check names it (and
+    does not blame the sound state.json), and rebuild refuses instead of writing a snapshot from it."""
+    d = _warm(root, cli)
+    if damage == "delete":
+        (d / "warm-q.npy").unlink()
+    else:
+        _flip_a_warm_value(d / "warm-q.npy")
+    before = {p.name: p.read_bytes() for p in d.iterdir() if p.name != "lock"}
+    j = _check(cli)
+    assert not j["sound"] and _statuses(j, "warm-q.npy") == ["damaged"]
+    assert "damaged" not in _statuses(j, "state.json")
+    detail = next(f["detail"] for f in j["findings"] if f["file"] == "warm-q.npy")
+    assert ("missing" if damage == "delete" else "fails its checksum (config.json's warm_start.q_sha256)") in detail
+    line = assert_one_line_error(cli("rebuild", "s"), code=1, contains="warm-q.npy")
+    assert "only from sound files" in line
+    assert {p.name: p.read_bytes() for p in d.iterdir() if p.name != "lock"} == before
+
+
+@pytest.mark.parametrize("damage", ["delete", "edit"])
+def test_damaged_warm_model_stops_a_dyna_session(root, cli, damage):
+    """In a dyna session warm-model.json is part of every load's model: deleted or edited, training
+    would plan on another model silently; instead every command refuses in one line naming it."""
+    d = _warm(root, cli, ("dyna", "5"))
+    m = d / "warm-model.json"
+    if damage == "delete":
+        m.unlink()
+    else:
+        data = json.loads(m.read_text())
+        data["transitions"][0][3] = 55.0                       # a reward the room never gave
+        m.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    for argv in (("train-episode", "s", "--quiet"), ("status", "s"), ("rebuild", "s")):
+        assert_one_line_error(cli(*argv), code=1, contains="warm-model.json: " +
+                              ("missing" if damage == "delete" else "fails its checksum"))
+    j = _check(cli)
+    assert _statuses(j, "warm-model.json") == ["damaged"] and "damaged" not in _statuses(j, "state.json")
+
+
+def _recrc(line: bytes) -> bytes:
+    """A journal line with its CRC recomputed over its own text alone (what an editor that knows the
+    per-line format, but not the chain, writes)."""
+    import zlib
+
+    body = line[9:-1]
+    return b"%08x %s\n" % (zlib.crc32(body), body)
+
+
+@pytest.mark.parametrize("where", ["covered", "tail"])
+def test_an_edited_line_with_its_crc_recomputed_is_named(root, cli, where):
+    """q of one step changed (same length) and that line's own CRC recomputed: the chain still names it,
+    before the snapshot's offset (check, history, rebuild) or after it (every command that loads)."""
+    if where == "covered":
+        d = _trained(root)
+    else:
+        make_session(root, learning={"seed": 4})
+        train_here(root, episodes=3, checkpoint="never")   # every step after the snapshot's offset
+        d = root / "s"
+    j = d / "journal.jsonl"
+    lines = j.read_bytes().splitlines(keepends=True)
+    n = 5                                                   # line 6, a step
+    assert b'"q":-0.1,' in lines[n]
+    lines[n] = _recrc(lines[n].replace(b'"q":-0.1,', b'"q":-0.2,'))
+    j.write_bytes(b"".join(lines))
+    want = f"journal.jsonl: line {n + 1} was altered"
+    jd = _check(cli)
+    assert not jd["sound"] and any(want in f["detail"] for f in jd["findings"] if f["status"] == "damaged")
+    assert "damaged" not in _statuses(jd, "state.json")
+    assert_one_line_error(cli("history", "s"), code=1, contains=want)
+    assert_one_line_error(cli("rebuild", "s"), code=1, contains=want)
+    if where == "tail":
+        for argv in (("status", "s"), ("train-episode", "s", "--quiet")):
+            assert_one_line_error(cli(*argv), code=1, contains=want)
+
+
+def test_a_recomputed_chain_is_caught_by_the_snapshot_seal(root, cli):
+    """An edit with every CRC after it recomputed in the chain passes each line's check; the chain value
+    state.json sealed at its offset does not match, so check says the covered lines were altered and
+    rebuild refuses to adopt them (--force takes the journal as it is)."""
+    import zlib
+
+    d = _trained(root)
+    j = d / "journal.jsonl"
+    lines = j.read_bytes().splitlines(keepends=True)
+    lines[5] = lines[5].replace(b'"q":-0.1,', b'"q":-0.2,')
+    prev = int(lines[4][:8], 16)
+    for i in range(5, len(lines)):
+        body = lines[i][9:-1]
+        prev = zlib.crc32(body, prev)
+        lines[i] = b"%08x %s\n" % (prev, body)
+    j.write_bytes(b"".join(lines))
+    jd = _check(cli)
+    assert not jd["sound"]
+    assert any("not the one state.json sealed" in f["detail"] for f in jd["findings"] if f["file"] == "journal.jsonl")
+    assert "damaged" not in _statuses(jd, "state.json")
+    line = assert_one_line_error(cli("rebuild", "s"), code=1, contains="would adopt the altered lines")
+    assert "--force" in line
+    assert_one_line_error(cli("status", "s"), code=1, contains="is not the one state.json covers")
+    assert cli("rebuild", "s", "--force").exit_code == 0 and _check(cli)["sound"]
+
+
+def test_a_trainer_whose_folder_is_moved_and_replaced_stops_in_one_line(root, cli):
+    """mv s s-moved; cp -a s-moved s while training: the trainer's files now live in s-moved, and a copy
+    sits at its path that a second trainer may lock. The trainer notices at its next commit that the
+    folder at its path is not the one it opened, and stops, writing nothing into the copy: both folders
+    stay sound sessions."""
+    import shutil
+
+    from uavq_cli.errors import SessionMoved
+
+    make_session(root, learning={"seed": 4})
+
+    def on_event(kind, data):
+        if kind == "step" and data["session"].total_steps == 5:
+            os.rename(root / "s", root / "s-moved")
+            shutil.copytree(root / "s-moved", root / "s", symlinks=True)
+
+    with pytest.raises(SessionMoved, match=r"no longer the session folder this trainer opened.*5 committed steps "
+                                           r"are in the folder it opened \(now .*s-moved\)"):
+        train_here(root, episodes=3, on_event=on_event)
+    for name in ("s", "s-moved"):
+        report = check_session(root, name)
+        assert report.sound and report.steps == 5, (name, report.findings)
+    assert cli("train-episode", "s", "--quiet", "--max-steps", "3").exit_code == 0   # the copy trains on

@@ -153,7 +153,7 @@ def test_training_writes_3_element_cells_and_positions_and_resumes_exactly(root)
     train_here(root, "s", episodes=3 - len(load(root, "s").episodes))
     assert (root / "s" / "journal.jsonl").read_bytes() == (root / "ref" / "journal.jsonl").read_bytes()
     assert_same_state(state_of(load(root, "s")), ref)
-    first = json.loads((root / "ref" / "journal.jsonl").read_text().splitlines()[0].split(" ", 1)[1])
+    first = json.loads((root / "ref" / "journal.jsonl").read_text().splitlines()[1].split(" ", 1)[1])
     assert len(first["s"]) == len(first["s2"]) == len(first["pos_m"]) == len(first["vel_mps"]) == 3
     assert set(first["traj"]) == {"t_ms", "x_mm", "y_mm", "z_mm"}
     st = json.loads((root / "ref" / "state.json").read_text())

@@ -18,6 +18,8 @@ from uavq_cli.errors import SessionCorrupt, SessionExists, SessionLocked, Sessio
 from uavq_cli.session import (SNAPSHOT_EVERY, SessionLock, create_session, list_sessions, open_for_training,
                               open_session)
 
+from conftest import chained_line, step_lines
+
 
 def _lines(path):
     return path.read_bytes().splitlines(keepends=True)
@@ -44,7 +46,7 @@ def test_existing_session_needs_force(root):
         make_session(root)
     create_session(root, "s", SessionConfig(), force=True)
     s = load(root)
-    assert s.total_steps == 0 and (root / "s" / "journal.jsonl").stat().st_size == 0
+    assert s.total_steps == 0 and step_lines(root / "s" / "journal.jsonl") == []
     assert sorted(os.listdir(root)) == ["s"]
 
 
@@ -68,7 +70,7 @@ def test_every_step_is_journalled_and_reload_is_exact(root):
     make_session(root, learning={"seed": 3})
     mem, result = train_here(root, episodes=3)
     j = root / "s" / "journal.jsonl"
-    recs = [json.loads(line[9:]) for line in _lines(j)]
+    recs = [json.loads(line[9:]) for line in step_lines(j)]
     assert len(recs) == mem["total_steps"] == result.steps == sum(e["steps"] for e in mem["episodes"])
     assert [(r["episode"], r["k"]) for r in recs][:3] == [(1, 0), (1, 1), (1, 2)]
     assert sum(r["done"] for r in recs) == 3 and result.episodes_finished == [1, 2, 3]
@@ -84,8 +86,8 @@ def test_snapshot_plus_replay_equals_memory(root):
     # past the 1000-step snapshot, then "die" before the final checkpoint: replay covers the rest
     mem, result = train_here(root, episodes=10_000, max_steps=SNAPSHOT_EVERY + 137, checkpoint="due")
     st = json.loads((root / "s" / "state.json").read_text())
-    assert st["generation"] == 1 and st["journal_records"] == SNAPSHOT_EVERY
-    assert len(_lines(root / "s" / "journal.jsonl")) == SNAPSHOT_EVERY + 137
+    assert st["generation"] == 1 and st["journal_records"] == 1 + SNAPSHOT_EVERY   # the header, then the steps
+    assert len(step_lines(root / "s" / "journal.jsonl")) == SNAPSHOT_EVERY + 137
     assert_same_state(state_of(load(root)), mem)
     assert sorted(p.name for p in (root / "s").glob("q-*.npy")) == ["q-000001.npy"]  # the old table is gone
 
@@ -93,7 +95,7 @@ def test_snapshot_plus_replay_equals_memory(root):
 def test_journal_only_replay_equals_memory(root):
     make_session(root, learning={"seed": 2})
     mem, _ = train_here(root, episodes=2, max_steps=40, checkpoint="never")
-    assert json.loads((root / "s" / "state.json").read_text())["journal_records"] == 0
+    assert json.loads((root / "s" / "state.json").read_text())["journal_records"] == 1  # the header
     assert_same_state(state_of(load(root)), mem)
     again, _ = train_here(root, episodes=1, max_steps=5)  # and training continues from the replayed state
     assert again["total_steps"] == mem["total_steps"] + 5
@@ -184,14 +186,15 @@ def test_corrupt_line_inside_the_snapshot_shows_in_the_history(root):
 def test_valid_line_that_does_not_follow_on(root):
     j = _journal_past_snapshot(root)
     lines = _lines(j)
-    j.write_bytes(b"".join(lines + [lines[-1]]))      # a duplicated (checksum-valid) step
+    j.write_bytes(b"".join(lines) + chained_line(json.loads(lines[-1][9:]), lines[-1]))  # a duplicated step, chain-valid
     with pytest.raises(SessionCorrupt, match=rf"line {len(lines) + 1}: .*does not follow on"):
         open_session(root, "s")
     bad = json.loads(lines[-1][9:])
     bad.update({"episode": bad["episode"], "k": bad["k"] + 1, "s": bad["s2"], "a": 0, "s2": [9, 9]})
     from uavq_cli.storage import encode_record
 
-    j.write_bytes(b"".join(lines) + encode_record(bad) + lines[0])
+    forged = chained_line(bad, lines[-1])
+    j.write_bytes(b"".join(lines) + forged + chained_line(json.loads(lines[1][9:]), forged))
     with pytest.raises(SessionCorrupt, match="cannot lead to|does not follow on"):
         open_session(root, "s")
 
@@ -328,7 +331,7 @@ def test_lock_against_a_live_trainer_dies_with_it(root, cli):
     proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        assert _wait_for(lambda: j.stat().st_size > 0), "trainer never started"
+        assert _wait_for(lambda: step_lines(j)), "trainer never started"
         line = assert_one_line_error(cli("train-episode", "s", "--quiet"), code=None, contains="in use")
         assert f"process {proc.pid}" in line
         assert_one_line_error(cli("fly-policy", "s"), code=None, contains="in use")
@@ -341,7 +344,7 @@ def test_lock_against_a_live_trainer_dies_with_it(root, cli):
         proc.wait()
     assert proc.returncode == -signal.SIGKILL
     with open_for_training(root, "s") as s:   # the kernel dropped the flock with its holder
-        assert s.total_steps == len(_lines(j)) > 0
+        assert s.total_steps == len(step_lines(j)) > 0
         assert s.warnings == []
     r = cli("train-episode", "s", "--quiet", "--max-steps", "3")
     assert r.exit_code == 0, r.output
@@ -362,7 +365,7 @@ def test_step_record_and_snapshot_cadence_do_not_grow_with_the_table(root):
                 gens.append(data["session"].generation)
 
         train_here(root, name, episodes=10_000, max_steps=SNAPSHOT_EVERY + 1, checkpoint="due", on_event=on_event)
-        lines = _lines(root / name / "journal.jsonl")
+        lines = step_lines(root / name / "journal.jsonl")
         assert len(lines) == SNAPSHOT_EVERY + 1
         seen[name] = (np.mean([len(x) for x in lines]), gens)
     small_len, small_gens = seen["small"]
@@ -381,7 +384,7 @@ def test_readers_never_see_a_broken_session_while_a_trainer_runs(root):
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     seen, gens = [], set()
     try:
-        assert _wait_for(lambda: j.stat().st_size > 0), "trainer never started"
+        assert _wait_for(lambda: step_lines(j)), "trainer never started"
         deadline = time.monotonic() + 20
         # run past at least one periodic snapshot (a new q file replaces the old one under the reader)
         while time.monotonic() < deadline and (len(gens) < 2 or len(seen) < 20):
@@ -444,7 +447,7 @@ def test_deleting_or_replacing_the_lock_file_does_not_let_a_second_trainer_in(ro
     proc = subprocess.Popen(uavq_argv("train-episode", "s", "-n", "100000", "--quiet"), env=subprocess_env(root),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        assert _wait_for(lambda: j.stat().st_size > 0), "trainer never started"
+        assert _wait_for(lambda: step_lines(j)), "trainer never started"
         (d / "lock").unlink()
         assert_one_line_error(cli("train-episode", "s", "--quiet", "--max-steps", "5"), code=None,
                               contains="in use by another process")
@@ -465,7 +468,7 @@ def test_deleting_or_replacing_the_lock_file_does_not_let_a_second_trainer_in(ro
     assert all("incomplete line" in w for w in s.warnings), s.warnings
     from uavq_cli.storage import read_journal
 
-    assert s.total_steps == len(read_journal(j).records) > 0
+    assert s.total_steps == len(read_journal(j).records) - 1 > 0   # (and the header)
     with open_for_training(root, "s") as again:   # and the folder lock died with its holder
         assert again.total_steps == s.total_steps
 
@@ -509,7 +512,7 @@ def test_journal_whose_line_at_the_snapshot_offset_is_another_is_damage(root, cl
 
     gone = lines.pop()
     pad = encode_record({"t": "x", "p": ""})
-    pad = encode_record({"t": "x", "p": "a" * (len(gone) - len(pad))})
+    pad = chained_line({"t": "x", "p": "a" * (len(gone) - len(pad))}, lines[-1])
     assert len(pad) == len(gone)
     j.write_bytes(b"".join(lines) + pad)
     assert j.stat().st_size == st["journal_offset"]
@@ -651,8 +654,8 @@ def test_a_journal_error_says_the_step_in_flight_was_not_committed(root, monkeyp
     journal_fd = [-1]
     real_init = storage.Journal.__init__
 
-    def init(self, path):
-        real_init(self, path)
+    def init(self, path, *args):
+        real_init(self, path, *args)
         journal_fd[0] = self.fd
 
     monkeypatch.setattr(storage.Journal, "__init__", init)

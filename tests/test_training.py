@@ -48,10 +48,15 @@ def _journal(root, name="s"):
     return (root / name / "journal.jsonl").read_bytes()
 
 
+def _steps(root, name="s"):
+    """The journal's step lines (after its header)."""
+    return _journal(root, name).splitlines()[1:]
+
+
 def test_first_steps_follow_the_update_rule(root):
     make_session(root)
     train_here(root, episodes=1)
-    recs = [json.loads(line[9:]) for line in _journal(root).splitlines()]
+    recs = [json.loads(line[9:]) for line in _steps(root)]
     q = np.zeros((5, 5, 4))
     for r in recs:  # replay the rule by hand over the recorded (s, a, r, s') tuples
         s, a, s2 = r["s"], r["a"], r["s2"]
@@ -129,7 +134,7 @@ def test_failed_move_leaves_the_session_as_before(root, exc, reason, safe):
         s.close()
     assert at_failure["total_steps"] == 7 and at_failure["k"] == 7
     assert_same_state(state_of(load(root, "b")), at_failure)    # the failed move was never committed
-    assert len(_journal(root, "b").splitlines()) == 7
+    assert len(_steps(root, "b")) == 7
     after, _ = train_here(root, "b", episodes=2)                # resuming gives the uninterrupted result
     assert_same_state(after, ref)
     assert _journal(root, "b") == _journal(root, "s")
@@ -145,7 +150,7 @@ def test_unexpected_error_in_a_move_propagates_after_saving(root):
     finally:
         s.close()
     assert load(root).total_steps == 3
-    assert json.loads((root / "s" / "state.json").read_text())["journal_records"] == 3  # checkpointed
+    assert json.loads((root / "s" / "state.json").read_text())["journal_records"] == 1 + 3  # checkpointed (header + steps)
 
 
 def test_timeout_through_the_real_simulator(root):
@@ -155,7 +160,7 @@ def test_timeout_through_the_real_simulator(root):
         with pytest.raises(TrainingInterrupted) as info:
             train(s, make_backend(s.config), episodes=1)
         assert info.value.reason == "timeout" and "not committed" in str(info.value)
-        recs = [json.loads(line[9:]) for line in _journal(root).splitlines()]
+        recs = [json.loads(line[9:]) for line in _steps(root)]
         # only moves that stay put (already inside the radius) could arrive; the first real move timed out
         assert all(r["s"] == r["s2"] for r in recs) and s.total_steps == len(recs)
         assert recs, "seed 0 starts with a stay-put move"

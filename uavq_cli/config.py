@@ -345,7 +345,9 @@ class WarmStart(_Section):
     transitions: Annotated[int, Field(ge=0, description="tried (cell, action) pairs copied as the model")]
     backend: Annotated[str, Field(description="the backend it was trained on")]
     planning: Annotated[str, Field(description="its planning mode")]
-    q_sha256: Annotated[str, Field(description="SHA-256 of the copied Q-table's .npy bytes")]
+    q_sha256: Annotated[str, Field(description="SHA-256 of the copied Q-table's .npy bytes (warm-q.npy)")]
+    model_sha256: Annotated[Optional[str], Field(description="SHA-256 of warm-model.json's bytes (none in "
+                                                             "sessions from before it was recorded)")] = None
 
 
 @dataclass(frozen=True)
@@ -377,6 +379,22 @@ class SessionConfig(_Section):
 
 _SECTIONS = {"grid": GridConfig, "rewards": RewardConfig, "learning": LearningConfig,
              "controller": ControllerConfig, "sim": SimConfig, "mavlink": MavlinkConfig, "planning": PlanningConfig}
+
+
+# the sections `uavq set` may change: where and how moves are flown. Everything else shaped what was learned.
+FLIGHT_SECTIONS = ("backend", "mavlink")
+
+
+def learning_digest(config: "SessionConfig") -> str:
+    """SHA-256 of the configuration that shapes learning: every field but the flight settings
+    (:data:`FLIGHT_SECTIONS`), as the validated record dumps it (so a file from before a field existed,
+    rewritten by ``uavq set`` with that field's default, digests the same). A journal's header records it:
+    a config edited past its flight settings no longer matches the journal it would be read with."""
+    import hashlib
+    import json
+
+    body = {k: v for k, v in config.model_dump(mode="json").items() if k not in FLIGHT_SECTIONS}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()).hexdigest()
 
 
 def trusted_config(data: dict) -> Optional[SessionConfig]:

@@ -29,6 +29,10 @@ class SessionNotFound(UavqError):
     exit_code = 2
 
 
+class SessionMoved(UavqError):
+    """The session's folder is no longer the one at its path (moved or replaced while a trainer held it)."""
+
+
 class InvalidName(SessionNotFound):
     """Not a session name: 1 to 64 ASCII letters, digits, '-' or '_' (no such session can exist)."""
 

@@ -18,9 +18,10 @@ from typing import Optional
 import numpy as np
 
 from .errors import SessionCorrupt, SessionNotFound, UavqError
-from .session import (CONFIG_FILE, JOURNAL_FILE, STATE_FILE, Session, SessionLock, Snapshot, check_journal_covers,
-                      decode_q_table, read_config_file, session_dir, validate_config)
-from .storage import read_journal, read_json, sha256_hex, truncate_torn_tail
+from .session import (CONFIG_FILE, JOURNAL_FILE, STATE_FILE, WARM_MODEL_FILE, WARM_Q_FILE, Session, SessionLock,
+                      Snapshot, read_warm_q, check_config_seal, check_journal_covers, decode_q_table, read_config_file,
+                      read_header, read_warm_model, session_dir, validate_config)
+from .storage import JournalScan, read_json, sha256_hex, truncate_torn_tail
 
 OK, NOTE, DAMAGED = "ok", "note", "damaged"
 
@@ -46,13 +47,16 @@ class CheckReport:
     findings: list[Finding] = field(default_factory=list)
     journal_records: Optional[int] = None   # complete, checked lines
     snapshot_records: Optional[int] = None  # lines the snapshot covers, if it could be read
+    steps: Optional[int] = None             # committed steps, once the whole journal replayed
 
     @property
     def sound(self) -> bool:
         return not any(f.status == DAMAGED for f in self.findings)
 
     def add(self, file: str, status: str, detail: str) -> None:
-        self.findings.append(Finding(file, status, detail))
+        finding = Finding(file, status, detail)
+        if finding not in self.findings:  # (a missing journal is found by two readers: said once)
+            self.findings.append(finding)
 
 
 class RebuildRefused(UavqError):
@@ -67,6 +71,7 @@ class RebuildResult:
     q_file: str
     previous: str                # what was wrong with (or right about) the snapshot it replaced
     warnings: list[str]
+    steps: int = 0               # committed steps in the new snapshot
 
 
 def _directory(root: Path, name: str) -> Path:
@@ -115,22 +120,30 @@ def _disagreement(replayed: Session, snap: Snapshot, q: np.ndarray) -> Optional[
 
 
 def check_session(root: Path, name: str) -> CheckReport:
-    """Verify every file of the session; changes nothing and takes no lock (a trainer may be running)."""
+    """Verify every file of the session; changes nothing and takes no lock (a trainer may be running).
+    Reads the journal once, a block at a time, replaying it as it goes: memory stays that of one block and
+    the session's state, whatever the journal's length."""
     directory = _directory(root, name)
     report = CheckReport(name, directory)
 
-    # config.json: its model, and the hash recorded at init
+    # config.json: its model
     config = raw = None
     try:
         raw, data = read_config_file(directory)
         config = validate_config(directory, data)
-        report.add(CONFIG_FILE, OK, "valid")
     except SessionCorrupt as exc:
         report.add(CONFIG_FILE, DAMAGED, str(exc))
     if config is None:
         report.add(STATE_FILE, NOTE, "not checked: it can only be read against a valid config.json")
         return report
     grid = config.grid.to_grid()
+    jpath = directory / JOURNAL_FILE
+    try:
+        header = read_header(jpath)
+    except SessionCorrupt as exc:
+        report.add(JOURNAL_FILE, DAMAGED, str(exc))
+        header = None
+    chained = header is not None
 
     # the snapshot: state.json's seal, the Q-table's checksum
     snap = q = None
@@ -158,47 +171,47 @@ def check_session(root: Path, name: str) -> CheckReport:
                        "checksum verified" if recorded else "no checksum recorded (written by an older uavq)")
         except SessionCorrupt as exc:
             report.add(snap.q_file, DAMAGED, f"{exc} (uavq rebuild {name} rewrites it from the journal)")
-        if snap.config_sha256 is None:
-            report.add(CONFIG_FILE, NOTE, "no hash recorded at init to compare with")
-        elif snap.config_sha256 != sha256_hex(raw):
-            report.add(CONFIG_FILE, NOTE, "differs from the file written at init (edited since): the journal "
-                                          "was recorded under the original")
 
-    # the journal: every line's CRC, every record following on, and the snapshot agreeing with the replay
-    jpath = directory / JOURNAL_FILE
-    try:
-        tail = read_journal(jpath)
-    except SessionCorrupt as exc:
-        report.add(JOURNAL_FILE, DAMAGED, str(exc))
-        return report
-    report.journal_records = len(tail.records)
-    replayed = Session.fresh(directory, name, config, snap.config_sha256 if snap else None)
-    compare_at = snap.journal_records if snap is not None and q is not None else None
-    if compare_at is not None:
+    # what the replay starts from: the config it was recorded under, and a warm start's files
+    inputs_ok = _check_inputs(report, directory, raw, config, header, snap)
+
+    # the journal: every line's CRC (chained: each continues the one before), every record following on,
+    # and the snapshot agreeing with the replay
+    compare_at = snap.journal_records if snap is not None and q is not None and inputs_ok else None
+    if snap is not None and (directory / JOURNAL_FILE).exists():
         try:
-            check_journal_covers(jpath, snap)
+            check_journal_covers(jpath, snap, chained)
         except SessionCorrupt as exc:
-            report.add(JOURNAL_FILE, DAMAGED, str(exc))
+            report.add(JOURNAL_FILE, DAMAGED, _covers_detail(exc, snap, chained))
             compare_at = None
-        else:
-            if compare_at > len(tail.records):
-                report.add(JOURNAL_FILE, DAMAGED, f"holds {len(tail.records)} records but state.json covers "
-                                                  f"{compare_at}: committed lines were lost")
-                compare_at = None
+    replayed = Session.fresh(directory, name, config, snap.config_sha256 if snap else None) if inputs_ok else None
+    scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None)
+    n = 0
     try:
-        for i, rec in enumerate(tail.records):
-            if i == compare_at:
+        for rec in scan:
+            if n == compare_at:
                 _compare(report, replayed, snap, q)
-            replayed._apply(rec, i + 1)
-        if compare_at == len(tail.records):
+            if replayed is not None:
+                replayed._apply(rec, n + 1)
+            n += 1
+        if compare_at is not None and compare_at == n:
             _compare(report, replayed, snap, q)
     except SessionCorrupt as exc:
+        report.journal_records = n
         report.add(JOURNAL_FILE, DAMAGED, str(exc))
         return report
-    detail = f"{len(tail.records)} records, every line's CRC verified and every record follows on"
+    report.journal_records = n
+    if compare_at is not None and compare_at > n:
+        report.add(JOURNAL_FILE, DAMAGED, f"holds {n} records but state.json covers {compare_at}: committed lines "
+                                          f"were lost")
+    if replayed is not None:
+        report.steps = replayed.total_steps
+    chain = "each line's CRC verified in the chain of every line before it" if chained else \
+        "every line's CRC verified (a journal from before the chain: each line checks only itself)"
+    detail = f"{n} records, {chain}" + (", and every record follows on" if replayed is not None else "")
     report.add(JOURNAL_FILE, OK, detail)
-    if tail.torn is not None:
-        report.add(JOURNAL_FILE, NOTE, f"ends in an incomplete line ({len(tail.torn)} bytes): the step in flight "
+    if scan.torn is not None:
+        report.add(JOURNAL_FILE, NOTE, f"ends in an incomplete line ({len(scan.torn)} bytes): the step in flight "
                                        f"when a trainer stopped, never committed; the next train-episode removes it")
     leftovers = sorted(p.name for p in directory.iterdir()  # (Q-table files only judged against a snapshot)
                        if (p.name.startswith(".") and ".tmp-" in p.name)
@@ -207,6 +220,69 @@ def check_session(root: Path, name: str) -> CheckReport:
     if leftovers:
         report.add(", ".join(leftovers), NOTE, "left by an interrupted snapshot; the next trainer removes them")
     return report
+
+
+def _covers_detail(exc: SessionCorrupt, snap: Snapshot, chained: bool) -> str:
+    """check_journal_covers' finding; in a chained journal a different CRC at the offset means some line the
+    snapshot sealed was altered (its own check passing: the chain was recomputed), or the file replaced."""
+    if chained and "is not the one state.json covers" in str(exc):
+        return (f"{exc}: the chain over the first {snap.journal_records} lines is not the one state.json sealed, so "
+                f"a line at or before line {snap.journal_records} was altered (its CRCs recomputed), or the journal "
+                f"was replaced")
+    return str(exc)
+
+
+def _check_inputs(report: CheckReport, directory: Path, raw: bytes, config, header: Optional[dict],
+                  snap: Optional[Snapshot]) -> bool:
+    """config.json against the journal's header (or, before the header, state.json's hash of it), and a
+    warm start's warm-q.npy and warm-model.json against config.json's hashes; findings added, True if
+    the replay may start from them."""
+    ok = True
+    at = len(report.findings)
+    if header is not None:
+        try:
+            check_config_seal(directory, raw, config, header, None)
+        except SessionCorrupt as exc:
+            report.add(CONFIG_FILE, DAMAGED, str(exc))
+            ok = False
+        else:
+            if snap is not None and snap.config_sha256 != sha256_hex(raw):
+                report.add(CONFIG_FILE, NOTE, "valid; its learning settings are those the journal was recorded "
+                                              "under, its flight settings differ from those state.json sealed "
+                                              "(edited by hand, or a uavq set a kill interrupted: the next "
+                                              "train-episode, or the same uavq set again, seals them)")
+            else:
+                report.add(CONFIG_FILE, OK, "valid, and the configuration the journal was recorded under")
+    elif snap is None or snap.config_sha256 is None:
+        report.add(CONFIG_FILE, NOTE, "valid; no hash recorded to compare with (written by an older uavq)")
+    else:
+        try:
+            check_config_seal(directory, raw, config, None, snap.config_sha256)
+            report.add(CONFIG_FILE, OK, "valid, and the file state.json sealed")
+        except SessionCorrupt as exc:
+            report.add(CONFIG_FILE, DAMAGED, str(exc))
+            ok = False
+    report.findings.insert(0, report.findings.pop(at))  # config.json's finding first, where a reader looks
+    ws = config.warm_start
+    if ws is not None:
+        g = config.grid
+        try:
+            read_warm_q(directory / WARM_Q_FILE, ws.q_sha256, g.width, g.height, g.levels)
+            report.add(WARM_Q_FILE, OK, "checksum verified (config.json's warm_start)")
+        except SessionCorrupt as exc:
+            report.add(WARM_Q_FILE, DAMAGED, str(exc))
+            ok = False
+        try:
+            read_warm_model(directory, ws)
+            report.add(WARM_MODEL_FILE, OK if ws.model_sha256 else NOTE,
+                       "checksum verified (config.json's warm_start)" if ws.model_sha256
+                       else "no checksum recorded (written by an older uavq)")
+        except SessionCorrupt as exc:
+            report.add(WARM_MODEL_FILE, DAMAGED, str(exc))
+            ok = False
+    if not ok:
+        report.add(STATE_FILE, NOTE, "not compared with the journal replayed: what the replay starts from is damaged")
+    return ok
 
 
 def _compare(report: CheckReport, replayed: Session, snap: Snapshot, q: np.ndarray) -> None:
@@ -220,14 +296,17 @@ def _compare(report: CheckReport, replayed: Session, snap: Snapshot, q: np.ndarr
 
 def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult:
     """Replay the whole journal from the state ``init`` creates and write it as a new snapshot, under the
-    lock. Refused (RebuildRefused) if the journal is damaged, or if a readable snapshot covers more
-    records than the journal holds (those steps would be lost) unless ``force``."""
+    lock. Refused (RebuildRefused) if what the replay needs is damaged (the journal, config.json beyond its
+    flight settings, a warm start's files), if a sound snapshot sealed journal lines that were altered
+    since, or if a readable snapshot covers more records than the journal holds (those steps would be
+    lost) unless ``force``."""
     directory = _directory(root, name)
     lock = SessionLock(directory, name)
     try:
         raw, data = read_config_file(directory)
         config = validate_config(directory, data)
         grid = config.grid.to_grid()
+        jpath = directory / JOURNAL_FILE
         old = None
         try:
             old = _read_snapshot(directory, grid)
@@ -235,36 +314,70 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
             previous = "the previous snapshot was sound"
         except SessionCorrupt as exc:
             previous = f"replaced a damaged snapshot ({exc})"
-        jpath = directory / JOURNAL_FILE
         try:
-            tail = read_journal(jpath)
+            header = read_header(jpath)
+            check_config_seal(directory, raw, config, header,
+                              old.config_sha256 if old is not None else _recorded_config_sha(directory))
         except SessionCorrupt as exc:
-            raise RebuildRefused(f"{exc}; rebuild needs a sound journal, the whole history") from None
-        if old is not None and old.journal_records > len(tail.records) and not force:
-            raise RebuildRefused(f"{jpath}: holds {len(tail.records)} records but the snapshot covers "
-                                 f"{old.journal_records}: rebuilding would lose the steps only the snapshot "
-                                 f"still holds (--force rebuilds anyway)")
+            raise RebuildRefused(f"{exc}; rebuild writes a snapshot only from sound files") from None
+        chained = header is not None
+        if old is not None and not force:
+            try:
+                check_journal_covers(jpath, old, chained)
+            except SessionCorrupt as exc:
+                if "shorter" not in str(exc):  # (a journal that lost lines is refused below, with --force's way out)
+                    raise RebuildRefused(f"{_covers_detail(exc, old, chained)}; rebuilding would adopt the altered "
+                                         f"lines (--force rebuilds from the journal as it is)") from None
         config_sha = old.config_sha256 if old is not None else _recorded_config_sha(directory) or sha256_hex(raw)
-        s = Session.fresh(directory, name, config, config_sha)
         try:
-            for i, rec in enumerate(tail.records):
-                s._apply(rec, i + 1)
+            s = Session.fresh(directory, name, config, config_sha)
+        except SessionCorrupt as exc:
+            raise RebuildRefused(f"{exc}; rebuild writes a snapshot only from sound files") from None
+        scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None)
+        n, disagreed = 0, None
+        try:
+            for rec in scan:
+                if old is not None and n == old.journal_records:
+                    disagreed = _disagreement_without_q(s, old)
+                s._apply(rec, n + 1)
+                n += 1
         except SessionCorrupt as exc:
             raise RebuildRefused(f"{exc}; rebuild needs a sound journal, the whole history") from None
+        if old is not None and old.journal_records > n and not force:
+            raise RebuildRefused(f"{jpath}: holds {n} records but the snapshot covers {old.journal_records}: "
+                                 f"rebuilding would lose the steps only the snapshot still holds (--force rebuilds "
+                                 f"anyway)")
+        if old is not None and n == old.journal_records:
+            disagreed = _disagreement_without_q(s, old)
+        if disagreed and previous == "the previous snapshot was sound":
+            previous = f"replaced a snapshot whose {disagreed} disagreed with the journal"
         warnings = []
-        if tail.torn is not None:
-            truncate_torn_tail(jpath, tail.end_offset)
-            warnings.append(f"{jpath}: removed a torn last line ({len(tail.torn)} bytes, never committed)")
+        if scan.torn is not None:
+            truncate_torn_tail(jpath, scan.end_offset)
+            warnings.append(f"{jpath}: removed a torn last line ({len(scan.torn)} bytes, never committed)")
         # write it as a trainer's checkpoint would, one generation past any Q-table file on disk
         gens = [old.generation if old else 0] + [int(p.name[2:-4]) for p in directory.glob("q-*.npy")
                                                  if p.name[2:-4].isdigit()]
         s.writable, s.generation, s.snapshot_records = True, max(gens), -1
-        s.journal_offset = tail.end_offset
+        s.journal_offset, s.last_crc = scan.end_offset, scan.last_crc
         s.checkpoint()
         s._remove_leftovers()
-        return RebuildResult(name, len(tail.records), s.generation, f"q-{s.generation:06d}.npy", previous, warnings)
+        return RebuildResult(name, n, s.generation, f"q-{s.generation:06d}.npy", previous, warnings, s.total_steps)
     finally:
         lock.release()
+
+
+def _disagreement_without_q(replayed: Session, snap: Snapshot) -> Optional[str]:
+    """The first field of ``snap`` other than its Q-table that differs from ``replayed`` (rebuild's report)."""
+    if tuple(replayed.rng_committed) != tuple(snap.rng):
+        return "rng"
+    for name in _COMPARED:
+        mine, theirs = getattr(replayed, name), getattr(snap, name)
+        if name == "cell":
+            mine, theirs = tuple(mine), tuple(theirs)
+        if mine != theirs:
+            return name
+    return None
 
 
 def _recorded_config_sha(directory: Path) -> Optional[str]:

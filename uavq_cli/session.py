@@ -36,13 +36,15 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from .config import SCHEMA_VERSION, SessionConfig, first_error, trusted_config
-from .errors import InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionNotFound, StorageError
+from .config import SCHEMA_VERSION, SessionConfig, first_error, learning_digest, trusted_config
+from .errors import (InvalidName, SessionCorrupt, SessionExists, SessionLocked, SessionMoved, SessionNotFound,
+                     StorageError)
 from .grid import format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .records import StepRecord, VehicleState
-from .storage import (Journal, atomic_write_json, atomic_write_npy, fsync_dir, iter_journal, line_before,
-                      line_crc, read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
+from .storage import (HEADER_TYPE, Journal, atomic_write_bytes, atomic_write_json, atomic_write_npy, encode_record,
+                      fsync_dir, header_record, iter_journal, json_bytes, line_before, line_crc, npy_bytes,
+                      read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.json"
@@ -178,9 +180,11 @@ def _triple_of(obj: dict, key: str, types, bad, prefix: str = "") -> tuple:
     return tuple(v)
 
 
-def check_journal_covers(jpath: Path, snap: Snapshot) -> None:
+def check_journal_covers(jpath: Path, snap: Snapshot, chained: bool = False) -> None:
     """The journal holds the lines ``snap`` covers: at least ``journal_offset`` bytes, ending there in a
-    complete line, the one whose CRC the snapshot recorded (when it did). Reads one line, not the file."""
+    complete line, the one whose CRC the snapshot recorded (when it did). In a chained journal that CRC is
+    the chain's over every line before, and the line is checked against the one before it. Reads two
+    lines, not the file."""
     try:
         size = jpath.stat().st_size
     except FileNotFoundError:
@@ -191,13 +195,52 @@ def check_journal_covers(jpath: Path, snap: Snapshot) -> None:
                              f"the journal was truncated")
     if off == 0:
         return
-    crc = line_crc(line_before(jpath, off))
+    line = line_before(jpath, off)
+    crc = line_crc(line)
+    if crc is not None and chained and not _continues_chain(jpath, off - len(line), line):
+        crc = None
     if crc is None:
         raise SessionCorrupt(f"{jpath}: the {off} bytes state.json covers do not end in a complete journal line: "
                              f"the journal was altered or replaced")
     if snap.journal_last_crc32 is not None and crc != snap.journal_last_crc32:
         raise SessionCorrupt(f"{jpath}: the line ending at byte {off} is not the one state.json covers "
                              f"(CRC {crc}, recorded {snap.journal_last_crc32}): the journal was altered or replaced")
+
+
+def _continues_chain(jpath: Path, start: int, line: bytes) -> bool:
+    """Whether ``line`` (starting at byte ``start``) checks against the CRC of the line before it."""
+    from .storage import _parse_line
+
+    prev = line_before(jpath, start)
+    return _parse_line(line[:-1], int(prev[:8], 16) if prev else None) is not None
+
+
+def read_header(jpath: Path) -> Optional[dict]:
+    """The journal's header record (its first line; see uavq_cli.storage.header_record), or None for a
+    journal from before the chained format."""
+    from .storage import is_chained
+
+    if not is_chained(jpath):
+        return None
+    with open(jpath, "rb") as fh:
+        return json.loads(fh.readline()[9:])
+
+
+def check_config_seal(directory: Path, raw: bytes, config: SessionConfig, header: Optional[dict],
+                      recorded_sha256: Optional[str]) -> None:
+    """config.json is the configuration the session was recorded under: its learning settings (every field
+    but the flight settings ``uavq set`` changes) digest to the journal header's ``learning_sha256``. A
+    journal from before the header has only state.json's ``config_sha256`` of the whole file
+    (``recorded_sha256``), so there any difference is refused. SessionCorrupt naming the file otherwise."""
+    path = directory / CONFIG_FILE
+    if header is not None:
+        if header.get("learning_sha256") != learning_digest(config):
+            raise SessionCorrupt(f"{path}: its learning settings differ from those the journal was recorded under "
+                                 f"(journal.jsonl's header seals them): the file was edited beyond the flight settings "
+                                 f"uavq set changes; put it back as it was")
+    elif recorded_sha256 is not None and recorded_sha256 != sha256_hex(raw):
+        raise SessionCorrupt(f"{path}: differs from the file state.json sealed (config_sha256): the file was edited; "
+                             f"put it back as it was (flight settings change with uavq set)")
 
 
 class _HeldInterrupt:
@@ -428,12 +471,22 @@ class Session:
                 self._holds_sigint = _HeldInterrupt.acquire()
             raw, data = read_config_file(directory)
             snap = self._read_snapshot_file()
-            trusted = not writable and snap.get("config_sha256") == sha256_hex(raw)  # validated when written
+            file_sha = sha256_hex(raw)
+            trusted = not writable and snap.get("config_sha256") == file_sha  # validated when written
             # (trusted_config is None for a file shaped unlike any this uavq writes: validation says why)
             self.config = (trusted and trusted_config(data)) or validate_config(directory, data)
             self.grid = self.config.grid.to_grid()
             self.planner = planner_of(self.config)
+            self.header = read_header(directory / JOURNAL_FILE)
+            self.chained = self.header is not None
+            if not trusted:  # the file is not the one state.json sealed, or it is about to be trained with
+                recorded = snap.get("config_sha256")
+                check_config_seal(directory, raw, self.config, self.header,
+                                  recorded if isinstance(recorded, str) else None)
             self._load(snap)
+            if writable:  # the file as it is now is the one this trainer checked: its snapshots seal it
+                self.config_sha256 = file_sha
+                self._folder_id = self._identity(os.fstat(self.lock.dir_fd))
             if writable:
                 self._remove_leftovers()
             if writable:
@@ -447,9 +500,31 @@ class Session:
             self.close()
             raise
 
+    @staticmethod
+    def _identity(st: os.stat_result) -> tuple[int, int]:
+        return st.st_dev, st.st_ino
+
+    def _check_folder(self) -> None:
+        """The folder at the session's path is still the one this trainer opened and locked: a folder moved
+        away (``mv s s-moved``) and another put at its path (``cp -a s-moved s``) while training would
+        otherwise get this trainer's snapshots and a second trainer (which locks the copy) beside it."""
+        try:
+            here = self._identity(os.stat(self.path))
+        except OSError:
+            here = None
+        if here != self._folder_id:
+            try:
+                now = os.readlink(f"/proc/self/fd/{self.lock.dir_fd}")
+            except OSError:
+                now = None
+            where = f" (now {now})" if now and now != str(self.path) else ""
+            raise SessionMoved(f"{self.path}: no longer the session folder this trainer opened, which was moved or "
+                               f"replaced while training; stopped, writing nothing more — its "
+                               f"{_plural(self.total_steps, 'committed step')} are in the folder it opened{where}")
+
     def _open_journal(self) -> Journal:
         try:
-            return Journal(self.path / JOURNAL_FILE)
+            return Journal(self.path / JOURNAL_FILE, self.chained, self.last_crc)
         except OSError as exc:
             raise StorageError(self.path / JOURNAL_FILE, "opening for appending", exc) from None
 
@@ -486,13 +561,16 @@ class Session:
         q = decode_q_table(q_path, raw, snap.q_sha256, self.grid.width, self.grid.height, self.config.grid.levels)
         self._restore(snap, q)
         jpath = self.path / JOURNAL_FILE
-        check_journal_covers(jpath, snap)
+        check_journal_covers(jpath, snap, self.chained)
         if self.planner is not None:
             self.model = self._model_until(snap.journal_offset)
-        tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1)
+        sealed = snap.journal_last_crc32
+        tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1, self.chained,
+                            int(sealed, 16) if self.chained and sealed else None)
         for i, rec in enumerate(tail.records):
             self._apply(rec, tail.first_line_no + i)
         self.journal_offset = tail.end_offset
+        self.last_crc = tail.last_crc
         if tail.torn is not None:
             if self.writable:
                 truncate_torn_tail(jpath, tail.end_offset)
@@ -517,6 +595,7 @@ class Session:
         self.snapshot_records = snap.journal_records
         self.journal_records = snap.journal_records
         self.journal_offset = snap.journal_offset
+        self.last_crc = int(snap.journal_last_crc32, 16) if snap.journal_last_crc32 else None
 
     @classmethod
     def fresh(cls, directory: Path, name: str, config, config_sha256: Optional[str]) -> "Session":
@@ -530,6 +609,8 @@ class Session:
         self._holds_sigint = False
         self.config = config
         self.grid = config.grid.to_grid()
+        self.header = read_header(directory / JOURNAL_FILE)
+        self.chained = self.header is not None
         self._restore(*initial_snapshot(config, config_sha256, directory))
         self.planner = planner_of(config)
         self.model = self._model_until(0) if self.planner is not None else None  # the warm start's model, if any
@@ -547,11 +628,11 @@ class Session:
         from .planning import Model
 
         model = Model(self.grid.n_cells, self.grid.n_actions)
-        for t in read_warm_model(self.path):
+        for t in read_warm_model(self.path, self.config.warm_start):
             c, a, r, c2, done = warm_transition(t)
             model.add(self.cell_index(c), a, self.cell_index(c2), r, done)
         jpath = self.path / JOURNAL_FILE
-        for i, rec in enumerate(read_journal_head(jpath, offset) if offset else [], 1):
+        for i, rec in enumerate(read_journal_head(jpath, offset, self.chained) if offset else [], 1):
             if rec.get("t") != "step":
                 continue
             step = _step_of(rec, f"{jpath} line {i}")
@@ -606,9 +687,12 @@ class Session:
 
     def _apply(self, rec: dict, line_no: int) -> None:
         """Replay one journal record onto the in-memory state, checking it follows on."""
-        if rec.get("t") != "step":
-            return
         where = f"{self.path / JOURNAL_FILE} line {line_no}"
+        if rec.get("t") != "step":
+            if rec.get("t") == HEADER_TYPE and line_no != 1:
+                raise SessionCorrupt(f"{where}: a journal header where only the first line may hold one")
+            self.journal_records += 1
+            return
         step = _step_of(rec, where)
         if (step.episode, step.k, step.s) != (self.episode, self.k, self.cell):
             raise SessionCorrupt(f"{where}: records episode {step.episode} step {step.k} at {step.s}, but the session "
@@ -672,6 +756,7 @@ class Session:
         in between, the session is marked dirty and refuses to snapshot: the journal, which already holds
         the step, is the truth, and the next load replays it."""
         assert self.journal is not None, "session opened read-only"
+        self._check_folder()
         with _HELD:
             self._dirty = True
             offset = self.journal_offset + self.journal.append(record.to_json())  # the journal only grows
@@ -680,6 +765,7 @@ class Session:
             self._advance(record, planned)
             self.journal_offset = offset
             self.journal_records += 1
+            self.last_crc = self.journal.last_crc
             self._dirty = False
         if self._snapshot_due():
             self.checkpoint()
@@ -707,6 +793,8 @@ class Session:
         assert self.writable
         if self._dirty or self.journal_records == self.snapshot_records:
             return
+        if self.lock is not None:
+            self._check_folder()
         gen = self.generation + 1
         q_file = f"q-{gen:06d}.npy"
         q_sha = atomic_write_npy(self.path / q_file, self.q)
@@ -722,7 +810,10 @@ class Session:
 
     def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
         # one line read back from the journal (not the file): the next load checks it is still there
-        last = line_crc(line_before(self.path / JOURNAL_FILE, self.journal_offset)) if self.journal_offset else None
+        if self.chained:  # the chain's CRC over every line the snapshot covers, as the trainer computed it
+            last = None if self.last_crc is None else f"{self.last_crc:08x}"
+        else:
+            last = line_crc(line_before(self.path / JOURNAL_FILE, self.journal_offset)) if self.journal_offset else None
         return Snapshot(q_sha256=q_sha256, journal_last_crc32=last, generation=gen, q_file=q_file,
                         journal_offset=self.journal_offset, journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
                         k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
@@ -794,16 +885,23 @@ def initial_snapshot(config, config_sha256: Optional[str],
     snap = Snapshot(generation=0, q_file="q-000000.npy", journal_offset=0, journal_records=0, rng=rng_state(rng),
                     episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
                     episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha256)
-    if directory is not None and (directory / WARM_Q_FILE).exists():
-        return snap, _read_warm_q(directory / WARM_Q_FILE, g.width, g.height, g.levels)
+    if directory is not None and config.warm_start is not None:
+        return snap, read_warm_q(directory / WARM_Q_FILE, config.warm_start.q_sha256, g.width, g.height, g.levels)
     return snap, new_q_table(g.width, g.height, g.levels)
 
 
-def _read_warm_q(path: Path, width: int, height: int, levels: Optional[int] = None) -> np.ndarray:
+def read_warm_q(path: Path, q_sha256: str, width: int, height: int, levels: Optional[int] = None) -> np.ndarray:
+    """warm-q.npy, the table a warm start began from, checked against config.json's ``warm_start.q_sha256``."""
     try:
         raw = path.read_bytes()
+    except FileNotFoundError:
+        raise SessionCorrupt(f"{path}: missing (config.json's warm_start names it: the Q-table the session "
+                             f"started from, where replaying the journal begins)") from None
     except OSError as exc:
         raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+    if sha256_hex(raw) != q_sha256:
+        raise SessionCorrupt(f"{path}: fails its checksum (config.json's warm_start.q_sha256): the warm start's "
+                             f"Q-table was altered or damaged")
     return decode_q_table(path, raw, None, width, height, levels)
 
 
@@ -840,11 +938,25 @@ def warm_transition(t: tuple) -> tuple:
     return (t[0], t[1]), t[2], t[3], (t[4], t[5]), t[6]
 
 
-def read_warm_model(directory: Path) -> list[tuple]:
+def read_warm_model(directory: Path, warm_start=None) -> list[tuple]:
     """``warm-model.json``'s transitions ``(x, y, a, r, x2, y2, done)`` (a room with levels: ``(x, y, z,
-    a, r, x2, y2, z2, done)``); none if the file is absent."""
+    a, r, x2, y2, z2, done)``); none if the file is absent and nothing says it should be there.
+    ``warm_start``: the config's record of the warm start; its ``model_sha256`` (recorded since uavq
+    sealed the file) must be the file's, and with one recorded a missing file is damage."""
     path = directory / WARM_MODEL_FILE
-    if not path.exists():
+    sealed = getattr(warm_start, "model_sha256", None)
+    if sealed is not None:
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            raise SessionCorrupt(f"{path}: missing (config.json's warm_start names it: the model of the room the "
+                                 f"session started from)") from None
+        except OSError as exc:
+            raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+        if sha256_hex(raw) != sealed:
+            raise SessionCorrupt(f"{path}: fails its checksum (config.json's warm_start.model_sha256): the warm "
+                                 f"start's model was altered or damaged")
+    elif not path.exists():
         return []
     data = read_json(path)
     try:
@@ -883,19 +995,32 @@ def create_session(root: Path, name: str, config, force: bool = False, initial_q
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         tmp.mkdir()
+        warm_q = warm_model = None
+        if initial_q is not None:  # a warm start: the table replay starts from, kept for check and rebuild
+            warm_q = npy_bytes(initial_q)
+            warm_model = json_bytes({"format": "uavq-warm-model",
+                                     "transitions": [list(t) for t in (warm_transitions or [])]})
+            if config.warm_start is not None:  # sealed by config.json, which the journal's header seals
+                from dataclasses import replace
+
+                config = replace(config, warm_start=replace(config.warm_start, q_sha256=sha256_hex(warm_q),
+                                                            model_sha256=sha256_hex(warm_model)))
         atomic_write_json(tmp / CONFIG_FILE, config.model_dump(mode="json"))
         config_sha = sha256_hex((tmp / CONFIG_FILE).read_bytes())
         g = config.grid
         q_file = "q-000000.npy"
         q_sha = atomic_write_npy(tmp / q_file, new_q_table(g.width, g.height, g.levels) if initial_q is None else initial_q)
-        if initial_q is not None:  # a warm start: the table replay starts from, kept for check and rebuild
-            atomic_write_npy(tmp / WARM_Q_FILE, initial_q)
-        if warm_transitions is not None:
-            atomic_write_json(tmp / WARM_MODEL_FILE, {"format": "uavq-warm-model",
-                                                      "transitions": [list(t) for t in warm_transitions]})
-        (tmp / JOURNAL_FILE).touch()
+        if warm_q is not None:
+            atomic_write_bytes(tmp / WARM_Q_FILE, warm_q)
+            atomic_write_bytes(tmp / WARM_MODEL_FILE, warm_model)
+        header = encode_record(header_record(learning_digest(config)))
+        with open(tmp / JOURNAL_FILE, "wb") as fh:
+            fh.write(header)
+            fh.flush()
+            os.fsync(fh.fileno())
         snap, _ = initial_snapshot(config, config_sha)
         snap.q_sha256 = q_sha
+        snap.journal_offset, snap.journal_records, snap.journal_last_crc32 = len(header), 1, header[:8].decode()
         atomic_write_json(tmp / STATE_FILE, snap.to_json())
         fsync_dir(tmp)
         if final.exists():

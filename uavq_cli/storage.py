@@ -4,9 +4,11 @@ Atomic replace (python-atomicwrites / pip ``adjacent_tmp_file``): write a temp f
 flush, fsync, ``os.replace``, fsync the directory; the temp file is removed on error. A reader sees the
 old file or the new one, never half of either.
 
-Journal lines are ``<crc32 as 8 hex digits> <compact JSON>\\n``; the CRC covers the JSON text. A crash
-mid-append leaves at most one torn last line, which :func:`read_journal` reports and, for a writer,
-:func:`truncate_torn_tail` removes.
+Journal lines are ``<crc32 as 8 hex digits> <compact JSON>\\n``. Since the chained format the first line
+is a header (:func:`header_record`) and each line's CRC continues the one before it, so a line's CRC field
+vouches for every line up to it (SQLite's WAL chains its checksums so); an older journal's lines each check
+themselves only. A crash mid-append leaves at most one torn last line, which :class:`JournalScan` reports
+and, for a writer, :func:`truncate_torn_tail` removes.
 """
 
 from __future__ import annotations
@@ -58,8 +60,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise StorageError(path.parent, f"syncing the folder after replacing {path.name}", exc) from None
 
 
+def json_bytes(obj) -> bytes:
+    """How session files hold a JSON object: sorted keys, indented, one newline at the end."""
+    return (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
+
+
 def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
+    atomic_write_bytes(path, json_bytes(obj))
 
 
 def sha256_hex(data: bytes) -> str:
@@ -67,15 +74,20 @@ def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def atomic_write_npy(path: Path, array) -> str:
-    """Write ``array`` as .npy atomically; returns the SHA-256 (hex) of the bytes written."""
+def npy_bytes(array) -> bytes:
+    """``array`` as the bytes of a .npy file (no pickles)."""
     import io
 
     import numpy as np
 
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
-    data = buf.getbuffer()
+    return buf.getvalue()
+
+
+def atomic_write_npy(path: Path, array) -> str:
+    """Write ``array`` as .npy atomically; returns the SHA-256 (hex) of the bytes written."""
+    data = npy_bytes(array)
     atomic_write_bytes(path, data)
     return sha256_hex(data)
 
@@ -107,10 +119,25 @@ def read_json(path: Path, what: str | None = None) -> dict:
 
 _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)  # built once: json.dumps rebuilds it
 
+# A journal's first line since the chained format: what it is, how its lines are checked, and the SHA-256 of
+# the configuration the journal is recorded under (uavq_cli.config.learning_digest: everything but the
+# flight settings, which `uavq set` may change). A journal without it (written by an older uavq) has
+# lines that each check only themselves.
+HEADER_TYPE = "journal"
+CHAIN = "crc32"
 
-def encode_record(record: dict) -> bytes:
+
+def header_record(learning_sha256: str) -> dict:
+    return {"t": HEADER_TYPE, "format": "uavq-journal", "chain": CHAIN, "learning_sha256": learning_sha256}
+
+
+def encode_record(record: dict, prev_crc: int | None = None) -> bytes:
+    """One journal line. ``prev_crc``: the CRC field of the line before, in a chained journal: the line's
+    CRC then continues the CRC of every line before it (SQLite's WAL chains its frame checksums the same
+    way), so an edited line fails even when its own CRC was recomputed. None: the line checks itself only
+    (the first line, and every line of a journal from before the chain)."""
     body = _ENCODER.encode(record).encode()
-    return b"%08x %s\n" % (zlib.crc32(body), body)
+    return b"%08x %s\n" % (zlib.crc32(body) if prev_crc is None else zlib.crc32(body, prev_crc), body)
 
 
 @dataclass
@@ -121,20 +148,25 @@ class JournalTail:
     end_offset: int          # byte offset just past the last good line
     first_line_no: int       # 1-based line number of the first record returned
     torn: bytes | None       # the torn last line's bytes, if any
+    last_crc: int | None = None  # the CRC field of the last good line (None if there is none)
 
 
 class Journal:
-    """An append-only journal opened for writing. Each :meth:`append` is one write and one fsync."""
+    """An append-only journal opened for writing. Each :meth:`append` is one write and one fsync.
+    ``chained``: each line's CRC continues ``last_crc``, the CRC field of the line before (see
+    :func:`encode_record`)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, chained: bool = False, last_crc: int | None = None):
         self.path = path
+        self.chained = chained
+        self.last_crc = last_crc
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
 
     def append(self, record: dict, what: str = "a line") -> int:
         """Append one record durably; returns the bytes written. On a disk error (StorageError) the line
         is taken back out, so the journal ends as it did before: never half a line, and never a line
         whose fsync failed (it is not known to be on disk, so it is not committed)."""
-        data = encode_record(record)
+        data = encode_record(record, self.last_crc if self.chained else None)
         try:
             n = os.write(self.fd, data)
         except OSError as exc:  # nothing was written
@@ -149,6 +181,7 @@ class Journal:
         except OSError as exc:
             self._take_back(n)
             raise StorageError(self.path, f"syncing {what}", exc) from None
+        self.last_crc = int(data[:8], 16)
         return n
 
     def _take_back(self, n: int) -> None:
@@ -163,8 +196,9 @@ class Journal:
             self.fd = -1
 
 
-def _parse_line(line: bytes) -> dict | None:
-    """The record of one complete journal line (without its newline), or None if it fails its check."""
+def _parse_line(line: bytes, prev_crc: int | None = None) -> dict | None:
+    """The record of one complete journal line (without its newline), or None if it fails its check
+    (``prev_crc``: the chain's CRC before it, see :func:`encode_record`)."""
     if len(line) < 10 or line[8:9] != b" ":
         return None
     try:
@@ -172,7 +206,7 @@ def _parse_line(line: bytes) -> dict | None:
     except ValueError:
         return None
     body = line[9:]
-    if zlib.crc32(body) != crc:
+    if (zlib.crc32(body) if prev_crc is None else zlib.crc32(body, prev_crc)) != crc:
         return None
     try:
         rec = json.loads(body)
@@ -181,38 +215,112 @@ def _parse_line(line: bytes) -> dict | None:
     return rec if isinstance(rec, dict) else None
 
 
-def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> JournalTail:
-    """Read records from byte ``offset`` on. A last line without its newline is a torn tail (a crash
-    mid-append: the newline is the last byte a write puts down, so a cut write never ends in one):
-    returned in ``torn``. Any complete line that fails its check is damage: SessionCorrupt."""
+def _damage(path: Path, line_no: int, line: bytes, prev_crc: int | None) -> SessionCorrupt:
+    """The one line for a complete journal line that fails its check; says so when it is an edit whose
+    own CRC was recomputed (it checks alone, not in the chain)."""
+    if prev_crc is not None and _parse_line(line) is not None:
+        return SessionCorrupt(f"{path}: line {line_no} was altered: its CRC is that of the line alone, not the "
+                              f"chain of the lines before it (an edit whose CRC was recomputed)")
+    return SessionCorrupt(f"{path}: line {line_no} fails its checksum or is not a record "
+                          f"(the file was altered or damaged)")
+
+
+def _open_for_reading(path: Path):
     try:
-        size = path.stat().st_size
+        return open(path, "rb")
     except FileNotFoundError:
         raise SessionCorrupt(f"{path}: missing (the journal is part of every session)") from None
-    if offset > size:
-        raise SessionCorrupt(f"{path}: shorter ({size} bytes) than the snapshot says it was ({offset} bytes): "
-                             f"the journal was truncated")
-    with open(path, "rb") as fh:
-        fh.seek(offset)
-        data = fh.read()
-    records: list[dict] = []
-    pos = 0
-    line_no = first_line_no
-    torn = None
-    end = len(data)
-    while pos < end:
-        nl = data.find(b"\n", pos)
-        if nl < 0:  # no newline: the write never finished
-            torn = data[pos:]
-            break
-        rec = _parse_line(data[pos:nl])
-        if rec is None:  # complete (newline-terminated), so it was written whole: damage, never a torn write
-            raise SessionCorrupt(f"{path}: line {line_no} fails its checksum or is not a record "
-                                 f"(the file was altered or damaged)")
-        records.append(rec)
-        pos = nl + 1
-        line_no += 1
-    return JournalTail(records, offset + pos, first_line_no, torn)
+    except OSError as exc:
+        raise StorageError(path, "opening for reading", exc,
+                           "nothing was written, the session is as the last run left it") from None
+
+
+def is_chained(path: Path) -> bool:
+    """Whether the journal's lines are chained: its first line is the header (:func:`header_record`).
+    Reads the first line only."""
+    with _open_for_reading(path) as fh:
+        first = fh.readline(65536)
+    if not first.endswith(b"\n"):
+        return False
+    rec = _parse_line(first[:-1])
+    return rec is not None and rec.get("t") == HEADER_TYPE
+
+
+class JournalScan:
+    """The records of a journal from byte ``offset``, checked line by line as they are read, in blocks:
+    memory stays a block and a record whatever the journal's size. Iterate it once; afterwards
+    ``end_offset`` (just past the last good line), ``torn`` (a torn last line's bytes, if any),
+    ``last_crc`` and ``lines`` (complete lines read) say where it ended.
+
+    ``chained``: each line's CRC continues ``prev_crc``, the CRC field of the line ending at ``offset``
+    (None: read it from the file; 0 at offset 0). ``end``: stop at this byte, which must end a line (the
+    part a snapshot covers). A last line without its newline is a torn write (a crash mid-append: the
+    newline is the last byte an append puts down, so a cut write never ends in one). Any complete line
+    that fails its check is damage: SessionCorrupt naming the file and the line."""
+
+    BLOCK = 1 << 20
+
+    def __init__(self, path: Path, offset: int = 0, first_line_no: int = 1, chained: bool = False,
+                 prev_crc: int | None = None, end: int | None = None):
+        self.path, self.offset, self.first_line_no, self.chained, self.end = path, offset, first_line_no, chained, end
+        if chained and prev_crc is None:
+            prev_crc = 0 if offset == 0 else int(line_before(path, offset)[:8] or b"0", 16)
+        self.last_crc = prev_crc if offset else None
+        self._prev = prev_crc
+        self.end_offset, self.torn, self.lines = offset, None, 0
+
+    def __iter__(self) -> Iterator[dict]:
+        path, chained = self.path, self.chained
+        fh = _open_for_reading(path)
+        with fh:
+            size = os.fstat(fh.fileno()).st_size
+            if self.offset > size:
+                raise SessionCorrupt(f"{path}: shorter ({size} bytes) than the snapshot says it was ({self.offset} "
+                                     f"bytes): the journal was truncated")
+            stop = size if self.end is None else self.end
+            if stop > size:
+                raise SessionCorrupt(f"{path}: shorter ({size} bytes) than the snapshot says it was ({stop} "
+                                     f"bytes): the journal was truncated")
+            fh.seek(self.offset)
+            pos, prev, line_no, carry = self.offset, self._prev, self.first_line_no, b""
+            left = stop - self.offset
+            while left > 0 or carry:
+                block = fh.read(min(self.BLOCK, left)) if left > 0 else b""
+                left -= len(block)
+                data = carry + block if carry else block
+                if not block:  # the end: what is left has no newline
+                    if self.end is not None:
+                        raise SessionCorrupt(f"{path}: the snapshot's offset {self.end} is not at the end of a line")
+                    self.torn = data
+                    break
+                start = 0
+                while True:
+                    nl = data.find(b"\n", start)
+                    if nl < 0:
+                        break
+                    line = data[start:nl]
+                    rec = _parse_line(line, prev if chained else None)
+                    if rec is None:  # complete (newline-terminated): written whole, so damage, never a torn write
+                        raise _damage(path, line_no, line, prev if chained else None)
+                    prev = int(line[:8], 16)
+                    pos += nl + 1 - start
+                    self.end_offset, self.last_crc, self.lines = pos, prev, self.lines + 1
+                    line_no += 1
+                    yield rec
+                    start = nl + 1
+                carry = data[start:]
+
+
+def read_journal(path: Path, offset: int = 0, first_line_no: int = 1, chained: bool | None = None,
+                 prev_crc: int | None = None) -> JournalTail:
+    """Every record from byte ``offset`` on, in a list (a snapshot's tail: a few thousand lines at most;
+    the whole journal is read with :class:`JournalScan`). ``chained`` None: as the file says
+    (:func:`is_chained`). Damage and a torn tail as :class:`JournalScan` says."""
+    if chained is None:
+        chained = is_chained(path)
+    scan = JournalScan(path, offset, first_line_no, chained, prev_crc)
+    records = list(scan)
+    return JournalTail(records, scan.end_offset, first_line_no, scan.torn, scan.last_crc)
 
 
 def line_before(path: Path, offset: int, chunk: int = 8192) -> bytes:
@@ -221,7 +329,7 @@ def line_before(path: Path, offset: int, chunk: int = 8192) -> bytes:
     newline (``offset`` is not a line end) gives the partial bytes, which then fail any check."""
     if offset <= 0:
         return b""
-    with open(path, "rb") as fh:
+    with _open_for_reading(path) as fh:
         tail = b""
         pos = offset
         while pos > 0:
@@ -236,34 +344,28 @@ def line_before(path: Path, offset: int, chunk: int = 8192) -> bytes:
 
 
 def line_crc(line: bytes) -> str | None:
-    """The CRC field (8 hex digits) of a complete, self-checking journal line, or None."""
-    if not line.endswith(b"\n") or _parse_line(line[:-1]) is None:
+    """The CRC field (8 hex digits) of a complete journal line, or None. The line is checked alone: in a
+    chained journal its CRC continues the line before's, which the caller checks by comparing the field
+    with the one it sealed."""
+    if not line.endswith(b"\n") or len(line) < 10 or line[8:9] != b" ":
         return None
-    return line[:8].decode("ascii")
+    try:
+        int(line[:8], 16)
+        rec = json.loads(line[9:-1])
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return line[:8].decode("ascii") if isinstance(rec, dict) else None
 
 
-def read_journal_head(path: Path, end_offset: int) -> list[dict]:
-    """The records of the first ``end_offset`` bytes (a part a snapshot covers, so every line must be good)."""
-    with open(path, "rb") as fh:
-        data = fh.read(end_offset)
-    if len(data) < end_offset:
-        raise SessionCorrupt(f"{path}: shorter ({len(data)} bytes) than the snapshot says it was ({end_offset} "
-                             f"bytes): the journal was truncated")
-    if data and not data.endswith(b"\n"):
-        raise SessionCorrupt(f"{path}: the snapshot's offset {end_offset} is not at the end of a line")
-    records = []
-    for line_no, line in enumerate(data.split(b"\n")[:-1], 1):
-        rec = _parse_line(line)
-        if rec is None:
-            raise SessionCorrupt(f"{path}: line {line_no} fails its checksum or is not a record "
-                                 f"(the file was altered or damaged)")
-        records.append(rec)
-    return records
+def read_journal_head(path: Path, end_offset: int, chained: bool = False) -> Iterator[dict]:
+    """The records of the first ``end_offset`` bytes (a part a snapshot covers, so every line must be
+    good and the last must end at ``end_offset``), read as they are checked."""
+    yield from JournalScan(path, 0, 1, chained, 0 if chained else None, end=end_offset)
 
 
 def iter_journal(path: Path) -> Iterator[dict]:
     """Every good record of the journal from the start (the whole history); ignores a torn tail."""
-    yield from read_journal(path).records
+    yield from JournalScan(path, 0, 1, is_chained(path))
 
 
 def truncate_torn_tail(path: Path, good_end: int) -> None:

@@ -23,16 +23,17 @@ def recovery_hint(name: str) -> str:
 @handle_errors
 def check_cmd(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
               sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-    """Verify every file of a session, like git fsck: config.json against its model and the hash recorded
-    at init, state.json's checksum, the Q-table's checksum, every journal line's CRC, every record
-    following on, and the snapshot agreeing with the journal replayed to its offset. Changes nothing;
-    exit 0 when sound, 1 when damaged."""
+    """Verify every file of a session, like git fsck: config.json against its model and the settings the
+    journal was recorded under, state.json's checksum, the Q-table's and a warm start's checksums, every
+    journal line's chained CRC, every record following on, and the snapshot agreeing with the journal
+    replayed to its offset. Changes nothing; exit 0 when sound, 1 when damaged."""
     from ..integrity import check_session
 
     report = check_session(sessions_root(sessions_dir), name)
     if json_out:
         print_json({"session": name, "path": str(report.path), "sound": report.sound,
                     "journal_records": report.journal_records, "snapshot_records": report.snapshot_records,
+                    "steps": report.steps,
                     "findings": [{"file": f.file, "status": f.status, "detail": f.detail}
                                  for f in report.findings]})
     else:
@@ -43,7 +44,7 @@ def check_cmd(name: str = typer.Argument(..., help="Session name."), json_out: b
         if damaged:
             out.append(f"session {name} is DAMAGED ({len(damaged)} problem{'s' if len(damaged) > 1 else ''})\n")
         else:
-            out.append(f"session {name} is sound: {report.journal_records} committed steps\n")
+            out.append(f"session {name} is sound: {report.steps} committed steps\n")
         sys.stdout.write("".join(out))
     if not report.sound:
         raise typer.Exit(1)
