@@ -185,7 +185,7 @@ def check_session(root: Path, name: str) -> CheckReport:
             report.add(JOURNAL_FILE, DAMAGED, _covers_detail(exc, snap, chained))
             compare_at = None
     replayed = Session.fresh(directory, name, config, snap.config_sha256 if snap else None) if inputs_ok else None
-    scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None)
+    scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None, trajectory=False)
     n = 0
     try:
         for rec in scan:
@@ -333,7 +333,7 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
             s = Session.fresh(directory, name, config, config_sha)
         except SessionCorrupt as exc:
             raise RebuildRefused(f"{exc}; rebuild writes a snapshot only from sound files") from None
-        scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None)
+        scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None, trajectory=False)
         n, disagreed = 0, None
         try:
             for rec in scan:

@@ -91,26 +91,30 @@ class StepRecord:
         return d
 
     @classmethod
-    def from_json(cls, d: dict) -> "StepRecord":
+    def from_json(cls, d: dict, trajectory: bool = True) -> "StepRecord":
         """A journal step object → the record; ValueError (or KeyError/TypeError/IndexError) if malformed.
-        The caller names the file and line."""
+        The caller names the file and line. ``trajectory`` False: the samples are left out (empty), for a
+        replay, which needs everything but them."""
         s, s2, rng = d["s"], d["s2"], d["rng"]
         opt = d.get("opt")
+        traj = trajectory_rows(d.get("traj", [])) if trajectory else ()
         if len(s) == 3:  # a room with levels: 3-element cells, positions and velocities
             return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1]), _int(s[2])),
                        a=_int(d["a"]), r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1]), _int(s2[2])),
                        q=float(d["q"]), done=bool(d["done"]), flight_s=float(d["flight_s"]),
-                       trajectory=trajectory_rows(d.get("traj", [])),
+                       trajectory=traj,
                        vehicle=VehicleState(_triple(d["pos_m"]), _triple(d["vel_mps"])),
                        rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
         return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1])), a=_int(d["a"]),
                    r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1])), q=float(d["q"]), done=bool(d["done"]),
-                   flight_s=float(d["flight_s"]), trajectory=trajectory_rows(d.get("traj", [])),
+                   flight_s=float(d["flight_s"]), trajectory=traj,
                    vehicle=VehicleState(_pair(d["pos_m"]), _pair(d["vel_mps"])),
                    rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
 
 
 def _int(v) -> int:
+    if type(v) is int:
+        return v
     if isinstance(v, bool) or int(v) != v:
         raise ValueError(f"{v!r} is not a whole number")
     return int(v)

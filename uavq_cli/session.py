@@ -566,9 +566,11 @@ class Session:
             self.model = self._model_until(snap.journal_offset)
         sealed = snap.journal_last_crc32
         tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1, self.chained,
-                            int(sealed, 16) if self.chained and sealed else None)
+                            int(sealed, 16) if self.chained and sealed else None, trajectory=False)
         for i, rec in enumerate(tail.records):
             self._apply(rec, tail.first_line_no + i)
+        if tail.records:
+            self.rng = _rng_from(self.rng_committed)
         self.journal_offset = tail.end_offset
         self.last_crc = tail.last_crc
         if tail.torn is not None:
@@ -686,21 +688,27 @@ class Session:
         return snap
 
     def _apply(self, rec: dict, line_no: int) -> None:
-        """Replay one journal record onto the in-memory state, checking it follows on."""
-        where = f"{self.path / JOURNAL_FILE} line {line_no}"
+        """Replay one journal record onto the in-memory state, checking it follows on. The live generator
+        is not replayed (the caller makes it from ``rng_committed`` after the last record)."""
         if rec.get("t") != "step":
             if rec.get("t") == HEADER_TYPE and line_no != 1:
-                raise SessionCorrupt(f"{where}: a journal header where only the first line may hold one")
+                raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: a journal header where only the "
+                                     f"first line may hold one")
             self.journal_records += 1
             return
-        step = _step_of(rec, where)
+        try:
+            step = StepRecord.from_json(rec, trajectory=False)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: malformed step record ({exc!s})") from None
         if (step.episode, step.k, step.s) != (self.episode, self.k, self.cell):
+            where = f"{self.path / JOURNAL_FILE} line {line_no}"
             raise SessionCorrupt(f"{where}: records episode {step.episode} step {step.k} at {step.s}, but the session "
                                  f"is at episode {self.episode} step {self.k} at {self.cell}: the journal does not "
                                  f"follow on")
         if (not (0 <= step.a < self.grid.n_actions) or not self.grid.is_free(step.s2)
                 or self.grid.step(step.s, step.a) != step.s2):
-            raise SessionCorrupt(f"{where}: action {step.a} from {step.s} cannot lead to {step.s2}")
+            raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: action {step.a} from {step.s} cannot "
+                                 f"lead to {step.s2}")
         self._advance(step, replaying=True)
         self.journal_records += 1
 
@@ -718,8 +726,8 @@ class Session:
                 self.q[s[0] - 1, s[1] - 1, s[2] - 1, a] = step.q
             if self.planner is not None:  # replaying: the step's planning again, exactly as it ran
                 self._plan(self.q, s, a, step.s2, step.r, step.done)
-        if replaying:  # the generator as the step left it
-            self.rng = _rng_from(step.rng)
+        # replaying: the generator as the step left it is rng_committed; :meth:`_load` makes it the live
+        # generator once, after the last replayed step (building one per step would cost more than the step)
         self.rng_committed = step.rng
         self.k += 1
         self.ep_return += step.r

@@ -196,9 +196,24 @@ class Journal:
             self.fd = -1
 
 
-def _parse_line(line: bytes, prev_crc: int | None = None) -> dict | None:
+_DECODE = json.JSONDecoder().decode  # (json.loads of bytes guesses their encoding first: journals are UTF-8)
+_TRAJ = b',"traj":{'
+
+
+def _without_trajectory(body: bytes) -> bytes:
+    """A step's JSON with its ``traj`` object cut out: three columns of numbers, most of the line, that a
+    replay does not use. The object holds no braces of its own, so it ends at the first ``}``."""
+    i = body.find(_TRAJ)
+    if i < 0:
+        return body
+    j = body.find(b"}", i + len(_TRAJ))
+    return body if j < 0 else body[:i] + body[j + 1:]
+
+
+def _parse_line(line: bytes, prev_crc: int | None = None, trajectory: bool = True) -> dict | None:
     """The record of one complete journal line (without its newline), or None if it fails its check
-    (``prev_crc``: the chain's CRC before it, see :func:`encode_record`)."""
+    (``prev_crc``: the chain's CRC before it, see :func:`encode_record`). ``trajectory`` False: the CRC
+    covers the whole line, but a step's ``traj`` is not decoded (the record has none)."""
     if len(line) < 10 or line[8:9] != b" ":
         return None
     try:
@@ -209,7 +224,7 @@ def _parse_line(line: bytes, prev_crc: int | None = None) -> dict | None:
     if (zlib.crc32(body) if prev_crc is None else zlib.crc32(body, prev_crc)) != crc:
         return None
     try:
-        rec = json.loads(body)
+        rec = _DECODE((body if trajectory else _without_trajectory(body)).decode())
     except (json.JSONDecodeError, UnicodeDecodeError):
         return None
     return rec if isinstance(rec, dict) else None
@@ -261,8 +276,9 @@ class JournalScan:
     BLOCK = 1 << 20
 
     def __init__(self, path: Path, offset: int = 0, first_line_no: int = 1, chained: bool = False,
-                 prev_crc: int | None = None, end: int | None = None):
+                 prev_crc: int | None = None, end: int | None = None, trajectory: bool = True):
         self.path, self.offset, self.first_line_no, self.chained, self.end = path, offset, first_line_no, chained, end
+        self.trajectory = trajectory  # False: steps without their samples (a replay: 3x faster to decode)
         if chained and prev_crc is None:
             prev_crc = 0 if offset == 0 else int(line_before(path, offset)[:8] or b"0", 16)
         self.last_crc = prev_crc if offset else None
@@ -270,7 +286,7 @@ class JournalScan:
         self.end_offset, self.torn, self.lines = offset, None, 0
 
     def __iter__(self) -> Iterator[dict]:
-        path, chained = self.path, self.chained
+        path, chained, trajectory = self.path, self.chained, self.trajectory
         fh = _open_for_reading(path)
         with fh:
             size = os.fstat(fh.fileno()).st_size
@@ -299,7 +315,7 @@ class JournalScan:
                     if nl < 0:
                         break
                     line = data[start:nl]
-                    rec = _parse_line(line, prev if chained else None)
+                    rec = _parse_line(line, prev if chained else None, trajectory)
                     if rec is None:  # complete (newline-terminated): written whole, so damage, never a torn write
                         raise _damage(path, line_no, line, prev if chained else None)
                     prev = int(line[:8], 16)
@@ -312,13 +328,13 @@ class JournalScan:
 
 
 def read_journal(path: Path, offset: int = 0, first_line_no: int = 1, chained: bool | None = None,
-                 prev_crc: int | None = None) -> JournalTail:
+                 prev_crc: int | None = None, trajectory: bool = True) -> JournalTail:
     """Every record from byte ``offset`` on, in a list (a snapshot's tail: a few thousand lines at most;
     the whole journal is read with :class:`JournalScan`). ``chained`` None: as the file says
     (:func:`is_chained`). Damage and a torn tail as :class:`JournalScan` says."""
     if chained is None:
         chained = is_chained(path)
-    scan = JournalScan(path, offset, first_line_no, chained, prev_crc)
+    scan = JournalScan(path, offset, first_line_no, chained, prev_crc, trajectory=trajectory)
     records = list(scan)
     return JournalTail(records, scan.end_offset, first_line_no, scan.torn, scan.last_crc)
 
@@ -360,7 +376,7 @@ def line_crc(line: bytes) -> str | None:
 def read_journal_head(path: Path, end_offset: int, chained: bool = False) -> Iterator[dict]:
     """The records of the first ``end_offset`` bytes (a part a snapshot covers, so every line must be
     good and the last must end at ``end_offset``), read as they are checked."""
-    yield from JournalScan(path, 0, 1, chained, 0 if chained else None, end=end_offset)
+    yield from JournalScan(path, 0, 1, chained, 0 if chained else None, end=end_offset, trajectory=False)
 
 
 def iter_journal(path: Path) -> Iterator[dict]:
