@@ -160,6 +160,8 @@ BAD_INIT = [
     (["--radius", "-0.3"], "--radius"),
     (["--radius", "0"], "--radius"),
     (["--seed", "-1"], "--seed"),
+    (["--seed", str(2**200)], "--seed"),
+    (["--seed", str(2**63)], "less than or equal to 9223372036854775807"),
     (["--epsilon-decay", "0"], "--epsilon-decay"),
     (["--epsilon-decay", "1.01"], "--epsilon-decay"),
     (["--epsilon-min", "-0.1"], "--epsilon-min"),

@@ -1,6 +1,7 @@
 """The config module's small pure checks: which --connect values are MAVLink URLs, the heartbeat override."""
 
 import pytest
+from pydantic import ValidationError
 
 from uavq_cli.config import SessionConfig, check_mavlink_url, with_heartbeat_timeout
 from uavq_cli.errors import InvalidConfig
@@ -28,6 +29,13 @@ def test_heartbeat_timeout_override_is_bounded_like_the_model():
     assert cfg.mavlink.heartbeat_timeout_s == 10.0
     with pytest.raises(InvalidConfig, match="--heartbeat-timeout"):
         with_heartbeat_timeout(cfg, 0)
+
+
+def test_the_seed_is_bounded_to_a_signed_64_bit_integer():
+    assert SessionConfig.model_validate({"learning": {"seed": 2**63 - 1}}).learning.seed == 2**63 - 1
+    for seed in (2**63, 2**200, -1):
+        with pytest.raises(ValidationError, match="learning.seed"):
+            SessionConfig.model_validate({"learning": {"seed": seed}})
 
 
 def test_the_integral_limit_is_named_in_m_s_but_config_json_keeps_its_key():

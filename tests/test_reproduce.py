@@ -147,6 +147,7 @@ def test_cli_table_shows_the_paper_side_by_side():
 
 @pytest.mark.parametrize("args", [
     ["--seeds", "0"], ["--episodes", "0"], ["--first-seed", "-1"], ["--grid", "0x5"], ["--grid", "5by5"],
+    ["--first-seed", str(2**200)], ["--first-seed", str(2**63 - 1), "--seeds", "2"],
     ["--goal", "6,5"], ["--start", "1"], ["--start", "a,b"], ["--goal", "1,1"], ["--obstacle", "5,5"],
     ["--obstacle", "1,2", "--obstacle", "2,1"], ["--alpha", "0"], ["--alpha", "1.5"], ["--gamma", "-0.1"],
     ["--epsilon", "2"], ["--grid", "101x100"], ["--grid", "100x100", "--seeds", "1000"],

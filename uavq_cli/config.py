@@ -40,6 +40,7 @@ DEFAULT_GPS_ORIGIN = (-35.363261, 149.16523, 584.0)
 MOCAP_FRAMES = ("yup", "zup", "enu", "ned")
 
 MAX_CELLS = 4_000_000  # a 2000x2000 grid: a 128 MB Q-table
+MAX_SEED = 2**63 - 1   # a seed fits a signed 64-bit integer, as any tool that reads config.json can hold it
 
 
 class _Section:
@@ -215,7 +216,8 @@ class LearningConfig(_Section):
         "ε of episode e is ε·decay^(e−1), in (0, 1]; 1 keeps it constant, as the paper does"))] = 1.0
     epsilon_min: Annotated[float, Field(ge=0, le=1, description=(
         "a decaying ε never falls below this, in [0, ε]"))] = 0.0
-    seed: Annotated[int, Field(ge=0, description="seed of the session's random generator")] = 0
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED, description=(
+        "seed of the session's random generator, 0 to 2**63−1"))] = 0
 
     def __post_init__(self) -> None:
         if self.epsilon_min > self.epsilon:

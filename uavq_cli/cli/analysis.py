@@ -14,7 +14,7 @@ from typing import List, Optional
 
 import typer
 
-from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, MAX_SEED, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from ..errors import InvalidConfig
 from ..grid import format_cell
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
@@ -99,7 +99,7 @@ def plot_cmd(
 @handle_errors
 def reproduce_cmd(
     seeds: int = typer.Option(1000, "--seeds", help="Number of seeds (runs) to train."),
-    first_seed: int = typer.Option(0, "--first-seed", help="Seeds are first-seed, first-seed+1, ..."),
+    first_seed: int = typer.Option(0, "--first-seed", help="Seeds are first-seed, first-seed+1, ... (at most 2**63−1)."),
     episodes: int = typer.Option(100, "--episodes", help="Episodes per seed."),
     grid: str = typer.Option("5x5", "--grid", help="Grid size WxH, or WxHxL for a room with altitude levels."),
     start: Optional[str] = typer.Option(None, "--start", help="Start cell X,Y (X,Y,Z with levels) \\[default: 1,1; 1,1,1 with levels]."),
@@ -130,6 +130,9 @@ def reproduce_cmd(
         raise InvalidConfig(f"--episodes: {episodes} is not between 1 and 100000")
     if first_seed < 0:
         raise InvalidConfig(f"--first-seed: {first_seed} is negative")
+    if first_seed + seeds - 1 > MAX_SEED:
+        raise InvalidConfig(f"--first-seed: {first_seed} + {seeds} seeds goes past the largest seed, 2**63−1 "
+                            f"({MAX_SEED})")
     w, h, levels = room_option(grid)
     dims = 2 if levels is None else 3
     room = {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,

@@ -83,7 +83,7 @@ def init(
     epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
     epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant as in the paper].", show_default=False, rich_help_panel=PANEL_LEARNING),
     epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε].", rich_help_panel=PANEL_LEARNING),
-    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator.", rich_help_panel=PANEL_LEARNING),
+    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator, 0 to 2**63−1.", rich_help_panel=PANEL_LEARNING),
     goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9.", rich_help_panel=PANEL_LEARNING),
     step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9.", rich_help_panel=PANEL_LEARNING),
     kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
