@@ -38,6 +38,35 @@ def test_the_seed_is_bounded_to_a_signed_64_bit_integer():
             SessionConfig.model_validate({"learning": {"seed": seed}})
 
 
+def test_the_arrival_radius_must_be_below_half_the_cell_size_and_the_level_spacing():
+    """A model-level check, so a hand-written config.json is refused like --radius is."""
+    for data, says in (({"controller": {"radius_m": 1000}}, "below half the cell size 1 m"),
+                       ({"controller": {"radius_m": 0.5}}, "below half the cell size 1 m"),
+                       ({"controller": {"radius_m": 0.3}, "grid": {"cell_size_m": 0.6}}, "below half the cell size 0.6 m"),
+                       ({"grid": {"levels": 3, "start": [1, 1, 1], "goal": [5, 5, 3], "level_spacing_m": 0.3}},
+                        "the level spacing 0.3 m")):
+        with pytest.raises(ValidationError, match=says):
+            SessionConfig.model_validate(data)
+    assert SessionConfig.model_validate({"controller": {"radius_m": 0.49}}).controller.radius_m == 0.49
+    room = {"levels": 3, "start": [1, 1, 1], "goal": [5, 5, 3]}  # the default room with levels: d 0.3 m, 0.5 m apart
+    assert SessionConfig.model_validate({"grid": room}).grid.levels == 3
+
+
+def test_a_hand_written_config_with_too_large_a_radius_is_refused_before_training(tmp_path):
+    import json
+
+    from uavq_cli.errors import SessionCorrupt
+    from uavq_cli.session import create_session, open_for_training
+
+    create_session(tmp_path, "s", SessionConfig())
+    path = tmp_path / "s" / "config.json"
+    data = json.loads(path.read_text())
+    data["controller"]["radius_m"] = 1000.0
+    path.write_text(json.dumps(data))
+    with pytest.raises(SessionCorrupt, match="config.json: the arrival radius 1000 m"):
+        open_for_training(tmp_path, "s")
+
+
 def test_the_integral_limit_is_named_in_m_s_but_config_json_keeps_its_key():
     """integral_limit_m_s (m·s; "_ms" means milliseconds elsewhere) is stored as integral_limit_ms, so
     existing sessions' config.json, and the SHA-256 recorded for it, are unchanged."""

@@ -365,12 +365,28 @@ class SessionConfig(_Section):
 
     def __post_init__(self) -> None:
         g = self.grid
+        self._check_radius()
         if g.levels is not None:  # the altitude fence (the levels + its margin) must fit under the ceiling
             top = g.level_altitude_m(g.levels) + self.mavlink.fence_margin_m
             if top > g.ceiling_m:
                 raise ValueError(f"level {g.levels} at {g.level_altitude_m(g.levels):g} m plus the fence margin "
                                  f"{self.mavlink.fence_margin_m:g} m reaches {top:g} m, above the ceiling "
                                  f"{g.ceiling_m:g} m")
+
+    def _check_radius(self) -> None:
+        """The arrival radius d below half the cell size: arriving then means being nearer the target cell's
+        centre than any neighbour's (a radius as large as a cell would count a move as arrived before it
+        left its start). Between levels, d below the level spacing: the target's sphere never holds the
+        cell the move left. (Half the spacing would refuse the default room with levels, d = 0.3 m with
+        levels 0.5 m apart, and every such session already trained.)"""
+        d, g = self.controller.radius_m, self.grid
+        if d >= g.cell_size_m / 2:
+            raise ValueError(f"the arrival radius {d:g} m (--radius) must be below half the cell size "
+                             f"{g.cell_size_m:g} m (--cell-size), so that arriving means being over the target cell")
+        if g.levels is not None and g.levels > 1 and d >= g.level_spacing_m:
+            raise ValueError(f"the arrival radius {d:g} m (--radius) must be below the level spacing "
+                             f"{g.level_spacing_m:g} m (--level-spacing), so that a move up or down cannot arrive "
+                             f"where it started")
 
     def _trim(self, data: dict) -> dict:
         data["grid"] = self.grid._trim(data["grid"])

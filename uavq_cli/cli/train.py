@@ -89,7 +89,7 @@ def init(
     kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
     ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain.", rich_help_panel=PANEL_CONTROLLER),
     kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain.", rich_help_panel=PANEL_CONTROLLER),
-    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m.", rich_help_panel=PANEL_CONTROLLER),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m: below half the cell size (and below the level spacing).", rich_help_panel=PANEL_CONTROLLER),
     dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s.", rich_help_panel=PANEL_CONTROLLER),
     max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
     rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
