@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, load, write_q_table
+from conftest import assert_one_line_error, load, make_session, write_q_table
 
 from uavq_cli.grid import ACTION_NAMES
 
@@ -254,12 +254,36 @@ def test_smoke_default_session_converges_and_flies_8_steps(cli, root):
 
 
 @pytest.mark.parametrize("args", [["train-episode", "s", "-n", "0"], ["train-episode", "s", "--max-steps", "0"],
+                                  # absurd counts (--max-steps 1: the unbounded command trained and exited 0)
+                                  ["train-episode", "s", "-n", str(2**70), "--max-steps", "1"],
+                                  ["train-episode", "s", "--max-steps", str(2**70)],
+                                  ["train-episode", "s", "--until-converged", "--patience", str(2**70),
+                                   "--max-steps", "1"],
                                   ["show-q", "s", "--format", "xml"], ["init"], ["status", "s", "--bogus"]])
 def test_usage_errors_exit_2_without_traceback(cli, root, args):
     cli("init", "s")
     r = cli(*args)
     assert r.exit_code == 2 and isinstance(r.exception, SystemExit)
     assert "Traceback" not in r.output and r.stdout == ""
+    assert load(root).total_steps == 0
+
+
+def test_an_absurd_episode_count_is_one_line_from_the_console_script(root, monkeypatch, capsys):
+    """The console script (main, not CliRunner) turns the option's bound into one error line, exit 2."""
+    import sys
+
+    from uavq_cli.cli.app import main
+
+    cli_args = ["train-episode", "s", "--episodes", str(2**70), "--max-steps", "1"]
+    make_session(root)
+    monkeypatch.setenv("PYDANTIC_DISABLE_PLUGINS", "1")  # main() sets it; the test process gets it back
+    monkeypatch.setattr(sys, "argv", ["uavq", *cli_args])
+    with pytest.raises(SystemExit) as exit_:
+        main()
+    out = capsys.readouterr()
+    lines = [ln for ln in out.err.splitlines() if ln.strip()]
+    assert exit_.value.code == 2 and out.out == "" and len(lines) == 1, out
+    assert lines[0].startswith("error: ") and "--episodes" in lines[0] and "1<=x<=1000000" in lines[0]
     assert load(root).total_steps == 0
 
 

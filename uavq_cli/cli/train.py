@@ -245,6 +245,12 @@ def _unconfirmed_mapping(s, backend: Optional[str]) -> Optional[str]:
             f"with: uavq set {s.name} --origin N,E --heading DEG --backend mavlink")
 
 
+# bounds on a run's counts, so a mistyped number is refused rather than training for ever: a step costs ~2 ms
+# on the simulator (an fsync), so a million episodes is hours of training and 10**8 steps days (and ~30 GB of
+# journal)
+MAX_EPISODES = 1_000_000
+MAX_STEPS = 100_000_000
+
 BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
@@ -259,14 +265,15 @@ SimSpeedOption = typer.Option(None, "--sim-speed",
 @handle_errors
 def train_episode(
     name: str = typer.Argument(..., help="Session name."),
-    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1,
+    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1, max=MAX_EPISODES,
                                            help="Episodes to finish (the one in progress counts) \\[default: 1; "
                                                 "with --until-converged: at most 1000]."),
     until_converged: bool = typer.Option(False, "--until-converged",
                                          help="Keep training until the greedy policy has been optimal after "
                                               "each of the last --patience episodes."),
-    patience: int = typer.Option(10, "--patience", min=1, help="Episodes in a row for --until-converged."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+    patience: int = typer.Option(10, "--patience", min=1, max=MAX_EPISODES,
+                                 help="Episodes in a row for --until-converged."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, max=MAX_STEPS,
                                             help="Battery budget: stop after this many steps, even mid-episode."),
     backend: Optional[str] = BackendOption,
     connect: Optional[str] = ConnectOption,
