@@ -132,6 +132,25 @@ def test_sessions_dir_option_beats_the_environment(cli, root, tmp_path):
     assert_one_line_error(cli("status", "x"), contains="no session 'x'")
 
 
+EMPTY_ROOT = [("option", "--sessions-dir is empty"), ("environment", "UAVQ_SESSIONS_DIR is set but empty")]
+
+
+@pytest.mark.parametrize("how, says, cmd", [(*e, c) for e in EMPTY_ROOT for c in (["init", "x"], ["list"], ["status", "x"])]
+                         + [(*EMPTY_ROOT[1], ["tune", "--no-png"])])  # tune takes the variable, no option
+def test_an_empty_sessions_dir_is_refused_naming_which(cli, tmp_path, monkeypatch, how, says, cmd):
+    """Not ./sessions (click reads an empty variable as unset) nor the working folder (Path("") is ".")."""
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    if how == "option":
+        r = cli(*cmd, "--sessions-dir", "")
+    else:
+        monkeypatch.setenv("UAVQ_SESSIONS_DIR", "")
+        r = cli(*cmd)
+    assert_one_line_error(r, 2, says)
+    assert list(work.iterdir()) == []
+
+
 BAD_INIT = [
     (["--grid", "0x5"], "--grid"),
     (["--grid", "1x1"], "--grid"),

@@ -45,8 +45,17 @@ err_console = _LazyConsole(stderr=True, highlight=False)
 
 DEBUG = {"on": False}
 
+class _EmptyPath(type(Path())):
+    """What ``--sessions-dir ""`` parses to: ``Path("")`` is ``.``, so without a mark of its own an empty
+    option would quietly make the working folder the sessions root (:func:`sessions_root` refuses it)."""
+
+
+def _sessions_dir(text: str) -> Path:
+    return _EmptyPath() if text == "" else Path(text)
+
+
 SessionsDirOption = typer.Option(
-    None, "--sessions-dir", envvar="UAVQ_SESSIONS_DIR",
+    None, "--sessions-dir", envvar="UAVQ_SESSIONS_DIR", parser=_sessions_dir, metavar="DIR",
     help="Folder holding the sessions \\[default: ./sessions].", show_default=False)
 JsonOption = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables.")
 
@@ -174,6 +183,14 @@ def extnav_settings(gps_origin: Optional[str], mocap: Optional[str], mocap_body:
 
 
 def sessions_root(sessions_dir: Optional[Path]) -> Path:
+    """The sessions root: ``--sessions-dir``, else UAVQ_SESSIONS_DIR, else ./sessions. An empty one is
+    InvalidConfig naming which (click reads an empty variable as unset, and ``Path("")`` is ``.``)."""
+    if isinstance(sessions_dir, _EmptyPath):
+        raise InvalidConfig("--sessions-dir is empty: give the folder holding the sessions, or leave the option "
+                            "out for ./sessions")
+    if sessions_dir is None and os.environ.get("UAVQ_SESSIONS_DIR") == "":
+        raise InvalidConfig("UAVQ_SESSIONS_DIR is set but empty: set it to the folder holding the sessions, or "
+                            "unset it for ./sessions")
     return Path(sessions_dir) if sessions_dir else Path(os.getcwd()) / "sessions"
 
 
