@@ -60,6 +60,9 @@ def test_set_refuses_what_was_learned_and_bad_values_in_one_line(cli, root):
     assert_one_line_error(cli("set", "s", "--grid", "6x6"), 2, "--grid is not a flight setting")
     assert_one_line_error(cli("set", "s", "--heading", "999"), 2, "--heading")
     assert_one_line_error(cli("set", "s", "--connect", "bogus"), 2, "not a MAVLink URL")
+    init_says = assert_one_line_error(cli("init", "d", "--backend", "mavlink"), 2)
+    assert assert_one_line_error(cli("set", "s", "--backend", "mavlink"), 2) == init_says  # the same line
+    assert load(root).config.backend == "sim"
 
 
 def test_a_simulator_session_on_a_drone_with_the_default_mapping_says_so(cli, root):

@@ -62,7 +62,8 @@ def test_flight_settings_change_and_the_session_stays_sound_with_what_it_learned
     before = state_of(load(trained))
     q_before = (trained / "s" / json.loads((trained / "s" / "state.json").read_text())["q_file"]).read_bytes()
     change = update_flight_settings(trained, "s", {"origin_n_m": 0.5, "origin_e_m": -1.0, "heading_deg": 0.0,
-                                                   "battery_min_pct": 30.0, "heartbeat_timeout_s": 4.0},
+                                                   "battery_min_pct": 30.0, "heartbeat_timeout_s": 4.0,
+                                                   "connect": "udpin:0.0.0.0:14550"},
                                     backend="mavlink")
     assert change.changed["mavlink.heading_deg"] == (90.0, 0.0) and change.changed["backend"] == ("sim", "mavlink")
     cfg = load(trained).config
@@ -81,3 +82,13 @@ def test_only_flight_settings_and_in_bounds(trained):
     with pytest.raises(InvalidConfig, match="heading_deg"):
         update_flight_settings(trained, "s", {"heading_deg": 999.0})
     assert update_flight_settings(trained, "s", {}).changed == {}
+
+
+def test_the_mavlink_backend_without_a_url_is_refused_as_init_refuses_it(trained):
+    before = {p.name: p.read_bytes() for p in (trained / "s").iterdir()}
+    with pytest.raises(InvalidConfig, match=r"^--backend mavlink needs --connect URL \(e.g. udpin:0.0.0.0:14550\)$"):
+        update_flight_settings(trained, "s", {"heading_deg": 0.0}, backend="mavlink")
+    assert {p.name: p.read_bytes() for p in (trained / "s").iterdir()} == before
+    change = update_flight_settings(trained, "s", {"connect": "udpin:0.0.0.0:14550"}, backend="mavlink")
+    assert change.config.backend == "mavlink"
+    update_flight_settings(trained, "s", {}, backend="mavlink")  # the URL is the session's now

@@ -113,6 +113,8 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
             new = SessionConfig.model_validate(new_data)
         except ValidationError as exc:
             raise InvalidConfig(first_error(exc)) from None
+        if backend == "mavlink" and not new.mavlink.connect:  # as init refuses it: the next train would fail
+            raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
         changed = {}
         before, after = old.mavlink.model_dump(), new.mavlink.model_dump()
         for k in FLIGHT_SETTINGS:
