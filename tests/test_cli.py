@@ -394,6 +394,22 @@ def test_sim_speed_must_be_positive(cli, root, value):
     assert_one_line_error(cli("train-episode", "s", "--sim-speed", value), code=2, contains="--sim-speed")
 
 
+BAD_RUN_OPTIONS = [["--sim-speed", "0"], ["--sim-speed", "-1"], ["--sim-speed", "nan"], ["--backend", "foo"],
+                   ["--connect", "bogus"], ["--heartbeat-timeout", "0"],
+                   ["--backend", "mavlink", "--connect", "tcp:127.0.0.1:9", "--sim-speed", "2"]]
+
+
+@pytest.mark.parametrize("cmd", ["train-episode", "fly-policy"])
+@pytest.mark.parametrize("bad", BAD_RUN_OPTIONS, ids=[" ".join(b) for b in BAD_RUN_OPTIONS])
+def test_a_refused_flight_option_changes_nothing_on_disk(cli, root, cmd, bad):
+    """Refused before the session is opened for training, which would create its missing lock file."""
+    make_session(root)
+    (root / "s" / "lock").unlink(missing_ok=True)
+    before = {p.name: p.read_bytes() for p in (root / "s").iterdir()}
+    assert_one_line_error(cli(cmd, "s", *bad), 2, bad[-2])
+    assert {p.name: p.read_bytes() for p in (root / "s").iterdir()} == before
+
+
 def test_fly_policy_that_runs_into_a_wall_says_so(cli, root):
     cli("init", "s")
     r = cli("fly-policy", "s")

@@ -54,20 +54,32 @@ def sim_levels_m(cfg: SessionConfig) -> Optional[tuple[float, float]]:
     return None if g.levels is None else (g.altitude_m, g.level_spacing_m)
 
 
+def check_backend_options(backend: Optional[str] = None, connect: Optional[str] = None,
+                          sim_speed: Optional[float] = None) -> None:
+    """What :func:`make_backend` refuses without looking at a session: an unknown ``backend``, a
+    ``sim_speed`` that is not a positive factor (or is given with the mavlink backend), a ``connect`` that
+    is not a MAVLink URL. So a command can refuse them before it opens (and locks) the session."""
+    if backend is not None and backend not in BACKENDS:
+        raise InvalidConfig(f"--backend {backend!r}: choose one of {', '.join(BACKENDS)}")
+    if sim_speed is not None and not sim_speed > 0:  # NaN too
+        raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
+    if sim_speed is not None and backend == "mavlink":
+        raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
+    if connect is not None:
+        check_mavlink_url(connect)
+
+
 def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Optional[str] = None,
                  sim_speed: Optional[float] = None) -> Backend:
     """The session's backend, or ``backend``/``connect`` given on the command line instead.
     ``sim_speed`` paces the simulator at that many times real time (ignored by a real vehicle)."""
     kind = backend or cfg.backend
-    if kind not in BACKENDS:
-        raise InvalidConfig(f"--backend {kind!r}: choose one of {', '.join(BACKENDS)}")
+    check_backend_options(kind, connect, sim_speed)
     if kind == "sim":
         from .sim import SimBackend
 
         return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed,
                           grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg))
-    if sim_speed is not None:
-        raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
     url = connect or cfg.mavlink.connect
     if not url:
         raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")

@@ -221,13 +221,22 @@ def _unsafe(exc) -> str:
             "ground station if it is still flying")
 
 
+def _check_run_options(backend: Optional[str], connect: Optional[str], sim_speed: Optional[float],
+                       heartbeat_timeout: Optional[float]) -> None:
+    """The options of a flight that need no session, refused before the session is opened for training:
+    that takes its lock (creating ``lock`` if it is missing), and a refused command changes nothing on disk."""
+    from ..backend import check_backend_options
+    from ..config import SessionConfig, with_heartbeat_timeout
+
+    check_backend_options(backend, connect, sim_speed)
+    with_heartbeat_timeout(SessionConfig(), heartbeat_timeout)  # its bounds are the model's
+
+
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
     from ..backend import make_backend
     from ..config import with_heartbeat_timeout
 
-    if sim_speed is not None and not sim_speed > 0:
-        raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
     return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
 
 
@@ -290,6 +299,7 @@ def train_episode(
     if episodes is None:
         episodes = 1000 if until_converged else 1
     stop_when = converged_for(patience) if until_converged else None
+    _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)
     try:
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
@@ -412,6 +422,7 @@ def fly_policy_cmd(
     """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
     from ..training import TrainingInterrupted, fly_policy
 
+    _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
         start = cell_option(frm, "--from", s.grid.dims) or s.grid.start
