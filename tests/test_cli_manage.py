@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 from conftest import assert_one_line_error, load
 
 from uavq_cli.cli import app
@@ -38,6 +39,25 @@ def test_cp_then_rm_asks_or_takes_yes(cli, runner, root):
     _ok(cli("rm", "c", "--yes"))
     assert not (root / "c").exists()
     assert_one_line_error(cli("rm", "nope", "--yes"), 2, "no session 'nope'")
+
+
+@pytest.mark.parametrize("cmd, says", [(["rm", "s", "--yes"], "uavq does not delete through a link"),
+                                       (["init", "s", "--force"], "uavq does not replace a session through a link"),
+                                       (["init", "s"], "uavq does not replace a session through a link")])
+def test_a_session_folder_that_is_a_symbolic_link_is_never_deleted_or_replaced_through_it(cli, root, tmp_path, cmd,
+                                                                                          says):
+    elsewhere = tmp_path / "elsewhere"
+    _ok(cli("init", "real", "--sessions-dir", elsewhere))
+    _ok(cli("train-episode", "real", "--max-steps", "3", "--sessions-dir", elsewhere))
+    before = {p.name: p.read_bytes() for p in (elsewhere / "real").iterdir()}
+    (root / "s").symlink_to(elsewhere / "real")
+    r = cli(*cmd)
+    line = assert_one_line_error(r, 2, says)
+    assert f"{root / 's'} is a symbolic link to {elsewhere / 'real'}" in line
+    assert "remove the link yourself" in line and f"--sessions-dir {elsewhere}" in line
+    assert r.stdout == ""                                 # never "deleted session s"
+    assert sorted(p.name for p in root.iterdir()) == ["s"] and (root / "s").is_symlink()  # no .s.old-PID
+    assert {p.name: p.read_bytes() for p in (elsewhere / "real").iterdir()} == before
 
 
 def test_set_changes_flight_settings_and_check_stays_sound(cli, root):

@@ -69,6 +69,12 @@ def remove_session(root: Path, name: str) -> Path:
     """Delete session ``name`` (refused while someone trains it): moved aside in one rename, then removed,
     so a crash part-way never leaves a half session under its name."""
     root = Path(root)
+    d = session_dir(root, name)
+    if d.is_symlink():  # renaming it aside would move the link, and rmtree refuses a link: nothing deleted
+        target = Path(os.path.realpath(d))
+        raise InvalidConfig(f"{d} is a symbolic link to {target}: uavq does not delete through a link; remove the "
+                            f"link yourself (rm {d}), or delete the session it points to with: uavq rm "
+                            f"{target.name} --sessions-dir {target.parent}")
     d = _existing(root, name)
     lock = SessionLock(d, name)
     trash = root / f".{name}.old-{os.getpid()}"

@@ -870,6 +870,11 @@ def create_session(root: Path, name: str, config, force: bool = False, initial_q
     atomic as a whole."""
     root = Path(root)
     final = session_dir(root, name)
+    if final.is_symlink():  # replacing it would rename the link aside, and never remove the session it names
+        target = Path(os.path.realpath(final))
+        raise SessionExists(f"{final} is a symbolic link to {target}: uavq does not replace a session through a link; "
+                            f"remove the link yourself (rm {final}) and run init again, or replace the session it "
+                            f"points to with: uavq init {target.name} --force --sessions-dir {target.parent}")
     root.mkdir(parents=True, exist_ok=True)
     old_lock = None
     if final.exists():
