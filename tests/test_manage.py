@@ -1,6 +1,7 @@
 """Managing sessions in the core: summaries, copies, removal, flight settings changed after init."""
 
 import json
+import os
 
 import pytest
 from conftest import assert_same_state, load, state_of, train_here
@@ -56,6 +57,31 @@ def test_remove_deletes_and_is_refused_while_training(trained):
         s.close()
     remove_session(trained, "s")
     assert not (trained / "s").exists() and summarize_sessions(trained) == []
+
+
+DEAD_PID = 2**22 + 1  # above any pid_max: never a live process
+
+
+@pytest.mark.parametrize("op", ["init", "cp", "rm"])
+def test_leftovers_of_killed_inits_copies_and_removals_go_with_the_next_one(trained, tmp_path, op):
+    """What a SIGKILL part-way leaves (made by hand: a kill cannot be timed into that instant): a cp's
+    half-copied folder, an init's or rm's folder moved aside, and a session link an older uavq's rm moved
+    aside. The next init, cp or rm in the root removes those whose process is gone; a link is unlinked,
+    never followed; a live process's folder stays."""
+    elsewhere = tmp_path / "elsewhere"
+    create_session(elsewhere, "real", SessionConfig())
+    linked = {p.name: p.read_bytes() for p in (elsewhere / "real").iterdir()}
+    (trained / f".s.old-{DEAD_PID}").symlink_to(elsewhere / "real")
+    (trained / f".c.new-{DEAD_PID}").mkdir()
+    (trained / f".c.new-{DEAD_PID}" / "config.json").write_text("{")
+    (trained / f".gone.old-{DEAD_PID}").mkdir()
+    (trained / f".live.new-{os.getpid()}").mkdir()   # this process's own: alive
+    create_session(trained, "victim", SessionConfig())
+    {"init": lambda: create_session(trained, "other", SessionConfig()),
+     "cp": lambda: copy_session(trained, "s", "c2"),
+     "rm": lambda: remove_session(trained, "victim")}[op]()
+    assert sorted(p.name for p in trained.iterdir() if p.name.startswith(".")) == [f".live.new-{os.getpid()}"]
+    assert {p.name: p.read_bytes() for p in (elsewhere / "real").iterdir()} == linked
 
 
 def test_flight_settings_change_and_the_session_stays_sound_with_what_it_learned(trained):

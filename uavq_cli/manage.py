@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Optional
 
 from .errors import InvalidConfig, SessionExists, SessionNotFound
-from .session import (CONFIG_FILE, LOCK_FILE, STATE_FILE, SessionLock, read_config_file, session_dir, state_digest,
-                      validate_config)
+from .session import (CONFIG_FILE, LOCK_FILE, STATE_FILE, SessionLock, read_config_file, remove_dead_leftovers,
+                      session_dir, state_digest, validate_config)
 from .storage import atomic_write_json, fsync_dir, read_json, sha256_hex
 
 # mavlink.* fields `uavq set` may change: how the grid sits in the room and how the vehicle is flown. The
@@ -42,6 +42,7 @@ def copy_session(root: Path, name: str, new: str) -> Path:
     dst = session_dir(root, new)
     if dst.exists():
         raise SessionExists(f"session '{new}' already exists in {root}; choose another name or uavq rm {new}")
+    remove_dead_leftovers(root)
     lock = SessionLock(src, name)
     tmp = root / f".{new}.new-{os.getpid()}"
     try:
@@ -76,6 +77,7 @@ def remove_session(root: Path, name: str) -> Path:
                             f"link yourself (rm {d}), or delete the session it points to with: uavq rm "
                             f"{target.name} --sessions-dir {target.parent}")
     d = _existing(root, name)
+    remove_dead_leftovers(root)
     lock = SessionLock(d, name)
     trash = root / f".{name}.old-{os.getpid()}"
     try:

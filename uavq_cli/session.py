@@ -883,7 +883,7 @@ def create_session(root: Path, name: str, config, force: bool = False, initial_q
         if not final.is_dir():
             raise SessionExists(f"{final} exists and is not a session folder")
         old_lock = SessionLock(final, name)  # never replace a session someone is training
-    _remove_dead_inits(root, name)
+    remove_dead_leftovers(root)
     tmp = root / f".{name}.new-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
@@ -943,15 +943,35 @@ def _pid_alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
+    except (OverflowError, ValueError):  # no process can have it
+        return False
     return True
 
 
-def _remove_dead_inits(root: Path, name: str) -> None:
-    """Folders ``.NAME.new-PID`` / ``.NAME.old-PID`` left by an init killed part-way, whose PID is gone."""
-    for p in root.glob(f".{name}.*-*"):
-        kind, _, pid = p.name[len(name) + 2:].partition("-")
-        if kind in ("new", "old") and pid.isdigit() and not _pid_alive(int(pid)):
-            shutil.rmtree(p, ignore_errors=True)
+# ``.NAME.new-PID``: the folder an init or a cp builds before renaming it in; ``.NAME.old-PID``: a session an
+# init --force or an rm moved aside before removing it
+_LEFTOVER = re.compile(r"\.[A-Za-z0-9_-]{1,64}\.(new|old)-(\d{1,12})")
+
+
+def remove_dead_leftovers(root: Path) -> None:
+    """Remove ``root``'s ``.NAME.new-PID`` / ``.NAME.old-PID`` entries whose PID is gone: left by an init, a
+    cp or an rm killed part-way. A symbolic link (an older uavq moved a linked session aside as one) is
+    unlinked, never followed; a leftover of a live process, or one that cannot be removed, is left."""
+    try:
+        entries = list(os.scandir(root))
+    except OSError:
+        return
+    for entry in entries:
+        m = _LEFTOVER.fullmatch(entry.name)
+        if m is None or _pid_alive(int(m.group(2))):
+            continue
+        try:
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path, ignore_errors=True)
+            else:
+                os.unlink(entry.path)
+        except OSError:
+            pass
 
 
 def list_sessions(root: Path) -> list[str]:
