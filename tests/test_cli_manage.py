@@ -74,6 +74,23 @@ def test_set_changes_flight_settings_and_check_stays_sound(cli, root):
     _ok(cli("train-episode", "s", "--quiet"))  # and it still trains
 
 
+def test_set_run_again_after_a_kill_between_its_two_replaces_seals_the_config(cli, root):
+    """The kill is simulated by what it leaves: set's new config.json beside the state.json from before it
+    (the second replace never happened), so state.json records the old config's SHA-256."""
+    _ok(cli("init", "s"))
+    _ok(cli("train-episode", "s", "--quiet"))
+    state_before = (root / "s" / "state.json").read_bytes()
+    _ok(cli("set", "s", "--heading", "0"))
+    (root / "s" / "state.json").write_bytes(state_before)
+    assert "edited since" in _ok(cli("check", "s")).stdout
+    r = _ok(cli("set", "s", "--heading", "0"))             # the same set again: no value changes
+    assert "state.json now records config.json as it is" in r.stdout
+    chk = _ok(cli("check", "s"))
+    assert "is sound" in chk.stdout and "note" not in chk.stdout and "edited" not in chk.stdout
+    assert load(root).config.mavlink.heading_deg == 0.0
+    assert "nothing changed" in _ok(cli("set", "s", "--heading", "0")).stdout  # sealed: nothing more to do
+
+
 def test_set_refuses_what_was_learned_and_bad_values_in_one_line(cli, root):
     _ok(cli("init", "s"))
     assert_one_line_error(cli("set", "s", "--alpha", "0.2"), 2, "--alpha is not a flight setting")

@@ -93,6 +93,7 @@ def remove_session(root: Path, name: str) -> Path:
 class SettingsChange:
     changed: dict          # field → (old, new), only the fields whose value changed
     config: object         # the new SessionConfig
+    resealed: bool = False  # state.json's config_sha256 did not match config.json, and now does
 
 
 def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Optional[str] = None) -> SettingsChange:
@@ -111,7 +112,7 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
     d = _existing(root, name)
     lock = SessionLock(d, name)
     try:
-        _, data = read_config_file(d)
+        raw, data = read_config_file(d)
         old = validate_config(d, data)
         new_data = old.model_dump(mode="json")
         new_data["mavlink"].update(mavlink)
@@ -130,13 +131,16 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
                 changed[f"mavlink.{k}"] = (before[k], after[k])
         if old.backend != new.backend:
             changed["backend"] = (old.backend, new.backend)
-        if changed:
-            state = read_json(d / STATE_FILE)
+        state = read_json(d / STATE_FILE)
+        # a set killed between its two replaces left the new config.json under the old config_sha256: seal it
+        # now, even with nothing to change, or check notes the config as edited since for ever
+        unsealed = state.get("config_sha256") is not None and state["config_sha256"] != sha256_hex(raw)
+        if changed or unsealed:
             atomic_write_json(d / CONFIG_FILE, new.model_dump(mode="json"))
             state["config_sha256"] = sha256_hex((d / CONFIG_FILE).read_bytes())
             if "state_sha256" in state:  # sessions from before the checksums have no seal to renew
                 state["state_sha256"] = state_digest(state)
             atomic_write_json(d / STATE_FILE, state)
-        return SettingsChange(changed, new)
+        return SettingsChange(changed, new, resealed=unsealed)
     finally:
         lock.release()

@@ -172,7 +172,12 @@ def set_cmd(
         raise
     if json_out:
         print_json({"session": name, "changed": {k: {"old": o, "new": n} for k, (o, n) in change.changed.items()},
-                    "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend})
+                    "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend,
+                    "resealed": change.resealed})
+        return
+    if change.resealed and not change.changed:
+        sys.stdout.write(f"session {name}: no flight setting changed; state.json now records config.json as it is "
+                         f"(an interrupted uavq set had left the old config's SHA-256 in it)\n")
         return
     if not change.changed:
         from ..drone.room import mapping_summary
