@@ -91,6 +91,16 @@ def test_set_run_again_after_a_kill_between_its_two_replaces_seals_the_config(cl
     assert "nothing changed" in _ok(cli("set", "s", "--heading", "0")).stdout  # sealed: nothing more to do
 
 
+def test_set_never_seals_a_state_json_that_fails_its_checksum(cli, root):
+    _ok(cli("init", "s"))
+    path = root / "s" / "state.json"
+    st = json.loads(path.read_text())
+    st["total_steps"] = 7
+    path.write_text(json.dumps(st))
+    assert_one_line_error(cli("set", "s", "--heading", "0"), 1, "state.json: fails its checksum")
+    assert json.loads(path.read_text()) == st
+
+
 def test_set_refuses_what_was_learned_and_bad_values_in_one_line(cli, root):
     _ok(cli("init", "s"))
     assert_one_line_error(cli("set", "s", "--alpha", "0.2"), 2, "--alpha is not a flight setting")

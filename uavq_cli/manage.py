@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from .errors import InvalidConfig, SessionExists, SessionNotFound
+from .errors import InvalidConfig, SessionCorrupt, SessionExists, SessionNotFound
 from .session import (CONFIG_FILE, LOCK_FILE, STATE_FILE, SessionLock, read_config_file, remove_dead_leftovers,
                       session_dir, state_digest, validate_config)
 from .storage import atomic_write_json, fsync_dir, read_json, sha256_hex
@@ -132,6 +132,9 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
         if old.backend != new.backend:
             changed["backend"] = (old.backend, new.backend)
         state = read_json(d / STATE_FILE)
+        if "state_sha256" in state and state["state_sha256"] != state_digest(state):  # never seal over damage
+            raise SessionCorrupt(f"{d / STATE_FILE}: fails its checksum (state_sha256): the file was altered or "
+                                 f"damaged")
         # a set killed between its two replaces left the new config.json under the old config_sha256: seal it
         # now, even with nothing to change, or check notes the config as edited since for ever
         unsealed = state.get("config_sha256") is not None and state["config_sha256"] != sha256_hex(raw)
