@@ -360,6 +360,26 @@ def test_live_view_on_a_terminal_trains_the_same(root):
     assert (root / "live" / "journal.jsonl").read_bytes() == (root / "plain" / "journal.jsonl").read_bytes()
 
 
+def test_a_full_disk_behind_stderr_is_one_error_line_on_stdout_saying_what_is_committed(cli, root):
+    """A real process with stderr on /dev/full: the "resuming episode" line cannot be written, so the one
+    error line goes to stdout, names the operation and says what is committed."""
+    import subprocess
+
+    from conftest import subprocess_env, train_here, uavq_argv
+
+    make_session(root)
+    train_here(root, max_steps=3)
+    with open("/dev/full", "w") as full:
+        p = subprocess.run(uavq_argv("train-episode", "s", "--episodes", "1"), env=subprocess_env(root),
+                           stdout=subprocess.PIPE, stderr=full, text=True, timeout=60)
+    assert p.returncode == 1, p.stdout
+    assert p.stdout.splitlines() == ["error: writing to stderr: No space left on device; 3 steps committed, the "
+                                     "session is consistent; send stderr somewhere it can be written and run "
+                                     "train-episode again"]
+    assert load(root).total_steps == 3
+    assert "is sound" in cli("check", "s").stdout
+
+
 def test_debug_shows_the_traceback_and_plain_runs_do_not(cli, root):
     r = cli("--debug", "status", "ghost")
     assert r.exit_code == 2 and "Traceback" in r.stderr and "SessionNotFound" in r.stderr

@@ -219,13 +219,52 @@ def _pointing_at_recovery(name: str, opener):
         raise SessionCorrupt(f"{exc} — {recovery_hint(name)}") from None
 
 
+class StderrFailed(UavqError):
+    """A progress or warning line could not be written to stderr (a full disk behind ``2>FILE``,
+    ``/dev/full``, a closed pipe). A command that writes them says, with :meth:`with_committed`, what of
+    its session is committed."""
+
+    def __init__(self, cause: OSError, committed: str = ""):
+        self.cause = cause
+        why = cause.strerror or str(cause)
+        super().__init__(f"writing to stderr: {why}" + (f"; {committed}" if committed else ""))
+
+    def with_committed(self, committed: str) -> "StderrFailed":
+        return StderrFailed(self.cause, committed)
+
+
+def err_line(text: str) -> None:
+    """Write one plain line (no markup) to stderr; an OSError is StderrFailed."""
+    try:
+        err_console.print(text, highlight=False, markup=False, soft_wrap=True)
+    except OSError as exc:
+        raise StderrFailed(exc) from None
+
+
 def fail(message: str, code: int = 1) -> "typer.Exit":
-    """Print one error line to stderr and return the Exit to raise."""
+    """Print one error line to stderr (to stdout if stderr cannot be written) and return the Exit to raise."""
     from rich.markup import escape
 
-    # escaped: a path or value in the message that looks like markup ("[bold]") is printed as typed
-    err_console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)
+    try:
+        # escaped: a path or value in the message that looks like markup ("[bold]") is printed as typed
+        err_console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)
+    except OSError:  # the one line must still reach the user
+        _stderr_unwritable()
+        try:
+            sys.stdout.write(f"error: {message}\n")
+            sys.stdout.flush()
+        except OSError:
+            pass
     return typer.Exit(code)
+
+
+def _stderr_unwritable() -> None:
+    """Point sys.stderr at the null device: what is stuck in the old one's buffer is dropped, rather than
+    failing again at every later write and at exit (which would turn the exit code into 120)."""
+    try:
+        sys.stderr = open(os.devnull, "w")
+    except OSError:
+        pass
 
 
 def handle_errors(fn: Callable) -> Callable:

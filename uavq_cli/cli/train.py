@@ -16,8 +16,8 @@ from ..errors import InvalidConfig
 from ..grid import format_cell
 from ..records import StopReason
 from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
-                     console, err_console, extnav_settings, fail, room_option, handle_errors, open_train, pair_option,
-                     planning_section, print_json, sessions_root)
+                     StderrFailed, console, err_line, extnav_settings, fail, room_option, handle_errors, open_train,
+                     pair_option, planning_section, print_json, sessions_root)
 from .text import episode_line, epsilon_text, levels_text, planning_text, plural, size_text, warm_start_text
 
 # CLI option → config field, so a validation error names the option the user typed
@@ -311,7 +311,7 @@ def train_episode(
             if json_out:
                 lines.append(text)
             else:
-                err_console.print(text, highlight=False, markup=False, soft_wrap=True)
+                err_line(text)
 
         mapping = _unconfirmed_mapping(s, backend)
         if mapping:
@@ -403,6 +403,9 @@ def train_episode(
                 run = optimal_streak(s.episodes)
                 say(f"note: not converged within {plural(episodes, 'episode')}: the greedy policy was optimal after "
                     f"the last {run} in a row, --until-converged needs {patience}; run it again to continue")
+    except StderrFailed as exc:  # a progress line could not be written: stopped, saying what is committed
+        raise exc.with_committed(f"{plural(s.total_steps, 'step')} committed, the session is consistent; send "
+                                 f"stderr somewhere it can be written and run train-episode again") from None
     finally:
         s.close()
 
@@ -433,7 +436,7 @@ def fly_policy_cmd(
             if json_out:
                 info.append(mapping)
             else:
-                err_console.print(mapping, markup=False, highlight=False, soft_wrap=True)
+                err_line(mapping)
         live = view = None
         if console.is_terminal and not json_out:
             from rich.live import Live
@@ -451,7 +454,7 @@ def fly_policy_cmd(
                     view.last_info = data["text"]
                     live.console.print(data["text"], style="dim", markup=False, highlight=False)
                 else:
-                    err_console.print(data["text"], markup=False, highlight=False)
+                    err_line(data["text"])
             elif kind == "plan" and view is not None:
                 view.cells, view.actions = list(data["cells"]), list(data["actions"])
                 live.start()  # drawn from here to landing; the final grid below replaces it
@@ -478,6 +481,9 @@ def fly_policy_cmd(
         console.print(" → ".join(format_cell(c) for c in flight.cells))
         console.print(f"{d['steps']} steps (shortest {d['shortest_path_steps']})"
                       f"{' — optimal' if d['optimal'] else ''}, {sum(flight.flight_times_s):.1f} s of flight")
+    except StderrFailed as exc:
+        raise exc.with_committed("fly-policy writes nothing, the session is as it was; send stderr somewhere it can "
+                                 "be written and run fly-policy again") from None
     finally:
         s.close()
 
