@@ -426,6 +426,32 @@ def test_temp_files_left_by_a_killed_writer_are_cleaned_by_the_next_trainer(root
     assert sorted(p.name for p in d.iterdir() if p.name.startswith(".")) == []
 
 
+def test_an_io_error_removing_the_previous_q_table_is_one_warning_and_training_goes_on(root, cli, monkeypatch):
+    """EIO cannot be produced without failing hardware, so os.unlink is monkeypatched in-process to raise it
+    for the previous Q-table's path only. The new snapshot is committed by then: a warning, not an error."""
+    make_session(root)
+    old = root / "s" / "q-000000.npy"
+    real_unlink = os.unlink
+
+    def unlink(path, *args, **kwargs):
+        if os.fspath(path) == str(old):
+            raise OSError(errno.EIO, os.strerror(errno.EIO), str(path))
+        return real_unlink(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "unlink", unlink)
+    r = cli("train-episode", "s", "--max-steps", "3", "--quiet")
+    assert r.exit_code == 0, r.output
+    assert "stopped after 3 steps" in r.stdout
+    assert [ln for ln in r.stderr.splitlines() if ln.strip()] == [
+        f"{old}: removing the previous Q-table failed (Input/output error); the new snapshot (q-000001.npy) is "
+        f"committed, and the next trainer removes the leftover"]
+    assert json.loads((root / "s" / "state.json").read_text())["q_file"] == "q-000001.npy" and old.exists()
+    monkeypatch.undo()
+    assert load(root).total_steps == 3
+    train_here(root, max_steps=1)                          # the next trainer removes the leftover
+    assert not old.exists() and load(root).total_steps == 4
+
+
 @pytest.mark.parametrize("file", ["config.json", "state.json"])
 def test_non_utf8_bytes_in_a_session_file_name_the_file(root, cli, file):
     make_session(root)

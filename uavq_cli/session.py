@@ -719,6 +719,9 @@ class Session:
                 old.unlink()
             except FileNotFoundError:
                 pass
+            except OSError as exc:  # the new snapshot is committed: a leftover to report, not a failure
+                self.warnings.append(f"{old}: removing the previous Q-table failed ({exc.strerror or exc}); the new "
+                                     f"snapshot ({q_file}) is committed, and the next trainer removes the leftover")
 
     def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
         # one line read back from the journal (not the file): the next load checks it is still there

@@ -81,8 +81,15 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         result.stopped = TrainEnd.CONVERGED
         return result
     info = (lambda text: _emit(on_event, "info", text=text))
-    for w in session.warnings:
-        info(w)
+    told = 0
+
+    def tell_warnings() -> None:  # the session's, as they come: loading's, then a snapshot's leftover
+        nonlocal told
+        for w in session.warnings[told:]:
+            info(w)
+        told = len(session.warnings)
+
+    tell_warnings()
     _emit(on_event, "begin", session=session)
     try:
         _begin(backend, session, info)
@@ -133,6 +140,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                     session.discard_plan(planned)  # no-op once committed
                 raise
             result.steps += 1
+            tell_warnings()  # a snapshot the commit took may have one
             _emit(on_event, "step", session=session, record=record)
             if done:
                 result.episodes_finished.append(episode)
@@ -157,6 +165,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         session.checkpoint()
     finally:
         backend.close()
+    tell_warnings()
     return result
 
 
