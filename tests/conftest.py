@@ -230,6 +230,23 @@ def write_q_table(root: Path, name: str, q) -> None:
     state.write_text(json.dumps(st, indent=2, sort_keys=True))
 
 
+def failing_to_open_for_reading(monkeypatch, path, err):
+    """storage's open() raising ``err`` for reading ``path`` only: ENOSPC or EIO on open cannot be staged on
+    a real file system, and a chmod 000 does not stop root (CI runs as root), so it is monkeypatched."""
+    import builtins
+
+    from uavq_cli import storage
+
+    real = builtins.open
+
+    def fake(file, mode="r", *args, **kwargs):
+        if os.fspath(file) == str(path) and "r" in mode and "+" not in mode:
+            raise OSError(err, os.strerror(err), str(file))
+        return real(file, mode, *args, **kwargs)
+
+    monkeypatch.setattr(storage, "open", fake, raising=False)
+
+
 def _mount(*args: str) -> bool:
     import subprocess
 

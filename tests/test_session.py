@@ -697,6 +697,35 @@ def test_a_journal_error_says_the_step_in_flight_was_not_committed(root, monkeyp
     assert s.total_steps == 4 and s.warnings == []             # the refused line was taken back out
 
 
+def test_an_error_opening_the_journal_for_reading_is_one_line_saying_what_is_committed(root, monkeypatch, cli):
+    """ENOSPC on open() for reading, monkeypatched for the journal only (a real one cannot be staged, and
+    root ignores chmod 000): on loading nothing was written; at a snapshot mid-run, the steps are committed."""
+    from conftest import failing_to_open_for_reading
+
+    from uavq_cli.backend import make_backend
+    from uavq_cli.errors import StorageError
+    from uavq_cli.training import train
+
+    make_session(root)
+    train_here(root, max_steps=3)
+    journal = root / "s" / "journal.jsonl"
+    s = open_for_training(root, "s")                      # loaded before the disk fails: the snapshot does
+    failing_to_open_for_reading(monkeypatch, journal, errno.ENOSPC)
+    try:
+        with pytest.raises(StorageError) as info:
+            train(s, make_backend(s.config), max_steps=2)
+    finally:
+        s.close()
+    assert str(info.value).startswith(f"{journal}: opening for reading failed (No space left on device); 5 steps "
+                                      f"committed, the session is consistent; free space and run train-episode")
+    for cmd in (["status", "s"], ["train-episode", "s", "--quiet"], ["history", "s"]):
+        assert_one_line_error(cli(*cmd), code=1, contains=(
+            f"{journal}: opening for reading failed (No space left on device); nothing was written, the session is "
+            f"as the last run left it; free space and try again"))
+    monkeypatch.undo()
+    assert load(root).total_steps == 5
+
+
 def test_writing_the_pid_into_the_lock_on_a_full_disk_says_what_is_committed(root, monkeypatch, cli):
     make_session(root)
     train_here(root, episodes=1, max_steps=6)

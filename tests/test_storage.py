@@ -9,10 +9,11 @@ import time
 import zlib
 
 import pytest
+from conftest import failing_to_open_for_reading
 
 from uavq_cli.errors import SessionCorrupt
 from uavq_cli.storage import (Journal, atomic_write_bytes, atomic_write_json, encode_record, iter_journal,
-                              read_journal, read_json, truncate_torn_tail)
+                              line_before, read_journal, read_journal_head, read_json, truncate_torn_tail)
 
 
 def test_atomic_write_replaces_and_leaves_no_temp_file(tmp_path):
@@ -223,3 +224,22 @@ def test_a_short_write_is_taken_back_and_reported_as_a_full_disk(tmp_path, monke
     monkeypatch.undo()
     j.close()
     assert p.read_bytes() == good
+
+
+@pytest.mark.parametrize("read", [lambda p: read_journal(p), lambda p: line_before(p, 10),
+                                  lambda p: read_journal_head(p, 10)],
+                         ids=["read_journal", "line_before", "read_journal_head"])
+def test_an_error_opening_the_journal_for_reading_is_one_storage_error(tmp_path, monkeypatch, read):
+    """Monkeypatched (see conftest.failing_to_open_for_reading)."""
+    import errno
+
+    from uavq_cli.errors import StorageError
+
+    p = _journal(tmp_path)
+    failing_to_open_for_reading(monkeypatch, p, errno.ENOSPC)
+    with pytest.raises(StorageError) as info:
+        read(p)
+    assert str(info.value) == (f"{p}: opening for reading failed (No space left on device); nothing was written, "
+                               f"the session is as the last run left it; free space and try again")
+    assert (info.value.operation, info.value.cause.errno) == ("opening for reading", errno.ENOSPC)
+

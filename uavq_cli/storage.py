@@ -181,6 +181,17 @@ def _parse_line(line: bytes) -> dict | None:
     return rec if isinstance(rec, dict) else None
 
 
+def _open_for_reading(path: Path):
+    """``open(path, "rb")``; an OSError (ENOSPC, EIO, EACCES, ...) is one StorageError naming the file, the
+    operation, and that reading changed nothing."""
+    try:
+        return open(path, "rb")
+    except OSError as exc:
+        raise StorageError(path, "opening for reading", exc,
+                           f"nothing was written, the session is as the last run left it; "
+                           f"{StorageError.remedy_for(exc)} and try again") from None
+
+
 def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> JournalTail:
     """Read records from byte ``offset`` on. A last line without its newline is a torn tail (a crash
     mid-append: the newline is the last byte a write puts down, so a cut write never ends in one):
@@ -192,7 +203,7 @@ def read_journal(path: Path, offset: int = 0, first_line_no: int = 1) -> Journal
     if offset > size:
         raise SessionCorrupt(f"{path}: shorter ({size} bytes) than the snapshot says it was ({offset} bytes): "
                              f"the journal was truncated")
-    with open(path, "rb") as fh:
+    with _open_for_reading(path) as fh:
         fh.seek(offset)
         data = fh.read()
     records: list[dict] = []
@@ -221,7 +232,7 @@ def line_before(path: Path, offset: int, chunk: int = 8192) -> bytes:
     newline (``offset`` is not a line end) gives the partial bytes, which then fail any check."""
     if offset <= 0:
         return b""
-    with open(path, "rb") as fh:
+    with _open_for_reading(path) as fh:
         tail = b""
         pos = offset
         while pos > 0:
@@ -244,7 +255,7 @@ def line_crc(line: bytes) -> str | None:
 
 def read_journal_head(path: Path, end_offset: int) -> list[dict]:
     """The records of the first ``end_offset`` bytes (a part a snapshot covers, so every line must be good)."""
-    with open(path, "rb") as fh:
+    with _open_for_reading(path) as fh:
         data = fh.read(end_offset)
     if len(data) < end_offset:
         raise SessionCorrupt(f"{path}: shorter ({len(data)} bytes) than the snapshot says it was ({end_offset} "
