@@ -45,6 +45,7 @@ err_console = _LazyConsole(stderr=True, highlight=False)
 
 DEBUG = {"on": False}
 
+
 class _EmptyPath(type(Path())):
     """What ``--sessions-dir ""`` parses to: ``Path("")`` is ``.``, so without a mark of its own an empty
     option would quietly make the working folder the sessions root (:func:`sessions_root` refuses it)."""

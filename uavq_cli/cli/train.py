@@ -229,7 +229,8 @@ def _check_run_options(backend: Optional[str], connect: Optional[str], sim_speed
     from ..config import SessionConfig, with_heartbeat_timeout
 
     check_backend_options(backend, connect, sim_speed)
-    with_heartbeat_timeout(SessionConfig(), heartbeat_timeout)  # its bounds are the model's
+    if heartbeat_timeout is not None:
+        with_heartbeat_timeout(SessionConfig(), heartbeat_timeout)  # its bounds are the model's
 
 
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
