@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, load, write_q_table
+from conftest import assert_one_line_error, load, make_session, write_q_table
 
 from uavq_cli.grid import ACTION_NAMES
 
@@ -132,6 +132,25 @@ def test_sessions_dir_option_beats_the_environment(cli, root, tmp_path):
     assert_one_line_error(cli("status", "x"), contains="no session 'x'")
 
 
+EMPTY_ROOT = [("option", "--sessions-dir is empty"), ("environment", "UAVQ_SESSIONS_DIR is set but empty")]
+
+
+@pytest.mark.parametrize("how, says, cmd", [(*e, c) for e in EMPTY_ROOT for c in (["init", "x"], ["list"], ["status", "x"])]
+                         + [(*EMPTY_ROOT[1], ["tune", "--no-png"])])  # tune takes the variable, no option
+def test_an_empty_sessions_dir_is_refused_naming_which(cli, tmp_path, monkeypatch, how, says, cmd):
+    """Not ./sessions (click reads an empty variable as unset) nor the working folder (Path("") is ".")."""
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    if how == "option":
+        r = cli(*cmd, "--sessions-dir", "")
+    else:
+        monkeypatch.setenv("UAVQ_SESSIONS_DIR", "")
+        r = cli(*cmd)
+    assert_one_line_error(r, 2, says)
+    assert list(work.iterdir()) == []
+
+
 BAD_INIT = [
     (["--grid", "0x5"], "--grid"),
     (["--grid", "1x1"], "--grid"),
@@ -160,6 +179,11 @@ BAD_INIT = [
     (["--radius", "-0.3"], "--radius"),
     (["--radius", "0"], "--radius"),
     (["--seed", "-1"], "--seed"),
+    (["--seed", str(2**200)], "--seed"),
+    (["--seed", str(2**63)], "less than or equal to 9223372036854775807"),
+    (["--radius", "1000"], "--radius"),
+    (["--radius", "0.5"], "below half the cell size 1 m"),
+    (["--radius", "0.3", "--cell-size", "0.5"], "below half the cell size 0.5 m"),
     (["--epsilon-decay", "0"], "--epsilon-decay"),
     (["--epsilon-decay", "1.01"], "--epsilon-decay"),
     (["--epsilon-min", "-0.1"], "--epsilon-min"),
@@ -249,12 +273,36 @@ def test_smoke_default_session_converges_and_flies_8_steps(cli, root):
 
 
 @pytest.mark.parametrize("args", [["train-episode", "s", "-n", "0"], ["train-episode", "s", "--max-steps", "0"],
+                                  # absurd counts (--max-steps 1: the unbounded command trained and exited 0)
+                                  ["train-episode", "s", "-n", str(2**70), "--max-steps", "1"],
+                                  ["train-episode", "s", "--max-steps", str(2**70)],
+                                  ["train-episode", "s", "--until-converged", "--patience", str(2**70),
+                                   "--max-steps", "1"],
                                   ["show-q", "s", "--format", "xml"], ["init"], ["status", "s", "--bogus"]])
 def test_usage_errors_exit_2_without_traceback(cli, root, args):
     cli("init", "s")
     r = cli(*args)
     assert r.exit_code == 2 and isinstance(r.exception, SystemExit)
     assert "Traceback" not in r.output and r.stdout == ""
+    assert load(root).total_steps == 0
+
+
+def test_an_absurd_episode_count_is_one_line_from_the_console_script(root, monkeypatch, capsys):
+    """The console script (main, not CliRunner) turns the option's bound into one error line, exit 2."""
+    import sys
+
+    from uavq_cli.cli.app import main
+
+    cli_args = ["train-episode", "s", "--episodes", str(2**70), "--max-steps", "1"]
+    make_session(root)
+    monkeypatch.setenv("PYDANTIC_DISABLE_PLUGINS", "1")  # main() sets it; the test process gets it back
+    monkeypatch.setattr(sys, "argv", ["uavq", *cli_args])
+    with pytest.raises(SystemExit) as exit_:
+        main()
+    out = capsys.readouterr()
+    lines = [ln for ln in out.err.splitlines() if ln.strip()]
+    assert exit_.value.code == 2 and out.out == "" and len(lines) == 1, out
+    assert lines[0].startswith("error: ") and "--episodes" in lines[0] and "1<=x<=1000000" in lines[0]
     assert load(root).total_steps == 0
 
 
@@ -312,6 +360,26 @@ def test_live_view_on_a_terminal_trains_the_same(root):
     assert (root / "live" / "journal.jsonl").read_bytes() == (root / "plain" / "journal.jsonl").read_bytes()
 
 
+def test_a_full_disk_behind_stderr_is_one_error_line_on_stdout_saying_what_is_committed(cli, root):
+    """A real process with stderr on /dev/full: the "resuming episode" line cannot be written, so the one
+    error line goes to stdout, names the operation and says what is committed."""
+    import subprocess
+
+    from conftest import subprocess_env, train_here, uavq_argv
+
+    make_session(root)
+    train_here(root, max_steps=3)
+    with open("/dev/full", "w") as full:
+        p = subprocess.run(uavq_argv("train-episode", "s", "--episodes", "1"), env=subprocess_env(root),
+                           stdout=subprocess.PIPE, stderr=full, text=True, timeout=60)
+    assert p.returncode == 1, p.stdout
+    assert p.stdout.splitlines() == ["error: writing to stderr: No space left on device; 3 steps committed, the "
+                                     "session is consistent; send stderr somewhere it can be written and run "
+                                     "train-episode again"]
+    assert load(root).total_steps == 3
+    assert "is sound" in cli("check", "s").stdout
+
+
 def test_debug_shows_the_traceback_and_plain_runs_do_not(cli, root):
     r = cli("--debug", "status", "ghost")
     assert r.exit_code == 2 and "Traceback" in r.stderr and "SessionNotFound" in r.stderr
@@ -344,6 +412,22 @@ def test_sim_speed_paces_the_flight_and_changes_nothing_learned(cli, root):
 def test_sim_speed_must_be_positive(cli, root, value):
     cli("init", "s")
     assert_one_line_error(cli("train-episode", "s", "--sim-speed", value), code=2, contains="--sim-speed")
+
+
+BAD_RUN_OPTIONS = [["--sim-speed", "0"], ["--sim-speed", "-1"], ["--sim-speed", "nan"], ["--backend", "foo"],
+                   ["--connect", "bogus"], ["--heartbeat-timeout", "0"],
+                   ["--backend", "mavlink", "--connect", "tcp:127.0.0.1:9", "--sim-speed", "2"]]
+
+
+@pytest.mark.parametrize("cmd", ["train-episode", "fly-policy"])
+@pytest.mark.parametrize("bad", BAD_RUN_OPTIONS, ids=[" ".join(b) for b in BAD_RUN_OPTIONS])
+def test_a_refused_flight_option_changes_nothing_on_disk(cli, root, cmd, bad):
+    """Refused before the session is opened for training, which would create its missing lock file."""
+    make_session(root)
+    (root / "s" / "lock").unlink(missing_ok=True)
+    before = {p.name: p.read_bytes() for p in (root / "s").iterdir()}
+    assert_one_line_error(cli(cmd, "s", *bad), 2, bad[-2])
+    assert {p.name: p.read_bytes() for p in (root / "s").iterdir()} == before
 
 
 def test_fly_policy_that_runs_into_a_wall_says_so(cli, root):

@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 from conftest import assert_one_line_error, load
 
 from uavq_cli.cli import app
@@ -40,6 +41,25 @@ def test_cp_then_rm_asks_or_takes_yes(cli, runner, root):
     assert_one_line_error(cli("rm", "nope", "--yes"), 2, "no session 'nope'")
 
 
+@pytest.mark.parametrize("cmd, says", [(["rm", "s", "--yes"], "uavq does not delete through a link"),
+                                       (["init", "s", "--force"], "uavq does not replace a session through a link"),
+                                       (["init", "s"], "uavq does not replace a session through a link")])
+def test_a_session_folder_that_is_a_symbolic_link_is_never_deleted_or_replaced_through_it(cli, root, tmp_path, cmd,
+                                                                                          says):
+    elsewhere = tmp_path / "elsewhere"
+    _ok(cli("init", "real", "--sessions-dir", elsewhere))
+    _ok(cli("train-episode", "real", "--max-steps", "3", "--sessions-dir", elsewhere))
+    before = {p.name: p.read_bytes() for p in (elsewhere / "real").iterdir()}
+    (root / "s").symlink_to(elsewhere / "real")
+    r = cli(*cmd)
+    line = assert_one_line_error(r, 2, says)
+    assert f"{root / 's'} is a symbolic link to {elsewhere / 'real'}" in line
+    assert "remove the link yourself" in line and f"--sessions-dir {elsewhere}" in line
+    assert r.stdout == ""                                 # never "deleted session s"
+    assert sorted(p.name for p in root.iterdir()) == ["s"] and (root / "s").is_symlink()  # no .s.old-PID
+    assert {p.name: p.read_bytes() for p in (elsewhere / "real").iterdir()} == before
+
+
 def test_set_changes_flight_settings_and_check_stays_sound(cli, root):
     _ok(cli("init", "s"))
     _ok(cli("train-episode", "s", "--quiet"))
@@ -54,12 +74,42 @@ def test_set_changes_flight_settings_and_check_stays_sound(cli, root):
     _ok(cli("train-episode", "s", "--quiet"))  # and it still trains
 
 
+def test_set_run_again_after_a_kill_between_its_two_replaces_seals_the_config(cli, root):
+    """The kill is simulated by what it leaves: set's new config.json beside the state.json from before it
+    (the second replace never happened), so state.json records the old config's SHA-256."""
+    _ok(cli("init", "s"))
+    _ok(cli("train-episode", "s", "--quiet"))
+    state_before = (root / "s" / "state.json").read_bytes()
+    _ok(cli("set", "s", "--heading", "0"))
+    (root / "s" / "state.json").write_bytes(state_before)
+    assert "flight settings differ" in _ok(cli("check", "s")).stdout
+    r = _ok(cli("set", "s", "--heading", "0"))             # the same set again: no value changes
+    assert "state.json now records config.json as it is" in r.stdout
+    chk = _ok(cli("check", "s"))
+    assert "is sound" in chk.stdout and "note" not in chk.stdout and "edited" not in chk.stdout
+    assert load(root).config.mavlink.heading_deg == 0.0
+    assert "nothing changed" in _ok(cli("set", "s", "--heading", "0")).stdout  # sealed: nothing more to do
+
+
+def test_set_never_seals_a_state_json_that_fails_its_checksum(cli, root):
+    _ok(cli("init", "s"))
+    path = root / "s" / "state.json"
+    st = json.loads(path.read_text())
+    st["total_steps"] = 7
+    path.write_text(json.dumps(st))
+    assert_one_line_error(cli("set", "s", "--heading", "0"), 1, "state.json: fails its checksum")
+    assert json.loads(path.read_text()) == st
+
+
 def test_set_refuses_what_was_learned_and_bad_values_in_one_line(cli, root):
     _ok(cli("init", "s"))
     assert_one_line_error(cli("set", "s", "--alpha", "0.2"), 2, "--alpha is not a flight setting")
     assert_one_line_error(cli("set", "s", "--grid", "6x6"), 2, "--grid is not a flight setting")
     assert_one_line_error(cli("set", "s", "--heading", "999"), 2, "--heading")
     assert_one_line_error(cli("set", "s", "--connect", "bogus"), 2, "not a MAVLink URL")
+    init_says = assert_one_line_error(cli("init", "d", "--backend", "mavlink"), 2)
+    assert assert_one_line_error(cli("set", "s", "--backend", "mavlink"), 2) == init_says  # the same line
+    assert load(root).config.backend == "sim"
 
 
 def test_a_simulator_session_on_a_drone_with_the_default_mapping_says_so(cli, root):
@@ -71,3 +121,17 @@ def test_a_simulator_session_on_a_drone_with_the_default_mapping_says_so(cli, ro
     _ok(cli("set", "s", "--origin", "1,1", "--heading", "0"))
     r = cli("fly-policy", "s", "--backend", "mavlink", "--connect", "tcp:127.0.0.1:9")
     assert "never given" not in r.stderr
+
+
+def test_set_never_seals_a_config_edited_beyond_its_flight_settings(cli, root):
+    """α edited by hand: the journal's header sealed 0.1, so set (which seals any config.json that differs
+    from the recorded hash) refuses rather than make the edit look like its own."""
+    _ok(cli("init", "s"))
+    _ok(cli("train-episode", "s", "--quiet"))
+    path = root / "s" / "config.json"
+    cfg = json.loads(path.read_text())
+    cfg["learning"]["alpha"] = 0.2
+    path.write_text(json.dumps(cfg, indent=2))
+    files = {p.name: p.read_bytes() for p in (root / "s").iterdir() if p.name != "lock"}
+    assert_one_line_error(cli("set", "s", "--heading", "0"), 1, "config.json: its learning settings differ")
+    assert {p.name: p.read_bytes() for p in (root / "s").iterdir() if p.name != "lock"} == files

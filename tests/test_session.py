@@ -429,6 +429,32 @@ def test_temp_files_left_by_a_killed_writer_are_cleaned_by_the_next_trainer(root
     assert sorted(p.name for p in d.iterdir() if p.name.startswith(".")) == []
 
 
+def test_an_io_error_removing_the_previous_q_table_is_one_warning_and_training_goes_on(root, cli, monkeypatch):
+    """EIO cannot be produced without failing hardware, so os.unlink is monkeypatched in-process to raise it
+    for the previous Q-table's path only. The new snapshot is committed by then: a warning, not an error."""
+    make_session(root)
+    old = root / "s" / "q-000000.npy"
+    real_unlink = os.unlink
+
+    def unlink(path, *args, **kwargs):
+        if os.fspath(path) == str(old):
+            raise OSError(errno.EIO, os.strerror(errno.EIO), str(path))
+        return real_unlink(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "unlink", unlink)
+    r = cli("train-episode", "s", "--max-steps", "3", "--quiet")
+    assert r.exit_code == 0, r.output
+    assert "stopped after 3 steps" in r.stdout
+    assert [ln for ln in r.stderr.splitlines() if ln.strip()] == [
+        f"{old}: removing the previous Q-table failed (Input/output error); the new snapshot (q-000001.npy) is "
+        f"committed, and the next trainer removes the leftover"]
+    assert json.loads((root / "s" / "state.json").read_text())["q_file"] == "q-000001.npy" and old.exists()
+    monkeypatch.undo()
+    assert load(root).total_steps == 3
+    train_here(root, max_steps=1)                          # the next trainer removes the leftover
+    assert not old.exists() and load(root).total_steps == 4
+
+
 @pytest.mark.parametrize("file", ["config.json", "state.json"])
 def test_non_utf8_bytes_in_a_session_file_name_the_file(root, cli, file):
     make_session(root)
@@ -672,6 +698,33 @@ def test_a_journal_error_says_the_step_in_flight_was_not_committed(root, monkeyp
     monkeypatch.undo()
     s = load(root)
     assert s.total_steps == 4 and s.warnings == []             # the refused line was taken back out
+
+
+def test_an_error_opening_the_journal_for_reading_is_one_line_saying_what_is_committed(root, monkeypatch, cli):
+    """ENOSPC on open() for reading, monkeypatched for the journal only (a real one cannot be staged, and
+    root ignores chmod 000): loading refuses in one line saying nothing was written. A trainer already
+    running never reads its journal (a chained journal's snapshot seals the CRC it holds in memory), so
+    it trains on."""
+    from conftest import failing_to_open_for_reading
+
+    from uavq_cli.backend import make_backend
+    from uavq_cli.training import train
+
+    make_session(root)
+    train_here(root, max_steps=3)
+    journal = root / "s" / "journal.jsonl"
+    s = open_for_training(root, "s")                      # loaded before the disk fails
+    failing_to_open_for_reading(monkeypatch, journal, errno.ENOSPC)
+    try:
+        assert train(s, make_backend(s.config), max_steps=2).steps == 2
+    finally:
+        s.close()
+    for cmd in (["status", "s"], ["train-episode", "s", "--quiet"], ["history", "s"]):
+        assert_one_line_error(cli(*cmd), code=1, contains=(
+            f"{journal}: opening for reading failed (No space left on device); nothing was written, the session is "
+            f"as the last run left it; free space and try again"))
+    monkeypatch.undo()
+    assert load(root).total_steps == 5
 
 
 def test_writing_the_pid_into_the_lock_on_a_full_disk_says_what_is_committed(root, monkeypatch, cli):

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from .errors import InvalidConfig, SessionExists, SessionNotFound
-from .session import (CONFIG_FILE, LOCK_FILE, STATE_FILE, SessionLock, read_config_file, session_dir, state_digest,
-                      validate_config)
+from .errors import InvalidConfig, SessionCorrupt, SessionExists, SessionNotFound
+from .session import (CONFIG_FILE, JOURNAL_FILE, LOCK_FILE, STATE_FILE, SessionLock, check_config_seal,
+                      read_config_file, read_header, remove_dead_leftovers, session_dir, state_digest, validate_config)
 from .storage import atomic_write_json, fsync_dir, read_json, sha256_hex
 
 # mavlink.* fields `uavq set` may change: how the grid sits in the room and how the vehicle is flown. The
@@ -42,6 +42,7 @@ def copy_session(root: Path, name: str, new: str) -> Path:
     dst = session_dir(root, new)
     if dst.exists():
         raise SessionExists(f"session '{new}' already exists in {root}; choose another name or uavq rm {new}")
+    remove_dead_leftovers(root)
     lock = SessionLock(src, name)
     tmp = root / f".{new}.new-{os.getpid()}"
     try:
@@ -69,7 +70,14 @@ def remove_session(root: Path, name: str) -> Path:
     """Delete session ``name`` (refused while someone trains it): moved aside in one rename, then removed,
     so a crash part-way never leaves a half session under its name."""
     root = Path(root)
+    d = session_dir(root, name)
+    if d.is_symlink():  # renaming it aside would move the link, and rmtree refuses a link: nothing deleted
+        target = Path(os.path.realpath(d))
+        raise InvalidConfig(f"{d} is a symbolic link to {target}: uavq does not delete through a link; remove the "
+                            f"link yourself (rm {d}), or delete the session it points to with: uavq rm "
+                            f"{target.name} --sessions-dir {target.parent}")
     d = _existing(root, name)
+    remove_dead_leftovers(root)
     lock = SessionLock(d, name)
     trash = root / f".{name}.old-{os.getpid()}"
     try:
@@ -85,6 +93,7 @@ def remove_session(root: Path, name: str) -> Path:
 class SettingsChange:
     changed: dict          # field → (old, new), only the fields whose value changed
     config: object         # the new SessionConfig
+    resealed: bool = False  # state.json's config_sha256 did not match config.json, and now does
 
 
 def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Optional[str] = None) -> SettingsChange:
@@ -103,7 +112,7 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
     d = _existing(root, name)
     lock = SessionLock(d, name)
     try:
-        _, data = read_config_file(d)
+        raw, data = read_config_file(d)
         old = validate_config(d, data)
         new_data = old.model_dump(mode="json")
         new_data["mavlink"].update(mavlink)
@@ -113,6 +122,8 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
             new = SessionConfig.model_validate(new_data)
         except ValidationError as exc:
             raise InvalidConfig(first_error(exc)) from None
+        if backend == "mavlink" and not new.mavlink.connect:  # as init refuses it: the next train would fail
+            raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
         changed = {}
         before, after = old.mavlink.model_dump(), new.mavlink.model_dump()
         for k in FLIGHT_SETTINGS:
@@ -120,13 +131,22 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
                 changed[f"mavlink.{k}"] = (before[k], after[k])
         if old.backend != new.backend:
             changed["backend"] = (old.backend, new.backend)
-        if changed:
-            state = read_json(d / STATE_FILE)
+        header = read_header(d / JOURNAL_FILE)
+        if header is not None:  # never seal a file edited beyond its flight settings (the header says so)
+            check_config_seal(d, raw, old, header, None)
+        state = read_json(d / STATE_FILE)
+        if "state_sha256" in state and state["state_sha256"] != state_digest(state):  # never seal over damage
+            raise SessionCorrupt(f"{d / STATE_FILE}: fails its checksum (state_sha256): the file was altered or "
+                                 f"damaged")
+        # a set killed between its two replaces left the new config.json under the old config_sha256: seal it
+        # now, even with nothing to change, or check notes the config as edited since for ever
+        unsealed = state.get("config_sha256") is not None and state["config_sha256"] != sha256_hex(raw)
+        if changed or unsealed:
             atomic_write_json(d / CONFIG_FILE, new.model_dump(mode="json"))
             state["config_sha256"] = sha256_hex((d / CONFIG_FILE).read_bytes())
             if "state_sha256" in state:  # sessions from before the checksums have no seal to renew
                 state["state_sha256"] = state_digest(state)
             atomic_write_json(d / STATE_FILE, state)
-        return SettingsChange(changed, new)
+        return SettingsChange(changed, new, resealed=unsealed)
     finally:
         lock.release()

@@ -241,13 +241,16 @@ def _damage(path: Path, line_no: int, line: bytes, prev_crc: int | None) -> Sess
 
 
 def _open_for_reading(path: Path):
+    """``open(path, "rb")``; missing is damage (SessionCorrupt), any other OSError (ENOSPC, EIO, EACCES,
+    ...) one StorageError naming the file, the operation, and that reading changed nothing."""
     try:
         return open(path, "rb")
     except FileNotFoundError:
         raise SessionCorrupt(f"{path}: missing (the journal is part of every session)") from None
     except OSError as exc:
         raise StorageError(path, "opening for reading", exc,
-                           "nothing was written, the session is as the last run left it") from None
+                           f"nothing was written, the session is as the last run left it; "
+                           f"{StorageError.remedy_for(exc)} and try again") from None
 
 
 def is_chained(path: Path) -> bool:

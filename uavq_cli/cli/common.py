@@ -45,8 +45,18 @@ err_console = _LazyConsole(stderr=True, highlight=False)
 
 DEBUG = {"on": False}
 
+
+class _EmptyPath(type(Path())):
+    """What ``--sessions-dir ""`` parses to: ``Path("")`` is ``.``, so without a mark of its own an empty
+    option would quietly make the working folder the sessions root (:func:`sessions_root` refuses it)."""
+
+
+def _sessions_dir(text: str) -> Path:
+    return _EmptyPath() if text == "" else Path(text)
+
+
 SessionsDirOption = typer.Option(
-    None, "--sessions-dir", envvar="UAVQ_SESSIONS_DIR",
+    None, "--sessions-dir", envvar="UAVQ_SESSIONS_DIR", parser=_sessions_dir, metavar="DIR",
     help="Folder holding the sessions \\[default: ./sessions].", show_default=False)
 JsonOption = typer.Option(False, "--json", help="Print machine-readable JSON instead of tables.")
 
@@ -174,6 +184,14 @@ def extnav_settings(gps_origin: Optional[str], mocap: Optional[str], mocap_body:
 
 
 def sessions_root(sessions_dir: Optional[Path]) -> Path:
+    """The sessions root: ``--sessions-dir``, else UAVQ_SESSIONS_DIR, else ./sessions. An empty one is
+    InvalidConfig naming which (click reads an empty variable as unset, and ``Path("")`` is ``.``)."""
+    if isinstance(sessions_dir, _EmptyPath):
+        raise InvalidConfig("--sessions-dir is empty: give the folder holding the sessions, or leave the option "
+                            "out for ./sessions")
+    if sessions_dir is None and os.environ.get("UAVQ_SESSIONS_DIR") == "":
+        raise InvalidConfig("UAVQ_SESSIONS_DIR is set but empty: set it to the folder holding the sessions, or "
+                            "unset it for ./sessions")
     return Path(sessions_dir) if sessions_dir else Path(os.getcwd()) / "sessions"
 
 
@@ -202,13 +220,52 @@ def _pointing_at_recovery(name: str, opener):
         raise SessionCorrupt(f"{exc} — {recovery_hint(name)}") from None
 
 
+class StderrFailed(UavqError):
+    """A progress or warning line could not be written to stderr (a full disk behind ``2>FILE``,
+    ``/dev/full``, a closed pipe). A command that writes them says, with :meth:`with_committed`, what of
+    its session is committed."""
+
+    def __init__(self, cause: OSError, committed: str = ""):
+        self.cause = cause
+        why = cause.strerror or str(cause)
+        super().__init__(f"writing to stderr: {why}" + (f"; {committed}" if committed else ""))
+
+    def with_committed(self, committed: str) -> "StderrFailed":
+        return StderrFailed(self.cause, committed)
+
+
+def err_line(text: str) -> None:
+    """Write one plain line (no markup) to stderr; an OSError is StderrFailed."""
+    try:
+        err_console.print(text, highlight=False, markup=False, soft_wrap=True)
+    except OSError as exc:
+        raise StderrFailed(exc) from None
+
+
 def fail(message: str, code: int = 1) -> "typer.Exit":
-    """Print one error line to stderr and return the Exit to raise."""
+    """Print one error line to stderr (to stdout if stderr cannot be written) and return the Exit to raise."""
     from rich.markup import escape
 
-    # escaped: a path or value in the message that looks like markup ("[bold]") is printed as typed
-    err_console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)
+    try:
+        # escaped: a path or value in the message that looks like markup ("[bold]") is printed as typed
+        err_console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)
+    except OSError:  # the one line must still reach the user
+        _stderr_unwritable()
+        try:
+            sys.stdout.write(f"error: {message}\n")
+            sys.stdout.flush()
+        except OSError:
+            pass
     return typer.Exit(code)
+
+
+def _stderr_unwritable() -> None:
+    """Point sys.stderr at the null device: what is stuck in the old one's buffer is dropped, rather than
+    failing again at every later write and at exit (which would turn the exit code into 120)."""
+    try:
+        sys.stderr = open(os.devnull, "w")
+    except OSError:
+        pass
 
 
 def handle_errors(fn: Callable) -> Callable:

@@ -16,8 +16,8 @@ from ..errors import InvalidConfig
 from ..grid import format_cell
 from ..records import StopReason
 from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
-                     console, err_console, extnav_settings, fail, room_option, handle_errors, open_train, pair_option,
-                     planning_section, print_json, sessions_root)
+                     StderrFailed, console, err_line, extnav_settings, fail, room_option, handle_errors, open_train,
+                     pair_option, planning_section, print_json, sessions_root)
 from .text import episode_line, epsilon_text, levels_text, planning_text, plural, size_text, warm_start_text
 
 # CLI option → config field, so a validation error names the option the user typed
@@ -83,13 +83,13 @@ def init(
     epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
     epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant as in the paper].", show_default=False, rich_help_panel=PANEL_LEARNING),
     epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε].", rich_help_panel=PANEL_LEARNING),
-    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator.", rich_help_panel=PANEL_LEARNING),
+    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator, 0 to 2**63−1.", rich_help_panel=PANEL_LEARNING),
     goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9.", rich_help_panel=PANEL_LEARNING),
     step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9.", rich_help_panel=PANEL_LEARNING),
     kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
     ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain.", rich_help_panel=PANEL_CONTROLLER),
     kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain.", rich_help_panel=PANEL_CONTROLLER),
-    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m.", rich_help_panel=PANEL_CONTROLLER),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m: below half the cell size (and below the level spacing).", rich_help_panel=PANEL_CONTROLLER),
     dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s.", rich_help_panel=PANEL_CONTROLLER),
     max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
     rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
@@ -221,13 +221,23 @@ def _unsafe(exc) -> str:
             "ground station if it is still flying")
 
 
+def _check_run_options(backend: Optional[str], connect: Optional[str], sim_speed: Optional[float],
+                       heartbeat_timeout: Optional[float]) -> None:
+    """The options of a flight that need no session, refused before the session is opened for training:
+    that takes its lock (creating ``lock`` if it is missing), and a refused command changes nothing on disk."""
+    from ..backend import check_backend_options
+    from ..config import SessionConfig, with_heartbeat_timeout
+
+    check_backend_options(backend, connect, sim_speed)
+    if heartbeat_timeout is not None:
+        with_heartbeat_timeout(SessionConfig(), heartbeat_timeout)  # its bounds are the model's
+
+
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
     from ..backend import make_backend
     from ..config import with_heartbeat_timeout
 
-    if sim_speed is not None and not sim_speed > 0:
-        raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
     return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
 
 
@@ -245,6 +255,12 @@ def _unconfirmed_mapping(s, backend: Optional[str]) -> Optional[str]:
             f"with: uavq set {s.name} --origin N,E --heading DEG --backend mavlink")
 
 
+# bounds on a run's counts, so a mistyped number is refused rather than training for ever: a step costs ~2 ms
+# on the simulator (an fsync), so a million episodes is hours of training and 10**8 steps days (and ~30 GB of
+# journal)
+MAX_EPISODES = 1_000_000
+MAX_STEPS = 100_000_000
+
 BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
@@ -259,14 +275,15 @@ SimSpeedOption = typer.Option(None, "--sim-speed",
 @handle_errors
 def train_episode(
     name: str = typer.Argument(..., help="Session name."),
-    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1,
+    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", min=1, max=MAX_EPISODES,
                                            help="Episodes to finish (the one in progress counts) \\[default: 1; "
                                                 "with --until-converged: at most 1000]."),
     until_converged: bool = typer.Option(False, "--until-converged",
                                          help="Keep training until the greedy policy has been optimal after "
                                               "each of the last --patience episodes."),
-    patience: int = typer.Option(10, "--patience", min=1, help="Episodes in a row for --until-converged."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+    patience: int = typer.Option(10, "--patience", min=1, max=MAX_EPISODES,
+                                 help="Episodes in a row for --until-converged."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, max=MAX_STEPS,
                                             help="Battery budget: stop after this many steps, even mid-episode."),
     backend: Optional[str] = BackendOption,
     connect: Optional[str] = ConnectOption,
@@ -283,6 +300,7 @@ def train_episode(
     if episodes is None:
         episodes = 1000 if until_converged else 1
     stop_when = converged_for(patience) if until_converged else None
+    _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)
     try:
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
@@ -294,7 +312,7 @@ def train_episode(
             if json_out:
                 lines.append(text)
             else:
-                err_console.print(text, highlight=False, markup=False, soft_wrap=True)
+                err_line(text)
 
         mapping = _unconfirmed_mapping(s, backend)
         if mapping:
@@ -386,6 +404,9 @@ def train_episode(
                 run = optimal_streak(s.episodes)
                 say(f"note: not converged within {plural(episodes, 'episode')}: the greedy policy was optimal after "
                     f"the last {run} in a row, --until-converged needs {patience}; run it again to continue")
+    except StderrFailed as exc:  # a progress line could not be written: stopped, saying what is committed
+        raise exc.with_committed(f"{plural(s.total_steps, 'step')} committed, the session is consistent; send "
+                                 f"stderr somewhere it can be written and run train-episode again") from None
     finally:
         s.close()
 
@@ -405,6 +426,7 @@ def fly_policy_cmd(
     """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
     from ..training import TrainingInterrupted, fly_policy
 
+    _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
         start = cell_option(frm, "--from", s.grid.dims) or s.grid.start
@@ -415,7 +437,7 @@ def fly_policy_cmd(
             if json_out:
                 info.append(mapping)
             else:
-                err_console.print(mapping, markup=False, highlight=False, soft_wrap=True)
+                err_line(mapping)
         live = view = None
         if console.is_terminal and not json_out:
             from rich.live import Live
@@ -433,7 +455,7 @@ def fly_policy_cmd(
                     view.last_info = data["text"]
                     live.console.print(data["text"], style="dim", markup=False, highlight=False)
                 else:
-                    err_console.print(data["text"], markup=False, highlight=False)
+                    err_line(data["text"])
             elif kind == "plan" and view is not None:
                 view.cells, view.actions = list(data["cells"]), list(data["actions"])
                 live.start()  # drawn from here to landing; the final grid below replaces it
@@ -460,6 +482,9 @@ def fly_policy_cmd(
         console.print(" → ".join(format_cell(c) for c in flight.cells))
         console.print(f"{d['steps']} steps (shortest {d['shortest_path_steps']})"
                       f"{' — optimal' if d['optimal'] else ''}, {sum(flight.flight_times_s):.1f} s of flight")
+    except StderrFailed as exc:
+        raise exc.with_committed("fly-policy writes nothing, the session is as it was; send stderr somewhere it can "
+                                 "be written and run fly-policy again") from None
     finally:
         s.close()
 
