@@ -428,3 +428,42 @@ def test_a_trainer_whose_folder_is_moved_and_replaced_stops_in_one_line(root, cl
         report = check_session(root, name)
         assert report.sound and report.steps == 5, (name, report.findings)
     assert cli("train-episode", "s", "--quiet", "--max-steps", "3").exit_code == 0   # the copy trains on
+
+
+def _as_before_the_chain(d):
+    """Rewrite session folder ``d`` as a uavq from before the chained journal wrote it: no header, each
+    line's CRC over its own text, state.json's offset, record count and last CRC to match (resealed)."""
+    import zlib
+
+    j = d / "journal.jsonl"
+    lines = j.read_bytes().splitlines(keepends=True)[1:]
+    plain = [b"%08x %s\n" % (zlib.crc32(ln[9:-1]), ln[9:-1]) for ln in lines]
+    j.write_bytes(b"".join(plain))
+    path = d / "state.json"
+    st = json.loads(path.read_text())
+    st["journal_records"] -= 1
+    st["journal_offset"] = sum(len(ln) for ln in plain[:st["journal_records"]])
+    st["journal_last_crc32"] = plain[st["journal_records"] - 1][:8].decode() if st["journal_records"] else None
+    st["state_sha256"] = state_digest(st)
+    path.write_text(json.dumps(st, indent=2, sort_keys=True) + "\n")
+
+
+def test_a_journal_from_before_the_chain_loads_trains_and_checks_as_it_always_did(root, cli):
+    d = _trained(root)
+    before = _views(cli)
+    _as_before_the_chain(d)
+    assert _views(cli) == before                                         # read as it always was
+    j = _check(cli)
+    assert j["sound"], j["findings"]
+    assert any("from before the chain" in f["detail"] for f in j["findings"] if f["file"] == "journal.jsonl")
+    assert cli("train-episode", "s", "--quiet").exit_code == 0           # appends lines of the same format
+    j = _check(cli)
+    assert j["sound"] and j["journal_records"] == j["steps"] == load(root).total_steps
+    first = (d / "journal.jsonl").read_bytes().splitlines()[0]
+    assert b'"t":"step"' in first                                        # still no header
+    p = d / "config.json"                                                # its seal is the whole file's hash
+    cfg = json.loads(p.read_text())
+    cfg["learning"]["alpha"] = 0.2
+    p.write_text(json.dumps(cfg, indent=2))
+    assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1, contains="differs from the file state.json sealed")
+
