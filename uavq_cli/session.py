@@ -854,7 +854,10 @@ class Session:
         jpath = self.path / JOURNAL_FILE
         for i, rec in enumerate(iter_journal(jpath), 1):
             if rec.get("t") == "step":
-                yield _step_of(rec, f"{jpath} record {i}")
+                try:
+                    yield StepRecord.from_json(rec)
+                except (KeyError, TypeError, ValueError, IndexError) as exc:
+                    raise SessionCorrupt(f"{jpath} line {i}: malformed step record ({exc!s})") from None
 
     @property
     def distances(self) -> np.ndarray:
