@@ -36,6 +36,25 @@ class _LazyConsole:
         self._console.soft_wrap = not self._console.is_terminal
         return self._console
 
+    def print(self, *objects, **kwargs):
+        """Console.print; on a pipe or a log, as wide as the widest renderable needs, so that a table's row
+        is never split across lines (a terminal keeps its own width: there the table fits itself to it)."""
+        con = self.real()
+        if con.is_terminal or kwargs.get("width") is not None:
+            return con.print(*objects, **kwargs)
+        from rich.measure import Measurement
+
+        wide = con.options.update(width=100_000)
+        need = max([Measurement.get(con, wide, o).maximum for o in objects if not isinstance(o, str)] + [0])
+        if need <= con.width:
+            return con.print(*objects, **kwargs)
+        saved = con.width
+        con.width = need
+        try:
+            return con.print(*objects, **kwargs)
+        finally:
+            con.width = saved
+
     def __getattr__(self, name):
         return getattr(self.real(), name)
 
