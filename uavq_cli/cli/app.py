@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
+from typing import Optional
 
 import typer
 import typer.core
@@ -24,7 +25,22 @@ COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status",
                  "list", "cp", "rm", "check", "rebuild", "reproduce", "tune")
 
 
+def _reflow(help_text: Optional[str]) -> Optional[str]:
+    """A docstring's paragraphs without its source line breaks: typer's rich help prints a single newline
+    as a line break, so a docstring wrapped at 120 columns would come out ragged at any other width. A
+    paragraph starting with ``\\b`` (click's "keep as written") is left alone."""
+    if not help_text:
+        return help_text
+    paras = help_text.strip().split("\n\n")  # typer took the docstring through inspect.getdoc: dedented
+    return "\n\n".join(p if p.startswith("\b") else " ".join(p.split("\n")) for p in paras)
+
+
 class _WorkflowGroup(typer.core.TyperGroup):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        for command in self.commands.values():
+            command.help = _reflow(command.help)
+
     def list_commands(self, ctx):
         names = super().list_commands(ctx)
         rank = {n: i for i, n in enumerate(COMMAND_ORDER)}
