@@ -112,3 +112,49 @@ def test_the_readme_tour_does_not_collide_with_make_demo():
     assert first_init != demo
     for line in tour[:tour.index("```\n\n")].splitlines():  # nothing the tour runs writes into the working copy
         assert not re.search(r">\s*\S+\.csv", line), line
+
+
+def _filled(lines: list[str], width: int) -> None:
+    """Each line but the last holds as many words as fit: a reflowed paragraph, not the docstring's own
+    line breaks (which end a line early, e.g. ``…fence, timeouts,`` / ``backend and URL)``)."""
+    for line, nxt in zip(lines, lines[1:]):
+        assert len(line) + 1 + len(nxt.split()[0]) > width, f"line ends early:\n{line}\n{nxt}"
+
+
+REFLOWED = ("set", "preflight", "mocap", "history", "check", "rebuild")
+
+
+def test_the_command_list_reflows_each_description_to_the_terminal(runner):
+    out = runner.invoke(app, ["--help"], env={"COLUMNS": "80"}).output.splitlines()
+    col = next(ln for ln in out if ln.startswith("│ init ")).index("Create")
+    width = len(out[0]) - col - 2  # the column ends one space before the panel's right border
+    for name in REFLOWED:
+        i = next(i for i, ln in enumerate(out) if ln.startswith(f"│ {name} "))
+        entry = [out[i][col:-1].rstrip()]
+        for ln in out[i + 1:]:
+            if not ln.startswith("│ " + " " * (col - 2)) or not ln[col:-1].strip():
+                break
+            entry.append(ln[col:-1].rstrip())
+        assert len(entry) >= 2, name
+        _filled(entry, width)
+
+
+def test_preflight_help_gives_descriptions_a_reasonable_width(runner):
+    out = runner.invoke(app, ["preflight", "--help"], env={"COLUMNS": "80"}).output.splitlines()
+    wait = next(ln for ln in out if ln.startswith("│ --wait "))
+    assert len(wait) - wait.index("Wait") >= 40  # was 27: the range [0.1<=x<=3600] widened the metavar column
+    assert "0.1 to 3600" in "".join(out)
+
+
+def test_no_module_has_an_invalid_escape_sequence():
+    """``"\\["`` in a help string is a DeprecationWarning today (a SyntaxWarning on Python 3.12+) and an
+    error later: rich's escaped bracket must be written ``"\\\\["``."""
+    import warnings
+    from pathlib import Path
+
+    import uavq_cli
+
+    for path in sorted(Path(uavq_cli.__file__).parent.rglob("*.py")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            compile(path.read_text(encoding="utf-8"), str(path), "exec")

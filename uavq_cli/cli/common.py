@@ -127,6 +127,23 @@ def room_option(text: str) -> tuple[int, int, Optional[int]]:
     return w, h, levels
 
 
+def seconds_option(lo: float, hi: float) -> Callable[[str], float]:
+    """A parser for a duration option in [lo, hi] s. Not typer's ``min=``/``max=``: the help would show the
+    range beside the metavar (``[0.1<=x<=3600]``) and squeeze every option's description to a narrow
+    column; the option's help states the range instead."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise typer.BadParameter(f"{text!r} is not a number of seconds") from None
+        if not lo <= v <= hi:  # also refuses nan
+            raise typer.BadParameter(f"{v:g} s is not in the range {lo:g} to {hi:g} s")
+        return v
+
+    return parse
+
+
 def numbers_option(text: Optional[str], option: str, n: int, expected: str) -> Optional[tuple[float, ...]]:
     """Parse an option value of ``n`` comma-separated numbers; None stays None; ``expected`` says what
     a right one looks like in the one-line error."""
@@ -158,16 +175,16 @@ EXTNAV_OPTIONS = {"--gps-origin": "gps_origin", "--mocap": "mocap", "--mocap-bod
                   "--mocap-min-rate": "mocap_min_rate_hz", "--mocap-jump": "mocap_jump_m"}
 EXTNAV_HELP = {
     "--gps-origin": "No GPS: the EKF origin and home uavq sets, LAT,LON,ALT (deg, deg, m above sea level) "
-                    "\[default: -35.363261,149.16523,584, ArduPilot's test field].",
+                    "\\[default: -35.363261,149.16523,584, ArduPilot's test field].",
     "--mocap": "Motion capture streamed to the autopilot as external navigation: udp:PORT, "
                "motioncapture:TYPE[:HOST] (optitrack, vicon, qualisys, vrpn, ...), sitl:MAVLINK-URL, or none.",
-    "--mocap-body": "The rigid body's name in the mocap stream \[default: the first one].",
+    "--mocap-body": "The rigid body's name in the mocap stream \\[default: the first one].",
     "--mocap-frame": "The mocap's axes: yup (OptiTrack, Motion Analysis), zup (Vicon, Qualisys), enu (ROS) or "
-                     "ned \[default: yup].",
-    "--mocap-timeout": "No mocap pose for this long in flight lands the vehicle, s \[default: 0.3].",
-    "--mocap-min-rate": "A mocap stream slower than this lands the vehicle, Hz \[default: 20].",
+                     "ned \\[default: yup].",
+    "--mocap-timeout": "No mocap pose for this long in flight lands the vehicle, s \\[default: 0.3].",
+    "--mocap-min-rate": "A mocap stream slower than this lands the vehicle, Hz \\[default: 20].",
     "--mocap-jump": "A step between two mocap poses longer than this (a tracking swap) lands the vehicle, m "
-                    "\[default: 0.3].",
+                    "\\[default: 0.3].",
 }
 
 

@@ -11,7 +11,8 @@ from typing import Optional
 import typer
 
 from ..errors import InvalidConfig
-from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
+from .common import (JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, seconds_option,
+                     sessions_root)
 
 
 QUICK_WAIT_S = 3.0            # without --wait: how long to gather telemetry before reporting, s
@@ -47,11 +48,10 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
                   None, "--connect", help="MAVLink URL (tcp:HOST:PORT, udpin:0.0.0.0:14550, udpout:HOST:PORT, "
                                           "/dev/ttyACM0:57600) \\[default: the session's]"),
               wait_s: Optional[float] = typer.Option(
-                  None, "--wait", min=0.1, max=3600, metavar="[SECONDS]",
-                  help=f"Wait until the vehicle is ready to fly (EKF, GPS, pre-arm checks), saying what is "
-                       f"pending; exit 0 when ready, 1 at the deadline. SECONDS defaults to "
-                       f"{WAIT_READY_DEFAULT_S:g}. Without --wait: report after at most "
-                       f"{QUICK_WAIT_S:g} s of telemetry."),
+                  None, "--wait", parser=seconds_option(0.1, 3600), metavar="[S]",
+                  help=f"Wait up to S s (0.1 to 3600, default {WAIT_READY_DEFAULT_S:g}) until the vehicle is "
+                       f"ready to fly (EKF, GPS, pre-arm checks), saying what is pending; exit 0 when ready, 1 "
+                       f"at the deadline. Without --wait: report after at most {QUICK_WAIT_S:g} s of telemetry."),
               heartbeat_timeout: Optional[float] = typer.Option(
                   None, "--heartbeat-timeout", help="How long to wait for the autopilot's first HEARTBEAT, s "
                                                     "\\[default: the session's, 10 unless set]."),
@@ -155,9 +155,9 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
           source: Optional[str] = typer.Option(None, "--source", help="A mocap source to look at instead of the "
                                                                       "session's (udp:PORT, motioncapture:TYPE[:HOST], "
                                                                       "sitl:URL)."),
-          seconds: Optional[float] = typer.Option(None, "--seconds", min=0.1, max=86400,
-                                                  help="Watch this long, then report \[default: until Ctrl-C; "
-                                                       "3 with --json]."),
+          seconds: Optional[float] = typer.Option(None, "--seconds", parser=seconds_option(0.1, 86400), metavar="S",
+                                                  help="Watch S s (0.1 to 86400), then report \\[default: until "
+                                                       "Ctrl-C; 3 with --json]."),
           json_out: bool = JsonOption,
           sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Watch the session's motion-capture stream without an autopilot: its rate, the age of the latest pose,
