@@ -343,3 +343,60 @@ def test_a_3d_warm_start_copies_the_values_and_the_model(root, cli):
     train_here(root, "lab", episodes=1)
     assert cli("check", "lab").exit_code == 0
     assert_one_line_error(cli("init", "flat", "--from-session", "simroom"), code=2, contains="grid 4x4x3 there")
+
+
+# -- drawn in an 80-column terminal --------------------------------------------------------------------
+
+def _on_80_columns(root, *args) -> list[str]:
+    from test_render import ANSI, run_on_pty
+
+    code, raw = run_on_pty(root, *args, columns=80)
+    assert code == 0, raw[-2000:]
+    return ANSI.sub("", raw).replace("\r", "").splitlines()
+
+
+def test_show_q_of_a_room_with_levels_fits_80_columns_uncut(root):
+    make_session(root, **_room())
+    lines = _on_80_columns(root, "show-q", "s")
+    rows = [ln for ln in lines if ln.startswith("│")]
+    assert len(rows) == 4 * 4 * 3 - 1 and all(ln.count("│") == 9 for ln in rows)
+    assert not any("…" in ln for ln in lines), "\n".join(lines[:8])  # every value whole, e.g. not -0.7…
+    assert max(len(ln) for ln in lines) <= 80
+
+
+def test_levels_that_do_not_fit_side_by_side_are_stacked_in_rows(root):
+    make_session(root, grid={"width": 6, "height": 4, "levels": 4, "start": [1, 1, 1], "goal": [6, 4, 4]})
+    lines = _on_80_columns(root, "show-q", "s", "--format", "policy")
+    assert not any("…" in ln for ln in lines) and max(len(ln) for ln in lines) <= 80
+    headings = [ln for ln in lines if "level 1" in ln or "level 3" in ln]
+    assert len(headings) == 2  # two rows of levels: 1 and 2 above, 3 and 4 below
+    numbers = [ln.split() for ln in lines if ln.split()[:2] == ["1", "2"]]  # the column numbers over each level
+    assert numbers == [[str(x) for x in range(1, 7)] * 2] * 2  # every column of every level
+    assert sum(ln.count("G") for ln in lines) == 1  # the goal, 6,4,4, is drawn
+
+
+def test_levels_side_by_side_when_piped_and_stacked_in_a_narrow_console():
+    from rich.console import Console
+
+    from uavq_cli.cli.render import grid_levels_view
+
+    grid = Grid3(6, 4, (1, 1, 1), (6, 4, 4), frozenset(), 4)
+
+    def draw(width):
+        con = Console(width=width, record=True, color_system=None, file=open("/dev/null", "w"))
+        con.print(grid_levels_view(grid))
+        return con.export_text().splitlines()
+
+    wide = draw(200)
+    assert sum("level 1" in ln and "level 4" in ln for ln in wide) == 1  # one row of four
+    for width, per_row in ((80, 2), (60, 2), (40, 1)):
+        drawn = draw(width)
+        assert max(len(ln.rstrip()) for ln in drawn) <= width
+        assert sum(ln.count("level ") for ln in drawn if "level 1" in ln) == per_row
+
+
+def test_show_q_of_one_level_is_headed_for_that_level(root, cli):
+    make_session(root, **_room())
+    out = cli("show-q", "s", "--format", "policy", "--level", "2").output
+    assert "level by level" not in out and "level 2 of 3" in out
+    assert "level by level" in cli("show-q", "s", "--format", "policy").output

@@ -136,7 +136,8 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
     if fmt == QFormat.table:
         console.print(q_table(grid, q, level=level))
     console.print("[bold]greedy policy[/] over state values V(s) = maxₐ Q(s, a) (blue low → red high)"
-                  + (", level by level (⊙ Up, ⊗ Down)" if grid.dims == 3 else ""))
+                  + ("" if grid.dims != 3 else ", level by level (⊙ Up, ⊗ Down)" if level is None else
+                     f", level {level} of {grid.levels} (⊙ Up, ⊗ Down)"))
     console.print(grid_view(grid, q=q, arrows=True) if level is None else
                   grid_levels_view(grid, q=q, arrows=True, levels=(level,)))
 

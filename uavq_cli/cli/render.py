@@ -96,9 +96,6 @@ def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell
         free = [values[grid.index(c)] for c in grid.free_cells() if c != grid.goal]
         lo, hi = (min(free), max(free)) if free else (0.0, 0.0)
     on_path = set(path)
-    t = Table.grid(padding=(0, 2))
-    for _ in range(n):
-        t.add_column(no_wrap=True)
     drawn = []
     for z in shown_levels:
         out = Text()
@@ -133,8 +130,33 @@ def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell
                 out.append(" ", style=style)
             out.append("\n")
         drawn.append(out)
-    t.add_row(*drawn)
-    return t
+    return _Levels(drawn, 4 + 4 * w)
+
+
+class _Levels:
+    """Levels drawn side by side, as many to a row as the width allows (all of them when nothing limits
+    it, as on a pipe), the next ones in rows below: a level is never cut off at the terminal's edge."""
+
+    GAP = 2  # columns between two levels
+
+    def __init__(self, drawn: Sequence[Text], level_width: int):
+        self.drawn, self.level_width = list(drawn), level_width
+
+    def __rich_measure__(self, console, options):
+        from rich.measure import Measurement
+
+        n = len(self.drawn)
+        return Measurement(self.level_width, n * self.level_width + (n - 1) * self.GAP)
+
+    def __rich_console__(self, console, options):
+        per_row = max(1, min(len(self.drawn), (options.max_width + self.GAP) // (self.level_width + self.GAP)))
+        for i in range(0, len(self.drawn), per_row):
+            t = Table.grid(padding=(0, self.GAP, 0, 0))
+            row = self.drawn[i:i + per_row]
+            for _ in row:
+                t.add_column(no_wrap=True)
+            t.add_row(*row)
+            yield t
 
 
 def q_table(grid: Grid, q: np.ndarray, max_rows: int = 200, level: Optional[int] = None) -> Table:
@@ -149,7 +171,7 @@ def q_table(grid: Grid, q: np.ndarray, max_rows: int = 200, level: Optional[int]
     for c in cells[:max_rows]:
         row = q[grid.index(c)]
         best = int(np.argmax(row))
-        vals = [Text(f"{v:8.3f}", style="bold" if i == best and np.any(row != 0) else "") for i, v in enumerate(row)]
+        vals = [Text(f"{v:.3f}", style="bold" if i == best and np.any(row != 0) else "") for i, v in enumerate(row)]
         t.add_row(format_cell(c), *vals, grid.action_arrows[best] if np.any(row != 0) else "·")
     if len(cells) > max_rows:
         t.caption = f"first {max_rows} of {len(cells)} cells; use --format csv or json for all"
