@@ -10,6 +10,7 @@ import re
 import signal
 import struct
 import subprocess
+import sys
 import termios
 
 from conftest import subprocess_env, train_here, uavq_argv
@@ -44,6 +45,79 @@ def run_on_pty(root, *args, columns=120, rows=50, interrupt_after=None):
             sent = True
     os.close(master)
     return proc.wait(timeout=120), b"".join(chunks).decode(errors="replace")
+
+
+def type_on_terminal(root, *args, keys: bytes, after: str, columns: int, rows: int) -> tuple[int, str]:
+    """Run ``uavq ARGS`` as the session leader of a pty of ``columns``×``rows`` (its controlling terminal,
+    as in a shell) and type ``keys`` once ``after`` has been drawn: a typed Ctrl-C goes through the
+    terminal's line discipline, which echoes it and sends SIGINT. Return (exit code, raw output)."""
+    argv, env = uavq_argv(*args), subprocess_env(root)
+    env.pop("LINES", None)
+    env["TERM"] = "xterm-256color"
+    pid, master = pty.fork()
+    if pid == 0:  # the child: size its terminal before anything reads it, then become uavq
+        try:
+            fcntl.ioctl(0, termios.TIOCSWINSZ, struct.pack("HHHH", rows, columns, 0, 0))
+            os.execve(argv[0], argv, env)
+        finally:
+            os._exit(127)
+    chunks, typed = [], False
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # EIO: the child closed the pty
+            break
+        if not data:
+            break
+        chunks.append(data)
+        if not typed and after in ANSI.sub("", b"".join(chunks).decode(errors="replace")):
+            os.write(master, keys)
+            typed = True
+    os.close(master)
+    _, status = os.waitpid(pid, 0)
+    return os.waitstatus_to_exitcode(status), b"".join(chunks).decode(errors="replace")
+
+
+_TOKEN = re.compile(r"\x1b\[([0-9;?]*)([A-Za-z])|(\r)|(\n)|([^\x1b\r\n]+)")
+_SILENT = re.compile(r"[\x00-\x09\x0b\x0c\x0e-\x1a\x1c-\x1f]")  # C0 controls that leave no mark
+
+
+def screen(raw: str, columns: int, rows: int) -> list[str]:
+    """What a terminal shows after ``raw`` (scrollback and screen): text, CR, LF, and the controls rich
+    uses (cursor up, erase line); a line written to the last column wraps on the next character; any
+    other control character (a raw echoed Ctrl-C, a bell) leaves no mark."""
+    lines, top, r, c = [""], 0, 0, 0
+
+    def down():
+        nonlocal top, r
+        if r == rows - 1:
+            top += 1
+        else:
+            r += 1
+        while len(lines) <= top + r:
+            lines.append("")
+
+    # a terminal acts on a control character even inside an escape sequence (an echo can land there)
+    for m in _TOKEN.finditer(_SILENT.sub("", raw)):
+        args, cmd, cr, lf, text = m.groups()
+        if cmd == "A":
+            r = max(0, r - int(args or 1))
+        elif cmd == "K" and args == "2":
+            lines[top + r] = ""
+        elif cr:
+            c = 0
+        elif lf:
+            down()
+        elif text:
+            while text:
+                if c >= columns:
+                    c = 0
+                    down()
+                part, text = text[:columns - c], text[columns - c:]
+                ln = lines[top + r].ljust(c)
+                lines[top + r] = ln[:c] + part + ln[c + len(part):]
+                c += len(part)
+    return lines
 
 
 def frames(raw: str) -> list[list[str]]:
@@ -174,3 +248,49 @@ def test_the_live_view_of_a_room_with_levels_draws_every_level_and_the_vertical_
     assert any(re.match(r"^. (North|South|East|West|Up|Down): \d+,\d+,\d+ → \d+,\d+,\d+", t) for t in flying), flying
     assert any(re.search(r"x -?\d+\.\d\d m, y -?\d+\.\d\d m, z \d+\.\d\d m", row(f, "position")) for f in fs)
     assert any(re.match(r"\d+,\d+,\d+", row(f, "UAV cell")) for f in fs)
+
+
+def test_a_typed_ctrl_c_clears_the_whole_panel_in_a_110x40_terminal(root):
+    """The tester's case: Ctrl-C typed in a 110×40 terminal left the panel's top border above the error
+    line. The typed ^C is echoed where rich left the cursor (the end of the panel's last line)."""
+    create_session(root, "s", SessionConfig())
+    code, raw = type_on_terminal(root, "train-episode", "s", "--sim-speed", "2", keys=b"\x03", after="(ε=0.5)",
+                                 columns=110, rows=40)
+    assert code == 130, raw[-2000:]
+    shown = [ln.rstrip() for ln in screen(raw, 110, 40) if ln.strip()]
+    assert shown and shown[0].startswith("error: interrupted"), "\n".join(shown)
+    assert not any(ch in ln for ln in shown for ch in "╭╮│╰╯"), "\n".join(shown)  # nothing of the panel
+
+
+def test_the_last_frame_of_an_episode_shows_the_move_that_reached_the_goal(root):
+    create_session(root, "s", SessionConfig())
+    code, raw = run_on_pty(root, "train-episode", "s", "-n", "1", "--sim-speed", "50")
+    assert code == 0, raw[-2000:]
+    last = frames(raw)[-1]
+    assert marker_cell(last) == (5, 5), "\n".join(last)
+    assert row(last, "UAV cell") == "5,5", "\n".join(last)  # the move ended there: no other cell named
+    assert re.match(r"1  \(reached the goal in \d+ steps, return -?\d+\)$", row(last, "episode")), "\n".join(last)
+    assert re.match(r"^. (North|East): (4,5|5,4) → 5,5  \(the goal\)$", row(last, "last move")), "\n".join(last)
+    assert any(re.search(r"Q-values of cell (4,5|5,4), the move to the goal", ln) for ln in last)
+    assert not any("episode 2" in ln or "step 0" in ln for ln in last)
+
+
+def test_the_next_episodes_first_move_shows_the_new_episode_again(root):
+    """Drawn directly: after the goal, the view keeps the finished episode until the next move begins."""
+    from uavq_cli.cli.render import TrainingView
+    from uavq_cli.session import open_session
+
+    create_session(root, "s", SessionConfig())
+    s = open_session(root, "s")
+    view = TrainingView(s, _Backend())
+    assert row(_draw(view), "episode").startswith("1  (step 0 of this episode")  # the run's start: no goal yet
+    s.episodes.append({"episode": 1, "steps": 8, "ret": 93.0, "flight_time_s": 20.0, "greedy_optimal": True})
+    s.episode = 2  # as committing the goal's step leaves the session
+    from uavq_cli.records import StepRecord
+
+    view.last_step = StepRecord(1, 8, (4, 5), 3, 100.0, (5, 5), 10.0, True, 2.0, (), None, (0, 0), True)
+    f = _draw(view)
+    assert row(f, "episode").startswith("1  (reached the goal in 8 steps, return 93)") and row(f, "UAV cell") == "5,5"
+    view.on_move({"cell": (1, 1), "action": 0, "target": (1, 2), "epsilon": 0.5})
+    f = _draw(view)
+    assert row(f, "episode").startswith("2  (step 0 of this episode") and row(f, "flying").startswith("↑ North: 1,1")

@@ -6,6 +6,7 @@ Only this package (``uavq_cli.cli``) imports typer and rich; the core library ne
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -61,6 +62,41 @@ class _LazyConsole:
 
 console = _LazyConsole(highlight=False)
 err_console = _LazyConsole(stderr=True, highlight=False)
+
+
+@contextlib.contextmanager
+def no_control_echo():
+    """While a live view is drawn: the terminal echoes a typed Ctrl-C as the raw byte (invisible), not as
+    ``^C``. The echo lands where rich left the cursor, at the end of the panel's last line, and wraps it
+    onto a new line; the panel's redraw, counted from there, then leaves its top border behind. The
+    terminal's settings are put back on the way out (a shell also restores them after a killed job)."""
+    import termios
+
+    fd = next((f.fileno() for f in (sys.stdin, sys.stdout) if f is not None and _isatty(f)), None)
+    saved = None
+    if fd is not None:
+        try:
+            saved = termios.tcgetattr(fd)
+            quiet = list(saved)
+            quiet[3] &= ~termios.ECHOCTL
+            termios.tcsetattr(fd, termios.TCSANOW, quiet)
+        except (termios.error, OSError):
+            saved = None
+    try:
+        yield
+    finally:
+        if saved is not None:
+            try:
+                termios.tcsetattr(fd, termios.TCSANOW, saved)
+            except (termios.error, OSError):
+                pass
+
+
+def _isatty(f) -> bool:
+    try:
+        return f.isatty()
+    except (ValueError, OSError):  # closed, or swapped for an object without a descriptor (tests)
+        return False
 
 DEBUG = {"on": False}
 

@@ -251,18 +251,31 @@ class TrainingView:
         self.epsilon: Optional[float] = None
         self.last_reward: Optional[float] = None
         self.shortest = session.grid.shortest_path_steps() if session.grid.n_cells <= 10_000 else None
+        self.last_step: Optional[StepRecord] = None  # the last step committed while this view was shown
 
     def on_move(self, data: dict) -> None:
+        if self.last_step is not None and self.last_step.done:  # the next episode's first move: a new path
+            self.path = [self.session.cell]
         self.move = (tuple(data["cell"]), data["action"], tuple(data["target"]))
         self.epsilon = data.get("epsilon")
 
     def on_step(self, record: StepRecord) -> None:
         self.move = None
         self.last_reward = record.r
-        if record.done:
-            self.path = [self.session.cell]
-        else:
-            self.path.append(record.s2)
+        self.last_step = record
+        self.path.append(record.s2)
+
+    def _goal_reached(self) -> Optional[StepRecord]:
+        """The step that reached the goal while the session already waits at the next episode's step 0 (it
+        resets on committing that step) and no move has begun: the frame shows the episode just finished
+        (where the UAV is, that move, its steps and return), not a start the UAV is not at. Read from the
+        session too, so a redraw between the commit and the step's event cannot show the start either."""
+        s, last = self.session, self.last_step
+        if s.k != 0 or not s.episodes or s.episodes[-1]["episode"] != s.episode - 1:
+            return None
+        if last is not None and last.done and last.episode == s.episode - 1 and self.move is None:
+            return last
+        return None
 
     def _convergence(self) -> str:
         s = self.session
@@ -277,22 +290,34 @@ class TrainingView:
         # the position is read once per frame: a move in flight changes it between two reads, and the ◉ and
         # the position row must show the same instant
         pos = getattr(self.backend, "live_position_m", None)
-        here = cell_at(pos, s.grid, s.config.grid.cell_size_m, s.cell, _levels_m(s))
-        left = Group(grid_view(s.grid, here, self.path), Text(f"Q-values here (cell {format_cell(s.cell)})", style="bold"),
-                     q_row_table(s.q[s.grid.index(s.cell)]))
+        goal = self._goal_reached()
+        committed = s.cell if goal is None else goal.s2  # where the last committed move ended
+        here = cell_at(pos, s.grid, s.config.grid.cell_size_m, committed, _levels_m(s))
+        if goal is None:
+            q_title, q_cell = f"Q-values here (cell {format_cell(s.cell)})", s.cell
+        else:  # the goal's own values are never learned (the episode ends there): show the move that got there
+            q_title, q_cell = f"Q-values of cell {format_cell(goal.s)}, the move to the goal", goal.s
+        left = Group(grid_view(s.grid, here, self.path), Text(q_title, style="bold"),
+                     q_row_table(s.q[s.grid.index(q_cell)]))
         hist = [e["steps"] for e in s.episodes]
         info = Table.grid(padding=(0, 1))
         info.add_column(style="bold", no_wrap=True)
         info.add_column()
-        info.add_row("episode", f"{s.episode}  (step {s.k} of this episode, return {s.ep_return:.0f} so far)")
-        info.add_row("flying", _flying_text(self.move, self.epsilon))
+        if goal is None:
+            info.add_row("episode", f"{s.episode}  (step {s.k} of this episode, return {s.ep_return:.0f} so far)")
+            info.add_row("flying", _flying_text(self.move, self.epsilon))
+        else:
+            done = s.episodes[-1]
+            info.add_row("episode", f"{done['episode']}  (reached the goal in {done['steps']} steps, "
+                                    f"return {done['ret']:.0f})")
+            info.add_row("last move", _flying_text((goal.s, goal.a, goal.s2)) + "  (the goal)")
         if pos is not None and len(pos) == 3:  # a room with levels: z is the altitude
             info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m, z {pos[2]:.2f} m")
         elif pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
             over = nearest_cell(pos[0], pos[1], s.config.grid.cell_size_m)
             info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m (over cell {format_cell(over)})")
-        info.add_row("UAV cell", format_cell(here) + ("" if here == s.cell else
-                                                      f"  (last committed move ended at {format_cell(s.cell)})"))
+        info.add_row("UAV cell", format_cell(here) + ("" if here == committed else
+                                                      f"  (last committed move ended at {format_cell(committed)})"))
         if self.epsilon is not None:
             info.add_row("ε", f"{self.epsilon:.3g}")
         if self.last_reward is not None:

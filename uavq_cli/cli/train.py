@@ -6,6 +6,7 @@ train, fly_policy) and renders what it returns; progress reaches the live views 
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import List, Optional
 
@@ -17,7 +18,7 @@ from ..grid import format_cell
 from ..records import StopReason
 from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
                      StderrFailed, console, err_line, extnav_settings, fail, room_option, handle_errors, open_train,
-                     pair_option, planning_section, print_json, sessions_root)
+                     no_control_echo, pair_option, planning_section, print_json, sessions_root)
 from .text import episode_line, epsilon_text, levels_text, planning_text, plural, size_text, warm_start_text
 
 # CLI option → config field, so a validation error names the option the user typed
@@ -357,15 +358,16 @@ def train_episode(
                 f"learning — uavq fly-policy {name} flies the greedy policy without exploring")
         try:
             if live_ok:
-                try:
-                    live.start()
-                    result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event,
-                                   land=not no_land, stop_when=stop_when)
-                except BaseException:
-                    live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
-                    raise
-                finally:
-                    live.stop()
+                with no_control_echo():
+                    try:
+                        live.start()
+                        result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event,
+                                       land=not no_land, stop_when=stop_when)
+                    except BaseException:
+                        live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
+                        raise
+                    finally:
+                        live.stop()
             else:
                 result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
                                stop_when=stop_when)
@@ -463,11 +465,12 @@ def fly_policy_cmd(
                 view.on_policy_step(data)
 
         try:
-            try:
-                flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
-            finally:
-                if live is not None:
-                    live.stop()
+            with no_control_echo() if live is not None else contextlib.nullcontext():
+                try:
+                    flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+                finally:
+                    if live is not None:
+                        live.stop()
         except TrainingInterrupted as exc:
             raise fail(f"{exc}{_unsafe(exc)}", _exit_code(exc)) from None
         from ..summary import policy_flight_data
