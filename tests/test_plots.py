@@ -230,3 +230,79 @@ def test_format_pdf_and_dpi(trained, tmp_path):
     assert sizes["240"][0] > 3 * sizes["60"][0]
     r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--format", "gif"])
     assert r.exit_code == 2 and "--format 'gif'" in r.output
+
+
+def _capture(monkeypatch):
+    """Keep every figure a plot function saves, then save it as usual."""
+    import uavq_cli.analysis.plots as plots
+
+    figs = []
+    real = plots._save
+
+    def keep(fig, path, dpi=None, **kw):
+        figs.append(fig)
+        return real(fig, path, dpi, **kw)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    return figs
+
+
+def _q_for(grid) -> np.ndarray:
+    q = np.zeros((grid.width, grid.height, 4))
+    for x in range(grid.width):
+        for y in range(grid.height):
+            q[x, y, 0] = x + y - 5.0  # some spread of values, every cell updated
+    return q
+
+
+@pytest.mark.parametrize("size", [(5, 5), (8, 6)])
+def test_state_values_colour_bar_matches_the_map_and_hides_no_label(monkeypatch, tmp_path, size):
+    import matplotlib.image
+
+    figs = _capture(monkeypatch)
+    grid = Grid(size[0], size[1], (1, 1), size)
+    path = plot_values(_q_for(grid), grid, tmp_path / "v.png")
+    (fig,) = figs
+    fig.canvas.draw()  # again: saving drew it at the file's dpi and bounding box
+    r = fig.canvas.get_renderer()
+    ax = fig.axes[0]
+    cbar = ax.images[0].colorbar.ax
+    m, c = ax.get_window_extent(r), cbar.get_window_extent(r)
+    assert abs(c.height - m.height) <= 0.02 * m.height, (c, m)  # as tall as the map, in any room's shape
+    right = [a for a in ax.child_axes if a.get_ylabel() == "y, North (m)"]
+    assert right
+    for child in right:  # the metre axis' label and ticks sit clear of the colour bar
+        box = child.yaxis.get_tightbbox(r)
+        assert box.x1 <= c.x0, (box, c)
+    img = matplotlib.image.imread(path)
+    edge = np.concatenate([img[:4].reshape(-1, img.shape[2]), img[:, -4:].reshape(-1, img.shape[2])])
+    assert (edge[:, :3] > 0.99).all()  # nothing touches the top or right edge (the title did)
+
+
+def test_distance_error_names_the_radius_once(monkeypatch, tmp_path):
+    from uavq_cli.analysis.plots import plot_distance_error
+
+    figs = _capture(monkeypatch)
+    traj = np.array([[0, 0, 0], [500, 500, 0], [1000, 800, 0]], dtype=float)
+    plot_distance_error([(traj, (1.0, 0.0))] * 3, [(traj, (1.0, 0.0))], 0.3, tmp_path / "d.png")
+    (fig,) = figs
+    legends = [a.get_legend() for a in fig.axes if a.get_legend() is not None] + list(fig.legends)
+    assert len(legends) == 1
+
+
+def test_3d_trajectory_tick_labels_do_not_collide(monkeypatch, tmp_path):
+    from uavq_cli.analysis.plots import plot_trajectory_3d
+    from uavq_cli.grid import Grid3
+
+    figs = _capture(monkeypatch)
+    grid = Grid3(4, 4, (1, 1, 1), (4, 4, 3), frozenset(), 3)
+    xyz = np.array([[0, 0, 1.0], [1, 0, 1.0], [1, 1, 1.5], [3, 3, 2.0]])
+    plot_trajectory_3d(grid, 1.0, (1.0, 0.5), 0.3, xyz, [(1, 1, 1), (2, 1, 1), (2, 2, 2), (4, 4, 3)], tmp_path / "t.png")
+    (fig,) = figs
+    ax = fig.axes[0]
+    # mplot3d places its tick labels while drawing, so their extents cannot be read back: check the cause
+    # instead. Ticks at the padded limits (-0.5 and 3.5 m) meet where the x and y axes share a corner
+    # (``3.5−0.5``); ticks at the cell centres, a half cell inside the limits, cannot.
+    for ticks, (lo, hi) in ((ax.get_xticks(), ax.get_xlim()), (ax.get_yticks(), ax.get_ylim())):
+        shown = [t for t in ticks if lo - 1e-9 <= t <= hi + 1e-9]
+        assert len(shown) >= 3 and all(lo + 0.25 <= t <= hi - 0.25 for t in shown), (shown, lo, hi)

@@ -10,6 +10,7 @@ a session read with ``uavq_cli.session.open_session``.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -37,15 +38,21 @@ def _figure(figsize: tuple[float, float]):
 FORMATS = ("png", "svg", "pdf")
 
 
-def _save(fig, path: Path, dpi: int | None = None) -> Path:
-    """Write ``fig`` in the format its suffix names (png, svg or pdf); svg keeps its text as text."""
+def _save(fig, path: Path, dpi: int | None = None, fit: bool = False) -> Path:
+    """Write ``fig`` in the format its suffix names (png, svg or pdf); svg keeps its text as text. ``fit``:
+    the figure's own layout (no tight_layout), saved at the size of everything drawn plus a margin, so no
+    title or label touches the edge."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
+    if not fit:
+        fig.tight_layout()
     import matplotlib
 
     with matplotlib.rc_context({"svg.fonttype": "none"}):
-        fig.savefig(path, dpi=dpi or DPI)
+        if fit:
+            fig.savefig(path, dpi=dpi or DPI, bbox_inches="tight", pad_inches=0.2)
+        else:
+            fig.savefig(path, dpi=dpi or DPI)
     return path
 
 
@@ -165,8 +172,7 @@ def plot_distance_error(moves: Sequence[tuple[np.ndarray, tuple[float, float]]],
     ax2.set_title(f"Distance error of {which}, from each move's start")
     ax2.set_xlabel("time since the move started (s)")
     ax2.set_ylabel("distance error (m)")
-    ax2.grid(alpha=0.3)
-    _legend_below(ax2, ncol=1)
+    ax2.grid(alpha=0.3)  # the same red line as above: the legend over the first panel names it for both
     return _save(fig, path, dpi)
 
 
@@ -260,7 +266,12 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
     fig = _figure((7.4, 6.4))
     ax = fig.subplots()
     im = ax.imshow(masked, origin="lower", cmap="viridis", extent=(0.5, grid.width + 0.5, 0.5, grid.height + 0.5))
-    fig.colorbar(im, ax=ax, label=r"$V(s) = \max_a Q(s, a)$  (reward units)")
+    # the colour bar beside the map's drawn box (as tall as the map whatever the room's shape), far enough
+    # right for the metre axis' ticks and label between them
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
+
+    cax = make_axes_locatable(ax).append_axes("right", size=0.22, pad=0.75)
+    fig.colorbar(im, cax=cax, label=r"$V(s) = \max_a Q(s, a)$  (reward units)")
     for ox, oy in grid.obstacles:
         ax.add_patch(Rectangle((ox - 0.5, oy - 0.5), 1, 1, facecolor="0.25", edgecolor="0.1", hatch="//"))
     gx, gy = grid.goal
@@ -293,7 +304,7 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
     ax.set_ylabel("cell y (North)")
     _metre_axes(ax, cell_size_m)
     ax.set_title(title, pad=28)
-    return _save(fig, path, dpi)
+    return _save(fig, path, dpi, fit=True)  # tight_layout cannot place a divider's colour bar
 
 
 def plot_tune(responses: Iterable, radius_m: float, path: Path) -> Path:
@@ -539,8 +550,19 @@ def plot_trajectory_3d(grid: Grid, cell_size_m: float, levels_m: tuple[float, fl
     ax.set_xlim(-pad, (grid.width - 1) * cell_size_m + pad)
     ax.set_ylim(-pad, (grid.height - 1) * cell_size_m + pad)
     ax.set_zlim(max(0.0, lowest - spacing), lowest + (grid.levels - 1) * spacing + spacing)
+    # ticks at the cell centres only: ticks at the padded limits meet in the corner where the x and y
+    # axes do (``3.5−0.5``)
+    ax.set_xticks(_centre_ticks(grid.width, cell_size_m))
+    ax.set_yticks(_centre_ticks(grid.height, cell_size_m))
+    ax.set_zticks([lowest + k * spacing for k in range(grid.levels)] if grid.levels <= 12 else ax.get_zticks())
     ax.legend(loc="upper left", fontsize=8, frameon=False)
     return _save(fig, path, dpi)
+
+
+def _centre_ticks(n: int, cell_size_m: float) -> list[float]:
+    """Tick positions (m) at the centres of ``n`` cells, at most about 8 of them."""
+    step = max(1, math.ceil(n / 8))
+    return [k * cell_size_m for k in range(0, n, step)]
 
 
 def _plot_session_3d(session, grid: Grid, out_dir: Path, on_info, fmt: str, dpi: int | None) -> list[Path]:
