@@ -158,3 +158,37 @@ def test_no_module_has_an_invalid_escape_sequence():
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             compile(path.read_text(encoding="utf-8"), str(path), "exec")
+
+
+def _tour_transcript() -> list[tuple[str, list[str]]]:
+    """The README tour's first block up to its first command shown without output: (command, output)."""
+    readme = (ROOT / "README.md").read_text()
+    tour = readme[readme.index("## A tour"):]
+    block = tour[tour.index("```console\n") + len("```console\n"):tour.index("\n```", tour.index("```console"))]
+    steps: list[tuple[str, list[str]]] = []
+    for line in block.splitlines():
+        if line.startswith("$ "):
+            steps.append((line[2:].split("  #")[0].strip(), []))
+        elif steps and line.strip():
+            steps[-1][1].append(line)
+    return steps[:next(i for i, (_, out) in enumerate(steps) if not out)]
+
+
+def test_the_readme_tour_shows_real_output(cli, root):
+    """The tour run literally (in the folder holding ./sessions, as after `make demo`): every line it shows
+    is what uavq prints, an absolute path shortened only with an explicit `…` (the folder it ran in)."""
+    here = str(root.parent)
+    steps = _tour_transcript()
+    assert [c.split()[1] for c, _ in steps][:3] == ["init", "train-episode", "train-episode"]
+    for command, shown in steps:
+        args = command.split()[1:]
+        r = cli(*args)
+        assert r.exit_code == 0, (command, r.output)
+        real = [ln.rstrip() for ln in r.output.splitlines() if ln.strip()]
+        expected = [ln.replace("…", here) for ln in shown]
+        if args[0] == "list":  # as after `make demo`: its demo row too (not trained here: 1202 steps)
+            assert shown[1].split()[:4] == ["demo", "48", "1202", "yes"], shown
+            stamp = re.compile(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d UTC$")
+            expected = [stamp.sub("", ln) for ln in expected if not ln.startswith("demo ")]
+            real = [stamp.sub("", ln) for ln in real]
+        assert real == expected, command
