@@ -94,7 +94,7 @@ class QFormat(str, Enum):
 def show_q(name: str = typer.Argument(..., help="Session name."),
            fmt: QFormat = typer.Option(QFormat.table, "--format", "-f", help="table, policy, json or csv."),
            level: Optional[int] = typer.Option(None, "--level", help="A room with levels: only this level "
-                                               "\\[default: every level, side by side]."),
+                                               "\\[default: every level, side by side as the width allows]."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The Q-table by cell and action, and the greedy policy as arrows over a heat map of state values."""
     s = open_read(name, sessions_dir)
