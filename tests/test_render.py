@@ -264,9 +264,9 @@ def test_a_typed_ctrl_c_clears_the_whole_panel_in_a_110x40_terminal(root):
 
 def test_the_last_frame_of_an_episode_shows_the_move_that_reached_the_goal(root):
     create_session(root, "s", SessionConfig())
-    code, raw = run_on_pty(root, "train-episode", "s", "-n", "1", "--sim-speed", "50")
+    code, raw = run_on_pty(root, "train-episode", "s", "-n", "1", "--sim-speed", "400")
     assert code == 0, raw[-2000:]
-    last = frames(raw)[-1]
+    last = frames(raw)[-1]  # the frame drawn once training has returned: no timing involved
     assert marker_cell(last) == (5, 5), "\n".join(last)
     assert row(last, "UAV cell") == "5,5", "\n".join(last)  # the move ended there: no other cell named
     assert re.match(r"1  \(reached the goal in \d+ steps, return -?\d+\)$", row(last, "episode")), "\n".join(last)
