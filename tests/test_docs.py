@@ -112,3 +112,83 @@ def test_the_readme_tour_does_not_collide_with_make_demo():
     assert first_init != demo
     for line in tour[:tour.index("```\n\n")].splitlines():  # nothing the tour runs writes into the working copy
         assert not re.search(r">\s*\S+\.csv", line), line
+
+
+def _filled(lines: list[str], width: int) -> None:
+    """Each line but the last holds as many words as fit: a reflowed paragraph, not the docstring's own
+    line breaks (which end a line early, e.g. ``…fence, timeouts,`` / ``backend and URL)``)."""
+    for line, nxt in zip(lines, lines[1:]):
+        assert len(line) + 1 + len(nxt.split()[0]) > width, f"line ends early:\n{line}\n{nxt}"
+
+
+REFLOWED = ("set", "preflight", "mocap", "history", "check", "rebuild")
+
+
+def test_the_command_list_reflows_each_description_to_the_terminal(runner):
+    out = runner.invoke(app, ["--help"], env={"COLUMNS": "80"}).output.splitlines()
+    col = next(ln for ln in out if ln.startswith("│ init ")).index("Create")
+    width = len(out[0]) - col - 2  # the column ends one space before the panel's right border
+    for name in REFLOWED:
+        i = next(i for i, ln in enumerate(out) if ln.startswith(f"│ {name} "))
+        entry = [out[i][col:-1].rstrip()]
+        for ln in out[i + 1:]:
+            if not ln.startswith("│ " + " " * (col - 2)) or not ln[col:-1].strip():
+                break
+            entry.append(ln[col:-1].rstrip())
+        assert len(entry) >= 2, name
+        _filled(entry, width)
+
+
+def test_preflight_help_gives_descriptions_a_reasonable_width(runner):
+    out = runner.invoke(app, ["preflight", "--help"], env={"COLUMNS": "80"}).output.splitlines()
+    wait = next(ln for ln in out if ln.startswith("│ --wait "))
+    assert len(wait) - wait.index("Wait") >= 40  # was 27: the range [0.1<=x<=3600] widened the metavar column
+    assert "0.1 to 3600" in "".join(out)
+
+
+def test_no_module_has_an_invalid_escape_sequence():
+    """``"\\["`` in a help string is a DeprecationWarning today (a SyntaxWarning on Python 3.12+) and an
+    error later: rich's escaped bracket must be written ``"\\\\["``."""
+    import warnings
+    from pathlib import Path
+
+    import uavq_cli
+
+    for path in sorted(Path(uavq_cli.__file__).parent.rglob("*.py")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            compile(path.read_text(encoding="utf-8"), str(path), "exec")
+
+
+def _tour_transcript() -> list[tuple[str, list[str]]]:
+    """The README tour's first block up to its first command shown without output: (command, output)."""
+    readme = (ROOT / "README.md").read_text()
+    tour = readme[readme.index("## A tour"):]
+    block = tour[tour.index("```console\n") + len("```console\n"):tour.index("\n```", tour.index("```console"))]
+    steps: list[tuple[str, list[str]]] = []
+    for line in block.splitlines():
+        if line.startswith("$ "):
+            steps.append((line[2:].split("  #")[0].strip(), []))
+        elif steps and line.strip():
+            steps[-1][1].append(line)
+    return steps[:next(i for i, (_, out) in enumerate(steps) if not out)]
+
+
+def test_the_readme_tour_shows_real_output(cli, root):
+    """The tour run literally (in the folder holding ./sessions, as after `make demo`): every line it shows
+    is what uavq prints, an absolute path shortened only with an explicit `…` (the folder it ran in)."""
+    here = str(root.parent)
+    steps = _tour_transcript()
+    assert [c.split()[1] for c, _ in steps][:3] == ["init", "train-episode", "train-episode"]
+    for command, shown in steps:
+        args = command.split()[1:]
+        r = cli(*args)
+        assert r.exit_code == 0, (command, r.output)
+        real = [ln.rstrip() for ln in r.output.splitlines() if ln.strip()]
+        expected = [ln.replace("…", here) for ln in shown]
+        if args[0] == "list":  # as after `make demo`: its demo row too (not trained here: 1202 steps)
+            assert shown[1].split()[:4] == ["demo", "48", "1202", "yes"], shown
+            stamp = re.compile(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d UTC$")
+            expected = [stamp.sub("", ln) for ln in expected if not ln.startswith("demo ")]
+            real = [stamp.sub("", ln) for ln in real]
+        assert real == expected, command

@@ -6,6 +6,7 @@ Only this package (``uavq_cli.cli``) imports typer and rich; the core library ne
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -36,12 +37,66 @@ class _LazyConsole:
         self._console.soft_wrap = not self._console.is_terminal
         return self._console
 
+    def print(self, *objects, **kwargs):
+        """Console.print; on a pipe or a log, as wide as the widest renderable needs, so that a table's row
+        is never split across lines (a terminal keeps its own width: there the table fits itself to it)."""
+        con = self.real()
+        if con.is_terminal or kwargs.get("width") is not None:
+            return con.print(*objects, **kwargs)
+        from rich.measure import Measurement
+
+        wide = con.options.update(width=100_000)
+        need = max([Measurement.get(con, wide, o).maximum for o in objects if not isinstance(o, str)] + [0])
+        if need <= con.width:
+            return con.print(*objects, **kwargs)
+        saved = con.width
+        con.width = need
+        try:
+            return con.print(*objects, **kwargs)
+        finally:
+            con.width = saved
+
     def __getattr__(self, name):
         return getattr(self.real(), name)
 
 
 console = _LazyConsole(highlight=False)
 err_console = _LazyConsole(stderr=True, highlight=False)
+
+
+@contextlib.contextmanager
+def no_control_echo():
+    """While a live view is drawn: the terminal echoes a typed Ctrl-C as the raw byte (invisible), not as
+    ``^C``. The echo lands where rich left the cursor, at the end of the panel's last line, and wraps it
+    onto a new line; the panel's redraw, counted from there, then leaves its top border behind. The
+    terminal's settings are put back on the way out (a shell also restores them after a killed job)."""
+    import termios
+
+    fd = next((f.fileno() for f in (sys.stdin, sys.stdout) if f is not None and _isatty(f)), None)
+    saved = None
+    if fd is not None:
+        try:
+            saved = termios.tcgetattr(fd)
+            quiet = list(saved)
+            quiet[3] &= ~termios.ECHOCTL
+            termios.tcsetattr(fd, termios.TCSANOW, quiet)
+        except (termios.error, OSError):
+            saved = None
+    try:
+        yield
+    finally:
+        if saved is not None:
+            try:
+                termios.tcsetattr(fd, termios.TCSANOW, saved)
+            except (termios.error, OSError):
+                pass
+
+
+def _isatty(f) -> bool:
+    try:
+        return f.isatty()
+    except (ValueError, OSError):  # closed, or swapped for an object without a descriptor (tests)
+        return False
 
 DEBUG = {"on": False}
 
@@ -108,6 +163,23 @@ def room_option(text: str) -> tuple[int, int, Optional[int]]:
     return w, h, levels
 
 
+def seconds_option(lo: float, hi: float) -> Callable[[str], float]:
+    """A parser for a duration option in [lo, hi] s. Not typer's ``min=``/``max=``: the help would show the
+    range beside the metavar (``[0.1<=x<=3600]``) and squeeze every option's description to a narrow
+    column; the option's help states the range instead."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise typer.BadParameter(f"{text!r} is not a number of seconds") from None
+        if not lo <= v <= hi:  # also refuses nan
+            raise typer.BadParameter(f"{v:g} s is not in the range {lo:g} to {hi:g} s")
+        return v
+
+    return parse
+
+
 def numbers_option(text: Optional[str], option: str, n: int, expected: str) -> Optional[tuple[float, ...]]:
     """Parse an option value of ``n`` comma-separated numbers; None stays None; ``expected`` says what
     a right one looks like in the one-line error."""
@@ -139,16 +211,16 @@ EXTNAV_OPTIONS = {"--gps-origin": "gps_origin", "--mocap": "mocap", "--mocap-bod
                   "--mocap-min-rate": "mocap_min_rate_hz", "--mocap-jump": "mocap_jump_m"}
 EXTNAV_HELP = {
     "--gps-origin": "No GPS: the EKF origin and home uavq sets, LAT,LON,ALT (deg, deg, m above sea level) "
-                    "\[default: -35.363261,149.16523,584, ArduPilot's test field].",
+                    "\\[default: -35.363261,149.16523,584, ArduPilot's test field].",
     "--mocap": "Motion capture streamed to the autopilot as external navigation: udp:PORT, "
                "motioncapture:TYPE[:HOST] (optitrack, vicon, qualisys, vrpn, ...), sitl:MAVLINK-URL, or none.",
-    "--mocap-body": "The rigid body's name in the mocap stream \[default: the first one].",
+    "--mocap-body": "The rigid body's name in the mocap stream \\[default: the first one].",
     "--mocap-frame": "The mocap's axes: yup (OptiTrack, Motion Analysis), zup (Vicon, Qualisys), enu (ROS) or "
-                     "ned \[default: yup].",
-    "--mocap-timeout": "No mocap pose for this long in flight lands the vehicle, s \[default: 0.3].",
-    "--mocap-min-rate": "A mocap stream slower than this lands the vehicle, Hz \[default: 20].",
+                     "ned \\[default: yup].",
+    "--mocap-timeout": "No mocap pose for this long in flight lands the vehicle, s \\[default: 0.3].",
+    "--mocap-min-rate": "A mocap stream slower than this lands the vehicle, Hz \\[default: 20].",
     "--mocap-jump": "A step between two mocap poses longer than this (a tracking swap) lands the vehicle, m "
-                    "\[default: 0.3].",
+                    "\\[default: 0.3].",
 }
 
 
