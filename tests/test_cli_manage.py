@@ -135,3 +135,85 @@ def test_set_never_seals_a_config_edited_beyond_its_flight_settings(cli, root):
     files = {p.name: p.read_bytes() for p in (root / "s").iterdir() if p.name != "lock"}
     assert_one_line_error(cli("set", "s", "--heading", "0"), 1, "config.json: its learning settings differ")
     assert {p.name: p.read_bytes() for p in (root / "s").iterdir() if p.name != "lock"} == files
+
+
+# ---- `uavq rm` asking: real stdin (a pipe, /dev/null) and a real terminal (a pty) ----
+
+def _rm(root, stdin, *args, input=None):
+    import subprocess
+
+    from conftest import subprocess_env, uavq_argv
+
+    return subprocess.run(uavq_argv("rm", *args), stdin=stdin, input=input, capture_output=True, text=True,
+                          env=subprocess_env(root), timeout=60)
+
+
+@pytest.mark.parametrize("answer, code", [(None, 1), ("maybe\nn\n", 1)])
+def test_rm_reading_its_answer_from_a_pipe_or_dev_null_ends_the_prompts_line_and_deletes_nothing(root, answer, code):
+    import subprocess
+
+    from conftest import make_session
+
+    make_session(root, "s")
+    r = _rm(root, subprocess.DEVNULL if answer is None else None, "s", input=answer)
+    assert r.returncode == code, r.stderr
+    assert "Traceback" not in r.stderr and "Abort" not in r.stderr
+    lines = r.stderr.splitlines()
+    assert lines[-1] == "nothing deleted", r.stderr            # on its own line, not after the prompt
+    assert all(ln == "delete session s (0 episodes, 0 steps)? [y/N]: " for ln in lines[:-1]), r.stderr
+    assert (root / "s" / "config.json").exists() and r.stdout == ""
+
+
+def test_rm_of_a_missing_session_says_so_before_asking(runner, root):
+    r = runner.invoke(app, ["rm", "ghost"], input="y\n")
+    assert r.exit_code == 2
+    assert r.stderr.splitlines() == [f"error: no session 'ghost' in {root}"]  # no prompt first
+
+
+def _rm_on_pty(root, keys: bytes):
+    """``uavq rm s`` on a pty that is its controlling terminal; ``keys`` typed once the prompt is drawn."""
+    import fcntl
+    import os
+    import pty
+    import subprocess
+    import termios
+
+    from conftest import subprocess_env, uavq_argv
+
+    master, slave = pty.openpty()
+
+    def controlling_tty():
+        os.setsid()
+        fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+    proc = subprocess.Popen(uavq_argv("rm", "s"), stdin=slave, stdout=slave, stderr=slave, env=subprocess_env(root),
+                            preexec_fn=controlling_tty, close_fds=True)
+    os.close(slave)
+    out, typed = b"", False
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # EIO: the child closed the pty
+            break
+        if not data:
+            break
+        out += data
+        if not typed and b"[y/N]: " in out:
+            os.write(master, keys)
+            typed = True
+    os.close(master)
+    return proc.wait(timeout=60), out.decode().replace("\r", "")
+
+
+@pytest.mark.parametrize("keys, code", [(b"\x04", 1), (b"\x03", 130)], ids=["ctrl-d", "ctrl-c"])
+def test_rm_at_a_terminal_ctrl_d_or_ctrl_c_at_the_prompt_deletes_nothing_without_a_traceback(root, keys, code):
+    from conftest import make_session
+
+    make_session(root, "s")
+    rc, out = _rm_on_pty(root, keys)
+    assert rc == code, out
+    assert "Traceback" not in out and "Abort" not in out
+    lines = [ln for ln in out.split("\n") if ln.strip()]
+    assert lines[-1] == "nothing deleted", out
+    assert lines[0].startswith("delete session s (0 episodes, 0 steps)? [y/N]: "), out
+    assert (root / "s" / "config.json").exists()

@@ -66,9 +66,9 @@ def copy_session(root: Path, name: str, new: str) -> Path:
     return dst
 
 
-def remove_session(root: Path, name: str) -> Path:
-    """Delete session ``name`` (refused while someone trains it): moved aside in one rename, then removed,
-    so a crash part-way never leaves a half session under its name."""
+def removable_session(root: Path, name: str) -> Path:
+    """The folder of session ``name`` if :func:`remove_session` could delete it: SessionNotFound if there
+    is none, InvalidConfig if it is a symbolic link (so ``uavq rm`` refuses before it asks)."""
     root = Path(root)
     d = session_dir(root, name)
     if d.is_symlink():  # renaming it aside would move the link, and rmtree refuses a link: nothing deleted
@@ -76,7 +76,14 @@ def remove_session(root: Path, name: str) -> Path:
         raise InvalidConfig(f"{d} is a symbolic link to {target}: uavq does not delete through a link; remove the "
                             f"link yourself (rm {d}), or delete the session it points to with: uavq rm "
                             f"{target.name} --sessions-dir {target.parent}")
-    d = _existing(root, name)
+    return _existing(root, name)
+
+
+def remove_session(root: Path, name: str) -> Path:
+    """Delete session ``name`` (refused while someone trains it): moved aside in one rename, then removed,
+    so a crash part-way never leaves a half session under its name."""
+    root = Path(root)
+    d = removable_session(root, name)
     remove_dead_leftovers(root)
     lock = SessionLock(d, name)
     trash = root / f".{name}.old-{os.getpid()}"

@@ -11,7 +11,7 @@ import typer
 
 from ..errors import InvalidConfig
 from .common import (EXTNAV_HELP, EXTNAV_OPTIONS, JsonOption, SessionsDirOption, console, err_console,
-                     extnav_settings, handle_errors, pair_option, print_json, sessions_root)
+                     err_line, extnav_settings, handle_errors, pair_option, print_json, sessions_root)
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -72,23 +72,49 @@ def cp_cmd(name: str = typer.Argument(..., help="Session to copy."),
     console.print(f"copied session {name} to {new} ({path})", markup=False, highlight=False)
 
 
+def _ask_yes_no(prompt: str):
+    """Ask on stderr, read one answer from stdin: True for y/yes, False for n/no/empty, None at end of input
+    (Ctrl-D, ``< /dev/null``), "interrupted" on Ctrl-C; anything else asks again. The line the prompt is on
+    is always ended, so what follows starts a line of its own (an answer read from a pipe is not echoed)."""
+    echoed = sys.stdin.isatty() and sys.stderr.isatty()  # the terminal shows the answer and its Enter
+    while True:
+        try:  # a Ctrl-C can land while the prompt is being written, as well as during the read
+            sys.stderr.write(prompt)
+            sys.stderr.flush()
+            line = sys.stdin.readline()
+        except KeyboardInterrupt:
+            sys.stderr.write("\n")
+            return "interrupted"
+        if not line or not line.endswith("\n") or not echoed:
+            sys.stderr.write("\n")
+        if not line:
+            return None
+        word = line.strip().lower()
+        if word in ("y", "yes"):
+            return True
+        if word in ("", "n", "no"):
+            return False
+
+
 @handle_errors
 def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
            yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask first."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Delete a session and everything it learned (asks first unless --yes). Refused while it trains."""
-    from ..manage import remove_session
+    from ..manage import removable_session, remove_session
     from ..summary import summarize_sessions
 
     root = sessions_root(sessions_dir)
+    removable_session(root, name)  # no such session (or a link): say so before asking anything
     if not yes:
         if json_out:
             raise InvalidConfig("rm --json needs --yes (there is no one to ask)")
         row = next((r for r in summarize_sessions(root) if r.name == name), None)
         what = f" ({row.episodes} episodes, {row.steps} steps)" if row and row.problem is None else ""
-        if not typer.confirm(f"delete session {name}{what}?", default=False, err=True):
-            err_console.print("nothing deleted", markup=False)
-            raise typer.Exit(1)
+        answer = _ask_yes_no(f"delete session {name}{what}? [y/N]: ")
+        if answer is not True:
+            err_line("nothing deleted")
+            raise typer.Exit(130 if answer == "interrupted" else 1)
     path = remove_session(root, name)
     if json_out:
         print_json({"session": name, "removed": str(path)})
