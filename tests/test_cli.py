@@ -430,8 +430,19 @@ def test_a_refused_flight_option_changes_nothing_on_disk(cli, root, cmd, bad):
     assert {p.name: p.read_bytes() for p in (root / "s").iterdir()} == before
 
 
+def test_fly_policy_on_an_untrained_session_says_it_has_no_steps_yet(cli, root):
+    cli("init", "fresh")
+    r = cli("fly-policy", "fresh")
+    line = assert_one_line_error(r, code=1, contains="session 'fresh' has no steps yet: train it first "
+                                                     "(uavq train-episode fresh)")
+    assert "stays put" not in line
+
+
 def test_fly_policy_that_runs_into_a_wall_says_so(cli, root):
     cli("init", "s")
+    q = np.zeros((5, 5, 4))
+    q[4, 4, 0] = 1.0  # something learned far from the path: from 1,1 the greedy choice is still North
+    write_q_table(root, "s", q)
     r = cli("fly-policy", "s")
     line = assert_one_line_error(r, code=None, contains="stays put at 1,5")  # all-zero Q: North, North, ... into the wall
     assert r.exit_code != 0 and "train more episodes" in line

@@ -210,8 +210,11 @@ def test_fly_policy_refuses_loops_and_bad_cells(root):
     make_session(root, grid={"obstacles": [[3, 3]]})
     s = open_for_training(root, "s")
     try:
+        with pytest.raises(PolicyError, match="session 's' has no steps yet"):
+            fly_policy(s, make_backend(s.config), (1, 1))   # Q0 = 0 and no step flown: nothing to fly yet
+        s.q[4, 4, 0] = 1.0                                   # learned far away: from 1,1 still always North
         with pytest.raises(PolicyError, match="stays put at 1,5"):
-            fly_policy(s, make_backend(s.config), (1, 1))   # Q0 = 0: always North, stuck at the wall
+            fly_policy(s, make_backend(s.config), (1, 1))   # stuck at the wall
         for bad in ((3, 3), (0, 1), (6, 5)):   # a bad --from is bad input (the CLI test pins exit code 2)
             with pytest.raises(UavqError, match=r"--from .* is not a free cell"):
                 fly_policy(s, make_backend(s.config), bad)

@@ -184,6 +184,9 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
     if not grid.is_free(frm):
         size = f"{grid.width}x{grid.height}" + (f"x{grid.levels}" if grid.dims == 3 else "")
         raise InvalidConfig(f"--from {format_cell(frm)} is not a free cell of the {size} grid")
+    if session.total_steps == 0 and not session.q.any():  # nothing learned: not a policy that "stays put"
+        raise PolicyError(f"session '{session.name}' has no steps yet: train it first (uavq train-episode "
+                          f"{session.name})")
     cells, actions, outcome = greedy_path(session.q, grid, frm)
     if outcome != "goal":
         if outcome == "loop" and len(cells) >= 2 and cells[-1] == cells[-2]:
