@@ -185,3 +185,17 @@ def test_a_long_run_shows_a_progress_bar_on_a_terminal(root):
     code, raw = run_on_pty(root, "reproduce", "--seeds", "300", "--episodes", "100")
     assert code == 0, raw[-2000:]
     assert re.search(r"training 300 seeds .* \d+/30000 episodes", ANSI.sub("", raw))
+
+
+def test_the_goal_defaults_to_the_far_corner_of_any_grid_as_for_init():
+    r = runner.invoke(app(), ["reproduce", "--grid", "3x3", "--seeds", "3", "--episodes", "20"])
+    assert r.exit_code == 0, r.output
+    assert "3x3 grid 1,1 → 3,3" in r.output
+
+
+def test_a_range_shows_both_ends_with_the_same_decimals():
+    from uavq_cli.cli.analysis import _stat
+
+    assert _stat({"median": 900, "p10": 875, "p90": 1164.1}) == ("900", "875.0–1164.1")
+    assert _stat({"median": 9.5, "p10": 8, "p90": 12}) == ("9.5", "8–12")      # whole numbers stay whole
+    assert _stat({"median": None, "p10": None, "p90": None}) == ("—", "—–—")

@@ -58,7 +58,12 @@ def _fmt(v: Optional[float]) -> str:
 
 
 def _stat(p: dict) -> tuple[str, str]:
-    return _fmt(p["median"]), f"{_fmt(p['p10'])}–{_fmt(p['p90'])}"
+    """The median and the p10–p90 range as table cells; both ends of the range with the same decimals
+    (``875.0–1164.1``, never ``875–1164.1``)."""
+    lo, hi = p["p10"], p["p90"]
+    if lo is None or hi is None or (float(lo).is_integer() and float(hi).is_integer()):
+        return _fmt(p["median"]), f"{_fmt(lo)}–{_fmt(hi)}"
+    return _fmt(p["median"]), f"{lo:.1f}–{hi:.1f}"
 
 
 @handle_errors
@@ -103,7 +108,7 @@ def reproduce_cmd(
     episodes: int = typer.Option(100, "--episodes", help="Episodes per seed."),
     grid: str = typer.Option("5x5", "--grid", help="Grid size WxH, or WxHxL for a room with altitude levels."),
     start: Optional[str] = typer.Option(None, "--start", help="Start cell X,Y (X,Y,Z with levels) \\[default: 1,1; 1,1,1 with levels]."),
-    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y (X,Y,Z with levels) \\[default: 5,5; the far corner with levels]."),
+    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y (X,Y,Z with levels) \\[default: the far corner, as for init]."),
     obstacle: Optional[List[str]] = typer.Option(None, "--obstacle", help="Obstacle cell X,Y (X,Y,Z with levels; repeatable)."),
     alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1]."),
     gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1]."),
@@ -136,7 +141,7 @@ def reproduce_cmd(
     w, h, levels = room_option(grid)
     dims = 2 if levels is None else 3
     room = {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,
-            "goal": cell_option(goal, "--goal", dims) or ((5, 5) if levels is None else (w, h, levels)),
+            "goal": cell_option(goal, "--goal", dims) or ((w, h) if levels is None else (w, h, levels)),
             "obstacles": [cell_option(o, "--obstacle", dims) for o in (obstacle or [])]}
     if levels is not None:  # nothing is flown: the levels' altitudes are not limited by any room's ceiling
         room.update(levels=levels, ceiling_m=1000.0)
