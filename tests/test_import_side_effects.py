@@ -114,3 +114,25 @@ print(json.dumps({"first_byte": data[0], "new": sorted(set(os.environ) - set(bef
     assert report["first_byte"] == 0xFD, report
     # pymavlink's mavutil, imported when the link opens, sets its own default dialect; never MAVLINK20
     assert "MAVLINK20" not in report["new"], report
+
+
+# Runs the console script's main() with ARGV and reports, at exit, which heavy packages it imported.
+HEAVY_AT_EXIT = r"""
+import atexit, json, sys
+HEAVY = ("numpy", "matplotlib", "pymavlink")
+atexit.register(lambda: sys.__stderr__.write("\nHEAVY " + json.dumps([m for m in HEAVY if m in sys.modules]) + "\n"))
+sys.argv = ["uavq", *json.loads(sys.argv[1])]
+from uavq_cli.cli.app import main
+main()
+"""
+
+
+def test_help_and_version_import_neither_numpy_nor_matplotlib_nor_pymavlink():
+    """`uavq --help` and `uavq --version` are what a new user runs first: they must start fast."""
+    for argv in (["--help"], ["--version"], []):
+        out = subprocess.run([sys.executable, "-c", HEAVY_AT_EXIT, json.dumps(argv)], cwd=REPO, capture_output=True,
+                             text=True, timeout=60)
+        assert out.returncode in (0, 2), out.stderr  # bare `uavq` shows the help and exits 2 (click)
+        assert "Usage" in out.stdout or "uavq" in out.stdout
+        heavy = json.loads(out.stderr.rsplit("HEAVY ", 1)[1])
+        assert heavy == [], (argv, heavy)

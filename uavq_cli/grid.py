@@ -13,8 +13,10 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:  # numpy is imported where a search needs it: `uavq --help` imports this module, not numpy
+    import numpy as np
 
 Cell = tuple[int, int]
 
@@ -102,6 +104,8 @@ class Grid:
     def distances_to(self, cell: Cell) -> np.ndarray:
         """BFS step distance from every cell to ``cell`` over free cells, shape (width, height), -1 where
         unreachable (everywhere, if ``cell`` is not on the grid). The one breadth-first search of uavq."""
+        import numpy as np
+
         dist = np.full((self.width, self.height), -1, dtype=np.int64)
         if not self.contains(cell):
             return dist
@@ -208,6 +212,8 @@ class Grid3(Grid):
 
     def distances_to(self, cell: Cell) -> np.ndarray:
         """BFS step distance from every cell to ``cell``, shape (width, height, levels), -1 where unreachable."""
+        import numpy as np
+
         dist = np.full(self.shape, -1, dtype=np.int64)
         if not self.contains(cell):
             return dist

@@ -17,7 +17,6 @@ import typer
 
 from ..errors import InvalidConfig
 from ..grid import ACTION_NAMES, format_cell
-from ..summary import history_table, q_table_data, status_data
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
 from .text import epsilon_text, levels_text, planning_text, sparkline, warm_start_text
 
@@ -26,6 +25,8 @@ from .text import epsilon_text, levels_text, planning_text, sparkline, warm_star
 def status(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
            sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Episodes done and their steps, the episode in progress, whether the greedy policy is optimal yet."""
+    from ..summary import status_data
+
     s = open_read(name, sessions_dir)
     d = status_data(s)
     if json_out:
@@ -97,6 +98,8 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
                                                "\\[default: every level, side by side]."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The Q-table by cell and action, and the greedy policy as arrows over a heat map of state values."""
+    from ..summary import q_table_data
+
     s = open_read(name, sessions_dir)
     if json_out:
         fmt = QFormat.json
@@ -156,6 +159,8 @@ def history(name: str = typer.Argument(..., help="Session name."),
             sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
     next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
+    from ..summary import history_table
+
     s = open_read(name, sessions_dir)
     for w in s.warnings:  # e.g. a torn last journal line: it is not part of the history
         sys.stderr.write(f"warning: {w}\n")
