@@ -92,7 +92,7 @@ def test_a_2d_config_json_has_no_level_keys_and_a_3d_one_has_them():
     ({"obstacles": [[2, 2]]}, "not a cell"),
     ({"floor_m": 1.5}, "below the safe floor"),
     ({"level_spacing_m": 2.0}, "not below the ceiling"),
-    ({"ceiling_m": 2.2}, "above the ceiling"),  # the top level + the 0.5 m fence margin
+    ({"ceiling_m": 3.2}, "above the ceiling"),  # the top level (3 m) + the 0.5 m fence margin
 ])
 def test_bad_3d_rooms_are_refused(grid, words):
     with pytest.raises(InvalidConfig, match=words):
@@ -197,9 +197,9 @@ def test_a_3d_snapshot_with_a_2_element_cell_is_damage(root, cli):
 # -- the CLI -----------------------------------------------------------------------------------------
 
 def test_init_train_status_show_q_history_and_fly_policy_in_3d(root, cli):
-    r = cli("init", "r", "--grid", "4x4x3", "--start", "1,1,1", "--goal", "4,4,3", "--level-spacing", "0.6")
+    r = cli("init", "r", "--grid", "4x4x3", "--start", "1,1,1", "--goal", "4,4,3", "--level-spacing", "0.8")
     assert r.exit_code == 0, r.output
-    assert "grid 4x4x3, start 1,1,1, goal 4,4,3" in r.output and "1, 1.6, 2.2 m" in r.output
+    assert "grid 4x4x3, start 1,1,1, goal 4,4,3" in r.output and "1, 1.8, 2.6 m" in r.output
     assert cli("train-episode", "r", "--until-converged", "--quiet").exit_code == 0
     st = cli("status", "r")
     assert "4x4x3, start 1,1,1" in st.output and "OPTIMAL (8 steps" in st.output
@@ -226,7 +226,7 @@ def test_init_train_status_show_q_history_and_fly_policy_in_3d(root, cli):
     (["--grid", "4x4", "--level-spacing", "1"], "--level-spacing is for a room with levels"),
     (["--grid", "4x4x3", "--floor", "2"], "below the safe floor"),
     (["--grid", "4x4x3", "--level-spacing", "-1"], "--level-spacing"),
-    (["--grid", "4x4x3", "--ceiling", "2.2"], "above the ceiling"),
+    (["--grid", "4x4x3", "--ceiling", "3.2"], "above the ceiling"),
     (["--grid", "4x4", "--start", "1,1,1"], "--start"),
 ])
 def test_bad_3d_init_options_are_one_line_errors(cli, args, words):
@@ -343,3 +343,30 @@ def test_a_3d_warm_start_copies_the_values_and_the_model(root, cli):
     train_here(root, "lab", episodes=1)
     assert cli("check", "lab").exit_code == 0
     assert_one_line_error(cli("init", "flat", "--from-session", "simroom"), code=2, contains="grid 4x4x3 there")
+
+
+# -- levels as distinct as cells -----------------------------------------------------------------------
+
+def test_the_default_room_with_levels_keeps_its_levels_a_cell_size_apart(cli):
+    r = cli("init", "r", "--grid", "4x4x3")
+    assert r.exit_code == 0, r.output
+    assert "1, 2, 3 m" in r.output           # 1 m apart, as the cells are; d = 0.3 m is below half of it
+    g = build_config({"grid": {"levels": 3, "start": [1, 1, 1], "goal": [5, 5, 3]}}).grid
+    assert (g.level_spacing_m, g.cell_size_m, g.ceiling_m) == (1.0, 1.0, 3.5)
+
+
+@pytest.mark.parametrize("spacing", ["0.5", "0.6"])
+def test_a_level_spacing_at_which_neighbouring_arrival_spheres_overlap_is_refused_but_old_sessions_still_train(
+        cli, root, monkeypatch, spacing):
+    r = cli("init", "x", "--grid", "3x3x2", "--level-spacing", spacing)
+    line = assert_one_line_error(r, code=2, contains="--level-spacing")
+    assert not (root / "x").exists()
+    assert "below half the level spacing" in line and "above 0.6 m" in line
+    # a session an older uavq made with its default 0.5 m: it still loads, trains and takes uavq set
+    with monkeypatch.context() as m:
+        m.setattr(SessionConfig, "check_levels_distinct", lambda self: None, raising=False)
+        make_session(root, "old", grid={"levels": 2, "start": [1, 1, 1], "goal": [3, 3, 2], "width": 3, "height": 3,
+                                        "level_spacing_m": 0.5, "ceiling_m": 3.0})
+    assert cli("train-episode", "old", "-n", "1", "--quiet").exit_code == 0
+    assert cli("set", "old", "--fence-margin", "0.4").exit_code == 0
+    assert cli("check", "old").exit_code == 0

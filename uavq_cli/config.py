@@ -126,12 +126,12 @@ class GridConfig(_Section):
     levels: Annotated[Optional[int], Field(ge=1, le=1000, description=(
         "altitude levels (cells along z, up); absent: the 2-D room at one flight altitude"))] = None
     level_spacing_m: Annotated[float, Field(gt=0, le=100, description=(
-        "height between neighbouring levels, m (a room with levels)"))] = 0.5
+        "height between neighbouring levels, m (a room with levels)"))] = 1.0
     floor_m: Annotated[float, Field(ge=0, le=100, description=(
         "safe floor: no level may be lower, and the altitude fence's bottom, m (a room with levels)"))] = 0.5
     ceiling_m: Annotated[float, Field(gt=0, le=1000, description=(
         "the room's ceiling: the highest level plus the fence margin must stay below it, m (a room with "
-        "levels)"))] = 3.0
+        "levels)"))] = 3.5
 
     def __post_init__(self) -> None:
         cells = self.width * self.height * (self.levels or 1)
@@ -379,8 +379,9 @@ class SessionConfig(_Section):
         """The arrival radius d below half the cell size: arriving then means being nearer the target cell's
         centre than any neighbour's (a radius as large as a cell would count a move as arrived before it
         left its start). Between levels, d below the level spacing: the target's sphere never holds the
-        cell the move left. (Half the spacing would refuse the default room with levels, d = 0.3 m with
-        levels 0.5 m apart, and every such session already trained.)"""
+        cell the move left. A new room must also keep its levels apart as its cells are, which
+        :meth:`check_levels_distinct` checks when a session is created: not here, so that a session an older
+        uavq made (levels 0.5 m apart by default, d = 0.3 m) still loads, trains and takes ``uavq set``."""
         d, g = self.controller.radius_m, self.grid
         if d >= g.cell_size_m / 2:
             raise ValueError(f"the arrival radius {d:g} m (--radius) must be below half the cell size "
@@ -389,6 +390,17 @@ class SessionConfig(_Section):
             raise ValueError(f"the arrival radius {d:g} m (--radius) must be below the level spacing "
                              f"{g.level_spacing_m:g} m (--level-spacing), so that a move up or down cannot arrive "
                              f"where it started")
+
+    def check_levels_distinct(self) -> None:
+        """For a new session: the arrival radius d below half the level spacing, as it is below half the cell
+        size, so the arrival spheres of neighbouring levels do not overlap and a climb or a descent only
+        arrives nearer its target level than the one it left. InvalidConfig (naming the options) if not."""
+        d, g = self.controller.radius_m, self.grid
+        if g.levels is not None and g.levels > 1 and d >= g.level_spacing_m / 2:
+            raise InvalidConfig(f"the arrival radius {d:g} m (--radius) must be below half the level spacing "
+                                f"{g.level_spacing_m:g} m (--level-spacing): neighbouring levels' arrival spheres "
+                                f"would overlap, so a move up or down could arrive short of its level (give a "
+                                f"--level-spacing above {2 * d:g} m, or a smaller --radius)")
 
     def _trim(self, data: dict) -> dict:
         data["grid"] = self.grid._trim(data["grid"])

@@ -991,6 +991,7 @@ def create_session(root: Path, name: str, config, force: bool = False, initial_q
     """Create ``root/name`` with Q₀ = 0 (or ``initial_q``, a warm start, with its model
     ``warm_transitions`` of ``(x, y, a, r, x2, y2, done)``) and a fresh generator seeded from the config;
     atomic as a whole."""
+    config.check_levels_distinct()  # a new room only: sessions an older uavq made still load (config.py)
     root = Path(root)
     final = session_dir(root, name)
     if final.is_symlink():  # replacing it would rename the link aside, and never remove the session it names
