@@ -5,6 +5,7 @@ import csv
 import io
 import json
 import re
+import sys
 
 import numpy as np
 import pytest
@@ -615,3 +616,37 @@ def test_tune_writes_its_png_beside_the_sessions_not_in_the_working_folder(cli, 
     r = cli("tune")
     assert r.exit_code == 0, r.output
     assert (root / "tune.png").exists() and not (tmp_path / "tune.png").exists()
+
+
+# ---- issue 19 item 12: small things a new user reads ----
+
+def test_a_position_that_rounds_to_zero_is_printed_0_00_never_minus_0_00():
+    from uavq_cli.cli.text import metres_text
+
+    assert [metres_text(v) for v in (-0.001, -0.0, 0.004, -0.005, -1.234)] == ["0.00", "0.00", "0.00", "-0.01",
+                                                                                 "-1.23"]
+
+
+@pytest.mark.parametrize("args, says", [(["train-episode", "s", "--max-steps", "abc"], "'abc' is not a whole number"),
+                                        (["init", "s", "--alpha", "zz"], "'zz' is not a number")])
+def test_a_value_of_the_wrong_kind_is_named_in_plain_words(root, monkeypatch, capsys, args, says):
+    from uavq_cli.cli.app import main
+
+    monkeypatch.setattr(sys, "argv", ["uavq", *args])
+    with pytest.raises(SystemExit) as exc:
+        main()
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1, err
+    assert says in err and "valid int range" not in err and "valid float" not in err
+
+
+def test_a_mavlink_url_with_a_port_out_of_range_says_so(cli):
+    line = assert_one_line_error(cli("init", "s", "--backend", "mavlink", "--connect", "udp:1.2.3.4:99999"), 2)
+    assert "port 99999 is out of range 1–65535" in line
+
+
+@pytest.mark.parametrize("cmd", ["train-episode", "fly-policy"])
+def test_a_url_given_to_the_simulator_is_refused_not_ignored(cli, root, cmd):
+    make_session(root)
+    line = assert_one_line_error(cli(cmd, "s", "--backend", "sim", "--connect", "tcp:127.0.0.1:5760"), 2)
+    assert "the simulator connects to nothing" in line and "--backend mavlink" in line

@@ -67,6 +67,9 @@ def check_backend_options(backend: Optional[str] = None, connect: Optional[str] 
         raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
     if connect is not None:
         check_mavlink_url(connect)
+        if backend == "sim":  # taken silently, a URL would look used: the run would fly the simulator anyway
+            raise InvalidConfig(f"--connect {connect}: the simulator connects to nothing; fly the vehicle there with "
+                                f"--backend mavlink, or leave --connect out")
 
 
 def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Optional[str] = None,

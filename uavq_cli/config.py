@@ -503,6 +503,8 @@ def check_mavlink_url(url: str) -> str:
             host, _, port = text[len(scheme):].rpartition(":")
             if host and port.isdigit() and 0 < int(port) < 65536:  # pymavlink's own split
                 return url
+            if host and port.isdigit():
+                raise InvalidConfig(f"--connect {url!r}: port {int(port)} is out of range 1–65535")
             raise InvalidConfig(f"--connect {url!r}: not a MAVLink URL: {scheme} needs HOST:PORT, "
                                 f"e.g. {scheme}127.0.0.1:14550")
     device = re.split(r"[:,]\d+$", text)[0]

@@ -59,6 +59,14 @@ for _group in (train, inspect, manage, integrity, drone, analysis):
     _group.register(app)
 
 
+def _plain_words(message: str) -> str:
+    """click's "'abc' is not a valid int range." (or "integer", "float range", "float") in a user's words."""
+    import re
+
+    message = re.sub(r"('.*') is not a valid (?:int range|integer)\.", r"\1 is not a whole number.", message)
+    return re.sub(r"('.*') is not a valid (?:float range|float)\.", r"\1 is not a number.", message)
+
+
 def main() -> None:
     """The console script: like ``app()``, but a usage error (a missing argument, a value out of range,
     an unknown option) is one line too, like every other error."""
@@ -72,7 +80,9 @@ def main() -> None:
             raise
         ctx = getattr(exc, "ctx", None)
         where = f" (see: {ctx.command_path} --help)" if ctx is not None else ""
-        err_console.print(f"[bold red]error:[/] {exc.format_message()}{where}", markup=True, highlight=False,
-                          soft_wrap=True)
+        from rich.markup import escape
+
+        err_console.print(f"[bold red]error:[/] {escape(_plain_words(exc.format_message()))}{where}", markup=True,
+                          highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
     sys.exit(code if isinstance(code, int) else 0)

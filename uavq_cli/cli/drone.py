@@ -12,6 +12,7 @@ import typer
 
 from ..errors import InvalidConfig
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, print_json, sessions_root
+from .text import metres_text
 
 
 QUICK_WAIT_S = 3.0            # without --wait: how long to gather telemetry before reporting, s
@@ -110,8 +111,8 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
         t.add_row("mode", f"{report['mode']}, {'ARMED' if report['armed'] else 'disarmed'}")
         pos = report["position_ned_m"]
         t.add_row("position", "no estimate" if pos is None else
-                  f"NED {pos[0]:.2f} {pos[1]:.2f} {pos[2]:.2f} m, grid {report['position_grid_m'][0]:.2f} "
-                  f"{report['position_grid_m'][1]:.2f} m, nearest cell "
+                  f"NED {' '.join(metres_text(v) for v in pos)} m, grid "
+                  f"{' '.join(metres_text(v) for v in report['position_grid_m'][:2])} m, nearest cell "
                   + ",".join(str(c) for c in report["nearest_cell"]))
         t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
         ekf = report["ekf"] if report["ekf"] != "healthy" else f"healthy (flags 0x{report['ekf_flags']:04x})"
@@ -137,7 +138,7 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
                 p = mc["position_ned_m"]
                 t.add_row("mocap", f"{mc['source']} ({mc['frame']}): {_fmt(mc['rate_hz'], ' Hz', 1)}, latest "
                                    f"{_fmt(mc['age_s'], ' s', 3)} old, jitter {_fmt(mc['jitter_ms'], ' ms', 1)}, "
-                                   f"NED {p[0]:.2f} {p[1]:.2f} {p[2]:.2f} m, {mc['sent']} sent to the autopilot")
+                                   f"NED {' '.join(metres_text(v) for v in p[:3])} m, {mc['sent']} sent to the autopilot")
             else:
                 t.add_row("mocap", f"{mc['source']} ({mc['frame']}): no pose")
         if report["extnav_params"]:
@@ -206,7 +207,7 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
         if d["position_ned_m"] is not None:
             pm, pn, pg = d["position_mocap_m"], d["position_ned_m"], d["position_grid_m"]
             head += (f"\n  mocap {pm[0]:.3f} {pm[1]:.3f} {pm[2]:.3f} m → NED {pn[0]:.3f} {pn[1]:.3f} {pn[2]:.3f} m"
-                     f" → grid {pg[0]:.2f} {pg[1]:.2f} m, cell {','.join(str(c) for c in d['cell'])}"
+                     f" → grid {metres_text(pg[0])} {metres_text(pg[1])} m, cell {','.join(str(c) for c in d['cell'])}"
                      + ("" if d["in_grid"] else " (outside the grid)"))
         return head + (f"\n  [red]{d['problem']}[/]" if d["problem"] else "\n  [green]flyable[/]")
 

@@ -18,7 +18,7 @@ from ..grid import (ACTION_ARROWS, ACTION_ARROWS_3D, ACTION_NAMES, ACTION_NAMES_
                     nearest_cell, nearest_cell_3d)
 from ..records import StepRecord
 from ..summary import optimal_streak
-from .text import sparkline
+from .text import metres_text, sparkline
 
 
 def _heat(value: float, lo: float, hi: float) -> str:
@@ -265,10 +265,10 @@ class TrainingView:
         info.add_row("episode", f"{s.episode}  (step {s.k} of this episode, return {s.ep_return:.0f} so far)")
         info.add_row("flying", _flying_text(self.move, self.epsilon))
         if pos is not None and len(pos) == 3:  # a room with levels: z is the altitude
-            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m, z {pos[2]:.2f} m")
+            info.add_row("position", f"x {metres_text(pos[0])} m, y {metres_text(pos[1])} m, z {metres_text(pos[2])} m")
         elif pos is not None:  # the paper's GUI: "the current position of the UAV within the environment"
             over = nearest_cell(pos[0], pos[1], s.config.grid.cell_size_m)
-            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m (over cell {format_cell(over)})")
+            info.add_row("position", f"x {metres_text(pos[0])} m, y {metres_text(pos[1])} m (over cell {format_cell(over)})")
         info.add_row("UAV cell", format_cell(here) + ("" if here == s.cell else
                                                       f"  (last committed move ended at {format_cell(s.cell)})"))
         if self.epsilon is not None:
@@ -314,8 +314,8 @@ class FlightView:
             info.add_row("flying", _flying_text((self.cells[self.done], self.actions[self.done],
                                                  self.cells[self.done + 1])))
         if pos is not None:
-            info.add_row("position", f"x {pos[0]:.2f} m, y {pos[1]:.2f} m"
-                         + (f", z {pos[2]:.2f} m" if len(pos) == 3 else ""))
+            info.add_row("position", f"x {metres_text(pos[0])} m, y {metres_text(pos[1])} m"
+                         + (f", z {metres_text(pos[2])} m" if len(pos) == 3 else ""))
         info.add_row("UAV cell", format_cell(here))
         if self.last_info:
             info.add_row("vehicle", self.last_info)

@@ -11,6 +11,12 @@ from typing import Sequence
 SPARK = "▁▂▃▄▅▆▇█"
 
 
+def metres_text(value: float) -> str:
+    """A length in metres to the centimetre, ``0.00`` for a value that rounds to zero (never ``-0.00``)."""
+    text = f"{value:.2f}"
+    return "0.00" if text == "-0.00" else text
+
+
 def sparkline(values: Sequence[float], width: int = 60) -> str:
     """Values as a one-line bar chart, the most recent ``width`` of them."""
     vals = list(values)[-width:]
