@@ -428,3 +428,40 @@ def test_a_trainer_whose_folder_is_moved_and_replaced_stops_in_one_line(root, cl
         report = check_session(root, name)
         assert report.sound and report.steps == 5, (name, report.findings)
     assert cli("train-episode", "s", "--quiet", "--max-steps", "3").exit_code == 0   # the copy trains on
+
+
+def test_train_episode_refuses_a_session_damaged_before_its_snapshot_which_loading_does_not_read(root, cli):
+    """Line 11 of a journal the snapshot covers past it: a load replays only the tail after the snapshot,
+    so status still reads the session; train-episode checks the whole chain first and refuses, in one line."""
+    make_session(root)
+    train_here(root, "s", episodes=3)
+    d = root / "s"
+    j = d / "journal.jsonl"
+    assert json.loads((d / "state.json").read_text())["journal_records"] > 11  # the snapshot covers line 11
+    lines = j.read_bytes().splitlines(keepends=True)
+    assert b'"r":-1.0' in lines[10]
+    lines[10] = lines[10].replace(b'"r":-1.0', b'"r":-3.0', 1)
+    j.write_bytes(b"".join(lines))
+    before = j.read_bytes()
+    assert cli("status", "s").exit_code == 0                   # loading does not see it
+    line = assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1, contains="line 11")
+    assert "not training on it" in line and "uavq check s" in line
+    assert j.read_bytes() == before                            # nothing flown, nothing appended
+    assert "line 11 fails its checksum" in cli("check", "s").stdout
+
+
+def test_the_crc_only_pass_counts_every_line_across_any_block_size_and_names_a_damaged_one(root):
+    from uavq_cli.errors import SessionCorrupt
+    from uavq_cli.storage import verify_journal_crcs
+
+    make_session(root)
+    train_here(root, "s", episodes=1)
+    j = root / "s" / "journal.jsonl"
+    raw = j.read_bytes()
+    for block in (7, 100, 1 << 20):
+        assert verify_journal_crcs(j, len(raw), True, block) == raw.count(b"\n")
+    lines = raw.splitlines(keepends=True)
+    lines[2] = lines[2][:20] + (b"0" if lines[2][20:21] != b"0" else b"1") + lines[2][21:]
+    j.write_bytes(b"".join(lines))
+    with pytest.raises(SessionCorrupt, match="line 3 "):
+        verify_journal_crcs(j, len(raw), True, 100)

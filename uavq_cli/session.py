@@ -831,6 +831,14 @@ class Session:
                         vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
                         total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)
 
+    def verify_committed_journal(self) -> int:
+        """Check the CRC chain of every committed journal line, the part the snapshot stands for included
+        (a load reads only the tail after it), decoding nothing; the number of lines. Damage anywhere is
+        SessionCorrupt naming the line. Costs a read of the journal: 0.2 s for the 81 MB of 100,000 steps."""
+        from .storage import verify_journal_crcs
+
+        return verify_journal_crcs(self.path / JOURNAL_FILE, self.journal_offset, self.chained)
+
     def close(self) -> None:
         if self.journal is not None:
             self.journal.close()

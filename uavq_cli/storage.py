@@ -376,6 +376,41 @@ def line_crc(line: bytes) -> str | None:
     return line[:8].decode("ascii") if isinstance(rec, dict) else None
 
 
+def verify_journal_crcs(path: Path, end_offset: int, chained: bool, block: int = 1 << 20) -> int:
+    """Check the CRC of every line in the journal's first ``end_offset`` bytes (which must end a line), in
+    the chain if ``chained``, without decoding any record: the cheap half of ``uavq check``, for the part of
+    the journal a load does not read (the snapshot stands for it). The number of lines; the first line that
+    fails is SessionCorrupt naming it, as :class:`JournalScan` would."""
+    crc32 = zlib.crc32
+    with _open_for_reading(path) as fh:
+        prev, line_no, carry, left = 0, 1, b"", end_offset
+        while left > 0:
+            data = fh.read(min(block, left))
+            if not data:
+                raise SessionCorrupt(f"{path}: shorter than the {end_offset} bytes the session has committed: "
+                                     f"the journal was truncated")
+            left -= len(data)
+            if carry:
+                data = carry + data
+            start = 0
+            while True:
+                nl = data.find(b"\n", start)
+                if nl < 0:
+                    break
+                try:
+                    crc = int(data[start:start + 8], 16)
+                except ValueError:
+                    crc = None
+                if crc is None or data[start + 8:start + 9] != b" " or \
+                        (crc32(data[start + 9:nl], prev) if chained else crc32(data[start + 9:nl])) != crc:
+                    raise _damage(path, line_no, data[start:nl], prev if chained else None)
+                prev, line_no, start = crc, line_no + 1, nl + 1
+            carry = data[start:]
+        if carry:
+            raise SessionCorrupt(f"{path}: the committed part does not end at the end of a line")
+    return line_no - 1
+
+
 def read_journal_head(path: Path, end_offset: int, chained: bool = False) -> Iterator[dict]:
     """The records of the first ``end_offset`` bytes (a part a snapshot covers, so every line must be
     good and the last must end at ``end_offset``), read as they are checked."""

@@ -233,6 +233,25 @@ def _check_run_options(backend: Optional[str], connect: Optional[str], sim_speed
         with_heartbeat_timeout(SessionConfig(), heartbeat_timeout)  # its bounds are the model's
 
 
+# A journal up to this size has every line's CRC checked before training resumes on it: 0.2 s for the
+# 81 MB of a 100,000-step 10x10 session on a loaded 2-core machine (the load itself reads only the tail
+# after the snapshot, so damage before it would otherwise go unseen until `uavq check`).
+VERIFY_HISTORY_MAX_BYTES = 128 * 1024 * 1024
+
+
+def _verify_history(s, name: str) -> None:
+    """Refuse to train on a session whose committed journal fails its CRC chain anywhere (one line pointing
+    at ``uavq check``); a journal above VERIFY_HISTORY_MAX_BYTES is left to ``uavq check``."""
+    from ..errors import SessionCorrupt
+
+    if s.journal_offset > VERIFY_HISTORY_MAX_BYTES:
+        return
+    try:
+        s.verify_committed_journal()
+    except SessionCorrupt as exc:
+        raise SessionCorrupt(f"{exc}; not training on it — uavq check {name} reports every damaged file") from None
+
+
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
     from ..backend import make_backend
@@ -303,6 +322,7 @@ def train_episode(
     _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)
     try:
+        _verify_history(s, name)
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         live_ok = console.is_terminal and not quiet and not json_out
         start_ep, start_k = s.episode, s.k
