@@ -526,3 +526,38 @@ def with_heartbeat_timeout(cfg: "SessionConfig", timeout_s: Optional[float]) -> 
     except ValidationError as exc:
         raise InvalidConfig(f"--heartbeat-timeout: {first_error(exc).split(': ', 1)[-1]}") from None
     return cfg.model_copy(update={"mavlink": m})
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One setting of a session, for ``uavq config``: where it lives in config.json, its value (JSON types)
+    and where it came from: "default" (what init gives when the option is not given) or "chosen" (an
+    option of init, or uavq set, gave another value; which of the two is not recorded)."""
+
+    section: str
+    key: str
+    value: object
+    source: str
+
+
+def describe_settings(cfg: SessionConfig) -> list[Setting]:
+    """Every setting of ``cfg``, section by section in config.json's order, each against its default."""
+    out = []
+    for section, cls in (("grid", GridConfig), ("rewards", RewardConfig), ("learning", LearningConfig),
+                         ("controller", ControllerConfig), ("sim", SimConfig), ("planning", PlanningConfig),
+                         ("mavlink", MavlinkConfig)):
+        record = getattr(cfg, section)
+        values = record.model_dump(mode="json")
+        defaults = _validator(cls).dump_python(cls(), mode="json", by_alias=True)
+        if section == "grid":  # init's defaults follow the room: start at its first cell, goal at the far corner
+            dims = 2 if record.levels is None else 3
+            defaults["start"] = [1] * dims
+            defaults["goal"] = [record.width, record.height] + ([] if dims == 2 else [record.levels])
+        for key, value in values.items():
+            out.append(Setting(section, key, value, "default" if value == defaults.get(key) else "chosen"))
+    out.append(Setting("session", "backend", cfg.backend, "default" if cfg.backend == "sim" else "chosen"))
+    if cfg.warm_start is None:
+        out.append(Setting("session", "warm_start", None, "default"))
+    else:  # init --from-session: where its table came from, each field its own row
+        out += [Setting("warm_start", k, v, "chosen") for k, v in cfg.warm_start.model_dump(mode="json").items()]
+    return out

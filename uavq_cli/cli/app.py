@@ -20,7 +20,7 @@ from . import analysis, drone, integrity, inspect, manage, train
 from .common import DEBUG, console, err_console
 
 # `uavq --help` lists commands in the order a user meets them, not in the order modules register them
-COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status", "fly-policy", "show-q", "plot", "history",
+COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status", "config", "fly-policy", "show-q", "plot", "history",
                  "list", "cp", "rm", "check", "rebuild", "reproduce", "tune")
 
 

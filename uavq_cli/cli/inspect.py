@@ -192,8 +192,55 @@ def history(name: str = typer.Argument(..., help="Session name."),
                       highlight=False)
 
 
+def _setting_text(value) -> str:
+    """A setting's value as a user types it: a cell ``1,1``, obstacles ``2,2 3,3``, unset ``-``."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, list):
+        if value and all(isinstance(v, list) for v in value):
+            return " ".join(",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v) for v in value)
+        return ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in value) if value else "none"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+@handle_errors
+def config_cmd(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
+               sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Every setting of the session, section by section, with its value and whether it is the default
+    (what init gives without the option) or was chosen (by an option of init, or by uavq set)."""
+    from ..config import describe_settings
+
+    s = open_read(name, sessions_dir)
+    settings = describe_settings(s.config)
+    if json_out:
+        out: dict = {}
+        for st in settings:
+            out.setdefault(st.section, {})[st.key] = {"value": st.value, "source": st.source}
+        print_json({"session": name, "settings": out})
+        return
+    key_w = max(len(st.key) for st in settings)
+    value_w = 80 - 2 - key_w - 2 - 2 - len("default")
+    lines = [f"session {name}: {len(settings)} settings, {sum(st.source == 'chosen' for st in settings)} "
+             f"not the default (chosen at init or by uavq set)\n"]
+    section = None
+    for st in settings:
+        if st.section != section:
+            section = st.section
+            lines.append(f"{section}\n")
+        text = _setting_text(st.value)
+        if len(text) > value_w:  # the whole value is in --json
+            text = text[:value_w - 1] + "…"
+        lines.append(f"  {st.key:<{key_w}}  {text:<{value_w}}  {st.source}".rstrip() + "\n")
+    sys.stdout.write("".join(lines))
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``status``, ``show-q`` and ``history`` to ``app``."""
+    """Add ``status``, ``config``, ``show-q`` and ``history`` to ``app``."""
     app.command()(status)
+    app.command("config")(config_cmd)
     app.command("show-q")(show_q)
     app.command("history")(history)
