@@ -18,7 +18,7 @@ def test_list_shows_a_table_and_json(cli, root):
     _ok(cli("train-episode", "a", "-n", "2", "--quiet"))
     _ok(cli("init", "b"))
     out = _ok(cli("list")).stdout.splitlines()
-    assert out[0].split() == ["name", "episodes", "steps", "converged", "backend", "last", "trained"]
+    assert out[0].split() == ["name", "episodes", "steps", "greedy", "optimal", "backend", "last", "trained"]
     a = out[1].split()
     assert a[:5] == ["a", "2", str(load(root, "a").total_steps), "no", "sim"] and a[-1] == "UTC"
     assert out[2].split() == ["b", "0", "0", "no", "sim", "never"]
@@ -243,3 +243,17 @@ def test_config_shows_every_setting_grouped_with_default_or_chosen_in_80_columns
     assert set(d["settings"]) == {"grid", "rewards", "learning", "controller", "sim", "planning", "mavlink",
                                   "session"}
     assert_one_line_error(cli("config", "ghost"), 2, "no session 'ghost'")
+
+
+def test_optimal_now_is_called_greedy_optimal_and_converged_is_left_to_until_converged(cli, root):
+    """list and status said "converged yes" after 3 episodes: they mean the greedy policy is optimal now.
+    "converged" is --until-converged's word (optimal --patience episodes in a row)."""
+    _ok(cli("init", "s", "--seed", "0"))
+    _ok(cli("train-episode", "s", "-n", "25", "--quiet"))
+    d = json.loads(_ok(cli("status", "s", "--json")).stdout)
+    assert isinstance(d["greedy_optimal"], bool) and "greedy_optimal_since_episode" in d
+    assert (d["converged"], d["converged_at_episode"]) == (d["greedy_optimal"], d["greedy_optimal_since_episode"])
+    head = _ok(cli("list")).stdout.splitlines()[0]
+    assert "greedy optimal" in head and "converged" not in head
+    row = json.loads(_ok(cli("list", "--json")).stdout)["sessions"][0]
+    assert row["greedy_optimal"] == d["greedy_optimal"] == row["converged"]

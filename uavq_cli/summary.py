@@ -51,8 +51,10 @@ def status_data(s) -> dict:
         "total_flight_time_s": round(s.total_flight_s, 3),
         "in_progress": None if s.k == 0 else {"episode": s.episode, "steps": s.k, "cell": list(s.cell)},
         "current_cell": list(s.cell),
-        "converged": None if big else bool(s.greedy_optimal_now()),
-        "converged_at_episode": conv_at,
+        # "converged" is train-episode's --until-converged: optimal --patience episodes in a row; here it is
+        # whether the greedy policy is optimal now, and since which episode it has been after every one
+        "greedy_optimal": None if big else bool(s.greedy_optimal_now()),
+        "greedy_optimal_since_episode": conv_at,
         "first_optimal_episode": first,
         "shortest_path_steps": None if big else s.grid.shortest_path_steps(),
         "warnings": list(s.warnings),
@@ -75,6 +77,8 @@ def status_data(s) -> dict:
                                    mocap_jump_m=m.mocap_jump_m)
         data["mapping"] = room_from_config(cfg).describe()
         data["mapping_text"] = mapping_summary(cfg)
+    # the keys' old names, for scripts written before the rename (deprecated: docs/guide.md)
+    data["converged"], data["converged_at_episode"] = data["greedy_optimal"], data["greedy_optimal_since_episode"]
     return data
 
 
@@ -94,7 +98,7 @@ class SessionSummary:
     name: str
     episodes: Optional[int] = None
     steps: Optional[int] = None
-    converged: Optional[bool] = None      # the greedy policy optimal now; None: too large to check, or damaged
+    greedy_optimal: Optional[bool] = None  # the greedy policy optimal now; None: too large to check, or damaged
     backend: Optional[str] = None
     last_trained: Optional[str] = None    # ISO 8601 UTC of the last committed step; None: never trained
     problem: Optional[str] = None         # why the session could not be read
@@ -114,7 +118,7 @@ def summarize_sessions(root: Path) -> list[SessionSummary]:
         try:
             row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.config.backend
             if s.grid.n_cells <= MAX_CHECKED_CELLS:
-                row.converged = bool(s.greedy_optimal_now())
+                row.greedy_optimal = bool(s.greedy_optimal_now())
             journal = s.path / JOURNAL_FILE
             if s.total_steps and journal.exists():
                 row.last_trained = datetime.fromtimestamp(journal.stat().st_mtime, timezone.utc) \

@@ -58,12 +58,13 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     rows.append(("in progress", "none (the next episode starts at the start cell)" if ip is None else
                  f"episode {ip['episode']}: {ip['steps']} steps so far, UAV at {format_cell(ip['cell'])}"))
     rows.append(("total", f"{d['total_steps']} steps, {d['total_flight_time_s']:.1f} s of flight"))
-    if d["converged"] is None:
+    if d["greedy_optimal"] is None:
         rows.append(("greedy policy", "grid too large to check here"))
     else:
         sp = d["shortest_path_steps"]
-        if d["converged"]:
-            since = f", since episode {d['converged_at_episode']}" if d["converged_at_episode"] else ""
+        if d["greedy_optimal"]:
+            since = (f", since episode {d['greedy_optimal_since_episode']}" if d["greedy_optimal_since_episode"]
+                     else "")
             verdict = f"OPTIMAL ({sp} steps{since})"
         else:
             verdict = f"not optimal yet (the shortest path is {sp} steps)"

@@ -31,25 +31,26 @@ def _option_of(field: str) -> str:
 
 @handle_errors
 def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-    """The sessions under the sessions root: episodes, steps, converged, backend, last trained."""
+    """The sessions under the sessions root: episodes, steps, greedy policy optimal now, backend, last trained."""
     from dataclasses import asdict
 
     from ..summary import summarize_sessions
 
     rows = summarize_sessions(sessions_root(sessions_dir))
     if json_out:
-        print_json({"sessions": [asdict(r) for r in rows]})
+        # "converged": the old name of greedy_optimal, for scripts written before the rename (deprecated)
+        print_json({"sessions": [{**asdict(r), "converged": r.greedy_optimal} for r in rows]})
         return
     if not rows:
         err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)",
                           markup=False, soft_wrap=True)
         return
-    table = [("name", "episodes", "steps", "converged", "backend", "last trained")]
+    table = [("name", "episodes", "steps", "greedy optimal", "backend", "last trained")]
     for r in rows:
         if r.problem:
             table.append((r.name, "-", "-", "-", "-", f"DAMAGED: {r.problem}"))
             continue
-        conv = "?" if r.converged is None else ("yes" if r.converged else "no")
+        conv = "?" if r.greedy_optimal is None else ("yes" if r.greedy_optimal else "no")
         last = r.last_trained.replace("T", " ").replace("+00:00", " UTC") if r.last_trained else "never"
         table.append((r.name, str(r.episodes), str(r.steps), conv, r.backend, last))
     widths = [max(len(row[i]) for row in table) for i in range(5)]
