@@ -15,7 +15,8 @@ def test_mavlink_urls_are_accepted(url):
 
 
 @pytest.mark.parametrize("url, says", [("bogus", "not a MAVLink URL"), ("tcp:127.0.0.1", "tcp: needs HOST:PORT"),
-                                       ("udpin:0.0.0.0:99999", "udpin: needs HOST:PORT"),
+                                       ("udpin:0.0.0.0:99999", "port 99999 is out of range 1–65535"),
+                                       ("udp:1.2.3.4:0", "port 0 is out of range 1–65535"),
                                        ("http://drone:14550", "not a MAVLink URL"), ("ttyACM0", "not a MAVLink URL")])
 def test_anything_else_is_not_a_mavlink_url(url, says):
     with pytest.raises(InvalidConfig, match=says):
