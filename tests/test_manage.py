@@ -26,7 +26,7 @@ def test_summaries_list_episodes_steps_convergence_backend_and_last_trained(trai
     rows = {r.name: r for r in summarize_sessions(trained)}
     s = load(trained)
     assert (rows["s"].episodes, rows["s"].steps, rows["s"].backend) == (2, s.total_steps, "sim")
-    assert rows["s"].converged is False and rows["s"].last_trained.endswith("+00:00")
+    assert rows["s"].greedy_optimal is False and rows["s"].last_trained.endswith("+00:00")
     assert (rows["fresh"].episodes, rows["fresh"].steps, rows["fresh"].last_trained) == (0, 0, None)
 
 
