@@ -18,7 +18,7 @@ def test_list_shows_a_table_and_json(cli, root):
     _ok(cli("train-episode", "a", "-n", "2", "--quiet"))
     _ok(cli("init", "b"))
     out = _ok(cli("list")).stdout.splitlines()
-    assert out[0].split() == ["name", "episodes", "steps", "converged", "backend", "last", "trained"]
+    assert out[0].split() == ["name", "episodes", "steps", "greedy", "optimal", "backend", "last", "trained"]
     a = out[1].split()
     assert a[:5] == ["a", "2", str(load(root, "a").total_steps), "no", "sim"] and a[-1] == "UTC"
     assert out[2].split() == ["b", "0", "0", "no", "sim", "never"]
@@ -135,3 +135,125 @@ def test_set_never_seals_a_config_edited_beyond_its_flight_settings(cli, root):
     files = {p.name: p.read_bytes() for p in (root / "s").iterdir() if p.name != "lock"}
     assert_one_line_error(cli("set", "s", "--heading", "0"), 1, "config.json: its learning settings differ")
     assert {p.name: p.read_bytes() for p in (root / "s").iterdir() if p.name != "lock"} == files
+
+
+# ---- `uavq rm` asking: real stdin (a pipe, /dev/null) and a real terminal (a pty) ----
+
+def _rm(root, stdin, *args, input=None):
+    import subprocess
+
+    from conftest import subprocess_env, uavq_argv
+
+    return subprocess.run(uavq_argv("rm", *args), stdin=stdin, input=input, capture_output=True, text=True,
+                          env=subprocess_env(root), timeout=60)
+
+
+@pytest.mark.parametrize("answer, code", [(None, 1), ("maybe\nn\n", 1)])
+def test_rm_reading_its_answer_from_a_pipe_or_dev_null_ends_the_prompts_line_and_deletes_nothing(root, answer, code):
+    import subprocess
+
+    from conftest import make_session
+
+    make_session(root, "s")
+    r = _rm(root, subprocess.DEVNULL if answer is None else None, "s", input=answer)
+    assert r.returncode == code, r.stderr
+    assert "Traceback" not in r.stderr and "Abort" not in r.stderr
+    lines = r.stderr.splitlines()
+    assert lines[-1] == "nothing deleted", r.stderr            # on its own line, not after the prompt
+    assert all(ln == "delete session s (0 episodes, 0 steps)? [y/N]: " for ln in lines[:-1]), r.stderr
+    assert (root / "s" / "config.json").exists() and r.stdout == ""
+
+
+def test_rm_of_a_missing_session_says_so_before_asking(runner, root):
+    r = runner.invoke(app, ["rm", "ghost"], input="y\n")
+    assert r.exit_code == 2
+    assert r.stderr.splitlines() == [f"error: no session 'ghost' in {root}"]  # no prompt first
+
+
+def _rm_on_pty(root, keys: bytes):
+    """``uavq rm s`` on a pty that is its controlling terminal; ``keys`` typed once the prompt is drawn."""
+    import fcntl
+    import os
+    import pty
+    import subprocess
+    import termios
+
+    from conftest import subprocess_env, uavq_argv
+
+    master, slave = pty.openpty()
+
+    def controlling_tty():
+        os.setsid()
+        fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+    proc = subprocess.Popen(uavq_argv("rm", "s"), stdin=slave, stdout=slave, stderr=slave, env=subprocess_env(root),
+                            preexec_fn=controlling_tty, close_fds=True)
+    os.close(slave)
+    out, typed = b"", False
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # EIO: the child closed the pty
+            break
+        if not data:
+            break
+        out += data
+        if not typed and b"[y/N]: " in out:
+            os.write(master, keys)
+            typed = True
+    os.close(master)
+    return proc.wait(timeout=60), out.decode().replace("\r", "")
+
+
+@pytest.mark.parametrize("keys, code", [(b"\x04", 1), (b"\x03", 130)], ids=["ctrl-d", "ctrl-c"])
+def test_rm_at_a_terminal_ctrl_d_or_ctrl_c_at_the_prompt_deletes_nothing_without_a_traceback(root, keys, code):
+    from conftest import make_session
+
+    make_session(root, "s")
+    rc, out = _rm_on_pty(root, keys)
+    assert rc == code, out
+    assert "Traceback" not in out and "Abort" not in out
+    lines = [ln for ln in out.split("\n") if ln.strip()]
+    assert lines[-1] == "nothing deleted", out
+    assert lines[0].startswith("delete session s (0 episodes, 0 steps)? [y/N]: "), out
+    assert (root / "s" / "config.json").exists()
+
+
+# ---- `uavq config`: every setting in one place ----
+
+def test_config_shows_every_setting_grouped_with_default_or_chosen_in_80_columns(cli, root):
+    _ok(cli("init", "c", "--grid", "3x3x2", "--alpha", "0.2", "--obstacle", "2,2,1"))
+    _ok(cli("set", "c", "--battery-min", "30", "--connect", "udpin:0.0.0.0:14550"))
+    out = _ok(cli("config", "c")).stdout.splitlines()
+    assert all(len(ln) <= 80 for ln in out), max(out, key=len)
+    sections = [ln for ln in out[1:] if not ln.startswith(" ")]
+    assert sections == ["grid", "rewards", "learning", "controller", "sim", "planning", "mavlink", "session"]
+    rows = {tuple(ln.split()[:1]) + (ln.split()[-1],): ln.split()[1:-1] for ln in out if ln.startswith("  ")}
+    assert rows[("alpha", "chosen")] == ["0.2"] and rows[("gamma", "default")] == ["0.9"]
+    assert rows[("goal", "default")] in (["3,3,2"], ["100"])       # the far corner is init's default goal
+    assert rows[("obstacles", "chosen")] == ["2,2,1"]
+    assert rows[("battery_min_pct", "chosen")] == ["30"] and rows[("connect", "chosen")] == ["udpin:0.0.0.0:14550"]
+    assert rows[("level_spacing_m", "default")] == ["1"] and rows[("backend", "default")] == ["sim"]
+    d = json.loads(_ok(cli("config", "c", "--json")).stdout)
+    assert d["session"] == "c"
+    assert d["settings"]["learning"]["alpha"] == {"value": 0.2, "source": "chosen"}
+    assert d["settings"]["mavlink"]["battery_min_pct"] == {"value": 30.0, "source": "chosen"}
+    assert d["settings"]["grid"]["goal"] == {"value": [3, 3, 2], "source": "default"}
+    assert d["settings"]["session"]["warm_start"] == {"value": None, "source": "default"}
+    assert set(d["settings"]) == {"grid", "rewards", "learning", "controller", "sim", "planning", "mavlink",
+                                  "session"}
+    assert_one_line_error(cli("config", "ghost"), 2, "no session 'ghost'")
+
+
+def test_optimal_now_is_called_greedy_optimal_and_converged_is_left_to_until_converged(cli, root):
+    """list and status said "converged yes" after 3 episodes: they mean the greedy policy is optimal now.
+    "converged" is --until-converged's word (optimal --patience episodes in a row)."""
+    _ok(cli("init", "s", "--seed", "0"))
+    _ok(cli("train-episode", "s", "-n", "25", "--quiet"))
+    d = json.loads(_ok(cli("status", "s", "--json")).stdout)
+    assert isinstance(d["greedy_optimal"], bool) and "greedy_optimal_since_episode" in d
+    assert (d["converged"], d["converged_at_episode"]) == (d["greedy_optimal"], d["greedy_optimal_since_episode"])
+    head = _ok(cli("list")).stdout.splitlines()[0]
+    assert "greedy optimal" in head and "converged" not in head
+    row = json.loads(_ok(cli("list", "--json")).stdout)["sessions"][0]
+    assert row["greedy_optimal"] == d["greedy_optimal"] == row["converged"]

@@ -126,12 +126,12 @@ class GridConfig(_Section):
     levels: Annotated[Optional[int], Field(ge=1, le=1000, description=(
         "altitude levels (cells along z, up); absent: the 2-D room at one flight altitude"))] = None
     level_spacing_m: Annotated[float, Field(gt=0, le=100, description=(
-        "height between neighbouring levels, m (a room with levels)"))] = 0.5
+        "height between neighbouring levels, m (a room with levels)"))] = 1.0
     floor_m: Annotated[float, Field(ge=0, le=100, description=(
         "safe floor: no level may be lower, and the altitude fence's bottom, m (a room with levels)"))] = 0.5
     ceiling_m: Annotated[float, Field(gt=0, le=1000, description=(
         "the room's ceiling: the highest level plus the fence margin must stay below it, m (a room with "
-        "levels)"))] = 3.0
+        "levels)"))] = 3.5
 
     def __post_init__(self) -> None:
         cells = self.width * self.height * (self.levels or 1)
@@ -379,8 +379,9 @@ class SessionConfig(_Section):
         """The arrival radius d below half the cell size: arriving then means being nearer the target cell's
         centre than any neighbour's (a radius as large as a cell would count a move as arrived before it
         left its start). Between levels, d below the level spacing: the target's sphere never holds the
-        cell the move left. (Half the spacing would refuse the default room with levels, d = 0.3 m with
-        levels 0.5 m apart, and every such session already trained.)"""
+        cell the move left. A new room must also keep its levels apart as its cells are, which
+        :meth:`check_levels_distinct` checks when a session is created: not here, so that a session an older
+        uavq made (levels 0.5 m apart by default, d = 0.3 m) still loads, trains and takes ``uavq set``."""
         d, g = self.controller.radius_m, self.grid
         if d >= g.cell_size_m / 2:
             raise ValueError(f"the arrival radius {d:g} m (--radius) must be below half the cell size "
@@ -389,6 +390,17 @@ class SessionConfig(_Section):
             raise ValueError(f"the arrival radius {d:g} m (--radius) must be below the level spacing "
                              f"{g.level_spacing_m:g} m (--level-spacing), so that a move up or down cannot arrive "
                              f"where it started")
+
+    def check_levels_distinct(self) -> None:
+        """For a new session: the arrival radius d below half the level spacing, as it is below half the cell
+        size, so the arrival spheres of neighbouring levels do not overlap and a climb or a descent only
+        arrives nearer its target level than the one it left. InvalidConfig (naming the options) if not."""
+        d, g = self.controller.radius_m, self.grid
+        if g.levels is not None and g.levels > 1 and d >= g.level_spacing_m / 2:
+            raise InvalidConfig(f"the arrival radius {d:g} m (--radius) must be below half the level spacing "
+                                f"{g.level_spacing_m:g} m (--level-spacing): neighbouring levels' arrival spheres "
+                                f"would overlap, so a move up or down could arrive short of its level (give a "
+                                f"--level-spacing above {2 * d:g} m, or a smaller --radius)")
 
     def _trim(self, data: dict) -> dict:
         data["grid"] = self.grid._trim(data["grid"])
@@ -491,6 +503,8 @@ def check_mavlink_url(url: str) -> str:
             host, _, port = text[len(scheme):].rpartition(":")
             if host and port.isdigit() and 0 < int(port) < 65536:  # pymavlink's own split
                 return url
+            if host and port.isdigit():
+                raise InvalidConfig(f"--connect {url!r}: port {int(port)} is out of range 1–65535")
             raise InvalidConfig(f"--connect {url!r}: not a MAVLink URL: {scheme} needs HOST:PORT, "
                                 f"e.g. {scheme}127.0.0.1:14550")
     device = re.split(r"[:,]\d+$", text)[0]
@@ -512,3 +526,38 @@ def with_heartbeat_timeout(cfg: "SessionConfig", timeout_s: Optional[float]) -> 
     except ValidationError as exc:
         raise InvalidConfig(f"--heartbeat-timeout: {first_error(exc).split(': ', 1)[-1]}") from None
     return cfg.model_copy(update={"mavlink": m})
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One setting of a session, for ``uavq config``: where it lives in config.json, its value (JSON types)
+    and where it came from: "default" (what init gives when the option is not given) or "chosen" (an
+    option of init, or uavq set, gave another value; which of the two is not recorded)."""
+
+    section: str
+    key: str
+    value: object
+    source: str
+
+
+def describe_settings(cfg: SessionConfig) -> list[Setting]:
+    """Every setting of ``cfg``, section by section in config.json's order, each against its default."""
+    out = []
+    for section, cls in (("grid", GridConfig), ("rewards", RewardConfig), ("learning", LearningConfig),
+                         ("controller", ControllerConfig), ("sim", SimConfig), ("planning", PlanningConfig),
+                         ("mavlink", MavlinkConfig)):
+        record = getattr(cfg, section)
+        values = record.model_dump(mode="json")
+        defaults = _validator(cls).dump_python(cls(), mode="json", by_alias=True)
+        if section == "grid":  # init's defaults follow the room: start at its first cell, goal at the far corner
+            dims = 2 if record.levels is None else 3
+            defaults["start"] = [1] * dims
+            defaults["goal"] = [record.width, record.height] + ([] if dims == 2 else [record.levels])
+        for key, value in values.items():
+            out.append(Setting(section, key, value, "default" if value == defaults.get(key) else "chosen"))
+    out.append(Setting("session", "backend", cfg.backend, "default" if cfg.backend == "sim" else "chosen"))
+    if cfg.warm_start is None:
+        out.append(Setting("session", "warm_start", None, "default"))
+    else:  # init --from-session: where its table came from, each field its own row
+        out += [Setting("warm_start", k, v, "chosen") for k, v in cfg.warm_start.model_dump(mode="json").items()]
+    return out

@@ -21,7 +21,7 @@ from . import analysis, drone, integrity, inspect, manage, train
 from .common import DEBUG, console, err_console
 
 # `uavq --help` lists commands in the order a user meets them, not in the order modules register them
-COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status", "fly-policy", "show-q", "plot", "history",
+COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status", "config", "fly-policy", "show-q", "plot", "history",
                  "list", "cp", "rm", "check", "rebuild", "reproduce", "tune")
 
 
@@ -75,6 +75,14 @@ for _group in (train, inspect, manage, integrity, drone, analysis):
     _group.register(app)
 
 
+def _plain_words(message: str) -> str:
+    """click's "'abc' is not a valid int range." (or "integer", "float range", "float") in a user's words."""
+    import re
+
+    message = re.sub(r"('.*') is not a valid (?:int range|integer)\.", r"\1 is not a whole number.", message)
+    return re.sub(r"('.*') is not a valid (?:float range|float)\.", r"\1 is not a number.", message)
+
+
 def main() -> None:
     """The console script: like ``app()``, but a usage error (a missing argument, a value out of range,
     an unknown option) is one line too, like every other error."""
@@ -88,7 +96,9 @@ def main() -> None:
             raise
         ctx = getattr(exc, "ctx", None)
         where = f" (see: {ctx.command_path} --help)" if ctx is not None else ""
-        err_console.print(f"[bold red]error:[/] {exc.format_message()}{where}", markup=True, highlight=False,
-                          soft_wrap=True)
+        from rich.markup import escape
+
+        err_console.print(f"[bold red]error:[/] {escape(_plain_words(exc.format_message()))}{where}", markup=True,
+                          highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
     sys.exit(code if isinstance(code, int) else 0)

@@ -17,7 +17,6 @@ import typer
 
 from ..errors import InvalidConfig
 from ..grid import ACTION_NAMES, format_cell
-from ..summary import history_table, q_table_data, status_data
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
 from .text import epsilon_text, levels_text, planning_text, sparkline, warm_start_text
 
@@ -26,6 +25,8 @@ from .text import epsilon_text, levels_text, planning_text, sparkline, warm_star
 def status(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
            sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Episodes done and their steps, the episode in progress, whether the greedy policy is optimal yet."""
+    from ..summary import status_data
+
     s = open_read(name, sessions_dir)
     d = status_data(s)
     if json_out:
@@ -57,12 +58,13 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     rows.append(("in progress", "none (the next episode starts at the start cell)" if ip is None else
                  f"episode {ip['episode']}: {ip['steps']} steps so far, UAV at {format_cell(ip['cell'])}"))
     rows.append(("total", f"{d['total_steps']} steps, {d['total_flight_time_s']:.1f} s of flight"))
-    if d["converged"] is None:
+    if d["greedy_optimal"] is None:
         rows.append(("greedy policy", "grid too large to check here"))
     else:
         sp = d["shortest_path_steps"]
-        if d["converged"]:
-            since = f", since episode {d['converged_at_episode']}" if d["converged_at_episode"] else ""
+        if d["greedy_optimal"]:
+            since = (f", since episode {d['greedy_optimal_since_episode']}" if d["greedy_optimal_since_episode"]
+                     else "")
             verdict = f"OPTIMAL ({sp} steps{since})"
         else:
             verdict = f"not optimal yet (the shortest path is {sp} steps)"
@@ -97,6 +99,8 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
                                                "\\[default: every level, side by side as the width allows]."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The Q-table by cell and action, and the greedy policy as arrows over a heat map of state values."""
+    from ..summary import q_table_data
+
     s = open_read(name, sessions_dir)
     if json_out:
         fmt = QFormat.json
@@ -157,6 +161,8 @@ def history(name: str = typer.Argument(..., help="Session name."),
             sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
     next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
+    from ..summary import history_table
+
     s = open_read(name, sessions_dir)
     for w in s.warnings:  # e.g. a torn last journal line: it is not part of the history
         sys.stderr.write(f"warning: {w}\n")
@@ -188,8 +194,55 @@ def history(name: str = typer.Argument(..., help="Session name."),
                       highlight=False)
 
 
+def _setting_text(value) -> str:
+    """A setting's value as a user types it: a cell ``1,1``, obstacles ``2,2 3,3``, unset ``-``."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, list):
+        if value and all(isinstance(v, list) for v in value):
+            return " ".join(",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v) for v in value)
+        return ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in value) if value else "none"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+@handle_errors
+def config_cmd(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
+               sessions_dir: Optional[Path] = SessionsDirOption) -> None:
+    """Every setting of the session, section by section, with its value and whether it is the default
+    (what init gives without the option) or was chosen (by an option of init, or by uavq set)."""
+    from ..config import describe_settings
+
+    s = open_read(name, sessions_dir)
+    settings = describe_settings(s.config)
+    if json_out:
+        out: dict = {}
+        for st in settings:
+            out.setdefault(st.section, {})[st.key] = {"value": st.value, "source": st.source}
+        print_json({"session": name, "settings": out})
+        return
+    key_w = max(len(st.key) for st in settings)
+    value_w = 80 - 2 - key_w - 2 - 2 - len("default")
+    lines = [f"session {name}: {len(settings)} settings, {sum(st.source == 'chosen' for st in settings)} "
+             f"not the default (chosen at init or by uavq set)\n"]
+    section = None
+    for st in settings:
+        if st.section != section:
+            section = st.section
+            lines.append(f"{section}\n")
+        text = _setting_text(st.value)
+        if len(text) > value_w:  # the whole value is in --json
+            text = text[:value_w - 1] + "…"
+        lines.append(f"  {st.key:<{key_w}}  {text:<{value_w}}  {st.source}".rstrip() + "\n")
+    sys.stdout.write("".join(lines))
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``status``, ``show-q`` and ``history`` to ``app``."""
+    """Add ``status``, ``config``, ``show-q`` and ``history`` to ``app``."""
     app.command()(status)
+    app.command("config")(config_cmd)
     app.command("show-q")(show_q)
     app.command("history")(history)

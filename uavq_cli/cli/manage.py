@@ -11,7 +11,7 @@ import typer
 
 from ..errors import InvalidConfig
 from .common import (EXTNAV_HELP, EXTNAV_OPTIONS, JsonOption, SessionsDirOption, console, err_console,
-                     extnav_settings, handle_errors, pair_option, print_json, sessions_root)
+                     err_line, extnav_settings, handle_errors, pair_option, print_json, sessions_root)
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -31,25 +31,26 @@ def _option_of(field: str) -> str:
 
 @handle_errors
 def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
-    """The sessions under the sessions root: episodes, steps, converged, backend, last trained."""
+    """The sessions under the sessions root: episodes, steps, greedy policy optimal now, backend, last trained."""
     from dataclasses import asdict
 
     from ..summary import summarize_sessions
 
     rows = summarize_sessions(sessions_root(sessions_dir))
     if json_out:
-        print_json({"sessions": [asdict(r) for r in rows]})
+        # "converged": the old name of greedy_optimal, for scripts written before the rename (deprecated)
+        print_json({"sessions": [{**asdict(r), "converged": r.greedy_optimal} for r in rows]})
         return
     if not rows:
         err_console.print(f"no sessions in {sessions_root(sessions_dir)} (create one with: uavq init NAME)",
                           markup=False, soft_wrap=True)
         return
-    table = [("name", "episodes", "steps", "converged", "backend", "last trained")]
+    table = [("name", "episodes", "steps", "greedy optimal", "backend", "last trained")]
     for r in rows:
         if r.problem:
             table.append((r.name, "-", "-", "-", "-", f"DAMAGED: {r.problem}"))
             continue
-        conv = "?" if r.converged is None else ("yes" if r.converged else "no")
+        conv = "?" if r.greedy_optimal is None else ("yes" if r.greedy_optimal else "no")
         last = r.last_trained.replace("T", " ").replace("+00:00", " UTC") if r.last_trained else "never"
         table.append((r.name, str(r.episodes), str(r.steps), conv, r.backend, last))
     widths = [max(len(row[i]) for row in table) for i in range(5)]
@@ -72,23 +73,49 @@ def cp_cmd(name: str = typer.Argument(..., help="Session to copy."),
     console.print(f"copied session {name} to {new} ({path})", markup=False, highlight=False)
 
 
+def _ask_yes_no(prompt: str):
+    """Ask on stderr, read one answer from stdin: True for y/yes, False for n/no/empty, None at end of input
+    (Ctrl-D, ``< /dev/null``), "interrupted" on Ctrl-C; anything else asks again. The line the prompt is on
+    is always ended, so what follows starts a line of its own (an answer read from a pipe is not echoed)."""
+    echoed = sys.stdin.isatty() and sys.stderr.isatty()  # the terminal shows the answer and its Enter
+    while True:
+        try:  # a Ctrl-C can land while the prompt is being written, as well as during the read
+            sys.stderr.write(prompt)
+            sys.stderr.flush()
+            line = sys.stdin.readline()
+        except KeyboardInterrupt:
+            sys.stderr.write("\n")
+            return "interrupted"
+        if not line or not line.endswith("\n") or not echoed:
+            sys.stderr.write("\n")
+        if not line:
+            return None
+        word = line.strip().lower()
+        if word in ("y", "yes"):
+            return True
+        if word in ("", "n", "no"):
+            return False
+
+
 @handle_errors
 def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
            yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask first."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Delete a session and everything it learned (asks first unless --yes). Refused while it trains."""
-    from ..manage import remove_session
+    from ..manage import removable_session, remove_session
     from ..summary import summarize_sessions
 
     root = sessions_root(sessions_dir)
+    removable_session(root, name)  # no such session (or a link): say so before asking anything
     if not yes:
         if json_out:
             raise InvalidConfig("rm --json needs --yes (there is no one to ask)")
         row = next((r for r in summarize_sessions(root) if r.name == name), None)
         what = f" ({row.episodes} episodes, {row.steps} steps)" if row and row.problem is None else ""
-        if not typer.confirm(f"delete session {name}{what}?", default=False, err=True):
-            err_console.print("nothing deleted", markup=False)
-            raise typer.Exit(1)
+        answer = _ask_yes_no(f"delete session {name}{what}? [y/N]: ")
+        if answer is not True:
+            err_line("nothing deleted")
+            raise typer.Exit(130 if answer == "interrupted" else 1)
     path = remove_session(root, name)
     if json_out:
         print_json({"session": name, "removed": str(path)})

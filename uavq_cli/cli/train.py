@@ -76,9 +76,9 @@ def init(
     obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y (X,Y,Z with levels); repeat for more.", rich_help_panel=PANEL_GRID),
     cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
     altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude (with levels: the lowest level's), m.", rich_help_panel=PANEL_GRID),
-    level_spacing: Optional[float] = typer.Option(None, "--level-spacing", help="With levels: height between neighbouring levels, m \\[default: 0.5].", rich_help_panel=PANEL_GRID),
+    level_spacing: Optional[float] = typer.Option(None, "--level-spacing", help="With levels: height between neighbouring levels, m; above twice the arrival radius \\[default: 1].", rich_help_panel=PANEL_GRID),
     floor: Optional[float] = typer.Option(None, "--floor", help="With levels: the safe floor height no level may be below (the altitude fence's bottom), m \\[default: 0.5].", rich_help_panel=PANEL_GRID),
-    ceiling: Optional[float] = typer.Option(None, "--ceiling", help="With levels: the room's ceiling; the top level plus the fence margin stays below it, m \\[default: 3].", rich_help_panel=PANEL_GRID),
+    ceiling: Optional[float] = typer.Option(None, "--ceiling", help="With levels: the room's ceiling; the top level plus the fence margin stays below it, m \\[default: 3.5].", rich_help_panel=PANEL_GRID),
     alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1].", rich_help_panel=PANEL_LEARNING),
     gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1].", rich_help_panel=PANEL_LEARNING),
     epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
@@ -90,7 +90,7 @@ def init(
     kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
     ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain.", rich_help_panel=PANEL_CONTROLLER),
     kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain.", rich_help_panel=PANEL_CONTROLLER),
-    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m: below half the cell size (and below the level spacing).", rich_help_panel=PANEL_CONTROLLER),
+    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m: below half the cell size (and half the level spacing).", rich_help_panel=PANEL_CONTROLLER),
     dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s.", rich_help_panel=PANEL_CONTROLLER),
     max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
     rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
@@ -234,6 +234,25 @@ def _check_run_options(backend: Optional[str], connect: Optional[str], sim_speed
         with_heartbeat_timeout(SessionConfig(), heartbeat_timeout)  # its bounds are the model's
 
 
+# A journal up to this size has every line's CRC checked before training resumes on it: 0.2 s for the
+# 81 MB of a 100,000-step 10x10 session on a loaded 2-core machine (the load itself reads only the tail
+# after the snapshot, so damage before it would otherwise go unseen until `uavq check`).
+VERIFY_HISTORY_MAX_BYTES = 128 * 1024 * 1024
+
+
+def _verify_history(s, name: str) -> None:
+    """Refuse to train on a session whose committed journal fails its CRC chain anywhere (one line pointing
+    at ``uavq check``); a journal above VERIFY_HISTORY_MAX_BYTES is left to ``uavq check``."""
+    from ..errors import SessionCorrupt
+
+    if s.journal_offset > VERIFY_HISTORY_MAX_BYTES:
+        return
+    try:
+        s.verify_committed_journal()
+    except SessionCorrupt as exc:
+        raise SessionCorrupt(f"{exc}; not training on it — uavq check {name} reports every damaged file") from None
+
+
 def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
     from ..backend import make_backend
@@ -304,6 +323,7 @@ def train_episode(
     _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)
     try:
+        _verify_history(s, name)
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         live_ok = console.is_terminal and not quiet and not json_out
         start_ep, start_k = s.episode, s.k
