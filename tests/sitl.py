@@ -133,6 +133,15 @@ def _physics_priority() -> None:
         pass
 
 
+def companion_priority() -> None:
+    """In a uavq process that flies a SITL vehicle, before it runs: the same priority as the vehicle's. uavq
+    is the vehicle's companion computer there: it streams the setpoints and, indoors, the mocap poses the
+    EKF fuses at 50 Hz. On a lab's laptop it has a core of its own; on a 2-core CI machine beside three
+    other workers it was starved until ArduPilot's EKF, fed late poses, switched lanes and its position
+    jumped out of the fence (the indoor journey, in full-suite runs only)."""
+    _physics_priority()
+
+
 def _port_free(port: int, kind: int) -> bool:
     s = socket.socket(socket.AF_INET, kind)
     try:
@@ -528,8 +537,13 @@ class SharedAutopilots:
                 self.log.append(f"{firmware}: waited {time.monotonic() - t0:.0f} s for a flying slot")
             workdir = self.workdir / firmware
             workdir.mkdir(parents=True, exist_ok=True)
-            ap = self.vehicles[firmware] = Autopilot(firmware, workdir)
-            self._boot(ap, "first use")
+            ap = Autopilot(firmware, workdir)
+            try:
+                self._boot(ap, "first use")
+            except BaseException:  # the next test boots afresh, rather than finding half a vehicle registered
+                ap.stop()
+                raise
+            self.vehicles[firmware] = ap
         elif not self._fresh[firmware]:
             t0 = time.monotonic()
             why = self._reset(ap)

@@ -29,7 +29,7 @@ from typing import Optional
 import pytest
 
 from conftest import subprocess_env, uavq_argv
-from sitl import Autopilot
+from sitl import Autopilot, companion_priority
 from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.sitl
@@ -78,7 +78,7 @@ def autopilots(tmp_path, sitl_pool):
 def uavq(root, *args, timeout=180):
     t0 = time.monotonic()
     r = subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
-                       timeout=timeout)
+                       timeout=timeout, preexec_fn=companion_priority)
     # whole, in the failed test's captured output: an assertion message shows only the start of a long stderr
     print(f"$ uavq {' '.join(args)}  -> exit {r.returncode} after {time.monotonic() - t0:.1f} s\n{r.stdout}{r.stderr}",
           flush=True)
@@ -151,7 +151,7 @@ def train_then(root, act, steps: int = 2) -> tuple[int, str, str, list[str]]:
     lines (all of it also in the test's captured output, as :func:`uavq` does)."""
     t0 = time.monotonic()
     p = subprocess.Popen(uavq_argv("train-episode", "s", "--episodes", "20", "--quiet"), env=subprocess_env(root),
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=companion_priority)
     try:
         wait_for_steps(root, steps, p)
         act(p)
