@@ -210,10 +210,14 @@ def _without_trajectory(body: bytes) -> bytes:
     return body if j < 0 else body[:i] + body[j + 1:]
 
 
-def _parse_line(line: bytes, prev_crc: int | None = None, trajectory: bool = True) -> dict | None:
+_UNDECODED: dict = {}  # what a line checked but not decoded gives (JournalScan with decode=False)
+
+
+def _parse_line(line: bytes, prev_crc: int | None = None, trajectory: bool = True, decode: bool = True) -> dict | None:
     """The record of one complete journal line (without its newline), or None if it fails its check
     (``prev_crc``: the chain's CRC before it, see :func:`encode_record`). ``trajectory`` False: the CRC
-    covers the whole line, but a step's ``traj`` is not decoded (the record has none)."""
+    covers the whole line, but a step's ``traj`` is not decoded (the record has none). ``decode`` False:
+    the CRC only, and an empty record."""
     if len(line) < 10 or line[8:9] != b" ":
         return None
     try:
@@ -223,6 +227,8 @@ def _parse_line(line: bytes, prev_crc: int | None = None, trajectory: bool = Tru
     body = line[9:]
     if (zlib.crc32(body) if prev_crc is None else zlib.crc32(body, prev_crc)) != crc:
         return None
+    if not decode:
+        return _UNDECODED
     try:
         rec = _DECODE((body if trajectory else _without_trajectory(body)).decode())
     except (json.JSONDecodeError, UnicodeDecodeError):
@@ -279,9 +285,11 @@ class JournalScan:
     BLOCK = 1 << 20
 
     def __init__(self, path: Path, offset: int = 0, first_line_no: int = 1, chained: bool = False,
-                 prev_crc: int | None = None, end: int | None = None, trajectory: bool = True):
+                 prev_crc: int | None = None, end: int | None = None, trajectory: bool = True, decode: bool = True,
+                 block: int = BLOCK):
         self.path, self.offset, self.first_line_no, self.chained, self.end = path, offset, first_line_no, chained, end
         self.trajectory = trajectory  # False: steps without their samples (a replay: 3x faster to decode)
+        self.decode, self.block = decode, block  # decode False: CRCs only, each record empty
         if chained and prev_crc is None:
             prev_crc = 0 if offset == 0 else int(line_before(path, offset)[:8] or b"0", 16)
         self.last_crc = prev_crc if offset else None
@@ -289,7 +297,7 @@ class JournalScan:
         self.end_offset, self.torn, self.lines = offset, None, 0
 
     def __iter__(self) -> Iterator[dict]:
-        path, chained, trajectory = self.path, self.chained, self.trajectory
+        path, chained, trajectory, decode = self.path, self.chained, self.trajectory, self.decode
         fh = _open_for_reading(path)
         with fh:
             size = os.fstat(fh.fileno()).st_size
@@ -304,7 +312,7 @@ class JournalScan:
             pos, prev, line_no, carry = self.offset, self._prev, self.first_line_no, b""
             left = stop - self.offset
             while left > 0 or carry:
-                block = fh.read(min(self.BLOCK, left)) if left > 0 else b""
+                block = fh.read(min(self.block, left)) if left > 0 else b""
                 left -= len(block)
                 data = carry + block if carry else block
                 if not block:  # the end: what is left has no newline
@@ -318,7 +326,7 @@ class JournalScan:
                     if nl < 0:
                         break
                     line = data[start:nl]
-                    rec = _parse_line(line, prev if chained else None, trajectory)
+                    rec = _parse_line(line, prev if chained else None, trajectory, decode)
                     if rec is None:  # complete (newline-terminated): written whole, so damage, never a torn write
                         raise _damage(path, line_no, line, prev if chained else None)
                     prev = int(line[:8], 16)
@@ -376,39 +384,15 @@ def line_crc(line: bytes) -> str | None:
     return line[:8].decode("ascii") if isinstance(rec, dict) else None
 
 
-def verify_journal_crcs(path: Path, end_offset: int, chained: bool, block: int = 1 << 20) -> int:
+def verify_journal_crcs(path: Path, end_offset: int, chained: bool, block: int = JournalScan.BLOCK) -> int:
     """Check the CRC of every line in the journal's first ``end_offset`` bytes (which must end a line), in
     the chain if ``chained``, without decoding any record: the cheap half of ``uavq check``, for the part of
     the journal a load does not read (the snapshot stands for it). The number of lines; the first line that
     fails is SessionCorrupt naming it, as :class:`JournalScan` would."""
-    crc32 = zlib.crc32
-    with _open_for_reading(path) as fh:
-        prev, line_no, carry, left = 0, 1, b"", end_offset
-        while left > 0:
-            data = fh.read(min(block, left))
-            if not data:
-                raise SessionCorrupt(f"{path}: shorter than the {end_offset} bytes the session has committed: "
-                                     f"the journal was truncated")
-            left -= len(data)
-            if carry:
-                data = carry + data
-            start = 0
-            while True:
-                nl = data.find(b"\n", start)
-                if nl < 0:
-                    break
-                try:
-                    crc = int(data[start:start + 8], 16)
-                except ValueError:
-                    crc = None
-                if crc is None or data[start + 8:start + 9] != b" " or \
-                        (crc32(data[start + 9:nl], prev) if chained else crc32(data[start + 9:nl])) != crc:
-                    raise _damage(path, line_no, data[start:nl], prev if chained else None)
-                prev, line_no, start = crc, line_no + 1, nl + 1
-            carry = data[start:]
-        if carry:
-            raise SessionCorrupt(f"{path}: the committed part does not end at the end of a line")
-    return line_no - 1
+    scan = JournalScan(path, 0, 1, chained, 0 if chained else None, end=end_offset, decode=False, block=block)
+    for _ in scan:
+        pass
+    return scan.lines
 
 
 def read_journal_head(path: Path, end_offset: int, chained: bool = False) -> Iterator[dict]:
