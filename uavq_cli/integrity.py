@@ -103,8 +103,9 @@ def _read_q(directory: Path, snap: Snapshot, grid) -> tuple[np.ndarray, bool]:
     return decode_q_table(path, raw, snap.q_sha256, grid.width, grid.height, levels), snap.q_sha256 is not None
 
 
-def _disagreement(replayed: Session, snap: Snapshot, q: np.ndarray) -> Optional[str]:
-    """The first field where the snapshot differs from the journal replayed to its offset, or None."""
+def _disagreement(replayed: Session, snap: Snapshot, q: Optional[np.ndarray] = None) -> Optional[str]:
+    """The first field where the snapshot differs from the journal replayed to its offset, or None (the
+    Q-table too when ``q`` is given)."""
     if tuple(replayed.rng_committed) != tuple(snap.rng):
         return "rng"
     for name in _COMPARED:
@@ -113,7 +114,7 @@ def _disagreement(replayed: Session, snap: Snapshot, q: np.ndarray) -> Optional[
             mine, theirs = tuple(mine), tuple(theirs)
         if mine != theirs:
             return name
-    if not np.array_equal(replayed.q, q):
+    if q is not None and not np.array_equal(replayed.q, q):
         x, y, a = (int(v) for v in np.argwhere(replayed.q != q)[0])
         return f"the Q-table (first at Q({x + 1},{y + 1}, action {a}))"
     return None
@@ -338,7 +339,7 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
         try:
             for rec in scan:
                 if old is not None and n == old.journal_records:
-                    disagreed = _disagreement_without_q(s, old)
+                    disagreed = _disagreement(s, old)
                 s._apply(rec, n + 1)
                 n += 1
         except SessionCorrupt as exc:
@@ -348,7 +349,7 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
                                  f"rebuilding would lose the steps only the snapshot still holds (--force rebuilds "
                                  f"anyway)")
         if old is not None and n == old.journal_records:
-            disagreed = _disagreement_without_q(s, old)
+            disagreed = _disagreement(s, old)
         if disagreed and previous == "the previous snapshot was sound":
             previous = f"replaced a snapshot whose {disagreed} disagreed with the journal"
         warnings = []
@@ -365,19 +366,6 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
         return RebuildResult(name, n, s.generation, f"q-{s.generation:06d}.npy", previous, warnings, s.total_steps)
     finally:
         lock.release()
-
-
-def _disagreement_without_q(replayed: Session, snap: Snapshot) -> Optional[str]:
-    """The first field of ``snap`` other than its Q-table that differs from ``replayed`` (rebuild's report)."""
-    if tuple(replayed.rng_committed) != tuple(snap.rng):
-        return "rng"
-    for name in _COMPARED:
-        mine, theirs = getattr(replayed, name), getattr(snap, name)
-        if name == "cell":
-            mine, theirs = tuple(mine), tuple(theirs)
-        if mine != theirs:
-            return name
-    return None
 
 
 def _recorded_config_sha(directory: Path) -> Optional[str]:

@@ -218,12 +218,9 @@ def _continues_chain(jpath: Path, start: int, line: bytes) -> bool:
 def read_header(jpath: Path) -> Optional[dict]:
     """The journal's header record (its first line; see uavq_cli.storage.header_record), or None for a
     journal from before the chained format."""
-    from .storage import is_chained
+    from .storage import journal_header
 
-    if not is_chained(jpath):
-        return None
-    with open(jpath, "rb") as fh:
-        return json.loads(fh.readline()[9:])
+    return journal_header(jpath)
 
 
 def check_config_seal(directory: Path, raw: bytes, config: SessionConfig, header: Optional[dict],
@@ -912,18 +909,26 @@ def initial_snapshot(config, config_sha256: Optional[str],
     return snap, new_q_table(g.width, g.height, g.levels)
 
 
-def read_warm_q(path: Path, q_sha256: str, width: int, height: int, levels: Optional[int] = None) -> np.ndarray:
-    """warm-q.npy, the table a warm start began from, checked against config.json's ``warm_start.q_sha256``."""
+def _read_warm_file(path: Path, sha256: str, field: str, name: str, what: str) -> bytes:
+    """A warm start's file, whose SHA-256 config.json's ``warm_start.<field>`` records; SessionCorrupt if
+    it is missing, unreadable or not those bytes. ``name`` and ``what``: the file, short and whole, as the
+    messages say it."""
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
-        raise SessionCorrupt(f"{path}: missing (config.json's warm_start names it: the Q-table the session "
-                             f"started from, where replaying the journal begins)") from None
+        raise SessionCorrupt(f"{path}: missing (config.json's warm_start names it: {what})") from None
     except OSError as exc:
         raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
-    if sha256_hex(raw) != q_sha256:
-        raise SessionCorrupt(f"{path}: fails its checksum (config.json's warm_start.q_sha256): the warm start's "
-                             f"Q-table was altered or damaged")
+    if sha256_hex(raw) != sha256:
+        raise SessionCorrupt(f"{path}: fails its checksum (config.json's warm_start.{field}): the warm start's "
+                             f"{name} was altered or damaged")
+    return raw
+
+
+def read_warm_q(path: Path, q_sha256: str, width: int, height: int, levels: Optional[int] = None) -> np.ndarray:
+    """warm-q.npy, the table a warm start began from, checked against config.json's ``warm_start.q_sha256``."""
+    raw = _read_warm_file(path, q_sha256, "q_sha256", "Q-table",
+                          "the Q-table the session started from, where replaying the journal begins")
     return decode_q_table(path, raw, None, width, height, levels)
 
 
@@ -968,16 +973,7 @@ def read_warm_model(directory: Path, warm_start=None) -> list[tuple]:
     path = directory / WARM_MODEL_FILE
     sealed = getattr(warm_start, "model_sha256", None)
     if sealed is not None:
-        try:
-            raw = path.read_bytes()
-        except FileNotFoundError:
-            raise SessionCorrupt(f"{path}: missing (config.json's warm_start names it: the model of the room the "
-                                 f"session started from)") from None
-        except OSError as exc:
-            raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
-        if sha256_hex(raw) != sealed:
-            raise SessionCorrupt(f"{path}: fails its checksum (config.json's warm_start.model_sha256): the warm "
-                                 f"start's model was altered or damaged")
+        _read_warm_file(path, sealed, "model_sha256", "model", "the model of the room the session started from")
     elif not path.exists():
         return []
     data = read_json(path)

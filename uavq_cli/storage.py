@@ -259,15 +259,20 @@ def _open_for_reading(path: Path):
                            f"{StorageError.remedy_for(exc)} and try again") from None
 
 
-def is_chained(path: Path) -> bool:
-    """Whether the journal's lines are chained: its first line is the header (:func:`header_record`).
-    Reads the first line only."""
+def journal_header(path: Path) -> dict | None:
+    """The journal's header record (its first line, :func:`header_record`), or None for a journal from
+    before the chained format. Reads the first line only."""
     with _open_for_reading(path) as fh:
         first = fh.readline(65536)
     if not first.endswith(b"\n"):
-        return False
+        return None
     rec = _parse_line(first[:-1])
-    return rec is not None and rec.get("t") == HEADER_TYPE
+    return rec if rec is not None and rec.get("t") == HEADER_TYPE else None
+
+
+def is_chained(path: Path) -> bool:
+    """Whether the journal's lines are chained: its first line is the header."""
+    return journal_header(path) is not None
 
 
 class JournalScan:
