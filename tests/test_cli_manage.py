@@ -189,20 +189,10 @@ def _rm_on_pty(root, keys: bytes):
     proc = subprocess.Popen(uavq_argv("rm", "s"), stdin=slave, stdout=slave, stderr=slave, env=subprocess_env(root),
                             preexec_fn=controlling_tty, close_fds=True)
     os.close(slave)
-    out, typed = b"", False
-    while True:
-        try:
-            data = os.read(master, 4096)
-        except OSError:  # EIO: the child closed the pty
-            break
-        if not data:
-            break
-        out += data
-        if not typed and b"[y/N]: " in out:
-            os.write(master, keys)
-            typed = True
-    os.close(master)
-    return proc.wait(timeout=60), out.decode().replace("\r", "")
+    from test_render import read_pty
+
+    out = read_pty(master, "[y/N]: ", lambda: os.write(master, keys))
+    return proc.wait(timeout=60), out.replace("\r", "")
 
 
 @pytest.mark.parametrize("keys, code", [(b"\x04", 1), (b"\x03", 130)], ids=["ctrl-d", "ctrl-c"])

@@ -31,7 +31,14 @@ def run_on_pty(root, *args, columns=120, rows=50, interrupt_after=None):
     env["TERM"] = "xterm-256color"
     proc = subprocess.Popen(uavq_argv(*args), stdin=slave, stdout=slave, stderr=slave, env=env, close_fds=True)
     os.close(slave)
-    chunks, sent = [], False
+    out = read_pty(master, interrupt_after, lambda: proc.send_signal(signal.SIGINT))
+    return proc.wait(timeout=120), out
+
+
+def read_pty(master: int, when: str | None = None, act=None) -> str:
+    """Everything the child writes to the pty ``master`` until it closes it (then ``master`` is closed),
+    decoded; ``act()`` once, as soon as ``when`` has been drawn (escape sequences stripped)."""
+    chunks, done = [], not when
     while True:
         try:
             data = os.read(master, 65536)
@@ -40,11 +47,11 @@ def run_on_pty(root, *args, columns=120, rows=50, interrupt_after=None):
         if not data:
             break
         chunks.append(data)
-        if interrupt_after and not sent and interrupt_after in ANSI.sub("", b"".join(chunks).decode(errors="replace")):
-            proc.send_signal(signal.SIGINT)
-            sent = True
+        if not done and when in ANSI.sub("", b"".join(chunks).decode(errors="replace")):
+            act()
+            done = True
     os.close(master)
-    return proc.wait(timeout=120), b"".join(chunks).decode(errors="replace")
+    return b"".join(chunks).decode(errors="replace")
 
 
 def type_on_terminal(root, *args, keys: bytes, after: str, columns: int, rows: int) -> tuple[int, str]:
@@ -61,21 +68,9 @@ def type_on_terminal(root, *args, keys: bytes, after: str, columns: int, rows: i
             os.execve(argv[0], argv, env)
         finally:
             os._exit(127)
-    chunks, typed = [], False
-    while True:
-        try:
-            data = os.read(master, 65536)
-        except OSError:  # EIO: the child closed the pty
-            break
-        if not data:
-            break
-        chunks.append(data)
-        if not typed and after in ANSI.sub("", b"".join(chunks).decode(errors="replace")):
-            os.write(master, keys)
-            typed = True
-    os.close(master)
+    out = read_pty(master, after, lambda: os.write(master, keys))
     _, status = os.waitpid(pid, 0)
-    return os.waitstatus_to_exitcode(status), b"".join(chunks).decode(errors="replace")
+    return os.waitstatus_to_exitcode(status), out
 
 
 _TOKEN = re.compile(r"\x1b\[([0-9;?]*)([A-Za-z])|(\r)|(\n)|([^\x1b\r\n]+)")
