@@ -7,8 +7,12 @@ UAVQ_SESSIONS_DIR at it), so no test can write to the repository's sessions/ fol
 from __future__ import annotations
 
 import os
+import shutil
 import signal
+import subprocess
 import sys
+import tempfile
+import traceback
 from pathlib import Path
 
 import pytest
@@ -22,6 +26,40 @@ from uavq_cli.session import create_session, open_session
 # that the suite behaves the same from a terminal, a script's background job or CI.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+# Every test's files (tmp_path, and so every session root) live in memory when the machine has a tmpfs at
+# /dev/shm: the sessions fsync every committed step, as they must, and on a shared VM's disk those waits were
+# half the crash tests' wall time (21 s against 12 s on tmpfs for the same two tests). The code still calls
+# fsync and the files are real files; what no test can check (a power cut) is all that changes.
+# UAVQ_TEST_TMP=DIR puts them under DIR instead (e.g. on the disk); --basetemp wins over both. A run that
+# fails keeps its files and says where; a run that passes removes them.
+_MEMORY_TMP: list[Path] = []
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest's own tmpdir plugin reads --basetemp
+def pytest_configure(config):
+    if config.option.basetemp is not None or hasattr(config, "workerinput"):
+        return  # given by hand, or an xdist worker (its controller hands it popen-gwN under its own)
+    where = os.environ.get("UAVQ_TEST_TMP") or "/dev/shm"
+    if not (os.path.isdir(where) and os.access(where, os.W_OK)):
+        return
+    base = Path(tempfile.mkdtemp(prefix="uavq-tests-", dir=where))
+    _MEMORY_TMP.append(base)
+    config.option.basetemp = str(base / "t")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if not _MEMORY_TMP or hasattr(session.config, "workerinput"):
+        return
+    base = _MEMORY_TMP.pop()
+    if exitstatus == 0:
+        shutil.rmtree(base, ignore_errors=True)
+    else:
+        tr = session.config.pluginmanager.get_plugin("terminalreporter")
+        if tr is not None:
+            tr.ensure_newline()
+            tr.write_line(f"the tests' files are kept in {base} (remove it when done)")
 
 
 @pytest.fixture
@@ -167,6 +205,28 @@ def subprocess_env(root: Path) -> dict:
     env["UAVQ_SESSIONS_DIR"] = str(root)
     env.pop("COLUMNS", None)
     return env
+
+
+# Commands that talk to no vehicle run in-process when a test only needs their output and files: the same
+# app against the same sessions root, without a uavq start-up (a second of a loaded 2-core machine, paid
+# a hundred times by the MAVLink and SITL tests while their vehicles idle). Whatever flies, waits on a
+# vehicle or takes a signal (preflight, train-episode, fly-policy, mocap) is a real process.
+IN_PROCESS_COMMANDS = frozenset({"init", "set", "history", "status", "show-q", "list", "config"})
+
+
+def run_uavq(root: Path, *args, timeout: float = 180, preexec_fn=None) -> subprocess.CompletedProcess:
+    """``uavq ARGS`` against ``root``: returncode, stdout and stderr, as from a real process."""
+    args = tuple(str(a) for a in args)
+    if args and args[0] in IN_PROCESS_COMMANDS:
+        from uavq_cli.cli import app
+
+        res = CliRunner().invoke(app, list(args), env={"UAVQ_SESSIONS_DIR": str(root), "COLUMNS": None})
+        err = res.stderr
+        if res.exception is not None and not isinstance(res.exception, SystemExit):
+            err += "".join(traceback.format_exception(res.exception))  # as a real process would print it
+        return subprocess.CompletedProcess(list(args), res.exit_code, res.stdout, err)
+    return subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
+                          timeout=timeout, preexec_fn=preexec_fn)
 
 
 def step_lines(journal: Path) -> list[bytes]:

@@ -41,6 +41,7 @@ import socket
 import subprocess
 import tarfile
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Optional
@@ -140,6 +141,17 @@ def companion_priority() -> None:
     other workers it was starved until ArduPilot's EKF, fed late poses, switched lanes and its position
     jumped out of the fence (the indoor journey, in full-suite runs only)."""
     _physics_priority()
+
+
+def companion_thread_priority() -> None:
+    """The same, for the calling thread alone (Linux gives each thread its own nice value): a test's own
+    pose relay is part of the companion computer too, and at the pytest worker's priority it was starved
+    beside the vehicles (-10) and their uavq clients (-10) until ArduPilot's EKF, fed late poses, switched
+    lanes during a takeoff and its position jumped out of the fence (full-suite runs only)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(os.environ.get("UAVQ_SITL_NICE", "-10")))
+    except (OSError, ValueError):
+        pass
 
 
 def _port_free(port: int, kind: int) -> bool:
@@ -245,6 +257,8 @@ class Autopilot:
                                              env=env, start_new_session=True, preexec_fn=_physics_priority)
             try:
                 self._wait_listening()
+                if self.firmware == "px4":
+                    self._wait_settled()
                 return self
             except RuntimeError:
                 # on a busy machine a restart right after a stop has once found its port not yet released
@@ -274,6 +288,22 @@ class Autopilot:
                 return
             time.sleep(0.05)
         raise RuntimeError(f"{self.firmware} SITL did not open port {port} in {timeout_s:g} s: {self.log_tail()}")
+
+    def _wait_settled(self, timeout_s: float = 30.0) -> None:
+        """Until the vehicle's clock has run PX4_SETTLE_MS since its boot (3.2-3.5 s of wall time at 4x,
+        against 0.6-0.9 s to open its port). uavq's preflight is ready 1.8-2.6 s after a PX4 SIH boot
+        starts, while the estimate is still settling (0.5 m off the origin seen there); a takeoff commanded
+        that early on a loaded CI machine once found it 2 m off the cell the vehicle stood over, and the
+        geofence landed it. A lab powers a vehicle up well before it flies."""
+        link = self.aux()
+        try:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                if link.request("SYSTEM_TIME").time_boot_ms >= PX4_SETTLE_MS:
+                    return
+                time.sleep(0.1)
+        finally:
+            link.close()
 
     def kill(self) -> None:
         """SIGKILL: a dead battery or a lost link, as the ground sees it."""
@@ -462,6 +492,7 @@ BOOT_MODE = {"ardupilot": 0, "px4": (4 << 16) | (3 << 24)}
 # centre), inside the 1 m fence margin its tests' rooms already allow for that (docs/drone.md)
 ORIGIN_RADIUS_M = {"ardupilot": 0.3, "px4": 1.0}
 MIN_BATTERY_PCT = 50        # below this a shared vehicle gets a fresh battery (a fresh boot)
+PX4_SETTLE_MS = 10_000      # a fresh PX4 is handed over once its clock has run this long (Autopilot._wait_settled)
 # the tests' rooms are 3x2 cells of 1 m; PX4 SITL's takeoff wanders more than ArduCopter's (docs/drone.md),
 # so its rooms get a 1 m fence margin
 FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}

@@ -71,15 +71,19 @@ def _kill_when(proc, journal, size, extra_s, timeout=60.0):
 
 # seed 0 over 45 episodes is 1148 steps: the kills straddle the periodic snapshot at step 1000
 # with planning, the model is rebuilt from the journal and every replayed step re-plans (snapshots every 100)
-@pytest.mark.parametrize("seed,episodes,planning", [(0, 45, None), (7, 20, None), (3, 40, {"mode": "sweep", "steps": 0}),
+# (one seed per kind of session: a second paper seed, 7 over 20 episodes, added a kill schedule but no code
+# path, for 20-80 s of a 2-core suite)
+@pytest.mark.parametrize("seed,episodes,planning", [(0, 45, None), (3, 40, {"mode": "sweep", "steps": 0}),
                                                     (4, 40, {"mode": "dyna", "steps": 20})])
 def test_sigkill_and_resume_equals_an_uninterrupted_run(root, cli, seed, episodes, planning):
     extra = {} if planning is None else {"planning": planning}
     _sigkill_and_resume(root, cli, seed, episodes, extra, (4, 5))
 
 
-# a room with altitude levels: 3-element cells and positions in the journal, a (4, 4, 3, 6) Q-table
-@pytest.mark.parametrize("seed,episodes,planning", [(5, 30, None), (2, 25, {"mode": "dyna", "steps": 10})])
+# a room with altitude levels: 3-element cells and positions in the journal, a (4, 4, 3, 6) Q-table, with
+# planning (the paper's algorithm in 3-D adds no path the dyna session does not take: the same journal
+# records, replay and snapshots, without the model)
+@pytest.mark.parametrize("seed,episodes,planning", [(2, 25, {"mode": "dyna", "steps": 10})])
 def test_sigkill_and_resume_equals_an_uninterrupted_run_in_3d(root, cli, seed, episodes, planning):
     extra = {"grid": {"width": 4, "height": 4, "levels": 3, "start": [1, 1, 1], "goal": [4, 4, 3]}}
     if planning is not None:
@@ -299,8 +303,14 @@ def _prepared(root, name, seed, planning=None):
     train_here(root, name, episodes=1, max_steps=3)  # a snapshot and a journal tail exist
 
 
+# the injections are dealt out to SHARDS test items (every SHARDS-th point each), so that pytest-xdist spreads
+# them over its workers instead of one worker running 700 of them while the others finish
+SHARDS = 4
+
+
+@pytest.mark.parametrize("shard", range(SHARDS), ids=lambda k: f"shard{k}")
 @pytest.mark.parametrize("planning", [None, {"mode": "sweep", "steps": 3}], ids=["paper", "sweep3"])
-def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root, planning):
+def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root, planning, shard):
     seed, episodes = 151, 2  # short episodes (16 and 9 steps): mid-episode steps, an episode end, a reposition
     _prepared(root, "ref", seed, planning)
     train_here(root, "ref", episodes=episodes)
@@ -326,6 +336,7 @@ def test_ctrl_c_at_any_line_of_the_learning_loop_resumes_exactly(root, planning)
     _traced(lambda: train_here(root, "count", episodes=episodes), record)
     points = sorted(set(first.values()) | set(last.values()))
     assert len(first) > 200 and any(f.endswith("qlearning.py") for f, _ in first)
+    points = points[shard::SHARDS]
 
     interrupted = 0
     for n in points:

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from conftest import subprocess_env, uavq_argv
+from conftest import run_uavq, subprocess_env, uavq_argv
 from mavlink_helpers import SPEEDUP, bounded_fleet
 from uavq_cli.session import open_session
 
@@ -25,8 +25,7 @@ def fleet(tmp_path):
 
 
 def uavq(root, *args, timeout=40):
-    return subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
-                          timeout=timeout)
+    return run_uavq(root, *args, timeout=timeout)
 
 
 def init(root, url, firmware_extra=()):

@@ -8,13 +8,12 @@ from __future__ import annotations
 import json
 import math
 import socket
-import subprocess
 import threading
 import time
 
 import pytest
 
-from conftest import subprocess_env, uavq_argv
+from conftest import run_uavq
 from uavq_cli.drone.mocap import (Bridge, MotionCaptureSource, UdpLineSource, euler_from_quat, parse_line,
                                   parse_source, quat_from_euler, to_ned)
 from uavq_cli.drone.telemetry import VehicleClock
@@ -253,7 +252,7 @@ def test_the_vehicle_clock_runs_at_the_measured_rate_from_the_least_delayed_samp
 
 # ---------------------------------------------------------------------------------------------- the CLI
 def _uavq(root, *args, timeout=60):
-    return subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True, timeout=timeout)
+    return run_uavq(root, *args, timeout=timeout)
 
 
 def test_uavq_mocap_shows_the_stream_in_metres_and_cells(root):

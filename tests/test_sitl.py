@@ -28,7 +28,7 @@ from typing import Optional
 
 import pytest
 
-from conftest import subprocess_env, uavq_argv
+from conftest import run_uavq, subprocess_env, uavq_argv
 from sitl import Autopilot, companion_priority
 from uavq_cli.session import open_session
 
@@ -77,8 +77,7 @@ def autopilots(tmp_path, sitl_pool):
 
 def uavq(root, *args, timeout=180):
     t0 = time.monotonic()
-    r = subprocess.run(uavq_argv(*args), env=subprocess_env(root), capture_output=True, text=True,
-                       timeout=timeout, preexec_fn=companion_priority)
+    r = run_uavq(root, *args, timeout=timeout, preexec_fn=companion_priority)
     # whole, in the failed test's captured output: an assertion message shows only the start of a long stderr
     print(f"$ uavq {' '.join(args)}  -> exit {r.returncode} after {time.monotonic() - t0:.1f} s\n{r.stdout}{r.stderr}",
           flush=True)
@@ -199,7 +198,10 @@ def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopi
     assert zs[0] > 1.6 and min(zs) <= 1.0 + RADIUS_M and abs(down.vehicle.pos_m[2] - 1.0) <= RADIUS_M, zs
 
 
-@pytest.mark.parametrize("firmware", FIRMWARES)
+# ArduCopter only: what is tested here is uavq's (the session's backend and URL overridden for one flight,
+# preflight's default deadline); PX4 flies a learned policy in the indoor journey (tests/test_sitl_mocap.py),
+# and mavsim as PX4 flies this very path (tests/test_mavlink_cli.py). The PX4 lane is the suite's longest.
+@pytest.mark.parametrize("firmware", FIRMWARES[:1])
 def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(root, autopilots, firmware):
     r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2")
     assert r.returncode == 0, r.stderr
@@ -227,14 +229,12 @@ def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, aut
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
-def test_preflight_waits_then_trains_survives_a_battery_swap_and_flies_the_policy(root, autopilots, firmware):
-    """The whole user journey on a real autopilot: ``preflight --wait`` until the EKF and pre-arm checks
+def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root, autopilots, firmware):
+    """A battery swap on a real autopilot with GPS: ``preflight --wait`` until the EKF and pre-arm checks
     are ready, a battery's worth of steps, a fresh vehicle (new process: new battery, same field) resuming
-    the same episode at the same cell, training on to a converged policy, then that policy flown.
-    The session plans (``--planning dyna``, ε 0.1): every move arrives in its cell, so it learns exactly
-    what the simulator learns from the same seed, converged after 4 episodes and 18 moves instead of the
-    paper's dozens of episodes (whose real-autopilot transcripts are in docs/drone.md): the journey fits
-    the suite's time."""
+    the same episode at the same cell and finishing it. Training on to a converged policy and flying it
+    on the autopilot is the indoor journey's (tests/test_sitl_mocap.py, both firmwares); a policy learned
+    on the simulator and flown here is test_a_session_trained_on_the_simulator_flies_its_policy..."""
     ap = autopilots(firmware)
     init(root, ap, "--planning", "dyna", "--epsilon", "0.1")
     r = uavq(root, "preflight", "s", "--wait", "150")
@@ -260,15 +260,7 @@ def test_preflight_waits_then_trains_survives_a_battery_swap_and_flies_the_polic
     assert len(s.episodes) == 1 and s.episodes[0]["steps"] >= 3 and s.episode == 2
     s.close()
     assert_landed_and_disarmed(ap)
-
-    r = uavq(root, "train-episode", "s", "--until-converged", "--patience", "3", "--quiet")
-    assert r.returncode == 0, r.stderr
-    assert "converged: the greedy policy has been optimal since episode" in r.stderr + r.stdout, (r.stdout, r.stderr)
     assert_every_committed_move_arrived(root)
-    r = uavq(root, "fly-policy", "s")
-    assert r.returncode == 0, (r.stdout, r.stderr)
-    assert "3 steps (shortest 3) — optimal" in r.stdout, r.stdout
-    assert_landed_and_disarmed(ap)
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)

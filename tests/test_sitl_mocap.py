@@ -23,7 +23,7 @@ import time
 
 import pytest
 
-from sitl import GPS_ORIGIN
+from sitl import GPS_ORIGIN, companion_thread_priority
 from test_sitl import (assert_every_committed_move_arrived, assert_landed_and_disarmed, autopilots,  # noqa: F401
                        set_fence, train_then, uavq)
 from uavq_cli.drone.firmware import firmware_named
@@ -39,9 +39,12 @@ EXTNAV_PARAMS = {
                   "EK3_SRC1_VELZ": 0},
     "px4": {"SENS_EN_GPSSIM": 0, "SYS_HAS_GPS": 0, "EKF2_GPS_CTRL": 0, "EKF2_EV_CTRL": 3, "EKF2_HGT_REF": 3},
 }
-# ArduCopter at 5x, not the suite's 10x: 50 poses a second of vehicle time are 250 a second of wall time here
-SPEEDUP = {"ardupilot": 5.0, "px4": 4.0}
-# the limits in vehicle seconds: 2 s are 0.4-0.5 s of wall time at these speed-ups, well before either EKF
+# ArduCopter at 3x, not the suite's 10x: 50 poses a second of vehicle time are 150 a second of wall time here,
+# and a companion delayed by the machine's load is late by three times as much vehicle time, not ten. At 5x,
+# in full-suite runs on 2 cores, ArduCopter's EKF3 fed late poses switched lanes and the position jumped out
+# of the fence (twice in three runs; never alone)
+SPEEDUP = {"ardupilot": 3.0, "px4": 4.0}
+# the limits in vehicle seconds: 2 s are 0.5-0.67 s of wall time at these speed-ups, well before either EKF
 # gives up on its own (ArduCopter ~7 s, PX4's EKF2_NOAID_TOUT 5 s, whose failsafe would take the vehicle);
 # 10 Hz, a fifth of the truth's 50 Hz: a rate is measured over 30 poses, a fraction of a second of wall time
 # here, which a loaded machine's scheduling must not turn into a landing (tests/test_mocap.py tests the verdict)
@@ -81,6 +84,7 @@ class TruthRelay:
         self._thread.start()
 
     def _run(self) -> None:
+        companion_thread_priority()
         while not self._stop.is_set():
             pose = self.source.read(0.1)
             if pose is None or self.cutoff.is_set():
