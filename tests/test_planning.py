@@ -27,11 +27,13 @@ def test_model_records_each_pair_once_with_its_predecessors():
     m = chain()
     assert not m.add(0, E, 1, -1.0, False)  # already known: the room is deterministic
     assert m.pairs == [(0, E), (1, E), (0, W)]
-    assert m.preds == {1: [(0, E)], 2: [(1, E)]}  # a blocked move is nobody's predecessor
+    # a blocked move leads back into its own cell: it is that cell's predecessor (its value follows the cell's)
+    assert m.preds == {1: [(0, E)], 2: [(1, E)], 0: [(0, W)]}
+    assert m.untried == [2, 3, 4] and m.order[0].tolist() == [-1, 2, -1, 0] and m.first_moves == [0, 0, 0]
     assert m.transitions()[2] == (0, W, 0, -1.0, False)
     assert m.nxt[2].tolist() == [-1, -1, -1, -1]   # nothing tried from the goal
     m.forget_last()
-    assert m.pairs == [(0, E), (1, E)] and m.nxt[0, W] == -1
+    assert m.pairs == [(0, E), (1, E)] and m.nxt[0, W] == -1 and 0 not in m.preds and m.untried[0] == 3
     m.forget_last()
     assert m.preds == {1: [(0, E)]} and len(m) == 1
 
@@ -59,11 +61,13 @@ def test_prioritized_sweep_backs_up_the_flown_pair_then_its_predecessors():
     q = np.zeros((3, 4))
     assert prioritized_sweep(q, chain(), 1, E, n=1, gamma=0.9) == 1  # the budget: one backup
     assert q[1, E] == 100.0 and q[0, E] == 0.0
-    assert prioritized_sweep(q, chain(), 1, E, n=10, gamma=0.9) == 1  # (1,E) is settled; (0,E), into 1, is not
+    # (1,E) is settled; (0,E), into 1, is not, and then the blocked (0,W) into 0
+    assert prioritized_sweep(q, chain(), 1, E, n=10, gamma=0.9) == 2
     assert q[0, E] == pytest.approx(89.0)
     q2 = np.zeros((3, 4))
     prioritized_sweep(q2, chain(), 1, E, n=10, gamma=0.9)
-    assert q2[0, E] == pytest.approx(89.0) and q2[0, W] == 0.0  # the wall move leads nowhere new: not queued
+    # the wall move leads back into cell 0, whose value just changed: it is re-queued (issue 20)
+    assert q2[0, E] == pytest.approx(89.0) and q2[0, W] == pytest.approx(-1 + 0.9 * 89)
 
 
 def test_dyna_replays_q_learning_updates_with_alpha():

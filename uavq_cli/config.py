@@ -322,10 +322,11 @@ class MavlinkConfig(_Section):
 class PlanningConfig(_Section):
     """Beyond the paper: planning on the model of the room learned from the flown moves (uavq_cli.planning)."""
 
-    mode: Annotated[Literal["none", "dyna", "sweep"], Field(description=(
+    mode: Annotated[Literal["none", "dyna", "sweep", "rmax"], Field(description=(
         "none: the paper's Q-learning alone; dyna: Dyna-Q, N replayed Q-learning updates per flown step; sweep: "
         "prioritized sweeping with N full backups per flown step, or value iteration on the learned model when N "
-        "is 0"))] = "none"
+        "is 0; rmax: R-max exploration, untried moves valued as if they reached the goal, exact values of the "
+        "learned model (N must be 0)"))] = "none"
     steps: Annotated[int, Field(ge=0, le=1_000_000, description=(
         "N, planned updates per flown step (sweep: 0 = value iteration to convergence)"))] = 0
 
@@ -334,6 +335,8 @@ class PlanningConfig(_Section):
             raise ValueError("dyna needs at least one planned update per flown step (N ≥ 1)")
         if self.mode == "none" and self.steps:
             raise ValueError(f"{self.steps} planned updates need a planning mode (--planning dyna or sweep)")
+        if self.mode == "rmax" and self.steps:
+            raise ValueError("rmax takes no --planning-steps: its values are exact after every flown step (N = 0)")
 
 
 @dataclass(frozen=True)
@@ -368,12 +371,23 @@ class SessionConfig(_Section):
     def __post_init__(self) -> None:
         g = self.grid
         self._check_radius()
+        self._check_rmax_rewards()
         if g.levels is not None:  # the altitude fence (the levels + its margin) must fit under the ceiling
             top = g.level_altitude_m(g.levels) + self.mavlink.fence_margin_m
             if top > g.ceiling_m:
                 raise ValueError(f"level {g.levels} at {g.level_altitude_m(g.levels):g} m plus the fence margin "
                                  f"{self.mavlink.fence_margin_m:g} m reaches {top:g} m, above the ceiling "
                                  f"{g.ceiling_m:g} m")
+
+    def _check_rmax_rewards(self) -> None:
+        """rmax values a route by its length: that needs rewards under which a shorter path is worth more
+        (γ > 0 and step < (1 − γ)·goal), as the proof and the paper's "optimal" (fewest moves) assume."""
+        if self.planning.mode != "rmax":
+            return
+        g, goal, step = self.learning.gamma, self.rewards.goal, self.rewards.step
+        if not (g > 0 and step < (1 - g) * goal):
+            raise ValueError(f"--planning rmax needs rewards under which a shorter path is worth more: γ > 0 and "
+                             f"step reward < (1 − γ) × goal reward (here γ={g:g}, step {step:g}, goal {goal:g})")
 
     def _check_radius(self) -> None:
         """The arrival radius d below half the cell size: arriving then means being nearer the target cell's

@@ -1,4 +1,5 @@
-"""Planning on the room's model learned from the flown moves (beyond the paper): Dyna-Q and prioritized sweeping.
+"""Planning on the room's model learned from the flown moves (beyond the paper): Dyna-Q, prioritized sweeping
+and R-max exploration, and the proof that the flown moves have found the shortest path.
 
 Moves in the room are deterministic, so every flown ``(s, a, r, s′)`` is the room's answer to that move for
 good: :class:`Model` holds one entry per tried ``(cell, action)``. A blocked move (a wall, an obstacle) is
@@ -15,7 +16,18 @@ After each flown step's own Q-learning update (the paper's, journalled as ``q``)
   the flown pair and the pairs leading into its cell and spreading to the predecessors of every changed
   cell; the queue starts afresh at every flown step (so it needs no state of its own on disk);
 - ``sweep`` with ``N = 0``: value iteration on the whole model, full backups of every tried pair until no
-  value changes by more than :data:`THETA` (at most :data:`MAX_SWEEPS` sweeps).
+  value changes by more than :data:`THETA` (at most :data:`MAX_SWEEPS` sweeps);
+- ``rmax`` (Brafman and Tennenholtz's R-max on the deterministic model, :class:`RmaxValues`): every untried
+  pair is valued as if it reached the goal in one move (a hair below a known move to the goal, so a known
+  path never waits on an equal-length guess), and every tried pair gets the exact value of the shortest
+  optimistic route from where it leads. The greedy policy then flies to the nearest untried pair that could
+  still shorten the way to the goal, and to the goal once none can: R-max's "explore the untried pairs
+  first". The table is a function of the model alone, kept up to date incrementally.
+
+:func:`proof` says when the flown moves prove the greedy path optimal: under the paper's assumption (the
+learner knows the cells and actions and nothing else of the room) an untried move might lead anywhere, the
+goal included, so the shortest known path from the start, of L moves, is certainly optimal once no untried
+pair lies within L − 2 known moves of the start (one that did could reach the goal in fewer than L).
 
 Every function here is deterministic given its inputs: replaying the journal re-runs the same planning
 and reproduces the Q-table bit for bit. Cells are flattened ``c = (x − 1)·height + (y − 1)``, so the
@@ -26,12 +38,14 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
+from functools import lru_cache
+from typing import Optional
 
 import numpy as np
 
 from .grid import N_ACTIONS
 
-PLANNING_MODES = ("none", "dyna", "sweep")
+PLANNING_MODES = ("none", "dyna", "sweep", "rmax")
 THETA = 1e-6        # a value change smaller than this is not propagated further
 MAX_SWEEPS = 1000   # value iteration stops after this many sweeps (γ = 1 with a cycle never settles)
 
@@ -40,43 +54,58 @@ class Model:
     """The learned deterministic model over flattened cells: for every tried ``(c, a)`` the cell it led to
     (``nxt``, −1 while untried), its reward (``rew``) and whether it ended the episode (``term``).
 
-    ``pairs`` lists the tried pairs in the order they were first flown; ``preds[c]`` the tried pairs that
-    lead into ``c`` (blocked moves excluded), in the same order."""
+    ``pairs`` lists the tried pairs in the order they were first flown, ``order[c, a]`` each pair's index in
+    it (−1 while untried) and ``first_moves`` the flown moves the session had made when each was added (0
+    for a warm start's); ``preds[c]`` the tried pairs that lead into ``c`` (blocked moves, which lead back
+    into their own cell, included), in the same order; ``untried[c]`` how many of ``c``'s actions are
+    untried. ``rmax`` is :class:`RmaxValues`' cache (None until that planner runs; dropped by
+    :meth:`forget_last`)."""
 
     def __init__(self, n_cells: int, n_actions: int = N_ACTIONS):
         """``n_actions``: 4, or 6 in a room with levels."""
         self.n_cells = n_cells
+        self.n_actions = n_actions
         self.nxt = np.full((n_cells, n_actions), -1, dtype=np.int64)
         self.rew = np.zeros((n_cells, n_actions), dtype=np.float64)
         self.term = np.zeros((n_cells, n_actions), dtype=bool)
+        self.order = np.full((n_cells, n_actions), -1, dtype=np.int64)
+        self.untried = [n_actions] * n_cells
         self.pairs: list[tuple[int, int]] = []
+        self.first_moves: list[int] = []
         self.preds: dict[int, list[tuple[int, int]]] = {}
+        self.rmax = None
         self._arrays = None
 
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def add(self, c: int, a: int, c2: int, r: float, done: bool) -> bool:
-        """Record a flown transition; True if the pair was new (see :meth:`forget_last`)."""
+    def add(self, c: int, a: int, c2: int, r: float, done: bool, moves: int = 0) -> bool:
+        """Record a flown transition, the session's ``moves``-th flown move (0: copied by a warm start);
+        True if the pair was new (see :meth:`forget_last`)."""
         if self.nxt[c, a] >= 0:
             return False
         self.nxt[c, a], self.rew[c, a], self.term[c, a] = c2, r, done
+        self.order[c, a] = len(self.pairs)
+        self.untried[c] -= 1
         self.pairs.append((c, a))
-        if c2 != c:
-            self.preds.setdefault(c2, []).append((c, a))
+        self.first_moves.append(moves)
+        # a blocked move (c2 == c) is its own cell's predecessor: its value changes with the cell's (issue 20)
+        self.preds.setdefault(c2, []).append((c, a))
         self._arrays = None
         return True
 
     def forget_last(self) -> None:
         """Undo the last :meth:`add` that returned True (a step that was planned but never committed)."""
         c, a = self.pairs.pop()
+        self.first_moves.pop()
         c2 = int(self.nxt[c, a])
-        if c2 != c:
-            self.preds[c2].pop()
-            if not self.preds[c2]:
-                del self.preds[c2]
-        self.nxt[c, a], self.rew[c, a], self.term[c, a] = -1, 0.0, False
+        self.preds[c2].pop()
+        if not self.preds[c2]:
+            del self.preds[c2]
+        self.nxt[c, a], self.rew[c, a], self.term[c, a], self.order[c, a] = -1, 0.0, False, -1
+        self.untried[c] += 1
         self._arrays = None
+        self.rmax = None  # rebuilt from the model at the next plan
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The tried pairs as arrays ``(c, a, c2, r, continues)``, ``continues`` 0.0 for terminal moves."""
@@ -90,17 +119,21 @@ class Model:
         """Every tried pair as ``(c, a, c2, r, done)``, in the order first flown."""
         return [(c, a, int(self.nxt[c, a]), float(self.rew[c, a]), bool(self.term[c, a])) for c, a in self.pairs]
 
-
 @dataclass(frozen=True)
 class Planner:
     """A planning mode and its parameters: ``mode`` one of :data:`PLANNING_MODES`, ``steps`` the N of the
-    module docstring, ``alpha``/``gamma`` the session's, ``seed`` the session's (dyna's draws)."""
+    module docstring, ``alpha``/``gamma`` the session's, ``seed`` the session's (dyna's draws);
+    ``goal_reward``/``step_reward`` the room's and ``goal`` its goal's flattened cell (rmax's values; the
+    goal's row of the table is never written)."""
 
     mode: str
     steps: int
     alpha: float
     gamma: float
     seed: int = 0
+    goal_reward: float = 100.0
+    step_reward: float = -1.0
+    goal: int = -1
 
     def plan(self, q: np.ndarray, model: Model, c: int, a: int, step_index: int) -> int:
         """Plan in place on the flat table ``q`` (C, 4) after the flown update of ``(c, a)``, the
@@ -111,6 +144,8 @@ class Planner:
             if self.steps == 0:
                 return value_iteration(q, model, self.gamma)
             return prioritized_sweep(q, model, c, a, self.steps, self.gamma)
+        if self.mode == "rmax":
+            return rmax_plan(q, model, c, a, self)
         return 0
 
 
@@ -205,3 +240,296 @@ def value_iteration(q: np.ndarray, model: Model, gamma: float, theta: float = TH
         if not change.max() > theta:
             break
     return sweeps * len(c)
+
+
+# -- R-max: explore the untried pairs first ---------------------------------------------------------------
+
+# Lengths are counted in half moves: a tried move is 2, and an untried pair is valued as if it reached the
+# goal in 1.5 moves (3). So a route through an untried pair that could be shorter than a known path (in whole
+# moves, d + 1 < L) is worth more than the known path, one of equal length (d + 1 = L) is worth less: the
+# greedy policy tries exactly the pairs the proof needs tried, and a known path never ties with a guess.
+UNTRIED_HALF_MOVES = 3
+MOVE_HALF_MOVES = 2
+_INF = 1 << 62
+
+
+@lru_cache(maxsize=8)
+def rmax_values(goal_reward: float, step_reward: float, gamma: float, n: int) -> tuple[float, ...]:
+    """``V[h]``, the value of a route of ``h`` half moves to the goal, for ``h < n``: V[2] = the goal reward
+    (a known move to the goal), V[3] halfway between V[2] and V[4], V[h] = step + γ·V[h − 2]: what value
+    iteration on the model converges to, computed once so that equal lengths are equal floats (exact ties).
+    Strictly decreasing when γ > 0 and step < (1 − γ)·goal (the config checks this), until the values of
+    routes hundreds of moves long coincide in floating point."""
+    v = [0.0] * max(n, 5)
+    v[2] = float(goal_reward)
+    v[4] = step_reward + gamma * v[2]
+    v[3] = (v[2] + v[4]) / 2.0
+    for h in range(5, len(v)):
+        v[h] = step_reward + gamma * v[h - 2]
+    return tuple(v)
+
+
+class RmaxValues:
+    """R-max's optimistic distances on a model: ``dist[c]``, in half moves, of the shortest route from cell
+    ``c`` to the goal that uses tried moves (2 each) and ends in a known move to the goal (2) or in an untried
+    pair (3). ``n_pairs``: the model's pairs it reflects."""
+
+    def __init__(self, model: Model, goal: int):
+        self.goal = goal
+        self.n_pairs = len(model.pairs)
+        self.dist = full_rmax_dist(model, goal)
+
+
+def _option(model: Model, dist: list, c: int, a: int, c2: int) -> int:
+    """The half moves to the goal through the pair ``(c, a)`` (``c2`` its ``nxt``)."""
+    if c2 < 0:
+        return UNTRIED_HALF_MOVES
+    if model.term[c, a]:
+        return MOVE_HALF_MOVES
+    return MOVE_HALF_MOVES + dist[c2]
+
+
+def _best_option(model: Model, dist: list, c: int, skip=None) -> int:
+    """The cell's distance from its own pairs (``skip``: cells whose distances are not to be trusted)."""
+    best = _INF
+    for a, c2 in enumerate(model.nxt[c].tolist()):
+        if skip is not None and c2 >= 0 and c2 in skip and not model.term[c, a]:
+            continue
+        o = _option(model, dist, c, a, c2)
+        if o < best:
+            best = o
+    return best
+
+
+def full_rmax_dist(model: Model, goal: int) -> list:
+    """:class:`RmaxValues`' distances from scratch: Dijkstra from every cell's own best exit (2 or 3)
+    backwards along the tried moves."""
+    n = model.n_cells
+    dist = [_INF] * n
+    heap = []
+    for c in range(n):
+        if c == goal:
+            continue
+        d = _INF
+        if model.untried[c]:
+            d = UNTRIED_HALF_MOVES
+        if model.untried[c] < model.n_actions and model.term[c].any():
+            d = MOVE_HALF_MOVES
+        if d < _INF:
+            dist[c] = d
+            heap.append((d, c))
+    heapq.heapify(heap)
+    _relax(model, dist, heap, goal)
+    return dist
+
+
+def _relax(model: Model, dist: list, heap: list, goal: int, within=None, changed=None) -> None:
+    """Dijkstra along the tried moves backwards from the cells in ``heap`` (``(dist, cell)``), lowering
+    predecessors' distances (only those in ``within`` if given); lowered cells are added to ``changed``."""
+    preds, term = model.preds, model.term
+    while heap:
+        d, x = heapq.heappop(heap)
+        if d != dist[x]:
+            continue
+        cand = d + MOVE_HALF_MOVES
+        for p, pa in preds.get(x, ()):
+            if p == x or p == goal or term[p, pa] or (within is not None and p not in within):
+                continue
+            if cand < dist[p]:
+                dist[p] = cand
+                heapq.heappush(heap, (cand, p))
+                if changed is not None:
+                    changed.add(p)
+
+
+def _update_rmax_dist(model: Model, dist: list, c: int, goal: int) -> set:
+    """Bring ``dist`` up to date after the last pair added to the model, at cell ``c`` (it was untried, 3,
+    and is now a known move): the cells whose distance changed. A lower distance spreads backwards as in
+    Dijkstra; a higher one is repaired by finding every cell whose shortest routes all ran through ``c``,
+    in order of distance, and recomputing those from the cells around them."""
+    old = dist[c]
+    new = _best_option(model, dist, c)
+    changed: set = set()
+    if new == old:
+        return changed
+    if new < old:  # the goal was found from c: shorter routes for everything leading to it
+        dist[c] = new
+        changed.add(c)
+        _relax(model, dist, [(new, c)], goal, changed=changed)
+        return changed
+    preds, term, nxt = model.preds, model.term, model.nxt
+    affected = {c}
+    heap = []
+
+    def candidates(x: int) -> None:
+        for p, pa in preds.get(x, ()):
+            if p != x and p != goal and not term[p, pa] and p not in affected and dist[p] == dist[x] + MOVE_HALF_MOVES:
+                heapq.heappush(heap, (dist[p], p))
+
+    candidates(c)
+    while heap:  # cells in order of (old) distance: a cell's possible supports are all decided before it
+        d, p = heapq.heappop(heap)
+        if p in affected:
+            continue
+        supported = False
+        for a, c2 in enumerate(nxt[p].tolist()):
+            if c2 >= 0 and not term[p, a] and c2 in affected:
+                continue
+            if _option(model, dist, p, a, c2) == d:
+                supported = True
+                break
+        if not supported:
+            affected.add(p)
+            candidates(p)
+    heap = []
+    for x in affected:
+        dist[x] = _best_option(model, dist, x, skip=affected)
+        if dist[x] < _INF:
+            heap.append((dist[x], x))
+    heapq.heapify(heap)
+    _relax(model, dist, heap, goal, within=affected)
+    return affected
+
+
+def rmax_table(q: np.ndarray, model: Model, dist: list, values: tuple, goal: int) -> None:
+    """Write R-max's whole table: every row but the goal's, from the model and the distances."""
+    d = np.asarray(dist, dtype=np.int64)
+    v = np.asarray(values)
+    nxt = model.nxt
+    safe = np.where(nxt >= 0, nxt, 0)
+    h = np.where(nxt < 0, UNTRIED_HALF_MOVES, np.where(model.term, MOVE_HALF_MOVES, MOVE_HALF_MOVES + d[safe]))
+    rows = np.ones(model.n_cells, dtype=bool)
+    if 0 <= goal < model.n_cells:
+        rows[goal] = False
+    q[rows] = v[np.minimum(h, len(v) - 1)][rows]
+
+
+def _pair_value(model: Model, dist: list, values: tuple, c: int, a: int) -> float:
+    h = _option(model, dist, c, a, int(model.nxt[c, a]))
+    return values[min(h, len(values) - 1)]
+
+
+def rmax_plan(q: np.ndarray, model: Model, c: int, a: int, planner: Planner) -> int:
+    """R-max's planning after the flown step ``(c, a)``: the table becomes the function of the model
+    described in :class:`RmaxValues` (the flown update of ``q[c, a]`` overwritten), written whole when the
+    cache is missing (a load, a replay, an undone step) and otherwise only where a distance changed.
+    Returns the number of table entries written."""
+    goal = planner.goal
+    values = rmax_values(planner.goal_reward, planner.step_reward, planner.gamma, 2 * model.n_cells + 8)
+    cache = model.rmax
+    n = len(model.pairs)
+    if cache is None or cache.goal != goal or not (n - 1 <= cache.n_pairs <= n):
+        model.rmax = cache = RmaxValues(model, goal)
+        rmax_table(q, model, cache.dist, values, goal)
+        return q.size
+    written = 1
+    if cache.n_pairs == n - 1:  # the flown pair is new to the model
+        changed = _update_rmax_dist(model, cache.dist, model.pairs[-1][0], goal)
+        cache.n_pairs = n
+        for x in changed:
+            for p, pa in model.preds.get(x, ()):
+                if p != goal:
+                    q[p, pa] = _pair_value(model, cache.dist, values, p, pa)
+                    written += 1
+    if c != goal:
+        q[c, a] = _pair_value(model, cache.dist, values, c, a)
+    return written
+
+
+# -- the proof --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Proof:
+    """Whether the flown moves prove the greedy path optimal (:func:`proof`): ``proved``; ``steps``, the
+    length of the path they prove shortest (None if not proved); ``after_moves``, the flown moves after which
+    the model first proved it (:func:`first_proof_moves`)."""
+
+    proved: bool
+    steps: Optional[int] = None
+    after_moves: Optional[int] = None
+
+
+def proved_length(model: Model, start: int, n_pairs: Optional[int] = None) -> Optional[int]:
+    """L, the length of the shortest known path from ``start`` to the goal, if the model proves no path is
+    shorter; else None. Only the first ``n_pairs`` pairs count as tried (all by default).
+
+    The argument: on any path shorter than L, the first pair not tried lies at a cell ``s`` that tried moves
+    reach from the start, in ``d(s)`` moves at least; that pair might lead to the goal, so the path has at least
+    d(s) + 1 moves. No such path exists when no untried pair has d(s) + 1 < L. Breadth first from the start,
+    level d at a time: a known move to the goal at level d gives L = d + 1 (proved, if no untried pair was met
+    on an earlier level); an untried pair at level d before any known move to the goal is met is one that
+    could be shorter."""
+    limit = len(model.pairs) if n_pairs is None else n_pairs
+    nxt, term, order = model.nxt, model.term, model.order
+    frontier, seen = [start], {start}
+    d = 0
+    while frontier:
+        found_goal = found_untried = False
+        nxt_frontier = []
+        for c in frontier:
+            for a, (c2, o) in enumerate(zip(nxt[c].tolist(), order[c].tolist())):
+                if c2 < 0 or o >= limit:
+                    found_untried = True
+                elif term[c, a]:
+                    found_goal = True
+                elif c2 not in seen:
+                    seen.add(c2)
+                    nxt_frontier.append(c2)
+        if found_goal:
+            return d + 1
+        if found_untried:
+            return None
+        frontier = nxt_frontier
+        d += 1
+    return None
+
+
+def greedy_follows(q: np.ndarray, model: Model, start: int, length: int) -> bool:
+    """Whether every greedy path from ``start`` (every tied best action, as
+    :func:`uavq_cli.qlearning.greedy_is_optimal` judges ties) is a known path to the goal of ``length``
+    moves, the flat table ``q`` (C, A)."""
+    frontier = {start}
+    for i in range(length):
+        reached = set()
+        last = i == length - 1
+        for c in frontier:
+            row = q[c]
+            for a in np.flatnonzero(row == row.max()).tolist():
+                c2 = int(model.nxt[c, a])
+                if c2 < 0:
+                    return False
+                if model.term[c, a]:
+                    if not last:
+                        return False
+                elif last:
+                    return False
+                else:
+                    reached.add(c2)
+        frontier = reached
+    return True
+
+
+def first_proof_moves(model: Model, start: int) -> Optional[int]:
+    """The flown moves after which the model first proved the shortest path (the proof, once it holds,
+    holds for every larger model: a later shortcut would have had an untried pair the proof excluded);
+    None if it does not now. Binary search over the model's prefixes."""
+    if proved_length(model, start) is None:
+        return None
+    lo, hi = 1, len(model.pairs)  # the smallest prefix that proves it
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if proved_length(model, start, mid) is not None:
+            hi = mid
+        else:
+            lo = mid + 1
+    return model.first_moves[lo - 1]
+
+
+def proof(q: np.ndarray, model: Model, start: int, with_moves: bool = True) -> Proof:
+    """Whether the flown moves prove the greedy path from ``start`` optimal on the flat table ``q``: the
+    model proves its shortest known path shortest (:func:`proved_length`) and the greedy policy follows only
+    such paths (:func:`greedy_follows`). ``with_moves``: also find when the model first proved it."""
+    length = proved_length(model, start)
+    if length is None or not greedy_follows(q, model, start, length):
+        return Proof(False)
+    return Proof(True, length, first_proof_moves(model, start) if with_moves else None)
