@@ -31,6 +31,7 @@ class TrainEnd(str, Enum):
     EPISODES = "episodes"    # the asked-for episodes are done
     MAX_STEPS = "max_steps"  # the battery budget (--max-steps) is spent; the episode continues next time
     CONVERGED = "converged"  # the stop condition (--until-converged) held
+    PROVED = "proved"        # the flown moves prove the greedy path optimal (--until-converged, with planning)
 
     def __str__(self) -> str:
         return self.value

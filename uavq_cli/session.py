@@ -427,8 +427,17 @@ def planner_of(config: SessionConfig) -> "Planner | None":
         return None
     from .planning import Planner
 
-    lv = config.learning
-    return Planner(config.planning.mode, config.planning.steps, lv.alpha, lv.gamma, lv.seed)
+    lv, g = config.learning, config.grid
+    return Planner(config.planning.mode, config.planning.steps, lv.alpha, lv.gamma, lv.seed,
+                   goal_reward=config.rewards.goal, step_reward=config.rewards.step, goal=flat_cell(g, g.goal))
+
+
+def flat_cell(grid, cell) -> int:
+    """The flattened cell index of :mod:`uavq_cli.planning` (the Q-table's cell axes in C order); ``grid``
+    a Grid or a GridConfig."""
+    if len(cell) == 3:
+        return ((cell[0] - 1) * grid.height + (cell[1] - 1)) * grid.levels + (cell[2] - 1)
+    return (cell[0] - 1) * grid.height + (cell[1] - 1)
 
 
 @dataclass
@@ -617,9 +626,7 @@ class Session:
 
     def cell_index(self, cell) -> int:
         """The flattened cell index of :mod:`uavq_cli.planning` (the Q-table's cell axes in C order)."""
-        if len(cell) == 3:
-            return ((cell[0] - 1) * self.grid.height + (cell[1] - 1)) * self.grid.levels + (cell[2] - 1)
-        return (cell[0] - 1) * self.grid.height + (cell[1] - 1)
+        return flat_cell(self.grid, cell)
 
     def _model_until(self, offset: int):
         """The model from ``warm-model.json`` and the journal's first ``offset`` bytes (the steps the
@@ -631,17 +638,19 @@ class Session:
             c, a, r, c2, done = warm_transition(t)
             model.add(self.cell_index(c), a, self.cell_index(c2), r, done)
         jpath = self.path / JOURNAL_FILE
+        moves = 0
         for i, rec in enumerate(read_journal_head(jpath, offset, self.chained) if offset else [], 1):
             if rec.get("t") != "step":
                 continue
             step = _step_of(rec, f"{jpath} line {i}")
-            model.add(self.cell_index(step.s), step.a, self.cell_index(step.s2), step.r, step.done)
+            moves += 1
+            model.add(self.cell_index(step.s), step.a, self.cell_index(step.s2), step.r, step.done, moves)
         return model
 
     def _plan(self, q: np.ndarray, s, a: int, s2, r: float, done: bool) -> tuple[bool, int]:
         """Add the step to the model and plan on ``q`` in place; ``(pair was new, backups)``."""
         c = self.cell_index(s)
-        added = self.model.add(c, a, self.cell_index(s2), r, done)
+        added = self.model.add(c, a, self.cell_index(s2), r, done, self.total_steps + 1)
         try:
             backups = self.planner.plan(q.reshape(-1, self.grid.n_actions), self.model, c, a, self.total_steps)
         except BaseException:
@@ -869,6 +878,16 @@ class Session:
         if self._dist is None:
             self._dist = self.grid.distances_to_goal()
         return self._dist
+
+    def proof(self, with_moves: bool = True):
+        """For a session that plans, whether its flown moves prove the greedy path optimal
+        (:func:`uavq_cli.planning.proof`, a Proof); None for the paper's algorithm, which keeps no model."""
+        if self.model is None:
+            return None
+        from .planning import proof
+
+        return proof(self.q.reshape(-1, self.grid.n_actions), self.model, self.cell_index(self.grid.start),
+                     with_moves)
 
     def greedy_optimal_now(self) -> bool:
         return greedy_is_optimal(self.q, self.grid, self.distances)

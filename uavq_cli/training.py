@@ -65,10 +65,12 @@ def _begin(backend: Backend, session: Session, info) -> None:
 
 def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
           on_event: Optional[EventCallback] = None, land: bool = True,
-          stop_when: Optional[Callable[[Session], bool]] = None) -> TrainResult:
+          stop_when: Optional[Callable[[Session], bool]] = None, stop_on_proof: bool = False) -> TrainResult:
     """Fly ``episodes`` episodes to the goal (the one in progress counts as the first), stopping early
     after ``max_steps`` steps (the battery budget; the next call continues the same episode), or after
-    the first finished episode for which ``stop_when(session)`` is true."""
+    the first finished episode for which ``stop_when(session)`` is true. ``stop_on_proof`` (a session that
+    plans): stop as soon as the flown moves prove the greedy path optimal (``Session.proof``), before any
+    move if they already do, after any step (mid-episode too: no further flight can improve the path)."""
     cfg = session.config
     grid, learn, rew = session.grid, cfg.learning, cfg.rewards
     ix = grid.index
@@ -77,6 +79,10 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         grid.check_reachable(session.distances)  # no episode could end (init checks this too)
     except ValueError as exc:
         raise InvalidConfig(str(exc)) from None
+    stop_on_proof = stop_on_proof and session.model is not None
+    if stop_on_proof and session.proof(with_moves=False).proved:
+        result.stopped = TrainEnd.PROVED
+        return result
     if stop_when is not None and session.k == 0 and stop_when(session):
         result.stopped = TrainEnd.CONVERGED
         return result
@@ -142,6 +148,12 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             result.steps += 1
             tell_warnings()  # a snapshot the commit took may have one
             _emit(on_event, "step", session=session, record=record)
+            if stop_on_proof and session.proof(with_moves=False).proved:
+                if done:
+                    result.episodes_finished.append(episode)
+                    _emit(on_event, "episode", session=session, summary=session.episodes[-1])
+                result.stopped = TrainEnd.PROVED
+                break
             if done:
                 result.episodes_finished.append(episode)
                 _emit(on_event, "episode", session=session, summary=session.episodes[-1])
