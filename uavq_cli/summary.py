@@ -22,6 +22,13 @@ from .session import JOURNAL_FILE, list_sessions, open_session
 MAX_CHECKED_CELLS = 250_000
 
 
+def _proof_data(s) -> dict | None:
+    p = s.proof()
+    if p is None:
+        return None
+    return {"proved": p.proved, "after_moves": p.after_moves, "steps": p.steps}
+
+
 def status_data(s) -> dict:
     """The status of a loaded session as plain data (also ``uavq status --json``)."""
     from .qlearning import epsilon_at
@@ -59,6 +66,8 @@ def status_data(s) -> dict:
         "shortest_path_steps": None if big else s.grid.shortest_path_steps(),
         "warnings": list(s.warnings),
         "planning": {"mode": cfg.planning.mode, "steps": cfg.planning.steps},
+        # with planning: whether the flown moves prove the greedy path optimal (null for the paper's algorithm)
+        "proof": _proof_data(s),
         # asdict, not model_dump: a read that trusts its config imports no validation machinery
         "warm_start": None if cfg.warm_start is None else asdict(cfg.warm_start),
     }

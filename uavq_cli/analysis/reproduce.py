@@ -20,6 +20,7 @@ uses (:func:`_run_seed_planned`); the decisions are again exactly a session's.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -38,6 +39,7 @@ PAPER = {
 DEFAULT_EPISODES = 100
 MOVES_PER_BATTERY = 110  # one battery of ArduCopter SITL flying the 5x5 room (issue 8), for the estimate
 DEFAULT_MAX_EPISODE_STEPS = 100_000
+DEFAULT_PATIENCE = 10  # train-episode --until-converged's default
 _BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
 _CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
 
@@ -90,7 +92,12 @@ class SeedRuns:
     (see :func:`uavq_cli.qlearning.convergence`). ``real_steps_to_converge`` (S,) int: steps flown in
     episodes 1..converged_at, 0 where not converged. ``q`` (S, W, H, 4) float64: the final Q-tables.
     ``planning``/``planning_steps``: the mode and N (:mod:`uavq_cli.planning`); ``planning_s``: seconds of
-    compute spent in planning, all seeds together (0 without planning).
+    compute spent in planning, all seeds together (0 without planning). ``proof_moves`` (with planning): the
+    flown moves after which the model first proved the greedy path's length optimal
+    (:func:`uavq_cli.planning.proved_length`), 0 where it never did. ``stop_moves``: the flown moves after
+    which ``train-episode --until-converged --patience P`` stops: the first step at which the flown moves
+    prove the greedy path optimal (with planning; :func:`uavq_cli.planning.proof`), or the end of the first
+    episode that makes P optimal episodes in a row, whichever comes first; 0 where neither happened.
     """
 
     seeds: np.ndarray
@@ -104,6 +111,9 @@ class SeedRuns:
     planning: str = "none"
     planning_steps: int = 0
     planning_s: float = 0.0   # compute spent planning, all seeds together, s
+    proof_moves: Optional[np.ndarray] = None  # (S,) int: flown moves after which the model proved it, 0: never
+    stop_moves: Optional[np.ndarray] = None   # (S,) int: flown moves when --until-converged stops, 0: never
+    patience: int = DEFAULT_PATIENCE
 
     @property
     def total_learning_steps(self) -> int:
@@ -247,7 +257,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
               epsilon: float = 0.5, goal_reward: float = 100.0, step_reward: float = -1.0,
               max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS, epsilon_decay: float = 1.0,
               epsilon_min: float = 0.0, planning: str = "none", planning_steps: int = 0,
-              on_seed=None, on_progress=None) -> SeedRuns:
+              on_seed=None, on_progress=None, patience: int = DEFAULT_PATIENCE) -> SeedRuns:
     """Train one Q-table per seed for ``episodes`` episodes from ``grid.start``, all seeds in lockstep.
     ``on_progress(done, total)``, if given, hears the episodes finished over all seeds as they finish
     (without planning; with it, ``on_seed`` below).
@@ -276,7 +286,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     eps_of_episode = np.array([epsilon_at(epsilon, epsilon_decay, epsilon_min, e + 1) for e in range(episodes)])
     if planning != "none":
         return _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
-                            max_episode_steps, planning, planning_steps, on_seed, (nxt, dist, src), d0)
+                            max_episode_steps, planning, planning_steps, on_seed, (nxt, dist, src), d0, patience)
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     q = np.zeros((n_seeds, c_count, n_act), dtype=np.float64)
     maxa = _max4 if n_act == N_ACTIONS else _max6
@@ -353,10 +363,25 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
                                  f"{max_episode_steps} steps")
 
     flush()
-    return _seed_runs(seeds, steps, optimal, q.reshape(n_seeds, *grid.shape, n_act), d0)
+    return _seed_runs(seeds, steps, optimal, q.reshape(n_seeds, *grid.shape, n_act), d0, patience=patience)
 
 
-def _seed_runs(seeds, steps, optimal, q, d0, **planning) -> SeedRuns:
+def patience_stop_moves(steps: np.ndarray, optimal: np.ndarray, patience: int) -> np.ndarray:
+    """Per seed, the flown moves through the first episode after which the greedy policy had been optimal
+    after each of the last ``patience`` episodes (``--until-converged``'s rule), 0 where none was."""
+    out = np.zeros(len(steps), dtype=np.int64)
+    for i in range(len(steps)):
+        run = 0
+        for e, ok in enumerate(optimal[i].tolist()):
+            run = run + 1 if ok else 0
+            if run >= patience:
+                out[i] = steps[i, :e + 1].sum()
+                break
+    return out
+
+
+def _seed_runs(seeds, steps, optimal, q, d0, patience=DEFAULT_PATIENCE, proof_moves=None, proof_stop=None,
+               **planning) -> SeedRuns:
     n_seeds = len(seeds)
     first = np.zeros(n_seeds, dtype=np.int64)
     conv = np.zeros(n_seeds, dtype=np.int64)
@@ -366,28 +391,36 @@ def _seed_runs(seeds, steps, optimal, q, d0, **planning) -> SeedRuns:
         first[i] = f or 0
         conv[i] = c or 0
         real[i] = steps[i, :c].sum() if c else 0
+    stop = patience_stop_moves(steps, optimal, patience)
+    if proof_stop is not None:  # whichever came first
+        stop = np.where((proof_stop > 0) & ((stop == 0) | (proof_stop < stop)), proof_stop, stop)
     return SeedRuns(seeds=seeds, steps=steps, optimal=optimal, first_optimal=first, converged_at=conv,
-                    real_steps_to_converge=real, q=q, optimal_steps=d0, **planning)
+                    real_steps_to_converge=real, q=q, optimal_steps=d0, proof_moves=proof_moves, stop_moves=stop,
+                    patience=patience, **planning)
 
 
 def _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
-                 max_episode_steps, mode, n, on_seed, tables, d0) -> SeedRuns:
+                 max_episode_steps, mode, n, on_seed, tables, d0, patience) -> SeedRuns:
     from ..planning import Planner
 
     n_seeds = len(seeds)
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
     optimal = np.zeros((n_seeds, episodes), dtype=bool)
     q = np.zeros((n_seeds, *grid.shape, grid.n_actions))
+    proof_moves = np.zeros(n_seeds, dtype=np.int64)
+    proof_stop = np.zeros(n_seeds, dtype=np.int64)
     total_s = 0.0
     for i, seed in enumerate(seeds.tolist()):
-        planner = Planner(mode, n, alpha, gamma, seed)
-        steps[i], optimal[i], q[i], spent = _run_seed_planned(grid, seed, episodes, alpha, gamma, eps_of_episode,
-                                                              goal_reward, step_reward, max_episode_steps,
-                                                              planner, tables)
+        planner = Planner(mode, n, alpha, gamma, seed, goal_reward=goal_reward, step_reward=step_reward,
+                          goal=_flat(grid, grid.goal))
+        steps[i], optimal[i], q[i], spent, proof_moves[i], proof_stop[i] = _run_seed_planned(
+            grid, seed, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward, max_episode_steps,
+            planner, tables)
         total_s += spent
         if on_seed is not None:
             on_seed(i + 1, n_seeds)
-    return _seed_runs(seeds, steps, optimal, q, d0, planning=mode, planning_steps=n, planning_s=total_s)
+    return _seed_runs(seeds, steps, optimal, q, d0, patience=patience, proof_moves=proof_moves,
+                      proof_stop=proof_stop, planning=mode, planning_steps=n, planning_s=total_s)
 
 
 def percentiles(values: np.ndarray) -> dict:
@@ -411,7 +444,7 @@ def summarize(runs: SeedRuns) -> dict:
     """The numbers ``uavq reproduce --json`` prints. Convergence statistics are over the seeds whose
     greedy policy is optimal at the end (``seeds_converged`` of ``seeds``)."""
     conv = runs.converged_at > 0
-    return {
+    out = {
         "seeds": int(len(runs.seeds)),
         "episodes": int(runs.steps.shape[1]),
         "seeds_converged": int(conv.sum()),
@@ -427,16 +460,28 @@ def summarize(runs: SeedRuns) -> dict:
         "batteries_to_converge": percentiles(np.ceil(runs.real_steps_to_converge[conv] / MOVES_PER_BATTERY)),
         "paper": dict(PAPER),
     }
+    stopped = runs.stop_moves > 0
+    out["until_converged"] = {  # what train-episode --until-converged --patience P would fly
+        "patience": runs.patience, "seeds_stopped": int(stopped.sum()),
+        "moves": percentiles(runs.stop_moves[stopped]),
+        "batteries": percentiles(np.ceil(runs.stop_moves[stopped] / MOVES_PER_BATTERY))}
+    if runs.proof_moves is not None:
+        proved = runs.proof_moves > 0
+        out["seeds_proved"] = int(proved.sum())
+        out["moves_to_proof"] = percentiles(runs.proof_moves[proved])
+    return out
 
 
 def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma: float, eps_of_episode: np.ndarray,
                       goal_reward: float, step_reward: float, max_episode_steps: int, planner,
                       tables) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """One seed with planning, step by step: exactly :func:`uavq_cli.training.train`'s decisions and
-    updates (the same functions in the same order). Returns ``(steps, optimal, q, planning_s)``."""
+    updates (the same functions in the same order). Returns ``(steps, optimal, q, planning_s, proof_moves,
+    proof_stop)``: the flown moves after which the model first proved the shortest path, and after which the
+    proof held for the greedy policy too (``train-episode --until-converged`` stops there), 0 for never."""
     import time
 
-    from ..planning import Model
+    from ..planning import Model, greedy_follows, proved_length
     from ..qlearning import choose_action, greedy_is_optimal, q_update
 
     nxt, dist_flat, _ = tables
@@ -455,6 +500,8 @@ def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma:
     ptr = 0
     step_index = 0
     planning_s = 0.0
+    proof_moves = proof_stop = 0
+    proved_steps = None
     clock = time.perf_counter
     for e in range(episodes):
         eps = float(eps_of_episode[e])
@@ -469,11 +516,18 @@ def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma:
             done = c2 == goal
             r = goal_reward if done else step_reward
             q[c, a] = q_update(float(q[c, a]), r, max(q[c2].tolist()), alpha, gamma, terminal=done)
-            model.add(c, a, c2, r, done)
+            added = model.add(c, a, c2, r, done, step_index + 1)
             t0 = clock()
             planner.plan(q, model, c, a, step_index)
             planning_s += clock() - t0
             step_index += 1
+            if not proof_stop:  # the model's proof changes only with a new pair; the greedy policy's at any step
+                if proved_steps is None and added:
+                    proved_steps = proved_length(model, start)
+                    if proved_steps is not None:
+                        proof_moves = step_index
+                if proved_steps is not None and greedy_follows(q, model, start, proved_steps):
+                    proof_stop = step_index
             c, k = c2, k + 1
             if done:
                 break
@@ -482,14 +536,26 @@ def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma:
                                      f"{max_episode_steps} steps")
         steps[e] = k
         optimal[e] = greedy_is_optimal(q3, grid, dist)
-    return steps, optimal, q3, planning_s
+    return steps, optimal, q3, planning_s, proof_moves, proof_stop
 
 
 PER_SEED_COLUMNS = ("seed", "first_optimal_episode", "converged_at_episode", "first_episode_steps",
                     "steps_to_converge", "steps_last_episode")
 
 
+PLANNED_COLUMNS = ("proof_moves", "until_converged_moves")  # added with planning
+
+
+def per_seed_columns(runs: SeedRuns) -> tuple[str, ...]:
+    """The CSV's columns: PER_SEED_COLUMNS, and with planning PLANNED_COLUMNS after them."""
+    return PER_SEED_COLUMNS + (PLANNED_COLUMNS if runs.proof_moves is not None else ())
+
+
 def per_seed_rows(runs: SeedRuns) -> list[tuple[int, ...]]:
-    """One row per seed (PER_SEED_COLUMNS); 0 where a seed has no first-optimal or converged episode."""
-    return [(int(runs.seeds[i]), int(runs.first_optimal[i]), int(runs.converged_at[i]), int(runs.steps[i, 0]),
+    """One row per seed (:func:`per_seed_columns`); 0 where a seed has no first-optimal or converged episode,
+    no proof or no stop."""
+    rows = [(int(runs.seeds[i]), int(runs.first_optimal[i]), int(runs.converged_at[i]), int(runs.steps[i, 0]),
              int(runs.real_steps_to_converge[i]), int(runs.steps[i, -1])) for i in range(len(runs.seeds))]
+    if runs.proof_moves is None:
+        return rows
+    return [r + (int(runs.proof_moves[i]), int(runs.stop_moves[i])) for i, r in enumerate(rows)]

@@ -119,6 +119,8 @@ def reproduce_cmd(
     step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
     planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
     planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
+    patience: int = typer.Option(10, "--patience", min=1, max=100_000,
+                                 help="train-episode --until-converged's --patience, for the moves it would fly."),
     png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
     csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
                                            "optimal and converged episode, steps; 0 = none)."),
@@ -164,7 +166,7 @@ def reproduce_cmd(
     t0 = time.perf_counter()
     kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
               step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min,
-              planning=cfg.planning.mode, planning_steps=cfg.planning.steps)
+              planning=cfg.planning.mode, planning_steps=cfg.planning.steps, patience=patience)
     seed_range = range(first_seed, first_seed + seeds)
     if cfg.planning.mode == "none" and err_console.is_terminal and not json_out:  # never a blank screen
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -184,12 +186,12 @@ def reproduce_cmd(
         import csv
         import io
 
-        from ..analysis.reproduce import PER_SEED_COLUMNS, per_seed_rows
+        from ..analysis.reproduce import per_seed_columns, per_seed_rows
         from ..storage import atomic_write_bytes
 
         buf = io.StringIO()
         wr = csv.writer(buf, lineterminator="\n")
-        wr.writerow(PER_SEED_COLUMNS)
+        wr.writerow(per_seed_columns(runs))
         wr.writerows(per_seed_rows(runs))
         atomic_write_bytes(csv_out, buf.getvalue().encode())
         summary["csv"] = str(csv_out)
@@ -229,6 +231,12 @@ def reproduce_cmd(
     table.add_row("steps/episode afterwards", pp(f"{paper['optimal_steps']} real"),
                   *_stat(summary["steps_per_episode_after_convergence"]))
     table.add_row("batteries to converge (110 moves each)", "—", *_stat(summary["batteries_to_converge"]))
+    if "moves_to_proof" in summary:
+        table.add_row(f"moves to proof ({summary['seeds_proved']} of {seeds} seeds)", "—",
+                      *_stat(summary["moves_to_proof"]))
+    uc = summary["until_converged"]
+    table.add_row(f"moves until --until-converged stops ({uc['seeds_stopped']} of {seeds} seeds)", "—",
+                  *_stat(uc["moves"]))
     console.print(table)
     if cfg.planning.mode != "none":
         console.print(f"planning: {planning_text(cfg.planning.mode, cfg.planning.steps)}; "

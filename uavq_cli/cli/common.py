@@ -368,10 +368,12 @@ def handle_errors(fn: Callable) -> Callable:
 PLANNING_HELP = ("Beyond the paper: plan on the model of the room learned from the flown moves. none (the paper's "
                  "Q-learning alone), dyna (Dyna-Q: --planning-steps N replayed Q-learning updates per flown step) or "
                  "sweep (prioritized sweeping: up to N full backups per flown step; N = 0 runs value iteration on "
-                 "the learned model to convergence). Planning flies nothing: it costs compute only.")
+                 "the learned model to convergence) or rmax (R-max: untried moves valued as if they reached the goal, "
+                 "so every move that could shorten the path is tried, and the learner knows when it is done). "
+                 "Planning flies nothing: it costs compute only.")
 # no "[default: ...]" here: rich reads square brackets in help text as markup and drops them
 PLANNING_STEPS_HELP = ("N for --planning: dyna's replayed updates per flown step, at least 1 (default 50); "
-                       "sweep's budget of backups per flown step, 0 meaning full value iteration (default 0).")
+                       "sweep's budget of backups per flown step, 0 meaning full value iteration (default 0); rmax: 0.")
 DEFAULT_DYNA_STEPS = 50
 
 

@@ -10,6 +10,7 @@ import csv
 import io
 import sys
 from enum import Enum
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
@@ -18,7 +19,7 @@ import typer
 from ..errors import InvalidConfig
 from ..grid import ACTION_NAMES, format_cell
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
-from .text import epsilon_text, levels_text, planning_text, sparkline, warm_start_text
+from .text import epsilon_text, levels_text, planning_text, proof_text, sparkline, warm_start_text
 
 
 @handle_errors
@@ -71,6 +72,8 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
         if d["first_optimal_episode"]:
             verdict += f"; first optimal after episode {d['first_optimal_episode']}"
         rows.append(("greedy policy", verdict))
+    if d["proof"] is not None:
+        rows.append(("proof", proof_text(SimpleNamespace(**d["proof"]))))
     if "mapping_text" in d:
         rows.append(("grid → room", d["mapping_text"]))
         m = d["mavlink"]

@@ -252,6 +252,7 @@ class TrainingView:
         self.last_reward: Optional[float] = None
         self.shortest = session.grid.shortest_path_steps() if session.grid.n_cells <= 10_000 else None
         self.last_step: Optional[StepRecord] = None  # the last step committed while this view was shown
+        self.proof_line = self._proof_line()  # with planning: the proof verdict, renewed after every step
 
     def on_move(self, data: dict) -> None:
         if self.last_step is not None and self.last_step.done:  # the next episode's first move: a new path
@@ -264,6 +265,13 @@ class TrainingView:
         self.last_reward = record.r
         self.last_step = record
         self.path.append(record.s2)
+        self.proof_line = self._proof_line()
+
+    def _proof_line(self) -> Optional[str]:
+        from .text import proof_text
+
+        p = self.session.proof()  # computed once per step, not per frame
+        return None if p is None else proof_text(p)
 
     def _goal_reached(self) -> Optional[StepRecord]:
         """The step that reached the goal while the session already waits at the next episode's step 0 (it
@@ -281,9 +289,10 @@ class TrainingView:
         s = self.session
         run = optimal_streak(s.episodes)
         now = "optimal" if s.episodes and s.episodes[-1]["greedy_optimal"] else "not optimal yet"
+        proof = "" if self.proof_line is None else f"; {self.proof_line}"
         if self.patience:
-            return f"greedy policy {now}; optimal {run} of {self.patience} episodes in a row"
-        return f"greedy policy {now}; optimal {run} episode{'' if run == 1 else 's'} in a row"
+            return f"greedy policy {now}; optimal {run} of {self.patience} episodes in a row{proof}"
+        return f"greedy policy {now}; optimal {run} episode{'' if run == 1 else 's'} in a row{proof}"
 
     def __rich_console__(self, console, options):
         s = self.session

@@ -41,9 +41,19 @@ def planning_text(mode: str, steps: int) -> str:
         return "none (the paper's Q-learning)"
     if mode == "dyna":
         return f"dyna, {steps} replayed updates per flown step"
+    if mode == "rmax":
+        return "rmax, R-max exploration (untried moves valued as if they reached the goal) after every flown step"
     if steps == 0:
         return "sweep, value iteration on the learned model after every flown step"
     return f"sweep, up to {steps} prioritized backups per flown step"
+
+
+def proof_text(p) -> str:
+    """A session's proof verdict (``Session.proof``) in one phrase, for status, train-episode and the live view."""
+    if p.proved:
+        return (f"proved optimal after {plural(p.after_moves, 'move')}: no further flight can improve it "
+                f"({plural(p.steps, 'step')} from the start)")
+    return "not proved yet: an untried move could still lead to a shorter path"
 
 
 def warm_start_text(ws) -> str:

@@ -19,7 +19,8 @@ from ..records import StopReason
 from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
                      StderrFailed, console, err_line, extnav_settings, fail, room_option, handle_errors, open_train,
                      no_control_echo, pair_option, planning_section, print_json, sessions_root)
-from .text import episode_line, epsilon_text, levels_text, planning_text, plural, size_text, warm_start_text
+from .text import (episode_line, epsilon_text, levels_text, planning_text, plural, proof_text, size_text,
+                   warm_start_text)
 
 # CLI option → config field, so a validation error names the option the user typed
 OPTION_OF_FIELD = {
@@ -300,7 +301,8 @@ def train_episode(
                                                 "with --until-converged: at most 1000]."),
     until_converged: bool = typer.Option(False, "--until-converged",
                                          help="Keep training until the greedy policy has been optimal after "
-                                              "each of the last --patience episodes."),
+                                              "each of the last --patience episodes, or, with planning, until the "
+                                              "flown moves prove it optimal (whichever comes first)."),
     patience: int = typer.Option(10, "--patience", min=1, max=MAX_EPISODES,
                                  help="Episodes in a row for --until-converged."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, max=MAX_STEPS,
@@ -382,7 +384,7 @@ def train_episode(
                     try:
                         live.start()
                         result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event,
-                                       land=not no_land, stop_when=stop_when)
+                                       land=not no_land, stop_when=stop_when, stop_on_proof=until_converged)
                     except BaseException:
                         live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
                         raise
@@ -390,7 +392,7 @@ def train_episode(
                         live.stop()
             else:
                 result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
-                               stop_when=stop_when)
+                               stop_when=stop_when, stop_on_proof=until_converged)
         except TrainingInterrupted as exc:
             where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
             what = _NEXT_STEP.get(exc.reason, "").replace("NAME", name) or None
@@ -411,6 +413,12 @@ def train_episode(
         if result.stopped == "max_steps":
             console.print(f"stopped after {result.steps} steps (--max-steps); episode {s.episode} is at step {s.k}, "
                           f"cell {format_cell(s.cell)}: the next train-episode continues it")
+        elif result.stopped == "proved":
+            p = s.proof()
+            where = ("" if s.k == 0 else f"; episode {s.episode} stopped at step {s.k}, cell {format_cell(s.cell)} "
+                     f"(the next train-episode continues it)")
+            console.print(f"{proof_text(p)}; {plural(result.steps, 'step')} flown in this run, "
+                          f"{plural(len(s.episodes), 'episode')} done{where}")
         elif result.stopped == "converged":
             first, conv_at = s.convergence()
             console.print(f"converged: the greedy policy has been optimal since episode {conv_at} "
