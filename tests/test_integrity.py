@@ -264,7 +264,7 @@ def test_check_beside_a_live_trainer_finds_nothing_wrong(root):
     assert j.stat().st_size > 0
 
 
-@pytest.mark.parametrize("planning", [("none", "0"), ("sweep", "0"), ("dyna", "5")])
+@pytest.mark.parametrize("planning", [("none", "0"), ("sweep", "0"), ("dyna", "5"), ("rmax", "0")])
 def test_a_warm_started_planning_session_checks_clean_and_rebuilds_to_what_it_was(root, cli, planning):
     """A session started with ``init --from-session`` does not start from Q₀ = 0: check and rebuild
     replay its journal from the table and model it was started from (warm-q.npy, warm-model.json),

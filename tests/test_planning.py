@@ -8,6 +8,7 @@ import pytest
 from conftest import assert_one_line_error, assert_same_state, load, make_session, state_of, train_here
 
 from uavq_cli.config import SessionConfig
+from uavq_cli.grid import Grid, Grid3
 from uavq_cli.planning import (Model, Planner, dyna, planning_rng, prioritized_sweep, value_iteration)
 from uavq_cli.analysis.reproduce import run_seeds, summarize
 
@@ -86,6 +87,156 @@ def test_dyna_draws_depend_on_seed_and_step_only():
     assert not np.array_equal(a, planning_rng(4, 17).integers(0, 1000, 8))
 
 
+# -- rmax and the proof --------------------------------------------------------------------------------
+
+# the walled room of issue 20's tests and docs: 8x6, goal 8,1, two walls making the path wind (16 moves)
+WALLED8 = {"width": 8, "height": 6, "goal": (8, 1),
+           "obstacles": [(3, 3), (3, 4), (3, 5), (3, 6), (5, 1), (5, 2), (5, 3), (5, 4)]}
+WALLED8_ARGS = ["--grid", "8x6", "--goal", "8,1"] + [x for o in WALLED8["obstacles"] for x in ("--obstacle", f"{o[0]},{o[1]}")]
+
+
+def test_rmax_values_are_the_learned_models_with_untried_moves_as_a_move_and_a_half_to_the_goal():
+    from uavq_cli.planning import rmax_values
+
+    v = rmax_values(100.0, -1.0, 0.9, 12)
+    assert v[2] == 100.0 and v[4] == -1 + 0.9 * 100 and v[3] == (v[2] + v[4]) / 2  # 100, 94.5, 89
+    assert v[5] == -1 + 0.9 * v[3] and v[6] == -1 + 0.9 * v[4]
+    assert all(a > b for a, b in zip(v[2:], v[3:]))  # strictly shorter is strictly better
+    q = np.zeros((3, 4))
+    m = chain()
+    Planner("rmax", 0, 0.1, 0.9, goal=2).plan(q, m, 0, W, 2)
+    assert q[1, E] == v[2]                      # the known move to the goal
+    assert q[1, N] == q[0, N] == v[3]           # untried: as if one and a half moves from the goal
+    assert q[0, E] == v[4]                      # into cell 1, a move from the goal
+    assert q[0, W] == v[5]                      # blocked: back into cell 0, whose best is an untried move
+    assert not q[2].any()                       # the goal's row is never written
+
+
+def _fly(grid, mode, seed, epsilon, episodes, on_step, steps=0):
+    """A learner flying ``grid`` as a session does (reproduce's loop), calling ``on_step(q, model, c, added)``
+    after every step's planning."""
+    from uavq_cli.analysis.reproduce import _flat, _tables
+    from uavq_cli.qlearning import choose_action, q_update
+
+    nxt, _, _ = _tables(grid)
+    n_c, n_a = grid.n_cells, grid.n_actions
+    start, goal = _flat(grid, grid.start), _flat(grid, grid.goal)
+    planner = Planner(mode, steps, 0.1, 0.9, seed, goal=goal)
+    q = np.zeros((n_c, n_a))
+    model = Model(n_c, n_a)
+    rng = np.random.default_rng(seed)
+    moves = 0
+    for _ in range(episodes):
+        c = start
+        while True:
+            u = rng.random(2)
+            a = choose_action(q[c].tolist(), epsilon, u[0], u[1])
+            c2 = int(nxt[c, a])
+            done = c2 == goal
+            r = 100.0 if done else -1.0
+            q[c, a] = q_update(float(q[c, a]), r, float(q[c2].max()), 0.1, 0.9, done)
+            moves += 1
+            added = model.add(c, a, c2, r, done, moves)
+            planner.plan(q, model, c, a, moves - 1)
+            if on_step(q, model, c, added) is False:
+                return
+            c = c2
+            if done:
+                break
+
+
+ROOMS = {
+    "5x5": Grid(5, 5, (1, 1), (5, 5)),
+    "walled 8x6": SessionConfig.model_validate({"grid": WALLED8}).grid.to_grid(),
+    "7x7 wall": Grid(7, 7, (1, 1), (7, 1), frozenset((4, y) for y in range(1, 6))),
+    "4x3 obstacles": Grid(4, 3, (1, 2), (4, 1), frozenset({(2, 2), (3, 1)})),
+    "3x3x2": Grid3(3, 3, (1, 1, 1), (3, 3, 2), frozenset({(2, 2, 1)}), 2),
+}
+
+
+@pytest.mark.parametrize("room", ["5x5", "walled 8x6", "3x3x2"])
+def test_rmax_incremental_values_equal_a_recomputation_from_the_model(room):
+    from uavq_cli.planning import full_rmax_dist, rmax_table, rmax_values
+
+    from uavq_cli.analysis.reproduce import _flat
+
+    grid = ROOMS[room]
+    goal = _flat(grid, grid.goal)
+
+    def check(q, model, c, added):
+        dist = full_rmax_dist(model, goal)
+        assert model.rmax.dist == dist
+        q2 = q.copy()
+        rmax_table(q2, model, dist, rmax_values(100.0, -1.0, 0.9, 2 * grid.n_cells + 8), goal)
+        assert np.array_equal(q2, q)  # bit for bit: the table is a function of the model alone
+
+    for seed in range(3):
+        _fly(grid, "rmax", seed, 0.3, 4, check)
+
+
+@pytest.mark.parametrize("name", list(ROOMS))
+def test_the_proof_is_never_wrong(name):
+    """Every "proved" verdict, after every step of many seeds in five rooms (walls, obstacles, levels) and
+    every planning mode, against BFS on the true room: the proved length is the shortest path's and the
+    greedy policy is optimal; the model's proof, once given, is never taken back."""
+    from uavq_cli.analysis.reproduce import _flat
+    from uavq_cli.planning import proof, proved_length
+    from uavq_cli.qlearning import greedy_is_optimal
+
+    verdicts = {"proved": 0, "not": 0}
+    for grid in (ROOMS[name],):
+        dist = grid.distances_to_goal()
+        start = _flat(grid, grid.start)
+        shortest = int(dist[grid.index(grid.start)])
+        for mode, steps, seeds in (("rmax", 0, range(9)), ("sweep", 0, range(4)), ("sweep", 5, range(2)),
+                                   ("dyna", 10, range(2))):
+            for seed in seeds:
+                state = {"model_proved": False}
+
+                def check(q, model, c, added):
+                    length = proved_length(model, start)
+                    if state["model_proved"]:
+                        assert length == shortest  # monotone
+                    if length is not None:
+                        assert length == shortest, (name, mode, seed)
+                        state["model_proved"] = True
+                    p = proof(q, model, start, with_moves=False)
+                    verdicts["proved" if p.proved else "not"] += 1
+                    if p.proved:
+                        assert greedy_is_optimal(q.reshape(*grid.shape, grid.n_actions), grid, dist), (name, mode, seed)
+
+                _fly(grid, mode, seed, (0.0, 0.1, 0.5)[seed % 3], 6 if mode == "rmax" else 4, check, steps)
+    assert verdicts["proved"] > 10 and verdicts["not"] > 10  # both verdicts were put to the test
+
+
+def test_first_proof_moves_is_when_the_model_first_proved_it():
+    from uavq_cli.planning import first_proof_moves, proved_length
+
+    grid = ROOMS["5x5"]
+    seen = {}
+
+    def check(q, model, c, added):
+        if "at" not in seen and proved_length(model, 0) is not None:
+            seen["at"] = model.first_moves[-1]
+        if "at" in seen:
+            assert first_proof_moves(model, 0) == seen["at"]
+
+    _fly(grid, "rmax", 4, 0.0, 6, check)
+    assert seen["at"] > 90  # the 5x5 room needs nearly every pair tried (the cheapest proof walk is 98 moves)
+
+
+def test_rmax_needs_rewards_under_which_shorter_is_better():
+    from uavq_cli.config import build_config
+    from uavq_cli.errors import InvalidConfig
+
+    assert build_config({"planning": {"mode": "rmax"}}).planning.steps == 0
+    for bad in ({"planning": {"mode": "rmax", "steps": 3}},
+                {"planning": {"mode": "rmax"}, "rewards": {"step": 20.0}},
+                {"planning": {"mode": "rmax"}, "learning": {"gamma": 0.0}}):
+        with pytest.raises(InvalidConfig):
+            build_config(bad)
+
+
 def test_planner_modes():
     q = np.zeros((3, 4))
     assert Planner("none", 0, 0.1, 0.9).plan(q, chain(), 1, E, 0) == 0 and not q.any()
@@ -106,7 +257,8 @@ def test_planning_config_bounds():
 
 # -- sessions that plan ----------------------------------------------------------------------------
 
-PLANS = [{"mode": "sweep", "steps": 0}, {"mode": "sweep", "steps": 5}, {"mode": "dyna", "steps": 20}]
+PLANS = [{"mode": "sweep", "steps": 0}, {"mode": "sweep", "steps": 5}, {"mode": "dyna", "steps": 20},
+         {"mode": "rmax", "steps": 0}]
 
 
 @pytest.mark.parametrize("planning", PLANS, ids=lambda p: f"{p['mode']}{p['steps']}")
@@ -159,14 +311,44 @@ def test_an_interrupted_planning_step_is_not_committed_and_resumes_exactly(root,
 
 
 def test_reproduce_with_planning_matches_real_sessions(tmp_path):
-    from uavq_cli.session import create_session, open_for_training, open_session
-    from uavq_cli.sim import SimBackend
-    from uavq_cli.training import train
-
     episodes = 12
     cases = [({}, {}, PLANS[0], (0, 1, 2)), ({}, {"epsilon": 0.1}, PLANS[0], (3,)), ({}, {}, PLANS[1], (4, 5)),
              ({}, {"epsilon": 0.6, "epsilon_decay": 0.8, "epsilon_min": 0.05}, PLANS[2], (6, 7)),
              ({"width": 4, "height": 4, "goal": (4, 3), "obstacles": [(2, 2), (3, 2)]}, {}, PLANS[0], (8, 9))]
+    _reproduce_matches_sessions(tmp_path, cases, episodes)
+
+
+def test_reproduce_with_rmax_matches_real_sessions_and_until_converged(tmp_path):
+    from uavq_cli.session import create_session, open_for_training, open_session
+    from uavq_cli.sim import SimBackend
+    from uavq_cli.training import converged_for, train
+
+    _reproduce_matches_sessions(tmp_path, [({}, {"epsilon": 0.0}, PLANS[3], (10,)),
+                                           (WALLED8, {"epsilon": 0.1}, PLANS[3], (12,))], 12)
+    # what reproduce says --until-converged flies is what a session flies: it stops on the proof
+    for grid_cfg, eps, plan, seed in (({}, 0.1, PLANS[3], 3), ({}, 0.1, PLANS[0], 4), (WALLED8, 0.0, PLANS[3], 5)):
+        runs = run_seeds(SessionConfig.model_validate({"grid": grid_cfg}).grid.to_grid(), [seed], episodes=40,
+                         epsilon=eps, planning=plan["mode"], planning_steps=plan["steps"])
+        cfg = SessionConfig.model_validate({"grid": grid_cfg, "learning": {"epsilon": eps, "seed": seed},
+                                            "planning": plan})
+        name = f"u{seed}"
+        create_session(tmp_path, name, cfg)
+        with open_for_training(tmp_path, name) as s:
+            result = train(s, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, seed), episodes=40,
+                           stop_when=converged_for(10), stop_on_proof=True)
+        s = open_session(tmp_path, name)
+        assert s.total_steps == runs.stop_moves[0] > 0, (plan, seed)
+        p = s.proof()
+        if result.stopped == "proved":
+            assert p.proved and p.after_moves == runs.proof_moves[0] and p.steps == runs.optimal_steps
+        assert s.greedy_optimal_now()
+
+
+def _reproduce_matches_sessions(tmp_path, cases, episodes):
+    from uavq_cli.session import create_session, open_for_training, open_session
+    from uavq_cli.sim import SimBackend
+    from uavq_cli.training import train
+
     for grid_cfg, learning, plan, seeds in cases:
         runs = run_seeds(SessionConfig.model_validate({"grid": grid_cfg}).grid.to_grid(), seeds, episodes=episodes,
                          epsilon=learning.get("epsilon", 0.5), epsilon_decay=learning.get("epsilon_decay", 1.0),
@@ -205,6 +387,43 @@ def test_progress_callback_sees_every_seed():
 
 # -- the CLI -------------------------------------------------------------------------------------------
 
+def test_until_converged_stops_on_the_proof_and_status_says_so(cli, root):
+    assert cli("init", "r", "--planning", "rmax", "--epsilon", "0", "--seed", "3").exit_code == 0
+    d = json.loads(cli("status", "r", "--json").stdout)
+    assert d["planning"] == {"mode": "rmax", "steps": 0}
+    assert d["proof"] == {"proved": False, "after_moves": None, "steps": None}
+    assert "not proved yet" in cli("status", "r").stdout
+    r = cli("train-episode", "r", "--until-converged", "--quiet")
+    assert r.exit_code == 0, r.output
+    d = json.loads(cli("status", "r", "--json").stdout)
+    n = d["proof"]["after_moves"]
+    assert d["proof"] == {"proved": True, "after_moves": n, "steps": 8} and n == d["total_steps"]
+    line = f"proved optimal after {n} moves: no further flight can improve it (8 steps from the start)"
+    assert line in " ".join(r.stdout.split()) and line in " ".join(cli("status", "r").stdout.split())
+    runs = run_seeds(SessionConfig().grid.to_grid(), [3], episodes=30, epsilon=0.0, planning="rmax")
+    assert n == runs.proof_moves[0] == runs.stop_moves[0]
+    # run again: nothing left to fly
+    r = cli("train-episode", "r", "--until-converged", "--quiet")
+    assert r.exit_code == 0 and "0 steps flown in this run" in r.stdout
+    assert json.loads(cli("status", "r", "--json").stdout)["total_steps"] == n
+    # the paper's algorithm has no model and no proof
+    cli("init", "p")
+    assert json.loads(cli("status", "p", "--json").stdout)["proof"] is None and "proof" not in cli("status", "p").stdout
+
+
+def test_reproduce_reports_proof_and_until_converged(cli):
+    r = cli("reproduce", "--seeds", "4", "--episodes", "20", "--planning", "rmax", "--epsilon", "0", "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["seeds_proved"] == 4 and d["until_converged"]["seeds_stopped"] == 4
+    assert d["moves_to_proof"] == d["until_converged"]["moves"] and d["until_converged"]["patience"] == 10
+    assert set(d["until_converged"]["batteries"]) == {"median", "p10", "p90"}
+    none = json.loads(cli("reproduce", "--seeds", "4", "--episodes", "60", "--json").stdout)
+    assert "moves_to_proof" not in none and none["until_converged"]["seeds_stopped"] > 0
+    r = cli("reproduce", "--seeds", "3", "--episodes", "10", "--planning", "rmax")
+    assert r.exit_code == 0 and "moves to proof" in r.stdout and "--until-converged stops" in r.stdout, r.stdout
+
+
 def test_init_stores_planning_and_status_shows_it(cli, root):
     r = cli("init", "p", "--planning", "dyna", "--planning-steps", "7")
     assert r.exit_code == 0 and "dyna, 7 replayed updates per flown step" in r.stdout, r.stdout
@@ -222,6 +441,8 @@ def test_init_stores_planning_and_status_shows_it(cli, root):
 @pytest.mark.parametrize("args,contains", [
     (["--planning", "magic"], "--planning"), (["--planning", "dyna", "--planning-steps", "0"], "--planning-steps"),
     (["--planning-steps", "4"], "need a planning mode"), (["--planning", "sweep", "--planning-steps", "-1"], "--planning-steps"),
+    (["--planning", "rmax", "--planning-steps", "3"], "rmax takes no --planning-steps"),
+    (["--planning", "rmax", "--step-reward", "20"], "shorter path is worth more"),
 ])
 def test_bad_planning_options_are_one_line_exit_2(cli, root, args, contains):
     assert_one_line_error(cli("init", "x", *args), code=2, contains=contains)

@@ -241,7 +241,8 @@ def test_fly_policy_from_a_2_element_cell_in_a_3d_room_is_refused(root, cli):
 
 # -- reproduce and planning --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("planning", [None, {"mode": "dyna", "steps": 5}, {"mode": "sweep", "steps": 3}])
+@pytest.mark.parametrize("planning", [None, {"mode": "dyna", "steps": 5}, {"mode": "sweep", "steps": 3},
+                                      {"mode": "rmax", "steps": 0}])
 def test_reproduce_makes_exactly_a_3d_sessions_decisions(root, planning):
     from uavq_cli.analysis.reproduce import run_seeds
 
