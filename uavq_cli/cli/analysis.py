@@ -235,8 +235,10 @@ def reproduce_cmd(
         table.add_row(f"moves to proof ({summary['seeds_proved']} of {seeds} seeds)", "—",
                       *_stat(summary["moves_to_proof"]))
     uc = summary["until_converged"]
-    table.add_row(f"moves until --until-converged stops ({uc['seeds_stopped']} of {seeds} seeds)", "—",
-                  *_stat(uc["moves"]))
+    if cfg.planning.mode != "none":  # the paper's table stays as it was (the JSON has the numbers)
+        table.add_row(
+            f"moves until --until-converged stops ({uc['seeds_stopped']} of {seeds} seeds)", "—",
+            *_stat(uc["moves"]))
     console.print(table)
     if cfg.planning.mode != "none":
         console.print(f"planning: {planning_text(cfg.planning.mode, cfg.planning.steps)}; "
