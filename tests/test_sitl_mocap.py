@@ -162,7 +162,9 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
     r = uavq(root, "train-episode", "s", "--until-converged", "--patience", "2", "--quiet")
     assert r.returncode == 0, r.stderr
     assert f"streaming mocap sitl:{ap.truth_url}" in r.stderr, r.stderr
-    assert "converged: the greedy policy has been optimal since episode" in r.stderr + r.stdout, (r.stdout, r.stderr)
+    # by the patience rule (this seed: 15 moves), or by the proof if the flown moves give it first (issue 20)
+    said = r.stderr + r.stdout
+    assert "converged: the greedy policy has been optimal since episode" in said or "proved optimal after" in said, said
     assert_every_committed_move_arrived(root)
     assert_landed_and_disarmed(ap)
     r = uavq(root, "fly-policy", "s")
