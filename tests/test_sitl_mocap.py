@@ -39,12 +39,12 @@ EXTNAV_PARAMS = {
                   "EK3_SRC1_VELZ": 0},
     "px4": {"SENS_EN_GPSSIM": 0, "SYS_HAS_GPS": 0, "EKF2_GPS_CTRL": 0, "EKF2_EV_CTRL": 3, "EKF2_HGT_REF": 3},
 }
-# ArduCopter at 3x, not the suite's 10x: 50 poses a second of vehicle time are 150 a second of wall time here,
-# and a companion delayed by the machine's load is late by three times as much vehicle time, not ten. At 5x,
-# in full-suite runs on 2 cores, ArduCopter's EKF3 fed late poses switched lanes and the position jumped out
-# of the fence (twice in three runs; never alone)
-SPEEDUP = {"ardupilot": 3.0, "px4": 4.0}
-# the limits in vehicle seconds: 2 s are 0.5-0.67 s of wall time at these speed-ups, well before either EKF
+# ArduCopter at 2x, not the suite's 10x: 50 poses a second of vehicle time are 100 a second of wall time here,
+# and a companion delayed by the machine's load is late by twice as much vehicle time, not ten times. At 5x
+# and 3x, in full-suite runs on 2 cores (never alone), ArduCopter's EKF3 switched lanes ("EKF variance") and
+# its position jumped out of the fence in 3 of 5 runs
+SPEEDUP = {"ardupilot": 2.0, "px4": 4.0}
+# the limits in vehicle seconds: 2 s are 0.5-1 s of wall time at these speed-ups, well before either EKF
 # gives up on its own (ArduCopter ~7 s, PX4's EKF2_NOAID_TOUT 5 s, whose failsafe would take the vehicle);
 # 10 Hz, a fifth of the truth's 50 Hz: a rate is measured over 30 poses, a fraction of a second of wall time
 # here, which a loaded machine's scheduling must not turn into a landing (tests/test_mocap.py tests the verdict)

@@ -85,6 +85,9 @@ class Telemetry:
     boot_s: Optional[float] = None  # the latest time_boot_ms seen (SYSTEM_TIME, LOCAL_POSITION_NED), s
     rx_by_id: dict[int, float] = field(default_factory=dict)  # message id → wall time last received
     ekf_flags: Optional[int] = None  # EKF_STATUS_REPORT / ESTIMATOR_STATUS flags; None: never reported
+    # the larger of EKF_STATUS_REPORT's velocity and horizontal position variances: ArduPilot's normalised
+    # innovation test ratios (1 is the gate; its EKF failsafe acts at FS_EKF_THRESH 0.8). None: not reported
+    ekf_variance: Optional[float] = None
     version: Optional[str] = None
     gps: Optional[str] = None  # GPS_RAW_INT in words, when the autopilot sends it
     texts: list[str] = field(default_factory=list)
@@ -156,6 +159,8 @@ class TelemetryDecoder:
             t.landed_state = msg.landed_state
         elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
             t.ekf_flags = msg.flags
+            if kind == "EKF_STATUS_REPORT":
+                t.ekf_variance = max(msg.velocity_variance, msg.pos_horiz_variance)
         elif kind == "COMMAND_ACK":
             if msg.target_system in (0, self.gcs_system_id):  # not an answer to another GCS
                 t.acks[msg.command] = msg.result
