@@ -413,6 +413,30 @@ def test_an_unhealthy_ekf_is_refused_before_arming(fleet, firmware):
     assert "arm" not in v.names()
 
 
+def test_an_ekf_still_reconverging_is_waited_for_before_arming(fleet):
+    """Healthy flags but high velocity/position variances (ArduPilot's EKF3 after a gap in its position
+    source: "EKF variance", a lane switch): uavq says so and arms only once they have come down."""
+    v = fleet.start("--ekf-variance-until-s", "6")
+    info: list[str] = []
+    b = backend(room_config(), v.url)
+    b.begin((1, 1), None, info.append)
+    b.end(land=True)
+    b.close()
+    arm = next(e for e in v.events() if e["event"] == "arm")
+    assert arm["t_s"] >= 6.0, arm
+    assert any("waiting for the EKF's variance (0.90) to come below 0.5" in m for m in info), info
+
+
+def test_an_ekf_whose_variances_stay_high_is_refused_before_arming(fleet):
+    v = fleet.start("--ekf-variance-until-s", "1e9")
+    b = backend(room_config(position_timeout_s=1.0), v.url)
+    with pytest.raises(BackendError) as ei:
+        b.begin((1, 1), None)
+    b.close()
+    assert str(ei.value).startswith("preflight: the EKF's velocity/position variance is 0.90, above 0.5"), ei.value
+    assert "arm" not in v.names()
+
+
 # how each firmware's estimator says it has no position: ArduPilot with CONST_POS_MODE, PX4 (which sets
 # that bit whenever the vehicle is at rest) by the missing horizontal-position bits
 EKF_LOST_WORDS = {"ardupilot": "constant-position mode", "px4": "no horizontal position"}

@@ -100,6 +100,7 @@ class Options:
     ground_down_m: float
     velocity_bias: tuple[float, float]
     ekf_bad: bool
+    ekf_variance_until_s: Optional[float]
     no_ekf_report: bool
     refuse_arm: Optional[str]
     refuse_mode: bool
@@ -202,7 +203,11 @@ class ArduCopterRules(VehicleRules):
             v.event("setpoint_timeout")
 
     def send_estimator(self, server: "Server", flags: int) -> None:
-        server._send(server.conn.mav.ekf_status_report_send, flags, 0.1, 0.1, 0.1, 0.1, 0.0)
+        # velocity and horizontal position variances high until --ekf-variance-until-s (an EKF reconverging
+        # after a gap in its position source: healthy flags, "EKF variance")
+        until = server.options.ekf_variance_until_s
+        var = 0.9 if until is not None and server.vehicle.t_s < until else 0.1
+        server._send(server.conn.mav.ekf_status_report_send, flags, var, var, 0.1, 0.1, 0.0)
 
 
 class PX4Rules(VehicleRules):
@@ -869,6 +874,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the velocity estimate reads the true velocity plus this (north, east), m/s, and the "
                         "vehicle flies its estimate at the setpoint (PX4 SITL: 0.2-0.5 m/s) [0,0]")
     p.add_argument("--ekf-bad", action="store_true", help="the EKF is in constant-position mode from boot")
+    p.add_argument("--ekf-variance-until-s", type=float, default=None,
+                   help="ArduPilot: EKF_STATUS_REPORT's velocity and position variances are 0.9 (flags healthy) "
+                        "until this vehicle time, s")
     p.add_argument("--no-ekf-report", action="store_true",
                    help="send no EKF_STATUS_REPORT / ESTIMATOR_STATUS (refuse their SET_MESSAGE_INTERVAL)")
     p.add_argument("--refuse-arm", default=None, metavar="TEXT", help='refuse arming with STATUSTEXT "PreArm: TEXT"')
