@@ -430,6 +430,8 @@ def test_an_ekf_still_reconverging_is_waited_for_before_arming(fleet):
 def test_an_ekf_whose_variances_stay_high_is_refused_before_arming(fleet):
     v = fleet.start("--ekf-variance-until-s", "1e9")
     b = backend(room_config(position_timeout_s=1.0), v.url)
+    rep = b.preflight()  # uavq preflight says what the takeoff would wait for
+    assert not rep["ready"] and rep["ekf"].startswith("the EKF's velocity/position variance is 0.90"), rep
     with pytest.raises(BackendError) as ei:
         b.begin((1, 1), None)
     b.close()

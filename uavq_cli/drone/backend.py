@@ -43,7 +43,6 @@ from .telemetry import Telemetry
 MIN_SETPOINT_RATE_HZ = 10.0
 PREARM_POKE_EVERY_S = 5.0   # preflight asks ArduPilot to run its pre-arm checks (and say why) this often
 EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
-EKF_VARIANCE_MAX = 0.5      # the largest EKF velocity/position variance (test ratio) uavq takes off on; ArduPilot fails over at 0.8
 
 
 class MavlinkBackend:
@@ -298,31 +297,22 @@ class MavlinkBackend:
         return "; ".join(self.extnav.arming_problems()) or "the EKF needs its origin / external navigation"
 
     def _ekf_problem(self) -> Optional[str]:
-        return self.firmware.ekf_problem(self.tel.ekf_flags)
+        return safety.ekf_takeoff_problem(self.tel, self.firmware)
 
     def _wait_ekf(self) -> None:
         """A healthy estimator before flying: wait for its first report (an autopilot that sends none is
-        flown on LOCAL_POSITION_NED alone, and said so), then for its position flags."""
+        flown on LOCAL_POSITION_NED alone, and said so), then for its position flags and variances."""
         if not self.link.wait(lambda: self.tel.ekf_flags is not None, "an estimator status report",
                               wall_s=EKF_REPORT_WAIT_S, fail=False):
             self.on_info("no EKF status report from the autopilot: relying on LOCAL_POSITION_NED alone")
             return
+        if self.tel.ekf_variance is not None and self.tel.ekf_variance > safety.EKF_VARIANCE_MAX:
+            self.on_info(f"waiting for the EKF's variance ({self.tel.ekf_variance:.2f}) to come below "
+                         f"{safety.EKF_VARIANCE_MAX:g}")
         if not self.link.wait(lambda: self._ekf_problem() is None, "a healthy EKF",
                               wall_s=self.mavlink_cfg.position_timeout_s, fail=False, check=self._tend_preflight,
                               progress=lambda: self._ekf_problem() or ""):
             raise BackendError(f"preflight: {self._ekf_problem()}; check the mocap feed / external navigation")
-        # healthy flags, but still reconverging (ArduPilot after a gap in its position source, e.g. the mocap
-        # poses between two uavq commands: "EKF variance", lane switches): a takeoff now flies on a position
-        # that may jump, so wait for the variances to come down
-        high = lambda: self.tel.ekf_variance is not None and self.tel.ekf_variance > EKF_VARIANCE_MAX  # noqa: E731
-        if high():
-            self.on_info(f"waiting for the EKF's variance ({self.tel.ekf_variance:.2f}) to come below "
-                         f"{EKF_VARIANCE_MAX:g}")
-        if not self.link.wait(lambda: not high(), "the EKF's variances to settle",
-                              wall_s=self.mavlink_cfg.position_timeout_s, fail=False, check=self._tend_preflight,
-                              progress=lambda: f"variance {self.tel.ekf_variance:.2f}"):
-            raise BackendError(f"preflight: the EKF's velocity/position variance is {self.tel.ekf_variance:.2f}, above "
-                               f"{EKF_VARIANCE_MAX:g}; check the mocap feed / GPS")
 
     def _set_floor(self) -> None:
         """Take the floor as where the vehicle stands now (disarmed, on the ground): a barometric altitude

@@ -71,6 +71,23 @@ def check_fence_and_battery(tel: Telemetry, room: Room, limits: MavlinkConfig) -
         raise Fault(StopReason.LOW_BATTERY, battery)
 
 
+# the largest EKF velocity/position variance (test ratio) a takeoff is made on; ArduPilot's own EKF failsafe
+# acts at FS_EKF_THRESH 0.8
+EKF_VARIANCE_MAX = 0.5
+
+
+def ekf_takeoff_problem(tel: Telemetry, firmware: Firmware) -> Optional[str]:
+    """What keeps the estimator from a takeoff (None: nothing): its flags, read as the firmware means them,
+    then its variances. With healthy flags an EKF can still be reconverging (ArduPilot after a gap in its
+    position source, e.g. the mocap poses between two uavq commands: "EKF variance", lane switches), and a
+    takeoff then flies on a position that may jump. In flight only the flags count (check_in_flight)."""
+    problem = firmware.ekf_problem(tel.ekf_flags)
+    if problem is None and tel.ekf_variance is not None and tel.ekf_variance > EKF_VARIANCE_MAX:
+        problem = (f"the EKF's velocity/position variance is {tel.ekf_variance:.2f}, above {EKF_VARIANCE_MAX:g} "
+                   f"(still reconverging)")
+    return problem
+
+
 def check_in_flight(tel: Telemetry, room: Room, limits: MavlinkConfig, firmware: Firmware) -> None:
     """Raise a Fault on a fence breach, a low battery or an estimator without a position."""
     check_fence_and_battery(tel, room, limits)
@@ -137,7 +154,7 @@ def readiness(tel: Telemetry, firmware: Firmware, room: Room, limits: MavlinkCon
         problems.append(battery)
     if not tel.has_battery_report:
         problems.append("no battery report (SYS_STATUS)")
-    ekf = firmware.ekf_problem(tel.ekf_flags)
+    ekf = ekf_takeoff_problem(tel, firmware)
     report["ekf_flags"] = tel.ekf_flags
     report["ekf"] = "not reported" if tel.ekf_flags is None else (ekf or "healthy")
     if ekf:
