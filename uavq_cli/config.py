@@ -33,6 +33,7 @@ DEFAULT_EPSILON = 0.5
 PAPER_KP, PAPER_KI, PAPER_KD = 0.8, 0.0, 0.9  # the paper's tuned PID gains
 PAPER_RADIUS_M = 0.3                           # the paper's arrival radius d
 DEFAULT_TAU_S = 1.5
+DEFAULT_PATIENCE = 10  # train-episode --until-converged: optimal episodes in a row (and reproduce's estimate of it)
 # the EKF origin and home uavq gives a vehicle with no global position (indoors, no GPS): ArduPilot's test
 # field (CMAC, the ArduPilot SITL's default home). Set your lab's own: the autopilot takes its magnetic
 # declination from it.

@@ -24,6 +24,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..config import DEFAULT_PATIENCE
 from ..errors import UavqError
 from ..grid import N_ACTIONS, Grid
 from ..qlearning import convergence, epsilon_at
@@ -39,7 +40,6 @@ PAPER = {
 DEFAULT_EPISODES = 100
 MOVES_PER_BATTERY = 110  # one battery of ArduCopter SITL flying the 5x5 room (issue 8), for the estimate
 DEFAULT_MAX_EPISODE_STEPS = 100_000
-DEFAULT_PATIENCE = 10  # train-episode --until-converged's default
 _BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
 _CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
 

@@ -14,7 +14,8 @@ from typing import List, Optional
 
 import typer
 
-from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, MAX_SEED, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..config import (DEFAULT_EPSILON, DEFAULT_PATIENCE, DEFAULT_TAU_S, MAX_SEED, PAPER_KD, PAPER_KI, PAPER_KP,
+                      PAPER_RADIUS_M)
 from ..errors import InvalidConfig
 from ..grid import format_cell
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
@@ -119,7 +120,7 @@ def reproduce_cmd(
     step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step."),
     planning: str = typer.Option("none", "--planning", help=PLANNING_HELP),
     planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
-    patience: int = typer.Option(10, "--patience", min=1, max=100_000,
+    patience: int = typer.Option(DEFAULT_PATIENCE, "--patience", min=1, max=100_000,
                                  help="train-episode --until-converged's --patience, for the moves it would fly."),
     png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
     csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "

@@ -12,7 +12,8 @@ from typing import List, Optional
 
 import typer
 
-from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..config import (DEFAULT_EPSILON, DEFAULT_PATIENCE, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP,
+                      PAPER_RADIUS_M)
 from ..errors import InvalidConfig
 from ..grid import format_cell
 from ..records import StopReason
@@ -303,7 +304,7 @@ def train_episode(
                                          help="Keep training until the greedy policy has been optimal after "
                                               "each of the last --patience episodes, or, with planning, until the "
                                               "flown moves prove it optimal (whichever comes first)."),
-    patience: int = typer.Option(10, "--patience", min=1, max=MAX_EPISODES,
+    patience: int = typer.Option(DEFAULT_PATIENCE, "--patience", min=1, max=MAX_EPISODES,
                                  help="Episodes in a row for --until-converged."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, max=MAX_STEPS,
                                             help="Battery budget: stop after this many steps, even mid-episode."),
