@@ -36,7 +36,7 @@ PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15
 test: $(STAMP)
 	$(PYTEST)
 
-# while working: everything but the tests that fly autopilots, mavsim or kill processes (50 s on 2 cores)
+# while working: everything but the tests that fly autopilots, mavsim or kill processes (70 s on 2 cores)
 test-fast: $(STAMP)
 	$(PYTEST) -m "not sitl and not mavlink and not crash"
 
