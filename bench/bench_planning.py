@@ -34,7 +34,8 @@ def plan_times(grid: Grid, mode: str, n: int, steps: int, seed: int,
     c_count = grid.width * h
     q = np.zeros((c_count, 4))
     model = Model(c_count)
-    planner = Planner(mode, n, 0.1, 0.9, seed, goal=(grid.goal[0] - 1) * h + (grid.goal[1] - 1))
+    planner = Planner(mode, n, 0.1, 0.9, seed, goal=(grid.goal[0] - 1) * h + (grid.goal[1] - 1),
+                      start=(grid.start[0] - 1) * h + (grid.start[1] - 1), shape=(grid.width, h))
     rng = np.random.default_rng(seed)
     idx = lambda cell: (cell[0] - 1) * h + (cell[1] - 1)  # noqa: E731
     cell = grid.start

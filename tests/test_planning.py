@@ -121,7 +121,7 @@ def _fly(grid, mode, seed, epsilon, episodes, on_step, steps=0):
     nxt, _, _ = _tables(grid)
     n_c, n_a = grid.n_cells, grid.n_actions
     start, goal = _flat(grid, grid.start), _flat(grid, grid.goal)
-    planner = Planner(mode, steps, 0.1, 0.9, seed, goal=goal)
+    planner = Planner(mode, steps, 0.1, 0.9, seed, goal=goal, start=start, shape=tuple(grid.shape))
     q = np.zeros((n_c, n_a))
     model = Model(n_c, n_a)
     rng = np.random.default_rng(seed)
@@ -156,18 +156,19 @@ ROOMS = {
 
 @pytest.mark.parametrize("room", ["5x5", "walled 8x6", "3x3x2"])
 def test_rmax_incremental_values_equal_a_recomputation_from_the_model(room):
-    from uavq_cli.planning import full_rmax_dist, rmax_table, rmax_values
+    from uavq_cli.planning import exploration_order, full_rmax_dist, rmax_table, rmax_values
 
     from uavq_cli.analysis.reproduce import _flat
 
     grid = ROOMS[room]
     goal = _flat(grid, grid.goal)
+    order = exploration_order(tuple(grid.shape), _flat(grid, grid.start), grid.n_actions)
 
     def check(q, model, c, added):
         dist = full_rmax_dist(model, goal)
         assert model.rmax.dist == dist
         q2 = q.copy()
-        rmax_table(q2, model, dist, rmax_values(100.0, -1.0, 0.9, 2 * grid.n_cells + 8), goal)
+        rmax_table(q2, model, dist, rmax_values(100.0, -1.0, 0.9, 2 * grid.n_cells + 8), goal, order)
         assert np.array_equal(q2, q)  # bit for bit: the table is a function of the model alone
 
     for seed in range(3):

@@ -22,7 +22,9 @@ After each flown step's own Q-learning update (the paper's, journalled as ``q``)
   path never waits on an equal-length guess), and every tried pair gets the exact value of the shortest
   optimistic route from where it leads. The greedy policy then flies to the nearest untried pair that could
   still shorten the way to the goal, and to the goal once none can: R-max's "explore the untried pairs
-  first". The table is a function of the model alone, kept up to date incrementally.
+  first". Among a cell's untried moves, the one whose neighbour lies nearest the start is tried first
+  (:func:`exploration_order`, a hair in the values): the room is explored outwards, as the proof needs it.
+  The table is a function of the model alone, kept up to date incrementally.
 
 :func:`proof` says when the flown moves prove the greedy path optimal: under the paper's assumption (the
 learner knows the cells and actions and nothing else of the room) an untried move might lead anywhere, the
@@ -124,7 +126,9 @@ class Planner:
     """A planning mode and its parameters: ``mode`` one of :data:`PLANNING_MODES`, ``steps`` the N of the
     module docstring, ``alpha``/``gamma`` the session's, ``seed`` the session's (dyna's draws);
     ``goal_reward``/``step_reward`` the room's and ``goal`` its goal's flattened cell (rmax's values; the
-    goal's row of the table is never written)."""
+    goal's row of the table is never written); ``start``, the start's flattened cell, and ``shape``, the
+    room's cell axes (rmax's order among a cell's untried moves, :func:`exploration_order`; without them
+    those moves tie)."""
 
     mode: str
     steps: int
@@ -134,6 +138,8 @@ class Planner:
     goal_reward: float = 100.0
     step_reward: float = -1.0
     goal: int = -1
+    start: int = -1
+    shape: tuple[int, ...] = ()
 
     def plan(self, q: np.ndarray, model: Model, c: int, a: int, step_index: int) -> int:
         """Plan in place on the flat table ``q`` (C, 4) after the flown update of ``(c, a)``, the
@@ -269,6 +275,33 @@ def rmax_values(goal_reward: float, step_reward: float, gamma: float, n: int) ->
     return tuple(v)
 
 
+@lru_cache(maxsize=8)
+def exploration_order(shape: tuple[int, ...], start: int, n_actions: int) -> np.ndarray:
+    """rmax's order among a cell's untried moves, as ``(C, A)`` fractions in [0, 1), lower first: by how far
+    (in moves, Manhattan) the move's nominal target lies from the start, then by action. The nominal target
+    is the neighbouring cell, or the cell itself at the room's edge (obstacles are not consulted: which
+    moves they block is for the flights to find out). Trying the moves back towards the start first
+    explores the room outwards in the order the proof needs it (every untried pair within L − 2 moves of the
+    start tried), and the trail winds back and forth instead of leaving pockets it must later fly back to;
+    with random ties the median flown moves to proof were 476 on 10x10 and 120 on 5x5, with this order
+    413-421 and 101-104 (issue 20's prototype, 15-40 seeds; docs/planning.md has the 300-seed table)."""
+    from .grid import MOVES, MOVES_3D
+
+    n_cells = int(np.prod(shape))
+    coords = np.stack(np.unravel_index(np.arange(n_cells), shape), axis=1)  # (C, dims), 0-based
+    origin = coords[start]
+    moves = MOVES_3D if len(shape) == 3 else MOVES
+    rank = np.zeros((n_cells, n_actions))
+    for a in range(n_actions):
+        target = coords + np.asarray(moves[a])
+        inside = ((target >= 0) & (target < np.asarray(shape))).all(axis=1)
+        target = np.where(inside[:, None], target, coords)
+        rank[:, a] = np.abs(target - origin).sum(axis=1) * n_actions + a
+    out = rank / (rank.max() + 1.0)
+    out.setflags(write=False)
+    return out
+
+
 class RmaxValues:
     """R-max's optimistic distances on a model: ``dist[c]``, in half moves, of the shortest route from cell
     ``c`` to the goal that uses tried moves (2 each) and ends in a known move to the goal (2) or in an untried
@@ -391,8 +424,16 @@ def _update_rmax_dist(model: Model, dist: list, c: int, goal: int) -> set:
     return affected
 
 
-def rmax_table(q: np.ndarray, model: Model, dist: list, values: tuple, goal: int) -> None:
-    """Write R-max's whole table: every row but the goal's, from the model and the distances."""
+def untried_hair(values: tuple) -> float:
+    """How far below ``V[3]`` the last of a cell's untried moves in :func:`exploration_order` is valued: half
+    the way to ``V[4]``, so an untried move still beats every longer known route and every untried move
+    still loses to a known move to the goal."""
+    return (values[3] - values[4]) / 2.0
+
+
+def rmax_table(q: np.ndarray, model: Model, dist: list, values: tuple, goal: int, order=None) -> None:
+    """Write R-max's whole table: every row but the goal's, from the model and the distances; ``order``
+    (:func:`exploration_order`) lowers untried moves by a hair each."""
     d = np.asarray(dist, dtype=np.int64)
     v = np.asarray(values)
     nxt = model.nxt
@@ -401,12 +442,19 @@ def rmax_table(q: np.ndarray, model: Model, dist: list, values: tuple, goal: int
     rows = np.ones(model.n_cells, dtype=bool)
     if 0 <= goal < model.n_cells:
         rows[goal] = False
-    q[rows] = v[np.minimum(h, len(v) - 1)][rows]
+    table = v[np.minimum(h, len(v) - 1)]
+    if order is not None:
+        table = np.where(nxt < 0, table - untried_hair(values) * order, table)
+    q[rows] = table[rows]
 
 
-def _pair_value(model: Model, dist: list, values: tuple, c: int, a: int) -> float:
-    h = _option(model, dist, c, a, int(model.nxt[c, a]))
-    return values[min(h, len(values) - 1)]
+def _pair_value(model: Model, dist: list, values: tuple, c: int, a: int, order=None) -> float:
+    c2 = int(model.nxt[c, a])
+    h = _option(model, dist, c, a, c2)
+    value = values[min(h, len(values) - 1)]
+    if c2 < 0 and order is not None:
+        value = value - untried_hair(values) * order[c, a]
+    return value
 
 
 def rmax_plan(q: np.ndarray, model: Model, c: int, a: int, planner: Planner) -> int:
@@ -416,11 +464,12 @@ def rmax_plan(q: np.ndarray, model: Model, c: int, a: int, planner: Planner) -> 
     Returns the number of table entries written."""
     goal = planner.goal
     values = rmax_values(planner.goal_reward, planner.step_reward, planner.gamma, 2 * model.n_cells + 8)
+    order = planner_order(planner, model)
     cache = model.rmax
     n = len(model.pairs)
     if cache is None or cache.goal != goal or not (n - 1 <= cache.n_pairs <= n):
         model.rmax = cache = RmaxValues(model, goal)
-        rmax_table(q, model, cache.dist, values, goal)
+        rmax_table(q, model, cache.dist, values, goal, order)
         return q.size
     written = 1
     if cache.n_pairs == n - 1:  # the flown pair is new to the model
@@ -429,11 +478,18 @@ def rmax_plan(q: np.ndarray, model: Model, c: int, a: int, planner: Planner) -> 
         for x in changed:
             for p, pa in model.preds.get(x, ()):
                 if p != goal:
-                    q[p, pa] = _pair_value(model, cache.dist, values, p, pa)
+                    q[p, pa] = _pair_value(model, cache.dist, values, p, pa, order)
                     written += 1
     if c != goal:
-        q[c, a] = _pair_value(model, cache.dist, values, c, a)
+        q[c, a] = _pair_value(model, cache.dist, values, c, a, order)
     return written
+
+
+def planner_order(planner: Planner, model: Model):
+    """The planner's :func:`exploration_order`, None when it was not given the room."""
+    if not planner.shape or planner.start < 0:
+        return None
+    return exploration_order(tuple(planner.shape), planner.start, model.n_actions)
 
 
 # -- the proof --------------------------------------------------------------------------------------------

@@ -429,7 +429,9 @@ def planner_of(config: SessionConfig) -> "Planner | None":
 
     lv, g = config.learning, config.grid
     return Planner(config.planning.mode, config.planning.steps, lv.alpha, lv.gamma, lv.seed,
-                   goal_reward=config.rewards.goal, step_reward=config.rewards.step, goal=flat_cell(g, g.goal))
+                   goal_reward=config.rewards.goal, step_reward=config.rewards.step, goal=flat_cell(g, g.goal),
+                   start=flat_cell(g, g.start),
+                   shape=(g.width, g.height) + ((g.levels,) if g.levels is not None else ()))
 
 
 def flat_cell(grid, cell) -> int:

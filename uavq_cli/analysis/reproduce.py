@@ -412,7 +412,7 @@ def _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_rewar
     total_s = 0.0
     for i, seed in enumerate(seeds.tolist()):
         planner = Planner(mode, n, alpha, gamma, seed, goal_reward=goal_reward, step_reward=step_reward,
-                          goal=_flat(grid, grid.goal))
+                          goal=_flat(grid, grid.goal), start=_flat(grid, grid.start), shape=tuple(grid.shape))
         steps[i], optimal[i], q[i], spent, proof_moves[i], proof_stop[i] = _run_seed_planned(
             grid, seed, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward, max_episode_steps,
             planner, tables)
