@@ -533,3 +533,33 @@ def test_warm_start_names_every_difference_and_bad_sources(cli, root):
     assert "grid 4x4 there, 5x5 here" in line and "goal 4,4 there, 5,5 here" in line and "obstacles 2,2 there" in line
     assert_one_line_error(cli("init", "lab", "--from-session", "ghost"), code=2, contains="no session 'ghost'")
     assert_one_line_error(cli("init", "sim", "--from-session", "sim", "--force"), code=2, contains="being created")
+
+
+def test_rmax_tries_a_cells_untried_moves_nearest_the_start_first():
+    """The order among a cell's untried moves (issue 20): the move whose neighbour lies nearest the start,
+    a wall's move counting as the cell itself, then by action; a hair in the values, never more than half
+    the way to the next longer route."""
+    from uavq_cli.planning import exploration_order, rmax_values
+
+    grid = Grid(5, 5, (1, 1), (5, 5))
+    order = exploration_order(grid.shape, 0, 4)
+    c = (3 - 1) * 5 + (3 - 1)  # cell 3,3: South and West lead back towards 1,1
+    assert sorted(range(4), key=lambda a: order[c, a]) == [W, S, N, E]
+    corner = 0  # at the start, the two walls keep it in place: they come before the moves away
+    assert sorted(range(4), key=lambda a: order[corner, a]) == [W, S, N, E]
+    assert order.min() >= 0 and order.max() < 1
+    q = np.zeros((25, 4))
+    Planner("rmax", 0, 0.1, 0.9, goal=24, start=0, shape=(5, 5)).plan(q, Model(25), 0, N, 0)
+    v = rmax_values(100.0, -1.0, 0.9, 60)
+    assert v[3] >= q[c].max() > q[c].min() > (v[3] + v[4]) / 2
+    assert int(np.argmax(q[c])) == W
+
+
+def test_rmax_proves_the_5x5_room_in_fewer_moves_than_with_random_ties():
+    """30 seeds at ε 0, `uavq reproduce`'s own code: random ties among untried moves (the first rmax) needed
+    a median of 119 flown moves to proof over 300 seeds, the order 103."""
+    from uavq_cli.analysis.reproduce import run_seeds, summarize
+
+    d = summarize(run_seeds(Grid(5, 5, (1, 1), (5, 5)), range(30), episodes=20, epsilon=0.0, planning="rmax",
+                            planning_steps=0))
+    assert d["seeds_proved"] == 30 and d["moves_to_proof"]["median"] <= 108
