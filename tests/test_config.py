@@ -134,3 +134,20 @@ def test_a_file_shaped_unlike_any_uavq_writes_is_validated_even_when_its_hash_ma
     state_path.write_text(json.dumps(state))
     with pytest.raises(SessionCorrupt, match="colour: Extra inputs are not permitted"):
         open_session(tmp_path, "s")
+
+
+@pytest.mark.parametrize("url, device, baud", [
+    ("udpbcast:192.168.1.255:14550", "udpbcast:192.168.1.255:14550", 115200),  # was opened as a serial device
+    ("UDPIN:0.0.0.0:14550", "udpin:0.0.0.0:14550", 115200),  # pymavlink's schemes are lower case
+    ("Tcp:127.0.0.1:5760", "tcp:127.0.0.1:5760", 115200),
+    ("udp:127.0.0.1:14550", "udp:127.0.0.1:14550", 115200),
+    ("/dev/ttyACM0:921600", "/dev/ttyACM0", 921600), ("/dev/ttyUSB0,57600", "/dev/ttyUSB0", 57600),
+    ("/dev/ttyUSB0", "/dev/ttyUSB0", 115200), ("COM3", "COM3", 115200), ("com12:115200", "com12", 115200)])
+def test_a_url_that_passes_is_opened_as_written(url, device, baud):
+    """One grammar (issue 21): what --connect's check accepts is what the link opens, through the same
+    parse; before, config listed udpbcast: and matched schemes in any case while the link did neither, and
+    opened `udpbcast:192.168.1.255:14550` as the serial device `udpbcast:192.168.1.255` at 14550 baud."""
+    from uavq_cli.drone.link import parse_connect
+
+    assert check_mavlink_url(url) == url
+    assert parse_connect(url) == (device, baud)

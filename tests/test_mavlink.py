@@ -741,3 +741,34 @@ def test_whole_3d_training_episode_over_mavlink(tmp_path, fleet):
     assert steps[-1].s2 == (2, 1, 2) and all(len(r.vehicle.pos_m) == 3 for r in steps)
     state = landed_and_disarmed(v)
     assert state["max_alt_m"] > 1.7, state
+
+
+def test_an_upper_case_udpin_url_listens_on_udp_and_hears_a_heartbeat():
+    """`UDPIN:…` passes --connect's check; it is opened as the UDP listener it names (before issue 21's one
+    grammar, the link handed it to pymavlink as a serial device): real bytes over a real socket."""
+    import socket
+
+    from pymavlink.dialects.v20 import common as mav2
+
+    from uavq_cli.drone.protocol import open_connection
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # a free port (the grammar refuses 0)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    device, baud = parse_connect(f"UDPIN:127.0.0.1:{port}")
+    assert device == f"udpin:127.0.0.1:{port}"
+    conn = open_connection(device, baud=baud, source_system=255)
+    try:
+        assert conn.port.getsockname()[1] == port
+        sender = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        packet = sender.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0).pack(sender)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            msg = None
+            for _ in range(50):  # UDP may drop; each try waits 0.1 s for the datagram
+                s.sendto(packet, ("127.0.0.1", port))
+                msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
+                if msg is not None:
+                    break
+        assert msg is not None and msg.get_srcSystem() == 1
+    finally:
+        conn.close()

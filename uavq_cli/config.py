@@ -502,32 +502,13 @@ def build_config(data: dict) -> SessionConfig:
         raise InvalidConfig(first_error(exc)) from None
 
 
-MAVLINK_URL_SCHEMES = ("udp:", "udpin:", "udpout:", "udpbcast:", "tcp:", "tcpin:")
-
-
 def check_mavlink_url(url: str) -> str:
-    """``url`` if it is a MAVLink connection pymavlink understands (``udpin:0.0.0.0:14550``,
-    ``tcp:HOST:PORT``, a serial device ``/dev/ttyACM0:57600`` or ``COM3``), else InvalidConfig saying so:
-    a mistyped URL is a usage error, not a serial-port failure."""
-    import os
-    import re
+    """``url`` if it is a MAVLink connection uavq can open (:func:`uavq_cli.drone.url.parse_mavlink_url`,
+    the one owner of the grammar), else InvalidConfig saying so."""
+    from .drone.url import parse_mavlink_url
 
-    text = url.strip()
-    for scheme in MAVLINK_URL_SCHEMES:
-        if text.lower().startswith(scheme):
-            host, _, port = text[len(scheme):].rpartition(":")
-            if host and port.isdigit() and 0 < int(port) < 65536:  # pymavlink's own split
-                return url
-            if host and port.isdigit():
-                raise InvalidConfig(f"--connect {url!r}: port {int(port)} is out of range 1–65535")
-            raise InvalidConfig(f"--connect {url!r}: not a MAVLink URL: {scheme} needs HOST:PORT, "
-                                f"e.g. {scheme}127.0.0.1:14550")
-    device = re.split(r"[:,]\d+$", text)[0]
-    if device.startswith("/dev/") or re.fullmatch(r"(?i)com\d+", device) or (device.startswith("/") and
-                                                                             os.path.exists(device)):
-        return url
-    raise InvalidConfig(f"--connect {url!r}: not a MAVLink URL (udpin:0.0.0.0:14550, udpout:HOST:PORT, "
-                        f"tcp:HOST:PORT, or a serial device such as /dev/ttyACM0:57600 or COM3)")
+    parse_mavlink_url(url)
+    return url
 
 
 def with_heartbeat_timeout(cfg: "SessionConfig", timeout_s: Optional[float]) -> "SessionConfig":

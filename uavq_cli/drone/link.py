@@ -28,6 +28,7 @@ from ..errors import BackendError
 from .firmware import Firmware, firmware_for_autopilot
 from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, message_name, open_connection, result_name
 from .telemetry import Telemetry, TelemetryDecoder
+from .url import parse_mavlink_url
 
 STREAM_RATES_HZ = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
                    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
@@ -46,14 +47,9 @@ class LinkLost(Exception):
 
 
 def parse_connect(url: str) -> tuple[str, int]:
-    """A connect URL → (pymavlink device, baud). Serial devices take ``/dev/ttyACM0:57600`` or ``,57600``."""
-    if url.startswith(("udp:", "udpin:", "udpout:", "tcp:", "tcpin:")):
-        return url, 115200
-    for sep in (",", ":"):
-        head, _, tail = url.rpartition(sep)
-        if head and tail.isdigit():
-            return head, int(tail)
-    return url, 115200
+    """A connect URL → (pymavlink device, baud), by :func:`.url.parse_mavlink_url` (which checked it)."""
+    parsed = parse_mavlink_url(url)
+    return parsed.device, parsed.baud
 
 
 class Link:

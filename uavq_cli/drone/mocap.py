@@ -355,14 +355,15 @@ def parse_source(spec: str) -> tuple[str, tuple]:
         mtype, _, host = rest.partition(":")
         return "motioncapture", (mtype, host or None)
     elif kind == "sitl" and rest:
-        from ..config import check_mavlink_url
+        from .url import parse_mavlink_url
 
         try:
-            check_mavlink_url(rest)
+            url = parse_mavlink_url(rest)
         except InvalidConfig:
             pass
         else:
-            return "sitl", (rest,)
+            if url.network:
+                return "sitl", (url.device,)
     raise InvalidConfig(f"--mocap {spec!r}: not a mocap source: udp:PORT (or udp:HOST:PORT), "
                         f"motioncapture:TYPE[:HOST] (optitrack, vicon, qualisys, vrpn, ...) or sitl:MAVLINK-URL")
 
