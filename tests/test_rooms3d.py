@@ -427,3 +427,33 @@ def test_a_level_spacing_at_which_neighbouring_arrival_spheres_overlap_is_refuse
     assert cli("train-episode", "old", "-n", "1", "--quiet").exit_code == 0
     assert cli("set", "old", "--fence-margin", "0.4").exit_code == 0
     assert cli("check", "old").exit_code == 0
+
+
+@pytest.mark.parametrize("room", ["2d", "3d"])
+def test_check_names_the_first_q_value_a_sealed_snapshot_gets_wrong(root, cli, room):
+    """A snapshot whose Q-table file and seals are consistent but whose values the journal does not give:
+    `check` names the first differing entry, in a room with levels too (before issue 21 it printed
+    `error: too many values to unpack (expected 3)` there)."""
+    import io
+
+    import numpy as np
+
+    from uavq_cli.session import state_digest
+    from uavq_cli.storage import sha256_hex
+
+    make_session(root, **(_room() if room == "3d" else {}))
+    train_here(root, "s", episodes=2)
+    st = json.loads((root / "s" / "state.json").read_text())
+    path = root / "s" / st["q_file"]
+    q = np.load(path)
+    q.flat[q.size - 1] += 1.0  # the last entry: the goal's last action, which nothing else writes
+    buf = io.BytesIO()
+    np.save(buf, q)
+    path.write_bytes(buf.getvalue())
+    st["q_sha256"] = sha256_hex(buf.getvalue())
+    st["state_sha256"] = state_digest(st)
+    (root / "s" / "state.json").write_text(json.dumps(st))
+    r = cli("check", "s")
+    last = ",".join(str(n) for n in q.shape[:-1])
+    assert r.exit_code != 0 and f"the Q-table (first at Q({last}, action {q.shape[-1] - 1}))" in r.stdout, r.stdout
+    assert "Traceback" not in r.stdout + (r.stderr or "")

@@ -115,8 +115,8 @@ def _disagreement(replayed: Session, snap: Snapshot, q: Optional[np.ndarray] = N
         if mine != theirs:
             return name
     if q is not None and not np.array_equal(replayed.q, q):
-        x, y, a = (int(v) for v in np.argwhere(replayed.q != q)[0])
-        return f"the Q-table (first at Q({x + 1},{y + 1}, action {a}))"
+        *cell, a = (int(v) for v in np.argwhere(replayed.q != q)[0])  # (x, y) or (x, y, z), then the action
+        return f"the Q-table (first at Q({','.join(str(v + 1) for v in cell)}, action {a}))"
     return None
 
 
