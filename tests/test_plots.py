@@ -64,6 +64,25 @@ def test_a_policy_that_does_not_reach_the_goal_is_said_and_skipped(trained):
     assert not (trained / "young" / "figures" / "trajectory_greedy_policy.png").exists()
 
 
+def test_the_policy_figure_flies_on_the_sessions_own_simulator(trained, monkeypatch):
+    """The greedy-policy figure's simulator is the one make_backend builds for the session, with its grid,
+    so a move into an obstacle cell is refused there as in training (before issue 21, plots built its own
+    SimBackend without the grid). The demo room has an obstacle at 3,3."""
+    import uavq_cli.sim as sim
+
+    built = []
+    real = sim.SimBackend.__init__
+
+    def spy(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        built.append(self)
+
+    monkeypatch.setattr(sim.SimBackend, "__init__", spy)
+    r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--json"])
+    assert r.exit_code == 0, r.output
+    assert len(built) == 1 and built[0].grid is not None and not built[0].grid.is_free((3, 3))
+
+
 def test_plot_out_and_json(trained, tmp_path):
     out = tmp_path / "figs"
     r = runner.invoke(app(), ["plot", "demo", "--sessions-dir", str(trained), "--out", str(out), "--json"])

@@ -416,16 +416,13 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
 def _policy_flight(session):
     """The greedy policy flown from the start on a simulator built from the session's config, or the
     reason it cannot be (a string)."""
-    from ..backend import sim_levels_m
+    from ..backend import make_backend
     from ..errors import UavqError
-    from ..sim import SimBackend
     from ..training import fly_policy
 
     cfg = session.config
-    try:
-        return fly_policy(session, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed,
-                                              levels_m=sim_levels_m(cfg)),
-                          tuple(cfg.grid.start))
+    try:  # the session's own simulator, built the one way backends are (its grid refuses obstacle cells)
+        return fly_policy(session, make_backend(cfg, backend="sim"), tuple(cfg.grid.start))
     except UavqError as exc:
         return str(exc)
 
