@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Annotated, Literal, Optional
 
 from .errors import InvalidConfig
-from .grid import Grid, Grid3, format_cell
+from .grid import SMALL_ROOM_MAX_CELLS, Grid, Grid3, format_cell
 
 if TYPE_CHECKING:  # the field annotations name Field; _validator imports it when it first builds a validator
     from pydantic import Field, ValidationError
@@ -161,7 +161,7 @@ class GridConfig(_Section):
         if self.start == self.goal:
             raise ValueError(f"start and goal are the same cell {format_cell(self.start)}")
         # a BFS over a big grid costs seconds, too much for every load: init and train check those
-        if cells <= 10_000:
+        if cells <= SMALL_ROOM_MAX_CELLS:
             g.check_reachable()
 
     def _check_levels(self) -> None:

@@ -18,7 +18,12 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # numpy is imported where a search needs it: `uavq --help` imports this module, not numpy
     import numpy as np
 
-Cell = tuple[int, int]
+Cell = tuple[int, ...]  # (x, y); (x, y, z) in a room with levels
+
+# The room sizes past which uavq skips whole-room work (one owner of each, issue 21):
+SMALL_ROOM_MAX_CELLS = 10_000      # a BFS over the room is cheap enough for every config load (reachability),
+#                                   the live view's shortest path, and reproduce's one table per seed
+GREEDY_CHECK_MAX_CELLS = 250_000   # the greedy policy is checked against the shortest path on every read
 
 NORTH, WEST, SOUTH, EAST = 0, 1, 2, 3
 ACTIONS = (NORTH, WEST, SOUTH, EAST)

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Optional, Sequence
 
+from .grid import Cell
+
 
 class StopReason(str, Enum):
     """Why a move, or the training around it, stopped short (``MoveFailed.reason``,
@@ -37,7 +39,6 @@ class TrainEnd(str, Enum):
         return self.value
 
 
-Cell = tuple[int, ...]  # (x, y); (x, y, z) in a room with levels
 # (t_ms, x_mm, y_mm) in the grid frame, t from the start of the move; (t_ms, x_mm, y_mm, z_mm) with levels,
 # z the altitude above the floor
 Sample = tuple[int, ...]

@@ -14,12 +14,8 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from .errors import UavqError
-from .grid import ACTION_NAMES, Grid, format_cell
+from .grid import ACTION_NAMES, GREEDY_CHECK_MAX_CELLS, Grid, format_cell
 from .session import JOURNAL_FILE, list_sessions, open_session
-
-# grids above this many cells are too large to check the greedy policy against the shortest path on every
-# read (a BFS over them costs seconds)
-MAX_CHECKED_CELLS = 250_000
 
 
 def _proof_data(s) -> dict | None:
@@ -34,7 +30,7 @@ def status_data(s) -> dict:
     from .qlearning import epsilon_at
 
     first, conv_at = s.convergence()
-    big = s.grid.n_cells > MAX_CHECKED_CELLS
+    big = s.grid.n_cells > GREEDY_CHECK_MAX_CELLS
     cfg = s.config
     lv = cfg.learning
     data = {
@@ -126,7 +122,7 @@ def summarize_sessions(root: Path) -> list[SessionSummary]:
             continue
         try:
             row.episodes, row.steps, row.backend = len(s.episodes), s.total_steps, s.config.backend
-            if s.grid.n_cells <= MAX_CHECKED_CELLS:
+            if s.grid.n_cells <= GREEDY_CHECK_MAX_CELLS:
                 row.greedy_optimal = bool(s.greedy_optimal_now())
             journal = s.path / JOURNAL_FILE
             if s.total_steps and journal.exists():

@@ -17,7 +17,7 @@ import typer
 from ..config import (DEFAULT_EPSILON, DEFAULT_PATIENCE, DEFAULT_TAU_S, MAX_SEED, PAPER_KD, PAPER_KI, PAPER_KP,
                       PAPER_RADIUS_M)
 from ..errors import InvalidConfig
-from ..grid import format_cell
+from ..grid import SMALL_ROOM_MAX_CELLS, format_cell
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
                      err_console, room_option, handle_errors, planning_section, print_json, sessions_root)
 from .text import epsilon_text, planning_text, size_text
@@ -156,8 +156,9 @@ def reproduce_cmd(
         "rewards": {"goal": goal_reward, "step": step_reward},
         "planning": planning_section(planning, planning_steps),
     })
-    if cells > 10_000:
-        raise InvalidConfig(f"--grid: {grid} has more than 10000 cells; reproduce keeps one table per seed")
+    if cells > SMALL_ROOM_MAX_CELLS:
+        raise InvalidConfig(f"--grid: {grid} has more than {SMALL_ROOM_MAX_CELLS} cells; reproduce keeps one table "
+                            f"per seed")
     if seeds * cells > MAX_SEED_CELLS:
         raise InvalidConfig(f"--seeds {seeds} × {cells} cells is more than {MAX_SEED_CELLS:,} Q-table rows "
                             f"in memory at once; use fewer seeds (at most {MAX_SEED_CELLS // cells})")

@@ -14,7 +14,7 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from ..grid import (ACTION_ARROWS, ACTION_ARROWS_3D, ACTION_NAMES, ACTION_NAMES_3D, Cell, Grid, format_cell,
+from ..grid import (SMALL_ROOM_MAX_CELLS, ACTION_ARROWS, ACTION_ARROWS_3D, ACTION_NAMES, ACTION_NAMES_3D, Cell, Grid, format_cell,
                     nearest_cell, nearest_cell_3d)
 from ..records import StepRecord
 from ..summary import optimal_streak
@@ -189,15 +189,6 @@ def q_row_table(q_row: np.ndarray) -> Table:
     return t
 
 
-def flown_cell(backend, grid: Grid, cell_size_m: float, fallback: Cell,
-               levels_m: Optional[tuple[float, float]] = None) -> Cell:
-    """The cell the vehicle is over now (its reported position, clipped to the grid), else ``fallback``.
-
-    The session's cell is where the last committed move ended; during a move, and after an episode while
-    the vehicle is still at the goal, the vehicle is somewhere else, and the view shows where it is."""
-    return cell_at(getattr(backend, "live_position_m", None), grid, cell_size_m, fallback, levels_m)
-
-
 def cell_at(pos, grid: Grid, cell_size_m: float, fallback: Cell,
             levels_m: Optional[tuple[float, float]] = None) -> Cell:
     """The cell over grid-frame position ``pos`` (clipped to the grid), else ``fallback`` (``pos`` None)."""
@@ -250,7 +241,7 @@ class TrainingView:
         self.move: Optional[tuple] = None      # (from, action, to) of the move being flown
         self.epsilon: Optional[float] = None
         self.last_reward: Optional[float] = None
-        self.shortest = session.grid.shortest_path_steps() if session.grid.n_cells <= 10_000 else None
+        self.shortest = session.grid.shortest_path_steps() if session.grid.n_cells <= SMALL_ROOM_MAX_CELLS else None
         self.last_step: Optional[StepRecord] = None  # the last step committed while this view was shown
         self.proof_line = self._proof_line()  # with planning: the proof verdict, renewed after every step
 

@@ -15,7 +15,7 @@ import typer
 from ..config import (DEFAULT_EPSILON, DEFAULT_PATIENCE, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP,
                       PAPER_RADIUS_M)
 from ..errors import InvalidConfig
-from ..grid import format_cell
+from ..grid import GREEDY_CHECK_MAX_CELLS, SMALL_ROOM_MAX_CELLS, format_cell
 from ..records import StopReason
 from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
                      StderrFailed, console, err_line, extnav_settings, fail, room_option, handle_errors, open_train,
@@ -171,7 +171,7 @@ def init(
 
         check_mavlink_url(connect)
     cfg = _build_config(data)
-    if cfg.grid.obstacles and w * h * (levels or 1) > 10_000:  # the model checks small grids itself
+    if cfg.grid.obstacles and w * h * (levels or 1) > SMALL_ROOM_MAX_CELLS:  # the model checks small grids itself
         try:
             cfg.grid.to_grid().check_reachable()
         except ValueError as exc:
@@ -263,20 +263,6 @@ def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: O
     return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
 
 
-def _unconfirmed_mapping(s, backend: Optional[str]) -> Optional[str]:
-    """A warning when a session made for the simulator is flown on a drone with the grid → room mapping
-    nobody gave (cell 1,1 at local NED 0,0, x pointing east): it is taken silently otherwise."""
-    cfg = s.config
-    if (backend or cfg.backend) != "mavlink" or cfg.backend == "mavlink":
-        return None
-    m = cfg.mavlink
-    if (m.origin_n_m, m.origin_e_m, m.heading_deg) != (0.0, 0.0, 90.0):
-        return None
-    return (f"warning: session {s.name} was made for the simulator and its grid → room mapping was never given: "
-            f"flying with cell 1,1 at local NED 0,0 and the grid's x axis heading 90° (east); set the real one "
-            f"with: uavq set {s.name} --origin N,E --heading DEG --backend mavlink")
-
-
 # bounds on a run's counts, so a mistyped number is refused rather than training for ever: a step costs ~2 ms
 # on the simulator (an fsync), so a million episodes is hours of training and 10**8 steps days (and ~30 GB of
 # journal)
@@ -338,7 +324,9 @@ def train_episode(
             else:
                 err_line(text)
 
-        mapping = _unconfirmed_mapping(s, backend)
+        from ..drone.room import unconfirmed_mapping_warning
+
+        mapping = unconfirmed_mapping_warning(s.name, s.config, backend)
         if mapping:
             say(mapping)
 
@@ -371,7 +359,7 @@ def train_episode(
 
         if start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
-        elif (not until_converged and s.episodes and s.grid.n_cells <= 250_000
+        elif (not until_converged and s.episodes and s.grid.n_cells <= GREEDY_CHECK_MAX_CELLS
               and s.greedy_optimal_now()):
             from ..qlearning import epsilon_at
 
@@ -463,7 +451,9 @@ def fly_policy_cmd(
         start = cell_option(frm, "--from", s.grid.dims) or s.grid.start
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         info = [] if json_out else None
-        mapping = _unconfirmed_mapping(s, backend)
+        from ..drone.room import unconfirmed_mapping_warning
+
+        mapping = unconfirmed_mapping_warning(s.name, s.config, backend)
         if mapping:
             if json_out:
                 info.append(mapping)

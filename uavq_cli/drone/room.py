@@ -195,3 +195,20 @@ def mapping_summary(cfg) -> str:
     return (f"cell 1,1 at N {n1:.2f} E {e1:.2f} m, cell {r.width},{r.height} at N {nw:.2f} E {ew:.2f} m, "
             f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, {flown} "
             f"(where the vehicle stands before takeoff)")
+
+
+def unconfirmed_mapping_warning(name: str, cfg, backend: Optional[str]) -> Optional[str]:
+    """A warning when session ``name``, made for the simulator, is flown on a drone (``backend``, the run's
+    override) with the grid → room mapping nobody gave (MavlinkConfig's defaults: cell 1,1 at local NED 0,0,
+    the grid's x axis east); it is taken silently otherwise."""
+    from ..config import MavlinkConfig
+
+    if (backend or cfg.backend) != "mavlink" or cfg.backend == "mavlink":
+        return None
+    m, default = cfg.mavlink, MavlinkConfig()
+    if (m.origin_n_m, m.origin_e_m, m.heading_deg) != (default.origin_n_m, default.origin_e_m, default.heading_deg):
+        return None
+    return (f"warning: session {name} was made for the simulator and its grid → room mapping was never given: "
+            f"flying with cell 1,1 at local NED {default.origin_n_m:g},{default.origin_e_m:g} and the grid's x axis "
+            f"heading {default.heading_deg:g}° (east); set the real one with: uavq set {name} --origin N,E "
+            f"--heading DEG --backend mavlink")
