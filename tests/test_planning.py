@@ -8,7 +8,7 @@ import pytest
 from conftest import assert_one_line_error, assert_same_state, load, make_session, state_of, train_here
 
 from uavq_cli.config import SessionConfig
-from uavq_cli.grid import Grid, Grid3
+from uavq_cli.grid import Grid
 from uavq_cli.planning import (Model, Planner, dyna, planning_rng, prioritized_sweep, value_iteration)
 from uavq_cli.analysis.reproduce import run_seeds, summarize
 
@@ -150,7 +150,7 @@ ROOMS = {
     "walled 8x6": SessionConfig.model_validate({"grid": WALLED8}).grid.to_grid(),
     "7x7 wall": Grid(7, 7, (1, 1), (7, 1), frozenset((4, y) for y in range(1, 6))),
     "4x3 obstacles": Grid(4, 3, (1, 2), (4, 1), frozenset({(2, 2), (3, 1)})),
-    "3x3x2": Grid3(3, 3, (1, 1, 1), (3, 3, 2), frozenset({(2, 2, 1)}), 2),
+    "3x3x2": Grid(3, 3, (1, 1, 1), (3, 3, 2), frozenset({(2, 2, 1)}), 2),
 }
 
 

@@ -311,10 +311,10 @@ def test_distance_error_names_the_radius_once(monkeypatch, tmp_path):
 
 def test_3d_trajectory_tick_labels_do_not_collide(monkeypatch, tmp_path):
     from uavq_cli.analysis.plots import plot_trajectory_3d
-    from uavq_cli.grid import Grid3
+    from uavq_cli.grid import Grid
 
     figs = _capture(monkeypatch)
-    grid = Grid3(4, 4, (1, 1, 1), (4, 4, 3), frozenset(), 3)
+    grid = Grid(4, 4, (1, 1, 1), (4, 4, 3), frozenset(), 3)
     xyz = np.array([[0, 0, 1.0], [1, 0, 1.0], [1, 1, 1.5], [3, 3, 2.0]])
     plot_trajectory_3d(grid, 1.0, (1.0, 0.5), 0.3, xyz, [(1, 1, 1), (2, 1, 1), (2, 2, 2), (4, 4, 3)], tmp_path / "t.png")
     (fig,) = figs

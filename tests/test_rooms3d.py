@@ -13,7 +13,7 @@ from conftest import assert_one_line_error, assert_same_state, load, make_sessio
 
 from uavq_cli.config import ControllerConfig, SessionConfig, SimConfig, build_config
 from uavq_cli.errors import InvalidConfig
-from uavq_cli.grid import DOWN, EAST, NORTH, UP, Grid, Grid3, parse_cell
+from uavq_cli.grid import DOWN, EAST, NORTH, UP, Grid, parse_cell
 from uavq_cli.qlearning import choose_action, greedy_is_optimal, new_q_table
 from uavq_cli.sim import SimBackend
 
@@ -27,7 +27,7 @@ def _room(**grid):
 # -- the room ------------------------------------------------------------------------------------------
 
 def test_up_and_down_change_the_level_and_the_floor_and_ceiling_hold_the_uav_in_place():
-    g = Grid3(4, 4, (1, 1, 1), (4, 4, 3), frozenset({(2, 1, 2)}), 3)
+    g = Grid(4, 4, (1, 1, 1), (4, 4, 3), frozenset({(2, 1, 2)}), 3)
     assert g.step((1, 1, 1), UP) == (1, 1, 2)
     assert g.step((1, 1, 2), DOWN) == (1, 1, 1)
     assert g.step((1, 1, 1), DOWN) == (1, 1, 1)      # the floor
@@ -45,7 +45,7 @@ def test_up_and_down_change_the_level_and_the_floor_and_ceiling_hold_the_uav_in_
 def test_a_level_can_be_walled_off_and_the_goal_reached_only_by_climbing():
     # level 1 is split by a wall of obstacles at x = 2: the way round is over it, on level 2
     wall = frozenset((2, y, 1) for y in range(1, 5))
-    g = Grid3(3, 4, (1, 1, 1), (3, 1, 1), wall, 2)
+    g = Grid(3, 4, (1, 1, 1), (3, 1, 1), wall, 2)
     assert g.shortest_path_steps() == 4  # Up, East, East, Down
     assert Grid(3, 4, (1, 1), (3, 1), frozenset((2, y) for y in range(1, 5))).shortest_path_steps() is None
 
@@ -58,7 +58,7 @@ def test_exploration_draws_over_six_actions_in_3d_and_four_in_2d():
 
 
 def test_greedy_optimality_in_3d():
-    g = Grid3(2, 1, (1, 1, 1), (2, 1, 2), frozenset(), 2)
+    g = Grid(2, 1, (1, 1, 1), (2, 1, 2), frozenset(), 2)
     q = new_q_table(2, 1, 2)
     dist = g.distances_to_goal()
     q[0, 0, 0, UP] = 1.0
@@ -107,7 +107,7 @@ def test_the_levels_fly_at_the_lowest_altitude_plus_the_spacing():
 # -- flying ------------------------------------------------------------------------------------------
 
 def _sim3(**ctl):
-    return SimBackend(SimConfig(), ControllerConfig(**ctl), 1.0, seed=0, grid=Grid3(4, 4, (1, 1, 1), (4, 4, 3),
+    return SimBackend(SimConfig(), ControllerConfig(**ctl), 1.0, seed=0, grid=Grid(4, 4, (1, 1, 1), (4, 4, 3),
                       frozenset(), 3), levels_m=(1.0, 0.5))
 
 
@@ -311,7 +311,7 @@ def test_show_q_one_level_at_a_time(root, cli):
 
 
 @pytest.mark.parametrize("grid", [Grid(5, 5, (1, 1), (5, 5), frozenset({(3, 3), (2, 4)})),
-                                  Grid3(4, 4, (1, 1, 1), (4, 4, 3), frozenset({(2, 2, 1), (3, 3, 2)}), 3)])
+                                  Grid(4, 4, (1, 1, 1), (4, 4, 3), frozenset({(2, 2, 1), (3, 3, 2)}), 3)])
 def test_the_bitwise_greedy_check_agrees_with_the_general_one_and_with_qlearning(grid, monkeypatch):
     from uavq_cli.analysis import reproduce as rp
 
@@ -381,7 +381,7 @@ def test_levels_side_by_side_when_piped_and_stacked_in_a_narrow_console():
 
     from uavq_cli.cli.render import grid_levels_view
 
-    grid = Grid3(6, 4, (1, 1, 1), (6, 4, 4), frozenset(), 4)
+    grid = Grid(6, 4, (1, 1, 1), (6, 4, 4), frozenset(), 4)
 
     def draw(width):
         con = Console(width=width, record=True, color_system=None, file=open("/dev/null", "w"))

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Annotated, Literal, Optional
 
 from .errors import InvalidConfig
-from .grid import SMALL_ROOM_MAX_CELLS, Grid, Grid3, format_cell
+from .grid import SMALL_ROOM_MAX_CELLS, Grid, format_cell
 
 if TYPE_CHECKING:  # the field annotations name Field; _validator imports it when it first builds a validator
     from pydantic import Field, ValidationError
@@ -185,11 +185,8 @@ class GridConfig(_Section):
         return data
 
     def to_grid(self) -> Grid:
-        if self.levels is not None:
-            return Grid3(self.width, self.height, tuple(self.start), tuple(self.goal),
-                         frozenset(tuple(o) for o in self.obstacles), self.levels)
         return Grid(self.width, self.height, tuple(self.start), tuple(self.goal),
-                    frozenset(tuple(o) for o in self.obstacles))
+                    frozenset(tuple(o) for o in self.obstacles), self.levels)
 
 
 _LEVEL_KEYS = ("levels", "level_spacing_m", "floor_m", "ceiling_m")

@@ -4,7 +4,7 @@ Cells are 1-based ``(x, y)`` tuples like the paper's ``(1, 1)`` .. ``(5, 5)``. N
 Positions in the room's grid frame are metres: cell ``(1, 1)``'s centre is ``(0, 0)``, cell ``(x, y)``'s
 centre is ``((x - 1) * cell_size_m, (y - 1) * cell_size_m)``.
 
-A room with altitude levels (:class:`Grid3`, ``uavq init --grid 5x5x3``) has cells ``(x, y, z)``, z the
+A room with altitude levels (:class:`Grid` with ``levels``, ``uavq init --grid 5x5x3``) has cells ``(x, y, z)``, z the
 level from 1 (the lowest), and two more actions, Up (4) and Down (5); the 2-D room keeps its four. Level
 z's centre flies at ``lowest_m + (z - 1) * spacing_m`` above the floor (:func:`cell_center_3d_m`).
 """
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Optional
 
 if TYPE_CHECKING:  # numpy is imported where a search needs it: `uavq --help` imports this module, not numpy
     import numpy as np
@@ -40,6 +40,7 @@ ACTION_ARROWS_3D = ACTION_ARROWS + ("⊙", "⊗")  # ⊙ an arrow's tip coming a
 MOVES_3D: dict[int, tuple[int, int, int]] = {NORTH: (0, 1, 0), WEST: (-1, 0, 0), SOUTH: (0, -1, 0),
                                              EAST: (1, 0, 0), UP: (0, 0, 1), DOWN: (0, 0, -1)}
 N_ACTIONS_3D = len(ACTIONS_3D)
+_MOVE_VECTORS = {2: tuple(MOVES[a] for a in ACTIONS), 3: tuple(MOVES_3D[a] for a in ACTIONS_3D)}
 
 
 def parse_cell(text: str, dims: int = 2) -> Cell:
@@ -68,86 +69,119 @@ def format_cell(cell: Cell) -> str:
 
 @dataclass(frozen=True)
 class Grid:
-    """A W×H room of cells with optional obstacle cells, a start and a goal."""
+    """A room of cells with optional obstacle cells, a start and a goal: W×H cells ``(x, y)`` and the four
+    horizontal actions (the paper's flat room, ``levels`` None), or with ``levels`` altitude levels, W×H×L
+    cells ``(x, y, z)`` and six actions (Up and Down change the level). One implementation at any dimension
+    (issue 21): a move out of the room (a wall; the floor, the ceiling) or into an obstacle stays put."""
 
     width: int
     height: int
     start: Cell
     goal: Cell
     obstacles: frozenset[Cell] = field(default_factory=frozenset)
+    levels: Optional[int] = None
 
-    dims = 2  # cell coordinates; Grid3 has 3
-    n_actions = N_ACTIONS
-    action_names = ACTION_NAMES
-    action_arrows = ACTION_ARROWS
+    @property
+    def dims(self) -> int:
+        """Cell coordinates: 2, or 3 in a room with levels."""
+        return 2 if self.levels is None else 3
+
+    @property
+    def n_actions(self) -> int:
+        return N_ACTIONS if self.levels is None else N_ACTIONS_3D
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return ACTION_NAMES if self.levels is None else ACTION_NAMES_3D
+
+    @property
+    def action_arrows(self) -> tuple[str, ...]:
+        return ACTION_ARROWS if self.levels is None else ACTION_ARROWS_3D
+
+    @property
+    def moves(self) -> tuple[tuple[int, ...], ...]:
+        """Each action's step in cells, in action order."""
+        return _MOVE_VECTORS[self.dims]
 
     @property
     def shape(self) -> tuple[int, ...]:
-        """The cell axes of the Q-table and of :meth:`distances_to`: ``(width, height)``."""
-        return self.width, self.height
+        """The cell axes of the Q-table and of :meth:`distances_to`: ``(width, height)`` or
+        ``(width, height, levels)``."""
+        return (self.width, self.height) if self.levels is None else (self.width, self.height, self.levels)
 
     @property
     def n_cells(self) -> int:
-        return self.width * self.height
+        n = self.width * self.height
+        return n if self.levels is None else n * self.levels
 
     def index(self, cell: Cell) -> tuple[int, ...]:
         """The 0-based array index of ``cell`` (into the Q-table's cell axes, or a distance array)."""
-        return cell[0] - 1, cell[1] - 1
+        return tuple(v - 1 for v in cell)
 
     def contains(self, cell: Cell) -> bool:
-        return 1 <= cell[0] <= self.width and 1 <= cell[1] <= self.height
+        return len(cell) == self.dims and all(1 <= v <= n for v, n in zip(cell, self.shape))
 
     def is_free(self, cell: Cell) -> bool:
         return self.contains(cell) and cell not in self.obstacles
 
     def step(self, cell: Cell, action: int) -> Cell:
-        """The cell that ``action`` leads to; a move off the grid or into an obstacle stays put."""
-        dx, dy = MOVES[action]
-        nxt = (cell[0] + dx, cell[1] + dy)
+        """The cell that ``action`` leads to; a move out of the room or into an obstacle stays put."""
+        nxt = tuple(v + d for v, d in zip(cell, self.moves[action]))
         return nxt if self.is_free(nxt) else cell
 
     def distances_to(self, cell: Cell) -> np.ndarray:
-        """BFS step distance from every cell to ``cell`` over free cells, shape (width, height), -1 where
+        """BFS step distance from every cell to ``cell`` over free cells, shape :attr:`shape`, -1 where
         unreachable (everywhere, if ``cell`` is not on the grid). The one breadth-first search of uavq."""
         import numpy as np
 
-        dist = np.full((self.width, self.height), -1, dtype=np.int64)
+        shape = self.shape
+        dist = np.full(shape, -1, dtype=np.int64)
         if not self.contains(cell):
             return dist
-        dist[cell[0] - 1, cell[1] - 1] = 0
+        flat = dist.reshape(-1)  # a view: C order, the cell (x, y[, z]) at ((x-1)·H + y-1)[·L + z-1]
+        strides = [1] * len(shape)
+        for i in range(len(shape) - 2, -1, -1):
+            strides[i] = strides[i + 1] * shape[i + 1]
+        moves = [(m, sum(d * s for d, s in zip(m, strides))) for m in self.moves]
+        obstacles = self.obstacles
+
+        def at(c) -> int:
+            return sum((v - 1) * s for v, s in zip(c, strides))
+
+        flat[at(cell)] = 0
         queue = deque([cell])
         while queue:
-            cx, cy = queue.popleft()
-            d = dist[cx - 1, cy - 1] + 1
-            for dx, dy in MOVES.values():
-                nx, ny = cx + dx, cy + dy
-                if 1 <= nx <= self.width and 1 <= ny <= self.height and dist[nx - 1, ny - 1] < 0:
-                    if (nx, ny) not in self.obstacles:
-                        dist[nx - 1, ny - 1] = d
-                        queue.append((nx, ny))
+            c = queue.popleft()
+            i = at(c)
+            d = flat[i] + 1
+            for m, step in moves:
+                n = tuple(v + dv for v, dv in zip(c, m))
+                if all(1 <= v <= k for v, k in zip(n, shape)) and flat[i + step] < 0 and n not in obstacles:
+                    flat[i + step] = d
+                    queue.append(n)
         return dist
 
     def distances_to_goal(self) -> np.ndarray:
-        """BFS step distance from every cell to the goal, shape (width, height), -1 where unreachable."""
+        """BFS step distance from every cell to the goal, shape :attr:`shape`, -1 where unreachable."""
         return self.distances_to(self.goal)
 
     def path(self, frm: Cell, to: Cell) -> list[Cell] | None:
-        """A shortest 4-connected path of free cells from ``frm`` to ``to``, both included (``[frm]`` when
-        they are the same cell); None when either is not a free cell or obstacles part them. It walks down
-        :meth:`distances_to` ``to``; where several shortest paths exist, each step takes the first of North,
-        West, South, East that gets one step closer."""
+        """A shortest path of free cells from ``frm`` to ``to``, both included (``[frm]`` when they are the
+        same cell); None when either is not a free cell or obstacles part them. It walks down
+        :meth:`distances_to` ``to``; where several shortest paths exist, each step takes the first action in
+        order (North, West, South, East, then Up, Down) that gets one step closer."""
         if not (self.is_free(frm) and self.is_free(to)):
             return None
         dist = self.distances_to(to)
-        d = int(dist[frm[0] - 1, frm[1] - 1])
+        d = int(dist[self.index(frm)])
         if d < 0:
             return None
         path = [frm]
         while d > 0:
-            x, y = path[-1]
-            for dx, dy in MOVES.values():
-                n = (x + dx, y + dy)
-                if self.contains(n) and dist[n[0] - 1, n[1] - 1] == d - 1:
+            here = path[-1]
+            for m in self.moves:
+                n = tuple(v + dv for v, dv in zip(here, m))
+                if self.contains(n) and dist[self.index(n)] == d - 1:
                     path.append(n)
                     d -= 1
                     break
@@ -156,20 +190,22 @@ class Grid:
     def shortest_path_steps(self, frm: Cell | None = None) -> int | None:
         """Fewest steps from ``frm`` (default: start) to the goal, None if the goal is unreachable."""
         frm = frm or self.start
-        d = int(self.distances_to_goal()[frm[0] - 1, frm[1] - 1])
+        d = int(self.distances_to_goal()[self.index(frm)])
         return None if d < 0 else d
 
     def check_reachable(self, dist: np.ndarray | None = None) -> None:
         """Raise ValueError if obstacles wall the goal off from the start (``dist``: the grid's
         :meth:`distances_to_goal`, if the caller already has them)."""
         d = self.distances_to_goal() if dist is None else dist
-        if d[self.start[0] - 1, self.start[1] - 1] < 0:
+        if d[self.index(self.start)] < 0:
             raise ValueError(f"the goal {format_cell(self.goal)} cannot be reached from the start "
                              f"{format_cell(self.start)}: obstacles wall it off")
 
     def free_cells(self) -> list[Cell]:
-        return [(x, y) for y in range(1, self.height + 1) for x in range(1, self.width + 1)
-                if (x, y) not in self.obstacles]
+        """Row by row from y = 1 (with levels: level by level from the lowest)."""
+        rows = [(x, y) for y in range(1, self.height + 1) for x in range(1, self.width + 1)]
+        cells = rows if self.levels is None else [(x, y, z) for z in range(1, self.levels + 1) for x, y in rows]
+        return [c for c in cells if c not in self.obstacles]
 
 
 def cell_center_m(cell: Cell, cell_size_m: float) -> tuple[float, float]:
@@ -180,94 +216,6 @@ def cell_center_m(cell: Cell, cell_size_m: float) -> tuple[float, float]:
 def nearest_cell(x_m: float, y_m: float, cell_size_m: float) -> Cell:
     """The cell whose centre is nearest to a grid-frame position (not clipped to any grid)."""
     return int(round(x_m / cell_size_m)) + 1, int(round(y_m / cell_size_m)) + 1
-
-
-@dataclass(frozen=True)
-class Grid3(Grid):
-    """A W×H×L room: ``levels`` altitude levels of W×H cells, cells ``(x, y, z)``, six actions (Up and Down
-    change the level). A move out of the room (a wall, the floor, the ceiling) or into an obstacle stays put.
-    The 2-D :class:`Grid`'s methods are overridden, not branched, so a 2-D room runs its own code."""
-
-    levels: int = 1
-
-    dims = 3
-    n_actions = N_ACTIONS_3D
-    action_names = ACTION_NAMES_3D
-    action_arrows = ACTION_ARROWS_3D
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return self.width, self.height, self.levels
-
-    @property
-    def n_cells(self) -> int:
-        return self.width * self.height * self.levels
-
-    def index(self, cell: Cell) -> tuple[int, ...]:
-        return cell[0] - 1, cell[1] - 1, cell[2] - 1
-
-    def contains(self, cell: Cell) -> bool:
-        return (len(cell) == 3 and 1 <= cell[0] <= self.width and 1 <= cell[1] <= self.height
-                and 1 <= cell[2] <= self.levels)
-
-    def step(self, cell: Cell, action: int) -> Cell:
-        dx, dy, dz = MOVES_3D[action]
-        nxt = (cell[0] + dx, cell[1] + dy, cell[2] + dz)
-        return nxt if self.is_free(nxt) else cell
-
-    def distances_to(self, cell: Cell) -> np.ndarray:
-        """BFS step distance from every cell to ``cell``, shape (width, height, levels), -1 where unreachable."""
-        import numpy as np
-
-        dist = np.full(self.shape, -1, dtype=np.int64)
-        if not self.contains(cell):
-            return dist
-        dist[self.index(cell)] = 0
-        queue = deque([cell])
-        while queue:
-            cx, cy, cz = queue.popleft()
-            d = dist[cx - 1, cy - 1, cz - 1] + 1
-            for dx, dy, dz in MOVES_3D.values():
-                n = (cx + dx, cy + dy, cz + dz)
-                if self.contains(n) and dist[n[0] - 1, n[1] - 1, n[2] - 1] < 0 and n not in self.obstacles:
-                    dist[n[0] - 1, n[1] - 1, n[2] - 1] = d
-                    queue.append(n)
-        return dist
-
-    def path(self, frm: Cell, to: Cell) -> list[Cell] | None:
-        """As :meth:`Grid.path`; ties take the first of North, West, South, East, Up, Down."""
-        if not (self.is_free(frm) and self.is_free(to)):
-            return None
-        dist = self.distances_to(to)
-        d = int(dist[self.index(frm)])
-        if d < 0:
-            return None
-        path = [frm]
-        while d > 0:
-            x, y, z = path[-1]
-            for dx, dy, dz in MOVES_3D.values():
-                n = (x + dx, y + dy, z + dz)
-                if self.contains(n) and dist[self.index(n)] == d - 1:
-                    path.append(n)
-                    d -= 1
-                    break
-        return path
-
-    def shortest_path_steps(self, frm: Cell | None = None) -> int | None:
-        frm = frm or self.start
-        d = int(self.distances_to_goal()[self.index(frm)])
-        return None if d < 0 else d
-
-    def check_reachable(self, dist: np.ndarray | None = None) -> None:
-        d = self.distances_to_goal() if dist is None else dist
-        if d[self.index(self.start)] < 0:
-            raise ValueError(f"the goal {format_cell(self.goal)} cannot be reached from the start "
-                             f"{format_cell(self.start)}: obstacles wall it off")
-
-    def free_cells(self) -> list[Cell]:
-        """Level by level from the lowest, each row by row from y = 1."""
-        return [(x, y, z) for z in range(1, self.levels + 1) for y in range(1, self.height + 1)
-                for x in range(1, self.width + 1) if (x, y, z) not in self.obstacles]
 
 
 def level_altitude_m(z: int, lowest_m: float, spacing_m: float) -> float:
