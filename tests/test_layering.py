@@ -46,3 +46,30 @@ def test_the_cli_is_where_typer_lives():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60,
                          check=True).stdout
     assert json.loads(out) == ["typer"]
+
+
+def test_no_module_reaches_into_another_modules_private_members():
+    """`obj._name` outside ``self``/``cls`` only where this module defines ``_name`` itself (issue 21:
+    integrity.py called Session._apply and _remove_leftovers and set its writable/generation fields; it
+    now goes through Session.replay and Session.write_rebuilt_snapshot)."""
+    import ast
+
+    found = []
+    for path in sorted((REPO / "uavq_cli").rglob("*.py")):
+        tree = ast.parse(path.read_text(), str(path))
+        own = set()
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                own.add(node.name)
+            elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"):
+                own.add(node.attr)
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+                own.add(node.value)  # __slots__ entries
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")
+                    and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))
+                    and node.attr not in own):
+                found.append(f"{path.relative_to(REPO)}:{node.lineno}: .{node.attr}")
+    allowed = {".__dict__"}
+    found = [f for f in found if not any(f.endswith(a) for a in allowed)]
+    assert not found, "private members used from another module:\n" + "\n".join(found)

@@ -193,7 +193,7 @@ def check_session(root: Path, name: str) -> CheckReport:
             if n == compare_at:
                 _compare(report, replayed, snap, q)
             if replayed is not None:
-                replayed._apply(rec, n + 1)
+                replayed.replay(rec, n + 1)
             n += 1
         if compare_at is not None and compare_at == n:
             _compare(report, replayed, snap, q)
@@ -340,7 +340,7 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
             for rec in scan:
                 if old is not None and n == old.journal_records:
                     disagreed = _disagreement(s, old)
-                s._apply(rec, n + 1)
+                s.replay(rec, n + 1)
                 n += 1
         except SessionCorrupt as exc:
             raise RebuildRefused(f"{exc}; rebuild needs a sound journal, the whole history") from None
@@ -359,10 +359,7 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
         # write it as a trainer's checkpoint would, one generation past any Q-table file on disk
         gens = [old.generation if old else 0] + [int(p.name[2:-4]) for p in directory.glob("q-*.npy")
                                                  if p.name[2:-4].isdigit()]
-        s.writable, s.generation, s.snapshot_records = True, max(gens), -1
-        s.journal_offset, s.last_crc = scan.end_offset, scan.last_crc
-        s.checkpoint()
-        s._remove_leftovers()
+        s.write_rebuilt_snapshot(scan.end_offset, scan.last_crc, max(gens))
         return RebuildResult(name, n, s.generation, f"q-{s.generation:06d}.npy", previous, warnings, s.total_steps)
     finally:
         lock.release()

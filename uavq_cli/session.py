@@ -576,7 +576,7 @@ class Session:
         tail = read_journal(jpath, snap.journal_offset, snap.journal_records + 1, self.chained,
                             int(sealed, 16) if self.chained and sealed else None, trajectory=False)
         for i, rec in enumerate(tail.records):
-            self._apply(rec, tail.first_line_no + i)
+            self.replay(rec, tail.first_line_no + i)
         if tail.records:
             self.rng = _rng_from(self.rng_committed)
         self.journal_offset = tail.end_offset
@@ -695,9 +695,10 @@ class Session:
             raise SessionCorrupt(f"{path}: q_file {snap.q_file!r} is not a file in the session")
         return snap
 
-    def _apply(self, rec: dict, line_no: int) -> None:
-        """Replay one journal record onto the in-memory state, checking it follows on. The live generator
-        is not replayed (the caller makes it from ``rng_committed`` after the last record)."""
+    def replay(self, rec: dict, line_no: int) -> None:
+        """Replay one journal record (the ``line_no``-th) onto the in-memory state, checking it follows on:
+        the load, ``check`` and ``rebuild`` all replay through here. The live generator is not replayed (the
+        caller makes it from ``rng_committed`` after the last record)."""
         if rec.get("t") != "step":
             if rec.get("t") == HEADER_TYPE and line_no != 1:
                 raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: a journal header where only the "
@@ -838,6 +839,16 @@ class Session:
                         k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
                         vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
                         total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)
+
+    def write_rebuilt_snapshot(self, journal_offset: int, last_crc: Optional[int], generation_floor: int) -> None:
+        """``rebuild``'s write, under the caller's lock: this session, replayed from :meth:`fresh` through the
+        journal's ``journal_offset`` bytes (the chain's CRC there ``last_crc``), becomes the snapshot, written
+        as a trainer's checkpoint would, one generation past ``generation_floor`` (every Q-table file on
+        disk); then the leftovers go."""
+        self.writable, self.generation, self.snapshot_records = True, generation_floor, -1
+        self.journal_offset, self.last_crc = journal_offset, last_crc
+        self.checkpoint()
+        self._remove_leftovers()
 
     def verify_committed_journal(self) -> int:
         """Check the CRC chain of every committed journal line, the part the snapshot stands for included
