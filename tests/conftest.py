@@ -252,7 +252,7 @@ def state_of(s) -> dict:
     """Everything a session holds in memory, for exact comparisons."""
     return {"q": s.q.copy(), "rng": s.rng.bit_generator.state, "episode": s.episode, "k": s.k, "cell": tuple(s.cell),
             "ep_return": s.ep_return, "ep_flight_s": s.ep_flight_s, "vehicle": s.vehicle,
-            "episodes": [dict(e) for e in s.episodes], "total_steps": s.total_steps,
+            "episodes": [e.to_json() for e in s.episodes], "total_steps": s.total_steps,
             "total_flight_s": s.total_flight_s, "journal_records": s.journal_records}
 
 

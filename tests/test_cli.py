@@ -324,7 +324,7 @@ def test_until_converged_stops_after_patience_optimal_episodes(cli, root):
     cli("init", "demo", "--seed", "0")
     j = _json(cli("train-episode", "demo", "--until-converged", "--patience", "5", "--json"))
     assert j["stopped"] == "converged" and j["converged"] is True
-    flags = [e["greedy_optimal"] for e in load(root, "demo").episodes]
+    flags = [e.greedy_optimal for e in load(root, "demo").episodes]
     assert all(flags[-5:]) and not all(flags[-6:])     # stopped at the first run of 5, not later
     assert j["converged_at_episode"] == len(flags) - 4
     again = _json(cli("train-episode", "demo", "--until-converged", "--patience", "5", "--json"))

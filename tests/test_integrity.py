@@ -124,7 +124,7 @@ def test_a_resealed_edit_still_disagrees_with_the_journal(root, cli):
     st["episodes"][0]["steps"] += 1
     st["state_sha256"] = state_digest(st)
     p.write_text(json.dumps(st))
-    assert load(root).episodes[0]["steps"] == st["episodes"][0]["steps"]   # loading cannot know
+    assert load(root).episodes[0].steps == st["episodes"][0]["steps"]   # loading cannot know
     j = _check(cli)
     assert not j["sound"]
     bad = [f for f in j["findings"] if f["status"] == "damaged"]

@@ -363,8 +363,8 @@ def _reproduce_matches_sessions(tmp_path, cases, episodes):
             with open_for_training(tmp_path, name) as s:
                 train(s, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, seed), episodes=episodes)
             s = open_session(tmp_path, name)
-            assert [e["steps"] for e in s.episodes] == runs.steps[i].tolist(), (plan, seed)
-            assert [e["greedy_optimal"] for e in s.episodes] == runs.optimal[i].tolist()
+            assert [e.steps for e in s.episodes] == runs.steps[i].tolist(), (plan, seed)
+            assert [e.greedy_optimal for e in s.episodes] == runs.optimal[i].tolist()
             assert np.array_equal(s.q, runs.q[i])
 
 

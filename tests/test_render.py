@@ -16,6 +16,7 @@ import termios
 from conftest import subprocess_env, train_here, uavq_argv
 
 from uavq_cli.config import SessionConfig
+from uavq_cli.records import EpisodeSummary
 from uavq_cli.session import create_session
 
 ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
@@ -279,7 +280,7 @@ def test_the_next_episodes_first_move_shows_the_new_episode_again(root):
     s = open_session(root, "s")
     view = TrainingView(s, _Backend())
     assert row(_draw(view), "episode").startswith("1  (step 0 of this episode")  # the run's start: no goal yet
-    s.episodes.append({"episode": 1, "steps": 8, "ret": 93.0, "flight_time_s": 20.0, "greedy_optimal": True})
+    s.episodes.append(EpisodeSummary(1, 8, 93.0, 20.0, True))
     s.episode = 2  # as committing the goal's step leaves the session
     from uavq_cli.records import StepRecord
 

@@ -100,8 +100,8 @@ def test_matches_real_sessions_trained_on_the_simulator(tmp_path):
             with open_for_training(tmp_path, name) as s:
                 train(s, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, seed), episodes=episodes)
             s = open_session(tmp_path, name)
-            assert [e["steps"] for e in s.episodes] == runs.steps[i].tolist()
-            assert [e["greedy_optimal"] for e in s.episodes] == runs.optimal[i].tolist()
+            assert [e.steps for e in s.episodes] == runs.steps[i].tolist()
+            assert [e.greedy_optimal for e in s.episodes] == runs.optimal[i].tolist()
             first, conv = s.convergence()
             assert (first or 0, conv or 0) == (runs.first_optimal[i], runs.converged_at[i])
             assert np.array_equal(s.q, runs.q[i])

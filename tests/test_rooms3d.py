@@ -257,8 +257,8 @@ def test_reproduce_makes_exactly_a_3d_sessions_decisions(root, planning):
         train_here(root, f"s{seed}", episodes=episodes)
         s = load(root, f"s{seed}")
         assert np.array_equal(runs.q[i], s.q)  # bit for bit
-        assert runs.steps[i].tolist() == [e["steps"] for e in s.episodes]
-        assert runs.optimal[i].tolist() == [e["greedy_optimal"] for e in s.episodes]
+        assert runs.steps[i].tolist() == [e.steps for e in s.episodes]
+        assert runs.optimal[i].tolist() == [e.greedy_optimal for e in s.episodes]
 
 
 def test_reproduce_cli_in_3d(cli):

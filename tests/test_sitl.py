@@ -257,7 +257,7 @@ def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root
     assert r.returncode == 0, r.stderr
     assert f"resuming episode 1 at step {k} from cell {cell[0]},{cell[1]}" in r.stderr, r.stderr
     s = open_session(root, "s")
-    assert len(s.episodes) == 1 and s.episodes[0]["steps"] >= 3 and s.episode == 2
+    assert len(s.episodes) == 1 and s.episodes[0].steps >= 3 and s.episode == 2
     s.close()
     assert_landed_and_disarmed(ap)
     assert_every_committed_move_arrived(root)

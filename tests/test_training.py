@@ -69,8 +69,8 @@ def test_first_steps_follow_the_update_rule(root):
     assert all(r["r"] == -1.0 for r in recs[:-1]) and not any(r["done"] for r in recs[:-1])
     assert np.array_equal(load(root).q, q)
     e = load(root).episodes[0]
-    assert e["steps"] == len(recs) and e["ret"] == 100.0 - (len(recs) - 1)
-    assert e["flight_time_s"] == pytest.approx(sum(r["flight_s"] for r in recs))
+    assert e.steps == len(recs) and e.ret == 100.0 - (len(recs) - 1)
+    assert e.flight_time_s == pytest.approx(sum(r["flight_s"] for r in recs))
 
 
 def test_episode_budget_and_events(root, capsys):
@@ -81,7 +81,7 @@ def test_episode_budget_and_events(root, capsys):
     assert kinds[0] == "begin" and kinds.count("episode") == 2 and kinds.count("step") == result.steps
     assert result.episodes_finished == [1, 2] and result.stopped == "episodes"
     summaries = [d["summary"] for k, d in events if k == "episode"]
-    assert [s["episode"] for s in summaries] == [1, 2]
+    assert [s.episode for s in summaries] == [1, 2]
     s = load(root)
     assert (s.episode, s.k, s.cell) == (3, 0, (1, 1))
     assert capsys.readouterr() == ("", "")   # the core never prints

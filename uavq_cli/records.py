@@ -45,6 +45,30 @@ Sample = tuple[int, ...]
 
 
 @dataclass(frozen=True)
+class EpisodeSummary:
+    """One finished episode, as state.json keeps it (``episodes``) and the CLI, the figures and the stop
+    rules read it: its number, its steps, its return, its flight time and whether the greedy policy was
+    optimal after it. The values keep the JSON types they were read with, so a snapshot rewrites them byte
+    for byte."""
+
+    episode: int
+    steps: int
+    ret: float
+    flight_time_s: float
+    greedy_optimal: bool
+
+    FIELDS = ("episode", "steps", "ret", "flight_time_s", "greedy_optimal")
+
+    def to_json(self) -> dict:
+        return {"episode": self.episode, "steps": self.steps, "ret": self.ret, "flight_time_s": self.flight_time_s,
+                "greedy_optimal": self.greedy_optimal}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "EpisodeSummary":
+        return cls(d["episode"], d["steps"], d["ret"], d["flight_time_s"], d["greedy_optimal"])
+
+
+@dataclass(frozen=True)
 class VehicleState:
     """Where the vehicle was, and how fast it moved, when a step was committed (grid frame; in a room with
     levels three components, z the altitude above the floor). The simulator resumes from it exactly; a real

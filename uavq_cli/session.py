@@ -41,7 +41,7 @@ from .errors import (InvalidName, SessionCorrupt, SessionExists, SessionLocked, 
                      StorageError)
 from .grid import format_cell
 from .qlearning import convergence, greedy_is_optimal, new_q_table
-from .records import StepRecord, VehicleState
+from .records import EpisodeSummary, StepRecord, VehicleState
 from .storage import (HEADER_TYPE, Journal, atomic_write_bytes, atomic_write_json, atomic_write_npy, encode_record,
                       fsync_dir, header_record, iter_journal, json_bytes, line_before, line_crc, npy_bytes,
                       read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
@@ -72,7 +72,7 @@ class Snapshot:
     ep_return: float
     ep_flight_s: float
     vehicle: Optional[VehicleState]
-    episodes: list[dict]
+    episodes: list[EpisodeSummary]
     total_steps: int
     total_flight_s: float
     config_sha256: Optional[str] = None
@@ -86,6 +86,7 @@ class Snapshot:
         d = asdict(self)
         d["rng"], d["cell"] = list(self.rng), list(self.cell)
         d["vehicle"] = None if self.vehicle is None else self.vehicle.to_json()
+        d["episodes"] = [e.to_json() for e in self.episodes]
         d["state_sha256"] = state_digest(d)
         return d
 
@@ -143,7 +144,8 @@ class Snapshot:
                    journal_offset=get("journal_offset", int, True), journal_records=get("journal_records", int, True),
                    rng=pair("rng", int), episode=get("episode", int, True), k=get("k", int, True),
                    cell=cell_of("cell"), ep_return=float(get("ep_return", num)),
-                   ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle, episodes=episodes,
+                   ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle,
+                   episodes=[EpisodeSummary.from_json(e) for e in episodes],
                    total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)),
                    config_sha256=_str_or_none(data, "config_sha256"), q_sha256=_str_or_none(data, "q_sha256"),
                    journal_last_crc32=_str_or_none(data, "journal_last_crc32"))
@@ -160,7 +162,7 @@ def _str_or_none(data: dict, key: str) -> Optional[str]:
     return v if isinstance(v, str) else None
 
 
-_EPISODE_KEYS = {"episode", "steps", "ret", "flight_time_s", "greedy_optimal"}
+_EPISODE_KEYS = set(EpisodeSummary.FIELDS)
 _TYPE_NAMES = {int: "a whole number", str: "a string", list: "a list", (int, float): "a number"}
 
 
@@ -746,8 +748,8 @@ class Session:
         self.vehicle = step.vehicle
         self.cell = step.s2
         if step.done:
-            self.episodes.append({"episode": self.episode, "steps": self.k, "ret": self.ep_return,
-                                  "flight_time_s": self.ep_flight_s, "greedy_optimal": bool(step.greedy_optimal)})
+            self.episodes.append(EpisodeSummary(self.episode, self.k, self.ep_return, self.ep_flight_s,
+                                                bool(step.greedy_optimal)))
             self.episode += 1
             self.k = 0
             self.cell = self.grid.start
@@ -906,7 +908,7 @@ class Session:
         return greedy_is_optimal(self.q, self.grid, self.distances)
 
     def convergence(self) -> tuple[int | None, int | None]:
-        return convergence([e["greedy_optimal"] for e in self.episodes])
+        return convergence([e.greedy_optimal for e in self.episodes])
 
 
 def _step_of(rec: dict, where: str) -> StepRecord:

@@ -15,6 +15,7 @@ from typing import Optional, Sequence
 
 from .errors import UavqError
 from .grid import ACTION_NAMES, GREEDY_CHECK_MAX_CELLS, Grid, format_cell
+from .records import EpisodeSummary
 from .session import JOURNAL_FILE, list_sessions, open_session
 
 
@@ -47,9 +48,9 @@ def status_data(s) -> dict:
         "gamma": lv.gamma,
         "seed": lv.seed,
         "episodes_completed": len(s.episodes),
-        "episode_steps": [e["steps"] for e in s.episodes],
-        "episode_returns": [e["ret"] for e in s.episodes],
-        "episode_flight_time_s": [round(e["flight_time_s"], 3) for e in s.episodes],
+        "episode_steps": [e.steps for e in s.episodes],
+        "episode_returns": [e.ret for e in s.episodes],
+        "episode_flight_time_s": [round(e.flight_time_s, 3) for e in s.episodes],
         "total_steps": s.total_steps,
         "total_flight_time_s": round(s.total_flight_s, 3),
         "in_progress": None if s.k == 0 else {"episode": s.episode, "steps": s.k, "cell": list(s.cell)},
@@ -87,11 +88,11 @@ def status_data(s) -> dict:
     return data
 
 
-def optimal_streak(episodes: Sequence[dict]) -> int:
+def optimal_streak(episodes: Sequence[EpisodeSummary]) -> int:
     """How many episodes in a row, counting back from the last, the greedy policy was optimal after."""
     run = 0
     for e in reversed(episodes):
-        if not e["greedy_optimal"]:
+        if not e.greedy_optimal:
             break
         run += 1
     return run
@@ -146,8 +147,8 @@ def history_table(s, episodes: bool = False) -> tuple[list[str], list[list]]:
     """``(columns, rows)``: one row per committed step (:data:`STEP_COLUMNS`), or with ``episodes`` one per
     finished episode (:data:`EPISODE_COLUMNS`)."""
     if episodes:
-        return EPISODE_COLUMNS, [[e["episode"], e["steps"], e["ret"], round(e["flight_time_s"], 6),
-                                  e["greedy_optimal"]] for e in s.episodes]
+        return EPISODE_COLUMNS, [[e.episode, e.steps, e.ret, round(e.flight_time_s, 6),
+                                  e.greedy_optimal] for e in s.episodes]
     if s.grid.dims == 3:
         names = s.grid.action_names
         return STEP_COLUMNS_3D, [[r.episode, r.k, *r.s, names[r.a], r.r, *r.s2, r.q, r.done, r.flight_s,

@@ -33,7 +33,7 @@ class TrainResult:
 def converged_for(patience: int) -> Callable[[Session], bool]:
     """A stop condition: the greedy policy was optimal after each of the last ``patience`` episodes."""
     def done(session: Session) -> bool:
-        flags = [e["greedy_optimal"] for e in session.episodes[-patience:]]
+        flags = [e.greedy_optimal for e in session.episodes[-patience:]]
         return len(flags) == patience and all(flags)
     return done
 

@@ -373,8 +373,8 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     if grid.dims == 3:
         return _plot_session_3d(session, grid, out_dir, on_info, fmt, dpi)
     episodes = list(session.episodes)
-    steps = [int(e["steps"]) for e in episodes]
-    _first, conv = convergence([bool(e.get("greedy_optimal")) for e in episodes])
+    steps = [e.steps for e in episodes]
+    _first, conv = convergence([e.greedy_optimal for e in episodes])
 
     moves, by_episode = [], {}
     for rec in session.read_steps():
@@ -395,7 +395,7 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
                                      last_ep, dpi=dpi))
     xy = np.concatenate([m[0][:, 1:3] / 1000.0 for _r, m in last]) if last else np.zeros((0, 2))
     cells = ([last[0][0].s] + [r.s2 for r, _m in last]) if last else []
-    in_progress = last_ep is not None and last_ep not in {int(e["episode"]) for e in episodes}
+    in_progress = last_ep is not None and last_ep not in {e.episode for e in episodes}
     title = (f"Trajectory of the UAV, episode {last_ep} ({len(last)} steps"
              f"{', in progress' if in_progress else ''})") if last_ep is not None else None
     paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / f"trajectory_last_episode{ext}", last_ep,
@@ -572,8 +572,8 @@ def _plot_session_3d(session, grid: Grid, out_dir: Path, on_info, fmt: str, dpi:
     cs, radius = cfg.grid.cell_size_m, cfg.controller.radius_m
     levels_m = (cfg.grid.altitude_m, cfg.grid.level_spacing_m)
     episodes = list(session.episodes)
-    steps = [int(e["steps"]) for e in episodes]
-    _first, conv = convergence([bool(e.get("greedy_optimal")) for e in episodes])
+    steps = [e.steps for e in episodes]
+    _first, conv = convergence([e.greedy_optimal for e in episodes])
     moves, by_episode = [], {}
     for rec in session.read_steps():
         if not rec.trajectory:
@@ -591,7 +591,7 @@ def _plot_session_3d(session, grid: Grid, out_dir: Path, on_info, fmt: str, dpi:
                                      last_ep, dpi=dpi))
     xyz = np.concatenate([m[0][:, 1:4] / 1000.0 for _r, m in last]) if last else np.zeros((0, 3))
     cells = ([last[0][0].s] + [r.s2 for r, _m in last]) if last else []
-    in_progress = last_ep is not None and last_ep not in {int(e["episode"]) for e in episodes}
+    in_progress = last_ep is not None and last_ep not in {e.episode for e in episodes}
     title = (f"Trajectory of the UAV in 3-D, episode {last_ep} ({len(last)} steps"
              f"{', in progress' if in_progress else ''})") if last_ep is not None else None
     paths.append(plot_trajectory_3d(grid, cs, levels_m, radius, xyz, cells,

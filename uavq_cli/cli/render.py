@@ -270,7 +270,7 @@ class TrainingView:
         (where the UAV is, that move, its steps and return), not a start the UAV is not at. Read from the
         session too, so a redraw between the commit and the step's event cannot show the start either."""
         s, last = self.session, self.last_step
-        if s.k != 0 or not s.episodes or s.episodes[-1]["episode"] != s.episode - 1:
+        if s.k != 0 or not s.episodes or s.episodes[-1].episode != s.episode - 1:
             return None
         if last is not None and last.done and last.episode == s.episode - 1 and self.move is None:
             return last
@@ -279,7 +279,7 @@ class TrainingView:
     def _convergence(self) -> str:
         s = self.session
         run = optimal_streak(s.episodes)
-        now = "optimal" if s.episodes and s.episodes[-1]["greedy_optimal"] else "not optimal yet"
+        now = "optimal" if s.episodes and s.episodes[-1].greedy_optimal else "not optimal yet"
         proof = "" if self.proof_line is None else f"; {self.proof_line}"
         if self.patience:
             return f"greedy policy {now}; optimal {run} of {self.patience} episodes in a row{proof}"
@@ -299,7 +299,7 @@ class TrainingView:
             q_title, q_cell = f"Q-values of cell {format_cell(goal.s)}, the move to the goal", goal.s
         left = Group(grid_view(s.grid, here, self.path), Text(q_title, style="bold"),
                      q_row_table(s.q[s.grid.index(q_cell)]))
-        hist = [e["steps"] for e in s.episodes]
+        hist = [e.steps for e in s.episodes]
         info = Table.grid(padding=(0, 1))
         info.add_column(style="bold", no_wrap=True)
         info.add_column()
@@ -308,8 +308,8 @@ class TrainingView:
             info.add_row("flying", _flying_text(self.move, self.epsilon))
         else:
             done = s.episodes[-1]
-            info.add_row("episode", f"{done['episode']}  (reached the goal in {done['steps']} steps, "
-                                    f"return {done['ret']:.0f})")
+            info.add_row("episode", f"{done.episode}  (reached the goal in {done.steps} steps, "
+                                    f"return {done.ret:.0f})")
             info.add_row("last move", _flying_text((goal.s, goal.a, goal.s2)) + "  (the goal)")
         if pos is not None and len(pos) == 3:  # a room with levels: z is the altitude
             info.add_row("position", f"x {metres_text(pos[0])} m, y {metres_text(pos[1])} m, z {metres_text(pos[2])} m")
@@ -325,7 +325,7 @@ class TrainingView:
         info.add_row("steps, total", f"{s.total_steps}   flight {s.total_flight_s:.1f} s")
         if hist:
             last = s.episodes[-1]
-            info.add_row("last episode", f"{last['steps']} steps, return {last['ret']:.0f}"
+            info.add_row("last episode", f"{last.steps} steps, return {last.ret:.0f}"
                          + (f" (shortest {self.shortest})" if self.shortest else ""))
             info.add_row("episodes", sparkline(hist, max(10, min(60, options.max_width - 40))))
         info.add_row("convergence", self._convergence())

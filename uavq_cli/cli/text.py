@@ -61,10 +61,11 @@ def warm_start_text(ws) -> str:
             f"{ws['transitions']} transitions, backend {ws['backend']}, planning {ws['planning']})")
 
 
-def episode_line(e: dict) -> str:
-    """One finished episode's verdict, the same with and without the live view."""
-    return (f"episode {e['episode']}: {e['steps']} steps, return {e['ret']:.0f}, flight {e['flight_time_s']:.1f} s, "
-            f"greedy policy {'optimal' if e['greedy_optimal'] else 'not optimal yet'}")
+def episode_line(e) -> str:
+    """One finished episode's verdict (an :class:`~uavq_cli.records.EpisodeSummary`), the same with and
+    without the live view."""
+    return (f"episode {e.episode}: {e.steps} steps, return {e.ret:.0f}, flight {e.flight_time_s:.1f} s, "
+            f"greedy policy {'optimal' if e.greedy_optimal else 'not optimal yet'}")
 
 
 def plural(count: int, noun: str) -> str:
