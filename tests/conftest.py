@@ -264,7 +264,7 @@ def assert_same_state(a: dict, b: dict) -> None:
 
 
 def train_here(root: Path, name: str = "s", episodes: int = 1, max_steps: int | None = None,
-               checkpoint: str = "normal", on_event=None):
+               checkpoint: str = "normal", callback=None):
     """Train in-process on the simulator. ``checkpoint``: "normal"; "due" (only the periodic snapshots,
     none at the end, as if the process died right after its last step); "never" (journal only)."""
     from uavq_cli.backend import make_backend
@@ -276,7 +276,7 @@ def train_here(root: Path, name: str = "s", episodes: int = 1, max_steps: int | 
         if checkpoint != "normal":
             real = s.checkpoint
             s.checkpoint = (lambda: real() if s._snapshot_due() else None) if checkpoint == "due" else (lambda: None)
-        result = train(s, make_backend(s.config), episodes=episodes, max_steps=max_steps, on_event=on_event)
+        result = train(s, make_backend(s.config), episodes=episodes, max_steps=max_steps, callback=callback)
         return state_of(s), result
     finally:
         s.close()

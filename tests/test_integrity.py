@@ -416,14 +416,17 @@ def test_a_trainer_whose_folder_is_moved_and_replaced_stops_in_one_line(root, cl
 
     make_session(root, learning={"seed": 4})
 
-    def on_event(kind, data):
-        if kind == "step" and data["session"].total_steps == 5:
-            os.rename(root / "s", root / "s-moved")
-            shutil.copytree(root / "s-moved", root / "s", symlinks=True)
+    from uavq_cli.training import TrainingCallback
+
+    class MoveTheFolder(TrainingCallback):
+        def on_step(self, session, record):
+            if session.total_steps == 5:
+                os.rename(root / "s", root / "s-moved")
+                shutil.copytree(root / "s-moved", root / "s", symlinks=True)
 
     with pytest.raises(SessionMoved, match=r"no longer the session folder this trainer opened.*5 committed steps "
                                            r"are in the folder it opened \(now .*s-moved\)"):
-        train_here(root, episodes=3, on_event=on_event)
+        train_here(root, episodes=3, callback=MoveTheFolder())
     for name in ("s", "s-moved"):
         report = check_session(root, name)
         assert report.sound and report.steps == 5, (name, report.findings)

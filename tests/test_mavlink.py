@@ -26,7 +26,17 @@ from uavq_cli.drone.firmware import PX4Offboard, firmware_named
 from uavq_cli.drone.link import parse_connect
 from uavq_cli.drone.protocol import VELOCITY_ONLY_MASK, landed_state_name, result_name
 from uavq_cli.session import create_session, open_for_training, open_session
-from uavq_cli.training import TrainingInterrupted, train
+from uavq_cli.training import TrainingCallback, TrainingInterrupted, train
+
+
+class Infos(TrainingCallback):
+    """Collects the info lines a training run tells."""
+
+    def __init__(self, into: list):
+        self.into = into
+
+    def on_info(self, text):
+        self.into.append(text)
 
 pytestmark = pytest.mark.mavlink
 
@@ -107,7 +117,7 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
     infos = []
     with open_for_training(root, "s") as s:
         b = MavlinkBackend(s.config, v.url)
-        result = train(s, b, episodes=1, on_event=lambda kind, data: infos.append(data.get("text")))
+        result = train(s, b, episodes=1, callback=Infos(infos))
     assert result.episodes_finished == [1]
     s = open_session(root, "s")
     assert s.episode == 2 and s.total_steps == result.steps >= 3
@@ -154,11 +164,12 @@ def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, f
     with open_for_training(root, "s") as s:
         first = []
 
-        def on_event(kind, data):
-            if kind == "step" and not first:
-                first.append(data["record"])
+        class First(TrainingCallback):
+            def on_step(self, session, record):
+                if not first:
+                    first.append(record)
 
-        result = train(s, MavlinkBackend(s.config, v2.url), episodes=1, on_event=on_event)
+        result = train(s, MavlinkBackend(s.config, v2.url), episodes=1, callback=First())
     assert result.episodes_finished == [1]
     assert first[0].episode == 1 and first[0].k == paused_k and first[0].s == paused_cell
     landed_and_disarmed(v2)

@@ -336,7 +336,7 @@ def test_reproduce_with_rmax_matches_real_sessions_and_until_converged(tmp_path)
         create_session(tmp_path, name, cfg)
         with open_for_training(tmp_path, name) as s:
             result = train(s, SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, seed), episodes=40,
-                           stop_when=converged_for(10), stop_on_proof=True)
+                           callback=converged_for(10), stop_on_proof=True)
         s = open_session(tmp_path, name)
         assert s.total_steps == runs.stop_moves[0] > 0, (plan, seed)
         p = s.proof()

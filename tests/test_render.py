@@ -17,6 +17,7 @@ from conftest import subprocess_env, train_here, uavq_argv
 
 from uavq_cli.config import SessionConfig
 from uavq_cli.records import EpisodeSummary
+from uavq_cli.training import MoveStart
 from uavq_cli.session import create_session
 
 ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
@@ -197,7 +198,7 @@ def test_the_marker_follows_the_vehicle_during_a_move_not_the_cell_it_started_fr
     s = open_session(root, "s")
     be = _Backend()
     view = TrainingView(s, be, patience=10)
-    view.on_move({"cell": (1, 1), "action": 3, "target": (2, 1), "epsilon": 0.5})
+    view.on_move(MoveStart((1, 1), 3, (2, 1), 0.5))
     be.live_position_m = (0.3, 0.0)  # just left 1,1
     f = _draw(view)
     assert marker_cell(f) == (1, 1) and row(f, "flying").startswith("→ East: 1,1 → 2,1")
@@ -287,6 +288,6 @@ def test_the_next_episodes_first_move_shows_the_new_episode_again(root):
     view.last_step = StepRecord(1, 8, (4, 5), 3, 100.0, (5, 5), 10.0, True, 2.0, (), None, (0, 0), True)
     f = _draw(view)
     assert row(f, "episode").startswith("1  (reached the goal in 8 steps, return 93)") and row(f, "UAV cell") == "5,5"
-    view.on_move({"cell": (1, 1), "action": 0, "target": (1, 2), "epsilon": 0.5})
+    view.on_move(MoveStart((1, 1), 0, (1, 2), 0.5))
     f = _draw(view)
     assert row(f, "episode").startswith("2  (step 0 of this episode") and row(f, "flying").startswith("↑ North: 1,1")

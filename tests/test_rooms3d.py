@@ -167,7 +167,7 @@ def test_a_4x4x3_room_converges_to_the_8_move_optimum(root):
 
     make_session(root, **_room())
     with open_for_training(root, "s") as s:
-        r = train(s, make_backend(s.config), episodes=400, stop_when=converged_for(10))
+        r = train(s, make_backend(s.config), episodes=400, callback=converged_for(10))
         assert str(r.stopped) == "converged" and s.greedy_optimal_now()
     s = load(root, "s")
     flight = fly_policy(s, make_backend(s.config), (1, 1, 1))

@@ -14,6 +14,7 @@ from conftest import (assert_one_line_error, assert_same_state, load, make_sessi
                       train_here, uavq_argv)
 
 from uavq_cli.config import SessionConfig
+from uavq_cli.training import TrainingCallback
 from uavq_cli.errors import SessionCorrupt, SessionExists, SessionLocked, SessionNotFound
 from uavq_cli.session import (SNAPSHOT_EVERY, SessionLock, create_session, list_sessions, open_for_training,
                               open_session)
@@ -360,11 +361,11 @@ def test_step_record_and_snapshot_cadence_do_not_grow_with_the_table(root):
     for name in ("small", "big"):
         gens = []
 
-        def on_event(kind, data, gens=gens):
-            if kind == "step":
-                gens.append(data["session"].generation)
+        class Generations(TrainingCallback):
+            def on_step(self, session, record, gens=gens):
+                gens.append(session.generation)
 
-        train_here(root, name, episodes=10_000, max_steps=SNAPSHOT_EVERY + 1, checkpoint="due", on_event=on_event)
+        train_here(root, name, episodes=10_000, max_steps=SNAPSHOT_EVERY + 1, checkpoint="due", callback=Generations())
         lines = step_lines(root / name / "journal.jsonl")
         assert len(lines) == SNAPSHOT_EVERY + 1
         seen[name] = (np.mean([len(x) for x in lines]), gens)

@@ -16,7 +16,7 @@ from uavq_cli.qlearning import q_update
 from uavq_cli.records import VehicleState
 from uavq_cli.session import open_for_training
 from uavq_cli.sim import SimBackend
-from uavq_cli.training import TrainingInterrupted, fly_policy, train
+from uavq_cli.training import TrainingCallback, TrainingInterrupted, fly_policy, train
 
 
 class FailingBackend:
@@ -76,11 +76,24 @@ def test_first_steps_follow_the_update_rule(root):
 def test_episode_budget_and_events(root, capsys):
     make_session(root)
     events = []
-    _, result = train_here(root, episodes=2, on_event=lambda kind, data: events.append((kind, data)))
+    class Recorded(TrainingCallback):
+        def on_begin(self, session):
+            events.append(("begin", None))
+
+        def on_move(self, session, move):
+            events.append(("move", move))
+
+        def on_step(self, session, record):
+            events.append(("step", record))
+
+        def on_episode(self, session, summary):
+            events.append(("episode", summary))
+
+    _, result = train_here(root, episodes=2, callback=Recorded())
     kinds = [k for k, _ in events]
     assert kinds[0] == "begin" and kinds.count("episode") == 2 and kinds.count("step") == result.steps
     assert result.episodes_finished == [1, 2] and result.stopped == "episodes"
-    summaries = [d["summary"] for k, d in events if k == "episode"]
+    summaries = [d for k, d in events if k == "episode"]
     assert [s.episode for s in summaries] == [1, 2]
     s = load(root)
     assert (s.episode, s.k, s.cell) == (3, 0, (1, 1))

@@ -1,9 +1,10 @@
 """The paper's Algorithm 1 (PID + Q-learning) over a durable session and any backend.
 
-``train`` never prints: progress reaches the caller through ``on_event(kind, data)`` with kinds
-``"begin"``, ``"move"`` (a move about to be flown: cell, action, target, epsilon), ``"step"`` (it was
-committed), ``"episode"`` and ``"info"``; ``fly_policy`` sends ``"plan"`` (the greedy path it will fly),
-``"policy_step"`` and ``"info"``. A step is committed (journalled and fsynced)
+``train`` never prints: progress reaches the caller through a :class:`TrainingCallback` (Stable-Baselines3's
+and Keras's callbacks are the model): ``on_begin``, ``on_move`` (a move about to be flown), ``on_step`` (it
+was committed), ``on_episode``, ``on_info``, and ``stop_after_episode``, asked after every finished
+episode (:class:`ConvergedFor` is the patience rule); ``fly_policy`` calls ``on_plan`` (the greedy path it
+will fly), ``on_policy_step`` and ``on_info``. A step is committed (journalled and fsynced)
 only after its move has been flown to arrival; a move that fails leaves the session exactly as it
 was before the move, random generator included.
 """
@@ -11,16 +12,14 @@ was before the move, random generator included.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Optional, Sequence
 
 from .backend import Backend
 from .errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from .grid import Cell, format_cell
 from .qlearning import choose_action, draw_uniforms, epsilon_at, greedy_is_optimal, greedy_path, q_update
-from .records import StepRecord, StopReason, TrainEnd, VehicleState
+from .records import EpisodeSummary, StepRecord, StopReason, TrainEnd, VehicleState
 from .session import Session, rng_state
-
-EventCallback = Callable[[str, dict], None]
 
 
 @dataclass
@@ -30,12 +29,103 @@ class TrainResult:
     stopped: TrainEnd = TrainEnd.EPISODES
 
 
-def converged_for(patience: int) -> Callable[[Session], bool]:
-    """A stop condition: the greedy policy was optimal after each of the last ``patience`` episodes."""
-    def done(session: Session) -> bool:
-        flags = [e.greedy_optimal for e in session.episodes[-patience:]]
-        return len(flags) == patience and all(flags)
-    return done
+@dataclass(frozen=True)
+class MoveStart:
+    """A learning move about to be flown: from ``cell`` by ``action`` to ``target``, chosen under ``epsilon``."""
+
+    cell: Cell
+    action: int
+    target: Cell
+    epsilon: float
+
+
+class TrainingCallback:
+    """What :func:`train` and :func:`fly_policy` tell their caller as it happens. Override what you need;
+    every method does nothing by default. They run on the training thread, between moves: keep them short."""
+
+    def on_begin(self, session: Session) -> None:
+        """Training starts (before the take-off)."""
+
+    def on_move(self, session: Session, move: MoveStart) -> None:
+        """A learning move is about to be flown (nothing is committed yet)."""
+
+    def on_step(self, session: Session, record: StepRecord) -> None:
+        """A step was committed: journalled, fsynced and applied."""
+
+    def on_episode(self, session: Session, summary: EpisodeSummary) -> None:
+        """An episode ended at the goal."""
+
+    def on_info(self, text: str) -> None:
+        """A line for the user: the backend's progress, a warning."""
+
+    def stop_after_episode(self, session: Session) -> bool:
+        """Asked after every finished episode (and once before the first move, at an episode's start):
+        True ends training there (``TrainEnd.CONVERGED``)."""
+        return False
+
+    def on_plan(self, cells: Sequence[Cell], actions: Sequence[int]) -> None:
+        """fly_policy: the greedy path it is about to fly."""
+
+    def on_policy_step(self, cell: Cell, action: int, flight_s: float) -> None:
+        """fly_policy: one move of the greedy path flown."""
+
+
+class CallbackList(TrainingCallback):
+    """Several callbacks as one: each is told everything, in order; training stops when any says stop."""
+
+    def __init__(self, *callbacks: Optional[TrainingCallback]):
+        self.callbacks = [c for c in callbacks if c is not None]
+
+    def on_begin(self, session):
+        for c in self.callbacks:
+            c.on_begin(session)
+
+    def on_move(self, session, move):
+        for c in self.callbacks:
+            c.on_move(session, move)
+
+    def on_step(self, session, record):
+        for c in self.callbacks:
+            c.on_step(session, record)
+
+    def on_episode(self, session, summary):
+        for c in self.callbacks:
+            c.on_episode(session, summary)
+
+    def on_info(self, text):
+        for c in self.callbacks:
+            c.on_info(text)
+
+    def stop_after_episode(self, session):
+        return any([c.stop_after_episode(session) for c in self.callbacks])  # every one is asked
+
+    def on_plan(self, cells, actions):
+        for c in self.callbacks:
+            c.on_plan(cells, actions)
+
+    def on_policy_step(self, cell, action, flight_s):
+        for c in self.callbacks:
+            c.on_policy_step(cell, action, flight_s)
+
+
+class ConvergedFor(TrainingCallback):
+    """The patience rule: stop once the greedy policy was optimal after each of the last ``patience``
+    episodes."""
+
+    def __init__(self, patience: int):
+        self.patience = patience
+
+    def stop_after_episode(self, session: Session) -> bool:
+        flags = [e.greedy_optimal for e in session.episodes[-self.patience:]]
+        return len(flags) == self.patience and all(flags)
+
+
+def converged_for(patience: int) -> ConvergedFor:
+    """:class:`ConvergedFor` ``patience``."""
+    return ConvergedFor(patience)
+
+
+_QUIET = TrainingCallback()
 
 
 class TrainingInterrupted(UavqError):
@@ -49,11 +139,6 @@ class TrainingInterrupted(UavqError):
         self.safe = safe
 
 
-def _emit(on_event: Optional[EventCallback], kind: str, **data) -> None:
-    if on_event is not None:
-        on_event(kind, data)
-
-
 def _begin(backend: Backend, session: Session, info) -> None:
     """Take off (or take over) and fly to the session's cell: no learning step is in flight, so a
     failure here (low battery, fence, Ctrl-C) interrupts training like a failed move does."""
@@ -64,13 +149,14 @@ def _begin(backend: Backend, session: Session, info) -> None:
 
 
 def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
-          on_event: Optional[EventCallback] = None, land: bool = True,
-          stop_when: Optional[Callable[[Session], bool]] = None, stop_on_proof: bool = False) -> TrainResult:
+          callback: Optional[TrainingCallback] = None, land: bool = True, stop_on_proof: bool = False) -> TrainResult:
     """Fly ``episodes`` episodes to the goal (the one in progress counts as the first), stopping early
     after ``max_steps`` steps (the battery budget; the next call continues the same episode), or after
-    the first finished episode for which ``stop_when(session)`` is true. ``stop_on_proof`` (a session that
+    the first finished episode for which ``callback.stop_after_episode(session)`` is true (``callback``:
+    a :class:`TrainingCallback`, told of the progress too). ``stop_on_proof`` (a session that
     plans): stop as soon as the flown moves prove the greedy path optimal (``Session.proof``), before any
     move if they already do, after any step (mid-episode too: no further flight can improve the path)."""
+    cb = _QUIET if callback is None else callback
     cfg = session.config
     grid, learn, rew = session.grid, cfg.learning, cfg.rewards
     ix = grid.index
@@ -83,10 +169,10 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
     if stop_on_proof and session.proof(with_moves=False).proved:
         result.stopped = TrainEnd.PROVED
         return result
-    if stop_when is not None and session.k == 0 and stop_when(session):
+    if session.k == 0 and cb.stop_after_episode(session):
         result.stopped = TrainEnd.CONVERGED
         return result
-    info = (lambda text: _emit(on_event, "info", text=text))
+    info = cb.on_info
     told = 0
 
     def tell_warnings() -> None:  # the session's, as they come: loading's, then a snapshot's leftover
@@ -96,7 +182,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         told = len(session.warnings)
 
     tell_warnings()
-    _emit(on_event, "begin", session=session)
+    cb.on_begin(session)
     try:
         _begin(backend, session, info)
         while len(result.episodes_finished) < episodes:
@@ -110,7 +196,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             si = ix(s)  # (x-1, y-1), or (x-1, y-1, z-1) in a room with levels
             a = choose_action(qs[si].tolist(), eps, u_explore, u_pick)
             s2 = grid.step(s, a)
-            _emit(on_event, "move", session=session, cell=s, action=a, target=s2, epsilon=eps)
+            cb.on_move(session, MoveStart(s, a, s2, eps))
             try:
                 move = backend.fly_move(s2, (session.episode, session.k))
             except BaseException as exc:
@@ -147,17 +233,17 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                 raise
             result.steps += 1
             tell_warnings()  # a snapshot the commit took may have one
-            _emit(on_event, "step", session=session, record=record)
+            cb.on_step(session, record)
             if stop_on_proof and session.proof(with_moves=False).proved:
                 if done:
                     result.episodes_finished.append(episode)
-                    _emit(on_event, "episode", session=session, summary=session.episodes[-1])
+                    cb.on_episode(session, session.episodes[-1])
                 result.stopped = TrainEnd.PROVED
                 break
             if done:
                 result.episodes_finished.append(episode)
-                _emit(on_event, "episode", session=session, summary=session.episodes[-1])
-                if stop_when is not None and stop_when(session):
+                cb.on_episode(session, session.episodes[-1])
+                if cb.stop_after_episode(session):
                     result.stopped = TrainEnd.CONVERGED
                     break
                 if len(result.episodes_finished) < episodes and not (
@@ -189,7 +275,7 @@ class PolicyFlight:
     trajectories: list
 
 
-def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional[EventCallback] = None,
+def fly_policy(session: Session, backend: Backend, frm: Cell, callback: Optional[TrainingCallback] = None,
                land: bool = True) -> PolicyFlight:
     """Fly the greedy policy from ``frm`` to the goal: no learning, no exploration, nothing written."""
     grid = session.grid
@@ -208,9 +294,10 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
             shown = " → ".join(format_cell(c) for c in cells[-6:])
             why = f"loops (… {shown})" if outcome == "loop" else f"does not reach the goal (… {shown})"
         raise PolicyError(f"the greedy policy from {format_cell(frm)} {why}; train more episodes first")
-    info = (lambda text: _emit(on_event, "info", text=text))
+    cb = _QUIET if callback is None else callback
+    info = cb.on_info
     flight = PolicyFlight([frm], [], [], [])
-    _emit(on_event, "plan", cells=cells, actions=actions)
+    cb.on_plan(cells, actions)
     try:
         backend.begin(frm, None, info)
         for a, nxt in zip(actions, cells[1:]):
@@ -219,7 +306,7 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, on_event: Optional
             flight.actions.append(a)
             flight.flight_times_s.append(move.flight_time_s)
             flight.trajectories.append(move.trajectory)
-            _emit(on_event, "policy_step", cell=nxt, action=a, flight_s=move.flight_time_s)
+            cb.on_policy_step(nxt, a, move.flight_time_s)
         backend.end(land=land)
     except KeyboardInterrupt:
         raise TrainingInterrupted("interrupted while flying the policy", StopReason.INTERRUPTED) from None

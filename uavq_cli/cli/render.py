@@ -245,11 +245,12 @@ class TrainingView:
         self.last_step: Optional[StepRecord] = None  # the last step committed while this view was shown
         self.proof_line = self._proof_line()  # with planning: the proof verdict, renewed after every step
 
-    def on_move(self, data: dict) -> None:
+    def on_move(self, move) -> None:
+        """``move``: the :class:`~uavq_cli.training.MoveStart` about to be flown."""
         if self.last_step is not None and self.last_step.done:  # the next episode's first move: a new path
             self.path = [self.session.cell]
-        self.move = (tuple(data["cell"]), data["action"], tuple(data["target"]))
-        self.epsilon = data.get("epsilon")
+        self.move = (tuple(move.cell), move.action, tuple(move.target))
+        self.epsilon = move.epsilon
 
     def on_step(self, record: StepRecord) -> None:
         self.move = None
@@ -344,7 +345,7 @@ class FlightView:
         self.done = 0  # moves flown
         self.last_info = ""
 
-    def on_policy_step(self, data: dict) -> None:
+    def on_policy_step(self, cell, action: int, flight_s: float) -> None:
         self.done += 1
 
     def __rich_console__(self, console, options):

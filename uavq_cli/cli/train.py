@@ -1,7 +1,7 @@
 """Making a session and flying it: ``uavq init``, ``uavq train-episode``, ``uavq fly-policy``.
 
 Each command parses its options, builds or opens the session, calls one core function (create_session,
-train, fly_policy) and renders what it returns; progress reaches the live views through ``on_event``.
+train, fly_policy) and renders what it returns; progress reaches the live views through a ``TrainingCallback``.
 """
 
 from __future__ import annotations
@@ -304,11 +304,11 @@ def train_episode(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Fly and learn: one episode to the goal (or N), saved after every step; resumes mid-episode."""
-    from ..training import TrainingInterrupted, converged_for, train
+    from ..training import CallbackList, TrainingCallback, TrainingInterrupted, converged_for, train
 
     if episodes is None:
         episodes = 1000 if until_converged else 1
-    stop_when = converged_for(patience) if until_converged else None
+    patience_rule = converged_for(patience) if until_converged else None
     _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)
     try:
@@ -338,25 +338,31 @@ def train_episode(
 
             view = TrainingView(s, be, patience if until_converged else None)
 
-            def on_event(kind, data):
-                if kind == "move":
-                    view.on_move(data)
-                elif kind == "step":
-                    view.on_step(data["record"])
-                elif kind == "info":
-                    view.last_info = data["text"]
-                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
-                elif kind == "episode":  # the same verdict line as --quiet, kept above the live panel
-                    live.console.print(episode_line(data["summary"]), markup=False, highlight=False)
+            class Shown(TrainingCallback):
+                def on_move(self, session, move):
+                    view.on_move(move)
+
+                def on_step(self, session, record):
+                    view.on_step(record)
+
+                def on_info(self, text):
+                    view.last_info = text
+                    live.console.print(text, style="dim", markup=False, highlight=False)
+
+                def on_episode(self, session, summary):  # the same verdict line as --quiet, above the panel
+                    live.console.print(episode_line(summary), markup=False, highlight=False)
 
             live = Live(view, console=console.real(), refresh_per_second=8, transient=False)
         else:
-            def on_event(kind, data):
-                if kind == "info":
-                    say(data["text"])
-                elif kind == "episode" and not json_out:
-                    console.print(episode_line(data["summary"]), highlight=False, markup=False)
+            class Shown(TrainingCallback):
+                def on_info(self, text):
+                    say(text)
 
+                def on_episode(self, session, summary):
+                    if not json_out:
+                        console.print(episode_line(summary), highlight=False, markup=False)
+
+        callback = CallbackList(Shown(), patience_rule)
         if start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
         elif (not until_converged and s.episodes and s.grid.n_cells <= GREEDY_CHECK_MAX_CELLS
@@ -372,16 +378,16 @@ def train_episode(
                 with no_control_echo():
                     try:
                         live.start()
-                        result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event,
-                                       land=not no_land, stop_when=stop_when, stop_on_proof=until_converged)
+                        result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback,
+                                       land=not no_land, stop_on_proof=until_converged)
                     except BaseException:
                         live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
                         raise
                     finally:
                         live.stop()
             else:
-                result = train(s, be, episodes=episodes, max_steps=max_steps, on_event=on_event, land=not no_land,
-                               stop_when=stop_when, stop_on_proof=until_converged)
+                result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback, land=not no_land,
+                               stop_on_proof=until_converged)
         except TrainingInterrupted as exc:
             where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
             what = _NEXT_STEP.get(exc.reason, "").replace("NAME", name) or None
@@ -443,7 +449,7 @@ def fly_policy_cmd(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
-    from ..training import TrainingInterrupted, fly_policy
+    from ..training import TrainingCallback, TrainingInterrupted, fly_policy
 
     _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)  # the lock: never fly while another trains
@@ -468,25 +474,29 @@ def fly_policy_cmd(
             view = FlightView(s, be, [start], [])
             live = Live(view, console=console.real(), refresh_per_second=8, transient=True)
 
-        def on_event(kind, data):
-            if kind == "info":
+        class Shown(TrainingCallback):
+            def on_info(self, text):
                 if json_out:
-                    info.append(data["text"])
+                    info.append(text)
                 elif live is not None:
-                    view.last_info = data["text"]
-                    live.console.print(data["text"], style="dim", markup=False, highlight=False)
+                    view.last_info = text
+                    live.console.print(text, style="dim", markup=False, highlight=False)
                 else:
-                    err_line(data["text"])
-            elif kind == "plan" and view is not None:
-                view.cells, view.actions = list(data["cells"]), list(data["actions"])
-                live.start()  # drawn from here to landing; the final grid below replaces it
-            elif kind == "policy_step" and view is not None:
-                view.on_policy_step(data)
+                    err_line(text)
+
+            def on_plan(self, cells, actions):
+                if view is not None:
+                    view.cells, view.actions = list(cells), list(actions)
+                    live.start()  # drawn from here to landing; the final grid below replaces it
+
+            def on_policy_step(self, cell, action, flight_s):
+                if view is not None:
+                    view.on_policy_step(cell, action, flight_s)
 
         try:
             with no_control_echo() if live is not None else contextlib.nullcontext():
                 try:
-                    flight = fly_policy(s, be, start, on_event=on_event, land=not no_land)
+                    flight = fly_policy(s, be, start, callback=Shown(), land=not no_land)
                 finally:
                     if live is not None:
                         live.stop()
