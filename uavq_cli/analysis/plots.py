@@ -17,7 +17,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from ..errors import UavqError
-from ..grid import MOVES, Grid, cell_center_m
+from ..grid import MOVES, Grid, cell_center_3d_m, cell_center_m
 
 DPI = 120
 MAX_OVERLAY_MOVES = 5000  # the all-moves panel draws at most the latest this many
@@ -370,8 +370,19 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     cfg = session.config
     grid = cfg.grid.to_grid()
     cs, radius = cfg.grid.cell_size_m, cfg.controller.radius_m
-    if grid.dims == 3:
-        return _plot_session_3d(session, grid, out_dir, on_info, fmt, dpi)
+    levels_m = (cfg.grid.altitude_m, cfg.grid.level_spacing_m) if grid.dims == 3 else None
+    axes = slice(1, 1 + grid.dims)  # a trajectory sample is (t_ms, x_mm, y_mm[, z_mm])
+    in_3d = " in 3-D" if grid.dims == 3 else ""
+
+    def centre(cell):
+        return cell_center_m(cell, cs) if levels_m is None else cell_center_3d_m(cell, cs, *levels_m)
+
+    def trajectory(xyz, cells, path, title, episode=None):
+        """The room's trajectory figure: the 2-D map, or the 3-D view of a room with levels."""
+        if levels_m is None:
+            return plot_trajectory(grid, cs, radius, xyz, cells, path, episode, title=title, dpi=dpi)
+        return plot_trajectory_3d(grid, cs, levels_m, radius, xyz, cells, path, title=title, dpi=dpi)
+
     episodes = list(session.episodes)
     steps = [e.steps for e in episodes]
     _first, conv = convergence([e.greedy_optimal for e in episodes])
@@ -380,8 +391,7 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     for rec in session.read_steps():
         if not rec.trajectory:
             continue
-        target = cell_center_m(rec.s2, cs)
-        move = (np.asarray(rec.trajectory, dtype=np.float64), target)
+        move = (np.asarray(rec.trajectory, dtype=np.float64), centre(rec.s2))
         moves.append(move)
         by_episode.setdefault(rec.episode, []).append((rec, move))
     last_ep = max(by_episode) if by_episode else None
@@ -393,23 +403,24 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
                                     in_progress=ip, dpi=dpi)]
     paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / f"distance_error{ext}",
                                      last_ep, dpi=dpi))
-    xy = np.concatenate([m[0][:, 1:3] / 1000.0 for _r, m in last]) if last else np.zeros((0, 2))
+    xyz = np.concatenate([m[0][:, axes] / 1000.0 for _r, m in last]) if last else np.zeros((0, grid.dims))
     cells = ([last[0][0].s] + [r.s2 for r, _m in last]) if last else []
     in_progress = last_ep is not None and last_ep not in {e.episode for e in episodes}
-    title = (f"Trajectory of the UAV, episode {last_ep} ({len(last)} steps"
+    title = (f"Trajectory of the UAV{in_3d}, episode {last_ep} ({len(last)} steps"
              f"{', in progress' if in_progress else ''})") if last_ep is not None else None
-    paths.append(plot_trajectory(grid, cs, radius, xy, cells, out_dir / f"trajectory_last_episode{ext}", last_ep,
-                                 title=title, dpi=dpi))
-    paths.append(plot_values(np.asarray(session.q), grid, out_dir / f"state_values{ext}", cell_size_m=cs, dpi=dpi))
+    paths.append(trajectory(xyz, cells, out_dir / f"trajectory_last_episode{ext}", title, last_ep))
+    q = np.asarray(session.q)
+    paths.append(plot_values(q, grid, out_dir / f"state_values{ext}", cell_size_m=cs, dpi=dpi) if levels_m is None
+                 else plot_values_levels(q, grid, out_dir / f"state_values{ext}", dpi=dpi))
     policy = _policy_flight(session)
     if isinstance(policy, str):
         if on_info is not None:
             on_info(f"no greedy-policy figure: {policy}")
     else:
-        xy = np.concatenate([np.asarray(t, dtype=np.float64)[:, 1:3] / 1000.0 for t in policy.trajectories])
-        paths.append(plot_trajectory(grid, cs, radius, xy, policy.cells, out_dir / f"trajectory_greedy_policy{ext}",
-                                     title=f"Greedy policy flown on the simulator ({len(policy.actions)} steps, "
-                                           f"shortest {grid.shortest_path_steps()})", dpi=dpi))
+        xyz = np.concatenate([np.asarray(t, dtype=np.float64)[:, axes] / 1000.0 for t in policy.trajectories])
+        paths.append(trajectory(xyz, policy.cells, out_dir / f"trajectory_greedy_policy{ext}",
+                                f"Greedy policy flown on the simulator{in_3d} ({len(policy.actions)} steps, "
+                                f"shortest {grid.shortest_path_steps()})"))
     return paths
 
 
@@ -514,8 +525,6 @@ def plot_trajectory_3d(grid: Grid, cell_size_m: float, levels_m: tuple[float, fl
     marked. mplot3d on the module's own Agg figure."""
     from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
 
-    from ..grid import cell_center_3d_m
-
     fig = _figure((7.5, 6.8))
     ax = fig.add_subplot(projection="3d")
     lowest, spacing = levels_m
@@ -560,54 +569,6 @@ def _centre_ticks(n: int, cell_size_m: float) -> list[float]:
     """Tick positions (m) at the centres of ``n`` cells, at most about 8 of them."""
     step = max(1, math.ceil(n / 8))
     return [k * cell_size_m for k in range(0, n, step)]
-
-
-def _plot_session_3d(session, grid: Grid, out_dir: Path, on_info, fmt: str, dpi: int | None) -> list[Path]:
-    """:func:`plot_session` for a room with levels: the same five figure names; the distance error is the
-    3-D one, the state values are drawn level by level and both trajectories in 3-D."""
-    from ..grid import cell_center_3d_m
-    from ..qlearning import convergence
-
-    cfg = session.config
-    cs, radius = cfg.grid.cell_size_m, cfg.controller.radius_m
-    levels_m = (cfg.grid.altitude_m, cfg.grid.level_spacing_m)
-    episodes = list(session.episodes)
-    steps = [e.steps for e in episodes]
-    _first, conv = convergence([e.greedy_optimal for e in episodes])
-    moves, by_episode = [], {}
-    for rec in session.read_steps():
-        if not rec.trajectory:
-            continue
-        move = (np.asarray(rec.trajectory, dtype=np.float64), cell_center_3d_m(rec.s2, cs, *levels_m))
-        moves.append(move)
-        by_episode.setdefault(rec.episode, []).append((rec, move))
-    last_ep = max(by_episode) if by_episode else None
-    last = by_episode.get(last_ep, []) if last_ep is not None else []
-    ext = f".{fmt}"
-    ip = (session.episode, session.k) if session.k else None
-    paths = [plot_steps_per_episode(steps, out_dir / f"steps_per_episode{ext}", grid.shortest_path_steps(), conv,
-                                    in_progress=ip, dpi=dpi)]
-    paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / f"distance_error{ext}",
-                                     last_ep, dpi=dpi))
-    xyz = np.concatenate([m[0][:, 1:4] / 1000.0 for _r, m in last]) if last else np.zeros((0, 3))
-    cells = ([last[0][0].s] + [r.s2 for r, _m in last]) if last else []
-    in_progress = last_ep is not None and last_ep not in {e.episode for e in episodes}
-    title = (f"Trajectory of the UAV in 3-D, episode {last_ep} ({len(last)} steps"
-             f"{', in progress' if in_progress else ''})") if last_ep is not None else None
-    paths.append(plot_trajectory_3d(grid, cs, levels_m, radius, xyz, cells,
-                                    out_dir / f"trajectory_last_episode{ext}", title=title, dpi=dpi))
-    paths.append(plot_values_levels(np.asarray(session.q), grid, out_dir / f"state_values{ext}", dpi=dpi))
-    policy = _policy_flight(session)
-    if isinstance(policy, str):
-        if on_info is not None:
-            on_info(f"no greedy-policy figure: {policy}")
-    else:
-        xyz = np.concatenate([np.asarray(t, dtype=np.float64)[:, 1:4] / 1000.0 for t in policy.trajectories])
-        paths.append(plot_trajectory_3d(grid, cs, levels_m, radius, xyz, policy.cells,
-                                        out_dir / f"trajectory_greedy_policy{ext}",
-                                        title=f"Greedy policy flown on the simulator in 3-D ({len(policy.actions)} "
-                                              f"steps, shortest {grid.shortest_path_steps()})", dpi=dpi))
-    return paths
 
 
 __all__ = ["plot_steps_per_episode", "plot_distance_error", "plot_trajectory", "plot_values", "plot_tune",
