@@ -34,27 +34,41 @@ def _heat(value: float, lo: float, hi: float) -> str:
 def grid_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (), q: Optional[np.ndarray] = None,
               arrows: bool = False, max_cells: int = 40) -> Text:
     """The grid as text, north up: S start, G goal, █ obstacles, ◉ the UAV, · cells on ``path``; with
-    ``q`` each cell's background shows its state value and ``arrows`` adds the greedy action."""
+    ``q`` each cell's background shows its state value and ``arrows`` adds the greedy action. A room with
+    levels is drawn level by level (:func:`grid_levels_view`)."""
     if grid.dims == 3:
         return grid_levels_view(grid, uav, path, q, arrows, max_cells)
     w, h = grid.width, grid.height
     if w > max_cells or h > max_cells:
         return Text(f"({w}x{h} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
-    values = q.max(axis=2) if q is not None else None
-    lo = hi = 0.0
-    if values is not None:
-        free = [values[x - 1, y - 1] for (x, y) in grid.free_cells() if (x, y) != grid.goal]
-        lo, hi = (min(free), max(free)) if free else (0.0, 0.0)
-    on_path = set(path)
+    return _draw_level(grid, None, uav, set(path), q, arrows, *_value_scale(grid, q))
+
+
+def _value_scale(grid: Grid, q: Optional[np.ndarray]) -> tuple[Optional[np.ndarray], float, float]:
+    """The state values ``max_a Q`` and their range over the free cells but the goal: one heat scale for
+    the whole room."""
+    if q is None:
+        return None, 0.0, 0.0
+    values = q.max(axis=-1)
+    free = [values[grid.index(c)] for c in grid.free_cells() if c != grid.goal]
+    return (values, *(min(free), max(free))) if free else (values, 0.0, 0.0)
+
+
+def _draw_level(grid: Grid, z: Optional[int], uav, on_path: set, q, arrows: bool, values, lo: float,
+                hi: float) -> Text:
+    """One level of the room (``z``; None: the flat room) as text, the cell numbers along the top and left."""
+    w, h = grid.width, grid.height
     out = Text()
+    if z is not None:
+        out.append(f"level {z}".center(4 + 4 * w) + "\n", style="bold")
     out.append("    " + "".join(f"{x:^4}" for x in range(1, w + 1)) + "\n", style="dim")
     for y in range(h, 0, -1):
         out.append(f"{y:>3} ", style="dim")
         for x in range(1, w + 1):
-            c = (x, y)
+            c = (x, y) if z is None else (x, y, z)
             style = ""
             if values is not None and c not in grid.obstacles and c != grid.goal:
-                style = "on " + _heat(float(values[x - 1, y - 1]), lo, hi)
+                style = "on " + _heat(float(values[grid.index(c)]), lo, hi)
             if c in grid.obstacles:
                 out.append(" ██ ", style="grey50")
                 continue
@@ -63,8 +77,8 @@ def grid_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
             elif c == grid.goal:
                 glyph, gstyle = "G", "bold green"
             elif arrows and q is not None:
-                row = q[x - 1, y - 1]
-                glyph = ACTION_ARROWS[int(np.argmax(row))] if np.any(row != 0) else "·"
+                row = q[grid.index(c)]
+                glyph = grid.action_arrows[int(np.argmax(row))] if np.any(row != 0) else "·"
                 gstyle = "bold white"
             elif c == grid.start:
                 glyph, gstyle = "S", "bold cyan"
@@ -90,47 +104,9 @@ def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell
     n = len(shown_levels)
     if w > max_cells or h > max_cells or n * w > 4 * max_cells:
         return Text(f"({w}x{h}x{grid.levels} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
-    values = q.max(axis=-1) if q is not None else None
-    lo = hi = 0.0
-    if values is not None:
-        free = [values[grid.index(c)] for c in grid.free_cells() if c != grid.goal]
-        lo, hi = (min(free), max(free)) if free else (0.0, 0.0)
+    scale = _value_scale(grid, q)
     on_path = set(path)
-    drawn = []
-    for z in shown_levels:
-        out = Text()
-        out.append(f"level {z}".center(4 + 4 * w) + "\n", style="bold")
-        out.append("    " + "".join(f"{x:^4}" for x in range(1, w + 1)) + "\n", style="dim")
-        for y in range(h, 0, -1):
-            out.append(f"{y:>3} ", style="dim")
-            for x in range(1, w + 1):
-                c = (x, y, z)
-                style = ""
-                if values is not None and c not in grid.obstacles and c != grid.goal:
-                    style = "on " + _heat(float(values[x - 1, y - 1, z - 1]), lo, hi)
-                if c in grid.obstacles:
-                    out.append(" ██ ", style="grey50")
-                    continue
-                if c == uav:
-                    glyph, gstyle = "◉", "bold yellow"
-                elif c == grid.goal:
-                    glyph, gstyle = "G", "bold green"
-                elif arrows and q is not None:
-                    row = q[x - 1, y - 1, z - 1]
-                    glyph = grid.action_arrows[int(np.argmax(row))] if np.any(row != 0) else "·"
-                    gstyle = "bold white"
-                elif c == grid.start:
-                    glyph, gstyle = "S", "bold cyan"
-                elif c in on_path:
-                    glyph, gstyle = "•", "cyan"
-                else:
-                    glyph, gstyle = "·", "dim"
-                out.append(" ", style=style)
-                out.append(f"{glyph:^2}", style=f"{gstyle} {style}".strip())
-                out.append(" ", style=style)
-            out.append("\n")
-        drawn.append(out)
-    return _Levels(drawn, 4 + 4 * w)
+    return _Levels([_draw_level(grid, z, uav, on_path, q, arrows, *scale) for z in shown_levels], 4 + 4 * w)
 
 
 class _Levels:
