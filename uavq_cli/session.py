@@ -44,7 +44,7 @@ from .qlearning import convergence, greedy_is_optimal, new_q_table
 from .records import EpisodeSummary, StepRecord, VehicleState
 from .storage import (HEADER_TYPE, Journal, atomic_write_bytes, atomic_write_json, atomic_write_npy, encode_record,
                       fsync_dir, header_record, iter_journal, json_bytes, line_before, line_crc, npy_bytes,
-                      read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
+                      read_file, read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.json"
@@ -947,12 +947,7 @@ def _read_warm_file(path: Path, sha256: str, field: str, name: str, what: str) -
     """A warm start's file, whose SHA-256 config.json's ``warm_start.<field>`` records; SessionCorrupt if
     it is missing, unreadable or not those bytes. ``name`` and ``what``: the file, short and whole, as the
     messages say it."""
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise SessionCorrupt(f"{path}: missing (config.json's warm_start names it: {what})") from None
-    except OSError as exc:
-        raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+    raw = read_file(path, f"config.json's warm_start names it: {what}")
     if sha256_hex(raw) != sha256:
         raise SessionCorrupt(f"{path}: fails its checksum (config.json's warm_start.{field}): the warm start's "
                              f"{name} was altered or damaged")

@@ -92,15 +92,21 @@ def atomic_write_npy(path: Path, array) -> str:
     return sha256_hex(data)
 
 
+def read_file(path: Path, missing: str) -> bytes:
+    """A session file's bytes, or SessionCorrupt in one line: ``PATH: missing (MISSING)`` or ``PATH: cannot be
+    read (why)``."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise SessionCorrupt(f"{path}: missing ({missing})") from None
+    except OSError as exc:
+        raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+
+
 def read_json(path: Path, what: str | None = None) -> dict:
     """Read a JSON object, turning every way it can be wrong into one SessionCorrupt line."""
     name = what or path.name
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise SessionCorrupt(f"{path}: missing ({name} is part of every session)") from None
-    except OSError as exc:
-        raise SessionCorrupt(f"{path}: cannot be read ({exc.strerror})") from None
+    raw = read_file(path, f"{name} is part of every session")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
