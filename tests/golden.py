@@ -62,6 +62,17 @@ CASES: dict[str, list[list[str]]] = {
         ["train-episode", "s", "--episodes", "6", "--quiet"],
         ["status", "s"], ["show-q", "s"], ["show-q", "s", "--format", "policy"], ["plot", "s", "--json"],
     ],
+    "drone": [
+        ["init", "s", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14550", "--origin", "2.5,-1",
+         "--heading", "30", "--gps-origin", "47.397743,8.545594,489.4", "--mocap", "udp:127.0.0.1:5005",
+         "--mocap-frame", "zup", "--mocap-body", "uav"],
+        ["status", "s"], ["status", "s", "--json"], ["show-q", "s"],
+    ],
+    "drone-levels": [
+        ["init", "s", "--grid", "3x3x2", "--start", "1,1,1", "--goal", "3,3,2", "--backend", "mavlink",
+         "--connect", "tcp:127.0.0.1:5760"],
+        ["status", "s"], ["status", "s", "--json"],
+    ],
     "levels-dyna": [
         ["init", "s", "--grid", "3x3x2", "--start", "1,1,1", "--goal", "3,3,2", "--planning", "dyna",
          "--planning-steps", "3", "--seed", "6"],

@@ -19,73 +19,185 @@ from .records import EpisodeSummary
 from .session import JOURNAL_FILE, list_sessions, open_session
 
 
-def _proof_data(s) -> dict | None:
-    p = s.proof()
-    if p is None:
-        return None
-    return {"proved": p.proved, "after_moves": p.after_moves, "steps": p.steps}
+@dataclass(frozen=True)
+class RoomStatus:
+    """The room of a status: its size, start, goal and obstacles; with levels (None in the flat room) their
+    altitudes, spacing, safe floor and ceiling."""
+
+    width: int
+    height: int
+    start: tuple[int, ...]
+    goal: tuple[int, ...]
+    obstacles: list[tuple[int, ...]]
+    levels: Optional[int] = None
+    level_altitudes_m: Optional[list[float]] = None
+    level_spacing_m: Optional[float] = None
+    floor_m: Optional[float] = None
+    ceiling_m: Optional[float] = None
+
+    def to_json(self) -> dict:
+        d = {"width": self.width, "height": self.height, "start": list(self.start), "goal": list(self.goal),
+             "obstacles": [list(o) for o in self.obstacles]}
+        if self.levels is not None:  # the flat room's status has no such keys
+            d.update(levels=self.levels, level_altitudes_m=self.level_altitudes_m, level_spacing_m=self.level_spacing_m,
+                     floor_m=self.floor_m, ceiling_m=self.ceiling_m)
+        return d
 
 
-def status_data(s) -> dict:
-    """The status of a loaded session as plain data (also ``uavq status --json``)."""
+@dataclass(frozen=True)
+class InProgress:
+    """The episode in progress: its number, the steps it has flown, the cell it is at."""
+
+    episode: int
+    steps: int
+    cell: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class DroneStatus:
+    """A session set up for a drone: the link, the no-GPS origin, the mocap settings, and the grid → room
+    mapping (as numbers and in words)."""
+
+    connect: Optional[str]
+    gps_origin: tuple[float, float, float]
+    mocap: Optional[str]
+    mocap_body: Optional[str]
+    mocap_frame: str
+    mocap_timeout_s: float
+    mocap_min_rate_hz: float
+    mocap_jump_m: float
+    mapping: dict
+    mapping_text: str
+
+    def to_json(self) -> dict:
+        m = {"connect": self.connect, "gps_origin": list(self.gps_origin), "mocap": self.mocap}
+        if self.mocap:
+            m.update(mocap_body=self.mocap_body, mocap_frame=self.mocap_frame, mocap_timeout_s=self.mocap_timeout_s,
+                     mocap_min_rate_hz=self.mocap_min_rate_hz, mocap_jump_m=self.mocap_jump_m)
+        return m
+
+
+@dataclass(frozen=True)
+class SessionStatus:
+    """What ``uavq status`` says of a session (:func:`session_status`); :meth:`to_json` is ``status --json``.
+    ``greedy_optimal`` and ``shortest_path_steps`` are None in a room too large to check on a read;
+    ``proof`` (:class:`uavq_cli.planning.Proof`) None for the paper's algorithm; ``drone`` None for a session
+    of the simulator with no MAVLink URL."""
+
+    session: str
+    path: str
+    room: RoomStatus
+    backend: str
+    epsilon: float
+    epsilon_decay: float
+    epsilon_min: float
+    epsilon_now: float  # the next step's
+    alpha: float
+    gamma: float
+    seed: int
+    episodes: list[EpisodeSummary]
+    total_steps: int
+    total_flight_time_s: float
+    in_progress: Optional[InProgress]
+    current_cell: tuple[int, ...]
+    greedy_optimal: Optional[bool]
+    greedy_optimal_since_episode: Optional[int]
+    first_optimal_episode: Optional[int]
+    shortest_path_steps: Optional[int]
+    warnings: list[str]
+    planning_mode: str
+    planning_steps: int
+    proof: Optional[object]
+    warm_start: Optional[dict]
+    drone: Optional[DroneStatus]
+
+    @property
+    def episode_steps(self) -> list[int]:
+        return [e.steps for e in self.episodes]
+
+    def to_json(self) -> dict:
+        p = self.proof
+        data = {
+            "session": self.session,
+            "path": self.path,
+            "grid": self.room.to_json(),
+            "backend": self.backend,
+            "epsilon": self.epsilon,
+            "epsilon_decay": self.epsilon_decay,
+            "epsilon_min": self.epsilon_min,
+            "epsilon_now": self.epsilon_now,
+            "alpha": self.alpha,
+            "gamma": self.gamma,
+            "seed": self.seed,
+            "episodes_completed": len(self.episodes),
+            "episode_steps": self.episode_steps,
+            "episode_returns": [e.ret for e in self.episodes],
+            "episode_flight_time_s": [round(e.flight_time_s, 3) for e in self.episodes],
+            "total_steps": self.total_steps,
+            "total_flight_time_s": round(self.total_flight_time_s, 3),
+            "in_progress": None if self.in_progress is None else {
+                "episode": self.in_progress.episode, "steps": self.in_progress.steps,
+                "cell": list(self.in_progress.cell)},
+            "current_cell": list(self.current_cell),
+            # "converged" is train-episode's --until-converged: optimal --patience episodes in a row; here it
+            # is whether the greedy policy is optimal now, and since which episode it has been after every one
+            "greedy_optimal": self.greedy_optimal,
+            "greedy_optimal_since_episode": self.greedy_optimal_since_episode,
+            "first_optimal_episode": self.first_optimal_episode,
+            "shortest_path_steps": self.shortest_path_steps,
+            "warnings": list(self.warnings),
+            "planning": {"mode": self.planning_mode, "steps": self.planning_steps},
+            # with planning: whether the flown moves prove the greedy path optimal (null for the paper's)
+            "proof": None if p is None else {"proved": p.proved, "after_moves": p.after_moves, "steps": p.steps},
+            "warm_start": self.warm_start,
+        }
+        if self.drone is not None:
+            data["mavlink"] = self.drone.to_json()
+            data["mapping"] = self.drone.mapping
+            data["mapping_text"] = self.drone.mapping_text
+        # the keys' old names, for scripts written before the rename (deprecated: docs/guide.md)
+        data["converged"], data["converged_at_episode"] = self.greedy_optimal, self.greedy_optimal_since_episode
+        return data
+
+
+def session_status(s) -> SessionStatus:
+    """The status of a loaded session."""
     from .qlearning import epsilon_at
 
     first, conv_at = s.convergence()
     big = s.grid.n_cells > GREEDY_CHECK_MAX_CELLS
     cfg = s.config
-    lv = cfg.learning
-    data = {
-        "session": s.name,
-        "path": str(s.path),
-        "grid": {"width": s.grid.width, "height": s.grid.height, "start": list(s.grid.start),
-                 "goal": list(s.grid.goal), "obstacles": [list(o) for o in sorted(s.grid.obstacles)]},
-        "backend": cfg.backend,
-        "epsilon": lv.epsilon,
-        "epsilon_decay": lv.epsilon_decay,
-        "epsilon_min": lv.epsilon_min,
-        "epsilon_now": epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode),  # the next step's
-        "alpha": lv.alpha,
-        "gamma": lv.gamma,
-        "seed": lv.seed,
-        "episodes_completed": len(s.episodes),
-        "episode_steps": [e.steps for e in s.episodes],
-        "episode_returns": [e.ret for e in s.episodes],
-        "episode_flight_time_s": [round(e.flight_time_s, 3) for e in s.episodes],
-        "total_steps": s.total_steps,
-        "total_flight_time_s": round(s.total_flight_s, 3),
-        "in_progress": None if s.k == 0 else {"episode": s.episode, "steps": s.k, "cell": list(s.cell)},
-        "current_cell": list(s.cell),
-        # "converged" is train-episode's --until-converged: optimal --patience episodes in a row; here it is
-        # whether the greedy policy is optimal now, and since which episode it has been after every one
-        "greedy_optimal": None if big else bool(s.greedy_optimal_now()),
-        "greedy_optimal_since_episode": conv_at,
-        "first_optimal_episode": first,
-        "shortest_path_steps": None if big else s.grid.shortest_path_steps(),
-        "warnings": list(s.warnings),
-        "planning": {"mode": cfg.planning.mode, "steps": cfg.planning.steps},
-        # with planning: whether the flown moves prove the greedy path optimal (null for the paper's algorithm)
-        "proof": _proof_data(s),
-        # asdict, not model_dump: a read that trusts its config imports no validation machinery
-        "warm_start": None if cfg.warm_start is None else asdict(cfg.warm_start),
-    }
-    if s.grid.dims == 3:  # a room with levels (the 2-D room's status has no such keys)
-        g = cfg.grid
-        data["grid"].update(levels=g.levels, level_altitudes_m=[g.level_altitude_m(z) for z in range(1, g.levels + 1)],
-                            level_spacing_m=g.level_spacing_m, floor_m=g.floor_m, ceiling_m=g.ceiling_m)
+    lv, g = cfg.learning, cfg.grid
+    room = RoomStatus(s.grid.width, s.grid.height, tuple(s.grid.start), tuple(s.grid.goal), sorted(s.grid.obstacles))
+    if s.grid.dims == 3:
+        room = RoomStatus(room.width, room.height, room.start, room.goal, room.obstacles, g.levels,
+                          [g.level_altitude_m(z) for z in range(1, g.levels + 1)], g.level_spacing_m, g.floor_m,
+                          g.ceiling_m)
+    drone = None
     if cfg.backend == "mavlink" or cfg.mavlink.connect:
         from .drone.room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
 
         m = cfg.mavlink
-        data["mavlink"] = {"connect": m.connect, "gps_origin": list(m.gps_origin), "mocap": m.mocap}
-        if m.mocap:
-            data["mavlink"].update(mocap_body=m.mocap_body, mocap_frame=m.mocap_frame,
-                                   mocap_timeout_s=m.mocap_timeout_s, mocap_min_rate_hz=m.mocap_min_rate_hz,
-                                   mocap_jump_m=m.mocap_jump_m)
-        data["mapping"] = room_from_config(cfg).describe()
-        data["mapping_text"] = mapping_summary(cfg)
-    # the keys' old names, for scripts written before the rename (deprecated: docs/guide.md)
-    data["converged"], data["converged_at_episode"] = data["greedy_optimal"], data["greedy_optimal_since_episode"]
-    return data
+        drone = DroneStatus(m.connect, tuple(m.gps_origin), m.mocap, m.mocap_body, m.mocap_frame, m.mocap_timeout_s,
+                            m.mocap_min_rate_hz, m.mocap_jump_m, room_from_config(cfg).describe(), mapping_summary(cfg))
+    return SessionStatus(
+        session=s.name, path=str(s.path), room=room, backend=cfg.backend,
+        epsilon=lv.epsilon, epsilon_decay=lv.epsilon_decay, epsilon_min=lv.epsilon_min,
+        epsilon_now=epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode),
+        alpha=lv.alpha, gamma=lv.gamma, seed=lv.seed, episodes=list(s.episodes), total_steps=s.total_steps,
+        total_flight_time_s=s.total_flight_s,
+        in_progress=None if s.k == 0 else InProgress(s.episode, s.k, tuple(s.cell)), current_cell=tuple(s.cell),
+        greedy_optimal=None if big else bool(s.greedy_optimal_now()), greedy_optimal_since_episode=conv_at,
+        first_optimal_episode=first, shortest_path_steps=None if big else s.grid.shortest_path_steps(),
+        warnings=list(s.warnings), planning_mode=cfg.planning.mode, planning_steps=cfg.planning.steps,
+        proof=s.proof(),
+        # asdict, not model_dump: a read that trusts its config imports no validation machinery
+        warm_start=None if cfg.warm_start is None else asdict(cfg.warm_start), drone=drone)
+
+
+def status_data(s) -> dict:
+    """``uavq status --json`` of a loaded session: :func:`session_status` as plain data."""
+    return session_status(s).to_json()
 
 
 def optimal_streak(episodes: Sequence[EpisodeSummary]) -> int:

@@ -10,7 +10,6 @@ import csv
 import io
 import sys
 from enum import Enum
-from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
@@ -26,64 +25,63 @@ from .text import epsilon_text, levels_text, planning_text, proof_text, sparklin
 def status(name: str = typer.Argument(..., help="Session name."), json_out: bool = JsonOption,
            sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Episodes done and their steps, the episode in progress, whether the greedy policy is optimal yet."""
-    from ..summary import status_data
+    from ..summary import session_status
 
     s = open_read(name, sessions_dir)
-    d = status_data(s)
+    st = session_status(s)
     if json_out:
-        print_json(d)
+        print_json(st.to_json())
         return
-    for w in d["warnings"]:
+    for w in st.warnings:
         sys.stderr.write(f"warning: {w}\n")
     rows = []  # plain aligned text: status must start fast, and it reads fine without a table widget
-    g = d["grid"]
-    rows.append(("session", f"{name}  ({d['path']})"))
-    size = f"{g['width']}x{g['height']}" + (f"x{g['levels']}" if "levels" in g else "")
-    rows.append(("grid", f"{size}, start {format_cell(g['start'])}, goal {format_cell(g['goal'])}"
-                 + (f", {len(g['obstacles'])} obstacles" if g["obstacles"] else "")))
-    if "levels" in g:
+    g = st.room
+    rows.append(("session", f"{name}  ({st.path})"))
+    size = f"{g.width}x{g.height}" + (f"x{g.levels}" if g.levels is not None else "")
+    rows.append(("grid", f"{size}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
+                 + (f", {len(g.obstacles)} obstacles" if g.obstacles else "")))
+    if g.levels is not None:
         rows.append(("levels", levels_text(s.config.grid, label=False)))
-    eps = epsilon_text(d["epsilon"], d["epsilon_decay"], d["epsilon_min"], d["epsilon_now"])
-    rows.append(("learning", f"α={d['alpha']:g} γ={d['gamma']:g} ε={eps} seed={d['seed']}, "
-                             f"backend {d['backend']}"))
-    steps = d["episode_steps"]
-    rows.append(("planning", planning_text(d["planning"]["mode"], d["planning"]["steps"])))
-    if d["warm_start"] is not None:
-        rows.append(("warm start", warm_start_text(d["warm_start"])))
-    rows.append(("episodes done", str(d["episodes_completed"])))
+    eps = epsilon_text(st.epsilon, st.epsilon_decay, st.epsilon_min, st.epsilon_now)
+    rows.append(("learning", f"α={st.alpha:g} γ={st.gamma:g} ε={eps} seed={st.seed}, backend {st.backend}"))
+    steps = st.episode_steps
+    rows.append(("planning", planning_text(st.planning_mode, st.planning_steps)))
+    if st.warm_start is not None:
+        rows.append(("warm start", warm_start_text(st.warm_start)))
+    rows.append(("episodes done", str(len(st.episodes))))
     if steps:
         rows.append(("steps/episode", sparkline(steps, 60)))
         rows.append(("", f"first {steps[0]}, last {steps[-1]}, fewest {min(steps)}, most {max(steps)}"
                          + (f" (last {min(60, len(steps))} episodes drawn)" if len(steps) > 60 else "")))
-    ip = d["in_progress"]
+    ip = st.in_progress
     rows.append(("in progress", "none (the next episode starts at the start cell)" if ip is None else
-                 f"episode {ip['episode']}: {ip['steps']} steps so far, UAV at {format_cell(ip['cell'])}"))
-    rows.append(("total", f"{d['total_steps']} steps, {d['total_flight_time_s']:.1f} s of flight"))
-    if d["greedy_optimal"] is None:
+                 f"episode {ip.episode}: {ip.steps} steps so far, UAV at {format_cell(ip.cell)}"))
+    rows.append(("total", f"{st.total_steps} steps, {round(st.total_flight_time_s, 3):.1f} s of flight"))
+    if st.greedy_optimal is None:
         rows.append(("greedy policy", "grid too large to check here"))
     else:
-        sp = d["shortest_path_steps"]
-        if d["greedy_optimal"]:
-            since = (f", since episode {d['greedy_optimal_since_episode']}" if d["greedy_optimal_since_episode"]
+        sp = st.shortest_path_steps
+        if st.greedy_optimal:
+            since = (f", since episode {st.greedy_optimal_since_episode}" if st.greedy_optimal_since_episode
                      else "")
             verdict = f"OPTIMAL ({sp} steps{since})"
         else:
             verdict = f"not optimal yet (the shortest path is {sp} steps)"
-        if d["first_optimal_episode"]:
-            verdict += f"; first optimal after episode {d['first_optimal_episode']}"
+        if st.first_optimal_episode:
+            verdict += f"; first optimal after episode {st.first_optimal_episode}"
         rows.append(("greedy policy", verdict))
-    if d["proof"] is not None:
-        rows.append(("proof", proof_text(SimpleNamespace(**d["proof"]))))
-    if "mapping_text" in d:
-        rows.append(("grid → room", d["mapping_text"]))
-        m = d["mavlink"]
-        lat, lon, alt = m["gps_origin"]
+    if st.proof is not None:
+        rows.append(("proof", proof_text(st.proof)))
+    if st.drone is not None:
+        m = st.drone
+        rows.append(("grid → room", m.mapping_text))
+        lat, lon, alt = m.gps_origin
         rows.append(("gps origin", f"{lat:.6f},{lon:.6f}, {alt:g} m (the EKF origin and home uavq sets "
                                    f"when the vehicle has no GPS)"))
-        if m["mocap"]:
-            rows.append(("mocap", f"{m['mocap']}" + (f", body {m['mocap_body']}" if m["mocap_body"] else "")
-                         + f", {m['mocap_frame']} frame; lands after {m['mocap_timeout_s']:g} s without a pose, "
-                           f"under {m['mocap_min_rate_hz']:g} Hz or on a {m['mocap_jump_m']:g} m jump"))
+        if m.mocap:
+            rows.append(("mocap", f"{m.mocap}" + (f", body {m.mocap_body}" if m.mocap_body else "")
+                         + f", {m.mocap_frame} frame; lands after {m.mocap_timeout_s:g} s without a pose, "
+                           f"under {m.mocap_min_rate_hz:g} Hz or on a {m.mocap_jump_m:g} m jump"))
     width = max(len(k) for k, _ in rows)
     sys.stdout.write("".join(f"{k:<{width}}  {v}\n" for k, v in rows))
 
