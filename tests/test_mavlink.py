@@ -202,9 +202,9 @@ def test_udp_link_and_preflight_report(fleet):
         rep = b.preflight()
     finally:
         b.close()
-    assert rep["firmware"] == "ArduPilot" and rep["version"] == "4.5.7" and rep["mode"] == "STABILIZE"
-    assert rep["armed"] is False and rep["battery_pct"] == 80 and rep["nearest_cell"] == [1, 1]
-    assert rep["ready"] is True, rep["problems"]
+    assert rep.firmware == "ArduPilot" and rep.version == "4.5.7" and rep.mode == "STABILIZE"
+    assert rep.armed is False and rep.battery_pct == 80 and rep.nearest_cell == [1, 1]
+    assert rep.ready is True, rep.problems
     assert "armed" not in v.names()
 
 
@@ -442,7 +442,7 @@ def test_an_ekf_whose_variances_stay_high_is_refused_before_arming(fleet):
     v = fleet.start("--ekf-variance-until-s", "1e9")
     b = backend(room_config(position_timeout_s=1.0), v.url)
     rep = b.preflight()  # uavq preflight says what the takeoff would wait for
-    assert not rep["ready"] and rep["ekf"].startswith("the EKF's velocity/position variance is 0.90"), rep
+    assert not rep.ready and rep.ekf.startswith("the EKF's velocity/position variance is 0.90"), rep
     with pytest.raises(BackendError) as ei:
         b.begin((1, 1), None)
     b.close()
@@ -477,9 +477,9 @@ def test_a_px4_vehicle_at_rest_with_a_drifted_barometer_flies_from_where_it_stan
     said = []
     b = backend(room_config(), v.url)
     rep = b.preflight()
-    assert rep["ready"], rep["problems"]
-    assert rep["ekf"] == "healthy" and rep["ekf_flags"] & 0x80, rep  # CONST_POS_MODE set, and healthy
-    assert rep["room"]["floor_down_m"] == pytest.approx(0.5, abs=0.05), rep["room"]
+    assert rep.ready, rep.problems
+    assert rep.ekf == "healthy" and rep.ekf_flags & 0x80, rep  # CONST_POS_MODE set, and healthy
+    assert rep.room["floor_down_m"] == pytest.approx(0.5, abs=0.05), rep.room
     b.begin((1, 1), None, said.append)
     b.fly_move((2, 1), (1, 0))
     assert b.tel.ned_m[2] == pytest.approx(0.5 - 1.0, abs=0.25), b.tel.ned_m  # 1 m above the floor
@@ -729,8 +729,8 @@ def test_a_level_change_climbs_and_descends_over_mavlink(fleet, firmware):
     down = b.fly_move((2, 1, 1), (1, 2))
     assert min(s[3] for s in down.trajectory) < 1300 and math.dist(down.end_pos_m, (1.0, 0.0, 1.0)) <= 0.3
     rep = b.preflight()
-    assert rep["room"]["levels"] == 2 and rep["room"]["level_altitudes_m"] == [1.0, 2.0]
-    assert rep["nearest_cell"] == [2, 1, 1]
+    assert rep.room["levels"] == 2 and rep.room["level_altitudes_m"] == [1.0, 2.0]
+    assert rep.nearest_cell == [2, 1, 1]
     b.end()
     b.close()
     state = landed_and_disarmed(v)

@@ -99,25 +99,25 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
     finally:
         backend.close()
     if json_out:
-        print_json(report)
+        print_json(report.to_json())
     else:
         from rich.table import Table
 
         t = Table.grid(padding=(0, 2))
         t.add_column(style="bold")
         t.add_column()
-        t.add_row("link", f"{report['link']} (system {report['system_id']})")
-        t.add_row("firmware", f"{report['firmware']} {report['version'] or '(version unknown)'}")
-        t.add_row("mode", f"{report['mode']}, {'ARMED' if report['armed'] else 'disarmed'}")
-        pos = report["position_ned_m"]
+        t.add_row("link", f"{report.link} (system {report.system_id})")
+        t.add_row("firmware", f"{report.firmware} {report.version or '(version unknown)'}")
+        t.add_row("mode", f"{report.mode}, {'ARMED' if report.armed else 'disarmed'}")
+        pos = report.position_ned_m
         t.add_row("position", "no estimate" if pos is None else
                   f"NED {' '.join(metres_text(v) for v in pos)} m, grid "
-                  f"{' '.join(metres_text(v) for v in report['position_grid_m'][:2])} m, nearest cell "
-                  + ",".join(str(c) for c in report["nearest_cell"]))
-        t.add_row("battery", f"{_fmt(report['battery_pct'], '%', 0)}, {_fmt(report['battery_v'], ' V')}")
-        ekf = report["ekf"] if report["ekf"] != "healthy" else f"healthy (flags 0x{report['ekf_flags']:04x})"
+                  f"{' '.join(metres_text(v) for v in report.position_grid_m[:2])} m, nearest cell "
+                  + ",".join(str(c) for c in report.nearest_cell))
+        t.add_row("battery", f"{_fmt(report.battery_pct, '%', 0)}, {_fmt(report.battery_v, ' V')}")
+        ekf = report.ekf if report.ekf != "healthy" else f"healthy (flags 0x{report.ekf_flags:04x})"
         t.add_row("EKF", ekf)
-        room = report["room"]
+        room = report.room
         t.add_row("grid → room", f"cell 1,1 at NED {room['cell_1_1_ned_m']}, heading {room['heading_deg']:g}°, "
                                  f"altitude {room['altitude_m']:g} m above the floor (down "
                                  f"{room['floor_down_m']:g} m)")
@@ -126,28 +126,28 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
             t.add_row("levels", f"{room['levels']} at {alts} m above the floor; altitude fence from the safe floor "
                                 f"{room['safe_floor_m']:g} m to {room['level_altitudes_m'][-1] + cfg.mavlink.fence_margin_m:g} m "
                                 f"(ceiling {room['ceiling_m']:g} m)")
-        if report["gps"]:
-            t.add_row("GPS", report["gps"])
-        if report["origin"] is not None or report["mocap"] is not None:
-            o, h = report["origin"], report["home"]
+        if report.gps:
+            t.add_row("GPS", report.gps)
+        if report.origin is not None or report.mocap is not None:
+            o, h = report.origin, report.home
             t.add_row("EKF origin", "none" if o is None else f"{o[0]:.6f},{o[1]:.6f}, {o[2]:.1f} m"
                       + ("" if h is None else f"; home {h[0]:.6f},{h[1]:.6f}, {h[2]:.1f} m"))
-        mc = report["mocap"]
+        mc = report.mocap
         if mc is not None:
-            if mc["poses"]:
-                p = mc["position_ned_m"]
-                t.add_row("mocap", f"{mc['source']} ({mc['frame']}): {_fmt(mc['rate_hz'], ' Hz', 1)}, latest "
-                                   f"{_fmt(mc['age_s'], ' s', 3)} old, jitter {_fmt(mc['jitter_ms'], ' ms', 1)}, "
-                                   f"NED {' '.join(metres_text(v) for v in p[:3])} m, {mc['sent']} sent to the autopilot")
+            if mc.poses:
+                p = mc.position_ned_m
+                t.add_row("mocap", f"{mc.source} ({mc.frame}): {_fmt(mc.rate_hz, ' Hz', 1)}, latest "
+                                   f"{_fmt(mc.age_s, ' s', 3)} old, jitter {_fmt(mc.jitter_ms, ' ms', 1)}, "
+                                   f"NED {' '.join(metres_text(v) for v in p[:3])} m, {mc.sent} sent to the autopilot")
             else:
-                t.add_row("mocap", f"{mc['source']} ({mc['frame']}): no pose")
-        if report["extnav_params"]:
+                t.add_row("mocap", f"{mc.source} ({mc.frame}): no pose")
+        if report.extnav_params:
             t.add_row("parameters", ", ".join(f"{k} {_fmt(v, digits=0) if v is None else f'{v:g}'}"
-                                              for k, v in report["extnav_params"].items()))
-        t.add_row("verdict", "[green]ready to fly[/]" if report["ready"] else
-                  "[red]not ready:[/] " + "; ".join(report["problems"]))
+                                              for k, v in report.extnav_params.items()))
+        t.add_row("verdict", "[green]ready to fly[/]" if report.ready else
+                  "[red]not ready:[/] " + "; ".join(report.problems))
         console.print(t)
-    if not report["ready"]:
+    if not report.ready:
         raise typer.Exit(1)
 
 

@@ -185,7 +185,7 @@ class MavlinkBackend:
         self.link.close()
 
     # ------------------------------------------------------------------ preflight report
-    def preflight(self, on_info=None, wait_s: float = 3.0, until_ready: bool = False) -> dict:
+    def preflight(self, on_info=None, wait_s: float = 3.0, until_ready: bool = False) -> safety.Readiness:
         """Connect and report link, firmware, mode, armed state, position estimate, EKF and battery,
         without flying. Waits up to ``wait_s`` (wall) for the telemetry; with ``until_ready``, until
         nothing stands in the way of a flight (then ``wait_s`` is the deadline), saying what is pending
@@ -205,7 +205,7 @@ class MavlinkBackend:
                 said = {"text": None, "at": 0.0}
 
                 def pending() -> bool:
-                    problems = self._readiness()["problems"]
+                    problems = self._readiness().problems
                     if not problems and not self.extnav.have_first_poses():
                         problems = ["measuring the mocap stream"]  # a report on a rate window, not on 3 poses
                     text = "; ".join(problems)
@@ -243,15 +243,15 @@ class MavlinkBackend:
             self._prearm_poked = now
             self.link.command_nowait(mav.MAV_CMD_RUN_PREARM_CHECKS)
 
-    def _readiness(self) -> dict:
-        report = {"link": self.url, "system_id": self.link.system_id,
-                  **safety.readiness(self.tel, self.firmware, self.room, self.mavlink_cfg)}
-        report.update(self.extnav.report())
+    def _readiness(self) -> safety.Readiness:
+        report = safety.readiness(self.tel, self.firmware, self.room, self.mavlink_cfg).with_link(
+            self.url, self.link.system_id)
         mocap = self.extnav.flight_problem() or self.extnav.agreement_problem()
         extra = self.extnav.origin_problems() + ([mocap] if mocap else []) + self.extnav.param_problems()
-        report["problems"] = report["problems"] + extra
-        report["ready"] = not report["problems"]
-        return report
+        tel = self.tel
+        return report.with_extnav(self.mavlink_cfg.gps_origin, None if tel.origin is None else list(tel.origin),
+                                  None if tel.home is None else list(tel.home), self.extnav.report(),
+                                  self.extnav.params, extra)
 
     # ------------------------------------------------------------------ flight phases
     def _preflight_and_takeoff(self) -> None:

@@ -215,19 +215,17 @@ class ExternalNav:
             said.append(f"{name}: {value:g} → {want:g} ({why})")
         return said
 
-    def report(self) -> dict:
-        """For the preflight report: the origin, home and mocap stream as the vehicle and the bridge see them."""
-        lat, lon, alt = self.cfg.gps_origin
-        out = {"gps_origin": [lat, lon, alt], "origin": None if self.tel.origin is None else list(self.tel.origin),
-               "home": None if self.tel.home is None else list(self.tel.home), "mocap": None,
-               "extnav_params": dict(self.params)}
-        if self.bridge is not None:
-            st = self.bridge.stats()
-            out["mocap"] = {"source": self.bridge.source.describe, "frame": self.bridge.source.frame,
-                            "poses": st.poses, "sent": st.sent,
-                            "rate_hz": None if st.rate_hz is None else round(st.rate_hz, 1),
-                            "age_s": None if st.age_s is None else round(st.age_s, 3),
-                            "jitter_ms": None if st.jitter_ms is None else round(st.jitter_ms, 2),
-                            "position_ned_m": None if st.last is None else [round(v, 3) for v in st.last.ned_m],
-                            "problem": self.bridge.problem}
-        return out
+    def report(self):
+        """For the preflight report: the mocap stream as the bridge sees it (a :class:`.safety.MocapReport`),
+        None without one."""
+        from .safety import MocapReport
+
+        if self.bridge is None:
+            return None
+        st = self.bridge.stats()
+        return MocapReport(source=self.bridge.source.describe, frame=self.bridge.source.frame, poses=st.poses,
+                           sent=st.sent, rate_hz=None if st.rate_hz is None else round(st.rate_hz, 1),
+                           age_s=None if st.age_s is None else round(st.age_s, 3),
+                           jitter_ms=None if st.jitter_ms is None else round(st.jitter_ms, 2),
+                           position_ned_m=None if st.last is None else [round(v, 3) for v in st.last.ned_m],
+                           problem=self.bridge.problem)

@@ -123,23 +123,90 @@ def prearm_failing(tel: Telemetry) -> bool:
     return bool(tel.sensors_present & bit) and not tel.sensors_health & bit
 
 
-def readiness(tel: Telemetry, firmware: Firmware, room: Room, limits: MavlinkConfig) -> dict:
-    """What the vehicle says now, as the preflight report shows it; ``problems`` lists what would stop a
-    flight and ``ready`` is True when there is none. Plain numbers and strings (JSON as it is)."""
+@dataclasses.dataclass(frozen=True)
+class MocapReport:
+    """The mocap stream as uavq's bridge sees it before a flight: its source and frame, poses read and sent
+    on, their rate (Hz), the latest one's age (s), the jitter (ms), the latest position (NED, m) and the
+    bridge's verdict (None: flyable)."""
+
+    source: str
+    frame: str
+    poses: int
+    sent: int
+    rate_hz: Optional[float]
+    age_s: Optional[float]
+    jitter_ms: Optional[float]
+    position_ned_m: Optional[list[float]]
+    problem: Optional[str]
+
+
+@dataclasses.dataclass(frozen=True)
+class Readiness:
+    """The preflight report (``uavq preflight``): what the vehicle says now and the problems that would stop a
+    flight (``ready`` when there is none). ``room`` is :meth:`Room.describe` with the floor measured where
+    the vehicle stands; the link, the EKF origin and home and the mocap come from the backend
+    (:meth:`with_link`, :meth:`with_extnav`). :meth:`to_json` is ``preflight --json``."""
+
+    firmware: str
+    version: Optional[str]
+    mode: str
+    armed: bool
+    battery_pct: Optional[float]
+    battery_v: Optional[float]
+    position_ned_m: Optional[list[float]]
+    position_grid_m: Optional[list[float]]
+    nearest_cell: Optional[list[int]]
+    room: dict
+    landed_state: Optional[str]
+    gps: Optional[str]
+    statustext: list[str]
+    ekf_flags: Optional[int]
+    ekf: str
+    problems: list[str]
+    link: Optional[str] = None
+    system_id: Optional[int] = None
+    gps_origin: Optional[list[float]] = None
+    origin: Optional[list[float]] = None
+    home: Optional[list[float]] = None
+    mocap: Optional[MocapReport] = None
+    extnav_params: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def ready(self) -> bool:
+        return not self.problems
+
+    def with_link(self, url: str, system_id: Optional[int]) -> "Readiness":
+        return dataclasses.replace(self, link=url, system_id=system_id)
+
+    def with_extnav(self, gps_origin, origin, home, mocap: Optional[MocapReport], extnav_params: dict,
+                    problems: list[str]) -> "Readiness":
+        """The report with what the external-navigation side knows, and its ``problems`` added."""
+        return dataclasses.replace(self, gps_origin=list(gps_origin), origin=origin, home=home, mocap=mocap,
+                                   extnav_params=dict(extnav_params), problems=self.problems + list(problems))
+
+    def to_json(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["mocap"] = None if self.mocap is None else dataclasses.asdict(self.mocap)
+        d["statustext"], d["problems"] = list(self.statustext), list(self.problems)
+        d["ready"] = self.ready
+        return d
+
+
+def readiness(tel: Telemetry, firmware: Firmware, room: Room, limits: MavlinkConfig) -> Readiness:
+    """What the vehicle says now, as the preflight report shows it (:class:`Readiness`), its ``problems``
+    what would stop a flight."""
     problems = []
-    report = {"firmware": firmware.name, "version": tel.version, "mode": firmware.mode_name(tel.custom_mode),
-              "armed": tel.armed, "battery_pct": tel.battery_pct, "battery_v": tel.battery_v,
-              "position_ned_m": None, "position_grid_m": None, "nearest_cell": None, "room": room.describe(),
-              "landed_state": landed_state_name(tel.landed_state), "gps": tel.gps, "statustext": list(tel.texts)}
+    position_ned = position_grid = nearest = None
+    described = room.describe()
     if tel.ned_m is None:
         problems.append("no local position estimate (LOCAL_POSITION_NED)")
     else:
         x, y = grid_position_m(tel, room)
-        report["position_ned_m"] = [round(v, 3) for v in tel.ned_m]
-        report["position_grid_m"] = [round(x, 3), round(y, 3)]
-        report["nearest_cell"] = list(room.ned_to_cell(*tel.ned_m))  # (x, y, z) with levels
+        position_ned = [round(v, 3) for v in tel.ned_m]
+        position_grid = [round(x, 3), round(y, 3)]
+        nearest = list(room.ned_to_cell(*tel.ned_m))  # (x, y, z) with levels
         if not tel.armed:  # the floor is where it stands (a barometer's estimate is not 0 on the ground)
-            report["room"] = dataclasses.replace(room, floor_down_m=tel.ned_m[2]).describe()
+            described = dataclasses.replace(room, floor_down_m=tel.ned_m[2]).describe()
         else:
             alt = height_m(tel, room)
             if room.nearest_level_error_m(alt) > limits.altitude_tolerance_m and alt > ON_GROUND_M:
@@ -155,14 +222,15 @@ def readiness(tel: Telemetry, firmware: Firmware, room: Room, limits: MavlinkCon
     if not tel.has_battery_report:
         problems.append("no battery report (SYS_STATUS)")
     ekf = ekf_takeoff_problem(tel, firmware)
-    report["ekf_flags"] = tel.ekf_flags
-    report["ekf"] = "not reported" if tel.ekf_flags is None else (ekf or "healthy")
     if ekf:
         problems.append(ekf)
     if prearm_failing(tel):
         # only a "PreArm: ..." line says why; the latest other STATUSTEXT would be a non sequitur
         # (ArduPilot says "PreArm: ..." by itself, "Arm: ..." when asked with MAV_CMD_RUN_PREARM_CHECKS)
         problems.append("pre-arm checks failing" + (f" ({tel.prearm_text})" if tel.prearm_text else ""))
-    report["problems"] = problems
-    report["ready"] = not problems
-    return report
+    return Readiness(firmware=firmware.name, version=tel.version, mode=firmware.mode_name(tel.custom_mode),
+                     armed=tel.armed, battery_pct=tel.battery_pct, battery_v=tel.battery_v,
+                     position_ned_m=position_ned, position_grid_m=position_grid, nearest_cell=nearest,
+                     room=described, landed_state=landed_state_name(tel.landed_state), gps=tel.gps,
+                     statustext=list(tel.texts), ekf_flags=tel.ekf_flags,
+                     ekf="not reported" if tel.ekf_flags is None else (ekf or "healthy"), problems=problems)
