@@ -255,7 +255,8 @@ def test_ctrl_c_between_journal_and_memory_loses_nothing(root, monkeypatch):
 # (its first and its last execution in the run), and check that the session on disk is then exactly a
 # prefix of the uninterrupted run: resuming it ends byte-identical. (The simulator's inner loop is one
 # "during the move" case, covered by the real-signal test above.)
-_TRACED = ("training.py", "session.py", "storage.py", "qlearning.py")
+_TRACED = ("training.py", "storage.py", "qlearning.py") + tuple(f"session/{m}.py" for m in (
+    "core", "lock", "snapshot", "layout", "create"))  # the session package, as session.py was
 
 
 def _tracer(on_line):

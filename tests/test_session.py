@@ -731,12 +731,12 @@ def test_an_error_opening_the_journal_for_reading_is_one_line_saying_what_is_com
 def test_writing_the_pid_into_the_lock_on_a_full_disk_says_what_is_committed(root, monkeypatch, cli):
     make_session(root)
     train_here(root, episodes=1, max_steps=6)
-    from uavq_cli import session as session_mod
+    from uavq_cli.session import lock
 
     def pwrite(fd, data, offset):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(session_mod.os, "pwrite", pwrite)
+    monkeypatch.setattr(lock.os, "pwrite", pwrite)
     line = assert_one_line_error(cli("train-episode", "s", "--quiet"), code=1,
                                  contains=f"{root / 's' / 'lock'}: writing the trainer's pid failed (No space left")
     assert "6 steps committed, the session is consistent; free space and run train-episode again" in line
