@@ -22,7 +22,8 @@ of the Q-table and an interruption loses at most the step in flight. docs/sessio
 from .core import SNAPSHOT_EVERY, SNAPSHOT_EVERY_PLANNING, Session, open_for_training, open_session
 from .create import create_session
 from .layout import (CONFIG_FILE, JOURNAL_FILE, LOCK_FILE, NAME_MAX_CHARS, STATE_FILE, WARM_MODEL_FILE, WARM_Q_FILE,
-                     list_sessions, read_config_file, remove_dead_leftovers, session_dir, validate_config, validate_name)
+                     list_sessions, read_config_file, remove_dead_leftovers, session_dir, validate_config,
+                     validate_name)
 from .lock import SessionLock, _HeldInterrupt
 from .planned import PlannedStep, flat_cell, planner_of
 from .snapshot import (Snapshot, check_config_seal, check_journal_covers, decode_q_table, initial_snapshot, read_header,
