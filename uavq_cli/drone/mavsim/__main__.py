@@ -4,4 +4,5 @@ import sys
 
 from .server import main
 
-sys.exit(main())
+if __name__ == "__main__":  # importing the package's modules (tests walk them all) runs nothing
+    sys.exit(main())

@@ -116,7 +116,7 @@ class ArduCopterRules(VehicleRules):
         # after a gap in its position source: healthy flags, "EKF variance")
         until = server.options.ekf_variance_until_s
         var = 0.9 if until is not None and server.vehicle.t_s < until else 0.1
-        server._send(server.conn.mav.ekf_status_report_send, flags, var, var, 0.1, 0.1, 0.0)
+        server.send(server.conn.mav.ekf_status_report_send, flags, var, var, 0.1, 0.1, 0.0)
 
 
 class PX4Rules(VehicleRules):
@@ -164,7 +164,7 @@ class PX4Rules(VehicleRules):
         return flags
 
     def send_estimator(self, server: "Server", flags: int) -> None:
-        server._send(server.conn.mav.estimator_status_send, int(server.vehicle.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1,
+        server.send(server.conn.mav.estimator_status_send, int(server.vehicle.t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1,
                      0.0, 0.0, 0.05, 0.05)
 
 

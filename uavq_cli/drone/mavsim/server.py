@@ -100,7 +100,7 @@ class Server:
         self.ignored_once: set[int] = set()
 
     # ---- output
-    def _send(self, fn, *a, **kw) -> None:
+    def send(self, fn, *a, **kw) -> None:
         if self.vehicle.link_up:
             try:
                 fn(*a, **kw)
@@ -116,7 +116,7 @@ class Server:
 
     def send_texts(self) -> None:
         for sev, text in self.vehicle.texts:
-            self._send(self.conn.mav.statustext_send, sev, text.encode()[:50])
+            self.send(self.conn.mav.statustext_send, sev, text.encode()[:50])
         self.vehicle.texts.clear()
 
     def send_stream(self, msg_id: int) -> None:
@@ -125,21 +125,21 @@ class Server:
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0)
             status = mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY
-            self._send(m.heartbeat_send, mav.MAV_TYPE_QUADROTOR, v.fw.autopilot, base, v.mode, status)
+            self.send(m.heartbeat_send, mav.MAV_TYPE_QUADROTOR, v.fw.autopilot, base, v.mode, status)
         elif msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if v.position_valid:
                 bn, be = self.options.velocity_bias
-                self._send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m + self.options.ground_down_m,
+                self.send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m + self.options.ground_down_m,
                            v.sim.vx + bn, v.sim.vy + be, v.vd_mps)
         elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
             prearm = mav.MAV_SYS_STATUS_PREARM_CHECK
             present = prearm if v.rules.reports_prearm else 0
             health = prearm if (v.rules.reports_prearm and v.position_valid and not self.options.refuse_arm) else 0
-            self._send(m.sys_status_send, present, present, health, 200, int(v.battery_v() * 1000), 1000,
+            self.send(m.sys_status_send, present, present, health, 200, int(v.battery_v() * 1000), 1000,
                        int(round(v.battery_pct)), 0, 0, 0, 0, 0, 0)
         elif msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
             cell_mv = int(v.battery_v() / CELLS * 1000)
-            self._send(m.battery_status_send, 0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500,
+            self.send(m.battery_status_send, 0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500,
                        [cell_mv] * CELLS + [65535] * 6, 100, -1, -1, int(round(v.battery_pct)))
         elif msg_id in (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS):
             if v.ekf_const_pos:  # no position aiding: ArduPilot's EKF3 says so with CONST_POS_MODE (0x00a7)
@@ -152,17 +152,17 @@ class Server:
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
             v.rules.send_estimator(self, flags)
         elif msg_id == mav.MAVLINK_MSG_ID_SYSTEM_TIME:
-            self._send(m.system_time_send, 0, t_ms)
+            self.send(m.system_time_send, 0, t_ms)
         elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             landed = mav.MAV_LANDED_STATE_ON_GROUND if v.landed else mav.MAV_LANDED_STATE_IN_AIR
-            self._send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
+            self.send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def send_version(self) -> None:
         major, minor, patch = self.vehicle.rules.version
         sw = (major << 24) | (minor << 16) | (patch << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL
         caps = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
-        self._send(self.conn.mav.autopilot_version_send, caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+        self.send(self.conn.mav.autopilot_version_send, caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
 
     # ---- input
     def handle(self, msg) -> None:
@@ -215,7 +215,7 @@ class Server:
             v.event("message_interval", msg_id=msg_id)
             if self.options.ignore_first_intervals and msg_id not in self.ignored_once:
                 self.ignored_once.add(msg_id)  # acknowledged, then forgotten: as if the request was lost
-                self._send(self.conn.mav.command_ack_send, c, mav.MAV_RESULT_ACCEPTED, 0, 0, msg.get_srcSystem(),
+                self.send(self.conn.mav.command_ack_send, c, mav.MAV_RESULT_ACCEPTED, 0, 0, msg.get_srcSystem(),
                            msg.get_srcComponent())
                 return
             if self.options.legacy_streams:
@@ -239,14 +239,14 @@ class Server:
         elif c in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             if c == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or int(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 result = mav.MAV_RESULT_ACCEPTED
-                self._send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(),
+                self.send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(),
                            msg.get_srcComponent())
                 self.send_version()
                 return
             result = mav.MAV_RESULT_UNSUPPORTED
         else:
             result = mav.MAV_RESULT_UNSUPPORTED
-        self._send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self.send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self.send_texts()
 
     def reboot(self) -> None:
