@@ -276,7 +276,8 @@ def train_here(root: Path, name: str = "s", episodes: int = 1, max_steps: int | 
         if checkpoint != "normal":
             real = s.checkpoint
             s.checkpoint = (lambda: real() if s._snapshot_due() else None) if checkpoint == "due" else (lambda: None)
-        result = train(s, make_backend(s.config), episodes=episodes, max_steps=max_steps, callback=callback)
+        with make_backend(s.config) as backend:
+            result = train(s, backend, episodes=episodes, max_steps=max_steps, callback=callback)
         return state_of(s), result
     finally:
         s.close()

@@ -116,8 +116,8 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
     root = session(tmp_path)
     infos = []
     with open_for_training(root, "s") as s:
-        b = MavlinkBackend(s.config, v.url)
-        result = train(s, b, episodes=1, callback=Infos(infos))
+        with MavlinkBackend(s.config, v.url) as b:
+            result = train(s, b, episodes=1, callback=Infos(infos))
     assert result.episodes_finished == [1]
     s = open_session(root, "s")
     assert s.episode == 2 and s.total_steps == result.steps >= 3
@@ -150,7 +150,8 @@ def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, f
     v1 = fleet.start("--battery-low-after-s", "12", firmware=firmware)
     with open_for_training(root, "s") as s:
         with pytest.raises(TrainingInterrupted) as ei:
-            train(s, MavlinkBackend(s.config, v1.url), episodes=1)
+            with MavlinkBackend(s.config, v1.url) as backend:
+                train(s, backend, episodes=1)
     assert ei.value.reason == "low_battery"
     assert "battery at" in str(ei.value)  # what to do next is the CLI's line (test_mavlink_cli.py)
     landed_and_disarmed(v1)
@@ -169,7 +170,8 @@ def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, f
                 if not first:
                     first.append(record)
 
-        result = train(s, MavlinkBackend(s.config, v2.url), episodes=1, callback=First())
+        with MavlinkBackend(s.config, v2.url) as backend:
+            result = train(s, backend, episodes=1, callback=First())
     assert result.episodes_finished == [1]
     assert first[0].episode == 1 and first[0].k == paused_k and first[0].s == paused_cell
     landed_and_disarmed(v2)
@@ -245,7 +247,8 @@ def test_fence_breach_lands_and_commits_nothing(tmp_path, fleet, firmware):
     v = fleet.start("--drift-after-s", "8", "--drift-mps", "3", firmware=firmware)
     with open_for_training(root, "s") as s:
         with pytest.raises(TrainingInterrupted) as ei:
-            train(s, MavlinkBackend(s.config, v.url), episodes=1)
+            with MavlinkBackend(s.config, v.url) as backend:
+                train(s, backend, episodes=1)
         k_committed = s.k
     assert ei.value.reason == "fence" and "geofence" in str(ei.value)
     s = open_session(root, "s")
@@ -264,7 +267,8 @@ def test_link_drop_mid_move_abandons_it_within_seconds(tmp_path, fleet, firmware
     with open_for_training(root, "s") as s:
         t0 = time.monotonic()
         with pytest.raises(TrainingInterrupted) as ei:
-            train(s, MavlinkBackend(s.config, v.url), episodes=1)
+            with MavlinkBackend(s.config, v.url) as backend:
+                train(s, backend, episodes=1)
         k_before = s.k
     elapsed_s = time.monotonic() - t0
     assert ei.value.reason == "link_lost" and "not committed" in str(ei.value)
@@ -300,7 +304,7 @@ def test_ctrl_c_mid_move_lands_and_commits_nothing(tmp_path, fleet, firmware):
         b.begin(s.cell, None)
         timer = threading.Timer(0.15, lambda: os.kill(os.getpid(), signal.SIGINT))
         timer.start()
-        with pytest.raises(TrainingInterrupted) as ei:
+        with pytest.raises(TrainingInterrupted) as ei, b:
             train(s, b, episodes=1)
         timer.join()
         k_before = s.k
@@ -533,7 +537,8 @@ def test_a_reboot_in_flight_abandons_the_move_and_commits_nothing(tmp_path, flee
     v = fleet.start("--reboot-at-s", "12")  # after the takeoff, during the first moves
     with open_for_training(root, "s") as s:
         with pytest.raises(TrainingInterrupted) as ei:
-            train(s, MavlinkBackend(s.config, v.url), episodes=1)
+            with MavlinkBackend(s.config, v.url) as backend:
+                train(s, backend, episodes=1)
         k_before = s.k
     assert "reboot" in v.names() and "not committed" in str(ei.value)
     assert "disarmed" in str(ei.value) and "autopilot reboot" in str(ei.value), ei.value
@@ -744,7 +749,8 @@ def test_whole_3d_training_episode_over_mavlink(tmp_path, fleet):
     cfg["grid"].update(width=2, height=1, goal=[2, 1, 2])
     create_session(root, "s", build_config(cfg))
     with open_for_training(root, "s") as s:
-        result = train(s, MavlinkBackend(s.config, v.url), episodes=1)
+        with MavlinkBackend(s.config, v.url) as backend:
+            result = train(s, backend, episodes=1)
     assert result.episodes_finished == [1]
     s = open_session(root, "s")
     steps = list(s.read_steps())

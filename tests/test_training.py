@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import assert_same_state, load, make_session, state_of, train_here
 
-from uavq_cli.backend import make_backend
+from uavq_cli.backend import Owned, make_backend
 from uavq_cli.config import SessionConfig
 from uavq_cli.errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from uavq_cli.flight import Move
@@ -16,10 +16,10 @@ from uavq_cli.qlearning import q_update
 from uavq_cli.records import VehicleState
 from uavq_cli.session import open_for_training
 from uavq_cli.sim import SimBackend
-from uavq_cli.training import TrainingCallback, TrainingInterrupted, fly_policy, train
+from uavq_cli.training import TrainingCallback, TrainingInterrupted, converged_for, fly_policy, train
 
 
-class FailingBackend:
+class FailingBackend(Owned):
     """The simulator, except that move number ``fail_at`` (0-based, this run) raises ``exc``."""
 
     def __init__(self, inner, fail_at, exc):
@@ -138,7 +138,7 @@ def test_failed_move_leaves_the_session_as_before(root, exc, reason, safe):
     s = open_for_training(root, "b")
     try:
         be = FailingBackend(make_backend(s.config), fail_at=7, exc=exc)
-        with pytest.raises(TrainingInterrupted) as info:
+        with pytest.raises(TrainingInterrupted) as info, be:  # whoever builds a backend closes it
             train(s, be, episodes=2)
         # the move's word on the vehicle reaches the caller: a lost link leaves it to the autopilot's failsafe
         assert info.value.reason == reason and info.value.safe is safe and be.closed == 1
@@ -158,7 +158,7 @@ def test_unexpected_error_in_a_move_propagates_after_saving(root):
     s = open_for_training(root, "s")
     try:
         be = FailingBackend(make_backend(s.config), fail_at=3, exc=RuntimeError("boom"))
-        with pytest.raises(RuntimeError, match="boom"):
+        with pytest.raises(RuntimeError, match="boom"), be:
             train(s, be, episodes=1)
     finally:
         s.close()
@@ -264,8 +264,8 @@ def test_training_never_touches_global_random_state(root):
 
 @pytest.mark.parametrize("fail_at", [None, 2])
 def test_a_snapshot_that_cannot_be_written_still_lands_the_vehicle(root, fail_at):
-    """The final (or the after-a-failure) snapshot hits a full disk: the backend is still closed, which
-    lands a vehicle still flying, before the disk error reaches the user."""
+    """The final (or the after-a-failure) snapshot hits a full disk: the backend is still closed by its owner's
+    ``with``, which lands a vehicle still flying, before the disk error reaches the user."""
     import errno
 
     from uavq_cli.errors import StorageError
@@ -280,8 +280,24 @@ def test_a_snapshot_that_cannot_be_written_still_lands_the_vehicle(root, fail_at
 
     s.checkpoint = full_disk
     try:
-        with pytest.raises(StorageError):
+        with pytest.raises(StorageError), be:
             train(s, be, episodes=1)
     finally:
         s.close()
     assert be.closed == 1
+
+
+def test_train_and_fly_policy_never_close_the_backend_they_are_handed(root):
+    """Whoever builds a backend owns it (issue 21): train and fly_policy fly it and leave it open, so one
+    backend serves several calls, and the owner's ``with`` closes it once."""
+    make_session(root)
+    with open_for_training(root, "s") as s:
+        be = FailingBackend(make_backend(s.config), fail_at=-1, exc=None)
+        with be:
+            train(s, be, episodes=1)
+            assert be.closed == 0
+            train(s, be, episodes=400, callback=converged_for(3))
+            flight = fly_policy(s, be, (1, 1))
+            assert be.closed == 0 and len(flight.actions) == 8
+        assert be.closed == 1
+

@@ -41,7 +41,24 @@ class Backend(Protocol):
         """Hover; then land and disarm unless ``land`` is False."""
 
     def close(self) -> None:
-        """Release the link. Safe to call more than once."""
+        """Release the link; a vehicle still flying (no :meth:`end`: an exception elsewhere) is landed first.
+        Safe to call more than once."""
+
+    def __enter__(self) -> "Backend": ...
+
+    def __exit__(self, *exc) -> None: ...
+
+
+class Owned:
+    """What makes a backend a context manager: whoever builds one (:func:`make_backend`) owns it and closes
+    it, ``with make_backend(cfg) as backend: train(session, backend)``; :func:`uavq_cli.training.train` and
+    ``fly_policy`` fly the backend they are handed and never close it."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 BACKENDS = ("sim", "mavlink")

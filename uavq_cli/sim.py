@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from .backend import Owned
 from .config import ControllerConfig, SimConfig
 from .errors import BackendError, MoveFailed
 from .flight import Move, MoveController, MoveController3
@@ -171,7 +172,7 @@ def fly_sim_move3(sim: KinematicSim3, pid: PID3, target_m: tuple[float, float, f
                 end_pos_m=(sim.x, sim.y, sim.z), end_vel_mps=(sim.vx, sim.vy, sim.vz))
 
 
-class SimBackend:
+class SimBackend(Owned):
     """The kinematic simulator behind the Backend protocol."""
 
     name = "sim"

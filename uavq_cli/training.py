@@ -251,18 +251,12 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                     _begin(backend, session, info)  # back to the start: not a learning step
         backend.end(land=land)
     except BaseException as exc:
-        try:
-            session.checkpoint()
-        finally:
-            backend.close()  # a vehicle still flying is landed, even if the snapshot cannot be written
+        session.checkpoint()  # whoever owns the backend closes it: a vehicle still flying is landed then
         if isinstance(exc, KeyboardInterrupt):  # Ctrl-C outside a move (its own case is above)
             raise TrainingInterrupted("interrupted between moves; no move was in flight and every completed "
                                       "step is saved", StopReason.INTERRUPTED) from None
         raise
-    try:
-        session.checkpoint()
-    finally:
-        backend.close()
+    session.checkpoint()
     tell_warnings()
     return result
 
@@ -312,6 +306,4 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, callback: Optional
         raise TrainingInterrupted("interrupted while flying the policy", StopReason.INTERRUPTED) from None
     except MoveFailed as exc:
         raise TrainingInterrupted(f"policy flight failed: {exc}", exc.reason, exc.safe) from None
-    finally:
-        backend.close()
     return flight

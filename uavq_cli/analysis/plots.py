@@ -433,7 +433,8 @@ def _policy_flight(session):
 
     cfg = session.config
     try:  # the session's own simulator, built the one way backends are (its grid refuses obstacle cells)
-        return fly_policy(session, make_backend(cfg, backend="sim"), tuple(cfg.grid.start))
+        with make_backend(cfg, backend="sim") as backend:
+            return fly_policy(session, backend, tuple(cfg.grid.start))
     except UavqError as exc:
         return str(exc)
 

@@ -72,17 +72,15 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
     url = connect or cfg.mavlink.connect
     if not url:
         raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
+    from ..backend import make_backend
     from ..config import check_mavlink_url, with_heartbeat_timeout
 
     check_mavlink_url(url)
     cfg = with_heartbeat_timeout(cfg, heartbeat_timeout)
-    from ..drone.backend import MavlinkBackend  # pymavlink only now
-
-    backend = MavlinkBackend(cfg, url)
     if write_params and not cfg.mavlink.mocap:
         raise InvalidConfig("--write-params sets the parameters a mocap set-up needs: give the session a source "
                             "first (uavq set NAME --mocap SOURCE)")
-    try:
+    with make_backend(cfg, backend="mavlink", connect=url) as backend:  # pymavlink only now; it checks the URL
         if write_params:
             info = None if json_out else (lambda text: err_console.print(f"[dim]{text}[/]", markup=True))
             backend.on_info = info or (lambda text: None)
@@ -96,8 +94,6 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
                                    (lambda text: err_console.print(f"[dim]{text}[/]", markup=True)),
                                    wait_s=QUICK_WAIT_S if wait_s is None else wait_s,
                                    until_ready=wait_s is not None)
-    finally:
-        backend.close()
     if json_out:
         print_json(report.to_json())
     else:

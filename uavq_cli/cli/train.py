@@ -374,20 +374,21 @@ def train_episode(
             say(f"note: the greedy policy is already optimal; this episode still explores (ε={eps:.3g}) and keeps "
                 f"learning — uavq fly-policy {name} flies the greedy policy without exploring")
         try:
-            if live_ok:
-                with no_control_echo():
-                    try:
-                        live.start()
-                        result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback,
-                                       land=not no_land, stop_on_proof=until_converged)
-                    except BaseException:
-                        live.transient = True  # Ctrl-C or a failure: the panel goes, the one error line stays
-                        raise
-                    finally:
-                        live.stop()
-            else:
-                result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback, land=not no_land,
-                               stop_on_proof=until_converged)
+            with be:  # closed (a vehicle still flying landed) before any error line is printed
+                if live_ok:
+                    with no_control_echo():
+                        try:
+                            live.start()
+                            result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback,
+                                           land=not no_land, stop_on_proof=until_converged)
+                        except BaseException:
+                            live.transient = True  # Ctrl-C or a failure: the panel goes, the error line stays
+                            raise
+                        finally:
+                            live.stop()
+                else:
+                    result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback,
+                                   land=not no_land, stop_on_proof=until_converged)
         except TrainingInterrupted as exc:
             where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
             what = _NEXT_STEP.get(exc.reason, "").replace("NAME", name) or None
@@ -494,7 +495,7 @@ def fly_policy_cmd(
                     view.on_policy_step(cell, action, flight_s)
 
         try:
-            with no_control_echo() if live is not None else contextlib.nullcontext():
+            with be, no_control_echo() if live is not None else contextlib.nullcontext():
                 try:
                     flight = fly_policy(s, be, start, callback=Shown(), land=not no_land)
                 finally:

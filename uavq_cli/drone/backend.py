@@ -25,6 +25,7 @@ import math
 import time
 from typing import Callable, NoReturn, Optional
 
+from ..backend import Owned
 from ..config import SessionConfig
 from ..errors import BackendError, MoveFailed
 from ..flight import Move, MoveController, MoveController3
@@ -45,7 +46,7 @@ PREARM_POKE_EVERY_S = 5.0   # preflight asks ArduPilot to run its pre-arm checks
 EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
 
 
-class MavlinkBackend:
+class MavlinkBackend(Owned):
     """A MAVLink autopilot behind the Backend protocol. ``connect`` is a pymavlink URL (``tcp:HOST:PORT``,
     ``udpin:0.0.0.0:14550``, ``udpout:HOST:PORT``, ``/dev/ttyACM0:57600``). Nothing happens until
     :meth:`begin` (or :meth:`preflight`)."""
