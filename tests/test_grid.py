@@ -121,3 +121,49 @@ def test_no_path_from_or_to_a_cell_that_is_not_free_or_walled_off():
     assert walled.path((1, 1), (5, 5)) is None
     assert g5().path((0, 5), (3, 1)) is None  # off the grid
     assert g5(obstacles=[(3, 1)]).path((3, 1), (1, 1)) is None and g5(obstacles=[(3, 1)]).path((1, 1), (3, 1)) is None
+
+
+def _reference_distances(grid, goal):
+    """The plainest breadth-first search, cell by cell, to check Grid's frontier-at-a-time one against."""
+    from collections import deque
+
+    dist = {goal: 0}
+    queue = deque([goal])
+    while queue:
+        c = queue.popleft()
+        for m in grid.moves:
+            n = tuple(v + d for v, d in zip(c, m))
+            if grid.is_free(n) and n not in dist:
+                dist[n] = dist[c] + 1
+                queue.append(n)
+    return dist
+
+
+def test_the_search_agrees_with_a_plain_bfs_in_random_rooms_flat_and_with_levels():
+    import random
+
+    import numpy as np
+
+    rng = random.Random(5)
+    for trial in range(150):
+        levels = rng.choice([None, rng.randint(1, 3)])
+        w, h = rng.randint(1, 9), rng.randint(1, 9)
+        cells = [(x, y) for x in range(1, w + 1) for y in range(1, h + 1)]
+        if levels is not None:
+            cells = [(x, y, z) for x, y in cells for z in range(1, levels + 1)]
+        obstacles = frozenset(rng.sample(cells, rng.randint(0, len(cells) // 3)))
+        free = [c for c in cells if c not in obstacles]
+        if len(free) < 2:
+            continue
+        start, goal = rng.sample(free, 2)
+        grid = Grid(w, h, start, goal, obstacles, levels)
+        got = grid.distances_to_goal()
+        want = _reference_distances(grid, goal)
+        for c in cells:
+            assert got[grid.index(c)] == want.get(c, -1), (trial, c)
+        path = grid.path(start, goal)
+        assert (path is None) == (start not in want)
+        if path is not None:
+            assert len(path) - 1 == want[start]
+            assert all(any(grid.step(a, k) == b for k in range(grid.n_actions)) for a, b in zip(path, path[1:]))
+    assert np.all(Grid(3, 3, (1, 1), (3, 3), frozenset({(2, 1), (2, 2), (2, 3)})).distances_to_goal()[0] == -1)

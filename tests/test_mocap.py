@@ -15,7 +15,7 @@ import pytest
 
 from conftest import run_uavq
 from uavq_cli.drone.mocap import (Bridge, MotionCaptureSource, UdpLineSource, euler_from_quat, parse_line,
-                                  parse_source, quat_from_euler, to_ned)
+                                  parse_source, to_ned)
 from uavq_cli.drone.telemetry import VehicleClock
 from uavq_cli.errors import InvalidConfig
 
@@ -47,6 +47,14 @@ def test_a_body_turned_left_about_the_up_axis_heads_west(frame, axis):
     _, q_ned = to_ned(frame, (0, 0, 0), q)
     roll, pitch, yaw = euler_from_quat(q_ned)
     assert abs(roll) < 1e-9 and abs(pitch) < 1e-9 and abs(yaw + math.pi / 2) < 1e-9
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """The inverse of uavq's euler_from_quat (a test helper: uavq itself never builds a quaternion)."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2),
+                              math.cos(yaw / 2), math.sin(yaw / 2))
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
 
 
 def test_euler_and_quaternion_round_trip():

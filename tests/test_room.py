@@ -44,7 +44,6 @@ def test_box_and_fence():
     assert r.box_m(0.5) == (-1.5, 5.5, -1.5, 3.5)
     assert r.inside(5.4, 0.0, 0.5) and not r.inside(5.6, 0.0, 0.5)
     assert r.down_m == -1.5
-    assert len(r.corners_ned()) == 4
 
 
 def test_clamp_never_aims_outside_and_never_adds_speed():

@@ -11,7 +11,7 @@ z's centre flies at ``lowest_m + (z - 1) * spacing_m`` above the floor (:func:`c
 
 from __future__ import annotations
 
-from collections import deque
+from operator import add
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Optional
 
@@ -81,6 +81,12 @@ class Grid:
     obstacles: frozenset[Cell] = field(default_factory=frozenset)
     levels: Optional[int] = None
 
+    def __post_init__(self) -> None:
+        # derived once (the room is frozen): step and contains run on every flown step and in every search
+        shape = (self.width, self.height) if self.levels is None else (self.width, self.height, self.levels)
+        object.__setattr__(self, "_shape", shape)
+        object.__setattr__(self, "_moves", _MOVE_VECTORS[len(shape)])
+
     @property
     def dims(self) -> int:
         """Cell coordinates: 2, or 3 in a room with levels."""
@@ -101,13 +107,13 @@ class Grid:
     @property
     def moves(self) -> tuple[tuple[int, ...], ...]:
         """Each action's step in cells, in action order."""
-        return _MOVE_VECTORS[self.dims]
+        return self._moves
 
     @property
     def shape(self) -> tuple[int, ...]:
         """The cell axes of the Q-table and of :meth:`distances_to`: ``(width, height)`` or
         ``(width, height, levels)``."""
-        return (self.width, self.height) if self.levels is None else (self.width, self.height, self.levels)
+        return self._shape
 
     @property
     def n_cells(self) -> int:
@@ -119,46 +125,59 @@ class Grid:
         return tuple(v - 1 for v in cell)
 
     def contains(self, cell: Cell) -> bool:
-        return len(cell) == self.dims and all(1 <= v <= n for v, n in zip(cell, self.shape))
+        shape = self._shape
+        if len(cell) != len(shape):
+            return False
+        for v, n in zip(cell, shape):
+            if not 1 <= v <= n:
+                return False
+        return True
 
     def is_free(self, cell: Cell) -> bool:
         return self.contains(cell) and cell not in self.obstacles
 
     def step(self, cell: Cell, action: int) -> Cell:
         """The cell that ``action`` leads to; a move out of the room or into an obstacle stays put."""
-        nxt = tuple(v + d for v, d in zip(cell, self.moves[action]))
+        nxt = tuple(map(add, cell, self._moves[action]))
         return nxt if self.is_free(nxt) else cell
 
     def distances_to(self, cell: Cell) -> np.ndarray:
         """BFS step distance from every cell to ``cell`` over free cells, shape :attr:`shape`, -1 where
-        unreachable (everywhere, if ``cell`` is not on the grid). The one breadth-first search of uavq."""
+        unreachable (everywhere, if ``cell`` is not on the grid). The one breadth-first search of uavq, a
+        whole frontier at a time in numpy (a room of a million cells takes a fraction of a second)."""
         import numpy as np
 
-        shape = self.shape
+        shape = self._shape
         dist = np.full(shape, -1, dtype=np.int64)
         if not self.contains(cell):
             return dist
-        flat = dist.reshape(-1)  # a view: C order, the cell (x, y[, z]) at ((x-1)·H + y-1)[·L + z-1]
-        strides = [1] * len(shape)
-        for i in range(len(shape) - 2, -1, -1):
-            strides[i] = strides[i + 1] * shape[i + 1]
-        moves = [(m, sum(d * s for d, s in zip(m, strides))) for m in self.moves]
-        obstacles = self.obstacles
-
-        def at(c) -> int:
-            return sum((v - 1) * s for v, s in zip(c, strides))
-
-        flat[at(cell)] = 0
-        queue = deque([cell])
-        while queue:
-            c = queue.popleft()
-            i = at(c)
-            d = flat[i] + 1
-            for m, step in moves:
-                n = tuple(v + dv for v, dv in zip(c, m))
-                if all(1 <= v <= k for v, k in zip(n, shape)) and flat[i + step] < 0 and n not in obstacles:
-                    flat[i + step] = d
-                    queue.append(n)
+        blocked = np.zeros(shape, dtype=bool)
+        for o in self.obstacles:
+            if self.contains(o):
+                blocked[self.index(o)] = True
+        flat, free = dist.reshape(-1), ~blocked.reshape(-1)
+        # a move along axis i steps the flat (C-order) index by that axis's stride, unless the cell is on the
+        # room's face there; each move is (stride, axis stride, axis size, towards the far face)
+        strides = [int(np.prod(shape[i + 1:])) for i in range(len(shape))]
+        steps = []
+        for move in self._moves:
+            i = next(k for k, m in enumerate(move) if m)
+            steps.append((move[i] * strides[i], strides[i], shape[i], move[i] > 0))
+        frontier = np.array([np.ravel_multi_index(self.index(cell), shape)], dtype=np.int64)
+        flat[frontier] = 0
+        d = 0
+        while frontier.size:
+            d += 1
+            reached = []
+            for step, stride, size, up in steps:
+                along = (frontier // stride) % size
+                src = frontier[along < size - 1] if up else frontier[along > 0]
+                reached.append(src + step)
+            nxt = np.concatenate(reached)
+            nxt = nxt[(flat[nxt] < 0) & free[nxt]]
+            nxt = np.unique(nxt)
+            flat[nxt] = d
+            frontier = nxt
         return dist
 
     def distances_to_goal(self) -> np.ndarray:

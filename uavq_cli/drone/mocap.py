@@ -118,13 +118,6 @@ def euler_from_quat(q) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    cr, sr, cp, sp, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2),
-                              math.cos(yaw / 2), math.sin(yaw / 2))
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy)
-
-
 def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, ref: tuple[float, float, float]):
     """A latitude, longitude, altitude → NED metres from ``ref`` (lat, lon, alt): the flat-earth
     approximation the autopilots use over a room's few metres."""

@@ -129,11 +129,6 @@ class Room:
         x0, x1, y0, y1 = self.box_m(margin_m)
         return x0 <= x_m <= x1 and y0 <= y_m <= y1
 
-    def corners_ned(self, margin_m: float = 0.0) -> list[tuple[float, float]]:
-        """The box's four corners in local NED (north_m, east_m), for display."""
-        x0, x1, y0, y1 = self.box_m(margin_m)
-        return [self.grid_to_ned(x, y) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
-
     def describe(self) -> dict:
         """The mapping as plain numbers (for ``status`` and ``preflight``)."""
         n1, e1, d1 = self.cell_to_ned((1, 1))
