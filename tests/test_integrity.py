@@ -238,6 +238,27 @@ def test_rebuild_of_a_sound_session_changes_nothing_but_the_generation(root, cli
     assert np.array_equal(load(root).q, np.load(d / res.q_file))
 
 
+def test_rebuild_says_when_the_previous_q_table_could_not_be_removed(root, cli, monkeypatch):
+    """The new snapshot is committed; the leftover Q-table is a warning, as a trainer's checkpoint says it
+    (before, rebuild dropped the snapshot's own warnings and printed nothing)."""
+    from pathlib import Path
+
+    d = _trained(root)
+    old = json.loads((d / "state.json").read_text())["q_file"]
+    real = Path.unlink
+
+    def unlink(self, *args, **kwargs):
+        if self.name == old:
+            raise PermissionError(13, "Permission denied")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "unlink", unlink)
+    r = cli("rebuild", "s")
+    assert r.exit_code == 0, r.output
+    assert f"warning: {d / old}: removing the previous Q-table failed (Permission denied)" in r.stderr, r.stderr
+    assert (d / old).exists() and check_session(root, "s").sound
+
+
 def test_check_and_rebuild_of_unknown_or_bad_names(root, cli):
     assert_one_line_error(cli("check", "ghost"), code=2, contains="no session 'ghost'")
     assert_one_line_error(cli("rebuild", "a b"), code=2, contains="not a session name")

@@ -360,6 +360,7 @@ def rebuild_session(root: Path, name: str, force: bool = False) -> RebuildResult
         gens = [old.generation if old else 0] + [int(p.name[2:-4]) for p in directory.glob("q-*.npy")
                                                  if p.name[2:-4].isdigit()]
         s.write_rebuilt_snapshot(scan.end_offset, scan.last_crc, max(gens))
+        warnings += s.warnings  # the snapshot's own: a previous Q-table that could not be removed
         return RebuildResult(name, n, s.generation, f"q-{s.generation:06d}.npy", previous, warnings, s.total_steps)
     finally:
         lock.release()
