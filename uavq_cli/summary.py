@@ -168,11 +168,11 @@ def session_status(s) -> SessionStatus:
     big = s.grid.n_cells > GREEDY_CHECK_MAX_CELLS
     cfg = s.config
     lv, g = cfg.learning, cfg.grid
-    room = RoomStatus(s.grid.width, s.grid.height, tuple(s.grid.start), tuple(s.grid.goal), sorted(s.grid.obstacles))
-    if s.grid.dims == 3:
-        room = RoomStatus(room.width, room.height, room.start, room.goal, room.obstacles, g.levels,
-                          [g.level_altitude_m(z) for z in range(1, g.levels + 1)], g.level_spacing_m, g.floor_m,
-                          g.ceiling_m)
+    levels = {} if g.levels is None else dict(
+        levels=g.levels, level_altitudes_m=[g.level_altitude_m(z) for z in range(1, g.levels + 1)],
+        level_spacing_m=g.level_spacing_m, floor_m=g.floor_m, ceiling_m=g.ceiling_m)
+    room = RoomStatus(s.grid.width, s.grid.height, tuple(s.grid.start), tuple(s.grid.goal), sorted(s.grid.obstacles),
+                      **levels)
     drone = None
     if cfg.backend == "mavlink" or cfg.mavlink.connect:
         from .drone.room import mapping_summary, room_from_config  # grid ↔ local NED (no pymavlink)
@@ -188,7 +188,7 @@ def session_status(s) -> SessionStatus:
         total_flight_time_s=s.total_flight_s,
         in_progress=None if s.k == 0 else InProgress(s.episode, s.k, tuple(s.cell)), current_cell=tuple(s.cell),
         greedy_optimal=None if big else bool(s.greedy_optimal_now()), greedy_optimal_since_episode=conv_at,
-        first_optimal_episode=first, shortest_path_steps=None if big else s.grid.shortest_path_steps(),
+        first_optimal_episode=first, shortest_path_steps=None if big else s.grid.shortest_path_steps(dist=s.distances),
         warnings=list(s.warnings), planning_mode=cfg.planning.mode, planning_steps=cfg.planning.steps,
         proof=s.proof(),
         # asdict, not model_dump: a read that trusts its config imports no validation machinery

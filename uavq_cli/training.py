@@ -234,15 +234,13 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             result.steps += 1
             tell_warnings()  # a snapshot the commit took may have one
             cb.on_step(session, record)
-            if stop_on_proof and session.proof(with_moves=False).proved:
-                if done:
-                    result.episodes_finished.append(episode)
-                    cb.on_episode(session, session.episodes[-1])
-                result.stopped = TrainEnd.PROVED
-                break
             if done:
                 result.episodes_finished.append(episode)
                 cb.on_episode(session, session.episodes[-1])
+            if stop_on_proof and session.proof(with_moves=False).proved:
+                result.stopped = TrainEnd.PROVED
+                break
+            if done:
                 if cb.stop_after_episode(session):
                     result.stopped = TrainEnd.CONVERGED
                     break
