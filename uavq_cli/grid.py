@@ -40,7 +40,8 @@ ACTION_ARROWS_3D = ACTION_ARROWS + ("⊙", "⊗")  # ⊙ an arrow's tip coming a
 MOVES_3D: dict[int, tuple[int, int, int]] = {NORTH: (0, 1, 0), WEST: (-1, 0, 0), SOUTH: (0, -1, 0),
                                              EAST: (1, 0, 0), UP: (0, 0, 1), DOWN: (0, 0, -1)}
 N_ACTIONS_3D = len(ACTIONS_3D)
-_MOVE_VECTORS = {2: tuple(MOVES[a] for a in ACTIONS), 3: tuple(MOVES_3D[a] for a in ACTIONS_3D)}
+# each action's step in cells, in action order, by the room's dimension (cell coordinates)
+MOVE_VECTORS = {2: tuple(MOVES[a] for a in ACTIONS), 3: tuple(MOVES_3D[a] for a in ACTIONS_3D)}
 
 
 def parse_cell(text: str, dims: int = 2) -> Cell:
@@ -85,7 +86,7 @@ class Grid:
         # derived once (the room is frozen): step and contains run on every flown step and in every search
         shape = (self.width, self.height) if self.levels is None else (self.width, self.height, self.levels)
         object.__setattr__(self, "_shape", shape)
-        object.__setattr__(self, "_moves", _MOVE_VECTORS[len(shape)])
+        object.__setattr__(self, "_moves", MOVE_VECTORS[len(shape)])
 
     @property
     def dims(self) -> int:
@@ -206,10 +207,11 @@ class Grid:
                     break
         return path
 
-    def shortest_path_steps(self, frm: Cell | None = None) -> int | None:
-        """Fewest steps from ``frm`` (default: start) to the goal, None if the goal is unreachable."""
+    def shortest_path_steps(self, frm: Cell | None = None, dist: np.ndarray | None = None) -> int | None:
+        """Fewest steps from ``frm`` (default: start) to the goal, None if the goal is unreachable (``dist``:
+        the grid's :meth:`distances_to_goal`, if the caller already has them)."""
         frm = frm or self.start
-        d = int(self.distances_to_goal()[self.index(frm)])
+        d = int((self.distances_to_goal() if dist is None else dist)[self.index(frm)])
         return None if d < 0 else d
 
     def check_reachable(self, dist: np.ndarray | None = None) -> None:

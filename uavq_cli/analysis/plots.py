@@ -399,7 +399,8 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
 
     ext = f".{fmt}"
     ip = (session.episode, session.k) if session.k else None
-    paths = [plot_steps_per_episode(steps, out_dir / f"steps_per_episode{ext}", grid.shortest_path_steps(), conv,
+    shortest = grid.shortest_path_steps(dist=session.distances)
+    paths = [plot_steps_per_episode(steps, out_dir / f"steps_per_episode{ext}", shortest, conv,
                                     in_progress=ip, dpi=dpi)]
     paths.append(plot_distance_error(moves, [m for _r, m in last], radius, out_dir / f"distance_error{ext}",
                                      last_ep, dpi=dpi))
@@ -420,7 +421,7 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
         xyz = np.concatenate([np.asarray(t, dtype=np.float64)[:, axes] / 1000.0 for t in policy.trajectories])
         paths.append(trajectory(xyz, policy.cells, out_dir / f"trajectory_greedy_policy{ext}",
                                 f"Greedy policy flown on the simulator{in_3d} ({len(policy.actions)} steps, "
-                                f"shortest {grid.shortest_path_steps()})"))
+                                f"shortest {shortest})"))
     return paths
 
 

@@ -217,7 +217,8 @@ class TrainingView:
         self.move: Optional[tuple] = None      # (from, action, to) of the move being flown
         self.epsilon: Optional[float] = None
         self.last_reward: Optional[float] = None
-        self.shortest = session.grid.shortest_path_steps() if session.grid.n_cells <= SMALL_ROOM_MAX_CELLS else None
+        self.shortest = (session.grid.shortest_path_steps(dist=session.distances)
+                         if session.grid.n_cells <= SMALL_ROOM_MAX_CELLS else None)
         self.last_step: Optional[StepRecord] = None  # the last step committed while this view was shown
         self.proof_line = self._proof_line()  # with planning: the proof verdict, renewed after every step
 

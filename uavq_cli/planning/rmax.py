@@ -50,15 +50,14 @@ def exploration_order(shape: tuple[int, ...], start: int, n_actions: int) -> np.
     start tried), and the trail winds back and forth instead of leaving pockets it must later fly back to;
     with random ties the median flown moves to proof were 476 on 10x10 and 120 on 5x5, with this order
     413-421 and 101-104 (issue 20's prototype, 15-40 seeds; docs/planning.md has the 300-seed table)."""
-    from ..grid import MOVES, MOVES_3D
+    from ..grid import MOVE_VECTORS
 
     n_cells = int(np.prod(shape))
     coords = np.stack(np.unravel_index(np.arange(n_cells), shape), axis=1)  # (C, dims), 0-based
     origin = coords[start]
-    moves = MOVES_3D if len(shape) == 3 else MOVES
     rank = np.zeros((n_cells, n_actions))
-    for a in range(n_actions):
-        target = coords + np.asarray(moves[a])
+    for a, move in enumerate(MOVE_VECTORS[len(shape)][:n_actions]):
+        target = coords + np.asarray(move)
         inside = ((target >= 0) & (target < np.asarray(shape))).all(axis=1)
         target = np.where(inside[:, None], target, coords)
         rank[:, a] = np.abs(target - origin).sum(axis=1) * n_actions + a
