@@ -78,6 +78,12 @@ CASES: dict[str, list[list[str]]] = {
          "--planning-steps", "3", "--seed", "6"],
         ["train-episode", "s", "--episodes", "4", "--quiet"], ["status", "s", "--json"],
     ],
+    # the PID's integral (Ki 0 in the paper): its bound and anti-wind-up paths, with noise and a yaw
+    "pid-integral": [
+        ["init", "s", "--grid", "4x3", "--goal", "4,3", "--seed", "8", "--kp", "0.6", "--ki", "0.5",
+         "--noise", "0.02", "--gust", "0.05", "--yaw", "35"],
+        ["train-episode", "s", "--episodes", "3", "--quiet"], ["status", "s", "--json"],
+    ],
 }
 
 
