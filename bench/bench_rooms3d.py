@@ -22,9 +22,9 @@ sys.path.insert(0, str(ROOT))
 from uavq_cli.analysis.reproduce import run_seeds  # noqa: E402
 from uavq_cli.backend import make_backend  # noqa: E402
 from uavq_cli.config import SessionConfig  # noqa: E402
-from uavq_cli.pid import PID, PID3  # noqa: E402
+from uavq_cli.pid import PID  # noqa: E402
 from uavq_cli.session import create_session, open_for_training  # noqa: E402
-from uavq_cli.sim import KinematicSim, KinematicSim3, fly_sim_move, fly_sim_move3  # noqa: E402
+from uavq_cli.sim import KinematicSim, fly_sim_move  # noqa: E402
 from uavq_cli.training import train  # noqa: E402
 
 ROOM_3D = {"width": 4, "height": 4, "levels": 3, "start": [1, 1, 1], "goal": [4, 4, 3]}
@@ -58,12 +58,12 @@ def move_cpu_us(three_d: bool, n: int = 2000) -> float:
     cfg = SessionConfig()
     c = cfg.controller
     if three_d:
-        sim, pid = KinematicSim3(cfg.sim.tau_s, (0.0, 0.0, 1.0)), PID3(c.kp, c.ki, c.kd, c.max_speed_mps)
+        sim, pid = KinematicSim(cfg.sim.tau_s, (0.0, 0.0, 1.0)), PID(c.kp, c.ki, c.kd, c.max_speed_mps)
         t = time.process_time()
         for _ in range(n):
             sim.x = sim.y = sim.vx = sim.vy = sim.vz = 0.0
             sim.z = 1.0
-            fly_sim_move3(sim, pid, (1.0, 0.0, 1.0), c)
+            fly_sim_move(sim, pid, (1.0, 0.0, 1.0), c)
         return (time.process_time() - t) / n * 1e6
     sim, pid = KinematicSim(cfg.sim.tau_s), PID(c.kp, c.ki, c.kd, c.max_speed_mps)
     t = time.process_time()

@@ -686,7 +686,7 @@ def room_config_3d(**mavlink) -> dict:
 def test_3d_room_in_local_ned_and_its_altitude_fence():
     from uavq_cli.drone import safety
     from uavq_cli.drone.room import room_from_config
-    from uavq_cli.drone.setpoints import grid_velocity_setpoint3, hold_setpoint3
+    from uavq_cli.drone.setpoints import hold_setpoint, velocity_setpoint
     from uavq_cli.drone.telemetry import Telemetry
 
     cfg = build_config(room_config_3d())
@@ -695,15 +695,15 @@ def test_3d_room_in_local_ned_and_its_altitude_fence():
     assert room.ned_to_cell(1.0, 2.0, -2.1) == (3, 2, 2) and room.ned_to_cell(1.0, 2.0) == (3, 2)
     m = cfg.mavlink
     # the vertical velocity is the PID's, clamped to the vertical limit ...
-    assert grid_velocity_setpoint3(room, (0.0, 0.0, -1.0), 0.0, 0.0, 2.0, m)[2] == -m.max_vertical_speed_mps
+    assert velocity_setpoint(room, (0.0, 0.0, -1.0), (0.0, 0.0, 2.0), m)[2] == -m.max_vertical_speed_mps
     # ... and clipped so that a look-ahead of it stays inside the fence: at the top + margin, no climb
-    assert grid_velocity_setpoint3(room, (0.0, 0.0, -2.5), 0.0, 0.0, 0.4, m)[2] == 0.0
+    assert velocity_setpoint(room, (0.0, 0.0, -2.5), (0.0, 0.0, 0.4), m)[2] == 0.0
     # at the safe floor, no descent; but back up towards the band it may go
-    assert grid_velocity_setpoint3(room, (0.0, 0.0, -0.5), 0.0, 0.0, -0.4, m)[2] == 0.0
-    assert grid_velocity_setpoint3(room, (0.0, 0.0, -0.4), 0.0, 0.0, 0.4, m)[2] < 0.0
+    assert velocity_setpoint(room, (0.0, 0.0, -0.5), (0.0, 0.0, -0.4), m)[2] == 0.0
+    assert velocity_setpoint(room, (0.0, 0.0, -0.4), (0.0, 0.0, 0.4), m)[2] < 0.0
     # a hover holds its level's altitude
-    assert hold_setpoint3(room, (0.0, 0.0, -1.8), (0.0, 0.0, 2.0), m)[2] < 0.0
-    assert hold_setpoint3(room, (0.0, 0.0, -2.2), (0.0, 0.0, 2.0), m)[2] > 0.0
+    assert hold_setpoint(room, (0.0, 0.0, -1.8), (0.0, 0.0, 2.0), m)[2] < 0.0
+    assert hold_setpoint(room, (0.0, 0.0, -2.2), (0.0, 0.0, 2.0), m)[2] > 0.0
     # in flight: above the top level + margin or below the safe floor is a fence breach
     tel = Telemetry(armed=True, ned_m=(0.0, 0.0, -2.6))
     with pytest.raises(safety.Fault, match="geofence"):

@@ -1,6 +1,7 @@
 """pid: P, D and I terms by hand, the speed clamp, anti-wind-up, and the paper's frame rotation."""
 
 import math
+import random
 
 import pytest
 
@@ -9,48 +10,48 @@ from uavq_cli.pid import PID, body_to_inertial, inertial_to_body
 
 def test_p_only_is_kp_times_error():
     pid = PID(0.8, 0.0, 0.0, max_speed_mps=10.0)
-    assert pid.update(0.5, -0.25, 0.05) == pytest.approx((0.4, -0.2), abs=1e-15)
-    assert pid.update(1.0, 2.0, 0.05) == pytest.approx((0.8, 1.6), abs=1e-15)
+    assert pid.update(0.5, -0.25, 0.0, 0.05) == pytest.approx((0.4, -0.2, 0.0), abs=1e-15)
+    assert pid.update(1.0, 2.0, 0.0, 0.05) == pytest.approx((0.8, 1.6, 0.0), abs=1e-15)
 
 
 def test_derivative_zero_on_first_tick_then_difference_quotient():
     pid = PID(0.0, 0.0, 0.9, max_speed_mps=100.0)
-    assert pid.update(1.0, 0.5, 0.05) == (0.0, 0.0)          # no derivative kick
-    ux, uy = pid.update(0.9, 0.6, 0.05)
+    assert pid.update(1.0, 0.5, 0.0, 0.05) == (0.0, 0.0, 0.0)          # no derivative kick
+    ux, uy, uz = pid.update(0.9, 0.6, 0.0, 0.05)
     assert ux == pytest.approx((0.9 - 1.0) / 0.05 * 0.9, abs=1e-12)   # -1.8
     assert uy == pytest.approx((0.6 - 0.5) / 0.05 * 0.9, abs=1e-12)   # +1.8
     pid.reset()
-    assert pid.update(5.0, 5.0, 0.05) == (0.0, 0.0)          # reset primes again
-    assert pid.update(5.0, 5.0, 0.0) == (0.0, 0.0)           # dt = 0 gives no derivative
+    assert pid.update(5.0, 5.0, 0.0, 0.05) == (0.0, 0.0, 0.0)          # reset primes again
+    assert pid.update(5.0, 5.0, 0.0, 0.0) == (0.0, 0.0, 0.0)           # dt = 0 gives no derivative
 
 
 def test_pd_sum():
     pid = PID(0.8, 0.0, 0.9, max_speed_mps=100.0)
-    pid.update(1.0, 0.0, 0.05)
-    ux, uy = pid.update(0.95, 0.0, 0.05)
+    pid.update(1.0, 0.0, 0.0, 0.05)
+    ux, uy, uz = pid.update(0.95, 0.0, 0.0, 0.05)
     assert ux == pytest.approx(0.8 * 0.95 + 0.9 * (-0.05 / 0.05), abs=1e-12)
     assert uy == 0.0
 
 
 def test_speed_clamp_keeps_direction():
     pid = PID(1.0, 0.0, 0.0, max_speed_mps=1.0)
-    ux, uy = pid.update(3.0, 4.0, 0.05)                       # 5 m/s wanted
+    ux, uy, uz = pid.update(3.0, 4.0, 0.0, 0.05)                       # 5 m/s wanted
     assert math.hypot(ux, uy) == pytest.approx(1.0, abs=1e-12)
     assert (ux, uy) == pytest.approx((0.6, 0.8), abs=1e-12)
-    assert pid.update(0.3, -0.4, 0.05) == pytest.approx((0.3, -0.4))  # under the clamp: untouched
+    assert pid.update(0.3, -0.4, 0.0, 0.05) == pytest.approx((0.3, -0.4, 0.0))  # under the clamp: untouched
 
 
 def test_integral_by_hand():
     pid = PID(0.0, 2.0, 0.0, max_speed_mps=100.0, integral_limit_m_s=10.0)
-    assert pid.update(1.0, 0.0, 0.5) == pytest.approx((2.0 * 0.5, 0.0))
-    assert pid.update(1.0, -2.0, 0.5) == pytest.approx((2.0 * 1.0, 2.0 * -1.0))
+    assert pid.update(1.0, 0.0, 0.0, 0.5) == pytest.approx((2.0 * 0.5, 0.0, 0.0))
+    assert pid.update(1.0, -2.0, 0.0, 0.5) == pytest.approx((2.0 * 1.0, 2.0 * -1.0, 0.0))
     assert (pid._ix, pid._iy) == pytest.approx((1.0, -1.0))
 
 
 def test_integral_clamped_at_limit():
     pid = PID(0.0, 1.0, 0.0, max_speed_mps=100.0, integral_limit_m_s=0.5)
     for _ in range(100):
-        ux, uy = pid.update(3.0, 4.0, 0.1)
+        ux, uy, uz = pid.update(3.0, 4.0, 0.0, 0.1)
     assert math.hypot(pid._ix, pid._iy) == pytest.approx(0.5, abs=1e-12)
     assert (pid._ix, pid._iy) == pytest.approx((0.3, 0.4), abs=1e-12)  # clamped along the error
     assert (ux, uy) == pytest.approx((0.3, 0.4), abs=1e-12)
@@ -59,16 +60,39 @@ def test_integral_clamped_at_limit():
 def test_integral_does_not_grow_while_saturated():
     pid = PID(1.0, 1.0, 0.0, max_speed_mps=1.0, integral_limit_m_s=100.0)
     for _ in range(200):
-        ux, uy = pid.update(5.0, 0.0, 0.05)                   # kp*e alone is 5 m/s: saturated
+        ux, uy, uz = pid.update(5.0, 0.0, 0.0, 0.05)                   # kp*e alone is 5 m/s: saturated
         assert math.hypot(ux, uy) == pytest.approx(1.0)
     assert (pid._ix, pid._iy) == (0.0, 0.0)
     # unsaturated, it integrates again
-    pid.update(0.1, 0.0, 0.05)
+    pid.update(0.1, 0.0, 0.0, 0.05)
     assert pid._ix == pytest.approx(0.005)
 
 
+def test_the_third_axis_by_hand():
+    """A room with levels: the altitude's error gets the same terms, and the clamp and the integral bound are
+    on the 3-D magnitudes."""
+    pid = PID(0.8, 0.0, 0.9, max_speed_mps=100.0)
+    assert pid.update(0.0, 0.0, 1.0, 0.05) == pytest.approx((0.0, 0.0, 0.8))
+    assert pid.update(0.0, 0.0, 0.9, 0.05)[2] == pytest.approx(0.8 * 0.9 + 0.9 * (-0.1 / 0.05))
+    clamped = PID(1.0, 0.0, 0.0, max_speed_mps=1.0).update(2.0, 0.0, 2.0, 0.05)
+    assert clamped == pytest.approx((math.sqrt(0.5), 0.0, math.sqrt(0.5)))
+    bounded = PID(0.0, 1.0, 0.0, max_speed_mps=100.0, integral_limit_m_s=0.5)
+    for _ in range(100):
+        bounded.update(0.0, 3.0, 4.0, 0.1)
+    assert (bounded._ix, bounded._iy, bounded._iz) == pytest.approx((0.0, 0.3, 0.4), abs=1e-12)
+
+
+def test_a_flat_room_is_a_zero_third_axis():
+    """The paper's flat room passes a zero altitude error: its command's third axis is exactly 0, whatever the
+    gains (so x and y carry a 2-D controller's floats; tests/test_sim.py checks those bit for bit)."""
+    pid = PID(0.8, 0.5, 0.9, max_speed_mps=1.0)
+    r = random.Random(3)
+    for _ in range(500):
+        assert pid.update(r.uniform(-3, 3), r.uniform(-3, 3), 0.0, 0.05)[2] == 0.0
+
+
 def test_zero_gains_give_zero():
-    assert PID(0.0, 0.0, 0.0).update(3.0, -2.0, 0.05) == (0.0, 0.0)
+    assert PID(0.0, 0.0, 0.0).update(3.0, -2.0, 0.0, 0.05) == (0.0, 0.0, 0.0)
 
 
 def test_frame_rotation_90_degrees_by_hand():

@@ -112,8 +112,8 @@ def _reference_move(sim: KinematicSim, pid: PID, target_m: tuple[float, float], 
 
 
 def _fly_both(ctl, tau, start, vel, target, wind, yaw):
-    sa = KinematicSim(tau, *start, *vel, wind_mps=wind)
-    sb = KinematicSim(tau, *start, *vel, wind_mps=wind)
+    sa = KinematicSim(tau, start, vel, wind_mps=wind)
+    sb = KinematicSim(tau, start, vel, wind_mps=wind)
     pa, pb = _pid(ctl), _pid(ctl)
     out = []
     for sim, pid, fly in ((sa, pa, fly_sim_move), (sb, pb, _reference_move)):
@@ -217,7 +217,7 @@ def test_begin_resumes_from_the_recorded_vehicle_state():
     v = be.vehicle
     assert (v.x, v.y, v.vx, v.vy) == (1.1, 0.05, 0.2, -0.1)  # inside the radius: no reposition
     # and the next move continues from it exactly, as an uninterrupted vehicle would
-    ref = KinematicSim(SimConfig().tau_s, 1.1, 0.05, 0.2, -0.1)
+    ref = KinematicSim(SimConfig().tau_s, (1.1, 0.05), (0.2, -0.1))
     expected = fly_sim_move(ref, _pid(ControllerConfig()), (2.0, 0.0), ControllerConfig())
     got = be.fly_move((3, 1), (1, 3))
     assert got.trajectory == expected.trajectory and got.end_pos_m == expected.end_pos_m
@@ -263,7 +263,7 @@ def test_steady_wind_pushes_the_vehicle():
 def test_lag_step_is_exact_for_a_constant_command():
     sim = KinematicSim(1.5)
     for _ in range(20):
-        sim.step(1.0, 0.0, 0.05)
+        sim.step(1.0, 0.0, 0.0, 0.05)
     t = 1.0
     assert sim.vx == pytest.approx(1.0 - math.exp(-t / 1.5), abs=1e-12)
     assert sim.x == pytest.approx(t - 1.5 * (1.0 - math.exp(-t / 1.5)), abs=1e-12)

@@ -14,100 +14,55 @@ from .pid import PID
 
 @dataclass
 class Move:
-    """The record of a completed move. Trajectory samples are ``(t_ms, x_mm, y_mm)`` in the grid frame,
-    t from the start of the move."""
+    """The record of a completed move. Trajectory samples are ``(t_ms, x_mm, y_mm)`` in the grid frame (and
+    ``z_mm``, the altitude, in a room with levels), t from the start of the move; positions and velocities
+    have the room's number of axes."""
 
-    target_m: tuple[float, float]
+    target_m: tuple[float, ...]
     flight_time_s: float
-    trajectory: list[tuple[int, int, int]] = field(default_factory=list)
-    end_pos_m: tuple[float, float] = (0.0, 0.0)
-    end_vel_mps: tuple[float, float] = (0.0, 0.0)
+    trajectory: list[tuple[int, ...]] = field(default_factory=list)
+    end_pos_m: tuple[float, ...] = (0.0, 0.0)
+    end_vel_mps: tuple[float, ...] = (0.0, 0.0)
 
 
 class MoveController:
     """Feeds position samples to a PID; says when the vehicle has arrived or the move has timed out.
 
-    ``tick(t_s, x_m, y_m)`` returns the inertial velocity command (m/s) to send, or None once the vehicle
-    has stayed within ``radius_m`` of the target for ``dwell_s``. It raises TimeoutError after
-    ``timeout_s`` of move time without arriving.
+    ``target_m`` has the room's axes: ``(x, y)`` in the paper's flat room, ``(x, y, z)`` in a room with
+    levels (arrival is then inside the sphere of ``radius_m``, the paper's sphere of radius d).
+    ``tick(t_s, x_m, y_m, z_m)`` returns the inertial velocity command ``(vx, vy, vz)`` (m/s) to send, or None
+    once the vehicle has stayed within ``radius_m`` of the target for ``dwell_s``; in a flat room ``z_m`` is
+    left out and the command's vz is 0. It raises TimeoutError after ``timeout_s`` of move time without
+    arriving. A flat room is one level flown at a constant altitude: its third axis is 0 throughout, which
+    adds exact zeros to every sum, so x and y carry the floats a 2-D controller computes.
     """
 
-    __slots__ = ("pid", "tx", "ty", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory", "last_t",
-                 "record_every", "n")
+    __slots__ = ("pid", "tx", "ty", "tz", "flat", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory",
+                 "last_t", "record_every", "n")
 
-    def __init__(self, pid: PID, target_m: tuple[float, float], radius_m: float, dwell_s: float,
+    def __init__(self, pid: PID, target_m: tuple[float, ...], radius_m: float, dwell_s: float,
                  timeout_s: float, record_every: int = 1):
         """``record_every``: keep every n-th position sample in the trajectory (and always the last)."""
         self.pid = pid
         pid.reset()
-        self.tx, self.ty = target_m
+        self.flat = len(target_m) == 2
+        self.tx, self.ty, self.tz = (*target_m, 0.0) if self.flat else target_m
         self.r2 = radius_m * radius_m
         self.dwell_s = dwell_s
         self.timeout_s = timeout_s
         self.t0: float | None = None
         self.inside_since: float | None = None
         self.last_t: float | None = None
-        self.trajectory: list[tuple[int, int, int]] = []
+        self.trajectory: list[tuple[int, ...]] = []
         self.record_every = max(1, int(record_every))
         self.n = 0
 
-    def tick(self, t_s: float, x_m: float, y_m: float) -> tuple[float, float] | None:
-        if self.t0 is None:
-            self.t0 = t_s
-        rel = t_s - self.t0
-        dt = 0.0 if self.last_t is None else t_s - self.last_t
-        self.last_t = t_s
-        recorded = self.n % self.record_every == 0
-        self.n += 1
-        if recorded:
-            self.trajectory.append((int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)))
-        ex, ey = self.tx - x_m, self.ty - y_m
-        if ex * ex + ey * ey <= self.r2:
-            if self.inside_since is None:
-                self.inside_since = rel
-            if rel - self.inside_since >= self.dwell_s:
-                if not recorded:  # the arrival sample is always kept
-                    self.trajectory.append((int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)))
-                return None
-        else:
-            self.inside_since = None
-        if rel > self.timeout_s:
-            raise TimeoutError(
-                f"did not arrive within {self.timeout_s:g} s (still {((ex * ex + ey * ey) ** 0.5):.2f} m from the target)")
-        return self.pid.update(ex, ey, dt)
-
-    @property
-    def elapsed_s(self) -> float:
-        return 0.0 if self.t0 is None or self.last_t is None else self.last_t - self.t0
-
-
-class MoveController3:
-    """:class:`MoveController` in a room with levels: arrival is inside the sphere of ``radius_m`` around
-    the 3-D target (the paper's sphere of radius d), samples are ``(t_ms, x_mm, y_mm, z_mm)``, and
-    ``tick(t_s, x_m, y_m, z_m)`` returns a 3-D velocity command (pid: a :class:`uavq_cli.pid.PID3`)."""
-
-    __slots__ = ("pid", "tx", "ty", "tz", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory",
-                 "last_t", "record_every", "n")
-
-    def __init__(self, pid, target_m: tuple[float, float, float], radius_m: float, dwell_s: float,
-                 timeout_s: float, record_every: int = 1):
-        self.pid = pid
-        pid.reset()
-        self.tx, self.ty, self.tz = target_m
-        self.r2 = radius_m * radius_m
-        self.dwell_s = dwell_s
-        self.timeout_s = timeout_s
-        self.t0: float | None = None
-        self.inside_since: float | None = None
-        self.last_t: float | None = None
-        self.trajectory: list[tuple[int, int, int, int]] = []
-        self.record_every = max(1, int(record_every))
-        self.n = 0
-
-    def _sample(self, rel: float, x_m: float, y_m: float, z_m: float) -> tuple[int, int, int, int]:
+    def _sample(self, rel: float, x_m: float, y_m: float, z_m: float) -> tuple[int, ...]:
+        if self.flat:
+            return int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)
         return int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0), round(z_m * 1000.0)
 
-    def tick(self, t_s: float, x_m: float, y_m: float, z_m: float) -> tuple[float, float, float] | None:
+    def tick(self, t_s: float, x_m: float, y_m: float, z_m: float = 0.0) -> tuple[float, float, float] | None:
         if self.t0 is None:
             self.t0 = t_s
         rel = t_s - self.t0
@@ -115,15 +70,16 @@ class MoveController3:
         self.last_t = t_s
         recorded = self.n % self.record_every == 0
         self.n += 1
-        if recorded:
-            self.trajectory.append(self._sample(rel, x_m, y_m, z_m))
+        if recorded:  # (written out, not a call: this runs on every other control tick)
+            self.trajectory.append((int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0)) if self.flat else
+                                   (int(rel * 1000.0), round(x_m * 1000.0), round(y_m * 1000.0), round(z_m * 1000.0)))
         ex, ey, ez = self.tx - x_m, self.ty - y_m, self.tz - z_m
         d2 = ex * ex + ey * ey + ez * ez
         if d2 <= self.r2:
             if self.inside_since is None:
                 self.inside_since = rel
             if rel - self.inside_since >= self.dwell_s:
-                if not recorded:
+                if not recorded:  # the arrival sample is always kept
                     self.trajectory.append(self._sample(rel, x_m, y_m, z_m))
                 return None
         else:

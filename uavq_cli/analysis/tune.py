@@ -70,7 +70,7 @@ def step_response(ctl: ControllerConfig, sim: SimConfig = SimConfig(), cell_size
     the window's last second."""
     start = cell_center_m((1, 1), cell_size_m)
     target = cell_center_m((2, 1), cell_size_m)
-    body = KinematicSim(sim.tau_s, start[0], start[1], wind_mps=(sim.wind_x_mps, sim.wind_y_mps))
+    body = KinematicSim(sim.tau_s, start, wind_mps=(sim.wind_x_mps, sim.wind_y_mps))
     pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
     noisy = sim.gust_std_mps > 0 or sim.noise_std_m > 0
     rng = np.random.default_rng(seed) if noisy else None

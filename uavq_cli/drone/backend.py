@@ -28,9 +28,9 @@ from typing import Callable, NoReturn, Optional
 from ..backend import Owned
 from ..config import SessionConfig
 from ..errors import BackendError, MoveFailed
-from ..flight import Move, MoveController, MoveController3
+from ..flight import Move, MoveController
 from ..grid import Cell, cell_center_m, format_cell
-from ..pid import PID, PID3
+from ..pid import PID
 from ..records import StopReason, VehicleState
 from . import safety
 from .extnav import ExternalNav
@@ -38,7 +38,7 @@ from .link import PROGRESS_EVERY_S, Link, LinkLost
 from .protocol import mav
 from .room import Room, room_from_config
 from .safety import ON_GROUND_M, Fault
-from .setpoints import grid_velocity_setpoint, grid_velocity_setpoint3, hold_setpoint, hold_setpoint3
+from .setpoints import hold_setpoint, velocity_setpoint
 from .telemetry import Telemetry
 
 MIN_SETPOINT_RATE_HZ = 10.0
@@ -60,9 +60,9 @@ class MavlinkBackend(Owned):
         self.room: Room = room_from_config(cfg)
         self.grid = cfg.grid.to_grid()
         # a room with altitude levels: every move is flown on the 3-D error (the vertical velocity setpoint
-        # from the PID), arriving inside the sphere of radius d; the 2-D room keeps its own path
+        # from the PID), arriving inside the sphere of radius d; a flat room at its one altitude
         self.three_d = self.grid.dims == 3
-        self.pid = (PID3 if self.three_d else PID)(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
+        self.pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
         self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_SETPOINT_RATE_HZ))
         self.link.hold = self._send_hold
         self.link.on_reboot = self._on_reboot
@@ -101,7 +101,7 @@ class MavlinkBackend(Owned):
         ``(x, y, height above the floor)``."""
         if self.tel.ned_m is None:
             return None
-        return self._grid_pos3() if self.three_d else self._grid_pos()
+        return self._grid_pos_m()
 
     # ------------------------------------------------------------------ the protocol
     def begin(self, cell: Cell, resume_state: VehicleState | None, on_info=None) -> None:
@@ -325,7 +325,7 @@ class MavlinkBackend(Owned):
                          f"flying at {self.room.altitude_m:g} m above it (down {self.room.down_m:.2f} m)")
 
     def _check_outside_fence_on_ground(self) -> None:
-        x, y = self._grid_pos()
+        x, y = self._grid_xy()
         margin = self.mavlink_cfg.fence_margin_m
         if not self.room.inside(x, y, margin):
             raise BackendError(f"preflight: the vehicle stands at grid ({x:.2f}, {y:.2f}) m, outside the grid's box "
@@ -354,7 +354,7 @@ class MavlinkBackend(Owned):
     def _take_control(self) -> None:
         """The firmware's control mode with the hold setpoints flowing as it needs them. Hovers hold the
         spot where control was taken until the first move."""
-        self._hold_grid_m = self._grid_pos()
+        self._hold_grid_m = self._grid_xy()
         if self.three_d:  # hold the level nearest to where it is (the lowest, on the ground)
             h = self._altitude_m()
             z = min(range(1, self.room.levels + 1), key=lambda k: abs(self.room.level_altitude_m(k) - h))
@@ -396,14 +396,8 @@ class MavlinkBackend(Owned):
         grid the flight goes cell by cell around obstacle cells, never across them."""
         if not self.grid.is_free(cell):
             raise BackendError(f"cell {format_cell(cell)} is not a free cell of the grid")
-        if self.three_d:
-            far_m = math.dist(self._grid_pos3(), self._target3(cell))
-            here = self.room.ned_to_cell(*self.tel.ned_m)
-        else:
-            x, y = self._grid_pos()
-            tx, ty = cell_center_m(cell, self.room.cell_size_m)
-            far_m = math.hypot(tx - x, ty - y)
-            here = self.room.ned_to_cell(*self.tel.ned_m[:2])
+        far_m = math.dist(self._grid_pos_m(), self._target_m(cell))
+        here = self.room.ned_to_cell(*self.tel.ned_m)  # (x, y), or (x, y, level) in a room with levels
         if far_m > self.controller_cfg.radius_m:
             self.on_info(f"repositioning to cell {format_cell(cell)} (not a learning step)")
         # from outside the grid (or an obstacle cell), or with no free path, the flight is straight
@@ -412,37 +406,39 @@ class MavlinkBackend(Owned):
         self._fly_to(cell)
 
     def _fly_to(self, cell: Cell) -> Move:
-        """One PID move to ``cell``'s centre, a control tick per LOCAL_POSITION_NED."""
-        if self.three_d:
-            return self._fly_to3(cell)
-        ctl, link, tel = self.controller_cfg, self.link, self.tel
-        target_m = cell_center_m(cell, self.room.cell_size_m)
+        """One PID move to ``cell``'s centre (at its level's altitude in a room with levels), a control tick
+        per LOCAL_POSITION_NED; arrival inside the radius d (the sphere, with levels)."""
+        ctl, tel = self.controller_cfg, self.tel
+        target_m = self._target_m(cell)
         self._hold_grid_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
         mc = MoveController(self.pid, target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
-        link.pump(0.0)  # drain: control only on fresh samples
+        self.link.pump(0.0)  # drain: control only on fresh samples
         seq = tel.position_seq
         while True:
             seq = self._wait_fresh_position(seq)
             self._check_flight()
-            x, y = self._grid_pos()
+            pos = self._grid_pos_m()
             try:
-                cmd = mc.tick(tel.t_boot_s, x, y)
+                cmd = mc.tick(tel.t_boot_s, *pos)
             except TimeoutError as exc:
                 self._send_hold()
                 raise MoveFailed(f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is hovering",
                                  reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
             if cmd is None:
                 break
-            self._send_grid_velocity(*cmd)
+            self.link.send_setpoint_ned(*velocity_setpoint(self.room, tel.ned_m, cmd, self.mavlink_cfg))
         self._send_hold()  # zero velocity the moment the move completes
         self.last_cell = cell
-        vx, vy = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
+        vel = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
+        if self.three_d:
+            vel = (*vel, -tel.vel_ned_mps[2])
         return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
-                    end_pos_m=(x, y), end_vel_mps=(vx, vy))
+                    end_pos_m=pos, end_vel_mps=vel)
 
-    def _target3(self, cell: Cell) -> tuple[float, float, float]:
+    def _target_m(self, cell: Cell) -> tuple[float, ...]:
+        """The centre of ``cell`` in grid m, with levels at its level's height above the floor."""
         x, y = cell_center_m(cell, self.room.cell_size_m)
-        return x, y, self.room.level_altitude_m(cell[2])
+        return (x, y, self.room.level_altitude_m(cell[2])) if self.three_d else (x, y)
 
     def _wait_fresh_position(self, seq: int) -> int:
         """Pump until a LOCAL_POSITION_NED newer than ``seq`` arrives; its sequence number. Every move (2-D
@@ -460,34 +456,6 @@ class MavlinkBackend(Owned):
                 raise Fault(StopReason.POSITION_LOST, f"no LOCAL_POSITION_NED from {self.url} for "
                                                       f"{link_timeout_s:g} s (position estimate lost)")
         return tel.position_seq
-
-    def _fly_to3(self, cell: Cell) -> Move:
-        """:meth:`_fly_to` in a room with levels: the PID on the 3-D error to the cell's centre at its level's
-        altitude, the vertical velocity setpoint from it, arrival inside the sphere of radius d."""
-        ctl, link, tel = self.controller_cfg, self.link, self.tel
-        target_m = self._target3(cell)
-        self._hold_grid_m = target_m
-        mc = MoveController3(self.pid, target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
-        link.pump(0.0)
-        seq = tel.position_seq
-        while True:
-            seq = self._wait_fresh_position(seq)
-            self._check_flight()
-            x, y, h = self._grid_pos3()
-            try:
-                cmd = mc.tick(tel.t_boot_s, x, y, h)
-            except TimeoutError as exc:
-                self._send_hold()
-                raise MoveFailed(f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is hovering",
-                                 reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
-            if cmd is None:
-                break
-            link.send_setpoint_ned(*grid_velocity_setpoint3(self.room, tel.ned_m, *cmd, self.mavlink_cfg))
-        self._send_hold()
-        self.last_cell = cell
-        vx, vy = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
-        return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
-                    end_pos_m=(x, y, h), end_vel_mps=(vx, vy, -tel.vel_ned_mps[2]))
 
     def _check_flight(self) -> None:
         """Raise Fault on a fence breach, low battery or a failed estimator; MoveFailed (TAKEN_OVER) if the
@@ -565,23 +533,15 @@ class MavlinkBackend(Owned):
 
     # ------------------------------------------------------------------ setpoints and state
     def _send_hold(self) -> None:
-        if self.three_d:
-            self.link.send_setpoint_ned(*hold_setpoint3(self.room, self.tel.ned_m, self._hold_grid_m,
-                                                        self.mavlink_cfg))
-            return
         self.link.send_setpoint_ned(*hold_setpoint(self.room, self.tel.ned_m, self._hold_grid_m, self.mavlink_cfg))
 
-    def _send_grid_velocity(self, vx_mps: float, vy_mps: float) -> None:
-        self.link.send_setpoint_ned(*grid_velocity_setpoint(self.room, self.tel.ned_m, vx_mps, vy_mps,
-                                                            self.mavlink_cfg))
-
-    def _grid_pos(self) -> tuple[float, float]:
+    def _grid_xy(self) -> tuple[float, float]:
         return safety.grid_position_m(self.tel, self.room)
 
-    def _grid_pos3(self) -> tuple[float, float, float]:
-        """Grid x, y and the height above the floor, m (a room with levels)."""
+    def _grid_pos_m(self) -> tuple[float, ...]:
+        """Where the vehicle is in the room's axes: grid x, y (m) and, with levels, the height above the floor."""
         x, y = safety.grid_position_m(self.tel, self.room)
-        return x, y, safety.height_m(self.tel, self.room)
+        return (x, y, safety.height_m(self.tel, self.room)) if self.three_d else (x, y)
 
     def _altitude_m(self) -> float:
         """Height above the floor (where the vehicle stood before takeoff; the origin's level until then)."""

@@ -9,9 +9,10 @@ session's settings (:class:`~uavq_cli.config.MavlinkConfig`); the link sends the
 - A hover pulls back to its hold point (the cell flown to, or where control was taken) on a gentle P
   term: zero velocity alone drifts wherever the autopilot's velocity estimate is off.
 
-In a room with altitude levels the PID commands the vertical velocity too (:func:`grid_velocity_setpoint3`):
-it is clamped to ``max_vertical_speed_mps`` and clipped so that ``fence_lookahead_s`` of it stays between the
-safe floor and the top level + ``fence_margin_m``; a hover holds its hold point's level altitude.
+In a room with altitude levels the PID commands the vertical velocity too: it is clamped to
+``max_vertical_speed_mps`` and clipped so that ``fence_lookahead_s`` of it stays between the safe floor and the
+top level + ``fence_margin_m``; a hover holds its hold point's level altitude. The paper's flat room keeps
+its one altitude on the P term (the PID's vertical command is 0 there: a flat room's third axis is 0).
 """
 
 from __future__ import annotations
@@ -35,30 +36,43 @@ def vertical_mps(room: Room, down_m: float, cfg: MavlinkConfig) -> float:
     return max(-lim, min(lim, vd))
 
 
-def grid_velocity_setpoint(room: Room, ned_m: Ned, vx_mps: float, vy_mps: float, cfg: MavlinkConfig) -> Ned:
-    """A grid-frame horizontal command from position ``ned_m``: clipped to the fence, rotated to NED,
-    altitude held."""
+def _down_mps(room: Room, down_m: float, vz_up_mps: float, cfg: MavlinkConfig) -> float:
+    """The down velocity to send from a local NED ``down_m``: a flat room holds its altitude
+    (:func:`vertical_mps`); a room with levels flies ``vz_up_mps``, clipped to the altitude fence."""
+    if room.levels is None:
+        return vertical_mps(room, down_m, cfg)
+    return -_clip_vertical(room, room.height_m(down_m), vz_up_mps, cfg)
+
+
+def velocity_setpoint(room: Room, ned_m: Ned, cmd_mps: tuple[float, float, float], cfg: MavlinkConfig) -> Ned:
+    """A grid-frame command ``(vx, vy, vz up)`` from position ``ned_m``: horizontally clipped to the fence and
+    rotated to NED, vertically as :func:`_down_mps` says."""
     n, e, d = ned_m
     x, y = room.ned_to_grid(n, e)
-    vx, vy = clamp_velocity_to_box(room, x, y, vx_mps, vy_mps, cfg.fence_margin_m, cfg.fence_lookahead_s)
+    vx, vy = clamp_velocity_to_box(room, x, y, cmd_mps[0], cmd_mps[1], cfg.fence_margin_m, cfg.fence_lookahead_s)
     vn, ve = room.grid_vel_to_ned(vx, vy)
-    return vn, ve, vertical_mps(room, d, cfg)
+    return vn, ve, _down_mps(room, d, cmd_mps[2], cfg)
 
 
-def hold_setpoint(room: Room, ned_m: Optional[Ned], hold_grid_m: Optional[tuple[float, float]],
+def hold_setpoint(room: Room, ned_m: Optional[Ned], hold_m: Optional[tuple[float, ...]],
                   cfg: MavlinkConfig) -> Ned:
-    """Hover: hold the altitude and, once a hold point (grid m) is set, the horizontal position (no
-    position yet: zero velocity)."""
+    """Hover: once a hold point is set (grid x, y; with levels also the height above the floor), pull back to
+    it; the altitude held (with levels: the hold point's, else the lowest level's). No position yet: zero
+    velocity; no hold point: zero horizontal velocity."""
     if ned_m is None:
-        return 0.0, 0.0, vertical_mps(room, room.down_m, cfg)
-    if hold_grid_m is None:
-        return 0.0, 0.0, vertical_mps(room, ned_m[2], cfg)
+        return 0.0, 0.0, 0.0
+    vz = 0.0
+    if room.levels is not None:
+        target_h = room.altitude_m if hold_m is None else hold_m[2]
+        vz = cfg.altitude_kp * (target_h - room.height_m(ned_m[2]))
+    if hold_m is None:
+        return 0.0, 0.0, _down_mps(room, ned_m[2], vz, cfg)
     x, y = room.ned_to_grid(ned_m[0], ned_m[1])
-    ux, uy = HOLD_KP * (hold_grid_m[0] - x), HOLD_KP * (hold_grid_m[1] - y)
+    ux, uy = HOLD_KP * (hold_m[0] - x), HOLD_KP * (hold_m[1] - y)
     speed = math.hypot(ux, uy)
     if speed > HOLD_MAX_SPEED_MPS:
         ux, uy = ux * HOLD_MAX_SPEED_MPS / speed, uy * HOLD_MAX_SPEED_MPS / speed
-    return grid_velocity_setpoint(room, ned_m, ux, uy, cfg)
+    return velocity_setpoint(room, ned_m, (ux, uy, vz), cfg)
 
 
 def _clip_vertical(room: Room, height_m: float, vz_up_mps: float, cfg: MavlinkConfig) -> float:
@@ -74,35 +88,3 @@ def _clip_vertical(room: Room, height_m: float, vz_up_mps: float, cfg: MavlinkCo
     elif vz < 0.0 and ahead < lo:
         vz = min(0.0, (lo - height_m) / cfg.fence_lookahead_s)
     return vz
-
-
-def grid_velocity_setpoint3(room: Room, ned_m: Ned, vx_mps: float, vy_mps: float, vz_up_mps: float,
-                            cfg: MavlinkConfig) -> Ned:
-    """A room with levels: a grid-frame 3-D command (``vz_up_mps`` up, from the PID) from position ``ned_m``,
-    horizontally clipped to the fence and rotated to NED, vertically clamped and clipped to the altitude
-    fence (:func:`_clip_vertical`). NED down is minus up."""
-    n, e, d = ned_m
-    x, y = room.ned_to_grid(n, e)
-    vx, vy = clamp_velocity_to_box(room, x, y, vx_mps, vy_mps, cfg.fence_margin_m, cfg.fence_lookahead_s)
-    vn, ve = room.grid_vel_to_ned(vx, vy)
-    return vn, ve, -_clip_vertical(room, room.height_m(d), vz_up_mps, cfg)
-
-
-def hold_setpoint3(room: Room, ned_m: Optional[Ned], hold_m: Optional[tuple[float, float, float]],
-                   cfg: MavlinkConfig) -> Ned:
-    """A room with levels: hover at ``hold_m`` = (grid x, grid y, height above the floor), the vertical on
-    the ``altitude_kp`` P term as the 2-D hover holds its one altitude (no hold point: zero horizontal
-    velocity, the lowest level's altitude)."""
-    target_h = room.altitude_m if hold_m is None else hold_m[2]
-    if ned_m is None:
-        return 0.0, 0.0, 0.0
-    h = room.height_m(ned_m[2])
-    vz = cfg.altitude_kp * (target_h - h)
-    if hold_m is None:
-        return 0.0, 0.0, -_clip_vertical(room, h, vz, cfg)
-    x, y = room.ned_to_grid(ned_m[0], ned_m[1])
-    ux, uy = HOLD_KP * (hold_m[0] - x), HOLD_KP * (hold_m[1] - y)
-    speed = math.hypot(ux, uy)
-    if speed > HOLD_MAX_SPEED_MPS:
-        ux, uy = ux * HOLD_MAX_SPEED_MPS / speed, uy * HOLD_MAX_SPEED_MPS / speed
-    return grid_velocity_setpoint3(room, ned_m, ux, uy, vz, cfg)

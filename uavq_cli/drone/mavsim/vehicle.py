@@ -18,7 +18,7 @@ class Vehicle:
         self.rules: VehicleRules = RULES[options.firmware]()
         self.fw = self.rules.fw
         self.t_s = 0.0
-        self.sim = KinematicSim(options.tau_s, options.start_n, options.start_e)
+        self.sim = KinematicSim(options.tau_s, (options.start_n, options.start_e))
         self.d_m, self.vd_mps = 0.0, 0.0
         self.armed = False
         self.armed_at_s: float | None = None
@@ -176,7 +176,7 @@ class Vehicle:
         cmd = self._command()
         if self.armed and not (self.landed and cmd[2] >= 0.0):
             self.ever_airborne = self.ever_airborne or not self.landed
-            self.sim.step(cmd[0], cmd[1], dt_s)
+            self.sim.step(cmd[0], cmd[1], 0.0, dt_s)  # the vertical is its own model below
         else:  # on the ground: no horizontal motion
             self.sim.vx = self.sim.vy = 0.0
         k = 1.0 - math.exp(-dt_s / TAU_Z_S)
