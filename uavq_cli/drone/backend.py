@@ -20,7 +20,6 @@ committed, with its StopReason and whether the vehicle was left safe) or Backend
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from typing import Callable, NoReturn, Optional
@@ -34,7 +33,8 @@ from ..pid import PID
 from ..records import StopReason, VehicleState
 from . import safety
 from .extnav import ExternalNav
-from .link import PROGRESS_EVERY_S, Link, LinkLost
+from .link import Link, LinkLost
+from .preflight import Preflight
 from .protocol import mav
 from .room import Room, room_from_config
 from .safety import ON_GROUND_M, Fault
@@ -42,8 +42,6 @@ from .setpoints import hold_setpoint, velocity_setpoint
 from .telemetry import Telemetry
 
 MIN_SETPOINT_RATE_HZ = 10.0
-PREARM_POKE_EVERY_S = 5.0   # preflight asks ArduPilot to run its pre-arm checks (and say why) this often
-EKF_REPORT_WAIT_S = 2.0     # wall seconds to wait for a first estimator report before going without it
 
 
 class MavlinkBackend(Owned):
@@ -68,12 +66,11 @@ class MavlinkBackend(Owned):
         self.link.on_reboot = self._on_reboot
         # no GPS: the EKF origin, home and the mocap bridge (nothing happens without mocap or a "no GPS")
         self.extnav = ExternalNav(self.link, cfg.mavlink, on_info=lambda text: self.on_info(text))
-        self._prearm_poked = 0.0
+        self.checks = Preflight(self.link, self.extnav, cfg.mavlink, connect)  # everything before the takeoff
         self._airborne = False
         self._link_lost = False
         self._released = False
         self._ended = False
-        self._waiting_position = False
         self.last_cell: Optional[Cell] = None
         # where a hover holds, grid m (with levels: x, y and the height above the floor)
         self._hold_grid_m: Optional[tuple[float, ...]] = None
@@ -188,43 +185,14 @@ class MavlinkBackend(Owned):
     # ------------------------------------------------------------------ preflight report
     def preflight(self, on_info=None, wait_s: float = 3.0, until_ready: bool = False) -> safety.Readiness:
         """Connect and report link, firmware, mode, armed state, position estimate, EKF and battery,
-        without flying. Waits up to ``wait_s`` (wall) for the telemetry; with ``until_ready``, until
-        nothing stands in the way of a flight (then ``wait_s`` is the deadline), saying what is pending
-        whenever that changes and every few seconds."""
+        without flying (:meth:`.preflight.Preflight.report`)."""
         if on_info is not None:
             self.on_info = on_info
-        link = self.link
         try:
-            link.open()
-            self.extnav.start()  # GPS_RAW_INT too: what the GPS is doing, and whether there is one
-            if self.mavlink_cfg.mocap:
-                self.extnav.read_params()
-            # the telemetry, and with mocap the first poses and the vehicle's clock rate: one deadline for all
-            have_all = lambda: (self.tel.ned_m is not None and self.tel.ekf_flags is not None  # noqa: E731
-                                and self.tel.has_battery_report and self.extnav.have_first_poses())
-            if until_ready:
-                said = {"text": None, "at": 0.0}
-
-                def pending() -> bool:
-                    problems = self._readiness().problems
-                    if not problems and not self.extnav.have_first_poses():
-                        problems = ["measuring the mocap stream"]  # a report on a rate window, not on 3 poses
-                    text = "; ".join(problems)
-                    now = time.monotonic()
-                    if problems and (text != said["text"] or now - said["at"] >= PROGRESS_EVERY_S):
-                        said.update(text=text, at=now)
-                        extra = f" (GPS: {self.tel.gps})" if self.tel.gps else ""
-                        self.on_info(f"waiting: {text}{extra}")
-                    return not problems
-
-                link.wait(pending, "the vehicle to be ready", wall_s=wait_s, fail=False, check=self._tend_preflight)
-            else:
-                link.wait(have_all, "telemetry", wall_s=wait_s, fail=False, check=self._tend_preflight)
-                # a last word from the autopilot on arming (ArduPilot says its PreArm reasons when asked)
-                link.wait(lambda: False, "the pre-arm checks", wall_s=0.5, fail=False, check=self._tend_preflight)
+            self.link.open()
+            return self.checks.report(self.room, wait_s, until_ready)
         except LinkLost as exc:
             raise BackendError(f"link lost during preflight: {exc}") from None
-        return self._readiness()
 
     def write_params(self) -> list[str]:
         """Connect and set the autopilot's external-navigation parameters (each read back); what changed."""
@@ -234,33 +202,13 @@ class MavlinkBackend(Owned):
         except LinkLost as exc:
             raise BackendError(f"link lost while writing parameters: {exc}") from None
 
-    def _tend_preflight(self) -> None:
-        """Every wait before a flight: the classic streams if needed, the origin and home, and (ArduPilot,
-        disarmed) its pre-arm checks run now and then so their reasons come as STATUSTEXT."""
-        self.link.legacy_streams()
-        self.extnav.tend()
-        now = time.monotonic()
-        if self.firmware.runs_prearm_checks and not self.tel.armed and now - self._prearm_poked >= PREARM_POKE_EVERY_S:
-            self._prearm_poked = now
-            self.link.command_nowait(mav.MAV_CMD_RUN_PREARM_CHECKS)
-
-    def _readiness(self) -> safety.Readiness:
-        report = safety.readiness(self.tel, self.firmware, self.room, self.mavlink_cfg).with_link(
-            self.url, self.link.system_id)
-        mocap = self.extnav.flight_problem() or self.extnav.agreement_problem()
-        extra = self.extnav.origin_problems() + ([mocap] if mocap else []) + self.extnav.param_problems()
-        tel = self.tel
-        return report.with_extnav(self.mavlink_cfg.gps_origin, None if tel.origin is None else list(tel.origin),
-                                  None if tel.home is None else list(tel.home), self.extnav.report(),
-                                  self.extnav.params, extra)
-
     # ------------------------------------------------------------------ flight phases
     def _preflight_and_takeoff(self) -> None:
+        checks = self.checks
         self.extnav.wait_settled(self.mavlink_cfg.position_timeout_s)
-        self._wait_position()
-        self._wait_ekf()
-        self.link.wait(lambda: self.tel.has_battery_report, "a battery report (SYS_STATUS)",
-                       wall_s=self.mavlink_cfg.command_timeout_s, fail=False)
+        checks.wait_position()
+        checks.wait_ekf()
+        checks.wait_battery_report()
         problem = safety.battery_problem(self.tel, self.mavlink_cfg)
         alt = self._altitude_m()
         if problem and self.tel.armed and alt > ON_GROUND_M:
@@ -276,80 +224,14 @@ class MavlinkBackend(Owned):
             raise BackendError(f"preflight: the vehicle is armed {alt:.2f} m up, neither on the ground nor "
                                f"hovering at the flight altitude {self.room.altitude_m:g} m; land it first")
         else:
-            self._set_floor()
-            self._check_outside_fence_on_ground()
-            self._wait_extnav()
-            self._wait_prearm()
+            self.room = checks.floor_here(self.room)
+            checks.check_inside_fence(self.room)
+            checks.wait_extnav()
+            checks.wait_prearm()
             self._take_control()
-            self._arm()
-            self._takeoff()
+            checks.arm()
+            checks.take_off(self.room, self._check_takeoff)
         self._airborne = True
-
-    def _wait_position(self) -> None:
-        self._waiting_position = True
-        try:
-            self.link.wait(lambda: self.tel.ned_m is not None, "a local position estimate (LOCAL_POSITION_NED)",
-                           wall_s=self.mavlink_cfg.position_timeout_s, check=self._tend_preflight,
-                           progress=self._position_progress)
-        finally:
-            self._waiting_position = False
-
-    def _position_progress(self) -> str:
-        return "; ".join(self.extnav.arming_problems()) or "the EKF needs its origin / external navigation"
-
-    def _ekf_problem(self) -> Optional[str]:
-        return safety.ekf_takeoff_problem(self.tel, self.firmware)
-
-    def _wait_ekf(self) -> None:
-        """A healthy estimator before flying: wait for its first report (an autopilot that sends none is
-        flown on LOCAL_POSITION_NED alone, and said so), then for its position flags and variances."""
-        if not self.link.wait(lambda: self.tel.ekf_flags is not None, "an estimator status report",
-                              wall_s=EKF_REPORT_WAIT_S, fail=False):
-            self.on_info("no EKF status report from the autopilot: relying on LOCAL_POSITION_NED alone")
-            return
-        if self.tel.ekf_variance is not None and self.tel.ekf_variance > safety.EKF_VARIANCE_MAX:
-            self.on_info(f"waiting for the EKF's variance ({self.tel.ekf_variance:.2f}) to come below "
-                         f"{safety.EKF_VARIANCE_MAX:g}")
-        if not self.link.wait(lambda: self._ekf_problem() is None, "a healthy EKF",
-                              wall_s=self.mavlink_cfg.position_timeout_s, fail=False, check=self._tend_preflight,
-                              progress=lambda: self._ekf_problem() or ""):
-            raise BackendError(f"preflight: {self._ekf_problem()}; check the mocap feed / external navigation")
-
-    def _set_floor(self) -> None:
-        """Take the floor as where the vehicle stands now (disarmed, on the ground): a barometric altitude
-        drifts, so the local origin's level is not the floor (PX4 SITL sits 0.5 m off it)."""
-        down = self.tel.ned_m[2]
-        self.room = dataclasses.replace(self.room, floor_down_m=down)
-        if abs(down) > ON_GROUND_M:
-            self.on_info(f"the floor is where the vehicle stands: {-down:.2f} m above the local origin's level; "
-                         f"flying at {self.room.altitude_m:g} m above it (down {self.room.down_m:.2f} m)")
-
-    def _check_outside_fence_on_ground(self) -> None:
-        x, y = self._grid_xy()
-        margin = self.mavlink_cfg.fence_margin_m
-        if not self.room.inside(x, y, margin):
-            raise BackendError(f"preflight: the vehicle stands at grid ({x:.2f}, {y:.2f}) m, outside the grid's box "
-                               f"+ {margin:g} m: check origin_n_m/origin_e_m/heading_deg")
-
-    def _wait_extnav(self) -> None:
-        """No GPS: the origin and home confirmed, and the mocap stream healthy, before arming."""
-        ext = self.extnav
-        if not ext.responsible and ext.bridge is None:
-            return
-        ok = self.link.wait(lambda: not ext.arming_problems(), "the EKF origin, home and mocap stream",
-                            wall_s=self.mavlink_cfg.prearm_timeout_s, fail=False, check=self._tend_preflight,
-                            progress=lambda: "; ".join(ext.arming_problems()))
-        if not ok:
-            raise BackendError(f"preflight: {'; '.join(ext.arming_problems())}")
-
-    def _wait_prearm(self) -> None:
-        if not self.tel.sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK:
-            return  # PX4 does not report it: its arming answer will explain a failure
-        ok = self.link.wait(lambda: not safety.prearm_failing(self.tel), "the pre-arm checks",
-                            wall_s=self.mavlink_cfg.prearm_timeout_s, fail=False, check=self._tend_preflight,
-                            progress=lambda: self.tel.texts[-1] if self.tel.texts else "no STATUSTEXT yet")
-        if not ok:
-            self.on_info("pre-arm checks still failing; trying to arm anyway")
 
     def _take_control(self) -> None:
         """The firmware's control mode with the hold setpoints flowing as it needs them. Hovers hold the
@@ -360,24 +242,6 @@ class MavlinkBackend(Owned):
             z = min(range(1, self.room.levels + 1), key=lambda k: abs(self.room.level_altitude_m(k) - h))
             self._hold_grid_m = (*self._hold_grid_m, self.room.level_altitude_m(z))
         self.firmware.take_control(self.link)
-
-    def _arm(self) -> None:
-        self.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "arming", 1.0)
-        self.link.wait(lambda: self.tel.armed, "the armed flag in HEARTBEAT", wall_s=self.mavlink_cfg.command_timeout_s)
-        self.on_info(f"armed ({self.firmware.name})")
-
-    def _takeoff(self) -> None:
-        """The firmware's takeoff, then a wait until the flight altitude is reached and the climb has
-        stopped (a setpoint during ArduPilot's takeoff would abort it); from then on uavq streams."""
-        target = self.room.altitude_m
-        self.firmware.take_off(self.link, target)
-        self.on_info(f"taking off to {target:g} m")
-        tolerance = self.mavlink_cfg.altitude_tolerance_m
-        reached = lambda: (self._altitude_m() >= target - tolerance  # noqa: E731
-                           and abs(self.tel.vel_ned_mps[2]) < 0.1)
-        self.link.wait(reached, f"the takeoff to {target:g} m", vehicle_s=self.mavlink_cfg.takeoff_timeout_s,
-                       check=self._check_takeoff, progress=lambda: f"{self._altitude_m():.2f} m")
-        self.link.streaming = True
 
     def _check_takeoff(self) -> None:
         if not self.tel.armed:
@@ -527,7 +391,7 @@ class MavlinkBackend(Owned):
         if self._airborne or self.tel.armed:
             raise LinkLost(f"{what} with the vehicle under uavq")
         self.link.request_streams()  # a rebooted autopilot has forgotten every stream interval
-        if not self._waiting_position:
+        if not self.checks.waiting_position:
             raise BackendError(f"{what} during the preflight; check it, then run the command again")
         self.on_info(f"{what}: asked for its streams again; waiting for its position estimate")
 
