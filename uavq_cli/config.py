@@ -5,23 +5,23 @@ a configuration.
 The records are stdlib dataclasses, and pydantic validates them (each field's ``Field`` bounds and
 description, each section's ``__post_init__`` checks): importing pydantic's validation machinery costs
 about as much as the rest of ``uavq status`` together, so it is imported only when something is
-validated (:meth:`_Section.model_validate`). A config.json whose SHA-256 matches the one recorded when it
-was written (so one these records validated) is read with :func:`trusted_config`, which builds the same
-records without validating them again and fills in the defaults for fields older sessions lack.
-Everything else (a writable open, a hand-edited file, options) validates.
+validated (:mod:`uavq_cli.validation`, the machinery every record shares). A config.json whose SHA-256
+matches the one recorded when it was written (so one these records validated) is read with
+:func:`trusted_config`, which builds the same records without validating them again and fills in the
+defaults for fields older sessions lack. Everything else (a writable open, a hand-edited file, options)
+validates.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Annotated, Literal, Optional
 
 from .errors import InvalidConfig
 from .grid import SMALL_ROOM_MAX_CELLS, Grid, format_cell
+from .validation import Section, construct, first_error, validator
 
-if TYPE_CHECKING:  # the field annotations name Field; _validator imports it when it first builds a validator
+if TYPE_CHECKING:  # the field annotations name Field; validator() imports it when it first builds a validator
     from pydantic import Field, ValidationError
 
 SCHEMA_VERSION = 1  # of config.json and state.json (docs/session-format.md)
@@ -44,75 +44,8 @@ MAX_CELLS = 4_000_000  # a 2000x2000 grid: a 128 MB Q-table
 MAX_SEED = 2**63 - 1   # a seed fits a signed 64-bit integer, as any tool that reads config.json can hold it
 
 
-class _Section:
-    """What every configuration record offers: validation into it, a dump and a copy (the calls of the
-    pydantic model API uavq uses). Plain construction, ``GridConfig(width=3)``, runs the record's own
-    checks (``__post_init__``) but not the fields' bounds: input from outside goes through
-    :meth:`model_validate`."""
-
-    __slots__ = ()
-    # how pydantic validates every record: unknown keys and NaN/±inf refused; an aliased field (its name in
-    # config.json differs from its Python name) accepted under either
-    __pydantic_config__ = {"extra": "forbid", "allow_inf_nan": False, "validate_by_name": True,
-                           "validate_by_alias": True}
-
-    @classmethod
-    def model_validate(cls, data):
-        """``data`` (a dict, or a record) validated into this record; pydantic.ValidationError if it is not one."""
-        from pydantic import ValidationError
-
-        try:
-            return _validator(cls).validate_python(data)
-        except ValidationError as exc:
-            raise _as_model_errors(exc, cls.__name__) from None
-
-    def model_dump(self, mode: str = "python") -> dict:
-        """The record as a dict keyed as in config.json; ``mode="json"``: JSON types (lists for tuples)."""
-        return self._trim(_validator(type(self)).dump_python(self, mode=mode, by_alias=True))
-
-    def _trim(self, data: dict) -> dict:
-        """Drop from a dump the keys a record leaves out of config.json when unset (none by default)."""
-        return data
-
-    def model_copy(self, update: Optional[dict] = None):
-        """A copy with the fields in ``update`` (by Python name) replaced; the record's checks run again."""
-        return dataclasses.replace(self, **(update or {}))
-
-
-_VALIDATORS: dict = {}
-
-
-def _validator(cls):
-    """pydantic's TypeAdapter for ``cls``, built on first use."""
-    adapter = _VALIDATORS.get(cls)
-    if adapter is None:
-        from pydantic import Field, TypeAdapter
-
-        globals()["Field"] = Field  # the field annotations are strings naming it, resolved now
-        adapter = _VALIDATORS[cls] = TypeAdapter(cls)
-    return adapter
-
-
-# pydantic words a dataclass's errors as for a call; say them as for a model, as config errors always read
-_MODEL_ERROR = {"unexpected_keyword_argument": "extra_forbidden", "missing_argument": "missing",
-                "dataclass_type": "model_type"}
-
-
-def _as_model_errors(exc: "ValidationError", title: str) -> "ValidationError":
-    from pydantic import ValidationError
-
-    errors = []
-    for e in exc.errors():
-        kind = _MODEL_ERROR.get(e["type"], e["type"])
-        ctx = e.get("ctx")
-        if kind == "model_type":
-            ctx = {"class_name": (ctx or {}).get("class_name", title)}
-        errors.append({"type": kind, "loc": e["loc"], "input": e.get("input"), **({"ctx": ctx} if ctx else {})})
-    return ValidationError.from_exception_data(title, errors)
-
-
 @dataclass(frozen=True)
-class GridConfig(_Section):
+class GridConfig(Section):
     width: Annotated[int, Field(ge=1, le=10_000, description="cells along x (East)")] = 5
     height: Annotated[int, Field(ge=1, le=10_000, description="cells along y (North)")] = 5
     # (x, y), or (x, y, z) in a room with levels: the length is checked against the room (__post_init__)
@@ -198,7 +131,7 @@ MAX_ABS_REWARD = 1e9
 
 
 @dataclass(frozen=True)
-class RewardConfig(_Section):
+class RewardConfig(Section):
     goal: Annotated[float, Field(ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD, description=(
         "reward for the step that reaches the goal, within ±1e9"))] = 100.0
     step: Annotated[float, Field(ge=-MAX_ABS_REWARD, le=MAX_ABS_REWARD, description=(
@@ -206,7 +139,7 @@ class RewardConfig(_Section):
 
 
 @dataclass(frozen=True)
-class LearningConfig(_Section):
+class LearningConfig(Section):
     alpha: Annotated[float, Field(gt=0, le=1, description="learning rate α in (0, 1]")] = 0.1
     gamma: Annotated[float, Field(ge=0, le=1, description="discount factor γ in [0, 1]")] = 0.9
     epsilon: Annotated[float, Field(ge=0, le=1, description="exploration probability ε in [0, 1]")] = DEFAULT_EPSILON
@@ -223,7 +156,7 @@ class LearningConfig(_Section):
 
 
 @dataclass(frozen=True)
-class ControllerConfig(_Section):
+class ControllerConfig(Section):
     kp: Annotated[float, Field(ge=0, description="proportional gain, (m/s)/m")] = PAPER_KP
     ki: Annotated[float, Field(ge=0, description="integral gain, (m/s)/(m·s)")] = PAPER_KI
     kd: Annotated[float, Field(ge=0, description="derivative gain, (m/s)/(m/s)")] = PAPER_KD
@@ -239,7 +172,7 @@ class ControllerConfig(_Section):
 
 
 @dataclass(frozen=True)
-class SimConfig(_Section):
+class SimConfig(Section):
     tau_s: Annotated[float, Field(gt=0, le=60, description=(
         "first-order lag of velocity behind the command, s"))] = DEFAULT_TAU_S
     # bounded: 1e308 is finite, but the simulated position overflows to inf on the first tick
@@ -253,7 +186,7 @@ class SimConfig(_Section):
 
 
 @dataclass(frozen=True)
-class MavlinkConfig(_Section):
+class MavlinkConfig(Section):
     connect: Annotated[Optional[str], Field(description=(
         "MAVLink URL, e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760"))] = None
     origin_n_m: Annotated[float, Field(ge=-1e6, le=1e6, description=(
@@ -317,7 +250,7 @@ class MavlinkConfig(_Section):
 
 
 @dataclass(frozen=True)
-class PlanningConfig(_Section):
+class PlanningConfig(Section):
     """Beyond the paper: planning on the model of the room learned from the flown moves (uavq_cli.planning)."""
 
     mode: Annotated[Literal["none", "dyna", "sweep", "rmax"], Field(description=(
@@ -338,7 +271,7 @@ class PlanningConfig(_Section):
 
 
 @dataclass(frozen=True)
-class WarmStart(_Section):
+class WarmStart(Section):
     """Where a warm-started session's initial values and model came from (``uavq init --from-session``)."""
 
     session: Annotated[str, Field(description="name of the session the values were copied from")]
@@ -354,7 +287,7 @@ class WarmStart(_Section):
 
 
 @dataclass(frozen=True)
-class SessionConfig(_Section):
+class SessionConfig(Section):
     schema_version: Literal[1] = SCHEMA_VERSION
     grid: GridConfig = field(default_factory=GridConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
@@ -446,47 +379,12 @@ def trusted_config(data: dict) -> Optional[SessionConfig]:
     shaped like one (a key this uavq does not know, a required field missing): validate it instead."""
     try:
         values = {k: v for k, v in data.items() if k not in _SECTIONS and k != "warm_start"}
-        values.update({name: _construct(cls, data.get(name) or {}) for name, cls in _SECTIONS.items()})
+        values.update({name: construct(cls, data.get(name) or {}) for name, cls in _SECTIONS.items()})
         ws = data.get("warm_start")
-        values["warm_start"] = None if ws is None else _construct(WarmStart, ws)
-        return _construct(SessionConfig, values)
+        values["warm_start"] = None if ws is None else construct(WarmStart, ws)
+        return construct(SessionConfig, values)
     except (KeyError, TypeError, AttributeError):
         return None
-
-
-def _construct(cls, data: dict):
-    """A ``cls`` record from ``data`` (keyed as in config.json) with no validation and no ``__post_init__``."""
-    record = object.__new__(cls)
-    known = set()
-    for f in dataclasses.fields(cls):
-        alias = re.search(r"alias=['\"](\w+)", f.type)  # the Field in the field's annotation names it
-        key = alias.group(1) if alias and alias.group(1) in data else f.name
-        known.add(key)
-        if key in data:
-            value = data[key]
-        elif f.default is not dataclasses.MISSING:
-            value = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            value = f.default_factory()
-        else:
-            raise KeyError(f.name)
-        object.__setattr__(record, f.name, _tuples(value))
-    if set(data) - known:
-        raise KeyError(sorted(set(data) - known)[0])
-    return record
-
-
-def _tuples(value):
-    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
-
-
-def first_error(exc: "ValidationError") -> str:
-    """One readable line from a pydantic ValidationError."""
-    err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err.get("loc", ()) if p not in ("__root__",))
-    msg = err.get("msg", "invalid value")
-    msg = msg.removeprefix("Value error, ")
-    return f"{loc}: {msg}" if loc else msg
 
 
 def build_config(data: dict) -> SessionConfig:
@@ -541,7 +439,7 @@ def describe_settings(cfg: SessionConfig) -> list[Setting]:
                          ("mavlink", MavlinkConfig)):
         record = getattr(cfg, section)
         values = record.model_dump(mode="json")
-        defaults = _validator(cls).dump_python(cls(), mode="json", by_alias=True)
+        defaults = validator(cls).dump_python(cls(), mode="json", by_alias=True)
         if section == "grid":  # init's defaults follow the room: start at its first cell, goal at the far corner
             dims = 2 if record.levels is None else 3
             defaults["start"] = [1] * dims
