@@ -1,10 +1,11 @@
 """The Typer app: its callback (``--debug``, ``--version``), the command groups, and the console script.
 
-Each group lives in its own module and adds its commands with ``register(app)``: making and flying a
-session (:mod:`.train`), reading one (:mod:`.inspect`), managing sessions (:mod:`.manage`), checking and
-rebuilding them (:mod:`.integrity`), the drone's preflight (:mod:`.drone`) and the analysis commands
-(:mod:`.analysis`). Commands import the heavy parts of the core (sessions, training, plotting, pymavlink)
-inside their bodies, so that registering all of them costs ``uavq status`` nothing.
+Each group lives in its own module and adds its commands with ``register(app)``: making a session
+(:mod:`.create`), flying it (:mod:`.train`), reading one (:mod:`.inspect`), managing sessions
+(:mod:`.manage`), checking and rebuilding them (:mod:`.integrity`), the drone's preflight (:mod:`.drone`)
+and the analysis commands (:mod:`.analysis`). Commands import the heavy parts of the core (sessions,
+training, plotting, pymavlink) inside their bodies, so that registering all of them costs ``uavq status``
+nothing.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import typer
 import typer.core
 
 from .. import __version__
-from . import analysis, drone, integrity, inspect, manage, train
+from . import analysis, create, drone, integrity, inspect, manage, train
 from .common import DEBUG, console, err_console
 
 # `uavq --help` lists commands in the order a user meets them, not in the order modules register them
@@ -71,7 +72,7 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for
     DEBUG["on"] = debug
 
 
-for _group in (train, inspect, manage, integrity, drone, analysis):
+for _group in (create, train, inspect, manage, integrity, drone, analysis):
     _group.register(app)
 
 

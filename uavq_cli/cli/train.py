@@ -1,208 +1,24 @@
-"""Making a session and flying it: ``uavq init``, ``uavq train-episode``, ``uavq fly-policy``.
+"""Flying a session: ``uavq train-episode`` and ``uavq fly-policy`` (``uavq init`` makes one: :mod:`.create`).
 
-Each command parses its options, builds or opens the session, calls one core function (create_session,
-train, fly_policy) and renders what it returns; progress reaches the live views through a ``TrainingCallback``.
+Each command parses its options, opens the session, calls one core function (train, fly_policy) and
+renders what it returns; progress reaches the live views through a ``TrainingCallback``. The options and
+helpers both commands share (the backend overrides, the error line of an interrupted flight) live here.
 """
 
 from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 
-from ..config import (DEFAULT_EPSILON, DEFAULT_PATIENCE, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP,
-                      PAPER_RADIUS_M)
-from ..errors import InvalidConfig
-from ..grid import GREEDY_CHECK_MAX_CELLS, SMALL_ROOM_MAX_CELLS, format_cell
+from ..config import DEFAULT_PATIENCE
+from ..grid import GREEDY_CHECK_MAX_CELLS, format_cell
 from ..records import StopReason
-from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
-                     StderrFailed, console, err_line, extnav_settings, fail, room_option, handle_errors, open_train,
-                     no_control_echo, pair_option, planning_section, print_json, sessions_root)
-from .text import (episode_line, epsilon_text, levels_text, planning_text, plural, proof_text, size_text,
-                   warm_start_text)
-
-# CLI option → config field, so a validation error names the option the user typed
-OPTION_OF_FIELD = {
-    "grid.width": "--grid", "grid.height": "--grid", "grid.start": "--start", "grid.goal": "--goal",
-    "grid.obstacles": "--obstacle", "grid.cell_size_m": "--cell-size", "grid.altitude_m": "--altitude",
-    "grid.levels": "--grid", "grid.level_spacing_m": "--level-spacing", "grid.floor_m": "--floor",
-    "grid.ceiling_m": "--ceiling",
-    "learning.alpha": "--alpha", "learning.gamma": "--gamma", "learning.epsilon": "--epsilon",
-    "learning.epsilon_decay": "--epsilon-decay", "learning.epsilon_min": "--epsilon-min", "learning": "--epsilon-min",
-    "learning.seed": "--seed", "controller.kp": "--kp", "controller.ki": "--ki", "controller.kd": "--kd",
-    "controller.radius_m": "--radius", "controller.dwell_s": "--dwell", "controller.max_speed_mps": "--max-speed",
-    "controller.rate_hz": "--rate", "controller.move_timeout_s": "--move-timeout", "sim.tau_s": "--tau",
-    "sim.gust_std_mps": "--gust", "sim.noise_std_m": "--noise", "mavlink.heading_deg": "--heading",
-    "sim.wind_x_mps": "--wind", "sim.wind_y_mps": "--wind", "sim.yaw_deg": "--yaw",
-    "rewards.goal": "--goal-reward", "rewards.step": "--step-reward",
-    "mavlink.origin_n_m": "--origin", "mavlink.origin_e_m": "--origin",
-    "mavlink.heartbeat_timeout_s": "--heartbeat-timeout",
-    "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
-}
-
-
-def _build_config(data: dict):
-    from pydantic import ValidationError
-
-    from ..config import SessionConfig
-
-    try:
-        return SessionConfig.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err.get("loc", ()))
-        msg = err.get("msg", "invalid value").removeprefix("Value error, ")
-        opt = OPTION_OF_FIELD.get(loc)
-        if opt:
-            raise InvalidConfig(f"{opt}: {msg}") from None
-        raise InvalidConfig(f"{loc}: {msg}" if loc and not loc.startswith("grid") else msg) from None
-
-
-# init's option groups in its --help (also used by `uavq set` for the drone settings)
-PANEL_GRID = "Grid"
-PANEL_LEARNING = "Learning"
-PANEL_CONTROLLER = "Controller (PID)"
-PANEL_SIM = "Simulator"
-PANEL_DRONE = "Drone (MAVLink)"
-PANEL_PLANNING = "Planning (beyond the paper)"
-
-
-@handle_errors
-def init(
-    name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
-    grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells, or WIDTHxHEIGHTxLEVELS for a room with altitude levels (Up and Down join the actions).", rich_help_panel=PANEL_GRID),
-    start: Optional[str] = typer.Option(None, "--start", help="Start cell X,Y (1-based; X,Y,Z with levels) \\[default: 1,1].", rich_help_panel=PANEL_GRID),
-    goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner]; X,Y,Z with levels.", rich_help_panel=PANEL_GRID),
-    obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y (X,Y,Z with levels); repeat for more.", rich_help_panel=PANEL_GRID),
-    cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
-    altitude: float = typer.Option(1.0, "--altitude", help="Flight altitude (with levels: the lowest level's), m.", rich_help_panel=PANEL_GRID),
-    level_spacing: Optional[float] = typer.Option(None, "--level-spacing", help="With levels: height between neighbouring levels, m; above twice the arrival radius \\[default: 1].", rich_help_panel=PANEL_GRID),
-    floor: Optional[float] = typer.Option(None, "--floor", help="With levels: the safe floor height no level may be below (the altitude fence's bottom), m \\[default: 0.5].", rich_help_panel=PANEL_GRID),
-    ceiling: Optional[float] = typer.Option(None, "--ceiling", help="With levels: the room's ceiling; the top level plus the fence margin stays below it, m \\[default: 3.5].", rich_help_panel=PANEL_GRID),
-    alpha: float = typer.Option(0.1, "--alpha", help="Learning rate α in (0, 1].", rich_help_panel=PANEL_LEARNING),
-    gamma: float = typer.Option(0.9, "--gamma", help="Discount factor γ in [0, 1].", rich_help_panel=PANEL_LEARNING),
-    epsilon: Optional[float] = typer.Option(None, "--epsilon", help="Exploration ε in [0, 1] \\[default: 0.5, see docs/epsilon.md].", rich_help_panel=PANEL_LEARNING),
-    epsilon_decay: float = typer.Option(1.0, "--epsilon-decay", help="Beyond the paper: ε of episode e is ε·decay^(e−1), in (0, 1] \\[default: 1, constant as in the paper].", show_default=False, rich_help_panel=PANEL_LEARNING),
-    epsilon_min: float = typer.Option(0.0, "--epsilon-min", help="Beyond the paper: floor of a decaying ε, in [0, ε].", rich_help_panel=PANEL_LEARNING),
-    seed: int = typer.Option(0, "--seed", help="Seed of the session's random generator, 0 to 2**63−1.", rich_help_panel=PANEL_LEARNING),
-    goal_reward: float = typer.Option(100.0, "--goal-reward", help="Reward for reaching the goal, within ±1e9.", rich_help_panel=PANEL_LEARNING),
-    step_reward: float = typer.Option(-1.0, "--step-reward", help="Reward for every other step, within ±1e9.", rich_help_panel=PANEL_LEARNING),
-    kp: float = typer.Option(PAPER_KP, "--kp", help="PID proportional gain.", rich_help_panel=PANEL_CONTROLLER),
-    ki: float = typer.Option(PAPER_KI, "--ki", help="PID integral gain.", rich_help_panel=PANEL_CONTROLLER),
-    kd: float = typer.Option(PAPER_KD, "--kd", help="PID derivative gain.", rich_help_panel=PANEL_CONTROLLER),
-    radius: float = typer.Option(PAPER_RADIUS_M, "--radius", help="Arrival radius d, m: below half the cell size (and half the level spacing).", rich_help_panel=PANEL_CONTROLLER),
-    dwell: float = typer.Option(0.2, "--dwell", help="Time to stay inside the radius before a move counts, s.", rich_help_panel=PANEL_CONTROLLER),
-    max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
-    rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
-    move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s.", rich_help_panel=PANEL_CONTROLLER),
-    tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s.", rich_help_panel=PANEL_SIM),
-    wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s.", rich_help_panel=PANEL_SIM),
-    gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded).", rich_help_panel=PANEL_SIM),
-    noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded).", rich_help_panel=PANEL_SIM),
-    yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg.", rich_help_panel=PANEL_SIM),
-    backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink.", rich_help_panel=PANEL_DRONE),
-    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink.", rich_help_panel=PANEL_DRONE),
-    origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m.", rich_help_panel=PANEL_DRONE),
-    heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north \\[default: 90, x points east].", rich_help_panel=PANEL_DRONE),
-    heartbeat_timeout: Optional[float] = typer.Option(
-        None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
-                                          "\\[default: 10].", rich_help_panel=PANEL_DRONE),
-    gps_origin: Optional[str] = typer.Option(None, "--gps-origin", help=EXTNAV_HELP["--gps-origin"], rich_help_panel=PANEL_DRONE),
-    mocap: Optional[str] = typer.Option(None, "--mocap", help=EXTNAV_HELP["--mocap"], rich_help_panel=PANEL_DRONE),
-    mocap_body: Optional[str] = typer.Option(None, "--mocap-body", help=EXTNAV_HELP["--mocap-body"], rich_help_panel=PANEL_DRONE),
-    mocap_frame: Optional[str] = typer.Option(None, "--mocap-frame", help=EXTNAV_HELP["--mocap-frame"], rich_help_panel=PANEL_DRONE),
-    mocap_timeout: Optional[float] = typer.Option(None, "--mocap-timeout", help=EXTNAV_HELP["--mocap-timeout"], rich_help_panel=PANEL_DRONE),
-    mocap_min_rate: Optional[float] = typer.Option(None, "--mocap-min-rate", help=EXTNAV_HELP["--mocap-min-rate"], rich_help_panel=PANEL_DRONE),
-    mocap_jump: Optional[float] = typer.Option(None, "--mocap-jump", help=EXTNAV_HELP["--mocap-jump"], rich_help_panel=PANEL_DRONE),
-    planning: str = typer.Option("none", "--planning", help=PLANNING_HELP, rich_help_panel=PANEL_PLANNING),
-    planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP, rich_help_panel=PANEL_PLANNING),
-    from_session: Optional[str] = typer.Option(None, "--from-session", help="Warm start: begin from this session's learned Q-values and model of the room (typically one trained on the simulator); grid, start, goal, obstacles and rewards must match. Recorded and shown by status.", rich_help_panel=PANEL_PLANNING),
-    force: bool = typer.Option(False, "--force", help="Replace an existing session of that name."),
-    json_out: bool = JsonOption,
-    sessions_dir: Optional[Path] = SessionsDirOption,
-) -> None:
-    """Create a training session (Q₀ = 0) with the paper's defaults unless told otherwise."""
-    from ..session import create_session
-
-    w, h, levels = room_option(grid)
-    dims = 2 if levels is None else 3
-    if levels is None and (level_spacing, floor, ceiling) != (None, None, None):
-        opt = "--level-spacing" if level_spacing is not None else "--floor" if floor is not None else "--ceiling"
-        raise InvalidConfig(f"{opt} is for a room with levels (--grid WIDTHxHEIGHTxLEVELS)")
-    wind_xy = pair_option(wind, "--wind") or (0.0, 0.0)
-    origin_ne = pair_option(origin, "--origin")
-    if backend not in ("sim", "mavlink"):
-        raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
-    if backend == "mavlink" and not connect:
-        raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
-    data = {
-        "grid": {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,
-                 "goal": cell_option(goal, "--goal", dims) or ((w, h) if levels is None else (w, h, levels)),
-                 "obstacles": [cell_option(o, "--obstacle", dims) for o in obstacle],
-                 "cell_size_m": cell_size, "altitude_m": altitude},
-        "rewards": {"goal": goal_reward, "step": step_reward},
-        "learning": {"alpha": alpha, "gamma": gamma, "epsilon": DEFAULT_EPSILON if epsilon is None else epsilon,
-                     "epsilon_decay": epsilon_decay, "epsilon_min": epsilon_min, "seed": seed},
-        "controller": {"kp": kp, "ki": ki, "kd": kd, "radius_m": radius, "dwell_s": dwell,
-                       "max_speed_mps": max_speed, "rate_hz": rate, "move_timeout_s": move_timeout},
-        "sim": {"tau_s": tau, "wind_x_mps": wind_xy[0], "wind_y_mps": wind_xy[1], "gust_std_mps": gust,
-                "noise_std_m": noise, "yaw_deg": yaw},
-        "backend": backend,
-        "mavlink": {"connect": connect},
-        "planning": planning_section(planning, planning_steps),
-    }
-    if levels is not None:
-        data["grid"]["levels"] = levels
-        for key, value in (("level_spacing_m", level_spacing), ("floor_m", floor), ("ceiling_m", ceiling)):
-            if value is not None:
-                data["grid"][key] = value
-    if origin_ne is not None:
-        data["mavlink"].update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
-    if heading is not None:
-        data["mavlink"]["heading_deg"] = heading
-    if heartbeat_timeout is not None:
-        data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
-    data["mavlink"].update(extnav_settings(gps_origin, mocap, mocap_body, mocap_frame, mocap_timeout,
-                                           mocap_min_rate, mocap_jump))
-    if connect:
-        from ..config import check_mavlink_url
-
-        check_mavlink_url(connect)
-    cfg = _build_config(data)
-    if cfg.grid.obstacles and w * h * (levels or 1) > SMALL_ROOM_MAX_CELLS:  # the model checks small grids itself
-        try:
-            cfg.grid.to_grid().check_reachable()
-        except ValueError as exc:
-            raise InvalidConfig(str(exc)) from None
-    root = sessions_root(sessions_dir)
-    warm = None
-    if from_session is not None:
-        from ..config import WarmStart
-        from ..warmstart import prepare
-
-        warm = prepare(root, from_session, cfg, name)
-        cfg = cfg.model_copy(update={"warm_start": WarmStart.model_validate(warm.provenance)})
-    path = create_session(root, name, cfg, force=force, initial_q=None if warm is None else warm.q,
-                          warm_transitions=None if warm is None else warm.transitions)
-    if json_out:
-        print_json({"session": name, "path": str(path), "config": cfg.model_dump(mode="json")})
-        return
-    g, l, c = cfg.grid, cfg.learning, cfg.controller
-    console.print(f"created session [bold]{name}[/] in {path}")
-    console.print(f"  grid {size_text(g)}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
-                  + (f", obstacles {' '.join(format_cell(o) for o in g.obstacles)}" if g.obstacles else ""))
-    if g.levels is not None:
-        console.print(f"  {levels_text(g)}", highlight=False)
-    console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={epsilon_text(l.epsilon, l.epsilon_decay, l.epsilon_min)} seed={l.seed}   "
-                  f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
-    if cfg.planning.mode != "none":
-        console.print(f"  planning {planning_text(cfg.planning.mode, cfg.planning.steps)}")
-    if cfg.warm_start is not None:
-        console.print(f"  warm start {warm_start_text(cfg.warm_start.model_dump())}")
-    console.print(f"next: uavq train-episode {name}")
-
+from .common import (JsonOption, SessionsDirOption, StderrFailed, cell_option, console, err_line, fail,
+                     handle_errors, no_control_echo, open_train, print_json)
+from .text import episode_line, plural, proof_text
 
 # what to do before training on, by why it stopped (the others need no advice: the message says it)
 _NEXT_STEP = {StopReason.LOW_BATTERY: "swap the battery", StopReason.FENCE: "check the vehicle and the fence",
@@ -523,7 +339,6 @@ def fly_policy_cmd(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``init``, ``train-episode`` and ``fly-policy`` to ``app``."""
-    app.command()(init)
+    """Add ``train-episode`` and ``fly-policy`` to ``app``."""
     app.command("train-episode")(train_episode)
     app.command("fly-policy")(fly_policy_cmd)
