@@ -166,7 +166,7 @@ class ArduPilotGuided(Firmware):
     }
 
     def send_pose(self, link: "Link", usec: int, ned_m, q_ned, reset_counter: int) -> None:
-        from .mocap import euler_from_quat
+        from .frames import euler_from_quat
 
         roll, pitch, yaw = euler_from_quat(q_ned) if q_ned is not None else (0.0, 0.0, 0.0)
         link.send_raw(link.conn.mav.vision_position_estimate_send, usec, *ned_m, roll, pitch, yaw,
