@@ -586,8 +586,8 @@ def test_reposition_goes_around_obstacles(fleet):
     v = fleet.start()
     b = backend(cfg, v.url)
     flown = []
-    fly_to = b._fly_to
-    b._fly_to = lambda cell: (flown.append(cell), fly_to(cell))[1]
+    fly_to = b.moves.fly_to
+    b.moves.fly_to = lambda cell: (flown.append(cell), fly_to(cell))[1]
     b.begin((1, 1), None)
     b.begin((3, 1), None)  # what the training loop does between episodes
     b.end()

@@ -4,7 +4,8 @@
 the flight altitude), repositioning, moves, landing, and making the vehicle safe when something fails —
 over the pieces of this package: the :mod:`.link` (connection, pump, heartbeat, commands, waits), its
 :mod:`.telemetry`, the :mod:`.firmware` (where ArduPilot and PX4 differ), the :mod:`.safety` checks, the
-:mod:`.setpoints` it sends and the :mod:`.room` that places the grid in the autopilot's local NED frame.
+:mod:`.setpoints` it sends and the :mod:`.room` that places the grid in the autopilot's local NED frame; the
+steps before the first move are :class:`~.preflight.Preflight`'s, the moves and the hover :class:`~.moves.Mover`'s.
 
 Every move is the same :class:`~uavq_cli.flight.MoveController` the simulator uses, driven by each
 LOCAL_POSITION_NED message with the vehicle's own ``time_boot_ms`` as the clock (so a simulator running
@@ -20,25 +21,22 @@ committed, with its StopReason and whether the vehicle was left safe) or Backend
 
 from __future__ import annotations
 
-import math
-import time
 from typing import Callable, NoReturn, Optional
 
 from ..backend import Owned
 from ..config import SessionConfig
 from ..errors import BackendError, MoveFailed
-from ..flight import Move, MoveController
-from ..grid import Cell, cell_center_m, format_cell
-from ..pid import PID
+from ..flight import Move
+from ..grid import Cell, format_cell
 from ..records import StopReason, VehicleState
 from . import safety
 from .extnav import ExternalNav
 from .link import Link, LinkLost
+from .moves import Mover
 from .preflight import Preflight
 from .protocol import mav
 from .room import Room, room_from_config
 from .safety import ON_GROUND_M, Fault
-from .setpoints import hold_setpoint, velocity_setpoint
 from .telemetry import Telemetry
 
 MIN_SETPOINT_RATE_HZ = 10.0
@@ -55,14 +53,11 @@ class MavlinkBackend(Owned):
         self.cfg, self.url = cfg, connect
         self.mavlink_cfg = cfg.mavlink
         self.controller_cfg = ctl = cfg.controller
-        self.room: Room = room_from_config(cfg)
         self.grid = cfg.grid.to_grid()
-        # a room with altitude levels: every move is flown on the 3-D error (the vertical velocity setpoint
-        # from the PID), arriving inside the sphere of radius d; a flat room at its one altitude
-        self.three_d = self.grid.dims == 3
-        self.pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
         self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_SETPOINT_RATE_HZ))
-        self.link.hold = self._send_hold
+        # the moves and the hover (the link sends the hover while anything else waits)
+        self.moves = Mover(self.link, room_from_config(cfg), self.grid, ctl, cfg.mavlink, self._check_flight)
+        self.link.hold = self.moves.send_hold
         self.link.on_reboot = self._on_reboot
         # no GPS: the EKF origin, home and the mocap bridge (nothing happens without mocap or a "no GPS")
         self.extnav = ExternalNav(self.link, cfg.mavlink, on_info=lambda text: self.on_info(text))
@@ -71,9 +66,15 @@ class MavlinkBackend(Owned):
         self._link_lost = False
         self._released = False
         self._ended = False
-        self.last_cell: Optional[Cell] = None
-        # where a hover holds, grid m (with levels: x, y and the height above the floor)
-        self._hold_grid_m: Optional[tuple[float, ...]] = None
+
+    @property
+    def room(self) -> Room:
+        """The grid in the autopilot's local NED frame (its floor where the vehicle stood before takeoff)."""
+        return self.moves.room
+
+    @room.setter
+    def room(self, room: Room) -> None:
+        self.moves.room = room
 
     @property
     def tel(self) -> Telemetry:
@@ -98,7 +99,7 @@ class MavlinkBackend(Owned):
         ``(x, y, height above the floor)``."""
         if self.tel.ned_m is None:
             return None
-        return self._grid_pos_m()
+        return self.moves.position_m()
 
     # ------------------------------------------------------------------ the protocol
     def begin(self, cell: Cell, resume_state: VehicleState | None, on_info=None) -> None:
@@ -117,7 +118,7 @@ class MavlinkBackend(Owned):
             if not self._airborne:
                 self._preflight_and_takeoff()
             try:
-                self._reposition(cell)
+                self.moves.reposition(cell, self.on_info)
             except MoveFailed as exc:
                 if exc.reason != StopReason.TIMEOUT:
                     raise
@@ -138,7 +139,7 @@ class MavlinkBackend(Owned):
         if not self.grid.is_free(target):
             raise BackendError(f"cell {format_cell(target)} is not a free cell of the grid")
         try:
-            return self._fly_to(target)
+            return self.moves.fly_to(target)
         except KeyboardInterrupt:
             self._abort(StopReason.INTERRUPTED, f"interrupted (Ctrl-C) during the move to {format_cell(target)}")
         except LinkLost as exc:
@@ -153,7 +154,7 @@ class MavlinkBackend(Owned):
         if self.link.conn is None or self._link_lost or self._released or not self._airborne:
             return
         try:
-            self._send_hold()
+            self.moves.send_hold()
             if land:
                 self._land_and_wait()
             else:
@@ -175,7 +176,7 @@ class MavlinkBackend(Owned):
             return
         if self._airborne and not self._ended and not self._link_lost and not self._released:
             try:
-                self._send_hold()
+                self.moves.send_hold()
                 self._land_and_wait()
             except (Exception, KeyboardInterrupt):
                 pass
@@ -236,11 +237,7 @@ class MavlinkBackend(Owned):
     def _take_control(self) -> None:
         """The firmware's control mode with the hold setpoints flowing as it needs them. Hovers hold the
         spot where control was taken until the first move."""
-        self._hold_grid_m = self._grid_xy()
-        if self.three_d:  # hold the level nearest to where it is (the lowest, on the ground)
-            h = self._altitude_m()
-            z = min(range(1, self.room.levels + 1), key=lambda k: abs(self.room.level_altitude_m(k) - h))
-            self._hold_grid_m = (*self._hold_grid_m, self.room.level_altitude_m(z))
+        self.moves.hold_here()
         self.firmware.take_control(self.link)
 
     def _check_takeoff(self) -> None:
@@ -254,72 +251,6 @@ class MavlinkBackend(Owned):
         problem = self.extnav.flight_problem()
         if problem:
             raise Fault(StopReason.POSITION_LOST, f"position lost: {problem}")
-
-    def _reposition(self, cell: Cell) -> None:
-        """Fly to ``cell``'s centre before the first learning step (not a learning step). From inside the
-        grid the flight goes cell by cell around obstacle cells, never across them."""
-        if not self.grid.is_free(cell):
-            raise BackendError(f"cell {format_cell(cell)} is not a free cell of the grid")
-        far_m = math.dist(self._grid_pos_m(), self._target_m(cell))
-        here = self.room.ned_to_cell(*self.tel.ned_m)  # (x, y), or (x, y, level) in a room with levels
-        if far_m > self.controller_cfg.radius_m:
-            self.on_info(f"repositioning to cell {format_cell(cell)} (not a learning step)")
-        # from outside the grid (or an obstacle cell), or with no free path, the flight is straight
-        for waypoint in (self.grid.path(here, cell) or [here, cell])[1:-1]:
-            self._fly_to(waypoint)
-        self._fly_to(cell)
-
-    def _fly_to(self, cell: Cell) -> Move:
-        """One PID move to ``cell``'s centre (at its level's altitude in a room with levels), a control tick
-        per LOCAL_POSITION_NED; arrival inside the radius d (the sphere, with levels)."""
-        ctl, tel = self.controller_cfg, self.tel
-        target_m = self._target_m(cell)
-        self._hold_grid_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
-        mc = MoveController(self.pid, target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
-        self.link.pump(0.0)  # drain: control only on fresh samples
-        seq = tel.position_seq
-        while True:
-            seq = self._wait_fresh_position(seq)
-            self._check_flight()
-            pos = self._grid_pos_m()
-            try:
-                cmd = mc.tick(tel.t_boot_s, *pos)
-            except TimeoutError as exc:
-                self._send_hold()
-                raise MoveFailed(f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is hovering",
-                                 reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
-            if cmd is None:
-                break
-            self.link.send_setpoint_ned(*velocity_setpoint(self.room, tel.ned_m, cmd, self.mavlink_cfg))
-        self._send_hold()  # zero velocity the moment the move completes
-        self.last_cell = cell
-        vel = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
-        if self.three_d:
-            vel = (*vel, -tel.vel_ned_mps[2])
-        return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
-                    end_pos_m=pos, end_vel_mps=vel)
-
-    def _target_m(self, cell: Cell) -> tuple[float, ...]:
-        """The centre of ``cell`` in grid m, with levels at its level's height above the floor."""
-        x, y = cell_center_m(cell, self.room.cell_size_m)
-        return (x, y, self.room.level_altitude_m(cell[2])) if self.three_d else (x, y)
-
-    def _wait_fresh_position(self, seq: int) -> int:
-        """Pump until a LOCAL_POSITION_NED newer than ``seq`` arrives; its sequence number. Every move (2-D
-        and with levels) waits here for the sample its next control tick runs on."""
-        tel, link_timeout_s = self.tel, self.mavlink_cfg.link_timeout_s
-        while tel.position_seq == seq:
-            self.link.pump(0.05)
-            if not tel.armed:  # disarmed under us (the heartbeat says so before any position does)
-                self._check_flight()
-            now = time.monotonic()
-            if now - tel.position_wall > link_timeout_s and now - tel.rx_wall < link_timeout_s / 2.0:
-                # the estimate is gone while the rest of the telemetry still arrives: land. A link that went
-                # silent as a whole is the pump's to call (link_lost): its last position came within a
-                # sample of its last message, so this never fires first
-                raise Fault(StopReason.POSITION_LOST, f"no LOCAL_POSITION_NED from {self.url} for "
-                                                      f"{link_timeout_s:g} s (position estimate lost)")
-        return tel.position_seq
 
     def _check_flight(self) -> None:
         """Raise Fault on a fence breach, low battery or a failed estimator; MoveFailed (TAKEN_OVER) if the
@@ -396,17 +327,6 @@ class MavlinkBackend(Owned):
         self.on_info(f"{what}: asked for its streams again; waiting for its position estimate")
 
     # ------------------------------------------------------------------ setpoints and state
-    def _send_hold(self) -> None:
-        self.link.send_setpoint_ned(*hold_setpoint(self.room, self.tel.ned_m, self._hold_grid_m, self.mavlink_cfg))
-
-    def _grid_xy(self) -> tuple[float, float]:
-        return safety.grid_position_m(self.tel, self.room)
-
-    def _grid_pos_m(self) -> tuple[float, ...]:
-        """Where the vehicle is in the room's axes: grid x, y (m) and, with levels, the height above the floor."""
-        x, y = safety.grid_position_m(self.tel, self.room)
-        return (x, y, safety.height_m(self.tel, self.room)) if self.three_d else (x, y)
-
     def _altitude_m(self) -> float:
         """Height above the floor (where the vehicle stood before takeoff; the origin's level until then)."""
         return safety.height_m(self.tel, self.room)

@@ -1,0 +1,135 @@
+"""The moves a MAVLink vehicle flies, and its hover: one PID move to a cell's centre (at its level's altitude,
+with levels) with a control tick per fresh LOCAL_POSITION_NED and the vehicle's ``time_boot_ms`` as the clock,
+answered with one velocity setpoint (:mod:`.setpoints`); between moves, and whenever the stream has a gap,
+the hover towards the hold point.
+
+:class:`Mover` is what :class:`~.backend.MavlinkBackend` flies with once airborne; the backend's flight
+check (fence, battery, estimator, mode) runs on every sample, and raises to end the move.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Optional
+
+from ..config import ControllerConfig, MavlinkConfig
+from ..errors import BackendError, MoveFailed
+from ..flight import Move, MoveController
+from ..grid import Cell, Grid, cell_center_m, format_cell
+from ..pid import PID
+from ..records import StopReason
+from . import safety
+from .link import Link
+from .room import Room
+from .safety import Fault
+from .setpoints import hold_setpoint, velocity_setpoint
+
+
+class Mover:
+    """Moves and the hover over one link (see the module docstring). ``room`` is replaced when the floor is
+    taken where the vehicle stands; ``check_flight`` raises to end a move."""
+
+    def __init__(self, link: Link, room: Room, grid: Grid, controller_cfg: ControllerConfig,
+                 mavlink_cfg: MavlinkConfig, check_flight: Callable[[], None]):
+        self.link, self.room, self.grid = link, room, grid
+        self.controller_cfg, self.mavlink_cfg = controller_cfg, mavlink_cfg
+        self.check_flight = check_flight
+        ctl = controller_cfg
+        self.pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
+        # a room with altitude levels: every move is flown on the 3-D error (the vertical velocity setpoint
+        # from the PID), arriving inside the sphere of radius d; a flat room at its one altitude
+        self.three_d = grid.dims == 3
+        # where a hover holds, grid m (with levels: x, y and the height above the floor)
+        self.hold_m: Optional[tuple[float, ...]] = None
+        self.last_cell: Optional[Cell] = None
+
+    @property
+    def tel(self):
+        return self.link.tel
+
+    # ------------------------------------------------------------------ where it is, where it holds
+    def position_m(self) -> tuple[float, ...]:
+        """Where the vehicle is in the room's axes: grid x, y (m) and, with levels, the height above the floor."""
+        x, y = safety.grid_position_m(self.tel, self.room)
+        return (x, y, safety.height_m(self.tel, self.room)) if self.three_d else (x, y)
+
+    def target_m(self, cell: Cell) -> tuple[float, ...]:
+        """The centre of ``cell`` in grid m, with levels at its level's height above the floor."""
+        x, y = cell_center_m(cell, self.room.cell_size_m)
+        return (x, y, self.room.level_altitude_m(cell[2])) if self.three_d else (x, y)
+
+    def hold_here(self) -> None:
+        """Hold where the vehicle is (control just taken); with levels, at the level nearest to it (the lowest,
+        on the ground)."""
+        hold = safety.grid_position_m(self.tel, self.room)
+        if self.three_d:
+            h = safety.height_m(self.tel, self.room)
+            z = min(range(1, self.room.levels + 1), key=lambda k: abs(self.room.level_altitude_m(k) - h))
+            hold = (*hold, self.room.level_altitude_m(z))
+        self.hold_m = hold
+
+    def send_hold(self) -> None:
+        self.link.send_setpoint_ned(*hold_setpoint(self.room, self.tel.ned_m, self.hold_m, self.mavlink_cfg))
+
+    # ------------------------------------------------------------------ flying
+    def reposition(self, cell: Cell, on_info: Callable[[str], None]) -> None:
+        """Fly to ``cell``'s centre before the first learning step (not a learning step). From inside the
+        grid the flight goes cell by cell around obstacle cells, never across them."""
+        if not self.grid.is_free(cell):
+            raise BackendError(f"cell {format_cell(cell)} is not a free cell of the grid")
+        far_m = math.dist(self.position_m(), self.target_m(cell))
+        here = self.room.ned_to_cell(*self.tel.ned_m)  # (x, y), or (x, y, level) in a room with levels
+        if far_m > self.controller_cfg.radius_m:
+            on_info(f"repositioning to cell {format_cell(cell)} (not a learning step)")
+        # from outside the grid (or an obstacle cell), or with no free path, the flight is straight
+        for waypoint in (self.grid.path(here, cell) or [here, cell])[1:-1]:
+            self.fly_to(waypoint)
+        self.fly_to(cell)
+
+    def fly_to(self, cell: Cell) -> Move:
+        """One PID move to ``cell``'s centre (at its level's altitude in a room with levels), a control tick
+        per LOCAL_POSITION_NED; arrival inside the radius d (the sphere, with levels)."""
+        ctl, tel = self.controller_cfg, self.tel
+        target_m = self.target_m(cell)
+        self.hold_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
+        mc = MoveController(self.pid, target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
+        self.link.pump(0.0)  # drain: control only on fresh samples
+        seq = tel.position_seq
+        while True:
+            seq = self.wait_fresh_position(seq)
+            self.check_flight()
+            pos = self.position_m()
+            try:
+                cmd = mc.tick(tel.t_boot_s, *pos)
+            except TimeoutError as exc:
+                self.send_hold()
+                raise MoveFailed(f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is hovering",
+                                 reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
+            if cmd is None:
+                break
+            self.link.send_setpoint_ned(*velocity_setpoint(self.room, tel.ned_m, cmd, self.mavlink_cfg))
+        self.send_hold()  # zero velocity the moment the move completes
+        self.last_cell = cell
+        vel = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
+        if self.three_d:
+            vel = (*vel, -tel.vel_ned_mps[2])
+        return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
+                    end_pos_m=pos, end_vel_mps=vel)
+
+    def wait_fresh_position(self, seq: int) -> int:
+        """Pump until a LOCAL_POSITION_NED newer than ``seq`` arrives; its sequence number. Every move waits
+        here for the sample its next control tick runs on."""
+        tel, link_timeout_s = self.tel, self.mavlink_cfg.link_timeout_s
+        while tel.position_seq == seq:
+            self.link.pump(0.05)
+            if not tel.armed:  # disarmed under us (the heartbeat says so before any position does)
+                self.check_flight()
+            now = time.monotonic()
+            if now - tel.position_wall > link_timeout_s and now - tel.rx_wall < link_timeout_s / 2.0:
+                # the estimate is gone while the rest of the telemetry still arrives: land. A link that went
+                # silent as a whole is the pump's to call (link_lost): its last position came within a
+                # sample of its last message, so this never fires first
+                raise Fault(StopReason.POSITION_LOST, f"no LOCAL_POSITION_NED from {self.link.url} for "
+                                                      f"{link_timeout_s:g} s (position estimate lost)")
+        return tel.position_seq
