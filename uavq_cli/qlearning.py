@@ -23,10 +23,13 @@ def new_q_table(width: int, height: int, levels: int | None = None) -> np.ndarra
     return np.zeros((width, height, N_ACTIONS), dtype=np.float64)
 
 
-def q_update(q_sa: float, reward: float, max_q_next: float, alpha: float, gamma: float,
-             terminal: bool) -> float:
-    """Q ← (1−α)·Q + α·[r + γ·maxₐ′ Q(s′, a′)]; a terminal s′ contributes no future value."""
-    future = 0.0 if terminal else gamma * max_q_next
+def q_update(q_sa, reward, max_q_next, alpha: float, gamma: float, terminal):
+    """Q ← (1−α)·Q + α·[r + γ·maxₐ′ Q(s′, a′)]; a terminal s′ contributes no future value. Floats, or numpy
+    arrays of many seeds' steps (``terminal`` a bool array): the same floats either way."""
+    if isinstance(terminal, np.ndarray):
+        future = np.where(terminal, 0.0, gamma * max_q_next)
+    else:
+        future = 0.0 if terminal else gamma * max_q_next
     return (1.0 - alpha) * q_sa + alpha * (reward + future)
 
 

@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 from .backend import Backend
 from .errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from .grid import Cell, format_cell
-from .qlearning import choose_action, draw_uniforms, epsilon_at, greedy_is_optimal, greedy_path, q_update
+from .qlearning import draw_uniforms, greedy_is_optimal, greedy_path
 from .records import EpisodeSummary, StepRecord, StopReason, TrainEnd, VehicleState
 from .session import Session, rng_state
 
@@ -157,9 +157,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
     plans): stop as soon as the flown moves prove the greedy path optimal (``Session.proof``), before any
     move if they already do, after any step (mid-episode too: no further flight can improve the path)."""
     cb = _QUIET if callback is None else callback
-    cfg = session.config
-    grid, learn, rew = session.grid, cfg.learning, cfg.rewards
-    ix = grid.index
+    grid, learner = session.grid, session.learner
     result = TrainResult()
     try:
         grid.check_reachable(session.distances)  # no episode could end (init checks this too)
@@ -192,10 +190,9 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
             s = session.cell
             u_explore, u_pick = draw_uniforms(session.rng)
             qs = session.q
-            eps = epsilon_at(learn.epsilon, learn.epsilon_decay, learn.epsilon_min, session.episode)
-            si = ix(s)  # (x-1, y-1), or (x-1, y-1, z-1) in a room with levels
-            a = choose_action(qs[si].tolist(), eps, u_explore, u_pick)
-            s2 = grid.step(s, a)
+            eps = learner.epsilon_at(session.episode)
+            a = learner.act(qs, s, eps, u_explore, u_pick)
+            s2, r, done = learner.transition(s, a)
             cb.on_move(session, MoveStart(s, a, s2, eps))
             try:
                 move = backend.fly_move(s2, (session.episode, session.k))
@@ -210,12 +207,10 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                         f"move {format_cell(s)} → {format_cell(s2)} failed and was not committed: {exc}",
                         exc.reason, exc.safe) from None
                 raise
-            done = s2 == grid.goal
-            r = rew.goal if done else rew.step
-            q_new = q_update(float(qs[si + (a,)]), r, max(qs[ix(s2)].tolist()),
-                             learn.alpha, learn.gamma, terminal=done)
+            q_new = learner.update_value(qs, s, a, r, s2, done)
             # with planning, the table the step leaves is computed now, on a copy; it goes live at the commit
-            planned = session.plan_step(s, a, s2, r, done, q_new) if session.planner is not None else None
+            planned = (learner.plan_step(qs, s, a, s2, r, done, q_new, session.total_steps)
+                       if learner.planner is not None else None)
             try:
                 opt = None
                 if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
@@ -229,7 +224,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                 session.commit_step(record, planned)
             except BaseException:
                 if planned is not None:
-                    session.discard_plan(planned)  # no-op once committed
+                    learner.discard(planned)  # no-op once committed
                 raise
             result.steps += 1
             tell_warnings()  # a snapshot the commit took may have one

@@ -25,7 +25,7 @@ from .layout import (CONFIG_FILE, JOURNAL_FILE, LOCK_FILE, NAME_MAX_CHARS, STATE
                      list_sessions, read_config_file, remove_dead_leftovers, session_dir, validate_config,
                      validate_name)
 from .lock import SessionLock, _HeldInterrupt
-from .planned import PlannedStep, flat_cell, planner_of
+from ..learner import PlannedStep, flat_cell, planner_of
 from .snapshot import (Snapshot, check_config_seal, check_journal_covers, decode_q_table, initial_snapshot, read_header,
                        read_warm_model, read_warm_q, rng_state, state_digest, warm_transition)
 

@@ -18,7 +18,7 @@ from ..storage import (HEADER_TYPE, Journal, atomic_write_json, atomic_write_npy
                        line_crc, read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
 from .layout import JOURNAL_FILE, STATE_FILE, _plural, read_config_file, session_dir, validate_config
 from .lock import _HELD, SessionLock, _HeldInterrupt
-from .planned import PlannedStep, flat_cell, planner_of
+from ..learner import Learner, PlannedStep, flat_cell
 from .snapshot import (Snapshot, _rng_from, check_config_seal, check_journal_covers, decode_q_table,
                        initial_snapshot, read_header, read_warm_model, warm_transition)
 
@@ -42,8 +42,7 @@ class Session:
         self._dirty = False
         self.journal: Journal | None = None
         self._dist = None
-        self.planner = None
-        self.model = None
+        self.learner: Learner | None = None
         if not directory.is_dir():
             raise SessionNotFound(f"no session '{name}' in {directory.parent} (create it with: uavq init {name})")
         try:
@@ -57,7 +56,7 @@ class Session:
             # (trusted_config is None for a file shaped unlike any this uavq writes: validation says why)
             self.config = (trusted and trusted_config(data)) or validate_config(directory, data)
             self.grid = self.config.grid.to_grid()
-            self.planner = planner_of(self.config)
+            self.learner = Learner.of(self.config, self.grid)  # the learning step: training and replay alike
             self.header = read_header(directory / JOURNAL_FILE)
             self.chained = self.header is not None
             if not trusted:  # the file is not the one state.json sealed, or it is about to be trained with
@@ -195,9 +194,24 @@ class Session:
         self.header = read_header(directory / JOURNAL_FILE)
         self.chained = self.header is not None
         self._restore(*initial_snapshot(config, config_sha256, directory))
-        self.planner = planner_of(config)
-        self.model = self._model_until(0) if self.planner is not None else None  # the warm start's model, if any
+        self.learner = Learner.of(config, self.grid)
+        if self.planner is not None:
+            self.model = self._model_until(0)  # the warm start's model, if any
         return self
+
+    @property
+    def planner(self):
+        """The learner's planner; None for the paper's algorithm."""
+        return None if self.learner is None else self.learner.planner
+
+    @property
+    def model(self):
+        """The model of the flown moves a session that plans keeps; None for the paper's algorithm."""
+        return None if self.learner is None else self.learner.model
+
+    @model.setter
+    def model(self, model) -> None:
+        self.learner.model = model
 
     def cell_index(self, cell) -> int:
         """The flattened cell index of :mod:`uavq_cli.planning` (the Q-table's cell axes in C order)."""
@@ -221,32 +235,6 @@ class Session:
             moves += 1
             model.add(self.cell_index(step.s), step.a, self.cell_index(step.s2), step.r, step.done, moves)
         return model
-
-    def _plan(self, q: np.ndarray, s, a: int, s2, r: float, done: bool) -> tuple[bool, int]:
-        """Add the step to the model and plan on ``q`` in place; ``(pair was new, backups)``."""
-        c = self.cell_index(s)
-        added = self.model.add(c, a, self.cell_index(s2), r, done, self.total_steps + 1)
-        try:
-            backups = self.planner.plan(q.reshape(-1, self.grid.n_actions), self.model, c, a, self.total_steps)
-        except BaseException:
-            if added:
-                self.model.forget_last()
-            raise
-        return added, backups
-
-    def plan_step(self, s, a: int, s2, r: float, done: bool, q_new: float) -> PlannedStep:
-        """The Q-table this step will leave once committed: ``q[s, a] = q_new``, then the planning.
-        Pass it to :meth:`commit_step`, or to :meth:`discard_plan` if the step is not committed."""
-        q = self.q.copy()
-        q[self.grid.index(s) + (a,)] = q_new
-        added, backups = self._plan(q, s, a, s2, r, done)
-        return PlannedStep(q, added, backups)
-
-    def discard_plan(self, planned: PlannedStep) -> None:
-        """Forget a planned step that was not committed (its pair leaves the model again)."""
-        if not planned.committed and planned.added:
-            self.model.forget_last()
-            planned.added = False
 
     def _remove_leftovers(self) -> None:
         """Under the lock: temp files of a writer killed mid-snapshot, and Q-tables no snapshot names."""
@@ -302,12 +290,8 @@ class Session:
         if planned is not None:  # committing a step planned before its commit
             self.q = planned.q
         else:
-            if len(s) == 2:
-                self.q[s[0] - 1, s[1] - 1, a] = step.q
-            else:  # a room with levels
-                self.q[s[0] - 1, s[1] - 1, s[2] - 1, a] = step.q
-            if self.planner is not None:  # replaying: the step's planning again, exactly as it ran
-                self._plan(self.q, s, a, step.s2, step.r, step.done)
+            # replaying: the recorded value, then the step's planning again, exactly as it ran
+            self.learner.replay(self.q, s, a, step.s2, step.r, step.done, step.q, self.total_steps)
         # replaying: the generator as the step left it is rng_committed; :meth:`_load` makes it the live
         # generator once, after the last replayed step (building one per step would cost more than the step)
         self.rng_committed = step.rng
@@ -330,7 +314,7 @@ class Session:
     # -- writing ----------------------------------------------------------------------------------
     def commit_step(self, record: StepRecord, planned: PlannedStep | None = None) -> None:
         """Make one step durable (journal append + fsync), then apply it in memory (:meth:`_commit_step`;
-        with planning, ``planned`` from :meth:`plan_step` becomes the live Q-table). A disk error is a
+        with planning, ``planned`` from :meth:`uavq_cli.learner.Learner.plan_step` becomes the live Q-table). A disk error is a
         StorageError saying what is committed: the journal takes a refused line back out, and the
         session, marked dirty, writes no snapshot, so it stays exactly as it was."""
         try:
