@@ -254,6 +254,7 @@ def test_format_pdf_and_dpi(trained, tmp_path):
 def _capture(monkeypatch):
     """Keep every figure a plot function saves, then save it as usual."""
     import uavq_cli.analysis.plots as plots
+    import uavq_cli.analysis.plots_levels as plots_levels
 
     figs = []
     real = plots._save
@@ -262,7 +263,8 @@ def _capture(monkeypatch):
         figs.append(fig)
         return real(fig, path, dpi, **kw)
 
-    monkeypatch.setattr(plots, "_save", keep)
+    for module in (plots, plots_levels):  # each module saves through the name it imported
+        monkeypatch.setattr(module, "_save", keep)
     return figs
 
 
