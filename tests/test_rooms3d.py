@@ -313,6 +313,7 @@ def test_show_q_one_level_at_a_time(root, cli):
 @pytest.mark.parametrize("grid", [Grid(5, 5, (1, 1), (5, 5), frozenset({(3, 3), (2, 4)})),
                                   Grid(4, 4, (1, 1, 1), (4, 4, 3), frozenset({(2, 2, 1), (3, 3, 2)}), 3)])
 def test_the_bitwise_greedy_check_agrees_with_the_general_one_and_with_qlearning(grid, monkeypatch):
+    from uavq_cli.analysis import optimality
     from uavq_cli.analysis import reproduce as rp
 
     nxt, dist, src = rp._tables(grid)
@@ -323,7 +324,7 @@ def test_the_bitwise_greedy_check_agrees_with_the_general_one_and_with_qlearning
     for i in range(0, 400, 4):  # and some optimal tables: +1 on every action that gets closer
         q[i] = np.where(dist[nxt] == dist[:, None] - 1, 1.0, -1.0)
     fast = rp._greedy_optimal(q, start, d0, nxt, dist, src)
-    monkeypatch.setattr(rp, "_greedy_optimal_bits", lambda *a: None)
+    monkeypatch.setattr(optimality, "_greedy_optimal_bits", lambda *a: None)
     general = rp._greedy_optimal(q, start, d0, nxt, dist, src)
     assert fast.tolist() == general.tolist() and fast.any() and not fast.all()
     d = grid.distances_to_goal()
