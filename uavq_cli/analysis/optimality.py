@@ -10,22 +10,21 @@ bitwise variant for rooms of at most 64 cells. Same flags as the one-table check
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
-from ..grid import N_ACTIONS, Grid
+from ..grid import Grid
 
 
-
-def _max4(a: np.ndarray) -> np.ndarray:
-    """``a.max(axis=-1)`` for a last axis of 4 actions, as three elementwise maxima (numpy's reduction over
-    a short axis is several times slower)."""
-    return np.maximum(np.maximum(a[..., 0], a[..., 1]), np.maximum(a[..., 2], a[..., 3]))
-
-
-def _max6(a: np.ndarray) -> np.ndarray:
-    """:func:`_max4` for six actions (a room with levels)."""
-    return np.maximum(np.maximum(np.maximum(a[..., 0], a[..., 1]), np.maximum(a[..., 2], a[..., 3])),
-                      np.maximum(a[..., 4], a[..., 5]))
+def _max_actions(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=-1)`` over a last axis of actions (4, or 6 in a room with levels) as elementwise maxima
+    of pairs, ``max(max(a0, a1), max(a2, a3))`` then ``max(·, max(a4, a5))``: numpy's reduction over a
+    short axis is several times slower."""
+    m = np.maximum(a[..., 0], a[..., 1])
+    for i in range(2, a.shape[-1], 2):
+        m = np.maximum(m, np.maximum(a[..., i], a[..., i + 1]))
+    return m
 
 
 def _flat(grid: Grid, cell) -> int:
@@ -36,46 +35,20 @@ def _flat(grid: Grid, cell) -> int:
 
 
 def _tables(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Flattened transition table ``nxt`` (C, 4), BFS distance ``dist`` (C,) and per-action predecessor
-    ``src`` (4, C): the free cell that moves *into* c by action a, or C where none does. (A room with
-    levels: six actions.)"""
-    if grid.dims == 3:
-        return _tables3(grid)
-    w, h = grid.width, grid.height
-    c_count = w * h
-    nxt = np.empty((c_count, N_ACTIONS), dtype=np.int64)
-    src = np.full((N_ACTIONS, c_count), c_count, dtype=np.int64)
-    free = np.zeros(c_count, dtype=bool)
-    for x in range(1, w + 1):
-        for y in range(1, h + 1):
-            c = (x - 1) * h + (y - 1)
-            free[c] = grid.is_free((x, y))
-            for a in range(N_ACTIONS):
-                nx, ny = grid.step((x, y), a)
-                n = (nx - 1) * h + (ny - 1)
-                nxt[c, a] = n
-                if n != c and free[c]:
-                    src[a, n] = c
-    dist = grid.distances_to_goal().reshape(-1)
-    return nxt, dist, src
-
-
-def _tables3(grid: Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_tables` for a room with levels."""
+    """Flattened transition table ``nxt`` (C, A), BFS distance ``dist`` (C,) and per-action predecessor
+    ``src`` (A, C): the free cell that moves *into* c by action a, or C where none does. A is the room's
+    actions: 4, or 6 in a room with levels (:meth:`uavq_cli.grid.Grid.step` over its move vectors)."""
     c_count, n_act = grid.n_cells, grid.n_actions
     nxt = np.empty((c_count, n_act), dtype=np.int64)
     src = np.full((n_act, c_count), c_count, dtype=np.int64)
-    for x in range(1, grid.width + 1):
-        for y in range(1, grid.height + 1):
-            for z in range(1, grid.levels + 1):
-                cell = (x, y, z)
-                c = _flat(grid, cell)
-                free = grid.is_free(cell)
-                for a in range(n_act):
-                    n = _flat(grid, grid.step(cell, a))
-                    nxt[c, a] = n
-                    if n != c and free:
-                        src[a, n] = c
+    cells = itertools.product(*(range(1, n + 1) for n in grid.shape))  # C order: the c-th cell flattens to c
+    for c, cell in enumerate(cells):
+        free = grid.is_free(cell)
+        for a in range(n_act):
+            n = _flat(grid, grid.step(cell, a))
+            nxt[c, a] = n
+            if n != c and free:
+                src[a, n] = c
     dist = grid.distances_to_goal().reshape(-1)
     return nxt, dist, src
 
@@ -92,7 +65,7 @@ def _greedy_optimal(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, dist: n
         ok = _greedy_optimal_bits(q, start, d0, nxt, dist)
         if ok is not None:
             return ok
-    m = _max4(q) if n_act == N_ACTIONS else _max6(q)              # (n, C)
+    m = _max_actions(q)                                           # (n, C)
     best = [q[..., a] == m for a in range(n_act)]                 # per action (n, C): a is a tied best
     decreases = dist[nxt] == (dist[:, None] - 1)                  # (C, 4)
     bad = np.zeros((n, c_count), dtype=bool)                      # some tied best action fails to decrease
@@ -139,7 +112,7 @@ def _greedy_optimal_bits(q: np.ndarray, start: int, d0: int, nxt: np.ndarray, di
     and the table fails on reaching it), and such a move is a real move, so for each action it is one
     shift of the flattened index. None if some action's moves are not (then the general check runs)."""
     n, c_count, n_act = q.shape
-    m = _max4(q) if n_act == N_ACTIONS else _max6(q)              # (n, C)
+    m = _max_actions(q)                                           # (n, C)
     decreases = dist[nxt] == (dist[:, None] - 1)                  # (C, A)
     cells = np.arange(c_count)
     bad = np.zeros((n, c_count), dtype=bool)

@@ -27,9 +27,9 @@ import numpy as np
 
 from ..config import DEFAULT_PATIENCE
 from ..errors import UavqError
-from ..grid import N_ACTIONS, Grid
+from ..grid import N_ACTIONS, N_ACTIONS_3D, Grid
 from ..qlearning import convergence, epsilon_at
-from .optimality import _flat, _greedy_optimal, _max4, _max6, _tables
+from .optimality import _flat, _greedy_optimal, _max_actions, _tables
 
 # The paper's reported numbers, for the side-by-side table.
 PAPER = {
@@ -46,18 +46,18 @@ _BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
 _CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
 
 
-# Tie-breaking by table: the set of tied best actions as a 4-bit mask → how many, and the k-th in order.
-_BITS = np.array([1, 2, 4, 8], dtype=np.int64)
-_POPCOUNT = np.array([bin(m).count("1") for m in range(16)], dtype=np.int64)
-_KTH_ACTION = np.array([[([a for a in range(4) if m >> a & 1] + [0] * 4)[k] for k in range(4)] for m in range(16)],
-                       dtype=np.int64)
+def _tie_tables(n_act: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ε-greedy's tie-breaking by table for ``n_act`` actions: each action's bit, and for each set of tied
+    best actions as an ``n_act``-bit mask, how many they are and the k-th of them in action order."""
+    masks = range(1 << n_act)
+    bits = np.array([1 << a for a in range(n_act)], dtype=np.int64)
+    popcount = np.array([bin(m).count("1") for m in masks], dtype=np.int64)
+    kth = np.array([[([a for a in range(n_act) if m >> a & 1] + [0] * n_act)[k] for k in range(n_act)]
+                    for m in masks], dtype=np.int64)
+    return bits, popcount, kth
 
 
-# the same for six actions (a room with levels): 6-bit masks
-_BITS6 = np.array([1, 2, 4, 8, 16, 32], dtype=np.int64)
-_POPCOUNT6 = np.array([bin(m).count("1") for m in range(64)], dtype=np.int64)
-_KTH_ACTION6 = np.array([[([a for a in range(6) if m >> a & 1] + [0] * 6)[k] for k in range(6)] for m in range(64)],
-                        dtype=np.int64)
+_TIE_TABLES = {n: _tie_tables(n) for n in (N_ACTIONS, N_ACTIONS_3D)}  # the flat room's 4 actions, with levels 6
 
 
 class EpisodeTooLong(UavqError):
@@ -140,8 +140,8 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
                             max_episode_steps, planning, planning_steps, on_seed, (nxt, dist, src), d0, patience)
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     q = np.zeros((n_seeds, c_count, n_act), dtype=np.float64)
-    maxa = _max4 if n_act == N_ACTIONS else _max6
-    bits, popcount, kth = (_BITS, _POPCOUNT, _KTH_ACTION) if n_act == N_ACTIONS else (_BITS6, _POPCOUNT6, _KTH_ACTION6)
+    maxa = _max_actions
+    bits, popcount, kth = _TIE_TABLES[n_act]  # ε-greedy's tie-break, by table
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
     optimal = np.zeros((n_seeds, episodes), dtype=bool)
     cell = np.full(n_seeds, start, dtype=np.int64)
@@ -177,7 +177,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         s = cell[active]
         row = q[active, s]                                          # (m, 4)
         # ε-greedy exactly as qlearning.choose_action: the int(u1*n)-th of the n tied best actions
-        best = (row == maxa(row)[:, None]) @ bits                       # tied best actions as a 4-bit mask
+        best = (row == maxa(row)[:, None]) @ bits                       # tied best actions as a bit mask
         n_best = popcount[best]
         pick = np.minimum((ua[:, 1] * n_best).astype(np.int64), n_best - 1)
         greedy_a = kth[best, pick]
