@@ -65,6 +65,15 @@ def _cell_axes(ax, cell_size_m: float) -> None:
         a.set_major_locator(MaxNLocator(integer=True))
 
 
+def _room_axes_m(ax, grid, cell_size_m: float, pad_m: float) -> None:
+    """A trajectory's x (East) and y (North) axes in metres, the room's cell centres from (0, 0) and
+    ``pad_m`` beyond the outermost ones (the flat map and the 3-D view alike)."""
+    ax.set_xlabel("x, East (m)")
+    ax.set_ylabel("y, North (m)")
+    ax.set_xlim(-pad_m, (grid.width - 1) * cell_size_m + pad_m)
+    ax.set_ylim(-pad_m, (grid.height - 1) * cell_size_m + pad_m)
+
+
 def _metre_axes(ax, cell_size_m: float) -> None:
     """Top and right axes in metres beside the cell axes (the inverse of :func:`_cell_axes`)."""
     to_m = (lambda c: (c - 1) * cell_size_m, lambda m: m / cell_size_m + 1)

@@ -19,7 +19,8 @@ import numpy as np
 from ..errors import UavqError
 from ..grid import MOVES, Grid, cell_center_3d_m, cell_center_m
 # DPI and FORMATS are re-exported: the CLI and scripts read them here
-from .canvas import DPI, FORMATS, MAX_DRAWN_CELLS, _cell_axes, _figure, _legend_below, _metre_axes, _save
+from .canvas import (DPI, FORMATS, MAX_DRAWN_CELLS, _cell_axes, _figure, _legend_below, _metre_axes,
+                     _room_axes_m, _save)
 from .plots_levels import plot_trajectory_3d, plot_values_levels
 
 MAX_OVERLAY_MOVES = 5000  # the all-moves panel draws at most the latest this many
@@ -161,12 +162,8 @@ def plot_trajectory(grid: Grid, cell_size_m: float, radius_m: float, xy_m: np.nd
     steps = max(0, len(cells) - 1)
     ax.set_title(title or f"Trajectory of the UAV, {'episode ' + str(episode) if episode else 'last episode'} "
                           f"({steps} steps)")
-    ax.set_xlabel("x, East (m)")
-    ax.set_ylabel("y, North (m)")
+    _room_axes_m(ax, grid, cell_size_m, pad_m=0.6 * cell_size_m)
     ax.set_aspect("equal")
-    pad = cell_size_m * 0.6
-    ax.set_xlim(-pad, (grid.width - 1) * cell_size_m + pad)
-    ax.set_ylim(-pad, (grid.height - 1) * cell_size_m + pad)
     ax.grid(alpha=0.2)
     _cell_axes(ax, cell_size_m)
     if ax.get_legend_handles_labels()[0]:

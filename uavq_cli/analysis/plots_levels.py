@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from ..grid import MOVES, Grid, cell_center_3d_m
-from .canvas import DPI, MAX_DRAWN_CELLS, _figure, _save
+from .canvas import DPI, MAX_DRAWN_CELLS, _figure, _room_axes_m, _save
 
 
 def plot_values_levels(q: np.ndarray, grid: Grid, path: Path, dpi: int | None = None,
@@ -125,12 +125,8 @@ def plot_trajectory_3d(grid: Grid, cell_size_m: float, levels_m: tuple[float, fl
         ax.text(x, y, z + 0.15 * spacing, label, color=color, fontsize=13, fontweight="bold")
     steps = max(0, len(cells) - 1)
     ax.set_title(title or f"Trajectory of the UAV in 3-D ({steps} steps)")
-    ax.set_xlabel("x, East (m)")
-    ax.set_ylabel("y, North (m)")
+    _room_axes_m(ax, grid, cell_size_m, pad_m=0.5 * cell_size_m)
     ax.set_zlabel("height above the floor (m)")
-    pad = cell_size_m * 0.5
-    ax.set_xlim(-pad, (grid.width - 1) * cell_size_m + pad)
-    ax.set_ylim(-pad, (grid.height - 1) * cell_size_m + pad)
     ax.set_zlim(max(0.0, lowest - spacing), lowest + (grid.levels - 1) * spacing + spacing)
     # ticks at the cell centres only: ticks at the padded limits meet in the corner where the x and y
     # axes do (``3.5−0.5``)
