@@ -1,5 +1,6 @@
 """What every figure shares: a matplotlib figure on an Agg canvas of its own, saving it as png, svg or pdf,
-the legend under the axes, and the secondary axes that put cells beside metres.
+the legend under the axes, a room's axes in cells (the heat maps) or metres (the trajectories), and the
+secondary axes that put cells beside metres.
 
 matplotlib is imported by these functions, never at import; no pyplot, so drawing leaves the host's
 backend as it was. :mod:`.plots` (the session figures) and :mod:`.plots_levels` (rooms with altitude
@@ -72,6 +73,16 @@ def _room_axes_m(ax, grid, cell_size_m: float, pad_m: float) -> None:
     ax.set_ylabel("y, North (m)")
     ax.set_xlim(-pad_m, (grid.width - 1) * cell_size_m + pad_m)
     ax.set_ylim(-pad_m, (grid.height - 1) * cell_size_m + pad_m)
+
+
+def _cell_map_axes(ax, grid) -> None:
+    """A heat map's axes in cells: a tick at each cell (up to 20 a side), the map's edges at the outer cells'
+    edges, x labelled (the y label is the caller's: of the levels' maps only the first has one)."""
+    ax.set_xticks(range(1, grid.width + 1) if grid.width <= 20 else ax.get_xticks())
+    ax.set_yticks(range(1, grid.height + 1) if grid.height <= 20 else ax.get_yticks())
+    ax.set_xlim(0.5, grid.width + 0.5)
+    ax.set_ylim(0.5, grid.height + 0.5)
+    ax.set_xlabel("cell x (East)")
 
 
 def _metre_axes(ax, cell_size_m: float) -> None:

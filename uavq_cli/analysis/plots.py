@@ -19,8 +19,8 @@ import numpy as np
 from ..errors import UavqError
 from ..grid import MOVES, Grid, cell_center_3d_m, cell_center_m
 # DPI and FORMATS are re-exported: the CLI and scripts read them here
-from .canvas import (DPI, FORMATS, MAX_DRAWN_CELLS, _cell_axes, _figure, _legend_below, _metre_axes,
-                     _room_axes_m, _save)
+from .canvas import (DPI, FORMATS, MAX_DRAWN_CELLS, _cell_axes, _cell_map_axes, _figure, _legend_below,
+                     _metre_axes, _room_axes_m, _save)
 from .plots_levels import plot_trajectory_3d, plot_values_levels
 
 MAX_OVERLAY_MOVES = 5000  # the all-moves panel draws at most the latest this many
@@ -236,11 +236,7 @@ def plot_values(q: np.ndarray, grid: Grid, path: Path, title: str = r"State valu
     for cell, label in ((grid.start, "S"), (grid.goal, "G")):
         ax.text(cell[0] - 0.3, cell[1] + 0.3, label, ha="center", va="center", fontsize=13, fontweight="bold",
                 color="#f58518")
-    ax.set_xticks(range(1, grid.width + 1) if grid.width <= 20 else ax.get_xticks())
-    ax.set_yticks(range(1, grid.height + 1) if grid.height <= 20 else ax.get_yticks())
-    ax.set_xlim(0.5, grid.width + 0.5)
-    ax.set_ylim(0.5, grid.height + 0.5)
-    ax.set_xlabel("cell x (East)")
+    _cell_map_axes(ax, grid)
     ax.set_ylabel("cell y (North)")
     _metre_axes(ax, cell_size_m)
     ax.set_title(title, pad=28)

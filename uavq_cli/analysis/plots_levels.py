@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from ..grid import MOVES, Grid, cell_center_3d_m
-from .canvas import DPI, MAX_DRAWN_CELLS, _figure, _room_axes_m, _save
+from .canvas import DPI, MAX_DRAWN_CELLS, _cell_map_axes, _figure, _room_axes_m, _save
 
 
 def plot_values_levels(q: np.ndarray, grid: Grid, path: Path, dpi: int | None = None,
@@ -74,12 +74,8 @@ def plot_values_levels(q: np.ndarray, grid: Grid, path: Path, dpi: int | None = 
                         cx, cy = (x, y) if len(best) == 1 else (x + (0.28 if a == 4 else -0.28), y - 0.28)
                         ax.add_patch(Circle((cx, cy), 0.17, facecolor="none", edgecolor="white", lw=1.4))
                         ax.plot(cx, cy, marker="." if a == 4 else "x", color="white", ms=7 if a == 4 else 6, mew=1.4)
-        ax.set_xticks(range(1, grid.width + 1) if grid.width <= 20 else ax.get_xticks())
-        ax.set_yticks(range(1, grid.height + 1) if grid.height <= 20 else ax.get_yticks())
-        ax.set_xlim(0.5, grid.width + 0.5)
-        ax.set_ylim(0.5, grid.height + 0.5)
+        _cell_map_axes(ax, grid)
         ax.set_title(f"level {z}")
-        ax.set_xlabel("cell x (East)")
         if z == 1:
             ax.set_ylabel("cell y (North)")
     fig.colorbar(im, ax=list(axes), label=r"$V(s)$ (reward units)", shrink=0.85)
