@@ -9,11 +9,11 @@ environment's ``step``):
 - :meth:`Learner.transition`: the room's move (off the grid or into an obstacle: stay) and the paper's reward,
   +100 at the goal and −1 for every other step;
 - :meth:`Learner.target`: the Q update's new value, eq. 1 with α, γ;
-- :meth:`Learner.plan_step` / :meth:`Learner.replay`: planning on the learned model (``--planning``), for a
+- :meth:`Learner.plan_step` / :meth:`Learner.apply`: planning on the learned model (``--planning``), for a
   step about to be committed (on a copy of the table) and for a journalled step replayed (in place).
 
 Training (:func:`uavq_cli.training.train`) calls these for every flown move; a session's load, ``check`` and
-``rebuild`` call :meth:`replay` for every journalled step; ``reproduce`` calls them for its seeds that plan,
+``rebuild`` call :meth:`apply` for every journalled step; ``reproduce`` calls them for its seeds that plan,
 and :meth:`target` and :meth:`reward` over numpy arrays for its lockstep seeds (both take arrays as they take
 floats, computing the same floats).
 """
@@ -151,10 +151,11 @@ class Learner:
             self.model.forget_last()
             planned.added = False
 
-    def replay(self, q: np.ndarray, cell: Cell, action: int, nxt: Cell, r: float, done: bool, q_new: float,
-               step_index: int) -> None:
-        """A journalled step onto ``q`` in place: its recorded Q value, then its planning again, exactly as it
-        ran."""
+    def apply(self, q: np.ndarray, cell: Cell, action: int, nxt: Cell, r: float, done: bool, q_new: float,
+              step_index: int) -> bool:
+        """A step onto ``q`` in place: its Q value ``q_new``, then its planning (a journalled step replayed:
+        exactly as it ran). Whether its pair was new to the model (False without planning)."""
         q[self.grid.index(cell) + (action,)] = q_new
-        if self.planner is not None:
-            self._plan(q, cell, action, nxt, r, done, step_index)
+        if self.planner is None:
+            return False
+        return self._plan(q, cell, action, nxt, r, done, step_index)[0]

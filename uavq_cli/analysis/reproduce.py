@@ -28,7 +28,8 @@ import numpy as np
 from ..config import DEFAULT_PATIENCE
 from ..errors import UavqError
 from ..grid import N_ACTIONS, N_ACTIONS_3D, Grid
-from ..qlearning import convergence, epsilon_at
+from ..learner import Learner
+from ..qlearning import convergence
 from .optimality import _flat, _greedy_optimal, _max_actions, _tables
 
 # The paper's reported numbers, for the side-by-side table.
@@ -134,10 +135,11 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         raise ValueError("the goal cannot be reached from the start")
 
     # ε per episode, computed by the very function training uses (bit-identical thresholds)
-    eps_of_episode = np.array([epsilon_at(epsilon, epsilon_decay, epsilon_min, e + 1) for e in range(episodes)])
+    learner = Learner(grid, alpha, gamma, epsilon, goal_reward, step_reward, epsilon_decay, epsilon_min)
+    eps_of_episode = np.array([learner.epsilon_at(e + 1) for e in range(episodes)])
     if planning != "none":
-        return _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
-                            max_episode_steps, planning, planning_steps, on_seed, (nxt, dist, src), d0, patience)
+        return _run_planned(learner, seeds, episodes, eps_of_episode, max_episode_steps, planning, planning_steps,
+                            on_seed, (nxt, dist, src), d0, patience)
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     q = np.zeros((n_seeds, c_count, n_act), dtype=np.float64)
     maxa = _max_actions
@@ -151,7 +153,6 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     # Every active seed consumes one pair per lockstep iteration, so one block pointer serves them all.
     u = np.empty((_BLOCK_PAIRS, n_seeds, 2))
     ptr = _BLOCK_PAIRS
-    one_minus_alpha = 1.0 - alpha
     check_batch = max(1, _CHECK_BATCH_CELLS // (c_count * n_act))
     pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     n_pending = 0
@@ -186,10 +187,9 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         a = np.where(ua[:, 0] < eps, explore_a, greedy_a)
         s2 = nxt[s, a]
         done = s2 == goal
-        r = np.where(done, goal_reward, step_reward)
-        # exactly qlearning.q_update: a terminal s' contributes no future value
-        future = np.where(done, 0.0, gamma * maxa(q[active, s2]))
-        q[active, s, a] = one_minus_alpha * row[np.arange(len(active)), a] + alpha * (r + future)
+        # the learner's reward and Q update, over the seeds' arrays (the same floats as a session's)
+        r = learner.reward(done)
+        q[active, s, a] = learner.target(row[np.arange(len(active)), a], r, maxa(q[active, s2]), done)
         cell[active] = s2
         k[active] += 1
 
@@ -250,9 +250,11 @@ def _seed_runs(seeds, steps, optimal, q, d0, patience=DEFAULT_PATIENCE, proof_mo
                     patience=patience, **planning)
 
 
-def _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward,
-                 max_episode_steps, mode, n, on_seed, tables, d0, patience) -> SeedRuns:
-    from ..planning import Planner
+def _run_planned(learner: Learner, seeds, episodes, eps_of_episode, max_episode_steps, mode, n, on_seed, tables,
+                 d0, patience) -> SeedRuns:
+    from ..planning import Model, Planner
+
+    grid = learner.grid
 
     n_seeds = len(seeds)
     steps = np.zeros((n_seeds, episodes), dtype=np.int64)
@@ -262,11 +264,12 @@ def _run_planned(grid, seeds, episodes, alpha, gamma, eps_of_episode, goal_rewar
     proof_stop = np.zeros(n_seeds, dtype=np.int64)
     total_s = 0.0
     for i, seed in enumerate(seeds.tolist()):
-        planner = Planner(mode, n, alpha, gamma, seed, goal_reward=goal_reward, step_reward=step_reward,
-                          goal=_flat(grid, grid.goal), start=_flat(grid, grid.start), shape=tuple(grid.shape))
+        learner.planner = Planner(mode, n, learner.alpha, learner.gamma, seed, goal_reward=learner.goal_reward,
+                                  step_reward=learner.step_reward, goal=_flat(grid, grid.goal),
+                                  start=_flat(grid, grid.start), shape=tuple(grid.shape))
+        learner.model = Model(grid.n_cells, grid.n_actions)
         steps[i], optimal[i], q[i], spent, proof_moves[i], proof_stop[i] = _run_seed_planned(
-            grid, seed, episodes, alpha, gamma, eps_of_episode, goal_reward, step_reward, max_episode_steps,
-            planner, tables)
+            learner, seed, episodes, eps_of_episode, max_episode_steps, tables)
         total_s += spent
         if on_seed is not None:
             on_seed(i + 1, n_seeds)
@@ -323,28 +326,25 @@ def summarize(runs: SeedRuns) -> dict:
     return out
 
 
-def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma: float, eps_of_episode: np.ndarray,
-                      goal_reward: float, step_reward: float, max_episode_steps: int, planner,
+def _run_seed_planned(learner: Learner, seed: int, episodes: int, eps_of_episode: np.ndarray, max_episode_steps: int,
                       tables) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """One seed with planning, step by step: exactly :func:`uavq_cli.training.train`'s decisions and
-    updates (the same functions in the same order). Returns ``(steps, optimal, q, planning_s, proof_moves,
+    """One seed with planning, step by step: :func:`uavq_cli.training.train`'s learning step, the learner's
+    (a fresh model and planner for the seed), without the flight. Returns ``(steps, optimal, q, planning_s, proof_moves,
     proof_stop)``: the flown moves after which the model first proved the shortest path, and after which the
     proof held for the greedy policy too (``train-episode --until-converged`` stops there), 0 for never."""
     import time
 
-    from ..planning import Model, greedy_follows, proved_length
-    from ..qlearning import choose_action, greedy_is_optimal, q_update
+    from ..planning import greedy_follows, proved_length
+    from ..qlearning import greedy_is_optimal
 
-    nxt, dist_flat, _ = tables
+    grid, model = learner.grid, learner.model
+    _, dist_flat, _ = tables
     c_count, n_act = grid.n_cells, grid.n_actions
     start = _flat(grid, grid.start)
-    goal = _flat(grid, grid.goal)
-    nxt_l = nxt.tolist()
     dist = dist_flat.reshape(grid.shape)
     rng = np.random.default_rng(int(seed))
     q3 = np.zeros((*grid.shape, n_act), dtype=np.float64)  # the session's table layout
     q = q3.reshape(c_count, n_act)
-    model = Model(c_count, n_act)
     steps = np.zeros(episodes, dtype=np.int64)
     optimal = np.zeros(episodes, dtype=bool)
     u = rng.random(2 * _BLOCK_PAIRS).tolist()
@@ -356,20 +356,17 @@ def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma:
     clock = time.perf_counter
     for e in range(episodes):
         eps = float(eps_of_episode[e])
-        c, k = start, 0
+        cell, k = grid.start, 0
         while True:
             if ptr == 2 * _BLOCK_PAIRS:
                 u = rng.random(2 * _BLOCK_PAIRS).tolist()
                 ptr = 0
-            a = choose_action(q[c].tolist(), eps, u[ptr], u[ptr + 1])
+            a = learner.act(q3, cell, eps, u[ptr], u[ptr + 1])
             ptr += 2
-            c2 = nxt_l[c][a]
-            done = c2 == goal
-            r = goal_reward if done else step_reward
-            q[c, a] = q_update(float(q[c, a]), r, max(q[c2].tolist()), alpha, gamma, terminal=done)
-            added = model.add(c, a, c2, r, done, step_index + 1)
+            nxt, r, done = learner.transition(cell, a)
+            q_new = learner.update_value(q3, cell, a, r, nxt, done)
             t0 = clock()
-            planner.plan(q, model, c, a, step_index)
+            added = learner.apply(q3, cell, a, nxt, r, done, q_new, step_index)  # the update, then the planning
             planning_s += clock() - t0
             step_index += 1
             if not proof_stop:  # the model's proof changes only with a new pair; the greedy policy's at any step
@@ -379,7 +376,7 @@ def _run_seed_planned(grid: Grid, seed: int, episodes: int, alpha: float, gamma:
                         proof_moves = step_index
                 if proved_steps is not None and greedy_follows(q, model, start, proved_steps):
                     proof_stop = step_index
-            c, k = c2, k + 1
+            cell, k = nxt, k + 1
             if done:
                 break
             if k > max_episode_steps:

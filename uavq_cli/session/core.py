@@ -291,7 +291,7 @@ class Session:
             self.q = planned.q
         else:
             # replaying: the recorded value, then the step's planning again, exactly as it ran
-            self.learner.replay(self.q, s, a, step.s2, step.r, step.done, step.q, self.total_steps)
+            self.learner.apply(self.q, s, a, step.s2, step.r, step.done, step.q, self.total_steps)
         # replaying: the generator as the step left it is rng_committed; :meth:`_load` makes it the live
         # generator once, after the last replayed step (building one per step would cost more than the step)
         self.rng_committed = step.rng
