@@ -510,13 +510,13 @@ def test_an_autopilot_without_estimator_reports_flies_on_local_position(fleet):
 def test_an_autopilot_rebooted_while_uavq_waits_for_its_position_is_waited_for_again(fleet, monkeypatch):
     """A reboot on the ground (a parameter change, a USB replug) makes the autopilot forget every stream
     interval: uavq notices the streams stop, asks again, sees the clock start over, and carries on."""
-    import uavq_cli.drone.link as link_module
+    import uavq_cli.drone.streams as streams_module
 
     v = fleet.start("--position-delay-s", "16", "--reboot-at-s", "15", speedup=5.0)
     # at 5x a stream gone for the default 2 s of wall time is 10 s of vehicle time: as long as the uptime
     # before the reboot, which would hide the clock going back. Watch 5x as fast, as at real time.
-    monkeypatch.setattr(link_module, "STREAM_REASK_S", 0.4)
-    monkeypatch.setattr(link_module, "STREAM_WATCH_EVERY_S", 0.2)
+    monkeypatch.setattr(streams_module, "STREAM_REASK_S", 0.4)
+    monkeypatch.setattr(streams_module, "STREAM_WATCH_EVERY_S", 0.2)
     said = []
     b = backend(room_config(position_timeout_s=30.0), v.url)
     b.begin((1, 1), None, said.append)

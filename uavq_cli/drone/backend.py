@@ -321,7 +321,7 @@ class MavlinkBackend(Owned):
         for again, and only a wait for its position estimate carries on."""
         if self._airborne or self.tel.armed:
             raise LinkLost(f"{what} with the vehicle under uavq")
-        self.link.request_streams()  # a rebooted autopilot has forgotten every stream interval
+        self.link.streams.request()  # a rebooted autopilot has forgotten every stream interval
         if not self.checks.waiting_position:
             raise BackendError(f"{what} during the preflight; check it, then run the command again")
         self.on_info(f"{what}: asked for its streams again; waiting for its position estimate")

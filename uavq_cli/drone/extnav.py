@@ -57,7 +57,7 @@ class ExternalNav:
     def start(self) -> None:
         """After the link opened: ask what it knows of its origin, home and GPS; start the bridge."""
         link = self.link
-        link.request_once_a_second(mav.MAVLINK_MSG_ID_GPS_RAW_INT)
+        link.streams.once_a_second(mav.MAVLINK_MSG_ID_GPS_RAW_INT)
         for msg_id in (mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mav.MAVLINK_MSG_ID_HOME_POSITION):
             link.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
         if self.cfg.mocap and self.bridge is None:

@@ -1,8 +1,8 @@
 """The link to one autopilot: connection, message pump, GCS heartbeat, commands, streams, waits.
 
 :class:`Link` opens a pymavlink connection speaking MAVLink 2 (:mod:`.protocol`), waits for the
-autopilot's HEARTBEAT (which says the firmware, :mod:`.firmware`), asks for the streams uavq needs with
-SET_MESSAGE_INTERVAL and watches that they keep coming, decodes everything into :attr:`Link.tel`
+autopilot's HEARTBEAT (which says the firmware, :mod:`.firmware`), asks for the streams uavq needs and
+watches that they keep coming (:mod:`.streams`), decodes everything into :attr:`Link.tel`
 (:mod:`.telemetry`), sends COMMAND_LONG and waits for its COMMAND_ACK, and is the one place velocity
 setpoints leave uavq (:meth:`Link.send_setpoint_ned`).
 
@@ -26,17 +26,11 @@ from typing import Callable, Optional
 from ..config import MavlinkConfig
 from ..errors import BackendError
 from .firmware import Firmware, firmware_for_autopilot
-from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, message_name, open_connection, result_name
+from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, open_connection, result_name
+from .streams import Streams
 from .telemetry import Telemetry, TelemetryDecoder
 from .url import parse_mavlink_url
 
-STREAM_RATES_HZ = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
-                   mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
-                   mav.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}  # its time_boot_ms going back = a reboot
-ESTIMATOR_RATE_HZ = 2.0
-STREAM_WATCH_EVERY_S = 1.0  # how often the streams are checked for ones that stopped (wall)
-STREAM_REASK_S = 2.0        # a stream missing this long (and at least 3 of its periods) is asked for again
-LEGACY_STREAMS_AFTER_S = 2.0  # no position this long after asking: ask the classic way too (ArduPilot)
 PROGRESS_EVERY_S = 5.0
 _INT_PARAM_TYPES = (mav.MAV_PARAM_TYPE_UINT8, mav.MAV_PARAM_TYPE_INT8, mav.MAV_PARAM_TYPE_UINT16,
                     mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_UINT32, mav.MAV_PARAM_TYPE_INT32)
@@ -57,9 +51,8 @@ class Link:
     ``udpin:0.0.0.0:14550``, ``udpout:HOST:PORT``, ``/dev/ttyACM0:57600``); ``position_rate_hz`` the
     LOCAL_POSITION_NED rate to ask for. Nothing is opened until :meth:`open`.
 
-    The flight sequence sets :attr:`hold` (the hover setpoint to send while waiting or on a gap),
-    :attr:`on_reboot` (what a reboot seen means now: it gets one line saying so, may raise) and
-    :attr:`on_info` (progress lines for the user)."""
+    The flight sequence sets :attr:`hold` (the hover to send while waiting or on a gap), :attr:`on_reboot`
+    (what a reboot seen means now: it gets one line saying so, may raise) and :attr:`on_info`."""
 
     def __init__(self, url: str, cfg: MavlinkConfig, position_rate_hz: float):
         self.url, self.cfg, self.position_rate_hz = url, cfg, position_rate_hz
@@ -69,17 +62,14 @@ class Link:
         self.firmware: Optional[Firmware] = None
         self.on_info: Callable[[str], None] = lambda text: None
         self.hold: Callable[[], None] = lambda: None
-        self.on_reboot: Callable[[str], None] = lambda what: self.request_streams()
+        self.on_reboot: Callable[[str], None] = lambda what: self.streams.request()
         self.streaming = False  # setpoints are ours to send (the vehicle is in GUIDED/OFFBOARD under uavq)
         self._send_lock = threading.Lock()
         self._keeper: Optional[threading.Thread] = None
         self._stop = threading.Event()
         self._last_setpoint_wall = 0.0
         self._eof = False
-        self._streams_asked_at, self._legacy_sent = 0.0, False
-        self._rates: dict[int, float] = {}        # the streams asked for, Hz
-        self._reasked: dict[int, float] = {}      # message id → wall time last asked for
-        self._watched_at = 0.0
+        self.streams = Streams(self)  # what uavq asks the autopilot to send, and the watch that it does
 
     @property
     def system_id(self) -> Optional[int]:
@@ -107,7 +97,7 @@ class Link:
         self._keeper = threading.Thread(target=self._keep, name="uavq-mavlink-keeper", daemon=True)
         self._keeper.start()
         self._wait_heartbeat()
-        self.request_streams()
+        self.streams.request()
         self._request_version()
         self.on_info(f"connected to {self.firmware.name} {self.tel.version or '(version unknown)'} at {self.url} "
                      f"(system {self.conn.target_system}), {self.firmware.mode_name(self.tel.custom_mode)}, "
@@ -157,54 +147,6 @@ class Link:
             return
         raise BackendError(f"no autopilot HEARTBEAT from {self.url} within {self.cfg.heartbeat_timeout_s:g} s")
 
-    # ------------------------------------------------------------------ streams
-    def request_streams(self) -> None:
-        """Ask for every stream uavq needs (again, after a reboot: an autopilot forgets them)."""
-        now = time.monotonic()
-        self._streams_asked_at, self._legacy_sent = now, False
-        rates = dict(STREAM_RATES_HZ)
-        rates[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = self.position_rate_hz
-        rates[self.firmware.estimator_msg_id] = ESTIMATOR_RATE_HZ
-        self._rates = rates
-        for msg_id, hz in rates.items():
-            self.command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
-            self._reasked[msg_id] = now
-
-    def request_once_a_second(self, msg_id: int) -> None:
-        """One more stream at 1 Hz, not watched (GPS_RAW_INT: a mocap lab has none)."""
-        self.command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6)
-
-    def _watch_streams(self, now: float) -> None:
-        """Ask again for any stream that stopped or never came: a SET_MESSAGE_INTERVAL lost on a lossy
-        radio, or an autopilot that rebooted and forgot them. A stream that had been arriving and stopped
-        gets all of them asked for again, and is said; one that never came (LOCAL_POSITION_NED before
-        the EKF has an origin) is asked for again quietly."""
-        self._watched_at = now
-        stale = [msg_id for msg_id, hz in self._rates.items()
-                 if now - max(self.tel.rx_by_id.get(msg_id, 0.0), self._reasked.get(msg_id, 0.0))
-                 > max(STREAM_REASK_S, 3.0 / hz)]
-        stopped = [msg_id for msg_id in stale if msg_id in self.tel.rx_by_id]
-        for msg_id in (self._rates if stopped else stale):
-            self.command_nowait(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / self._rates[msg_id])
-            self._reasked[msg_id] = now
-        if stopped:
-            self.on_info(f"{', '.join(message_name(i) for i in stopped)} stopped arriving: asked for every "
-                         f"stream again")
-
-    def legacy_streams(self) -> None:
-        """Older ArduPilot refuses or ignores SET_MESSAGE_INTERVAL: ask the classic way
-        (REQUEST_DATA_STREAM) once, as soon as it says so, or after 2 s without a position (a ``check``
-        for :meth:`wait`)."""
-        if not self.firmware.legacy_streams or self._legacy_sent or self.tel.ned_m is not None:
-            return
-        refused = self.tel.acks.get(mav.MAV_CMD_SET_MESSAGE_INTERVAL) in (
-            mav.MAV_RESULT_UNSUPPORTED, mav.MAV_RESULT_DENIED, mav.MAV_RESULT_FAILED)
-        if refused or time.monotonic() - self._streams_asked_at > LEGACY_STREAMS_AFTER_S:
-            self._legacy_sent = True
-            for stream in (mav.MAV_DATA_STREAM_POSITION, mav.MAV_DATA_STREAM_EXTENDED_STATUS):
-                self._send(self.conn.mav.request_data_stream_send, self.conn.target_system,
-                           self.conn.target_component, stream, int(self.position_rate_hz), 1)
-
     def _request_version(self) -> None:
         self.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         self.wait(lambda: self.tel.version is not None, "AUTOPILOT_VERSION", wall_s=1.5, fail=False)
@@ -245,8 +187,8 @@ class Link:
             before, after = self.decoder.reboot
             self.decoder.reboot = None
             self.on_reboot(f"the autopilot rebooted (its clock went back from {before:.1f} s to {after:.1f} s)")
-        if self._rates and now - self._watched_at >= STREAM_WATCH_EVERY_S:
-            self._watch_streams(now)
+        if self.streams.due(now):
+            self.streams.watch(now)
         return kind
 
     def wait(self, done: Callable[[], bool], what: str, wall_s: Optional[float] = None,

@@ -87,7 +87,7 @@ class Preflight:
     def tend(self) -> None:
         """Every wait before a flight: the classic streams if needed, the origin and home, and (ArduPilot,
         disarmed) its pre-arm checks run now and then so their reasons come as STATUSTEXT."""
-        self.link.legacy_streams()
+        self.link.streams.legacy()
         self.extnav.tend()
         now = time.monotonic()
         if self.link.firmware.runs_prearm_checks and not self.tel.armed and now - self._prearm_poked >= PREARM_POKE_EVERY_S:
