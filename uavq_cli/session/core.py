@@ -1,5 +1,6 @@
-"""The Session: a loaded session's state, its replay of the journal (load, check and rebuild use the same
-:meth:`Session.replay`), its commits and its snapshots."""
+"""The Session: a session on disk, loaded — its folder, lock and journal, its commits and its snapshots. The
+learning state it holds and its replay of the journal (load, check and rebuild use the same
+:meth:`~.state.SessionState.replay`) are :class:`~.state.SessionState`'s."""
 
 from __future__ import annotations
 
@@ -7,27 +8,24 @@ import os
 from pathlib import Path
 from typing import Iterator, Optional
 
-import numpy as np
-
 from ..config import trusted_config
 from ..errors import SessionCorrupt, SessionMoved, SessionNotFound, StorageError
-from ..grid import format_cell
-from ..qlearning import convergence, greedy_is_optimal
-from ..records import EpisodeSummary, StepRecord
-from ..storage import (HEADER_TYPE, Journal, atomic_write_json, atomic_write_npy, iter_journal, line_before,
-                       line_crc, read_journal, read_journal_head, read_json, sha256_hex, truncate_torn_tail)
+from ..learner import Learner, PlannedStep
+from ..records import StepRecord
+from ..storage import (Journal, atomic_write_json, atomic_write_npy, iter_journal, read_journal, read_journal_head,
+                       read_json, sha256_hex, truncate_torn_tail)
 from .layout import JOURNAL_FILE, STATE_FILE, _plural, read_config_file, session_dir, validate_config
 from .lock import _HELD, SessionLock, _HeldInterrupt
-from ..learner import Learner, PlannedStep, flat_cell
-from .snapshot import (Snapshot, _rng_from, check_config_seal, check_journal_covers, decode_q_table,
-                       initial_snapshot, read_header, read_warm_model, warm_transition)
+from .snapshot import (_rng_from, check_config_seal, check_journal_covers, decode_q_table, initial_snapshot,
+                       read_header, read_warm_model, warm_transition)
+from .state import SessionState
 
 SNAPSHOT_EVERY = 1000  # steps; larger tables snapshot less often (see _snapshot_due)
 SNAPSHOT_EVERY_PLANNING = 100  # a replayed step re-runs its planning: keep the replay short
 
 
-class Session:
-    """A session's state in memory. Open with :func:`open_session` (read-only) or :func:`open_for_training`.
+class Session(SessionState):
+    """A session on disk, loaded. Open with :func:`open_session` (read-only) or :func:`open_for_training`.
 
     ``config`` is its SessionConfig: validated, or, for a read-only open of a config.json unchanged since
     it was validated (its SHA-256 is state.json's ``config_sha256``), built without validating again."""
@@ -67,9 +65,7 @@ class Session:
             if writable:  # the file as it is now is the one this trainer checked: its snapshots seal it
                 self.config_sha256 = file_sha
                 self._folder_id = self._identity(os.fstat(self.lock.dir_fd))
-            if writable:
                 self._remove_leftovers()
-            if writable:
                 if self.lock.pid_error is not None:  # before any move is flown: nothing could be journalled
                     raise StorageError(self.lock.path, "writing the trainer's pid", self.lock.pid_error)
                 self.journal = self._open_journal()
@@ -162,23 +158,6 @@ class Session:
                 self.warnings.append(f"{jpath}: ends in an incomplete line (a trainer is writing, or crashed); "
                                      f"ignored")
 
-    def _restore(self, snap: Snapshot, q: np.ndarray) -> None:
-        """Set the in-memory state to what ``snap`` and its Q-table hold (the journal not yet replayed)."""
-        self.q = np.array(q)  # writable copy
-        self.generation = snap.generation
-        self.config_sha256 = snap.config_sha256
-        self.rng = _rng_from(snap.rng)
-        self.rng_committed = tuple(snap.rng)
-        self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
-        self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
-        self.vehicle = snap.vehicle
-        self.episodes = snap.episodes
-        self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
-        self.snapshot_records = snap.journal_records
-        self.journal_records = snap.journal_records
-        self.journal_offset = snap.journal_offset
-        self.last_crc = int(snap.journal_last_crc32, 16) if snap.journal_last_crc32 else None
-
     @classmethod
     def fresh(cls, directory: Path, name: str, config, config_sha256: Optional[str]) -> "Session":
         """The session as ``init`` created it (Q₀ = 0, or a warm start's table and model; the seeded
@@ -198,24 +177,6 @@ class Session:
         if self.planner is not None:
             self.model = self._model_until(0)  # the warm start's model, if any
         return self
-
-    @property
-    def planner(self):
-        """The learner's planner; None for the paper's algorithm."""
-        return None if self.learner is None else self.learner.planner
-
-    @property
-    def model(self):
-        """The model of the flown moves a session that plans keeps; None for the paper's algorithm."""
-        return None if self.learner is None else self.learner.model
-
-    @model.setter
-    def model(self, model) -> None:
-        self.learner.model = model
-
-    def cell_index(self, cell) -> int:
-        """The flattened cell index of :mod:`uavq_cli.planning` (the Q-table's cell axes in C order)."""
-        return flat_cell(self.grid, cell)
 
     def _model_until(self, offset: int):
         """The model from ``warm-model.json`` and the journal's first ``offset`` bytes (the steps the
@@ -246,70 +207,6 @@ class Session:
                     p.unlink()
                 except OSError:
                     pass
-
-    def _read_snapshot(self, data: dict) -> Snapshot:
-        path = self.path / STATE_FILE
-        snap = Snapshot.from_json(data, path, self.grid.dims)
-        if not self.grid.is_free(snap.cell):
-            raise SessionCorrupt(f"{path}: current cell {format_cell(snap.cell)} is not a free cell of the grid")
-        if "/" in snap.q_file or snap.q_file.startswith("."):
-            raise SessionCorrupt(f"{path}: q_file {snap.q_file!r} is not a file in the session")
-        return snap
-
-    def replay(self, rec: dict, line_no: int) -> None:
-        """Replay one journal record (the ``line_no``-th) onto the in-memory state, checking it follows on:
-        the load, ``check`` and ``rebuild`` all replay through here. The live generator is not replayed (the
-        caller makes it from ``rng_committed`` after the last record)."""
-        if rec.get("t") != "step":
-            if rec.get("t") == HEADER_TYPE and line_no != 1:
-                raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: a journal header where only the "
-                                     f"first line may hold one")
-            self.journal_records += 1
-            return
-        try:
-            step = StepRecord.from_json(rec, trajectory=False)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: malformed step record ({exc!s})") from None
-        if (step.episode, step.k, step.s) != (self.episode, self.k, self.cell):
-            where = f"{self.path / JOURNAL_FILE} line {line_no}"
-            raise SessionCorrupt(f"{where}: records episode {step.episode} step {step.k} at {step.s}, but the session "
-                                 f"is at episode {self.episode} step {self.k} at {self.cell}: the journal does not "
-                                 f"follow on")
-        if (not (0 <= step.a < self.grid.n_actions) or not self.grid.is_free(step.s2)
-                or self.grid.step(step.s, step.a) != step.s2):
-            raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: action {step.a} from {step.s} cannot "
-                                 f"lead to {step.s2}")
-        self._advance(step, replaying=True)
-        self.journal_records += 1
-
-    def _advance(self, step: StepRecord, planned: PlannedStep | None = None, replaying: bool = False) -> None:
-        """Apply a step to the in-memory state: its Q update (or the table ``planned`` computed before the
-        commit), its planning again when ``replaying``, the generator (replaying: as the step left it),
-        the episode's counters, and the episode's end at the goal."""
-        s, a = step.s, step.a
-        if planned is not None:  # committing a step planned before its commit
-            self.q = planned.q
-        else:
-            # replaying: the recorded value, then the step's planning again, exactly as it ran
-            self.learner.apply(self.q, s, a, step.s2, step.r, step.done, step.q, self.total_steps)
-        # replaying: the generator as the step left it is rng_committed; :meth:`_load` makes it the live
-        # generator once, after the last replayed step (building one per step would cost more than the step)
-        self.rng_committed = step.rng
-        self.k += 1
-        self.ep_return += step.r
-        self.ep_flight_s += step.flight_s
-        self.total_steps += 1
-        self.total_flight_s += step.flight_s
-        self.vehicle = step.vehicle
-        self.cell = step.s2
-        if step.done:
-            self.episodes.append(EpisodeSummary(self.episode, self.k, self.ep_return, self.ep_flight_s,
-                                                bool(step.greedy_optimal)))
-            self.episode += 1
-            self.k = 0
-            self.cell = self.grid.start
-            self.ep_return = 0.0
-            self.ep_flight_s = 0.0
 
     # -- writing ----------------------------------------------------------------------------------
     def commit_step(self, record: StepRecord, planned: PlannedStep | None = None) -> None:
@@ -343,10 +240,6 @@ class Session:
             self._dirty = False
         if self._snapshot_due():
             self.checkpoint()
-
-    def rewind_rng(self) -> None:
-        """Put the generator back to the state of the last committed step (undo a failed move's draws)."""
-        self.rng = _rng_from(self.rng_committed)
 
     def _snapshot_due(self) -> bool:
         # a snapshot costs O(table); replaying the journal costs O(records since). Snapshot once the
@@ -384,18 +277,6 @@ class Session:
             except OSError as exc:  # the new snapshot is committed: a leftover to report, not a failure
                 self.warnings.append(f"{old}: removing the previous Q-table failed ({exc.strerror or exc}); the new "
                                      f"snapshot ({q_file}) is committed, and the next trainer removes the leftover")
-
-    def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
-        # one line read back from the journal (not the file): the next load checks it is still there
-        if self.chained:  # the chain's CRC over every line the snapshot covers, as the trainer computed it
-            last = None if self.last_crc is None else f"{self.last_crc:08x}"
-        else:
-            last = line_crc(line_before(self.path / JOURNAL_FILE, self.journal_offset)) if self.journal_offset else None
-        return Snapshot(q_sha256=q_sha256, journal_last_crc32=last, generation=gen, q_file=q_file,
-                        journal_offset=self.journal_offset, journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
-                        k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
-                        vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
-                        total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)
 
     def write_rebuilt_snapshot(self, journal_offset: int, last_crc: Optional[int], generation_floor: int) -> None:
         """``rebuild``'s write, under the caller's lock: this session, replayed from :meth:`fresh` through the
@@ -442,29 +323,6 @@ class Session:
                     yield StepRecord.from_json(rec)
                 except (KeyError, TypeError, ValueError, IndexError) as exc:
                     raise SessionCorrupt(f"{jpath} line {i}: malformed step record ({exc!s})") from None
-
-    @property
-    def distances(self) -> np.ndarray:
-        if self._dist is None:
-            self._dist = self.grid.distances_to_goal()
-        return self._dist
-
-    def proof(self, with_moves: bool = True):
-        """For a session that plans, whether its flown moves prove the greedy path optimal
-        (:func:`uavq_cli.planning.proof`, a Proof); None for the paper's algorithm, which keeps no model."""
-        if self.model is None:
-            return None
-        from ..planning import proof
-
-        return proof(self.q.reshape(-1, self.grid.n_actions), self.model, self.cell_index(self.grid.start),
-                     with_moves)
-
-    def greedy_optimal_now(self) -> bool:
-        return greedy_is_optimal(self.q, self.grid, self.distances)
-
-    def convergence(self) -> tuple[int | None, int | None]:
-        return convergence([e.greedy_optimal for e in self.episodes])
-
 
 def _step_of(rec: dict, where: str) -> StepRecord:
     """A journal object → its StepRecord, or SessionCorrupt naming ``where``."""
