@@ -31,7 +31,7 @@ from ..grid import Cell, format_cell
 from ..records import StopReason, VehicleState
 from . import safety
 from .extnav import ExternalNav
-from .link import Link, LinkLost
+from .link import Link, LinkLost, Rebooted
 from .moves import Mover
 from .preflight import Preflight
 from .protocol import mav
@@ -57,8 +57,6 @@ class MavlinkBackend(Owned):
         self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_SETPOINT_RATE_HZ))
         # the moves and the hover (the link sends the hover while anything else waits)
         self.moves = Mover(self.link, room_from_config(cfg), self.grid, ctl, cfg.mavlink, self._check_flight)
-        self.link.hold = self.moves.send_hold
-        self.link.on_reboot = self._on_reboot
         # no GPS: the EKF origin, home and the mocap bridge (nothing happens without mocap or a "no GPS")
         self.extnav = ExternalNav(self.link, cfg.mavlink, on_info=lambda text: self.on_info(text))
         self.checks = Preflight(self.link, self.extnav, cfg.mavlink, connect)  # everything before the takeoff
@@ -125,6 +123,11 @@ class MavlinkBackend(Owned):
                 self._abort(StopReason.TIMEOUT, f"repositioning to cell {format_cell(cell)} failed: {exc}")
         except KeyboardInterrupt:
             self._abort(StopReason.INTERRUPTED, "interrupted (Ctrl-C) before the first move")
+        except Rebooted as exc:  # under uavq a lost vehicle; on the ground, say so and make it safe
+            if self._airborne or self.tel.armed:
+                self._lost(exc)
+            self._make_safe()
+            raise BackendError(exc.on_ground) from None
         except LinkLost as exc:
             self._lost(exc)
         except Fault as exc:
@@ -192,6 +195,8 @@ class MavlinkBackend(Owned):
         try:
             self.link.open()
             return self.checks.report(self.room, wait_s, until_ready)
+        except Rebooted as exc:
+            raise BackendError(exc.on_ground) from None
         except LinkLost as exc:
             raise BackendError(f"link lost during preflight: {exc}") from None
 
@@ -200,6 +205,8 @@ class MavlinkBackend(Owned):
         try:
             self.link.open()
             return self.extnav.write_params()
+        except Rebooted as exc:
+            raise BackendError(exc.on_ground) from None
         except LinkLost as exc:
             raise BackendError(f"link lost while writing parameters: {exc}") from None
 
@@ -315,16 +322,6 @@ class MavlinkBackend(Owned):
                 self._land_and_wait()
         except (LinkLost, BackendError, KeyboardInterrupt):
             pass
-
-    def _on_reboot(self, what: str) -> None:
-        """The autopilot rebooted: under uavq that is a lost vehicle; on the ground its streams are asked
-        for again, and only a wait for its position estimate carries on."""
-        if self._airborne or self.tel.armed:
-            raise LinkLost(f"{what} with the vehicle under uavq")
-        self.link.streams.request()  # a rebooted autopilot has forgotten every stream interval
-        if not self.checks.waiting_position:
-            raise BackendError(f"{what} during the preflight; check it, then run the command again")
-        self.on_info(f"{what}: asked for its streams again; waiting for its position estimate")
 
     # ------------------------------------------------------------------ setpoints and state
     def _altitude_m(self) -> float:

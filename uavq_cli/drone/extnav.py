@@ -26,6 +26,7 @@ from ..config import MavlinkConfig
 from ..errors import BackendError
 from .link import Link
 from .mocap import Bridge, Pose, open_source
+from .params import get_param, set_param
 from .protocol import mav
 
 ORIGIN_RESEND_S = 2.0   # wall seconds between attempts at the origin and home until the vehicle confirms
@@ -180,7 +181,7 @@ class ExternalNav:
     # ------------------------------------------------------------------ parameters
     def read_params(self) -> None:
         for name in self.link.firmware.extnav_params:
-            self.params[name] = self.link.get_param(name)
+            self.params[name] = get_param(self.link, name)
 
     def param_problems(self) -> list[str]:
         """The external-navigation parameters that are not set for it, each with what to set (only when
@@ -204,13 +205,13 @@ class ExternalNav:
         recommended one, each read back; one line per parameter written."""
         said = []
         for name, (ok, want, why) in self.link.firmware.extnav_params.items():
-            value = self.link.get_param(name)
+            value = get_param(self.link, name)
             if value is None:
                 raise BackendError(f"the autopilot does not report {name}: is this {self.link.firmware.name} "
                                    f"set up for external navigation at all?")
             if value in ok:
                 continue
-            self.link.set_param(name, want)
+            set_param(self.link, name, want)
             self.params[name] = want
             said.append(f"{name}: {value:g} → {want:g} ({why})")
         return said

@@ -229,7 +229,7 @@ class PX4Offboard(Firmware):
 
     def take_control(self, link: "Link") -> None:
         link.streaming = True
-        link.hold()
+        link.send_hold()
         for attempt in range(3):
             link.wait(lambda: False, "the setpoint stream warm-up", vehicle_s=self.offboard_warmup_s, fail=False)
             try:

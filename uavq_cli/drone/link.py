@@ -8,7 +8,7 @@ setpoints leave uavq (:meth:`Link.send_setpoint_ned`).
 
 Threads: the caller's thread does all receiving. One small daemon thread (the *keeper*) sends the GCS
 heartbeat at 1 Hz of vehicle time and, while :attr:`Link.streaming`, fills any gap of 1.5 control periods
-in the setpoint stream (for example while the training loop commits a step) with :attr:`Link.hold`, the
+in the setpoint stream (for example while the training loop commits a step) with :attr:`Link.hover`, the
 hover the flight sequence wants: PX4 leaves OFFBOARD without a steady stream. While the caller waits
 (:meth:`Link.wait`) the same hold answers each position sample.
 
@@ -18,7 +18,6 @@ Every wait has a deadline; every receive a no-traffic watchdog (:class:`LinkLost
 
 from __future__ import annotations
 
-import struct
 import threading
 import time
 from typing import Callable, Optional
@@ -27,17 +26,25 @@ from ..config import MavlinkConfig
 from ..errors import BackendError
 from .firmware import Firmware, firmware_for_autopilot
 from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, open_connection, result_name
+from .setpoints import Hover
 from .streams import Streams
 from .telemetry import Telemetry, TelemetryDecoder
 from .url import parse_mavlink_url
 
 PROGRESS_EVERY_S = 5.0
-_INT_PARAM_TYPES = (mav.MAV_PARAM_TYPE_UINT8, mav.MAV_PARAM_TYPE_INT8, mav.MAV_PARAM_TYPE_UINT16,
-                    mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_UINT32, mav.MAV_PARAM_TYPE_INT32)
-
 
 class LinkLost(Exception):
     """The link went silent, was closed by the vehicle, or the vehicle rebooted under uavq."""
+
+
+class Rebooted(LinkLost):
+    """The autopilot rebooted (its clock went back) when no reboot was expected: under uavq that is a lost
+    vehicle (the message says so); on the ground, :attr:`on_ground` is the line to say."""
+
+    def __init__(self, what: str):
+        super().__init__(f"{what} with the vehicle under uavq")
+        self.what = what
+        self.on_ground = f"{what} during the preflight; check it, then run the command again"
 
 
 def parse_connect(url: str) -> tuple[str, int]:
@@ -51,8 +58,10 @@ class Link:
     ``udpin:0.0.0.0:14550``, ``udpout:HOST:PORT``, ``/dev/ttyACM0:57600``); ``position_rate_hz`` the
     LOCAL_POSITION_NED rate to ask for. Nothing is opened until :meth:`open`.
 
-    The flight sequence sets :attr:`hold` (the hover to send while waiting or on a gap), :attr:`on_reboot`
-    (what a reboot seen means now: it gets one line saying so, may raise) and :attr:`on_info`."""
+    What flows in is data, never a call back: the flight sequence sets :attr:`hover` (a
+    :class:`~.setpoints.Hover`: what to send while waiting or on a gap), :attr:`expect_reboot` (a reboot now
+    is waited out, with its streams asked for again; otherwise it raises :class:`Rebooted`) and
+    :attr:`on_info` (progress lines)."""
 
     def __init__(self, url: str, cfg: MavlinkConfig, position_rate_hz: float):
         self.url, self.cfg, self.position_rate_hz = url, cfg, position_rate_hz
@@ -61,8 +70,8 @@ class Link:
         self.decoder = TelemetryDecoder(self.tel, cfg.gcs_system_id)
         self.firmware: Optional[Firmware] = None
         self.on_info: Callable[[str], None] = lambda text: None
-        self.hold: Callable[[], None] = lambda: None
-        self.on_reboot: Callable[[str], None] = lambda what: self.streams.request()
+        self.hover: Optional[Hover] = None
+        self.expect_reboot = False
         self.streaming = False  # setpoints are ours to send (the vehicle is in GUIDED/OFFBOARD under uavq)
         self._send_lock = threading.Lock()
         self._keeper: Optional[threading.Thread] = None
@@ -186,7 +195,13 @@ class Link:
         if self.decoder.reboot is not None:
             before, after = self.decoder.reboot
             self.decoder.reboot = None
-            self.on_reboot(f"the autopilot rebooted (its clock went back from {before:.1f} s to {after:.1f} s)")
+            what = f"the autopilot rebooted (its clock went back from {before:.1f} s to {after:.1f} s)"
+            if self.tel.armed:
+                raise Rebooted(what)
+            self.streams.request()  # a rebooted autopilot has forgotten every stream interval
+            if not self.expect_reboot:
+                raise Rebooted(what)
+            self.on_info(f"{what}: asked for its streams again; waiting for its position estimate")
         if self.streams.due(now):
             self.streams.watch(now)
         return kind
@@ -197,7 +212,7 @@ class Link:
         """Pump until ``done()``; give up after ``wall_s`` of wall time or ``vehicle_s`` of vehicle time
         (a vehicle-time wait also ends after the same wall time plus the link timeout: vehicle clocks
         never run slower than the wall). ``check()`` may raise to abort. While streaming, each position
-        sample is answered with :attr:`hold`. Returns False at the deadline unless ``fail`` (then
+        sample is answered with the hover (:meth:`send_hold`). Returns False at the deadline unless ``fail`` (then
         BackendError, naming ``what`` and the autopilot's latest STATUSTEXT)."""
         start_wall = time.monotonic()
         start_vehicle = self.tel.t_boot_s
@@ -208,7 +223,7 @@ class Link:
             self.pump(0.05)
             if self.streaming and self.tel.position_seq != seq:
                 seq = self.tel.position_seq
-                self.hold()  # while we wait, the stream rides on the position stream: hold
+                self.send_hold()  # while we wait, the stream rides on the position stream: hold
             if check is not None:
                 check()
             now = time.monotonic()
@@ -224,43 +239,6 @@ class Link:
                 next_progress = now + PROGRESS_EVERY_S
                 self.on_info(f"still waiting for {what} ({now - start_wall:.0f} s): {progress()}")
         return True
-
-    # ------------------------------------------------------------------ parameters
-    def _param_value(self, name: str) -> Optional[float]:
-        """A PARAM_VALUE heard, as a number: PX4 sends integer parameters bytewise in the float field."""
-        if name not in self.tel.params:
-            return None
-        raw, kind = self.tel.params[name]
-        if self.firmware.params_bytewise and kind in _INT_PARAM_TYPES:
-            return float(struct.unpack("<i", struct.pack("<f", raw))[0])
-        return float(raw)
-
-    def get_param(self, name: str, wall_s: float = 2.0) -> Optional[float]:
-        """The autopilot's value of ``name`` (PARAM_REQUEST_READ, asked twice), None if it never says."""
-        self.tel.params.pop(name, None)
-        for _ in range(2):
-            self._send(self.conn.mav.param_request_read_send, self.conn.target_system, self.conn.target_component,
-                       name.encode(), -1)
-            if self.wait(lambda: name in self.tel.params, f"parameter {name}", wall_s=wall_s / 2.0, fail=False):
-                return self._param_value(name)
-        return None
-
-    def set_param(self, name: str, value: float, wall_s: float = 3.0) -> float:
-        """PARAM_SET of ``name`` in the type the autopilot reports for it, confirmed by reading it back;
-        the value read back. BackendError if the autopilot does not know it or does not take it."""
-        if self.get_param(name) is None:
-            raise BackendError(f"the autopilot has no parameter {name}")
-        kind = self.tel.params[name][1]
-        raw = float(value)
-        if self.firmware.params_bytewise and kind in _INT_PARAM_TYPES:
-            raw = struct.unpack("<f", struct.pack("<i", int(value)))[0]
-        self._send(self.conn.mav.param_set_send, self.conn.target_system, self.conn.target_component,
-                   name.encode(), raw, kind)
-        self.wait(lambda: False, "the parameter's echo", wall_s=0.3, fail=False)
-        back = self.get_param(name, wall_s)
-        if back is None or abs(back - float(value)) > 1e-6 * max(1.0, abs(float(value))):
-            raise BackendError(f"the autopilot did not take {name} = {value:g} (it reads back {back})")
-        return back
 
     # ------------------------------------------------------------------ sending
     def send_raw(self, fn: Callable, *args) -> None:
@@ -316,6 +294,12 @@ class Link:
     def in_mode(self, custom_mode: int) -> bool:
         return self.firmware.mode_is(self.tel.custom_mode, custom_mode)
 
+    def send_hold(self) -> None:
+        """The hover (:attr:`hover`) from the latest position; nothing before the flight sequence sets one."""
+        hover = self.hover
+        if hover is not None:
+            self.send_setpoint_ned(*hover.setpoint(self.tel.ned_m))
+
     def send_setpoint_ned(self, vn_mps: float, ve_mps: float, vd_mps: float) -> None:
         """The one place velocity setpoints leave uavq: LOCAL_NED, velocity only, all three axes. The
         autopilot flies its velocity *estimate* at the setpoint, so the estimate's measured offset from
@@ -343,6 +327,6 @@ class Link:
                     self._send(self.conn.mav.heartbeat_send, mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
                                mav.MAV_STATE_ACTIVE)
                 if self.streaming and now - self._last_setpoint_wall > gap_s:
-                    self.hold()
+                    self.send_hold()
             except Exception:  # the keeper must outlive any glitch; the main loop sees a dead link itself
                 pass

@@ -23,7 +23,7 @@ from . import safety
 from .link import Link
 from .room import Room
 from .safety import Fault
-from .setpoints import hold_setpoint, velocity_setpoint
+from .setpoints import Hover, velocity_setpoint
 
 
 class Mover:
@@ -32,17 +32,41 @@ class Mover:
 
     def __init__(self, link: Link, room: Room, grid: Grid, controller_cfg: ControllerConfig,
                  mavlink_cfg: MavlinkConfig, check_flight: Callable[[], None]):
-        self.link, self.room, self.grid = link, room, grid
+        self.link, self.grid = link, grid
         self.controller_cfg, self.mavlink_cfg = controller_cfg, mavlink_cfg
+        self._room, self._hold_m = room, None
         self.check_flight = check_flight
         ctl = controller_cfg
         self.pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
         # a room with altitude levels: every move is flown on the 3-D error (the vertical velocity setpoint
         # from the PID), arriving inside the sphere of radius d; a flat room at its one altitude
         self.three_d = grid.dims == 3
-        # where a hover holds, grid m (with levels: x, y and the height above the floor)
-        self.hold_m: Optional[tuple[float, ...]] = None
         self.last_cell: Optional[Cell] = None
+        self._push_hover()
+
+    # the room and the hold point are handed to the link as a Hover whenever either changes (one way: the
+    # link never calls back)
+    @property
+    def room(self) -> Room:
+        return self._room
+
+    @room.setter
+    def room(self, room: Room) -> None:
+        self._room = room
+        self._push_hover()
+
+    @property
+    def hold_m(self) -> Optional[tuple[float, ...]]:
+        """Where a hover holds, grid m (with levels: x, y and the height above the floor)."""
+        return self._hold_m
+
+    @hold_m.setter
+    def hold_m(self, hold_m: Optional[tuple[float, ...]]) -> None:
+        self._hold_m = hold_m
+        self._push_hover()
+
+    def _push_hover(self) -> None:
+        self.link.hover = Hover(self._room, self._hold_m, self.mavlink_cfg)
 
     @property
     def tel(self):
@@ -70,7 +94,7 @@ class Mover:
         self.hold_m = hold
 
     def send_hold(self) -> None:
-        self.link.send_setpoint_ned(*hold_setpoint(self.room, self.tel.ned_m, self.hold_m, self.mavlink_cfg))
+        self.link.send_hold()
 
     # ------------------------------------------------------------------ flying
     def reposition(self, cell: Cell, on_info: Callable[[str], None]) -> None:

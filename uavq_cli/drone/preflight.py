@@ -31,7 +31,6 @@ class Preflight:
 
     def __init__(self, link: Link, extnav: ExternalNav, mavlink_cfg: MavlinkConfig, url: str):
         self.link, self.extnav, self.cfg, self.url = link, extnav, mavlink_cfg, url
-        self.waiting_position = False  # an autopilot reboot seen now is waited out (the backend asks)
         self._prearm_poked = 0.0
 
     @property
@@ -96,14 +95,16 @@ class Preflight:
 
     # ------------------------------------------------------------------ the waits
     def wait_position(self) -> None:
-        self.waiting_position = True
+        """A local position estimate; a reboot of the autopilot meanwhile (a parameter change, a USB replug) is
+        waited out, its streams asked for again."""
+        self.link.expect_reboot = True
         try:
             self.link.wait(lambda: self.tel.ned_m is not None, "a local position estimate (LOCAL_POSITION_NED)",
                            wall_s=self.cfg.position_timeout_s, check=self.tend,
                            progress=lambda: "; ".join(self.extnav.arming_problems())
                            or "the EKF needs its origin / external navigation")
         finally:
-            self.waiting_position = False
+            self.link.expect_reboot = False
 
     def _ekf_problem(self) -> Optional[str]:
         return safety.ekf_takeoff_problem(self.tel, self.link.firmware)

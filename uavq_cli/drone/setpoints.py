@@ -18,6 +18,7 @@ its one altitude on the P term (the PID's vertical command is 0 there: a flat ro
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Optional
 
 from ..config import MavlinkConfig
@@ -73,6 +74,20 @@ def hold_setpoint(room: Room, ned_m: Optional[Ned], hold_m: Optional[tuple[float
     if speed > HOLD_MAX_SPEED_MPS:
         ux, uy = ux * HOLD_MAX_SPEED_MPS / speed, uy * HOLD_MAX_SPEED_MPS / speed
     return velocity_setpoint(room, ned_m, (ux, uy, vz), cfg)
+
+
+@dataclass(frozen=True)
+class Hover:
+    """What a hover holds, handed to the link (which sends it while anything else waits and on any gap in the
+    setpoint stream): the room, the hold point (None: zero horizontal velocity) and the settings. Immutable:
+    the link's keeper thread reads it while the flight sequence replaces it."""
+
+    room: Room
+    hold_m: Optional[tuple[float, ...]]
+    cfg: MavlinkConfig
+
+    def setpoint(self, ned_m: Optional[Ned]) -> Ned:
+        return hold_setpoint(self.room, ned_m, self.hold_m, self.cfg)
 
 
 def _clip_vertical(room: Room, height_m: float, vz_up_mps: float, cfg: MavlinkConfig) -> float:
