@@ -695,12 +695,12 @@ def test_3d_room_in_local_ned_and_its_altitude_fence():
     assert room.ned_to_cell(1.0, 2.0, -2.1) == (3, 2, 2) and room.ned_to_cell(1.0, 2.0) == (3, 2)
     m = cfg.mavlink
     # the vertical velocity is the PID's, clamped to the vertical limit ...
-    assert velocity_setpoint(room, (0.0, 0.0, -1.0), (0.0, 0.0, 2.0), m)[2] == -m.max_vertical_speed_mps
+    assert velocity_setpoint(room, room.sample((0.0, 0.0, -1.0)), (0.0, 0.0, 2.0), m)[2] == -m.max_vertical_speed_mps
     # ... and clipped so that a look-ahead of it stays inside the fence: at the top + margin, no climb
-    assert velocity_setpoint(room, (0.0, 0.0, -2.5), (0.0, 0.0, 0.4), m)[2] == 0.0
+    assert velocity_setpoint(room, room.sample((0.0, 0.0, -2.5)), (0.0, 0.0, 0.4), m)[2] == 0.0
     # at the safe floor, no descent; but back up towards the band it may go
-    assert velocity_setpoint(room, (0.0, 0.0, -0.5), (0.0, 0.0, -0.4), m)[2] == 0.0
-    assert velocity_setpoint(room, (0.0, 0.0, -0.4), (0.0, 0.0, 0.4), m)[2] < 0.0
+    assert velocity_setpoint(room, room.sample((0.0, 0.0, -0.5)), (0.0, 0.0, -0.4), m)[2] == 0.0
+    assert velocity_setpoint(room, room.sample((0.0, 0.0, -0.4)), (0.0, 0.0, 0.4), m)[2] < 0.0
     # a hover holds its level's altitude
     assert hold_setpoint(room, (0.0, 0.0, -1.8), (0.0, 0.0, 2.0), m)[2] < 0.0
     assert hold_setpoint(room, (0.0, 0.0, -2.2), (0.0, 0.0, 2.0), m)[2] > 0.0

@@ -35,7 +35,7 @@ from .link import Link, LinkLost, Rebooted
 from .moves import Mover
 from .preflight import Preflight
 from .protocol import mav
-from .room import Room, room_from_config
+from .room import Room, Sample, room_from_config
 from .safety import ON_GROUND_M, Fault
 from .telemetry import Telemetry
 
@@ -259,10 +259,10 @@ class MavlinkBackend(Owned):
         if problem:
             raise Fault(StopReason.POSITION_LOST, f"position lost: {problem}")
 
-    def _check_flight(self) -> None:
+    def _check_flight(self, at: Optional[Sample] = None) -> None:
         """Raise Fault on a fence breach, low battery or a failed estimator; MoveFailed (TAKEN_OVER) if the
         vehicle left uavq's control mode."""
-        safety.check_in_flight(self.tel, self.room, self.mavlink_cfg, self.firmware)
+        safety.check_in_flight(self.tel, self.room, self.mavlink_cfg, self.firmware, at)
         self._check_mocap()
         fw, tel = self.firmware, self.tel
         if self.link.streaming and tel.heartbeat_wall and not (tel.armed and self.link.in_mode(fw.control_mode)):

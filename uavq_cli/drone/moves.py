@@ -21,17 +21,17 @@ from ..pid import PID
 from ..records import StopReason
 from . import safety
 from .link import Link
-from .room import Room
+from .room import Room, Sample
 from .safety import Fault
 from .setpoints import Hover, velocity_setpoint
 
 
 class Mover:
     """Moves and the hover over one link (see the module docstring). ``room`` is replaced when the floor is
-    taken where the vehicle stands; ``check_flight`` raises to end a move."""
+    taken where the vehicle stands; ``check_flight(sample)`` raises to end a move."""
 
     def __init__(self, link: Link, room: Room, grid: Grid, controller_cfg: ControllerConfig,
-                 mavlink_cfg: MavlinkConfig, check_flight: Callable[[], None]):
+                 mavlink_cfg: MavlinkConfig, check_flight: Callable[[Optional[Sample]], None]):
         self.link, self.grid = link, grid
         self.controller_cfg, self.mavlink_cfg = controller_cfg, mavlink_cfg
         self._room, self._hold_m = room, None
@@ -73,10 +73,11 @@ class Mover:
         return self.link.tel
 
     # ------------------------------------------------------------------ where it is, where it holds
-    def position_m(self) -> tuple[float, ...]:
-        """Where the vehicle is in the room's axes: grid x, y (m) and, with levels, the height above the floor."""
-        x, y = safety.grid_position_m(self.tel, self.room)
-        return (x, y, safety.height_m(self.tel, self.room)) if self.three_d else (x, y)
+    def position_m(self, at: Optional[Sample] = None) -> tuple[float, ...]:
+        """Where the vehicle is (``at``, or the latest position) in the room's axes: grid x, y (m) and, with
+        levels, the height above the floor."""
+        at = at or self.room.sample(self.tel.ned_m)
+        return (at.x_m, at.y_m, at.height_m) if self.three_d else (at.x_m, at.y_m)
 
     def target_m(self, cell: Cell) -> tuple[float, ...]:
         """The centre of ``cell`` in grid m, with levels at its level's height above the floor."""
@@ -122,8 +123,9 @@ class Mover:
         seq = tel.position_seq
         while True:
             seq = self.wait_fresh_position(seq)
-            self.check_flight()
-            pos = self.position_m()
+            at = self.room.sample(tel.ned_m)  # the sample this tick runs on, converted once
+            self.check_flight(at)
+            pos = self.position_m(at)
             try:
                 cmd = mc.tick(tel.t_boot_s, *pos)
             except TimeoutError as exc:
@@ -132,7 +134,7 @@ class Mover:
                                  reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
             if cmd is None:
                 break
-            self.link.send_setpoint_ned(*velocity_setpoint(self.room, tel.ned_m, cmd, self.mavlink_cfg))
+            self.link.send_setpoint_ned(*velocity_setpoint(self.room, at, cmd, self.mavlink_cfg))
         self.send_hold()  # zero velocity the moment the move completes
         self.last_cell = cell
         vel = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])

@@ -29,9 +29,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 from ..grid import Cell, cell_center_m, level_altitude_m, nearest_cell
+
+
+class Sample(NamedTuple):
+    """One local NED position in the room's terms, converted once (:meth:`Room.sample`): every check and
+    setpoint of a control tick reads it rather than converting the position again."""
+
+    ned_m: tuple[float, float, float]
+    x_m: float         # grid frame
+    y_m: float
+    height_m: float    # above the floor
 
 
 @dataclass(frozen=True)
@@ -79,6 +89,11 @@ class Room:
     def height_m(self, down_m: float) -> float:
         """Height above the floor of a local NED ``down``, m."""
         return self.floor_down_m - down_m
+
+    def sample(self, ned_m: tuple[float, float, float]) -> Sample:
+        """A local NED position → grid x, y and the height above the floor, once."""
+        x, y = self.ned_to_grid(ned_m[0], ned_m[1])
+        return Sample(ned_m, x, y, self.height_m(ned_m[2]))
 
     def grid_to_ned(self, x_m: float, y_m: float) -> tuple[float, float]:
         """Grid-frame position (m) → local NED (north_m, east_m)."""

@@ -14,7 +14,7 @@ from ..config import MavlinkConfig
 from ..records import StopReason
 from .firmware import Firmware
 from .protocol import landed_state_name, mav
-from .room import Room
+from .room import Room, Sample
 from .telemetry import Telemetry
 
 ON_GROUND_M = 0.3  # an armed vehicle this close to the floor is on the ground, m
@@ -48,12 +48,14 @@ def battery_problem(tel: Telemetry, limits: MavlinkConfig) -> Optional[str]:
     return None
 
 
-def fence_problem(tel: Telemetry, room: Room, limits: MavlinkConfig) -> Optional[str]:
-    """The measured position outside the grid's box (or above the flight altitude) + the fence margin."""
-    if tel.ned_m is None:
-        return None
-    x, y = grid_position_m(tel, room)
-    alt = height_m(tel, room)
+def fence_problem(tel: Telemetry, room: Room, limits: MavlinkConfig, sample: Optional[Sample] = None) -> Optional[str]:
+    """The measured position (``sample``: the latest, converted already) outside the grid's box (or above the
+    flight altitude) + the fence margin."""
+    if sample is None:
+        if tel.ned_m is None:
+            return None
+        sample = room.sample(tel.ned_m)
+    x, y, alt = sample.x_m, sample.y_m, sample.height_m
     margin = limits.fence_margin_m
     if not room.inside(x, y, margin) or alt > room.top_altitude_m + margin:
         return (f"geofence: the vehicle is at grid ({x:.2f}, {y:.2f}) m, {alt:.2f} m up, outside the grid's box "
@@ -61,9 +63,9 @@ def fence_problem(tel: Telemetry, room: Room, limits: MavlinkConfig) -> Optional
     return None
 
 
-def check_fence_and_battery(tel: Telemetry, room: Room, limits: MavlinkConfig) -> None:
+def check_fence_and_battery(tel: Telemetry, room: Room, limits: MavlinkConfig, sample: Optional[Sample] = None) -> None:
     """Raise a FENCE or LOW_BATTERY Fault."""
-    fence = fence_problem(tel, room, limits)
+    fence = fence_problem(tel, room, limits, sample)
     if fence:
         raise Fault(StopReason.FENCE, fence)
     battery = battery_problem(tel, limits)
@@ -88,11 +90,15 @@ def ekf_takeoff_problem(tel: Telemetry, firmware: Firmware) -> Optional[str]:
     return problem
 
 
-def check_in_flight(tel: Telemetry, room: Room, limits: MavlinkConfig, firmware: Firmware) -> None:
-    """Raise a Fault on a fence breach, a low battery or an estimator without a position."""
-    check_fence_and_battery(tel, room, limits)
-    if room.levels is not None and tel.ned_m is not None:  # in flight (not taking off or landing): the floor
-        alt = height_m(tel, room)
+def check_in_flight(tel: Telemetry, room: Room, limits: MavlinkConfig, firmware: Firmware,
+                    sample: Optional[Sample] = None) -> None:
+    """Raise a Fault on a fence breach, a low battery or an estimator without a position (``sample``: the
+    latest position, converted already)."""
+    if sample is None and tel.ned_m is not None:
+        sample = room.sample(tel.ned_m)
+    check_fence_and_battery(tel, room, limits, sample)
+    if room.levels is not None and sample is not None:  # in flight (not taking off or landing): the floor
+        alt = sample.height_m
         if alt < room.safe_floor_m:
             raise Fault(StopReason.FENCE, f"geofence: the vehicle is {alt:.2f} m up, below the safe floor "
                                           f"{room.safe_floor_m:g} m")

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 from ..config import MavlinkConfig
-from .room import Room, clamp_velocity_to_box
+from .room import Room, Sample, clamp_velocity_to_box
 
 HOLD_KP = 0.8                # (m/s)/m: a hover pulls back to its hold point
 HOLD_MAX_SPEED_MPS = 0.5
@@ -37,22 +37,21 @@ def vertical_mps(room: Room, down_m: float, cfg: MavlinkConfig) -> float:
     return max(-lim, min(lim, vd))
 
 
-def _down_mps(room: Room, down_m: float, vz_up_mps: float, cfg: MavlinkConfig) -> float:
-    """The down velocity to send from a local NED ``down_m``: a flat room holds its altitude
-    (:func:`vertical_mps`); a room with levels flies ``vz_up_mps``, clipped to the altitude fence."""
+def _down_mps(room: Room, at: Sample, vz_up_mps: float, cfg: MavlinkConfig) -> float:
+    """The down velocity to send from position ``at``: a flat room holds its altitude (:func:`vertical_mps`);
+    a room with levels flies ``vz_up_mps``, clipped to the altitude fence."""
     if room.levels is None:
-        return vertical_mps(room, down_m, cfg)
-    return -_clip_vertical(room, room.height_m(down_m), vz_up_mps, cfg)
+        return vertical_mps(room, at.ned_m[2], cfg)
+    return -_clip_vertical(room, at.height_m, vz_up_mps, cfg)
 
 
-def velocity_setpoint(room: Room, ned_m: Ned, cmd_mps: tuple[float, float, float], cfg: MavlinkConfig) -> Ned:
-    """A grid-frame command ``(vx, vy, vz up)`` from position ``ned_m``: horizontally clipped to the fence and
-    rotated to NED, vertically as :func:`_down_mps` says."""
-    n, e, d = ned_m
-    x, y = room.ned_to_grid(n, e)
-    vx, vy = clamp_velocity_to_box(room, x, y, cmd_mps[0], cmd_mps[1], cfg.fence_margin_m, cfg.fence_lookahead_s)
+def velocity_setpoint(room: Room, at: Sample, cmd_mps: tuple[float, float, float], cfg: MavlinkConfig) -> Ned:
+    """A grid-frame command ``(vx, vy, vz up)`` from position ``at`` (:meth:`Room.sample`): horizontally clipped
+    to the fence and rotated to NED, vertically as :func:`_down_mps` says."""
+    vx, vy = clamp_velocity_to_box(room, at.x_m, at.y_m, cmd_mps[0], cmd_mps[1], cfg.fence_margin_m,
+                                   cfg.fence_lookahead_s)
     vn, ve = room.grid_vel_to_ned(vx, vy)
-    return vn, ve, _down_mps(room, d, cmd_mps[2], cfg)
+    return vn, ve, _down_mps(room, at, cmd_mps[2], cfg)
 
 
 def hold_setpoint(room: Room, ned_m: Optional[Ned], hold_m: Optional[tuple[float, ...]],
@@ -62,18 +61,18 @@ def hold_setpoint(room: Room, ned_m: Optional[Ned], hold_m: Optional[tuple[float
     velocity; no hold point: zero horizontal velocity."""
     if ned_m is None:
         return 0.0, 0.0, 0.0
+    at = room.sample(ned_m)
     vz = 0.0
     if room.levels is not None:
         target_h = room.altitude_m if hold_m is None else hold_m[2]
-        vz = cfg.altitude_kp * (target_h - room.height_m(ned_m[2]))
+        vz = cfg.altitude_kp * (target_h - at.height_m)
     if hold_m is None:
-        return 0.0, 0.0, _down_mps(room, ned_m[2], vz, cfg)
-    x, y = room.ned_to_grid(ned_m[0], ned_m[1])
-    ux, uy = HOLD_KP * (hold_m[0] - x), HOLD_KP * (hold_m[1] - y)
+        return 0.0, 0.0, _down_mps(room, at, vz, cfg)
+    ux, uy = HOLD_KP * (hold_m[0] - at.x_m), HOLD_KP * (hold_m[1] - at.y_m)
     speed = math.hypot(ux, uy)
     if speed > HOLD_MAX_SPEED_MPS:
         ux, uy = ux * HOLD_MAX_SPEED_MPS / speed, uy * HOLD_MAX_SPEED_MPS / speed
-    return velocity_setpoint(room, ned_m, (ux, uy, vz), cfg)
+    return velocity_setpoint(room, at, (ux, uy, vz), cfg)
 
 
 @dataclass(frozen=True)
