@@ -11,6 +11,7 @@ z's centre flies at ``lowest_m + (z - 1) * spacing_m`` above the floor (:func:`c
 
 from __future__ import annotations
 
+import math
 from operator import add
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Optional
@@ -60,6 +61,25 @@ def parse_cell(text: str, dims: int = 2) -> Cell:
         return int(parts[0]), int(parts[1])
     except ValueError:
         raise ValueError(f"{text!r} is not a cell: X and Y must be whole numbers") from None
+
+
+def parse_room(text: str) -> tuple[int, int, int | None]:
+    """Parse a room size ``"WIDTHxHEIGHT"`` or, with altitude levels, ``"WIDTHxHEIGHTxLEVELS"``: ``(w, h, levels)``,
+    levels None for the flat room. Raises ValueError with a readable message (the text first)."""
+    parts = text.lower().replace(" ", "").split("x")
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError
+        sizes = [int(p) for p in parts]
+    except ValueError:
+        expected = "WIDTHxHEIGHT such as 5x5" + (", or WIDTHxHEIGHTxLEVELS such as 5x5x3" if len(parts) == 3 else "")
+        raise ValueError(f"{text!r}: expected {expected}") from None
+    if min(sizes) < 1:
+        what = "width and height" if len(sizes) == 2 else "width, height and levels"
+        raise ValueError(f"{text}: {what} must each be at least 1" + (" cell" if len(sizes) == 2 else ""))
+    if math.prod(sizes) < 2:
+        raise ValueError(f"{text}: a grid needs at least two cells (a start and a goal)")
+    return sizes[0], sizes[1], (sizes[2] if len(sizes) == 3 else None)
 
 
 def format_cell(cell: Cell) -> str:

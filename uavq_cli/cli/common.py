@@ -129,38 +129,15 @@ def cell_option(text: Optional[str], option: str, dims: int = 2):
         raise InvalidConfig(f"{option} {exc}") from None
 
 
-def grid_option(text: str) -> tuple[int, int]:
-    """Parse ``--grid WIDTHxHEIGHT``."""
-    parts = text.lower().replace(" ", "").split("x")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        w, h = int(parts[0]), int(parts[1])
-    except ValueError:
-        raise InvalidConfig(f"--grid {text!r}: expected WIDTHxHEIGHT such as 5x5") from None
-    if w < 1 or h < 1:
-        raise InvalidConfig(f"--grid {text}: width and height must each be at least 1 cell")
-    if w * h < 2:
-        raise InvalidConfig(f"--grid {text}: a grid needs at least two cells (a start and a goal)")
-    return w, h
-
-
 def room_option(text: str) -> tuple[int, int, Optional[int]]:
     """Parse ``--grid WIDTHxHEIGHT`` or, a room with altitude levels, ``WIDTHxHEIGHTxLEVELS``: ``(w, h,
-    levels)``, levels None for the 2-D room."""
-    parts = text.lower().replace(" ", "").split("x")
-    if len(parts) != 3:
-        return (*grid_option(text), None)
+    levels)``, levels None for the 2-D room (:func:`uavq_cli.grid.parse_room`)."""
+    from ..grid import parse_room
+
     try:
-        w, h, levels = int(parts[0]), int(parts[1]), int(parts[2])
-    except ValueError:
-        raise InvalidConfig(f"--grid {text!r}: expected WIDTHxHEIGHT such as 5x5, or WIDTHxHEIGHTxLEVELS such as "
-                            f"5x5x3") from None
-    if w < 1 or h < 1 or levels < 1:
-        raise InvalidConfig(f"--grid {text}: width, height and levels must each be at least 1")
-    if w * h * levels < 2:
-        raise InvalidConfig(f"--grid {text}: a grid needs at least two cells (a start and a goal)")
-    return w, h, levels
+        return parse_room(text)
+    except ValueError as exc:
+        raise InvalidConfig(f"--grid {exc}") from None
 
 
 def seconds_option(lo: float, hi: float) -> Callable[[str], float]:
