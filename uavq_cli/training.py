@@ -148,6 +148,31 @@ def _begin(backend: Backend, session: Session, info) -> None:
         raise TrainingInterrupted(f"{exc}; no learning move was in flight", exc.reason, exc.safe) from None
 
 
+def commit_flown_step(session: Session, s, a: int, s2, r: float, done: bool, move) -> StepRecord:
+    """Learn from one flown move and make it durable: the learner's Q update (and, with planning, the table the
+    step leaves, computed on a copy that goes live at the commit), the greedy policy judged at the goal, one
+    journal record. Training and the Gymnasium environment's journal (:mod:`uavq_cli.env`) both commit here."""
+    learner, grid, qs = session.learner, session.grid, session.q
+    q_new = learner.update_value(qs, s, a, r, s2, done)
+    planned = (learner.plan_step(qs, s, a, s2, r, done, q_new, session.total_steps)
+               if learner.planner is not None else None)
+    try:
+        opt = None
+        if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
+            opt = (greedy_is_optimal(planned.q, grid, session.distances) if planned is not None
+                   else greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new)))
+        record = StepRecord(episode=session.episode, k=session.k, s=s, a=a, r=r, s2=s2, q=q_new, done=done,
+                            flight_s=round(move.flight_time_s, 6), trajectory=move.trajectory,
+                            vehicle=VehicleState(move.end_pos_m, move.end_vel_mps),
+                            rng=rng_state(session.rng), greedy_optimal=opt)
+        session.commit_step(record, planned)
+    except BaseException:
+        if planned is not None:
+            learner.discard(planned)  # no-op once committed
+        raise
+    return record
+
+
 def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
           callback: Optional[TrainingCallback] = None, land: bool = True, stop_on_proof: bool = False) -> TrainResult:
     """Fly ``episodes`` episodes to the goal (the one in progress counts as the first), stopping early
@@ -207,25 +232,8 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                         f"move {format_cell(s)} → {format_cell(s2)} failed and was not committed: {exc}",
                         exc.reason, exc.safe) from None
                 raise
-            q_new = learner.update_value(qs, s, a, r, s2, done)
-            # with planning, the table the step leaves is computed now, on a copy; it goes live at the commit
-            planned = (learner.plan_step(qs, s, a, s2, r, done, q_new, session.total_steps)
-                       if learner.planner is not None else None)
-            try:
-                opt = None
-                if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
-                    opt = (greedy_is_optimal(planned.q, grid, session.distances) if planned is not None
-                           else greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new)))
-                record = StepRecord(episode=session.episode, k=session.k, s=s, a=a, r=r, s2=s2, q=q_new, done=done,
-                                    flight_s=round(move.flight_time_s, 6), trajectory=move.trajectory,
-                                    vehicle=VehicleState(move.end_pos_m, move.end_vel_mps),
-                                    rng=rng_state(session.rng), greedy_optimal=opt)
-                episode = session.episode
-                session.commit_step(record, planned)
-            except BaseException:
-                if planned is not None:
-                    learner.discard(planned)  # no-op once committed
-                raise
+            episode = session.episode
+            record = commit_flown_step(session, s, a, s2, r, done, move)
             result.steps += 1
             tell_warnings()  # a snapshot the commit took may have one
             cb.on_step(session, record)

@@ -6,19 +6,19 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Optional
 
 from ..config import trusted_config
 from ..errors import SessionCorrupt, SessionMoved, SessionNotFound, StorageError
 from ..learner import Learner, PlannedStep
 from ..records import StepRecord
-from ..storage import (Journal, atomic_write_json, atomic_write_npy, iter_journal, read_journal, read_journal_head,
+from ..storage import (Journal, atomic_write_json, atomic_write_npy, read_journal, read_journal_head,
                        read_json, sha256_hex, truncate_torn_tail)
 from .layout import JOURNAL_FILE, STATE_FILE, _plural, read_config_file, session_dir, validate_config
 from .lock import _HELD, SessionLock, _HeldInterrupt
 from .snapshot import (_rng_from, check_config_seal, check_journal_covers, decode_q_table, initial_snapshot,
                        read_header, read_warm_model, warm_transition)
-from .state import SessionState
+from .state import RESET_TYPE, SessionState
 
 SNAPSHOT_EVERY = 1000  # steps; larger tables snapshot less often (see _snapshot_due)
 SNAPSHOT_EVERY_PLANNING = 100  # a replayed step re-runs its planning: keep the replay short
@@ -226,14 +226,30 @@ class Session(SessionState):
         (the step is not committed) or after the apply (it is), never between. Should anything else fail
         in between, the session is marked dirty and refuses to snapshot: the journal, which already holds
         the step, is the truth, and the next load replays it."""
+        def apply() -> None:
+            if planned is not None:
+                planned.committed = True
+            self._advance(record, planned)
+
+        self._append(record.to_json(), apply)
+
+    def restart_episode(self) -> None:
+        """Start the episode in progress over from the start cell (an outside agent's reset before the goal,
+        :mod:`uavq_cli.env`): one ``reset`` record, committed as a step is. Nothing at an episode's start."""
+        if self.k == 0:
+            return
+        try:
+            self._append({"t": RESET_TYPE, "episode": self.episode}, self._restart)
+        except StorageError as exc:
+            raise self._storage_failure(exc) from None
+
+    def _append(self, obj: dict, apply) -> None:
         assert self.journal is not None, "session opened read-only"
         self._check_folder()
         with _HELD:
             self._dirty = True
-            offset = self.journal_offset + self.journal.append(record.to_json())  # the journal only grows
-            if planned is not None:
-                planned.committed = True
-            self._advance(record, planned)
+            offset = self.journal_offset + self.journal.append(obj)  # the journal only grows
+            apply()
             self.journal_offset = offset
             self.journal_records += 1
             self.last_crc = self.journal.last_crc
@@ -288,14 +304,6 @@ class Session(SessionState):
         self.checkpoint()
         self._remove_leftovers()
 
-    def verify_committed_journal(self) -> int:
-        """Check the CRC chain of every committed journal line, the part the snapshot stands for included
-        (a load reads only the tail after it), decoding nothing; the number of lines. Damage anywhere is
-        SessionCorrupt naming the line. Costs a read of the journal: 0.2 s for the 81 MB of 100,000 steps."""
-        from ..storage import verify_journal_crcs
-
-        return verify_journal_crcs(self.path / JOURNAL_FILE, self.journal_offset, self.chained)
-
     def close(self) -> None:
         if self.journal is not None:
             self.journal.close()
@@ -312,17 +320,6 @@ class Session(SessionState):
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    # -- reading ----------------------------------------------------------------------------------
-    def read_steps(self) -> Iterator[StepRecord]:
-        """Every committed step, from the first (the session's full history)."""
-        jpath = self.path / JOURNAL_FILE
-        for i, rec in enumerate(iter_journal(jpath), 1):
-            if rec.get("t") == "step":
-                try:
-                    yield StepRecord.from_json(rec)
-                except (KeyError, TypeError, ValueError, IndexError) as exc:
-                    raise SessionCorrupt(f"{jpath} line {i}: malformed step record ({exc!s})") from None
 
 def _step_of(rec: dict, where: str) -> StepRecord:
     """A journal object → its StepRecord, or SessionCorrupt naming ``where``."""

@@ -7,7 +7,7 @@ appends to and the snapshots it writes.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 
@@ -16,9 +16,12 @@ from ..grid import format_cell
 from ..learner import Learner, PlannedStep, flat_cell
 from ..qlearning import convergence, greedy_is_optimal
 from ..records import EpisodeSummary, StepRecord
-from ..storage import HEADER_TYPE, line_before, line_crc
+from ..storage import HEADER_TYPE, iter_journal, line_before, line_crc
 from .layout import JOURNAL_FILE, STATE_FILE
 from .snapshot import Snapshot, _rng_from
+
+
+RESET_TYPE = "reset"  # a journal record: the episode in progress starts over from the start cell
 
 
 class SessionState:
@@ -75,6 +78,14 @@ class SessionState:
         """Replay one journal record (the ``line_no``-th) onto the in-memory state, checking it follows on:
         the load, ``check`` and ``rebuild`` all replay through here. The live generator is not replayed (the
         caller makes it from ``rng_committed`` after the last record)."""
+        if rec.get("t") == RESET_TYPE:  # an outside agent's reset: the episode starts over from the start cell
+            if rec.get("episode") != self.episode or self.k == 0:
+                raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: a reset of episode "
+                                     f"{rec.get('episode')} where the session is at step {self.k} of episode "
+                                     f"{self.episode}: the journal does not follow on")
+            self._restart()
+            self.journal_records += 1
+            return
         if rec.get("t") != "step":
             if rec.get("t") == HEADER_TYPE and line_no != 1:
                 raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: a journal header where only the "
@@ -121,10 +132,14 @@ class SessionState:
             self.episodes.append(EpisodeSummary(self.episode, self.k, self.ep_return, self.ep_flight_s,
                                                 bool(step.greedy_optimal)))
             self.episode += 1
-            self.k = 0
-            self.cell = self.grid.start
-            self.ep_return = 0.0
-            self.ep_flight_s = 0.0
+            self._restart()
+
+    def _restart(self) -> None:
+        """The episode's counters back to its start, at the start cell."""
+        self.k = 0
+        self.cell = self.grid.start
+        self.ep_return = 0.0
+        self.ep_flight_s = 0.0
 
     def rewind_rng(self) -> None:
         """Put the generator back to the state of the last committed step (undo a failed move's draws)."""
@@ -163,3 +178,22 @@ class SessionState:
 
     def convergence(self) -> tuple[int | None, int | None]:
         return convergence([e.greedy_optimal for e in self.episodes])
+
+    # -- the journal's history ----------------------------------------------------------------
+    def verify_committed_journal(self) -> int:
+        """Check the CRC chain of every committed journal line, the part the snapshot stands for included
+        (a load reads only the tail after it), decoding nothing; the number of lines. Damage anywhere is
+        SessionCorrupt naming the line. Costs a read of the journal: 0.2 s for the 81 MB of 100,000 steps."""
+        from ..storage import verify_journal_crcs
+
+        return verify_journal_crcs(self.path / JOURNAL_FILE, self.journal_offset, self.chained)
+
+    def read_steps(self) -> Iterator[StepRecord]:
+        """Every committed step, from the first (the session's full history)."""
+        jpath = self.path / JOURNAL_FILE
+        for i, rec in enumerate(iter_journal(jpath), 1):
+            if rec.get("t") == "step":
+                try:
+                    yield StepRecord.from_json(rec)
+                except (KeyError, TypeError, ValueError, IndexError) as exc:
+                    raise SessionCorrupt(f"{jpath} line {i}: malformed step record ({exc!s})") from None
