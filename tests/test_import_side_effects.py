@@ -31,6 +31,10 @@ def walk(path, prefix, skip=()):
 
 IMPORT_ALL = r"""
 import importlib, json, os
+try:  # uavq_cli.env's Gymnasium sets PYGAME_HIDE_SUPPORT_PROMPT when it is imported: its effect, not uavq's
+    import gymnasium
+except ImportError:
+    pass
 before = dict(os.environ)
 changed = {}
 

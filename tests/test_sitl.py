@@ -217,6 +217,36 @@ def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(ro
     assert_landed_and_disarmed(ap)
 
 
+@pytest.mark.parametrize("firmware", FIRMWARES[:1])  # ArduCopter (issue 22)
+def test_an_outside_agent_flies_a_whole_episode_through_the_gymnasium_environment(root, autopilots, firmware):
+    """An outside agent, written against the Gymnasium API alone, flies a whole episode of uavq/Room-v0 on
+    ArduCopter SITL (issue 22): reset takes off and flies to the start, each step is a PID move flown on the
+    autopilot and journalled into a session, the goal terminates the episode with +100, close lands. The
+    autopilot's own link then says disarmed, and every journalled move ended inside d of its cell."""
+    gym = pytest.importorskip("gymnasium")
+    import uavq_cli.env  # noqa: F401
+    from sitl import SITL_WAITS
+
+    ap = autopilots(firmware)
+    cfg = {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]},
+           "mavlink": {"connect": ap.url, **SITL_WAITS}}
+    env = gym.make("uavq/Room-v0", config=cfg, flight="mavlink", connect=ap.url, session=(root, "s"))
+    try:
+        obs, info = env.reset()
+        assert info["cell"] == (1, 1)
+        for action, cell in ((3, (2, 1)), (3, (3, 1)), (0, (3, 2))):  # East, East, North: the shortest path
+            obs, reward, terminated, truncated, info = env.step(action)
+            assert info["cell"] == cell and info["flight_s"] > 0.0, info
+        assert (reward, terminated, truncated) == (100.0, True, False)
+        print("\n".join(env.unwrapped.info_lines))
+    finally:
+        env.close()
+    assert_landed_and_disarmed(ap)
+    assert assert_every_committed_move_arrived(root) == 3
+    with open_session(root, "s") as s:
+        assert [e.steps for e in s.episodes] == [3]
+
+
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, autopilots, firmware):
     ap = autopilots(firmware)

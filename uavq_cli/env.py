@@ -1,0 +1,222 @@
+"""The room as a Gymnasium environment that flies every step: ``uavq/Room-v0`` (``pip install 'uavq[gym]'``).
+
+    import gymnasium as gym
+    import uavq_cli.env  # registers uavq/Room-v0
+
+    env = gym.make("uavq/Room-v0", grid="5x5", flight="sim")
+
+- **Observations** are the cell the UAV hovers over, ``Discrete(cells)``, numbered as the Q-table's cell axes
+  in C order (:meth:`RoomEnv.cell_of` and ``info["cell"]`` give the cell); **actions** North, West, South,
+  East (a room with levels adds Up and Down: ``Discrete(6)``); **rewards** the paper's (+100 at the goal, −1
+  for every other step); ``terminated`` at the goal, ``truncated`` by the step limit ``gymnasium.make`` puts on
+  it (``max_episode_steps``, 200 unless told). The room, its moves and its rewards are the sessions' own:
+  :meth:`uavq_cli.learner.Learner.transition`, not a copy.
+- **flight**: ``"none"``, a move simply arrives (the tabular room alone, for fast agents); ``"sim"``, every
+  move flown by the PID on the built-in simulator, as a session flies it; ``"mavlink"``, on a drone or an
+  autopilot's SITL at ``connect`` (``reset`` takes off the first time and flies back to the start after;
+  ``close`` lands). On the simulator ``reset(seed=...)`` starts afresh (the vehicle at rest over the start,
+  its gusts and noise drawn from that seed); an unseeded reset flies back to the start, as a drone does.
+- **session** ``(root, name)``: every transition is journalled into that uavq session (created with the
+  environment's config if it does not exist; locked while the environment is open), one fsynced line a step
+  (:func:`uavq_cli.training.commit_flown_step`), so an outside agent's flights survive any crash. The session
+  learns the paper's Q-learning off-policy from them; ``uavq status``/``history``/``plot`` read it, and
+  ``uavq init NAME --from-session`` warm-starts a new session from it. A reset before the goal is journalled
+  as the episode starting over.
+
+The room's settings: ``grid``/``start``/``goal``/``obstacles`` for the room, or ``config`` (a
+:class:`~uavq_cli.config.SessionConfig`, or its dict) for everything (rewards, PID, simulator, MAVLink); the
+room keywords override its grid. A bad value is :class:`~uavq_cli.errors.InvalidConfig` with one line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from .backend import make_backend, sim_levels_m
+from .config import SessionConfig, build_config
+from .errors import InvalidConfig
+from .flight import Move
+from .grid import Cell, cell_center_3d_m, cell_center_m, parse_room
+from .learner import Learner, flat_cell
+from .records import VehicleState
+
+ENV_ID = "uavq/Room-v0"
+DEFAULT_MAX_EPISODE_STEPS = 200
+FLIGHTS = ("none", "sim", "mavlink")
+
+
+def room_config(config: SessionConfig | dict | None = None, grid: Optional[str] = None,
+                start: Optional[Sequence[int]] = None, goal: Optional[Sequence[int]] = None,
+                obstacles: Optional[Sequence[Sequence[int]]] = None) -> SessionConfig:
+    """A validated SessionConfig: ``config`` (default: the paper's) with the room keywords applied."""
+    if isinstance(config, SessionConfig):
+        data = config.model_dump(mode="json")
+    else:
+        data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in (config or {}).items()}
+    g = data.setdefault("grid", {})
+    if grid is not None:
+        try:
+            w, h, levels = parse_room(grid)
+        except ValueError as exc:
+            raise InvalidConfig(f"grid {exc}") from None
+        g.update(width=w, height=h)
+        if levels is None:
+            g.pop("levels", None)
+        else:
+            g["levels"] = levels
+        dims = 2 if levels is None else 3
+        g["start"] = tuple(start) if start is not None else (1,) * dims
+        g["goal"] = tuple(goal) if goal is not None else ((w, h) if levels is None else (w, h, levels))
+        g.setdefault("obstacles", [])
+    else:
+        if start is not None:
+            g["start"] = tuple(start)
+        if goal is not None:
+            g["goal"] = tuple(goal)
+    if obstacles is not None:
+        g["obstacles"] = [tuple(o) for o in obstacles]
+    return build_config(data)
+
+
+class RoomEnv(gymnasium.Env):
+    """The paper's room as a Gymnasium environment (see the module docstring)."""
+
+    metadata = {"render_modes": ["ansi"], "render_fps": 4}
+
+    def __init__(self, grid: Optional[str] = None, start: Optional[Sequence[int]] = None,
+                 goal: Optional[Sequence[int]] = None, obstacles: Optional[Sequence[Sequence[int]]] = None,
+                 config: SessionConfig | dict | None = None, flight: str = "none", connect: Optional[str] = None,
+                 session: Optional[tuple[str | Path, str]] = None, render_mode: Optional[str] = None):
+        if flight not in FLIGHTS:
+            raise InvalidConfig(f"flight {flight!r}: choose none, sim or mavlink")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise InvalidConfig(f"render_mode {render_mode!r}: choose ansi (or none)")
+        cfg = room_config(config, grid, start, goal, obstacles)
+        if flight == "mavlink":  # a journal session says where it was flown
+            cfg = cfg.model_copy(update={"backend": "mavlink", "mavlink": cfg.mavlink.model_copy(
+                update={"connect": connect or cfg.mavlink.connect})})
+        self.config = cfg
+        self.learner = Learner.of(self.config)  # the room's transition and reward: the sessions' own
+        self.grid = self.learner.grid
+        self.observation_space = spaces.Discrete(self.grid.n_cells)
+        self.action_space = spaces.Discrete(self.grid.n_actions)
+        self.render_mode = render_mode
+        self.flight = flight
+        self.session = None
+        self.backend = None
+        self._levels_m = sim_levels_m(self.config)
+        self._cell: Optional[Cell] = None
+        self._done = False
+        self._episode, self._k = 0, 0
+        self._vehicle: Optional[VehicleState] = None
+        self.info_lines: list[str] = []  # what the backend said (takeoff, repositioning, landing)
+        if session is not None:
+            self.session = self._open_session(Path(session[0]), session[1])
+        if flight != "none":
+            self.backend = make_backend(self.config, flight, connect)
+
+    def _open_session(self, root: Path, name: str):
+        from .session import create_session, open_for_training, session_dir
+
+        if not session_dir(root, name).exists():
+            create_session(root, name, self.config)
+        s = open_for_training(root, name)
+        ours, theirs = self.config.grid, s.config.grid
+        if (ours.width, ours.height, ours.levels, ours.start, ours.goal, tuple(ours.obstacles)) != (
+                theirs.width, theirs.height, theirs.levels, theirs.start, theirs.goal, tuple(theirs.obstacles)):
+            s.close()
+            raise InvalidConfig(f"session '{name}' in {root} is another room; journal into a new session")
+        self.learner = s.learner  # the session's learner (its rewards, its planner and model)
+        return s
+
+    # ------------------------------------------------------------------ the cells
+    def obs_of(self, cell: Cell) -> int:
+        """The observation of ``cell``."""
+        return flat_cell(self.grid, cell)
+
+    def cell_of(self, obs: int) -> Cell:
+        """The cell of observation ``obs``."""
+        return tuple(int(i) + 1 for i in np.unravel_index(int(obs), self.grid.shape))
+
+    def _center_m(self, cell: Cell) -> tuple[float, ...]:
+        cs = self.config.grid.cell_size_m
+        return cell_center_m(cell, cs) if self._levels_m is None else cell_center_3d_m(cell, cs, *self._levels_m)
+
+    def _info(self, flight_s: float) -> dict[str, Any]:
+        return {"cell": self._cell, "flight_s": flight_s}
+
+    # ------------------------------------------------------------------ the Gymnasium API
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        super().reset(seed=seed)
+        if self.session is not None:
+            self.session.restart_episode()  # an episode left before the goal starts over (journalled)
+        if seed is not None and self.flight == "sim":
+            # a seeded reset on the simulator starts afresh: the vehicle at rest over the start cell, its gusts
+            # and position noise drawn from this seed (a real vehicle is wherever it is: it flies back)
+            self.backend.seed, self._vehicle, self._episode = int(seed), None, 0
+        self._episode += 1
+        self._cell, self._k, self._done = self.grid.start, 0, False
+        if self.backend is not None:  # take off, or fly back to the start: not a step
+            self.backend.begin(self._cell, self._vehicle, self.info_lines.append)
+        return self.obs_of(self._cell), self._info(0.0)
+
+    def step(self, action):
+        if self._cell is None or self._done:
+            raise gymnasium.error.ResetNeeded("call reset() before step(), and again after an episode ends")
+        a = int(action)
+        if not self.action_space.contains(a):
+            raise InvalidConfig(f"action {action!r} is not one of 0..{self.action_space.n - 1}")
+        s = self._cell
+        s2, r, done = self.learner.transition(s, a)
+        if self.backend is not None:
+            episode, k = (self.session.episode, self.session.k) if self.session is not None else (self._episode, self._k)
+            move = self.backend.fly_move(s2, (episode, k))
+            self._vehicle = VehicleState(move.end_pos_m, move.end_vel_mps)
+        else:
+            target = self._center_m(s2)
+            move = Move(target_m=target, flight_time_s=0.0, end_pos_m=target, end_vel_mps=(0.0,) * len(target))
+        if self.session is not None:
+            from .training import commit_flown_step
+
+            commit_flown_step(self.session, s, a, s2, r, done, move)
+        self._cell, self._k, self._done = s2, self._k + 1, done
+        return self.obs_of(s2), float(r), bool(done), False, self._info(move.flight_time_s)
+
+    def render(self):
+        if self.render_mode != "ansi":
+            return None
+        g = self.grid
+        levels = range(1, (g.levels or 1) + 1)
+        blocks = []
+        for z in levels:
+            rows = []
+            for y in range(g.height, 0, -1):
+                row = ""
+                for x in range(1, g.width + 1):
+                    c = (x, y) if g.levels is None else (x, y, z)
+                    row += ("U" if c == self._cell else "G" if c == g.goal else "S" if c == g.start
+                            else "#" if not g.is_free(c) else ".")
+                rows.append(row)
+            blocks.append(("" if g.levels is None else f"level {z}\n") + "\n".join(rows))
+        return "\n\n".join(blocks) + "\n"
+
+    def close(self) -> None:
+        backend, self.backend = self.backend, None
+        try:
+            if backend is not None:
+                with backend:  # lands a vehicle still flying, then releases the link
+                    backend.end(land=True)
+        finally:
+            if self.session is not None:
+                self.session.checkpoint()
+                self.session.close()
+                self.session = None
+
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ENV_ID, entry_point="uavq_cli.env:RoomEnv", max_episode_steps=DEFAULT_MAX_EPISODE_STEPS)
