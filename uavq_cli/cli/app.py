@@ -18,11 +18,11 @@ import typer
 import typer.core
 
 from .. import __version__
-from . import analysis, create, drone, integrity, inspect, manage, train
+from . import analysis, create, drone, export, integrity, inspect, manage, train
 from .common import DEBUG, console, err_console
 
 # `uavq --help` lists commands in the order a user meets them, not in the order modules register them
-COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status", "config", "fly-policy", "show-q", "plot", "history",
+COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status", "config", "fly-policy", "show-q", "plot", "history", "export",
                  "list", "cp", "rm", "check", "rebuild", "reproduce", "tune")
 
 
@@ -72,7 +72,7 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for
     DEBUG["on"] = debug
 
 
-for _group in (create, train, inspect, manage, integrity, drone, analysis):
+for _group in (create, train, inspect, manage, integrity, drone, analysis, export):
     _group.register(app)
 
 
