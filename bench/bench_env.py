@@ -4,8 +4,9 @@
   with no holes, not slippery: both made by ``gym.make`` (so with the same standard wrappers), both stepped
   with the same random actions, resetting at the end of each episode. Target: within 2x of FrozenLake.
 - flight on the PID simulator (``flight="sim"``): CPU per move through the environment against a session's
-  move on the same simulator (``SimBackend.fly_move``, as ``train`` calls it, without the journal's fsync).
-  Target: the same cost (the environment adds its bookkeeping only).
+  move on the same simulator (the learner's transition, then ``SimBackend.fly_move``, as ``train`` makes a
+  move, without the agent's learning and the journal's fsync). Target: the same cost (the environment adds
+  Gymnasium's standard wrappers and its info only).
 
 Medians of interleaved repeats; a ratio is the median of each round's own ratio. Prints a markdown section.
 """
@@ -26,6 +27,7 @@ import numpy as np  # noqa: E402
 import uavq_cli.env  # noqa: E402,F401
 from uavq_cli.backend import make_backend  # noqa: E402
 from uavq_cli.config import SessionConfig  # noqa: E402
+from uavq_cli.learner import Learner  # noqa: E402
 
 DESC = ["SFFFF", "FFFFF", "FFFFF", "FFFFF", "FFFFG"]
 
@@ -52,12 +54,15 @@ def sim_move_cpu_s(n: int) -> tuple[float, float]:
     env_s = (time.process_time() - t) / n
     env.close()
     cfg = SessionConfig()
+    learner = Learner.of(cfg)
     with make_backend(cfg) as b:
         b.begin((1, 1), None)
-        cells = [(2 + i % 4, 1) if (i // 4) % 2 == 0 else (4 - i % 4, 1) for i in range(n)]
+        actions = [3 if (i // 4) % 2 == 0 else 1 for i in range(n)]
+        cell = (1, 1)
         t = time.process_time()
-        for k, c in enumerate(cells):
-            b.fly_move(c, (1, k))
+        for k, a in enumerate(actions):  # the room's move, then its flight: what train does to make a move
+            cell, _, _ = learner.transition(cell, a)
+            b.fly_move(cell, (1, k))
         session_s = (time.process_time() - t) / n
     return env_s, session_s
 
@@ -65,7 +70,7 @@ def sim_move_cpu_s(n: int) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=7)
-    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--steps", type=int, default=100000)
     ap.add_argument("--moves", type=int, default=400)
     args = ap.parse_args()
     lake = gym.make("FrozenLake-v1", desc=DESC, is_slippery=False)
@@ -91,7 +96,7 @@ def main() -> None:
           f"FrozenLake-v1 5x5, not slippery: {med(lake_s) * 1e6:.1f} | {med(ratios):.2f} | ≤ 2: "
           f"**{'yes' if med(ratios) <= 2 else 'no'}** |")
     print(f"| CPU per move on the PID simulator (`flight=\"sim\"`), µs | {med(env_m) * 1e6:.0f} | a session's move on "
-          f"the same simulator (SimBackend.fly_move): {med(ses_m) * 1e6:.0f} | {med(move_ratios):.2f} | ≈ 1 |")
+          f"the same simulator (transition + SimBackend.fly_move): {med(ses_m) * 1e6:.0f} | {med(move_ratios):.2f} | ≈ 1 |")
     print(f"\nPer round: flight-off ratios {', '.join(f'{x:.2f}' for x in ratios)}; move ratios "
           f"{', '.join(f'{x:.2f}' for x in move_ratios)}.\n")
 
