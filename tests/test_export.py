@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import struct
+from pathlib import Path
 
 import pytest
 
@@ -52,7 +53,7 @@ def test_export_writes_every_episodes_scalars_and_reads_back(root, tmp_path):
     out = json.loads(r.stdout)
     assert out["episodes"] == 6 and out["scalars"] == 6 * len(out["tags"])
     scalars = {}
-    for ev in read_events(logdir / out["event_file"].split("/")[-1]):
+    for ev in read_events(Path(out["event_file"])):
         for v in ev.summary.value:
             scalars[(v.tag, ev.step)] = v.simple_value
     assert len(scalars) == out["scalars"]
@@ -75,3 +76,18 @@ def test_export_without_a_destination_or_onto_a_file_is_one_line(root, tmp_path)
     (tmp_path / "f").write_text("x")
     r = run_uavq(root, "export", "s", "--tensorboard", tmp_path / "f")
     assert r.returncode != 0 and "is a file; give a folder" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_train_episode_writes_each_episodes_scalars_as_it_ends(root, tmp_path):
+    """--tensorboard during training: one event file, each finished episode's scalars in it (the same as an
+    export of the session afterwards)."""
+    assert run_uavq(root, "init", "s", "--grid", "3x3", "--seed", "2").returncode == 0
+    logdir = tmp_path / "live"
+    r = run_uavq(root, "train-episode", "s", "--episodes", "4", "--quiet", "--tensorboard", logdir)
+    assert r.returncode == 0, r.stderr
+    (live,) = logdir.glob("events.out.tfevents.*")
+    got = {(v.tag, ev.step): v.simple_value for ev in read_events(live) for v in ev.summary.value}
+    r = run_uavq(root, "export", "s", "--tensorboard", tmp_path / "after", "--json")
+    after = {(v.tag, ev.step): v.simple_value
+             for ev in read_events(Path(json.loads(r.stdout)["event_file"])) for v in ev.summary.value}
+    assert got == after and len(got) == 4 * 6

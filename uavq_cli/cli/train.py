@@ -116,6 +116,10 @@ def train_episode(
     sim_speed: Optional[float] = SimSpeedOption,
     heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
+    tensorboard: Optional[Path] = typer.Option(
+        None, "--tensorboard", help="Also write each episode's scalars (steps, return, ε, greedy-optimal, flight "
+                                    "time) to a new TensorBoard event file in this folder as it ends; view with: "
+                                    "tensorboard --logdir DIR. Needs uavq[tensorboard]."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -127,7 +131,12 @@ def train_episode(
     patience_rule = converged_for(patience) if until_converged else None
     _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)
+    scalars = None
     try:
+        if tensorboard is not None:  # refused now, before any flight, if tensorboardX is missing
+            from ..tensorboard import LiveScalars
+
+            scalars = LiveScalars(tensorboard, name)
         _verify_history(s, name)
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
         live_ok = console.is_terminal and not quiet and not json_out
@@ -178,7 +187,7 @@ def train_episode(
                     if not json_out:
                         console.print(episode_line(summary), highlight=False, markup=False)
 
-        callback = CallbackList(Shown(), patience_rule)
+        callback = CallbackList(Shown(), patience_rule, scalars)
         if start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
         elif (not until_converged and s.episodes and s.grid.n_cells <= GREEDY_CHECK_MAX_CELLS
@@ -250,6 +259,8 @@ def train_episode(
         raise exc.with_committed(f"{plural(s.total_steps, 'step')} committed, the session is consistent; send "
                                  f"stderr somewhere it can be written and run train-episode again") from None
     finally:
+        if scalars is not None:
+            scalars.close()
         s.close()
 
 
