@@ -178,7 +178,11 @@ def test_an_outside_agents_flights_are_journalled_and_survive_a_sigkill(root):
 def test_a_journal_session_must_be_the_same_room(tmp_path):
     create_session(tmp_path, "other", SessionConfig.model_validate({"grid": {"width": 3, "height": 3,
                                                                                "goal": [3, 3]}}))
-    with pytest.raises(InvalidConfig, match="another room"):
+    with pytest.raises(InvalidConfig, match="another room .grid 3x3 there, 4x4 here"):
         RoomEnv(grid="4x4", session=(tmp_path, "other"))
+    with pytest.raises(InvalidConfig, match="rewards goal 100/step -1 there, goal 10/step -1 here"):
+        RoomEnv(grid="3x3", config={"rewards": {"goal": 10}}, session=(tmp_path, "other"))
+    with pytest.raises(InvalidConfig, match="mavlink backend needs"):  # and the lock is not left held
+        RoomEnv(grid="3x3", flight="mavlink", session=(tmp_path, "other"))
     RoomEnv(grid="3x3", session=(tmp_path, "other")).close()  # the same room: fine, and the lock is released
     RoomEnv(grid="3x3", session=(tmp_path, "other")).close()

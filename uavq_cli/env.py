@@ -118,7 +118,11 @@ class RoomEnv(gymnasium.Env):
         if session is not None:
             self.session = self._open_session(Path(session[0]), session[1])
         if flight != "none":
-            self.backend = make_backend(self.config, flight, connect)
+            try:
+                self.backend = make_backend(self.config, flight, connect)
+            except BaseException:
+                self.close()  # the session's lock is not left held by an environment that never was
+                raise
 
     def _open_session(self, root: Path, name: str):
         from .session import create_session, open_for_training, session_dir
@@ -126,11 +130,13 @@ class RoomEnv(gymnasium.Env):
         if not session_dir(root, name).exists():
             create_session(root, name, self.config)
         s = open_for_training(root, name)
-        ours, theirs = self.config.grid, s.config.grid
-        if (ours.width, ours.height, ours.levels, ours.start, ours.goal, tuple(ours.obstacles)) != (
-                theirs.width, theirs.height, theirs.levels, theirs.start, theirs.goal, tuple(theirs.obstacles)):
+        from .warmstart import differences
+
+        unlike = differences(s.config, self.config)  # the room and its rewards, as a warm start compares them
+        if unlike:
             s.close()
-            raise InvalidConfig(f"session '{name}' in {root} is another room; journal into a new session")
+            raise InvalidConfig(f"session '{name}' in {root} is another room ({'; '.join(unlike)}); journal into a "
+                                f"new session")
         self.learner = s.learner  # the session's learner (its rewards, its planner and model)
         return s
 
