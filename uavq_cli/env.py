@@ -41,7 +41,7 @@ from .backend import make_backend, sim_levels_m
 from .config import SessionConfig, build_config
 from .errors import InvalidConfig
 from .flight import Move
-from .grid import Cell, cell_center_3d_m, cell_center_m, parse_room
+from .grid import Cell, parse_room, room_center_m
 from .learner import Learner, flat_cell
 from .records import VehicleState
 
@@ -126,12 +126,11 @@ class RoomEnv(gymnasium.Env):
 
     def _open_session(self, root: Path, name: str):
         from .session import create_session, open_for_training, session_dir
+        from .warmstart import differences
 
         if not session_dir(root, name).exists():
             create_session(root, name, self.config)
         s = open_for_training(root, name)
-        from .warmstart import differences
-
         unlike = differences(s.config, self.config)  # the room and its rewards, as a warm start compares them
         if unlike:
             s.close()
@@ -148,10 +147,6 @@ class RoomEnv(gymnasium.Env):
     def cell_of(self, obs: int) -> Cell:
         """The cell of observation ``obs``."""
         return tuple(int(i) + 1 for i in np.unravel_index(int(obs), self.grid.shape))
-
-    def _center_m(self, cell: Cell) -> tuple[float, ...]:
-        cs = self.config.grid.cell_size_m
-        return cell_center_m(cell, cs) if self._levels_m is None else cell_center_3d_m(cell, cs, *self._levels_m)
 
     def _info(self, flight_s: float) -> dict[str, Any]:
         return {"cell": self._cell, "flight_s": flight_s}
@@ -184,7 +179,7 @@ class RoomEnv(gymnasium.Env):
             move = self.backend.fly_move(s2, (episode, k))
             self._vehicle = VehicleState(move.end_pos_m, move.end_vel_mps)
         else:
-            target = self._center_m(s2)
+            target = room_center_m(s2, self.config.grid.cell_size_m, self._levels_m)
             move = Move(target_m=target, flight_time_s=0.0, end_pos_m=target, end_vel_mps=(0.0,) * len(target))
         if self.session is not None:
             from .training import commit_flown_step

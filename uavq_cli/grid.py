@@ -269,6 +269,14 @@ def cell_center_3d_m(cell: Cell, cell_size_m: float, lowest_m: float, spacing_m:
     return (cell[0] - 1) * cell_size_m, (cell[1] - 1) * cell_size_m, level_altitude_m(cell[2], lowest_m, spacing_m)
 
 
+def room_center_m(cell: Cell, cell_size_m: float, levels_m: tuple[float, float] | None) -> tuple[float, ...]:
+    """Centre of ``cell`` in the room's axes: ``(x, y)`` in a flat room (``levels_m`` None), ``(x, y, altitude)``
+    with ``levels_m = (lowest level's altitude, spacing)``, m."""
+    if levels_m is None:
+        return cell_center_m(cell, cell_size_m)
+    return cell_center_3d_m(cell, cell_size_m, *levels_m)
+
+
 def nearest_cell_3d(x_m: float, y_m: float, z_m: float, cell_size_m: float, lowest_m: float,
                     spacing_m: float) -> Cell:
     """The 3-D cell whose centre is nearest to a grid-frame position (not clipped to any room)."""

@@ -19,7 +19,7 @@ from .backend import Owned
 from .config import ControllerConfig, SimConfig
 from .errors import BackendError, MoveFailed
 from .flight import Move, MoveController
-from .grid import Cell, Grid, cell_center_3d_m, cell_center_m, format_cell
+from .grid import Cell, Grid, format_cell, room_center_m
 from .pid import PID, body_to_inertial, inertial_to_body
 from .records import StopReason, VehicleState
 
@@ -159,9 +159,7 @@ class SimBackend(Owned):
         if len(cell) != (2 if self.levels_m is None else 3):
             raise BackendError(f"cell {format_cell(cell)} is not a cell of this room"
                                + ("" if self.levels_m is None else " (a room with levels)"))
-        if self.levels_m is None:
-            return cell_center_m(cell, self.cell_size_m)
-        return cell_center_3d_m(cell, self.cell_size_m, *self.levels_m)
+        return room_center_m(cell, self.cell_size_m, self.levels_m)
 
     def begin(self, cell: Cell, resume_state: VehicleState | None, on_info=None) -> None:
         c = self._center(cell)

@@ -162,8 +162,6 @@ class SessionStatus:
 
 def session_status(s) -> SessionStatus:
     """The status of a loaded session."""
-    from .qlearning import epsilon_at
-
     first, conv_at = s.convergence()
     big = s.grid.n_cells > GREEDY_CHECK_MAX_CELLS
     cfg = s.config
@@ -183,7 +181,7 @@ def session_status(s) -> SessionStatus:
     return SessionStatus(
         session=s.name, path=str(s.path), room=room, backend=cfg.backend,
         epsilon=lv.epsilon, epsilon_decay=lv.epsilon_decay, epsilon_min=lv.epsilon_min,
-        epsilon_now=epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode),
+        epsilon_now=s.learner.epsilon_at(s.episode),
         alpha=lv.alpha, gamma=lv.gamma, seed=lv.seed, episodes=list(s.episodes), total_steps=s.total_steps,
         total_flight_time_s=s.total_flight_s,
         in_progress=None if s.k == 0 else InProgress(s.episode, s.k, tuple(s.cell)), current_cell=tuple(s.cell),

@@ -17,7 +17,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from ..errors import UavqError
-from ..grid import MOVES, Grid, cell_center_3d_m, cell_center_m
+from ..grid import MOVES, Grid, cell_center_m, room_center_m
 # DPI and FORMATS are re-exported: the CLI and scripts read them here
 from .canvas import (DPI, FORMATS, MAX_DRAWN_CELLS, _cell_axes, _cell_map_axes, _figure, _legend_below,
                      _metre_axes, _room_axes_m, _save)
@@ -300,18 +300,19 @@ def plot_session(session, out_dir: Path, on_info: Callable[[str], None] | None =
     """
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: choose one of {', '.join(FORMATS)}")
+    from ..backend import sim_levels_m
     from ..qlearning import convergence
 
     out_dir = Path(out_dir)
     cfg = session.config
     grid = cfg.grid.to_grid()
     cs, radius = cfg.grid.cell_size_m, cfg.controller.radius_m
-    levels_m = (cfg.grid.altitude_m, cfg.grid.level_spacing_m) if grid.dims == 3 else None
+    levels_m = sim_levels_m(cfg)
     axes = slice(1, 1 + grid.dims)  # a trajectory sample is (t_ms, x_mm, y_mm[, z_mm])
     in_3d = " in 3-D" if grid.dims == 3 else ""
 
     def centre(cell):
-        return cell_center_m(cell, cs) if levels_m is None else cell_center_3d_m(cell, cs, *levels_m)
+        return room_center_m(cell, cs, levels_m)
 
     def trajectory(xyz, cells, path, title, episode=None):
         """The room's trajectory figure: the 2-D map, or the 3-D view of a room with levels."""

@@ -192,10 +192,7 @@ def train_episode(
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
         elif (not until_converged and s.episodes and s.grid.n_cells <= GREEDY_CHECK_MAX_CELLS
               and s.greedy_optimal_now()):
-            from ..qlearning import epsilon_at
-
-            lv = s.config.learning
-            eps = epsilon_at(lv.epsilon, lv.epsilon_decay, lv.epsilon_min, s.episode)
+            eps = s.learner.epsilon_at(s.episode)
             say(f"note: the greedy policy is already optimal; this episode still explores (ε={eps:.3g}) and keeps "
                 f"learning — uavq fly-policy {name} flies the greedy policy without exploring")
         try:

@@ -19,7 +19,6 @@ from ..flight import Move, MoveController
 from ..grid import Cell, Grid, cell_center_m, format_cell
 from ..pid import PID
 from ..records import StopReason
-from . import safety
 from .link import Link
 from .room import Room, Sample
 from .safety import Fault
@@ -87,11 +86,11 @@ class Mover:
     def hold_here(self) -> None:
         """Hold where the vehicle is (control just taken); with levels, at the level nearest to it (the lowest,
         on the ground)."""
-        hold = safety.grid_position_m(self.tel, self.room)
+        at, room = self.room.sample(self.tel.ned_m), self.room
+        hold = (at.x_m, at.y_m)
         if self.three_d:
-            h = safety.height_m(self.tel, self.room)
-            z = min(range(1, self.room.levels + 1), key=lambda k: abs(self.room.level_altitude_m(k) - h))
-            hold = (*hold, self.room.level_altitude_m(z))
+            z = min(range(1, room.levels + 1), key=lambda k: abs(room.level_altitude_m(k) - at.height_m))
+            hold = (*hold, room.level_altitude_m(z))
         self.hold_m = hold
 
     def send_hold(self) -> None:
