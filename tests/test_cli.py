@@ -292,7 +292,7 @@ def test_an_absurd_episode_count_is_one_line_from_the_console_script(root, monke
     """The console script (main, not CliRunner) turns the option's bound into one error line, exit 2."""
     import sys
 
-    from uavq_cli.cli.app import main
+    from uavq_cli.cli.program import main
 
     cli_args = ["train-episode", "s", "--episodes", str(2**70), "--max-steps", "1"]
     make_session(root)
@@ -630,7 +630,7 @@ def test_a_position_that_rounds_to_zero_is_printed_0_00_never_minus_0_00():
 @pytest.mark.parametrize("args, says", [(["train-episode", "s", "--max-steps", "abc"], "'abc' is not a whole number"),
                                         (["init", "s", "--alpha", "zz"], "'zz' is not a number")])
 def test_a_value_of_the_wrong_kind_is_named_in_plain_words(root, monkeypatch, capsys, args, says):
-    from uavq_cli.cli.app import main
+    from uavq_cli.cli.program import main
 
     monkeypatch.setattr(sys, "argv", ["uavq", *args])
     with pytest.raises(SystemExit) as exc:
@@ -650,3 +650,39 @@ def test_a_url_given_to_the_simulator_is_refused_not_ignored(cli, root, cmd):
     make_session(root)
     line = assert_one_line_error(cli(cmd, "s", "--backend", "sim", "--connect", "tcp:127.0.0.1:5760"), 2)
     assert "the simulator connects to nothing" in line and "--backend mavlink" in line
+
+
+def test_the_console_script_registers_only_its_commands_group():
+    """COMMANDS names every command's module, and the console script builds only that group (typer converts
+    every registered command's signature before it runs one: a tenth of `uavq status`). A command line that
+    names no command, or one uavq does not have, gets every group, so --help and click's "did you mean"
+    still see them all."""
+    import typer.main
+
+    from uavq_cli.cli.program import COMMANDS, GROUPS, build_app, groups_for
+
+    assert sorted(typer.main.get_command(build_app()).commands) == sorted(COMMANDS)
+    for group in GROUPS:
+        names = set(typer.main.get_command(build_app((group,))).commands)
+        assert names == {c for c, g in COMMANDS.items() if g == group}, group
+    assert groups_for(["status", "s", "--json"]) == ("inspect",)
+    assert groups_for(["--debug", "train-episode", "s"]) == ("train",)
+    assert groups_for(["status", "--help"]) == ("inspect",)
+    for argv in ([], ["--help"], ["--version"], ["statuz", "s"]):
+        assert groups_for(argv) == GROUPS, argv
+
+
+def test_uavq_status_from_the_console_script_imports_no_other_commands_module(root):
+    """The real process: `uavq status` loads the inspect group and none of the others."""
+    import subprocess
+
+    make_session(root)
+    code = ("import sys\nsys.argv = ['uavq', 'status', 's', '--sessions-dir', sys.argv[1]]\n"
+            "from uavq_cli.cli import main\ntry:\n    main()\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith('uavq_cli.cli.'))), file=sys.stderr)")
+    r = subprocess.run([sys.executable, "-c", code, str(root)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    loaded = set(r.stderr.split())
+    assert "uavq_cli.cli.inspect" in loaded and "greedy policy" in r.stdout, (loaded, r.stdout)
+    others = {f"uavq_cli.cli.{g}" for g in ("create", "train", "manage", "integrity", "drone", "analysis", "export")}
+    assert not loaded & others, loaded & others

@@ -62,7 +62,7 @@ def test_importing_every_module_leaves_the_environment_alone():
                          timeout=120, check=True)
     report = json.loads(out.stdout)
     assert "uavq_cli.drone.link" in report["modules"] and "uavq_cli.drone.mavsim" in report["modules"]
-    assert "uavq_cli.cli.app" in report["modules"]  # the CLI too: it sets PYDANTIC_DISABLE_PLUGINS in main()
+    assert "uavq_cli.cli.program" in report["modules"]  # the CLI too: it sets PYDANTIC_DISABLE_PLUGINS in main()
     assert report["changed"] == {}, report["changed"]
 
 
@@ -126,7 +126,7 @@ import atexit, json, sys
 HEAVY = ("numpy", "matplotlib", "pymavlink")
 atexit.register(lambda: sys.__stderr__.write("\nHEAVY " + json.dumps([m for m in HEAVY if m in sys.modules]) + "\n"))
 sys.argv = ["uavq", *json.loads(sys.argv[1])]
-from uavq_cli.cli.app import main
+from uavq_cli.cli.program import main
 main()
 """
 

@@ -41,7 +41,7 @@ def test_the_core_never_imports_typer_or_rich():
 def test_the_cli_is_where_typer_lives():
     """The other half: the console script's package imports typer, and reaches the heavy parts of the core
     lazily (registering every command loads no plotting and no pymavlink)."""
-    code = ("import json, sys, uavq_cli.cli\n"
+    code = ("import json, sys, uavq_cli.cli\nuavq_cli.cli.app\n"
             "print(json.dumps(sorted(m for m in ('typer', 'matplotlib', 'pymavlink') if m in sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60,
                          check=True).stdout

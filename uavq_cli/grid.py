@@ -196,7 +196,11 @@ class Grid:
                 reached.append(src + step)
             nxt = np.concatenate(reached)
             nxt = nxt[(flat[nxt] < 0) & free[nxt]]
-            nxt = np.unique(nxt)
+            # sorted and without repeats, as np.unique gives it, whose masked-array check imports numpy.ma:
+            # 12 ms of every `uavq status`
+            if nxt.size > 1:
+                nxt.sort()
+                nxt = nxt[np.concatenate(([True], nxt[1:] != nxt[:-1]))]
             flat[nxt] = d
             frontier = nxt
         return dist

@@ -261,11 +261,12 @@ def open_train(name: str, sessions_dir: Optional[Path]):
 def _pointing_at_recovery(name: str, opener):
     """``opener()``; a damaged session's one line also says how to see all of the damage and recover."""
     from ..errors import SessionCorrupt
-    from .integrity import recovery_hint
 
     try:
         return opener()
     except SessionCorrupt as exc:
+        from .integrity import recovery_hint  # only then: the check/rebuild group is not loaded to read a session
+
         raise SessionCorrupt(f"{exc} — {recovery_hint(name)}") from None
 
 

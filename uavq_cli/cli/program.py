@@ -4,8 +4,10 @@ Each group lives in its own module and adds its commands with ``register(app)``:
 (:mod:`.create`), flying it (:mod:`.train`), reading one (:mod:`.inspect`), managing sessions
 (:mod:`.manage`), checking and rebuilding them (:mod:`.integrity`), the drone's preflight (:mod:`.drone`)
 and the analysis commands (:mod:`.analysis`). Commands import the heavy parts of the core (sessions,
-training, plotting, pymavlink) inside their bodies, so that registering all of them costs ``uavq status``
-nothing.
+training, plotting, pymavlink) inside their bodies, and the console script registers only the group of the
+command it runs (:data:`COMMANDS` names each command's module): typer turns every registered command's
+signature into click parameters before it runs one, and that and the other groups' imports were a tenth of
+``uavq status``. ``app`` is the whole app, built when first asked for (tests, ``--help``).
 """
 
 from __future__ import annotations
@@ -18,12 +20,17 @@ import typer
 import typer.core
 
 from .. import __version__
-from . import analysis, create, drone, export, integrity, inspect, manage, train
 from .common import DEBUG, console, err_console
 
-# `uavq --help` lists commands in the order a user meets them, not in the order modules register them
-COMMAND_ORDER = ("init", "set", "preflight", "mocap", "train-episode", "status", "config", "fly-policy", "show-q", "plot", "history", "export",
-                 "list", "cp", "rm", "check", "rebuild", "reproduce", "tune")
+# every command and the module of this package that registers it, in the order `uavq --help` lists them (the
+# order a user meets them, not the order modules register them)
+COMMANDS = {"init": "create", "set": "manage", "preflight": "drone", "mocap": "drone", "train-episode": "train",
+            "status": "inspect", "config": "inspect", "fly-policy": "train", "show-q": "inspect",
+            "plot": "analysis", "history": "inspect", "export": "export", "list": "manage", "cp": "manage",
+            "rm": "manage", "check": "integrity", "rebuild": "integrity", "reproduce": "analysis",
+            "tune": "analysis"}
+COMMAND_ORDER = tuple(COMMANDS)
+GROUPS = tuple(dict.fromkeys(COMMANDS.values()))
 
 
 def _reflow(help_text: Optional[str]) -> Optional[str]:
@@ -48,32 +55,57 @@ class _WorkflowGroup(typer.core.TyperGroup):
         return sorted(names, key=lambda n: rank.get(n, len(rank)))
 
 
-app = typer.Typer(
-    cls=_WorkflowGroup,
-    name="uavq",
-    help="Teach a UAV to navigate a grid room by Q-learning, every move flown under PID control "
-         "(Pham, La, Feil-Seifer, Nguyen). Sessions are saved after every step: train between battery swaps.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-
 def _version(value: bool) -> None:
     if value:
         console.print(f"uavq {__version__}")
         raise typer.Exit()
 
 
-@app.callback()
 def _main(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
           version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
                                        help="Show the version and exit.")) -> None:
     DEBUG["on"] = debug
 
 
-for _group in (create, train, inspect, manage, integrity, drone, analysis, export):
-    _group.register(app)
+def build_app(groups: tuple[str, ...] = GROUPS) -> typer.Typer:
+    """The uavq Typer app with the commands of ``groups`` (modules of this package, :data:`GROUPS`)."""
+    import importlib
+
+    built = typer.Typer(
+        cls=_WorkflowGroup,
+        name="uavq",
+        help="Teach a UAV to navigate a grid room by Q-learning, every move flown under PID control "
+             "(Pham, La, Feil-Seifer, Nguyen). Sessions are saved after every step: train between battery swaps.",
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+    )
+    built.callback()(_main)
+    for group in groups:
+        importlib.import_module(f"{__package__}.{group}").register(built)
+    return built
+
+
+def groups_for(argv: list[str]) -> tuple[str, ...]:
+    """The groups a command line needs: its command's alone, or all of them when it names none (``--help``,
+    ``--version``, no arguments) or one uavq does not have (so click's own error lists the real ones)."""
+    for arg in argv:
+        if arg in ("--help", "-h"):
+            return GROUPS
+        if not arg.startswith("-"):
+            return (COMMANDS[arg],) if arg in COMMANDS else GROUPS
+    return GROUPS
+
+
+_APP: list[typer.Typer] = []
+
+
+def __getattr__(name: str):
+    if name == "app":  # the whole app, built once when first asked for
+        if not _APP:
+            _APP.append(build_app())
+        return _APP[0]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _plain_words(message: str) -> str:
@@ -91,7 +123,13 @@ def main() -> None:
     # here, where the process starts, not on import: importing uavq must not change a host's environment.
     os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
     try:
-        code = app(args=drone.bare_wait_default(sys.argv[1:]), standalone_mode=False)
+        argv = sys.argv[1:]
+        groups = groups_for(argv)
+        if "drone" in groups:
+            from .drone import bare_wait_default
+
+            argv = bare_wait_default(argv)
+        code = build_app(groups)(args=argv, standalone_mode=False)
     except Exception as exc:  # click's UsageError/ClickException, duck-typed: typer vendors click
         if not (hasattr(exc, "format_message") and hasattr(exc, "exit_code")):
             raise
