@@ -150,6 +150,10 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     ep = np.zeros(n_seeds, dtype=np.int64)
     k = np.zeros(n_seeds, dtype=np.int64)                      # steps so far in the current episode
     active = np.arange(n_seeds)
+    # q's rows (seed, cell) and entries (seed, cell, action) by one flat index each, views of q: a gather or
+    # scatter by one index array is cheaper than numpy's advanced indexing by two or three
+    q_rows, q_flat = q.reshape(n_seeds * c_count, n_act), q.reshape(-1)
+    base, lane = active * c_count, np.arange(n_seeds)            # the active seeds' first rows; 0..m-1
     # Every active seed consumes one pair per lockstep iteration, so one block pointer serves them all.
     u = np.empty((_BLOCK_PAIRS, n_seeds, 2))
     ptr = _BLOCK_PAIRS
@@ -176,7 +180,8 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         ua = u[ptr][active]
         ptr += 1
         s = cell[active]
-        row = q[active, s]                                          # (m, 4)
+        at = base + s                                               # the active seeds' rows of q
+        row = q_rows[at]                                            # (m, 4)
         # ε-greedy exactly as qlearning.choose_action: the int(u1*n)-th of the n tied best actions
         best = (row == maxa(row)[:, None]) @ bits                       # tied best actions as a bit mask
         n_best = popcount[best]
@@ -189,7 +194,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         done = s2 == goal
         # the learner's reward and Q update, over the seeds' arrays (the same floats as a session's)
         r = learner.reward(done)
-        q[active, s, a] = learner.target(row[np.arange(len(active)), a], r, maxa(q[active, s2]), done)
+        q_flat[at * n_act + a] = learner.target(row[lane, a], r, maxa(q_rows[base + s2]), done)
         cell[active] = s2
         k[active] += 1
 
@@ -208,6 +213,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
             k[fin] = 0
             cell[fin] = start
             active = active[ep[active] < episodes]
+            base, lane = active * c_count, lane[:len(active)]
         if len(active) and k[active].max() > max_episode_steps:
             i = active[np.argmax(k[active])]
             raise EpisodeTooLong(f"seed {int(seeds[i])}: episode {int(ep[i]) + 1} did not reach the goal within "
