@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.uavq-installed
 
-.PHONY: install demo test test-fast bench sitl-fit clean
+.PHONY: install demo test test-fast bench bench-ab sitl-fit clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,16 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[bench]'
 	$(BIN)/python bench/run.py docs/benchmarks.md
+
+# the bench's ratios for an older revision and HEAD in one run, interleaved (a refactor's "no ratio worse"):
+# make bench-ab OLD=4621a57
+OLD ?= HEAD~1
+bench-ab: $(STAMP)
+	rm -rf build/ab && mkdir -p build/ab/old build/ab/new
+	git archive $(OLD) | tar -x -C build/ab/old
+	git archive HEAD | tar -x -C build/ab/new
+	$(BIN)/python bench/ab_trees.py build/ab/old build/ab/new --labels "$$(git rev-parse --short $(OLD)),$$(git rev-parse --short HEAD)" > docs/benchmarks-ab.md
+	rm -rf build/ab
 
 # flights on ArduCopter and PX4 SITL beside mavsim and the kinematic simulator (needs UAVQ_ARDUCOPTER_SITL
 # and UAVQ_PX4_SITL, as the tests do)
