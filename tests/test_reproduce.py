@@ -199,3 +199,31 @@ def test_a_range_shows_both_ends_with_the_same_decimals():
     assert _stat({"median": 900, "p10": 875, "p90": 1164.1}) == ("900", "875.0–1164.1")
     assert _stat({"median": 9.5, "p10": 8, "p90": 12}) == ("9.5", "8–12")      # whole numbers stay whole
     assert _stat({"median": None, "p10": None, "p90": None}) == ("—", "—–—")
+
+
+def test_the_seeds_convergence_in_numpy_is_the_scalar_rule_of_each_seed():
+    """_seed_runs reads every seed's convergence and patience stop at once; each is exactly what
+    qlearning.convergence and the --until-converged rule give that seed's own row (random rows, every
+    length and patience, the all-optimal and never-optimal rows among them)."""
+    from uavq_cli.analysis.reproduce import _convergence_of_seeds, patience_stop_moves
+    from uavq_cli.qlearning import convergence
+
+    rng = np.random.default_rng(7)
+    for episodes in (0, 1, 2, 5, 30):
+        for p_ok in (0.0, 0.3, 0.8, 1.0):
+            optimal = rng.random((60, episodes)) < p_ok
+            steps = rng.integers(1, 200, size=(60, episodes))
+            first, conv, real = _convergence_of_seeds(steps, optimal)
+            for i in range(60):
+                f, c = convergence(optimal[i].tolist())
+                assert (first[i], conv[i], real[i]) == (f or 0, c or 0, steps[i, :c].sum() if c else 0), (i, optimal[i])
+            for patience in (0, 1, 2, 3, 10, 31):
+                stop = patience_stop_moves(steps, optimal, patience)
+                for i in range(60):
+                    run, want = 0, 0
+                    for e, ok in enumerate(optimal[i].tolist()):
+                        run = run + 1 if ok else 0
+                        if run >= patience:
+                            want = steps[i, :e + 1].sum()
+                            break
+                    assert stop[i] == want, (patience, i, optimal[i])

@@ -29,7 +29,6 @@ from ..config import DEFAULT_PATIENCE
 from ..errors import UavqError
 from ..grid import N_ACTIONS, N_ACTIONS_3D, Grid
 from ..learner import Learner
-from ..qlearning import convergence
 from .optimality import _flat, _greedy_optimal, _max_actions, _tables
 
 # The paper's reported numbers, for the side-by-side table.
@@ -150,10 +149,6 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     ep = np.zeros(n_seeds, dtype=np.int64)
     k = np.zeros(n_seeds, dtype=np.int64)                      # steps so far in the current episode
     active = np.arange(n_seeds)
-    # q's rows (seed, cell) and entries (seed, cell, action) by one flat index each, views of q: a gather or
-    # scatter by one index array is cheaper than numpy's advanced indexing by two or three
-    q_rows, q_flat = q.reshape(n_seeds * c_count, n_act), q.reshape(-1)
-    base, lane = active * c_count, np.arange(n_seeds)            # the active seeds' first rows; 0..m-1
     # Every active seed consumes one pair per lockstep iteration, so one block pointer serves them all.
     u = np.empty((_BLOCK_PAIRS, n_seeds, 2))
     ptr = _BLOCK_PAIRS
@@ -180,8 +175,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         ua = u[ptr][active]
         ptr += 1
         s = cell[active]
-        at = base + s                                               # the active seeds' rows of q
-        row = q_rows[at]                                            # (m, 4)
+        row = q[active, s]                                          # (m, 4)
         # ε-greedy exactly as qlearning.choose_action: the int(u1*n)-th of the n tied best actions
         best = (row == maxa(row)[:, None]) @ bits                       # tied best actions as a bit mask
         n_best = popcount[best]
@@ -194,7 +188,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         done = s2 == goal
         # the learner's reward and Q update, over the seeds' arrays (the same floats as a session's)
         r = learner.reward(done)
-        q_flat[at * n_act + a] = learner.target(row[lane, a], r, maxa(q_rows[base + s2]), done)
+        q[active, s, a] = learner.target(row[np.arange(len(active)), a], r, maxa(q[active, s2]), done)
         cell[active] = s2
         k[active] += 1
 
@@ -213,7 +207,6 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
             k[fin] = 0
             cell[fin] = start
             active = active[ep[active] < episodes]
-            base, lane = active * c_count, lane[:len(active)]
         if len(active) and k[active].max() > max_episode_steps:
             i = active[np.argmax(k[active])]
             raise EpisodeTooLong(f"seed {int(seeds[i])}: episode {int(ep[i]) + 1} did not reach the goal within "
@@ -226,28 +219,41 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
 def patience_stop_moves(steps: np.ndarray, optimal: np.ndarray, patience: int) -> np.ndarray:
     """Per seed, the flown moves through the first episode after which the greedy policy had been optimal
     after each of the last ``patience`` episodes (``--until-converged``'s rule), 0 where none was."""
-    out = np.zeros(len(steps), dtype=np.int64)
-    for i in range(len(steps)):
-        run = 0
-        for e, ok in enumerate(optimal[i].tolist()):
-            run = run + 1 if ok else 0
-            if run >= patience:
-                out[i] = steps[i, :e + 1].sum()
-                break
-    return out
+    n, episodes = optimal.shape
+    moves = steps.cumsum(axis=1)                                  # moves flown through each episode
+    if patience < 1:                                              # the rule holds after the first episode
+        return moves[:, 0].copy() if episodes else np.zeros(n, dtype=np.int64)
+    if patience > episodes:
+        return np.zeros(n, dtype=np.int64)
+    # episodes e-patience+1..e all optimal: the optimal count over that window is patience
+    count = np.concatenate([np.zeros((n, 1), dtype=np.int64), optimal.cumsum(axis=1)], axis=1)
+    full = (count[:, patience:] - count[:, :-patience]) == patience   # (n, episodes - patience + 1), window ends
+    found = full.any(axis=1)
+    end = full.argmax(axis=1) + patience - 1                      # the first window's last episode (0-based)
+    return np.where(found, moves[np.arange(n), end], 0)
+
+
+def _convergence_of_seeds(steps: np.ndarray, optimal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`uavq_cli.qlearning.convergence` of every seed's row at once, 0 for its None: the first optimal
+    episode, the converged-at episode (the start of the final run of optimal episodes, if the last one
+    is), and the moves flown through that episode."""
+    n, episodes = optimal.shape
+    if episodes == 0:
+        zero = np.zeros(n, dtype=np.int64)
+        return zero, zero.copy(), zero.copy()
+    rows = np.arange(n)
+    first = np.where(optimal.any(axis=1), optimal.argmax(axis=1) + 1, 0)
+    failed = ~optimal[:, ::-1]                                    # episodes from the last one back
+    last_failed = np.where(failed.any(axis=1), episodes - 1 - failed.argmax(axis=1), -1)   # 0-based, -1: none
+    conv = np.where(optimal[:, -1], last_failed + 2, 0)
+    moves = steps.cumsum(axis=1)
+    real = np.where(conv > 0, moves[rows, np.maximum(conv - 1, 0)], 0)
+    return first.astype(np.int64), conv.astype(np.int64), real.astype(np.int64)
 
 
 def _seed_runs(seeds, steps, optimal, q, d0, patience=DEFAULT_PATIENCE, proof_moves=None, proof_stop=None,
                **planning) -> SeedRuns:
-    n_seeds = len(seeds)
-    first = np.zeros(n_seeds, dtype=np.int64)
-    conv = np.zeros(n_seeds, dtype=np.int64)
-    real = np.zeros(n_seeds, dtype=np.int64)
-    for i in range(n_seeds):
-        f, c = convergence(optimal[i].tolist())
-        first[i] = f or 0
-        conv[i] = c or 0
-        real[i] = steps[i, :c].sum() if c else 0
+    first, conv, real = _convergence_of_seeds(steps, optimal)
     stop = patience_stop_moves(steps, optimal, patience)
     if proof_stop is not None:  # whichever came first
         stop = np.where((proof_stop > 0) & ((stop == 0) | (proof_stop < stop)), proof_stop, stop)
