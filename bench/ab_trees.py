@@ -12,6 +12,9 @@ measure the other. The measures are the ones bench_core, bench_analysis and benc
 - ``rooms``: ``reproduce`` time per Q-update, 4x4x3 over 8x6 (bench_rooms3d's ratio; median of 3 pairs);
 - ``step3d``: durable training's per-step cost, 4x4x3 over 8x6 (1500-step runs);
 - ``size``: durable training's step cost, 1000x1000 over 5x5 (20,000-step runs);
+- ``durable``: durable training's 5x5 steps per second over the machine's append+fsync rate (higher is
+  better: the table gives its inverse, so that below 1 is better there as everywhere);
+- ``move``: CPU per simulated one-cell move, µs (median of 3 runs of 2000 moves);
 - ``status``: ``uavq status`` wall time over ``python -c "import typer, rich, pydantic, numpy"``, as
   ``make bench`` measures it: under PYTHONDONTWRITEBYTECODE (set on these machines) the tree's own modules
   are compiled from source on every run, while the baseline's site-packages come with bytecode;
@@ -37,7 +40,7 @@ import tempfile
 import time
 from pathlib import Path
 
-MEASURES = ("reproduce", "rooms", "step3d", "size", "status", "status-pyc")
+MEASURES = ("reproduce", "rooms", "step3d", "size", "durable", "move", "status", "status-pyc")
 
 CHILD = r'''
 import json, os, shutil, statistics, subprocess, sys, tempfile, time
@@ -78,6 +81,18 @@ elif measure in ("step3d", "size"):
             out["value"] = small / big
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+elif measure == "durable":
+    import bench_core as b
+    tmp = Path(tempfile.mkdtemp(prefix="uavq-ab-", dir=tree / "sessions"))
+    try:
+        f0 = b.fsync_append_rate(tmp)
+        rate = b.durable_training_rate(tmp, steps=3000, grid=(5, 5))
+        out["value"] = statistics.median([f0, b.fsync_append_rate(tmp)]) / rate  # fsync over training: lower is better
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+elif measure == "move":
+    import bench_core as b
+    out["value"] = statistics.median([b.move_cpu_us() for _ in range(3)])
 elif measure == "status":
     tmp = Path(tempfile.mkdtemp(prefix="uavq-ab-", dir=tree / "sessions"))
     env = dict(os.environ, UAVQ_SESSIONS_DIR=str(tmp), PYTHONPATH=str(tree))
@@ -152,7 +167,9 @@ def main() -> None:
           "new/old ratios: below 1, the new tree is better. reproduce is seconds for 1000 seeds x 100 episodes on "
           "5x5 (the Gymnasium ratio's denominator); rooms, step3d, size and status are the bench's own ratios (3-D "
           "over 2-D reproduce per update, 3-D over 2-D durable step, 1000x1000 over 5x5 durable step, status over "
-          "the import baseline; status-pyc with bytecode compiled once).\n")
+          "the import baseline; status-pyc with bytecode compiled once); durable is the append+fsync rate over the "
+          "5x5 durable training rate (the bench's ratio inverted, so that lower is better here too); move is the "
+          "CPU of one simulated move, µs.\n")
     print("| measure | old | new | new / old (median of rounds) | per round |")
     print("|---|---:|---:|---:|---|")
     for m in wanted:
