@@ -247,3 +247,20 @@ def test_optimal_now_is_called_greedy_optimal_and_converged_is_left_to_until_con
     assert "greedy optimal" in head and "converged" not in head
     row = json.loads(_ok(cli("list", "--json")).stdout)["sessions"][0]
     assert row["greedy_optimal"] == d["greedy_optimal"] == row["converged"]
+
+
+@pytest.mark.parametrize("dangling", [True, False], ids=["dangling", "live"])
+def test_cp_onto_a_symbolic_link_is_refused_naming_the_link(cli, root, tmp_path, dangling):
+    """A dangling link "does not exist", so cp copied and then failed to rename onto it, with
+    "error: ROOT/.b.new-PID: Not a directory"; a link is now refused by name, live or not, and nothing is
+    written through it or left behind."""
+    _ok(cli("init", "a"))
+    target = tmp_path / ("missing" if dangling else "real")
+    if not dangling:
+        _ok(cli("init", "real", "--sessions-dir", tmp_path))
+    before = {} if dangling else {p.name: p.read_bytes() for p in target.iterdir()}
+    (root / "b").symlink_to(target)
+    line = assert_one_line_error(cli("cp", "a", "b"), 2, f"{root / 'b'} is a symbolic link to {target}")
+    assert "remove the link yourself" in line and ("(missing)" in line) == dangling, line
+    assert sorted(p.name for p in root.iterdir()) == ["a", "b"] and (root / "b").is_symlink()  # no .b.new-PID
+    assert not target.exists() if dangling else {p.name: p.read_bytes() for p in target.iterdir()} == before

@@ -40,8 +40,7 @@ def copy_session(root: Path, name: str, new: str) -> Path:
     root = Path(root)
     src = _existing(root, name)
     dst = session_dir(root, new)
-    if dst.exists():
-        raise SessionExists(f"session '{new}' already exists in {root}; choose another name or uavq rm {new}")
+    _refuse_existing(root, new, dst)
     remove_dead_leftovers(root)
     lock = SessionLock(src, name)
     tmp = root / f".{new}.new-{os.getpid()}"
@@ -54,8 +53,7 @@ def copy_session(root: Path, name: str, new: str) -> Path:
                 with open(tmp / f.name, "rb+") as fh:
                     os.fsync(fh.fileno())
         fsync_dir(tmp)
-        if dst.exists():
-            raise SessionExists(f"session '{new}' already exists in {root}")
+        _refuse_existing(root, new, dst)  # again: another process may have made it meanwhile
         os.replace(tmp, dst)
         fsync_dir(root)
     except BaseException:
@@ -64,6 +62,19 @@ def copy_session(root: Path, name: str, new: str) -> Path:
     finally:
         lock.release()
     return dst
+
+
+def _refuse_existing(root: Path, name: str, dst: Path) -> None:
+    """SessionExists if ``dst`` is taken: by a session or anything else, or by a symbolic link, live or
+    dangling (a dangling one "does not exist", and the copy's rename onto it failed with "Not a directory"
+    naming the copy's temporary folder)."""
+    if dst.is_symlink():
+        target = Path(os.path.realpath(dst))
+        raise SessionExists(f"{dst} is a symbolic link to {target}{'' if target.exists() else ' (missing)'}: uavq "
+                            f"does not copy a session onto a link; remove the link yourself (rm {dst}) or choose "
+                            "another name")
+    if dst.exists():
+        raise SessionExists(f"session '{name}' already exists in {root}; choose another name or uavq rm {name}")
 
 
 def removable_session(root: Path, name: str) -> Path:
