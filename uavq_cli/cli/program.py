@@ -12,6 +12,7 @@ signature into click parameters before it runs one, and that and the other group
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from typing import Optional
@@ -90,21 +91,21 @@ def groups_for(argv: list[str]) -> tuple[str, ...]:
     """The groups a command line needs: its command's alone, or all of them when it names none (``--help``,
     ``--version``, no arguments) or one uavq does not have (so click's own error lists the real ones)."""
     for arg in argv:
-        if arg in ("--help", "-h"):
+        if arg == "--help":  # before any command: the top-level help lists them all
             return GROUPS
         if not arg.startswith("-"):
             return (COMMANDS[arg],) if arg in COMMANDS else GROUPS
     return GROUPS
 
 
-_APP: list[typer.Typer] = []
+@functools.cache
+def _whole_app() -> typer.Typer:
+    return build_app()
 
 
 def __getattr__(name: str):
     if name == "app":  # the whole app, built once when first asked for
-        if not _APP:
-            _APP.append(build_app())
-        return _APP[0]
+        return _whole_app()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
