@@ -21,6 +21,10 @@ REPO = Path(__file__).resolve().parent.parent
 # longer in vehicle time: at 20x a 50 ms stall on a busy machine (two suites side by side) flew a vehicle
 # out of its room on a stale setpoint; at 10x the same stall is half as far
 SPEEDUP = 10.0
+# deadlines for events (a first line, an event in the vehicle's log): generous for a loaded 2-core machine,
+# never a measure of speed; a test that meets them waits only as long as the event takes
+STARTUP_DEADLINE_S = 120.0
+EVENT_DEADLINE_S = 60.0
 
 
 class SimVehicle:
@@ -44,11 +48,16 @@ class SimVehicle:
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         with open(self.stderr_path, "w") as err:
             self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, cwd=REPO, env=env)
-        ready, _, _ = select.select([self.proc.stdout], [], [], 10.0)
+        # its first line says where it listens; a loaded machine (two suites side by side) may take many
+        # seconds to start a Python process and import pymavlink: wait for the line or the process's exit
+        ready, _, _ = select.select([self.proc.stdout], [], [], STARTUP_DEADLINE_S)
         line = self.proc.stdout.readline() if ready else ""
         if "listening on" not in line and "sending to" not in line:
+            exited = self.proc.poll()
             self.stop()
-            raise RuntimeError(f"mavsim did not start: {line!r} {self.stderr_path.read_text()}")
+            why = (f"exited with {exited}" if exited is not None else
+                   f"no first line within {STARTUP_DEADLINE_S:g} s" if not ready else f"first line {line!r}")
+            raise RuntimeError(f"mavsim did not start ({why}): {self.stderr_path.read_text()}")
         if transport == "serial":
             self.device = line.split()[-1].split(":", 1)[1]
             self.url, self.port = f"{self.device}:57600", None
@@ -75,7 +84,7 @@ class SimVehicle:
         assert exits, f"mavsim wrote no exit event: {self.stderr_path.read_text()}"
         return exits[-1]["state"]
 
-    def wait_for_event(self, name: str, timeout_s: float = 5.0) -> dict | None:
+    def wait_for_event(self, name: str, timeout_s: float = EVENT_DEADLINE_S) -> dict | None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for e in self.events():

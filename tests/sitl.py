@@ -60,7 +60,8 @@ PX4_BOOT_PARAMS = {"SDLOG_MODE": -1}  # every PX4 vehicle's (measured: 56 % of a
 PX4_UNREAD_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ODOMETRY",
                       "ALTITUDE", "DISTANCE_SENSOR", "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED",
                       "SERVO_OUTPUT_RAW_0", "VFR_HUD")
-LOCK_DIR = Path(tempfile.gettempdir()) / "uavq-sitl-instances"
+# UAVQ_SITL_LOCK_DIR moves it (tests/test_sitl_skips.py checks that a run without firmware takes no lock there)
+LOCK_DIR = Path(os.environ.get("UAVQ_SITL_LOCK_DIR") or Path(tempfile.gettempdir()) / "uavq-sitl-instances")
 INSTANCES = {"ardupilot": range(1, 30), "px4": range(1, 10)}  # PX4 shares one port above instance 9
 BIND_ATTEMPTS = 5
 
@@ -91,6 +92,15 @@ def arducopter_paths() -> tuple[Path, Path]:
 
 
 _px4_unpacked: dict[str, Path] = {}
+
+
+def require_firmware(firmware: str) -> None:
+    """Skip at once, saying how to point uavq at a build, when ``firmware``'s SITL is not configured: before
+    any lock, slot, directory or process is taken for it (a test that will skip must not queue for a flying
+    slot, nor leave a half-made vehicle for the next test to trip over)."""
+    env = ENV_ARDUCOPTER if firmware == "ardupilot" else ENV_PX4
+    if not os.environ.get(env):
+        arducopter_paths() if firmware == "ardupilot" else px4_tree()  # each skips with its own reason
 
 
 def px4_tree() -> Path:
@@ -170,6 +180,7 @@ class Autopilot:
 
     def __init__(self, firmware: str, workdir: Path, params: Optional[dict] = None,
                  speedup_factor: Optional[float] = None):
+        require_firmware(firmware)
         self.firmware = firmware
         self.workdir = workdir
         self.proc: Optional[subprocess.Popen] = None
@@ -217,12 +228,13 @@ class Autopilot:
     def start(self) -> "Autopilot":
         """Start a fresh vehicle: a new battery, the same field (a battery swap when it ran before)."""
         assert self.proc is None or self.proc.poll() is not None, "still running"
+        binary, parm = arducopter_paths() if self.firmware == "ardupilot" else (None, None)
+        tree = px4_tree() if self.firmware == "px4" else None
         self.starts += 1
         run = self.workdir / f"{self.firmware}-run{self.starts}"
         run.mkdir()
         self.log_path.touch()
         if self.firmware == "ardupilot":
-            binary, parm = arducopter_paths()
             defaults = str(parm)
             if self._params:
                 extra = run / "uavq-test.parm"
@@ -232,7 +244,6 @@ class Autopilot:
                     "--home", HOME, "--wipe", "-I", str(self.instance), "--sim-address", "127.0.0.1"]
             env = dict(os.environ)
         else:
-            tree = px4_tree()
             (run / "root").mkdir()
             argv = [str(tree / "bin" / "px4"), "-d", "-i", str(self.instance), "-w", str(run / "root"),
                     str(tree / "etc")]
@@ -560,6 +571,7 @@ class SharedAutopilots:
     def get(self, firmware: str) -> Autopilot:
         ap = self.vehicles.get(firmware)
         if ap is None:
+            require_firmware(firmware)  # a test that will skip takes no slot
             # wait for a machine-wide flying slot, unless this process already holds one (then take a second
             # only if one is free: a process that waits while holding a slot could deadlock another)
             t0 = time.monotonic()
@@ -568,11 +580,16 @@ class SharedAutopilots:
                 self.log.append(f"{firmware}: waited {time.monotonic() - t0:.0f} s for a flying slot")
             workdir = self.workdir / firmware
             workdir.mkdir(parents=True, exist_ok=True)
-            ap = Autopilot(firmware, workdir)
+            try:
+                ap = Autopilot(firmware, workdir)
+            except BaseException:
+                self.release(firmware)  # the slot goes back
+                raise
             try:
                 self._boot(ap, "first use")
             except BaseException:  # the next test boots afresh, rather than finding half a vehicle registered
-                ap.stop()
+                ap.release()  # its instance number and the slot go back
+                self.release(firmware)
                 raise
             self.vehicles[firmware] = ap
         elif not self._fresh[firmware]:

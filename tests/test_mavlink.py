@@ -41,7 +41,7 @@ class Infos(TrainingCallback):
 pytestmark = pytest.mark.mavlink
 
 FIRMWARES = ("ardupilot", "px4")
-TEST_BOUND_S = 45  # every test here is cut off (SIGALRM) after this much wall time
+TEST_BOUND_S = 180  # every test here is cut off (SIGALRM) after this much wall time: a hang guard, generous under load
 
 
 @pytest.fixture
@@ -277,7 +277,7 @@ def test_link_drop_mid_move_abandons_it_within_seconds(tmp_path, fleet, firmware
     s.close()
     assert elapsed_s < 15
     # the autopilot's own GCS failsafe lands it
-    assert v.wait_for_event("disarm", 5.0) is not None
+    assert v.wait_for_event("disarm") is not None
     assert [e["why"] for e in v.events() if e["event"] == "land"] == ["gcs_failsafe"]
 
 
@@ -566,7 +566,7 @@ def test_ctrl_c_during_takeoff_lands(fleet):
     b = backend(room_config(), v.url)
 
     def interrupt_when_climbing():
-        if v.wait_for_event("takeoff", 10.0):
+        if v.wait_for_event("takeoff"):
             time.sleep(0.2)
             os.kill(os.getpid(), signal.SIGINT)
 
@@ -629,7 +629,7 @@ def test_taking_over_a_hovering_vehicle_with_a_low_battery_lands_it(fleet):
     b.begin((1, 1), None)
     b.end(land=False)
     b.close()
-    assert v.wait_for_event("battery_low", 10.0) is not None
+    assert v.wait_for_event("battery_low") is not None
     b2 = backend(cfg, v.url)
     with pytest.raises(MoveFailed) as ei:
         b2.begin((1, 1), None)
@@ -644,7 +644,7 @@ def test_no_land_then_no_gcs_the_autopilot_failsafe_lands(fleet):
     b.begin((1, 1), None)
     b.end(land=False)
     b.close()
-    assert v.wait_for_event("disarm", 10.0) is not None
+    assert v.wait_for_event("disarm") is not None
     assert [e["why"] for e in v.events() if e["event"] == "land"] == ["gcs_failsafe"]
 
 

@@ -15,7 +15,7 @@ from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.mavlink
 
-TEST_BOUND_S = 60
+TEST_BOUND_S = 180  # a hang guard (SIGALRM), generous under load
 
 
 @pytest.fixture
@@ -24,7 +24,7 @@ def fleet(tmp_path):
         yield f
 
 
-def uavq(root, *args, timeout=40):
+def uavq(root, *args, timeout=120):
     return run_uavq(root, *args, timeout=timeout)
 
 
@@ -77,10 +77,10 @@ def test_ctrl_c_lands_and_exits_130(root, fleet):
     init(root, v.url)
     p = subprocess.Popen(uavq_argv("train-episode", "s", "--quiet"), env=subprocess_env(root),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert v.wait_for_event("takeoff_done", 20) is not None
+    assert v.wait_for_event("takeoff_done") is not None
     time.sleep(0.3)  # into the first moves
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=30)
+    out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
     assert "interrupted" in err
     state = v.final_state()
@@ -191,9 +191,9 @@ def test_ctrl_c_during_the_takeoff_exits_130_with_the_next_step_said(root, fleet
     init(root, v.url)
     p = subprocess.Popen(uavq_argv("train-episode", "s", "--quiet"), env=subprocess_env(root),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert v.wait_for_event("takeoff", 20) is not None
+    assert v.wait_for_event("takeoff") is not None
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=30)
+    out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
     errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "no learning move was in flight" in errors[0], err

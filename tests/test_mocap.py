@@ -122,7 +122,7 @@ class Sender:
         self._sock.close()
 
 
-def until(cond, timeout_s: float = 10.0) -> bool:
+def until(cond, timeout_s: float = 60.0) -> bool:  # a deadline for the event, generous under load
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if cond():

@@ -317,7 +317,7 @@ def test_second_trainer_in_the_same_process_is_refused(root):
         pass
 
 
-def _wait_for(pred, timeout=20.0):
+def _wait_for(pred, timeout=60.0):  # a deadline for the event, generous under load
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if pred():
