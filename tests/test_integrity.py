@@ -527,3 +527,111 @@ def test_the_crc_only_pass_counts_every_line_across_any_block_size_and_names_a_d
     j.write_bytes(b"".join(lines))
     with pytest.raises(SessionCorrupt, match="line 3 "):
         verify_journal_crcs(j, len(raw), True, 100)
+
+
+def test_a_damaged_warm_model_of_a_session_without_planning_is_never_used_or_carried(root, cli):
+    """Without planning no load reads warm-model.json, but check calls an edited one damaged: so nothing that
+    writes from the session (train-episode's snapshots, rebuild) or carries it into another (init
+    --from-session, cp) goes on with it; each refuses in one line naming the file, and writes nothing."""
+    d = _warm(root, cli)
+    m = d / "warm-model.json"
+    data = json.loads(m.read_text())
+    data["transitions"][0][3] = 55.0                           # a reward the room never gave
+    m.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    assert _statuses(_check(cli), "warm-model.json") == ["damaged"]
+    before = {p.name: p.read_bytes() for p in d.iterdir() if p.name != "lock"}
+    for argv in (("init", "x", "--from-session", "s", "--planning", "dyna"), ("rebuild", "s"),
+                 ("train-episode", "s", "--quiet"), ("cp", "s", "y")):
+        assert_one_line_error(cli(*argv), code=1, contains="warm-model.json: fails its checksum")
+    assert {p.name: p.read_bytes() for p in d.iterdir() if p.name != "lock"} == before
+    assert not (root / "x").exists() and not (root / "y").exists()
+    assert cli("status", "s").exit_code == 0                   # a reader that does not use the model still reads
+
+
+def _rechained_from(jpath, i, edit):
+    """Line ``i`` (0-based) of the journal edited by ``edit(record)``, and every CRC from it on recomputed in
+    the chain: each line checks, so only a field's own validation can find it."""
+    import zlib
+
+    lines = jpath.read_bytes().splitlines(keepends=True)
+    rec = json.loads(lines[i][9:-1])
+    edit(rec)
+    lines[i] = b"00000000 " + json.dumps(rec, separators=(",", ":")).encode() + b"\n"
+    prev = int(lines[i - 1][:8], 16)
+    for k in range(i, len(lines)):
+        body = lines[k][9:-1]
+        prev = zlib.crc32(body, prev)
+        lines[k] = b"%08x %s\n" % (prev, body)
+    jpath.write_bytes(b"".join(lines))
+
+
+@pytest.mark.parametrize("field,value", [("rng", 2**128), ("rng", -1), ("q", float("nan")), ("r", float("inf"))])
+def test_a_step_field_out_of_its_range_with_the_chain_recomputed_is_damage_everywhere(root, cli, field, value):
+    """A journal line past the snapshot whose generator state is raised past 2^128 (or a value NaN or
+    infinite) with the chain recomputed: check names the line, and every command that loads refuses it in the
+    same one line (it raised OverflowError, or trained on NaN)."""
+    make_session(root, learning={"seed": 4})
+    train_here(root, episodes=1, max_steps=6, checkpoint="never")
+    j = root / "s" / "journal.jsonl"
+
+    def edit(rec):
+        if field == "rng":
+            rec["rng"][0] = rec["rng"][0] + value if value > 0 else value
+        else:
+            rec[field] = value
+    _rechained_from(j, 3, edit)
+    jd = _check(cli)
+    want = "journal.jsonl line 4: malformed step record"
+    assert not jd["sound"] and any(want in f["detail"] for f in jd["findings"] if f["status"] == "damaged"), jd
+    before = j.read_bytes()
+    for argv in (("status", "s"), ("show-q", "s"), ("history", "s"), ("train-episode", "s", "--quiet"),
+                 ("rebuild", "s")):
+        assert_one_line_error(cli(*argv), code=1, contains=want)
+    assert j.read_bytes() == before
+
+
+def test_a_snapshot_rng_past_2_128_with_its_seal_recomputed_is_one_line(root, cli):
+    d = _trained(root)
+    p = d / "state.json"
+    st = json.loads(p.read_text())
+    st["rng"][1] += 2**128
+    st["state_sha256"] = state_digest(st)
+    p.write_text(json.dumps(st, indent=2, sort_keys=True) + "\n")
+    assert_one_line_error(cli("status", "s"), code=1, contains="state.json: field 'rng': rng inc")
+    assert _statuses(_check(cli), "state.json")[0] == "damaged"
+
+
+def test_an_alpha_edit_with_state_json_resealed_is_refused_by_every_reader(root, cli):
+    """α 0.1 edited to 0.2 in config.json, state.json's config_sha256 and state_sha256 recomputed to match: the
+    readers that trusted state.json's hash (status, show-q, history, config) showed α=0.2 without a word while
+    the trainers refused. Every reader now trusts only the seal a trainer checks, the journal header's."""
+    import hashlib
+
+    d = _trained(root)
+    c = json.loads((d / "config.json").read_text())
+    c["learning"]["alpha"] = 0.2
+    raw = (json.dumps(c, indent=2, sort_keys=True) + "\n").encode()
+    (d / "config.json").write_bytes(raw)
+    st = json.loads((d / "state.json").read_text())
+    st["config_sha256"] = hashlib.sha256(raw).hexdigest()
+    st["state_sha256"] = state_digest(st)
+    (d / "state.json").write_text(json.dumps(st, indent=2, sort_keys=True) + "\n")
+    want = "config.json: its learning settings differ from those the journal was recorded under"
+    assert _statuses(_check(cli), "config.json") == ["damaged"]
+    for argv in (("status", "s"), ("show-q", "s"), ("history", "s"), ("config", "s"), ("train-episode", "s"),
+                 ("cp", "s", "t")):
+        assert_one_line_error(cli(*argv), code=1, contains=want)
+    assert not (root / "t").exists()
+
+
+def test_a_sound_session_is_still_read_without_validating_its_config(root):
+    """The readers' fast path stays: a config.json whose hash state.json sealed and whose learning settings
+    digest to the journal header's is built without pydantic (validation costs about as much as the rest of
+    uavq status)."""
+    from uavq_cli.config import config_trusted
+    from uavq_cli.storage import journal_header, sha256_hex
+
+    d = _trained(root)
+    raw = (d / "config.json").read_bytes()
+    st = json.loads((d / "state.json").read_text())
+    assert config_trusted(json.loads(raw), sha256_hex(raw), st["config_sha256"], journal_header(d / "journal.jsonl"))

@@ -126,16 +126,45 @@ class StepRecord:
         traj = trajectory_rows(d.get("traj", [])) if trajectory else ()
         if len(s) == 3:  # a room with levels: 3-element cells, positions and velocities
             return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1]), _int(s[2])),
-                       a=_int(d["a"]), r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1]), _int(s2[2])),
-                       q=float(d["q"]), done=bool(d["done"]), flight_s=float(d["flight_s"]),
+                       a=_int(d["a"]), r=_finite(d["r"], "r"), s2=(_int(s2[0]), _int(s2[1]), _int(s2[2])),
+                       q=_finite(d["q"], "q"), done=bool(d["done"]), flight_s=_finite(d["flight_s"], "flight_s"),
                        trajectory=traj,
                        vehicle=VehicleState(_triple(d["pos_m"]), _triple(d["vel_mps"])),
-                       rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
+                       rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt))
         return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1])), a=_int(d["a"]),
-                   r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1])), q=float(d["q"]), done=bool(d["done"]),
-                   flight_s=float(d["flight_s"]), trajectory=traj,
+                   r=_finite(d["r"], "r"), s2=(_int(s2[0]), _int(s2[1])), q=_finite(d["q"], "q"), done=bool(d["done"]),
+                   flight_s=_finite(d["flight_s"], "flight_s"), trajectory=traj,
                    vehicle=VehicleState(_pair(d["pos_m"]), _pair(d["vel_mps"])),
-                   rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
+                   rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt))
+
+
+RNG_STATE_BOUND = 2**128  # PCG64's state and increment are 128-bit unsigned integers
+
+
+def rng_state_of(v) -> tuple[int, int]:
+    """A recorded generator state ``[state, inc]`` (a journal step's ``rng``, state.json's ``rng``) as the pair
+    of whole numbers in [0, 2^128) that PCG64 holds; ValueError saying what is wrong otherwise. Every reader
+    of a recorded state goes through here, so a value the generator cannot take is damage, named once."""
+    if not isinstance(v, (list, tuple)) or len(v) != 2:
+        raise ValueError(f"rng {v!r:.60} is not a pair [state, inc]")
+    out = []
+    for what, x in zip(("state", "inc"), v):
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise ValueError(f"rng {what} {x!r:.60} is not a whole number")
+        if not 0 <= x < RNG_STATE_BOUND:
+            raise ValueError(f"rng {what} {x:.3e} is outside PCG64's range 0 to 2^128 - 1")
+        out.append(x)
+    return out[0], out[1]
+
+
+def _finite(v, what: str = "value") -> float:
+    """``v`` as a float if it is a finite number (JSON's NaN and Infinity, which Python reads, are not)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{what} {v!r:.40} is not a number")
+    f = float(v)
+    if f != f or f in (float("inf"), float("-inf")):
+        raise ValueError(f"{what} {v!r} is not a finite number")
+    return f
 
 
 def _int(v) -> int:
@@ -149,13 +178,13 @@ def _int(v) -> int:
 def _pair(v) -> tuple[float, float]:
     if len(v) != 2:
         raise ValueError(f"{v!r} is not a pair")
-    return float(v[0]), float(v[1])
+    return _finite(v[0]), _finite(v[1])
 
 
 def _triple(v) -> tuple[float, float, float]:
     if len(v) != 3:
         raise ValueError(f"{v!r} is not a triple")
-    return float(v[0]), float(v[1]), float(v[2])
+    return _finite(v[0]), _finite(v[1]), _finite(v[2])
 
 
 def trajectory_columns(trajectory: Sequence[Sample]) -> dict:

@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import InvalidConfig
 from .grid import format_cell
-from .session import open_session, read_warm_model, warm_transition
+from .session import open_session, read_warm_model, verify_warm_start, warm_transition
 from .storage import sha256_hex
 
 
@@ -58,7 +58,7 @@ def _transitions(session) -> list[tuple]:
     """Every tried (cell, action) of the session, once, in the order first flown: its own warm model
     first, then its journal."""
     seen: dict[tuple, tuple] = {}
-    for t in read_warm_model(session.path):
+    for t in read_warm_model(session.path, session.config.warm_start):
         c, a, _r, _c2, _d = warm_transition(t)
         seen.setdefault((c, a), t)
     for rec in session.read_steps():  # (x, y[, z], a, r, x2, y2[, z2], done)
@@ -74,6 +74,7 @@ def prepare(root: Path, other: str, cfg, new_name: str) -> WarmStartData:
         raise InvalidConfig(f"--from-session {other}: that is the session being created; name another one")
     src = open_session(root, other)
     src.close()
+    verify_warm_start(src.path, src.config)  # its own warm start is carried over too: never a damaged one
     diff = differences(src.config, cfg)
     if diff:
         raise InvalidConfig(f"--from-session {other}: not the same room ({'; '.join(diff)})")

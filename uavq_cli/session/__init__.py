@@ -27,7 +27,8 @@ from .layout import (CONFIG_FILE, JOURNAL_FILE, LOCK_FILE, NAME_MAX_CHARS, STATE
 from .lock import SessionLock, _HeldInterrupt
 from ..learner import PlannedStep, flat_cell, planner_of
 from .snapshot import (Snapshot, check_config_seal, check_journal_covers, decode_q_table, initial_snapshot, read_header,
-                       read_warm_model, read_warm_q, rng_state, state_digest, warm_transition)
+                       read_warm_model, read_warm_q, rng_state, state_digest, verify_warm_start,
+                       warm_transition)
 
 __all__ = [
     "CONFIG_FILE", "JOURNAL_FILE", "LOCK_FILE", "NAME_MAX_CHARS", "SNAPSHOT_EVERY", "SNAPSHOT_EVERY_PLANNING",
@@ -35,5 +36,5 @@ __all__ = [
     "_HeldInterrupt", "check_config_seal", "check_journal_covers", "create_session", "decode_q_table", "flat_cell",
     "initial_snapshot", "list_sessions", "open_for_training", "open_session", "planner_of", "read_config_file",
     "read_header", "read_warm_model", "read_warm_q", "remove_dead_leftovers", "rng_state", "session_dir",
-    "state_digest", "validate_config", "validate_name", "warm_transition",
+    "state_digest", "validate_config", "validate_name", "verify_warm_start", "warm_transition",
 ]

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Optional
 
-from ..config import trusted_config
+from ..config import config_trusted, trusted_config
 from ..errors import SessionCorrupt, SessionMoved, SessionNotFound, StorageError
 from ..learner import Learner, PlannedStep
 from ..records import StepRecord
@@ -17,7 +17,7 @@ from ..storage import (Journal, atomic_write_json, atomic_write_npy, read_journa
 from .layout import JOURNAL_FILE, STATE_FILE, _plural, read_config_file, session_dir, validate_config
 from .lock import _HELD, SessionLock, _HeldInterrupt
 from .snapshot import (_rng_from, check_config_seal, check_journal_covers, decode_q_table, initial_snapshot,
-                       read_header, read_warm_model, warm_transition)
+                       read_header, read_warm_model, verify_warm_start, warm_transition)
 from .state import RESET_TYPE, SessionState
 
 SNAPSHOT_EVERY = 1000  # steps; larger tables snapshot less often (see _snapshot_due)
@@ -50,17 +50,21 @@ class Session(SessionState):
             raw, data = read_config_file(directory)
             snap = self._read_snapshot_file()
             file_sha = sha256_hex(raw)
-            trusted = not writable and snap.get("config_sha256") == file_sha  # validated when written
+            self.header = read_header(directory / JOURNAL_FILE)
+            self.chained = self.header is not None
+            # validated when written (state.json's hash says so) and, since the journal's header, the learning
+            # settings that header sealed: a reader trusts no seal a trainer would not (config_trusted)
+            trusted = not writable and config_trusted(data, file_sha, snap.get("config_sha256"), self.header)
             # (trusted_config is None for a file shaped unlike any this uavq writes: validation says why)
             self.config = (trusted and trusted_config(data)) or validate_config(directory, data)
             self.grid = self.config.grid.to_grid()
             self.learner = Learner.of(self.config, self.grid)  # the learning step: training and replay alike
-            self.header = read_header(directory / JOURNAL_FILE)
-            self.chained = self.header is not None
             if not trusted:  # the file is not the one state.json sealed, or it is about to be trained with
                 recorded = snap.get("config_sha256")
                 check_config_seal(directory, raw, self.config, self.header,
                                   recorded if isinstance(recorded, str) else None)
+            if writable:  # a trainer's snapshots build on the warm start: never on a damaged one
+                verify_warm_start(directory, self.config)
             self._load(snap)
             if writable:  # the file as it is now is the one this trainer checked: its snapshots seal it
                 self.config_sha256 = file_sha
@@ -176,6 +180,8 @@ class Session(SessionState):
         self.learner = Learner.of(config, self.grid)
         if self.planner is not None:
             self.model = self._model_until(0)  # the warm start's model, if any
+        else:  # the replay starts from warm-q.npy (read above); the model, unused here, must be sound too
+            verify_warm_start(directory, config)
         return self
 
     def _model_until(self, offset: int):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
@@ -14,7 +15,7 @@ import numpy as np
 from ..config import SCHEMA_VERSION, SessionConfig, learning_digest
 from ..errors import SessionCorrupt
 from ..qlearning import new_q_table
-from ..records import EpisodeSummary, VehicleState
+from ..records import EpisodeSummary, VehicleState, rng_state_of
 from ..storage import line_before, line_crc, read_file, read_json, sha256_hex
 from .layout import CONFIG_FILE, WARM_MODEL_FILE, WARM_Q_FILE
 
@@ -67,11 +68,20 @@ class Snapshot:
                 raise bad(f"field '{key}' should be {_TYPE_NAMES.get(types, 'a value')}, found {v!r:.40}")
             if nonneg and v < 0:
                 raise bad(f"field '{key}' is negative ({v})")
+            if isinstance(v, float) and not math.isfinite(v):  # JSON's NaN and Infinity, which Python reads
+                raise bad(f"field '{key}' is not a finite number ({v})")
             return v
 
         def pair(key: str, types) -> tuple:
             get(key, list)  # present, and a list
             return _pair_of(data, key, types, bad)
+
+        def rng_of() -> tuple:
+            pair("rng", int)
+            try:
+                return rng_state_of(data["rng"])
+            except ValueError as exc:
+                raise bad(f"field 'rng': {exc}") from None
 
         def cell_of(key: str) -> tuple:
             if dims == 3:
@@ -92,20 +102,23 @@ class Snapshot:
             vec_of = _triple_of if dims == 3 else _pair_of
             vehicle = VehicleState(*(tuple(float(x) for x in vec_of(vehicle, key, num, bad, "vehicle."))
                                      for key in ("pos_m", "vel_mps")))
+            if not all(math.isfinite(x) for x in vehicle.pos_m + vehicle.vel_mps):
+                raise bad("field 'vehicle' holds a value that is not a finite number")
         episodes = get("episodes", list)
         for i, e in enumerate(episodes):
             if not isinstance(e, dict) or set(e) != _EPISODE_KEYS:
                 raise bad(f"episodes[{i}] should have exactly the fields {sorted(_EPISODE_KEYS)}")
             if not (isinstance(e["episode"], int) and isinstance(e["steps"], int)
                     and isinstance(e["ret"], num) and isinstance(e["flight_time_s"], num)
-                    and isinstance(e["greedy_optimal"], bool)):
+                    and isinstance(e["greedy_optimal"], bool)
+                    and math.isfinite(e["ret"]) and math.isfinite(e["flight_time_s"])):
                 raise bad(f"episodes[{i}] has a value of the wrong type")
         sealed = data.get("state_sha256")  # after the field checks: a wrong type is the more useful message
         if sealed is not None and sealed != state_digest(data):
             raise bad("fails its checksum (state_sha256): the file was altered or damaged")
         return cls(generation=get("generation", int, True), q_file=get("q_file", str),
                    journal_offset=get("journal_offset", int, True), journal_records=get("journal_records", int, True),
-                   rng=pair("rng", int), episode=get("episode", int, True), k=get("k", int, True),
+                   rng=rng_of(), episode=get("episode", int, True), k=get("k", int, True),
                    cell=cell_of("cell"), ep_return=float(get("ep_return", num)),
                    ep_flight_s=float(get("ep_flight_s", num)), vehicle=vehicle,
                    episodes=[EpisodeSummary.from_json(e) for e in episodes],
@@ -274,6 +287,20 @@ def decode_q_table(path: Path, raw: bytes, q_sha256: Optional[str], width: int, 
     if not np.all(np.isfinite(q)):
         raise SessionCorrupt(f"{path}: Q-table holds NaN or infinite values")
     return q
+
+
+def verify_warm_start(directory: Path, config) -> None:
+    """A warm-started session's ``warm-q.npy`` and ``warm-model.json`` are the files config.json's
+    ``warm_start`` sealed (SessionCorrupt naming the first that is not); nothing to do without a warm start.
+    Whatever opens a session to write from it, or to carry it into another (a trainer, ``rebuild``, ``init
+    --from-session``), checks them here, so a file ``uavq check`` calls damaged is never used or copied, even by
+    a session whose load does not read it (without planning, nothing reads the model)."""
+    ws = config.warm_start
+    if ws is None:
+        return
+    g = config.grid
+    read_warm_q(directory / WARM_Q_FILE, ws.q_sha256, g.width, g.height, g.levels)
+    read_warm_model(directory, ws)
 
 
 def warm_transition(t: tuple) -> tuple:
