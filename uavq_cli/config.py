@@ -365,11 +365,33 @@ def learning_digest(config: "SessionConfig") -> str:
     (:data:`FLIGHT_SECTIONS`), as the validated record dumps it (so a file from before a field existed,
     rewritten by ``uavq set`` with that field's default, digests the same). A journal's header records it:
     a config edited past its flight settings no longer matches the journal it would be read with."""
+    return _digest_of({k: v for k, v in config.model_dump(mode="json").items() if k not in FLIGHT_SECTIONS})
+
+
+def _digest_of(body: dict) -> str:
     import hashlib
     import json
 
-    body = {k: v for k, v in config.model_dump(mode="json").items() if k not in FLIGHT_SECTIONS}
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()).hexdigest()
+
+
+def config_trusted(data: dict, file_sha256: str, recorded_sha256, header: Optional[dict]) -> bool:
+    """Whether a config.json object may be read without validating it again (:func:`trusted_config`): its
+    SHA-256 is the one state.json recorded when it was validated, and, in a journal with a header, its
+    learning settings as the file holds them digest to the header's ``learning_sha256`` — the seal a trainer
+    checks (state.json's hash alone can be recomputed along with an edit). Anything else is validated and
+    compared with the header (:func:`learning_digest`), so every reader refuses what a trainer refuses. A
+    file from before a field existed digests otherwise than its validated record: it is validated, as
+    before."""
+    if recorded_sha256 != file_sha256:
+        return False
+    if header is None:  # a journal from before the header: state.json's hash is the only seal there is
+        return True
+    try:
+        body = {k: v for k, v in data.items() if k not in FLIGHT_SECTIONS}
+        return header.get("learning_sha256") == _digest_of(body)
+    except (TypeError, ValueError):  # a value JSON cannot dump canonically: validation says what
+        return False
 
 
 def trusted_config(data: dict) -> Optional[SessionConfig]:
