@@ -45,6 +45,7 @@ def copy_session(root: Path, name: str, new: str) -> Path:
     lock = SessionLock(src, name)
     tmp = root / f".{new}.new-{os.getpid()}"
     try:
+        _sound_to_copy(src, name)
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
         for f in sorted(src.iterdir()):
@@ -62,6 +63,23 @@ def copy_session(root: Path, name: str, new: str) -> Path:
     finally:
         lock.release()
     return dst
+
+
+def _sound_to_copy(src: Path, name: str) -> None:
+    """The session at ``src`` is one that loads (config.json against its seals, the snapshot and its Q-table,
+    the journal tail), whose warm start's files are the ones config.json sealed and whose every committed
+    journal line checks in the chain: what a copy carries is never a file ``uavq check`` calls damaged.
+    SessionCorrupt naming the file otherwise. (The snapshot's agreement with a replay of the whole journal is
+    ``check``'s alone: the copy is exactly as sound as the original there.)"""
+    from .session import Session, verify_warm_start
+
+    try:
+        s = Session(src, name, writable=False)
+        s.close()
+        verify_warm_start(src, s.config)
+        s.verify_committed_journal()
+    except SessionCorrupt as exc:
+        raise SessionCorrupt(f"{exc}; cp copies only a sound session (uavq check {name} lists the damage)") from None
 
 
 def _refuse_existing(root: Path, name: str, dst: Path) -> None:
