@@ -165,6 +165,9 @@ def reproduce_cmd(
     for opt, path in (("--png", png), ("--csv", csv_out)):
         if path is not None and path.exists() and path.is_dir():
             raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
+    from .common import outcome
+
+    outcome("no session was touched and no file written")
     t0 = time.perf_counter()
     kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
               step_reward=step_reward, epsilon_decay=epsilon_decay, epsilon_min=epsilon_min,
@@ -197,6 +200,7 @@ def reproduce_cmd(
         wr.writerows(per_seed_rows(runs))
         atomic_write_bytes(csv_out, buf.getvalue().encode())
         summary["csv"] = str(csv_out)
+        outcome(f"no session was touched; {csv_out} was written")
     if png is not None:
         if png.exists() and png.is_dir():
             raise InvalidConfig(f"--png: {png} is a folder; give a .png file name")
@@ -204,6 +208,7 @@ def reproduce_cmd(
 
         plot_convergence(runs.converged_at, runs.first_optimal, png)
         summary["png"] = str(png)
+        outcome(f"no session was touched; {', '.join(summary[k] for k in ('csv', 'png') if k in summary)} written")
     if json_out:
         print_json(summary)
         return

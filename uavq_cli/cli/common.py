@@ -270,18 +270,99 @@ def _pointing_at_recovery(name: str, opener):
         raise SessionCorrupt(f"{exc} — {recovery_hint(name)}") from None
 
 
-class StderrFailed(UavqError):
-    """A progress or warning line could not be written to stderr (a full disk behind ``2>FILE``,
-    ``/dev/full``, a closed pipe). A command that writes them says, with :meth:`with_committed`, what of
-    its session is committed."""
+class StreamFailed(UavqError):
+    """A line could not be written to stdout or stderr (a full disk behind ``>FILE`` or ``2>FILE``,
+    ``/dev/full``, a closed pipe). The one error line names the stream and, with :meth:`with_committed` (or
+    what the command said was done, :func:`outcome`), what of the sessions is done or committed."""
+
+    stream = "a stream"
 
     def __init__(self, cause: OSError, committed: str = ""):
         self.cause = cause
+        self.committed = committed
         why = cause.strerror or str(cause)
-        super().__init__(f"writing to stderr: {why}" + (f"; {committed}" if committed else ""))
+        super().__init__(f"writing to {self.stream}: {why}" + (f"; {committed}" if committed else ""))
 
-    def with_committed(self, committed: str) -> "StderrFailed":
-        return StderrFailed(self.cause, committed)
+    def with_committed(self, committed: str) -> "StreamFailed":
+        return type(self)(self.cause, committed)
+
+
+class StderrFailed(StreamFailed):
+    """A progress or warning line could not be written to stderr. A command that writes them says, with
+    :meth:`with_committed`, what of its session is committed; the error line then goes to stdout."""
+
+    stream = "stderr"
+
+
+class StdoutFailed(StreamFailed):
+    """The command's output could not be written to stdout; the error line goes to stderr."""
+
+    stream = "stdout"
+
+
+_BROKEN: set[str] = set()  # the streams a write failed on ("stdout", "stderr"): fail() writes to neither
+_OUTCOME: list[str] = []  # what the running command has done so far, in its own words (see outcome)
+
+
+def outcome(text: str) -> None:
+    """Say what the running command has done (or, before it acts, that nothing is changed yet): a stream that
+    fails after this gives one error line ending in ``text``, e.g. ``writing to stdout: No space left on
+    device; session s: heading_deg 0 → 20 (changed)``. The last call counts."""
+    _OUTCOME[:] = [text]
+
+
+class _Guarded:
+    """sys.stdout or sys.stderr while a command runs: a write or flush that fails is a :class:`StreamFailed`
+    naming the stream (never a bare ``[Errno 28]`` or a traceback), and the stream's descriptor is pointed at
+    the null device, so what is still buffered cannot fail again at exit (exit code 120, "Exception ignored")."""
+
+    def __init__(self, raw, error: type):
+        self._raw, self._error = raw, error
+
+    def write(self, text):
+        try:
+            return self._raw.write(text)
+        except OSError as exc:
+            raise self._broken(exc) from None
+
+    def flush(self):
+        try:
+            return self._raw.flush()
+        except OSError as exc:
+            raise self._broken(exc) from None
+
+    def _broken(self, exc: OSError) -> StreamFailed:
+        _BROKEN.add(self._error.stream)
+        raw, self._raw = self._raw, open(os.devnull, "w")
+        try:
+            fd = raw.fileno()
+        except (OSError, ValueError, AttributeError):  # not a real descriptor (a test's capture): nothing buffered
+            pass
+        else:
+            try:
+                null = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(null, fd)
+                os.close(null)
+            except OSError:
+                pass
+        return self._error(exc)
+
+    def __getattr__(self, name):
+        return getattr(self._raw, name)
+
+
+@contextlib.contextmanager
+def guarded_streams():
+    """sys.stdout and sys.stderr guarded (:class:`_Guarded`) for the block; a block inside one keeps its guard."""
+    saved = sys.stdout, sys.stderr
+    if not isinstance(sys.stdout, _Guarded):
+        sys.stdout = _Guarded(sys.stdout, StdoutFailed)
+    if not isinstance(sys.stderr, _Guarded):
+        sys.stderr = _Guarded(sys.stderr, StderrFailed)
+    try:
+        yield
+    finally:
+        sys.stdout, sys.stderr = saved
 
 
 def err_line(text: str) -> None:
@@ -296,17 +377,32 @@ def fail(message: str, code: int = 1) -> "typer.Exit":
     """Print one error line to stderr (to stdout if stderr cannot be written) and return the Exit to raise."""
     from rich.markup import escape
 
+    if "stderr" in _BROKEN:  # it failed once (its descriptor now points at the null device): say it on stdout
+        if "stdout" not in _BROKEN:
+            try:
+                sys.stdout.write(f"error: {message}\n")
+                sys.stdout.flush()
+            except (OSError, StreamFailed):
+                pass
+        return typer.Exit(code)
     try:
         # escaped: a path or value in the message that looks like markup ("[bold]") is printed as typed
         err_console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)
-    except OSError:  # the one line must still reach the user
+    except (OSError, StreamFailed):  # the one line must still reach the user
         _stderr_unwritable()
         try:
             sys.stdout.write(f"error: {message}\n")
             sys.stdout.flush()
-        except OSError:
+        except (OSError, StreamFailed):
             pass
     return typer.Exit(code)
+
+
+def stream_failure(exc: StreamFailed) -> "typer.Exit":
+    """The one line for a stream that could not be written, ending in what the command said it had done."""
+    if not exc.committed and _OUTCOME:
+        exc = exc.with_committed(_OUTCOME[-1])
+    return fail(str(exc), exc.exit_code)
 
 
 def _stderr_unwritable() -> None:
@@ -323,10 +419,17 @@ def handle_errors(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        _OUTCOME.clear()
+        _BROKEN.clear()
         try:
-            return fn(*args, **kwargs)
+            with guarded_streams():
+                return fn(*args, **kwargs)
         except typer.Exit:
             raise
+        except StreamFailed as exc:
+            if DEBUG["on"]:
+                traceback.print_exc()
+            raise stream_failure(exc) from None
         except UavqError as exc:
             if DEBUG["on"]:
                 traceback.print_exc()

@@ -183,6 +183,9 @@ def init(
         cfg = cfg.model_copy(update={"warm_start": WarmStart.model_validate(warm.provenance)})
     path = create_session(root, name, cfg, force=force, initial_q=None if warm is None else warm.q,
                           warm_transitions=None if warm is None else warm.transitions)
+    from .common import outcome
+
+    outcome(f"session {name} was created in {path}")
     if json_out:
         print_json({"session": name, "path": str(path), "config": cfg.model_dump(mode="json")})
         return

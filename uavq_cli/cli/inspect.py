@@ -163,7 +163,9 @@ def history(name: str = typer.Argument(..., help="Session name."),
     """The session's history for your own analysis: every committed step (episode, k, cell, action, reward,
     next cell, new Q-value, flight time, where the move ended), or with --episodes every finished episode."""
     from ..summary import history_table
+    from .common import outcome
 
+    outcome("nothing was changed")
     s = open_read(name, sessions_dir)
     for w in s.warnings:  # e.g. a torn last journal line: it is not part of the history
         sys.stderr.write(f"warning: {w}\n")
@@ -191,6 +193,7 @@ def history(name: str = typer.Argument(..., help="Session name."),
     from ..storage import atomic_write_bytes
 
     atomic_write_bytes(out, buf.getvalue().encode())
+    outcome(f"{out} was written ({len(rows)} {'episodes' if episodes else 'steps'})")
     err_console.print(f"wrote {len(rows)} {'episodes' if episodes else 'steps'} to {out}", soft_wrap=True,
                       highlight=False)
 

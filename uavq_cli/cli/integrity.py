@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from .common import JsonOption, SessionsDirOption, err_console, handle_errors, print_json, sessions_root
+from .common import JsonOption, SessionsDirOption, err_console, handle_errors, outcome, print_json, sessions_root
 
 RECOVERY_HINT = "uavq check {name} reports every damaged file; uavq rebuild {name} rewrites a damaged snapshot " \
                 "from the journal"
@@ -29,6 +29,7 @@ def check_cmd(name: str = typer.Argument(..., help="Session name."), json_out: b
     replayed to its offset. Changes nothing; exit 0 when sound, 1 when damaged."""
     from ..integrity import check_session
 
+    outcome("nothing was changed")
     report = check_session(sessions_root(sessions_dir), name)
     if json_out:
         print_json({"session": name, "path": str(report.path), "sound": report.sound,
@@ -61,6 +62,7 @@ def rebuild_cmd(name: str = typer.Argument(..., help="Session name."),
     from ..integrity import rebuild_session
 
     r = rebuild_session(sessions_root(sessions_dir), name, force=force)
+    outcome(f"session {name} was rebuilt: {r.records} journal records replayed into state.json and {r.q_file}")
     if json_out:
         print_json({"session": name, "records": r.records, "generation": r.generation, "q_file": r.q_file,
                     "previous": r.previous, "warnings": r.warnings})

@@ -11,7 +11,7 @@ import typer
 
 from ..errors import InvalidConfig
 from .common import (EXTNAV_HELP, EXTNAV_OPTIONS, JsonOption, SessionsDirOption, console, err_console,
-                     err_line, extnav_settings, handle_errors, pair_option, print_json, sessions_root)
+                     err_line, extnav_settings, handle_errors, outcome, pair_option, print_json, sessions_root)
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -36,6 +36,7 @@ def list_cmd(json_out: bool = JsonOption, sessions_dir: Optional[Path] = Session
 
     from ..summary import summarize_sessions
 
+    outcome("nothing was changed")
     rows = summarize_sessions(sessions_root(sessions_dir))
     if json_out:
         # "converged": the old name of greedy_optimal, for scripts written before the rename (deprecated)
@@ -67,6 +68,7 @@ def cp_cmd(name: str = typer.Argument(..., help="Session to copy."),
     from ..manage import copy_session
 
     path = copy_session(sessions_root(sessions_dir), name, new)
+    outcome(f"session {name} was copied to {new} ({path})")
     if json_out:
         print_json({"session": new, "copied_from": name, "path": str(path)})
         return
@@ -106,6 +108,7 @@ def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
     from ..summary import summarize_sessions
 
     root = sessions_root(sessions_dir)
+    outcome("nothing was deleted")
     removable_session(root, name)  # no such session (or a link): say so before asking anything
     if not yes:
         if json_out:
@@ -117,6 +120,7 @@ def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
             err_line("nothing deleted")
             raise typer.Exit(130 if answer == "interrupted" else 1)
     path = remove_session(root, name)
+    outcome(f"session {name} was deleted ({path})")
     if json_out:
         print_json({"session": name, "removed": str(path)})
         return
@@ -197,6 +201,11 @@ def set_cmd(
         if field.startswith("mavlink."):
             raise InvalidConfig(f"{_option_of(field)}: {text.split(': ', 1)[-1]}") from None
         raise
+    if change.changed:
+        outcome(f"session {name}: {', '.join(f'{k} {o} → {n}' for k, (o, n) in change.changed.items())} (changed; "
+                f"nothing learned was touched)")
+    else:
+        outcome(f"session {name}: nothing changed" + (", state.json resealed" if change.resealed else ""))
     if json_out:
         print_json({"session": name, "changed": {k: {"old": o, "new": n} for k, (o, n) in change.changed.items()},
                     "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend,

@@ -119,18 +119,30 @@ def _plain_words(message: str) -> str:
 
 def main() -> None:
     """The console script: like ``app()``, but a usage error (a missing argument, a value out of range,
-    an unknown option) is one line too, like every other error."""
+    an unknown option) is one line too, like every other error, and so is a stream that cannot be written
+    (``uavq --help >/dev/full``: cli.common.StreamFailed)."""
+    from .common import StreamFailed, guarded_streams, outcome, stream_failure
+
     # uavq uses no pydantic plugins; not scanning for them saves a tenth of `uavq status`'s start-up. Set
     # here, where the process starts, not on import: importing uavq must not change a host's environment.
     os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
     try:
-        argv = sys.argv[1:]
+        with guarded_streams():
+            outcome("nothing was changed")  # the help, the version, a usage error (a command says its own)
+            code = _run(sys.argv[1:])
+    except StreamFailed as exc:
+        sys.exit(stream_failure(exc).exit_code)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def _run(argv: list[str]):
+    try:
         groups = groups_for(argv)
         if "drone" in groups:
             from .drone import bare_wait_default
 
             argv = bare_wait_default(argv)
-        code = build_app(groups)(args=argv, standalone_mode=False)
+        return build_app(groups)(args=argv, standalone_mode=False)
     except Exception as exc:  # click's UsageError/ClickException, duck-typed: typer vendors click
         if not (hasattr(exc, "format_message") and hasattr(exc, "exit_code")):
             raise
@@ -141,4 +153,3 @@ def main() -> None:
         err_console.print(f"[bold red]error:[/] {escape(_plain_words(exc.format_message()))}{where}", markup=True,
                           highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
-    sys.exit(code if isinstance(code, int) else 0)

@@ -16,7 +16,7 @@ import typer
 from ..config import DEFAULT_PATIENCE
 from ..grid import GREEDY_CHECK_MAX_CELLS, format_cell
 from ..records import StopReason
-from .common import (JsonOption, SessionsDirOption, StderrFailed, cell_option, console, err_line, fail,
+from .common import (JsonOption, SessionsDirOption, StreamFailed, cell_option, console, err_line, fail,
                      handle_errors, no_control_echo, open_train, print_json)
 from .text import episode_line, plural, proof_text
 
@@ -252,9 +252,9 @@ def train_episode(
                 run = optimal_streak(s.episodes)
                 say(f"note: not converged within {plural(episodes, 'episode')}: the greedy policy was optimal after "
                     f"the last {run} in a row, --until-converged needs {patience}; run it again to continue")
-    except StderrFailed as exc:  # a progress line could not be written: stopped, saying what is committed
+    except StreamFailed as exc:  # a progress line could not be written: stopped, saying what is committed
         raise exc.with_committed(f"{plural(s.total_steps, 'step')} committed, the session is consistent; send "
-                                 f"stderr somewhere it can be written and run train-episode again") from None
+                                 f"{exc.stream} somewhere it can be written and run train-episode again") from None
     finally:
         if scalars is not None:
             scalars.close()
@@ -339,9 +339,9 @@ def fly_policy_cmd(
         console.print(" → ".join(format_cell(c) for c in flight.cells))
         console.print(f"{d['steps']} steps (shortest {d['shortest_path_steps']})"
                       f"{' — optimal' if d['optimal'] else ''}, {sum(flight.flight_times_s):.1f} s of flight")
-    except StderrFailed as exc:
-        raise exc.with_committed("fly-policy writes nothing, the session is as it was; send stderr somewhere it can "
-                                 "be written and run fly-policy again") from None
+    except StreamFailed as exc:
+        raise exc.with_committed(f"fly-policy writes nothing, the session is as it was; send {exc.stream} somewhere "
+                                 f"it can be written and run fly-policy again") from None
     finally:
         s.close()
 
