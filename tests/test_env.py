@@ -186,3 +186,17 @@ def test_a_journal_session_must_be_the_same_room(tmp_path):
         RoomEnv(grid="3x3", flight="mavlink", session=(tmp_path, "other"))
     RoomEnv(grid="3x3", session=(tmp_path, "other")).close()  # the same room: fine, and the lock is released
     RoomEnv(grid="3x3", session=(tmp_path, "other")).close()
+
+
+def test_a_journal_session_refuses_learning_settings_it_was_not_made_with(tmp_path):
+    """config={'learning': {'alpha': 0.5}} on a session made with α=0.1 kept 0.1 without a word: the
+    session journals with its own settings, so a difference the caller asked for is refused, naming it, as
+    a different room or reward is; settings the caller did not give are the session's."""
+    create_session(tmp_path, "s", SessionConfig.model_validate({"learning": {"seed": 3}}))
+    with pytest.raises(InvalidConfig, match=r"session 's' in .* is made with other settings \(learning.alpha 0.1 "
+                                            r"there, 0.5 here\); journal into a new session"):
+        RoomEnv(config={"learning": {"alpha": 0.5, "seed": 3}}, session=(tmp_path, "s"))
+    with pytest.raises(InvalidConfig, match=r"planning.mode none there, dyna here"):
+        RoomEnv(config={"planning": {"mode": "dyna", "steps": 5}}, session=(tmp_path, "s"))
+    RoomEnv(config={"learning": {"alpha": 0.1, "seed": 3}}, session=(tmp_path, "s")).close()  # as made: fine
+    RoomEnv(session=(tmp_path, "s")).close()                       # nothing asked: the session's own

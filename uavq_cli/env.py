@@ -83,6 +83,31 @@ def room_config(config: SessionConfig | dict | None = None, grid: Optional[str] 
     return build_config(data)
 
 
+_COMPARED_SECTIONS = ("learning", "planning", "controller", "sim")  # (the room and rewards: warmstart.differences)
+
+
+def _settings_differences(session_cfg: SessionConfig, cfg: SessionConfig, asked) -> list[str]:
+    """What the caller's ``config`` asked of the settings that shape learning and flying (α, γ, ε, seed,
+    planning, PID, simulator) that the session, made before, holds otherwise, as phrases ``learning.alpha 0.1
+    there, 0.5 here``: the session's own are what it journals with, so a difference is refused, never kept
+    silently. A dict counts the keys it gives; a SessionConfig, every one. The flight settings (backend,
+    mavlink) are the run's, not the session's."""
+    if asked is None:
+        return []
+    given = asked.model_dump(mode="json") if isinstance(asked, SessionConfig) else asked
+    there, here = session_cfg.model_dump(mode="json"), cfg.model_dump(mode="json")
+    out = []
+    for section in _COMPARED_SECTIONS:
+        keys = given.get(section)
+        if not isinstance(keys, dict):
+            continue
+        for key in sorted(keys):
+            a, b = there.get(section, {}).get(key), here.get(section, {}).get(key)
+            if a != b:
+                out.append(f"{section}.{key} {a} there, {b} here")
+    return out
+
+
 class RoomEnv(gymnasium.Env):
     """The paper's room as a Gymnasium environment (see the module docstring)."""
 
@@ -116,7 +141,7 @@ class RoomEnv(gymnasium.Env):
         self._vehicle: Optional[VehicleState] = None
         self.info_lines: list[str] = []  # what the backend said (takeoff, repositioning, landing)
         if session is not None:
-            self.session = self._open_session(Path(session[0]), session[1])
+            self.session = self._open_session(Path(session[0]), session[1], config)
         if flight != "none":
             try:
                 self.backend = make_backend(self.config, flight, connect)
@@ -124,17 +149,19 @@ class RoomEnv(gymnasium.Env):
                 self.close()  # the session's lock is not left held by an environment that never was
                 raise
 
-    def _open_session(self, root: Path, name: str):
+    def _open_session(self, root: Path, name: str, asked: SessionConfig | dict | None = None):
         from .session import create_session, open_for_training, session_dir
         from .warmstart import differences
 
         if not session_dir(root, name).exists():
             create_session(root, name, self.config)
         s = open_for_training(root, name)
-        unlike = differences(s.config, self.config)  # the room and its rewards, as a warm start compares them
+        room = differences(s.config, self.config)  # the room and its rewards, as a warm start compares them
+        unlike = room + _settings_differences(s.config, self.config, asked)
         if unlike:
             s.close()
-            raise InvalidConfig(f"session '{name}' in {root} is another room ({'; '.join(unlike)}); journal into a "
+            what = "another room" if room else "made with other settings"
+            raise InvalidConfig(f"session '{name}' in {root} is {what} ({'; '.join(unlike)}); journal into a "
                                 f"new session")
         self.learner = s.learner  # the session's learner (its rewards, its planner and model)
         return s
