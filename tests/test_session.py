@@ -743,3 +743,22 @@ def test_writing_the_pid_into_the_lock_on_a_full_disk_says_what_is_committed(roo
     monkeypatch.undo()
     with open_for_training(root, "s"):        # and the failed open kept no lock
         pass
+
+
+def test_a_replaced_lock_file_does_not_name_a_process_that_is_not_the_holder(root):
+    """The refusal named whoever's pid the ``lock`` file held: replaced (``rm lock``, another pid written in
+    a new one) under a live trainer, it named a process that holds nothing. It names the kernel's holder of
+    the folder's lock."""
+    from uavq_cli.errors import SessionLocked
+    from uavq_cli.session import SessionLock
+
+    make_session(root)
+    d = root / "s"
+    holder = SessionLock(d, "s")
+    try:
+        (d / "lock").unlink()
+        (d / "lock").write_text("1\n")                 # pid 1 holds no lock of this session
+        with pytest.raises(SessionLocked, match=rf"in use by process {os.getpid()}: one trainer at a time"):
+            SessionLock(d, "s")
+    finally:
+        holder.release()

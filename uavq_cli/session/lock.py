@@ -68,6 +68,25 @@ class _HeldInterrupt:
 _HELD = _HeldInterrupt()
 
 
+def _flock_holder(fd: int) -> int | None:
+    """The pid holding a flock on ``fd``'s file or folder, as the kernel says (/proc/locks), or None if it
+    cannot say. Not the pid written in ``lock``: that file can be replaced (or rewritten) by anyone, and it
+    then names a process that is not the holder."""
+    try:
+        st = os.fstat(fd)
+        with open("/proc/locks", "rb") as fh:
+            table = fh.read().decode("ascii", "replace")
+    except OSError:
+        return None
+    where = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    for line in table.splitlines():
+        # "1: FLOCK  ADVISORY  WRITE 1234 00:2a:5678 0 EOF"; a waiter's line has "->" after the number
+        fields = line.split()
+        if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5] == where and fields[4].isdigit():
+            return int(fields[4])
+    return None
+
+
 class SessionLock:
     """Exclusive flocks on the session folder itself and on ``lock``: released by the kernel when their
     holder dies, however it dies.
@@ -118,13 +137,8 @@ class SessionLock:
         except OSError as exc:
             if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
                 raise
-            holder = ""
-            try:
-                with open(self.path, "rb") as fh:
-                    holder = fh.read(64).decode("ascii", "replace").strip()
-            except OSError:
-                pass
-            who = f"process {holder}" if holder.isdigit() else "another process"
+            holder = _flock_holder(fd)
+            who = f"process {holder}" if holder is not None else "another process"
             raise SessionLocked(f"session '{name}' is in use by {who}: one trainer at a time") from None
 
     def release(self) -> None:
