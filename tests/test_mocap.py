@@ -72,7 +72,9 @@ def test_a_line_is_body_time_position_and_an_optional_quaternion():
 
 
 @pytest.mark.parametrize("line, says", [("uav 0 1 2", "4 fields"), ("uav 0 1 2 x", "not a number"),
-                                        ("uav 0 1 2 nan", "not finite"), ("uav 0 1 2 3 1 0 0", "8 fields")])
+                                        ("uav 0 1 2 nan", "not finite"), ("uav 0 1 2 3 1 0 0", "8 fields"),
+                                        ("uav 0 1e308 2 3", r"1e\+308 m from the mocap's origin is beyond any"),
+                                        ("uav 0 1 2 -10000.5", "beyond any capture volume")])
 def test_a_malformed_line_says_what_is_wrong(line, says):
     with pytest.raises(ValueError, match=says):
         parse_line(line, "yup", None, 0.0)
@@ -285,6 +287,32 @@ def test_uavq_mocap_shows_the_stream_in_metres_and_cells(root):
     r = _uavq(root, "mocap", "s", "--json", "--seconds", "0.5")  # nothing sends now
     assert r.returncode == 1
     assert "no pose from mocap" in json.loads(r.stdout)["problem"]
+
+
+def test_uavq_mocap_calls_a_pose_beyond_any_room_a_problem_not_a_cell(root):
+    """Poses of 1e308 m were "flyable", at a cell 309 digits long: such a line is not a pose (a bad line, with
+    its reason), so the stream has none to fly on and the verdict says so."""
+    port = _free_port()
+    r = _uavq(root, "init", "s", "--grid", "3x2", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14999",
+              "--mocap", f"udp:127.0.0.1:{port}", "--mocap-frame", "zup")
+    assert r.returncode == 0, r.stderr
+    stop = threading.Event()
+
+    def send():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            while not stop.is_set():
+                sock.sendto(f"uav {time.monotonic():.4f} 1e308 1.0 0.5".encode(), ("127.0.0.1", port))
+                stop.wait(0.01)
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    try:
+        r = _uavq(root, "mocap", "s", "--json", "--seconds", "1.0")
+    finally:
+        stop.set()
+        sender.join(2.0)
+    d = json.loads(r.stdout)
+    assert r.returncode == 1 and d["cell"] is None and d["poses"] == 0, d
+    assert d["bad_lines"] > 0 and "no pose from mocap" in d["problem"], d
 
 
 def _free_port() -> int:

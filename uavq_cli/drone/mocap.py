@@ -38,6 +38,20 @@ from ..errors import BackendError, InvalidConfig
 from .frames import euler_from_quat, geodetic_to_ned, to_ned  # noqa: F401  (euler_from_quat: imported from here too)
 
 RATE_WINDOW = 30          # poses the rate and jitter are measured over
+MAX_POSE_M = 10_000.0     # a motion-capture position beyond this from the mocap's origin is no pose of a room
+
+
+def check_position(xyz: tuple[float, ...]) -> tuple[float, ...]:
+    """A mocap position as it came (metres, the mocap frame), or a ValueError if it is not finite or lies
+    beyond :data:`MAX_POSE_M` on an axis: no capture volume is that big, and such a pose (``1e308``) turned into
+    a cell hundreds of digits long instead of a verdict."""
+    if not all(math.isfinite(v) for v in xyz):
+        raise ValueError("a field is not finite")
+    far = max(abs(v) for v in xyz)
+    if far > MAX_POSE_M:
+        raise ValueError(f"a position {far:.3g} m from the mocap's origin is beyond any capture volume "
+                         f"({MAX_POSE_M / 1000:g} km)")
+    return xyz
 
 
 @dataclass(frozen=True)
@@ -81,7 +95,7 @@ def parse_line(line: str, frame: str, body: Optional[str], t_wall: float) -> Opt
         raise ValueError(f"not a number among {' '.join(fields[1:])!r}") from None
     if not all(math.isfinite(v) for v in values):
         raise ValueError("a field is not finite")
-    xyz = tuple(values[1:4])
+    xyz = check_position(tuple(values[1:4]))
     ned, q = to_ned(frame, xyz, values[4:8] if len(values) == 8 else None)
     return Pose(t_wall=t_wall, ned_m=ned, q_ned=q, t_source_s=values[0], raw_m=xyz)
 
@@ -167,7 +181,10 @@ class MotionCaptureSource(PoseSource):
             rb = bodies.get(self.body) if self.body is not None else next(iter(bodies.values()), None)
             if rb is None:
                 continue
-            xyz = tuple(float(v) for v in rb.position)
+            try:
+                xyz = check_position(tuple(float(v) for v in rb.position))
+            except ValueError:  # (no pose is better than a wild one: the bridge's timeout then says so)
+                continue
             r = rb.rotation
             ned, q = to_ned(self.frame, xyz, (r.w, r.x, r.y, r.z))
             with self._ready:
