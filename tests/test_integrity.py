@@ -635,3 +635,19 @@ def test_a_sound_session_is_still_read_without_validating_its_config(root):
     raw = (d / "config.json").read_bytes()
     st = json.loads((d / "state.json").read_text())
     assert config_trusted(json.loads(raw), sha256_hex(raw), st["config_sha256"], journal_header(d / "journal.jsonl"))
+
+
+def test_a_trajectory_sample_that_is_not_numbers_is_named_by_check_and_by_plot(root, cli, tmp_path):
+    """check replayed steps without their samples, so a sample edited to a string (chain recomputed) checked
+    sound, and plot then failed with "could not convert string to float: 'abc'": check decodes and validates
+    the samples too, and plot's one line names the journal line."""
+    make_session(root, learning={"seed": 4})
+    train_here(root, episodes=1, max_steps=4, checkpoint="never")
+
+    def edit(rec):
+        rec["traj"]["x_mm"][0] = "abc"
+    _rechained_from(root / "s" / "journal.jsonl", 2, edit)
+    want = "journal.jsonl line 3: malformed step record (traj x_mm holds 'abc', not a number)"
+    jd = _check(cli)
+    assert not jd["sound"] and any(want in f["detail"] for f in jd["findings"] if f["status"] == "damaged"), jd
+    assert_one_line_error(cli("plot", "s", "--out", str(tmp_path / "figs")), code=1, contains=want)

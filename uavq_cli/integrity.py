@@ -186,7 +186,9 @@ def check_session(root: Path, name: str) -> CheckReport:
             report.add(JOURNAL_FILE, DAMAGED, _covers_detail(exc, snap, chained))
             compare_at = None
     replayed = Session.fresh(directory, name, config, snap.config_sha256 if snap else None) if inputs_ok else None
-    scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None, trajectory=False)
+    # (each step's samples checked too, not decoded: history and plot read them, so a line check calls sound
+    # is one they read)
+    scan = JournalScan(jpath, 0, 1, chained, 0 if chained else None, trajectory=False, check_samples=True)
     n = 0
     try:
         for rec in scan:

@@ -3,6 +3,7 @@ committed step holds. One module owns them; the journal, the CLI and the figures
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 from typing import Optional, Sequence
@@ -200,9 +201,37 @@ def trajectory_columns(trajectory: Sequence[Sample]) -> dict:
 
 
 def trajectory_rows(columns) -> list[Sample]:
-    """Inverse of :func:`trajectory_columns` (a list of rows, as the oldest journals stored it, passes)."""
+    """Inverse of :func:`trajectory_columns` (a list of rows, as the oldest journals stored it, passes); a
+    ValueError if it is not samples of numbers (:func:`check_trajectory`)."""
+    check_trajectory(columns)
     if isinstance(columns, list):
         return [tuple(r) for r in columns]
     if "z_mm" in columns:
         return list(zip(columns["t_ms"], columns["x_mm"], columns["y_mm"], columns["z_mm"]))
     return list(zip(columns["t_ms"], columns["x_mm"], columns["y_mm"]))
+
+
+_SAMPLE_TYPES = {int, float}
+
+
+def check_trajectory(columns) -> None:
+    """A step's ``traj`` is samples of numbers (ms, mm): three or four columns of one length, or (the oldest
+    journals) a list of 3- or 4-number rows; a ValueError saying what is not. Checked a column at a time
+    (``check`` runs it on every line of the journal)."""
+    if isinstance(columns, list):
+        cols = list(zip(*columns)) if columns else []
+        if any(len(r) not in (3, 4) or len(r) != len(columns[0]) for r in columns):
+            raise ValueError("traj rows are not 3 or 4 numbers each")
+        keys = ("t_ms", "x_mm", "y_mm", "z_mm")
+    elif isinstance(columns, dict):
+        keys = ("t_ms", "x_mm", "y_mm", "z_mm") if "z_mm" in columns else ("t_ms", "x_mm", "y_mm")
+        cols = [columns.get(k) for k in keys]
+        if any(not isinstance(c, list) or len(c) != len(cols[0]) for c in cols):
+            raise ValueError(f"traj columns {', '.join(keys)} are not lists of one length")
+    else:
+        raise ValueError(f"traj {columns!r:.40} is not samples")
+    for key, col in zip(keys, cols):
+        if not set(map(type, col)) <= _SAMPLE_TYPES or (float in set(map(type, col))
+                                                       and not all(map(math.isfinite, col))):
+            bad = next((v for v in col if type(v) not in _SAMPLE_TYPES or not math.isfinite(v)), None)
+            raise ValueError(f"traj {key} holds {bad!r:.40}, not a number")

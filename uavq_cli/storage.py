@@ -17,6 +17,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -218,6 +219,37 @@ def _without_trajectory(body: bytes) -> bytes:
 
 _UNDECODED: dict = {}  # what a line checked but not decoded gives (JournalScan with decode=False)
 
+# a step's ``traj`` as uavq writes it (uavq_cli.records.trajectory_columns): columns of whole numbers
+_INTS = rb"\[(?:-?(?:0|[1-9]\d*+)(?:,-?(?:0|[1-9]\d*+))*+)?+\]"  # JSON's integers: no leading zeros
+_TRAJ_WRITTEN = re.compile(rb'"t_ms":(' + _INTS + rb'),"x_mm":(' + _INTS + rb'),"y_mm":(' + _INTS + rb')'
+                           rb'(?:,"z_mm":(' + _INTS + rb'))?\}')
+
+
+def trajectory_problem(body: bytes) -> str | None:
+    """What is wrong with a step line's ``traj`` (its JSON ``body``), or None: samples of numbers, columns of
+    one length (:func:`uavq_cli.records.check_trajectory`). A traj as uavq writes it is matched by one
+    regular expression, without decoding it (``check`` runs this on every line, where decoding the samples
+    would double its time); anything else is decoded and checked in full, so a hand-written but valid traj
+    passes here as it does for the readers."""
+    i = body.find(_TRAJ)
+    if i < 0:
+        return None
+    m = _TRAJ_WRITTEN.match(body, i + len(_TRAJ))
+    if m is not None:
+        sizes = {0 if g == b"[]" else g.count(b",") + 1 for g in m.groups() if g is not None}
+        if len(sizes) == 1:
+            return None
+    from .records import check_trajectory
+
+    try:
+        rec = _DECODE(body.decode())
+        check_trajectory(rec.get("traj", []) if isinstance(rec, dict) else [])
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        return f"not JSON ({exc})"
+    except ValueError as exc:
+        return str(exc)
+    return None
+
 
 def _parse_line(line: bytes, prev_crc: int | None = None, trajectory: bool = True, decode: bool = True) -> dict | None:
     """The record of one complete journal line (without its newline), or None if it fails its check
@@ -297,10 +329,11 @@ class JournalScan:
 
     def __init__(self, path: Path, offset: int = 0, first_line_no: int = 1, chained: bool = False,
                  prev_crc: int | None = None, end: int | None = None, trajectory: bool = True, decode: bool = True,
-                 block: int = BLOCK):
+                 block: int = BLOCK, check_samples: bool = False):
         self.path, self.offset, self.first_line_no, self.chained, self.end = path, offset, first_line_no, chained, end
         self.trajectory = trajectory  # False: steps without their samples (a replay: 3x faster to decode)
         self.decode, self.block = decode, block  # decode False: CRCs only, each record empty
+        self.check_samples = check_samples  # each step's samples checked (trajectory_problem) though not decoded
         if chained and prev_crc is None:
             prev_crc = 0 if offset == 0 else int(line_before(path, offset)[:8] or b"0", 16)
         self.last_crc = prev_crc if offset else None
@@ -308,7 +341,8 @@ class JournalScan:
         self.end_offset, self.torn, self.lines = offset, None, 0
 
     def __iter__(self) -> Iterator[dict]:
-        path, chained, trajectory, decode = self.path, self.chained, self.trajectory, self.decode
+        path, chained, trajectory, decode, samples = self.path, self.chained, self.trajectory, self.decode, \
+            self.check_samples
         fh = _open_for_reading(path)
         with fh:
             size = os.fstat(fh.fileno()).st_size
@@ -340,6 +374,10 @@ class JournalScan:
                     rec = _parse_line(line, prev if chained else None, trajectory, decode)
                     if rec is None:  # complete (newline-terminated): written whole, so damage, never a torn write
                         raise _damage(path, line_no, line, prev if chained else None)
+                    if samples:
+                        problem = trajectory_problem(line[9:])
+                        if problem is not None:  # (worded as the readers that decode the samples word it)
+                            raise SessionCorrupt(f"{path} line {line_no}: malformed step record ({problem})")
                     prev = int(line[:8], 16)
                     pos += nl + 1 - start
                     self.end_offset, self.last_crc, self.lines = pos, prev, self.lines + 1
