@@ -477,7 +477,7 @@ def test_deleting_or_replacing_the_lock_file_does_not_let_a_second_trainer_in(ro
         assert _wait_for(lambda: step_lines(j)), "trainer never started"
         (d / "lock").unlink()
         assert_one_line_error(cli("train-episode", "s", "--quiet", "--max-steps", "5"), code=None,
-                              contains="in use by another process")
+                              contains=f"in use by process {proc.pid}")  # the kernel's holder, not the file's
         second = subprocess.run(uavq_argv("train-episode", "s", "--quiet", "--max-steps", "5"),
                                 env=subprocess_env(root), capture_output=True, text=True, timeout=60)
         assert second.returncode == 1 and "in use" in second.stderr, second.stderr
