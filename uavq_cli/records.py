@@ -146,6 +146,10 @@ def rng_state_of(v) -> tuple[int, int]:
     """A recorded generator state ``[state, inc]`` (a journal step's ``rng``, state.json's ``rng``) as the pair
     of whole numbers in [0, 2^128) that PCG64 holds; ValueError saying what is wrong otherwise. Every reader
     of a recorded state goes through here, so a value the generator cannot take is damage, named once."""
+    if type(v) is list and len(v) == 2:  # (the fast path: every replayed step comes through here)
+        a, b = v
+        if type(a) is int and type(b) is int and 0 <= a < RNG_STATE_BOUND and 0 <= b < RNG_STATE_BOUND:
+            return a, b
     if not isinstance(v, (list, tuple)) or len(v) != 2:
         raise ValueError(f"rng {v!r:.60} is not a pair [state, inc]")
     out = []
@@ -160,6 +164,8 @@ def rng_state_of(v) -> tuple[int, int]:
 
 def _finite(v, what: str = "value") -> float:
     """``v`` as a float if it is a finite number (JSON's NaN and Infinity, which Python reads, are not)."""
+    if type(v) is float and v - v == 0.0:  # (the fast path; v - v is NaN for NaN and ±inf)
+        return v
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f"{what} {v!r:.40} is not a number")
     f = float(v)
