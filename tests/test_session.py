@@ -477,7 +477,7 @@ def test_deleting_or_replacing_the_lock_file_does_not_let_a_second_trainer_in(ro
         assert _wait_for(lambda: step_lines(j)), "trainer never started"
         (d / "lock").unlink()
         assert_one_line_error(cli("train-episode", "s", "--quiet", "--max-steps", "5"), code=None,
-                              contains="in use by another process")
+                              contains=f"in use by process {proc.pid}")  # the kernel's holder, not the file's
         second = subprocess.run(uavq_argv("train-episode", "s", "--quiet", "--max-steps", "5"),
                                 env=subprocess_env(root), capture_output=True, text=True, timeout=60)
         assert second.returncode == 1 and "in use" in second.stderr, second.stderr
@@ -743,3 +743,22 @@ def test_writing_the_pid_into_the_lock_on_a_full_disk_says_what_is_committed(roo
     monkeypatch.undo()
     with open_for_training(root, "s"):        # and the failed open kept no lock
         pass
+
+
+def test_a_replaced_lock_file_does_not_name_a_process_that_is_not_the_holder(root):
+    """The refusal named whoever's pid the ``lock`` file held: replaced (``rm lock``, another pid written in
+    a new one) under a live trainer, it named a process that holds nothing. It names the kernel's holder of
+    the folder's lock."""
+    from uavq_cli.errors import SessionLocked
+    from uavq_cli.session import SessionLock
+
+    make_session(root)
+    d = root / "s"
+    holder = SessionLock(d, "s")
+    try:
+        (d / "lock").unlink()
+        (d / "lock").write_text("1\n")                 # pid 1 holds no lock of this session
+        with pytest.raises(SessionLocked, match=rf"in use by process {os.getpid()}: one trainer at a time"):
+            SessionLock(d, "s")
+    finally:
+        holder.release()

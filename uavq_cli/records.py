@@ -3,6 +3,7 @@ committed step holds. One module owns them; the journal, the CLI and the figures
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 from typing import Optional, Sequence
@@ -126,16 +127,51 @@ class StepRecord:
         traj = trajectory_rows(d.get("traj", [])) if trajectory else ()
         if len(s) == 3:  # a room with levels: 3-element cells, positions and velocities
             return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1]), _int(s[2])),
-                       a=_int(d["a"]), r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1]), _int(s2[2])),
-                       q=float(d["q"]), done=bool(d["done"]), flight_s=float(d["flight_s"]),
+                       a=_int(d["a"]), r=_finite(d["r"], "r"), s2=(_int(s2[0]), _int(s2[1]), _int(s2[2])),
+                       q=_finite(d["q"], "q"), done=bool(d["done"]), flight_s=_finite(d["flight_s"], "flight_s"),
                        trajectory=traj,
                        vehicle=VehicleState(_triple(d["pos_m"]), _triple(d["vel_mps"])),
-                       rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
+                       rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt))
         return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1])), a=_int(d["a"]),
-                   r=float(d["r"]), s2=(_int(s2[0]), _int(s2[1])), q=float(d["q"]), done=bool(d["done"]),
-                   flight_s=float(d["flight_s"]), trajectory=traj,
+                   r=_finite(d["r"], "r"), s2=(_int(s2[0]), _int(s2[1])), q=_finite(d["q"], "q"), done=bool(d["done"]),
+                   flight_s=_finite(d["flight_s"], "flight_s"), trajectory=traj,
                    vehicle=VehicleState(_pair(d["pos_m"]), _pair(d["vel_mps"])),
-                   rng=(int(rng[0]), int(rng[1])), greedy_optimal=None if opt is None else bool(opt))
+                   rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt))
+
+
+RNG_STATE_BOUND = 2**128  # PCG64's state and increment are 128-bit unsigned integers
+
+
+def rng_state_of(v) -> tuple[int, int]:
+    """A recorded generator state ``[state, inc]`` (a journal step's ``rng``, state.json's ``rng``) as the pair
+    of whole numbers in [0, 2^128) that PCG64 holds; ValueError saying what is wrong otherwise. Every reader
+    of a recorded state goes through here, so a value the generator cannot take is damage, named once."""
+    if type(v) is list and len(v) == 2:  # (the fast path: every replayed step comes through here)
+        a, b = v
+        if type(a) is int and type(b) is int and 0 <= a < RNG_STATE_BOUND and 0 <= b < RNG_STATE_BOUND:
+            return a, b
+    if not isinstance(v, (list, tuple)) or len(v) != 2:
+        raise ValueError(f"rng {v!r:.60} is not a pair [state, inc]")
+    out = []
+    for what, x in zip(("state", "inc"), v):
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise ValueError(f"rng {what} {x!r:.60} is not a whole number")
+        if not 0 <= x < RNG_STATE_BOUND:
+            raise ValueError(f"rng {what} {x:.3e} is outside PCG64's range 0 to 2^128 - 1")
+        out.append(x)
+    return out[0], out[1]
+
+
+def _finite(v, what: str = "value") -> float:
+    """``v`` as a float if it is a finite number (JSON's NaN and Infinity, which Python reads, are not)."""
+    if type(v) is float and v - v == 0.0:  # (the fast path; v - v is NaN for NaN and ±inf)
+        return v
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{what} {v!r:.40} is not a number")
+    f = float(v)
+    if f != f or f in (float("inf"), float("-inf")):
+        raise ValueError(f"{what} {v!r} is not a finite number")
+    return f
 
 
 def _int(v) -> int:
@@ -149,13 +185,13 @@ def _int(v) -> int:
 def _pair(v) -> tuple[float, float]:
     if len(v) != 2:
         raise ValueError(f"{v!r} is not a pair")
-    return float(v[0]), float(v[1])
+    return _finite(v[0]), _finite(v[1])
 
 
 def _triple(v) -> tuple[float, float, float]:
     if len(v) != 3:
         raise ValueError(f"{v!r} is not a triple")
-    return float(v[0]), float(v[1]), float(v[2])
+    return _finite(v[0]), _finite(v[1]), _finite(v[2])
 
 
 def trajectory_columns(trajectory: Sequence[Sample]) -> dict:
@@ -171,9 +207,37 @@ def trajectory_columns(trajectory: Sequence[Sample]) -> dict:
 
 
 def trajectory_rows(columns) -> list[Sample]:
-    """Inverse of :func:`trajectory_columns` (a list of rows, as the oldest journals stored it, passes)."""
+    """Inverse of :func:`trajectory_columns` (a list of rows, as the oldest journals stored it, passes); a
+    ValueError if it is not samples of numbers (:func:`check_trajectory`)."""
+    check_trajectory(columns)
     if isinstance(columns, list):
         return [tuple(r) for r in columns]
     if "z_mm" in columns:
         return list(zip(columns["t_ms"], columns["x_mm"], columns["y_mm"], columns["z_mm"]))
     return list(zip(columns["t_ms"], columns["x_mm"], columns["y_mm"]))
+
+
+_SAMPLE_TYPES = {int, float}
+
+
+def check_trajectory(columns) -> None:
+    """A step's ``traj`` is samples of numbers (ms, mm): three or four columns of one length, or (the oldest
+    journals) a list of 3- or 4-number rows; a ValueError saying what is not. Checked a column at a time
+    (``check`` runs it on every line of the journal)."""
+    if isinstance(columns, list):
+        cols = list(zip(*columns)) if columns else []
+        if any(len(r) not in (3, 4) or len(r) != len(columns[0]) for r in columns):
+            raise ValueError("traj rows are not 3 or 4 numbers each")
+        keys = ("t_ms", "x_mm", "y_mm", "z_mm")
+    elif isinstance(columns, dict):
+        keys = ("t_ms", "x_mm", "y_mm", "z_mm") if "z_mm" in columns else ("t_ms", "x_mm", "y_mm")
+        cols = [columns.get(k) for k in keys]
+        if any(not isinstance(c, list) or len(c) != len(cols[0]) for c in cols):
+            raise ValueError(f"traj columns {', '.join(keys)} are not lists of one length")
+    else:
+        raise ValueError(f"traj {columns!r:.40} is not samples")
+    for key, col in zip(keys, cols):
+        if not set(map(type, col)) <= _SAMPLE_TYPES or (float in set(map(type, col))
+                                                       and not all(map(math.isfinite, col))):
+            bad = next((v for v in col if type(v) not in _SAMPLE_TYPES or not math.isfinite(v)), None)
+            raise ValueError(f"traj {key} holds {bad!r:.40}, not a number")
