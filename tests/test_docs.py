@@ -89,6 +89,32 @@ def test_help_shows_defaults_written_in_the_help_text(runner, args, shown):
     assert shown in _help(runner, *args)
 
 
+@pytest.mark.parametrize("args", [("export",), ("train-episode",)])
+def test_tensorboard_help_names_the_extra_to_install(runner, args):
+    """"Needs uavq[tensorboard]." was cut to "Needs uavq." (rich read "[tensorboard]" as a style tag)."""
+    assert "Needs uavq[tensorboard]." in _help(runner, *args)
+
+
+_RICH_TAG = re.compile(r"(\\*)\[([a-z#/@][^[]*?)]")  # rich.markup's tag pattern: an even run of \ before [ opens one
+
+
+def _all_commands(cmd=None, path=()):
+    cmd = cmd or get_command(app)
+    yield path, cmd
+    for name, sub in getattr(cmd, "commands", {}).items():
+        yield from _all_commands(sub, (*path, name))
+
+
+def test_no_help_text_has_a_bracket_rich_would_eat():
+    """Every "[word…]" in a command's or an option's help is written "\\[word…]", so rich prints it."""
+    eaten = []
+    for path, cmd in _all_commands():
+        for where, text in [("", cmd.help)] + [(p.opts[0], getattr(p, "help", None)) for p in cmd.params]:
+            eaten += [(" ".join(path), where, m.group(0)) for m in _RICH_TAG.finditer(text or "")
+                      if len(m.group(1)) % 2 == 0]
+    assert not eaten, eaten
+
+
 def test_init_help_groups_its_options_into_panels(runner):
     r = runner.invoke(app, ["init", "--help"], env={"COLUMNS": "100"})
     panels = [line.strip("╭─╮ ").rstrip("─") .strip() for line in r.stdout.splitlines() if line.startswith("╭─")]

@@ -16,7 +16,7 @@ def export(name: str = typer.Argument(..., help="Session name."),
            tensorboard: Optional[Path] = typer.Option(
                None, "--tensorboard", help="Write TensorBoard scalars per finished episode (steps, return, ε, "
                                            "greedy-optimal, flight time) to a new event file in this folder; "
-                                           "view with: tensorboard --logdir DIR. Needs uavq[tensorboard]."),
+                                           "view with: tensorboard --logdir DIR. Needs uavq\\[tensorboard]."),
            json_out: bool = JsonOption, sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Export a session's training curves (to TensorBoard)."""
     if tensorboard is None:

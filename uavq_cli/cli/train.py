@@ -119,7 +119,7 @@ def train_episode(
     tensorboard: Optional[Path] = typer.Option(
         None, "--tensorboard", help="Also write each episode's scalars (steps, return, ε, greedy-optimal, flight "
                                     "time) to a new TensorBoard event file in this folder as it ends; view with: "
-                                    "tensorboard --logdir DIR. Needs uavq[tensorboard]."),
+                                    "tensorboard --logdir DIR. Needs uavq\\[tensorboard]."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
