@@ -121,7 +121,7 @@ def main() -> None:
         loaded = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
                                 check=True).stderr.strip().splitlines()[-1]
 
-        print("## Core: durable training, move cost, grid size, start-up (issue 2)\n")
+        print("## Core: durable training, move cost, grid size, start-up\n")
         print("Command: `python bench/bench_core.py` (run by `make bench`). Sessions live on the same file "
               "system as `sessions/`.\n")
         print("| measure | value | baseline (same run) | ratio | target |")

@@ -86,7 +86,7 @@ def main() -> None:
         ses_m.append(s)
         move_ratios.append(e / s)
     med = statistics.median
-    print("## The Gymnasium environment (bench/bench_env.py, issue 22)\n")
+    print("## The Gymnasium environment (bench/bench_env.py)\n")
     print(f"Command: `python bench/bench_env.py --rounds {args.rounds} --steps {args.steps} --moves {args.moves}` "
           f"(run by `make bench`), Gymnasium {gym.__version__}. {args.rounds} interleaved rounds; each ratio is the "
           f"median of the rounds' own ratios.\n")

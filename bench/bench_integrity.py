@@ -94,7 +94,7 @@ def main() -> None:
             ok = "yes" if wall <= TARGET_S and mb <= TARGET_MB else "**no**"
             rows.append(f"| {what} | {wall:.2f} s | {mb:.0f} MB | {wall / read_s:,.0f}× the read, "
                         f"{wall - bare_s:.2f} s past the import | ≤ {TARGET_S:g} s, ≤ {TARGET_MB:g} MB: {ok} |")
-        print("## Check and rebuild of a 100,000-step session (bench/bench_integrity.py, issue 18)\n")
+        print("## Check and rebuild of a 100,000-step session (bench/bench_integrity.py)\n")
         print(f"Command: `python bench/bench_integrity.py` (run by `make bench`). A 10x10 session trained by the real "
               f"trainer for {STEPS:,} steps ({train_s:.0f} s here, on {'tmpfs' if base else 'the temp folder'}); "
               f"its journal is {size_mb:.1f} MB.\n")
@@ -103,7 +103,7 @@ def main() -> None:
         print("\n".join(rows))
         print(f"\nBaselines, same run: reading the journal once in 1 MiB blocks {read_s * 1000:.0f} ms (from the page "
               f"cache); a Python that only imports `uavq_cli.integrity` {bare_s:.2f} s and {bare_mb:.0f} MB. "
-              f"{REPEATS} interleaved repeats; peak memory is the child's `ru_maxrss`. Before issue 18 the same "
+              f"{REPEATS} interleaved repeats; peak memory is the child's `ru_maxrss`. Before the streaming check the same "
               "check took 8.7 s and 742 MB (every record held in memory; the generator rebuilt per step).\n")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

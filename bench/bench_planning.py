@@ -62,7 +62,7 @@ def plan_times(grid: Grid, mode: str, n: int, steps: int, seed: int,
 
 
 def main() -> None:
-    print("## Planning compute per flown step (bench/bench_planning.py, issue 8)\n")
+    print("## Planning compute per flown step (bench/bench_planning.py)\n")
     print("Command: `python bench/bench_planning.py` (run by `make bench`). ε = 0.1, α 0.1, γ 0.9, goal in the far "
           "corner; each run flies (without flight) the given number of steps from seed 0, 1, ...; every `plan` "
           "call is timed alone.\n")
@@ -94,7 +94,7 @@ def main() -> None:
             ratio = f"{med / base:.2f}×" if base else "—"
             print(f"| {w}x{h} | {label} | {steps} × {runs} | {med:.3f} | {statistics.median(p90s):.3f} | "
                   f"{statistics.median(means):.3f} | {statistics.median(backups):.0f} | {ratio} |", flush=True)
-    print(f"\nTarget (issue 8): planning compute on 10x10 under {TARGET_10X10_MS:g} ms median per flown step; "
+    print(f"\nTarget: planning compute on 10x10 under {TARGET_10X10_MS:g} ms median per flown step; "
           f"measured with value iteration (the costliest mode): **{ten:.3f} ms**. A flown move takes seconds.\n")
 
 

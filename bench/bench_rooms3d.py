@@ -112,7 +112,7 @@ def main() -> None:
 
     cmd = (f"python bench/bench_rooms3d.py --rounds {args.rounds} --steps {args.steps} --seeds {args.seeds} "
            f"--episodes {args.episodes}")
-    print("## Rooms with altitude levels vs the 2-D room at 48 cells (bench/bench_rooms3d.py, issue 12)\n")
+    print("## Rooms with altitude levels vs the 2-D room at 48 cells (bench/bench_rooms3d.py)\n")
     print(f"Command: `{cmd}` (run by `make bench`). 4x4x3 (1,1,1) → (4,4,3) against 8x6 (1,1) → (8,6), the "
           "paper's learning settings.\n")
     print("| measure | 2-D 8x6 | 3-D 4x4x3 | ratio 3-D / 2-D | target |")

@@ -218,3 +218,39 @@ def test_the_readme_tour_shows_real_output(cli, root):
             expected = [stamp.sub("", ln) for ln in expected if not ln.startswith("demo ")]
             real = [stamp.sub("", ln) for ln in real]
         assert real == expected, command
+
+
+def _user_docs():
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _tables(text: str):
+    """Each markdown table outside code fences, as a list of (line number, line)."""
+    table, fenced = [], False
+    for n, line in enumerate(text.splitlines() + [""], 1):
+        fenced ^= line.startswith("```")
+        if not fenced and line.startswith("|"):
+            table.append((n, line.strip()))
+        elif table:
+            yield table
+            table = []
+
+
+@pytest.mark.parametrize("path", _user_docs(), ids=lambda p: p.name)
+def test_every_docs_table_has_one_header_and_a_separator(path):
+    """docs/planning.md had a table with no separator row (rendered as text) and one whose header was
+    repeated as its first data row."""
+    for table in _tables(path.read_text()):
+        (n, header), rest = table[0], table[1:]
+        assert rest and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", rest[0][1]), f"{path.name}:{n}: no separator row"
+        columns = header.count("|")
+        for m, row in rest:
+            assert row != header, f"{path.name}:{m}: the header repeated as a row"
+            assert row.replace("\\|", "").count("|") == columns, f"{path.name}:{m}: not {columns - 1} columns"
+
+
+def test_docs_speak_of_the_tool_not_of_its_tracker():
+    """"Recommended until issue 20": a reader of the docs has no issue tracker."""
+    for path in _user_docs():
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            assert not re.search(r"\bissues?\b", line, re.I), f"{path.name}:{n}: {line}"
