@@ -254,3 +254,17 @@ def test_docs_speak_of_the_tool_not_of_its_tracker():
     for path in _user_docs():
         for n, line in enumerate(path.read_text().splitlines(), 1):
             assert not re.search(r"\bissues?\b", line, re.I), f"{path.name}:{n}: {line}"
+
+
+def test_the_readme_quick_example_is_the_recommended_mode_and_flies_what_it_says(cli):
+    """README's "quick" line recommended `--planning sweep --epsilon 0.1` after docs/planning.md had moved
+    on to `rmax --epsilon 0`; its "~N flown moves" is checked against `reproduce` with the same flags."""
+    line = next(ln for ln in (ROOT / "README.md").read_text().splitlines() if ln.startswith("$ uavq init quick "))
+    flags = line[2:].split("  #")[0].split()[3:]
+    recommended = re.search(r"\*\*Recommended: `([^`]+)`", (ROOT / "docs" / "planning.md").read_text()).group(1)
+    assert flags == recommended.split(), (flags, recommended)
+    claimed = int(re.search(r"~(\d+) flown moves", line).group(1))
+    r = cli("reproduce", *flags, "--seeds", "40", "--episodes", "50", "--json")
+    assert r.exit_code == 0, r.output
+    measured = __import__("json").loads(r.output)["until_converged"]["moves"]["median"]
+    assert abs(measured - claimed) <= 0.1 * claimed, (claimed, measured)
