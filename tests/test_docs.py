@@ -1,6 +1,7 @@
 """Every command has help text (sqlite-utils test_docs style), and the top-level help lists the core."""
 
 import re
+from pathlib import Path
 
 import pytest
 from typer.main import get_command
@@ -268,3 +269,45 @@ def test_the_readme_quick_example_is_the_recommended_mode_and_flies_what_it_says
     assert r.exit_code == 0, r.output
     measured = __import__("json").loads(r.output)["until_converged"]["moves"]["median"]
     assert abs(measured - claimed) <= 0.1 * claimed, (claimed, measured)
+
+
+def _console(path: Path):
+    """Every `$ command` in a doc's console blocks, with the lines it is shown printing."""
+    text, steps = path.read_text(), {}
+    for block in re.findall(r"```console\n(.*?)\n```", text, re.S):
+        command = None
+        for line in block.splitlines():
+            if line.startswith("$ "):
+                command = line[2:].split("  #")[0].strip()
+                steps[command] = []
+            elif command is not None:
+                steps[command].append(line)
+    return steps
+
+
+SHOWN = [  # (doc, command, what the doc's session was made with)
+    ("guide-analysis.md", "uavq reproduce", ()),
+    ("guide-analysis.md", "uavq reproduce --seeds 100 --json", ()),
+    ("guide-analysis.md", "uavq reproduce --goal 6,5", ()),
+    ("guide.md", "uavq history demo | head -4", ("init demo", "train-episode demo -n 3 --quiet")),
+    ("guide.md", "uavq history demo --episodes | head -4", ("init demo", "train-episode demo -n 3 --quiet")),
+]
+
+
+@pytest.mark.parametrize("doc, command, setup", SHOWN, ids=[f"{d}:{c}" for d, c, _ in SHOWN])
+def test_the_guides_show_real_output(cli, doc, command, setup):
+    """docs/guide.md showed episodes of 88/34/91 steps where seed 0 flies 30/92/59; guide-analysis.md's
+    reproduce table had no "batteries to converge" row and printed 875–1164.1 for 875.0–1164.1."""
+    shown = _console(ROOT / "docs" / doc)[command]
+    for s in setup:
+        assert cli(*s.split()).exit_code == 0, s
+    argv, _, head = command.partition(" | head -")
+    r = cli(*argv.split()[1:])
+    real = [ln.rstrip() for ln in r.output.splitlines() if ln.strip()]
+    if head:
+        real = real[:int(head)]
+    if argv.endswith("--json"):  # the doc folds it onto fewer lines
+        assert __import__("json").loads("\n".join(shown)) == __import__("json").loads(r.output)
+        return
+    took = re.compile(r" in \d+\.\d+ s$")  # the one number that is the machine's, not uavq's
+    assert [took.sub("", ln) for ln in real] == [took.sub("", ln) for ln in shown], command
