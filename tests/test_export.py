@@ -91,3 +91,40 @@ def test_train_episode_writes_each_episodes_scalars_as_it_ends(root, tmp_path):
     after = {(v.tag, ev.step): v.simple_value
              for ev in read_events(Path(json.loads(r.stdout)["event_file"])) for v in ev.summary.value}
     assert got == after and len(got) == 4 * 6
+
+
+def test_nothing_finished_writes_no_event_file_and_says_so(root, tmp_path):
+    """A session with no finished episode used to get an event file with no scalars in it (an empty run in
+    TensorBoard's list), from export and from a training run that ended mid-episode alike."""
+    assert run_uavq(root, "init", "s").returncode == 0
+    logdir = tmp_path / "tb"
+    r = run_uavq(root, "export", "s", "--tensorboard", logdir)
+    assert r.returncode == 2 and r.stdout == "", (r.stdout, r.stderr)
+    assert r.stderr.strip() == ("error: session 's' has no finished episode yet: nothing to export, no file written "
+                                "(train it first: uavq train-episode s)")
+    r = run_uavq(root, "train-episode", "s", "--max-steps", "3", "--quiet", "--tensorboard", logdir)
+    assert r.returncode == 0, r.stderr
+    assert f"--tensorboard: no episode finished in this run, so no event file was written to {logdir}" in r.stderr
+    assert not logdir.exists() or not list(logdir.glob("events.out.tfevents.*"))
+    r = run_uavq(root, "train-episode", "s", "--quiet", "--tensorboard", logdir)  # this run finishes episode 1
+    assert r.returncode == 0 and "no event file" not in r.stderr, r.stderr
+    (live,) = logdir.glob("events.out.tfevents.*")
+    assert {ev.step for ev in read_events(live) if ev.summary.value} == {1}
+
+
+def test_the_docs_tensorboard_folders_are_ignored_by_git():
+    """`uavq export demo --tensorboard runs/demo` (README) left runs/ untracked in the working copy."""
+    import re
+    import shutil
+    import subprocess
+
+    repo = Path(__file__).resolve().parent.parent
+    if shutil.which("git") is None or not (repo / ".git").exists():
+        pytest.skip("not a git working copy")
+    docs = [repo / "README.md", *sorted((repo / "docs").glob("*.md"))]
+    folders = {m for p in docs for m in re.findall(r"--tensorboard (runs/\S+)", p.read_text())}
+    assert folders, "the docs show no --tensorboard folder"
+    for folder in sorted(folders):
+        probe = f"{folder}/events.out.tfevents.1.uavq-demo.1"
+        r = subprocess.run(["git", "check-ignore", "-q", probe], cwd=repo)
+        assert r.returncode == 0, f"{probe} is not ignored by .gitignore"

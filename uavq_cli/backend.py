@@ -94,6 +94,10 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
     """The session's backend, or ``backend``/``connect`` given on the command line instead.
     ``sim_speed`` paces the simulator at that many times real time (ignored by a real vehicle)."""
     kind = backend or cfg.backend
+    if kind == "none":
+        raise InvalidConfig("the session's moves were journalled without flight (an environment with flight=\"none\", "
+                            "backend none): fly it with --backend sim, or --backend mavlink --connect URL (uavq set "
+                            "NAME --backend ... makes that its default)")
     check_backend_options(kind, connect, sim_speed)
     if kind == "sim":
         from .sim import SimBackend

@@ -294,7 +294,7 @@ class SessionConfig(Section):
     learning: LearningConfig = field(default_factory=LearningConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     sim: SimConfig = field(default_factory=SimConfig)
-    backend: Literal["sim", "mavlink"] = "sim"
+    backend: Literal["sim", "mavlink", "none"] = "sim"  # none: journalled by uavq/Room-v0 with flight="none"
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     warm_start: Optional[WarmStart] = None

@@ -128,8 +128,9 @@ class RoomEnv(gymnasium.Env):
         from .session import create_session, open_for_training, session_dir
         from .warmstart import differences
 
-        if not session_dir(root, name).exists():
-            create_session(root, name, self.config)
+        if not session_dir(root, name).exists():  # flight="none": the session says its moves were not flown
+            create_session(root, name, self.config if self.flight != "none" else
+                           self.config.model_copy(update={"backend": "none"}))
         s = open_for_training(root, name)
         unlike = differences(s.config, self.config)  # the room and its rewards, as a warm start compares them
         if unlike:

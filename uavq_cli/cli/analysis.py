@@ -20,7 +20,7 @@ from ..errors import InvalidConfig
 from ..grid import SMALL_ROOM_MAX_CELLS, format_cell
 from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
                      err_console, room_option, handle_errors, planning_section, print_json, sessions_root)
-from .text import epsilon_text, planning_text, size_text
+from .text import epsilon_text, planning_text, plural, size_text
 
 PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps"}
 
@@ -173,10 +173,10 @@ def reproduce_cmd(
     if cfg.planning.mode == "none" and err_console.is_terminal and not json_out:  # never a blank screen
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-        with Progress(TextColumn("training {task.fields[seeds]} seeds"), BarColumn(), MofNCompleteColumn(),
+        with Progress(TextColumn("training {task.fields[seeds]}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("episodes"), TimeRemainingColumn(), console=err_console.real(),
                       transient=True) as bar:
-            task = bar.add_task("reproduce", total=seeds * episodes, seeds=seeds)
+            task = bar.add_task("reproduce", total=seeds * episodes, seeds=plural(seeds, "seed"))
             runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
                              on_progress=lambda done, total: bar.update(task, completed=done))
     else:  # with planning the seeds run one at a time: "seed i/N"
@@ -212,7 +212,8 @@ def reproduce_cmd(
     pp = (lambda text: text) if is_paper_setup else (lambda text: f"{text} (5x5)")
     from rich.table import Table
 
-    table = Table(title=f"uavq reproduce: {seeds} seeds × {episodes} episodes, {size_text(cfg.grid)} grid "
+    table = Table(title=f"uavq reproduce: {plural(seeds, 'seed')} × {plural(episodes, 'episode')}, "
+                        f"{size_text(cfg.grid)} grid "
                         f"{format_cell(cfg.grid.start)} → {format_cell(cfg.grid.goal)}, "
                         f"α={alpha:g} γ={gamma:g} ε={epsilon_text(epsilon, epsilon_decay, epsilon_min)}"
                         + ("" if cfg.planning.mode == "none" else
@@ -234,23 +235,25 @@ def reproduce_cmd(
                   *_stat(summary["steps_per_episode_after_convergence"]))
     table.add_row("batteries to converge (110 moves each)", "—", *_stat(summary["batteries_to_converge"]))
     if "moves_to_proof" in summary:
-        table.add_row(f"moves to proof ({summary['seeds_proved']} of {seeds} seeds)", "—",
+        table.add_row(f"moves to proof ({summary['seeds_proved']} of {plural(seeds, 'seed')})", "—",
                       *_stat(summary["moves_to_proof"]))
     uc = summary["until_converged"]
     if cfg.planning.mode != "none":  # the paper's table stays as it was (the JSON has the numbers)
         table.add_row(
-            f"moves until --until-converged stops ({uc['seeds_stopped']} of {seeds} seeds)", "—",
+            f"moves until --until-converged stops ({uc['seeds_stopped']} of {plural(seeds, 'seed')})", "—",
             *_stat(uc["moves"]))
     console.print(table)
     if cfg.planning.mode != "none":
         console.print(f"planning: {planning_text(cfg.planning.mode, cfg.planning.steps)}; "
                       f"{summary['planning']['compute_ms_per_flown_step']:.3f} ms of compute per flown step")
-    console.print(f"{summary['seeds_converged']} of {seeds} seeds converged within {episodes} episodes; "
-                  f"{summary['total_learning_steps']:,} Q-updates in {elapsed:.2f} s")
+    updates = summary["total_learning_steps"]
+    console.print(f"{summary['seeds_converged']} of {plural(seeds, 'seed')} converged within "
+                  f"{plural(episodes, 'episode')}; {updates:,} Q-update{'' if updates == 1 else 's'} in "
+                  f"{elapsed:.2f} s")
     if png is not None:
         console.print(f"wrote {png}")
     if csv_out is not None:
-        console.print(f"wrote {csv_out} ({seeds} seeds)")
+        console.print(f"wrote {csv_out} ({plural(seeds, 'seed')})")
 
 
 @handle_errors

@@ -9,6 +9,7 @@ import typer
 
 from ..errors import InvalidConfig
 from .common import JsonOption, SessionsDirOption, console, handle_errors, open_read, print_json
+from .text import plural
 
 
 @handle_errors
@@ -29,7 +30,8 @@ def export(name: str = typer.Argument(..., help="Session name."),
         print_json({"session": name, "event_file": str(path), "scalars": n, "episodes": len(s.episodes),
                     "tags": list(TAGS)})
         return
-    console.print(f"wrote {n} scalars ({len(s.episodes)} episodes × {len(TAGS)} tags) to {path}", soft_wrap=True,
+    console.print(f"wrote {plural(n, 'scalar')} ({plural(len(s.episodes), 'episode')} × {len(TAGS)} tags) to {path}",
+                  soft_wrap=True,
                   highlight=False)
     console.print(f"view them with: tensorboard --logdir {tensorboard}", soft_wrap=True, highlight=False)
 

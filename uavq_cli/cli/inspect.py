@@ -18,7 +18,7 @@ import typer
 from ..errors import InvalidConfig
 from ..grid import ACTION_NAMES, format_cell
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
-from .text import epsilon_text, levels_text, planning_text, proof_text, sparkline, warm_start_text
+from .text import epsilon_text, levels_text, planning_text, plural, proof_text, sparkline, warm_start_text
 
 
 @handle_errors
@@ -39,7 +39,7 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     rows.append(("session", f"{name}  ({st.path})"))
     size = f"{g.width}x{g.height}" + (f"x{g.levels}" if g.levels is not None else "")
     rows.append(("grid", f"{size}, start {format_cell(g.start)}, goal {format_cell(g.goal)}"
-                 + (f", {len(g.obstacles)} obstacles" if g.obstacles else "")))
+                 + (f", {plural(len(g.obstacles), 'obstacle')}" if g.obstacles else "")))
     if g.levels is not None:
         rows.append(("levels", levels_text(s.config.grid, label=False)))
     eps = epsilon_text(st.epsilon, st.epsilon_decay, st.epsilon_min, st.epsilon_now)
@@ -55,8 +55,10 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
                          + (f" (last {min(60, len(steps))} episodes drawn)" if len(steps) > 60 else "")))
     ip = st.in_progress
     rows.append(("in progress", "none (the next episode starts at the start cell)" if ip is None else
-                 f"episode {ip.episode}: {ip.steps} steps so far, UAV at {format_cell(ip.cell)}"))
-    rows.append(("total", f"{st.total_steps} steps, {round(st.total_flight_time_s, 3):.1f} s of flight"))
+                 f"episode {ip.episode}: {plural(ip.steps, 'step')} so far, UAV at {format_cell(ip.cell)}"))
+    flown = (f"{round(st.total_flight_time_s, 3):.1f} s of flight" if st.backend != "none" or st.total_flight_time_s
+             else "not flown (journalled by an environment with flight=\"none\")")
+    rows.append(("total", f"{plural(st.total_steps, 'step')}, {flown}"))
     if st.greedy_optimal is None:
         rows.append(("greedy policy", "grid too large to check here"))
     else:
@@ -64,9 +66,9 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
         if st.greedy_optimal:
             since = (f", since episode {st.greedy_optimal_since_episode}" if st.greedy_optimal_since_episode
                      else "")
-            verdict = f"OPTIMAL ({sp} steps{since})"
+            verdict = f"OPTIMAL ({plural(sp, 'step')}{since})"
         else:
-            verdict = f"not optimal yet (the shortest path is {sp} steps)"
+            verdict = f"not optimal yet (the shortest path is {plural(sp, 'step')})"
         if st.first_optimal_episode:
             verdict += f"; first optimal after episode {st.first_optimal_episode}"
         rows.append(("greedy policy", verdict))

@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from .common import JsonOption, SessionsDirOption, err_console, handle_errors, print_json, sessions_root
+from .text import plural
 
 RECOVERY_HINT = "uavq check {name} reports every damaged file; uavq rebuild {name} rewrites a damaged snapshot " \
                 "from the journal"
@@ -44,7 +45,7 @@ def check_cmd(name: str = typer.Argument(..., help="Session name."), json_out: b
         if damaged:
             out.append(f"session {name} is DAMAGED ({len(damaged)} problem{'s' if len(damaged) > 1 else ''})\n")
         else:
-            out.append(f"session {name} is sound: {report.steps} committed steps\n")
+            out.append(f"session {name} is sound: {plural(report.steps, 'committed step')}\n")
         sys.stdout.write("".join(out))
     if not report.sound:
         raise typer.Exit(1)

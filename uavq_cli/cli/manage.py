@@ -12,6 +12,7 @@ import typer
 from ..errors import InvalidConfig
 from .common import (EXTNAV_HELP, EXTNAV_OPTIONS, JsonOption, SessionsDirOption, console, err_console,
                      err_line, extnav_settings, handle_errors, pair_option, print_json, sessions_root)
+from .text import plural
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -111,7 +112,8 @@ def rm_cmd(name: str = typer.Argument(..., help="Session to delete."),
         if json_out:
             raise InvalidConfig("rm --json needs --yes (there is no one to ask)")
         row = next((r for r in summarize_sessions(root) if r.name == name), None)
-        what = f" ({row.episodes} episodes, {row.steps} steps)" if row and row.problem is None else ""
+        what = (f" ({plural(row.episodes, 'episode')}, {plural(row.steps, 'step')})"
+                if row and row.problem is None else "")
         answer = _ask_yes_no(f"delete session {name}{what}? [y/N]: ")
         if answer is not True:
             err_line("nothing deleted")

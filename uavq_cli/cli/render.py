@@ -18,7 +18,7 @@ from ..grid import (SMALL_ROOM_MAX_CELLS, ACTION_ARROWS, ACTION_ARROWS_3D, ACTIO
                     nearest_cell, nearest_cell_3d)
 from ..records import StepRecord
 from ..summary import optimal_streak
-from .text import metres_text, sparkline
+from .text import metres_text, plural, sparkline
 
 
 def _heat(value: float, lo: float, hi: float) -> str:
@@ -32,16 +32,17 @@ def _heat(value: float, lo: float, hi: float) -> str:
 
 
 def grid_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (), q: Optional[np.ndarray] = None,
-              arrows: bool = False, max_cells: int = 40) -> Text:
-    """The grid as text, north up: S start, G goal, █ obstacles, ◉ the UAV, · cells on ``path``; with
-    ``q`` each cell's background shows its state value and ``arrows`` adds the greedy action. A room with
-    levels is drawn level by level (:func:`grid_levels_view`)."""
+              arrows: bool = False, max_cells: int = 40, start: Optional[Cell] = None) -> Text:
+    """The grid as text, north up: S the start (``start``, e.g. where ``fly-policy --from`` began; the
+    room's start by default), G goal, █ obstacles, ◉ the UAV, · cells on ``path``; with ``q`` each cell's
+    background shows its state value and ``arrows`` adds the greedy action. A room with levels is drawn
+    level by level (:func:`grid_levels_view`)."""
     if grid.dims == 3:
-        return grid_levels_view(grid, uav, path, q, arrows, max_cells)
+        return grid_levels_view(grid, uav, path, q, arrows, max_cells, start=start)
     w, h = grid.width, grid.height
     if w > max_cells or h > max_cells:
         return Text(f"({w}x{h} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
-    return _draw_level(grid, None, uav, set(path), q, arrows, *_value_scale(grid, q))
+    return _draw_level(grid, None, uav, set(path), q, arrows, *_value_scale(grid, q), start=start)
 
 
 def _value_scale(grid: Grid, q: Optional[np.ndarray]) -> tuple[Optional[np.ndarray], float, float]:
@@ -55,9 +56,10 @@ def _value_scale(grid: Grid, q: Optional[np.ndarray]) -> tuple[Optional[np.ndarr
 
 
 def _draw_level(grid: Grid, z: Optional[int], uav, on_path: set, q, arrows: bool, values, lo: float,
-                hi: float) -> Text:
+                hi: float, start: Optional[Cell] = None) -> Text:
     """One level of the room (``z``; None: the flat room) as text, the cell numbers along the top and left."""
     w, h = grid.width, grid.height
+    start = grid.start if start is None else tuple(start)
     out = Text()
     if z is not None:
         out.append(f"level {z}".center(4 + 4 * w) + "\n", style="bold")
@@ -80,7 +82,7 @@ def _draw_level(grid: Grid, z: Optional[int], uav, on_path: set, q, arrows: bool
                 row = q[grid.index(c)]
                 glyph = grid.action_arrows[int(np.argmax(row))] if np.any(row != 0) else "·"
                 gstyle = "bold white"
-            elif c == grid.start:
+            elif c == start:
                 glyph, gstyle = "S", "bold cyan"
             elif c in on_path:
                 glyph, gstyle = "•", "cyan"
@@ -95,7 +97,7 @@ def _draw_level(grid: Grid, z: Optional[int], uav, on_path: set, q, arrows: bool
 
 def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
                      q: Optional[np.ndarray] = None, arrows: bool = False, max_cells: int = 40,
-                     levels: Optional[Sequence[int]] = None):
+                     levels: Optional[Sequence[int]] = None, start: Optional[Cell] = None):
     """A room with levels: every level (or those in ``levels``) drawn as :func:`grid_view` draws the 2-D
     room, side by side from the lowest up; the greedy action's glyph is ⊙ for Up and ⊗ for Down. One heat
     scale for all the room's levels."""
@@ -106,7 +108,8 @@ def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell
         return Text(f"({w}x{h}x{grid.levels} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
     scale = _value_scale(grid, q)
     on_path = set(path)
-    return _Levels([_draw_level(grid, z, uav, on_path, q, arrows, *scale) for z in shown_levels], 4 + 4 * w)
+    return _Levels([_draw_level(grid, z, uav, on_path, q, arrows, *scale, start=start) for z in shown_levels],
+                   4 + 4 * w)
 
 
 class _Levels:
@@ -260,8 +263,8 @@ class TrainingView:
         now = "optimal" if s.episodes and s.episodes[-1].greedy_optimal else "not optimal yet"
         proof = "" if self.proof_line is None else f"; {self.proof_line}"
         if self.patience:
-            return f"greedy policy {now}; optimal {run} of {self.patience} episodes in a row{proof}"
-        return f"greedy policy {now}; optimal {run} episode{'' if run == 1 else 's'} in a row{proof}"
+            return f"greedy policy {now}; optimal {run} of {plural(self.patience, 'episode')} in a row{proof}"
+        return f"greedy policy {now}; optimal {plural(run, 'episode')} in a row{proof}"
 
     def __rich_console__(self, console, options):
         s = self.session
@@ -286,7 +289,7 @@ class TrainingView:
             info.add_row("flying", _flying_text(self.move, self.epsilon))
         else:
             done = s.episodes[-1]
-            info.add_row("episode", f"{done.episode}  (reached the goal in {done.steps} steps, "
+            info.add_row("episode", f"{done.episode}  (reached the goal in {plural(done.steps, 'step')}, "
                                     f"return {done.ret:.0f})")
             info.add_row("last move", _flying_text((goal.s, goal.a, goal.s2)) + "  (the goal)")
         if pos is not None and len(pos) == 3:  # a room with levels: z is the altitude
@@ -303,7 +306,7 @@ class TrainingView:
         info.add_row("steps, total", f"{s.total_steps}   flight {s.total_flight_s:.1f} s")
         if hist:
             last = s.episodes[-1]
-            info.add_row("last episode", f"{last.steps} steps, return {last.ret:.0f}"
+            info.add_row("last episode", f"{plural(last.steps, 'step')}, return {last.ret:.0f}"
                          + (f" (shortest {self.shortest})" if self.shortest else ""))
             info.add_row("episodes", sparkline(hist, max(10, min(60, options.max_width - 40))))
         info.add_row("convergence", self._convergence())
@@ -334,7 +337,8 @@ class FlightView:
         info.add_column(style="bold", no_wrap=True)
         info.add_column()
         n = len(self.actions)
-        info.add_row("greedy policy", f"move {min(self.done + 1, n)} of {n}" if self.done < n else f"{n} moves flown")
+        info.add_row("greedy policy",
+                     f"move {min(self.done + 1, n)} of {n}" if self.done < n else f"{plural(n, 'move')} flown")
         if self.done < n:
             info.add_row("flying", _flying_text((self.cells[self.done], self.actions[self.done],
                                                  self.cells[self.done + 1])))
@@ -344,5 +348,6 @@ class FlightView:
         info.add_row("UAV cell", format_cell(here))
         if self.last_info:
             info.add_row("vehicle", self.last_info)
-        yield Panel(_side_by_side(grid_view(s.grid, here, self.cells), info, options.max_width),
+        drawn = grid_view(s.grid, here, self.cells, start=self.cells[0])  # S: where this flight began
+        yield Panel(_side_by_side(drawn, info, options.max_width),
                     title=f"uavq · {s.name} · fly-policy · {self.backend.name}", border_style="cyan")

@@ -57,14 +57,14 @@ def proof_text(p) -> str:
 
 
 def warm_start_text(ws) -> str:
-    return (f"from session {ws['session']} ({ws['total_steps']} steps, {ws['episodes']} episodes, "
-            f"{ws['transitions']} transitions, backend {ws['backend']}, planning {ws['planning']})")
+    return (f"from session {ws['session']} ({plural(ws['total_steps'], 'step')}, {plural(ws['episodes'], 'episode')}, "
+            f"{plural(ws['transitions'], 'transition')}, backend {ws['backend']}, planning {ws['planning']})")
 
 
 def episode_line(e) -> str:
     """One finished episode's verdict (an :class:`~uavq_cli.records.EpisodeSummary`), the same with and
     without the live view."""
-    return (f"episode {e.episode}: {e.steps} steps, return {e.ret:.0f}, flight {e.flight_time_s:.1f} s, "
+    return (f"episode {e.episode}: {plural(e.steps, 'step')}, return {e.ret:.0f}, flight {e.flight_time_s:.1f} s, "
             f"greedy policy {'optimal' if e.greedy_optimal else 'not optimal yet'}")
 
 

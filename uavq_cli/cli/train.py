@@ -220,6 +220,8 @@ def train_episode(
                         f"and continues the episode)" if s.config.backend == "mavlink" or backend == "mavlink"
                         else f"; {what}, then run: uavq train-episode {name} to continue the episode")
             raise fail(f"{exc} — session saved at {where}{hint}{_unsafe(exc)}", _exit_code(exc)) from None
+        if scalars is not None and not scalars.episodes:
+            say(f"--tensorboard: no episode finished in this run, so no event file was written to {tensorboard}")
         if json_out:
             from ..summary import status_data
 
@@ -229,8 +231,8 @@ def train_episode(
             print_json(d)
             return
         if result.stopped == "max_steps":
-            console.print(f"stopped after {result.steps} steps (--max-steps); episode {s.episode} is at step {s.k}, "
-                          f"cell {format_cell(s.cell)}: the next train-episode continues it")
+            console.print(f"stopped after {plural(result.steps, 'step')} (--max-steps); episode {s.episode} is at "
+                          f"step {s.k}, cell {format_cell(s.cell)}: the next train-episode continues it")
         elif result.stopped == "proved":
             p = s.proof()
             where = ("" if s.k == 0 else f"; episode {s.episode} stopped at step {s.k}, cell {format_cell(s.cell)} "
@@ -240,8 +242,8 @@ def train_episode(
         elif result.stopped == "converged":
             first, conv_at = s.convergence()
             console.print(f"converged: the greedy policy has been optimal since episode {conv_at} "
-                          f"({patience} episodes in a row); {result.steps} steps flown in this run, "
-                          f"{plural(len(s.episodes), 'episode')} done")
+                          f"({plural(patience, 'episode')} in a row); {plural(result.steps, 'step')} flown in this "
+                          f"run, {plural(len(s.episodes), 'episode')} done")
         else:
             conv = s.greedy_optimal_now()
             console.print(f"{plural(result.steps, 'step')} flown; {plural(len(s.episodes), 'episode')} done; "
@@ -335,10 +337,10 @@ def fly_policy_cmd(
             return
         from .render import grid_view
 
-        console.print(grid_view(s.grid, uav=flight.cells[-1], path=flight.cells))
+        console.print(grid_view(s.grid, uav=flight.cells[-1], path=flight.cells, start=start))
         console.print(" → ".join(format_cell(c) for c in flight.cells))
-        console.print(f"{d['steps']} steps (shortest {d['shortest_path_steps']})"
-                      f"{' — optimal' if d['optimal'] else ''}, {sum(flight.flight_times_s):.1f} s of flight")
+        console.print(f"{plural(d['steps'], 'step')} (shortest {d['shortest_path_steps']}) — "
+                      f"{'optimal' if d['optimal'] else 'not optimal'}, {sum(flight.flight_times_s):.1f} s of flight")
     except StderrFailed as exc:
         raise exc.with_committed("fly-policy writes nothing, the session is as it was; send stderr somewhere it can "
                                  "be written and run fly-policy again") from None
