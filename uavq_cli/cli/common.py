@@ -233,14 +233,17 @@ def extnav_settings(gps_origin: Optional[str], mocap: Optional[str], mocap_body:
 
 
 def sessions_root(sessions_dir: Optional[Path]) -> Path:
-    """The sessions root: ``--sessions-dir``, else UAVQ_SESSIONS_DIR, else ./sessions. An empty one is
-    InvalidConfig naming which (click reads an empty variable as unset, and ``Path("")`` is ``.``)."""
-    if isinstance(sessions_dir, _EmptyPath):
-        raise InvalidConfig("--sessions-dir is empty: give the folder holding the sessions, or leave the option "
-                            "out for ./sessions")
-    if sessions_dir is None and os.environ.get("UAVQ_SESSIONS_DIR") == "":
-        raise InvalidConfig("UAVQ_SESSIONS_DIR is set but empty: set it to the folder holding the sessions, or "
-                            "unset it for ./sessions")
+    """The sessions root: ``--sessions-dir``, else UAVQ_SESSIONS_DIR, else ./sessions. An empty or
+    whitespace-only one is InvalidConfig naming which (click reads an empty variable as unset, ``Path("")`` is
+    ``.``, and a folder called "  " is a typing slip, not a choice)."""
+    env = os.environ.get("UAVQ_SESSIONS_DIR")
+    given = None if sessions_dir is None else "" if isinstance(sessions_dir, _EmptyPath) else str(sessions_dir)
+    if given is not None and not given.strip() and not (given and given == env):
+        raise InvalidConfig(f"--sessions-dir is {'empty' if not given else 'only whitespace'}: give the folder "
+                            f"holding the sessions, or leave the option out for ./sessions")
+    if env is not None and not env.strip() and (given is None or given == env):
+        raise InvalidConfig(f"UAVQ_SESSIONS_DIR is set but {'empty' if not env else 'only whitespace'}: set it to "
+                            f"the folder holding the sessions, or unset it for ./sessions")
     return Path(sessions_dir) if sessions_dir else Path(os.getcwd()) / "sessions"
 
 
