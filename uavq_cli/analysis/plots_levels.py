@@ -78,8 +78,8 @@ def plot_values_levels(q: np.ndarray, grid: Grid, path: Path, dpi: int | None = 
         ax.set_title(f"level {z}")
         if z == 1:
             ax.set_ylabel("cell y (North)")
-    fig.colorbar(im, ax=list(axes), label=r"$V(s)$ (reward units)", shrink=0.85)
     fig.suptitle(title + "   (⊙ Up, ⊗ Down)")
+    _colour_bar_beside(fig, axes, im, r"$V(s)$ (reward units)")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     import matplotlib
@@ -87,6 +87,21 @@ def plot_values_levels(q: np.ndarray, grid: Grid, path: Path, dpi: int | None = 
     with matplotlib.rc_context({"svg.fonttype": "none"}):  # no tight_layout: the shared colour bar
         fig.savefig(path, dpi=dpi or DPI)
     return path
+
+
+def _colour_bar_beside(fig, axes, im, label: str) -> None:
+    """The shared colour bar right of the last map, exactly as tall as the maps: the maps are square cells
+    (equal aspect), so their boxes are shorter than the space ``fig.colorbar(ax=...)`` divides, and a bar
+    sized by that space stood above and below them."""
+    width_in = fig.get_figwidth()
+    fig.subplots_adjust(left=0.9 / width_in, right=1 - 1.25 / width_in, top=0.8, bottom=0.16, wspace=0.25)
+    for ax in axes:
+        ax.apply_aspect()  # each map's box as drawn
+    y0 = min(ax.get_position().y0 for ax in axes)
+    y1 = max(ax.get_position().y1 for ax in axes)
+    x1 = max(ax.get_position().x1 for ax in axes)
+    cax = fig.add_axes((x1 + 0.2 / width_in, y0, 0.15 / width_in, y1 - y0))
+    fig.colorbar(im, cax=cax, label=label)
 
 
 def plot_trajectory_3d(grid: Grid, cell_size_m: float, levels_m: tuple[float, float], radius_m: float,
