@@ -60,7 +60,7 @@ def main() -> int:
             batteries, converged = 0, False
             while batteries < MAX_BATTERIES and not converged:
                 batteries += 1
-                r = run("train-episode", "lab", "--until-converged", "--quiet")
+                r = run("train-episode", "lab", "--until-converged")  # a pipe: one line per episode
                 if r.returncode == 0:
                     converged = "converged" in r.stdout + r.stderr
                     break

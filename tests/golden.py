@@ -28,38 +28,38 @@ MANIFEST = Path(__file__).resolve().parent / "golden" / "manifest.json"
 CASES: dict[str, list[list[str]]] = {
     "paper": [
         ["init", "s", "--seed", "3"],
-        ["train-episode", "s", "--episodes", "12", "--quiet"],
+        ["train-episode", "s", "--episodes", "12"],
         ["status", "s"], ["status", "s", "--json"], ["show-q", "s"], ["show-q", "s", "--format", "policy"],
         ["history", "s"], ["plot", "s", "--json"],
     ],
     "noisy-obstacles": [
         ["init", "s", "--grid", "6x4", "--goal", "6,2", "--obstacle", "3,2", "--obstacle", "4,3", "--seed", "11",
          "--gust", "0.05", "--noise", "0.02", "--wind", "0.1,-0.05", "--yaw", "20", "--epsilon-decay", "0.97"],
-        ["train-episode", "s", "--episodes", "8", "--quiet"],
+        ["train-episode", "s", "--episodes", "8"],
         ["status", "s"], ["show-q", "s", "--format", "policy"], ["plot", "s", "--json"],
     ],
     "dyna": [
         ["init", "s", "--planning", "dyna", "--planning-steps", "5", "--seed", "5"],
-        ["train-episode", "s", "--episodes", "6", "--quiet"], ["status", "s", "--json"],
+        ["train-episode", "s", "--episodes", "6"], ["status", "s", "--json"],
     ],
     "sweep": [
         ["init", "s", "--planning", "sweep", "--planning-steps", "0", "--seed", "2", "--epsilon", "0.1"],
-        ["train-episode", "s", "--episodes", "6", "--quiet"], ["status", "s"],
+        ["train-episode", "s", "--episodes", "6"], ["status", "s"],
     ],
     "sweep-n": [
         ["init", "s", "--planning", "sweep", "--planning-steps", "4", "--grid", "6x5", "--obstacle", "3,3",
          "--seed", "8"],
-        ["train-episode", "s", "--episodes", "6", "--quiet"], ["status", "s", "--json"],
+        ["train-episode", "s", "--episodes", "6"], ["status", "s", "--json"],
     ],
     "rmax": [
         ["init", "s", "--planning", "rmax", "--epsilon", "0"],
-        ["train-episode", "s", "--until-converged", "--quiet"], ["status", "s"], ["show-q", "s"],
+        ["train-episode", "s", "--until-converged"], ["status", "s"], ["show-q", "s"],
         ["fly-policy", "s"], ["plot", "s", "--json"],
     ],
     "levels": [
         ["init", "s", "--grid", "3x3x2", "--start", "1,1,1", "--goal", "3,3,2", "--obstacle", "2,2,1",
          "--seed", "4", "--noise", "0.01"],
-        ["train-episode", "s", "--episodes", "6", "--quiet"],
+        ["train-episode", "s", "--episodes", "6"],
         ["status", "s"], ["show-q", "s"], ["show-q", "s", "--format", "policy"], ["plot", "s", "--json"],
     ],
     "drone": [
@@ -76,13 +76,13 @@ CASES: dict[str, list[list[str]]] = {
     "levels-dyna": [
         ["init", "s", "--grid", "3x3x2", "--start", "1,1,1", "--goal", "3,3,2", "--planning", "dyna",
          "--planning-steps", "3", "--seed", "6"],
-        ["train-episode", "s", "--episodes", "4", "--quiet"], ["status", "s", "--json"],
+        ["train-episode", "s", "--episodes", "4"], ["status", "s", "--json"],
     ],
     # the PID's integral (Ki 0 in the paper): its bound and anti-wind-up paths, with noise and a yaw
     "pid-integral": [
         ["init", "s", "--grid", "4x3", "--goal", "4,3", "--seed", "8", "--kp", "0.6", "--ki", "0.5",
          "--noise", "0.02", "--gust", "0.05", "--yaw", "35"],
-        ["train-episode", "s", "--episodes", "3", "--quiet"], ["status", "s", "--json"],
+        ["train-episode", "s", "--episodes", "3"], ["status", "s", "--json"],
     ],
 }
 

@@ -60,7 +60,7 @@ def test_init_options_reach_the_config(cli, root):
 
 def test_train_episode_then_status(cli, root):
     cli("init", "s", "--seed", "2")
-    r = cli("train-episode", "s", "--quiet")
+    r = cli("train-episode", "s")  # not a terminal: plain lines, one per episode and the summary
     assert r.exit_code == 0, r.output
     assert "episode 1:" in r.stdout and re.search(r"\b1 episodes? done", r.stdout)
     d = _json(cli("status", "s", "--json"))

@@ -76,3 +76,16 @@ def test_fly_policy_from_another_cell_marks_it_and_gives_a_verdict(cli, root):
     assert "7 steps (shortest 5) — not optimal, " in r.stdout, r.stdout
     r = cli("fly-policy", "s", "--from", "3,2")
     assert "7 steps" not in r.stdout and "5 steps (shortest 5) — optimal, " in r.stdout, r.stdout
+
+
+def test_quiet_training_prints_only_its_closing_line(cli, root):
+    """--quiet printed a line per episode, exactly what a pipe gets without it: it now means the summary."""
+    for name in ("loud", "hush"):
+        assert cli("init", name).exit_code == 0
+    loud = cli("train-episode", "loud", "-n", "3")
+    hush = cli("train-episode", "hush", "-n", "3", "--quiet")
+    assert loud.exit_code == hush.exit_code == 0
+    lines = loud.stdout.splitlines()
+    assert [ln.split(":")[0] for ln in lines[:3]] == ["episode 1", "episode 2", "episode 3"], lines
+    summary = "181 steps flown; 3 episodes done; greedy policy not optimal yet"  # seed 0: 30 + 92 + 59
+    assert hush.stdout.splitlines() == lines[3:] == [summary]

@@ -115,7 +115,9 @@ def train_episode(
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
     heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the closing summary line: no live view and no "
+                                                             "line per episode (warnings and errors still go to "
+                                                             "stderr)."),
     tensorboard: Optional[Path] = typer.Option(
         None, "--tensorboard", help="Also write each episode's scalars (steps, return, ε, greedy-optimal, flight "
                                     "time) to a new TensorBoard event file in this folder as it ends; view with: "
@@ -174,7 +176,7 @@ def train_episode(
                     view.last_info = text
                     live.console.print(text, style="dim", markup=False, highlight=False)
 
-                def on_episode(self, session, summary):  # the same verdict line as --quiet, above the panel
+                def on_episode(self, session, summary):  # the verdict line a pipe gets, above the panel
                     live.console.print(episode_line(summary), markup=False, highlight=False)
 
             live = Live(view, console=console.real(), refresh_per_second=8, transient=False)
@@ -184,7 +186,7 @@ def train_episode(
                     say(text)
 
                 def on_episode(self, session, summary):
-                    if not json_out:
+                    if not json_out and not quiet:
                         console.print(episode_line(summary), highlight=False, markup=False)
 
         callback = CallbackList(Shown(), patience_rule, scalars)
