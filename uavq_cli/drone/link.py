@@ -26,6 +26,7 @@ from ..config import MavlinkConfig
 from ..errors import BackendError
 from .firmware import Firmware, firmware_for_autopilot
 from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, open_connection, result_name
+from .px4_events import event_of_frame
 from .setpoints import Hover
 from .streams import Streams
 from .telemetry import Telemetry, TelemetryDecoder
@@ -171,8 +172,8 @@ class Link:
         except OSError:
             self._eof = True
             return None
-        if msg is None or msg.get_type() == "BAD_DATA":
-            return None
+        if msg is not None and msg.get_type() in ("BAD_DATA", "UNKNOWN_410"):
+            msg = event_of_frame(msg.data)  # PX4's EVENT: pymavlink has no message 410 (drone/px4_events.py)
         return msg
 
     def pump(self, timeout_s: float = 0.05) -> Optional[str]:

@@ -18,7 +18,7 @@ from ..errors import BackendError
 from . import safety
 from .extnav import ExternalNav
 from .link import PROGRESS_EVERY_S, Link
-from .protocol import mav
+from .protocol import CommandRefused, mav
 from .room import Room
 from .safety import ON_GROUND_M
 
@@ -168,7 +168,14 @@ class Preflight:
 
     # ------------------------------------------------------------------ arming and the takeoff
     def arm(self) -> None:
-        self.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "arming", 1.0)
+        try:
+            self.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "arming", 1.0)
+        except CommandRefused as exc:  # quote the autopilot's reasons: ArduPilot's PreArm line, PX4's checks
+            self.link.wait(lambda: False, "the autopilot's reasons", wall_s=0.5, fail=False)  # PX4's come after
+            why = self.tel.prearm_text
+            if why and why not in str(exc):
+                raise CommandRefused(f"{exc} — the autopilot's checks: {why}", exc.result) from None
+            raise
         self.link.wait(lambda: self.tel.armed, "the armed flag in HEARTBEAT", wall_s=self.cfg.command_timeout_s)
         self.info(f"armed ({self.link.firmware.name})")
 

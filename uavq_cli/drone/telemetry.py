@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from .protocol import mav
+from .px4_events import ArmingReport
 from .velocity_bias import VelocityBias
 
 GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS fix", 5: "RTK float", 6: "RTK fixed",
@@ -92,6 +93,7 @@ class Telemetry:
     gps: Optional[str] = None  # GPS_RAW_INT in words, when the autopilot sends it
     texts: list[str] = field(default_factory=list)
     prearm_text: Optional[str] = None  # the latest "PreArm: ..." / "Arm: ..." STATUSTEXT (ArduPilot's reasons)
+    #                                    or arming/health check EVENT (PX4's)
     acks: dict[int, int] = field(default_factory=dict)  # command → MAV_RESULT of its latest COMMAND_ACK
     clock: VehicleClock = field(default_factory=VehicleClock)
     gps_fix: Optional[int] = None        # GPS_RAW_INT.fix_type (0: no GPS at all)
@@ -119,6 +121,7 @@ class TelemetryDecoder:
         self.reboot: Optional[tuple[float, float]] = None
         self._vel_bias = VelocityBias()
         self._clock_anchor: Optional[tuple[float, float]] = None  # (wall, vehicle) s of the last ratio sample
+        self._px4_checks = ArmingReport()
 
     def decode(self, msg, now: float) -> Optional[str]:
         """Fold one message (received at wall time ``now``) into the telemetry; return the text of a
@@ -170,6 +173,12 @@ class TelemetryDecoder:
                 t.texts = (t.texts + [text])[-10:]
                 if text.lower().startswith(("prearm", "arm:")):
                     t.prearm_text = text
+                return text
+        elif kind == "EVENT":  # PX4 says why it will not arm as events (drone/px4_events.py), in its words
+            text = self._px4_checks.feed(msg.id, msg.arguments)
+            t.prearm_text = self._px4_checks.blocking
+            if text:
+                t.texts = (t.texts + [text])[-10:]
                 return text
         elif kind == "PARAM_VALUE":
             t.params[msg.param_id.rstrip("\x00")] = (msg.param_value, msg.param_type)
