@@ -1,6 +1,7 @@
 """Every command has help text (sqlite-utils test_docs style), and the top-level help lists the core."""
 
 import re
+from pathlib import Path
 
 import pytest
 from typer.main import get_command
@@ -87,6 +88,32 @@ def _help(runner, *args):
 def test_help_shows_defaults_written_in_the_help_text(runner, args, shown):
     """Rich markup used to eat "[default: …]" and leave "Goal cell X,Y ."."""
     assert shown in _help(runner, *args)
+
+
+@pytest.mark.parametrize("args", [("export",), ("train-episode",)])
+def test_tensorboard_help_names_the_extra_to_install(runner, args):
+    """"Needs uavq[tensorboard]." was cut to "Needs uavq." (rich read "[tensorboard]" as a style tag)."""
+    assert "Needs uavq[tensorboard]." in _help(runner, *args)
+
+
+_RICH_TAG = re.compile(r"(\\*)\[([a-z#/@][^[]*?)]")  # rich.markup's tag pattern: an even run of \ before [ opens one
+
+
+def _all_commands(cmd=None, path=()):
+    cmd = cmd or get_command(app)
+    yield path, cmd
+    for name, sub in getattr(cmd, "commands", {}).items():
+        yield from _all_commands(sub, (*path, name))
+
+
+def test_no_help_text_has_a_bracket_rich_would_eat():
+    """Every "[word…]" in a command's or an option's help is written "\\[word…]", so rich prints it."""
+    eaten = []
+    for path, cmd in _all_commands():
+        for where, text in [("", cmd.help)] + [(p.opts[0], getattr(p, "help", None)) for p in cmd.params]:
+            eaten += [(" ".join(path), where, m.group(0)) for m in _RICH_TAG.finditer(text or "")
+                      if len(m.group(1)) % 2 == 0]
+    assert not eaten, eaten
 
 
 def test_init_help_groups_its_options_into_panels(runner):
@@ -192,3 +219,95 @@ def test_the_readme_tour_shows_real_output(cli, root):
             expected = [stamp.sub("", ln) for ln in expected if not ln.startswith("demo ")]
             real = [stamp.sub("", ln) for ln in real]
         assert real == expected, command
+
+
+def _user_docs():
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _tables(text: str):
+    """Each markdown table outside code fences, as a list of (line number, line)."""
+    table, fenced = [], False
+    for n, line in enumerate(text.splitlines() + [""], 1):
+        fenced ^= line.startswith("```")
+        if not fenced and line.startswith("|"):
+            table.append((n, line.strip()))
+        elif table:
+            yield table
+            table = []
+
+
+@pytest.mark.parametrize("path", _user_docs(), ids=lambda p: p.name)
+def test_every_docs_table_has_one_header_and_a_separator(path):
+    """docs/planning.md had a table with no separator row (rendered as text) and one whose header was
+    repeated as its first data row."""
+    for table in _tables(path.read_text()):
+        (n, header), rest = table[0], table[1:]
+        assert rest and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", rest[0][1]), f"{path.name}:{n}: no separator row"
+        columns = header.count("|")
+        for m, row in rest:
+            assert row != header, f"{path.name}:{m}: the header repeated as a row"
+            assert row.replace("\\|", "").count("|") == columns, f"{path.name}:{m}: not {columns - 1} columns"
+
+
+def test_docs_speak_of_the_tool_not_of_its_tracker():
+    """"Recommended until issue 20": a reader of the docs has no issue tracker."""
+    for path in _user_docs():
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            assert not re.search(r"\bissues?\b", line, re.I), f"{path.name}:{n}: {line}"
+
+
+def test_the_readme_quick_example_is_the_recommended_mode_and_flies_what_it_says(cli):
+    """README's "quick" line recommended `--planning sweep --epsilon 0.1` after docs/planning.md had moved
+    on to `rmax --epsilon 0`; its "~N flown moves" is checked against `reproduce` with the same flags."""
+    line = next(ln for ln in (ROOT / "README.md").read_text().splitlines() if ln.startswith("$ uavq init quick "))
+    flags = line[2:].split("  #")[0].split()[3:]
+    recommended = re.search(r"\*\*Recommended: `([^`]+)`", (ROOT / "docs" / "planning.md").read_text()).group(1)
+    assert flags == recommended.split(), (flags, recommended)
+    claimed = int(re.search(r"~(\d+) flown moves", line).group(1))
+    r = cli("reproduce", *flags, "--seeds", "40", "--episodes", "50", "--json")
+    assert r.exit_code == 0, r.output
+    measured = __import__("json").loads(r.output)["until_converged"]["moves"]["median"]
+    assert abs(measured - claimed) <= 0.1 * claimed, (claimed, measured)
+
+
+def _console(path: Path):
+    """Every `$ command` in a doc's console blocks, with the lines it is shown printing."""
+    text, steps = path.read_text(), {}
+    for block in re.findall(r"```console\n(.*?)\n```", text, re.S):
+        command = None
+        for line in block.splitlines():
+            if line.startswith("$ "):
+                command = line[2:].split("  #")[0].strip()
+                steps[command] = []
+            elif command is not None:
+                steps[command].append(line)
+    return steps
+
+
+SHOWN = [  # (doc, command, what the doc's session was made with)
+    ("guide-analysis.md", "uavq reproduce", ()),
+    ("guide-analysis.md", "uavq reproduce --seeds 100 --json", ()),
+    ("guide-analysis.md", "uavq reproduce --goal 6,5", ()),
+    ("guide.md", "uavq history demo | head -4", ("init demo", "train-episode demo -n 3 --quiet")),
+    ("guide.md", "uavq history demo --episodes | head -4", ("init demo", "train-episode demo -n 3 --quiet")),
+]
+
+
+@pytest.mark.parametrize("doc, command, setup", SHOWN, ids=[f"{d}:{c}" for d, c, _ in SHOWN])
+def test_the_guides_show_real_output(cli, doc, command, setup):
+    """docs/guide.md showed episodes of 88/34/91 steps where seed 0 flies 30/92/59; guide-analysis.md's
+    reproduce table had no "batteries to converge" row and printed 875–1164.1 for 875.0–1164.1."""
+    shown = _console(ROOT / "docs" / doc)[command]
+    for s in setup:
+        assert cli(*s.split()).exit_code == 0, s
+    argv, _, head = command.partition(" | head -")
+    r = cli(*argv.split()[1:])
+    real = [ln.rstrip() for ln in r.output.splitlines() if ln.strip()]
+    if head:
+        real = real[:int(head)]
+    if argv.endswith("--json"):  # the doc folds it onto fewer lines
+        assert __import__("json").loads("\n".join(shown)) == __import__("json").loads(r.output)
+        return
+    took = re.compile(r" in \d+\.\d+ s$")  # the one number that is the machine's, not uavq's
+    assert [took.sub("", ln) for ln in real] == [took.sub("", ln) for ln in shown], command

@@ -115,11 +115,13 @@ def train_episode(
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
     heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="Plain lines, no live view."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the closing summary line: no live view and no "
+                                                             "line per episode (warnings and errors still go to "
+                                                             "stderr)."),
     tensorboard: Optional[Path] = typer.Option(
         None, "--tensorboard", help="Also write each episode's scalars (steps, return, ε, greedy-optimal, flight "
                                     "time) to a new TensorBoard event file in this folder as it ends; view with: "
-                                    "tensorboard --logdir DIR. Needs uavq[tensorboard]."),
+                                    "tensorboard --logdir DIR. Needs uavq\\[tensorboard]."),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -174,7 +176,7 @@ def train_episode(
                     view.last_info = text
                     live.console.print(text, style="dim", markup=False, highlight=False)
 
-                def on_episode(self, session, summary):  # the same verdict line as --quiet, above the panel
+                def on_episode(self, session, summary):  # the verdict line a pipe gets, above the panel
                     live.console.print(episode_line(summary), markup=False, highlight=False)
 
             live = Live(view, console=console.real(), refresh_per_second=8, transient=False)
@@ -184,7 +186,7 @@ def train_episode(
                     say(text)
 
                 def on_episode(self, session, summary):
-                    if not json_out:
+                    if not json_out and not quiet:
                         console.print(episode_line(summary), highlight=False, markup=False)
 
         callback = CallbackList(Shown(), patience_rule, scalars)
@@ -220,6 +222,8 @@ def train_episode(
                         f"and continues the episode)" if s.config.backend == "mavlink" or backend == "mavlink"
                         else f"; {what}, then run: uavq train-episode {name} to continue the episode")
             raise fail(f"{exc} — session saved at {where}{hint}{_unsafe(exc)}", _exit_code(exc)) from None
+        if scalars is not None and not scalars.episodes:
+            say(f"--tensorboard: no episode finished in this run, so no event file was written to {tensorboard}")
         if json_out:
             from ..summary import status_data
 
@@ -229,8 +233,8 @@ def train_episode(
             print_json(d)
             return
         if result.stopped == "max_steps":
-            console.print(f"stopped after {result.steps} steps (--max-steps); episode {s.episode} is at step {s.k}, "
-                          f"cell {format_cell(s.cell)}: the next train-episode continues it")
+            console.print(f"stopped after {plural(result.steps, 'step')} (--max-steps); episode {s.episode} is at "
+                          f"step {s.k}, cell {format_cell(s.cell)}: the next train-episode continues it")
         elif result.stopped == "proved":
             p = s.proof()
             where = ("" if s.k == 0 else f"; episode {s.episode} stopped at step {s.k}, cell {format_cell(s.cell)} "
@@ -240,8 +244,8 @@ def train_episode(
         elif result.stopped == "converged":
             first, conv_at = s.convergence()
             console.print(f"converged: the greedy policy has been optimal since episode {conv_at} "
-                          f"({patience} episodes in a row); {result.steps} steps flown in this run, "
-                          f"{plural(len(s.episodes), 'episode')} done")
+                          f"({plural(patience, 'episode')} in a row); {plural(result.steps, 'step')} flown in this "
+                          f"run, {plural(len(s.episodes), 'episode')} done")
         else:
             conv = s.greedy_optimal_now()
             console.print(f"{plural(result.steps, 'step')} flown; {plural(len(s.episodes), 'episode')} done; "
@@ -335,10 +339,10 @@ def fly_policy_cmd(
             return
         from .render import grid_view
 
-        console.print(grid_view(s.grid, uav=flight.cells[-1], path=flight.cells))
+        console.print(grid_view(s.grid, uav=flight.cells[-1], path=flight.cells, start=start))
         console.print(" → ".join(format_cell(c) for c in flight.cells))
-        console.print(f"{d['steps']} steps (shortest {d['shortest_path_steps']})"
-                      f"{' — optimal' if d['optimal'] else ''}, {sum(flight.flight_times_s):.1f} s of flight")
+        console.print(f"{plural(d['steps'], 'step')} (shortest {d['shortest_path_steps']}) — "
+                      f"{'optimal' if d['optimal'] else 'not optimal'}, {sum(flight.flight_times_s):.1f} s of flight")
     except StreamFailed as exc:
         raise exc.with_committed(f"fly-policy writes nothing, the session is as it was; send {exc.stream} somewhere "
                                  f"it can be written and run fly-policy again") from None
