@@ -128,6 +128,8 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
             o, h = report.origin, report.home
             t.add_row("EKF origin", "none" if o is None else f"{o[0]:.6f},{o[1]:.6f}, {o[2]:.1f} m"
                       + ("" if h is None else f"; home {h[0]:.6f},{h[1]:.6f}, {h[2]:.1f} m"))
+        if report.origin_case:
+            t.add_row("origin from", report.origin_case)
         mc = report.mocap
         if mc is not None:
             if mc.poses:

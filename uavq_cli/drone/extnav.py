@@ -2,13 +2,16 @@
 
 :class:`ExternalNav` is the flight sequence's one helper for it, on one :class:`~.link.Link`:
 
-- **EKF origin and home.** A vehicle with no global position (its GPS reports "no GPS", or the session
-  streams mocap) has no EKF origin until it is given one, and ArduPilot refuses to arm without a home
-  ("AHRS: waiting for home"). Once the mocap poses have settled in the EKF, uavq sends the session's
-  ``gps_origin`` as SET_GPS_GLOBAL_ORIGIN, then MAV_CMD_DO_SET_HOME (COMMAND_INT) at the same point, each
-  again every couple of seconds until the vehicle reports it back (GPS_GLOBAL_ORIGIN, HOME_POSITION). A
-  vehicle that has its own origin (GPS) is left alone, and so is PX4, which needs none
-  (:attr:`~.firmware.Firmware.takes_origin`).
+- **EKF origin and home.** A vehicle with no GPS (the session streams mocap, or the autopilot is configured
+  without one: :attr:`~.firmware.Firmware.gps_params`, ArduPilot GPS1_TYPE 0) has no EKF origin until it
+  is given one, and ArduPilot refuses to arm without a home ("AHRS: waiting for home"). Once the mocap
+  poses have settled in the EKF, uavq sends the session's ``gps_origin`` as SET_GPS_GLOBAL_ORIGIN, then
+  MAV_CMD_DO_SET_HOME (COMMAND_INT) at the same point, each again every couple of seconds until the
+  vehicle reports it back (GPS_GLOBAL_ORIGIN, HOME_POSITION). A GPS vehicle keeps its own origin, even
+  while GPS_RAW_INT says "no GPS" (what a GPS still being probed after boot reports: ArduPilot keeps the
+  first origin it gets until it reboots, so one given then would stay kilometres off once the GPS fixes);
+  so does PX4, which needs none (:attr:`~.firmware.Firmware.takes_origin`). :meth:`origin_case` says which
+  case a vehicle is, in one line.
 - **The mocap bridge** (:mod:`.mocap`), started when the link opens and stopped when it closes: every
   pose goes to the autopilot as the firmware's external-navigation message, timestamped on the vehicle's
   clock; :meth:`flight_problem` is what the flight sequence lands the vehicle on.
@@ -48,6 +51,10 @@ class ExternalNav:
         self.bridge: Optional[Bridge] = None
         self._origin_sent_at = self._home_sent_at = 0.0
         self._origin_said = False
+        #: the vehicle's GPS setting as it reports it (:attr:`~.firmware.Firmware.gps_params`): (name, value),
+        #: None until read or when it reports none of them; read by :meth:`start` when the origin hangs on it
+        self.gps_setting: Optional[tuple[str, float]] = None
+        self._gps_read = False
         self.params: dict[str, Optional[float]] = {}  # read by read_params: name → value (None: unknown)
 
     @property
@@ -61,6 +68,10 @@ class ExternalNav:
         link.streams.once_a_second(mav.MAVLINK_MSG_ID_GPS_RAW_INT)
         for msg_id in (mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mav.MAVLINK_MSG_ID_HOME_POSITION):
             link.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
+        if not self._gps_read and not self.cfg.mocap and link.firmware.takes_origin:
+            self._gps_read = True  # a parameter that changes only with a reboot: once per backend
+            self.gps_setting = self.read_gps_setting()
+            self.on_info(f"EKF origin: {self.origin_case()}")
         if self.cfg.mocap and self.bridge is None:
             source = open_source(self.cfg.mocap, self.cfg.mocap_frame, self.cfg.mocap_body, self.cfg.gps_origin)
             self.bridge = Bridge(source, self._send_pose, self.cfg.mocap_timeout_s, self.cfg.mocap_min_rate_hz,
@@ -80,13 +91,41 @@ class ExternalNav:
         self.link.firmware.send_pose(self.link, int(t * 1e6), pose.ned_m, pose.q_ned, 0)
 
     # ------------------------------------------------------------------ origin and home
+    def read_gps_setting(self) -> Optional[tuple[str, float]]:
+        """The first of the firmware's :attr:`~.firmware.Firmware.gps_params` the autopilot reports, with
+        its value (None: it reports none of them)."""
+        for name in self.link.firmware.gps_params:
+            value = get_param(self.link, name)
+            if value is not None:
+                return name, value
+        return None
+
     @property
     def responsible(self) -> bool:
-        """Whether the origin and home are uavq's to give: the session streams mocap, or the vehicle says
-        it has no GPS at all, and it has no origin of its own."""
+        """Whether the origin and home are uavq's to give: the session streams mocap (indoors), or the
+        autopilot is configured without GPS. Never on GPS_RAW_INT's "no GPS" alone (a GPS being probed)."""
         if self.link.firmware is None or not self.link.firmware.takes_origin:
             return False
-        return bool(self.cfg.mocap) or self.tel.gps_fix == 0
+        return bool(self.cfg.mocap) or (self.gps_setting is not None and self.gps_setting[1] == 0)
+
+    def origin_case(self) -> str:
+        """Whose EKF origin this vehicle flies on, and why, in one line (the preflight report's)."""
+        fw = self.link.firmware
+        lat, lon, alt = self.cfg.gps_origin
+        given = f"uavq sets the EKF origin and home to {lat:.6f},{lon:.6f}, {alt:g} m (gps_origin)"
+        if fw is None:
+            return "unknown (no autopilot yet)"
+        if not fw.takes_origin:
+            return f"{fw.name} takes none from uavq" + (": it flies on the mocap alone" if self.cfg.mocap else "")
+        if self.cfg.mocap:
+            return f"indoors (--mocap): {given}"
+        if self.gps_setting is None:
+            return (f"the vehicle's own ({' / '.join(fw.gps_params)} not reported, so uavq cannot tell it has "
+                    f"no GPS and gives it none)")
+        name, value = self.gps_setting
+        if value == 0:
+            return f"no GPS ({name} 0): {given}"
+        return f"the vehicle's own, from its GPS ({name} {value:g})"
 
     def tend(self) -> None:
         """Called from every wait before a flight: send the origin, then the home, until confirmed."""

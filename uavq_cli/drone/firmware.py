@@ -99,6 +99,10 @@ class Firmware(ABC):
     # ---- external navigation (a mocap lab, no GPS)
     #: the parameters an external-navigation set-up needs: name → (the values that do, what to set, why)
     extnav_params: dict[str, tuple[tuple[float, ...], float, str]] = {}
+    #: the parameter that says whether the vehicle has a GPS at all (0: none), newest name first: the one
+    #: the autopilot reports is read. GPS_RAW_INT's "no GPS" cannot say it: a GPS still being probed after
+    #: boot reports that too
+    gps_params: tuple[str, ...] = ()
 
     @abstractmethod
     def send_pose(self, link: "Link", usec: int, ned_m, q_ned, reset_counter: int) -> None:
@@ -154,6 +158,8 @@ class ArduPilotGuided(Firmware):
 
     def leave_hovering(self, link: "Link") -> None:
         pass  # GUIDED holds the position without setpoints
+
+    gps_params = ("GPS1_TYPE", "GPS_TYPE")  # 0 None, 1 AUTO, ...; GPS_TYPE before ArduPilot 4.6
 
     # GPS off, EKF3 on ExternalNav (ArduPilot's "Non-GPS navigation": VisionPosition): each needs a reboot
     extnav_params = {
@@ -253,6 +259,8 @@ class PX4Offboard(Firmware):
     # one, EKF2 (1.16) shifts its local frame's z by the origin's altitude whenever the vision stream starts
     # again after a gap (every new uavq command): seen on SITL as LOCAL_POSITION_NED z = 489.4 m on the ground
     takes_origin = False
+
+    gps_params = ("EKF2_GPS_CTRL",)  # a bitmask of what EKF2 fuses from GPS (0: nothing, default 7)
 
     # EKF2 on external vision, GPS not fused (EKF2_EV_CTRL bits: 1 horizontal position, 2 vertical position,
     # 4 velocity, 8 yaw; any with the horizontal position does)

@@ -81,7 +81,8 @@ class Preflight:
         mocap = ext.flight_problem() or ext.agreement_problem()
         extra = ext.origin_problems() + ([mocap] if mocap else []) + ext.param_problems()
         return report.with_extnav(self.cfg.gps_origin, None if tel.origin is None else list(tel.origin),
-                                  None if tel.home is None else list(tel.home), ext.report(), ext.params, extra)
+                                  None if tel.home is None else list(tel.home), ext.report(), ext.params, extra,
+                                  origin_case=ext.origin_case())
 
     def tend(self) -> None:
         """Every wait before a flight: the classic streams if needed, the origin and home, and (ArduPilot,

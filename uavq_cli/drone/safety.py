@@ -176,6 +176,7 @@ class Readiness:
     home: Optional[list[float]] = None
     mocap: Optional[MocapReport] = None
     extnav_params: dict = dataclasses.field(default_factory=dict)
+    origin_case: Optional[str] = None  # whose EKF origin the vehicle flies on, and why (ExternalNav.origin_case)
 
     @property
     def ready(self) -> bool:
@@ -185,10 +186,11 @@ class Readiness:
         return dataclasses.replace(self, link=url, system_id=system_id)
 
     def with_extnav(self, gps_origin, origin, home, mocap: Optional[MocapReport], extnav_params: dict,
-                    problems: list[str]) -> "Readiness":
+                    problems: list[str], origin_case: Optional[str] = None) -> "Readiness":
         """The report with what the external-navigation side knows, and its ``problems`` added."""
         return dataclasses.replace(self, gps_origin=list(gps_origin), origin=origin, home=home, mocap=mocap,
-                                   extnav_params=dict(extnav_params), problems=self.problems + list(problems))
+                                   extnav_params=dict(extnav_params), problems=self.problems + list(problems),
+                                   origin_case=origin_case)
 
     def to_json(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}

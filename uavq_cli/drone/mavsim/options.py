@@ -44,6 +44,9 @@ class Options:
     legacy_streams: bool
     gcs_timeout_s: float
     events: Optional[str]
+    home: tuple[float, float, float]
+    gps_probe_s: float
+    param: Optional[list[str]]
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> "Options":
@@ -57,6 +60,14 @@ def _pair(text: str) -> tuple[float, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected two numbers N,E, got {text!r}") from None
     return a, b
+
+
+def _home(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT, got {text!r}") from None
+    return lat, lon, alt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,4 +132,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-timeout-s", type=float, default=5.0,
                    help="GCS failsafe: land when armed and no GCS heartbeat for this long, s [5]")
     p.add_argument("--events", default=None, metavar="FILE", help="append one JSON line per event to FILE")
+    p.add_argument("--home", type=_home, default=(-35.363261, 149.165230, 584.0), metavar="LAT,LON,ALT",
+                   help="where the vehicle stands, as its GPS fixes it [ArduPilot's test field, -35.363261,149.16523,584]")
+    p.add_argument("--gps-probe-s", type=float, default=0.0,
+                   help='GPS_RAW_INT says "no GPS" this long after boot while the driver probes, then a 3D fix; '
+                        "the EKF keeps the first origin it gets, from SET_GPS_GLOBAL_ORIGIN or that fix, s [0]")
+    p.add_argument("--param", action="append", default=None, metavar="NAME=VALUE",
+                   help="a boot parameter (PARAM_REQUEST_READ / PARAM_SET answer it): GPS1_TYPE=0 (ArduPilot) or "
+                        "EKF2_GPS_CTRL=0 (PX4) is a vehicle without GPS; NAME= removes one (GPS1_TYPE= GPS_TYPE=0: an "
+                        "older ArduPilot) [GPS1_TYPE 1, EKF2_GPS_CTRL 7]")
     return p

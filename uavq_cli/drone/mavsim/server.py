@@ -10,6 +10,7 @@ import sys
 import time
 
 from ..protocol import mav, mavutil, open_connection, speak_mavlink2
+from .gps import SATELLITES
 from .rules import BOOT_S, CELLS, MAX_LAG_S, PHYSICS_DT_S
 from .options import Options
 from .vehicle import Vehicle
@@ -72,7 +73,8 @@ class Server:
     STREAMABLE = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_SYS_STATUS,
                   mav.MAVLINK_MSG_ID_BATTERY_STATUS, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                   mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
-                  mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS, mav.MAVLINK_MSG_ID_SYSTEM_TIME}
+                  mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS, mav.MAVLINK_MSG_ID_SYSTEM_TIME,
+                  mav.MAVLINK_MSG_ID_GPS_RAW_INT}
 
     def __init__(self, options: Options):
         self.options = options
@@ -129,8 +131,9 @@ class Server:
         elif msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if v.position_valid:
                 bn, be = self.options.velocity_bias
-                self.send(m.local_position_ned_send, t_ms, v.sim.x, v.sim.y, v.d_m + self.options.ground_down_m,
-                           v.sim.vx + bn, v.sim.vy + be, v.vd_mps)
+                on, oe, od = v.gps.offset_ned(v.t_s)  # an origin given before the GPS fixed puts it far off
+                self.send(m.local_position_ned_send, t_ms, v.sim.x + on, v.sim.y + oe,
+                           v.d_m + self.options.ground_down_m + od, v.sim.vx + bn, v.sim.vy + be, v.vd_mps)
         elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
             prearm = mav.MAV_SYS_STATUS_PREARM_CHECK
             present = prearm if v.rules.reports_prearm else 0
@@ -151,11 +154,57 @@ class Server:
             else:  # no origin / external navigation yet
                 flags = mav.EKF_ATTITUDE | mav.EKF_VELOCITY_VERT | mav.EKF_POS_VERT_ABS
             v.rules.send_estimator(self, flags)
+        elif msg_id == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
+            fix = v.gps.fix_type(v.t_s)
+            lat, lon, alt = v.gps.true_home if fix else (0.0, 0.0, 0.0)
+            self.send(m.gps_raw_int_send, int(v.t_s * 1e6), fix, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
+                       100 if fix else 65535, 100 if fix else 65535, 0, 65535, SATELLITES if fix else 0)
         elif msg_id == mav.MAVLINK_MSG_ID_SYSTEM_TIME:
             self.send(m.system_time_send, 0, t_ms)
         elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             landed = mav.MAV_LANDED_STATE_ON_GROUND if v.landed else mav.MAV_LANDED_STATE_IN_AIR
             self.send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
+
+    def send_gps_origin(self, what: str) -> None:
+        """GPS_GLOBAL_ORIGIN or HOME_POSITION, when the vehicle has it (``what``: "origin" | "home")."""
+        g, m = self.vehicle.gps, self.conn.mav
+        if what == "origin" and g.origin is not None:
+            lat, lon, alt = g.origin
+            self.send(m.gps_global_origin_send, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0)
+        elif what == "home" and g.home is not None:
+            lat, lon, alt = g.home
+            self.send(m.home_position_send, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0, 0, 0,
+                      [1.0, 0.0, 0.0, 0.0], 0, 0, 0)
+
+    def send_param(self, name: str) -> None:
+        """PARAM_VALUE of ``name`` (PX4: an integer's bytes in the float, as PX4 sends them)."""
+        import struct
+
+        g = self.vehicle.gps
+        value, kind = g.params[name]
+        raw = value
+        if self.vehicle.fw.params_bytewise and kind != mav.MAV_PARAM_TYPE_REAL32:
+            raw = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        names = sorted(g.params)
+        self.send(self.conn.mav.param_value_send, name.encode(), raw, kind, len(names), names.index(name))
+
+    def param_message(self, msg) -> None:
+        """PARAM_REQUEST_READ / PARAM_SET of a parameter mavsim knows (others go unanswered, as an unknown
+        name does on ArduPilot)."""
+        import struct
+
+        g = self.vehicle.gps
+        name = msg.param_id.rstrip("\x00").upper()
+        if name not in g.params:
+            return
+        if msg.get_type() == "PARAM_SET":
+            kind = g.params[name][1]
+            value = float(msg.param_value)
+            if self.vehicle.fw.params_bytewise and kind != mav.MAV_PARAM_TYPE_REAL32:
+                value = float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
+            g.params[name] = (value, kind)
+            self.vehicle.event("param_set", name=name, value=value)
+        self.send_param(name)
 
     def send_version(self) -> None:
         major, minor, patch = self.vehicle.rules.version
@@ -179,6 +228,17 @@ class Server:
             self.command(msg)
         elif kind == "REQUEST_DATA_STREAM":
             self.data_stream(msg.req_stream_id, msg.req_message_rate, msg.start_stop)
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_SET"):
+            self.param_message(msg)
+        elif kind == "SET_GPS_GLOBAL_ORIGIN":
+            if v.gps.set_origin(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0):
+                v.event("origin", source="gcs", lat=msg.latitude / 1e7, lon=msg.longitude / 1e7)
+                self.vehicle.text(mav.MAV_SEVERITY_INFO, "EKF3 IMU0 origin set")
+        elif kind == "COMMAND_INT" and msg.command == mav.MAV_CMD_DO_SET_HOME:
+            v.gps.set_home(msg.x / 1e7, msg.y / 1e7, float(msg.z))
+            v.event("home", lat=msg.x / 1e7, lon=msg.y / 1e7)
+            self.send(self.conn.mav.command_ack_send, msg.command, mav.MAV_RESULT_ACCEPTED, 0, 0,
+                      msg.get_srcSystem(), msg.get_srcComponent())
 
     # the classic stream groups (ArduPilot's STREAM_POSITION and STREAM_EXTENDED_STATUS), for GCSs that
     # ask with REQUEST_DATA_STREAM instead of SET_MESSAGE_INTERVAL
@@ -243,6 +303,14 @@ class Server:
                            msg.get_srcComponent())
                 self.send_version()
                 return
+            wanted = {mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: "origin", mav.MAVLINK_MSG_ID_HOME_POSITION: "home"}
+            if int(p[0]) in wanted:
+                what = wanted[int(p[0])]
+                known = (v.gps.origin if what == "origin" else v.gps.home) is not None
+                self.send(self.conn.mav.command_ack_send, c, mav.MAV_RESULT_ACCEPTED if known else mav.MAV_RESULT_FAILED,
+                          0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+                self.send_gps_origin(what)
+                return
             result = mav.MAV_RESULT_UNSUPPORTED
         else:
             result = mav.MAV_RESULT_UNSUPPORTED
@@ -298,6 +366,8 @@ class Server:
                         nxt = self.next_s.get(msg_id, 0.0) + interval
                         self.next_s[msg_id] = nxt if nxt > v.t_s else v.t_s + interval
             self.send_texts()
+            while v.gps.changed:  # ArduPilot says a new origin and home by itself
+                self.send_gps_origin(v.gps.changed.pop(0))
             if v.events:
                 self.flush_events()
             self.read_inputs()

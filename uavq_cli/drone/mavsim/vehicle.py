@@ -6,6 +6,7 @@ import math
 
 from ...sim import KinematicSim
 from ..protocol import VELOCITY_ONLY_MASK, mav
+from .gps import Gps
 from .options import Options
 from .rules import (CELLS, CLIMB_MPS, DISARM_AFTER_TOUCHDOWN_S, LAND_MPS, OFFBOARD_LOSS_PX4_S, RULES, TAU_Z_S,
                     VehicleRules)
@@ -45,6 +46,10 @@ class Vehicle:
         self.battery_low_fired = False
         self.setpoints = 0
         self.bad_setpoints = 0
+        try:
+            self.gps = Gps(options.firmware, options.home, options.gps_probe_s, tuple(options.param or ()))
+        except ValueError as exc:
+            raise SystemExit(f"mavsim: --param: {exc}") from None
 
     # ---- helpers
     def event(self, name: str, **data) -> None:
@@ -64,7 +69,8 @@ class Vehicle:
 
     @property
     def position_valid(self) -> bool:
-        return self.t_s >= self.options.position_delay_s and not self.position_lost
+        return (self.t_s >= self.options.position_delay_s and not self.position_lost
+                and self.gps.has_position())
 
     @property
     def landed(self) -> bool:
@@ -120,6 +126,9 @@ class Vehicle:
             if self.options.refuse_arm:
                 self.text(mav.MAV_SEVERITY_CRITICAL, f"PreArm: {self.options.refuse_arm}"[:50])
                 return mav.MAV_RESULT_DENIED
+            if self.fw.needs_home and self.gps.home is None:
+                self.text(mav.MAV_SEVERITY_CRITICAL, "PreArm: AHRS: waiting for home")
+                return mav.MAV_RESULT_DENIED
             if not self.position_valid:
                 self.text(mav.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate")
                 return mav.MAV_RESULT_DENIED
@@ -171,6 +180,7 @@ class Vehicle:
     # ---- physics and vehicle rules
     def step(self, dt_s: float) -> None:
         self.t_s += dt_s
+        self.gps.step(self.t_s)
         self._faults()
         self._rules()
         cmd = self._command()
