@@ -176,7 +176,9 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
     from ..drone.room import room_from_config
 
     room, grid = room_from_config(cfg), cfg.grid.to_grid()
-    src = open_source(spec, m.mocap_frame, m.mocap_body, m.gps_origin)
+    if not json_out:  # a source may take a while to answer (or never): say what uavq waits for, and how long
+        err_console.print(f"[dim]connecting to mocap {spec} (up to {m.mocap_connect_timeout_s:g} s)[/]", markup=True)
+    src = open_source(spec, m.mocap_frame, m.mocap_body, m.gps_origin, m.mocap_connect_timeout_s)
     bridge = Bridge(src, None, m.mocap_timeout_s, m.mocap_min_rate_hz, m.mocap_jump_m)
     limit = seconds if seconds is not None else (3.0 if json_out else None)
 

@@ -73,7 +73,9 @@ class ExternalNav:
             self.gps_setting = self.read_gps_setting()
             self.on_info(f"EKF origin: {self.origin_case()}")
         if self.cfg.mocap and self.bridge is None:
-            source = open_source(self.cfg.mocap, self.cfg.mocap_frame, self.cfg.mocap_body, self.cfg.gps_origin)
+            self.on_info(f"connecting to mocap {self.cfg.mocap} (up to {self.cfg.mocap_connect_timeout_s:g} s)")
+            source = open_source(self.cfg.mocap, self.cfg.mocap_frame, self.cfg.mocap_body, self.cfg.gps_origin,
+                                 self.cfg.mocap_connect_timeout_s)
             self.bridge = Bridge(source, self._send_pose, self.cfg.mocap_timeout_s, self.cfg.mocap_min_rate_hz,
                                  self.cfg.mocap_jump_m, clock_ratio=lambda: self.tel.clock.rate)
             self.on_info(f"streaming mocap {source.describe} to the autopilot as external navigation "

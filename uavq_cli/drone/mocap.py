@@ -38,6 +38,8 @@ from ..errors import BackendError, InvalidConfig
 from .frames import euler_from_quat, geodetic_to_ned, to_ned  # noqa: F401  (euler_from_quat: imported from here too)
 
 RATE_WINDOW = 30          # poses the rate and jitter are measured over
+CONNECT_TIMEOUT_S = 5.0   # wall seconds a source may take to connect before uavq gives up on it, naming the host
+SITL_CONNECT_S = 10.0     # wall seconds a SITL's truth link has at least (a SITL booting on a loaded machine)
 
 
 @dataclass(frozen=True)
@@ -132,47 +134,91 @@ class UdpLineSource(PoseSource):
 
 
 class MotionCaptureSource(PoseSource):
-    """libmotioncapture's rigid body ``body`` (the first one it tracks if None). The library's
-    ``waitForNextFrame`` blocks, so a reader thread hands its frames over."""
+    """libmotioncapture's rigid body ``body`` (the first one it tracks if None), read in a child process
+    (:mod:`.motioncapture_worker`): the library's connect holds the GIL while it blocks, so only a process
+    can be given a deadline. BackendError, naming the host, when it has not connected within
+    ``connect_timeout_s``; Ctrl-C meanwhile ends the wait (and the child) at once."""
 
-    def __init__(self, kind: str, host: Optional[str], frame: str, body: Optional[str]):
+    def __init__(self, kind: str, host: Optional[str], frame: str, body: Optional[str],
+                 connect_timeout_s: float = CONNECT_TIMEOUT_S):
         try:
-            import motioncapture
+            import motioncapture  # noqa: F401  (here too: the clear line, before a process is started)
         except ImportError:
             raise BackendError("mocap motioncapture: the motioncapture library is not installed "
                                "(pip install 'uavq[mocap]', or pip install motioncapture)") from None
+        import subprocess
+        import sys
+
         self.describe = f"motioncapture:{kind}" + (f":{host}" if host else "")
+        self.kind, self.host = kind, host
         self.frame, self.body = frame, body
-        cfg = {} if host is None else {"hostname": host}
-        if kind == "mock":  # the library's own mock: a body standing still at the origin, 100 Hz
-            cfg = {"rigid_bodies": f"{body or 'uav'}(0,0,0,1,0,0,0)", "frequency": "100"}
+        self.bad, self.bad_reason = 0, None
+        # its own session: a Ctrl-C at the terminal reaches uavq alone, which ends the child itself
+        self._proc = subprocess.Popen([sys.executable, "-m", "uavq_cli.drone.motioncapture_worker", kind, host or "",
+                                       body or ""], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                      stderr=subprocess.DEVNULL, start_new_session=True)
         try:
-            self.mc = motioncapture.connect(kind, cfg)
-        except RuntimeError as exc:
-            raise BackendError(f"mocap {self.describe}: {exc}") from None
+            first = self._first_line(connect_timeout_s)
+        except BaseException:
+            self.close()
+            raise
+        if first != "connected":
+            self.close()
+            why = first[len("error:"):].strip() if first.startswith("error:") else (first or "it ended")
+            raise BackendError(f"mocap {self.describe}: {why}")
         self._poses: deque[Pose] = deque(maxlen=1)
         self._ready = threading.Condition()
-        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="uavq-motioncapture", daemon=True)
         self._thread.start()
 
+    def _first_line(self, timeout_s: float) -> str:
+        """The child's first line, or BackendError at the deadline (select wakes for Ctrl-C: the main thread
+        stays interruptible)."""
+        import os
+        import select
+
+        deadline = time.monotonic() + timeout_s
+        fd = self._proc.stdout.fileno()
+        line = b""
+        while b"\n" not in line:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                where = f" from {self.host}" if self.host else ""
+                raise BackendError(f"mocap {self.describe}: no answer{where} within {timeout_s:g} s (is the "
+                                   f"{self.kind} host on, reachable and streaming?)")
+            ready, _, _ = select.select([fd], [], [], min(left, 0.2))
+            if ready:
+                chunk = os.read(fd, 4096)
+                if not chunk:
+                    break  # the child ended without a word
+                line += chunk
+        head, _, self._rest = line.partition(b"\n")
+        return head.decode("utf-8", "replace").strip()
+
     def _run(self) -> None:
-        while not self._stop.is_set():
+        import os
+
+        fd = self._proc.stdout.fileno()
+        buf = self._rest
+        while True:
+            while b"\n" in buf:
+                raw, _, buf = buf.partition(b"\n")
+                now = time.monotonic()
+                try:
+                    pose = parse_line(raw.decode("ascii", "replace"), self.frame, None, now)
+                except ValueError as exc:
+                    self.bad, self.bad_reason = self.bad + 1, str(exc)
+                    continue
+                with self._ready:
+                    self._poses.append(pose)
+                    self._ready.notify()
             try:
-                self.mc.waitForNextFrame()
-                bodies = self.mc.rigidBodies
-            except RuntimeError:
-                continue
-            now = time.monotonic()
-            rb = bodies.get(self.body) if self.body is not None else next(iter(bodies.values()), None)
-            if rb is None:
-                continue
-            xyz = tuple(float(v) for v in rb.position)
-            r = rb.rotation
-            ned, q = to_ned(self.frame, xyz, (r.w, r.x, r.y, r.z))
-            with self._ready:
-                self._poses.append(Pose(t_wall=now, ned_m=ned, q_ned=q, raw_m=xyz))
-                self._ready.notify()
+                chunk = os.read(fd, 65536)
+            except OSError:
+                return
+            if not chunk:
+                return  # the child ended (or was ended): the stream stops, which the bridge says
+            buf += chunk
 
     def read(self, timeout_s: float) -> Optional[Pose]:
         with self._ready:
@@ -181,7 +227,17 @@ class MotionCaptureSource(PoseSource):
             return self._poses.popleft() if self._poses else None
 
     def close(self) -> None:
-        self._stop.set()
+        proc = self._proc
+        if proc.poll() is None:
+            proc.kill()  # SIGKILL: a library blocked holding the GIL answers nothing else
+        try:
+            proc.wait(5.0)
+        except Exception:
+            pass
+        try:
+            proc.stdout.close()
+        except (OSError, ValueError):
+            pass
 
 
 class SitlTruthSource(PoseSource):
@@ -287,14 +343,16 @@ def parse_source(spec: str) -> tuple[str, tuple]:
                         f"motioncapture:TYPE[:HOST] (optitrack, vicon, qualisys, vrpn, ...) or sitl:MAVLINK-URL")
 
 
-def open_source(spec: str, frame: str, body: Optional[str], ref: tuple[float, float, float]) -> PoseSource:
-    """The source a ``mocap`` setting names; ``ref`` (the session's gps_origin) places a SITL's truth."""
+def open_source(spec: str, frame: str, body: Optional[str], ref: tuple[float, float, float],
+                connect_timeout_s: float = CONNECT_TIMEOUT_S) -> PoseSource:
+    """The source a ``mocap`` setting names; ``ref`` (the session's gps_origin) places a SITL's truth. A
+    source that has not connected within ``connect_timeout_s`` (wall) is a BackendError naming it."""
     kind, args = parse_source(spec)
     if kind == "udp":
         return UdpLineSource(*args, frame=frame, body=body)
     if kind == "motioncapture":
-        return MotionCaptureSource(*args, frame=frame, body=body)
-    return SitlTruthSource(*args, ref=ref)
+        return MotionCaptureSource(*args, frame=frame, body=body, connect_timeout_s=connect_timeout_s)
+    return SitlTruthSource(*args, ref=ref, wait_s=max(SITL_CONNECT_S, connect_timeout_s))
 
 
 # ---------------------------------------------------------------------------------------------- the bridge
