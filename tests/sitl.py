@@ -169,8 +169,9 @@ class Autopilot:
     """One SITL process of ``firmware`` ("ardupilot" or "px4"). ``url`` is uavq's link to it."""
 
     def __init__(self, firmware: str, workdir: Path, params: Optional[dict] = None,
-                 speedup_factor: Optional[float] = None):
+                 speedup_factor: Optional[float] = None, home: Optional[str] = None):
         self.firmware = firmware
+        self.home = home or HOME  # ArduPilot's --home LAT,LON,ALT,HEADING (PX4 SIH: its own)
         self.workdir = workdir
         self.proc: Optional[subprocess.Popen] = None
         self._lock_fd: Optional[int] = None
@@ -229,7 +230,7 @@ class Autopilot:
                 extra.write_text("".join(f"{k} {v}\n" for k, v in self._params.items()))
                 defaults += f",{extra}"
             argv = [str(binary), "--model", "+", "--speedup", f"{self.speedup:g}", "--defaults", defaults,
-                    "--home", HOME, "--wipe", "-I", str(self.instance), "--sim-address", "127.0.0.1"]
+                    "--home", self.home, "--wipe", "-I", str(self.instance), "--sim-address", "127.0.0.1"]
             env = dict(os.environ)
         else:
             tree = px4_tree()

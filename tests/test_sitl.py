@@ -56,14 +56,16 @@ def bounded(seconds: int):
 @pytest.fixture
 def autopilots(tmp_path, sitl_pool):
     """``autopilots(firmware)`` → the session's shared vehicle of that firmware, in its checked known
-    state; ``autopilots(firmware, fresh=True, speedup=None, **params)`` → a vehicle booted for this test (a
-    full battery; those boot parameters; its own clock speed-up), stopped afterwards."""
+    state; ``autopilots(firmware, fresh=True, speedup=None, home=None, **params)`` → a vehicle booted for
+    this test (a full battery; those boot parameters; its own clock speed-up; ArduPilot: booted at ``home``,
+    LAT,LON,ALT,HEADING), stopped afterwards."""
     made: list[Autopilot] = []
 
-    def start(firmware: str, fresh: bool = False, speedup: Optional[float] = None, **params) -> Autopilot:
-        if not (fresh or params or speedup):
+    def start(firmware: str, fresh: bool = False, speedup: Optional[float] = None, home: Optional[str] = None,
+              **params) -> Autopilot:
+        if not (fresh or params or speedup or home):
             return sitl_pool.get(firmware)
-        ap = Autopilot(firmware, tmp_path, params, speedup)
+        ap = Autopilot(firmware, tmp_path, params, speedup, home)
         made.append(ap)
         return ap.start()
 
