@@ -41,6 +41,10 @@ firmware, whose mode numbers, names and packing are the backend's own, from :mod
   ``--reboot-at-s`` (a reboot at that vehicle time since boot: silent for a moment, then disarmed, a clock
   from 0, every stream interval forgotten), ``--ignore-first-intervals`` (each first stream request is
   acknowledged and lost).
+- The GPS, EKF origin and home (:mod:`.gps`): GPS_RAW_INT (a 3D fix at ``--home``, or "no GPS" while
+  the driver probes, ``--gps-probe-s``, or for good without one), GPS_GLOBAL_ORIGIN / HOME_POSITION (the
+  first origin wins: SET_GPS_GLOBAL_ORIGIN or the first fix), MAV_CMD_DO_SET_HOME (COMMAND_INT), and the
+  GPS parameters on PARAM_REQUEST_READ / PARAM_SET (``--param GPS1_TYPE=0``: a vehicle without GPS).
 - ``--events FILE``: one JSON line per event (mode change, arm, takeoff, setpoint timeout, land,
   disarm, faults, and an ``exit`` line with the final state) for tests to check what was commanded.
 """
