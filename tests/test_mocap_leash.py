@@ -17,6 +17,7 @@ import pytest
 
 from conftest import run_uavq, subprocess_env, uavq_argv
 from mavlink_helpers import bounded_fleet
+from uavq_cli.drone.mocap import CONNECT_TIMEOUT_S
 
 pytest.importorskip("motioncapture")
 
@@ -35,8 +36,8 @@ def errors_of(stderr: str) -> list[str]:
 
 
 def test_uavq_mocap_on_an_unreachable_host_ends_in_one_line_naming_it(root):
-    init(root, "--mocap-connect-timeout", "1")
-    r = run_uavq(root, "mocap", "s", "--seconds", "3", timeout=DEADLINE_S)
+    init(root)
+    r = run_uavq(root, "mocap", "s", "--seconds", "3", "--connect-timeout", "1", timeout=DEADLINE_S)
     assert r.returncode == 1, (r.stdout, r.stderr)
     errors = errors_of(r.stderr)
     assert len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
@@ -46,13 +47,19 @@ def test_uavq_mocap_on_an_unreachable_host_ends_in_one_line_naming_it(root):
 def test_preflight_with_an_unreachable_mocap_host_ends_in_one_line_naming_it(root, tmp_path):
     with bounded_fleet(tmp_path, 90) as fleet:
         v = fleet.start()
-        init(root, "--mocap-connect-timeout", "1", connect=v.url)
+        init(root, connect=v.url)
         r = run_uavq(root, "preflight", "s", timeout=DEADLINE_S)
         assert not v.final_state()["armed"]
     assert r.returncode == 1, (r.stdout, r.stderr)
     errors = errors_of(r.stderr)
     assert len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert "no answer from 127.0.0.1 within 1 s" in errors[0]
+    assert f"no answer from 127.0.0.1 within {CONNECT_TIMEOUT_S:g} s" in errors[0]
+
+
+def test_uavq_mocap_s_default_connect_timeout_is_the_one_preflight_and_training_wait():
+    from uavq_cli.cli.drone import MOCAP_CONNECT_TIMEOUT_S
+
+    assert MOCAP_CONNECT_TIMEOUT_S == CONNECT_TIMEOUT_S
 
 
 def _children(pid: int) -> list[int]:
@@ -74,8 +81,9 @@ def _alive(pid: int) -> bool:
 
 
 def test_ctrl_c_while_a_mocap_source_connects_ends_uavq_mocap_and_its_library_process(root):
-    init(root, "--mocap-connect-timeout", "120")  # far beyond the deadline below: only the signal can end it
-    proc = subprocess.Popen(uavq_argv("mocap", "s", "--seconds", "100"), env=subprocess_env(root),
+    init(root)
+    # a connect timeout far beyond the deadline below: only the signal can end it
+    proc = subprocess.Popen(uavq_argv("mocap", "s", "--seconds", "100", "--connect-timeout", "300"), env=subprocess_env(root),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         # the event: uavq says it is connecting (its worker is started right after that line)

@@ -241,9 +241,6 @@ class MavlinkConfig(Section):
         "a mocap stream slower than this (vehicle time) lands the vehicle, Hz"))] = 20.0
     mocap_jump_m: Annotated[float, Field(gt=0, le=100, description=(
         "a step between two consecutive mocap poses longer than this (a tracking swap) lands the vehicle, m"))] = 0.3
-    mocap_connect_timeout_s: Annotated[float, Field(gt=0, le=120, description=(
-        "a mocap source that has not connected within this long (wall time) ends the command, naming its host, "
-        "s"))] = 5.0
 
     def __post_init__(self) -> None:
         lat, lon, alt = self.gps_origin

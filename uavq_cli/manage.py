@@ -24,8 +24,7 @@ from .storage import atomic_write_json, fsync_dir, read_json, sha256_hex
 FLIGHT_SETTINGS = ("connect", "origin_n_m", "origin_e_m", "heading_deg", "fence_margin_m", "fence_lookahead_s",
                    "battery_min_pct", "battery_min_v", "heartbeat_timeout_s", "link_timeout_s", "command_timeout_s",
                    "position_timeout_s", "prearm_timeout_s", "takeoff_timeout_s", "land_timeout_s", "gps_origin",
-                   "mocap", "mocap_body", "mocap_frame", "mocap_timeout_s", "mocap_min_rate_hz", "mocap_jump_m",
-                   "mocap_connect_timeout_s")
+                   "mocap", "mocap_body", "mocap_frame", "mocap_timeout_s", "mocap_min_rate_hz", "mocap_jump_m")
 
 
 def _existing(root: Path, name: str) -> Path:

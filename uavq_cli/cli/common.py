@@ -185,8 +185,7 @@ def gps_origin_option(text: Optional[str]) -> Optional[tuple[float, float, float
 # the mocap / no-GPS settings init and `uavq set` both take: option → mavlink field
 EXTNAV_OPTIONS = {"--gps-origin": "gps_origin", "--mocap": "mocap", "--mocap-body": "mocap_body",
                   "--mocap-frame": "mocap_frame", "--mocap-timeout": "mocap_timeout_s",
-                  "--mocap-min-rate": "mocap_min_rate_hz", "--mocap-jump": "mocap_jump_m",
-                  "--mocap-connect-timeout": "mocap_connect_timeout_s"}
+                  "--mocap-min-rate": "mocap_min_rate_hz", "--mocap-jump": "mocap_jump_m"}
 EXTNAV_HELP = {
     "--gps-origin": "No GPS: the EKF origin and home uavq sets, LAT,LON,ALT (deg, deg, m above sea level) "
                     "\\[default: -35.363261,149.16523,584, ArduPilot's test field].",
@@ -199,14 +198,12 @@ EXTNAV_HELP = {
     "--mocap-min-rate": "A mocap stream slower than this lands the vehicle, Hz \\[default: 20].",
     "--mocap-jump": "A step between two mocap poses longer than this (a tracking swap) lands the vehicle, m "
                     "\\[default: 0.3].",
-    "--mocap-connect-timeout": "A mocap source that has not connected within this long ends the command, naming "
-                               "its host, s \\[default: 5].",
 }
 
 
 def extnav_settings(gps_origin: Optional[str], mocap: Optional[str], mocap_body: Optional[str],
                     mocap_frame: Optional[str], mocap_timeout: Optional[float], mocap_min_rate: Optional[float],
-                    mocap_jump: Optional[float], mocap_connect_timeout: Optional[float] = None) -> dict:
+                    mocap_jump: Optional[float]) -> dict:
     """The mavlink fields the no-GPS options give (only those given; ``--mocap none`` clears the source)."""
     out = {}
     origin = gps_origin_option(gps_origin)
@@ -229,7 +226,7 @@ def extnav_settings(gps_origin: Optional[str], mocap: Optional[str], mocap_body:
             raise InvalidConfig(f"--mocap-frame {mocap_frame!r}: choose {', '.join(MOCAP_FRAMES)}")
         out["mocap_frame"] = mocap_frame
     for key, value in (("mocap_timeout_s", mocap_timeout), ("mocap_min_rate_hz", mocap_min_rate),
-                       ("mocap_jump_m", mocap_jump), ("mocap_connect_timeout_s", mocap_connect_timeout)):
+                       ("mocap_jump_m", mocap_jump)):
         if value is not None:
             out[key] = value
     return out

@@ -113,7 +113,6 @@ def init(
     mocap_timeout: Optional[float] = typer.Option(None, "--mocap-timeout", help=EXTNAV_HELP["--mocap-timeout"], rich_help_panel=PANEL_DRONE),
     mocap_min_rate: Optional[float] = typer.Option(None, "--mocap-min-rate", help=EXTNAV_HELP["--mocap-min-rate"], rich_help_panel=PANEL_DRONE),
     mocap_jump: Optional[float] = typer.Option(None, "--mocap-jump", help=EXTNAV_HELP["--mocap-jump"], rich_help_panel=PANEL_DRONE),
-    mocap_connect_timeout: Optional[float] = typer.Option(None, "--mocap-connect-timeout", help=EXTNAV_HELP["--mocap-connect-timeout"], rich_help_panel=PANEL_DRONE),
     planning: str = typer.Option("none", "--planning", help=PLANNING_HELP, rich_help_panel=PANEL_PLANNING),
     planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP, rich_help_panel=PANEL_PLANNING),
     from_session: Optional[str] = typer.Option(None, "--from-session", help="Warm start: begin from this session's learned Q-values and model of the room (typically one trained on the simulator); grid, start, goal, obstacles and rewards must match. Recorded and shown by status.", rich_help_panel=PANEL_PLANNING),
@@ -163,7 +162,7 @@ def init(
     if heartbeat_timeout is not None:
         data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
     data["mavlink"].update(extnav_settings(gps_origin, mocap, mocap_body, mocap_frame, mocap_timeout,
-                                           mocap_min_rate, mocap_jump, mocap_connect_timeout))
+                                           mocap_min_rate, mocap_jump))
     if connect:
         from ..config import check_mavlink_url
 

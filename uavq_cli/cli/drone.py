@@ -16,6 +16,7 @@ from .common import (JsonOption, SessionsDirOption, console, err_console, handle
 from .text import metres_text
 
 
+MOCAP_CONNECT_TIMEOUT_S = 5.0  # = drone.mocap.CONNECT_TIMEOUT_S (this module imports no drone code at start-up)
 QUICK_WAIT_S = 3.0            # without --wait: how long to gather telemetry before reporting, s
 WAIT_READY_DEFAULT_S = 120.0  # a bare --wait: ArduCopter's EKF needs ~40 s of vehicle time after boot
 
@@ -157,6 +158,10 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
           seconds: Optional[float] = typer.Option(None, "--seconds", parser=seconds_option(0.1, 86400), metavar="S",
                                                   help="Watch S s (0.1 to 86400), then report \\[default: until "
                                                        "Ctrl-C; 3 with --json]."),
+          connect_timeout_s: float = typer.Option(
+              MOCAP_CONNECT_TIMEOUT_S, "--connect-timeout", parser=seconds_option(0.1, 600), metavar="S",
+              help="Give up on a source that has not connected within S s (0.1 to 600), naming its host "
+                   "(preflight and train-episode wait the default)."),
           json_out: bool = JsonOption,
           sessions_dir: Optional[Path] = SessionsDirOption) -> None:
     """Watch the session's motion-capture stream without an autopilot: its rate, the age of the latest pose,
@@ -177,8 +182,8 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
 
     room, grid = room_from_config(cfg), cfg.grid.to_grid()
     if not json_out:  # a source may take a while to answer (or never): say what uavq waits for, and how long
-        err_console.print(f"[dim]connecting to mocap {spec} (up to {m.mocap_connect_timeout_s:g} s)[/]", markup=True)
-    src = open_source(spec, m.mocap_frame, m.mocap_body, m.gps_origin, m.mocap_connect_timeout_s)
+        err_console.print(f"[dim]connecting to mocap {spec} (up to {connect_timeout_s:g} s)[/]", markup=True)
+    src = open_source(spec, m.mocap_frame, m.mocap_body, m.gps_origin, connect_timeout_s)
     bridge = Bridge(src, None, m.mocap_timeout_s, m.mocap_min_rate_hz, m.mocap_jump_m)
     limit = seconds if seconds is not None else (3.0 if json_out else None)
 

@@ -156,8 +156,6 @@ def set_cmd(
     mocap_timeout: Optional[float] = typer.Option(None, "--mocap-timeout", help=EXTNAV_HELP["--mocap-timeout"]),
     mocap_min_rate: Optional[float] = typer.Option(None, "--mocap-min-rate", help=EXTNAV_HELP["--mocap-min-rate"]),
     mocap_jump: Optional[float] = typer.Option(None, "--mocap-jump", help=EXTNAV_HELP["--mocap-jump"]),
-    mocap_connect_timeout: Optional[float] = typer.Option(None, "--mocap-connect-timeout",
-                                                          help=EXTNAV_HELP["--mocap-connect-timeout"]),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -187,7 +185,7 @@ def set_cmd(
              "land_timeout_s": land_timeout}
     updates = {k: v for k, v in given.items() if v is not None}
     updates.update(extnav_settings(gps_origin, mocap, mocap_body, mocap_frame, mocap_timeout, mocap_min_rate,
-                                   mocap_jump, mocap_connect_timeout))
+                                   mocap_jump))
     origin_ne = pair_option(origin, "--origin")
     if origin_ne is not None:
         updates.update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
