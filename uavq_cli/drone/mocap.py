@@ -234,6 +234,9 @@ class MotionCaptureSource(PoseSource):
             proc.wait(5.0)
         except Exception:
             pass
+        reader = getattr(self, "_thread", None)
+        if reader is not None:
+            reader.join(1.0)  # it reads EOF now; only then may the pipe's descriptor be closed (and reused)
         try:
             proc.stdout.close()
         except (OSError, ValueError):
