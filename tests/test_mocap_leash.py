@@ -44,16 +44,17 @@ def test_uavq_mocap_on_an_unreachable_host_ends_in_one_line_naming_it(root):
     assert "no answer from 127.0.0.1 within 1 s" in errors[0] and UNREACHABLE in errors[0]
 
 
-def test_preflight_with_an_unreachable_mocap_host_ends_in_one_line_naming_it(root, tmp_path):
+@pytest.mark.parametrize("command", [("preflight", "s"), ("train-episode", "s", "--quiet")])
+def test_preflight_and_training_with_an_unreachable_mocap_host_end_in_one_line_naming_it(root, tmp_path, command):
     with bounded_fleet(tmp_path, 90) as fleet:
         v = fleet.start()
         init(root, connect=v.url)
-        r = run_uavq(root, "preflight", "s", timeout=DEADLINE_S)
+        r = run_uavq(root, *command, timeout=DEADLINE_S)
         assert not v.final_state()["armed"]
     assert r.returncode == 1, (r.stdout, r.stderr)
     errors = errors_of(r.stderr)
     assert len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert f"no answer from 127.0.0.1 within {CONNECT_TIMEOUT_S:g} s" in errors[0]
+    assert f"no answer from 127.0.0.1 within {CONNECT_TIMEOUT_S:g} s" in errors[0], errors
 
 
 def test_uavq_mocap_s_default_connect_timeout_is_the_one_preflight_and_training_wait():
