@@ -82,6 +82,8 @@ def _alive(pid: int) -> bool:
 
 
 def test_ctrl_c_while_a_mocap_source_connects_ends_uavq_mocap_and_its_library_process(root):
+    """(On loopback the library's blocked receive returns on the signal's EINTR, so uavq before the worker
+    ended too; this holds the worker to it: uavq ends, one line, and the library's process goes with it.)"""
     init(root)
     # a connect timeout far beyond the deadline below: only the signal can end it
     proc = subprocess.Popen(uavq_argv("mocap", "s", "--seconds", "100", "--connect-timeout", "300"), env=subprocess_env(root),

@@ -5,9 +5,9 @@ first body) connects, prints ``connected`` and then one line a frame on stdout, 
 in the mocap's own axes (the UDP source's line format, :func:`.mocap.parse_line`, T on this process's
 monotonic clock), until its stdout closes or it is killed. A failure is one ``error: ...`` line and exit 1.
 
-Why a process: the library's ``connect`` holds Python's GIL while it blocks (seen: an OptiTrack client
-waiting on a host that never answers froze every thread of uavq, Ctrl-C included), so no thread can time
-it out. :class:`.mocap.MotionCaptureSource` starts this, waits for ``connected`` with a deadline, and kills
+Why a process: the library's ``connect`` holds Python's GIL while it blocks (measured: its OptiTrack client
+asking 127.0.0.1, where no Motive answers, on a daemon thread, and the main thread did not run once in 6 s),
+so no thread can time it out. :class:`.mocap.MotionCaptureSource` starts this, waits for ``connected`` with a deadline, and kills
 it when done.
 """
 
