@@ -177,12 +177,13 @@ def mocap(name: str = typer.Argument(..., help="Session name."),
     spec = source or m.mocap
     if not spec:
         raise InvalidConfig(f"session {name} has no mocap source: uavq set {name} --mocap SOURCE (or --source)")
-    from ..drone.mocap import Bridge, open_source
+    from ..drone.mocap import Bridge, connect_wait_s, open_source
     from ..drone.room import room_from_config
 
     room, grid = room_from_config(cfg), cfg.grid.to_grid()
-    if not json_out:  # a source may take a while to answer (or never): say what uavq waits for, and how long
-        err_console.print(f"[dim]connecting to mocap {spec} (up to {connect_timeout_s:g} s)[/]", markup=True)
+    wait_s = connect_wait_s(spec, connect_timeout_s)
+    if wait_s and not json_out:  # a source may take a while to answer (or never): say what uavq waits for
+        err_console.print(f"[dim]connecting to mocap {spec} (up to {wait_s:g} s)[/]", markup=True)
     src = open_source(spec, m.mocap_frame, m.mocap_body, m.gps_origin, connect_timeout_s)
     bridge = Bridge(src, None, m.mocap_timeout_s, m.mocap_min_rate_hz, m.mocap_jump_m)
     limit = seconds if seconds is not None else (3.0 if json_out else None)

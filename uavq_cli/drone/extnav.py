@@ -28,7 +28,7 @@ from typing import Callable, Optional
 from ..config import MavlinkConfig
 from ..errors import BackendError
 from .link import Link
-from .mocap import CONNECT_TIMEOUT_S, Bridge, Pose, open_source
+from .mocap import Bridge, Pose, connect_wait_s, open_source
 from .params import get_param, set_param
 from .protocol import mav
 
@@ -73,7 +73,9 @@ class ExternalNav:
             self.gps_setting = self.read_gps_setting()
             self.on_info(f"EKF origin: {self.origin_case()}")
         if self.cfg.mocap and self.bridge is None:
-            self.on_info(f"connecting to mocap {self.cfg.mocap} (up to {CONNECT_TIMEOUT_S:g} s)")
+            wait_s = connect_wait_s(self.cfg.mocap)
+            if wait_s:  # a source may take a while to answer, or never: say what uavq waits for, and how long
+                self.on_info(f"connecting to mocap {self.cfg.mocap} (up to {wait_s:g} s)")
             source = open_source(self.cfg.mocap, self.cfg.mocap_frame, self.cfg.mocap_body, self.cfg.gps_origin)
             self.bridge = Bridge(source, self._send_pose, self.cfg.mocap_timeout_s, self.cfg.mocap_min_rate_hz,
                                  self.cfg.mocap_jump_m, clock_ratio=lambda: self.tel.clock.rate)

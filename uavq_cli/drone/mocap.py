@@ -346,6 +346,15 @@ def parse_source(spec: str) -> tuple[str, tuple]:
                         f"motioncapture:TYPE[:HOST] (optitrack, vicon, qualisys, vrpn, ...) or sitl:MAVLINK-URL")
 
 
+def connect_wait_s(spec: str, connect_timeout_s: float = CONNECT_TIMEOUT_S) -> float:
+    """The wall seconds :func:`open_source` may wait for the source ``spec`` names to answer (0: none, a UDP
+    port is only bound)."""
+    kind, _ = parse_source(spec)
+    if kind == "udp":
+        return 0.0
+    return max(SITL_CONNECT_S, connect_timeout_s) if kind == "sitl" else connect_timeout_s
+
+
 def open_source(spec: str, frame: str, body: Optional[str], ref: tuple[float, float, float],
                 connect_timeout_s: float = CONNECT_TIMEOUT_S) -> PoseSource:
     """The source a ``mocap`` setting names; ``ref`` (the session's gps_origin) places a SITL's truth. A
@@ -355,7 +364,7 @@ def open_source(spec: str, frame: str, body: Optional[str], ref: tuple[float, fl
         return UdpLineSource(*args, frame=frame, body=body)
     if kind == "motioncapture":
         return MotionCaptureSource(*args, frame=frame, body=body, connect_timeout_s=connect_timeout_s)
-    return SitlTruthSource(*args, ref=ref, wait_s=max(SITL_CONNECT_S, connect_timeout_s))
+    return SitlTruthSource(*args, ref=ref, wait_s=connect_wait_s(spec, connect_timeout_s))
 
 
 # ---------------------------------------------------------------------------------------------- the bridge
