@@ -86,7 +86,8 @@ def test_ctrl_c_while_a_mocap_source_connects_ends_uavq_mocap_and_its_library_pr
     ended too; this holds the worker to it: uavq ends, one line, and the library's process goes with it.)"""
     init(root)
     # a connect timeout far beyond the deadline below: only the signal can end it
-    proc = subprocess.Popen(uavq_argv("mocap", "s", "--seconds", "100", "--connect-timeout", "300"), env=subprocess_env(root),
+    proc = subprocess.Popen(uavq_argv("mocap", "s", "--seconds", "100", "--connect-timeout", "300"),
+                            env=subprocess_env(root),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         # the event: uavq says it is connecting (its worker is started right after that line)

@@ -18,7 +18,8 @@ import pytest
 
 from conftest import subprocess_env, uavq_argv
 from sitl import companion_priority
-from test_sitl import assert_every_committed_move_arrived, assert_landed_and_disarmed, autopilots, init, uavq  # noqa: F401
+from test_sitl import (assert_every_committed_move_arrived, assert_landed_and_disarmed, autopilots,  # noqa: F401
+                       init, uavq)
 
 pytestmark = [pytest.mark.sitl, pytest.mark.own_vehicle]
 

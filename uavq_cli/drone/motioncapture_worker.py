@@ -7,8 +7,8 @@ monotonic clock), until its stdout closes or it is killed. A failure is one ``er
 
 Why a process: the library's ``connect`` holds Python's GIL while it blocks (measured: its OptiTrack client
 asking 127.0.0.1, where no Motive answers, on a daemon thread, and the main thread did not run once in 6 s),
-so no thread can time it out. :class:`.mocap.MotionCaptureSource` starts this, waits for ``connected`` with a deadline, and kills
-it when done.
+so no thread can time it out. :class:`.mocap.MotionCaptureSource` starts this, waits for ``connected``
+with a deadline, and kills it when done.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ def main(argv: list[str]) -> int:
                 continue
             x, y, z = (float(v) for v in rb.position)
             r = rb.rotation
-            out.write(f"{name.replace(' ', '_')} {now:.6f} {x:.6f} {y:.6f} {z:.6f} {r.w:.7f} {r.x:.7f} {r.y:.7f} {r.z:.7f}\n")
+            label = name.replace(" ", "_")  # one field of the line
+            out.write(f"{label} {now:.6f} {x:.6f} {y:.6f} {z:.6f} {r.w:.7f} {r.x:.7f} {r.y:.7f} {r.z:.7f}\n")
             out.flush()
     except (BrokenPipeError, OSError):
         return 0  # uavq closed the pipe: done

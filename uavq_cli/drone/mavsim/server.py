@@ -307,8 +307,8 @@ class Server:
             if int(p[0]) in wanted:
                 what = wanted[int(p[0])]
                 known = (v.gps.origin if what == "origin" else v.gps.home) is not None
-                self.send(self.conn.mav.command_ack_send, c, mav.MAV_RESULT_ACCEPTED if known else mav.MAV_RESULT_FAILED,
-                          0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+                result = mav.MAV_RESULT_ACCEPTED if known else mav.MAV_RESULT_FAILED
+                self.send(self.conn.mav.command_ack_send, c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
                 self.send_gps_origin(what)
                 return
             result = mav.MAV_RESULT_UNSUPPORTED
