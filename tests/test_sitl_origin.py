@@ -32,7 +32,8 @@ def test_an_ardupilot_homed_far_from_gps_origin_keeps_its_own_origin_through_the
         root, autopilots):
     ap = autopilots("ardupilot", fresh=True, home=",".join(str(v) for v in ZURICH) + ",0", SIM_GPS1_ENABLE=0)
     init(root, ap)  # the default gps_origin: -35.363261,149.165230,584
-    proc = subprocess.Popen(uavq_argv("preflight", "s", "--wait", f"{WAIT_S:g}"), env=subprocess_env(root),
+    env = dict(subprocess_env(root), COLUMNS="500")  # one line a message: the waiting line is read below
+    proc = subprocess.Popen(uavq_argv("preflight", "s", "--wait", f"{WAIT_S:g}"), env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=companion_priority)
     lines: list[str] = []
     seen_no_gps = threading.Event()
@@ -40,16 +41,17 @@ def test_an_ardupilot_homed_far_from_gps_origin_keeps_its_own_origin_through_the
     def read_stderr() -> None:
         for line in proc.stderr:
             lines.append(line)
-            if "(GPS:" in line:  # uavq's waiting line with what GPS_RAW_INT says
+            if "(GPS: no GPS)" in line:  # uavq's waiting line: GPS_RAW_INT says "no GPS" (the probe)
                 seen_no_gps.set()
 
     reader = threading.Thread(target=read_stderr, daemon=True)
     reader.start()
     try:
-        assert seen_no_gps.wait(WAIT_S), f"preflight never said what the GPS reports: {''.join(lines)}"
+        assert seen_no_gps.wait(WAIT_S), f"preflight never saw the GPS say 'no GPS': {''.join(lines)}"
         link = ap.aux()
         try:
-            assert link.request("GPS_RAW_INT").fix_type == 0, "the GPS fixed while switched off"
+            # the driver may have moved on to "no fix" (1) meanwhile; a fix it cannot have
+            assert link.request("GPS_RAW_INT").fix_type <= 1, "the GPS fixed while switched off"
             link.set_param("SIM_GPS1_ENABLE", 1)  # the GPS comes up: ArduPilot takes its fix's origin
             out = proc.communicate(timeout=WAIT_S + 30)[0]
             origin = link.request("GPS_GLOBAL_ORIGIN")
