@@ -186,6 +186,8 @@ class Link:
                 text = self.decoder.decode(msg, time.monotonic())
                 if text is not None:
                     self.on_info(f"autopilot: {text}")
+            else:  # another ground station, through a router: who else sets this port's rates
+                self.decoder.decode_other(msg)
             msg = self._recv(0.0)
         now = time.monotonic()
         if self._eof:
@@ -204,6 +206,7 @@ class Link:
             self.on_info(f"{what}: asked for its streams again; waiting for its position estimate")
         if self.streams.due(now):
             self.streams.watch(now)
+        self.streams.keep(now)
         return kind
 
     def wait(self, done: Callable[[], bool], what: str, wall_s: Optional[float] = None,

@@ -23,6 +23,7 @@ from .link import Link
 from .room import Room, Sample
 from .safety import Fault
 from .setpoints import Hover, velocity_setpoint
+from .streams import MIN_POSITION_RATE_HZ
 
 
 class Mover:
@@ -122,6 +123,8 @@ class Mover:
         seq = tel.position_seq
         while True:
             seq = self.wait_fresh_position(seq)
+            if self.link.streams.position_too_slow():
+                seq = self._hold_while_slow(mc, cell, seq)
             at = self.room.sample(tel.ned_m)  # the sample this tick runs on, converted once
             self.check_flight(at)
             pos = self.position_m(at)
@@ -142,12 +145,41 @@ class Mover:
         return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
                     end_pos_m=pos, end_vel_mps=vel)
 
+    def _hold_while_slow(self, mc: MoveController, cell: Cell, seq: int) -> int:
+        """LOCAL_POSITION_NED arrives under the minimum control rate (another ground station lowered it; the
+        link asks again): fly no move on it. Hover where the vehicle is, on every sample, until the rate is
+        back; the move's clock then goes on (its timeout extended by the hold, no derivative across the gap).
+        Held longer than a move's timeout: the move fails, hovering. Returns the sample the move resumes on."""
+        tel, streams = self.tel, self.link.streams
+        start_s, target_m = tel.t_boot_s, self.hold_m
+        self.hold_m = self.position_m()
+        try:
+            while streams.position_too_slow():
+                at = self.room.sample(tel.ned_m)
+                self.check_flight(at)
+                self.send_hold()
+                if tel.t_boot_s - start_s > self.controller_cfg.move_timeout_s:
+                    raise MoveFailed(
+                        f"move to cell {format_cell(cell)} held {tel.t_boot_s - start_s:.1f} s: LOCAL_POSITION_NED "
+                        f"stayed at {tel.position_rate_hz:.1f} Hz, under the {MIN_POSITION_RATE_HZ:g} Hz minimum "
+                        f"(another ground station may be setting its rate); the vehicle is hovering",
+                        reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True)
+                seq = self.wait_fresh_position(seq)
+        finally:
+            self.hold_m = target_m
+        mc.timeout_s += tel.t_boot_s - start_s
+        mc.last_t = None  # the first tick after the hold takes no derivative across it
+        return seq
+
     def wait_fresh_position(self, seq: int) -> int:
         """Pump until a LOCAL_POSITION_NED newer than ``seq`` arrives; its sequence number. Every move waits
         here for the sample its next control tick runs on."""
         tel, link_timeout_s = self.tel, self.mavlink_cfg.link_timeout_s
+        # wake at least every 3 control periods (vehicle time) without a sample, so that a stream another ground
+        # station slowed is noticed and asked for again (the link's Streams.keep) before its next slow sample
+        wake_s = min(0.05, 3.0 / (self.link.position_rate_hz * tel.clock_ratio))
         while tel.position_seq == seq:
-            self.link.pump(0.05)
+            self.link.pump(wake_s)
             if not tel.armed:  # disarmed under us (the heartbeat says so before any position does)
                 self.check_flight()
             now = time.monotonic()

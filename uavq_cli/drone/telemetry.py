@@ -8,6 +8,7 @@ shows nothing: a STATUSTEXT comes back from :meth:`~TelemetryDecoder.decode` for
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -17,6 +18,10 @@ from .velocity_bias import VelocityBias
 GPS_FIX_NAMES = {0: "no GPS", 1: "no fix", 2: "2D fix", 3: "3D fix", 4: "DGPS fix", 5: "RTK float", 6: "RTK fixed",
                  7: "static", 8: "PPP"}
 UNKNOWN_U16 = 65535  # SYS_STATUS.voltage_battery, BATTERY_STATUS.voltages: not measured
+STREAM_COMMANDS = {mav.MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL"}  # commands that set a stream's rate
+# LOCAL_POSITION_NED's rate is measured over its last few intervals (vehicle time): few enough that a drop to
+# 4 Hz shows on its first slow sample, enough that one lost packet at 20 Hz does not
+POSITION_RATE_INTERVALS = 3
 
 
 class VehicleClock:
@@ -98,10 +103,33 @@ class Telemetry:
     origin: Optional[tuple[float, float, float]] = None  # GPS_GLOBAL_ORIGIN: lat, lon (deg), alt (m)
     home: Optional[tuple[float, float, float]] = None    # HOME_POSITION: lat, lon (deg), alt (m)
     params: dict[str, tuple[float, int]] = field(default_factory=dict)  # PARAM_VALUE: name → (raw value, type)
+    # the time_boot_ms of the latest LOCAL_POSITION_NED samples, s (for position_rate_hz)
+    position_times_s: deque = field(default_factory=lambda: deque(maxlen=POSITION_RATE_INTERVALS + 1))
+    # other ground stations seen on this link: (system, component) → how they showed ("heartbeat",
+    # "REQUEST_DATA_STREAM", "SET_MESSAGE_INTERVAL", ...), in the order first seen
+    others: dict[tuple[int, int], list[str]] = field(default_factory=dict)
+    # MESSAGE_INTERVAL (the answer to MAV_CMD_GET_MESSAGE_INTERVAL): message id → (interval µs, wall time)
+    intervals_us: dict[int, tuple[int, float]] = field(default_factory=dict)
 
     @property
     def has_battery_report(self) -> bool:
         return self.battery_pct is not None or self.battery_v is not None
+
+    @property
+    def position_rate_hz(self) -> Optional[float]:
+        """LOCAL_POSITION_NED's rate over its last few intervals, in vehicle time (the autopilot's intervals
+        are vehicle time), Hz; None until that many samples have come."""
+        times = self.position_times_s
+        if len(times) < times.maxlen:
+            return None
+        span_s = times[-1] - times[0]
+        return float("inf") if span_s <= 0.0 else (len(times) - 1) / span_s
+
+    def saw_other(self, who: tuple[int, int], how: str) -> None:
+        """Note another ground station (its system and component) and how it showed."""
+        seen = self.others.setdefault(who, [])
+        if how not in seen:
+            seen.append(how)
 
 
 class TelemetryDecoder:
@@ -112,9 +140,9 @@ class TelemetryDecoder:
     ``reboot`` is set to (clock before, clock after), in vehicle seconds, when the vehicle's clock goes
     back; the link takes it from there."""
 
-    def __init__(self, tel: Telemetry, gcs_system_id: int):
+    def __init__(self, tel: Telemetry, gcs_system_id: int, gcs_component_id: int = mav.MAV_COMP_ID_MISSIONPLANNER):
         self.tel = tel
-        self.gcs_system_id = gcs_system_id
+        self.gcs_system_id, self.gcs_component_id = gcs_system_id, gcs_component_id
         self.autopilot_component: Optional[int] = None
         self.reboot: Optional[tuple[float, float]] = None
         self._vel_bias = VelocityBias()
@@ -164,6 +192,10 @@ class TelemetryDecoder:
         elif kind == "COMMAND_ACK":
             if msg.target_system in (0, self.gcs_system_id):  # not an answer to another GCS
                 t.acks[msg.command] = msg.result
+            if (msg.command in STREAM_COMMANDS and msg.target_system != 0
+                    and (msg.target_system, msg.target_component) != (self.gcs_system_id, self.gcs_component_id)):
+                # the autopilot answering someone else's stream request: another GCS sets rates here
+                t.saw_other((msg.target_system, msg.target_component), f"an answer to its {STREAM_COMMANDS[msg.command]}")
         elif kind == "STATUSTEXT":
             text = msg.text.rstrip("\x00").strip()
             if text:
@@ -173,6 +205,8 @@ class TelemetryDecoder:
                 return text
         elif kind == "PARAM_VALUE":
             t.params[msg.param_id.rstrip("\x00")] = (msg.param_value, msg.param_type)
+        elif kind == "MESSAGE_INTERVAL":
+            t.intervals_us[msg.message_id] = (msg.interval_us, now)
         elif kind == "GPS_GLOBAL_ORIGIN":
             t.origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
         elif kind == "HOME_POSITION":
@@ -186,6 +220,18 @@ class TelemetryDecoder:
             t.version = f"{(v >> 24) & 0xFF}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}"
         return None
 
+    def decode_other(self, msg) -> None:
+        """A message from another system than the autopilot (a router forwards what other ground stations
+        send): note a ground station's heartbeat and its stream requests (:attr:`Telemetry.others`)."""
+        kind, who = msg.get_type(), (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "HEARTBEAT":
+            if msg.type == mav.MAV_TYPE_GCS:
+                self.tel.saw_other(who, "heartbeat")
+        elif kind == "REQUEST_DATA_STREAM":
+            self.tel.saw_other(who, f"REQUEST_DATA_STREAM at {msg.req_message_rate} Hz")
+        elif kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command in STREAM_COMMANDS:
+            self.tel.saw_other(who, STREAM_COMMANDS[msg.command])
+
     def _clock(self, msg_id: int, boot_s: float, now: float) -> None:
         t = self.tel
         if t.boot_s is not None and boot_s < t.boot_s - 1.0:  # the clock went back: a reboot
@@ -194,6 +240,7 @@ class TelemetryDecoder:
             t.origin = t.home = None
             t.clock.reset()
             t.rx_by_id = {msg_id: now}
+            t.position_times_s.clear()
             self._clock_anchor = None
             self._vel_bias.reset()
         t.boot_s = boot_s
@@ -208,6 +255,10 @@ class TelemetryDecoder:
             t.clock_ratio = max(1.0, ratio)
             self._clock_anchor = (now, t_s)
         t.t_boot_s = t_s
+        times = t.position_times_s
+        if times and t_s < times[-1]:  # the clock went back (a reboot): measure afresh
+            times.clear()
+        times.append(t_s)
         t.ned_m = (msg.x, msg.y, msg.z)
         t.vel_ned_mps = (msg.vx, msg.vy, msg.vz)
         t.vel_bias_ned_mps = self._vel_bias.update(t_s, t.ned_m, t.vel_ned_mps)

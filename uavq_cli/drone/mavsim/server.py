@@ -180,10 +180,15 @@ class Server:
         elif kind == "REQUEST_DATA_STREAM":
             self.data_stream(msg.req_stream_id, msg.req_message_rate, msg.start_stop)
 
-    # the classic stream groups (ArduPilot's STREAM_POSITION and STREAM_EXTENDED_STATUS), for GCSs that
-    # ask with REQUEST_DATA_STREAM instead of SET_MESSAGE_INTERVAL
+    # the classic stream groups (ArduPilot's STREAM_POSITION, STREAM_EXTENDED_STATUS and STREAM_EXTRA3, as far
+    # as mavsim sends their messages), for GCSs that ask with REQUEST_DATA_STREAM instead of
+    # SET_MESSAGE_INTERVAL. As on ArduPilot, a request sets the rate of every message of its group (ALL: of
+    # every group) over any earlier SET_MESSAGE_INTERVAL, and a later SET_MESSAGE_INTERVAL over it: the last
+    # request wins, whoever sent it (MAVProxy's --streamrate re-sends ALL at 4 Hz every 15 s)
     DATA_STREAMS = {mav.MAV_DATA_STREAM_POSITION: (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,),
-                    mav.MAV_DATA_STREAM_EXTENDED_STATUS: (mav.MAVLINK_MSG_ID_SYS_STATUS,)}
+                    mav.MAV_DATA_STREAM_EXTENDED_STATUS: (mav.MAVLINK_MSG_ID_SYS_STATUS,),
+                    mav.MAV_DATA_STREAM_EXTRA3: (mav.MAVLINK_MSG_ID_SYSTEM_TIME, mav.MAVLINK_MSG_ID_BATTERY_STATUS,
+                                                 mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT)}
 
     def data_stream(self, stream_id: int, rate_hz: int, start: int) -> None:
         groups = self.DATA_STREAMS.values() if stream_id == mav.MAV_DATA_STREAM_ALL else (
@@ -236,6 +241,14 @@ class Server:
                     self.intervals_s[msg_id] = max(interval_us / 1e6, 0.002)
                     self.next_s[msg_id] = v.t_s
                 result = mav.MAV_RESULT_ACCEPTED
+        elif c == mav.MAV_CMD_GET_MESSAGE_INTERVAL and not self.options.legacy_streams:
+            # as ArduPilot and PX4 answer it: MESSAGE_INTERVAL with the interval in force (whoever set it; -1:
+            # not streamed), then the ACK
+            msg_id = int(p[0])
+            interval_s = self.intervals_s.get(msg_id)
+            self.send(self.conn.mav.message_interval_send, msg_id,
+                      -1 if interval_s is None else int(round(interval_s * 1e6)))
+            result = mav.MAV_RESULT_ACCEPTED
         elif c in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             if c == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or int(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 result = mav.MAV_RESULT_ACCEPTED

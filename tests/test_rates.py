@@ -1,0 +1,123 @@
+"""uavq keeps its control rate beside other ground stations (issue 29, part 4).
+
+Real processes on 127.0.0.1: mavsim (answering stream requests as ArduPilot does: the last request wins,
+whoever sent it), a router in the middle like MAVProxy with its default ``--streamrate 4`` (it re-sends
+REQUEST_DATA_STREAM(ALL, 4 Hz) on the vehicle's one link), and a second ground station on the router's other
+port that keeps asking SET_MESSAGE_INTERVAL(LOCAL_POSITION_NED, 1 Hz). uavq trains through the router; the
+moves' own samples (the journal's trajectories, every control tick in vehicle time) must show the moves
+controlled at >= 10 Hz, held rather than flown on a slower stream, and uavq must say who overrode it.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import run_uavq
+from mavlink_helpers import SPEEDUP, bounded_fleet
+from uavq_cli.session import open_session
+
+pytestmark = pytest.mark.mavlink
+
+HERE = Path(__file__).resolve().parent
+MIN_HZ = 10.0
+# the trajectory's t is whole ms (truncated): an interval at exactly 10 Hz may read 101 ms
+SLOW_INTERVAL_S = 1.0 / MIN_HZ + 0.0015
+
+
+class Peer:
+    """One process of tests/rate_peers.py; its first line says it is up."""
+
+    def __init__(self, *args: str, workdir: Path, name: str):
+        self.err_path = workdir / f"{name}-stderr.txt"
+        env = dict(os.environ)
+        with open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, str(HERE / "rate_peers.py"), *args], stdout=subprocess.PIPE,
+                                         stderr=err, text=True, env=env)
+        ready, _, _ = select.select([self.proc.stdout], [], [], 20.0)
+        self.line = self.proc.stdout.readline().split() if ready else []
+        if not self.line:
+            self.stop()
+            raise RuntimeError(f"{name} did not start within 20 s: {self.err_path.read_text()}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def control_rates(trajectory) -> tuple[float, int]:
+    """A move's control rate (its ticks over its flight, vehicle time), Hz, and its longest run of
+    consecutive intervals slower than the minimum (a move flown on a slow stream has many; a hold leaves
+    one long gap between fast ticks)."""
+    t_s = [row[0] / 1000.0 for row in trajectory]
+    intervals = [b - a for a, b in zip(t_s, t_s[1:])]
+    run = longest = 0
+    for dt in intervals:
+        run = run + 1 if dt > SLOW_INTERVAL_S else 0
+        longest = max(longest, run)
+    span_s = t_s[-1] - t_s[0]
+    return (len(intervals) / span_s if span_s > 0 else float("inf")), longest
+
+
+@pytest.fixture
+def peers(tmp_path):
+    started: list[Peer] = []
+
+    def start(*args: str, name: str) -> Peer:
+        p = Peer(*args, workdir=tmp_path, name=name)
+        started.append(p)
+        return p
+
+    yield start
+    for p in started:
+        p.stop()
+
+
+def test_moves_keep_their_control_rate_behind_mavproxy_and_a_second_gcs(root, tmp_path, peers):
+    with bounded_fleet(tmp_path, 150) as fleet:
+        v = fleet.start(speedup=SPEEDUP)
+        # MAVProxy re-asks every 15 s of the wall clock; at mavsim's speed-up that is 1.5 s here, so that the
+        # overrides come as often per move as behind a real MAVProxy
+        router = peers("router", "--master", v.url, "--streamrate", "4", "--streamrate-every-s", f"{15 / SPEEDUP:g}",
+                       name="router")
+        uavq_port, gcs_port = router.line[1], router.line[2]
+        peers("gcs", "--connect", f"udpout:127.0.0.1:{gcs_port}", "--position-hz", "1",
+              "--every-s", f"{23 / SPEEDUP:g}", name="gcs")
+        r = run_uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink",
+                     "--connect", f"udpout:127.0.0.1:{uavq_port}")
+        assert r.returncode == 0, r.stderr
+        r = run_uavq(root, "train-episode", "s", "--episodes", "3", "--quiet", timeout=120)
+        assert r.returncode == 0, (r.stdout, r.stderr)
+        events = v.events()
+
+    # the other ground stations did lower the stream while uavq flew
+    data_streams = [e for e in events if e["event"] == "data_stream" and e["stream"] == 0 and e["rate_hz"] == 4]
+    intervals = [e for e in events if e["event"] == "message_interval" and e["msg_id"] == 32]
+    assert len(data_streams) >= 3, f"the router asked REQUEST_DATA_STREAM(ALL, 4) {len(data_streams)} times"
+    assert intervals, "nobody asked SET_MESSAGE_INTERVAL for LOCAL_POSITION_NED"
+
+    s = open_session(root, "s")
+    steps = list(s.read_steps())
+    s.close()
+    assert len(steps) >= 9, len(steps)
+    rates = [control_rates(st.trajectory) for st in steps]
+    controlled = [hz for hz, _ in rates if hz >= MIN_HZ]
+    assert len(controlled) >= 0.9 * len(rates), [f"{hz:.1f}" for hz, _ in rates]
+    # the rest were held: no move was flown on a stream under the minimum (three slow ticks in a row)
+    flown_slow = [(i, hz, run) for i, (hz, run) in enumerate(rates) if run >= 3]
+    assert not flown_slow, flown_slow
+
+    # one line says who keeps overriding uavq's rates: the second GCS, seen by its heartbeat and its request
+    said = [ln for ln in r.stderr.splitlines() if "keeps overriding" in ln]
+    assert len(said) == 1, r.stderr
+    assert "system 250 component 190" in said[0] and "heartbeat" in said[0], said[0]
