@@ -52,7 +52,7 @@ def router(master_url: str, rate_hz: int, every_s: float, for_s: float) -> None:
         if now >= next_hb:
             next_hb = now + 1.0
             master.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
-        if now >= next_rate and master.target_system:
+        if rate_hz != -1 and now >= next_rate and master.target_system:  # -1: none, as MAVProxy's
             next_rate = now + every_s
             master.mav.request_data_stream_send(master.target_system, master.target_component,
                                                 mav.MAV_DATA_STREAM_ALL, rate_hz, 1)

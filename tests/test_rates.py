@@ -121,3 +121,25 @@ def test_moves_keep_their_control_rate_behind_mavproxy_and_a_second_gcs(root, tm
     said = [ln for ln in r.stderr.splitlines() if "keeps overriding" in ln]
     assert len(said) == 1, r.stderr
     assert "system 250 component 190" in said[0] and "heartbeat" in said[0], said[0]
+
+
+def test_a_stream_under_the_minimum_holds_the_move_and_ends_in_one_line(root, tmp_path):
+    """An autopilot whose link carries LOCAL_POSITION_NED at 5 Hz whatever uavq asks (a byte budget, a slow
+    radio): no move is flown on it. uavq holds, gives the move up after the move timeout with one line saying
+    why, and lands; nobody overrode the rate (the autopilot has it set as uavq asked), so nobody is named."""
+    with bounded_fleet(tmp_path, 120) as fleet:
+        v = fleet.start("--position-max-hz", "5", speedup=SPEEDUP)
+        r = run_uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink",
+                     "--connect", v.url, "--move-timeout", "10")
+        assert r.returncode == 0, r.stderr
+        r = run_uavq(root, "train-episode", "s", "--quiet", timeout=100)
+        state = v.final_state()
+    assert r.returncode != 0, (r.stdout, r.stderr)
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "held" in errors[0] and "under the 10 Hz minimum" in errors[0], errors[0]
+    assert "keeps overriding" not in r.stderr, r.stderr
+    assert not state["armed"], state
+    s = open_session(root, "s")
+    assert s.k == 0  # the first move (to the start cell) was never flown, so no step was committed
+    s.close()

@@ -162,7 +162,7 @@ class Mover:
                     raise MoveFailed(
                         f"move to cell {format_cell(cell)} held {tel.t_boot_s - start_s:.1f} s: LOCAL_POSITION_NED "
                         f"stayed at {tel.position_rate_hz:.1f} Hz, under the {MIN_POSITION_RATE_HZ:g} Hz minimum "
-                        f"(another ground station may be setting its rate); the vehicle is hovering",
+                        f"(another ground station setting its rate, or a link too slow for it); the vehicle is hovering",
                         reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True)
                 seq = self.wait_fresh_position(seq)
         finally:

@@ -118,8 +118,10 @@ class Streams:
         rate = tel.position_rate_hz
         if rate is None:
             return
-        # the next sample overdue counts at once: at 1 Hz uavq would otherwise hear of it a second later
-        overdue = (now - tel.position_wall) * tel.clock_ratio > 3.0 / asked_hz
+        # the next sample overdue while the rest of the telemetry still comes counts at once (at 1 Hz uavq would
+        # otherwise hear of it a second later); a link silent as a whole (a reboot, a lost radio) is not a rate
+        overdue = (tel.rx_wall > tel.position_wall
+                   and (now - tel.position_wall) * tel.clock_ratio > 3.0 / asked_hz)
         if rate >= RATE_LOW_FRACTION * asked_hz and not overdue:
             return
         if now - self.reasked.get(msg_id, 0.0) >= RATE_REASK_S:

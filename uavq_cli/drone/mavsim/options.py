@@ -42,6 +42,7 @@ class Options:
     refuse_takeoff: bool
     position_delay_s: float
     legacy_streams: bool
+    position_max_hz: Optional[float]
     gcs_timeout_s: float
     events: Optional[str]
 
@@ -118,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--legacy-streams", action="store_true",
                    help="refuse SET_MESSAGE_INTERVAL (UNSUPPORTED); stream only on REQUEST_DATA_STREAM, as older "
                         "ArduPilot does")
+    p.add_argument("--position-max-hz", type=float, default=None,
+                   help="LOCAL_POSITION_NED no faster than this (vehicle time) whatever is asked, as on a link "
+                        "whose byte budget (PX4's MAV_X_RATE) or baud rate cannot carry more, Hz [no limit]")
     p.add_argument("--gcs-timeout-s", type=float, default=5.0,
                    help="GCS failsafe: land when armed and no GCS heartbeat for this long, s [5]")
     p.add_argument("--events", default=None, metavar="FILE", help="append one JSON line per event to FILE")

@@ -98,6 +98,7 @@ class Server:
         self.stop = False
         self.rebooted = False
         self.ignored_once: set[int] = set()
+        self.deaf_until = 0.0  # wall time: a rebooting autopilot hears nothing until it has booted
 
     # ---- output
     def send(self, fn, *a, **kw) -> None:
@@ -284,7 +285,7 @@ class Server:
                 return
             if msg is None:
                 return
-            if msg.get_type() != "BAD_DATA":
+            if msg.get_type() != "BAD_DATA" and time.monotonic() >= self.deaf_until:
                 self.handle(msg)
 
     def run(self) -> None:
@@ -302,10 +303,13 @@ class Server:
                 self.reboot()
                 v = self.vehicle
                 wall0 = time.monotonic() + BOOT_S / speedup  # silent while it boots, then a clock from 0
+                self.deaf_until = wall0  # and deaf: what was sent to the old boot (a stream request) is lost
                 continue
             while v.t_s + PHYSICS_DT_S <= now_v:
                 v.step(PHYSICS_DT_S)
                 for msg_id, interval in self.intervals_s.items():
+                    if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz:
+                        interval = max(interval, 1.0 / self.options.position_max_hz)  # the link's budget
                     if v.t_s >= self.next_s.get(msg_id, 0.0):
                         self.send_stream(msg_id)
                         nxt = self.next_s.get(msg_id, 0.0) + interval
