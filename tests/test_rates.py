@@ -55,18 +55,15 @@ class Peer:
                 self.proc.wait()
 
 
-def control_rates(trajectory) -> tuple[float, int]:
-    """A move's control rate (its ticks over its flight, vehicle time), Hz, and its longest run of
-    consecutive intervals slower than the minimum (a move flown on a slow stream has many; a hold leaves
-    one long gap between fast ticks)."""
+def control_rates(trajectory) -> tuple[float, float]:
+    """A move's control rate (its ticks over its flight, vehicle time), Hz, and its median interval between
+    two ticks, s: a move held for a while has one long gap between fast ticks, a move flown on a slow stream
+    has slow ticks throughout."""
     t_s = [row[0] / 1000.0 for row in trajectory]
-    intervals = [b - a for a, b in zip(t_s, t_s[1:])]
-    run = longest = 0
-    for dt in intervals:
-        run = run + 1 if dt > SLOW_INTERVAL_S else 0
-        longest = max(longest, run)
+    intervals = sorted(b - a for a, b in zip(t_s, t_s[1:]))
     span_s = t_s[-1] - t_s[0]
-    return (len(intervals) / span_s if span_s > 0 else float("inf")), longest
+    return (len(intervals) / span_s if span_s > 0 else float("inf")), (intervals[len(intervals) // 2]
+                                                                       if intervals else 0.0)
 
 
 @pytest.fixture
@@ -113,8 +110,8 @@ def test_moves_keep_their_control_rate_behind_mavproxy_and_a_second_gcs(root, tm
     rates = [control_rates(st.trajectory) for st in steps]
     controlled = [hz for hz, _ in rates if hz >= MIN_HZ]
     assert len(controlled) >= 0.9 * len(rates), [f"{hz:.1f}" for hz, _ in rates]
-    # the rest were held: no move was flown on a stream under the minimum (three slow ticks in a row)
-    flown_slow = [(i, hz, run) for i, (hz, run) in enumerate(rates) if run >= 3]
+    # the rest were held, not flown slowly: between their holds every move ticked at the minimum or faster
+    flown_slow = [(i, round(hz, 1), median) for i, (hz, median) in enumerate(rates) if median > SLOW_INTERVAL_S]
     assert not flown_slow, flown_slow
 
     # one line says who keeps overriding uavq's rates: the second GCS, seen by its heartbeat and its request

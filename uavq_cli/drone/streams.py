@@ -32,7 +32,7 @@ LEGACY_STREAMS_AFTER_S = 2.0  # no position this long after asking: ask the clas
 # the documented minimum control rate (docs/drone.md): a move is not flown on a slower LOCAL_POSITION_NED
 MIN_POSITION_RATE_HZ = 10.0
 RATE_LOW_FRACTION = 0.75  # LOCAL_POSITION_NED under this share of the asked rate has been lowered by someone
-RATE_REASK_S = 0.25       # a lowered stream is asked for again at most this often (wall)
+RATE_REASK_S = 0.25       # a lowered stream is asked for again at most this often (vehicle time)
 OVERRIDES_SAID_AFTER = 2  # this many lowerings within OVERRIDE_WINDOW_S: say who keeps overriding, once
 OVERRIDE_WINDOW_S = 120.0
 
@@ -124,7 +124,7 @@ class Streams:
                    and (now - tel.position_wall) * tel.clock_ratio > 3.0 / asked_hz)
         if rate >= RATE_LOW_FRACTION * asked_hz and not overdue:
             return
-        if now - self.reasked.get(msg_id, 0.0) >= RATE_REASK_S:
+        if now - self.reasked.get(msg_id, 0.0) >= RATE_REASK_S / tel.clock_ratio:  # a SITL's clock runs faster
             self.reasked[msg_id] = now
             link = self.link
             link.command_nowait(mav.MAV_CMD_GET_MESSAGE_INTERVAL, msg_id)  # answered before the next: as set now
