@@ -100,6 +100,7 @@ class Server:
         self.stop = False
         self.rebooted = False
         self.ignored_once: set[int] = set()
+        self.deaf_until = 0.0  # wall time: a rebooting autopilot hears nothing until it has booted
 
     # ---- output
     def send(self, fn, *a, **kw) -> None:
@@ -240,10 +241,15 @@ class Server:
             self.send(self.conn.mav.command_ack_send, msg.command, mav.MAV_RESULT_ACCEPTED, 0, 0,
                       msg.get_srcSystem(), msg.get_srcComponent())
 
-    # the classic stream groups (ArduPilot's STREAM_POSITION and STREAM_EXTENDED_STATUS), for GCSs that
-    # ask with REQUEST_DATA_STREAM instead of SET_MESSAGE_INTERVAL
+    # the classic stream groups (ArduPilot's STREAM_POSITION, STREAM_EXTENDED_STATUS and STREAM_EXTRA3, as far
+    # as mavsim sends their messages), for GCSs that ask with REQUEST_DATA_STREAM instead of
+    # SET_MESSAGE_INTERVAL. As on ArduPilot, a request sets the rate of every message of its group (ALL: of
+    # every group) over any earlier SET_MESSAGE_INTERVAL, and a later SET_MESSAGE_INTERVAL over it: the last
+    # request wins, whoever sent it (MAVProxy's --streamrate re-sends ALL at 4 Hz every 15 s)
     DATA_STREAMS = {mav.MAV_DATA_STREAM_POSITION: (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,),
-                    mav.MAV_DATA_STREAM_EXTENDED_STATUS: (mav.MAVLINK_MSG_ID_SYS_STATUS,)}
+                    mav.MAV_DATA_STREAM_EXTENDED_STATUS: (mav.MAVLINK_MSG_ID_SYS_STATUS,),
+                    mav.MAV_DATA_STREAM_EXTRA3: (mav.MAVLINK_MSG_ID_SYSTEM_TIME, mav.MAVLINK_MSG_ID_BATTERY_STATUS,
+                                                 mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT)}
 
     def data_stream(self, stream_id: int, rate_hz: int, start: int) -> None:
         groups = self.DATA_STREAMS.values() if stream_id == mav.MAV_DATA_STREAM_ALL else (
@@ -296,6 +302,14 @@ class Server:
                     self.intervals_s[msg_id] = max(interval_us / 1e6, 0.002)
                     self.next_s[msg_id] = v.t_s
                 result = mav.MAV_RESULT_ACCEPTED
+        elif c == mav.MAV_CMD_GET_MESSAGE_INTERVAL and not self.options.legacy_streams:
+            # as ArduPilot and PX4 answer it: MESSAGE_INTERVAL with the interval in force (whoever set it; -1:
+            # not streamed), then the ACK
+            msg_id = int(p[0])
+            interval_s = self.intervals_s.get(msg_id)
+            self.send(self.conn.mav.message_interval_send, msg_id,
+                      -1 if interval_s is None else int(round(interval_s * 1e6)))
+            result = mav.MAV_RESULT_ACCEPTED
         elif c in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             if c == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or int(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 result = mav.MAV_RESULT_ACCEPTED
@@ -339,7 +353,7 @@ class Server:
                 return
             if msg is None:
                 return
-            if msg.get_type() != "BAD_DATA":
+            if msg.get_type() != "BAD_DATA" and time.monotonic() >= self.deaf_until:
                 self.handle(msg)
 
     def run(self) -> None:
@@ -357,10 +371,13 @@ class Server:
                 self.reboot()
                 v = self.vehicle
                 wall0 = time.monotonic() + BOOT_S / speedup  # silent while it boots, then a clock from 0
+                self.deaf_until = wall0  # and deaf: what was sent to the old boot (a stream request) is lost
                 continue
             while v.t_s + PHYSICS_DT_S <= now_v:
                 v.step(PHYSICS_DT_S)
                 for msg_id, interval in self.intervals_s.items():
+                    if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz:
+                        interval = max(interval, 1.0 / self.options.position_max_hz)  # the link's budget
                     if v.t_s >= self.next_s.get(msg_id, 0.0):
                         self.send_stream(msg_id)
                         nxt = self.next_s.get(msg_id, 0.0) + interval
