@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from conftest import run_uavq
-from mavlink_helpers import SPEEDUP, bounded_fleet
+from mavlink_helpers import bounded_fleet
 from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.mavlink
@@ -28,6 +28,12 @@ HERE = Path(__file__).resolve().parent
 MIN_HZ = 10.0
 # the trajectory's t is whole ms (truncated): an interval at exactly 10 Hz may read 101 ms
 SLOW_INTERVAL_S = 1.0 / MIN_HZ + 0.0015
+# The rate is judged by uavq's own control ticks, in vehicle time; at mavsim's usual 10x a 20 Hz stream is
+# 200 messages a second of wall time, and a uavq process starved of CPU (a loaded 2-core CI machine: this test
+# runs niced beside SITL vehicles at a higher priority) ticks less often than the stream comes, which reads as
+# a slow stream (16 of 26 moves under 10 Hz with no other GCS at all, measured at load average 11-14). At 4x
+# the stream is 80 a second: the starvation the test would see is the machine's, not the flight's.
+SPEEDUP = 4.0
 
 
 class Peer:
@@ -81,7 +87,7 @@ def peers(tmp_path):
 
 
 def test_moves_keep_their_control_rate_behind_mavproxy_and_a_second_gcs(root, tmp_path, peers):
-    with bounded_fleet(tmp_path, 150) as fleet:
+    with bounded_fleet(tmp_path, 300) as fleet:
         v = fleet.start(speedup=SPEEDUP)
         # MAVProxy re-asks every 15 s of the wall clock; at mavsim's speed-up that is 1.5 s here, so that the
         # overrides come as often per move as behind a real MAVProxy
@@ -93,7 +99,7 @@ def test_moves_keep_their_control_rate_behind_mavproxy_and_a_second_gcs(root, tm
         r = run_uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink",
                      "--connect", f"udpout:127.0.0.1:{uavq_port}")
         assert r.returncode == 0, r.stderr
-        r = run_uavq(root, "train-episode", "s", "--episodes", "3", "--quiet", timeout=120)
+        r = run_uavq(root, "train-episode", "s", "--episodes", "3", "--quiet", timeout=240)
         assert r.returncode == 0, (r.stdout, r.stderr)
         events = v.events()
 
