@@ -99,7 +99,7 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
         from .sim import SimBackend
 
         return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed,
-                          grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg))
+                          grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg), flight=cfg.flight)
     url = connect or cfg.mavlink.connect
     if not url:
         raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")

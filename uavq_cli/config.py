@@ -185,6 +185,24 @@ class SimConfig(Section):
         "heading of the simulated body's forward axis from grid x, deg"))] = 0.0
 
 
+MOVES = ("pid", "trajectory")
+DEFAULT_MAX_ACCEL_MPS2 = 2.0  # a conservative indoor limit for a 250 g quad and a 1.5 kg frame alike (docs/moves.md)
+# no multirotor uavq flies accelerates harder in the horizontal: a racing quad's tilt limit near 60° is ~17 m/s²
+MAX_ACCEL_LIMIT_MPS2 = 20.0
+
+
+@dataclass(frozen=True)
+class FlightConfig(Section):
+    """How each move is flown, beyond the paper: a flight setting (``uavq set`` changes it), as nothing learned
+    depends on it. Absent from config.json while every field has its default (the paper's PID)."""
+
+    move: Annotated[Literal[MOVES], Field(description=(
+        "pid: the paper's PD to each cell behind the speed clamp; trajectory: a profile inside --max-speed and "
+        "--max-accel that the autopilot's position controller tracks (docs/moves.md)"))] = "pid"
+    max_accel_mps2: Annotated[float, Field(gt=0, le=MAX_ACCEL_LIMIT_MPS2, description=(
+        "--move trajectory: the profile's acceleration limit, m/s², above 0 and at most 20"))] = DEFAULT_MAX_ACCEL_MPS2
+
+
 @dataclass(frozen=True)
 class MavlinkConfig(Section):
     connect: Annotated[Optional[str], Field(description=(
@@ -298,6 +316,7 @@ class SessionConfig(Section):
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     warm_start: Optional[WarmStart] = None
+    flight: FlightConfig = field(default_factory=FlightConfig)
 
     def __post_init__(self) -> None:
         g = self.grid
@@ -349,15 +368,18 @@ class SessionConfig(Section):
 
     def _trim(self, data: dict) -> dict:
         data["grid"] = self.grid._trim(data["grid"])
+        if self.flight == FlightConfig():  # a session flown as the paper flies keeps its config.json byte for byte
+            data.pop("flight", None)
         return data
 
 
 _SECTIONS = {"grid": GridConfig, "rewards": RewardConfig, "learning": LearningConfig,
-             "controller": ControllerConfig, "sim": SimConfig, "mavlink": MavlinkConfig, "planning": PlanningConfig}
+             "controller": ControllerConfig, "sim": SimConfig, "mavlink": MavlinkConfig, "planning": PlanningConfig,
+             "flight": FlightConfig}
 
 
 # the sections `uavq set` may change: where and how moves are flown. Everything else shaped what was learned.
-FLIGHT_SECTIONS = ("backend", "mavlink")
+FLIGHT_SECTIONS = ("backend", "mavlink", "flight")
 
 
 def learning_digest(config: "SessionConfig") -> str:
@@ -458,7 +480,7 @@ def describe_settings(cfg: SessionConfig) -> list[Setting]:
     out = []
     for section, cls in (("grid", GridConfig), ("rewards", RewardConfig), ("learning", LearningConfig),
                          ("controller", ControllerConfig), ("sim", SimConfig), ("planning", PlanningConfig),
-                         ("mavlink", MavlinkConfig)):
+                         ("mavlink", MavlinkConfig), ("flight", FlightConfig)):
         record = getattr(cfg, section)
         values = record.model_dump(mode="json")
         defaults = validator(cls).dump_python(cls(), mode="json", by_alias=True)

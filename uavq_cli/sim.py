@@ -16,12 +16,13 @@ import time
 import numpy as np
 
 from .backend import Owned
-from .config import ControllerConfig, SimConfig
+from .config import ControllerConfig, FlightConfig, SimConfig
 from .errors import BackendError, MoveFailed
 from .flight import Move, MoveController
 from .grid import Cell, Grid, format_cell, room_center_m
 from .pid import PID, body_to_inertial, inertial_to_body
 from .records import StopReason, VehicleState
+from .trajectory import DEFAULT_PROFILE, ProfileFollower, plan_move
 
 
 TRAJECTORY_RATE_HZ = 10.0
@@ -82,16 +83,57 @@ class KinematicSim:
             self.z += (vz0 + (cmd_vz_mps - vz0) * frac + gust[2]) * dt_s
 
 
+# the model of an autopilot's horizontal position gain, (m/s)/m: ArduCopter's PSC_POSXY_P and PX4's MPC_XY_P
+# both default to about 1 (0.95 on PX4)
+AUTOPILOT_POS_P = 1.0
+
+
+class PositionTracker:
+    """A model of an autopilot's own position controller tracking ``(position, velocity, acceleration)``
+    setpoints (``--move trajectory``) through the body's velocity lag ``tau_s``: the velocity it commands is
+    ``v_sp + tau·a_sp + Kp·(p_sp − p) + Kv·(v_sp − v)``. The ``tau·a_sp`` term is the acceleration
+    feed-forward (a body that lags its command by tau then accelerates exactly as the setpoint does), and Kv
+    makes the tracking error critically damped (``1 + Kv = 2·√(Kp·tau)``), so a vehicle on the profile stays
+    on it and one pushed off it returns without ringing."""
+
+    __slots__ = ("tau_s", "kp", "kv")
+
+    def __init__(self, tau_s: float, pos_p: float = AUTOPILOT_POS_P):
+        self.tau_s, self.kp = tau_s, pos_p
+        self.kv = max(0.0, 2.0 * math.sqrt(pos_p * tau_s) - 1.0)
+
+    def command(self, setpoint, pos_m, vel_mps) -> tuple[float, float, float]:
+        """The inertial velocity command (three axes, vz 0 in a flat room) for one tick."""
+        tau, kp, kv = self.tau_s, self.kp, self.kv
+        u = [v + tau * a + kp * (p - x) + kv * (v - w)
+             for p, v, a, x, w in zip(*setpoint, pos_m, vel_mps)]
+        return (u[0], u[1], u[2] if len(u) == 3 else 0.0)
+
+
+# how far behind its profile a vehicle may fall before the move holds the target instead, m
+FALL_BEHIND_M = 0.5
+
+
 def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, ...], ctl: ControllerConfig,
                  yaw_rad: float = 0.0, rng: np.random.Generator | None = None,
                  gust_std_mps: float = 0.0, noise_std_m: float = 0.0,
-                 max_time_s: float | None = None) -> Move:
+                 max_time_s: float | None = None, flight: FlightConfig | None = None,
+                 profile: str = DEFAULT_PROFILE) -> Move:
     """Fly ``sim`` to ``target_m`` (the room's axes) under ``pid`` at the controller's rate; raise MoveFailed on
     timeout. The yaw rotates the horizontal command only; position noise and gusts are drawn per axis of the
     room, x first.
 
+    ``flight`` with ``move="trajectory"``: the move is a ``profile`` (:mod:`uavq_cli.trajectory`) from the
+    vehicle's position and velocity inside ``ctl.max_speed_mps`` and ``flight.max_accel_mps2``, tracked by
+    :class:`PositionTracker`; ``pid`` is not used.
+
     With ``max_time_s`` the move is flown for that long whether or not it arrives (step responses)."""
     dt = 1.0 / ctl.rate_hz
+    tracker = None
+    if flight is not None and flight.move == "trajectory":
+        plan = plan_move(sim.pos_m, sim.vel_mps, target_m, ctl.max_speed_mps, flight.max_accel_mps2, profile)
+        pid = ProfileFollower(plan, FALL_BEHIND_M)
+        tracker = PositionTracker(sim.tau_s)
     mc = MoveController(pid, target_m, ctl.radius_m, ctl.dwell_s,
                         ctl.move_timeout_s if max_time_s is None else math.inf,
                         record_every=1 if max_time_s is not None else record_every(ctl.rate_hz))
@@ -118,7 +160,10 @@ def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, ...], ctl: 
                 break
             if cmd is None:  # keep flying the step response after arrival
                 cmd = pid.update(mc.tx - mx, mc.ty - my, mc.tz - mz, dt)
-        cx, cy, cz = cmd
+        if tracker is not None:
+            cx, cy, cz = tracker.command(cmd, (mx, my) if flat else (mx, my, mz), sim.vel_mps)
+        else:
+            cx, cy, cz = cmd
         if rotate:  # the paper's frame change: inertial command → body command → what the body does
             bx, by = inertial_to_body(cx, cy, yaw_rad)
             cx, cy = body_to_inertial(bx, by, yaw_rad)
@@ -140,16 +185,18 @@ class SimBackend(Owned):
 
     def __init__(self, sim_cfg: SimConfig, ctl_cfg: ControllerConfig, cell_size_m: float, seed: int,
                  speed: float | None = None, grid: Grid | None = None,
-                 levels_m: tuple[float, float] | None = None):
+                 levels_m: tuple[float, float] | None = None, flight: FlightConfig | None = None):
         """``speed``: fly at that many times real time (sleeping out each move's flight time), so a person
         can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned.
         ``grid``: moves to cells that are not free in it are refused, as a drone refuses them.
         ``levels_m``: a room with levels, ``(lowest level's altitude, level spacing)`` in m: cells are
-        ``(x, y, z)`` and every move is flown in 3-D."""
+        ``(x, y, z)`` and every move is flown in 3-D.
+        ``flight``: how moves are flown (None: the paper's PID, as ``FlightConfig()``)."""
         self.sim_cfg, self.ctl_cfg, self.cell_size_m, self.seed = sim_cfg, ctl_cfg, cell_size_m, seed
         self.grid = grid
         self.speed = speed
         self.levels_m = levels_m
+        self.flight = flight
         self.pid = PID(ctl_cfg.kp, ctl_cfg.ki, ctl_cfg.kd, ctl_cfg.max_speed_mps, ctl_cfg.integral_limit_m_s)
         self.vehicle: KinematicSim | None = None
         self.live_position_m: tuple[float, ...] | None = None
@@ -171,7 +218,7 @@ class SimBackend(Owned):
         if far_m > self.ctl_cfg.radius_m:  # reposition (e.g. back to the start): flown, not learned
             ctl = self.ctl_cfg.model_copy(update={
                 "move_timeout_s": self.ctl_cfg.move_timeout_s + 3.0 * far_m / self.ctl_cfg.max_speed_mps})
-            fly_sim_move(self.vehicle, self.pid, c, ctl, math.radians(self.sim_cfg.yaw_deg))
+            fly_sim_move(self.vehicle, self.pid, c, ctl, math.radians(self.sim_cfg.yaw_deg), flight=self.flight)
         self.live_position_m = self.vehicle.pos_m
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
@@ -197,7 +244,7 @@ class SimBackend(Owned):
         yaw = math.radians(self.sim_cfg.yaw_deg)
         rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]]) if self._noisy else None
         return fly_sim_move(self.vehicle, self.pid, self._center(target), self.ctl_cfg, yaw, rng,
-                            self.sim_cfg.gust_std_mps, self.sim_cfg.noise_std_m)
+                            self.sim_cfg.gust_std_mps, self.sim_cfg.noise_std_m, flight=self.flight)
 
     def end(self, land: bool = True) -> None:
         pass

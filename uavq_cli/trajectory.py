@@ -1,0 +1,205 @@
+"""A move flown along a path inside the vehicle's limits (``--move trajectory``), beyond the paper.
+
+The paper flies every action with its PD behind a speed clamp (:mod:`uavq_cli.pid`). Here each move is
+instead a *profile*: a path in time from where the vehicle is (position and velocity) to the target cell's
+centre, never faster than ``max_speed_mps`` nor harder than ``max_accel_mps2``. At any time ``t`` (s from the
+start of the move) it gives the setpoint, position, velocity and acceleration, that an autopilot's own
+position controller tracks (the drone side streams them as SET_POSITION_TARGET_LOCAL_NED; the simulator
+models such a controller, :mod:`uavq_cli.sim`). uavq's loop only supervises.
+
+One concept for every room: positions and velocities are vectors of the room's axes, 2 (x, y) or 3
+(x, y, z), the same code for both. Two profiles, measured against each other in docs/moves.md:
+
+- :class:`MinimumJerk`: a quintic per axis from the current position, velocity and acceleration to rest at
+  the target, its duration the shortest one (to 1 %) whose speed and acceleration stay inside the limits.
+  Smooth (no step in the acceleration an autopilot must follow) and it starts from the vehicle's whole
+  velocity vector, whatever its direction. The default.
+- :class:`Trapezoid`: time-optimal on the straight line (bang-coast-bang: full acceleration, cruise at the
+  speed limit, full braking), starting from the velocity's component along the line; a velocity across the
+  line is left for the autopilot to correct.
+
+:class:`ProfileFollower` supervises one move: it reads the vehicle's position on every tick, and if the
+vehicle falls behind the profile by more than a bound (a gust, a heavy frame) it holds the target instead
+(setpoint: the target, at rest) for the rest of the move. Arrival and timeout stay the paper's rule, in
+:class:`uavq_cli.flight.MoveController`. No MAVLink here, no clock and no printing; numpy only when a
+profile is planned (once a move), plain floats on each control tick.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+PROFILES = ("minimum-jerk", "trapezoid")
+DEFAULT_PROFILE = "minimum-jerk"
+# the peak speed and acceleration of the rest-to-rest quintic over a distance D and a time T
+_MJ_PEAK_SPEED = 1.875        # × D / T
+_MJ_PEAK_ACCEL = 10.0 / math.sqrt(3.0)  # × D / T², 5.7735
+_SAMPLES = 48                 # points a candidate quintic is checked at against the limits
+
+Setpoint = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]  # position, velocity, acceleration
+
+
+class MinimumJerk:
+    """A quintic per axis: at t=0 the vehicle's position, velocity and acceleration, at ``duration_s`` the
+    target at rest; held at the target after. Axes: ``len(p0_m)`` (2 or 3)."""
+
+    __slots__ = ("duration_s", "target_m", "_coef")
+
+    def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
+                 max_speed_mps: float, max_accel_mps2: float, a0_mps2: Sequence[float] | None = None):
+        p0, v0, pf = (np.asarray(v, dtype=float) for v in (p0_m, v0_mps, target_m))
+        a0 = np.zeros_like(p0) if a0_mps2 is None else np.asarray(a0_mps2, dtype=float)
+        self.target_m = tuple(float(x) for x in pf)
+        dist = float(np.linalg.norm(pf - p0))
+        # a vehicle already moving faster than the limits slows down inside the move: never refuse it
+        vmax = max(max_speed_mps, float(np.linalg.norm(v0)))
+        amax = max(max_accel_mps2, float(np.linalg.norm(a0)))
+        lo = max(_MJ_PEAK_SPEED * dist / vmax, math.sqrt(_MJ_PEAK_ACCEL * dist / amax),
+                 float(np.linalg.norm(v0)) / amax, 1e-3)
+        duration = lo
+        for _ in range(200):  # grow 1 % at a time: the first duration inside the limits (≈ the shortest)
+            coef = _quintic(p0, v0, a0, pf, duration)
+            if _within(coef, duration, vmax, amax):
+                break
+            duration *= 1.01
+        self.duration_s = duration
+        self._coef = [tuple(float(c) for c in axis) for axis in coef.T]  # per axis: c0..c5
+
+    def at(self, t_s: float) -> Setpoint:
+        """The setpoint at ``t_s`` s from the start of the move (the target at rest once it is over)."""
+        if t_s >= self.duration_s:
+            z = (0.0,) * len(self.target_m)
+            return self.target_m, z, z
+        t = max(t_s, 0.0)
+        p, v, a = [], [], []
+        for c0, c1, c2, c3, c4, c5 in self._coef:
+            p.append(c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * c5)))))
+            v.append(c1 + t * (2 * c2 + t * (3 * c3 + t * (4 * c4 + t * 5 * c5))))
+            a.append(2 * c2 + t * (6 * c3 + t * (12 * c4 + t * 20 * c5)))
+        return tuple(p), tuple(v), tuple(a)
+
+
+def _quintic(p0, v0, a0, pf, T: float) -> np.ndarray:
+    """Coefficients (6 × axes) of the quintic from (p0, v0, a0) to (pf, 0, 0) in T seconds."""
+    d = pf - p0
+    c3 = (20 * d - 12 * v0 * T - 3 * a0 * T * T) / (2 * T ** 3)
+    c4 = (-30 * d + 16 * v0 * T + 3 * a0 * T * T) / (2 * T ** 4)
+    c5 = (12 * d - 6 * v0 * T - a0 * T * T) / (2 * T ** 5)
+    return np.stack([p0, v0, a0 / 2, c3, c4, c5])
+
+
+def _within(coef: np.ndarray, T: float, vmax: float, amax: float) -> bool:
+    t = np.linspace(0.0, T, _SAMPLES)[:, None]
+    c = coef
+    v = c[1] + t * (2 * c[2] + t * (3 * c[3] + t * (4 * c[4] + t * 5 * c[5])))
+    a = 2 * c[2] + t * (6 * c[3] + t * (12 * c[4] + t * 20 * c[5]))
+    return (float(np.max(np.einsum("ij,ij->i", v, v))) <= vmax * vmax * 1.0001
+            and float(np.max(np.einsum("ij,ij->i", a, a))) <= amax * amax * 1.0001)
+
+
+class Trapezoid:
+    """Time-optimal on the straight line from ``p0_m`` to the target: accelerate at ``max_accel_mps2`` to at
+    most ``max_speed_mps``, cruise, brake to rest exactly at the target; the initial speed is the velocity's
+    component along the line (negative: away from the target, braked first)."""
+
+    __slots__ = ("duration_s", "target_m", "_p0", "_u", "_s0", "_t1", "_t2", "_vc", "_a", "_len")
+
+    def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
+                 max_speed_mps: float, max_accel_mps2: float, a0_mps2: Sequence[float] | None = None):
+        p0, v0, pf = (np.asarray(v, dtype=float) for v in (p0_m, v0_mps, target_m))
+        self.target_m = tuple(float(x) for x in pf)
+        self._p0 = tuple(float(x) for x in p0)
+        length = float(np.linalg.norm(pf - p0))
+        self._len = length
+        self._u = tuple(float(x) for x in (pf - p0) / length) if length > 0 else (0.0,) * len(p0)
+        s0 = float(np.dot(v0, self._u)) if length > 0 else 0.0
+        a, vmax = max_accel_mps2, max(max_speed_mps, abs(s0))
+        self._a, self._s0 = a, s0
+        # peak speed vc reached at t1, braking from t2 to the end: the distance under the speed profile is the
+        # length (with vc² = a·L + s0²/2 when the speed limit is not reached: a triangle)
+        vc = min(vmax, math.sqrt(max(a * length + 0.5 * s0 * s0, 0.0)))
+        if vc < s0:  # too fast to stop in time at full braking: brake all the way (ends past nothing: clamped)
+            vc = s0
+        t1 = (vc - s0) / a
+        d_acc = (vc * vc - s0 * s0) / (2 * a)
+        d_dec = vc * vc / (2 * a)
+        cruise = max(length - d_acc - d_dec, 0.0)
+        self._vc = vc
+        self._t1 = t1
+        self._t2 = t1 + (cruise / vc if vc > 0 else 0.0)
+        self.duration_s = self._t2 + vc / a
+
+    def _along(self, t: float) -> tuple[float, float, float]:
+        """Distance along the line, speed and acceleration at ``t``."""
+        a, s0, vc, t1, t2 = self._a, self._s0, self._vc, self._t1, self._t2
+        if t <= t1:
+            return s0 * t + 0.5 * a * t * t, s0 + a * t, a
+        d1 = s0 * t1 + 0.5 * a * t1 * t1
+        if t <= t2:
+            return d1 + vc * (t - t1), vc, 0.0
+        r = t - t2
+        return min(d1 + vc * (t2 - t1) + vc * r - 0.5 * a * r * r, self._len), vc - a * r, -a
+
+    def at(self, t_s: float) -> Setpoint:
+        if t_s >= self.duration_s:
+            z = (0.0,) * len(self.target_m)
+            return self.target_m, z, z
+        s, v, a = self._along(max(t_s, 0.0))
+        u = self._u
+        return (tuple(p + s * ui for p, ui in zip(self._p0, u)), tuple(v * ui for ui in u),
+                tuple(a * ui for ui in u))
+
+
+def plan_move(p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float], max_speed_mps: float,
+              max_accel_mps2: float, profile: str = DEFAULT_PROFILE):
+    """The profile of one move (``profile``: one of :data:`PROFILES`) from the vehicle's position and velocity
+    to ``target_m``, all in the room's axes."""
+    if profile == "minimum-jerk":
+        return MinimumJerk(p0_m, v0_mps, target_m, max_speed_mps, max_accel_mps2)
+    if profile == "trapezoid":
+        return Trapezoid(p0_m, v0_mps, target_m, max_speed_mps, max_accel_mps2)
+    raise ValueError(f"no trajectory profile {profile!r}: choose {' or '.join(PROFILES)}")
+
+
+class ProfileFollower:
+    """The supervisor of one profiled move, in the place of the PID in :class:`uavq_cli.flight.MoveController`
+    (the same ``reset`` and ``update(ex, ey, ez, dt)``, the error to the target in three axes): it keeps the
+    move's time and returns the setpoint to send, ``(position, velocity, acceleration)`` in the room's axes.
+
+    If the vehicle is ever more than ``behind_m`` from the profile's position, it can no longer keep up: the
+    setpoint becomes the target at rest for the rest of the move (``fell_back`` says so), which the
+    autopilot's position controller holds; the arrival rule and the move's timeout are MoveController's."""
+
+    __slots__ = ("profile", "behind_m", "t_s", "fell_back", "_b2", "_dims", "_hold")
+
+    def __init__(self, profile, behind_m: float):
+        self.profile = profile
+        self.behind_m = float(behind_m)
+        self._b2 = self.behind_m * self.behind_m
+        self._dims = len(profile.target_m)
+        z = (0.0,) * self._dims
+        self._hold = (profile.target_m, z, z)
+        self.reset()
+
+    def reset(self) -> None:
+        self.t_s = 0.0
+        self.fell_back = False
+
+    def update(self, ex_m: float, ey_m: float, ez_m: float, dt_s: float) -> Setpoint:
+        self.t_s += dt_s
+        if self.fell_back:
+            return self._hold
+        sp = self.profile.at(self.t_s)
+        target = self.profile.target_m
+        # the vehicle is at target − error; its distance to the setpoint's position, axis by axis
+        lag2 = 0.0
+        for p, tg, e in zip(sp[0], target, (ex_m, ey_m, ez_m)):
+            d = p - (tg - e)
+            lag2 += d * d
+        if lag2 > self._b2:
+            self.fell_back = True
+            return self._hold
+        return sp
