@@ -213,17 +213,19 @@ def test_rm_at_a_terminal_ctrl_d_or_ctrl_c_at_the_prompt_deletes_nothing_without
 
 def test_config_shows_every_setting_grouped_with_default_or_chosen_in_80_columns(cli, root):
     _ok(cli("init", "c", "--grid", "3x3x2", "--alpha", "0.2", "--obstacle", "2,2,1"))
-    _ok(cli("set", "c", "--battery-min", "30", "--connect", "udpin:0.0.0.0:14550"))
+    _ok(cli("set", "c", "--battery-min", "30", "--connect", "udpin:0.0.0.0:14550", "--move", "trajectory"))
     out = _ok(cli("config", "c")).stdout.splitlines()
     assert all(len(ln) <= 80 for ln in out), max(out, key=len)
     sections = [ln for ln in out[1:] if not ln.startswith(" ")]
-    assert sections == ["grid", "rewards", "learning", "controller", "sim", "planning", "mavlink", "session"]
+    assert sections == ["grid", "rewards", "learning", "controller", "sim", "planning", "mavlink", "flight",
+                        "session"]
     rows = {tuple(ln.split()[:1]) + (ln.split()[-1],): ln.split()[1:-1] for ln in out if ln.startswith("  ")}
     assert rows[("alpha", "chosen")] == ["0.2"] and rows[("gamma", "default")] == ["0.9"]
     assert rows[("goal", "default")] in (["3,3,2"], ["100"])       # the far corner is init's default goal
     assert rows[("obstacles", "chosen")] == ["2,2,1"]
     assert rows[("battery_min_pct", "chosen")] == ["30"] and rows[("connect", "chosen")] == ["udpin:0.0.0.0:14550"]
     assert rows[("level_spacing_m", "default")] == ["1"] and rows[("backend", "default")] == ["sim"]
+    assert rows[("move", "chosen")] == ["trajectory"] and rows[("max_accel_mps2", "default")] == ["2"]
     d = json.loads(_ok(cli("config", "c", "--json")).stdout)
     assert d["session"] == "c"
     assert d["settings"]["learning"]["alpha"] == {"value": 0.2, "source": "chosen"}
@@ -231,7 +233,7 @@ def test_config_shows_every_setting_grouped_with_default_or_chosen_in_80_columns
     assert d["settings"]["grid"]["goal"] == {"value": [3, 3, 2], "source": "default"}
     assert d["settings"]["session"]["warm_start"] == {"value": None, "source": "default"}
     assert set(d["settings"]) == {"grid", "rewards", "learning", "controller", "sim", "planning", "mavlink",
-                                  "session"}
+                                  "flight", "session"}
     assert_one_line_error(cli("config", "ghost"), 2, "no session 'ghost'")
 
 

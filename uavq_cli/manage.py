@@ -25,6 +25,8 @@ FLIGHT_SETTINGS = ("connect", "origin_n_m", "origin_e_m", "heading_deg", "fence_
                    "battery_min_pct", "battery_min_v", "heartbeat_timeout_s", "link_timeout_s", "command_timeout_s",
                    "position_timeout_s", "prearm_timeout_s", "takeoff_timeout_s", "land_timeout_s", "gps_origin",
                    "mocap", "mocap_body", "mocap_frame", "mocap_timeout_s", "mocap_min_rate_hz", "mocap_jump_m")
+# flight.* fields: how each move is flown (uavq_cli.config.FlightConfig), all of them flight settings
+MOVE_SETTINGS = ("move", "max_accel_mps2")
 
 
 def _existing(root: Path, name: str) -> Path:
@@ -132,12 +134,14 @@ class SettingsChange:
     resealed: bool = False  # state.json's config_sha256 did not match config.json, and now does
 
 
-def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Optional[str] = None) -> SettingsChange:
-    """Change session ``name``'s ``mavlink.*`` flight settings (and, if given, its backend), validated by the
-    same model as init. config.json is replaced atomically and state.json's ``config_sha256`` (and its
+def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Optional[str] = None,
+                           flight: Optional[dict] = None) -> SettingsChange:
+    """Change session ``name``'s ``mavlink.*`` flight settings (and, if given, its backend and its ``flight.*``
+    settings, how moves are flown), validated by the same model as init. config.json is replaced atomically and state.json's ``config_sha256`` (and its
     seal) follow it, so ``uavq check`` still finds the session sound; the Q-table, journal and generator
     are not touched."""
-    unknown = set(mavlink) - set(FLIGHT_SETTINGS)
+    flight = flight or {}
+    unknown = (set(mavlink) - set(FLIGHT_SETTINGS)) | {f"flight.{k}" for k in set(flight) - set(MOVE_SETTINGS)}
     if unknown:
         raise InvalidConfig(f"not a flight setting: {', '.join(sorted(unknown))}")
     from pydantic import ValidationError
@@ -152,6 +156,8 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
         old = validate_config(d, data)
         new_data = old.model_dump(mode="json")
         new_data["mavlink"].update(mavlink)
+        if flight:
+            new_data["flight"] = {**old.flight.model_dump(mode="json"), **flight}
         if backend is not None:
             new_data["backend"] = backend
         try:
@@ -165,6 +171,10 @@ def update_flight_settings(root: Path, name: str, mavlink: dict, backend: Option
         for k in FLIGHT_SETTINGS:
             if before[k] != after[k]:
                 changed[f"mavlink.{k}"] = (before[k], after[k])
+        before, after = old.flight.model_dump(), new.flight.model_dump()
+        for k in MOVE_SETTINGS:
+            if before[k] != after[k]:
+                changed[f"flight.{k}"] = (before[k], after[k])
         if old.backend != new.backend:
             changed["backend"] = (old.backend, new.backend)
         header = read_header(d / JOURNAL_FILE)

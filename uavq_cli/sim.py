@@ -83,8 +83,8 @@ class KinematicSim:
             self.z += (vz0 + (cmd_vz_mps - vz0) * frac + gust[2]) * dt_s
 
 
-# the model of an autopilot's horizontal position gain, (m/s)/m: ArduCopter's PSC_POSXY_P and PX4's MPC_XY_P
-# both default to about 1 (0.95 on PX4)
+# the model of an autopilot's horizontal position gain, (m/s)/m: about the autopilots' own defaults (PX4's
+# MPC_XY_P 0.95, ArduCopter's position P 1)
 AUTOPILOT_POS_P = 1.0
 
 

@@ -458,6 +458,14 @@ PLANNING_STEPS_HELP = ("N for --planning: dyna's replayed updates per flown step
 DEFAULT_DYNA_STEPS = 50
 
 
+MOVE_HELP = ("How each move is flown (a flight setting: uavq set changes it, nothing learned depends on it). pid: the "
+             "paper's PD to the cell behind --max-speed (default); trajectory: beyond the paper, a minimum-jerk "
+             "path inside --max-speed and --max-accel that the autopilot's position controller tracks "
+             "(docs/moves.md).")
+MAX_ACCEL_HELP = ("--move trajectory: acceleration limit of each move, m/s², above 0 and at most 20 (default 2: "
+                  "conservative indoors for a 250 g quad and a 1.5 kg frame, see docs/moves.md).")
+
+
 def planning_section(planning: str, planning_steps: Optional[int]) -> dict:
     """The config's planning section from the two options (N defaults by mode)."""
     if planning_steps is None:

@@ -12,10 +12,10 @@ from typing import List, Optional
 
 import typer
 
-from ..config import DEFAULT_EPSILON, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
+from ..config import DEFAULT_EPSILON, DEFAULT_MAX_ACCEL_MPS2, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from ..errors import InvalidConfig
 from ..grid import SMALL_ROOM_MAX_CELLS, format_cell
-from .common import (EXTNAV_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
+from .common import (EXTNAV_HELP, MAX_ACCEL_HELP, MOVE_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
                      console, extnav_settings, room_option, handle_errors, pair_option, planning_section,
                      print_json, sessions_root)
 from .text import epsilon_text, levels_text, planning_text, size_text, warm_start_text
@@ -37,6 +37,7 @@ OPTION_OF_FIELD = {
     "mavlink.origin_n_m": "--origin", "mavlink.origin_e_m": "--origin",
     "mavlink.heartbeat_timeout_s": "--heartbeat-timeout",
     "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
+    "flight.move": "--move", "flight.max_accel_mps2": "--max-accel",
 }
 
 
@@ -94,6 +95,8 @@ def init(
     max_speed: float = typer.Option(1.0, "--max-speed", help="Speed command clamp, m/s.", rich_help_panel=PANEL_CONTROLLER),
     rate: float = typer.Option(20.0, "--rate", help="Control loop rate, Hz.", rich_help_panel=PANEL_CONTROLLER),
     move_timeout: float = typer.Option(30.0, "--move-timeout", help="A move not arrived by then fails, s.", rich_help_panel=PANEL_CONTROLLER),
+    move: str = typer.Option("pid", "--move", help=MOVE_HELP, rich_help_panel=PANEL_CONTROLLER),
+    max_accel: float = typer.Option(DEFAULT_MAX_ACCEL_MPS2, "--max-accel", help=MAX_ACCEL_HELP, rich_help_panel=PANEL_CONTROLLER),
     tau: float = typer.Option(DEFAULT_TAU_S, "--tau", help="Simulator: velocity lag time constant, s.", rich_help_panel=PANEL_SIM),
     wind: Optional[str] = typer.Option(None, "--wind", help="Simulator: steady wind X,Y in m/s.", rich_help_panel=PANEL_SIM),
     gust: float = typer.Option(0.0, "--gust", help="Simulator: gust std, m/s (seeded).", rich_help_panel=PANEL_SIM),
@@ -149,6 +152,7 @@ def init(
         "backend": backend,
         "mavlink": {"connect": connect},
         "planning": planning_section(planning, planning_steps),
+        "flight": {"move": move, "max_accel_mps2": max_accel},
     }
     if levels is not None:
         data["grid"]["levels"] = levels

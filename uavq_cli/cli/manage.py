@@ -10,8 +10,8 @@ from typing import Optional
 import typer
 
 from ..errors import InvalidConfig
-from .common import (EXTNAV_HELP, EXTNAV_OPTIONS, JsonOption, SessionsDirOption, console, err_console,
-                     err_line, extnav_settings, handle_errors, outcome, pair_option, print_json, sessions_root)
+from .common import (EXTNAV_HELP, EXTNAV_OPTIONS, MAX_ACCEL_HELP, MOVE_HELP, JsonOption, SessionsDirOption,
+                     console, err_console, err_line, extnav_settings, handle_errors, outcome, pair_option, print_json, sessions_root)
 
 # `uavq set` option → mavlink field; everything else a session has shaped what it learned
 SET_OPTIONS = {"--connect": "connect", "--heading": "heading_deg", "--fence-margin": "fence_margin_m",
@@ -160,6 +160,8 @@ def set_cmd(
     mocap_timeout: Optional[float] = typer.Option(None, "--mocap-timeout", help=EXTNAV_HELP["--mocap-timeout"]),
     mocap_min_rate: Optional[float] = typer.Option(None, "--mocap-min-rate", help=EXTNAV_HELP["--mocap-min-rate"]),
     mocap_jump: Optional[float] = typer.Option(None, "--mocap-jump", help=EXTNAV_HELP["--mocap-jump"]),
+    move: Optional[str] = typer.Option(None, "--move", help=MOVE_HELP),
+    max_accel: Optional[float] = typer.Option(None, "--max-accel", help=MAX_ACCEL_HELP),
     json_out: bool = JsonOption,
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
@@ -194,12 +196,16 @@ def set_cmd(
     if origin_ne is not None:
         updates.update(origin_n_m=origin_ne[0], origin_e_m=origin_ne[1])
     try:
-        change = update_flight_settings(sessions_root(sessions_dir), name, updates, backend)
+        flight = {k: v for k, v in (("move", move), ("max_accel_mps2", max_accel)) if v is not None}
+        change = update_flight_settings(sessions_root(sessions_dir), name, updates, backend, flight)
     except InvalidConfig as exc:
         text = str(exc)
         field = text.split(":", 1)[0]
         if field.startswith("mavlink."):
             raise InvalidConfig(f"{_option_of(field)}: {text.split(': ', 1)[-1]}") from None
+        if field in ("flight.move", "flight.max_accel_mps2"):
+            opt = "--move" if field == "flight.move" else "--max-accel"
+            raise InvalidConfig(f"{opt}: {text.split(': ', 1)[-1]}") from None
         raise
     if change.changed:
         outcome(f"session {name}: {', '.join(f'{k} {o} → {n}' for k, (o, n) in change.changed.items())} (changed; "
@@ -209,6 +215,7 @@ def set_cmd(
     if json_out:
         print_json({"session": name, "changed": {k: {"old": o, "new": n} for k, (o, n) in change.changed.items()},
                     "mavlink": change.config.mavlink.model_dump(mode="json"), "backend": change.config.backend,
+                    "flight": change.config.flight.model_dump(mode="json"),
                     "resealed": change.resealed})
         return
     if change.resealed and not change.changed:
