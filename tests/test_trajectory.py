@@ -196,3 +196,29 @@ def test_a_trajectory_session_is_not_flown_on_a_drone_until_the_setpoint_stream_
     assert cli("init", "s", "--move", "trajectory").exit_code == 0
     r = cli("train-episode", "s", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14599")
     assert_one_line_error(r, 2, "--move trajectory is flown by the simulator only so far")
+
+
+def test_reproduce_reports_flight_seconds_and_batteries_of_each_move_kind_side_by_side(cli, root):
+    base = ("reproduce", "--seeds", "12", "--planning", "rmax", "--epsilon", "0", "--json")
+    plain = json.loads(cli(*base).stdout)
+    assert "flight" not in plain  # the paper's report stays as it was unless asked
+    r = cli(*base, "--move", "pid", "--move", "trajectory")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    learned = lambda out: {k: v for k, v in out.items() if k not in ("flight", "planning")}  # (planning: its CPU)
+    assert learned(d) == learned(plain)  # what was learned is the same
+    f = d["flight"]
+    battery_s = f["battery_model"]["flight_s_per_battery"]
+    assert battery_s == pytest.approx(110 * 3.2)
+    for move in ("pid", "trajectory"):
+        est = f[move]
+        assert est["move_s"]["moves_sampled"] == 300
+        # each seed's flight is its moves times the mean move: the median follows the median of the moves
+        assert est["flight_s_to_proof"]["median"] == pytest.approx(d["moves_to_proof"]["median"]
+                                                                   * est["move_s"]["mean"], rel=1e-3)
+        assert est["battery_fraction_to_converge"]["median"] == pytest.approx(
+            est["flight_s_to_converge"]["median"] / battery_s, abs=1e-3)
+    assert f["trajectory"]["move_s"]["median"] <= 1.6 and f["trajectory"]["move_s"]["p90"] <= 2.0
+    assert f["trajectory"]["flight_s_to_converge"]["median"] < 0.6 * f["pid"]["flight_s_to_converge"]["median"]
+    assert f["trajectory"]["batteries_to_converge"]["p90"] <= f["pid"]["batteries_to_converge"]["p90"]
+    assert_one_line_error(cli(*base, "--move", "trajectory", "--max-accel", "-2"), 2, "--max-accel")

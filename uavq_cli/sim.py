@@ -251,3 +251,22 @@ class SimBackend(Owned):
 
     def close(self) -> None:
         pass
+
+
+def sample_move_times(grid: Grid, ctl: ControllerConfig, sim_cfg: SimConfig, flight: FlightConfig,
+                      cell_size_m: float = 1.0, levels_m: tuple[float, float] | None = None, moves: int = 300,
+                      seed: int = 0) -> np.ndarray:
+    """Flight seconds of ``moves`` chained moves of a seeded random walk over ``grid``'s free cells from its
+    start, flown on the simulator as ``flight`` says (each move from where the last one left the vehicle, as
+    a session flies them): the move-time model ``reproduce`` turns moves into flight time with. Without
+    gusts or noise, whatever ``sim_cfg`` has (a mean, not a draw)."""
+    rng = np.random.default_rng([seed, 30])
+    cell = tuple(grid.start)
+    sim = KinematicSim(sim_cfg.tau_s, room_center_m(cell, cell_size_m, levels_m))
+    pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
+    out = np.empty(moves)
+    for i in range(moves):
+        options = [c for c in (grid.step(cell, a) for a in range(grid.n_actions)) if c != cell and grid.is_free(c)]
+        cell = options[int(rng.integers(len(options)))]
+        out[i] = fly_sim_move(sim, pid, room_center_m(cell, cell_size_m, levels_m), ctl, flight=flight).flight_time_s
+    return out

@@ -59,12 +59,17 @@ class MinimumJerk:
         amax = max(max_accel_mps2, float(np.linalg.norm(a0)))
         lo = max(_MJ_PEAK_SPEED * dist / vmax, math.sqrt(_MJ_PEAK_ACCEL * dist / amax),
                  float(np.linalg.norm(v0)) / amax, 1e-3)
-        duration = lo
-        for _ in range(200):  # grow 1 % at a time: the first duration inside the limits (≈ the shortest)
-            coef = _quintic(p0, v0, a0, pf, duration)
-            if _within(coef, duration, vmax, amax):
+        # the first of lo·1.01^k inside the limits (≈ the shortest): most moves meet it in the first few
+        duration, coef = None, None
+        for first, end in ((0, 8), (8, 64), (64, 256)):
+            durations = lo * 1.01 ** np.arange(first, end)
+            coefs = _quintic(p0, v0, a0, pf, durations)
+            ok = np.flatnonzero(_within(coefs, durations, vmax, amax))
+            if ok.size:
+                duration, coef = float(durations[ok[0]]), coefs[ok[0]]
                 break
-            duration *= 1.01
+        if duration is None:  # (not met: 1.01^256 ≈ 13 times the bound) the slowest candidate, always gentle
+            duration, coef = float(durations[-1]), coefs[-1]
         self.duration_s = duration
         self._coef = [tuple(float(c) for c in axis) for axis in coef.T]  # per axis: c0..c5
 
@@ -82,22 +87,26 @@ class MinimumJerk:
         return tuple(p), tuple(v), tuple(a)
 
 
-def _quintic(p0, v0, a0, pf, T: float) -> np.ndarray:
-    """Coefficients (6 × axes) of the quintic from (p0, v0, a0) to (pf, 0, 0) in T seconds."""
+def _quintic(p0, v0, a0, pf, T: np.ndarray) -> np.ndarray:
+    """Coefficients (candidates × 6 × axes) of the quintics from (p0, v0, a0) to (pf, 0, 0) in each of the
+    durations ``T``."""
+    T = T[:, None]
     d = pf - p0
     c3 = (20 * d - 12 * v0 * T - 3 * a0 * T * T) / (2 * T ** 3)
     c4 = (-30 * d + 16 * v0 * T + 3 * a0 * T * T) / (2 * T ** 4)
     c5 = (12 * d - 6 * v0 * T - a0 * T * T) / (2 * T ** 5)
-    return np.stack([p0, v0, a0 / 2, c3, c4, c5])
+    return np.stack([np.broadcast_to(p0, c3.shape), np.broadcast_to(v0, c3.shape),
+                     np.broadcast_to(a0 / 2, c3.shape), c3, c4, c5], axis=1)
 
 
-def _within(coef: np.ndarray, T: float, vmax: float, amax: float) -> bool:
-    t = np.linspace(0.0, T, _SAMPLES)[:, None]
-    c = coef
-    v = c[1] + t * (2 * c[2] + t * (3 * c[3] + t * (4 * c[4] + t * 5 * c[5])))
-    a = 2 * c[2] + t * (6 * c[3] + t * (12 * c[4] + t * 20 * c[5]))
-    return (float(np.max(np.einsum("ij,ij->i", v, v))) <= vmax * vmax * 1.0001
-            and float(np.max(np.einsum("ij,ij->i", a, a))) <= amax * amax * 1.0001)
+def _within(coef: np.ndarray, T: np.ndarray, vmax: float, amax: float) -> np.ndarray:
+    """Per candidate, whether its speed and acceleration stay inside the limits at :data:`_SAMPLES` times."""
+    t = (np.linspace(0.0, 1.0, _SAMPLES)[None, :] * T[:, None])[:, :, None]  # candidates × samples × 1
+    c = coef[:, :, None, :]                                                  # candidates × 6 × 1 × axes
+    v = c[:, 1] + t * (2 * c[:, 2] + t * (3 * c[:, 3] + t * (4 * c[:, 4] + t * 5 * c[:, 5])))
+    a = 2 * c[:, 2] + t * (6 * c[:, 3] + t * (12 * c[:, 4] + t * 20 * c[:, 5]))
+    return (((v * v).sum(axis=2).max(axis=1) <= vmax * vmax * 1.0001)
+            & ((a * a).sum(axis=2).max(axis=1) <= amax * amax * 1.0001))
 
 
 class Trapezoid:

@@ -41,6 +41,11 @@ PAPER = {
 
 DEFAULT_EPISODES = 100
 MOVES_PER_BATTERY = 110  # one battery of ArduCopter SITL flying the 5x5 room (issue 8), for the estimate
+# The battery model of the flight-time estimate (``--move``): a battery is so many seconds of flight in the room
+# whatever the moves are, the 110 moves above times ArduCopter SITL's median PID move at 1x (3.20 s, issue
+# 30). A trajectory move tilts at most ~11° at 2 m/s² (2 % more thrust than a hover), counted the same.
+PID_MOVE_S_ARDUCOPTER_SITL = 3.20
+BATTERY_FLIGHT_S = MOVES_PER_BATTERY * PID_MOVE_S_ARDUCOPTER_SITL
 DEFAULT_MAX_EPISODE_STEPS = 100_000
 _BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
 _CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
@@ -306,9 +311,36 @@ def steps_after_convergence(runs: SeedRuns) -> np.ndarray:
     return np.asarray(out, dtype=np.float64)
 
 
-def summarize(runs: SeedRuns) -> dict:
+def flight_estimate(runs: SeedRuns, move_times_s: dict) -> dict:
+    """Per way of flying (``move_times_s``: ``{"pid": seconds of sampled moves, ...}``, from
+    :func:`uavq_cli.sim.sample_move_times`) the flight seconds and batteries (:data:`BATTERY_FLIGHT_S` each)
+    to converge and to stop as ``train-episode --until-converged`` would: each seed's moves times the mean
+    sampled move (the repositioning flights between episodes not counted, as in the moves)."""
+    conv, stopped = runs.converged_at > 0, runs.stop_moves > 0
+    out = {"battery_model": {"flight_s_per_battery": round(BATTERY_FLIGHT_S, 3),
+                             "basis": f"{MOVES_PER_BATTERY} moves x {PID_MOVE_S_ARDUCOPTER_SITL:g} s, ArduCopter "
+                                      f"SITL's median PID move"}}
+    for move, times in move_times_s.items():
+        mean_s = float(np.mean(times))
+        to_converge = runs.real_steps_to_converge[conv] * mean_s
+        to_stop = runs.stop_moves[stopped] * mean_s
+        out[move] = {"move_s": {**percentiles(times), "mean": round(mean_s, 3), "moves_sampled": int(len(times))},
+                     "flight_s_to_converge": percentiles(to_converge),
+                     "batteries_to_converge": percentiles(np.ceil(to_converge / BATTERY_FLIGHT_S)),
+                     "battery_fraction_to_converge": percentiles(to_converge / BATTERY_FLIGHT_S),
+                     "until_converged_flight_s": percentiles(to_stop),
+                     "until_converged_batteries": percentiles(np.ceil(to_stop / BATTERY_FLIGHT_S))}
+        if runs.proof_moves is not None:
+            to_proof = runs.proof_moves[runs.proof_moves > 0] * mean_s
+            out[move]["flight_s_to_proof"] = percentiles(to_proof)
+            out[move]["batteries_to_proof"] = percentiles(np.ceil(to_proof / BATTERY_FLIGHT_S))
+    return out
+
+
+def summarize(runs: SeedRuns, move_times_s: Optional[dict] = None) -> dict:
     """The numbers ``uavq reproduce --json`` prints. Convergence statistics are over the seeds whose
-    greedy policy is optimal at the end (``seeds_converged`` of ``seeds``)."""
+    greedy policy is optimal at the end (``seeds_converged`` of ``seeds``). With ``move_times_s``, also the
+    flight time and batteries per way of flying (:func:`flight_estimate`), under ``"flight"``."""
     conv = runs.converged_at > 0
     out = {
         "seeds": int(len(runs.seeds)),
@@ -335,6 +367,8 @@ def summarize(runs: SeedRuns) -> dict:
         proved = runs.proof_moves > 0
         out["seeds_proved"] = int(proved.sum())
         out["moves_to_proof"] = percentiles(runs.proof_moves[proved])
+    if move_times_s:
+        out["flight"] = flight_estimate(runs, move_times_s)
     return out
 
 

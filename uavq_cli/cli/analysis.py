@@ -14,15 +14,16 @@ from typing import List, Optional
 
 import typer
 
-from ..config import (DEFAULT_EPSILON, DEFAULT_PATIENCE, DEFAULT_TAU_S, MAX_SEED, PAPER_KD, PAPER_KI, PAPER_KP,
+from ..config import (DEFAULT_EPSILON, DEFAULT_MAX_ACCEL_MPS2, DEFAULT_PATIENCE, DEFAULT_TAU_S, MAX_SEED, PAPER_KD, PAPER_KI, PAPER_KP,
                       PAPER_RADIUS_M)
 from ..errors import InvalidConfig
 from ..grid import SMALL_ROOM_MAX_CELLS, format_cell
-from .common import (PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
+from .common import (MAX_ACCEL_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
                      err_console, room_option, handle_errors, planning_section, print_json, sessions_root)
 from .text import epsilon_text, planning_text, size_text
 
-PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps"}
+PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
+                    "flight.move": "--move", "flight.max_accel_mps2": "--max-accel"}
 
 
 def _reproduce_config(data: dict):
@@ -122,6 +123,11 @@ def reproduce_cmd(
     planning_steps: Optional[int] = typer.Option(None, "--planning-steps", help=PLANNING_STEPS_HELP),
     patience: int = typer.Option(DEFAULT_PATIENCE, "--patience", min=1, max=100_000,
                                  help="train-episode --until-converged's --patience, for the moves it would fly."),
+    move: Optional[List[str]] = typer.Option(None, "--move", help="Also estimate the flight time and batteries "
+                                             "to converge flown this way, pid or trajectory (repeat for both, side "
+                                             "by side): each seed's moves times the simulator's mean move over a "
+                                             "seeded walk of the room (docs/moves.md)."),
+    max_accel: float = typer.Option(DEFAULT_MAX_ACCEL_MPS2, "--max-accel", help=MAX_ACCEL_HELP),
     png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
     csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
                                            "optimal and converged episode, steps; 0 = none)."),
@@ -156,6 +162,8 @@ def reproduce_cmd(
         "rewards": {"goal": goal_reward, "step": step_reward},
         "planning": planning_section(planning, planning_steps),
     })
+    moves = list(dict.fromkeys(move or ()))
+    flights = {m: _reproduce_config({"flight": {"move": m, "max_accel_mps2": max_accel}}).flight for m in moves}
     if cells > SMALL_ROOM_MAX_CELLS:
         raise InvalidConfig(f"--grid: {grid} has more than {SMALL_ROOM_MAX_CELLS} cells; reproduce keeps one table "
                             f"per seed")
@@ -186,7 +194,14 @@ def reproduce_cmd(
         runs = run_seeds(cfg.grid.to_grid(), seed_range, **kw,
                          on_seed=_progress(cfg.planning.mode != "none" and not json_out))
     elapsed = time.perf_counter() - t0
-    summary = summarize(runs)
+    move_times = None
+    if flights:
+        from ..sim import sample_move_times
+
+        levels_m = None if levels is None else (cfg.grid.altitude_m, cfg.grid.level_spacing_m)
+        move_times = {m: sample_move_times(cfg.grid.to_grid(), cfg.controller, cfg.sim, f, cfg.grid.cell_size_m,
+                                           levels_m) for m, f in flights.items()}
+    summary = summarize(runs, move_times)
     if csv_out is not None:
         import csv
         import io
@@ -246,6 +261,14 @@ def reproduce_cmd(
         table.add_row(
             f"moves until --until-converged stops ({uc['seeds_stopped']} of {seeds} seeds)", "—",
             *_stat(uc["moves"]))
+    for m, est in summary.get("flight", {}).items():
+        if m == "battery_model":
+            continue
+        table.add_row(f"flight to converge, --move {m} (s; {est['move_s']['mean']:.2f} s a move)", "—",
+                      *_stat(est["flight_s_to_converge"]))
+        table.add_row(f"batteries to converge, --move {m} "
+                      f"({summary['flight']['battery_model']['flight_s_per_battery']:g} s each)", "—",
+                      *_stat(est["batteries_to_converge"]))
     console.print(table)
     if cfg.planning.mode != "none":
         console.print(f"planning: {planning_text(cfg.planning.mode, cfg.planning.steps)}; "
