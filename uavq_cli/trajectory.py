@@ -10,7 +10,7 @@ models such a controller, :mod:`uavq_cli.sim`). uavq's loop only supervises.
 One concept for every room: positions and velocities are vectors of the room's axes, 2 (x, y) or 3
 (x, y, z), the same code for both. Two profiles, measured against each other in docs/moves.md:
 
-- :class:`MinimumJerk`: a quintic per axis from the current position, velocity and acceleration to rest at
+- :class:`MinimumJerk`: a quintic per axis from the current position and velocity to rest at
   the target, its duration the shortest one (to 1 %) whose speed and acceleration stay inside the limits.
   Smooth (no step in the acceleration an autopilot must follow) and it starts from the vehicle's whole
   velocity vector, whatever its direction. The default.
@@ -43,48 +43,71 @@ Setpoint = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]  # pos
 
 
 class MinimumJerk:
-    """A quintic per axis: at t=0 the vehicle's position, velocity and acceleration, at ``duration_s`` the
-    target at rest; held at the target after. Axes: ``len(p0_m)`` (2 or 3)."""
+    """A quintic per axis: at t=0 the vehicle's position and velocity (and no acceleration), at ``duration_s``
+    the target at rest; held at the target after. Axes: ``len(p0_m)`` (2 or 3).
 
-    __slots__ = ("duration_s", "target_m", "_coef")
+    Every axis's quintic is ``p0 + v0·T·g(τ) + (target − p0)·s(τ)`` with τ = t/T and two shape functions
+    shared by all axes, g(τ) = τ − 6τ³ + 8τ⁴ − 3τ⁵ and s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ (the rest-to-rest
+    minimum-jerk path); each axis keeps that polynomial's coefficients in τ (and its derivatives', in t), so
+    a control tick is three short Horner evaluations per axis."""
+
+    __slots__ = ("duration_s", "target_m", "_flat", "_inv_t", "_axes", "_rest")
 
     def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
-                 max_speed_mps: float, max_accel_mps2: float, a0_mps2: Sequence[float] | None = None):
+                 max_speed_mps: float, max_accel_mps2: float):
         p0, v0, pf = (np.asarray(v, dtype=float) for v in (p0_m, v0_mps, target_m))
-        a0 = np.zeros_like(p0) if a0_mps2 is None else np.asarray(a0_mps2, dtype=float)
+        a0 = np.zeros_like(p0)
         self.target_m = tuple(float(x) for x in pf)
         dist = float(np.linalg.norm(pf - p0))
         # a vehicle already moving faster than the limits slows down inside the move: never refuse it
         vmax = max(max_speed_mps, float(np.linalg.norm(v0)))
-        amax = max(max_accel_mps2, float(np.linalg.norm(a0)))
+        amax = max_accel_mps2
         lo = max(_MJ_PEAK_SPEED * dist / vmax, math.sqrt(_MJ_PEAK_ACCEL * dist / amax),
                  float(np.linalg.norm(v0)) / amax, 1e-3)
         # the first of lo·1.01^k inside the limits (≈ the shortest): most moves meet it in the first few
-        duration, coef = None, None
+        duration = None
         for first, end in ((0, 8), (8, 64), (64, 256)):
             durations = lo * 1.01 ** np.arange(first, end)
-            coefs = _quintic(p0, v0, a0, pf, durations)
-            ok = np.flatnonzero(_within(coefs, durations, vmax, amax))
+            ok = np.flatnonzero(_within(_quintic(p0, v0, a0, pf, durations), durations, vmax, amax))
             if ok.size:
-                duration, coef = float(durations[ok[0]]), coefs[ok[0]]
+                duration = float(durations[ok[0]])
                 break
         if duration is None:  # (not met: 1.01^256 ≈ 13 times the bound) the slowest candidate, always gentle
-            duration, coef = float(durations[-1]), coefs[-1]
+            duration = float(durations[-1])
         self.duration_s = duration
-        self._coef = [tuple(float(c) for c in axis) for axis in coef.T]  # per axis: c0..c5
+        self._flat = len(p0) == 2
+        it = self._inv_t = 1.0 / duration
+        axes = []
+        for x0, w, d in zip(p0.tolist(), (v0 * duration).tolist(), (pf - p0).tolist()):
+            c1, c3, c4, c5 = w, 10.0 * d - 6.0 * w, 8.0 * w - 15.0 * d, 6.0 * d - 3.0 * w  # in τ; no τ² term
+            axes.append((x0, c1, c3, c4, c5,                                    # position
+                         c1 * it, 3.0 * c3 * it, 4.0 * c4 * it, 5.0 * c5 * it,   # velocity, m/s
+                         6.0 * c3 * it * it, 12.0 * c4 * it * it, 20.0 * c5 * it * it))  # acceleration, m/s²
+        if self._flat:
+            axes.append((0.0,) * 12)
+        self._axes = tuple(axes)
+        z = (0.0,) * len(p0)
+        self._rest = (self.target_m, z, z)
 
     def at(self, t_s: float) -> Setpoint:
-        """The setpoint at ``t_s`` s from the start of the move (the target at rest once it is over)."""
+        """The setpoint at ``t_s`` s (≥ 0) from the start of the move (the target at rest once it is over)."""
         if t_s >= self.duration_s:
-            z = (0.0,) * len(self.target_m)
-            return self.target_m, z, z
-        t = max(t_s, 0.0)
-        p, v, a = [], [], []
-        for c0, c1, c2, c3, c4, c5 in self._coef:
-            p.append(c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * c5)))))
-            v.append(c1 + t * (2 * c2 + t * (3 * c3 + t * (4 * c4 + t * 5 * c5))))
-            a.append(2 * c2 + t * (6 * c3 + t * (12 * c4 + t * 20 * c5)))
-        return tuple(p), tuple(v), tuple(a)
+            return self._rest
+        u = t_s * self._inv_t
+        u2 = u * u
+        (x0, x1, x3, x4, x5, xv1, xv3, xv4, xv5, xa3, xa4, xa5), \
+            (y0, y1, y3, y4, y5, yv1, yv3, yv4, yv5, ya3, ya4, ya5), z = self._axes
+        px = x0 + u * (x1 + u2 * (x3 + u * (x4 + u * x5)))
+        py = y0 + u * (y1 + u2 * (y3 + u * (y4 + u * y5)))
+        vx = xv1 + u2 * (xv3 + u * (xv4 + u * xv5))
+        vy = yv1 + u2 * (yv3 + u * (yv4 + u * yv5))
+        ax = u * (xa3 + u * (xa4 + u * xa5))
+        ay = u * (ya3 + u * (ya4 + u * ya5))
+        if self._flat:  # (a flat room's third axis is all zeros: not computed)
+            return (px, py), (vx, vy), (ax, ay)
+        z0, z1, z3, z4, z5, zv1, zv3, zv4, zv5, za3, za4, za5 = z
+        return ((px, py, z0 + u * (z1 + u2 * (z3 + u * (z4 + u * z5)))),
+                (vx, vy, zv1 + u2 * (zv3 + u * (zv4 + u * zv5))), (ax, ay, u * (za3 + u * (za4 + u * za5))))
 
 
 def _quintic(p0, v0, a0, pf, T: np.ndarray) -> np.ndarray:
@@ -117,7 +140,7 @@ class Trapezoid:
     __slots__ = ("duration_s", "target_m", "_p0", "_u", "_s0", "_t1", "_t2", "_vc", "_a", "_len")
 
     def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
-                 max_speed_mps: float, max_accel_mps2: float, a0_mps2: Sequence[float] | None = None):
+                 max_speed_mps: float, max_accel_mps2: float):
         p0, v0, pf = (np.asarray(v, dtype=float) for v in (p0_m, v0_mps, target_m))
         self.target_m = tuple(float(x) for x in pf)
         self._p0 = tuple(float(x) for x in p0)
@@ -182,14 +205,16 @@ class ProfileFollower:
     setpoint becomes the target at rest for the rest of the move (``fell_back`` says so), which the
     autopilot's position controller holds; the arrival rule and the move's timeout are MoveController's."""
 
-    __slots__ = ("profile", "behind_m", "t_s", "fell_back", "_b2", "_dims", "_hold")
+    __slots__ = ("profile", "behind_m", "t_s", "fell_back", "_b2", "_flat", "_t3", "_hold", "_at")
 
     def __init__(self, profile, behind_m: float):
         self.profile = profile
+        self._at = profile.at
         self.behind_m = float(behind_m)
         self._b2 = self.behind_m * self.behind_m
-        self._dims = len(profile.target_m)
-        z = (0.0,) * self._dims
+        self._flat = len(profile.target_m) == 2
+        self._t3 = (*profile.target_m, 0.0) if self._flat else profile.target_m
+        z = (0.0,) * len(profile.target_m)
         self._hold = (profile.target_m, z, z)
         self.reset()
 
@@ -201,13 +226,15 @@ class ProfileFollower:
         self.t_s += dt_s
         if self.fell_back:
             return self._hold
-        sp = self.profile.at(self.t_s)
-        target = self.profile.target_m
-        # the vehicle is at target − error; its distance to the setpoint's position, axis by axis
-        lag2 = 0.0
-        for p, tg, e in zip(sp[0], target, (ex_m, ey_m, ez_m)):
-            d = p - (tg - e)
-            lag2 += d * d
+        sp = self._at(self.t_s)
+        # the vehicle is at target − error: its distance to the setpoint's position
+        tx, ty, tz = self._t3
+        p = sp[0]
+        dx, dy = p[0] - tx + ex_m, p[1] - ty + ey_m
+        lag2 = dx * dx + dy * dy
+        if not self._flat:
+            dz = p[2] - tz + ez_m
+            lag2 += dz * dz
         if lag2 > self._b2:
             self.fell_back = True
             return self._hold
