@@ -150,7 +150,7 @@ def reproduce_cmd(
     w, h, levels = room_option(grid)
     dims = 2 if levels is None else 3
     room = {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,
-            "goal": cell_option(goal, "--goal", dims) or ((w, h) if levels is None else (w, h, levels)),
+            "goal": cell_option(goal, "--goal", dims) or (w, h, levels)[:dims],
             "obstacles": [cell_option(o, "--obstacle", dims) for o in (obstacle or [])]}
     if levels is not None:  # nothing is flown: the levels' altitudes are not limited by any room's ceiling
         room.update(levels=levels, ceiling_m=1000.0)
@@ -196,11 +196,11 @@ def reproduce_cmd(
     elapsed = time.perf_counter() - t0
     move_times = None
     if flights:
+        from ..backend import sim_levels_m
         from ..sim import sample_move_times
 
-        levels_m = None if levels is None else (cfg.grid.altitude_m, cfg.grid.level_spacing_m)
         move_times = {m: sample_move_times(cfg.grid.to_grid(), cfg.controller, cfg.sim, f, cfg.grid.cell_size_m,
-                                           levels_m) for m, f in flights.items()}
+                                           sim_levels_m(cfg)) for m, f in flights.items()}
     summary = summarize(runs, move_times)
     if csv_out is not None:
         import csv

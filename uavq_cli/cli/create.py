@@ -139,7 +139,7 @@ def init(
         raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
     data = {
         "grid": {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,
-                 "goal": cell_option(goal, "--goal", dims) or ((w, h) if levels is None else (w, h, levels)),
+                 "goal": cell_option(goal, "--goal", dims) or (w, h, levels)[:dims],
                  "obstacles": [cell_option(o, "--obstacle", dims) for o in obstacle],
                  "cell_size_m": cell_size, "altitude_m": altitude},
         "rewards": {"goal": goal_reward, "step": step_reward},

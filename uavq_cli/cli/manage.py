@@ -166,7 +166,7 @@ def set_cmd(
     sessions_dir: Optional[Path] = SessionsDirOption,
 ) -> None:
     """Change a session's flight settings after init (the room mapping, battery minimum, fence, timeouts,
-    backend and URL) without touching what it learned. Grid, rewards, learning, PID and simulator
+    backend and URL, how each move is flown) without touching what it learned. Grid, rewards, learning, PID and simulator
     settings shaped the Q-table and are refused: copy the session's config into a new init instead."""
     from ..manage import update_flight_settings
 
