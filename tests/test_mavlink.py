@@ -276,9 +276,11 @@ def test_link_drop_mid_move_abandons_it_within_seconds(tmp_path, fleet, firmware
     assert s.k == k_before
     s.close()
     assert elapsed_s < 15
-    # the autopilot's own GCS failsafe lands it
+    # the autopilot's own failsafe lands it: ArduCopter's GCS failsafe; on PX4 its offboard-loss failsafe
+    # (COM_OF_LOSS_T, 1 s without setpoints) comes before the GCS link loss, as on PX4 SITL
     assert v.wait_for_event("disarm", 5.0) is not None
-    assert [e["why"] for e in v.events() if e["event"] == "land"] == ["gcs_failsafe"]
+    first = {"ardupilot": "gcs_failsafe", "px4": "offboard_lost"}[firmware]
+    assert [e["why"] for e in v.events() if e["event"] == "land"] == [first]
 
 
 def test_vehicle_process_killed_mid_move_is_a_lost_link(fleet):

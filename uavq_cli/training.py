@@ -250,7 +250,10 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
                 if len(result.episodes_finished) < episodes and not (
                         max_steps is not None and result.steps >= max_steps):
                     _begin(backend, session, info)  # back to the start: not a learning step
-        backend.end(land=land)
+        try:
+            backend.end(land=land)
+        except MoveFailed as exc:  # the landing not confirmed: the error line says the vehicle is not safe
+            raise TrainingInterrupted(f"{exc}; every step flown is saved", exc.reason, exc.safe) from None
     except BaseException as exc:
         session.checkpoint()  # whoever owns the backend closes it: a vehicle still flying is landed then
         if isinstance(exc, KeyboardInterrupt):  # Ctrl-C outside a move (its own case is above)

@@ -34,12 +34,13 @@ from .extnav import ExternalNav
 from .link import Link, LinkLost, Rebooted
 from .moves import Mover
 from .preflight import Preflight
-from .protocol import mav
+from .protocol import CommandRefused, mav
 from .room import Room, Sample, room_from_config
 from .safety import ON_GROUND_M, Fault
 from .telemetry import Telemetry
 
 MIN_SETPOINT_RATE_HZ = 10.0
+LAND_ROUNDS = 2  # the landing is asked for this many times each way before uavq gives up on it
 
 
 class MavlinkBackend(Owned):
@@ -132,8 +133,10 @@ class MavlinkBackend(Owned):
             self._lost(exc)
         except Fault as exc:
             self._abort(exc.reason, str(exc))
-        except BackendError:
-            self._make_safe()
+        except BackendError as exc:
+            doubt = self._make_safe()
+            if doubt is not None:  # never a silent doubt: the CLI's line ends THE VEHICLE IS NOT CONFIRMED SAFE
+                raise MoveFailed(f"{exc}; {doubt}", reason=StopReason.FAILED, safe=False) from None
             raise
 
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
@@ -166,11 +169,15 @@ class MavlinkBackend(Owned):
                 self.on_info("left hovering at the flight altitude (--no-land)")
         except LinkLost as exc:
             self._link_lost = True
-            self.link.streaming = False
-            raise BackendError(f"link lost while ending the flight: {exc}") from None
+            self.link.go_silent()  # should the link come back, the autopilot's failsafe must stay in charge
+            raise MoveFailed(f"link lost while ending the flight: {exc}; the autopilot's GCS failsafe has the "
+                             f"vehicle", reason=StopReason.LINK_LOST, safe=False) from None
         except KeyboardInterrupt:
             raise MoveFailed("interrupted (Ctrl-C) while landing: the landing was commanded",
                              reason=StopReason.INTERRUPTED, safe=False) from None
+        except BackendError as exc:
+            raise MoveFailed(f"the landing could not be confirmed: {exc}; {self._vehicle_words()}",
+                             reason=StopReason.FAILED, safe=False) from None
 
     def close(self) -> None:
         """Stop every stream uavq started and release the link. A vehicle still flying under uavq
@@ -274,14 +281,44 @@ class MavlinkBackend(Owned):
                              f"{state}): {who}; nothing was committed", reason=StopReason.TAKEN_OVER, safe=False)
 
     def _land_and_wait(self) -> None:
-        """Stop streaming, land the firmware's way and wait for the disarm."""
+        """Land the firmware's way and wait for the disarm: :meth:`_hand_over_landing`, then the setpoints
+        stop and the wait is for the armed flag to clear (BackendError when it does not in time)."""
+        self._hand_over_landing()
         self.link.streaming = False
-        self.firmware.land(self.link)
         self.on_info("landing")
         self.link.wait(lambda: not self.tel.armed, "the landing and disarm", vehicle_s=self.mavlink_cfg.land_timeout_s,
                        progress=lambda: f"{self._altitude_m():.2f} m up" if self.tel.ned_m else "")
         self._airborne = False
         self.on_info("landed and disarmed")
+
+    def _hand_over_landing(self) -> None:
+        """Until the autopilot has the landing (its HEARTBEAT in the firmware's land mode, or disarmed): the
+        firmware's landing command (resent by the command protocol while no ACK comes), then its other way
+        (the LAND mode itself), LAND_ROUNDS times each. Meanwhile the hold setpoints keep streaming if they
+        were: PX4 leaves OFFBOARD for its offboard-loss failsafe when they stop (seen on SITL after a lost
+        NAV_LAND, which landed the vehicle 0.9 m off). BackendError, with what the autopilot said, when it
+        never takes it."""
+        fw, tel = self.firmware, self.tel
+        has_it = lambda: not tel.armed or fw.landing(self.link)  # noqa: E731
+        problems: list[str] = []
+        for attempt in range(2 * LAND_ROUNDS):
+            if has_it():
+                return
+            try:
+                fw.land(self.link, other_way=attempt % 2 == 1)
+            except CommandRefused as exc:
+                problems.append(str(exc))
+                continue
+            except BackendError as exc:  # no answer: the link is lossy, or the autopilot busy
+                problems.append(str(exc))
+                continue
+            if self.link.wait(has_it, "a HEARTBEAT in the landing mode", wall_s=self.mavlink_cfg.command_timeout_s,
+                              fail=False):
+                return
+            problems.append(f"the autopilot accepted the landing, but its HEARTBEAT stayed in "
+                            f"{fw.mode_name(tel.custom_mode)}")
+        if not has_it():
+            raise BackendError(f"the autopilot did not take the landing after {2 * LAND_ROUNDS} tries: {problems[-1]}")
 
     # ------------------------------------------------------------------ when something fails
     def _abort(self, reason: StopReason, message: str) -> NoReturn:
@@ -296,8 +333,13 @@ class MavlinkBackend(Owned):
             except KeyboardInterrupt:
                 message += "; landing commanded (not waited for)"
                 safe = False
-            except (LinkLost, BackendError) as exc:
-                message += f"; landing could not be confirmed: {exc}"
+            except LinkLost as exc:
+                self._link_lost = True
+                self.link.go_silent()
+                message += f"; landing could not be confirmed, the link is lost: {exc}"
+                safe = False
+            except BackendError as exc:
+                message += f"; landing could not be confirmed: {exc}; {self._vehicle_words()}"
                 safe = False
         # what to do next (swap the battery, run train-episode NAME) is the CLI's to say: it knows the session
         raise MoveFailed(message, reason=reason, safe=safe) from None
@@ -308,20 +350,58 @@ class MavlinkBackend(Owned):
         raise MoveFailed(f"link lost: {exc}; the move was abandoned and not committed, the autopilot's GCS "
                          f"failsafe has the vehicle", reason=StopReason.LINK_LOST, safe=False) from None
 
-    def _make_safe(self) -> None:
-        """After a refusal during begin: disarm a vehicle left armed on the ground, land a flying one."""
-        self.link.streaming = False
-        if self.link.conn is None or not self.tel.armed or self.tel.ned_m is None:
-            return
+    def _make_safe(self) -> Optional[str]:
+        """After a failure during begin, while the link lives: disarm a vehicle left armed on the ground (a
+        refused disarm, e.g. a takeoff already under way, falls through to the landing), land a flying one,
+        until the HEARTBEAT says disarmed. None when it does (or the vehicle never armed); else why not, in
+        words that end with the vehicle's last word on itself."""
+        if self.link.conn is None or not self.tel.armed:
+            self.link.streaming = False
+            return None
         try:
-            if self._altitude_m() <= ON_GROUND_M:
-                self.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "disarming", 0.0)
-                self.link.wait(lambda: not self.tel.armed, "the disarm", wall_s=self.mavlink_cfg.command_timeout_s,
-                               fail=False)
-            else:
-                self._land_and_wait()
-        except (LinkLost, BackendError, KeyboardInterrupt):
-            pass
+            if self._link_lost:
+                raise LinkLost("the link was lost")
+            if not self._maybe_flying():
+                try:
+                    self.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "disarming", 0.0, done=lambda: not self.tel.armed)
+                    self.link.wait(lambda: not self.tel.armed, "the disarm", wall_s=self.mavlink_cfg.command_timeout_s,
+                                   fail=False)
+                except BackendError:
+                    pass  # refused or unanswered: land it instead, which disarms it on the ground
+                if not self.tel.armed:
+                    self.link.streaming = False
+                    self.on_info("disarmed")
+                    return None
+            self._land_and_wait()
+            return None
+        except KeyboardInterrupt:
+            return f"interrupted (Ctrl-C) while making the vehicle safe; {self._vehicle_words()}"
+        except LinkLost as exc:
+            self._link_lost = True
+            self.link.go_silent()
+            return f"the vehicle could not be made safe, the link is lost ({exc}); {self._vehicle_words()}"
+        except BackendError as exc:
+            return f"the vehicle could not be made safe: {exc}; {self._vehicle_words()}"
+
+    def _maybe_flying(self) -> bool:
+        """Armed and off the ground, taking off or climbing, as far as the vehicle says."""
+        tel = self.tel
+        if tel.ned_m is None:
+            return True
+        return (self._altitude_m() > ON_GROUND_M or abs(tel.vel_ned_mps[2]) > 0.2
+                or tel.landed_state in (mav.MAV_LANDED_STATE_TAKEOFF, mav.MAV_LANDED_STATE_IN_AIR,
+                                        mav.MAV_LANDED_STATE_LANDING))
+
+    def _vehicle_words(self) -> str:
+        """The vehicle's last word on itself: armed or not, mode, height, and its latest STATUSTEXT."""
+        tel, fw = self.tel, self.firmware
+        words = "armed" if tel.armed else "disarmed"
+        if fw is not None:
+            words += f", {fw.mode_name(tel.custom_mode)}"
+        if tel.ned_m is not None:
+            words += f", {self._altitude_m():.2f} m up"
+        said = f"; the autopilot last said: {tel.texts[-1]}" if tel.texts else ""
+        return f"the vehicle was last seen {words}{said}"
 
     # ------------------------------------------------------------------ setpoints and state
     def _altitude_m(self) -> float:

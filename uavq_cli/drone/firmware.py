@@ -29,6 +29,7 @@ FIRMWARE_KEYS = ("ardupilot", "px4")  # mavsim --firmware, test parameters
 # both firmwares' estimators need these for a position uavq can fly on (EKF_STATUS_REPORT and
 # ESTIMATOR_STATUS share the EKF_* bits)
 EKF_NEEDED = {mav.EKF_ATTITUDE: "attitude", mav.EKF_POS_HORIZ_REL: "horizontal position"}
+CLIMBING_MPS = 0.2  # an upward velocity estimate above this is a takeoff under way, m/s
 
 
 class Firmware(ABC):
@@ -89,8 +90,13 @@ class Firmware(ABC):
         """Start the climb of an armed vehicle to ``altitude_m`` above the floor (the caller waits)."""
 
     @abstractmethod
-    def land(self, link: "Link") -> None:
-        """Command the landing (the caller has stopped the setpoints and waits for the disarm)."""
+    def land(self, link: "Link", other_way: bool = False) -> None:
+        """Command the landing, this firmware's usual way or (``other_way``) its other one: the caller keeps
+        the setpoints streaming until :meth:`landing` says the autopilot has it, then waits for the disarm."""
+
+    def landing(self, link: "Link") -> bool:
+        """The autopilot has the landing: its HEARTBEAT is in :attr:`land_mode`."""
+        return link.tel.heartbeat_wall > 0.0 and link.in_mode(self.land_mode)
 
     @abstractmethod
     def leave_hovering(self, link: "Link") -> None:
@@ -146,11 +152,22 @@ class ArduPilotGuided(Firmware):
             link.streaming = True
 
     def take_off(self, link: "Link", altitude_m: float) -> None:
-        # no setpoint until the altitude is reached: one would abort the takeoff
-        link.command(mav.MAV_CMD_NAV_TAKEOFF, "the takeoff", 0, 0, 0, math.nan, math.nan, math.nan, altitude_m)
+        # no setpoint until the altitude is reached: one would abort the takeoff. A takeoff resent because its
+        # ACK was lost is refused (FAILED, seen on SITL: "can't take off again" once the first one climbs),
+        # so the vehicle's own state says whether it took: EXTENDED_SYS_STATE TAKEOFF / IN_AIR, or climbing
+        tel = link.tel
+        climbing = lambda: (tel.armed and (tel.landed_state in (mav.MAV_LANDED_STATE_TAKEOFF,  # noqa: E731
+                                                                 mav.MAV_LANDED_STATE_IN_AIR)
+                                           or tel.vel_ned_mps[2] < -CLIMBING_MPS))
+        link.command(mav.MAV_CMD_NAV_TAKEOFF, "the takeoff", 0, 0, 0, math.nan, math.nan, math.nan, altitude_m,
+                     done=climbing)
 
-    def land(self, link: "Link") -> None:
-        link.set_mode(self.land_mode)
+    def land(self, link: "Link", other_way: bool = False) -> None:
+        if other_way:  # ArduCopter takes MAV_CMD_NAV_LAND as a switch to LAND too
+            link.command(mav.MAV_CMD_NAV_LAND, "landing (MAV_CMD_NAV_LAND)", 0, 0, 0, math.nan, math.nan, math.nan,
+                         math.nan, done=lambda: self.landing(link))
+        else:
+            link.set_mode(self.land_mode)
 
     def leave_hovering(self, link: "Link") -> None:
         pass  # GUIDED holds the position without setpoints
@@ -243,8 +260,12 @@ class PX4Offboard(Firmware):
     def take_off(self, link: "Link", altitude_m: float) -> None:
         pass  # the hold setpoints, streaming since take_control, climb it on the altitude term
 
-    def land(self, link: "Link") -> None:
-        link.command(mav.MAV_CMD_NAV_LAND, "landing", 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+    def land(self, link: "Link", other_way: bool = False) -> None:
+        if other_way:
+            link.set_mode(self.land_mode)  # AUTO.LAND
+        else:  # accepted, it puts PX4 in AUTO.LAND: that HEARTBEAT is the answer too, should the ACK be lost
+            link.command(mav.MAV_CMD_NAV_LAND, "landing", 0, 0, 0, math.nan, math.nan, math.nan, math.nan,
+                         done=lambda: self.landing(link))
 
     def leave_hovering(self, link: "Link") -> None:
         link.set_mode(self.hover_mode)

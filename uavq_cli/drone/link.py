@@ -32,6 +32,9 @@ from .telemetry import Telemetry, TelemetryDecoder
 from .url import parse_mavlink_url
 
 PROGRESS_EVERY_S = 5.0
+# a command is sent up to this many times (confirmation 0, 1, ...) within its timeout while no COMMAND_ACK
+# comes: at 30 % loss each way a send and its ACK both arrive half the time, so 8 sends miss 1 in 200
+COMMAND_SENDS = 8
 
 class LinkLost(Exception):
     """The link went silent, was closed by the vehicle, or the vehicle rebooted under uavq."""
@@ -254,42 +257,79 @@ class Link:
                 self._eof = True
 
     def command_nowait(self, command: int, *params: float, confirmation: int = 0) -> None:
-        """COMMAND_LONG to the autopilot, up to seven params (the rest 0); its last ACK is forgotten."""
+        """COMMAND_LONG to the autopilot, up to seven params (the rest 0). The first send (``confirmation``
+        0) forgets the command's last ACK; a resend keeps it (the first send's ACK may still come)."""
         p = (list(params) + [0.0] * 7)[:7]
-        self.tel.acks.pop(command, None)
+        if confirmation == 0:
+            self.tel.acks.pop(command, None)
         self._send(self.conn.mav.command_long_send, self.conn.target_system, self.conn.target_component,
                    command, confirmation, *p)
 
-    def command(self, command: int, what: str, *params: float) -> None:
-        """COMMAND_LONG and its COMMAND_ACK (sent once more if none comes: a UDP packet may be lost); a
-        refusal is a CommandRefused that quotes the autopilot."""
+    def command(self, command: int, what: str, *params: float, done: Optional[Callable[[], bool]] = None,
+                timeout_s: Optional[float] = None) -> None:
+        """COMMAND_LONG under the MAVLink command protocol (mavlink.io "Command Protocol"): sent, and while
+        no COMMAND_ACK comes (the command or its ACK lost: they look alike from here) sent again every
+        ``timeout_s / COMMAND_SENDS`` (``command_timeout_s`` by default) with its ``confirmation`` counted
+        1, 2, ...; MAV_RESULT_IN_PROGRESS waits for the final ACK without a resend.
+
+        The autopilot may have executed a send whose ACK was lost, so the outcome is judged by the vehicle's
+        state as well: ``done()`` (e.g. the HEARTBEAT in the mode asked for) ends the wait as an acceptance
+        with every ACK lost, and a refusal of a *resend* counts as an acceptance when ``done()`` comes within
+        the time left (ArduCopter answers a takeoff resent while the first one climbs with FAILED). Any other
+        refusal is a CommandRefused that quotes the autopilot; no answer and no ``done()`` a BackendError."""
+        limit_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        every_s = limit_s / COMMAND_SENDS
         texts_before = len(self.tel.texts)
-        answered = lambda: self.tel.acks.get(command, mav.MAV_RESULT_IN_PROGRESS) != mav.MAV_RESULT_IN_PROGRESS  # noqa: E731
-        self.command_nowait(command, *params)
-        # a takeoff is not repeated: a vehicle already climbing would refuse the second one
-        retry = command != mav.MAV_CMD_NAV_TAKEOFF
-        if retry and not self.wait(answered, what, wall_s=self.cfg.command_timeout_s / 2.0, fail=False):
-            self.command_nowait(command, *params, confirmation=1)
-        self.wait(answered, f"the autopilot's answer to {what}",
-                  wall_s=self.cfg.command_timeout_s / 2.0 if retry else self.cfg.command_timeout_s)
-        result = self.tel.acks[command]
-        if result != mav.MAV_RESULT_ACCEPTED:
+        state_says = (lambda: False) if done is None else done
+        result = lambda: self.tel.acks.get(command)  # noqa: E731
+        answered = lambda: result() is not None and result() != mav.MAV_RESULT_IN_PROGRESS  # noqa: E731
+        start = time.monotonic()
+        confirmation = 0
+        while True:
+            self.command_nowait(command, *params, confirmation=confirmation)
+            left_s = lambda: max(0.0, limit_s - (time.monotonic() - start))  # noqa: E731
+            self.wait(lambda: answered() or state_says(), what, wall_s=min(every_s, left_s()), fail=False)
+            if state_says() or answered():
+                break
+            if result() == mav.MAV_RESULT_IN_PROGRESS:  # running: no resend, the final ACK is coming
+                self.wait(lambda: answered() or state_says(), what, wall_s=left_s(), fail=False)
+                break
+            if left_s() <= 0.0:
+                break
+            confirmation += 1
+        if state_says():
+            return  # the vehicle did it, whatever became of the ACKs (or a resend's refusal)
+        if not answered():
+            said = f" (autopilot: {self.tel.texts[-1]})" if self.tel.texts else ""
+            raise BackendError(f"timed out after {limit_s:g} s and {confirmation + 1} sends waiting for the autopilot's "
+                               f"answer to {what}{said}")
+        if result() != mav.MAV_RESULT_ACCEPTED and confirmation and done is not None:
+            # a resend refused: the first send may be the one that worked; give the vehicle the time left
+            if self.wait(state_says, what, wall_s=max(limit_s - (time.monotonic() - start), every_s), fail=False):
+                return
+        if result() != mav.MAV_RESULT_ACCEPTED:
+            code = result()
             self.pump(0.1)  # the STATUSTEXT explaining a refusal usually follows the ACK
             said = "; ".join(self.tel.texts[texts_before:])
-            raise CommandRefused(f"{what} refused by the autopilot ({result_name(result)})"
-                                 + (f": {said}" if said else ""), result)
+            raise CommandRefused(f"{what} refused by the autopilot ({result_name(code)})"
+                                 + (f": {said}" if said else ""), code)
 
     def set_mode(self, custom_mode: int) -> None:
-        """MAV_CMD_DO_SET_MODE, confirmed by a HEARTBEAT in that mode (not only by the ACK)."""
+        """MAV_CMD_DO_SET_MODE, confirmed by a HEARTBEAT in that mode (not only by the ACK): a HEARTBEAT in
+        that mode is an acceptance whatever became of the ACK; an accepted change whose HEARTBEAT does not
+        come is asked for once more."""
         fw = self.firmware
         if fw.mode_is(self.tel.custom_mode, custom_mode):
             return
         name = fw.mode_name(custom_mode)
-        self.command(mav.MAV_CMD_DO_SET_MODE, f"the mode change to {name}", mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                     *fw.set_mode_params(custom_mode))
         self.tel.heartbeat_wall = 0.0
-        self.wait(lambda: self.tel.heartbeat_wall > 0.0 and fw.mode_is(self.tel.custom_mode, custom_mode),
-                  f"a HEARTBEAT confirming {name}", wall_s=self.cfg.command_timeout_s)
+        confirmed = lambda: self.tel.heartbeat_wall > 0.0 and fw.mode_is(self.tel.custom_mode, custom_mode)  # noqa: E731
+        for attempt in range(2):
+            self.command(mav.MAV_CMD_DO_SET_MODE, f"the mode change to {name}", mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                         *fw.set_mode_params(custom_mode), done=confirmed)
+            if self.wait(confirmed, f"a HEARTBEAT confirming {name}", wall_s=self.cfg.command_timeout_s,
+                         fail=attempt == 1):
+                return
 
     def in_mode(self, custom_mode: int) -> bool:
         return self.firmware.mode_is(self.tel.custom_mode, custom_mode)

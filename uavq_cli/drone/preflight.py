@@ -168,7 +168,7 @@ class Preflight:
 
     # ------------------------------------------------------------------ arming and the takeoff
     def arm(self) -> None:
-        self.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "arming", 1.0)
+        self.link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, "arming", 1.0, done=lambda: self.tel.armed)
         self.link.wait(lambda: self.tel.armed, "the armed flag in HEARTBEAT", wall_s=self.cfg.command_timeout_s)
         self.info(f"armed ({self.link.firmware.name})")
 

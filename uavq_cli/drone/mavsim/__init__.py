@@ -24,8 +24,9 @@ firmware, whose mode numbers, names and packing are the backend's own, from :mod
 - Velocity setpoints (SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, velocity-only mask) move the vehicle:
   horizontally with :class:`uavq_cli.sim.KinematicSim` (north as its x, east as its y), vertically with
   a first-order lag. ArduCopter ignores them outside GUIDED, aborts a takeoff on one, and stops after
-  3 s (vehicle time) without one; PX4 enters OFFBOARD only while they stream and falls back to
-  AUTO.LOITER after 1 s without one.
+  3 s (vehicle time) without one; PX4 enters OFFBOARD only while they stream and, 1 s without one, its
+  offboard-loss failsafe says "Failsafe activated" and descends to land in POSCTL (as PX4 SITL does without
+  RC). A NAV_TAKEOFF while one is under way is FAILED (ArduCopter SITL answers a resent takeoff so).
 - LAND descends and disarms 2 s after touchdown. Without a GCS heartbeat for ``--gcs-timeout-s`` while
   armed, the GCS failsafe lands (the indoor setting docs/drone.md recommends).
 - ``--speedup``: the vehicle clock (``time_boot_ms`` and every vehicle timeout) runs that many times

@@ -60,6 +60,9 @@ class VehicleRules(ABC):
     def after_takeoff(self, v: "Vehicle") -> None:
         """The NAV_TAKEOFF climb has reached its altitude."""
 
+    def disarmed_by_landing(self, v: "Vehicle") -> None:
+        """The vehicle has disarmed by itself after touching down."""
+
     def estimator_flags(self, v: "Vehicle", flags: int) -> int:
         """The flags of a healthy estimator with a position, as this firmware's reports them."""
         return flags
@@ -120,8 +123,8 @@ class ArduCopterRules(VehicleRules):
 
 
 class PX4Rules(VehicleRules):
-    """PX4: OFFBOARD only after a second of setpoints, and left for AUTO.LOITER 1 s (COM_OF_LOSS_T) after
-    they stop; NAV_TAKEOFF climbs in AUTO.TAKEOFF, then loiters; no pre-arm report; ESTIMATOR_STATUS, with
+    """PX4: OFFBOARD only after a second of setpoints, and left 1 s (COM_OF_LOSS_T) after they stop for its
+    offboard-loss failsafe (descend and land, reporting POSCTL); NAV_TAKEOFF climbs in AUTO.TAKEOFF, then loiters; no pre-arm report; ESTIMATOR_STATUS, with
     CONST_POS_MODE whenever the vehicle is at rest (as PX4's EKF2 does)."""
 
     fw: PX4Offboard
@@ -149,9 +152,18 @@ class PX4Rules(VehicleRules):
         return PX4_TAKEOFF_DEFAULT_M if not math.isfinite(alt_m) else alt_m
 
     def setpoint_rules(self, v: "Vehicle", sp_age_s: float) -> None:
+        # the offboard-loss failsafe as PX4 SITL (1.16-dev, no RC) does it: "Failsafe activated", a HEARTBEAT
+        # in POSCTL (COM_OBL_RC_ACT 0) while it descends and lands where it is, then "Disarmed by landing"
         if v.in_guided() and sp_age_s > OFFBOARD_LOSS_PX4_S:
             v.event("offboard_lost")
-            v.set_mode(self.fw.hover_mode)
+            v.text(mav.MAV_SEVERITY_CRITICAL, "Failsafe activated")
+            v.set_mode(self.pilot_mode)
+            if not v.landed:
+                v.failsafe_landing = True
+                v.event("land", why="offboard_lost")
+
+    def disarmed_by_landing(self, v: "Vehicle") -> None:
+        v.text(mav.MAV_SEVERITY_INFO, "Disarmed by landing")
 
     def after_takeoff(self, v: "Vehicle") -> None:
         v.set_mode(self.fw.hover_mode)

@@ -154,7 +154,10 @@ class Server:
         elif msg_id == mav.MAVLINK_MSG_ID_SYSTEM_TIME:
             self.send(m.system_time_send, 0, t_ms)
         elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            landed = mav.MAV_LANDED_STATE_ON_GROUND if v.landed else mav.MAV_LANDED_STATE_IN_AIR
+            landed = (mav.MAV_LANDED_STATE_TAKEOFF if v.armed and v.takeoff_d_m is not None
+                      else mav.MAV_LANDED_STATE_ON_GROUND if v.landed
+                      else mav.MAV_LANDED_STATE_LANDING if v.landing() or v.failsafe_landing
+                      else mav.MAV_LANDED_STATE_IN_AIR)
             self.send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def send_version(self) -> None:

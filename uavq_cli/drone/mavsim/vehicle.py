@@ -41,6 +41,7 @@ class Vehicle:
         self.max_alt_m = 0.0
         self.guided_s = 0.0          # time flown on velocity setpoints, s
         self.position_lost = False
+        self.failsafe_landing = False  # PX4's offboard-loss failsafe: descending in the mode it reports
         self.ekf_const_pos = bool(options.ekf_bad)  # the estimator lost its aiding; LOCAL_POSITION_NED goes on
         self.battery_low_fired = False
         self.setpoints = 0
@@ -92,6 +93,9 @@ class Vehicle:
         if self.armed:
             self.armed, self.armed_at_s = False, None
             self.takeoff_d_m = None
+            self.failsafe_landing = False
+            if why == "landed":
+                self.rules.disarmed_by_landing(self)
             self.event("disarm", why=why)
 
     # ---- commands: return a MAV_RESULT
@@ -140,7 +144,8 @@ class Vehicle:
         if self.options.refuse_takeoff:
             self.text(mav.MAV_SEVERITY_CRITICAL, "Takeoff refused")
             return mav.MAV_RESULT_DENIED
-        if not self.armed or not self.landed:
+        if not self.armed or not self.landed or self.takeoff_d_m is not None:
+            # ArduCopter: no takeoff while one is under way or in the air (a resent takeoff is FAILED, seen on SITL)
             return mav.MAV_RESULT_FAILED
         alt_m = self.rules.takeoff_alt_m(self, alt_m)
         if alt_m is None:
@@ -229,7 +234,7 @@ class Vehicle:
             self.event("takeoff_done", alt_m=round(-self.d_m, 3))
             self.takeoff_d_m = None
             self.rules.after_takeoff(self)
-        if self.landed and self.ever_airborne or self.landed and self.landing():
+        if self.landed and self.ever_airborne or self.landed and (self.landing() or self.failsafe_landing):
             if self.touchdown_at_s is None:
                 self.touchdown_at_s = self.t_s
                 self.event("touchdown", n_m=round(self.sim.x, 3), e_m=round(self.sim.y, 3))
@@ -245,7 +250,7 @@ class Vehicle:
 
     def _command(self) -> tuple[float, float, float]:
         """The velocity (north, east, down) m/s the vehicle's own controller is flying."""
-        if self.landing():
+        if self.landing() or self.failsafe_landing:
             return 0.0, 0.0, LAND_MPS
         if self.takeoff_d_m is not None:  # climb, slowing down over the last metre like a real autopilot
             return 0.0, 0.0, -min(CLIMB_MPS, 1.5 * (self.d_m - self.takeoff_d_m) + 0.05)
