@@ -1,0 +1,207 @@
+"""Lost messages between uavq and the vehicle: the MAVLink command protocol and "never a vehicle left flying".
+
+Every test here puts the lossy relay (tests/relay.py: real TCP sockets on 127.0.0.1, whole MAVLink frames
+dropped) between uavq's MAVLink backend and a real mavsim process, and drops what a bad radio would: a
+command on its way up, its COMMAND_ACK on its way down, every command of one kind, or a random fraction
+with a seed. The outcome is judged on the vehicle's own record (mavsim's events and its exit state) and by
+what the relay saw: each ends disarmed on the ground, or uavq says the vehicle is not confirmed safe.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from conftest import run_uavq
+from mavlink_helpers import bounded_fleet, room_config
+from relay import TO_GCS, TO_VEHICLE, Relay, command_is, mode_is
+from uavq_cli.config import build_config
+from uavq_cli.drone.backend import MavlinkBackend
+from uavq_cli.drone.firmware import firmware_named
+from uavq_cli.drone.protocol import mav
+from uavq_cli.errors import BackendError, MoveFailed
+from uavq_cli.session import create_session, open_for_training
+from uavq_cli.training import train
+
+pytestmark = pytest.mark.mavlink
+
+TEST_BOUND_S = 60
+AC_GUIDED, AC_LAND = mav.COPTER_MODE_GUIDED, mav.COPTER_MODE_LAND
+PX4_OFFBOARD_MAIN, PX4_AUTO_MAIN = 6, 4
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    with bounded_fleet(tmp_path, TEST_BOUND_S) as f:
+        yield f
+
+
+@pytest.fixture
+def relays():
+    made: list[Relay] = []
+
+    def make(vehicle) -> Relay:
+        r = Relay.tcp(vehicle.port)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+
+
+def backend(url: str, **mavlink) -> MavlinkBackend:
+    return MavlinkBackend(build_config(room_config(**mavlink)), url)
+
+
+def fly_one_move(url: str, **mavlink) -> list[str]:
+    """Take off, fly one cell, land: the info lines said."""
+    said: list[str] = []
+    with backend(url, **mavlink) as b:
+        b.begin((1, 1), None, on_info=said.append)
+        b.fly_move((2, 1), (1, 0))
+        b.end()
+    return said
+
+
+def landed_and_disarmed(vehicle) -> dict:
+    state = vehicle.final_state()
+    assert not state["armed"] and state["d_m"] == 0.0, state
+    return state
+
+
+def confirmations(sent) -> list[int]:
+    return [m.confirmation for m in sent]
+
+
+# ---------------------------------------------------------------- one message lost, both firmwares
+@pytest.mark.parametrize("firmware, way, kind, where, what", [
+    ("ardupilot", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_NAV_TAKEOFF), "the takeoff's ACK"),
+    ("ardupilot", TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_TAKEOFF), "the takeoff"),
+    ("ardupilot", TO_VEHICLE, "COMMAND_LONG", mode_is(AC_GUIDED), "the GUIDED mode command"),
+    ("ardupilot", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_COMPONENT_ARM_DISARM), "the arming ACK"),
+    ("ardupilot", TO_VEHICLE, "COMMAND_LONG", mode_is(AC_LAND), "the LAND mode command"),
+    ("px4", TO_VEHICLE, "COMMAND_LONG", mode_is(PX4_OFFBOARD_MAIN), "the OFFBOARD mode command"),
+    ("px4", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_COMPONENT_ARM_DISARM), "the arming ACK"),
+    ("px4", TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_LAND), "the NAV_LAND"),
+    ("px4", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_NAV_LAND), "the NAV_LAND's ACK"),
+])
+def test_one_lost_command_or_ack_is_resent_and_the_flight_ends_landed(fleet, relays, firmware, way, kind, where, what):
+    v = fleet.start(firmware=firmware)
+    relay = relays(v)
+    rule = relay.drop(way, kind, nth=1, where=where)
+    sent = relay.watch(TO_VEHICLE, "COMMAND_LONG", where)
+    fly_one_move(relay.url)
+    assert rule.dropped == 1, f"{what} was never dropped"
+    state = landed_and_disarmed(v)
+    assert state["guided_s"] > 0.5, state  # the move was flown on setpoints
+    if kind == "COMMAND_LONG":  # the command protocol: sent again, its confirmation counted
+        assert confirmations(sent)[:2] == [0, 1], (what, confirmations(sent))
+    else:  # an ACK lost: the vehicle's state (armed, climbing, the mode) answered, and it acted once
+        assert confirmations(sent)[0] == 0, (what, confirmations(sent))
+    names = [e["event"] for e in v.events()]
+    assert "offboard_lost" not in names and names.count("arm") == 1, names
+    if firmware == "ardupilot":
+        assert names.count("takeoff") == 1, names
+
+
+def test_a_takeoff_resent_for_a_lost_ack_is_refused_and_judged_by_the_climb(fleet, relays):
+    """ArduCopter answers a takeoff resent while the first one climbs with FAILED (seen on SITL): uavq takes
+    the climb as the answer, and never reads the refusal as a failed takeoff. (The climb is kept out of sight
+    until the resend, so that the refusal is what uavq hears first.)"""
+    v = fleet.start(firmware="ardupilot")
+    relay = relays(v)
+    takeoffs = relay.watch(TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_TAKEOFF))
+    relay.drop(TO_GCS, "COMMAND_ACK", nth=1, where=command_is(mav.MAV_CMD_NAV_TAKEOFF))
+    for kind in ("LOCAL_POSITION_NED", "EXTENDED_SYS_STATE"):
+        relay.drop(TO_GCS, kind, where=lambda m: len(takeoffs) == 1)
+    acks = relay.watch(TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_NAV_TAKEOFF))
+    fly_one_move(relay.url)
+    assert confirmations(takeoffs)[:2] == [0, 1], confirmations(takeoffs)
+    results = [m.result for m in acks]
+    assert results[:2] == [mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_FAILED], results
+    names = [e["event"] for e in v.events()]
+    assert names.count("takeoff") == 1 and "takeoff_done" in names, names
+    landed_and_disarmed(v)
+
+
+@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+def test_a_landing_command_lost_every_time_lands_the_other_way(fleet, relays, firmware):
+    """Every one of the firmware's usual landing commands lost (ArduCopter: the LAND mode; PX4: NAV_LAND):
+    uavq asks the other way (ArduCopter NAV_LAND, PX4 AUTO.LAND) and PX4 keeps its setpoints until then."""
+    v = fleet.start(firmware=firmware)
+    relay = relays(v)
+    usual = mode_is(AC_LAND) if firmware == "ardupilot" else command_is(mav.MAV_CMD_NAV_LAND)
+    rule = relay.drop(TO_VEHICLE, "COMMAND_LONG", where=usual)
+    fly_one_move(relay.url)
+    assert rule.dropped >= 2
+    landed_and_disarmed(v)
+    names = [e["event"] for e in v.events()]
+    assert "offboard_lost" not in names, names  # no failsafe: the setpoints streamed until it landed
+
+
+@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+def test_a_landing_never_taken_ends_not_confirmed_safe_with_the_vehicle_s_last_word(fleet, relays, firmware):
+    v = fleet.start(firmware=firmware)
+    relay = relays(v)
+    fw = firmware_named(firmware)
+    relay.drop(TO_VEHICLE, "COMMAND_LONG", where=command_is(mav.MAV_CMD_NAV_LAND))
+    relay.drop(TO_VEHICLE, "COMMAND_LONG", where=lambda m: m.command == mav.MAV_CMD_DO_SET_MODE
+               and fw.mode_from_set_mode_params(m.param2, m.param3) == fw.land_mode)
+    with backend(relay.url, command_timeout_s=1.0) as b:
+        b.begin((1, 1), None)
+        with pytest.raises(MoveFailed) as ei:
+            b.end()
+    assert not ei.value.safe
+    text = str(ei.value)
+    assert "the landing could not be confirmed" in text and "the vehicle was last seen armed" in text, text
+
+
+def test_a_takeoff_that_fails_in_the_air_is_landed_and_disarmed(fleet, relays):
+    """The takeoff gives up in the air (its wait timed out) and the first LAND is lost: uavq keeps at it
+    until the vehicle is down and disarmed, and says so only then."""
+    v = fleet.start(firmware="ardupilot")
+    relay = relays(v)
+    relay.drop(TO_VEHICLE, "COMMAND_LONG", nth=1, where=mode_is(AC_LAND))
+    said: list[str] = []
+    with backend(relay.url, takeoff_timeout_s=0.5) as b:
+        with pytest.raises(BackendError) as ei:
+            b.begin((1, 1), None, on_info=said.append)
+    assert not isinstance(ei.value, MoveFailed) and "the takeoff" in str(ei.value)
+    assert "landed and disarmed" in said, said
+    state = landed_and_disarmed(v)
+    assert state["max_alt_m"] > 0.1, state  # it was in the air
+
+
+@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+def test_a_random_tenth_lost_each_way_still_trains_an_episode(tmp_path, fleet, relays, firmware):
+    v = fleet.start(firmware=firmware)
+    relay = relays(v)
+    loss = relay.random_loss(0.10, seed=29)
+    root = tmp_path / "sessions"
+    create_session(root, "s", build_config(room_config()))
+    with open_for_training(root, "s") as s:
+        with MavlinkBackend(s.config, relay.url) as b:
+            result = train(s, b, episodes=1)
+    assert len(result.episodes_finished) == 1
+    assert loss.dropped > 20, loss
+    landed_and_disarmed(v)
+
+
+def test_the_cli_says_not_confirmed_safe_when_a_failed_takeoff_cannot_be_landed(root, fleet, relays):
+    """The issue's case through `uavq train-episode`: the takeoff gives up in the air and no landing command
+    gets through. One error line, exit 1, ending in capitals with the vehicle's last word before them."""
+    v = fleet.start(firmware="ardupilot")
+    relay = relays(v)
+    relay.drop(TO_VEHICLE, "COMMAND_LONG", where=mode_is(AC_LAND))
+    relay.drop(TO_VEHICLE, "COMMAND_LONG", where=command_is(mav.MAV_CMD_NAV_LAND))
+    r = run_uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", relay.url)
+    assert r.returncode == 0, r.stderr
+    r = run_uavq(root, "set", "s", "--takeoff-timeout", "0.5", "--command-timeout", "1", "--link-timeout", "1")
+    assert r.returncode == 0, r.stderr
+    r = run_uavq(root, "train-episode", "s", "--quiet", timeout=50)
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert r.returncode == 1 and len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
+    line = errors[0]
+    assert "the takeoff" in line and "the vehicle was last seen armed" in line, line
+    assert line.endswith("THE VEHICLE IS NOT CONFIRMED SAFE: watch it, and take over with the RC transmitter or a "
+                         "ground station if it is still flying"), line
