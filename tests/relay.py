@@ -108,7 +108,8 @@ class Relay:
     """Forwards MAVLink both ways between uavq and a vehicle, dropping what its rules pick (see the module
     docstring). Rules can be added while it runs; it runs in one daemon thread until :meth:`close`."""
 
-    def __init__(self):
+    def __init__(self, priority: Optional[Callable[[], None]] = None):
+        self.priority = priority  # called first in the relay's thread (tests/sitl.py companion_thread_priority)
         self.rules: list[Drop] = []
         self.loss: Optional[Loss] = None
         #: every dropped frame: (way, message type, the decoded message or None)
@@ -189,8 +190,8 @@ class Relay:
 
     # ---- TCP
     @classmethod
-    def tcp(cls, vehicle_port: int) -> "Relay":
-        relay = cls()
+    def tcp(cls, vehicle_port: int, priority: Optional[Callable[[], None]] = None) -> "Relay":
+        relay = cls(priority)
         listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         listener.bind(("127.0.0.1", 0))
@@ -203,6 +204,8 @@ class Relay:
         return relay
 
     def _run_tcp(self, listener: socket.socket, vehicle_port: int) -> None:
+        if self.priority is not None:
+            self.priority()
         pairs: dict[socket.socket, tuple[socket.socket, str, _Splitter]] = {}
         while not self._stop.is_set():
             try:
@@ -244,8 +247,8 @@ class Relay:
 
     # ---- UDP
     @classmethod
-    def udp(cls, vehicle_sends_to_port: int) -> "Relay":
-        relay = cls()
+    def udp(cls, vehicle_sends_to_port: int, priority: Optional[Callable[[], None]] = None) -> "Relay":
+        relay = cls(priority)
         vsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         vsock.bind(("127.0.0.1", vehicle_sends_to_port))
         gsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -263,6 +266,8 @@ class Relay:
         return relay
 
     def _run_udp(self, vsock: socket.socket, gsock: socket.socket, gcs_port: int) -> None:
+        if self.priority is not None:
+            self.priority()
         vehicle_addr = None
         while not self._stop.is_set():
             try:
