@@ -46,8 +46,9 @@ def one(firmware: str, loss: float, seed: int) -> dict:
             relay = Relay.tcp(port) if ap.url.startswith("tcp:") else Relay.udp(port)
             stats = relay.random_loss(loss, seed)
             run = lambda *a: subprocess.run([UAVQ, *a], env=env, capture_output=True, text=True, timeout=600)  # noqa: E731
-            r = run("init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", relay.url,
-                    "--fence-margin", FENCE_MARGIN_M[firmware])
+            r = run("init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", relay.url)
+            assert r.returncode == 0, r.stderr
+            r = run("set", "s", "--fence-margin", FENCE_MARGIN_M[firmware])
             assert r.returncode == 0, r.stderr
             t0 = time.monotonic()
             for attempt in range(2):
@@ -61,8 +62,8 @@ def one(firmware: str, loss: float, seed: int) -> dict:
             row["wall_s"] = round(time.monotonic() - t0, 1)
             r = run("status", "s", "--json")
             status = json.loads(r.stdout) if r.returncode == 0 else {}
-            row["steps"] = status.get("total_steps", status.get("steps"))
-            row["episodes"] = status.get("episodes")
+            row["steps"] = sum(status.get("episode_steps", []))
+            row["episodes"] = status.get("episodes_completed")
             row["dropped"], row["passed"] = stats.dropped, stats.passed
             relay.close()
             relay = None

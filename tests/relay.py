@@ -10,8 +10,8 @@ rewritten. Every drop is recorded (:attr:`Relay.dropped`) so a test can check th
   ``tcp:127.0.0.1:PORT``) and opens a connection to the vehicle's TCP port for each client it accepts
   (every uavq command is a new client), as ArduCopter SITL's and mavsim's TCP ports expect.
 - :meth:`Relay.udp` takes the port a vehicle sends to (PX4 SITL's offboard link sends to 14540+N and
-  answers whoever writes to it) and forwards to uavq listening with ``udpin:127.0.0.1:PORT``
-  (:attr:`Relay.url`).
+  answers whoever writes to it) and a port of its own (the OS picks) that uavq writes to with
+  ``udpout:127.0.0.1:PORT`` (:attr:`Relay.url`) and is answered from.
 """
 
 from __future__ import annotations
@@ -252,23 +252,18 @@ class Relay:
         vsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         vsock.bind(("127.0.0.1", vehicle_sends_to_port))
         gsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        gsock.bind(("127.0.0.1", 0))
-        # uavq's port: one the OS gives (bound and released here; uavq binds it with udpin a moment later)
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        probe.bind(("127.0.0.1", 0))
-        gcs_port = probe.getsockname()[1]
-        probe.close()
+        gsock.bind(("127.0.0.1", 0))  # uavq writes here first (udpout), and is answered where it wrote from
         relay._socks += [vsock, gsock]
-        relay.url = f"udpin:127.0.0.1:{gcs_port}"
-        relay._thread = threading.Thread(target=relay._run_udp, args=(vsock, gsock, gcs_port), daemon=True,
+        relay.url = f"udpout:127.0.0.1:{gsock.getsockname()[1]}"
+        relay._thread = threading.Thread(target=relay._run_udp, args=(vsock, gsock), daemon=True,
                                          name="test-relay-udp")
         relay._thread.start()
         return relay
 
-    def _run_udp(self, vsock: socket.socket, gsock: socket.socket, gcs_port: int) -> None:
+    def _run_udp(self, vsock: socket.socket, gsock: socket.socket) -> None:
         if self.priority is not None:
             self.priority()
-        vehicle_addr = None
+        vehicle_addr = gcs_addr = None
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select([vsock, gsock], [], [], 0.1)
@@ -282,8 +277,9 @@ class Relay:
                 if s is vsock:
                     vehicle_addr = addr
                     out = self._filter(TO_GCS, _Splitter(), data)  # a datagram holds whole frames
-                    target, via = ("127.0.0.1", gcs_port), gsock
+                    target, via = gcs_addr, gsock
                 else:
+                    gcs_addr = addr
                     out = self._filter(TO_VEHICLE, _Splitter(), data)
                     target, via = vehicle_addr, vsock
                 if out and target is not None:
