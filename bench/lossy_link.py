@@ -39,7 +39,7 @@ def one(firmware: str, loss: float, seed: int) -> dict:
         env.pop("COLUMNS", None)
         ap = Autopilot(firmware, tmp)
         relay = None
-        row = {"firmware": firmware, "loss": loss, "tries": []}
+        row = {"firmware": firmware, "loss": loss, "seed": seed, "tries": []}
         try:
             ap.start()
             port = int(ap.url.rsplit(":", 1)[1])
@@ -86,13 +86,13 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=29)
     a = p.parse_args()
     slot = take_flying_slot(wait=True)
-    print("| firmware | loss | tries (exit, s) | frames dropped / passed | steps | episodes | disarmed |")
-    print("|---|---|---|---|---|---|---|")
+    print("| firmware | loss | seed | tries (exit, s) | frames dropped / passed | steps | episodes | disarmed |")
+    print("|---|---|---|---|---|---|---|---|")
     for fw in a.firmwares.split(","):
-        for loss in (float(x) for x in a.losses.split(",")):
-            row = one(fw, loss, a.seed)
+        for i, loss in enumerate(float(x) for x in a.losses.split(",")):
+            row = one(fw, loss, a.seed + i)  # each run its own seed: a repeated loss is another draw
             tries = "; ".join(f"{t['exit']}, {t['s']} s" + (f" ({t['error']})" if t["error"] else "") for t in row["tries"])
-            print(f"| {fw} | {loss:.0%} | {tries} | {row.get('dropped')} / {row.get('passed')} | {row.get('steps')} | "
+            print(f"| {fw} | {loss:.0%} | {a.seed + i} | {tries} | {row.get('dropped')} / {row.get('passed')} | {row.get('steps')} | "
                   f"{row.get('episodes')} | {row.get('disarmed')} |", flush=True)
     os.close(slot)
     return 0

@@ -254,6 +254,7 @@ class Relay:
         gsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         gsock.bind(("127.0.0.1", 0))  # uavq writes here first (udpout), and is answered where it wrote from
         relay._socks += [vsock, gsock]
+        relay.vehicle_port = vsock.getsockname()[1]  # port 0 given: the one the OS picked, for the vehicle
         relay.url = f"udpout:127.0.0.1:{gsock.getsockname()[1]}"
         relay._thread = threading.Thread(target=relay._run_udp, args=(vsock, gsock), daemon=True,
                                          name="test-relay-udp")

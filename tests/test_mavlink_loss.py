@@ -49,6 +49,22 @@ def relays():
         r.close()
 
 
+@pytest.fixture
+def udp_relays(fleet):
+    """``start(firmware)`` → (a mavsim vehicle that sends its UDP to a relay, as PX4 SITL's offboard link does,
+    that relay)."""
+    made: list[Relay] = []
+
+    def start(firmware: str):
+        r = Relay.udp(0)
+        made.append(r)
+        return fleet.start(firmware=firmware, send_to_port=r.vehicle_port), r
+
+    yield start
+    for r in made:
+        r.close()
+
+
 def backend(url: str, **mavlink) -> MavlinkBackend:
     return MavlinkBackend(build_config(room_config(**mavlink)), url)
 
@@ -102,6 +118,39 @@ def test_one_lost_command_or_ack_is_resent_and_the_flight_ends_landed(fleet, rel
     assert "offboard_lost" not in names and names.count("arm") == 1, names
     if firmware == "ardupilot":
         assert names.count("takeoff") == 1, names
+
+
+def test_every_takeoff_lost_until_arducopter_disarms_itself_is_armed_and_sent_again(fleet, relays):
+    """ArduCopter disarms a vehicle armed and not taken off after DISARM_DELAY (1 s of wall time at SITL's
+    10x): every takeoff lost until then (seen at 30 % loss) is answered by arming again, once."""
+    v = fleet.start(firmware="ardupilot")
+    relay = relays(v)
+    beats = relay.watch(TO_GCS, "HEARTBEAT", lambda m: m.type != mav.MAV_TYPE_GCS)
+    armed = lambda m: bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)  # noqa: E731
+
+    def not_yet_disarmed_by_itself(m) -> bool:
+        first_armed = next((i for i, b in enumerate(beats) if armed(b)), None)
+        return first_armed is None or all(armed(b) for b in beats[first_armed:])
+
+    rule = relay.drop(TO_VEHICLE, "COMMAND_LONG",
+                      where=lambda m: m.command == mav.MAV_CMD_NAV_TAKEOFF and not_yet_disarmed_by_itself(m))
+    said = fly_one_move(relay.url)
+    assert rule.dropped >= 1
+    names = [e["event"] for e in v.events()]
+    assert names.count("arm") == 2 and "not taken off" in [e.get("why") for e in v.events()], names
+    assert "the vehicle disarmed itself before the takeoff got through; arming again" in said, said
+    landed_and_disarmed(v)
+
+
+def test_a_lost_nav_land_over_udp_keeps_the_stream_and_lands(udp_relays):
+    """The PX4 case over UDP, as PX4 SITL's offboard link runs: the vehicle sends to the relay's port."""
+    v, relay = udp_relays("px4")
+    lands = relay.watch(TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_LAND))
+    rule = relay.drop(TO_VEHICLE, "COMMAND_LONG", nth=1, where=command_is(mav.MAV_CMD_NAV_LAND))
+    fly_one_move(relay.url)
+    assert rule.dropped == 1 and confirmations(lands)[:2] == [0, 1], confirmations(lands)
+    landed_and_disarmed(v)
+    assert "offboard_lost" not in [e["event"] for e in v.events()]
 
 
 def test_a_takeoff_resent_for_a_lost_ack_is_refused_and_judged_by_the_climb(fleet, relays):

@@ -177,7 +177,17 @@ class Preflight:
         stopped (a setpoint during ArduPilot's takeoff would abort it); ``check`` runs on every sample of
         the climb (it raises to abort). From then on uavq streams."""
         target = room.altitude_m
-        self.link.firmware.take_off(self.link, target)
+        try:
+            self.link.firmware.take_off(self.link, target)
+        except BackendError:
+            if self.tel.armed:
+                raise
+            # disarmed meanwhile: ArduCopter disarms a vehicle armed and not taken off after DISARM_DELAY (10 s;
+            # 1 s of wall time under SITL's 10x), and on a lossy link the takeoff's sends can all be lost until
+            # then (seen at 30 % loss). Once more from the arm: the vehicle is on the ground, disarmed
+            self.info("the vehicle disarmed itself before the takeoff got through; arming again")
+            self.arm()
+            self.link.firmware.take_off(self.link, target)
         self.info(f"taking off to {target:g} m")
         tolerance = self.cfg.altitude_tolerance_m
         height = lambda: safety.height_m(self.tel, room)  # noqa: E731
