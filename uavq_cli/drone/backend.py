@@ -17,6 +17,11 @@ leaves the grid's box plus a margin; low battery, a lost position estimate and C
 link abandons the move and leaves the vehicle to the autopilot's GCS failsafe; a pilot or failsafe taking
 the vehicle out of uavq's mode stops uavq without a command. Every failure raises MoveFailed (never
 committed, with its StopReason and whether the vehicle was left safe) or BackendError, each with one line.
+Every path that gives up on a flight lands while the link lives (docs/drone.md "Landing, and making the
+vehicle safe"): the landing asked for again and the other way, the setpoints streaming until the autopilot
+has it, then the disarm waited for; a begin that fails with the vehicle armed disarms or lands it, and when
+that cannot be confirmed raises MoveFailed (not safe) with the vehicle's last word instead of BackendError.
+Commands follow the MAVLink command protocol (:meth:`.link.Link.command`).
 """
 
 from __future__ import annotations
@@ -188,8 +193,12 @@ class MavlinkBackend(Owned):
             try:
                 self.moves.send_hold()
                 self._land_and_wait()
-            except (Exception, KeyboardInterrupt):
-                pass
+            except (Exception, KeyboardInterrupt) as exc:  # another error is on its way out: say this one here
+                try:
+                    self.on_info(f"the landing could not be confirmed ({exc or type(exc).__name__}); "
+                                 f"{self._vehicle_words()}: the vehicle is NOT CONFIRMED SAFE")
+                except Exception:
+                    pass
         self.extnav.close()
         self.link.close()
 

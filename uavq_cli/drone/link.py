@@ -3,8 +3,9 @@
 :class:`Link` opens a pymavlink connection speaking MAVLink 2 (:mod:`.protocol`), waits for the
 autopilot's HEARTBEAT (which says the firmware, :mod:`.firmware`), asks for the streams uavq needs and
 watches that they keep coming (:mod:`.streams`), decodes everything into :attr:`Link.tel`
-(:mod:`.telemetry`), sends COMMAND_LONG and waits for its COMMAND_ACK, and is the one place velocity
-setpoints leave uavq (:meth:`Link.send_setpoint_ned`).
+(:mod:`.telemetry`), sends COMMAND_LONG under the MAVLink command protocol (resent with its confirmation
+counted while no COMMAND_ACK comes, and judged by the vehicle's state as well as by the ACK:
+:meth:`Link.command`), and is the one place velocity setpoints leave uavq (:meth:`Link.send_setpoint_ned`).
 
 Threads: the caller's thread does all receiving. One small daemon thread (the *keeper*) sends the GCS
 heartbeat at 1 Hz of vehicle time and, while :attr:`Link.streaming`, fills any gap of 1.5 control periods
