@@ -90,32 +90,39 @@ def confirmations(sent) -> list[int]:
 
 
 # ---------------------------------------------------------------- one message lost, both firmwares
-@pytest.mark.parametrize("firmware, way, kind, where, what", [
-    ("ardupilot", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_NAV_TAKEOFF), "the takeoff's ACK"),
-    ("ardupilot", TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_TAKEOFF), "the takeoff"),
-    ("ardupilot", TO_VEHICLE, "COMMAND_LONG", mode_is(AC_GUIDED), "the GUIDED mode command"),
-    ("ardupilot", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_COMPONENT_ARM_DISARM), "the arming ACK"),
-    ("ardupilot", TO_VEHICLE, "COMMAND_LONG", mode_is(AC_LAND), "the LAND mode command"),
-    ("px4", TO_VEHICLE, "COMMAND_LONG", mode_is(PX4_OFFBOARD_MAIN), "the OFFBOARD mode command"),
-    ("px4", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_COMPONENT_ARM_DISARM), "the arming ACK"),
-    ("px4", TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_LAND), "the NAV_LAND"),
-    ("px4", TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_NAV_LAND), "the NAV_LAND's ACK"),
-])
-def test_one_lost_command_or_ack_is_resent_and_the_flight_ends_landed(fleet, relays, firmware, way, kind, where, what):
-    v = fleet.start(firmware=firmware)
-    relay = relays(v)
-    rule = relay.drop(way, kind, nth=1, where=where)
-    sent = relay.watch(TO_VEHICLE, "COMMAND_LONG", where)
+# each flight loses the first of each of these (a command on its way up, an ACK on its way down), all in one
+# flight to keep the suite short; ArduPilot over TCP, PX4 over UDP with the vehicle sending to the relay's
+# port, as PX4 SITL's offboard link runs
+ONE_LOST = {
+    "ardupilot": [(TO_VEHICLE, "COMMAND_LONG", mode_is(AC_GUIDED), "the GUIDED mode command"),
+                  (TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_COMPONENT_ARM_DISARM), "the arming ACK"),
+                  (TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_TAKEOFF), "the takeoff"),
+                  (TO_VEHICLE, "COMMAND_LONG", mode_is(AC_LAND), "the LAND mode command")],
+    "px4": [(TO_VEHICLE, "COMMAND_LONG", mode_is(PX4_OFFBOARD_MAIN), "the OFFBOARD mode command"),
+            (TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_COMPONENT_ARM_DISARM), "the arming ACK"),
+            (TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_LAND), "the NAV_LAND"),
+            (TO_GCS, "COMMAND_ACK", command_is(mav.MAV_CMD_NAV_LAND), "the (resent) NAV_LAND's ACK")],
+}
+
+
+@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+def test_the_first_of_each_command_or_ack_lost_is_resent_and_the_flight_ends_landed(fleet, relays, udp_relays,
+                                                                                   firmware):
+    v, relay = (fleet.start(firmware=firmware), None) if firmware == "ardupilot" else udp_relays(firmware)
+    relay = relay or relays(v)
+    cases = [(relay.drop(way, kind, nth=1, where=where), relay.watch(TO_VEHICLE, "COMMAND_LONG", where), kind, what)
+             for way, kind, where, what in ONE_LOST[firmware]]
     fly_one_move(relay.url)
-    assert rule.dropped == 1, f"{what} was never dropped"
     state = landed_and_disarmed(v)
     assert state["guided_s"] > 0.5, state  # the move was flown on setpoints
-    if kind == "COMMAND_LONG":  # the command protocol: sent again, its confirmation counted
-        assert confirmations(sent)[:2] == [0, 1], (what, confirmations(sent))
-    else:  # an ACK lost: the vehicle's state (armed, climbing, the mode) answered, and it acted once
-        assert confirmations(sent)[0] == 0, (what, confirmations(sent))
+    for rule, sent, kind, what in cases:
+        assert rule.dropped == 1, f"{what} was never dropped"
+        if kind == "COMMAND_LONG":  # the command protocol: sent again, its confirmation counted
+            assert confirmations(sent)[:2] == [0, 1], (what, confirmations(sent))
+        else:  # an ACK lost: the vehicle's state (armed, the mode) answered, or the resend's ACK did
+            assert confirmations(sent)[0] == 0, (what, confirmations(sent))
     names = [e["event"] for e in v.events()]
-    assert "offboard_lost" not in names and names.count("arm") == 1, names
+    assert "offboard_lost" not in names and names.count("arm") == 1, names  # no failsafe, one arm
     if firmware == "ardupilot":
         assert names.count("takeoff") == 1, names
 
@@ -140,17 +147,6 @@ def test_every_takeoff_lost_until_arducopter_disarms_itself_is_armed_and_sent_ag
     assert names.count("arm") == 2 and "not taken off" in [e.get("why") for e in v.events()], names
     assert "the vehicle disarmed itself before the takeoff got through; arming again" in said, said
     landed_and_disarmed(v)
-
-
-def test_a_lost_nav_land_over_udp_keeps_the_stream_and_lands(udp_relays):
-    """The PX4 case over UDP, as PX4 SITL's offboard link runs: the vehicle sends to the relay's port."""
-    v, relay = udp_relays("px4")
-    lands = relay.watch(TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_LAND))
-    rule = relay.drop(TO_VEHICLE, "COMMAND_LONG", nth=1, where=command_is(mav.MAV_CMD_NAV_LAND))
-    fly_one_move(relay.url)
-    assert rule.dropped == 1 and confirmations(lands)[:2] == [0, 1], confirmations(lands)
-    landed_and_disarmed(v)
-    assert "offboard_lost" not in [e["event"] for e in v.events()]
 
 
 def test_a_takeoff_resent_for_a_lost_ack_is_refused_and_judged_by_the_climb(fleet, relays):
@@ -188,7 +184,7 @@ def test_a_landing_command_lost_every_time_lands_the_other_way(fleet, relays, fi
     assert "offboard_lost" not in names, names  # no failsafe: the setpoints streamed until it landed
 
 
-@pytest.mark.parametrize("firmware", ["ardupilot", "px4"])
+@pytest.mark.parametrize("firmware", ["px4"])  # ArduPilot's not-safe line: the CLI test below
 def test_a_landing_never_taken_ends_not_confirmed_safe_with_the_vehicle_s_last_word(fleet, relays, firmware):
     v = fleet.start(firmware=firmware)
     relay = relays(v)
