@@ -5,16 +5,18 @@ uavq's link runs through the lossy relay (tests/relay.py) to the session's share
 outcome on the vehicle's own link. The whole drop matrix is on mavsim (test_mavlink_loss.py); here:
 
 - ArduCopter, the takeoff's COMMAND_ACK lost and the climb out of sight until the resend: the real firmware
-  refuses the resent takeoff (FAILED: it is already taking off), and uavq judges the takeoff by the climb.
+  refuses the resent takeoff (FAILED: it is already taking off), and uavq judges the takeoff by the climb;
+  the first GUIDED and the first LAND mode commands are lost too.
 - PX4, the first NAV_LAND lost: uavq keeps its setpoints streaming and resends it, so PX4's offboard-loss
-  failsafe never takes the vehicle (before, 2.5 s without setpoints did: "Failsafe activated").
+  failsafe never takes the vehicle (before, 2.5 s without setpoints did: "Failsafe activated"); the first
+  OFFBOARD mode command is lost too.
 """
 
 from __future__ import annotations
 
 import pytest
 
-from relay import TO_GCS, TO_VEHICLE, Relay, command_is
+from relay import TO_GCS, TO_VEHICLE, Relay, command_is, mode_is
 from sitl import companion_thread_priority
 from test_sitl import FIRMWARES, assert_landed_and_disarmed, autopilots, errors_of, set_fence, uavq  # noqa: F401 (a fixture)
 from uavq_cli.drone.protocol import mav
@@ -44,12 +46,15 @@ def test_arducopter_refuses_a_resent_takeoff_and_uavq_judges_it_by_the_climb(roo
         relay.drop(TO_GCS, "COMMAND_ACK", nth=1, where=command_is(mav.MAV_CMD_NAV_TAKEOFF))
         for kind in ("LOCAL_POSITION_NED", "EXTENDED_SYS_STATE"):  # the climb unseen until the resend
             relay.drop(TO_GCS, kind, where=lambda m: len(takeoffs) == 1)
+        modes = [relay.drop(TO_VEHICLE, "COMMAND_LONG", nth=1, where=mode_is(m))  # the first GUIDED, the first LAND
+                 for m in (mav.COPTER_MODE_GUIDED, mav.COPTER_MODE_LAND)]
         init_through(root, ap, relay)
         r = uavq(root, "train-episode", "s", "--max-steps", "2", "--quiet")
     assert r.returncode == 0 and not errors_of(r), r.stderr
     assert [m.confirmation for m in takeoffs][:2] == [0, 1], [m.confirmation for m in takeoffs]
     results = [m.result for m in acks]
     assert results[:2] == [mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_FAILED], results
+    assert [rule.dropped for rule in modes] == [1, 1]
     assert_landed_and_disarmed(ap)
 
 
@@ -59,10 +64,12 @@ def test_px4_keeps_its_setpoints_through_a_lost_nav_land_and_lands_without_its_f
     with relay_to(ap) as relay:
         lands = relay.watch(TO_VEHICLE, "COMMAND_LONG", command_is(mav.MAV_CMD_NAV_LAND))
         rule = relay.drop(TO_VEHICLE, "COMMAND_LONG", nth=1, where=command_is(mav.MAV_CMD_NAV_LAND))
+        offboard = relay.drop(TO_VEHICLE, "COMMAND_LONG", nth=1, where=mode_is(6))  # the first OFFBOARD too
         init_through(root, ap, relay)
         r = uavq(root, "train-episode", "s", "--max-steps", "2")
     assert r.returncode == 0 and not errors_of(r), r.stderr
     assert rule.dropped == 1 and [m.confirmation for m in lands][:2] == [0, 1], [m.confirmation for m in lands]
+    assert offboard.dropped == 1
     said = r.stdout + r.stderr
     assert "Failsafe activated" not in said and "landed and disarmed" in said, said
     assert_landed_and_disarmed(ap)
