@@ -253,7 +253,7 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         try:
             backend.end(land=land)
         except MoveFailed as exc:  # the landing not confirmed: the error line says the vehicle is not safe
-            raise TrainingInterrupted(f"{exc}; every step flown is saved", exc.reason, exc.safe) from None
+            raise TrainingInterrupted(str(exc), exc.reason, exc.safe) from None
     except BaseException as exc:
         session.checkpoint()  # whoever owns the backend closes it: a vehicle still flying is landed then
         if isinstance(exc, KeyboardInterrupt):  # Ctrl-C outside a move (its own case is above)

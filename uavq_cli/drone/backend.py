@@ -181,7 +181,7 @@ class MavlinkBackend(Owned):
             raise MoveFailed("interrupted (Ctrl-C) while landing: the landing was commanded",
                              reason=StopReason.INTERRUPTED, safe=False) from None
         except BackendError as exc:
-            raise MoveFailed(f"the landing could not be confirmed: {exc}; {self._vehicle_words()}",
+            raise MoveFailed(f"the landing could not be confirmed: {exc}; {self._vehicle_words(str(exc))}",
                              reason=StopReason.FAILED, safe=False) from None
 
     def close(self) -> None:
@@ -196,7 +196,7 @@ class MavlinkBackend(Owned):
             except (Exception, KeyboardInterrupt) as exc:  # another error is on its way out: say this one here
                 try:
                     self.on_info(f"the landing could not be confirmed ({exc or type(exc).__name__}); "
-                                 f"{self._vehicle_words()}: the vehicle is NOT CONFIRMED SAFE")
+                                 f"{self._vehicle_words(str(exc))}: the vehicle is NOT CONFIRMED SAFE")
                 except Exception:
                     pass
         self.extnav.close()
@@ -348,7 +348,7 @@ class MavlinkBackend(Owned):
                 message += f"; landing could not be confirmed, the link is lost: {exc}"
                 safe = False
             except BackendError as exc:
-                message += f"; landing could not be confirmed: {exc}; {self._vehicle_words()}"
+                message += f"; landing could not be confirmed: {exc}; {self._vehicle_words(str(exc))}"
                 safe = False
         # what to do next (swap the battery, run train-episode NAME) is the CLI's to say: it knows the session
         raise MoveFailed(message, reason=reason, safe=safe) from None
@@ -388,9 +388,9 @@ class MavlinkBackend(Owned):
         except LinkLost as exc:
             self._link_lost = True
             self.link.go_silent()
-            return f"the vehicle could not be made safe, the link is lost ({exc}); {self._vehicle_words()}"
+            return f"the vehicle could not be made safe, the link is lost ({exc}); {self._vehicle_words(str(exc))}"
         except BackendError as exc:
-            return f"the vehicle could not be made safe: {exc}; {self._vehicle_words()}"
+            return f"the vehicle could not be made safe: {exc}; {self._vehicle_words(str(exc))}"
 
     def _maybe_flying(self) -> bool:
         """Armed and off the ground, taking off or climbing, as far as the vehicle says."""
@@ -401,15 +401,16 @@ class MavlinkBackend(Owned):
                 or tel.landed_state in (mav.MAV_LANDED_STATE_TAKEOFF, mav.MAV_LANDED_STATE_IN_AIR,
                                         mav.MAV_LANDED_STATE_LANDING))
 
-    def _vehicle_words(self) -> str:
-        """The vehicle's last word on itself: armed or not, mode, height, and its latest STATUSTEXT."""
+    def _vehicle_words(self, said_already: str = "") -> str:
+        """The vehicle's last word on itself: armed or not, mode, height, and its latest STATUSTEXT (unless
+        ``said_already`` quotes it)."""
         tel, fw = self.tel, self.firmware
         words = "armed" if tel.armed else "disarmed"
         if fw is not None:
             words += f", {fw.mode_name(tel.custom_mode)}"
         if tel.ned_m is not None:
             words += f", {self._altitude_m():.2f} m up"
-        said = f"; the autopilot last said: {tel.texts[-1]}" if tel.texts else ""
+        said = f"; the autopilot last said: {tel.texts[-1]}" if tel.texts and tel.texts[-1] not in said_already else ""
         return f"the vehicle was last seen {words}{said}"
 
     # ------------------------------------------------------------------ setpoints and state
