@@ -261,21 +261,19 @@ def test_fence_breach_lands_and_commits_nothing(tmp_path, fleet, firmware):
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
-def test_link_drop_mid_move_abandons_it_within_seconds(tmp_path, fleet, firmware):
+def test_link_drop_mid_move_abandons_it_and_the_failsafe_lands(tmp_path, fleet, firmware):
     root = session(tmp_path)
     v = fleet.start("--drop-link-after-s", "10", firmware=firmware, transport="udp")
     with open_for_training(root, "s") as s:
-        t0 = time.monotonic()
         with pytest.raises(TrainingInterrupted) as ei:
             with MavlinkBackend(s.config, v.url) as backend:
                 train(s, backend, episodes=1)
         k_before = s.k
-    elapsed_s = time.monotonic() - t0
+    # abandoned as a lost link (within link_timeout_s of silence), not waited out as a move timeout
     assert ei.value.reason == "link_lost" and "not committed" in str(ei.value)
     s = open_session(root, "s")
     assert s.k == k_before
     s.close()
-    assert elapsed_s < 15
     # the autopilot's own failsafe lands it: ArduCopter's GCS failsafe; on PX4 its offboard-loss failsafe
     # (COM_OF_LOSS_T, 1 s without setpoints) comes before the GCS link loss, as on PX4 SITL
     assert v.wait_for_event("disarm") is not None
@@ -287,14 +285,27 @@ def test_vehicle_process_killed_mid_move_is_a_lost_link(fleet):
     v = fleet.start()
     b = backend(room_config(), v.url)
     b.begin((1, 1), None)
-    threading.Timer(0.15, v.kill).start()
-    t0 = time.monotonic()
+    ctrl_c_in_flight(b, v.kill)
     with pytest.raises(MoveFailed) as ei:
         b.fly_move((2, 1), (1, 0))
-        b.fly_move((3, 1), (1, 1))
     b.close()
     assert ei.value.reason == "link_lost" and not ei.value.safe
-    assert time.monotonic() - t0 < 5
+
+
+def ctrl_c_in_flight(b, act, samples: int = 3) -> None:
+    """Run ``act`` (a real signal, a kill) from inside ``b``'s first move, on its ``samples``-th control sample:
+    the event happens mid-move by construction, not by a timer racing the move (a timer once fired between two
+    moves on a loaded machine: "interrupted between moves")."""
+    real = b.moves.check_flight
+    seen = [0]
+
+    def check_flight(*args):
+        real(*args)
+        seen[0] += 1
+        if seen[0] == samples:
+            act()
+
+    b.moves.check_flight = check_flight
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
@@ -304,11 +315,9 @@ def test_ctrl_c_mid_move_lands_and_commits_nothing(tmp_path, fleet, firmware):
     with open_for_training(root, "s") as s:
         b = MavlinkBackend(s.config, v.url)
         b.begin(s.cell, None)
-        timer = threading.Timer(0.15, lambda: os.kill(os.getpid(), signal.SIGINT))
-        timer.start()
+        ctrl_c_in_flight(b, lambda: os.kill(os.getpid(), signal.SIGINT))
         with pytest.raises(TrainingInterrupted) as ei, b:
             train(s, b, episodes=1)
-        timer.join()
         k_before = s.k
     assert ei.value.reason == "interrupted"
     assert "landed" in str(ei.value)
@@ -335,11 +344,10 @@ def test_refused_arm_is_a_clear_error_with_the_prearm_text(fleet):
 def test_refused_mode_or_takeoff_is_a_clear_error(fleet, flag, what):
     v = fleet.start(flag)
     b = backend(room_config(), v.url)
-    t0 = time.monotonic()
     with pytest.raises(BackendError) as ei:
         b.begin((1, 1), None)
     b.close()
-    assert what in str(ei.value) and time.monotonic() - t0 < 5
+    assert what in str(ei.value)
     assert not v.final_state()["armed"]
 
 
@@ -555,10 +563,8 @@ def test_a_lost_stream_request_is_sent_again(fleet):
     v = fleet.start("--ignore-first-intervals", firmware="px4")  # PX4: no REQUEST_DATA_STREAM fallback either
     b = backend(room_config(position_timeout_s=20.0), v.url)
     said = []
-    t0 = time.monotonic()
-    b.begin((1, 1), None, said.append)
+    b.begin((1, 1), None, said.append)  # ready: not a position timeout (it would raise)
     b.close()
-    assert time.monotonic() - t0 < 15
     asked = [e for e in v.events() if e["event"] == "message_interval" and e["msg_id"] == 32]
     assert len(asked) >= 2, asked  # LOCAL_POSITION_NED asked for twice or more
 

@@ -20,6 +20,7 @@ import pytest
 
 from conftest import run_uavq
 from mavlink_helpers import bounded_fleet
+from sitl import companion_priority
 from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.mavlink
@@ -32,7 +33,9 @@ SLOW_INTERVAL_S = 1.0 / MIN_HZ + 0.0015
 # 200 messages a second of wall time, and a uavq process starved of CPU (a loaded 2-core CI machine: this test
 # runs niced beside SITL vehicles at a higher priority) ticks less often than the stream comes, which reads as
 # a slow stream (16 of 26 moves under 10 Hz with no other GCS at all, measured at load average 11-14). At 4x
-# the stream is 80 a second: the starvation the test would see is the machine's, not the flight's.
+# the stream is 80 a second, and uavq runs at the companion computer's priority, as the SITL lanes run it (a
+# full-suite run at 4x without it still had one move ticking at 8.7 Hz on a 20 Hz stream): the starvation the
+# test would otherwise see is the machine's, not the flight's.
 SPEEDUP = 4.0
 
 
@@ -99,7 +102,8 @@ def test_moves_keep_their_control_rate_behind_mavproxy_and_a_second_gcs(root, tm
         r = run_uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink",
                      "--connect", f"udpout:127.0.0.1:{uavq_port}")
         assert r.returncode == 0, r.stderr
-        r = run_uavq(root, "train-episode", "s", "--episodes", "3", "--quiet", timeout=240)
+        r = run_uavq(root, "train-episode", "s", "--episodes", "3", "--quiet", timeout=240,
+                     preexec_fn=companion_priority)
         assert r.returncode == 0, (r.stdout, r.stderr)
         events = v.events()
 
