@@ -27,11 +27,11 @@ demo: $(STAMP)
 # shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. Four workers on 2
 # cores: the mavsim tests mostly wait on their simulators' clocks, so a fourth worker overlaps them (265 s
 # against 295 s with three, measured). The 15 slowest tests are printed at the end, so a slow one shows where
-# it was added. Test files live on /dev/shm when there is one (tests/conftest.py; UAVQ_TEST_TMP=DIR to move
+# it was added; -rs prints every skipped test's reason (without the firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py; UAVQ_TEST_TMP=DIR to move
 # them). 4 to 8 min on 2 cores (pytest's time 247-294 s on 2026-12-23, 211-354 s on 2026-12-22, 395-482 s on
 # 2026-12-21, fresh clones; building the venv adds about 35 s): the 5-minute budget is met only on a quiet machine.
 WORKERS ?= 4
-PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15
+PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
 
 test: $(STAMP)
 	$(PYTEST)
