@@ -5,9 +5,22 @@ command; built when first asked for) and ``main`` the console script (pyproject'
 which registers only the commands of the one it runs.
 """
 
-from .program import main
-
 __all__ = ["app", "main"]
+
+
+def main() -> None:
+    """The console script (:func:`.program.main`), imported when called: a Ctrl-C while typer, rich and the
+    rest load is then the same one line and exit 130 as a Ctrl-C anywhere later, not a traceback."""
+    try:
+        from .program import main as program_main
+    except KeyboardInterrupt:
+        import signal
+        import sys
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the command has ended: a second Ctrl-C cuts nothing short
+        sys.stderr.write("error: interrupted\n")
+        sys.exit(130)
+    program_main()
 
 
 def __getattr__(name: str):

@@ -376,8 +376,28 @@ def err_line(text: str) -> None:
         raise StderrFailed(exc) from None
 
 
+CONSOLE_SCRIPT = {"on": False}  # set by program.main: this process is the uavq command itself
+
+
+def command_ended() -> None:
+    """The command is over: what is left is its one line and the exit. In the console script's process, a
+    further Ctrl-C (SIGINT) is ignored from here: a second Ctrl-C during the first one's cleanup would
+    otherwise cut the line short (click turns a KeyboardInterrupt into a silent exit 130), raise where no
+    handler is left (a traceback) or kill the interpreter as it finalizes (exit -2, not 130). An in-process
+    caller (a test's CliRunner, a notebook) keeps its own handler."""
+    if not CONSOLE_SCRIPT["on"]:
+        return
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def fail(message: str, code: int = 1) -> "typer.Exit":
-    """Print one error line to stderr (to stdout if stderr cannot be written) and return the Exit to raise."""
+    """Print one error line to stderr (to stdout if stderr cannot be written) and return the Exit to raise.
+    The command has ended (:func:`command_ended`): a second Ctrl-C cannot cut the line or the exit short."""
+    command_ended()
     from rich.markup import escape
 
     if "stderr" in _BROKEN:  # it failed once (its descriptor now points at the null device): say it on stdout
