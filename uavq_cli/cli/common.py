@@ -56,6 +56,12 @@ class _LazyConsole:
         finally:
             con.width = saved
 
+    def renew(self) -> None:
+        """Forget the Console: the next print makes a new one. rich drops what a print wrote from its
+        buffer only after writing and flushing it, so a Ctrl-C landing in between (right as a progress line
+        went out) leaves the line there, and the Console's next print (the error line) wrote it again."""
+        self._console = None
+
     def __getattr__(self, name):
         return getattr(self.real(), name)
 
@@ -399,6 +405,8 @@ def fail(message: str, code: int = 1) -> "typer.Exit":
     The command has ended (:func:`command_ended`): a second Ctrl-C cannot cut the line or the exit short."""
     command_ended()
     from rich.markup import escape
+
+    err_console.renew()  # not the Console a Ctrl-C may have cut mid-print: it would repeat that line
 
     if "stderr" in _BROKEN:  # it failed once (its descriptor now points at the null device): say it on stdout
         if "stdout" not in _BROKEN:
