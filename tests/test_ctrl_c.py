@@ -1,0 +1,318 @@
+"""Ctrl-C ends any uavq command waiting on the ground: exit 130, one line, no traceback, the session sound and
+no process left behind (issue 29).
+
+Every case is a real ``uavq`` process waiting on a real peer on 127.0.0.1 that never answers: a TCP listener
+that accepts and never speaks, a TCP listener whose backlog is full (the connect itself blocks), a ``udpin``
+port no one sends to, a ``udpout`` port where nothing listens, a pty (a serial device that never speaks), and
+the mocap sources ``uavq mocap`` and the flight commands open (``sitl:`` truth links on the same peers, a
+``udp:`` port). The test waits for the event that says uavq is waiting (its line, or its SYN on the socket),
+then sends SIGINT to uavq's process group, as a terminal's Ctrl-C does, and waits for the exit with a
+generous deadline: the time it takes is measured by hand (docs/drone.md), never asserted here.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import subprocess
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from conftest import run_uavq, subprocess_env, uavq_argv
+
+pytestmark = pytest.mark.crash
+
+DEADLINE_S = 60.0  # for an event or an exit: what a loaded 2-core machine may need, never a measure of speed
+HEARTBEAT_WAIT_S = "300"  # far beyond DEADLINE_S: only the signal can end the wait
+
+
+# ---------------------------------------------------------------------------------------------- the peers
+@contextmanager
+def silent_peer(kind: str):
+    """A MAVLink URL on loopback whose other end never says a word, kept so while the block runs."""
+    keep: list = []
+    try:
+        if kind == "tcp-silent":  # accepts every connection and never speaks
+            srv = socket.socket()
+            srv.bind(("127.0.0.1", 0))
+            srv.listen(8)
+            keep.append(srv)
+
+            def accept() -> None:
+                while True:
+                    try:
+                        keep.append(srv.accept()[0])
+                    except OSError:
+                        return
+
+            threading.Thread(target=accept, daemon=True).start()
+            yield f"tcp:127.0.0.1:{srv.getsockname()[1]}"
+        elif kind == "tcp-backlog":  # listens, never accepts, its queue full: a connect to it blocks in the kernel
+            srv = socket.socket()
+            srv.bind(("127.0.0.1", 0))
+            srv.listen(0)
+            keep.append(srv)
+            port = srv.getsockname()[1]
+            for _ in range(8):  # fill the accept queue until a connect no longer completes
+                c = socket.socket()
+                c.settimeout(1.0)
+                try:
+                    c.connect(("127.0.0.1", port))
+                except OSError:
+                    c.close()
+                    break
+                keep.append(c)
+            else:
+                pytest.fail("the listen backlog never filled: no connect to it blocks")
+            yield f"tcp:127.0.0.1:{port}"
+        elif kind == "udpin":  # uavq listens on a port this socket holds (SO_REUSEADDR both) and never sends to
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(("127.0.0.1", 0))
+            keep.append(s)
+            yield f"udpin:127.0.0.1:{s.getsockname()[1]}"
+        elif kind == "udpout":  # uavq sends to a port where nothing listens (this socket's, closed)
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+            s.close()
+            yield f"udpout:127.0.0.1:{port}"
+        elif kind == "pty":  # a serial device that never speaks
+            master, slave = os.openpty()
+            keep += [master, slave]
+            yield f"{os.ttyname(slave)}:57600"
+        else:
+            raise ValueError(kind)
+    finally:
+        for k in keep:
+            if isinstance(k, int):
+                os.close(k)
+            else:
+                k.close()
+
+
+def syn_sent_to(port: int) -> bool:
+    """Whether a socket on this machine is stuck connecting (SYN_SENT) to 127.0.0.1:``port``."""
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            fields = row.split()
+            if fields[3] == "02" and int(fields[2].rsplit(":", 1)[1], 16) == port:
+                return True
+    return False
+
+
+# ---------------------------------------------------------------------------------------------- the run
+def _children(pid: int) -> list[int]:
+    out = []
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return out
+    for task in tasks:
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _in_group(pgid: int) -> list[int]:
+    """Live processes in process group ``pgid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(d.name))
+    return out
+
+
+class Interrupted:
+    """What a uavq process did after the Ctrl-C: its exit code, the lines it wrote after the event (stderr),
+    its stdout, and the processes it had started that were still alive after it exited."""
+
+    def __init__(self, code: int, err_lines: list[str], out: str, left: list[int]):
+        self.code, self.err_lines, self.out, self.left = code, err_lines, out, left
+
+    @property
+    def errors(self) -> list[str]:
+        return [ln for ln in self.err_lines if ln.startswith("error:")]
+
+
+def interrupt(root: Path, *args: str, line: str | None = None, syn_to: int | None = None, stream: str = "stderr",
+              second: str | None = None) -> Interrupted:
+    """Run ``uavq ARGS``; once it says ``line`` on ``stream`` (or has a SYN outstanding to ``syn_to``), send
+    SIGINT to its process group (a terminal's Ctrl-C). ``second``: send another one, at once ("now") or when its
+    error line is out ("after-line")."""
+    proc = subprocess.Popen(uavq_argv(*args), env=subprocess_env(root), stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    lines = {"stdout": [], "stderr": []}
+    said = {"stdout": threading.Event(), "stderr": threading.Event()}
+    errored = threading.Event()
+
+    def read(name: str) -> None:
+        for ln in getattr(proc, name):
+            lines[name].append(ln.rstrip("\n"))
+            if line is not None and name == stream and line in ln:
+                said[name].set()
+            if ln.startswith("error:"):
+                errored.set()
+
+    readers = [threading.Thread(target=read, args=(n,), daemon=True) for n in ("stdout", "stderr")]
+    for r in readers:
+        r.start()
+    try:
+        deadline = time.monotonic() + DEADLINE_S
+        if line is not None:
+            assert said[stream].wait(DEADLINE_S), (f"uavq {' '.join(args)} never said {line!r} within {DEADLINE_S:g} s:"
+                                                   f" {lines}")
+        else:
+            while not syn_to_seen(syn_to) and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert syn_to_seen(syn_to), f"uavq {' '.join(args)} never tried to connect to port {syn_to}: {lines}"
+        assert proc.poll() is None, f"uavq ended before the Ctrl-C: {proc.returncode}, {lines}"
+        mark = len(lines["stderr"])
+        started = _children(proc.pid)
+        os.killpg(proc.pid, signal.SIGINT)
+        if second == "now":
+            os.killpg(proc.pid, signal.SIGINT)
+        elif second == "after-line":
+            assert errored.wait(DEADLINE_S), f"uavq wrote no error line within {DEADLINE_S:g} s of the Ctrl-C: {lines}"
+            try:
+                os.killpg(proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass  # it had already exited
+        try:
+            proc.wait(DEADLINE_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"uavq {' '.join(args)} did not exit within {DEADLINE_S:g} s of the Ctrl-C: {lines}")
+        for r in readers:
+            r.join(DEADLINE_S)
+        left = [p for p in started if _alive(p)] + [p for p in _in_group(proc.pid) if p != proc.pid]
+        return Interrupted(proc.returncode, [ln for ln in lines["stderr"][mark:] if ln.strip()],
+                           "\n".join(lines["stdout"]), left)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def syn_to_seen(port: int | None) -> bool:
+    return port is not None and syn_sent_to(port)
+
+
+def assert_one_interrupted_line(r: Interrupted, *contains: str) -> None:
+    assert r.code == 130, (r.code, r.err_lines)
+    assert len(r.err_lines) == 1 and r.errors == r.err_lines, r.err_lines
+    assert "interrupted" in r.errors[0], r.errors
+    assert not any("Traceback" in ln or "Exception ignored" in ln for ln in r.err_lines), r.err_lines
+    for text in contains:
+        assert text in r.errors[0], r.errors
+    assert not r.left, f"processes uavq started outlived it: {r.left}"
+
+
+def assert_sound(root: Path) -> None:
+    from typer.testing import CliRunner
+
+    from uavq_cli.cli import app
+
+    res = CliRunner().invoke(app, ["check", "s"], env={"UAVQ_SESSIONS_DIR": str(root), "COLUMNS": None})
+    assert res.exit_code == 0 and "session s is sound" in res.stdout, res.output
+
+
+def init(root: Path, url: str, *extra: str) -> None:
+    r = run_uavq(root, "init", "s", "--grid", "3x2", "--backend", "mavlink", "--connect", url, *extra)
+    assert r.returncode == 0, r.stderr
+
+
+COMMANDS = {
+    "preflight": ("preflight", "s", "--heartbeat-timeout", HEARTBEAT_WAIT_S),
+    "train-episode": ("train-episode", "s", "--quiet", "--heartbeat-timeout", HEARTBEAT_WAIT_S),
+}
+PEERS = ("tcp-silent", "tcp-backlog", "udpin", "udpout", "pty")
+
+
+def waiting_on(peer: str, url: str) -> dict:
+    """How to see that uavq waits on ``url``: a connect to a full backlog blocks before uavq says anything, so
+    its SYN on the socket; else its line."""
+    if peer == "tcp-backlog":
+        return {"syn_to": int(url.rsplit(":", 1)[1])}
+    return {"line": f"waiting for a heartbeat on {url}"}
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+@pytest.mark.parametrize("peer", PEERS)
+def test_ctrl_c_while_the_link_never_answers(root, peer, command):
+    with silent_peer(peer) as url:
+        init(root, url)
+        r = interrupt(root, *COMMANDS[command], **waiting_on(peer, url))
+    assert_one_interrupted_line(r, *(["session saved at episode 1, step 0"] if command == "train-episode" else []))
+    assert_sound(root)
+
+
+def test_ctrl_c_while_fly_policy_and_write_params_wait_for_the_autopilot(root):
+    with silent_peer("tcp-silent") as url:
+        init(root, url, "--mocap", "udp:14599")  # --write-params needs a source; never opened here
+        r = run_uavq(root, "train-episode", "s", "--backend", "sim", "--until-converged", "--quiet")
+        assert r.returncode == 0, r.stderr  # a policy to fly
+        flown = interrupt(root, "fly-policy", "s", "--heartbeat-timeout", HEARTBEAT_WAIT_S,
+                          line=f"waiting for a heartbeat on {url}")
+        params = interrupt(root, "preflight", "s", "--write-params", "--heartbeat-timeout", HEARTBEAT_WAIT_S,
+                           line=f"waiting for a heartbeat on {url}")
+    assert_one_interrupted_line(flown)
+    assert_one_interrupted_line(params)
+    assert_sound(root)
+
+
+@pytest.mark.parametrize("peer", ["tcp-silent", "tcp-backlog", "udpin"])
+def test_ctrl_c_while_uavq_mocap_waits_for_a_sitl_truth_link(root, peer):
+    with silent_peer(peer) as url:
+        init(root, "tcp:127.0.0.1:5760", "--mocap", f"sitl:{url}")
+        # said before the connect: for the full backlog the Ctrl-C lands in the connect or just before it
+        r = interrupt(root, "mocap", "s", "--connect-timeout", HEARTBEAT_WAIT_S, line=f"connecting to mocap sitl:{url}")
+    assert_one_interrupted_line(r)
+
+
+def test_ctrl_c_ends_uavq_mocap_watching_a_udp_port_with_its_report(root):
+    """Watching a ``udp:`` source until Ctrl-C is how ``uavq mocap`` is meant to end: the watch stops at
+    once and the verdict stands (no pose: exit 1), with no error line."""
+    with silent_peer("udpout") as url:  # a free port, for the mocap to listen on
+        port = url.rsplit(":", 1)[1]
+    init(root, "tcp:127.0.0.1:5760", "--mocap", f"udp:{port}")
+    r = interrupt(root, "mocap", "s", line="0 poses", stream="stdout")
+    assert r.code == 1, (r.code, r.err_lines, r.out)
+    assert r.err_lines == [] and "no pose from mocap" in r.out, (r.err_lines, r.out)
+    assert not r.left
+
+
+@pytest.mark.parametrize("second", ["now", "after-line"])
+def test_a_second_ctrl_c_during_the_cleanup_leaves_one_line_and_exit_130(root, second):
+    """A second Ctrl-C while the first one's cleanup runs, or once its line is out (the process exiting:
+    it used to kill the interpreter as it finalized, exit -2 instead of 130)."""
+    with silent_peer("tcp-silent") as url:
+        init(root, url)
+        r = interrupt(root, *COMMANDS["train-episode"], line=f"waiting for a heartbeat on {url}", second=second)
+    assert_one_interrupted_line(r)
+    assert_sound(root)
