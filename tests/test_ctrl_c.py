@@ -316,3 +316,17 @@ def test_a_second_ctrl_c_during_the_cleanup_leaves_one_line_and_exit_130(root, s
         r = interrupt(root, *COMMANDS["train-episode"], line=f"waiting for a heartbeat on {url}", second=second)
     assert_one_interrupted_line(r)
     assert_sound(root)
+
+
+def test_calling_the_cli_s_main_in_a_process_of_one_s_own_leaves_its_ctrl_c_alone(monkeypatch, root):
+    """Only the console script's own process ignores a Ctrl-C once its command has ended: a process that
+    calls ``program.main`` (a test, a script) keeps its handler, and its later children a SIGINT they can take
+    (an ignored one is inherited through exec)."""
+    from uavq_cli.cli.program import main
+
+    before = signal.getsignal(signal.SIGINT)
+    for argv in (["uavq", "--version"], ["uavq", "status", "nosuch"]):  # a success and an error line
+        monkeypatch.setattr("sys.argv", argv)
+        with pytest.raises(SystemExit):
+            main()
+        assert signal.getsignal(signal.SIGINT) is before, argv

@@ -10,8 +10,12 @@ __all__ = ["app", "main"]
 
 def main() -> None:
     """The console script (:func:`.program.main`), imported when called: a Ctrl-C while typer, rich and the
-    rest load is then the same one line and exit 130 as a Ctrl-C anywhere later, not a traceback."""
+    rest load is then the same one line and exit 130 as a Ctrl-C anywhere later, not a traceback. This
+    process is the command, so once it has ended a further Ctrl-C is ignored (``common.command_ended``; not
+    in a process that calls ``program.main`` itself, such as a test's, whose later children would inherit an
+    ignored SIGINT)."""
     try:
+        from .common import CONSOLE_SCRIPT
         from .program import main as program_main
     except KeyboardInterrupt:
         import signal
@@ -20,6 +24,7 @@ def main() -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the command has ended: a second Ctrl-C cuts nothing short
         sys.stderr.write("error: interrupted\n")
         sys.exit(130)
+    CONSOLE_SCRIPT["on"] = True
     program_main()
 
 

@@ -121,12 +121,11 @@ def main() -> None:
     """The console script: like ``app()``, but a usage error (a missing argument, a value out of range,
     an unknown option) is one line too, like every other error, and so is a stream that cannot be written
     (``uavq --help >/dev/full``: cli.common.StreamFailed)."""
-    from .common import CONSOLE_SCRIPT, StreamFailed, command_ended, fail, guarded_streams, outcome, stream_failure
+    from .common import StreamFailed, command_ended, fail, guarded_streams, outcome, stream_failure
 
     # uavq uses no pydantic plugins; not scanning for them saves a tenth of `uavq status`'s start-up. Set
     # here, where the process starts, not on import: importing uavq must not change a host's environment.
     os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "1")
-    CONSOLE_SCRIPT["on"] = True  # this process is the command: once it has ended, a further Ctrl-C is ignored
     try:
         with guarded_streams():
             outcome("nothing was changed")  # the help, the version, a usage error (a command says its own)
