@@ -12,8 +12,8 @@ generous deadline: the time it takes is measured by hand (docs/drone.md), never 
 
 from __future__ import annotations
 
+import json
 import os
-import select
 import signal
 import socket
 import subprocess
@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from conftest import run_uavq, subprocess_env, uavq_argv
+from mavlink_helpers import bounded_fleet
 
 pytestmark = pytest.mark.crash
 
@@ -305,6 +306,31 @@ def test_ctrl_c_ends_uavq_mocap_watching_a_udp_port_with_its_report(root):
     assert r.code == 1, (r.code, r.err_lines, r.out)
     assert r.err_lines == [] and "no pose from mocap" in r.out, (r.err_lines, r.out)
     assert not r.left
+
+
+@pytest.mark.mavlink
+@pytest.mark.parametrize("case", ["train-episode-mocap-udp", "preflight-wait"])
+def test_ctrl_c_while_a_vehicle_that_answers_is_waited_on_the_ground(root, tmp_path, case):
+    """The link lives, its keeper thread sends heartbeats, the mocap bridge's thread reads its port: uavq waits
+    for the mocap poses to settle (none come) or for a position estimate (the vehicle has none)."""
+    with bounded_fleet(tmp_path, 180) as fleet:
+        if case == "preflight-wait":
+            v = fleet.start("--position-delay-s", "100000")
+            init(root, v.url)
+            r = interrupt(root, "preflight", "s", "--wait", "300", line="waiting: no local position estimate")
+        else:
+            v = fleet.start()
+            with silent_peer("udpout") as free:  # a free port for the mocap to listen on; no pose is sent to it
+                port = free.rsplit(":", 1)[1]
+            init(root, v.url, "--mocap", f"udp:{port}")
+            cfg_path = root / "s" / "config.json"
+            cfg = json.loads(cfg_path.read_text())
+            cfg["mavlink"]["position_timeout_s"] = 300.0  # far beyond the deadline: only the signal ends the wait
+            cfg_path.write_text(json.dumps(cfg))
+            r = interrupt(root, "train-episode", "s", "--quiet", line=f"streaming mocap udp:127.0.0.1:{port}")
+        assert not v.final_state()["armed"]
+    assert_one_interrupted_line(r)
+    assert_sound(root)
 
 
 @pytest.mark.parametrize("second", ["now", "after-line"])
