@@ -97,7 +97,9 @@ class Link:
             return
         device, baud = parse_connect(self.url)
         try:
-            conn = open_connection(device, baud=baud, source_system=self.cfg.gcs_system_id,
+            # a TCP connect is part of the wait for the autopilot's first word: bounded by the same timeout
+            conn = open_connection(device, connect_timeout_s=self.cfg.heartbeat_timeout_s, baud=baud,
+                                   source_system=self.cfg.gcs_system_id,
                                    source_component=mav.MAV_COMP_ID_MISSIONPLANNER, autoreconnect=False, retries=1)
         except (OSError, ValueError) as exc:  # pyserial's SerialException is an OSError
             raise BackendError(f"cannot open MAVLink link {self.url}: {exc}") from None

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import socket
 from types import ModuleType
 from typing import Optional
 
@@ -55,9 +56,26 @@ def speak_mavlink2(conn):
     return conn
 
 
-def open_connection(device: str, **options):
-    """``mavutil.mavlink_connection(device, **options)``, speaking MAVLink 2."""
-    return speak_mavlink2(mavutil().mavlink_connection(device, **options))
+def open_connection(device: str, connect_timeout_s: Optional[float] = None, **options):
+    """``mavutil.mavlink_connection(device, **options)``, speaking MAVLink 2. ``connect_timeout_s`` bounds a
+    TCP connect: pymavlink's is a blocking ``socket.connect`` with no timeout, which to a listener whose
+    backlog is full (or a host that drops the SYN) waits out the kernel's SYN retries, about two minutes,
+    saying nothing. Past it, a TimeoutError saying so.
+
+    The bound is the process's default socket timeout while pymavlink makes its socket (it then makes the
+    socket non-blocking, which replaces it): uavq opens its links before it starts any other thread."""
+    if connect_timeout_s is None or not device.lower().startswith("tcp:"):
+        return speak_mavlink2(mavutil().mavlink_connection(device, **options))
+    module = mavutil()
+    saved = socket.getdefaulttimeout()
+    socket.setdefaulttimeout(connect_timeout_s)
+    try:
+        conn = module.mavlink_connection(device, **options)
+    except TimeoutError:
+        raise TimeoutError(f"no answer to the TCP connect within {connect_timeout_s:g} s") from None
+    finally:
+        socket.setdefaulttimeout(saved)
+    return speak_mavlink2(conn)
 
 
 def _words(enum: str, value: Optional[int]) -> Optional[str]:
