@@ -356,3 +356,15 @@ def test_calling_the_cli_s_main_in_a_process_of_one_s_own_leaves_its_ctrl_c_alon
         with pytest.raises(SystemExit):
             main()
         assert signal.getsignal(signal.SIGINT) is before, argv
+
+
+def test_a_tcp_connect_that_is_never_answered_ends_at_the_heartbeat_timeout_in_one_line(root):
+    """Without a Ctrl-C too: a connect to a full backlog used to wait out the kernel's SYN retries (about two
+    minutes, saying nothing) whatever --heartbeat-timeout said; it is part of that wait now. (A ``sitl:`` mocap
+    source's connect is bounded the same way, by its connect wait: at least 10 s, too long a case for here.)"""
+    with silent_peer("tcp-backlog") as url:
+        init(root, url)
+        r = run_uavq(root, "preflight", "s", "--heartbeat-timeout", "1", timeout=DEADLINE_S)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1, (r.returncode, r.stderr)
+    assert lines[0] == f"error: cannot open MAVLink link {url}: no answer to the TCP connect within 1 s", lines

@@ -270,7 +270,7 @@ class SitlTruthSource(PoseSource):
         self.ref = ref
         self._mav = mav
         try:
-            self.conn = open_connection(url, source_system=254,
+            self.conn = open_connection(url, connect_timeout_s=wait_s, source_system=254,
                                         source_component=mav.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY,
                                         autoreconnect=False, retries=1)
         except (OSError, ValueError) as exc:
@@ -514,6 +514,8 @@ class Bridge:
             return len(self._arrivals) >= RATE_WINDOW
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        self.source.close()
+        try:
+            self._stop.set()
+            self._thread.join(timeout=1.0)
+        finally:  # a second Ctrl-C in the join must not leave the source (a library's process) running
+            self.source.close()
