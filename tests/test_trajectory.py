@@ -192,12 +192,6 @@ def test_a_trajectory_session_flies_its_episodes_in_fewer_seconds_per_move(cli, 
     assert per_move["t"] < 0.6 * per_move["p"], per_move
 
 
-def test_a_trajectory_session_is_not_flown_on_a_drone_until_the_setpoint_stream_exists(cli, root):
-    assert cli("init", "s", "--move", "trajectory").exit_code == 0
-    r = cli("train-episode", "s", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14599")
-    assert_one_line_error(r, 2, "--move trajectory is flown by the simulator only so far")
-
-
 def test_reproduce_reports_flight_seconds_and_batteries_of_each_move_kind_side_by_side(cli, root):
     base = ("reproduce", "--seeds", "12", "--planning", "rmax", "--epsilon", "0", "--json")
     plain = json.loads(cli(*base).stdout)

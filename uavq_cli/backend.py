@@ -108,9 +108,6 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
     if not url:
         raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")
     check_mavlink_url(url)
-    if cfg.flight.move != "pid":  # (the setpoint stream is not built yet: never fly a drone other than asked)
-        raise InvalidConfig(f"--move {cfg.flight.move} is flown by the simulator only so far; a drone flies the paper's "
-                            f"PID (uavq set NAME --move pid)")
     try:
         from .drone.backend import MavlinkBackend
     except ImportError as exc:  # pragma: no cover - depends on the install

@@ -22,7 +22,7 @@ from .flight import Move, MoveController
 from .grid import Cell, Grid, format_cell, room_center_m
 from .pid import PID, body_to_inertial, inertial_to_body
 from .records import StopReason, VehicleState
-from .trajectory import DEFAULT_PROFILE, ProfileFollower, plan_move
+from .trajectory import DEFAULT_PROFILE, FALL_BEHIND_M, ProfileFollower, plan_move
 
 
 TRAJECTORY_RATE_HZ = 10.0
@@ -110,8 +110,6 @@ class PositionTracker:
         return (u[0], u[1], u[2] if len(u) == 3 else 0.0)
 
 
-# how far behind its profile a vehicle may fall before the move holds the target instead, m
-FALL_BEHIND_M = 0.5
 
 
 def fly_sim_move(sim: KinematicSim, pid: PID, target_m: tuple[float, ...], ctl: ControllerConfig,

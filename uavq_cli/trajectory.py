@@ -38,6 +38,9 @@ DEFAULT_PROFILE = "minimum-jerk"
 _MJ_PEAK_SPEED = 1.875        # × D / T
 _MJ_PEAK_ACCEL = 10.0 / math.sqrt(3.0)  # × D / T², 5.7735
 _SAMPLES = 48                 # points a candidate quintic is checked at against the limits
+# how far behind its profile a vehicle may fall before the move holds the target instead, m (the simulator's
+# and a drone's moves alike)
+FALL_BEHIND_M = 0.5
 
 Setpoint = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]  # position, velocity, acceleration
 

@@ -62,7 +62,8 @@ class MavlinkBackend(Owned):
         self.grid = cfg.grid.to_grid()
         self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_SETPOINT_RATE_HZ))
         # the moves and the hover (the link sends the hover while anything else waits)
-        self.moves = Mover(self.link, room_from_config(cfg), self.grid, ctl, cfg.mavlink, self._check_flight)
+        self.moves = Mover(self.link, room_from_config(cfg), self.grid, ctl, cfg.mavlink, self._check_flight,
+                           flight=cfg.flight)
         # no GPS: the EKF origin, home and the mocap bridge (nothing happens without mocap or GPS configured off)
         self.extnav = ExternalNav(self.link, cfg.mavlink, on_info=lambda text: self.on_info(text))
         self.checks = Preflight(self.link, self.extnav, cfg.mavlink, connect)  # everything before the takeoff

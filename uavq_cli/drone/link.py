@@ -26,9 +26,9 @@ from typing import Callable, Optional
 from ..config import MavlinkConfig
 from ..errors import BackendError
 from .firmware import Firmware, firmware_for_autopilot
-from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, open_connection, result_name
+from .protocol import POS_VEL_ACC_MASK, VELOCITY_ONLY_MASK, CommandRefused, mav, open_connection, result_name
 from .px4_events import event_of_frame
-from .setpoints import Hover
+from .setpoints import Hover, NedSetpoint
 from .streams import Streams
 from .telemetry import Telemetry, TelemetryDecoder
 from .url import parse_mavlink_url
@@ -355,6 +355,19 @@ class Link:
         self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
                    self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK,
                    0.0, 0.0, 0.0, vn_mps + bn, ve_mps + be, vd_mps + bd, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def send_setpoint_pva_ned(self, setpoint: NedSetpoint) -> None:
+        """The sibling of :meth:`send_setpoint_ned` for ``--move trajectory``: one full setpoint, LOCAL_NED
+        position + velocity + acceleration (yaw and yaw rate ignored, as for velocity), all three axes of
+        each. The velocity feed-forward gets the same estimate correction as a velocity setpoint; the
+        position is the autopilot's to close its loop on. Any gap is filled with the hover as before."""
+        (n, e, d), (vn, ve, vd), (an, ae, ad) = setpoint
+        t_ms = int((self.tel.t_boot_s or 0.0) * 1000) & 0xFFFFFFFF
+        bn, be, bd = self.tel.vel_bias_ned_mps
+        self._last_setpoint_wall = time.monotonic()
+        self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
+                   self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, POS_VEL_ACC_MASK,
+                   n, e, d, vn + bn, ve + be, vd + bd, an, ae, ad, 0.0, 0.0)
 
     def _keep(self) -> None:
         """The keeper thread: GCS heartbeat at 1 Hz of vehicle time; hold setpoints to fill gaps."""

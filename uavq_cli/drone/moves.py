@@ -3,6 +3,13 @@ with levels) with a control tick per fresh LOCAL_POSITION_NED and the vehicle's 
 answered with one velocity setpoint (:mod:`.setpoints`); between moves, and whenever the stream has a gap,
 the hover towards the hold point.
 
+``--move trajectory`` (:class:`~uavq_cli.config.FlightConfig`): the same move, the same ticks and arrival rule,
+but steered by a :class:`~uavq_cli.trajectory.ProfileFollower` in the PID's place. Each move is planned from the
+vehicle's position and ground velocity, and each tick's profile setpoint goes out as one position + velocity +
+acceleration setpoint (:func:`.setpoints.trajectory_setpoint`) that the autopilot's own position controller
+tracks. The hover, the gap filling and the hold below the minimum rate are the PID's (after such a hold the
+move is planned again from where the vehicle is).
+
 :class:`Mover` is what :class:`~.backend.MavlinkBackend` flies with once airborne; the backend's flight
 check (fence, battery, estimator, mode) runs on every sample, and raises to end the move.
 """
@@ -13,16 +20,17 @@ import math
 import time
 from typing import Callable, Optional
 
-from ..config import ControllerConfig, MavlinkConfig
+from ..config import ControllerConfig, FlightConfig, MavlinkConfig
 from ..errors import BackendError, MoveFailed
 from ..flight import Move, MoveController
 from ..grid import Cell, Grid, cell_center_m, format_cell
 from ..pid import PID
 from ..records import StopReason
+from ..trajectory import FALL_BEHIND_M, ProfileFollower, plan_move
 from .link import Link
 from .room import Room, Sample
 from .safety import Fault
-from .setpoints import Hover, velocity_setpoint
+from .setpoints import Hover, trajectory_setpoint, velocity_setpoint
 from .streams import MIN_POSITION_RATE_HZ
 
 
@@ -31,8 +39,11 @@ class Mover:
     taken where the vehicle stands; ``check_flight(sample)`` raises to end a move."""
 
     def __init__(self, link: Link, room: Room, grid: Grid, controller_cfg: ControllerConfig,
-                 mavlink_cfg: MavlinkConfig, check_flight: Callable[[Optional[Sample]], None]):
+                 mavlink_cfg: MavlinkConfig, check_flight: Callable[[Optional[Sample]], None],
+                 flight: Optional[FlightConfig] = None):
         self.link, self.grid = link, grid
+        self.flight = flight or FlightConfig()
+        self.profiled = self.flight.move == "trajectory"
         self.controller_cfg, self.mavlink_cfg = controller_cfg, mavlink_cfg
         self._room, self._hold_m = room, None
         self.check_flight = check_flight
@@ -79,6 +90,13 @@ class Mover:
         at = at or self.room.sample(self.tel.ned_m)
         return (at.x_m, at.y_m, at.height_m) if self.three_d else (at.x_m, at.y_m)
 
+    def velocity_m(self) -> tuple[float, ...]:
+        """The vehicle's latest velocity over the ground in the room's axes (m/s): the estimate less its measured
+        offset from the position's motion (:mod:`.velocity_bias`)."""
+        (vn, ve, vd), (bn, be, bd) = self.tel.vel_ned_mps, self.tel.vel_bias_ned_mps
+        vel = self.room.ned_vel_to_grid(vn - bn, ve - be)
+        return (*vel, bd - vd) if self.three_d else vel
+
     def target_m(self, cell: Cell) -> tuple[float, ...]:
         """The centre of ``cell`` in grid m, with levels at its level's height above the floor."""
         x, y = cell_center_m(cell, self.room.cell_size_m)
@@ -118,13 +136,15 @@ class Mover:
         ctl, tel = self.controller_cfg, self.tel
         target_m = self.target_m(cell)
         self.hold_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
-        mc = MoveController(self.pid, target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
-        self.link.pump(0.0)  # drain: control only on fresh samples
+        self.link.pump(0.0)  # drain: control only on fresh samples (and plan from the latest)
+        mc = MoveController(self._steer(target_m), target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
         seq = tel.position_seq
         while True:
             seq = self.wait_fresh_position(seq)
             if self.link.streams.position_too_slow():
                 seq = self._hold_while_slow(mc, cell, seq)
+                if self.profiled:  # the profile's clock stood still while the vehicle hovered: plan again
+                    mc.pid = self._steer(target_m)
             at = self.room.sample(tel.ned_m)  # the sample this tick runs on, converted once
             self.check_flight(at)
             pos = self.position_m(at)
@@ -136,7 +156,10 @@ class Mover:
                                  reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
             if cmd is None:
                 break
-            self.link.send_setpoint_ned(*velocity_setpoint(self.room, at, cmd, self.mavlink_cfg))
+            if self.profiled:
+                self.link.send_setpoint_pva_ned(trajectory_setpoint(self.room, cmd, self.mavlink_cfg))
+            else:
+                self.link.send_setpoint_ned(*velocity_setpoint(self.room, at, cmd, self.mavlink_cfg))
         self.send_hold()  # zero velocity the moment the move completes
         self.last_cell = cell
         vel = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
@@ -144,6 +167,15 @@ class Mover:
             vel = (*vel, -tel.vel_ned_mps[2])
         return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
                     end_pos_m=pos, end_vel_mps=vel)
+
+    def _steer(self, target_m: tuple[float, ...]):
+        """What steers a move to ``target_m``: the paper's PID, or (``--move trajectory``) a profile planned from
+        the vehicle's latest position and ground velocity inside ``--max-speed`` and ``--max-accel``."""
+        if not self.profiled:
+            return self.pid
+        plan = plan_move(self.position_m(), self.velocity_m(), target_m, self.controller_cfg.max_speed_mps,
+                         self.flight.max_accel_mps2)
+        return ProfileFollower(plan, FALL_BEHIND_M)
 
     def _hold_while_slow(self, mc: MoveController, cell: Cell, seq: int) -> int:
         """LOCAL_POSITION_NED arrives under the minimum control rate (another ground station lowered it; the

@@ -27,6 +27,12 @@ VELOCITY_ONLY_MASK = (mav.POSITION_TARGET_TYPEMASK_X_IGNORE | mav.POSITION_TARGE
                       | mav.POSITION_TARGET_TYPEMASK_Z_IGNORE | mav.POSITION_TARGET_TYPEMASK_AX_IGNORE
                       | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
                       | mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+# ... with position, velocity and acceleration all used (``--move trajectory``): only yaw and yaw rate ignored
+# (0x0C00, 3072), so the heading is handled as for velocity setpoints. ArduCopter GUIDED feeds velocity and
+# acceleration forward into its position controller (all three axes of each must be given); PX4 OFFBOARD
+# takes the same combination as a trajectory setpoint (ardupilot.org "Copter Commands in Guided Mode",
+# docs.px4.io "Offboard Mode").
+POS_VEL_ACC_MASK = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 
 class CommandRefused(BackendError):

@@ -13,6 +13,11 @@ In a room with altitude levels the PID commands the vertical velocity too: it is
 ``max_vertical_speed_mps`` and clipped so that ``fence_lookahead_s`` of it stays between the safe floor and the
 top level + ``fence_margin_m``; a hover holds its hold point's level altitude. The paper's flat room keeps
 its one altitude on the P term (the PID's vertical command is 0 there: a flat room's third axis is 0).
+
+``--move trajectory`` sends the profile's whole setpoint instead (:func:`trajectory_setpoint`): position,
+velocity and acceleration in local NED, for the autopilot's own position controller to track. Its position
+is kept inside the grid's box (and, with levels, the altitude band) on every axis, the velocity and
+acceleration along a clamped axis dropped: a profile never aims past the fence.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ HOLD_KP = 0.8                # (m/s)/m: a hover pulls back to its hold point
 HOLD_MAX_SPEED_MPS = 0.5
 
 Ned = tuple[float, float, float]
+# one full setpoint in local NED: position (m), velocity (m/s), acceleration (m/s²)
+NedSetpoint = tuple[Ned, Ned, Ned]
 
 
 def vertical_mps(room: Room, down_m: float, cfg: MavlinkConfig) -> float:
@@ -73,6 +80,26 @@ def hold_setpoint(room: Room, ned_m: Optional[Ned], hold_m: Optional[tuple[float
     if speed > HOLD_MAX_SPEED_MPS:
         ux, uy = ux * HOLD_MAX_SPEED_MPS / speed, uy * HOLD_MAX_SPEED_MPS / speed
     return velocity_setpoint(room, at, (ux, uy, vz), cfg)
+
+
+def trajectory_setpoint(room: Room, setpoint: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]],
+                        cfg: MavlinkConfig) -> NedSetpoint:
+    """A profile's setpoint ``(position, velocity, acceleration)`` in the room's axes (grid x, y and, with
+    levels, the height above the floor) → local NED. The position is clipped to the grid's box (with levels,
+    to the safe floor .. the top level), zeroing velocity and acceleration on a clipped axis; a flat room's
+    setpoint holds its one altitude (no vertical velocity or acceleration)."""
+    p, v, a = ([*xs, 0.0] if len(xs) == 2 else list(xs) for xs in setpoint)
+    x0, x1, y0, y1 = room.box_m()
+    lo, hi = ((room.altitude_m, room.altitude_m) if room.levels is None
+              else (room.safe_floor_m, room.top_altitude_m + cfg.fence_margin_m))
+    for i, (low, high) in enumerate(((x0, x1), (y0, y1), (lo, hi))):
+        if not low <= p[i] <= high:
+            p[i] = min(max(p[i], low), high)
+            v[i] = a[i] = 0.0
+    n, e = room.grid_to_ned(p[0], p[1])
+    vn, ve = room.grid_vel_to_ned(v[0], v[1])
+    an, ae = room.grid_vel_to_ned(a[0], a[1])  # (a rotation: the same for any vector)
+    return (n, e, room.floor_down_m - p[2]), (vn, ve, -v[2]), (an, ae, -a[2])
 
 
 @dataclass(frozen=True)

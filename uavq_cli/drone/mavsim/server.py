@@ -227,7 +227,8 @@ class Server:
             if msg.type == mav.MAV_TYPE_GCS:
                 v.gcs_hb_at_s = v.t_s
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
-            v.setpoint(msg.coordinate_frame, msg.type_mask, msg.vx, msg.vy, msg.vz)
+            v.setpoint(msg.coordinate_frame, msg.type_mask, msg.vx, msg.vy, msg.vz,
+                       pva=((msg.x, msg.y, msg.z), (msg.afx, msg.afy, msg.afz)))
         elif kind == "COMMAND_LONG":
             self.command(msg)
         elif kind == "REQUEST_DATA_STREAM":

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import math
 
-from ...sim import KinematicSim
-from ..protocol import VELOCITY_ONLY_MASK, mav
+from ...sim import KinematicSim, PositionTracker
+from ..protocol import POS_VEL_ACC_MASK, VELOCITY_ONLY_MASK, mav
 from .gps import Gps
 from .options import Options
 from .rules import (CELLS, CLIMB_MPS, DISARM_AFTER_TOUCHDOWN_S, LAND_MPS, OFFBOARD_LOSS_PX4_S, RULES, TAU_Z_S,
                     VehicleRules)
+
+# the vertical position gain of the modelled autopilot on a full setpoint, (m/s)/m (ArduCopter's PSC_POSZ_P 1)
+Z_POS_P = 1.0
+
 
 class Vehicle:
     """The simulated multicopter's state and rules, advanced in vehicle time. No I/O."""
@@ -26,6 +30,11 @@ class Vehicle:
         self.ever_airborne = False
         self.mode = self.rules.boot_mode
         self.sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        # a position + velocity + acceleration setpoint (``--move trajectory``): its position and acceleration
+        # (north, east, down), tracked by the autopilot's position controller; None: fly the velocity ``sp``
+        self.sp_pos_acc: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+        self.tracker = PositionTracker(options.tau_s)
+        self.trajectory_setpoints = 0
         self.sp_at_s = -math.inf
         self.sp_stream_since_s = math.inf
         self.sp_timed_out = True
@@ -163,8 +172,11 @@ class Vehicle:
         self.event("takeoff", alt_m=abs(alt_m))
         return mav.MAV_RESULT_ACCEPTED
 
-    def setpoint(self, frame: int, mask: int, vn: float, ve: float, vd: float) -> None:
-        if frame != mav.MAV_FRAME_LOCAL_NED or mask != VELOCITY_ONLY_MASK:
+    def setpoint(self, frame: int, mask: int, vn: float, ve: float, vd: float, pva=None) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED: velocity only, or (mask :data:`POS_VEL_ACC_MASK`) position,
+        velocity and acceleration, ``pva`` carrying the message's position and acceleration."""
+        full = mask == POS_VEL_ACC_MASK and pva is not None
+        if frame != mav.MAV_FRAME_LOCAL_NED or not (mask == VELOCITY_ONLY_MASK or full):
             self.bad_setpoints += 1
             self.event("bad_setpoint", frame=frame, mask=mask)
             return
@@ -179,6 +191,8 @@ class Vehicle:
             self.takeoff_d_m = None
             self.event("takeoff_aborted", by="setpoint")
         self.sp, self.sp_at_s = (vn, ve, vd), self.t_s
+        self.sp_pos_acc = pva if full else None
+        self.trajectory_setpoints += full
         if self.sp_timed_out:
             self.sp_timed_out = False
 
@@ -268,9 +282,20 @@ class Vehicle:
             # the autopilot holds its velocity *estimate* at the setpoint: an estimate that reads
             # true + bias flies setpoint − bias over the ground (PX4 SITL: 0.2-0.5 m/s for seconds)
             bn, be = self.options.velocity_bias
+            if self.sp_pos_acc is not None:
+                return self._track(bn, be)
             return self.sp[0] - bn, self.sp[1] - be, self.sp[2]
         # holding position: brake the horizontal velocity, hold altitude
         return 0.0, 0.0, 0.0
+
+    def _track(self, bn: float, be: float) -> tuple[float, float, float]:
+        """The velocity an autopilot's position controller flies on a full setpoint: sim.py's
+        :class:`~uavq_cli.sim.PositionTracker` horizontally, closing its velocity term on the (biased) estimate
+        it flies by; vertically the down velocity fed forward plus a P term on the down position."""
+        (pn, pe, pd), (an, ae, _) = self.sp_pos_acc
+        s = self.sim
+        un, ue, _ = self.tracker.command(((pn, pe), self.sp[:2], (an, ae)), (s.x, s.y), (s.vx + bn, s.vy + be))
+        return un - bn, ue - be, self.sp[2] + Z_POS_P * (pd - self.d_m)
 
     def state(self) -> dict:
         return {"t_s": round(self.t_s, 3), "armed": self.armed, "mode": self.mode_name(),
@@ -279,4 +304,5 @@ class Vehicle:
                 "setpoints": self.setpoints, "bad_setpoints": self.bad_setpoints,
                 "max_setpoint_gap_s": round(self.max_sp_gap_s, 3), "max_alt_m": round(self.max_alt_m, 3),
                 "guided_s": round(self.guided_s, 3),
-                "last_setpoint_ned_mps": [round(v, 3) for v in self.sp]}
+                "last_setpoint_ned_mps": [round(v, 3) for v in self.sp],
+                "trajectory_setpoints": self.trajectory_setpoints}
