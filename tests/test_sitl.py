@@ -20,6 +20,7 @@ import csv
 import io
 import math
 import signal
+import statistics
 import struct
 import subprocess
 import time
@@ -198,6 +199,30 @@ def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopi
     assert down.a == 5 and down.s[2] == 2 and down.s2 == (1, 1, 1) and down.done, down
     zs = [sample[3] / 1000.0 for sample in down.trajectory]
     assert zs[0] > 1.6 and min(zs) <= 1.0 + RADIUS_M and abs(down.vehicle.pos_m[2] - 1.0) <= RADIUS_M, zs
+
+
+# the paper's PID on these vehicles, 1 m cells: a median move of 3.2 s on ArduCopter SITL, 3.85 s on PX4 (issue 30)
+PID_MEDIAN_MOVE_S = {"ardupilot": 3.2, "px4": 3.85}
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_the_pid_s(root, autopilots, firmware):
+    """``--move trajectory`` (issue 30): each move streamed as position + velocity + acceleration setpoints that the
+    autopilot's own position controller tracks. One episode of the 3x2 room: every committed move ends inside d
+    of its cell's centre in the positions the autopilot reported, and the moves take less vehicle time
+    (the journal's, from LOCAL_POSITION_NED's time_boot_ms) than the paper's PID does on that vehicle."""
+    ap = autopilots(firmware)
+    init(root, ap, "--move", "trajectory", "--seed", "3")
+    r = uavq(root, "train-episode", "s", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert_landed_and_disarmed(ap)
+    assert assert_every_committed_move_arrived(root) >= 3
+    s = open_session(root, "s")
+    times_s = sorted(st.flight_s for st in s.read_steps())
+    s.close()
+    print(f"{firmware} --move trajectory: {len(times_s)} moves, vehicle time median {statistics.median(times_s):.2f} s, "
+          f"max {times_s[-1]:.2f} s: {[round(t, 2) for t in times_s]}", flush=True)
+    assert statistics.median(times_s) < 0.75 * PID_MEDIAN_MOVE_S[firmware], times_s
 
 
 # ArduCopter only: what is tested here is uavq's (the session's backend and URL overridden for one flight,
