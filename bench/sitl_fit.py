@@ -1,8 +1,9 @@
 """Measure uavq's flight on the real autopilots (ArduCopter and PX4 SITL) beside mavsim and the built-in
 simulator, and fit the simulators' velocity lag to the real thing.
 
-For each vehicle it flies the same one-cell moves (1 m, the paper's PD gains, d = 0.3 m) back and forth
-along both grid axes and reports, in vehicle time: the time to first come inside d, the move's flight
+For each vehicle it flies the same one-cell moves (1 m, d = 0.3 m) back and forth along both grid axes,
+once with each ``--move`` (the paper's PD; the trajectory profile the autopilot's own position controller
+tracks, issue 30), and reports, in vehicle time: the time to first come inside d, the move's flight
 time (inside d for the dwell), the overshoot along the track and the largest distance from it; the
 LOCAL_POSITION_NED rate the control loop ran at; and the latency of the commands a flight needs (mode
 change, arm, takeoff). Then it fits the kinematic simulator's lag τ to ArduCopter's moves (the least
@@ -32,6 +33,7 @@ from uavq_cli.drone.backend import MavlinkBackend  # noqa: E402
 from uavq_cli.sim import KinematicSim, fly_sim_move  # noqa: E402
 from uavq_cli.pid import PID  # noqa: E402
 
+MOVE_KINDS = ("pid", "trajectory")
 MOVES = [(2, 1), (3, 1), (2, 1), (1, 1), (1, 2), (1, 1)] * 3  # 18 one-cell moves along x and y
 CFG = {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}, "backend": "mavlink",
        "mavlink": {"heartbeat_timeout_s": 30.0}}
@@ -51,30 +53,30 @@ def move_stats(move: Move, start_m: tuple[float, float], radius_m: float) -> dic
             "cross_m": max(cross), "rate_hz": rate}
 
 
-def fly_mavlink(url: str) -> tuple[list[dict], dict]:
-    cfg = build_config(CFG)
+def fly_mavlink(url: str, move_kind: str = "pid") -> tuple[list[dict], dict]:
+    cfg = build_config({**CFG, "flight": {"move": move_kind}})
     b = MavlinkBackend(cfg, url)
     latency: dict[str, list[float]] = {}
     real_command = b.link.command  # every COMMAND_LONG with its ACK (the firmware's takeoff and landing too)
 
-    def timed(command, what, *params):
-        t0 = b.tel.boot_s
-        real_command(command, what, *params)
-        if t0 is not None and b.tel.boot_s is not None:
-            latency.setdefault(what.split(" to ")[0].replace("the ", ""), []).append(b.tel.boot_s - t0)
+    def timed(command, what, *params, **kw):
+        t0 = b.tel.t_boot_s
+        real_command(command, what, *params, **kw)
+        if t0 is not None and b.tel.t_boot_s is not None:
+            latency.setdefault(what.split(" to ")[0].replace("the ", ""), []).append(b.tel.t_boot_s - t0)
 
     b.link.command = timed
     armed_at = []
-    real_arm = b._arm
+    real_arm = b.checks.arm
 
     def arm():
-        armed_at.append(b.tel.boot_s)
+        armed_at.append(b.tel.t_boot_s)
         real_arm()
 
-    b._arm = arm
+    b.checks.arm = arm
     try:
         b.begin((1, 1), None)
-        takeoff_s = b.tel.boot_s - armed_at[0]
+        takeoff_s = b.tel.t_boot_s - armed_at[0]
         stats = []
         for k, cell in enumerate(MOVES):
             start = b.live_position_m
@@ -88,15 +90,15 @@ def fly_mavlink(url: str) -> tuple[list[dict], dict]:
     return stats, lat
 
 
-def fly_kinematic(tau_s: float) -> list[dict]:
-    cfg = build_config({"grid": CFG["grid"], "sim": {"tau_s": tau_s}})
+def fly_kinematic(tau_s: float, move_kind: str = "pid") -> list[dict]:
+    cfg = build_config({"grid": CFG["grid"], "sim": {"tau_s": tau_s}, "flight": {"move": move_kind}})
     ctl = cfg.controller
     pid = PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps, ctl.integral_limit_m_s)
     sim = KinematicSim(tau_s)
     stats = []
     for cell in MOVES:
         start = (sim.x, sim.y)
-        move = fly_sim_move(sim, pid, (cell[0] - 1.0, cell[1] - 1.0), ctl)
+        move = fly_sim_move(sim, pid, (cell[0] - 1.0, cell[1] - 1.0), ctl, flight=cfg.flight)
         stats.append(move_stats(move, start, ctl.radius_m))
     return stats
 
@@ -119,19 +121,24 @@ def main() -> int:
             ap = Autopilot(firmware, tmp)
             try:
                 ap.start()
-                print(f"flying {label} ...", file=sys.stderr, flush=True)
-                rows[label], lat_rows[label] = fly_mavlink(ap.url)
+                for kind in MOVE_KINDS:  # two flights of one vehicle (a landing between them)
+                    print(f"flying {label}, --move {kind} ...", file=sys.stderr, flush=True)
+                    name = label if kind == "pid" else f"{label}, trajectory"
+                    rows[name], lat_rows[name] = fly_mavlink(ap.url, kind)
             finally:
                 ap.release()
             v = SimVehicle(tmp, len(rows), firmware=firmware, speedup=10.0)
             try:
-                print(f"flying mavsim ({firmware}) ...", file=sys.stderr, flush=True)
-                rows[f"mavsim --firmware {firmware}"], lat_rows[f"mavsim --firmware {firmware}"] = fly_mavlink(v.url)
+                for kind in MOVE_KINDS:
+                    print(f"flying mavsim ({firmware}), --move {kind} ...", file=sys.stderr, flush=True)
+                    name = f"mavsim --firmware {firmware}" + ("" if kind == "pid" else ", trajectory")
+                    rows[name], lat_rows[name] = fly_mavlink(v.url, kind)
             finally:
                 v.stop()
     from uavq_cli.config import DEFAULT_TAU_S
 
     rows[f"kinematic sim, τ = {DEFAULT_TAU_S:g} s (default)"] = fly_kinematic(DEFAULT_TAU_S)
+    rows[f"kinematic sim, τ = {DEFAULT_TAU_S:g} s (default), trajectory"] = fly_kinematic(DEFAULT_TAU_S, "trajectory")
     ref = rows["ArduCopter 4.7 SITL"]
     target = (med(ref, "t_in_s"), med(ref, "flight_s"))
     taus = [round(0.2 + 0.05 * i, 2) for i in range(57)]  # 0.2 .. 3.0 s
@@ -146,11 +153,13 @@ def main() -> int:
     lines = [
         "# uavq's flight on the real autopilots, beside its simulators\n",
         f"Measured by `make sitl-fit` (bench/sitl_fit.py) on {time.strftime('%Y-%m-%d', time.gmtime())}: the same "
-        f"{len(MOVES)} one-cell moves (1 m, Kp 0.8, Kd 0.9, d = 0.3 m, dwell 0.2 s) back and forth along both "
-        "grid axes on each vehicle, after the takeoff. Times are vehicle time; medians, with p90 where the spread "
+        f"{len(MOVES)} one-cell moves (1 m, d = 0.3 m, dwell 0.2 s) back and forth along both "
+        "grid axes on each vehicle, after the takeoff: rows without a suffix fly the paper's PD (Kp 0.8, Kd 0.9, "
+        "1 m/s clamp), rows marked *trajectory* fly `--move trajectory` (minimum-jerk profile inside --max-speed "
+        "1 m/s and --max-accel 2 m/s², streamed as position + velocity + acceleration setpoints). Times are vehicle time; medians, with p90 where the spread "
         "matters. ArduCopter SITL ran at 10×, PX4 SITL at 4×, mavsim at 10× real time.\n",
         "| vehicle | time to inside d (s) | move flight time, median / p90 (s) | overshoot, median / max (m) "
-        "| off the track, median / max (m) | control ticks (Hz, vehicle time) |",
+        "| off the track, median / max (m) | control ticks = setpoints sent (Hz, vehicle time) |",
         "|---|---|---|---|---|---|",
     ]
     for label, st in rows.items():

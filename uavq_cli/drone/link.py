@@ -10,7 +10,8 @@ counted while no COMMAND_ACK comes, and judged by the vehicle's state as well as
 Threads: the caller's thread does all receiving. One small daemon thread (the *keeper*) sends the GCS
 heartbeat at 1 Hz of vehicle time and, while :attr:`Link.streaming`, fills any gap of 1.5 control periods
 in the setpoint stream (for example while the training loop commits a step) with :attr:`Link.hover`, the
-hover the flight sequence wants: PX4 leaves OFFBOARD without a steady stream. While the caller waits
+hover the flight sequence wants (in a ``--move trajectory`` move, with that move's latest full setpoint,
+:attr:`Link.track`): PX4 leaves OFFBOARD without a steady stream. While the caller waits
 (:meth:`Link.wait`) the same hold answers each position sample.
 
 Every wait has a deadline; every receive a no-traffic watchdog (:class:`LinkLost` after
@@ -76,6 +77,9 @@ class Link:
         self.firmware: Optional[Firmware] = None
         self.on_info: Callable[[str], None] = lambda text: None
         self.hover: Optional[Hover] = None
+        #: the full setpoint of the profiled move being flown (``--move trajectory``), which fills a gap in the
+        #: stream instead of the hover; None outside such a move
+        self.track: Optional[NedSetpoint] = None
         self.expect_reboot = False
         self.streaming = False  # setpoints are ours to send (the vehicle is in GUIDED/OFFBOARD under uavq)
         self._send_lock = threading.Lock()
@@ -340,9 +344,15 @@ class Link:
         return self.firmware.mode_is(self.tel.custom_mode, custom_mode)
 
     def send_hold(self) -> None:
-        """The hover (:attr:`hover`) from the latest position; nothing before the flight sequence sets one."""
+        """The hover (:attr:`hover`) from the latest position; nothing before the flight sequence sets one.
+        A position hold (``--move trajectory``) goes out as a full setpoint."""
         hover = self.hover
-        if hover is not None:
+        if hover is None:
+            return
+        full = hover.full_setpoint()
+        if full is not None:
+            self.send_setpoint_pva_ned(full)
+        else:
             self.send_setpoint_ned(*hover.setpoint(self.tel.ned_m))
 
     def send_setpoint_ned(self, vn_mps: float, ve_mps: float, vd_mps: float) -> None:
@@ -385,6 +395,10 @@ class Link:
                     self._send(self.conn.mav.heartbeat_send, mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
                                mav.MAV_STATE_ACTIVE)
                 if self.streaming and now - self._last_setpoint_wall > gap_s:
-                    self.send_hold()
+                    track = self.track
+                    if track is not None:  # in a profiled move: its latest setpoint again, never a jump to the hover
+                        self.send_setpoint_pva_ned(track)
+                    else:
+                        self.send_hold()
             except Exception:  # the keeper must outlive any glitch; the main loop sees a dead link itself
                 pass

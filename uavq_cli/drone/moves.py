@@ -77,7 +77,7 @@ class Mover:
         self._push_hover()
 
     def _push_hover(self) -> None:
-        self.link.hover = Hover(self._room, self._hold_m, self.mavlink_cfg)
+        self.link.hover = Hover(self._room, self._hold_m, self.mavlink_cfg, position_hold=self.profiled)
 
     @property
     def tel(self):
@@ -138,6 +138,21 @@ class Mover:
         self.hold_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
         self.link.pump(0.0)  # drain: control only on fresh samples (and plan from the latest)
         mc = MoveController(self._steer(target_m), target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
+        try:
+            pos = self._fly(mc, cell, target_m)
+        finally:
+            self.link.track = None  # (a profiled move's setpoint fills gaps only while it flies)
+        self.send_hold()  # zero velocity (a trajectory: the target, held) the moment the move completes
+        self.last_cell = cell
+        vel = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
+        if self.three_d:
+            vel = (*vel, -tel.vel_ned_mps[2])
+        return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
+                    end_pos_m=pos, end_vel_mps=vel)
+
+    def _fly(self, mc: MoveController, cell: Cell, target_m: tuple[float, ...]) -> tuple[float, ...]:
+        """The control ticks of one move until it arrives (raises when it fails); where it ended."""
+        tel = self.tel
         seq = tel.position_seq
         while True:
             seq = self.wait_fresh_position(seq)
@@ -151,22 +166,18 @@ class Mover:
             try:
                 cmd = mc.tick(tel.t_boot_s, *pos)
             except TimeoutError as exc:
+                self.link.track = None
                 self.send_hold()
                 raise MoveFailed(f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is hovering",
                                  reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
             if cmd is None:
                 break
             if self.profiled:
-                self.link.send_setpoint_pva_ned(trajectory_setpoint(self.room, cmd, self.mavlink_cfg))
+                self.link.track = sp = trajectory_setpoint(self.room, cmd, self.mavlink_cfg)
+                self.link.send_setpoint_pva_ned(sp)
             else:
                 self.link.send_setpoint_ned(*velocity_setpoint(self.room, at, cmd, self.mavlink_cfg))
-        self.send_hold()  # zero velocity the moment the move completes
-        self.last_cell = cell
-        vel = self.room.ned_vel_to_grid(*tel.vel_ned_mps[:2])
-        if self.three_d:
-            vel = (*vel, -tel.vel_ned_mps[2])
-        return Move(target_m=target_m, flight_time_s=mc.elapsed_s, trajectory=mc.trajectory,
-                    end_pos_m=pos, end_vel_mps=vel)
+        return pos
 
     def _steer(self, target_m: tuple[float, ...]):
         """What steers a move to ``target_m``: the paper's PID, or (``--move trajectory``) a profile planned from
@@ -185,6 +196,7 @@ class Mover:
         tel, streams = self.tel, self.link.streams
         start_s, target_m = tel.t_boot_s, self.hold_m
         self.hold_m = self.position_m()
+        self.link.track = None  # the hover fills the gaps now (a profiled move plans again after it)
         try:
             while streams.position_too_slow():
                 at = self.room.sample(tel.ned_m)

@@ -111,9 +111,19 @@ class Hover:
     room: Room
     hold_m: Optional[tuple[float, ...]]
     cfg: MavlinkConfig
+    #: ``--move trajectory``: a hold point is held as a full setpoint (the point, at rest) by the autopilot's own
+    #: position controller, as the moves' setpoints are; the velocity hover only before there is a hold point
+    position_hold: bool = False
 
     def setpoint(self, ned_m: Optional[Ned]) -> Ned:
         return hold_setpoint(self.room, ned_m, self.hold_m, self.cfg)
+
+    def full_setpoint(self) -> Optional[NedSetpoint]:
+        """The hold as a full setpoint (:attr:`position_hold` and a hold point), else None."""
+        if not self.position_hold or self.hold_m is None:
+            return None
+        rest = (0.0,) * len(self.hold_m)
+        return trajectory_setpoint(self.room, (self.hold_m, rest, rest), self.cfg)
 
 
 def _clip_vertical(room: Room, height_m: float, vz_up_mps: float, cfg: MavlinkConfig) -> float:
