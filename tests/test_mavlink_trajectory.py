@@ -87,4 +87,7 @@ def test_a_trajectory_episode_is_tracked_by_the_autopilot_and_each_move_is_short
             state = v.final_state()
             assert not state["armed"] and state["bad_setpoints"] == 0, state
             assert (state["trajectory_setpoints"] > 0) == (move == "trajectory"), state
+            # once the moves fly full setpoints, so do the hover and the gap filling: a velocity-only setpoint
+            # among them would switch the autopilot to velocity control mid-move (ArduCopter brakes)
+            assert state["velocity_after_trajectory"] == 0, state
     assert statistics.median(times["trajectory"]) < 0.75 * statistics.median(times["pid"]), times

@@ -35,6 +35,7 @@ class Vehicle:
         self.sp_pos_acc: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
         self.tracker = PositionTracker(options.tau_s)
         self.trajectory_setpoints = 0
+        self.velocity_after_trajectory = 0  # velocity-only setpoints flown once full ones came (mixing the two)
         self.sp_at_s = -math.inf
         self.sp_stream_since_s = math.inf
         self.sp_timed_out = True
@@ -191,6 +192,8 @@ class Vehicle:
             self.takeoff_d_m = None
             self.event("takeoff_aborted", by="setpoint")
         self.sp, self.sp_at_s = (vn, ve, vd), self.t_s
+        if not full and self.trajectory_setpoints and not self.landing():
+            self.velocity_after_trajectory += 1
         self.sp_pos_acc = pva if full else None
         self.trajectory_setpoints += full
         if self.sp_timed_out:
@@ -305,4 +308,5 @@ class Vehicle:
                 "max_setpoint_gap_s": round(self.max_sp_gap_s, 3), "max_alt_m": round(self.max_alt_m, 3),
                 "guided_s": round(self.guided_s, 3),
                 "last_setpoint_ned_mps": [round(v, 3) for v in self.sp],
-                "trajectory_setpoints": self.trajectory_setpoints}
+                "trajectory_setpoints": self.trajectory_setpoints,
+                "velocity_after_trajectory": self.velocity_after_trajectory}
