@@ -83,7 +83,7 @@ def test_a_trajectory_episode_is_tracked_by_the_autopilot_and_each_move_is_short
             for st in steps:
                 target = (st.s2[0] - 1.0, st.s2[1] - 1.0)
                 assert math.dist(st.vehicle.pos_m, target) <= RADIUS_M + 1e-9, (move, st)
-            times[move] = [st.flight_s for st in steps]
+            times[move] = [st.flight_s for st in steps if st.s2 != st.s]  # a bump into a wall flies nowhere
             state = v.final_state()
             assert not state["armed"] and state["bad_setpoints"] == 0, state
             assert (state["trajectory_setpoints"] > 0) == (move == "trajectory"), state

@@ -218,9 +218,10 @@ def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_t
     assert_landed_and_disarmed(ap)
     assert assert_every_committed_move_arrived(root) >= 3
     s = open_session(root, "s")
-    times_s = sorted(st.flight_s for st in s.read_steps())
+    times_s = sorted(st.flight_s for st in s.read_steps() if st.s2 != st.s)  # a bump into a wall flies nowhere
     s.close()
-    print(f"{firmware} --move trajectory: {len(times_s)} moves, vehicle time median {statistics.median(times_s):.2f} s, "
+    assert len(times_s) >= 3
+    print(f"{firmware} --move trajectory: {len(times_s)} moves to another cell, vehicle time median {statistics.median(times_s):.2f} s, "
           f"max {times_s[-1]:.2f} s: {[round(t, 2) for t in times_s]}", flush=True)
     assert statistics.median(times_s) < 0.75 * PID_MEDIAN_MOVE_S[firmware], times_s
 
