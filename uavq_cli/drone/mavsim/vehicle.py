@@ -34,6 +34,7 @@ class Vehicle:
         # (north, east, down), tracked by the autopilot's position controller; None: fly the velocity ``sp``
         self.sp_pos_acc: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
         self.tracker = PositionTracker(options.tau_s)
+        self.tracker_z = PositionTracker(TAU_Z_S, Z_POS_P)
         self.trajectory_setpoints = 0
         self.velocity_after_trajectory = 0  # velocity-only setpoints flown once full ones came (mixing the two)
         self.sp_at_s = -math.inf
@@ -294,11 +295,13 @@ class Vehicle:
     def _track(self, bn: float, be: float) -> tuple[float, float, float]:
         """The velocity an autopilot's position controller flies on a full setpoint: sim.py's
         :class:`~uavq_cli.sim.PositionTracker` horizontally, closing its velocity term on the (biased) estimate
-        it flies by; vertically the down velocity fed forward plus a P term on the down position."""
-        (pn, pe, pd), (an, ae, _) = self.sp_pos_acc
+        it flies by; vertically the same tracker through the vertical lag."""
+        (pn, pe, pd), (an, ae, ad) = self.sp_pos_acc
         s = self.sim
         un, ue, _ = self.tracker.command(((pn, pe), self.sp[:2], (an, ae)), (s.x, s.y), (s.vx + bn, s.vy + be))
-        return un - bn, ue - be, self.sp[2] + Z_POS_P * (pd - self.d_m)
+        # the vertical through its own lag (TAU_Z_S), the same tracker (a second axis at rest: no 1-axis form)
+        ud, _, _ = self.tracker_z.command(((pd, 0.0), (self.sp[2], 0.0), (ad, 0.0)), (self.d_m, 0.0), (self.vd_mps, 0.0))
+        return un - bn, ue - be, ud
 
     def state(self) -> dict:
         return {"t_s": round(self.t_s, 3), "armed": self.armed, "mode": self.mode_name(),
