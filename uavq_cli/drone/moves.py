@@ -184,8 +184,13 @@ class Mover:
         the vehicle's latest position and ground velocity inside ``--max-speed`` and ``--max-accel``."""
         if not self.profiled:
             return self.pid
-        plan = plan_move(self.position_m(), self.velocity_m(), target_m, self.controller_cfg.max_speed_mps,
-                         self.flight.max_accel_mps2)
+        pos, ctl = self.position_m(), self.controller_cfg
+        speed = ctl.max_speed_mps
+        if len(pos) == 3 and abs(target_m[2] - pos[2]) > ctl.radius_m:
+            # a climb or a descent (a level change, a reposition after the takeoff) keeps the PID's vertical clamp:
+            # at --max-speed ArduCopter SITL rose 0.5 m past a level, to the altitude fence
+            speed = min(speed, self.mavlink_cfg.max_vertical_speed_mps)
+        plan = plan_move(pos, self.velocity_m(), target_m, speed, self.flight.max_accel_mps2)
         return ProfileFollower(plan, FALL_BEHIND_M)
 
     def _hold_while_slow(self, mc: MoveController, cell: Cell, seq: int) -> int:
