@@ -10,7 +10,8 @@ counted while no COMMAND_ACK comes, and judged by the vehicle's state as well as
 Threads: the caller's thread does all receiving. One small daemon thread (the *keeper*) sends the GCS
 heartbeat at 1 Hz of vehicle time and, while :attr:`Link.streaming`, fills any gap of 1.5 control periods
 in the setpoint stream (for example while the training loop commits a step) with :attr:`Link.hover`, the
-hover the flight sequence wants: PX4 leaves OFFBOARD without a steady stream. While the caller waits
+hover the flight sequence wants (in a ``--move trajectory`` move, with that move's latest full setpoint,
+:attr:`Link.track`): PX4 leaves OFFBOARD without a steady stream. While the caller waits
 (:meth:`Link.wait`) the same hold answers each position sample.
 
 Every wait has a deadline; every receive a no-traffic watchdog (:class:`LinkLost` after
@@ -26,9 +27,9 @@ from typing import Callable, Optional
 from ..config import MavlinkConfig
 from ..errors import BackendError
 from .firmware import Firmware, firmware_for_autopilot
-from .protocol import VELOCITY_ONLY_MASK, CommandRefused, mav, open_connection, result_name
+from .protocol import POS_VEL_ACC_MASK, VELOCITY_ONLY_MASK, CommandRefused, mav, open_connection, result_name
 from .px4_events import event_of_frame
-from .setpoints import Hover
+from .setpoints import Hover, NedSetpoint
 from .streams import Streams
 from .telemetry import Telemetry, TelemetryDecoder
 from .url import parse_mavlink_url
@@ -76,6 +77,9 @@ class Link:
         self.firmware: Optional[Firmware] = None
         self.on_info: Callable[[str], None] = lambda text: None
         self.hover: Optional[Hover] = None
+        #: the full setpoint of the profiled move being flown (``--move trajectory``), which fills a gap in the
+        #: stream instead of the hover; None outside such a move
+        self.track: Optional[NedSetpoint] = None
         self.expect_reboot = False
         self.streaming = False  # setpoints are ours to send (the vehicle is in GUIDED/OFFBOARD under uavq)
         self._send_lock = threading.Lock()
@@ -342,9 +346,15 @@ class Link:
         return self.firmware.mode_is(self.tel.custom_mode, custom_mode)
 
     def send_hold(self) -> None:
-        """The hover (:attr:`hover`) from the latest position; nothing before the flight sequence sets one."""
+        """The hover (:attr:`hover`) from the latest position; nothing before the flight sequence sets one.
+        A position hold (``--move trajectory``) goes out as a full setpoint."""
         hover = self.hover
-        if hover is not None:
+        if hover is None:
+            return
+        full = hover.full_setpoint()
+        if full is not None:
+            self.send_setpoint_pva_ned(full)
+        else:
             self.send_setpoint_ned(*hover.setpoint(self.tel.ned_m))
 
     def send_setpoint_ned(self, vn_mps: float, ve_mps: float, vd_mps: float) -> None:
@@ -357,6 +367,19 @@ class Link:
         self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
                    self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK,
                    0.0, 0.0, 0.0, vn_mps + bn, ve_mps + be, vd_mps + bd, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def send_setpoint_pva_ned(self, setpoint: NedSetpoint) -> None:
+        """The sibling of :meth:`send_setpoint_ned` for ``--move trajectory``: one full setpoint, LOCAL_NED
+        position + velocity + acceleration (yaw and yaw rate ignored, as for velocity), all three axes of
+        each. The velocity feed-forward gets the same estimate correction as a velocity setpoint; the
+        position is the autopilot's to close its loop on. Any gap is filled with the hover as before."""
+        (n, e, d), (vn, ve, vd), (an, ae, ad) = setpoint
+        t_ms = int((self.tel.t_boot_s or 0.0) * 1000) & 0xFFFFFFFF
+        bn, be, bd = self.tel.vel_bias_ned_mps
+        self._last_setpoint_wall = time.monotonic()
+        self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
+                   self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, POS_VEL_ACC_MASK,
+                   n, e, d, vn + bn, ve + be, vd + bd, an, ae, ad, 0.0, 0.0)
 
     def _keep(self) -> None:
         """The keeper thread: GCS heartbeat at 1 Hz of vehicle time; hold setpoints to fill gaps."""
@@ -374,6 +397,10 @@ class Link:
                     self._send(self.conn.mav.heartbeat_send, mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
                                mav.MAV_STATE_ACTIVE)
                 if self.streaming and now - self._last_setpoint_wall > gap_s:
-                    self.send_hold()
+                    track = self.track
+                    if track is not None:  # in a profiled move: its latest setpoint again, never a jump to the hover
+                        self.send_setpoint_pva_ned(track)
+                    else:
+                        self.send_hold()
             except Exception:  # the keeper must outlive any glitch; the main loop sees a dead link itself
                 pass
