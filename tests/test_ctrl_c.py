@@ -26,6 +26,7 @@ import pytest
 
 from conftest import run_uavq, subprocess_env, uavq_argv
 from mavlink_helpers import bounded_fleet
+from processes import alive as _alive, children as _children
 
 pytestmark = pytest.mark.crash
 
@@ -113,28 +114,6 @@ def syn_sent_to(port: int) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------- the run
-def _children(pid: int) -> list[int]:
-    out = []
-    try:
-        tasks = list(Path(f"/proc/{pid}/task").iterdir())
-    except OSError:
-        return out
-    for task in tasks:
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def _in_group(pgid: int) -> list[int]:
     """Live processes in process group ``pgid``."""
     out = []

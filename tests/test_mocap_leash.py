@@ -11,12 +11,12 @@ import select
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 
 from conftest import run_uavq, subprocess_env, uavq_argv
 from mavlink_helpers import bounded_fleet
+from processes import alive as _alive, children as _children
 from uavq_cli.drone.mocap import CONNECT_TIMEOUT_S
 
 pytest.importorskip("motioncapture")
@@ -61,24 +61,6 @@ def test_uavq_mocap_s_default_connect_timeout_is_the_one_preflight_and_training_
     from uavq_cli.cli.drone import MOCAP_CONNECT_TIMEOUT_S
 
     assert MOCAP_CONNECT_TIMEOUT_S == CONNECT_TIMEOUT_S
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def test_ctrl_c_while_a_mocap_source_connects_ends_uavq_mocap_and_its_library_process(root):

@@ -410,23 +410,24 @@ def fail(message: str, code: int = 1) -> "typer.Exit":
 
     if "stderr" in _BROKEN:  # it failed once (its descriptor now points at the null device): say it on stdout
         if "stdout" not in _BROKEN:
-            try:
-                sys.stdout.write(f"error: {message}\n")
-                sys.stdout.flush()
-            except (OSError, StreamFailed):
-                pass
+            _error_on_stdout(message)
         return typer.Exit(code)
     try:
         # escaped: a path or value in the message that looks like markup ("[bold]") is printed as typed
         err_console.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False, soft_wrap=True)
     except (OSError, StreamFailed):  # the one line must still reach the user
         _stderr_unwritable()
-        try:
-            sys.stdout.write(f"error: {message}\n")
-            sys.stdout.flush()
-        except (OSError, StreamFailed):
-            pass
+        _error_on_stdout(message)
     return typer.Exit(code)
+
+
+def _error_on_stdout(message: str) -> None:
+    """The error line on stdout, for a stderr that cannot be written; nothing if stdout cannot be either."""
+    try:
+        sys.stdout.write(f"error: {message}\n")
+        sys.stdout.flush()
+    except (OSError, StreamFailed):
+        pass
 
 
 def stream_failure(exc: StreamFailed) -> "typer.Exit":
