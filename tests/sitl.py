@@ -186,6 +186,7 @@ class Autopilot:
         self.workdir = workdir
         self.proc: Optional[subprocess.Popen] = None
         self._lock_fd: Optional[int] = None
+        self._px4_locked = False  # this vehicle holds (its share of) the machine's PX4 lock: take_px4_lock
         self.speedup = speedup_factor or speedup(firmware)
         self._params = params or {}  # boot parameters (ArduPilot: a defaults file; PX4: px4-rc.params)
         self.instance = self._take_instance()
@@ -262,6 +263,9 @@ class Autopilot:
                 + "".join(f"mavlink stream -u $udp_offboard_port_local -s {name} -r 0\n" for name in PX4_UNREAD_STREAMS))
             env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
+        if self.firmware == "px4" and not self._px4_locked:
+            take_px4_lock()
+            self._px4_locked = True
         for attempt in range(1, BIND_ATTEMPTS + 1):
             offset = self.log_path.stat().st_size
             with open(self.log_path, "ab") as log:
@@ -342,6 +346,9 @@ class Autopilot:
         if self._lock_fd is not None:
             os.close(self._lock_fd)
             self._lock_fd = None
+        if self._px4_locked:
+            give_px4_lock()
+            self._px4_locked = False
 
     def log_tail(self, n: int = 20) -> str:
         try:
@@ -549,6 +556,44 @@ def take_flying_slot(wait: bool) -> Optional[int]:
     finally:
         if remaining_s:
             signal.alarm(remaining_s)
+
+
+# Never two PX4 SIH flying at once on this machine, across test runs too (two suites side by side): beside
+# another PX4 on a loaded 2-core machine its simulated sensors miss their deadlines and its estimator or
+# failsafe ends the flight (seen: an indoor journey's mocap jumping 0.37 m, two suites side by side). Within
+# one run the suite already never flies two (tests/test_sitl_mocap.py); this lock is the machine's. A process
+# may run several PX4 of its own (a battery-swap test beside the shared vehicle): the lock is per process.
+_PX4_LOCK: dict = {"fd": None, "holders": 0}
+
+
+def take_px4_lock() -> None:
+    if _PX4_LOCK["holders"] == 0:
+        LOCK_DIR.mkdir(exist_ok=True)
+        fd = os.open(LOCK_DIR / "px4-sih.lock", os.O_RDWR | os.O_CREAT, 0o666)
+        remaining_s = signal.alarm(0)  # waiting does not count against the test's SIGALRM bound
+        deadline = time.monotonic() + SLOT_WAIT_S
+        try:
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        os.close(fd)
+                        pytest.fail(f"another run's PX4 SITL held {LOCK_DIR / 'px4-sih.lock'} for {SLOT_WAIT_S:g} s")
+                    time.sleep(0.5)
+        finally:
+            if remaining_s:
+                signal.alarm(remaining_s)
+        _PX4_LOCK["fd"] = fd
+    _PX4_LOCK["holders"] += 1
+
+
+def give_px4_lock() -> None:
+    _PX4_LOCK["holders"] -= 1
+    if _PX4_LOCK["holders"] == 0:
+        os.close(_PX4_LOCK["fd"])  # the lock goes with the descriptor
+        _PX4_LOCK["fd"] = None
 
 
 class SharedAutopilots:
