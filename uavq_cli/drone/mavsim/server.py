@@ -96,6 +96,7 @@ class Server:
         self.vehicle = Vehicle(options)
         self.intervals_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self.next_s: dict[int, float] = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
+        self.capped_sent_s = float("-inf")  # when the last LOCAL_POSITION_NED went out under --position-max-hz
         self.events_file = open(options.events, "a", encoding="utf-8") if options.events else None
         self.stop = False
         self.rebooted = False
@@ -347,6 +348,7 @@ class Server:
         self.rebooted = True
         self.intervals_s = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self.next_s = {mav.MAVLINK_MSG_ID_HEARTBEAT: 0.0}
+        self.capped_sent_s = float("-inf")  # a clock from 0 again
 
     # ---- the loop
     def read_inputs(self) -> None:
@@ -380,9 +382,16 @@ class Server:
             while v.t_s + PHYSICS_DT_S <= now_v:
                 v.step(PHYSICS_DT_S)
                 for msg_id, interval in self.intervals_s.items():
-                    if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz:
+                    capped = msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz
+                    if capped:
                         interval = max(interval, 1.0 / self.options.position_max_hz)  # the link's budget
+                        # a request asked again starts its stream at once (next_s), but the budget still holds:
+                        # re-asks 0.25 s apart on a 5 Hz link once made 0.05 s intervals, read as over 10 Hz
+                        if v.t_s - self.capped_sent_s < interval:
+                            continue
                     if v.t_s >= self.next_s.get(msg_id, 0.0):
+                        if capped:
+                            self.capped_sent_s = v.t_s
                         self.send_stream(msg_id)
                         nxt = self.next_s.get(msg_id, 0.0) + interval
                         self.next_s[msg_id] = nxt if nxt > v.t_s else v.t_s + interval
