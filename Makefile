@@ -28,8 +28,8 @@ demo: $(STAMP)
 # cores: the mavsim tests mostly wait on their simulators' clocks, so a fourth worker overlaps them (265 s
 # against 295 s with three, measured). The 15 slowest tests are printed at the end, so a slow one shows where
 # it was added; -rs prints every skipped test's reason (without the firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py; UAVQ_TEST_TMP=DIR to move
-# them). 4 to 8 min on 2 cores (pytest's time 247-294 s on 2026-12-23, 211-354 s on 2026-12-22, 395-482 s on
-# 2026-12-21, fresh clones; building the venv adds about 35 s): the 5-minute budget is met only on a quiet machine.
+# them). 331 s of pytest's time on 2 cores on 2026-12-25 (1016 tests, a quiet machine, fresh clone; building the
+# venv adds about 35 s): over the 5-minute budget, the PX4 lane the longest; 217 s without the firmware.
 WORKERS ?= 4
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
 
