@@ -42,9 +42,9 @@ from .preflight import Preflight
 from .protocol import CommandRefused, mav
 from .room import Room, Sample, room_from_config
 from .safety import ON_GROUND_M, Fault
+from .streams import MIN_POSITION_RATE_HZ
 from .telemetry import Telemetry
 
-MIN_SETPOINT_RATE_HZ = 10.0
 LAND_ROUNDS = 2  # the landing is asked for this many times each way before uavq gives up on it
 
 
@@ -60,7 +60,7 @@ class MavlinkBackend(Owned):
         self.mavlink_cfg = cfg.mavlink
         self.controller_cfg = ctl = cfg.controller
         self.grid = cfg.grid.to_grid()
-        self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_SETPOINT_RATE_HZ))
+        self.link = Link(connect, cfg.mavlink, position_rate_hz=max(ctl.rate_hz, MIN_POSITION_RATE_HZ))
         # the moves and the hover (the link sends the hover while anything else waits)
         self.moves = Mover(self.link, room_from_config(cfg), self.grid, ctl, cfg.mavlink, self._check_flight,
                            flight=cfg.flight)

@@ -295,10 +295,10 @@ class Link:
         result = lambda: self.tel.acks.get(command)  # noqa: E731
         answered = lambda: result() is not None and result() != mav.MAV_RESULT_IN_PROGRESS  # noqa: E731
         start = time.monotonic()
+        left_s = lambda: max(0.0, limit_s - (time.monotonic() - start))  # noqa: E731
         confirmation = 0
         while True:
             self.command_nowait(command, *params, confirmation=confirmation)
-            left_s = lambda: max(0.0, limit_s - (time.monotonic() - start))  # noqa: E731
             self.wait(lambda: answered() or state_says(), what, wall_s=min(every_s, left_s()), fail=False)
             if state_says() or answered():
                 break
@@ -316,7 +316,7 @@ class Link:
                                f"answer to {what}{said}")
         if result() != mav.MAV_RESULT_ACCEPTED and confirmation and done is not None:
             # a resend refused: the first send may be the one that worked; give the vehicle the time left
-            if self.wait(state_says, what, wall_s=max(limit_s - (time.monotonic() - start), every_s), fail=False):
+            if self.wait(state_says, what, wall_s=max(left_s(), every_s), fail=False):
                 return
         if result() != mav.MAV_RESULT_ACCEPTED:
             code = result()
@@ -361,24 +361,24 @@ class Link:
         """The one place velocity setpoints leave uavq: LOCAL_NED, velocity only, all three axes. The
         autopilot flies its velocity *estimate* at the setpoint, so the estimate's measured offset from
         the position's motion is added: the vehicle then moves at the commanded rate over the ground."""
-        t_ms = int((self.tel.t_boot_s or 0.0) * 1000) & 0xFFFFFFFF
-        bn, be, bd = self.tel.vel_bias_ned_mps
-        self._last_setpoint_wall = time.monotonic()
-        self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
-                   self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY_MASK,
-                   0.0, 0.0, 0.0, vn_mps + bn, ve_mps + be, vd_mps + bd, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._send_target(VELOCITY_ONLY_MASK, (0.0, 0.0, 0.0), (vn_mps, ve_mps, vd_mps), (0.0, 0.0, 0.0))
 
     def send_setpoint_pva_ned(self, setpoint: NedSetpoint) -> None:
         """The sibling of :meth:`send_setpoint_ned` for ``--move trajectory``: one full setpoint, LOCAL_NED
         position + velocity + acceleration (yaw and yaw rate ignored, as for velocity), all three axes of
         each. The velocity feed-forward gets the same estimate correction as a velocity setpoint; the
         position is the autopilot's to close its loop on. Any gap is filled with the hover as before."""
-        (n, e, d), (vn, ve, vd), (an, ae, ad) = setpoint
+        self._send_target(POS_VEL_ACC_MASK, *setpoint)
+
+    def _send_target(self, mask: int, pos_ned_m, vel_ned_mps, acc_ned_mps2) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED with ``mask``, stamped with the vehicle's clock, the velocity
+        corrected by the estimate's measured bias (both setpoint kinds above)."""
+        (n, e, d), (vn, ve, vd), (an, ae, ad) = pos_ned_m, vel_ned_mps, acc_ned_mps2
         t_ms = int((self.tel.t_boot_s or 0.0) * 1000) & 0xFFFFFFFF
         bn, be, bd = self.tel.vel_bias_ned_mps
         self._last_setpoint_wall = time.monotonic()
         self._send(self.conn.mav.set_position_target_local_ned_send, t_ms, self.conn.target_system,
-                   self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, POS_VEL_ACC_MASK,
+                   self.conn.target_component, mav.MAV_FRAME_LOCAL_NED, mask,
                    n, e, d, vn + bn, ve + be, vd + bd, an, ae, ad, 0.0, 0.0)
 
     def _keep(self) -> None:
