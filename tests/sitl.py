@@ -164,6 +164,69 @@ def companion_thread_priority() -> None:
         pass
 
 
+# Every SITL process this test process started (by its group's id, its own session's) and has not yet seen
+# gone: killed at exit whatever happened (a test that raised mid-boot, a worker ending), so no vehicle outlives
+# the run that flew it.
+_GROUPS: dict[int, subprocess.Popen] = {}
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except (ProcessLookupError, PermissionError):  # (PermissionError: another user's group took the number)
+        return False
+
+
+def _end_group(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> None:
+    """Signal ``proc``'s whole process group and wait until no process of it is left (SIGKILL after
+    ``timeout_s``): a SITL's leader can be gone while a process of its group still holds its instance (seen: a
+    PX4 server alive after the suite, the next boot "PX4 server already running for instance 1")."""
+    pgid = proc.pid
+    for signum in (sig, signal.SIGKILL):
+        try:
+            os.killpg(pgid, signum)
+        except ProcessLookupError:
+            break
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            proc.poll()  # reaps the leader: a zombie still counts as the group's
+            if not _group_alive(pgid):
+                break
+            time.sleep(0.02)
+        else:
+            continue
+        break
+    proc.poll()
+    _GROUPS.pop(pgid, None)
+
+
+@atexit.register
+def _end_all_groups() -> None:
+    for proc in list(_GROUPS.values()):
+        _end_group(proc, signal.SIGKILL, 5.0)
+
+
+def _px4_instance_free(n: int) -> bool:
+    """Whether PX4's own server lock for instance ``n`` (``/tmp/px4_lock-N``, a POSIX record lock its server
+    holds) is free: a PX4 this suite did not start (another run's, one left behind) holds the instance."""
+    path = Path("/tmp") / f"px4_lock-{n}"
+    if not path.exists():
+        return True
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except OSError:
+        return True
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.lockf(fd, fcntl.LOCK_UN)
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+
+
 def _port_free(port: int, kind: int) -> bool:
     s = socket.socket(socket.AF_INET, kind)
     try:
@@ -220,7 +283,7 @@ class Autopilot:
             except BlockingIOError:
                 os.close(fd)
                 continue
-            if all(_port_free(p, k) for p, k in self._ports(n)):
+            if all(_port_free(p, k) for p, k in self._ports(n)) and (self.firmware != "px4" or _px4_instance_free(n)):
                 self._lock_fd = fd
                 return n
             os.close(fd)
@@ -230,6 +293,8 @@ class Autopilot:
     def start(self) -> "Autopilot":
         """Start a fresh vehicle: a new battery, the same field (a battery swap when it ran before)."""
         assert self.proc is None or self.proc.poll() is not None, "still running"
+        if self.proc is not None:
+            _end_group(self.proc, signal.SIGKILL)  # nothing of the last boot may outlive it
         binary, parm = arducopter_paths() if self.firmware == "ardupilot" else (None, None)
         tree = px4_tree() if self.firmware == "px4" else None
         self.starts += 1
@@ -271,16 +336,20 @@ class Autopilot:
             with open(self.log_path, "ab") as log:
                 self.proc = subprocess.Popen(argv, cwd=run, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
                                              env=env, start_new_session=True, preexec_fn=_physics_priority)
+            _GROUPS[self.proc.pid] = self.proc  # (its own session: the group's id is its pid)
             try:
                 self._wait_listening()
                 if self.firmware == "px4":
                     self._wait_settled()
                 return self
-            except RuntimeError:
+            except BaseException as exc:
+                # whatever went wrong, this attempt's processes go: a retry (or the next boot) beside a live one
+                # finds its instance taken
+                _end_group(self.proc, signal.SIGKILL)
                 # on a busy machine a restart right after a stop has once found its port not yet released
                 # ("bind failed on port 5780 - Address already in use", the process exits): wait, try again
                 said = self.log_path.read_bytes()[offset:]
-                if attempt == BIND_ATTEMPTS or b"Address already in use" not in said:
+                if not isinstance(exc, RuntimeError) or attempt == BIND_ATTEMPTS or b"Address already in use" not in said:
                     raise
                 time.sleep(1.0)
 
@@ -329,17 +398,11 @@ class Autopilot:
         self._signal(signal.SIGTERM)
 
     def _signal(self, sig: int) -> None:
-        if self.proc is None or self.proc.poll() is not None:
+        """``sig`` to the vehicle's whole process group, and wait until none of it is left (even when its
+        leader has already exited)."""
+        if self.proc is None:
             return
-        try:
-            os.killpg(self.proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
+        _end_group(self.proc, sig)
 
     def release(self) -> None:
         self.stop()
