@@ -138,7 +138,8 @@ class TelemetryDecoder:
     """Decodes the messages of one autopilot into ``tel``.
 
     ``autopilot_component`` is the component whose HEARTBEAT is the vehicle's (set by the link when it
-    finds the autopilot); COMMAND_ACKs addressed to another GCS than ``gcs_system_id`` are not ours.
+    finds the autopilot); COMMAND_ACKs addressed to another GCS than (``gcs_system_id``, ``gcs_component_id``) are not ours
+    (0 in either field: an autopilot that does not say, taken as ours).
     ``reboot`` is set to (clock before, clock after), in vehicle seconds, when the vehicle's clock goes
     back; the link takes it from there."""
 
@@ -193,7 +194,8 @@ class TelemetryDecoder:
             if kind == "EKF_STATUS_REPORT":
                 t.ekf_variance = max(msg.velocity_variance, msg.pos_horiz_variance)
         elif kind == "COMMAND_ACK":
-            if msg.target_system in (0, self.gcs_system_id):  # not an answer to another GCS
+            if msg.target_system in (0, self.gcs_system_id) and msg.target_component in (0, self.gcs_component_id):
+                # (not an answer to another GCS: a MAVProxy beside uavq shares its system id 255, not its component)
                 t.acks[msg.command] = msg.result
             if (msg.command in STREAM_COMMANDS and msg.target_system != 0
                     and (msg.target_system, msg.target_component) != (self.gcs_system_id, self.gcs_component_id)):
