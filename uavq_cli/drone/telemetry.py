@@ -134,6 +134,9 @@ class Telemetry:
             seen.append(how)
 
 
+STATUSTEXT_CHARS = 50  # a STATUSTEXT's text field; a longer text comes in chunks
+
+
 class TelemetryDecoder:
     """Decodes the messages of one autopilot into ``tel``.
 
@@ -151,6 +154,48 @@ class TelemetryDecoder:
         self._vel_bias = VelocityBias()
         self._clock_anchor: Optional[tuple[float, float]] = None  # (wall, vehicle) s of the last ratio sample
         self._px4_checks = ArmingReport()
+        self._chunked: Optional[tuple[int, dict[int, str]]] = None  # (id, {chunk_seq: text}) of a long STATUSTEXT
+
+    def _statustext(self, msg) -> Optional[str]:
+        """The whole text of a STATUSTEXT, or None while a long one is still coming: a text longer than its 50
+        characters comes as chunks of one ``id`` (non-zero), ``chunk_seq`` 0, 1, ..., the last one with a null
+        (shorter than 50) — PX4 sends its long reasons so. A chunked text whose last chunk never comes is said
+        as far as it came, with "…", when the next text begins."""
+        piece = msg.text
+        last = "\x00" in piece or len(piece) < STATUSTEXT_CHARS
+        piece = piece.split("\x00", 1)[0]
+        text_id = getattr(msg, "id", 0)
+        if not text_id:
+            return self._flush_chunks(piece.strip())
+        said = None
+        if self._chunked is not None and self._chunked[0] != text_id:
+            said = self._flush_chunks(None)
+        if self._chunked is None:
+            self._chunked = (text_id, {})
+        self._chunked[1][getattr(msg, "chunk_seq", 0)] = piece
+        if not last:
+            return said
+        parts = self._chunked[1]
+        self._chunked = None
+        whole = "".join(parts[k] for k in sorted(parts)).strip()
+        if said:  # (an unfinished text, then this one: both are the vehicle's words)
+            self.tel.texts = (self.tel.texts + [said])[-10:]
+        return whole or None
+
+    def _flush_chunks(self, then: Optional[str]) -> Optional[str]:
+        """``then`` (a whole text), after saying the unfinished chunked text, if any, as far as it came."""
+        if self._chunked is None:
+            return then or None
+        parts = self._chunked[1]
+        self._chunked = None
+        unfinished = "".join(parts[k] for k in sorted(parts)).strip()
+        if not unfinished:
+            return then or None
+        unfinished += " …"
+        if not then:
+            return unfinished
+        self.tel.texts = (self.tel.texts + [unfinished])[-10:]
+        return then
 
     def decode(self, msg, now: float) -> Optional[str]:
         """Fold one message (received at wall time ``now``) into the telemetry; return the text of a
@@ -202,7 +247,7 @@ class TelemetryDecoder:
                 # the autopilot answering someone else's stream request: another GCS sets rates here
                 t.saw_other((msg.target_system, msg.target_component), f"an answer to its {STREAM_COMMANDS[msg.command]}")
         elif kind == "STATUSTEXT":
-            text = msg.text.rstrip("\x00").strip()
+            text = self._statustext(msg)
             if text:
                 t.texts = (t.texts + [text])[-10:]
                 if text.lower().startswith(("prearm", "arm:")):
