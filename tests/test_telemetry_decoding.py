@@ -1,7 +1,10 @@
-"""What uavq takes from the autopilot's messages: a COMMAND_ACK counts as the answer to uavq's command only when it is addressed to uavq: its system *and* its
-component (or 0, an autopilot that does not say). A MAVProxy or QGroundControl beside uavq shares the usual GCS
-system id 255, so an ACK to its own command (same command, other component) must not end uavq's wait.
-Real MAVLink 2 bytes, packed and parsed by pymavlink, through uavq's decoder."""
+"""What uavq takes from the autopilot's messages, as real MAVLink 2 bytes packed and parsed by pymavlink,
+through uavq's decoder:
+
+- a COMMAND_ACK answers uavq's command only when it is addressed to uavq, its system *and* its component (or
+  0, an autopilot that does not say): a MAVProxy or QGroundControl beside uavq shares the usual GCS system
+  id 255, so an ACK to its own command (same command, other component) must not end uavq's wait;
+- a STATUSTEXT longer than 50 characters comes in chunks and is said once, whole."""
 
 from __future__ import annotations
 
