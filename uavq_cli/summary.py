@@ -110,6 +110,7 @@ class SessionStatus:
     proof: Optional[object]
     warm_start: Optional[dict]
     drone: Optional[DroneStatus]
+    flight: Optional[object] = None  # :class:`uavq_cli.analysis.flight_time.FlightTime`
 
     @property
     def episode_steps(self) -> list[int]:
@@ -135,6 +136,8 @@ class SessionStatus:
             "episode_flight_time_s": [round(e.flight_time_s, 3) for e in self.episodes],
             "total_steps": self.total_steps,
             "total_flight_time_s": round(self.total_flight_time_s, 3),
+            # flown seconds in batteries, the move-time model, and what is left to fly (flight_time.py)
+            "flight": None if self.flight is None else self.flight.to_json(),
             "in_progress": None if self.in_progress is None else {
                 "episode": self.in_progress.episode, "steps": self.in_progress.steps,
                 "cell": list(self.in_progress.cell)},
@@ -162,6 +165,8 @@ class SessionStatus:
 
 def session_status(s) -> SessionStatus:
     """The status of a loaded session."""
+    from .analysis.flight_time import session_flight_time
+
     first, conv_at = s.convergence()
     big = s.grid.n_cells > GREEDY_CHECK_MAX_CELLS
     cfg = s.config
@@ -190,7 +195,8 @@ def session_status(s) -> SessionStatus:
         warnings=list(s.warnings), planning_mode=cfg.planning.mode, planning_steps=cfg.planning.steps,
         proof=s.proof(),
         # asdict, not model_dump: a read that trusts its config imports no validation machinery
-        warm_start=None if cfg.warm_start is None else asdict(cfg.warm_start), drone=drone)
+        warm_start=None if cfg.warm_start is None else asdict(cfg.warm_start), drone=drone,
+        flight=session_flight_time(s))
 
 
 def status_data(s) -> dict:

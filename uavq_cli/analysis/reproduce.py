@@ -29,6 +29,7 @@ from ..config import DEFAULT_PATIENCE
 from ..errors import UavqError
 from ..grid import N_ACTIONS, N_ACTIONS_3D, Grid
 from ..learner import Learner
+from .flight_time import BATTERY_FLIGHT_S, MOVES_PER_BATTERY, battery_model
 from .optimality import _flat, _greedy_optimal, _max_actions, _tables
 
 # The paper's reported numbers, for the side-by-side table.
@@ -40,12 +41,6 @@ PAPER = {
 }
 
 DEFAULT_EPISODES = 100
-MOVES_PER_BATTERY = 110  # one battery of ArduCopter SITL flying the 5x5 room (issue 8), for the estimate
-# The battery model of the flight-time estimate (``--move``): a battery is so many seconds of flight in the room
-# whatever the moves are, the 110 moves above times ArduCopter SITL's median PID move at 1x (3.20 s, issue
-# 30). A trajectory move tilts at most ~11° at 2 m/s² (2 % more thrust than a hover), counted the same.
-PID_MOVE_S_ARDUCOPTER_SITL = 3.20
-BATTERY_FLIGHT_S = MOVES_PER_BATTERY * PID_MOVE_S_ARDUCOPTER_SITL
 DEFAULT_MAX_EPISODE_STEPS = 100_000
 _BLOCK_PAIRS = 512  # uniform pairs drawn per seed at a time
 _CHECK_BATCH_CELLS = 2_000_000  # Q-table cells buffered before a batched greedy check
@@ -317,9 +312,7 @@ def flight_estimate(runs: SeedRuns, move_times_s: dict) -> dict:
     to converge and to stop as ``train-episode --until-converged`` would: each seed's moves times the mean
     sampled move (the repositioning flights between episodes not counted, as in the moves)."""
     conv, stopped = runs.converged_at > 0, runs.stop_moves > 0
-    out = {"battery_model": {"flight_s_per_battery": round(BATTERY_FLIGHT_S, 3),
-                             "basis": f"{MOVES_PER_BATTERY} moves x {PID_MOVE_S_ARDUCOPTER_SITL:g} s, ArduCopter "
-                                      f"SITL's median PID move"}}
+    out = {"battery_model": battery_model()}
     for move, times in move_times_s.items():
         mean_s = float(np.mean(times))
         to_converge = runs.real_steps_to_converge[conv] * mean_s

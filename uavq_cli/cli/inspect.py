@@ -18,7 +18,7 @@ import typer
 from ..errors import InvalidConfig
 from ..grid import ACTION_NAMES, format_cell
 from .common import JsonOption, SessionsDirOption, console, err_console, handle_errors, open_read, print_json
-from .text import epsilon_text, levels_text, planning_text, plural, proof_text, sparkline, warm_start_text
+from .text import epsilon_text, flight_rows, levels_text, planning_text, plural, proof_text, sparkline, warm_start_text
 
 
 @handle_errors
@@ -59,6 +59,8 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     flown = (f"{round(st.total_flight_time_s, 3):.1f} s of flight" if st.backend != "none" or st.total_flight_time_s
              else "not flown (journalled by an environment with flight=\"none\")")
     rows.append(("total", f"{plural(st.total_steps, 'step')}, {flown}"))
+    if st.flight is not None:
+        rows.extend(flight_rows(st.flight))
     if st.greedy_optimal is None:
         rows.append(("greedy policy", "grid too large to check here"))
     else:

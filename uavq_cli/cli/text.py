@@ -68,6 +68,35 @@ def episode_line(e) -> str:
             f"greedy policy {'optimal' if e.greedy_optimal else 'not optimal yet'}")
 
 
+def battery_text(flight_s: float) -> str:
+    """``0.37 of a 352 s battery``: flight seconds under the battery model (:mod:`uavq_cli.analysis.flight_time`)."""
+    from ..analysis.flight_time import BATTERY_FLIGHT_S, batteries
+
+    return f"{batteries(flight_s):.2f} of a {BATTERY_FLIGHT_S:.0f} s battery"
+
+
+def flight_rows(f) -> list[tuple[str, str]]:
+    """``status``'s rows of a session's flight time (a :class:`~uavq_cli.analysis.flight_time.FlightTime`): what
+    was flown in batteries, the move-time model, and what is left to fly where an estimate can be made."""
+    from ..analysis.flight_time import BATTERY_BASIS
+
+    m, left = f.model, f.left
+    rows = []
+    if m is not None:
+        per = "" if f.mean_move_s is None else f", {f.mean_move_s:.2f} s a move"
+        rows.append(("flown", f"{f.flown_s:.1f} s{per}: {battery_text(f.flown_s)} ({BATTERY_BASIS})"))
+        rows.append(("move model", f"--move {m.move}: {m.median_s:.2f} s median, {m.mean_s:.2f} s mean a move "
+                                   f"({m.source})"))
+    if left.moves is None:
+        rows.append(("left to fly", left.basis))
+    elif m is None or left.moves == 0:
+        rows.append(("left to fly", f"{plural(left.moves, 'move')} ({left.basis})"))
+    else:
+        rows.append(("left to fly", f"{plural(left.moves, 'move')}, about {f.left_s:.0f} s at the model's mean move: "
+                                    f"{battery_text(f.left_s)} ({left.basis})"))
+    return rows
+
+
 def plural(count: int, noun: str) -> str:
     """``1 step``, ``2 steps``."""
     return f"{count} {noun}{'' if count == 1 else 's'}"

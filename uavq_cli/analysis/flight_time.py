@@ -1,0 +1,173 @@
+"""Flight time, counted in batteries: the battery model, the move-time model, and what a session has flown and
+has left to fly (``uavq status``, the live view, ``reproduce --move``).
+
+The battery model: a battery is :data:`BATTERY_FLIGHT_S` seconds of flight in the room whatever the moves are,
+the :data:`MOVES_PER_BATTERY` moves one battery of ArduCopter SITL flew in the 5x5 room (issue 8) times
+ArduCopter SITL's median PID move at 1x (3.20 s, docs/sitl-fit.md). A trajectory move tilts at most ~11° at
+2 m/s² (2 % more thrust than a hover), counted the same.
+
+The move-time model: the simulator's flight seconds of chained moves of a seeded walk of the room
+(:func:`uavq_cli.sim.sample_move_times`), flown the way the session's ``--move`` says. A session does not record
+its autopilot's firmware, so a MAVLink session's estimate uses the simulator's model too, and says so.
+
+What is left (:func:`session_flight_time`): the session's learning is replayed from its seed without flying
+(:func:`uavq_cli.analysis.reproduce.run_seeds` makes a session's decisions exactly; nothing learned depends on
+how a move is flown), checked against the session's own finished episodes, up to where ``train-episode
+--until-converged`` (at the default patience) would stop. Where the replay does not match or cannot run, no
+estimate is made and the reason is given.
+
+Never prints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+MOVES_PER_BATTERY = 110  # one battery of ArduCopter SITL flying the 5x5 room (issue 8)
+PID_MOVE_S_ARDUCOPTER_SITL = 3.20  # ArduCopter SITL's median PID move at 1x, 1 m cells (docs/sitl-fit.md)
+BATTERY_FLIGHT_S = MOVES_PER_BATTERY * PID_MOVE_S_ARDUCOPTER_SITL
+BATTERY_BASIS = f"{MOVES_PER_BATTERY} moves x {PID_MOVE_S_ARDUCOPTER_SITL:g} s, ArduCopter SITL's median PID move"
+MODEL_MOVES = 300  # moves of the seeded walk the move-time model flies (reproduce's too)
+REPLAY_MAX_CELLS = 100  # a status replays the learning of rooms up to 10x10 (a fraction of a second)
+REPLAY_EPISODES = 100  # episodes the replay looks ahead of the session's last finished one
+REPLAY_MAX_EPISODE_STEPS = 20_000  # a replayed episode longer than this: no estimate
+
+
+def battery_model() -> dict:
+    """The battery model as plain data, for every ``--json`` that counts batteries."""
+    return {"flight_s_per_battery": round(BATTERY_FLIGHT_S, 3), "basis": BATTERY_BASIS}
+
+
+def batteries(flight_s: float) -> float:
+    """``flight_s`` as a fraction of batteries (not rounded up)."""
+    return flight_s / BATTERY_FLIGHT_S
+
+
+@dataclass(frozen=True)
+class MoveModel:
+    """The median and mean move of the move-time model for one ``--move``, and where it was measured."""
+
+    move: str
+    median_s: float
+    mean_s: float
+    p90_s: float
+    moves_sampled: int
+    source: str
+
+    def to_json(self) -> dict:
+        return {"move": self.move, "median_s": round(self.median_s, 3), "mean_s": round(self.mean_s, 3),
+                "p90_s": round(self.p90_s, 3), "moves_sampled": self.moves_sampled, "source": self.source}
+
+
+def move_model(cfg) -> MoveModel:
+    """The move-time model of a session's config: its room and ``--move`` flown on the simulator (the session's
+    lag τ, no gusts or noise)."""
+    import numpy as np
+
+    from ..backend import sim_levels_m
+    from ..sim import sample_move_times
+
+    times = sample_move_times(cfg.grid.to_grid(), cfg.controller, cfg.sim, cfg.flight, cfg.grid.cell_size_m,
+                              sim_levels_m(cfg), moves=MODEL_MOVES)
+    p90, med = np.percentile(times, [90, 50])
+    why = "" if cfg.backend == "sim" else "; the session does not record its autopilot's firmware"
+    return MoveModel(cfg.flight.move, float(med), float(np.mean(times)), float(p90), MODEL_MOVES,
+                     f"simulator (τ = {cfg.sim.tau_s:g} s, no gusts), {MODEL_MOVES} moves of a seeded walk of the "
+                     f"room{why}")
+
+
+@dataclass(frozen=True)
+class MovesLeft:
+    """The moves left until ``train-episode --until-converged`` stops: ``moves`` (None: no estimate), how it
+    was found (``basis``) or why none could be made."""
+
+    moves: Optional[int]
+    basis: str
+
+
+def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
+    """The flown moves left before ``train-episode --until-converged --patience P`` stops, for a loaded
+    session: 0 once the flown moves prove the greedy path optimal; else from the replay of its learning
+    (the module's docstring), or None with the reason."""
+    from ..config import DEFAULT_PATIENCE
+    from .reproduce import EpisodeTooLong, run_seeds
+
+    patience = DEFAULT_PATIENCE if patience is None else patience
+    proof = s.proof(with_moves=False)
+    if proof is not None and proof.proved:
+        return MovesLeft(0, "the flown moves prove the greedy path optimal")
+    cfg = s.config
+    if cfg.warm_start is not None:
+        return MovesLeft(None, "no estimate: the session was warm-started, and its replay from the seed would not "
+                               "be its learning")
+    if s.grid.n_cells > REPLAY_MAX_CELLS:
+        return MovesLeft(None, f"no estimate: a room of more than {REPLAY_MAX_CELLS} cells is not replayed on a "
+                               f"read")
+    lv, done = cfg.learning, len(s.episodes)
+    try:
+        runs = run_seeds(s.grid, [lv.seed], episodes=done + REPLAY_EPISODES, alpha=lv.alpha, gamma=lv.gamma,
+                         epsilon=lv.epsilon, goal_reward=cfg.rewards.goal, step_reward=cfg.rewards.step,
+                         max_episode_steps=REPLAY_MAX_EPISODE_STEPS, epsilon_decay=lv.epsilon_decay,
+                         epsilon_min=lv.epsilon_min, planning=cfg.planning.mode, planning_steps=cfg.planning.steps,
+                         patience=patience)
+    except EpisodeTooLong:
+        return MovesLeft(None, f"no estimate: a replayed episode took more than {REPLAY_MAX_EPISODE_STEPS} moves")
+    steps = runs.steps[0].tolist()
+    if steps[:done] != [e.steps for e in s.episodes] or (s.k and steps[done] <= s.k):
+        return MovesLeft(None, f"no estimate: the replay of seed {lv.seed} does not match this session's "
+                               f"episodes (its moves drew on the random stream, e.g. gusts or noise)")
+    stop = int(runs.stop_moves[0])
+    rule = f"train-episode --until-converged (patience {patience}) stops"
+    if stop == 0:
+        return MovesLeft(None, f"no estimate: the replay of seed {lv.seed} does not stop within "
+                               f"{REPLAY_EPISODES} more episodes")
+    if stop <= s.total_steps:
+        return MovesLeft(0, f"{rule} at once: the replay of seed {lv.seed} stopped after move {stop}")
+    return MovesLeft(stop - s.total_steps, f"the replay of seed {lv.seed} without flight: {rule} after move {stop}")
+
+
+@dataclass(frozen=True)
+class FlightTime:
+    """A session's flight time (:func:`session_flight_time`): what its journal's moves flew (a real
+    vehicle's measured seconds, the simulator's simulated ones) and, where an estimate can be made, what is
+    left to fly until ``train-episode --until-converged`` stops."""
+
+    flown_s: float
+    moves: int
+    model: Optional[MoveModel]  # None: the session flies nothing (flight "none")
+    left: MovesLeft
+
+    @property
+    def batteries_flown(self) -> float:
+        return batteries(self.flown_s)
+
+    @property
+    def mean_move_s(self) -> Optional[float]:
+        return self.flown_s / self.moves if self.moves else None
+
+    @property
+    def left_s(self) -> Optional[float]:
+        """The moves left times the model's mean move (a sum of many moves: the mean, as reproduce's)."""
+        if self.left.moves is None or self.model is None:
+            return None
+        return self.left.moves * self.model.mean_s
+
+    def to_json(self) -> dict:
+        left_s = self.left_s
+        return {
+            "battery_model": battery_model(),
+            "flown_s": round(self.flown_s, 3), "moves_flown": self.moves,
+            "flown_mean_move_s": None if self.mean_move_s is None else round(self.mean_move_s, 3),
+            "batteries_flown": round(self.batteries_flown, 3),
+            "move_model": None if self.model is None else self.model.to_json(),
+            "left": {"moves": self.left.moves, "basis": self.left.basis,
+                     "flight_s": None if left_s is None else round(left_s, 3),
+                     "batteries": None if left_s is None else round(batteries(left_s), 3)},
+        }
+
+
+def session_flight_time(s) -> FlightTime:
+    """The flight time of a loaded session (:class:`FlightTime`)."""
+    model = None if s.config.backend == "none" else move_model(s.config)
+    return FlightTime(s.total_flight_s, s.total_steps, model, moves_left(s))
