@@ -46,18 +46,21 @@ def batteries(flight_s: float) -> float:
 
 @dataclass(frozen=True)
 class MoveModel:
-    """The median and mean move of the move-time model for one ``--move``, and where it was measured."""
+    """The median and mean cell-to-cell move of the move-time model for one ``--move``, a refused move's time (a
+    wall or an obstacle: the vehicle stays and settles for the dwell), and where they were measured."""
 
     move: str
     median_s: float
     mean_s: float
     p90_s: float
+    refused_s: float
     moves_sampled: int
     source: str
 
     def to_json(self) -> dict:
         return {"move": self.move, "median_s": round(self.median_s, 3), "mean_s": round(self.mean_s, 3),
-                "p90_s": round(self.p90_s, 3), "moves_sampled": self.moves_sampled, "source": self.source}
+                "p90_s": round(self.p90_s, 3), "refused_s": round(self.refused_s, 3),
+                "moves_sampled": self.moves_sampled, "source": self.source}
 
 
 def move_model(cfg) -> MoveModel:
@@ -66,24 +69,31 @@ def move_model(cfg) -> MoveModel:
     import numpy as np
 
     from ..backend import sim_levels_m
-    from ..sim import sample_move_times
+    from ..grid import room_center_m
+    from ..pid import PID
+    from ..sim import KinematicSim, fly_sim_move, sample_move_times
 
-    times = sample_move_times(cfg.grid.to_grid(), cfg.controller, cfg.sim, cfg.flight, cfg.grid.cell_size_m,
-                              sim_levels_m(cfg), moves=MODEL_MOVES)
+    g, ctl, levels_m = cfg.grid, cfg.controller, sim_levels_m(cfg)
+    times = sample_move_times(g.to_grid(), ctl, cfg.sim, cfg.flight, g.cell_size_m, levels_m, moves=MODEL_MOVES)
     p90, med = np.percentile(times, [90, 50])
+    here = room_center_m(tuple(g.start), g.cell_size_m, levels_m)  # a refused move: to where the vehicle is
+    refused = fly_sim_move(KinematicSim(cfg.sim.tau_s, here), PID(ctl.kp, ctl.ki, ctl.kd, ctl.max_speed_mps,
+                                                                   ctl.integral_limit_m_s),
+                           here, ctl, flight=cfg.flight).flight_time_s
     why = "" if cfg.backend == "sim" else "; the session does not record its autopilot's firmware"
-    return MoveModel(cfg.flight.move, float(med), float(np.mean(times)), float(p90), MODEL_MOVES,
+    return MoveModel(cfg.flight.move, float(med), float(np.mean(times)), float(p90), float(refused), MODEL_MOVES,
                      f"simulator (τ = {cfg.sim.tau_s:g} s, no gusts), {MODEL_MOVES} moves of a seeded walk of the "
                      f"room{why}")
 
 
 @dataclass(frozen=True)
 class MovesLeft:
-    """The moves left until ``train-episode --until-converged`` stops: ``moves`` (None: no estimate), how it
-    was found (``basis``) or why none could be made."""
+    """The moves left until ``train-episode --until-converged`` stops: ``moves`` (None: no estimate), how many
+    of them a wall or an obstacle refuses (``refused``), how it was found (``basis``) or why none could be made."""
 
     moves: Optional[int]
     basis: str
+    refused: int = 0
 
 
 def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
@@ -110,7 +120,7 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
                          epsilon=lv.epsilon, goal_reward=cfg.rewards.goal, step_reward=cfg.rewards.step,
                          max_episode_steps=REPLAY_MAX_EPISODE_STEPS, epsilon_decay=lv.epsilon_decay,
                          epsilon_min=lv.epsilon_min, planning=cfg.planning.mode, planning_steps=cfg.planning.steps,
-                         patience=patience)
+                         patience=patience, record_refused=True)
     except EpisodeTooLong:
         return MovesLeft(None, f"no estimate: a replayed episode took more than {REPLAY_MAX_EPISODE_STEPS} moves")
     steps = runs.steps[0].tolist()
@@ -124,7 +134,9 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
                                f"{REPLAY_EPISODES} more episodes")
     if stop <= s.total_steps:
         return MovesLeft(0, f"{rule} at once: the replay of seed {lv.seed} stopped after move {stop}")
-    return MovesLeft(stop - s.total_steps, f"the replay of seed {lv.seed} without flight: {rule} after move {stop}")
+    refused = sum(s.total_steps < m <= stop for m in runs.refused[0])
+    return MovesLeft(stop - s.total_steps, f"the replay of seed {lv.seed} without flight: {rule} after move {stop}",
+                     refused)
 
 
 @dataclass(frozen=True)
@@ -148,10 +160,12 @@ class FlightTime:
 
     @property
     def left_s(self) -> Optional[float]:
-        """The moves left times the model's mean move (a sum of many moves: the mean, as reproduce's)."""
-        if self.left.moves is None or self.model is None:
+        """The moves left flown at the model's times: each cell-to-cell move its mean move (a sum of many
+        moves: the mean, as reproduce's), each refused one its refused move."""
+        left, m = self.left, self.model
+        if left.moves is None or m is None:
             return None
-        return self.left.moves * self.model.mean_s
+        return (left.moves - left.refused) * m.mean_s + left.refused * m.refused_s
 
     def to_json(self) -> dict:
         left_s = self.left_s
@@ -161,7 +175,7 @@ class FlightTime:
             "flown_mean_move_s": None if self.mean_move_s is None else round(self.mean_move_s, 3),
             "batteries_flown": round(self.batteries_flown, 3),
             "move_model": None if self.model is None else self.model.to_json(),
-            "left": {"moves": self.left.moves, "basis": self.left.basis,
+            "left": {"moves": self.left.moves, "refused_moves": self.left.refused, "basis": self.left.basis,
                      "flight_s": None if left_s is None else round(left_s, 3),
                      "batteries": None if left_s is None else round(batteries(left_s), 3)},
         }

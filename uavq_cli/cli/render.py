@@ -18,7 +18,7 @@ from ..grid import (SMALL_ROOM_MAX_CELLS, ACTION_ARROWS, ACTION_ARROWS_3D, ACTIO
                     nearest_cell, nearest_cell_3d)
 from ..records import StepRecord
 from ..summary import optimal_streak
-from .text import metres_text, plural, sparkline
+from .text import battery_text, metres_text, plural, sparkline
 
 
 def _heat(value: float, lo: float, hi: float) -> str:
@@ -224,6 +224,8 @@ class TrainingView:
                          if session.grid.n_cells <= SMALL_ROOM_MAX_CELLS else None)
         self.last_step: Optional[StepRecord] = None  # the last step committed while this view was shown
         self.proof_line = self._proof_line()  # with planning: the proof verdict, renewed after every step
+        # this run's flight is the session's total less its total when the run began: a subtraction a frame
+        self.run_from = (session.total_steps, session.total_flight_s)
 
     def on_move(self, move) -> None:
         """``move``: the :class:`~uavq_cli.training.MoveStart` about to be flown."""
@@ -304,6 +306,8 @@ class TrainingView:
         if self.last_reward is not None:
             info.add_row("last reward", f"{self.last_reward:g}")
         info.add_row("steps, total", f"{s.total_steps}   flight {s.total_flight_s:.1f} s")
+        run_steps, run_s = s.total_steps - self.run_from[0], s.total_flight_s - self.run_from[1]
+        info.add_row("this run", f"{plural(run_steps, 'step')}, flight {run_s:.1f} s: {battery_text(run_s)}")
         if hist:
             last = s.episodes[-1]
             info.add_row("last episode", f"{plural(last.steps, 'step')}, return {last.ret:.0f}"

@@ -85,15 +85,16 @@ def flight_rows(f) -> list[tuple[str, str]]:
     if m is not None:
         per = "" if f.mean_move_s is None else f", {f.mean_move_s:.2f} s a move"
         rows.append(("flown", f"{f.flown_s:.1f} s{per}: {battery_text(f.flown_s)} ({BATTERY_BASIS})"))
-        rows.append(("move model", f"--move {m.move}: {m.median_s:.2f} s median, {m.mean_s:.2f} s mean a move "
-                                   f"({m.source})"))
+        rows.append(("move model", f"--move {m.move}: {m.median_s:.2f} s median, {m.mean_s:.2f} s mean a move, "
+                                   f"{m.refused_s:.2f} s a refused one ({m.source})"))
     if left.moves is None:
         rows.append(("left to fly", left.basis))
     elif m is None or left.moves == 0:
         rows.append(("left to fly", f"{plural(left.moves, 'move')} ({left.basis})"))
     else:
-        rows.append(("left to fly", f"{plural(left.moves, 'move')}, about {f.left_s:.0f} s at the model's mean move: "
-                                    f"{battery_text(f.left_s)} ({left.basis})"))
+        refused = f" ({left.refused} refused by a wall or an obstacle)" if left.refused else ""
+        rows.append(("left to fly", f"{plural(left.moves, 'move')}{refused}, about {f.left_s:.0f} s at the model's "
+                                    f"times: {battery_text(f.left_s)} ({left.basis})"))
     return rows
 
 
