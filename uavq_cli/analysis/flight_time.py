@@ -124,9 +124,11 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
     except EpisodeTooLong:
         return MovesLeft(None, f"no estimate: a replayed episode took more than {REPLAY_MAX_EPISODE_STEPS} moves")
     steps = runs.steps[0].tolist()
-    if steps[:done] != [e.steps for e in s.episodes] or (s.k and steps[done] <= s.k):
+    own = [e.steps for e in s.episodes]
+    if steps[:done] != own or (s.k and steps[done] <= s.k) or sum(own) + s.k != s.total_steps:
         return MovesLeft(None, f"no estimate: the replay of seed {lv.seed} does not match this session's "
-                               f"episodes (its moves drew on the random stream, e.g. gusts or noise)")
+                               f"episodes: its moves were not chosen by its own learner alone (e.g. an agent "
+                               f"through uavq/Room-v0)")
     stop = int(runs.stop_moves[0])
     rule = f"train-episode --until-converged (patience {patience}) stops"
     if stop == 0:
