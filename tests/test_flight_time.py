@@ -48,7 +48,7 @@ def test_an_rmax_session_is_told_the_moves_left_to_its_proof_and_then_flies_exac
     assert f["batteries_flown"] == round(f["flown_s"] / BATTERY_S, 3)
     assert f["flown_mean_move_s"] == round(f["flown_s"] / 30, 3)
     m = f["move_model"]
-    assert m["move"] == "trajectory" and m["source"].startswith("simulator") and m["moves_sampled"] == 300
+    assert m["move"] == "trajectory" and m["source"].startswith("simulator") and m["moves_sampled"] == 60
     assert 0 < m["refused_s"] < m["median_s"] <= m["p90_s"]
     left = f["left"]
     assert left["moves"] > 0 and 0 <= left["refused_moves"] <= left["moves"], left
@@ -57,7 +57,7 @@ def test_an_rmax_session_is_told_the_moves_left_to_its_proof_and_then_flies_exac
     assert lines_of(text, "left to fly") == [
         f"left to fly    {left['moves']} moves" + (f" ({left['refused_moves']} refused by a wall or an obstacle)"
                                                    if left["refused_moves"] else "")
-        + f", about {left['flight_s']:.0f} s at the model's times: {left['batteries']:.2f} of a 352 s battery "
+        + f", about {left['flight_s']:.0f} s at the model's times: {left['flight_s'] / BATTERY_S:.2f} of a 352 s battery "
           f"({left['basis']})"]
     assert len(lines_of(text, "flown")) == 1 and len(lines_of(text, "move model")) == 1
 
@@ -107,32 +107,37 @@ def test_trajectory_moves_fly_less_per_move_than_the_pid_for_the_same_moves(root
 
 
 def test_no_estimate_is_made_where_none_can_be_justified(root):
-    ok(root, "init", "big", "--grid", "11x10")
-    ok(root, "init", "s", "--seed", "3")
-    ok(root, "train-episode", "s", "--max-steps", "5", "--quiet")
-    ok(root, "init", "warm", "--from-session", "s")
-    for name, why in (("big", "no estimate: a room of more than 100 cells is not replayed on a read"),
-                      ("warm", "no estimate: the session was warm-started")):
+    ok(root, "init", "big", "--grid", "21x20")
+    ok(root, "init", "ten", "--grid", "10x10")  # the paper's algorithm needs ~15,000 moves here
+    for name, why in (("big", "no estimate: a room of more than 400 cells is not gone through on a read"),
+                      ("ten", "no estimate: more than 5000 moves (going on from here without flight, "
+                              "train-episode --until-converged (patience 10) had not stopped)")):
         left = flight_of(root, name)["left"]
         assert left["moves"] is None and left["flight_s"] is None and left["batteries"] is None
-        assert left["basis"].startswith(why), left
-        assert lines_of(ok(root, "status", name), "left to fly") == [f"left to fly    {left['basis']}"]
+        assert left["basis"] == why, left
+        assert lines_of(ok(root, "status", name), "left to fly") == [f"left to fly    {why}"]
 
 
-def test_an_outside_agent_s_moves_are_not_predicted_from_the_seed(root):
-    """An agent chose these moves through the environment, not the session's learner: the replay does not
-    match them, and status says so instead of a number."""
+def test_a_warm_started_session_and_an_outside_agent_s_session_are_estimated_from_where_they_are(root):
+    """Neither session's moves came from its own learner from the seed (a warm start's table, an agent
+    that chose its moves through the environment): the estimate goes on from their state, and the run that
+    follows flies exactly the moves it said."""
     from uavq_cli.env import RoomEnv
 
+    ok(root, "init", "s", "--seed", "3")
+    ok(root, "train-episode", "s", "--max-steps", "60", "--quiet")
+    ok(root, "init", "warm", "--from-session", "s")
     env = RoomEnv(grid="3x3", flight="sim", session=(root, "agent"))
     env.reset()
     east, north = ACTION_NAMES.index("East"), ACTION_NAMES.index("North")
-    for a in (east, east, north, north):  # the shortest path: 4 moves, one episode
+    for a in (east, north, east):  # 3 moves of an episode the agent leaves unfinished
         env.step(a)
     env.close()
-    f = flight_of(root, "agent")
-    assert f["moves_flown"] == 4 and f["left"]["moves"] is None
-    assert f["left"]["basis"].startswith("no estimate: the replay of seed 0 does not match this session's episodes")
+    for name in ("warm", "agent"):
+        before = flight_of(root, name)
+        assert before["left"]["moves"] > 0, before
+        ok(root, "train-episode", name, "--until-converged", "--quiet")
+        assert flight_of(root, name)["total_steps"] == before["total_steps"] + before["left"]["moves"], name
 
 
 def test_the_live_view_shows_this_run_s_flight_in_batteries(root):

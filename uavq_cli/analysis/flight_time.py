@@ -10,11 +10,12 @@ The move-time model: the simulator's flight seconds of chained moves of a seeded
 (:func:`uavq_cli.sim.sample_move_times`), flown the way the session's ``--move`` says. A session does not record
 its autopilot's firmware, so a MAVLink session's estimate uses the simulator's model too, and says so.
 
-What is left (:func:`session_flight_time`): the session's learning is replayed from its seed without flying
-(:func:`uavq_cli.analysis.reproduce.run_seeds` makes a session's decisions exactly; nothing learned depends on
-how a move is flown), checked against the session's own finished episodes, up to where ``train-episode
---until-converged`` (at the default patience) would stop. Where the replay does not match or cannot run, no
-estimate is made and the reason is given.
+What is left (:func:`session_flight_time`): the moves ``train-episode --until-converged`` (at the default
+patience) would fly from where the session is, found by going on with its learning without flight
+(:func:`moves_left`: a copy of its Q-table, model and random stream through the learner's own steps; nothing
+learned depends on how a move is flown, so this is the moves that command will fly, on the simulator and on
+a drone alike), each at the move-time model's time. Where that cannot be done cheaply on a read, no estimate
+is made and the reason is given.
 
 Never prints.
 """
@@ -28,10 +29,10 @@ MOVES_PER_BATTERY = 110  # one battery of ArduCopter SITL flying the 5x5 room (i
 PID_MOVE_S_ARDUCOPTER_SITL = 3.20  # ArduCopter SITL's median PID move at 1x, 1 m cells (docs/sitl-fit.md)
 BATTERY_FLIGHT_S = MOVES_PER_BATTERY * PID_MOVE_S_ARDUCOPTER_SITL
 BATTERY_BASIS = f"{MOVES_PER_BATTERY} moves x {PID_MOVE_S_ARDUCOPTER_SITL:g} s, ArduCopter SITL's median PID move"
-MODEL_MOVES = 300  # moves of the seeded walk the move-time model flies (reproduce's too)
-REPLAY_MAX_CELLS = 100  # a status replays the learning of rooms up to 10x10 (a fraction of a second)
-REPLAY_EPISODES = 100  # episodes the replay looks ahead of the session's last finished one
-REPLAY_MAX_EPISODE_STEPS = 20_000  # a replayed episode longer than this: no estimate
+MODEL_MOVES = 60  # moves of the seeded walk status's move-time model flies: the mean within 3 % of reproduce's 300
+REPLAY_MAX_CELLS = 400  # status goes on with the learning of rooms up to 20x20
+REPLAY_MAX_MOVES = 5_000  # ... for at most this many moves (~0.1 s a thousand on a loaded 2-core machine)
+UNTIL_CONVERGED_EPISODES = 1000  # train-episode --until-converged flies at most so many episodes
 
 
 def battery_model() -> dict:
@@ -97,48 +98,66 @@ class MovesLeft:
 
 
 def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
-    """The flown moves left before ``train-episode --until-converged --patience P`` stops, for a loaded
-    session: 0 once the flown moves prove the greedy path optimal; else from the replay of its learning
-    (the module's docstring), or None with the reason."""
+    """The moves ``train-episode --until-converged --patience P`` would fly from where a loaded session is, found
+    by going on with its learning without flight: from a copy of its Q-table, model and random stream, through
+    the learner's own steps, to the stop that command would make (the flown moves prove the greedy path
+    optimal, with planning, after any step; or P optimal episodes in a row; or its 1000 episodes). The session
+    is not touched. At most :data:`REPLAY_MAX_MOVES` moves are gone through; beyond them, or in a room of more
+    than :data:`REPLAY_MAX_CELLS` cells, no estimate (None, with the reason)."""
+    import copy
+
     from ..config import DEFAULT_PATIENCE
-    from .reproduce import EpisodeTooLong, run_seeds
+    from ..planning import proof
+    from ..qlearning import draw_uniforms, greedy_is_optimal
 
     patience = DEFAULT_PATIENCE if patience is None else patience
-    proof = s.proof(with_moves=False)
-    if proof is not None and proof.proved:
+    rule = f"train-episode --until-converged (patience {patience})"
+    planned = s.model is not None
+    if planned and s.proof(with_moves=False).proved:
         return MovesLeft(0, "the flown moves prove the greedy path optimal")
-    cfg = s.config
-    if cfg.warm_start is not None:
-        return MovesLeft(None, "no estimate: the session was warm-started, and its replay from the seed would not "
-                               "be its learning")
-    if s.grid.n_cells > REPLAY_MAX_CELLS:
-        return MovesLeft(None, f"no estimate: a room of more than {REPLAY_MAX_CELLS} cells is not replayed on a "
-                               f"read")
-    lv, done = cfg.learning, len(s.episodes)
-    try:
-        runs = run_seeds(s.grid, [lv.seed], episodes=done + REPLAY_EPISODES, alpha=lv.alpha, gamma=lv.gamma,
-                         epsilon=lv.epsilon, goal_reward=cfg.rewards.goal, step_reward=cfg.rewards.step,
-                         max_episode_steps=REPLAY_MAX_EPISODE_STEPS, epsilon_decay=lv.epsilon_decay,
-                         epsilon_min=lv.epsilon_min, planning=cfg.planning.mode, planning_steps=cfg.planning.steps,
-                         patience=patience, record_refused=True)
-    except EpisodeTooLong:
-        return MovesLeft(None, f"no estimate: a replayed episode took more than {REPLAY_MAX_EPISODE_STEPS} moves")
-    steps = runs.steps[0].tolist()
-    own = [e.steps for e in s.episodes]
-    if steps[:done] != own or (s.k and steps[done] <= s.k) or sum(own) + s.k != s.total_steps:
-        return MovesLeft(None, f"no estimate: the replay of seed {lv.seed} does not match this session's "
-                               f"episodes: its moves were not chosen by its own learner alone (e.g. an agent "
-                               f"through uavq/Room-v0)")
-    stop = int(runs.stop_moves[0])
-    rule = f"train-episode --until-converged (patience {patience}) stops"
-    if stop == 0:
-        return MovesLeft(None, f"no estimate: the replay of seed {lv.seed} does not stop within "
-                               f"{REPLAY_EPISODES} more episodes")
-    if stop <= s.total_steps:
-        return MovesLeft(0, f"{rule} at once: the replay of seed {lv.seed} stopped after move {stop}")
-    refused = sum(s.total_steps < m <= stop for m in runs.refused[0])
-    return MovesLeft(stop - s.total_steps, f"the replay of seed {lv.seed} without flight: {rule} after move {stop}",
-                     refused)
+    flags = [e.greedy_optimal for e in s.episodes]
+
+    def converged() -> bool:  # the patience rule (training.ConvergedFor), on the flags so far
+        return len(flags) >= patience and all(flags[len(flags) - patience:])
+
+    if s.k == 0 and converged():
+        return MovesLeft(0, f"{rule} stops at once: the greedy policy was optimal after the last "
+                            f"{_episodes(patience)}")
+    grid = s.grid
+    if grid.n_cells > REPLAY_MAX_CELLS:
+        return MovesLeft(None, f"no estimate: a room of more than {REPLAY_MAX_CELLS} cells is not gone through on "
+                               f"a read")
+    learner = copy.deepcopy(s.learner)  # its model and planner too: the session's stay as they are
+    q, rng = s.q.copy(), copy.deepcopy(s.rng)
+    start, dist = s.cell_index(grid.start), s.distances
+    cell, episode, total = tuple(s.cell), s.episode, s.total_steps
+    finished = moves = refused = 0
+    while moves < REPLAY_MAX_MOVES:
+        u_explore, u_pick = draw_uniforms(rng)
+        a = learner.act(q, cell, learner.epsilon_at(episode), u_explore, u_pick)
+        s2, r, done = learner.transition(cell, a)
+        learner.apply(q, cell, a, s2, r, done, learner.update_value(q, cell, a, r, s2, done), total)
+        total, moves, refused = total + 1, moves + 1, refused + (s2 == cell)
+        if planned and proof(q.reshape(-1, grid.n_actions), learner.model, start, with_moves=False).proved:
+            return MovesLeft(moves, f"going on from here without flight, the flown moves prove the greedy path "
+                                    f"optimal after move {total}", refused)
+        cell = s2
+        if done:
+            flags.append(greedy_is_optimal(q, grid, dist))
+            episode, finished, cell = episode + 1, finished + 1, tuple(grid.start)
+            if converged():
+                return MovesLeft(moves, f"going on from here without flight, {rule} stops after move {total}",
+                                 refused)
+            if finished == UNTIL_CONVERGED_EPISODES:
+                return MovesLeft(moves, f"going on from here without flight, {rule} ends its "
+                                        f"{UNTIL_CONVERGED_EPISODES} episodes after move {total} unconverged",
+                                 refused)
+    return MovesLeft(None, f"no estimate: more than {REPLAY_MAX_MOVES} moves (going on from here without flight, "
+                           f"{rule} had not stopped)")
+
+
+def _episodes(n: int) -> str:
+    return f"{n} episode{'' if n == 1 else 's'}"
 
 
 @dataclass(frozen=True)

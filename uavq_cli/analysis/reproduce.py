@@ -81,8 +81,6 @@ class SeedRuns:
     which ``train-episode --until-converged --patience P`` stops: the first step at which the flown moves
     prove the greedy path optimal (with planning; :func:`uavq_cli.planning.proof`), or the end of the first
     episode that makes P optimal episodes in a row, whichever comes first; 0 where neither happened.
-    ``refused`` (with ``run_seeds(record_refused=True)``): per seed, the numbers (1-based, counted over all its
-    episodes) of the moves a wall or an obstacle refused, which fly no distance.
     """
 
     seeds: np.ndarray
@@ -99,7 +97,6 @@ class SeedRuns:
     proof_moves: Optional[np.ndarray] = None  # (S,) int: flown moves after which the model proved it, 0: never
     stop_moves: Optional[np.ndarray] = None   # (S,) int: flown moves when --until-converged stops, 0: never
     patience: int = DEFAULT_PATIENCE
-    refused: Optional[list] = None  # with record_refused: per seed, the 1-based numbers of its refused moves
 
     @property
     def total_learning_steps(self) -> int:
@@ -111,8 +108,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
               epsilon: float = 0.5, goal_reward: float = 100.0, step_reward: float = -1.0,
               max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS, epsilon_decay: float = 1.0,
               epsilon_min: float = 0.0, planning: str = "none", planning_steps: int = 0,
-              on_seed=None, on_progress=None, patience: int = DEFAULT_PATIENCE,
-              record_refused: bool = False) -> SeedRuns:
+              on_seed=None, on_progress=None, patience: int = DEFAULT_PATIENCE) -> SeedRuns:
     """Train one Q-table per seed for ``episodes`` episodes from ``grid.start``, all seeds in lockstep.
     ``on_progress(done, total)``, if given, hears the episodes finished over all seeds as they finish
     (without planning; with it, ``on_seed`` below).
@@ -120,8 +116,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     Exactly what :func:`uavq_cli.training.train` decides for a session with ``learning.seed = seed``:
     same actions, same Q-values bit for bit, same per-episode greedy-optimality flags.
     Raises EpisodeTooLong if an episode takes more than ``max_episode_steps`` steps. With planning,
-    ``on_seed(done, total)`` is called after each seed (the seeds run one at a time). ``record_refused``:
-    also keep which moves were refused (``SeedRuns.refused``).
+    ``on_seed(done, total)`` is called after each seed (the seeds run one at a time).
     """
     seeds = np.asarray(list(seeds), dtype=np.int64)
     if seeds.ndim != 1 or len(seeds) == 0:
@@ -143,7 +138,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     eps_of_episode = np.array([learner.epsilon_at(e + 1) for e in range(episodes)])
     if planning != "none":
         return _run_planned(learner, seeds, episodes, eps_of_episode, max_episode_steps, planning, planning_steps,
-                            on_seed, (nxt, dist, src), d0, patience, record_refused)
+                            on_seed, (nxt, dist, src), d0, patience)
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     q = np.zeros((n_seeds, c_count, n_act), dtype=np.float64)
     maxa = _max_actions
@@ -161,8 +156,6 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
     pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     n_pending = 0
     finished = 0
-    refused = [[] for _ in range(n_seeds)] if record_refused else None
-    flown = np.zeros(n_seeds, dtype=np.int64)  # moves so far per seed, over all its episodes (record_refused)
 
     def flush() -> None:
         nonlocal n_pending
@@ -193,10 +186,6 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
         a = np.where(ua[:, 0] < eps, explore_a, greedy_a)
         s2 = nxt[s, a]
         done = s2 == goal
-        if refused is not None:
-            flown[active] += 1
-            for i in active[s2 == s].tolist():
-                refused[i].append(int(flown[i]))
         # the learner's reward and Q update, over the seeds' arrays (the same floats as a session's)
         r = learner.reward(done)
         q[active, s, a] = learner.target(row[np.arange(len(active)), a], r, maxa(q[active, s2]), done)
@@ -224,8 +213,7 @@ def run_seeds(grid: Grid, seeds, episodes: int = DEFAULT_EPISODES, alpha: float 
                                  f"{max_episode_steps} steps")
 
     flush()
-    return _seed_runs(seeds, steps, optimal, q.reshape(n_seeds, *grid.shape, n_act), d0, patience=patience,
-                      refused=refused)
+    return _seed_runs(seeds, steps, optimal, q.reshape(n_seeds, *grid.shape, n_act), d0, patience=patience)
 
 
 def patience_stop_moves(steps: np.ndarray, optimal: np.ndarray, patience: int) -> np.ndarray:
@@ -264,18 +252,18 @@ def _convergence_of_seeds(steps: np.ndarray, optimal: np.ndarray) -> tuple[np.nd
 
 
 def _seed_runs(seeds, steps, optimal, q, d0, patience=DEFAULT_PATIENCE, proof_moves=None, proof_stop=None,
-               refused=None, **planning) -> SeedRuns:
+               **planning) -> SeedRuns:
     first, conv, real = _convergence_of_seeds(steps, optimal)
     stop = patience_stop_moves(steps, optimal, patience)
     if proof_stop is not None:  # whichever came first
         stop = np.where((proof_stop > 0) & ((stop == 0) | (proof_stop < stop)), proof_stop, stop)
     return SeedRuns(seeds=seeds, steps=steps, optimal=optimal, first_optimal=first, converged_at=conv,
                     real_steps_to_converge=real, q=q, optimal_steps=d0, proof_moves=proof_moves, stop_moves=stop,
-                    patience=patience, refused=refused, **planning)
+                    patience=patience, **planning)
 
 
 def _run_planned(learner: Learner, seeds, episodes, eps_of_episode, max_episode_steps, mode, n, on_seed, tables,
-                 d0, patience, record_refused=False) -> SeedRuns:
+                 d0, patience) -> SeedRuns:
     from ..planning import Model, Planner
 
     grid = learner.grid
@@ -287,20 +275,18 @@ def _run_planned(learner: Learner, seeds, episodes, eps_of_episode, max_episode_
     proof_moves = np.zeros(n_seeds, dtype=np.int64)
     proof_stop = np.zeros(n_seeds, dtype=np.int64)
     total_s = 0.0
-    refused = [[] for _ in range(n_seeds)] if record_refused else None
     for i, seed in enumerate(seeds.tolist()):
         learner.planner = Planner(mode, n, learner.alpha, learner.gamma, seed, goal_reward=learner.goal_reward,
                                   step_reward=learner.step_reward, goal=_flat(grid, grid.goal),
                                   start=_flat(grid, grid.start), shape=tuple(grid.shape))
         learner.model = Model(grid.n_cells, grid.n_actions)
         steps[i], optimal[i], q[i], spent, proof_moves[i], proof_stop[i] = _run_seed_planned(
-            learner, seed, episodes, eps_of_episode, max_episode_steps, tables,
-            None if refused is None else refused[i])
+            learner, seed, episodes, eps_of_episode, max_episode_steps, tables)
         total_s += spent
         if on_seed is not None:
             on_seed(i + 1, n_seeds)
     return _seed_runs(seeds, steps, optimal, q, d0, patience=patience, proof_moves=proof_moves,
-                      proof_stop=proof_stop, refused=refused, planning=mode, planning_steps=n, planning_s=total_s)
+                      proof_stop=proof_stop, planning=mode, planning_steps=n, planning_s=total_s)
 
 
 def percentiles(values: np.ndarray) -> dict:
@@ -380,12 +366,11 @@ def summarize(runs: SeedRuns, move_times_s: Optional[dict] = None) -> dict:
 
 
 def _run_seed_planned(learner: Learner, seed: int, episodes: int, eps_of_episode: np.ndarray, max_episode_steps: int,
-                      tables, refused: Optional[list] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+                      tables) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """One seed with planning, step by step: :func:`uavq_cli.training.train`'s learning step, the learner's
     (a fresh model and planner for the seed), without the flight. Returns ``(steps, optimal, q, planning_s, proof_moves,
     proof_stop)``: the flown moves after which the model first proved the shortest path, and after which the
-    proof held for the greedy policy too (``train-episode --until-converged`` stops there), 0 for never.
-    ``refused``, if given, hears the number of every move a wall or an obstacle refused."""
+    proof held for the greedy policy too (``train-episode --until-converged`` stops there), 0 for never."""
     import time
 
     from ..planning import greedy_follows, proved_length
@@ -423,8 +408,6 @@ def _run_seed_planned(learner: Learner, seed: int, episodes: int, eps_of_episode
             added = learner.apply(q3, cell, a, nxt, r, done, q_new, step_index)  # the update, then the planning
             planning_s += clock() - t0
             step_index += 1
-            if refused is not None and nxt == cell:
-                refused.append(step_index)
             if not proof_stop:  # the model's proof changes only with a new pair; the greedy policy's at any step
                 if proved_steps is None and added:
                     proved_steps = proved_length(model, start)
