@@ -54,17 +54,19 @@ def test_an_rmax_session_is_told_the_moves_left_to_its_proof_and_then_flies_exac
     assert left["moves"] > 0 and 0 <= left["refused_moves"] <= left["moves"], left
     assert left["batteries"] == round(left["flight_s"] / BATTERY_S, 3)
     text = status_process(root, "r")
+    refused = f" ({left['refused_moves']} refused by a wall or an obstacle)" if left["refused_moves"] else ""
     assert lines_of(text, "left to fly") == [
-        f"left to fly    {left['moves']} moves" + (f" ({left['refused_moves']} refused by a wall or an obstacle)"
-                                                   if left["refused_moves"] else "")
-        + f", about {left['flight_s']:.0f} s at the model's times: {left['flight_s'] / BATTERY_S:.2f} of a 352 s battery "
-          f"({left['basis']})"]
-    assert len(lines_of(text, "flown")) == 1 and len(lines_of(text, "move model")) == 1
+        f"left to fly    {left['moves']} moves{refused}, about {left['flight_s']:.0f} s at the model's times: "
+        f"{left['flight_s'] / BATTERY_S:.2f} of a 352 s battery ({left['basis']})"]
+    assert lines_of(text, "flown") == [
+        f"flown          {f['flown_s'] / BATTERY_S:.2f} of a 352 s battery, {f['flown_mean_move_s']:.2f} s a move "
+        f"(a battery: 110 moves x 3.2 s, ArduCopter SITL's median PID move)"]
+    assert len(lines_of(text, "move model")) == 1
 
     out = ok(root, "train-episode", "r", "--until-converged", "--quiet")
     assert out.startswith("proved optimal"), out
     after = flight_of(root, "r")
-    assert after["total_steps"] == 30 + left["moves"]  # the replay is the session's own learning, move for move
+    assert after["total_steps"] == 30 + left["moves"]  # its own learning, move for move
     flown = after["flown_s"] - f["flown_s"]
     assert abs(flown - left["flight_s"]) <= 0.1 * flown, (flown, left)  # the simulator's moves, modelled
     assert after["left"]["moves"] == 0 and after["left"]["flight_s"] == 0

@@ -83,8 +83,8 @@ def flight_rows(f) -> list[tuple[str, str]]:
     m, left = f.model, f.left
     rows = []
     if m is not None:
-        per = "" if f.mean_move_s is None else f", {f.mean_move_s:.2f} s a move"
-        rows.append(("flown", f"{f.flown_s:.1f} s{per}: {battery_text(f.flown_s)} ({BATTERY_BASIS})"))
+        per = "" if f.mean_move_s is None else f", {f.mean_move_s:.2f} s a move"  # the seconds: the total row's
+        rows.append(("flown", f"{battery_text(round(f.flown_s, 3))}{per} (a battery: {BATTERY_BASIS})"))
         rows.append(("move model", f"--move {m.move}: {m.median_s:.2f} s median, {m.mean_s:.2f} s mean a move, "
                                    f"{m.refused_s:.2f} s a refused one ({m.source})"))
     if left.moves is None:
