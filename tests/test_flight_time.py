@@ -8,7 +8,10 @@ import json
 import re
 import subprocess
 
+import pytest
+
 from conftest import run_uavq, subprocess_env, uavq_argv
+from mavlink_helpers import bounded_fleet
 from uavq_cli.grid import ACTION_NAMES
 from test_render import frames, row, run_on_pty
 
@@ -169,3 +172,27 @@ def test_a_session_that_flies_nothing_counts_moves_only(root):
     text = ok(root, "status", "tab")
     assert lines_of(text, "flown") == [] and lines_of(text, "move model") == []
     assert lines_of(text, "left to fly") == [f"left to fly    {f['left']['moves']} moves ({f['left']['basis']})"]
+
+
+@pytest.mark.mavlink
+def test_a_mavlink_session_counts_its_measured_moves_and_says_whose_move_model_it_uses(root, tmp_path):
+    """Four trajectory moves flown on mavsim: status counts the vehicle's own measured seconds, says the
+    seconds left come from the simulator's model (a session does not record its firmware), and the moves
+    left are the learning's: what the same room and seed on the simulator go on to fly."""
+    room = ("--grid", "3x2", "--goal", "3,2", "--seed", "3", "--move", "trajectory")
+    with bounded_fleet(tmp_path, 180) as fleet:
+        v = fleet.start(firmware="ardupilot")
+        ok(root, "init", "m", *room, "--backend", "mavlink", "--connect", v.url)
+        r = run_uavq(root, "train-episode", "m", "--max-steps", "4", "--quiet", timeout=150)
+        assert r.returncode == 0, (r.stdout, r.stderr)
+    st = json.loads(status_process(root, "m", "--json"))
+    f = st["flight"]
+    rows = ok(root, "history", "m").splitlines()
+    flown = sum(float(ln.split(",")[rows[0].split(",").index("flight_s")]) for ln in rows[1:])
+    assert st["backend"] == "mavlink" and f["moves_flown"] == 4 and f["flown_s"] == round(flown, 3) > 0
+    assert f["move_model"]["source"].endswith("; the session does not record its autopilot's firmware")
+    assert f["left"]["moves"] > 0 and f["left"]["flight_s"] > 0
+    ok(root, "init", "s", *room)  # the same learning, on the simulator
+    ok(root, "train-episode", "s", "--max-steps", "4", "--quiet")
+    ok(root, "train-episode", "s", "--until-converged", "--quiet")
+    assert flight_of(root, "s")["total_steps"] == 4 + f["left"]["moves"]
