@@ -30,8 +30,13 @@ PID_MOVE_S_ARDUCOPTER_SITL = 3.20  # ArduCopter SITL's median PID move at 1x, 1 
 BATTERY_FLIGHT_S = MOVES_PER_BATTERY * PID_MOVE_S_ARDUCOPTER_SITL
 BATTERY_BASIS = f"{MOVES_PER_BATTERY} moves x {PID_MOVE_S_ARDUCOPTER_SITL:g} s, ArduCopter SITL's median PID move"
 MODEL_MOVES = 60  # moves of the seeded walk status's move-time model flies: the mean within 3 % of reproduce's 300
-REPLAY_MAX_CELLS = 400  # status goes on with the learning of rooms up to 20x20
-REPLAY_MAX_MOVES = 5_000  # ... for at most this many moves (~0.1 s a thousand on a loaded 2-core machine)
+# status goes on with the learning (moves_left) of rooms up to 20x20 for at most 5,000 moves: 0.1 s on a loaded
+# 2-core machine. Planning costs more a move (0.2 ms for rmax in 10x10, 0.6 ms for dyna with 10 steps): with it,
+# rooms up to 10x10 and at most 10,000 / max(10, planning steps) moves, about half a second at the most.
+REPLAY_MAX_CELLS = 400
+REPLAY_MAX_MOVES = 5_000
+REPLAY_PLANNED_MAX_CELLS = 100
+REPLAY_PLANNED_WORK = 10_000
 UNTIL_CONVERGED_EPISODES = 1000  # train-episode --until-converged flies at most so many episodes
 
 
@@ -102,8 +107,9 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
     by going on with its learning without flight: from a copy of its Q-table, model and random stream, through
     the learner's own steps, to the stop that command would make (the flown moves prove the greedy path
     optimal, with planning, after any step; or P optimal episodes in a row; or its 1000 episodes). The session
-    is not touched. At most :data:`REPLAY_MAX_MOVES` moves are gone through; beyond them, or in a room of more
-    than :data:`REPLAY_MAX_CELLS` cells, no estimate (None, with the reason)."""
+    is not touched. At most :data:`REPLAY_MAX_MOVES` moves are gone through (with planning fewer, as it
+    costs); beyond them, or in a room too large (:data:`REPLAY_MAX_CELLS`, with planning
+    :data:`REPLAY_PLANNED_MAX_CELLS`), no estimate (None, with the reason)."""
     import copy
 
     from ..config import DEFAULT_PATIENCE
@@ -124,15 +130,17 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
         return MovesLeft(0, f"{rule} stops at once: the greedy policy was optimal after the last "
                             f"{_episodes(patience)}")
     grid = s.grid
-    if grid.n_cells > REPLAY_MAX_CELLS:
-        return MovesLeft(None, f"no estimate: a room of more than {REPLAY_MAX_CELLS} cells is not gone through on "
-                               f"a read")
+    max_cells = REPLAY_PLANNED_MAX_CELLS if planned else REPLAY_MAX_CELLS
+    if grid.n_cells > max_cells:
+        return MovesLeft(None, f"no estimate: a room of more than {max_cells} cells"
+                               + (" with planning" if planned else "") + " is not gone through on a read")
+    budget = REPLAY_PLANNED_WORK // max(10, s.config.planning.steps) if planned else REPLAY_MAX_MOVES
     learner = copy.deepcopy(s.learner)  # its model and planner too: the session's stay as they are
     q, rng = s.q.copy(), copy.deepcopy(s.rng)
     start, dist = s.cell_index(grid.start), s.distances
     cell, episode, total = tuple(s.cell), s.episode, s.total_steps
     finished = moves = refused = 0
-    while moves < REPLAY_MAX_MOVES:
+    while moves < budget:
         u_explore, u_pick = draw_uniforms(rng)
         a = learner.act(q, cell, learner.epsilon_at(episode), u_explore, u_pick)
         s2, r, done = learner.transition(cell, a)
@@ -152,8 +160,8 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
                 return MovesLeft(moves, f"going on from here without flight, {rule} ends its "
                                         f"{UNTIL_CONVERGED_EPISODES} episodes after move {total} unconverged",
                                  refused)
-    return MovesLeft(None, f"no estimate: more than {REPLAY_MAX_MOVES} moves (going on from here without flight, "
-                           f"{rule} had not stopped)")
+    return MovesLeft(None, f"no estimate: more than {budget} moves (going on from here without flight, {rule} had "
+                           f"not stopped)")
 
 
 def _episodes(n: int) -> str:
