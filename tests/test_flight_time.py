@@ -146,8 +146,8 @@ def test_a_warm_started_session_and_an_outside_agent_s_session_are_estimated_fro
 
 
 def test_the_live_view_shows_this_run_s_flight_in_batteries(root):
-    ok(root, "init", "s")
-    ok(root, "train-episode", "s", "--max-steps", "20", "--quiet")
+    ok(root, "init", "s", "--grid", "3x3")
+    ok(root, "train-episode", "s", "--max-steps", "3", "--quiet")
     before = flight_of(root, "s")
     code, raw = run_on_pty(root, "train-episode", "s", "-n", "1", "--sim-speed", "400")
     assert code == 0, raw[-2000:]
