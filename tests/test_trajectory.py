@@ -51,6 +51,53 @@ def test_profiles_start_at_the_vehicle_end_at_rest_on_the_target_and_respect_the
     assert np.abs(np.diff(p, axis=0) - (v[:-1] + v[1:]) / 2 * dt).max() < 1e-3
 
 
+@pytest.mark.parametrize("p0,v0,a0,target", [
+    ((0.0, 0.0), (0.55, 0.0), (-1.8, 0.0), (1.0, 0.0)),           # still braking from the last move, going on
+    ((0.1, -0.05), (0.6, 0.2), (-1.5, -0.4), (0.0, 1.0)),         # braking, the next cell along y
+    ((0.0, 0.0, 1.0), (0.0, 0.3, 0.1), (0.0, -1.0, 0.5), (0.0, 1.0, 2.0)),  # three axes
+])
+def test_a_minimum_jerk_move_starts_with_the_vehicle_s_acceleration_and_stays_inside_the_limits(p0, v0, a0, target):
+    """A vehicle still braking from its last move: the quintic starts with its position, velocity *and*
+    acceleration (no step an autopilot's jerk-limited shaping must undo), and still ends at rest on the target
+    inside the limits."""
+    vmax, amax = 1.0, 2.0
+    prof = plan_move(p0, v0, target, vmax, amax, a0_mps2=a0)
+    p, v, a = _dense(prof)
+    np.testing.assert_allclose(p[0], p0, atol=1e-12)
+    np.testing.assert_allclose(v[0], v0, atol=1e-12)
+    np.testing.assert_allclose(a[0], a0, atol=1e-9)
+    np.testing.assert_allclose(p[-1], target, atol=1e-9)
+    np.testing.assert_allclose(v[-1], 0.0, atol=1e-12)
+    assert np.linalg.norm(v, axis=1).max() <= vmax * 1.01
+    assert np.linalg.norm(a, axis=1).max() <= amax * 1.01
+    dt = prof.duration_s * 1.05 / (len(p) - 1)
+    assert np.abs(np.diff(p, axis=0) - (v[:-1] + v[1:]) / 2 * dt).max() < 1e-3
+    assert np.abs(np.diff(v, axis=0) - (a[:-1] + a[1:]) / 2 * dt).max() < 1e-3
+
+
+def test_a_lead_streams_the_profile_ahead_but_judges_falling_behind_by_where_the_profile_is_now():
+    """``lead_s``: the setpoint is the profile's at t + lead (for an autopilot that lags its setpoint); a vehicle
+    exactly on the profile (at t) never falls back even with the setpoint more than ``behind_m`` ahead of it, and a
+    vehicle that never moves falls back when the profile *now* is half a metre on, as without a lead."""
+    prof = plan_move((0.0, 0.0), (0.0, 0.0), (2.0, 0.0), 1.5, 3.0)
+    lead = 0.6
+    on = ProfileFollower(prof, behind_m=0.5, lead_s=lead)
+    t, ahead = 0.0, 0.0
+    while t < prof.duration_s + 0.5:
+        x, y = prof.at(t)[0]
+        sp = on.update(2.0 - x, -y, 0.0, 0.05 if t > 0 else 0.0)
+        assert sp == prof.at(on.t_s + lead)
+        ahead = max(ahead, sp[0][0] - x)
+        t += 0.05
+    assert not on.fell_back and ahead > 0.5
+    still = ProfileFollower(prof, behind_m=0.5, lead_s=lead)
+    t = 0.0
+    while not still.fell_back:
+        still.update(2.0, 0.0, 0.0, 0.05 if t > 0 else 0.0)
+        t += 0.05
+    assert prof.at(t - 0.1)[0][0] <= 0.5 < prof.at(t - 0.05)[0][0]
+
+
 def test_minimum_jerk_is_as_short_as_its_limits_allow():
     """At rest over 1 m the quintic's duration is the larger of its speed bound (1.875·D/v) and its
     acceleration bound (√(5.77·D/a)), to the 1 % step it searches with."""

@@ -46,25 +46,28 @@ Setpoint = tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]  # pos
 
 
 class MinimumJerk:
-    """A quintic per axis: at t=0 the vehicle's position and velocity (and no acceleration), at ``duration_s``
-    the target at rest; held at the target after. Axes: ``len(p0_m)`` (2 or 3).
+    """A quintic per axis: at t=0 the vehicle's position, velocity and acceleration (``a0_mps2``, none if not
+    given), at ``duration_s`` the target at rest; held at the target after. Axes: ``len(p0_m)`` (2 or 3).
 
-    Every axis's quintic is ``p0 + v0·T·g(τ) + (target − p0)·s(τ)`` with τ = t/T and two shape functions
-    shared by all axes, g(τ) = τ − 6τ³ + 8τ⁴ − 3τ⁵ and s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ (the rest-to-rest
-    minimum-jerk path); each axis keeps that polynomial's coefficients in τ (and its derivatives', in t), so
-    a control tick is three short Horner evaluations per axis."""
+    Every axis's quintic in τ = t/T is ``p0 + w·τ + q/2·τ² + c3·τ³ + c4·τ⁴ + c5·τ⁵`` with w = v0·T and
+    q = a0·T²; each axis keeps that polynomial's coefficients in τ (and its derivatives', in t), so a control
+    tick is three short Horner evaluations per axis. A start acceleration makes the setpoint continue what
+    the vehicle is doing (a vehicle still braking from its last move): an autopilot that shapes its own
+    target with a jerk limit (ArduCopter's PSC_JERK_XY) otherwise spends the first part of the move undoing
+    the step (docs/moves.md)."""
 
     __slots__ = ("duration_s", "target_m", "_flat", "_inv_t", "_axes", "_rest")
 
     def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
-                 max_speed_mps: float, max_accel_mps2: float):
+                 max_speed_mps: float, max_accel_mps2: float, a0_mps2: Sequence[float] | None = None):
         p0, v0, pf = (np.asarray(v, dtype=float) for v in (p0_m, v0_mps, target_m))
-        a0 = np.zeros_like(p0)
+        a0 = np.zeros_like(p0) if a0_mps2 is None else np.asarray(a0_mps2, dtype=float)
         self.target_m = tuple(float(x) for x in pf)
         dist = float(np.linalg.norm(pf - p0))
-        # a vehicle already moving faster than the limits slows down inside the move: never refuse it
+        # a vehicle already moving faster (or accelerating harder) than the limits slows down inside the move:
+        # never refuse it
         vmax = max(max_speed_mps, float(np.linalg.norm(v0)))
-        amax = max_accel_mps2
+        amax = max(max_accel_mps2, float(np.linalg.norm(a0)))
         lo = max(_MJ_PEAK_SPEED * dist / vmax, math.sqrt(_MJ_PEAK_ACCEL * dist / amax),
                  float(np.linalg.norm(v0)) / amax, 1e-3)
         # the first of lo·1.01^k inside the limits (≈ the shortest): most moves meet it in the first few
@@ -80,37 +83,48 @@ class MinimumJerk:
         self.duration_s = duration
         self._flat = len(p0) == 2
         it = self._inv_t = 1.0 / duration
+        it2 = it * it
         axes = []
-        for x0, w, d in zip(p0.tolist(), (v0 * duration).tolist(), (pf - p0).tolist()):
-            c1, c3, c4, c5 = w, 10.0 * d - 6.0 * w, 8.0 * w - 15.0 * d, 6.0 * d - 3.0 * w  # in τ; no τ² term
-            axes.append((x0, c1, c3, c4, c5,                                    # position
-                         c1 * it, 3.0 * c3 * it, 4.0 * c4 * it, 5.0 * c5 * it,   # velocity, m/s
-                         6.0 * c3 * it * it, 12.0 * c4 * it * it, 20.0 * c5 * it * it))  # acceleration, m/s²
+        for x0, w, q, d in zip(p0.tolist(), (v0 * duration).tolist(), (a0 * duration * duration).tolist(),
+                               (pf - p0).tolist()):
+            c1, c2 = w, 0.5 * q                                                 # in τ
+            c3, c4, c5 = 10.0 * d - 6.0 * w - 1.5 * q, 8.0 * w - 15.0 * d + 1.5 * q, 6.0 * d - 3.0 * w - 0.5 * q
+            axes.append((x0, c1, c2, c3, c4, c5,                                             # position
+                         c1 * it, 2.0 * c2 * it, 3.0 * c3 * it, 4.0 * c4 * it, 5.0 * c5 * it,  # velocity, m/s
+                         2.0 * c2 * it2, 6.0 * c3 * it2, 12.0 * c4 * it2, 20.0 * c5 * it2))    # acceleration
         if self._flat:
-            axes.append((0.0,) * 12)
+            axes.append((0.0,) * 15)
         self._axes = tuple(axes)
         z = (0.0,) * len(p0)
         self._rest = (self.target_m, z, z)
+
+    def position_at(self, t_s: float) -> tuple[float, ...]:
+        """The setpoint's position alone at ``t_s`` (what a supervisor streaming ahead compares the vehicle with)."""
+        if t_s >= self.duration_s:
+            return self.target_m
+        u = t_s * self._inv_t
+        return tuple(x0 + u * (x1 + u * (x2 + u * (x3 + u * (x4 + u * x5))))
+                     for (x0, x1, x2, x3, x4, x5, *_) in self._axes[:2 if self._flat else 3])
 
     def at(self, t_s: float) -> Setpoint:
         """The setpoint at ``t_s`` s (≥ 0) from the start of the move (the target at rest once it is over)."""
         if t_s >= self.duration_s:
             return self._rest
         u = t_s * self._inv_t
-        u2 = u * u
-        (x0, x1, x3, x4, x5, xv1, xv3, xv4, xv5, xa3, xa4, xa5), \
-            (y0, y1, y3, y4, y5, yv1, yv3, yv4, yv5, ya3, ya4, ya5), z = self._axes
-        px = x0 + u * (x1 + u2 * (x3 + u * (x4 + u * x5)))
-        py = y0 + u * (y1 + u2 * (y3 + u * (y4 + u * y5)))
-        vx = xv1 + u2 * (xv3 + u * (xv4 + u * xv5))
-        vy = yv1 + u2 * (yv3 + u * (yv4 + u * yv5))
-        ax = u * (xa3 + u * (xa4 + u * xa5))
-        ay = u * (ya3 + u * (ya4 + u * ya5))
+        (x0, x1, x2, x3, x4, x5, xv0, xv1, xv2, xv3, xv4, xa0, xa1, xa2, xa3), \
+            (y0, y1, y2, y3, y4, y5, yv0, yv1, yv2, yv3, yv4, ya0, ya1, ya2, ya3), z = self._axes
+        px = x0 + u * (x1 + u * (x2 + u * (x3 + u * (x4 + u * x5))))
+        py = y0 + u * (y1 + u * (y2 + u * (y3 + u * (y4 + u * y5))))
+        vx = xv0 + u * (xv1 + u * (xv2 + u * (xv3 + u * xv4)))
+        vy = yv0 + u * (yv1 + u * (yv2 + u * (yv3 + u * yv4)))
+        ax = xa0 + u * (xa1 + u * (xa2 + u * xa3))
+        ay = ya0 + u * (ya1 + u * (ya2 + u * ya3))
         if self._flat:  # (a flat room's third axis is all zeros: not computed)
             return (px, py), (vx, vy), (ax, ay)
-        z0, z1, z3, z4, z5, zv1, zv3, zv4, zv5, za3, za4, za5 = z
-        return ((px, py, z0 + u * (z1 + u2 * (z3 + u * (z4 + u * z5)))),
-                (vx, vy, zv1 + u2 * (zv3 + u * (zv4 + u * zv5))), (ax, ay, u * (za3 + u * (za4 + u * za5))))
+        z0, z1, z2, z3, z4, z5, zv0, zv1, zv2, zv3, zv4, za0, za1, za2, za3 = z
+        return ((px, py, z0 + u * (z1 + u * (z2 + u * (z3 + u * (z4 + u * z5))))),
+                (vx, vy, zv0 + u * (zv1 + u * (zv2 + u * (zv3 + u * zv4)))),
+                (ax, ay, za0 + u * (za1 + u * (za2 + u * za3))))
 
 
 def _quintic(p0, v0, a0, pf, T: np.ndarray) -> np.ndarray:
@@ -189,11 +203,11 @@ class Trapezoid:
 
 
 def plan_move(p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float], max_speed_mps: float,
-              max_accel_mps2: float, profile: str = DEFAULT_PROFILE):
+              max_accel_mps2: float, profile: str = DEFAULT_PROFILE, a0_mps2: Sequence[float] | None = None):
     """The profile of one move (``profile``: one of :data:`PROFILES`) from the vehicle's position and velocity
-    to ``target_m``, all in the room's axes."""
+    (and, for the minimum-jerk path, its acceleration ``a0_mps2``) to ``target_m``, all in the room's axes."""
     if profile == "minimum-jerk":
-        return MinimumJerk(p0_m, v0_mps, target_m, max_speed_mps, max_accel_mps2)
+        return MinimumJerk(p0_m, v0_mps, target_m, max_speed_mps, max_accel_mps2, a0_mps2)
     if profile == "trapezoid":
         return Trapezoid(p0_m, v0_mps, target_m, max_speed_mps, max_accel_mps2)
     raise ValueError(f"no trajectory profile {profile!r}: choose {' or '.join(PROFILES)}")
@@ -208,12 +222,15 @@ class ProfileFollower:
     setpoint becomes the target at rest for the rest of the move (``fell_back`` says so), which the
     autopilot's position controller holds; the arrival rule and the move's timeout are MoveController's."""
 
-    __slots__ = ("profile", "behind_m", "t_s", "fell_back", "_b2", "_flat", "_t3", "_hold", "_at")
+    __slots__ = ("profile", "behind_m", "lead_s", "t_s", "fell_back", "_b2", "_flat", "_t3", "_hold", "_at",
+                 "_position_at")
 
-    def __init__(self, profile, behind_m: float):
+    def __init__(self, profile, behind_m: float, lead_s: float = 0.0):
         self.profile = profile
         self._at = profile.at
+        self._position_at = getattr(profile, "position_at", None) or (lambda t_s: profile.at(t_s)[0])
         self.behind_m = float(behind_m)
+        self.lead_s = float(lead_s)
         self._b2 = self.behind_m * self.behind_m
         self._flat = len(profile.target_m) == 2
         self._t3 = (*profile.target_m, 0.0) if self._flat else profile.target_m
@@ -229,10 +246,14 @@ class ProfileFollower:
         self.t_s += dt_s
         if self.fell_back:
             return self._hold
-        sp = self._at(self.t_s)
-        # the vehicle is at target − error: its distance to the setpoint's position
+        if self.lead_s:  # the setpoint ahead; the vehicle judged against where the profile is now
+            sp = self._at(self.t_s + self.lead_s)
+            p = self._position_at(self.t_s)
+        else:
+            sp = self._at(self.t_s)
+            p = sp[0]
+        # the vehicle is at target − error: its distance to the profile's position
         tx, ty, tz = self._t3
-        p = sp[0]
         dx, dy = p[0] - tx + ex_m, p[1] - ty + ey_m
         lag2 = dx * dx + dy * dy
         if not self._flat:
