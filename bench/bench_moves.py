@@ -16,6 +16,7 @@ from uavq_cli.config import ControllerConfig, FlightConfig  # noqa: E402
 from uavq_cli.flight import MoveController  # noqa: E402
 from uavq_cli.pid import PID  # noqa: E402
 from uavq_cli.sim import FALL_BEHIND_M, KinematicSim, fly_sim_move  # noqa: E402
+from uavq_cli.drone.moves import SETPOINT_LEAD_S  # noqa: E402
 from uavq_cli.trajectory import ProfileFollower, plan_move  # noqa: E402
 
 REPEATS = 9
@@ -48,7 +49,8 @@ def tick_cpu_us(move: str, samples) -> float:
     ticks = 0
     t0 = time.process_time()
     for _ in range(MOVES):
-        steer = pid if move == "pid" else ProfileFollower(plan, FALL_BEHIND_M)
+        # (the drone's supervisor, streaming ArduCopter's lead ahead, as on a drone)
+        steer = pid if move == "pid" else ProfileFollower(plan, FALL_BEHIND_M, max(SETPOINT_LEAD_S.values()))
         mc = MoveController(steer, (1.0, 0.0), CTL.radius_m, CTL.dwell_s, CTL.move_timeout_s, record_every=2)
         for t, x, y in samples:
             ticks += 1

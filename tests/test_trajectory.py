@@ -75,10 +75,10 @@ def test_a_minimum_jerk_move_starts_with_the_vehicle_s_acceleration_and_stays_in
     assert np.abs(np.diff(v, axis=0) - (a[:-1] + a[1:]) / 2 * dt).max() < 1e-3
 
 
-def test_a_lead_streams_the_profile_ahead_but_judges_falling_behind_by_where_the_profile_is_now():
+def test_a_lead_streams_the_profile_ahead_and_a_vehicle_on_the_profile_never_falls_back():
     """``lead_s``: the setpoint is the profile's at t + lead (for an autopilot that lags its setpoint); a vehicle
-    exactly on the profile (at t) never falls back even with the setpoint more than ``behind_m`` ahead of it, and a
-    vehicle that never moves falls back when the profile *now* is half a metre on, as without a lead."""
+    exactly on the profile (at t) never falls back although the setpoint runs more than ``behind_m`` ahead of it,
+    and a vehicle that never moves falls back once the setpoint is ``behind_m`` + lead × the speed limit on."""
     prof = plan_move((0.0, 0.0), (0.0, 0.0), (2.0, 0.0), 1.5, 3.0)
     lead = 0.6
     on = ProfileFollower(prof, behind_m=0.5, lead_s=lead)
@@ -95,7 +95,8 @@ def test_a_lead_streams_the_profile_ahead_but_judges_falling_behind_by_where_the
     while not still.fell_back:
         still.update(2.0, 0.0, 0.0, 0.05 if t > 0 else 0.0)
         t += 0.05
-    assert prof.at(t - 0.1)[0][0] <= 0.5 < prof.at(t - 0.05)[0][0]
+    bound = 0.5 + lead * 1.5
+    assert prof.at(t - 0.1 + lead)[0][0] <= bound < prof.at(t - 0.05 + lead)[0][0]
 
 
 def test_minimum_jerk_is_as_short_as_its_limits_allow():

@@ -56,7 +56,7 @@ class MinimumJerk:
     target with a jerk limit (ArduCopter's PSC_JERK_XY) otherwise spends the first part of the move undoing
     the step (docs/moves.md)."""
 
-    __slots__ = ("duration_s", "target_m", "_flat", "_inv_t", "_axes", "_rest")
+    __slots__ = ("duration_s", "target_m", "speed_limit_mps", "_flat", "_inv_t", "_axes", "_rest")
 
     def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
                  max_speed_mps: float, max_accel_mps2: float, a0_mps2: Sequence[float] | None = None):
@@ -66,7 +66,7 @@ class MinimumJerk:
         dist = float(np.linalg.norm(pf - p0))
         # a vehicle already moving faster (or accelerating harder) than the limits slows down inside the move:
         # never refuse it
-        vmax = max(max_speed_mps, float(np.linalg.norm(v0)))
+        vmax = self.speed_limit_mps = max(max_speed_mps, float(np.linalg.norm(v0)))
         amax = max(max_accel_mps2, float(np.linalg.norm(a0)))
         lo = max(_MJ_PEAK_SPEED * dist / vmax, math.sqrt(_MJ_PEAK_ACCEL * dist / amax),
                  float(np.linalg.norm(v0)) / amax, 1e-3)
@@ -97,14 +97,6 @@ class MinimumJerk:
         self._axes = tuple(axes)
         z = (0.0,) * len(p0)
         self._rest = (self.target_m, z, z)
-
-    def position_at(self, t_s: float) -> tuple[float, ...]:
-        """The setpoint's position alone at ``t_s`` (what a supervisor streaming ahead compares the vehicle with)."""
-        if t_s >= self.duration_s:
-            return self.target_m
-        u = t_s * self._inv_t
-        return tuple(x0 + u * (x1 + u * (x2 + u * (x3 + u * (x4 + u * x5))))
-                     for (x0, x1, x2, x3, x4, x5, *_) in self._axes[:2 if self._flat else 3])
 
     def at(self, t_s: float) -> Setpoint:
         """The setpoint at ``t_s`` s (≥ 0) from the start of the move (the target at rest once it is over)."""
@@ -154,7 +146,7 @@ class Trapezoid:
     most ``max_speed_mps``, cruise, brake to rest exactly at the target; the initial speed is the velocity's
     component along the line (negative: away from the target, braked first)."""
 
-    __slots__ = ("duration_s", "target_m", "_p0", "_u", "_s0", "_t1", "_t2", "_vc", "_a", "_len")
+    __slots__ = ("duration_s", "target_m", "speed_limit_mps", "_p0", "_u", "_s0", "_t1", "_t2", "_vc", "_a", "_len")
 
     def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
                  max_speed_mps: float, max_accel_mps2: float):
@@ -166,7 +158,7 @@ class Trapezoid:
         self._u = tuple(float(x) for x in (pf - p0) / length) if length > 0 else (0.0,) * len(p0)
         s0 = float(np.dot(v0, self._u)) if length > 0 else 0.0
         a, vmax = max_accel_mps2, max(max_speed_mps, abs(s0))
-        self._a, self._s0 = a, s0
+        self._a, self._s0, self.speed_limit_mps = a, s0, vmax
         # peak speed vc reached at t1, braking from t2 to the end: the distance under the speed profile is the
         # length (with vc² = a·L + s0²/2 when the speed limit is not reached: a triangle)
         vc = min(vmax, math.sqrt(max(a * length + 0.5 * s0 * s0, 0.0)))
@@ -218,20 +210,26 @@ class ProfileFollower:
     (the same ``reset`` and ``update(ex, ey, ez, dt)``, the error to the target in three axes): it keeps the
     move's time and returns the setpoint to send, ``(position, velocity, acceleration)`` in the room's axes.
 
-    If the vehicle is ever more than ``behind_m`` from the profile's position, it can no longer keep up: the
-    setpoint becomes the target at rest for the rest of the move (``fell_back`` says so), which the
-    autopilot's position controller holds; the arrival rule and the move's timeout are MoveController's."""
+    ``lead_s``: the setpoint streamed is the profile's at the move's time + ``lead_s``, for an autopilot that
+    tracks its setpoint that much late (:data:`uavq_cli.drone.moves.SETPOINT_LEAD_S`, measured).
 
-    __slots__ = ("profile", "behind_m", "lead_s", "t_s", "fell_back", "_b2", "_flat", "_t3", "_hold", "_at",
-                 "_position_at")
+    If the vehicle is ever more than ``behind_m`` from the profile's position (plus, with a lead, the distance
+    the profile can run in the lead at its speed limit), it can no longer keep up: the setpoint becomes the
+    target at rest for the rest of the move (``fell_back`` says so), which the autopilot's position controller
+    holds; the arrival rule and the move's timeout are MoveController's."""
+
+    __slots__ = ("profile", "behind_m", "lead_s", "t_s", "fell_back", "_b2", "_flat", "_t3", "_hold", "_at")
 
     def __init__(self, profile, behind_m: float, lead_s: float = 0.0):
         self.profile = profile
         self._at = profile.at
-        self._position_at = getattr(profile, "position_at", None) or (lambda t_s: profile.at(t_s)[0])
         self.behind_m = float(behind_m)
         self.lead_s = float(lead_s)
-        self._b2 = self.behind_m * self.behind_m
+        # streamed ahead, the setpoint is up to lead × the profile's speed limit ahead of a vehicle exactly on the
+        # profile: that much more is allowed, so falling behind is still judged against where the profile is now
+        # (no second evaluation on every tick)
+        bound = self.behind_m + self.lead_s * profile.speed_limit_mps
+        self._b2 = bound * bound
         self._flat = len(profile.target_m) == 2
         self._t3 = (*profile.target_m, 0.0) if self._flat else profile.target_m
         z = (0.0,) * len(profile.target_m)
@@ -246,14 +244,10 @@ class ProfileFollower:
         self.t_s += dt_s
         if self.fell_back:
             return self._hold
-        if self.lead_s:  # the setpoint ahead; the vehicle judged against where the profile is now
-            sp = self._at(self.t_s + self.lead_s)
-            p = self._position_at(self.t_s)
-        else:
-            sp = self._at(self.t_s)
-            p = sp[0]
-        # the vehicle is at target − error: its distance to the profile's position
+        sp = self._at(self.t_s + self.lead_s)
+        # the vehicle is at target − error: its distance to the setpoint's position
         tx, ty, tz = self._t3
+        p = sp[0]
         dx, dy = p[0] - tx + ex_m, p[1] - ty + ey_m
         lag2 = dx * dx + dy * dy
         if not self._flat:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from typing import Callable, Optional
 
 from ..config import ControllerConfig, FlightConfig, MavlinkConfig
@@ -32,6 +33,18 @@ from .room import Room, Sample
 from .safety import Fault
 from .setpoints import Hover, trajectory_setpoint, velocity_setpoint
 from .streams import MIN_POSITION_RATE_HZ
+
+# How far ahead of the vehicle's clock a profiled move's setpoint is streamed, per firmware (vehicle s): the lag
+# of the autopilot's own tracking, measured (docs/moves.md). ArduCopter GUIDED shapes the target it is sent with
+# its jerk limit (PSC_JERK_XY, 5 m/s³ by default) before its position controller tracks it; on 4.7 SITL the
+# vehicle ran 0.35-0.45 s behind the setpoint on moves from rest, and 0.3 s ahead took the median move from 1.70 s
+# to 1.50 s with no overshoot (0.45 s: no better). PX4 1.16 SITL is not helped (0.3 s: 2.23 s median against
+# 2.00 s, and 0.22 m of overshoot): its lag is the velocity estimate's offset, not a delay (docs/moves.md).
+SETPOINT_LEAD_S = {"ardupilot": 0.3, "px4": 0.0}
+# the start acceleration of a profiled move is the velocity's change over at least this long (vehicle time, s),
+# from the latest control ticks; none when those are older than ACCEL_WINDOW_MAX_S (a pause, a hold)
+ACCEL_WINDOW_S = 0.1
+ACCEL_WINDOW_MAX_S = 0.4
 
 
 class Mover:
@@ -53,6 +66,7 @@ class Mover:
         # from the PID), arriving inside the sphere of radius d; a flat room at its one altitude
         self.three_d = grid.dims == 3
         self.last_cell: Optional[Cell] = None
+        self._vel_ticks: deque = deque(maxlen=8)  # (vehicle time s, velocity) of the latest control ticks
         self._push_hover()
 
     # the room and the hold point are handed to the link as a Hover whenever either changes (one way: the
@@ -173,6 +187,7 @@ class Mover:
             if cmd is None:
                 break
             if self.profiled:
+                self._vel_ticks.append((tel.t_boot_s, self.velocity_m()))
                 self.link.track = sp = trajectory_setpoint(self.room, cmd, self.mavlink_cfg)
                 self.link.send_setpoint_pva_ned(sp)
             else:
@@ -190,8 +205,25 @@ class Mover:
             # a climb or a descent (a level change, a reposition after the takeoff) keeps the PID's vertical clamp:
             # at --max-speed ArduCopter SITL rose 0.5 m past a level, to the altitude fence
             speed = min(speed, self.mavlink_cfg.max_vertical_speed_mps)
-        plan = plan_move(pos, self.velocity_m(), target_m, speed, self.flight.max_accel_mps2)
-        return ProfileFollower(plan, FALL_BEHIND_M)
+        vel = self.velocity_m()
+        plan = plan_move(pos, vel, target_m, speed, self.flight.max_accel_mps2, a0_mps2=self._acceleration(vel))
+        firmware = self.link.firmware
+        return ProfileFollower(plan, FALL_BEHIND_M, SETPOINT_LEAD_S.get(firmware.key, 0.0) if firmware else 0.0)
+
+    def _acceleration(self, vel: tuple[float, ...]) -> Optional[tuple[float, ...]]:
+        """The vehicle's acceleration now (m/s², the room's axes) from its velocity ``vel`` against the newest
+        control tick at least :data:`ACCEL_WINDOW_S` older, at most ``--max-accel`` in size; None without such
+        a tick (the first move, after a pause)."""
+        now = self.tel.t_boot_s
+        for t, v in reversed(self._vel_ticks):
+            dt = now - t
+            if dt >= ACCEL_WINDOW_S:
+                if dt > ACCEL_WINDOW_MAX_S or len(v) != len(vel):
+                    return None
+                acc = [(a - b) / dt for a, b in zip(vel, v)]
+                norm, limit = math.sqrt(sum(x * x for x in acc)), self.flight.max_accel_mps2
+                return tuple(x * limit / norm for x in acc) if norm > limit else tuple(acc)
+        return None
 
     def _hold_while_slow(self, mc: MoveController, cell: Cell, seq: int) -> int:
         """LOCAL_POSITION_NED arrives under the minimum control rate (another ground station lowered it; the
