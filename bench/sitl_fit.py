@@ -33,7 +33,15 @@ from uavq_cli.drone.backend import MavlinkBackend  # noqa: E402
 from uavq_cli.sim import KinematicSim, fly_sim_move  # noqa: E402
 from uavq_cli.pid import PID  # noqa: E402
 
-MOVE_KINDS = ("pid", "trajectory")
+# (--move, trajectory profile): the paper's PD, the minimum-jerk profile uavq flies, and the trapezoid beside it
+MOVE_KINDS = (("pid", None), ("trajectory", "minimum-jerk"), ("trajectory", "trapezoid"))
+
+
+def kind_label(move: str, profile) -> str:
+    """A row's suffix: none for the PD, ", trajectory" for uavq's profile, ", trajectory (trapezoid)"."""
+    if move == "pid":
+        return ""
+    return ", trajectory" if profile == "minimum-jerk" else f", trajectory ({profile})"
 MOVES = [(2, 1), (3, 1), (2, 1), (1, 1), (1, 2), (1, 1)] * 3  # 18 one-cell moves along x and y
 CFG = {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}, "backend": "mavlink",
        "mavlink": {"heartbeat_timeout_s": 30.0}}
@@ -53,9 +61,11 @@ def move_stats(move: Move, start_m: tuple[float, float], radius_m: float) -> dic
             "cross_m": max(cross), "rate_hz": rate}
 
 
-def fly_mavlink(url: str, move_kind: str = "pid") -> tuple[list[dict], dict]:
+def fly_mavlink(url: str, move_kind: str = "pid", profile=None) -> tuple[list[dict], dict]:
     cfg = build_config({**CFG, "flight": {"move": move_kind}})
     b = MavlinkBackend(cfg, url)
+    if profile:
+        b.moves.profile = profile
     latency: dict[str, list[float]] = {}
     real_command = b.link.command  # every COMMAND_LONG with its ACK (the firmware's takeoff and landing too)
 
@@ -121,18 +131,18 @@ def main() -> int:
             ap = Autopilot(firmware, tmp)
             try:
                 ap.start()
-                for kind in MOVE_KINDS:  # two flights of one vehicle (a landing between them)
-                    print(f"flying {label}, --move {kind} ...", file=sys.stderr, flush=True)
-                    name = label if kind == "pid" else f"{label}, trajectory"
-                    rows[name], lat_rows[name] = fly_mavlink(ap.url, kind)
+                for kind, profile in MOVE_KINDS:  # three flights of one vehicle (a landing between them)
+                    print(f"flying {label}, --move {kind} {profile or ''} ...", file=sys.stderr, flush=True)
+                    name = label + kind_label(kind, profile)
+                    rows[name], lat_rows[name] = fly_mavlink(ap.url, kind, profile)
             finally:
                 ap.release()
             v = SimVehicle(tmp, len(rows), firmware=firmware, speedup=10.0)
             try:
-                for kind in MOVE_KINDS:
+                for kind, profile in MOVE_KINDS[:2]:
                     print(f"flying mavsim ({firmware}), --move {kind} ...", file=sys.stderr, flush=True)
-                    name = f"mavsim --firmware {firmware}" + ("" if kind == "pid" else ", trajectory")
-                    rows[name], lat_rows[name] = fly_mavlink(v.url, kind)
+                    name = f"mavsim --firmware {firmware}" + kind_label(kind, profile)
+                    rows[name], lat_rows[name] = fly_mavlink(v.url, kind, profile)
             finally:
                 v.stop()
     from uavq_cli.config import DEFAULT_TAU_S
@@ -156,7 +166,9 @@ def main() -> int:
         f"{len(MOVES)} one-cell moves (1 m, d = 0.3 m, dwell 0.2 s) back and forth along both "
         "grid axes on each vehicle, after the takeoff: rows without a suffix fly the paper's PD (Kp 0.8, Kd 0.9, "
         "1 m/s clamp), rows marked *trajectory* fly `--move trajectory` (minimum-jerk profile inside --max-speed "
-        "1 m/s and --max-accel 2 m/s², streamed as position + velocity + acceleration setpoints). Times are vehicle time; medians, with p90 where the spread "
+        "1 m/s and --max-accel 2 m/s², streamed as position + velocity + acceleration setpoints, on ArduCopter 0.3 s "
+        "ahead of the vehicle's clock), rows marked *(trapezoid)* the same with the trapezoid profile in its place "
+        "(measured beside it, not flown by uavq). Times are vehicle time; medians, with p90 where the spread "
         "matters. ArduCopter SITL ran at 10×, PX4 SITL at 4×, mavsim at 10× real time.\n",
         "| vehicle | time to inside d (s) | move flight time, median / p90 (s) | overshoot, median / max (m) "
         "| off the track, median / max (m) | control ticks = setpoints sent (Hz, vehicle time) |",

@@ -209,8 +209,9 @@ PID_MEDIAN_MOVE_S = {"ardupilot": 3.2, "px4": 3.85}
 def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_the_pid_s(root, autopilots, firmware):
     """``--move trajectory`` (issue 30): each move streamed as position + velocity + acceleration setpoints that the
     autopilot's own position controller tracks. One episode of the 3x2 room: every committed move ends inside d
-    of its cell's centre in the positions the autopilot reported, and the median move to another cell takes less
-    vehicle time (the journal's, from LOCAL_POSITION_NED's time_boot_ms) than the paper's PID's on that vehicle."""
+    of its cell's centre in the positions the autopilot reported; on ArduCopter the moves to another cell take at
+    most 1.6 s median and 2.0 s p90 of vehicle time (the journal's, from LOCAL_POSITION_NED's time_boot_ms), on PX4
+    a median under the paper's PID's on that vehicle."""
     ap = autopilots(firmware)
     init(root, ap, "--move", "trajectory", "--seed", "3")
     r = uavq(root, "train-episode", "s", "--quiet")
@@ -221,10 +222,16 @@ def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_t
     times_s = sorted(st.flight_s for st in s.read_steps() if st.s2 != st.s)  # a bump into a wall flies nowhere
     s.close()
     assert len(times_s) >= 3
-    print(f"{firmware} --move trajectory: {len(times_s)} moves to another cell, vehicle time median {statistics.median(times_s):.2f} s, "
-          f"max {times_s[-1]:.2f} s: {[round(t, 2) for t in times_s]}", flush=True)
-    # (PX4 SITL's moves vary from run to run, its velocity estimate off by 0.2-0.5 m/s: medians of 2.0-3.05 s seen)
-    assert statistics.median(times_s) < PID_MEDIAN_MOVE_S[firmware], times_s
+    median_s, p90_s = statistics.median(times_s), times_s[min(len(times_s) - 1, int(0.9 * len(times_s)))]
+    print(f"{firmware} --move trajectory: {len(times_s)} moves to another cell, vehicle time median {median_s:.2f} s, "
+          f"p90 {p90_s:.2f} s, max {times_s[-1]:.2f} s: {[round(t, 2) for t in times_s]}", flush=True)
+    if firmware == "ardupilot":  # issue 30's done-when, in vehicle time
+        assert median_s <= 1.6 and p90_s <= 2.0, times_s
+    else:
+        # PX4 1.16 SITL does not meet it (docs/moves.md): its velocity estimate is off the position's motion by
+        # 0.2-0.5 m/s, changing within seconds, and its position controller settles that far off the setpoint
+        # (medians of 2.0-2.2 s, p90 3.4-4.0 s over 18 moves). Faster than the PID's, still
+        assert median_s < PID_MEDIAN_MOVE_S[firmware], times_s
 
 
 # ArduCopter only: what is tested here is uavq's (the session's backend and URL overridden for one flight,

@@ -27,7 +27,7 @@ from ..flight import Move, MoveController
 from ..grid import Cell, Grid, cell_center_m, format_cell
 from ..pid import PID
 from ..records import StopReason
-from ..trajectory import FALL_BEHIND_M, ProfileFollower, plan_move
+from ..trajectory import DEFAULT_PROFILE, FALL_BEHIND_M, ProfileFollower, plan_move
 from .link import Link
 from .room import Room, Sample
 from .safety import Fault
@@ -57,6 +57,7 @@ class Mover:
         self.link, self.grid = link, grid
         self.flight = flight or FlightConfig()
         self.profiled = self.flight.move == "trajectory"
+        self.profile = DEFAULT_PROFILE  # (bench/sitl_fit.py flies the trapezoid too, to measure one against the other)
         self.controller_cfg, self.mavlink_cfg = controller_cfg, mavlink_cfg
         self._room, self._hold_m = room, None
         self.check_flight = check_flight
@@ -206,7 +207,8 @@ class Mover:
             # at --max-speed ArduCopter SITL rose 0.5 m past a level, to the altitude fence
             speed = min(speed, self.mavlink_cfg.max_vertical_speed_mps)
         vel = self.velocity_m()
-        plan = plan_move(pos, vel, target_m, speed, self.flight.max_accel_mps2, a0_mps2=self._acceleration(vel))
+        plan = plan_move(pos, vel, target_m, speed, self.flight.max_accel_mps2, self.profile,
+                         a0_mps2=self._acceleration(vel))
         firmware = self.link.firmware
         return ProfileFollower(plan, FALL_BEHIND_M, SETPOINT_LEAD_S.get(firmware.key, 0.0) if firmware else 0.0)
 
