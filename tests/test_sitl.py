@@ -230,7 +230,7 @@ def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_t
     else:
         # PX4 1.16 SITL does not meet it (docs/moves.md): its velocity estimate is off the position's motion by
         # 0.2-0.5 m/s, changing within seconds, and its position controller settles that far off the setpoint
-        # (medians of 2.0-2.2 s, p90 3.4-4.0 s over 18 moves). Faster than the PID's, still
+        # (medians of 1.75-2.05 s, p90 2.8-3.55 s over 18 moves). Faster than the PID's, still
         assert median_s < PID_MEDIAN_MOVE_S[firmware], times_s
 
 
