@@ -10,8 +10,8 @@ models such a controller, :mod:`uavq_cli.sim`). uavq's loop only supervises.
 One concept for every room: positions and velocities are vectors of the room's axes, 2 (x, y) or 3
 (x, y, z), the same code for both. Two profiles, measured against each other in docs/moves.md:
 
-- :class:`MinimumJerk`: a quintic per axis from the current position and velocity to rest at
-  the target, its duration the shortest one (to 1 %) whose speed and acceleration stay inside the limits.
+- :class:`MinimumJerk`: a quintic per axis from the current position and velocity (and, if given,
+  acceleration) to rest at the target, its duration the shortest one (to 1 %) whose speed and acceleration stay inside the limits.
   Smooth (no step in the acceleration an autopilot must follow) and it starts from the vehicle's whole
   velocity vector, whatever its direction. The default.
 - :class:`Trapezoid`: time-optimal on the straight line (bang-coast-bang: full acceleration, cruise at the

@@ -5,9 +5,10 @@ the hover towards the hold point.
 
 ``--move trajectory`` (:class:`~uavq_cli.config.FlightConfig`): the same move, the same ticks and arrival rule,
 but steered by a :class:`~uavq_cli.trajectory.ProfileFollower` in the PID's place. Each move is planned from the
-vehicle's position and ground velocity, and each tick's profile setpoint goes out as one position + velocity +
-acceleration setpoint (:func:`.setpoints.trajectory_setpoint`) that the autopilot's own position controller
-tracks. The hover, the gap filling and the hold below the minimum rate are the PID's (after such a hold the
+vehicle's position, ground velocity and acceleration (its velocity's change over the latest ticks), and each
+tick's profile setpoint, taken :data:`SETPOINT_LEAD_S` ahead of the vehicle's clock for the firmware, goes out as
+one position + velocity + acceleration setpoint (:func:`.setpoints.trajectory_setpoint`) that the autopilot's own
+position controller tracks. The hover, the gap filling and the hold below the minimum rate are the PID's (after such a hold the
 move is planned again from where the vehicle is).
 
 :class:`Mover` is what :class:`~.backend.MavlinkBackend` flies with once airborne; the backend's flight
@@ -197,7 +198,8 @@ class Mover:
 
     def _steer(self, target_m: tuple[float, ...]):
         """What steers a move to ``target_m``: the paper's PID, or (``--move trajectory``) a profile planned from
-        the vehicle's latest position and ground velocity inside ``--max-speed`` and ``--max-accel``."""
+        the vehicle's latest position, ground velocity and acceleration inside ``--max-speed`` and ``--max-accel``,
+        streamed the firmware's lead ahead."""
         if not self.profiled:
             return self.pid
         pos, ctl = self.position_m(), self.controller_cfg
