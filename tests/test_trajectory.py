@@ -86,7 +86,7 @@ def test_a_lead_streams_the_profile_ahead_and_a_vehicle_on_the_profile_never_fal
     while t < prof.duration_s + 0.5:
         x, y = prof.at(t)[0]
         sp = on.update(2.0 - x, -y, 0.0, 0.05 if t > 0 else 0.0)
-        assert sp == prof.at(on.t_s + lead)
+        assert on.t_s == pytest.approx(t + lead) and np.allclose(np.array(sp), np.array(prof.at(t + lead)), atol=1e-9)
         ahead = max(ahead, sp[0][0] - x)
         t += 0.05
     assert not on.fell_back and ahead > 0.5

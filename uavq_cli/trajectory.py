@@ -237,14 +237,14 @@ class ProfileFollower:
         self.reset()
 
     def reset(self) -> None:
-        self.t_s = 0.0
+        self.t_s = self.lead_s  # the profile's time of the setpoint streamed: the move's time + the lead
         self.fell_back = False
 
     def update(self, ex_m: float, ey_m: float, ez_m: float, dt_s: float) -> Setpoint:
-        self.t_s += dt_s
+        t = self.t_s = self.t_s + dt_s
         if self.fell_back:
             return self._hold
-        sp = self._at(self.t_s + self.lead_s)
+        sp = self._at(t)
         # the vehicle is at target − error: its distance to the setpoint's position
         tx, ty, tz = self._t3
         p = sp[0]
