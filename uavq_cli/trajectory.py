@@ -51,12 +51,12 @@ class MinimumJerk:
 
     Every axis's quintic in τ = t/T is ``p0 + w·τ + q/2·τ² + c3·τ³ + c4·τ⁴ + c5·τ⁵`` with w = v0·T and
     q = a0·T²; each axis keeps that polynomial's coefficients in τ (and its derivatives', in t), so a control
-    tick is three short Horner evaluations per axis. A start acceleration makes the setpoint continue what
+    tick is three short Horner evaluations per axis (:func:`_evaluator`). A start acceleration makes the setpoint continue what
     the vehicle is doing (a vehicle still braking from its last move): an autopilot that shapes its own
     target with a jerk limit (ArduCopter's PSC_JERK_XY) otherwise spends the first part of the move undoing
     the step (docs/moves.md)."""
 
-    __slots__ = ("duration_s", "target_m", "speed_limit_mps", "_flat", "_inv_t", "_axes", "_rest")
+    __slots__ = ("duration_s", "target_m", "speed_limit_mps", "at", "_flat", "_inv_t", "_axes", "_rest")
 
     def __init__(self, p0_m: Sequence[float], v0_mps: Sequence[float], target_m: Sequence[float],
                  max_speed_mps: float, max_accel_mps2: float, a0_mps2: Sequence[float] | None = None):
@@ -97,26 +97,44 @@ class MinimumJerk:
         self._axes = tuple(axes)
         z = (0.0,) * len(p0)
         self._rest = (self.target_m, z, z)
+        #: ``at(t_s)``: the setpoint at ``t_s`` s (≥ 0) from the start of the move (the target at rest once it
+        #: is over)
+        self.at = _evaluator(self._axes, duration, it, self._rest, self._flat)
 
-    def at(self, t_s: float) -> Setpoint:
-        """The setpoint at ``t_s`` s (≥ 0) from the start of the move (the target at rest once it is over)."""
-        if t_s >= self.duration_s:
-            return self._rest
-        u = t_s * self._inv_t
-        (x0, x1, x2, x3, x4, x5, xv0, xv1, xv2, xv3, xv4, xa0, xa1, xa2, xa3), \
-            (y0, y1, y2, y3, y4, y5, yv0, yv1, yv2, yv3, yv4, ya0, ya1, ya2, ya3), z = self._axes
-        px = x0 + u * (x1 + u * (x2 + u * (x3 + u * (x4 + u * x5))))
-        py = y0 + u * (y1 + u * (y2 + u * (y3 + u * (y4 + u * y5))))
-        vx = xv0 + u * (xv1 + u * (xv2 + u * (xv3 + u * xv4)))
-        vy = yv0 + u * (yv1 + u * (yv2 + u * (yv3 + u * yv4)))
-        ax = xa0 + u * (xa1 + u * (xa2 + u * xa3))
-        ay = ya0 + u * (ya1 + u * (ya2 + u * ya3))
-        if self._flat:  # (a flat room's third axis is all zeros: not computed)
-            return (px, py), (vx, vy), (ax, ay)
-        z0, z1, z2, z3, z4, z5, zv0, zv1, zv2, zv3, zv4, za0, za1, za2, za3 = z
-        return ((px, py, z0 + u * (z1 + u * (z2 + u * (z3 + u * (z4 + u * z5))))),
-                (vx, vy, zv0 + u * (zv1 + u * (zv2 + u * (zv3 + u * zv4)))),
-                (ax, ay, za0 + u * (za1 + u * (za2 + u * za3))))
+
+def _evaluator(axes: tuple, duration_s: float, inv_t: float, rest: Setpoint, flat: bool):
+    """The setpoint function of one quintic, ``at(t_s)``: its coefficients bound in a closure (the fastest
+    way CPython reads a number, once per control tick: no attribute or tuple unpacking), the same Horner
+    evaluations for every axis; a flat room's third axis (all zeros) is not computed."""
+    (x0, x1, x2, x3, x4, x5, xv0, xv1, xv2, xv3, xv4, xa0, xa1, xa2, xa3), \
+        (y0, y1, y2, y3, y4, y5, yv0, yv1, yv2, yv3, yv4, ya0, ya1, ya2, ya3), \
+        (z0, z1, z2, z3, z4, z5, zv0, zv1, zv2, zv3, zv4, za0, za1, za2, za3) = axes
+
+    if flat:
+        def at(t_s: float) -> Setpoint:
+            if t_s >= duration_s:
+                return rest
+            u = t_s * inv_t
+            return ((x0 + u * (x1 + u * (x2 + u * (x3 + u * (x4 + u * x5)))),
+                     y0 + u * (y1 + u * (y2 + u * (y3 + u * (y4 + u * y5))))),
+                    (xv0 + u * (xv1 + u * (xv2 + u * (xv3 + u * xv4))),
+                     yv0 + u * (yv1 + u * (yv2 + u * (yv3 + u * yv4)))),
+                    (xa0 + u * (xa1 + u * (xa2 + u * xa3)), ya0 + u * (ya1 + u * (ya2 + u * ya3))))
+        return at
+
+    def at(t_s: float) -> Setpoint:
+        if t_s >= duration_s:
+            return rest
+        u = t_s * inv_t
+        return ((x0 + u * (x1 + u * (x2 + u * (x3 + u * (x4 + u * x5)))),
+                 y0 + u * (y1 + u * (y2 + u * (y3 + u * (y4 + u * y5)))),
+                 z0 + u * (z1 + u * (z2 + u * (z3 + u * (z4 + u * z5))))),
+                (xv0 + u * (xv1 + u * (xv2 + u * (xv3 + u * xv4))),
+                 yv0 + u * (yv1 + u * (yv2 + u * (yv3 + u * yv4))),
+                 zv0 + u * (zv1 + u * (zv2 + u * (zv3 + u * zv4)))),
+                (xa0 + u * (xa1 + u * (xa2 + u * xa3)), ya0 + u * (ya1 + u * (ya2 + u * ya3)),
+                 za0 + u * (za1 + u * (za2 + u * za3))))
+    return at
 
 
 def _quintic(p0, v0, a0, pf, T: np.ndarray) -> np.ndarray:
