@@ -51,8 +51,8 @@ class MinimumJerk:
 
     Every axis's quintic in τ = t/T is ``p0 + w·τ + q/2·τ² + c3·τ³ + c4·τ⁴ + c5·τ⁵`` with w = v0·T and
     q = a0·T²; each axis keeps that polynomial's coefficients in τ (and its derivatives', in t), so a control
-    tick is three short Horner evaluations per axis (:func:`_evaluator`). A start acceleration makes the setpoint continue what
-    the vehicle is doing (a vehicle still braking from its last move): an autopilot that shapes its own
+    tick is three short Horner evaluations per axis (:func:`_evaluator`). A start acceleration makes the
+    setpoint continue what the vehicle is doing (a vehicle still braking from its last move): an autopilot that shapes its own
     target with a jerk limit (ArduCopter's PSC_JERK_XY) otherwise spends the first part of the move undoing
     the step (docs/moves.md)."""
 
