@@ -11,8 +11,8 @@ One concept for every room: positions and velocities are vectors of the room's a
 (x, y, z), the same code for both. Two profiles, measured against each other in docs/moves.md:
 
 - :class:`MinimumJerk`: a quintic per axis from the current position and velocity (and, if given,
-  acceleration) to rest at the target, its duration the shortest one (to 1 %) whose speed and acceleration stay inside the limits.
-  Smooth (no step in the acceleration an autopilot must follow) and it starts from the vehicle's whole
+  acceleration) to rest at the target, its duration the shortest one (to 1 %) whose speed and acceleration
+  stay inside the limits. Smooth (no step in the acceleration an autopilot must follow) and it starts from the vehicle's whole
   velocity vector, whatever its direction. The default.
 - :class:`Trapezoid`: time-optimal on the straight line (bang-coast-bang: full acceleration, cruise at the
   speed limit, full braking), starting from the velocity's component along the line; a velocity across the
@@ -52,9 +52,9 @@ class MinimumJerk:
     Every axis's quintic in τ = t/T is ``p0 + w·τ + q/2·τ² + c3·τ³ + c4·τ⁴ + c5·τ⁵`` with w = v0·T and
     q = a0·T²; each axis keeps that polynomial's coefficients in τ (and its derivatives', in t), so a control
     tick is three short Horner evaluations per axis (:func:`_evaluator`). A start acceleration makes the
-    setpoint continue what the vehicle is doing (a vehicle still braking from its last move): an autopilot that shapes its own
-    target with a jerk limit (ArduCopter's PSC_JERK_XY) otherwise spends the first part of the move undoing
-    the step (docs/moves.md)."""
+    setpoint continue what the vehicle is doing (a vehicle still braking from its last move): an autopilot
+    that shapes its own target with a jerk limit (ArduCopter's PSC_JERK_XY) otherwise spends the first part
+    of the move undoing the step (docs/moves.md)."""
 
     __slots__ = ("duration_s", "target_m", "speed_limit_mps", "at", "_flat", "_inv_t", "_axes", "_rest")
 
