@@ -12,8 +12,8 @@ One concept for every room: positions and velocities are vectors of the room's a
 
 - :class:`MinimumJerk`: a quintic per axis from the current position and velocity (and, if given,
   acceleration) to rest at the target, its duration the shortest one (to 1 %) whose speed and acceleration
-  stay inside the limits. Smooth (no step in the acceleration an autopilot must follow) and it starts from the vehicle's whole
-  velocity vector, whatever its direction. The default.
+  stay inside the limits. Smooth (no step in the acceleration an autopilot must follow) and it starts from
+  the vehicle's whole velocity vector, whatever its direction. The default.
 - :class:`Trapezoid`: time-optimal on the straight line (bang-coast-bang: full acceleration, cruise at the
   speed limit, full braking), starting from the velocity's component along the line; a velocity across the
   line is left for the autopilot to correct.
