@@ -1,5 +1,7 @@
 """The velocity estimate's offset from the position's motion (uavq_cli.drone.velocity_bias), by hand."""
 
+import math
+
 import pytest
 
 from uavq_cli.drone.velocity_bias import VelocityBias
@@ -48,3 +50,40 @@ def test_a_gap_in_the_stream_restarts_without_a_jump_and_reset_forgets():
     assert b.bias_ned_mps[0] == pytest.approx(0.05 * 0.1)  # offset 0.1 (mean of 0 and 0.2), k 0.05
     b.reset()
     assert b.bias_ned_mps == (0.0, 0.0, 0.0)
+
+
+# ---------------------------------------------------------------- the position trim of a profiled move
+from uavq_cli.drone.velocity_bias import SetpointTrim  # noqa: E402
+
+
+def test_the_trim_integrates_the_setpoint_s_lead_over_the_vehicle_and_starts_at_zero():
+    trim = SetpointTrim(gain_per_s=2.0, bound_m=1.0)
+    assert trim.update(0.0, (1.0, 0.0), (0.8, 0.1)) == (1.0, 0.0)  # the first tick only primes it
+    # 0.05 s later the vehicle is still 0.2 m short in x and 0.1 m past in y: 2/s × 0.05 s × the error
+    assert trim.update(0.05, (1.0, 0.0), (0.8, 0.1)) == pytest.approx((1.0 + 0.02, -0.01))
+    assert trim.update(0.10, (1.0, 0.0), (0.8, 0.1)) == pytest.approx((1.0 + 0.04, -0.02))
+
+
+def test_a_vehicle_standing_off_its_setpoint_is_aimed_past_it_until_it_stands_on_it():
+    """A position controller Kp × (setpoint − position) flying an estimate b off: it stands b/Kp short. Trimmed,
+    the vehicle closes on the setpoint itself (to a centimetre in 10 s)."""
+    kp, b, dt = 0.95, 0.3, 0.05
+    trim = SetpointTrim(gain_per_s=1.0, bound_m=0.5)
+    x, t = 0.0, 0.0
+    for _ in range(200):
+        (sp,) = trim.update(t, (0.0,), (x,))
+        x += (kp * (sp - x) - b) * dt  # moves at the setpoint's pull less the estimate's offset
+        t += dt
+    assert x == pytest.approx(0.0, abs=0.01)
+    assert trim.trim_m[0] == pytest.approx(b / kp, abs=0.01)  # aimed b/Kp further
+
+
+def test_the_trim_is_bounded_frozen_on_a_hold_and_over_a_gap_and_reset_per_move():
+    trim = SetpointTrim(gain_per_s=10.0, bound_m=0.3)
+    trim.update(0.0, (0.0, 0.0), (-1.0, -1.0))
+    out = trim.update(0.05, (0.0, 0.0), (-1.0, -1.0))  # 0.5 m each way would be 0.71: cut to 0.3, same direction
+    assert math.hypot(*out) == pytest.approx(0.3) and out[0] == pytest.approx(out[1])
+    assert trim.update(0.10, (0.0, 0.0), (5.0, 5.0), frozen=True) == pytest.approx(out)  # held, not integrated
+    assert trim.update(2.0, (0.0, 0.0), (5.0, 5.0)) == pytest.approx(out)  # a gap: no step across it
+    trim.reset()
+    assert trim.update(2.05, (0.0, 0.0), (5.0, 5.0)) == (0.0, 0.0)

@@ -34,6 +34,7 @@ from .room import Room, Sample
 from .safety import Fault
 from .setpoints import Hover, trajectory_setpoint, velocity_setpoint
 from .streams import MIN_POSITION_RATE_HZ
+from .velocity_bias import SetpointTrim
 
 # How far ahead of the vehicle's clock a profiled move's setpoint is streamed, per firmware (vehicle s): the lag
 # of the autopilot's own tracking, measured (docs/moves.md). ArduCopter GUIDED shapes the target it is sent with
@@ -42,6 +43,11 @@ from .streams import MIN_POSITION_RATE_HZ
 # to 1.50 s with no overshoot (0.45 s: no better). PX4 1.16 SITL is not helped (0.3 s: 2.23 s median against
 # 2.00 s, and 0.22 m of overshoot): its lag is the velocity estimate's offset, not a delay (docs/moves.md).
 SETPOINT_LEAD_S = {"ardupilot": 0.3, "px4": 0.0}
+# The trim of a profiled move, per firmware: (gain 1/s, bound m). The setpoint's position is shifted by the
+# integral of gain × (setpoint position − vehicle position): an autopilot that stands off its setpoint by a constant
+# (PX4 SIH: its velocity estimate off the position's motion, bias / MPC_XY_P) is then aimed that much further.
+# Zero gain: no trim (ArduCopter tracks its setpoint; its lag is a delay, the lead's).
+SETPOINT_TRIM = {"ardupilot": (0.0, 0.0), "px4": (1.0, 0.4)}
 # the start acceleration of a profiled move is the velocity's change over at least this long (vehicle time, s),
 # from the latest control ticks; none when those are older than ACCEL_WINDOW_MAX_S (a pause, a hold)
 ACCEL_WINDOW_S = 0.1
@@ -69,6 +75,7 @@ class Mover:
         self.three_d = grid.dims == 3
         self.last_cell: Optional[Cell] = None
         self._vel_ticks: deque = deque(maxlen=8)  # (vehicle time s, velocity) of the latest control ticks
+        self._trim: Optional[SetpointTrim] = None  # a profiled move's position trim (SETPOINT_TRIM), if any
         self._push_hover()
 
     # the room and the hold point are handed to the link as a Hover whenever either changes (one way: the
@@ -190,6 +197,8 @@ class Mover:
                 break
             if self.profiled:
                 self._vel_ticks.append((tel.t_boot_s, self.velocity_m()))
+                if self._trim is not None:  # the fall-back's hold keeps the trim it had
+                    cmd = (self._trim.update(tel.t_boot_s, cmd[0], pos, mc.pid.fell_back), cmd[1], cmd[2])
                 self.link.track = sp = trajectory_setpoint(self.room, cmd, self.mavlink_cfg)
                 self.link.send_setpoint_pva_ned(sp)
             else:
@@ -212,6 +221,8 @@ class Mover:
         plan = plan_move(pos, vel, target_m, speed, self.flight.max_accel_mps2, self.profile,
                          a0_mps2=self._acceleration(vel))
         firmware = self.link.firmware
+        gain_per_s, bound_m = SETPOINT_TRIM.get(firmware.key, (0.0, 0.0)) if firmware else (0.0, 0.0)
+        self._trim = SetpointTrim(gain_per_s, bound_m) if gain_per_s > 0.0 else None  # each move its own
         return ProfileFollower(plan, FALL_BEHIND_M, SETPOINT_LEAD_S.get(firmware.key, 0.0) if firmware else 0.0)
 
     def _acceleration(self, vel: tuple[float, ...]) -> Optional[tuple[float, ...]]:

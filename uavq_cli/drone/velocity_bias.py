@@ -15,6 +15,7 @@ agree (ArduCopter's EKF3) it stays near zero and changes nothing. Pure arithmeti
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 Vec3 = tuple[float, float, float]
@@ -55,3 +56,45 @@ class VelocityBias:
             out.append(max(-lim, min(lim, b)))
         self.bias_ned_mps = (out[0], out[1], out[2])
         return self.bias_ned_mps
+
+
+class SetpointTrim:
+    """What the bias correction leaves: a position trim for a profiled move's setpoints (``--move trajectory``).
+
+    An autopilot whose position controller flies ``MPC_XY_P × (setpoint − position) + velocity feed-forward``
+    against a velocity estimate that is ``b`` off the position's motion stands ``b / MPC_XY_P`` off its setpoint
+    (PX4 1.16 SIH: an offset of up to 0.6 m/s, changing within seconds, that :class:`VelocityBias` follows about a
+    second late). The trim is the integral of ``gain_per_s`` × (the setpoint's position − the vehicle's), per axis
+    of the room, at most ``bound_m`` in size; added to the setpoint's position it aims the controller that much
+    further, so the vehicle's *position* follows the profile whatever its velocity estimate says. One move's:
+    :meth:`reset` at each move's start, frozen (kept, not integrated) while the move holds its target, and over
+    a gap in the samples longer than ``max_gap_s``. Pure arithmetic, no I/O."""
+
+    __slots__ = ("gain_per_s", "bound_m", "max_gap_s", "trim_m", "_t_s")
+
+    def __init__(self, gain_per_s: float, bound_m: float, max_gap_s: float = 0.5):
+        self.gain_per_s, self.bound_m, self.max_gap_s = float(gain_per_s), float(bound_m), float(max_gap_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.trim_m: Optional[list[float]] = None
+        self._t_s: Optional[float] = None
+
+    def update(self, t_s: float, setpoint_m: tuple[float, ...], position_m: tuple[float, ...],
+               frozen: bool = False) -> tuple[float, ...]:
+        """One control tick (vehicle time s, the setpoint's position and the vehicle's, m, the same axes) → the
+        setpoint's position shifted by the trim."""
+        trim, last, self._t_s = self.trim_m, self._t_s, t_s
+        if trim is None or len(trim) != len(setpoint_m):
+            trim = self.trim_m = [0.0] * len(setpoint_m)
+        elif last is not None and not frozen and 0.0 < t_s - last <= self.max_gap_s:
+            k = self.gain_per_s * (t_s - last)
+            size2 = 0.0
+            for i, (sp, p) in enumerate(zip(setpoint_m, position_m)):
+                trim[i] += k * (sp - p)
+                size2 += trim[i] * trim[i]
+            if size2 > self.bound_m * self.bound_m:
+                scale = self.bound_m / math.sqrt(size2)
+                for i in range(len(trim)):
+                    trim[i] *= scale
+        return tuple(sp + s for sp, s in zip(setpoint_m, trim))
