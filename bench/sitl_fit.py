@@ -167,7 +167,8 @@ def main() -> int:
         "grid axes on each vehicle, after the takeoff: rows without a suffix fly the paper's PD (Kp 0.8, Kd 0.9, "
         "1 m/s clamp), rows marked *trajectory* fly `--move trajectory` (minimum-jerk profile inside --max-speed "
         "1 m/s and --max-accel 2 m/s², streamed as position + velocity + acceleration setpoints, on ArduCopter 0.3 s "
-        "ahead of the vehicle's clock), rows marked *(trapezoid)* the same with the trapezoid profile in its place "
+        "ahead of the vehicle's clock, on PX4 its position trimmed by the integral of the vehicle's lag behind it), "
+        "rows marked *(trapezoid)* the same with the trapezoid profile in its place "
         "(measured beside it, not flown by uavq). Times are vehicle time; medians, with p90 where the spread "
         "matters. ArduCopter SITL ran at 10×, PX4 SITL at 4×, mavsim at 10× real time.\n",
         "| vehicle | time to inside d (s) | move flight time, median / p90 (s) | overshoot, median / max (m) "
