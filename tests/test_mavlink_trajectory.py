@@ -91,3 +91,34 @@ def test_a_trajectory_episode_is_tracked_by_the_autopilot_and_each_move_is_short
             # among them would switch the autopilot to velocity control mid-move (ArduCopter brakes)
             assert state["velocity_after_trajectory"] == 0, state
     assert statistics.median(times["trajectory"]) < 0.75 * statistics.median(times["pid"]), times
+
+
+@pytest.mark.mavlink
+def test_px4_s_profiled_moves_arrive_when_its_velocity_estimate_is_off_by_more_than_the_correction_follows(tmp_path):
+    """PX4 SITL's velocity estimate was seen 0.65 m/s off its position's motion, past the 0.5 m/s the offset
+    correction (uavq_cli.drone.velocity_bias.VelocityBias) follows, and PX4's position controller flies its velocity
+    feed-forward against that estimate, so the vehicle stands (what is left) / MPC_XY_P off each setpoint. mavsim as
+    PX4 with a 0.75 m/s offset: without the move's position trim (SetpointTrim) the first move stood 0.6 m off its
+    target until its timeout; trimmed, every move arrives inside d, in at most 6 of the 8 s allowed."""
+    from mavlink_helpers import TEST_MAVLINK
+    from uavq_cli.config import build_config
+    from uavq_cli.drone.backend import MavlinkBackend
+
+    cfg = build_config({"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}, "backend": "mavlink",
+                        "mavlink": dict(TEST_MAVLINK), "flight": {"move": "trajectory"},
+                        "controller": {"move_timeout_s": 8.0}})
+    with bounded_fleet(tmp_path, TEST_BOUND_S) as fleet:
+        v = fleet.start("--velocity-bias", "0.75,0.0", firmware="px4")
+        b = MavlinkBackend(cfg, v.url)
+        try:
+            b.begin((1, 1), None)
+            times = []
+            for k, cell in enumerate([(2, 1), (2, 2), (1, 2), (1, 1)]):
+                move = b.fly_move(cell, (1, k))
+                assert math.dist(move.end_pos_m, move.target_m) <= RADIUS_M, (cell, move.end_pos_m)
+                times.append(move.flight_time_s)
+            b.end()
+        finally:
+            b.close()
+        assert max(times) <= 6.0, times
+        assert not v.final_state()["armed"]

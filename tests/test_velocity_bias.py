@@ -78,12 +78,12 @@ def test_a_vehicle_standing_off_its_setpoint_is_aimed_past_it_until_it_stands_on
     assert trim.trim_m[0] == pytest.approx(b / kp, abs=0.01)  # aimed b/Kp further
 
 
-def test_the_trim_is_bounded_frozen_on_a_hold_and_over_a_gap_and_reset_per_move():
+def test_the_trim_is_bounded_kept_over_a_gap_and_reset_per_move():
     trim = SetpointTrim(gain_per_s=10.0, bound_m=0.3)
     trim.update(0.0, (0.0, 0.0), (-1.0, -1.0))
     out = trim.update(0.05, (0.0, 0.0), (-1.0, -1.0))  # 0.5 m each way would be 0.71: cut to 0.3, same direction
     assert math.hypot(*out) == pytest.approx(0.3) and out[0] == pytest.approx(out[1])
-    assert trim.update(0.10, (0.0, 0.0), (5.0, 5.0), frozen=True) == pytest.approx(out)  # held, not integrated
-    assert trim.update(2.0, (0.0, 0.0), (5.0, 5.0)) == pytest.approx(out)  # a gap: no step across it
+    assert trim.update(0.10, (0.0, 0.0), (-1.0, -1.0)) == pytest.approx(out)  # no further than the bound
+    assert trim.update(2.0, (0.0, 0.0), (5.0, 5.0)) == pytest.approx(out)  # a gap: kept, no step across it
     trim.reset()
     assert trim.update(2.05, (0.0, 0.0), (5.0, 5.0)) == (0.0, 0.0)

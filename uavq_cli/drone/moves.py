@@ -43,10 +43,12 @@ from .velocity_bias import SetpointTrim
 # to 1.50 s with no overshoot (0.45 s: no better). PX4 1.16 SITL is not helped (0.3 s: 2.23 s median against
 # 2.00 s, and 0.22 m of overshoot): its lag is the velocity estimate's offset, not a delay (docs/moves.md).
 SETPOINT_LEAD_S = {"ardupilot": 0.3, "px4": 0.0}
-# The trim of a profiled move, per firmware: (gain 1/s, bound m). The setpoint's position is shifted by the
-# integral of gain × (setpoint position − vehicle position): an autopilot that stands off its setpoint by a constant
-# (PX4 SIH: its velocity estimate off the position's motion, bias / MPC_XY_P) is then aimed that much further.
-# Zero gain: no trim (ArduCopter tracks its setpoint; its lag is a delay, the lead's).
+# The position trim of a profiled move, per firmware: (gain 1/s, bound m), uavq_cli.drone.velocity_bias.SetpointTrim.
+# PX4 flies MPC_XY_P × (setpoint − position) + the feed-forward against a velocity estimate that SIH leaves 0.2-0.65
+# m/s off its position's motion, changing within seconds: the offset correction follows it about a second late
+# and the vehicle stands (what is left) / MPC_XY_P off. The trim, the integral of the setpoint's lead over the vehicle
+# reset each move, aims it that much further: on PX4 1.16 SITL the p90 went from 2.8-3.55 s to 2.05-2.45 s (gain 1;
+# 1.5 and 2 no better; docs/moves.md). Gain 0: none (ArduCopter tracks its setpoint; its lag is the lead's).
 SETPOINT_TRIM = {"ardupilot": (0.0, 0.0), "px4": (1.0, 0.4)}
 # the start acceleration of a profiled move is the velocity's change over at least this long (vehicle time, s),
 # from the latest control ticks; none when those are older than ACCEL_WINDOW_MAX_S (a pause, a hold)
@@ -197,8 +199,8 @@ class Mover:
                 break
             if self.profiled:
                 self._vel_ticks.append((tel.t_boot_s, self.velocity_m()))
-                if self._trim is not None:  # the fall-back's hold keeps the trim it had
-                    cmd = (self._trim.update(tel.t_boot_s, cmd[0], pos, mc.pid.fell_back), cmd[1], cmd[2])
+                if self._trim is not None:  # (the fall-back's hold of the target too)
+                    cmd = (self._trim.update(tel.t_boot_s, cmd[0], pos), cmd[1], cmd[2])
                 self.link.track = sp = trajectory_setpoint(self.room, cmd, self.mavlink_cfg)
                 self.link.send_setpoint_pva_ned(sp)
             else:

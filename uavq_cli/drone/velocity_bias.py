@@ -67,8 +67,9 @@ class SetpointTrim:
     second late). The trim is the integral of ``gain_per_s`` × (the setpoint's position − the vehicle's), per axis
     of the room, at most ``bound_m`` in size; added to the setpoint's position it aims the controller that much
     further, so the vehicle's *position* follows the profile whatever its velocity estimate says. One move's:
-    :meth:`reset` at each move's start, frozen (kept, not integrated) while the move holds its target, and over
-    a gap in the samples longer than ``max_gap_s``. Pure arithmetic, no I/O."""
+    :meth:`reset` at each move's start; it goes on while the move holds its target (a vehicle that fell behind
+    an offset still has to be brought onto it; the bound keeps a gust from winding it up further), and is kept,
+    not integrated, over a gap in the samples longer than ``max_gap_s``. Pure arithmetic, no I/O."""
 
     __slots__ = ("gain_per_s", "bound_m", "max_gap_s", "trim_m", "_t_s")
 
@@ -80,14 +81,13 @@ class SetpointTrim:
         self.trim_m: Optional[list[float]] = None
         self._t_s: Optional[float] = None
 
-    def update(self, t_s: float, setpoint_m: tuple[float, ...], position_m: tuple[float, ...],
-               frozen: bool = False) -> tuple[float, ...]:
+    def update(self, t_s: float, setpoint_m: tuple[float, ...], position_m: tuple[float, ...]) -> tuple[float, ...]:
         """One control tick (vehicle time s, the setpoint's position and the vehicle's, m, the same axes) → the
         setpoint's position shifted by the trim."""
         trim, last, self._t_s = self.trim_m, self._t_s, t_s
         if trim is None or len(trim) != len(setpoint_m):
             trim = self.trim_m = [0.0] * len(setpoint_m)
-        elif last is not None and not frozen and 0.0 < t_s - last <= self.max_gap_s:
+        elif last is not None and 0.0 < t_s - last <= self.max_gap_s:
             k = self.gain_per_s * (t_s - last)
             size2 = 0.0
             for i, (sp, p) in enumerate(zip(setpoint_m, position_m)):
