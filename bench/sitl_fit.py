@@ -128,15 +128,24 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="uavq-fit-") as tmp:
         tmp = Path(tmp)
         for firmware, label in (("ardupilot", "ArduCopter 4.7 SITL"), ("px4", "PX4 1.16 SITL (SIH)")):
-            ap = Autopilot(firmware, tmp)
+            ap = None
             try:
-                ap.start()
-                for kind, profile in MOVE_KINDS:  # three flights of one vehicle (a landing between them)
+                for i, (kind, profile) in enumerate(MOVE_KINDS):  # three flights (a landing between them)
+                    if ap is None or firmware == "px4":
+                        # PX4 SIH's velocity offset drifts its landings (1.1-1.3 m seen), so far that the next
+                        # flight's preflight refuses the vehicle outside the grid's box: a fresh boot per flight
+                        if ap is not None:
+                            ap.release()
+                        workdir = tmp / f"{firmware}-{i}"
+                        workdir.mkdir()
+                        ap = Autopilot(firmware, workdir)
+                        ap.start()
                     print(f"flying {label}, --move {kind} {profile or ''} ...", file=sys.stderr, flush=True)
                     name = label + kind_label(kind, profile)
                     rows[name], lat_rows[name] = fly_mavlink(ap.url, kind, profile)
             finally:
-                ap.release()
+                if ap is not None:
+                    ap.release()
             v = SimVehicle(tmp, len(rows), firmware=firmware, speedup=10.0)
             try:
                 for kind, profile in MOVE_KINDS[:2]:

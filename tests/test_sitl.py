@@ -229,8 +229,9 @@ def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_t
         assert median_s <= 1.6 and p90_s <= 2.0, times_s
     else:
         # PX4 1.16 SITL does not meet it (docs/moves.md): its velocity estimate is off the position's motion by
-        # 0.2-0.5 m/s, changing within seconds, and its position controller settles that far off the setpoint
-        # (medians of 1.75-2.05 s, p90 2.8-3.55 s over 18 moves). Faster than the PID's, still
+        # 0.2-0.65 m/s, changing within seconds, and its position controller stands off the setpoint by what the
+        # offset correction leaves; the move's position trim (SetpointTrim) took the p90 over 18 moves from
+        # 2.8-3.55 s to 2.05-2.45 s over five runs, its median stays 1.70-1.95 s. Faster than the PID's, still
         assert median_s < PID_MEDIAN_MOVE_S[firmware], times_s
 
 
