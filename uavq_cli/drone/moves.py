@@ -47,8 +47,9 @@ SETPOINT_LEAD_S = {"ardupilot": 0.3, "px4": 0.0}
 # PX4 flies MPC_XY_P × (setpoint − position) + the feed-forward against a velocity estimate that SIH leaves 0.2-0.65
 # m/s off its position's motion, changing within seconds: the offset correction follows it about a second late
 # and the vehicle stands (what is left) / MPC_XY_P off. The trim, the integral of the setpoint's lead over the vehicle
-# reset each move, aims it that much further: on PX4 1.16 SITL the p90 went from 2.8-3.55 s to 2.05-2.45 s (gain 1;
-# 1.5 and 2 no better; docs/moves.md). Gain 0: none (ArduCopter tracks its setpoint; its lag is the lead's).
+# reset each move, aims it that much further: on PX4 1.16 SITL the p90 went from 2.8-3.55 s to 2.05-2.55 s (gain 1;
+# 1.5 and 2 no better), the median not under 1.7 s (docs/moves.md). Gain 0: none (ArduCopter tracks its setpoint;
+# its lag is the lead's).
 SETPOINT_TRIM = {"ardupilot": (0.0, 0.0), "px4": (1.0, 0.4)}
 # the start acceleration of a profiled move is the velocity's change over at least this long (vehicle time, s),
 # from the latest control ticks; none when those are older than ACCEL_WINDOW_MAX_S (a pause, a hold)
