@@ -7,9 +7,10 @@ the hover towards the hold point.
 but steered by a :class:`~uavq_cli.trajectory.ProfileFollower` in the PID's place. Each move is planned from the
 vehicle's position, ground velocity and acceleration (its velocity's change over the latest ticks), and each
 tick's profile setpoint, taken :data:`SETPOINT_LEAD_S` ahead of the vehicle's clock for the firmware, goes out as
-one position + velocity + acceleration setpoint (:func:`.setpoints.trajectory_setpoint`) that the autopilot's own
-position controller tracks. The hover, the gap filling and the hold below the minimum rate are the PID's (after such a hold the
-move is planned again from where the vehicle is).
+one position + velocity + acceleration setpoint (:func:`.setpoints.trajectory_setpoint`; the acceleration zero
+where :data:`ACCEL_FEED_FORWARD` says so) that the autopilot's own position controller tracks. The hover, the gap
+filling and the hold below the minimum rate are the PID's (after such a hold the move is planned again from where
+the vehicle is).
 
 :class:`Mover` is what :class:`~.backend.MavlinkBackend` flies with once airborne; the backend's flight
 check (fence, battery, estimator, mode) runs on every sample, and raises to end the move.
@@ -42,7 +43,16 @@ from .velocity_bias import SetpointTrim
 # vehicle ran 0.35-0.45 s behind the setpoint on moves from rest, and 0.3 s ahead took the median move from 1.70 s
 # to 1.50 s with no overshoot (0.45 s: no better). PX4 1.16 SITL is not helped (0.3 s: 2.23 s median against
 # 2.00 s, and 0.22 m of overshoot): its lag is the velocity estimate's offset, not a delay (docs/moves.md).
-SETPOINT_LEAD_S = {"ardupilot": 0.3, "px4": 0.0}
+SETPOINT_LEAD_S = {"ardupilot": 0.6, "px4": 0.0}
+# Whether a profiled move's setpoint carries the profile's acceleration as a feed-forward, per firmware. Not to
+# ArduCopter: GUIDED integrates the target it was last sent forward with that acceleration until the next one
+# comes (AC_PosControl's input_pos_vel_accel, up to GUID_TIMEOUT, 3 s), so a companion computer that stalls for a
+# second mid-move has the target run away at a growing speed (on SITL at 10x under load: 1.19 m past a cell, the
+# geofence landed it). Without it a stall runs on at the last velocity, as the paper's velocity commands do; the
+# longer lead makes up the lag: 4.7 SITL, 18 moves, median / p90 1.50 / 1.70 s twice (with it, lead 0.3 s:
+# 1.50-1.55 / 1.70-1.80 s; without it at lead 0.3 s 1.63 / 2.05 s, 0.45 s 1.55 / 1.90 s). PX4 holds its last
+# setpoint (no integration) until its offboard-loss failsafe.
+ACCEL_FEED_FORWARD = {"ardupilot": False, "px4": True}
 # The position trim of a profiled move, per firmware: (gain 1/s, bound m), uavq_cli.drone.velocity_bias.SetpointTrim.
 # PX4 flies MPC_XY_P × (setpoint − position) + the feed-forward against a velocity estimate that SIH leaves 0.2-0.65
 # m/s off its position's motion, changing within seconds: the offset correction follows it about a second late
@@ -79,6 +89,7 @@ class Mover:
         self.last_cell: Optional[Cell] = None
         self._vel_ticks: deque = deque(maxlen=8)  # (vehicle time s, velocity) of the latest control ticks
         self._trim: Optional[SetpointTrim] = None  # a profiled move's position trim (SETPOINT_TRIM), if any
+        self._no_accel: Optional[tuple[float, ...]] = None  # the zero acceleration sent instead (ACCEL_FEED_FORWARD)
         self._push_hover()
 
     # the room and the hold point are handed to the link as a Hover whenever either changes (one way: the
@@ -202,6 +213,8 @@ class Mover:
                 self._vel_ticks.append((tel.t_boot_s, self.velocity_m()))
                 if self._trim is not None:  # (the fall-back's hold of the target too)
                     cmd = (self._trim.update(tel.t_boot_s, cmd[0], pos), cmd[1], cmd[2])
+                if self._no_accel is not None:
+                    cmd = (cmd[0], cmd[1], self._no_accel)
                 self.link.track = sp = trajectory_setpoint(self.room, cmd, self.mavlink_cfg)
                 self.link.send_setpoint_pva_ned(sp)
             else:
@@ -226,6 +239,8 @@ class Mover:
         firmware = self.link.firmware
         gain_per_s, bound_m = SETPOINT_TRIM.get(firmware.key, (0.0, 0.0)) if firmware else (0.0, 0.0)
         self._trim = SetpointTrim(gain_per_s, bound_m) if gain_per_s > 0.0 else None  # each move its own
+        feed_accel = ACCEL_FEED_FORWARD.get(firmware.key, True) if firmware else True
+        self._no_accel = None if feed_accel else (0.0,) * len(pos)
         return ProfileFollower(plan, FALL_BEHIND_M, SETPOINT_LEAD_S.get(firmware.key, 0.0) if firmware else 0.0)
 
     def _acceleration(self, vel: tuple[float, ...]) -> Optional[tuple[float, ...]]:
@@ -261,7 +276,8 @@ class Mover:
                     raise MoveFailed(
                         f"move to cell {format_cell(cell)} held {tel.t_boot_s - start_s:.1f} s: LOCAL_POSITION_NED "
                         f"stayed at {tel.position_rate_hz:.1f} Hz, under the {MIN_POSITION_RATE_HZ:g} Hz minimum "
-                        f"(another ground station setting its rate, or a link too slow for it); the vehicle is hovering",
+                        f"(another ground station setting its rate, or a link too slow for it); "
+                        f"the vehicle is hovering",
                         reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True)
                 seq = self.wait_fresh_position(seq)
         finally:
