@@ -304,6 +304,26 @@ class WarmStart(Section):
                                                              "sessions from before it was recorded)")] = None
 
 
+MAX_VEHICLES = 16
+
+
+@dataclass(frozen=True)
+class TeamConfig(Section):
+    """A team of vehicles learning one room (docs/teams.md): vehicle 1 starts at ``grid.start``, vehicles 2 to
+    N at ``starts`` (in order). A one-vehicle session has no ``team`` key in config.json (see _trim)."""
+
+    vehicles: Annotated[int, Field(ge=1, le=MAX_VEHICLES, description="vehicles sharing the Q-table")] = 1
+    starts: Annotated[tuple[tuple[int, ...], ...], Field(description=(
+        "start cells of vehicles 2 to N (vehicle 1's is grid.start)"))] = ()
+    separation: Annotated[int, Field(ge=1, le=100, description=(
+        "K: cells any two vehicles hold are at least K apart in Chebyshev distance (1: never the same cell)"))] = 1
+
+    def __post_init__(self) -> None:
+        if len(self.starts) != self.vehicles - 1:
+            raise ValueError(f"{self.vehicles} vehicles need {self.vehicles} start cells, one per vehicle "
+                             f"(vehicle 1's is grid.start); {len(self.starts) + 1} given")
+
+
 @dataclass(frozen=True)
 class SessionConfig(Section):
     schema_version: Literal[1] = SCHEMA_VERSION
@@ -317,10 +337,12 @@ class SessionConfig(Section):
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     warm_start: Optional[WarmStart] = None
     flight: FlightConfig = field(default_factory=FlightConfig)
+    team: TeamConfig = field(default_factory=TeamConfig)
 
     def __post_init__(self) -> None:
         g = self.grid
         self._check_radius()
+        self._check_team()
         self._check_rmax_rewards()
         if g.levels is not None:  # the altitude fence (the levels + its margin) must fit under the ceiling
             top = g.level_altitude_m(g.levels) + self.mavlink.fence_margin_m
@@ -328,6 +350,15 @@ class SessionConfig(Section):
                 raise ValueError(f"level {g.levels} at {g.level_altitude_m(g.levels):g} m plus the fence margin "
                                  f"{self.mavlink.fence_margin_m:g} m reaches {top:g} m, above the ceiling "
                                  f"{g.ceiling_m:g} m")
+
+    def _check_team(self) -> None:
+        """Every vehicle's start a free cell of the room, none the goal, any two at least the separation apart."""
+        t, g = self.team, self.grid
+        if t.vehicles == 1:
+            return
+        from .team import check_starts
+
+        check_starts(g.to_grid(), (tuple(g.start),) + tuple(tuple(c) for c in t.starts), t.separation)
 
     def _check_rmax_rewards(self) -> None:
         """rmax values a route by its length: that needs rewards under which a shorter path is worth more
@@ -370,12 +401,14 @@ class SessionConfig(Section):
         data["grid"] = self.grid._trim(data["grid"])
         if self.flight == FlightConfig():  # a session flown as the paper flies keeps its config.json byte for byte
             data.pop("flight", None)
+        if self.team == TeamConfig():  # a one-vehicle session too
+            data.pop("team", None)
         return data
 
 
 _SECTIONS = {"grid": GridConfig, "rewards": RewardConfig, "learning": LearningConfig,
              "controller": ControllerConfig, "sim": SimConfig, "mavlink": MavlinkConfig, "planning": PlanningConfig,
-             "flight": FlightConfig}
+             "flight": FlightConfig, "team": TeamConfig}
 
 
 # the sections `uavq set` may change: where and how moves are flown. Everything else shaped what was learned.

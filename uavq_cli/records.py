@@ -57,16 +57,20 @@ class EpisodeSummary:
     ret: float
     flight_time_s: float
     greedy_optimal: bool
+    vehicle: Optional[int] = None  # a team's: the vehicle (1 to N) whose episode it was; None alone
 
     FIELDS = ("episode", "steps", "ret", "flight_time_s", "greedy_optimal")
 
     def to_json(self) -> dict:
-        return {"episode": self.episode, "steps": self.steps, "ret": self.ret, "flight_time_s": self.flight_time_s,
-                "greedy_optimal": self.greedy_optimal}
+        d = {"episode": self.episode, "steps": self.steps, "ret": self.ret, "flight_time_s": self.flight_time_s,
+             "greedy_optimal": self.greedy_optimal}
+        if self.vehicle is not None:
+            d["vehicle"] = self.vehicle
+        return d
 
     @classmethod
     def from_json(cls, d: dict) -> "EpisodeSummary":
-        return cls(d["episode"], d["steps"], d["ret"], d["flight_time_s"], d["greedy_optimal"])
+        return cls(d["episode"], d["steps"], d["ret"], d["flight_time_s"], d["greedy_optimal"], d.get("vehicle"))
 
 
 @dataclass(frozen=True)
@@ -104,6 +108,7 @@ class StepRecord:
     vehicle: VehicleState
     rng: tuple[int, int]
     greedy_optimal: Optional[bool] = None
+    team: Optional["TeamTag"] = None  # a team's step: which vehicle, which round; None alone
 
     def to_json(self) -> dict:
         """The journal line's object (key names and order as every uavq version wrote them). The
@@ -115,6 +120,8 @@ class StepRecord:
              "vel_mps": list(self.vehicle.vel_mps), "rng": list(self.rng)}
         if self.greedy_optimal is not None:
             d["opt"] = self.greedy_optimal
+        if self.team is not None:
+            d.update(self.team.to_json())
         return d
 
     @classmethod
@@ -125,18 +132,69 @@ class StepRecord:
         s, s2, rng = d["s"], d["s2"], d["rng"]
         opt = d.get("opt")
         traj = trajectory_rows(d.get("traj", [])) if trajectory else ()
+        team = TeamTag.from_json(d) if "vehicle" in d else None
         if len(s) == 3:  # a room with levels: 3-element cells, positions and velocities
             return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1]), _int(s[2])),
                        a=_int(d["a"]), r=_finite(d["r"], "r"), s2=(_int(s2[0]), _int(s2[1]), _int(s2[2])),
                        q=_finite(d["q"], "q"), done=bool(d["done"]), flight_s=_finite(d["flight_s"], "flight_s"),
                        trajectory=traj,
                        vehicle=VehicleState(_triple(d["pos_m"]), _triple(d["vel_mps"])),
-                       rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt))
+                       rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt), team=team)
         return cls(episode=_int(d["episode"]), k=_int(d["k"]), s=(_int(s[0]), _int(s[1])), a=_int(d["a"]),
                    r=_finite(d["r"], "r"), s2=(_int(s2[0]), _int(s2[1])), q=_finite(d["q"], "q"), done=bool(d["done"]),
                    flight_s=_finite(d["flight_s"], "flight_s"), trajectory=traj,
                    vehicle=VehicleState(_pair(d["pos_m"]), _pair(d["vel_mps"])),
-                   rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt))
+                   rng=rng_state_of(rng), greedy_optimal=None if opt is None else bool(opt), team=team)
+
+
+@dataclass(frozen=True)
+class TeamTag:
+    """What a team's journal record adds (docs/teams.md): ``vehicle`` (1 to N) flew it in ``round`` (the
+    team's lockstep rounds, 1-based: moves flown side by side share one); the first record committed in a
+    round carries ``plan``, the ``(vehicle, action)`` moves of the round's other vehicles, then in flight, so a
+    kill before they land loses nothing a resume cannot fly again exactly."""
+
+    vehicle: int
+    round: int
+    plan: tuple[tuple[int, int], ...] = ()
+
+    def to_json(self) -> dict:
+        d = {"vehicle": self.vehicle, "round": self.round}
+        if self.plan:
+            d["plan"] = [list(m) for m in self.plan]
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "TeamTag":
+        return cls(_int(d["vehicle"]), _int(d["round"]), tuple((_int(v), _int(a)) for v, a in d.get("plan", ())))
+
+
+RETURN_TYPE = "return"  # a journal record: a team vehicle's move back toward its start after its episode
+
+
+@dataclass(frozen=True)
+class ReturnRecord:
+    """One committed move of a team vehicle flying back to its start after reaching the goal: the journal's
+    ``{"t": "return", ...}`` line. Not a learning step: nothing is learned from it; it moves the vehicle's
+    held cell, so a resume finds every vehicle where it is."""
+
+    s: Cell
+    s2: Cell
+    a: int
+    flight_s: float
+    vehicle: VehicleState
+    team: TeamTag
+
+    def to_json(self) -> dict:
+        return {"t": RETURN_TYPE, "s": list(self.s), "a": self.a, "s2": list(self.s2), "flight_s": self.flight_s,
+                "pos_m": list(self.vehicle.pos_m), "vel_mps": list(self.vehicle.vel_mps), **self.team.to_json()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "ReturnRecord":
+        vec = _triple if len(d["s"]) == 3 else _pair
+        return cls(tuple(_int(x) for x in d["s"]), tuple(_int(x) for x in d["s2"]), _int(d["a"]),
+                   _finite(d["flight_s"], "flight_s"), VehicleState(vec(d["pos_m"]), vec(d["vel_mps"])),
+                   TeamTag.from_json(d))
 
 
 RNG_STATE_BOUND = 2**128  # PCG64's state and increment are 128-bit unsigned integers

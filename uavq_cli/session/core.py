@@ -150,7 +150,7 @@ class Session(SessionState):
         for i, rec in enumerate(tail.records):
             self.replay(rec, tail.first_line_no + i)
         if tail.records:
-            self.rng = _rng_from(self.rng_committed)
+            self.make_live_rngs()
         self.journal_offset = tail.end_offset
         self.last_crc = tail.last_crc
         if tail.torn is not None:

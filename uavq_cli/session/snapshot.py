@@ -44,10 +44,15 @@ class Snapshot:
     journal_last_crc32: Optional[str] = None  # CRC field of the journal line ending at journal_offset
     format: str = "uavq-state"
     schema_version: int = SCHEMA_VERSION
+    # a team's (docs/teams.md): {"round", "plan" (its moves still in flight), "tracks" (vehicles 2 to N, each as
+    # vehicle 1's top-level fields)}; absent in a one-vehicle session's state.json
+    team: Optional[dict] = None
 
     def to_json(self) -> dict:
         """The state.json object, sealed with ``state_sha256`` over all its other fields."""
         d = asdict(self)
+        if self.team is None:
+            d.pop("team")
         d["rng"], d["cell"] = list(self.rng), list(self.cell)
         d["vehicle"] = None if self.vehicle is None else self.vehicle.to_json()
         d["episodes"] = [e.to_json() for e in self.episodes]
@@ -105,8 +110,13 @@ class Snapshot:
             if not all(math.isfinite(x) for x in vehicle.pos_m + vehicle.vel_mps):
                 raise bad("field 'vehicle' holds a value that is not a finite number")
         episodes = get("episodes", list)
+        team = data.get("team")
+        if team is not None and not (isinstance(team, dict) and isinstance(team.get("round"), int)
+                                     and isinstance(team.get("plan"), list) and isinstance(team.get("tracks"), list)):
+            raise bad("field 'team' should be an object with a round, a plan and tracks")
         for i, e in enumerate(episodes):
-            if not isinstance(e, dict) or set(e) != _EPISODE_KEYS:
+            if not isinstance(e, dict) or not (set(e) == _EPISODE_KEYS or (team is not None and set(e) == _TEAM_EPISODE_KEYS
+                                                                          and isinstance(e["vehicle"], int))):
                 raise bad(f"episodes[{i}] should have exactly the fields {sorted(_EPISODE_KEYS)}")
             if not (isinstance(e["episode"], int) and isinstance(e["steps"], int)
                     and isinstance(e["ret"], num) and isinstance(e["flight_time_s"], num)
@@ -124,7 +134,7 @@ class Snapshot:
                    episodes=[EpisodeSummary.from_json(e) for e in episodes],
                    total_steps=get("total_steps", int, True), total_flight_s=float(get("total_flight_s", num)),
                    config_sha256=_str_or_none(data, "config_sha256"), q_sha256=_str_or_none(data, "q_sha256"),
-                   journal_last_crc32=_str_or_none(data, "journal_last_crc32"))
+                   journal_last_crc32=_str_or_none(data, "journal_last_crc32"), team=team)
 
 
 def state_digest(data: dict) -> str:
@@ -139,6 +149,32 @@ def _str_or_none(data: dict, key: str) -> Optional[str]:
 
 
 _EPISODE_KEYS = set(EpisodeSummary.FIELDS)
+_TEAM_EPISODE_KEYS = _EPISODE_KEYS | {"vehicle"}
+
+TEAM_STREAM = 31  # vehicle v > 1's generator is seeded [seed, TEAM_STREAM, v - 1]; vehicle 1's with the seed alone
+
+
+def team_rng_seed(seed: int, v: int):
+    """The seed of vehicle ``v``'s (0-based) random stream: the session's seed for the first, as a one-vehicle
+    session has it; for the others, derived from it."""
+    return seed if v == 0 else [seed, TEAM_STREAM, v]
+
+
+def _track_of(start, row, seed: int, v: int, bad):
+    """Vehicle ``v``'s (0-based, v ≥ 1) track from its state.json row (``team.tracks[v - 1]``), or its
+    initial track when ``row`` is None (a fresh session)."""
+    from .state import Track
+
+    if row is None:
+        return Track(start, 1, 0, start, 0.0, 0.0, None, rng_state(np.random.default_rng(team_rng_seed(seed, v))))
+    try:
+        veh = row["vehicle"]
+        vehicle = None if veh is None else VehicleState(tuple(float(x) for x in veh["pos_m"]),
+                                                        tuple(float(x) for x in veh["vel_mps"]))
+        return Track(start, int(row["episode"]), int(row["k"]), tuple(int(x) for x in row["cell"]),
+                     float(row["ep_return"]), float(row["ep_flight_s"]), vehicle, rng_state_of(row["rng"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise bad(f"malformed ({exc!s})") from None
 _TYPE_NAMES = {int: "a whole number", str: "a string", list: "a list", (int, float): "a number"}
 
 

@@ -15,13 +15,50 @@ from ..errors import SessionCorrupt
 from ..grid import format_cell
 from ..learner import Learner, PlannedStep, flat_cell
 from ..qlearning import convergence, greedy_is_optimal
-from ..records import EpisodeSummary, StepRecord
+from ..records import RETURN_TYPE, EpisodeSummary, ReturnRecord, StepRecord
 from ..storage import HEADER_TYPE, iter_journal, line_before, line_crc
 from .layout import JOURNAL_FILE, STATE_FILE
-from .snapshot import Snapshot, _rng_from
+from .snapshot import Snapshot, _rng_from, _track_of
 
 
 RESET_TYPE = "reset"  # a journal record: the episode in progress starts over from the start cell
+
+
+class Track:
+    """One vehicle's own part of the state: its start, its episode and step, the cell it holds, its episode's
+    return and flight time, where the simulator left it, and its random stream (docs/teams.md). A one-vehicle
+    session has one; the session's ``episode``, ``k``, ``cell``, ... are its first vehicle's."""
+
+    __slots__ = ("start", "episode", "k", "cell", "ep_return", "ep_flight_s", "vehicle", "rng", "rng_committed")
+
+    def __init__(self, start, episode: int, k: int, cell, ep_return: float, ep_flight_s: float, vehicle,
+                 rng_committed):
+        self.start, self.episode, self.k, self.cell = tuple(start), episode, k, tuple(cell)
+        self.ep_return, self.ep_flight_s, self.vehicle = ep_return, ep_flight_s, vehicle
+        self.rng_committed = tuple(rng_committed)
+        self.rng = _rng_from(self.rng_committed)
+
+    @property
+    def returning(self) -> bool:
+        """A team vehicle between episodes, still flying back to its start (a vehicle alone is put back there
+        at once: it flies straight back, with nothing in its way)."""
+        return self.k == 0 and self.cell != self.start
+
+    def to_json(self) -> dict:
+        return {"episode": self.episode, "k": self.k, "cell": list(self.cell), "ep_return": self.ep_return,
+                "ep_flight_s": self.ep_flight_s, "vehicle": None if self.vehicle is None else self.vehicle.to_json(),
+                "rng": list(self.rng_committed)}
+
+
+def _of_first(name: str):
+    """A session attribute that is its first vehicle's (:class:`Track`)."""
+    def get(self):
+        return getattr(self.tracks[0], name)
+
+    def put(self, value):
+        setattr(self.tracks[0], name, value)
+
+    return property(get, put)
 
 
 class SessionState:
@@ -29,17 +66,48 @@ class SessionState:
     ``chained`` and ``_dist`` before restoring a snapshot into it."""
 
     learner: Learner | None = None
+    episode = _of_first("episode")
+    k = _of_first("k")
+    cell = _of_first("cell")
+    ep_return = _of_first("ep_return")
+    ep_flight_s = _of_first("ep_flight_s")
+    vehicle = _of_first("vehicle")
+    rng = _of_first("rng")
+    rng_committed = _of_first("rng_committed")
+
+    @property
+    def n_vehicles(self) -> int:
+        return len(self.tracks)
+
+    def team_tag(self, v: int, plan=()):
+        """The tag a record of vehicle ``v`` (0-based) carries in this round: None in a one-vehicle session,
+        whose records are as they always were."""
+        from ..records import TeamTag
+
+        return None if len(self.tracks) == 1 else TeamTag(v + 1, self.round + (0 if self.pending else 1), tuple(plan))
 
     def _restore(self, snap: Snapshot, q: np.ndarray) -> None:
         """Set the in-memory state to what ``snap`` and its Q-table hold (the journal not yet replayed)."""
+        from ..team import vehicle_starts
+
         self.q = np.array(q)  # writable copy
         self.generation = snap.generation
         self.config_sha256 = snap.config_sha256
-        self.rng = _rng_from(snap.rng)
-        self.rng_committed = tuple(snap.rng)
-        self.episode, self.k, self.cell = snap.episode, snap.k, tuple(snap.cell)
-        self.ep_return, self.ep_flight_s = snap.ep_return, snap.ep_flight_s
-        self.vehicle = snap.vehicle
+        starts = vehicle_starts(self.config)
+        self.tracks = [Track(starts[0], snap.episode, snap.k, snap.cell, snap.ep_return, snap.ep_flight_s,
+                             snap.vehicle, snap.rng)]
+        team = snap.team or {}
+        if len(starts) > 1:
+            rows = team.get("tracks") or [None] * (len(starts) - 1)
+            if len(rows) != len(starts) - 1:
+                raise SessionCorrupt(f"{self.path / STATE_FILE}: holds {len(rows) + 1} vehicles, the config "
+                                     f"{len(starts)}")
+            for v, (start, row) in enumerate(zip(starts[1:], rows), 1):
+                self.tracks.append(_track_of(start, row, self.config.learning.seed, v,
+                                             lambda what: SessionCorrupt(f"{self.path / STATE_FILE}: team.tracks"
+                                                                         f"[{v - 1}]: {what}")))
+        self.round = int(team.get("round", 0))
+        self.pending = [tuple(m) for m in team.get("plan", ())]
         self.episodes = snap.episodes
         self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
         self.snapshot_records = snap.journal_records
@@ -92,21 +160,77 @@ class SessionState:
                                      f"first line may hold one")
             self.journal_records += 1
             return
+        where = f"{self.path / JOURNAL_FILE} line {line_no}"
+        if rec.get("t") == RETURN_TYPE:
+            self._replay_return(rec, where)
+            return
         try:
             step = StepRecord.from_json(rec, trajectory=False)
         except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: malformed step record ({exc!s})") from None
-        if (step.episode, step.k, step.s) != (self.episode, self.k, self.cell):
-            where = f"{self.path / JOURNAL_FILE} line {line_no}"
-            raise SessionCorrupt(f"{where}: records episode {step.episode} step {step.k} at {step.s}, but the session "
-                                 f"is at episode {self.episode} step {self.k} at {self.cell}: the journal does not "
-                                 f"follow on")
+            raise SessionCorrupt(f"{where}: malformed step record ({exc!s})") from None
+        track = self._track_of(step.team, where)
+        if (step.episode, step.k, step.s) != (track.episode, track.k, track.cell) or track.returning:
+            who = "" if step.team is None else f"vehicle {step.team.vehicle} "
+            raise SessionCorrupt(f"{where}: records {who}episode {step.episode} step {step.k} at {step.s}, but the "
+                                 f"{'vehicle' if who else 'session'} is at episode {track.episode} step {track.k} at "
+                                 f"{track.cell}{' flying back to its start' if track.returning else ''}: the journal "
+                                 f"does not follow on")
         if (not (0 <= step.a < self.grid.n_actions) or not self.grid.is_free(step.s2)
                 or self.grid.step(step.s, step.a) != step.s2):
-            raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: action {step.a} from {step.s} cannot "
-                                 f"lead to {step.s2}")
+            raise SessionCorrupt(f"{where}: action {step.a} from {step.s} cannot lead to {step.s2}")
+        self._check_round(step.team, step.a, where)
         self._advance(step, replaying=True)
         self.journal_records += 1
+
+    def _track_of(self, tag, where: str) -> Track:
+        """The vehicle a record is of: a team's names its vehicle, a one-vehicle session's names none."""
+        if (tag is None) != (len(self.tracks) == 1) or (tag is not None and not 1 <= tag.vehicle <= len(self.tracks)):
+            said = "no vehicle" if tag is None else f"vehicle {tag.vehicle}"
+            raise SessionCorrupt(f"{where}: a record of {said} in a session of {len(self.tracks)} vehicle"
+                                 f"{'s' if len(self.tracks) > 1 else ''}: the journal is not this session's")
+        return self.tracks[0 if tag is None else tag.vehicle - 1]
+
+    def _check_round(self, tag, a: int, where: str) -> None:
+        """A team record follows on the rounds: the next of its round's planned moves, or the first of the next
+        round once the last round's have all landed."""
+        if tag is None:
+            return
+        if (tag.vehicle, a) in self.pending and tag.round == self.round and not tag.plan:
+            return
+        if not self.pending and tag.round == self.round + 1:
+            return
+        raise SessionCorrupt(f"{where}: vehicle {tag.vehicle}'s move in round {tag.round} where the session is in "
+                             f"round {self.round} with {len(self.pending)} moves still to land: the journal does not "
+                             f"follow on")
+
+    def _follow_round(self, tag, a: int) -> None:
+        """Advance the rounds past a team record (checked by :meth:`_check_round` when replayed)."""
+        if tag is None:
+            return
+        if tag.round == self.round and (tag.vehicle, a) in self.pending:
+            self.pending.remove((tag.vehicle, a))
+        else:
+            self.round, self.pending = tag.round, list(tag.plan)
+
+    def _replay_return(self, rec: dict, where: str) -> None:
+        try:
+            ret = ReturnRecord.from_json(rec)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise SessionCorrupt(f"{where}: malformed return record ({exc!s})") from None
+        track = self._track_of(ret.team, where)
+        if (not track.returning or ret.s != track.cell or not (0 <= ret.a < self.grid.n_actions)
+                or not self.grid.is_free(ret.s2) or self.grid.step(ret.s, ret.a) != ret.s2):
+            raise SessionCorrupt(f"{where}: vehicle {ret.team.vehicle}'s flight back from {ret.s} to {ret.s2} does "
+                                 f"not follow on (it is at {track.cell}, episode {track.episode} step {track.k})")
+        self._check_round(ret.team, ret.a, where)
+        self._advance_return(ret)
+        self.journal_records += 1
+
+    def _advance_return(self, ret) -> None:
+        """Apply a team vehicle's move back toward its start: it holds the cell it reached."""
+        self._follow_round(ret.team, ret.a)
+        track = self.tracks[ret.team.vehicle - 1]
+        track.cell, track.vehicle = ret.s2, ret.vehicle
 
     def _advance(self, step: StepRecord, planned: PlannedStep | None = None, replaying: bool = False) -> None:
         """Apply a step to the in-memory state: its Q update (or the table ``planned`` computed before the
@@ -118,32 +242,46 @@ class SessionState:
         else:
             # replaying: the recorded value, then the step's planning again, exactly as it ran
             self.learner.apply(self.q, s, a, step.s2, step.r, step.done, step.q, self.total_steps)
+        self._follow_round(step.team, a)
+        t = self.tracks[0 if step.team is None else step.team.vehicle - 1]
         # replaying: the generator as the step left it is rng_committed; :meth:`_load` makes it the live
         # generator once, after the last replayed step (building one per step would cost more than the step)
-        self.rng_committed = step.rng
-        self.k += 1
-        self.ep_return += step.r
-        self.ep_flight_s += step.flight_s
+        t.rng_committed = step.rng
+        t.k += 1
+        t.ep_return += step.r
+        t.ep_flight_s += step.flight_s
         self.total_steps += 1
         self.total_flight_s += step.flight_s
-        self.vehicle = step.vehicle
-        self.cell = step.s2
+        t.vehicle = step.vehicle
+        t.cell = step.s2
         if step.done:
-            self.episodes.append(EpisodeSummary(self.episode, self.k, self.ep_return, self.ep_flight_s,
-                                                bool(step.greedy_optimal)))
-            self.episode += 1
-            self._restart()
+            self.episodes.append(EpisodeSummary(t.episode, t.k, t.ep_return, t.ep_flight_s,
+                                                bool(step.greedy_optimal),
+                                                None if step.team is None else step.team.vehicle))
+            t.episode += 1
+            self._restart(t)
 
-    def _restart(self) -> None:
-        """The episode's counters back to its start, at the start cell."""
-        self.k = 0
-        self.cell = self.grid.start
-        self.ep_return = 0.0
-        self.ep_flight_s = 0.0
+    def _restart(self, track: Track | None = None) -> None:
+        """The episode's counters back to its start. A vehicle alone is back at its start cell (it flies straight
+        back, as a reposition); a team's vehicle still holds the goal, and flies back through the team's
+        reservations, each move a journalled ``return`` (docs/teams.md)."""
+        t = self.tracks[0] if track is None else track
+        t.k = 0
+        if len(self.tracks) == 1:
+            t.cell = t.start
+        t.ep_return = 0.0
+        t.ep_flight_s = 0.0
 
-    def rewind_rng(self) -> None:
-        """Put the generator back to the state of the last committed step (undo a failed move's draws)."""
-        self.rng = _rng_from(self.rng_committed)
+    def make_live_rngs(self) -> None:
+        """Every vehicle's live generator from the state its last committed step left (after a replay)."""
+        for t in self.tracks:
+            t.rng = _rng_from(t.rng_committed)
+
+    def rewind_rng(self, v: int = 0) -> None:
+        """Put vehicle ``v``'s generator back to the state of its last committed step (undo a failed move's
+        draws, or a team vehicle's that waits)."""
+        t = self.tracks[v]
+        t.rng = _rng_from(t.rng_committed)
 
     def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
         # one line read back from the journal (not the file): the next load checks it is still there
@@ -155,7 +293,10 @@ class SessionState:
                         journal_offset=self.journal_offset, journal_records=self.journal_records, rng=self.rng_committed, episode=self.episode,
                         k=self.k, cell=self.cell, ep_return=self.ep_return, ep_flight_s=self.ep_flight_s,
                         vehicle=self.vehicle, episodes=self.episodes, total_steps=self.total_steps,
-                        total_flight_s=self.total_flight_s, config_sha256=self.config_sha256)
+                        total_flight_s=self.total_flight_s, config_sha256=self.config_sha256,
+                        team=None if len(self.tracks) == 1 else {
+                            "round": self.round, "plan": [list(m) for m in self.pending],
+                            "tracks": [t.to_json() for t in self.tracks[1:]]})
 
     @property
     def distances(self) -> np.ndarray:

@@ -1,0 +1,89 @@
+"""A team of vehicles in one room (docs/teams.md): where each starts, the cells each holds, and the rule that
+keeps them apart. Pure functions of the room and the vehicles' cells: the training loop (one round of moves,
+:func:`uavq_cli.training.train`), the journal's replay and the tests all ask here.
+
+Distances between cells are Chebyshev (the most any coordinate differs): with a separation of K cells, two
+vehicles never hold cells closer than K that way, so K = 1 means never the same cell and K = 2 leaves a free
+cell between them in every direction, diagonals included.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Iterable, Optional, Sequence
+
+from .grid import Cell, Grid, format_cell
+
+
+def vehicle_starts(config) -> list[Cell]:
+    """Every vehicle's start cell, vehicle 1's (``grid.start``) first."""
+    return [tuple(config.grid.start)] + [tuple(c) for c in config.team.starts]
+
+
+def cell_distance(a: Cell, b: Cell) -> int:
+    """The Chebyshev distance between two cells, in cells."""
+    return max(abs(x - y) for x, y in zip(a, b))
+
+
+def too_close(cell: Cell, others: Iterable[Cell], separation: int) -> bool:
+    """Whether ``cell`` is nearer than ``separation`` to any of ``others`` (cells other vehicles hold)."""
+    return any(cell_distance(cell, c) < separation for c in others)
+
+
+def check_starts(grid: Grid, starts: Sequence[Cell], separation: int) -> None:
+    """ValueError naming the first start cell that is not a free cell, is the goal, or is nearer than
+    ``separation`` to an earlier vehicle's."""
+    for i, c in enumerate(starts, 1):
+        if len(c) != grid.dims or not grid.contains(c):
+            raise ValueError(f"vehicle {i}'s start {','.join(map(str, c))} is not a cell of the room")
+        if not grid.is_free(c):
+            raise ValueError(f"vehicle {i}'s start {format_cell(c)} is on an obstacle")
+        if c == grid.goal:
+            raise ValueError(f"vehicle {i}'s start {format_cell(c)} is the goal")
+        for j, d in enumerate(starts[:i - 1], 1):
+            if cell_distance(c, d) < separation:
+                what = "the same cell as" if c == d else f"nearer than {separation} cells to"
+                raise ValueError(f"vehicle {i}'s start {format_cell(c)} is {what} vehicle {j}'s {format_cell(d)} "
+                                 f"(--separation {separation})")
+
+
+def spread_starts(grid: Grid, first: Cell, n: int, separation: int) -> list[Cell]:
+    """``n`` start cells spread over the room: ``first`` (vehicle 1's), then each next vehicle's the free
+    cell (not the goal) farthest, in the least of its distances, from those chosen, ties to the lowest cell
+    in (x, y[, z]) order. ValueError if the room has no room for ``n`` vehicles that far apart."""
+    starts = [tuple(first)]
+    cells = [c for c in grid.free_cells() if c != grid.goal]
+    while len(starts) < n:
+        best, best_d = None, -1
+        for c in cells:
+            d = min(cell_distance(c, s) for s in starts)
+            if d > best_d:
+                best, best_d = c, d
+        if best is None or best_d < separation:
+            raise ValueError(f"the room has no free cells for {n} vehicles {separation} cells apart "
+                             f"(--vehicles, --separation)")
+        starts.append(best)
+    return starts
+
+
+def step_toward(grid: Grid, frm: Cell, to: Cell, blocked) -> Optional[int]:
+    """The action of the first move of a shortest path from ``frm`` to ``to`` through free cells that
+    ``blocked(cell)`` does not refuse (a vehicle flying back to its start), the lowest action on ties; None
+    when no such path exists now."""
+    if frm == to:
+        return None
+    first = {}
+    seen = {frm}
+    queue = deque([frm])
+    while queue:
+        c = queue.popleft()
+        for a in range(grid.n_actions):
+            nxt = grid.step(c, a)
+            if nxt in seen or nxt == c or blocked(nxt):
+                continue
+            seen.add(nxt)
+            first[nxt] = first.get(c, a)
+            if nxt == to:
+                return first[nxt]
+            queue.append(nxt)
+    return None
