@@ -61,6 +61,17 @@ class Owned:
         self.close()
 
 
+class Fleet(Owned, list):
+    """A team's backends, one per vehicle (``fleet[v]``), owned and closed together."""
+
+    name = "fleet"
+    live_position_m = None
+
+    def close(self) -> None:
+        for be in self:
+            be.close()
+
+
 BACKENDS = ("sim", "mavlink")
 
 
@@ -99,6 +110,15 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
                             "backend none): fly it with --backend sim, or --backend mavlink --connect URL (uavq set "
                             "NAME --backend ... makes that its default)")
     check_backend_options(kind, connect, sim_speed)
+    if cfg.team.vehicles > 1:
+        if kind != "sim" or sim_speed is not None:
+            raise InvalidConfig(f"a team of {cfg.team.vehicles} vehicles flies on the simulator, unpaced, for now: "
+                                f"leave out --backend mavlink and --sim-speed")
+        from .sim import SimBackend
+
+        return Fleet([SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed,
+                                 grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg), flight=cfg.flight, vehicle=v)
+                      for v in range(cfg.team.vehicles)])
     if kind == "sim":
         from .sim import SimBackend
 

@@ -114,6 +114,12 @@ def _disagreement(replayed: Session, snap: Snapshot, q: Optional[np.ndarray] = N
             mine, theirs = tuple(mine), tuple(theirs)
         if mine != theirs:
             return name
+    if snap.team is not None or replayed.n_vehicles > 1:  # a team: every other vehicle's track, the round
+        team = snap.team or {}
+        if [t.to_json() for t in replayed.tracks[1:]] != team.get("tracks"):
+            return "team.tracks"
+        if (replayed.round, [list(m) for m in replayed.pending]) != (team.get("round"), team.get("plan")):
+            return "team.round"
     if q is not None and not np.array_equal(replayed.q, q):
         *cell, a = (int(v) for v in np.argwhere(replayed.q != q)[0])  # (x, y) or (x, y, z), then the action
         return f"the Q-table (first at Q({','.join(str(v + 1) for v in cell)}, action {a}))"

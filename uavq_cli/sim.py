@@ -183,13 +183,15 @@ class SimBackend(Owned):
 
     def __init__(self, sim_cfg: SimConfig, ctl_cfg: ControllerConfig, cell_size_m: float, seed: int,
                  speed: float | None = None, grid: Grid | None = None,
-                 levels_m: tuple[float, float] | None = None, flight: FlightConfig | None = None):
+                 levels_m: tuple[float, float] | None = None, flight: FlightConfig | None = None,
+                 vehicle: int = 0):
         """``speed``: fly at that many times real time (sleeping out each move's flight time), so a person
         can watch; None flies as fast as the CPU allows. Pacing changes nothing that is learned.
         ``grid``: moves to cells that are not free in it are refused, as a drone refuses them.
         ``levels_m``: a room with levels, ``(lowest level's altitude, level spacing)`` in m: cells are
         ``(x, y, z)`` and every move is flown in 3-D.
-        ``flight``: how moves are flown (None: the paper's PID, as ``FlightConfig()``)."""
+        ``flight``: how moves are flown (None: the paper's PID, as ``FlightConfig()``).
+        ``vehicle``: a team's vehicle (0-based): its gusts and noise are its own draws."""
         self.sim_cfg, self.ctl_cfg, self.cell_size_m, self.seed = sim_cfg, ctl_cfg, cell_size_m, seed
         self.grid = grid
         self.speed = speed
@@ -199,6 +201,7 @@ class SimBackend(Owned):
         self.vehicle: KinematicSim | None = None
         self.live_position_m: tuple[float, ...] | None = None
         self._noisy = sim_cfg.gust_std_mps > 0 or sim_cfg.noise_std_m > 0
+        self._stream = [vehicle] if vehicle else []
 
     def _center(self, cell: Cell) -> tuple[float, ...]:
         if len(cell) != (2 if self.levels_m is None else 3):
@@ -240,7 +243,7 @@ class SimBackend(Owned):
         if self.grid is not None and not self.grid.is_free(target):
             raise BackendError(f"cell {format_cell(target)} is not a free cell of the grid")
         yaw = math.radians(self.sim_cfg.yaw_deg)
-        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1]]) if self._noisy else None
+        rng = np.random.default_rng([self.seed, 1, tag[0], tag[1], *self._stream]) if self._noisy else None
         return fly_sim_move(self.vehicle, self.pid, self._center(target), self.ctl_cfg, yaw, rng,
                             self.sim_cfg.gust_std_mps, self.sim_cfg.noise_std_m, flight=self.flight)
 

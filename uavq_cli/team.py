@@ -67,9 +67,19 @@ def spread_starts(grid: Grid, first: Cell, n: int, separation: int) -> list[Cell
 
 
 def step_toward(grid: Grid, frm: Cell, to: Cell, blocked) -> Optional[int]:
-    """The action of the first move of a shortest path from ``frm`` to ``to`` through free cells that
-    ``blocked(cell)`` does not refuse (a vehicle flying back to its start), the lowest action on ties; None
-    when no such path exists now."""
+    """The action of a vehicle's next move back to its start: the first move of a shortest path from ``frm``
+    to ``to`` through free cells that ``blocked(cell)`` does not refuse, the lowest action on ties; with no
+    such path, the first move of a shortest path through the room's free cells whose first cell is not
+    refused (the vehicles in the way will have moved on); None when that is refused too (it waits)."""
+    a = _first_move(grid, frm, to, blocked)
+    if a is None:
+        a = _first_move(grid, frm, to, lambda c: False)
+        if a is not None and blocked(grid.step(frm, a)):
+            return None
+    return a
+
+
+def _first_move(grid: Grid, frm: Cell, to: Cell, blocked) -> Optional[int]:
     if frm == to:
         return None
     first = {}

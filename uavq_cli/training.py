@@ -148,11 +148,15 @@ def _begin(backend: Backend, session: Session, info) -> None:
         raise TrainingInterrupted(f"{exc}; no learning move was in flight", exc.reason, exc.safe) from None
 
 
-def commit_flown_step(session: Session, s, a: int, s2, r: float, done: bool, move) -> StepRecord:
-    """Learn from one flown move and make it durable: the learner's Q update (and, with planning, the table the
-    step leaves, computed on a copy that goes live at the commit), the greedy policy judged at the goal, one
-    journal record. Training and the Gymnasium environment's journal (:mod:`uavq_cli.env`) both commit here."""
+def commit_flown_step(session: Session, s, a: int, s2, r: float, done: bool, move, v: int = 0,
+                      plan: Sequence[tuple[int, int]] = ()) -> StepRecord:
+    """Learn from one flown move of vehicle ``v`` (0-based; a one-vehicle session's is 0) and make it durable:
+    the learner's Q update (and, with planning, the table the step leaves, computed on a copy that goes live
+    at the commit), the greedy policy judged at the goal, one journal record (a team's carries ``plan``, its
+    round's moves still in flight, when it is the round's first). Training and the Gymnasium environment's
+    journal (:mod:`uavq_cli.env`) both commit here."""
     learner, grid, qs = session.learner, session.grid, session.q
+    track = session.tracks[v]
     q_new = learner.update_value(qs, s, a, r, s2, done)
     planned = (learner.plan_step(qs, s, a, s2, r, done, q_new, session.total_steps)
                if learner.planner is not None else None)
@@ -161,10 +165,10 @@ def commit_flown_step(session: Session, s, a: int, s2, r: float, done: bool, mov
         if done:  # judged as if committed, without touching the live table (a Ctrl-C may land here)
             opt = (greedy_is_optimal(planned.q, grid, session.distances) if planned is not None
                    else greedy_is_optimal(qs, grid, session.distances, override=(s, a, q_new)))
-        record = StepRecord(episode=session.episode, k=session.k, s=s, a=a, r=r, s2=s2, q=q_new, done=done,
+        record = StepRecord(episode=track.episode, k=track.k, s=s, a=a, r=r, s2=s2, q=q_new, done=done,
                             flight_s=round(move.flight_time_s, 6), trajectory=move.trajectory,
                             vehicle=VehicleState(move.end_pos_m, move.end_vel_mps),
-                            rng=rng_state(session.rng), greedy_optimal=opt)
+                            rng=rng_state(track.rng), greedy_optimal=opt, team=session.team_tag(v, plan))
         session.commit_step(record, planned)
     except BaseException:
         if planned is not None:
@@ -181,6 +185,8 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
     a :class:`TrainingCallback`, told of the progress too). ``stop_on_proof`` (a session that
     plans): stop as soon as the flown moves prove the greedy path optimal (``Session.proof``), before any
     move if they already do, after any step (mid-episode too: no further flight can improve the path)."""
+    if session.n_vehicles > 1:
+        return train_team(session, backend, episodes, max_steps, callback, land, stop_on_proof)
     cb = _QUIET if callback is None else callback
     grid, learner = session.grid, session.learner
     result = TrainResult()
@@ -262,6 +268,183 @@ def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Opti
         raise
     session.checkpoint()
     tell_warnings()
+    return result
+
+
+@dataclass(frozen=True)
+class TeamMove:
+    """One vehicle's move in a team's round: a learning move (``learning``), or one cell of its flight back
+    to its start (nothing learned)."""
+
+    v: int
+    a: int
+    s: Cell
+    s2: Cell
+    r: float = 0.0
+    done: bool = False
+    eps: float = 0.0
+    learning: bool = True
+
+
+def plan_round(session: Session) -> list[TeamMove]:
+    """The moves of the team's next round (docs/teams.md), deciding vehicle by vehicle in index order on the
+    table as the last round left it: a learning vehicle draws its ε-greedy action from its own stream; a
+    vehicle back from the goal takes the next cell of a shortest free path to its start. Each reserves its
+    target on top of its own cell; a target another vehicle holds or reserved (nearer than the separation)
+    is refused: the vehicle yields to the free action of highest value that moves it (lowest index on ties),
+    so it makes way rather than holding its cell; else to a move into a wall (it stays, and learns the
+    wall), else it waits this round, its draws undone. Vehicles back from the goal decide first. A
+    round a kill interrupted (``session.pending``) is the rest of that round, flown as it was planned."""
+    grid, learner, tracks = session.grid, session.learner, session.tracks
+    sep = session.config.team.separation
+    if session.pending:
+        out = []
+        for vno, a in session.pending:
+            v, t = vno - 1, tracks[vno - 1]
+            if t.returning:
+                out.append(TeamMove(v, a, t.cell, grid.step(t.cell, a), learning=False))
+            else:
+                draw_uniforms(t.rng)  # the draws it made when the round was planned
+                s2, r, done = learner.transition(t.cell, a)
+                out.append(TeamMove(v, a, t.cell, s2, r, done, learner.epsilon_at(t.episode)))
+        return out
+    from .team import step_toward, too_close
+
+    held = [[t.cell] for t in tracks]
+    out = []
+    # the vehicles back from the goal decide first (they clear the goal and the cells around it), then the
+    # learning ones, each in index order
+    for v in sorted(range(len(tracks)), key=lambda w: (not tracks[w].returning, w)):
+        t = tracks[v]
+        others = [c for w, cells in enumerate(held) if w != v for c in cells]
+
+        def blocked(c, t=t, others=others):
+            return c != t.cell and too_close(c, others, sep)
+
+        if t.returning:
+            a = step_toward(grid, t.cell, t.start, blocked)
+            if a is not None:
+                s2 = grid.step(t.cell, a)
+                held[v].append(s2)
+                out.append(TeamMove(v, a, t.cell, s2, learning=False))
+            continue
+        u_explore, u_pick = draw_uniforms(t.rng)
+        eps = learner.epsilon_at(t.episode)
+        a = learner.act(session.q, t.cell, eps, u_explore, u_pick)
+        if blocked(grid.step(t.cell, a)):
+            row = session.q[grid.index(t.cell)].tolist()
+            free = [b for b in range(grid.n_actions) if not blocked(grid.step(t.cell, b))]
+            if not free:
+                session.rewind_rng(v)  # a wait is not a step: nothing drawn, nothing learned
+                continue
+            a = max(free, key=lambda b: (grid.step(t.cell, b) != t.cell, row[b], -b))
+        s2, r, done = learner.transition(t.cell, a)
+        held[v].append(s2)
+        out.append(TeamMove(v, a, t.cell, s2, r, done, eps))
+    return out
+
+
+def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[int] = None,
+               callback: Optional[TrainingCallback] = None, land: bool = True,
+               stop_on_proof: bool = False) -> TrainResult:
+    """:func:`train` for a team (docs/teams.md): ``fleet`` holds one backend per vehicle (``fleet[v]``). The
+    vehicles fly in lockstep rounds (:func:`plan_round`); a round's moves land in the order of their flight
+    times (ties by vehicle) and are committed in that order, the first carrying the others' plan. Training
+    stops only between rounds, never cutting one (so a session stopped and resumed is the session flown in
+    one go): after the round in which the run's ``episodes``-th episode ended, after the round in which its
+    ``max_steps``-th learning step landed, when a finished episode's
+    ``callback.stop_after_episode`` says so, or, ``stop_on_proof``, when the flown moves prove the greedy path
+    from the room's start optimal."""
+    from .records import ReturnRecord
+
+    cb = _QUIET if callback is None else callback
+    result = TrainResult()
+    try:
+        session.grid.check_reachable(session.distances)
+    except ValueError as exc:
+        raise InvalidConfig(str(exc)) from None
+    stop_on_proof = stop_on_proof and session.model is not None
+    if not session.pending:
+        if stop_on_proof and session.proof(with_moves=False).proved:
+            result.stopped = TrainEnd.PROVED
+            return result
+        if all(t.k == 0 for t in session.tracks) and cb.stop_after_episode(session):
+            result.stopped = TrainEnd.CONVERGED
+            return result
+    info = cb.on_info
+    for w in session.warnings:
+        info(w)
+    cb.on_begin(session)
+    try:
+        for v, t in enumerate(session.tracks):
+            try:
+                fleet[v].begin(t.cell, t.vehicle, info)
+            except MoveFailed as exc:
+                raise TrainingInterrupted(f"vehicle {v + 1}: {exc}; no learning move was in flight", exc.reason,
+                                          exc.safe) from None
+        while True:
+            finished_before = len(result.episodes_finished)
+            if not session.pending:  # a round boundary: the only place a team stops
+                if len(result.episodes_finished) >= episodes:
+                    break
+                if max_steps is not None and result.steps >= max_steps:
+                    result.stopped = TrainEnd.MAX_STEPS
+                    break
+            moves = plan_round(session)
+            flown = []
+            try:
+                for m in moves:
+                    t = session.tracks[m.v]
+                    if m.learning:
+                        cb.on_move(session, MoveStart(m.s, m.a, m.s2, m.eps))
+                    flown.append((m, fleet[m.v].fly_move(m.s2, (t.episode, t.k) if m.learning else (0, t.episode))))
+            except BaseException as exc:
+                for m in moves:
+                    session.rewind_rng(m.v)
+                if isinstance(exc, KeyboardInterrupt):
+                    raise TrainingInterrupted("interrupted during a round of moves; none of them was committed",
+                                              StopReason.INTERRUPTED) from None
+                if isinstance(exc, MoveFailed):
+                    raise TrainingInterrupted(f"a move of the round failed and none was committed: {exc}",
+                                              exc.reason, exc.safe) from None
+                raise
+            flown.sort(key=lambda mm: (mm[1].flight_time_s, mm[0].v))  # the order they land in
+            for i, (m, move) in enumerate(flown):
+                plan = [(o.v + 1, o.a) for o, _ in sorted(flown[i + 1:], key=lambda mm: mm[0].v)] if i == 0 else ()
+                if not m.learning:
+                    session.commit_return(ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
+                                                       VehicleState(move.end_pos_m, move.end_vel_mps),
+                                                       session.team_tag(m.v, plan)))
+                    continue
+                t = session.tracks[m.v]
+                episode = t.episode
+                record = commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan)
+                result.steps += 1
+                cb.on_step(session, record)
+                if m.done:
+                    result.episodes_finished.append(episode)
+                    cb.on_episode(session, session.episodes[-1])
+            if not moves and not session.pending:
+                raise TrainingInterrupted("no vehicle of the team can move (each is boxed in by the others); "
+                                          "every completed step is saved", StopReason.FAILED)
+            if stop_on_proof and session.proof(with_moves=False).proved:
+                result.stopped = TrainEnd.PROVED
+                break
+            if len(result.episodes_finished) > finished_before and cb.stop_after_episode(session):
+                result.stopped = TrainEnd.CONVERGED
+                break
+        try:
+            for be in fleet:
+                be.end(land=land)
+        except MoveFailed as exc:
+            raise TrainingInterrupted(str(exc), exc.reason, exc.safe) from None
+    except BaseException as exc:
+        session.checkpoint()
+        if isinstance(exc, KeyboardInterrupt):
+            raise TrainingInterrupted("interrupted between moves; every landed move is committed",
+                                      StopReason.INTERRUPTED) from None
+        raise
+    session.checkpoint()
     return result
 
 

@@ -239,6 +239,14 @@ class Session(SessionState):
 
         self._append(record.to_json(), apply)
 
+    def commit_return(self, record) -> None:
+        """Make a team vehicle's move back toward its start durable (a :class:`~uavq_cli.records.ReturnRecord`),
+        as a step is: journalled and fsynced, then the vehicle holds the cell it reached."""
+        try:
+            self._append(record.to_json(), lambda: self._advance_return(record))
+        except StorageError as exc:
+            raise self._storage_failure(exc) from None
+
     def restart_episode(self) -> None:
         """Start the episode in progress over from the start cell (an outside agent's reset before the goal,
         :mod:`uavq_cli.env`): one ``reset`` record, committed as a step is. Nothing at an episode's start."""

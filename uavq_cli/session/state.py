@@ -154,6 +154,9 @@ class SessionState:
             self._restart()
             self.journal_records += 1
             return
+        if rec.get("t") == RETURN_TYPE:  # a team vehicle's move back to its start
+            self._replay_return(rec, f"{self.path / JOURNAL_FILE} line {line_no}")
+            return
         if rec.get("t") != "step":
             if rec.get("t") == HEADER_TYPE and line_no != 1:
                 raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: a journal header where only the "
@@ -161,9 +164,6 @@ class SessionState:
             self.journal_records += 1
             return
         where = f"{self.path / JOURNAL_FILE} line {line_no}"
-        if rec.get("t") == RETURN_TYPE:
-            self._replay_return(rec, where)
-            return
         try:
             step = StepRecord.from_json(rec, trajectory=False)
         except (KeyError, TypeError, ValueError, IndexError) as exc:
