@@ -110,6 +110,7 @@ class SessionStatus:
     proof: Optional[object]
     warm_start: Optional[dict]
     drone: Optional[DroneStatus]
+    vehicles: Optional[list[dict]] = None  # a team's: one row per vehicle (team_status); None alone
 
     @property
     def episode_steps(self) -> list[int]:
@@ -155,6 +156,9 @@ class SessionStatus:
             data["mavlink"] = self.drone.to_json()
             data["mapping"] = self.drone.mapping
             data["mapping_text"] = self.drone.mapping_text
+        if self.vehicles is not None:
+            data["vehicles"] = self.vehicles
+            data["rounds"] = self.vehicles[0]["rounds"] if self.vehicles else 0
         # the keys' old names, for scripts written before the rename (deprecated: docs/guide.md)
         data["converged"], data["converged_at_episode"] = self.greedy_optimal, self.greedy_optimal_since_episode
         return data
@@ -190,7 +194,20 @@ def session_status(s) -> SessionStatus:
         warnings=list(s.warnings), planning_mode=cfg.planning.mode, planning_steps=cfg.planning.steps,
         proof=s.proof(),
         # asdict, not model_dump: a read that trusts its config imports no validation machinery
-        warm_start=None if cfg.warm_start is None else asdict(cfg.warm_start), drone=drone)
+        warm_start=None if cfg.warm_start is None else asdict(cfg.warm_start), drone=drone, vehicles=team_status(s))
+
+
+def team_status(s) -> Optional[list[dict]]:
+    """A team's vehicles (docs/teams.md), one dict each: its number, start, episode, steps into it, the cell it
+    holds, whether it is flying back to its start, the episodes it finished; None for one vehicle."""
+    if s.n_vehicles == 1:
+        return None
+    done = [0] * s.n_vehicles
+    for e in s.episodes:
+        done[e.vehicle - 1] += 1
+    return [{"vehicle": v, "start": list(t.start), "episode": t.episode, "steps": t.k, "cell": list(t.cell),
+             "returning": t.returning, "episodes_completed": done[v - 1], "rounds": s.round}
+            for v, t in enumerate(s.tracks, 1)]
 
 
 def status_data(s) -> dict:
@@ -255,16 +272,24 @@ EPISODE_COLUMNS = ["episode", "steps", "return", "flight_time_s", "greedy_optima
 
 def history_table(s, episodes: bool = False) -> tuple[list[str], list[list]]:
     """``(columns, rows)``: one row per committed step (:data:`STEP_COLUMNS`), or with ``episodes`` one per
-    finished episode (:data:`EPISODE_COLUMNS`)."""
+    finished episode (:data:`EPISODE_COLUMNS`); a team's rows start with a ``vehicle`` column (docs/teams.md)."""
+    team = s.n_vehicles > 1
+
+    def cols(columns):
+        return ["vehicle", *columns] if team else columns
+
+    def who(tag):
+        return [] if tag is None else [tag if isinstance(tag, int) else tag.vehicle]
+
     if episodes:
-        return EPISODE_COLUMNS, [[e.episode, e.steps, e.ret, round(e.flight_time_s, 6),
-                                  e.greedy_optimal] for e in s.episodes]
+        return cols(EPISODE_COLUMNS), [[*who(e.vehicle), e.episode, e.steps, e.ret, round(e.flight_time_s, 6),
+                                        e.greedy_optimal] for e in s.episodes]
     if s.grid.dims == 3:
         names = s.grid.action_names
-        return STEP_COLUMNS_3D, [[r.episode, r.k, *r.s, names[r.a], r.r, *r.s2, r.q, r.done, r.flight_s,
-                                  *r.vehicle.pos_m] for r in s.read_steps()]
-    return STEP_COLUMNS, [[r.episode, r.k, r.s[0], r.s[1], ACTION_NAMES[r.a], r.r, r.s2[0], r.s2[1], r.q, r.done,
-                           r.flight_s, r.vehicle.pos_m[0], r.vehicle.pos_m[1]] for r in s.read_steps()]
+        return cols(STEP_COLUMNS_3D), [[*who(r.team), r.episode, r.k, *r.s, names[r.a], r.r, *r.s2, r.q, r.done,
+                                        r.flight_s, *r.vehicle.pos_m] for r in s.read_steps()]
+    return cols(STEP_COLUMNS), [[*who(r.team), r.episode, r.k, r.s[0], r.s[1], ACTION_NAMES[r.a], r.r, r.s2[0], r.s2[1],
+                                 r.q, r.done, r.flight_s, r.vehicle.pos_m[0], r.vehicle.pos_m[1]] for r in s.read_steps()]
 
 
 def q_table_data(grid: Grid, q) -> dict:

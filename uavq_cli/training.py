@@ -477,6 +477,8 @@ def fly_policy(session: Session, backend: Backend, frm: Cell, callback: Optional
         raise PolicyError(f"the greedy policy from {format_cell(frm)} {why}; train more episodes first")
     cb = _QUIET if callback is None else callback
     info = cb.on_info
+    if isinstance(backend, list):  # a team's fleet: its first vehicle flies the policy
+        backend = backend[0]
     flight = PolicyFlight([frm], [], [], [])
     cb.on_plan(cells, actions)
     try:

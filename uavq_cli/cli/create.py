@@ -38,6 +38,7 @@ OPTION_OF_FIELD = {
     "mavlink.heartbeat_timeout_s": "--heartbeat-timeout",
     "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
     "flight.move": "--move", "flight.max_accel_mps2": "--max-accel",
+    "team": "--start", "team.vehicles": "--vehicles", "team.separation": "--separation", "team.starts": "--start",
 }
 
 
@@ -71,7 +72,9 @@ PANEL_PLANNING = "Planning (beyond the paper)"
 def init(
     name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
     grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells, or WIDTHxHEIGHTxLEVELS for a room with altitude levels (Up and Down join the actions).", rich_help_panel=PANEL_GRID),
-    start: Optional[str] = typer.Option(None, "--start", help="Start cell X,Y (1-based; X,Y,Z with levels) \\[default: 1,1].", rich_help_panel=PANEL_GRID),
+    start: List[str] = typer.Option([], "--start", help="Start cell X,Y (1-based; X,Y,Z with levels) \\[default: 1,1]; with --vehicles, one per vehicle in order \\[default: free cells spread over the room].", rich_help_panel=PANEL_GRID),
+    vehicles: int = typer.Option(1, "--vehicles", min=1, max=16, help="A team: vehicles sharing one Q-table and model, each its own episode from its own start (docs/teams.md); on the simulator.", rich_help_panel=PANEL_GRID),
+    separation: int = typer.Option(1, "--separation", min=1, max=100, help="A team: cells any two vehicles hold stay at least K apart (Chebyshev; 1: never the same cell).", rich_help_panel=PANEL_GRID),
     goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner]; X,Y,Z with levels.", rich_help_panel=PANEL_GRID),
     obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y (X,Y,Z with levels); repeat for more.", rich_help_panel=PANEL_GRID),
     cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
@@ -137,8 +140,18 @@ def init(
         raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
     if backend == "mavlink" and not connect:
         raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
+    starts = [cell_option(c, "--start", dims) for c in start]
+    if len(starts) > 1 and len(starts) != vehicles:
+        raise InvalidConfig(f"--start given {len(starts)} times for {vehicles} vehicle{'s' if vehicles > 1 else ''}: "
+                            f"give one per vehicle, or none")
+    if vehicles == 1 and separation != 1:
+        raise InvalidConfig("--separation is for a team (--vehicles N)")
+    if vehicles > 1 and backend != "sim":
+        raise InvalidConfig("--vehicles: a team flies on the simulator for now (--backend sim)")
+    if vehicles > 1 and from_session is not None:
+        raise InvalidConfig("--vehicles with --from-session: a team's warm start is not supported yet")
     data = {
-        "grid": {"width": w, "height": h, "start": cell_option(start, "--start", dims) or (1,) * dims,
+        "grid": {"width": w, "height": h, "start": starts[0] if starts else (1,) * dims,
                  "goal": cell_option(goal, "--goal", dims) or (w, h, levels)[:dims],
                  "obstacles": [cell_option(o, "--obstacle", dims) for o in obstacle],
                  "cell_size_m": cell_size, "altitude_m": altitude},
@@ -171,6 +184,17 @@ def init(
         from ..config import check_mavlink_url
 
         check_mavlink_url(connect)
+    if vehicles > 1:
+        data["team"] = {"vehicles": vehicles, "separation": separation, "starts": [list(c) for c in starts[1:]]}
+        if len(starts) < vehicles:  # spread over the room from vehicle 1's start
+            from ..team import spread_starts
+
+            try:
+                room = _build_config({**data, "team": {}}).grid
+                spread = spread_starts(room.to_grid(), room.start, vehicles, separation)
+            except ValueError as exc:
+                raise InvalidConfig(str(exc)) from None
+            data["team"]["starts"] = [list(c) for c in spread[1:]]
     cfg = _build_config(data)
     if cfg.grid.obstacles and w * h * (levels or 1) > SMALL_ROOM_MAX_CELLS:  # the model checks small grids itself
         try:
@@ -199,6 +223,11 @@ def init(
                   + (f", obstacles {' '.join(format_cell(o) for o in g.obstacles)}" if g.obstacles else ""))
     if g.levels is not None:
         console.print(f"  {levels_text(g)}", highlight=False)
+    if cfg.team.vehicles > 1:
+        from ..team import vehicle_starts
+
+        console.print(f"  a team of {cfg.team.vehicles} vehicles, starts "
+                      f"{' '.join(format_cell(c) for c in vehicle_starts(cfg))}, separation {cfg.team.separation}")
     console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={epsilon_text(l.epsilon, l.epsilon_decay, l.epsilon_min)} seed={l.seed}   "
                   f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
     if cfg.planning.mode != "none":

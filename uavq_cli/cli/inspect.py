@@ -56,6 +56,12 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     ip = st.in_progress
     rows.append(("in progress", "none (the next episode starts at the start cell)" if ip is None else
                  f"episode {ip.episode}: {plural(ip.steps, 'step')} so far, UAV at {format_cell(ip.cell)}"))
+    for row in st.vehicles or ():  # a team: a row per vehicle
+        rows.append((f"vehicle {row['vehicle']}", f"episode {row['episode']}, step {row['steps']}, at "
+                     f"{format_cell(row['cell'])}" + (" flying back to its start" if row["returning"] else "")
+                     + f"; start {format_cell(row['start'])}, {plural(row['episodes_completed'], 'episode')} done"))
+    if st.vehicles:
+        rows.append(("rounds", f"{st.vehicles[0]['rounds']} (moves flown side by side count once)"))
     flown = (f"{round(st.total_flight_time_s, 3):.1f} s of flight" if st.backend != "none" or st.total_flight_time_s
              else "not flown (journalled by an environment with flight=\"none\")")
     rows.append(("total", f"{plural(st.total_steps, 'step')}, {flown}"))

@@ -64,7 +64,8 @@ def warm_start_text(ws) -> str:
 def episode_line(e) -> str:
     """One finished episode's verdict (an :class:`~uavq_cli.records.EpisodeSummary`), the same with and
     without the live view."""
-    return (f"episode {e.episode}: {plural(e.steps, 'step')}, return {e.ret:.0f}, flight {e.flight_time_s:.1f} s, "
+    who = "" if getattr(e, "vehicle", None) is None else f"vehicle {e.vehicle} "
+    return (f"{who}episode {e.episode}: {plural(e.steps, 'step')}, return {e.ret:.0f}, flight {e.flight_time_s:.1f} s, "
             f"greedy policy {'optimal' if e.greedy_optimal else 'not optimal yet'}")
 
 

@@ -141,7 +141,7 @@ def train_episode(
             scalars = LiveScalars(tensorboard, name)
         _verify_history(s, name)
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
-        live_ok = console.is_terminal and not quiet and not json_out
+        live_ok = console.is_terminal and not quiet and not json_out and s.n_vehicles == 1  # (a team: lines)
         start_ep, start_k = s.episode, s.k
         lines = [] if json_out else None
 
@@ -190,7 +190,11 @@ def train_episode(
                         console.print(episode_line(summary), highlight=False, markup=False)
 
         callback = CallbackList(Shown(), patience_rule, scalars)
-        if start_k and not json_out:
+        if s.n_vehicles > 1 and not json_out and any(t.k or t.returning for t in s.tracks):
+            say("resuming " + "; ".join(f"vehicle {v}: episode {t.episode} at step {t.k} from cell {format_cell(t.cell)}"
+                                        + (" (flying back to its start)" if t.returning else "")
+                                        for v, t in enumerate(s.tracks, 1)))
+        elif start_k and not json_out:
             say(f"resuming episode {start_ep} at step {start_k} from cell {format_cell(s.cell)}")
         elif (not until_converged and s.episodes and s.grid.n_cells <= GREEDY_CHECK_MAX_CELLS
               and s.greedy_optimal_now()):
