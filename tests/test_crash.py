@@ -93,9 +93,26 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run_in_3d(root, cli, seed, e
     assert load(root, "ref").q.shape == (4, 4, 3, 6)
 
 
+# a team of three (docs/teams.md): one journal of tagged records, rounds whose first record names the moves
+# still in flight, return records; a kill between a round's commits leaves moves a resume flies again exactly
+@pytest.mark.parametrize("seed,episodes,planning", [(2, 30, {"mode": "rmax"})])
+def test_sigkill_and_resume_equals_an_uninterrupted_run_for_a_team(root, cli, seed, episodes, planning):
+    extra = {"team": {"vehicles": 3, "starts": [[5, 1], [1, 5]]}}
+    if planning is not None:
+        extra.update(planning=planning, learning={"seed": seed, "epsilon": 0.0})
+    outcomes = _sigkill_and_resume(root, cli, seed, episodes, extra, (4, 5))
+    assert any(o[4] for o in outcomes if o[1]), [(o[3]["total_steps"], o[4]) for o in outcomes]  # mid-round kills
+    recs = (root / "ref" / "journal.jsonl").read_bytes()
+    assert b'"vehicle":3' in recs and b'"t":"return"' in recs and b'"plan":' in recs
+    from uavq_cli.integrity import check_session
+
+    assert all(f.status == "ok" for f in check_session(root, "crash").findings)
+
+
 def _sigkill_and_resume(root, cli, seed, episodes, extra, probe_cell):
-    make_session(root, name="ref", learning={"seed": seed}, **extra)
-    make_session(root, name="crash", learning={"seed": seed}, **extra)
+    extra = {"learning": {"seed": seed}, **extra}
+    make_session(root, name="ref", **extra)
+    make_session(root, name="crash", **extra)
     _run(root, "train-episode", "ref", "-n", episodes, "--quiet")
     ref_journal = (root / "ref" / "journal.jsonl").read_bytes()
     ends = _line_ends(ref_journal)
@@ -135,11 +152,14 @@ def _sigkill_and_resume(root, cli, seed, episodes, extra, probe_cell):
         # a write short: then the torn tail is ignored by readers and recovered by the next trainer)
         data = journal.read_bytes()
         assert ref_journal.startswith(data)
-        assert after["total_steps"] == data.count(b"\n") - 1, (after["total_steps"], len(data), data[-80:])  # (header)
+        # (the header, then steps; a team's journal holds its vehicles' flights back too)
+        assert after["total_steps"] == data.count(b'{"t":"step"'), (after["total_steps"], len(data), data[-80:])
+        assert data.count(b"\n") - 1 == data.count(b'{"t":"step"') + data.count(b'{"t":"return"')
         with open_for_training(root, "crash") as s:
             now = journal.read_bytes()
             assert s.total_steps == after["total_steps"] and now.endswith(b"\n")
-        outcomes.append((kind, killed, before, after))
+            in_flight = list(s.pending)
+        outcomes.append((kind, killed, before, after, in_flight))
 
     while True:  # resume until all E episodes are done
         d = _status(root, "crash")
@@ -170,6 +190,7 @@ def _sigkill_and_resume(root, cli, seed, episodes, extra, probe_cell):
     assert startup, outcomes
     assert len(mid) >= 3, [(o[0], o[1], o[3]["total_steps"]) for o in outcomes]
     assert any(o[3]["in_progress"] is not None for o in mid)   # some kills stopped an episode half-way
+    return outcomes
 
 
 def test_ctrl_c_exits_130_with_one_line_and_resumes_exactly(root):

@@ -390,6 +390,7 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                 if max_steps is not None and result.steps >= max_steps:
                     result.stopped = TrainEnd.MAX_STEPS
                     break
+            fresh = not session.pending  # (a round a kill interrupted: its plan is in the journal already)
             moves = plan_round(session)
             flown = []
             try:
@@ -410,7 +411,8 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                 raise
             flown.sort(key=lambda mm: (mm[1].flight_time_s, mm[0].v))  # the order they land in
             for i, (m, move) in enumerate(flown):
-                plan = [(o.v + 1, o.a) for o, _ in sorted(flown[i + 1:], key=lambda mm: mm[0].v)] if i == 0 else ()
+                plan = ([(o.v + 1, o.a) for o, _ in sorted(flown[i + 1:], key=lambda mm: mm[0].v)]
+                        if i == 0 and fresh else ())
                 if not m.learning:
                     session.commit_return(ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
                                                        VehicleState(move.end_pos_m, move.end_vel_mps),
