@@ -238,3 +238,22 @@ def test_vehicle_starts_are_the_configs(root):
     s = load(root, "t")
     assert vehicle_starts(s.config) == [(1, 1), (5, 1), (1, 5)] == [t.start for t in s.tracks]
     assert len({t.rng.bit_generator.state["state"]["state"] for t in s.tracks}) == 3  # three streams
+
+
+# ---------------------------------------------------------------------------------------------- reproduce
+
+def test_reproduce_vehicles_reports_the_teams_elapsed_moves_beside_one_vehicles(cli):
+    r = cli("reproduce", "--planning", "rmax", "--epsilon", "0", "--vehicles", "2", "--seeds", "3", "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    rows = d["per_seed"]
+    assert [row["seed"] for row in rows] == [0, 1, 2]
+    assert d["seeds_converged"] == 3 and d["one_vehicle"]["seeds_converged"] == 3
+    team = [row["team"] for row in rows]
+    # elapsed moves: side by side counted once, so fewer than both vehicles' moves, and at least each one's
+    assert all(max(t["per_vehicle"]) <= t["moves"] < t["steps"] == sum(t["per_vehicle"]) for t in team)
+    assert d["until_converged"]["moves"]["median"] == float(np.median([t["moves"] for t in team]))
+    one = [row["one"]["moves"] for row in rows]
+    assert d["elapsed_ratio_median"] == round(float(np.median([t["moves"] for t in team]) / np.median(one)), 4)
+    assert d["elapsed_ratio_median"] < 0.75  # two vehicles learn the room in well under one's time
+    assert_one_line_error(cli("reproduce", "--vehicles", "2", "--move", "pid"), 2, "--vehicles")

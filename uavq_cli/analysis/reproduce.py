@@ -453,3 +453,83 @@ def per_seed_rows(runs: SeedRuns) -> list[tuple[int, ...]]:
     if runs.proof_moves is None:
         return rows
     return [r + (int(runs.proof_moves[i]), int(runs.stop_moves[i])) for i, r in enumerate(rows)]
+
+
+def run_team_seeds(config, seeds, vehicles: int, episodes: int = DEFAULT_EPISODES, patience: int = DEFAULT_PATIENCE,
+                   separation: int = 1, on_seed=None) -> list[dict]:
+    """A team of ``vehicles`` (docs/teams.md) per seed, and one vehicle beside it: each trains a throwaway
+    session (a private temporary folder, removed after) on the simulator as ``train-episode
+    --until-converged --patience P -n episodes`` would, the team from starts spread over the room from
+    ``config``'s start. So the decisions are exactly a simulator session's, rounds and reservations included.
+    Per seed: ``{"seed", "team": {...}, "one": {...}}``, each with ``moves`` (elapsed: a team's rounds,
+    moves flown side by side counting once), ``steps`` (every vehicle's moves), ``stopped``, ``converged``
+    (the greedy policy optimal at the stop), ``proof_moves`` (elapsed moves when the flown moves proved it,
+    0: never) and, for the team, ``per_vehicle`` (each vehicle's own moves)."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from ..backend import make_backend
+    from ..config import TeamConfig
+    from ..session import create_session, open_for_training
+    from ..team import spread_starts
+    from ..training import ConvergedFor, train
+
+    grid = config.grid.to_grid()
+    starts = spread_starts(grid, tuple(config.grid.start), vehicles, separation)
+    team = TeamConfig(vehicles=vehicles, starts=tuple(starts[1:]), separation=separation)
+
+    def fly(root: Path, name: str, cfg) -> dict:
+        create_session(root, name, cfg)
+        with open_for_training(root, name) as s, make_backend(s.config) as be:
+            result = train(s, be, episodes=episodes, callback=ConvergedFor(patience), stop_on_proof=True)
+            moves = s.round if s.n_vehicles > 1 else s.total_steps
+            out = {"moves": moves, "steps": s.total_steps, "stopped": str(result.stopped),
+                   "converged": bool(s.greedy_optimal_now()),
+                   # (stopping on the proof: the round, or the step, after which the flown moves proved it)
+                   "proof_moves": moves if result.stopped == "proved" else 0, "episodes": len(s.episodes)}
+            if s.n_vehicles > 1:
+                own = [0] * s.n_vehicles
+                for e in s.read_steps():
+                    own[e.team.vehicle - 1] += 1
+                out["per_vehicle"] = own
+        return out
+
+    out = []
+    root = Path(tempfile.mkdtemp(prefix="uavq-reproduce-"))
+    try:
+        for i, seed in enumerate(seeds):
+            learning = config.learning.model_copy(update={"seed": int(seed)})
+            one = config.model_copy(update={"learning": learning})
+            row = {"seed": int(seed), "team": fly(root, f"t{seed}", one.model_copy(update={"team": team})),
+                   "one": fly(root, f"o{seed}", one)}
+            out.append(row)
+            if on_seed is not None:
+                on_seed(i + 1, len(seeds))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    return out
+
+
+def summarize_team(rows: list[dict], vehicles: int) -> dict:
+    """``reproduce --vehicles``'s summary: the team's elapsed moves to stop (``until_converged.moves``) and to
+    the proof, every vehicle's own, one vehicle's beside them, and the ratio of the medians."""
+    def med(values):
+        return percentiles(np.array(values)) if values else None
+
+    team = [r["team"] for r in rows]
+    one = [r["one"] for r in rows]
+    stopped = [t["moves"] for t in team if t["converged"]]
+    one_stopped = [o["moves"] for o in one if o["converged"]]
+    out = {"vehicles": vehicles, "seeds": len(rows),
+           "seeds_converged": sum(t["converged"] for t in team),
+           "until_converged": {"moves": med(stopped), "all_vehicles_moves": med([t["steps"] for t in team])},
+           "moves_to_proof": med([t["proof_moves"] for t in team if t["proof_moves"]]),
+           "per_vehicle_moves": med([m for t in team for m in t["per_vehicle"]]),
+           "one_vehicle": {"seeds_converged": sum(o["converged"] for o in one),
+                           "until_converged": {"moves": med(one_stopped)},
+                           "moves_to_proof": med([o["proof_moves"] for o in one if o["proof_moves"]])},
+           "per_seed": rows}
+    if stopped and one_stopped:
+        out["elapsed_ratio_median"] = round(float(np.median(stopped)) / float(np.median(one_stopped)), 4)
+    return out

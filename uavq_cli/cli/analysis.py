@@ -26,6 +26,36 @@ PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning
                     "flight.move": "--move", "flight.max_accel_mps2": "--max-accel"}
 
 
+def _reproduce_team(cfg, seed_range, vehicles: int, episodes: int, patience: int, json_out: bool) -> None:
+    from ..analysis.reproduce import run_team_seeds, summarize_team
+    from .common import outcome
+
+    try:
+        rows = run_team_seeds(cfg, seed_range, vehicles, episodes, patience,
+                              on_seed=_progress(not json_out))
+    except ValueError as exc:  # no room for the team
+        raise InvalidConfig(f"--vehicles: {exc}") from None
+    summary = summarize_team(rows, vehicles)
+    outcome("no session was touched (each seed trained a throwaway session in a temporary folder, removed)")
+    if json_out:
+        print_json(summary)
+        return
+    def m(d):
+        return "—" if d is None or d["median"] is None else f"{d['median']:g} (p10 {d['p10']:g}, p90 {d['p90']:g})"
+    console.print(f"uavq reproduce --vehicles {vehicles}: {plural(len(rows), 'seed')}, {size_text(cfg.grid)} grid; "
+                  f"{summary['seeds_converged']} converged with {vehicles}, "
+                  f"{summary['one_vehicle']['seeds_converged']} with one", highlight=False)
+    console.print(f"  team, elapsed moves to stop (--until-converged): {m(summary['until_converged']['moves'])}",
+                  highlight=False)
+    console.print(f"  team, elapsed moves to proof: {m(summary['moves_to_proof'])}", highlight=False)
+    console.print(f"  each vehicle's own moves: {m(summary['per_vehicle_moves'])}", highlight=False)
+    console.print(f"  one vehicle, moves to stop: {m(summary['one_vehicle']['until_converged']['moves'])}",
+                  highlight=False)
+    if "elapsed_ratio_median" in summary:
+        console.print(f"  the team's elapsed moves are {summary['elapsed_ratio_median']:.2f}× one vehicle's (medians)",
+                      highlight=False)
+
+
 def _reproduce_config(data: dict):
     """build_config, with a planning error naming the option (as init's errors do)."""
     from ..config import build_config
@@ -131,6 +161,7 @@ def reproduce_cmd(
     png: Optional[Path] = typer.Option(None, "--png", help="Also draw a histogram of the convergence episodes here."),
     csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
                                            "optimal and converged episode, steps; 0 = none)."),
+    vehicles: int = typer.Option(1, "--vehicles", min=1, max=16, help="A team (docs/teams.md): per seed, N vehicles from starts spread over the room, and one vehicle beside them, each trained as a simulator session until --until-converged would stop: the team's elapsed moves (side by side counting once), every vehicle's own, and the ratio."),
     json_out: bool = JsonOption,
 ) -> None:
     """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
@@ -175,6 +206,12 @@ def reproduce_cmd(
             raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
     from .common import outcome
 
+    if vehicles > 1:
+        if flights or png is not None or csv_out is not None or seeds > 1000 or levels is not None:
+            raise InvalidConfig("--vehicles: a team's reproduce takes at most 1000 seeds, a flat room, and no --move, "
+                                "--png or --csv yet")
+        return _reproduce_team(cfg, seed_range=range(first_seed, first_seed + seeds), vehicles=vehicles,
+                               episodes=episodes, patience=patience, json_out=json_out)
     outcome("no session was touched and no file written")
     t0 = time.perf_counter()
     kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,
