@@ -27,6 +27,8 @@ def cell_distance(a: Cell, b: Cell) -> int:
 
 def too_close(cell: Cell, others: Iterable[Cell], separation: int) -> bool:
     """Whether ``cell`` is nearer than ``separation`` to any of ``others`` (cells other vehicles hold)."""
+    if separation == 1:
+        return cell in others
     return any(cell_distance(cell, c) < separation for c in others)
 
 
@@ -68,9 +70,11 @@ def spread_starts(grid: Grid, first: Cell, n: int, separation: int) -> list[Cell
 
 def step_toward(grid: Grid, frm: Cell, to: Cell, blocked) -> Optional[int]:
     """The action of a vehicle's next move back to its start: the first move of a shortest path from ``frm``
-    to ``to`` through free cells that ``blocked(cell)`` does not refuse, the lowest action on ties; with no
-    such path, the first move of a shortest path through the room's free cells whose first cell is not
-    refused (the vehicles in the way will have moved on); None when that is refused too (it waits)."""
+    to ``to`` through free cells that ``blocked(cell)`` does not refuse (around the vehicles in the way), the
+    lowest action on ties; with no such path, the first move of a shortest path through the room whose first
+    cell is not refused (the vehicles further on will have moved); None when that is refused too (it waits).
+    (Descending the room's distances alone, ignoring the vehicles further on, livelocks: a vehicle back at the
+    goal waits on learners that keep its only way out.)"""
     a = _first_move(grid, frm, to, blocked)
     if a is None:
         a = _first_move(grid, frm, to, lambda c: False)
