@@ -374,6 +374,7 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
     info = cb.on_info
     for w in session.warnings:
         info(w)
+    idle, idle_limit = 0, 2 * session.grid.n_cells + 20  # rounds in a row without a learning step
     cb.on_begin(session)
     try:
         for v, t in enumerate(session.tracks):
@@ -426,9 +427,10 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                 if m.done:
                     result.episodes_finished.append(episode)
                     cb.on_episode(session, session.episodes[-1])
-            if not moves and not session.pending:
-                raise TrainingInterrupted("no vehicle of the team can move (each is boxed in by the others); "
-                                          "every completed step is saved", StopReason.FAILED)
+            idle = 0 if any(m.learning for m in moves) else idle + 1
+            if idle > idle_limit:  # (a safety net: no rule above is known to come here)
+                raise TrainingInterrupted(f"no vehicle of the team learned a step in {idle} rounds (they hold each "
+                                          f"other's ways); every completed step is saved", StopReason.FAILED)
             if stop_on_proof and session.proof(with_moves=False).proved:
                 result.stopped = TrainEnd.PROVED
                 break
