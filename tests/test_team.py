@@ -257,3 +257,17 @@ def test_reproduce_vehicles_reports_the_teams_elapsed_moves_beside_one_vehicles(
     assert d["elapsed_ratio_median"] == round(float(np.median([t["moves"] for t in team]) / np.median(one)), 4)
     assert d["elapsed_ratio_median"] < 0.75  # two vehicles learn the room in well under one's time
     assert_one_line_error(cli("reproduce", "--vehicles", "2", "--move", "pid"), 2, "--vehicles")
+
+
+def test_the_gymnasium_environment_refuses_a_team_session_and_config_lists_the_team(root, cli):
+    from uavq_cli.errors import InvalidConfig
+
+    make_session(root, "t", team={"vehicles": 2, "starts": [[5, 1]]})
+    gym = pytest.importorskip("gymnasium")  # noqa: F841
+    from uavq_cli.env import RoomEnv
+
+    with pytest.raises(InvalidConfig, match="a team of 2 vehicles"):
+        RoomEnv(session=(root, "t"))
+    r = cli("config", "t", "--json")
+    assert r.exit_code == 0, r.output
+    assert '"team"' in r.stdout and '"vehicles"' in r.stdout

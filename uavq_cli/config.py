@@ -523,6 +523,8 @@ def describe_settings(cfg: SessionConfig) -> list[Setting]:
             defaults["goal"] = [record.width, record.height] + ([] if dims == 2 else [record.levels])
         for key, value in values.items():
             out.append(Setting(section, key, value, "default" if value == defaults.get(key) else "chosen"))
+    if cfg.team.vehicles > 1:  # a team's (a one-vehicle session's settings are listed as they always were)
+        out += [Setting("team", k, v, "chosen") for k, v in cfg.team.model_dump(mode="json").items()]
     out.append(Setting("session", "backend", cfg.backend, "default" if cfg.backend == "sim" else "chosen"))
     if cfg.warm_start is None:
         out.append(Setting("session", "warm_start", None, "default"))

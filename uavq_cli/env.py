@@ -157,6 +157,10 @@ class RoomEnv(gymnasium.Env):
             create_session(root, name, self.config if self.flight != "none" else
                            self.config.model_copy(update={"backend": "none"}))
         s = open_for_training(root, name)
+        if s.n_vehicles > 1:  # (a team's multi-agent API, parallel_env, is not built yet)
+            s.close()
+            raise InvalidConfig(f"session '{name}' in {root} is a team of {s.n_vehicles} vehicles; the Gymnasium "
+                                f"environment journals one vehicle's session")
         room = differences(s.config, self.config)  # the room and its rewards, as a warm start compares them
         unlike = room + _settings_differences(s.config, self.config, asked)
         if unlike:
