@@ -236,7 +236,10 @@ def train_episode(
                       "stopped": result.stopped, "messages": lines})
             print_json(d)
             return
-        if result.stopped == "max_steps":
+        if result.stopped == "max_steps" and s.n_vehicles > 1:
+            console.print(f"stopped after {plural(result.steps, 'step')} (--max-steps, at the end of the round it was "
+                          f"reached in); the next train-episode continues every vehicle's episode")
+        elif result.stopped == "max_steps":
             console.print(f"stopped after {plural(result.steps, 'step')} (--max-steps); episode {s.episode} is at "
                           f"step {s.k}, cell {format_cell(s.cell)}: the next train-episode continues it")
         elif result.stopped == "proved":
