@@ -72,6 +72,7 @@ ROOMS = [
     {"grid": {"width": 5, "height": 5, "obstacles": [[3, 2], [3, 3], [3, 4]]}},
     {"grid": {"width": 3, "height": 6, "goal": [3, 6], "obstacles": [[2, 3]]}},
     {"grid": {"width": 6, "height": 6, "goal": [6, 6]}},
+    {"grid": {"width": 3, "height": 3, "levels": 3, "start": [1, 1, 1], "goal": [3, 3, 3]}},  # with levels
 ]
 
 
