@@ -150,7 +150,7 @@ class Session(SessionState):
         for i, rec in enumerate(tail.records):
             self.replay(rec, tail.first_line_no + i)
         if tail.records:
-            self.rng = _rng_from(self.rng_committed)
+            self.make_live_rngs()
         self.journal_offset = tail.end_offset
         self.last_crc = tail.last_crc
         if tail.torn is not None:
@@ -238,6 +238,14 @@ class Session(SessionState):
             self._advance(record, planned)
 
         self._append(record.to_json(), apply)
+
+    def commit_return(self, record) -> None:
+        """Make a team vehicle's move back toward its start durable (a :class:`~uavq_cli.records.ReturnRecord`),
+        as a step is: journalled and fsynced, then the vehicle holds the cell it reached."""
+        try:
+            self._append(record.to_json(), lambda: self._advance_return(record))
+        except StorageError as exc:
+            raise self._storage_failure(exc) from None
 
     def restart_episode(self) -> None:
         """Start the episode in progress over from the start cell (an outside agent's reset before the goal,
