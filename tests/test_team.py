@@ -272,3 +272,16 @@ def test_the_gymnasium_environment_refuses_a_team_session_and_config_lists_the_t
     r = cli("config", "t", "--json")
     assert r.exit_code == 0, r.output
     assert '"team"' in r.stdout and '"vehicles"' in r.stdout
+
+
+def test_a_team_s_status_makes_no_one_vehicle_estimate_of_the_moves_left(cli, root):
+    """status's moves left go on with one vehicle's learning; for a team it says plainly there is no estimate
+    rather than print one vehicle's number, and its flown seconds are every vehicle's."""
+    assert cli("init", "t", "--vehicles", "2").exit_code == 0
+    assert cli("train-episode", "t", "-n", "1", "--quiet").exit_code == 0
+    r = cli("status", "t", "--json")
+    assert r.exit_code == 0, r.output
+    flight = json.loads(r.output)["flight"]
+    assert flight["left"]["moves"] is None and "team" in flight["left"]["basis"]
+    s = load(root, "t")
+    assert flight["moves_flown"] == s.total_steps and abs(flight["flown_s"] - s.total_flight_s) < 0.01

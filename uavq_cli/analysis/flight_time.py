@@ -129,6 +129,9 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
     if s.k == 0 and converged():
         return MovesLeft(0, f"{rule} stops at once: the greedy policy was optimal after the last "
                             f"{_episodes(patience)}")
+    if getattr(s, "n_vehicles", 1) > 1:  # (the going-on below is one vehicle's learning, not a team's rounds)
+        return MovesLeft(None, "no estimate for a team of vehicles yet: `uavq reproduce --vehicles N` measures "
+                               "a team's moves to converge")
     grid = s.grid
     max_cells = REPLAY_PLANNED_MAX_CELLS if planned else REPLAY_MAX_CELLS
     if grid.n_cells > max_cells:
