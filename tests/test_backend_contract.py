@@ -40,6 +40,9 @@ def _config(kind: str, firmware: str | None, url: str | None) -> SessionConfig:
         mavlink = dict(TEST_MAVLINK, connect=url, fence_margin_m=FENCE_MARGIN_M[firmware])
         if kind == "sitl":  # the real firmware needs its real waits: EKF convergence, pre-arm checks
             mavlink.update(SITL_WAITS)
+            # and flies --move trajectory there (half the PID's time a move; the PID keeps the contract on
+            # the simulator and mavsim, and flies on SITL in tests/test_sitl.py's level change)
+            data.update(flight={"move": "trajectory"})
         data.update(backend="mavlink", mavlink=mavlink)
     return SessionConfig.model_validate(data)
 

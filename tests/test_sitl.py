@@ -97,8 +97,15 @@ def errors_of(r) -> list[str]:
 FENCE_MARGIN_M = {"ardupilot": None, "px4": "1.0"}
 
 
+# The SITL tests fly --move trajectory (the autopilot's own position controller tracks each move: about half
+# the PID's time, issue 30) unless what they test is the paper's PID itself: the level change below flies the
+# paper's default --move pid end to end on both firmwares. A test's own --move in ``extra`` wins (the last given).
+MOVE = ("--move", "trajectory")
+
+
 def init(root, ap: Autopilot, *extra: str, name: str = "s") -> None:
-    r = uavq(root, "init", name, "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url, *extra)
+    r = uavq(root, "init", name, "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url,
+             *MOVE, *extra)
     assert r.returncode == 0, r.stderr
     set_fence(root, ap.firmware, name)
 
@@ -174,7 +181,8 @@ def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopi
     episode starting on the upper level and its goal on the lower. After the takeoff to level 1 the vehicle
     climbs to level 2 (where the first move begins) and the episode ends with a journalled Down move; both
     are checked in the positions the autopilot itself reported (LOCAL_POSITION_NED, as the journal holds
-    them), and every committed move ends inside the sphere of radius d around its cell's centre."""
+    them), and every committed move ends inside the sphere of radius d around its cell's centre. Flown with the
+    paper's --move pid (the default), end to end: the paper's controller stays covered on both firmwares."""
     ap = autopilots(firmware)
     r = uavq(root, "init", "s", "--grid", "1x1x2", "--start", "1,1,2", "--goal", "1,1,1", "--level-spacing", "1",
              "--ceiling", "3.5", "--backend", "mavlink", "--connect", ap.url)
@@ -232,7 +240,7 @@ def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_t
 # and mavsim as PX4 flies this very path (tests/test_mavlink_cli.py). The PX4 lane is the suite's longest.
 @pytest.mark.parametrize("firmware", FIRMWARES[:1])
 def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(root, autopilots, firmware):
-    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2")
+    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", *MOVE)
     assert r.returncode == 0, r.stderr
     r = uavq(root, "train-episode", "s", "--until-converged", "--quiet")
     assert r.returncode == 0, r.stderr
@@ -258,7 +266,7 @@ def test_an_outside_agent_flies_a_whole_episode_through_the_gymnasium_environmen
 
     ap = autopilots(firmware)
     cfg = {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]},
-           "mavlink": {"connect": ap.url, **SITL_WAITS}}
+           "flight": {"move": MOVE[1]}, "mavlink": {"connect": ap.url, **SITL_WAITS}}
     env = gym.make("uavq/Room-v0", config=cfg, flight="mavlink", connect=ap.url, session=(root, "s"))
     try:
         obs, info = env.reset()
@@ -295,7 +303,8 @@ def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root
     on the autopilot is the indoor journey's (tests/test_sitl_mocap.py, both firmwares); a policy learned
     on the simulator and flown here is test_a_session_trained_on_the_simulator_flies_its_policy..."""
     ap = autopilots(firmware)
-    init(root, ap, "--planning", "dyna", "--epsilon", "0.1")
+    # seed 7: the first episode is the shortest path's 3 moves (the default seed's flies 6), 2 before the swap
+    init(root, ap, "--planning", "dyna", "--epsilon", "0.1", "--seed", "7")
     r = uavq(root, "preflight", "s", "--wait", "150")
     assert r.returncode == 0, (r.stdout, r.stderr)
     assert "ready to fly" in r.stdout and f"waiting for a heartbeat on {ap.url}" in r.stderr, r.stderr

@@ -24,8 +24,8 @@ import time
 import pytest
 
 from sitl import GPS_ORIGIN, companion_thread_priority
-from test_sitl import (assert_every_committed_move_arrived, assert_landed_and_disarmed, autopilots,  # noqa: F401
-                       set_fence, train_then, uavq)
+from test_sitl import (MOVE, assert_every_committed_move_arrived, assert_landed_and_disarmed,  # noqa: F401
+                       autopilots, set_fence, train_then, uavq)
 from uavq_cli.drone.firmware import firmware_named
 from uavq_cli.drone.mocap import SitlTruthSource
 from uavq_cli.drone.protocol import mav
@@ -57,7 +57,7 @@ def extnav_vehicle(autopilots, firmware: str):
 
 def init_indoors(root, ap, mocap: str, *extra: str) -> None:
     r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url,
-             "--mocap", mocap, "--gps-origin", GPS_ORIGIN[ap.firmware], *MOCAP_LIMITS, *extra)
+             "--mocap", mocap, "--gps-origin", GPS_ORIGIN[ap.firmware], *MOCAP_LIMITS, *MOVE, *extra)
     assert r.returncode == 0, r.stderr
     set_fence(root, ap.firmware)
 
@@ -134,7 +134,8 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
        swap) lands it too."""
     ap = extnav_vehicle(autopilots, firmware)
     port = free_udp_port()
-    init_indoors(root, ap, f"udp:127.0.0.1:{port}", "--mocap-frame", "zup", "--planning", "dyna", "--epsilon", "0.1")
+    init_indoors(root, ap, f"udp:127.0.0.1:{port}", "--mocap-frame", "zup", "--planning", "dyna", "--epsilon", "0.1",
+                 "--seed", "7")
     r = uavq(root, "preflight", "s")  # nothing sends to that port yet: no pose
     assert r.returncode == 1, (r.stdout, r.stderr)
     verdict = " ".join(r.stdout.split())
@@ -162,7 +163,8 @@ def test_indoors_without_gps_uavq_s_bridge_trains_flies_and_lands_on_every_mocap
     r = uavq(root, "train-episode", "s", "--until-converged", "--patience", "2", "--quiet")
     assert r.returncode == 0, r.stderr
     assert f"streaming mocap sitl:{ap.truth_url}" in r.stderr, r.stderr
-    # by the patience rule (this seed: 15 moves), or by the proof if the flown moves give it first (issue 20)
+    # by the patience rule (seed 7: 6 moves, the shortest path twice; the default seed's 15 cost the PX4 lane 10 s),
+    # or by the proof if the flown moves give it first (issue 20)
     said = r.stderr + r.stdout
     assert "converged: the greedy policy has been optimal since episode" in said or "proved optimal after" in said, said
     assert_every_committed_move_arrived(root)
