@@ -295,7 +295,10 @@ def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, aut
     assert assert_every_committed_move_arrived(root) >= 2
 
 
-@pytest.mark.parametrize("firmware", FIRMWARES)
+# ArduCopter only: on PX4 each behaviour here is another test's, for a 35 s shorter PX4 lane (the suite's critical
+# path): preflight --wait to ready on PX4 1.16, tests/test_sitl_battery.py; a fresh PX4 resuming the episode at its
+# cell and finishing it, test_a_link_lost_mid_flight...; --max-steps' stop is uavq's own, not the firmware's
+@pytest.mark.parametrize("firmware", FIRMWARES[:1])
 def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root, autopilots, firmware):
     """A battery swap on a real autopilot with GPS: ``preflight --wait`` until the EKF and pre-arm checks
     are ready, a battery's worth of steps, a fresh vehicle (new process: new battery, same field) resuming
@@ -335,7 +338,7 @@ def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root
 def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, autopilots, firmware):
     """The autopilot process is killed while uavq flies (a dead battery or a lost link, as the ground
     sees it): uavq ends non-zero with one line, commits nothing of the move in flight, and the next
-    train-episode on a fresh vehicle resumes from the last committed cell."""
+    train-episode on a fresh vehicle resumes from the last committed cell and finishes the episode."""
     ap = autopilots(firmware)
     init(root, ap)
     code, out, err, errors = train_then(root, lambda p: ap.kill())
@@ -348,11 +351,14 @@ def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, 
     s.close()
 
     ap.start()
-    r = uavq(root, "train-episode", "s", "--max-steps", "1", "--quiet")
+    r = uavq(root, "train-episode", "s", "--quiet")
     assert r.returncode == 0, r.stderr
     if k:
         assert f"resuming episode {episode} at step {k} from cell {cell[0]},{cell[1]}" in r.stderr, r.stderr
-    assert assert_every_committed_move_arrived(root) == steps + 1
+    assert assert_every_committed_move_arrived(root) > steps
+    with open_session(root, "s") as s:  # the resumed episode is finished: its steps are the ones before and after
+        assert [e.episode for e in s.episodes] == [episode] and s.episode == episode + 1, s.episodes
+        assert s.episodes[0].steps == s.total_steps, (s.episodes, s.total_steps)
     assert_landed_and_disarmed(ap)
 
 
@@ -363,10 +369,12 @@ def test_the_autopilot_s_own_battery_monitor_lands_the_vehicle_with_nothing_unco
     if firmware == "ardupilot":
         ap = autopilots(firmware, BATT_CAPACITY=600)  # the monitor counts 600 mAh: 1/5.5 of its 3300 mAh pack
     else:
-        ap = autopilots(firmware, fresh=True)  # a full battery, as the drain below assumes
+        # the shared vehicle: PX4 SIH's simulated battery is full again whenever it is disarmed (100 % read after
+        # every landing: tests/test_sitl_battery.py), so no boot of a second PX4 beside it is needed for a full one
+        ap = autopilots(firmware)
         link = ap.aux()
         link.set_param("SIM_BAT_MIN_PCT", 5)
-        link.set_param("SIM_BAT_DRAIN", 40)  # full to empty in 40 s of vehicle time
+        link.set_param("SIM_BAT_DRAIN", 24)  # full to empty in 24 s of vehicle time: the 25 % minimum after 18 s
         link.close()
     init(root, ap)
     r = uavq(root, "train-episode", "s", "--episodes", "50", "--quiet")

@@ -92,6 +92,9 @@ def test_the_paper_s_room_is_proved_optimal_and_flown_on_one_battery(root, autop
     # (preflight first: a fresh ArduCopter opens the test's link, SERIAL1, once its main link is connected)
     r = uavq(root, "preflight", "p", "--wait", "150")
     assert r.returncode == 0, (r.stdout, r.stderr)
+    # (preflight --wait's verdict on the real firmware: PX4's only here, ArduCopter's in test_sitl.py's battery swap)
+    assert "ready to fly" in r.stdout and f"waiting for a heartbeat on {ap.url}" in r.stderr, r.stderr
+    assert ("ArduPilot 4.7" if firmware == "ardupilot" else "PX4 1.16") in r.stdout, r.stdout
     pct0, boot_ms0 = battery_and_clock(ap)
     if pct0 < FULL_PCT:  # the vehicle a test before flew: a fresh battery, as a lab starts its day
         ap.stop()
