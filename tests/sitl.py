@@ -54,7 +54,12 @@ HOME = "-35.363261,149.165230,584,353"  # ArduPilot's test field (CMAC)
 # where each simulator's vehicle boots (ArduPilot: HOME; PX4 SIH: its SIH_LOC_LAT0/LON0/H0 defaults, float32),
 # as a session's --gps-origin: the SITL truth mocap source measures its poses from there
 GPS_ORIGIN = {"ardupilot": "-35.363261,149.165230,584", "px4": "47.397743225,8.545594215,489.4"}
-PX4_BOOT_PARAMS = {"SDLOG_MODE": -1}  # every PX4 vehicle's (measured: 56 % of a core idle at 4x, 45 % without the log)
+# every PX4 vehicle's: no flight log (measured: 56 % of a core idle at 4x, 45 % without the log); and a landing
+# that ends as soon as the vehicle is down: the descent at MPC_LAND_SPEED all the way (no 0.3 m/s crawl in the
+# last metre), the land detector's 1 s trigger cut to 0.3 s and the disarm 0.5 s after it, not 2 s. uavq's
+# landing is judged the same (landed, disarmed, on the vehicle's own word); from the LAND command to disarmed
+# took 2.6 s of wall time at 4x, 0.9 s with these (measured, one flight each): about 20 PX4 flights in a run
+PX4_BOOT_PARAMS = {"SDLOG_MODE": -1, "MPC_LAND_CRWL": 0.7, "LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
 # PX4's onboard-mode streams on its offboard link that uavq does not read: 1,200 of its 1,500 messages a second
 # at 4x (measured), each a datagram PX4 sends and uavq receives and parses; a real vehicle at 1x sends a quarter
 PX4_UNREAD_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ODOMETRY",
