@@ -40,9 +40,9 @@ def _config(kind: str, firmware: str | None, url: str | None) -> SessionConfig:
         mavlink = dict(TEST_MAVLINK, connect=url, fence_margin_m=FENCE_MARGIN_M[firmware])
         if kind == "sitl":  # the real firmware needs its real waits: EKF convergence, pre-arm checks
             mavlink.update(SITL_WAITS)
-            # and flies --move trajectory there (half the PID's time a move; the PID keeps the contract on
-            # the simulator and mavsim, and flies on SITL in tests/test_sitl.py's level change)
-            data.update(flight={"move": "trajectory"})
+            # (with the paper's --move pid: flown --move trajectory in a full run on a loaded machine, load 7-9, the
+            # reversal 3,2 -> 3,1 on ArduCopter went 1.19 m past its cell's centre and the geofence landed it,
+            # 2026-12-25: reported, not yet understood; the other SITL tests fly trajectory)
         data.update(backend="mavlink", mavlink=mavlink)
     return SessionConfig.model_validate(data)
 
