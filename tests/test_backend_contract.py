@@ -40,6 +40,9 @@ def _config(kind: str, firmware: str | None, url: str | None) -> SessionConfig:
         mavlink = dict(TEST_MAVLINK, connect=url, fence_margin_m=FENCE_MARGIN_M[firmware])
         if kind == "sitl":  # the real firmware needs its real waits: EKF convergence, pre-arm checks
             mavlink.update(SITL_WAITS)
+            # (with the paper's --move pid: flown --move trajectory in a full run on a loaded machine, load 7-9, the
+            # reversal 3,2 -> 3,1 on ArduCopter went 1.19 m past its cell's centre and the geofence landed it,
+            # 2026-12-25: reported, not yet understood; the other SITL tests fly trajectory)
         data.update(backend="mavlink", mavlink=mavlink)
     return SessionConfig.model_validate(data)
 

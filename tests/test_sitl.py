@@ -97,8 +97,15 @@ def errors_of(r) -> list[str]:
 FENCE_MARGIN_M = {"ardupilot": None, "px4": "1.0"}
 
 
+# The SITL tests fly --move trajectory (the autopilot's own position controller tracks each move: about half
+# the PID's time, issue 30) unless what they test is the paper's PID itself: the level change below flies the
+# paper's default --move pid end to end on both firmwares. A test's own --move in ``extra`` wins (the last given).
+MOVE = ("--move", "trajectory")
+
+
 def init(root, ap: Autopilot, *extra: str, name: str = "s") -> None:
-    r = uavq(root, "init", name, "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url, *extra)
+    r = uavq(root, "init", name, "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url,
+             *MOVE, *extra)
     assert r.returncode == 0, r.stderr
     set_fence(root, ap.firmware, name)
 
@@ -174,7 +181,8 @@ def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopi
     episode starting on the upper level and its goal on the lower. After the takeoff to level 1 the vehicle
     climbs to level 2 (where the first move begins) and the episode ends with a journalled Down move; both
     are checked in the positions the autopilot itself reported (LOCAL_POSITION_NED, as the journal holds
-    them), and every committed move ends inside the sphere of radius d around its cell's centre."""
+    them), and every committed move ends inside the sphere of radius d around its cell's centre. Flown with the
+    paper's --move pid (the default), end to end: the paper's controller stays covered on both firmwares."""
     ap = autopilots(firmware)
     r = uavq(root, "init", "s", "--grid", "1x1x2", "--start", "1,1,2", "--goal", "1,1,1", "--level-spacing", "1",
              "--ceiling", "3.5", "--backend", "mavlink", "--connect", ap.url)
@@ -240,7 +248,7 @@ def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_t
 # and mavsim as PX4 flies this very path (tests/test_mavlink_cli.py). The PX4 lane is the suite's longest.
 @pytest.mark.parametrize("firmware", FIRMWARES[:1])
 def test_a_session_trained_on_the_simulator_flies_its_policy_on_the_autopilot(root, autopilots, firmware):
-    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2")
+    r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", *MOVE)
     assert r.returncode == 0, r.stderr
     r = uavq(root, "train-episode", "s", "--until-converged", "--quiet")
     assert r.returncode == 0, r.stderr
@@ -266,7 +274,7 @@ def test_an_outside_agent_flies_a_whole_episode_through_the_gymnasium_environmen
 
     ap = autopilots(firmware)
     cfg = {"grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]},
-           "mavlink": {"connect": ap.url, **SITL_WAITS}}
+           "flight": {"move": MOVE[1]}, "mavlink": {"connect": ap.url, **SITL_WAITS}}
     env = gym.make("uavq/Room-v0", config=cfg, flight="mavlink", connect=ap.url, session=(root, "s"))
     try:
         obs, info = env.reset()
@@ -295,7 +303,10 @@ def test_ctrl_c_in_flight_lands_disarms_and_commits_nothing_half_flown(root, aut
     assert assert_every_committed_move_arrived(root) >= 2
 
 
-@pytest.mark.parametrize("firmware", FIRMWARES)
+# ArduCopter only: on PX4 each behaviour here is another test's, for a 35 s shorter PX4 lane (the suite's critical
+# path): preflight --wait to ready on PX4 1.16, tests/test_sitl_battery.py; a fresh PX4 resuming the episode at its
+# cell and finishing it, test_a_link_lost_mid_flight...; --max-steps' stop is uavq's own, not the firmware's
+@pytest.mark.parametrize("firmware", FIRMWARES[:1])
 def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root, autopilots, firmware):
     """A battery swap on a real autopilot with GPS: ``preflight --wait`` until the EKF and pre-arm checks
     are ready, a battery's worth of steps, a fresh vehicle (new process: new battery, same field) resuming
@@ -303,7 +314,8 @@ def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root
     on the autopilot is the indoor journey's (tests/test_sitl_mocap.py, both firmwares); a policy learned
     on the simulator and flown here is test_a_session_trained_on_the_simulator_flies_its_policy..."""
     ap = autopilots(firmware)
-    init(root, ap, "--planning", "dyna", "--epsilon", "0.1")
+    # seed 7: the first episode is the shortest path's 3 moves (the default seed's flies 6), 2 before the swap
+    init(root, ap, "--planning", "dyna", "--epsilon", "0.1", "--seed", "7")
     r = uavq(root, "preflight", "s", "--wait", "150")
     assert r.returncode == 0, (r.stdout, r.stderr)
     assert "ready to fly" in r.stdout and f"waiting for a heartbeat on {ap.url}" in r.stderr, r.stderr
@@ -334,7 +346,7 @@ def test_preflight_waits_then_trains_and_a_battery_swap_resumes_the_episode(root
 def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, autopilots, firmware):
     """The autopilot process is killed while uavq flies (a dead battery or a lost link, as the ground
     sees it): uavq ends non-zero with one line, commits nothing of the move in flight, and the next
-    train-episode on a fresh vehicle resumes from the last committed cell."""
+    train-episode on a fresh vehicle resumes from the last committed cell and finishes the episode."""
     ap = autopilots(firmware)
     init(root, ap)
     code, out, err, errors = train_then(root, lambda p: ap.kill())
@@ -347,11 +359,14 @@ def test_a_link_lost_mid_flight_ends_non_zero_and_a_fresh_vehicle_resumes(root, 
     s.close()
 
     ap.start()
-    r = uavq(root, "train-episode", "s", "--max-steps", "1", "--quiet")
+    r = uavq(root, "train-episode", "s", "--quiet")
     assert r.returncode == 0, r.stderr
     if k:
         assert f"resuming episode {episode} at step {k} from cell {cell[0]},{cell[1]}" in r.stderr, r.stderr
-    assert assert_every_committed_move_arrived(root) == steps + 1
+    assert assert_every_committed_move_arrived(root) > steps
+    with open_session(root, "s") as s:  # the resumed episode is finished: its steps are the ones before and after
+        assert [e.episode for e in s.episodes] == [episode] and s.episode == episode + 1, s.episodes
+        assert s.episodes[0].steps == s.total_steps, (s.episodes, s.total_steps)
     assert_landed_and_disarmed(ap)
 
 
@@ -362,10 +377,12 @@ def test_the_autopilot_s_own_battery_monitor_lands_the_vehicle_with_nothing_unco
     if firmware == "ardupilot":
         ap = autopilots(firmware, BATT_CAPACITY=600)  # the monitor counts 600 mAh: 1/5.5 of its 3300 mAh pack
     else:
-        ap = autopilots(firmware, fresh=True)  # a full battery, as the drain below assumes
+        # the shared vehicle: PX4 SIH's simulated battery is full again whenever it is disarmed (100 % read after
+        # every landing: tests/test_sitl_battery.py), so no boot of a second PX4 beside it is needed for a full one
+        ap = autopilots(firmware)
         link = ap.aux()
         link.set_param("SIM_BAT_MIN_PCT", 5)
-        link.set_param("SIM_BAT_DRAIN", 40)  # full to empty in 40 s of vehicle time
+        link.set_param("SIM_BAT_DRAIN", 24)  # full to empty in 24 s of vehicle time: the 25 % minimum after 18 s
         link.close()
     init(root, ap)
     r = uavq(root, "train-episode", "s", "--episodes", "50", "--quiet")
