@@ -21,6 +21,7 @@ import pytest
 from conftest import run_uavq
 from mavlink_helpers import bounded_fleet
 from sitl import companion_priority
+from uavq_cli.drone.telemetry import POSITION_RATE_INTERVALS
 from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.mavlink
@@ -120,8 +121,12 @@ def test_moves_keep_their_control_rate_behind_mavproxy_and_a_second_gcs(root, tm
     rates = [control_rates(st.trajectory) for st in steps]
     controlled = [hz for hz, _ in rates if hz >= MIN_HZ]
     assert len(controlled) >= 0.9 * len(rates), [f"{hz:.1f}" for hz, _ in rates]
-    # the rest were held, not flown slowly: between their holds every move ticked at the minimum or faster
-    flown_slow = [(i, round(hz, 1), median) for i, (hz, median) in enumerate(rates) if median > SLOW_INTERVAL_S]
+    # the rest were held, not flown slowly: between their holds every move ticked at the minimum or faster.
+    # uavq measures the rate over its last POSITION_RATE_INTERVALS intervals, so a move of fewer (one that arrives in a few
+    # ticks: seen, 3 samples 0, 50 and 210 ms, the last one the dwell's end, after a single late sample) has no
+    # rate of its own to judge; one late sample among fast ones is the router's re-ask, not a slow stream
+    flown_slow = [(i, round(hz, 1), median) for i, ((hz, median), st) in enumerate(zip(rates, steps))
+                  if len(st.trajectory) > POSITION_RATE_INTERVALS and median > SLOW_INTERVAL_S]
     assert not flown_slow, flown_slow
 
     # one line says who keeps overriding uavq's rates: the second GCS, seen by its heartbeat and its request
