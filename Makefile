@@ -28,10 +28,9 @@ demo: $(STAMP)
 # cores: the mavsim tests mostly wait on their simulators' clocks, so a fourth worker overlaps them (265 s
 # against 295 s with three, measured). The 15 slowest tests are printed at the end, so a slow one shows where
 # it was added; -rs prints every skipped test's reason (without the firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py; UAVQ_TEST_TMP=DIR to move
-# them). 331 s of pytest's time on 2 cores on 2026-12-25 (1016 tests, a quiet machine, fresh clone; building the
-# venv adds about 35 s): over the 5-minute budget, the PX4 lane the longest; 217 s without the firmware. With the
-# one-battery tests and the SITL tests on --move trajectory: 525, 545 and 480 s (1020, 1019, 1019 tests) beside
-# three other suites (load 3-10), not quiet; -m sitl alone 296 s; the PX4 lane's tests 257 s (README).
+# them). On 2026-12-25 a quiet fresh clone's .ci/run: 1086 tests in 313 s of pytest's time on 2 cores (building
+# the venv adds about 30 s), a little over the 5-minute budget, the PX4 lane the longest; 206 s without the
+# firmware (README).
 WORKERS ?= 4
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
 
