@@ -276,7 +276,8 @@ def test_the_gymnasium_environment_refuses_a_team_session_and_config_lists_the_t
 
 def test_a_team_s_status_makes_no_one_vehicle_estimate_of_the_moves_left(cli, root):
     """status's moves left go on with one vehicle's learning; for a team it says plainly there is no estimate
-    rather than print one vehicle's number, and its flown seconds are every vehicle's."""
+    rather than print one vehicle's number. Its flown seconds are every vehicle's together, and each
+    vehicle's own (its own battery) is said beside them."""
     assert cli("init", "t", "--vehicles", "2").exit_code == 0
     assert cli("train-episode", "t", "-n", "1", "--quiet").exit_code == 0
     r = cli("status", "t", "--json")
@@ -285,3 +286,11 @@ def test_a_team_s_status_makes_no_one_vehicle_estimate_of_the_moves_left(cli, ro
     assert flight["left"]["moves"] is None and "team" in flight["left"]["basis"]
     s = load(root, "t")
     assert flight["moves_flown"] == s.total_steps and abs(flight["flown_s"] - s.total_flight_s) < 0.01
+    # each vehicle flies on a battery of its own: its own seconds, which add up to the team's
+    per = flight["vehicles"]
+    assert [v["vehicle"] for v in per] == [1, 2] and all(v["flown_s"] > 0 for v in per)
+    assert abs(sum(v["flown_s"] for v in per) - flight["flown_s"]) < 0.01
+    text = cli("status", "t").output
+    assert "each vehicle" in text and "vehicle 2 " in text
+    assert cli("init", "one").exit_code == 0  # one vehicle: no per-vehicle block (its JSON as before)
+    assert "vehicles" not in json.loads(cli("status", "one", "--json").output)["flight"]

@@ -181,6 +181,8 @@ class FlightTime:
     moves: int
     model: Optional[MoveModel]  # None: the session flies nothing (flight "none")
     left: MovesLeft
+    # a team's: each vehicle's own flight seconds, its own battery's (flown_s is all of theirs); None alone
+    vehicles_flown_s: Optional[tuple[float, ...]] = None
 
     @property
     def batteries_flown(self) -> float:
@@ -210,10 +212,17 @@ class FlightTime:
             "left": {"moves": self.left.moves, "refused_moves": self.left.refused, "basis": self.left.basis,
                      "flight_s": None if left_s is None else round(left_s, 3),
                      "batteries": None if left_s is None else round(batteries(left_s), 3)},
+            **({} if self.vehicles_flown_s is None else {"vehicles": [
+                {"vehicle": v, "flown_s": round(f, 3), "batteries_flown": round(batteries(f), 3)}
+                for v, f in enumerate(self.vehicles_flown_s, 1)]}),
         }
 
 
 def session_flight_time(s) -> FlightTime:
     """The flight time of a loaded session (:class:`FlightTime`)."""
     model = None if s.config.backend == "none" else move_model(s.config)
-    return FlightTime(s.total_flight_s, s.total_steps, model, moves_left(s))
+    per_vehicle = None
+    if getattr(s, "n_vehicles", 1) > 1:  # each vehicle flies on its own battery: its finished episodes + this one
+        per_vehicle = tuple(sum(e.flight_time_s for e in s.episodes if e.vehicle == v) + t.ep_flight_s
+                            for v, t in enumerate(s.tracks, 1))
+    return FlightTime(s.total_flight_s, s.total_steps, model, moves_left(s), per_vehicle)

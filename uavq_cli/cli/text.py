@@ -86,6 +86,9 @@ def flight_rows(f) -> list[tuple[str, str]]:
     if m is not None:
         per = "" if f.mean_move_s is None else f", {f.mean_move_s:.2f} s a move"  # the seconds: the total row's
         rows.append(("flown", f"{battery_text(round(f.flown_s, 3))}{per} (a battery: {BATTERY_BASIS})"))
+        if f.vehicles_flown_s is not None:  # a team: that is every vehicle's together; each has a battery of its own
+            rows.append(("each vehicle", "; ".join(f"vehicle {v} {battery_text(round(s, 3))}"
+                                                   for v, s in enumerate(f.vehicles_flown_s, 1))))
         rows.append(("move model", f"--move {m.move}: {m.median_s:.2f} s median, {m.mean_s:.2f} s mean a move, "
                                    f"{m.refused_s:.2f} s a refused one ({m.source})"))
     if left.moves is None:
