@@ -133,23 +133,36 @@ def test_sessions_dir_option_beats_the_environment(cli, root, tmp_path):
     assert_one_line_error(cli("status", "x"), contains="no session 'x'")
 
 
-EMPTY_ROOT = [("option", "--sessions-dir is empty"), ("environment", "UAVQ_SESSIONS_DIR is set but empty")]
+# an empty or whitespace-only root, by option or variable: (how, the value, what the line says)
+BLANK_ROOT = [("option", "", "--sessions-dir is empty"), ("environment", "", "UAVQ_SESSIONS_DIR is set but empty"),
+              ("option", "  ", "--sessions-dir is only whitespace"),
+              ("environment", " \t ", "UAVQ_SESSIONS_DIR is set but only whitespace")]
 
 
-@pytest.mark.parametrize("how, says, cmd", [(*e, c) for e in EMPTY_ROOT for c in (["init", "x"], ["list"], ["status", "x"])]
-                         + [(*EMPTY_ROOT[1], ["tune", "--no-png"])])  # tune takes the variable, no option
-def test_an_empty_sessions_dir_is_refused_naming_which(cli, tmp_path, monkeypatch, how, says, cmd):
-    """Not ./sessions (click reads an empty variable as unset) nor the working folder (Path("") is ".")."""
+@pytest.mark.parametrize("how, value, says, cmd",
+                         [(*b, c) for b in BLANK_ROOT for c in (["init", "x"], ["list"], ["status", "x"])]
+                         + [(*b, ["tune", "--no-png"]) for b in BLANK_ROOT if b[0] == "environment"])  # (no option)
+def test_an_empty_or_blank_sessions_dir_is_refused_naming_which(cli, tmp_path, monkeypatch, how, value, says, cmd):
+    """Not ./sessions (click reads an empty variable as unset) nor the working folder (Path("") is "."); a
+    whitespace-only one used to be a folder called "  " in the working folder: `init` made it, `list` read it."""
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
     if how == "option":
-        r = cli(*cmd, "--sessions-dir", "")
+        monkeypatch.delenv("UAVQ_SESSIONS_DIR", raising=False)
+        r = cli(*cmd, "--sessions-dir", value)
     else:
-        monkeypatch.setenv("UAVQ_SESSIONS_DIR", "")
+        monkeypatch.setenv("UAVQ_SESSIONS_DIR", value)
         r = cli(*cmd)
     assert_one_line_error(r, 2, says)
     assert list(work.iterdir()) == []
+
+
+def test_an_option_beside_a_blank_variable_wins(cli, tmp_path, monkeypatch):
+    monkeypatch.setenv("UAVQ_SESSIONS_DIR", "  ")
+    r = cli("init", "x", "--sessions-dir", tmp_path / "here")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "here" / "x" / "config.json").exists()
 
 
 BAD_INIT = [
