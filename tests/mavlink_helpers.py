@@ -16,6 +16,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import processes
+
 REPO = Path(__file__).resolve().parent.parent
 # mavsim's vehicle clock against the wall clock. Every stall of uavq's control loop is this many times
 # longer in vehicle time: at 20x a 50 ms stall on a busy machine (two suites side by side) flew a vehicle
@@ -99,13 +101,7 @@ class SimVehicle:
             self.proc.wait(5)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        processes.stop(self.proc, 5)
         if self.proc.stdout:
             self.proc.stdout.close()
 

@@ -1,7 +1,9 @@
-"""The processes a test's uavq left behind, read from /proc (Linux): its children and whether one still runs."""
+"""The processes a test started or its uavq left behind: their children and whether one still runs, read from
+/proc (Linux), and ending one."""
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 
@@ -27,3 +29,14 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+def stop(proc: subprocess.Popen, wait_s: float) -> None:
+    """SIGTERM ``proc`` if it still runs, and SIGKILL it if it has not exited ``wait_s`` later; reaped either way."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(wait_s)

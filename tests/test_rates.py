@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+import processes
 from conftest import run_uavq
 from mavlink_helpers import bounded_fleet
 from sitl import companion_priority
@@ -56,13 +57,7 @@ class Peer:
             raise RuntimeError(f"{name} did not start within 20 s: {self.err_path.read_text()}")
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        processes.stop(self.proc, 10)
 
 
 def control_rates(trajectory) -> tuple[float, float]:
