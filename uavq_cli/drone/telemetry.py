@@ -137,6 +137,11 @@ class Telemetry:
 STATUSTEXT_CHARS = 50  # a STATUSTEXT's text field; a longer text comes in chunks
 
 
+def _joined(chunks: dict[int, str]) -> str:
+    """A chunked STATUSTEXT's text: its chunks in ``chunk_seq`` order."""
+    return "".join(chunks[k] for k in sorted(chunks)).strip()
+
+
 class TelemetryDecoder:
     """Decodes the messages of one autopilot into ``tel``.
 
@@ -159,43 +164,26 @@ class TelemetryDecoder:
     def _statustext(self, msg) -> Optional[str]:
         """The whole text of a STATUSTEXT, or None while a long one is still coming: a text longer than its 50
         characters comes as chunks of one ``id`` (non-zero), ``chunk_seq`` 0, 1, ..., the last one with a null
-        (shorter than 50) — PX4 sends its long reasons so. A chunked text whose last chunk never comes is said
-        as far as it came, with "…", when the next text begins."""
+        (shorter than 50) — PX4 sends its long reasons so. A chunked text whose last chunk never comes is kept
+        (``texts``) as far as it came, with "…", when the next text begins."""
         piece = msg.text
         last = "\x00" in piece or len(piece) < STATUSTEXT_CHARS
         piece = piece.split("\x00", 1)[0]
         text_id = getattr(msg, "id", 0)
-        if not text_id:
-            return self._flush_chunks(piece.strip())
-        said = None
         if self._chunked is not None and self._chunked[0] != text_id:
-            said = self._flush_chunks(None)
+            unfinished = _joined(self._chunked[1])
+            if unfinished:
+                self.tel.texts = (self.tel.texts + [unfinished + " …"])[-10:]
+            self._chunked = None
+        if not text_id:
+            return piece.strip() or None
         if self._chunked is None:
             self._chunked = (text_id, {})
         self._chunked[1][getattr(msg, "chunk_seq", 0)] = piece
         if not last:
-            return said
-        parts = self._chunked[1]
-        self._chunked = None
-        whole = "".join(parts[k] for k in sorted(parts)).strip()
-        if said:  # (an unfinished text, then this one: both are the vehicle's words)
-            self.tel.texts = (self.tel.texts + [said])[-10:]
+            return None
+        whole, self._chunked = _joined(self._chunked[1]), None
         return whole or None
-
-    def _flush_chunks(self, then: Optional[str]) -> Optional[str]:
-        """``then`` (a whole text), after saying the unfinished chunked text, if any, as far as it came."""
-        if self._chunked is None:
-            return then or None
-        parts = self._chunked[1]
-        self._chunked = None
-        unfinished = "".join(parts[k] for k in sorted(parts)).strip()
-        if not unfinished:
-            return then or None
-        unfinished += " …"
-        if not then:
-            return unfinished
-        self.tel.texts = (self.tel.texts + [unfinished])[-10:]
-        return then
 
     def decode(self, msg, now: float) -> Optional[str]:
         """Fold one message (received at wall time ``now``) into the telemetry; return the text of a
