@@ -129,7 +129,7 @@ def moves_left(s, patience: Optional[int] = None) -> MovesLeft:
     if s.k == 0 and converged():
         return MovesLeft(0, f"{rule} stops at once: the greedy policy was optimal after the last "
                             f"{_episodes(patience)}")
-    if getattr(s, "n_vehicles", 1) > 1:  # (the going-on below is one vehicle's learning, not a team's rounds)
+    if s.n_vehicles > 1:  # (the going-on below is one vehicle's learning, not a team's rounds)
         return MovesLeft(None, "no estimate for a team of vehicles yet: `uavq reproduce --vehicles N` measures "
                                "a team's moves to converge")
     grid = s.grid
@@ -222,7 +222,7 @@ def session_flight_time(s) -> FlightTime:
     """The flight time of a loaded session (:class:`FlightTime`)."""
     model = None if s.config.backend == "none" else move_model(s.config)
     per_vehicle = None
-    if getattr(s, "n_vehicles", 1) > 1:  # each vehicle flies on its own battery: its finished episodes + this one
+    if s.n_vehicles > 1:  # each vehicle flies on its own battery: its finished episodes + this one
         per_vehicle = tuple(sum(e.flight_time_s for e in s.episodes if e.vehicle == v) + t.ep_flight_s
                             for v, t in enumerate(s.tracks, 1))
     return FlightTime(s.total_flight_s, s.total_steps, model, moves_left(s), per_vehicle)
