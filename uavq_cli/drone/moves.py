@@ -236,12 +236,11 @@ class Mover:
         vel = self.velocity_m()
         plan = plan_move(pos, vel, target_m, speed, self.flight.max_accel_mps2, self.profile,
                          a0_mps2=self._acceleration(vel))
-        firmware = self.link.firmware
-        gain_per_s, bound_m = SETPOINT_TRIM.get(firmware.key, (0.0, 0.0)) if firmware else (0.0, 0.0)
+        fw = self.link.firmware.key if self.link.firmware else None  # (None: the tables' defaults)
+        gain_per_s, bound_m = SETPOINT_TRIM.get(fw, (0.0, 0.0))
         self._trim = SetpointTrim(gain_per_s, bound_m) if gain_per_s > 0.0 else None  # each move its own
-        feed_accel = ACCEL_FEED_FORWARD.get(firmware.key, True) if firmware else True
-        self._no_accel = None if feed_accel else (0.0,) * len(pos)
-        return ProfileFollower(plan, FALL_BEHIND_M, SETPOINT_LEAD_S.get(firmware.key, 0.0) if firmware else 0.0)
+        self._no_accel = None if ACCEL_FEED_FORWARD.get(fw, True) else (0.0,) * len(pos)
+        return ProfileFollower(plan, FALL_BEHIND_M, SETPOINT_LEAD_S.get(fw, 0.0))
 
     def _acceleration(self, vel: tuple[float, ...]) -> Optional[tuple[float, ...]]:
         """The vehicle's acceleration now (m/s², the room's axes) from its velocity ``vel`` against the newest
