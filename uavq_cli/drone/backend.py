@@ -357,8 +357,25 @@ class MavlinkBackend(Owned):
     def _lost(self, exc: Exception) -> NoReturn:
         self._link_lost = True
         self.link.go_silent()  # should the link come back, the autopilot's failsafe must stay in charge
-        raise MoveFailed(f"link lost: {exc}; the move was abandoned and not committed, the autopilot's GCS "
+        since = self._state_after_reboot() if isinstance(exc, Rebooted) else ""
+        raise MoveFailed(f"link lost: {exc}{since}; the move was abandoned and not committed, the autopilot's GCS "
                          f"failsafe has the vehicle", reason=StopReason.LINK_LOST, safe=False) from None
+
+    def _state_after_reboot(self) -> str:
+        """What a rebooted autopilot says of itself in its first HEARTBEAT since (the armed flag and mode uavq
+        holds are from before the reboot; which of the clock going back and that HEARTBEAT comes first is the
+        link's order), waited for up to the link timeout; uavq sends nothing meanwhile."""
+        tel = self.tel
+        tel.heartbeat_wall = 0.0
+        try:
+            seen = self.link.wait(lambda: tel.heartbeat_wall > 0.0, "the autopilot's HEARTBEAT after its reboot",
+                                  wall_s=self.mavlink_cfg.link_timeout_s, fail=False)
+        except (LinkLost, BackendError):
+            seen = False
+        if not seen:
+            return "; no HEARTBEAT since"
+        mode = f", in {self.firmware.mode_name(tel.custom_mode)}" if self.firmware else ""
+        return f"; since then it says it is {'armed' if tel.armed else 'disarmed'}{mode}"
 
     def _make_safe(self) -> Optional[str]:
         """After a failure during begin, while the link lives: disarm a vehicle left armed on the ground (a
