@@ -100,13 +100,34 @@ def test_sigkill_and_resume_equals_an_uninterrupted_run_for_a_team(root, cli, se
     extra = {"team": {"vehicles": 3, "starts": [[5, 1], [1, 5]]}}
     if planning is not None:
         extra.update(planning=planning, learning={"seed": seed, "epsilon": 0.0})
-    outcomes = _sigkill_and_resume(root, cli, seed, episodes, extra, (4, 5))
-    assert any(o[4] for o in outcomes if o[1]), [(o[3]["total_steps"], o[4]) for o in outcomes]  # mid-round kills
+    _sigkill_and_resume(root, cli, seed, episodes, extra, (4, 5))
     recs = (root / "ref" / "journal.jsonl").read_bytes()
     assert b'"vehicle":3' in recs and b'"t":"return"' in recs and b'"plan":' in recs
     from uavq_cli.integrity import check_session
 
     assert all(f.status == "ok" for f in check_session(root, "crash").findings)
+
+    # A kill between a round's commits, made certain: whether a random SIGKILL lands inside a round or
+    # between two is a race with the trainer's fsyncs (in one loaded full run all six landed between rounds).
+    # What such a kill leaves is a journal ending on a round's first commit (which names the moves still in
+    # flight) past the last snapshot: train to the round before, stopped at its end (--max-steps), append the
+    # reference's next record as the killed trainer's fsync left it, and the next train-episode must fly
+    # exactly the moves in flight and end byte for byte as the uninterrupted run.
+    lines = recs.splitlines(keepends=True)
+    cut = next(i for i in range(2, len(lines)) if b'"plan":[[' in lines[i] and b'"t":"step"' in lines[i - 1])
+    steps_before = sum(b'"t":"step"' in ln for ln in lines[:cut])
+    make_session(root, name="mid", **{"learning": {"seed": seed}, **extra})
+    _run(root, "train-episode", "mid", "-n", episodes, "--max-steps", steps_before, "--quiet")
+    journal = root / "mid" / "journal.jsonl"
+    assert journal.read_bytes() == b"".join(lines[:cut])  # stopped at the end of the round before
+    with open(journal, "ab") as f:
+        f.write(lines[cut])
+    with open_for_training(root, "mid") as s:
+        assert s.pending  # the round's other moves, in flight when it was "killed"
+    while (left := episodes - _status(root, "mid")["episodes_completed"]) > 0:
+        _run(root, "train-episode", "mid", "-n", left, "--quiet")
+    assert journal.read_bytes() == recs
+    assert all(f.status == "ok" for f in check_session(root, "mid").findings)
 
 
 def _sigkill_and_resume(root, cli, seed, episodes, extra, probe_cell):
