@@ -41,7 +41,7 @@ from .backend import make_backend, sim_levels_m
 from .config import SessionConfig, build_config
 from .errors import InvalidConfig
 from .flight import Move
-from .grid import Cell, parse_room, room_center_m
+from .grid import Cell, format_cell, parse_room, room_center_m
 from .learner import Learner, flat_cell
 from .records import VehicleState
 
@@ -108,6 +108,43 @@ def _settings_differences(session_cfg: SessionConfig, cfg: SessionConfig, asked)
     return out
 
 
+def open_journal_session(session: tuple[str | Path, str], cfg: SessionConfig, flight: str,
+                         asked: SessionConfig | dict | None = None):
+    """The session ``(root, name)`` an environment journals into, opened for training (locked): created with
+    ``cfg`` if it does not exist (a session ``flight="none"`` made says its moves were not flown: backend
+    none); else it must be ``cfg``'s room and rewards, its team (vehicles, starts, separation), and hold the
+    settings ``asked`` gives, or InvalidConfig with one line and the lock released."""
+    from .session import create_session, open_for_training, session_dir
+    from .team import vehicle_starts
+    from .warmstart import differences
+
+    root, name = Path(session[0]), session[1]
+    if not session_dir(root, name).exists():
+        create_session(root, name, cfg if flight != "none" else cfg.model_copy(update={"backend": "none"}))
+    s = open_for_training(root, name)
+    if s.n_vehicles != cfg.team.vehicles:
+        n = s.n_vehicles
+        s.close()
+        if cfg.team.vehicles == 1:
+            raise InvalidConfig(f"session '{name}' in {root} is a team of {n} vehicles; the Gymnasium environment "
+                                f"journals one vehicle's session (a team's is uavq_cli.env.parallel_env's)")
+        raise InvalidConfig(f"session '{name}' in {root} is {'one vehicle' if n == 1 else f'a team of {n} vehicles'}, "
+                            f"not {cfg.team.vehicles}; journal into a new session")
+    room = differences(s.config, cfg)  # the room and its rewards, as a warm start compares them
+    unlike = room + _settings_differences(s.config, cfg, asked)
+    if cfg.team.vehicles > 1:
+        there, here = vehicle_starts(s.config), vehicle_starts(cfg)
+        if there != here:
+            unlike.append(f"starts {' '.join(map(format_cell, there))} there, {' '.join(map(format_cell, here))} here")
+        if s.config.team.separation != cfg.team.separation:
+            unlike.append(f"separation {s.config.team.separation} there, {cfg.team.separation} here")
+    if unlike:
+        s.close()
+        what = "another room" if room else "made with other settings"
+        raise InvalidConfig(f"session '{name}' in {root} is {what} ({'; '.join(unlike)}); journal into a new session")
+    return s
+
+
 class RoomEnv(gymnasium.Env):
     """The paper's room as a Gymnasium environment (see the module docstring)."""
 
@@ -141,35 +178,14 @@ class RoomEnv(gymnasium.Env):
         self._vehicle: Optional[VehicleState] = None
         self.info_lines: list[str] = []  # what the backend said (takeoff, repositioning, landing)
         if session is not None:
-            self.session = self._open_session(Path(session[0]), session[1], config)
+            self.session = open_journal_session(session, self.config, flight, config)
+            self.learner = self.session.learner  # the session's learner (its rewards, its planner and model)
         if flight != "none":
             try:
                 self.backend = make_backend(self.config, flight, connect)
             except BaseException:
                 self.close()  # the session's lock is not left held by an environment that never was
                 raise
-
-    def _open_session(self, root: Path, name: str, asked: SessionConfig | dict | None = None):
-        from .session import create_session, open_for_training, session_dir
-        from .warmstart import differences
-
-        if not session_dir(root, name).exists():  # flight="none": the session says its moves were not flown
-            create_session(root, name, self.config if self.flight != "none" else
-                           self.config.model_copy(update={"backend": "none"}))
-        s = open_for_training(root, name)
-        if s.n_vehicles > 1:  # (a team's multi-agent API, parallel_env, is not built yet)
-            s.close()
-            raise InvalidConfig(f"session '{name}' in {root} is a team of {s.n_vehicles} vehicles; the Gymnasium "
-                                f"environment journals one vehicle's session")
-        room = differences(s.config, self.config)  # the room and its rewards, as a warm start compares them
-        unlike = room + _settings_differences(s.config, self.config, asked)
-        if unlike:
-            s.close()
-            what = "another room" if room else "made with other settings"
-            raise InvalidConfig(f"session '{name}' in {root} is {what} ({'; '.join(unlike)}); journal into a "
-                                f"new session")
-        self.learner = s.learner  # the session's learner (its rewards, its planner and model)
-        return s
 
     # ------------------------------------------------------------------ the cells
     def obs_of(self, cell: Cell) -> int:
@@ -253,3 +269,52 @@ class RoomEnv(gymnasium.Env):
 
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="uavq_cli.env:RoomEnv", max_episode_steps=DEFAULT_MAX_EPISODE_STEPS)
+
+
+def team_config(config: SessionConfig | dict | None = None, grid: Optional[str] = None,
+                start: Optional[Sequence[int]] = None, goal: Optional[Sequence[int]] = None,
+                obstacles: Optional[Sequence[Sequence[int]]] = None, vehicles: Optional[int] = None,
+                starts: Optional[Sequence[Sequence[int]]] = None, separation: Optional[int] = None) -> SessionConfig:
+    """:func:`room_config` for a team: ``vehicles`` (default: ``config``'s team, else 2), every vehicle's start
+    in ``starts`` (vehicle 1's first; it is the room's start) or, left out, vehicle 1's at ``start`` and the
+    others spread over the room as ``uavq init --vehicles`` spreads them (:func:`uavq_cli.team.spread_starts`),
+    ``separation`` K cells (default 1). A bad value is InvalidConfig with one line."""
+    from .team import check_starts, spread_starts
+
+    if starts is not None:
+        if start is not None:
+            raise InvalidConfig("give start (vehicle 1's, the others spread) or starts (every vehicle's), not both")
+        starts = [tuple(int(x) for x in c) for c in starts]
+        start = starts[0] if starts else None
+    cfg = room_config(config, grid, start, goal, obstacles)
+    team = cfg.team
+    n = team.vehicles if vehicles is None and team.vehicles > 1 else (2 if vehicles is None else int(vehicles))
+    sep = team.separation if separation is None else int(separation)
+    room = cfg.grid.to_grid()
+    try:
+        if starts is None:
+            starts = ([tuple(cfg.grid.start)] + [tuple(c) for c in team.starts] if team.vehicles == n
+                      and vehicles is None else spread_starts(room, tuple(cfg.grid.start), n, sep))
+        if len(starts) != n:
+            raise ValueError(f"{n} vehicles need {n} starts, vehicle 1's first; {len(starts)} given")
+        check_starts(room, starts, sep)
+    except ValueError as exc:
+        raise InvalidConfig(str(exc)) from None
+    data = cfg.model_dump(mode="json")
+    data["team"] = {"vehicles": n, "separation": sep, "starts": [list(c) for c in starts[1:]]}
+    return build_config(data)
+
+
+def parallel_env(grid: Optional[str] = None, vehicles: Optional[int] = None, flight: str = "none",
+                 session: Optional[tuple[str | Path, str]] = None, **kwargs):
+    """The room as a PettingZoo ParallelEnv whose agents are a team's vehicles, ``uav_1`` .. ``uav_N``
+    (``pip install 'uavq[pettingzoo]'``): :class:`uavq_cli.env_parallel.TeamRoomEnv`, docs/gymnasium.md and
+    docs/teams.md. ``kwargs``: ``start``/``starts``/``goal``/``obstacles``/``separation``/``config`` (as
+    :func:`team_config`), ``max_cycles`` (rounds an episode may last, 200 unless told), ``render_mode``."""
+    try:
+        from .env_parallel import TeamRoomEnv
+    except ImportError as exc:
+        if not (exc.name or "").startswith("pettingzoo"):
+            raise
+        raise InvalidConfig("parallel_env needs PettingZoo: pip install 'uavq[pettingzoo]'") from None
+    return TeamRoomEnv(grid=grid, vehicles=vehicles, flight=flight, session=session, **kwargs)

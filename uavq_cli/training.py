@@ -452,6 +452,29 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
     return result
 
 
+def commit_round(session: Session, flown: Sequence[tuple[TeamMove, object]], fresh: bool = True) -> list:
+    """Commit a team's flown round ``flown`` (``(TeamMove, Move)`` pairs) as :func:`train_team` does: in the
+    order the moves land (their flight times, ties by vehicle), the first carrying, when the round is
+    ``fresh`` (not the rest of a round a kill interrupted), the plan of the others still in flight; a return
+    move as a ``return`` record, a learning one through :func:`commit_flown_step`. The committed records, in
+    that order. (The PettingZoo environment, :mod:`uavq_cli.env_parallel`, commits its rounds here.)"""
+    from .records import ReturnRecord
+
+    order = sorted(flown, key=lambda mm: (mm[1].flight_time_s, mm[0].v))
+    out = []
+    for i, (m, move) in enumerate(order):
+        plan = ([(o.v + 1, o.a) for o, _ in sorted(order[i + 1:], key=lambda mm: mm[0].v)]
+                if i == 0 and fresh else ())
+        if m.learning:
+            out.append(commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan))
+        else:
+            rec = ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
+                               VehicleState(move.end_pos_m, move.end_vel_mps), session.team_tag(m.v, plan))
+            session.commit_return(rec)
+            out.append(rec)
+    return out
+
+
 @dataclass
 class PolicyFlight:
     cells: list[Cell]

@@ -247,13 +247,21 @@ class Session(SessionState):
         except StorageError as exc:
             raise self._storage_failure(exc) from None
 
-    def restart_episode(self) -> None:
-        """Start the episode in progress over from the start cell (an outside agent's reset before the goal,
-        :mod:`uavq_cli.env`): one ``reset`` record, committed as a step is. Nothing at an episode's start."""
-        if self.k == 0:
+    def restart_episode(self, v: int = 0) -> None:
+        """Start vehicle ``v``'s (0-based) episode in progress over (an outside agent's reset before the goal,
+        :mod:`uavq_cli.env`, :mod:`uavq_cli.env_parallel`): one ``reset`` record, committed as a step is, a
+        team's naming its vehicle. A vehicle alone is back at its start cell; a team's still holds its cell and
+        flies back through the reservations (journalled ``return`` moves). Nothing at an episode's start, or
+        between a round's moves (a reset lands between rounds)."""
+        t = self.tracks[v]
+        if t.k == 0:
             return
+        assert not self.pending, "a reset between the moves of a round"
+        rec = {"t": RESET_TYPE, "episode": t.episode}
+        if len(self.tracks) > 1:
+            rec["vehicle"] = v + 1
         try:
-            self._append({"t": RESET_TYPE, "episode": self.episode}, self._restart)
+            self._append(rec, lambda: self._restart(t))
         except StorageError as exc:
             raise self._storage_failure(exc) from None
 

@@ -15,13 +15,20 @@ from ..errors import SessionCorrupt
 from ..grid import format_cell
 from ..learner import Learner, PlannedStep, flat_cell
 from ..qlearning import convergence, greedy_is_optimal
-from ..records import RETURN_TYPE, EpisodeSummary, ReturnRecord, StepRecord
+from ..records import RETURN_TYPE, EpisodeSummary, ReturnRecord, StepRecord, TeamTag
 from ..storage import HEADER_TYPE, iter_journal, line_before, line_crc
 from .layout import JOURNAL_FILE, STATE_FILE
 from .snapshot import Snapshot, _rng_from, _track_of
 
 
 RESET_TYPE = "reset"  # a journal record: the episode in progress starts over from the start cell
+
+
+def _reset_tag(vehicle, where: str):
+    """The vehicle a team's ``reset`` record names, as a TeamTag (its round unused), or SessionCorrupt."""
+    if type(vehicle) is not int:
+        raise SessionCorrupt(f"{where}: malformed reset record (vehicle {vehicle!r} is not a whole number)")
+    return TeamTag(vehicle, 0)
 
 
 class Track:
@@ -146,12 +153,17 @@ class SessionState:
         """Replay one journal record (the ``line_no``-th) onto the in-memory state, checking it follows on:
         the load, ``check`` and ``rebuild`` all replay through here. The live generator is not replayed (the
         caller makes it from ``rng_committed`` after the last record)."""
-        if rec.get("t") == RESET_TYPE:  # an outside agent's reset: the episode starts over from the start cell
-            if rec.get("episode") != self.episode or self.k == 0:
-                raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: a reset of episode "
-                                     f"{rec.get('episode')} where the session is at step {self.k} of episode "
-                                     f"{self.episode}: the journal does not follow on")
-            self._restart()
+        if rec.get("t") == RESET_TYPE:  # an outside agent's reset: the episode starts over
+            where = f"{self.path / JOURNAL_FILE} line {line_no}"
+            vehicle = rec.get("vehicle")
+            tag = None if vehicle is None else _reset_tag(vehicle, where)
+            track = self._track_of(tag, where)
+            if rec.get("episode") != track.episode or track.k == 0 or self.pending:
+                who = "session" if tag is None else f"vehicle {tag.vehicle}"
+                raise SessionCorrupt(f"{where}: a reset of episode {rec.get('episode')} where the {who} is at step "
+                                     f"{track.k} of episode {track.episode}"
+                                     f"{' mid-round' if self.pending else ''}: the journal does not follow on")
+            self._restart(track)
             self.journal_records += 1
             return
         if rec.get("t") == RETURN_TYPE:  # a team vehicle's move back to its start
