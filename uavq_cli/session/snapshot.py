@@ -277,6 +277,12 @@ def initial_snapshot(config, config_sha256: Optional[str],
     snap = Snapshot(generation=0, q_file="q-000000.npy", journal_offset=0, journal_records=0, rng=rng_state(rng),
                     episode=1, k=0, cell=tuple(g.start), ep_return=0.0, ep_flight_s=0.0, vehicle=None,
                     episodes=[], total_steps=0, total_flight_s=0.0, config_sha256=config_sha256)
+    if config.team.vehicles > 1:  # every vehicle's initial track, as the journal replayed to its header has them
+        from ..team import vehicle_starts
+
+        snap.team = {"round": 0, "plan": [], "tracks": [
+            _track_of(start, None, config.learning.seed, v, None).to_json()
+            for v, start in enumerate(vehicle_starts(config)[1:], 1)]}
     if directory is not None and config.warm_start is not None:
         return snap, read_warm_q(directory / WARM_Q_FILE, config.warm_start.q_sha256, g.width, g.height, g.levels)
     return snap, new_q_table(g.width, g.height, g.levels)
