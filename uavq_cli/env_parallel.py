@@ -168,6 +168,12 @@ class TeamRoomEnv(ParallelEnv):
                         self._cells[v] = self.starts[v]
         return flown
 
+    def _begin(self) -> None:
+        """Take off (on the simulator: every vehicle placed where the session left it)."""
+        for v in range(len(self._cells)):
+            self.backends[v].begin(self._cells[v], self._vstate[v], self.info_lines.append)
+        self._begun = True
+
     def _returning(self, v: int) -> bool:
         return self._k[v] == 0 and self._cells[v] != self.starts[v]
 
@@ -205,7 +211,12 @@ class TeamRoomEnv(ParallelEnv):
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
         n = len(self._cells)
         if self.session is not None and self.session.pending:  # a round a kill interrupted: fly its rest
-            self._fly(plan_round(self.session))
+            moves = plan_round(self.session)
+            for m in moves:  # (an outside agent chose them: no vehicle's stream was drawn)
+                self.session.rewind_rng(m.v)
+            if not self._begun and self.backends is not None:
+                self._begin()
+            self._fly(moves)
         fresh = seed is not None and self.session is None
         for v in range(n):
             if self._k[v] > 0:  # an episode left before the goal starts over (journalled)
@@ -217,9 +228,7 @@ class TeamRoomEnv(ParallelEnv):
         if fresh:  # no journal to follow on: the vehicles start afresh on their starts
             self._cells, self._episode = list(self.starts), [1] * n
         if self.backends is not None and not self._begun:
-            for v in range(n):  # take off (on the simulator: placed where the session left it)
-                self.backends[v].begin(self._cells[v], self._vstate[v], self.info_lines.append)
-            self._begun = True
+            self._begin()
         self._fly_back()
         if self.backends is not None and (seed is not None or n == 1):
             for v in range(n):
