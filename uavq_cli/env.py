@@ -26,6 +26,9 @@
 The room's settings: ``grid``/``start``/``goal``/``obstacles`` for the room, or ``config`` (a
 :class:`~uavq_cli.config.SessionConfig`, or its dict) for everything (rewards, PID, simulator, MAVLink); the
 room keywords override its grid. A bad value is :class:`~uavq_cli.errors.InvalidConfig` with one line.
+
+A team of vehicles is :func:`parallel_env`, a PettingZoo ParallelEnv (``pip install 'uavq[pettingzoo]'``,
+:mod:`uavq_cli.env_parallel`); this module imports without PettingZoo.
 """
 
 from __future__ import annotations
