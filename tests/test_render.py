@@ -129,13 +129,20 @@ def frames(raw: str) -> list[list[str]]:
     return out
 
 
-def marker_cell(frame: list[str]) -> tuple[int, int]:
+def marker_cell(frame: list[str], glyph: str = "◉") -> tuple[int, int]:
+    """The cell of the map ``glyph`` is drawn on (a team's vehicle: its number), read from the map's cells
+    alone: past the panel's border and the row number, one 4-column cell a grid column."""
     header = next(ln for ln in frame if re.match(r"^│\s+1\s+2\s", ln))
+    width = len(header.rstrip())
     for ln in frame:
-        m = re.match(r"^│\s+(\d+) ", ln)
-        if m and "◉" in ln:
-            return int(header[ln.index("◉")]), int(m.group(1))
-    raise AssertionError("no ◉ in the frame:\n" + "\n".join(frame))
+        m = re.match(r"^│ {2,3}(\d+) ", ln)  # a row's number (the header's first column is further in)
+        if not m:
+            continue
+        cells = ln[6:width + 2]
+        for i in range(0, len(cells), 4):
+            if cells[i:i + 4].strip() == glyph:
+                return i // 4 + 1, int(m.group(1))
+    raise AssertionError(f"no {glyph} in the frame:\n" + "\n".join(frame))
 
 
 def row(frame: list[str], label: str) -> str:
@@ -291,3 +298,82 @@ def test_the_next_episodes_first_move_shows_the_new_episode_again(root):
     view.on_move(MoveStart((1, 1), 0, (1, 2), 0.5))
     f = _draw(view)
     assert row(f, "episode").startswith("2  (step 0 of this episode") and row(f, "flying").startswith("↑ North: 1,1")
+
+
+def _team_rows(frame: list[str]) -> dict[int, list[str]]:
+    """A team's frame: each vehicle's row (vehicle, episode, step, cell, flying..., last reward) split on runs
+    of two spaces or more."""
+    start = next(i for i, ln in enumerate(frame) if re.match(r"^│ vehicle\s+episode\s+step\s+cell\s+flying", ln))
+    out = {}
+    for ln in frame[start + 1:]:
+        m = re.match(r"^│\s+(\d+)\s{2}", ln)
+        if not m:
+            break
+        out[int(m.group(1))] = [p for p in re.split(r"\s{2,}", ln.strip(" │")) if p]
+    return out
+
+
+def test_a_teams_view_draws_every_vehicle_where_it_is_and_a_row_each(root):
+    """Drawn directly from a team trained a few episodes: every vehicle's number on the map over its cell,
+    its row with its episode, step and cell; a move about to be flown shows on its vehicle's row (found by the
+    cell it holds), its commit clears it and shows the reward; a vehicle past half-way is drawn over the cell
+    it is over, its row naming the committed one."""
+    from uavq_cli.backend import make_backend
+    from uavq_cli.cli.render import TrainingView
+    from uavq_cli.records import StepRecord, TeamTag
+    from uavq_cli.session import open_for_training
+    from uavq_cli.training import train
+
+    cfg = SessionConfig.model_validate({"team": {"vehicles": 3, "starts": [[1, 5], [5, 1]]}})
+    create_session(root, "t", cfg)
+    s = open_for_training(root, "t")
+    with make_backend(s.config) as fleet:
+        train(s, fleet, episodes=2)
+    backends = [_Backend() for _ in range(3)]
+    view = TrainingView(s, backends, patience=10)
+    f = _draw(view)
+    rows = _team_rows(f)
+    assert sorted(rows) == [1, 2, 3], "\n".join(f)
+    for v, t in enumerate(s.tracks, 1):
+        assert marker_cell(f, str(v)) == t.cell, "\n".join(f)
+        assert rows[v][1:4] == [str(t.episode), str(t.k), f"{t.cell[0]},{t.cell[1]}"], rows[v]
+    assert re.match(r"3 vehicles, separation 1; round \d+", row(f, "team")) and s.round > 0
+    assert row(f, "last episode").endswith(f"(vehicle {s.episodes[-1].vehicle}, shortest "
+                                           f"{s.grid.shortest_path_steps(s.tracks[s.episodes[-1].vehicle - 1].start, s.distances)})")
+    t2 = s.tracks[1]
+    target = s.grid.step(t2.cell, 0) if s.grid.step(t2.cell, 0) != t2.cell else s.grid.step(t2.cell, 2)
+    view.on_move(MoveStart(t2.cell, 0 if target == s.grid.step(t2.cell, 0) else 2, target, 0.5))
+    f = _draw(view)
+    assert re.match(r". (North|South): \d,\d → \d,\d  \(ε=0.5\)$", "  ".join(_team_rows(f)[2][4:])), _team_rows(f)
+    view.on_step(StepRecord(t2.episode, t2.k, t2.cell, 0, -1.0, target, 0.0, False, 1.0, (), None, (0, 0), None,
+                            team=TeamTag(2, s.round + 1)))
+    f = _draw(view)
+    assert _team_rows(f)[2][4:] == ["between moves", "-1"], _team_rows(f)
+    t3 = s.tracks[2]
+    over = (t3.cell[0] + (-1 if t3.cell[0] > 1 else 1), t3.cell[1])
+    backends[2].live_position_m = (over[0] - 1 + 0.1 * (t3.cell[0] - over[0]), over[1] - 1.0)  # near that cell
+    f = _draw(view)
+    assert marker_cell(f, "3") == over
+    assert _team_rows(f)[3][3] == f"{over[0]},{over[1]} (from {t3.cell[0]},{t3.cell[1]})", _team_rows(f)
+    s.close()
+
+
+def test_train_episode_on_a_terminal_shows_a_teams_live_view(root):
+    """A team's train-episode on a pty draws the team's panel (it printed lines only); its last frame, drawn
+    once training returned, has every vehicle where the session says it is; the episodes' lines stay above."""
+    from uavq_cli.session import open_session
+
+    cfg = SessionConfig.model_validate({"team": {"vehicles": 3, "starts": [[1, 5], [5, 1]]}})
+    create_session(root, "t", cfg)
+    code, raw = run_on_pty(root, "train-episode", "t", "-n", "3")
+    assert code == 0, raw[-2000:]
+    fs = frames(raw)
+    assert fs and all("3 vehicles" in f[0] for f in fs), raw[-2000:]
+    last = fs[-1]
+    rows = _team_rows(last)
+    with open_session(root, "t") as s:
+        for v, t in enumerate(s.tracks, 1):
+            assert marker_cell(last, str(v)) == t.cell, "\n".join(last)
+            assert rows[v][1:4] == [str(t.episode), str(t.k), f"{t.cell[0]},{t.cell[1]}"], rows
+        assert row(last, "steps, total").startswith(str(s.total_steps))
+    assert re.search(r"vehicle \d episode \d+: \d+ steps, return -?\d+", ANSI.sub("", raw))

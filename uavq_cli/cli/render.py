@@ -32,17 +32,36 @@ def _heat(value: float, lo: float, hi: float) -> str:
 
 
 def grid_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (), q: Optional[np.ndarray] = None,
-              arrows: bool = False, max_cells: int = 40, start: Optional[Cell] = None) -> Text:
+              arrows: bool = False, max_cells: int = 40, start: Optional[Cell] = None,
+              team: Optional[Sequence[Cell]] = None) -> Text:
     """The grid as text, north up: S the start (``start``, e.g. where ``fly-policy --from`` began; the
     room's start by default), G goal, █ obstacles, ◉ the UAV, · cells on ``path``; with ``q`` each cell's
-    background shows its state value and ``arrows`` adds the greedy action. A room with levels is drawn
+    background shows its state value and ``arrows`` adds the greedy action. ``team``: a team's vehicles'
+    cells (vehicle 1's first), each drawn as its number in place of the one ◉. A room with levels is drawn
     level by level (:func:`grid_levels_view`)."""
     if grid.dims == 3:
-        return grid_levels_view(grid, uav, path, q, arrows, max_cells, start=start)
+        return grid_levels_view(grid, uav, path, q, arrows, max_cells, start=start, team=team)
     w, h = grid.width, grid.height
     if w > max_cells or h > max_cells:
-        return Text(f"({w}x{h} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
-    return _draw_level(grid, None, uav, set(path), q, arrows, *_value_scale(grid, q), start=start)
+        return Text(f"({w}x{h} grid: too large to draw; {_where_text(uav, team)})")
+    return _draw_level(grid, None, _marks(uav, team), set(path), q, arrows, *_value_scale(grid, q), start=start)
+
+
+def _marks(uav: Optional[Cell], team: Optional[Sequence[Cell]]) -> dict:
+    """The vehicles' glyphs by cell: one vehicle's ◉ (a team of one), or each team vehicle's number (the
+    lowest where two are over one cell mid-move)."""
+    if team is None:
+        return {} if uav is None else {tuple(uav): "◉"}
+    marks: dict = {}
+    for v, c in enumerate(team, 1):
+        marks.setdefault(tuple(c), str(v))
+    return marks
+
+
+def _where_text(uav: Optional[Cell], team: Optional[Sequence[Cell]]) -> str:
+    if team is None:
+        return f"UAV at {format_cell(uav) if uav else '-'}"
+    return "vehicles at " + " ".join(format_cell(c) for c in team)
 
 
 def _value_scale(grid: Grid, q: Optional[np.ndarray]) -> tuple[Optional[np.ndarray], float, float]:
@@ -55,9 +74,10 @@ def _value_scale(grid: Grid, q: Optional[np.ndarray]) -> tuple[Optional[np.ndarr
     return (values, *(min(free), max(free))) if free else (values, 0.0, 0.0)
 
 
-def _draw_level(grid: Grid, z: Optional[int], uav, on_path: set, q, arrows: bool, values, lo: float,
+def _draw_level(grid: Grid, z: Optional[int], marks: dict, on_path: set, q, arrows: bool, values, lo: float,
                 hi: float, start: Optional[Cell] = None) -> Text:
-    """One level of the room (``z``; None: the flat room) as text, the cell numbers along the top and left."""
+    """One level of the room (``z``; None: the flat room) as text, the cell numbers along the top and left;
+    ``marks``: the vehicles' glyphs by cell (:func:`_marks`)."""
     w, h = grid.width, grid.height
     start = grid.start if start is None else tuple(start)
     out = Text()
@@ -74,8 +94,8 @@ def _draw_level(grid: Grid, z: Optional[int], uav, on_path: set, q, arrows: bool
             if c in grid.obstacles:
                 out.append(" ██ ", style="grey50")
                 continue
-            if c == uav:
-                glyph, gstyle = "◉", "bold yellow"
+            if c in marks:
+                glyph, gstyle = marks[c], "bold yellow"
             elif c == grid.goal:
                 glyph, gstyle = "G", "bold green"
             elif arrows and q is not None:
@@ -97,7 +117,8 @@ def _draw_level(grid: Grid, z: Optional[int], uav, on_path: set, q, arrows: bool
 
 def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell] = (),
                      q: Optional[np.ndarray] = None, arrows: bool = False, max_cells: int = 40,
-                     levels: Optional[Sequence[int]] = None, start: Optional[Cell] = None):
+                     levels: Optional[Sequence[int]] = None, start: Optional[Cell] = None,
+                     team: Optional[Sequence[Cell]] = None):
     """A room with levels: every level (or those in ``levels``) drawn as :func:`grid_view` draws the 2-D
     room, side by side from the lowest up; the greedy action's glyph is ⊙ for Up and ⊗ for Down. One heat
     scale for all the room's levels."""
@@ -105,10 +126,10 @@ def grid_levels_view(grid: Grid, uav: Optional[Cell] = None, path: Sequence[Cell
     shown_levels = list(range(1, grid.levels + 1)) if levels is None else list(levels)
     n = len(shown_levels)
     if w > max_cells or h > max_cells or n * w > 4 * max_cells:
-        return Text(f"({w}x{h}x{grid.levels} grid: too large to draw; UAV at {format_cell(uav) if uav else '-'})")
+        return Text(f"({w}x{h}x{grid.levels} grid: too large to draw; {_where_text(uav, team)})")
     scale = _value_scale(grid, q)
-    on_path = set(path)
-    return _Levels([_draw_level(grid, z, uav, on_path, q, arrows, *scale, start=start) for z in shown_levels],
+    on_path, marks = set(path), _marks(uav, team)
+    return _Levels([_draw_level(grid, z, marks, on_path, q, arrows, *scale, start=start) for z in shown_levels],
                    4 + 4 * w)
 
 
@@ -209,11 +230,16 @@ def _flying_text(move: Optional[tuple], epsilon: Optional[float] = None) -> str:
 class TrainingView:
     """What the paper's MATLAB GUI showed, redrawn by rich.live at its own rate (not per step): the grid
     with the vehicle where it is flying, the move in flight (action, target cell, ε), the last reward and
-    the progress towards convergence."""
+    the progress towards convergence. A team (``backend`` its fleet) is drawn with every vehicle on the map
+    by its number and a row per vehicle (its episode, step, cell and move); the rows of the whole run
+    (steps, this run, episodes, convergence) are one vehicle's rows."""
 
     def __init__(self, session, backend, patience: Optional[int] = None):
         self.session = session
         self.backend = backend  # its name titles the panel; its live_position_m is read at every redraw
+        # a team's: each vehicle's move in flight (from, action, to, ε) and its last reward, by vehicle index
+        self.team_moves: dict[int, tuple] = {}
+        self.team_rewards: dict[int, float] = {}
         self.path: list[Cell] = [session.cell]
         self.last_info = ""
         self.patience = patience  # --until-converged's patience, else None
@@ -228,18 +254,28 @@ class TrainingView:
         self.run_from = (session.total_steps, session.total_flight_s)
 
     def on_move(self, move) -> None:
-        """``move``: the :class:`~uavq_cli.training.MoveStart` about to be flown."""
+        """``move``: the :class:`~uavq_cli.training.MoveStart` about to be flown (a team's: by the vehicle
+        holding its cell; no two hold one)."""
+        if self.session.n_vehicles > 1:
+            v = next((v for v, t in enumerate(self.session.tracks) if t.cell == tuple(move.cell)), None)
+            if v is not None:
+                self.team_moves[v] = (tuple(move.cell), move.action, tuple(move.target), move.epsilon)
+            return
         if self.last_step is not None and self.last_step.done:  # the next episode's first move: a new path
             self.path = [self.session.cell]
         self.move = (tuple(move.cell), move.action, tuple(move.target))
         self.epsilon = move.epsilon
 
     def on_step(self, record: StepRecord) -> None:
+        self.last_step = record
+        self.proof_line = self._proof_line()
+        if record.team is not None:
+            self.team_moves.pop(record.team.vehicle - 1, None)
+            self.team_rewards[record.team.vehicle - 1] = record.r
+            return
         self.move = None
         self.last_reward = record.r
-        self.last_step = record
         self.path.append(record.s2)
-        self.proof_line = self._proof_line()
 
     def _proof_line(self) -> Optional[str]:
         from .text import proof_text
@@ -270,6 +306,9 @@ class TrainingView:
 
     def __rich_console__(self, console, options):
         s = self.session
+        if s.n_vehicles > 1:
+            yield from self._team_frame(options)
+            return
         # the position is read once per frame: a move in flight changes it between two reads, and the ◉ and
         # the position row must show the same instant
         pos = getattr(self.backend, "live_position_m", None)
@@ -282,7 +321,6 @@ class TrainingView:
             q_title, q_cell = f"Q-values of cell {format_cell(goal.s)}, the move to the goal", goal.s
         left = Group(grid_view(s.grid, here, self.path), Text(q_title, style="bold"),
                      q_row_table(s.q[s.grid.index(q_cell)]))
-        hist = [e.steps for e in s.episodes]
         info = Table.grid(padding=(0, 1))
         info.add_column(style="bold", no_wrap=True)
         info.add_column()
@@ -305,19 +343,61 @@ class TrainingView:
             info.add_row("ε", f"{self.epsilon:.3g}")
         if self.last_reward is not None:
             info.add_row("last reward", f"{self.last_reward:g}")
+        self._run_rows(info, options.max_width)
+        yield Panel(_side_by_side(left, info, options.max_width), title=f"uavq · {s.name} · {self.backend.name}",
+                    border_style="cyan")
+
+    def _run_rows(self, info: Table, width: int) -> None:
+        """The rows of the whole run, one vehicle's and a team's alike: the steps, this run's flight, the last
+        episode, the episodes' sparkline, the convergence, the backend's last word."""
+        s = self.session
         info.add_row("steps, total", f"{s.total_steps}   flight {s.total_flight_s:.1f} s")
         run_steps, run_s = s.total_steps - self.run_from[0], s.total_flight_s - self.run_from[1]
         info.add_row("this run", f"{plural(run_steps, 'step')}, flight {run_s:.1f} s: {battery_text(run_s)}")
-        if hist:
+        if s.episodes:
             last = s.episodes[-1]
-            info.add_row("last episode", f"{plural(last.steps, 'step')}, return {last.ret:.0f}"
-                         + (f" (shortest {self.shortest})" if self.shortest else ""))
-            info.add_row("episodes", sparkline(hist, max(10, min(60, options.max_width - 40))))
+            if last.vehicle is None:
+                of = f" (shortest {self.shortest})" if self.shortest else ""
+            else:  # a team's vehicle flew it from its own start
+                shortest = self.shortest and s.grid.shortest_path_steps(s.tracks[last.vehicle - 1].start, s.distances)
+                of = f" (vehicle {last.vehicle}" + (f", shortest {shortest})" if shortest else ")")
+            info.add_row("last episode", f"{plural(last.steps, 'step')}, return {last.ret:.0f}{of}")
+            info.add_row("episodes", sparkline([e.steps for e in s.episodes], max(10, min(60, width - 40))))
         info.add_row("convergence", self._convergence())
         if self.last_info:
             info.add_row("vehicle", self.last_info)
-        yield Panel(_side_by_side(left, info, options.max_width), title=f"uavq · {s.name} · {self.backend.name}",
-                    border_style="cyan")
+
+    def _team_frame(self, options):
+        """A team's frame: every vehicle on the map by its number, where its backend says it is (else its
+        committed cell), a row per vehicle, then the run's rows."""
+        s = self.session
+        fleet = self.backend if isinstance(self.backend, list) else [None] * s.n_vehicles
+        here = [cell_at(getattr(be, "live_position_m", None), s.grid, s.config.grid.cell_size_m, t.cell, _levels_m(s))
+                for be, t in zip(fleet, s.tracks)]  # each position read once a frame
+        rows = Table(box=None, header_style="bold", pad_edge=False, padding=(0, 1))
+        for col in ("vehicle", "episode", "step", "cell", "flying", "last reward"):
+            rows.add_column(col, justify="right" if col in ("vehicle", "episode", "step", "last reward") else "left",
+                            no_wrap=col != "flying")
+        for v, (t, c) in enumerate(zip(s.tracks, here)):
+            if v in self.team_moves:
+                frm, a, to, eps = self.team_moves[v]
+                flying = _flying_text((frm, a, to), eps)
+            elif t.returning:
+                flying = f"back to its start {format_cell(t.start)}"
+            else:
+                flying = "between moves"
+            cell = format_cell(c) + ("" if c == t.cell else f" (from {format_cell(t.cell)})")
+            r = self.team_rewards.get(v)
+            rows.add_row(str(v + 1), str(t.episode), str(t.k), cell, flying, "" if r is None else f"{r:g}")
+        info = Table.grid(padding=(0, 1))
+        info.add_column(style="bold", no_wrap=True)
+        info.add_column()
+        info.add_row("team", f"{s.n_vehicles} vehicles, separation {s.config.team.separation}; "
+                             f"round {s.round} (moves flown side by side count once)")
+        self._run_rows(info, options.max_width)
+        name = self.backend[0].name if isinstance(self.backend, list) and self.backend else self.backend.name
+        yield Panel(Group(_side_by_side(grid_view(s.grid, team=here), info, options.max_width), rows),
+                    title=f"uavq · {s.name} · {name} · {s.n_vehicles} vehicles", border_style="cyan")
 
 
 class FlightView:

@@ -141,7 +141,7 @@ def train_episode(
             scalars = LiveScalars(tensorboard, name)
         _verify_history(s, name)
         be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
-        live_ok = console.is_terminal and not quiet and not json_out and s.n_vehicles == 1  # (a team: lines)
+        live_ok = console.is_terminal and not quiet and not json_out
         start_ep, start_k = s.episode, s.k
         lines = [] if json_out else None
 
