@@ -13,6 +13,8 @@ import subprocess
 import sys
 import termios
 
+import pytest
+
 from conftest import subprocess_env, train_here, uavq_argv
 
 from uavq_cli.config import SessionConfig
@@ -377,3 +379,59 @@ def test_train_episode_on_a_terminal_shows_a_teams_live_view(root):
             assert rows[v][1:4] == [str(t.episode), str(t.k), f"{t.cell[0]},{t.cell[1]}"], rows
         assert row(last, "steps, total").startswith(str(s.total_steps))
     assert re.search(r"vehicle \d episode \d+: \d+ steps, return -?\d+", ANSI.sub("", raw))
+
+
+def test_a_teams_paced_round_plays_its_moves_back_side_by_side():
+    """--sim-speed on a team: a round's moves are played back from one instant, each vehicle's position
+    following its own trajectory, so the round lasts its longest flight (scaled), not the sum of its flights.
+    On a clock the test keeps: no wall-clock timing involved."""
+    from uavq_cli.flight import Move
+    from uavq_cli.sim import play_back
+
+    now, seen = [0.0], []
+
+    def sleep(s):
+        assert s > 0
+        now[0] += s
+
+    class Probe:
+        def __init__(self, v):
+            self.v = v
+
+        @property
+        def live_position_m(self):
+            return None
+
+        @live_position_m.setter
+        def live_position_m(self, pos):
+            seen.append((round(now[0], 9), self.v, pos))
+
+    a = Move((1.0, 0.0), 2.0, [(0, 0, 0), (1000, 500, 0), (2000, 1000, 0)], (1.0, 0.0), (0.0, 0.0))
+    b = Move((0.0, 1.0), 3.0, [(0, 0, 0), (1500, 0, 500), (3000, 0, 1000)], (0.0, 1.0), (0.0, 0.0))
+    play_back([(Probe(1), a), (Probe(2), b)], 10.0, sleep=sleep, clock=lambda: now[0])
+    assert now[0] == pytest.approx(0.3)  # the longest flight, 3 s at 10x; one after the other would be 0.5
+    assert [(t, v) for t, v, _ in seen] == [(0.0, 1), (0.0, 2), (0.1, 1), (0.15, 2), (0.2, 1), (0.3, 2),
+                                            (0.3, 1), (0.3, 2)]
+    assert seen[3][2] == (0.0, 0.5) and seen[-2][2] == (1.0, 0.0) and seen[-1][2] == (0.0, 1.0)
+
+
+def test_sim_speed_paces_a_team_and_changes_nothing_learned(cli, root):
+    """A team's --sim-speed (refused before): the journal is the unpaced run's byte for byte, and the run
+    slept out at least every round's longest flight at that speed."""
+    import json
+    import time
+
+    for name in ("fast", "paced"):
+        assert cli("init", name, "--vehicles", "2", "--seed", "5").exit_code == 0
+    assert cli("train-episode", "fast", "--max-steps", "8", "--quiet").exit_code == 0
+    t = time.monotonic()
+    r = cli("train-episode", "paced", "--max-steps", "8", "--quiet", "--sim-speed", "50")
+    elapsed = time.monotonic() - t
+    assert r.exit_code == 0, r.output
+    journal = (root / "paced" / "journal.jsonl").read_bytes()
+    assert journal == (root / "fast" / "journal.jsonl").read_bytes()
+    longest: dict[int, float] = {}
+    for line in journal.splitlines()[1:]:
+        rec = json.loads(line[9:])
+        longest[rec["round"]] = max(longest.get(rec["round"], 0.0), rec["flight_s"])
+    assert len(longest) >= 4 and elapsed >= sum(longest.values()) / 50 * 0.9

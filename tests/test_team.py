@@ -61,7 +61,8 @@ def test_init_refuses_starts_that_are_not_free_distinct_and_apart(cli, root, arg
 
 def test_a_team_refuses_flight_it_cannot_do_yet(cli, root):
     assert cli("init", "t", "--vehicles", "2").exit_code == 0
-    assert_one_line_error(cli("train-episode", "t", "--sim-speed", "2"), 2, "simulator, unpaced")
+    assert_one_line_error(cli("train-episode", "t", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14550"), 2,
+                          "flies on the simulator for now")
     assert (root / "t" / "journal.jsonl").read_bytes().count(b"\n") == 1  # the header alone: nothing flown
 
 

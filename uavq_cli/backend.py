@@ -62,10 +62,23 @@ class Owned:
 
 
 class Fleet(Owned, list):
-    """A team's backends, one per vehicle (``fleet[v]``), owned and closed together."""
+    """A team's backends, one per vehicle (``fleet[v]``), owned and closed together. ``speed``: a paced
+    simulator's factor (:meth:`pace_round`)."""
 
     name = "fleet"
     live_position_m = None
+
+    def __init__(self, backends=(), speed: Optional[float] = None):
+        super().__init__(backends)
+        self.speed = speed
+
+    def pace_round(self, flown) -> None:
+        """A round's moves flown, ``(vehicle index, Move)`` pairs: on a paced simulator (``--sim-speed``),
+        played back side by side, so the round's wall time follows its longest flight; else nothing."""
+        if self.speed:
+            from .sim import play_back
+
+            play_back([(self[v], move) for v, move in flown], self.speed)
 
     def close(self) -> None:
         for be in self:
@@ -111,14 +124,14 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Opt
                             "NAME --backend ... makes that its default)")
     check_backend_options(kind, connect, sim_speed)
     if cfg.team.vehicles > 1:
-        if kind != "sim" or sim_speed is not None:
-            raise InvalidConfig(f"a team of {cfg.team.vehicles} vehicles flies on the simulator, unpaced, for now: "
-                                f"leave out --backend mavlink and --sim-speed")
+        if kind != "sim":
+            raise InvalidConfig(f"a team of {cfg.team.vehicles} vehicles flies on the simulator for now: "
+                                f"leave out --backend mavlink")
         from .sim import SimBackend
 
         return Fleet([SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed,
                                  grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg), flight=cfg.flight, vehicle=v)
-                      for v in range(cfg.team.vehicles)])
+                      for v in range(cfg.team.vehicles)], speed=sim_speed)  # (paced a round at a time)
     if kind == "sim":
         from .sim import SimBackend
 

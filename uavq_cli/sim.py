@@ -225,15 +225,7 @@ class SimBackend(Owned):
     def fly_move(self, target: Cell, tag: tuple[int, int]) -> Move:
         move = self._fly(target, tag)
         if self.speed:  # play the flight back in (scaled) real time; Ctrl-C here interrupts the move: not committed
-            t0 = time.monotonic()
-            for t_ms, *pos_mm in move.trajectory:
-                wait_s = t0 + t_ms / 1000.0 / self.speed - time.monotonic()
-                if wait_s > 0:
-                    time.sleep(wait_s)
-                self.live_position_m = tuple(p / 1000.0 for p in pos_mm)
-            rest_s = t0 + move.flight_time_s / self.speed - time.monotonic()
-            if rest_s > 0:
-                time.sleep(rest_s)
+            play_back([(self, move)], self.speed)
         self.live_position_m = move.end_pos_m
         return move
 
@@ -252,6 +244,28 @@ class SimBackend(Owned):
 
     def close(self) -> None:
         pass
+
+
+def play_back(flights, speed: float, sleep=time.sleep, clock=time.monotonic) -> None:
+    """Play flown moves back side by side at ``speed`` times real time: ``flights`` are ``(backend, Move)``
+    pairs, each backend's ``live_position_m`` following its move's trajectory, all from the same instant;
+    returns once the longest flight's time has passed (scaled), every vehicle at its move's end. One move is
+    one vehicle's paced flight; a team's round is its moves flown at once, so the round lasts its longest
+    flight. Ctrl-C here interrupts the moves (none is committed yet). ``sleep``/``clock``: time's, or a
+    test's."""
+    t0 = clock()
+    samples = sorted(((t_ms, i, pos_mm) for i, (_, m) in enumerate(flights) for t_ms, *pos_mm in m.trajectory),
+                     key=lambda smp: smp[:2])
+    for t_ms, i, pos_mm in samples:
+        wait_s = t0 + t_ms / 1000.0 / speed - clock()
+        if wait_s > 0:
+            sleep(wait_s)
+        flights[i][0].live_position_m = tuple(p / 1000.0 for p in pos_mm)
+    rest_s = t0 + max((m.flight_time_s for _, m in flights), default=0.0) / speed - clock()
+    if rest_s > 0:
+        sleep(rest_s)
+    for backend, m in flights:
+        backend.live_position_m = m.end_pos_m
 
 
 def sample_move_times(grid: Grid, ctl: ControllerConfig, sim_cfg: SimConfig, flight: FlightConfig,

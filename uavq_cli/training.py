@@ -400,6 +400,9 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                     if m.learning:
                         cb.on_move(session, MoveStart(m.s, m.a, m.s2, m.eps))
                     flown.append((m, fleet[m.v].fly_move(m.s2, (t.episode, t.k) if m.learning else (0, t.episode))))
+                pace = getattr(fleet, "pace_round", None)  # a paced simulator: the round played back side by side
+                if pace is not None:
+                    pace([(m.v, move) for m, move in flown])
             except BaseException as exc:
                 for m in moves:
                     session.rewind_rng(m.v)
