@@ -35,6 +35,10 @@ try:  # uavq_cli.env's Gymnasium sets PYGAME_HIDE_SUPPORT_PROMPT when it is impo
     import gymnasium
 except ImportError:
     pass
+try:  # and uavq_cli.env_parallel's PettingZoo sets SDL_AUDIODRIVER (on Linux) and that prompt: its own, too
+    import pettingzoo
+except ImportError:
+    pass
 before = dict(os.environ)
 changed = {}
 
