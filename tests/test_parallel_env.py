@@ -102,8 +102,9 @@ def test_spaces_observations_and_a_refused_move():
     assert list(env.state()) == [env.obs_of((2, 2)), env.obs_of((2, 1))]
     obs, r, term, trunc, infos = env.step({"uav_1": 3, "uav_2": 3})  # uav_1 reaches the goal; uav_2 to 3,1
     assert (r["uav_1"], term["uav_1"], term["uav_2"]) == (100.0, True, False) and env.agents == ["uav_2"]
-    obs, r, term, trunc, infos = env.step({"uav_2": 0})  # 3,2 is the goal uav_1 holds... and is leaving:
-    assert infos["uav_2"]["blocked_by"] == ["uav_1"]  # it reserved its way back (2,2), and holds 3,2 until it lands
+    assert (infos["uav_1"]["episode"], infos["uav_1"]["step"]) == (1, 3)  # the episode it ended, in 3 steps
+    obs, r, term, trunc, infos = env.step({"uav_2": 0})  # North to the goal, which uav_1 holds as it leaves:
+    assert infos["uav_2"]["blocked_by"] == ["uav_1"]  # uav_1, deciding first, flies back to 2,2
     assert env.cells[0] == (2, 2)
     obs, r, term, trunc, infos = env.step({"uav_2": 0})
     assert term["uav_2"] and env.agents == []

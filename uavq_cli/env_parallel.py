@@ -271,6 +271,7 @@ class TeamRoomEnv(ParallelEnv):
                     continue
             held[v].append(s2)
             moves.append(TeamMove(v, a, cell, s2, r, done))
+        episode, k = list(self._episode), list(self._k)  # (a move to the goal reports the episode it ended)
         flown = {m.v: (m, move) for m, move in self._fly(moves) if m.learning}
         self._cycles += 1
         obs, rewards, terms, truncs, infos = {}, {}, {}, {}, {}
@@ -281,6 +282,8 @@ class TeamRoomEnv(ParallelEnv):
                 m, move = flown[v]
                 rewards[name], terms[name] = float(m.r), bool(m.done)
                 infos[name] = self._info(v, move.flight_time_s)
+                if m.done:
+                    infos[name].update(episode=episode[v], step=k[v] + 1)
             else:
                 rewards[name], terms[name] = 0.0, False
                 infos[name] = self._info(v, 0.0, blocked[v])
