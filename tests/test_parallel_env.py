@@ -21,6 +21,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 from conftest import run_uavq, subprocess_env
 from uavq_cli.env import RoomEnv, parallel_env
 from uavq_cli.errors import InvalidConfig
+from uavq_cli.integrity import check_session
 from uavq_cli.session import open_session
 from uavq_cli.team import cell_distance
 
@@ -154,16 +155,19 @@ def test_uavq_cli_env_imports_without_pettingzoo():
 
 # ---------------------------------------------------------------------------------------------- the journal
 
-@pytest.mark.parametrize("room", [
+ROOMS_NEVER_MEET = [
     {"grid": "4x4", "vehicles": 2},
     {"grid": "5x5", "vehicles": 4, "obstacles": [(3, 2), (3, 3), (3, 4)]},
     {"grid": "6x6", "vehicles": 2, "separation": 2},
     {"grid": "3x6", "vehicles": 3, "goal": (3, 6), "obstacles": [(2, 3)], "flight": "sim"},
-], ids=["4x4-2", "5x5-4-wall", "6x6-2-K2", "3x6-3-sim"])
+]
+
+
+@pytest.mark.parametrize("room", ROOMS_NEVER_MEET, ids=["4x4-2", "5x5-4-wall", "6x6-2-K2", "3x6-3-sim"])
 def test_no_two_vehicles_ever_hold_one_cell_and_the_journal_is_a_team_session(root, room):
     """Random agents over 3 seeds: after every step the vehicles are apart (checked live), every committed
-    move in the journal is (checked from the journal alone), and `uavq check` replays it; status and history
-    read it as any team session, a row per vehicle."""
+    move in the journal is (checked from the journal alone), and check replays it; `uavq check` and
+    `history` read it as any team session's, a row per vehicle."""
     for seed in range(3):
         name = f"t{seed}"
         env = parallel_env(session=(root, name), config={"learning": {"seed": seed}}, **room)
@@ -177,6 +181,10 @@ def test_no_two_vehicles_ever_hold_one_cell_and_the_journal_is_a_team_session(ro
         with open_session(root, name) as s:
             assert s.total_steps == len(steps) and len(s.episodes) == goals > 0
             assert [t.cell for t in s.tracks] == starts  # every vehicle flown back to its start by reset
+        report = check_session(root, name)
+        assert report.sound and report.steps == len(steps), report
+    if room != ROOMS_NEVER_MEET[0]:
+        return  # (the commands once: what they read is what check_session checked)
     r = run_uavq(root, "check", "t0")
     assert r.returncode == 0 and "is sound" in r.stdout, r.stdout + r.stderr
     r = run_uavq(root, "history", "t0", "--json")
