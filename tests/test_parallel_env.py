@@ -358,3 +358,29 @@ def test_a_new_team_session_is_sound_before_its_first_snapshot(root):
     assert r.returncode == 0, r.stderr
     r = run_uavq(root, "check", "t")
     assert r.returncode == 0 and "is sound" in r.stdout, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("reset, says", [
+    ({"t": "reset", "episode": 1, "vehicle": 3}, "a record of vehicle 3 in a session of 2 vehicles"),
+    ({"t": "reset", "episode": 1, "vehicle": 2}, "a reset of episode 1 where the vehicle 2 is at step 0"),
+    ({"t": "reset", "episode": 1}, "a record of no vehicle in a session of 2 vehicles"),
+    ({"t": "reset", "episode": 1, "vehicle": "1"}, "vehicle '1' is not a whole number"),
+])
+def test_a_team_reset_record_that_does_not_follow_on_is_damage(root, reset, says):
+    """A team's reset names a vehicle of the team that is mid-episode: a journal line saying otherwise (CRC
+    chain intact) is damage, named with its line, by check and by every load."""
+    from conftest import chained_line
+
+    env = parallel_env(grid="3x3", starts=[(1, 1), (3, 1)], session=(root, "t"))
+    env.reset()
+    env.step({"uav_1": 0, "uav_2": 1})  # North: 1,2; West: 2,1 - both at step 1
+    env.close()
+    journal = root / "t" / "journal.jsonl"
+    lines = journal.read_bytes().splitlines(keepends=True)
+    journal.write_bytes(b"".join(lines) + chained_line({"t": "reset", "episode": 1, "vehicle": 2}, lines[-1]))
+    assert check_session(root, "t").sound  # a reset of vehicle 2 mid-episode follows on
+    lines = journal.read_bytes().splitlines(keepends=True)
+    journal.write_bytes(b"".join(lines) + chained_line(reset, lines[-1]))
+    report = check_session(root, "t")
+    assert not report.sound and any(says in f.detail and f"line {len(lines) + 1}" in f.detail
+                                    for f in report.findings), report.findings
