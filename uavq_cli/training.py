@@ -400,6 +400,9 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                     if m.learning:
                         cb.on_move(session, MoveStart(m.s, m.a, m.s2, m.eps))
                     flown.append((m, fleet[m.v].fly_move(m.s2, (t.episode, t.k) if m.learning else (0, t.episode))))
+                pace = getattr(fleet, "pace_round", None)  # a paced simulator: the round played back side by side
+                if pace is not None:
+                    pace([(m.v, move) for m, move in flown])
             except BaseException as exc:
                 for m in moves:
                     session.rewind_rng(m.v)
@@ -450,6 +453,29 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
         raise
     session.checkpoint()
     return result
+
+
+def commit_round(session: Session, flown: Sequence[tuple[TeamMove, object]], fresh: bool = True) -> list:
+    """Commit a team's flown round ``flown`` (``(TeamMove, Move)`` pairs) as :func:`train_team` does: in the
+    order the moves land (their flight times, ties by vehicle), the first carrying, when the round is
+    ``fresh`` (not the rest of a round a kill interrupted), the plan of the others still in flight; a return
+    move as a ``return`` record, a learning one through :func:`commit_flown_step`. The committed records, in
+    that order. (The PettingZoo environment, :mod:`uavq_cli.env_parallel`, commits its rounds here.)"""
+    from .records import ReturnRecord
+
+    order = sorted(flown, key=lambda mm: (mm[1].flight_time_s, mm[0].v))
+    out = []
+    for i, (m, move) in enumerate(order):
+        plan = ([(o.v + 1, o.a) for o, _ in sorted(order[i + 1:], key=lambda mm: mm[0].v)]
+                if i == 0 and fresh else ())
+        if m.learning:
+            out.append(commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan))
+        else:
+            rec = ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
+                               VehicleState(move.end_pos_m, move.end_vel_mps), session.team_tag(m.v, plan))
+            session.commit_return(rec)
+            out.append(rec)
+    return out
 
 
 @dataclass
