@@ -87,3 +87,56 @@ def test_the_trim_is_bounded_kept_over_a_gap_and_reset_per_move():
     assert trim.update(2.0, (0.0, 0.0), (5.0, 5.0)) == pytest.approx(out)  # a gap: kept, no step across it
     trim.reset()
     assert trim.update(2.05, (0.0, 0.0), (5.0, 5.0)) == (0.0, 0.0)
+
+
+def _fly_late_tracker(lead_s: float, trim: tuple[float, float], late_s: float) -> list[tuple[float, float]]:
+    """bench/sitl_fit.py's 18 one-cell moves (1 m cells, d 0.3 m, dwell 0.2 s, the default limits) flown as on a
+    drone: each tick's profile setpoint (streamed ``lead_s`` ahead, its position trimmed at ``trim``) goes to the
+    simulator's model of an autopilot's position controller (PositionTracker), which starts flying it only
+    ``late_s`` after it was sent. (move time, overshoot past the target along the move) per move."""
+    from collections import deque
+
+    from uavq_cli.flight import MoveController
+    from uavq_cli.sim import KinematicSim, PositionTracker
+    from uavq_cli.trajectory import FALL_BEHIND_M, ProfileFollower, plan_move
+
+    dt, sub, tau_s = 0.05, 5, 1.5
+    sim, tracker = KinematicSim(tau_s, (0.0, 0.0)), PositionTracker(tau_s)
+    sent: deque = deque()  # (vehicle time it takes effect, setpoint)
+    flying, t, out = ((0.0, 0.0), (0.0, 0.0), (0.0, 0.0)), 0.0, []
+    for cell in [(1, 0), (2, 0), (1, 0), (0, 0), (0, 1), (0, 0)] * 3:
+        target, start = (float(cell[0]), float(cell[1])), (sim.x, sim.y)
+        plan = plan_move(start, (sim.vx, sim.vy), target, 1.0, 2.0)
+        mc = MoveController(ProfileFollower(plan, FALL_BEHIND_M, lead_s), target, 0.3, 0.2, 20.0)
+        trimmer = SetpointTrim(*trim) if trim[0] > 0 else None
+        length = math.dist(start, target)
+        ux, uy = (target[0] - start[0]) / length, (target[1] - start[1]) / length
+        over = 0.0
+        while (cmd := mc.tick(t, sim.x, sim.y)) is not None:
+            over = max(over, (sim.x - target[0]) * ux + (sim.y - target[1]) * uy)
+            if trimmer is not None:
+                cmd = (trimmer.update(t, cmd[0], (sim.x, sim.y)), cmd[1], cmd[2])
+            sent.append((t + late_s, cmd))
+            for _ in range(sub):
+                while sent and sent[0][0] <= t + 1e-9:
+                    flying = sent.popleft()[1]
+                vx, vy, _ = tracker.command(flying, (sim.x, sim.y), (sim.vx, sim.vy))
+                sim.step(vx, vy, 0.0, dt / sub)
+                t += dt / sub
+        out.append((mc.elapsed_s, over))
+        flying, sent = (target, (0.0, 0.0), (0.0, 0.0)), deque()  # the hold of the target after the move
+    return out
+
+
+def test_px4_s_lead_and_trim_make_up_for_an_autopilot_that_tracks_its_setpoint_late():
+    """PX4 1.16 SITL's ground velocity follows the setpoint's velocity 0.15-0.2 s late (cross-correlated per tick,
+    docs/moves.md). Modelled as a position controller that flies each setpoint 0.2 s after it was sent, PX4's lead
+    and trim (uavq_cli.drone.moves) bring the moves inside issue 30's target, median ≤ 1.6 s and p90 ≤ 2.0 s, with
+    no overshoot; no lead and the trim at 1/s, the tables before, took 1.63 / 2.05 s."""
+    from uavq_cli.drone.moves import SETPOINT_LEAD_S, SETPOINT_TRIM
+
+    moves = _fly_late_tracker(SETPOINT_LEAD_S["px4"], SETPOINT_TRIM["px4"], late_s=0.2)
+    times = sorted(m[0] for m in moves)
+    median_s, p90_s = times[len(times) // 2 - 1:len(times) // 2 + 1], times[int(0.9 * len(times))]
+    assert sum(median_s) / 2 <= 1.6 and p90_s <= 2.0, times
+    assert max(m[1] for m in moves) <= 0.1, moves  # (well inside d)

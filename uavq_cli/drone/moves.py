@@ -41,9 +41,11 @@ from .velocity_bias import SetpointTrim
 # of the autopilot's own tracking, measured (docs/moves.md). ArduCopter GUIDED shapes the target it is sent with
 # its jerk limit (PSC_JERK_XY, 5 m/s³ by default) before its position controller tracks it; on 4.7 SITL the
 # vehicle ran 0.35-0.45 s behind the setpoint on moves from rest, and 0.3 s ahead took the median move from 1.70 s
-# to 1.50 s with no overshoot (0.45 s: no better). PX4 1.16 SITL is not helped (0.3 s: 2.23 s median against
-# 2.00 s, and 0.22 m of overshoot): its lag is the velocity estimate's offset, not a delay (docs/moves.md).
-SETPOINT_LEAD_S = {"ardupilot": 0.6, "px4": 0.0}
+# to 1.50 s with no overshoot (0.45 s: no better). PX4 1.16 SITL's ground velocity follows the setpoint's
+# velocity 0.15-0.2 s late (cross-correlated per tick over 18 moves): 0.2 s ahead, with the trim below at 2/s,
+# took its median / p90 from 1.80-1.88 / 2.35-2.75 s to 1.55-1.62 / 1.90-2.00 s with no overshoot; 0.3 s was no
+# better (a lead alone, untrimmed, was: 0.3 s overshot by 0.22 m, docs/moves.md).
+SETPOINT_LEAD_S = {"ardupilot": 0.6, "px4": 0.2}
 # Whether a profiled move's setpoint carries the profile's acceleration as a feed-forward, per firmware. Not to
 # ArduCopter: GUIDED integrates the target it was last sent forward with that acceleration until the next one
 # comes (AC_PosControl's input_pos_vel_accel, up to GUID_TIMEOUT, 3 s), so a companion computer that stalls for a
@@ -57,10 +59,13 @@ ACCEL_FEED_FORWARD = {"ardupilot": False, "px4": True}
 # PX4 flies MPC_XY_P × (setpoint − position) + the feed-forward against a velocity estimate that SIH leaves 0.2-0.65
 # m/s off its position's motion, changing within seconds: the offset correction follows it about a second late
 # and the vehicle stands (what is left) / MPC_XY_P off. The trim, the integral of the setpoint's lead over the vehicle
-# reset each move, aims it that much further: on PX4 1.16 SITL the p90 went from 2.8-3.55 s to 2.05-2.55 s (gain 1;
-# 1.5 and 2 no better), the median not under 1.7 s (docs/moves.md). Gain 0: none (ArduCopter tracks its setpoint;
-# its lag is the lead's).
-SETPOINT_TRIM = {"ardupilot": (0.0, 0.0), "px4": (1.0, 0.4)}
+# reset each move, aims it that much further: on PX4 1.16 SITL the p90 went from 2.8-3.55 s to 2.05-2.55 s (gain 1),
+# and with the 0.2 s lead above gain 2 beat gain 1 (docs/moves.md). The bound stays under half a cell (below, at
+# most TRIM_BOUND_CELLS of one): past it a trimmed setpoint for an edge cell lies outside the grid's box, where
+# trajectory_setpoint clips it and drops its braking feed-forward (bound 0.6 m on 1 m cells, PX4 SITL: up to 0.41 m
+# of overshoot and a 5.6 s move). Gain 0: none (ArduCopter tracks its setpoint; its lag is the lead's).
+SETPOINT_TRIM = {"ardupilot": (0.0, 0.0), "px4": (2.0, 0.4)}
+TRIM_BOUND_CELLS = 0.4
 # the start acceleration of a profiled move is the velocity's change over at least this long (vehicle time, s),
 # from the latest control ticks; none when those are older than ACCEL_WINDOW_MAX_S (a pause, a hold)
 ACCEL_WINDOW_S = 0.1
@@ -238,6 +243,7 @@ class Mover:
                          a0_mps2=self._acceleration(vel))
         fw = self.link.firmware.key if self.link.firmware else None  # (None: the tables' defaults)
         gain_per_s, bound_m = SETPOINT_TRIM.get(fw, (0.0, 0.0))
+        bound_m = min(bound_m, TRIM_BOUND_CELLS * self.room.cell_size_m)
         self._trim = SetpointTrim(gain_per_s, bound_m) if gain_per_s > 0.0 else None  # each move its own
         self._no_accel = None if ACCEL_FEED_FORWARD.get(fw, True) else (0.0,) * len(pos)
         return ProfileFollower(plan, FALL_BEHIND_M, SETPOINT_LEAD_S.get(fw, 0.0))
