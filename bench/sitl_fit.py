@@ -30,6 +30,7 @@ from sitl import Autopilot  # noqa: E402
 from uavq_cli.config import build_config  # noqa: E402
 from uavq_cli.flight import Move  # noqa: E402
 from uavq_cli.drone.backend import MavlinkBackend  # noqa: E402
+from uavq_cli.drone.moves import SETPOINT_LEAD_S, SETPOINT_TRIM  # noqa: E402
 from uavq_cli.sim import KinematicSim, fly_sim_move  # noqa: E402
 from uavq_cli.pid import PID  # noqa: E402
 
@@ -175,9 +176,10 @@ def main() -> int:
         f"{len(MOVES)} one-cell moves (1 m, d = 0.3 m, dwell 0.2 s) back and forth along both "
         "grid axes on each vehicle, after the takeoff: rows without a suffix fly the paper's PD (Kp 0.8, Kd 0.9, "
         "1 m/s clamp), rows marked *trajectory* fly `--move trajectory` (minimum-jerk profile inside --max-speed "
-        "1 m/s and --max-accel 2 m/s², streamed as position + velocity + acceleration setpoints, on ArduCopter 0.6 s "
-        "ahead of the vehicle's clock with no acceleration, on PX4 its position trimmed by the integral of the "
-        "vehicle's lag behind it), "
+        "1 m/s and --max-accel 2 m/s², streamed as position + velocity + acceleration setpoints, on ArduCopter "
+        f"{SETPOINT_LEAD_S['ardupilot']:g} s ahead of the vehicle's clock with no acceleration, on PX4 "
+        f"{SETPOINT_LEAD_S['px4']:g} s ahead with its position trimmed by the integral of the vehicle's lag behind "
+        f"it at {SETPOINT_TRIM['px4'][0]:g}/s), "
         "rows marked *(trapezoid)* the same with the trapezoid profile in its place "
         "(measured beside it, not flown by uavq). Times are vehicle time; medians, with p90 where the spread "
         "matters. ArduCopter SITL ran at 10×, PX4 SITL at 4×, mavsim at 10× real time.\n",
