@@ -239,8 +239,8 @@ def test_trajectory_moves_are_tracked_by_the_autopilot_and_take_less_time_than_t
         # PX4 1.16 SITL meets it only at the edge (docs/moves.md): its velocity estimate is off the position's motion
         # by 0.2-0.65 m/s, changing within seconds, and its ground velocity follows the setpoint's 0.15-0.2 s late;
         # with PX4's 0.2 s lead and position trim at 2/s the median over 18 moves was 1.55-1.65 s and the p90
-        # 1.90-2.00 s in three runs, 2 of 54 moves over 2.0 s (this episode: median 1.50 s, max 1.80 s). Over this
-        # episode's 7 moves the p90 is the slowest, so the target would fail about one run in four: asserted on
+        # 1.90-2.20 s in five runs, 5 of 72 moves over 2.0 s (this episode: median 1.50 s, max 1.80 s). Over this
+        # episode's 7 moves the p90 is the slowest, so the target would fail about two runs in five: asserted on
         # ArduCopter only. Faster than the PID's, always
         assert median_s < PID_MEDIAN_MOVE_S[firmware], times_s
 

@@ -43,8 +43,8 @@ from .velocity_bias import SetpointTrim
 # vehicle ran 0.35-0.45 s behind the setpoint on moves from rest, and 0.3 s ahead took the median move from 1.70 s
 # to 1.50 s with no overshoot (0.45 s: no better). PX4 1.16 SITL's ground velocity follows the setpoint's
 # velocity 0.15-0.2 s late (cross-correlated per tick over 18 moves): 0.2 s ahead, with the trim below at 2/s,
-# took its median / p90 from 1.80-1.88 / 2.35-2.75 s to 1.55-1.62 / 1.90-2.00 s with no overshoot; 0.3 s was no
-# better (a lead alone, untrimmed, was: 0.3 s overshot by 0.22 m, docs/moves.md).
+# took its median / p90 from 1.80-1.88 / 2.35-2.75 s to 1.55-1.65 / 1.90-2.20 s (5 runs; one move in 72 went
+# 0.18 m past its target); 0.3 s was no better, and a lead alone, untrimmed, worse (0.3 s: 0.22 m overshoot).
 SETPOINT_LEAD_S = {"ardupilot": 0.6, "px4": 0.2}
 # Whether a profiled move's setpoint carries the profile's acceleration as a feed-forward, per firmware. Not to
 # ArduCopter: GUIDED integrates the target it was last sent forward with that acceleration until the next one
