@@ -51,7 +51,12 @@ def test_init_spreads_starts_and_a_one_vehicle_config_has_no_team_key(cli, root)
     (["--vehicles", "2", "--start", "1,1", "--start", "9,9"], "not a cell of the room"),
     (["--vehicles", "9", "--grid", "3x3", "--separation", "2"], "no free cells for 9 vehicles"),
     (["--separation", "2"], "--separation is for a team"),
-    (["--vehicles", "2", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14550"], "simulator"),
+    (["--vehicles", "2", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14550"],
+     "--connect given 1 times for 2 vehicles"),
+    (["--vehicles", "2", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14550", "--connect",
+      "udpin:127.0.0.1:14560", "--connect", "udpin:127.0.0.1:14570"], "--connect given 3 times for 2 vehicles"),
+    (["--vehicles", "2", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14550", "--connect",
+      "udpin:127.0.0.1:14560", "--mocap", "udp:5005", "--mocap-body", "a"], "one --mocap-body per vehicle"),
 ])
 def test_init_refuses_starts_that_are_not_free_distinct_and_apart(cli, root, args, says):
     r = cli("init", "t", *args)
@@ -61,7 +66,7 @@ def test_init_refuses_starts_that_are_not_free_distinct_and_apart(cli, root, arg
 
 def test_a_team_refuses_flight_it_cannot_do_yet(cli, root):
     assert cli("init", "t", "--vehicles", "2").exit_code == 0
-    assert_one_line_error(cli("train-episode", "t", "--sim-speed", "2"), 2, "simulator, unpaced")
+    assert_one_line_error(cli("train-episode", "t", "--sim-speed", "2"), 2, "simulator unpaced")
     assert (root / "t" / "journal.jsonl").read_bytes().count(b"\n") == 1  # the header alone: nothing flown
 
 

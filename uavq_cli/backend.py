@@ -7,7 +7,7 @@ The training loop only talks to the protocol; it never knows which vehicle it fl
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Protocol
+from typing import Callable, Optional, Protocol, Sequence, Union
 
 from .config import SessionConfig, check_mavlink_url
 from .errors import InvalidConfig
@@ -61,15 +61,101 @@ class Owned:
         self.close()
 
 
+class RoundInterrupted(KeyboardInterrupt):
+    """Ctrl-C while a team's vehicles flew side by side: ``outcomes`` is each call's, as :meth:`Fleet.fly_round`
+    returns them (a Move for each that landed first, the failure of each that was stopped)."""
+
+    def __init__(self, outcomes: list):
+        super().__init__()
+        self.outcomes = outcomes
+
+
 class Fleet(Owned, list):
-    """A team's backends, one per vehicle (``fleet[v]``), owned and closed together."""
+    """A team's backends, one per vehicle (``fleet[v]``), owned and closed together. The one place a team's
+    vehicles are flown together: :meth:`fly_round` flies a lockstep round's moves, :meth:`begin_all` and
+    :meth:`end_all` take off and land every vehicle. On the simulator (``parallel`` False) they fly one
+    after another in simulated time, so a team stays deterministic; on real vehicles side by side, a thread
+    per vehicle: every move of a round started together, the round over when all have landed or failed."""
 
     name = "fleet"
     live_position_m = None
 
+    def __init__(self, backends=(), parallel: bool = False):
+        super().__init__(backends)
+        self.parallel = parallel
+
+    def fly_round(self, moves: Sequence[tuple[int, Cell, tuple[int, int]]]) -> list:
+        """Fly ``(vehicle, target, tag)`` moves, one per vehicle: each one's :class:`~uavq_cli.flight.Move`,
+        or the exception its flight raised (MoveFailed, BackendError, ...), in ``moves``' order. A Ctrl-C
+        while vehicles fly reaches every vehicle flying (each lands, as one vehicle does) and is raised once
+        all have stopped."""
+        return self._each([(v, lambda v=v, target=target, tag=tag: self[v].fly_move(target, tag))
+                           for v, target, tag in moves])
+
+    def begin_all(self, cells: Sequence[Cell], states: Sequence, on_info: Optional[InfoCallback] = None) -> list:
+        """Every vehicle's ``begin`` over its own cell (each takes off and lands on its own, reserved cell, so
+        side by side is safe): None for each that began, else the exception it raised."""
+        return self._each([(v, lambda v=v: self[v].begin(cells[v], states[v], self._said_by(v, on_info)))
+                           for v in range(len(self))])
+
+    def end_all(self, land: bool = True, vehicles: Optional[Sequence[int]] = None) -> list:
+        """``end`` of every vehicle (or of ``vehicles``), side by side: None for each that ended, else the
+        exception."""
+        chosen = range(len(self)) if vehicles is None else vehicles
+        return self._each([(v, lambda v=v: self[v].end(land=land)) for v in chosen])
+
+    def _said_by(self, v: int, on_info: Optional[InfoCallback]) -> Optional[InfoCallback]:
+        if on_info is None or len(self) == 1:
+            return on_info
+        return lambda text: on_info(f"vehicle {v + 1}: {text}")
+
+    def _each(self, calls: list) -> list:
+        if not self.parallel or len(calls) <= 1:
+            out = []
+            for _, call in calls:
+                try:
+                    out.append(call())
+                except KeyboardInterrupt:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - each vehicle's outcome is its caller's to judge
+                    out.append(exc)
+            return out
+        import threading
+
+        out: list = [None] * len(calls)
+
+        def run(i: int, call) -> None:
+            try:
+                out[i] = call()
+            except BaseException as exc:  # noqa: BLE001 - handed back to the training thread
+                out[i] = exc
+
+        threads = [threading.Thread(target=run, args=(i, call), name=f"uavq-vehicle-{v + 1}", daemon=True)
+                   for i, (v, call) in enumerate(calls)]
+        for t in threads:
+            t.start()
+        interrupted = False
+        for t in threads:
+            while t.is_alive():
+                try:
+                    t.join(0.1)
+                except KeyboardInterrupt:  # every vehicle still flying is told, as one vehicle is by SIGINT
+                    interrupted = True
+                    for (v, _), other in zip(calls, threads):
+                        if other.is_alive():
+                            self[v].interrupt()
+        for v, _ in calls:
+            self[v].interrupt(False)  # (one whose call ended before it was told)
+        if interrupted or any(isinstance(o, KeyboardInterrupt) for o in out):
+            raise RoundInterrupted(out)
+        return out
+
     def close(self) -> None:
-        for be in self:
-            be.close()
+        """Close every vehicle's backend (each lands first if it still flies under uavq), side by side; the
+        first error, once all are closed."""
+        for outcome in self._each([(v, self[v].close) for v in range(len(self))]):
+            if isinstance(outcome, BaseException):
+                raise outcome
 
 
 BACKENDS = ("sim", "mavlink")
@@ -82,54 +168,82 @@ def sim_levels_m(cfg: SessionConfig) -> Optional[tuple[float, float]]:
     return None if g.levels is None else (g.altitude_m, g.level_spacing_m)
 
 
-def check_backend_options(backend: Optional[str] = None, connect: Optional[str] = None,
+def check_backend_options(backend: Optional[str] = None, connect: Union[str, Sequence[str], None] = None,
                           sim_speed: Optional[float] = None) -> None:
     """What :func:`make_backend` refuses without looking at a session: an unknown ``backend``, a
     ``sim_speed`` that is not a positive factor (or is given with the mavlink backend), a ``connect`` that
-    is not a MAVLink URL. So a command can refuse them before it opens (and locks) the session."""
+    is not a MAVLink URL (a team: one per vehicle). So a command can refuse them before it opens (and locks)
+    the session."""
     if backend is not None and backend not in BACKENDS:
         raise InvalidConfig(f"--backend {backend!r}: choose one of {', '.join(BACKENDS)}")
     if sim_speed is not None and not sim_speed > 0:  # NaN too
         raise InvalidConfig(f"--sim-speed {sim_speed:g}: must be a positive factor, e.g. 1 for real time")
     if sim_speed is not None and backend == "mavlink":
         raise InvalidConfig("--sim-speed paces the simulator; a real vehicle flies at its own speed")
-    if connect is not None:
-        check_mavlink_url(connect)
+    for url in _urls(connect):
+        check_mavlink_url(url)
         if backend == "sim":  # taken silently, a URL would look used: the run would fly the simulator anyway
-            raise InvalidConfig(f"--connect {connect}: the simulator connects to nothing; fly the vehicle there with "
+            raise InvalidConfig(f"--connect {url}: the simulator connects to nothing; fly the vehicle there with "
                                 f"--backend mavlink, or leave --connect out")
 
 
-def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Optional[str] = None,
+def _urls(connect: Union[str, Sequence[str], None]) -> list[str]:
+    if connect is None:
+        return []
+    return [connect] if isinstance(connect, str) else list(connect)
+
+
+def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Union[str, Sequence[str], None] = None,
                  sim_speed: Optional[float] = None) -> Backend:
-    """The session's backend, or ``backend``/``connect`` given on the command line instead.
-    ``sim_speed`` paces the simulator at that many times real time (ignored by a real vehicle)."""
+    """The session's backend, or ``backend``/``connect`` given on the command line instead (a team: a
+    :class:`Fleet`, and ``connect`` one URL per vehicle, in order). ``sim_speed`` paces the simulator at that
+    many times real time (ignored by a real vehicle)."""
     kind = backend or cfg.backend
     if kind == "none":
         raise InvalidConfig("the session's moves were journalled without flight (an environment with flight=\"none\", "
                             "backend none): fly it with --backend sim, or --backend mavlink --connect URL (uavq set "
                             "NAME --backend ... makes that its default)")
     check_backend_options(kind, connect, sim_speed)
-    if cfg.team.vehicles > 1:
-        if kind != "sim" or sim_speed is not None:
-            raise InvalidConfig(f"a team of {cfg.team.vehicles} vehicles flies on the simulator, unpaced, for now: "
-                                f"leave out --backend mavlink and --sim-speed")
-        from .sim import SimBackend
+    urls = _urls(connect)
+    n = cfg.team.vehicles
+    if n > 1:
+        if sim_speed is not None:
+            raise InvalidConfig(f"a team of {n} vehicles flies on the simulator unpaced: leave out --sim-speed")
+        if kind == "sim":
+            from .sim import SimBackend
 
-        return Fleet([SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed,
-                                 grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg), flight=cfg.flight, vehicle=v)
-                      for v in range(cfg.team.vehicles)])
+            return Fleet([SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed,
+                                     grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg), flight=cfg.flight, vehicle=v)
+                          for v in range(n)])
+        m = cfg.mavlink
+        if urls and len(urls) != n:
+            raise InvalidConfig(f"--connect given {len(urls)} times for a team of {n} vehicles: give one MAVLink URL "
+                                f"per vehicle, in order")
+        if not urls:
+            urls = [m.connect, *m.connects] if m.connect and len(m.connects) == n - 1 else []
+        if not urls:
+            raise InvalidConfig(f"a team of {n} vehicles on the mavlink backend needs one --connect URL per vehicle, "
+                                f"in order")
+        MavlinkBackend = _mavlink_backend()
+        return Fleet([MavlinkBackend(cfg.model_copy(update={"mavlink": m.for_vehicle(v).model_copy(
+            update={"connect": urls[v]})}), urls[v], anchor=m.mocap is None) for v in range(n)], parallel=True)
+    if len(urls) > 1:
+        raise InvalidConfig(f"--connect given {len(urls)} times for a session of one vehicle: give one MAVLink URL")
     if kind == "sim":
         from .sim import SimBackend
 
         return SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed, speed=sim_speed,
                           grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg), flight=cfg.flight)
-    url = connect or cfg.mavlink.connect
+    url = (urls[0] if urls else None) or cfg.mavlink.connect
     if not url:
         raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")
     check_mavlink_url(url)
+    return _mavlink_backend()(cfg, url)
+
+
+def _mavlink_backend():
     try:
         from .drone.backend import MavlinkBackend
     except ImportError as exc:  # pragma: no cover - depends on the install
         raise InvalidConfig(f"the mavlink backend is unavailable: {exc}") from None
-    return MavlinkBackend(cfg, url)
+    return MavlinkBackend

@@ -259,12 +259,32 @@ class MavlinkConfig(Section):
         "a mocap stream slower than this (vehicle time) lands the vehicle, Hz"))] = 20.0
     mocap_jump_m: Annotated[float, Field(gt=0, le=100, description=(
         "a step between two consecutive mocap poses longer than this (a tracking swap) lands the vehicle, m"))] = 0.3
+    connects: Annotated[tuple[str, ...], Field(description=(
+        "a team: vehicles 2 to N's MAVLink URLs, in order (vehicle 1's is connect)"))] = ()
+    mocap_bodies: Annotated[tuple[str, ...], Field(description=(
+        "a team indoors: vehicles 2 to N's rigid bodies in the mocap stream, in order (vehicle 1's is "
+        "mocap_body)"))] = ()
 
     def __post_init__(self) -> None:
         lat, lon, alt = self.gps_origin
         if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -1000 <= alt <= 10000) or (lat, lon) == (0, 0):
             raise ValueError(f"gps origin {lat:g},{lon:g},{alt:g}: latitude within ±90°, longitude within ±180°, "
                              f"altitude -1000 to 10000 m, and not 0,0 (autopilots read that as unset)")
+
+    def _trim(self, data: dict) -> dict:
+        for key in ("connects", "mocap_bodies"):  # a one-vehicle session's config.json stays byte for byte
+            if not data.get(key):
+                data.pop(key, None)
+        return data
+
+    def for_vehicle(self, v: int) -> "MavlinkConfig":
+        """The settings vehicle ``v`` (0-based) of a team flies with: its own URL and rigid body as
+        ``connect`` and ``mocap_body`` (vehicle 0's are those already)."""
+        if v == 0:
+            return self
+        body = self.mocap_bodies[v - 1] if self.mocap_bodies else self.mocap_body
+        return self.model_copy(update={"connect": self.connects[v - 1] if self.connects else None,
+                                       "mocap_body": body, "connects": (), "mocap_bodies": ()})
 
 
 @dataclass(frozen=True)
@@ -343,6 +363,7 @@ class SessionConfig(Section):
         g = self.grid
         self._check_radius()
         self._check_team()
+        self._check_team_links()
         self._check_rmax_rewards()
         if g.levels is not None:  # the altitude fence (the levels + its margin) must fit under the ceiling
             top = g.level_altitude_m(g.levels) + self.mavlink.fence_margin_m
@@ -359,6 +380,17 @@ class SessionConfig(Section):
         from .team import check_starts
 
         check_starts(g.to_grid(), (tuple(g.start),) + tuple(tuple(c) for c in t.starts), t.separation)
+
+    def _check_team_links(self) -> None:
+        """A team's per-vehicle URLs and rigid bodies: none, or one for each of vehicles 2 to N."""
+        n, m = self.team.vehicles, self.mavlink
+        for what, values, opt in (("MAVLink URLs", m.connects, "--connect"), ("rigid bodies", m.mocap_bodies,
+                                                                              "--mocap-body")):
+            if values and len(values) != n - 1:
+                raise ValueError(f"{len(values) + 1} {what} ({opt}) for {n} vehicles: give one per vehicle")
+        if n > 1 and m.mocap and (m.mocap_body is None or len(m.mocap_bodies) != n - 1):
+            raise ValueError(f"a team of {n} indoors needs one --mocap-body per vehicle, in order: each vehicle "
+                             f"flies on its own rigid body")
 
     def _check_rmax_rewards(self) -> None:
         """rmax values a route by its length: that needs rewards under which a shorter path is worth more
@@ -399,6 +431,7 @@ class SessionConfig(Section):
 
     def _trim(self, data: dict) -> dict:
         data["grid"] = self.grid._trim(data["grid"])
+        data["mavlink"] = self.mavlink._trim(data["mavlink"])
         if self.flight == FlightConfig():  # a session flown as the paper flies keeps its config.json byte for byte
             data.pop("flight", None)
         if self.team == TeamConfig():  # a one-vehicle session too

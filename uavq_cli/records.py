@@ -197,6 +197,33 @@ class ReturnRecord:
                    TeamTag.from_json(d))
 
 
+LOST_TYPE = "lost"  # a journal record: a team vehicle lost in flight (its move not committed), and why
+
+
+@dataclass(frozen=True)
+class LostRecord:
+    """A team vehicle lost in a round (docs/teams.md "Faults"): the journal's ``{"t": "lost", ...}`` line.
+    Nothing is learned from it and its move is not committed: the vehicle holds its last committed cell, from
+    which a resumed ``train-episode`` flies it again. ``reason`` is a :class:`StopReason`'s value; ``safe``
+    whether it was confirmed landed (else its cells stayed reserved for the rest of that run)."""
+
+    vehicle: int
+    round: int
+    reason: str
+    message: str
+    safe: bool
+
+    def to_json(self) -> dict:
+        return {"t": LOST_TYPE, "vehicle": self.vehicle, "round": self.round, "reason": self.reason,
+                "message": self.message, "safe": self.safe}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LostRecord":
+        if not isinstance(d["message"], str) or not isinstance(d["reason"], str) or not isinstance(d["safe"], bool):
+            raise TypeError("reason, message and safe of the wrong type")
+        return cls(_int(d["vehicle"]), _int(d["round"]), d["reason"], d["message"], d["safe"])
+
+
 RNG_STATE_BOUND = 2**128  # PCG64's state and increment are 128-bit unsigned integers
 
 

@@ -19,6 +19,7 @@ from .errors import InvalidConfig, MoveFailed, PolicyError, UavqError
 from .grid import Cell, format_cell
 from .qlearning import draw_uniforms, greedy_is_optimal, greedy_path
 from .records import EpisodeSummary, StepRecord, StopReason, TrainEnd, VehicleState
+from .flight import Move
 from .session import Session, rng_state
 
 
@@ -178,15 +179,17 @@ def commit_flown_step(session: Session, s, a: int, s2, r: float, done: bool, mov
 
 
 def train(session: Session, backend: Backend, episodes: int = 1, max_steps: Optional[int] = None,
-          callback: Optional[TrainingCallback] = None, land: bool = True, stop_on_proof: bool = False) -> TrainResult:
+          callback: Optional[TrainingCallback] = None, land: bool = True, stop_on_proof: bool = False,
+          on_vehicle_loss: str = "land-all") -> TrainResult:
     """Fly ``episodes`` episodes to the goal (the one in progress counts as the first), stopping early
     after ``max_steps`` steps (the battery budget; the next call continues the same episode), or after
     the first finished episode for which ``callback.stop_after_episode(session)`` is true (``callback``:
     a :class:`TrainingCallback`, told of the progress too). ``stop_on_proof`` (a session that
     plans): stop as soon as the flown moves prove the greedy path optimal (``Session.proof``), before any
-    move if they already do, after any step (mid-episode too: no further flight can improve the path)."""
+    move if they already do, after any step (mid-episode too: no further flight can improve the path).
+    ``on_vehicle_loss``: what a team does when one of its vehicles is lost (:func:`train_team`)."""
     if session.n_vehicles > 1:
-        return train_team(session, backend, episodes, max_steps, callback, land, stop_on_proof)
+        return train_team(session, backend, episodes, max_steps, callback, land, stop_on_proof, on_vehicle_loss)
     cb = _QUIET if callback is None else callback
     grid, learner = session.grid, session.learner
     result = TrainResult()
@@ -286,7 +289,7 @@ class TeamMove:
     learning: bool = True
 
 
-def plan_round(session: Session) -> list[TeamMove]:
+def plan_round(session: Session, lost: Optional[dict] = None) -> list[TeamMove]:
     """The moves of the team's next round (docs/teams.md), deciding vehicle by vehicle in index order on the
     table as the last round left it: a learning vehicle draws its ε-greedy action from its own stream; a
     vehicle back from the goal takes the next cell of a shortest free path to its start. Each reserves its
@@ -294,7 +297,8 @@ def plan_round(session: Session) -> list[TeamMove]:
     is refused: the vehicle yields to the free action of highest value that moves it (lowest index on ties),
     so it makes way rather than holding its cell; else to a move into a wall (it stays, and learns the
     wall), else it waits this round, its draws undone. Vehicles back from the goal decide first. A
-    round a kill interrupted (``session.pending``) is the rest of that round, flown as it was planned."""
+    round a kill interrupted (``session.pending``) is the rest of that round, flown as it was planned.
+    ``lost``: vehicles lost in this run (index → the cells each still holds), which fly no more."""
     grid, learner, tracks = session.grid, session.learner, session.tracks
     sep = session.config.team.separation
     if session.pending:
@@ -310,11 +314,14 @@ def plan_round(session: Session) -> list[TeamMove]:
         return out
     from .team import step_toward, too_close
 
-    held = [[t.cell] for t in tracks]
+    lost = lost or {}
+    held = [list(lost[v]) if v in lost else [t.cell] for v, t in enumerate(tracks)]
     out = []
     # the vehicles back from the goal decide first (they clear the goal and the cells around it), then the
     # learning ones, each in index order
     for v in sorted(range(len(tracks)), key=lambda w: (not tracks[w].returning, w)):
+        if v in lost:
+            continue
         t = tracks[v]
         others = [c for w, cells in enumerate(held) if w != v for c in cells]
 
@@ -346,7 +353,7 @@ def plan_round(session: Session) -> list[TeamMove]:
 
 def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[int] = None,
                callback: Optional[TrainingCallback] = None, land: bool = True,
-               stop_on_proof: bool = False) -> TrainResult:
+               stop_on_proof: bool = False, on_vehicle_loss: str = "land-all") -> TrainResult:
     """:func:`train` for a team (docs/teams.md): ``fleet`` holds one backend per vehicle (``fleet[v]``). The
     vehicles fly in lockstep rounds (:func:`plan_round`); a round's moves land in the order of their flight
     times (ties by vehicle) and are committed in that order, the first carrying the others' plan. Training
@@ -354,8 +361,19 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
     one go): after the round in which the run's ``episodes``-th episode ended, after the round in which its
     ``max_steps``-th learning step landed, when a finished episode's
     ``callback.stop_after_episode`` says so, or, ``stop_on_proof``, when the flown moves prove the greedy path
-    from the room's start optimal."""
-    from .records import ReturnRecord
+    from the room's start optimal.
+
+    Faults (docs/teams.md): a vehicle whose move fails is lost for the run: the round's moves that landed
+    are committed all the same, its own is not (a ``lost`` record says why), and it keeps its cells reserved
+    (the one it left and the one it was bound for) unless it was confirmed landed. Then, ``on_vehicle_loss``
+    ``"land-all"``: every other vehicle lands and training stops; ``"continue"``: the others fly on, and the
+    run ends (after its usual stop) with the loss as its error. Ctrl-C lands every vehicle, committing the
+    moves that landed."""
+    from .backend import Fleet
+    from .records import LostRecord, ReturnRecord
+
+    if not isinstance(fleet, Fleet):  # a plain list of backends: flown one after another
+        fleet = Fleet(fleet)
 
     cb = _QUIET if callback is None else callback
     result = TrainResult()
@@ -376,13 +394,10 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
         info(w)
     idle, idle_limit = 0, 2 * session.grid.n_cells + 20  # rounds in a row without a learning step
     cb.on_begin(session)
+    lost: dict[int, list] = {}  # vehicles lost in this run → the cells each still holds
+    losses: list[tuple[int, Exception]] = []
     try:
-        for v, t in enumerate(session.tracks):
-            try:
-                fleet[v].begin(t.cell, t.vehicle, info)
-            except MoveFailed as exc:
-                raise TrainingInterrupted(f"vehicle {v + 1}: {exc}; no learning move was in flight", exc.reason,
-                                          exc.safe) from None
+        _begin_team(session, fleet, info)
         while True:
             finished_before = len(result.episodes_finished)
             if not session.pending:  # a round boundary: the only place a team stops
@@ -391,25 +406,29 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                 if max_steps is not None and result.steps >= max_steps:
                     result.stopped = TrainEnd.MAX_STEPS
                     break
+                if len(lost) == len(session.tracks):
+                    break
             fresh = not session.pending  # (a round a kill interrupted: its plan is in the journal already)
-            moves = plan_round(session)
-            flown = []
+            moves = plan_round(session, lost)
+            for m in moves:
+                if m.learning:
+                    cb.on_move(session, MoveStart(m.s, m.a, m.s2, m.eps))
+            interrupted = False
             try:
-                for m in moves:
-                    t = session.tracks[m.v]
-                    if m.learning:
-                        cb.on_move(session, MoveStart(m.s, m.a, m.s2, m.eps))
-                    flown.append((m, fleet[m.v].fly_move(m.s2, (t.episode, t.k) if m.learning else (0, t.episode))))
-            except BaseException as exc:
-                for m in moves:
-                    session.rewind_rng(m.v)
-                if isinstance(exc, KeyboardInterrupt):
+                outcomes = fleet.fly_round([(m.v, m.s2, (session.tracks[m.v].episode, session.tracks[m.v].k)
+                                             if m.learning else (0, session.tracks[m.v].episode)) for m in moves])
+            except KeyboardInterrupt as exc:
+                outcomes = getattr(exc, "outcomes", None)
+                if outcomes is None:  # the simulator's round, flown in simulated time: nothing of it landed
+                    for m in moves:
+                        session.rewind_rng(m.v)
                     raise TrainingInterrupted("interrupted during a round of moves; none of them was committed",
                                               StopReason.INTERRUPTED) from None
-                if isinstance(exc, MoveFailed):
-                    raise TrainingInterrupted(f"a move of the round failed and none was committed: {exc}",
-                                              exc.reason, exc.safe) from None
-                raise
+                interrupted = True
+            flown = [(m, o) for m, o in zip(moves, outcomes) if isinstance(o, Move)]
+            failed = [(m, o) for m, o in zip(moves, outcomes) if not isinstance(o, Move)]
+            for m, _ in failed:
+                session.rewind_rng(m.v)  # the move never happened: its draws are undone too
             flown.sort(key=lambda mm: (mm[1].flight_time_s, mm[0].v))  # the order they land in
             for i, (m, move) in enumerate(flown):
                 plan = ([(o.v + 1, o.a) for o, _ in sorted(flown[i + 1:], key=lambda mm: mm[0].v)]
@@ -427,6 +446,24 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                 if m.done:
                     result.episodes_finished.append(episode)
                     cb.on_episode(session, session.episodes[-1])
+            rnd = session.round if flown else session.round + 1  # the round the lost vehicles flew in
+            for m, exc in failed:
+                if not isinstance(exc, (UavqError, KeyboardInterrupt)):
+                    raise exc  # not a vehicle's failure: a bug, said as it is (the landed moves are committed)
+                reason = exc.reason if isinstance(exc, MoveFailed) else (
+                    StopReason.INTERRUPTED if isinstance(exc, KeyboardInterrupt) else StopReason.FAILED)
+                if interrupted and reason == StopReason.INTERRUPTED:
+                    continue  # Ctrl-C, not a loss
+                safe = exc.safe if isinstance(exc, MoveFailed) else False
+                text = f"move {format_cell(m.s)} → {format_cell(m.s2)} failed and was not committed: {exc}"
+                session.commit_loss(LostRecord(m.v + 1, rnd, str(reason), text, safe))
+                lost[m.v] = [] if safe else [m.s, m.s2]  # confirmed landed: its cells are free again
+                losses.append((m.v, exc))
+                info(f"vehicle {m.v + 1} lost: {text}")
+            if interrupted:
+                raise KeyboardInterrupt
+            if losses and on_vehicle_loss == "land-all":
+                break
             idle = 0 if any(m.learning for m in moves) else idle + 1
             if idle > idle_limit:  # (a safety net: no rule above is known to come here)
                 raise TrainingInterrupted(f"no vehicle of the team learned a step in {idle} rounds (they hold each "
@@ -437,19 +474,49 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
             if len(result.episodes_finished) > finished_before and cb.stop_after_episode(session):
                 result.stopped = TrainEnd.CONVERGED
                 break
-        try:
-            for be in fleet:
-                be.end(land=land)
-        except MoveFailed as exc:
-            raise TrainingInterrupted(str(exc), exc.reason, exc.safe) from None
+        ended = fleet.end_all(land=land, vehicles=[v for v in range(len(fleet)) if v not in lost])
+        for exc in ended:
+            if isinstance(exc, MoveFailed):
+                raise TrainingInterrupted(str(exc), exc.reason, exc.safe) from None
+            if isinstance(exc, BaseException):
+                raise exc
+        if losses:
+            raise _team_loss(losses, on_vehicle_loss, len(session.tracks))
     except BaseException as exc:
         session.checkpoint()
         if isinstance(exc, KeyboardInterrupt):
-            raise TrainingInterrupted("interrupted between moves; every landed move is committed",
-                                      StopReason.INTERRUPTED) from None
+            raise TrainingInterrupted("interrupted; every vehicle was told to land and every landed move is "
+                                      "committed", StopReason.INTERRUPTED) from None
         raise
     session.checkpoint()
     return result
+
+
+def _begin_team(session: Session, fleet, info) -> None:
+    """Every vehicle of the team up over its own cell (side by side on real vehicles); when one cannot begin,
+    every vehicle that did lands and training stops, naming the first that failed."""
+    outcomes = fleet.begin_all([t.cell for t in session.tracks], [t.vehicle for t in session.tracks], info)
+    failed = [(v, exc) for v, exc in enumerate(outcomes) if exc is not None]
+    if not failed:
+        return
+    fleet.end_all(vehicles=[v for v, exc in enumerate(outcomes) if exc is None])
+    v, exc = failed[0]
+    if isinstance(exc, MoveFailed):
+        raise TrainingInterrupted(f"vehicle {v + 1}: {exc}; no learning move was in flight", exc.reason,
+                                  exc.safe) from None
+    raise exc
+
+
+def _team_loss(losses, on_vehicle_loss: str, n: int) -> TrainingInterrupted:
+    """The error a run that lost vehicles ends with: each loss, and what the others did."""
+    said = "; ".join(f"vehicle {v + 1} was lost: {exc}" for v, exc in losses)
+    others = ("every other vehicle landed (--on-vehicle-loss land-all)" if on_vehicle_loss == "land-all"
+              else "the others flew on and landed (--on-vehicle-loss continue)") if len(losses) < n else ""
+    first = losses[0][1]
+    reason = first.reason if isinstance(first, MoveFailed) else StopReason.FAILED
+    safe = all(exc.safe if isinstance(exc, MoveFailed) else False for _, exc in losses)
+    return TrainingInterrupted(f"{said}{'; ' + others if others else ''}; every landed move is committed",
+                               reason, safe)
 
 
 @dataclass

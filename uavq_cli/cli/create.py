@@ -38,6 +38,7 @@ OPTION_OF_FIELD = {
     "mavlink.heartbeat_timeout_s": "--heartbeat-timeout",
     "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
     "flight.move": "--move", "flight.max_accel_mps2": "--max-accel",
+    "mavlink.connects": "--connect", "mavlink.mocap_bodies": "--mocap-body",
     "team": "--start", "team.vehicles": "--vehicles", "team.separation": "--separation", "team.starts": "--start",
 }
 
@@ -106,7 +107,7 @@ def init(
     noise: float = typer.Option(0.0, "--noise", help="Simulator: position noise std, m (seeded).", rich_help_panel=PANEL_SIM),
     yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg.", rich_help_panel=PANEL_SIM),
     backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink.", rich_help_panel=PANEL_DRONE),
-    connect: Optional[str] = typer.Option(None, "--connect", help="MAVLink URL for --backend mavlink.", rich_help_panel=PANEL_DRONE),
+    connect: List[str] = typer.Option([], "--connect", help="MAVLink URL for --backend mavlink; with --vehicles, one per vehicle in order.", rich_help_panel=PANEL_DRONE),
     origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m.", rich_help_panel=PANEL_DRONE),
     heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north \\[default: 90, x points east].", rich_help_panel=PANEL_DRONE),
     heartbeat_timeout: Optional[float] = typer.Option(
@@ -114,7 +115,7 @@ def init(
                                           "\\[default: 10].", rich_help_panel=PANEL_DRONE),
     gps_origin: Optional[str] = typer.Option(None, "--gps-origin", help=EXTNAV_HELP["--gps-origin"], rich_help_panel=PANEL_DRONE),
     mocap: Optional[str] = typer.Option(None, "--mocap", help=EXTNAV_HELP["--mocap"], rich_help_panel=PANEL_DRONE),
-    mocap_body: Optional[str] = typer.Option(None, "--mocap-body", help=EXTNAV_HELP["--mocap-body"], rich_help_panel=PANEL_DRONE),
+    mocap_body: List[str] = typer.Option([], "--mocap-body", help=EXTNAV_HELP["--mocap-body"] + " With --vehicles, one per vehicle in order.", rich_help_panel=PANEL_DRONE),
     mocap_frame: Optional[str] = typer.Option(None, "--mocap-frame", help=EXTNAV_HELP["--mocap-frame"], rich_help_panel=PANEL_DRONE),
     mocap_timeout: Optional[float] = typer.Option(None, "--mocap-timeout", help=EXTNAV_HELP["--mocap-timeout"], rich_help_panel=PANEL_DRONE),
     mocap_min_rate: Optional[float] = typer.Option(None, "--mocap-min-rate", help=EXTNAV_HELP["--mocap-min-rate"], rich_help_panel=PANEL_DRONE),
@@ -140,14 +141,18 @@ def init(
         raise InvalidConfig(f"--backend {backend!r}: choose sim or mavlink")
     if backend == "mavlink" and not connect:
         raise InvalidConfig("--backend mavlink needs --connect URL (e.g. udpin:0.0.0.0:14550)")
+    if len(connect) > 1 and len(connect) != vehicles or vehicles > 1 and backend == "mavlink" and len(connect) != vehicles:
+        raise InvalidConfig(f"--connect given {len(connect)} times for {vehicles} vehicle{'s' if vehicles > 1 else ''}: "
+                            f"give one MAVLink URL per vehicle, in order")
+    if len(mocap_body) > 1 and len(mocap_body) != vehicles:
+        raise InvalidConfig(f"--mocap-body given {len(mocap_body)} times for {vehicles} vehicle"
+                            f"{'s' if vehicles > 1 else ''}: give one rigid body per vehicle, in order")
     starts = [cell_option(c, "--start", dims) for c in start]
     if len(starts) > 1 and len(starts) != vehicles:
         raise InvalidConfig(f"--start given {len(starts)} times for {vehicles} vehicle{'s' if vehicles > 1 else ''}: "
                             f"give one per vehicle, or none")
     if vehicles == 1 and separation != 1:
         raise InvalidConfig("--separation is for a team (--vehicles N)")
-    if vehicles > 1 and backend != "sim":
-        raise InvalidConfig("--vehicles: a team flies on the simulator for now (--backend sim)")
     if vehicles > 1 and from_session is not None:
         raise InvalidConfig("--vehicles with --from-session: a team's warm start is not supported yet")
     data = {
@@ -163,7 +168,7 @@ def init(
         "sim": {"tau_s": tau, "wind_x_mps": wind_xy[0], "wind_y_mps": wind_xy[1], "gust_std_mps": gust,
                 "noise_std_m": noise, "yaw_deg": yaw},
         "backend": backend,
-        "mavlink": {"connect": connect},
+        "mavlink": {"connect": connect[0] if connect else None},
         "planning": planning_section(planning, planning_steps),
         "flight": {"move": move, "max_accel_mps2": max_accel},
     }
@@ -178,19 +183,25 @@ def init(
         data["mavlink"]["heading_deg"] = heading
     if heartbeat_timeout is not None:
         data["mavlink"]["heartbeat_timeout_s"] = heartbeat_timeout
-    data["mavlink"].update(extnav_settings(gps_origin, mocap, mocap_body, mocap_frame, mocap_timeout,
-                                           mocap_min_rate, mocap_jump))
+    data["mavlink"].update(extnav_settings(gps_origin, mocap, mocap_body[0] if mocap_body else None, mocap_frame,
+                                           mocap_timeout, mocap_min_rate, mocap_jump))
+    if len(connect) > 1:  # a team: vehicles 2 to N's
+        data["mavlink"]["connects"] = connect[1:]
+    if len(mocap_body) > 1:
+        data["mavlink"]["mocap_bodies"] = mocap_body[1:]
     if connect:
         from ..config import check_mavlink_url
 
-        check_mavlink_url(connect)
+        for url in connect:
+            check_mavlink_url(url)
     if vehicles > 1:
         data["team"] = {"vehicles": vehicles, "separation": separation, "starts": [list(c) for c in starts[1:]]}
         if len(starts) < vehicles:  # spread over the room from vehicle 1's start
             from ..team import spread_starts
 
             try:
-                room = _build_config({**data, "team": {}}).grid
+                alone = {k: v for k, v in data["mavlink"].items() if k not in ("connects", "mocap_bodies", "mocap")}
+                room = _build_config({**data, "team": {}, "mavlink": alone}).grid
                 spread = spread_starts(room.to_grid(), room.start, vehicles, separation)
             except ValueError as exc:
                 raise InvalidConfig(str(exc)) from None

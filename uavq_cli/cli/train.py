@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
 from ..config import DEFAULT_PATIENCE
+from ..errors import InvalidConfig
 from ..grid import GREEDY_CHECK_MAX_CELLS, format_cell
 from ..records import StopReason
 from .common import (JsonOption, SessionsDirOption, StreamFailed, cell_option, console, err_line, fail,
@@ -40,7 +41,7 @@ def _unsafe(exc) -> str:
             "ground station if it is still flying")
 
 
-def _check_run_options(backend: Optional[str], connect: Optional[str], sim_speed: Optional[float],
+def _check_run_options(backend: Optional[str], connect, sim_speed: Optional[float],
                        heartbeat_timeout: Optional[float]) -> None:
     """The options of a flight that need no session, refused before the session is opened for training:
     that takes its lock (creating ``lock`` if it is missing), and a refused command changes nothing on disk."""
@@ -71,7 +72,7 @@ def _verify_history(s, name: str) -> None:
         raise SessionCorrupt(f"{exc}; not training on it — uavq check {name} reports every damaged file") from None
 
 
-def _backend_for(s, backend: Optional[str], connect: Optional[str], sim_speed: Optional[float] = None,
+def _backend_for(s, backend: Optional[str], connect, sim_speed: Optional[float] = None,
                  heartbeat_timeout: Optional[float] = None):
     from ..backend import make_backend
     from ..config import with_heartbeat_timeout
@@ -87,6 +88,9 @@ MAX_STEPS = 100_000_000
 
 BackendOption = typer.Option(None, "--backend", help="Override the session's backend: sim or mavlink.")
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
+TeamConnectOption = typer.Option([], "--connect", help="Override the session's MAVLink URL; a team: one per "
+                                                      "vehicle, in order.")
+VEHICLE_LOSS = ("land-all", "continue")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
 HeartbeatTimeoutOption = typer.Option(
     None, "--heartbeat-timeout", help="MAVLink: how long to wait for the autopilot's first HEARTBEAT, s "
@@ -111,10 +115,13 @@ def train_episode(
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, max=MAX_STEPS,
                                             help="Battery budget: stop after this many steps, even mid-episode."),
     backend: Optional[str] = BackendOption,
-    connect: Optional[str] = ConnectOption,
+    connect: List[str] = TeamConnectOption,
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
     heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
+    on_vehicle_loss: str = typer.Option("land-all", "--on-vehicle-loss",
+                                        help="A team: when one vehicle is lost (link, battery, failsafe), land-all "
+                                             "lands the others; continue flies them on (docs/teams.md)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the closing summary line: no live view and no "
                                                              "line per episode (warnings and errors still go to "
                                                              "stderr)."),
@@ -131,6 +138,9 @@ def train_episode(
     if episodes is None:
         episodes = 1000 if until_converged else 1
     patience_rule = converged_for(patience) if until_converged else None
+    if on_vehicle_loss not in VEHICLE_LOSS:
+        raise InvalidConfig(f"--on-vehicle-loss {on_vehicle_loss!r}: choose {' or '.join(VEHICLE_LOSS)}")
+    connect = connect or None
     _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
     s = open_train(name, sessions_dir)
     scalars = None
@@ -208,7 +218,8 @@ def train_episode(
                         try:
                             live.start()
                             result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback,
-                                           land=not no_land, stop_on_proof=until_converged)
+                                           land=not no_land, stop_on_proof=until_converged,
+                                           on_vehicle_loss=on_vehicle_loss)
                         except BaseException:
                             live.transient = True  # Ctrl-C or a failure: the panel goes, the error line stays
                             raise
@@ -216,9 +227,11 @@ def train_episode(
                             live.stop()
                 else:
                     result = train(s, be, episodes=episodes, max_steps=max_steps, callback=callback,
-                                   land=not no_land, stop_on_proof=until_converged)
+                                   land=not no_land, stop_on_proof=until_converged, on_vehicle_loss=on_vehicle_loss)
         except TrainingInterrupted as exc:
-            where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}")
+            where = (f"episode {s.episode}, step {s.k}, cell {format_cell(s.cell)}" if s.n_vehicles == 1 else
+                     f"round {s.round}, " + ", ".join(f"vehicle {v} at cell {format_cell(t.cell)}"
+                                                      for v, t in enumerate(s.tracks, 1)))
             what = _NEXT_STEP.get(exc.reason, "").replace("NAME", name) or None
             hint = ""
             if what:

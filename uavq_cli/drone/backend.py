@@ -40,7 +40,7 @@ from .link import Link, LinkLost, Rebooted
 from .moves import Mover
 from .preflight import Preflight
 from .protocol import CommandRefused, mav
-from .room import Room, Sample, room_from_config
+from .room import Room, Sample, anchored_at, room_from_config
 from .safety import ON_GROUND_M, Fault
 from .streams import MIN_POSITION_RATE_HZ
 from .telemetry import Telemetry
@@ -55,8 +55,12 @@ class MavlinkBackend(Owned):
 
     name = "mavlink"
 
-    def __init__(self, cfg: SessionConfig, connect: str):
+    def __init__(self, cfg: SessionConfig, connect: str, anchor: bool = False):
         self.cfg, self.url = cfg, connect
+        #: a team vehicle outdoors (docs/teams.md): its room frame is anchored where it stands, on the cell it
+        #: begins on, rather than at the session's origin in its autopilot's local NED frame
+        self.anchor = anchor
+        self._begin_cell: Optional[Cell] = None
         self.mavlink_cfg = cfg.mavlink
         self.controller_cfg = ctl = cfg.controller
         self.grid = cfg.grid.to_grid()
@@ -117,6 +121,7 @@ class MavlinkBackend(Owned):
         if self._released:
             raise BackendError("the vehicle was taken over by a pilot or a failsafe; start a new command")
         self._ended = False
+        self._begin_cell = cell
         try:
             self.link.open()
             self.extnav.start()
@@ -244,12 +249,14 @@ class MavlinkBackend(Owned):
         at_altitude = self.room.nearest_level_error_m(alt) <= self.mavlink_cfg.altitude_tolerance_m
         if self.tel.armed and at_altitude:
             self.on_info(f"taking over a vehicle hovering at {alt:.2f} m")
+            self._anchor_here()
             self._take_control()
         elif self.tel.armed and alt > ON_GROUND_M:
             raise BackendError(f"preflight: the vehicle is armed {alt:.2f} m up, neither on the ground nor "
                                f"hovering at the flight altitude {self.room.altitude_m:g} m; land it first")
         else:
             self.room = checks.floor_here(self.room)
+            self._anchor_here()
             checks.check_inside_fence(self.room)
             checks.wait_extnav()
             checks.wait_prearm()
@@ -257,6 +264,23 @@ class MavlinkBackend(Owned):
             checks.arm()
             checks.take_off(self.room, self._check_takeoff)
         self._airborne = True
+
+    def _anchor_here(self) -> None:
+        """A team vehicle outdoors: the room frame anchored where the vehicle is now, over the cell it
+        begins on (:attr:`anchor`)."""
+        if not self.anchor or self._begin_cell is None:
+            return
+        n, e = self.tel.ned_m[:2]
+        self.room = anchored_at(self.room, n, e, self._begin_cell)
+        self.on_info(f"room frame anchored here: cell {format_cell(self._begin_cell)} at local NED N {n:.2f} E {e:.2f}")
+
+    def interrupt(self, on: bool = True) -> None:
+        """Ctrl-C for a vehicle flown on another thread (a team's, :class:`~uavq_cli.backend.Fleet`): its
+        flight stops as one vehicle's does on SIGINT, with the landing (``on`` False: forget an unused one)."""
+        if on:
+            self.link.interrupt.set()
+        else:
+            self.link.interrupt.clear()
 
     def _take_control(self) -> None:
         """The firmware's control mode with the hold setpoints flowing as it needs them. Hovers hold the

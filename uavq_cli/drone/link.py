@@ -82,6 +82,9 @@ class Link:
         self.track: Optional[NedSetpoint] = None
         self.expect_reboot = False
         self.streaming = False  # setpoints are ours to send (the vehicle is in GUIDED/OFFBOARD under uavq)
+        #: set from another thread (a team's Ctrl-C): the next receive raises KeyboardInterrupt once, as SIGINT
+        #: does on the training thread
+        self.interrupt = threading.Event()
         self._send_lock = threading.Lock()
         self._keeper: Optional[threading.Thread] = None
         self._stop = threading.Event()
@@ -188,7 +191,11 @@ class Link:
 
     def pump(self, timeout_s: float = 0.05) -> Optional[str]:
         """Receive and decode what the autopilot sends within ``timeout_s``; return the last message type.
-        Raises LinkLost when nothing has come from the vehicle for ``link_timeout_s`` (wall time)."""
+        Raises LinkLost when nothing has come from the vehicle for ``link_timeout_s`` (wall time), and
+        KeyboardInterrupt once after :attr:`interrupt` was set."""
+        if self.interrupt.is_set():
+            self.interrupt.clear()
+            raise KeyboardInterrupt
         msg = self._recv(timeout_s)
         kind = None
         while msg is not None:

@@ -26,6 +26,7 @@ is its own inverse. Pure functions, no I/O; the MAVLink backend, ``status`` and 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -162,6 +163,15 @@ class Room:
             "cell_1_1_ned_m": [round(n1, 3), round(e1, 3), round(d1, 3)],
             "cell_far_ned_m": [round(nw, 3), round(ew, 3), round(d1, 3)],
         }
+
+
+def anchored_at(room: Room, north_m: float, east_m: float, cell: Cell) -> Room:
+    """``room`` moved (not turned) so that ``cell``'s centre is at local NED ``north_m``, ``east_m``: a team
+    vehicle's room frame, anchored where the vehicle stands on its own cell (each autopilot's local NED origin
+    is its own, where it booted or got its EKF origin; the grid's heading stays the session's)."""
+    dn, de = dataclasses.replace(room, origin_n_m=0.0, origin_e_m=0.0).grid_to_ned(
+        *cell_center_m(cell[:2], room.cell_size_m))
+    return dataclasses.replace(room, origin_n_m=north_m - dn, origin_e_m=east_m - de)
 
 
 def room_from_config(cfg) -> Room:

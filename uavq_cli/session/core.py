@@ -247,6 +247,14 @@ class Session(SessionState):
         except StorageError as exc:
             raise self._storage_failure(exc) from None
 
+    def commit_loss(self, record) -> None:
+        """Journal that a team vehicle was lost (a :class:`~uavq_cli.records.LostRecord`): durable as a step
+        is; it changes nothing learned or held."""
+        try:
+            self._append(record.to_json(), lambda: None)
+        except StorageError as exc:
+            raise self._storage_failure(exc) from None
+
     def restart_episode(self) -> None:
         """Start the episode in progress over from the start cell (an outside agent's reset before the goal,
         :mod:`uavq_cli.env`): one ``reset`` record, committed as a step is. Nothing at an episode's start."""

@@ -15,7 +15,7 @@ from ..errors import SessionCorrupt
 from ..grid import format_cell
 from ..learner import Learner, PlannedStep, flat_cell
 from ..qlearning import convergence, greedy_is_optimal
-from ..records import RETURN_TYPE, EpisodeSummary, ReturnRecord, StepRecord
+from ..records import LOST_TYPE, RETURN_TYPE, EpisodeSummary, LostRecord, ReturnRecord, StepRecord, TeamTag
 from ..storage import HEADER_TYPE, iter_journal, line_before, line_crc
 from .layout import JOURNAL_FILE, STATE_FILE
 from .snapshot import Snapshot, _rng_from, _track_of
@@ -156,6 +156,14 @@ class SessionState:
             return
         if rec.get("t") == RETURN_TYPE:  # a team vehicle's move back to its start
             self._replay_return(rec, f"{self.path / JOURNAL_FILE} line {line_no}")
+            return
+        if rec.get("t") == LOST_TYPE:  # a team vehicle lost in flight: nothing learned or held changes
+            try:
+                lost = LostRecord.from_json(rec)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: malformed lost record ({exc!s})") from None
+            self._track_of(TeamTag(lost.vehicle, lost.round), f"{self.path / JOURNAL_FILE} line {line_no}")
+            self.journal_records += 1
             return
         if rec.get("t") != "step":
             if rec.get("t") == HEADER_TYPE and line_no != 1:
