@@ -209,19 +209,22 @@ class LostRecord:
 
     vehicle: int
     round: int
+    s: Cell           # the move in flight, not committed: from s (the cell the vehicle holds) to s2
+    s2: Cell
     reason: str
     message: str
     safe: bool
 
     def to_json(self) -> dict:
-        return {"t": LOST_TYPE, "vehicle": self.vehicle, "round": self.round, "reason": self.reason,
-                "message": self.message, "safe": self.safe}
+        return {"t": LOST_TYPE, "vehicle": self.vehicle, "round": self.round, "s": list(self.s), "s2": list(self.s2),
+                "reason": self.reason, "message": self.message, "safe": self.safe}
 
     @classmethod
     def from_json(cls, d: dict) -> "LostRecord":
         if not isinstance(d["message"], str) or not isinstance(d["reason"], str) or not isinstance(d["safe"], bool):
             raise TypeError("reason, message and safe of the wrong type")
-        return cls(_int(d["vehicle"]), _int(d["round"]), d["reason"], d["message"], d["safe"])
+        return cls(_int(d["vehicle"]), _int(d["round"]), tuple(_int(x) for x in d["s"]),
+                   tuple(_int(x) for x in d["s2"]), d["reason"], d["message"], d["safe"])
 
 
 RNG_STATE_BOUND = 2**128  # PCG64's state and increment are 128-bit unsigned integers

@@ -298,7 +298,9 @@ def plan_round(session: Session, lost: Optional[dict] = None) -> list[TeamMove]:
     so it makes way rather than holding its cell; else to a move into a wall (it stays, and learns the
     wall), else it waits this round, its draws undone. Vehicles back from the goal decide first. A
     round a kill interrupted (``session.pending``) is the rest of that round, flown as it was planned.
-    ``lost``: vehicles lost in this run (index → the cells each still holds), which fly no more."""
+    ``lost``: vehicles out of play in this run (index → the cells each still holds), which fly no more;
+    while there are any, a learning vehicle whose choice is refused takes the next cell of a shortest free
+    path to the goal instead of yielding."""
     grid, learner, tracks = session.grid, session.learner, session.tracks
     sep = session.config.team.separation
     if session.pending:
@@ -338,7 +340,14 @@ def plan_round(session: Session, lost: Optional[dict] = None) -> list[TeamMove]:
         u_explore, u_pick = draw_uniforms(t.rng)
         eps = learner.epsilon_at(t.episode)
         a = learner.act(session.q, t.cell, eps, u_explore, u_pick)
-        if blocked(grid.step(t.cell, a)):
+        if blocked(grid.step(t.cell, a)) and lost:
+            # vehicles out of play hold their cells for the rest of the run: a yield would circle round them for
+            # ever (rmax keeps wanting the pair they block), so head for the goal around every held cell
+            a = step_toward(grid, t.cell, grid.goal, blocked)
+            if a is None:
+                session.rewind_rng(v)
+                continue
+        elif blocked(grid.step(t.cell, a)):
             row = session.q[grid.index(t.cell)].tolist()
             free = [b for b in range(grid.n_actions) if not blocked(grid.step(t.cell, b))]
             if not free:
@@ -366,9 +375,10 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
     Faults (docs/teams.md): a vehicle whose move fails is lost for the run: the round's moves that landed
     are committed all the same, its own is not (a ``lost`` record says why), and it keeps its cells reserved
     (the one it left and the one it was bound for) unless it was confirmed landed. Then, ``on_vehicle_loss``
-    ``"land-all"``: every other vehicle lands and training stops; ``"continue"``: the others fly on, and the
-    run ends (after its usual stop) with the loss as its error. Ctrl-C lands every vehicle, committing the
-    moves that landed."""
+    ``"land-all"``: every other vehicle lands and training stops; ``"continue"``: each other vehicle flies on
+    to the end of the episode it is in and back to its start, then hovers there out of play until all have,
+    and the run ends (or sooner, at its usual stop) with the loss as its error. Ctrl-C lands
+    every vehicle, committing the moves that landed."""
     from .backend import Fleet
     from .records import LostRecord, ReturnRecord
 
@@ -394,7 +404,7 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
         info(w)
     idle, idle_limit = 0, 2 * session.grid.n_cells + 20  # rounds in a row without a learning step
     cb.on_begin(session)
-    lost: dict[int, list] = {}  # vehicles lost in this run → the cells each still holds
+    lost: dict[int, list] = {}  # vehicles out of play in this run (lost, or parked) → the cells each still holds
     losses: list[tuple[int, Exception]] = []
     try:
         _begin_team(session, fleet, info)
@@ -456,7 +466,7 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                     continue  # Ctrl-C, not a loss
                 safe = exc.safe if isinstance(exc, MoveFailed) else False
                 text = f"move {format_cell(m.s)} → {format_cell(m.s2)} failed and was not committed: {exc}"
-                session.commit_loss(LostRecord(m.v + 1, rnd, str(reason), text, safe))
+                session.commit_loss(LostRecord(m.v + 1, rnd, m.s, m.s2, str(reason), text, safe))
                 lost[m.v] = [] if safe else [m.s, m.s2]  # confirmed landed: its cells are free again
                 losses.append((m.v, exc))
                 info(f"vehicle {m.v + 1} lost: {text}")
@@ -464,6 +474,10 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                 raise KeyboardInterrupt
             if losses and on_vehicle_loss == "land-all":
                 break
+            if losses:  # continue: a vehicle back on its start since (its episode and flight back over) is out of
+                for m, _ in flown:  # play, hovering there
+                    if m.v not in lost and not m.learning and not session.tracks[m.v].returning:
+                        lost[m.v] = [session.tracks[m.v].cell]
             idle = 0 if any(m.learning for m in moves) else idle + 1
             if idle > idle_limit:  # (a safety net: no rule above is known to come here)
                 raise TrainingInterrupted(f"no vehicle of the team learned a step in {idle} rounds (they hold each "
@@ -474,7 +488,8 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
             if len(result.episodes_finished) > finished_before and cb.stop_after_episode(session):
                 result.stopped = TrainEnd.CONVERGED
                 break
-        ended = fleet.end_all(land=land, vehicles=[v for v in range(len(fleet)) if v not in lost])
+        gone = {v for v, _ in losses}
+        ended = fleet.end_all(land=land, vehicles=[v for v in range(len(fleet)) if v not in gone])
         for exc in ended:
             if isinstance(exc, MoveFailed):
                 raise TrainingInterrupted(str(exc), exc.reason, exc.safe) from None

@@ -162,7 +162,11 @@ class SessionState:
                 lost = LostRecord.from_json(rec)
             except (KeyError, TypeError, ValueError) as exc:
                 raise SessionCorrupt(f"{self.path / JOURNAL_FILE} line {line_no}: malformed lost record ({exc!s})") from None
-            self._track_of(TeamTag(lost.vehicle, lost.round), f"{self.path / JOURNAL_FILE} line {line_no}")
+            where = f"{self.path / JOURNAL_FILE} line {line_no}"
+            track = self._track_of(TeamTag(lost.vehicle, lost.round), where)
+            if lost.s != track.cell:
+                raise SessionCorrupt(f"{where}: vehicle {lost.vehicle} lost on its way from {lost.s}, but it holds "
+                                     f"{track.cell}: the journal does not follow on")
             self.journal_records += 1
             return
         if rec.get("t") != "step":

@@ -32,6 +32,7 @@ firmware, whose mode numbers, names and packing are the backend's own, from :mod
 - ``--speedup``: the vehicle clock (``time_boot_ms`` and every vehicle timeout) runs that many times
   faster than the wall clock.
 - Faults, timed in vehicle seconds since arming: ``--drop-link-after-s`` (radio goes silent),
+  ``--die-after-s`` (the process SIGKILLs itself: a vehicle gone mid-move, its socket closed by the kernel),
   ``--battery-low-after-s`` (charge falls to ``--battery-low-pct``), ``--pilot-takeover-after-s`` (the
   mode switch goes to LOITER/POSCTL), ``--position-lost-after-s`` (LOCAL_POSITION_NED stops while the
   heartbeat goes on), ``--drift-after-s`` with

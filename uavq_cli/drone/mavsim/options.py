@@ -25,6 +25,7 @@ class Options:
     battery_low_after_s: Optional[float]
     battery_low_pct: float
     drop_link_after_s: Optional[float]
+    die_after_s: Optional[float]
     drift_after_s: Optional[float]
     drift_mps: float
     pilot_takeover_after_s: Optional[float]
@@ -94,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--battery-low-pct", type=float, default=15.0, help="charge after the fall, %% [15]")
     p.add_argument("--drop-link-after-s", type=float, default=None,
                    help="the link goes silent (both ways) this long after arming, s")
+    p.add_argument("--die-after-s", type=float, default=None,
+                   help="the process SIGKILLs itself this long after arming, s (a vehicle that dies mid-move: no "
+                        "goodbye on the link)")
     p.add_argument("--drift-after-s", type=float, default=None,
                    help="a wind starts pushing the vehicle east this long after arming, s")
     p.add_argument("--drift-mps", type=float, default=3.0, help="the drift wind, m/s [3]")

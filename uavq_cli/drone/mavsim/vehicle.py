@@ -229,6 +229,11 @@ class Vehicle:
         if o.drop_link_after_s is not None and self.link_up and self.armed_s >= o.drop_link_after_s:
             self.link_up = False
             self.event("link_dropped")
+        if o.die_after_s is not None and self.armed_s >= o.die_after_s:
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGKILL)
         if o.battery_low_after_s is not None and not self.battery_low_fired and self.armed_s >= o.battery_low_after_s:
             self.battery_low_fired = True
             self.battery_pct = min(self.battery_pct, o.battery_low_pct)
