@@ -811,3 +811,82 @@ class SharedAutopilots:
         for firmware in list(self.vehicles):
             self.release(firmware)
 
+
+
+# ---------------------------------------------------------------------------------------------- a team's world
+
+EARTH_RADIUS_M = 6_378_137.0  # WGS-84's equatorial radius: metres per radian of latitude, near enough at 3 m apart
+
+
+def home_offset(lat_deg: float, lon_deg: float, alt_m: float, north_m: float, east_m: float,
+                heading_deg: float = 353.0) -> str:
+    """ArduPilot's ``--home LAT,LON,ALT,HEADING`` ``north_m``/``east_m`` from ``lat_deg``/``lon_deg``: where a
+    second SITL vehicle stands in the first one's world (a flat earth over a few metres)."""
+    import math
+
+    lat = lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat_deg))))
+    return f"{lat:.9f},{lon:.9f},{alt_m:g},{heading_deg:g}"
+
+
+class WorldPositions:
+    """A vehicle's own position in the world while uavq flies it: GLOBAL_POSITION_INT streamed on the test's
+    link (asked for with MAV_CMD_SET_MESSAGE_INTERVAL, which ArduPilot applies to that link alone), read on a
+    thread into ``samples``: (wall time received, north m, east m, v_north m/s, v_east m/s), north and east
+    from ``origin`` (LAT, LON in degrees) on a flat earth. A context manager; the link is closed after."""
+
+    def __init__(self, ap: "Autopilot", origin: tuple[float, float], rate_hz: float = 10.0):
+        self.link = ap.aux()
+        self.origin = origin
+        self.samples: list[tuple[float, float, float, float, float]] = []
+        m = self.link.mav
+        self.link.conn.mav.command_long_send(self.link.conn.target_system, self.link.conn.target_component,
+                                             m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                             1e6 / rate_hz, 0, 0, 0, 0, 0)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def ne_m(self, lat_e7: int, lon_e7: int) -> tuple[float, float]:
+        import math
+
+        lat0, lon0 = self.origin
+        return (math.radians(lat_e7 / 1e7 - lat0) * EARTH_RADIUS_M,
+                math.radians(lon_e7 / 1e7 - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0)))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.link.conn.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.2)
+            if msg is None or msg.get_srcSystem() != self.link.conn.target_system:
+                continue
+            n, e = self.ne_m(msg.lat, msg.lon)
+            self.samples.append((time.monotonic(), n, e, msg.vx / 100.0, msg.vy / 100.0))
+
+    def __enter__(self) -> "WorldPositions":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(10.0)
+        self.link.close()
+
+
+def closest_approach_m(a: WorldPositions, b: WorldPositions, speedup_factor: float) -> tuple[float, int]:
+    """The least distance between two watched vehicles, and how many pairs it was judged on: each sample of
+    either against the other's latest before it, carried forward by that one's velocity over the wall time
+    between them (times the vehicles' clock speed-up: at 10x a 10 ms gap is 0.1 s of flight)."""
+    import bisect
+    import math
+
+    best, pairs = math.inf, 0
+    for mine, theirs in ((a.samples, b.samples), (b.samples, a.samples)):
+        times = [s[0] for s in theirs]
+        for t, n, e, _, _ in mine:
+            i = bisect.bisect_right(times, t) - 1
+            if i < 0:
+                continue
+            t2, n2, e2, vn2, ve2 = theirs[i]
+            dt_s = (t - t2) * speedup_factor
+            best = min(best, math.hypot(n - (n2 + vn2 * dt_s), e - (e2 + ve2 * dt_s)))
+            pairs += 1
+    return best, pairs

@@ -70,6 +70,9 @@ def preflight(name: str = typer.Argument(..., help="Session name."),
 
     with open_session(sessions_root(sessions_dir), name) as s:
         cfg = s.config
+    if cfg.team.vehicles > 1:
+        raise InvalidConfig(f"session {name} is a team of {cfg.team.vehicles}: preflight checks one vehicle, and a "
+                            f"team's vehicles are each checked as train-episode takes them off (docs/teams.md)")
     url = connect or cfg.mavlink.connect
     if not url:
         raise InvalidConfig("preflight needs --connect URL (or a session created with --connect)")
