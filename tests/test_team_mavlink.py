@@ -139,6 +139,10 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
     assert uavq(root, "check", "t").returncode == 0
     status = json.loads(uavq(root, "status", "t", "--json").stdout)
     assert status["total_steps"] == sum(1 for r in recs if r.get("t") == "step")
+    # status names the lost vehicle and why, after the run's closing snapshot too
+    assert status["vehicles"][1]["lost"]["reason"] == "link_lost" and "lost" not in status["vehicles"][0]
+    text = uavq(root, "status", "t").stdout
+    assert "LOST in round" in text and "(link_lost)" in text, text
 
     v1_after = [r for r in recs[recs.index(lost[0]):] if r.get("t") == "step" and r["vehicle"] == 1]
     if on_loss == "continue":
@@ -153,6 +157,20 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
         assert not v1_after and "every other vehicle landed" in errors[0]
     state = v1.final_state()
     assert not state["armed"] and state["d_m"] == 0.0
+    if on_loss == "continue":
+        return
+    # a new battery in each, each put back on its cell: the next train-episode flies both again from there
+    held = held_cells(recs)
+    v1b, v2b = fleet.start(), fleet.start()
+    r = uavq(root, "train-episode", "t", "--until-converged", "--quiet", "--connect", v1b.url, "--connect", v2b.url)
+    assert r.returncode == 0, r.stderr
+    assert (f"vehicle 2: room frame anchored here: cell {held[2][0]},{held[2][1]}" in r.stderr
+            and f"vehicle 1: room frame anchored here: cell {held[1][0]},{held[1][1]}" in r.stderr), r.stderr
+    after = journal(root)[len(recs):]
+    assert {x["vehicle"] for x in after if x.get("t") == "step"} == {1, 2} and "proved optimal" in r.stdout
+    status = json.loads(uavq(root, "status", "t", "--json").stdout)
+    assert not [v for v in status["vehicles"] if "lost" in v]  # both flew again
+    assert uavq(root, "check", "t").returncode == 0
 
 
 def test_ctrl_c_lands_every_vehicle_of_the_team_and_commits_what_landed(root, fleet):

@@ -205,14 +205,16 @@ def session_status(s) -> SessionStatus:
 
 def team_status(s) -> Optional[list[dict]]:
     """A team's vehicles (docs/teams.md), one dict each: its number, start, episode, steps into it, the cell it
-    holds, whether it is flying back to its start, the episodes it finished; None for one vehicle."""
+    holds, whether it is flying back to its start, the episodes it finished, and (``lost``) its latest loss if it
+    has not flown since; None for one vehicle."""
     if s.n_vehicles == 1:
         return None
     done = [0] * s.n_vehicles
     for e in s.episodes:
         done[e.vehicle - 1] += 1
     return [{"vehicle": v, "start": list(t.start), "episode": t.episode, "steps": t.k, "cell": list(t.cell),
-             "returning": t.returning, "episodes_completed": done[v - 1], "rounds": s.round}
+             "returning": t.returning, "episodes_completed": done[v - 1], "rounds": s.round,
+             **({"lost": s.lost[v]} if v in s.lost else {})}
             for v, t in enumerate(s.tracks, 1)]
 
 

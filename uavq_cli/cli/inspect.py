@@ -59,7 +59,11 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
     for row in st.vehicles or ():  # a team: a row per vehicle
         rows.append((f"vehicle {row['vehicle']}", f"episode {row['episode']}, step {row['steps']}, at "
                      f"{format_cell(row['cell'])}" + (" flying back to its start" if row["returning"] else "")
-                     + f"; start {format_cell(row['start'])}, {plural(row['episodes_completed'], 'episode')} done"))
+                     + f"; start {format_cell(row['start'])}, {plural(row['episodes_completed'], 'episode')} done"
+                     + ("" if "lost" not in row else
+                        f"; LOST in round {row['lost']['round']} ({row['lost']['reason']}), on its move "
+                        f"{format_cell(row['lost']['s'])} → {format_cell(row['lost']['s2'])}: put it back on "
+                        f"{format_cell(row['cell'])}")))
     if st.vehicles:
         rows.append(("rounds", f"{st.vehicles[0]['rounds']} (moves flown side by side count once)"))
     flown = (f"{round(st.total_flight_time_s, 3):.1f} s of flight" if st.backend != "none" or st.total_flight_time_s

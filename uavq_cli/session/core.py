@@ -251,7 +251,7 @@ class Session(SessionState):
         """Journal that a team vehicle was lost (a :class:`~uavq_cli.records.LostRecord`): durable as a step
         is; it changes nothing learned or held."""
         try:
-            self._append(record.to_json(), lambda: None)
+            self._append(record.to_json(), lambda: self.note_lost(record))
         except StorageError as exc:
             raise self._storage_failure(exc) from None
 

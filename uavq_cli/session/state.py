@@ -108,6 +108,8 @@ class SessionState:
                                                                          f"[{v - 1}]: {what}")))
         self.round = int(team.get("round", 0))
         self.pending = [tuple(m) for m in team.get("plan", ())]
+        #: vehicle number → its latest ``lost`` record (as journalled), until it commits a move again
+        self.lost = {int(v): rec for v, rec in (team.get("lost") or {}).items()}
         self.episodes = snap.episodes
         self.total_steps, self.total_flight_s = snap.total_steps, snap.total_flight_s
         self.snapshot_records = snap.journal_records
@@ -167,6 +169,7 @@ class SessionState:
             if lost.s != track.cell:
                 raise SessionCorrupt(f"{where}: vehicle {lost.vehicle} lost on its way from {lost.s}, but it holds "
                                      f"{track.cell}: the journal does not follow on")
+            self.note_lost(lost)
             self.journal_records += 1
             return
         if rec.get("t") != "step":
@@ -238,8 +241,15 @@ class SessionState:
         self._advance_return(ret)
         self.journal_records += 1
 
+    def note_lost(self, lost: LostRecord) -> None:
+        """A team vehicle's ``lost`` record, kept for ``status`` until the vehicle commits a move again."""
+        rec = lost.to_json()
+        del rec["t"]
+        self.lost[lost.vehicle] = rec
+
     def _advance_return(self, ret) -> None:
         """Apply a team vehicle's move back toward its start: it holds the cell it reached."""
+        self.lost.pop(ret.team.vehicle, None)
         self._follow_round(ret.team, ret.a)
         track = self.tracks[ret.team.vehicle - 1]
         track.cell, track.vehicle = ret.s2, ret.vehicle
@@ -255,6 +265,8 @@ class SessionState:
             # replaying: the recorded value, then the step's planning again, exactly as it ran
             self.learner.apply(self.q, s, a, step.s2, step.r, step.done, step.q, self.total_steps)
         self._follow_round(step.team, a)
+        if step.team is not None and self.lost:
+            self.lost.pop(step.team.vehicle, None)
         t = self.tracks[0 if step.team is None else step.team.vehicle - 1]
         # replaying: the generator as the step left it is rng_committed; :meth:`_load` makes it the live
         # generator once, after the last replayed step (building one per step would cost more than the step)
@@ -308,7 +320,8 @@ class SessionState:
                         total_flight_s=self.total_flight_s, config_sha256=self.config_sha256,
                         team=None if len(self.tracks) == 1 else {
                             "round": self.round, "plan": [list(m) for m in self.pending],
-                            "tracks": [t.to_json() for t in self.tracks[1:]]})
+                            "tracks": [t.to_json() for t in self.tracks[1:]],
+                            **({"lost": {str(v): rec for v, rec in sorted(self.lost.items())}} if self.lost else {})})
 
     @property
     def distances(self) -> np.ndarray:
