@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.uavq-installed
 
-.PHONY: install demo test test-fast bench bench-ab sitl-fit clean
+.PHONY: install demo test test-fast bench bench-ab sitl-fit sitl-team clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,15 @@ bench-ab: $(STAMP)
 # and UAVQ_PX4_SITL, as the tests do)
 sitl-fit: $(STAMP)
 	$(BIN)/python bench/sitl_fit.py docs/sitl-fit.md
+
+# a mixed team, PX4 SIH + ArduCopter SITL, learning one room side by side (docs/teams.md): too long for the
+# suite's PX4 lane, so run here; the firmware from UAVQ_ARDUCOPTER_SITL / UAVQ_PX4_SITL, else ../shared/sitl
+SITL_DIR ?= $(abspath ..)/shared/sitl
+sitl-team: $(STAMP)
+	UAVQ_SITL_TEAM=1 UAVQ_ARDUCOPTER_SITL=$${UAVQ_ARDUCOPTER_SITL:-$(SITL_DIR)/arducopter} \
+	  UAVQ_ARDUCOPTER_PARM=$${UAVQ_ARDUCOPTER_PARM:-$(SITL_DIR)/copter.parm} \
+	  UAVQ_PX4_SITL=$${UAVQ_PX4_SITL:-$(SITL_DIR)/px4-sitl.tar.gz} \
+	  $(BIN)/python -m pytest -n 0 -s -rs -p no:cacheprovider tests/test_sitl_team.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
