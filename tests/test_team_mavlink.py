@@ -126,6 +126,9 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
     assert "vehicle 2 was lost: link lost" in errors[0], errors[0]
+    assert "put vehicle 2 back on cell" in errors[0] and errors[0].endswith("NOT CONFIRMED SAFE: watch it, and take "
+                                                                             "over with the RC transmitter or a "
+                                                                             "ground station if it is still flying")
     assert v2.proc.wait(30) == -signal.SIGKILL
 
     recs = journal(root)

@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
 from .backend import Backend
-from .errors import InvalidConfig, MoveFailed, PolicyError, UavqError
+from .errors import BackendError, InvalidConfig, MoveFailed, PolicyError, UavqError
+from .flight import Move
 from .grid import Cell, format_cell
 from .qlearning import draw_uniforms, greedy_is_optimal, greedy_path
 from .records import EpisodeSummary, StepRecord, StopReason, TrainEnd, VehicleState
-from .flight import Move
 from .session import Session, rng_state
 
 
@@ -458,8 +458,9 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
                     cb.on_episode(session, session.episodes[-1])
             rnd = session.round if flown else session.round + 1  # the round the lost vehicles flew in
             for m, exc in failed:
-                if not isinstance(exc, (UavqError, KeyboardInterrupt)):
-                    raise exc  # not a vehicle's failure: a bug, said as it is (the landed moves are committed)
+                if not isinstance(exc, (MoveFailed, BackendError, KeyboardInterrupt)):
+                    raise exc  # not the vehicle's failure (a stream that cannot be written, a bug): said as it is,
+                    # the landed moves committed; whoever owns the fleet lands every vehicle as it closes it
                 reason = exc.reason if isinstance(exc, MoveFailed) else (
                     StopReason.INTERRUPTED if isinstance(exc, KeyboardInterrupt) else StopReason.FAILED)
                 if interrupted and reason == StopReason.INTERRUPTED:

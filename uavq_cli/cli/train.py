@@ -238,6 +238,9 @@ def train_episode(
                 hint = (f"; {what}, then run: uavq train-episode {name} (it takes off, flies back to the cell "
                         f"and continues the episode)" if s.config.backend == "mavlink" or backend == "mavlink"
                         else f"; {what}, then run: uavq train-episode {name} to continue the episode")
+            if s.n_vehicles > 1 and s.lost:  # a team's lost vehicle is taken off again from the cell it holds
+                hint = (f"; put {' and '.join(f'vehicle {v} back on cell {format_cell(s.tracks[v - 1].cell)}' for v in sorted(s.lost))}"
+                        f", then run: uavq train-episode {name} (every vehicle takes off from its cell and carries on)")
             raise fail(f"{exc} — session saved at {where}{hint}{_unsafe(exc)}", _exit_code(exc)) from None
         if scalars is not None and not scalars.episodes:
             say(f"--tensorboard: no episode finished in this run, so no event file was written to {tensorboard}")
