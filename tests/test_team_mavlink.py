@@ -198,3 +198,24 @@ def test_ctrl_c_lands_every_vehicle_of_the_team_and_commits_what_landed(root, fl
     for v in (v1, v2):
         state = v.final_state()
         assert not state["armed"] and state["d_m"] == 0.0
+
+
+def test_a_team_s_links_are_one_per_vehicle_at_init_and_at_train_episode(cli, root):
+    from conftest import assert_one_line_error
+
+    urls = ["tcp:127.0.0.1:9", "tcp:127.0.0.1:19"]
+    assert cli("init", "t", "--vehicles", "2", "--backend", "mavlink", "--connect", urls[0], "--connect",
+               urls[1]).exit_code == 0
+    cfg = json.loads((root / "t" / "config.json").read_text())
+    assert (cfg["mavlink"]["connect"], cfg["mavlink"]["connects"]) == (urls[0], urls[1:])
+    journal_before = (root / "t" / "journal.jsonl").read_bytes()
+    assert_one_line_error(cli("train-episode", "t", "--connect", urls[0]), 2, "--connect given 1 times for a team of 2")
+    assert_one_line_error(cli("train-episode", "t", "--on-vehicle-loss", "panic"), 2, "choose land-all or continue")
+    assert_one_line_error(cli("preflight", "t"), 2, "preflight checks one vehicle")
+    assert (root / "t" / "journal.jsonl").read_bytes() == journal_before  # nothing flown, nothing written
+    # a one-vehicle session's config has no per-vehicle lists (its config.json is as it always was)
+    assert cli("init", "one", "--backend", "mavlink", "--connect", urls[0]).exit_code == 0
+    assert set(json.loads((root / "one" / "config.json").read_text())["mavlink"]) >= {"connect"}
+    assert not {"connects", "mocap_bodies"} & set(json.loads((root / "one" / "config.json").read_text())["mavlink"])
+    assert_one_line_error(cli("train-episode", "one", "--connect", urls[0], "--connect", urls[1]), 2,
+                          "--connect given 2 times for a session of one vehicle")
