@@ -117,9 +117,10 @@ def test_the_fleet_flies_a_rounds_moves_at_the_same_time_on_real_vehicles_and_in
 @pytest.mark.parametrize("on_loss", ["land-all", "continue"])
 def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet, on_loss):
     v1 = fleet.start()
-    # vehicle 2's autopilot SIGKILLs itself 8 s (its own clock) after arming: a few moves into the session,
-    # long before the room is proved (that takes some 25 rounds of about 1.5 s)
-    v2 = fleet.start("--die-after-s", "8")
+    # vehicle 2's autopilot SIGKILLs itself 20 s (its own clock, 2 s of wall time at 10x) after arming: after its
+    # take-off and a few moves even if uavq stalls a second meanwhile, and long before the room is proved (28
+    # rounds of at least 1.4 s each); vehicle 1 is then in its first episode (22 steps)
+    v2 = fleet.start("--die-after-s", "20")
     init_team(root, [v1.url, v2.url])
     r = uavq(root, "train-episode", "t", "--until-converged", "--on-vehicle-loss", on_loss)
     assert r.returncode == 1, (r.stdout, r.stderr)
