@@ -74,7 +74,7 @@ def init(
     name: str = typer.Argument(..., help="Session name (a folder under the sessions root)."),
     grid: str = typer.Option("5x5", "--grid", help="Grid size WIDTHxHEIGHT in cells, or WIDTHxHEIGHTxLEVELS for a room with altitude levels (Up and Down join the actions).", rich_help_panel=PANEL_GRID),
     start: List[str] = typer.Option([], "--start", help="Start cell X,Y (1-based; X,Y,Z with levels) \\[default: 1,1]; with --vehicles, one per vehicle in order \\[default: free cells spread over the room].", rich_help_panel=PANEL_GRID),
-    vehicles: int = typer.Option(1, "--vehicles", min=1, max=16, help="A team: vehicles sharing one Q-table and model, each its own episode from its own start (docs/teams.md); on the simulator.", rich_help_panel=PANEL_GRID),
+    vehicles: int = typer.Option(1, "--vehicles", min=1, max=16, help="A team: vehicles sharing one Q-table and model, each its own episode from its own start (docs/teams.md); on MAVLink one --connect per vehicle.", rich_help_panel=PANEL_GRID),
     separation: int = typer.Option(1, "--separation", min=1, max=100, help="A team: cells any two vehicles hold stay at least K apart (Chebyshev; 1: never the same cell).", rich_help_panel=PANEL_GRID),
     goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner]; X,Y,Z with levels.", rich_help_panel=PANEL_GRID),
     obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y (X,Y,Z with levels); repeat for more.", rich_help_panel=PANEL_GRID),
