@@ -212,6 +212,9 @@ def mapping_summary(cfg) -> str:
     nw, ew, _ = r.cell_to_ned((r.width, r.height))
     flown = (f"flown {r.altitude_m:g} m above the floor" if r.levels is None else
              f"levels flown {r.altitude_m:g} to {r.top_altitude_m:g} m above the floor (safe floor {r.safe_floor_m:g} m)")
+    if cfg.team.vehicles > 1 and cfg.mavlink.mocap is None:  # a team outdoors: each vehicle's own frame
+        return (f"each vehicle's room anchored where it stands before takeoff, over the cell it begins on (a team, "
+                f"docs/teams.md); grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, {flown}")
     return (f"cell 1,1 at N {n1:.2f} E {e1:.2f} m, cell {r.width},{r.height} at N {nw:.2f} E {ew:.2f} m, "
             f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, {flown} "
             f"(where the vehicle stands before takeoff)")
