@@ -213,6 +213,11 @@ def test_a_team_s_links_are_one_per_vehicle_at_init_and_at_train_episode(cli, ro
     assert_one_line_error(cli("train-episode", "t", "--connect", urls[0]), 2, "--connect given 1 times for a team of 2")
     assert_one_line_error(cli("train-episode", "t", "--on-vehicle-loss", "panic"), 2, "choose land-all or continue")
     assert_one_line_error(cli("preflight", "t"), 2, "preflight checks one vehicle")
+    assert_one_line_error(cli("train-episode", "t", "--connect", urls[0], "--connect", urls[0]), 2,
+                          f"--connect {urls[0]} is given for vehicles 1 and 2")
+    assert_one_line_error(cli("init", "u", "--vehicles", "2", "--backend", "mavlink", "--connect", urls[0],
+                              "--connect", urls[0]), 2, "the same MAVLink URL is given for two vehicles")
+    assert not (root / "u").exists()
     assert (root / "t" / "journal.jsonl").read_bytes() == journal_before  # nothing flown, nothing written
     # a one-vehicle session's config has no per-vehicle lists (its config.json is as it always was)
     assert cli("init", "one", "--backend", "mavlink", "--connect", urls[0]).exit_code == 0

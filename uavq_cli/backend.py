@@ -224,6 +224,10 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Uni
         if not urls:
             raise InvalidConfig(f"a team of {n} vehicles on the mavlink backend needs one --connect URL per vehicle, "
                                 f"in order")
+        twice = next((u for i, u in enumerate(urls) if u in urls[:i]), None)
+        if twice is not None:  # two links to one autopilot: two vehicles of the team would be one drone
+            raise InvalidConfig(f"--connect {twice} is given for vehicles {urls.index(twice) + 1} and "
+                                f"{urls.index(twice, urls.index(twice) + 1) + 1}: give each vehicle its own link")
         MavlinkBackend = _mavlink_backend()
         return Fleet([MavlinkBackend(cfg.model_copy(update={"mavlink": m.for_vehicle(v).model_copy(
             update={"connect": urls[v]})}), urls[v], anchor=m.mocap is None) for v in range(n)], parallel=True)

@@ -388,6 +388,10 @@ class SessionConfig(Section):
                                                                               "--mocap-body")):
             if values and len(values) != n - 1:
                 raise ValueError(f"{len(values) + 1} {what} ({opt}) for {n} vehicles: give one per vehicle")
+        urls = [m.connect, *m.connects] if m.connects else []
+        if len(set(urls)) != len(urls):
+            raise ValueError(f"--connect: the same MAVLink URL is given for two vehicles ({', '.join(map(str, urls))}): "
+                             f"give each vehicle its own link")
         if n > 1 and m.mocap and (m.mocap_body is None or len(m.mocap_bodies) != n - 1):
             raise ValueError(f"a team of {n} indoors needs one --mocap-body per vehicle, in order: each vehicle "
                              f"flies on its own rigid body")
