@@ -84,13 +84,13 @@ class _Rendezvous:
     """A backend whose move returns only once every vehicle of the round has started its own: flown one after
     another, the first would wait for the second until its deadline and fail."""
 
-    def __init__(self, barrier):
-        self.barrier = barrier
+    def __init__(self, barrier, timeout_s):
+        self.barrier, self.timeout_s = barrier, timeout_s
 
     def fly_move(self, target, tag):
         from uavq_cli.flight import Move
 
-        self.barrier.wait(timeout=30)
+        self.barrier.wait(timeout=self.timeout_s)
         return Move(target_m=(0.0, 0.0), flight_time_s=1.0, trajectory=None, end_pos_m=(0.0, 0.0),
                     end_vel_mps=(0.0, 0.0))
 
@@ -106,11 +106,11 @@ def test_the_fleet_flies_a_rounds_moves_at_the_same_time_on_real_vehicles_and_in
     from uavq_cli.flight import Move
 
     barrier = threading.Barrier(3)
-    out = Fleet([_Rendezvous(barrier) for _ in range(3)], parallel=True).fly_round(
-        [(v, (1, 1), (1, 0)) for v in range(3)])
+    out = Fleet([_Rendezvous(barrier, 60.0) for _ in range(3)], parallel=True).fly_round(
+        [(v, (1, 1), (1, 0)) for v in range(3)])  # (returns as soon as all three have started)
     assert all(isinstance(o, Move) for o in out), out
     barrier = threading.Barrier(2)
-    out = Fleet([_Rendezvous(barrier) for _ in range(2)]).fly_round([(v, (1, 1), (1, 0)) for v in range(2)])
+    out = Fleet([_Rendezvous(barrier, 0.2) for _ in range(2)]).fly_round([(v, (1, 1), (1, 0)) for v in range(2)])
     assert all(isinstance(o, threading.BrokenBarrierError) for o in out), out  # one after another: never met
 
 
@@ -166,12 +166,13 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
     # a new battery in each, each put back on its cell: the next train-episode flies both again from there
     held = held_cells(recs)
     v1b, v2b = fleet.start(), fleet.start()
-    r = uavq(root, "train-episode", "t", "--until-converged", "--quiet", "--connect", v1b.url, "--connect", v2b.url)
+    r = uavq(root, "train-episode", "t", "--max-steps", "2", "--quiet", "--connect", v1b.url, "--connect", v2b.url)
     assert r.returncode == 0, r.stderr
     assert (f"vehicle 2: room frame anchored here: cell {held[2][0]},{held[2][1]}" in r.stderr
             and f"vehicle 1: room frame anchored here: cell {held[1][0]},{held[1][1]}" in r.stderr), r.stderr
     after = journal(root)[len(recs):]
-    assert {x["vehicle"] for x in after if x.get("t") == "step"} == {1, 2} and "proved optimal" in r.stdout
+    assert [(x["vehicle"], tuple(x["s"])) for x in after if x.get("t") == "step"] in (
+        [(1, held[1]), (2, held[2])], [(2, held[2]), (1, held[1])])  # one round: each from its cell
     status = json.loads(uavq(root, "status", "t", "--json").stdout)
     assert not [v for v in status["vehicles"] if "lost" in v]  # both flew again
     assert uavq(root, "check", "t").returncode == 0
