@@ -178,6 +178,25 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
     assert uavq(root, "check", "t").returncode == 0
 
 
+def test_a_vehicle_whose_battery_runs_low_lands_and_frees_its_cells_while_the_other_flies_on(root, fleet):
+    v1 = fleet.start()
+    v2 = fleet.start("--battery-low-after-s", "20")  # 20 s of its clock after arming: a few moves in
+    init_team(root, [v1.url, v2.url])
+    r = uavq(root, "train-episode", "t", "--until-converged", "--on-vehicle-loss", "continue")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "vehicle 2 was lost" in errors[0] and "battery" in errors[0], errors
+    assert "NOT CONFIRMED SAFE" not in errors[0]  # it landed: uavq saw it disarm
+    recs = journal(root)
+    lost = [x for x in recs if x.get("t") == "lost"]
+    assert [(x["vehicle"], x["reason"], x["safe"]) for x in lost] == [(2, "low_battery", True)], lost
+    assert tuple(held_cells(recs[:recs.index(lost[0])])[2]) == tuple(lost[0]["s"])
+    assert uavq(root, "check", "t").returncode == 0
+    for v in (v1, v2):
+        state = v.final_state()
+        assert not state["armed"] and state["d_m"] == 0.0
+
+
 def test_ctrl_c_lands_every_vehicle_of_the_team_and_commits_what_landed(root, fleet):
     v1, v2 = fleet.start(), fleet.start()
     init_team(root, [v1.url, v2.url], learning=("--epsilon", "0.5"))  # 1000 episodes: it is still flying at the ^C
