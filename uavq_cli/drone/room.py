@@ -26,6 +26,7 @@ is its own inverse. Pure functions, no I/O; the MAVLink backend, ``status`` and 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -164,6 +165,15 @@ class Room:
         }
 
 
+def anchored_at(room: Room, north_m: float, east_m: float, cell: Cell) -> Room:
+    """``room`` moved (not turned) so that ``cell``'s centre is at local NED ``north_m``, ``east_m``: a team
+    vehicle's room frame, anchored where the vehicle stands on its own cell (each autopilot's local NED origin
+    is its own, where it booted or got its EKF origin; the grid's heading stays the session's)."""
+    dn, de = dataclasses.replace(room, origin_n_m=0.0, origin_e_m=0.0).grid_to_ned(
+        *cell_center_m(cell[:2], room.cell_size_m))
+    return dataclasses.replace(room, origin_n_m=north_m - dn, origin_e_m=east_m - de)
+
+
 def room_from_config(cfg) -> Room:
     """The Room of a :class:`~uavq_cli.config.SessionConfig`."""
     g, m = cfg.grid, cfg.mavlink
@@ -202,6 +212,9 @@ def mapping_summary(cfg) -> str:
     nw, ew, _ = r.cell_to_ned((r.width, r.height))
     flown = (f"flown {r.altitude_m:g} m above the floor" if r.levels is None else
              f"levels flown {r.altitude_m:g} to {r.top_altitude_m:g} m above the floor (safe floor {r.safe_floor_m:g} m)")
+    if cfg.team.vehicles > 1 and cfg.mavlink.mocap is None:  # a team outdoors: each vehicle's own frame
+        return (f"each vehicle's room anchored where it stands before takeoff, over the cell it begins on (a team, "
+                f"docs/teams.md); grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, {flown}")
     return (f"cell 1,1 at N {n1:.2f} E {e1:.2f} m, cell {r.width},{r.height} at N {nw:.2f} E {ew:.2f} m, "
             f"grid x heading {r.heading_deg:g}°, {r.cell_size_m:g} m cells, {flown} "
             f"(where the vehicle stands before takeoff)")
