@@ -10,6 +10,7 @@ cell between them in every direction, diagonals included.
 from __future__ import annotations
 
 from collections import deque
+from functools import lru_cache
 from typing import Iterable, Optional, Sequence
 
 from .grid import Cell, Grid, format_cell
@@ -68,36 +69,90 @@ def spread_starts(grid: Grid, first: Cell, n: int, separation: int) -> list[Cell
     return starts
 
 
-def step_toward(grid: Grid, frm: Cell, to: Cell, blocked) -> Optional[int]:
+def room_moves(grid: Grid) -> dict[Cell, tuple[tuple[int, Cell], ...]]:
+    """A free cell's moves that leave it, ``(action, cell it leads to)`` in action order: ``grid.step``'s,
+    each cell's worked out once per room, when first asked (a team asks every round, the flight back's
+    search above all; a large room's cells that no search reaches are never worked out)."""
+    return _room_moves(grid)
+
+
+class _Moves(dict):
+    def __init__(self, grid: Grid):
+        super().__init__()
+        self.grid = grid
+
+    def __missing__(self, c: Cell) -> tuple[tuple[int, Cell], ...]:
+        step = self.grid.step
+        out = self[c] = tuple((a, n) for a in range(self.grid.n_actions) if (n := step(c, a)) != c)
+        return out
+
+
+@lru_cache(maxsize=8)
+def _room_moves(grid: Grid) -> _Moves:
+    return _Moves(grid)
+
+
+def refused_cells(others: Sequence[Cell], separation: int, own: Cell):
+    """The cells a vehicle holding ``own`` may not fly into, as a container (``cell in refused``): those nearer
+    than ``separation`` to any of ``others`` (the cells the other vehicles hold or reserved), as
+    :func:`too_close` says, and never its own cell (a move into a wall stays there). A set, listed once, where
+    the cells near the others are few; else the rule itself, asked cell by cell."""
+    if separation == 1:
+        out = set(others)
+    elif (2 * separation - 1) ** len(own) * len(others) > _MAX_LISTED:
+        return _TooClose(others, separation, own)
+    else:
+        offsets = [()]
+        for _ in own:
+            offsets = [o + (d,) for o in offsets for d in range(1 - separation, separation)]
+        out = {tuple(x + d for x, d in zip(c, o)) for c in others for o in offsets}
+    out.discard(own)
+    return out
+
+
+_MAX_LISTED = 4096
+
+
+class _TooClose:
+    def __init__(self, others: Sequence[Cell], separation: int, own: Cell):
+        self.others, self.separation, self.own = list(others), separation, own
+
+    def __contains__(self, c: Cell) -> bool:
+        return c != self.own and too_close(c, self.others, self.separation)
+
+
+def step_toward(grid: Grid, frm: Cell, to: Cell, refused) -> Optional[int]:
     """The action of a vehicle's next move back to its start: the first move of a shortest path from ``frm``
-    to ``to`` through free cells that ``blocked(cell)`` does not refuse (around the vehicles in the way), the
-    lowest action on ties; with no such path, the first move of a shortest path through the room whose first
-    cell is not refused (the vehicles further on will have moved); None when that is refused too (it waits).
+    to ``to`` through free cells not in ``refused`` (around the vehicles in the way), the lowest action on
+    ties; with no such path, the first move of a shortest path through the room whose first cell is not
+    refused (the vehicles further on will have moved); None when that is refused too (it waits).
     (Descending the room's distances alone, ignoring the vehicles further on, livelocks: a vehicle back at the
     goal waits on learners that keep its only way out.)"""
-    a = _first_move(grid, frm, to, blocked)
+    moves = room_moves(grid)
+    a = _first_move(moves, frm, to, refused)
     if a is None:
-        a = _first_move(grid, frm, to, lambda c: False)
-        if a is not None and blocked(grid.step(frm, a)):
+        a = _first_move(moves, frm, to, ())
+        if a is not None and grid.step(frm, a) in refused:
             return None
     return a
 
 
-def _first_move(grid: Grid, frm: Cell, to: Cell, blocked) -> Optional[int]:
+def _first_move(moves, frm: Cell, to: Cell, refused) -> Optional[int]:
+    """Breadth-first from ``frm``: the first action of the first path found to ``to`` (cells queued in action
+    order, so the lowest first action of the shortest paths), None without one."""
     if frm == to:
         return None
-    first = {}
-    seen = {frm}
+    first = {frm: -1}
     queue = deque([frm])
     while queue:
         c = queue.popleft()
-        for a in range(grid.n_actions):
-            nxt = grid.step(c, a)
-            if nxt in seen or nxt == c or blocked(nxt):
+        fc = first[c]
+        for a, nxt in moves[c]:
+            if nxt in first or nxt in refused:
                 continue
-            seen.add(nxt)
-            first[nxt] = first.get(c, a)
+            f = a if fc < 0 else fc
+            first[nxt] = f
             if nxt == to:
-                return first[nxt]
+                return f
             queue.append(nxt)
     return None

@@ -308,7 +308,7 @@ def plan_round(session: Session) -> list[TeamMove]:
                 s2, r, done = learner.transition(t.cell, a)
                 out.append(TeamMove(v, a, t.cell, s2, r, done, learner.epsilon_at(t.episode)))
         return out
-    from .team import step_toward, too_close
+    from .team import refused_cells, step_toward
 
     held = [[t.cell] for t in tracks]
     out = []
@@ -316,13 +316,9 @@ def plan_round(session: Session) -> list[TeamMove]:
     # learning ones, each in index order
     for v in sorted(range(len(tracks)), key=lambda w: (not tracks[w].returning, w)):
         t = tracks[v]
-        others = [c for w, cells in enumerate(held) if w != v for c in cells]
-
-        def blocked(c, t=t, others=others):
-            return c != t.cell and too_close(c, others, sep)
-
+        refused = refused_cells([c for w, cells in enumerate(held) if w != v for c in cells], sep, t.cell)
         if t.returning:
-            a = step_toward(grid, t.cell, t.start, blocked)
+            a = step_toward(grid, t.cell, t.start, refused)
             if a is not None:
                 s2 = grid.step(t.cell, a)
                 held[v].append(s2)
@@ -331,14 +327,15 @@ def plan_round(session: Session) -> list[TeamMove]:
         u_explore, u_pick = draw_uniforms(t.rng)
         eps = learner.epsilon_at(t.episode)
         a = learner.act(session.q, t.cell, eps, u_explore, u_pick)
-        if blocked(grid.step(t.cell, a)):
+        s2, r, done = learner.transition(t.cell, a)
+        if s2 in refused:
             row = session.q[grid.index(t.cell)].tolist()
-            free = [b for b in range(grid.n_actions) if not blocked(grid.step(t.cell, b))]
+            free = [b for b in range(grid.n_actions) if grid.step(t.cell, b) not in refused]
             if not free:
                 session.rewind_rng(v)  # a wait is not a step: nothing drawn, nothing learned
                 continue
             a = max(free, key=lambda b: (grid.step(t.cell, b) != t.cell, row[b], -b))
-        s2, r, done = learner.transition(t.cell, a)
+            s2, r, done = learner.transition(t.cell, a)
         held[v].append(s2)
         out.append(TeamMove(v, a, t.cell, s2, r, done, eps))
     return out

@@ -15,7 +15,7 @@ from ..errors import SessionCorrupt
 from ..grid import format_cell
 from ..learner import Learner, PlannedStep, flat_cell
 from ..qlearning import convergence, greedy_is_optimal
-from ..records import RETURN_TYPE, EpisodeSummary, ReturnRecord, StepRecord
+from ..records import RETURN_TYPE, EpisodeSummary, ReturnRecord, StepRecord, TeamTag
 from ..storage import HEADER_TYPE, iter_journal, line_before, line_crc
 from .layout import JOURNAL_FILE, STATE_FILE
 from .snapshot import Snapshot, _rng_from, _track_of
@@ -82,8 +82,6 @@ class SessionState:
     def team_tag(self, v: int, plan=()):
         """The tag a record of vehicle ``v`` (0-based) carries in this round: None in a one-vehicle session,
         whose records are as they always were."""
-        from ..records import TeamTag
-
         return None if len(self.tracks) == 1 else TeamTag(v + 1, self.round + (0 if self.pending else 1), tuple(plan))
 
     def _restore(self, snap: Snapshot, q: np.ndarray) -> None:
