@@ -175,6 +175,38 @@ def test_rmax_incremental_values_equal_a_recomputation_from_the_model(room):
         _fly(grid, "rmax", seed, 0.3, 4, check)
 
 
+def test_rmax_as_if_tried_is_the_table_of_the_model_with_those_pairs_walls_and_touches_nothing():
+    # a team's claims rule (docs/teams.md): the table a vehicle decides on while others fly untried pairs
+    from uavq_cli.analysis.reproduce import _flat
+    from uavq_cli.planning import rmax_table_as_if_tried
+
+    grid = ROOMS["5x5"]
+    goal, start = _flat(grid, grid.goal), _flat(grid, grid.start)
+    planner = Planner("rmax", 0, 0.1, 0.9, goal=goal, start=start, shape=tuple(grid.shape))
+    seen = []
+
+    def check(q, model, c, added):
+        untried = [(x, a) for x in range(model.n_cells) for a in range(4) if model.nxt[x, a] < 0 and x != goal]
+        if len(untried) < 3:
+            return False
+        pairs = untried[:: max(1, len(untried) // 3)][:3]
+        before_q, before_pairs, before_dist = q.copy(), list(model.pairs), list(model.rmax.dist)
+        got = rmax_table_as_if_tried(q, model, pairs, planner)
+        assert np.array_equal(q, before_q) and model.pairs == before_pairs and model.rmax.dist == before_dist
+        walled = model.copy()
+        for x, a in pairs:
+            walled.add(x, a, x, -1.0, False)
+        want = q.copy()
+        planner.plan(want, walled, *walled.pairs[-1], len(walled.pairs))  # (no cache: the whole table)
+        assert np.array_equal(got, want)
+        for x, a in pairs:  # no longer worth an untried move's value where another vehicle is trying it
+            assert got[x, a] < q[x, a]
+        seen.append(len(model.pairs))
+
+    _fly(grid, "rmax", 0, 0.0, 1, check)
+    assert len(seen) > 20
+
+
 @pytest.mark.parametrize("name", list(ROOMS))
 def test_the_proof_is_never_wrong(name):
     """Every "proved" verdict, after every step of many seeds in five rooms (walls, obstacles, levels) and

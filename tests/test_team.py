@@ -183,6 +183,92 @@ def test_a_boxed_in_vehicle_waits_and_its_draws_are_undone(root):
         s.close()
 
 
+# ---------------------------------------------------------------------------------------------- the rules
+
+def _face_to_face(root, rule):
+    """Vehicles 1 at 2,2 and 2 at 3,2 in a 3x3 room, ε = 0, each one's greedy move into the other's cell."""
+    make_session(root, rule, grid={"width": 3, "height": 3, "start": [2, 2], "goal": [3, 3]},
+                 learning={"epsilon": 0.0}, team={"vehicles": 2, "starts": [[3, 2]], "rule": rule})
+    s = open_for_training(root, rule)
+    s.q[1, 1, 3] = 5.0  # 2,2 East
+    s.q[2, 1, 1] = 5.0  # 3,2 West
+    return s
+
+
+@pytest.mark.parametrize("rule", ["naive", "wait"])
+def test_two_vehicles_that_want_each_others_cells_yield_both_naive_and_one_waits_by_the_wait_rule(root, rule):
+    s = _face_to_face(root, rule)
+    try:
+        state2 = s.tracks[1].rng.bit_generator.state
+        moves = {m.v: m for m in plan_round(s)}
+        assert moves[0].s2 not in ((2, 2), (3, 2))  # vehicle 1 (first to decide) makes way
+        if rule == "naive":  # vehicle 2 too: next round both come back, and so on (a livelock)
+            assert moves[1].s2 not in ((2, 2), (3, 2))
+        else:  # vehicle 2 waits for the cell vehicle 1 is leaving: not a step, its draws undone
+            assert 1 not in moves and s.tracks[1].rng.bit_generator.state == state2
+    finally:
+        s.close()
+
+
+def _rmax_team(root, name, seed, vehicles, rule):
+    from uavq_cli.cli.create import _build_config
+    from uavq_cli.session import create_session
+    from uavq_cli.team import spread_starts
+
+    base = _build_config({"planning": {"mode": "rmax"}, "learning": {"epsilon": 0.0, "seed": seed}})
+    starts = spread_starts(base.grid.to_grid(), base.grid.start, vehicles, 1)
+    create_session(root, name, _build_config({"planning": {"mode": "rmax"}, "learning": {"epsilon": 0.0, "seed": seed},
+                                              "team": {"vehicles": vehicles, "rule": rule,
+                                                       "starts": [list(c) for c in starts[1:]]}}))
+
+
+def test_the_naive_rule_can_livelock_and_the_wait_rule_proves_the_same_seed(root):
+    # 5x5, rmax at ε 0, two vehicles, seed 20: under the naive rule the vehicles trade yields round after
+    # round and the proof never comes (7,948 rounds in 8,000 steps when measured); waiting, it comes in ~70
+    _rmax_team(root, "naive", 20, 2, "naive")
+    _rmax_team(root, "wait", 20, 2, "wait")
+    stuck = _train(root, "naive", episodes=1000, max_steps=600, stop_on_proof=True)
+    s = load(root, "naive")
+    assert stuck.stopped == "max_steps" and not s.proof().proved
+    assert max(t.k for t in s.tracks) > 400  # an episode that does not end: the vehicles hold each other's ways
+    done = _train(root, "wait", episodes=1000, max_steps=600, stop_on_proof=True)
+    assert done.stopped == "proved" and load(root, "wait").round < 100
+
+
+@pytest.mark.parametrize("vehicles,seeds", [(2, [0, 1, 2, 3, 10, 20]), (4, [0, 1, 9, 10, 22])])
+def test_every_seed_proves_the_room_with_the_default_rule(root, vehicles, seeds):
+    # rmax at ε 0 in the 5x5 room, seeds the naive rule fails among them (2 vehicles: 20; 4: 10 and 22)
+    from uavq_cli.team import DEFAULT_TEAM_RULE
+
+    for seed in seeds:
+        _rmax_team(root, f"s{seed}", seed, vehicles, DEFAULT_TEAM_RULE)
+        result = _train(root, f"s{seed}", episodes=100, max_steps=2000, stop_on_proof=True)
+        s = load(root, f"s{seed}")
+        assert result.stopped == "proved" and s.greedy_optimal_now(), (seed, result.stopped)
+        assert s.round < 80, (seed, s.round)  # one vehicle needs ~103 moves
+
+
+@pytest.mark.parametrize("rule,room,vehicles,separation", [("wait", 1, 2, 2), ("claims", 1, 3, 1)])
+def test_the_rules_keep_vehicles_apart_and_resume_exactly(root, rule, room, vehicles, separation):
+    from uavq_cli.cli.create import _build_config
+    from uavq_cli.session import create_session
+    from uavq_cli.team import spread_starts
+
+    base = _build_config({**ROOMS[room]})
+    starts = spread_starts(base.grid.to_grid(), base.grid.start, vehicles, separation)
+    data = {**ROOMS[room], "planning": {"mode": "rmax"}, "learning": {"seed": room, "epsilon": 0.1},
+            "team": {"vehicles": vehicles, "separation": separation, "rule": rule,
+                     "starts": [list(c) for c in starts[1:]]}}
+    for name in (f"ref{room}", f"bit{room}"):
+        create_session(root, name, _build_config(data))
+    _train(root, f"ref{room}", episodes=5)
+    while len(load(root, f"bit{room}").episodes) < 5:
+        _train(root, f"bit{room}", episodes=5 - len(load(root, f"bit{room}").episodes), max_steps=17)
+    recs = _records(root, f"ref{room}")
+    assert _never_closer(recs, starts, separation) == len(recs)
+    assert (root / f"bit{room}" / "journal.jsonl").read_bytes() == (root / f"ref{room}" / "journal.jsonl").read_bytes()
+
+
 # ---------------------------------------------------------------------------------------------- durable
 
 @pytest.mark.parametrize("planning", [None, {"mode": "rmax"}])

@@ -317,6 +317,15 @@ class TeamConfig(Section):
         "start cells of vehicles 2 to N (vehicle 1's is grid.start)"))] = ()
     separation: Annotated[int, Field(ge=1, le=100, description=(
         "K: cells any two vehicles hold are at least K apart in Chebyshev distance (1: never the same cell)"))] = 1
+    rule: Annotated[Literal["naive", "wait", "claims"], Field(description=(
+        "how the vehicles share the room (docs/teams.md): naive (a refused vehicle yields), wait (it waits for "
+        "a cell its holder is leaving this round), claims (wait, and with rmax a pair another vehicle is "
+        "flying this round counts as tried)"))] = "naive"
+
+    def _trim(self, data: dict) -> dict:
+        if self.rule == "naive":  # a team from before the rules existed keeps its config.json (and digest)
+            data.pop("rule", None)
+        return data
 
     def __post_init__(self) -> None:
         if len(self.starts) != self.vehicles - 1:
@@ -403,6 +412,8 @@ class SessionConfig(Section):
             data.pop("flight", None)
         if self.team == TeamConfig():  # a one-vehicle session too
             data.pop("team", None)
+        else:
+            data["team"] = self.team._trim(data["team"])
         return data
 
 

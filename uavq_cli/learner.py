@@ -145,6 +145,18 @@ class Learner:
         added, backups = self._plan(q, cell, action, nxt, r, done, step_index)
         return PlannedStep(q, added, backups)
 
+    def untried(self, cell: Cell, action: int) -> bool:
+        """Whether ``action`` from ``cell`` is a pair rmax has not seen flown (False for every other mode)."""
+        return (self.planner is not None and self.planner.mode == "rmax"
+                and self.model.nxt[flat_cell(self.grid, cell), action] < 0)
+
+    def as_if_tried(self, q: np.ndarray, pairs) -> np.ndarray:
+        """rmax: a copy of ``q`` as the planner would leave it had each ``(cell, action)`` of ``pairs`` (untried)
+        been flown into a wall (:func:`uavq_cli.planning.rmax.rmax_table_as_if_tried`)."""
+        from .planning.rmax import rmax_table_as_if_tried
+
+        return rmax_table_as_if_tried(q, self.model, [(flat_cell(self.grid, c), a) for c, a in pairs], self.planner)
+
     def discard(self, planned: PlannedStep) -> None:
         """Forget a planned step that was not committed (its pair leaves the model again)."""
         if not planned.committed and planned.added:

@@ -16,6 +16,12 @@ from typing import Iterable, Optional, Sequence
 from .grid import Cell, Grid, format_cell
 
 
+# A team's rule (``team.rule``, docs/teams.md): (a refused vehicle waits for a cell its holder is leaving this
+# round, the pairs flown this round count as tried for the vehicles deciding after) -- see plan_round
+TEAM_RULES = {"naive": (False, False), "wait": (True, False), "claims": (True, True)}
+DEFAULT_TEAM_RULE = "wait"  # a new team's (a team from before the rules has none in config.json: naive)
+
+
 def vehicle_starts(config) -> list[Cell]:
     """Every vehicle's start cell, vehicle 1's (``grid.start``) first."""
     return [tuple(config.grid.start)] + [tuple(c) for c in config.team.starts]
@@ -156,3 +162,21 @@ def _first_move(moves, frm: Cell, to: Cell, refused) -> Optional[int]:
                 return f
             queue.append(nxt)
     return None
+
+
+def vacated_next_round(target: Cell, held: Sequence[Sequence[Cell]], moving: Sequence[bool], v: int,
+                       separation: int) -> bool:
+    """Whether ``target``, refused to vehicle ``v``, is refused only by cells their vehicles are leaving this
+    round: each a vehicle's own cell (``held[w][0]``, not a target it reserved) that has decided to move
+    (``moving[w]``). Next round it is free of them, so waiting for it beats yielding away and coming back
+    (two vehicles that each want the other's cell otherwise swap yields forever)."""
+    found = False
+    for w, cells in enumerate(held):
+        if w == v:
+            continue
+        for i, c in enumerate(cells):
+            if cell_distance(target, c) < separation:
+                if i != 0 or not moving[w]:
+                    return False
+                found = True
+    return found

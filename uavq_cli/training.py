@@ -308,9 +308,13 @@ def plan_round(session: Session) -> list[TeamMove]:
                 s2, r, done = learner.transition(t.cell, a)
                 out.append(TeamMove(v, a, t.cell, s2, r, done, learner.epsilon_at(t.episode)))
         return out
-    from .team import refused_cells, step_toward
+    from .team import TEAM_RULES, refused_cells, step_toward, vacated_next_round
 
+    waits, claims = TEAM_RULES[session.config.team.rule]
+    q = session.q
+    tried = []  # (claims) the untried pairs the vehicles decided before this one fly this round
     held = [[t.cell] for t in tracks]
+    moving = [False] * len(tracks)  # decided this round, and leaving its cell
     out = []
     # the vehicles back from the goal decide first (they clear the goal and the cells around it), then the
     # learning ones, each in index order
@@ -322,21 +326,30 @@ def plan_round(session: Session) -> list[TeamMove]:
             if a is not None:
                 s2 = grid.step(t.cell, a)
                 held[v].append(s2)
+                moving[v] = True
                 out.append(TeamMove(v, a, t.cell, s2, learning=False))
             continue
         u_explore, u_pick = draw_uniforms(t.rng)
         eps = learner.epsilon_at(t.episode)
-        a = learner.act(session.q, t.cell, eps, u_explore, u_pick)
+        if tried:
+            q = learner.as_if_tried(session.q, tried)
+        a = learner.act(q, t.cell, eps, u_explore, u_pick)
         s2, r, done = learner.transition(t.cell, a)
         if s2 in refused:
-            row = session.q[grid.index(t.cell)].tolist()
+            if waits and vacated_next_round(s2, held, moving, v, sep):
+                session.rewind_rng(v)  # it waits for the cell, free next round: not a step, nothing drawn
+                continue
+            row = q[grid.index(t.cell)].tolist()
             free = [b for b in range(grid.n_actions) if grid.step(t.cell, b) not in refused]
             if not free:
                 session.rewind_rng(v)  # a wait is not a step: nothing drawn, nothing learned
                 continue
             a = max(free, key=lambda b: (grid.step(t.cell, b) != t.cell, row[b], -b))
             s2, r, done = learner.transition(t.cell, a)
+        if claims and learner.untried(t.cell, a):
+            tried.append((t.cell, a))
         held[v].append(s2)
+        moving[v] = s2 != t.cell
         out.append(TeamMove(v, a, t.cell, s2, r, done, eps))
     return out
 

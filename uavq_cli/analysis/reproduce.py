@@ -448,12 +448,16 @@ def per_seed_rows(runs: SeedRuns) -> list[tuple[int, ...]]:
     return [r + (int(runs.proof_moves[i]), int(runs.stop_moves[i])) for i, r in enumerate(rows)]
 
 
+TEAM_STEPS_PER_CELL = 10  # reproduce --vehicles: a team not stopped after 10 learning steps per cell and vehicle fails
+
+
 def run_team_seeds(config, seeds, vehicles: int, episodes: int = DEFAULT_EPISODES, patience: int = DEFAULT_PATIENCE,
-                   separation: int = 1, on_seed=None) -> list[dict]:
+                   separation: int = 1, on_seed=None, rule: Optional[str] = None) -> list[dict]:
     """A team of ``vehicles`` (docs/teams.md) per seed, and one vehicle beside it: each trains a throwaway
     session (a private temporary folder, removed after) on the simulator as ``train-episode
     --until-converged --patience P -n episodes`` would, the team from starts spread over the room from
-    ``config``'s start. So the decisions are exactly a simulator session's, rounds and reservations included.
+    ``config``'s start, under the team's ``rule`` (``team.rule``, docs/teams.md; None: a new team's default). So
+    the decisions are exactly a simulator session's, rounds and reservations included.
     Per seed: ``{"seed", "team": {...}, "one": {...}}``, each with ``moves`` (elapsed: a team's rounds,
     moves flown side by side counting once), ``steps`` (every vehicle's moves), ``stopped``, ``converged``
     (the greedy policy optimal at the stop), ``proof_moves`` (elapsed moves when the flown moves proved it,
@@ -465,20 +469,25 @@ def run_team_seeds(config, seeds, vehicles: int, episodes: int = DEFAULT_EPISODE
     from ..backend import make_backend
     from ..config import TeamConfig
     from ..session import create_session, open_for_training
-    from ..team import spread_starts
+    from ..team import DEFAULT_TEAM_RULE, spread_starts
     from ..training import ConvergedFor, train
 
     grid = config.grid.to_grid()
     starts = spread_starts(grid, tuple(config.grid.start), vehicles, separation)
-    team = TeamConfig(vehicles=vehicles, starts=tuple(starts[1:]), separation=separation)
+    team = TeamConfig(vehicles=vehicles, starts=tuple(starts[1:]), separation=separation,
+                      rule=DEFAULT_TEAM_RULE if rule is None else rule)
 
     def fly(root: Path, name: str, cfg) -> dict:
         create_session(root, name, cfg)
         with open_for_training(root, name) as s, make_backend(s.config) as be:
-            result = train(s, be, episodes=episodes, callback=ConvergedFor(patience), stop_on_proof=True)
+            # a team whose vehicles hold each other's ways for good (the naive rule can: docs/teams.md) would
+            # never stop: it is given TEAM_STEPS_PER_CELL learning steps per cell and vehicle, and fails there
+            cap = TEAM_STEPS_PER_CELL * grid.n_cells * vehicles if s.n_vehicles > 1 else None
+            result = train(s, be, episodes=episodes, max_steps=cap, callback=ConvergedFor(patience),
+                           stop_on_proof=True)
             moves = s.round if s.n_vehicles > 1 else s.total_steps
             out = {"moves": moves, "steps": s.total_steps, "stopped": str(result.stopped),
-                   "converged": bool(s.greedy_optimal_now()),
+                   "converged": result.stopped != "max_steps" and bool(s.greedy_optimal_now()),
                    # (stopping on the proof: the round, or the step, after which the flown moves proved it)
                    "proof_moves": moves if result.stopped == "proved" else 0, "episodes": len(s.episodes)}
             if s.n_vehicles > 1:
@@ -504,7 +513,7 @@ def run_team_seeds(config, seeds, vehicles: int, episodes: int = DEFAULT_EPISODE
     return out
 
 
-def summarize_team(rows: list[dict], vehicles: int) -> dict:
+def summarize_team(rows: list[dict], vehicles: int, rule: str = "naive") -> dict:
     """``reproduce --vehicles``'s summary: the team's elapsed moves to stop (``until_converged.moves``) and to
     the proof, every vehicle's own, one vehicle's beside them, and the ratio of the medians."""
     def med(values):
@@ -514,7 +523,7 @@ def summarize_team(rows: list[dict], vehicles: int) -> dict:
     one = [r["one"] for r in rows]
     stopped = [t["moves"] for t in team if t["converged"]]
     one_stopped = [o["moves"] for o in one if o["converged"]]
-    out = {"vehicles": vehicles, "seeds": len(rows),
+    out = {"vehicles": vehicles, "rule": rule, "seeds": len(rows),
            "seeds_converged": sum(t["converged"] for t in team),
            "until_converged": {"moves": med(stopped), "all_vehicles_moves": med([t["steps"] for t in team])},
            "moves_to_proof": med([t["proof_moves"] for t in team if t["proof_moves"]]),

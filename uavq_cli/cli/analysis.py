@@ -18,7 +18,8 @@ from ..config import (DEFAULT_EPSILON, DEFAULT_MAX_ACCEL_MPS2, DEFAULT_PATIENCE,
                       PAPER_RADIUS_M)
 from ..errors import InvalidConfig
 from ..grid import SMALL_ROOM_MAX_CELLS, format_cell
-from .common import (MAX_ACCEL_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option, console,
+from .common import (MAX_ACCEL_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, TEAM_RULE_HELP, JsonOption, SessionsDirOption,
+                     cell_option, check_team_rule, console,
                      err_console, room_option, handle_errors, planning_section, print_json, sessions_root)
 from .text import epsilon_text, planning_text, plural, size_text
 
@@ -26,23 +27,24 @@ PLANNING_OPTIONS = {"planning.mode": "--planning", "planning.steps": "--planning
                     "flight.move": "--move", "flight.max_accel_mps2": "--max-accel"}
 
 
-def _reproduce_team(cfg, seed_range, vehicles: int, episodes: int, patience: int, json_out: bool) -> None:
+def _reproduce_team(cfg, seed_range, vehicles: int, episodes: int, patience: int, json_out: bool, rule: str) -> None:
     from ..analysis.reproduce import run_team_seeds, summarize_team
     from .common import outcome
 
     try:
         rows = run_team_seeds(cfg, seed_range, vehicles, episodes, patience,
-                              on_seed=_progress(not json_out))
+                              on_seed=_progress(not json_out), rule=rule)
     except ValueError as exc:  # no room for the team
         raise InvalidConfig(f"--vehicles: {exc}") from None
-    summary = summarize_team(rows, vehicles)
+    summary = summarize_team(rows, vehicles, rule)
     outcome("no session was touched (each seed trained a throwaway session in a temporary folder, removed)")
     if json_out:
         print_json(summary)
         return
     def m(d):
         return "—" if d is None or d["median"] is None else f"{d['median']:g} (p10 {d['p10']:g}, p90 {d['p90']:g})"
-    console.print(f"uavq reproduce --vehicles {vehicles}: {plural(len(rows), 'seed')}, {size_text(cfg.grid)} grid; "
+    console.print(f"uavq reproduce --vehicles {vehicles} --team-rule {rule}: {plural(len(rows), 'seed')}, "
+                  f"{size_text(cfg.grid)} grid; "
                   f"{summary['seeds_converged']} converged with {vehicles}, "
                   f"{summary['one_vehicle']['seeds_converged']} with one", highlight=False)
     console.print(f"  team, elapsed moves to stop (--until-converged): {m(summary['until_converged']['moves'])}",
@@ -162,6 +164,7 @@ def reproduce_cmd(
     csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write one row per seed here (seed, first "
                                            "optimal and converged episode, steps; 0 = none)."),
     vehicles: int = typer.Option(1, "--vehicles", min=1, max=16, help="A team (docs/teams.md): per seed, N vehicles from starts spread over the room, and one vehicle beside them, each trained as a simulator session until --until-converged would stop: the team's elapsed moves (side by side counting once), every vehicle's own, and the ratio."),
+    team_rule: Optional[str] = typer.Option(None, "--team-rule", help=TEAM_RULE_HELP),
     json_out: bool = JsonOption,
 ) -> None:
     """Run the paper's simulation experiment over many seeds and compare it with the paper's numbers.
@@ -206,12 +209,15 @@ def reproduce_cmd(
             raise InvalidConfig(f"{opt}: {path} is a folder; give a file name")
     from .common import outcome
 
+    if team_rule is not None and vehicles == 1:
+        raise InvalidConfig("--team-rule is for a team (--vehicles N)")
     if vehicles > 1:
         if flights or png is not None or csv_out is not None or seeds > 1000 or levels is not None:
             raise InvalidConfig("--vehicles: a team's reproduce takes at most 1000 seeds, a flat room, and no --move, "
                                 "--png or --csv yet")
         return _reproduce_team(cfg, seed_range=range(first_seed, first_seed + seeds), vehicles=vehicles,
-                               episodes=episodes, patience=patience, json_out=json_out)
+                               episodes=episodes, patience=patience, json_out=json_out,
+                               rule=check_team_rule(team_rule))
     outcome("no session was touched and no file written")
     t0 = time.perf_counter()
     kw = dict(episodes=episodes, alpha=alpha, gamma=gamma, epsilon=epsilon, goal_reward=goal_reward,

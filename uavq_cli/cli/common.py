@@ -494,6 +494,23 @@ MOVE_HELP = ("How each move is flown (a flight setting: uavq set changes it, not
              "paper's PD to the cell behind --max-speed (default); trajectory: beyond the paper, a minimum-jerk "
              "path inside --max-speed and --max-accel that the autopilot's position controller tracks "
              "(docs/moves.md).")
+TEAM_RULE_HELP = ("A team (docs/teams.md): how its vehicles share the room. naive (a vehicle whose target another holds "
+                  "yields), wait (it waits instead for a cell its holder is leaving this round: two vehicles that "
+                  "each want the other's cell otherwise trade yields forever) or claims (wait, and with --planning "
+                  "rmax the untried moves other vehicles fly this round count as tried) \\[default: wait].")
+
+
+def check_team_rule(value):
+    """``--team-rule``'s value (None: the default for a new team), or InvalidConfig naming the choices."""
+    from ..team import DEFAULT_TEAM_RULE, TEAM_RULES
+
+    if value is None:
+        return DEFAULT_TEAM_RULE
+    if value not in TEAM_RULES:
+        raise InvalidConfig(f"--team-rule {value}: expected one of {', '.join(TEAM_RULES)}")
+    return value
+
+
 MAX_ACCEL_HELP = ("--move trajectory: acceleration limit of each move, m/s², above 0 and at most 20 (default 2: "
                   "conservative indoors for a 250 g quad and a 1.5 kg frame, see docs/moves.md).")
 

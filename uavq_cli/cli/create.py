@@ -15,7 +15,8 @@ import typer
 from ..config import DEFAULT_EPSILON, DEFAULT_MAX_ACCEL_MPS2, DEFAULT_TAU_S, PAPER_KD, PAPER_KI, PAPER_KP, PAPER_RADIUS_M
 from ..errors import InvalidConfig
 from ..grid import SMALL_ROOM_MAX_CELLS, format_cell
-from .common import (EXTNAV_HELP, MAX_ACCEL_HELP, MOVE_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, JsonOption, SessionsDirOption, cell_option,
+from .common import (EXTNAV_HELP, MAX_ACCEL_HELP, MOVE_HELP, PLANNING_HELP, PLANNING_STEPS_HELP, TEAM_RULE_HELP, JsonOption,
+                     SessionsDirOption, cell_option, check_team_rule,
                      console, extnav_settings, room_option, handle_errors, pair_option, planning_section,
                      print_json, sessions_root)
 from .text import epsilon_text, levels_text, planning_text, size_text, warm_start_text
@@ -75,6 +76,7 @@ def init(
     start: List[str] = typer.Option([], "--start", help="Start cell X,Y (1-based; X,Y,Z with levels) \\[default: 1,1]; with --vehicles, one per vehicle in order \\[default: free cells spread over the room].", rich_help_panel=PANEL_GRID),
     vehicles: int = typer.Option(1, "--vehicles", min=1, max=16, help="A team: vehicles sharing one Q-table and model, each its own episode from its own start (docs/teams.md); on the simulator.", rich_help_panel=PANEL_GRID),
     separation: int = typer.Option(1, "--separation", min=1, max=100, help="A team: cells any two vehicles hold stay at least K apart (Chebyshev; 1: never the same cell).", rich_help_panel=PANEL_GRID),
+    team_rule: Optional[str] = typer.Option(None, "--team-rule", help=TEAM_RULE_HELP, rich_help_panel=PANEL_GRID),
     goal: Optional[str] = typer.Option(None, "--goal", help="Goal cell X,Y \\[default: the far corner]; X,Y,Z with levels.", rich_help_panel=PANEL_GRID),
     obstacle: List[str] = typer.Option([], "--obstacle", help="An obstacle cell X,Y (X,Y,Z with levels); repeat for more.", rich_help_panel=PANEL_GRID),
     cell_size: float = typer.Option(1.0, "--cell-size", help="Distance between cell centres, m.", rich_help_panel=PANEL_GRID),
@@ -146,6 +148,8 @@ def init(
                             f"give one per vehicle, or none")
     if vehicles == 1 and separation != 1:
         raise InvalidConfig("--separation is for a team (--vehicles N)")
+    if vehicles == 1 and team_rule is not None:
+        raise InvalidConfig("--team-rule is for a team (--vehicles N)")
     if vehicles > 1 and backend != "sim":
         raise InvalidConfig("--vehicles: a team flies on the simulator for now (--backend sim)")
     if vehicles > 1 and from_session is not None:
@@ -185,7 +189,8 @@ def init(
 
         check_mavlink_url(connect)
     if vehicles > 1:
-        data["team"] = {"vehicles": vehicles, "separation": separation, "starts": [list(c) for c in starts[1:]]}
+        data["team"] = {"vehicles": vehicles, "separation": separation, "starts": [list(c) for c in starts[1:]],
+                        "rule": check_team_rule(team_rule)}
         if len(starts) < vehicles:  # spread over the room from vehicle 1's start
             from ..team import spread_starts
 
@@ -227,7 +232,8 @@ def init(
         from ..team import vehicle_starts
 
         console.print(f"  a team of {cfg.team.vehicles} vehicles, starts "
-                      f"{' '.join(format_cell(c) for c in vehicle_starts(cfg))}, separation {cfg.team.separation}")
+                      f"{' '.join(format_cell(c) for c in vehicle_starts(cfg))}, separation {cfg.team.separation}, "
+                      f"rule {cfg.team.rule}")
     console.print(f"  α={l.alpha:g} γ={l.gamma:g} ε={epsilon_text(l.epsilon, l.epsilon_decay, l.epsilon_min)} seed={l.seed}   "
                   f"PID Kp={c.kp:g} Ki={c.ki:g} Kd={c.kd:g} d={c.radius_m:g} m   backend {cfg.backend}")
     if cfg.planning.mode != "none":

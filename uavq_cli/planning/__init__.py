@@ -40,10 +40,11 @@ from .model import (MAX_SWEEPS, PLANNING_MODES, THETA, Model, Planner, dyna, pla
                     value_iteration)
 from .proof import Proof, first_proof_moves, greedy_follows, proof, proved_length
 from .rmax import (MOVE_HALF_MOVES, UNTRIED_HALF_MOVES, RmaxValues, exploration_order, full_rmax_dist, planner_order,
-                   rmax_plan, rmax_table, rmax_values, untried_hair)
+                   rmax_plan, rmax_table, rmax_table_as_if_tried, rmax_values, untried_hair)
 
 __all__ = ["MAX_SWEEPS", "MOVE_HALF_MOVES", "PLANNING_MODES", "THETA", "UNTRIED_HALF_MOVES", "Model", "Planner",
            "Proof",
            "RmaxValues", "dyna", "exploration_order", "first_proof_moves", "full_rmax_dist", "greedy_follows",
            "planner_order", "planning_rng", "prioritized_sweep", "proof", "proved_length", "rmax_plan", "rmax_table",
+           "rmax_table_as_if_tried",
            "rmax_values", "untried_hair", "value_iteration"]

@@ -73,6 +73,16 @@ class Model:
         self._arrays = None
         self.rmax = None  # rebuilt from the model at the next plan
 
+    def copy(self) -> "Model":
+        """An independent copy (no rmax cache: a planner that runs on it builds its own)."""
+        m = Model.__new__(Model)
+        m.n_cells, m.n_actions = self.n_cells, self.n_actions
+        m.nxt, m.rew, m.term, m.order = self.nxt.copy(), self.rew.copy(), self.term.copy(), self.order.copy()
+        m.untried, m.pairs, m.first_moves = list(self.untried), list(self.pairs), list(self.first_moves)
+        m.preds = {c: list(ps) for c, ps in self.preds.items()}
+        m.rmax, m._arrays = None, None
+        return m
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The tried pairs as arrays ``(c, a, c2, r, continues)``, ``continues`` 0.0 for terminal moves."""
         if self._arrays is None:

@@ -249,6 +249,21 @@ def rmax_plan(q: np.ndarray, model: Model, c: int, a: int, planner: Planner) -> 
     return written
 
 
+def rmax_table_as_if_tried(q: np.ndarray, model: Model, pairs, planner: Planner) -> np.ndarray:
+    """R-max's table, as a copy of ``q`` (the session's shape), as if each untried ``(c, a)`` of ``pairs`` had
+    been flown and found a wall: what a team's vehicle decides on when other vehicles are flying to try those
+    pairs this round (docs/teams.md, ``team.rule claims``), so it goes for another untried pair. The model and
+    ``q`` are not touched."""
+    m = model.copy()
+    for c, a in pairs:
+        m.add(c, a, c, planner.step_reward, False)
+    out = q.copy()
+    values = rmax_values(planner.goal_reward, planner.step_reward, planner.gamma, 2 * m.n_cells + 8)
+    rmax_table(out.reshape(-1, m.n_actions), m, full_rmax_dist(m, planner.goal), values, planner.goal,
+               planner_order(planner, m))
+    return out
+
+
 def planner_order(planner: Planner, model: Model):
     """The planner's :func:`exploration_order`, None when it was not given the room."""
     if not planner.shape or planner.start < 0:
