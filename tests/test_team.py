@@ -40,6 +40,11 @@ def test_init_spreads_starts_and_a_one_vehicle_config_has_no_team_key(cli, root)
     assert min(cell_distance(a, b) for i, a in enumerate(starts) for b in starts[i + 1:]) >= 2  # spread out
     assert cli("init", "one").exit_code == 0
     assert "team" not in json.loads((root / "one" / "config.json").read_text())
+    assert cfg["team"]["rule"] == "wait"  # a new team's default rule
+    assert cli("init", "n", "--vehicles", "2", "--team-rule", "naive").exit_code == 0
+    # naive is what a team from before the rules has: no key, so its config.json (and journal seal) stay as they were
+    assert "rule" not in json.loads((root / "n" / "config.json").read_text())["team"]
+    assert load(root, "n").config.team.rule == "naive"
 
 
 @pytest.mark.parametrize("args,says", [
@@ -51,6 +56,8 @@ def test_init_spreads_starts_and_a_one_vehicle_config_has_no_team_key(cli, root)
     (["--vehicles", "2", "--start", "1,1", "--start", "9,9"], "not a cell of the room"),
     (["--vehicles", "9", "--grid", "3x3", "--separation", "2"], "no free cells for 9 vehicles"),
     (["--separation", "2"], "--separation is for a team"),
+    (["--team-rule", "wait"], "--team-rule is for a team"),
+    (["--vehicles", "2", "--team-rule", "polite"], "--team-rule polite: expected one of naive, wait, claims"),
     (["--vehicles", "2", "--backend", "mavlink", "--connect", "udpin:127.0.0.1:14550"], "simulator"),
 ])
 def test_init_refuses_starts_that_are_not_free_distinct_and_apart(cli, root, args, says):

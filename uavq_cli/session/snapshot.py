@@ -255,7 +255,12 @@ def check_config_seal(directory: Path, raw: bytes, config: SessionConfig, header
 
 
 def _rng_from(state: tuple[int, int]) -> np.random.Generator:
-    rng = np.random.default_rng(0)
+    return _rng_to(np.random.default_rng(0), state)
+
+
+def _rng_to(rng: np.random.Generator, state: tuple[int, int]) -> np.random.Generator:
+    """``rng`` put back to a recorded ``state`` (in place: a seventh of the cost of a new generator, which
+    rewinding a move's draws would otherwise build every time)."""
     rng.bit_generator.state = {"bit_generator": "PCG64", "state": {"state": int(state[0]), "inc": int(state[1])},
                                "has_uint32": 0, "uinteger": 0}
     return rng

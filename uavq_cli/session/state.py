@@ -18,7 +18,7 @@ from ..qlearning import convergence, greedy_is_optimal
 from ..records import RETURN_TYPE, EpisodeSummary, ReturnRecord, StepRecord, TeamTag
 from ..storage import HEADER_TYPE, iter_journal, line_before, line_crc
 from .layout import JOURNAL_FILE, STATE_FILE
-from .snapshot import Snapshot, _rng_from, _track_of
+from .snapshot import Snapshot, _rng_from, _rng_to, _track_of
 
 
 RESET_TYPE = "reset"  # a journal record: the episode in progress starts over from the start cell
@@ -279,7 +279,7 @@ class SessionState:
         """Put vehicle ``v``'s generator back to the state of its last committed step (undo a failed move's
         draws, or a team vehicle's that waits)."""
         t = self.tracks[v]
-        t.rng = _rng_from(t.rng_committed)
+        _rng_to(t.rng, t.rng_committed)
 
     def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
         # one line read back from the journal (not the file): the next load checks it is still there
