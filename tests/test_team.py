@@ -274,6 +274,13 @@ def test_the_rules_keep_vehicles_apart_and_resume_exactly(root, rule, room, vehi
     recs = _records(root, f"ref{room}")
     assert _never_closer(recs, starts, separation) == len(recs)
     assert (root / f"bit{room}" / "journal.jsonl").read_bytes() == (root / f"ref{room}" / "journal.jsonl").read_bytes()
+    assert_same_state(state_of(load(root, f"bit{room}")), state_of(load(root, f"ref{room}")))
+    report = check_session(root, f"bit{room}")
+    assert all(f.status == "ok" for f in report.findings), report.findings
+    if rule == "claims":  # the claims were in play: the same team under wait flies otherwise
+        create_session(root, "w", _build_config({**data, "team": {**data["team"], "rule": "wait"}}))
+        _train(root, "w", episodes=5)
+        assert (root / "w" / "journal.jsonl").read_bytes() != (root / f"ref{room}" / "journal.jsonl").read_bytes()
 
 
 # ---------------------------------------------------------------------------------------------- durable
