@@ -293,7 +293,10 @@ def plan_round(session: Session) -> list[TeamMove]:
     target on top of its own cell; a target another vehicle holds or reserved (nearer than the separation)
     is refused: the vehicle yields to the free action of highest value that moves it (lowest index on ties),
     so it makes way rather than holding its cell; else to a move into a wall (it stays, and learns the
-    wall), else it waits this round, its draws undone. Vehicles back from the goal decide first. A
+    wall), else it waits this round, its draws undone. Vehicles back from the goal decide first. The team's
+    rule (``team.rule``, :data:`uavq_cli.team.TEAM_RULES`): ``wait`` and ``claims`` make a learner refused only
+    by cells their vehicles are leaving this round wait for it instead of yielding; ``claims``, with rmax,
+    has each learner decide as if the untried pairs the learners before it fly this round were tried. A
     round a kill interrupted (``session.pending``) is the rest of that round, flown as it was planned."""
     grid, learner, tracks = session.grid, session.learner, session.tracks
     sep = session.config.team.separation
