@@ -296,7 +296,10 @@ def plan_round(session: Session, lost: Optional[dict] = None) -> list[TeamMove]:
     target on top of its own cell; a target another vehicle holds or reserved (nearer than the separation)
     is refused: the vehicle yields to the free action of highest value that moves it (lowest index on ties),
     so it makes way rather than holding its cell; else to a move into a wall (it stays, and learns the
-    wall), else it waits this round, its draws undone. Vehicles back from the goal decide first. A
+    wall), else it waits this round, its draws undone. Vehicles back from the goal decide first. The team's
+    rule (``team.rule``, :data:`uavq_cli.team.TEAM_RULES`): ``wait`` and ``claims`` make a learner refused only
+    by cells their vehicles are leaving this round wait for it instead of yielding; ``claims``, with rmax,
+    has each learner decide as if the untried pairs the learners before it fly this round were tried. A
     round a kill interrupted (``session.pending``) is the rest of that round, flown as it was planned.
     ``lost``: vehicles out of play in this run (index → the cells each still holds), which fly no more;
     while there are any, a learning vehicle whose choice is refused takes the next cell of a shortest free
@@ -314,10 +317,14 @@ def plan_round(session: Session, lost: Optional[dict] = None) -> list[TeamMove]:
                 s2, r, done = learner.transition(t.cell, a)
                 out.append(TeamMove(v, a, t.cell, s2, r, done, learner.epsilon_at(t.episode)))
         return out
-    from .team import step_toward, too_close
+    from .team import TEAM_RULES, refused_cells, step_toward, vacated_next_round
 
     lost = lost or {}
+    waits, claims = TEAM_RULES[session.config.team.rule]
+    q = session.q
+    tried = []  # (claims) the untried pairs the vehicles decided before this one fly this round
     held = [list(lost[v]) if v in lost else [t.cell] for v, t in enumerate(tracks)]
+    moving = [False] * len(tracks)  # decided this round, and leaving its cell
     out = []
     # the vehicles back from the goal decide first (they clear the goal and the cells around it), then the
     # learning ones, each in index order
@@ -325,37 +332,44 @@ def plan_round(session: Session, lost: Optional[dict] = None) -> list[TeamMove]:
         if v in lost:
             continue
         t = tracks[v]
-        others = [c for w, cells in enumerate(held) if w != v for c in cells]
-
-        def blocked(c, t=t, others=others):
-            return c != t.cell and too_close(c, others, sep)
-
+        refused = refused_cells([c for w, cells in enumerate(held) if w != v for c in cells], sep, t.cell)
         if t.returning:
-            a = step_toward(grid, t.cell, t.start, blocked)
+            a = step_toward(grid, t.cell, t.start, refused)
             if a is not None:
                 s2 = grid.step(t.cell, a)
                 held[v].append(s2)
+                moving[v] = True
                 out.append(TeamMove(v, a, t.cell, s2, learning=False))
             continue
         u_explore, u_pick = draw_uniforms(t.rng)
         eps = learner.epsilon_at(t.episode)
-        a = learner.act(session.q, t.cell, eps, u_explore, u_pick)
-        if blocked(grid.step(t.cell, a)) and lost:
+        if tried:
+            q = learner.as_if_tried(session.q, tried)
+        a = learner.act(q, t.cell, eps, u_explore, u_pick)
+        s2, r, done = learner.transition(t.cell, a)
+        if s2 in refused and lost:
             # vehicles out of play hold their cells for the rest of the run: a yield would circle round them for
             # ever (rmax keeps wanting the pair they block), so head for the goal around every held cell
-            a = step_toward(grid, t.cell, grid.goal, blocked)
+            a = step_toward(grid, t.cell, grid.goal, refused)
             if a is None:
                 session.rewind_rng(v)
                 continue
-        elif blocked(grid.step(t.cell, a)):
-            row = session.q[grid.index(t.cell)].tolist()
-            free = [b for b in range(grid.n_actions) if not blocked(grid.step(t.cell, b))]
+            s2, r, done = learner.transition(t.cell, a)
+        elif s2 in refused:
+            if waits and vacated_next_round(s2, held, moving, v, sep):
+                session.rewind_rng(v)  # it waits for the cell, free next round: not a step, nothing drawn
+                continue
+            row = q[grid.index(t.cell)].tolist()
+            free = [b for b in range(grid.n_actions) if grid.step(t.cell, b) not in refused]
             if not free:
                 session.rewind_rng(v)  # a wait is not a step: nothing drawn, nothing learned
                 continue
             a = max(free, key=lambda b: (grid.step(t.cell, b) != t.cell, row[b], -b))
-        s2, r, done = learner.transition(t.cell, a)
+            s2, r, done = learner.transition(t.cell, a)
+        if claims and learner.untried(t.cell, a):
+            tried.append((t.cell, a))
         held[v].append(s2)
+        moving[v] = s2 != t.cell
         out.append(TeamMove(v, a, t.cell, s2, r, done, eps))
     return out
 

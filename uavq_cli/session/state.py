@@ -18,7 +18,7 @@ from ..qlearning import convergence, greedy_is_optimal
 from ..records import LOST_TYPE, RETURN_TYPE, EpisodeSummary, LostRecord, ReturnRecord, StepRecord, TeamTag
 from ..storage import HEADER_TYPE, iter_journal, line_before, line_crc
 from .layout import JOURNAL_FILE, STATE_FILE
-from .snapshot import Snapshot, _rng_from, _track_of
+from .snapshot import Snapshot, _rng_from, _rng_to, _track_of
 
 
 RESET_TYPE = "reset"  # a journal record: the episode in progress starts over from the start cell
@@ -89,8 +89,6 @@ class SessionState:
     def team_tag(self, v: int, plan=()):
         """The tag a record of vehicle ``v`` (0-based) carries in this round: None in a one-vehicle session,
         whose records are as they always were."""
-        from ..records import TeamTag
-
         return None if len(self.tracks) == 1 else TeamTag(v + 1, self.round + (0 if self.pending else 1), tuple(plan))
 
     def _restore(self, snap: Snapshot, q: np.ndarray) -> None:
@@ -317,7 +315,7 @@ class SessionState:
         """Put vehicle ``v``'s generator back to the state of its last committed step (undo a failed move's
         draws, or a team vehicle's that waits)."""
         t = self.tracks[v]
-        t.rng = _rng_from(t.rng_committed)
+        _rng_to(t.rng, t.rng_committed)
 
     def _snapshot(self, gen: int, q_file: str, q_sha256: Optional[str] = None) -> Snapshot:
         # one line read back from the journal (not the file): the next load checks it is still there
