@@ -171,8 +171,13 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
     assert (f"vehicle 2: room frame anchored here: cell {held[2][0]},{held[2][1]}" in r.stderr
             and f"vehicle 1: room frame anchored here: cell {held[1][0]},{held[1][1]}" in r.stderr), r.stderr
     after = journal(root)[len(recs):]
-    assert [(x["vehicle"], tuple(x["s"])) for x in after if x.get("t") == "step"] in (
-        [(1, held[1]), (2, held[2])], [(2, held[2]), (1, held[1])])  # one round: each from its cell
+    # each vehicle's first move of the run is from the cell it held (a team's rule may have one wait a round
+    # for a cell the other is leaving, so which of them flew in the run's first round is not fixed)
+    first: dict = {}
+    for x in after:
+        if x.get("t") in ("step", "return"):
+            first.setdefault(x["vehicle"], tuple(x["s"]))
+    assert first and all(first[v] == tuple(held[v]) for v in first), (first, held)
     status = json.loads(uavq(root, "status", "t", "--json").stdout)
     assert not [v for v in status["vehicles"] if "lost" in v]  # both flew again
     assert uavq(root, "check", "t").returncode == 0

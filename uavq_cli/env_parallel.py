@@ -53,7 +53,7 @@ from .flight import Move
 from .grid import Cell, room_center_m
 from .learner import Learner, flat_cell
 from .records import VehicleState
-from .team import step_toward, too_close, vehicle_starts
+from .team import refused_cells, step_toward, too_close, vehicle_starts
 from .training import TeamMove, commit_round, plan_round
 
 
@@ -187,7 +187,7 @@ class TeamRoomEnv(ParallelEnv):
                 continue
             cell = self._cells[v]
             others = [c for w, cs in enumerate(held) if w != v for c in cs]
-            a = step_toward(self.grid, cell, self.starts[v], lambda c: c != cell and too_close(c, others, sep))
+            a = step_toward(self.grid, cell, self.starts[v], refused_cells(others, sep, cell))
             if a is not None:
                 s2 = self.grid.step(cell, a)
                 held[v].append(s2)
