@@ -40,3 +40,22 @@ def stop(proc: subprocess.Popen, wait_s: float) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(wait_s)
+
+
+def kill_after_said(argv: list[str], n: int, env: dict) -> int:
+    """Run ``argv`` (an agent that prints a running count, a line each) in its own process group and SIGKILL the
+    group once it has said ``n`` (or has ended); the last count it said."""
+    import os
+    import signal
+
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=env, preexec_fn=os.setsid)
+    said = 0
+    try:
+        for line in proc.stdout:
+            said = int(line)
+            if said >= n:
+                break
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    return said

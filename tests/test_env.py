@@ -5,9 +5,6 @@ tests/test_sitl.py.)"""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import sys
 import textwrap
 
@@ -18,6 +15,7 @@ from gymnasium.utils.env_checker import check_env
 
 import uavq_cli.env  # noqa: F401  (registers uavq/Room-v0)
 from conftest import run_uavq, subprocess_env
+from processes import kill_after_said
 from uavq_cli.backend import make_backend
 from uavq_cli.config import SessionConfig
 from uavq_cli.env import RoomEnv
@@ -149,17 +147,7 @@ def test_an_outside_agents_flights_are_journalled_and_survive_a_sigkill(root):
     start episodes over), journalling into a session; after 40 said steps it is SIGKILLed. Every step it
     was told of is committed; the session replays (uavq check), reads like any other (status) and
     warm-starts a new one."""
-    proc = subprocess.Popen([sys.executable, "-c", AGENT, str(root)], stdout=subprocess.PIPE, text=True,
-                            env=subprocess_env(root), preexec_fn=os.setsid)
-    said = 0
-    try:
-        for line in proc.stdout:
-            said = int(line)
-            if said >= 40:
-                break
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(30)
+    said = kill_after_said([sys.executable, "-c", AGENT, str(root)], 40, subprocess_env(root))
     assert said >= 40
     with open_session(root, "agent") as s:
         assert s.total_steps >= said

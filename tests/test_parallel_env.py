@@ -7,8 +7,6 @@ train-episode."""
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import textwrap
@@ -19,6 +17,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from conftest import run_uavq, subprocess_env
+from processes import kill_after_said
 from uavq_cli.env import RoomEnv, parallel_env
 from uavq_cli.errors import InvalidConfig
 from uavq_cli.integrity import check_session
@@ -327,17 +326,7 @@ def test_an_outside_teams_flights_survive_a_sigkill(root):
     """A random team flies through the environment into a session, its episodes cut at 12 rounds (so resets
     start episodes over); SIGKILLed after 60 said moves: every move it was told of is committed, `uavq check`
     passes, and a new environment carries the session on."""
-    proc = subprocess.Popen([sys.executable, "-c", AGENT, str(root)], stdout=subprocess.PIPE, text=True,
-                            env=subprocess_env(root), preexec_fn=os.setsid)
-    said = 0
-    try:
-        for line in proc.stdout:
-            said = int(line)
-            if said >= 60:
-                break
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(30)
+    said = kill_after_said([sys.executable, "-c", AGENT, str(root)], 60, subprocess_env(root))
     assert said >= 60
     with open_session(root, "agent") as s:
         assert s.total_steps >= said
