@@ -27,6 +27,7 @@ import pytest
 from conftest import run_uavq, subprocess_env, uavq_argv
 from mavlink_helpers import bounded_fleet
 from processes import alive as _alive, children as _children
+from uavq_cli.drone.link import PROGRESS_EVERY_S
 
 pytestmark = pytest.mark.crash
 
@@ -142,20 +143,24 @@ class Interrupted:
 
 
 def interrupt(root: Path, *args: str, line: str | None = None, syn_to: int | None = None, stream: str = "stderr",
-              second: str | None = None) -> Interrupted:
-    """Run ``uavq ARGS``; once it says ``line`` on ``stream`` (or has a SYN outstanding to ``syn_to``), send
-    SIGINT to its process group (a terminal's Ctrl-C). ``second``: send another one, at once ("now") or when its
-    error line is out ("after-line")."""
+              second: str | None = None, hold_s: float = 0.0) -> Interrupted:
+    """Run ``uavq ARGS``; once it says ``line`` on ``stream`` (or has a SYN outstanding to ``syn_to``), and
+    ``hold_s`` later, send SIGINT to its process group (a terminal's Ctrl-C). ``second``: send another one, at
+    once ("now") or when its error line is out ("after-line"). The stderr lines returned are those said after
+    ``line`` (it on stderr), whenever the reader got to them: what uavq said once it was waiting, not a count
+    that depends on how far a reader had read when the signal went."""
     proc = subprocess.Popen(uavq_argv(*args), env=subprocess_env(root), stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     lines = {"stdout": [], "stderr": []}
     said = {"stdout": threading.Event(), "stderr": threading.Event()}
+    said_at = {}  # stream → how many of its lines there were up to and with ``line``
     errored = threading.Event()
 
     def read(name: str) -> None:
         for ln in getattr(proc, name):
             lines[name].append(ln.rstrip("\n"))
-            if line is not None and name == stream and line in ln:
+            if line is not None and name == stream and line in ln and not said[name].is_set():
+                said_at[name] = len(lines[name])
                 said[name].set()
             if ln.startswith("error:"):
                 errored.set()
@@ -172,8 +177,10 @@ def interrupt(root: Path, *args: str, line: str | None = None, syn_to: int | Non
             while not syn_to_seen(syn_to) and proc.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.02)
             assert syn_to_seen(syn_to), f"uavq {' '.join(args)} never tried to connect to port {syn_to}: {lines}"
+        if hold_s:
+            time.sleep(hold_s)
         assert proc.poll() is None, f"uavq ended before the Ctrl-C: {proc.returncode}, {lines}"
-        mark = len(lines["stderr"])
+        mark = said_at.get("stderr", len(lines["stderr"]))
         started = _children(proc.pid)
         os.killpg(proc.pid, signal.SIGINT)
         if second == "now":
@@ -203,9 +210,15 @@ def syn_to_seen(port: int | None) -> bool:
     return port is not None and syn_sent_to(port)
 
 
-def assert_one_interrupted_line(r: Interrupted, *contains: str) -> None:
+def assert_one_interrupted_line(r: Interrupted, *contains: str, progress: str | None = None) -> None:
+    """Exit 130 and one error line, nothing after it. ``progress``: the prefix of a progress line the command
+    repeats while it waits (preflight --wait's ``waiting: …``), which may come before the Ctrl-C as often as
+    the wait lasted; any other line fails."""
     assert r.code == 130, (r.code, r.err_lines)
-    assert len(r.err_lines) == 1 and r.errors == r.err_lines, r.err_lines
+    said = list(r.err_lines)
+    while progress is not None and len(said) > 1 and said[0].startswith(progress):
+        said.pop(0)
+    assert len(said) == 1 and r.errors == said, r.err_lines
     assert "interrupted" in r.errors[0], r.errors
     assert not any("Traceback" in ln or "Exception ignored" in ln for ln in r.err_lines), r.err_lines
     for text in contains:
@@ -297,6 +310,7 @@ def test_ctrl_c_while_a_vehicle_that_answers_is_waited_on_the_ground(root, tmp_p
             v = fleet.start("--position-delay-s", "100000")
             init(root, v.url)
             r = interrupt(root, "preflight", "s", "--wait", "300", line="waiting: no local position estimate")
+            progress = "waiting: "  # preflight --wait says what it waits for whenever that changes, and every 5 s
         else:
             v = fleet.start()
             with silent_peer("udpout") as free:  # a free port for the mocap to listen on; no pose is sent to it
@@ -306,9 +320,12 @@ def test_ctrl_c_while_a_vehicle_that_answers_is_waited_on_the_ground(root, tmp_p
             cfg = json.loads(cfg_path.read_text())
             cfg["mavlink"]["position_timeout_s"] = 300.0  # far beyond the deadline: only the signal ends the wait
             cfg_path.write_text(json.dumps(cfg))
-            r = interrupt(root, "train-episode", "s", "--quiet", line=f"streaming mocap udp:127.0.0.1:{port}")
+            # past the first "still waiting for the mocap stream to settle" (PROGRESS_EVERY_S): --quiet says none
+            r = interrupt(root, "train-episode", "s", "--quiet", line=f"streaming mocap udp:127.0.0.1:{port}",
+                          hold_s=PROGRESS_EVERY_S + 2.0)
+            progress = None  # after its line, the Ctrl-C's is the only one
         assert not v.final_state()["armed"]
-    assert_one_interrupted_line(r)
+    assert_one_interrupted_line(r, progress=progress)
     assert_sound(root)
 
 

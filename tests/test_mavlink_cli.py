@@ -170,7 +170,7 @@ def test_an_autopilot_without_set_message_interval_streams_on_request_data_strea
     r = uavq(root, "preflight", "s", "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["ready"]
-    r = uavq(root, "train-episode", "s", "--quiet")
+    r = uavq(root, "train-episode", "s")  # not --quiet: it drops "still waiting" lines
     assert r.returncode == 0, r.stderr
     assert "still waiting" not in r.stderr
     events = v.events()

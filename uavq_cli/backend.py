@@ -18,6 +18,12 @@ from .records import VehicleState
 InfoCallback = Callable[[str], None]
 
 
+class Progress(str):
+    """An info line that only says a wait is still going on (said again every few seconds, or as what it
+    waits for changes, while the wait lasts): a live view or a log shows it, ``train-episode --quiet`` drops
+    it. Every other info line says something that happened (connected, resuming, the autopilot's words)."""
+
+
 class Backend(Protocol):
     name: str
     #: where the vehicle is now, grid-frame metres (x along the grid's x axis), kept current while a move

@@ -13,6 +13,7 @@ from typing import Optional
 
 import typer
 
+from ..backend import Progress
 from ..config import DEFAULT_PATIENCE
 from ..grid import GREEDY_CHECK_MAX_CELLS, format_cell
 from ..records import StopReason
@@ -115,9 +116,11 @@ def train_episode(
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
     heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the closing summary line: no live view and no "
-                                                             "line per episode (warnings and errors still go to "
-                                                             "stderr)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the closing summary line on stdout: no live "
+                                                             "view, no line per episode, no repeated 'still "
+                                                             "waiting' progress. What happens once (connected, "
+                                                             "resuming, the autopilot's messages), warnings and "
+                                                             "errors still go to stderr, a line each."),
     tensorboard: Optional[Path] = typer.Option(
         None, "--tensorboard", help="Also write each episode's scalars (steps, return, ε, greedy-optimal, flight "
                                     "time) to a new TensorBoard event file in this folder as it ends; view with: "
@@ -183,7 +186,8 @@ def train_episode(
         else:
             class Shown(TrainingCallback):
                 def on_info(self, text):
-                    say(text)
+                    if not (quiet and isinstance(text, Progress)):  # --quiet: no "still waiting" every few seconds
+                        say(text)
 
                 def on_episode(self, session, summary):
                     if not json_out and not quiet:

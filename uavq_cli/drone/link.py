@@ -24,6 +24,7 @@ import threading
 import time
 from typing import Callable, Optional
 
+from ..backend import Progress
 from ..config import MavlinkConfig
 from ..errors import BackendError
 from .firmware import Firmware, firmware_for_autopilot
@@ -251,7 +252,7 @@ class Link:
                 raise BackendError(f"timed out after {limit} waiting for {what}{said}")
             if progress is not None and now >= next_progress:
                 next_progress = now + PROGRESS_EVERY_S
-                self.on_info(f"still waiting for {what} ({now - start_wall:.0f} s): {progress()}")
+                self.on_info(Progress(f"still waiting for {what} ({now - start_wall:.0f} s): {progress()}"))
         return True
 
     # ------------------------------------------------------------------ sending

@@ -13,6 +13,7 @@ import dataclasses
 import time
 from typing import Callable, Optional
 
+from ..backend import Progress
 from ..config import MavlinkConfig
 from ..errors import BackendError
 from . import safety
@@ -62,7 +63,7 @@ class Preflight:
                 if problems and (text != said["text"] or now - said["at"] >= PROGRESS_EVERY_S):
                     said.update(text=text, at=now)
                     extra = f" (GPS: {self.tel.gps})" if self.tel.gps else ""
-                    self.info(f"waiting: {text}{extra}")
+                    self.info(Progress(f"waiting: {text}{extra}"))
                 return not problems
 
             link.wait(pending, "the vehicle to be ready", wall_s=wait_s, fail=False, check=self.tend)
