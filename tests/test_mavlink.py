@@ -108,14 +108,54 @@ def test_mavsim_help_and_sigterm(fleet):
 
 
 # ---------------------------------------------------------------- whole flights
+class SchedulingStalls:
+    """While the block runs: the longest time this process went unscheduled, in wall seconds. A thread asks to
+    sleep 5 ms at a time and keeps the most it overslept: the machine's scheduling (the whole process off its
+    cores), which no code of uavq's causes, plus at most a GIL switch interval (5 ms) behind uavq's own thread.
+    A pause of uavq's own (a blocking wait or write that stops its stream) leaves this thread running and is
+    not counted."""
+
+    TICK_S = 0.005
+
+    def __init__(self):
+        self.max_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        before = time.monotonic()
+        while not self._stop.wait(self.TICK_S):
+            now = time.monotonic()
+            self.max_s = max(self.max_s, now - before - self.TICK_S)
+            before = now
+
+    def __enter__(self) -> "SchedulingStalls":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+
+# The longest gap between two setpoints while flying on them, in the vehicle's time: a setpoint is flown on until
+# the next one comes (ArduCopter holds the last velocity up to GUID_TIMEOUT, PX4 up to COM_OF_LOSS_T), so at the
+# 1 m/s top speed a 0.3 s gap carries the vehicle 0.3 m, the arrival radius d, past where uavq last put it. uavq's
+# stream rides on the position stream (20 Hz: 0.05 s apart). What this process was not scheduled (measured, times
+# the speed-up) is added: that gap is the machine's, as a stalled companion computer's would be, not uavq's
+# (a loaded 2-core run saw 0.37 s at 4x).
+MAX_SETPOINT_GAP_S = 0.3
+
+
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
     # at 4x, not mavsim's usual speed-up: the setpoint gaps below are vehicle time, and a busy machine's
     # scheduling stall (20 ms beside another suite) is 0.4 s of vehicle time at 20x but 0.08 s at 4x
-    v = fleet.start(firmware=firmware, speedup=4.0)
+    speedup = 4.0
+    v = fleet.start(firmware=firmware, speedup=speedup)
     root = session(tmp_path)
     infos = []
-    with open_for_training(root, "s") as s:
+    with open_for_training(root, "s") as s, SchedulingStalls() as stalls:
         with MavlinkBackend(s.config, v.url) as b:
             result = train(s, b, episodes=1, callback=Infos(infos))
     assert result.episodes_finished == [1]
@@ -123,9 +163,10 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
     assert s.episode == 2 and s.total_steps == result.steps >= 3
     s.close()
     state = landed_and_disarmed(v)
-    # velocity setpoints at >= 10 Hz of vehicle time while flying on them, never a gap near PX4's 0.5 s
-    # limit (a few ms of wall-clock scheduling jitter are a few hundredths of a second at --speedup 4)
-    assert state["setpoints"] >= 10 * state["guided_s"] > 0 and state["max_setpoint_gap_s"] <= 0.3, state
+    # velocity setpoints at >= 10 Hz of vehicle time while flying on them, and no gap of uavq's own over
+    # MAX_SETPOINT_GAP_S (the machine's stalls of this process, measured, aside)
+    assert state["setpoints"] >= 10 * state["guided_s"] > 0, state
+    assert state["max_setpoint_gap_s"] <= MAX_SETPOINT_GAP_S + speedup * stalls.max_s, (state, stalls.max_s)
     # altitude held near 1 m
     assert state["max_alt_m"] < 1.0 + 0.15, state
     # landed on the goal cell (3, 2): grid x = east 2 m, grid y = north 1 m with heading 90
