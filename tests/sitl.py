@@ -23,7 +23,8 @@ before its EKF3 is ready, so :class:`SharedAutopilots` keeps one booted vehicle 
 test session (stopped after the firmware's last test) and hands it to
 each test in a known state, checked on the vehicle's own link, not assumed: disarmed and landed, every
 parameter a test changed set back (and read back), the boot's flight mode, a battery above half, and
-standing over the origin (cell 1,1; uavq flies it back there if a test left it elsewhere). Whatever
+standing in the tests' 3x2 room, or over the origin (cell 1,1) for a test that asks (uavq flies ArduCopter back
+there if a test left it elsewhere; PX4 is booted). Whatever
 cannot be put back — a test that glitched the EKF says so with :meth:`Autopilot.taint`, a check that
 fails, a process that died — costs a fresh boot instead. The suite runs each firmware's tests on one
 pytest-xdist worker (the ``xdist_group`` marks), so each session boots each firmware once plus the
@@ -380,18 +381,25 @@ class Autopilot:
         raise RuntimeError(f"{self.firmware} SITL did not open port {port} in {timeout_s:g} s: {self.log_tail()}")
 
     def _wait_settled(self, timeout_s: float = 30.0) -> None:
-        """Until the vehicle's clock has run PX4_SETTLE_MS since its boot (3.2-3.5 s of wall time at 4x,
-        against 0.6-0.9 s to open its port). uavq's preflight is ready 1.8-2.6 s after a PX4 SIH boot
-        starts, while the estimate is still settling (0.5 m off the origin seen there); a takeoff commanded
-        that early on a loaded CI machine once found it 2 m off the cell the vehicle stood over, and the
-        geofence landed it. A lab powers a vehicle up well before it flies."""
+        """Until the vehicle's clock has run PX4_SETTLE_MS since its boot and, with its GPS, its estimator
+        reports an absolute horizontal position (ESTIMATOR_STATUS): the event, and twice its time. uavq's
+        preflight is ready 1.8-2.6 s of wall time after a PX4 SIH boot starts, while the estimate is still
+        settling (0.5 m off the origin seen there); a takeoff commanded that early on a loaded CI machine once
+        found it 2 m off the cell the vehicle stood over, and the geofence landed it. Measured (5 boots, the
+        vehicle's own clock): EKF2 starts fusing the GPS at 2.7-2.8 s (flags 0x00e5, constant-position mode,
+        to 0x03ff), and the estimate is within 0.3 m of where it then stays by 2.8 s, within 0.15 m by 3.1 s;
+        10 s had cost 2.5 s of wall time per boot at 4x, about ten boots a run. A lab powers a vehicle up well
+        before it flies."""
+        gps = self._params.get("EKF2_GPS_CTRL", 1) != 0 and self._params.get("SYS_HAS_GPS", 1) != 0
         link = self.aux()
         try:
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
-                if link.request("SYSTEM_TIME").time_boot_ms >= PX4_SETTLE_MS:
+                if link.request("SYSTEM_TIME").time_boot_ms >= PX4_SETTLE_MS and (
+                        not gps or link.request("ESTIMATOR_STATUS").flags & HORIZONTAL_ABS == HORIZONTAL_ABS):
                     return
                 time.sleep(0.1)
+            raise RuntimeError(f"px4 SITL: no settled estimate within {timeout_s:g} s: {self.log_tail()}")
         finally:
             link.close()
 
@@ -572,14 +580,24 @@ class AuxLink:
         self.conn.close()
 
 
+# ESTIMATOR_STATUS flags: a horizontal velocity and an absolute horizontal position (GPS-aided)
+HORIZONTAL_ABS = 0x02 | 0x10
 # the flight mode each firmware boots in (HEARTBEAT custom_mode): ArduCopter STABILIZE; PX4 AUTO.LOITER
 BOOT_MODE = {"ardupilot": 0, "px4": (4 << 16) | (3 << 24)}
 # "over the origin", on the ground: ArduCopter lands inside the arrival radius d of cell 1,1's centre;
 # PX4 SIH's landing and its estimate on the ground wander more (0.6-0.7 m seen after a landing at the
 # centre), inside the 1 m fence margin its tests' rooms already allow for that (docs/drone.md)
 ORIGIN_RADIUS_M = {"ardupilot": 0.3, "px4": 1.0}
+# "in the room", on the ground: inside the tests' 3x2 room (ROOM_3X2) grown by half its fence margin, so that
+# a takeoff's wander keeps the other half, as it does from the origin (1 m off cell 1,1 is 0.5 m outside the
+# box). Where a test's flight starts in the room is uavq's own business (it takes off where the vehicle stands
+# and flies to the start cell), so the tests that fly the 3x2 room or the paper's take the vehicle where the
+# last one left it; a test whose room is smaller asks for the origin (``at_origin``). Each hand-over in the room
+# instead of at the origin saves PX4 a boot (PX4 lands 1.6-2.8 m off the origin after most tests) and
+# ArduCopter a fly-back (2.0-2.5 s each, six a run)
+ROOM_3X2 = {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}
 MIN_BATTERY_PCT = 50        # below this a shared vehicle gets a fresh battery (a fresh boot)
-PX4_SETTLE_MS = 10_000      # a fresh PX4 is handed over once its clock has run this long (Autopilot._wait_settled)
+PX4_SETTLE_MS = 5_000       # a fresh PX4 is handed over once its clock has run this long (Autopilot._wait_settled)
 # the tests' rooms are 3x2 cells of 1 m; PX4 SITL's takeoff wanders more than ArduCopter's (docs/drone.md),
 # so its rooms get a 1 m fence margin
 FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
@@ -664,15 +682,26 @@ def give_px4_lock() -> None:
         _PX4_LOCK["fd"] = None
 
 
+def _room_config(firmware: str, url: Optional[str] = None):
+    """The tests' 3x2 room on ``firmware``'s vehicle, as a session's config (uavq's defaults otherwise)."""
+    from uavq_cli.config import SessionConfig
+
+    return SessionConfig.model_validate({
+        "grid": ROOM_3X2, "backend": "mavlink",
+        "mavlink": {"connect": url, "fence_margin_m": FENCE_MARGIN_M[firmware], **SITL_WAITS}})
+
+
 class SharedAutopilots:
     """One booted autopilot per firmware for a whole test session, handed to each test in a known state.
 
     :meth:`get` checks on the vehicle's own (test) link, in order: the process is alive and nothing
     tainted it; it is disarmed; ``EXTENDED_SYS_STATE`` says it is on the ground; the parameters tests
     changed are set back and read back; its mode is the boot mode; its battery is above
-    ``MIN_BATTERY_PCT``; ``LOCAL_POSITION_NED`` puts it within ``ORIGIN_RADIUS_M`` of the origin (if not,
-    uavq's own MAVLink backend flies it there and lands, and that is checked again). Any check that fails
-    is answered by a fresh boot, never by going on. ``log`` says what was done, for the suite's summary."""
+    ``MIN_BATTERY_PCT``; ``LOCAL_POSITION_NED`` puts it in the tests' 3x2 room (``ROOM_3X2``, its box grown by
+    half the fence margin), or with ``at_origin`` within ``ORIGIN_RADIUS_M`` of the origin (if not, uavq's own
+    MAVLink backend flies it to the origin and lands, and that is checked again; PX4 is booted instead). Any
+    check that fails is answered by a fresh boot, never by going on. ``log`` says what was done, for the
+    suite's summary."""
 
     def __init__(self, workdir: Path):
         self.workdir = workdir
@@ -682,7 +711,7 @@ class SharedAutopilots:
         #: what happened to the vehicles, one line each (the suite prints it after its summary)
         self.log: list[str] = []
 
-    def get(self, firmware: str) -> Autopilot:
+    def get(self, firmware: str, at_origin: bool = False) -> Autopilot:
         ap = self.vehicles.get(firmware)
         if ap is None:
             require_firmware(firmware)  # a test that will skip takes no slot
@@ -708,7 +737,7 @@ class SharedAutopilots:
             self.vehicles[firmware] = ap
         elif not self._fresh[firmware]:
             t0 = time.monotonic()
-            why = self._reset(ap)
+            why = self._reset(ap, at_origin)
             if why is None:
                 self.log.append(f"{firmware}: reset in {time.monotonic() - t0:.1f} s")
             else:
@@ -723,7 +752,7 @@ class SharedAutopilots:
         self.log.append(f"{ap.firmware}: boot ({why}), started in {time.monotonic() - t0:.1f} s")
         self._fresh[ap.firmware] = True
 
-    def _reset(self, ap: Autopilot) -> Optional[str]:
+    def _reset(self, ap: Autopilot, at_origin: bool) -> Optional[str]:
         """Put ``ap`` back in the known state; None when done, else why it needs a fresh boot."""
         if not ap.running:
             return "the process had exited"
@@ -746,6 +775,9 @@ class SharedAutopilots:
             if 0 <= battery < MIN_BATTERY_PCT:
                 return f"battery at {battery} %"
             off = self._off_origin(link, ap.firmware)
+            if off is not None and not at_origin and self._in_room(link, ap.firmware):
+                self.log.append(f"{ap.firmware}: handed over in the room, {off:.2f} m from the origin")
+                off = None
             if off is not None and not FLY_BACK[ap.firmware]:
                 return f"{off:.2f} m from the origin (a boot is quicker than flying back)"
             if off is not None:
@@ -781,14 +813,20 @@ class SharedAutopilots:
         return None if off <= ORIGIN_RADIUS_M[firmware] else off
 
     @staticmethod
+    def _in_room(link: AuxLink, firmware: str) -> bool:
+        """Whether the vehicle says it stands in the tests' 3x2 room, its box grown by half the fence margin."""
+        from uavq_cli.drone.room import room_from_config
+
+        pos = link.request("LOCAL_POSITION_NED")
+        room = room_from_config(_room_config(firmware))
+        return room.inside(*room.ned_to_grid(pos.x, pos.y), FENCE_MARGIN_M[firmware] / 2.0)
+
+    @staticmethod
     def _fly_back(ap: Autopilot) -> None:
         """uavq's own MAVLink backend takes off, flies to cell 1,1 (the origin) and lands."""
         from uavq_cli.backend import make_backend
-        from uavq_cli.config import SessionConfig
 
-        cfg = SessionConfig.model_validate({
-            "grid": {"width": 3, "height": 2, "start": [1, 1], "goal": [3, 2]}, "backend": "mavlink",
-            "mavlink": {"connect": ap.url, "fence_margin_m": FENCE_MARGIN_M[ap.firmware], **SITL_WAITS}})
+        cfg = _room_config(ap.firmware, ap.url)
         backend = make_backend(cfg, "mavlink", ap.url)
         try:
             backend.begin((1, 1), None)

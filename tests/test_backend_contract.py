@@ -62,7 +62,7 @@ def flown(request, tmp_path):
             cfg = _config(kind, firmware, vehicle.url)
             yield make_backend(cfg, "mavlink", vehicle.url), cfg, lambda: not vehicle.final_state()["armed"]
             return
-        ap = request.getfixturevalue("sitl_pool").get(firmware)  # disarmed, landed, over the origin: checked
+        ap = request.getfixturevalue("sitl_pool").get(firmware)  # disarmed, landed, in the 3x2 room: checked
         cfg = _config(kind, firmware, ap.url)
 
         def disarmed() -> bool:

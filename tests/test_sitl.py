@@ -1,7 +1,7 @@
 """uavq against the autopilots' own firmware: ArduPilot Copter SITL and PX4 SITL (SIH), through the CLI.
 
 Every test flies the session's shared autopilot of its firmware (tests/sitl.py SharedAutopilots: one boot
-per firmware, handed to each test disarmed, landed, over the origin, with its parameters and mode as
+per firmware, handed to each test disarmed, landed, in the 3x2 room (or over the origin), with its parameters and mode as
 booted, all checked on the vehicle's own link), or boots its own where it needs one (a battery swap, a
 kill, boot parameters); every process has its own temporary directory, instance number and ports and is
 always stopped. Each test runs the real ``uavq`` command as a user does, and checks the outcome against
@@ -20,9 +20,11 @@ import csv
 import io
 import math
 import signal
+import socket
 import statistics
 import struct
 import subprocess
+import threading
 import time
 from contextlib import contextmanager
 from typing import Optional
@@ -30,7 +32,7 @@ from typing import Optional
 import pytest
 
 from conftest import run_uavq, subprocess_env, uavq_argv
-from sitl import Autopilot, companion_priority
+from sitl import Autopilot, companion_priority, companion_thread_priority
 from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.sitl
@@ -57,15 +59,16 @@ def bounded(seconds: int):
 @pytest.fixture
 def autopilots(tmp_path, sitl_pool):
     """``autopilots(firmware)`` → the session's shared vehicle of that firmware, in its checked known
-    state; ``autopilots(firmware, fresh=True, speedup=None, home=None, **params)`` → a vehicle booted for
-    this test (a full battery; those boot parameters; its own clock speed-up; ArduPilot: booted at ``home``,
+    state (on the ground in the tests' 3x2 room; ``at_origin=True``: over cell 1,1, for a smaller room);
+    ``autopilots(firmware, fresh=True, speedup=None, home=None, **params)`` → a vehicle booted for this test
+    (a full battery; those boot parameters; its own clock speed-up; ArduPilot: booted at ``home``,
     LAT,LON,ALT,HEADING), stopped afterwards."""
     made: list[Autopilot] = []
 
     def start(firmware: str, fresh: bool = False, speedup: Optional[float] = None, home: Optional[str] = None,
-              **params) -> Autopilot:
+              at_origin: bool = False, **params) -> Autopilot:
         if not (fresh or params or speedup or home):
-            return sitl_pool.get(firmware)
+            return sitl_pool.get(firmware, at_origin=at_origin)
         ap = Autopilot(firmware, tmp_path, params, speedup, home)
         made.append(ap)
         return ap.start()
@@ -173,8 +176,9 @@ def train_then(root, act, steps: int = 2) -> tuple[int, str, str, list[str]]:
     return p.returncode, out, err, [ln for ln in err.splitlines() if ln.startswith("error:")]
 
 
-# In the order they share their firmware's vehicle: the tests that leave it over the origin first, the
-# ones that boot a fresh one (a battery swap, a kill) next, and last the one whose EKF cannot be put back.
+# In the order they share their firmware's vehicle: the level change first (its 1x1 room needs the origin, where a
+# boot leaves the vehicle), the ones that boot a fresh one (a battery swap, a kill) next, and last the ones whose
+# EKF or parameters cannot be put back.
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopilots, firmware):
     """A room with altitude levels on ArduCopter and PX4 SITL (issue 12): one column of two levels 1 m apart, the
@@ -183,7 +187,7 @@ def test_a_level_change_really_climbs_and_descends_on_the_autopilot(root, autopi
     are checked in the positions the autopilot itself reported (LOCAL_POSITION_NED, as the journal holds
     them), and every committed move ends inside the sphere of radius d around its cell's centre. Flown with the
     paper's --move pid (the default), end to end: the paper's controller stays covered on both firmwares."""
-    ap = autopilots(firmware)
+    ap = autopilots(firmware, at_origin=True)  # a 1x1 room: over its one cell
     r = uavq(root, "init", "s", "--grid", "1x1x2", "--start", "1,1,2", "--goal", "1,1,1", "--level-spacing", "1",
              "--ceiling", "3.5", "--backend", "mavlink", "--connect", ap.url)
     assert r.returncode == 0, r.stderr
@@ -448,7 +452,43 @@ def test_preflight_names_the_external_navigation_parameters_and_writes_them_only
     for the next test.)"""
     ap = autopilots(firmware)
     ap.taint("uavq wrote its external-navigation parameters")
-    init(root, ap, "--mocap", "udp:127.0.0.1:9")
+    with StillPoses() as mocap:  # poses, so that preflight's wait for its first poses ends when they come
+        init(root, ap, "--mocap", mocap.source)
+        _names_and_writes_the_extnav_params(root, ap, firmware)
+
+
+class StillPoses:
+    """A mocap source on a free UDP port: the one-line format, 50 poses a second of a body standing still at
+    the room's origin, from a thread at the companion's priority. A preflight without ``--wait`` gives the
+    mocap up to 3 s to send its first poses (a rate window) and reports as soon as it has them: with nothing
+    sent it waits the 3 s out, twice per test here."""
+
+    def __init__(self):
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        self.port = probe.getsockname()[1]
+        probe.close()  # uavq binds it; the poses go there
+        self.source = f"udp:127.0.0.1:{self.port}"
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        companion_thread_priority()
+        while not self._stop.wait(0.02):
+            self._sock.sendto(f"uav {time.monotonic():.4f} 0 0 0 1 0 0 0".encode(), ("127.0.0.1", self.port))
+
+    def __enter__(self) -> "StillPoses":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self._sock.close()
+
+
+def _names_and_writes_the_extnav_params(root, ap: Autopilot, firmware: str) -> None:
     r = uavq(root, "preflight", "s")
     assert r.returncode == 1, (r.stdout, r.stderr)
     verdict = " ".join(r.stdout.split())
