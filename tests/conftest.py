@@ -113,18 +113,39 @@ _POOLS: list = []            # the live sitl_pool, while there is one
 _LAST_SITL_TEST: dict = {}   # nodeid → firmware: the last test (in run order) of that firmware's group
 
 
+def _sitl_group(item) -> str | None:
+    group = item.get_closest_marker("xdist_group")
+    if group is not None and group.args and str(group.args[0]).startswith("sitl-"):
+        return str(group.args[0])
+    return None
+
+
+def _sitl_order(item) -> int:
+    """Where a SITL test runs in its group: those that hand the shared vehicle on in the tests' room, then
+    those that leave it outside (``leaves_room``: the next would need a fly-back or a boot, and the last
+    one's vehicle is simply stopped), then those that boot their own (``own_vehicle``)."""
+    if item.get_closest_marker("own_vehicle") is not None:
+        return 2
+    return 1 if item.get_closest_marker("leaves_room") is not None else 0
+
+
 @pytest.hookimpl(trylast=True)  # after -k/-m have deselected what will not run
 def pytest_collection_modifyitems(items):
-    """Note each firmware's last SITL test. A group runs in collection order on one xdist worker (and a
-    run without xdist runs everything in that order), so after that test its vehicle can be stopped."""
+    """Order each firmware's SITL tests (:func:`_sitl_order`, stable, in the places they were collected in:
+    the same order on every xdist worker) and note each firmware's last SITL test. A group runs in
+    collection order on one xdist worker (and a run without xdist runs everything in that order), so after
+    that test its vehicle can be stopped."""
+    slots = [i for i, item in enumerate(items) if _sitl_group(item) is not None]
+    for i, item in zip(slots, sorted((items[i] for i in slots), key=_sitl_order)):
+        items[i] = item
     _LAST_SITL_TEST.clear()
     last = {}
     for item in items:
         if item.get_closest_marker("own_vehicle") is not None:  # boots its own: the shared one can go before it
             continue
-        group = item.get_closest_marker("xdist_group")
-        if group is not None and group.args and str(group.args[0]).startswith("sitl-"):
-            last[str(group.args[0])[len("sitl-"):]] = item.nodeid
+        group = _sitl_group(item)
+        if group is not None:
+            last[group[len("sitl-"):]] = item.nodeid
     _LAST_SITL_TEST.update({nodeid: firmware for firmware, nodeid in last.items()})
 
 

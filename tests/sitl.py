@@ -268,6 +268,7 @@ class Autopilot:
             self.truth_url = f"udpin:127.0.0.1:{19410 + n}"  # SIH's ground-truth MAVLink instance sends here
         self.log_path = workdir / f"{firmware}-{n}.log"
         self.starts = 0
+        self.lock_wait_s = 0.0  # how long the last start waited for the machine's PX4 lock (another run's PX4)
         #: parameters changed through :meth:`aux` since the last boot, with the values they had before
         self.changed_params: dict[str, float] = {}
         #: why the vehicle's state can no longer be put back without a fresh boot (None: it can)
@@ -335,7 +336,9 @@ class Autopilot:
             env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
         if self.firmware == "px4" and not self._px4_locked:
+            t0 = time.monotonic()
             take_px4_lock()
+            self.lock_wait_s = time.monotonic() - t0
             self._px4_locked = True
         for attempt in range(1, BIND_ATTEMPTS + 1):
             offset = self.log_path.stat().st_size
@@ -438,6 +441,9 @@ class Autopilot:
         return AuxLink(self.aux_url, self.changed_params)
 
 
+FRESH_HEARTBEAT_S = 0.5  # a HEARTBEAT this recent tells the vehicle's state now (AuxLink.state)
+
+
 class AuxLink:
     """The test's own MAVLink link to an autopilot (not uavq's): parameters and the vehicle's state."""
 
@@ -447,14 +453,14 @@ class AuxLink:
         self.mav = mav
         self._changed = changed
         self.conn = open_connection(url, source_system=254, source_component=190, autoreconnect=False)
-        self.heartbeat = None
+        self.heartbeat, self._heartbeat_at = None, 0.0  # the autopilot's latest HEARTBEAT here, and when it came
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline:
             self.conn.mav.heartbeat_send(self.mav.MAV_TYPE_GCS, self.mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             msg = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
             if msg is not None and msg.autopilot != self.mav.MAV_AUTOPILOT_INVALID:
                 self.conn.target_system, self.conn.target_component = msg.get_srcSystem(), msg.get_srcComponent()
-                self.heartbeat = msg
+                self.heartbeat, self._heartbeat_at = msg, time.monotonic()
                 return
         self.conn.close()
         raise TimeoutError(f"no autopilot HEARTBEAT on the test link {url}")
@@ -498,24 +504,31 @@ class AuxLink:
                         return
         raise TimeoutError(f"the autopilot did not confirm {name} = {value}")
 
-    def state(self, timeout_s: float = 10.0) -> dict:
-        """The vehicle's own word: armed, custom mode and, when it says, altitude above home (m)."""
+    def state(self, timeout_s: float = 10.0, max_age_s: float = 0.0) -> dict:
+        """The vehicle's own word: armed and custom mode, from its next HEARTBEAT, or from the latest one this
+        link received if that came at most ``max_age_s`` ago (PX4 at 4x beats 4 times a second of wall time,
+        ArduCopter at 10x 10 times: waiting for the next one on every check added up to a second a hand-over)."""
+        hb = self.heartbeat if time.monotonic() - self._heartbeat_at <= max_age_s else None
         deadline = time.monotonic() + timeout_s
-        hb = None
         while time.monotonic() < deadline and hb is None:
             msg = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
             if msg is not None and msg.get_srcSystem() == self.conn.target_system and \
                     msg.autopilot != self.mav.MAV_AUTOPILOT_INVALID:
-                hb = msg
+                hb = self.heartbeat = msg
+                self._heartbeat_at = time.monotonic()
         if hb is None:
             raise TimeoutError("no HEARTBEAT on the test link")
         return {"armed": bool(hb.base_mode & self.mav.MAV_MODE_FLAG_SAFETY_ARMED), "custom_mode": hb.custom_mode}
 
     def wait_disarmed(self, timeout_s: float = 30.0) -> bool:
+        """Whether the vehicle says it is disarmed within ``timeout_s``: a HEARTBEAT from the last half second
+        counts (this link's own, from opening it), later ones are waited for."""
         deadline = time.monotonic() + timeout_s
+        max_age_s = FRESH_HEARTBEAT_S
         while time.monotonic() < deadline:
-            if not self.state()["armed"]:
+            if not self.state(max_age_s=max_age_s)["armed"]:
                 return True
+            max_age_s = 0.0
         return False
 
     def request(self, kind: str, timeout_s: float = 10.0):
@@ -540,9 +553,11 @@ class AuxLink:
         else:
             main, sub = custom_mode, 0
         deadline = time.monotonic() + timeout_s
+        max_age_s = FRESH_HEARTBEAT_S  # the mode as the vehicle said it just now; after a command, its next word
         while time.monotonic() < deadline:
-            if self.state(timeout_s=2.0)["custom_mode"] == custom_mode:
+            if self.state(timeout_s=2.0, max_age_s=max_age_s)["custom_mode"] == custom_mode:
                 return True
+            max_age_s = 0.0
             self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
                                             self.mav.MAV_CMD_DO_SET_MODE, 0,
                                             self.mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0)
@@ -711,7 +726,10 @@ class SharedAutopilots:
         #: what happened to the vehicles, one line each (the suite prints it after its summary)
         self.log: list[str] = []
 
-    def get(self, firmware: str, at_origin: bool = False) -> Autopilot:
+    def get(self, firmware: str, at_origin: bool = False, flies: bool = True) -> Autopilot:
+        """``firmware``'s shared vehicle in its known state. ``flies=False``: for a test that only talks to the
+        vehicle on the ground (preflight, parameters), which takes it tainted (a taint is about flying it as
+        booted; it stays, and costs the next flying test its boot) and wherever it stands."""
         ap = self.vehicles.get(firmware)
         if ap is None:
             require_firmware(firmware)  # a test that will skip takes no slot
@@ -737,7 +755,7 @@ class SharedAutopilots:
             self.vehicles[firmware] = ap
         elif not self._fresh[firmware]:
             t0 = time.monotonic()
-            why = self._reset(ap, at_origin)
+            why = self._reset(ap, at_origin, flies)
             if why is None:
                 self.log.append(f"{firmware}: reset in {time.monotonic() - t0:.1f} s")
             else:
@@ -748,15 +766,17 @@ class SharedAutopilots:
     def _boot(self, ap: Autopilot, why: str) -> None:
         t0 = time.monotonic()
         ap.stop()
+        ap.lock_wait_s = 0.0
         ap.start()
-        self.log.append(f"{ap.firmware}: boot ({why}), started in {time.monotonic() - t0:.1f} s")
+        waited = f" after {ap.lock_wait_s:.0f} s for another run's PX4" if ap.lock_wait_s > 1.0 else ""
+        self.log.append(f"{ap.firmware}: boot ({why}), started in {time.monotonic() - t0 - ap.lock_wait_s:.1f} s{waited}")
         self._fresh[ap.firmware] = True
 
-    def _reset(self, ap: Autopilot, at_origin: bool) -> Optional[str]:
+    def _reset(self, ap: Autopilot, at_origin: bool, flies: bool) -> Optional[str]:
         """Put ``ap`` back in the known state; None when done, else why it needs a fresh boot."""
         if not ap.running:
             return "the process had exited"
-        if ap.tainted:
+        if ap.tainted and flies:
             return ap.tainted
         try:
             link = ap.aux()
@@ -774,6 +794,10 @@ class SharedAutopilots:
             battery = link.request("SYS_STATUS").battery_remaining
             if 0 <= battery < MIN_BATTERY_PCT:
                 return f"battery at {battery} %"
+            if not flies:
+                self.log.append(f"{ap.firmware}: handed over for a test on the ground"
+                                + (f" (tainted: {ap.tainted})" if ap.tainted else ""))
+                return None
             off = self._off_origin(link, ap.firmware)
             if off is not None and not at_origin and self._in_room(link, ap.firmware):
                 self.log.append(f"{ap.firmware}: handed over in the room, {off:.2f} m from the origin")

@@ -59,16 +59,17 @@ def bounded(seconds: int):
 @pytest.fixture
 def autopilots(tmp_path, sitl_pool):
     """``autopilots(firmware)`` → the session's shared vehicle of that firmware, in its checked known
-    state (on the ground in the tests' 3x2 room; ``at_origin=True``: over cell 1,1, for a smaller room);
+    state (on the ground in the tests' 3x2 room; ``at_origin=True``: over cell 1,1, for a smaller room;
+    ``flies=False``: for a test on the ground only, tainted or not, wherever it stands: SharedAutopilots.get);
     ``autopilots(firmware, fresh=True, speedup=None, home=None, **params)`` → a vehicle booted for this test
     (a full battery; those boot parameters; its own clock speed-up; ArduPilot: booted at ``home``,
     LAT,LON,ALT,HEADING), stopped afterwards."""
     made: list[Autopilot] = []
 
     def start(firmware: str, fresh: bool = False, speedup: Optional[float] = None, home: Optional[str] = None,
-              at_origin: bool = False, **params) -> Autopilot:
+              at_origin: bool = False, flies: bool = True, **params) -> Autopilot:
         if not (fresh or params or speedup or home):
-            return sitl_pool.get(firmware, at_origin=at_origin)
+            return sitl_pool.get(firmware, at_origin=at_origin, flies=flies)
         ap = Autopilot(firmware, tmp_path, params, speedup, home)
         made.append(ap)
         return ap.start()
@@ -450,7 +451,7 @@ def test_preflight_names_the_external_navigation_parameters_and_writes_them_only
     writes those (PX4's integer parameters in their bytewise encoding), reads each back and says to
     reboot; the autopilot's own link then reads the new values. (The vehicle keeps them: it is rebooted
     for the next test.)"""
-    ap = autopilots(firmware)
+    ap = autopilots(firmware, flies=False)  # (the geofence test's vehicle, tainted: it only talks to it on the ground)
     ap.taint("uavq wrote its external-navigation parameters")
     with StillPoses() as mocap:  # poses, so that preflight's wait for its first poses ends when they come
         init(root, ap, "--mocap", mocap.source)

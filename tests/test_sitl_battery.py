@@ -25,7 +25,7 @@ import pytest
 from test_sitl import FIRMWARES, assert_landed_and_disarmed, autopilots, set_fence, uavq  # noqa: F401 (a fixture)
 from uavq_cli.session import open_session
 
-pytestmark = pytest.mark.sitl
+pytestmark = [pytest.mark.sitl, pytest.mark.leaves_room]  # the paper's room ends at 5,5: last on the shared vehicle
 
 FULL_PCT = 95        # a battery this full or fuller counts as a fresh one (a shared vehicle that flew a move or two)
 # PX4 SIH's SIM_BAT_DRAIN for this test: full to empty after 10 minutes armed (vehicle time), a 1.5 kg frame's
