@@ -29,6 +29,14 @@ cannot be put back — a test that glitched the EKF says so with :meth:`Autopilo
 fails, a process that died — costs a fresh boot instead. The suite runs each firmware's tests on one
 pytest-xdist worker (the ``xdist_group`` marks), so each session boots each firmware once plus the
 boots its tests ask for (battery swaps, kills).
+
+A new SITL test stays cheap (the PX4 lane is the suite's critical path, its tests one after another) when it
+takes its firmware's shared vehicle (``autopilots(firmware)``; a fresh boot only when boot parameters are
+what it tests), flies the 3x2 room ``--move trajectory`` (``ROOM_3X2``: the next test takes the vehicle where
+it lands; ``at_origin=True`` for a smaller room, the ``leaves_room`` mark if it lands outside, ``flies=False``
+if it never takes off), keeps its episodes short (a seed whose episode is the shortest path, ``--max-steps``),
+waits for events and never for a timeout an event could end (give uavq what its wait is for: mocap poses),
+and flies PX4 only for what ArduCopter cannot show (the ArduCopter lane has slack).
 """
 
 from __future__ import annotations
