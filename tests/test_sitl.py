@@ -438,26 +438,6 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
     assert assert_every_committed_move_arrived(root) >= 2
 
 
-# what a GPS vehicle's external-navigation parameters read, and what `preflight --write-params` makes them
-EXTNAV_WRITES = {"ardupilot": {"GPS1_TYPE": (1, 0), "VISO_TYPE": (0, 1), "EK3_SRC1_POSXY": (3, 6),
-                               "EK3_SRC1_VELXY": (3, 0), "EK3_SRC1_POSZ": (1, 1), "EK3_SRC1_VELZ": (3, 0)},
-                 "px4": {"EKF2_EV_CTRL": (0, 3), "EKF2_HGT_REF": (1, 3), "EKF2_GPS_CTRL": (7, 0)}}
-
-
-@pytest.mark.parametrize("firmware", FIRMWARES)
-def test_preflight_names_the_external_navigation_parameters_and_writes_them_only_when_asked(root, autopilots, firmware):
-    """A session with a mocap source on a vehicle set up for GPS: preflight is not ready and names every
-    external-navigation parameter that is off, with what to set; it writes nothing. ``--write-params``
-    writes those (PX4's integer parameters in their bytewise encoding), reads each back and says to
-    reboot; the autopilot's own link then reads the new values. (The vehicle keeps them: it is rebooted
-    for the next test.)"""
-    ap = autopilots(firmware, flies=False)  # (the geofence test's vehicle, tainted: it only talks to it on the ground)
-    ap.taint("uavq wrote its external-navigation parameters")
-    with StillPoses() as mocap:  # poses, so that preflight's wait for its first poses ends when they come
-        init(root, ap, "--mocap", mocap.source)
-        _names_and_writes_the_extnav_params(root, ap, firmware)
-
-
 class StillPoses:
     """A mocap source on a free UDP port: the one-line format, 50 poses a second of a body standing still at
     the room's origin, from a thread at the companion's priority. A preflight without ``--wait`` gives the
@@ -487,6 +467,26 @@ class StillPoses:
         self._stop.set()
         self._thread.join(5.0)
         self._sock.close()
+
+
+# what a GPS vehicle's external-navigation parameters read, and what `preflight --write-params` makes them
+EXTNAV_WRITES = {"ardupilot": {"GPS1_TYPE": (1, 0), "VISO_TYPE": (0, 1), "EK3_SRC1_POSXY": (3, 6),
+                               "EK3_SRC1_VELXY": (3, 0), "EK3_SRC1_POSZ": (1, 1), "EK3_SRC1_VELZ": (3, 0)},
+                 "px4": {"EKF2_EV_CTRL": (0, 3), "EKF2_HGT_REF": (1, 3), "EKF2_GPS_CTRL": (7, 0)}}
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_preflight_names_the_external_navigation_parameters_and_writes_them_only_when_asked(root, autopilots, firmware):
+    """A session with a mocap source on a vehicle set up for GPS: preflight is not ready and names every
+    external-navigation parameter that is off, with what to set; it writes nothing. ``--write-params``
+    writes those (PX4's integer parameters in their bytewise encoding), reads each back and says to
+    reboot; the autopilot's own link then reads the new values. (The vehicle keeps them: it is rebooted
+    for the next test.)"""
+    ap = autopilots(firmware, flies=False)  # (the geofence test's vehicle, tainted: it only talks to it on the ground)
+    ap.taint("uavq wrote its external-navigation parameters")
+    with StillPoses() as mocap:  # poses, so that preflight's wait for its first poses ends when they come
+        init(root, ap, "--mocap", mocap.source)
+        _names_and_writes_the_extnav_params(root, ap, firmware)
 
 
 def _names_and_writes_the_extnav_params(root, ap: Autopilot, firmware: str) -> None:
