@@ -13,6 +13,7 @@ from typing import List, Optional
 
 import typer
 
+from ..backend import Progress
 from ..config import DEFAULT_PATIENCE
 from ..errors import InvalidConfig
 from ..grid import GREEDY_CHECK_MAX_CELLS, format_cell
@@ -122,9 +123,11 @@ def train_episode(
     on_vehicle_loss: str = typer.Option("land-all", "--on-vehicle-loss",
                                         help="A team: when one vehicle is lost (link, battery, failsafe), land-all "
                                              "lands the others; continue flies them on (docs/teams.md)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the closing summary line: no live view and no "
-                                                             "line per episode (warnings and errors still go to "
-                                                             "stderr)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the closing summary line on stdout: no live "
+                                                             "view, no line per episode, no repeated 'still "
+                                                             "waiting' progress. What happens once (connected, "
+                                                             "resuming, the autopilot's messages), warnings and "
+                                                             "errors still go to stderr, a line each."),
     tensorboard: Optional[Path] = typer.Option(
         None, "--tensorboard", help="Also write each episode's scalars (steps, return, ε, greedy-optimal, flight "
                                     "time) to a new TensorBoard event file in this folder as it ends; view with: "
@@ -193,7 +196,8 @@ def train_episode(
         else:
             class Shown(TrainingCallback):
                 def on_info(self, text):
-                    say(text)
+                    if not (quiet and isinstance(text, Progress)):  # --quiet: no "still waiting" every few seconds
+                        say(text)
 
                 def on_episode(self, session, summary):
                     if not json_out and not quiet:
