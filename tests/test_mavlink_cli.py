@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import time
@@ -303,3 +304,22 @@ def test_a_3d_session_preflights_and_trains_through_the_cli(root, fleet):
     assert s.episode == 2 and s.cell == (1, 1, 1)
     s.close()
     assert v.final_state()["max_alt_m"] > 1.7
+
+
+def test_preflight_wait_says_a_pending_mocap_once_not_at_every_tick_of_its_counter(root, fleet):
+    """With --mocap and no pose coming, what preflight --wait waits for reads "no pose from mocap … in 1.3 s", a
+    counter: a line is said when what is pending changes and every few seconds, not each time the counter moves
+    (it printed ~10 lines a second)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free port for the mocap to listen on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    v = fleet.start()
+    init(root, v.url, ("--mocap", f"udp:{port}"))
+    r = uavq(root, "preflight", "s", "--wait", "4")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    waiting = [ln for ln in r.stderr.splitlines() if ln.startswith("waiting: ")]
+    assert waiting and any("no pose from mocap" in ln for ln in waiting), r.stderr
+    shapes = {re.sub(r"\d+(\.\d+)?", "#", ln) for ln in waiting}
+    assert len(waiting) <= 2 * len(shapes), waiting  # each thing waited for said once, and at most once again

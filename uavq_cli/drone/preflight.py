@@ -10,6 +10,7 @@ link's hold) and tends the preflight (:meth:`Preflight.tend`); a refusal is a on
 from __future__ import annotations
 
 import dataclasses
+import re
 import time
 from typing import Callable, Optional
 
@@ -59,9 +60,10 @@ class Preflight:
                 if not problems and not ext.have_first_poses():
                     problems = ["measuring the mocap stream"]  # a report on a rate window, not on 3 poses
                 text = "; ".join(problems)
+                shape = re.sub(r"\d+(\.\d+)?", "#", text)  # a counter in it ("no pose … in 3.4 s") is no change
                 now = time.monotonic()
-                if problems and (text != said["text"] or now - said["at"] >= PROGRESS_EVERY_S):
-                    said.update(text=text, at=now)
+                if problems and (shape != said["text"] or now - said["at"] >= PROGRESS_EVERY_S):
+                    said.update(text=shape, at=now)
                     extra = f" (GPS: {self.tel.gps})" if self.tel.gps else ""
                     self.info(Progress(f"waiting: {text}{extra}"))
                 return not problems
