@@ -400,3 +400,11 @@ def test_a_team_s_status_makes_no_one_vehicle_estimate_of_the_moves_left(cli, ro
     assert "each vehicle" in text and "vehicle 2 " in text
     assert cli("init", "one").exit_code == 0  # one vehicle: no per-vehicle block (its JSON as before)
     assert "vehicles" not in json.loads(cli("status", "one", "--json").output)["flight"]
+
+
+@pytest.mark.parametrize("rule", ["wait", "claims"])
+def test_a_team_s_status_says_its_separation_and_rule(cli, root, rule):
+    assert cli("init", "t", "--vehicles", "2", "--separation", "2", "--team-rule", rule).exit_code == 0
+    r = cli("status", "t", "--json")
+    assert json.loads(r.output)["team"] == {"separation": 2, "rule": rule}
+    assert f"2 vehicles, separation 2, rule {rule}" in cli("status", "t").output

@@ -112,6 +112,7 @@ class SessionStatus:
     drone: Optional[DroneStatus]
     flight: Optional[object] = None  # :class:`uavq_cli.analysis.flight_time.FlightTime`
     vehicles: Optional[list[dict]] = None  # a team's: one row per vehicle (team_status); None alone
+    team: Optional[dict] = None  # a team's separation and rule (docs/teams.md); None alone
 
     @property
     def episode_steps(self) -> list[int]:
@@ -162,6 +163,7 @@ class SessionStatus:
         if self.vehicles is not None:
             data["vehicles"] = self.vehicles
             data["rounds"] = self.vehicles[0]["rounds"] if self.vehicles else 0
+            data["team"] = self.team
         # the keys' old names, for scripts written before the rename (deprecated: docs/guide.md)
         data["converged"], data["converged_at_episode"] = self.greedy_optimal, self.greedy_optimal_since_episode
         return data
@@ -200,7 +202,8 @@ def session_status(s) -> SessionStatus:
         proof=s.proof(),
         # asdict, not model_dump: a read that trusts its config imports no validation machinery
         warm_start=None if cfg.warm_start is None else asdict(cfg.warm_start), drone=drone,
-        flight=session_flight_time(s), vehicles=team_status(s))
+        flight=session_flight_time(s), vehicles=team_status(s),
+        team=None if s.n_vehicles == 1 else {"separation": cfg.team.separation, "rule": cfg.team.rule})
 
 
 def team_status(s) -> Optional[list[dict]]:

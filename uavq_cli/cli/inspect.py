@@ -65,6 +65,8 @@ def status(name: str = typer.Argument(..., help="Session name."), json_out: bool
                         f"{format_cell(row['lost']['s'])} → {format_cell(row['lost']['s2'])}: put it back on "
                         f"{format_cell(row['cell'])}")))
     if st.vehicles:
+        rows.append(("team", f"{len(st.vehicles)} vehicles, separation {st.team['separation']}, rule {st.team['rule']} "
+                             f"(docs/teams.md)"))
         rows.append(("rounds", f"{st.vehicles[0]['rounds']} (moves flown side by side count once)"))
     flown = (f"{round(st.total_flight_time_s, 3):.1f} s of flight" if st.backend != "none" or st.total_flight_time_s
              else "not flown (journalled by an environment with flight=\"none\")")

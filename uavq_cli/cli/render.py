@@ -392,7 +392,7 @@ class TrainingView:
         info = Table.grid(padding=(0, 1))
         info.add_column(style="bold", no_wrap=True)
         info.add_column()
-        info.add_row("team", f"{s.n_vehicles} vehicles, separation {s.config.team.separation}; "
+        info.add_row("team", f"{s.n_vehicles} vehicles, separation {s.config.team.separation}, rule {s.config.team.rule}; "
                              f"round {s.round} (moves flown side by side count once)")
         self._run_rows(info, options.max_width)
         name = self.backend[0].name if isinstance(self.backend, list) and self.backend else self.backend.name
