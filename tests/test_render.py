@@ -339,7 +339,7 @@ def test_a_teams_view_draws_every_vehicle_where_it_is_and_a_row_each(root):
     for v, t in enumerate(s.tracks, 1):
         assert marker_cell(f, str(v)) == t.cell, "\n".join(f)
         assert rows[v][1:4] == [str(t.episode), str(t.k), f"{t.cell[0]},{t.cell[1]}"], rows[v]
-    assert re.match(r"3 vehicles, separation 1; round \d+", row(f, "team")) and s.round > 0
+    assert re.match(rf"3 vehicles, separation 1, rule {s.config.team.rule}; round \d+", row(f, "team")) and s.round > 0
     assert row(f, "last episode").endswith(f"(vehicle {s.episodes[-1].vehicle}, shortest "
                                            f"{s.grid.shortest_path_steps(s.tracks[s.episodes[-1].vehicle - 1].start, s.distances)})")
     t2 = s.tracks[1]
