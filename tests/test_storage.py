@@ -243,3 +243,41 @@ def test_an_error_opening_the_journal_for_reading_is_one_storage_error(tmp_path,
                                f"the session is as the last run left it; free space and try again")
     assert (info.value.operation, info.value.cause.errno) == ("opening for reading", errno.ENOSPC)
 
+
+
+def test_a_journal_group_is_one_fsync_and_a_failed_one_takes_the_whole_group_back(tmp_path, monkeypatch):
+    """Journal.begin_group/end_group (a team's round, Session.group): each line written as it comes, chained,
+    one fsync at the end; a failed fsync takes every line of the group back out and the chain with it, so
+    the next append continues the chain from the group's start (the journal reads back whole)."""
+    import errno
+
+    from uavq_cli import storage
+    from uavq_cli.errors import StorageError
+
+    p = tmp_path / "journal.jsonl"
+    j = Journal(p, chained=True, last_crc=None)
+    j.append({"t": "journal"})
+    synced = []
+    real = os.fsync
+    monkeypatch.setattr(storage.os, "fsync", lambda fd: (synced.append(fd), real(fd))[1])
+    j.begin_group()
+    for i in range(3):
+        j.append({"t": "step", "i": i})
+    assert synced == [] and p.read_bytes().count(b"\n") == 4   # written, not yet synced
+    assert j.end_group() > 0 and synced == [j.fd]              # one fsync for the three
+    good, crc = p.read_bytes(), j.last_crc
+
+    def failing(fd):
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    j.begin_group()
+    j.append({"t": "step", "i": 3})
+    j.append({"t": "step", "i": 4})
+    monkeypatch.setattr(storage.os, "fsync", failing)
+    with pytest.raises(StorageError, match=r"journal\.jsonl: syncing a round failed \(Input/output error\)"):
+        j.end_group("a round")
+    assert p.read_bytes() == good and j.last_crc == crc        # not known to be on disk: none of it stays
+    monkeypatch.setattr(storage.os, "fsync", real)
+    j.append({"t": "step", "i": 5})
+    j.close()
+    assert [r.get("i") for r in read_journal(p).records] == [None, 0, 1, 2, 5]

@@ -159,20 +159,51 @@ class JournalTail:
 
 
 class Journal:
-    """An append-only journal opened for writing. Each :meth:`append` is one write and one fsync.
-    ``chained``: each line's CRC continues ``last_crc``, the CRC field of the line before (see
-    :func:`encode_record`)."""
+    """An append-only journal opened for writing. Each :meth:`append` is one write and one fsync, or, inside
+    a group (:meth:`begin_group` ... :meth:`end_group`), one write, the group's lines made durable together
+    by one fsync at its end. ``chained``: each line's CRC continues ``last_crc``, the CRC field of the line
+    before (see :func:`encode_record`)."""
 
     def __init__(self, path: Path, chained: bool = False, last_crc: int | None = None):
         self.path = path
         self.chained = chained
         self.last_crc = last_crc
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self._group: list | None = None  # in a group: [bytes written since its start, last_crc at its start]
+
+    @property
+    def in_group(self) -> bool:
+        return self._group is not None
+
+    def begin_group(self) -> None:
+        """From here to :meth:`end_group`, :meth:`append` writes each line (its CRC chained, as ever) but does
+        not fsync it: the lines are in the page cache, which a killed process leaves to the kernel, but not
+        known to be on disk until the group's one fsync."""
+        assert self._group is None, "a journal group inside another"
+        self._group = [0, self.last_crc]
+
+    def end_group(self, what: str = "a group of lines") -> int:
+        """Make the group's lines durable with one fsync; returns how many bytes it held. On a failed fsync
+        (StorageError) every line of the group is taken back out (the journal ends where it did at
+        :meth:`begin_group`, ``last_crc`` with it): none is known to be on disk, so none is committed."""
+        assert self._group is not None, "end_group without begin_group"
+        n, crc = self._group
+        self._group = None
+        if n == 0:
+            return 0
+        try:
+            os.fsync(self.fd)
+        except OSError as exc:
+            self._take_back(n)
+            self.last_crc = crc
+            raise StorageError(self.path, f"syncing {what}", exc) from None
+        return n
 
     def append(self, record: dict, what: str = "a line") -> int:
-        """Append one record durably; returns the bytes written. On a disk error (StorageError) the line
-        is taken back out, so the journal ends as it did before: never half a line, and never a line
-        whose fsync failed (it is not known to be on disk, so it is not committed)."""
+        """Append one record durably (in a group: written, made durable at the group's end); returns the bytes
+        written. On a disk error (StorageError) the line is taken back out, so the journal ends as it did
+        before: never half a line, and never a line whose fsync failed (it is not known to be on disk, so it
+        is not committed). A group's earlier lines stay, for its end to sync."""
         data = encode_record(record, self.last_crc if self.chained else None)
         try:
             n = os.write(self.fd, data)
@@ -183,11 +214,14 @@ class Journal:
             raise StorageError(self.path, f"appending {what}",
                                OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: only {n} of {len(data)} bytes "
                                                              f"were written"))
-        try:
-            os.fsync(self.fd)
-        except OSError as exc:
-            self._take_back(n)
-            raise StorageError(self.path, f"syncing {what}", exc) from None
+        if self._group is not None:  # made durable by the group's one fsync (end_group)
+            self._group[0] += n
+        else:
+            try:
+                os.fsync(self.fd)
+            except OSError as exc:
+                self._take_back(n)
+                raise StorageError(self.path, f"syncing {what}", exc) from None
         self.last_crc = int(data[:8], 16)
         return n
 

@@ -456,37 +456,40 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
             for m, _ in failed:
                 session.rewind_rng(m.v)  # the move never happened: its draws are undone too
             flown.sort(key=lambda mm: (mm[1].flight_time_s, mm[0].v))  # the order they land in
-            for i, (m, move) in enumerate(flown):
-                plan = ([(o.v + 1, o.a) for o, _ in sorted(flown[i + 1:], key=lambda mm: mm[0].v)]
-                        if i == 0 and fresh else ())
-                if not m.learning:
-                    session.commit_return(ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
-                                                       VehicleState(move.end_pos_m, move.end_vel_mps),
-                                                       session.team_tag(m.v, plan)))
-                    continue
-                t = session.tracks[m.v]
-                episode = t.episode
-                record = commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan)
-                result.steps += 1
-                cb.on_step(session, record)
-                if m.done:
-                    result.episodes_finished.append(episode)
-                    cb.on_episode(session, session.episodes[-1])
-            rnd = session.round if flown else session.round + 1  # the round the lost vehicles flew in
-            for m, exc in failed:
-                if not isinstance(exc, (MoveFailed, BackendError, KeyboardInterrupt)):
-                    raise exc  # not the vehicle's failure (a stream that cannot be written, a bug): said as it is,
-                    # the landed moves committed; whoever owns the fleet lands every vehicle as it closes it
-                reason = exc.reason if isinstance(exc, MoveFailed) else (
-                    StopReason.INTERRUPTED if isinstance(exc, KeyboardInterrupt) else StopReason.FAILED)
-                if interrupted and reason == StopReason.INTERRUPTED:
-                    continue  # Ctrl-C, not a loss
-                safe = exc.safe if isinstance(exc, MoveFailed) else False
-                text = f"move {format_cell(m.s)} → {format_cell(m.s2)} failed and was not committed: {exc}"
-                session.commit_loss(LostRecord(m.v + 1, rnd, m.s, m.s2, str(reason), text, safe))
-                lost[m.v] = [] if safe else [m.s, m.s2]  # confirmed landed: its cells are free again
-                losses.append((m.v, exc))
-                info(f"vehicle {m.v + 1} lost: {text}")
+            # the round's records (its steps, returns and losses, in landing order) are one group: each written
+            # and applied as it comes, all made durable by one fsync as it ends (Session.group)
+            with session.group():
+                for i, (m, move) in enumerate(flown):
+                    plan = ([(o.v + 1, o.a) for o, _ in sorted(flown[i + 1:], key=lambda mm: mm[0].v)]
+                            if i == 0 and fresh else ())
+                    if not m.learning:
+                        session.commit_return(ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
+                                                           VehicleState(move.end_pos_m, move.end_vel_mps),
+                                                           session.team_tag(m.v, plan)))
+                        continue
+                    t = session.tracks[m.v]
+                    episode = t.episode
+                    record = commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan)
+                    result.steps += 1
+                    cb.on_step(session, record)
+                    if m.done:
+                        result.episodes_finished.append(episode)
+                        cb.on_episode(session, session.episodes[-1])
+                rnd = session.round if flown else session.round + 1  # the round the lost vehicles flew in
+                for m, exc in failed:
+                    if not isinstance(exc, (MoveFailed, BackendError, KeyboardInterrupt)):
+                        raise exc  # not the vehicle's failure (a stream that cannot be written, a bug): said as it is,
+                        # the landed moves committed; whoever owns the fleet lands every vehicle as it closes it
+                    reason = exc.reason if isinstance(exc, MoveFailed) else (
+                        StopReason.INTERRUPTED if isinstance(exc, KeyboardInterrupt) else StopReason.FAILED)
+                    if interrupted and reason == StopReason.INTERRUPTED:
+                        continue  # Ctrl-C, not a loss
+                    safe = exc.safe if isinstance(exc, MoveFailed) else False
+                    text = f"move {format_cell(m.s)} → {format_cell(m.s2)} failed and was not committed: {exc}"
+                    session.commit_loss(LostRecord(m.v + 1, rnd, m.s, m.s2, str(reason), text, safe))
+                    lost[m.v] = [] if safe else [m.s, m.s2]  # confirmed landed: its cells are free again
+                    losses.append((m.v, exc))
+                    info(f"vehicle {m.v + 1} lost: {text}")
             if interrupted:
                 raise KeyboardInterrupt
             if losses and on_vehicle_loss == "land-all":
@@ -528,22 +531,24 @@ def commit_round(session: Session, flown: Sequence[tuple[TeamMove, object]], fre
     """Commit a team's flown round ``flown`` (``(TeamMove, Move)`` pairs) as :func:`train_team` does: in the
     order the moves land (their flight times, ties by vehicle), the first carrying, when the round is
     ``fresh`` (not the rest of a round a kill interrupted), the plan of the others still in flight; a return
-    move as a ``return`` record, a learning one through :func:`commit_flown_step`. The committed records, in
+    move as a ``return`` record, a learning one through :func:`commit_flown_step`, all in one group
+    (:meth:`~uavq_cli.session.core.Session.group`: one fsync for the round). The committed records, in
     that order. (The PettingZoo environment, :mod:`uavq_cli.env_parallel`, commits its rounds here.)"""
     from .records import ReturnRecord
 
     order = sorted(flown, key=lambda mm: (mm[1].flight_time_s, mm[0].v))
     out = []
-    for i, (m, move) in enumerate(order):
-        plan = ([(o.v + 1, o.a) for o, _ in sorted(order[i + 1:], key=lambda mm: mm[0].v)]
-                if i == 0 and fresh else ())
-        if m.learning:
-            out.append(commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan))
-        else:
-            rec = ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
-                               VehicleState(move.end_pos_m, move.end_vel_mps), session.team_tag(m.v, plan))
-            session.commit_return(rec)
-            out.append(rec)
+    with session.group():  # one fsync for the round (Session.group)
+        for i, (m, move) in enumerate(order):
+            plan = ([(o.v + 1, o.a) for o, _ in sorted(order[i + 1:], key=lambda mm: mm[0].v)]
+                    if i == 0 and fresh else ())
+            if m.learning:
+                out.append(commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan))
+            else:
+                rec = ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
+                                   VehicleState(move.end_pos_m, move.end_vel_mps), session.team_tag(m.v, plan))
+                session.commit_return(rec)
+                out.append(rec)
     return out
 
 

@@ -5,6 +5,7 @@ learning state it holds and its replay of the journal (load, check and rebuild u
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -38,6 +39,8 @@ class Session(SessionState):
         self.lock: SessionLock | None = None
         self._holds_sigint = False
         self._dirty = False
+        self._group_from: int | None = None  # in a group (:meth:`group`): the steps committed at its start
+        self._refused: StorageError | None = None  # a group's fsync failed: memory is past the disk, no more
         self.journal: Journal | None = None
         self._dist = None
         self.learner: Learner | None = None
@@ -110,6 +113,8 @@ class Session(SessionState):
 
     def _storage_failure(self, exc: StorageError, in_flight: Optional[StepRecord] = None) -> StorageError:
         """``exc`` completed with what is committed and what to do: the one line a disk error gives."""
+        if exc is getattr(self, "_refused", None):  # a group taken back: said once, already complete
+            return exc
         if not hasattr(self, "total_steps"):  # failed before the session was loaded
             return exc.with_committed(f"nothing was written, the session is as the last run left it; {exc.remedy} "
                                       f"and run train-episode again")
@@ -171,7 +176,7 @@ class Session(SessionState):
         self = cls.__new__(cls)
         self.path, self.name, self.writable = directory, name, False
         self.warnings, self.lock, self._dirty, self.journal, self._dist = [], None, False, None, None
-        self._holds_sigint = False
+        self._holds_sigint, self._group_from, self._refused = False, None, None
         self.config = config
         self.grid = config.grid.to_grid()
         self.header = read_header(directory / JOURNAL_FILE)
@@ -273,8 +278,48 @@ class Session(SessionState):
         except StorageError as exc:
             raise self._storage_failure(exc) from None
 
+    @contextmanager
+    def group(self):
+        """Commit a team's round as one group: each record inside is appended and applied in memory as ever
+        (its line, its CRC chain, in order), but the journal makes them durable with ONE fsync as the group
+        ends, not one each; no snapshot is written inside (it would cover lines not yet on disk): one due
+        is written after the fsync. Sound for a round because its records are only committed once all its
+        moves have landed (docs/session-format.md, "A team's round, one fsync"): a SIGKILL loses none of
+        the lines written (the kernel holds them), so at most the moves in flight, as before; a power cut
+        at most the round being committed, a prefix of it, which the next load replays as the round's
+        rest in flight. The group ends (its fsync) however the block is left; an fsync that fails takes
+        every line of the group back out of the journal and leaves this session refusing to go on (memory
+        holds records the disk does not): a StorageError saying what is committed, and the next open
+        replays the journal as it is on disk. Nested, the inner group is the outer's."""
+        assert self.journal is not None, "session opened read-only"
+        if self._group_from is not None:
+            yield
+            return
+        self._group_from = self.total_steps
+        self.journal.begin_group()
+        try:
+            yield
+        finally:
+            steps_before, self._group_from = self._group_from, None
+            with _HELD:  # (a Ctrl-C in the fsync: raised once the round is durable, or taken back)
+                try:
+                    self.journal.end_group("a round's records")
+                except StorageError as exc:
+                    self._dirty = True  # never snapshot what memory holds: the disk does not
+                    lost = self.total_steps - steps_before
+                    back = (f" (the round's {_plural(lost, 'learning step')} and its other records were taken back "
+                            f"out: they were flown but are not known to be on disk, and will be flown again)")
+                    self._refused = exc.with_committed(
+                        f"{_plural(steps_before, 'step')} committed, the session is consistent on disk{back}; "
+                        f"{exc.remedy} and run train-episode again")
+                    raise self._refused from None
+        if self._snapshot_due():
+            self.checkpoint()
+
     def _append(self, obj: dict, apply) -> None:
         assert self.journal is not None, "session opened read-only"
+        if self._refused is not None:  # a group's records were taken back: this session is past its disk
+            raise self._refused
         self._check_folder()
         with _HELD:
             self._dirty = True
@@ -284,7 +329,7 @@ class Session(SessionState):
             self.journal_records += 1
             self.last_crc = self.journal.last_crc
             self._dirty = False
-        if self._snapshot_due():
+        if self._group_from is None and self._snapshot_due():  # (a group snapshots at its end, once synced)
             self.checkpoint()
 
     def _snapshot_due(self) -> bool:
