@@ -1,5 +1,7 @@
 """Teams (docs/teams.md): the compute of a committed learning step with 4 vehicles sharing the room against
-one vehicle's, on the simulator (the paper's algorithm, 5x5), every step journalled and fsynced.
+one vehicle's, on the simulator (the paper's algorithm, 5x5), every step journalled and made durable: one
+vehicle's each with its own fsync, a team's a round at a time, one fsync for the round's records (its group
+commit, docs/session-format.md).
 
 What is counted: all CPU (``time.process_time``, user and system: the fsync waits are the disk's, not
 compute) of a training run, open to close, divided by the learning steps it committed. For the team that
@@ -59,8 +61,10 @@ def cpu_per_step_s(root: Path, vehicles: int, steps: int = STEPS) -> tuple[float
 PARTS = [("flights (simulated moves, a team's flights back and one vehicle's reposition)", "uavq_cli.sim",
           "SimBackend.fly_move"),
          ("", "uavq_cli.sim", "SimBackend.begin"),
-         ("learning steps' commits (Q update, journal line, fsync)", "uavq_cli.training", "commit_flown_step"),
-         ("flights back's commits (journal line, fsync)", "uavq_cli.session.core", "Session.commit_return"),
+         ("learning steps' commits (Q update, journal line; one vehicle's fsync)", "uavq_cli.training",
+          "commit_flown_step"),
+         ("flights back's commits (journal line)", "uavq_cli.session.core", "Session.commit_return"),
+         ("a team's round fsync (one per round, for all its records)", "uavq_cli.storage", "Journal.end_group"),
          ("planning the rounds (draws, ε-greedy, reservations, the route back; one vehicle draws and chooses in the rest)", "uavq_cli.training", "plan_round")]
 
 
