@@ -163,3 +163,21 @@ def test_every_prefix_of_a_team_journal_resumes_as_the_uninterrupted_session(roo
             shutil.rmtree(root / name)
             cuts += 1
     assert cuts > 25 and any(b'"plan":[[' in ln for ln in lines[:upto])
+
+
+def test_a_failed_group_fsync_is_one_line_at_the_cli_and_the_next_run_flies_the_round_again(root, monkeypatch, cli):
+    from conftest import assert_one_line_error
+
+    make_session(root, "ref", **TEAM)
+    train_here(root, "ref", episodes=EPISODES)
+    ref = (root / "ref" / "journal.jsonl").read_bytes()
+    make_session(root, "s", **TEAM)
+    with monkeypatch.context() as mp:
+        calls = _journal_fsyncs(mp, fail_at=7)
+        line = assert_one_line_error(cli("train-episode", "s", "-n", EPISODES, "--quiet"), code=1,
+                                     contains="journal.jsonl: syncing a round's records failed (Input/output error)")
+        assert len(calls) == 7                             # stopped at the failed round: nothing more written
+    assert "the session is consistent on disk" in line and "check the disk and run train-episode again" in line
+    assert cli("check", "s").exit_code == 0
+    assert cli("train-episode", "s", "-n", EPISODES, "--quiet").exit_code == 0
+    assert (root / "s" / "journal.jsonl").read_bytes() == ref
