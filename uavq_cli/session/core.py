@@ -221,10 +221,11 @@ class Session(SessionState):
 
     # -- writing ----------------------------------------------------------------------------------
     def commit_step(self, record: StepRecord, planned: PlannedStep | None = None) -> None:
-        """Make one step durable (journal append + fsync), then apply it in memory (:meth:`_commit_step`;
-        with planning, ``planned`` from :meth:`uavq_cli.learner.Learner.plan_step` becomes the live Q-table). A disk error is a
-        StorageError saying what is committed: the journal takes a refused line back out, and the
-        session, marked dirty, writes no snapshot, so it stays exactly as it was."""
+        """Make one step durable (journal append + fsync; in a team's :meth:`group`, the group's one fsync), then
+        apply it in memory (:meth:`_commit_step`; with planning, ``planned`` from
+        :meth:`uavq_cli.learner.Learner.plan_step` becomes the live Q-table). A disk error is a StorageError
+        saying what is committed: the journal takes a refused line back out, and the session, marked dirty,
+        writes no snapshot, so it stays exactly as it was."""
         try:
             self._commit_step(record, planned)
         except StorageError as exc:
@@ -246,7 +247,8 @@ class Session(SessionState):
 
     def commit_return(self, record) -> None:
         """Make a team vehicle's move back toward its start durable (a :class:`~uavq_cli.records.ReturnRecord`),
-        as a step is: journalled and fsynced, then the vehicle holds the cell it reached."""
+        as a step is: journalled (inside a round's :meth:`group`, synced at its end), then the vehicle holds the
+        cell it reached."""
         try:
             self._append(record.to_json(), lambda: self._advance_return(record))
         except StorageError as exc:
