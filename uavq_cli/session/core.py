@@ -5,6 +5,7 @@ learning state it holds and its replay of the journal (load, check and rebuild u
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -38,6 +39,8 @@ class Session(SessionState):
         self.lock: SessionLock | None = None
         self._holds_sigint = False
         self._dirty = False
+        self._group_from: int | None = None  # in a group (:meth:`group`): the steps committed at its start
+        self._refused: StorageError | None = None  # a group's fsync failed: memory is past the disk, no more
         self.journal: Journal | None = None
         self._dist = None
         self.learner: Learner | None = None
@@ -110,6 +113,8 @@ class Session(SessionState):
 
     def _storage_failure(self, exc: StorageError, in_flight: Optional[StepRecord] = None) -> StorageError:
         """``exc`` completed with what is committed and what to do: the one line a disk error gives."""
+        if exc is getattr(self, "_refused", None):  # a group taken back: said once, already complete
+            return exc
         if not hasattr(self, "total_steps"):  # failed before the session was loaded
             return exc.with_committed(f"nothing was written, the session is as the last run left it; {exc.remedy} "
                                       f"and run train-episode again")
@@ -171,7 +176,7 @@ class Session(SessionState):
         self = cls.__new__(cls)
         self.path, self.name, self.writable = directory, name, False
         self.warnings, self.lock, self._dirty, self.journal, self._dist = [], None, False, None, None
-        self._holds_sigint = False
+        self._holds_sigint, self._group_from, self._refused = False, None, None
         self.config = config
         self.grid = config.grid.to_grid()
         self.header = read_header(directory / JOURNAL_FILE)
@@ -216,10 +221,11 @@ class Session(SessionState):
 
     # -- writing ----------------------------------------------------------------------------------
     def commit_step(self, record: StepRecord, planned: PlannedStep | None = None) -> None:
-        """Make one step durable (journal append + fsync), then apply it in memory (:meth:`_commit_step`;
-        with planning, ``planned`` from :meth:`uavq_cli.learner.Learner.plan_step` becomes the live Q-table). A disk error is a
-        StorageError saying what is committed: the journal takes a refused line back out, and the
-        session, marked dirty, writes no snapshot, so it stays exactly as it was."""
+        """Make one step durable (journal append + fsync; in a team's :meth:`group`, the group's one fsync), then
+        apply it in memory (:meth:`_commit_step`; with planning, ``planned`` from
+        :meth:`uavq_cli.learner.Learner.plan_step` becomes the live Q-table). A disk error is a StorageError
+        saying what is committed: the journal takes a refused line back out, and the session, marked dirty,
+        writes no snapshot, so it stays exactly as it was."""
         try:
             self._commit_step(record, planned)
         except StorageError as exc:
@@ -241,7 +247,8 @@ class Session(SessionState):
 
     def commit_return(self, record) -> None:
         """Make a team vehicle's move back toward its start durable (a :class:`~uavq_cli.records.ReturnRecord`),
-        as a step is: journalled and fsynced, then the vehicle holds the cell it reached."""
+        as a step is: journalled (inside a round's :meth:`group`, synced at its end), then the vehicle holds the
+        cell it reached."""
         try:
             self._append(record.to_json(), lambda: self._advance_return(record))
         except StorageError as exc:
@@ -273,8 +280,48 @@ class Session(SessionState):
         except StorageError as exc:
             raise self._storage_failure(exc) from None
 
+    @contextmanager
+    def group(self):
+        """Commit a team's round as one group: each record inside is appended and applied in memory as ever
+        (its line, its CRC chain, in order), but the journal makes them durable with ONE fsync as the group
+        ends, not one each; no snapshot is written inside (it would cover lines not yet on disk): one due
+        is written after the fsync. Sound for a round because its records are only committed once all its
+        moves have landed (docs/session-format.md, "A team's round, one fsync"): a SIGKILL loses none of
+        the lines written (the kernel holds them), so at most the moves in flight, as before; a power cut
+        at most the round being committed, a prefix of it, which the next load replays as the round's
+        rest in flight. The group ends (its fsync) however the block is left; an fsync that fails takes
+        every line of the group back out of the journal and leaves this session refusing to go on (memory
+        holds records the disk does not): a StorageError saying what is committed, and the next open
+        replays the journal as it is on disk. Nested, the inner group is the outer's."""
+        assert self.journal is not None, "session opened read-only"
+        if self._group_from is not None:
+            yield
+            return
+        self._group_from = self.total_steps
+        self.journal.begin_group()
+        try:
+            yield
+        finally:
+            steps_before, self._group_from = self._group_from, None
+            with _HELD:  # (a Ctrl-C in the fsync: raised once the round is durable, or taken back)
+                try:
+                    self.journal.end_group("a round's records")
+                except StorageError as exc:
+                    self._dirty = True  # never snapshot what memory holds: the disk does not
+                    lost = self.total_steps - steps_before
+                    back = (f" (the round's {_plural(lost, 'learning step')} and its other records were taken back "
+                            f"out: they were flown but are not known to be on disk, and will be flown again)")
+                    self._refused = exc.with_committed(
+                        f"{_plural(steps_before, 'step')} committed, the session is consistent on disk{back}; "
+                        f"{exc.remedy} and run train-episode again")
+                    raise self._refused from None
+        if self._snapshot_due():
+            self.checkpoint()
+
     def _append(self, obj: dict, apply) -> None:
         assert self.journal is not None, "session opened read-only"
+        if self._refused is not None:  # a group's records were taken back: this session is past its disk
+            raise self._refused
         self._check_folder()
         with _HELD:
             self._dirty = True
@@ -284,7 +331,7 @@ class Session(SessionState):
             self.journal_records += 1
             self.last_crc = self.journal.last_crc
             self._dirty = False
-        if self._snapshot_due():
+        if self._group_from is None and self._snapshot_due():  # (a group snapshots at its end, once synced)
             self.checkpoint()
 
     def _snapshot_due(self) -> bool:
