@@ -408,3 +408,17 @@ def test_a_team_s_status_says_its_separation_and_rule(cli, root, rule):
     r = cli("status", "t", "--json")
     assert json.loads(r.output)["team"] == {"separation": 2, "rule": rule}
     assert f"2 vehicles, separation 2, rule {rule}" in cli("status", "t").output
+
+
+def test_a_team_s_show_q_says_where_every_vehicle_is_on_the_one_table(cli, root):
+    assert cli("init", "t", "--vehicles", "3", "--grid", "4x4").exit_code == 0
+    assert cli("train-episode", "t", "-n", "1", "--quiet").exit_code == 0
+    s = load(root, "t")
+    cells = [tuple(t.cell) for t in s.tracks]
+    data = json.loads(cli("show-q", "t", "--json").output)
+    assert [(v["vehicle"], tuple(v["cell"]), tuple(v["start"])) for v in data["vehicles"]] == [
+        (v + 1, cells[v], tuple(t.start)) for v, t in enumerate(s.tracks)]
+    text = cli("show-q", "t", "--format", "policy").output
+    assert all(f"vehicle {v + 1} at {c[0]},{c[1]}" in text for v, c in enumerate(cells)), text
+    assert cli("init", "one").exit_code == 0  # one vehicle: its show-q is as it always was (tests/test_golden.py)
+    assert "vehicles" not in json.loads(cli("show-q", "one", "--json").output)

@@ -133,7 +133,11 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
         print_json(data)
         return
     if fmt == QFormat.json:
-        print_json(q_table_data(grid, q))
+        data = q_table_data(grid, q)
+        if s.n_vehicles > 1:  # a team's one table: where each of its vehicles is
+            data["vehicles"] = [{"vehicle": v + 1, "cell": list(t.cell), "start": list(t.start),
+                                 "returning": t.returning} for v, t in enumerate(s.tracks)]
+        print_json(data)
         return
     if fmt == QFormat.csv:
         buf = io.StringIO()
@@ -161,6 +165,10 @@ def show_q(name: str = typer.Argument(..., help="Session name."),
                      f", level {level} of {grid.levels} (⊙ Up, ⊗ Down)"))
     console.print(grid_view(grid, q=q, arrows=True) if level is None else
                   grid_levels_view(grid, q=q, arrows=True, levels=(level,)))
+    if s.n_vehicles > 1:  # one table for the team: say where each vehicle is on it
+        console.print(f"one table, learned by the team's {s.n_vehicles} vehicles: " + "; ".join(
+            f"vehicle {v + 1} at {format_cell(t.cell)}" + (" flying back" if t.returning else "")
+            + f" (start {format_cell(t.start)})" for v, t in enumerate(s.tracks)))
 
 
 class HistoryFormat(str, Enum):
