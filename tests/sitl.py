@@ -960,3 +960,83 @@ def closest_approach_m(a: WorldPositions, b: WorldPositions, speedup_factor: flo
             best = min(best, math.hypot(n - (n2 + vn2 * dt_s), e - (e2 + ve2 * dt_s)))
             pairs += 1
     return best, pairs
+
+
+def freeze(ap: "Autopilot", timeout_s: float = 10.0) -> None:
+    """SIGSTOP ``ap``'s process group and wait until every thread of its process has stopped (``/proc``
+    says T): from then on the vehicle's clock, physics and links stand still, and every byte it sent before is
+    in its readers' socket buffers (loopback TCP delivers in the sending call)."""
+    pid = ap.proc.pid
+    os.killpg(pid, signal.SIGSTOP)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            states = [(Path(t) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                      for t in Path(f"/proc/{pid}/task").iterdir()]
+        except (OSError, IndexError):
+            states = []  # a thread that ended meanwhile: look again
+        if states and all(s in ("T", "t") for s in states):
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"{ap.firmware} SITL {pid} did not stop within {timeout_s:g} s of SIGSTOP")
+
+
+def thaw(ap: "Autopilot") -> None:
+    """SIGCONT: the vehicle frozen by :func:`freeze` flies on (its clock resumes where it stood)."""
+    os.killpg(ap.proc.pid, signal.SIGCONT)
+
+
+class KillMidMove(WorldPositions):
+    """:class:`WorldPositions` that also SIGKILLs ``ap`` the first time it is certainly mid-move, once
+    :meth:`arm` is called. ``mid_move(msg, north_m, east_m)`` judges a GLOBAL_POSITION_INT sample: None, or
+    what the vehicle is doing (e.g. the move it flies). On a sample it accepts, the vehicle is frozen
+    (:func:`freeze`) and everything it sent up to the freeze is read; only if ``mid_move`` accepts the *last*
+    of those too (where the vehicle stands, frozen) is it killed, else it is thawed and the next sample is
+    judged. So the kill lands where the vehicle was seen, whatever the latency between its word and the test's
+    signal (on a loaded machine that can be a whole move at 10x). ``killed`` is set once it is dead; then
+    ``verdict`` holds ``mid_move``'s answer and ``kill_sample`` the last sample; ``attempts`` every freeze's
+    last sample and answer. The reader stops with the link (it reads EOF after the kill)."""
+
+    def __init__(self, ap: "Autopilot", origin: tuple[float, float], mid_move, rate_hz: float = 50.0):
+        super().__init__(ap, origin, rate_hz)
+        self.ap, self.mid_move = ap, mid_move
+        self._armed = threading.Event()
+        self.killed = threading.Event()
+        self.verdict, self.kill_sample, self.kill_wall = None, None, None
+        self.attempts: list[tuple[tuple, object]] = []
+
+    def arm(self) -> None:
+        self._armed.set()
+
+    def _sample(self, msg) -> tuple:
+        n, e = self.ne_m(msg.lat, msg.lon)
+        s = (time.monotonic(), n, e, msg.vx / 100.0, msg.vy / 100.0)
+        self.samples.append(s)
+        return s
+
+    def _run(self) -> None:
+        companion_thread_priority()  # the watch is as quick as uavq's own (both at the vehicles' priority)
+        while not self._stop.is_set() and not self.killed.is_set():
+            msg = self.link.conn.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.2)
+            if msg is None or msg.get_srcSystem() != self.link.conn.target_system:
+                continue
+            s = self._sample(msg)
+            if not self._armed.is_set() or self.mid_move(msg, s[1], s[2]) is None:
+                continue
+            freeze(self.ap)
+            last, last_s = msg, s
+            while True:  # everything it sent before it stopped: the link is still until it is thawed
+                more = self.link.conn.recv_match(type="GLOBAL_POSITION_INT", blocking=False)
+                if more is None:
+                    break
+                if more.get_srcSystem() == self.link.conn.target_system:
+                    last, last_s = more, self._sample(more)
+            verdict = self.mid_move(last, last_s[1], last_s[2])
+            self.attempts.append((last_s, verdict))
+            if verdict is None:
+                thaw(self.ap)
+                continue
+            self.kill_wall = time.monotonic()
+            self.ap.kill()  # (SIGKILL ends a stopped process too)
+            self.verdict, self.kill_sample = verdict, last_s
+            self.killed.set()
