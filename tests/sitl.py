@@ -995,7 +995,8 @@ class KillMidMove(WorldPositions):
     judged. So the kill lands where the vehicle was seen, whatever the latency between its word and the test's
     signal (on a loaded machine that can be a whole move at 10x). ``killed`` is set once it is dead; then
     ``verdict`` holds ``mid_move``'s answer and ``kill_sample`` the last sample; ``attempts`` every freeze's
-    last sample and answer. The reader stops with the link (it reads EOF after the kill)."""
+    last sample and answer. The reader stops with the link (it reads EOF after the kill), or at an error of its
+    own (``error``; the vehicle is thawed first, never left frozen)."""
 
     def __init__(self, ap: "Autopilot", origin: tuple[float, float], mid_move, rate_hz: float = 50.0):
         super().__init__(ap, origin, rate_hz)
@@ -1004,6 +1005,7 @@ class KillMidMove(WorldPositions):
         self.killed = threading.Event()
         self.verdict, self.kill_sample, self.kill_wall = None, None, None
         self.attempts: list[tuple[tuple, object]] = []
+        self.error: Optional[BaseException] = None
 
     def arm(self) -> None:
         self._armed.set()
@@ -1021,9 +1023,20 @@ class KillMidMove(WorldPositions):
             if msg is None or msg.get_srcSystem() != self.link.conn.target_system:
                 continue
             s = self._sample(msg)
-            if not self._armed.is_set() or self.mid_move(msg, s[1], s[2]) is None:
-                continue
-            freeze(self.ap)
+            try:
+                if not self._armed.is_set() or self.mid_move(msg, s[1], s[2]) is None:
+                    continue
+                self._kill_if_mid_move(msg, s)
+            except BaseException as exc:  # noqa: BLE001 - the test reads it; the vehicle flies on meanwhile
+                self.error = exc
+                if self.ap.running:
+                    thaw(self.ap)
+                return
+
+    def _kill_if_mid_move(self, msg, s: tuple) -> None:
+        """Freeze the vehicle seen mid-move on ``msg``, read its last word, and kill it or thaw it."""
+        freeze(self.ap)
+        try:
             last, last_s = msg, s
             while True:  # everything it sent before it stopped: the link is still until it is thawed
                 more = self.link.conn.recv_match(type="GLOBAL_POSITION_INT", blocking=False)
@@ -1033,10 +1046,13 @@ class KillMidMove(WorldPositions):
                     last, last_s = more, self._sample(more)
             verdict = self.mid_move(last, last_s[1], last_s[2])
             self.attempts.append((last_s, verdict))
-            if verdict is None:
-                thaw(self.ap)
-                continue
-            self.kill_wall = time.monotonic()
-            self.ap.kill()  # (SIGKILL ends a stopped process too)
-            self.verdict, self.kill_sample = verdict, last_s
-            self.killed.set()
+        except BaseException:
+            thaw(self.ap)
+            raise
+        if verdict is None:
+            thaw(self.ap)
+            return
+        self.kill_wall = time.monotonic()
+        self.ap.kill()  # (SIGKILL ends a stopped process too)
+        self.verdict, self.kill_sample = verdict, last_s
+        self.killed.set()

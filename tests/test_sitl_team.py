@@ -180,6 +180,7 @@ def kill_one_mid_move(root, aps, origin: tuple[float, float], cells: list[tuple[
     print(f"$ uavq train-episode k --episodes 20 --on-vehicle-loss continue -> exit {p.returncode} after "
           f"{time.monotonic() - t0:.1f} s\n{out}{err}", flush=True)
     print(f"freezes of vehicle 2: {[(round(s[1], 2), round(s[2], 2), v and v[:2]) for s, v in w2.attempts]}")
+    assert w2.error is None, f"the test's watch of vehicle 2 failed: {w2.error!r}"
     assert w2.killed.is_set(), f"vehicle 2 was never frozen mid-move ({len(w2.attempts)} freezes): {w2.attempts}"
     s, s2, before = w2.verdict
     assert not v2.running
