@@ -29,7 +29,8 @@ from conftest import subprocess_env, uavq_argv
 from sitl import SPEEDUP, KillMidMove, WorldPositions, closest_approach_m, companion_priority, home_offset
 from test_sitl import assert_landed_and_disarmed, autopilots, uavq  # noqa: F401 (a fixture)
 
-pytestmark = [pytest.mark.sitl, pytest.mark.xdist_group("sitl-ardupilot")]
+pytestmark = [pytest.mark.sitl, pytest.mark.xdist_group("sitl-ardupilot"),
+              pytest.mark.leaves_room]  # vehicle 1 ends at cell 3,3 of its 3x3 room: last on the shared vehicle
 
 CELL_M, RADIUS_M, SEPARATION = 1.0, 0.3, 1
 
