@@ -47,6 +47,9 @@ firmware, whose mode numbers, names and packing are the backend's own, from :mod
   the driver probes, ``--gps-probe-s``, or for good without one), GPS_GLOBAL_ORIGIN / HOME_POSITION (the
   first origin wins: SET_GPS_GLOBAL_ORIGIN or the first fix), MAV_CMD_DO_SET_HOME (COMMAND_INT), and the
   GPS parameters on PARAM_REQUEST_READ / PARAM_SET (``--param GPS1_TYPE=0``: a vehicle without GPS).
+- ``--sysid N`` (default 1): its MAVLink system id. As ArduPilot's and PX4's routing do, a message
+  addressed to another system (``target_system`` neither N nor 0) is not executed; each kind is logged
+  once as a ``not_for_me`` event and counted in the ``exit`` line (several vehicles behind one router).
 - ``--events FILE``: one JSON line per event (mode change, arm, takeoff, setpoint timeout, land,
   disarm, faults, and an ``exit`` line with the final state) for tests to check what was commanded.
 """

@@ -49,6 +49,7 @@ class Options:
     home: tuple[float, float, float]
     gps_probe_s: float
     param: Optional[list[str]]
+    sysid: int
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> "Options":
@@ -70,6 +71,12 @@ def _home(text: str) -> tuple[float, float, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT, got {text!r}") from None
     return lat, lon, alt
+
+
+def _system_id(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 255:
+        raise argparse.ArgumentTypeError(f"a MAVLink system id is 1 to 255, got {text!r}")
+    return int(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,4 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a boot parameter (PARAM_REQUEST_READ / PARAM_SET answer it): GPS1_TYPE=0 (ArduPilot) or "
                         "EKF2_GPS_CTRL=0 (PX4) is a vehicle without GPS; NAME= removes one (GPS1_TYPE= GPS_TYPE=0: an "
                         "older ArduPilot) [GPS1_TYPE 1, EKF2_GPS_CTRL 7]")
+    p.add_argument("--sysid", type=_system_id, default=1, metavar="N",
+                   help="the vehicle's MAVLink system id, 1 to 255: it sends as N and, as ArduPilot and PX4 do, "
+                        "ignores a message addressed to another system (several vehicles behind one router) [1]")
     return p

@@ -82,15 +82,15 @@ class Server:
             kind, host, port = parse_address(options.send_to, "--send-to")
             if kind != "udp":
                 raise SystemExit("mavsim: --send-to takes udp:127.0.0.1:PORT")
-            self.conn = open_connection(f"udpout:{host}:{port}", source_system=1, source_component=1)
+            self.conn = open_connection(f"udpout:{host}:{port}", source_system=options.sysid, source_component=1)
             self.address = f"udp:{host}:{port}"
         elif options.listen == "serial":  # a pseudo-terminal, opened by the GCS as a serial device
-            self.conn = open_pty_link()
+            self.conn = open_pty_link(source_system=options.sysid)
             self.address = f"serial:{self.conn.device}"
         else:
             kind, host, port = parse_address(options.listen)
             url = f"{'udpin' if kind == 'udp' else 'tcpin'}:{host}:{port}"
-            self.conn = open_connection(url, source_system=1, source_component=1)
+            self.conn = open_connection(url, source_system=options.sysid, source_component=1)
             sock = self.conn.port if kind == "udp" else self.conn.listen
             self.address = f"{kind}:{host}:{sock.getsockname()[1]}"
         self.vehicle = Vehicle(options)
@@ -101,6 +101,9 @@ class Server:
         self.stop = False
         self.rebooted = False
         self.ignored_once: set[int] = set()
+        #: (message type, target system) of the messages addressed to another system, and how many: each is
+        #: logged once as a "not_for_me" event (a router forwards every vehicle's traffic to every vehicle)
+        self.not_for_me: dict[tuple[str, int], int] = {}
         self.deaf_until = 0.0  # wall time: a rebooting autopilot hears nothing until it has booted
 
     # ---- output
@@ -224,6 +227,12 @@ class Server:
         if not v.link_up:
             return  # the radio is gone: nothing arrives either
         kind = msg.get_type()
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, self.options.sysid):  # another vehicle's, as MAVLink routing says: not executed
+            if (kind, target) not in self.not_for_me:
+                v.event("not_for_me", kind=kind, target=target)
+            self.not_for_me[(kind, target)] = self.not_for_me.get((kind, target), 0) + 1
+            return
         if kind == "HEARTBEAT":
             if msg.type == mav.MAV_TYPE_GCS:
                 v.gcs_hb_at_s = v.t_s
@@ -406,7 +415,7 @@ class Server:
                 self.conn.select(min(max(wait_v / speedup, 0.0), 0.01))
             except (OSError, ValueError):
                 time.sleep(0.001)
-        v.event("exit", state=v.state())
+        v.event("exit", state=v.state(), not_for_me={f"{k} {t}": n for (k, t), n in sorted(self.not_for_me.items())})
         self.flush_events()
         try:
             self.conn.close()
