@@ -241,7 +241,7 @@ def test_a_team_s_links_are_one_per_vehicle_at_init_and_at_train_episode(cli, ro
     assert_one_line_error(cli("train-episode", "t", "--connect", urls[0], "--connect", urls[0]), 2,
                           f"--connect {urls[0]} is given for vehicles 1 and 2")
     assert_one_line_error(cli("init", "u", "--vehicles", "2", "--backend", "mavlink", "--connect", urls[0],
-                              "--connect", urls[0]), 2, "the same MAVLink URL is given for two vehicles")
+                              "--connect", urls[0]), 2, f"--connect {urls[0]} is given for vehicles 1 and 2")
     assert not (root / "u").exists()
     assert (root / "t" / "journal.jsonl").read_bytes() == journal_before  # nothing flown, nothing written
     # a one-vehicle session's config has no per-vehicle lists (its config.json is as it always was)

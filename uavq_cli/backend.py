@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Callable, Optional, Protocol, Sequence, Union
 
 from .config import SessionConfig, check_mavlink_url
+from .drone.url import check_vehicle_links
 from .errors import InvalidConfig
 from .flight import Move
 from .grid import Cell
@@ -185,7 +186,7 @@ def sim_levels_m(cfg: SessionConfig) -> Optional[tuple[float, float]]:
 
 
 def check_backend_options(backend: Optional[str] = None, connect: Union[str, Sequence[str], None] = None,
-                          sim_speed: Optional[float] = None) -> None:
+                          sim_speed: Optional[float] = None, sysid: Optional[Sequence[int]] = None) -> None:
     """What :func:`make_backend` refuses without looking at a session: an unknown ``backend``, a
     ``sim_speed`` that is not a positive factor (or is given with the mavlink backend), a ``connect`` that
     is not a MAVLink URL (a team: one per vehicle). So a command can refuse them before it opens (and locks)
@@ -201,6 +202,12 @@ def check_backend_options(backend: Optional[str] = None, connect: Union[str, Seq
         if backend == "sim":  # taken silently, a URL would look used: the run would fly the simulator anyway
             raise InvalidConfig(f"--connect {url}: the simulator connects to nothing; fly the vehicle there with "
                                 f"--backend mavlink, or leave --connect out")
+    for sid in sysid or ():
+        if not 1 <= sid <= 255:
+            raise InvalidConfig(f"--sysid {sid}: a MAVLink system id is 1 to 255")
+        if backend == "sim":
+            raise InvalidConfig(f"--sysid {sid}: the simulator has no MAVLink system ids; fly the vehicle with "
+                                f"--backend mavlink, or leave --sysid out")
 
 
 def _urls(connect: Union[str, Sequence[str], None]) -> list[str]:
@@ -210,18 +217,25 @@ def _urls(connect: Union[str, Sequence[str], None]) -> list[str]:
 
 
 def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Union[str, Sequence[str], None] = None,
-                 sim_speed: Optional[float] = None) -> Backend:
-    """The session's backend, or ``backend``/``connect`` given on the command line instead (a team: a
-    :class:`Fleet`, and ``connect`` one URL per vehicle, in order). ``sim_speed`` paces the simulator at that
-    many times real time (ignored by a real vehicle)."""
+                 sim_speed: Optional[float] = None, sysid: Optional[Sequence[int]] = None) -> Backend:
+    """The session's backend, or ``backend``/``connect``/``sysid`` given on the command line instead (a team: a
+    :class:`Fleet`, and ``connect`` and ``sysid`` one per vehicle, in order; vehicles with distinct system ids
+    may share a TCP URL, a router's). ``sim_speed`` paces the simulator at that many times real time (ignored
+    by a real vehicle)."""
     kind = backend or cfg.backend
     if kind == "none":
         raise InvalidConfig("the session's moves were journalled without flight (an environment with flight=\"none\", "
                             "backend none): fly it with --backend sim, or --backend mavlink --connect URL (uavq set "
                             "NAME --backend ... makes that its default)")
-    check_backend_options(kind, connect, sim_speed)
+    check_backend_options(kind, connect, sim_speed, sysid)
     urls = _urls(connect)
     n = cfg.team.vehicles
+    m = cfg.mavlink
+    if sysid and len(sysid) != n:
+        raise InvalidConfig(f"--sysid given {len(sysid)} times for {'a team of ' if n > 1 else 'a session of '}{n} "
+                            f"vehicle{'s' if n > 1 else ''}: give one system id per vehicle, in order")
+    ids = list(sysid) if sysid else [m.system_id, *m.system_ids]
+    ids += [None] * (n - len(ids))  # (none given: each vehicle's link takes the first autopilot it hears)
     if n > 1:
         if kind == "sim":
             from .sim import SimBackend
@@ -229,7 +243,6 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Uni
             return Fleet([SimBackend(cfg.sim, cfg.controller, cfg.grid.cell_size_m, cfg.learning.seed,
                                      grid=cfg.grid.to_grid(), levels_m=sim_levels_m(cfg), flight=cfg.flight, vehicle=v)
                           for v in range(n)], speed=sim_speed)  # (paced a round at a time)
-        m = cfg.mavlink
         if urls and len(urls) != n:
             raise InvalidConfig(f"--connect given {len(urls)} times for a team of {n} vehicles: give one MAVLink URL "
                                 f"per vehicle, in order")
@@ -238,13 +251,13 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Uni
         if not urls:
             raise InvalidConfig(f"a team of {n} vehicles on the mavlink backend needs one --connect URL per vehicle, "
                                 f"in order")
-        twice = next((u for i, u in enumerate(urls) if u in urls[:i]), None)
-        if twice is not None:  # two links to one autopilot: two vehicles of the team would be one drone
-            raise InvalidConfig(f"--connect {twice} is given for vehicles {urls.index(twice) + 1} and "
-                                f"{urls.index(twice, urls.index(twice) + 1) + 1}: give each vehicle its own link")
+        # two links to one autopilot would make two vehicles of the team one drone: one URL for several
+        # vehicles only with a system id each (a router's TCP port)
+        check_vehicle_links(urls, ids, m.gcs_system_id, m.mocap is not None)
         MavlinkBackend = _mavlink_backend()
         return Fleet([MavlinkBackend(cfg.model_copy(update={"mavlink": m.for_vehicle(v).model_copy(
-            update={"connect": urls[v]})}), urls[v], anchor=m.mocap is None) for v in range(n)], parallel=True)
+            update={"connect": urls[v], "system_id": ids[v]})}), urls[v], anchor=m.mocap is None)
+            for v in range(n)], parallel=True)
     if len(urls) > 1:
         raise InvalidConfig(f"--connect given {len(urls)} times for a session of one vehicle: give one MAVLink URL")
     if kind == "sim":
@@ -256,6 +269,9 @@ def make_backend(cfg: SessionConfig, backend: Optional[str] = None, connect: Uni
     if not url:
         raise InvalidConfig("the mavlink backend needs --connect URL (e.g. udpin:0.0.0.0:14550 or tcp:127.0.0.1:5760)")
     check_mavlink_url(url)
+    check_vehicle_links([url], ids, m.gcs_system_id)
+    if ids[0] != m.system_id:
+        cfg = cfg.model_copy(update={"mavlink": m.model_copy(update={"system_id": ids[0]})})
     return _mavlink_backend()(cfg, url)
 
 

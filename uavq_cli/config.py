@@ -264,6 +264,11 @@ class MavlinkConfig(Section):
     mocap_bodies: Annotated[tuple[str, ...], Field(description=(
         "a team indoors: vehicles 2 to N's rigid bodies in the mocap stream, in order (vehicle 1's is "
         "mocap_body)"))] = ()
+    system_id: Annotated[Optional[int], Field(ge=1, le=255, description=(
+        "the autopilot's MAVLink system id on its link: only its HEARTBEAT is taken (a router or one radio "
+        "carrying several vehicles); none: the first autopilot heard"))] = None
+    system_ids: Annotated[tuple[Annotated[int, Field(ge=1, le=255)], ...], Field(description=(
+        "a team: vehicles 2 to N's autopilot system ids, in order (vehicle 1's is system_id)"))] = ()
 
     def __post_init__(self) -> None:
         lat, lon, alt = self.gps_origin
@@ -272,19 +277,23 @@ class MavlinkConfig(Section):
                              f"altitude -1000 to 10000 m, and not 0,0 (autopilots read that as unset)")
 
     def _trim(self, data: dict) -> dict:
-        for key in ("connects", "mocap_bodies"):  # a one-vehicle session's config.json stays byte for byte
+        for key in ("connects", "mocap_bodies", "system_ids"):  # a one-vehicle session's config.json stays byte for byte
             if not data.get(key):
                 data.pop(key, None)
+        if data.get("system_id") is None:  # as does any session without --sysid
+            data.pop("system_id", None)
         return data
 
     def for_vehicle(self, v: int) -> "MavlinkConfig":
-        """The settings vehicle ``v`` (0-based) of a team flies with: its own URL and rigid body as
-        ``connect`` and ``mocap_body`` (vehicle 0's are those already)."""
+        """The settings vehicle ``v`` (0-based) of a team flies with: its own URL, rigid body and system id
+        as ``connect``, ``mocap_body`` and ``system_id`` (vehicle 0's are those already)."""
         if v == 0:
             return self
         body = self.mocap_bodies[v - 1] if self.mocap_bodies else self.mocap_body
         return self.model_copy(update={"connect": self.connects[v - 1] if self.connects else None,
-                                       "mocap_body": body, "connects": (), "mocap_bodies": ()})
+                                       "mocap_body": body, "connects": (), "mocap_bodies": (),
+                                       "system_id": self.system_ids[v - 1] if self.system_ids else None,
+                                       "system_ids": ()})
 
 
 @dataclass(frozen=True)
@@ -397,10 +406,16 @@ class SessionConfig(Section):
                                                                               "--mocap-body")):
             if values and len(values) != n - 1:
                 raise ValueError(f"{len(values) + 1} {what} ({opt}) for {n} vehicles: give one per vehicle")
-        urls = [m.connect, *m.connects] if m.connects else []
-        if len(set(urls)) != len(urls):
-            raise ValueError(f"--connect: the same MAVLink URL is given for two vehicles ({', '.join(map(str, urls))}): "
-                             f"give each vehicle its own link")
+        if m.system_ids and (len(m.system_ids) != n - 1 or m.system_id is None):  # (a vehicle's own: system_id)
+            raise ValueError(f"{len(m.system_ids) + (m.system_id is not None)} system ids (--sysid) for {n} "
+                             f"vehicles: give one per vehicle, or none")
+        from .drone.url import check_vehicle_links
+
+        try:
+            check_vehicle_links([m.connect, *m.connects], [m.system_id, *m.system_ids], m.gcs_system_id,
+                                m.mocap is not None)
+        except InvalidConfig as exc:
+            raise ValueError(str(exc)) from None
         if n > 1 and m.mocap and (m.mocap_body is None or len(m.mocap_bodies) != n - 1):
             raise ValueError(f"a team of {n} indoors needs one --mocap-body per vehicle, in order: each vehicle "
                              f"flies on its own rigid body")

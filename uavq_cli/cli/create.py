@@ -40,6 +40,7 @@ OPTION_OF_FIELD = {
     "planning.mode": "--planning", "planning.steps": "--planning-steps", "planning": "--planning-steps",
     "flight.move": "--move", "flight.max_accel_mps2": "--max-accel",
     "mavlink.connects": "--connect", "mavlink.mocap_bodies": "--mocap-body",
+    "mavlink.system_id": "--sysid", "mavlink.system_ids": "--sysid",
     "team": "--start", "team.vehicles": "--vehicles", "team.separation": "--separation", "team.starts": "--start",
 }
 
@@ -110,6 +111,7 @@ def init(
     yaw: float = typer.Option(0.0, "--yaw", help="Simulator: body heading from the grid's x axis, deg.", rich_help_panel=PANEL_SIM),
     backend: str = typer.Option("sim", "--backend", help="Where moves are flown: sim or mavlink.", rich_help_panel=PANEL_DRONE),
     connect: List[str] = typer.Option([], "--connect", help="MAVLink URL for --backend mavlink; with --vehicles, one per vehicle in order.", rich_help_panel=PANEL_DRONE),
+    sysid: List[int] = typer.Option([], "--sysid", metavar="N", help="MAVLink: the autopilot's system id, 1 to 255: only its HEARTBEAT is taken (a router or one radio carrying several vehicles); with --vehicles, one per vehicle in order, and vehicles with distinct ids may share one TCP --connect URL (docs/teams.md) \\[default: the first autopilot heard].", rich_help_panel=PANEL_DRONE),
     origin: Optional[str] = typer.Option(None, "--origin", help="MAVLink: local NED north,east of cell (1,1), m.", rich_help_panel=PANEL_DRONE),
     heading: Optional[float] = typer.Option(None, "--heading", help="MAVLink: heading of the grid's x axis, deg clockwise from north \\[default: 90, x points east].", rich_help_panel=PANEL_DRONE),
     heartbeat_timeout: Optional[float] = typer.Option(
@@ -146,6 +148,15 @@ def init(
     if len(connect) > 1 and len(connect) != vehicles or vehicles > 1 and backend == "mavlink" and len(connect) != vehicles:
         raise InvalidConfig(f"--connect given {len(connect)} times for {vehicles} vehicle{'s' if vehicles > 1 else ''}: "
                             f"give one MAVLink URL per vehicle, in order")
+    if sysid and backend != "mavlink":
+        raise InvalidConfig(f"--sysid {sysid[0]}: the simulator has no MAVLink system ids; fly the vehicle with "
+                            f"--backend mavlink, or leave --sysid out")
+    if sysid and len(sysid) != vehicles:
+        raise InvalidConfig(f"--sysid given {len(sysid)} times for {vehicles} vehicle{'s' if vehicles > 1 else ''}: "
+                            f"give one system id per vehicle, in order")
+    bad = next((i for i in sysid if not 1 <= i <= 255), None)
+    if bad is not None:
+        raise InvalidConfig(f"--sysid {bad}: a MAVLink system id is 1 to 255")
     if len(mocap_body) > 1 and len(mocap_body) != vehicles:
         raise InvalidConfig(f"--mocap-body given {len(mocap_body)} times for {vehicles} vehicle"
                             f"{'s' if vehicles > 1 else ''}: give one rigid body per vehicle, in order")
@@ -193,6 +204,10 @@ def init(
         data["mavlink"]["connects"] = connect[1:]
     if len(mocap_body) > 1:
         data["mavlink"]["mocap_bodies"] = mocap_body[1:]
+    if sysid:  # absent unless given: a session without --sysid keeps its config.json byte for byte
+        data["mavlink"]["system_id"] = sysid[0]
+        if len(sysid) > 1:
+            data["mavlink"]["system_ids"] = sysid[1:]
     if connect:
         from ..config import check_mavlink_url
 
@@ -205,7 +220,8 @@ def init(
             from ..team import spread_starts
 
             try:
-                alone = {k: v for k, v in data["mavlink"].items() if k not in ("connects", "mocap_bodies", "mocap")}
+                alone = {k: v for k, v in data["mavlink"].items()
+                         if k not in ("connects", "mocap_bodies", "mocap", "system_id", "system_ids")}
                 room = _build_config({**data, "team": {}, "mavlink": alone}).grid
                 spread = spread_starts(room.to_grid(), room.start, vehicles, separation)
             except ValueError as exc:

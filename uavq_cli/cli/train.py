@@ -43,13 +43,13 @@ def _unsafe(exc) -> str:
 
 
 def _check_run_options(backend: Optional[str], connect, sim_speed: Optional[float],
-                       heartbeat_timeout: Optional[float]) -> None:
+                       heartbeat_timeout: Optional[float], sysid=None) -> None:
     """The options of a flight that need no session, refused before the session is opened for training:
     that takes its lock (creating ``lock`` if it is missing), and a refused command changes nothing on disk."""
     from ..backend import check_backend_options
     from ..config import SessionConfig, with_heartbeat_timeout
 
-    check_backend_options(backend, connect, sim_speed)
+    check_backend_options(backend, connect, sim_speed, sysid)
     if heartbeat_timeout is not None:
         with_heartbeat_timeout(SessionConfig(), heartbeat_timeout)  # its bounds are the model's
 
@@ -74,11 +74,11 @@ def _verify_history(s, name: str) -> None:
 
 
 def _backend_for(s, backend: Optional[str], connect, sim_speed: Optional[float] = None,
-                 heartbeat_timeout: Optional[float] = None):
+                 heartbeat_timeout: Optional[float] = None, sysid=None):
     from ..backend import make_backend
     from ..config import with_heartbeat_timeout
 
-    return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed)
+    return make_backend(with_heartbeat_timeout(s.config, heartbeat_timeout), backend, connect, sim_speed, sysid)
 
 
 # bounds on a run's counts, so a mistyped number is refused rather than training for ever: a step costs ~2 ms
@@ -91,6 +91,11 @@ BackendOption = typer.Option(None, "--backend", help="Override the session's bac
 ConnectOption = typer.Option(None, "--connect", help="Override the session's MAVLink URL.")
 TeamConnectOption = typer.Option([], "--connect", help="Override the session's MAVLink URL; a team: one per "
                                                       "vehicle, in order.")
+SysidOption = typer.Option(None, "--sysid", metavar="N",
+                           help="Override the session's autopilot system id (a router: pick one vehicle).")
+TeamSysidOption = typer.Option([], "--sysid", metavar="N",
+                               help="Override the session's autopilot system ids; a team: one per vehicle, in order "
+                                    "(vehicles behind one router share its --connect URL).")
 VEHICLE_LOSS = ("land-all", "continue")
 NoLandOption = typer.Option(False, "--no-land", help="MAVLink: stay hovering at the end instead of landing.")
 HeartbeatTimeoutOption = typer.Option(
@@ -117,6 +122,7 @@ def train_episode(
                                             help="Battery budget: stop after this many steps, even mid-episode."),
     backend: Optional[str] = BackendOption,
     connect: List[str] = TeamConnectOption,
+    sysid: List[int] = TeamSysidOption,
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
     heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
@@ -143,8 +149,8 @@ def train_episode(
     patience_rule = converged_for(patience) if until_converged else None
     if on_vehicle_loss not in VEHICLE_LOSS:
         raise InvalidConfig(f"--on-vehicle-loss {on_vehicle_loss!r}: choose {' or '.join(VEHICLE_LOSS)}")
-    connect = connect or None
-    _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
+    connect, sysid = connect or None, sysid or None
+    _check_run_options(backend, connect, sim_speed, heartbeat_timeout, sysid)
     s = open_train(name, sessions_dir)
     scalars = None
     try:
@@ -153,7 +159,7 @@ def train_episode(
 
             scalars = LiveScalars(tensorboard, name)
         _verify_history(s, name)
-        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout, sysid)
         live_ok = console.is_terminal and not quiet and not json_out
         start_ep, start_k = s.episode, s.k
         lines = [] if json_out else None
@@ -298,6 +304,7 @@ def fly_policy_cmd(
     frm: Optional[str] = typer.Option(None, "--from", help="Start cell X,Y \\[default: the session's start]."),
     backend: Optional[str] = BackendOption,
     connect: Optional[str] = ConnectOption,
+    sysid: Optional[int] = SysidOption,
     no_land: bool = NoLandOption,
     sim_speed: Optional[float] = SimSpeedOption,
     heartbeat_timeout: Optional[float] = HeartbeatTimeoutOption,
@@ -307,11 +314,12 @@ def fly_policy_cmd(
     """Fly the greedy policy to the goal: no learning, no exploration. Refuses a policy that loops."""
     from ..training import TrainingCallback, TrainingInterrupted, fly_policy
 
-    _check_run_options(backend, connect, sim_speed, heartbeat_timeout)
+    sysids = None if sysid is None else [sysid]
+    _check_run_options(backend, connect, sim_speed, heartbeat_timeout, sysids)
     s = open_train(name, sessions_dir)  # the lock: never fly while another trains
     try:
         start = cell_option(frm, "--from", s.grid.dims) or s.grid.start
-        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout)
+        be = _backend_for(s, backend, connect, sim_speed, heartbeat_timeout, sysids)
         info = [] if json_out else None
         from ..drone.room import unconfirmed_mapping_warning
 

@@ -151,7 +151,13 @@ class Link:
         self._eof = True
 
     def _wait_heartbeat(self) -> None:
-        self.on_info(f"waiting for a heartbeat on {self.url}, {self.cfg.heartbeat_timeout_s:g} s")
+        """The autopilot's first HEARTBEAT, which makes it the link's target; with ``cfg.system_id`` (a router
+        or one radio carrying several vehicles) only that system's. The error at the deadline names the
+        autopilots heard, so a wrong ``--sysid`` shows at once."""
+        wanted = self.cfg.system_id
+        which = "" if wanted is None else f" of system {wanted}"
+        self.on_info(f"waiting for a heartbeat{which} on {self.url}, {self.cfg.heartbeat_timeout_s:g} s")
+        heard: set[int] = set()
         deadline = time.monotonic() + self.cfg.heartbeat_timeout_s
         while time.monotonic() < deadline:
             msg = self._recv(0.1)
@@ -161,6 +167,9 @@ class Link:
                 continue
             if msg.type == mav.MAV_TYPE_GCS or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
                 continue
+            if wanted is not None and msg.get_srcSystem() != wanted:
+                heard.add(msg.get_srcSystem())
+                continue
             self.firmware = firmware_for_autopilot(msg.autopilot)
             if self.firmware is None:
                 raise BackendError(f"the autopilot at {self.url} is neither ArduPilot nor PX4 "
@@ -169,7 +178,12 @@ class Link:
             self.decoder.autopilot_component = msg.get_srcComponent()
             self.decoder.decode(msg, time.monotonic())
             return
-        raise BackendError(f"no autopilot HEARTBEAT from {self.url} within {self.cfg.heartbeat_timeout_s:g} s")
+        if heard:
+            ids = ", ".join(str(i) for i in sorted(heard))
+            raise BackendError(f"no HEARTBEAT from system {wanted} on {self.url} within "
+                               f"{self.cfg.heartbeat_timeout_s:g} s; the autopilots heard there are system{'s' if len(heard) > 1 else ''} "
+                               f"{ids} (--sysid)")
+        raise BackendError(f"no autopilot HEARTBEAT{which} from {self.url} within {self.cfg.heartbeat_timeout_s:g} s")
 
     def _request_version(self) -> None:
         self.command_nowait(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)

@@ -52,3 +52,46 @@ def parse_mavlink_url(url: str) -> MavlinkUrl:
         return MavlinkUrl(device, int(baud) if baud else DEFAULT_BAUD, False)
     raise InvalidConfig(f"--connect {url!r}: not a MAVLink URL (udpin:0.0.0.0:14550, udpout:HOST:PORT, "
                         f"tcp:HOST:PORT, or a serial device such as /dev/ttyACM0:57600 or COM3)")
+
+
+def check_vehicle_links(urls: list, system_ids: list, gcs_system_id: int = 255, mocap: bool = False) -> None:
+    """Each vehicle's URL (None: not given) and autopilot system id (None: the first autopilot heard), in
+    order, else InvalidConfig in one line. Several vehicles may share one URL (a mavlink-router, one radio)
+    only when each has its own ``--sysid``, and only on a TCP link: every vehicle's link opens its own
+    connection to the router's TCP server and takes the frames of its system only. A UDP port cannot be
+    bound twice (``udpin``), and a UDP server endpoint answers one client at a time; a serial device opens
+    once. Indoors (``mocap``) a shared link is refused: VISION_POSITION_ESTIMATE and ODOMETRY carry no
+    target system, so every autopilot behind the router would fuse every vehicle's pose."""
+    for i, sid in enumerate(system_ids):
+        if sid is None:
+            continue
+        if not 1 <= sid <= 255:
+            raise InvalidConfig(f"--sysid {sid}: a MAVLink system id is 1 to 255")
+        if sid == gcs_system_id:
+            raise InvalidConfig(f"--sysid {sid}: that is uavq's own system id (the ground station's); give the "
+                                f"autopilot's")
+    by_url: dict = {}
+    for v, url in enumerate(urls):
+        if url is not None:
+            by_url.setdefault(parse_mavlink_url(url).device, []).append(v)
+    for device, vehicles in by_url.items():
+        if len(vehicles) < 2:
+            continue
+        ids = [system_ids[v] if v < len(system_ids) else None for v in vehicles]
+        numbers = " and ".join(str(v + 1) for v in vehicles)
+        url = urls[vehicles[0]]
+        if None in ids:
+            raise InvalidConfig(f"--connect {url} is given for vehicles {numbers}: give each vehicle its own link, "
+                                f"or, behind one router, each vehicle's --sysid")
+        twice = next((s for i, s in enumerate(ids) if s in ids[:i]), None)
+        if twice is not None:
+            raise InvalidConfig(f"--sysid {twice} is given twice for vehicles on {url}: the vehicles on one link "
+                                f"are told apart by their system ids, one each")
+        if mocap:
+            raise InvalidConfig(f"--connect {url} for vehicles {numbers} with --mocap: a pose (VISION_POSITION_ESTIMATE, "
+                                f"ODOMETRY) has no target system, so every autopilot on that link would fuse every "
+                                f"vehicle's; indoors give each vehicle its own link")
+        if not device.startswith("tcp:"):
+            raise InvalidConfig(f"--connect {url} for vehicles {numbers}: only a TCP link (tcp:HOST:PORT, e.g. a "
+                                f"mavlink-router TCP server) can be opened once per vehicle; give each vehicle its "
+                                f"own link or the router's TCP port")
