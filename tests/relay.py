@@ -12,6 +12,12 @@ rewritten. Every drop is recorded (:attr:`Relay.dropped`) so a test can check th
 - :meth:`Relay.udp` takes the port a vehicle sends to (PX4 SITL's offboard link sends to 14540+N and
   answers whoever writes to it) and a port of its own (the OS picks) that uavq writes to with
   ``udpout:127.0.0.1:PORT`` (:attr:`Relay.url`) and is answered from.
+
+:class:`Router` is the other shape: several vehicles behind ONE TCP endpoint, as a mavlink-router TCP server
+or a single radio gives a lab. It holds one connection to each vehicle's TCP port; every client connection it
+accepts receives every vehicle's frames (and every other client's), and a client's frames go to every vehicle
+and every other client unchanged: what is not for a vehicle, its autopilot must ignore by ``target_system``,
+as MAVLink routing says. It records who sent which setpoints and commands to whom (:attr:`Router.addressed`).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import random
 import select
 import socket
 import threading
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -297,6 +304,114 @@ class Relay:
             s.close()
 
     def __enter__(self) -> "Relay":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# the messages that fly a vehicle: the Router records their target system per client
+ADDRESSED_KINDS = ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG", "COMMAND_INT")
+
+
+class Router:
+    """Several vehicles (their TCP ports) behind one TCP endpoint (:attr:`url`), in one daemon thread until
+    :meth:`close`: see the module docstring. :attr:`addressed` counts, per accepted client (numbered from 1 in
+    the order they connect), each (message type, target system) of :data:`ADDRESSED_KINDS` it sent."""
+
+    def __init__(self, vehicle_ports: list[int]):
+        self.addressed: dict[int, Counter] = {}
+        self._lock = threading.Lock()
+        self._decoder = mav.MAVLink(None)
+        self._decoder.robust_parsing = True
+        self._ids = {getattr(mav, f"MAVLINK_MSG_ID_{k}") for k in ADDRESSED_KINDS}
+        self._stop = threading.Event()
+        self._vehicles = []
+        for port in vehicle_ports:
+            v = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+            v.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._vehicles.append(v)
+        self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._listener.bind(("127.0.0.1", 0))
+        self._listener.listen(8)
+        self.url = f"tcp:127.0.0.1:{self._listener.getsockname()[1]}"
+        self._thread = threading.Thread(target=self._run, daemon=True, name="test-router-tcp")
+        self._thread.start()
+
+    def clients_addressing(self, kind: str) -> dict[int, set[int]]:
+        """Per client, the target systems its ``kind`` messages went to."""
+        with self._lock:
+            return {c: {t for (k, t) in seen if k == kind} for c, seen in self.addressed.items()
+                    if any(k == kind for k, _ in seen)}
+
+    def _note(self, client: int, msg_id: int | None, frame: bytes) -> None:
+        if msg_id not in self._ids:
+            return
+        try:
+            msgs = self._decoder.parse_buffer(frame)
+        except Exception:
+            return
+        if msgs:
+            with self._lock:
+                self.addressed.setdefault(client, Counter())[(msgs[0].get_type(), msgs[0].target_system)] += 1
+
+    def _run(self) -> None:
+        splitters = {s: _Splitter() for s in self._vehicles}
+        clients: dict[socket.socket, int] = {}
+        count = 0
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self._listener, *splitters], [], [], 0.1)
+            except (OSError, ValueError):
+                return
+            for s in ready:
+                if s is self._listener:
+                    try:
+                        client, _ = self._listener.accept()
+                    except OSError:
+                        continue
+                    client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    count += 1
+                    clients[client] = count
+                    splitters[client] = _Splitter()
+                    continue
+                try:
+                    data = s.recv(65536)
+                except OSError:
+                    data = b""
+                if not data:
+                    if s in clients:  # a uavq command ended: drop its connection, keep the vehicles'
+                        clients.pop(s)
+                        splitters.pop(s).buf.clear()
+                        s.close()
+                        continue
+                    return  # a vehicle went away: the router's job is over
+                frames = splitters[s].feed(data)
+                if s in clients:
+                    for msg_id, frame in frames:
+                        self._note(clients[s], msg_id, frame)
+                out = b"".join(frame for _, frame in frames)
+                for other in [*self._vehicles, *clients]:
+                    if other is not s and out:
+                        try:
+                            other.sendall(out)
+                        except OSError:
+                            pass
+        for c in [*clients, *self._vehicles]:
+            c.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._listener.close()
+        for v in self._vehicles:
+            try:
+                v.close()
+            except OSError:
+                pass
+
+    def __enter__(self) -> "Router":
         return self
 
     def __exit__(self, *exc) -> None:
