@@ -219,7 +219,9 @@ class Link:
                 text = self.decoder.decode(msg, time.monotonic())
                 if text is not None:
                     self.on_info(f"autopilot: {text}")
-            else:  # another ground station, through a router: who else sets this port's rates
+            elif getattr(msg, "target_system", 0) in (0, self.conn.target_system):
+                # another ground station, through a router: who else sets this port's rates (what it addresses
+                # to another vehicle behind the same router does not touch this one's)
                 self.decoder.decode_other(msg)
             msg = self._recv(0.0)
         now = time.monotonic()
