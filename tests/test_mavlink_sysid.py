@@ -11,6 +11,7 @@ import pytest
 from conftest import assert_one_line_error, run_uavq
 from mavlink_helpers import bounded_fleet
 from relay import Router
+from test_sitl import autopilots  # noqa: F401 (a fixture: the SITL test at the end)
 
 TEST_BOUND_S = 240  # a hang guard (SIGALRM), generous under load
 V2_AT_NED = (7.0, -3.0)  # vehicle 2 stands elsewhere on its own frame: whose setpoints flew whom shows
@@ -118,3 +119,38 @@ def test_a_team_behind_one_router_learns_the_room_each_vehicle_flown_by_its_own_
         cell = cells[me]
         want_e, want_n = e0 + (cell[0] - start[0]), n0 + (cell[1] - start[1])  # x east, y north, 1 m cells
         assert abs(state["e_m"] - want_e) < 0.45 and abs(state["n_m"] - want_n) < 0.45, (state, cell)
+
+
+@pytest.mark.sitl
+@pytest.mark.xdist_group("sitl-ardupilot")
+def test_two_arducopters_behind_one_router_learn_the_room_by_their_system_ids(root, autopilots):
+    """The same on ArduCopter's own firmware: the session's shared vehicle (system 1) and one booted with
+    MAV_SYSID 2, 2 m east of it in one world, both behind the Router: ArduCopter's own MAVLink routing leaves
+    aside what is addressed to the other (tests/test_sitl_team.py flies the pair on a link each)."""
+    from sitl import home_offset
+    from test_sitl import assert_landed_and_disarmed, uavq as sitl_uavq
+    from test_sitl_team import preflight, world_fix
+
+    v1 = autopilots("ardupilot")
+    preflight(root, v1, "v1")
+    lat, lon = world_fix(v1)
+    v2 = autopilots("ardupilot", home=home_offset(lat, lon, 584.0, 0.0, 2.0), MAV_SYSID=2)  # cell 3,1
+    preflight(root, v2, "v2")
+    with Router([int(v1.url.rsplit(":", 1)[1]), int(v2.url.rsplit(":", 1)[1])]) as router:
+        r = sitl_uavq(root, "init", "t", "--grid", "3x3", "--vehicles", "2", "--start", "1,1", "--start", "3,1",
+                      "--planning", "rmax", "--epsilon", "0", "--move", "trajectory", "--backend", "mavlink",
+                      "--connect", router.url, "--connect", router.url, "--sysid", "1", "--sysid", "2")
+        assert r.returncode == 0, r.stderr
+        r = sitl_uavq(root, "train-episode", "t", "--until-converged", "--quiet", timeout=240)
+        assert r.returncode == 0, r.stderr
+        assert "proved optimal" in r.stdout, r.stdout
+        assert "(system 2)" in r.stderr, r.stderr  # vehicle 2's link found ArduCopter 2 through the router
+        for kind in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"):
+            targets = router.clients_addressing(kind)
+            assert sorted(tuple(t) for t in targets.values()) == [(1,), (2,)], (kind, targets)
+    assert uavq(root, "check", "t").returncode == 0
+    recs = journal(root, "t")
+    assert {x["vehicle"] for x in recs if x.get("t") == "step"} == {1, 2}
+    assert not [x for x in recs if x.get("t") == "lost"]
+    for ap in (v1, v2):
+        assert_landed_and_disarmed(ap)
