@@ -66,6 +66,8 @@ def test_system_ids_are_one_per_vehicle_in_range_and_let_vehicles_share_only_a_t
     assert not {"system_id", "system_ids"} & set(json.loads((root / "one" / "config.json").read_text())["mavlink"])
     assert_one_line_error(cli("train-episode", "one", "--sysid", "1", "--sysid", "2"), 2,
                           "--sysid given 2 times for a session of 1 vehicle")
+    assert_one_line_error(cli("fly-policy", "one", "--sysid", "0"), 2, "--sysid 0: a MAVLink system id is 1 to 255")
+    assert_one_line_error(cli("fly-policy", "one", "--sysid", "255"), 2, "that is uavq's own system id")
 
 
 def test_a_team_behind_one_router_learns_the_room_each_vehicle_flown_by_its_own_setpoints_only(root, fleet):
