@@ -357,8 +357,15 @@ class Router:
                 self.addressed.setdefault(client, Counter())[(msgs[0].get_type(), msgs[0].target_system)] += 1
 
     def _run(self) -> None:
-        splitters = {s: _Splitter() for s in self._vehicles}
         clients: dict[socket.socket, int] = {}
+        try:
+            self._route(clients)
+        finally:
+            for c in clients:
+                c.close()
+
+    def _route(self, clients: dict) -> None:
+        splitters = {s: _Splitter() for s in self._vehicles}
         count = 0
         while not self._stop.is_set():
             try:
@@ -372,6 +379,7 @@ class Router:
                     except OSError:
                         continue
                     client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    client.settimeout(5.0)  # a client that stops reading cannot stall every other one for ever
                     count += 1
                     clients[client] = count
                     splitters[client] = _Splitter()
@@ -398,8 +406,6 @@ class Router:
                             other.sendall(out)
                         except OSError:
                             pass
-        for c in [*clients, *self._vehicles]:
-            c.close()
 
     def close(self) -> None:
         self._stop.set()
