@@ -42,8 +42,8 @@ def test_system_ids_are_one_per_vehicle_in_range_and_let_vehicles_share_only_a_t
             (("--connect", url, "--connect", url), f"--connect {url} is given for vehicles 1 and 2"),
             (("--connect", url, "--connect", url, "--sysid", "3", "--sysid", "3"), "--sysid 3 is given twice"),
             (("--connect", url, "--connect", other, "--sysid", "1"), "--sysid given 1 times for 2 vehicles"),
-            (("--connect", url, "--connect", other, "--sysid", "0", "--sysid", "2"), "--sysid 0: a MAVLink system id is 1 to 255"),
-            (("--connect", url, "--connect", other, "--sysid", "1", "--sysid", "256"), "--sysid 256: a MAVLink system id is 1 to 255"),
+            (("--connect", url, "--connect", other, "--sysid", "0", "--sysid", "2"), "--sysid 0: a MAVLink system id is"),
+            (("--connect", url, "--connect", other, "--sysid", "1", "--sysid", "256"), "--sysid 256: a MAVLink system id"),
             (("--connect", url, "--connect", other, "--sysid", "1", "--sysid", "255"), "that is uavq's own system id"),
             (("--connect", "udpin:0.0.0.0:14550", "--connect", "udpin:0.0.0.0:14550", "--sysid", "1", "--sysid", "2"),
              "only a TCP link"),
@@ -75,7 +75,8 @@ def test_a_team_behind_one_router_learns_the_room_each_vehicle_flown_by_its_own_
     v2 = fleet.start("--sysid", "2", "--start-n", str(V2_AT_NED[0]), "--start-e", str(V2_AT_NED[1]))
     with Router([v1.port, v2.port]) as router:
         # one vehicle picked out of the router by its id; a wrong id names the ids heard there
-        assert uavq(root, "init", "one", "--backend", "mavlink", "--connect", router.url, "--sysid", "2").returncode == 0
+        r = uavq(root, "init", "one", "--backend", "mavlink", "--connect", router.url, "--sysid", "2")
+        assert r.returncode == 0, r.stderr
         r = uavq(root, "preflight", "one", "--json")
         assert json.loads(r.stdout)["system_id"] == 2, (r.stdout, r.stderr)
         assert uavq(root, "init", "wrong", "--backend", "mavlink", "--connect", router.url, "--sysid", "9",

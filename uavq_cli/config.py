@@ -277,7 +277,8 @@ class MavlinkConfig(Section):
                              f"altitude -1000 to 10000 m, and not 0,0 (autopilots read that as unset)")
 
     def _trim(self, data: dict) -> dict:
-        for key in ("connects", "mocap_bodies", "system_ids"):  # a one-vehicle session's config.json stays byte for byte
+        # a one-vehicle session's config.json stays byte for byte
+        for key in ("connects", "mocap_bodies", "system_ids"):
             if not data.get(key):
                 data.pop(key, None)
         if data.get("system_id") is None:  # as does any session without --sysid

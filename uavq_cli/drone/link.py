@@ -181,8 +181,8 @@ class Link:
         if heard:
             ids = ", ".join(str(i) for i in sorted(heard))
             raise BackendError(f"no HEARTBEAT from system {wanted} on {self.url} within "
-                               f"{self.cfg.heartbeat_timeout_s:g} s; the autopilots heard there are system{'s' if len(heard) > 1 else ''} "
-                               f"{ids} (--sysid)")
+                               f"{self.cfg.heartbeat_timeout_s:g} s; the autopilots heard there are "
+                               f"system{'s' if len(heard) > 1 else ''} {ids} (--sysid)")
         raise BackendError(f"no autopilot HEARTBEAT{which} from {self.url} within {self.cfg.heartbeat_timeout_s:g} s")
 
     def _request_version(self) -> None:

@@ -88,9 +88,9 @@ def check_vehicle_links(urls: list, system_ids: list, gcs_system_id: int = 255, 
             raise InvalidConfig(f"--sysid {twice} is given twice for vehicles on {url}: the vehicles on one link "
                                 f"are told apart by their system ids, one each")
         if mocap:
-            raise InvalidConfig(f"--connect {url} for vehicles {numbers} with --mocap: a pose (VISION_POSITION_ESTIMATE, "
-                                f"ODOMETRY) has no target system, so every autopilot on that link would fuse every "
-                                f"vehicle's; indoors give each vehicle its own link")
+            raise InvalidConfig(f"--connect {url} for vehicles {numbers} with --mocap: a pose "
+                                f"(VISION_POSITION_ESTIMATE, ODOMETRY) has no target system, so every autopilot on "
+                                f"that link would fuse every vehicle's; indoors give each vehicle its own link")
         if not device.startswith("tcp:"):
             raise InvalidConfig(f"--connect {url} for vehicles {numbers}: only a TCP link (tcp:HOST:PORT, e.g. a "
                                 f"mavlink-router TCP server) can be opened once per vehicle; give each vehicle its "
