@@ -126,6 +126,7 @@ def test_a_team_behind_one_router_learns_the_room_each_vehicle_flown_by_its_own_
 
 @pytest.mark.sitl
 @pytest.mark.xdist_group("sitl-ardupilot")
+@pytest.mark.leaves_room  # vehicle 1 may end on the 3x3 room's top row, outside the tests' 3x2 room
 def test_two_arducopters_behind_one_router_learn_the_room_by_their_system_ids(root, autopilots):
     """The same on ArduCopter's own firmware: the session's shared vehicle (system 1) and one booted with
     MAV_SYSID 2, 2 m east of it in one world, both behind the Router: ArduCopter's own MAVLink routing leaves
