@@ -315,9 +315,11 @@ def test_preflight_wait_says_a_pending_mocap_once_not_at_every_tick_of_its_count
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free port for the mocap to listen on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    v = fleet.start()
+    # set up for external navigation, so that only the poses are pending (and no unreported parameter is waited on)
+    v = fleet.start(*[f for p in ("GPS1_TYPE=0", "VISO_TYPE=1", "EK3_SRC1_POSXY=6", "EK3_SRC1_VELXY=6",
+                                  "EK3_SRC1_POSZ=1", "EK3_SRC1_VELZ=6") for f in ("--param", p)])
     init(root, v.url, ("--mocap", f"udp:{port}"))
-    r = uavq(root, "preflight", "s", "--wait", "4")
+    r = uavq(root, "preflight", "s", "--wait", "2")
     assert r.returncode == 1, (r.stdout, r.stderr)
     waiting = [ln for ln in r.stderr.splitlines() if ln.startswith("waiting: ")]
     assert waiting and any("no pose from mocap" in ln for ln in waiting), r.stderr
