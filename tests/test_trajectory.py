@@ -75,6 +75,23 @@ def test_a_minimum_jerk_move_starts_with_the_vehicle_s_acceleration_and_stays_in
     assert np.abs(np.diff(v, axis=0) - (a[:-1] + a[1:]) / 2 * dt).max() < 1e-3
 
 
+@pytest.mark.parametrize("a0", [(-0.3, -1.0), (0.0, -2.0)])
+def test_a_minimum_jerk_move_never_runs_away_with_a_start_acceleration_the_limits_cannot_absorb(a0):
+    """A vehicle arriving fast (1 m/s) and still accelerating away from the next target (PX4 SITL, its velocity
+    estimate's change over the last ticks): no quintic through that acceleration stays inside the limits, and
+    the slowest one, 23 s long, ran up to 22 m away (the grid's edge clipped it, the move lost 3 s). The move
+    starts from the velocity alone instead: it turns back within the limits and stays near its cells."""
+    p0, v0, target, vmax, amax = (1.0, 1.96), (-0.32, -0.98), (2.0, 2.0), 1.0, 2.0
+    prof = plan_move(p0, v0, target, vmax, amax, a0_mps2=a0)
+    p, v, a = _dense(prof)
+    np.testing.assert_allclose(p[0], p0, atol=1e-12)
+    np.testing.assert_allclose(v[0], v0, atol=1e-12)
+    np.testing.assert_allclose(p[-1], target, atol=1e-9)
+    assert prof.duration_s < 5.0, prof.duration_s
+    assert np.linalg.norm(p - np.array(target), axis=1).max() < 1.5  # from 1.0 m away at the start
+    assert np.linalg.norm(v, axis=1).max() <= math.hypot(*v0) * 1.01 and np.linalg.norm(a, axis=1).max() <= amax * 1.01
+
+
 def test_a_lead_streams_the_profile_ahead_and_a_vehicle_on_the_profile_never_falls_back():
     """``lead_s``: the setpoint is the profile's at t + lead (for an autopilot that lags its setpoint); a vehicle
     exactly on the profile (at t) never falls back although the setpoint runs more than ``behind_m`` ahead of it,

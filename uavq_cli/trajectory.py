@@ -70,16 +70,15 @@ class MinimumJerk:
         amax = max(max_accel_mps2, float(np.linalg.norm(a0)))
         lo = max(_MJ_PEAK_SPEED * dist / vmax, math.sqrt(_MJ_PEAK_ACCEL * dist / amax),
                  float(np.linalg.norm(v0)) / amax, 1e-3)
-        # the first of lo·1.01^k inside the limits (≈ the shortest): most moves meet it in the first few
-        duration = None
-        for first, end in ((0, 8), (8, 64), (64, 256)):
-            durations = lo * 1.01 ** np.arange(first, end)
-            ok = np.flatnonzero(_within(_quintic(p0, v0, a0, pf, durations), durations, vmax, amax))
-            if ok.size:
-                duration = float(durations[ok[0]])
-                break
-        if duration is None:  # (not met: 1.01^256 ≈ 13 times the bound) the slowest candidate, always gentle
-            duration = float(durations[-1])
+        duration = _shortest_within(p0, v0, a0, pf, lo, vmax, amax)
+        if duration is None and a0.any():
+            # a start acceleration the limits cannot absorb (a vehicle accelerating away from the target): a
+            # longer quintic only carries it further (its term grows with T², seen on PX4 SITL as a 23 s profile
+            # that ran 2.4 m the wrong way, to the grid's edge), so the move starts from the velocity alone
+            a0 = np.zeros_like(p0)
+            duration = _shortest_within(p0, v0, a0, pf, lo, vmax, amax)
+        if duration is None:  # (not met: 1.01^256 ≈ 13 times the bound) the slowest candidate
+            duration = lo * 1.01 ** 255
         self.duration_s = duration
         self._flat = len(p0) == 2
         it = self._inv_t = 1.0 / duration
@@ -135,6 +134,17 @@ def _evaluator(axes: tuple, duration_s: float, inv_t: float, rest: Setpoint, fla
                 (xa0 + u * (xa1 + u * (xa2 + u * xa3)), ya0 + u * (ya1 + u * (ya2 + u * ya3)),
                  za0 + u * (za1 + u * (za2 + u * za3))))
     return at
+
+
+def _shortest_within(p0, v0, a0, pf, lo: float, vmax: float, amax: float):
+    """The first duration of lo·1.01^k (k < 256) whose quintic stays inside the limits (≈ the shortest: most
+    moves meet it in the first few), or None."""
+    for first, end in ((0, 8), (8, 64), (64, 256)):
+        durations = lo * 1.01 ** np.arange(first, end)
+        ok = np.flatnonzero(_within(_quintic(p0, v0, a0, pf, durations), durations, vmax, amax))
+        if ok.size:
+            return float(durations[ok[0]])
+    return None
 
 
 def _quintic(p0, v0, a0, pf, T: np.ndarray) -> np.ndarray:
