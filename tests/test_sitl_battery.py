@@ -33,6 +33,14 @@ FULL_PCT = 95        # a battery this full or fuller counts as a fresh one (a sh
 # PX4 is armed about 300 s for the same room, 87 % of such a pack, over the 75 % above the minimum, measured.)
 PX4_DRAIN_S = 600
 MIN_LEFT_PCT = 25.0  # the session's battery minimum (uavq's default --battery-min): the whole run stays above it
+# The flight altitude per firmware (m above the floor): uavq's default 1 m, but 2 m on PX4 SIH, whose height
+# estimate wanders from the truth by -0.4..+0.6 m over this 4-minute flight (SIH's ground truth, its
+# HIL_STATE_QUATERNION, against LOCAL_POSITION_NED, measured on a loaded 2-core machine). At 1 m the vehicle
+# then touches SIH's ground while PX4 holds it "1 m up": SIH holds a grounded vehicle still (truth velocity 0 for
+# 24 s, the estimate meanwhile drifting to 1.8 m up), PX4's land detector still says in air, and a move times out
+# 1.0-1.3 m short (2 of 4 PX4 lanes here, a 24 s grounding in a third; once in CI, in fly-policy). A lab flying a
+# barometric height this low would touch its floor too: it flies higher.
+ALTITUDE_M = {"ardupilot": "1", "px4": "2"}
 
 
 def battery_and_clock(ap) -> tuple[int, int]:
@@ -82,7 +90,7 @@ class BatteryWatch:
 def test_the_paper_s_room_is_proved_optimal_and_flown_on_one_battery(root, autopilots, firmware):
     ap = autopilots(firmware)
     r = uavq(root, "init", "p", "--planning", "rmax", "--epsilon", "0", "--move", "trajectory",
-             "--backend", "mavlink", "--connect", ap.url)
+             "--altitude", ALTITUDE_M[firmware], "--backend", "mavlink", "--connect", ap.url)
     assert r.returncode == 0, r.stderr
     set_fence(root, firmware, "p")
     with open_session(root, "p") as s:  # the paper's room: uavq's defaults
