@@ -34,12 +34,13 @@ FULL_PCT = 95        # a battery this full or fuller counts as a fresh one (a sh
 PX4_DRAIN_S = 600
 MIN_LEFT_PCT = 25.0  # the session's battery minimum (uavq's default --battery-min): the whole run stays above it
 # The flight altitude per firmware (m above the floor): uavq's default 1 m, but 2 m on PX4 SIH, whose height
-# estimate wanders from the truth by -0.4..+0.6 m over this 4-minute flight (SIH's ground truth, its
-# HIL_STATE_QUATERNION, against LOCAL_POSITION_NED, measured on a loaded 2-core machine). At 1 m the vehicle
-# then touches SIH's ground while PX4 holds it "1 m up": SIH holds a grounded vehicle still (truth velocity 0 for
-# 24 s, the estimate meanwhile drifting to 1.8 m up), PX4's land detector still says in air, and a move times out
-# 1.0-1.3 m short (2 of 4 PX4 lanes here, a 24 s grounding in a third; once in CI, in fly-policy). A lab flying a
-# barometric height this low would touch its floor too: it flies higher.
+# estimate reads 0.5-0.7 m above the truth in flight (median over a training flight; 95th percentile 1.1-1.35 m;
+# SIH's ground truth, its HIL_STATE_QUATERNION, against LOCAL_POSITION_NED from the floor taken at takeoff, on a
+# loaded 2-core machine). At 1 m the vehicle flew a median 0.30 m up and touched SIH's ground while PX4 held it
+# "1 m up": SIH holds a grounded vehicle still (truth velocity 0 for 24 s), PX4's land detector still says in
+# air, and a move times out 1.0-1.3 m short (2 of 4 PX4 lanes here; once in CI, in fly-policy). At 2 m: a median
+# 1.45 m, never lower than 0.69 m in 99 % of the flight. A lab flying a barometric height this low would touch
+# its floor too: it flies higher.
 ALTITUDE_M = {"ardupilot": "1", "px4": "2"}
 
 
