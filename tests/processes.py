@@ -59,3 +59,32 @@ def kill_after_said(argv: list[str], n: int, env: dict) -> int:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(30)
     return said
+
+
+class Background:
+    """A daemon thread running :meth:`_run` while a ``with`` block runs: at the block's end ``_stop`` is set,
+    the thread is waited for (up to ``JOIN_S``) and :meth:`_close` runs (a link or a socket closed).
+    ``_run`` loops until ``self._stop`` is set."""
+
+    JOIN_S = 10.0
+
+    def __init__(self):
+        import threading
+
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        pass
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(self.JOIN_S)
+        self._close()

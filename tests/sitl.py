@@ -57,6 +57,8 @@ from typing import Optional
 
 import pytest
 
+from processes import Background
+
 ENV_ARDUCOPTER, ENV_ARDUCOPTER_PARM, ENV_PX4 = "UAVQ_ARDUCOPTER_SITL", "UAVQ_ARDUCOPTER_PARM", "UAVQ_PX4_SITL"
 SPEEDUP = {"ardupilot": 10.0, "px4": 4.0}
 HOME = "-35.363261,149.165230,584,353"  # ArduPilot's test field (CMAC)
@@ -882,7 +884,6 @@ class SharedAutopilots:
             self.release(firmware)
 
 
-
 # ---------------------------------------------------------------------------------------------- a team's world
 
 EARTH_RADIUS_M = 6_378_137.0  # WGS-84's equatorial radius: metres per radian of latitude, near enough at 3 m apart
@@ -899,13 +900,14 @@ def home_offset(lat_deg: float, lon_deg: float, alt_m: float, north_m: float, ea
     return f"{lat:.9f},{lon:.9f},{alt_m:g},{heading_deg:g}"
 
 
-class WorldPositions:
+class WorldPositions(Background):
     """A vehicle's own position in the world while uavq flies it: GLOBAL_POSITION_INT streamed on the test's
     link (asked for with MAV_CMD_SET_MESSAGE_INTERVAL, which ArduPilot applies to that link alone), read on a
     thread into ``samples``: (wall time received, north m, east m, v_north m/s, v_east m/s), north and east
     from ``origin`` (LAT, LON in degrees) on a flat earth. A context manager; the link is closed after."""
 
     def __init__(self, ap: "Autopilot", origin: tuple[float, float], rate_hz: float = 10.0):
+        super().__init__()
         self.link = ap.aux()
         self.origin = origin
         self.samples: list[tuple[float, float, float, float, float]] = []
@@ -913,8 +915,6 @@ class WorldPositions:
         self.link.conn.mav.command_long_send(self.link.conn.target_system, self.link.conn.target_component,
                                              m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                                              1e6 / rate_hz, 0, 0, 0, 0, 0)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
     def ne_m(self, lat_e7: int, lon_e7: int) -> tuple[float, float]:
         import math
@@ -931,13 +931,7 @@ class WorldPositions:
             n, e = self.ne_m(msg.lat, msg.lon)
             self.samples.append((time.monotonic(), n, e, msg.vx / 100.0, msg.vy / 100.0))
 
-    def __enter__(self) -> "WorldPositions":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(10.0)
+    def _close(self) -> None:
         self.link.close()
 
 

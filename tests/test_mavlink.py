@@ -18,6 +18,7 @@ import time
 import pytest
 
 from mavlink_helpers import REPO, bounded_fleet, fly_laps_until_it_fails, room_config
+from processes import Background
 from uavq_cli.config import build_config
 from uavq_cli.errors import BackendError, MoveFailed
 from uavq_cli.records import StopReason
@@ -108,7 +109,7 @@ def test_mavsim_help_and_sigterm(fleet):
 
 
 # ---------------------------------------------------------------- whole flights
-class SchedulingStalls:
+class SchedulingStalls(Background):
     """While the block runs: the longest time this process went unscheduled, in wall seconds. A thread asks to
     sleep 5 ms at a time and keeps the most it overslept: the machine's scheduling (the whole process off its
     cores), which no code of uavq's causes, plus at most a GIL switch interval (5 ms) behind uavq's own thread.
@@ -116,11 +117,11 @@ class SchedulingStalls:
     not counted."""
 
     TICK_S = 0.005
+    JOIN_S = 5.0
 
     def __init__(self):
+        super().__init__()
         self.max_s = 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         before = time.monotonic()
@@ -128,14 +129,6 @@ class SchedulingStalls:
             now = time.monotonic()
             self.max_s = max(self.max_s, now - before - self.TICK_S)
             before = now
-
-    def __enter__(self) -> "SchedulingStalls":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
 
 
 # The longest gap between two setpoints while flying on them, in the vehicle's time: a setpoint is flown on until

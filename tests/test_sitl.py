@@ -24,7 +24,6 @@ import socket
 import statistics
 import struct
 import subprocess
-import threading
 import time
 from contextlib import contextmanager
 from typing import Optional
@@ -32,6 +31,7 @@ from typing import Optional
 import pytest
 
 from conftest import run_uavq, subprocess_env, uavq_argv
+from processes import Background
 from sitl import Autopilot, companion_priority, companion_thread_priority
 from uavq_cli.session import open_session
 
@@ -434,34 +434,29 @@ def test_the_geofence_lands_a_vehicle_whose_position_leaves_the_room(root, autop
     assert assert_every_committed_move_arrived(root) >= 2
 
 
-class StillPoses:
+class StillPoses(Background):
     """A mocap source on a free UDP port: the one-line format, 50 poses a second of a body standing still at
     the room's origin, from a thread at the companion's priority. A preflight without ``--wait`` gives the
     mocap up to 3 s to send its first poses (a rate window) and reports as soon as it has them: with nothing
     sent it waits the 3 s out, twice per test here."""
 
+    JOIN_S = 5.0
+
     def __init__(self):
+        super().__init__()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         probe.bind(("127.0.0.1", 0))
         self.port = probe.getsockname()[1]
         probe.close()  # uavq binds it; the poses go there
         self.source = f"udp:127.0.0.1:{self.port}"
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         companion_thread_priority()
         while not self._stop.wait(0.02):
             self._sock.sendto(f"uav {time.monotonic():.4f} 0 0 0 1 0 0 0".encode(), ("127.0.0.1", self.port))
 
-    def __enter__(self) -> "StillPoses":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
+    def _close(self) -> None:
         self._sock.close()
 
 

@@ -18,10 +18,10 @@ battery is not full, at the suite's speed-up.
 from __future__ import annotations
 
 import re
-import threading
 
 import pytest
 
+from processes import Background
 from test_sitl import FIRMWARES, assert_landed_and_disarmed, autopilots, set_fence, uavq  # noqa: F401 (a fixture)
 from uavq_cli.session import open_session
 
@@ -53,17 +53,16 @@ def battery_and_clock(ap) -> tuple[int, int]:
         link.close()
 
 
-class BatteryWatch:
+class BatteryWatch(Background):
     """While uavq flies: the vehicle's own battery (SYS_STATUS) and clock (SYSTEM_TIME), asked on the test's
     link about twice a second of wall time. Keeps the lowest charge seen and whether the clock ever went
     back (a reboot). A context manager: the link is closed when the command is done."""
 
     def __init__(self, ap):
+        super().__init__()
         self.link = ap.aux()
         self.first_pct, self.lowest_pct, self.samples, self.clock_went_back = None, 101, 0, False
         self._last_ms = -1
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         while not self._stop.wait(0.5):
@@ -77,13 +76,7 @@ class BatteryWatch:
             self.clock_went_back |= ms < self._last_ms
             self._last_ms = ms
 
-    def __enter__(self) -> "BatteryWatch":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(10.0)
+    def _close(self) -> None:
         self.link.close()
 
 
