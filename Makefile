@@ -28,9 +28,9 @@ demo: $(STAMP)
 # cores: the mavsim tests mostly wait on their simulators' clocks, so a fourth worker overlaps them (265 s
 # against 295 s with three, measured). The 15 slowest tests are printed at the end, so a slow one shows where
 # it was added; -rs prints every skipped test's reason (without the firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py; UAVQ_TEST_TMP=DIR to move
-# them). On 2026-12-25 a quiet fresh clone's .ci/run: 1155 tests in 302-331 s of pytest's time on 2 cores (building
+# them). On 2026-12-25 a quiet fresh clone's .ci/run: 1155 tests in 302-346 s of pytest's time on 2 cores (building
 # the venv adds about 30 s), over the 5-minute budget and CPU-bound; 250 s without the firmware (README). Five
-# workers measured 332 s against four's 302-331 s.
+# workers measured 332 s against four's 302-346 s.
 WORKERS ?= 4
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
 
