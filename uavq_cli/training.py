@@ -394,7 +394,7 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
     and the run ends (or sooner, at its usual stop) with the loss as its error. Ctrl-C lands
     every vehicle, committing the moves that landed."""
     from .backend import Fleet
-    from .records import LostRecord, ReturnRecord
+    from .records import LostRecord
 
     if not isinstance(fleet, Fleet):  # a plain list of backends: flown one after another
         fleet = Fleet(fleet)
@@ -455,25 +455,16 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
             failed = [(m, o) for m, o in zip(moves, outcomes) if not isinstance(o, Move)]
             for m, _ in failed:
                 session.rewind_rng(m.v)  # the move never happened: its draws are undone too
-            flown.sort(key=lambda mm: (mm[1].flight_time_s, mm[0].v))  # the order they land in
             # the round's records (its steps, returns and losses, in landing order) are one group: each written
             # and applied as it comes, all made durable by one fsync as it ends (Session.group)
             with session.group():
-                for i, (m, move) in enumerate(flown):
-                    plan = ([(o.v + 1, o.a) for o, _ in sorted(flown[i + 1:], key=lambda mm: mm[0].v)]
-                            if i == 0 and fresh else ())
+                for m, record in commits_of_round(session, flown, fresh):
                     if not m.learning:
-                        session.commit_return(ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
-                                                           VehicleState(move.end_pos_m, move.end_vel_mps),
-                                                           session.team_tag(m.v, plan)))
                         continue
-                    t = session.tracks[m.v]
-                    episode = t.episode
-                    record = commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan)
                     result.steps += 1
                     cb.on_step(session, record)
                     if m.done:
-                        result.episodes_finished.append(episode)
+                        result.episodes_finished.append(record.episode)
                         cb.on_episode(session, session.episodes[-1])
                 rnd = session.round if flown else session.round + 1  # the round the lost vehicles flew in
                 for m, exc in failed:
@@ -527,29 +518,33 @@ def train_team(session: Session, fleet, episodes: int = 1, max_steps: Optional[i
     return result
 
 
-def commit_round(session: Session, flown: Sequence[tuple[TeamMove, object]], fresh: bool = True) -> list:
-    """Commit a team's flown round ``flown`` (``(TeamMove, Move)`` pairs) as :func:`train_team` does: in the
-    order the moves land (their flight times, ties by vehicle), the first carrying, when the round is
-    ``fresh`` (not the rest of a round a kill interrupted), the plan of the others still in flight; a return
-    move as a ``return`` record, a learning one through :func:`commit_flown_step`, all in one group
-    (:meth:`~uavq_cli.session.core.Session.group`: one fsync for the round). The committed records, in
-    that order. (The PettingZoo environment, :mod:`uavq_cli.env_parallel`, commits its rounds here.)"""
+def commits_of_round(session: Session, flown: Sequence[tuple[TeamMove, object]], fresh: bool = True):
+    """Commit a team's flown round ``flown`` (``(TeamMove, Move)`` pairs), yielding each ``(TeamMove,
+    record)`` as it is committed: in the order the moves land (their flight times, ties by vehicle), the first
+    carrying, when the round is ``fresh`` (not the rest of a round a kill interrupted), the plan of the others
+    still in flight; a return move as a ``return`` record, a learning one through :func:`commit_flown_step`.
+    Iterate it inside :meth:`~uavq_cli.session.core.Session.group` (one fsync for the round)."""
     from .records import ReturnRecord
 
     order = sorted(flown, key=lambda mm: (mm[1].flight_time_s, mm[0].v))
-    out = []
-    with session.group():  # one fsync for the round (Session.group)
-        for i, (m, move) in enumerate(order):
-            plan = ([(o.v + 1, o.a) for o, _ in sorted(order[i + 1:], key=lambda mm: mm[0].v)]
-                    if i == 0 and fresh else ())
-            if m.learning:
-                out.append(commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan))
-            else:
-                rec = ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
-                                   VehicleState(move.end_pos_m, move.end_vel_mps), session.team_tag(m.v, plan))
-                session.commit_return(rec)
-                out.append(rec)
-    return out
+    for i, (m, move) in enumerate(order):
+        plan = ([(o.v + 1, o.a) for o, _ in sorted(order[i + 1:], key=lambda mm: mm[0].v)]
+                if i == 0 and fresh else ())
+        if m.learning:
+            yield m, commit_flown_step(session, m.s, m.a, m.s2, m.r, m.done, move, m.v, plan)
+        else:
+            rec = ReturnRecord(m.s, m.s2, m.a, round(move.flight_time_s, 6),
+                               VehicleState(move.end_pos_m, move.end_vel_mps), session.team_tag(m.v, plan))
+            session.commit_return(rec)
+            yield m, rec
+
+
+def commit_round(session: Session, flown: Sequence[tuple[TeamMove, object]], fresh: bool = True) -> list:
+    """:func:`commits_of_round` in one group (one fsync for the round), as :func:`train_team` commits a round:
+    the committed records, in landing order. (The PettingZoo environment, :mod:`uavq_cli.env_parallel`,
+    commits its rounds here.)"""
+    with session.group():
+        return [rec for _, rec in commits_of_round(session, flown, fresh)]
 
 
 def _begin_team(session: Session, fleet, info) -> None:
