@@ -5,6 +5,8 @@ MAVLink router on a bad link would: chosen message kinds (``COMMAND_ACK`` of one
 ``COMMAND_LONG`` carrying one command, ...), the n-th of a kind, or a random fraction with a seed.
 Frames are cut out of the byte stream (MAVLink 1 and 2, signed or not) and dropped whole; nothing is
 rewritten. Every drop is recorded (:attr:`Relay.dropped`) so a test can check that its fault happened.
+A :meth:`Relay.stall` holds every frame, both ways, for a while and then delivers them all in one burst, as
+a radio link that buffers through a fade (or a router starved of CPU) does.
 
 - :meth:`Relay.tcp` listens on 127.0.0.1 (port 0: the OS picks; :attr:`Relay.url` is uavq's
   ``tcp:127.0.0.1:PORT``) and opens a connection to the vehicle's TCP port for each client it accepts
@@ -26,6 +28,7 @@ import random
 import select
 import socket
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -60,6 +63,27 @@ def command_is(command: int) -> Callable:
 def mode_is(custom_mode_param2: float) -> Callable:
     """``where`` for a MAV_CMD_DO_SET_MODE asking for that param2 (ArduPilot's mode, PX4's main mode)."""
     return lambda m: m.command == mav.MAV_CMD_DO_SET_MODE and int(m.param2) == int(custom_mode_param2)
+
+
+@dataclass
+class Stall:
+    """Once the ``nth`` frame of ``kind`` has gone ``way``, hold every frame (both ways) for ``seconds`` of wall
+    time, then deliver them in order. :attr:`began` / :attr:`ended` (monotonic s) say that it happened."""
+
+    way: str
+    kind: str
+    nth: int
+    seconds: float
+    seen: int = 0
+    began: Optional[float] = None
+    ended: Optional[float] = None
+    msg_id: int = field(init=False)
+
+    def __post_init__(self):
+        self.msg_id = getattr(mav, f"MAVLINK_MSG_ID_{self.kind}")
+
+    def holding(self, now: float) -> bool:
+        return self.began is not None and now < self.began + self.seconds
 
 
 @dataclass
@@ -119,6 +143,7 @@ class Relay:
         self.priority = priority  # called first in the relay's thread (tests/sitl.py companion_thread_priority)
         self.rules: list[Drop] = []
         self.loss: Optional[Loss] = None
+        self.stalls: list[Stall] = []
         #: every dropped frame: (way, message type, the decoded message or None)
         self.dropped: list[tuple[str, str, object]] = []
         self.url = ""
@@ -144,6 +169,24 @@ class Relay:
         with self._lock:
             self._watches.append((way, getattr(mav, f"MAVLINK_MSG_ID_{kind}"), where, seen))
         return seen
+
+    def stall(self, way: str, kind: str, nth: int, seconds: float) -> Stall:
+        """Hold everything for ``seconds`` once the ``nth`` ``kind`` has gone ``way`` (TCP; see :class:`Stall`)."""
+        rule = Stall(way, kind, nth, seconds)
+        with self._lock:
+            self.stalls.append(rule)
+        return rule
+
+    def _holding(self) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            held = False
+            for st in self.stalls:
+                if st.holding(now):
+                    held = True
+                elif st.began is not None and st.ended is None:
+                    st.ended = now
+            return held
 
     def random_loss(self, fraction: float, seed: int) -> Loss:
         with self._lock:
@@ -171,6 +214,11 @@ class Relay:
                     msg = msg if msg is not None else self._decode(frame)
                     if msg is not None and (where_w is None or where_w(msg)):
                         seen.append(msg)
+            for st in self.stalls:
+                if st.began is None and st.way == way and st.msg_id == msg_id:
+                    st.seen += 1
+                    if st.seen == st.nth:
+                        st.began = time.monotonic()
             for rule in self.rules:
                 if rule.way != way or rule.msg_id != msg_id:
                     continue
@@ -214,11 +262,19 @@ class Relay:
         if self.priority is not None:
             self.priority()
         pairs: dict[socket.socket, tuple[socket.socket, str, _Splitter]] = {}
+        held: dict[socket.socket, list[bytes]] = {}  # what a stall holds back, per socket it goes to
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select([listener, *pairs], [], [], 0.1)
+                ready, _, _ = select.select([listener, *pairs], [], [], 0.02 if held else 0.1)
             except (OSError, ValueError):
                 return
+            if held and not self._holding():  # the stall is over: everything it held, in one burst
+                for sock, chunks in held.items():
+                    try:
+                        sock.sendall(b"".join(chunks))
+                    except OSError:
+                        pass
+                held.clear()
             for s in ready:
                 if s is listener:
                     try:
@@ -244,7 +300,9 @@ class Relay:
                         c.close()
                     continue
                 out = self._filter(way, splitter, data)
-                if out:
+                if out and (other in held or self._holding()):
+                    held.setdefault(other, []).append(out)
+                elif out:
                     try:
                         other.sendall(out)
                     except OSError:

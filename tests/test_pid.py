@@ -113,3 +113,31 @@ def test_frame_round_trip(yaw_deg):
         b = inertial_to_body(*v, yaw)
         assert math.hypot(*b) == pytest.approx(math.hypot(*v), abs=1e-12)  # a rotation keeps speed
         assert body_to_inertial(*b, yaw) == pytest.approx(v, abs=1e-12)
+
+
+def test_a_gap_between_ticks_is_not_move_time_but_a_move_that_never_arrives_still_times_out():
+    """flight.MoveController's max_gap_s: 40 s without a tick (a stalled loop) does not end the move; its
+    dwell inside d afterwards does. The time it spends supervising still counts: a vehicle that stays
+    outside d times out 30 s of ticks later, gap or no gap."""
+    from uavq_cli.flight import MoveController
+
+    mc = MoveController(PID(0.8, 0.0, 0.9, 1.0), (1.0, 0.0), 0.3, 0.2, 30.0, max_gap_s=1.0)
+    for k in range(10):
+        assert mc.tick(0.05 * k, 0.05 * k, 0.0) is not None
+    t = 40.0
+    while mc.tick(t, 1.0, 0.0) is not None:  # the gap, then inside d: arrives after the dwell
+        t += 0.05
+    assert 40.2 <= t < 40.3
+
+    mc = MoveController(PID(0.8, 0.0, 0.9, 1.0), (1.0, 0.0), 0.3, 0.2, 30.0, max_gap_s=1.0)
+    t = 0.0
+    with pytest.raises(TimeoutError):
+        while t < 200.0:
+            mc.tick(t, 0.0, 0.0)
+            t += 40.0 if abs(t - 5.0) < 1e-9 else 0.05
+    assert 70.0 < t < 71.0  # 30 s of ticks after a 40 s gap
+
+    old = MoveController(PID(0.8, 0.0, 0.9, 1.0), (1.0, 0.0), 0.3, 0.2, 30.0)  # without: the gap is move time
+    old.tick(0.0, 0.0, 0.0)
+    with pytest.raises(TimeoutError):
+        old.tick(40.0, 1.0, 0.0)

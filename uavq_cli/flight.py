@@ -33,16 +33,22 @@ class MoveController:
     ``tick(t_s, x_m, y_m, z_m)`` returns the inertial velocity command ``(vx, vy, vz)`` (m/s) to send, or None
     once the vehicle has stayed within ``radius_m`` of the target for ``dwell_s``; in a flat room ``z_m`` is
     left out and the command's vz is 0. It raises TimeoutError after ``timeout_s`` of move time without
-    arriving. A flat room is one level flown at a constant altitude: its third axis is 0 throughout, which
-    adds exact zeros to every sum, so x and y carry the floats a 2-D controller computes.
+    arriving. With ``max_gap_s``, the time between two ticks further apart than that is not move time: the
+    loop was not supervising the move (a companion computer that stalled, a link that held its samples back
+    and delivered them in one burst; at a SITL's 10x a 3 s stall is 30 s of the vehicle's clock), so it
+    extends the timeout instead of ending a move the vehicle may well have flown meanwhile.
+
+    A flat room is one level flown at a constant altitude: its third axis is 0 throughout, which adds exact
+    zeros to every sum, so x and y carry the floats a 2-D controller computes.
     """
 
     __slots__ = ("pid", "tx", "ty", "tz", "flat", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory",
-                 "last_t", "record_every", "n")
+                 "last_t", "record_every", "n", "max_gap_s")
 
     def __init__(self, pid: PID, target_m: tuple[float, ...], radius_m: float, dwell_s: float,
-                 timeout_s: float, record_every: int = 1):
-        """``record_every``: keep every n-th position sample in the trajectory (and always the last)."""
+                 timeout_s: float, record_every: int = 1, max_gap_s: float | None = None):
+        """``record_every``: keep every n-th position sample in the trajectory (and always the last);
+        ``max_gap_s``: see the class docstring (None: every second between ticks is move time)."""
         self.pid = pid
         pid.reset()
         self.flat = len(target_m) == 2
@@ -56,6 +62,7 @@ class MoveController:
         self.trajectory: list[tuple[int, ...]] = []
         self.record_every = max(1, int(record_every))
         self.n = 0
+        self.max_gap_s = max_gap_s
 
     def _sample(self, rel: float, x_m: float, y_m: float, z_m: float) -> tuple[int, ...]:
         if self.flat:
@@ -68,6 +75,8 @@ class MoveController:
         rel = t_s - self.t0
         dt = 0.0 if self.last_t is None else t_s - self.last_t
         self.last_t = t_s
+        if self.max_gap_s is not None and dt > self.max_gap_s:
+            self.timeout_s += dt
         recorded = self.n % self.record_every == 0
         self.n += 1
         if recorded:  # (written out, not a call: this runs on every other control tick)

@@ -70,6 +70,10 @@ TRIM_BOUND_CELLS = 0.4
 # from the latest control ticks; none when those are older than ACCEL_WINDOW_MAX_S (a pause, a hold)
 ACCEL_WINDOW_S = 0.1
 ACCEL_WINDOW_MAX_S = 0.4
+# two control ticks further apart than this (vehicle s; ten samples at the minimum rate) had no supervision
+# between them: that time does not count towards the move's timeout (flight.MoveController's max_gap_s). A
+# stream under the minimum rate is the hold's (_hold_while_slow); a link silent for link_timeout_s is lost
+UNSUPERVISED_GAP_S = 10.0 / MIN_POSITION_RATE_HZ
 
 
 class Mover:
@@ -179,7 +183,8 @@ class Mover:
         target_m = self.target_m(cell)
         self.hold_m = target_m  # a gap in the stream (a commit) hovers towards the target, then over it
         self.link.pump(0.0)  # drain: control only on fresh samples (and plan from the latest)
-        mc = MoveController(self._steer(target_m), target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s)
+        mc = MoveController(self._steer(target_m), target_m, ctl.radius_m, ctl.dwell_s, ctl.move_timeout_s,
+                            max_gap_s=UNSUPERVISED_GAP_S)
         try:
             pos = self._fly(mc, cell, target_m)
         finally:
