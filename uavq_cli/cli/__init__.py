@@ -14,6 +14,9 @@ def main() -> None:
     process is the command, so once it has ended a further Ctrl-C is ignored (``common.command_ended``; not
     in a process that calls ``program.main`` itself, such as a test's, whose later children would inherit an
     ignored SIGINT)."""
+    from .. import one_blas_thread
+
+    one_blas_thread()
     try:
         from .common import CONSOLE_SCRIPT
         from .program import main as program_main

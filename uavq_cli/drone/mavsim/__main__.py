@@ -2,7 +2,10 @@
 
 import sys
 
-from .server import main
-
 if __name__ == "__main__":  # importing the package's modules (tests walk them all) runs nothing
+    from ... import one_blas_thread
+
+    one_blas_thread()  # (before numpy: the server imports it)
+    from .server import main
+
     sys.exit(main())
