@@ -626,6 +626,16 @@ PX4_SETTLE_MS = 5_000       # a fresh PX4 is handed over once its clock has run 
 # the tests' rooms are 3x2 cells of 1 m; PX4 SITL's takeoff wanders more than ArduCopter's (docs/drone.md),
 # so its rooms get a 1 m fence margin
 FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
+# The flight altitude per firmware (m above the floor): uavq's default 1 m, but 2 m on PX4 SIH, whose height
+# estimate reads 0.5-0.7 m above the truth in flight (median over a training flight; 95th percentile 1.1-1.35 m;
+# SIH's ground truth, its HIL_STATE_QUATERNION, against LOCAL_POSITION_NED from the floor taken at takeoff, on a
+# loaded 2-core machine). At 1 m the vehicle flew a median 0.30 m up and touched SIH's ground while PX4 held it
+# "1 m up": SIH holds a grounded vehicle still (truth velocity 0 for 24 s), PX4's land detector still says in
+# air, and a move times out 1.0-1.3 m short (2 of 4 PX4 lanes in the one-battery test; once in CI, in its
+# fly-policy; once in a full run, the link-loss test's first reposition). At 2 m: a median 1.45 m, never lower
+# than 0.69 m in 99 % of the flight. A lab flying a barometric height this low would touch its floor too: it
+# flies higher. Every PX4 session the GPS tests make flies there (a room with levels sets its own).
+ALTITUDE_M = {"ardupilot": 1.0, "px4": 2.0}
 # the real firmware needs its real waits (EKF convergence, pre-arm checks): a session's MAVLink settings
 SITL_WAITS = {"link_timeout_s": 3.0, "heartbeat_timeout_s": 30.0, "command_timeout_s": 10.0,
               "position_timeout_s": 120.0, "prearm_timeout_s": 60.0}

@@ -18,7 +18,7 @@ import math
 import pytest
 
 from mavlink_helpers import TEST_MAVLINK, bounded_fleet
-from sitl import FENCE_MARGIN_M, SITL_WAITS
+from sitl import ALTITUDE_M, FENCE_MARGIN_M, SITL_WAITS
 from uavq_cli.backend import make_backend
 from uavq_cli.config import SessionConfig
 from uavq_cli.errors import BackendError
@@ -40,6 +40,7 @@ def _config(kind: str, firmware: str | None, url: str | None) -> SessionConfig:
         mavlink = dict(TEST_MAVLINK, connect=url, fence_margin_m=FENCE_MARGIN_M[firmware])
         if kind == "sitl":  # the real firmware needs its real waits: EKF convergence, pre-arm checks
             mavlink.update(SITL_WAITS)
+            data["grid"] = {**data["grid"], "altitude_m": ALTITUDE_M[firmware]}  # (PX4 SIH's height: tests/sitl.py)
             # (with the paper's --move pid: flown --move trajectory in a full run on a loaded machine, load 7-9, the
             # reversal 3,2 -> 3,1 on ArduCopter went 1.19 m past its cell's centre and the geofence landed it,
             # 2026-12-25: reported, not yet understood; the other SITL tests fly trajectory)

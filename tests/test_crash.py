@@ -173,9 +173,12 @@ def _sigkill_and_resume(root, cli, seed, episodes, extra, probe_cell):
         # a write short: then the torn tail is ignored by readers and recovered by the next trainer)
         data = journal.read_bytes()
         assert ref_journal.startswith(data)
-        # (the header, then steps; a team's journal holds its vehicles' flights back too)
-        assert after["total_steps"] == data.count(b'{"t":"step"'), (after["total_steps"], len(data), data[-80:])
-        assert data.count(b"\n") - 1 == data.count(b'{"t":"step"') + data.count(b'{"t":"return"')
+        # (the header, then steps; a team's journal holds its vehicles' flights back too). The counts are of
+        # whole lines: Linux ends a write that a SIGKILL interrupts at a page boundary, so a long line can be
+        # torn (seen: a 307200-byte journal, 75 pages of tmpfs, ending mid-trajectory)
+        whole = data[:data.rfind(b"\n") + 1]
+        assert after["total_steps"] == whole.count(b'{"t":"step"'), (after["total_steps"], len(data), data[-80:])
+        assert whole.count(b"\n") - 1 == whole.count(b'{"t":"step"') + whole.count(b'{"t":"return"')
         with open_for_training(root, "crash") as s:
             now = journal.read_bytes()
             assert s.total_steps == after["total_steps"] and now.endswith(b"\n")

@@ -32,7 +32,7 @@ import pytest
 
 from conftest import run_uavq, subprocess_env, uavq_argv
 from processes import Background
-from sitl import Autopilot, companion_priority, companion_thread_priority
+from sitl import ALTITUDE_M, Autopilot, companion_priority, companion_thread_priority
 from uavq_cli.session import open_session
 
 pytestmark = pytest.mark.sitl
@@ -101,6 +101,7 @@ def errors_of(r) -> list[str]:
 FENCE_MARGIN_M = {"ardupilot": None, "px4": "1.0"}
 
 
+
 # The SITL tests fly --move trajectory (the autopilot's own position controller tracks each move: about half
 # the PID's time, issue 30) unless what they test is the paper's PID itself: the level change below flies the
 # paper's default --move pid end to end on both firmwares. A test's own --move in ``extra`` wins (the last given).
@@ -109,7 +110,7 @@ MOVE = ("--move", "trajectory")
 
 def init(root, ap: Autopilot, *extra: str, name: str = "s") -> None:
     r = uavq(root, "init", name, "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url,
-             *MOVE, *extra)
+             "--altitude", f"{ALTITUDE_M[ap.firmware]:g}", *MOVE, *extra)
     assert r.returncode == 0, r.stderr
     set_fence(root, ap.firmware, name)
 

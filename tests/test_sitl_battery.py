@@ -22,6 +22,7 @@ import re
 import pytest
 
 from processes import Background
+from sitl import ALTITUDE_M
 from test_sitl import FIRMWARES, assert_landed_and_disarmed, autopilots, set_fence, uavq  # noqa: F401 (a fixture)
 from uavq_cli.session import open_session
 
@@ -33,15 +34,6 @@ FULL_PCT = 95        # a battery this full or fuller counts as a fresh one (a sh
 # PX4 is armed about 300 s for the same room, 87 % of such a pack, over the 75 % above the minimum, measured.)
 PX4_DRAIN_S = 600
 MIN_LEFT_PCT = 25.0  # the session's battery minimum (uavq's default --battery-min): the whole run stays above it
-# The flight altitude per firmware (m above the floor): uavq's default 1 m, but 2 m on PX4 SIH, whose height
-# estimate reads 0.5-0.7 m above the truth in flight (median over a training flight; 95th percentile 1.1-1.35 m;
-# SIH's ground truth, its HIL_STATE_QUATERNION, against LOCAL_POSITION_NED from the floor taken at takeoff, on a
-# loaded 2-core machine). At 1 m the vehicle flew a median 0.30 m up and touched SIH's ground while PX4 held it
-# "1 m up": SIH holds a grounded vehicle still (truth velocity 0 for 24 s), PX4's land detector still says in
-# air, and a move times out 1.0-1.3 m short (2 of 4 PX4 lanes here; once in CI, in fly-policy). At 2 m: a median
-# 1.45 m, never lower than 0.69 m in 99 % of the flight. A lab flying a barometric height this low would touch
-# its floor too: it flies higher.
-ALTITUDE_M = {"ardupilot": "1", "px4": "2"}
 
 
 def battery_and_clock(ap) -> tuple[int, int]:
@@ -84,7 +76,7 @@ class BatteryWatch(Background):
 def test_the_paper_s_room_is_proved_optimal_and_flown_on_one_battery(root, autopilots, firmware):
     ap = autopilots(firmware)
     r = uavq(root, "init", "p", "--planning", "rmax", "--epsilon", "0", "--move", "trajectory",
-             "--altitude", ALTITUDE_M[firmware], "--backend", "mavlink", "--connect", ap.url)
+             "--altitude", f"{ALTITUDE_M[firmware]:g}", "--backend", "mavlink", "--connect", ap.url)
     assert r.returncode == 0, r.stderr
     set_fence(root, firmware, "p")
     with open_session(root, "p") as s:  # the paper's room: uavq's defaults

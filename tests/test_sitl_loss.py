@@ -17,7 +17,7 @@ from __future__ import annotations
 import pytest
 
 from relay import TO_GCS, TO_VEHICLE, Relay, command_is, mode_is
-from sitl import companion_thread_priority
+from sitl import ALTITUDE_M, companion_thread_priority
 from test_sitl import MOVE, FIRMWARES, assert_landed_and_disarmed, autopilots, errors_of, set_fence, uavq  # noqa: F401 (a fixture)
 from uavq_cli.drone.protocol import mav
 
@@ -33,7 +33,7 @@ def relay_to(ap) -> Relay:
 
 def init_through(root, ap, relay: Relay) -> None:
     r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", relay.url,
-             *MOVE)
+             "--altitude", f"{ALTITUDE_M[ap.firmware]:g}", *MOVE)
     assert r.returncode == 0, r.stderr
     set_fence(root, ap.firmware)
 
