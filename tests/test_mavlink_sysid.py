@@ -124,22 +124,35 @@ def test_a_team_behind_one_router_learns_the_room_each_vehicle_flown_by_its_own_
         assert abs(state["e_m"] - want_e) < 0.45 and abs(state["n_m"] - want_n) < 0.45, (state, cell)
 
 
+# Both vehicles of the SITL router test run at 4x, not the shared vehicles' 10x: behind one router every link
+# receives both vehicles' telemetry, and at 10x that is twenty vehicles' worth for uavq to decode per link, and for
+# the test's router thread to copy, on a loaded 2-core machine. There it fell behind (2 of 3 full runs on
+# 2026-12-25): positions reached uavq seconds late, in bursts, moves began with the vehicle already at their
+# target, one lasted 202 s of the vehicle's clock, and both batteries ran out. A real router at 1x carries a tenth.
+ROUTER_SPEEDUP = 4.0
+
+
 @pytest.mark.sitl
 @pytest.mark.xdist_group("sitl-ardupilot")
-@pytest.mark.leaves_room  # vehicle 1 may end on the 3x3 room's top row, outside the tests' 3x2 room
 def test_two_arducopters_behind_one_router_learn_the_room_by_their_system_ids(root, autopilots):
-    """The same on ArduCopter's own firmware: the session's shared vehicle (system 1) and one booted with
-    MAV_SYSID 2, 2 m east of it in one world, both behind the Router: ArduCopter's own MAVLink routing leaves
-    aside what is addressed to the other (tests/test_sitl_team.py flies the pair on a link each)."""
-    from sitl import home_offset
-    from test_sitl import assert_landed_and_disarmed, uavq as sitl_uavq
-    from test_sitl_team import preflight, world_fix
+    """The same on ArduCopter's own firmware: a vehicle with system id 1 and one booted with MAV_SYSID 2, 2 m
+    east of it in one world, both behind the Router: ArduCopter's own MAVLink routing leaves aside what is
+    addressed to the other (tests/test_sitl_team.py flies the pair on a link each)."""
+    from concurrent.futures import ThreadPoolExecutor
 
-    v1 = autopilots("ardupilot")
-    preflight(root, v1, "v1")
-    lat, lon = world_fix(v1)
-    v2 = autopilots("ardupilot", home=home_offset(lat, lon, 584.0, 0.0, 2.0), MAV_SYSID=2)  # cell 3,1
-    preflight(root, v2, "v2")
+    from sitl import HOME, home_offset
+    from test_sitl import assert_landed_and_disarmed, uavq as sitl_uavq
+
+    lat, lon = (float(v) for v in HOME.split(",")[:2])  # where a fresh vehicle stands
+    v1 = autopilots("ardupilot", fresh=True, speedup=ROUTER_SPEEDUP)
+    v2 = autopilots("ardupilot", speedup=ROUTER_SPEEDUP, home=home_offset(lat, lon, 584.0, 0.0, 2.0),
+                    MAV_SYSID=2)  # cell 3,1
+    for ap, name in ((v1, "v1"), (v2, "v2")):
+        assert sitl_uavq(root, "init", name, "--backend", "mavlink", "--connect", ap.url).returncode == 0
+    with ThreadPoolExecutor(2) as pool:  # both EKFs converge at once (a SITL's clock starts with its first link)
+        done = list(pool.map(lambda name: run_uavq(root, "preflight", name, "--wait", "150"), ["v1", "v2"]))
+    for r in done:
+        assert r.returncode == 0, (r.stdout, r.stderr)
     with Router([int(v1.url.rsplit(":", 1)[1]), int(v2.url.rsplit(":", 1)[1])]) as router:
         r = sitl_uavq(root, "init", "t", "--grid", "3x3", "--vehicles", "2", "--start", "1,1", "--start", "3,1",
                       "--planning", "rmax", "--epsilon", "0", "--move", "trajectory", "--backend", "mavlink",

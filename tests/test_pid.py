@@ -117,8 +117,9 @@ def test_frame_round_trip(yaw_deg):
 
 def test_a_gap_between_ticks_is_not_move_time_but_a_move_that_never_arrives_still_times_out():
     """flight.MoveController's max_gap_s: 40 s without a tick (a stalled loop) does not end the move; its
-    dwell inside d afterwards does. The time it spends supervising still counts: a vehicle that stays
-    outside d times out 30 s of ticks later, gap or no gap."""
+    dwell inside d afterwards does. The time it spends supervising still counts, and the gaps extend the
+    timeout by at most its own 30 s: a vehicle that stays outside d times out at 60 s, after 20 s of ticks
+    that followed a 40 s gap."""
     from uavq_cli.flight import MoveController
 
     mc = MoveController(PID(0.8, 0.0, 0.9, 1.0), (1.0, 0.0), 0.3, 0.2, 30.0, max_gap_s=1.0)
@@ -135,7 +136,7 @@ def test_a_gap_between_ticks_is_not_move_time_but_a_move_that_never_arrives_stil
         while t < 200.0:
             mc.tick(t, 0.0, 0.0)
             t += 40.0 if abs(t - 5.0) < 1e-9 else 0.05
-    assert 70.0 < t < 71.0  # 30 s of ticks after a 40 s gap
+    assert 60.0 < t < 60.2  # 5 s of ticks, a 40 s gap (30 s of it not counted), 15 s of ticks
 
     old = MoveController(PID(0.8, 0.0, 0.9, 1.0), (1.0, 0.0), 0.3, 0.2, 30.0)  # without: the gap is move time
     old.tick(0.0, 0.0, 0.0)

@@ -70,7 +70,9 @@ def autopilots(tmp_path, sitl_pool):
               at_origin: bool = False, flies: bool = True, **params) -> Autopilot:
         if not (fresh or params or speedup or home):
             return sitl_pool.get(firmware, at_origin=at_origin, flies=flies)
-        ap = Autopilot(firmware, tmp_path, params, speedup, home)
+        workdir = tmp_path / f"fresh-{len(made) + 1}"  # (two fresh vehicles of one firmware: a directory each)
+        workdir.mkdir()
+        ap = Autopilot(firmware, workdir, params, speedup, home)
         made.append(ap)
         return ap.start()
 

@@ -36,14 +36,16 @@ class MoveController:
     arriving. With ``max_gap_s``, the time between two ticks further apart than that is not move time: the
     loop was not supervising the move (a companion computer that stalled, a link that held its samples back
     and delivered them in one burst; at a SITL's 10x a 3 s stall is 30 s of the vehicle's clock), so it
-    extends the timeout instead of ending a move the vehicle may well have flown meanwhile.
+    extends the timeout instead of ending a move the vehicle may well have flown meanwhile; by at most the
+    timeout's own length in all, so that a link that keeps delivering its samples late still ends the move.
 
     A flat room is one level flown at a constant altitude: its third axis is 0 throughout, which adds exact
     zeros to every sum, so x and y carry the floats a 2-D controller computes.
     """
 
     __slots__ = ("pid", "tx", "ty", "tz", "flat", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory",
-                 "last_t", "record_every", "n", "max_gap_s")
+                 "last_t", "record_every", "n", "max_gap_s",
+                 "gap_allowance_s")
 
     def __init__(self, pid: PID, target_m: tuple[float, ...], radius_m: float, dwell_s: float,
                  timeout_s: float, record_every: int = 1, max_gap_s: float | None = None):
@@ -63,6 +65,7 @@ class MoveController:
         self.record_every = max(1, int(record_every))
         self.n = 0
         self.max_gap_s = max_gap_s
+        self.gap_allowance_s = timeout_s  # (what is left of the extension the gaps may take)
 
     def _sample(self, rel: float, x_m: float, y_m: float, z_m: float) -> tuple[int, ...]:
         if self.flat:
@@ -76,7 +79,9 @@ class MoveController:
         dt = 0.0 if self.last_t is None else t_s - self.last_t
         self.last_t = t_s
         if self.max_gap_s is not None and dt > self.max_gap_s:
-            self.timeout_s += dt
+            extra = min(dt, self.gap_allowance_s)
+            self.gap_allowance_s -= extra
+            self.timeout_s += extra
         recorded = self.n % self.record_every == 0
         self.n += 1
         if recorded:  # (written out, not a call: this runs on every other control tick)
