@@ -634,7 +634,9 @@ FENCE_MARGIN_M = {"ardupilot": 0.5, "px4": 1.0}
 # air, and a move times out 1.0-1.3 m short (2 of 4 PX4 lanes in the one-battery test; once in CI, in its
 # fly-policy; once in a full run, the link-loss test's first reposition). At 2 m: a median 1.45 m, never lower
 # than 0.69 m in 99 % of the flight. A lab flying a barometric height this low would touch its floor too: it
-# flies higher. Every PX4 session the GPS tests make flies there (a room with levels sets its own).
+# flies higher. Every PX4 session the tests make flies there (a room with levels sets its own); indoors too: in
+# one full run the indoor test's second flight found its floor 1.24 m below the local origin (PX4 had said
+# "horizontal position unstable" on the ground) and its first reposition stood still, 1.14 m short, for 30 s.
 ALTITUDE_M = {"ardupilot": 1.0, "px4": 2.0}
 # the real firmware needs its real waits (EKF convergence, pre-arm checks): a session's MAVLink settings
 SITL_WAITS = {"link_timeout_s": 3.0, "heartbeat_timeout_s": 30.0, "command_timeout_s": 10.0,

@@ -23,7 +23,7 @@ import time
 
 import pytest
 
-from sitl import GPS_ORIGIN, companion_thread_priority
+from sitl import ALTITUDE_M, GPS_ORIGIN, companion_thread_priority
 from test_sitl import (MOVE, assert_every_committed_move_arrived, assert_landed_and_disarmed,  # noqa: F401
                        autopilots, set_fence, train_then, uavq)
 from uavq_cli.drone.firmware import firmware_named
@@ -57,7 +57,8 @@ def extnav_vehicle(autopilots, firmware: str):
 
 def init_indoors(root, ap, mocap: str, *extra: str) -> None:
     r = uavq(root, "init", "s", "--grid", "3x2", "--goal", "3,2", "--backend", "mavlink", "--connect", ap.url,
-             "--mocap", mocap, "--gps-origin", GPS_ORIGIN[ap.firmware], *MOCAP_LIMITS, *MOVE, *extra)
+             "--mocap", mocap, "--gps-origin", GPS_ORIGIN[ap.firmware], *MOCAP_LIMITS, *MOVE,
+             "--altitude", f"{ALTITUDE_M[ap.firmware]:g}", *extra)
     assert r.returncode == 0, r.stderr
     set_fence(root, ap.firmware)
 
