@@ -295,6 +295,35 @@ def test_fence_breach_lands_and_commits_nothing(tmp_path, fleet, firmware):
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
+def test_a_vehicle_that_stops_moving_far_from_its_target_ends_the_move_at_once_and_lands(tmp_path, fleet, firmware):
+    """mavsim --snag-after-s: 8 s after arming (in the episode's second or third move) the vehicle stops moving
+    over the ground while its autopilot still says it flies, as PX4 SIH did standing on its floor under a height
+    estimate that read high. uavq ends that move (or the next one) after drones.moves.STILL_S of stillness, not at
+    the 30 s move timeout, says why in one line and lands; nothing half-flown is committed."""
+    from uavq_cli.drone.moves import STILL_S
+
+    root = session(tmp_path)
+    v = fleet.start("--snag-after-s", "8", firmware=firmware)
+    with open_for_training(root, "s") as s:
+        with pytest.raises(TrainingInterrupted) as ei:
+            with MavlinkBackend(s.config, v.url) as backend:
+                train(s, backend, episodes=1)
+        k_committed = s.k
+    said = str(ei.value)
+    assert ei.value.reason == "timeout" and "the vehicle has not moved 0.1 m in" in said, said
+    assert "stands on the floor" in said and "not committed" in said, said
+    s = open_session(root, "s")
+    assert s.k == k_committed and s.total_steps == k_committed
+    s.close()
+    events = v.events()
+    snagged = next(e["t_s"] for e in events if e["event"] == "snagged")
+    landed = next(e["t_s"] for e in events if e["event"] == "land" and e["t_s"] > snagged)
+    assert landed - snagged < 2 * STILL_S + 4.0, (snagged, landed)  # at most a move's arrival, then STILL_S
+    state = v.final_state()
+    assert not state["armed"] and state["d_m"] == 0.0
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
 def test_link_drop_mid_move_abandons_it_and_the_failsafe_lands(tmp_path, fleet, firmware):
     root = session(tmp_path)
     v = fleet.start("--drop-link-after-s", "10", firmware=firmware, transport="udp")

@@ -74,6 +74,14 @@ ACCEL_WINDOW_MAX_S = 0.4
 # between them: that time does not count towards the move's timeout (flight.MoveController's max_gap_s). A
 # stream under the minimum rate is the hold's (_hold_while_slow); a link silent for link_timeout_s is lost
 UNSUPERVISED_GAP_S = 10.0 / MIN_POSITION_RATE_HZ
+# A move whose vehicle has not moved STILL_M over the ground (the room's axes) for STILL_S of supervised flight,
+# while it is more than STILL_FAR_D times d from its target, ends at once instead of at its timeout: the vehicle is
+# standing on something while its autopilot thinks it flies (PX4 SIH, whose height estimate read high, flew "1 m
+# up" on its floor for 24 s, frozen, until the 30 s timeout), or it is caught (a tether, a net). A vehicle near its
+# target with a steady error (a PD settling an offset away) is never judged still: twice d is 0.6 m
+STILL_S = 5.0
+STILL_M = 0.1
+STILL_FAR_D = 2.0
 
 
 class Mover:
@@ -201,15 +209,18 @@ class Mover:
         """The control ticks of one move until it arrives (raises when it fails); where it ended."""
         tel = self.tel
         seq = tel.position_seq
+        still = None  # (vehicle s, position) where the vehicle last moved STILL_M from
         while True:
             seq = self.wait_fresh_position(seq)
             if self.link.streams.position_too_slow():
                 seq = self._hold_while_slow(mc, cell, seq)
+                still = None
                 if self.profiled:  # the profile's clock stood still while the vehicle hovered: plan again
                     mc.pid = self._steer(target_m)
             at = self.room.sample(tel.ned_m)  # the sample this tick runs on, converted once
             self.check_flight(at)
             pos = self.position_m(at)
+            last_t = mc.last_t
             try:
                 cmd = mc.tick(tel.t_boot_s, *pos)
             except TimeoutError as exc:
@@ -219,6 +230,19 @@ class Mover:
                                  reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
             if cmd is None:
                 break
+            now = tel.t_boot_s
+            if (still is None or math.dist(pos, still[1]) > STILL_M
+                    or (last_t is not None and now - last_t > UNSUPERVISED_GAP_S)):  # (what it did unseen, unknown)
+                still = (now, pos)
+            elif now - still[0] >= STILL_S and math.dist(pos, target_m) > STILL_FAR_D * self.controller_cfg.radius_m:
+                self.link.track = None
+                self.send_hold()
+                raise MoveFailed(
+                    f"move to cell {format_cell(cell)} stopped: the vehicle has not moved {STILL_M:g} m in "
+                    f"{now - still[0]:.1f} s, {math.dist(pos, target_m):.2f} m short of its target, although its "
+                    f"autopilot says it flies: it stands on the floor (a height estimate that reads high: fly "
+                    f"higher, docs/drone.md) or is caught on something",
+                    reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True)
             if self.profiled:
                 self._vel_ticks.append((tel.t_boot_s, self.velocity_m()))
                 if self._trim is not None:  # (the fall-back's hold of the target too)

@@ -28,6 +28,7 @@ class Options:
     die_after_s: Optional[float]
     drift_after_s: Optional[float]
     drift_mps: float
+    snag_after_s: Optional[float]
     pilot_takeover_after_s: Optional[float]
     position_lost_after_s: Optional[float]
     ignore_first_intervals: bool
@@ -108,6 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drift-after-s", type=float, default=None,
                    help="a wind starts pushing the vehicle east this long after arming, s")
     p.add_argument("--drift-mps", type=float, default=3.0, help="the drift wind, m/s [3]")
+    p.add_argument("--snag-after-s", type=float, default=None,
+                   help="the vehicle stops moving over the ground this long after arming (caught on something, or "
+                        "standing on a floor its height estimate says is a metre below), still reported in the "
+                        "air, s")
     p.add_argument("--pilot-takeover-after-s", type=float, default=None,
                    help="a pilot flips the mode switch (ArduPilot LOITER, PX4 POSCTL) this long after arming, s")
     p.add_argument("--position-lost-after-s", type=float, default=None,

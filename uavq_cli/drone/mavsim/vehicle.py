@@ -48,6 +48,7 @@ class Vehicle:
         self.events: list[dict] = []
         self.texts: list[tuple[int, str]] = []
         self.drifting = False
+        self.snagged = False
         self.took_over = False
         self.max_sp_gap_s = 0.0      # longest wait between setpoints while flying on them, s
         self.max_alt_m = 0.0
@@ -207,10 +208,10 @@ class Vehicle:
         self._faults()
         self._rules()
         cmd = self._command()
-        if self.armed and not (self.landed and cmd[2] >= 0.0):
+        if self.armed and not (self.landed and cmd[2] >= 0.0) and not self.snagged:
             self.ever_airborne = self.ever_airborne or not self.landed
             self.sim.step(cmd[0], cmd[1], 0.0, dt_s)  # the vertical is its own model below
-        else:  # on the ground: no horizontal motion
+        else:  # on the ground (or snagged): no horizontal motion
             self.sim.vx = self.sim.vy = 0.0
         k = 1.0 - math.exp(-dt_s / TAU_Z_S)
         self.vd_mps += ((cmd[2] if self.armed else 0.0) - self.vd_mps) * k
@@ -250,6 +251,9 @@ class Vehicle:
             self.ekf_const_pos = True
             self.text(mav.MAV_SEVERITY_CRITICAL, "EKF3 IMU0 lane switch: no position aiding")
             self.event("ekf_bad")
+        if o.snag_after_s is not None and not self.snagged and self.armed_s >= o.snag_after_s:
+            self.snagged = True
+            self.event("snagged", n_m=round(self.sim.x, 3), e_m=round(self.sim.y, 3))
         if o.drift_after_s is not None and not self.drifting and self.armed_s >= o.drift_after_s:
             self.drifting = True
             self.sim.wind_y = o.drift_mps  # east
