@@ -61,6 +61,16 @@ def session(tmp_path, **mavlink):
     return root
 
 
+def train_until_stopped(root, url: str):
+    """One episode of session ``s`` over MAVLink at ``url``, which must end early: the TrainingInterrupted it
+    ended with, and the session's step counter at that moment (what it had committed)."""
+    with open_for_training(root, "s") as s:
+        with pytest.raises(TrainingInterrupted) as ei:
+            with MavlinkBackend(s.config, url) as backend:
+                train(s, backend, episodes=1)
+        return ei.value, s.k
+
+
 def landed_and_disarmed(vehicle) -> dict:
     state = vehicle.final_state()
     assert not state["armed"], state
@@ -182,12 +192,9 @@ def test_whole_training_episode_over_mavlink(tmp_path, fleet, firmware):
 def test_battery_swap_cycle_resumes_the_episode_from_its_cell(tmp_path, fleet, firmware):
     root = session(tmp_path)
     v1 = fleet.start("--battery-low-after-s", "12", firmware=firmware)
-    with open_for_training(root, "s") as s:
-        with pytest.raises(TrainingInterrupted) as ei:
-            with MavlinkBackend(s.config, v1.url) as backend:
-                train(s, backend, episodes=1)
-    assert ei.value.reason == "low_battery"
-    assert "battery at" in str(ei.value)  # what to do next is the CLI's line (test_mavlink_cli.py)
+    stopped, _ = train_until_stopped(root, v1.url)
+    assert stopped.reason == "low_battery"
+    assert "battery at" in str(stopped)  # what to do next is the CLI's line (test_mavlink_cli.py)
     landed_and_disarmed(v1)
     assert "land" in v1.names()
     s = open_session(root, "s")
@@ -279,12 +286,8 @@ def test_vehicle_clock_drives_the_pid(fleet):
 def test_fence_breach_lands_and_commits_nothing(tmp_path, fleet, firmware):
     root = session(tmp_path)
     v = fleet.start("--drift-after-s", "8", "--drift-mps", "3", firmware=firmware)
-    with open_for_training(root, "s") as s:
-        with pytest.raises(TrainingInterrupted) as ei:
-            with MavlinkBackend(s.config, v.url) as backend:
-                train(s, backend, episodes=1)
-        k_committed = s.k
-    assert ei.value.reason == "fence" and "geofence" in str(ei.value)
+    stopped, k_committed = train_until_stopped(root, v.url)
+    assert stopped.reason == "fence" and "geofence" in str(stopped)
     s = open_session(root, "s")
     assert s.k == k_committed and s.total_steps == k_committed
     s.close()
@@ -304,13 +307,9 @@ def test_a_vehicle_that_stops_moving_far_from_its_target_ends_the_move_at_once_a
 
     root = session(tmp_path)
     v = fleet.start("--snag-after-s", "8", firmware=firmware)
-    with open_for_training(root, "s") as s:
-        with pytest.raises(TrainingInterrupted) as ei:
-            with MavlinkBackend(s.config, v.url) as backend:
-                train(s, backend, episodes=1)
-        k_committed = s.k
-    said = str(ei.value)
-    assert ei.value.reason == "timeout" and "the vehicle has not moved 0.1 m in" in said, said
+    stopped, k_committed = train_until_stopped(root, v.url)
+    said = str(stopped)
+    assert stopped.reason == "timeout" and "the vehicle has not moved 0.1 m in" in said, said
     assert "stands on the floor" in said and "not committed" in said, said
     s = open_session(root, "s")
     assert s.k == k_committed and s.total_steps == k_committed
@@ -327,13 +326,9 @@ def test_a_vehicle_that_stops_moving_far_from_its_target_ends_the_move_at_once_a
 def test_link_drop_mid_move_abandons_it_and_the_failsafe_lands(tmp_path, fleet, firmware):
     root = session(tmp_path)
     v = fleet.start("--drop-link-after-s", "10", firmware=firmware, transport="udp")
-    with open_for_training(root, "s") as s:
-        with pytest.raises(TrainingInterrupted) as ei:
-            with MavlinkBackend(s.config, v.url) as backend:
-                train(s, backend, episodes=1)
-        k_before = s.k
+    stopped, k_before = train_until_stopped(root, v.url)
     # abandoned as a lost link (within link_timeout_s of silence), not waited out as a move timeout
-    assert ei.value.reason == "link_lost" and "not committed" in str(ei.value)
+    assert stopped.reason == "link_lost" and "not committed" in str(stopped)
     s = open_session(root, "s")
     assert s.k == k_before
     s.close()
@@ -608,13 +603,9 @@ def test_an_autopilot_rebooted_while_uavq_waits_for_its_position_is_waited_for_a
 def test_a_reboot_in_flight_abandons_the_move_and_commits_nothing(tmp_path, fleet):
     root = session(tmp_path)
     v = fleet.start("--reboot-at-s", "12")  # after the takeoff, during the first moves
-    with open_for_training(root, "s") as s:
-        with pytest.raises(TrainingInterrupted) as ei:
-            with MavlinkBackend(s.config, v.url) as backend:
-                train(s, backend, episodes=1)
-        k_before = s.k
-    assert "reboot" in v.names() and "not committed" in str(ei.value)
-    assert "disarmed" in str(ei.value) and "autopilot reboot" in str(ei.value), ei.value
+    stopped, k_before = train_until_stopped(root, v.url)
+    assert "reboot" in v.names() and "not committed" in str(stopped)
+    assert "disarmed" in str(stopped) and "autopilot reboot" in str(stopped), stopped
     s = open_session(root, "s")
     assert s.k == k_before
     s.close()

@@ -224,10 +224,8 @@ class Mover:
             try:
                 cmd = mc.tick(tel.t_boot_s, *pos)
             except TimeoutError as exc:
-                self.link.track = None
-                self.send_hold()
-                raise MoveFailed(f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is hovering",
-                                 reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True) from None
+                raise self._ended(mc, f"move to cell {format_cell(cell)} timed out: {exc}; the vehicle is "
+                                      f"hovering") from None
             if cmd is None:
                 break
             now = tel.t_boot_s
@@ -235,14 +233,11 @@ class Mover:
                     or (last_t is not None and now - last_t > UNSUPERVISED_GAP_S)):  # (what it did unseen, unknown)
                 still = (now, pos)
             elif now - still[0] >= STILL_S and math.dist(pos, target_m) > STILL_FAR_D * self.controller_cfg.radius_m:
-                self.link.track = None
-                self.send_hold()
-                raise MoveFailed(
-                    f"move to cell {format_cell(cell)} stopped: the vehicle has not moved {STILL_M:g} m in "
-                    f"{now - still[0]:.1f} s, {math.dist(pos, target_m):.2f} m short of its target, although its "
-                    f"autopilot says it flies: it stands on the floor (a height estimate that reads high: fly "
-                    f"higher, docs/drone.md) or is caught on something",
-                    reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True)
+                raise self._ended(
+                    mc, f"move to cell {format_cell(cell)} stopped: the vehicle has not moved {STILL_M:g} m in "
+                        f"{now - still[0]:.1f} s, {math.dist(pos, target_m):.2f} m short of its target, although "
+                        f"its autopilot says it flies: it stands on the floor (a height estimate that reads high: "
+                        f"fly higher, docs/drone.md) or is caught on something")
             if self.profiled:
                 self._vel_ticks.append((tel.t_boot_s, self.velocity_m()))
                 if self._trim is not None:  # (the fall-back's hold of the target too)
@@ -254,6 +249,13 @@ class Mover:
             else:
                 self.link.send_setpoint_ned(*velocity_setpoint(self.room, at, cmd, self.mavlink_cfg))
         return pos
+
+    def _ended(self, mc: MoveController, text: str) -> MoveFailed:
+        """A move that ends without arriving (timed out, standing still, held too long): the autopilot holds the
+        target from here (no profile filling the gaps), and the MoveFailed to raise, its trajectory so far."""
+        self.link.track = None
+        self.send_hold()
+        return MoveFailed(text, reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True)
 
     def _steer(self, target_m: tuple[float, ...]):
         """What steers a move to ``target_m``: the paper's PID, or (``--move trajectory``) a profile planned from
@@ -307,12 +309,11 @@ class Mover:
                 self.check_flight(at)
                 self.send_hold()
                 if tel.t_boot_s - start_s > self.controller_cfg.move_timeout_s:
-                    raise MoveFailed(
-                        f"move to cell {format_cell(cell)} held {tel.t_boot_s - start_s:.1f} s: LOCAL_POSITION_NED "
-                        f"stayed at {tel.position_rate_hz:.1f} Hz, under the {MIN_POSITION_RATE_HZ:g} Hz minimum "
-                        f"(another ground station setting its rate, or a link too slow for it); "
-                        f"the vehicle is hovering",
-                        reason=StopReason.TIMEOUT, trajectory=mc.trajectory, safe=True)
+                    raise self._ended(
+                        mc, f"move to cell {format_cell(cell)} held {tel.t_boot_s - start_s:.1f} s: "
+                            f"LOCAL_POSITION_NED stayed at {tel.position_rate_hz:.1f} Hz, under the "
+                            f"{MIN_POSITION_RATE_HZ:g} Hz minimum (another ground station setting its rate, or a link "
+                            f"too slow for it); the vehicle is hovering")
                 seq = self.wait_fresh_position(seq)
         finally:
             self.hold_m = target_m
