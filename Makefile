@@ -30,7 +30,8 @@ demo: $(STAMP)
 # it was added; -rs prints every skipped test's reason (without the firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py; UAVQ_TEST_TMP=DIR to move
 # them). On 2026-12-25 a quiet fresh clone's .ci/run: 1155 tests in 302-346 s of pytest's time on 2 cores (building
 # the venv adds about 30 s), over the 5-minute budget and CPU-bound; 250 s without the firmware (README). Five
-# workers measured 332 s against four's 302-346 s.
+# workers measured 332 s against four's 302-346 s. Later that day, on a machine 1.46x slower by the bench's
+# tick, 1159 tests in 428 s, and 277-295 s without the firmware.
 WORKERS ?= 4
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
 
