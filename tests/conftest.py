@@ -255,6 +255,13 @@ def step_lines(journal: Path) -> list[bytes]:
     return journal.read_bytes().splitlines(keepends=True)[1:]
 
 
+def journal_records(root: Path, name: str) -> list[dict]:
+    """Every record of session ``name``'s journal, its header first, as JSON (each line less its CRC)."""
+    import json
+
+    return [json.loads(ln.split(" ", 1)[1]) for ln in (root / name / "journal.jsonl").read_text().splitlines()]
+
+
 def chained_line(record: dict, before: bytes) -> bytes:
     """``record`` as the journal line that follows line ``before`` (its CRC continues the chain), as a
     trainer would have written it: for tests that forge a line every check but one passes."""

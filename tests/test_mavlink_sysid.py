@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from conftest import assert_one_line_error, run_uavq
+from conftest import assert_one_line_error, journal_records, run_uavq, run_uavq as uavq
 from mavlink_helpers import bounded_fleet
 from relay import Router
 from test_sitl import autopilots  # noqa: F401 (a fixture: the SITL test at the end)
@@ -23,12 +23,6 @@ def fleet(tmp_path):
         yield f
 
 
-def uavq(root, *args, timeout=180):
-    return run_uavq(root, *args, timeout=timeout)
-
-
-def journal(root, name):
-    return [json.loads(ln.split(" ", 1)[1]) for ln in (root / name / "journal.jsonl").read_text().splitlines()]
 
 
 def test_system_ids_are_one_per_vehicle_in_range_and_let_vehicles_share_only_a_tcp_url(cli, root):
@@ -95,7 +89,7 @@ def test_a_team_behind_one_router_learns_the_room_each_vehicle_flown_by_its_own_
         r = uavq(root, "train-episode", "t", "--max-steps", "8", "--quiet")
         assert r.returncode == 0, r.stderr
         assert "vehicle 2: room frame anchored here: cell 3,1 at local NED N 7.00 E -3.00" in r.stderr, r.stderr
-        recs = journal(root, "t")
+        recs = journal_records(root, "t")
         assert {x["vehicle"] for x in recs if x.get("t") == "step"} == {1, 2}
         assert not [x for x in recs if x.get("t") == "lost"]
         assert uavq(root, "check", "t").returncode == 0
@@ -166,7 +160,7 @@ def test_two_arducopters_behind_one_router_learn_the_room_by_their_system_ids(ro
             targets = router.clients_addressing(kind)
             assert sorted(tuple(t) for t in targets.values()) == [(1,), (2,)], (kind, targets)
     assert uavq(root, "check", "t").returncode == 0
-    recs = journal(root, "t")
+    recs = journal_records(root, "t")
     assert {x["vehicle"] for x in recs if x.get("t") == "step"} == {1, 2}
     assert not [x for x in recs if x.get("t") == "lost"]
     for ap in (v1, v2):

@@ -25,7 +25,7 @@ import time
 
 import pytest
 
-from conftest import subprocess_env, uavq_argv
+from conftest import journal_records, subprocess_env, uavq_argv
 from sitl import SPEEDUP, KillMidMove, WorldPositions, closest_approach_m, companion_priority, home_offset
 from test_sitl import assert_landed_and_disarmed, autopilots, uavq  # noqa: F401 (a fixture)
 
@@ -66,7 +66,7 @@ def test_two_arducopters_learn_a_room_to_a_proved_policy_never_come_close_and_lo
 
     status = json.loads(uavq(root, "status", "t", "--json").stdout)
     assert status["proof"]["proved"]
-    recs = journal(root, "t")
+    recs = journal_records(root, "t")
     assert {x["vehicle"] for x in recs if x.get("t") == "step"} == {1, 2}  # both learned the one table
 
     # both watched all along, both flew (samples from before the takeoff to after the landing)
@@ -92,10 +92,6 @@ class Watched:
 
     def __init__(self, w):
         self.samples = list(w.samples)
-
-
-def journal(root, name: str) -> list[dict]:
-    return [json.loads(ln.split(" ", 1)[1]) for ln in (root / name / "journal.jsonl").read_text().splitlines()]
 
 
 def held_cells(recs: list[dict], starts: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -194,7 +190,7 @@ def kill_one_mid_move(root, aps, origin: tuple[float, float], cells: list[tuple[
     assert "the others flew on and landed (--on-vehicle-loss continue)" in errors[0], errors[0]
     assert f"put vehicle 2 back on cell {s[0]},{s[1]}" in errors[0], errors[0]
 
-    recs = journal(root, "k")
+    recs = journal_records(root, "k")
     # nothing committed before the kill was lost: the journal then, read with vehicle 2 frozen, begins the journal now
     lines = (root / "k" / "journal.jsonl").read_text().splitlines()
     assert lines[:len(before)] == before
@@ -285,7 +281,7 @@ def test_a_mixed_arducopter_and_px4_team_learns_a_room_to_a_proved_policy(root, 
     assert r.returncode == 0, r.stderr
     assert "proved optimal" in r.stdout, r.stdout
     assert uavq(root, "check", "t").returncode == 0
-    recs = [json.loads(ln.split(" ", 1)[1]) for ln in (root / "t" / "journal.jsonl").read_text().splitlines()]
+    recs = journal_records(root, "t")
     assert {x["vehicle"] for x in recs if x.get("t") == "step"} == {1, 2}
     (_, n1, e1, _, _), (_, n2, e2, _, _) = w1.samples[0], w2.samples[0]
     print(f"on the ground: PX4 at N {n1:.2f} E {e1:.2f} m, ArduCopter at N {n2:.2f} E {e2:.2f} m")

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from conftest import run_uavq, subprocess_env, uavq_argv
+from conftest import journal_records, run_uavq as uavq, subprocess_env, uavq_argv
 from mavlink_helpers import bounded_fleet
 
 pytestmark = pytest.mark.mavlink
@@ -27,10 +27,6 @@ def fleet(tmp_path):
         yield f
 
 
-def uavq(root, *args, timeout=180):
-    return run_uavq(root, *args, timeout=timeout)
-
-
 RMAX = ("--planning", "rmax", "--epsilon", "0")
 
 
@@ -38,10 +34,6 @@ def init_team(root, urls, learning=RMAX):
     r = uavq(root, "init", "t", "--grid", "3x3", "--vehicles", str(len(urls)), "--start", "1,1", "--start", "3,1",
              *learning, "--move", "trajectory", "--backend", "mavlink", *[a for u in urls for a in ("--connect", u)])
     assert r.returncode == 0, r.stderr
-
-
-def journal(root, name="t"):
-    return [json.loads(ln.split(" ", 1)[1]) for ln in (root / name / "journal.jsonl").read_text().splitlines()]
 
 
 def held_cells(records, n=2):
@@ -64,7 +56,7 @@ def test_a_team_of_two_learns_the_room_side_by_side_each_anchored_where_it_stand
     assert r.returncode == 0, r.stderr
     assert "proved optimal" in r.stdout, r.stdout
     assert "vehicle 2: room frame anchored here: cell 3,1 at local NED N 7.00 E -3.00" in r.stderr, r.stderr
-    recs = journal(root)
+    recs = journal_records(root, "t")
     assert {r["vehicle"] for r in recs if r.get("t") == "step"} == {1, 2}
     assert not [r for r in recs if r.get("t") == "lost"]
     assert uavq(root, "check", "t").returncode == 0
@@ -132,7 +124,7 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
                                                                              "ground station if it is still flying")
     assert v2.proc.wait(30) == -signal.SIGKILL
 
-    recs = journal(root)
+    recs = journal_records(root, "t")
     lost = [r for r in recs if r.get("t") == "lost"]
     assert len(lost) == 1 and lost[0]["vehicle"] == 2 and lost[0]["reason"] == "link_lost", lost
     assert lost[0]["safe"] is False  # a lost link: nobody knows where it is
@@ -170,7 +162,7 @@ def test_a_vehicle_killed_mid_move_is_lost_and_nothing_committed_is(root, fleet,
     assert r.returncode == 0, r.stderr
     assert (f"vehicle 2: room frame anchored here: cell {held[2][0]},{held[2][1]}" in r.stderr
             and f"vehicle 1: room frame anchored here: cell {held[1][0]},{held[1][1]}" in r.stderr), r.stderr
-    after = journal(root)[len(recs):]
+    after = journal_records(root, "t")[len(recs):]
     # each vehicle's first move of the run is from the cell it held (a team's rule may have one wait a round
     # for a cell the other is leaving, so which of them flew in the run's first round is not fixed)
     first: dict = {}
@@ -192,7 +184,7 @@ def test_a_vehicle_whose_battery_runs_low_lands_and_frees_its_cells_while_the_ot
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "vehicle 2 was lost" in errors[0] and "battery" in errors[0], errors
     assert "NOT CONFIRMED SAFE" not in errors[0]  # it landed: uavq saw it disarm
-    recs = journal(root)
+    recs = journal_records(root, "t")
     lost = [x for x in recs if x.get("t") == "lost"]
     assert [(x["vehicle"], x["reason"], x["safe"]) for x in lost] == [(2, "low_battery", True)], lost
     assert tuple(held_cells(recs[:recs.index(lost[0])])[2]) == tuple(lost[0]["s"])
@@ -209,7 +201,7 @@ def test_ctrl_c_lands_every_vehicle_of_the_team_and_commits_what_landed(root, fl
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and sum(1 for r in journal(root) if r.get("t") == "step") < 2:
+        while time.monotonic() < deadline and sum(1 for r in journal_records(root, "t") if r.get("t") == "step") < 2:
             assert p.poll() is None, p.communicate()
             time.sleep(0.02)
         p.send_signal(signal.SIGINT)
@@ -220,7 +212,7 @@ def test_ctrl_c_lands_every_vehicle_of_the_team_and_commits_what_landed(root, fl
     assert p.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err, err
     assert uavq(root, "check", "t").returncode == 0
-    assert not [r for r in journal(root) if r.get("t") == "lost"]  # Ctrl-C is not a loss
+    assert not [r for r in journal_records(root, "t") if r.get("t") == "lost"]  # Ctrl-C is not a loss
     for v in (v1, v2):
         state = v.final_state()
         assert not state["armed"] and state["d_m"] == 0.0

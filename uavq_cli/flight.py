@@ -44,8 +44,7 @@ class MoveController:
     """
 
     __slots__ = ("pid", "tx", "ty", "tz", "flat", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory",
-                 "last_t", "record_every", "n", "max_gap_s",
-                 "gap_allowance_s")
+                 "last_t", "record_every", "n", "max_gap_s", "gap_allowance_s")
 
     def __init__(self, pid: PID, target_m: tuple[float, ...], radius_m: float, dwell_s: float,
                  timeout_s: float, record_every: int = 1, max_gap_s: float | None = None):
