@@ -220,9 +220,10 @@ def test_a_takeoff_that_fails_in_the_air_is_landed_and_disarmed(fleet, relays):
 
 
 def test_a_link_that_holds_every_frame_past_the_move_s_timeout_then_bursts_them_loses_no_move(fleet, relays):
-    """A link that delivers nothing for 3.5 s of wall time and then all it held at once (a radio through a
-    fade, a router starved of CPU): at mavsim's 10x that is 35 s of the vehicle's clock, past the move's 30 s
-    timeout, with the vehicle flying on its last setpoint meanwhile. The move goes on from the burst's newest
+    """A link that delivers nothing for 4 s of wall time and then all it held at once (a radio through a
+    fade, a router starved of CPU): at mavsim's 10x that is 40 s of the vehicle's clock, past the move's 30 s
+    timeout (by 10 s: a loaded machine may slip mavsim's clock a little), with the vehicle flying on its last
+    setpoint meanwhile. The move goes on from the burst's newest
     sample and arrives; the time uavq did not supervise is not counted against it (it was, and such a move
     failed with "did not arrive within 30 s (still 0.01 m from the target)": seen behind a loaded router on
     ArduCopter SITL). The link timeout is raised past the stall, as a lab with such a link would."""
@@ -232,7 +233,7 @@ def test_a_link_that_holds_every_frame_past_the_move_s_timeout_then_bursts_them_
     relay = relays(v)
     with backend(relay.url, link_timeout_s=10.0) as b:
         b.begin((1, 1), None)
-        stall = relay.stall(TO_VEHICLE, "SET_POSITION_TARGET_LOCAL_NED", nth=10, seconds=3.5)  # inside the move
+        stall = relay.stall(TO_VEHICLE, "SET_POSITION_TARGET_LOCAL_NED", nth=10, seconds=4.0)  # inside the move
         move = b.fly_move((2, 1), (1, 0))
         b.end()
     assert stall.began is not None and stall.ended is not None

@@ -74,7 +74,8 @@ ACCEL_WINDOW_MAX_S = 0.4
 # between them: that time does not count towards the move's timeout (flight.MoveController's max_gap_s). A
 # stream under the minimum rate is the hold's (_hold_while_slow); a link silent for link_timeout_s is lost
 UNSUPERVISED_GAP_S = 10.0 / MIN_POSITION_RATE_HZ
-# A move whose vehicle has not moved STILL_M over the ground (the room's axes) for STILL_S of supervised flight,
+# A move whose vehicle has not moved STILL_M over the ground (the room's axes) in STILL_S of supervised flight (the
+# ticks' own intervals; a gap past UNSUPERVISED_GAP_S, when nothing was commanded, neither counts nor restarts it),
 # while it is more than STILL_FAR_D times d from its target, ends at once instead of at its timeout: the vehicle is
 # standing on something while its autopilot thinks it flies (PX4 SIH, whose height estimate read high, flew "1 m
 # up" on its floor for 24 s, frozen, until the 30 s timeout), or it is caught (a tether, a net). A vehicle near its
@@ -209,7 +210,7 @@ class Mover:
         """The control ticks of one move until it arrives (raises when it fails); where it ended."""
         tel = self.tel
         seq = tel.position_seq
-        still = None  # (vehicle s, position) where the vehicle last moved STILL_M from
+        still = None  # (position, supervised s since): where the vehicle last moved STILL_M from, and how long ago
         while True:
             seq = self.wait_fresh_position(seq)
             if self.link.streams.position_too_slow():
@@ -228,16 +229,16 @@ class Mover:
                                       f"hovering") from None
             if cmd is None:
                 break
-            now = tel.t_boot_s
-            if (still is None or math.dist(pos, still[1]) > STILL_M
-                    or (last_t is not None and now - last_t > UNSUPERVISED_GAP_S)):  # (what it did unseen, unknown)
-                still = (now, pos)
-            elif now - still[0] >= STILL_S and math.dist(pos, target_m) > STILL_FAR_D * self.controller_cfg.radius_m:
-                raise self._ended(
-                    mc, f"move to cell {format_cell(cell)} stopped: the vehicle has not moved {STILL_M:g} m in "
-                        f"{now - still[0]:.1f} s, {math.dist(pos, target_m):.2f} m short of its target, although "
-                        f"its autopilot says it flies: it stands on the floor (a height estimate that reads high: "
-                        f"fly higher, docs/drone.md) or is caught on something")
+            if still is None or math.dist(pos, still[0]) > STILL_M:
+                still = (pos, 0.0)
+            elif last_t is not None and tel.t_boot_s - last_t <= UNSUPERVISED_GAP_S:  # (a gap: unseen, not counted)
+                still = (still[0], still[1] + tel.t_boot_s - last_t)
+                if still[1] >= STILL_S and math.dist(pos, target_m) > STILL_FAR_D * self.controller_cfg.radius_m:
+                    raise self._ended(
+                        mc, f"move to cell {format_cell(cell)} stopped: the vehicle has not moved {STILL_M:g} m in "
+                            f"{still[1]:.1f} s, {math.dist(pos, target_m):.2f} m short of its target, although its "
+                            f"autopilot says it flies: it stands on the floor (a height estimate that reads high: "
+                            f"fly higher, docs/drone.md) or is caught on something")
             if self.profiled:
                 self._vel_ticks.append((tel.t_boot_s, self.velocity_m()))
                 if self._trim is not None:  # (the fall-back's hold of the target too)
