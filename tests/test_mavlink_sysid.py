@@ -23,8 +23,6 @@ def fleet(tmp_path):
         yield f
 
 
-
-
 def test_system_ids_are_one_per_vehicle_in_range_and_let_vehicles_share_only_a_tcp_url(cli, root):
     url, other = "tcp:127.0.0.1:9", "tcp:127.0.0.1:19"
     team = ("init", "t", "--vehicles", "2", "--backend", "mavlink")

@@ -138,6 +138,14 @@ def test_a_gap_between_ticks_is_not_move_time_but_a_move_that_never_arrives_stil
             t += 40.0 if abs(t - 5.0) < 1e-9 else 0.05
     assert 60.0 < t < 60.2  # 5 s of ticks, a 40 s gap (30 s of it not counted), 15 s of ticks
 
+    # what a supervisor counts as supervised time (drone.moves' stillness watch): a tick's interval, not a gap's
+    mc = MoveController(PID(0.8, 0.0, 0.9, 1.0), (1.0, 0.0), 0.3, 0.2, 30.0, max_gap_s=1.0)
+    supervised = []
+    for t in (0.0, 0.05, 40.05, 40.1):
+        mc.tick(t, 0.0, 0.0)
+        supervised.append(mc.supervised_dt_s)
+    assert supervised == pytest.approx([0.0, 0.05, 0.0, 0.05])
+
     old = MoveController(PID(0.8, 0.0, 0.9, 1.0), (1.0, 0.0), 0.3, 0.2, 30.0)  # without: the gap is move time
     old.tick(0.0, 0.0, 0.0)
     with pytest.raises(TimeoutError):

@@ -103,7 +103,6 @@ def errors_of(r) -> list[str]:
 FENCE_MARGIN_M = {"ardupilot": None, "px4": "1.0"}
 
 
-
 # The SITL tests fly --move trajectory (the autopilot's own position controller tracks each move: about half
 # the PID's time, issue 30) unless what they test is the paper's PID itself: the level change below flies the
 # paper's default --move pid end to end on both firmwares. A test's own --move in ``extra`` wins (the last given).

@@ -38,13 +38,15 @@ class MoveController:
     and delivered them in one burst; at a SITL's 10x a 3 s stall is 30 s of the vehicle's clock), so it
     extends the timeout instead of ending a move the vehicle may well have flown meanwhile; by at most the
     timeout's own length in all, so that a link that keeps delivering its samples late still ends the move.
+    ``supervised_dt_s`` is the last tick's interval when it was move time (0 after such a gap, and at the first
+    tick), for a supervisor that counts supervised time by the same rule.
 
     A flat room is one level flown at a constant altitude: its third axis is 0 throughout, which adds exact
     zeros to every sum, so x and y carry the floats a 2-D controller computes.
     """
 
     __slots__ = ("pid", "tx", "ty", "tz", "flat", "r2", "dwell_s", "timeout_s", "t0", "inside_since", "trajectory",
-                 "last_t", "record_every", "n", "max_gap_s", "gap_allowance_s")
+                 "last_t", "record_every", "n", "max_gap_s", "gap_allowance_s", "supervised_dt_s")
 
     def __init__(self, pid: PID, target_m: tuple[float, ...], radius_m: float, dwell_s: float,
                  timeout_s: float, record_every: int = 1, max_gap_s: float | None = None):
@@ -65,6 +67,7 @@ class MoveController:
         self.n = 0
         self.max_gap_s = max_gap_s
         self.gap_allowance_s = timeout_s  # (what is left of the extension the gaps may take)
+        self.supervised_dt_s = 0.0
 
     def _sample(self, rel: float, x_m: float, y_m: float, z_m: float) -> tuple[int, ...]:
         if self.flat:
@@ -81,6 +84,9 @@ class MoveController:
             extra = min(dt, self.gap_allowance_s)
             self.gap_allowance_s -= extra
             self.timeout_s += extra
+            self.supervised_dt_s = 0.0
+        else:
+            self.supervised_dt_s = dt
         recorded = self.n % self.record_every == 0
         self.n += 1
         if recorded:  # (written out, not a call: this runs on every other control tick)

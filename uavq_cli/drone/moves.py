@@ -221,7 +221,6 @@ class Mover:
             at = self.room.sample(tel.ned_m)  # the sample this tick runs on, converted once
             self.check_flight(at)
             pos = self.position_m(at)
-            last_t = mc.last_t
             try:
                 cmd = mc.tick(tel.t_boot_s, *pos)
             except TimeoutError as exc:
@@ -231,12 +230,13 @@ class Mover:
                 break
             if still is None or math.dist(pos, still[0]) > STILL_M:
                 still = (pos, 0.0)
-            elif last_t is not None and tel.t_boot_s - last_t <= UNSUPERVISED_GAP_S:  # (a gap: unseen, not counted)
-                still = (still[0], still[1] + tel.t_boot_s - last_t)
-                if still[1] >= STILL_S and math.dist(pos, target_m) > STILL_FAR_D * self.controller_cfg.radius_m:
+            else:
+                still = (still[0], still[1] + mc.supervised_dt_s)  # (a gap's time: unseen, not counted)
+                if still[1] >= STILL_S and (short_m := math.dist(pos, target_m)) > \
+                        STILL_FAR_D * self.controller_cfg.radius_m:
                     raise self._ended(
                         mc, f"move to cell {format_cell(cell)} stopped: the vehicle has not moved {STILL_M:g} m in "
-                            f"{still[1]:.1f} s, {math.dist(pos, target_m):.2f} m short of its target, although its "
+                            f"{still[1]:.1f} s, {short_m:.2f} m short of its target, although its "
                             f"autopilot says it flies: it stands on the floor (a height estimate that reads high: "
                             f"fly higher, docs/drone.md) or is caught on something")
             if self.profiled:
