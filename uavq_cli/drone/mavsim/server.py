@@ -4,6 +4,7 @@ autopilot would, and the command line."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import sys
@@ -12,6 +13,9 @@ import time
 from ..protocol import mav, mavutil, open_connection, speak_mavlink2
 from .gps import SATELLITES
 from .rules import BOOT_S, CELLS, MAX_LAG_S, PHYSICS_DT_S
+
+# the longest the loop sleeps, vehicle time, when no stream falls due sooner
+MAX_SLEEP_S = 0.05
 from .options import Options
 from .vehicle import Vehicle
 
@@ -371,35 +375,57 @@ class Server:
             if msg.get_type() != "BAD_DATA" and time.monotonic() >= self.deaf_until:
                 self.handle(msg)
 
+    def _stream_due(self, msg_id: int, interval_s: float) -> tuple[float, float]:
+        """The vehicle time stream ``msg_id`` is next due, and its interval: LOCAL_POSITION_NED under
+        ``--position-max-hz`` no sooner than the link's budget allows."""
+        due_s = self.next_s.get(msg_id, 0.0)
+        if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz:
+            interval_s = max(interval_s, 1.0 / self.options.position_max_hz)
+            # a request asked again starts its stream at once (next_s), but the budget still holds: re-asks
+            # 0.25 s apart on a 5 Hz link once made 0.05 s intervals, read as over 10 Hz
+            due_s = max(due_s, self.capped_sent_s + interval_s)
+        return due_s, interval_s
+
+    def _next_wake_s(self) -> float:
+        """The vehicle time the loop next has work at: the physics step on which a stream falls due or the
+        reboot comes, and at least every MAX_SLEEP_S (what a step says, a STATUSTEXT, an event, goes out
+        then). The physics between is stepped on waking, step by step as ever; a message arriving wakes the
+        loop at once. (Waking for every 10 ms step cost mavsim twice the CPU while idle.)"""
+        v = self.vehicle
+        wake_s = v.t_s + MAX_SLEEP_S
+        for msg_id, interval in self.intervals_s.items():
+            wake_s = min(wake_s, self._stream_due(msg_id, interval)[0])
+        if self.options.reboot_at_s is not None and not self.rebooted:
+            wake_s = min(wake_s, self.options.reboot_at_s)
+        steps = max(1, math.ceil((wake_s - v.t_s) / PHYSICS_DT_S - 1e-9))
+        return v.t_s + steps * PHYSICS_DT_S
+
     def run(self) -> None:
         speedup = self.options.speedup
         wall0 = time.monotonic()
         v = self.vehicle
+        woke_for_s = 0.0  # the vehicle time the loop last slept until
         while not self.stop:
             self.read_inputs()  # first: what arrived while we were busy happened before the physics below
             now_v = (time.monotonic() - wall0) * speedup
-            if now_v - v.t_s > MAX_LAG_S:
+            behind_from_s = max(v.t_s, woke_for_s)  # (the sleep it chose is no lag)
+            if now_v - behind_from_s > MAX_LAG_S:
                 # starved of CPU: let the vehicle clock slip (as SITL does) rather than jump ahead
-                wall0 += (now_v - v.t_s - PHYSICS_DT_S) / speedup
-                now_v = v.t_s + PHYSICS_DT_S
+                wall0 += (now_v - behind_from_s - PHYSICS_DT_S) / speedup
+                now_v = behind_from_s + PHYSICS_DT_S
             if self.options.reboot_at_s is not None and not self.rebooted and v.t_s >= self.options.reboot_at_s:
                 self.reboot()
                 v = self.vehicle
                 wall0 = time.monotonic() + BOOT_S / speedup  # silent while it boots, then a clock from 0
                 self.deaf_until = wall0  # and deaf: what was sent to the old boot (a stream request) is lost
+                woke_for_s = 0.0
                 continue
             while v.t_s + PHYSICS_DT_S <= now_v:
                 v.step(PHYSICS_DT_S)
                 for msg_id, interval in self.intervals_s.items():
-                    capped = msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz
-                    if capped:
-                        interval = max(interval, 1.0 / self.options.position_max_hz)  # the link's budget
-                        # a request asked again starts its stream at once (next_s), but the budget still holds:
-                        # re-asks 0.25 s apart on a 5 Hz link once made 0.05 s intervals, read as over 10 Hz
-                        if v.t_s - self.capped_sent_s < interval:
-                            continue
-                    if v.t_s >= self.next_s.get(msg_id, 0.0):
-                        if capped:
+                    due_s, interval = self._stream_due(msg_id, interval)
+                    if v.t_s >= due_s:
+                        if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz:
                             self.capped_sent_s = v.t_s
                         self.send_stream(msg_id)
                         nxt = self.next_s.get(msg_id, 0.0) + interval
@@ -410,7 +436,8 @@ class Server:
             if v.events:
                 self.flush_events()
             self.read_inputs()
-            wait_v = v.t_s + PHYSICS_DT_S - (time.monotonic() - wall0) * speedup
+            woke_for_s = self._next_wake_s()
+            wait_v = woke_for_s - (time.monotonic() - wall0) * speedup
             try:
                 self.conn.select(min(max(wait_v / speedup, 0.0), 0.01))
             except (OSError, ValueError):
