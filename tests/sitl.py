@@ -76,6 +76,18 @@ PX4_BOOT_PARAMS = {"SDLOG_MODE": -1, "MPC_LAND_CRWL": 0.7, "LNDMC_TRIG_TIME": 0.
 PX4_UNREAD_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ODOMETRY",
                       "ALTITUDE", "DISTANCE_SENSOR", "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED",
                       "SERVO_OUTPUT_RAW_0", "VFR_HUD")
+# PX4's MAVLink links on a test vehicle (px4-rc.mavlink, in place of PX4's own): uavq's offboard link without the
+# streams above, the tests' own link (PX4's onboard-payload link) and SIH's ground truth (HIL_STATE_QUATERNION,
+# for the SITL-truth mocap source; not its 200 Hz HIL_ACTUATOR_CONTROLS, which nothing here reads). Not PX4's
+# GCS and gimbal links, which no test uses: PX4 streams on every link it starts, listened to or not (measured
+# at 4x: PX4 idle 22 % of a core with these three, 26-29 % with its own five)
+PX4_LINKS = """\
+mavlink start -x -u $((14580+px4_instance)) -r 4000000 -f -m onboard -o $((14540+px4_instance))
+{unread}
+mavlink start -x -u $((14280+px4_instance)) -r 4000 -f -m onboard -o $((14030+px4_instance))
+mavlink start -x -u $((19450+px4_instance)) -r 400000 -m custom -o $((19410+px4_instance))
+mavlink stream -r 25 -s HIL_STATE_QUATERNION -u $((19450+px4_instance))
+""".format(unread="\n".join(f"mavlink stream -u $((14580+px4_instance)) -s {name} -r 0" for name in PX4_UNREAD_STREAMS))
 # UAVQ_SITL_LOCK_DIR moves it (tests/test_sitl_skips.py checks that a run without firmware takes no lock there)
 LOCK_DIR = Path(os.environ.get("UAVQ_SITL_LOCK_DIR") or Path(tempfile.gettempdir()) / "uavq-sitl-instances")
 INSTANCES = {"ardupilot": range(1, 30), "px4": range(1, 10)}  # PX4 shares one port above instance 9
@@ -338,11 +350,8 @@ class Autopilot:
             (run / "params").mkdir()
             (run / "params" / "px4-rc.params").write_text(
                 "".join(f"param set {k} {v}\n" for k, v in {**PX4_BOOT_PARAMS, **self._params}.items()))
-            # px4-rc.mavlink the same way: PX4's own links, then its offboard link (uavq's) without the streams
-            # uavq never reads, as a lab sets up a companion computer's link
-            (run / "params" / "px4-rc.mavlink").write_text(
-                f". {tree / 'etc' / 'init.d-posix' / 'px4-rc.mavlink'}\n"
-                + "".join(f"mavlink stream -u $udp_offboard_port_local -s {name} -r 0\n" for name in PX4_UNREAD_STREAMS))
+            # px4-rc.mavlink the same way: the links PX4_LINKS says, as a lab sets up a companion computer's link
+            (run / "params" / "px4-rc.mavlink").write_text(PX4_LINKS)
             env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
         if self.firmware == "px4" and not self._px4_locked:
