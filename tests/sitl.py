@@ -71,6 +71,9 @@ GPS_ORIGIN = {"ardupilot": "-35.363261,149.165230,584", "px4": "47.397743225,8.5
 # landing is judged the same (landed, disarmed, on the vehicle's own word); from the LAND command to disarmed
 # took 2.6 s of wall time at 4x, 0.9 s with these (measured, one flight each): about 20 PX4 flights in a run
 PX4_BOOT_PARAMS = {"SDLOG_MODE": -1, "MPC_LAND_CRWL": 0.7, "LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 0.5}
+# every ArduCopter vehicle's: no dataflash log either (measured at 10x, hovering: 36 % of a core with it, 29 %
+# without; 8 MB of log a short flight), which the tests never read
+ARDUCOPTER_BOOT_PARAMS = {"LOG_BACKEND_TYPE": 0}
 # PX4's onboard-mode streams on its offboard link that uavq does not read: 1,200 of its 1,500 messages a second
 # at 4x (measured), each a datagram PX4 sends and uavq receives and parses; a real vehicle at 1x sends a quarter
 PX4_UNREAD_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ODOMETRY",
@@ -331,11 +334,9 @@ class Autopilot:
         run.mkdir()
         self.log_path.touch()
         if self.firmware == "ardupilot":
-            defaults = str(parm)
-            if self._params:
-                extra = run / "uavq-test.parm"
-                extra.write_text("".join(f"{k} {v}\n" for k, v in self._params.items()))
-                defaults += f",{extra}"
+            extra = run / "uavq-test.parm"
+            extra.write_text("".join(f"{k} {v}\n" for k, v in {**ARDUCOPTER_BOOT_PARAMS, **self._params}.items()))
+            defaults = f"{parm},{extra}"
             argv = [str(binary), "--model", "+", "--speedup", f"{self.speedup:g}", "--defaults", defaults,
                     "--home", self.home, "--wipe", "-I", str(self.instance), "--sim-address", "127.0.0.1"]
             env = dict(os.environ)
