@@ -15,11 +15,21 @@ import tempfile
 import traceback
 from pathlib import Path
 
+import functools
+
 import pytest
+import typer.testing
 from typer.testing import CliRunner
 
 from uavq_cli.config import build_config
 from uavq_cli.session import create_session, open_session
+
+# typer's CliRunner makes the click command of a Typer app again on every invoke, evaluating every command's
+# signature anew (20 ms for the whole app, on each of the suite's in-process invocations); the console
+# script makes it once a process, and so, with this cache, does a test process. (typer.testing looks the
+# function up by this name on every invoke; the assert says when a typer release stops doing so.)
+assert callable(getattr(typer.testing, "_get_command", None)), "typer.testing._get_command is gone: drop its cache"
+typer.testing._get_command = functools.cache(typer.testing._get_command)
 
 # A shell without job control starts background commands with SIGINT ignored, and children inherit an
 # ignored signal: the uavq processes the Ctrl-C tests interrupt would then never see it. Take it back, so
