@@ -30,8 +30,9 @@ def test_without_the_firmware_every_sitl_test_skips_saying_why_and_takes_no_lock
            if k not in (ENV_ARDUCOPTER, ENV_ARDUCOPTER_PARM, ENV_PX4) and not k.startswith("PYTEST_XDIST")}
     env.update(UAVQ_SITL_LOCK_DIR=str(locks), UAVQ_TEST_TMP=str(tmp_path / "tmp"))
     (tmp_path / "tmp").mkdir()
+    # (plain asserts: rewriting every test file's asserts was half of this run's 5.5 CPU-s, for tests that skip)
     argv = [sys.executable, "-m", "pytest", "-m", "sitl", "-n", "0", "-rs", "-p", "no:cacheprovider",
-            str(REPO / "tests")]
+            "--assert=plain", str(REPO / "tests")]
     try:
         r = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=INNER_RUN_DEADLINE_S)
     except subprocess.TimeoutExpired as exc:
