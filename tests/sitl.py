@@ -926,13 +926,15 @@ class WorldPositions(Background):
     """A vehicle's own position in the world while uavq flies it: GLOBAL_POSITION_INT streamed on the test's
     link (asked for with MAV_CMD_SET_MESSAGE_INTERVAL, which ArduPilot applies to that link alone), read on a
     thread into ``samples``: (wall time received, north m, east m, v_north m/s, v_east m/s), north and east
-    from ``origin`` (LAT, LON in degrees) on a flat earth. A context manager; the link is closed after."""
+    from ``origin`` (LAT, LON in degrees) on a flat earth, and each sample's ``time_boot_ms`` (s) in ``boot_s``.
+    A context manager; the link is closed after."""
 
     def __init__(self, ap: "Autopilot", origin: tuple[float, float], rate_hz: float = 10.0):
         super().__init__()
         self.link = ap.aux()
         self.origin = origin
         self.samples: list[tuple[float, float, float, float, float]] = []
+        self.boot_s: list[float] = []
         m = self.link.mav
         self.link.conn.mav.command_long_send(self.link.conn.target_system, self.link.conn.target_component,
                                              m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
@@ -950,29 +952,50 @@ class WorldPositions(Background):
             msg = self.link.conn.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.2)
             if msg is None or msg.get_srcSystem() != self.link.conn.target_system:
                 continue
-            n, e = self.ne_m(msg.lat, msg.lon)
-            self.samples.append((time.monotonic(), n, e, msg.vx / 100.0, msg.vy / 100.0))
+            self._sample(msg)
+
+    def _sample(self, msg) -> tuple:
+        n, e = self.ne_m(msg.lat, msg.lon)
+        s = (time.monotonic(), n, e, msg.vx / 100.0, msg.vy / 100.0)
+        self.boot_s.append(msg.time_boot_ms / 1000.0)
+        self.samples.append(s)
+        return s
 
     def _close(self) -> None:
         self.link.close()
 
 
+def _taken_at(w: WorldPositions, speedup_factor: float, window_s: float = 1.0) -> list[float]:
+    """When each of ``w``'s samples was taken, on the wall clock: its ``time_boot_ms`` over the vehicle's speed-up,
+    plus the least (time received − that) among it and the samples received up to ``window_s`` after it. A
+    sample's time received is late by however long a loaded machine kept the reading thread waiting (at 10x,
+    30 ms late is 0.3 s of flight); the vehicle's clock only ever falls further behind the wall's (a slip under
+    load, a freeze), so a later sample's least lateness bounds this one's, and an earlier one's does not."""
+    import bisect
+
+    received = [s[0] for s in w.samples][:len(w.boot_s)]
+    offsets = [t - b / speedup_factor for t, b in zip(received, w.boot_s)]
+    return [b / speedup_factor + min(offsets[i:bisect.bisect_right(received, t + window_s)])
+            for i, (t, b) in enumerate(zip(received, w.boot_s))]
+
+
 def closest_approach_m(a: WorldPositions, b: WorldPositions, speedup_factor: float) -> tuple[float, int]:
     """The least distance between two watched vehicles, and how many pairs it was judged on: each sample of
     either against the other's latest before it, carried forward by that one's velocity over the wall time
-    between them (times the vehicles' clock speed-up: at 10x a 10 ms gap is 0.1 s of flight)."""
+    between them (times the vehicles' clock speed-up: at 10x a 10 ms gap is 0.1 s of flight), samples timed by
+    when they were taken (:func:`_taken_at`), not received."""
     import bisect
     import math
 
     best, pairs = math.inf, 0
-    for mine, theirs in ((a.samples, b.samples), (b.samples, a.samples)):
-        times = [s[0] for s in theirs]
-        for t, n, e, _, _ in mine:
+    for mine, theirs in ((a, b), (b, a)):
+        times = _taken_at(theirs, speedup_factor)
+        for t, (_, n, e, _, _) in zip(_taken_at(mine, speedup_factor), mine.samples):
             i = bisect.bisect_right(times, t) - 1
             if i < 0:
                 continue
-            t2, n2, e2, vn2, ve2 = theirs[i]
-            dt_s = (t - t2) * speedup_factor
+            _, n2, e2, vn2, ve2 = theirs.samples[i]
+            dt_s = (t - times[i]) * speedup_factor
             best = min(best, math.hypot(n - (n2 + vn2 * dt_s), e - (e2 + ve2 * dt_s)))
             pairs += 1
     return best, pairs
@@ -1025,12 +1048,6 @@ class KillMidMove(WorldPositions):
 
     def arm(self) -> None:
         self._armed.set()
-
-    def _sample(self, msg) -> tuple:
-        n, e = self.ne_m(msg.lat, msg.lon)
-        s = (time.monotonic(), n, e, msg.vx / 100.0, msg.vy / 100.0)
-        self.samples.append(s)
-        return s
 
     def _run(self) -> None:
         companion_thread_priority()  # the watch is as quick as uavq's own (both at the vehicles' priority)

@@ -91,7 +91,7 @@ class Watched:
     """A copy of a :class:`WorldPositions`' samples."""
 
     def __init__(self, w):
-        self.samples = list(w.samples)
+        self.samples, self.boot_s = list(w.samples), list(w.boot_s)
 
 
 def held_cells(recs: list[dict], starts: list[tuple[int, int]]) -> list[tuple[int, int]]:
