@@ -32,7 +32,7 @@ demo: $(STAMP)
 # the venv adds about 30 s), over the 5-minute budget and CPU-bound; 250 s without the firmware (README). Five
 # workers measured 332 s against four's 302-346 s. Later that day, on a machine 1.46x slower by the bench's
 # tick, 1159 tests in 428 s, and 277-295 s without the firmware.
-WORKERS ?= 4
+WORKERS ?= 5
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
 
 test: $(STAMP)
