@@ -24,14 +24,13 @@ demo: $(STAMP)
 	$(BIN)/uavq fly-policy demo
 
 # The suite runs on $(WORKERS) pytest-xdist workers: each firmware's SITL tests are one group (one worker, one
-# shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. Four workers on 2
-# cores: the mavsim tests mostly wait on their simulators' clocks, so a fourth worker overlaps them (265 s
-# against 295 s with three, measured). The 15 slowest tests are printed at the end, so a slow one shows where
-# it was added; -rs prints every skipped test's reason (without the firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py; UAVQ_TEST_TMP=DIR to move
-# them). On 2026-12-25 a quiet fresh clone's .ci/run: 1155 tests in 302-346 s of pytest's time on 2 cores (building
-# the venv adds about 30 s), over the 5-minute budget and CPU-bound; 250 s without the firmware (README). Five
-# workers measured 332 s against four's 302-346 s. Later that day, on a machine 1.46x slower by the bench's
-# tick, 1159 tests in 428 s, and 277-295 s without the firmware.
+# shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. Five workers on 2
+# cores: the mavsim and SITL tests mostly wait on their vehicles' clocks, so more workers than cores overlap
+# them (four took 265 s against three's 295 s on 2026-12-23; on 2026-12-25, on one tree back to back, five took
+# 316 s against four's 340 s, and a fresh clone's .ci/run 336 s with five). The 15 slowest tests are printed at
+# the end, so a slow one shows where it was added; -rs prints every skipped test's reason (without the
+# firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py;
+# UAVQ_TEST_TMP=DIR to move them). Without the firmware the suite takes about 240 s (README).
 WORKERS ?= 5
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
 
