@@ -130,6 +130,15 @@ class Server:
             self.send(self.conn.mav.statustext_send, sev, text.encode()[:50])
         self.vehicle.texts.clear()
 
+    def say_news(self) -> None:
+        """Send what the vehicle has to say (its STATUSTEXTs, a new origin and home) and log its events."""
+        v = self.vehicle
+        self.send_texts()
+        while v.gps.changed:  # ArduPilot says a new origin and home by itself
+            self.send_gps_origin(v.gps.changed.pop(0))
+        if v.events:
+            self.flush_events()
+
     def send_stream(self, msg_id: int) -> None:
         v, m = self.vehicle, self.conn.mav
         t_ms = int(v.t_s * 1000) & 0xFFFFFFFF
@@ -388,9 +397,10 @@ class Server:
 
     def _next_wake_s(self) -> float:
         """The vehicle time the loop next has work at: the physics step on which a stream falls due or the
-        reboot comes, and at least every MAX_SLEEP_S (what a step says, a STATUSTEXT, an event, goes out
-        then). The physics between is stepped on waking, step by step as ever; a message arriving wakes the
-        loop at once. (Waking for every 10 ms step cost mavsim twice the CPU while idle.)"""
+        reboot comes, and at least every MAX_SLEEP_S. The physics between is stepped on waking, step by step as
+        ever, each step's streams and news (:meth:`say_news`) sent in the order they were made, only later on the
+        wall clock (by at most MAX_SLEEP_S of vehicle time); a message arriving wakes the loop at once. (Waking
+        for every 10 ms step cost mavsim twice the CPU while idle.)"""
         v = self.vehicle
         wake_s = v.t_s + MAX_SLEEP_S
         for msg_id, interval in self.intervals_s.items():
@@ -430,11 +440,8 @@ class Server:
                         self.send_stream(msg_id)
                         nxt = self.next_s.get(msg_id, 0.0) + interval
                         self.next_s[msg_id] = nxt if nxt > v.t_s else v.t_s + interval
-            self.send_texts()
-            while v.gps.changed:  # ArduPilot says a new origin and home by itself
-                self.send_gps_origin(v.gps.changed.pop(0))
-            if v.events:
-                self.flush_events()
+                self.say_news()  # after the step's streams, before the next step's: the order a step-a-wake loop sent
+            self.say_news()
             self.read_inputs()
             woke_for_s = self._next_wake_s()
             wait_v = woke_for_s - (time.monotonic() - wall0) * speedup
