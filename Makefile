@@ -26,10 +26,10 @@ demo: $(STAMP)
 # The suite runs on $(WORKERS) pytest-xdist workers: each firmware's SITL tests are one group (one worker, one
 # shared vehicle; tests/sitl.py) flying beside the rest, which the other workers share out. Five workers on 2
 # cores: the mavsim and SITL tests mostly wait on their vehicles' clocks, so more workers than cores overlap
-# them (four took 265 s against three's 295 s on 2026-12-23; on 2026-12-25, on one tree back to back, five took
-# 316 s against four's 340 s, and a fresh clone's .ci/run 336-358 s with five). The 15 slowest tests are printed at
-# the end, so a slow one shows where it was added; -rs prints every skipped test's reason (without the
-# firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py;
+# them (four took 265 s against three's 295 s on 2026-12-23; on 2026-12-25 five took 316-368 s over five runs,
+# median 347 s, and four 340-369 s over four, median 364 s: the machine's noise is as large). The 15 slowest
+# tests are printed at the end, so a slow one shows where it was added; -rs prints every skipped test's reason
+# (without the firmware: which variable to set). Test files live on /dev/shm when there is one (tests/conftest.py;
 # UAVQ_TEST_TMP=DIR to move them). Without the firmware the suite takes about 240 s (README).
 WORKERS ?= 5
 PYTEST  := $(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup --durations=15 -rs
