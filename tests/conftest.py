@@ -6,6 +6,7 @@ UAVQ_SESSIONS_DIR at it), so no test can write to the repository's sessions/ fol
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import signal
@@ -14,8 +15,6 @@ import sys
 import tempfile
 import traceback
 from pathlib import Path
-
-import functools
 
 import pytest
 import typer.testing

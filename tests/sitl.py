@@ -79,18 +79,25 @@ ARDUCOPTER_BOOT_PARAMS = {"LOG_BACKEND_TYPE": 0}
 PX4_UNREAD_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ODOMETRY",
                       "ALTITUDE", "DISTANCE_SENSOR", "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED",
                       "SERVO_OUTPUT_RAW_0", "VFR_HUD")
-# PX4's MAVLink links on a test vehicle (px4-rc.mavlink, in place of PX4's own): uavq's offboard link without the
-# streams above, the tests' own link (PX4's onboard-payload link) and SIH's ground truth (HIL_STATE_QUATERNION,
-# for the SITL-truth mocap source; not its 200 Hz HIL_ACTUATOR_CONTROLS, which nothing here reads). Not PX4's
-# GCS and gimbal links, which no test uses: PX4 streams on every link it starts, listened to or not (measured
-# at 4x: PX4 idle 22 % of a core with these three, 26-29 % with its own five)
-PX4_LINKS = """\
-mavlink start -x -u $((14580+px4_instance)) -r 4000000 -f -m onboard -o $((14540+px4_instance))
-{unread}
-mavlink start -x -u $((14280+px4_instance)) -r 4000 -f -m onboard -o $((14030+px4_instance))
-mavlink start -x -u $((19450+px4_instance)) -r 400000 -m custom -o $((19410+px4_instance))
-mavlink stream -r 25 -s HIL_STATE_QUATERNION -u $((19450+px4_instance))
-""".format(unread="\n".join(f"mavlink stream -u $((14580+px4_instance)) -s {name} -r 0" for name in PX4_UNREAD_STREAMS))
+# PX4's MAVLink links on a test vehicle (px4-rc.mavlink, in place of PX4's own), each its (local port, the port
+# it sends to) + the instance number, as PX4 numbers them: uavq's offboard link without the streams above, the
+# tests' own link (PX4's onboard-payload link) and SIH's ground truth (HIL_STATE_QUATERNION, for the SITL-truth
+# mocap source; not its 200 Hz HIL_ACTUATOR_CONTROLS, which nothing here reads). Not PX4's GCS and gimbal links,
+# which no test uses: PX4 streams on every link it starts, listened to or not (measured at 4x: PX4 idle 22 % of a
+# core with these three, 26-29 % with its own five)
+PX4_PORTS = {"uavq": (14580, 14540), "tests": (14280, 14030), "truth": (19450, 19410)}
+
+
+def _px4_links() -> str:
+    (uavq, uavq_to), (tests, tests_to), (truth, truth_to) = (
+        (f"$(({local}+px4_instance))", f"$(({remote}+px4_instance))") for local, remote in PX4_PORTS.values())
+    return "".join([f"mavlink start -x -u {uavq} -r 4000000 -f -m onboard -o {uavq_to}\n",
+                    *(f"mavlink stream -u {uavq} -s {name} -r 0\n" for name in PX4_UNREAD_STREAMS),
+                    f"mavlink start -x -u {tests} -r 4000 -f -m onboard -o {tests_to}\n",
+                    f"mavlink start -x -u {truth} -r 400000 -m custom -o {truth_to}\n",
+                    f"mavlink stream -r 25 -s HIL_STATE_QUATERNION -u {truth}\n"])
+
+
 # UAVQ_SITL_LOCK_DIR moves it (tests/test_sitl_skips.py checks that a run without firmware takes no lock there)
 LOCK_DIR = Path(os.environ.get("UAVQ_SITL_LOCK_DIR") or Path(tempfile.gettempdir()) / "uavq-sitl-instances")
 INSTANCES = {"ardupilot": range(1, 30), "px4": range(1, 10)}  # PX4 shares one port above instance 9
@@ -289,8 +296,8 @@ class Autopilot:
             self.url, self.aux_url = f"tcp:127.0.0.1:{5760 + 10 * n}", f"tcp:127.0.0.1:{5762 + 10 * n}"
             self.truth_url = f"tcp:127.0.0.1:{5763 + 10 * n}"  # SERIAL2: uavq's SITL-truth mocap source asks SIM_STATE
         else:
-            self.url, self.aux_url = f"udpin:127.0.0.1:{14540 + n}", f"udpin:127.0.0.1:{14030 + n}"
-            self.truth_url = f"udpin:127.0.0.1:{19410 + n}"  # SIH's ground-truth MAVLink instance sends here
+            self.url, self.aux_url, self.truth_url = (f"udpin:127.0.0.1:{PX4_PORTS[link][1] + n}"
+                                                      for link in ("uavq", "tests", "truth"))
         self.log_path = workdir / f"{firmware}-{n}.log"
         self.starts = 0
         self.lock_wait_s = 0.0  # how long the last start waited for the machine's PX4 lock (another run's PX4)
@@ -303,8 +310,7 @@ class Autopilot:
     def _ports(self, n: int) -> list[tuple[int, int]]:
         if self.firmware == "ardupilot":
             return [(5760 + 10 * n + i, socket.SOCK_STREAM) for i in (0, 2, 3)]
-        return [(p, socket.SOCK_DGRAM) for p in (14540 + n, 14580 + n, 18570 + n, 14030 + n, 14280 + n,
-                                                 13030 + n, 13280 + n, 19450 + n, 19410 + n)]
+        return [(base + n, socket.SOCK_DGRAM) for ports in PX4_PORTS.values() for base in ports]
 
     def _take_instance(self) -> int:
         LOCK_DIR.mkdir(exist_ok=True)
@@ -352,7 +358,7 @@ class Autopilot:
             (run / "params" / "px4-rc.params").write_text(
                 "".join(f"param set {k} {v}\n" for k, v in {**PX4_BOOT_PARAMS, **self._params}.items()))
             # px4-rc.mavlink the same way: the links PX4_LINKS says, as a lab sets up a companion computer's link
-            (run / "params" / "px4-rc.mavlink").write_text(PX4_LINKS)
+            (run / "params" / "px4-rc.mavlink").write_text(_px4_links())
             env["PATH"] = f"{run / 'params'}{os.pathsep}{env.get('PATH', '')}"
         self.changed_params, self.tainted = {}, None  # a fresh boot: default parameters, a full battery
         if self.firmware == "px4" and not self._px4_locked:
@@ -988,9 +994,10 @@ def closest_approach_m(a: WorldPositions, b: WorldPositions, speedup_factor: flo
     import math
 
     best, pairs = math.inf, 0
+    taken = {id(w): _taken_at(w, speedup_factor) for w in (a, b)}
     for mine, theirs in ((a, b), (b, a)):
-        times = _taken_at(theirs, speedup_factor)
-        for t, (_, n, e, _, _) in zip(_taken_at(mine, speedup_factor), mine.samples):
+        times = taken[id(theirs)]
+        for t, (_, n, e, _, _) in zip(taken[id(mine)], mine.samples):
             i = bisect.bisect_right(times, t) - 1
             if i < 0:
                 continue

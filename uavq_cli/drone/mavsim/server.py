@@ -13,11 +13,11 @@ import time
 from ..protocol import mav, mavutil, open_connection, speak_mavlink2
 from .gps import SATELLITES
 from .rules import BOOT_S, CELLS, MAX_LAG_S, PHYSICS_DT_S
+from .options import Options
+from .vehicle import Vehicle
 
 # the longest the loop sleeps, vehicle time, when no stream falls due sooner
 MAX_SLEEP_S = 0.05
-from .options import Options
-from .vehicle import Vehicle
 
 def open_pty_link(source_system: int = 1, source_component: int = 1):
     """The vehicle's end of a pseudo-terminal, as a pymavlink connection speaking MAVLink 2: the GCS
@@ -384,11 +384,15 @@ class Server:
             if msg.get_type() != "BAD_DATA" and time.monotonic() >= self.deaf_until:
                 self.handle(msg)
 
+    def _capped(self, msg_id: int) -> bool:
+        """Whether stream ``msg_id`` is LOCAL_POSITION_NED under ``--position-max-hz``'s budget."""
+        return msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and bool(self.options.position_max_hz)
+
     def _stream_due(self, msg_id: int, interval_s: float) -> tuple[float, float]:
         """The vehicle time stream ``msg_id`` is next due, and its interval: LOCAL_POSITION_NED under
         ``--position-max-hz`` no sooner than the link's budget allows."""
         due_s = self.next_s.get(msg_id, 0.0)
-        if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz:
+        if self._capped(msg_id):
             interval_s = max(interval_s, 1.0 / self.options.position_max_hz)
             # a request asked again starts its stream at once (next_s), but the budget still holds: re-asks
             # 0.25 s apart on a 5 Hz link once made 0.05 s intervals, read as over 10 Hz
@@ -435,7 +439,7 @@ class Server:
                 for msg_id, interval in self.intervals_s.items():
                     due_s, interval = self._stream_due(msg_id, interval)
                     if v.t_s >= due_s:
-                        if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self.options.position_max_hz:
+                        if self._capped(msg_id):
                             self.capped_sent_s = v.t_s
                         self.send_stream(msg_id)
                         nxt = self.next_s.get(msg_id, 0.0) + interval
