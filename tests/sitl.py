@@ -398,8 +398,10 @@ class Autopilot:
         self.tainted = why
 
     def _wait_listening(self, timeout_s: float = 30.0) -> None:
-        """Until the process has bound its main port (TCP listen / UDP bind)."""
-        port, kind = self._ports(self.instance)[0 if self.firmware == "ardupilot" else 1]
+        """Until the process has bound its main port (TCP listen; PX4: the UDP port of uavq's link)."""
+        n = self.instance
+        port, kind = (self._ports(n)[0] if self.firmware == "ardupilot"  # (SERIAL0's)
+                      else (PX4_PORTS["uavq"][0] + n, socket.SOCK_DGRAM))
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
